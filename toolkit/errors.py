@@ -1,0 +1,19 @@
+"""The toolkit's exception types: a bad input raises one of these, the CLI prints it on one line."""
+
+from __future__ import annotations
+
+
+class ToolkitError(Exception):
+    """Base of every error the toolkit raises for a user mistake or a bad input."""
+
+
+class InputError(ToolkitError):
+    """An input file or stream is missing, unreadable, malformed or lacks what is needed."""
+
+
+class ConfigError(ToolkitError):
+    """A configuration key or value is unknown, of the wrong type or out of range."""
+
+
+class OutputExistsError(ToolkitError):
+    """An output file exists and overwriting was not asked for."""

@@ -1,0 +1,61 @@
+"""What `fuse` produces and the recorders (.rrd, MCAP) consume: plain arrays, no behaviour."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from toolkit.trajectory import Trajectory
+
+
+@dataclass(frozen=True)
+class SensorDiagnostics:
+    """Per-measurement filter diagnostics of one sensor input of one EKF node."""
+
+    name: str  # e.g. "node2/perception"
+    t_ns: np.ndarray  # (M,) measurement stamps
+    labels: tuple[str, ...]  # names of the innovation components, e.g. ("x", "y", "yaw")
+    innovation: np.ndarray  # (M, k); NaN where a component was not used
+    nis: np.ndarray  # (M,) normalized innovation squared
+    gated: np.ndarray  # (M,) bool: rejected by the Mahalanobis gate
+
+
+@dataclass(frozen=True)
+class ErrorSeries:
+    """Error of one estimate against ground truth over time."""
+
+    name: str  # e.g. "node2"
+    t_ns: np.ndarray
+    trans_err_m: np.ndarray  # (M,) Euclidean position error
+    yaw_err_rad: np.ndarray  # (M,) wrapped yaw error
+
+
+@dataclass(frozen=True)
+class GpsTrack:
+    """Geodetic positions (WGS84) of a vehicle."""
+
+    name: str
+    t_ns: np.ndarray
+    lat_deg: np.ndarray
+    lon_deg: np.ndarray
+    alt_m: np.ndarray
+
+
+@dataclass
+class FuseResult:
+    """Every intermediate stream of one fuse run, on the GPS timeline, in the global ENU frame.
+
+    `streams` names: "smart/ground_truth", "smart/raw", "follower/ground_truth", "follower/raw",
+    "follower/noisy_raw", "follower/perceived", "follower/node1", "follower/node2",
+    "follower/baseline" (fused estimates carry their pose covariance).
+    """
+
+    streams: dict[str, Trajectory]
+    errors: dict[str, ErrorSeries] = field(default_factory=dict)
+    diagnostics: dict[str, SensorDiagnostics] = field(default_factory=dict)
+    gps: dict[str, GpsTrack] = field(default_factory=dict)
+    metrics: dict[str, float] = field(default_factory=dict)
+    timings_s: dict[str, float] = field(default_factory=dict)
+    config: dict = field(default_factory=dict)
+    origin_enu_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
