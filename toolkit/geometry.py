@@ -83,7 +83,7 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
         ],
         axis=-1,
     )
-    return m.reshape(q.shape[:-1] + (3, 3))
+    return m.reshape((*q.shape[:-1], 3, 3))
 
 
 def matrix_to_quat(m: np.ndarray) -> np.ndarray:
@@ -117,7 +117,7 @@ def matrix_to_quat(m: np.ndarray) -> np.ndarray:
     q[i3, 0] = (m[i3, 0, 2] + m[i3, 2, 0]) / s[i3]
     q[i3, 1] = (m[i3, 1, 2] + m[i3, 2, 1]) / s[i3]
     q[i3, 2] = 0.25 * s[i3]
-    return quat_normalize(q).reshape(shape + (4,))
+    return quat_normalize(q).reshape((*shape, 4))
 
 
 def quat_from_rpy(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
@@ -228,7 +228,7 @@ def relative(p_a: np.ndarray, q_a: np.ndarray, p_b: np.ndarray, q_b: np.ndarray)
 def to_matrix(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     """Homogeneous 4x4 matrices (..., 4, 4) from positions and quaternions."""
     p = np.asarray(p, dtype=np.float64)
-    m = np.zeros(p.shape[:-1] + (4, 4))
+    m = np.zeros((*p.shape[:-1], 4, 4))
     m[..., :3, :3] = quat_to_matrix(q)
     m[..., :3, 3] = p
     m[..., 3, 3] = 1.0
@@ -264,12 +264,14 @@ def ned_frd_to_enu_flu_quat(q: np.ndarray) -> np.ndarray:
     R_enu_flu = C R_ned_frd D; yaw_enu = pi/2 - yaw_ned for a level vehicle. Self-inverse.
     """
     q = np.asarray(q, dtype=np.float64)
-    return quat_multiply(quat_multiply(np.broadcast_to(Q_NED_TO_ENU, q.shape), q), np.broadcast_to(Q_FRD_TO_FLU, q.shape))
+    return quat_multiply(
+        quat_multiply(np.broadcast_to(Q_NED_TO_ENU, q.shape), q), np.broadcast_to(Q_FRD_TO_FLU, q.shape)
+    )
 
 
 def rotate_covariance6(cov: np.ndarray, r: np.ndarray) -> np.ndarray:
     """6x6 covariances (position, rotation) re-expressed in axes rotated by the 3x3 matrix `r`."""
-    big = np.zeros(r.shape[:-2] + (6, 6))
+    big = np.zeros((*r.shape[:-2], 6, 6))
     big[..., :3, :3] = r
     big[..., 3:, 3:] = r
     return big @ cov @ np.swapaxes(big, -1, -2)
@@ -315,7 +317,9 @@ def geodetic_to_enu(
     lat_deg, lon_deg, alt_m = np.broadcast_arrays(
         np.asarray(lat_deg, np.float64), np.asarray(lon_deg, np.float64), np.asarray(alt_m, np.float64)
     )
-    d = _geodetic_to_ecef(lat_deg, lon_deg, alt_m) - _geodetic_to_ecef(np.float64(lat0_deg), np.float64(lon0_deg), np.float64(alt0_m))
+    d = _geodetic_to_ecef(lat_deg, lon_deg, alt_m) - _geodetic_to_ecef(
+        np.float64(lat0_deg), np.float64(lon0_deg), np.float64(alt0_m)
+    )
     return d @ _ecef_to_enu_matrix(lat0_deg, lon0_deg).T
 
 

@@ -74,7 +74,7 @@ def parse_log_name(path: str | Path) -> FordLogName | None:
 @lru_cache(maxsize=1)
 def ros1_typestore():
     """rosbags' ROS 1 (noetic) typestore with tf2_msgs/TFMessage registered."""
-    from rosbags.typesys import Stores, get_typestore, get_types_from_msg
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
     store = get_typestore(Stores.ROS1_NOETIC)
     store.register(get_types_from_msg(TFMESSAGE_MSGDEF, "tf2_msgs/msg/TFMessage"))

@@ -51,7 +51,7 @@ class McapWriter:
 
         self._ctx = atomic_output(self.path, force=self.force)
         tmp = self._ctx.__enter__()
-        self._file = open(tmp, "wb")  # noqa: SIM115 - closed in __exit__
+        self._file = open(tmp, "wb")
         self._writer = Writer(self._file, chunk_size=self.chunk_size, compression=CompressionType.ZSTD)
         self._writer.start(profile=self.profile, library="toolkit")
         return self
