@@ -6,6 +6,8 @@ import os
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from toolkit.errors import InputError
 from toolkit.io.atomic import atomic_output
 
@@ -24,6 +26,7 @@ class McapWriter:
         profile: str = "ros2",
         chunk_size: int = 4 * 1024 * 1024,
         typestore: Any = None,
+        batched: bool = False,
     ) -> None:
         if profile not in ("ros1", "ros2"):
             raise InputError(f"unknown MCAP profile {profile!r}; use ros1 or ros2")
@@ -32,6 +35,10 @@ class McapWriter:
         self.profile = profile
         self.chunk_size = chunk_size
         self._typestore = typestore
+        # batched: schemas/channels/metadata go straight to the data section and messages arrive through
+        # `write_batch`, which builds whole zstd chunks with numpy (BatchChunker below)
+        self.batched = batched
+        self._batch = None
         self._channels: dict[tuple[str, str], int] = {}
         self._schemas: dict[str, int] = {}
         self._ctx = None
@@ -52,39 +59,59 @@ class McapWriter:
         self._ctx = atomic_output(self.path, force=self.force)
         tmp = self._ctx.__enter__()
         self._file = open(tmp, "wb")
-        self._writer = Writer(self._file, chunk_size=self.chunk_size, compression=CompressionType.ZSTD)
+        self._writer = Writer(
+            self._file, chunk_size=self.chunk_size, compression=CompressionType.ZSTD, use_chunking=not self.batched
+        )
         self._writer.start(profile=self.profile, library="toolkit")
+        if self.batched:
+            self._batch = BatchChunker(self._writer, self.chunk_size)
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
         try:
             if exc_type is None:
+                if self._batch is not None:
+                    self._batch.close()
                 self._writer.finish()
         finally:
+            if self._batch is not None:
+                self._batch.shutdown()
             self._file.close()
             self._ctx.__exit__(exc_type, exc, tb)
 
-    def schema_id(self, msgtype: str, msgdef: str | None = None) -> int:
-        """Register (once) the schema of `msgtype` (rosbags name, e.g. `nav_msgs/msg/Odometry`)."""
-        sid = self._schemas.get(msgtype)
+    def schema_id(self, msgtype: str, msgdef: str | None = None, profile: str | None = None) -> int:
+        """Register (once) the schema of `msgtype` (rosbags name, e.g. `nav_msgs/msg/Odometry`).
+
+        `profile` ("ros1"/"ros2", default the file's) lets one channel keep another encoding, e.g. ROS 1
+        bytes copied through into a ROS 2 file when a type cannot be converted.
+        """
+        profile = profile or self.profile
+        key = msgtype if profile == self.profile else f"{profile}:{msgtype}"
+        sid = self._schemas.get(key)
         if sid is None:
             if msgdef is None:
-                msgdef = self.typestore.generate_msgdef(msgtype, ros_version=2 if self.profile == "ros2" else 1)[0]
-            encoding = "ros2msg" if self.profile == "ros2" else "ros1msg"
-            name = msgtype.replace("/msg/", "/") if self.profile == "ros1" else msgtype
+                msgdef = self.typestore.generate_msgdef(msgtype, ros_version=2 if profile == "ros2" else 1)[0]
+            encoding = "ros2msg" if profile == "ros2" else "ros1msg"
+            name = msgtype.replace("/msg/", "/") if profile == "ros1" else msgtype
             sid = self._writer.register_schema(name=name, encoding=encoding, data=msgdef.encode())
-            self._schemas[msgtype] = sid
+            self._schemas[key] = sid
         return sid
 
     def channel_id(
-        self, topic: str, msgtype: str, msgdef: str | None = None, metadata: dict[str, str] | None = None
+        self,
+        topic: str,
+        msgtype: str,
+        msgdef: str | None = None,
+        metadata: dict[str, str] | None = None,
+        profile: str | None = None,
     ) -> int:
-        """Register (once) the channel of `topic` carrying `msgtype`."""
+        """Register (once) the channel of `topic` carrying `msgtype` (encoded per `profile`, default the file's)."""
         key = (topic, msgtype)
         cid = self._channels.get(key)
         if cid is None:
-            sid = self.schema_id(msgtype, msgdef)
-            encoding = "cdr" if self.profile == "ros2" else "ros1"
+            profile = profile or self.profile
+            sid = self.schema_id(msgtype, msgdef, profile)
+            encoding = "cdr" if profile == "ros2" else "ros1"
             cid = self._writer.register_channel(
                 topic=topic, message_encoding=encoding, schema_id=sid, metadata=metadata or {}
             )
@@ -108,3 +135,185 @@ class McapWriter:
     def metadata(self, name: str, values: dict[str, str]) -> None:
         """An MCAP metadata record (string to string map)."""
         self._writer.add_metadata(name, {str(k): str(v) for k, v in values.items()})
+
+    def write_batch(self, channel_ids, log_time_ns, data, offsets, lengths) -> None:
+        """Many already-serialized messages at once (batched mode): numpy arrays of channel ids, log times
+        (also the publish times) and offsets/lengths of each payload in the uint8 array `data`.
+
+        Messages are appended to zstd chunks of about `chunk_size` bytes in the order given; pass them sorted
+        by log time for a time-ordered file.
+        """
+        if self._batch is None:
+            raise RuntimeError("write_batch needs McapWriter(..., batched=True)")
+        self._batch.add(channel_ids, log_time_ns, data, offsets, lengths)
+
+
+# ----------------------------------------------------------------------------- batched chunks (additive)
+
+_MSG_HEADER = np.dtype([("op", "u1"), ("len", "<u8"), ("ch", "<u2"), ("seq", "<u4"), ("lt", "<u8"), ("pt", "<u8")])
+_OP_MESSAGE, _OP_CHUNK, _OP_MESSAGE_INDEX = 0x05, 0x06, 0x07
+
+
+_KERNELS: dict[str, Any] = {}
+
+
+def _copy_segments_py(dst, dst_off, src, src_off, length) -> None:  # pragma: no cover - numba fallback
+    for i in range(len(length)):
+        n = length[i]
+        dst[dst_off[i] : dst_off[i] + n] = src[src_off[i] : src_off[i] + n]
+
+
+def copy_segments(dst: np.ndarray, dst_off: np.ndarray, src: np.ndarray, src_off: np.ndarray, length: np.ndarray):
+    """dst[dst_off[i]:+length[i]] = src[src_off[i]:+length[i]] for every i (uint8 arrays; a compiled loop)."""
+    fn = _KERNELS.get("copy_segments")
+    if fn is None:
+        try:
+            import numba
+
+            fn = numba.njit(cache=True, nogil=True)(_copy_segments_py)
+        except ImportError:  # pragma: no cover
+            fn = _copy_segments_py
+        _KERNELS["copy_segments"] = fn
+    if len(length):
+        fn(
+            dst,
+            np.ascontiguousarray(dst_off, dtype=np.int64),
+            np.ascontiguousarray(src, dtype=np.uint8),
+            np.ascontiguousarray(src_off, dtype=np.int64),
+            np.ascontiguousarray(length, dtype=np.int64),
+        )
+
+
+def build_message_records(channel_ids, log_time_ns, data, offsets, lengths) -> tuple[np.ndarray, np.ndarray]:
+    """MCAP Message records of many messages, concatenated (uint8), and the start offset of each record."""
+    n = len(log_time_ns)
+    lengths = np.asarray(lengths, dtype=np.int64)
+    hdr = np.empty(n, dtype=_MSG_HEADER)
+    hdr["op"] = _OP_MESSAGE
+    hdr["len"] = lengths + 22
+    hdr["ch"] = channel_ids
+    hdr["seq"] = 0
+    hdr["lt"] = log_time_ns
+    hdr["pt"] = log_time_ns
+    rec_len = lengths + _MSG_HEADER.itemsize
+    starts = np.zeros(n, dtype=np.int64)
+    np.cumsum(rec_len[:-1], out=starts[1:])
+    out = np.empty(int(rec_len.sum()), dtype=np.uint8)
+    width = _MSG_HEADER.itemsize
+    copy_segments(out, starts, hdr.view(np.uint8), np.arange(n, dtype=np.int64) * width, np.full(n, width))
+    copy_segments(out, starts + width, data, offsets, lengths)
+    return out, starts
+
+
+class BatchChunker:
+    """Writes numpy-built zstd chunks (with message indexes) into an unchunked mcap Writer and keeps its
+    summary (chunk indexes, statistics) up to date, so the file is a normal indexed MCAP."""
+
+    def __init__(self, writer: Any, chunk_size: int, level: int = 1) -> None:
+        import zstandard
+
+        for attr in ("stream", "chunk_indices", "statistics", "flush"):
+            if not hasattr(writer, f"_Writer__{attr}"):
+                raise RuntimeError(f"this mcap version has no Writer.__{attr}; batched writing is unavailable")
+        self.writer = writer
+        self.chunk_size = chunk_size
+        self._zstd = zstandard.ZstdCompressor(level=level)
+        self._parts: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+        self._size = 0
+        self._pool = None
+        self._job = None
+
+    def add(self, channel_ids, log_time_ns, data, offsets, lengths) -> None:
+        if len(log_time_ns) == 0:
+            return
+        recs, starts = build_message_records(channel_ids, log_time_ns, data, offsets, lengths)
+        self._parts.append((recs, starts, np.asarray(channel_ids, np.uint16), np.asarray(log_time_ns, np.int64)))
+        self._size += len(recs)
+        if self._size >= self.chunk_size:
+            self.flush()
+
+    def flush(self) -> None:
+        """Close the chunk being filled: its compression runs in a worker thread while the caller goes on
+        converting; the previous chunk is written first, so chunks stay in order."""
+        if not self._parts:
+            return
+        import zlib
+
+        shift = np.cumsum([0] + [len(p[0]) for p in self._parts[:-1]])
+        recs = np.concatenate([p[0] for p in self._parts])
+        starts = np.concatenate([p[1] + s for p, s in zip(self._parts, shift, strict=True)])
+        ch = np.concatenate([p[2] for p in self._parts])
+        t = np.concatenate([p[3] for p in self._parts])
+        self._parts, self._size = [], 0
+        raw = recs.tobytes()
+        crc = zlib.crc32(raw)
+        if self._pool is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mcap-zstd")
+        future = self._pool.submit(self._zstd.compress, raw)
+        self._drain()
+        self._job = (future, len(raw), crc, starts, ch, t)
+
+    def close(self) -> None:
+        """Write everything still buffered or being compressed."""
+        self.flush()
+        self._drain()
+        self.shutdown()
+
+    def shutdown(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+
+    def _drain(self) -> None:
+        if self._job is not None:
+            job, self._job = self._job, None
+            future, raw_len, crc, starts, ch, t = job
+            self._write_chunk(future.result(), raw_len, crc, starts, ch, t)
+
+    def _write_chunk(self, comp: bytes, raw_len: int, crc: int, starts, ch, t) -> None:
+        import struct
+
+        from mcap.records import ChunkIndex
+
+        t0, t1 = int(t.min()), int(t.max())
+        body = struct.pack("<QQQI", t0, t1, raw_len, crc) + struct.pack("<I", 4) + b"zstd"
+        body += struct.pack("<Q", len(comp))
+        w = self.writer
+        w._Writer__flush()
+        stream = w._Writer__stream
+        chunk_start = stream.tell()
+        stream.write(struct.pack("<BQ", _OP_CHUNK, len(body) + len(comp)))
+        stream.write(body)
+        stream.write(comp)
+        chunk_len = stream.tell() - chunk_start
+        index_start = stream.tell()
+        index_offsets: dict[int, int] = {}
+        st = w._Writer__statistics
+        for cid in np.unique(ch):
+            sel = ch == cid
+            pairs = np.empty((int(sel.sum()), 2), dtype="<u8")
+            pairs[:, 0] = t[sel]
+            pairs[:, 1] = starts[sel]
+            index_offsets[int(cid)] = stream.tell()
+            stream.write(struct.pack("<BQHI", _OP_MESSAGE_INDEX, 6 + pairs.nbytes, int(cid), pairs.nbytes))
+            stream.write(pairs.tobytes())
+            st.channel_message_counts[int(cid)] += len(pairs)
+        w._Writer__chunk_indices.append(
+            ChunkIndex(
+                message_start_time=t0,
+                message_end_time=t1,
+                chunk_start_offset=chunk_start,
+                chunk_length=chunk_len,
+                message_index_offsets=index_offsets,
+                message_index_length=stream.tell() - index_start,
+                compression="zstd",
+                compressed_size=len(comp),
+                uncompressed_size=raw_len,
+            )
+        )
+        st.message_start_time = t0 if st.message_count == 0 else min(st.message_start_time, t0)
+        st.message_end_time = max(st.message_end_time, t1)
+        st.message_count += len(t)
+        st.chunk_count += 1

@@ -1,0 +1,390 @@
+"""Fast, bounded-memory ROS 1 bag (v2.0) reading: one chunk at a time, message records located with numpy.
+
+rosbags' `rosbag1.Reader` loads the whole message index at open (memory grows with the bag) and parses
+every record header in Python. This reader keeps only connections and chunk infos resident, reads a
+chunk and its index records on demand, and finds each message's payload with vectorized index math.
+Every low-level failure is re-raised as InputError naming the file (the rosbags convention).
+"""
+
+from __future__ import annotations
+
+import bz2
+import os
+import re
+import struct
+from collections.abc import Collection, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from toolkit.errors import InputError
+
+_MAGIC = b"#ROSBAG V2.0\n"
+OP_MSGDATA, OP_BAGHEADER, OP_IDXDATA, OP_CHUNK, OP_CHUNK_INFO, OP_CONNECTION = 2, 3, 4, 5, 6, 7
+_INDEX_DTYPE = np.dtype([("sec", "<u4"), ("nsec", "<u4"), ("offset", "<u4")])
+_READ_ERRORS = (
+    InputError,
+    AssertionError,
+    KeyError,
+    RuntimeError,
+    ValueError,
+    IndexError,
+    EOFError,
+    OSError,
+    struct.error,
+    UnicodeDecodeError,
+)
+
+
+@dataclass(frozen=True)
+class BagConnection:
+    """A bag connection: id, topic, rosbags type name (`pkg/msg/Type`), md5, full ROS 1 definition."""
+
+    id: int
+    topic: str
+    msgtype: str
+    md5sum: str
+    msgdef: str
+    callerid: str | None = None
+    latching: str | None = None
+
+
+@dataclass(frozen=True)
+class BagChunkInfo:
+    """Where a chunk is, its record-time range [start_ns, end_ns] and messages per connection."""
+
+    pos: int
+    start_ns: int
+    end_ns: int
+    counts: dict[int, int]
+
+    @property
+    def message_count(self) -> int:
+        return sum(self.counts.values())
+
+
+@dataclass
+class ChunkMessages:
+    """The messages of one chunk (of the requested connections), sorted by record time.
+
+    `buf` is the decompressed chunk; message i's ROS 1 payload is buf[data_off[i] : data_off[i] + data_len[i]].
+    """
+
+    buf: np.ndarray
+    conn: np.ndarray
+    t_ns: np.ndarray
+    data_off: np.ndarray
+    data_len: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+    def payload(self, i: int) -> bytes:
+        o = int(self.data_off[i])
+        return self.buf[o : o + int(self.data_len[i])].tobytes()
+
+
+def _parse_header(blob: bytes) -> dict[str, bytes]:
+    fields: dict[str, bytes] = {}
+    pos = 0
+    while pos < len(blob):
+        (size,) = struct.unpack_from("<I", blob, pos)
+        pos += 4
+        if pos + size > len(blob):
+            raise InputError("record header field runs past the header")
+        name, sep, value = blob[pos : pos + size].partition(b"=")
+        if not sep:
+            raise InputError("record header field without '='")
+        fields[name.decode()] = value
+        pos += size
+    return fields
+
+
+def _time_ns(v: bytes) -> int:
+    sec, nsec = struct.unpack("<II", v)
+    return sec * 1_000_000_000 + nsec
+
+
+def normalize_msgtype(name: str) -> str:
+    """`geometry_msgs/PoseStamped` -> `geometry_msgs/msg/PoseStamped` (rosbags' naming)."""
+    pkg, _, typ = name.partition("/")
+    return name if "/msg/" in name else f"{pkg}/msg/{typ}"
+
+
+def _decompress(kind: str, data: bytes) -> bytes:
+    if kind == "none":
+        return data
+    if kind == "bz2":
+        return bz2.decompress(data)
+    if kind == "lz4":
+        import lz4.frame
+
+        return lz4.frame.decompress(data)
+    raise InputError(f"unsupported chunk compression {kind!r}")
+
+
+def u32_at(buf: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """Little-endian uint32 values at byte `offsets` of a uint8 buffer, as int64."""
+    idx = offsets[:, None] + np.arange(4, dtype=np.int64)
+    return buf[idx].view("<u4")[:, 0].astype(np.int64)
+
+
+class Bag1:
+    """A ROS 1 bag opened for chunk-wise reading: `with Bag1(path) as bag: for c in bag.iter_chunks(): ...`."""
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = Path(path)
+        self.connections: list[BagConnection] = []
+        self.chunks: list[BagChunkInfo] = []
+        self.compressions: set[str] = set()
+        self._f = None
+
+    # ------------------------------------------------------------------ open / close
+
+    def __enter__(self) -> Bag1:
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _fail(self, what: str, err: BaseException | None = None) -> InputError:
+        detail = f" ({type(err).__name__}: {err})" if err is not None and not isinstance(err, InputError) else ""
+        if isinstance(err, InputError):
+            detail = f" ({err})"
+        return InputError(f"{self.path}: {what}{detail}; is the bag complete and valid? (try `rosbag reindex`)")
+
+    def open(self) -> None:
+        if not self.path.exists():
+            raise InputError(f"{self.path}: no such file")
+        if self.path.is_dir():
+            raise InputError(f"{self.path} is a directory; give a .bag file")
+        try:
+            self._f = open(self.path, "rb")
+            self._read_index()
+        except _READ_ERRORS as err:
+            self.close()
+            raise self._fail("cannot read the bag index", err) from None
+
+    def close(self) -> None:
+        if self._f is not None:
+            self._f.close()
+            self._f = None
+
+    def _read_exact(self, n: int) -> bytes:
+        data = self._f.read(n)
+        if len(data) != n:
+            raise InputError(f"file ends early (wanted {n} bytes, got {len(data)})")
+        return data
+
+    def _read_record(self) -> tuple[dict[str, bytes], bytes]:
+        (hlen,) = struct.unpack("<I", self._read_exact(4))
+        header = _parse_header(self._read_exact(hlen))
+        (dlen,) = struct.unpack("<I", self._read_exact(4))
+        return header, self._read_exact(dlen)
+
+    def _read_index(self) -> None:
+        magic = self._f.readline()
+        if magic != _MAGIC:
+            m = re.match(rb"#ROSBAG V(\d+\.\d+)", magic)
+            raise InputError(f"not a ROS 1 bag v2.0 (version {m.group(1).decode()})" if m else "not a ROS 1 bag")
+        header, _ = self._read_record()
+        if header.get("op") != bytes([OP_BAGHEADER]):
+            raise InputError("first record is not a bag header")
+        (index_pos,) = struct.unpack("<Q", header["index_pos"])
+        (conn_count,) = struct.unpack("<I", header["conn_count"])
+        (chunk_count,) = struct.unpack("<I", header["chunk_count"])
+        if header.get("encryptor"):
+            raise InputError("encrypted bags are not supported")
+        if index_pos == 0:
+            raise InputError("bag is not indexed (recording interrupted?)")
+        size = os.fstat(self._f.fileno()).st_size
+        if index_pos >= size:
+            raise InputError(f"index position {index_pos} lies past the end of the file ({size} bytes): truncated")
+        self._f.seek(index_pos)
+        for _ in range(conn_count):
+            h, data = self._read_record()
+            if h.get("op") != bytes([OP_CONNECTION]):
+                raise InputError("expected a connection record in the index")
+            (cid,) = struct.unpack("<I", h["conn"])
+            ch = _parse_header(data)
+            self.connections.append(
+                BagConnection(
+                    id=cid,
+                    topic=h["topic"].decode(),
+                    msgtype=normalize_msgtype(ch["type"].decode()),
+                    md5sum=ch["md5sum"].decode(),
+                    msgdef=ch["message_definition"].decode(),
+                    callerid=ch["callerid"].decode() if "callerid" in ch else None,
+                    latching=ch["latching"].decode() if "latching" in ch else None,
+                )
+            )
+        for _ in range(chunk_count):
+            h, data = self._read_record()
+            if h.get("op") != bytes([OP_CHUNK_INFO]):
+                raise InputError("expected a chunk info record in the index")
+            (pos,) = struct.unpack("<Q", h["chunk_pos"])
+            (count,) = struct.unpack("<I", h["count"])
+            if pos >= index_pos:
+                raise InputError("chunk position past the index")
+            pairs = np.frombuffer(data, dtype="<u4", count=2 * count).reshape(count, 2)
+            counts = {int(c): int(n) for c, n in pairs}
+            self.chunks.append(BagChunkInfo(pos, _time_ns(h["start_time"]), _time_ns(h["end_time"]), counts))
+        self.chunks.sort(key=lambda c: (c.start_ns, c.pos))
+        known = {c.id for c in self.connections}
+        for c in self.chunks:
+            if not set(c.counts) <= known:
+                raise InputError("chunk refers to an unknown connection")
+
+    # ------------------------------------------------------------------ summary
+
+    @property
+    def message_count(self) -> int:
+        return sum(c.message_count for c in self.chunks)
+
+    @property
+    def start_ns(self) -> int:
+        return min((c.start_ns for c in self.chunks if c.counts), default=0)
+
+    @property
+    def end_ns(self) -> int:
+        return max((c.end_ns for c in self.chunks if c.counts), default=0)
+
+    def counts_by_connection(self) -> dict[int, int]:
+        out: dict[int, int] = {c.id: 0 for c in self.connections}
+        for ch in self.chunks:
+            for cid, n in ch.counts.items():
+                out[cid] += n
+        return out
+
+    # ------------------------------------------------------------------ chunks
+
+    def read_chunk(self, info: BagChunkInfo, conns: Collection[int] | None = None) -> ChunkMessages:
+        """The messages of `conns` (all when None) in one chunk, sorted by record time."""
+        try:
+            return self._read_chunk(info, conns)
+        except _READ_ERRORS as err:
+            raise self._fail(f"chunk at byte {info.pos} is unreadable", err) from None
+
+    def _read_chunk(self, info: BagChunkInfo, conns: Collection[int] | None) -> ChunkMessages:
+        self._f.seek(info.pos)
+        h, raw = self._read_record()
+        if h.get("op") != bytes([OP_CHUNK]):
+            raise InputError("expected a chunk record")
+        kind = h["compression"].decode()
+        (size,) = struct.unpack("<I", h["size"])
+        self.compressions.add(kind)
+        parts: list[tuple[int, np.ndarray]] = []
+        for _ in range(len(info.counts)):
+            ih, idata = self._read_record()
+            if ih.get("op") != bytes([OP_IDXDATA]):
+                raise InputError("expected an index data record after the chunk")
+            (cid,) = struct.unpack("<I", ih["conn"])
+            (count,) = struct.unpack("<I", ih["count"])
+            if conns is None or cid in conns:
+                parts.append((cid, np.frombuffer(idata, dtype=_INDEX_DTYPE, count=count)))
+        empty = np.zeros(0, np.int64)
+        if not parts:
+            return ChunkMessages(np.zeros(0, np.uint8), empty.astype(np.uint32), empty, empty, empty)
+        data = _decompress(kind, raw)
+        if len(data) != size:
+            raise InputError(f"chunk decompresses to {len(data)} bytes, header says {size}")
+        buf = np.frombuffer(data, dtype=np.uint8)
+        idx = np.concatenate([p for _, p in parts])
+        conn = np.concatenate([np.full(len(p), cid, np.uint32) for cid, p in parts])
+        t_ns = idx["sec"].astype(np.int64) * 1_000_000_000 + idx["nsec"].astype(np.int64)
+        rec = idx["offset"].astype(np.int64)
+        order = np.argsort(t_ns, kind="stable")
+        conn, t_ns, rec = conn[order], t_ns[order], rec[order]
+        data_off, data_len = self._locate(buf, rec, conn)
+        return ChunkMessages(buf, conn, t_ns, data_off, data_len)
+
+    def _locate(self, buf: np.ndarray, rec: np.ndarray, conn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Payload offsets and lengths of the message records starting at `rec` (vectorized, then verified)."""
+        n = len(buf)
+        if rec.size and (rec.min() < 0 or rec.max() + 4 > n):
+            raise InputError("index offset outside the chunk")
+        hlen = u32_at(buf, rec)
+        # learn the field layout of a message data header from the first record, then check all against it
+        first = int(rec[0])
+        if first + 4 + int(hlen[0]) > n:
+            raise InputError("record header runs past the chunk")
+        fields = _parse_header(buf[first + 4 : first + 4 + int(hlen[0])].tobytes())
+        ok = np.zeros(len(rec), bool)
+        if fields.get("op") == bytes([OP_MSGDATA]):
+            blob = buf[first + 4 : first + 4 + int(hlen[0])].tobytes()
+            op_pos = blob.find(b"op=") + 3
+            conn_pos = blob.find(b"conn=") + 5
+            same = (hlen == hlen[0]) & (rec + 8 + hlen <= n)
+            base = np.where(same, rec + 4, 0)
+            ok = same & (buf[base + op_pos] == OP_MSGDATA)
+            ok &= u32_at(buf, base + conn_pos) == conn.astype(np.int64)
+        dlen_pos = rec + 4 + hlen
+        data_off = dlen_pos + 4
+        data_len = np.zeros(len(rec), np.int64)
+        good = np.flatnonzero(ok)
+        data_len[good] = u32_at(buf, dlen_pos[good])
+        for i in np.flatnonzero(~ok):  # slow path: connection records before the message, other header layouts
+            data_off[i], data_len[i] = self._locate_one(buf, int(rec[i]))
+        if data_len.size and int((data_off + data_len).max()) > n:
+            raise InputError("message data runs past the chunk")
+        return data_off, data_len
+
+    @staticmethod
+    def _locate_one(buf: np.ndarray, pos: int) -> tuple[int, int]:
+        raw = buf.data
+        while True:
+            (hlen,) = struct.unpack_from("<I", raw, pos)
+            fields = _parse_header(bytes(raw[pos + 4 : pos + 4 + hlen]))
+            (dlen,) = struct.unpack_from("<I", raw, pos + 4 + hlen)
+            if fields.get("op") == bytes([OP_MSGDATA]):
+                return pos + 8 + hlen, dlen
+            if fields.get("op") != bytes([OP_CONNECTION]):
+                raise InputError("index points at a record that is not message data")
+            pos += 8 + hlen + dlen
+
+    def chunk_compression(self, info: BagChunkInfo) -> str:
+        """The compression of one chunk (`none`, `bz2`, `lz4`), from its header only."""
+        try:
+            self._f.seek(info.pos)
+            (hlen,) = struct.unpack("<I", self._read_exact(4))
+            return _parse_header(self._read_exact(hlen))["compression"].decode()
+        except _READ_ERRORS as err:
+            raise self._fail(f"chunk at byte {info.pos} is unreadable", err) from None
+
+    def index_summary(self) -> dict[int, tuple[int, int, int]]:
+        """connection id -> (count, first, last record time ns), from the index records only (no decompression)."""
+        try:
+            return self._index_summary()
+        except _READ_ERRORS as err:
+            raise self._fail("cannot read the message index", err) from None
+
+    def _index_summary(self) -> dict[int, tuple[int, int, int]]:
+        acc: dict[int, list[int]] = {}
+        for info in self.chunks:
+            self._f.seek(info.pos)
+            (hlen,) = struct.unpack("<I", self._read_exact(4))
+            self._f.seek(hlen, os.SEEK_CUR)
+            (dlen,) = struct.unpack("<I", self._read_exact(4))
+            self._f.seek(dlen, os.SEEK_CUR)
+            for _ in range(len(info.counts)):
+                ih, idata = self._read_record()
+                (cid,) = struct.unpack("<I", ih["conn"])
+                (count,) = struct.unpack("<I", ih["count"])
+                if not count:
+                    continue
+                idx = np.frombuffer(idata, dtype=_INDEX_DTYPE, count=count)
+                t = idx["sec"].astype(np.int64) * 1_000_000_000 + idx["nsec"].astype(np.int64)
+                a = acc.setdefault(cid, [0, int(t.min()), int(t.max())])
+                a[0] += count
+                a[1] = min(a[1], int(t.min()))
+                a[2] = max(a[2], int(t.max()))
+        return {k: (v[0], v[1], v[2]) for k, v in acc.items()}
+
+    def iter_chunks(self, conns: Collection[int] | None = None) -> Iterator[tuple[BagChunkInfo, ChunkMessages]]:
+        """Every chunk holding messages of `conns` (all when None), in start-time order."""
+        for info in self.chunks:
+            if conns is not None and not any(c in conns for c in info.counts):
+                continue
+            yield info, self.read_chunk(info, conns)
