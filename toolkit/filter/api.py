@@ -1,0 +1,366 @@
+"""Library entry of the EKF, used by `toolkit fuse` and `toolkit localize`.
+
+    config = ekf_config_from_params({"frequency": 30.0, "pose0": "/raw", "pose0_config": [...], ...})
+    result = run_ekf(config, {"pose0": trajectory})
+
+`SensorConfig` is one robot_localization input (pose0, odom1, imu0, ...); `EkfConfig` the node's
+parameters with robot_localization's defaults; `run_ekf` preprocesses every input (vectorized), builds
+the node's schedule (timer ticks or per message) and runs the whole sequence in one compiled call.
+`EkfResult.trajectory` holds the published poses with their 6x6 pose covariance in `world_frame`.
+Per-stream counts and diagnostics are keyed by robot_localization's stream names: the sensor's name
+for pose and twist inputs, NAME_pose / NAME_twist for odometry, and NAME_pose / NAME_twist /
+NAME_acceleration for IMUs.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from toolkit import geometry as geo
+from toolkit.errors import ConfigError, InputError
+from toolkit.filter import kernel as K
+from toolkit.filter import node
+from toolkit.filter.sensors import (
+    Frames,
+    ImuSeries,
+    OdometrySeries,
+    StaticTransform,
+    Stream,
+    TransformTree,
+    TwistSeries,
+    build_streams,
+)
+from toolkit.record.model import SensorDiagnostics
+from toolkit.trajectory import Trajectory
+
+__all__ = [
+    "EkfConfig",
+    "EkfResult",
+    "ImuSeries",
+    "OdometrySeries",
+    "SensorConfig",
+    "StaticTransform",
+    "TwistSeries",
+    "ekf_config_from_params",
+    "run_ekf",
+]
+
+KINDS = ("pose", "twist", "odom", "imu")
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """One robot_localization input, e.g. `pose0`.
+
+    update_vector: the 15 booleans of `pose0_config` (x, y, z, roll, pitch, yaw, vx, ..., az).
+    rejection_threshold: Mahalanobis gate in sigmas (`pose0_rejection_threshold`; default off);
+    for odometry and IMU inputs the specific `*_pose/_twist/_linear_acceleration_rejection_threshold`
+    override it. `topic` is the input topic (used by `toolkit localize`).
+    """
+
+    name: str
+    kind: str  # "pose" | "twist" | "odom" | "imu"
+    update_vector: tuple[bool, ...]
+    differential: bool = False
+    relative: bool = False
+    rejection_threshold: float = math.inf
+    pose_rejection_threshold: float | None = None
+    twist_rejection_threshold: float | None = None
+    linear_acceleration_rejection_threshold: float | None = None
+    remove_gravitational_acceleration: bool = False
+    topic: str = ""
+
+    def __post_init__(self) -> None:
+        if self.kind not in KINDS:
+            raise ConfigError(f"{self.name}: unknown sensor kind {self.kind!r}; use one of {', '.join(KINDS)}")
+        uv = tuple(bool(v) for v in self.update_vector)
+        if len(uv) != 15:
+            raise ConfigError(f"{self.name}_config: expected 15 booleans, got {len(uv)}")
+        object.__setattr__(self, "update_vector", uv)
+        if self.differential and self.relative:
+            # robot_localization: "Both ... were set to true. Using differential mode."
+            object.__setattr__(self, "relative", False)
+
+
+def _diag(values) -> np.ndarray:
+    return np.diag(np.asarray(values, float))
+
+
+@dataclass(frozen=True)
+class EkfConfig:
+    """The parameters of one robot_localization EKF node (defaults are robot_localization's).
+
+    mode: "timer" reproduces the ROS node over a bag (ticks at `frequency`); "per_message" predicts
+    and corrects at every measurement in stamp order and publishes after each.
+    differential_covariance: "correct" (default; velocity covariance propagated with 1/dt^2 in the body
+    frame) or "ros" (robot_localization's (C_k + C_k-1) * dt). jacobian: "correct" (default) or "ros"
+    (ekf.cpp's sign defect in d yaw / d pitch, see kernel.fill_jacobian). acceleration_lever_arm: subtract the
+    centripetal term omega x (omega x r) of an IMU mounted at r (robot_localization ignores it).
+    """
+
+    frequency: float = 30.0
+    sensor_timeout: float | None = None  # default 1 / frequency
+    two_d_mode: bool = False
+    map_frame: str = "map"
+    odom_frame: str = "odom"
+    base_link_frame: str = "base_link"
+    base_link_frame_output: str | None = None
+    world_frame: str | None = None  # default odom_frame
+    process_noise: np.ndarray = field(default_factory=lambda: _diag(K.DEFAULT_PROCESS_NOISE_DIAG))
+    initial_estimate_covariance: np.ndarray = field(default_factory=lambda: _diag(K.DEFAULT_INITIAL_COVARIANCE_DIAG))
+    initial_state: np.ndarray = field(default_factory=lambda: np.zeros(15))
+    dynamic_process_noise_covariance: bool = False
+    smooth_lagged_data: bool = False
+    history_length: float = 0.0
+    predict_to_current_time: bool = False
+    permit_corrected_publication: bool = False
+    gravitational_acceleration: float = 9.80665
+    publish_tf: bool = True
+    sensors: tuple[SensorConfig, ...] = ()
+    static_transforms: tuple[StaticTransform, ...] = ()
+    mode: str = "timer"
+    differential_covariance: str = "correct"
+    acceleration_lever_arm: bool = True
+    jacobian: str = "correct"
+
+    def __post_init__(self) -> None:
+        if not (self.frequency > 0 and math.isfinite(self.frequency)):
+            raise ConfigError(f"frequency: must be a positive number, got {self.frequency}")
+        if self.mode not in ("timer", "per_message"):
+            raise ConfigError(f"mode: {self.mode!r}; use 'timer' or 'per_message'")
+        if self.jacobian not in ("correct", "ros"):
+            raise ConfigError(f"jacobian: {self.jacobian!r}; use 'correct' or 'ros'")
+        if self.differential_covariance not in ("correct", "ros"):
+            raise ConfigError(f"differential_covariance: {self.differential_covariance!r}; use 'correct' or 'ros'")
+        for key in ("process_noise", "initial_estimate_covariance"):
+            m = np.asarray(getattr(self, key), float)
+            if m.shape == (15,):
+                m = np.diag(m)
+            if m.shape != (15, 15):
+                raise ConfigError(f"{key}: expected 15 diagonal values or a 15x15 matrix, got shape {m.shape}")
+            object.__setattr__(self, key, m)
+        s = np.asarray(self.initial_state, float).reshape(-1)
+        if s.shape != (15,):
+            raise ConfigError(f"initial_state: expected 15 values, got {s.size}")
+        object.__setattr__(self, "initial_state", s)
+        names = [s.name for s in self.sensors]
+        dup = {n for n in names if names.count(n) > 1}
+        if dup:
+            raise ConfigError(f"sensor names must be unique; repeated: {', '.join(sorted(dup))}")
+
+    @property
+    def world(self) -> str:
+        return self.world_frame or self.odom_frame
+
+    @property
+    def child_frame(self) -> str:
+        return self.base_link_frame_output or self.base_link_frame
+
+    @property
+    def timeout_s(self) -> float:
+        return 1.0 / self.frequency if self.sensor_timeout is None else float(self.sensor_timeout)
+
+
+@dataclass(frozen=True)
+class EkfResult:
+    """What one EKF run produced.
+
+    trajectory: published poses (t_ns, p, q, cov (N, 6, 6) pose covariance), frame = world_frame.
+    state: (N, 15) full published states; twist_cov: (N, 6, 6) velocity covariance (body frame).
+    diagnostics / fused / rejected / dropped_nonfinite / old_stamp / ignored: per stream.
+    """
+
+    trajectory: Trajectory
+    state: np.ndarray
+    twist_cov: np.ndarray
+    diagnostics: dict[str, SensorDiagnostics]
+    fused: dict[str, int]
+    rejected: dict[str, int]
+    dropped_nonfinite: dict[str, int]
+    old_stamp: dict[str, int] = field(default_factory=dict)
+    ignored: dict[str, int] = field(default_factory=dict)
+    unprocessed: dict[str, int] = field(default_factory=dict)  # still queued when the input ended
+    n_measurements: int = 0
+    n_reverts: int = 0
+
+
+def ekf_config_from_params(params: dict, **overrides) -> EkfConfig:
+    """An EkfConfig from robot_localization-style keys (as in ekf.yaml: `pose0`, `pose0_config`, ...).
+
+    Unknown keys raise nothing here; `toolkit.filter.params.parse_params` reports them. Wrong types or
+    shapes raise ConfigError naming the key.
+    """
+    from toolkit.filter.params import parse_params
+
+    cfg, _warnings = parse_params(params)
+    if overrides:
+        from dataclasses import replace
+
+        cfg = replace(cfg, **overrides)
+    return cfg
+
+
+@dataclass(frozen=True)
+class Packed:
+    """Every stream's measurements indexed together (the kernel's inputs): per-measurement stamps,
+    order and (stream, row); the streams' value arrays stay per stream (no concatenated copies)."""
+
+    t_ns: np.ndarray
+    log_t_ns: np.ndarray
+    seq: np.ndarray
+    stream: np.ndarray
+    row: np.ndarray
+    z: list[np.ndarray]
+    mask: list[np.ndarray]
+    cov6: list[np.ndarray]
+    flags: list[np.ndarray]
+    off_s: np.ndarray  # (S,) per stream
+    dex_s: np.ndarray  # (S, 15)
+    lever_s: np.ndarray  # (S, 3)
+    thresh_s: np.ndarray  # (S,)
+
+
+def pack_streams(streams: list[Stream]) -> Packed:
+    """Index the streams' measurements; `seq` orders ties like message delivery (arrival, input, part)."""
+    if not streams:
+        raise InputError("no measurements: no configured sensor has data")
+    cat = np.concatenate
+    lens = [len(s) for s in streams]
+    sid = cat([np.full(n, i, np.int64) for i, n in enumerate(lens)])
+    row = cat([np.arange(n, dtype=np.int64) for n in lens])
+    inputs = {n: i for i, n in enumerate(dict.fromkeys(s.input_name for s in streams))}
+    log_t = cat([s.log_t_ns for s in streams])
+    inp = cat([np.full(len(s), inputs[s.input_name], np.int64) for s in streams])
+    msg = cat([s.msg_index for s in streams])
+    part = cat([np.full(len(s), s.part, np.int64) for s in streams])
+    order = np.lexsort((part, msg, inp, log_t))
+    seq = np.empty(len(order), np.int64)
+    seq[order] = np.arange(len(order))
+    return Packed(
+        t_ns=cat([s.t_ns for s in streams]),
+        log_t_ns=log_t,
+        seq=seq,
+        stream=sid,
+        row=row,
+        z=[s.z for s in streams],
+        mask=[s.mask for s in streams],
+        cov6=[s.cov6 for s in streams],
+        flags=[s.flags.astype(np.int64) for s in streams],
+        off_s=np.array([s.off for s in streams], np.int64),
+        dex_s=np.array([s.dex for s in streams], float).reshape(-1, 15),
+        lever_s=np.array([s.lever for s in streams], float).reshape(-1, 3),
+        thresh_s=np.array([s.threshold for s in streams], float),
+    )
+
+
+def make_schedule(config: EkfConfig, packed: Packed) -> node.Schedule:
+    if config.mode == "per_message":
+        return node.per_message_schedule(packed.t_ns, packed.seq)
+    return node.timer_schedule(
+        packed.t_ns,
+        packed.log_t_ns,
+        packed.seq,
+        config.frequency,
+        config.timeout_s,
+        config.smooth_lagged_data,
+        config.history_length,
+        config.predict_to_current_time,
+        config.permit_corrected_publication,
+    )
+
+
+def run_ekf(config: EkfConfig, inputs: dict[str, Trajectory | TwistSeries | ImuSeries | OdometrySeries]) -> EkfResult:
+    """Run one EKF node over the inputs (keyed by SensorConfig.name); see the module docstring."""
+    frames = Frames(
+        world=config.world,
+        base_link=config.base_link_frame,
+        tree=TransformTree(config.static_transforms),
+        two_d=config.two_d_mode,
+        gravity=config.gravitational_acceleration,
+        differential_covariance=config.differential_covariance,
+        acceleration_lever_arm=config.acceleration_lever_arm,
+    )
+    if not config.sensors:
+        raise ConfigError("no sensors configured (pose0, odom0, twist0 or imu0)")
+    streams = build_streams(config.sensors, inputs, frames)
+    packed = pack_streams(streams)
+    schedule = make_schedule(config, packed)
+    out = node.execute(
+        schedule,
+        packed.t_ns,
+        packed.z,
+        packed.mask,
+        packed.cov6,
+        packed.flags,
+        packed.stream,
+        packed.row,
+        packed.off_s,
+        packed.dex_s,
+        packed.lever_s,
+        packed.thresh_s,
+        config.initial_state,
+        config.initial_estimate_covariance,
+        config.process_noise,
+        config.dynamic_process_noise_covariance,
+        config.two_d_mode,
+        config.gravitational_acceleration,
+        config.jacobian == "ros",
+    )
+    return _result(config, streams, packed, out)
+
+
+def _result(config: EkfConfig, streams: list[Stream], packed: Packed, out: node.NodeOutput) -> EkfResult:
+    st = out.state
+    q = geo.quat_from_rpy(st[:, 3], st[:, 4], st[:, 5]) if len(st) else np.zeros((0, 4))
+    traj = Trajectory(
+        t_ns=out.t_ns,
+        p=st[:, :3],
+        q=q,
+        cov=out.pose_cov,
+        frame=config.world,
+        child_frame=config.child_frame,
+        meta={"source": "ekf"},
+    )
+    diagnostics: dict[str, SensorDiagnostics] = {}
+    fused: dict[str, int] = {}
+    rejected: dict[str, int] = {}
+    dropped: dict[str, int] = {}
+    old: dict[str, int] = {}
+    ignored: dict[str, int] = {}
+    unprocessed: dict[str, int] = {}
+    for i, s in enumerate(streams):
+        sel = packed.stream == i
+        status = out.status[sel]
+        order = np.argsort(packed.t_ns[sel], kind="stable")
+        cols = np.flatnonzero(s.mask.any(axis=0)) if len(s) else np.zeros(0, int)
+        diagnostics[s.name] = SensorDiagnostics(
+            name=s.name,
+            t_ns=packed.t_ns[sel][order],
+            labels=tuple(K.STATE_NAMES[c] for c in cols),
+            innovation=out.innovation[sel][order][:, cols],
+            nis=out.nis[sel][order],
+            gated=(status == K.ST_GATED)[order],
+        )
+        fused[s.name] = int(np.isin(status, (K.ST_FUSED, K.ST_INIT)).sum())
+        rejected[s.name] = int((status == K.ST_GATED).sum())
+        dropped[s.name] = int(s.counts.get("nonfinite", 0))
+        old[s.name] = int(s.counts.get("old_stamp", 0))
+        ignored[s.name] = int(s.counts.get("ignored", 0))
+        unprocessed[s.name] = int((status == K.ST_UNPROCESSED).sum())
+    return EkfResult(
+        trajectory=traj,
+        state=st,
+        twist_cov=out.twist_cov,
+        diagnostics=diagnostics,
+        fused=fused,
+        rejected=rejected,
+        dropped_nonfinite=dropped,
+        old_stamp=old,
+        ignored=ignored,
+        unprocessed=unprocessed,
+        n_measurements=len(packed.t_ns),
+        n_reverts=out.n_reverts,
+    )

@@ -1,0 +1,553 @@
+"""The `toolkit localize` job: an offline robot_localization EKF node over a ROS 1 bag or an MCAP.
+
+Reads the configured topics (their fixed-layout messages decoded straight from the serialized bytes
+with vectorized numpy, ROS 1 or CDR), runs `run_ekf`, and writes `/odometry/filtered`
+(nav_msgs/Odometry, full pose and twist covariance) and `/tf` (world_frame -> base_link) to an MCAP
+with ROS 2 encoding, atomically.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+from numba import njit
+
+from toolkit.errors import ConfigError, InputError
+from toolkit.filter.api import EkfConfig, EkfResult, SensorConfig, run_ekf
+from toolkit.filter.sensors import ImuSeries, OdometrySeries, StaticTransform, TwistSeries
+from toolkit.trajectory import Trajectory
+
+# message layouts after the header: ("s", name) a string, (name, k) k float64 values
+_LAYOUTS: dict[str, tuple] = {
+    "geometry_msgs/msg/PoseWithCovarianceStamped": (("pose", 7), ("pose_cov", 36)),
+    "geometry_msgs/msg/PoseStamped": (("pose", 7),),
+    "nav_msgs/msg/Odometry": (("s", "child"), ("pose", 7), ("pose_cov", 36), ("twist", 6), ("twist_cov", 36)),
+    "geometry_msgs/msg/TwistWithCovarianceStamped": (("twist", 6), ("twist_cov", 36)),
+    "geometry_msgs/msg/TwistStamped": (("twist", 6),),
+    "sensor_msgs/msg/Imu": (
+        ("orientation", 4),
+        ("orientation_cov", 9),
+        ("angular_velocity", 3),
+        ("angular_velocity_cov", 9),
+        ("linear_acceleration", 3),
+        ("linear_acceleration_cov", 9),
+    ),
+}
+KIND_TYPES = {
+    "pose": ("geometry_msgs/msg/PoseWithCovarianceStamped", "geometry_msgs/msg/PoseStamped"),
+    "odom": ("nav_msgs/msg/Odometry",),
+    "twist": ("geometry_msgs/msg/TwistWithCovarianceStamped", "geometry_msgs/msg/TwistStamped"),
+    "imu": ("sensor_msgs/msg/Imu",),
+}
+
+
+def _norm_type(name: str) -> str:
+    pkg, _, typ = name.partition("/")
+    return name if "/msg/" in name else f"{pkg}/msg/{typ}"
+
+
+def _norm_topic(topic: str) -> str:
+    return topic if topic.startswith("/") else "/" + topic
+
+
+# --------------------------------------------------------------------------- vectorized decoding
+
+
+@njit(cache=True, nogil=True)
+def _gather_impl(buf: np.ndarray, start: np.ndarray, nbytes: int) -> np.ndarray:
+    out = np.empty((start.shape[0], nbytes), np.uint8)
+    for i in range(start.shape[0]):
+        s = start[i]
+        for j in range(nbytes):
+            out[i, j] = buf[s + j]
+    return out
+
+
+def _gather_rows(buf: np.ndarray, start: np.ndarray, nbytes: int) -> np.ndarray:
+    """(n, nbytes) uint8: buf[start[i] : start[i] + nbytes] for every i (compiled copy, no index arrays)."""
+    return _gather_impl(buf, np.ascontiguousarray(start, np.int64), int(nbytes))
+
+
+def _u32(buf: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    idx = pos[:, None] + np.arange(4, dtype=np.int64)
+    return np.ascontiguousarray(buf[idx]).view("<u4")[:, 0].astype(np.int64)
+
+
+def _strings(buf: np.ndarray, pos: np.ndarray, length: np.ndarray) -> tuple[list[str], np.ndarray]:
+    """Unique strings at (pos, length) per message and each message's index into them."""
+    inv = np.zeros(len(pos), np.int64)
+    names: list[str] = []
+    if len(pos) == 0:
+        return names, inv
+    for L in np.unique(length):
+        sel = np.flatnonzero(length == L)
+        if L == 0:
+            rows = np.zeros((len(sel), 0), np.uint8)
+        else:
+            rows = buf[pos[sel, None] + np.arange(int(L), dtype=np.int64)]
+        if np.all(rows == rows[0]):  # the usual case: one frame id per topic, no sort needed
+            uniq, back = rows[:1], np.zeros(len(sel), np.int64)
+        else:
+            uniq, back = np.unique(rows, axis=0, return_inverse=True)
+        base = len(names)
+        names += [bytes(u).decode("utf-8", "replace").rstrip("\x00") for u in uniq]
+        inv[sel] = base + back.reshape(-1)
+    return names, inv
+
+
+def decode(buf: np.ndarray, off: np.ndarray, length: np.ndarray, msgtype: str, encoding: str, topic: str) -> dict:
+    """Fields of n serialized messages (payload i = buf[off[i]:off[i]+length[i]]), all at once.
+
+    Returns stamp_ns (n,), frame / child (per-message strings), and one (n, k) float64 array per field.
+    """
+    layout = _LAYOUTS[msgtype]
+    n = len(off)
+    off = np.asarray(off, np.int64)
+    end = off + np.asarray(length, np.int64)
+    cdr = encoding == "cdr"
+    if cdr:
+        if n and np.any(buf[off + 1] != 1):
+            raise InputError(f"{topic}: big-endian CDR is not supported")
+        base = off + 4
+        cur = base.copy()
+    else:
+        base = off
+        cur = off + 4  # skip seq
+    out: dict = {}
+
+    def need(k: int) -> None:
+        if n and np.any(cur + k > end):
+            raise InputError(f"{topic}: a message is shorter than a {msgtype} (truncated or wrong type)")
+
+    def align(k: int) -> None:
+        nonlocal cur
+        if cdr:
+            cur = base + ((cur - base + k - 1) // k) * k
+
+    def read_string() -> tuple[list[str], np.ndarray]:
+        nonlocal cur
+        align(4)
+        need(4)
+        ln = _u32(buf, cur)
+        cur = cur + 4
+        need(0)
+        if n and np.any(cur + ln > end):
+            raise InputError(f"{topic}: a string runs past its message (truncated or wrong type)")
+        names, inv = _strings(buf, cur, ln)
+        cur = cur + ln
+        return names, inv
+
+    need(8)
+    sec = _u32(buf, cur)
+    nsec = _u32(buf, cur + 4)
+    if cdr:
+        sec = np.where(sec >= 2**31, sec - 2**32, sec)
+    out["stamp_ns"] = sec * 1_000_000_000 + nsec
+    cur = cur + 8
+    out["frame"] = read_string()
+    for item in layout:
+        if item[0] == "s":
+            out[item[1]] = read_string()
+            continue
+        name, k = item
+        align(8)
+        need(8 * k)
+        out[name] = _gather_rows(buf, cur, 8 * k).view("<f8").reshape(n, k)
+        cur = cur + 8 * k
+    return out
+
+
+# --------------------------------------------------------------------------- reading inputs
+
+
+@dataclass
+class TopicData:
+    msgtype: str
+    encoding: str
+    log_t: list[np.ndarray] = field(default_factory=list)
+    parts: list[dict] = field(default_factory=list)
+
+
+def _merge_strings(parts: list[dict], key: str) -> tuple[list[str], np.ndarray]:
+    names: list[str] = []
+    index: dict[str, int] = {}
+    invs = []
+    for p in parts:
+        local, inv = p[key]
+        remap = np.array([index.setdefault(s, len(index)) for s in local], np.int64)
+        invs.append(remap[inv] if len(inv) else inv)
+    names = list(index)
+    return names, (np.concatenate(invs) if invs else np.zeros(0, np.int64))
+
+
+@dataclass(frozen=True)
+class InputSummary:
+    topics: dict[str, str]  # topic -> type
+    start_ns: int
+    end_ns: int
+
+
+def _read_bag(path: Path, wanted: dict[str, str], progress: Callable[[float], None] | None):
+    from toolkit.io.bag1 import Bag1
+
+    data: dict[str, TopicData] = {}
+    with Bag1(path) as bag:
+        topics = {_norm_topic(c.topic): c.msgtype for c in bag.connections}
+        _check_topics(path, wanted, topics)
+        conns = {c.id: c for c in bag.connections if _norm_topic(c.topic) in wanted}
+        total = max(len(bag.chunks), 1)
+        for k, (_info, chunk) in enumerate(bag.iter_chunks(set(conns))):
+            for cid in np.unique(chunk.conn):
+                c = conns[int(cid)]
+                sel = np.flatnonzero(chunk.conn == cid)
+                td = data.setdefault(_norm_topic(c.topic), TopicData(c.msgtype, "ros1"))
+                td.log_t.append(chunk.t_ns[sel])
+                td.parts.append(decode(chunk.buf, chunk.data_off[sel], chunk.data_len[sel], c.msgtype, "ros1", c.topic))
+            if progress is not None:
+                progress((k + 1) / total)
+        summary = InputSummary(topics, bag.start_ns, bag.end_ns)
+    return data, summary
+
+
+def _read_mcap(path: Path, wanted: dict[str, str], progress: Callable[[float], None] | None):
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    data: dict[str, TopicData] = {}
+    try:
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            summary = reader.get_summary()
+            if summary is None:
+                raise InputError(f"{path}: MCAP has no summary section (truncated?); cannot index it")
+            topics = {}
+            real: dict[str, str] = {}
+            for ch in summary.channels.values():
+                sch = summary.schemas.get(ch.schema_id)
+                topics[_norm_topic(ch.topic)] = _norm_type(sch.name) if sch is not None else ""
+                real[_norm_topic(ch.topic)] = ch.topic
+            _check_topics(path, wanted, topics)
+            st = summary.statistics
+            start, end = (st.message_start_time, st.message_end_time) if st else (0, 0)
+            chunks: dict[str, list[bytes]] = {t: [] for t in wanted}
+            logs: dict[str, list[int]] = {t: [] for t in wanted}
+            enc: dict[str, str] = {}
+            count = 0
+            total = max(st.message_count if st else 1, 1)
+            for _schema, channel, message in reader.iter_messages(topics=[real[t] for t in wanted]):
+                key = _norm_topic(channel.topic)
+                chunks[key].append(message.data)
+                logs[key].append(message.log_time)
+                enc[key] = channel.message_encoding
+                count += 1
+                if progress is not None and count % 20000 == 0:
+                    progress(count / total)
+    except (McapError, OSError, ValueError, KeyError, EOFError, AssertionError) as err:
+        raise InputError(f"{path}: cannot read the MCAP ({type(err).__name__}: {err})") from None
+    for topic, blobs in chunks.items():
+        if not blobs:
+            continue
+        lens = np.fromiter((len(b) for b in blobs), np.int64, len(blobs))
+        offs = np.concatenate([[0], np.cumsum(lens)[:-1]])
+        buf = np.frombuffer(b"".join(blobs), np.uint8)
+        encoding = "cdr" if enc[topic] == "cdr" else "ros1"
+        td = TopicData(topics[topic], encoding)
+        td.log_t.append(np.asarray(logs[topic], np.int64))
+        td.parts.append(decode(buf, offs, lens, topics[topic], encoding, topic))
+        data[topic] = td
+    return data, InputSummary(topics, int(start), int(end))
+
+
+def _check_topics(path: Path, wanted: dict[str, str], topics: dict[str, str]) -> None:
+    missing = [f"{t} ({who})" for t, who in wanted.items() if t not in topics]
+    if missing:
+        present = ", ".join(sorted(topics)) or "none"
+        raise InputError(
+            f"{path}: params reference topics missing from the input: {', '.join(missing)}; topics present: {present}"
+        )
+
+
+def _static_transforms(path: Path, topics: dict[str, str]) -> list[StaticTransform]:
+    if "/tf_static" not in topics:
+        return []
+    from toolkit.io.reader import iter_messages
+
+    out = []
+    for m in iter_messages(path, ["/tf_static", "tf_static"]):
+        for tr in getattr(m.msg, "transforms", []):
+            t = tr.transform
+            out.append(
+                StaticTransform(
+                    tr.header.frame_id,
+                    tr.child_frame_id,
+                    (t.translation.x, t.translation.y, t.translation.z),
+                    (t.rotation.x, t.rotation.y, t.rotation.z, t.rotation.w),
+                )
+            )
+    return out
+
+
+def _one_frame(names: list[str], inv: np.ndarray, topic: str, what: str) -> str:
+    used = sorted({names[i] for i in np.unique(inv)}) if len(inv) else []
+    if len(used) > 1:
+        raise InputError(f"{topic}: messages carry several {what} values ({', '.join(used)}); split the topic")
+    return used[0] if used else ""
+
+
+def _series(sensor: SensorConfig, td: TopicData, topic: str):
+    """The sensor's input series from decoded topic data (stamps in record order)."""
+    log_t = np.concatenate(td.log_t)
+    cat = {k: np.concatenate([p[k] for p in td.parts]) for k in td.parts[0] if k not in ("frame", "child")}
+    frame = _one_frame(*_merge_strings(td.parts, "frame"), topic, "frame_id")
+    t = cat["stamp_ns"]
+    n = len(t)
+    if sensor.kind == "pose":
+        cov = cat["pose_cov"].reshape(n, 6, 6) if "pose_cov" in cat else None
+        pose = cat["pose"]
+        return Trajectory(t, pose[:, :3], pose[:, 3:7], cov, frame=frame, meta={"log_t_ns": log_t})
+    if sensor.kind == "twist":
+        tw = cat["twist"]
+        cov = cat["twist_cov"].reshape(n, 6, 6) if "twist_cov" in cat else None
+        return TwistSeries(t, tw[:, :3], tw[:, 3:], cov, frame, log_t)
+    if sensor.kind == "odom":
+        child = _one_frame(*_merge_strings(td.parts, "child"), topic, "child_frame_id")
+        pose = cat["pose"]
+        traj = Trajectory(
+            t, pose[:, :3], pose[:, 3:7], cat["pose_cov"].reshape(n, 6, 6), frame=frame, child_frame=child
+        )
+        tw = cat["twist"]
+        twist = TwistSeries(t, tw[:, :3], tw[:, 3:], cat["twist_cov"].reshape(n, 6, 6), child, log_t)
+        return OdometrySeries(traj, twist, log_t)
+    return ImuSeries(
+        t,
+        cat["orientation"],
+        cat["orientation_cov"].reshape(n, 3, 3),
+        cat["angular_velocity"],
+        cat["angular_velocity_cov"].reshape(n, 3, 3),
+        cat["linear_acceleration"],
+        cat["linear_acceleration_cov"].reshape(n, 3, 3),
+        frame,
+        log_t,
+    )
+
+
+# --------------------------------------------------------------------------- output encoding (CDR)
+
+
+def _cdr_string_bytes(s: str, pos: int) -> tuple[bytes, int]:
+    """A CDR string at relative position `pos` (aligned to 4 first): bytes and the new position."""
+    pad = (-pos) % 4
+    raw = s.encode() + b"\x00"
+    return b"\x00" * pad + len(raw).to_bytes(4, "little") + raw, pos + pad + 4 + len(raw)
+
+
+def _cdr_template(frame: str, child: str, n_doubles: int, prefix: bytes = b"") -> tuple[bytes, int, int]:
+    """Encapsulation + prefix + stamp + frame + child, aligned for doubles: (bytes, stamp_pos, double_pos)."""
+    body = bytearray(prefix)
+    stamp_pos = 4 + len(body)
+    body += b"\x00" * 8
+    s, pos = _cdr_string_bytes(frame, len(body))
+    body += s
+    s, pos = _cdr_string_bytes(child, pos)
+    body += s
+    pad = (-pos) % 8
+    body += b"\x00" * pad
+    head = b"\x00\x01\x00\x00" + bytes(body)
+    return head, stamp_pos, len(head)
+
+
+def encode_odometry_cdr(
+    t_ns: np.ndarray,
+    state: np.ndarray,
+    q: np.ndarray,
+    pose_cov: np.ndarray,
+    twist_cov: np.ndarray,
+    frame: str,
+    child: str,
+) -> np.ndarray:
+    """(n, size) uint8: nav_msgs/msg/Odometry CDR messages, all built at once."""
+    head, sp, dp = _cdr_template(frame, child, 85)
+    n = len(t_ns)
+    arr = np.zeros((n, dp + 85 * 8), np.uint8)
+    arr[:, :dp] = np.frombuffer(head, np.uint8)
+    _fill_stamp(arr, sp, t_ns)
+    d = np.empty((n, 85))
+    d[:, 0:3] = state[:, 0:3]
+    d[:, 3:7] = q
+    d[:, 7:43] = pose_cov.reshape(n, 36)
+    d[:, 43:49] = state[:, 6:12]
+    d[:, 49:85] = twist_cov.reshape(n, 36)
+    arr[:, dp:] = d.view(np.uint8).reshape(n, -1)
+    return arr
+
+
+def encode_tf_cdr(t_ns: np.ndarray, p: np.ndarray, q: np.ndarray, frame: str, child: str) -> np.ndarray:
+    """(n, size) uint8: tf2_msgs/msg/TFMessage CDR messages with one transform each."""
+    head, sp, dp = _cdr_template(frame, child, 7, prefix=(1).to_bytes(4, "little"))
+    n = len(t_ns)
+    arr = np.zeros((n, dp + 56), np.uint8)
+    arr[:, :dp] = np.frombuffer(head, np.uint8)
+    _fill_stamp(arr, sp, t_ns)
+    d = np.concatenate([p, q], axis=1)
+    arr[:, dp:] = np.ascontiguousarray(d).view(np.uint8).reshape(n, -1)
+    return arr
+
+
+def _fill_stamp(arr: np.ndarray, pos: int, t_ns: np.ndarray) -> None:
+    t = np.asarray(t_ns, np.int64)
+    sec = np.floor_divide(t, 1_000_000_000).astype("<i4")
+    nsec = np.mod(t, 1_000_000_000).astype("<u4")
+    arr[:, pos : pos + 4] = sec.view(np.uint8).reshape(-1, 4)
+    arr[:, pos + 4 : pos + 8] = nsec.view(np.uint8).reshape(-1, 4)
+
+
+# --------------------------------------------------------------------------- the job
+
+
+@dataclass(frozen=True)
+class LocalizeSummary:
+    """What `localize` did, for printing."""
+
+    result: EkfResult
+    input_duration_s: float
+    wall_s: float
+    n_messages: int
+    output: Path
+    warnings: tuple[str, ...] = ()
+
+    @property
+    def speedup(self) -> float:
+        return self.input_duration_s / self.wall_s if self.wall_s > 0 else math.inf
+
+    def lines(self) -> list[str]:
+        r = self.result
+        out = []
+        names = list(r.fused)
+        w = max([len(n) for n in names] + [6])
+        out.append(f"{'stream':<{w}}  {'fused':>8} {'rejected':>8} {'nonfinite':>9} {'old stamp':>9}")
+        for n in names:
+            out.append(
+                f"{n:<{w}}  {r.fused[n]:>8} {r.rejected[n]:>8} {r.dropped_nonfinite[n]:>9} {r.old_stamp.get(n, 0):>9}"
+            )
+        if len(r.state):
+            x = r.state[-1]
+            sig = np.sqrt(np.clip(np.diagonal(r.trajectory.cov[-1]), 0.0, None))
+            out.append(
+                f"final pose @ {r.trajectory.t_ns[-1] * 1e-9:.3f} s: "
+                f"x {x[0]:.3f} ± {sig[0]:.3f} m, y {x[1]:.3f} ± {sig[1]:.3f} m, z {x[2]:.3f} ± {sig[2]:.3f} m, "
+                f"roll {math.degrees(x[3]):.2f} ± {math.degrees(sig[3]):.2f}°, "
+                f"pitch {math.degrees(x[4]):.2f} ± {math.degrees(sig[4]):.2f}°, "
+                f"yaw {math.degrees(x[5]):.2f} ± {math.degrees(sig[5]):.2f}°"
+            )
+        out.append(
+            f"{len(r.state)} states published to {self.output} from {self.n_messages} messages; "
+            f"{self.input_duration_s:.1f} s of data in {self.wall_s:.3f} s wall ({self.speedup:,.0f}x real time)"
+        )
+        return out
+
+
+def parse_tf_arg(text: str) -> StaticTransform:
+    """`x y z yaw pitch roll parent child` (or `x y z qx qy qz qw parent child`), as static_transform_publisher."""
+    parts = text.split()
+    try:
+        if len(parts) == 8:
+            x, y, z, yaw, pitch, roll = (float(v) for v in parts[:6])
+            return StaticTransform.from_xyz_ypr(x, y, z, yaw, pitch, roll, parts[6], parts[7])
+        if len(parts) == 9:
+            x, y, z, qx, qy, qz, qw = (float(v) for v in parts[:7])
+            q = np.array([qx, qy, qz, qw])
+            if not np.linalg.norm(q) > 0:
+                raise ValueError("zero quaternion")
+            q = q / np.linalg.norm(q)
+            return StaticTransform(parts[7], parts[8], (x, y, z), tuple(float(v) for v in q))
+    except ValueError:
+        pass
+    raise ConfigError(
+        f"--tf {text!r}: expected 'x y z yaw pitch roll parent child' (radians) or 'x y z qx qy qz qw parent child'"
+    )
+
+
+def localize(
+    input_path: str | Path,
+    config: EkfConfig,
+    output: str | Path,
+    force: bool = False,
+    extra_transforms: tuple[StaticTransform, ...] = (),
+    topic_out: str = "/odometry/filtered",
+    progress: Callable[[float], None] | None = None,
+    warnings: tuple[str, ...] = (),
+) -> LocalizeSummary:
+    """Run the EKF over `input_path` and write the estimate to `output` (MCAP, ROS 2). Atomic."""
+    from toolkit.io.atomic import check_writable
+    from toolkit.io.mcap_writer import McapWriter
+    from toolkit.io.reader import check_input
+
+    t_start = time.perf_counter()
+    path = check_input(input_path)
+    out = Path(output)
+    check_writable(out, force)
+    if not config.sensors:
+        raise ConfigError("the parameters configure no sensor (odom0, pose0, twist0, imu0)")
+    wanted: dict[str, str] = {}
+    for s in config.sensors:
+        wanted.setdefault(_norm_topic(s.topic), s.name)
+    if path.suffix == ".bag":
+        data, summary = _read_bag(path, wanted, progress)
+    else:
+        data, summary = _read_mcap(path, wanted, progress)
+    for s in config.sensors:
+        topic = _norm_topic(s.topic)
+        typ = summary.topics[topic]
+        if typ not in KIND_TYPES[s.kind]:
+            raise InputError(
+                f"{topic} ({s.name}) carries {typ}; a {s.kind} input needs {' or '.join(KIND_TYPES[s.kind])}"
+            )
+    empty = [f"{_norm_topic(s.topic)} ({s.name})" for s in config.sensors if _norm_topic(s.topic) not in data]
+    if empty:
+        raise InputError(f"{path}: no messages on {', '.join(empty)}")
+    inputs = {s.name: _series(s, data[_norm_topic(s.topic)], _norm_topic(s.topic)) for s in config.sensors}
+    ranges = {s.name: (int(inputs[s.name].t_ns.min()), int(inputs[s.name].t_ns.max())) for s in config.sensors}
+    lo = max(r[0] for r in ranges.values())
+    hi = min(r[1] for r in ranges.values())
+    if lo > hi:
+        detail = ", ".join(f"{k} {a * 1e-9:.3f}-{b * 1e-9:.3f} s" for k, (a, b) in ranges.items())
+        raise InputError(f"{path}: the inputs do not overlap in time ({detail}); nothing to fuse together")
+    statics = tuple(_static_transforms(path, summary.topics)) + tuple(extra_transforms)
+    cfg = replace(config, static_transforms=tuple(config.static_transforms) + statics)
+    result = run_ekf(cfg, inputs)
+    if len(result.state) == 0:
+        raise InputError(f"{path}: the filter published no state (no usable measurement)")
+    n_msgs = sum(len(v) for v in inputs.values())
+    traj = result.trajectory
+    odo = encode_odometry_cdr(traj.t_ns, result.state, traj.q, traj.cov, result.twist_cov, traj.frame, traj.child_frame)
+    tf = encode_tf_cdr(traj.t_ns, traj.p, traj.q, traj.frame, traj.child_frame) if cfg.publish_tf else None
+    with McapWriter(out, force=True, batched=True) as w:
+        c_odo = w.channel_id(topic_out, "nav_msgs/msg/Odometry")
+        n = len(traj.t_ns)
+        if tf is not None:  # interleave odometry_i, tf_i: one contiguous buffer, written in zstd chunks at once
+            c_tf = w.channel_id("/tf", "tf2_msgs/msg/TFMessage")
+            lo, lt = odo.shape[1], tf.shape[1]
+            buf = np.concatenate([odo, tf], axis=1).reshape(-1)
+            offs = np.stack([np.arange(n) * (lo + lt), np.arange(n) * (lo + lt) + lo], 1).reshape(-1)
+            lens = np.tile([lo, lt], n)
+            chans = np.tile([c_odo, c_tf], n)
+            times = np.repeat(traj.t_ns, 2)
+        else:
+            buf = odo.reshape(-1)
+            offs = np.arange(n) * odo.shape[1]
+            lens = np.full(n, odo.shape[1])
+            chans = np.full(n, c_odo)
+            times = traj.t_ns
+        w.write_batch(chans.astype(np.int64), times.astype(np.int64), buf, offs.astype(np.int64), lens.astype(np.int64))
+        w.metadata(
+            "toolkit.localize",
+            {"input": str(path), "world_frame": traj.frame, "base_link_frame": traj.child_frame, "mode": cfg.mode},
+        )
+    wall = time.perf_counter() - t_start
+    dur = max(summary.end_ns - summary.start_ns, 0) * 1e-9
+    return LocalizeSummary(result, dur, wall, n_msgs, out, tuple(warnings))

@@ -1,0 +1,368 @@
+"""The offline robot_localization node: orders measurements as the ROS node would, then runs the kernel.
+
+Scheduling depends only on times (arrival, stamp, timer ticks), never on the filter state, so it is
+computed first as a list of operations (kernel.OP_*), then executed by one compiled call.
+
+Timer mode reproduces `ekf_localization_node` playing a bag with sim time: messages are delivered by
+record time, queued by header stamp (a priority queue), and at every tick (each 1/frequency of bag
+time, from the first message on) all queued measurements stamped up to the tick are processed in stamp
+order. With `smooth_lagged_data`, a measurement older than the filter's last one reverts the filter to
+the saved state before it and re-processes the history (`history_length` seconds kept); without it, it
+is corrected without prediction. With an empty queue and no measurement for `sensor_timeout`, or always
+with `predict_to_current_time`, the state is predicted to the tick. The state is published when its
+stamp is newer than the last published one (or always, with `permit_corrected_publication`).
+
+Per-message mode processes every measurement in stamp order and publishes after each distinct stamp.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from toolkit.filter import kernel as K
+
+
+@dataclass(frozen=True)
+class Schedule:
+    code: np.ndarray  # (n_ops,) int8
+    arg: np.ndarray  # (n_ops,) int64
+    t: np.ndarray  # (n_ops,) int64
+    n_publish: int
+    n_slots: int
+    n_reverts: int = 0
+
+
+def per_message_schedule(t_ns: np.ndarray, seq: np.ndarray) -> Schedule:
+    """Process in (stamp, arrival) order; publish after the last measurement of each stamp."""
+    n = len(t_ns)
+    order = np.lexsort((seq, t_ns))
+    ts = t_ns[order]
+    pub = np.ones(n, bool)
+    if n > 1:
+        pub[:-1] = ts[1:] != ts[:-1]
+    n_pub = int(pub.sum())
+    n_ops = n + n_pub
+    # ops: PROCESS at positions i + (number of publishes before i); PUBLISH right after flagged ones
+    cum = np.cumsum(pub) - pub
+    pos_proc = np.arange(n) + cum
+    code = np.empty(n_ops, np.int8)
+    arg = np.empty(n_ops, np.int64)
+    code[pos_proc] = K.OP_PROCESS
+    arg[pos_proc] = order
+    pos_pub = pos_proc[pub] + 1
+    code[pos_pub] = K.OP_PUBLISH
+    arg[pos_pub] = np.arange(n_pub)
+    return Schedule(code, arg, np.zeros(n_ops, np.int64), n_pub, 0)
+
+
+@njit(cache=True)
+def _heap_push(ht, hs, hi, size, t, s, i):
+    j = size
+    ht[j] = t
+    hs[j] = s
+    hi[j] = i
+    while j > 0:
+        p = (j - 1) // 2
+        if ht[p] > ht[j] or (ht[p] == ht[j] and hs[p] > hs[j]):
+            ht[p], ht[j] = ht[j], ht[p]
+            hs[p], hs[j] = hs[j], hs[p]
+            hi[p], hi[j] = hi[j], hi[p]
+            j = p
+        else:
+            break
+    return size + 1
+
+
+@njit(cache=True)
+def _heap_pop(ht, hs, hi, size):
+    size -= 1
+    ht[0] = ht[size]
+    hs[0] = hs[size]
+    hi[0] = hi[size]
+    j = 0
+    while True:
+        a = 2 * j + 1
+        b = a + 1
+        m = j
+        if a < size and (ht[a] < ht[m] or (ht[a] == ht[m] and hs[a] < hs[m])):
+            m = a
+        if b < size and (ht[b] < ht[m] or (ht[b] == ht[m] and hs[b] < hs[m])):
+            m = b
+        if m == j:
+            break
+        ht[m], ht[j] = ht[j], ht[m]
+        hs[m], hs[j] = hs[j], hs[m]
+        hi[m], hi[j] = hi[j], hi[m]
+        j = m
+    return size
+
+
+@njit(cache=True)
+def _grow(code, arg, tt):
+    n = code.shape[0] * 2
+    c2 = np.empty(n, np.int8)
+    a2 = np.empty(n, np.int64)
+    t2 = np.empty(n, np.int64)
+    c2[: code.shape[0]] = code
+    a2[: code.shape[0]] = arg
+    t2[: code.shape[0]] = tt
+    return c2, a2, t2
+
+
+@njit(cache=True, nogil=True)
+def _timer_schedule(
+    t_ns, log_t_ns, seq, arrival, tick0, period_ns, n_ticks, smooth, history_ns, timeout_ns, predict_now, permit
+):
+    n = t_ns.shape[0]
+    cap = 4 * n + 16
+    code = np.empty(cap, np.int8)
+    arg = np.empty(cap, np.int64)
+    tt = np.empty(cap, np.int64)
+    no = 0
+    ht = np.empty(n + 1, np.int64)
+    hs = np.empty(n + 1, np.int64)
+    hi = np.empty(n + 1, np.int64)
+    hsize = 0
+    # state history: contiguous ids in a deque [s_lo, s_hi); parallel ring of times
+    ring = n + 2
+    st_t = np.empty(ring, np.int64)
+    s_lo = 0
+    s_hi = 0
+    max_states = 0
+    # measurement history deque (indices into arrays), ring of size n + 1
+    mh = np.empty(n + 1, np.int64)
+    m_lo = 0
+    m_hi = 0
+    initialized = False
+    last_t = np.int64(0)
+    last_pub = np.int64(-(2**62))
+    n_pub = 0
+    n_rev = 0
+    a = 0  # next arrival
+    for k in range(n_ticks):
+        now = tick0 + k * period_ns
+        while a < n and log_t_ns[arrival[a]] <= now:
+            i = arrival[a]
+            hsize = _heap_push(ht, hs, hi, hsize, t_ns[i], seq[i], i)
+            a += 1
+        predict_flag = predict_now
+        if hsize > 0:
+            if smooth and initialized and ht[0] < last_t:
+                # revertTo(first time - 1 ns)
+                target = ht[0] - 1
+                popped = -1
+                while s_hi > s_lo and st_t[(s_hi - 1) % ring] > target:
+                    s_hi -= 1
+                    popped = s_hi
+                rid = -1
+                if s_hi > s_lo:
+                    rid = s_hi - 1
+                elif popped >= 0:
+                    rid = popped
+                if rid >= 0:
+                    n_rev += 1
+                    rt = st_t[rid % ring]
+                    if no + 2 >= code.shape[0]:
+                        code, arg, tt = _grow(code, arg, tt)
+                    code[no] = K.OP_RESTORE
+                    arg[no] = rid
+                    tt[no] = rt
+                    no += 1
+                    last_t = rt
+                    while m_hi > m_lo and t_ns[mh[(m_hi - 1) % (n + 1)]] > rt:
+                        m_hi -= 1
+                        j = mh[m_hi % (n + 1)]
+                        hsize = _heap_push(ht, hs, hi, hsize, t_ns[j], seq[j], j)
+                    if s_hi == s_lo:
+                        # the oldest state was used and dropped; new ids continue after it
+                        s_lo = rid + 1
+                        s_hi = rid + 1
+            while hsize > 0 and ht[0] <= now:
+                i = hi[0]
+                hsize = _heap_pop(ht, hs, hi, hsize)
+                if no + 3 >= code.shape[0]:
+                    code, arg, tt = _grow(code, arg, tt)
+                code[no] = K.OP_PROCESS
+                arg[no] = i
+                tt[no] = t_ns[i]
+                no += 1
+                if not initialized:
+                    initialized = True
+                    last_t = t_ns[i]
+                elif t_ns[i] >= last_t:
+                    last_t = t_ns[i]
+                if smooth:
+                    mh[m_hi % (n + 1)] = i
+                    m_hi += 1
+                    if m_hi - m_lo > n + 1:
+                        m_lo = m_hi - (n + 1)
+                    if hsize == 0 or abs(ht[0] - last_t) > 1:
+                        code[no] = K.OP_SAVE
+                        arg[no] = s_hi
+                        tt[no] = last_t
+                        no += 1
+                        st_t[s_hi % ring] = last_t
+                        s_hi += 1
+                        if s_hi - s_lo > ring:
+                            s_lo = s_hi - ring
+                        if s_hi - s_lo > max_states:
+                            max_states = s_hi - s_lo
+        elif initialized:
+            if now - last_t >= timeout_ns:
+                predict_flag = True
+        if initialized and predict_flag:
+            if no + 2 >= code.shape[0]:
+                code, arg, tt = _grow(code, arg, tt)
+            if now != last_t:
+                code[no] = K.OP_PREDICT_TO
+                arg[no] = 0
+                tt[no] = now
+                no += 1
+            last_t = now
+        if initialized and (last_t > last_pub or permit):
+            if no + 2 >= code.shape[0]:
+                code, arg, tt = _grow(code, arg, tt)
+            code[no] = K.OP_PUBLISH
+            arg[no] = n_pub
+            tt[no] = last_t
+            no += 1
+            n_pub += 1
+            last_pub = last_t
+        if smooth:
+            cutoff = last_t - history_ns
+            while s_hi > s_lo and st_t[s_lo % ring] < cutoff:
+                s_lo += 1
+            while m_hi > m_lo and t_ns[mh[m_lo % (n + 1)]] < cutoff:
+                m_lo += 1
+    return code[:no], arg[:no], tt[:no], n_pub, max_states, n_rev
+
+
+def timer_schedule(
+    t_ns: np.ndarray,
+    log_t_ns: np.ndarray,
+    seq: np.ndarray,
+    frequency_hz: float,
+    sensor_timeout_s: float,
+    smooth_lagged_data: bool = False,
+    history_length_s: float = 0.0,
+    predict_to_current_time: bool = False,
+    permit_corrected_publication: bool = False,
+) -> Schedule:
+    """The operations of robot_localization's timer loop over a bag played with sim time."""
+    n = len(t_ns)
+    if n == 0:
+        return Schedule(np.zeros(0, np.int8), np.zeros(0, np.int64), np.zeros(0, np.int64), 0, 0)
+    period = round(1e9 / float(frequency_hz))
+    if period <= 0:
+        period = 1
+    arrival = np.lexsort((seq, log_t_ns)).astype(np.int64)
+    tick0 = int(log_t_ns.min())
+    # ticks run until the last arrival, then on (at most 10 s) until the queue's latest stamp: a bag's
+    # clock stops at its end, so measurements stamped further in the future are never processed
+    last_log = int(log_t_ns.max())
+    end = max(last_log, min(int(t_ns.max()), last_log + 10 * 1_000_000_000))
+    n_ticks = (end - tick0) // period + 2
+    code, arg, tt, n_pub, n_slots, n_rev = _timer_schedule(
+        np.ascontiguousarray(t_ns, np.int64),
+        np.ascontiguousarray(log_t_ns, np.int64),
+        np.ascontiguousarray(seq, np.int64),
+        arrival,
+        tick0,
+        period,
+        n_ticks,
+        bool(smooth_lagged_data),
+        round(abs(history_length_s) * 1e9),
+        round(sensor_timeout_s * 1e9),
+        bool(predict_to_current_time),
+        bool(permit_corrected_publication),
+    )
+    return Schedule(code, arg, tt, int(n_pub), int(n_slots) + 1, int(n_rev))
+
+
+@dataclass(frozen=True)
+class NodeOutput:
+    t_ns: np.ndarray  # (M,) published stamps
+    state: np.ndarray  # (M, 15)
+    pose_cov: np.ndarray  # (M, 6, 6)
+    twist_cov: np.ndarray  # (M, 6, 6)
+    innovation: np.ndarray  # (N, 15) per measurement (last processing)
+    nis: np.ndarray  # (N,)
+    status: np.ndarray  # (N,) kernel.ST_*
+    n_reverts: int
+
+
+def execute(
+    schedule: Schedule,
+    t_ns: np.ndarray,
+    z: list[np.ndarray],
+    mask: list[np.ndarray],
+    cov6: list[np.ndarray],
+    flags: list[np.ndarray],
+    stream: np.ndarray,
+    row: np.ndarray,
+    off_s: np.ndarray,
+    dex_s: np.ndarray,
+    lever_s: np.ndarray,
+    thresh_s: np.ndarray,
+    x0: np.ndarray,
+    P0: np.ndarray,
+    Q: np.ndarray,
+    dynamic_q: bool,
+    two_d: bool,
+    gravity: float,
+    ros_jacobian: bool = False,
+) -> NodeOutput:
+    """Run a schedule in one compiled call. Measurement m is row `row[m]` of stream `stream[m]`, whose
+    arrays are z[s] (n_s, 15), mask[s] (n_s, 15) bool, cov6[s] (n_s, 6, 6), flags[s] (n_s,) int64."""
+    n = len(t_ns)
+    m = schedule.n_publish
+    out_t = np.zeros(m, np.int64)
+    out_x = np.zeros((m, 15))
+    out_pc = np.zeros((m, 6, 6))
+    out_tc = np.zeros((m, 6, 6))
+    d_innov = np.full((n, 15), np.nan)
+    d_nis = np.full(n, np.nan)
+    d_status = np.zeros(n, np.int8)
+    zl, ml, cl, fl = K.typed_lists(
+        [np.ascontiguousarray(a, np.float64).reshape(-1, 15) for a in z],
+        [np.ascontiguousarray(a, np.bool_).reshape(-1, 15) for a in mask],
+        [np.ascontiguousarray(a, np.float64).reshape(-1, 6, 6) for a in cov6],
+        [np.ascontiguousarray(a, np.int64).reshape(-1) for a in flags],
+    )
+    n_pub = K.run_ops(
+        schedule.code,
+        schedule.arg,
+        schedule.t,
+        np.ascontiguousarray(t_ns, np.int64),
+        zl,
+        ml,
+        cl,
+        fl,
+        np.ascontiguousarray(stream, np.int64),
+        np.ascontiguousarray(row, np.int64),
+        np.ascontiguousarray(off_s, np.int64),
+        np.ascontiguousarray(dex_s, np.float64).reshape(-1, 15),
+        np.ascontiguousarray(lever_s, np.float64).reshape(-1, 3),
+        np.ascontiguousarray(thresh_s, np.float64),
+        np.ascontiguousarray(x0, np.float64),
+        np.ascontiguousarray(P0, np.float64),
+        np.ascontiguousarray(Q, np.float64),
+        bool(dynamic_q),
+        bool(two_d),
+        float(gravity),
+        int(schedule.n_slots),
+        bool(ros_jacobian),
+        out_t,
+        out_x,
+        out_pc,
+        out_tc,
+        d_innov,
+        d_nis,
+        d_status,
+    )
+    return NodeOutput(
+        out_t[:n_pub], out_x[:n_pub], out_pc[:n_pub], out_tc[:n_pub], d_innov, d_nis, d_status, schedule.n_reverts
+    )

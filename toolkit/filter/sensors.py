@@ -1,0 +1,770 @@
+"""Sensor inputs and their preprocessing into flat measurement arrays (vectorized numpy, no per-message loops).
+
+Each robot_localization input becomes one or more *streams* (`pose0`; `odom0_pose` + `odom0_twist`;
+`imu0_pose` + `imu0_twist` + `imu0_acceleration`), as robot_localization splits them. For every message
+a stream yields a 15-vector of values, a 15-bool update mask and a 6x6 covariance block (at state offset
+0, 6 or 12), plus per stream a 15-diagonal for entries outside the block (two_d_mode's forced entries):
+exactly the inputs of robot_localization's Ekf::correct. Frames are handled like ros_filter.cpp's preparePose /
+prepareTwist / prepareAcceleration, with static transforms instead of tf.
+
+Differences from robot_localization (ROS 1, noetic), deliberate and documented:
+- differential mode: robot_localization sets the velocity covariance to (C_k + C_k-1) * dt, which has
+  the wrong units and shrinks as the rate rises; the correct first-order propagation of
+  v = (p_k - p_k-1) / dt is R^T (C_k + C_k-1) R / dt^2 (R the previous pose's rotation, so the
+  covariance is in the body frame the velocity is expressed in). That is the default here;
+  `differential_covariance="ros"` restores robot_localization's formula.
+- IMU orientation with a rotated mounting: the body attitude is R_world_imu R_body_imu^T (exact);
+  robot_localization subtracts roll/pitch/yaw offsets and rotates roll/pitch by the mounting yaw, which
+  agrees for the common mountings (yaw-only, upside-down) and is approximate for general ones. The mask
+  and covariance are turned by the mounting yaw as robot_localization does.
+- state-dependent terms (the twist lever arm r x omega, gravity from the state attitude for an IMU
+  without orientation, the optional centripetal acceleration lever arm) are evaluated inside the
+  compiled loop with the state at correction time, not at message arrival.
+- acceleration lever arm: robot_localization ignores the IMU's offset for accelerations (a TODO in
+  prepareAcceleration); here omega x (omega x r) is removed (EkfConfig.acceleration_lever_arm=False
+  restores robot_localization). Angular acceleration is not in the state, so its term is left out.
+- frames come from static transforms (EkfConfig.static_transforms, `--tf`, /tf_static) instead of tf;
+  a pose in a frame other than world_frame is mapped through them (an error names a missing one).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from toolkit import geometry as geo
+from toolkit.errors import InputError
+from toolkit.filter.kernel import (
+    FLAG_ACC_CENTRIPETAL,
+    FLAG_ACC_GRAVITY_FROM_STATE,
+    FLAG_TWIST_LEVER,
+)
+from toolkit.trajectory import Trajectory
+
+TWO_D_FORCED = (2, 3, 4, 8, 9, 10, 14)  # z, roll, pitch, vz, vroll, vpitch, az
+TWO_D_VARIANCE = 1e-6
+
+
+# --------------------------------------------------------------------------- input series
+
+
+@dataclass(frozen=True)
+class TwistSeries:
+    """geometry_msgs/TwistWithCovarianceStamped over time; `frame` is header.frame_id (the sensor frame)."""
+
+    t_ns: np.ndarray
+    linear: np.ndarray  # (N, 3) m/s
+    angular: np.ndarray  # (N, 3) rad/s
+    cov: np.ndarray | None = None  # (N, 6, 6)
+    frame: str = ""
+    log_t_ns: np.ndarray | None = None  # record (arrival) times; default: the stamps
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+
+@dataclass(frozen=True)
+class ImuSeries:
+    """sensor_msgs/Imu over time; covariances (N, 3, 3); a [0, 0] entry of -1 means 'not provided'."""
+
+    t_ns: np.ndarray
+    orientation: np.ndarray  # (N, 4) x, y, z, w
+    orientation_cov: np.ndarray
+    angular_velocity: np.ndarray  # (N, 3)
+    angular_velocity_cov: np.ndarray
+    linear_acceleration: np.ndarray  # (N, 3) specific force, m/s^2
+    linear_acceleration_cov: np.ndarray
+    frame: str = ""
+    log_t_ns: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+
+@dataclass(frozen=True)
+class OdometrySeries:
+    """nav_msgs/Odometry over time: pose (frame = header.frame_id) and twist (frame = child_frame_id)."""
+
+    pose: Trajectory
+    twist: TwistSeries
+    log_t_ns: np.ndarray | None = None
+
+    @property
+    def t_ns(self) -> np.ndarray:
+        return self.pose.t_ns
+
+    def __len__(self) -> int:
+        return len(self.pose)
+
+
+@dataclass(frozen=True)
+class StaticTransform:
+    """A fixed transform like static_transform_publisher's: the pose of `child` in `parent`."""
+
+    parent: str
+    child: str
+    p: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    q: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)
+
+    @staticmethod
+    def from_xyz_ypr(x: float, y: float, z: float, yaw: float, pitch: float, roll: float, parent: str, child: str):
+        """static_transform_publisher argument order (x y z yaw pitch roll parent child; radians)."""
+        q = geo.quat_from_rpy(roll, pitch, yaw)
+        return StaticTransform(parent, child, (float(x), float(y), float(z)), tuple(float(v) for v in q))
+
+
+class TransformTree:
+    """Lookup of static transforms by frame names, chaining edges in either direction (like tf)."""
+
+    def __init__(self, transforms: tuple[StaticTransform, ...] | list[StaticTransform] = ()) -> None:
+        self._edges: dict[str, list[tuple[str, np.ndarray, np.ndarray]]] = {}
+        for tf in transforms:
+            p = np.asarray(tf.p, float)
+            q = np.asarray(tf.q, float)
+            q = q / np.linalg.norm(q)
+            self._edges.setdefault(tf.parent, []).append((tf.child, p, q))
+            pi, qi = geo.invert(p, q)
+            self._edges.setdefault(tf.child, []).append((tf.parent, pi, qi))
+
+    def frames(self) -> list[str]:
+        return sorted(self._edges)
+
+    def lookup(self, target: str, source: str) -> tuple[np.ndarray, np.ndarray] | None:
+        """(p, q) of the `source` frame in `target` (maps source coordinates to target), or None."""
+        if target == source:
+            return np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0])
+        seen = {target}
+        todo = deque([(target, np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]))])
+        while todo:
+            frame, p, q = todo.popleft()
+            for nxt, pe, qe in self._edges.get(frame, []):
+                if nxt in seen:
+                    continue
+                pn, qn = geo.compose(p, q, pe, qe)
+                if nxt == source:
+                    return pn, qn
+                seen.add(nxt)
+                todo.append((nxt, pn, qn))
+        return None
+
+
+# --------------------------------------------------------------------------- streams
+
+
+@dataclass
+class Stream:
+    """Preprocessed measurements of one robot_localization stream (e.g. `odom0_twist`)."""
+
+    name: str
+    input_name: str
+    threshold: float
+    t_ns: np.ndarray  # (n,) header stamps
+    log_t_ns: np.ndarray  # (n,) arrival times
+    msg_index: np.ndarray  # (n,) index of the source message in its input
+    part: int  # order of this stream among its input's streams (pose 0, twist 1, acceleration 2)
+    z: np.ndarray  # (n, 15)
+    mask: np.ndarray  # (n, 15) bool
+    cov6: np.ndarray  # (n, 6, 6)
+    off: int  # state offset of the covariance block
+    dex: np.ndarray  # (15,) diagonal entries outside the block (two_d_mode's forced variances)
+    flags: np.ndarray  # (n,) int32
+    lever: np.ndarray  # (3,) sensor offset in the body frame
+    counts: dict[str, int] = field(default_factory=dict)  # old_stamp, nonfinite, ignored
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+
+@dataclass(frozen=True)
+class Frames:
+    world: str
+    base_link: str
+    tree: TransformTree
+    two_d: bool = False
+    gravity: float = 9.80665
+    differential_covariance: str = "correct"  # or "ros"
+    acceleration_lever_arm: bool = True
+
+
+def accepted_in_arrival_order(t_ns: np.ndarray, log_t_ns: np.ndarray) -> np.ndarray:
+    """robot_localization's per-topic check: a message stamped before the previous accepted one is ignored.
+
+    Messages arrive in record-time order; a message is kept when its stamp >= every earlier stamp.
+    Returns a bool mask in the input's order.
+    """
+    n = len(t_ns)
+    if n == 0:
+        return np.zeros(0, bool)
+    order = np.argsort(log_t_ns, kind="stable")
+    ts = t_ns[order]
+    prev_max = np.maximum.accumulate(np.concatenate([[np.iinfo(np.int64).min], ts[:-1]]))
+    ok = np.empty(n, bool)
+    ok[order] = ts >= prev_max
+    return ok
+
+
+def _mask_rows(r: np.ndarray, upd: np.ndarray) -> np.ndarray:
+    """robot_localization's mask trick: rotate diag(update) and keep rows of length >= 1e-6."""
+    m = r * upd.astype(float)[None, :]  # r @ diag(upd)
+    return np.linalg.norm(m, axis=-1) >= 1e-6
+
+
+def _rot6(r: np.ndarray) -> np.ndarray:
+    big = np.zeros((*r.shape[:-2], 6, 6))
+    big[..., :3, :3] = r
+    big[..., 3:, 3:] = r
+    return big
+
+
+def _rotate_stack(r: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """r @ c[i] @ r.T for a stack c (n, k, k) and one matrix r, as two large GEMMs (no batched matmul)."""
+    c = np.asarray(c, float)
+    if np.array_equal(r, np.eye(len(r))):
+        return c.copy()
+    n, k, _ = c.shape
+    tmp = (c.reshape(n * k, k) @ r.T).reshape(n, k, k)  # c r^T
+    return np.ascontiguousarray((np.swapaxes(tmp, 1, 2).reshape(n * k, k) @ r.T).reshape(n, k, k).swapaxes(1, 2))
+
+
+def _yaw_matrix(q: np.ndarray) -> np.ndarray:
+    yaw = geo.yaw_from_quat(q)
+    return geo.quat_to_matrix(geo.quat_from_yaw(yaw))
+
+
+def _clean_quat(q: np.ndarray) -> np.ndarray:
+    """All-zero quaternions become identity (robot_localization's 'bad quaternion' rule); others normalized."""
+    q = np.array(q, dtype=float, copy=True)
+    n = np.linalg.norm(q, axis=1)
+    bad = (n == 0.0) | ~np.isfinite(n)
+    zero = n == 0.0
+    q[zero] = (0.0, 0.0, 0.0, 1.0)
+    ok = ~bad
+    q[ok] = q[ok] / n[ok, None]
+    return q
+
+
+def _finish(
+    name: str,
+    input_name: str,
+    threshold: float,
+    t: np.ndarray,
+    log_t: np.ndarray,
+    idx: np.ndarray,
+    part: int,
+    z: np.ndarray,
+    mask: np.ndarray,
+    cov6: np.ndarray,
+    off: int,
+    flags: np.ndarray,
+    lever: np.ndarray,
+    frames: Frames,
+    counts: dict[str, int],
+) -> Stream:
+    n = len(t)
+    dex = np.zeros(15)
+    if frames.two_d:
+        z[:, list(TWO_D_FORCED)] = 0.0
+        mask[:, list(TWO_D_FORCED)] = True
+        for s in TWO_D_FORCED:
+            if off <= s < off + 6:
+                cov6[:, s - off, s - off] = TWO_D_VARIANCE
+            else:
+                dex[s] = TWO_D_VARIANCE
+    # NaN / inf: drop the affected entries from the update, count the messages
+    nonfinite = np.zeros(n, bool)
+    fin_cov = np.isfinite(cov6)
+    if not fin_cov.all():
+        cov6 = np.where(fin_cov, cov6, 0.0)
+    fin = np.isfinite(z)
+    if not fin.all() or not fin_cov.all():
+        var_ok = np.ones((n, 15), bool)
+        blk = min(6, 15 - off)
+        var_ok[:, off : off + blk] = np.diagonal(fin_cov, axis1=1, axis2=2)[:, :blk]
+        bad = mask & (~fin | ~var_ok)
+        nonfinite = bad.any(axis=1)
+        mask = mask & ~bad
+    counts = dict(counts)
+    counts["nonfinite"] = counts.get("nonfinite", 0) + int(nonfinite.sum())
+    return Stream(
+        name=name,
+        input_name=input_name,
+        threshold=float(threshold),
+        t_ns=np.asarray(t, np.int64),
+        log_t_ns=np.asarray(log_t, np.int64),
+        msg_index=np.asarray(idx, np.int64),
+        part=part,
+        z=np.ascontiguousarray(z, float),
+        mask=np.ascontiguousarray(mask, bool),
+        cov6=np.ascontiguousarray(cov6, float),
+        off=off,
+        dex=dex,
+        flags=np.asarray(flags, np.int32),
+        lever=np.asarray(lever, float),
+        counts=counts,
+    )
+
+
+def _lookup(frames: Frames, target: str, source: str, what: str) -> tuple[np.ndarray, np.ndarray]:
+    if source in ("", target):
+        return np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0])
+    found = frames.tree.lookup(target, source)
+    if found is None:
+        known = ", ".join(frames.tree.frames()) or "none"
+        raise InputError(
+            f"{what}: no transform from frame {source!r} to {target!r}; give one with --tf "
+            f"'x y z yaw pitch roll {target} {source}' (static frames known: {known})"
+        )
+    return found
+
+
+def _pose_part(
+    name: str,
+    input_name: str,
+    part: int,
+    t: np.ndarray,
+    log_t: np.ndarray,
+    idx: np.ndarray,
+    p: np.ndarray,
+    q: np.ndarray,
+    cov: np.ndarray,
+    msg_frame: str,
+    upd: np.ndarray,
+    differential: bool,
+    relative: bool,
+    threshold: float,
+    frames: Frames,
+    counts: dict[str, int],
+    imu_mount: np.ndarray | None = None,
+) -> Stream:
+    """preparePose for accepted messages (pose in `msg_frame`; IMU orientation when imu_mount is given)."""
+    n = len(t)
+    q = _clean_quat(q)
+    upd = np.asarray(upd, bool)
+    if imu_mount is not None:
+        # body attitude from the IMU's: R_wb = R_wi R_bi^T; mask and covariance turned by the mounting yaw
+        q = geo.quat_multiply(q, np.broadcast_to(geo.quat_conjugate(imu_mount), q.shape))
+        r_mask = _yaw_matrix(imu_mount)
+        r_tf = np.eye(3)
+        p_tf = np.zeros(3)
+        q_tf = np.array([0.0, 0.0, 0.0, 1.0])
+    elif differential:
+        r_mask = np.eye(3)
+        r_tf = np.eye(3)
+        p_tf, q_tf = np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0])
+    else:
+        p_tf, q_tf = _lookup(frames, frames.world, msg_frame, name)
+        r_tf = geo.quat_to_matrix(q_tf)
+        r_mask = r_tf
+    upd_pos = _mask_rows(r_mask, upd[0:3])
+    upd_rot = _mask_rows(r_mask, upd[3:6])
+    cov = _rotate_stack(_rot6(r_mask if imu_mount is not None else r_tf), cov)
+
+    if differential:
+        # consecutive accepted poses -> body-frame velocity (ros_filter.cpp 7a-7e)
+        if n < 2:
+            z = np.zeros((0, 15))
+            mask = np.zeros((0, 15), bool)
+            cov6 = np.zeros((0, 6, 6))
+            keep = slice(0, 0)
+        else:
+            pp, qp = p[:-1], q[:-1]
+            dp, dq = geo.relative(pp, qp, p[1:], q[1:])
+            dt = (t[1:] - t[:-1]).astype(float) * 1e-9
+            with np.errstate(divide="ignore", invalid="ignore"):
+                v = dp / dt[:, None]
+                w = geo.rpy_from_quat(dq) / dt[:, None]
+                if frames.differential_covariance == "ros":
+                    c = (cov[1:] + cov[:-1]) * dt[:, None, None]
+                else:
+                    rb = _rot6(np.swapaxes(geo.quat_to_matrix(qp), -1, -2))
+                    c = rb @ (cov[1:] + cov[:-1]) @ np.swapaxes(rb, -1, -2) / (dt * dt)[:, None, None]
+            z = np.zeros((n - 1, 15))
+            z[:, 6:9] = v
+            z[:, 9:12] = w
+            mask = np.zeros((n - 1, 15), bool)
+            mask[:, 6:9] = upd_pos
+            mask[:, 9:12] = upd_rot
+            cov6 = c
+            keep = slice(1, n)
+        return _finish(
+            name,
+            input_name,
+            threshold,
+            t[keep],
+            log_t[keep],
+            idx[keep],
+            part,
+            z,
+            mask,
+            cov6,
+            6,
+            np.zeros(len(t[keep]), np.int32),
+            np.zeros(3),
+            frames,
+            counts,
+        )
+
+    if relative and n:
+        p, q = geo.relative(np.broadcast_to(p[0], p.shape), np.broadcast_to(q[0], q.shape), p, q)
+    if imu_mount is None:
+        p, q = geo.compose(np.broadcast_to(p_tf, p.shape), np.broadcast_to(q_tf, q.shape), p, q)
+    z = np.zeros((n, 15))
+    z[:, 0:3] = p
+    z[:, 3:6] = geo.rpy_from_quat(q)
+    mask = np.zeros((n, 15), bool)
+    mask[:, 0:3] = upd_pos
+    mask[:, 3:6] = upd_rot
+    return _finish(
+        name,
+        input_name,
+        threshold,
+        t,
+        log_t,
+        idx,
+        part,
+        z,
+        mask,
+        cov,
+        0,
+        np.zeros(n, np.int32),
+        np.zeros(3),
+        frames,
+        counts,
+    )
+
+
+def _twist_part(
+    name: str,
+    input_name: str,
+    part: int,
+    t: np.ndarray,
+    log_t: np.ndarray,
+    idx: np.ndarray,
+    lin: np.ndarray,
+    ang: np.ndarray,
+    cov: np.ndarray,
+    msg_frame: str,
+    upd: np.ndarray,
+    threshold: float,
+    frames: Frames,
+    counts: dict[str, int],
+) -> Stream:
+    """prepareTwist: rotate into base_link; lever arm r x omega added at correction time."""
+    n = len(t)
+    p_tf, q_tf = _lookup(frames, frames.base_link, msg_frame, name)
+    r = geo.quat_to_matrix(q_tf)
+    upd = np.asarray(upd, bool)
+    z = np.zeros((n, 15))
+    z[:, 6:9] = lin @ r.T
+    z[:, 9:12] = ang @ r.T
+    mask = np.zeros((n, 15), bool)
+    mask[:, 6:9] = _mask_rows(r, upd[6:9])
+    mask[:, 9:12] = _mask_rows(r, upd[9:12])
+    cov6 = _rotate_stack(_rot6(r), cov)
+    lever = np.asarray(p_tf, float)
+    flags = np.full(n, FLAG_TWIST_LEVER if np.any(lever != 0.0) else 0, np.int32)
+    return _finish(name, input_name, threshold, t, log_t, idx, part, z, mask, cov6, 6, flags, lever, frames, counts)
+
+
+def _log_times(series_log: np.ndarray | None, t: np.ndarray) -> np.ndarray:
+    if series_log is None:
+        return np.asarray(t, np.int64)
+    lt = np.asarray(series_log, np.int64)
+    if len(lt) != len(t):
+        raise InputError(f"log times have {len(lt)} rows for {len(t)} messages")
+    return lt
+
+
+def pose_streams(sensor, data: Trajectory, frames: Frames) -> list[Stream]:
+    """A `poseN` input (PoseWithCovarianceStamped): one stream."""
+    t = data.t_ns
+    log_t = _log_times(data.meta.get("log_t_ns"), t)
+    ok = accepted_in_arrival_order(t, log_t)
+    cov = data.cov if data.cov is not None else np.zeros((len(t), 6, 6))
+    idx = np.flatnonzero(ok)
+    idx = idx[np.argsort(log_t[idx], kind="stable")]
+    counts = {"old_stamp": int((~ok).sum()), "messages": len(t)}
+    upd = np.asarray(sensor.update_vector, bool).copy()
+    upd[6:] = False
+    return [
+        _pose_part(
+            sensor.name,
+            sensor.name,
+            0,
+            _take(t, idx),
+            _take(log_t, idx),
+            idx,
+            _take(data.p, idx),
+            _take(data.q, idx),
+            _take(cov, idx),
+            data.frame,
+            upd,
+            sensor.differential,
+            sensor.relative,
+            sensor.rejection_threshold,
+            frames,
+            counts,
+        )
+    ]
+
+
+def twist_streams(sensor, data: TwistSeries, frames: Frames) -> list[Stream]:
+    """A `twistN` input (TwistWithCovarianceStamped): one stream."""
+    t = np.asarray(data.t_ns, np.int64)
+    log_t = _log_times(data.log_t_ns, t)
+    ok = accepted_in_arrival_order(t, log_t)
+    idx = np.flatnonzero(ok)
+    idx = idx[np.argsort(log_t[idx], kind="stable")]
+    cov = data.cov if data.cov is not None else np.zeros((len(t), 6, 6))
+    upd = np.asarray(sensor.update_vector, bool).copy()
+    upd[:6] = False
+    upd[12:] = False
+    counts = {"old_stamp": int((~ok).sum()), "messages": len(t)}
+    return [
+        _twist_part(
+            sensor.name,
+            sensor.name,
+            0,
+            _take(t, idx),
+            _take(log_t, idx),
+            idx,
+            _take(np.asarray(data.linear, float), idx),
+            _take(np.asarray(data.angular, float), idx),
+            _take(np.asarray(cov, float), idx),
+            data.frame,
+            upd,
+            sensor.rejection_threshold,
+            frames,
+            counts,
+        )
+    ]
+
+
+def odom_streams(sensor, data: OdometrySeries, frames: Frames) -> list[Stream]:
+    """An `odomN` input: a pose stream (`NAME_pose`) and a twist stream (`NAME_twist`)."""
+    upd = np.asarray(sensor.update_vector, bool)
+    out = []
+    t = data.pose.t_ns
+    log_t = _log_times(data.log_t_ns if data.log_t_ns is not None else data.pose.meta.get("log_t_ns"), t)
+    ok = accepted_in_arrival_order(t, log_t)
+    idx = np.flatnonzero(ok)
+    idx = idx[np.argsort(log_t[idx], kind="stable")]
+    counts = {"old_stamp": int((~ok).sum()), "messages": len(t)}
+    pu = upd.copy()
+    pu[6:] = False
+    if pu.any():
+        cov = data.pose.cov if data.pose.cov is not None else np.zeros((len(t), 6, 6))
+        out.append(
+            _pose_part(
+                f"{sensor.name}_pose",
+                sensor.name,
+                0,
+                _take(t, idx),
+                _take(log_t, idx),
+                idx,
+                _take(data.pose.p, idx),
+                _take(data.pose.q, idx),
+                _take(cov, idx),
+                data.pose.frame,
+                pu,
+                sensor.differential,
+                sensor.relative,
+                _thr(sensor.pose_rejection_threshold, sensor.rejection_threshold),
+                frames,
+                counts,
+            )
+        )
+    tu = upd.copy()
+    tu[:6] = False
+    tu[12:] = False
+    if tu.any():
+        tw = data.twist
+        cov = tw.cov if tw.cov is not None else np.zeros((len(t), 6, 6))
+        out.append(
+            _twist_part(
+                f"{sensor.name}_twist",
+                sensor.name,
+                1,
+                _take(t, idx),
+                _take(log_t, idx),
+                idx,
+                _take(np.asarray(tw.linear, float), idx),
+                _take(np.asarray(tw.angular, float), idx),
+                _take(np.asarray(cov, float), idx),
+                tw.frame,
+                tu,
+                _thr(sensor.twist_rejection_threshold, sensor.rejection_threshold),
+                frames,
+                counts,
+            )
+        )
+    return out
+
+
+def _take(a: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """a[idx] without the copy when idx is simply 0..n-1 (the usual case: every message accepted, in order)."""
+    a = np.asarray(a)
+    if len(idx) == len(a) and (len(idx) == 0 or (idx[0] == 0 and idx[-1] == len(a) - 1 and np.all(np.diff(idx) == 1))):
+        return a
+    return a[idx]
+
+
+def _thr(specific: float | None, general: float) -> float:
+    return float(general if specific is None else specific)
+
+
+def _not_provided(cov3: np.ndarray) -> np.ndarray:
+    return np.abs(cov3[:, 0, 0] + 1.0) < 1e-9
+
+
+def imu_streams(sensor, data: ImuSeries, frames: Frames) -> list[Stream]:
+    """An `imuN` input: orientation (`NAME_pose`), angular velocity (`NAME_twist`), linear acceleration."""
+    upd = np.asarray(sensor.update_vector, bool)
+    t = np.asarray(data.t_ns, np.int64)
+    log_t = _log_times(data.log_t_ns, t)
+    ok = accepted_in_arrival_order(t, log_t)
+    n_old = int((~ok).sum())
+    p_m, q_m = _lookup(frames, frames.base_link, data.frame, sensor.name)
+    r_m = geo.quat_to_matrix(q_m)
+    oc = np.asarray(data.orientation_cov, float).reshape(-1, 3, 3)
+    wc = np.asarray(data.angular_velocity_cov, float).reshape(-1, 3, 3)
+    ac = np.asarray(data.linear_acceleration_cov, float).reshape(-1, 3, 3)
+    q_msg = _clean_quat(np.asarray(data.orientation, float).reshape(-1, 4))
+    out = []
+
+    def order(sel: np.ndarray) -> np.ndarray:
+        i = np.flatnonzero(sel)
+        return i[np.argsort(log_t[i], kind="stable")]
+
+    pu = upd.copy()
+    pu[6:] = False
+    if pu.any():
+        absent = _not_provided(oc)
+        idx = order(ok & ~absent)
+        cov = np.zeros((len(idx), 6, 6))
+        cov[:, 3:, 3:] = _take(oc, idx)
+        counts = {"old_stamp": n_old, "ignored": int((ok & absent).sum()), "messages": len(t)}
+        out.append(
+            _pose_part(
+                f"{sensor.name}_pose",
+                sensor.name,
+                0,
+                _take(t, idx),
+                _take(log_t, idx),
+                idx,
+                np.zeros((len(idx), 3)),
+                _take(q_msg, idx),
+                cov,
+                data.frame,
+                pu,
+                sensor.differential,
+                sensor.relative,
+                _thr(sensor.pose_rejection_threshold, sensor.rejection_threshold),
+                frames,
+                counts,
+                imu_mount=q_m,
+            )
+        )
+    tu = upd.copy()
+    tu[:6] = False
+    tu[12:] = False
+    if tu.any():
+        absent = _not_provided(wc)
+        idx = order(ok & ~absent)
+        cov = np.zeros((len(idx), 6, 6))
+        cov[:, 3:, 3:] = _take(wc, idx)
+        counts = {"old_stamp": n_old, "ignored": int((ok & absent).sum()), "messages": len(t)}
+        out.append(
+            _twist_part(
+                f"{sensor.name}_twist",
+                sensor.name,
+                1,
+                _take(t, idx),
+                _take(log_t, idx),
+                idx,
+                np.zeros((len(idx), 3)),
+                _take(np.asarray(data.angular_velocity, float), idx),
+                cov,
+                data.frame,
+                tu,
+                _thr(sensor.twist_rejection_threshold, sensor.rejection_threshold),
+                frames,
+                counts,
+            )
+        )
+    au = upd.copy()
+    au[:12] = False
+    if au.any():
+        absent = _not_provided(ac)
+        idx = order(ok & ~absent)
+        acc = np.array(_take(np.asarray(data.linear_acceleration, float), idx))
+        n = len(idx)
+        flags = np.zeros(n, np.int32)
+        if sensor.remove_gravitational_acceleration:
+            no_orient = _not_provided(oc)[idx]
+            # noetic: gravity removed in the IMU frame with the message's orientation, before rotating
+            g_imu = geo.quat_rotate(geo.quat_conjugate(_take(q_msg, idx)), np.array([0.0, 0.0, frames.gravity]))
+            acc = np.where(no_orient[:, None], acc, acc - g_imu)
+            flags[no_orient] |= FLAG_ACC_GRAVITY_FROM_STATE
+        z = np.zeros((n, 15))
+        z[:, 12:15] = acc @ r_m.T
+        mask = np.zeros((n, 15), bool)
+        mask[:, 12:15] = _mask_rows(r_m, au[12:15])
+        cov6 = np.zeros((n, 6, 6))
+        cov6[:, :3, :3] = _rotate_stack(r_m, _take(ac, idx))
+        lever = np.asarray(p_m, float)
+        if frames.acceleration_lever_arm and np.any(lever != 0.0):
+            flags |= FLAG_ACC_CENTRIPETAL
+        counts = {"old_stamp": n_old, "ignored": int((ok & absent).sum()), "messages": len(t)}
+        out.append(
+            _finish(
+                f"{sensor.name}_acceleration",
+                sensor.name,
+                _thr(sensor.linear_acceleration_rejection_threshold, sensor.rejection_threshold),
+                _take(t, idx),
+                _take(log_t, idx),
+                idx,
+                2,
+                z,
+                mask,
+                cov6,
+                12,
+                flags,
+                lever,
+                frames,
+                counts,
+            )
+        )
+    return out
+
+
+def build_streams(sensors, inputs: dict, frames: Frames) -> list[Stream]:
+    """Streams of every configured sensor; `inputs` maps sensor name to its series."""
+    out: list[Stream] = []
+    for s in sensors:
+        if s.name not in inputs:
+            have = ", ".join(sorted(inputs)) or "none"
+            raise InputError(f"no input data for sensor {s.name!r} (inputs given: {have})")
+        data = inputs[s.name]
+        if s.kind == "pose":
+            if not isinstance(data, Trajectory):
+                raise InputError(f"sensor {s.name!r} is a pose input; give a Trajectory")
+            out += pose_streams(s, data, frames)
+        elif s.kind == "twist":
+            out += twist_streams(s, data, frames)
+        elif s.kind == "odom":
+            if isinstance(data, Trajectory):
+                data = OdometrySeries(pose=data, twist=_zero_twist(data))
+            out += odom_streams(s, data, frames)
+        elif s.kind == "imu":
+            out += imu_streams(s, data, frames)
+        else:
+            raise InputError(f"sensor {s.name!r}: unknown kind {s.kind!r}")
+    return out
+
+
+def _zero_twist(traj: Trajectory) -> TwistSeries:
+    n = len(traj)
+    return TwistSeries(traj.t_ns, np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 6, 6)), traj.child_frame)
