@@ -1,0 +1,249 @@
+"""The evaluator's library entry: `evaluate(gt, est) -> Evaluation` (used by the CLI, fuse and sweep).
+
+Steps: associate by time (`associate.py`), align (`align.py`), absolute errors (`absolute.py`),
+relative errors (`relative.py`), NEES when the estimate carries covariance (`consistency.py`).
+
+`Evaluation.flat()` names (stable; the fuse pipeline and the sweep rely on them). <stat> is one of
+rmse, mean, median, std, min, max; angles in degrees, lengths in metres:
+
+- assoc_num_gt, assoc_num_est, assoc_num_matched
+- align_scale, align_yaw_deg, align_tx, align_ty, align_tz
+- ate_num_samples
+- ate_trans_<stat>                         |p_est_aligned - p_gt| (m)
+- ate_rot_<stat>_deg                       angle of R_est_aligned R_gt^T
+- ate_yaw_<stat>_deg, ate_roll_<stat>_deg, ate_pitch_<stat>_deg   |Euler angles| of that rotation
+- ate_x_<stat>, ate_y_<stat>, ate_z_<stat>  |per-axis position error| (m)
+- ate_scale_<stat>_perc                    step-length scale error (%)
+- re_<len>m_num_samples                    <len>: the length in metres, e.g. re_10m_, re_12.5m_
+- re_<len>m_trans_<stat>, re_<len>m_trans_perc_<stat>
+- re_<len>m_rot_<stat>_deg, re_<len>m_yaw_<stat>_deg, re_<len>m_gravity_<stat>_deg
+- re_<len>m_rot_per_m_<stat>_deg
+- nees_pos_mean, nees_pos_lo, nees_pos_hi, nees_pos_within95,
+  nees_pose_mean, nees_pose_lo, nees_pose_hi, nees_pose_within95, nees_num_samples
+  (only when the estimate has covariance)
+
+Default relative lengths are rpg's (10..50 % of the ground-truth path length, truncated to cm), so
+their key names depend on the ground truth; pass `distances_m` for names that are the same across runs.
+
+Where the numbers differ from rpg_trajectory_evaluation (on purpose):
+- relative error: rpg pairs the k-th found end with start k, wrong once a start has no valid end
+  (sparse or gappy ground truth); here each end stays with its start. Closeness test as evo's
+  (|(D_j - D_i) - L| <= 0.2 L; rpg: < 0.2 L): differs only at exact float ties.
+- scale error: rpg's divides distances from the world origin (np.diff(p, 0) is p); here step lengths.
+- single-frame se3 alignment: rpg's crashes; here R = R_gt0 R_est0^T, t = p_gt0 - R p_est0.
+- association: identical matches (rpg's greedy, ties by lower estimate then ground-truth index),
+  computed on int64 ns instead of float seconds; offset is added to the estimate (rpg: to the truth).
+- rpg skips a length with fewer than 2 pairs; here it is reported (0 pairs: NaN statistics).
+Where evo differs: its association maps every pose of the shorter trajectory to its nearest
+neighbour (not one-to-one, `<=` max_diff); its RPE (meters, all_pairs, pairs_from_reference,
+rel_delta_tol=0.2) on the aligned estimate equals our relative translation / rotation errors to
+1e-9 (tests/test_evaluate_evo.py); it has no 4-DoF alignment, yaw/gravity split, % or deg/m.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from toolkit import geometry as geo
+from toolkit.errors import InputError
+from toolkit.evaluate.absolute import AbsoluteErrors, absolute_errors
+from toolkit.evaluate.align import Alignment
+from toolkit.evaluate.associate import Association, associate
+from toolkit.evaluate.consistency import Nees, nees
+from toolkit.evaluate.relative import RelativeErrors, default_lengths, relative_errors
+from toolkit.evaluate.stats import STAT_NAMES, Stats
+from toolkit.trajectory import Trajectory
+
+_STATS = tuple(s for s in STAT_NAMES if s != "num_samples")
+
+
+def length_key(length_m: float) -> str:
+    """`re_<len>m` prefix: 10 -> re_10m, 12.5 -> re_12.5m."""
+    s = f"{float(length_m):.6f}".rstrip("0").rstrip(".")
+    return f"re_{s}m"
+
+
+@dataclass(frozen=True, eq=False)
+class Evaluation:
+    """Everything one evaluation computed."""
+
+    association: Association
+    alignment: Alignment
+    est_aligned: Trajectory  # matched estimate after alignment (gt is association.gt)
+    ate: AbsoluteErrors
+    relative: tuple[RelativeErrors, ...]
+    nees: Nees | None
+    lengths_from_fractions: bool
+    warnings: tuple[str, ...] = ()
+
+    @property
+    def gt(self) -> Trajectory:
+        return self.association.gt
+
+    def relative_at(self, length_m: float) -> RelativeErrors:
+        for r in self.relative:
+            if abs(r.length_m - length_m) < 1e-9:
+                return r
+        raise KeyError(length_m)
+
+    def flat(self) -> dict[str, float]:
+        """Scalar metrics by stable name (see the module doc)."""
+        out: dict[str, float] = {
+            "assoc_num_gt": float(self.association.n_gt),
+            "assoc_num_est": float(self.association.n_est),
+            "assoc_num_matched": float(self.association.n_matched),
+            "align_scale": float(self.alignment.scale),
+            "align_yaw_deg": self.alignment.yaw_deg,
+            "align_tx": float(self.alignment.translation[0]),
+            "align_ty": float(self.alignment.translation[1]),
+            "align_tz": float(self.alignment.translation[2]),
+            "ate_num_samples": float(self.ate.stats["trans"].num_samples),
+        }
+
+        def put(prefix: str, st: Stats, suffix: str = "") -> None:
+            for name in _STATS:
+                out[f"{prefix}_{name}{suffix}"] = float(getattr(st, name))
+
+        a = self.ate.stats
+        put("ate_trans", a["trans"])
+        for k in ("rot", "yaw", "roll", "pitch"):
+            put(f"ate_{k}", a[k], "_deg")
+        for k in ("x", "y", "z"):
+            put(f"ate_{k}", a[k])
+        put("ate_scale", a["scale"], "_perc")
+        for r in self.relative:
+            key = length_key(r.length_m)
+            out[f"{key}_num_samples"] = float(r.num_samples)
+            put(f"{key}_trans", r.stats["trans"])
+            put(f"{key}_trans_perc", r.stats["trans_perc"])
+            put(f"{key}_rot", r.stats["rot"], "_deg")
+            put(f"{key}_yaw", r.stats["yaw"], "_deg")
+            put(f"{key}_gravity", r.stats["gravity"], "_deg")
+            put(f"{key}_rot_per_m", r.stats["rot_deg_per_m"], "_deg")
+        if self.nees is not None:
+            n = self.nees
+            out.update(
+                nees_pos_mean=n.pos_mean,
+                nees_pos_lo=n.pos_bounds[0],
+                nees_pos_hi=n.pos_bounds[1],
+                nees_pos_within95=n.pos_within_95,
+                nees_pose_mean=n.pose_mean,
+                nees_pose_lo=n.pose_bounds[0],
+                nees_pose_hi=n.pose_bounds[1],
+                nees_pose_within95=n.pose_within_95,
+                nees_num_samples=float(n.num_samples),
+            )
+        return out
+
+    def to_dict(self) -> dict:
+        """Nested plain-Python view (for JSON): association, alignment, ate, relative, nees, metrics."""
+        return {
+            "association": self.association.summary(),
+            "alignment": self.alignment.summary(),
+            "ate": {k: v.to_dict() for k, v in self.ate.stats.items()},
+            "relative": [
+                {
+                    "length_m": r.length_m,
+                    "num_samples": r.num_samples,
+                    **{k: v.to_dict() for k, v in r.stats.items()},
+                }
+                for r in self.relative
+            ],
+            "lengths_from_fractions": self.lengths_from_fractions,
+            "nees": None if self.nees is None else self.nees.summary(),
+            "warnings": list(self.warnings),
+            "metrics": self.flat(),
+        }
+
+
+def _aligned_covariance(cov: np.ndarray, al: Alignment) -> np.ndarray:
+    b = np.zeros((6, 6))
+    b[:3, :3] = al.scale * al.rotation
+    b[3:, 3:] = al.rotation
+    return b @ cov @ b.T
+
+
+def evaluate(
+    gt: Trajectory,
+    est: Trajectory,
+    *,
+    max_diff_s: float = 0.02,
+    offset_s: float = 0.0,
+    interpolate: bool = False,
+    align: str = "se3",
+    align_frames: int = -1,
+    distances_m: list[float] | None = None,
+    relative: bool = True,
+) -> Evaluation:
+    """Associate, align and compute ATE, relative errors (rpg definitions) and NEES (module doc)."""
+    from toolkit.evaluate import align as align_mod
+
+    warnings: list[str] = []
+    for name, tr in (("ground truth", gt), ("estimate", est)):
+        if len(tr) == 0:
+            raise InputError(f"{name} has no poses")
+        warnings.extend(tr.meta.get("warnings", ()))
+        if not (np.isfinite(tr.p).all() and np.isfinite(tr.q).all()):
+            raise InputError(f"{name} has non-finite positions or orientations")
+        if not tr.is_sorted():
+            warnings.append(f"{name} stamps not in order; sorted them")
+    assoc = associate(gt, est, max_diff_s=max_diff_s, offset_s=offset_s, interpolate=interpolate)
+    if assoc.n_matched < 2:
+        raise InputError(
+            f"only {assoc.n_matched} pose matched within {max_diff_s:g} s; need at least 2 "
+            f"(ground truth {assoc.n_gt} poses, estimate {assoc.n_est}); check --max-diff / --offset"
+        )
+    g, e = assoc.gt, assoc.est
+    if align_frames > assoc.n_matched:
+        warnings.append(f"align frames {align_frames} > {assoc.n_matched} matched poses; used all")
+    al = align_mod.align(g.p, g.q, e.p, e.q, align, align_frames)
+    if al.degenerate:
+        warnings.append(f"{align} alignment is degenerate (positions nearly collinear); rotation is not determined")
+    p_al, q_al = al.apply(e.p, e.q)
+    cov_al = None if e.cov is None else _aligned_covariance(e.cov, al)
+    est_al = replace(e, p=p_al, q=geo.quat_normalize(q_al), cov=cov_al, frame=g.frame)
+    ate = absolute_errors(g.t_ns, g.p, g.q, est_al.p, est_al.q)
+
+    rel: tuple[RelativeErrors, ...] = ()
+    from_fractions = distances_m is None
+    if relative:
+        if distances_m is None:
+            gt_len = gt.sorted().path_length() if not gt.is_sorted() else gt.path_length()
+            if not gt_len > 0:
+                raise InputError(
+                    "ground truth does not move (path length 0 m): relative errors need travelled "
+                    "distance; pass --no-relative"
+                )
+            lengths = default_lengths(gt_len)
+        else:
+            lengths = [float(x) for x in distances_m]
+        for L in lengths:
+            if not (np.isfinite(L) and L > 0):
+                raise InputError(f"relative-error lengths must be positive metres, got {L}")
+        if not g.path_length() > 0:
+            raise InputError(
+                "matched ground truth does not move (path length 0 m): relative errors need "
+                "travelled distance; pass --no-relative"
+            )
+        rel = relative_errors(g.p, g.q, e.p, e.q, lengths, scale=al.scale)
+        for r in rel:
+            if r.num_samples == 0:
+                warnings.append(
+                    f"no sub-trajectory of {r.length_m:g} m (+-20 %) in the matched ground truth "
+                    f"({g.path_length():.1f} m)"
+                )
+    consistency = None
+    if cov_al is not None:
+        consistency = nees(g.t_ns, g.p, g.q, est_al.p, est_al.q, cov_al)
+    return Evaluation(
+        association=assoc,
+        alignment=al,
+        est_aligned=est_al,
+        ate=ate,
+        relative=rel,
+        nees=consistency,
+        lengths_from_fractions=from_fractions,
+        warnings=tuple(warnings),
+    )

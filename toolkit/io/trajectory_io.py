@@ -1,0 +1,327 @@
+"""Read a Trajectory from any source the evaluator accepts, and write TUM text files.
+
+Sources (`read_trajectory(src)`):
+- a TUM text file, one pose a line: `t x y z qx qy qz qw` (t in seconds; spaces, tabs or commas;
+  `#` comments and blank lines skipped). Stamps are parsed exactly to int64 ns from their text.
+- an rpg_trajectory_evaluation result folder: `stamped_groundtruth.txt` (role "gt") or
+  `stamped_traj_estimate.txt` (role "est"), same format as TUM.
+- `file.mcap:/topic` or `file.bag:/topic` carrying geometry_msgs PoseStamped,
+  PoseWithCovarianceStamped, TransformStamped or nav_msgs Odometry (pose covariance kept);
+  `file.bag:/tf:parent->child` for one transform of a tf2_msgs/TFMessage topic.
+
+Every failure is an InputError naming the source (and, for text files, the line number).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from decimal import Decimal, InvalidOperation
+from pathlib import Path
+
+import numpy as np
+
+from toolkit.errors import InputError
+from toolkit.trajectory import Trajectory
+
+RPG_GT_NAME = "stamped_groundtruth.txt"
+RPG_EST_NAME = "stamped_traj_estimate.txt"
+
+POSE_TYPES = (
+    "geometry_msgs/msg/PoseStamped",
+    "geometry_msgs/msg/PoseWithCovarianceStamped",
+    "geometry_msgs/msg/TransformStamped",
+    "nav_msgs/msg/Odometry",
+    "tf2_msgs/msg/TFMessage",
+)
+
+_BAG_SRC = re.compile(r"^(?P<path>.+?\.(?:mcap|bag)):(?P<topic>/[^:]*)(?::(?P<tf>.+))?$", re.IGNORECASE)
+
+
+# --------------------------------------------------------------------------- public entry
+
+
+def read_trajectory(src: str | os.PathLike[str], *, role: str | None = None) -> Trajectory:
+    """The trajectory in `src` (see module doc), sorted by stamp.
+
+    role: "gt" or "est" picks the file of an rpg result folder. Unsorted stamps are sorted (the
+    trajectory's meta gets a `warnings` entry saying so); non-finite values are an InputError.
+    """
+    s = os.fspath(src)
+    m = _BAG_SRC.match(s)
+    if m is not None:
+        traj = read_bag_topic(m["path"], m["topic"], m["tf"])
+    else:
+        p = Path(s)
+        if p.suffix.lower() in (".mcap", ".bag"):
+            raise InputError(f"{s}: name the topic, e.g. {s}:/pose_ground_truth ({_topic_hint(p)})")
+        if p.is_dir():
+            p = _rpg_file(p, role)
+        traj = read_tum(p)
+    return _checked(traj, s)
+
+
+def _rpg_file(folder: Path, role: str | None) -> Path:
+    names = {"gt": RPG_GT_NAME, "est": RPG_EST_NAME}
+    if role in names:
+        f = folder / names[role]
+        if not f.is_file():
+            raise InputError(f"{folder}: rpg result folder without {names[role]}")
+        return f
+    found = [folder / n for n in names.values() if (folder / n).is_file()]
+    if len(found) == 1:
+        return found[0]
+    raise InputError(f"{folder} is a folder; name the file in it ({RPG_GT_NAME} or {RPG_EST_NAME})")
+
+
+def _checked(traj: Trajectory, src: str) -> Trajectory:
+    if len(traj) == 0:
+        raise InputError(f"{src}: no poses")
+    bad = ~(np.isfinite(traj.p).all(axis=1) & np.isfinite(traj.q).all(axis=1))
+    if bad.any():
+        raise InputError(f"{src}: non-finite value at pose {int(np.flatnonzero(bad)[0])} ({int(bad.sum())} such poses)")
+    norm = np.linalg.norm(traj.q, axis=1)
+    if np.any(norm < 1e-6):
+        i = int(np.flatnonzero(norm < 1e-6)[0])
+        text = traj.meta.get("tum_text")
+        where = f"line {_data_lines(text)[i][0]}" if text is not None else f"pose {i}"
+        raise InputError(f"{src}: zero quaternion at {where}")
+    q = traj.q / norm[:, None]
+    warnings = list(traj.meta.get("warnings", ()))
+    meta = {k: v for k, v in traj.meta.items() if k not in ("tum_text", "warnings")}
+    meta["source"] = src
+    out = Trajectory(traj.t_ns, traj.p, q, traj.cov, traj.frame, traj.child_frame, meta)
+    if not out.is_sorted():
+        n_back = int(np.sum(np.diff(out.t_ns) < 0))
+        out = out.sorted()
+        warnings.append(f"{src}: stamps not in order ({n_back} steps back in time); sorted them")
+    dup = int(np.sum(np.diff(out.t_ns) == 0))
+    if dup:
+        warnings.append(f"{src}: {dup} repeated stamps")
+    out.meta["warnings"] = warnings
+    return out
+
+
+# --------------------------------------------------------------------------- TUM text
+
+
+def _stamp_ns(tok: str) -> int:
+    """Exact seconds-text to int64 ns (no float rounding for the common `123.456789` form)."""
+    neg = tok.startswith("-")
+    body = tok[1:] if neg or tok.startswith("+") else tok
+    whole, _dot, frac = body.partition(".")
+    if whole.isdigit() or (whole == "" and frac.isdigit()):
+        if frac == "" or frac.isdigit():
+            ns = int(whole or "0") * 1_000_000_000 + int((frac + "000000000")[:9])
+            if len(frac) > 9 and frac[9] >= "5":
+                ns += 1
+            return -ns if neg else ns
+    d = Decimal(tok)  # exponent forms; raises InvalidOperation on junk
+    if not d.is_finite():
+        raise ValueError(tok)
+    return int((d * 1_000_000_000).to_integral_value())
+
+
+def _data_lines(text: str) -> list[tuple[int, str]]:
+    """(line number, stripped text) of every pose line (comments and blanks skipped)."""
+    out = []
+    for k, raw in enumerate(text.splitlines(), start=1):
+        st = raw.strip()
+        if st and st[0] not in "#%":
+            out.append((k, st))
+    return out
+
+
+def _diagnose(p: Path, text: str) -> InputError:
+    """The first bad line of a TUM text, as an InputError naming file and line (the slow path)."""
+    lines = _data_lines(text)
+    if not lines:
+        return InputError(f"{p}: empty (no pose lines `t x y z qx qy qz qw`)")
+    for k, st in lines:
+        toks = st.split()
+        if len(toks) != 8:
+            return InputError(f"{p}:{k}: expected 8 values `t x y z qx qy qz qw`, found {len(toks)}: {st[:60]!r}")
+        try:
+            _stamp_ns(toks[0])
+        except (ValueError, InvalidOperation, OverflowError):
+            return InputError(f"{p}:{k}: bad timestamp {toks[0]!r}")
+        for tok in toks[1:]:
+            try:
+                v = float(tok)
+            except ValueError:
+                return InputError(f"{p}:{k}: not a number: {tok!r}")
+            if not np.isfinite(v):
+                return InputError(f"{p}:{k}: non-finite value {tok!r}")
+    return InputError(f"{p}: cannot parse as TUM `t x y z qx qy qz qw`")
+
+
+def _stamps_ns_text(tokens: np.ndarray) -> np.ndarray:
+    """Exact int64 ns of decimal-seconds strings, vectorized for the plain `123.456` form."""
+    whole, _, frac = np.strings.partition(tokens, ".")
+    plain = np.strings.isdigit(whole) & (np.strings.isdigit(frac) | (np.strings.str_len(frac) == 0))
+    plain &= np.strings.str_len(frac) <= 9
+    out = np.empty(len(tokens), dtype=np.int64)
+    if plain.any():
+        w = whole[plain].astype(np.int64)
+        f = np.strings.ljust(frac[plain], 9, "0").astype(np.int64)
+        out[plain] = w * 1_000_000_000 + f
+    for i in np.flatnonzero(~plain):
+        out[i] = _stamp_ns(str(tokens[i]))  # exponents, signs, > 9 decimals; raises on junk
+    return out
+
+
+def read_tum(path: str | os.PathLike[str]) -> Trajectory:
+    """A TUM text file (`t x y z qx qy qz qw`); errors name the file and the line."""
+    import io
+    import warnings
+
+    p = Path(path)
+    if not p.exists():
+        raise InputError(f"{p}: no such file")
+    if p.is_dir():
+        raise InputError(f"{p} is a folder; give a trajectory file")
+    try:
+        text = p.read_text(encoding="utf-8", errors="strict")
+    except (OSError, UnicodeDecodeError) as err:
+        raise InputError(f"{p}: cannot read as text ({err})") from None
+    if "," in text:
+        text = text.replace(",", " ")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            vals = np.loadtxt(io.StringIO(text), comments=("#", "%"), ndmin=2, dtype=np.float64)
+            stamps = np.loadtxt(io.StringIO(text), comments=("#", "%"), usecols=[0], dtype=str, ndmin=1)
+        if vals.shape[0] == 0 or vals.shape[1] != 8:
+            raise ValueError("shape")
+        t = _stamps_ns_text(stamps)
+    except (ValueError, InvalidOperation, OverflowError):
+        raise _diagnose(p, text) from None
+    bad = ~np.isfinite(vals).all(axis=1)
+    if bad.any():
+        k = _data_lines(text)[int(np.flatnonzero(bad)[0])][0]
+        raise InputError(f"{p}:{k}: non-finite value ({int(bad.sum())} such lines)")
+    return Trajectory(t, vals[:, 1:4], vals[:, 4:8], meta={"tum_text": text})
+
+
+def write_tum(traj: Trajectory, path: str | os.PathLike[str], *, force: bool = True) -> Path:
+    """Write `traj` as TUM text (stamps exact to the ns), atomically."""
+    from toolkit.io.atomic import atomic_output
+
+    target = Path(path)
+    t = traj.t_ns
+    sec = np.floor_divide(t, 1_000_000_000)
+    nsec = t - sec * 1_000_000_000
+    vals = np.concatenate([traj.p, traj.q], axis=1)
+    body = np.char.mod("%.9f", vals)
+    with atomic_output(target, force=force) as tmp:
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.write("# timestamp tx ty tz qx qy qz qw\n")
+            for s, n, row in zip(sec.tolist(), nsec.tolist(), body, strict=True):
+                f.write(f"{s}.{n:09d} {' '.join(row)}\n")
+    return target
+
+
+# --------------------------------------------------------------------------- bags and MCAP
+
+
+def _topic_hint(path: Path) -> str:
+    try:
+        from toolkit.io.reader import topic_types
+
+        types = topic_types(path)
+    except InputError as err:
+        return str(err)
+    poses = [f"{t} ({ty.split('/')[-1]})" for t, ty in sorted(types.items()) if ty in POSE_TYPES]
+    return "pose topics: " + (", ".join(poses) if poses else "none")
+
+
+def _stamp(header) -> int:
+    st = header.stamp
+    return int(st.sec) * 1_000_000_000 + int(getattr(st, "nanosec", getattr(st, "nsec", 0)))
+
+
+def _strip(frame: str) -> str:
+    return frame.lstrip("/")
+
+
+def read_bag_topic(path: str | os.PathLike[str], topic: str, tf_pair: str | None = None) -> Trajectory:
+    """Poses of `topic` in a bag or MCAP (stamps from the message headers)."""
+    from toolkit.io.reader import open_reader
+
+    p = Path(path)
+    parent = child = None
+    if tf_pair is not None:
+        if "->" not in tf_pair:
+            raise InputError(f"{p}:{topic}:{tf_pair}: give the transform as parent->child, e.g. map->body")
+        parent, child = (_strip(s.strip()) for s in tf_pair.split("->", 1))
+    t: list[int] = []
+    pos: list[tuple[float, float, float]] = []
+    quat: list[tuple[float, float, float, float]] = []
+    covs: list[np.ndarray] = []
+    frame, child_frame = "map", "base_link"
+    with open_reader(p) as reader:
+        conns = [c for c in reader.connections if c.topic == topic]
+        if not conns:
+            raise InputError(f"{p}: no topic {topic} ({_topic_hint(p)})")
+        msgtype = conns[0].msgtype
+        if msgtype not in POSE_TYPES:
+            raise InputError(f"{p}:{topic} carries {msgtype}, not a pose type ({', '.join(POSE_TYPES)})")
+        if msgtype == "tf2_msgs/msg/TFMessage" and tf_pair is None:
+            raise InputError(f"{p}:{topic} is a tf topic; name the transform: {p}:{topic}:parent->child")
+        for conn, _t_log, raw in reader.messages(connections=conns):
+            msg = reader.deserialize(raw, conn.msgtype)
+            if msgtype == "tf2_msgs/msg/TFMessage":
+                for tr in msg.transforms:
+                    if _strip(tr.header.frame_id) == parent and _strip(tr.child_frame_id) == child:
+                        _add_transform(tr, t, pos, quat)
+                continue
+            if msgtype == "geometry_msgs/msg/TransformStamped":
+                _add_transform(msg, t, pos, quat)
+                frame, child_frame = _strip(msg.header.frame_id) or frame, _strip(msg.child_frame_id) or child_frame
+                continue
+            if msgtype == "geometry_msgs/msg/PoseStamped":
+                pose = msg.pose
+            else:
+                pose = msg.pose.pose
+                covs.append(np.asarray(msg.pose.covariance, dtype=np.float64).reshape(6, 6))
+                if msgtype == "nav_msgs/msg/Odometry" and msg.child_frame_id:
+                    child_frame = _strip(msg.child_frame_id)
+            frame = _strip(msg.header.frame_id) or frame
+            t.append(_stamp(msg.header))
+            pos.append((pose.position.x, pose.position.y, pose.position.z))
+            o = pose.orientation
+            quat.append((o.x, o.y, o.z, o.w))
+    if tf_pair is not None:
+        frame, child_frame = parent, child
+        if not t:
+            raise InputError(f"{p}:{topic}: no transform {parent}->{child}")
+    if not t:
+        raise InputError(f"{p}:{topic}: no messages")
+    cov = np.stack(covs) if covs else None
+    if cov is not None and not np.any(cov):
+        cov = None  # all-zero covariance means "not given"
+    return Trajectory(
+        np.asarray(t, dtype=np.int64),
+        np.asarray(pos, dtype=np.float64),
+        np.asarray(quat, dtype=np.float64),
+        cov,
+        frame=frame,
+        child_frame=child_frame,
+        meta={"topic": topic, "msgtype": msgtype},
+    )
+
+
+def _add_transform(tr, t: list, pos: list, quat: list) -> None:
+    t.append(_stamp(tr.header))
+    v = tr.transform.translation
+    r = tr.transform.rotation
+    pos.append((v.x, v.y, v.z))
+    quat.append((r.x, r.y, r.z, r.w))
+
+
+def trajectory_summary(traj: Trajectory) -> str:
+    """One line: poses, time span, path length (for messages)."""
+    if len(traj) == 0:
+        return "0 poses"
+    t0, t1 = traj.t_ns[0] * 1e-9, traj.t_ns[-1] * 1e-9
+    return f"{len(traj)} poses, t {t0:.3f}..{t1:.3f} s, {traj.path_length():.1f} m"
