@@ -1,0 +1,138 @@
+"""`toolkit fuse`: thin layer over toolkit.pipeline (parse, call, print)."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from toolkit.cli.common import is_terminal, user_errors
+
+STAGE_LABELS = {
+    "generate": "generate the default scenario",
+    "convert": "convert bags to MCAP",
+    "load": "load poses",
+    "window": "window",
+    "raw_noise": "raw-pose noise",
+    "perception": "perception simulator",
+    "decimate": "decimate",
+    "filter": "EKF node 1, node 2 and the baseline",
+    "evaluate": "errors and metrics",
+    "record": "write the recordings",
+}
+
+
+class _StageProgress:
+    """One line per stage on a terminal (stderr): the running stage, then its wall time."""
+
+    def __init__(self, enabled: bool) -> None:
+        self.enabled = enabled
+        self.stage: str | None = None
+        self.t = time.perf_counter()
+
+    def __call__(self, stage: str) -> None:
+        self.done()
+        self.stage, self.t = stage, time.perf_counter()
+        if self.enabled:
+            sys.stderr.write(f"  {STAGE_LABELS.get(stage, stage)} ...")
+            sys.stderr.flush()
+
+    def done(self) -> None:
+        if self.stage is not None and self.enabled:
+            dt = time.perf_counter() - self.t
+            sys.stderr.write(f"\r  {STAGE_LABELS.get(self.stage, self.stage)}: {dt:.2f} s\033[K\n")
+            sys.stderr.flush()
+        self.stage = None
+
+
+@user_errors
+def command(
+    inputs: Annotated[
+        list[Path] | None,
+        typer.Argument(help="A converted MCAP, or the Ford bags (one per vehicle); none: the embedded scenario."),
+    ] = None,
+    recipe: Annotated[Path | None, typer.Option("--recipe", help="TOML configuration (see recipes/).")] = None,
+    overrides: Annotated[
+        list[str] | None, typer.Option("--set", help="section.key=value (TOML value syntax), repeatable.")
+    ] = None,
+    record: Annotated[Path | None, typer.Option("--record", help="Write every stream to this .rrd recording.")] = None,
+    mcap: Annotated[
+        Path | None, typer.Option("--mcap", help="Write every stream as ROS 2 messages to this MCAP.")
+    ] = None,
+    seed: Annotated[int | None, typer.Option("--seed", help="Seed of the simulator's random draws.")] = None,
+    force: Annotated[bool, typer.Option("--force", help="Overwrite existing outputs.")] = False,
+) -> None:
+    """Simulate perception of the lead vehicle and fuse it with the follower's noisy odometry (two EKF nodes,
+    paper's pipeline), against a baseline without perception; record every stream to .rrd and MCAP."""
+    t_start = time.perf_counter()
+    from toolkit.config import load_config, set_dotted
+    from toolkit.errors import ConfigError
+    from toolkit.io.atomic import check_writable
+    from toolkit.pipeline import config_path_for, prepare_input, run_fuse, write_outputs
+
+    cfg = load_config(recipe, overrides or [])
+    if seed is not None:
+        cfg = set_dotted(cfg, "seed", seed)
+    outputs = [p for p in (record, mcap) if p is not None]
+    if record is not None and record.suffix != ".rrd":
+        raise ConfigError(f"--record {record}: give a .rrd file name")
+    if mcap is not None and mcap.suffix != ".mcap":
+        raise ConfigError(f"--mcap {mcap}: give a .mcap file name")
+    if record is not None and mcap is not None and record.resolve() == mcap.resolve():
+        raise ConfigError("--record and --mcap name the same file")
+    config_files = list(dict.fromkeys(config_path_for(p) for p in outputs))
+    for p in [*outputs, *config_files]:  # fail before any work is done
+        check_writable(p, force)
+        folder = p.parent
+        while not folder.exists() and folder != folder.parent:
+            folder = folder.parent
+        if not folder.is_dir():
+            raise ConfigError(f"cannot write {p}: {folder} is a file, not a folder")
+
+    progress = _StageProgress(is_terminal())
+    try:
+        inp = prepare_input(list(inputs) if inputs else None, cfg, progress)
+        result = run_fuse(inp, cfg, progress)
+        written = write_outputs(result, cfg, rrd=record, mcap=mcap, force=force, progress=progress)
+    finally:
+        progress.done()
+    wall = time.perf_counter() - t_start
+    typer.echo(summary_text(result, inp.source, wall, written))
+
+
+def summary_text(result, source: str, wall_s: float, written: list[Path]) -> str:
+    """The compact end-of-run table."""
+    m = result.metrics
+    dur = m.get("duration_s", 0.0)
+
+    def row(label: str, prefix: str) -> str:
+        tr = m.get(f"{prefix}_ate_trans_rmse", float("nan"))
+        yaw = m.get(f"{prefix}_ate_yaw_rmse_deg", float("nan"))
+        return f"  {label:<30} {tr:>10.3f} m {yaw:>10.3f} deg"
+
+    lines = [
+        f"fuse: {source}, {dur:.1f} s of data",
+        f"  {'':<30} {'trans RMSE':>12} {'yaw RMSE':>14}",
+        row("with perception (node 2)", "fused"),
+        row("without perception (baseline)", "baseline"),
+    ]
+    if "perceived_count" in m:
+        lines.append(
+            f"  perceived poses: {int(m['perceived_fused'])} used, {int(m['perceived_gated'])} gated "
+            f"(of {int(m['perceived_count'])}; {int(m['perception_unpaired'])} unpaired, "
+            f"{int(m['perception_out_of_range'])} out of range, {int(m['perception_out_of_fov'])} out of view)"
+        )
+    else:
+        lines.append("  perception disabled: node 2 is the baseline")
+    filt = result.timings_s.get("filter", 0.0)
+    speed = dur / wall_s if wall_s > 0 else float("inf")
+    fspeed = dur / filt if filt > 0 else float("inf")
+    lines.append(
+        f"  wall time {wall_s:.2f} s: {speed:.0f}x real time (filter stages {filt:.2f} s: {fspeed:.0f}x real time)"
+    )
+    if written:
+        lines.append("  wrote: " + ", ".join(str(p) for p in written))
+    return "\n".join(lines)

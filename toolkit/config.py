@@ -1,0 +1,461 @@
+"""Every parameter of `toolkit fuse` in one typed configuration: nested frozen dataclasses.
+
+Loaded from TOML (`load_config(recipe, overrides)`), overridden with `--set section.key=value`
+(the value in TOML syntax; a bare word is taken as a string), validated field by field with a
+ConfigError naming the dotted key. `config_to_dict` / `config_from_dict` round-trip through plain
+dicts (what TOML files, recording metadata and sweep cache keys hold).
+
+The node tables use robot_localization's parameter names (an ekf.yaml's keys), so a tuned
+robot_localization setup carries over: `pose0_config` is the 15-bool update vector in state order
+(x, y, z, roll, pitch, yaw, vx, vy, vz, vroll, vpitch, vyaw, ax, ay, az).
+
+Node 2 fuses the follower's raw poses in one of three modes (`node2.raw_fusion`):
+- "relative" (default, the paper's): robot_localization's `pose0_relative`: every raw pose is taken
+  relative to the first one, in the local (start) frame, and mapped into the global frame through
+  the static global -> local transform (the follower's known start pose). This is what the paper
+  describes ("T_O^C is fused relatively, while T_W^C are fused as absolute measurements"): the raw
+  poses then only carry the motion since the start, so their absolute (map) error does not compete
+  with the perceived poses.
+- "absolute": the raw poses fused as absolute map poses (no start transform involved).
+- "differential": consecutive raw poses turned into body velocities (`pose0_differential`); the
+  absolute pose then comes from perception only.
+
+Node 2 fuses the perceived poses as absolute 6-DoF poses (`pose1_config`), as the paper does. Its
+simulator perturbs only x, y and yaw, so a perceived pose's z, roll and pitch are those of the ground
+truth (covariance: the perception floors); set `pose1_config` to x, y, yaw only (POSE_XY_YAW_CONFIG)
+for a test in which perception carries no height or tilt information.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+import typing
+from dataclasses import dataclass, field, fields, is_dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from toolkit.errors import ConfigError
+
+DEFAULT_SEED = 0
+
+# robot_localization's defaults (ekf.yaml of the package, diagonal of process_noise_covariance).
+RL_PROCESS_NOISE_DIAG: tuple[float, ...] = (
+    0.05, 0.05, 0.06, 0.03, 0.03, 0.06, 0.025, 0.025, 0.04, 0.01, 0.01, 0.02, 0.01, 0.01, 0.015,
+)  # fmt: skip
+RL_INITIAL_COV_DIAG: tuple[float, ...] = (1e-9,) * 15
+
+_T, _F = True, False
+# x, y, z, roll, pitch, yaw of a pose; the rest (rates, accelerations) never measured by a pose.
+POSE6_CONFIG: tuple[bool, ...] = (_T, _T, _T, _T, _T, _T, _F, _F, _F, _F, _F, _F, _F, _F, _F)
+# x, y, yaw only: what the perception simulator perturbs (a stricter alternative for pose1_config:
+# z, roll and pitch of a perceived pose are the ground truth's, as in the paper's simulator).
+POSE_XY_YAW_CONFIG: tuple[bool, ...] = (_T, _T, _F, _F, _F, _T, _F, _F, _F, _F, _F, _F, _F, _F, _F)
+
+
+def _f(default: Any, doc: str, lo: float | None = None, hi: float | None = None, **kw: Any) -> Any:
+    """A field with a docstring and an optional closed range [lo, hi] (None: unbounded)."""
+    md = {"doc": doc, "lo": lo, "hi": hi, **kw}
+    if isinstance(default, tuple | list | dict):
+        return field(default_factory=lambda: default, metadata=md)
+    return field(default=default, metadata=md)
+
+
+@dataclass(frozen=True)
+class InputConfig:
+    """Which vehicles play which role, and which part of the recording is used."""
+
+    smart_vehicle: int = _f(1, "vehicle number of the smart lead vehicle (topics /v<N>/...)", 1)
+    follower_vehicle: int = _f(2, "vehicle number of the ADAS follower", 1)
+    start_s: float = _f(0.0, "skip this many seconds after the start of both vehicles' overlap", 0.0)
+    duration_s: float = _f(0.0, "use this many seconds of the overlap (0: all of it)", 0.0)
+    scenario_duration_s: float = _f(300.0, "length of the embedded default scenario (no INPUT)", 1.0, 7200.0)
+    scenario_seed: int = _f(0, "seed of the embedded default scenario's generator", 0)
+
+
+@dataclass(frozen=True)
+class RawNoiseConfig:
+    """Paper, "Raw Poses": x, y += N(0, sigma_m); yaw rotated by N(0, gamma_deg) (follower only)."""
+
+    sigma_m: float = _f(2.5, "std of the noise added to x and y of the follower's raw poses (m)", 0.0, 1000.0)
+    gamma_deg: float = _f(0.0, "std of the yaw rotation added to the follower's raw poses (deg)", 0.0, 180.0)
+    covariance: Literal["known", "fixed"] = _f(
+        "known", "message covariance: 'known' = from the added noise (plus the floors), 'fixed' = the fixed_* values"
+    )
+    floor_sigma_m: float = _f(0.2, "position std of /pose_raw itself, added in quadrature (m)", 0.0)
+    floor_sigma_deg: float = _f(0.2, "orientation std of /pose_raw itself, added in quadrature (deg)", 0.0)
+    z_sigma_m: float = _f(1.0, "z std in the message covariance (m); raw z is not perturbed", 0.0)
+    fixed_sigma_m: float = _f(1.0, "x, y std when covariance = 'fixed' (m)", 0.0)
+    fixed_sigma_deg: float = _f(1.0, "roll, pitch, yaw std when covariance = 'fixed' (deg)", 0.0)
+
+
+@dataclass(frozen=True)
+class PerceptionConfig:
+    """Paper, "Perception Simulator": the follower's pose seen from the smart vehicle, with noise."""
+
+    enabled: bool = _f(True, "simulate perception (false: node 2 equals the baseline)")
+    sigma_m: float = _f(0.3, "std of the noise on x and y of the relative pose (m)", 0.0, 1000.0)
+    gamma_deg: float = _f(10.0, "std of the yaw rotation of the relative pose (deg)", 0.0, 180.0)
+    max_dt_s: float = _f(0.1, "produce a perceived pose only where both vehicles have poses closer than this (s)", 0.0)
+    interpolate: bool = _f(False, "pair by interpolating the smart vehicle's pose instead of nearest neighbour")
+    smart_pose: Literal["ground_truth", "raw"] = _f(
+        "ground_truth", "smart vehicle's world pose used to compose back: its ground truth or its own /pose_raw"
+    )
+    max_range_m: float = _f(math.inf, "no detection beyond this distance between the vehicles (m)", 0.0)
+    fov_deg: float = _f(360.0, "field of view of the follower's camera, centred on its heading (deg)", 0.0, 360.0)
+    floor_sigma_m: float = _f(0.05, "position std added in quadrature in the message covariance (m)", 0.0)
+    floor_sigma_deg: float = _f(0.1, "yaw std added in quadrature in the message covariance (deg)", 0.0)
+    outlier_fraction: float = _f(0.0, "fraction of perceived poses replaced by gross outliers", 0.0, 1.0)
+    outlier_offset_m: float = _f(10.0, "distance of an outlier from the true pose, random direction (m)", 0.0)
+
+
+@dataclass(frozen=True)
+class DecimateConfig:
+    """Rate decimation like ROS `topic_tools drop`: keep 1 of every n messages.
+
+    The paper dropped the smart vehicle's pose topic to ~5 Hz. Paired with the 200 Hz follower within
+    max_dt = 0.1 s, a 5 Hz smart stream would still give a perceived pose for nearly every follower
+    pose, so what is decimated here is the perception output (perceived poses at ~5 Hz), which is
+    what the experiment means: the filter gets perception at 5 Hz."""
+
+    raw_keep_every: int = _f(1, "keep 1 of every n follower raw poses (2: 200 Hz -> 100 Hz)", 1)
+    perception_keep_every: int = _f(1, "keep 1 of every n perceived poses (40: 200 Hz -> 5 Hz)", 1)
+
+
+@dataclass(frozen=True)
+class Node1Config:
+    """EKF node 1 (robot_localization parameter names): the follower's raw poses in the local frame."""
+
+    frequency: float = _f(30.0, "timer rate (Hz): queued measurements fused, a state published per tick", 0.1, 1e4)
+    sensor_timeout: float = _f(0.0, "predict without measurements after this long (s); 0: 1/frequency", 0.0)
+    two_d_mode: bool = _f(False, "planar mode: z, roll, pitch and their rates held at 0")
+    mode: Literal["timer", "per_message"] = _f(
+        "timer", "'timer': robot_localization's node (batches per tick); 'per_message': predict+correct per message"
+    )
+    process_noise_covariance: tuple[float, ...] = _f(RL_PROCESS_NOISE_DIAG, "15 diagonal values or 225", kind="cov")
+    initial_estimate_covariance: tuple[float, ...] = _f(RL_INITIAL_COV_DIAG, "15 diagonal values or 225", kind="cov")
+    pose0_config: tuple[bool, ...] = _f(POSE6_CONFIG, "15 bools: state entries the raw poses update")
+    pose0_relative: bool = _f(False, "raw poses relative to the first one")
+    pose0_differential: bool = _f(False, "raw poses differentiated into velocities")
+    pose0_rejection_threshold: float = _f(math.inf, "Mahalanobis gate of the raw poses (sigmas)", 0.0)
+
+
+@dataclass(frozen=True)
+class Node2Config:
+    """EKF node 2 (robot_localization parameter names), global frame: pose0 = raw, pose1 = perceived."""
+
+    frequency: float = _f(30.0, "timer rate (Hz): queued measurements fused, a state published per tick", 0.1, 1e4)
+    sensor_timeout: float = _f(0.0, "predict without measurements after this long (s); 0: 1/frequency", 0.0)
+    two_d_mode: bool = _f(False, "planar mode: z, roll, pitch and their rates held at 0")
+    mode: Literal["timer", "per_message"] = _f(
+        "timer", "'timer': robot_localization's node (batches per tick); 'per_message': predict+correct per message"
+    )
+    process_noise_covariance: tuple[float, ...] = _f(RL_PROCESS_NOISE_DIAG, "15 diagonal values or 225", kind="cov")
+    initial_estimate_covariance: tuple[float, ...] = _f(RL_INITIAL_COV_DIAG, "15 diagonal values or 225", kind="cov")
+    raw_fusion: Literal["relative", "absolute", "differential"] = _f(
+        "relative", "how node 2 fuses the raw poses (relative is the paper's; see the module docs)"
+    )
+    pose0_config: tuple[bool, ...] = _f(POSE6_CONFIG, "15 bools: state entries the raw poses update")
+    pose0_rejection_threshold: float = _f(math.inf, "Mahalanobis gate of the raw poses (sigmas)", 0.0)
+    pose1_config: tuple[bool, ...] = _f(
+        POSE6_CONFIG, "15 bools: state entries the perceived poses update (the paper: the full pose)"
+    )
+    pose1_rejection_threshold: float = _f(math.inf, "Mahalanobis gate of the perceived poses (sigmas)", 0.0)
+
+
+@dataclass(frozen=True)
+class EvaluateConfig:
+    """How estimates are compared with ground truth (the metrics; the error series are always map-frame).
+
+    The paper evaluated with rpg_trajectory_evaluation, which aligns the estimate to the ground truth
+    first; "posyaw" (its 4-DoF alignment) reproduces its Table I on the default scenario (fused 0.08 m
+    vs 0.82 m without perception; paper 0.095 m vs 0.846 m). Alignment also removes the constant offset
+    that relative raw-pose fusion inherits from the first noisy raw pose; "none" keeps it (the error in
+    the map frame).
+    """
+
+    align: Literal["none", "se3", "posyaw", "sim3"] = _f(
+        "posyaw",
+        "alignment before the metrics, as rpg_trajectory_evaluation (the paper's evaluation); none: map-frame error",
+    )
+    max_diff_s: float = _f(0.01, "largest stamp difference when associating estimate and ground truth (s)", 0.0)
+    interpolate: bool = _f(True, "associate by interpolating the ground truth at the estimate's stamps")
+    distances_m: tuple[float, ...] = _f(
+        (10.0, 50.0, 100.0), "sub-trajectory lengths of the relative errors (m); metric names re_<len>m_...", 0.0
+    )
+    relative: bool = _f(True, "compute relative errors (rpg RE) besides the absolute trajectory error")
+
+
+@dataclass(frozen=True)
+class RecordConfig:
+    """What goes into the recordings."""
+
+    covariance_rate_hz: float = _f(1.0, "position covariance ellipsoids per second per fused stream (.rrd)", 0.0, 200.0)
+    covariance_sigma: float = _f(3.0, "ellipsoid half-axes in standard deviations", 0.1, 10.0)
+
+
+@dataclass(frozen=True)
+class FuseConfig:
+    """The whole configuration of one fuse run."""
+
+    seed: int = _f(DEFAULT_SEED, "seed of every random draw of the simulator (noise, outliers)", 0)
+    input: InputConfig = field(default_factory=InputConfig)
+    raw_noise: RawNoiseConfig = field(default_factory=RawNoiseConfig)
+    perception: PerceptionConfig = field(default_factory=PerceptionConfig)
+    decimate: DecimateConfig = field(default_factory=DecimateConfig)
+    node1: Node1Config = field(default_factory=Node1Config)
+    node2: Node2Config = field(default_factory=Node2Config)
+    evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)
+    record: RecordConfig = field(default_factory=RecordConfig)
+
+
+# --------------------------------------------------------------------------- validation
+
+
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _coerce(key: str, hint: Any, value: Any, meta: dict) -> Any:
+    """The value checked against the field's type and range, converted (int -> float, list -> tuple)."""
+    origin = typing.get_origin(hint)
+    if origin is Literal:
+        choices = typing.get_args(hint)
+        if value not in choices:
+            raise ConfigError(f"{key}: {value!r} is not one of {', '.join(repr(c) for c in choices)}")
+        return value
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key}: expected true or false, got {value!r}")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+        out: Any = value
+    elif hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{key}: expected a number, got {value!r}")
+        out = float(value)
+        if math.isnan(out):
+            raise ConfigError(f"{key}: NaN is not allowed")
+    elif hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key}: expected a string, got {value!r}")
+        return value
+    elif origin is tuple:
+        (elem, _ellipsis) = typing.get_args(hint)
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{key}: expected a list, got {value!r}")
+        items = tuple(_coerce(f"{key}[{i}]", elem, v, {"lo": meta.get("lo")}) for i, v in enumerate(value))
+        if elem is bool and len(items) != 15:
+            raise ConfigError(f"{key}: expected 15 booleans (robot_localization's update vector), got {len(items)}")
+        if meta.get("kind") == "cov":
+            if len(items) not in (15, 225):
+                raise ConfigError(f"{key}: expected 15 (diagonal) or 225 (full 15x15) numbers, got {len(items)}")
+            if any(v < 0 for v in items[:: (16 if len(items) == 225 else 1)]):
+                raise ConfigError(f"{key}: diagonal values must be >= 0")
+        if meta.get("nonempty") and not items:
+            raise ConfigError(f"{key}: give at least one value")
+        return items
+    else:  # pragma: no cover - a field type this module does not handle is a programming error
+        raise TypeError(f"{key}: unsupported field type {hint!r}")
+    lo, hi = meta.get("lo"), meta.get("hi")
+    if lo is not None and out < lo:
+        raise ConfigError(f"{key}: {value!r} is out of range (must be >= {lo:g})")
+    if hi is not None and out > hi:
+        raise ConfigError(f"{key}: {value!r} is out of range (must be <= {hi:g})")
+    return out
+
+
+def _from_dict(cls: type, data: Any, prefix: str) -> Any:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{prefix.rstrip('.') or 'config'}: expected a table, got {data!r}")
+    hints = _hints(cls)
+    known = {f.name: f for f in fields(cls)}
+    for k in data:
+        if k not in known:
+            where = prefix.rstrip(".") or "the top level"
+            raise ConfigError(f"unknown configuration key {prefix}{k!s} (known in {where}: {', '.join(sorted(known))})")
+    kwargs = {}
+    for name, f in known.items():
+        if name not in data:
+            continue
+        hint = hints[name]
+        if is_dataclass(hint):
+            kwargs[name] = _from_dict(hint, data[name], f"{prefix}{name}.")
+        else:
+            kwargs[name] = _coerce(f"{prefix}{name}", hint, data[name], dict(f.metadata))
+    return cls(**kwargs)
+
+
+def _check_consistency(cfg: FuseConfig) -> FuseConfig:
+    if cfg.input.smart_vehicle == cfg.input.follower_vehicle:
+        raise ConfigError(
+            f"input.follower_vehicle: the follower must differ from the smart vehicle (both {cfg.input.smart_vehicle})"
+        )
+    for node, key in (("node1", "pose0_config"), ("node2", "pose0_config"), ("node2", "pose1_config")):
+        if not any(getattr(getattr(cfg, node), key)):
+            raise ConfigError(f"{node}.{key}: updates no state entry; set at least one true")
+    return cfg
+
+
+def config_from_dict(data: dict) -> FuseConfig:
+    """A validated FuseConfig from a plain (TOML-like) dict; missing keys keep their defaults."""
+    return _check_consistency(_from_dict(FuseConfig, data, ""))
+
+
+def config_to_dict(cfg: Any) -> dict:
+    """A plain dict (tuples as lists) of a configuration dataclass, every key present."""
+    out: dict[str, Any] = {}
+    for f in fields(cfg):
+        v = getattr(cfg, f.name)
+        if is_dataclass(v):
+            out[f.name] = config_to_dict(v)
+        elif isinstance(v, tuple):
+            out[f.name] = list(v)
+        else:
+            out[f.name] = v
+    return out
+
+
+def _set_in_dict(data: dict, key: str, value: Any) -> None:
+    """Set a dotted key in a full config dict (every key present), naming unknown keys."""
+    parts = key.split(".")
+    if not all(parts):
+        raise ConfigError(f"bad configuration key {key!r}; use section.key")
+    node = data
+    for i, part in enumerate(parts[:-1]):
+        sub = node.get(part)
+        if not isinstance(sub, dict):
+            raise ConfigError(f"unknown configuration key {key} ({'.'.join(parts[: i + 1])} is not a section)")
+        node = sub
+    if parts[-1] not in node:
+        section = ".".join(parts[:-1]) or "the top level"
+        raise ConfigError(f"unknown configuration key {key} (known in {section}: {', '.join(sorted(node))})")
+    if isinstance(node[parts[-1]], dict):
+        raise ConfigError(f"{key} is a section; set one of its keys ({', '.join(sorted(node[parts[-1]]))})")
+    node[parts[-1]] = value
+
+
+def set_dotted(cfg: FuseConfig, key: str, value: Any) -> FuseConfig:
+    """A copy of `cfg` with the dotted key (e.g. "perception.sigma_m") set to `value`, validated."""
+    data = config_to_dict(cfg)
+    _set_in_dict(data, key, value)
+    return config_from_dict(data)
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """`section.key=value` -> (key, value); the value in TOML syntax, a bare word as a string."""
+    key, sep, raw = text.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ConfigError(f"bad --set {text!r}; use section.key=value (value in TOML syntax)")
+    raw = raw.strip()
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw  # a bare word such as `raw` or `ground_truth`
+    return key, value
+
+
+def load_toml(path: Path) -> dict:
+    """A TOML file as a dict, errors as ConfigError naming the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: no such recipe file")
+    try:
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{path}: not valid TOML ({err})") from None
+
+
+def _deep_merge(base: dict, top: dict) -> dict:
+    out = dict(base)
+    for k, v in top.items():
+        out[k] = _deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def load_config(recipe: Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> FuseConfig:
+    """Defaults, then the recipe's values, then each `section.key=value` override, validated together.
+
+    A recipe's `[sweep]` table (toolkit sweep's) is ignored, so a single-cell recipe runs as is (and a
+    grid recipe's list-valued key can be pinned with an override)."""
+    data = load_toml(recipe) if recipe is not None else {}
+    is_grid = data.pop("sweep", None) is not None
+    merged = _deep_merge(config_to_dict(FuseConfig()), data)
+    for text in overrides:  # all set first, validated together (so V1/V2 can be swapped in one go)
+        key, value = parse_override(text)
+        try:
+            _set_in_dict(merged, key, value)
+        except ConfigError:
+            _set_in_dict(config_to_dict(FuseConfig()), key, value)  # unknown key: name it plainly
+            raise ConfigError(f"{recipe}: cannot set {key}: not a key of the recipe's configuration") from None
+    try:
+        return config_from_dict(merged)
+    except ConfigError as err:
+        if recipe is None:
+            raise
+        try:
+            config_from_dict(data)
+        except ConfigError as err_recipe:
+            if str(err_recipe) == str(err):  # the recipe's own value is at fault: say where it is
+                hint = ""
+                if is_grid and "got [" in str(err):
+                    hint = "; this recipe is a grid: run it with `toolkit sweep`, or pick one value with --set"
+                raise ConfigError(f"{recipe}: {err}{hint}") from None
+        raise
+
+
+def config_to_toml(cfg: FuseConfig) -> str:
+    """The resolved configuration as TOML text (inf written as TOML's `inf`)."""
+    import tomli_w
+
+    return tomli_w.dumps(config_to_dict(cfg))
+
+
+def write_config_toml(path: Path, cfg: FuseConfig | dict, force: bool = True) -> Path:
+    """Write the resolved configuration as TOML, atomically."""
+    import tomli_w
+
+    from toolkit.io.atomic import atomic_output
+
+    data = cfg if isinstance(cfg, dict) else config_to_dict(cfg)
+    with atomic_output(path, force=force) as tmp:
+        tmp.write_text(tomli_w.dumps(data))
+    return Path(path)
+
+
+def field_docs(cls: type = FuseConfig, prefix: str = "") -> dict[str, str]:
+    """Dotted key -> its one-line description (for recipes, help and docs)."""
+    out: dict[str, str] = {}
+    hints = _hints(cls)
+    for f in fields(cls):
+        if is_dataclass(hints[f.name]):
+            out.update(field_docs(hints[f.name], f"{prefix}{f.name}."))
+        else:
+            out[f"{prefix}{f.name}"] = f.metadata.get("doc", "")
+    return out
+
+
+__all__ = [
+    "DEFAULT_SEED",
+    "DecimateConfig",
+    "EvaluateConfig",
+    "FuseConfig",
+    "InputConfig",
+    "Node1Config",
+    "Node2Config",
+    "PerceptionConfig",
+    "RawNoiseConfig",
+    "RecordConfig",
+    "config_from_dict",
+    "config_to_dict",
+    "config_to_toml",
+    "field_docs",
+    "load_config",
+    "parse_override",
+    "set_dotted",
+    "write_config_toml",
+]

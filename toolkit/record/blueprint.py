@@ -1,0 +1,97 @@
+"""Default viewer layout of a fuse recording, so it opens ready to read.
+
+Left: a 3D view riding with the follower (its ground-truth frame is the view's origin, so the camera
+follows it through the run) with a tab for the whole run, above the map of the GPS tracks. Right:
+translation and yaw error over time, then tabs with NIS and innovations per sensor and the run's
+metrics and config. The time cursor opens at the end of the run (converged filters, every plot drawn).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from toolkit.record import rrd_paths as paths
+from toolkit.record.model import FuseResult
+
+if TYPE_CHECKING:
+    import rerun.blueprint as rrb
+
+FOLLOW_STREAM = "follower/ground_truth"  # the 3D view rides along with this vehicle's frame
+EYE_IN_BODY_M = (-10.0, -7.0, 8.0)  # initial eye: behind, right of and above the follower (FLU)
+LOOK_IN_BODY_M = (6.0, 0.0, 0.0)  # between the follower and a leader some 20 m ahead
+# measurement points of the last seconds stay visible in the 3D view (a trail)
+TRAIL_S = {"follower/noisy_raw": 1.0, "follower/perceived": 3.0}
+
+
+def fuse_blueprint(result: FuseResult) -> rrb.Blueprint:
+    """The blueprint for a recording of `result` (views only for what the result holds)."""
+    import rerun.blueprint as rrb
+
+    trails = {
+        paths.points_entity(stream): rrb.VisibleTimeRanges(
+            rrb.VisibleTimeRange(
+                paths.TIMELINE,
+                start=rrb.TimeRangeBoundary.cursor_relative(seconds=-seconds),
+                end=rrb.TimeRangeBoundary.cursor_relative(),
+            )
+        )
+        for stream, seconds in TRAIL_S.items()
+        if stream in result.streams
+    }
+    follow = FOLLOW_STREAM if FOLLOW_STREAM in result.streams else next(iter(result.streams), None)
+    view3d = rrb.Spatial3DView(
+        origin=paths.pose_entity(follow) if follow else paths.WORLD,
+        # the noisy raw poses as a line are a zigzag hiding the rest: here only their trail of points
+        contents=[f"/{paths.WORLD}/**", f"- /{paths.path_entity('follower/noisy_raw')}"],
+        name=f"3D, riding with {follow} (ENU, local origin)",
+        eye_controls=rrb.EyeControls3D(
+            kind=rrb.Eye3DKind.Orbital, position=EYE_IN_BODY_M, look_target=LOOK_IN_BODY_M, eye_up=(0.0, 0.0, 1.0)
+        ),
+        line_grid=rrb.LineGrid3D(visible=True, spacing=10.0, color=(90, 90, 90, 90)),
+        overrides=trails,
+    )
+    overview = rrb.Spatial3DView(
+        origin=paths.WORLD,
+        name="3D, whole run",
+        line_grid=rrb.LineGrid3D(visible=True, spacing=50.0, color=(90, 90, 90, 90)),
+    )
+    left: list = [rrb.Tabs(view3d, overview, active_tab=0)]
+    if result.gps:
+        left.append(rrb.MapView(origin=paths.MAP, name="GPS tracks", zoom=16.0))
+    left_col = rrb.Vertical(*left, row_shares=[5, 2]) if len(left) > 1 else left[0]
+
+    legend = rrb.PlotLegend(corner=rrb.Corner2D.RightTop, visible=True)
+    right: list = []
+    if result.errors:
+        right.append(
+            rrb.TimeSeriesView(origin=paths.TRANSLATION_ERROR, name="Translation error (m)", plot_legend=legend)
+        )
+        right.append(rrb.TimeSeriesView(origin=paths.YAW_ERROR, name="Yaw error (deg)", plot_legend=legend))
+    tabs: list = []
+    sensors = sorted(result.diagnostics, key=_sensor_rank)
+    for sensor in sensors:
+        tabs.append(rrb.TimeSeriesView(origin=paths.nis_entity(sensor), name=f"NIS {sensor}", plot_legend=legend))
+    for sensor in sensors:
+        tabs.append(
+            rrb.TimeSeriesView(origin=paths.innovation_entity(sensor), name=f"Innovation {sensor}", plot_legend=legend)
+        )
+    tabs.append(rrb.TextDocumentView(origin=paths.METRICS_DOC, name="Metrics"))
+    tabs.append(rrb.TextDocumentView(origin=paths.CONFIG_DOC, name="Config"))
+    right.append(rrb.Tabs(*tabs, active_tab=0))
+    right_col = rrb.Vertical(*right, row_shares=[1] * (len(right) - 1) + [1.2])
+
+    return rrb.Blueprint(
+        rrb.Horizontal(left_col, right_col, column_shares=[3, 2]),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(state="collapsed", timeline=paths.TIMELINE, play_state="following"),
+        collapse_panels=False,
+    )
+
+
+def _sensor_rank(sensor: str) -> tuple[int, str]:
+    """Tabs order: the perception input (the paper's point), then node 2, node 1, the baseline, the rest."""
+    for rank, key in enumerate(("perception", "node2", "node1", "baseline")):
+        if key in sensor:
+            return rank, sensor
+    return 9, sensor

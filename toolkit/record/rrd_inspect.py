@@ -1,0 +1,189 @@
+"""Read a Rerun .rrd recording back: entity paths, row counts, time ranges and decoded columns.
+
+For `toolkit info FILE.rrd` and for tests that check what the writer stored. Works on any .rrd with a
+footer (rerun 0.41 `rerun.chunk.RrdReader`); rerun is imported lazily.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from toolkit.errors import InputError
+
+
+@dataclass
+class EntityStats:
+    """What one entity of a recording holds."""
+
+    entity_path: str
+    rows: int = 0  # time-indexed rows (all chunks)
+    static_rows: int = 0
+    components: set[str] = field(default_factory=set)
+    timelines: set[str] = field(default_factory=set)
+    t_min: int | None = None  # on the first timeline seen, int64 (ns for timestamp timelines)
+    t_max: int | None = None
+
+
+@dataclass(frozen=True)
+class ComponentData:
+    """One component of one entity, every row concatenated in time order.
+
+    values: every value of every row, nested lists flattened, as (n, k) for fixed-size items (positions,
+    quaternions) or (n,) for scalars and strings; lengths: items per row at the outer level (instances;
+    for a line strip: strips, whose points are all in `values`).
+    """
+
+    values: np.ndarray
+    lengths: np.ndarray
+
+
+@dataclass(frozen=True)
+class EntityData:
+    t: np.ndarray  # (rows,) int64 on the requested timeline; empty for static data
+    components: dict[str, ComponentData]
+
+
+def _reader(path: Path | str) -> Any:
+    from rerun.chunk import RrdReader
+
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{p}: no such recording")
+    try:
+        return RrdReader(p)
+    except (RuntimeError, ValueError, OSError) as err:
+        raise InputError(f"{p}: not a readable .rrd recording ({str(err).splitlines()[0]})") from err
+
+
+def _chunks(path: Path | str, blueprint: bool = False, content: str | None = None) -> list[Any]:
+    """The chunks of the first recording (or blueprint) store, optionally of the entities matching `content`."""
+    reader = _reader(path)
+    try:
+        stores = reader.blueprints() if blueprint else reader.recordings()
+        if not stores:
+            return []
+        stream = reader.store(store=stores[0]).stream()
+        if content is not None:
+            stream = stream.filter(content=content)
+        return stream.to_chunks()
+    except (RuntimeError, ValueError) as err:
+        raise InputError(f"{path}: cannot read the recording ({str(err).splitlines()[0]})") from err
+
+
+def inspect_rrd(path: Path | str, include_properties: bool = False) -> dict[str, EntityStats]:
+    """Per entity path: time-indexed rows, static rows, components, timelines, time range."""
+    stats: dict[str, EntityStats] = {}
+    for chunk in _chunks(path):
+        entity = chunk.entity_path
+        if not include_properties and entity.startswith("/__properties"):
+            continue
+        s = stats.setdefault(entity, EntityStats(entity))
+        rb = chunk.to_record_batch()
+        names = [f.name for f in rb.schema]
+        timelines = [n for n in chunk.timeline_names if n in names]
+        s.timelines.update(timelines)
+        s.components.update(n for n in names if ":" in n and n not in timelines)
+        if chunk.is_static:
+            s.static_rows += chunk.num_rows
+            continue
+        s.rows += chunk.num_rows
+        if timelines and chunk.num_rows:
+            t = _int64(rb.column(timelines[0]))
+            lo, hi = int(t.min()), int(t.max())
+            s.t_min = lo if s.t_min is None else min(s.t_min, lo)
+            s.t_max = hi if s.t_max is None else max(s.t_max, hi)
+    return dict(sorted(stats.items()))
+
+
+def summarize_rrd(path: Path | str) -> dict[str, int]:
+    """Entity path -> row count: time-indexed rows, or the static rows of an entity that has only static data."""
+    return {e: (s.rows if s.rows else s.static_rows) for e, s in inspect_rrd(path).items()}
+
+
+def read_entity(path: Path | str, entity_path: str, timeline: str = "gps_time", static: bool = False) -> EntityData:
+    """Decoded components of one entity: its time-indexed rows sorted by `timeline`, or its static rows."""
+    entity = entity_path if entity_path.startswith("/") else f"/{entity_path}"
+    batches = [
+        c.to_record_batch()
+        for c in _chunks(path, content=entity)
+        if c.entity_path == entity and c.is_static == static and c.num_rows
+    ]
+    if not static:
+        batches = [b for b in batches if timeline in b.schema.names]
+    if not batches:
+        raise InputError(f"{path}: no {'static' if static else timeline} data for entity {entity}")
+    t = np.concatenate([_int64(b.column(timeline)) for b in batches]) if not static else np.zeros(0, np.int64)
+    order = None if static or np.all(np.diff(t) >= 0) else np.argsort(t, kind="stable")
+    comps: dict[str, ComponentData] = {}
+    names = sorted({n for b in batches for n in b.schema.names if ":" in n})
+    for name in names:
+        if not all(name in b.schema.names for b in batches):
+            continue
+        pieces = [_decode(b.column(name)) for b in batches]
+        lengths = np.concatenate([p[1] for p in pieces])
+        values = np.concatenate([p[0] for p in pieces])
+        if order is not None:
+            if len(values) != lengths.sum():
+                raise InputError(f"{path}: cannot reorder nested component {name} of {entity}")
+            starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+            idx = np.concatenate([np.arange(starts[i], starts[i] + lengths[i]) for i in order]).astype(np.int64)
+            values, lengths = values[idx], lengths[order]
+        comps[name] = ComponentData(values=values, lengths=lengths)
+    return EntityData(t=t if order is None else t[order], components=comps)
+
+
+def read_properties(path: Path | str, name: str) -> dict[str, Any]:
+    """Recording property `name` (as written by `send_property`) as {field: first value}."""
+    out: dict[str, Any] = {}
+    for chunk in _chunks(path, content=f"/__properties/{name}"):
+        if chunk.entity_path != f"/__properties/{name}":
+            continue
+        rb = chunk.to_record_batch()
+        for field_name in rb.schema.names:
+            if field_name.startswith("rerun."):
+                continue
+            row = rb.column(field_name).to_pylist()[0]
+            out[field_name.split(":")[-1]] = row[0] if isinstance(row, list) and len(row) == 1 else row
+    return out
+
+
+def blueprint_views(path: Path | str) -> dict[str, str]:
+    """View id -> view class ("3D", "TimeSeries", "Map", ...) of the recording's default blueprint."""
+    views: dict[str, str] = {}
+    for chunk in _chunks(path, blueprint=True):
+        rb = chunk.to_record_batch()
+        if "ViewBlueprint:class_identifier" in rb.schema.names:
+            cls = rb.column("ViewBlueprint:class_identifier").to_pylist()[-1]
+            views[chunk.entity_path] = cls[0] if isinstance(cls, list) else cls
+    return views
+
+
+def _int64(col: Any) -> np.ndarray:
+    import pyarrow as pa
+
+    return np.asarray(col.cast(pa.int64()).to_numpy(zero_copy_only=False), dtype=np.int64)
+
+
+def _decode(col: Any) -> tuple[np.ndarray, np.ndarray]:
+    """A component column (list<item>) to (flattened values, instances per row)."""
+    import pyarrow as pa
+
+    if isinstance(col, pa.ChunkedArray):
+        col = col.combine_chunks()
+    lengths = np.asarray(col.value_lengths().fill_null(0).to_numpy(zero_copy_only=False), dtype=np.int64)
+    values = col.flatten()
+    width = 1
+    while (
+        pa.types.is_list(values.type) or pa.types.is_large_list(values.type) or pa.types.is_fixed_size_list(values.type)
+    ):
+        if pa.types.is_fixed_size_list(values.type):
+            width *= values.type.list_size
+        values = values.flatten()
+    if pa.types.is_string(values.type) or pa.types.is_large_string(values.type):
+        return np.asarray(values.to_pylist(), dtype=object), lengths
+    arr = np.asarray(values.to_numpy(zero_copy_only=False))
+    return (arr.reshape(-1, width) if width > 1 else arr), lengths
