@@ -194,6 +194,7 @@ def _rrd_info(p: Path) -> FileInfo:
     rows: dict[str, int] = {}
     comps: dict[str, set[str]] = {}
     timelines: dict[str, list[int]] = {}
+    ent_ranges: dict[tuple[str, str], list[int]] = {}
     try:
         reader = RrdReader(p)
         recs = reader.recordings()
@@ -215,11 +216,20 @@ def _rrd_info(p: Path) -> FileInfo:
                 lo, hi = int(vals.min()), int(vals.max())
                 a = timelines.setdefault(tl, [lo, hi])
                 a[0], a[1] = min(a[0], lo), max(a[1], hi)
+                e = ent_ranges.setdefault((ent, tl), [lo, hi])
+                e[0], e[1] = min(e[0], lo), max(e[1], hi)
     except InputError:
         raise
     except Exception as err:  # rerun raises ValueError / RuntimeError / its own errors on bad files
         raise InputError(f"{p}: cannot read the .rrd recording ({type(err).__name__}: {err})") from None
-    topics = [TopicInfo(e, ",".join(sorted(comps.get(e, ()))), n, None, None) for e, n in sorted(rows.items())]
+    # The timeline that dates the recording: the toolkit's GPS timeline, a conventional name, or the only one.
+    primary = next((tl for tl in ("gps_time", "log_time", "t", "time") if tl in timelines), None)
+    if primary is None and len(timelines) == 1:
+        primary = next(iter(timelines))
+    topics = []
+    for e, n in sorted(rows.items()):
+        lo, hi = ent_ranges.get((e, primary), (None, None)) if primary else (None, None)
+        topics.append(TopicInfo(e, ",".join(sorted(comps.get(e, ()))), n, lo, hi))
     details = {
         "format": "Rerun recording",
         "application_id": recs[0].application_id,
@@ -228,11 +238,7 @@ def _rrd_info(p: Path) -> FileInfo:
     }
     for tl, (lo, hi) in sorted(timelines.items()):
         details[f"timeline {tl}"] = f"{lo} .. {hi}"
-    start = end = None
-    for tl in ("log_time", "t", "time"):
-        if tl in timelines:
-            start, end = timelines[tl]
-            break
+    start, end = timelines[primary] if primary else (None, None)
     return FileInfo(p, "rrd", topics, start, end, p.stat().st_size, details)
 
 
@@ -241,6 +247,17 @@ def _rrd_info(p: Path) -> FileInfo:
 
 def _fmt_t(ns: int | None) -> str:
     return "-" if ns is None else f"{ns / 1e9:.6f}"
+
+
+def _archetypes(components: str, most: int = 3) -> str:
+    """`Points3D:positions,Points3D:radii,Scalars:scalars` -> `Points3D,Scalars` (at most `most`, then +N)."""
+    parts = [c for c in components.split(",") if c]
+    if parts and not any(":" in c for c in parts):  # recording properties: plain key names
+        return f"{len(parts)} properties"
+    names = sorted({c.split(":", 1)[0] for c in parts})
+    if len(names) > most:
+        return ",".join(names[:most]) + f",+{len(names) - most}"
+    return ",".join(names) or "-"
 
 
 def format_info(info: FileInfo, show_metadata: bool = True) -> str:
@@ -256,15 +273,16 @@ def format_info(info: FileInfo, show_metadata: bool = True) -> str:
     lines.append(f"duration:  {'-' if dur is None else f'{dur:.3f} s'}")
     what = "rows" if info.kind == "rrd" else "messages"
     lines.append(f"{what + ':':<10} {info.messages}")
+    kinds = {t.topic: _archetypes(t.msgtype) if info.kind == "rrd" else t.msgtype for t in info.topics}
     name_w = max([len(t.topic) for t in info.topics] + [5])
-    type_w = max([len(t.msgtype) for t in info.topics] + [4])
+    type_w = max([len(k) for k in kinds.values()] + [4])
     head = "entity" if info.kind == "rrd" else "topic"
-    typ = "components" if info.kind == "rrd" else "type"
+    typ = "archetypes" if info.kind == "rrd" else "type"
     lines.append("")
     lines.append(f"{head:<{name_w}}  {typ:<{type_w}}  {'count':>9}  {'rate Hz':>9}")
     for t in info.topics:
         rate = "-" if t.rate_hz is None else f"{t.rate_hz:.2f}"
-        lines.append(f"{t.topic:<{name_w}}  {t.msgtype:<{type_w}}  {t.count:>9}  {rate:>9}")
+        lines.append(f"{t.topic:<{name_w}}  {kinds[t.topic]:<{type_w}}  {t.count:>9}  {rate:>9}")
     if show_metadata and info.metadata:
         lines.append("")
         lines.append("metadata:")
