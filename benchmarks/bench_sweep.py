@@ -1,0 +1,128 @@
+"""Benchmark: `toolkit sweep recipes/paper_table1.toml --seeds 3` (6 cells x 3 seeds = 18 fuse runs on the
+embedded default scenario), wall time with 1 local worker, 2 local worker processes and a two-worker Dask
+LocalCluster, in one run, as speed-ups over 1 worker. Target (issue 6): 2 workers >= 1.7x faster than 1.
+
+Each configuration runs into a fresh output folder (no cache hits); the scenario MCAP is generated once
+beforehand (outputs/.cache), so every configuration pays the same input preparation. The numbers of
+the three runs are checked to be identical.
+
+    python benchmarks/bench_sweep.py [--seeds 3] [--recipe recipes/paper_table1.toml] [--duration 300]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+from toolkit.sweep.recipe import load_recipe
+from toolkit.sweep.run import run_sweep
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _spin(_: int) -> float:
+    t0 = time.perf_counter()
+    s = 0
+    for i in range(4_000_000):
+        s += i * i
+    return time.perf_counter() - t0
+
+
+def _stream(_: int) -> float:
+    import numpy as np
+
+    t0 = time.perf_counter()
+    for _ in range(20):
+        a = np.full(12_500_000, 1.0)  # 100 MB, allocated and written afresh like a fuse cell's arrays
+        a *= 1.0001
+    return time.perf_counter() - t0
+
+
+def machine_scaling() -> tuple[float, float]:
+    """Throughput of 2 concurrent processes over 1 for a CPU-bound and a memory-bound kernel (ideal: 2x)."""
+    import multiprocessing
+
+    out = []
+    with multiprocessing.get_context("spawn").Pool(2) as pool:
+        for fn in (_spin, _stream):
+            pool.map(fn, [0, 0])
+            t0 = time.perf_counter()
+            pool.map(fn, [0])
+            one = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            pool.map(fn, [0, 1])
+            two = time.perf_counter() - t0
+            out.append(2 * one / two)
+    return out[0], out[1]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--recipe", type=Path, default=REPO / "recipes" / "paper_table1.toml")
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--duration", type=float, default=None, help="scenario length (s); default: the recipe's")
+    ap.add_argument("--json", type=Path, default=None, help="also write the figures as JSON here")
+    args = ap.parse_args()
+    overrides = [f"input.scenario_duration_s={args.duration}"] if args.duration else []
+    recipe = load_recipe(args.recipe, overrides)
+
+    from toolkit.pipeline import prepare_input, run_fuse
+
+    t0 = time.perf_counter()
+    inp = prepare_input(None, recipe.cells[0].config)  # generate + convert the scenario once (cached)
+    print(f"scenario ready in {time.perf_counter() - t0:.1f} s ({os.cpu_count()} cores)")
+    t0 = time.perf_counter()
+    run_fuse(inp, recipe.cells[0].config)  # numba's on-disk cache up to date: workers load, never compile
+    print(f"warm-up fuse run in this process: {time.perf_counter() - t0:.1f} s")
+    print(
+        "this machine's own 2-process scaling right now: pure Python {:.2f}x, memory-bound numpy {:.2f}x".format(
+            *machine_scaling()
+        )
+    )
+
+    configs = [("local, 1 worker", "local", 1), ("local, 2 workers", "local", 2), ("dask LocalCluster, 2", "dask", 2)]
+    tmp = Path(tempfile.mkdtemp(prefix="bench-sweep-"))
+    rows = []
+    numbers = []
+    try:
+        for name, executor, workers in configs:
+            out = tmp / name.replace(" ", "_").replace(",", "")
+            t0 = time.perf_counter()
+            res = run_sweep(recipe, seeds=args.seeds, executor=executor, workers=workers, out_dir=out, force=True)
+            wall = time.perf_counter() - t0
+            assert res.failed == 0, [r.error for r in res.runs if not r.ok]
+            numbers.append(
+                {(r.cell.index, r.seed): {k: "nan" if v != v else v for k, v in r.metrics.items()} for r in res.runs}
+            )
+            cpu = sum(r.wall_s for r in res.runs)
+            rows.append({"config": name, "runs": len(res.runs), "wall_s": wall, "cell_s_sum": cpu})
+            print(f"{name:24s} {len(res.runs)} runs  wall {wall:6.2f} s  (sum of cell times {cpu:6.2f} s)")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    base = rows[0]["wall_s"]
+    print()
+    print(f"{'configuration':24s} {'wall (s)':>9s} {'s per cell':>11s} {'speed-up vs 1 worker':>22s}")
+    for r in rows:
+        r["speedup"] = base / r["wall_s"]
+        per_cell = r["cell_s_sum"] / r["runs"]
+        print(f"{r['config']:24s} {r['wall_s']:9.2f} {per_cell:11.2f} {r['speedup']:21.2f}x")
+    print(
+        "this machine's own 2-process scaling after the runs: pure Python {:.2f}x, memory-bound numpy {:.2f}x".format(
+            *machine_scaling()
+        )
+    )
+    identical = all(n == numbers[0] for n in numbers[1:])
+    print(f"\nsame numbers from every executor: {identical}")
+    target = rows[1]["speedup"] >= 1.7
+    print(f"target 2 local workers >= 1.7x: {'met' if target else 'NOT met'} ({rows[1]['speedup']:.2f}x)")
+    if args.json:
+        args.json.write_text(json.dumps({"rows": rows, "identical": identical}, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,312 @@
+"""Run independent tasks in parallel: a local process pool or a Dask distributed cluster.
+
+Both executors run the same module-level function `fn(shared, payload)` per task. `shared` (the
+prepared input every cell reads) travels to each worker once: through the pool's initializer
+locally, through `Client.scatter(broadcast=True)` on Dask; never once per task. A task that
+raises becomes a failed TaskOutcome carrying its error and traceback; the other tasks go on.
+Outcomes are handed to `on_done` in completion order, in the calling process.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.util
+import logging
+import multiprocessing
+import os
+import time
+import traceback
+import uuid
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from typing import Any
+
+from toolkit.errors import ToolkitError
+
+EXECUTORS = ("local", "dask")
+DASK_INSTALL_HINT = "pip install 'toolkit[cluster]'"
+DEFAULT_CONNECT_TIMEOUT_S = 5.0
+
+
+@dataclass(frozen=True)
+class Task:
+    """One unit of work: `fn(shared, payload)`; `key` identifies it in the outcome."""
+
+    key: str
+    payload: Any
+
+
+@dataclass(frozen=True)
+class TaskOutcome:
+    key: str
+    ok: bool
+    value: Any = None
+    error: str | None = None
+    traceback: str | None = None
+    wall_s: float = 0.0
+    worker: str = ""
+
+
+class ExecutorError(ToolkitError):
+    """The executor itself cannot run (missing extra, unreachable scheduler, bad option)."""
+
+
+def default_workers() -> int:
+    """The number of cores this process may use."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def call_task(fn: Callable[[Any, Any], Any], shared: Any, key: str, payload: Any) -> TaskOutcome:
+    """Run one task, turning an exception into a failed outcome (so one bad cell aborts nothing)."""
+    t0 = time.perf_counter()
+    worker = f"pid {os.getpid()}"
+    try:
+        value = fn(shared, payload)
+    except Exception as err:
+        return TaskOutcome(
+            key=key,
+            ok=False,
+            error=f"{type(err).__name__}: {err}",
+            traceback=traceback.format_exc(),
+            wall_s=time.perf_counter() - t0,
+            worker=worker,
+        )
+    return TaskOutcome(key=key, ok=True, value=value, wall_s=time.perf_counter() - t0, worker=worker)
+
+
+def run_tasks(
+    fn: Callable[[Any, Any], Any],
+    shared: Any,
+    tasks: Sequence[Task],
+    *,
+    executor: str = "local",
+    workers: int | None = None,
+    scheduler: str | None = None,
+    on_done: Callable[[TaskOutcome], None] | None = None,
+    connect_timeout_s: float = DEFAULT_CONNECT_TIMEOUT_S,
+    on_start: Callable[[str], None] | None = None,
+) -> list[TaskOutcome]:
+    """Run `tasks` and return their outcomes in task order; `on_done` sees each as it completes.
+
+    executor "local": a pool of `workers` spawned processes (default: the number of cores).
+    executor "dask": the cluster at `scheduler`, or a LocalCluster of `workers` single-threaded
+    worker processes when no address is given.
+    """
+    if executor not in EXECUTORS:
+        raise ExecutorError(f"unknown executor {executor!r}; use one of {', '.join(EXECUTORS)}")
+    if workers is not None and workers < 1:
+        raise ExecutorError(f"--workers must be at least 1, got {workers}")
+    if scheduler and executor != "dask":
+        raise ExecutorError("--scheduler needs --executor dask")
+    if not tasks:
+        return []
+    n = workers or default_workers()
+    if executor == "dask":
+        gen = _run_dask(fn, shared, tasks, n, scheduler, connect_timeout_s, on_start)
+    else:
+        gen = _run_pool(fn, shared, tasks, min(n, len(tasks)), on_start)
+    by_key: dict[str, TaskOutcome] = {}
+    try:
+        for outcome in gen:
+            by_key[outcome.key] = outcome
+            if on_done is not None:
+                on_done(outcome)
+    finally:
+        close = getattr(gen, "close", None)
+        if close is not None:
+            close()  # stops the workers now when on_done raised (an interrupt), not at garbage collection
+    return [by_key[t.key] for t in tasks]
+
+
+# ----------------------------------------------------------------------------------------- local pool
+
+_WORKER_SHARED: Any = None
+
+
+def _init_worker(shared: Any) -> None:
+    global _WORKER_SHARED
+    _WORKER_SHARED = shared
+
+
+def _pool_call(fn: Callable[[Any, Any], Any], key: str, payload: Any) -> TaskOutcome:
+    return call_task(fn, _WORKER_SHARED, key, payload)
+
+
+# The environment of every worker process (local pool and our Dask LocalCluster); values the user
+# exported win. Why:
+# - one thread per BLAS/OpenMP library: N single-threaded workers on N cores (Dask's nanny does the same);
+# - glibc malloc keeps large blocks on the heap instead of mmap/munmap per array and does not trim it:
+#   a fuse cell allocates arrays of ~100 MB over and over; with glibc's defaults each is page-faulted and
+#   zeroed afresh by the kernel, which is memory-bandwidth bound and made 2 concurrent workers barely
+#   faster than 1 on a 2-core VM (measured per 300 s fuse run: 1 worker 1.58 s; 2 concurrent workers
+#   2.65 s each by default, 1.8 s each with these settings). Workers keep their peak memory instead.
+WORKER_ENV = {
+    "OMP_NUM_THREADS": "1",
+    "OPENBLAS_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "MALLOC_MMAP_THRESHOLD_": str(1 << 30),
+    "MALLOC_TRIM_THRESHOLD_": str(1 << 32),
+}
+
+
+@contextlib.contextmanager
+def _worker_environment() -> Iterator[None]:
+    """Export WORKER_ENV while worker processes are spawned (they copy the environment)."""
+    added = {k: v for k, v in WORKER_ENV.items() if k not in os.environ}
+    os.environ.update(added)
+    try:
+        yield
+    finally:
+        for k in added:
+            os.environ.pop(k, None)
+
+
+def _run_pool(
+    fn: Callable[[Any, Any], Any],
+    shared: Any,
+    tasks: Sequence[Task],
+    n: int,
+    on_start: Callable[[str], None] | None,
+) -> Iterator[TaskOutcome]:
+    """A pool of `n` spawned processes (also for n = 1: the same semantics whatever the worker count)."""
+    ctx = multiprocessing.get_context("spawn")  # no fork of a process that may hold threads
+    with _worker_environment():
+        pool = ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_init_worker, initargs=(shared,))
+        if on_start:
+            on_start(f"local executor, {n} worker process{'es' if n > 1 else ''}")
+        pending: dict[Future[TaskOutcome], Task] = {}
+        try:
+            for t in tasks:
+                pending[pool.submit(_pool_call, fn, t.key, t.payload)] = t
+            while pending:
+                done, _ = wait(list(pending), return_when=FIRST_COMPLETED)
+                for fut in done:
+                    task = pending.pop(fut)
+                    yield _future_outcome(fut, task)
+        except BaseException:
+            _abort_pool(pool)
+            raise
+        pool.shutdown(wait=True)
+
+
+def _future_outcome(fut: Future[TaskOutcome], task: Task) -> TaskOutcome:
+    try:
+        return fut.result()
+    except Exception as err:  # the worker process died (BrokenProcessPool) or the task could not be pickled
+        return TaskOutcome(key=task.key, ok=False, error=f"{type(err).__name__}: {err}", traceback=None)
+
+
+def _abort_pool(pool: ProcessPoolExecutor) -> None:
+    """Cancel what has not started and stop the workers now (an interrupted sweep must not linger)."""
+    processes = list(getattr(pool, "_processes", {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in processes:
+        if p.is_alive():
+            p.terminate()
+    for p in processes:
+        p.join(timeout=5)
+
+
+# ----------------------------------------------------------------------------------------------- dask
+
+
+def dask_available() -> bool:
+    return importlib.util.find_spec("distributed") is not None
+
+
+def require_dask() -> Any:
+    """Import dask.distributed or say how to install it."""
+    if not dask_available():
+        raise ExecutorError(f"--executor dask needs Dask distributed, which is not installed: {DASK_INSTALL_HINT}")
+    try:
+        import distributed
+    except ImportError as err:
+        raise ExecutorError(f"--executor dask: cannot import Dask distributed ({err}); {DASK_INSTALL_HINT}") from err
+    return distributed
+
+
+def connect_dask(scheduler: str | None, workers: int, timeout_s: float = DEFAULT_CONNECT_TIMEOUT_S) -> tuple[Any, Any]:
+    """(client, cluster-or-None): a client of the scheduler at `scheduler`, or of a new LocalCluster."""
+    distributed = require_dask()
+    if scheduler:
+        try:
+            client = distributed.Client(scheduler, timeout=timeout_s, set_as_default=False)
+        except (OSError, TimeoutError, ValueError, TypeError) as err:
+            raise ExecutorError(
+                f"cannot reach the Dask scheduler at {scheduler} within {timeout_s:g} s ({type(err).__name__}: {err});"
+                " check the address (e.g. tcp://host:8786) and that `dask scheduler` is running"
+            ) from None
+        return client, None
+    import dask
+
+    # Dask's nanny exports MALLOC_TRIM_THRESHOLD_=65536 to its workers: glibc then returns memory to the
+    # OS after almost every large free, which makes the pipeline's array-heavy cells ~2x slower (measured:
+    # 1.75 s -> 3.30 s per fuse run). Our LocalCluster lives for one sweep only: it gets WORKER_ENV.
+    env = {f"distributed.nanny.pre-spawn-environ.{k}": os.environ.get(k, v) for k, v in WORKER_ENV.items()}
+    with dask.config.set(env):
+        cluster = distributed.LocalCluster(
+            n_workers=workers,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=None,
+            silence_logs=logging.ERROR,
+        )
+    try:
+        client = distributed.Client(cluster, set_as_default=False)
+    except BaseException:
+        cluster.close()
+        raise
+    return client, cluster
+
+
+def _dask_call(fn: Callable[[Any, Any], Any], shared: Any, key: str, payload: Any) -> TaskOutcome:
+    outcome = call_task(fn, shared, key, payload)
+    try:
+        from distributed import get_worker
+
+        worker = get_worker().address
+    except Exception:
+        return outcome
+    return TaskOutcome(**{**outcome.__dict__, "worker": worker})
+
+
+def _run_dask(
+    fn: Callable[[Any, Any], Any],
+    shared: Any,
+    tasks: Sequence[Task],
+    n: int,
+    scheduler: str | None,
+    timeout_s: float,
+    on_start: Callable[[str], None] | None,
+) -> Iterable[TaskOutcome]:
+    distributed = require_dask()
+    client, cluster = connect_dask(scheduler, n, timeout_s)
+    futures: dict[Any, Task] = {}
+    try:
+        nworkers = len(client.scheduler_info().get("workers", {}))
+        if on_start:
+            where = scheduler or "a LocalCluster"
+            on_start(f"dask executor on {where}, {nworkers} workers")
+        shared_future = client.scatter(shared, broadcast=True, hash=False)
+        run_id = uuid.uuid4().hex[:8]
+        for t in tasks:
+            fut = client.submit(
+                _dask_call, fn, shared_future, t.key, t.payload, key=f"cell-{t.key}-{run_id}", pure=False
+            )
+            futures[fut] = t
+        for fut in distributed.as_completed(list(futures), loop=client.loop):
+            task = futures.pop(fut)
+            try:
+                yield fut.result()
+            except Exception as err:  # a worker died or the task could not run at all
+                yield TaskOutcome(key=task.key, ok=False, error=f"{type(err).__name__}: {err}")
+    finally:
+        if futures:
+            client.cancel(list(futures), force=True)
+        client.close()
+        if cluster is not None:
+            cluster.close()

@@ -1,0 +1,390 @@
+"""Write a sweep's outputs: results.csv, summary.csv, table.md (paper layout), heatmaps, sweep.json.
+
+- results.csv: one row per cell and seed: `cell`, every swept key under its dotted name, `seed`,
+  `status`, every metric (fused_* and baseline_*), `wall_s`, `error`.
+- summary.csv: one row per cell: Monte-Carlo mean, std and 95 % interval of every metric.
+- table.md: each `[[sweep.tables]]` laid out like the paper's tables (rows gamma, columns sigma,
+  plus the without-perception row from the baseline), our value beside the paper's.
+- <table>.png: a heatmap per table (ours, and the paper's on the same colour scale).
+Every file is written to a temporary name and renamed, so a failure leaves the previous one intact.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import itertools
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from toolkit.io.atomic import atomic_output
+from toolkit.sweep.recipe import TableSpec, format_value
+from toolkit.sweep.run import MANIFEST, MetricStats, SweepResult, manifest_json
+
+# How the paper writes the keys it varies (symbol, unit).
+KEY_LABELS: dict[str, tuple[str, str]] = {
+    "perception.sigma_m": ("σ", " m"),
+    "perception.gamma_deg": ("γ", "°"),
+    "raw_noise.sigma_m": ("σ_raw", " m"),
+    "raw_noise.gamma_deg": ("γ_raw", "°"),
+    "perception.outlier_fraction": ("outlier fraction", ""),
+    "perception.outlier_offset_m": ("outlier offset", " m"),
+    "node2.pose1_rejection_threshold": ("perception gate", " σ"),
+    "decimate.raw_keep_every": ("raw keep 1 of", ""),
+    "decimate.perception_keep_every": ("perception keep 1 of", ""),
+}
+DEFAULT_METRICS = (
+    "fused_ate_trans_rmse",
+    "baseline_ate_trans_rmse",
+    "fused_ate_rot_rmse_deg",
+    "baseline_ate_rot_rmse_deg",
+)
+
+
+def write_report(result: SweepResult) -> dict[str, Path]:
+    """Write every output of `result` into its out_dir; returns name -> path."""
+    out = result.out_dir
+    out.mkdir(parents=True, exist_ok=True)
+    paths: dict[str, Path] = {}
+    paths["results.csv"] = _write_text(out / "results.csv", results_csv(result))
+    paths["summary.csv"] = _write_text(out / "summary.csv", summary_csv(result))
+    paths["table.md"] = _write_text(out / "table.md", table_markdown(result))
+    for name, grid in table_grids(result):
+        paths[name] = write_heatmap(out / name, grid)
+    paths[MANIFEST] = _write_text(out / MANIFEST, manifest_json(result) + "\n")
+    return paths
+
+
+def _write_text(path: Path, text: str) -> Path:
+    with atomic_output(path, force=True) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+    return path
+
+
+def _cell_value(v: Any) -> str:
+    if isinstance(v, float):
+        if math.isnan(v):
+            return ""
+        return repr(v) if math.isfinite(v) else ("inf" if v > 0 else "-inf")
+    if isinstance(v, (list, tuple)):
+        return " ".join(_cell_value(x) for x in v)
+    return str(v)
+
+
+# ---------------------------------------------------------------------------------------------- csv
+
+
+def results_csv(result: SweepResult) -> str:
+    keys = list(result.recipe.swept_keys)
+    metrics = result.metric_names()
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["cell", *keys, "seed", "status", *metrics, "wall_s", "error"])
+    for run in result.runs:
+        w.writerow(
+            [
+                run.cell.index,
+                *(_cell_value(run.cell.swept[k]) for k in keys),
+                run.seed,
+                "ok" if run.ok else "failed",
+                *(_cell_value(run.metrics.get(m, math.nan)) for m in metrics),
+                f"{run.wall_s:.3f}",
+                (run.error or "").replace("\n", " "),
+            ]
+        )
+    return buf.getvalue()
+
+
+def summary_csv(result: SweepResult) -> str:
+    keys = list(result.recipe.swept_keys)
+    metrics = result.metric_names()
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    stat_cols = [f"{m}_{s}" for m in metrics for s in ("mean", "std", "ci95_lo", "ci95_hi")]
+    w.writerow(["cell", *keys, "n_seeds", "n_failed", *stat_cols])
+    for cell in result.recipe.cells:
+        runs = result.runs_of(cell)
+        st = result.stats(cell)
+        row: list[Any] = [cell.index, *(_cell_value(cell.swept[k]) for k in keys)]
+        row += [sum(r.ok for r in runs), sum(not r.ok for r in runs)]
+        for m in metrics:
+            s = st.get(m)
+            row += [_cell_value(x) for x in ((s.mean, s.std, s.ci95_lo, s.ci95_hi) if s else (math.nan,) * 4)]
+        w.writerow(row)
+    return buf.getvalue()
+
+
+# ------------------------------------------------------------------------------------------- tables
+
+
+def key_label(key: str, value: Any) -> str:
+    sym, unit = KEY_LABELS.get(key, (key, ""))
+    if isinstance(value, float):
+        if math.isinf(value):
+            return f"{sym} off"
+        return f"{sym} = {value:g}{unit}"
+    return f"{sym} = {value}{unit}"
+
+
+def _fmt(s: MetricStats | None, fmt: str) -> str:
+    if s is None or s.n == 0 or not math.isfinite(s.mean):
+        return "n/a"
+    text = format(s.mean, fmt)
+    if s.n > 1 and math.isfinite(s.half_width):
+        text += f" ± {format(s.half_width, fmt)}"
+    return text
+
+
+class Grid:
+    """One laid-out table: metric means over rows x columns, the baseline per column, the paper's values."""
+
+    def __init__(self, spec: TableSpec, facet: Mapping[str, Any], rows: list[Any], cols: list[Any]) -> None:
+        self.spec = spec
+        self.facet = dict(facet)
+        self.rows = rows
+        self.cols = cols
+        self.values: dict[tuple[int, int], MetricStats] = {}
+        self.baseline: dict[int, MetricStats] = {}
+
+    @property
+    def title(self) -> str:
+        extra = ", ".join(key_label(k, v) for k, v in self.facet.items())
+        return f"{self.spec.title}" + (f" ({extra})" if extra else "")
+
+    def paper(self, i: int, j: int) -> float | None:
+        p = self.spec.paper
+        return None if p is None else p.value(self.rows[i], self.cols[j])
+
+    def matrix(self) -> list[list[float]]:
+        return [
+            [self.values[(i, j)].mean if (i, j) in self.values else math.nan for j in range(len(self.cols))]
+            for i in range(len(self.rows))
+        ]
+
+    def paper_matrix(self) -> list[list[float]] | None:
+        if self.spec.paper is None:
+            return None
+        return [
+            [v if (v := self.paper(i, j)) is not None else math.nan for j in range(len(self.cols))]
+            for i in range(len(self.rows))
+        ]
+
+
+def build_grids(result: SweepResult, spec: TableSpec) -> list[Grid]:
+    """The table `spec` for every combination of the swept keys it does not lay out (one grid each)."""
+    cells = list(result.recipe.cells)
+    others = [k for k in result.recipe.swept_keys if k not in (spec.rows, spec.columns)]
+    facet_values = [_unique(c.swept[k] for c in cells) for k in others]
+    grids: list[Grid] = []
+    for combo in itertools.product(*facet_values):
+        facet = dict(zip(others, combo, strict=True))
+        members = [c for c in cells if all(_same(c.swept[k], v) for k, v in facet.items())]
+        if not members:
+            continue
+        # the recipe's order (grid values as listed, then extra cells), not sorted: `[inf, 4.0]` reads "off, on"
+        rows = _unique(c.value(spec.rows) for c in members)
+        cols = _unique(c.value(spec.columns) for c in members)
+        grid = Grid(spec, facet, rows, cols)
+        # baseline per column and seed: the cells of a column share it (same seed, same raw noise), so
+        # average over the cells first and take the Monte-Carlo statistics over the seeds only
+        base_by_seed: dict[int, dict[int, list[float]]] = {}
+        for c in members:
+            i = _pos(rows, c.value(spec.rows))
+            j = _pos(cols, c.value(spec.columns))
+            st = result.stats(c)
+            if spec.metric in st:
+                grid.values[(i, j)] = st[spec.metric]
+            if spec.baseline:
+                for r in result.runs_of(c):
+                    if r.ok and spec.baseline in r.metrics:
+                        base_by_seed.setdefault(j, {}).setdefault(r.seed, []).append(r.metrics[spec.baseline])
+        if spec.baseline:
+            from toolkit.sweep.run import monte_carlo
+
+            for j, per_seed in base_by_seed.items():
+                samples = [{spec.baseline: sum(v) / len(v)} for v in per_seed.values()]
+                grid.baseline[j] = monte_carlo(samples)[spec.baseline]
+        grids.append(grid)
+    return grids
+
+
+def table_grids(result: SweepResult) -> list[tuple[str, Grid]]:
+    """(heatmap file name, grid) for every laid-out table of the recipe."""
+    out = []
+    for t, spec in enumerate(result.recipe.tables):
+        grids = build_grids(result, spec)
+        for g, grid in enumerate(grids):
+            suffix = f"_{g + 1}" if len(grids) > 1 else ""
+            out.append((f"table{t + 1}{suffix}_heatmap.png", grid))
+    return out
+
+
+def grid_markdown(grid: Grid) -> str:
+    spec = grid.spec
+    has_paper = spec.paper is not None
+    rsym = KEY_LABELS.get(spec.rows, (spec.rows, ""))[0]
+    csym = KEY_LABELS.get(spec.columns, (spec.columns, ""))[0]
+    header = [f"{rsym} \\ {csym}"]
+    for c in grid.cols:
+        header.append(key_label(spec.columns, c))
+        if has_paper:
+            header.append("paper")
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    if spec.baseline:
+        row = ["w/o perception"]
+        for j in range(len(grid.cols)):
+            row.append(_fmt(grid.baseline.get(j), spec.fmt))
+            if has_paper:
+                pb = spec.paper.baseline if spec.paper else None
+                row.append("" if pb is None else format(pb, spec.fmt))
+        lines.append("| " + " | ".join(row) + " |")
+    for i, r in enumerate(grid.rows):
+        row = [key_label(spec.rows, r)]
+        for j in range(len(grid.cols)):
+            row.append(_fmt(grid.values.get((i, j)), spec.fmt))
+            if has_paper:
+                p = grid.paper(i, j)
+                row.append("" if p is None else format(p, spec.fmt))
+        lines.append("| " + " | ".join(row) + " |")
+    lines.append("")
+    lines.extend(_ratio_lines(grid))
+    return "\n".join(lines)
+
+
+def _ratio_lines(grid: Grid) -> list[str]:
+    """How many times lower the metric is with perception than without, ours and the paper's."""
+    spec = grid.spec
+    if not spec.baseline or not grid.baseline:
+        return []
+    ours = [
+        grid.baseline[j].mean / s.mean
+        for (i, j), s in grid.values.items()
+        if j in grid.baseline and s.mean > 0 and math.isfinite(s.mean)
+    ]
+    if not ours:
+        return []
+    text = f"Without ÷ with perception: {min(ours):.1f}x to {max(ours):.1f}x (ours)"
+    if spec.paper is not None and spec.paper.baseline:
+        paper = [spec.paper.baseline / v for row in spec.paper.values for v in row if v > 0]
+        text += f", {min(paper):.1f}x to {max(paper):.1f}x (paper)"
+    return [text + ".", ""]
+
+
+def table_markdown(result: SweepResult) -> str:
+    r = result.recipe
+    lines = [f"# {r.name}", ""]
+    if r.description:
+        lines += [r.description, ""]
+    n = len(result.seeds)
+    seeds_text = f"{n} seed{'s' if n > 1 else ''} ({', '.join(map(str, result.seeds))})"
+    lines.append(
+        f"{len(r.cells)} cells x {seeds_text}; values are means"
+        + (" ± the half-width of the 95 % interval of the mean" if n > 1 else "")
+        + "."
+    )
+    if result.failed:
+        lines.append(f"**{result.failed} run(s) failed**; see results.csv (column `error`).")
+    lines.append("")
+    for grid in (g for _, g in table_grids(result)):
+        lines += [f"## {grid.title}", "", grid_markdown(grid)]
+    lines += cells_markdown(result)
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def cells_markdown(result: SweepResult) -> list[str]:
+    """Every cell with the headline metrics (fused vs baseline) and the recipe's scalar reference values."""
+    r = result.recipe
+    present = set(result.metric_names())
+    wanted: list[str] = []
+    for m in [*DEFAULT_METRICS, *(t.metric for t in r.tables), *r.reference]:
+        for name in (m, _baseline_of(m)):
+            if name and name in present and name not in wanted:
+                wanted.append(name)
+    if not wanted:
+        return []
+    keys = list(r.swept_keys)
+    lines = ["## All cells", ""]
+    header = ["cell", *(KEY_LABELS.get(k, (k, ""))[0] for k in keys), *wanted]
+    lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for cell in r.cells:
+        st = result.stats(cell)
+        row = [str(cell.index), *(_short(cell.swept[k]) for k in keys), *(_fmt(st.get(m), ".3f") for m in wanted)]
+        lines.append("| " + " | ".join(row) + " |")
+    if r.reference:
+        lines.append(
+            "| paper | "
+            + " | ".join([""] * len(keys) + [format(r.reference[m], ".3f") if m in r.reference else "" for m in wanted])
+            + " |"
+        )
+    lines.append("")
+    return lines
+
+
+def _baseline_of(metric: str) -> str | None:
+    return "baseline_" + metric[len("fused_") :] if metric.startswith("fused_") else None
+
+
+def _short(v: Any) -> str:
+    return format_value(v)
+
+
+def _unique(values: Any) -> list[Any]:
+    out: list[Any] = []
+    for v in values:
+        if not any(_same(v, u) for u in out):
+            out.append(v)
+    return out
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)):
+        return a == b or (math.isfinite(a) and math.isfinite(b) and abs(a - b) <= 1e-12 * max(1.0, abs(a)))
+    return a == b
+
+
+def _pos(values: Sequence[Any], v: Any) -> int:
+    return next(i for i, u in enumerate(values) if _same(u, v))
+
+
+# ------------------------------------------------------------------------------------------ heatmaps
+
+
+def write_heatmap(path: Path, grid: Grid) -> Path:
+    """A heatmap of the table (and of the paper's values beside it, on the same colour scale)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    ours = np.array(grid.matrix(), dtype=float)
+    paper = grid.paper_matrix()
+    panels = [("ours", ours)] + ([("paper", np.array(paper, dtype=float))] if paper is not None else [])
+    finite = np.concatenate([p[np.isfinite(p)] for _, p in panels]) if panels else np.array([])
+    vmin, vmax = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
+    if vmax <= vmin:
+        vmax = vmin + 1e-9
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels) + 1.0, 3.4), squeeze=False)
+    image = None
+    for ax, (name, m) in zip(axes[0], panels, strict=True):
+        image = ax.imshow(m, cmap="viridis", vmin=vmin, vmax=vmax, aspect="auto")
+        ax.set_xticks(range(len(grid.cols)), [_short(c) for c in grid.cols])
+        ax.set_yticks(range(len(grid.rows)), [_short(r) for r in grid.rows])
+        ax.set_xlabel(grid.spec.columns)
+        ax.set_ylabel(grid.spec.rows)
+        ax.set_title(name)
+        mid = (vmin + vmax) / 2
+        for (i, j), v in np.ndenumerate(m):
+            if np.isfinite(v):
+                ax.text(j, i, format(v, grid.spec.fmt), ha="center", va="center", color="w" if v < mid else "k")
+    if image is not None:
+        fig.colorbar(image, ax=axes[0].tolist(), label=grid.spec.metric)
+    import textwrap
+
+    fig.suptitle("\n".join(textwrap.wrap(grid.title, 40 * len(panels) + 10)), fontsize=9)
+    with atomic_output(path, force=True) as tmp:
+        fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return path

@@ -1,0 +1,426 @@
+"""Orchestration of a sweep: cells x seeds -> cached or computed fuse runs -> a SweepResult.
+
+Order of work: expand the recipe, derive the seeds, key every (cell, seed) task, take what the
+cache already holds, prepare the input once per distinct `[input]` section (only when something
+is left to compute), run the rest on the chosen executor, store each success in the cache as it
+arrives, then write the report. Interrupting (Ctrl-C) keeps every finished cell; the next run
+computes only the others.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from toolkit.errors import ConfigError, InputError, OutputExistsError, ToolkitError
+from toolkit.sweep.cache import CellCache, canonical_json, cell_key
+from toolkit.sweep.executors import EXECUTORS, ExecutorError, Task, TaskOutcome, require_dask, run_tasks
+from toolkit.sweep.recipe import Cell, Recipe
+
+MANIFEST = "sweep.json"
+CELLS_DIR = "cells"
+DEFAULT_OUTPUTS = Path("outputs")
+
+
+@dataclass(frozen=True)
+class CellPayload:
+    """What a worker needs for one (cell, seed): the resolved config, which shared input, where to record."""
+
+    cell_index: int
+    seed: int
+    config: Any  # FuseConfig with its seed set
+    input_group: str
+    record_path: str | None = None
+
+
+@dataclass
+class CellRun:
+    """The outcome of one (cell, seed)."""
+
+    cell: Cell
+    seed: int
+    key: str
+    ok: bool
+    cached: bool
+    metrics: dict[str, float] = field(default_factory=dict)
+    timings_s: dict[str, float] = field(default_factory=dict)
+    error: str | None = None
+    traceback: str | None = None
+    wall_s: float = 0.0
+    rrd: Path | None = None
+    worker: str = ""  # where it ran: "pid N" locally, the worker's address on Dask
+
+
+@dataclass(frozen=True)
+class MetricStats:
+    """Monte-Carlo statistics of one metric over the seeds of a cell (95 % Student-t interval of the mean)."""
+
+    n: int
+    mean: float
+    std: float
+    ci95_lo: float
+    ci95_hi: float
+
+    @property
+    def half_width(self) -> float:
+        return (self.ci95_hi - self.ci95_lo) / 2.0
+
+
+@dataclass
+class SweepResult:
+    recipe: Recipe
+    seeds: list[int]
+    runs: list[CellRun]
+    out_dir: Path
+    executor: str
+    workers: int | None
+    computed: int
+    cached: int
+    failed: int
+    wall_s: float
+    prepare_s: float = 0.0
+
+    def runs_of(self, cell: Cell) -> list[CellRun]:
+        return [r for r in self.runs if r.cell.index == cell.index]
+
+    def stats(self, cell: Cell) -> dict[str, MetricStats]:
+        """Metric name -> statistics over the successful seeds of `cell`."""
+        return monte_carlo([r.metrics for r in self.runs_of(cell) if r.ok])
+
+    def metric_names(self) -> list[str]:
+        names: dict[str, None] = {}
+        for r in self.runs:
+            names.update(dict.fromkeys(r.metrics))
+        return sorted(names, key=_metric_order)
+
+
+def _metric_order(name: str) -> tuple[int, str]:
+    head = 0 if name.startswith("fused_") else 1 if name.startswith("baseline_") else 2
+    return head, name
+
+
+# ------------------------------------------------------------------------------------------ seeds, stats
+
+
+def derive_seeds(base: int, n: int) -> list[int]:
+    """N seeds from the recipe seed: the first is the recipe seed itself (so one seed = `toolkit fuse`),
+    the others drawn from numpy's SeedSequence([base, i]), deterministic and well separated."""
+    import numpy as np
+
+    if n < 1:
+        raise ConfigError(f"--seeds must be at least 1, got {n}")
+    seeds = [int(base)]
+    for i in range(1, n):
+        seeds.append(int(np.random.SeedSequence([int(base), i]).generate_state(1, dtype=np.uint32)[0]))
+    return seeds
+
+
+def monte_carlo(samples: Sequence[Mapping[str, float]]) -> dict[str, MetricStats]:
+    """Mean, sample std and the 95 % confidence interval of the mean (Student t) of every metric."""
+    import numpy as np
+    from scipy import stats as sstats
+
+    names: dict[str, None] = {}
+    for s in samples:
+        names.update(dict.fromkeys(s))
+    out: dict[str, MetricStats] = {}
+    for name in names:
+        x = np.array([float(s[name]) for s in samples if name in s and s[name] is not None], dtype=float)
+        x = x[np.isfinite(x)]
+        n = int(x.size)
+        if n == 0:
+            out[name] = MetricStats(0, math.nan, math.nan, math.nan, math.nan)
+            continue
+        mean = float(x.mean())
+        if n == 1:
+            out[name] = MetricStats(1, mean, math.nan, math.nan, math.nan)
+            continue
+        std = float(x.std(ddof=1))
+        half = float(sstats.t.ppf(0.975, n - 1)) * std / math.sqrt(n)
+        out[name] = MetricStats(n, mean, std, mean - half, mean + half)
+    return out
+
+
+# ---------------------------------------------------------------------------------------- input identity
+
+
+def input_identity(input_path: Path | None) -> str:
+    """A cheap, stable identity of the input: the embedded scenario (its parameters are in the config and
+    its generator in the code hash), or a file's absolute path, size, mtime and a hash of its ends."""
+    if input_path is None:
+        return "embedded-default-scenario"
+    p = Path(input_path)
+    paths = sorted(p.rglob("*")) if p.is_dir() else [p]
+    h = hashlib.sha256()
+    for f in paths:
+        if not f.is_file():
+            continue
+        st = f.stat()
+        h.update(f"{f.resolve()}:{st.st_size}:{st.st_mtime_ns}".encode())
+        with open(f, "rb") as fh:
+            h.update(fh.read(1 << 20))
+            if st.st_size > 2 << 20:
+                fh.seek(-(1 << 20), os.SEEK_END)
+                h.update(fh.read())
+    return "file:" + h.hexdigest()[:24]
+
+
+# ------------------------------------------------------------------------------------------ the worker
+
+
+def compute_cell(shared: Mapping[str, Any], payload: CellPayload) -> dict[str, Any]:
+    """Worker side of one (cell, seed): fuse + evaluate on the shared input; optionally record the .rrd."""
+    from toolkit.pipeline import run_fuse
+
+    inp = shared[payload.input_group]
+    result = run_fuse(inp, payload.config)
+    if payload.record_path is not None:
+        from toolkit.record.rrd import write_rrd
+
+        write_rrd(Path(payload.record_path), result, True)
+    return {
+        "metrics": {k: _float(v) for k, v in result.metrics.items()},
+        "timings_s": {k: _float(v) for k, v in getattr(result, "timings_s", {}).items()},
+    }
+
+
+def _float(v: Any) -> float:
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def prepare_shared(input_path: Path | None, configs: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, str]]:
+    """One prepared input per distinct `[input]` section: (group id -> FuseInput, group id -> error).
+
+    A group whose input cannot be prepared (a ToolkitError) is reported, not raised, so it fails only
+    its own cells; when every group fails, the first error is raised (the whole sweep cannot run)."""
+    from toolkit.pipeline import prepare_input
+
+    shared: dict[str, Any] = {}
+    bad: dict[str, str] = {}
+    first: ToolkitError | None = None
+    for group, cfg in configs.items():
+        try:
+            shared[group] = prepare_input(input_path, cfg)
+        except ToolkitError as err:
+            bad[group] = f"{type(err).__name__}: {err}"
+            first = first or err
+    if first is not None and not shared:
+        raise first
+    return shared, bad
+
+
+def _input_group(config_dict: Mapping[str, Any]) -> str:
+    return hashlib.sha256(canonical_json(config_dict.get("input", {})).encode()).hexdigest()[:12]
+
+
+# ---------------------------------------------------------------------------------------------- sweep
+
+
+def default_out_dir(recipe: Recipe) -> Path:
+    return DEFAULT_OUTPUTS / recipe.name
+
+
+def check_out_dir(out_dir: Path, force: bool) -> None:
+    """Refuse a folder that holds something other than a sweep's outputs, unless `force`."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise OutputExistsError(f"{out_dir} exists and is not a folder; give another --out")
+    ours = (out_dir / MANIFEST).exists() or (out_dir / CELLS_DIR).is_dir()  # a finished or interrupted sweep
+    if out_dir.is_dir() and any(out_dir.iterdir()) and not ours and not force:
+        raise OutputExistsError(f"{out_dir} is not empty and holds no sweep outputs; pass --force or another --out")
+
+
+def run_sweep(
+    recipe: Recipe,
+    *,
+    seeds: int | None = None,
+    executor: str = "local",
+    workers: int | None = None,
+    scheduler: str | None = None,
+    out_dir: str | os.PathLike[str] | None = None,
+    input_path: str | os.PathLike[str] | None = None,
+    record: bool = False,
+    force: bool = False,
+    write: bool = True,
+    connect_timeout_s: float = 5.0,
+    on_message: Callable[[str], None] | None = None,
+    on_cell: Callable[[CellRun, int, int], None] | None = None,
+) -> SweepResult:
+    """Run every cell of `recipe` with `seeds` seeds (default: the recipe's), reusing cached cells.
+
+    `force` recomputes cached cells and allows a non-sweep --out folder. `write` writes the report
+    (results.csv, table.md, heatmaps, sweep.json) into `out_dir` at the end.
+    """
+    from toolkit.config import config_to_dict, set_dotted
+
+    t_start = time.perf_counter()
+    say = on_message or (lambda _m: None)
+    if executor not in EXECUTORS:
+        raise ExecutorError(f"unknown executor {executor!r}; use one of {', '.join(EXECUTORS)}")
+    if scheduler and executor != "dask":
+        raise ExecutorError("--scheduler needs --executor dask")
+    if workers is not None and workers < 1:
+        raise ExecutorError(f"--workers must be at least 1, got {workers}")
+    if executor == "dask":
+        require_dask()  # say how to install the extra before any work is done
+    out = Path(out_dir) if out_dir is not None else default_out_dir(recipe)
+    check_out_dir(out, force)
+    inp_path = Path(input_path) if input_path is not None else None
+    if inp_path is not None and not inp_path.exists():
+        raise InputError(f"input {inp_path} does not exist")
+    seed_list = derive_seeds(recipe.seed, seeds if seeds is not None else recipe.seeds)
+    input_id = input_identity(inp_path)
+    cache = CellCache(out / CELLS_DIR)
+
+    runs: dict[str, CellRun] = {}
+    order: list[str] = []
+    todo: list[Task] = []
+    group_configs: dict[str, Any] = {}
+    for cell in recipe.cells:
+        for seed in seed_list:
+            cfg = set_dotted(cell.config, "seed", seed)
+            cfg_dict = config_to_dict(cfg)
+            key = cell_key(cfg_dict, seed, input_id)
+            order.append(key)
+            rrd = out / "rrd" / f"cell{cell.index:03d}_seed{seed}.rrd" if record else None
+            hit = None if force else cache.get(key)
+            if hit is not None and (rrd is None or rrd.exists()):
+                runs[key] = CellRun(
+                    cell=cell,
+                    seed=seed,
+                    key=key,
+                    ok=True,
+                    cached=True,
+                    metrics=dict(hit.get("metrics", {})),
+                    timings_s=dict(hit.get("timings_s", {})),
+                    wall_s=float(hit.get("wall_s", 0.0)),
+                    rrd=rrd,
+                )
+                continue
+            group = _input_group(cfg_dict)
+            group_configs.setdefault(group, cfg)
+            payload = CellPayload(cell.index, seed, cfg, group, None if rrd is None else str(rrd))
+            todo.append(Task(key=key, payload=payload))
+            runs[key] = CellRun(cell=cell, seed=seed, key=key, ok=False, cached=False, rrd=rrd)
+
+    n_total = len(order)
+    n_cached = n_total - len(todo)
+    nc, ns = len(recipe.cells), len(seed_list)
+    say(f"{recipe.name}: {nc} cell{'s' * (nc != 1)} x {ns} seed{'s' * (ns != 1)} = {n_total} runs, {n_cached} cached")
+    done = [n_cached]
+    if on_cell is not None:
+        for key in order:
+            if runs[key].cached:
+                on_cell(runs[key], done[0], n_total)
+
+    prepare_s = 0.0
+    if todo:
+        if record:
+            (out / "rrd").mkdir(parents=True, exist_ok=True)
+        t0 = time.perf_counter()
+        shared, bad = prepare_shared(inp_path, group_configs)
+        prepare_s = time.perf_counter() - t0
+        say(f"input prepared in {prepare_s:.1f} s")
+        if bad:  # an [input] section that cannot be loaded fails its cells only
+            for task in [t for t in todo if t.payload.input_group in bad]:
+                run = runs[task.key]
+                run.error = bad[task.payload.input_group]
+                done[0] += 1
+                if on_cell is not None:
+                    on_cell(run, done[0], n_total)
+            todo_run = [t for t in todo if t.payload.input_group not in bad]
+        else:
+            todo_run = todo
+
+        def arrived(outcome: TaskOutcome) -> None:
+            run = runs[outcome.key]
+            run.wall_s = outcome.wall_s
+            run.worker = outcome.worker
+            if outcome.ok:
+                run.ok = True
+                run.metrics = dict(outcome.value["metrics"])
+                run.timings_s = dict(outcome.value.get("timings_s", {}))
+                cache.put(
+                    outcome.key,
+                    {
+                        "cell": run.cell.label,
+                        "seed": run.seed,
+                        "metrics": run.metrics,
+                        "timings_s": run.timings_s,
+                        "wall_s": run.wall_s,
+                    },
+                )
+            else:
+                run.error = outcome.error
+                run.traceback = outcome.traceback
+            done[0] += 1
+            if on_cell is not None:
+                on_cell(run, done[0], n_total)
+
+        run_tasks(
+            compute_cell,
+            shared,
+            todo_run,
+            executor=executor,
+            workers=workers,
+            scheduler=scheduler,
+            on_done=arrived,
+            connect_timeout_s=connect_timeout_s,
+            on_start=say,
+        )
+
+    all_runs = [runs[k] for k in order]
+    result = SweepResult(
+        recipe=recipe,
+        seeds=seed_list,
+        runs=all_runs,
+        out_dir=out,
+        executor=executor,
+        workers=workers,
+        computed=len(todo),
+        cached=n_cached,
+        failed=sum(1 for r in all_runs if not r.ok),
+        wall_s=time.perf_counter() - t_start,
+        prepare_s=prepare_s,
+    )
+    if write:
+        from toolkit.sweep.report import write_report
+
+        write_report(result)
+    return result
+
+
+def manifest(result: SweepResult) -> dict[str, Any]:
+    """What sweep.json records about a run (enough to know what produced the folder)."""
+    r = result.recipe
+    return {
+        "recipe": r.name,
+        "recipe_path": str(r.path) if r.path else None,
+        "description": r.description,
+        "cells": len(r.cells),
+        "swept_keys": list(r.swept_keys),
+        "seeds": result.seeds,
+        "executor": result.executor,
+        "workers": result.workers,
+        "computed": result.computed,
+        "cached": result.cached,
+        "failed": result.failed,
+        "wall_s": round(result.wall_s, 3),
+        "failures": [
+            {"cell": run.cell.label, "seed": run.seed, "error": run.error} for run in result.runs if not run.ok
+        ],
+        "recipe_text": r.source_text,
+    }
+
+
+def manifest_json(result: SweepResult) -> str:
+    return json.dumps(manifest(result), indent=1, default=str)
