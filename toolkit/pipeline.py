@@ -415,9 +415,13 @@ def filter_threads() -> int:
     return max(1, min(3, os.cpu_count() or 1))
 
 
-def run_nodes(jobs: dict[str, Callable[[], NodeRun]]) -> tuple[dict[str, NodeRun], dict[str, float]]:
+def run_nodes(
+    jobs: dict[str, Callable[[], NodeRun]], first: tuple[str, ...] = ()
+) -> tuple[dict[str, NodeRun], dict[str, float]]:
     """Run independent EKF nodes (node 1, node 2, the baseline), concurrently where the compiled kernel
-    releases the GIL; returns their results and each one's own wall time. Results do not depend on it."""
+    releases the GIL; returns their results (in the order of `jobs`) and each one's own wall time. The jobs
+    named in `first` start first (the longest ones: fewer threads than jobs finish sooner so). Results do
+    not depend on either."""
     from concurrent.futures import ThreadPoolExecutor
 
     def timed(fn: Callable[[], NodeRun]) -> tuple[NodeRun, float]:
@@ -429,9 +433,10 @@ def run_nodes(jobs: dict[str, Callable[[], NodeRun]]) -> tuple[dict[str, NodeRun
     if n <= 1:
         done = {k: timed(fn) for k, fn in jobs.items()}
     else:
+        start = [k for k in first if k in jobs] + [k for k in jobs if k not in first]
         with ThreadPoolExecutor(max_workers=n) as pool:
-            futures = {k: pool.submit(timed, fn) for k, fn in jobs.items()}
-        done = {k: f.result() for k, f in futures.items()}
+            futures = {k: pool.submit(timed, jobs[k]) for k in start}
+        done = {k: futures[k].result() for k in jobs}
     return {k: v[0] for k, v in done.items()}, {k: v[1] for k, v in done.items()}
 
 
@@ -530,7 +535,7 @@ def run_fuse(inp: FuseInput, config: FuseConfig, progress: Progress = _noop) -> 
     }
     if perceived is not None:
         jobs["node2"] = lambda: run_node2(config, noisy_dec, noisy_local, p_wl, q_wl, perceived)
-    runs, node_s = run_nodes(jobs)
+    runs, node_s = run_nodes(jobs, first=("node2", "baseline"))  # node 1 has the fewest inputs
     node1, base, node2 = runs["node1"], runs["baseline"], runs.get("node2")
     lap("filter")
     timings.update(node_s)
@@ -640,8 +645,9 @@ def write_outputs(
     force: bool = False,
     progress: Progress = _noop,
 ) -> list[Path]:
-    """Write the .rrd and MCAP recordings (at the same time: both spend most of their time in native code
-    that releases the GIL) and the resolved configuration next to each; returns the paths written.
+    """Write the .rrd and MCAP recordings (at the same time: the .rrd in a forked child process where that is
+    safe, see `_can_fork_writer`, else in threads) and the resolved configuration next to each; returns the
+    paths written.
 
     Each file is written atomically; when one recording fails, the other one of this call is removed too,
     so a failed run leaves no output behind."""
@@ -677,15 +683,94 @@ def write_outputs(
         return []
     progress("record")
     t0 = time.perf_counter()
-    with ThreadPoolExecutor(max_workers=len(jobs)) as pool:
-        futures = [(pool.submit(fn), p) for fn, p in jobs]
-    errors = [f.exception() for f, _p in futures if f.exception() is not None]
+    if len(jobs) == 2 and _can_fork_writer():
+        # the two writers hold the GIL most of the time (rerun's Python layer and imports; numpy copies):
+        # threads would take turns; a forked child writes the .rrd on the other core while this process
+        # writes the MCAP
+        errors = _run_forked_and_here(do_rrd, do_mcap, result)
+        futures = [(e, p) for e, (_fn, p) in zip(errors, jobs, strict=True)]
+    else:
+        with ThreadPoolExecutor(max_workers=len(jobs)) as pool:
+            done = [(pool.submit(fn), p) for fn, p in jobs]
+        futures = [(f.exception(), p) for f, p in done]
+    errors = [e for e, _p in futures if e is not None]
     if errors:
-        for f, p in futures:
-            if f.exception() is None and p.exists():
+        for e, p in futures:
+            if e is None and p.exists():
                 p.unlink()  # its sibling failed: leave nothing of this run behind
         raise errors[0]
     for p in configs:
         write_config_toml(p, config, force=force)
     result.timings_s["record"] = time.perf_counter() - t0
     return [*outputs, *configs]
+
+
+def _can_fork_writer() -> bool:
+    """A forked .rrd writer is safe here: POSIX fork, 2+ cores, rerun not loaded in this process yet, no other
+    Python thread, and no native thread of a runtime that names its threads (tokio, jemalloc, ...: a child
+    forked beside running threads can inherit their locks held; OpenBLAS's unnamed workers have fork
+    handlers). `toolkit fuse` passes at this point; a host process that recorded before (a test runner) gets
+    the threaded writers. $TOOLKIT_RECORD_FORK=0 turns it off."""
+    import sys
+    import threading
+
+    if not hasattr(os, "fork") or (os.cpu_count() or 1) < 2 or os.environ.get("TOOLKIT_RECORD_FORK", "1") == "0":
+        return False
+    if "rerun" in sys.modules or threading.active_count() > 1:
+        return False
+    try:
+        tasks = Path("/proc/self/task")
+        names = {(tasks / t / "comm").read_text().strip() for t in os.listdir(tasks)}
+        return len(names) == 1  # every thread still carries the process's name
+    except OSError:
+        return False
+
+
+def _run_forked_and_here(
+    in_child: Callable[[], None], here: Callable[[], None], result: FuseResult
+) -> list[BaseException | None]:
+    """Run `in_child` in a forked child process and `here` in this one at the same time; returns each one's
+    exception (None on success). The child reports its outcome and its `record_*` timings through a pipe."""
+    import pickle
+    import sys
+
+    from toolkit.errors import ToolkitError
+
+    sys.stdout.flush()
+    sys.stderr.flush()
+    r_fd, w_fd = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: write, report, leave without running the parent's exit handlers
+        code = 0
+        try:
+            os.close(r_fd)
+            try:
+                in_child()
+                msg: tuple = (None, {k: v for k, v in result.timings_s.items() if k.startswith("record_")})
+            except BaseException as err:  # handed to the parent, which raises it
+                try:
+                    pickle.loads(pickle.dumps(err))  # the parent must be able to rebuild it
+                    msg = (err, {})
+                except Exception:
+                    msg = (ToolkitError(f"{type(err).__name__}: {err}"), {})
+            with os.fdopen(w_fd, "wb") as fh:
+                pickle.dump(msg, fh)
+        except BaseException:  # whatever happens, the child must not return into the caller
+            code = 1
+        finally:
+            os._exit(code)
+    os.close(w_fd)
+    here_err: BaseException | None = None
+    try:
+        here()
+    except BaseException as err:  # raised by the caller once the child is done
+        here_err = err
+    with os.fdopen(r_fd, "rb") as fh:
+        raw = fh.read()
+    _, status = os.waitpid(pid, 0)
+    try:
+        child_err, timings = pickle.loads(raw)
+        result.timings_s.update(timings)
+    except Exception:
+        child_err = ToolkitError(f"the .rrd writer process ended without a report (status {status})")
+    return [child_err, here_err]

@@ -75,13 +75,19 @@ def _quad_form(cov: np.ndarray, err: np.ndarray) -> np.ndarray:
     return out
 
 
-def _bounds(mean_dof: int, n: int, confidence: float) -> tuple[float, float]:
-    from scipy.stats import chi2
+def chi2_ppf(p, dof) -> np.ndarray:
+    """Quantiles of the chi-square distribution: scipy.stats.chi2.ppf's own formula, 2 * gammaincinv(dof / 2, p),
+    bit for bit, without importing scipy.stats (about 0.5-1 s in a fresh process)."""
+    from scipy.special import gammaincinv
 
+    return 2.0 * gammaincinv(np.asarray(dof, dtype=np.float64) / 2.0, np.asarray(p, dtype=np.float64))
+
+
+def _bounds(mean_dof: int, n: int, confidence: float) -> tuple[float, float]:
     a = 1.0 - confidence
     if n == 0:
         return (float("nan"), float("nan"))
-    lo, hi = chi2.ppf([a / 2, 1 - a / 2], n * mean_dof) / n
+    lo, hi = chi2_ppf(np.array([a / 2, 1 - a / 2]), n * mean_dof) / n
     return float(lo), float(hi)
 
 
@@ -96,8 +102,6 @@ def nees(
     confidence: float = 0.95,
 ) -> Nees | None:
     """NEES series and mean bounds; None when no pose has a usable covariance."""
-    from scipy.stats import chi2
-
     e_p = est_p - gt_p
     e_r = geo.wrap_angle(geo.rpy_from_quat(est_q) - geo.rpy_from_quat(gt_q))
     pos = _quad_form(est_cov[:, :3, :3], e_p)
@@ -109,7 +113,7 @@ def nees(
     n_pos, n_pose = int(ok_pos.sum()), int(ok_pose.sum())
     pos_mean = float(pos[ok_pos].mean())
     pose_mean = float(pose[ok_pose].mean()) if n_pose else float("nan")
-    q3, q6 = chi2.ppf(0.95, 3), chi2.ppf(0.95, 6)
+    q3, q6 = float(chi2_ppf(0.95, 3)), float(chi2_ppf(0.95, 6))
     return Nees(
         t_ns=np.asarray(t_ns),
         pos=pos,

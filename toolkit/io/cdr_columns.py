@@ -142,6 +142,36 @@ def new_records(msgtype: str, n: int, strings: dict[str, str], ros1: bool = Fals
     return rec, lay
 
 
+def new_messages(
+    msgtype: str, n: int, strings: dict[str, str], buffer: np.ndarray | None = None
+) -> tuple[np.ndarray, Layout]:
+    """Like `new_records` (ROS 2), but each record starts with the CDR encapsulation header (field `cdr_header`),
+    so the records' raw bytes are the serialized messages back to back: `rec.view(np.uint8)`, no copy.
+
+    `buffer`: a zeroed uint8 array of n * (4 + itemsize) bytes to build them in (e.g. a slice of one buffer for
+    every topic of a file), else a new one."""
+    lay = build_layout(msgtype, strings, False)
+    pre = len(lay.prefix)
+    fields = lay.dtype.fields
+    names = ["cdr_header", *lay.dtype.names]
+    formats = [("u1", (pre,)), *(fields[k][0] for k in lay.dtype.names)]
+    offsets = [0, *(fields[k][1] + pre for k in lay.dtype.names)]
+    dtype = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": pre + lay.dtype.itemsize})
+    if buffer is None:
+        buffer = np.zeros(n * dtype.itemsize, dtype=np.uint8)
+    if buffer.dtype != np.uint8 or buffer.shape != (n * dtype.itemsize,):
+        raise ValueError(f"buffer: need {n * dtype.itemsize} uint8, got {buffer.shape} {buffer.dtype}")
+    rec = buffer.view(dtype)
+    rec["cdr_header"] = np.frombuffer(lay.prefix, dtype=np.uint8)
+    for name, (_off, stored) in lay.strings.items():
+        rec[f"{name}_len"] = stored
+        if stored:
+            rec[name] = strings.get(name, "").encode()
+    if "n_transforms" in lay.dtype.names:
+        rec["n_transforms"] = 1
+    return rec, lay
+
+
 def set_stamps(rec: np.ndarray, t_ns: np.ndarray) -> None:
     """Header stamps (sec, nanosec) from int64 ns."""
     t = np.asarray(t_ns, dtype=np.int64)

@@ -239,21 +239,24 @@ class BatchChunker:
             return
         import zlib
 
-        shift = np.cumsum([0] + [len(p[0]) for p in self._parts[:-1]])
-        recs = np.concatenate([p[0] for p in self._parts])
-        starts = np.concatenate([p[1] + s for p, s in zip(self._parts, shift, strict=True)])
-        ch = np.concatenate([p[2] for p in self._parts])
-        t = np.concatenate([p[3] for p in self._parts])
+        if len(self._parts) == 1:  # the usual case (one batch a chunk): no concatenation copies
+            recs, starts, ch, t = self._parts[0]
+        else:
+            shift = np.cumsum([0] + [len(p[0]) for p in self._parts[:-1]])
+            recs = np.concatenate([p[0] for p in self._parts])
+            starts = np.concatenate([p[1] + s for p, s in zip(self._parts, shift, strict=True)])
+            ch = np.concatenate([p[2] for p in self._parts])
+            t = np.concatenate([p[3] for p in self._parts])
         self._parts, self._size = [], 0
-        raw = recs.tobytes()
-        crc = zlib.crc32(raw)
+        raw = np.ascontiguousarray(recs, dtype=np.uint8)  # zstd and crc32 read its buffer: no bytes copy
         if self._pool is None:
             from concurrent.futures import ThreadPoolExecutor
 
             self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mcap-zstd")
-        future = self._pool.submit(self._zstd.compress, raw)
+        # checksum and compression in the worker (both release the GIL)
+        future = self._pool.submit(lambda: (self._zstd.compress(raw), zlib.crc32(raw)))
         self._drain()
-        self._job = (future, len(raw), crc, starts, ch, t)
+        self._job = (future, len(raw), starts, ch, t)
 
     def close(self) -> None:
         """Write everything still buffered or being compressed."""
@@ -269,8 +272,9 @@ class BatchChunker:
     def _drain(self) -> None:
         if self._job is not None:
             job, self._job = self._job, None
-            future, raw_len, crc, starts, ch, t = job
-            self._write_chunk(future.result(), raw_len, crc, starts, ch, t)
+            future, raw_len, starts, ch, t = job
+            comp, crc = future.result()
+            self._write_chunk(comp, raw_len, crc, starts, ch, t)
 
     def _write_chunk(self, comp: bytes, raw_len: int, crc: int, starts, ch, t) -> None:
         import struct

@@ -57,11 +57,13 @@ def flat_config(config: dict, prefix: str = "") -> dict[str, str]:
     return out
 
 
-def _pose_records(msgtype: str, traj: Trajectory, frame: str, child: str = "") -> tuple[np.ndarray, cc.Layout]:
-    strings = {"frame_id": frame}
-    if msgtype == ODOMETRY:
-        strings["child_frame_id"] = child
-    rec, lay = cc.new_records(msgtype, len(traj), strings)
+def _strings(msgtype: str, frame: str, child: str = "") -> dict[str, str]:
+    if msgtype in (ODOMETRY, TF):
+        return {"frame_id": frame, "child_frame_id": child}
+    return {"frame_id": frame}
+
+
+def _fill_pose(rec: np.ndarray, msgtype: str, traj: Trajectory) -> None:
     cc.set_stamps(rec, traj.t_ns)
     for i, k in enumerate(("px", "py", "pz")):
         rec[k] = traj.p[:, i]
@@ -69,11 +71,10 @@ def _pose_records(msgtype: str, traj: Trajectory, frame: str, child: str = "") -
         rec[k] = traj.q[:, i]
     if msgtype != POSE_STAMPED and traj.cov is not None:
         rec["pose_cov"] = traj.cov.reshape(-1, 36)
-    return rec, lay
 
 
-def _odometry_records(traj: Trajectory) -> tuple[np.ndarray, cc.Layout]:
-    rec, lay = _pose_records(ODOMETRY, traj, traj.frame or "map", traj.child_frame or "base_link")
+def _fill_odometry(rec: np.ndarray, traj: Trajectory) -> None:
+    _fill_pose(rec, ODOMETRY, traj)
     twist = traj.meta.get("twist")
     if twist is not None:
         for i, k in enumerate(("vx", "vy", "vz", "wx", "wy", "wz")):
@@ -81,17 +82,14 @@ def _odometry_records(traj: Trajectory) -> tuple[np.ndarray, cc.Layout]:
     tcov = traj.meta.get("twist_cov")
     if tcov is not None:
         rec["twist_cov"] = np.asarray(tcov).reshape(-1, 36)
-    return rec, lay
 
 
-def _tf_records(t_ns: np.ndarray, p: np.ndarray, q: np.ndarray, parent: str, child: str):
-    rec, lay = cc.new_records(TF, len(t_ns), {"frame_id": parent, "child_frame_id": child})
+def _fill_tf(rec: np.ndarray, t_ns: np.ndarray, p: np.ndarray, q: np.ndarray) -> None:
     cc.set_stamps(rec, t_ns)
     for i, k in enumerate(("tx", "ty", "tz")):
         rec[k] = p[:, i]
     for i, k in enumerate(("qx", "qy", "qz", "qw")):
         rec[k] = q[:, i]
-    return rec, lay
 
 
 def tf_series(result: FuseResult) -> list[tuple[str, str, np.ndarray, np.ndarray, np.ndarray]]:
@@ -113,13 +111,24 @@ def tf_series(result: FuseResult) -> list[tuple[str, str, np.ndarray, np.ndarray
     return out
 
 
-def _rows(rec: np.ndarray, lay: cc.Layout) -> np.ndarray:
-    """(n, prefix + itemsize) uint8: each record's serialized bytes, CDR header included."""
-    n, size = len(rec), lay.dtype.itemsize
-    out = np.empty((n, len(lay.prefix) + size), dtype=np.uint8)
-    out[:, : len(lay.prefix)] = np.frombuffer(lay.prefix, dtype=np.uint8)
-    out[:, len(lay.prefix) :] = np.ascontiguousarray(rec).view(np.uint8).reshape(n, size)
-    return out
+def _message_plan(result: FuseResult) -> list[tuple[str, str, np.ndarray, dict[str, str], Any]]:
+    """(topic, msgtype, t_ns, string fields, fill(rec)) of every topic of the file, in file order."""
+    plan: list[tuple[str, str, np.ndarray, dict[str, str], Any]] = []
+    for name, traj in result.streams.items():
+        if len(traj) == 0:
+            continue
+        frame = traj.frame or "map"
+        if name in FUSED:
+            strings = _strings(ODOMETRY, frame, traj.child_frame or "base_link")
+            plan.append((topic_of(name), ODOMETRY, traj.t_ns, strings, lambda r, tr=traj: _fill_odometry(r, tr)))
+        else:
+            msgtype = POSE_STAMPED if name in TRUTH else POSE_COV
+            fill = lambda r, tr=traj, mt=msgtype: _fill_pose(r, mt, tr)  # noqa: E731
+            plan.append((topic_of(name), msgtype, traj.t_ns, _strings(msgtype, frame), fill))
+    for parent, child, t, p, q in tf_series(result):
+        fill = lambda r, t=t, p=p, q=q: _fill_tf(r, t, p, q)  # noqa: E731
+        plan.append(("/tf", TF, t, _strings(TF, parent, child), fill))
+    return plan
 
 
 def write_fuse_mcap(path: Path | str, result: FuseResult, force: bool = True, chunk_bytes: int = 4 << 20) -> Path:
@@ -130,31 +139,26 @@ def write_fuse_mcap(path: Path | str, result: FuseResult, force: bool = True, ch
     check_writable(target, force)
     if not result.streams:
         raise InputError("nothing to record: the fuse result holds no stream")
-    batches: list[tuple[str, str, np.ndarray, np.ndarray]] = []  # topic, type, t_ns, (n, L) bytes
-    for name, traj in result.streams.items():
-        if len(traj) == 0:
-            continue
-        if name in FUSED:
-            rec, lay = _odometry_records(traj)
-            msgtype = ODOMETRY
-        elif name in TRUTH:
-            rec, lay = _pose_records(POSE_STAMPED, traj, traj.frame or "map")
-            msgtype = POSE_STAMPED
-        else:
-            rec, lay = _pose_records(POSE_COV, traj, traj.frame or "map")
-            msgtype = POSE_COV
-        batches.append((topic_of(name), msgtype, traj.t_ns, _rows(rec, lay)))
-    for parent, child, t, p, q in tf_series(result):
-        rec, lay = _tf_records(t, p, q, parent, child)
-        batches.append(("/tf", TF, t, _rows(rec, lay)))
+    plan = _message_plan(result)
+    # every message of the file serialized into one zeroed buffer, topic after topic (each topic's records are
+    # fixed-size rows: CDR header + fields), so the chunks below are cut out of it without further copies
+    widths = [len(cc.CDR_LE_HEADER) + cc.build_layout(mt, st).dtype.itemsize for _tp, mt, _t, st, _f in plan]
+    counts = [len(t) for _tp, _mt, t, _st, _f in plan]
+    sizes = np.array(widths, dtype=np.int64) * np.array(counts, dtype=np.int64)
+    base = np.zeros(len(plan) + 1, dtype=np.int64)
+    np.cumsum(sizes, out=base[1:])
+    data = np.zeros(int(base[-1]), dtype=np.uint8)
+    for i, (_tp, mt, _t, st, fill) in enumerate(plan):
+        rec, _lay = cc.new_messages(mt, counts[i], st, data[base[i] : base[i + 1]])
+        fill(rec)
+    lengths = np.repeat(np.array(widths, dtype=np.int64), counts)
+    offsets = np.concatenate(
+        [base[i] + np.arange(n, dtype=np.int64) * w for i, (w, n) in enumerate(zip(widths, counts, strict=True))]
+    )
+    t_all = np.concatenate([t for _tp, _mt, t, _st, _f in plan]).astype(np.int64, copy=False)
     with McapWriter(target, force=force, profile="ros2", batched=True, chunk_size=chunk_bytes) as w:
-        cids = np.array([w.channel_id(topic, msgtype) for topic, msgtype, _t, _d in batches], dtype=np.int64)
-        data = np.concatenate([b[3].reshape(-1) for b in batches])
-        lengths = np.concatenate([np.full(len(b[2]), b[3].shape[1], dtype=np.int64) for b in batches])
-        offsets = np.zeros(len(lengths), dtype=np.int64)
-        np.cumsum(lengths[:-1], out=offsets[1:])
-        t_all = np.concatenate([b[2] for b in batches])
-        ch = np.concatenate([np.full(len(b[2]), cids[i]) for i, b in enumerate(batches)])
+        cids = np.array([w.channel_id(tp, mt) for tp, mt, _t, _st, _f in plan], dtype=np.int64)
+        ch = np.repeat(cids, counts)
         # messages in log-time order across topics (what players and Foxglove expect), ~chunk_bytes a chunk
         order = np.argsort(t_all, kind="stable")
         cum = np.cumsum(lengths[order])
