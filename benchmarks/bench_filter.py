@@ -10,7 +10,10 @@ Run: python benchmarks/bench_filter.py [--steps 200000] [--filterpy-steps 5000] 
 2. `toolkit localize` over a generated 200 Hz odometry + 200 Hz IMU ROS 1 bag (odom0: vx, vy, vyaw;
    imu0: yaw, vyaw, ax with gravity removal; timer mode at 30 Hz): wall time in-process
    (read, filter, write) and as a subprocess (with interpreter start-up), as speed-up over real time.
-Times: wall (perf_counter) and CPU (process_time), since the machine may be shared.
+Times: wall (perf_counter) and CPU (process_time), since the machine may be shared; every timed run is
+repeated (--repeat, default 3) and the fastest kept, for both sides alike, because interference from
+other processes only ever adds time. `toolkit localize` is also broken down into its stages (read,
+prepare, filter, write) and the first call's cost in a fresh interpreter (numba cache loads) is shown.
 """
 
 from __future__ import annotations
@@ -125,16 +128,21 @@ def run_filterpy(z: np.ndarray, c: np.ndarray):
     return out, time.perf_counter() - w0, time.process_time() - c0
 
 
-def bench_kernel(steps: int, fp_steps: int) -> None:
+def best(runs: list[tuple]) -> tuple:
+    """(output of the first run, fastest wall, fastest cpu) over repeated runs."""
+    return runs[0][0], min(r[1] for r in runs), min(r[2] for r in runs)
+
+
+def bench_kernel(steps: int, fp_steps: int, repeat: int = 3) -> None:
     z, c = make_poses(steps)
     run_ours(z[:1000], c, True)  # load / compile
     ours_fp, _, _ = run_ours(z[:fp_steps], c, True)
-    theirs, fw, fc = run_filterpy(z[:fp_steps], c)
+    theirs, fw, fc = best([run_filterpy(z[:fp_steps], c) for _ in range(repeat)])
     diff = np.max(np.abs(ours_fp.state - theirs))
     assert ours_fp.state.shape == theirs.shape
     assert diff < 1e-9, f"estimates differ by {diff}"
-    _, ow, oc = run_ours(z, c, False)
-    _, opw, opc = run_ours(z, c, True)
+    _, ow, oc = best([run_ours(z, c, False) for _ in range(repeat)])
+    _, opw, opc = best([run_ours(z, c, True) for _ in range(repeat)])
     fps_w, fps_c = (fp_steps - 1) / fw, (fp_steps - 1) / fc
     o_w, o_c = steps / ow, steps / oc
     print(f"predict+correct, 15 states, 6-DoF poses at 200 Hz (estimates equal to filterpy within {diff:.1e})")
@@ -216,7 +224,7 @@ PARAMS = """ekf_filter_node:
 """
 
 
-def bench_localize(seconds: float) -> None:
+def bench_localize(seconds: float, repeat: int = 3) -> None:
     from toolkit.filter.localize import localize
     from toolkit.filter.params import parse_params, select_node
 
@@ -231,16 +239,30 @@ def bench_localize(seconds: float) -> None:
         t0 = time.perf_counter()
         write_bag(d / "in.bag", seconds)
         gen = time.perf_counter() - t0
-        w0, c0 = time.perf_counter(), time.process_time()
-        summ = localize(d / "in.bag", cfg, d / "out.mcap", force=True)
-        wall, cpu = time.perf_counter() - w0, time.process_time() - c0
-        w1 = time.perf_counter()
-        subprocess.run(
-            [sys.executable, "-m", "toolkit", "localize", str(d / "in.bag"), "--params", str(d / "ekf.yaml"),
-             "-o", str(d / "out2.mcap"), "--force"],
-            check=True, capture_output=True,
-        )  # fmt: skip
-        sub = time.perf_counter() - w1
+        wall = cpu = sub = float("inf")
+        stages: dict[str, float] = {}
+        for _ in range(repeat):
+            st: dict[str, float] = {}
+            w0, c0 = time.perf_counter(), time.process_time()
+            summ = localize(d / "in.bag", cfg, d / "out.mcap", force=True, timings=st)
+            w, c = time.perf_counter() - w0, time.process_time() - c0
+            if w < wall:
+                wall, stages = w, st
+            cpu = min(cpu, c)
+        for _ in range(repeat):
+            w1 = time.perf_counter()
+            subprocess.run(
+                [sys.executable, "-m", "toolkit", "localize", str(d / "in.bag"), "--params", str(d / "ekf.yaml"),
+                 "-o", str(d / "out2.mcap"), "--force"],
+                check=True, capture_output=True,
+            )  # fmt: skip
+            sub = min(sub, time.perf_counter() - w1)
+        first = subprocess.run(
+            [sys.executable, "-c", FIRST_CALL, str(d / "warm.bag"), str(d / "ekf.yaml"), str(d / "first.mcap")],
+            check=True,
+            capture_output=True,
+            text=True,
+        ).stdout.split()
         dur = summ.input_duration_s
         print(
             f"toolkit localize, 200 Hz odometry + 200 Hz IMU, {dur:.0f} s "
@@ -250,8 +272,27 @@ def bench_localize(seconds: float) -> None:
             f"  in-process        {wall:8.3f} s wall ({dur / wall:8,.0f}x real time)  "
             f"{cpu:8.3f} s cpu ({dur / cpu:8,.0f}x)"
         )
+        print("  stages (fastest run): " + ", ".join(f"{k} {v:.3f} s" for k, v in stages.items()))
         print(f"  subprocess (CLI)  {sub:8.3f} s wall ({dur / sub:8,.0f}x real time, with interpreter start-up)")
+        print(
+            f"  fresh interpreter: imports {float(first[0]):.3f} s, first localize of a 2 s bag "
+            f"{float(first[1]):.3f} s (numba cache loads), second {float(first[2]):.3f} s"
+        )
         print(f"  {len(summ.result.state)} states published; fused {summ.result.fused}")
+
+
+FIRST_CALL = """
+import sys, time
+t0 = time.perf_counter()
+from toolkit.filter.localize import localize
+from toolkit.filter.params import load_params, parse_params
+t1 = time.perf_counter()
+cfg, _ = parse_params(load_params(sys.argv[2]))
+localize(sys.argv[1], cfg, sys.argv[3], force=True)
+t2 = time.perf_counter()
+localize(sys.argv[1], cfg, sys.argv[3], force=True)
+print(t1 - t0, t2 - t1, time.perf_counter() - t2)
+"""
 
 
 def main() -> None:
@@ -259,9 +300,10 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=200_000)
     ap.add_argument("--filterpy-steps", type=int, default=5_000)
     ap.add_argument("--localize-seconds", type=float, default=300.0)
+    ap.add_argument("--repeat", type=int, default=3)
     a = ap.parse_args()
-    bench_kernel(a.steps, a.filterpy_steps)
-    bench_localize(a.localize_seconds)
+    bench_kernel(a.steps, a.filterpy_steps, a.repeat)
+    bench_localize(a.localize_seconds, a.repeat)
 
 
 if __name__ == "__main__":

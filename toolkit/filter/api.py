@@ -15,6 +15,7 @@ NAME_acceleration for IMUs.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -272,8 +273,17 @@ def make_schedule(config: EkfConfig, packed: Packed) -> node.Schedule:
     )
 
 
-def run_ekf(config: EkfConfig, inputs: dict[str, Trajectory | TwistSeries | ImuSeries | OdometrySeries]) -> EkfResult:
-    """Run one EKF node over the inputs (keyed by SensorConfig.name); see the module docstring."""
+def run_ekf(
+    config: EkfConfig,
+    inputs: dict[str, Trajectory | TwistSeries | ImuSeries | OdometrySeries],
+    timings: dict[str, float] | None = None,
+) -> EkfResult:
+    """Run one EKF node over the inputs (keyed by SensorConfig.name); see the module docstring.
+
+    `timings`, when given, receives the wall seconds of "prepare" (sensor preprocessing, packing,
+    scheduling) and "filter" (the compiled run and the result's assembly).
+    """
+    t0 = time.perf_counter()
     frames = Frames(
         world=config.world,
         base_link=config.base_link_frame,
@@ -288,6 +298,7 @@ def run_ekf(config: EkfConfig, inputs: dict[str, Trajectory | TwistSeries | ImuS
     streams = build_streams(config.sensors, inputs, frames)
     packed = pack_streams(streams)
     schedule = make_schedule(config, packed)
+    t1 = time.perf_counter()
     out = node.execute(
         schedule,
         packed.t_ns,
@@ -309,7 +320,11 @@ def run_ekf(config: EkfConfig, inputs: dict[str, Trajectory | TwistSeries | ImuS
         config.gravitational_acceleration,
         config.jacobian == "ros",
     )
-    return _result(config, streams, packed, out)
+    result = _result(config, streams, packed, out)
+    if timings is not None:
+        timings["prepare"] = timings.get("prepare", 0.0) + t1 - t0
+        timings["filter"] = timings.get("filter", 0.0) + time.perf_counter() - t1
+    return result
 
 
 def _result(config: EkfConfig, streams: list[Stream], packed: Packed, out: node.NodeOutput) -> EkfResult:
@@ -331,18 +346,25 @@ def _result(config: EkfConfig, streams: list[Stream], packed: Packed, out: node.
     old: dict[str, int] = {}
     ignored: dict[str, int] = {}
     unprocessed: dict[str, int] = {}
+    ends = np.cumsum([len(s) for s in streams])  # pack_streams lays the streams out one after another
     for i, s in enumerate(streams):
-        sel = packed.stream == i
+        sel = slice(int(ends[i]) - len(s), int(ends[i]))
         status = out.status[sel]
-        order = np.argsort(packed.t_ns[sel], kind="stable")
+        t = packed.t_ns[sel]
+        if len(t) < 2 or bool(np.all(t[1:] >= t[:-1])):  # already in stamp order: a stable sort keeps it
+            t_sorted, innov, nis, gated = t.copy(), out.innovation[sel], out.nis[sel].copy(), status == K.ST_GATED
+        else:
+            order = np.argsort(t, kind="stable")
+            t_sorted, innov, nis = t[order], out.innovation[sel][order], out.nis[sel][order]
+            gated = (status == K.ST_GATED)[order]
         cols = np.flatnonzero(s.mask.any(axis=0)) if len(s) else np.zeros(0, int)
         diagnostics[s.name] = SensorDiagnostics(
             name=s.name,
-            t_ns=packed.t_ns[sel][order],
+            t_ns=t_sorted,
             labels=tuple(K.STATE_NAMES[c] for c in cols),
-            innovation=out.innovation[sel][order][:, cols],
-            nis=out.nis[sel][order],
-            gated=(status == K.ST_GATED)[order],
+            innovation=innov[:, cols],
+            nis=nis,
+            gated=gated,
         )
         fused[s.name] = int(np.isin(status, (K.ST_FUSED, K.ST_INIT)).sum())
         rejected[s.name] = int((status == K.ST_GATED).sum())

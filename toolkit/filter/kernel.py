@@ -4,15 +4,19 @@ State order (robot_localization's `StateMembers`): x, y, z, roll, pitch, yaw (wo
 vx, vy, vz, vroll, vpitch, vyaw (body frame), ax, ay, az (body frame).
 
 Everything here is numba-compiled (cache=True, no fastmath) and allocation-free in the per-measurement
-path: callers hand in preallocated work arrays (`make_work`). `run_ops` executes a whole schedule of
+path: callers hand in preallocated work arrays (`make_work`). `run_ops_flat` executes a whole schedule of
 operations (process a measurement, predict to a time, save/restore a history state, publish) in one
-compiled call, so Python is never entered per message.
+compiled call over flat measurement arrays (`flatten_streams`), so Python is never entered per message.
+Inside, the covariance is kept padded to 16x16 and the O(n^2 k) algebra runs as 16-lane vector row
+combinations (toolkit.filter.simd), bit-identical to the plain scalar loops.
 """
 
 from __future__ import annotations
 
 import numpy as np
 from numba import njit
+
+from toolkit.filter.simd import comb16, comb16x4
 
 STATE_SIZE = 15
 X, Y, Z, ROLL, PITCH, YAW, VX, VY, VZ, VROLL, VPITCH, VYAW, AX, AY, AZ = range(15)
@@ -237,16 +241,48 @@ def _jacobian(
 
 
 def typed_lists(*arrays_per_stream: list[np.ndarray]) -> tuple:
-    """numba typed Lists of per-stream arrays, the form run_ops takes its measurement data in."""
-    from numba.typed import List
+    """The per-stream arrays as plain lists, the form `run_ops` takes its measurement data in.
 
-    out = []
-    for arrays in arrays_per_stream:
-        lst = List()
-        for a in arrays:
-            lst.append(a)
-        out.append(lst)
-    return tuple(out)
+    (Kept for callers of the former numba-typed-List interface; run_ops now concatenates the streams
+    into flat arrays, which avoids numba.typed's uncached compilation at every process start.)
+    """
+    return tuple(list(arrays) for arrays in arrays_per_stream)
+
+
+# --------------------------------------------------------------------------- padded work storage
+#
+# Inside the compiled loop the covariance lives in a 16x16 array (row/column 15 zero) and every work
+# matrix has 16 columns, so the O(n^2 k) algebra runs as 16-lane row combinations (simd.comb16: two
+# 8-wide vector accumulators). Every entry is computed by the same IEEE operations in the same order as
+# the textbook scalar loops, so results are bit-identical to them.
+
+W = 16  # padded row length
+WK_A = 0  # A (transfer function), 15x15 used
+WK_J = 1  # J (Jacobian), 15x15 used
+WK_JP = 2  # predict: J P
+WK_T = 3  # predict: (J P)^T
+WK_U = 4  # predict: row j = column j of (J P) J^T
+WK_HP = 5  # correct: H P (k x 16): the measured rows of P
+WK_S = 6  # S = H P H^T + R, destroyed by the inversion
+WK_RS = 7  # S kept
+WK_SI = 8  # S^-1
+WK_KT = 9  # K^T (k x 16)
+WK_DT = 10  # D^T = (P H^T - K S)^T (k x 16)
+WK_JC = 11  # row i: J's structural nonzeros of row i, in JAC_PATTERN order
+WK_C = 12  # coefficient scratch rows
+WK_C2 = 13  # coefficient scratch rows
+WK_Z = 14  # zeros
+N_WORK = 15
+IM_PAT = 0  # int planes: row i = JAC_PATTERN's columns of row i
+IM_SEQ = 1  # row 0 = 0, 1, 2, ...
+IM_IDX = 2  # row 0 = the measured state indices
+N_IWORK = 3
+
+
+@njit(cache=True, inline="always")
+def _o(plane: int, row: int) -> int:
+    """Flat element offset of row `row` of work plane `plane`."""
+    return (plane * W + row) * W
 
 
 def make_work() -> tuple[np.ndarray, ...]:
@@ -255,19 +291,75 @@ def make_work() -> tuple[np.ndarray, ...]:
 
 
 @njit(cache=True)
-def _new_work() -> tuple[np.ndarray, ...]:
+def _new_work() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    mats = np.zeros((N_WORK, W, W))
+    for i in range(STATE_SIZE):
+        mats[WK_A, i, i] = 1.0
+    imats = np.zeros((N_IWORK, W, W), np.int64)
+    for i in range(STATE_SIZE):
+        for a in range(JAC_PATTERN[i, 0]):
+            imats[IM_PAT, i, a] = JAC_PATTERN[i, 1 + a]
+    for a in range(W):
+        imats[IM_SEQ, 0, a] = a
+    vecs = np.zeros((4, W))  # 1: innovation, 2: state scratch (0, 3 spare)
+    P16 = np.zeros((W, W))
+    return (mats, imats, vecs, P16)
+
+
+@njit(cache=True, nogil=True)
+def _predict16(
+    x: np.ndarray, P: np.ndarray, dt: float, Q: np.ndarray, dynamic_q: bool, mats: np.ndarray, imats: np.ndarray,
+    xt: np.ndarray, ros_jacobian: bool,
+) -> None:  # fmt: skip
+    """predict() on the padded covariance P (16x16, row/column 15 zero)."""
     n = STATE_SIZE
-    return (
-        np.eye(n),  # 0: A (transfer function)
-        np.zeros((n, n)),  # 1: J (Jacobian)
-        np.zeros((n, n)),  # 2: J P / M = (I - K H) P
-        np.zeros((n, n)),  # 3: (J P)^T / S, then S^-1 in rows
-        np.zeros((n, n)),  # 4: K^T (k x 15) / inverse
-        np.zeros((n, n)),  # 5: rows: index, innovation, state scratch
-        np.zeros((n, n)),  # 6: S kept
-        np.zeros((n, n)),  # 7: D^T = (M H^T - K R)^T (k x 15)
-        np.zeros((n, n)),  # 8: S^-1
-    )
+    A = mats[WK_A]
+    J = mats[WK_J]
+    sr = np.sin(x[ROLL])
+    cr = np.cos(x[ROLL])
+    sp = np.sin(x[PITCH])
+    cp = np.cos(x[PITCH])
+    sy = np.sin(x[YAW])
+    cy = np.cos(x[YAW])
+    _transfer(sr, cr, sp, cp, sy, cy, dt, A)
+    _jacobian(x, sr, cr, sp, cp, sy, cy, dt, A, J, ros_jacobian)
+    vnorm2 = 0.0
+    if dynamic_q:
+        for i in range(VX, AX):
+            vnorm2 += x[i] * x[i]
+    pat = JAC_PATTERN
+    # state: x = A x over the structural nonzeros (A's lie within J's pattern)
+    for i in range(n):
+        s = 0.0
+        for a in range(pat[i, 0]):
+            k = pat[i, 1 + a]
+            s += A[i, k] * x[k]
+        xt[i] = s
+    for i in range(n):
+        x[i] = xt[i]
+    wrap_state_angles(x)
+    # J's structural nonzeros per row, then J P as sparse combinations of P's rows
+    for i in range(n):
+        for a in range(pat[i, 0]):
+            mats[WK_JC, i, a] = J[i, pat[i, 1 + a]]
+    zero = _o(WK_Z, 0)
+    for i in range(n):
+        comb16(mats, _o(WK_JP, i), mats, zero, P, 0, imats, _o(IM_PAT, i), mats, _o(WK_JC, i), pat[i, 0])
+    # T = (J P)^T; then column j of (J P) J^T = sum_k J[j, k] T[k, :] (row j of U)
+    for i in range(n):
+        for k in range(W):
+            mats[WK_T, k, i] = mats[WK_JP, i, k]
+    for j in range(n):
+        comb16(mats, _o(WK_U, j), mats, zero, mats, _o(WK_T, 0), imats, _o(IM_PAT, j), mats, _o(WK_JC, j), pat[j, 0])
+    # P = (J P) J^T + dt Q, the upper triangle (i <= j) mirrored for exact symmetry
+    for j in range(n):
+        for i in range(j + 1):
+            q = Q[i, j]
+            if dynamic_q and i < VX and j < VX:
+                q = q * vnorm2
+            v = mats[WK_U, j, i] + dt * q
+            P[i, j] = v
+            P[j, i] = v
 
 
 @njit(cache=True)
@@ -281,60 +373,24 @@ def predict(
     ros_jacobian: bool = False,
 ) -> None:
     """ekf.cpp predict(): x = A(x) x, angles wrapped, P = J P J^T + dt Q (Q scaled by |v|^2 if dynamic)."""
-    n = STATE_SIZE
-    A = work[0]
-    J = work[1]
-    JP = work[2]
-    xt = work[5][2]
-    sr = np.sin(x[ROLL])
-    cr = np.cos(x[ROLL])
-    sp = np.sin(x[PITCH])
-    cp = np.cos(x[PITCH])
-    sy = np.sin(x[YAW])
-    cy = np.cos(x[YAW])
-    _transfer(sr, cr, sp, cp, sy, cy, dt, A)
-    _jacobian(x, sr, cr, sp, cp, sy, cy, dt, A, J, ros_jacobian)
-    vnorm2 = 0.0
-    if dynamic_q:
-        for i in range(VX, AX):
-            vnorm2 += x[i] * x[i]
-    # state: x = A x over the structural nonzeros (A's lie within J's pattern)
-    pat = JAC_PATTERN
-    for i in range(n):
-        s = 0.0
-        for a in range(pat[i, 0]):
-            k = pat[i, 1 + a]
-            s += A[i, k] * x[k]
-        xt[i] = s
-    for i in range(n):
-        x[i] = xt[i]
-    wrap_state_angles(x)
-    # JP = J P, rows as sparse combinations of P's rows
-    for i in range(n):
-        for j in range(n):
-            JP[i, j] = 0.0
-        for a in range(pat[i, 0]):
-            k = pat[i, 1 + a]
-            f = J[i, k]
-            for j in range(n):
-                JP[i, j] += f * P[k, j]
-    # P = (J P) J^T over J's structural nonzeros
-    for i in range(n):  # upper triangle only
-        for j in range(i, n):
-            s = 0.0
-            for a in range(pat[j, 0]):
-                k = pat[j, 1 + a]
-                s += JP[i, k] * J[j, k]
-            P[i, j] = s
-    # + dt Q, and exact symmetry (upper triangle mirrored)
-    for i in range(n):
-        for j in range(i, n):
-            q = Q[i, j]
-            if dynamic_q and i < VX and j < VX:
-                q = q * vnorm2
-            v = P[i, j] + dt * q
-            P[i, j] = v
-            P[j, i] = v
+    mats, imats, vecs, P16 = work
+    _pad_in(P, P16)
+    _predict16(x, P16, dt, Q, dynamic_q, mats, imats, vecs[2], ros_jacobian)
+    _pad_out(P16, P)
+
+
+@njit(cache=True)
+def _pad_in(P: np.ndarray, P16: np.ndarray) -> None:
+    for i in range(W):
+        for j in range(W):
+            P16[i, j] = P[i, j] if i < STATE_SIZE and j < STATE_SIZE else 0.0
+
+
+@njit(cache=True)
+def _pad_out(P16: np.ndarray, P: np.ndarray) -> None:
+    for i in range(STATE_SIZE):
+        for j in range(STATE_SIZE):
+            P[i, j] = P16[i, j]
 
 
 @njit(cache=True)
@@ -349,7 +405,11 @@ def _rcov(cov6: np.ndarray, off: int, dex: np.ndarray, i: int, j: int) -> float:
 
 @njit(cache=True)
 def _invert_inplace(S: np.ndarray, inv: np.ndarray, n: int) -> bool:
-    """Gauss-Jordan inverse of S[:n, :n] (destroyed) into inv[:n, :n], partial pivoting."""
+    """Gauss-Jordan inverse of S[:n, :n] (destroyed) into inv[:n, :n], partial pivoting.
+
+    Columns <= c of S are never read again after step c, so S's row operations skip them (inv is
+    exactly what the full row operations give).
+    """
     for i in range(n):
         for j in range(n):
             inv[i, j] = 1.0 if i == j else 0.0
@@ -364,25 +424,143 @@ def _invert_inplace(S: np.ndarray, inv: np.ndarray, n: int) -> bool:
         if best == 0.0 or not np.isfinite(best):
             return False
         if p != c:
-            for j in range(n):
+            for j in range(c, n):
                 t = S[c, j]
                 S[c, j] = S[p, j]
                 S[p, j] = t
+            for j in range(n):
                 t = inv[c, j]
                 inv[c, j] = inv[p, j]
                 inv[p, j] = t
         d = 1.0 / S[c, c]
-        for j in range(n):
+        for j in range(c + 1, n):
             S[c, j] *= d
+        for j in range(n):
             inv[c, j] *= d
         for r in range(n):
             if r != c:
                 f = S[r, c]
                 if f != 0.0:
-                    for j in range(n):
+                    for j in range(c + 1, n):
                         S[r, j] -= f * S[c, j]
+                    for j in range(n):
                         inv[r, j] -= f * inv[c, j]
     return True
+
+
+@njit(cache=True, nogil=True)
+def _correct16(
+    x: np.ndarray,
+    P: np.ndarray,
+    z: np.ndarray,
+    mask: np.ndarray,
+    cov6: np.ndarray,
+    row: int,
+    crow: int,
+    off: int,
+    dex: np.ndarray,
+    sid: int,
+    threshold: float,
+    mats: np.ndarray,
+    imats: np.ndarray,
+    inn: np.ndarray,
+    innov_out: np.ndarray,
+    m: int,
+) -> tuple[int, float]:
+    """correct() on the padded covariance P (16x16) with row `row` of mask (N, 15), block `crow` of cov6
+    (M, 6, 6) and the diagonal dex[sid]; the innovation goes to row m of innov_out. (Indexing the whole
+    arrays, rather than taking row views, keeps reference counting out of the per-measurement path.)"""
+    n = STATE_SIZE
+    for i in range(n):
+        innov_out[m, i] = np.nan
+    k = 0
+    for i in range(n):
+        if mask[row, i] and np.isfinite(z[i]):
+            imats[IM_IDX, 0, k] = i
+            k += 1
+    if k == 0:
+        return ST_EMPTY, 0.0
+    seq = _o(IM_SEQ, 0)
+    # H P: the measured rows of P, contiguous
+    for a in range(k):
+        comb16(mats, _o(WK_HP, a), P, imats[IM_IDX, 0, a] * W, P, 0, imats, seq, mats, 0, 0)
+    # S = H P H^T + R (R's diagonal made positive and clamped)
+    for a in range(k):
+        ia = imats[IM_IDX, 0, a]
+        ina = ia >= off and ia < off + 6
+        for b in range(k):
+            ib = imats[IM_IDX, 0, b]
+            r = 0.0
+            if ina and ib >= off and ib < off + 6:
+                r = cov6[crow, ia - off, ib - off]
+            mats[WK_S, a, b] = mats[WK_HP, a, ib] + r
+        r = cov6[crow, ia - off, ia - off] if ina else dex[sid, ia]
+        if r < 0.0:
+            r = -r
+        if r < 1e-9:
+            r = 1e-9
+        mats[WK_S, a, a] = mats[WK_HP, a, ia] + r
+        for b in range(k):
+            mats[WK_RS, a, b] = mats[WK_S, a, b]  # kept: the inversion destroys S
+    ok = _invert_inplace(mats[WK_S], mats[WK_SI], k)
+    if not ok:
+        return ST_EMPTY, np.nan
+    # K^T = S^-1 H P
+    zero = _o(WK_Z, 0)
+    for b in range(k):
+        comb16(mats, _o(WK_KT, b), mats, zero, mats, _o(WK_HP, 0), imats, seq, mats, _o(WK_SI, b), k)
+    # innovation with wrapped angles
+    for a in range(k):
+        ia = imats[IM_IDX, 0, a]
+        v = z[ia] - x[ia]
+        if ia == ROLL or ia == PITCH or ia == YAW:
+            while v < -PI:
+                v += TAU
+            while v > PI:
+                v -= TAU
+        inn[a] = v
+        innov_out[m, ia] = v
+    # squared Mahalanobis distance
+    d2 = 0.0
+    for a in range(k):
+        s = 0.0
+        for b in range(k):
+            s += mats[WK_SI, a, b] * inn[b]
+        d2 += inn[a] * s
+    if d2 >= threshold * threshold:
+        return ST_GATED, d2
+    # x += K innovation
+    for a in range(k):
+        f = inn[a]
+        for i in range(n):
+            x[i] += mats[WK_KT, a, i] * f
+    # D = M H^T - K R = P H^T - K (H P H^T + R) = P H^T - K S, stored transposed (k x 16):
+    # D^T[b, :] = (H P)[b, :] - sum_a S[a, b] K^T[a, :]
+    c0 = _o(WK_C, 0)
+    for b in range(k):
+        for a in range(k):
+            mats[WK_C, 0, a] = -mats[WK_RS, a, b]
+        comb16(mats, _o(WK_DT, b), mats, _o(WK_HP, b), mats, _o(WK_KT, 0), imats, seq, mats, c0, k)
+    # Joseph form (I - K H) P (I - K H)^T + K R K^T = M - D K^T with M = (I - K H) P = P - K (H P):
+    # row i = P[i, :] - sum_a K[i, a] (H P)[a, :] - sum_b D[i, b] K^T[b, :]; its upper part is kept
+    for i in range(n):
+        for a in range(k):
+            mats[WK_C, i, a] = -mats[WK_KT, a, i]
+            mats[WK_C2, i, a] = -mats[WK_DT, a, i]
+    for i in range(n):  # row 15 (padding) combines with zero coefficients
+        mats[WK_C, n, i] = 0.0
+        mats[WK_C2, n, i] = 0.0
+    for i0 in range(0, W, 4):
+        comb16x4(P, i0 * W, P, i0 * W, mats, _o(WK_HP, 0), imats, seq, mats, _o(WK_C, i0), k)
+        comb16x4(P, i0 * W, P, i0 * W, mats, _o(WK_KT, 0), imats, seq, mats, _o(WK_C2, i0), k)
+    for i in range(n):  # exact symmetry; the padding row and column stay zero
+        for j in range(i + 1, n):
+            P[j, i] = P[i, j]
+        P[i, n] = 0.0
+    for j in range(W):
+        P[n, j] = 0.0
+    wrap_state_angles(x)
+    return ST_FUSED, d2
 
 
 @njit(cache=True)
@@ -407,107 +585,15 @@ def correct(
     form (I - KH) P (I - KH)^T + K R K^T, evaluated as M - (M H^T - K R) K^T with M = (I - KH) P
     and M H^T - K R = P H^T - K S.
     """
-    n = STATE_SIZE
-    M = work[2]
-    S = work[3]
-    Kt = work[4]  # K^T: k x 15
-    sc = work[5]
-    Rs = work[6]  # S = H P H^T + R, kept
-    D = work[7]
-    Si = work[8]
-    idxf = sc[0]
-    inn = sc[1]
-    for i in range(n):
-        innov_out[i] = np.nan
-    k = 0
-    for i in range(n):
-        if mask[i] and np.isfinite(z[i]):
-            idxf[k] = i
-            k += 1
-    if k == 0:
-        return ST_EMPTY, 0.0
-    # S = H P H^T + R (R's diagonal made positive and clamped)
-    for a in range(k):
-        ia = int(idxf[a])
-        for b in range(k):
-            ib = int(idxf[b])
-            r = _rcov(cov6, off, dex, ia, ib)
-            if a == b:
-                if r < 0.0:
-                    r = -r
-                if r < 1e-9:
-                    r = 1e-9
-            S[a, b] = P[ia, ib] + r
-            Rs[a, b] = S[a, b]  # kept: the inversion destroys S
-    ok = _invert_inplace(S, Si, k)
-    if not ok:
-        return ST_EMPTY, np.nan
-    # K^T = S^-1 H P  (rows: combinations of P's rows idx)
-    for b in range(k):
-        for j in range(n):
-            Kt[b, j] = 0.0
-        for a in range(k):
-            f = Si[b, a]
-            ra = int(idxf[a])
-            for j in range(n):
-                Kt[b, j] += f * P[ra, j]
-    # innovation with wrapped angles
-    for a in range(k):
-        ia = int(idxf[a])
-        v = z[ia] - x[ia]
-        if ia == ROLL or ia == PITCH or ia == YAW:
-            while v < -PI:
-                v += TAU
-            while v > PI:
-                v -= TAU
-        inn[a] = v
-        innov_out[ia] = v
-    # squared Mahalanobis distance
-    d2 = 0.0
-    for a in range(k):
-        s = 0.0
-        for b in range(k):
-            s += Si[a, b] * inn[b]
-        d2 += inn[a] * s
-    if d2 >= threshold * threshold:
-        return ST_GATED, d2
-    # x += K innovation
-    for a in range(k):
-        f = inn[a]
-        for i in range(n):
-            x[i] += Kt[a, i] * f
-    # M = (I - K H) P = P - K (H P): its upper triangle, and its columns idx (for D)
-    for i in range(n):
-        for j in range(i, n):
-            M[i, j] = P[i, j]
-        for a in range(k):
-            f = Kt[a, i]
-            ra = int(idxf[a])
-            for j in range(i, n):
-                M[i, j] -= f * P[ra, j]
-    # D = M H^T - K R = P H^T - K (H P H^T + R) = P H^T - K S, stored transposed (k x 15):
-    # D^T[b, :] = P[idx_b, :] - sum_a S[a, b] K^T[a, :]
-    for b in range(k):
-        rb = int(idxf[b])
-        for j in range(n):
-            D[b, j] = P[rb, j]
-        for a in range(k):
-            f = Rs[a, b]
-            for j in range(n):
-                D[b, j] -= f * Kt[a, j]
-    # P = M - D K^T (upper triangle), then exact symmetry
-    for i in range(n):
-        for j in range(i, n):
-            P[i, j] = M[i, j]
-        for b in range(k):
-            f = D[b, i]
-            for j in range(i, n):
-                P[i, j] -= f * Kt[b, j]
-    for i in range(n):
-        for j in range(i + 1, n):
-            P[j, i] = P[i, j]
-    wrap_state_angles(x)
-    return ST_FUSED, d2
+    mats, imats, vecs, P16 = work
+    _pad_in(P, P16)
+    st, d2 = _correct16(
+        x, P16, z, mask.reshape(1, -1), cov6.reshape(1, 6, 6), 0, 0, off, dex.reshape(1, -1), 0, threshold, mats, imats,
+        vecs[1], innov_out.reshape(1, -1), 0,
+    )  # fmt: skip
+    if st == ST_FUSED:
+        _pad_out(P16, P)
+    return st, d2
 
 
 @njit(cache=True)
@@ -540,7 +626,6 @@ def _adjust(z: np.ndarray, x: np.ndarray, flags: int, r: np.ndarray, g: float) -
         z[AZ] -= wx * c1 - wy * c0
 
 
-@njit(cache=True, nogil=True)
 def run_ops(
     op_code: np.ndarray,
     op_arg: np.ndarray,
@@ -552,6 +637,71 @@ def run_ops(
     flags_l,
     stream_all: np.ndarray,
     row_all: np.ndarray,
+    *rest,
+) -> int:
+    """`run_ops_flat` with the measurement data given per stream: z_l[s] (n_s, 15), mask_l[s] (n_s, 15),
+    cov_l[s] (n_s, 6, 6), flags_l[s] (n_s,) sequences, measurement m being row row_all[m] of stream
+    stream_all[m]. The streams are concatenated (one copy) and the rows made global."""
+    z, mask, cov6, flags, row, cov_row = flatten_streams(z_l, mask_l, cov_l, flags_l, stream_all, row_all)
+    return run_ops_flat(op_code, op_arg, op_t, t_ns, z, mask, cov6, flags, stream_all, row, cov_row, *rest)
+
+
+@njit(cache=True, nogil=True)
+def _all_rows_equal(c: np.ndarray) -> bool:
+    """Whether every row of c (n, m) equals the first (bitwise-equal values; stops at the first difference)."""
+    for i in range(1, c.shape[0]):
+        for j in range(c.shape[1]):
+            if c[i, j] != c[0, j]:
+                return False
+    return True
+
+
+def flatten_streams(z_l, mask_l, cov_l, flags_l, stream: np.ndarray, row: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Per-stream measurement arrays as flat contiguous arrays, the global row of each measurement, and
+    its covariance row: a stream whose covariance blocks are all equal (typical of IMUs and wheel
+    odometry) keeps one block, which saves the copy and the memory traffic of the others."""
+    lens = np.array([len(a) for a in z_l], np.int64)
+    start = np.zeros(len(lens), np.int64)
+    start[1:] = np.cumsum(lens)[:-1]
+
+    def cat(arrays, dtype, shape):
+        if len(arrays) == 1:
+            return np.ascontiguousarray(arrays[0], dtype).reshape(-1, *shape)
+        return np.concatenate(arrays) if arrays else np.zeros((0, *shape), dtype)
+
+    arrays = [np.ascontiguousarray(a, np.float64).reshape(-1, 6, 6) for a in cov_l]
+    const = [len(a) > 1 and _all_rows_equal(a.reshape(len(a), 36)) for a in arrays]
+    arrays = [a[:1] if c else a for a, c in zip(arrays, const, strict=True)]
+    clens = np.array([len(a) for a in arrays], np.int64)
+    cstart = np.zeros(len(clens), np.int64)
+    cstart[1:] = np.cumsum(clens)[:-1]
+    z = cat([np.asarray(a, np.float64).reshape(-1, 15) for a in z_l], np.float64, (15,))
+    mask = cat([np.asarray(a, np.bool_).reshape(-1, 15) for a in mask_l], np.bool_, (15,))
+    cov6 = cat(arrays, np.float64, (6, 6))
+    flags = cat([np.asarray(a, np.int64).reshape(-1) for a in flags_l], np.int64, ()).reshape(-1)
+    stream = np.asarray(stream, np.int64)
+    row = np.asarray(row, np.int64)
+    if len(start) == 0:
+        return z, mask, cov6, flags, row.copy(), row.copy()
+    g = np.ascontiguousarray(row + start[stream])
+    const_s = np.array(const, bool)
+    cg = np.ascontiguousarray(np.where(const_s[stream], 0, row) + cstart[stream])
+    return z, mask, cov6, flags, g, cg
+
+
+@njit(cache=True, nogil=True)
+def run_ops_flat(
+    op_code: np.ndarray,
+    op_arg: np.ndarray,
+    op_t: np.ndarray,
+    t_ns: np.ndarray,
+    z_all: np.ndarray,
+    mask_all: np.ndarray,
+    cov_all: np.ndarray,
+    flags_all: np.ndarray,
+    stream_all: np.ndarray,
+    row_all: np.ndarray,
+    cov_row: np.ndarray,
     off_s: np.ndarray,
     dex_s: np.ndarray,
     lever_s: np.ndarray,
@@ -574,11 +724,10 @@ def run_ops(
 ) -> int:
     """Execute a schedule of filter operations; returns the number of published rows.
 
-    Measurement m is row r = row_all[m] of stream s = stream_all[m], stamped t_ns[m]. The streams' arrays
-    come as numba typed Lists (no concatenated copies): values z_l[s][r] (15,), update mask mask_l[s][r],
-    6x6 covariance block cov_l[s][r], state-dependent adjustment flags flags_l[s][r]. Per stream s:
-    block offset off_s[s], diagonal outside the block dex_s[s], sensor lever arm lever_s[s], gate
-    thresh_s[s] (sigmas).
+    Measurement m is row r = row_all[m] of the flat measurement arrays, from stream s = stream_all[m],
+    stamped t_ns[m]: values z_all[r] (15,), update mask mask_all[r], state-dependent adjustment flags
+    flags_all[r], 6x6 covariance block cov_all[cov_row[m]]. Per stream s: block offset off_s[s], diagonal outside
+    the block dex_s[s], sensor lever arm lever_s[s], gate thresh_s[s] (sigmas).
 
     OP_PROCESS i: robot_localization's processMeasurement (first one initializes; predict only when the
     stamp is newer than the last measurement; last measurement time advances only forward).
@@ -587,13 +736,21 @@ def run_ops(
     sensor_timeout). OP_SAVE/OP_RESTORE id: filter-state history (ring of n_slots). OP_PUBLISH row: copy
     stamp, state and the pose/twist covariance blocks to the outputs.
     """
-    x = x0.copy()
-    P = P0.copy()
-    work = _new_work()
-    z = np.zeros(15)
+    n = STATE_SIZE
+    x = np.zeros(W)
+    for i in range(n):
+        x[i] = x0[i]
+    P = np.zeros((W, W))  # padded: row/column 15 stay zero
+    for i in range(n):
+        for j in range(n):
+            P[i, j] = P0[i, j]
+    mats, imats, vecs, _P16 = _new_work()
+    inn = vecs[1]
+    xt = vecs[2]
+    z = np.zeros(W)
     ns = max(n_slots, 1)
-    h_x = np.zeros((ns, 15))
-    h_P = np.zeros((ns, 15, 15))
+    h_x = np.zeros((ns, W))
+    h_P = np.zeros((ns, W, W))
     h_t = np.zeros(ns, dtype=np.int64)
     h_init = np.zeros(ns, dtype=np.bool_)
     initialized = False
@@ -606,51 +763,40 @@ def run_ops(
             sid = stream_all[m]
             r = row_all[m]
             tm = t_ns[m]
-            zr = z_l[sid]
-            mk = mask_l[sid][r]
-            cv = cov_l[sid][r]
-            fl = flags_l[sid][r]
-            for i in range(15):
-                z[i] = zr[r, i]
+            fl = flags_all[r]
+            for i in range(n):
+                z[i] = z_all[r, i]
             if not initialized:
                 _adjust(z, x, fl, lever_s[sid], gravity)
                 if two_d:
-                    z[Z] = 0.0
-                    z[ROLL] = 0.0
-                    z[PITCH] = 0.0
-                    z[VZ] = 0.0
-                    z[VROLL] = 0.0
-                    z[VPITCH] = 0.0
-                    z[AZ] = 0.0
+                    _two_d(z)
                 off = off_s[sid]
-                for i in range(15):
-                    if mk[i] and np.isfinite(z[i]):
+                for i in range(n):
+                    if mask_all[r, i] and np.isfinite(z[i]):
                         x[i] = z[i]
-                for i in range(15):
-                    if mk[i] and np.isfinite(z[i]):
-                        for j in range(15):
-                            if mk[j] and np.isfinite(z[j]):
-                                P[i, j] = _rcov(cv, off, dex_s[sid], i, j)
+                for i in range(n):
+                    if mask_all[r, i] and np.isfinite(z[i]):
+                        for j in range(n):
+                            if mask_all[r, j] and np.isfinite(z[j]):
+                                P[i, j] = _rcov(cov_all[cov_row[m]], off, dex_s[sid], i, j)
                 initialized = True
                 last_t = tm
                 d_status[m] = ST_INIT
                 d_nis[m] = 0.0
-                for i in range(15):
+                for i in range(n):
                     d_innov[m, i] = np.nan
             else:
                 delta = tm - last_t
                 if delta > 0:
-                    predict(x, P, delta * NS, Q, dynamic_q, work, ros_jacobian)
-                _adjust(z, x, fl, lever_s[sid], gravity)
+                    _predict16(x, P, delta * NS, Q, dynamic_q, mats, imats, xt, ros_jacobian)
+                if fl != 0:
+                    _adjust(z, x, fl, lever_s[sid], gravity)
                 if two_d:
-                    z[Z] = 0.0
-                    z[ROLL] = 0.0
-                    z[PITCH] = 0.0
-                    z[VZ] = 0.0
-                    z[VROLL] = 0.0
-                    z[VPITCH] = 0.0
-                    z[AZ] = 0.0
-                st, d2 = correct(x, P, z, mk, cv, off_s[sid], dex_s[sid], thresh_s[sid], work, d_innov[m])
+                    _two_d(z)
+                st, d2 = _correct16(
+                    x, P, z, mask_all, cov_all, r, cov_row[m], off_s[sid], dex_s, sid, thresh_s[sid], mats, imats,
+                    inn, d_innov, m,
+                )  # fmt: skip
                 d_status[m] = st
                 d_nis[m] = d2
                 if delta >= 0:
@@ -659,21 +805,21 @@ def run_ops(
             if initialized:
                 dt = op_t[o] - last_t
                 if dt != 0:
-                    predict(x, P, dt * NS, Q, dynamic_q, work, ros_jacobian)
+                    _predict16(x, P, dt * NS, Q, dynamic_q, mats, imats, xt, ros_jacobian)
                 last_t = op_t[o]
         elif code == OP_SAVE:
             s = op_arg[o] % ns
-            for i in range(15):
+            for i in range(n):
                 h_x[s, i] = x[i]
-                for j in range(15):
+                for j in range(n):
                     h_P[s, i, j] = P[i, j]
             h_t[s] = last_t
             h_init[s] = initialized
         elif code == OP_RESTORE:
             s = op_arg[o] % ns
-            for i in range(15):
+            for i in range(n):
                 x[i] = h_x[s, i]
-                for j in range(15):
+                for j in range(n):
                     P[i, j] = h_P[s, i, j]
             last_t = h_t[s]
             initialized = h_init[s]
@@ -681,7 +827,7 @@ def run_ops(
             if initialized:
                 r = n_pub
                 out_t[r] = last_t
-                for i in range(15):
+                for i in range(n):
                     out_x[r, i] = x[i]
                 for i in range(6):
                     for j in range(6):
@@ -689,3 +835,14 @@ def run_ops(
                         out_twist_cov[r, i, j] = P[6 + i, 6 + j]
                 n_pub += 1
     return n_pub
+
+
+@njit(cache=True)
+def _two_d(z: np.ndarray) -> None:
+    z[Z] = 0.0
+    z[ROLL] = 0.0
+    z[PITCH] = 0.0
+    z[VZ] = 0.0
+    z[VROLL] = 0.0
+    z[VPITCH] = 0.0
+    z[AZ] = 0.0

@@ -15,7 +15,9 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 from toolkit.errors import ConfigError, InputError
 from toolkit.filter.api import EkfConfig, EkfResult, SensorConfig, run_ekf
@@ -58,13 +60,26 @@ def _norm_topic(topic: str) -> str:
 # --------------------------------------------------------------------------- vectorized decoding
 
 
+@intrinsic
+def _memcpy(typingctx, dst, d, src, s, nbytes):
+    """dst[d : d + nbytes] = src[s : s + nbytes] for uint8 arrays (an llvm.memcpy; no overlap)."""
+    sig = types.void(dst, types.intp, src, types.intp, types.intp)
+
+    def codegen(context, builder, signature, args):
+        dst_v, d_v, src_v, s_v, n_v = args
+        dp = context.make_array(signature.args[0])(context, builder, dst_v).data
+        sp = context.make_array(signature.args[2])(context, builder, src_v).data
+        cgutils.raw_memcpy(builder, builder.gep(dp, [d_v]), builder.gep(sp, [s_v]), n_v, 1)
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
 @njit(cache=True, nogil=True)
 def _gather_impl(buf: np.ndarray, start: np.ndarray, nbytes: int) -> np.ndarray:
     out = np.empty((start.shape[0], nbytes), np.uint8)
     for i in range(start.shape[0]):
-        s = start[i]
-        for j in range(nbytes):
-            out[i, j] = buf[s + j]
+        _memcpy(out, i * nbytes, buf, start[i], nbytes)
     return out
 
 
@@ -74,8 +89,7 @@ def _gather_rows(buf: np.ndarray, start: np.ndarray, nbytes: int) -> np.ndarray:
 
 
 def _u32(buf: np.ndarray, pos: np.ndarray) -> np.ndarray:
-    idx = pos[:, None] + np.arange(4, dtype=np.int64)
-    return np.ascontiguousarray(buf[idx]).view("<u4")[:, 0].astype(np.int64)
+    return _gather_rows(buf, pos, 4).view("<u4")[:, 0].astype(np.int64)
 
 
 def _strings(buf: np.ndarray, pos: np.ndarray, length: np.ndarray) -> tuple[list[str], np.ndarray]:
@@ -84,12 +98,10 @@ def _strings(buf: np.ndarray, pos: np.ndarray, length: np.ndarray) -> tuple[list
     names: list[str] = []
     if len(pos) == 0:
         return names, inv
-    for L in np.unique(length):
-        sel = np.flatnonzero(length == L)
-        if L == 0:
-            rows = np.zeros((len(sel), 0), np.uint8)
-        else:
-            rows = buf[pos[sel, None] + np.arange(int(L), dtype=np.int64)]
+    single = length.min() == length.max()
+    for L in length[:1] if single else np.unique(length):
+        sel = np.arange(len(pos)) if single else np.flatnonzero(length == L)
+        rows = _gather_rows(buf, pos[sel], int(L))
         if np.all(rows == rows[0]):  # the usual case: one frame id per topic, no sort needed
             uniq, back = rows[:1], np.zeros(len(sel), np.int64)
         else:
@@ -481,8 +493,13 @@ def localize(
     topic_out: str = "/odometry/filtered",
     progress: Callable[[float], None] | None = None,
     warnings: tuple[str, ...] = (),
+    timings: dict[str, float] | None = None,
 ) -> LocalizeSummary:
-    """Run the EKF over `input_path` and write the estimate to `output` (MCAP, ROS 2). Atomic."""
+    """Run the EKF over `input_path` and write the estimate to `output` (MCAP, ROS 2). Atomic.
+
+    `timings`, when given, receives the wall seconds of "read" (decoding the input), "prepare",
+    "filter" (see run_ekf) and "write" (encoding and writing the MCAP).
+    """
     from toolkit.io.atomic import check_writable
     from toolkit.io.mcap_writer import McapWriter
     from toolkit.io.reader import check_input
@@ -519,7 +536,9 @@ def localize(
         raise InputError(f"{path}: the inputs do not overlap in time ({detail}); nothing to fuse together")
     statics = tuple(_static_transforms(path, summary.topics)) + tuple(extra_transforms)
     cfg = replace(config, static_transforms=tuple(config.static_transforms) + statics)
-    result = run_ekf(cfg, inputs)
+    stages: dict[str, float] = {"read": time.perf_counter() - t_start}
+    result = run_ekf(cfg, inputs, stages)
+    t_write = time.perf_counter()
     if len(result.state) == 0:
         raise InputError(f"{path}: the filter published no state (no usable measurement)")
     n_msgs = sum(len(v) for v in inputs.values())
@@ -549,5 +568,8 @@ def localize(
             {"input": str(path), "world_frame": traj.frame, "base_link_frame": traj.child_frame, "mode": cfg.mode},
         )
     wall = time.perf_counter() - t_start
+    stages["write"] = time.perf_counter() - t_write
+    if timings is not None:
+        timings.update(stages)
     dur = max(summary.end_ns - summary.start_ns, 0) * 1e-9
     return LocalizeSummary(result, dur, wall, n_msgs, out, tuple(warnings))

@@ -323,26 +323,22 @@ def execute(
     out_x = np.zeros((m, 15))
     out_pc = np.zeros((m, 6, 6))
     out_tc = np.zeros((m, 6, 6))
-    d_innov = np.full((n, 15), np.nan)
-    d_nis = np.full(n, np.nan)
+    d_innov = np.empty((n, 15))  # every processed row is written; the rest set to NaN below
+    d_nis = np.empty(n)
     d_status = np.zeros(n, np.int8)
-    zl, ml, cl, fl = K.typed_lists(
-        [np.ascontiguousarray(a, np.float64).reshape(-1, 15) for a in z],
-        [np.ascontiguousarray(a, np.bool_).reshape(-1, 15) for a in mask],
-        [np.ascontiguousarray(a, np.float64).reshape(-1, 6, 6) for a in cov6],
-        [np.ascontiguousarray(a, np.int64).reshape(-1) for a in flags],
-    )
-    n_pub = K.run_ops(
+    zf, mf, cf, ff, rf, crf = K.flatten_streams(z, mask, cov6, flags, stream, row)
+    n_pub = K.run_ops_flat(
         schedule.code,
         schedule.arg,
         schedule.t,
         np.ascontiguousarray(t_ns, np.int64),
-        zl,
-        ml,
-        cl,
-        fl,
+        zf,
+        mf,
+        cf,
+        ff,
         np.ascontiguousarray(stream, np.int64),
-        np.ascontiguousarray(row, np.int64),
+        rf,
+        crf,
         np.ascontiguousarray(off_s, np.int64),
         np.ascontiguousarray(dex_s, np.float64).reshape(-1, 15),
         np.ascontiguousarray(lever_s, np.float64).reshape(-1, 3),
@@ -363,6 +359,10 @@ def execute(
         d_nis,
         d_status,
     )
+    never = d_status == K.ST_UNPROCESSED
+    if never.any():
+        d_innov[never] = np.nan
+        d_nis[never] = np.nan
     return NodeOutput(
         out_t[:n_pub], out_x[:n_pub], out_pc[:n_pub], out_tc[:n_pub], d_innov, d_nis, d_status, schedule.n_reverts
     )
