@@ -415,3 +415,24 @@ def test_reading_a_non_recording_is_an_input_error(tmp_path: Path) -> None:
         summarize_rrd(bad)
     with pytest.raises(InputError):
         summarize_rrd(tmp_path / "missing.rrd")
+
+
+def test_a_stream_reads_back_as_an_evaluation_source(recording: Path, result: FuseResult) -> None:
+    """`toolkit evaluate --est rec.rrd:/follower/node2`: world positions restored from the stored origin."""
+    from toolkit.evaluate import evaluate
+    from toolkit.io.trajectory_io import read_trajectory
+
+    est = result.streams["follower/node2"]
+    back = read_trajectory(f"{recording}:/follower/node2")
+    np.testing.assert_array_equal(back.t_ns, est.t_ns)
+    # float32 relative to the origin: sub-millimetre here, even though the origin is kilometres away
+    np.testing.assert_allclose(back.p, est.p, atol=2e-3, rtol=0)
+    assert np.max(np.abs(np.sum(back.q * est.q, axis=1))) == pytest.approx(1.0, abs=1e-6)
+    gt = result.streams["follower/ground_truth"]
+    direct = evaluate(gt, est, align="none", relative=False).flat()["ate_trans_rmse"]
+    via_rrd = evaluate(gt, back, align="none", relative=False).flat()["ate_trans_rmse"]
+    assert via_rrd == pytest.approx(direct, abs=2e-3)
+    with pytest.raises(InputError, match=r"no stream follower/nope \(streams: .*follower/node2"):
+        read_trajectory(f"{recording}:/follower/nope")
+    with pytest.raises(InputError, match="name the stream"):
+        read_trajectory(str(recording))

@@ -8,6 +8,8 @@ Sources (`read_trajectory(src)`):
 - `file.mcap:/topic` or `file.bag:/topic` carrying geometry_msgs PoseStamped,
   PoseWithCovarianceStamped, TransformStamped or nav_msgs Odometry (pose covariance kept);
   `file.bag:/tf:parent->child` for one transform of a tf2_msgs/TFMessage topic.
+- `recording.rrd:/follower/node2`: one stream of a `toolkit fuse --record` recording (its per-time
+  poses; float32 relative to the recording's origin, so within float32 resolution).
 
 Every failure is an InputError naming the source (and, for text files, the line number).
 """
@@ -35,6 +37,7 @@ POSE_TYPES = (
     "tf2_msgs/msg/TFMessage",
 )
 
+_RRD_SRC = re.compile(r"^(?P<path>.+?\.rrd):(?P<stream>/?[^:]+)$", re.IGNORECASE)
 _BAG_SRC = re.compile(r"^(?P<path>.+?\.(?:mcap|bag)):(?P<topic>/[^:]*)(?::(?P<tf>.+))?$", re.IGNORECASE)
 
 
@@ -49,12 +52,21 @@ def read_trajectory(src: str | os.PathLike[str], *, role: str | None = None) -> 
     """
     s = os.fspath(src)
     m = _BAG_SRC.match(s)
+    r = _RRD_SRC.match(s)
     if m is not None:
         traj = read_bag_topic(m["path"], m["topic"], m["tf"])
+    elif r is not None:
+        from toolkit.record.rrd_inspect import read_stream_trajectory
+
+        if not Path(r["path"]).is_file():
+            raise InputError(f"{r['path']}: no such file")
+        traj = read_stream_trajectory(r["path"], r["stream"])
     else:
         p = Path(s)
         if p.suffix.lower() in (".mcap", ".bag"):
             raise InputError(f"{s}: name the topic, e.g. {s}:/pose_ground_truth ({_topic_hint(p)})")
+        if p.suffix.lower() == ".rrd":
+            raise InputError(f"{s}: name the stream, e.g. {s}:/follower/node2")
         if p.is_dir():
             p = _rpg_file(p, role)
         traj = read_tum(p)

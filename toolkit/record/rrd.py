@@ -380,6 +380,8 @@ def _log_run_info(rec: rr.RecordingStream, rr: Any, result: FuseResult) -> None:
     flat = flatten_config(result.config)
     if flat:
         rec.send_property("config", rr.AnyValues(**flat))
+    east, north, up = (float(v) for v in np.asarray(result.origin_enu_m, np.float64).reshape(3))
+    rec.send_property("origin", rr.AnyValues(east_m=east, north_m=north, up_m=up))
     rec.log(paths.METRICS_DOC, rr.TextDocument(_metrics_markdown(result), media_type="text/markdown"), static=True)
     rec.log(paths.CONFIG_DOC, rr.TextDocument(_config_markdown(result.config), media_type="text/markdown"), static=True)
 

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from toolkit.errors import InputError
+from toolkit.trajectory import Trajectory
 
 
 @dataclass
@@ -149,6 +150,34 @@ def read_properties(path: Path | str, name: str) -> dict[str, Any]:
             row = rb.column(field_name).to_pylist()[0]
             out[field_name.split(":")[-1]] = row[0] if isinstance(row, list) and len(row) == 1 else row
     return out
+
+
+def read_stream_trajectory(path: Path | str, stream: str) -> Trajectory:
+    """The per-time poses of one stream of a fuse recording (e.g. "follower/node2") in world ENU.
+
+    Positions are stored as float32 relative to the recording's local origin (property `origin`),
+    so they come back to within float32 resolution of that offset (sub-millimetre within a few km).
+    """
+    from toolkit.record.rrd_paths import pose_entity
+
+    name = stream.strip("/")
+    try:
+        data = read_entity(path, pose_entity(name))
+    except InputError:
+        streams = sorted(
+            e.removeprefix("/" + pose_entity("")) for e in summarize_rrd(path) if e.startswith("/" + pose_entity(""))
+        )
+        raise InputError(f"{path}: no stream {name} (streams: {', '.join(streams) or 'none'})") from None
+    if "Transform3D:translation" not in data.components or "Transform3D:quaternion" not in data.components:
+        raise InputError(f"{path}: stream {name} has no per-time poses")
+    origin = read_properties(path, "origin")
+    if not {"east_m", "north_m", "up_m"} <= set(origin):
+        raise InputError(f"{path}: the recording stores no local origin (not from toolkit fuse?); use its MCAP")
+    offset = np.array([origin["east_m"], origin["north_m"], origin["up_m"]], np.float64)
+    p = np.asarray(data.components["Transform3D:translation"].values, np.float64).reshape(-1, 3) + offset
+    q = np.asarray(data.components["Transform3D:quaternion"].values, np.float64).reshape(-1, 4)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return Trajectory(data.t, p, q, frame="map", meta={"stream": name})
 
 
 def blueprint_views(path: Path | str) -> dict[str, str]:
