@@ -153,10 +153,17 @@ WORKER_ENV = {
 }
 
 
+def worker_env(n_workers: int) -> dict[str, str]:
+    """WORKER_ENV plus the EKF threads per worker: the cores shared out among the workers, so that a lone
+    worker still runs a cell's three EKF nodes in parallel and N workers on N cores do not oversubscribe."""
+    threads = max(1, (os.cpu_count() or 1) // max(1, n_workers))
+    return {**WORKER_ENV, "TOOLKIT_FILTER_THREADS": str(threads)}
+
+
 @contextlib.contextmanager
-def _worker_environment() -> Iterator[None]:
-    """Export WORKER_ENV while worker processes are spawned (they copy the environment)."""
-    added = {k: v for k, v in WORKER_ENV.items() if k not in os.environ}
+def _worker_environment(n_workers: int) -> Iterator[None]:
+    """Export worker_env(n_workers) while worker processes are spawned (they copy the environment)."""
+    added = {k: v for k, v in worker_env(n_workers).items() if k not in os.environ}
     os.environ.update(added)
     try:
         yield
@@ -174,7 +181,7 @@ def _run_pool(
 ) -> Iterator[TaskOutcome]:
     """A pool of `n` spawned processes (also for n = 1: the same semantics whatever the worker count)."""
     ctx = multiprocessing.get_context("spawn")  # no fork of a process that may hold threads
-    with _worker_environment():
+    with _worker_environment(n):
         pool = ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_init_worker, initargs=(shared,))
         if on_start:
             on_start(f"local executor, {n} worker process{'es' if n > 1 else ''}")
@@ -246,7 +253,7 @@ def connect_dask(scheduler: str | None, workers: int, timeout_s: float = DEFAULT
     # Dask's nanny exports MALLOC_TRIM_THRESHOLD_=65536 to its workers: glibc then returns memory to the
     # OS after almost every large free, which makes the pipeline's array-heavy cells ~2x slower (measured:
     # 1.75 s -> 3.30 s per fuse run). Our LocalCluster lives for one sweep only: it gets WORKER_ENV.
-    env = {f"distributed.nanny.pre-spawn-environ.{k}": os.environ.get(k, v) for k, v in WORKER_ENV.items()}
+    env = {f"distributed.nanny.pre-spawn-environ.{k}": os.environ.get(k, v) for k, v in worker_env(workers).items()}
     with dask.config.set(env):
         cluster = distributed.LocalCluster(
             n_workers=workers,
