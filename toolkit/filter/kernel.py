@@ -76,7 +76,7 @@ def _jacobian_pattern() -> np.ndarray:
 JAC_PATTERN = _jacobian_pattern()  # row i: count, then the columns
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def clamp_rotation(a: float) -> float:
     """Wrap an angle into [-pi, pi] the way robot_localization's clampRotation does."""
     while a > PI:
@@ -86,7 +86,7 @@ def clamp_rotation(a: float) -> float:
     return a
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def wrap_state_angles(x: np.ndarray) -> None:
     x[ROLL] = clamp_rotation(x[ROLL])
     x[PITCH] = clamp_rotation(x[PITCH])
@@ -101,7 +101,7 @@ def fill_transfer(x: np.ndarray, dt: float, A: np.ndarray) -> None:
     )
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _transfer(sr: float, cr: float, sp: float, cp: float, sy: float, cy: float, dt: float, A: np.ndarray) -> None:
     cpi = 1.0 / cp
     tp = sp * cpi
@@ -149,7 +149,7 @@ def fill_jacobian(x: np.ndarray, dt: float, A: np.ndarray, J: np.ndarray, ros_ja
     )  # fmt: skip
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _jacobian(
     x: np.ndarray,
     sr: float,
@@ -306,7 +306,7 @@ def _new_work() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     return (mats, imats, vecs, P16)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _predict16(
     x: np.ndarray, P: np.ndarray, dt: float, Q: np.ndarray, dynamic_q: bool, mats: np.ndarray, imats: np.ndarray,
     xt: np.ndarray, ros_jacobian: bool,
@@ -403,7 +403,7 @@ def _rcov(cov6: np.ndarray, off: int, dex: np.ndarray, i: int, j: int) -> float:
     return 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _invert_inplace(S: np.ndarray, inv: np.ndarray, n: int) -> bool:
     """Gauss-Jordan inverse of S[:n, :n] (destroyed) into inv[:n, :n], partial pivoting.
 
@@ -448,7 +448,7 @@ def _invert_inplace(S: np.ndarray, inv: np.ndarray, n: int) -> bool:
     return True
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _correct16(
     x: np.ndarray,
     P: np.ndarray,
@@ -596,7 +596,7 @@ def correct(
     return st, d2
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _adjust(z: np.ndarray, x: np.ndarray, flags: int, r: np.ndarray, g: float) -> None:
     """State-dependent parts of the sensor models, applied at correction time."""
     wx = x[VROLL]
@@ -837,7 +837,7 @@ def run_ops_flat(
     return n_pub
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _two_d(z: np.ndarray) -> None:
     z[Z] = 0.0
     z[ROLL] = 0.0

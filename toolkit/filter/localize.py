@@ -314,7 +314,10 @@ def _one_frame(names: list[str], inv: np.ndarray, topic: str, what: str) -> str:
 def _series(sensor: SensorConfig, td: TopicData, topic: str):
     """The sensor's input series from decoded topic data (stamps in record order)."""
     log_t = np.concatenate(td.log_t)
-    cat = {k: np.concatenate([p[k] for p in td.parts]) for k in td.parts[0] if k not in ("frame", "child")}
+    skip = {"frame", "child"}
+    if sensor.kind == "odom" and not np.any(np.asarray(sensor.update_vector, bool)[:6]):
+        skip.add("pose_cov")  # no pose stream: odom_streams never reads the pose covariance
+    cat = {k: np.concatenate([p[k] for p in td.parts]) for k in td.parts[0] if k not in skip}
     frame = _one_frame(*_merge_strings(td.parts, "frame"), topic, "frame_id")
     t = cat["stamp_ns"]
     n = len(t)
@@ -329,9 +332,8 @@ def _series(sensor: SensorConfig, td: TopicData, topic: str):
     if sensor.kind == "odom":
         child = _one_frame(*_merge_strings(td.parts, "child"), topic, "child_frame_id")
         pose = cat["pose"]
-        traj = Trajectory(
-            t, pose[:, :3], pose[:, 3:7], cat["pose_cov"].reshape(n, 6, 6), frame=frame, child_frame=child
-        )
+        pose_cov = cat["pose_cov"].reshape(n, 6, 6) if "pose_cov" in cat else None
+        traj = Trajectory(t, pose[:, :3], pose[:, 3:7], pose_cov, frame=frame, child_frame=child)
         tw = cat["twist"]
         twist = TwistSeries(t, tw[:, :3], tw[:, 3:], cat["twist_cov"].reshape(n, 6, 6), child, log_t)
         return OdometrySeries(traj, twist, log_t)

@@ -197,12 +197,27 @@ def accepted_in_arrival_order(t_ns: np.ndarray, log_t_ns: np.ndarray) -> np.ndar
     n = len(t_ns)
     if n == 0:
         return np.zeros(0, bool)
+    if _is_sorted(log_t_ns):  # the usual case: the stable order is the identity
+        ts = np.asarray(t_ns)
+        prev_max = np.maximum.accumulate(np.concatenate([[np.iinfo(np.int64).min], ts[:-1]]))
+        return ts >= prev_max
     order = np.argsort(log_t_ns, kind="stable")
     ts = t_ns[order]
     prev_max = np.maximum.accumulate(np.concatenate([[np.iinfo(np.int64).min], ts[:-1]]))
     ok = np.empty(n, bool)
     ok[order] = ts >= prev_max
     return ok
+
+
+def _is_sorted(a: np.ndarray) -> bool:
+    a = np.asarray(a)
+    return len(a) < 2 or bool(np.all(a[1:] >= a[:-1]))
+
+
+def _by_arrival(idx: np.ndarray, log_t: np.ndarray) -> np.ndarray:
+    """idx stably sorted by log_t[idx] (idx itself when already in that order: no sort, no copy)."""
+    key = log_t[idx]
+    return idx if _is_sorted(key) else idx[np.argsort(key, kind="stable")]
 
 
 def _mask_rows(r: np.ndarray, upd: np.ndarray) -> np.ndarray:
@@ -237,6 +252,9 @@ def _clean_quat(q: np.ndarray) -> np.ndarray:
     """All-zero quaternions become identity (robot_localization's 'bad quaternion' rule); others normalized."""
     q = np.array(q, dtype=float, copy=True)
     n = np.linalg.norm(q, axis=1)
+    if np.all(n > 0.0) and np.all(np.isfinite(n)):  # the usual case: no masks, no fancy-index copies
+        q /= n[:, None]
+        return q
     bad = (n == 0.0) | ~np.isfinite(n)
     zero = n == 0.0
     q[zero] = (0.0, 0.0, 0.0, 1.0)
@@ -484,7 +502,7 @@ def pose_streams(sensor, data: Trajectory, frames: Frames) -> list[Stream]:
     ok = accepted_in_arrival_order(t, log_t)
     cov = data.cov if data.cov is not None else np.zeros((len(t), 6, 6))
     idx = np.flatnonzero(ok)
-    idx = idx[np.argsort(log_t[idx], kind="stable")]
+    idx = _by_arrival(idx, log_t)
     counts = {"old_stamp": int((~ok).sum()), "messages": len(t)}
     upd = np.asarray(sensor.update_vector, bool).copy()
     upd[6:] = False
@@ -516,7 +534,7 @@ def twist_streams(sensor, data: TwistSeries, frames: Frames) -> list[Stream]:
     log_t = _log_times(data.log_t_ns, t)
     ok = accepted_in_arrival_order(t, log_t)
     idx = np.flatnonzero(ok)
-    idx = idx[np.argsort(log_t[idx], kind="stable")]
+    idx = _by_arrival(idx, log_t)
     cov = data.cov if data.cov is not None else np.zeros((len(t), 6, 6))
     upd = np.asarray(sensor.update_vector, bool).copy()
     upd[:6] = False
@@ -550,7 +568,7 @@ def odom_streams(sensor, data: OdometrySeries, frames: Frames) -> list[Stream]:
     log_t = _log_times(data.log_t_ns if data.log_t_ns is not None else data.pose.meta.get("log_t_ns"), t)
     ok = accepted_in_arrival_order(t, log_t)
     idx = np.flatnonzero(ok)
-    idx = idx[np.argsort(log_t[idx], kind="stable")]
+    idx = _by_arrival(idx, log_t)
     counts = {"old_stamp": int((~ok).sum()), "messages": len(t)}
     pu = upd.copy()
     pu[6:] = False
@@ -636,7 +654,7 @@ def imu_streams(sensor, data: ImuSeries, frames: Frames) -> list[Stream]:
 
     def order(sel: np.ndarray) -> np.ndarray:
         i = np.flatnonzero(sel)
-        return i[np.argsort(log_t[i], kind="stable")]
+        return _by_arrival(i, log_t)
 
     pu = upd.copy()
     pu[6:] = False
