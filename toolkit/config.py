@@ -123,8 +123,8 @@ class DecimateConfig:
 
 
 @dataclass(frozen=True)
-class Node1Config:
-    """EKF node 1 (robot_localization parameter names): the follower's raw poses in the local frame."""
+class _EkfNodeConfig:
+    """What both EKF nodes take (robot_localization parameter names); their sensors are in the subclasses."""
 
     frequency: float = _f(30.0, "timer rate (Hz): queued measurements fused, a state published per tick", 0.1, 1e4)
     sensor_timeout: float = _f(0.0, "predict without measurements after this long (s); 0: 1/frequency", 0.0)
@@ -134,6 +134,12 @@ class Node1Config:
     )
     process_noise_covariance: tuple[float, ...] = _f(RL_PROCESS_NOISE_DIAG, "15 diagonal values or 225", kind="cov")
     initial_estimate_covariance: tuple[float, ...] = _f(RL_INITIAL_COV_DIAG, "15 diagonal values or 225", kind="cov")
+
+
+@dataclass(frozen=True)
+class Node1Config(_EkfNodeConfig):
+    """EKF node 1 (robot_localization parameter names): the follower's raw poses in the local frame."""
+
     pose0_config: tuple[bool, ...] = _f(POSE6_CONFIG, "15 bools: state entries the raw poses update")
     pose0_relative: bool = _f(False, "raw poses relative to the first one")
     pose0_differential: bool = _f(False, "raw poses differentiated into velocities")
@@ -141,17 +147,9 @@ class Node1Config:
 
 
 @dataclass(frozen=True)
-class Node2Config:
+class Node2Config(_EkfNodeConfig):
     """EKF node 2 (robot_localization parameter names), global frame: pose0 = raw, pose1 = perceived."""
 
-    frequency: float = _f(30.0, "timer rate (Hz): queued measurements fused, a state published per tick", 0.1, 1e4)
-    sensor_timeout: float = _f(0.0, "predict without measurements after this long (s); 0: 1/frequency", 0.0)
-    two_d_mode: bool = _f(False, "planar mode: z, roll, pitch and their rates held at 0")
-    mode: Literal["timer", "per_message"] = _f(
-        "timer", "'timer': robot_localization's node (batches per tick); 'per_message': predict+correct per message"
-    )
-    process_noise_covariance: tuple[float, ...] = _f(RL_PROCESS_NOISE_DIAG, "15 diagonal values or 225", kind="cov")
-    initial_estimate_covariance: tuple[float, ...] = _f(RL_INITIAL_COV_DIAG, "15 diagonal values or 225", kind="cov")
     raw_fusion: Literal["relative", "absolute", "differential"] = _f(
         "relative", "how node 2 fuses the raw poses (relative is the paper's; see the module docs)"
     )
