@@ -155,6 +155,17 @@ def test_decimation_determinism_and_modes(inp, result):
     assert gated.metrics["perceived_gated"] >= 0.8 * gated.metrics["perception_outliers"] > 0
 
 
+def test_metrics_only_gives_the_same_metrics_without_the_recording_streams(inp, result):
+    lean = run_fuse(inp, load_config(None, []), metrics_only=True)
+    assert lean.metrics == result.metrics  # bit for bit: node 1 and the error series never feed a metric
+    assert "follower/node1" not in lean.streams and not lean.errors and not lean.gps
+    assert "node1" not in lean.timings_s and lean.timings_s["node2"] > 0
+    np.testing.assert_array_equal(lean.streams["follower/node2"].p, result.streams["follower/node2"].p)
+    gated = ["perception.outlier_fraction=0.05", "perception.outlier_offset_m=15", "node2.pose1_rejection_threshold=5"]
+    full, part = (run_fuse(inp, load_config(None, gated), metrics_only=m).metrics for m in (False, True))
+    assert full == part and full["perceived_gated"] > 0
+
+
 def test_window_and_vehicle_checks(inp):
     r = run_fuse(inp, load_config(None, ["input.start_s=5", "input.duration_s=10"]))
     assert r.metrics["duration_s"] == pytest.approx(10.0, abs=0.01)

@@ -470,8 +470,12 @@ def evaluate_estimate(cfg: FuseConfig, truth: Trajectory, est: Trajectory) -> di
 # --------------------------------------------------------------------------- the whole run
 
 
-def run_fuse(inp: FuseInput, config: FuseConfig, progress: Progress = _noop) -> FuseResult:
-    """Every stage of the paper's pipeline on a prepared input (see the module docstring)."""
+def run_fuse(inp: FuseInput, config: FuseConfig, progress: Progress = _noop, metrics_only: bool = False) -> FuseResult:
+    """Every stage of the paper's pipeline on a prepared input (see the module docstring).
+
+    `metrics_only` computes what the metrics need and nothing a recording alone needs (node 1, the error
+    series, the GPS tracks): the metrics are the same, the result holds only the streams they come from.
+    A sweep's cells that do not record run so."""
     if (inp.smart_vehicle, inp.follower_vehicle) != (config.input.smart_vehicle, config.input.follower_vehicle):
         raise ConfigError(
             f"input.smart_vehicle / input.follower_vehicle = V{config.input.smart_vehicle} / "
@@ -529,14 +533,14 @@ def run_fuse(inp: FuseInput, config: FuseConfig, progress: Progress = _noop) -> 
     noisy_local = to_frame(noisy_dec, p_wl, q_wl, LOCAL_FRAME)
 
     progress("filter")
-    jobs: dict[str, Callable[[], NodeRun]] = {
-        "node1": lambda: run_node1(config, noisy_local),
-        "baseline": lambda: run_node2(config, noisy_dec, noisy_local, p_wl, q_wl, None, label="baseline"),
-    }
+    jobs: dict[str, Callable[[], NodeRun]] = {}
+    if not metrics_only:
+        jobs["node1"] = lambda: run_node1(config, noisy_local)
+    jobs["baseline"] = lambda: run_node2(config, noisy_dec, noisy_local, p_wl, q_wl, None, label="baseline")
     if perceived is not None:
         jobs["node2"] = lambda: run_node2(config, noisy_dec, noisy_local, p_wl, q_wl, perceived)
     runs, node_s = run_nodes(jobs, first=("node2", "baseline"))  # node 1 has the fewest inputs
-    node1, base, node2 = runs["node1"], runs["baseline"], runs.get("node2")
+    node1, base, node2 = runs.get("node1"), runs["baseline"], runs.get("node2")
     lap("filter")
     timings.update(node_s)
     timings.setdefault("node2", 0.0)
@@ -544,9 +548,6 @@ def run_fuse(inp: FuseInput, config: FuseConfig, progress: Progress = _noop) -> 
         node2 = replace(base, diagnostics={})
 
     progress("evaluate")
-    node1_world = _fused_stream(node1, (p_wl, q_wl))
-    node1_world.meta["map_to_odom_p"] = p_wl
-    node1_world.meta["map_to_odom_q"] = q_wl
     streams: dict[str, Trajectory] = {
         "smart/ground_truth": win.smart_truth,
         "smart/raw": win.smart_raw,
@@ -556,7 +557,11 @@ def run_fuse(inp: FuseInput, config: FuseConfig, progress: Progress = _noop) -> 
     }
     if perceived is not None:
         streams["follower/perceived"] = perceived
-    streams["follower/node1"] = node1_world
+    if node1 is not None:
+        node1_world = _fused_stream(node1, (p_wl, q_wl))
+        node1_world.meta["map_to_odom_p"] = p_wl
+        node1_world.meta["map_to_odom_q"] = q_wl
+        streams["follower/node1"] = node1_world
     streams["follower/node2"] = _fused_stream(node2)
     streams["follower/baseline"] = _fused_stream(base)
 
@@ -564,15 +569,15 @@ def run_fuse(inp: FuseInput, config: FuseConfig, progress: Progress = _noop) -> 
     errors = {
         name.split("/", 1)[1]: error_series(name.split("/", 1)[1], streams[name], truth)
         for name in ERROR_STREAMS
-        if name in streams
+        if name in streams and not metrics_only
     }
     metrics: dict[str, float] = {}
     for prefix, name in (("fused", "follower/node2"), ("baseline", "follower/baseline")):
         for k, v in evaluate_estimate(config, truth, streams[name]).items():
             metrics[f"{prefix}_{k}"] = v
     metrics.update(_count_metrics(noisy_dec, perc, perceived, node2, base))
-    diagnostics = {**node1.diagnostics, **node2.diagnostics, **base.diagnostics}
-    gps = {k: _window_track(g, win.t0_ns, win.t1_ns) for k, g in inp.gps.items()}
+    diagnostics = {**(node1.diagnostics if node1 else {}), **node2.diagnostics, **base.diagnostics}
+    gps = {} if metrics_only else {k: _window_track(g, win.t0_ns, win.t1_ns) for k, g in inp.gps.items()}
     lap("evaluate")
     metrics["duration_s"] = (win.t1_ns - win.t0_ns) * 1e-9
     origin = np.round(truth.p[0], 0)
