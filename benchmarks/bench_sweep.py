@@ -1,6 +1,9 @@
 """Benchmark: `toolkit sweep recipes/paper_table1.toml --seeds 3` (6 cells x 3 seeds = 18 fuse runs on the
 embedded default scenario), wall time with 1 local worker, 2 local worker processes and a two-worker Dask
 LocalCluster, in one run, as speed-ups over 1 worker. Target (issue 6): 2 workers >= 1.7x faster than 1.
+A worker is one core (`--workers N` runs N cells at a time, each single-threaded); for reference the last
+row is one worker whose cells also run their three EKF nodes on both cores (TOOLKIT_FILTER_THREADS=2),
+which is what a lone `toolkit fuse` does.
 
 Each configuration runs into a fresh output folder (no cache hits); the scenario MCAP is generated once
 beforehand (outputs/.cache), so every configuration pays the same input preparation. The numbers of
@@ -85,15 +88,26 @@ def main() -> None:
         )
     )
 
-    configs = [("local, 1 worker", "local", 1), ("local, 2 workers", "local", 2), ("dask LocalCluster, 2", "dask", 2)]
+    configs = [
+        ("local, 1 worker", "local", 1, None),
+        ("local, 2 workers", "local", 2, None),
+        ("dask LocalCluster, 2", "dask", 2, None),
+        # not a sweep setting: one worker whose cells also run their 3 EKF nodes on both cores, for reference
+        ("local, 1 worker, 2 EKF threads", "local", 1, "2"),
+    ]
     tmp = Path(tempfile.mkdtemp(prefix="bench-sweep-"))
     rows = []
     numbers = []
     try:
-        for name, executor, workers in configs:
+        for name, executor, workers, threads in configs:
             out = tmp / name.replace(" ", "_").replace(",", "")
+            if threads:
+                os.environ["TOOLKIT_FILTER_THREADS"] = threads  # exported values win over the sweep's
             t0 = time.perf_counter()
-            res = run_sweep(recipe, seeds=args.seeds, executor=executor, workers=workers, out_dir=out, force=True)
+            try:
+                res = run_sweep(recipe, seeds=args.seeds, executor=executor, workers=workers, out_dir=out, force=True)
+            finally:
+                os.environ.pop("TOOLKIT_FILTER_THREADS", None)
             wall = time.perf_counter() - t0
             assert res.failed == 0, [r.error for r in res.runs if not r.ok]
             numbers.append(

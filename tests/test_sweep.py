@@ -22,7 +22,7 @@ import pytest
 
 from toolkit.errors import ConfigError, OutputExistsError
 from toolkit.sweep.cache import CellCache, cell_key
-from toolkit.sweep.executors import ExecutorError, Task, run_tasks
+from toolkit.sweep.executors import ExecutorError, Task, default_workers, filter_threads_per_worker, run_tasks
 from toolkit.sweep.recipe import load_recipe, parse_recipe
 from toolkit.sweep.run import derive_seeds, monte_carlo, run_sweep
 
@@ -332,6 +332,22 @@ def test_dask_without_address_starts_a_local_cluster() -> None:
     assert out[0].ok and out[0].value == (3, 1) and out[0].worker.startswith("tcp://")
     assert not out[1].ok and "ZeroDivisionError" in out[1].error and "Traceback" in out[1].traceback
     assert "LocalCluster, 1 workers" in seen[0]
+
+
+def _filter_threads(_shared, _payload) -> str:
+    return os.environ["TOOLKIT_FILTER_THREADS"]
+
+
+def test_a_worker_is_one_core_and_spare_cores_go_to_the_cells(monkeypatch) -> None:
+    monkeypatch.delenv("TOOLKIT_FILTER_THREADS", raising=False)
+    cores = default_workers()
+    one = run_tasks(_filter_threads, None, [Task("a", 0), Task("b", 0)], workers=1)
+    assert [o.value for o in one] == ["1", "1"]  # --workers 1: one core, whatever the machine has
+    lone = run_tasks(_filter_threads, None, [Task("a", 0)])  # default: a lone cell gets every core
+    assert lone[0].value == str(cores)
+    assert filter_threads_per_worker(2, explicit=False) == max(1, cores // 2)
+    monkeypatch.setenv("TOOLKIT_FILTER_THREADS", "3")  # what the user exported wins
+    assert run_tasks(_filter_threads, None, [Task("a", 0)], workers=1)[0].value == "3"
 
 
 def test_failed_cell_is_reported_and_others_finish(env) -> None:

@@ -21,7 +21,7 @@ def command(
         str | None, typer.Option("--scheduler", help="Dask scheduler address (default: start a LocalCluster)")
     ] = None,
     workers: Annotated[
-        int | None, typer.Option("--workers", help="worker processes (default: number of cores)")
+        int | None, typer.Option("--workers", help="cells run at a time, one core each (default: number of cores)")
     ] = None,
     out: Annotated[Path | None, typer.Option("--out", help="output folder (default: outputs/<recipe name>/)")] = None,
     input_path: Annotated[

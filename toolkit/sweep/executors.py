@@ -9,11 +9,13 @@ Outcomes are handed to `on_done` in completion order, in the calling process.
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import importlib.util
 import logging
 import multiprocessing
 import os
+import sys
 import time
 import traceback
 import uuid
@@ -105,10 +107,11 @@ def run_tasks(
     if not tasks:
         return []
     n = workers or default_workers()
+    explicit = workers is not None
     if executor == "dask":
-        gen = _run_dask(fn, shared, tasks, n, scheduler, connect_timeout_s, on_start)
+        gen = _run_dask(fn, shared, tasks, n, explicit, scheduler, connect_timeout_s, on_start)
     else:
-        gen = _run_pool(fn, shared, tasks, min(n, len(tasks)), on_start)
+        gen = _run_pool(fn, shared, tasks, min(n, len(tasks)), explicit, on_start)
     by_key: dict[str, TaskOutcome] = {}
     try:
         for outcome in gen:
@@ -130,6 +133,17 @@ _WORKER_SHARED: Any = None
 def _init_worker(shared: Any) -> None:
     global _WORKER_SHARED
     _WORKER_SHARED = shared
+    atexit.register(_leave_now)  # registered last, so it runs first at exit
+
+
+def _leave_now() -> None:
+    """A pool worker's exit, without the interpreter's teardown: freeing a worker that ran fuse cells
+    (numba's and rerun's state, a large heap) took ~0.6 s, paid by every sweep when the pool shuts down.
+    Safe here: results travel synchronously (a SimpleQueue), so nothing is left to flush but stdio."""
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(0)
 
 
 def _pool_call(fn: Callable[[Any, Any], Any], key: str, payload: Any) -> TaskOutcome:
@@ -153,17 +167,24 @@ WORKER_ENV = {
 }
 
 
-def worker_env(n_workers: int) -> dict[str, str]:
-    """WORKER_ENV plus the EKF threads per worker: the cores shared out among the workers, so that a lone
-    worker still runs a cell's three EKF nodes in parallel and N workers on N cores do not oversubscribe."""
-    threads = max(1, (os.cpu_count() or 1) // max(1, n_workers))
-    return {**WORKER_ENV, "TOOLKIT_FILTER_THREADS": str(threads)}
+def filter_threads_per_worker(n_workers: int, explicit: bool) -> int:
+    """EKF threads per worker: one when the user chose --workers (N workers = N cores, each cell on one);
+    by default the cores shared out among the workers, so that spare cores (fewer cells than cores) run a
+    cell's three EKF nodes in parallel and N workers on N cores never oversubscribe."""
+    if explicit:
+        return 1
+    return max(1, default_workers() // max(1, n_workers))
+
+
+def worker_env(n_workers: int, explicit: bool = True) -> dict[str, str]:
+    """WORKER_ENV plus the EKF threads of each of `n_workers` workers (filter_threads_per_worker)."""
+    return {**WORKER_ENV, "TOOLKIT_FILTER_THREADS": str(filter_threads_per_worker(n_workers, explicit))}
 
 
 @contextlib.contextmanager
-def _worker_environment(n_workers: int) -> Iterator[None]:
-    """Export worker_env(n_workers) while worker processes are spawned (they copy the environment)."""
-    added = {k: v for k, v in worker_env(n_workers).items() if k not in os.environ}
+def _worker_environment(n_workers: int, explicit: bool) -> Iterator[None]:
+    """Export worker_env() while worker processes are spawned (they copy the environment)."""
+    added = {k: v for k, v in worker_env(n_workers, explicit).items() if k not in os.environ}
     os.environ.update(added)
     try:
         yield
@@ -177,11 +198,12 @@ def _run_pool(
     shared: Any,
     tasks: Sequence[Task],
     n: int,
+    explicit: bool,
     on_start: Callable[[str], None] | None,
 ) -> Iterator[TaskOutcome]:
     """A pool of `n` spawned processes (also for n = 1: the same semantics whatever the worker count)."""
     ctx = multiprocessing.get_context("spawn")  # no fork of a process that may hold threads
-    with _worker_environment(n):
+    with _worker_environment(n, explicit):
         pool = ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_init_worker, initargs=(shared,))
         if on_start:
             on_start(f"local executor, {n} worker process{'es' if n > 1 else ''}")
@@ -236,7 +258,9 @@ def require_dask() -> Any:
     return distributed
 
 
-def connect_dask(scheduler: str | None, workers: int, timeout_s: float = DEFAULT_CONNECT_TIMEOUT_S) -> tuple[Any, Any]:
+def connect_dask(
+    scheduler: str | None, workers: int, timeout_s: float = DEFAULT_CONNECT_TIMEOUT_S, explicit: bool = True
+) -> tuple[Any, Any]:
     """(client, cluster-or-None): a client of the scheduler at `scheduler`, or of a new LocalCluster."""
     distributed = require_dask()
     if scheduler:
@@ -253,7 +277,8 @@ def connect_dask(scheduler: str | None, workers: int, timeout_s: float = DEFAULT
     # Dask's nanny exports MALLOC_TRIM_THRESHOLD_=65536 to its workers: glibc then returns memory to the
     # OS after almost every large free, which makes the pipeline's array-heavy cells ~2x slower (measured:
     # 1.75 s -> 3.30 s per fuse run). Our LocalCluster lives for one sweep only: it gets WORKER_ENV.
-    env = {f"distributed.nanny.pre-spawn-environ.{k}": os.environ.get(k, v) for k, v in worker_env(workers).items()}
+    wenv = worker_env(workers, explicit)
+    env = {f"distributed.nanny.pre-spawn-environ.{k}": os.environ.get(k, v) for k, v in wenv.items()}
     with dask.config.set(env):
         cluster = distributed.LocalCluster(
             n_workers=workers,
@@ -286,12 +311,13 @@ def _run_dask(
     shared: Any,
     tasks: Sequence[Task],
     n: int,
+    explicit: bool,
     scheduler: str | None,
     timeout_s: float,
     on_start: Callable[[str], None] | None,
 ) -> Iterable[TaskOutcome]:
     distributed = require_dask()
-    client, cluster = connect_dask(scheduler, n, timeout_s)
+    client, cluster = connect_dask(scheduler, n, timeout_s, explicit)
     futures: dict[Any, Task] = {}
     try:
         nworkers = len(client.scheduler_info().get("workers", {}))

@@ -43,6 +43,16 @@ DEFAULT_METRICS = (
 )
 
 
+def preload() -> None:
+    """Import what the report needs (matplotlib, scipy.special: ~0.5 s), so that a sweep can do it while
+    its cells run instead of after the last one."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot
+    import scipy.special  # noqa: F401
+
+
 def write_report(result: SweepResult) -> dict[str, Path]:
     """Write every output of `result` into its out_dir; returns name -> path."""
     out = result.out_dir

@@ -9,6 +9,7 @@ computes only the others.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import math
@@ -86,13 +87,16 @@ class SweepResult:
     failed: int
     wall_s: float
     prepare_s: float = 0.0
+    _stats: dict[int, dict[str, MetricStats]] = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def runs_of(self, cell: Cell) -> list[CellRun]:
         return [r for r in self.runs if r.cell.index == cell.index]
 
     def stats(self, cell: Cell) -> dict[str, MetricStats]:
-        """Metric name -> statistics over the successful seeds of `cell`."""
-        return monte_carlo([r.metrics for r in self.runs_of(cell) if r.ok])
+        """Metric name -> statistics over the successful seeds of `cell` (computed once per cell)."""
+        if cell.index not in self._stats:
+            self._stats[cell.index] = monte_carlo([r.metrics for r in self.runs_of(cell) if r.ok])
+        return self._stats[cell.index]
 
     def metric_names(self) -> list[str]:
         names: dict[str, None] = {}
@@ -122,10 +126,18 @@ def derive_seeds(base: int, n: int) -> list[int]:
     return seeds
 
 
+@functools.cache
+def t_quantile_975(df: int) -> float:
+    """The 97.5 % quantile of Student's t with `df` degrees of freedom (scipy.special: scipy.stats costs ~1 s
+    to import, and a sweep's report asks for the same few quantiles thousands of times)."""
+    from scipy.special import stdtrit
+
+    return float(stdtrit(df, 0.975))
+
+
 def monte_carlo(samples: Sequence[Mapping[str, float]]) -> dict[str, MetricStats]:
     """Mean, sample std and the 95 % confidence interval of the mean (Student t) of every metric."""
     import numpy as np
-    from scipy import stats as sstats
 
     names: dict[str, None] = {}
     for s in samples:
@@ -143,7 +155,7 @@ def monte_carlo(samples: Sequence[Mapping[str, float]]) -> dict[str, MetricStats
             out[name] = MetricStats(1, mean, math.nan, math.nan, math.nan)
             continue
         std = float(x.std(ddof=1))
-        half = float(sstats.t.ppf(0.975, n - 1)) * std / math.sqrt(n)
+        half = t_quantile_975(n - 1) * std / math.sqrt(n)
         out[name] = MetricStats(n, mean, std, mean - half, mean + half)
     return out
 
@@ -180,7 +192,7 @@ def compute_cell(shared: Mapping[str, Any], payload: CellPayload) -> dict[str, A
     from toolkit.pipeline import run_fuse
 
     inp = shared[payload.input_group]
-    result = run_fuse(inp, payload.config)
+    result = run_fuse(inp, payload.config, metrics_only=payload.record_path is None)
     if payload.record_path is not None:
         from toolkit.record.rrd import write_rrd
 
@@ -366,6 +378,12 @@ def run_sweep(
             if on_cell is not None:
                 on_cell(run, done[0], n_total)
 
+        if write:  # the report's imports, on this otherwise idle process while the workers compute
+            import threading
+
+            from toolkit.sweep.report import preload
+
+            threading.Thread(target=preload, name="report-imports", daemon=True).start()
         run_tasks(
             compute_cell,
             shared,
