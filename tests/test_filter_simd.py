@@ -4,7 +4,7 @@ import numpy as np
 from numba import njit
 
 from toolkit.filter import kernel as K
-from toolkit.filter.simd import comb16, comb16x4
+from toolkit.filter.simd import comb16, comb16x4, mirror16_lower, mirror16_upper, transpose16
 
 
 @njit(cache=False)
@@ -98,3 +98,37 @@ def test_flatten_streams_keeps_one_block_for_constant_covariances():
         np.testing.assert_array_equal(mf[g[m]], mask[s][r])
         assert ff[g[m]] == flags[s][r]
         np.testing.assert_array_equal(cf[cg[m]], (varying, constant)[s][r])
+
+
+@njit(cache=False)
+def _shuffles(a, t, up, lo):
+    transpose16(t, 256, a, 0)  # into the second plane
+    mirror16_upper(up, 0)
+    mirror16_lower(lo, 0)
+
+
+def test_transpose_and_mirrors_move_every_entry_exactly():
+    rng = np.random.default_rng(5)
+    a = rng.normal(size=(16, 16))
+    a[3, 4] = -0.0
+    a[7, 2] = np.nan
+    t = np.full((2, 16, 16), 7.0)
+    up, lo = a.copy(), a.copy()
+    _shuffles(a, t, up, lo)
+    assert t[1].tobytes() == np.ascontiguousarray(a.T).tobytes() and np.all(t[0] == 7.0)
+    for got, tri in ((up, np.triu(np.ones((16, 16), bool))), (lo, np.tril(np.ones((16, 16), bool)))):
+        want = np.where(tri, a, a.T)  # the kept triangle, mirrored
+        want[15, :] = 0.0
+        want[:, 15] = 0.0
+        assert got.tobytes() == want.tobytes()
+
+
+def test_blocked_gemm_is_bit_identical_to_one_gemm():
+    from toolkit.filter.sensors import _rows_matmul
+
+    rng = np.random.default_rng(9)
+    sizes = (1, 1000, 14_563, 14_564, 29_127, 43_690, 43_691, 150_001, *rng.integers(14_000, 200_000, 25))
+    for n in sizes:  # one block, and several with every kind of remainder
+        a = rng.normal(size=(n, 3)) * 10.0 ** rng.uniform(-6, 6, (n, 1))
+        r = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+        assert _rows_matmul(a, r.T).tobytes() == (a @ r.T).tobytes()

@@ -452,3 +452,34 @@ def test_params_defaults_are_robot_localizations(tmp_path):
     f.write_text("a: [unclosed\n")
     with pytest.raises(ConfigError, match="not valid YAML"):
         load_params(f)
+
+
+@pytest.mark.parametrize("ros1", [True, False])
+def test_decode_reads_fields_and_checks_every_message_length(ros1):
+    from toolkit.errors import InputError
+    from toolkit.filter.localize import decode
+
+    store = _stores()[0 if ros1 else 1]
+    T = store.types
+    typ = "nav_msgs/msg/Odometry"
+    msgs = [_odom(T, T0 + i * DT_NS, (i, 2.0, 0.0), (0, 0, 0, 1), 1.5 * i, 0.1, ros1, child="c" * i) for i in range(5)]
+    ser = store.serialize_ros1 if ros1 else store.serialize_cdr
+    blobs = [bytes(ser(m, typ)) for m in msgs]
+    buf = np.frombuffer(b"".join(blobs), np.uint8)
+    off = np.cumsum([0] + [len(b) for b in blobs[:-1]])
+    lens = np.array([len(b) for b in blobs])
+    enc = "ros1" if ros1 else "cdr"
+    out = decode(buf, off, lens, typ, enc, "/odom", frozenset({"pose_cov"}))
+    np.testing.assert_array_equal(out["stamp_ns"], T0 + np.arange(5) * DT_NS)
+    np.testing.assert_array_equal(out["pose"][:, 0], np.arange(5.0))
+    np.testing.assert_array_equal(out["twist"][:, 0], 1.5 * np.arange(5))
+    names, inv = out["child"]
+    assert [names[i] for i in inv] == ["c" * i for i in range(5)] and "pose_cov" not in out
+    assert out["frame"][0] == ["odom"]
+    short = lens.copy()
+    short[3] -= 8  # the last covariance value is missing
+    with pytest.raises(InputError, match="shorter than a nav_msgs/msg/Odometry"):
+        decode(buf, off, short, typ, enc, "/odom", frozenset({"pose_cov", "twist_cov"}))  # skipped: still checked
+    short[2] = 25 if ros1 else 29  # cut inside the child frame id ("cc"): that failure comes first
+    with pytest.raises(InputError, match="string runs past its message"):
+        decode(buf, off, short, typ, enc, "/odom")

@@ -404,17 +404,6 @@ def _fused_stream(run: NodeRun, frame_transform: tuple[np.ndarray, np.ndarray] |
     return replace(tr, meta={**tr.meta, "twist": run.twist, "twist_cov": run.twist_cov})
 
 
-def filter_threads() -> int:
-    """Threads for the independent EKF runs ($TOOLKIT_FILTER_THREADS; default: up to 3, one per core)."""
-    env = os.environ.get("TOOLKIT_FILTER_THREADS")
-    if env:
-        try:
-            return max(1, int(env))
-        except ValueError:
-            raise ConfigError(f"TOOLKIT_FILTER_THREADS={env!r}: expected a whole number of threads") from None
-    return max(1, min(3, os.cpu_count() or 1))
-
-
 def run_nodes(
     jobs: dict[str, Callable[[], NodeRun]], first: tuple[str, ...] = ()
 ) -> tuple[dict[str, NodeRun], dict[str, float]]:
@@ -428,6 +417,8 @@ def run_nodes(
         t = time.perf_counter()
         out = fn()
         return out, time.perf_counter() - t
+
+    from toolkit.filter.api import filter_threads
 
     n = min(filter_threads(), len(jobs))
     if n <= 1:

@@ -15,7 +15,10 @@ NAME_acceleration for IMUs.
 from __future__ import annotations
 
 import math
+import os
+import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -237,7 +240,13 @@ def pack_streams(streams: list[Stream]) -> Packed:
     inp = cat([np.full(len(s), inputs[s.input_name], np.int64) for s in streams])
     msg = cat([s.msg_index for s in streams])
     part = cat([np.full(len(s), s.part, np.int64) for s in streams])
-    order = np.lexsort((part, msg, inp, log_t))
+    # (input, message, part) identifies a measurement: one int64 key for the ties of log_t. Each stream
+    # is in arrival order, so a stable sort of log_t alone usually leaves the ties ordered already
+    key = (inp * (np.int64(1) << 40) + msg) * 4 + part
+    order = np.argsort(log_t, kind="stable")
+    lt, kt = log_t[order], key[order]
+    if np.any((lt[1:] == lt[:-1]) & (kt[1:] < kt[:-1])):
+        order = np.lexsort((key, log_t))
     seq = np.empty(len(order), np.int64)
     seq[order] = np.arange(len(order))
     return Packed(
@@ -255,6 +264,43 @@ def pack_streams(streams: list[Stream]) -> Packed:
         lever_s=np.array([s.lever for s in streams], float).reshape(-1, 3),
         thresh_s=np.array([s.threshold for s in streams], float),
     )
+
+
+_OVERLAP_MIN = 50_000  # measurements from which flattening runs in a thread while the schedule is built
+
+
+def filter_threads() -> int:
+    """Threads the EKF may use ($TOOLKIT_FILTER_THREADS; default: up to 3, one per core). `fuse` runs its
+    independent nodes on that many; a sweep worker, which is one core, gets 1."""
+    env = os.environ.get("TOOLKIT_FILTER_THREADS")
+    if env:
+        try:
+            return max(1, int(env))
+        except ValueError:
+            raise ConfigError(f"TOOLKIT_FILTER_THREADS={env!r}: expected a whole number of threads") from None
+    return max(1, min(3, os.cpu_count() or 1))
+
+
+def _in_thread(fn: Callable, *args) -> Callable:
+    """Start fn(*args) in a thread; the returned function joins it and returns its result (or raises)."""
+    box: dict = {}
+
+    def run() -> None:
+        try:
+            box["result"] = fn(*args)
+        except BaseException as err:  # re-raised in the caller's thread
+            box["error"] = err
+
+    th = threading.Thread(target=run, name="ekf-flatten", daemon=True)
+    th.start()
+
+    def join():
+        th.join()
+        if "error" in box:
+            raise box["error"]
+        return box["result"]
+
+    return join
 
 
 def make_schedule(config: EkfConfig, packed: Packed) -> node.Schedule:
@@ -281,7 +327,7 @@ def run_ekf(
     """Run one EKF node over the inputs (keyed by SensorConfig.name); see the module docstring.
 
     `timings`, when given, receives the wall seconds of "prepare" (sensor preprocessing, packing,
-    scheduling) and "filter" (the compiled run and the result's assembly).
+    scheduling, the kernel's flat arrays) and "filter" (the compiled run and the result's assembly).
     """
     t0 = time.perf_counter()
     frames = Frames(
@@ -297,7 +343,13 @@ def run_ekf(
         raise ConfigError("no sensors configured (pose0, odom0, twist0 or imu0)")
     streams = build_streams(config.sensors, inputs, frames)
     packed = pack_streams(streams)
+    # the kernel's flat arrays and the schedule are independent: copying the one (numpy, GIL released)
+    # overlaps building the other (compiled, nogil) on a second core
+    flat_args = (packed.z, packed.mask, packed.cov6, packed.flags, packed.stream, packed.row)
+    overlap = len(packed.t_ns) >= _OVERLAP_MIN and filter_threads() > 1
+    flatten = _in_thread(K.flatten_streams, *flat_args) if overlap else None
     schedule = make_schedule(config, packed)
+    flat = flatten() if flatten is not None else K.flatten_streams(*flat_args)
     t1 = time.perf_counter()
     out = node.execute(
         schedule,
@@ -319,6 +371,7 @@ def run_ekf(
         config.two_d_mode,
         config.gravitational_acceleration,
         config.jacobian == "ros",
+        flat,
     )
     result = _result(config, streams, packed, out)
     if timings is not None:
@@ -357,7 +410,7 @@ def _result(config: EkfConfig, streams: list[Stream], packed: Packed, out: node.
             order = np.argsort(t, kind="stable")
             t_sorted, innov, nis = t[order], out.innovation[sel][order], out.nis[sel][order]
             gated = (status == K.ST_GATED)[order]
-        cols = np.flatnonzero(s.mask.any(axis=0)) if len(s) else np.zeros(0, int)
+        cols = np.flatnonzero(K.columns_used(np.ascontiguousarray(s.mask, bool))) if len(s) else np.zeros(0, int)
         diagnostics[s.name] = SensorDiagnostics(
             name=s.name,
             t_ns=t_sorted,

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from toolkit.filter.simd import comb16, comb16x4
+from toolkit.filter.simd import comb16, comb16x4, keep_alive, mirror16_lower, mirror16_upper, transpose16, unmanaged
 
 STATE_SIZE = 15
 X, Y, Z, ROLL, PITCH, YAW, VX, VY, VZ, VROLL, VPITCH, VYAW, AX, AY, AZ = range(15)
@@ -272,7 +272,9 @@ WK_JC = 11  # row i: J's structural nonzeros of row i, in JAC_PATTERN order
 WK_C = 12  # coefficient scratch rows
 WK_C2 = 13  # coefficient scratch rows
 WK_Z = 14  # zeros
-N_WORK = 15
+WK_Q = 15  # Q transposed (row j = column j of the process noise), padding zero
+WK_QD = 16  # WK_Q with the 6x6 pose block scaled by |v|^2 (dynamic_process_noise_covariance)
+N_WORK = 17
 IM_PAT = 0  # int planes: row i = JAC_PATTERN's columns of row i
 IM_SEQ = 1  # row 0 = 0, 1, 2, ...
 IM_IDX = 2  # row 0 = the measured state indices
@@ -308,13 +310,13 @@ def _new_work() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
 
 @njit(cache=True, nogil=True, inline="always")
 def _predict16(
-    x: np.ndarray, P: np.ndarray, dt: float, Q: np.ndarray, dynamic_q: bool, mats: np.ndarray, imats: np.ndarray,
-    xt: np.ndarray, ros_jacobian: bool,
+    x: np.ndarray, P: np.ndarray, dt: float, dynamic_q: bool, mats: np.ndarray, imats: np.ndarray, xt: np.ndarray,
+    ros_jacobian: bool, A: np.ndarray, J: np.ndarray,
 ) -> None:  # fmt: skip
-    """predict() on the padded covariance P (16x16, row/column 15 zero)."""
+    """predict() on the padded covariance P (16x16, row/column 15 zero), the process noise read from the
+    planes WK_Q / WK_QD (`_set_q`). A (identity off its transfer entries) and J are 2D work arrays of
+    their own, not views of `mats` (a view costs reference counting per predict); xt[15] holds dt."""
     n = STATE_SIZE
-    A = mats[WK_A]
-    J = mats[WK_J]
     sr = np.sin(x[ROLL])
     cr = np.cos(x[ROLL])
     sp = np.sin(x[PITCH])
@@ -345,21 +347,34 @@ def _predict16(
     zero = _o(WK_Z, 0)
     for i in range(n):
         comb16(mats, _o(WK_JP, i), mats, zero, P, 0, imats, _o(IM_PAT, i), mats, _o(WK_JC, i), pat[i, 0])
-    # T = (J P)^T; then column j of (J P) J^T = sum_k J[j, k] T[k, :] (row j of U)
-    for i in range(n):
-        for k in range(W):
-            mats[WK_T, k, i] = mats[WK_JP, i, k]
+    # T = (J P)^T (row 15 of J P is zero); then column j of (J P) J^T = sum_k J[j, k] T[k, :] (row j of U)
+    transpose16(mats, _o(WK_T, 0), mats, _o(WK_JP, 0))
     for j in range(n):
         comb16(mats, _o(WK_U, j), mats, zero, mats, _o(WK_T, 0), imats, _o(IM_PAT, j), mats, _o(WK_JC, j), pat[j, 0])
-    # P = (J P) J^T + dt Q, the upper triangle (i <= j) mirrored for exact symmetry
+    # P = (J P) J^T + dt Q: entry (i, j), i <= j, is U[j, i] + dt Q[i, j] (Q[i, j] |v|^2 in the dynamic
+    # 6x6 block), computed as row j of U + dt row j of Q^T; the lower triangle is mirrored up for
+    # exact symmetry (simd.mirror16_lower), the padding row and column stay zero
+    qp = WK_Q
+    if dynamic_q:
+        qp = WK_QD
+        for j in range(VX):
+            for i in range(VX):
+                mats[WK_QD, j, i] = mats[WK_Q, j, i] * vnorm2
+    xt[W - 1] = dt
+    seq = _o(IM_SEQ, 0)
     for j in range(n):
-        for i in range(j + 1):
-            q = Q[i, j]
-            if dynamic_q and i < VX and j < VX:
-                q = q * vnorm2
-            v = mats[WK_U, j, i] + dt * q
-            P[i, j] = v
-            P[j, i] = v
+        comb16(P, j * W, mats, _o(WK_U, j), mats, _o(qp, 0), imats, seq + j, xt, W - 1, 1)
+    mirror16_lower(P, 0)
+
+
+@njit(cache=True, nogil=True)
+def _set_q(mats: np.ndarray, Q: np.ndarray) -> None:
+    """Planes WK_Q and WK_QD = Q transposed, padded with zeros (predict reads Q through them)."""
+    for j in range(W):
+        for i in range(W):
+            v = Q[i, j] if i < STATE_SIZE and j < STATE_SIZE else 0.0
+            mats[WK_Q, j, i] = v
+            mats[WK_QD, j, i] = v
 
 
 @njit(cache=True)
@@ -375,7 +390,8 @@ def predict(
     """ekf.cpp predict(): x = A(x) x, angles wrapped, P = J P J^T + dt Q (Q scaled by |v|^2 if dynamic)."""
     mats, imats, vecs, P16 = work
     _pad_in(P, P16)
-    _predict16(x, P16, dt, Q, dynamic_q, mats, imats, vecs[2], ros_jacobian)
+    _set_q(mats, Q)
+    _predict16(x, P16, dt, dynamic_q, mats, imats, vecs[2], ros_jacobian, mats[WK_A], mats[WK_J])
     _pad_out(P16, P)
 
 
@@ -404,20 +420,21 @@ def _rcov(cov6: np.ndarray, off: int, dex: np.ndarray, i: int, j: int) -> float:
 
 
 @njit(cache=True, inline="always")
-def _invert_inplace(S: np.ndarray, inv: np.ndarray, n: int) -> bool:
-    """Gauss-Jordan inverse of S[:n, :n] (destroyed) into inv[:n, :n], partial pivoting.
+def _invert_inplace(M: np.ndarray, ps: int, pi: int, n: int) -> bool:
+    """Gauss-Jordan inverse of S = M[ps, :n, :n] (destroyed) into inv = M[pi, :n, :n], partial pivoting.
 
     Columns <= c of S are never read again after step c, so S's row operations skip them (inv is
-    exactly what the full row operations give).
+    exactly what the full row operations give). The planes are indexed in place (no views: a view
+    costs an atomic reference-count update in the per-measurement path).
     """
     for i in range(n):
         for j in range(n):
-            inv[i, j] = 1.0 if i == j else 0.0
+            M[pi, i, j] = 1.0 if i == j else 0.0
     for c in range(n):
         p = c
-        best = abs(S[c, c])
+        best = abs(M[ps, c, c])
         for r in range(c + 1, n):
-            v = abs(S[r, c])
+            v = abs(M[ps, r, c])
             if v > best:
                 best = v
                 p = r
@@ -425,26 +442,26 @@ def _invert_inplace(S: np.ndarray, inv: np.ndarray, n: int) -> bool:
             return False
         if p != c:
             for j in range(c, n):
-                t = S[c, j]
-                S[c, j] = S[p, j]
-                S[p, j] = t
+                t = M[ps, c, j]
+                M[ps, c, j] = M[ps, p, j]
+                M[ps, p, j] = t
             for j in range(n):
-                t = inv[c, j]
-                inv[c, j] = inv[p, j]
-                inv[p, j] = t
-        d = 1.0 / S[c, c]
+                t = M[pi, c, j]
+                M[pi, c, j] = M[pi, p, j]
+                M[pi, p, j] = t
+        d = 1.0 / M[ps, c, c]
         for j in range(c + 1, n):
-            S[c, j] *= d
+            M[ps, c, j] *= d
         for j in range(n):
-            inv[c, j] *= d
+            M[pi, c, j] *= d
         for r in range(n):
             if r != c:
-                f = S[r, c]
+                f = M[ps, r, c]
                 if f != 0.0:
                     for j in range(c + 1, n):
-                        S[r, j] -= f * S[c, j]
+                        M[ps, r, j] -= f * M[ps, c, j]
                     for j in range(n):
-                        inv[r, j] -= f * inv[c, j]
+                        M[pi, r, j] -= f * M[pi, c, j]
     return True
 
 
@@ -502,7 +519,7 @@ def _correct16(
         mats[WK_S, a, a] = mats[WK_HP, a, ia] + r
         for b in range(k):
             mats[WK_RS, a, b] = mats[WK_S, a, b]  # kept: the inversion destroys S
-    ok = _invert_inplace(mats[WK_S], mats[WK_SI], k)
+    ok = _invert_inplace(mats, WK_S, WK_SI, k)
     if not ok:
         return ST_EMPTY, np.nan
     # K^T = S^-1 H P
@@ -547,18 +564,11 @@ def _correct16(
         for a in range(k):
             mats[WK_C, i, a] = -mats[WK_KT, a, i]
             mats[WK_C2, i, a] = -mats[WK_DT, a, i]
-    for i in range(n):  # row 15 (padding) combines with zero coefficients
-        mats[WK_C, n, i] = 0.0
-        mats[WK_C2, n, i] = 0.0
+    # row 15 (padding) of WK_C / WK_C2 combines with zero coefficients: nothing writes it, it stays zero
     for i0 in range(0, W, 4):
         comb16x4(P, i0 * W, P, i0 * W, mats, _o(WK_HP, 0), imats, seq, mats, _o(WK_C, i0), k)
         comb16x4(P, i0 * W, P, i0 * W, mats, _o(WK_KT, 0), imats, seq, mats, _o(WK_C2, i0), k)
-    for i in range(n):  # exact symmetry; the padding row and column stay zero
-        for j in range(i + 1, n):
-            P[j, i] = P[i, j]
-        P[i, n] = 0.0
-    for j in range(W):
-        P[n, j] = 0.0
+    mirror16_upper(P, 0)  # exact symmetry from the upper triangle; the padding row and column zero
     wrap_state_angles(x)
     return ST_FUSED, d2
 
@@ -597,16 +607,16 @@ def correct(
 
 
 @njit(cache=True, inline="always")
-def _adjust(z: np.ndarray, x: np.ndarray, flags: int, r: np.ndarray, g: float) -> None:
-    """State-dependent parts of the sensor models, applied at correction time."""
+def _adjust(z: np.ndarray, x: np.ndarray, flags: int, lever: np.ndarray, sid: int, g: float) -> None:
+    """State-dependent parts of the sensor models, applied at correction time (r = lever[sid])."""
     wx = x[VROLL]
     wy = x[VPITCH]
     wz = x[VYAW]
     if flags & FLAG_TWIST_LEVER:
         # v_body = R v_sensor + r x omega  (robot_localization's prepareTwist)
-        z[VX] += r[1] * wz - r[2] * wy
-        z[VY] += r[2] * wx - r[0] * wz
-        z[VZ] += r[0] * wy - r[1] * wx
+        z[VX] += lever[sid, 1] * wz - lever[sid, 2] * wy
+        z[VY] += lever[sid, 2] * wx - lever[sid, 0] * wz
+        z[VZ] += lever[sid, 0] * wy - lever[sid, 1] * wx
     if flags & FLAG_ACC_GRAVITY_FROM_STATE:
         # gravity (0, 0, g) in the body frame: R_world_body^T e_z g = g * third row of R
         sr = np.sin(x[ROLL])
@@ -618,9 +628,9 @@ def _adjust(z: np.ndarray, x: np.ndarray, flags: int, r: np.ndarray, g: float) -
         z[AZ] -= cp * cr * g
     if flags & FLAG_ACC_CENTRIPETAL:
         # a_body = a_sensor - omega x (omega x r)
-        c0 = wy * r[2] - wz * r[1]
-        c1 = wz * r[0] - wx * r[2]
-        c2 = wx * r[1] - wy * r[0]
+        c0 = wy * lever[sid, 2] - wz * lever[sid, 1]
+        c1 = wz * lever[sid, 0] - wx * lever[sid, 2]
+        c2 = wx * lever[sid, 1] - wy * lever[sid, 0]
         z[AX] -= wy * c2 - wz * c1
         z[AY] -= wz * c0 - wx * c2
         z[AZ] -= wx * c1 - wy * c0
@@ -647,6 +657,17 @@ def run_ops(
 
 
 @njit(cache=True, nogil=True)
+def columns_used(mask: np.ndarray) -> np.ndarray:
+    """mask.any(axis=0) for an (n, m) bool array, in one compiled pass (numpy's is ~5x slower)."""
+    out = np.zeros(mask.shape[1], np.bool_)
+    for i in range(mask.shape[0]):
+        for j in range(mask.shape[1]):
+            if mask[i, j]:
+                out[j] = True
+    return out
+
+
+@njit(cache=True, nogil=True)
 def _all_rows_equal(c: np.ndarray) -> bool:
     """Whether every row of c (n, m) equals the first (bitwise-equal values; stops at the first difference)."""
     for i in range(1, c.shape[0]):
@@ -659,7 +680,8 @@ def _all_rows_equal(c: np.ndarray) -> bool:
 def flatten_streams(z_l, mask_l, cov_l, flags_l, stream: np.ndarray, row: np.ndarray) -> tuple[np.ndarray, ...]:
     """Per-stream measurement arrays as flat contiguous arrays, the global row of each measurement, and
     its covariance row: a stream whose covariance blocks are all equal (typical of IMUs and wheel
-    odometry) keeps one block, which saves the copy and the memory traffic of the others."""
+    odometry), or given as one block (1, 6, 6), keeps one block, which saves the copy and the memory
+    traffic of the others."""
     lens = np.array([len(a) for a in z_l], np.int64)
     start = np.zeros(len(lens), np.int64)
     start[1:] = np.cumsum(lens)[:-1]
@@ -670,7 +692,8 @@ def flatten_streams(z_l, mask_l, cov_l, flags_l, stream: np.ndarray, row: np.nda
         return np.concatenate(arrays) if arrays else np.zeros((0, *shape), dtype)
 
     arrays = [np.ascontiguousarray(a, np.float64).reshape(-1, 6, 6) for a in cov_l]
-    const = [len(a) > 1 and _all_rows_equal(a.reshape(len(a), 36)) for a in arrays]
+    # one block for a stream (sensors.Stream.cov6 (1, 6, 6)) serves every one of its measurements
+    const = [len(a) == 1 or (len(a) > 1 and _all_rows_equal(a.reshape(len(a), 36))) for a in arrays]
     arrays = [a[:1] if c else a for a, c in zip(arrays, const, strict=True)]
     clens = np.array([len(a) for a in arrays], np.int64)
     cstart = np.zeros(len(clens), np.int64)
@@ -737,22 +760,53 @@ def run_ops_flat(
     stamp, state and the pose/twist covariance blocks to the outputs.
     """
     n = STATE_SIZE
-    x = np.zeros(W)
+    # every array is used through an alias without reference counting (simd.unmanaged): the inlined
+    # helpers' argument bindings and views then cost no atomic operations per measurement
+    op_code, op_arg, op_t, t_ns = unmanaged(op_code), unmanaged(op_arg), unmanaged(op_t), unmanaged(t_ns)
+    z_all, mask_all, cov_all, flags_all = (
+        unmanaged(z_all),
+        unmanaged(mask_all),
+        unmanaged(cov_all),
+        unmanaged(flags_all),
+    )
+    stream_all, row_all, cov_row = unmanaged(stream_all), unmanaged(row_all), unmanaged(cov_row)
+    off_s, dex_s, lever_s, thresh_s = unmanaged(off_s), unmanaged(dex_s), unmanaged(lever_s), unmanaged(thresh_s)
+    x0, P0, Q = unmanaged(x0), unmanaged(P0), unmanaged(Q)
+    out_t, out_x, out_pose_cov, out_twist_cov = (
+        unmanaged(out_t),
+        unmanaged(out_x),
+        unmanaged(out_pose_cov),
+        unmanaged(out_twist_cov),
+    )
+    d_innov, d_nis, d_status = unmanaged(d_innov), unmanaged(d_nis), unmanaged(d_status)
+    x_mem = np.zeros(W)
+    x = unmanaged(x_mem)
     for i in range(n):
         x[i] = x0[i]
-    P = np.zeros((W, W))  # padded: row/column 15 stay zero
+    P_mem = np.zeros((W, W))  # padded: row/column 15 stay zero
+    P = unmanaged(P_mem)
     for i in range(n):
         for j in range(n):
             P[i, j] = P0[i, j]
-    mats, imats, vecs, _P16 = _new_work()
+    mats_mem, imats_mem, vecs_mem, _P16 = _new_work()
+    mats, imats, vecs = unmanaged(mats_mem), unmanaged(imats_mem), unmanaged(vecs_mem)
+    _set_q(mats, Q)
     inn = vecs[1]
     xt = vecs[2]
-    z = np.zeros(W)
+    A_mem = np.zeros((W, W))  # transfer function (identity off its transfer entries) and Jacobian
+    A = unmanaged(A_mem)
+    for i in range(n):
+        A[i, i] = 1.0
+    J_mem = np.zeros((W, W))
+    J = unmanaged(J_mem)
+    z_mem = np.zeros(W)
+    z = unmanaged(z_mem)
     ns = max(n_slots, 1)
-    h_x = np.zeros((ns, W))
-    h_P = np.zeros((ns, W, W))
-    h_t = np.zeros(ns, dtype=np.int64)
-    h_init = np.zeros(ns, dtype=np.bool_)
+    hx_mem = np.zeros((ns, W))
+    hP_mem = np.zeros((ns, W, W))
+    ht_mem = np.zeros(ns, dtype=np.int64)
+    hi_mem = np.zeros(ns, dtype=np.bool_)
+    h_x, h_P, h_t, h_init = unmanaged(hx_mem), unmanaged(hP_mem), unmanaged(ht_mem), unmanaged(hi_mem)
     initialized = False
     last_t = np.int64(0)
     n_pub = 0
@@ -767,7 +821,7 @@ def run_ops_flat(
             for i in range(n):
                 z[i] = z_all[r, i]
             if not initialized:
-                _adjust(z, x, fl, lever_s[sid], gravity)
+                _adjust(z, x, fl, lever_s, sid, gravity)
                 if two_d:
                     _two_d(z)
                 off = off_s[sid]
@@ -788,9 +842,9 @@ def run_ops_flat(
             else:
                 delta = tm - last_t
                 if delta > 0:
-                    _predict16(x, P, delta * NS, Q, dynamic_q, mats, imats, xt, ros_jacobian)
+                    _predict16(x, P, delta * NS, dynamic_q, mats, imats, xt, ros_jacobian, A, J)
                 if fl != 0:
-                    _adjust(z, x, fl, lever_s[sid], gravity)
+                    _adjust(z, x, fl, lever_s, sid, gravity)
                 if two_d:
                     _two_d(z)
                 st, d2 = _correct16(
@@ -805,7 +859,7 @@ def run_ops_flat(
             if initialized:
                 dt = op_t[o] - last_t
                 if dt != 0:
-                    _predict16(x, P, dt * NS, Q, dynamic_q, mats, imats, xt, ros_jacobian)
+                    _predict16(x, P, dt * NS, dynamic_q, mats, imats, xt, ros_jacobian, A, J)
                 last_t = op_t[o]
         elif code == OP_SAVE:
             s = op_arg[o] % ns
@@ -834,6 +888,18 @@ def run_ops_flat(
                         out_pose_cov[r, i, j] = P[i, j]
                         out_twist_cov[r, i, j] = P[6 + i, 6 + j]
                 n_pub += 1
+    keep_alive(x_mem)
+    keep_alive(P_mem)
+    keep_alive(mats_mem)
+    keep_alive(imats_mem)
+    keep_alive(vecs_mem)
+    keep_alive(A_mem)
+    keep_alive(J_mem)
+    keep_alive(z_mem)
+    keep_alive(hx_mem)
+    keep_alive(hP_mem)
+    keep_alive(ht_mem)
+    keep_alive(hi_mem)
     return n_pub
 
 

@@ -92,12 +92,32 @@ def _u32(buf: np.ndarray, pos: np.ndarray) -> np.ndarray:
     return _gather_rows(buf, pos, 4).view("<u4")[:, 0].astype(np.int64)
 
 
+@njit(cache=True, nogil=True)
+def _all_same_string(buf: np.ndarray, pos: np.ndarray, length: np.ndarray) -> bool:
+    """Whether every (pos, length) string equals the first (stops at the first difference)."""
+    p0 = pos[0]
+    n0 = length[0]
+    for i in range(1, pos.shape[0]):
+        if length[i] != n0:
+            return False
+        p = pos[i]
+        for j in range(n0):
+            if buf[p + j] != buf[p0 + j]:
+                return False
+    return True
+
+
 def _strings(buf: np.ndarray, pos: np.ndarray, length: np.ndarray) -> tuple[list[str], np.ndarray]:
     """Unique strings at (pos, length) per message and each message's index into them."""
     inv = np.zeros(len(pos), np.int64)
     names: list[str] = []
     if len(pos) == 0:
         return names, inv
+    pos = np.ascontiguousarray(pos, np.int64)
+    length = np.ascontiguousarray(length, np.int64)
+    if _all_same_string(buf, pos, length):  # the usual case: one frame id per topic
+        p, n = int(pos[0]), int(length[0])
+        return [bytes(buf[p : p + n]).decode("utf-8", "replace").rstrip("\x00")], inv
     single = length.min() == length.max()
     for L in length[:1] if single else np.unique(length):
         sel = np.arange(len(pos)) if single else np.flatnonzero(length == L)
@@ -112,65 +132,133 @@ def _strings(buf: np.ndarray, pos: np.ndarray, length: np.ndarray) -> tuple[list
     return names, inv
 
 
-def decode(buf: np.ndarray, off: np.ndarray, length: np.ndarray, msgtype: str, encoding: str, topic: str) -> dict:
-    """Fields of n serialized messages (payload i = buf[off[i]:off[i]+length[i]]), all at once.
+@njit(cache=True, inline="always")
+def _u32_at(buf: np.ndarray, p: int) -> int:
+    return buf[p] | (buf[p + 1] << 8) | (buf[p + 2] << 16) | (np.int64(buf[p + 3]) << 24)
 
-    Returns stamp_ns (n,), frame / child (per-message strings), and one (n, k) float64 array per field.
+
+@njit(cache=True, nogil=True)
+def _decode_impl(buf, off, end, cdr, items, keep, outs, stamp, str_pos, str_len) -> tuple[int, int]:
+    """One pass over n messages of a fixed layout: stamps, string positions, the kept fields' bytes.
+
+    items: per layout item 0 (a string) or k (k float64 values); keep[j]: index into `outs` of field j's
+    (n, 8 k) uint8 output, or -1. Every read is checked against the message's end first, in the order
+    the fields come; returns (step, kind) of the earliest failing check over all messages (kind 1: too
+    short, 2: a string runs past the message), or (-1, 0).
+    """
+    n = off.shape[0]
+    limit = buf.shape[0]
+    bad_step = np.int64(1) << 62
+    bad_kind = 0
+    for i in range(n):
+        e = min(end[i], limit)
+        base = off[i] + 4 if cdr else off[i]
+        cur = off[i] + 4  # CDR: after the encapsulation header; ROS 1: after the header's seq
+        step = 0
+        fail = 0
+        if cur + 8 > e:
+            fail = 1
+        else:
+            sec = _u32_at(buf, cur)
+            if cdr and sec >= 2**31:
+                sec -= 2**32
+            stamp[i] = sec * 1_000_000_000 + _u32_at(buf, cur + 4)
+            cur += 8
+            step += 1
+            s = 0
+            for j in range(-1, items.shape[0]):
+                k = 0 if j < 0 else items[j]  # j = -1: header.frame_id
+                if k == 0:
+                    if cdr:
+                        cur = base + ((cur - base + 3) // 4) * 4
+                    if cur + 4 > e:
+                        fail = 1
+                        break
+                    ln = _u32_at(buf, cur)
+                    cur += 4
+                    step += 1
+                    if cur > e:
+                        fail = 1
+                        break
+                    step += 1
+                    if cur + ln > e:
+                        fail = 2
+                        break
+                    step += 1
+                    str_pos[i, s] = cur
+                    str_len[i, s] = ln
+                    s += 1
+                    cur += ln
+                else:
+                    if cdr:
+                        cur = base + ((cur - base + 7) // 8) * 8
+                    if cur + 8 * k > e:
+                        fail = 1
+                        break
+                    step += 1
+                    if keep[j] >= 0:
+                        _memcpy(outs[keep[j]], i * 8 * k, buf, cur, 8 * k)
+                    cur += 8 * k
+        if fail and step < bad_step:
+            bad_step = step
+            bad_kind = fail
+    return (bad_step, bad_kind) if bad_kind else (-1, 0)
+
+
+def decode(
+    buf: np.ndarray,
+    off: np.ndarray,
+    length: np.ndarray,
+    msgtype: str,
+    encoding: str,
+    topic: str,
+    skip: frozenset[str] = frozenset(),
+    dest: dict[str, np.ndarray] | None = None,
+) -> dict:
+    """Fields of n serialized messages (payload i = buf[off[i]:off[i]+length[i]]), all at once (one
+    compiled pass, bounds-checked per message).
+
+    Returns stamp_ns (n,), frame / child (per-message strings), and one (n, k) float64 array per field;
+    fields named in `skip` are not copied out (the messages' lengths are still checked against them).
+    `dest` (optional) holds the arrays to write into: stamp_ns (n,) int64 and, per field, (n, 8 k) uint8
+    (rows of a whole topic's arrays: no concatenation afterwards).
     """
     layout = _LAYOUTS[msgtype]
     n = len(off)
-    off = np.asarray(off, np.int64)
+    off = np.ascontiguousarray(off, np.int64)
     end = off + np.asarray(length, np.int64)
     cdr = encoding == "cdr"
-    if cdr:
-        if n and np.any(buf[off + 1] != 1):
-            raise InputError(f"{topic}: big-endian CDR is not supported")
-        base = off + 4
-        cur = base.copy()
-    else:
-        base = off
-        cur = off + 4  # skip seq
-    out: dict = {}
-
-    def need(k: int) -> None:
-        if n and np.any(cur + k > end):
-            raise InputError(f"{topic}: a message is shorter than a {msgtype} (truncated or wrong type)")
-
-    def align(k: int) -> None:
-        nonlocal cur
-        if cdr:
-            cur = base + ((cur - base + k - 1) // k) * k
-
-    def read_string() -> tuple[list[str], np.ndarray]:
-        nonlocal cur
-        align(4)
-        need(4)
-        ln = _u32(buf, cur)
-        cur = cur + 4
-        need(0)
-        if n and np.any(cur + ln > end):
+    if cdr and n and np.any(buf[off + 1] != 1):
+        raise InputError(f"{topic}: big-endian CDR is not supported")
+    items = np.array([0 if it[0] == "s" else it[1] for it in layout], np.int64)
+    fields = [(j, it[0], it[1]) for j, it in enumerate(layout) if it[0] != "s" and it[0] not in skip]
+    keep = np.full(len(layout), -1, np.int64)
+    outs = []
+    for slot, (j, name, k) in enumerate(fields):
+        keep[j] = slot
+        outs.append(np.empty((n, 8 * k), np.uint8) if dest is None else dest[name])
+    n_str = 1 + sum(1 for it in layout if it[0] == "s")
+    stamp = np.empty(n, np.int64) if dest is None else dest["stamp_ns"]
+    str_pos = np.zeros((n, n_str), np.int64)
+    str_len = np.zeros((n, n_str), np.int64)
+    if n:
+        dummy = (np.zeros((0, 8), np.uint8),)  # numba needs a typed tuple even with no kept field
+        _step, kind = _decode_impl(
+            np.ascontiguousarray(buf, np.uint8), off, end, cdr, items, keep, tuple(outs) or dummy, stamp, str_pos,
+            str_len,
+        )  # fmt: skip
+        if kind == 2:
             raise InputError(f"{topic}: a string runs past its message (truncated or wrong type)")
-        names, inv = _strings(buf, cur, ln)
-        cur = cur + ln
-        return names, inv
-
-    need(8)
-    sec = _u32(buf, cur)
-    nsec = _u32(buf, cur + 4)
-    if cdr:
-        sec = np.where(sec >= 2**31, sec - 2**32, sec)
-    out["stamp_ns"] = sec * 1_000_000_000 + nsec
-    cur = cur + 8
-    out["frame"] = read_string()
+        if kind:
+            raise InputError(f"{topic}: a message is shorter than a {msgtype} (truncated or wrong type)")
+    out: dict = {"stamp_ns": stamp, "frame": _strings(buf, str_pos[:, 0], str_len[:, 0])}
+    s = 1
     for item in layout:
         if item[0] == "s":
-            out[item[1]] = read_string()
-            continue
-        name, k = item
-        align(8)
-        need(8 * k)
-        out[name] = _gather_rows(buf, cur, 8 * k).view("<f8").reshape(n, k)
-        cur = cur + 8 * k
+            out[item[1]] = _strings(buf, str_pos[:, s], str_len[:, s])
+            s += 1
+    for slot, (_j, name, k) in enumerate(fields):
+        out[name] = outs[slot].view("<f8").reshape(n, k)
     return out
 
 
@@ -183,6 +271,41 @@ class TopicData:
     encoding: str
     log_t: list[np.ndarray] = field(default_factory=list)
     parts: list[dict] = field(default_factory=list)
+    whole: dict | None = None  # stamp_ns and the fields of every part, when decoded into one array each
+
+
+def _kept_fields(msgtype: str, skip: frozenset[str]) -> list[tuple[str, int]]:
+    return [(it[0], it[1]) for it in _LAYOUTS[msgtype] if it[0] != "s" and it[0] not in skip]
+
+
+class _TopicRows:
+    """A topic's stamps and fields for `capacity` messages (the bag index's count), filled part by part."""
+
+    def __init__(self, msgtype: str, skip: frozenset[str], capacity: int) -> None:
+        self.msgtype = msgtype
+        self.fields = _kept_fields(msgtype, skip) if msgtype in _LAYOUTS else []
+        self.arrays = {"stamp_ns": np.empty(capacity, np.int64)}
+        self.arrays.update({name: np.empty((capacity, 8 * k), np.uint8) for name, k in self.fields})
+        self.capacity = capacity
+        self.filled = 0
+        self.ok = msgtype in _LAYOUTS
+
+    def rows(self, msgtype: str, n: int) -> dict[str, np.ndarray] | None:
+        """Where the next n messages go, or None (and no whole arrays) when they do not fit."""
+        if not self.ok or msgtype != self.msgtype or self.filled + n > self.capacity:
+            self.ok = False
+            return None
+        a, b = self.filled, self.filled + n
+        self.filled = b
+        return {k: v[a:b] for k, v in self.arrays.items()}
+
+    def whole(self) -> dict | None:
+        if not self.ok:
+            return None
+        n = self.filled
+        out = {"stamp_ns": self.arrays["stamp_ns"][:n]}
+        out.update({name: self.arrays[name][:n].view("<f8").reshape(n, k) for name, k in self.fields})
+        return out
 
 
 def _merge_strings(parts: list[dict], key: str) -> tuple[list[str], np.ndarray]:
@@ -204,7 +327,14 @@ class InputSummary:
     end_ns: int
 
 
-def _read_bag(path: Path, wanted: dict[str, str], progress: Callable[[float], None] | None):
+def _read_bag(
+    path: Path,
+    wanted: dict[str, str],
+    progress: Callable[[float], None] | None,
+    skip: dict[str, frozenset[str]] | None = None,
+):
+    """The wanted topics' messages decoded chunk by chunk (a chunk's data is still in the CPU caches
+    while its records are located and decoded); fields in skip[topic] are not copied out."""
     from toolkit.io.bag1 import Bag1
 
     data: dict[str, TopicData] = {}
@@ -212,21 +342,44 @@ def _read_bag(path: Path, wanted: dict[str, str], progress: Callable[[float], No
         topics = {_norm_topic(c.topic): c.msgtype for c in bag.connections}
         _check_topics(path, wanted, topics)
         conns = {c.id: c for c in bag.connections if _norm_topic(c.topic) in wanted}
+        capacity: dict[str, int] = {}
+        for info in bag.chunks:
+            for cid, count in info.counts.items():
+                if cid in conns:
+                    key = _norm_topic(conns[cid].topic)
+                    capacity[key] = capacity.get(key, 0) + count
+        rows: dict[str, _TopicRows] = {}
         total = max(len(bag.chunks), 1)
         for k, (_info, chunk) in enumerate(bag.iter_chunks(set(conns))):
             for cid in np.unique(chunk.conn):
                 c = conns[int(cid)]
+                topic = _norm_topic(c.topic)
                 sel = np.flatnonzero(chunk.conn == cid)
-                td = data.setdefault(_norm_topic(c.topic), TopicData(c.msgtype, "ros1"))
+                td = data.setdefault(topic, TopicData(c.msgtype, "ros1"))
                 td.log_t.append(chunk.t_ns[sel])
-                td.parts.append(decode(chunk.buf, chunk.data_off[sel], chunk.data_len[sel], c.msgtype, "ros1", c.topic))
+                fields = (skip or {}).get(topic, frozenset())
+                if topic not in rows:
+                    rows[topic] = _TopicRows(c.msgtype, fields, capacity.get(topic, 0))
+                dest = rows[topic].rows(c.msgtype, len(sel))
+                td.parts.append(
+                    decode(
+                        chunk.buf, chunk.data_off[sel], chunk.data_len[sel], c.msgtype, "ros1", c.topic, fields, dest
+                    )
+                )
             if progress is not None:
                 progress((k + 1) / total)
+        for topic, td in data.items():
+            td.whole = rows[topic].whole()
         summary = InputSummary(topics, bag.start_ns, bag.end_ns)
     return data, summary
 
 
-def _read_mcap(path: Path, wanted: dict[str, str], progress: Callable[[float], None] | None):
+def _read_mcap(
+    path: Path,
+    wanted: dict[str, str],
+    progress: Callable[[float], None] | None,
+    skip: dict[str, frozenset[str]] | None = None,
+):
     from mcap.exceptions import McapError
     from mcap.reader import make_reader
 
@@ -270,7 +423,7 @@ def _read_mcap(path: Path, wanted: dict[str, str], progress: Callable[[float], N
         encoding = "cdr" if enc[topic] == "cdr" else "ros1"
         td = TopicData(topics[topic], encoding)
         td.log_t.append(np.asarray(logs[topic], np.int64))
-        td.parts.append(decode(buf, offs, lens, topics[topic], encoding, topic))
+        td.parts.append(decode(buf, offs, lens, topics[topic], encoding, topic, (skip or {}).get(topic, frozenset())))
         data[topic] = td
     return data, InputSummary(topics, int(start), int(end))
 
@@ -311,16 +464,42 @@ def _one_frame(names: list[str], inv: np.ndarray, topic: str, what: str) -> str:
     return used[0] if used else ""
 
 
+def _skipped_fields(sensors: list[SensorConfig]) -> frozenset[str]:
+    """Message fields no stream of these sensors (on one topic) reads: odometry pose or twist left out of
+    the update vector (odom_streams builds no stream from it)."""
+    out = None
+    for s in sensors:
+        skip = set()
+        if s.kind == "odom":
+            upd = np.asarray(s.update_vector, bool)
+            if not upd[:6].any():
+                skip |= {"pose", "pose_cov"}
+            if not upd[6:12].any():
+                skip |= {"twist", "twist_cov"}
+        out = skip if out is None else out & skip
+    return frozenset(out or ())
+
+
 def _series(sensor: SensorConfig, td: TopicData, topic: str):
     """The sensor's input series from decoded topic data (stamps in record order)."""
-    log_t = np.concatenate(td.log_t)
+    log_t = td.log_t[0] if len(td.log_t) == 1 else np.concatenate(td.log_t)
     skip = {"frame", "child"}
     if sensor.kind == "odom" and not np.any(np.asarray(sensor.update_vector, bool)[:6]):
         skip.add("pose_cov")  # no pose stream: odom_streams never reads the pose covariance
-    cat = {k: np.concatenate([p[k] for p in td.parts]) for k in td.parts[0] if k not in skip}
+    keys = [k for k in td.parts[0] if k not in skip]
+    if td.whole is not None:  # decoded into one array per field already (bags): no concatenation copies
+        cat = {k: td.whole[k] for k in keys}
+    elif len(td.parts) == 1:  # one decoded part (an MCAP topic)
+        cat = {k: td.parts[0][k] for k in keys}
+    else:
+        cat = {k: np.concatenate([p[k] for p in td.parts]) for k in keys}
     frame = _one_frame(*_merge_strings(td.parts, "frame"), topic, "frame_id")
     t = cat["stamp_ns"]
     n = len(t)
+    if sensor.kind == "odom":  # fields left undecoded (_skipped_fields): never read, stand-ins without copies
+        cat.setdefault("pose", np.broadcast_to(np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]), (n, 7)))
+        cat.setdefault("twist", np.broadcast_to(np.zeros(6), (n, 6)))
+        cat.setdefault("twist_cov", np.broadcast_to(np.zeros(36), (n, 36)))
     if sensor.kind == "pose":
         cov = cat["pose_cov"].reshape(n, 6, 6) if "pose_cov" in cat else None
         pose = cat["pose"]
@@ -515,10 +694,11 @@ def localize(
     wanted: dict[str, str] = {}
     for s in config.sensors:
         wanted.setdefault(_norm_topic(s.topic), s.name)
+    skip = {t: _skipped_fields([s for s in config.sensors if _norm_topic(s.topic) == t]) for t in wanted}
     if path.suffix == ".bag":
-        data, summary = _read_bag(path, wanted, progress)
+        data, summary = _read_bag(path, wanted, progress, skip)
     else:
-        data, summary = _read_mcap(path, wanted, progress)
+        data, summary = _read_mcap(path, wanted, progress, skip)
     for s in config.sensors:
         topic = _norm_topic(s.topic)
         typ = summary.topics[topic]

@@ -314,9 +314,11 @@ def execute(
     two_d: bool,
     gravity: float,
     ros_jacobian: bool = False,
+    flat: tuple[np.ndarray, ...] | None = None,
 ) -> NodeOutput:
     """Run a schedule in one compiled call. Measurement m is row `row[m]` of stream `stream[m]`, whose
-    arrays are z[s] (n_s, 15), mask[s] (n_s, 15) bool, cov6[s] (n_s, 6, 6), flags[s] (n_s,) int64."""
+    arrays are z[s] (n_s, 15), mask[s] (n_s, 15) bool, cov6[s] (n_s, 6, 6), flags[s] (n_s,) int64.
+    `flat`: kernel.flatten_streams of those, when the caller already has it."""
     n = len(t_ns)
     m = schedule.n_publish
     out_t = np.zeros(m, np.int64)
@@ -326,7 +328,7 @@ def execute(
     d_innov = np.empty((n, 15))  # every processed row is written; the rest set to NaN below
     d_nis = np.empty(n)
     d_status = np.zeros(n, np.int8)
-    zf, mf, cf, ff, rf, crf = K.flatten_streams(z, mask, cov6, flags, stream, row)
+    zf, mf, cf, ff, rf, crf = K.flatten_streams(z, mask, cov6, flags, stream, row) if flat is None else flat
     n_pub = K.run_ops_flat(
         schedule.code,
         schedule.arg,

@@ -40,6 +40,7 @@ from toolkit.filter.kernel import (
     FLAG_ACC_CENTRIPETAL,
     FLAG_ACC_GRAVITY_FROM_STATE,
     FLAG_TWIST_LEVER,
+    _all_rows_equal,
 )
 from toolkit.trajectory import Trajectory
 
@@ -166,7 +167,7 @@ class Stream:
     part: int  # order of this stream among its input's streams (pose 0, twist 1, acceleration 2)
     z: np.ndarray  # (n, 15)
     mask: np.ndarray  # (n, 15) bool
-    cov6: np.ndarray  # (n, 6, 6)
+    cov6: np.ndarray  # (n, 6, 6), or (1, 6, 6): one block shared by every message (constant covariance)
     off: int  # state offset of the covariance block
     dex: np.ndarray  # (15,) diagonal entries outside the block (two_d_mode's forced variances)
     flags: np.ndarray  # (n,) int32
@@ -233,14 +234,37 @@ def _rot6(r: np.ndarray) -> np.ndarray:
     return big
 
 
+_SERIAL_GEMM_MNK = 1 << 17  # OpenBLAS runs a GEMM on the calling thread up to 4 * 65536 multiply-adds
+
+
+def _rows_matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a @ b for a tall a (M, K) and a small b (K, N), in row blocks small enough for OpenBLAS to run each
+    on the calling thread. One big GEMM would wake its thread pool, whose threads spin against the other
+    jobs of a busy machine (several times slower there). Every row's product is computed the same way
+    whatever the blocking, so the result is bit-identical to a @ b."""
+    a = np.asarray(a, float)
+    m, k = a.shape
+    step = max(1, _SERIAL_GEMM_MNK // max(1, k * b.shape[1]))
+    if m <= step:
+        return a @ b
+    # blocks of equal size (never a one-row block: numpy would take a vector-matrix path for it)
+    size = -(-m // -(-m // step))
+    out = np.empty((m, b.shape[1]))
+    for i in range(0, m, size):
+        np.matmul(a[i : i + size], b, out=out[i : i + size])
+    return out
+
+
 def _rotate_stack(r: np.ndarray, c: np.ndarray) -> np.ndarray:
     """r @ c[i] @ r.T for a stack c (n, k, k) and one matrix r, as two large GEMMs (no batched matmul)."""
     c = np.asarray(c, float)
     if np.array_equal(r, np.eye(len(r))):
         return c.copy()
     n, k, _ = c.shape
-    tmp = (c.reshape(n * k, k) @ r.T).reshape(n, k, k)  # c r^T
-    return np.ascontiguousarray((np.swapaxes(tmp, 1, 2).reshape(n * k, k) @ r.T).reshape(n, k, k).swapaxes(1, 2))
+    tmp = _rows_matmul(c.reshape(n * k, k), r.T).reshape(n, k, k)  # c r^T
+    return np.ascontiguousarray(
+        _rows_matmul(np.swapaxes(tmp, 1, 2).reshape(n * k, k), r.T).reshape(n, k, k).swapaxes(1, 2)
+    )
 
 
 def _yaw_matrix(q: np.ndarray) -> np.ndarray:
@@ -475,8 +499,8 @@ def _twist_part(
     r = geo.quat_to_matrix(q_tf)
     upd = np.asarray(upd, bool)
     z = np.zeros((n, 15))
-    z[:, 6:9] = lin @ r.T
-    z[:, 9:12] = ang @ r.T
+    z[:, 6:9] = _rows_matmul(lin, r.T)
+    z[:, 9:12] = _rows_matmul(ang, r.T)
     mask = np.zeros((n, 15), bool)
     mask[:, 6:9] = _mask_rows(r, upd[6:9])
     mask[:, 9:12] = _mask_rows(r, upd[9:12])
@@ -516,7 +540,7 @@ def pose_streams(sensor, data: Trajectory, frames: Frames) -> list[Stream]:
             idx,
             _take(data.p, idx),
             _take(data.q, idx),
-            _take(cov, idx),
+            _take(cov, idx) if sensor.differential else _take_cov(cov, idx),
             data.frame,
             upd,
             sensor.differential,
@@ -550,7 +574,7 @@ def twist_streams(sensor, data: TwistSeries, frames: Frames) -> list[Stream]:
             idx,
             _take(np.asarray(data.linear, float), idx),
             _take(np.asarray(data.angular, float), idx),
-            _take(np.asarray(cov, float), idx),
+            _take_cov(cov, idx),
             data.frame,
             upd,
             sensor.rejection_threshold,
@@ -584,7 +608,7 @@ def odom_streams(sensor, data: OdometrySeries, frames: Frames) -> list[Stream]:
                 idx,
                 _take(data.pose.p, idx),
                 _take(data.pose.q, idx),
-                _take(cov, idx),
+                _take(cov, idx) if sensor.differential else _take_cov(cov, idx),
                 data.pose.frame,
                 pu,
                 sensor.differential,
@@ -610,7 +634,7 @@ def odom_streams(sensor, data: OdometrySeries, frames: Frames) -> list[Stream]:
                 idx,
                 _take(np.asarray(tw.linear, float), idx),
                 _take(np.asarray(tw.angular, float), idx),
-                _take(np.asarray(cov, float), idx),
+                _take_cov(cov, idx),
                 tw.frame,
                 tu,
                 _thr(sensor.twist_rejection_threshold, sensor.rejection_threshold),
@@ -619,6 +643,18 @@ def odom_streams(sensor, data: OdometrySeries, frames: Frames) -> list[Stream]:
             )
         )
     return out
+
+
+def _take_cov(c: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """Covariances c[idx] (n, k, k); when every message of the input has the same one (typical of IMUs and
+    wheel odometry), that one block only (1, k, k): rotating, checking and copying n equal blocks is
+    skipped, and the kernel reads a constant stream's covariance from one block anyway."""
+    c = np.asarray(c, float)
+    if len(idx) > 1 and len(c) > 1:
+        flat = c.reshape(len(c), -1)
+        if flat.flags.c_contiguous and _all_rows_equal(flat):
+            return c[idx[:1]]
+    return _take(c, idx)
 
 
 def _take(a: np.ndarray, idx: np.ndarray) -> np.ndarray:
@@ -661,8 +697,9 @@ def imu_streams(sensor, data: ImuSeries, frames: Frames) -> list[Stream]:
     if pu.any():
         absent = _not_provided(oc)
         idx = order(ok & ~absent)
-        cov = np.zeros((len(idx), 6, 6))
-        cov[:, 3:, 3:] = _take(oc, idx)
+        c3 = _take(oc, idx) if sensor.differential else _take_cov(oc, idx)  # differential: every block
+        cov = np.zeros((len(c3), 6, 6))
+        cov[:, 3:, 3:] = c3
         counts = {"old_stamp": n_old, "ignored": int((ok & absent).sum()), "messages": len(t)}
         out.append(
             _pose_part(
@@ -691,8 +728,9 @@ def imu_streams(sensor, data: ImuSeries, frames: Frames) -> list[Stream]:
     if tu.any():
         absent = _not_provided(wc)
         idx = order(ok & ~absent)
-        cov = np.zeros((len(idx), 6, 6))
-        cov[:, 3:, 3:] = _take(wc, idx)
+        c3 = _take_cov(wc, idx)
+        cov = np.zeros((len(c3), 6, 6))
+        cov[:, 3:, 3:] = c3
         counts = {"old_stamp": n_old, "ignored": int((ok & absent).sum()), "messages": len(t)}
         out.append(
             _twist_part(
@@ -727,11 +765,12 @@ def imu_streams(sensor, data: ImuSeries, frames: Frames) -> list[Stream]:
             acc = np.where(no_orient[:, None], acc, acc - g_imu)
             flags[no_orient] |= FLAG_ACC_GRAVITY_FROM_STATE
         z = np.zeros((n, 15))
-        z[:, 12:15] = acc @ r_m.T
+        z[:, 12:15] = _rows_matmul(acc, r_m.T)
         mask = np.zeros((n, 15), bool)
         mask[:, 12:15] = _mask_rows(r_m, au[12:15])
-        cov6 = np.zeros((n, 6, 6))
-        cov6[:, :3, :3] = _rotate_stack(r_m, _take(ac, idx))
+        c3 = _rotate_stack(r_m, _take_cov(ac, idx))
+        cov6 = np.zeros((len(c3), 6, 6))
+        cov6[:, :3, :3] = c3
         lever = np.asarray(p_m, float)
         if frames.acceleration_lever_arm and np.any(lever != 0.0):
             flags |= FLAG_ACC_CENTRIPETAL
