@@ -4,6 +4,8 @@ end to end, and every bad input of issue 4 (one-line error, exit 2, nothing writ
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -532,3 +534,17 @@ def test_a_failed_recording_leaves_no_output(scenario, tmp_path):
     with pytest.raises(Exception):  # noqa: B017 - whatever the rrd writer raises for an impossible path
         write_outputs(res, cfg, rrd=blocker / "r.rrd", mcap=out / "r.mcap")
     assert not out.exists() or not any(out.iterdir())
+
+
+def test_warm_up_loads_the_compiled_kernels_in_a_fresh_process():
+    code = (
+        "import sys\n"
+        "from toolkit.filter import kernel as K\n"
+        "assert not K.run_ops_flat.signatures and 'toolkit.evaluate.api' not in sys.modules\n"
+        "from toolkit.pipeline import warm_up\n"
+        "warm_up()\n"
+        "print(len(K.run_ops_flat.signatures), 'toolkit.evaluate.api' in sys.modules)\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["1", "True"]  # the kernel loaded (one signature, as a fuse run uses it)

@@ -13,6 +13,7 @@ import re
 import socket
 import subprocess
 import sys
+import tempfile
 import textwrap
 import time
 from pathlib import Path
@@ -21,6 +22,7 @@ import numpy as np
 import pytest
 
 from toolkit.errors import ConfigError, OutputExistsError
+from toolkit.sweep import executors
 from toolkit.sweep.cache import CellCache, cell_key
 from toolkit.sweep.executors import ExecutorError, Task, default_workers, filter_threads_per_worker, run_tasks
 from toolkit.sweep.recipe import load_recipe, parse_recipe
@@ -247,7 +249,7 @@ def _rows(path: Path) -> list[dict[str, str]]:
 def test_local_sweep_outputs_and_paper_qualitative_result(reference, env) -> None:
     res = reference
     assert res.failed == 0 and res.computed == 4 and res.cached == 0 and len(res.seeds) == 2
-    assert len({r.worker for r in res.runs}) == 2  # two worker processes shared the cells
+    assert 1 <= len({r.worker for r in res.runs}) <= 2  # the first worker up may take every short cell
     rows = _rows(res.out_dir / "results.csv")
     assert len(rows) == 4
     for col in ("cell", "perception.sigma_m", "seed", "fused_ate_trans_rmse", "baseline_ate_trans_rmse"):
@@ -281,6 +283,10 @@ def test_local_sweep_outputs_and_paper_qualitative_result(reference, env) -> Non
     assert img.ndim == 3 and img.shape[0] > 100 and img.shape[1] > 300
 
 
+def _shared_pickles() -> set[Path]:
+    return set(Path(executors._shared_dir() or tempfile.gettempdir()).glob("toolkit-shared-*"))
+
+
 def test_interrupt_resume_and_instant_rerun_same_numbers_any_worker_count(reference, env) -> None:
     recipe = load_recipe(env["recipe"])
     out = env["root"] / "resume"
@@ -291,10 +297,13 @@ def test_interrupt_resume_and_instant_rerun_same_numbers_any_worker_count(refere
         if len(seen) == 1:
             raise KeyboardInterrupt
 
+    before = _shared_pickles()
     with pytest.raises(KeyboardInterrupt):
         run_sweep(recipe, seeds=2, workers=1, out_dir=out, on_cell=interrupt_after_one)
     assert len(list((out / "cells").rglob("*.json"))) == 1
+    assert _shared_pickles() == before  # the shared input's temporary file is gone, interrupted or not
     second = run_sweep(recipe, seeds=2, workers=2, out_dir=out)
+    assert _shared_pickles() == before
     assert (second.computed, second.cached, second.failed) == (3, 1, 0)
     t0 = time.perf_counter()
     third = run_sweep(recipe, seeds=2, workers=2, out_dir=out)
@@ -336,6 +345,16 @@ def test_dask_without_address_starts_a_local_cluster() -> None:
 
 def _filter_threads(_shared, _payload) -> str:
     return os.environ["TOOLKIT_FILTER_THREADS"]
+
+
+def _pid_after(_shared, seconds: float) -> int:
+    time.sleep(seconds)
+    return os.getpid()
+
+
+def test_local_workers_run_tasks_at_the_same_time() -> None:
+    out = run_tasks(_pid_after, None, [Task("a", 1.0), Task("b", 1.0)], workers=2)
+    assert all(o.ok for o in out) and len({o.value for o in out}) == 2 and os.getpid() not in {o.value for o in out}
 
 
 def test_a_worker_is_one_core_and_spare_cores_go_to_the_cells(monkeypatch) -> None:

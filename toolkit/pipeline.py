@@ -431,6 +431,25 @@ def run_nodes(
     return {k: v[0] for k, v in done.items()}, {k: v[1] for k, v in done.items()}
 
 
+def warm_up() -> None:
+    """Import and load (from numba's cache) everything a fuse run uses, on a tiny made-up problem: a fresh
+    process's first run is otherwise ~1 s slower. Sweep workers do it while the input is being prepared."""
+    from toolkit.evaluate.api import evaluate
+    from toolkit.sim import decimate, noise, pairing, perception  # noqa: F401
+
+    n = 400  # 2 s at 200 Hz along a straight line
+    t = np.arange(n, dtype=np.int64) * 5_000_000
+    p = np.zeros((n, 3))
+    p[:, 0] = 0.05 * np.arange(n)
+    q = np.zeros((n, 4))
+    q[:, 3] = 1.0
+    cov = np.tile(np.eye(6) * 0.01, (n, 1, 1))
+    tr = Trajectory(t, p, q, cov=cov, frame=WORLD_FRAME, child_frame=BODY_FRAME)
+    cfg = FuseConfig()
+    run = run_node2(cfg, tr, tr, np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]), tr)
+    evaluate(tr, run.trajectory, max_diff_s=cfg.evaluate.max_diff_s, distances_m=[5.0], relative=True)
+
+
 # --------------------------------------------------------------------------- metrics
 
 

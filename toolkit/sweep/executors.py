@@ -1,10 +1,12 @@
 """Run independent tasks in parallel: a local process pool or a Dask distributed cluster.
 
-Both executors run the same module-level function `fn(shared, payload)` per task. `shared` (the
-prepared input every cell reads) travels to each worker once: through the pool's initializer
-locally, through `Client.scatter(broadcast=True)` on Dask; never once per task. A task that
-raises becomes a failed TaskOutcome carrying its error and traceback; the other tasks go on.
-Outcomes are handed to `on_done` in completion order, in the calling process.
+`open_executor` starts the workers and yields a session; while they start up (and warm up: imports,
+numba's cache) the caller can prepare what the tasks share. `session.run(fn, shared, tasks)` runs the
+module-level function `fn(shared, payload)` per task. `shared` (the prepared input every cell reads)
+travels to each worker once: through one temporary pickle file that every local worker loads on its
+first task, through `Client.scatter(broadcast=True)` on Dask; never once per task. A task that raises
+becomes a failed TaskOutcome carrying its error and traceback; the other tasks go on. Outcomes are
+handed to `on_done` in completion order, in the calling process.
 """
 
 from __future__ import annotations
@@ -15,14 +17,16 @@ import importlib.util
 import logging
 import multiprocessing
 import os
+import pickle
 import sys
+import tempfile
 import time
 import traceback
 import uuid
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 from toolkit.errors import ToolkitError
 
@@ -80,6 +84,61 @@ def call_task(fn: Callable[[Any, Any], Any], shared: Any, key: str, payload: Any
     return TaskOutcome(key=key, ok=True, value=value, wall_s=time.perf_counter() - t0, worker=worker)
 
 
+def check_options(executor: str, workers: int | None, scheduler: str | None) -> None:
+    """The executor options' own errors, before any work is done."""
+    if executor not in EXECUTORS:
+        raise ExecutorError(f"unknown executor {executor!r}; use one of {', '.join(EXECUTORS)}")
+    if workers is not None and workers < 1:
+        raise ExecutorError(f"--workers must be at least 1, got {workers}")
+    if scheduler and executor != "dask":
+        raise ExecutorError("--scheduler needs --executor dask")
+
+
+class Session(Protocol):
+    def run(
+        self,
+        fn: Callable[[Any, Any], Any],
+        shared: Any,
+        tasks: Sequence[Task],
+        on_done: Callable[[TaskOutcome], None] | None = None,
+    ) -> list[TaskOutcome]:
+        """Run `tasks` and return their outcomes in task order; `on_done` sees each as it completes."""
+        ...
+
+
+@contextlib.contextmanager
+def open_executor(
+    executor: str = "local",
+    *,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    n_tasks: int | None = None,
+    warm: Callable[[], None] | None = None,
+    connect_timeout_s: float = DEFAULT_CONNECT_TIMEOUT_S,
+    on_start: Callable[[str], None] | None = None,
+) -> Iterator[Session]:
+    """Start the workers and yield a Session; on leaving, stop them (at once when an exception, such as an
+    interrupt, leaves the block: what has not started is cancelled).
+
+    executor "local": a pool of `workers` spawned processes (default: the number of cores; never more than
+    `n_tasks`), each running `warm()` as soon as it starts. executor "dask": the cluster at `scheduler`, or
+    a LocalCluster of `workers` single-threaded worker processes when no address is given.
+    """
+    check_options(executor, workers, scheduler)
+    n = workers or default_workers()
+    explicit = workers is not None
+    if executor == "dask":
+        session: _PoolSession | _DaskSession = _DaskSession(n, explicit, scheduler, connect_timeout_s, warm, on_start)
+    else:
+        session = _PoolSession(min(n, n_tasks) if n_tasks else n, explicit, warm, on_start)
+    try:
+        yield session
+    except BaseException:
+        session.abort()
+        raise
+    session.close()
+
+
 def run_tasks(
     fn: Callable[[Any, Any], Any],
     shared: Any,
@@ -92,48 +151,31 @@ def run_tasks(
     connect_timeout_s: float = DEFAULT_CONNECT_TIMEOUT_S,
     on_start: Callable[[str], None] | None = None,
 ) -> list[TaskOutcome]:
-    """Run `tasks` and return their outcomes in task order; `on_done` sees each as it completes.
-
-    executor "local": a pool of `workers` spawned processes (default: the number of cores).
-    executor "dask": the cluster at `scheduler`, or a LocalCluster of `workers` single-threaded
-    worker processes when no address is given.
-    """
-    if executor not in EXECUTORS:
-        raise ExecutorError(f"unknown executor {executor!r}; use one of {', '.join(EXECUTORS)}")
-    if workers is not None and workers < 1:
-        raise ExecutorError(f"--workers must be at least 1, got {workers}")
-    if scheduler and executor != "dask":
-        raise ExecutorError("--scheduler needs --executor dask")
+    """Run `tasks` on a fresh executor (open_executor) and return their outcomes in task order."""
+    check_options(executor, workers, scheduler)
     if not tasks:
         return []
-    n = workers or default_workers()
-    explicit = workers is not None
-    if executor == "dask":
-        gen = _run_dask(fn, shared, tasks, n, explicit, scheduler, connect_timeout_s, on_start)
-    else:
-        gen = _run_pool(fn, shared, tasks, min(n, len(tasks)), explicit, on_start)
-    by_key: dict[str, TaskOutcome] = {}
-    try:
-        for outcome in gen:
-            by_key[outcome.key] = outcome
-            if on_done is not None:
-                on_done(outcome)
-    finally:
-        close = getattr(gen, "close", None)
-        if close is not None:
-            close()  # stops the workers now when on_done raised (an interrupt), not at garbage collection
-    return [by_key[t.key] for t in tasks]
+    with open_executor(
+        executor,
+        workers=workers,
+        scheduler=scheduler,
+        n_tasks=len(tasks),
+        connect_timeout_s=connect_timeout_s,
+        on_start=on_start,
+    ) as session:
+        return session.run(fn, shared, tasks, on_done)
 
 
 # ----------------------------------------------------------------------------------------- local pool
 
-_WORKER_SHARED: Any = None
+_WORKER_SHARED: tuple[str, Any] | None = None  # (file, value) of the shared input this worker loaded
 
 
-def _init_worker(shared: Any) -> None:
-    global _WORKER_SHARED
-    _WORKER_SHARED = shared
+def _init_worker(warm: Callable[[], None] | None) -> None:
     atexit.register(_leave_now)  # registered last, so it runs first at exit
+    if warm is not None:
+        with contextlib.suppress(Exception):  # only a head start: a task meets the same failure and reports it
+            warm()
 
 
 def _leave_now() -> None:
@@ -146,8 +188,24 @@ def _leave_now() -> None:
     os._exit(0)
 
 
-def _pool_call(fn: Callable[[Any, Any], Any], key: str, payload: Any) -> TaskOutcome:
-    return call_task(fn, _WORKER_SHARED, key, payload)
+def _started() -> int:
+    return os.getpid()
+
+
+def _shared_value(path: str) -> Any:
+    global _WORKER_SHARED
+    if _WORKER_SHARED is None or _WORKER_SHARED[0] != path:
+        with open(path, "rb") as fh:
+            _WORKER_SHARED = (path, pickle.load(fh))
+    return _WORKER_SHARED[1]
+
+
+def _pool_call(fn: Callable[[Any, Any], Any], shared_path: str, key: str, payload: Any) -> TaskOutcome:
+    try:
+        shared = _shared_value(shared_path)
+    except Exception as err:
+        return TaskOutcome(key=key, ok=False, error=f"cannot load the shared input: {type(err).__name__}: {err}")
+    return call_task(fn, shared, key, payload)
 
 
 # The environment of every worker process (local pool and our Dask LocalCluster); values the user
@@ -193,33 +251,66 @@ def _worker_environment(n_workers: int, explicit: bool) -> Iterator[None]:
             os.environ.pop(k, None)
 
 
-def _run_pool(
-    fn: Callable[[Any, Any], Any],
-    shared: Any,
-    tasks: Sequence[Task],
-    n: int,
-    explicit: bool,
-    on_start: Callable[[str], None] | None,
-) -> Iterator[TaskOutcome]:
-    """A pool of `n` spawned processes (also for n = 1: the same semantics whatever the worker count)."""
-    ctx = multiprocessing.get_context("spawn")  # no fork of a process that may hold threads
-    with _worker_environment(n, explicit):
-        pool = ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_init_worker, initargs=(shared,))
+def _shared_dir() -> str | None:
+    """Where the shared input's pickle goes: RAM-backed /dev/shm when there is one."""
+    return "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else None
+
+
+class _PoolSession:
+    """A pool of `n` spawned processes (also for n = 1: the same semantics whatever the worker count), all
+    started at once so that they import and warm up while the caller prepares the shared input."""
+
+    def __init__(self, n: int, explicit: bool, warm: Callable[[], None] | None, on_start) -> None:
+        ctx = multiprocessing.get_context("spawn")  # no fork of a process that may hold threads
+        self._files: list[str] = []
+        with _worker_environment(n, explicit):
+            self.pool = ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_init_worker, initargs=(warm,))
+            for _ in range(n):  # a submit that finds no idle worker spawns one: start them all now
+                self.pool.submit(_started)
         if on_start:
             on_start(f"local executor, {n} worker process{'es' if n > 1 else ''}")
+
+    def run(
+        self,
+        fn: Callable[[Any, Any], Any],
+        shared: Any,
+        tasks: Sequence[Task],
+        on_done: Callable[[TaskOutcome], None] | None = None,
+    ) -> list[TaskOutcome]:
+        fd, path = tempfile.mkstemp(prefix="toolkit-shared-", suffix=".pickle", dir=_shared_dir())
+        self._files.append(path)
+        with os.fdopen(fd, "wb") as fh:
+            pickle.dump(shared, fh, protocol=pickle.HIGHEST_PROTOCOL)
         pending: dict[Future[TaskOutcome], Task] = {}
+        by_key: dict[str, TaskOutcome] = {}
+        for t in tasks:
+            pending[self.pool.submit(_pool_call, fn, path, t.key, t.payload)] = t
+        while pending:
+            done, _ = wait(list(pending), return_when=FIRST_COMPLETED)
+            for fut in done:
+                outcome = _future_outcome(fut, pending.pop(fut))
+                by_key[outcome.key] = outcome
+                if on_done is not None:
+                    on_done(outcome)
+        return [by_key[t.key] for t in tasks]
+
+    def close(self) -> None:
         try:
-            for t in tasks:
-                pending[pool.submit(_pool_call, fn, t.key, t.payload)] = t
-            while pending:
-                done, _ = wait(list(pending), return_when=FIRST_COMPLETED)
-                for fut in done:
-                    task = pending.pop(fut)
-                    yield _future_outcome(fut, task)
-        except BaseException:
-            _abort_pool(pool)
-            raise
-        pool.shutdown(wait=True)
+            self.pool.shutdown(wait=True)
+        finally:
+            self._remove_files()
+
+    def abort(self) -> None:
+        try:
+            _abort_pool(self.pool)
+        finally:
+            self._remove_files()
+
+    def _remove_files(self) -> None:
+        for path in self._files:
+            with contextlib.suppress(OSError):
+                os.unlink(path)
+        self._files.clear()
 
 
 def _future_outcome(fut: Future[TaskOutcome], task: Task) -> TaskOutcome:
@@ -295,6 +386,11 @@ def connect_dask(
     return client, cluster
 
 
+def _dask_warm(warm: Callable[[], None]) -> None:
+    with contextlib.suppress(Exception):  # only a head start, as for the local pool
+        warm()
+
+
 def _dask_call(fn: Callable[[Any, Any], Any], shared: Any, key: str, payload: Any) -> TaskOutcome:
     outcome = call_task(fn, shared, key, payload)
     try:
@@ -306,40 +402,63 @@ def _dask_call(fn: Callable[[Any, Any], Any], shared: Any, key: str, payload: An
     return TaskOutcome(**{**outcome.__dict__, "worker": worker})
 
 
-def _run_dask(
-    fn: Callable[[Any, Any], Any],
-    shared: Any,
-    tasks: Sequence[Task],
-    n: int,
-    explicit: bool,
-    scheduler: str | None,
-    timeout_s: float,
-    on_start: Callable[[str], None] | None,
-) -> Iterable[TaskOutcome]:
-    distributed = require_dask()
-    client, cluster = connect_dask(scheduler, n, timeout_s, explicit)
-    futures: dict[Any, Task] = {}
-    try:
-        nworkers = len(client.scheduler_info().get("workers", {}))
+class _DaskSession:
+    """Tasks on a Dask cluster: the one at `scheduler`, or a LocalCluster of `n` workers started here."""
+
+    def __init__(self, n: int, explicit: bool, scheduler: str | None, timeout_s: float, warm, on_start) -> None:
+        self._distributed = require_dask()
+        self.client, self.cluster = connect_dask(scheduler, n, timeout_s, explicit)
+        try:
+            addresses = list(self.client.scheduler_info().get("workers", {}))
+            if warm is not None:  # one warm-up task pinned to each worker, queued ahead of the real ones
+                self._warm = [
+                    self.client.submit(_dask_warm, warm, workers=[a], allow_other_workers=False, pure=False)
+                    for a in addresses
+                ]
+        except BaseException:
+            self.close()
+            raise
+        nworkers = len(addresses)
         if on_start:
-            where = scheduler or "a LocalCluster"
-            on_start(f"dask executor on {where}, {nworkers} workers")
+            on_start(f"dask executor on {scheduler or 'a LocalCluster'}, {nworkers} workers")
+
+    def run(
+        self,
+        fn: Callable[[Any, Any], Any],
+        shared: Any,
+        tasks: Sequence[Task],
+        on_done: Callable[[TaskOutcome], None] | None = None,
+    ) -> list[TaskOutcome]:
+        client = self.client
         shared_future = client.scatter(shared, broadcast=True, hash=False)
         run_id = uuid.uuid4().hex[:8]
-        for t in tasks:
-            fut = client.submit(
-                _dask_call, fn, shared_future, t.key, t.payload, key=f"cell-{t.key}-{run_id}", pure=False
-            )
-            futures[fut] = t
-        for fut in distributed.as_completed(list(futures), loop=client.loop):
-            task = futures.pop(fut)
-            try:
-                yield fut.result()
-            except Exception as err:  # a worker died or the task could not run at all
-                yield TaskOutcome(key=task.key, ok=False, error=f"{type(err).__name__}: {err}")
-    finally:
-        if futures:
-            client.cancel(list(futures), force=True)
-        client.close()
-        if cluster is not None:
-            cluster.close()
+        futures: dict[Any, Task] = {}
+        by_key: dict[str, TaskOutcome] = {}
+        try:
+            for t in tasks:
+                fut = client.submit(
+                    _dask_call, fn, shared_future, t.key, t.payload, key=f"cell-{t.key}-{run_id}", pure=False
+                )
+                futures[fut] = t
+            for fut in self._distributed.as_completed(list(futures), loop=client.loop):
+                task = futures.pop(fut)
+                try:
+                    outcome = fut.result()
+                except Exception as err:  # a worker died or the task could not run at all
+                    outcome = TaskOutcome(key=task.key, ok=False, error=f"{type(err).__name__}: {err}")
+                by_key[outcome.key] = outcome
+                if on_done is not None:
+                    on_done(outcome)
+        finally:
+            if futures:
+                client.cancel(list(futures), force=True)
+        return [by_key[t.key] for t in tasks]
+
+    def close(self) -> None:
+        try:
+            self.client.close()
+        finally:
+            if self.cluster is not None:
+                self.cluster.close()
+
+    abort = close

@@ -1,10 +1,10 @@
 """Orchestration of a sweep: cells x seeds -> cached or computed fuse runs -> a SweepResult.
 
 Order of work: expand the recipe, derive the seeds, key every (cell, seed) task, take what the
-cache already holds, prepare the input once per distinct `[input]` section (only when something
-is left to compute), run the rest on the chosen executor, store each success in the cache as it
-arrives, then write the report. Interrupting (Ctrl-C) keeps every finished cell; the next run
-computes only the others.
+cache already holds; when something is left to compute, start the executor's workers and, while
+they start up, prepare the input once per distinct `[input]` section; run the rest on the workers,
+store each success in the cache as it arrives, then write the report. Interrupting (Ctrl-C) keeps
+every finished cell; the next run computes only the others.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from typing import Any
 
 from toolkit.errors import ConfigError, InputError, OutputExistsError, ToolkitError
 from toolkit.sweep.cache import CellCache, canonical_json, cell_key
-from toolkit.sweep.executors import EXECUTORS, ExecutorError, Task, TaskOutcome, require_dask, run_tasks
+from toolkit.sweep.executors import Task, TaskOutcome, check_options, open_executor, require_dask
 from toolkit.sweep.recipe import Cell, Recipe
 
 MANIFEST = "sweep.json"
@@ -203,6 +203,13 @@ def compute_cell(shared: Mapping[str, Any], payload: CellPayload) -> dict[str, A
     }
 
 
+def warm_worker() -> None:
+    """A sweep worker's start-up: what its first cell would otherwise pay (see pipeline.warm_up)."""
+    from toolkit.pipeline import warm_up
+
+    warm_up()
+
+
 def _float(v: Any) -> float:
     try:
         return float(v)
@@ -276,12 +283,7 @@ def run_sweep(
 
     t_start = time.perf_counter()
     say = on_message or (lambda _m: None)
-    if executor not in EXECUTORS:
-        raise ExecutorError(f"unknown executor {executor!r}; use one of {', '.join(EXECUTORS)}")
-    if scheduler and executor != "dask":
-        raise ExecutorError("--scheduler needs --executor dask")
-    if workers is not None and workers < 1:
-        raise ExecutorError(f"--workers must be at least 1, got {workers}")
+    check_options(executor, workers, scheduler)
     if executor == "dask":
         require_dask()  # say how to install the extra before any work is done
     out = Path(out_dir) if out_dir is not None else default_out_dir(recipe)
@@ -338,20 +340,6 @@ def run_sweep(
     if todo:
         if record:
             (out / "rrd").mkdir(parents=True, exist_ok=True)
-        t0 = time.perf_counter()
-        shared, bad = prepare_shared(inp_path, group_configs)
-        prepare_s = time.perf_counter() - t0
-        say(f"input prepared in {prepare_s:.1f} s")
-        if bad:  # an [input] section that cannot be loaded fails its cells only
-            for task in [t for t in todo if t.payload.input_group in bad]:
-                run = runs[task.key]
-                run.error = bad[task.payload.input_group]
-                done[0] += 1
-                if on_cell is not None:
-                    on_cell(run, done[0], n_total)
-            todo_run = [t for t in todo if t.payload.input_group not in bad]
-        else:
-            todo_run = todo
 
         def arrived(outcome: TaskOutcome) -> None:
             run = runs[outcome.key]
@@ -378,23 +366,36 @@ def run_sweep(
             if on_cell is not None:
                 on_cell(run, done[0], n_total)
 
-        if write:  # the report's imports, on this otherwise idle process while the workers compute
-            import threading
-
-            from toolkit.sweep.report import preload
-
-            threading.Thread(target=preload, name="report-imports", daemon=True).start()
-        run_tasks(
-            compute_cell,
-            shared,
-            todo_run,
-            executor=executor,
+        # the workers start (and warm up) while this process prepares the input they share
+        with open_executor(
+            executor,
             workers=workers,
             scheduler=scheduler,
-            on_done=arrived,
+            n_tasks=len(todo),
+            warm=warm_worker,
             connect_timeout_s=connect_timeout_s,
             on_start=say,
-        )
+        ) as session:
+            t0 = time.perf_counter()
+            shared, bad = prepare_shared(inp_path, group_configs)
+            prepare_s = time.perf_counter() - t0
+            say(f"input prepared in {prepare_s:.1f} s")
+            if bad:  # an [input] section that cannot be loaded fails its cells only
+                for task in [t for t in todo if t.payload.input_group in bad]:
+                    run = runs[task.key]
+                    run.error = bad[task.payload.input_group]
+                    done[0] += 1
+                    if on_cell is not None:
+                        on_cell(run, done[0], n_total)
+            todo_run = [t for t in todo if t.payload.input_group not in bad]
+            if write:  # the report's imports, on this otherwise idle process while the workers compute
+                import threading
+
+                from toolkit.sweep.report import preload
+
+                threading.Thread(target=preload, name="report-imports", daemon=True).start()
+            if todo_run:
+                session.run(compute_cell, shared, todo_run, arrived)
 
     all_runs = [runs[k] for k in order]
     result = SweepResult(
