@@ -366,3 +366,67 @@ def test_covariance_stays_symmetric_positive_definite_over_a_million_steps():
         np.testing.assert_array_equal(blocks, np.swapaxes(blocks, 1, 2))
         assert np.all(np.linalg.eigvalsh(blocks) > 0)
     assert np.all(d[2] == K.ST_FUSED)
+
+
+def _reference_timer_ops(t, log_t, seq, period, timeout, predict_now, permit):
+    """robot_localization's timer loop without smoothing, written plainly with heapq (independent of node.py)."""
+    import heapq
+
+    n = len(t)
+    arrival = np.lexsort((seq, log_t))
+    tick0 = int(log_t.min())
+    end = max(int(log_t.max()), min(int(t.max()), int(log_t.max()) + 10 * 10**9))
+    heap: list = []
+    ops = []
+    a, initialized, last_t, last_pub, n_pub = 0, False, 0, -(2**62), 0
+    for k in range((end - tick0) // period + 2):
+        now = tick0 + k * period
+        while a < n and log_t[arrival[a]] <= now:
+            i = int(arrival[a])
+            heapq.heappush(heap, (int(t[i]), int(seq[i]), i))
+            a += 1
+        flag = predict_now
+        if heap:
+            while heap and heap[0][0] <= now:
+                ti, _s, i = heapq.heappop(heap)
+                ops.append((K.OP_PROCESS, i, ti))
+                if not initialized or ti >= last_t:
+                    last_t = ti
+                initialized = True
+        elif initialized and now - last_t >= timeout:
+            flag = True
+        if initialized and flag:
+            if now != last_t:
+                ops.append((K.OP_PREDICT_TO, 0, now))
+            last_t = now
+        if initialized and (last_t > last_pub or permit):
+            ops.append((K.OP_PUBLISH, n_pub, last_t))
+            n_pub += 1
+            last_pub = last_t
+    return ops
+
+
+@pytest.mark.parametrize("case", range(8))
+def test_timer_schedule_matches_a_plain_priority_queue(case):
+    """node.timer_schedule (with its fast path for in-order arrivals) against a heapq re-statement."""
+    from toolkit.filter import node
+
+    rng = np.random.default_rng(case)
+    n = 3000
+    t = np.sort(rng.integers(0, 40, n)).cumsum().astype(np.int64) * 1_000_000 + 10**9
+    if case % 2:
+        t[rng.choice(n, n // 10)] += rng.integers(-30, 30, n // 10) * 1_000_000  # late and early stamps
+    t[rng.choice(n, n // 20)] = t[rng.choice(n, n // 20)]  # ties
+    delay = rng.integers(0, 3, n) * 7_000_000 if case % 4 >= 2 else np.zeros(n, np.int64)
+    log_t = t + delay + (rng.integers(0, 2, n) * 50_000_000 if case >= 6 else 0)
+    seq = np.empty(n, np.int64)
+    seq[np.lexsort((np.arange(n), log_t))] = np.arange(n)
+    if case == 7:  # a caller's own tie order, not that of arrival
+        seq = rng.permutation(n).astype(np.int64)
+    freq, timeout = (30.0, 1 / 30.0) if case % 3 else (50.0, 0.2)
+    predict_now, permit = case == 5, case == 3
+    sch = node.timer_schedule(t, log_t, seq, freq, timeout, False, 0.0, predict_now, permit)
+    want = _reference_timer_ops(t, log_t, seq, round(1e9 / freq), round(timeout * 1e9), predict_now, permit)
+    got = list(zip(sch.code.tolist(), sch.arg.tolist(), sch.t.tolist(), strict=True))
+    assert got == want
+    assert sch.n_publish == sum(1 for o in want if o[0] == K.OP_PUBLISH)

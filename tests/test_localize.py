@@ -483,3 +483,124 @@ def test_decode_reads_fields_and_checks_every_message_length(ros1):
     short[2] = 25 if ros1 else 29  # cut inside the child frame id ("cc"): that failure comes first
     with pytest.raises(InputError, match="string runs past its message"):
         decode(buf, off, short, typ, enc, "/odom")
+
+
+def test_fixed_records_write_the_same_file_as_write_batch(tmp_path):
+    from toolkit.io.mcap_writer import McapWriter, fixed_records
+
+    rng = np.random.default_rng(4)
+    n, widths = 700, (48, 13)
+    t = np.sort(rng.integers(0, 10**12, n)).astype(np.int64)
+    pay = [rng.integers(0, 256, (n, w)).astype(np.uint8) for w in widths]
+    files = []
+    for how in ("batch", "records"):
+        path = tmp_path / f"{how}.mcap"
+        with McapWriter(path, batched=True, chunk_size=20_000, checksum_in_caller=how == "records") as w:
+            ch = [w.channel_id("/a", "std_msgs/msg/String"), w.channel_id("/b", "std_msgs/msg/String")]
+            for lo, hi in ((0, 400), (400, n)):  # two batches: the first fills more than one chunk
+                k = hi - lo
+                if how == "batch":
+                    buf = np.concatenate([pay[0][lo:hi], pay[1][lo:hi]], axis=1).reshape(-1)
+                    offs = (np.arange(k)[:, None] * sum(widths) + np.array([0, widths[0]])).reshape(-1)
+                    w.write_batch(np.tile(ch, k), np.repeat(t[lo:hi], 2), buf, offs, np.tile(widths, k))
+                else:
+                    recs, views, starts = fixed_records(ch, t[lo:hi], widths)
+                    views[0][:] = pay[0][lo:hi]
+                    views[1][:] = pay[1][lo:hi]
+                    w.write_records(np.tile(ch, k), np.repeat(t[lo:hi], 2), recs, starts)
+        files.append(path.read_bytes())
+    assert files[0] == files[1]
+    from mcap.reader import make_reader
+
+    with open(tmp_path / "records.mcap", "rb") as f:
+        got = [(c.topic, m.log_time, m.data) for _, c, m in make_reader(f).iter_messages()]
+    assert len(got) == 2 * n and got[1] == ("/b", int(t[0]), pay[1][0].tobytes())
+
+
+def test_compiled_record_location_matches_numpy(tmp_path, monkeypatch):
+    """Bag1._locate / u32_at: the compiled loops give what the numpy path gives, errors included."""
+    from toolkit.io import bag1
+
+    bag = tmp_path / "in.bag"
+    write_bag(bag, n=300)
+    with bag1.Bag1(bag) as b:
+        info = b.chunks[0]
+        b._f.seek(info.pos)
+        _h, raw = b._read_record()
+        index = []
+        for _ in range(len(info.counts)):
+            ih, idata = b._read_record()
+            index.append((int.from_bytes(ih["conn"], "little"), np.frombuffer(idata, dtype=bag1._INDEX_DTYPE)))
+    rec0 = np.concatenate([p["offset"] for _, p in index]).astype(np.int64)
+    conn0 = np.concatenate([np.full(len(p), c, np.uint32) for c, p in index])
+    assert len(rec0) > 100
+
+    def run(buf, rec, conn):
+        try:
+            o, n = bag1.Bag1.__new__(bag1.Bag1)._locate(buf, rec, conn)
+            return o.tolist(), n.tolist()
+        except Exception as err:  # compared, not hidden
+            return type(err).__name__, str(err)
+
+    rng = np.random.default_rng(9)
+    kinds = set()
+    for trial in range(120):
+        buf = np.frombuffer(raw, np.uint8).copy()
+        rec, conn = rec0.copy(), conn0.copy()
+        k = trial % 4
+        if k == 1:
+            for j in rng.choice(len(rec), 4):
+                buf[rec[j] + rng.integers(0, 40)] = rng.integers(0, 256)
+        elif k == 2:
+            buf = buf[: rng.integers(len(buf) // 2, len(buf))]
+        elif k == 3:
+            conn[rng.integers(0, len(conn))] += 1
+        fast = run(buf, rec, conn)
+        monkeypatch.setitem(bag1._KERNELS, "locate", False)
+        monkeypatch.setitem(bag1._KERNELS, "u32_at", False)
+        slow = run(buf, rec, conn)
+        monkeypatch.delitem(bag1._KERNELS, "locate")
+        monkeypatch.delitem(bag1._KERNELS, "u32_at")
+        assert fast == slow
+        kinds.add(fast[0] if isinstance(fast[0], str) else "ok")
+    assert "ok" in kinds and len(kinds) > 1  # both clean and failing chunks were compared
+    with pytest.raises(IndexError):
+        bag1.u32_at(np.zeros(8, np.uint8), np.array([5], np.int64))
+
+
+def test_threaded_preparation_and_output_hook_change_nothing(tmp_path, monkeypatch):
+    from dataclasses import replace
+
+    from toolkit.errors import InputError
+    from toolkit.filter import api
+    from toolkit.filter.localize import _read_bag, _series
+    from toolkit.filter.params import load_params, parse_params
+
+    bag = tmp_path / "in.bag"
+    write_bag(bag, n=500)
+    params = tmp_path / "ekf.yaml"
+    params.write_text(ODOM_IMU_PARAMS)
+    cfg, _ = parse_params(load_params(params))
+    cfg = replace(cfg, static_transforms=(api.StaticTransform("base_link", "imu_link", (0.0, 0.0, 0.0), tuple(MOUNT)),))
+    data, _ = _read_bag(bag, {"/odom": "odom0", "/imu": "imu0"}, None)
+    inputs = {s.name: _series(s, data[s.topic], s.topic) for s in cfg.sensors}
+    monkeypatch.setattr(api, "_OVERLAP_MIN", 0)
+    runs = []
+    for threads in ("1", "2"):
+        monkeypatch.setenv("TOOLKIT_FILTER_THREADS", threads)
+        seen = []
+        r = api.run_ekf(cfg, inputs, on_output=seen.append)
+        assert len(seen) == 1 and np.array_equal(seen[0].state, r.state)
+        runs.append(r)
+    a, b = runs
+    assert (
+        a.fused == b.fused and np.array_equal(a.state, b.state) and np.array_equal(a.trajectory.cov, b.trajectory.cov)
+    )
+    for k in a.diagnostics:
+        np.testing.assert_array_equal(a.diagnostics[k].innovation, b.diagnostics[k].innovation)
+    # with both sensors failing, the error is the first sensor's, as when built one after the other
+    bad = dict(inputs)
+    del bad["odom0"]
+    bad_cfg = replace(cfg, sensors=(*cfg.sensors, replace(cfg.sensors[0], name="odom9")))
+    with pytest.raises(InputError, match="'odom0'"):
+        api.run_ekf(bad_cfg, bad)

@@ -291,7 +291,7 @@ def _in_thread(fn: Callable, *args) -> Callable:
         except BaseException as err:  # re-raised in the caller's thread
             box["error"] = err
 
-    th = threading.Thread(target=run, name="ekf-flatten", daemon=True)
+    th = threading.Thread(target=run, name=f"ekf-{getattr(fn, '__name__', 'helper')}", daemon=True)
     th.start()
 
     def join():
@@ -301,6 +301,26 @@ def _in_thread(fn: Callable, *args) -> Callable:
         return box["result"]
 
     return join
+
+
+def _n_rows(data) -> int:
+    t = getattr(data, "t_ns", None)
+    return len(t) if t is not None else 0
+
+
+def _build_streams(sensors: tuple[SensorConfig, ...], inputs: dict, frames: Frames) -> list[Stream]:
+    """build_streams; with more than one EKF thread allowed and a long input, the first sensor's streams are
+    built in a second thread (numpy releases the GIL in its loops) while the others are built here."""
+    big = sum(_n_rows(inputs.get(s.name)) for s in sensors) >= _OVERLAP_MIN
+    if len(sensors) < 2 or not big or filter_threads() <= 1:
+        return build_streams(sensors, inputs, frames)
+    first = _in_thread(build_streams, sensors[:1], inputs, frames)
+    try:
+        rest = build_streams(sensors[1:], inputs, frames)
+    except BaseException:
+        first()  # the first sensor's error, if it has one, is the one reported (as when built in order)
+        raise
+    return first() + rest
 
 
 def make_schedule(config: EkfConfig, packed: Packed) -> node.Schedule:
@@ -323,11 +343,16 @@ def run_ekf(
     config: EkfConfig,
     inputs: dict[str, Trajectory | TwistSeries | ImuSeries | OdometrySeries],
     timings: dict[str, float] | None = None,
+    *,
+    on_output: Callable[[node.NodeOutput], None] | None = None,
 ) -> EkfResult:
     """Run one EKF node over the inputs (keyed by SensorConfig.name); see the module docstring.
 
     `timings`, when given, receives the wall seconds of "prepare" (sensor preprocessing, packing,
     scheduling, the kernel's flat arrays) and "filter" (the compiled run and the result's assembly).
+    `on_output`, when given, is called with the node's raw output (published states and covariances)
+    as soon as the compiled run ends, before the result is assembled: `localize` starts writing there.
+    Its wall time is not counted in "filter".
     """
     t0 = time.perf_counter()
     frames = Frames(
@@ -341,7 +366,7 @@ def run_ekf(
     )
     if not config.sensors:
         raise ConfigError("no sensors configured (pose0, odom0, twist0 or imu0)")
-    streams = build_streams(config.sensors, inputs, frames)
+    streams = _build_streams(config.sensors, inputs, frames)
     packed = pack_streams(streams)
     # the kernel's flat arrays and the schedule are independent: copying the one (numpy, GIL released)
     # overlaps building the other (compiled, nogil) on a second core
@@ -373,10 +398,15 @@ def run_ekf(
         config.jacobian == "ros",
         flat,
     )
+    hook_s = 0.0
+    if on_output is not None:
+        th = time.perf_counter()
+        on_output(out)
+        hook_s = time.perf_counter() - th
     result = _result(config, streams, packed, out)
     if timings is not None:
         timings["prepare"] = timings.get("prepare", 0.0) + t1 - t0
-        timings["filter"] = timings.get("filter", 0.0) + time.perf_counter() - t1
+        timings["filter"] = timings.get("filter", 0.0) + time.perf_counter() - t1 - hook_s
     return result
 
 
@@ -404,12 +434,13 @@ def _result(config: EkfConfig, streams: list[Stream], packed: Packed, out: node.
         sel = slice(int(ends[i]) - len(s), int(ends[i]))
         status = out.status[sel]
         t = packed.t_ns[sel]
+        is_gated = status == K.ST_GATED
         if len(t) < 2 or bool(np.all(t[1:] >= t[:-1])):  # already in stamp order: a stable sort keeps it
-            t_sorted, innov, nis, gated = t.copy(), out.innovation[sel], out.nis[sel].copy(), status == K.ST_GATED
+            t_sorted, innov, nis, gated = t.copy(), out.innovation[sel], out.nis[sel].copy(), is_gated
         else:
             order = np.argsort(t, kind="stable")
             t_sorted, innov, nis = t[order], out.innovation[sel][order], out.nis[sel][order]
-            gated = (status == K.ST_GATED)[order]
+            gated = is_gated[order]
         cols = np.flatnonzero(K.columns_used(np.ascontiguousarray(s.mask, bool))) if len(s) else np.zeros(0, int)
         diagnostics[s.name] = SensorDiagnostics(
             name=s.name,
@@ -419,12 +450,13 @@ def _result(config: EkfConfig, streams: list[Stream], packed: Packed, out: node.
             nis=nis,
             gated=gated,
         )
-        fused[s.name] = int(np.isin(status, (K.ST_FUSED, K.ST_INIT)).sum())
-        rejected[s.name] = int((status == K.ST_GATED).sum())
+        counts = np.bincount(status.view(np.uint8), minlength=5)  # statuses are the small codes K.ST_*
+        fused[s.name] = int(counts[K.ST_FUSED] + counts[K.ST_INIT])
+        rejected[s.name] = int(counts[K.ST_GATED])
         dropped[s.name] = int(s.counts.get("nonfinite", 0))
         old[s.name] = int(s.counts.get("old_stamp", 0))
         ignored[s.name] = int(s.counts.get("ignored", 0))
-        unprocessed[s.name] = int((status == K.ST_UNPROCESSED).sum())
+        unprocessed[s.name] = int(counts[K.ST_UNPROCESSED])
     return EkfResult(
         trajectory=traj,
         state=st,

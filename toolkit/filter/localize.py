@@ -19,6 +19,7 @@ from numba import njit, types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
+from toolkit import geometry as geo
 from toolkit.errors import ConfigError, InputError
 from toolkit.filter.api import EkfConfig, EkfResult, SensorConfig, run_ekf
 from toolkit.filter.sensors import ImuSeries, OdometrySeries, StaticTransform, TwistSeries
@@ -562,11 +563,13 @@ def encode_odometry_cdr(
     twist_cov: np.ndarray,
     frame: str,
     child: str,
+    out: np.ndarray | None = None,
 ) -> np.ndarray:
-    """(n, size) uint8: nav_msgs/msg/Odometry CDR messages, all built at once."""
+    """(n, size) uint8: nav_msgs/msg/Odometry CDR messages, all built at once (into `out` when given: every
+    byte of it is written)."""
     head, sp, dp = _cdr_template(frame, child, 85)
     n = len(t_ns)
-    arr = np.zeros((n, dp + 85 * 8), np.uint8)
+    arr = np.zeros((n, dp + 85 * 8), np.uint8) if out is None else out
     arr[:, :dp] = np.frombuffer(head, np.uint8)
     _fill_stamp(arr, sp, t_ns)
     d = np.empty((n, 85))
@@ -579,11 +582,13 @@ def encode_odometry_cdr(
     return arr
 
 
-def encode_tf_cdr(t_ns: np.ndarray, p: np.ndarray, q: np.ndarray, frame: str, child: str) -> np.ndarray:
-    """(n, size) uint8: tf2_msgs/msg/TFMessage CDR messages with one transform each."""
+def encode_tf_cdr(
+    t_ns: np.ndarray, p: np.ndarray, q: np.ndarray, frame: str, child: str, out: np.ndarray | None = None
+) -> np.ndarray:
+    """(n, size) uint8: tf2_msgs/msg/TFMessage CDR messages with one transform each (into `out` when given)."""
     head, sp, dp = _cdr_template(frame, child, 7, prefix=(1).to_bytes(4, "little"))
     n = len(t_ns)
-    arr = np.zeros((n, dp + 56), np.uint8)
+    arr = np.zeros((n, dp + 56), np.uint8) if out is None else out
     arr[:, :dp] = np.frombuffer(head, np.uint8)
     _fill_stamp(arr, sp, t_ns)
     d = np.concatenate([p, q], axis=1)
@@ -597,6 +602,25 @@ def _fill_stamp(arr: np.ndarray, pos: int, t_ns: np.ndarray) -> None:
     nsec = np.mod(t, 1_000_000_000).astype("<u4")
     arr[:, pos : pos + 4] = sec.view(np.uint8).reshape(-1, 4)
     arr[:, pos + 4 : pos + 8] = nsec.view(np.uint8).reshape(-1, 4)
+
+
+def _write_output(w, t_ns, state, q, pose_cov, twist_cov, frame, child, publish_tf: bool, topic_out: str) -> None:
+    """The published states as Odometry (and, with publish_tf, odom->base_link TFMessage) records, one batch:
+    odometry_i, tf_i interleaved, encoded straight into the MCAP records (zstd chunks written at once)."""
+    from toolkit.io.mcap_writer import fixed_records
+
+    n = len(t_ns)
+    chans = [w.channel_id(topic_out, "nav_msgs/msg/Odometry")]
+    widths = [_cdr_template(frame, child, 85)[2] + 85 * 8]
+    if publish_tf:
+        chans.append(w.channel_id("/tf", "tf2_msgs/msg/TFMessage"))
+        widths.append(_cdr_template(frame, child, 7, prefix=(1).to_bytes(4, "little"))[2] + 56)
+    recs, views, starts = fixed_records(chans, t_ns, widths)
+    encode_odometry_cdr(t_ns, state, q, pose_cov, twist_cov, frame, child, out=views[0])
+    if publish_tf:
+        encode_tf_cdr(t_ns, state[:, :3], q, frame, child, out=views[1])
+    k = len(chans)
+    w.write_records(np.tile(np.array(chans, np.int64), n), np.repeat(np.asarray(t_ns, np.int64), k), recs, starts)
 
 
 # --------------------------------------------------------------------------- the job
@@ -719,38 +743,38 @@ def localize(
     statics = tuple(_static_transforms(path, summary.topics)) + tuple(extra_transforms)
     cfg = replace(config, static_transforms=tuple(config.static_transforms) + statics)
     stages: dict[str, float] = {"read": time.perf_counter() - t_start}
-    result = run_ekf(cfg, inputs, stages)
-    t_write = time.perf_counter()
-    if len(result.state) == 0:
-        raise InputError(f"{path}: the filter published no state (no usable measurement)")
-    n_msgs = sum(len(v) for v in inputs.values())
-    traj = result.trajectory
-    odo = encode_odometry_cdr(traj.t_ns, result.state, traj.q, traj.cov, result.twist_cov, traj.frame, traj.child_frame)
-    tf = encode_tf_cdr(traj.t_ns, traj.p, traj.q, traj.frame, traj.child_frame) if cfg.publish_tf else None
-    with McapWriter(out, force=True, batched=True) as w:
-        c_odo = w.channel_id(topic_out, "nav_msgs/msg/Odometry")
-        n = len(traj.t_ns)
-        if tf is not None:  # interleave odometry_i, tf_i: one contiguous buffer, written in zstd chunks at once
-            c_tf = w.channel_id("/tf", "tf2_msgs/msg/TFMessage")
-            lo, lt = odo.shape[1], tf.shape[1]
-            buf = np.concatenate([odo, tf], axis=1).reshape(-1)
-            offs = np.stack([np.arange(n) * (lo + lt), np.arange(n) * (lo + lt) + lo], 1).reshape(-1)
-            lens = np.tile([lo, lt], n)
-            chans = np.tile([c_odo, c_tf], n)
-            times = np.repeat(traj.t_ns, 2)
-        else:
-            buf = odo.reshape(-1)
-            offs = np.arange(n) * odo.shape[1]
-            lens = np.full(n, odo.shape[1])
-            chans = np.full(n, c_odo)
-            times = traj.t_ns
-        w.write_batch(chans.astype(np.int64), times.astype(np.int64), buf, offs.astype(np.int64), lens.astype(np.int64))
+    writer: list = []  # the open McapWriter, once the filter's output is there
+    hook: dict[str, float] = {}
+
+    def start_writing(o) -> None:
+        # called as soon as the compiled run ends: the output's zstd compression (worker thread, GIL
+        # released) then runs while run_ekf assembles its result
+        th = time.perf_counter()
+        if len(o.state) == 0:
+            raise InputError(f"{path}: the filter published no state (no usable measurement)")
+        st = o.state
+        q = geo.quat_from_rpy(st[:, 3], st[:, 4], st[:, 5])  # as EkfResult.trajectory.q
+        w = McapWriter(out, force=True, batched=True, checksum_in_caller=True)
+        w.__enter__()
+        writer.append(w)
+        _write_output(w, o.t_ns, st, q, o.pose_cov, o.twist_cov, cfg.world, cfg.child_frame, cfg.publish_tf, topic_out)
         w.metadata(
             "toolkit.localize",
-            {"input": str(path), "world_frame": traj.frame, "base_link_frame": traj.child_frame, "mode": cfg.mode},
+            {"input": str(path), "world_frame": cfg.world, "base_link_frame": cfg.child_frame, "mode": cfg.mode},
         )
+        hook["s"] = time.perf_counter() - th
+
+    try:
+        result = run_ekf(cfg, inputs, stages, on_output=start_writing)
+    except BaseException as err:
+        if writer:  # the partial output is deleted
+            writer[0].__exit__(type(err), err, err.__traceback__)
+        raise
+    t_write = time.perf_counter()
+    writer[0].__exit__(None, None, None)
+    n_msgs = sum(len(v) for v in inputs.values())
     wall = time.perf_counter() - t_start
-    stages["write"] = time.perf_counter() - t_write
+    stages["write"] = time.perf_counter() - t_write + hook.get("s", 0.0)
     if timings is not None:
         timings.update(stages)
     dur = max(summary.end_ns - summary.start_ns, 0) * 1e-9

@@ -112,6 +112,20 @@ def _grow(code, arg, tt):
     return c2, a2, t2
 
 
+@njit(cache=True, inline="always")
+def _emit_process(code, arg, tt, no, i, t, initialized, last_t):
+    """Append OP_PROCESS i (stamp t), growing the buffers when needed; the last measurement time advances
+    only forward (the first measurement sets it). Returns the buffers, the new length and last time."""
+    if no + 3 >= code.shape[0]:
+        code, arg, tt = _grow(code, arg, tt)
+    code[no] = K.OP_PROCESS
+    arg[no] = i
+    tt[no] = t
+    if not initialized or t >= last_t:
+        last_t = t
+    return code, arg, tt, no + 1, last_t
+
+
 @njit(cache=True, nogil=True)
 def _timer_schedule(
     t_ns, log_t_ns, seq, arrival, tick0, period_ns, n_ticks, smooth, history_ns, timeout_ns, predict_now, permit
@@ -144,12 +158,31 @@ def _timer_schedule(
     a = 0  # next arrival
     for k in range(n_ticks):
         now = tick0 + k * period_ns
+        a0 = a
         while a < n and log_t_ns[arrival[a]] <= now:
-            i = arrival[a]
-            hsize = _heap_push(ht, hs, hi, hsize, t_ns[i], seq[i], i)
             a += 1
+        # fast path (the usual case): nothing queued and this tick's arrivals already in (stamp, seq) order,
+        # so the queue would hand them out in arrival order: those stamped up to now are processed directly
+        fast = not smooth and hsize == 0 and a > a0
+        if fast:
+            for j in range(a0 + 1, a):
+                i0 = arrival[j - 1]
+                i1 = arrival[j]
+                if t_ns[i1] < t_ns[i0] or (t_ns[i1] == t_ns[i0] and seq[i1] < seq[i0]):
+                    fast = False
+                    break
+        b = a0
+        if fast:
+            while b < a and t_ns[arrival[b]] <= now:
+                i = arrival[b]
+                b += 1
+                code, arg, tt, no, last_t = _emit_process(code, arg, tt, no, i, t_ns[i], initialized, last_t)
+                initialized = True
+        for j in range(b, a):  # queued (all of them, or the ones stamped after now)
+            i = arrival[j]
+            hsize = _heap_push(ht, hs, hi, hsize, t_ns[i], seq[i], i)
         predict_flag = predict_now
-        if hsize > 0:
+        if hsize > 0 or fast:
             if smooth and initialized and ht[0] < last_t:
                 # revertTo(first time - 1 ns)
                 target = ht[0] - 1
@@ -183,17 +216,8 @@ def _timer_schedule(
             while hsize > 0 and ht[0] <= now:
                 i = hi[0]
                 hsize = _heap_pop(ht, hs, hi, hsize)
-                if no + 3 >= code.shape[0]:
-                    code, arg, tt = _grow(code, arg, tt)
-                code[no] = K.OP_PROCESS
-                arg[no] = i
-                tt[no] = t_ns[i]
-                no += 1
-                if not initialized:
-                    initialized = True
-                    last_t = t_ns[i]
-                elif t_ns[i] >= last_t:
-                    last_t = t_ns[i]
+                code, arg, tt, no, last_t = _emit_process(code, arg, tt, no, i, t_ns[i], initialized, last_t)
+                initialized = True
                 if smooth:
                     mh[m_hi % (n + 1)] = i
                     m_hi += 1

@@ -124,10 +124,85 @@ def _decompress(kind: str, data: bytes) -> bytes:
     raise InputError(f"unsupported chunk compression {kind!r}")
 
 
-def u32_at(buf: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-    """Little-endian uint32 values at byte `offsets` of a uint8 buffer, as int64."""
+def _u32_at_numpy(buf: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     idx = offsets[:, None] + np.arange(4, dtype=np.int64)
     return buf[idx].view("<u4")[:, 0].astype(np.int64)
+
+
+def _u32_at_py(buf, offsets, out) -> bool:  # pragma: no cover - compiled by _u32_at_kernel
+    n = buf.shape[0]
+    for i in range(offsets.shape[0]):
+        if offsets[i] < 0 or offsets[i] > n - 4:
+            return False
+    for i in range(offsets.shape[0]):
+        o = offsets[i]
+        out[i] = (
+            np.int64(buf[o]) | (np.int64(buf[o + 1]) << 8) | (np.int64(buf[o + 2]) << 16) | (np.int64(buf[o + 3]) << 24)
+        )
+    return True
+
+
+def _locate_py(buf, rec, conn, hlen0, op_pos, conn_pos, op_msg, data_off, data_len, ok) -> None:  # pragma: no cover
+    """Bag1._locate's vectorized pass as one loop (compiled by _kernel): rec[i] + 4 <= len(buf) for all i."""
+    n = buf.shape[0]
+    for i in range(rec.shape[0]):
+        r = rec[i]
+        h = np.int64(buf[r]) | (np.int64(buf[r + 1]) << 8) | (np.int64(buf[r + 2]) << 16) | (np.int64(buf[r + 3]) << 24)
+        data_off[i] = r + 8 + h
+        good = False
+        if h == hlen0 and r + 8 + h <= n:
+            b = r + 4
+            c = b + conn_pos
+            cv = (
+                np.int64(buf[c])
+                | (np.int64(buf[c + 1]) << 8)
+                | (np.int64(buf[c + 2]) << 16)
+                | (np.int64(buf[c + 3]) << 24)
+            )
+            good = buf[b + op_pos] == op_msg and cv == np.int64(conn[i])
+        ok[i] = good
+        if good:
+            d = r + 4 + h
+            data_len[i] = (
+                np.int64(buf[d])
+                | (np.int64(buf[d + 1]) << 8)
+                | (np.int64(buf[d + 2]) << 16)
+                | (np.int64(buf[d + 3]) << 24)
+            )
+        else:
+            data_len[i] = 0
+
+
+_KERNELS: dict[str, object] = {}
+
+
+def _kernel(name: str, py_fn):
+    """py_fn compiled with numba (once per process, cached on disk), or False without numba."""
+    fn = _KERNELS.get(name)
+    if fn is None:
+        try:
+            import numba
+
+            fn = numba.njit(cache=True, nogil=True)(py_fn)
+        except ImportError:  # pragma: no cover
+            fn = False
+        _KERNELS[name] = fn
+    return fn
+
+
+def _u32_at_kernel():
+    return _kernel("u32_at", _u32_at_py)
+
+
+def u32_at(buf: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """Little-endian uint32 values at byte `offsets` of a uint8 buffer, as int64 (a compiled loop for the
+    common case of offsets inside the buffer; numpy's indexing, with its errors, otherwise)."""
+    fn = _u32_at_kernel()
+    if fn and buf.dtype == np.uint8 and buf.ndim == 1 and offsets.dtype == np.int64 and offsets.ndim == 1:
+        out = np.empty(len(offsets), np.int64)
+        if fn(buf, offsets, out):
+            return out
+    return _u32_at_numpy(buf, offsets)
 
 
 class Bag1:
@@ -316,6 +391,12 @@ class Bag1:
             blob = buf[first + 4 : first + 4 + int(hlen[0])].tobytes()
             op_pos = blob.find(b"op=") + 3
             conn_pos = blob.find(b"conn=") + 5
+            fn = _kernel("locate", _locate_py)
+            if fn and op_pos < len(blob) and conn_pos + 4 <= len(blob) and rec.dtype == np.int64:
+                data_off = np.empty(len(rec), np.int64)
+                data_len = np.empty(len(rec), np.int64)
+                fn(buf, rec, conn, int(hlen[0]), op_pos, conn_pos, OP_MSGDATA, data_off, data_len, ok)
+                return self._finish_locate(buf, rec, ok, data_off, data_len)
             same = (hlen == hlen[0]) & (rec + 8 + hlen <= n)
             base = np.where(same, rec + 4, 0)
             ok = same & (buf[base + op_pos] == OP_MSGDATA)
@@ -325,9 +406,12 @@ class Bag1:
         data_len = np.zeros(len(rec), np.int64)
         good = np.flatnonzero(ok)
         data_len[good] = u32_at(buf, dlen_pos[good])
+        return self._finish_locate(buf, rec, ok, data_off, data_len)
+
+    def _finish_locate(self, buf, rec, ok, data_off, data_len) -> tuple[np.ndarray, np.ndarray]:
         for i in np.flatnonzero(~ok):  # slow path: connection records before the message, other header layouts
             data_off[i], data_len[i] = self._locate_one(buf, int(rec[i]))
-        if data_len.size and int((data_off + data_len).max()) > n:
+        if data_len.size and int((data_off + data_len).max()) > len(buf):
             raise InputError("message data runs past the chunk")
         return data_off, data_len
 

@@ -27,6 +27,7 @@ class McapWriter:
         chunk_size: int = 4 * 1024 * 1024,
         typestore: Any = None,
         batched: bool = False,
+        checksum_in_caller: bool = False,
     ) -> None:
         if profile not in ("ros1", "ros2"):
             raise InputError(f"unknown MCAP profile {profile!r}; use ros1 or ros2")
@@ -38,6 +39,9 @@ class McapWriter:
         # batched: schemas/channels/metadata go straight to the data section and messages arrive through
         # `write_batch`, which builds whole zstd chunks with numpy (BatchChunker below)
         self.batched = batched
+        # batched: compute a chunk's CRC in the thread that waits for its compression (when that thread has
+        # nothing else to do meanwhile, e.g. one batch written at the end) instead of after it in the worker
+        self.checksum_in_caller = checksum_in_caller
         self._batch = None
         self._channels: dict[tuple[str, str], int] = {}
         self._schemas: dict[str, int] = {}
@@ -64,7 +68,7 @@ class McapWriter:
         )
         self._writer.start(profile=self.profile, library="toolkit")
         if self.batched:
-            self._batch = BatchChunker(self._writer, self.chunk_size)
+            self._batch = BatchChunker(self._writer, self.chunk_size, checksum_in_caller=self.checksum_in_caller)
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
@@ -147,6 +151,13 @@ class McapWriter:
             raise RuntimeError("write_batch needs McapWriter(..., batched=True)")
         self._batch.add(channel_ids, log_time_ns, data, offsets, lengths)
 
+    def write_records(self, channel_ids, log_time_ns, records, starts) -> None:
+        """Like write_batch, with the MCAP Message records already built (uint8 `records`, e.g. from
+        `fixed_records`, record i starting at starts[i]); the file is the same as write_batch's."""
+        if self._batch is None:
+            raise RuntimeError("write_records needs McapWriter(..., batched=True)")
+        self._batch.add_records(channel_ids, log_time_ns, np.asarray(records, np.uint8).reshape(-1), starts)
+
 
 # ----------------------------------------------------------------------------- batched chunks (additive)
 
@@ -205,11 +216,40 @@ def build_message_records(channel_ids, log_time_ns, data, offsets, lengths) -> t
     return out, starts
 
 
+def fixed_records(channel_ids, log_time_ns, widths) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
+    """MCAP Message records of n rows of k fixed-size messages (message j of row i: channel channel_ids[j],
+    payload widths[j] bytes, log and publish time log_time_ns[i]), laid out row after row as
+    build_message_records would: (records (n, W) uint8, the k payload views (n, widths[j]) for the caller
+    to fill in place, which saves assembling the payloads and copying them into the records), and each
+    record's start offset (n * k,), row after row)."""
+    t = np.asarray(log_time_ns, np.int64)
+    n = len(t)
+    hw = _MSG_HEADER.itemsize
+    recs = np.empty((n, sum(hw + int(w) for w in widths)), np.uint8)
+    views = []
+    offsets = []
+    pos = 0
+    hdr = np.empty(n, dtype=_MSG_HEADER)
+    for cid, w in zip(channel_ids, widths, strict=True):
+        hdr["op"] = _OP_MESSAGE
+        hdr["len"] = int(w) + 22
+        hdr["ch"] = cid
+        hdr["seq"] = 0
+        hdr["lt"] = t
+        hdr["pt"] = t
+        recs[:, pos : pos + hw] = hdr.view(np.uint8).reshape(n, hw)
+        views.append(recs[:, pos + hw : pos + hw + int(w)])
+        offsets.append(pos)
+        pos += hw + int(w)
+    starts = (np.arange(n, dtype=np.int64)[:, None] * recs.shape[1] + np.array(offsets, np.int64)).reshape(-1)
+    return recs, views, starts
+
+
 class BatchChunker:
     """Writes numpy-built zstd chunks (with message indexes) into an unchunked mcap Writer and keeps its
     summary (chunk indexes, statistics) up to date, so the file is a normal indexed MCAP."""
 
-    def __init__(self, writer: Any, chunk_size: int, level: int = 1) -> None:
+    def __init__(self, writer: Any, chunk_size: int, level: int = 1, checksum_in_caller: bool = False) -> None:
         import zstandard
 
         for attr in ("stream", "chunk_indices", "statistics", "flush"):
@@ -220,6 +260,7 @@ class BatchChunker:
         self._zstd = zstandard.ZstdCompressor(level=level)
         self._parts: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
         self._size = 0
+        self._crc_in_caller = checksum_in_caller
         self._pool = None
         self._job = None
 
@@ -227,6 +268,11 @@ class BatchChunker:
         if len(log_time_ns) == 0:
             return
         recs, starts = build_message_records(channel_ids, log_time_ns, data, offsets, lengths)
+        self.add_records(channel_ids, log_time_ns, recs, starts)
+
+    def add_records(self, channel_ids, log_time_ns, recs, starts) -> None:
+        if len(log_time_ns) == 0:
+            return
         self._parts.append((recs, starts, np.asarray(channel_ids, np.uint16), np.asarray(log_time_ns, np.int64)))
         self._size += len(recs)
         if self._size >= self.chunk_size:
@@ -253,10 +299,14 @@ class BatchChunker:
             from concurrent.futures import ThreadPoolExecutor
 
             self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mcap-zstd")
-        # checksum and compression in the worker (both release the GIL)
-        future = self._pool.submit(lambda: (self._zstd.compress(raw), zlib.crc32(raw)))
+        # compression in the worker (it releases the GIL), the checksum too unless the caller computes it
+        # while waiting (_drain)
+        if self._crc_in_caller:
+            future = self._pool.submit(self._zstd.compress, raw)
+        else:
+            future = self._pool.submit(lambda: (self._zstd.compress(raw), zlib.crc32(raw)))
         self._drain()
-        self._job = (future, len(raw), starts, ch, t)
+        self._job = (future, raw, starts, ch, t)
 
     def close(self) -> None:
         """Write everything still buffered or being compressed."""
@@ -272,9 +322,15 @@ class BatchChunker:
     def _drain(self) -> None:
         if self._job is not None:
             job, self._job = self._job, None
-            future, raw_len, starts, ch, t = job
-            comp, crc = future.result()
-            self._write_chunk(comp, raw_len, crc, starts, ch, t)
+            future, raw, starts, ch, t = job
+            if self._crc_in_caller:
+                import zlib
+
+                crc = zlib.crc32(raw)
+                comp = future.result()
+            else:
+                comp, crc = future.result()
+            self._write_chunk(comp, len(raw), crc, starts, ch, t)
 
     def _write_chunk(self, comp: bytes, raw_len: int, crc: int, starts, ch, t) -> None:
         import struct
