@@ -22,7 +22,14 @@ from typing import Any
 
 from toolkit.errors import ConfigError, InputError, OutputExistsError, ToolkitError
 from toolkit.sweep.cache import CellCache, canonical_json, cell_key
-from toolkit.sweep.executors import Task, TaskOutcome, check_options, open_executor, require_dask
+from toolkit.sweep.executors import (
+    Task,
+    TaskOutcome,
+    check_options,
+    default_workers,
+    open_executor,
+    require_dask,
+)
 from toolkit.sweep.recipe import Cell, Recipe
 
 MANIFEST = "sweep.json"
@@ -363,8 +370,26 @@ def run_sweep(
                 run.error = outcome.error
                 run.traceback = outcome.traceback
             done[0] += 1
+            left[0] -= 1
+            preload_on_an_idle_core()
             if on_cell is not None:
                 on_cell(run, done[0], n_total)
+
+        # the report's imports (~0.5 s) run on this process once a core is idle: at once when the workers
+        # leave one (fewer workers than cores, a remote cluster), else for the last cells
+        cores = default_workers()
+        local_workers = 0 if scheduler else (workers or cores)
+        left = [len(todo)]
+        preloading = [not write]
+
+        def preload_on_an_idle_core() -> None:
+            if not preloading[0] and min(left[0], local_workers) < cores:
+                import threading
+
+                from toolkit.sweep.report import preload
+
+                preloading[0] = True
+                threading.Thread(target=preload, name="report-imports", daemon=True).start()
 
         # the workers start (and warm up) while this process prepares the input they share
         with open_executor(
@@ -388,12 +413,8 @@ def run_sweep(
                     if on_cell is not None:
                         on_cell(run, done[0], n_total)
             todo_run = [t for t in todo if t.payload.input_group not in bad]
-            if write:  # the report's imports, on this otherwise idle process while the workers compute
-                import threading
-
-                from toolkit.sweep.report import preload
-
-                threading.Thread(target=preload, name="report-imports", daemon=True).start()
+            left[0] = len(todo_run)
+            preload_on_an_idle_core()
             if todo_run:
                 session.run(compute_cell, shared, todo_run, arrived)
 
