@@ -200,6 +200,39 @@ def test_default_scenario_is_cached(tmp_path, monkeypatch):
     assert "default scenario" in first.source
 
 
+def test_decoded_input_is_kept_beside_the_toolkits_own_mcaps_only(scenario, tmp_path, monkeypatch):
+    import shutil
+
+    from toolkit.pipeline import _load_cached, load_fuse_input
+
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    monkeypatch.setenv("TOOLKIT_CACHE_DIR", str(cache))
+    mcap = Path(shutil.copy(scenario["mcap"], cache / "bags-x.mcap"))
+    direct = load_fuse_input(mcap, 1, 2)
+
+    def same(a, b) -> None:
+        for name in ("smart_truth", "smart_raw", "follower_truth", "follower_raw"):
+            ta, tb = getattr(a, name), getattr(b, name)
+            np.testing.assert_array_equal(ta.t_ns, tb.t_ns)
+            np.testing.assert_array_equal(ta.p, tb.p)
+            np.testing.assert_array_equal(ta.q, tb.q)
+            np.testing.assert_array_equal(ta.cov, tb.cov)
+        assert a.gps.keys() == b.gps.keys() and a.metadata == b.metadata
+
+    same(_load_cached(mcap, 1, 2), direct)
+    (kept,) = cache.glob("bags-x.input-*.pickle")
+    same(_load_cached(mcap, 1, 2), direct)  # from the kept copy
+    kept.write_bytes(kept.read_bytes()[:1000])  # a truncated copy is not trusted: decoded and kept again
+    same(_load_cached(mcap, 1, 2), direct)
+    assert [p.stat().st_size > 1000 for p in cache.glob("bags-x.input-*.pickle")] == [True]
+    same(_load_cached(mcap, 2, 1), load_fuse_input(mcap, 2, 1))  # other vehicles: another key, one copy kept
+    assert len(list(cache.glob("bags-x.input-*.pickle"))) == 1
+    user = Path(shutil.copy(scenario["mcap"], tmp_path / "mine.mcap"))
+    same(_load_cached(user, 1, 2), direct)
+    assert not list(tmp_path.glob("*.pickle"))  # a user's MCAP is read as is, nothing written beside it
+
+
 # --------------------------------------------------------------------------- the MCAP recording
 
 

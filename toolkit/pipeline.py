@@ -146,8 +146,57 @@ def prepare_input(input: Path | list[Path] | None, config: FuseConfig, progress:
                 f"give one converted .mcap or the Ford .bag files (one per vehicle), not {', '.join(map(str, paths))}"
             )
     progress("load")
-    inp = load_fuse_input(path, config.input.smart_vehicle, config.input.follower_vehicle)
+    inp = _load_cached(path, config.input.smart_vehicle, config.input.follower_vehicle)
     return replace(inp, source=source, load_s=time.perf_counter() - t0)
+
+
+def _loader_version() -> str:
+    """A short hash of the sources that decode an MCAP into a FuseInput (and define what it holds)."""
+    import hashlib
+
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for f in (
+        root / "pipeline.py",
+        root / "trajectory.py",
+        root / "record" / "model.py",
+        *sorted((root / "io").glob("*.py")),
+    ):
+        h.update(f.read_bytes())
+    return h.hexdigest()[:10]
+
+
+def _load_cached(path: Path, smart_vehicle: int, follower_vehicle: int) -> FuseInput:
+    """load_fuse_input, with the decoded arrays kept beside an MCAP of the toolkit's own cache (the default
+    scenario, converted bags): loading them takes ~0.02 s instead of ~0.25 s. A user's MCAP is read as is."""
+    import pickle
+
+    from toolkit.io.atomic import atomic_output
+
+    path = Path(path)
+    try:
+        ours = path.resolve().parent == cache_dir().resolve()
+    except OSError:
+        ours = False
+    if not ours:
+        return load_fuse_input(path, smart_vehicle, follower_vehicle)
+    st = path.stat()
+    key = f"{st.st_size}-{st.st_mtime_ns}-v{smart_vehicle}-v{follower_vehicle}-{_loader_version()}"
+    cached = path.with_name(f"{path.stem}.input-{key}.pickle")
+    if cached.is_file():
+        try:
+            with open(cached, "rb") as fh:
+                inp = pickle.load(fh)
+            if isinstance(inp, FuseInput):
+                return inp
+        except Exception:  # unreadable (truncated, older classes): decode the MCAP again below
+            pass
+    inp = load_fuse_input(path, smart_vehicle, follower_vehicle)
+    for old in path.parent.glob(f"{path.stem}.input-*.pickle"):  # one decoded copy per MCAP
+        old.unlink(missing_ok=True)
+    with atomic_output(cached, force=True) as tmp, open(tmp, "wb") as fh:
+        pickle.dump(inp, fh, protocol=pickle.HIGHEST_PROTOCOL)
+    return inp
 
 
 def load_fuse_input(path: Path, smart_vehicle: int, follower_vehicle: int) -> FuseInput:
