@@ -7,9 +7,11 @@ which is what a lone `toolkit fuse` does.
 
 Each configuration runs into a fresh output folder (no cache hits); the scenario MCAP is generated once
 beforehand (outputs/.cache), so every configuration pays the same input preparation. The numbers of
-the three runs are checked to be identical.
+every run are checked to be identical. The configurations run in rounds, one after the other, and each
+keeps its fastest round (--repeat, default 3), like the other benchmarks: interference from the other
+processes of this shared machine only ever adds time.
 
-    python benchmarks/bench_sweep.py [--seeds 3] [--recipe recipes/paper_table1.toml] [--duration 300]
+    python benchmarks/bench_sweep.py [--seeds 3] [--repeat 3] [--recipe recipes/paper_table1.toml] [--duration 300]
 """
 
 from __future__ import annotations
@@ -69,6 +71,7 @@ def main() -> None:
     ap.add_argument("--recipe", type=Path, default=REPO / "recipes" / "paper_table1.toml")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--duration", type=float, default=None, help="scenario length (s); default: the recipe's")
+    ap.add_argument("--repeat", type=int, default=3, help="rounds of every configuration; the fastest is kept")
     ap.add_argument("--json", type=Path, default=None, help="also write the figures as JSON here")
     args = ap.parse_args()
     overrides = [f"input.scenario_duration_s={args.duration}"] if args.duration else []
@@ -96,35 +99,45 @@ def main() -> None:
         ("local, 1 worker, 2 EKF threads", "local", 1, "2"),
     ]
     tmp = Path(tempfile.mkdtemp(prefix="bench-sweep-"))
-    rows = []
+    walls: dict[str, list[float]] = {name: [] for name, *_ in configs}
+    best: dict[str, dict] = {}
     numbers = []
     try:
-        for name, executor, workers, threads in configs:
-            out = tmp / name.replace(" ", "_").replace(",", "")
-            if threads:
-                os.environ["TOOLKIT_FILTER_THREADS"] = threads  # exported values win over the sweep's
-            t0 = time.perf_counter()
-            try:
-                res = run_sweep(recipe, seeds=args.seeds, executor=executor, workers=workers, out_dir=out, force=True)
-            finally:
-                os.environ.pop("TOOLKIT_FILTER_THREADS", None)
-            wall = time.perf_counter() - t0
-            assert res.failed == 0, [r.error for r in res.runs if not r.ok]
-            numbers.append(
-                {(r.cell.index, r.seed): {k: "nan" if v != v else v for k, v in r.metrics.items()} for r in res.runs}
-            )
-            cpu = sum(r.wall_s for r in res.runs)
-            rows.append({"config": name, "runs": len(res.runs), "wall_s": wall, "cell_s_sum": cpu})
-            print(f"{name:24s} {len(res.runs)} runs  wall {wall:6.2f} s  (sum of cell times {cpu:6.2f} s)")
+        for rnd in range(args.repeat):  # rounds of every configuration in turn: drift hits them alike
+            for name, executor, workers, threads in configs:
+                out = tmp / f"{name.replace(' ', '_').replace(',', '')}_{rnd}"
+                if threads:
+                    os.environ["TOOLKIT_FILTER_THREADS"] = threads  # exported values win over the sweep's
+                t0 = time.perf_counter()
+                try:
+                    res = run_sweep(
+                        recipe, seeds=args.seeds, executor=executor, workers=workers, out_dir=out, force=True
+                    )
+                finally:
+                    os.environ.pop("TOOLKIT_FILTER_THREADS", None)
+                wall = time.perf_counter() - t0
+                assert res.failed == 0, [r.error for r in res.runs if not r.ok]
+                nan_safe = {(r.cell.index, r.seed): {k: str(v) for k, v in r.metrics.items()} for r in res.runs}
+                numbers.append(nan_safe)
+                cells = sum(r.wall_s for r in res.runs)
+                walls[name].append(wall)
+                if name not in best or wall < best[name]["wall_s"]:
+                    best[name] = {"config": name, "runs": len(res.runs), "wall_s": wall, "cell_s_sum": cells}
+                print(f"round {rnd + 1}  {name:32s} {len(res.runs)} runs  wall {wall:6.2f} s  (cells {cells:6.2f} s)")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+    rows = [best[name] for name, *_ in configs]
     base = rows[0]["wall_s"]
-    print()
-    print(f"{'configuration':24s} {'wall (s)':>9s} {'s per cell':>11s} {'speed-up vs 1 worker':>22s}")
+    print(f"\nfastest of {args.repeat} rounds (interference from other processes only ever adds time):")
+    print(f"{'configuration':32s} {'wall (s)':>9s} {'s per cell':>11s} {'speed-up vs 1 worker':>22s}  all rounds")
     for r in rows:
         r["speedup"] = base / r["wall_s"]
+        r["rounds_s"] = walls[r["config"]]
         per_cell = r["cell_s_sum"] / r["runs"]
-        print(f"{r['config']:24s} {r['wall_s']:9.2f} {per_cell:11.2f} {r['speedup']:21.2f}x")
+        rounds = " ".join(f"{w:.2f}" for w in walls[r["config"]])
+        print(f"{r['config']:32s} {r['wall_s']:9.2f} {per_cell:11.2f} {r['speedup']:21.2f}x  {rounds}")
+    paired = [a / b for a, b in zip(walls[configs[0][0]], walls[configs[1][0]], strict=True)]
+    print("2 workers vs 1, round by round: " + " ".join(f"{x:.2f}x" for x in paired))
     print(
         "this machine's own 2-process scaling after the runs: pure Python {:.2f}x, memory-bound numpy {:.2f}x".format(
             *machine_scaling()
