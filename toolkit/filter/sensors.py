@@ -519,129 +519,103 @@ def _log_times(series_log: np.ndarray | None, t: np.ndarray) -> np.ndarray:
     return lt
 
 
+def _accepted(t: np.ndarray, log_t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(ok, idx): which messages robot_localization accepts, and their indices in arrival order."""
+    ok = accepted_in_arrival_order(t, log_t)
+    return ok, _by_arrival(np.flatnonzero(ok), log_t)
+
+
+def _part_update(upd: np.ndarray, lo: int, hi: int) -> np.ndarray:
+    """The update vector restricted to state entries lo..hi-1 (pose 0-6, twist 6-12, acceleration 12-15)."""
+    out = np.zeros(15, bool)
+    out[lo:hi] = np.asarray(upd, bool)[lo:hi]
+    return out
+
+
+def _pose_input(
+    name: str, sensor, part: int, threshold: float, pose: Trajectory, upd: np.ndarray, t, log_t, idx, frames, counts
+) -> Stream:
+    """The pose stream of a pose or odometry input (accepted messages `idx`)."""
+    cov = pose.cov if pose.cov is not None else np.zeros((len(t), 6, 6))
+    return _pose_part(
+        name,
+        sensor.name,
+        part,
+        _take(t, idx),
+        _take(log_t, idx),
+        idx,
+        _take(pose.p, idx),
+        _take(pose.q, idx),
+        _take(cov, idx) if sensor.differential else _take_cov(cov, idx),
+        pose.frame,
+        upd,
+        sensor.differential,
+        sensor.relative,
+        threshold,
+        frames,
+        counts,
+    )
+
+
+def _twist_input(
+    name: str, sensor, part: int, threshold: float, tw: TwistSeries, upd: np.ndarray, t, log_t, idx, frames, counts
+) -> Stream:
+    """The twist stream of a twist or odometry input (accepted messages `idx`)."""
+    cov = tw.cov if tw.cov is not None else np.zeros((len(t), 6, 6))
+    return _twist_part(
+        name,
+        sensor.name,
+        part,
+        _take(t, idx),
+        _take(log_t, idx),
+        idx,
+        _take(np.asarray(tw.linear, float), idx),
+        _take(np.asarray(tw.angular, float), idx),
+        _take_cov(cov, idx),
+        tw.frame,
+        upd,
+        threshold,
+        frames,
+        counts,
+    )
+
+
 def pose_streams(sensor, data: Trajectory, frames: Frames) -> list[Stream]:
     """A `poseN` input (PoseWithCovarianceStamped): one stream."""
     t = data.t_ns
     log_t = _log_times(data.meta.get("log_t_ns"), t)
-    ok = accepted_in_arrival_order(t, log_t)
-    cov = data.cov if data.cov is not None else np.zeros((len(t), 6, 6))
-    idx = np.flatnonzero(ok)
-    idx = _by_arrival(idx, log_t)
+    ok, idx = _accepted(t, log_t)
     counts = {"old_stamp": int((~ok).sum()), "messages": len(t)}
-    upd = np.asarray(sensor.update_vector, bool).copy()
-    upd[6:] = False
-    return [
-        _pose_part(
-            sensor.name,
-            sensor.name,
-            0,
-            _take(t, idx),
-            _take(log_t, idx),
-            idx,
-            _take(data.p, idx),
-            _take(data.q, idx),
-            _take(cov, idx) if sensor.differential else _take_cov(cov, idx),
-            data.frame,
-            upd,
-            sensor.differential,
-            sensor.relative,
-            sensor.rejection_threshold,
-            frames,
-            counts,
-        )
-    ]
+    upd = _part_update(sensor.update_vector, 0, 6)
+    return [_pose_input(sensor.name, sensor, 0, sensor.rejection_threshold, data, upd, t, log_t, idx, frames, counts)]
 
 
 def twist_streams(sensor, data: TwistSeries, frames: Frames) -> list[Stream]:
     """A `twistN` input (TwistWithCovarianceStamped): one stream."""
     t = np.asarray(data.t_ns, np.int64)
     log_t = _log_times(data.log_t_ns, t)
-    ok = accepted_in_arrival_order(t, log_t)
-    idx = np.flatnonzero(ok)
-    idx = _by_arrival(idx, log_t)
-    cov = data.cov if data.cov is not None else np.zeros((len(t), 6, 6))
-    upd = np.asarray(sensor.update_vector, bool).copy()
-    upd[:6] = False
-    upd[12:] = False
+    ok, idx = _accepted(t, log_t)
     counts = {"old_stamp": int((~ok).sum()), "messages": len(t)}
-    return [
-        _twist_part(
-            sensor.name,
-            sensor.name,
-            0,
-            _take(t, idx),
-            _take(log_t, idx),
-            idx,
-            _take(np.asarray(data.linear, float), idx),
-            _take(np.asarray(data.angular, float), idx),
-            _take_cov(cov, idx),
-            data.frame,
-            upd,
-            sensor.rejection_threshold,
-            frames,
-            counts,
-        )
-    ]
+    upd = _part_update(sensor.update_vector, 6, 12)
+    return [_twist_input(sensor.name, sensor, 0, sensor.rejection_threshold, data, upd, t, log_t, idx, frames, counts)]
 
 
 def odom_streams(sensor, data: OdometrySeries, frames: Frames) -> list[Stream]:
     """An `odomN` input: a pose stream (`NAME_pose`) and a twist stream (`NAME_twist`)."""
-    upd = np.asarray(sensor.update_vector, bool)
-    out = []
     t = data.pose.t_ns
     log_t = _log_times(data.log_t_ns if data.log_t_ns is not None else data.pose.meta.get("log_t_ns"), t)
-    ok = accepted_in_arrival_order(t, log_t)
-    idx = np.flatnonzero(ok)
-    idx = _by_arrival(idx, log_t)
+    ok, idx = _accepted(t, log_t)
     counts = {"old_stamp": int((~ok).sum()), "messages": len(t)}
-    pu = upd.copy()
-    pu[6:] = False
+    common = (t, log_t, idx, frames, counts)
+    out = []
+    pu = _part_update(sensor.update_vector, 0, 6)
     if pu.any():
-        cov = data.pose.cov if data.pose.cov is not None else np.zeros((len(t), 6, 6))
-        out.append(
-            _pose_part(
-                f"{sensor.name}_pose",
-                sensor.name,
-                0,
-                _take(t, idx),
-                _take(log_t, idx),
-                idx,
-                _take(data.pose.p, idx),
-                _take(data.pose.q, idx),
-                _take(cov, idx) if sensor.differential else _take_cov(cov, idx),
-                data.pose.frame,
-                pu,
-                sensor.differential,
-                sensor.relative,
-                _thr(sensor.pose_rejection_threshold, sensor.rejection_threshold),
-                frames,
-                counts,
-            )
-        )
-    tu = upd.copy()
-    tu[:6] = False
-    tu[12:] = False
+        thr = _thr(sensor.pose_rejection_threshold, sensor.rejection_threshold)
+        out.append(_pose_input(f"{sensor.name}_pose", sensor, 0, thr, data.pose, pu, *common))
+    tu = _part_update(sensor.update_vector, 6, 12)
     if tu.any():
-        tw = data.twist
-        cov = tw.cov if tw.cov is not None else np.zeros((len(t), 6, 6))
-        out.append(
-            _twist_part(
-                f"{sensor.name}_twist",
-                sensor.name,
-                1,
-                _take(t, idx),
-                _take(log_t, idx),
-                idx,
-                _take(np.asarray(tw.linear, float), idx),
-                _take(np.asarray(tw.angular, float), idx),
-                _take_cov(cov, idx),
-                tw.frame,
-                tu,
-                _thr(sensor.twist_rejection_threshold, sensor.rejection_threshold),
-                frames,
-                counts,
-            )
-        )
+        thr = _thr(sensor.twist_rejection_threshold, sensor.rejection_threshold)
+        out.append(_twist_input(f"{sensor.name}_twist", sensor, 1, thr, data.twist, tu, *common))
     return out
 
 
@@ -692,8 +666,7 @@ def imu_streams(sensor, data: ImuSeries, frames: Frames) -> list[Stream]:
         i = np.flatnonzero(sel)
         return _by_arrival(i, log_t)
 
-    pu = upd.copy()
-    pu[6:] = False
+    pu = _part_update(upd, 0, 6)
     if pu.any():
         absent = _not_provided(oc)
         idx = order(ok & ~absent)
@@ -722,9 +695,7 @@ def imu_streams(sensor, data: ImuSeries, frames: Frames) -> list[Stream]:
                 imu_mount=q_m,
             )
         )
-    tu = upd.copy()
-    tu[:6] = False
-    tu[12:] = False
+    tu = _part_update(upd, 6, 12)
     if tu.any():
         absent = _not_provided(wc)
         idx = order(ok & ~absent)
@@ -750,8 +721,7 @@ def imu_streams(sensor, data: ImuSeries, frames: Frames) -> list[Stream]:
                 counts,
             )
         )
-    au = upd.copy()
-    au[:12] = False
+    au = _part_update(upd, 12, 15)
     if au.any():
         absent = _not_provided(ac)
         idx = order(ok & ~absent)
