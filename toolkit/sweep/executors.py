@@ -26,7 +26,7 @@ import uuid
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any
 
 from toolkit.errors import ToolkitError
 
@@ -94,7 +94,9 @@ def check_options(executor: str, workers: int | None, scheduler: str | None) -> 
         raise ExecutorError("--scheduler needs --executor dask")
 
 
-class Session(Protocol):
+class Session:
+    """Workers ready to run tasks; made by open_executor."""
+
     def run(
         self,
         fn: Callable[[Any, Any], Any],
@@ -103,7 +105,23 @@ class Session(Protocol):
         on_done: Callable[[TaskOutcome], None] | None = None,
     ) -> list[TaskOutcome]:
         """Run `tasks` and return their outcomes in task order; `on_done` sees each as it completes."""
-        ...
+        by_key: dict[str, TaskOutcome] = {}
+        with contextlib.closing(self._outcomes(fn, shared, tasks)) as outcomes:  # closed now if on_done raises
+            for outcome in outcomes:
+                by_key[outcome.key] = outcome
+                if on_done is not None:
+                    on_done(outcome)
+        return [by_key[t.key] for t in tasks]
+
+    def _outcomes(self, fn: Callable[[Any, Any], Any], shared: Any, tasks: Sequence[Task]) -> Iterator[TaskOutcome]:
+        """Every task's outcome, in completion order."""
+        raise NotImplementedError
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+    def abort(self) -> None:
+        raise NotImplementedError
 
 
 @contextlib.contextmanager
@@ -128,7 +146,7 @@ def open_executor(
     n = workers or default_workers()
     explicit = workers is not None
     if executor == "dask":
-        session: _PoolSession | _DaskSession = _DaskSession(n, explicit, scheduler, connect_timeout_s, warm, on_start)
+        session: Session = _DaskSession(n, explicit, scheduler, connect_timeout_s, warm, on_start)
     else:
         session = _PoolSession(min(n, n_tasks) if n_tasks else n, explicit, warm, on_start)
     try:
@@ -256,7 +274,7 @@ def _shared_dir() -> str | None:
     return "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else None
 
 
-class _PoolSession:
+class _PoolSession(Session):
     """A pool of `n` spawned processes (also for n = 1: the same semantics whatever the worker count), all
     started at once so that they import and warm up while the caller prepares the shared input."""
 
@@ -270,29 +288,16 @@ class _PoolSession:
         if on_start:
             on_start(f"local executor, {n} worker process{'es' if n > 1 else ''}")
 
-    def run(
-        self,
-        fn: Callable[[Any, Any], Any],
-        shared: Any,
-        tasks: Sequence[Task],
-        on_done: Callable[[TaskOutcome], None] | None = None,
-    ) -> list[TaskOutcome]:
+    def _outcomes(self, fn: Callable[[Any, Any], Any], shared: Any, tasks: Sequence[Task]) -> Iterator[TaskOutcome]:
         fd, path = tempfile.mkstemp(prefix="toolkit-shared-", suffix=".pickle", dir=_shared_dir())
         self._files.append(path)
         with os.fdopen(fd, "wb") as fh:
             pickle.dump(shared, fh, protocol=pickle.HIGHEST_PROTOCOL)
-        pending: dict[Future[TaskOutcome], Task] = {}
-        by_key: dict[str, TaskOutcome] = {}
-        for t in tasks:
-            pending[self.pool.submit(_pool_call, fn, path, t.key, t.payload)] = t
+        pending = {self.pool.submit(_pool_call, fn, path, t.key, t.payload): t for t in tasks}
         while pending:
             done, _ = wait(list(pending), return_when=FIRST_COMPLETED)
             for fut in done:
-                outcome = _future_outcome(fut, pending.pop(fut))
-                by_key[outcome.key] = outcome
-                if on_done is not None:
-                    on_done(outcome)
-        return [by_key[t.key] for t in tasks]
+                yield _future_outcome(fut, pending.pop(fut))
 
     def close(self) -> None:
         try:
@@ -402,7 +407,7 @@ def _dask_call(fn: Callable[[Any, Any], Any], shared: Any, key: str, payload: An
     return TaskOutcome(**{**outcome.__dict__, "worker": worker})
 
 
-class _DaskSession:
+class _DaskSession(Session):
     """Tasks on a Dask cluster: the one at `scheduler`, or a LocalCluster of `n` workers started here."""
 
     def __init__(self, n: int, explicit: bool, scheduler: str | None, timeout_s: float, warm, on_start) -> None:
@@ -422,18 +427,11 @@ class _DaskSession:
         if on_start:
             on_start(f"dask executor on {scheduler or 'a LocalCluster'}, {nworkers} workers")
 
-    def run(
-        self,
-        fn: Callable[[Any, Any], Any],
-        shared: Any,
-        tasks: Sequence[Task],
-        on_done: Callable[[TaskOutcome], None] | None = None,
-    ) -> list[TaskOutcome]:
+    def _outcomes(self, fn: Callable[[Any, Any], Any], shared: Any, tasks: Sequence[Task]) -> Iterator[TaskOutcome]:
         client = self.client
         shared_future = client.scatter(shared, broadcast=True, hash=False)
         run_id = uuid.uuid4().hex[:8]
         futures: dict[Any, Task] = {}
-        by_key: dict[str, TaskOutcome] = {}
         try:
             for t in tasks:
                 fut = client.submit(
@@ -443,16 +441,12 @@ class _DaskSession:
             for fut in self._distributed.as_completed(list(futures), loop=client.loop):
                 task = futures.pop(fut)
                 try:
-                    outcome = fut.result()
+                    yield fut.result()
                 except Exception as err:  # a worker died or the task could not run at all
-                    outcome = TaskOutcome(key=task.key, ok=False, error=f"{type(err).__name__}: {err}")
-                by_key[outcome.key] = outcome
-                if on_done is not None:
-                    on_done(outcome)
+                    yield TaskOutcome(key=task.key, ok=False, error=f"{type(err).__name__}: {err}")
         finally:
             if futures:
                 client.cancel(list(futures), force=True)
-        return [by_key[t.key] for t in tasks]
 
     def close(self) -> None:
         try:
