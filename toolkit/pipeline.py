@@ -73,15 +73,12 @@ def cache_dir() -> Path:
 def generator_version() -> str:
     """A short hash of the scenario generator's and converter's sources: a cached default scenario made
     by other code is not reused."""
-    import hashlib
+    from toolkit.sources import ROOT, source_hash
 
-    root = Path(__file__).resolve().parent
-    h = hashlib.sha256()
-    files = [*sorted((root / "ford").glob("*.py")), *(root / "io" / n for n in ("convert.py", "frames.py", "clock.py"))]
-    for f in files:
-        if f.is_file():
-            h.update(f.read_bytes())
-    return h.hexdigest()[:10]
+    io = ROOT / "io"
+    return source_hash(
+        [*sorted((ROOT / "ford").glob("*.py")), io / "convert.py", io / "frames.py", io / "clock.py"], 10
+    )
 
 
 def default_scenario_mcap(duration_s: float = 300.0, seed: int = 0, progress: Progress = _noop) -> Path:
@@ -152,18 +149,10 @@ def prepare_input(input: Path | list[Path] | None, config: FuseConfig, progress:
 
 def _loader_version() -> str:
     """A short hash of the sources that decode an MCAP into a FuseInput (and define what it holds)."""
-    import hashlib
+    from toolkit.sources import ROOT, source_hash
 
-    root = Path(__file__).resolve().parent
-    h = hashlib.sha256()
-    for f in (
-        root / "pipeline.py",
-        root / "trajectory.py",
-        root / "record" / "model.py",
-        *sorted((root / "io").glob("*.py")),
-    ):
-        h.update(f.read_bytes())
-    return h.hexdigest()[:10]
+    decode = [ROOT / "pipeline.py", ROOT / "trajectory.py", ROOT / "record" / "model.py"]
+    return source_hash([*decode, *sorted((ROOT / "io").glob("*.py"))], 10)
 
 
 def _load_cached(path: Path, smart_vehicle: int, follower_vehicle: int) -> FuseInput:

@@ -51,15 +51,10 @@ def _jsonable(v: Any) -> Any:
 @functools.cache
 def code_identity() -> str:
     """A hash of the toolkit's result-computing sources (every .py outside sweep/ and cli/)."""
-    root = Path(__file__).resolve().parents[1]
-    h = hashlib.sha256()
-    for path in sorted(root.rglob("*.py")):
-        rel = path.relative_to(root)
-        if rel.parts and rel.parts[0] in _CODE_EXCLUDE:
-            continue
-        h.update(str(rel).encode())
-        h.update(path.read_bytes())
-    return h.hexdigest()[:16]
+    from toolkit.sources import ROOT, source_hash
+
+    files = [p for p in sorted(ROOT.rglob("*.py")) if p.relative_to(ROOT).parts[0] not in _CODE_EXCLUDE]
+    return source_hash(files)
 
 
 def cell_key(config_dict: Mapping[str, Any], seed: int, input_id: str, code_id: str | None = None) -> str:
