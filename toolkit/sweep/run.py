@@ -370,7 +370,6 @@ def run_sweep(
                 run.error = outcome.error
                 run.traceback = outcome.traceback
             done[0] += 1
-            left[0] -= 1
             preload_on_an_idle_core()
             if on_cell is not None:
                 on_cell(run, done[0], n_total)
@@ -379,11 +378,11 @@ def run_sweep(
         # leave one (fewer workers than cores, a remote cluster), else for the last cells
         cores = default_workers()
         local_workers = 0 if scheduler else (workers or cores)
-        left = [len(todo)]
         preloading = [not write]
 
         def preload_on_an_idle_core() -> None:
-            if not preloading[0] and min(left[0], local_workers) < cores:
+            left = n_total - done[0]  # runs not finished (cached and unloadable ones count as done)
+            if not preloading[0] and min(left, local_workers) < cores:
                 import threading
 
                 from toolkit.sweep.report import preload
@@ -413,7 +412,6 @@ def run_sweep(
                     if on_cell is not None:
                         on_cell(run, done[0], n_total)
             todo_run = [t for t in todo if t.payload.input_group not in bad]
-            left[0] = len(todo_run)
             preload_on_an_idle_core()
             if todo_run:
                 session.run(compute_cell, shared, todo_run, arrived)
