@@ -8,10 +8,10 @@ which is what a lone `toolkit fuse` does.
 Each configuration runs into a fresh output folder (no cache hits); the scenario MCAP is generated once
 beforehand (outputs/.cache), so every configuration pays the same input preparation. The numbers of
 every run are checked to be identical. The configurations run in rounds, one after the other, and each
-keeps its fastest round (--repeat, default 3), like the other benchmarks: interference from the other
+keeps its fastest round (--repeat, default 5), like the other benchmarks: interference from the other
 processes of this shared machine only ever adds time.
 
-    python benchmarks/bench_sweep.py [--seeds 3] [--repeat 3] [--recipe recipes/paper_table1.toml] [--duration 300]
+    python benchmarks/bench_sweep.py [--seeds 3] [--repeat 5] [--recipe recipes/paper_table1.toml] [--duration 300]
 """
 
 from __future__ import annotations
@@ -71,7 +71,7 @@ def main() -> None:
     ap.add_argument("--recipe", type=Path, default=REPO / "recipes" / "paper_table1.toml")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--duration", type=float, default=None, help="scenario length (s); default: the recipe's")
-    ap.add_argument("--repeat", type=int, default=3, help="rounds of every configuration; the fastest is kept")
+    ap.add_argument("--repeat", type=int, default=5, help="rounds of every configuration; the fastest is kept")
     ap.add_argument("--json", type=Path, default=None, help="also write the figures as JSON here")
     args = ap.parse_args()
     overrides = [f"input.scenario_duration_s={args.duration}"] if args.duration else []

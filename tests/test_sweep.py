@@ -214,6 +214,11 @@ def test_monte_carlo_statistics() -> None:
     assert (st.ci95_lo, st.ci95_hi) == pytest.approx((x.mean() - half, x.mean() + half), rel=1e-8)
     one = monte_carlo([{"m": 3.0}])["m"]
     assert one.mean == 3.0 and math.isnan(one.std) and math.isnan(one.ci95_lo)
+    # failed or undefined values (NaN, inf, None, missing) are left out of each metric's own statistics
+    mixed = monte_carlo([{"m": 1.0, "k": math.nan}, {"m": math.nan}, {"m": 4.0, "k": None}, {"m": math.inf}, {}])
+    assert (mixed["m"].n, mixed["m"].mean, mixed["m"].std) == (2, 2.5, pytest.approx(math.sqrt(4.5), rel=1e-15))
+    assert mixed["k"].n == 0 and math.isnan(mixed["k"].mean)
+    assert monte_carlo([]) == {}
 
 
 def test_cache_key_covers_config_seed_input_and_code(tmp_path: Path) -> None:
@@ -367,6 +372,26 @@ def test_a_worker_is_one_core_and_spare_cores_go_to_the_cells(monkeypatch) -> No
     assert filter_threads_per_worker(2, explicit=False) == max(1, cores // 2)
     monkeypatch.setenv("TOOLKIT_FILTER_THREADS", "3")  # what the user exported wins
     assert run_tasks(_filter_threads, None, [Task("a", 0)], workers=1)[0].value == "3"
+
+
+def test_the_last_round_takes_the_idle_cores_with_the_same_numbers(env, monkeypatch) -> None:
+    monkeypatch.delenv("TOOLKIT_FILTER_THREADS", raising=False)
+    with executors.open_executor("local", workers=2) as two, executors.open_executor("local", workers=1) as one:
+        assert two.last_round_threads() == 2  # 2 one-core workers: a last cell may take both cores
+        assert one.last_round_threads() is None  # --workers 1 is one core, to the end
+        monkeypatch.setenv("TOOLKIT_FILTER_THREADS", "1")
+        assert two.last_round_threads() is None  # what the user exported wins
+    remote = executors.Session()
+    remote.n_workers, remote.own_cores = 4, False
+    assert remote.last_round_threads() is None  # a remote cluster's cores are not ours to count
+    # the EKF nodes on 1 or 2 threads: bit-identical metrics
+    from toolkit.pipeline import prepare_input, run_fuse
+
+    cfg = load_recipe(env["recipe"]).cells[0].config
+    inp = prepare_input(None, cfg)
+    a = run_fuse(inp, cfg, metrics_only=True, node_threads=1).metrics
+    b = run_fuse(inp, cfg, metrics_only=True, node_threads=2).metrics
+    assert a and {k: str(v) for k, v in a.items()} == {k: str(v) for k, v in b.items()}
 
 
 def test_failed_cell_is_reported_and_others_finish(env) -> None:

@@ -443,12 +443,12 @@ def _fused_stream(run: NodeRun, frame_transform: tuple[np.ndarray, np.ndarray] |
 
 
 def run_nodes(
-    jobs: dict[str, Callable[[], NodeRun]], first: tuple[str, ...] = ()
+    jobs: dict[str, Callable[[], NodeRun]], first: tuple[str, ...] = (), threads: int | None = None
 ) -> tuple[dict[str, NodeRun], dict[str, float]]:
     """Run independent EKF nodes (node 1, node 2, the baseline), concurrently where the compiled kernel
     releases the GIL; returns their results (in the order of `jobs`) and each one's own wall time. The jobs
-    named in `first` start first (the longest ones: fewer threads than jobs finish sooner so). Results do
-    not depend on either."""
+    named in `first` start first (the longest ones: fewer threads than jobs finish sooner so). `threads`
+    (default: filter_threads()) caps the concurrent jobs. Results do not depend on any of these."""
     from concurrent.futures import ThreadPoolExecutor
 
     def timed(fn: Callable[[], NodeRun]) -> tuple[NodeRun, float]:
@@ -458,7 +458,7 @@ def run_nodes(
 
     from toolkit.filter.api import filter_threads
 
-    n = min(filter_threads(), len(jobs))
+    n = min(threads or filter_threads(), len(jobs))
     if n <= 1:
         done = {k: timed(fn) for k, fn in jobs.items()}
     else:
@@ -518,12 +518,19 @@ def evaluate_estimate(cfg: FuseConfig, truth: Trajectory, est: Trajectory) -> di
 # --------------------------------------------------------------------------- the whole run
 
 
-def run_fuse(inp: FuseInput, config: FuseConfig, progress: Progress = _noop, metrics_only: bool = False) -> FuseResult:
+def run_fuse(
+    inp: FuseInput,
+    config: FuseConfig,
+    progress: Progress = _noop,
+    metrics_only: bool = False,
+    node_threads: int | None = None,
+) -> FuseResult:
     """Every stage of the paper's pipeline on a prepared input (see the module docstring).
 
     `metrics_only` computes what the metrics need and nothing a recording alone needs (node 1, the error
     series, the GPS tracks): the metrics are the same, the result holds only the streams they come from.
-    A sweep's cells that do not record run so."""
+    A sweep's cells that do not record run so. `node_threads` (default: filter_threads()) caps the EKF
+    nodes run at once; the results do not depend on it."""
     if (inp.smart_vehicle, inp.follower_vehicle) != (config.input.smart_vehicle, config.input.follower_vehicle):
         raise ConfigError(
             f"input.smart_vehicle / input.follower_vehicle = V{config.input.smart_vehicle} / "
@@ -587,7 +594,7 @@ def run_fuse(inp: FuseInput, config: FuseConfig, progress: Progress = _noop, met
     jobs["baseline"] = lambda: run_node2(config, noisy_dec, noisy_local, p_wl, q_wl, None, label="baseline")
     if perceived is not None:
         jobs["node2"] = lambda: run_node2(config, noisy_dec, noisy_local, p_wl, q_wl, perceived)
-    runs, node_s = run_nodes(jobs, first=("node2", "baseline"))  # node 1 has the fewest inputs
+    runs, node_s = run_nodes(jobs, ("node2", "baseline"), node_threads)  # node 1 has the fewest inputs
     node1, base, node2 = runs.get("node1"), runs["baseline"], runs.get("node2")
     lap("filter")
     timings.update(node_s)

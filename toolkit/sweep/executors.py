@@ -97,6 +97,19 @@ def check_options(executor: str, workers: int | None, scheduler: str | None) -> 
 class Session:
     """Workers ready to run tasks; made by open_executor."""
 
+    n_workers: int = 1
+    explicit: bool = True  # the worker count was the user's (--workers), not the default
+    own_cores: bool = True  # the workers are processes on this machine's cores (not a remote cluster's)
+
+    def last_round_threads(self) -> int | None:
+        """EKF threads for each task of the last round (the final n_workers tasks), or None to keep the
+        workers' own: as the other workers run out of tasks their cores fall idle, and the independent EKF
+        nodes of the cells still running take them over (results do not depend on threads). Only on this
+        machine's own cores, and never against a TOOLKIT_FILTER_THREADS the user exported."""
+        if not self.own_cores or self.n_workers < 2 or "TOOLKIT_FILTER_THREADS" in os.environ:
+            return None
+        return self.n_workers * filter_threads_per_worker(self.n_workers, self.explicit)
+
     def run(
         self,
         fn: Callable[[Any, Any], Any],
@@ -280,6 +293,7 @@ class _PoolSession(Session):
 
     def __init__(self, n: int, explicit: bool, warm: Callable[[], None] | None, on_start) -> None:
         ctx = multiprocessing.get_context("spawn")  # no fork of a process that may hold threads
+        self.n_workers, self.explicit = n, explicit
         self._files: list[str] = []
         with _worker_environment(n, explicit):
             self.pool = ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_init_worker, initargs=(warm,))
@@ -413,6 +427,7 @@ class _DaskSession(Session):
     def __init__(self, n: int, explicit: bool, scheduler: str | None, timeout_s: float, warm, on_start) -> None:
         self._distributed = require_dask()
         self.client, self.cluster = connect_dask(scheduler, n, timeout_s, explicit)
+        self.explicit, self.own_cores = explicit, self.cluster is not None
         try:
             addresses = list(self.client.scheduler_info().get("workers", {}))
             if warm is not None:  # one warm-up task pinned to each worker, queued ahead of the real ones
@@ -423,9 +438,9 @@ class _DaskSession(Session):
         except BaseException:
             self.close()
             raise
-        nworkers = len(addresses)
+        self.n_workers = len(addresses)
         if on_start:
-            on_start(f"dask executor on {scheduler or 'a LocalCluster'}, {nworkers} workers")
+            on_start(f"dask executor on {scheduler or 'a LocalCluster'}, {self.n_workers} workers")
 
     def _outcomes(self, fn: Callable[[Any, Any], Any], shared: Any, tasks: Sequence[Task]) -> Iterator[TaskOutcome]:
         client = self.client

@@ -376,7 +376,15 @@ def write_heatmap(path: Path, grid: Grid) -> Path:
     vmin, vmax = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
     if vmax <= vmin:
         vmax = vmin + 1e-9
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels) + 1.0, 3.4), squeeze=False)
+    import textwrap
+
+    title = textwrap.wrap(grid.title, 40 * len(panels) + 10)
+    # a fixed layout (margins in inches for the labels, the title and the colour bar): bbox_inches="tight"
+    # or a layout engine draws the figure twice, and the heatmap is on the path of every sweep's end
+    w_in, h_in = 4.2 * len(panels) + 1.0, 3.4 + 0.15 * len(title)
+    fig, axes = plt.subplots(1, len(panels), figsize=(w_in, h_in), squeeze=False)
+    top_in = 0.4 + 0.15 * len(title)
+    fig.subplots_adjust(left=0.85 / w_in, right=1 - 0.95 / w_in, bottom=0.6 / h_in, top=1 - top_in / h_in, wspace=0.35)
     image = None
     for ax, (name, m) in zip(axes[0], panels, strict=True):
         image = ax.imshow(m, cmap="viridis", vmin=vmin, vmax=vmax, aspect="auto")
@@ -390,11 +398,9 @@ def write_heatmap(path: Path, grid: Grid) -> Path:
             if np.isfinite(v):
                 ax.text(j, i, format(v, grid.spec.fmt), ha="center", va="center", color="w" if v < mid else "k")
     if image is not None:
-        fig.colorbar(image, ax=axes[0].tolist(), label=grid.spec.metric)
-    import textwrap
-
-    fig.suptitle("\n".join(textwrap.wrap(grid.title, 40 * len(panels) + 10)), fontsize=9)
+        fig.colorbar(image, ax=axes[0].tolist(), label=grid.spec.metric, fraction=0.05, pad=0.03)
+    fig.suptitle("\n".join(title), fontsize=9)
     with atomic_output(path, force=True) as tmp:
-        fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
+        fig.savefig(tmp, format="png", dpi=110)
     plt.close(fig)
     return path

@@ -16,7 +16,7 @@ import math
 import os
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +46,7 @@ class CellPayload:
     config: Any  # FuseConfig with its seed set
     input_group: str
     record_path: str | None = None
+    node_threads: int | None = None  # EKF nodes at once (None: the worker's own); not part of the cell's key
 
 
 @dataclass
@@ -149,21 +150,28 @@ def monte_carlo(samples: Sequence[Mapping[str, float]]) -> dict[str, MetricStats
     names: dict[str, None] = {}
     for s in samples:
         names.update(dict.fromkeys(s))
+    if not names:
+        return {}
+    # one (metric, sample) matrix, reduced along its contiguous rows: the sums are numpy's pairwise sums of
+    # each metric's values, as x.mean() / x.std() of the metric alone would give (a sweep has ~400 metrics)
+    nan = math.nan
+    x = np.array([[_float(s.get(name)) for s in samples] for name in names], dtype=float)  # None -> NaN
+    ok = np.isfinite(x)
+    n = ok.sum(axis=1)
+    x = np.where(ok, x, 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = x.sum(axis=1) / n
+        dev = np.where(ok, x - mean[:, None], 0.0)
+        std = np.sqrt((dev * dev).sum(axis=1) / (n - 1))
     out: dict[str, MetricStats] = {}
-    for name in names:
-        x = np.array([float(s[name]) for s in samples if name in s and s[name] is not None], dtype=float)
-        x = x[np.isfinite(x)]
-        n = int(x.size)
-        if n == 0:
-            out[name] = MetricStats(0, math.nan, math.nan, math.nan, math.nan)
-            continue
-        mean = float(x.mean())
-        if n == 1:
-            out[name] = MetricStats(1, mean, math.nan, math.nan, math.nan)
-            continue
-        std = float(x.std(ddof=1))
-        half = t_quantile_975(n - 1) * std / math.sqrt(n)
-        out[name] = MetricStats(n, mean, std, mean - half, mean + half)
+    for name, k, m, sd in zip(names, n.tolist(), mean.tolist(), std.tolist(), strict=True):
+        if k == 0:
+            out[name] = MetricStats(0, nan, nan, nan, nan)
+        elif k == 1:
+            out[name] = MetricStats(1, m, nan, nan, nan)
+        else:
+            half = t_quantile_975(k - 1) * sd / math.sqrt(k)
+            out[name] = MetricStats(k, m, sd, m - half, m + half)
     return out
 
 
@@ -199,7 +207,7 @@ def compute_cell(shared: Mapping[str, Any], payload: CellPayload) -> dict[str, A
     from toolkit.pipeline import run_fuse
 
     inp = shared[payload.input_group]
-    result = run_fuse(inp, payload.config, metrics_only=payload.record_path is None)
+    result = run_fuse(inp, payload.config, metrics_only=payload.record_path is None, node_threads=payload.node_threads)
     if payload.record_path is not None:
         from toolkit.record.rrd import write_rrd
 
@@ -412,6 +420,11 @@ def run_sweep(
                     if on_cell is not None:
                         on_cell(run, done[0], n_total)
             todo_run = [t for t in todo if t.payload.input_group not in bad]
+            threads = session.last_round_threads()
+            if threads is not None:  # the tasks start in order: the final n_workers ones are the last round
+                for i in range(max(0, len(todo_run) - session.n_workers), len(todo_run)):
+                    task = todo_run[i]
+                    todo_run[i] = Task(task.key, replace(task.payload, node_threads=threads))
             preload_on_an_idle_core()
             if todo_run:
                 session.run(compute_cell, shared, todo_run, arrived)
