@@ -1,9 +1,14 @@
 """Benchmark: `toolkit sweep recipes/paper_table1.toml --seeds 3` (6 cells x 3 seeds = 18 fuse runs on the
 embedded default scenario), wall time with 1 local worker, 2 local worker processes and a two-worker Dask
 LocalCluster, in one run, as speed-ups over 1 worker. Target (issue 6): 2 workers >= 1.7x faster than 1.
-A worker is one core (`--workers N` runs N cells at a time, each single-threaded); for reference the last
-row is one worker whose cells also run their three EKF nodes on both cores (TOOLKIT_FILTER_THREADS=2),
-which is what a lone `toolkit fuse` does.
+A worker is one core (`--workers N` runs N cells at a time, each single-threaded); for reference one row is
+one worker whose cells also run their three EKF nodes on both cores (TOOLKIT_FILTER_THREADS=2), which is
+what a lone `toolkit fuse` does.
+
+The sweeps run in this process (`run_sweep`), as from a script or a notebook: the local workers fork from
+the fork server this process started with the first sweep, already warm. The last two rows are the same
+sweep as a fresh `toolkit sweep` command each time (a new interpreter, whose fork server first warms up:
+~0.6 s before the first cell), which is what a one-off command costs.
 
 Each configuration runs into a fresh output folder (no cache hits); the scenario MCAP is generated once
 beforehand (outputs/.cache), so every configuration pays the same input preparation. The numbers of
@@ -20,6 +25,8 @@ import argparse
 import json
 import os
 import shutil
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -66,6 +73,17 @@ def machine_scaling() -> tuple[float, float]:
     return out[0], out[1]
 
 
+def _command(args: argparse.Namespace, workers: int, out: Path) -> float:
+    """Wall time of a fresh `toolkit sweep` command (python -m toolkit, so the venv's own interpreter)."""
+    cmd = [sys.executable, "-m", "toolkit", "sweep", str(args.recipe), "--seeds", str(args.seeds)]
+    cmd += ["--workers", str(workers), "--out", str(out), "--force"]
+    if args.duration:
+        cmd += ["--set", f"input.scenario_duration_s={args.duration}"]
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+    return time.perf_counter() - t0
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--recipe", type=Path, default=REPO / "recipes" / "paper_table1.toml")
@@ -97,6 +115,8 @@ def main() -> None:
         ("dask LocalCluster, 2", "dask", 2, None),
         # not a sweep setting: one worker whose cells also run their 3 EKF nodes on both cores, for reference
         ("local, 1 worker, 2 EKF threads", "local", 1, "2"),
+        ("command, 1 worker", "command", 1, None),
+        ("command, 2 workers", "command", 2, None),
     ]
     tmp = Path(tempfile.mkdtemp(prefix="bench-sweep-"))
     walls: dict[str, list[float]] = {name: [] for name, *_ in configs}
@@ -110,12 +130,16 @@ def main() -> None:
                     os.environ["TOOLKIT_FILTER_THREADS"] = threads  # exported values win over the sweep's
                 t0 = time.perf_counter()
                 try:
-                    res = run_sweep(
-                        recipe, seeds=args.seeds, executor=executor, workers=workers, out_dir=out, force=True
-                    )
+                    if executor == "command":
+                        wall = _command(args, workers, out)
+                        res = run_sweep(recipe, seeds=args.seeds, out_dir=out, write=False)  # its cached numbers
+                    else:
+                        res = run_sweep(
+                            recipe, seeds=args.seeds, executor=executor, workers=workers, out_dir=out, force=True
+                        )
+                        wall = time.perf_counter() - t0
                 finally:
                     os.environ.pop("TOOLKIT_FILTER_THREADS", None)
-                wall = time.perf_counter() - t0
                 assert res.failed == 0, [r.error for r in res.runs if not r.ok]
                 nan_safe = {(r.cell.index, r.seed): {k: str(v) for k, v in r.metrics.items()} for r in res.runs}
                 numbers.append(nan_safe)
@@ -131,13 +155,15 @@ def main() -> None:
     print(f"\nfastest of {args.repeat} rounds (interference from other processes only ever adds time):")
     print(f"{'configuration':32s} {'wall (s)':>9s} {'s per cell':>11s} {'speed-up vs 1 worker':>22s}  all rounds")
     for r in rows:
-        r["speedup"] = base / r["wall_s"]
+        r["speedup"] = (rows[4]["wall_s"] if r["config"].startswith("command") else base) / r["wall_s"]
         r["rounds_s"] = walls[r["config"]]
         per_cell = r["cell_s_sum"] / r["runs"]
         rounds = " ".join(f"{w:.2f}" for w in walls[r["config"]])
         print(f"{r['config']:32s} {r['wall_s']:9.2f} {per_cell:11.2f} {r['speedup']:21.2f}x  {rounds}")
-    paired = [a / b for a, b in zip(walls[configs[0][0]], walls[configs[1][0]], strict=True)]
-    print("2 workers vs 1, round by round: " + " ".join(f"{x:.2f}x" for x in paired))
+    for one, two in ((configs[0][0], configs[1][0]), (configs[4][0], configs[5][0])):
+        paired = [a / b for a, b in zip(walls[one], walls[two], strict=True)]
+        print(f"{two} vs 1, round by round: " + " ".join(f"{x:.2f}x" for x in paired))
+    cmd_ratio = rows[4]["wall_s"] / rows[5]["wall_s"]
     print(
         "this machine's own 2-process scaling after the runs: pure Python {:.2f}x, memory-bound numpy {:.2f}x".format(
             *machine_scaling()
@@ -147,6 +173,7 @@ def main() -> None:
     print(f"\nsame numbers from every executor: {identical}")
     target = rows[1]["speedup"] >= 1.7
     print(f"target 2 local workers >= 1.7x: {'met' if target else 'NOT met'} ({rows[1]['speedup']:.2f}x)")
+    print(f"as fresh commands: 2 workers {cmd_ratio:.2f}x faster than 1")
     if args.json:
         args.json.write_text(json.dumps({"rows": rows, "identical": identical}, indent=1))
 

@@ -374,6 +374,28 @@ def test_a_worker_is_one_core_and_spare_cores_go_to_the_cells(monkeypatch) -> No
     assert run_tasks(_filter_threads, None, [Task("a", 0)], workers=1)[0].value == "3"
 
 
+def _worker_facts(_shared, _payload) -> tuple[int, int, str | None]:
+    from toolkit.sweep import worker_warm
+
+    return os.getppid(), worker_warm.WARMED_IN_PID, os.environ.get("TOOLKIT_PROBE")
+
+
+def test_local_workers_fork_warm_from_one_server_with_the_callers_toolkit_env(monkeypatch) -> None:
+    tasks = [Task("a", 0), Task("b", 0)]
+    monkeypatch.setenv("TOOLKIT_PROBE", "first")
+    first = run_tasks(_worker_facts, None, tasks, workers=2)
+    monkeypatch.setenv("TOOLKIT_PROBE", "second")
+    second = run_tasks(_worker_facts, None, tasks, workers=2)
+    monkeypatch.delenv("TOOLKIT_PROBE")
+    third = run_tasks(_worker_facts, None, tasks, workers=1)
+    facts = [o.value for o in first + second + third]
+    servers = {parent for parent, _, _ in facts}
+    assert len(servers) == 1 and os.getpid() not in servers  # every pool forks from one long-lived server...
+    assert all(warmed == parent for parent, warmed, _ in facts)  # ...which did the warm-up, once for all
+    # a worker sees the caller's TOOLKIT_* variables as they are now, not as when the server started
+    assert [f[2] for f in facts] == ["first", "first", "second", "second", None, None]
+
+
 def test_the_last_round_takes_the_idle_cores_with_the_same_numbers(env, monkeypatch) -> None:
     monkeypatch.delenv("TOOLKIT_FILTER_THREADS", raising=False)
     with executors.open_executor("local", workers=2) as two, executors.open_executor("local", workers=1) as one:

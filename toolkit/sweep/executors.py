@@ -1,7 +1,9 @@
 """Run independent tasks in parallel: a local process pool or a Dask distributed cluster.
 
 `open_executor` starts the workers and yields a session; while they start up (and warm up: imports,
-numba's cache) the caller can prepare what the tasks share. `session.run(fn, shared, tasks)` runs the
+numba's cache) the caller can prepare what the tasks share. Local workers are forked from Python's fork
+server, which imports the warm-up module once: the first pool of a process waits for it (~0.6 s), every
+later one starts warm at once. `session.run(fn, shared, tasks)` runs the
 module-level function `fn(shared, payload)` per task. `shared` (the prepared input every cell reads)
 travels to each worker once: through one temporary pickle file that every local worker loads on its
 first task, through `Client.scatter(broadcast=True)` on Dask; never once per task. A task that raises
@@ -13,13 +15,16 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import importlib
 import importlib.util
 import logging
 import multiprocessing
+import multiprocessing.forkserver
 import os
 import pickle
 import sys
 import tempfile
+import threading
 import time
 import traceback
 import uuid
@@ -31,6 +36,7 @@ from typing import Any
 from toolkit.errors import ToolkitError
 
 EXECUTORS = ("local", "dask")
+WARM_MODULE = "toolkit.sweep.worker_warm"  # what warms a worker up: imported before its first task
 DASK_INSTALL_HINT = "pip install 'toolkit[cluster]'"
 DEFAULT_CONNECT_TIMEOUT_S = 5.0
 
@@ -144,16 +150,19 @@ def open_executor(
     workers: int | None = None,
     scheduler: str | None = None,
     n_tasks: int | None = None,
-    warm: Callable[[], None] | None = None,
+    warm: str | None = WARM_MODULE,
     connect_timeout_s: float = DEFAULT_CONNECT_TIMEOUT_S,
     on_start: Callable[[str], None] | None = None,
 ) -> Iterator[Session]:
     """Start the workers and yield a Session; on leaving, stop them (at once when an exception, such as an
     interrupt, leaves the block: what has not started is cancelled).
 
-    executor "local": a pool of `workers` spawned processes (default: the number of cores; never more than
-    `n_tasks`), each running `warm()` as soon as it starts. executor "dask": the cluster at `scheduler`, or
-    a LocalCluster of `workers` single-threaded worker processes when no address is given.
+    `warm` names a module whose import warms a worker up (imports, numba's cache): the local fork server
+    imports it once, a Dask worker (or a spawned one, where there is no fork server) on its own.
+
+    executor "local": a pool of `workers` processes (default: the number of cores; never more than
+    `n_tasks`). executor "dask": the cluster at `scheduler`, or a LocalCluster of `workers` single-threaded
+    worker processes when no address is given.
     """
     check_options(executor, workers, scheduler)
     n = workers or default_workers()
@@ -202,11 +211,19 @@ def run_tasks(
 _WORKER_SHARED: tuple[str, Any] | None = None  # (file, value) of the shared input this worker loaded
 
 
-def _init_worker(warm: Callable[[], None] | None) -> None:
+def _init_worker(warm: str | None, toolkit_env: dict[str, str]) -> None:
+    # a forked worker has the fork server's environment: the TOOLKIT_* variables are the caller's, as now
+    for k in [k for k in os.environ if k.startswith("TOOLKIT_") and k not in toolkit_env]:
+        del os.environ[k]
+    os.environ.update(toolkit_env)
     atexit.register(_leave_now)  # registered last, so it runs first at exit
+    _import_warm(warm)
+
+
+def _import_warm(warm: str | None) -> None:
     if warm is not None:
         with contextlib.suppress(Exception):  # only a head start: a task meets the same failure and reports it
-            warm()
+            importlib.import_module(warm)
 
 
 def _leave_now() -> None:
@@ -239,8 +256,8 @@ def _pool_call(fn: Callable[[Any, Any], Any], shared_path: str, key: str, payloa
     return call_task(fn, shared, key, payload)
 
 
-# The environment of every worker process (local pool and our Dask LocalCluster); values the user
-# exported win. Why:
+# The environment of the local fork server (read when a process starts: every worker forked from it has it)
+# and of our Dask LocalCluster's workers; values the user exported win. Why:
 # - one thread per BLAS/OpenMP library: N single-threaded workers on N cores (Dask's nanny does the same);
 # - glibc malloc keeps large blocks on the heap instead of mmap/munmap per array and does not trim it:
 #   a fuse cell allocates arrays of ~100 MB over and over; with glibc's defaults each is page-faulted and
@@ -270,10 +287,17 @@ def worker_env(n_workers: int, explicit: bool = True) -> dict[str, str]:
     return {**WORKER_ENV, "TOOLKIT_FILTER_THREADS": str(filter_threads_per_worker(n_workers, explicit))}
 
 
+def _toolkit_env(n_workers: int, explicit: bool) -> dict[str, str]:
+    """The TOOLKIT_* variables of a pool's workers: the caller's, and the EKF threads of each worker."""
+    env = {k: v for k, v in os.environ.items() if k.startswith("TOOLKIT_")}
+    env.setdefault("TOOLKIT_FILTER_THREADS", str(filter_threads_per_worker(n_workers, explicit)))
+    return env
+
+
 @contextlib.contextmanager
-def _worker_environment(n_workers: int, explicit: bool) -> Iterator[None]:
-    """Export worker_env() while worker processes are spawned (they copy the environment)."""
-    added = {k: v for k, v in worker_env(n_workers, explicit).items() if k not in os.environ}
+def _process_environment() -> Iterator[None]:
+    """Export WORKER_ENV (what is read when a process starts) while the fork server or spawned workers start."""
+    added = {k: v for k, v in WORKER_ENV.items() if k not in os.environ}
     os.environ.update(added)
     try:
         yield
@@ -287,27 +311,63 @@ def _shared_dir() -> str | None:
     return "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else None
 
 
-class _PoolSession(Session):
-    """A pool of `n` spawned processes (also for n = 1: the same semantics whatever the worker count), all
-    started at once so that they import and warm up while the caller prepares the shared input."""
+def _pool_context(warm: str | None) -> multiprocessing.context.BaseContext:
+    """Python's fork server where there is one (a clean single-threaded process: no fork of a caller that
+    may hold threads), importing `warm` once for every worker it forks; else spawn."""
+    if "forkserver" not in multiprocessing.get_all_start_methods():  # pragma: no cover - Windows
+        return multiprocessing.get_context("spawn")
+    ctx = multiprocessing.get_context("forkserver")
+    # read when the server starts (the first pool of this process); later pools reuse it as it is
+    ctx.set_forkserver_preload(["__main__", *([warm] if warm else [])])
+    with _process_environment():
+        multiprocessing.forkserver.ensure_running()  # starts it (and its imports) without waiting for them
+    return ctx
 
-    def __init__(self, n: int, explicit: bool, warm: Callable[[], None] | None, on_start) -> None:
-        ctx = multiprocessing.get_context("spawn")  # no fork of a process that may hold threads
+
+class _PoolSession(Session):
+    """A pool of `n` worker processes (also for n = 1: the same semantics whatever the worker count), all
+    started at once, in a thread: while the fork server finishes its imports the caller prepares the input."""
+
+    def __init__(self, n: int, explicit: bool, warm: str | None, on_start) -> None:
+        ctx = _pool_context(warm)
         self.n_workers, self.explicit = n, explicit
         self._files: list[str] = []
-        with _worker_environment(n, explicit):
-            self.pool = ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_init_worker, initargs=(warm,))
-            for _ in range(n):  # a submit that finds no idle worker spawns one: start them all now
-                self.pool.submit(_started)
+        self.pool = ProcessPoolExecutor(
+            max_workers=n, mp_context=ctx, initializer=_init_worker, initargs=(warm, _toolkit_env(n, explicit))
+        )
+        self._start_error: BaseException | None = None
+        if ctx.get_start_method() == "forkserver":  # a fork waits for the server's imports: not this thread
+            self._starter: threading.Thread | None = threading.Thread(target=self._start, name="pool-start")
+            self._starter.start()
+        else:
+            self._starter = None
+            with _process_environment():  # a spawned worker copies the environment as it starts
+                self._start()
         if on_start:
             on_start(f"local executor, {n} worker process{'es' if n > 1 else ''}")
+
+    def _start(self) -> None:
+        try:
+            for _ in range(self.n_workers):  # a submit that finds no idle worker starts one: start them all now
+                self.pool.submit(_started)
+        except BaseException as err:  # raised in the caller's thread by _started_pool
+            self._start_error = err
+
+    def _started_pool(self) -> ProcessPoolExecutor:
+        if self._starter is not None:
+            self._starter.join()
+            self._starter = None
+        if self._start_error is not None:
+            raise ExecutorError(f"cannot start the local worker processes: {self._start_error}") from None
+        return self.pool
 
     def _outcomes(self, fn: Callable[[Any, Any], Any], shared: Any, tasks: Sequence[Task]) -> Iterator[TaskOutcome]:
         fd, path = tempfile.mkstemp(prefix="toolkit-shared-", suffix=".pickle", dir=_shared_dir())
         self._files.append(path)
         with os.fdopen(fd, "wb") as fh:
             pickle.dump(shared, fh, protocol=pickle.HIGHEST_PROTOCOL)
-        pending = {self.pool.submit(_pool_call, fn, path, t.key, t.payload): t for t in tasks}
+        pool = self._started_pool()
+        pending = {pool.submit(_pool_call, fn, path, t.key, t.payload): t for t in tasks}
         while pending:
             done, _ = wait(list(pending), return_when=FIRST_COMPLETED)
             for fut in done:
@@ -315,12 +375,14 @@ class _PoolSession(Session):
 
     def close(self) -> None:
         try:
-            self.pool.shutdown(wait=True)
+            self._started_pool().shutdown(wait=True)
         finally:
             self._remove_files()
 
     def abort(self) -> None:
         try:
+            if self._starter is not None:  # at most the fork server's start-up
+                self._starter.join()
             _abort_pool(self.pool)
         finally:
             self._remove_files()
@@ -405,11 +467,6 @@ def connect_dask(
     return client, cluster
 
 
-def _dask_warm(warm: Callable[[], None]) -> None:
-    with contextlib.suppress(Exception):  # only a head start, as for the local pool
-        warm()
-
-
 def _dask_call(fn: Callable[[Any, Any], Any], shared: Any, key: str, payload: Any) -> TaskOutcome:
     outcome = call_task(fn, shared, key, payload)
     try:
@@ -424,7 +481,9 @@ def _dask_call(fn: Callable[[Any, Any], Any], shared: Any, key: str, payload: An
 class _DaskSession(Session):
     """Tasks on a Dask cluster: the one at `scheduler`, or a LocalCluster of `n` workers started here."""
 
-    def __init__(self, n: int, explicit: bool, scheduler: str | None, timeout_s: float, warm, on_start) -> None:
+    def __init__(
+        self, n: int, explicit: bool, scheduler: str | None, timeout_s: float, warm: str | None, on_start
+    ) -> None:
         self._distributed = require_dask()
         self.client, self.cluster = connect_dask(scheduler, n, timeout_s, explicit)
         self.explicit, self.own_cores = explicit, self.cluster is not None
@@ -432,7 +491,7 @@ class _DaskSession(Session):
             addresses = list(self.client.scheduler_info().get("workers", {}))
             if warm is not None:  # one warm-up task pinned to each worker, queued ahead of the real ones
                 self._warm = [
-                    self.client.submit(_dask_warm, warm, workers=[a], allow_other_workers=False, pure=False)
+                    self.client.submit(_import_warm, warm, workers=[a], allow_other_workers=False, pure=False)
                     for a in addresses
                 ]
         except BaseException:

@@ -218,13 +218,6 @@ def compute_cell(shared: Mapping[str, Any], payload: CellPayload) -> dict[str, A
     }
 
 
-def warm_worker() -> None:
-    """A sweep worker's start-up: what its first cell would otherwise pay (see pipeline.warm_up)."""
-    from toolkit.pipeline import warm_up
-
-    warm_up()
-
-
 def _float(v: Any) -> float:
     try:
         return float(v)
@@ -404,7 +397,6 @@ def run_sweep(
             workers=workers,
             scheduler=scheduler,
             n_tasks=len(todo),
-            warm=warm_worker,
             connect_timeout_s=connect_timeout_s,
             on_start=say,
         ) as session:
