@@ -80,7 +80,9 @@ def _command(args: argparse.Namespace, workers: int, out: Path) -> float:
     if args.duration:
         cmd += ["--set", f"input.scenario_duration_s={args.duration}"]
     t0 = time.perf_counter()
-    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+    done = subprocess.run(cmd, capture_output=True, text=True)
+    if done.returncode != 0:
+        raise SystemExit(f"{' '.join(cmd)} failed:\n{done.stderr}")
     return time.perf_counter() - t0
 
 

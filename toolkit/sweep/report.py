@@ -45,7 +45,7 @@ DEFAULT_METRICS = (
 
 def preload() -> None:
     """Import what the report needs (matplotlib, scipy.special: ~0.5 s), so that a sweep can do it while
-    its cells run instead of after the last one."""
+    its workers start instead of after the last cell."""
     import matplotlib
 
     matplotlib.use("Agg")

@@ -26,7 +26,6 @@ from toolkit.sweep.executors import (
     Task,
     TaskOutcome,
     check_options,
-    default_workers,
     open_executor,
     require_dask,
 )
@@ -371,25 +370,8 @@ def run_sweep(
                 run.error = outcome.error
                 run.traceback = outcome.traceback
             done[0] += 1
-            preload_on_an_idle_core()
             if on_cell is not None:
                 on_cell(run, done[0], n_total)
-
-        # the report's imports (~0.5 s) run on this process once a core is idle: at once when the workers
-        # leave one (fewer workers than cores, a remote cluster), else for the last cells
-        cores = default_workers()
-        local_workers = 0 if scheduler else (workers or cores)
-        preloading = [not write]
-
-        def preload_on_an_idle_core() -> None:
-            left = n_total - done[0]  # runs not finished (cached and unloadable ones count as done)
-            if not preloading[0] and min(left, local_workers) < cores:
-                import threading
-
-                from toolkit.sweep.report import preload
-
-                preloading[0] = True
-                threading.Thread(target=preload, name="report-imports", daemon=True).start()
 
         # the workers start (and warm up) while this process prepares the input they share
         with open_executor(
@@ -400,6 +382,13 @@ def run_sweep(
             connect_timeout_s=connect_timeout_s,
             on_start=say,
         ) as session:
+            if write:  # the report's imports (~0.5 s), in a thread while the workers start: a fresh process's
+                # fork server warms up on one core, and a process that imported them before pays nothing
+                import threading
+
+                from toolkit.sweep.report import preload
+
+                threading.Thread(target=preload, name="report-imports", daemon=True).start()
             t0 = time.perf_counter()
             shared, bad = prepare_shared(inp_path, group_configs)
             prepare_s = time.perf_counter() - t0
@@ -417,7 +406,6 @@ def run_sweep(
                 for i in range(max(0, len(todo_run) - session.n_workers), len(todo_run)):
                     task = todo_run[i]
                     todo_run[i] = Task(task.key, replace(task.payload, node_threads=threads))
-            preload_on_an_idle_core()
             if todo_run:
                 session.run(compute_cell, shared, todo_run, arrived)
 
