@@ -6,7 +6,7 @@ one worker whose cells also run their three EKF nodes on both cores (TOOLKIT_FIL
 what a lone `toolkit fuse` does.
 
 The sweeps run in this process (`run_sweep`), as from a script or a notebook: the local workers fork from
-the fork server this process started with the first sweep, already warm. The last two rows are the same
+the fork server this process started (before the rounds), already warm. The last two rows are the same
 sweep as a fresh `toolkit sweep` command each time (a new interpreter, whose fork server first warms up:
 ~0.6 s before the first cell), which is what a one-off command costs.
 
@@ -105,6 +105,11 @@ def main() -> None:
     t0 = time.perf_counter()
     run_fuse(inp, recipe.cells[0].config)  # numba's on-disk cache up to date: workers load, never compile
     print(f"warm-up fuse run in this process: {time.perf_counter() - t0:.1f} s")
+    from toolkit.sweep.executors import Task, run_tasks
+
+    t0 = time.perf_counter()
+    run_tasks(divmod, 7, [Task("start", 2)], workers=1)  # every in-process round then meets a warm fork server
+    print(f"this process's fork server started and warmed up in {time.perf_counter() - t0:.1f} s")
     print(
         "this machine's own 2-process scaling right now: pure Python {:.2f}x, memory-bound numpy {:.2f}x".format(
             *machine_scaling()

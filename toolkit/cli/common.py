@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import functools
+import os
 import sys
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, TypeVar
 
 import typer
@@ -41,3 +43,22 @@ def user_errors(fn: F) -> F:
 
 def is_terminal() -> bool:
     return sys.stderr.isatty()
+
+
+def fast_exit(code: int = 0) -> None:
+    """End the process now when a `toolkit` command is the program (not a test runner calling it): every
+    output is closed and renamed already, and the interpreter's teardown (numba's compiled code, rerun's
+    runtime, matplotlib, the sweep's fork server) costs about 0.5 s. TOOLKIT_FAST_EXIT=0 keeps the normal
+    exit (e.g. for a profiler's report)."""
+    main = sys.modules.get("__main__")
+    spec = getattr(main, "__spec__", None)
+    ours = (spec is not None and spec.name == "toolkit.__main__") or Path(getattr(main, "__file__", "") or "").name == (
+        "toolkit"
+    )
+    if ours and os.environ.get("TOOLKIT_FAST_EXIT", "1") != "0":
+        try:
+            sys.stdout.flush()
+            sys.stderr.flush()
+        except OSError:  # a closed pipe: the normal exit reports it
+            return
+        os._exit(code)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import sys
 import time
 from pathlib import Path
@@ -10,7 +9,7 @@ from typing import Annotated
 
 import typer
 
-from toolkit.cli.common import is_terminal, user_errors
+from toolkit.cli.common import fast_exit, is_terminal, user_errors
 
 STAGE_LABELS = {
     "generate": "generate the default scenario",
@@ -102,25 +101,7 @@ def command(
         progress.done()
     wall = time.perf_counter() - t_start
     typer.echo(summary_text(result, inp.source, wall, written))
-    _fast_exit()
-
-
-def _fast_exit() -> None:
-    """End the process now when `toolkit fuse` is the program (not a test runner calling the command): every
-    output is closed and renamed already, and the interpreter's teardown of numba's compiled code and rerun's
-    runtime costs about 0.5 s. TOOLKIT_FAST_EXIT=0 keeps the normal exit (e.g. for a profiler's report)."""
-    main = sys.modules.get("__main__")
-    spec = getattr(main, "__spec__", None)
-    ours = (spec is not None and spec.name == "toolkit.__main__") or Path(getattr(main, "__file__", "") or "").name == (
-        "toolkit"
-    )
-    if ours and os.environ.get("TOOLKIT_FAST_EXIT", "1") != "0":
-        try:
-            sys.stdout.flush()
-            sys.stderr.flush()
-        except OSError:  # a closed pipe: the normal exit reports it
-            return
-        os._exit(0)
+    fast_exit()
 
 
 def summary_text(result, source: str, wall_s: float, written: list[Path]) -> str:

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from toolkit.cli.common import is_terminal, user_errors, warn
+from toolkit.cli.common import fast_exit, is_terminal, user_errors, warn
 
 
 @user_errors
@@ -77,6 +77,7 @@ def command(
         f"{result.computed} computed, {result.cached} cached, {result.failed} failed in {result.wall_s:.1f} s;"
         f" outputs in {result.out_dir}/ (results.csv, summary.csv, table.md, heatmaps)"
     )
+    fast_exit(1 if result.failed else 0)
     if result.failed:
         raise typer.Exit(1)
 
