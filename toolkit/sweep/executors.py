@@ -353,10 +353,14 @@ class _PoolSession(Session):
         except BaseException as err:  # raised in the caller's thread by _started_pool
             self._start_error = err
 
-    def _started_pool(self) -> ProcessPoolExecutor:
+    def _join_starter(self) -> None:
+        """Wait for the starting thread (at most the fork server's start-up)."""
         if self._starter is not None:
             self._starter.join()
             self._starter = None
+
+    def _started_pool(self) -> ProcessPoolExecutor:
+        self._join_starter()
         if self._start_error is not None:
             raise ExecutorError(f"cannot start the local worker processes: {self._start_error}") from None
         return self.pool
@@ -375,14 +379,15 @@ class _PoolSession(Session):
 
     def close(self) -> None:
         try:
-            self._started_pool().shutdown(wait=True)
+            self._join_starter()
+            self.pool.shutdown(wait=True)  # also after a failed start: the workers that did start stop
         finally:
             self._remove_files()
+        self._started_pool()  # a start-up failure that no task has reported yet
 
     def abort(self) -> None:
         try:
-            if self._starter is not None:  # at most the fork server's start-up
-                self._starter.join()
+            self._join_starter()
             _abort_pool(self.pool)
         finally:
             self._remove_files()
