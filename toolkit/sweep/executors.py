@@ -528,10 +528,20 @@ class _DaskSession(Session):
                 client.cancel(list(futures), force=True)
 
     def close(self) -> None:
+        if self.cluster is not None:  # our own workers: their shutdown races their heartbeats (dask#7105)
+            with contextlib.suppress(Exception):
+                self.client.run(_quiet_logging, on_error="ignore")
+        self.abort()
+
+    def abort(self) -> None:
         try:
             self.client.close()
         finally:
             if self.cluster is not None:
                 self.cluster.close()
 
-    abort = close
+
+def _quiet_logging() -> None:
+    """On a worker that is about to stop: its results are in, so what it logs while the scheduler goes away
+    (a heartbeat to a closed stream, logged as an error with a traceback) is noise."""
+    logging.disable(logging.CRITICAL)
