@@ -14,7 +14,10 @@ Each configuration runs into a fresh output folder (no cache hits); the scenario
 beforehand (outputs/.cache), so every configuration pays the same input preparation. The numbers of
 every run are checked to be identical. The configurations run in rounds, one after the other, and each
 keeps its fastest round (--repeat, default 5), like the other benchmarks: interference from the other
-processes of this shared machine only ever adds time.
+processes of this shared machine only ever adds time. The 1- and 2-worker sweeps of a round run back to
+back (in alternating order), so their ratio round by round compares them under the same load; its
+median is printed beside the ratio of the fastest rounds, and so is the machine's own two-process
+scaling in every round (a round in which a neighbour holds a core cannot show two cores' worth).
 
     python benchmarks/bench_sweep.py [--seeds 3] [--repeat 5] [--recipe recipes/paper_table1.toml] [--duration 300]
 """
@@ -25,6 +28,7 @@ import argparse
 import json
 import os
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -129,9 +133,13 @@ def main() -> None:
     walls: dict[str, list[float]] = {name: [] for name, *_ in configs}
     best: dict[str, dict] = {}
     numbers = []
+    machine: list[float] = []  # the machine's own 2-process scaling (pure Python), measured in every round
     try:
         for rnd in range(args.repeat):  # rounds of every configuration in turn: drift hits them alike
-            for name, executor, workers, threads in configs:
+            # 1 and 2 workers back to back, in alternating order (1 2 | 2 1 | 1 2 ...): a trend in the
+            # neighbours' load favours neither
+            order = configs if rnd % 2 == 0 else [configs[1], configs[0], *configs[2:]]
+            for name, executor, workers, threads in order:
                 out = tmp / f"{name.replace(' ', '_').replace(',', '')}_{rnd}"
                 if threads:
                     os.environ["TOOLKIT_FILTER_THREADS"] = threads  # exported values win over the sweep's
@@ -155,6 +163,8 @@ def main() -> None:
                 if name not in best or wall < best[name]["wall_s"]:
                     best[name] = {"config": name, "runs": len(res.runs), "wall_s": wall, "cell_s_sum": cells}
                 print(f"round {rnd + 1}  {name:32s} {len(res.runs)} runs  wall {wall:6.2f} s  (cells {cells:6.2f} s)")
+            machine.append(machine_scaling()[0])
+            print(f"round {rnd + 1}  this machine's own 2-process scaling: {machine[-1]:.2f}x")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     rows = [best[name] for name, *_ in configs]
@@ -167,9 +177,15 @@ def main() -> None:
         per_cell = r["cell_s_sum"] / r["runs"]
         rounds = " ".join(f"{w:.2f}" for w in walls[r["config"]])
         print(f"{r['config']:32s} {r['wall_s']:9.2f} {per_cell:11.2f} {r['speedup']:21.2f}x  {rounds}")
+    paired: dict[str, list[float]] = {}
     for one, two in ((configs[0][0], configs[1][0]), (configs[4][0], configs[5][0])):
-        paired = [a / b for a, b in zip(walls[one], walls[two], strict=True)]
-        print(f"{two} vs 1, round by round: " + " ".join(f"{x:.2f}x" for x in paired))
+        paired[two] = [a / b for a, b in zip(walls[one], walls[two], strict=True)]
+        print(
+            f"{two} vs 1, round by round: "
+            + " ".join(f"{x:.2f}x" for x in paired[two])
+            + f"  (median {statistics.median(paired[two]):.2f}x)"
+        )
+    print("this machine's own 2-process scaling, round by round: " + " ".join(f"{x:.2f}x" for x in machine))
     cmd_ratio = rows[4]["wall_s"] / rows[5]["wall_s"]
     print(
         "this machine's own 2-process scaling after the runs: pure Python {:.2f}x, memory-bound numpy {:.2f}x".format(
@@ -178,11 +194,16 @@ def main() -> None:
     )
     identical = all(n == numbers[0] for n in numbers[1:])
     print(f"\nsame numbers from every executor: {identical}")
-    target = rows[1]["speedup"] >= 1.7
-    print(f"target 2 local workers >= 1.7x: {'met' if target else 'NOT met'} ({rows[1]['speedup']:.2f}x)")
-    print(f"as fresh commands: 2 workers {cmd_ratio:.2f}x faster than 1")
+    local_median = statistics.median(paired[configs[1][0]])
+    for label, ratio in (("fastest rounds", rows[1]["speedup"]), ("median of the round-by-round ratios", local_median)):
+        print(f"target 2 local workers >= 1.7x, {label}: {'met' if ratio >= 1.7 else 'NOT met'} ({ratio:.2f}x)")
+    print(
+        f"as fresh commands: 2 workers {cmd_ratio:.2f}x faster than 1"
+        f" (median of the round-by-round ratios {statistics.median(paired[configs[5][0]]):.2f}x)"
+    )
     if args.json:
-        args.json.write_text(json.dumps({"rows": rows, "identical": identical}, indent=1))
+        figures = {"rows": rows, "identical": identical, "paired": paired, "machine_scaling": machine}
+        args.json.write_text(json.dumps(figures, indent=1))
 
 
 if __name__ == "__main__":
