@@ -2,7 +2,7 @@
 
 `open_executor` starts the workers and yields a session; while they start up (and warm up: imports,
 numba's cache) the caller can prepare what the tasks share. Local workers are forked from Python's fork
-server, which imports the warm-up module once: the first pool of a process waits for it (~0.6 s), every
+server, which imports the warm-up module once: the first pool of a process waits for it (1-1.5 s), every
 later one starts warm at once. `session.run(fn, shared, tasks)` runs the
 module-level function `fn(shared, payload)` per task. `shared` (the prepared input every cell reads)
 travels to each worker once: through one temporary pickle file that every local worker loads on its
