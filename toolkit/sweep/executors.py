@@ -500,7 +500,7 @@ class _DaskSession(Session):
                     for a in addresses
                 ]
         except BaseException:
-            self.close()
+            self.abort()  # a failed start: no results to protect, nothing to wait for
             raise
         self.n_workers = len(addresses)
         if on_start:
