@@ -20,8 +20,14 @@ def fail(message: str, code: int = 2) -> typer.Exit:
     return typer.Exit(code)
 
 
+def echo_err(text: str) -> None:
+    """One line to stderr, written to `sys.stderr` as it is at the call: the progress display (cli.progress)
+    swaps in its proxy while it draws, so the line lands above its bars (typer's err=True would bypass it)."""
+    typer.echo(text, file=sys.stderr)
+
+
 def warn(message: str) -> None:
-    typer.echo(f"warning: {message}", err=True)
+    echo_err(f"warning: {message}")
 
 
 def user_errors(fn: F) -> F:

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from toolkit.cli.common import is_terminal, user_errors, warn
+from toolkit.cli.common import user_errors, warn
+from toolkit.cli.progress import Progress
 
 
 def _pairs(values: list[str], what: str) -> dict[str, str]:
@@ -73,22 +73,12 @@ def command(
         namespaces=_pairs(namespace, "namespace"),
         force=force,
     )
-    progress = None
-    state: dict = {"bar": None, "done": 0}
-    if is_terminal():
-
-        def progress(done: int, total: int) -> None:
-            if state["bar"] is None:
-                state["bar"] = typer.progressbar(length=max(total, 1), label="converting", file=sys.stderr)
-                state["bar"].__enter__()
-            state["bar"].update(done - state["done"])
-            state["done"] = done
-
+    bars = Progress()
+    bars.stage("converting")
     try:
-        result = convert(bags, output, options, progress=progress)
+        result = convert(bags, output, options, progress=bars.update if bars.enabled else None)
     finally:
-        if state["bar"] is not None:
-            state["bar"].__exit__(None, None, None)
+        bars.close()
     for w in result.warnings:
         warn(w)
     for b in result.bags:

@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from toolkit.cli.common import fast_exit, is_terminal, user_errors
+from toolkit.cli.common import fast_exit, user_errors
+from toolkit.cli.progress import Progress
 
 STAGE_LABELS = {
     "generate": "generate the default scenario",
@@ -23,29 +23,6 @@ STAGE_LABELS = {
     "evaluate": "errors and metrics",
     "record": "write the recordings",
 }
-
-
-class _StageProgress:
-    """One line per stage on a terminal (stderr): the running stage, then its wall time."""
-
-    def __init__(self, enabled: bool) -> None:
-        self.enabled = enabled
-        self.stage: str | None = None
-        self.t = time.perf_counter()
-
-    def __call__(self, stage: str) -> None:
-        self.done()
-        self.stage, self.t = stage, time.perf_counter()
-        if self.enabled:
-            sys.stderr.write(f"  {STAGE_LABELS.get(stage, stage)} ...")
-            sys.stderr.flush()
-
-    def done(self) -> None:
-        if self.stage is not None and self.enabled:
-            dt = time.perf_counter() - self.t
-            sys.stderr.write(f"\r  {STAGE_LABELS.get(self.stage, self.stage)}: {dt:.2f} s\033[K\n")
-            sys.stderr.flush()
-        self.stage = None
 
 
 @user_errors
@@ -92,13 +69,17 @@ def command(
         if not folder.is_dir():
             raise ConfigError(f"cannot write {p}: {folder} is a file, not a folder")
 
-    progress = _StageProgress(is_terminal())
+    bars = Progress()
+
+    def progress(stage: str) -> None:
+        bars.stage(STAGE_LABELS.get(stage, stage))
+
     try:
         inp = prepare_input(list(inputs) if inputs else None, cfg, progress)
         result = run_fuse(inp, cfg, progress)
         written = write_outputs(result, cfg, rrd=record, mcap=mcap, force=force, progress=progress)
     finally:
-        progress.done()
+        bars.close()
     wall = time.perf_counter() - t_start
     typer.echo(summary_text(result, inp.source, wall, written))
     fast_exit()

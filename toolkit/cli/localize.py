@@ -7,26 +7,8 @@ from typing import Annotated
 
 import typer
 
-from toolkit.cli.common import is_terminal, user_errors, warn
-
-
-class _Bar:
-    """A one-line progress bar on stderr (terminal only)."""
-
-    def __init__(self) -> None:
-        self.last = -1
-
-    def __call__(self, frac: float) -> None:
-        pct = int(100 * min(max(frac, 0.0), 1.0))
-        if pct == self.last:
-            return
-        self.last = pct
-        n = pct // 4
-        typer.echo(f"\rreading [{'#' * n}{'.' * (25 - n)}] {pct:3d}%", err=True, nl=False)
-
-    def done(self) -> None:
-        if self.last >= 0:
-            typer.echo("", err=True)
+from toolkit.cli.common import user_errors, warn
+from toolkit.cli.progress import Progress
 
 
 @user_errors
@@ -61,13 +43,14 @@ def command(
     for w in warnings:
         warn(w)
     big = input_path.is_file() and input_path.stat().st_size > 20_000_000
-    bar = _Bar() if is_terminal() and big else None
+    bars = Progress(enabled=big)
+    bars.stage("reading")
+    bar = bars.fraction if bars.enabled else None
     try:
         summary = localize(
             input_path, config, output, force=force, extra_transforms=extra, topic_out=topic, progress=bar
         )
     finally:
-        if bar is not None:
-            bar.done()
+        bars.close()
     for line in summary.lines():
         typer.echo(line)

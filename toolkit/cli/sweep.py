@@ -7,7 +7,8 @@ from typing import Annotated
 
 import typer
 
-from toolkit.cli.common import fast_exit, is_terminal, user_errors, warn
+from toolkit.cli.common import echo_err, fast_exit, user_errors, warn
+from toolkit.cli.progress import Progress
 
 
 @user_errors
@@ -40,20 +41,16 @@ def command(
     from toolkit.sweep.run import CellRun, run_sweep
 
     rec = load_recipe(recipe, overrides or [])
-    bar = _Progress() if is_terminal() else None
+    bars = Progress()
+    bars.stage("sweep", unit="cells")
 
     def on_cell(run: CellRun, done: int, total: int) -> None:
         if not run.ok:
-            if bar:
-                bar.clear()
             warn(f"cell {run.cell.index} ({run.cell.label}) seed {run.seed} failed: {run.error}")
-        if bar:
-            bar.update(done, total)
+        bars.update(done, total)
 
     def on_message(text: str) -> None:
-        if bar:
-            bar.clear()
-        typer.echo(text, err=True)
+        echo_err(text)
 
     try:
         result = run_sweep(
@@ -70,8 +67,7 @@ def command(
             on_cell=on_cell,
         )
     finally:
-        if bar:
-            bar.clear()
+        bars.close()
     typer.echo((result.out_dir / "table.md").read_text(encoding="utf-8"))
     typer.echo(
         f"{result.computed} computed, {result.cached} cached, {result.failed} failed in {result.wall_s:.1f} s;"
@@ -80,32 +76,3 @@ def command(
     fast_exit(1 if result.failed else 0)
     if result.failed:
         raise typer.Exit(1)
-
-
-class _Progress:
-    """A one-line progress bar over cells on stderr (terminal only)."""
-
-    def __init__(self) -> None:
-        import sys
-        import time
-
-        self._out = sys.stderr
-        self._t0 = time.perf_counter()
-        self._time = time.perf_counter
-        self._shown = False
-
-    def update(self, done: int, total: int) -> None:
-        width = 30
-        frac = done / total if total else 1.0
-        filled = round(width * frac)
-        elapsed = self._time() - self._t0
-        line = f"\r[{'#' * filled}{'.' * (width - filled)}] {done}/{total} cells  {elapsed:5.1f} s"
-        self._out.write(line)
-        self._out.flush()
-        self._shown = True
-
-    def clear(self) -> None:
-        if self._shown:
-            self._out.write("\r\033[K")
-            self._out.flush()
-            self._shown = False
