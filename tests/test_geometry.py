@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
+from scipy.spatial.transform import Rotation, Slerp
 
 from toolkit import geometry as geo
 from toolkit.trajectory import Trajectory
@@ -55,6 +55,33 @@ def test_slerp_midpoint_and_ends() -> None:
     np.testing.assert_allclose(geo.yaw_from_quat(geo.slerp(q0, q1, np.array([0.5]))), [0.5], atol=1e-12)
     np.testing.assert_allclose(geo.slerp(q0, q1, np.array([0.0])), q0, atol=1e-12)
     np.testing.assert_allclose(geo.slerp(q0, q1, np.array([1.0])), q1, atol=1e-12)
+
+
+def test_interpolate_pose_matches_scipy_slerp_and_linear_position(quats: np.ndarray) -> None:
+    """Against scipy's Slerp (orientation) and numpy's interp (position), on uneven stamps."""
+    rng = np.random.default_rng(7)
+    n = 60
+    t = np.cumsum(rng.integers(1_000_000, 50_000_000, n)).astype(np.int64)
+    p = rng.normal(scale=20.0, size=(n, 3))
+    q = quats[:n]
+    tq = np.sort(rng.integers(t[0], t[-1], 400)).astype(np.int64)
+    i1 = np.searchsorted(t, tq, side="right").clip(1, n - 1)
+    p_i, q_i = geo.interpolate_pose(t, p, q, i1 - 1, i1, tq)
+    ref_q = Slerp(t.astype(np.float64), Rotation.from_quat(q))(tq.astype(np.float64)).as_quat()
+    np.testing.assert_allclose(np.abs(np.sum(q_i * ref_q, axis=1)), 1.0, atol=1e-12)  # same rotation
+    ref_p = np.stack([np.interp(tq, t, p[:, k]) for k in range(3)], axis=1)
+    np.testing.assert_allclose(p_i, ref_p, rtol=0, atol=1e-9)
+
+
+def test_interpolate_pose_ends_and_shared_stamps() -> None:
+    """alpha 0 gives sample i0, alpha 1 sample i1 (same rotation), and a zero span gives i0 (no division)."""
+    t = np.array([0, 100, 100, 300], np.int64)
+    p = np.array([[0.0, 0, 0], [10.0, 0, 0], [99.0, 0, 0], [30.0, 0, 0]])
+    q = geo.quat_from_yaw(np.array([0.0, 0.4, 2.0, 1.0]))
+    i0, i1 = np.array([0, 0, 1, 2, 2]), np.array([1, 1, 2, 3, 3])
+    p_i, q_i = geo.interpolate_pose(t, p, q, i0, i1, np.array([0, 25, 100, 200, 300], np.int64))
+    np.testing.assert_allclose(p_i[:, 0], [0.0, 2.5, 10.0, 64.5, 30.0])
+    np.testing.assert_allclose(geo.yaw_from_quat(q_i), [0.0, 0.1, 0.4, 1.5, 1.0], atol=1e-12)
 
 
 def test_wrap_angle_range() -> None:

@@ -205,6 +205,19 @@ def slerp(q0: np.ndarray, q1: np.ndarray, alpha: np.ndarray) -> np.ndarray:
     return out / np.linalg.norm(out, axis=-1, keepdims=True)
 
 
+def interpolate_pose(
+    t_ns: np.ndarray, p: np.ndarray, q: np.ndarray, i0: np.ndarray, i1: np.ndarray, t_query_ns: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Poses of a sampled trajectory (stamps t_ns, positions p, quaternions q) at query stamps, each between
+    its samples i0 and i1: linear position, slerp orientation; alpha = 0 where the two share a stamp. The
+    caller picks the bracketing samples (its own rule for exact stamps and ends)."""
+    t0 = t_ns[i0]
+    span = (t_ns[i1] - t0).astype(np.float64)
+    alpha = np.where(span > 0, (t_query_ns - t0).astype(np.float64) / np.where(span > 0, span, 1.0), 0.0)
+    p0 = p[i0]
+    return p0 + alpha[:, None] * (p[i1] - p0), slerp(q[i0], q[i1], alpha)
+
+
 # --------------------------------------------------------------------------- SE(3)
 
 
@@ -275,11 +288,6 @@ def rotate_covariance6(cov: np.ndarray, r: np.ndarray) -> np.ndarray:
     big[..., :3, :3] = r
     big[..., 3:, 3:] = r
     return big @ cov @ np.swapaxes(big, -1, -2)
-
-
-def rotate_covariance3(cov: np.ndarray, r: np.ndarray) -> np.ndarray:
-    """3x3 covariances re-expressed in axes rotated by `r`."""
-    return r @ cov @ np.swapaxes(r, -1, -2)
 
 
 # --------------------------------------------------------------------------- geodetic <-> local tangent plane (WGS84)

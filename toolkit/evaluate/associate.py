@@ -156,11 +156,7 @@ def associate(
         near = np.minimum(np.abs(te - tg[lo]), np.abs(tg[hi] - te)) < md
         e = np.flatnonzero(inside & near)
         g = None
-        lo, hi = lo[e], hi[e]
-        span = (tg[hi] - tg[lo]).astype(np.float64)
-        alpha = np.where(span > 0, (te[e] - tg[lo]) / np.where(span > 0, span, 1.0), 0.0)
-        p = gt.p[lo] + alpha[:, None] * (gt.p[hi] - gt.p[lo])
-        q = geo.slerp(gt.q[lo], gt.q[hi], alpha)
+        p, q = geo.interpolate_pose(tg, gt.p, gt.q, lo[e], hi[e], te[e])
         gt_m = replace(gt, t_ns=te[e], p=p, q=q, cov=None)
         dt = np.zeros(len(e), np.int64)
     else:

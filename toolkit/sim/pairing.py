@@ -72,11 +72,7 @@ def interpolate_at(traj: Trajectory, t_query_ns: np.ndarray, max_dt_ns: int) -> 
     gap = np.minimum(np.abs(tq - t[i0]), np.abs(t[i1] - tq))
     ok = inside & (gap < int(max_dt_ns))
     idx = np.flatnonzero(ok)
-    a, b, tt = i0[idx], i1[idx], tq[idx]
-    span = (t[b] - t[a]).astype(np.float64)
-    alpha = np.where(span > 0, (tt - t[a]).astype(np.float64) / np.where(span > 0, span, 1.0), 0.0)
-    p = traj.p[a] + alpha[:, None] * (traj.p[b] - traj.p[a])
-    q = geo.slerp(traj.q[a], traj.q[b], alpha)
+    p, q = geo.interpolate_pose(t, traj.p, traj.q, i0[idx], i1[idx], tq[idx])
     return Interpolated(idx.astype(np.int64), p, q, gap[idx])
 
 
