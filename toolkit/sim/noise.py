@@ -43,7 +43,7 @@ def pose_covariance(
     return np.broadcast_to(np.diag(d), (n, 6, 6)).copy()
 
 
-def raw_covariance_sigmas(
+def covariance_sigmas(
     sigma_m: float,
     gamma_deg: float,
     covariance: str = "known",
@@ -53,7 +53,7 @@ def raw_covariance_sigmas(
     fixed_sigma_m: float = 1.0,
     fixed_sigma_deg: float = 1.0,
 ) -> tuple[float, float, float, float]:
-    """(sigma_xy_m, sigma_z_m, sigma_rp_rad, sigma_yaw_rad) of the noisy raw poses' covariance.
+    """(sigma_xy_m, sigma_z_m, sigma_rp_rad, sigma_yaw_rad) of noisy poses' covariance (raw and perceived).
 
     'known': the added noise and the floor (the sensor's own error) in quadrature; 'fixed': the
     fixed values whatever the noise (a mis-tuned filter, for experiments)."""
@@ -72,7 +72,7 @@ def add_raw_noise(traj: Trajectory, cfg, rng: np.random.Generator) -> Trajectory
     `cfg` is a RawNoiseConfig (sigma_m, gamma_deg and the covariance settings)."""
     draws = standard_draws(rng, len(traj))
     p, q = perturb_xy_yaw(traj.p, traj.q, draws, cfg.sigma_m, np.radians(cfg.gamma_deg))
-    sig = raw_covariance_sigmas(
+    sig = covariance_sigmas(
         cfg.sigma_m,
         cfg.gamma_deg,
         cfg.covariance,

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from toolkit import geometry as geo
-from toolkit.sim.noise import perturb_xy_yaw, pose_covariance, standard_draws
+from toolkit.sim.noise import covariance_sigmas, perturb_xy_yaw, pose_covariance, standard_draws
 from toolkit.sim.pairing import interpolate_at, nearest_pairs
 from toolkit.trajectory import Trajectory
 
@@ -37,11 +37,6 @@ class PerceptionResult:
     n_unpaired: int  # no smart vehicle pose within max_dt
     n_out_of_range: int  # paired but farther than max_range
     n_out_of_fov: int  # paired, in range, but the leader outside the field of view
-
-
-def relative_pose(p_s: np.ndarray, q_s: np.ndarray, p_c: np.ndarray, q_c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """T_S^C = (T_W^S)^-1 T_W^C, rowwise."""
-    return geo.relative(p_s, q_s, p_c, q_c)
 
 
 def visible(p_sc: np.ndarray, q_sc: np.ndarray, max_range_m: float, fov_deg: float) -> tuple[np.ndarray, np.ndarray]:
@@ -91,7 +86,7 @@ def simulate_perception(
         p_st[gt.query_idx], q_st[gt.query_idx] = gt.p, gt.q
         n_unpaired += int((~okt).sum())
     p_c, q_c = follower_truth.p[rows], follower_truth.q[rows]
-    p_sc, q_sc = relative_pose(p_st, q_st, p_c, q_c)
+    p_sc, q_sc = geo.relative(p_st, q_st, p_c, q_c)  # T_S^C = (T_W^S)^-1 T_W^C
     in_range, in_fov = visible(p_sc, q_sc, cfg.max_range_m, cfg.fov_deg)
     n_out_of_range = int((okt & ~in_range).sum())
     n_out_of_fov = int((okt & in_range & ~in_fov).sum())
@@ -106,9 +101,10 @@ def simulate_perception(
         ang = rng.uniform(-np.pi, np.pi, int(outlier.sum()))
         p_wc[outlier, 0] += cfg.outlier_offset_m * np.cos(ang)
         p_wc[outlier, 1] += cfg.outlier_offset_m * np.sin(ang)
-    sig_xy = float(np.hypot(cfg.sigma_m, cfg.floor_sigma_m))
-    sig_yaw = float(np.radians(np.hypot(cfg.gamma_deg, cfg.floor_sigma_deg)))
-    cov = pose_covariance(len(rows), sig_xy, cfg.floor_sigma_m, np.radians(cfg.floor_sigma_deg), sig_yaw)
+    sig = covariance_sigmas(
+        cfg.sigma_m, cfg.gamma_deg, "known", cfg.floor_sigma_m, cfg.floor_sigma_deg, cfg.floor_sigma_m
+    )
+    cov = pose_covariance(len(rows), *sig)
     t_c = tc[rows]
     frame = follower_truth.frame
     perceived = Trajectory(t_c, p_wc, q_wc, cov, frame=frame, child_frame=follower_truth.child_frame)
