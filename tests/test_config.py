@@ -145,3 +145,57 @@ def test_config_dict_round_trip_and_hashable():
     assert d["evaluate"]["distances_m"] == [20.0, 40.0]
     assert config_from_dict(d) == cfg
     assert hash(cfg) == hash(config_from_dict(d))  # frozen dataclasses of tuples: usable as cache keys
+
+
+# --------------------------------------------------------------------------- warnings are not dropped
+
+
+def _fuse_cli(*args: str):
+    from typer.testing import CliRunner
+
+    from toolkit.cli import app
+
+    return CliRunner().invoke(app, ["fuse", *args])
+
+
+def test_fuse_set_with_a_misspelled_node_key_is_refused_naming_it():
+    r = _fuse_cli("--set", "node2.frequncy=30")
+    assert r.exit_code != 0
+    assert "unknown configuration key node2.frequncy" in r.output and "frequency" in r.output
+
+
+def test_fuse_refuses_node1_relative_and_differential_together():
+    # robot_localization would warn and use differential mode; the node's warnings used to be dropped
+    r = _fuse_cli("--set", "node1.pose0_relative=true", "--set", "node1.pose0_differential=true")
+    assert r.exit_code != 0
+    assert "node1.pose0_relative and node1.pose0_differential are both true" in r.output
+
+
+def test_the_pipelines_node_parameters_parse_without_a_warning():
+    from toolkit.filter.params import parse_params
+    from toolkit.pipeline import LOCAL_FRAME, node_params
+
+    cfg = FuseConfig()
+    sensor = {"name": "pose0", "topic": "/raw", "config": cfg.node1.pose0_config, "rejection_threshold": 3.0}
+    for node_cfg in (cfg.node1, cfg.node2):
+        ekf, warnings = parse_params(node_params(node_cfg, LOCAL_FRAME, [sensor]))
+        assert warnings == []
+        assert ekf.frequency == node_cfg.frequency and ekf.sensors[0].rejection_threshold == 3.0
+
+
+def test_a_misspelled_key_in_node_parameters_is_a_config_error():
+    from toolkit.filter.api import ekf_config_from_params
+    from toolkit.pipeline import LOCAL_FRAME, node_params
+
+    cfg = FuseConfig()
+    sensor = {"name": "pose0", "topic": "/raw", "config": cfg.node1.pose0_config}
+    params = node_params(cfg.node1, LOCAL_FRAME, [sensor])
+    assert ekf_config_from_params(params).sensors[0].topic == "/raw"
+    params["pose0_rejection_treshold"] = params.pop("pose0_rejection_threshold")
+    with pytest.raises(ConfigError, match=r"unknown parameter\(s\) ignored: pose0_rejection_treshold"):
+        ekf_config_from_params(params)
+    params = node_params(cfg.node1, LOCAL_FRAME, [sensor]) | {"sensor_timout": 0.5}
+    with pytest.raises(ConfigError, match="sensor_timout"):
+        ekf_config_from_params(params)
+    with pytest.raises(ConfigError, match="use_control"):  # a recognized option this node does not implement
+        ekf_config_from_params(node_params(cfg.node1, LOCAL_FRAME, [sensor]) | {"use_control": True})

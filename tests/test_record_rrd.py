@@ -14,8 +14,8 @@ import pytest
 from toolkit import geometry as geo
 from toolkit.errors import InputError, OutputExistsError, ToolkitError
 from toolkit.ford.schema import ORIGIN_LAT_DEG, ORIGIN_LON_DEG
+from toolkit.model import ErrorSeries, FuseResult, GpsTrack, SensorDiagnostics
 from toolkit.record import rrd_paths as paths
-from toolkit.record.model import ErrorSeries, FuseResult, GpsTrack, SensorDiagnostics
 from toolkit.record.rrd import (
     RrdOptions,
     covariance_rows,

@@ -29,7 +29,7 @@ import numpy as np
 from toolkit import geometry as geo
 from toolkit.config import FuseConfig, config_to_dict
 from toolkit.errors import ConfigError, InputError
-from toolkit.record.model import ErrorSeries, FuseResult, GpsTrack, SensorDiagnostics
+from toolkit.model import ErrorSeries, FuseResult, GpsTrack, SensorDiagnostics
 from toolkit.trajectory import Trajectory
 
 WORLD_FRAME = "map"
@@ -151,7 +151,7 @@ def _loader_version() -> str:
     """A short hash of the sources that decode an MCAP into a FuseInput (and define what it holds)."""
     from toolkit.sources import ROOT, source_hash
 
-    decode = [ROOT / "pipeline.py", ROOT / "trajectory.py", ROOT / "record" / "model.py"]
+    decode = [ROOT / "pipeline.py", ROOT / "trajectory.py", ROOT / "model.py"]
     return source_hash([*decode, *sorted((ROOT / "io").glob("*.py"))], 10)
 
 

@@ -16,8 +16,7 @@ from typing import Any
 import numpy as np
 
 from toolkit.errors import ConfigError
-
-KIND_PREFIX = {"odom": "odom", "pose": "pose", "twist": "twist", "imu": "imu"}
+from toolkit.filter.config import EkfConfig, SensorConfig
 
 GLOBAL_KEYS = {
     "frequency": "number",
@@ -171,10 +170,8 @@ def _typed(key: str, value: Any, kind: str) -> Any:
     raise AssertionError(kind)
 
 
-def parse_params(params: dict[str, Any]):
+def parse_params(params: dict[str, Any]) -> tuple[EkfConfig, list[str]]:
     """(EkfConfig, warnings) from a flat robot_localization parameter dict."""
-    from toolkit.filter.api import EkfConfig, SensorConfig
-
     warnings: list[str] = []
     glob: dict[str, Any] = {}
     sensor_keys: dict[tuple[str, int], dict[str, Any]] = {}

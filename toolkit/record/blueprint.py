@@ -10,8 +10,8 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
+from toolkit.model import FuseResult
 from toolkit.record import rrd_paths as paths
-from toolkit.record.model import FuseResult
 
 if TYPE_CHECKING:
     import rerun.blueprint as rrb

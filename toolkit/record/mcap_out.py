@@ -24,7 +24,7 @@ from toolkit import geometry as geo
 from toolkit.errors import InputError
 from toolkit.io import cdr_columns as cc
 from toolkit.io.atomic import check_writable
-from toolkit.record.model import FuseResult
+from toolkit.model import FuseResult
 from toolkit.trajectory import Trajectory
 
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"

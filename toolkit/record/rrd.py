@@ -22,8 +22,8 @@ import numpy as np
 from toolkit import geometry as geo
 from toolkit.errors import InputError, ToolkitError
 from toolkit.io.atomic import atomic_output, check_writable
+from toolkit.model import ErrorSeries, FuseResult, GpsTrack, SensorDiagnostics
 from toolkit.record import rrd_paths as paths
-from toolkit.record.model import ErrorSeries, FuseResult, GpsTrack, SensorDiagnostics
 from toolkit.trajectory import Trajectory
 
 if TYPE_CHECKING:

@@ -1,4 +1,4 @@
-"""What `fuse` produces and the recorders (.rrd, MCAP) consume: plain arrays, no behaviour."""
+"""The domain model: what `fuse` produces and the recorders (.rrd, MCAP) consume; plain arrays, no behaviour."""
 
 from __future__ import annotations
 
