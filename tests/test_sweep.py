@@ -26,7 +26,8 @@ from toolkit.sweep import executors
 from toolkit.sweep.cache import CellCache, cell_key
 from toolkit.sweep.executors import ExecutorError, Task, default_workers, filter_threads_per_worker, run_tasks
 from toolkit.sweep.recipe import load_recipe, parse_recipe
-from toolkit.sweep.run import derive_seeds, monte_carlo, run_sweep
+from toolkit.sweep.run import derive_seeds, run_sweep
+from toolkit.sweep.stats import monte_carlo
 
 REPO = Path(__file__).resolve().parents[1]
 SCENARIO_S = 20.0

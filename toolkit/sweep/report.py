@@ -21,7 +21,8 @@ from typing import Any
 
 from toolkit.io.atomic import atomic_output
 from toolkit.sweep.recipe import TableSpec, format_value
-from toolkit.sweep.run import MANIFEST, MetricStats, SweepResult, manifest_json
+from toolkit.sweep.result import MANIFEST, SweepResult, manifest_json
+from toolkit.sweep.stats import MetricStats, monte_carlo
 
 # How the paper writes the keys it varies (symbol, unit).
 KEY_LABELS: dict[str, tuple[str, str]] = {
@@ -211,8 +212,6 @@ def build_grids(result: SweepResult, spec: TableSpec) -> list[Grid]:
                     if r.ok and spec.baseline in r.metrics:
                         base_by_seed.setdefault(j, {}).setdefault(r.seed, []).append(r.metrics[spec.baseline])
         if spec.baseline:
-            from toolkit.sweep.run import monte_carlo
-
             for j, per_seed in base_by_seed.items():
                 samples = [{spec.baseline: sum(v) / len(v)} for v in per_seed.values()]
                 grid.baseline[j] = monte_carlo(samples)[spec.baseline]

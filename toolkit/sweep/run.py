@@ -9,14 +9,12 @@ every finished cell; the next run computes only the others.
 
 from __future__ import annotations
 
-import functools
 import hashlib
-import json
-import math
 import os
+import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -29,9 +27,11 @@ from toolkit.sweep.executors import (
     open_executor,
     require_dask,
 )
-from toolkit.sweep.recipe import Cell, Recipe
+from toolkit.sweep.recipe import Recipe
+from toolkit.sweep.report import preload, write_report
+from toolkit.sweep.result import MANIFEST, CellRun, SweepResult
+from toolkit.sweep.stats import to_float
 
-MANIFEST = "sweep.json"
 CELLS_DIR = "cells"
 DEFAULT_OUTPUTS = Path("outputs")
 
@@ -48,75 +48,6 @@ class CellPayload:
     node_threads: int | None = None  # EKF nodes at once (None: the worker's own); not part of the cell's key
 
 
-@dataclass
-class CellRun:
-    """The outcome of one (cell, seed)."""
-
-    cell: Cell
-    seed: int
-    key: str
-    ok: bool
-    cached: bool
-    metrics: dict[str, float] = field(default_factory=dict)
-    timings_s: dict[str, float] = field(default_factory=dict)
-    error: str | None = None
-    traceback: str | None = None
-    wall_s: float = 0.0
-    rrd: Path | None = None
-    worker: str = ""  # where it ran: "pid N" locally, the worker's address on Dask
-
-
-@dataclass(frozen=True)
-class MetricStats:
-    """Monte-Carlo statistics of one metric over the seeds of a cell (95 % Student-t interval of the mean)."""
-
-    n: int
-    mean: float
-    std: float
-    ci95_lo: float
-    ci95_hi: float
-
-    @property
-    def half_width(self) -> float:
-        return (self.ci95_hi - self.ci95_lo) / 2.0
-
-
-@dataclass
-class SweepResult:
-    recipe: Recipe
-    seeds: list[int]
-    runs: list[CellRun]
-    out_dir: Path
-    executor: str
-    workers: int | None
-    computed: int
-    cached: int
-    failed: int
-    wall_s: float
-    prepare_s: float = 0.0
-    _stats: dict[int, dict[str, MetricStats]] = field(default_factory=dict, init=False, repr=False, compare=False)
-
-    def runs_of(self, cell: Cell) -> list[CellRun]:
-        return [r for r in self.runs if r.cell.index == cell.index]
-
-    def stats(self, cell: Cell) -> dict[str, MetricStats]:
-        """Metric name -> statistics over the successful seeds of `cell` (computed once per cell)."""
-        if cell.index not in self._stats:
-            self._stats[cell.index] = monte_carlo([r.metrics for r in self.runs_of(cell) if r.ok])
-        return self._stats[cell.index]
-
-    def metric_names(self) -> list[str]:
-        names: dict[str, None] = {}
-        for r in self.runs:
-            names.update(dict.fromkeys(r.metrics))
-        return sorted(names, key=_metric_order)
-
-
-def _metric_order(name: str) -> tuple[int, str]:
-    head = 0 if name.startswith("fused_") else 1 if name.startswith("baseline_") else 2
-    return head, name
-
-
 # ------------------------------------------------------------------------------------------ seeds, stats
 
 
@@ -131,47 +62,6 @@ def derive_seeds(base: int, n: int) -> list[int]:
     for i in range(1, n):
         seeds.append(int(np.random.SeedSequence([int(base), i]).generate_state(1, dtype=np.uint32)[0]))
     return seeds
-
-
-@functools.cache
-def t_quantile_975(df: int) -> float:
-    """The 97.5 % quantile of Student's t with `df` degrees of freedom (scipy.special: scipy.stats costs ~1 s
-    to import, and a sweep's report asks for the same few quantiles thousands of times)."""
-    from scipy.special import stdtrit
-
-    return float(stdtrit(df, 0.975))
-
-
-def monte_carlo(samples: Sequence[Mapping[str, float]]) -> dict[str, MetricStats]:
-    """Mean, sample std and the 95 % confidence interval of the mean (Student t) of every metric."""
-    import numpy as np
-
-    names: dict[str, None] = {}
-    for s in samples:
-        names.update(dict.fromkeys(s))
-    if not names:
-        return {}
-    # one (metric, sample) matrix, reduced along its contiguous rows: the sums are numpy's pairwise sums of
-    # each metric's values, as x.mean() / x.std() of the metric alone would give (a sweep has ~400 metrics)
-    nan = math.nan
-    x = np.array([[_float(s.get(name)) for s in samples] for name in names], dtype=float)  # None -> NaN
-    ok = np.isfinite(x)
-    n = ok.sum(axis=1)
-    x = np.where(ok, x, 0.0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        mean = x.sum(axis=1) / n
-        dev = np.where(ok, x - mean[:, None], 0.0)
-        std = np.sqrt((dev * dev).sum(axis=1) / (n - 1))
-    out: dict[str, MetricStats] = {}
-    for name, k, m, sd in zip(names, n.tolist(), mean.tolist(), std.tolist(), strict=True):
-        if k == 0:
-            out[name] = MetricStats(0, nan, nan, nan, nan)
-        elif k == 1:
-            out[name] = MetricStats(1, m, nan, nan, nan)
-        else:
-            half = t_quantile_975(k - 1) * sd / math.sqrt(k)
-            out[name] = MetricStats(k, m, sd, m - half, m + half)
-    return out
 
 
 # ---------------------------------------------------------------------------------------- input identity
@@ -212,16 +102,9 @@ def compute_cell(shared: Mapping[str, Any], payload: CellPayload) -> dict[str, A
 
         write_rrd(Path(payload.record_path), result, True)
     return {
-        "metrics": {k: _float(v) for k, v in result.metrics.items()},
-        "timings_s": {k: _float(v) for k, v in getattr(result, "timings_s", {}).items()},
+        "metrics": {k: to_float(v) for k, v in result.metrics.items()},
+        "timings_s": {k: to_float(v) for k, v in getattr(result, "timings_s", {}).items()},
     }
-
-
-def _float(v: Any) -> float:
-    try:
-        return float(v)
-    except (TypeError, ValueError):
-        return math.nan
 
 
 def prepare_shared(input_path: Path | None, configs: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, str]]:
@@ -384,10 +267,6 @@ def run_sweep(
         ) as session:
             if write:  # the report's imports (~0.5 s), in a thread while the workers start: a fresh process's
                 # fork server warms up on one core, and a process that imported them before pays nothing
-                import threading
-
-                from toolkit.sweep.report import preload
-
                 threading.Thread(target=preload, name="report-imports", daemon=True).start()
             t0 = time.perf_counter()
             shared, bad = prepare_shared(inp_path, group_configs)
@@ -424,34 +303,5 @@ def run_sweep(
         prepare_s=prepare_s,
     )
     if write:
-        from toolkit.sweep.report import write_report
-
         write_report(result)
     return result
-
-
-def manifest(result: SweepResult) -> dict[str, Any]:
-    """What sweep.json records about a run (enough to know what produced the folder)."""
-    r = result.recipe
-    return {
-        "recipe": r.name,
-        "recipe_path": str(r.path) if r.path else None,
-        "description": r.description,
-        "cells": len(r.cells),
-        "swept_keys": list(r.swept_keys),
-        "seeds": result.seeds,
-        "executor": result.executor,
-        "workers": result.workers,
-        "computed": result.computed,
-        "cached": result.cached,
-        "failed": result.failed,
-        "wall_s": round(result.wall_s, 3),
-        "failures": [
-            {"cell": run.cell.label, "seed": run.seed, "error": run.error} for run in result.runs if not run.ok
-        ],
-        "recipe_text": r.source_text,
-    }
-
-
-def manifest_json(result: SweepResult) -> str:
-    return json.dumps(manifest(result), indent=1, default=str)
