@@ -29,6 +29,7 @@ import numpy as np
 from toolkit import geometry as geo
 from toolkit.config import FuseConfig, config_to_dict
 from toolkit.errors import ConfigError, InputError
+from toolkit.evaluate.metric_names import STREAM_PREFIXES, stream_metric
 from toolkit.model import ErrorSeries, FuseResult, GpsTrack, SensorDiagnostics
 from toolkit.trajectory import Trajectory
 
@@ -627,9 +628,9 @@ def run_fuse(
         if name in streams and not metrics_only
     }
     metrics: dict[str, float] = {}
-    for prefix, name in (("fused", "follower/node2"), ("baseline", "follower/baseline")):
+    for prefix, name in STREAM_PREFIXES.items():
         for k, v in evaluate_estimate(config, truth, streams[name]).items():
-            metrics[f"{prefix}_{k}"] = v
+            metrics[stream_metric(prefix, k)] = v
     metrics.update(_count_metrics(noisy_dec, perc, perceived, node2, base))
     diagnostics = {**(node1.diagnostics if node1 else {}), **node2.diagnostics, **base.diagnostics}
     gps = {} if metrics_only else {k: _window_track(g, win.t0_ns, win.t1_ns) for k, g in inp.gps.items()}

@@ -10,6 +10,7 @@ from typing import Annotated
 import typer
 
 from toolkit.cli.common import fast_exit, is_terminal, user_errors
+from toolkit.evaluate import metric_names as mn
 
 STAGE_LABELS = {
     "generate": "generate the default scenario",
@@ -109,16 +110,14 @@ def summary_text(result, source: str, wall_s: float, written: list[Path]) -> str
     m = result.metrics
     dur = m.get("duration_s", 0.0)
 
-    def row(label: str, prefix: str) -> str:
-        tr = m.get(f"{prefix}_ate_trans_rmse", float("nan"))
-        yaw = m.get(f"{prefix}_ate_yaw_rmse_deg", float("nan"))
-        return f"  {label:<30} {tr:>10.3f} m {yaw:>10.3f} deg"
+    def row(label: str, trans: str, yaw: str) -> str:
+        return f"  {label:<30} {m.get(trans, float('nan')):>10.3f} m {m.get(yaw, float('nan')):>10.3f} deg"
 
     lines = [
         f"fuse: {source}, {dur:.1f} s of data",
         f"  {'':<30} {'trans RMSE':>12} {'yaw RMSE':>14}",
-        row("with perception (node 2)", "fused"),
-        row("without perception (baseline)", "baseline"),
+        row("with perception (node 2)", mn.FUSED_ATE_TRANS_RMSE, mn.FUSED_ATE_YAW_RMSE_DEG),
+        row("without perception (baseline)", mn.BASELINE_ATE_TRANS_RMSE, mn.BASELINE_ATE_YAW_RMSE_DEG),
     ]
     if "perceived_count" in m:
         lines.append(

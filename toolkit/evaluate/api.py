@@ -3,7 +3,8 @@
 Steps: associate by time (`associate.py`), align (`align.py`), absolute errors (`absolute.py`),
 relative errors (`relative.py`), NEES when the estimate carries covariance (`consistency.py`).
 
-`Evaluation.flat()` names (stable; the fuse pipeline and the sweep rely on them). <stat> is one of
+`Evaluation.flat()` names (stable; the fuse pipeline and the sweep rely on them; declared in
+metric_names.py). <stat> is one of
 rmse, mean, median, std, min, max; angles in degrees, lengths in metres:
 
 - assoc_num_gt, assoc_num_est, assoc_num_matched
@@ -48,21 +49,14 @@ import numpy as np
 
 from toolkit import geometry as geo
 from toolkit.errors import InputError
+from toolkit.evaluate import metric_names as mn
 from toolkit.evaluate.absolute import AbsoluteErrors, absolute_errors
 from toolkit.evaluate.align import Alignment
 from toolkit.evaluate.associate import Association, associate
 from toolkit.evaluate.consistency import Nees, nees
 from toolkit.evaluate.relative import RelativeErrors, default_lengths, relative_errors
-from toolkit.evaluate.stats import STAT_NAMES, Stats
+from toolkit.evaluate.stats import Stats
 from toolkit.trajectory import Trajectory
-
-_STATS = tuple(s for s in STAT_NAMES if s != "num_samples")
-
-
-def length_key(length_m: float) -> str:
-    """`re_<len>m` prefix: 10 -> re_10m, 12.5 -> re_12.5m."""
-    s = f"{float(length_m):.6f}".rstrip("0").rstrip(".")
-    return f"re_{s}m"
 
 
 @dataclass(frozen=True, eq=False)
@@ -90,51 +84,30 @@ class Evaluation:
 
     def flat(self) -> dict[str, float]:
         """Scalar metrics by stable name (see the module doc)."""
-        out: dict[str, float] = {
-            "assoc_num_gt": float(self.association.n_gt),
-            "assoc_num_est": float(self.association.n_est),
-            "assoc_num_matched": float(self.association.n_matched),
-            "align_scale": float(self.alignment.scale),
-            "align_yaw_deg": self.alignment.yaw_deg,
-            "align_tx": float(self.alignment.translation[0]),
-            "align_ty": float(self.alignment.translation[1]),
-            "align_tz": float(self.alignment.translation[2]),
-            "ate_num_samples": float(self.ate.stats["trans"].num_samples),
-        }
+        assoc, al = self.association, self.alignment
+        out: dict[str, float] = dict(
+            zip(mn.ASSOCIATION_NAMES, (float(assoc.n_gt), float(assoc.n_est), float(assoc.n_matched)), strict=True)
+        )
+        t = al.translation
+        align = (float(al.scale), al.yaw_deg, float(t[0]), float(t[1]), float(t[2]))
+        out.update(zip(mn.ALIGNMENT_NAMES, align, strict=True))
+        out[mn.ATE_NUM_SAMPLES] = float(self.ate.stats["trans"].num_samples)
 
-        def put(prefix: str, st: Stats, suffix: str = "") -> None:
-            for name in _STATS:
-                out[f"{prefix}_{name}{suffix}"] = float(getattr(st, name))
+        def put(names: tuple[str, ...], st: Stats) -> None:
+            for name, stat in zip(names, mn.STAT_ORDER, strict=True):
+                out[name] = float(getattr(st, stat))
 
-        a = self.ate.stats
-        put("ate_trans", a["trans"])
-        for k in ("rot", "yaw", "roll", "pitch"):
-            put(f"ate_{k}", a[k], "_deg")
-        for k in ("x", "y", "z"):
-            put(f"ate_{k}", a[k])
-        put("ate_scale", a["scale"], "_perc")
+        for key, names in mn.ATE_NAMES.items():
+            put(names, self.ate.stats[key])
         for r in self.relative:
-            key = length_key(r.length_m)
-            out[f"{key}_num_samples"] = float(r.num_samples)
-            put(f"{key}_trans", r.stats["trans"])
-            put(f"{key}_trans_perc", r.stats["trans_perc"])
-            put(f"{key}_rot", r.stats["rot"], "_deg")
-            put(f"{key}_yaw", r.stats["yaw"], "_deg")
-            put(f"{key}_gravity", r.stats["gravity"], "_deg")
-            put(f"{key}_rot_per_m", r.stats["rot_deg_per_m"], "_deg")
+            prefix = mn.length_key(r.length_m)
+            out[f"{prefix}_{mn.RELATIVE_NUM_SAMPLES}"] = float(r.num_samples)
+            for key, suffixes in mn.RELATIVE_NAMES.items():
+                put(tuple(f"{prefix}_{s}" for s in suffixes), r.stats[key])
         if self.nees is not None:
             n = self.nees
-            out.update(
-                nees_pos_mean=n.pos_mean,
-                nees_pos_lo=n.pos_bounds[0],
-                nees_pos_hi=n.pos_bounds[1],
-                nees_pos_within95=n.pos_within_95,
-                nees_pose_mean=n.pose_mean,
-                nees_pose_lo=n.pose_bounds[0],
-                nees_pose_hi=n.pose_bounds[1],
-                nees_pose_within95=n.pose_within_95,
-                nees_num_samples=float(n.num_samples),
-            )
+            vals = (n.pos_mean, *n.pos_bounds, n.pos_within_95, n.pose_mean, *n.pose_bounds, n.pose_within_95)
+            out.update(zip(mn.NEES_NAMES, (*vals, float(n.num_samples)), strict=True))
         return out
 
     def to_dict(self) -> dict:

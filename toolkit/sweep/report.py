@@ -19,6 +19,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from toolkit.evaluate import metric_names as mn
 from toolkit.io.atomic import atomic_output
 from toolkit.sweep.recipe import TableSpec, format_value
 from toolkit.sweep.result import MANIFEST, SweepResult, manifest_json
@@ -37,10 +38,10 @@ KEY_LABELS: dict[str, tuple[str, str]] = {
     "decimate.perception_keep_every": ("perception keep 1 of", ""),
 }
 DEFAULT_METRICS = (
-    "fused_ate_trans_rmse",
-    "baseline_ate_trans_rmse",
-    "fused_ate_rot_rmse_deg",
-    "baseline_ate_rot_rmse_deg",
+    mn.FUSED_ATE_TRANS_RMSE,
+    mn.BASELINE_ATE_TRANS_RMSE,
+    mn.FUSED_ATE_ROT_RMSE_DEG,
+    mn.BASELINE_ATE_ROT_RMSE_DEG,
 )
 
 
@@ -308,7 +309,7 @@ def cells_markdown(result: SweepResult) -> list[str]:
     present = set(result.metric_names())
     wanted: list[str] = []
     for m in [*DEFAULT_METRICS, *(t.metric for t in r.tables), *r.reference]:
-        for name in (m, _baseline_of(m)):
+        for name in (m, mn.baseline_of(m)):
             if name and name in present and name not in wanted:
                 wanted.append(name)
     if not wanted:
@@ -329,10 +330,6 @@ def cells_markdown(result: SweepResult) -> list[str]:
         )
     lines.append("")
     return lines
-
-
-def _baseline_of(metric: str) -> str | None:
-    return "baseline_" + metric[len("fused_") :] if metric.startswith("fused_") else None
 
 
 def _short(v: Any) -> str:
