@@ -35,7 +35,10 @@ from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+import tomli_w
+
 from toolkit.errors import ConfigError
+from toolkit.io.atomic import atomic_output
 
 DEFAULT_SEED = 0
 
@@ -410,17 +413,11 @@ def load_config(recipe: Path | None = None, overrides: list[str] | tuple[str, ..
 
 def config_to_toml(cfg: FuseConfig) -> str:
     """The resolved configuration as TOML text (inf written as TOML's `inf`)."""
-    import tomli_w
-
     return tomli_w.dumps(config_to_dict(cfg))
 
 
 def write_config_toml(path: Path, cfg: FuseConfig | dict, force: bool = True) -> Path:
     """Write the resolved configuration as TOML, atomically."""
-    import tomli_w
-
-    from toolkit.io.atomic import atomic_output
-
     data = cfg if isinstance(cfg, dict) else config_to_dict(cfg)
     with atomic_output(path, force=force) as tmp:
         tmp.write_text(tomli_w.dumps(data))

@@ -49,6 +49,7 @@ import numpy as np
 
 from toolkit import geometry as geo
 from toolkit.errors import InputError
+from toolkit.evaluate import align as align_mod
 from toolkit.evaluate import metric_names as mn
 from toolkit.evaluate.absolute import AbsoluteErrors, absolute_errors
 from toolkit.evaluate.align import Alignment
@@ -151,8 +152,6 @@ def evaluate(
     relative: bool = True,
 ) -> Evaluation:
     """Associate, align and compute ATE, relative errors (rpg definitions) and NEES (module doc)."""
-    from toolkit.evaluate import align as align_mod
-
     warnings: list[str] = []
     for name, tr in (("ground truth", gt), ("estimate", est)):
         if len(tr) == 0:

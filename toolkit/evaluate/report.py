@@ -14,8 +14,10 @@ import json
 import math
 from pathlib import Path
 
+import yaml
+
 from toolkit.evaluate.api import Evaluation
-from toolkit.io.atomic import atomic_output
+from toolkit.io.atomic import atomic_output, check_writable
 
 
 def _clean(obj):
@@ -47,8 +49,6 @@ def output_names(ev: Evaluation) -> list[str]:
 
 def check_outputs(out_dir: Path, names: list[str], force: bool) -> None:
     """Fail before any work if an output exists and `force` is off."""
-    from toolkit.io.atomic import check_writable
-
     for n in names:
         check_writable(out_dir / n, force)
 
@@ -60,8 +60,6 @@ def _write_text(path: Path, text: str, force: bool) -> None:
 
 def write_outputs(ev: Evaluation, out_dir: str | Path, *, force: bool = False) -> list[Path]:
     """rpg YAML statistics and evaluation.json under `out_dir` (created); returns the paths."""
-    import yaml
-
     out = Path(out_dir)
     check_outputs(out, output_names(ev), force)
     written = []

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
 
 from toolkit.errors import ConfigError
 from toolkit.filter.config import EkfConfig, SensorConfig
@@ -86,8 +87,6 @@ _SENSOR_RE = re.compile(r"^(odom|pose|twist|imu)(\d+)(?:_(.+))?$")
 
 def load_params(path: str | Path, node: str | None = None) -> dict[str, Any]:
     """The parameters of one node from a ROS 2 or ROS 1 YAML file."""
-    import yaml
-
     p = Path(path)
     if not p.exists():
         raise ConfigError(f"{p}: no such parameter file")

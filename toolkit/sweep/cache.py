@@ -20,6 +20,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from toolkit.sources import ROOT, source_hash
+
 CACHE_FORMAT = 1
 # Parts of the package that do not influence a cell's numbers.
 _CODE_EXCLUDE = ("sweep", "cli")
@@ -51,8 +53,6 @@ def _jsonable(v: Any) -> Any:
 @functools.cache
 def code_identity() -> str:
     """A hash of the toolkit's result-computing sources (every .py outside sweep/ and cli/)."""
-    from toolkit.sources import ROOT, source_hash
-
     files = [p for p in sorted(ROOT.rglob("*.py")) if p.relative_to(ROOT).parts[0] not in _CODE_EXCLUDE]
     return source_hash(files)
 

@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from toolkit import config as config_api
 from toolkit.errors import ConfigError
 
 SWEEP_KEYS = frozenset({"name", "description", "seeds", "grid", "cells", "tables", "reference"})
@@ -118,21 +119,14 @@ class Recipe:
 # --------------------------------------------------------------------------------------------- config
 
 
-def _config_api() -> Any:
-    import toolkit.config as config_module
-
-    return config_module
-
-
 def default_config_dict() -> dict[str, Any]:
     """The fuse configuration's defaults as a nested dict."""
-    api = _config_api()
-    return api.config_to_dict(api.load_config(None, []))
+    return config_api.config_to_dict(config_api.load_config(None, []))
 
 
 def build_config(data: Mapping[str, Any]) -> Any:
     """A validated FuseConfig from a nested dict (ConfigError naming the dotted key when wrong)."""
-    return _config_api().config_from_dict(copy.deepcopy(dict(data)))
+    return config_api.config_from_dict(copy.deepcopy(dict(data)))
 
 
 def get_dotted(data: Mapping[str, Any], key: str) -> Any:
@@ -232,7 +226,7 @@ def parse_recipe(
     if not isinstance(grid_table, Mapping):
         raise ConfigError(f"{where}: 'sweep.grid' must be a table of key = [values]")
     grid_flat = flatten(grid_table, defaults)
-    for key, raw in (_config_api().parse_override(o) for o in overrides):
+    for key, raw in (config_api.parse_override(o) for o in overrides):
         grid_flat.pop(key, None)
         flat[key] = raw
 
@@ -260,7 +254,7 @@ def parse_recipe(
         base_config = build_config(base_dict)
     except ConfigError as err:
         raise ConfigError(f"{where}: {err}") from err
-    base_dict = _config_api().config_to_dict(base_config)
+    base_dict = config_api.config_to_dict(base_config)
 
     extras = _extra_cells(where, sweep.get("cells", []), defaults)
     swept_keys = tuple(dict.fromkeys([k for k, _ in axes] + [k for e in extras for k in e]))
@@ -349,7 +343,7 @@ def _expand(
             cfg = build_config(d)
         except ConfigError as err:
             raise ConfigError(f"{where}: cell {label}: {err}") from err
-        resolved = _config_api().config_to_dict(cfg)
+        resolved = config_api.config_to_dict(cfg)
         ident = repr(sorted(flatten(resolved).items()))
         if ident in seen:
             continue

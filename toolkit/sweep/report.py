@@ -15,6 +15,7 @@ import csv
 import io
 import itertools
 import math
+import textwrap
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -372,8 +373,6 @@ def write_heatmap(path: Path, grid: Grid) -> Path:
     vmin, vmax = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
     if vmax <= vmin:
         vmax = vmin + 1e-9
-    import textwrap
-
     title = textwrap.wrap(grid.title, 40 * len(panels) + 10)
     # a fixed layout (margins in inches for the labels, the title and the colour bar): bbox_inches="tight"
     # or a layout engine draws the figure twice, and the heatmap is on the path of every sweep's end

@@ -18,6 +18,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from toolkit.config import config_to_dict, set_dotted
 from toolkit.errors import ConfigError, InputError, OutputExistsError, ToolkitError
 from toolkit.sweep.cache import CellCache, canonical_json, cell_key
 from toolkit.sweep.executors import (
@@ -169,8 +170,6 @@ def run_sweep(
     `force` recomputes cached cells and allows a non-sweep --out folder. `write` writes the report
     (results.csv, table.md, heatmaps, sweep.json) into `out_dir` at the end.
     """
-    from toolkit.config import config_to_dict, set_dotted
-
     t_start = time.perf_counter()
     say = on_message or (lambda _m: None)
     check_options(executor, workers, scheduler)
