@@ -244,33 +244,8 @@ def parse_params(params: dict[str, Any]) -> tuple[EkfConfig, list[str]]:
                 )
             if not any(cfg):
                 warnings.append(f"{d['topic']} is listed as an input topic, but all update variables are false")
-    kw: dict[str, Any] = {}
-    for key, attr in (
-        ("frequency", "frequency"),
-        ("sensor_timeout", "sensor_timeout"),
-        ("two_d_mode", "two_d_mode"),
-        ("map_frame", "map_frame"),
-        ("odom_frame", "odom_frame"),
-        ("base_link_frame", "base_link_frame"),
-        ("base_link_frame_output", "base_link_frame_output"),
-        ("world_frame", "world_frame"),
-        ("smooth_lagged_data", "smooth_lagged_data"),
-        ("history_length", "history_length"),
-        ("predict_to_current_time", "predict_to_current_time"),
-        ("permit_corrected_publication", "permit_corrected_publication"),
-        ("dynamic_process_noise_covariance", "dynamic_process_noise_covariance"),
-        ("gravitational_acceleration", "gravitational_acceleration"),
-        ("publish_tf", "publish_tf"),
-        ("process_noise_covariance", "process_noise"),
-        ("initial_estimate_covariance", "initial_estimate_covariance"),
-        ("initial_state", "initial_state"),
-        ("mode", "mode"),
-        ("differential_covariance", "differential_covariance"),
-        ("acceleration_lever_arm", "acceleration_lever_arm"),
-        ("jacobian", "jacobian"),
-    ):
-        if key in glob:
-            kw[attr] = glob[key]
+    # EkfConfig's fields carry the parameter names, but for process_noise
+    kw = {("process_noise" if k == "process_noise_covariance" else k): v for k, v in glob.items()}
     if "frequency" in kw and not (kw["frequency"] > 0):
         raise ConfigError(f"frequency: must be positive, got {kw['frequency']}")
     if "history_length" in kw:
