@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from toolkit.evaluate.metric_names import STREAM_PREFIXES, stream_metric
 from toolkit.sweep.recipe import Cell, Recipe
 from toolkit.sweep.stats import MetricStats, monte_carlo
 
@@ -65,8 +66,9 @@ class SweepResult:
 
 
 def _metric_order(name: str) -> tuple[int, str]:
-    head = 0 if name.startswith("fused_") else 1 if name.startswith("baseline_") else 2
-    return head, name
+    """fused_* first, then baseline_*, then the rest; by name within each."""
+    heads = [stream_metric(prefix, "") for prefix in STREAM_PREFIXES]
+    return next((i for i, h in enumerate(heads) if name.startswith(h)), len(heads)), name
 
 
 def manifest(result: SweepResult) -> dict[str, Any]:
