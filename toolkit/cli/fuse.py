@@ -10,7 +10,6 @@ from typing import Annotated
 import typer
 
 from toolkit.cli.common import fast_exit, is_terminal, user_errors
-from toolkit.evaluate import metric_names as mn
 
 STAGE_LABELS = {
     "generate": "generate the default scenario",
@@ -107,6 +106,8 @@ def command(
 
 def summary_text(result, source: str, wall_s: float, written: list[Path]) -> str:
     """The compact end-of-run table."""
+    from toolkit.evaluate import metric_names as mn  # as the command's imports: not at `toolkit --help`
+
     m = result.metrics
     dur = m.get("duration_s", 0.0)
 
