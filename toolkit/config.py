@@ -35,7 +35,10 @@ from dataclasses import dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+import tomli_w
+
 from toolkit.errors import ConfigError
+from toolkit.io.atomic import atomic_output
 
 DEFAULT_SEED = 0
 
@@ -294,6 +297,8 @@ def _check_consistency(cfg: FuseConfig) -> FuseConfig:
     for node, key in (("node1", "pose0_config"), ("node2", "pose0_config"), ("node2", "pose1_config")):
         if not any(getattr(getattr(cfg, node), key)):
             raise ConfigError(f"{node}.{key}: updates no state entry; set at least one true")
+    if cfg.node1.pose0_relative and cfg.node1.pose0_differential:  # robot_localization: differential wins
+        raise ConfigError("node1.pose0_relative and node1.pose0_differential are both true; set at most one")
     return cfg
 
 
@@ -408,17 +413,11 @@ def load_config(recipe: Path | None = None, overrides: list[str] | tuple[str, ..
 
 def config_to_toml(cfg: FuseConfig) -> str:
     """The resolved configuration as TOML text (inf written as TOML's `inf`)."""
-    import tomli_w
-
     return tomli_w.dumps(config_to_dict(cfg))
 
 
 def write_config_toml(path: Path, cfg: FuseConfig | dict, force: bool = True) -> Path:
     """Write the resolved configuration as TOML, atomically."""
-    import tomli_w
-
-    from toolkit.io.atomic import atomic_output
-
     data = cfg if isinstance(cfg, dict) else config_to_dict(cfg)
     with atomic_output(path, force=force) as tmp:
         tmp.write_text(tomli_w.dumps(data))

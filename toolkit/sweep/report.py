@@ -15,13 +15,16 @@ import csv
 import io
 import itertools
 import math
+import textwrap
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from toolkit.evaluate import metric_names as mn
 from toolkit.io.atomic import atomic_output
 from toolkit.sweep.recipe import TableSpec, format_value
-from toolkit.sweep.run import MANIFEST, MetricStats, SweepResult, manifest_json
+from toolkit.sweep.result import MANIFEST, SweepResult, manifest_json
+from toolkit.sweep.stats import MetricStats, monte_carlo
 
 # How the paper writes the keys it varies (symbol, unit).
 KEY_LABELS: dict[str, tuple[str, str]] = {
@@ -36,10 +39,10 @@ KEY_LABELS: dict[str, tuple[str, str]] = {
     "decimate.perception_keep_every": ("perception keep 1 of", ""),
 }
 DEFAULT_METRICS = (
-    "fused_ate_trans_rmse",
-    "baseline_ate_trans_rmse",
-    "fused_ate_rot_rmse_deg",
-    "baseline_ate_rot_rmse_deg",
+    mn.FUSED_ATE_TRANS_RMSE,
+    mn.BASELINE_ATE_TRANS_RMSE,
+    mn.FUSED_ATE_ROT_RMSE_DEG,
+    mn.BASELINE_ATE_ROT_RMSE_DEG,
 )
 
 
@@ -211,8 +214,6 @@ def build_grids(result: SweepResult, spec: TableSpec) -> list[Grid]:
                     if r.ok and spec.baseline in r.metrics:
                         base_by_seed.setdefault(j, {}).setdefault(r.seed, []).append(r.metrics[spec.baseline])
         if spec.baseline:
-            from toolkit.sweep.run import monte_carlo
-
             for j, per_seed in base_by_seed.items():
                 samples = [{spec.baseline: sum(v) / len(v)} for v in per_seed.values()]
                 grid.baseline[j] = monte_carlo(samples)[spec.baseline]
@@ -309,7 +310,7 @@ def cells_markdown(result: SweepResult) -> list[str]:
     present = set(result.metric_names())
     wanted: list[str] = []
     for m in [*DEFAULT_METRICS, *(t.metric for t in r.tables), *r.reference]:
-        for name in (m, _baseline_of(m)):
+        for name in (m, mn.baseline_of(m)):
             if name and name in present and name not in wanted:
                 wanted.append(name)
     if not wanted:
@@ -330,10 +331,6 @@ def cells_markdown(result: SweepResult) -> list[str]:
         )
     lines.append("")
     return lines
-
-
-def _baseline_of(metric: str) -> str | None:
-    return "baseline_" + metric[len("fused_") :] if metric.startswith("fused_") else None
 
 
 def _short(v: Any) -> str:
@@ -376,8 +373,6 @@ def write_heatmap(path: Path, grid: Grid) -> Path:
     vmin, vmax = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
     if vmax <= vmin:
         vmax = vmin + 1e-9
-    import textwrap
-
     title = textwrap.wrap(grid.title, 40 * len(panels) + 10)
     # a fixed layout (margins in inches for the labels, the title and the colour bar): bbox_inches="tight"
     # or a layout engine draws the figure twice, and the heatmap is on the path of every sweep's end
