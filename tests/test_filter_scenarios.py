@@ -231,7 +231,7 @@ def test_nan_and_old_stamps_are_dropped_and_counted():
     t = log_t.copy()
     t[20] = t[5]  # a stamp before the previous message's: ignored like robot_localization
     q = geo.quat_from_yaw(np.zeros(n))
-    traj = Trajectory(t, p, q, np.tile(np.eye(6) * 0.01, (n, 1, 1)), frame="odom", meta={"log_t_ns": log_t})
+    traj = Trajectory(t, p, q, np.tile(np.eye(6) * 0.01, (n, 1, 1)), frame="odom", log_t_ns=log_t)
     s = SensorConfig("pose0", "pose", uv("x", "y", "yaw"))
     r = run_ekf(EkfConfig(sensors=(s,), mode="per_message"), {"pose0": traj})
     assert r.dropped_nonfinite["pose0"] == 1
@@ -246,11 +246,11 @@ def _late_pose_inputs(late: bool):
     p, q = _poses(n, rng)
     p = p + rng.normal(0, 0.05, p.shape)
     cov = np.tile(np.eye(6) * 0.05**2, (n, 1, 1))
-    raw = Trajectory(t, p, q, cov, frame="odom", meta={"log_t_ns": t.copy()})
+    raw = Trajectory(t, p, q, cov, frame="odom", log_t_ns=t.copy())
     # a second, slow sensor whose messages arrive 0.3 s after their stamps when `late`
     ts = t[:440:40]  # the last one is processed well before the end, even when late
     log = ts + (300_000_000 if late else 0)
-    slow = Trajectory(ts, p[:440:40], q[:440:40], cov[:440:40] * 0.1, frame="odom", meta={"log_t_ns": log})
+    slow = Trajectory(ts, p[:440:40], q[:440:40], cov[:440:40] * 0.1, frame="odom", log_t_ns=log)
     s0 = SensorConfig("pose0", "pose", uv("x", "y", "yaw"))
     s1 = SensorConfig("pose1", "pose", uv("x", "y", "yaw"))
     return (s0, s1), {"pose0": raw, "pose1": slow}
@@ -288,7 +288,7 @@ def test_timer_mode_ticks_and_sensor_timeout():
     t = np.concatenate([t[:100], t[100:] + 2 * 10**9])  # a 2 s gap
     p = np.stack([np.arange(n) * 0.01, np.zeros(n), np.zeros(n)], 1)
     traj = Trajectory(
-        t, p, geo.quat_from_yaw(np.zeros(n)), np.tile(np.eye(6) * 0.01, (n, 1, 1)), frame="odom", meta={"log_t_ns": t}
+        t, p, geo.quat_from_yaw(np.zeros(n)), np.tile(np.eye(6) * 0.01, (n, 1, 1)), frame="odom", log_t_ns=t
     )
     s = SensorConfig("pose0", "pose", uv("x", "y", "yaw"))
     r = run_ekf(EkfConfig(sensors=(s,), frequency=10.0), {"pose0": traj})

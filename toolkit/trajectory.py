@@ -9,6 +9,13 @@ import numpy as np
 from toolkit import geometry as geo
 from toolkit.errors import InputError
 
+# the optional per-row fields of a Trajectory: (name, dtype, shape of one row)
+_ROW_FIELDS: tuple[tuple[str, type, tuple[int, ...]], ...] = (
+    ("log_t_ns", np.int64, ()),
+    ("twist", np.float64, (6,)),
+    ("twist_cov", np.float64, (6, 6)),
+)
+
 
 @dataclass(frozen=True)
 class Trajectory:
@@ -17,6 +24,11 @@ class Trajectory:
     t_ns: int64 (N,) stamps; p: float64 (N, 3) positions; q: float64 (N, 4) unit quaternions
     (x, y, z, w); cov: optional float64 (N, 6, 6) pose covariance in ROS order
     (x, y, z, roll, pitch, yaw); frame: the world frame the poses are expressed in.
+
+    Optional per-row fields (each None or one row per pose; `select`, `window`, `sorted` keep them in step):
+    log_t_ns: int64 (N,) record (arrival) times, where they differ from the stamps (a filter input read
+    from a log); twist: float64 (N, 6) body-frame linear and angular velocity and twist_cov: float64
+    (N, 6, 6) its covariance (an EKF estimate). `meta` holds free-form annotations only (source, warnings).
     """
 
     t_ns: np.ndarray
@@ -26,6 +38,9 @@ class Trajectory:
     frame: str = "map"
     child_frame: str = "base_link"
     meta: dict = field(default_factory=dict, compare=False)
+    log_t_ns: np.ndarray | None = None
+    twist: np.ndarray | None = None
+    twist_cov: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         t = np.asarray(self.t_ns, dtype=np.int64).reshape(-1)
@@ -41,6 +56,13 @@ class Trajectory:
             if len(cov) != len(t):
                 raise InputError(f"trajectory covariance has {len(cov)} rows for {len(t)} poses")
             object.__setattr__(self, "cov", cov)
+        for name, dtype, shape in _ROW_FIELDS:
+            value = getattr(self, name)
+            if value is not None:
+                arr = np.asarray(value, dtype=dtype).reshape(-1, *shape)
+                if len(arr) != len(t):
+                    raise InputError(f"trajectory {name} has {len(arr)} rows for {len(t)} poses")
+                object.__setattr__(self, name, arr)
 
     def __len__(self) -> int:
         return len(self.t_ns)
@@ -56,12 +78,14 @@ class Trajectory:
 
     def select(self, index: np.ndarray | slice) -> Trajectory:
         """A new trajectory of the selected rows (boolean mask, index array or slice)."""
+        rows = {name: getattr(self, name) for name, _dtype, _shape in _ROW_FIELDS}
         return replace(
             self,
             t_ns=self.t_ns[index],
             p=self.p[index],
             q=self.q[index],
             cov=None if self.cov is None else self.cov[index],
+            **{name: None if v is None else v[index] for name, v in rows.items()},
         )
 
     def window(self, t0_ns: int | None = None, t1_ns: int | None = None) -> Trajectory:
@@ -100,7 +124,8 @@ class Trajectory:
         return float(self.step_lengths().sum())
 
     def transformed(self, p_t: np.ndarray, q_t: np.ndarray, frame: str | None = None) -> Trajectory:
-        """T * pose for every pose (T a single transform); covariance rotated with it."""
+        """T * pose for every pose (T a single transform); covariance rotated with it (the body-frame twist is
+        unchanged)."""
         p, q = geo.compose(np.broadcast_to(p_t, self.p.shape), np.broadcast_to(q_t, self.q.shape), self.p, self.q)
         cov = None
         if self.cov is not None:

@@ -504,7 +504,7 @@ def _series(sensor: SensorConfig, td: TopicData, topic: str):
     if sensor.kind == "pose":
         cov = cat["pose_cov"].reshape(n, 6, 6) if "pose_cov" in cat else None
         pose = cat["pose"]
-        return Trajectory(t, pose[:, :3], pose[:, 3:7], cov, frame=frame, meta={"log_t_ns": log_t})
+        return Trajectory(t, pose[:, :3], pose[:, 3:7], cov, frame=frame, log_t_ns=log_t)
     if sensor.kind == "twist":
         tw = cat["twist"]
         cov = cat["twist_cov"].reshape(n, 6, 6) if "twist_cov" in cat else None

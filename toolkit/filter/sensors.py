@@ -583,7 +583,7 @@ def _twist_input(
 def pose_streams(sensor, data: Trajectory, frames: Frames) -> list[Stream]:
     """A `poseN` input (PoseWithCovarianceStamped): one stream."""
     t = data.t_ns
-    log_t = _log_times(data.meta.get("log_t_ns"), t)
+    log_t = _log_times(data.log_t_ns, t)
     ok, idx = _accepted(t, log_t)
     counts = {"old_stamp": int((~ok).sum()), "messages": len(t)}
     upd = _part_update(sensor.update_vector, 0, 6)
@@ -603,7 +603,7 @@ def twist_streams(sensor, data: TwistSeries, frames: Frames) -> list[Stream]:
 def odom_streams(sensor, data: OdometrySeries, frames: Frames) -> list[Stream]:
     """An `odomN` input: a pose stream (`NAME_pose`) and a twist stream (`NAME_twist`)."""
     t = data.pose.t_ns
-    log_t = _log_times(data.log_t_ns if data.log_t_ns is not None else data.pose.meta.get("log_t_ns"), t)
+    log_t = _log_times(data.log_t_ns if data.log_t_ns is not None else data.pose.log_t_ns, t)
     ok, idx = _accepted(t, log_t)
     counts = {"old_stamp": int((~ok).sum()), "messages": len(t)}
     common = (t, log_t, idx, frames, counts)
