@@ -15,13 +15,13 @@ from toolkit import geometry as geo
 from toolkit.errors import InputError, OutputExistsError, ToolkitError
 from toolkit.ford.schema import ORIGIN_LAT_DEG, ORIGIN_LON_DEG
 from toolkit.record import rrd_paths as paths
+from toolkit.record.flatten import scalar_config
 from toolkit.record.model import ErrorSeries, FuseResult, GpsTrack, SensorDiagnostics
 from toolkit.record.rrd import (
     RrdOptions,
     covariance_rows,
     decimate_by_period,
     ellipsoid_axes,
-    flatten_config,
     write_rrd,
 )
 from toolkit.record.rrd_inspect import (
@@ -133,10 +133,10 @@ def sample_result(duration_s: float = 20.0, rate_hz: float = 200.0, seed: int = 
 
 
 def pipeline_result(cache: Path) -> FuseResult:
-    """A real `fuse` run (toolkit.pipeline) on a short generated scenario, with outliers that the gate rejects."""
+    """A real `fuse` run (toolkit.fuse) on a short generated scenario, with outliers that the gate rejects."""
     import os
 
-    from toolkit import pipeline
+    from toolkit import fuse
     from toolkit.config import load_config
 
     cfg = load_config(
@@ -150,7 +150,7 @@ def pipeline_result(cache: Path) -> FuseResult:
     old = os.environ.get("TOOLKIT_CACHE_DIR")
     os.environ["TOOLKIT_CACHE_DIR"] = str(cache)
     try:
-        return pipeline.run_fuse(pipeline.prepare_input(None, cfg), cfg)
+        return fuse.run_fuse(fuse.prepare_input(None, cfg), cfg)
     finally:
         if old is None:
             del os.environ["TOOLKIT_CACHE_DIR"]
@@ -210,8 +210,8 @@ def test_decimate_by_period_keeps_first_of_each_bucket() -> None:
     assert decimate_by_period(t[:0], 1000).tolist() == []
 
 
-def test_flatten_config_names_nested_keys() -> None:
-    flat = flatten_config({"a": {"b": 1, "c": {"d": "x"}}, "e": [1, 2], "f": np.float64(0.5), "g": None})
+def test_scalar_config_names_nested_keys() -> None:
+    flat = scalar_config({"a": {"b": 1, "c": {"d": "x"}}, "e": [1, 2], "f": np.float64(0.5), "g": None})
     assert flat == {"a.b": 1, "a.c.d": "x", "e": "[1, 2]", "f": 0.5}
 
 
@@ -336,7 +336,7 @@ def test_gps_tracks_and_positions(recording: Path, result: FuseResult) -> None:
 def test_config_metrics_and_blueprint(recording: Path, result: FuseResult) -> None:
     assert read_properties(recording, "metrics") == pytest.approx(result.metrics, nan_ok=True)
     config = read_properties(recording, "config")
-    assert config == pytest.approx(flatten_config(result.config))
+    assert config == pytest.approx(scalar_config(result.config))
     assert config["seed"] == result.config["seed"]
     doc = read_entity(recording, paths.CONFIG_DOC, static=True).components["TextDocument:text"].values[0]
     assert doc.startswith("# Resolved configuration") and f"seed = {result.config['seed']}" in doc

@@ -23,6 +23,7 @@ from toolkit import geometry as geo
 from toolkit.errors import InputError, ToolkitError
 from toolkit.io.atomic import atomic_output, check_writable
 from toolkit.record import rrd_paths as paths
+from toolkit.record.flatten import scalar_config
 from toolkit.record.model import ErrorSeries, FuseResult, GpsTrack, SensorDiagnostics
 from toolkit.trajectory import Trajectory
 
@@ -134,22 +135,6 @@ def measurement_stream(sensor: str) -> str | None:
     if "raw" in s or "odom" in s:
         return "follower/noisy_raw"
     return None
-
-
-def flatten_config(config: Mapping[str, Any], prefix: str = "") -> dict[str, bool | int | float | str]:
-    """Nested config to {"section.key": scalar}; non-scalars as JSON text."""
-    flat: dict[str, bool | int | float | str] = {}
-    for key, value in config.items():
-        name = f"{prefix}{key}"
-        if isinstance(value, Mapping):
-            flat.update(flatten_config(value, f"{name}."))
-        elif isinstance(value, bool | int | float | str):
-            flat[name] = value
-        elif isinstance(value, np.generic):
-            flat[name] = value.item()
-        elif value is not None:
-            flat[name] = json.dumps(value, default=str)
-    return flat
 
 
 # --- logging ---------------------------------------------------------------------------------------------------
@@ -377,7 +362,7 @@ def _log_run_info(rec: rr.RecordingStream, rr: Any, result: FuseResult) -> None:
     metrics = {k: float(v) for k, v in result.metrics.items()}
     if metrics:
         rec.send_property("metrics", rr.AnyValues(**metrics))
-    flat = flatten_config(result.config)
+    flat = scalar_config(result.config)
     if flat:
         rec.send_property("config", rr.AnyValues(**flat))
     east, north, up = (float(v) for v in np.asarray(result.origin_enu_m, np.float64).reshape(3))

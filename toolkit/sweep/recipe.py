@@ -40,6 +40,7 @@ from pathlib import Path
 from typing import Any
 
 from toolkit.errors import ConfigError
+from toolkit.record.flatten import flatten
 
 SWEEP_KEYS = frozenset({"name", "description", "seeds", "grid", "cells", "tables", "reference"})
 TABLE_KEYS = frozenset({"title", "metric", "baseline", "rows", "columns", "paper", "format"})
@@ -170,25 +171,6 @@ def deep_merge(base: dict[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:
         else:
             out[k] = copy.deepcopy(v)
     return out
-
-
-def flatten(data: Mapping[str, Any], defaults: Mapping[str, Any] | None = None, prefix: str = "") -> dict[str, Any]:
-    """Nested tables to dotted keys; a table stays a leaf where the defaults hold a plain mapping value."""
-    out: dict[str, Any] = {}
-    for k, v in data.items():
-        key = f"{prefix}{k}"
-        default = _maybe(defaults, k)
-        if isinstance(v, Mapping) and (default is None or isinstance(default, Mapping)):
-            out.update(flatten(v, default if isinstance(default, Mapping) else None, key + "."))
-        else:
-            out[key] = v
-    return out
-
-
-def _maybe(data: Mapping[str, Any] | None, key: str) -> Any:
-    if data is None or not isinstance(data, Mapping):
-        return None
-    return data.get(key)
 
 
 # --------------------------------------------------------------------------------------------- parsing
