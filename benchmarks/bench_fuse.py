@@ -48,7 +48,7 @@ def _row(label: str, wall: float, dur: float, cpu: float | None = None, note: st
 
 def in_process(mcap_in: Path, cfg, repeat: int, tmp: Path) -> tuple[dict[str, float], float, dict[str, float]]:
     """Warm in-process medians: stage -> wall s; the data's duration; cpu s of the totals."""
-    from toolkit.pipeline import prepare_input, run_fuse, write_outputs
+    from toolkit.fuse import prepare_input, run_fuse, write_outputs
     from toolkit.record.mcap_out import write_fuse_mcap
     from toolkit.record.rrd import RrdOptions, write_rrd
 
@@ -155,7 +155,7 @@ def main() -> None:
     args = ap.parse_args()
 
     from toolkit.config import load_config
-    from toolkit.pipeline import default_scenario_mcap
+    from toolkit.fuse import default_scenario_mcap
 
     cfg = load_config(None, [f"input.scenario_duration_s={args.duration:g}"])
     t = time.perf_counter()

@@ -1,7 +1,7 @@
 """Writing a fuse run to .rrd: columnar `send_columns` vs per-row `rr.log`, same data, same run, as a ratio.
 
 Both paths write the same poses (Transform3D: translation + quaternion) and the same scalar series (Scalars) of
-a real fuse run (the default scenario through `toolkit.pipeline.run_fuse`) to a file sink on the `gps_time`
+a real fuse run (the default scenario through `toolkit.fuse.run_fuse`) to a file sink on the `gps_time`
 timestamp timeline, flush included. The per-row path is timed once on the first `--row-limit` rows of each series
 (it is far too slow for all of them), the columnar path best of 3, on those rows and on all rows; compared as
 rows per second. Then the whole `write_rrd` of the run
@@ -23,12 +23,12 @@ import numpy as np
 
 
 def fuse_result(duration_s: float):
-    from toolkit import pipeline
+    from toolkit import fuse
     from toolkit.config import FuseConfig
 
     cfg = FuseConfig()
     cfg = replace(cfg, input=replace(cfg.input, scenario_duration_s=max(duration_s, 1.0), duration_s=duration_s))
-    return pipeline.run_fuse(pipeline.prepare_input(None, cfg), cfg)
+    return fuse.run_fuse(fuse.prepare_input(None, cfg), cfg)
 
 
 def _timestamps(t_ns: np.ndarray) -> np.ndarray:

@@ -101,7 +101,7 @@ def main() -> None:
     overrides = [f"input.scenario_duration_s={args.duration}"] if args.duration else []
     recipe = load_recipe(args.recipe, overrides)
 
-    from toolkit.pipeline import prepare_input, run_fuse
+    from toolkit.fuse import prepare_input, run_fuse
 
     t0 = time.perf_counter()
     inp = prepare_input(None, recipe.cells[0].config)  # generate + convert the scenario once (cached)

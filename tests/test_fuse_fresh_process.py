@@ -1,5 +1,5 @@
 """`toolkit fuse` as users run it, in a fresh process: there the .rrd is written by a forked child while
-the parent writes the MCAP (toolkit.pipeline.write_outputs); both must be complete, or neither left."""
+the parent writes the MCAP (toolkit.fuse.write_outputs); both must be complete, or neither left."""
 
 from __future__ import annotations
 

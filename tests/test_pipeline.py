@@ -17,8 +17,9 @@ from toolkit import geometry as geo
 from toolkit.cli import app
 from toolkit.config import config_to_dict, load_config
 from toolkit.errors import ConfigError, InputError
-from toolkit.pipeline import prepare_input, run_fuse
-from toolkit.record.mcap_out import flat_config, write_fuse_mcap
+from toolkit.fuse import prepare_input, run_fuse
+from toolkit.record.flatten import text_config
+from toolkit.record.mcap_out import write_fuse_mcap
 from toolkit.sim.pairing import interpolate_poses
 
 DURATION_S = 40.0
@@ -91,13 +92,17 @@ def test_streams_frames_and_diagnostics(inp, result):
     assert np.std(per.p[:, :2] - p[:, :2]) == pytest.approx(0.3, rel=0.1)
     # map -> odom is the follower's true start; node 1 lives in odom, reported in map
     n1 = s["follower/node1"]
-    np.testing.assert_array_equal(n1.meta["map_to_odom_p"], gt.p[0])
+    tf = {(tr.frame, tr.child_frame): tr for tr in result.transforms}
+    assert list(tf) == [("map", "odom"), ("odom", "base_link")]
+    ob = tf[("odom", "base_link")]
+    start_p, start_q = np.broadcast_to(gt.p[0], ob.p.shape), np.broadcast_to(gt.q[0], ob.q.shape)
+    np.testing.assert_allclose(geo.compose(start_p, start_q, ob.p, ob.q)[0], n1.p, rtol=0, atol=1e-6)
     # relative mode: the baseline's first pose is exactly the start pose mapped through map -> odom
     base = s["follower/baseline"]
     assert np.linalg.norm(base.p[0] - gt.p[0]) < 1e-6
     for name in ("follower/node1", "follower/node2", "follower/baseline"):
         tr = s[name]
-        assert tr.cov.shape == (len(tr), 6, 6) and tr.meta["twist"].shape == (len(tr), 6)
+        assert tr.cov.shape == (len(tr), 6, 6) and tr.twist.shape == (len(tr), 6)
     assert set(result.diagnostics) == {"node1/raw", "node2/raw", "node2/perception", "baseline/raw"}
     dp = result.diagnostics["node2/perception"]
     assert len(dp.t_ns) == len(per) and dp.labels == ("x", "y", "z", "roll", "pitch", "yaw")
@@ -203,7 +208,8 @@ def test_default_scenario_is_cached(tmp_path, monkeypatch):
 def test_decoded_input_is_kept_beside_the_toolkits_own_mcaps_only(scenario, tmp_path, monkeypatch):
     import shutil
 
-    from toolkit.pipeline import _load_cached, load_fuse_input
+    from toolkit.fuse.cache import load_cached
+    from toolkit.fuse.load import load_fuse_input
 
     cache = tmp_path / "cache"
     cache.mkdir()
@@ -220,16 +226,16 @@ def test_decoded_input_is_kept_beside_the_toolkits_own_mcaps_only(scenario, tmp_
             np.testing.assert_array_equal(ta.cov, tb.cov)
         assert a.gps.keys() == b.gps.keys() and a.metadata == b.metadata
 
-    same(_load_cached(mcap, 1, 2), direct)
+    same(load_cached(mcap, 1, 2), direct)
     (kept,) = cache.glob("bags-x.input-*.pickle")
-    same(_load_cached(mcap, 1, 2), direct)  # from the kept copy
+    same(load_cached(mcap, 1, 2), direct)  # from the kept copy
     kept.write_bytes(kept.read_bytes()[:1000])  # a truncated copy is not trusted: decoded and kept again
-    same(_load_cached(mcap, 1, 2), direct)
+    same(load_cached(mcap, 1, 2), direct)
     assert [p.stat().st_size > 1000 for p in cache.glob("bags-x.input-*.pickle")] == [True]
-    same(_load_cached(mcap, 2, 1), load_fuse_input(mcap, 2, 1))  # other vehicles: another key, one copy kept
+    same(load_cached(mcap, 2, 1), load_fuse_input(mcap, 2, 1))  # other vehicles: another key, one copy kept
     assert len(list(cache.glob("bags-x.input-*.pickle"))) == 1
     user = Path(shutil.copy(scenario["mcap"], tmp_path / "mine.mcap"))
-    same(_load_cached(user, 1, 2), direct)
+    same(load_cached(user, 1, 2), direct)
     assert not list(tmp_path.glob("*.pickle"))  # a user's MCAP is read as is, nothing written beside it
 
 
@@ -268,11 +274,11 @@ def test_mcap_recording_read_back_with_rosbags(result, tmp_path):
     cov = np.stack([np.asarray(m.pose.covariance).reshape(6, 6) for _, m in msgs])
     np.testing.assert_array_equal(cov, n2.cov)  # the filter's covariance, bit for bit
     tw = np.stack([np.asarray(m.twist.covariance).reshape(6, 6) for _, m in msgs])
-    np.testing.assert_array_equal(tw, n2.meta["twist_cov"])
+    np.testing.assert_array_equal(tw, n2.twist_cov)
     pos = np.array([(m.pose.pose.position.x, m.pose.pose.position.y, m.pose.pose.position.z) for _, m in msgs])
     np.testing.assert_array_equal(pos, n2.p)
     assert msgs[0][1].header.frame_id == "map" and msgs[0][1].child_frame_id == "base_link"
-    assert np.array_equal(np.asarray(msgs[0][1].twist.twist.linear.x), n2.meta["twist"][0, 0])
+    assert np.array_equal(np.asarray(msgs[0][1].twist.twist.linear.x), n2.twist[0, 0])
     per = result.streams["follower/perceived"]
     pcov = np.stack([np.asarray(m.pose.covariance).reshape(6, 6) for _, m in odo["/follower/perceived"]])
     np.testing.assert_array_equal(pcov, per.cov)
@@ -288,7 +294,7 @@ def test_mcap_recording_metadata_and_independent_reader(result, tmp_path):
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
         n = sum(1 for _ in reader.iter_messages(topics=["/follower/baseline"]))
         times = [m.log_time for _s, _c, m in reader.iter_messages(log_time_order=False)]
-    assert meta["fuse_config"] == flat_config(result.config)
+    assert meta["fuse_config"] == text_config(result.config)
     assert meta["fuse_config"]["perception.sigma_m"] == "0.3"
     assert float(meta["fuse_metrics"]["fused_ate_trans_rmse"]) == result.metrics["fused_ate_trans_rmse"]
     assert n == len(result.streams["follower/baseline"])
@@ -557,7 +563,7 @@ def test_a_failed_recording_leaves_no_output(scenario, tmp_path):
     )
     _assert_clean_failure(r, out, "not_a_dir is a file, not a folder")  # refused before any work
     # the library call (no CLI pre-check): the recording that failed takes its sibling with it
-    from toolkit.pipeline import write_outputs
+    from toolkit.fuse import write_outputs
 
     inp = prepare_input(scenario["mcap"], load_config(None, []))
     with pytest.raises(ConfigError, match=r"evaluate\.align = posyaw: cannot align"):
@@ -574,7 +580,7 @@ def test_warm_up_loads_the_compiled_kernels_in_a_fresh_process():
         "import sys\n"
         "from toolkit.filter import kernel as K\n"
         "assert not K.run_ops_flat.signatures and 'toolkit.evaluate.api' not in sys.modules\n"
-        "from toolkit.pipeline import warm_up\n"
+        "from toolkit.fuse import warm_up\n"
         "warm_up()\n"
         "print(len(K.run_ops_flat.signatures), 'toolkit.evaluate.api' in sys.modules)\n"
     )

@@ -407,7 +407,7 @@ def test_the_last_round_takes_the_idle_cores_with_the_same_numbers(env, monkeypa
     remote.n_workers, remote.own_cores = 4, False
     assert remote.last_round_threads() is None  # a remote cluster's cores are not ours to count
     # the EKF nodes on 1 or 2 threads: bit-identical metrics
-    from toolkit.pipeline import prepare_input, run_fuse
+    from toolkit.fuse import prepare_input, run_fuse
 
     cfg = load_recipe(env["recipe"]).cells[0].config
     inp = prepare_input(None, cfg)

@@ -1,4 +1,4 @@
-"""`toolkit fuse`: thin layer over toolkit.pipeline (parse, call, print)."""
+"""`toolkit fuse`: thin layer over toolkit.fuse (parse, call, print)."""
 
 from __future__ import annotations
 
@@ -70,8 +70,8 @@ def command(
     t_start = time.perf_counter()
     from toolkit.config import load_config, set_dotted
     from toolkit.errors import ConfigError
+    from toolkit.fuse import config_path_for, prepare_input, run_fuse, write_outputs
     from toolkit.io.atomic import check_writable
-    from toolkit.pipeline import config_path_for, prepare_input, run_fuse, write_outputs
 
     cfg = load_config(recipe, overrides or [])
     if seed is not None:

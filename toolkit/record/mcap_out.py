@@ -7,23 +7,22 @@ Topics ("/" + the FuseResult stream name, all in the global `map` frame):
   (child frame base_link; the twist in the body frame, as robot_localization publishes it)
 - /tf: tf2_msgs/TFMessage, map -> odom (from node 2 and node 1) and odom -> base_link (node 1)
 The resolved configuration, the metrics and the run facts are MCAP metadata records (`fuse_config`
-with dotted keys, `fuse_metrics`, `fuse_run`). Messages are serialized columnar
+with dotted keys, toolkit.record.flatten, `fuse_metrics`, `fuse_run`). Messages are serialized columnar
 (toolkit.io.cdr_columns: byte-identical to rosbags' serializer) and the file is written atomically.
 """
 
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from toolkit import geometry as geo
 from toolkit.errors import InputError
 from toolkit.io import cdr_columns as cc
 from toolkit.io.atomic import check_writable
+from toolkit.record.flatten import text_config
 from toolkit.record.model import FuseResult
 from toolkit.trajectory import Trajectory
 
@@ -37,24 +36,6 @@ TRUTH = ("smart/ground_truth", "follower/ground_truth")
 
 def topic_of(stream: str) -> str:
     return "/" + stream
-
-
-def flat_config(config: dict, prefix: str = "") -> dict[str, str]:
-    """Dotted keys -> TOML-like text values (lists as JSON, inf as `inf`)."""
-    out: dict[str, str] = {}
-    for k, v in config.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, dict):
-            out.update(flat_config(v, key + "."))
-        elif isinstance(v, bool):
-            out[key] = "true" if v else "false"
-        elif isinstance(v, float) and math.isinf(v):
-            out[key] = "inf" if v > 0 else "-inf"
-        elif isinstance(v, list | tuple):
-            out[key] = json.dumps(list(v))
-        else:
-            out[key] = str(v)
-    return out
 
 
 def _strings(msgtype: str, frame: str, child: str = "") -> dict[str, str]:
@@ -75,13 +56,11 @@ def _fill_pose(rec: np.ndarray, msgtype: str, traj: Trajectory) -> None:
 
 def _fill_odometry(rec: np.ndarray, traj: Trajectory) -> None:
     _fill_pose(rec, ODOMETRY, traj)
-    twist = traj.meta.get("twist")
-    if twist is not None:
+    if traj.twist is not None:
         for i, k in enumerate(("vx", "vy", "vz", "wx", "wy", "wz")):
-            rec[k] = twist[:, i]
-    tcov = traj.meta.get("twist_cov")
-    if tcov is not None:
-        rec["twist_cov"] = np.asarray(tcov).reshape(-1, 36)
+            rec[k] = traj.twist[:, i]
+    if traj.twist_cov is not None:
+        rec["twist_cov"] = traj.twist_cov.reshape(-1, 36)
 
 
 def _fill_tf(rec: np.ndarray, t_ns: np.ndarray, p: np.ndarray, q: np.ndarray) -> None:
@@ -93,22 +72,8 @@ def _fill_tf(rec: np.ndarray, t_ns: np.ndarray, p: np.ndarray, q: np.ndarray) ->
 
 
 def tf_series(result: FuseResult) -> list[tuple[str, str, np.ndarray, np.ndarray, np.ndarray]]:
-    """(parent, child, t_ns, p, q) of map -> odom and odom -> base_link, from nodes 1 and 2."""
-    node1 = result.streams.get("follower/node1")
-    node2 = result.streams.get("follower/node2")
-    if node1 is None or "map_to_odom_p" not in node1.meta:
-        return []
-    p_wl = np.asarray(node1.meta["map_to_odom_p"], dtype=np.float64)
-    q_wl = np.asarray(node1.meta["map_to_odom_q"], dtype=np.float64)
-    pi, qi = geo.invert(p_wl, q_wl)
-    p1, q1 = geo.compose(np.broadcast_to(pi, node1.p.shape), np.broadcast_to(qi, node1.q.shape), node1.p, node1.q)
-    out = [("odom", "base_link", node1.t_ns, p1, q1)]
-    if node2 is not None and len(node2):
-        from toolkit.pipeline import map_to_odom_series
-
-        m2o = map_to_odom_series(node2, Trajectory(node1.t_ns, p1, q1))
-        out.insert(0, ("map", "odom", m2o.t_ns, m2o.p, m2o.q))
-    return out
+    """(parent, child, t_ns, p, q) of each /tf series of the run (map -> odom, odom -> base_link)."""
+    return [(tr.frame, tr.child_frame, tr.t_ns, tr.p, tr.q) for tr in result.transforms]
 
 
 def _message_plan(result: FuseResult) -> list[tuple[str, str, np.ndarray, dict[str, str], Any]]:
@@ -170,7 +135,7 @@ def write_fuse_mcap(path: Path | str, result: FuseResult, force: bool = True, ch
             sel = order[lo:hi]
             w.write_batch(ch[sel], t_all[sel], data, offsets[sel], lengths[sel])
             lo = hi
-        w.metadata("fuse_config", flat_config(result.config))
+        w.metadata("fuse_config", text_config(result.config))
         w.metadata("fuse_metrics", {k: repr(float(v)) for k, v in result.metrics.items()})
         w.metadata("fuse_run", _run_facts(result))
     return target

@@ -48,7 +48,9 @@ class FuseResult:
 
     `streams` names: "smart/ground_truth", "smart/raw", "follower/ground_truth", "follower/raw",
     "follower/noisy_raw", "follower/perceived", "follower/node1", "follower/node2",
-    "follower/baseline" (fused estimates carry their pose covariance).
+    "follower/baseline" (fused estimates carry their pose covariance and twist). `transforms`: the /tf
+    series, each a Trajectory from its `frame` to its `child_frame` (map -> odom implied by node 2, then
+    odom -> base_link of node 1); empty when node 1 was not run.
     """
 
     streams: dict[str, Trajectory]
@@ -59,3 +61,4 @@ class FuseResult:
     timings_s: dict[str, float] = field(default_factory=dict)
     config: dict = field(default_factory=dict)
     origin_enu_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    transforms: tuple[Trajectory, ...] = ()

@@ -203,7 +203,7 @@ def input_identity(input_path: Path | None) -> str:
 
 def compute_cell(shared: Mapping[str, Any], payload: CellPayload) -> dict[str, Any]:
     """Worker side of one (cell, seed): fuse + evaluate on the shared input; optionally record the .rrd."""
-    from toolkit.pipeline import run_fuse
+    from toolkit.fuse import run_fuse
 
     inp = shared[payload.input_group]
     result = run_fuse(inp, payload.config, metrics_only=payload.record_path is None, node_threads=payload.node_threads)
@@ -229,7 +229,7 @@ def prepare_shared(input_path: Path | None, configs: Mapping[str, Any]) -> tuple
 
     A group whose input cannot be prepared (a ToolkitError) is reported, not raised, so it fails only
     its own cells; when every group fails, the first error is raised (the whole sweep cannot run)."""
-    from toolkit.pipeline import prepare_input
+    from toolkit.fuse import prepare_input
 
     shared: dict[str, Any] = {}
     bad: dict[str, str] = {}

@@ -1,0 +1,28 @@
+"""`fuse`: the paper's perception simulator and two-node EKF pipeline, as plain functions over arrays.
+
+`prepare_input` (load both vehicles' ground truth, raw poses and GPS once; a sweep reuses it across
+cells) -> `run_fuse` (toolkit.fuse.run) -> `write_outputs` (the .rrd and MCAP recordings). One module
+per job: progress (the stage callback), load (reading the streams), cache (the default scenario, converted
+bags and decoded inputs), prepare (which input), window, frames (map / odom / base_link and the /tf
+series), nodes (EKF parameters and threads), metrics, run (the wiring), outputs (the recordings).
+"""
+
+from toolkit.fuse.cache import cache_dir, default_scenario_mcap
+from toolkit.fuse.load import FuseInput, load_fuse_input
+from toolkit.fuse.outputs import config_path_for, write_outputs
+from toolkit.fuse.prepare import prepare_input
+from toolkit.fuse.progress import Progress
+from toolkit.fuse.run import run_fuse, warm_up
+
+__all__ = [
+    "FuseInput",
+    "Progress",
+    "cache_dir",
+    "config_path_for",
+    "default_scenario_mcap",
+    "load_fuse_input",
+    "prepare_input",
+    "run_fuse",
+    "warm_up",
+    "write_outputs",
+]

@@ -1,0 +1,104 @@
+"""The toolkit's own cache of fuse inputs: the embedded default scenario and converted Ford bags as MCAPs,
+and the decoded streams kept beside them (a pickle: ~0.02 s to load instead of ~0.25 s)."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import pickle
+import tempfile
+from pathlib import Path
+
+from toolkit.fuse.load import FuseInput, load_fuse_input
+from toolkit.fuse.progress import Progress, no_progress
+from toolkit.io.atomic import atomic_output
+from toolkit.sources import ROOT, source_hash
+
+
+def cache_dir() -> Path:
+    """Where the embedded default scenario's MCAP is cached ($TOOLKIT_CACHE_DIR or outputs/.cache)."""
+    return Path(os.environ.get("TOOLKIT_CACHE_DIR", "outputs/.cache"))
+
+
+def generator_version() -> str:
+    """A short hash of the scenario generator's and converter's sources: a cached default scenario made
+    by other code is not reused."""
+    io = ROOT / "io"
+    return source_hash(
+        [*sorted((ROOT / "ford").glob("*.py")), io / "convert.py", io / "frames.py", io / "clock.py"], 10
+    )
+
+
+def default_scenario_mcap(duration_s: float = 300.0, seed: int = 0, progress: Progress = no_progress) -> Path:
+    """The embedded default scenario as an MCAP: `synth` (seeded) -> `convert`, cached after the first run
+    (keyed by seed, duration and the generator's source, so a changed generator regenerates it)."""
+    out = cache_dir() / f"default-s{seed}-d{duration_s:g}-{generator_version()}.mcap"
+    if out.is_file():
+        return out
+    from toolkit.ford.synth import write_ford_bags  # lazy: the generator and converter, only on a cache miss
+    from toolkit.io.convert import ConvertOptions, convert
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    progress("generate")
+    with tempfile.TemporaryDirectory(dir=out.parent, prefix=".synth-") as tmp:
+        res = write_ford_bags(Path(tmp), duration_s=duration_s, seed=seed, force=True)
+        progress("convert")
+        convert(sorted(res.bags.values()), out, ConvertOptions(force=True))
+    return out
+
+
+def converted_bags_mcap(bags: list[Path], progress: Progress = no_progress) -> Path:
+    """Ford bags converted to an MCAP in the cache (keyed by the bags' names, sizes and mtimes)."""
+    from toolkit.io.convert import ConvertOptions, convert
+    from toolkit.io.reader import check_input
+
+    key = hashlib.sha256()
+    for b in sorted(bags):
+        st = check_input(b).stat()
+        key.update(f"{Path(b).resolve()}|{st.st_size}|{st.st_mtime_ns}\n".encode())
+    out = cache_dir() / f"bags-{key.hexdigest()[:16]}.mcap"
+    if not out.is_file():
+        progress("convert")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        convert(sorted(Path(b) for b in bags), out, ConvertOptions(force=True))
+    return out
+
+
+def loader_version() -> str:
+    """A short hash of the sources that decode an MCAP into a FuseInput (and define what it holds)."""
+    decode = [
+        ROOT / "fuse" / "load.py",
+        ROOT / "fuse" / "cache.py",
+        ROOT / "trajectory.py",
+        ROOT / "record" / "model.py",
+    ]
+    return source_hash([*decode, *sorted((ROOT / "io").glob("*.py"))], 10)
+
+
+def load_cached(path: Path, smart_vehicle: int, follower_vehicle: int) -> FuseInput:
+    """load_fuse_input, with the decoded arrays kept beside an MCAP of the toolkit's own cache (the default
+    scenario, converted bags): loading them takes ~0.02 s instead of ~0.25 s. A user's MCAP is read as is."""
+    path = Path(path)
+    try:
+        ours = path.resolve().parent == cache_dir().resolve()
+    except OSError:
+        ours = False
+    if not ours:
+        return load_fuse_input(path, smart_vehicle, follower_vehicle)
+    st = path.stat()
+    key = f"{st.st_size}-{st.st_mtime_ns}-v{smart_vehicle}-v{follower_vehicle}-{loader_version()}"
+    cached = path.with_name(f"{path.stem}.input-{key}.pickle")
+    if cached.is_file():
+        try:
+            with open(cached, "rb") as fh:
+                inp = pickle.load(fh)
+            if isinstance(inp, FuseInput):
+                return inp
+        except Exception:  # unreadable (truncated, older classes): decode the MCAP again below
+            pass
+    inp = load_fuse_input(path, smart_vehicle, follower_vehicle)
+    for old in path.parent.glob(f"{path.stem}.input-*.pickle"):  # one decoded copy per MCAP
+        old.unlink(missing_ok=True)
+    with atomic_output(cached, force=True) as tmp, open(tmp, "wb") as fh:
+        pickle.dump(inp, fh, protocol=pickle.HIGHEST_PROTOCOL)
+    return inp

@@ -1,0 +1,69 @@
+"""A fuse run's errors and metrics: error series against ground truth, the evaluator's metrics of the
+fused estimate and the baseline, and the counts of the perception simulator and the gates."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from toolkit import geometry as geo
+from toolkit.config import FuseConfig
+from toolkit.errors import ConfigError, InputError
+from toolkit.evaluate.api import evaluate
+from toolkit.fuse.nodes import NodeRun
+from toolkit.record.model import ErrorSeries
+from toolkit.sim.pairing import interpolate_poses
+from toolkit.trajectory import Trajectory
+
+ERROR_STREAMS = ("follower/noisy_raw", "follower/perceived", "follower/node1", "follower/node2", "follower/baseline")
+
+
+def error_series(name: str, est: Trajectory, truth: Trajectory) -> ErrorSeries:
+    """Translation and yaw error of `est` against `truth` interpolated at its stamps (inside truth's span)."""
+    valid, p, q = interpolate_poses(truth, est.t_ns)
+    d = est.p[valid] - p[valid]
+    yaw = geo.wrap_angle(est.yaw()[valid] - geo.yaw_from_quat(q[valid]))
+    return ErrorSeries(name, est.t_ns[valid], np.linalg.norm(d, axis=1), yaw)
+
+
+def evaluate_estimate(cfg: FuseConfig, truth: Trajectory, est: Trajectory) -> dict[str, float]:
+    """The evaluator's flat metrics (toolkit.evaluate) of one estimate against the ground truth."""
+    try:
+        ev = evaluate(
+            truth,
+            est,
+            max_diff_s=cfg.evaluate.max_diff_s,
+            interpolate=cfg.evaluate.interpolate,
+            align=cfg.evaluate.align,
+            distances_m=list(cfg.evaluate.distances_m),
+            relative=cfg.evaluate.relative and truth.path_length() > 1.0,  # a standing vehicle has no RE
+        )
+    except InputError as err:
+        if "align" in str(err) and cfg.evaluate.align != "none":
+            raise ConfigError(
+                f"evaluate.align = {cfg.evaluate.align}: {str(err).split(';')[0]} (the follower hardly moves in "
+                "this window); set evaluate.align=none or choose a longer input.duration_s"
+            ) from None
+        raise
+    return ev.flat()
+
+
+def count_metrics(
+    noisy: Trajectory, perc, perceived: Trajectory | None, node2: NodeRun, base: NodeRun
+) -> dict[str, float]:
+    """The counts of a run: raw poses, and with perception its candidates, rejections and gated poses."""
+    out = {"raw_count": float(len(noisy))}
+    if perc is None:
+        return out
+    out.update(
+        perception_candidates=float(perc.n_candidates),
+        perception_unpaired=float(perc.n_unpaired),
+        perception_out_of_range=float(perc.n_out_of_range),
+        perception_out_of_fov=float(perc.n_out_of_fov),
+        perception_outliers=float(perc.outlier.sum()),
+        perceived_count=float(len(perceived)),
+        perceived_fused=float(node2.fused.get("node2/perception", 0)),
+        perceived_gated=float(node2.rejected.get("node2/perception", 0)),
+        raw_gated=float(node2.rejected.get("node2/raw", 0)),
+        baseline_raw_gated=float(base.rejected.get("baseline/raw", 0)),
+    )
+    return out
