@@ -6,13 +6,16 @@ from __future__ import annotations
 import hashlib
 import os
 import pickle
+import sys
 import tempfile
 from pathlib import Path
 
 from toolkit.fuse.load import FuseInput, load_fuse_input
 from toolkit.fuse.progress import Progress, no_progress
 from toolkit.io.atomic import atomic_output
+from toolkit.record.model import GpsTrack
 from toolkit.sources import ROOT, source_hash
+from toolkit.trajectory import Trajectory
 
 
 def cache_dir() -> Path:
@@ -66,13 +69,9 @@ def converted_bags_mcap(bags: list[Path], progress: Progress = no_progress) -> P
 
 def loader_version() -> str:
     """A short hash of the sources that decode an MCAP into a FuseInput (and define what it holds)."""
-    decode = [
-        ROOT / "fuse" / "load.py",
-        ROOT / "fuse" / "cache.py",
-        ROOT / "trajectory.py",
-        ROOT / "record" / "model.py",
-    ]
-    return source_hash([*decode, *sorted((ROOT / "io").glob("*.py"))], 10)
+    defining = (FuseInput, Trajectory, GpsTrack)  # found by module: the hash follows a moved file
+    decode = [Path(sys.modules[obj.__module__].__file__).resolve() for obj in defining] + [Path(__file__).resolve()]
+    return source_hash([*dict.fromkeys(decode), *sorted((ROOT / "io").glob("*.py"))], 10)
 
 
 def load_cached(path: Path, smart_vehicle: int, follower_vehicle: int) -> FuseInput:
