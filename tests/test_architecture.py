@@ -11,7 +11,7 @@ Layers, lowest first (a module may import from its own layer and any lower one):
     L6  toolkit.filter                         the EKF alone
     L7  toolkit.evaluate                       rpg-style evaluation
     L8  toolkit.record                         writers of results: .rrd, MCAP
-    L9  toolkit.config, toolkit.fuse, toolkit.pipeline, toolkit.localize, toolkit.info   applications
+    L9  toolkit.config, toolkit.fuse, toolkit.localize, toolkit.info   applications
     L10 toolkit.sweep
     L11 toolkit.cli, toolkit.__main__
 
@@ -51,7 +51,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("filter", ("toolkit.filter",)),
     ("evaluate", ("toolkit.evaluate",)),
     ("record", ("toolkit.record",)),
-    ("app", ("toolkit.config", "toolkit.fuse", "toolkit.pipeline", "toolkit.localize", "toolkit.info")),
+    ("app", ("toolkit.config", "toolkit.fuse", "toolkit.localize", "toolkit.info")),
     ("sweep", ("toolkit.sweep",)),
     ("cli", ("toolkit.cli", "toolkit.__main__")),
 )
