@@ -73,16 +73,20 @@ def file_digest(path: Path) -> str:
 
 
 # --- MCAP --------------------------------------------------------------------------------------------------
-_OFFSET_RECORDS = {"ChunkIndex", "MetadataIndex", "AttachmentIndex", "SummaryOffset", "Footer", "DataEnd"}
+# file positions in summary records (they move when a metadata value before them changes length)
+_POSITIONS = {
+    "ChunkIndex": {"chunk_start_offset", "message_index_offsets", "message_index_length"},
+    "MetadataIndex": {"offset", "length"},
+    "AttachmentIndex": {"offset", "length"},
+    "SummaryOffset": {"group_start"},
+    "Footer": {"summary_start", "summary_offset_start", "summary_crc"},
+    "DataEnd": {"data_section_crc"},
+}
 
 
 def _mcap_fields(record: Any) -> dict[str, Any]:
     name = type(record).__name__
-    fields = dict(vars(record))
-    if name in _OFFSET_RECORDS:
-        fields = {k: v for k, v in fields.items() if "offset" not in k and "length" not in k and "crc" not in k}
-        if name == "ChunkIndex":
-            fields.pop("message_index_offsets", None)
+    fields = {k: v for k, v in vars(record).items() if k not in _POSITIONS.get(name, ())}
     if name == "Metadata":
         fields["metadata"] = {k: ("<t>" if k.startswith("timing_s.") else v) for k, v in record.metadata.items()}
     return fields
