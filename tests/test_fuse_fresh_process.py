@@ -49,10 +49,17 @@ def test_both_recordings_complete_from_a_fresh_process(mcap, tmp_path):
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["run.config.toml", "run.mcap", "run.rrd"]
 
 
+@pytest.mark.skipif((os.cpu_count() or 1) < 2 or not hasattr(os, "fork"), reason="the forked writer needs 2 cores")
 def test_a_failing_recording_removes_its_sibling(mcap, tmp_path):
-    (tmp_path / "blocker").write_text("a file where the .rrd's folder should be")
-    r = _fuse(str(mcap), "--record", "blocker/run.rrd", "--mcap", "run.mcap", cwd=tmp_path)
+    # the .rrd's folder is a dangling symlink: it passes the CLI's folder check (nothing exists there, and
+    # its first existing ancestor is a folder), so the run goes through to write_outputs, whose forked .rrd
+    # writer then fails creating the folder (even as root) while this process writes the MCAP, complete
+    (tmp_path / "dangling").symlink_to(tmp_path / "nowhere")
+    r = _fuse(str(mcap), "--record", "dangling/run.rrd", "--mcap", "run.mcap", cwd=tmp_path)
     assert r.returncode == 2
-    assert r.stderr.startswith("error: ") and r.stderr.count("\n") == 1, r.stderr
-    assert not (tmp_path / "run.mcap").exists()
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["blocker"]
+    # the error is the .rrd writer's (write_rrd wraps the OS error), not one of the CLI's pre-checks
+    assert r.stderr == "error: cannot write dangling/run.rrd: File exists\n", r.stderr
+    assert "fuse:" not in r.stdout  # no summary: the run failed
+    assert not (tmp_path / "run.mcap").exists()  # the MCAP was written, then removed with its failed sibling
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["dangling"]
+    assert not (tmp_path / "nowhere").exists()

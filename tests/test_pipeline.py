@@ -13,10 +13,9 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from toolkit import geometry as geo
 from toolkit.cli import app
 from toolkit.config import config_to_dict, load_config
-from toolkit.errors import ConfigError, InputError
+from toolkit.errors import ConfigError, InputError, ToolkitError
 from toolkit.pipeline import prepare_input, run_fuse
 from toolkit.record.mcap_out import flat_config, write_fuse_mcap
 from toolkit.sim.pairing import interpolate_poses
@@ -113,20 +112,50 @@ def test_streams_frames_and_diagnostics(inp, result):
     assert {"load", "raw_noise", "perception", "node1", "node2", "baseline", "filter"} <= set(result.timings_s)
 
 
+def _se3(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) homogeneous transforms from positions and x-y-z-w quaternions, built with scipy."""
+    from scipy.spatial.transform import Rotation
+
+    m = np.tile(np.eye(4), (len(p), 1, 1))
+    m[:, :3, :3] = Rotation.from_quat(q).as_matrix()
+    m[:, :3, 3] = p
+    return m
+
+
 def test_map_to_odom_chains_node1_into_node2(result):
+    """The /tf series against an independent construction: 4x4 matrices from scipy, node 1 interpolated
+    with np.interp and scipy's Slerp (not the toolkit's geometry or interpolation)."""
+    from scipy.spatial.transform import Rotation, Slerp
+
     from toolkit.record.mcap_out import tf_series
 
     tfs = {(a, b): (t, p, q) for a, b, t, p, q in tf_series(result)}
     t_mo, p_mo, q_mo = tfs[("map", "odom")]
     t_ob, p_ob, q_ob = tfs[("odom", "base_link")]
+    n1 = result.streams["follower/node1"]
     n2 = result.streams["follower/node2"]
-    # at node 2's stamps: map_T_odom * odom_T_base (node 1, interpolated) = map_T_base (node 2)
-    from toolkit.trajectory import Trajectory
-
-    ok, p1, q1 = interpolate_poses(Trajectory(t_ob, p_ob, q_ob), t_mo)
-    p, _q = geo.compose(p_mo, q_mo, p1, q1)
-    rows = np.searchsorted(n2.t_ns, t_mo)
-    np.testing.assert_allclose(p[ok], n2.p[rows][ok], atol=1e-6)
+    # odom -> base_link: node 1's world-frame estimate taken back through the static map -> odom transform
+    m_wl = _se3(np.reshape(n1.meta["map_to_odom_p"], (1, 3)), np.reshape(n1.meta["map_to_odom_q"], (1, 4)))[0]
+    m_ob = np.linalg.inv(m_wl) @ _se3(n1.p, n1.q)
+    np.testing.assert_array_equal(t_ob, n1.t_ns)
+    np.testing.assert_allclose(_se3(p_ob, q_ob), m_ob, atol=1e-9)
+    # map -> odom at node 2's stamps inside node 1's span: map_T_base (node 2) * odom_T_base (node 1)^-1
+    inside = (n2.t_ns >= n1.t_ns[0]) & (n2.t_ns <= n1.t_ns[-1])
+    assert inside.sum() > 0.9 * len(n2)
+    np.testing.assert_array_equal(t_mo, n2.t_ns[inside])
+    t = n2.t_ns[inside]
+    tf_, ts = t.astype(np.float64), n1.t_ns.astype(np.float64)
+    m1 = np.tile(np.eye(4), (len(t), 1, 1))
+    m1[:, :3, :3] = Slerp(ts, Rotation.from_matrix(m_ob[:, :3, :3]))(tf_).as_matrix()
+    m1[:, :3, 3] = np.stack([np.interp(tf_, ts, m_ob[:, k, 3]) for k in range(3)], axis=1)
+    expected = _se3(n2.p[inside], n2.q[inside]) @ np.linalg.inv(m1)
+    got = _se3(p_mo, q_mo)
+    np.testing.assert_allclose(got[:, :3, 3], expected[:, :3, 3], atol=1e-6)
+    np.testing.assert_allclose(got[:, :3, :3], expected[:, :3, :3], atol=1e-7)  # slerp variants: ~1e-8 apart
+    # and the chain closes: map_T_odom * odom_T_base = node 2's map_T_base
+    np.testing.assert_allclose((got @ m1)[:, :3, 3], n2.p[inside], atol=1e-6)
+    # a moving map -> odom (not a constant): node 2 corrects node 1's drift
+    assert np.ptp(p_mo, axis=0).max() > 0.01
 
 
 def test_decimation_determinism_and_modes(inp, result):
@@ -564,7 +593,7 @@ def test_a_failed_recording_leaves_no_output(scenario, tmp_path):
         run_fuse(inp, load_config(None, ["input.duration_s=5"]))  # still standing: nothing to align on
     cfg = load_config(None, ["input.duration_s=5", "evaluate.align=none"])
     res = run_fuse(inp, cfg)
-    with pytest.raises(Exception):  # noqa: B017 - whatever the rrd writer raises for an impossible path
+    with pytest.raises(ToolkitError, match=r"cannot write .*not_a_dir/r\.rrd: "):  # write_rrd wraps the OS error
         write_outputs(res, cfg, rrd=blocker / "r.rrd", mcap=out / "r.mcap")
     assert not out.exists() or not any(out.iterdir())
 
