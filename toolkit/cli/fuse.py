@@ -70,6 +70,7 @@ def command(
     t_start = time.perf_counter()
     from toolkit.config import load_config, set_dotted
     from toolkit.errors import ConfigError
+    from toolkit.filter.warmth import compile_notice
     from toolkit.io.atomic import check_writable
     from toolkit.pipeline import config_path_for, prepare_input, run_fuse, write_outputs
 
@@ -95,6 +96,9 @@ def command(
     progress = _StageProgress(is_terminal())
     try:
         inp = prepare_input(list(inputs) if inputs else None, cfg, progress)
+        progress.done()  # the notice gets a line of its own
+        if notice := compile_notice():  # a first run compiles the EKF kernels (numba), then they are cached
+            typer.echo(notice, err=True)
         result = run_fuse(inp, cfg, progress)
         written = write_outputs(result, cfg, rrd=record, mcap=mcap, force=force, progress=progress)
     finally:

@@ -465,7 +465,7 @@ def _invert_inplace(M: np.ndarray, ps: int, pi: int, n: int) -> bool:
     return True
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _correct16(
     x: np.ndarray,
     P: np.ndarray,
@@ -812,6 +812,16 @@ def run_ops_flat(
     n_pub = 0
     for o in range(op_code.shape[0]):
         code = op_code[o]
+        # one predict call site for both operations (each inlined copy of _predict16 costs compile time):
+        # a measurement predicts to its stamp when newer than the last one, OP_PREDICT_TO to its time
+        step = np.int64(0)
+        if initialized:
+            if code == OP_PROCESS:
+                step = max(t_ns[op_arg[o]] - last_t, 0)
+            elif code == OP_PREDICT_TO:
+                step = op_t[o] - last_t
+        if step != 0:
+            _predict16(x, P, step * NS, dynamic_q, mats, imats, xt, ros_jacobian, A, J)
         if code == OP_PROCESS:
             m = op_arg[o]
             sid = stream_all[m]
@@ -820,10 +830,11 @@ def run_ops_flat(
             fl = flags_all[r]
             for i in range(n):
                 z[i] = z_all[r, i]
-            if not initialized:
+            if fl != 0:
                 _adjust(z, x, fl, lever_s, sid, gravity)
-                if two_d:
-                    _two_d(z)
+            if two_d:
+                _two_d(z)
+            if not initialized:
                 off = off_s[sid]
                 for i in range(n):
                     if mask_all[r, i] and np.isfinite(z[i]):
@@ -840,26 +851,16 @@ def run_ops_flat(
                 for i in range(n):
                     d_innov[m, i] = np.nan
             else:
-                delta = tm - last_t
-                if delta > 0:
-                    _predict16(x, P, delta * NS, dynamic_q, mats, imats, xt, ros_jacobian, A, J)
-                if fl != 0:
-                    _adjust(z, x, fl, lever_s, sid, gravity)
-                if two_d:
-                    _two_d(z)
                 st, d2 = _correct16(
                     x, P, z, mask_all, cov_all, r, cov_row[m], off_s[sid], dex_s, sid, thresh_s[sid], mats, imats,
                     inn, d_innov, m,
                 )  # fmt: skip
                 d_status[m] = st
                 d_nis[m] = d2
-                if delta >= 0:
+                if tm >= last_t:
                     last_t = tm
         elif code == OP_PREDICT_TO:
             if initialized:
-                dt = op_t[o] - last_t
-                if dt != 0:
-                    _predict16(x, P, dt * NS, dynamic_q, mats, imats, xt, ros_jacobian, A, J)
                 last_t = op_t[o]
         elif code == OP_SAVE:
             s = op_arg[o] % ns

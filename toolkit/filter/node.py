@@ -106,9 +106,10 @@ def _grow(code, arg, tt):
     c2 = np.empty(n, np.int8)
     a2 = np.empty(n, np.int64)
     t2 = np.empty(n, np.int64)
-    c2[: code.shape[0]] = code
-    a2[: code.shape[0]] = arg
-    t2[: code.shape[0]] = tt
+    for i in range(code.shape[0]):  # element loops: a slice assignment compiles numba's shape-error formatting (~2 s)
+        c2[i] = code[i]
+        a2[i] = arg[i]
+        t2[i] = tt[i]
     return c2, a2, t2
 
 
@@ -139,7 +140,7 @@ def _timer_schedule(
     ht = np.empty(n + 1, np.int64)
     hs = np.empty(n + 1, np.int64)
     hi = np.empty(n + 1, np.int64)
-    hsize = 0
+    hsize = np.int64(0)  # not a literal 0: _heap_push would compile a second specialization for it
     # state history: contiguous ids in a deque [s_lo, s_hi); parallel ring of times
     ring = n + 2
     st_t = np.empty(ring, np.int64)
