@@ -465,7 +465,9 @@ def _invert_inplace(M: np.ndarray, ps: int, pi: int, n: int) -> bool:
     return True
 
 
-@njit(cache=True, nogil=True)
+# inlined into run_ops_flat: compiled as a function of its own it would save ~4 s of the first compile, but the
+# call (its ~100 exploded array arguments) costs ~4 % of the filter's speed
+@njit(cache=True, nogil=True, inline="always")
 def _correct16(
     x: np.ndarray,
     P: np.ndarray,

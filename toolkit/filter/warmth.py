@@ -13,7 +13,7 @@ from typing import Any
 # the kernels a fuse run calls from Python, with what compiling each costs on a 2-core x86-64 machine
 # (CPU s, benchmarks/bench_compile.py; callees compiled with them are included)
 KERNEL_COMPILE_S: dict[str, float] = {
-    "toolkit.filter.kernel.run_ops_flat": 11.0,
+    "toolkit.filter.kernel.run_ops_flat": 15.0,
     "toolkit.filter.node._timer_schedule": 3.4,
     "toolkit.filter.kernel.columns_used": 0.2,
     "toolkit.filter.kernel._all_rows_equal": 0.1,
