@@ -48,6 +48,13 @@ RL_PROCESS_NOISE_DIAG: tuple[float, ...] = (
 )  # fmt: skip
 RL_INITIAL_COV_DIAG: tuple[float, ...] = (1e-9,) * 15
 
+# Physical bounds of values that have them: a recording longer than ~11 days, a distance beyond
+# 1000 km or a (co)variance beyond 1e6 (a std of 1 km, or 1000 rad) is a typo, and beyond these the
+# nanosecond clock (int64) or the EKF's arithmetic overflows.
+MAX_SPAN_S = 1e6
+MAX_DISTANCE_M = 1e6
+MAX_COVARIANCE = 1e6
+
 _T, _F = True, False
 # x, y, z, roll, pitch, yaw of a pose; the rest (rates, accelerations) never measured by a pose.
 POSE6_CONFIG: tuple[bool, ...] = (_T, _T, _T, _T, _T, _T, _F, _F, _F, _F, _F, _F, _F, _F, _F)
@@ -70,8 +77,8 @@ class InputConfig:
 
     smart_vehicle: int = _f(1, "vehicle number of the smart lead vehicle (topics /v<N>/...)", 1)
     follower_vehicle: int = _f(2, "vehicle number of the ADAS follower", 1)
-    start_s: float = _f(0.0, "skip this many seconds after the start of both vehicles' overlap", 0.0)
-    duration_s: float = _f(0.0, "use this many seconds of the overlap (0: all of it)", 0.0)
+    start_s: float = _f(0.0, "skip this many seconds after the start of both vehicles' overlap", 0.0, MAX_SPAN_S)
+    duration_s: float = _f(0.0, "use this many seconds of the overlap (0: all of it)", 0.0, MAX_SPAN_S)
     scenario_duration_s: float = _f(300.0, "length of the embedded default scenario (no INPUT)", 1.0, 7200.0)
     scenario_seed: int = _f(0, "seed of the embedded default scenario's generator", 0)
 
@@ -85,11 +92,11 @@ class RawNoiseConfig:
     covariance: Literal["known", "fixed"] = _f(
         "known", "message covariance: 'known' = from the added noise (plus the floors), 'fixed' = the fixed_* values"
     )
-    floor_sigma_m: float = _f(0.2, "position std of /pose_raw itself, added in quadrature (m)", 0.0)
-    floor_sigma_deg: float = _f(0.2, "orientation std of /pose_raw itself, added in quadrature (deg)", 0.0)
-    z_sigma_m: float = _f(1.0, "z std in the message covariance (m); raw z is not perturbed", 0.0)
-    fixed_sigma_m: float = _f(1.0, "x, y std when covariance = 'fixed' (m)", 0.0)
-    fixed_sigma_deg: float = _f(1.0, "roll, pitch, yaw std when covariance = 'fixed' (deg)", 0.0)
+    floor_sigma_m: float = _f(0.2, "position std of /pose_raw itself, added in quadrature (m)", 0.0, 1000.0)
+    floor_sigma_deg: float = _f(0.2, "orientation std of /pose_raw itself, added in quadrature (deg)", 0.0, 180.0)
+    z_sigma_m: float = _f(1.0, "z std in the message covariance (m); raw z is not perturbed", 0.0, 1000.0)
+    fixed_sigma_m: float = _f(1.0, "x, y std when covariance = 'fixed' (m)", 0.0, 1000.0)
+    fixed_sigma_deg: float = _f(1.0, "roll, pitch, yaw std when covariance = 'fixed' (deg)", 0.0, 180.0)
 
 
 @dataclass(frozen=True)
@@ -99,17 +106,21 @@ class PerceptionConfig:
     enabled: bool = _f(True, "simulate perception (false: node 2 equals the baseline)")
     sigma_m: float = _f(0.3, "std of the noise on x and y of the relative pose (m)", 0.0, 1000.0)
     gamma_deg: float = _f(10.0, "std of the yaw rotation of the relative pose (deg)", 0.0, 180.0)
-    max_dt_s: float = _f(0.1, "produce a perceived pose only where both vehicles have poses closer than this (s)", 0.0)
+    max_dt_s: float = _f(
+        0.1, "produce a perceived pose only where both vehicles have poses closer than this (s)", 0.0, MAX_SPAN_S
+    )
     interpolate: bool = _f(False, "pair by interpolating the smart vehicle's pose instead of nearest neighbour")
     smart_pose: Literal["ground_truth", "raw"] = _f(
         "ground_truth", "smart vehicle's world pose used to compose back: its ground truth or its own /pose_raw"
     )
     max_range_m: float = _f(math.inf, "no detection beyond this distance between the vehicles (m)", 0.0)
     fov_deg: float = _f(360.0, "field of view of the follower's camera, centred on its heading (deg)", 0.0, 360.0)
-    floor_sigma_m: float = _f(0.05, "position std added in quadrature in the message covariance (m)", 0.0)
-    floor_sigma_deg: float = _f(0.1, "yaw std added in quadrature in the message covariance (deg)", 0.0)
+    floor_sigma_m: float = _f(0.05, "position std added in quadrature in the message covariance (m)", 0.0, 1000.0)
+    floor_sigma_deg: float = _f(0.1, "yaw std added in quadrature in the message covariance (deg)", 0.0, 180.0)
     outlier_fraction: float = _f(0.0, "fraction of perceived poses replaced by gross outliers", 0.0, 1.0)
-    outlier_offset_m: float = _f(10.0, "distance of an outlier from the true pose, random direction (m)", 0.0)
+    outlier_offset_m: float = _f(
+        10.0, "distance of an outlier from the true pose, random direction (m)", 0.0, MAX_DISTANCE_M
+    )
 
 
 @dataclass(frozen=True)
@@ -130,7 +141,7 @@ class _EkfNodeConfig:
     """What both EKF nodes take (robot_localization parameter names); their sensors are in the subclasses."""
 
     frequency: float = _f(30.0, "timer rate (Hz): queued measurements fused, a state published per tick", 0.1, 1e4)
-    sensor_timeout: float = _f(0.0, "predict without measurements after this long (s); 0: 1/frequency", 0.0)
+    sensor_timeout: float = _f(0.0, "predict without measurements after this long (s); 0: 1/frequency", 0.0, MAX_SPAN_S)
     two_d_mode: bool = _f(False, "planar mode: z, roll, pitch and their rates held at 0")
     mode: Literal["timer", "per_message"] = _f(
         "timer", "'timer': robot_localization's node (batches per tick); 'per_message': predict+correct per message"
@@ -179,10 +190,15 @@ class EvaluateConfig:
         "posyaw",
         "alignment before the metrics, as rpg_trajectory_evaluation (the paper's evaluation); none: map-frame error",
     )
-    max_diff_s: float = _f(0.01, "largest stamp difference when associating estimate and ground truth (s)", 0.0)
+    max_diff_s: float = _f(
+        0.01, "largest stamp difference when associating estimate and ground truth (s)", 0.0, MAX_SPAN_S
+    )
     interpolate: bool = _f(True, "associate by interpolating the ground truth at the estimate's stamps")
     distances_m: tuple[float, ...] = _f(
-        (10.0, 50.0, 100.0), "sub-trajectory lengths of the relative errors (m); metric names re_<len>m_...", 0.0
+        (10.0, 50.0, 100.0),
+        "sub-trajectory lengths of the relative errors (m); metric names re_<len>m_...",
+        0.0,
+        MAX_DISTANCE_M,
     )
     relative: bool = _f(True, "compute relative errors (rpg RE) besides the absolute trajectory error")
 
@@ -247,7 +263,9 @@ def _coerce(key: str, hint: Any, value: Any, meta: dict) -> Any:
         (elem, _ellipsis) = typing.get_args(hint)
         if not isinstance(value, list | tuple):
             raise ConfigError(f"{key}: expected a list, got {value!r}")
-        items = tuple(_coerce(f"{key}[{i}]", elem, v, {"lo": meta.get("lo")}) for i, v in enumerate(value))
+        items = tuple(
+            _coerce(f"{key}[{i}]", elem, v, {"lo": meta.get("lo"), "hi": meta.get("hi")}) for i, v in enumerate(value)
+        )
         if elem is bool and len(items) != 15:
             raise ConfigError(f"{key}: expected 15 booleans (robot_localization's update vector), got {len(items)}")
         if meta.get("kind") == "cov":
@@ -255,6 +273,12 @@ def _coerce(key: str, hint: Any, value: Any, meta: dict) -> Any:
                 raise ConfigError(f"{key}: expected 15 (diagonal) or 225 (full 15x15) numbers, got {len(items)}")
             if any(v < 0 for v in items[:: (16 if len(items) == 225 else 1)]):
                 raise ConfigError(f"{key}: diagonal values must be >= 0")
+            big = next((v for v in items if not abs(v) <= MAX_COVARIANCE), None)
+            if big is not None:
+                raise ConfigError(
+                    f"{key}: {big!r} is out of range (entries must lie within +-{MAX_COVARIANCE:g}: a std of "
+                    f"{math.sqrt(MAX_COVARIANCE):g} m or rad)"
+                )
         if meta.get("nonempty") and not items:
             raise ConfigError(f"{key}: give at least one value")
         return items
@@ -371,6 +395,10 @@ def load_toml(path: Path) -> dict:
             return tomllib.load(fh)
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{path}: not valid TOML ({err})") from None
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {err.start}); a recipe is a TOML file") from None
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot read ({err.strerror})") from None
 
 
 def _deep_merge(base: dict, top: dict) -> dict:

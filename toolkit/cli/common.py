@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import functools
 import os
 import sys
@@ -41,10 +42,42 @@ def user_errors(fn: F) -> F:
             return fn(*args, **kwargs)
         except ToolkitError as err:
             raise fail(str(err)) from None
+        except OSError as err:
+            message = os_error_message(err)
+            if message is None:
+                raise
+            raise fail(message) from None
         except KeyboardInterrupt:
             raise fail("interrupted", 130) from None
 
     return wrapper  # type: ignore[return-value]
+
+
+# errors of the file system, not of the toolkit: said on one line with what to do
+_OS_HINTS = {
+    errno.ENOSPC: "free some space or write elsewhere",
+    errno.EDQUOT: "free some space or write elsewhere",
+    errno.EFBIG: "the file system (or a file-size limit) refuses a file this large; write elsewhere",
+    errno.EACCES: "check the permissions, or write elsewhere",
+    errno.EPERM: "check the permissions, or write elsewhere",
+    errno.EROFS: "write elsewhere",
+    errno.ENOENT: "check that the folder exists",
+    errno.ENOTDIR: "a part of the path is a file, not a folder",
+    errno.EISDIR: "give a file name, not a folder",
+    errno.EEXIST: "remove it or use --force",
+    errno.ENAMETOOLONG: "use a shorter name",
+}
+
+
+def os_error_message(err: OSError) -> str | None:
+    """One line for a file-system error (disk full, file too large, permission, missing folder), or None
+    for an error that is not one of these (a bug: let its traceback show)."""
+    hint = _OS_HINTS.get(err.errno) if isinstance(err.errno, int) else None
+    if hint is None:
+        return None
+    what = err.strerror or os.strerror(err.errno)
+    where = f"{err.filename}: " if err.filename is not None else "writing an output: "
+    return f"{where}{what.lower() if what else 'cannot write'}; {hint}"
 
 
 def is_terminal() -> bool:

@@ -49,6 +49,8 @@ FLAG_ACC_CENTRIPETAL = 4  # acceleration -= omega x (omega x r)
 
 PI = np.pi
 TAU = 2.0 * np.pi
+# clamp_rotation's loop runs at most ~8 steps; larger angles take the exact remainder first
+WRAP_LOOP_MAX_RAD = 16.0 * np.pi
 NS = 1e-9
 
 
@@ -78,7 +80,13 @@ JAC_PATTERN = _jacobian_pattern()  # row i: count, then the columns
 
 @njit(cache=True, inline="always")
 def clamp_rotation(a: float) -> float:
-    """Wrap an angle into [-pi, pi] the way robot_localization's clampRotation does."""
+    """Wrap an angle into [-pi, pi] the way robot_localization's clampRotation does.
+
+    Bounded whatever the input: beyond WRAP_LOOP_MAX_RAD the exact remainder np.fmod(a, TAU) comes
+    first (the repeated subtraction alone would take |a| / 2 pi steps, and never end for inf; inf
+    gives nan); below it the result is the repeated subtraction's, bit for bit."""
+    if a > WRAP_LOOP_MAX_RAD or a < -WRAP_LOOP_MAX_RAD:
+        a = np.fmod(a, TAU)
     while a > PI:
         a -= TAU
     while a < -PI:
@@ -533,10 +541,7 @@ def _correct16(
         ia = imats[IM_IDX, 0, a]
         v = z[ia] - x[ia]
         if ia == ROLL or ia == PITCH or ia == YAW:
-            while v < -PI:
-                v += TAU
-            while v > PI:
-                v -= TAU
+            v = clamp_rotation(v)
         inn[a] = v
         innov_out[m, ia] = v
     # squared Mahalanobis distance

@@ -117,6 +117,19 @@ def _checked(traj: Trajectory, src: str) -> Trajectory:
 # --------------------------------------------------------------------------- TUM text
 
 
+# the int64 nanosecond clock ends in 2262: larger seconds (or nanoseconds beyond int64) are refused
+MAX_STAMP_S = 9_223_372_035
+_INT64_MAX_TEXT = str(np.iinfo(np.int64).max)
+
+
+class _StampOutOfRange(ValueError):
+    """A stamp beyond the int64 nanosecond clock, at data line `index`."""
+
+    def __init__(self, index: int, token: str) -> None:
+        super().__init__(token)
+        self.index, self.token = index, token
+
+
 def _stamp_ns(tok: str) -> int:
     """Exact seconds-text to int64 ns (no float rounding for the common `123.456789` form)."""
     neg = tok.startswith("-")
@@ -127,11 +140,16 @@ def _stamp_ns(tok: str) -> int:
             ns = int(whole or "0") * 1_000_000_000 + int((frac + "000000000")[:9])
             if len(frac) > 9 and frac[9] >= "5":
                 ns += 1
+            if ns > MAX_STAMP_S * 1_000_000_000:
+                raise _StampOutOfRange(-1, tok)
             return -ns if neg else ns
     d = Decimal(tok)  # exponent forms; raises InvalidOperation on junk
     if not d.is_finite():
         raise ValueError(tok)
-    return int((d * 1_000_000_000).to_integral_value())
+    ns = int((d * 1_000_000_000).to_integral_value())
+    if abs(ns) > MAX_STAMP_S * 1_000_000_000:
+        raise _StampOutOfRange(-1, tok)
+    return ns
 
 
 def _data_lines(text: str) -> list[tuple[int, str]]:
@@ -174,12 +192,35 @@ def _stamps_ns_text(tokens: np.ndarray) -> np.ndarray:
     plain &= np.strings.str_len(frac) <= 9
     out = np.empty(len(tokens), dtype=np.int64)
     if plain.any():
+        big = np.flatnonzero(plain & (np.strings.str_len(np.strings.lstrip(whole, "0")) > 10))
+        big = big if len(big) else np.flatnonzero(plain)[whole[plain].astype(np.float64) > MAX_STAMP_S]
+        if len(big):
+            raise _StampOutOfRange(int(big[0]), str(tokens[big[0]]))
         w = whole[plain].astype(np.int64)
         f = np.strings.ljust(frac[plain], 9, "0").astype(np.int64)
         out[plain] = w * 1_000_000_000 + f
     for i in np.flatnonzero(~plain):
-        out[i] = _stamp_ns(str(tokens[i]))  # exponents, signs, > 9 decimals; raises on junk
+        try:
+            out[i] = _stamp_ns(str(tokens[i]))  # exponents, signs, > 9 decimals; raises on junk
+        except _StampOutOfRange:
+            raise _StampOutOfRange(int(i), str(tokens[i])) from None
     return out
+
+
+def _stamps_ns(tokens: np.ndarray) -> tuple[np.ndarray, bool]:
+    """(int64 ns, True when read as nanoseconds) of a TUM file's stamp column.
+
+    Stamps are seconds (TUM); a column of plain integers of which one is beyond the seconds range
+    (MAX_STAMP_S, year 2262) can only be nanoseconds and is read as such."""
+    if len(tokens) and np.strings.isdigit(tokens).all():
+        digits = np.strings.lstrip(tokens, "0")
+        n_digits = np.strings.str_len(digits)
+        if (n_digits > 10).any() or (tokens.astype(np.float64) > MAX_STAMP_S).any():
+            over = np.flatnonzero((n_digits > 19) | ((n_digits == 19) & (digits > _INT64_MAX_TEXT)))
+            if len(over):
+                raise _StampOutOfRange(int(over[0]), str(tokens[over[0]]))
+            return tokens.astype(np.int64), True
+    return _stamps_ns_text(tokens), False
 
 
 def read_tum(path: str | os.PathLike[str]) -> Trajectory:
@@ -205,14 +246,23 @@ def read_tum(path: str | os.PathLike[str]) -> Trajectory:
             stamps = np.loadtxt(io.StringIO(text), comments=("#", "%"), usecols=[0], dtype=str, ndmin=1)
         if vals.shape[0] == 0 or vals.shape[1] != 8:
             raise ValueError("shape")
-        t = _stamps_ns_text(stamps)
+        t, as_ns = _stamps_ns(stamps)
+    except _StampOutOfRange as err:
+        k = _data_lines(text)[err.index][0]
+        raise InputError(
+            f"{p}:{k}: timestamp {err.token!r} is beyond the int64 nanosecond clock (year 2262); give seconds "
+            "(TUM) or integer nanoseconds on every line"
+        ) from None
     except (ValueError, InvalidOperation, OverflowError):
         raise _diagnose(p, text) from None
     bad = ~np.isfinite(vals).all(axis=1)
     if bad.any():
         k = _data_lines(text)[int(np.flatnonzero(bad)[0])][0]
         raise InputError(f"{p}:{k}: non-finite value ({int(bad.sum())} such lines)")
-    return Trajectory(t, vals[:, 1:4], vals[:, 4:8], meta={"tum_text": text})
+    meta: dict = {"tum_text": text}
+    if as_ns:
+        meta["warnings"] = [f"{p}: integer stamps beyond the seconds range; read them as nanoseconds"]
+    return Trajectory(t, vals[:, 1:4], vals[:, 4:8], meta=meta)
 
 
 def write_tum(traj: Trajectory, path: str | os.PathLike[str], *, force: bool = True) -> Path:

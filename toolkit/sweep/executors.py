@@ -22,6 +22,7 @@ import multiprocessing
 import multiprocessing.forkserver
 import os
 import pickle
+import re
 import sys
 import tempfile
 import threading
@@ -98,6 +99,27 @@ def check_options(executor: str, workers: int | None, scheduler: str | None) -> 
         raise ExecutorError(f"--workers must be at least 1, got {workers}")
     if scheduler and executor != "dask":
         raise ExecutorError("--scheduler needs --executor dask")
+    if scheduler:
+        check_scheduler_address(scheduler)
+
+
+_ADDRESS = re.compile(
+    r"^(?:(?P<scheme>[a-z][a-z0-9+]*)://)?(?P<host>\[[0-9a-fA-F:.]+\]|[A-Za-z0-9_.-]+)(?::(?P<port>\d+))?$"
+)
+
+
+def check_scheduler_address(address: str) -> None:
+    """ExecutorError unless `address` reads as a Dask address ([scheme://]host[:port]), before any connection:
+    a malformed one would otherwise cost distributed's whole connect timeout and a traceback from its client."""
+    m = _ADDRESS.match(address.strip())
+    if m is None or (m["port"] is not None and not 0 < int(m["port"]) < 65536):
+        raise ExecutorError(
+            f"--scheduler {address!r} is not a Dask scheduler address; give [tcp://]host:port, e.g. tcp://10.0.0.5:8786"
+        )
+    if m["scheme"] not in (None, "tcp", "tls", "ws", "wss", "ucx", "inproc"):
+        raise ExecutorError(
+            f"--scheduler {address!r}: unknown protocol {m['scheme']!r}; use tcp://, tls://, ws://, wss:// or ucx://"
+        )
 
 
 class Session:
