@@ -140,8 +140,10 @@ def test_map_to_odom_chains_node1_into_node2(result):
     t_ob, p_ob, q_ob = tfs[("odom", "base_link")]
     n1 = result.streams["follower/node1"]
     n2 = result.streams["follower/node2"]
-    # odom -> base_link: node 1's world-frame estimate taken back through the static map -> odom transform
-    m_wl = _se3(np.reshape(n1.meta["map_to_odom_p"], (1, 3)), np.reshape(n1.meta["map_to_odom_q"], (1, 4)))[0]
+    # odom -> base_link: node 1's world-frame estimate taken back through the static map -> odom transform,
+    # which is the follower's true start pose (the paper: the map and the start are known)
+    gt = result.streams["follower/ground_truth"]
+    m_wl = _se3(gt.p[:1], gt.q[:1])[0]
     m_ob = np.linalg.inv(m_wl) @ _se3(n1.p, n1.q)
     np.testing.assert_array_equal(t_ob, n1.t_ns)
     np.testing.assert_allclose(_se3(p_ob, q_ob), m_ob, atol=1e-9)
