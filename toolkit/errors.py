@@ -17,3 +17,12 @@ class ConfigError(ToolkitError):
 
 class OutputExistsError(ToolkitError):
     """An output file exists and overwriting was not asked for."""
+
+
+class MissingTopicError(InputError):
+    """An input lacks topics that are needed; `missing` names them, `present` maps every topic there to its type."""
+
+    def __init__(self, message: str, missing: tuple[str, ...], present: dict[str, str]) -> None:
+        super().__init__(message)
+        self.missing = tuple(missing)
+        self.present = dict(present)
