@@ -225,7 +225,7 @@ PARAMS = """ekf_filter_node:
 
 
 def bench_localize(seconds: float, repeat: int = 3) -> None:
-    from toolkit.filter.localize import localize
+    from toolkit.localize import localize
     from toolkit.filter.params import parse_params, select_node
 
     with tempfile.TemporaryDirectory() as d:
@@ -284,7 +284,7 @@ def bench_localize(seconds: float, repeat: int = 3) -> None:
 FIRST_CALL = """
 import sys, time
 t0 = time.perf_counter()
-from toolkit.filter.localize import localize
+from toolkit.localize import localize
 from toolkit.filter.params import load_params, parse_params
 t1 = time.perf_counter()
 cfg, _ = parse_params(load_params(sys.argv[2]))

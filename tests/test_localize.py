@@ -206,19 +206,19 @@ def test_localize_bag_end_to_end_matches_the_library(tmp_path):
     assert abs(geo.wrap_angle(yaw - 0.1 * s)) < 0.01
     assert m.twist.twist.linear.x == pytest.approx(2.0, abs=0.01)
     # exactly what the library computes on the same data
-    from toolkit.filter.localize import _read_bag, _series
     from toolkit.filter.params import load_params, parse_params
     from toolkit.filter.sensors import StaticTransform
+    from toolkit.localize.run import read_inputs
 
     cfg, _ = parse_params(load_params(params))
-    data, _ = _read_bag(bag, {"/odom": "odom0", "/imu": "imu0"}, None)
+    inputs = read_inputs(bag, cfg)[0]
     from dataclasses import replace
 
     from toolkit.filter.api import run_ekf
 
     st = StaticTransform("base_link", "imu_link", (0.0, 0.0, 0.0), tuple(MOUNT))
     cfg = replace(cfg, static_transforms=(st,))
-    r = run_ekf(cfg, {s.name: _series(s, data[s.topic], s.topic) for s in cfg.sensors})
+    r = run_ekf(cfg, inputs)
     np.testing.assert_array_equal(stamps, r.trajectory.t_ns)
     got = np.array([[o.pose.pose.position.x, o.pose.pose.position.y, o.twist.twist.linear.x] for o in odo])
     np.testing.assert_array_equal(got, np.column_stack([r.state[:, 0], r.state[:, 1], r.state[:, 6]]))
@@ -230,7 +230,7 @@ def test_localize_bag_end_to_end_matches_the_library(tmp_path):
 
 
 def test_cdr_encoding_matches_rosbags_serialization():
-    from toolkit.filter.localize import encode_odometry_cdr, encode_tf_cdr
+    from toolkit.localize.output import encode_odometry_cdr, encode_tf_cdr
 
     _, store = _stores()
     T = store.types
@@ -457,7 +457,7 @@ def test_params_defaults_are_robot_localizations(tmp_path):
 @pytest.mark.parametrize("ros1", [True, False])
 def test_decode_reads_fields_and_checks_every_message_length(ros1):
     from toolkit.errors import InputError
-    from toolkit.filter.localize import decode
+    from toolkit.ros.decode import decode
 
     store = _stores()[0 if ros1 else 1]
     T = store.types
@@ -573,8 +573,8 @@ def test_threaded_preparation_and_output_hook_change_nothing(tmp_path, monkeypat
 
     from toolkit.errors import InputError
     from toolkit.filter import api
-    from toolkit.filter.localize import _read_bag, _series
     from toolkit.filter.params import load_params, parse_params
+    from toolkit.localize.run import read_inputs
 
     bag = tmp_path / "in.bag"
     write_bag(bag, n=500)
@@ -582,8 +582,7 @@ def test_threaded_preparation_and_output_hook_change_nothing(tmp_path, monkeypat
     params.write_text(ODOM_IMU_PARAMS)
     cfg, _ = parse_params(load_params(params))
     cfg = replace(cfg, static_transforms=(api.StaticTransform("base_link", "imu_link", (0.0, 0.0, 0.0), tuple(MOUNT)),))
-    data, _ = _read_bag(bag, {"/odom": "odom0", "/imu": "imu0"}, None)
-    inputs = {s.name: _series(s, data[s.topic], s.topic) for s in cfg.sensors}
+    inputs = read_inputs(bag, cfg)[0]
     monkeypatch.setattr(api, "_OVERLAP_MIN", 0)
     runs = []
     for threads in ("1", "2"):

@@ -1,4 +1,4 @@
-"""`toolkit localize`: thin CLI over toolkit.filter.localize (parse, call the library, print)."""
+"""`toolkit localize`: thin CLI over toolkit.localize (parse, call the library, print)."""
 
 from __future__ import annotations
 
@@ -47,7 +47,7 @@ def command(
     from dataclasses import replace
 
     from toolkit.errors import ConfigError
-    from toolkit.filter.localize import localize, parse_tf_arg
+    from toolkit.localize import localize, parse_tf_arg
     from toolkit.filter.params import load_params, parse_params
 
     if output.suffix != ".mcap":

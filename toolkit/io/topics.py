@@ -1,0 +1,407 @@
+"""The one topic reader: whole topics of a ROS 1 bag or an MCAP (ROS 1 or CDR) as columnar arrays.
+
+`open_topics(path)` reads the file's index (topics and types, time range, metadata); `require` raises
+MissingTopicError naming what is absent and carrying every topic present; `read` decodes the wanted
+topics straight from the serialized bytes (toolkit.ros.decode), chunk by chunk, into one array per
+field for the whole topic, with the log times and header stamps. Bags are read with Bag1 (the chunks'
+own index), MCAPs through their chunk and message indexes (mcap's reader when there is no index).
+Messages come per topic in log-time order as mcap's reader yields them (bags: in record order).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import struct
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from toolkit.errors import InputError, MissingTopicError
+from toolkit.io.bag1 import normalize_msgtype
+from toolkit.ros import decode as dec
+
+# message types that carry a pose (a tf topic needs the transform named: parent->child)
+POSE_TYPES = (
+    "geometry_msgs/msg/PoseStamped",
+    "geometry_msgs/msg/PoseWithCovarianceStamped",
+    "geometry_msgs/msg/TransformStamped",
+    "nav_msgs/msg/Odometry",
+    "tf2_msgs/msg/TFMessage",
+)
+GPS_TYPE = "sensor_msgs/msg/NavSatFix"
+
+Progress = Callable[[float], None]
+
+
+def norm_topic(topic: str) -> str:
+    """`odom` -> `/odom` (topics are matched with their leading slash)."""
+    return topic if topic.startswith("/") else "/" + topic
+
+
+@dataclass
+class TopicArrays:
+    """One topic's messages as whole-topic arrays (for a sequence type such as TFMessage: one row per element).
+
+    fields: name -> (n, k) values (toolkit.ros.decode.LAYOUTS names: pose, pose_cov, twist, lla, ...);
+    strings: "frame" (header.frame_id) and e.g. "child" -> (unique values, (n,) index into them);
+    message: for a sequence type, the index of the message each row came from, else None.
+    """
+
+    topic: str
+    msgtype: str
+    encoding: str  # "ros1" or "cdr"
+    log_t_ns: np.ndarray
+    stamp_ns: np.ndarray
+    fields: dict[str, np.ndarray]
+    strings: dict[str, tuple[list[str], np.ndarray]]
+    message: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.stamp_ns)
+
+    def values(self, key: str) -> list[str]:
+        """The string `key` ("frame", "child") of every row."""
+        names, inv = self.strings[key]
+        return [names[i] for i in inv]
+
+    def one_string(self, key: str, what: str) -> str:
+        """The one value of string `key` that every row carries ("" for none); InputError if they differ."""
+        names, inv = self.strings[key]
+        used = sorted({names[i] for i in np.unique(inv)}) if len(inv) else []
+        if len(used) > 1:
+            raise InputError(f"{self.topic}: messages carry several {what} values ({', '.join(used)}); split the topic")
+        return used[0] if used else ""
+
+
+@dataclass
+class _Rows:
+    """A topic's decoded parts, written into whole-topic arrays while they fit the expected message count."""
+
+    msgtype: str
+    skip: frozenset[str]
+    capacity: int
+    arrays: dict[str, np.ndarray] = field(default_factory=dict)
+    parts: list[dict] = field(default_factory=list)
+    log_t: list[np.ndarray] = field(default_factory=list)
+    filled: int = 0
+    whole: bool = True
+
+    def __post_init__(self) -> None:
+        self.whole = self.msgtype not in dec.SEQUENCES
+        if self.whole:
+            self.arrays["stamp_ns"] = np.empty(self.capacity, np.int64)
+            for name, dt, k in dec.fields(self.msgtype, self.skip):
+                self.arrays[name] = np.empty((self.capacity, dt.itemsize * k), np.uint8)
+
+    def add(self, topic: str, encoding: str, buf: np.ndarray, off: np.ndarray, length: np.ndarray, log_t) -> None:
+        """Decode n messages (payload i = buf[off[i] : off[i] + length[i]]) logged at log_t."""
+        n = len(off)
+        self.log_t.append(np.asarray(log_t, np.int64))
+        if self.msgtype in dec.SEQUENCES:
+            part = dec.decode_sequence(buf, off, length, self.msgtype, encoding, topic)
+            part["n_messages"] = n
+            self.parts.append(part)
+            return
+        dest = None
+        if self.whole and self.filled + n <= self.capacity:
+            a, b = self.filled, self.filled + n
+            dest = {k: v[a:b] for k, v in self.arrays.items()}
+            self.filled = b
+        else:
+            self.whole = False
+        self.parts.append(dec.decode(buf, off, length, self.msgtype, encoding, topic, self.skip, dest))
+
+    def finish(self, topic: str, encoding: str) -> TopicArrays:
+        """The topic's arrays, in log-time order (stable: ties keep the file's order)."""
+        log_t = self.log_t[0] if len(self.log_t) == 1 else np.concatenate(self.log_t)
+        message = None
+        if self.msgtype in dec.SEQUENCES:
+            counts = np.cumsum([0] + [p.pop("n_messages") for p in self.parts[:-1]])
+            message = np.concatenate([p.pop("message") + c for p, c in zip(self.parts, counts, strict=True)])
+            row_log_t = log_t[message]
+        else:
+            row_log_t = log_t
+        keys = [k for k in self.parts[0] if not isinstance(self.parts[0][k], tuple)]
+        strs = [k for k in self.parts[0] if isinstance(self.parts[0][k], tuple)]
+        if self.whole and self.parts:
+            n = self.filled
+            cols = {"stamp_ns": self.arrays["stamp_ns"][:n]}
+            cols.update(
+                {
+                    name: self.arrays[name][:n].view(dt).reshape(n, k)
+                    for name, dt, k in dec.fields(self.msgtype, self.skip)
+                }
+            )
+        elif len(self.parts) == 1:
+            cols = {k: self.parts[0][k] for k in keys}
+        else:
+            cols = {k: np.concatenate([p[k] for p in self.parts]) for k in keys}
+        texts = {k: _merge_strings([p[k] for p in self.parts]) for k in strs}
+        if len(row_log_t) > 1 and np.any(np.diff(row_log_t) < 0):
+            order = np.argsort(row_log_t, kind="stable")
+            row_log_t = row_log_t[order]
+            cols = {k: v[order] for k, v in cols.items()}
+            texts = {k: (names, inv[order]) for k, (names, inv) in texts.items()}
+            if message is not None:
+                message = message[order]
+        stamp = cols.pop("stamp_ns")
+        return TopicArrays(topic, self.msgtype, encoding, row_log_t, stamp, cols, texts, message)
+
+
+def _merge_strings(parts: list[tuple[list[str], np.ndarray]]) -> tuple[list[str], np.ndarray]:
+    if len(parts) == 1:
+        return parts[0]
+    index: dict[str, int] = {}
+    invs = []
+    for local, inv in parts:
+        remap = np.array([index.setdefault(s, len(index)) for s in local], np.int64)
+        invs.append(remap[inv] if len(inv) else inv)
+    return list(index), (np.concatenate(invs) if invs else np.zeros(0, np.int64))
+
+
+class TopicSource:
+    """An open bag or MCAP: its topics (normalized name -> type), time range and metadata; `read` decodes."""
+
+    path: Path
+    topics: dict[str, str]
+    start_ns: int
+    end_ns: int
+    metadata: dict[str, dict[str, str]]
+
+    def require(self, wanted: Iterable[str], what: str = "needed") -> None:
+        """MissingTopicError if any of `wanted` is not in the file."""
+        missing = tuple(t for t in wanted if norm_topic(t) not in self.topics)
+        if missing:
+            raise MissingTopicError(
+                f"{self.path}: missing the {what} topic(s) {', '.join(missing)}; present: {self.present()}",
+                missing,
+                self.topics,
+            )
+
+    def present(self, types: Iterable[str] | None = None) -> str:
+        """`topic (Type), ...` of the topics present (of the given types only, when given), or `none`."""
+        keep = None if types is None else set(types)
+        names = [f"{t} ({ty.split('/')[-1]})" for t, ty in sorted(self.topics.items()) if keep is None or ty in keep]
+        return ", ".join(names) if names else "none"
+
+    def read(
+        self,
+        wanted: Iterable[str],
+        skip: dict[str, frozenset[str]] | None = None,
+        progress: Progress | None = None,
+    ) -> dict[str, TopicArrays]:
+        """The wanted topics (present ones) that have messages, decoded; fields in skip[topic] are not copied."""
+        raise NotImplementedError
+
+
+def _check_decodable(topic: str, msgtype: str) -> None:
+    if not dec.can_decode(msgtype):
+        raise InputError(f"{topic}: cannot decode {msgtype} messages")
+
+
+class _BagSource(TopicSource):
+    def __init__(self, path: Path) -> None:
+        from toolkit.io.bag1 import Bag1
+
+        self.path = path
+        self._bag = Bag1(path)
+        self._bag.__enter__()
+        self.topics = {norm_topic(c.topic): c.msgtype for c in self._bag.connections}
+        self.start_ns, self.end_ns = self._bag.start_ns, self._bag.end_ns
+        self.metadata = {}
+
+    def close(self) -> None:
+        self._bag.__exit__(None, None, None)
+
+    def read(self, wanted, skip=None, progress=None):
+        """Chunk by chunk: a chunk's data is still in the CPU caches while its records are located and decoded."""
+        bag = self._bag
+        want = {norm_topic(t) for t in wanted}
+        conns = {c.id: c for c in bag.connections if norm_topic(c.topic) in want}
+        for t in {norm_topic(c.topic) for c in conns.values()}:
+            types = {c.msgtype for c in conns.values() if norm_topic(c.topic) == t}
+            if len(types) > 1:
+                raise InputError(f"{self.path}: topic {t} carries several types ({', '.join(sorted(types))})")
+            _check_decodable(t, types.pop())
+        capacity: dict[str, int] = {}
+        for info in bag.chunks:
+            for cid, count in info.counts.items():
+                if cid in conns:
+                    key = norm_topic(conns[cid].topic)
+                    capacity[key] = capacity.get(key, 0) + count
+        rows: dict[str, _Rows] = {}
+        total = max(len(bag.chunks), 1)
+        for k, (_info, chunk) in enumerate(bag.iter_chunks(set(conns))):
+            for cid in np.unique(chunk.conn):
+                c = conns[int(cid)]
+                topic = norm_topic(c.topic)
+                sel = np.flatnonzero(chunk.conn == cid)
+                if topic not in rows:
+                    rows[topic] = _Rows(c.msgtype, (skip or {}).get(topic, frozenset()), capacity.get(topic, 0))
+                rows[topic].add(c.topic, "ros1", chunk.buf, chunk.data_off[sel], chunk.data_len[sel], chunk.t_ns[sel])
+            if progress is not None:
+                progress((k + 1) / total)
+        return {t: r.finish(t, "ros1") for t, r in rows.items()}
+
+
+class _McapSource(TopicSource):
+    def __init__(self, path: Path) -> None:
+        from mcap.reader import make_reader
+
+        self.path = path
+        self._fh = open(path, "rb")
+        try:
+            self._reader = make_reader(self._fh)
+            summary = self._reader.get_summary()
+            if summary is None:
+                raise InputError(f"{path}: MCAP without a summary section (truncated?); is it complete?")
+            self._summary = summary
+            self._channels: dict[int, tuple[str, str, str]] = {}
+            for cid, ch in summary.channels.items():
+                sch = summary.schemas.get(ch.schema_id)
+                self._channels[cid] = (
+                    ch.topic,
+                    normalize_msgtype(sch.name) if sch is not None else "",
+                    ch.message_encoding,
+                )
+            self.topics = {norm_topic(t): mt for t, mt, _e in self._channels.values()}
+            st = summary.statistics
+            self.start_ns, self.end_ns = (int(st.message_start_time), int(st.message_end_time)) if st else (0, 0)
+            self.metadata = {md.name: dict(md.metadata) for md in self._reader.iter_metadata()}
+        except BaseException as err:
+            self._fh.close()
+            if isinstance(err, InputError):
+                raise
+            raise _mcap_error(path, err) from None
+
+    def close(self) -> None:
+        self._fh.close()
+
+    def read(self, wanted, skip=None, progress=None):
+        want = {norm_topic(t) for t in wanted}
+        chans = {cid: c for cid, c in self._channels.items() if norm_topic(c[0]) in want}
+        kinds: dict[str, tuple[str, str]] = {}
+        for topic, mt, enc in chans.values():
+            prev = kinds.setdefault(norm_topic(topic), (mt, "cdr" if enc == "cdr" else "ros1"))
+            if prev[0] != mt:
+                raise InputError(f"{self.path}: topic {norm_topic(topic)} carries several types ({prev[0]}, {mt})")
+        for topic, (mt, _e) in kinds.items():
+            _check_decodable(topic, mt)
+        st = self._summary.statistics
+        capacity: dict[str, int] = {}
+        for cid, c in chans.items():
+            key = norm_topic(c[0])
+            capacity[key] = capacity.get(key, 0) + (st.channel_message_counts.get(cid, 0) if st else 0)
+        rows = {t: _Rows(mt, (skip or {}).get(t, frozenset()), capacity[t]) for t, (mt, _e) in kinds.items()}
+        try:
+            if self._summary.chunk_indexes:
+                self._read_indexed(chans, rows, kinds, progress)
+            else:
+                self._read_stream(chans, rows, kinds)
+        except InputError:
+            raise
+        except (OSError, ValueError, KeyError, EOFError, AssertionError, struct.error) as err:
+            raise _mcap_error(self.path, err) from None
+        except Exception as err:
+            from mcap.exceptions import McapError
+
+            if isinstance(err, McapError):
+                raise _mcap_error(self.path, err) from None
+            raise
+        return {t: r.finish(t, kinds[t][1]) for t, r in rows.items() if r.parts}
+
+    def _read_indexed(self, chans, rows, kinds, progress) -> None:
+        """Through the chunk and message indexes: only the wanted messages are located in each decompressed
+        chunk (vectorized), no record-by-record parsing."""
+        fh = self._fh
+        cis = sorted(self._summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+        for k, ci in enumerate(cis):
+            mine = sorted(cid for cid in chans if cid in ci.message_index_offsets)
+            if mine:
+                chunk = _read_chunk(fh, ci)
+                for cid in mine:
+                    fh.seek(ci.message_index_offsets[cid])
+                    h = fh.read(15)
+                    if len(h) < 15 or h[0] != 0x07:
+                        raise ValueError("message index offset does not point at a message index")
+                    (nbytes,) = struct.unpack_from("<I", h, 11)
+                    pairs = np.frombuffer(fh.read(nbytes), dtype="<u8").reshape(-1, 2)
+                    if not len(pairs):
+                        continue
+                    off = pairs[:, 1].astype(np.int64)
+                    order = np.argsort(off, kind="stable")  # record order in the chunk
+                    off = off[order]
+                    if np.any(off + 31 > len(chunk)) or np.any(chunk[off] != 0x05):
+                        raise ValueError("message index entry does not point at a message record")
+                    rec_len = gather_u64(chunk, off + 1)
+                    log_t = pairs[order, 0].astype(np.int64)
+                    topic = norm_topic(chans[cid][0])
+                    rows[topic].add(chans[cid][0], kinds[topic][1], chunk, off + 31, rec_len - 22, log_t)
+            if progress is not None:
+                progress((k + 1) / len(cis))
+
+    def _read_stream(self, chans, rows, kinds) -> None:
+        """No chunk index: mcap's reader, every wanted message in log-time order."""
+        blobs: dict[str, list[bytes]] = {t: [] for t in rows}
+        logs: dict[str, list[int]] = {t: [] for t in rows}
+        names = sorted({c[0] for c in chans.values()})
+        for _schema, channel, message in self._reader.iter_messages(topics=names):
+            key = norm_topic(channel.topic)
+            blobs[key].append(message.data)
+            logs[key].append(message.log_time)
+        for topic, parts in blobs.items():
+            if parts:
+                lens = np.fromiter((len(b) for b in parts), np.int64, len(parts))
+                offs = np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
+                buf = np.frombuffer(b"".join(parts), np.uint8)
+                rows[topic].add(topic, kinds[topic][1], buf, offs, lens, np.asarray(logs[topic], np.int64))
+
+
+def gather_u64(buf: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    """Little-endian uint64 values at `pos` (as int64)."""
+    return dec.gather_rows(buf, pos, 8).view("<u8")[:, 0].astype(np.int64)
+
+
+def _read_chunk(fh, ci) -> np.ndarray:
+    """The decompressed records of one MCAP chunk."""
+    fh.seek(ci.chunk_start_offset)
+    head = fh.read(9 + 8 + 8 + 8 + 4 + 4)
+    if len(head) < 41 or head[0] != 0x06:
+        raise ValueError("chunk index offset does not point at a chunk")
+    clen = struct.unpack_from("<I", head, 37)[0]
+    comp = fh.read(clen).decode()
+    (rec_len,) = struct.unpack("<Q", fh.read(8))
+    data = fh.read(rec_len)
+    if comp == "":
+        out = data
+    elif comp == "zstd":
+        import zstandard
+
+        out = zstandard.ZstdDecompressor().decompress(data, max_output_size=ci.uncompressed_size)
+    elif comp == "lz4":
+        import lz4.frame
+
+        out = lz4.frame.decompress(data)
+    else:
+        raise InputError(f"unsupported MCAP chunk compression {comp!r}")
+    return np.frombuffer(out, dtype=np.uint8)
+
+
+def _mcap_error(path: Path, err: BaseException) -> InputError:
+    return InputError(f"{path}: cannot read as MCAP ({type(err).__name__}: {err})")
+
+
+@contextlib.contextmanager
+def open_topics(path: str | os.PathLike[str]) -> Iterator[TopicSource]:
+    """The topics of a .bag or .mcap file, open for reading (InputError if missing, unreadable or another kind)."""
+    from toolkit.io.reader import check_input
+
+    p = check_input(path)
+    src: TopicSource = _BagSource(p) if p.suffix == ".bag" else _McapSource(p)
+    try:
+        yield src
+    finally:
+        src.close()
