@@ -225,8 +225,8 @@ PARAMS = """ekf_filter_node:
 
 
 def bench_localize(seconds: float, repeat: int = 3) -> None:
-    from toolkit.localize import localize
     from toolkit.filter.params import parse_params, select_node
+    from toolkit.localize import localize
 
     with tempfile.TemporaryDirectory() as d:
         d = Path(d)

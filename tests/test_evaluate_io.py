@@ -218,3 +218,10 @@ def test_read_ros1_bag(tmp_path):
         np.testing.assert_array_equal(got.t_ns, tr.t_ns)
         np.testing.assert_allclose(got.p, tr.p, atol=1e-12)
     assert read_trajectory(f"{path}:/odom").cov is not None
+
+
+def test_rrd_reader_finds_poses_where_the_recorder_puts_them():
+    from toolkit.io.rrd_read import POSE_ROOT
+    from toolkit.record.rrd_paths import pose_entity
+
+    assert pose_entity("follower/node2") == f"{POSE_ROOT}/follower/node2"

@@ -34,7 +34,7 @@ def _fuse(*args: str, cwd: Path) -> subprocess.CompletedProcess:
 def test_both_recordings_complete_from_a_fresh_process(mcap, tmp_path):
     from rosbags.highlevel import AnyReader
 
-    from toolkit.record.rrd_inspect import summarize_rrd
+    from toolkit.io.rrd_read import summarize_rrd
 
     r = _fuse(str(mcap), "--record", "out/run.rrd", "--mcap", "out/run.mcap", cwd=tmp_path)
     assert r.returncode == 0, r.stderr

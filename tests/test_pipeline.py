@@ -430,8 +430,8 @@ def test_bad_input_ros1_encoded_mcap(scenario, tmp_path):
 
 def test_cli_records_every_stream_to_rrd(scenario, tmp_path):
     """The real pipeline's result through the .rrd writer: every stream, error series and sensor present."""
+    from toolkit.io.rrd_read import summarize_rrd
     from toolkit.record import rrd_paths as paths
-    from toolkit.record.rrd_inspect import summarize_rrd
 
     rrd = tmp_path / "o" / "run.rrd"
     r = _run(str(scenario["mcap"]), "--record", str(rrd), "--set", "input.duration_s=10")

@@ -14,6 +14,13 @@ import pytest
 from toolkit import geometry as geo
 from toolkit.errors import InputError, OutputExistsError, ToolkitError
 from toolkit.ford.schema import ORIGIN_LAT_DEG, ORIGIN_LON_DEG
+from toolkit.io.rrd_read import (
+    blueprint_views,
+    inspect_rrd,
+    read_entity,
+    read_properties,
+    summarize_rrd,
+)
 from toolkit.record import rrd_paths as paths
 from toolkit.record.model import ErrorSeries, FuseResult, GpsTrack, SensorDiagnostics
 from toolkit.record.rrd import (
@@ -23,13 +30,6 @@ from toolkit.record.rrd import (
     ellipsoid_axes,
     flatten_config,
     write_rrd,
-)
-from toolkit.record.rrd_inspect import (
-    blueprint_views,
-    inspect_rrd,
-    read_entity,
-    read_properties,
-    summarize_rrd,
 )
 from toolkit.trajectory import Trajectory
 

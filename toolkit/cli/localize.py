@@ -47,8 +47,8 @@ def command(
     from dataclasses import replace
 
     from toolkit.errors import ConfigError
-    from toolkit.localize import localize, parse_tf_arg
     from toolkit.filter.params import load_params, parse_params
+    from toolkit.localize import localize, parse_tf_arg
 
     if output.suffix != ".mcap":
         raise ConfigError(f"-o wants an .mcap file name, got {output}")

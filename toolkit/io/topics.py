@@ -5,7 +5,8 @@ MissingTopicError naming what is absent and carrying every topic present; `read`
 topics straight from the serialized bytes (toolkit.ros.decode), chunk by chunk, into one array per
 field for the whole topic, with the log times and header stamps. Bags are read with Bag1 (the chunks'
 own index), MCAPs through their chunk and message indexes (mcap's reader when there is no index).
-Messages come per topic in log-time order as mcap's reader yields them (bags: in record order).
+Messages come per topic in log-time order, ties in the file's order (as rosbags' and mcap's readers
+yield them).
 """
 
 from __future__ import annotations
@@ -405,3 +406,11 @@ def open_topics(path: str | os.PathLike[str]) -> Iterator[TopicSource]:
         yield src
     finally:
         src.close()
+
+
+def pose_columns(td: TopicArrays) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """Header stamps, positions (n, 3), quaternions (n, 4) xyzw and pose covariances (n, 6, 6) or None of a
+    pose topic (POSE_TYPES)."""
+    pose = td.fields["pose"]
+    cov = td.fields["pose_cov"].reshape(-1, 6, 6) if "pose_cov" in td.fields else None
+    return td.stamp_ns, np.ascontiguousarray(pose[:, :3]), np.ascontiguousarray(pose[:, 3:7]), cov

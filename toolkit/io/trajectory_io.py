@@ -23,19 +23,13 @@ from pathlib import Path
 
 import numpy as np
 
-from toolkit.errors import InputError
+from toolkit.errors import InputError, MissingTopicError
+from toolkit.io.rrd_read import read_stream_trajectory
+from toolkit.io.topics import POSE_TYPES, norm_topic, open_topics, pose_columns
 from toolkit.trajectory import Trajectory
 
 RPG_GT_NAME = "stamped_groundtruth.txt"
 RPG_EST_NAME = "stamped_traj_estimate.txt"
-
-POSE_TYPES = (
-    "geometry_msgs/msg/PoseStamped",
-    "geometry_msgs/msg/PoseWithCovarianceStamped",
-    "geometry_msgs/msg/TransformStamped",
-    "nav_msgs/msg/Odometry",
-    "tf2_msgs/msg/TFMessage",
-)
 
 _RRD_SRC = re.compile(r"^(?P<path>.+?\.rrd):(?P<stream>/?[^:]+)$", re.IGNORECASE)
 _BAG_SRC = re.compile(r"^(?P<path>.+?\.(?:mcap|bag)):(?P<topic>/[^:]*)(?::(?P<tf>.+))?$", re.IGNORECASE)
@@ -56,8 +50,6 @@ def read_trajectory(src: str | os.PathLike[str], *, role: str | None = None) -> 
     if m is not None:
         traj = read_bag_topic(m["path"], m["topic"], m["tf"])
     elif r is not None:
-        from toolkit.record.rrd_inspect import read_stream_trajectory
-
         if not Path(r["path"]).is_file():
             raise InputError(f"{r['path']}: no such file")
         traj = read_stream_trajectory(r["path"], r["stream"])
@@ -238,102 +230,58 @@ def write_tum(traj: Trajectory, path: str | os.PathLike[str], *, force: bool = T
 
 def _topic_hint(path: Path) -> str:
     try:
-        from toolkit.io.reader import topic_types
-
-        types = topic_types(path)
+        with open_topics(path) as src:
+            return "pose topics: " + src.present(POSE_TYPES)
     except InputError as err:
         return str(err)
-    poses = [f"{t} ({ty.split('/')[-1]})" for t, ty in sorted(types.items()) if ty in POSE_TYPES]
-    return "pose topics: " + (", ".join(poses) if poses else "none")
-
-
-def _stamp(header) -> int:
-    st = header.stamp
-    return int(st.sec) * 1_000_000_000 + int(getattr(st, "nanosec", getattr(st, "nsec", 0)))
 
 
 def _strip(frame: str) -> str:
     return frame.lstrip("/")
 
 
+def _last_set(values: list[str], default: str) -> str:
+    """The last non-empty (stripped) value, else `default` (frames given by some messages only)."""
+    return next((_strip(v) for v in reversed(values) if _strip(v)), default)
+
+
 def read_bag_topic(path: str | os.PathLike[str], topic: str, tf_pair: str | None = None) -> Trajectory:
     """Poses of `topic` in a bag or MCAP (stamps from the message headers)."""
-    from toolkit.io.reader import open_reader
-
     p = Path(path)
     parent = child = None
     if tf_pair is not None:
         if "->" not in tf_pair:
             raise InputError(f"{p}:{topic}:{tf_pair}: give the transform as parent->child, e.g. map->body")
         parent, child = (_strip(s.strip()) for s in tf_pair.split("->", 1))
-    t: list[int] = []
-    pos: list[tuple[float, float, float]] = []
-    quat: list[tuple[float, float, float, float]] = []
-    covs: list[np.ndarray] = []
-    frame, child_frame = "map", "base_link"
-    with open_reader(p) as reader:
-        conns = [c for c in reader.connections if c.topic == topic]
-        if not conns:
-            raise InputError(f"{p}: no topic {topic} ({_topic_hint(p)})")
-        msgtype = conns[0].msgtype
+    with open_topics(p) as src:
+        try:
+            src.require([topic])
+        except MissingTopicError as err:
+            hint = "pose topics: " + src.present(POSE_TYPES)
+            raise MissingTopicError(f"{p}: no topic {topic} ({hint})", err.missing, err.present) from None
+        msgtype = src.topics[norm_topic(topic)]
         if msgtype not in POSE_TYPES:
             raise InputError(f"{p}:{topic} carries {msgtype}, not a pose type ({', '.join(POSE_TYPES)})")
         if msgtype == "tf2_msgs/msg/TFMessage" and tf_pair is None:
             raise InputError(f"{p}:{topic} is a tf topic; name the transform: {p}:{topic}:parent->child")
-        for conn, _t_log, raw in reader.messages(connections=conns):
-            msg = reader.deserialize(raw, conn.msgtype)
-            if msgtype == "tf2_msgs/msg/TFMessage":
-                for tr in msg.transforms:
-                    if _strip(tr.header.frame_id) == parent and _strip(tr.child_frame_id) == child:
-                        _add_transform(tr, t, pos, quat)
-                continue
-            if msgtype == "geometry_msgs/msg/TransformStamped":
-                _add_transform(msg, t, pos, quat)
-                frame, child_frame = _strip(msg.header.frame_id) or frame, _strip(msg.child_frame_id) or child_frame
-                continue
-            if msgtype == "geometry_msgs/msg/PoseStamped":
-                pose = msg.pose
-            else:
-                pose = msg.pose.pose
-                covs.append(np.asarray(msg.pose.covariance, dtype=np.float64).reshape(6, 6))
-                if msgtype == "nav_msgs/msg/Odometry" and msg.child_frame_id:
-                    child_frame = _strip(msg.child_frame_id)
-            frame = _strip(msg.header.frame_id) or frame
-            t.append(_stamp(msg.header))
-            pos.append((pose.position.x, pose.position.y, pose.position.z))
-            o = pose.orientation
-            quat.append((o.x, o.y, o.z, o.w))
-    if tf_pair is not None:
-        frame, child_frame = parent, child
-        if not t:
+        td = src.read([topic], {topic: frozenset({"twist", "twist_cov"})}).get(norm_topic(topic))
+    if td is None:
+        if tf_pair is not None:
             raise InputError(f"{p}:{topic}: no transform {parent}->{child}")
-    if not t:
         raise InputError(f"{p}:{topic}: no messages")
-    cov = np.stack(covs) if covs else None
+    t, pos, quat, cov = pose_columns(td)
+    frame, child_frame = _last_set(td.values("frame"), "map"), "base_link"
+    if "child" in td.strings:
+        child_frame = _last_set(td.values("child"), child_frame)
+    if tf_pair is not None:
+        sel = np.array([_strip(f) == parent for f in td.values("frame")], bool)
+        sel &= np.array([_strip(c) == child for c in td.values("child")], bool)
+        if not sel.any():
+            raise InputError(f"{p}:{topic}: no transform {parent}->{child}")
+        t, pos, quat = t[sel], pos[sel], quat[sel]
+        frame, child_frame = parent, child
     if cov is not None and not np.any(cov):
         cov = None  # all-zero covariance means "not given"
     return Trajectory(
-        np.asarray(t, dtype=np.int64),
-        np.asarray(pos, dtype=np.float64),
-        np.asarray(quat, dtype=np.float64),
-        cov,
-        frame=frame,
-        child_frame=child_frame,
-        meta={"topic": topic, "msgtype": msgtype},
+        t, pos, quat, cov, frame=frame, child_frame=child_frame, meta={"topic": topic, "msgtype": msgtype}
     )
-
-
-def _add_transform(tr, t: list, pos: list, quat: list) -> None:
-    t.append(_stamp(tr.header))
-    v = tr.transform.translation
-    r = tr.transform.rotation
-    pos.append((v.x, v.y, v.z))
-    quat.append((r.x, r.y, r.z, r.w))
-
-
-def trajectory_summary(traj: Trajectory) -> str:
-    """One line: poses, time span, path length (for messages)."""
-    if len(traj) == 0:
-        return "0 poses"
-    t0, t1 = traj.t_ns[0] * 1e-9, traj.t_ns[-1] * 1e-9
-    return f"{len(traj)} poses, t {t0:.3f}..{t1:.3f} s, {traj.path_length():.1f} m"

@@ -1,7 +1,8 @@
 """Read a Rerun .rrd recording back: entity paths, row counts, time ranges and decoded columns.
 
-For `toolkit info FILE.rrd` and for tests that check what the writer stored. Works on any .rrd with a
-footer (rerun 0.41 `rerun.chunk.RrdReader`); rerun is imported lazily.
+For `toolkit info FILE.rrd`, `toolkit evaluate` (`recording.rrd:/follower/node2`) and for tests that check
+what the writer stored. Works on any .rrd with a footer (rerun 0.41 `rerun.chunk.RrdReader`); rerun is
+imported lazily.
 """
 
 from __future__ import annotations
@@ -14,6 +15,9 @@ import numpy as np
 
 from toolkit.errors import InputError
 from toolkit.trajectory import Trajectory
+
+# where a fuse recording keeps each stream's per-time poses (toolkit.record.rrd_paths.pose_entity)
+POSE_ROOT = "world/pose"
 
 
 @dataclass
@@ -158,15 +162,12 @@ def read_stream_trajectory(path: Path | str, stream: str) -> Trajectory:
     Positions are stored as float32 relative to the recording's local origin (property `origin`),
     so they come back to within float32 resolution of that offset (sub-millimetre within a few km).
     """
-    from toolkit.record.rrd_paths import pose_entity
-
     name = stream.strip("/")
+    root = f"/{POSE_ROOT}/"
     try:
-        data = read_entity(path, pose_entity(name))
+        data = read_entity(path, f"{POSE_ROOT}/{name}")
     except InputError:
-        streams = sorted(
-            e.removeprefix("/" + pose_entity("")) for e in summarize_rrd(path) if e.startswith("/" + pose_entity(""))
-        )
+        streams = sorted(e.removeprefix(root) for e in summarize_rrd(path) if e.startswith(root))
         raise InputError(f"{path}: no stream {name} (streams: {', '.join(streams) or 'none'})") from None
     if "Transform3D:translation" not in data.components or "Transform3D:quaternion" not in data.components:
         raise InputError(f"{path}: stream {name} has no per-time poses")
