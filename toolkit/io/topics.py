@@ -333,12 +333,13 @@ class _McapSource(TopicSource):
                     if not len(pairs):
                         continue
                     off = pairs[:, 1].astype(np.int64)
-                    order = np.argsort(off, kind="stable")  # record order in the chunk
-                    off = off[order]
-                    if np.any(off + 31 > len(chunk)) or np.any(chunk[off] != 0x05):
+                    log_t = pairs[:, 0].astype(np.int64)
+                    if np.any(off[1:] < off[:-1]):  # record order in the chunk
+                        order = np.argsort(off, kind="stable")
+                        off, log_t = off[order], log_t[order]
+                    if off[-1] + 31 > len(chunk) or off[0] < 0 or np.any(chunk[off] != 0x05):
                         raise ValueError("message index entry does not point at a message record")
                     rec_len = gather_u64(chunk, off + 1)
-                    log_t = pairs[order, 0].astype(np.int64)
                     topic = norm_topic(chans[cid][0])
                     rows[topic].add(chans[cid][0], kinds[topic][1], chunk, off + 31, rec_len - 22, log_t)
             if progress is not None:

@@ -8,6 +8,8 @@ into one (n, k) array per field; a message whose strings or fields run past its 
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from numba import njit, types
 from numba.core import cgutils
@@ -205,20 +207,26 @@ def _decode_impl(buf, head, base, end, cdr, nbytes, align, keep, outs, stamp, st
     return (bad_step, bad_kind) if bad_kind else (-1, 0)
 
 
+@functools.cache
+def _plan(msgtype: str, skip: frozenset[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray, list, int]:
+    """The compiled pass's item tables for a message type: sizes, alignments, output slots, kept fields, strings."""
+    layout = LAYOUTS[msgtype]
+    nbytes = np.array([0 if it[0] == "s" else np.dtype(it[1]).itemsize * it[2] for it in layout], np.int64)
+    align = np.array([1 if it[0] == "s" else np.dtype(it[1]).itemsize for it in layout], np.int64)
+    kept = [(j, it[0], np.dtype(it[1]), it[2]) for j, it in enumerate(layout) if it[0] != "s" and it[0] not in skip]
+    keep = np.full(len(layout), -1, np.int64)
+    for slot, (j, _name, _dt, _k) in enumerate(kept):
+        keep[j] = slot
+    return nbytes, align, keep, kept, 1 + sum(1 for it in layout if it[0] == "s")
+
+
 def _run(buf, head, base, end, msgtype, encoding, topic, skip, dest) -> tuple[dict, np.ndarray]:
     """decode() on messages whose header stamps start at `head`; also returns where each message's items end."""
     layout = LAYOUTS[msgtype]
     n = len(head)
     cdr = encoding == "cdr"
-    nbytes = np.array([0 if it[0] == "s" else np.dtype(it[1]).itemsize * it[2] for it in layout], np.int64)
-    align = np.array([1 if it[0] == "s" else np.dtype(it[1]).itemsize for it in layout], np.int64)
-    kept = [(j, it[0], np.dtype(it[1]), it[2]) for j, it in enumerate(layout) if it[0] != "s" and it[0] not in skip]
-    keep = np.full(len(layout), -1, np.int64)
-    outs = []
-    for slot, (j, name, dt, k) in enumerate(kept):
-        keep[j] = slot
-        outs.append(np.empty((n, dt.itemsize * k), np.uint8) if dest is None else dest[name])
-    n_str = 1 + sum(1 for it in layout if it[0] == "s")
+    nbytes, align, keep, kept, n_str = _plan(msgtype, frozenset(skip))
+    outs = [np.empty((n, dt.itemsize * k), np.uint8) if dest is None else dest[name] for _j, name, dt, k in kept]
     stamp = np.empty(n, np.int64) if dest is None else dest["stamp_ns"]
     str_pos = np.zeros((n, n_str), np.int64)
     str_len = np.zeros((n, n_str), np.int64)
@@ -239,7 +247,7 @@ def _run(buf, head, base, end, msgtype, encoding, topic, skip, dest) -> tuple[di
             out[item[1]] = strings(buf, str_pos[:, s], str_len[:, s])
             s += 1
     for slot, (_j, name, dt, k) in enumerate(kept):
-        out[name] = outs[slot].view(dt.newbyteorder("<") if dt.itemsize > 1 else dt).reshape(n, k)
+        out[name] = outs[slot].view(dt).reshape(n, k)
     return out, stop
 
 
