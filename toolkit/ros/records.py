@@ -1,0 +1,98 @@
+"""Whole topics of one layout as numpy structured arrays: the bytes of record i are message i.
+
+The fast path of every reader and writer: with every message of a topic sharing one shape (constant frame
+ids, fixed counts), building n messages is filling n records column by column, and reading them is one
+view of their concatenated bytes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from toolkit.ros.layout import CDR_LE_HEADER, Layout, plan
+
+
+def fill_constants(rec: np.ndarray, layout: Layout, strings: Mapping[str, str | bytes] | None = None) -> None:
+    """Write the CDR header, every length/count prefix and the given string values into records."""
+    strings = strings or {}
+    if layout.encoding == "cdr":
+        rec["cdr_header"] = np.frombuffer(CDR_LE_HEADER, dtype=np.uint8)
+    for path, (_off, value) in layout.prefixes.items():
+        rec[path + "#n"] = value
+    for path, (_off, n) in layout.strings.items():
+        v = strings.get(path, b"")
+        b = v.encode() if isinstance(v, str) else bytes(v)
+        if len(b) != n:
+            raise ValueError(f"{layout.msgtype}: string {path} has {len(b)} bytes, the layout {n}")
+        if path in layout.dtype.names:
+            rec[path] = b
+
+
+def new_records(
+    layout: Layout,
+    n: int,
+    strings: Mapping[str, str | bytes] | None = None,
+    buffer: np.ndarray | None = None,
+) -> np.ndarray:
+    """(n,) records of `layout`, zero padding, constants filled (see fill_constants).
+
+    buffer: a zeroed uint8 array of n * layout.size bytes to build them in (e.g. a slice of one buffer for
+    every topic of a file), else a new one; `rec.view(np.uint8)` is then the messages back to back."""
+    if buffer is None:
+        buffer = np.zeros(n * layout.size, dtype=np.uint8)
+    if buffer.dtype != np.uint8 or buffer.shape != (n * layout.size,):
+        raise ValueError(f"buffer: need {n * layout.size} uint8, got {buffer.shape} {buffer.dtype}")
+    rec = buffer.view(layout.dtype)
+    fill_constants(rec, layout, strings)
+    return rec
+
+
+def records_for(
+    msgtype: str,
+    encoding: str,
+    n: int,
+    sizes: Mapping[str, int | str | bytes] | None = None,
+    store: Any = None,
+    buffer: np.ndarray | None = None,
+) -> tuple[np.ndarray, Layout]:
+    """(records, layout) of n messages whose strings have these values (and sequences these counts)."""
+    sizes = sizes or {}
+    layout = plan(msgtype, encoding, sizes, store)
+    strings = {k: v for k, v in sizes.items() if isinstance(v, str | bytes)}
+    return new_records(layout, n, strings, buffer), layout
+
+
+def set_stamps(rec: np.ndarray, t_ns: np.ndarray, header: str = "header") -> None:
+    """A Header's stamp (sec, nanosec) from int64 ns (floor division: negative times keep nanosec >= 0)."""
+    t = np.asarray(t_ns, dtype=np.int64)
+    sec = np.floor_divide(t, 1_000_000_000)
+    rec[f"{header}.stamp.sec"] = sec
+    rec[f"{header}.stamp.nanosec"] = t - sec * 1_000_000_000
+
+
+def stamps_ns(rec: np.ndarray, header: str = "header") -> np.ndarray:
+    """A Header's stamps as int64 ns."""
+    sec = rec[f"{header}.stamp.sec"].astype(np.int64)
+    return sec * 1_000_000_000 + rec[f"{header}.stamp.nanosec"].astype(np.int64)
+
+
+def rows(rec: np.ndarray) -> np.ndarray:
+    """(n, size) uint8 view of records: row i is message i's serialized bytes."""
+    return rec.view(np.uint8).reshape(len(rec), rec.dtype.itemsize)
+
+
+def view_records(payloads: np.ndarray, layout: Layout) -> np.ndarray | None:
+    """Records viewed from an (n, layout.size) uint8 matrix of messages, or None when any message's
+    prefixes (string lengths, sequence counts) differ from the layout's (another shape)."""
+    if payloads.ndim != 2 or payloads.shape[1] != layout.size:
+        return None
+    rec = np.ascontiguousarray(payloads).view(layout.dtype).reshape(-1)
+    for path, (_off, value) in layout.prefixes.items():
+        if np.any(rec[path + "#n"] != value):
+            return None
+    if layout.encoding == "cdr" and len(rec) and np.any(rec["cdr_header"] != np.frombuffer(CDR_LE_HEADER, np.uint8)):
+        return None
+    return rec
