@@ -1,0 +1,219 @@
+"""toolkit.ros against rosbags' serializers: byte-identical in both directions, ROS 1 and CDR.
+
+Messages are random (seeded) instances built from the typestores' own field definitions, with strings
+of different lengths and sequences of different counts per message; the expected columns are read off
+the message objects by a plain recursive walk, independent of the codec.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from toolkit.ros import columns as rc
+from toolkit.ros import layout as rl
+from toolkit.ros import records as rr
+from toolkit.ros.typestores import ros1_typestore, typestore_for
+
+TYPES = [
+    "geometry_msgs/msg/PoseStamped",
+    "geometry_msgs/msg/PoseWithCovarianceStamped",
+    "nav_msgs/msg/Odometry",
+    "tf2_msgs/msg/TFMessage",
+    "sensor_msgs/msg/Imu",
+    "sensor_msgs/msg/NavSatFix",
+    "sensor_msgs/msg/TimeReference",
+    "geometry_msgs/msg/Vector3Stamped",
+    "velodyne_msgs/msg/VelodyneScan",
+    "sensor_msgs/msg/PointCloud2",
+    "vision_msgs/msg/Detection3DArray",
+]
+ENCODINGS = ["ros1", "cdr"]
+_INT_RANGES = {
+    "int8": (-128, 127),
+    "uint8": (0, 255),
+    "byte": (0, 255),
+    "char": (0, 255),
+    "int16": (-(2**15), 2**15 - 1),
+    "uint16": (0, 2**16 - 1),
+    "int32": (-(2**31), 2**31 - 1),
+    "uint32": (0, 2**32 - 1),
+    "int64": (-(2**63), 2**63 - 1),
+    "uint64": (0, 2**64 - 1),
+}
+
+
+def _random_value(rng: np.random.Generator, ros_type: str):
+    if ros_type == "bool":
+        return bool(rng.integers(2))
+    if ros_type in ("float32", "float64"):
+        v = rng.normal() * 1e3
+        return float(np.float32(v)) if ros_type == "float32" else float(v)
+    if ros_type == "string":
+        n = int(rng.integers(0, 9))
+        return "".join(chr(c) for c in rng.integers(ord("a"), ord("z") + 1, n))
+    lo, hi = _INT_RANGES[ros_type]
+    return int(rng.integers(lo, hi, endpoint=True, dtype=np.int64 if hi < 2**63 else np.uint64))
+
+
+def random_message(store, typename: str, rng: np.random.Generator, depth: int = 0):
+    """A random instance of `typename`: strings of 0-8 letters, sequences of 0-3 elements (uint8[] up to 40)."""
+    kwargs = {}
+    for name, (kind, desc) in store.fielddefs[typename][1]:
+        if kind == 1:
+            kwargs[name] = _random_value(rng, desc[0])
+        elif kind == 2:
+            kwargs[name] = random_message(store, desc, rng, depth + 1)
+        else:
+            (skind, sdesc), n = desc
+            if kind == 4:
+                n = int(rng.integers(0, 41 if sdesc == ("uint8", 0) else 4))
+            if skind == 1 and sdesc[0] != "string":
+                dt = rl.PRIMITIVE_DTYPES[sdesc[0]]
+                kwargs[name] = np.array([_random_value(rng, sdesc[0]) for _ in range(n)], dtype=dt)
+            elif skind == 1:
+                kwargs[name] = [_random_value(rng, "string") for _ in range(n)]
+            else:
+                kwargs[name] = [random_message(store, sdesc, rng, depth + 1) for _ in range(n)]
+    return store.types[typename](**kwargs)
+
+
+def expected_columns(store, typename: str, msgs: list) -> dict[str, list]:
+    """Columns as the codec defines them, read from message objects one by one."""
+    cols: dict[str, list] = {}
+
+    def walk(t: str, obj, prefix: str) -> None:
+        for name, (kind, desc) in store.fielddefs[t][1]:
+            path = prefix + name
+            v = getattr(obj, name)
+            if kind == 1:
+                cols.setdefault(path, []).append(v.encode() if isinstance(v, str) else v)
+            elif kind == 2:
+                walk(desc, v, path + ".")
+            else:
+                (skind, sdesc), _n = desc
+                if kind == 4:
+                    cols.setdefault(path + "#n", []).append(len(v))
+                if skind == 1 and sdesc[0] != "string":
+                    if kind == 4:
+                        cols.setdefault(path, []).extend(np.asarray(v).tolist())
+                    else:
+                        cols.setdefault(path, []).append(np.asarray(v).tolist())
+                elif skind == 1:
+                    cols.setdefault(path, []).extend(s.encode() for s in v)
+                else:
+                    for e in v:
+                        walk(sdesc, e, path + "[].")
+
+    for m in msgs:
+        walk(typename, m, "")
+    return cols
+
+
+def _serialize(store, encoding: str, msg, typename: str) -> bytes:
+    fn = store.serialize_ros1 if encoding == "ros1" else store.serialize_cdr
+    return bytes(fn(msg, typename))
+
+
+def _payloads(blobs: list[bytes]) -> rc.Payloads:
+    length = np.array([len(b) for b in blobs], np.int64)
+    off = np.zeros(len(blobs), np.int64)
+    np.cumsum(length[:-1], out=off[1:])
+    return rc.Payloads(np.frombuffer(b"".join(blobs), np.uint8).copy(), off, length)
+
+
+@pytest.mark.parametrize("encoding", ENCODINGS)
+@pytest.mark.parametrize("typename", TYPES)
+def test_columns_round_trip_byte_identical_to_rosbags(typename, encoding):
+    store = typestore_for(encoding)
+    rng = np.random.default_rng([7, TYPES.index(typename), ENCODINGS.index(encoding)])
+    msgs = [random_message(store, typename, rng) for _ in range(12)]
+    blobs = [_serialize(store, encoding, m, typename) for m in msgs]
+    p = _payloads(blobs)
+
+    cols = rc.decode(p.buf, p.off, p.length, typename, encoding)
+    want = expected_columns(store, typename, msgs)
+    assert set(want) <= set(cols), set(want) - set(cols)
+    for key, vals in want.items():
+        got = cols[key]
+        if got.dtype.kind == "S":
+            assert got.tolist() == vals, key
+        else:
+            np.testing.assert_array_equal(got, np.array(vals, dtype=got.dtype).reshape(got.shape), err_msg=key)
+
+    out = rc.encode(cols, typename, encoding, n=len(msgs))
+    assert [out.message(i) for i in range(len(msgs))] == blobs
+    # rosbags reads back what we wrote, field for field
+    de = store.deserialize_ros1 if encoding == "ros1" else store.deserialize_cdr
+    again = [de(out.message(i), typename) for i in range(len(msgs))]
+    assert expected_columns(store, typename, again).keys() == want.keys()
+    for key, vals in expected_columns(store, typename, again).items():
+        np.testing.assert_array_equal(np.array(vals), np.array(want[key]), err_msg=key)
+
+
+@pytest.mark.parametrize("encoding", ENCODINGS)
+@pytest.mark.parametrize("typename", TYPES)
+def test_fixed_layout_records_match_rosbags(typename, encoding):
+    """plan() from a message's shape: its records view parses rosbags' bytes, and rebuilt records are identical."""
+    store = typestore_for(encoding)
+    rng = np.random.default_rng([11, TYPES.index(typename), ENCODINGS.index(encoding)])
+    msg = random_message(store, typename, rng)
+    raw = _serialize(store, encoding, msg, typename)
+    shape = rl.shape_of(raw, typename, encoding)
+    lay = rl.plan(typename, encoding, shape)
+    assert lay.size == len(raw)
+    mat = np.frombuffer(raw * 3, np.uint8).reshape(3, -1)
+    rec = rr.view_records(mat, lay)
+    assert rec is not None
+    strings = {p: bytes(mat[0, o : o + n]) for p, (o, n) in lay.strings.items()}
+    new = rr.new_records(lay, 3, strings)
+    for name in lay.dtype.names:
+        if "#n" not in name and name not in lay.strings and name != "cdr_header":
+            new[name] = rec[name]
+    assert bytes(rr.rows(new)[2]) == raw
+    if lay.headers:
+        ref = msg.header.stamp if lay.headers[0] == "header" else None
+        if ref is not None:
+            assert rr.stamps_ns(rec).tolist() == [ref.sec * 1_000_000_000 + ref.nanosec] * 3
+
+
+def test_records_reject_another_shape():
+    lay = rl.plan("geometry_msgs/msg/PoseStamped", "cdr", {"header.frame_id": "map"})
+    store = typestore_for("cdr")
+    msg = random_message(store, "geometry_msgs/msg/PoseStamped", np.random.default_rng(1))
+    msg.header.frame_id = "odo"  # same length: accepted
+    raw = _serialize(store, "cdr", msg, "geometry_msgs/msg/PoseStamped")
+    assert rr.view_records(np.frombuffer(raw, np.uint8).reshape(1, -1), lay) is not None
+    msg.header.frame_id = "a_longer_frame"
+    raw = _serialize(store, "cdr", msg, "geometry_msgs/msg/PoseStamped")
+    assert rr.view_records(np.frombuffer(raw, np.uint8).reshape(1, -1), lay) is None
+
+
+def test_typestores_know_the_extra_types_with_published_md5s():
+    store = ros1_typestore()
+    assert store.generate_msgdef("velodyne_msgs/msg/VelodynePacket")[1] == "ae4f90a23256f44e82baa08dd45c3456"
+    assert store.generate_msgdef("velodyne_msgs/msg/VelodyneScan")[1] == "50804fc9533a0e579e6322c04ae70566"
+    assert store.generate_msgdef("tf2_msgs/msg/TFMessage")[1] == "94810edda583a504dfda3829e70d7eec"
+    assert "vision_msgs/msg/Detection3DArray" in typestore_for("cdr").fielddefs
+
+
+def test_list_fields_alignment_and_paths():
+    f = {x.path: x for x in rl.list_fields("tf2_msgs/msg/TFMessage", "cdr")}
+    assert f["transforms"].kind == "sequence" and f["transforms"].ros_type == "geometry_msgs/msg/TransformStamped"
+    x = f["transforms[].transform.translation.x"]
+    assert (x.kind, x.dtype, x.count, x.align, x.within) == ("primitive", "<f8", 1, 8, "transforms")
+    r1 = {x.path: x for x in rl.list_fields("velodyne_msgs/msg/VelodyneScan", "ros1")}
+    assert list(r1)[:4] == ["header.seq", "header.stamp.sec", "header.stamp.nanosec", "header.frame_id"]
+    d = r1["packets[].data"]
+    assert (d.kind, d.dtype, d.count, d.align) == ("array", "u1", 1206, 1)
+
+
+def test_truncated_message_is_an_input_error():
+    from toolkit.errors import InputError
+
+    store = typestore_for("ros1")
+    msg = random_message(store, "nav_msgs/msg/Odometry", np.random.default_rng(3))
+    raw = _serialize(store, "ros1", msg, "nav_msgs/msg/Odometry")[:-5]
+    p = _payloads([raw])
+    with pytest.raises(InputError, match="shorter"):
+        rc.decode(p.buf, p.off, p.length, "nav_msgs/msg/Odometry", "ros1")

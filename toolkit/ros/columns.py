@@ -1,0 +1,407 @@
+"""Columnar encode/decode of whole topics of any message type, in ROS 1 or CDR, vectorized over messages.
+
+A topic is a dict of columns keyed by the generic field paths of `layout.list_fields`:
+- a primitive: (N,) values; a fixed primitive array: (N, count); a string: (N,) numpy bytes (`S<k>`; trailing
+  NULs are not representable), where N counts the items the field belongs to: messages at top level, or
+  every element of the enclosing sequence of messages over the whole topic (`transforms[].header.frame_id`
+  has one value per transform, in message order, then element order);
+- a sequence: "<path>#n" (int64, one count per item); a sequence of primitives or strings also has
+  "<path>": the elements of every item concatenated (uint8[] payloads are one flat uint8 array);
+- a fixed array of messages has no count column (its elements follow the same rule).
+
+Every step works on arrays over all messages (or all elements at one index of a sequence), so the cost
+grows with the fields of the type and the longest sequence, not with the number of messages. When every
+message of a topic has the same shape, toolkit.ros.records (one structured array) is faster still.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from toolkit.errors import InputError
+from toolkit.ros.layout import CDR_LE_HEADER, PRIMITIVE_DTYPES, list_fields
+from toolkit.ros.typestores import typestore_for
+
+_BASE, _NAME, _ARRAY, _SEQUENCE = 1, 2, 3, 4
+
+Columns = dict[str, np.ndarray]
+
+
+@dataclass(frozen=True)
+class Payloads:
+    """Serialized messages back to back: message i is buf[off[i] : off[i] + length[i]]."""
+
+    buf: np.ndarray
+    off: np.ndarray
+    length: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.off)
+
+    def message(self, i: int) -> bytes:
+        """Message i's bytes."""
+        return bytes(self.buf[self.off[i] : self.off[i] + self.length[i]])
+
+
+def _fields(store: Any, typename: str) -> list:
+    return store.fielddefs[typename][1]
+
+
+def _align(pos: np.ndarray, base: np.ndarray, a: int, cdr: bool) -> np.ndarray:
+    if not cdr or a == 1:
+        return pos
+    return base + (pos - base + a - 1) // a * a
+
+
+def _gather(buf: np.ndarray, pos: np.ndarray, width: int) -> np.ndarray:
+    """(m, width) bytes at buf[pos[i] : pos[i] + width]."""
+    return buf[pos[:, None] + np.arange(width)]
+
+
+def _ragged_index(start: np.ndarray, count: np.ndarray) -> np.ndarray:
+    """Concatenated ranges start[i] .. start[i] + count[i] (int64)."""
+    total = int(count.sum())
+    if total == 0:
+        return np.zeros(0, np.int64)
+    first = np.zeros(len(count), np.int64)
+    np.cumsum(count[:-1], out=first[1:])
+    return np.repeat(start - first, count) + np.arange(total, dtype=np.int64)
+
+
+def _strings_array(buf: np.ndarray, pos: np.ndarray, length: np.ndarray) -> np.ndarray:
+    """(m,) `S<max>` array of the byte strings buf[pos[i] : pos[i] + length[i]]."""
+    width = max(int(length.max()) if len(length) else 0, 1)
+    mat = np.zeros((len(pos), width), np.uint8)
+    mask = np.arange(width) < length[:, None]
+    mat[mask] = buf[_ragged_index(pos, length)]
+    return mat.view(f"S{width}").reshape(-1)
+
+
+# --------------------------------------------------------------------------------------------- decoding
+
+
+@dataclass
+class _Level:
+    """Items of one sequence (or fixed array) of messages, numbered in the order the walk meets them."""
+
+    parent: str | None
+    parents: list[np.ndarray] = field(default_factory=list)
+    ks: list[np.ndarray] = field(default_factory=list)
+    n: int = 0
+
+    def add(self, parent_ids: np.ndarray, k: int) -> np.ndarray:
+        ids = np.arange(self.n, self.n + len(parent_ids), dtype=np.int64)
+        self.n += len(parent_ids)
+        self.parents.append(parent_ids)
+        self.ks.append(np.full(len(parent_ids), k, np.int64))
+        return ids
+
+
+class _Decoder:
+    def __init__(self, buf: np.ndarray, msgtype: str, encoding: str, store: Any) -> None:
+        self.buf = buf
+        self.msgtype = msgtype
+        self.cdr = encoding == "cdr"
+        self.store = store
+        self.levels: dict[str, _Level] = {}
+        self.values: dict[str, list[tuple[str, np.ndarray, np.ndarray]]] = {}  # path -> (level, ids, values)
+        self.ragged: dict[str, list[tuple[str, np.ndarray, np.ndarray, np.ndarray]]] = {}  # (level, ids, pos, n)
+
+    def short(self) -> InputError:
+        return InputError(f"a {self.msgtype} message is shorter than its definition (truncated or wrong type)")
+
+    def check(self, pos: np.ndarray, end: np.ndarray) -> None:
+        if np.any(pos > end):
+            raise self.short()
+
+    def u32(self, pos: np.ndarray, base: np.ndarray, end: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        pos = _align(pos, base, 4, self.cdr)
+        self.check(pos + 4, end)
+        v = _gather(self.buf, pos, 4).view("<u4")[:, 0].astype(np.int64)
+        return v, pos + 4
+
+    def put(self, path: str, level: str, ids: np.ndarray, values: np.ndarray) -> None:
+        self.values.setdefault(path, []).append((level, ids, values))
+
+    def string(self, path, level, ids, pos, base, end):
+        v, pos = self.u32(pos, base, end)
+        n = np.maximum(v - 1, 0) if self.cdr else v
+        self.check(pos + v, end)
+        self.ragged.setdefault(path, []).append((level, ids, pos, n))
+        return pos + v
+
+    def walk(self, typename, prefix, level, ids, pos, base, end):
+        for name, (kind, desc) in _fields(self.store, typename):
+            path = prefix + name
+            if kind == _BASE:
+                if desc[0] == "string":
+                    pos = self.string(path, level, ids, pos, base, end)
+                else:
+                    pos = self.prim(path, level, ids, pos, base, end, desc[0], None)
+            elif kind == _NAME:
+                pos = self.walk(desc, path + ".", level, ids, pos, base, end)
+            else:
+                (skind, sdesc), n = desc
+                if kind == _SEQUENCE:
+                    counts, pos = self.u32(pos, base, end)
+                    self.put(path + "#n", level, ids, counts)
+                else:
+                    counts = np.full(len(ids), n, np.int64)
+                if skind == _BASE and sdesc[0] != "string":
+                    pos = self.prim(path, level, ids, pos, base, end, sdesc[0], counts if kind == _SEQUENCE else n)
+                else:
+                    pos = self.elements(path, skind, sdesc, level, ids, pos, base, end, counts)
+        return pos
+
+    def prim(self, path, level, ids, pos, base, end, ros_type, count):
+        dt = np.dtype(PRIMITIVE_DTYPES[ros_type])
+        a = min(dt.itemsize, 8)
+        if isinstance(count, np.ndarray):  # a sequence: values of every item concatenated
+            pos = np.where(count > 0, _align(pos, base, a, self.cdr), pos)
+            nbytes = count * dt.itemsize
+            self.check(pos + nbytes, end)
+            self.ragged.setdefault(path, []).append((level, ids, pos, nbytes))
+            return pos + nbytes
+        width = dt.itemsize * (count or 1)
+        if count == 0:
+            return pos
+        pos = _align(pos, base, a, self.cdr)
+        self.check(pos + width, end)
+        vals = np.ascontiguousarray(_gather(self.buf, pos, width)).view(dt)
+        self.put(path, level, ids, vals if count else vals[:, 0])
+        return pos + width
+
+    def elements(self, path, skind, sdesc, parent_level, ids, pos, base, end, counts):
+        lev = self.levels.setdefault(path, _Level(parent_level))
+        pos = pos.copy()
+        for k in range(int(counts.max()) if len(counts) else 0):
+            act = np.flatnonzero(counts > k)
+            sub = lev.add(ids[act], k)
+            if skind == _BASE:  # a string element
+                pos[act] = self.string(path, path, sub, pos[act], base[act], end[act])
+            else:
+                pos[act] = self.walk(sdesc, path + "[].", path, sub, pos[act], base[act], end[act])
+        return pos
+
+    def final_order(self, n_messages: int) -> dict[str, np.ndarray]:
+        """level -> final index of each walk-numbered item (message order, then element order)."""
+        final = {"": np.arange(n_messages, dtype=np.int64)}
+        for name, lev in self.levels.items():
+            if lev.n == 0:
+                final[name] = np.zeros(0, np.int64)
+                continue
+            parent = final[lev.parent][np.concatenate(lev.parents)]
+            order = np.lexsort((np.concatenate(lev.ks), parent))
+            f = np.empty(lev.n, np.int64)
+            f[order] = np.arange(lev.n, dtype=np.int64)
+            final[name] = f
+        return final
+
+
+def decode(
+    buf: np.ndarray,
+    off: np.ndarray,
+    length: np.ndarray,
+    msgtype: str,
+    encoding: str,
+    store: Any = None,
+) -> Columns:
+    """Columns (see the module docstring) of the serialized messages buf[off[i] : off[i] + length[i]]."""
+    store = typestore_for(encoding) if store is None else store
+    buf = np.ascontiguousarray(buf, np.uint8)
+    off = np.asarray(off, np.int64)
+    end = off + np.asarray(length, np.int64)
+    n = len(off)
+    cdr = encoding == "cdr"
+    if cdr and n:
+        if np.any(end - off < 4):
+            raise InputError(f"a {msgtype} message is shorter than its CDR header")
+        if np.any(_gather(buf, off, 4) != np.frombuffer(CDR_LE_HEADER, np.uint8)):
+            raise InputError(f"{msgtype}: only little-endian plain CDR is supported")
+    base = off + 4 if cdr else off
+    dec = _Decoder(buf, msgtype, encoding, store)
+    pos = dec.walk(msgtype, "", "", np.arange(n, dtype=np.int64), base.copy(), base, end)
+    if np.any(pos != end):
+        raise InputError(f"a {msgtype} message is longer than its definition (wrong type?)")
+    final = dec.final_order(n)
+    sizes = {name: lev.n for name, lev in dec.levels.items()}
+    sizes[""] = n
+    out: Columns = {}
+    for f in list_fields(msgtype, encoding, store):
+        level = f.within
+        if f.kind in ("sequence", "message_array") and f.dtype is None and f.ros_type != "string":
+            if f.kind == "sequence":
+                out[f.path + "#n"] = _place(dec.values.get(f.path + "#n", []), final, sizes[level], np.int64, ())
+            continue
+        if f.kind == "string" or (f.ros_type == "string" and f.kind in ("sequence", "array")):
+            lev = level if f.kind == "string" else f.path
+            if f.kind == "sequence":
+                out[f.path + "#n"] = _place(dec.values.get(f.path + "#n", []), final, sizes[level], np.int64, ())
+            out[f.path] = _place_strings(buf, dec.ragged.get(f.path, []), final, sizes[lev])
+        elif f.kind == "sequence":
+            counts = _place(dec.values.get(f.path + "#n", []), final, sizes[level], np.int64, ())
+            out[f.path + "#n"] = counts
+            out[f.path] = _place_ragged(buf, dec.ragged.get(f.path, []), final, sizes[level], np.dtype(f.dtype))
+        else:
+            shape = (f.count,) if f.kind == "array" else ()
+            out[f.path] = _place(dec.values.get(f.path, []), final, sizes[level], np.dtype(f.dtype), shape)
+    return out
+
+
+def _place(pieces, final, size: int, dtype, shape: tuple) -> np.ndarray:
+    out = np.zeros((size, *shape), dtype)
+    for level, ids, vals in pieces:
+        out[final[level][ids]] = vals
+    return out
+
+
+def _place_strings(buf, pieces, final, size: int) -> np.ndarray:
+    if not pieces:
+        return np.zeros(size, "S1")
+    idx = np.concatenate([final[lv][ids] for lv, ids, _p, _n in pieces])
+    pos = np.concatenate([p for _lv, _ids, p, _n in pieces])
+    n = np.concatenate([n for _lv, _ids, _p, n in pieces])
+    order = np.empty(size, np.int64)
+    order[idx] = np.arange(len(idx))
+    return _strings_array(buf, pos[order], n[order])
+
+
+def _place_ragged(buf, pieces, final, size: int, dtype: np.dtype) -> np.ndarray:
+    if not pieces:
+        return np.zeros(0, dtype)
+    idx = np.concatenate([final[lv][ids] for lv, ids, _p, _n in pieces])
+    pos = np.concatenate([p for _lv, _ids, p, _n in pieces])
+    nbytes = np.concatenate([n for _lv, _ids, _p, n in pieces])
+    order = np.empty(size, np.int64)
+    order[idx] = np.arange(len(idx))
+    return buf[_ragged_index(pos[order], nbytes[order])].view(dtype)
+
+
+# --------------------------------------------------------------------------------------------- encoding
+
+
+class _Encoder:
+    def __init__(self, cols: Columns, msgtype: str, encoding: str, store: Any) -> None:
+        self.cols = cols
+        self.msgtype = msgtype
+        self.cdr = encoding == "cdr"
+        self.store = store
+        self.ops: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (message, position, bytes (m, w))
+        self.ragged_ops: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []  # (msg, pos, len, bytes)
+        self.starts: dict[str, np.ndarray] = {}  # a sequence path -> first element index of each item
+
+    def col(self, path: str) -> np.ndarray:
+        try:
+            return self.cols[path]
+        except KeyError:
+            raise KeyError(f"{self.msgtype}: no column {path!r}") from None
+
+    def counts(self, path: str, ids: np.ndarray) -> np.ndarray:
+        return np.asarray(self.col(path + "#n"), np.int64)[ids]
+
+    def first(self, path: str) -> np.ndarray:
+        """First element index of every item of the sequence at `path` (exclusive cumsum of its counts)."""
+        if path not in self.starts:
+            c = np.asarray(self.col(path + "#n"), np.int64)
+            s = np.zeros(len(c), np.int64)
+            np.cumsum(c[:-1], out=s[1:])
+            self.starts[path] = s
+        return self.starts[path]
+
+    def u32(self, msg, pos, base, values) -> np.ndarray:
+        pos = _align(pos, base, 4, self.cdr)
+        self.ops.append((msg, pos, np.asarray(values, "<u4").reshape(-1, 1).view(np.uint8)))
+        return pos + 4
+
+    def string(self, msg, pos, base, values: np.ndarray) -> np.ndarray:
+        s = np.asarray(values)
+        if s.dtype.kind == "U":
+            s = np.char.encode(s, "utf-8")
+        elif s.dtype.kind != "S":
+            s = np.array([v.encode() if isinstance(v, str) else bytes(v) for v in s], dtype="S")
+        n = np.char.str_len(s).astype(np.int64) if len(s) else np.zeros(0, np.int64)
+        pos = self.u32(msg, pos, base, n + 1 if self.cdr else n)
+        width = max(s.dtype.itemsize, 1)
+        mat = np.ascontiguousarray(s).view(np.uint8).reshape(len(s), -1) if s.dtype.itemsize else np.zeros((len(s), 1))
+        mask = np.arange(width) < n[:, None]
+        self.ragged_ops.append((msg, pos, n, mat[mask].astype(np.uint8)))
+        return pos + n + (1 if self.cdr else 0)
+
+    def walk(self, typename, prefix, ids, msg, pos, base):
+        for name, (kind, desc) in _fields(self.store, typename):
+            path = prefix + name
+            if kind == _BASE:
+                if desc[0] == "string":
+                    pos = self.string(msg, pos, base, np.asarray(self.col(path))[ids])
+                else:
+                    pos = self.prim(path, ids, msg, pos, base, desc[0], None)
+            elif kind == _NAME:
+                pos = self.walk(desc, path + ".", ids, msg, pos, base)
+            else:
+                (skind, sdesc), n = desc
+                seq = kind == _SEQUENCE
+                if seq:
+                    counts = self.counts(path, ids)
+                    pos = self.u32(msg, pos, base, counts)
+                else:
+                    counts = np.full(len(ids), n, np.int64)
+                if skind == _BASE and sdesc[0] != "string":
+                    pos = self.prim(path, ids, msg, pos, base, sdesc[0], counts if seq else n)
+                else:
+                    first = self.first(path)[ids] if seq else ids * n
+                    pos = pos.copy()
+                    for k in range(int(counts.max()) if len(counts) else 0):
+                        act = np.flatnonzero(counts > k)
+                        sub = first[act] + k
+                        if skind == _BASE:
+                            vals = np.asarray(self.col(path))[sub]
+                            pos[act] = self.string(msg[act], pos[act], base[act], vals)
+                        else:
+                            pos[act] = self.walk(sdesc, path + "[].", sub, msg[act], pos[act], base[act])
+        return pos
+
+    def prim(self, path, ids, msg, pos, base, ros_type, count):
+        dt = np.dtype(PRIMITIVE_DTYPES[ros_type])
+        a = min(dt.itemsize, 8)
+        if isinstance(count, np.ndarray):  # a sequence: this item's slice of the flat values
+            pos = np.where(count > 0, _align(pos, base, a, self.cdr), pos)
+            vals = np.ascontiguousarray(np.asarray(self.col(path)), dtype=dt).view(np.uint8)
+            first = self.first(path)[ids] * dt.itemsize
+            nbytes = count * dt.itemsize
+            self.ragged_ops.append((msg, pos, nbytes, vals[_ragged_index(first, nbytes)]))
+            return pos + nbytes
+        if count == 0:
+            return pos
+        width = dt.itemsize * (count or 1)
+        pos = _align(pos, base, a, self.cdr)
+        vals = np.ascontiguousarray(np.asarray(self.col(path))[ids], dtype=dt).reshape(len(ids), -1)
+        self.ops.append((msg, pos, vals.view(np.uint8).reshape(len(ids), width)))
+        return pos + width
+
+
+def encode(cols: Columns, msgtype: str, encoding: str, n: int | None = None, store: Any = None) -> Payloads:
+    """Serialize n messages of `msgtype` from columns (see the module docstring); n defaults to the length
+    of the first top-level column."""
+    store = typestore_for(encoding) if store is None else store
+    cdr = encoding == "cdr"
+    if n is None:
+        top = next((f.path for f in list_fields(msgtype, encoding, store) if not f.within), None)
+        key = top if top in cols else f"{top}#n"
+        n = len(cols[key]) if top is not None else 0
+    enc = _Encoder(cols, msgtype, encoding, store)
+    start = np.full(n, 4 if cdr else 0, np.int64)
+    msg = np.arange(n, dtype=np.int64)
+    end = enc.walk(msgtype, "", msg, msg, start.copy(), start)
+    off = np.zeros(n, np.int64)
+    np.cumsum(end[:-1], out=off[1:])
+    buf = np.zeros(int(end.sum()), np.uint8)
+    if cdr:
+        buf[(off[:, None] + np.arange(4)).reshape(-1)] = np.tile(np.frombuffer(CDR_LE_HEADER, np.uint8), n)
+    for m, pos, data in enc.ops:
+        buf[(off[m] + pos)[:, None] + np.arange(data.shape[1])] = data
+    for m, pos, nbytes, data in enc.ragged_ops:
+        buf[_ragged_index(off[m] + pos, nbytes)] = data
+    return Payloads(buf, off, end)
