@@ -37,10 +37,10 @@ from toolkit.ford.sensors import (
     simulate_sensors,
 )
 from toolkit.io.atomic import atomic_output, check_writable
+from toolkit.ros.records import records_for, rows, set_stamps, set_time, set_vector
+from toolkit.ros.typestores import ros1_typestore
 
 DEFAULT_SEED = 0
-# Bump whenever the generated data change for a given seed (caches of converted scenarios should key on it).
-GENERATOR_VERSION = 3
 DEFAULT_DATE = "2017-07-24"
 CALLER_ID = "/ford_synth"
 NAVSAT_STATUS_GBAS_FIX = 2  # differentially corrected fix
@@ -64,67 +64,47 @@ class SynthResult:
     sensors: dict[int, VehicleSensors] | None = None
 
 
-# --------------------------------------------------------------------------- ROS 1 layouts
+# --------------------------------------------------------------------------- ROS 1 messages
 
 
-def _header_dtype(frame: str) -> list[tuple]:
-    return [("seq", "<u4"), ("sec", "<u4"), ("nsec", "<u4"), ("frame_len", "<u4"), ("frame", f"S{len(frame)}")]
+def _records(msgtype: str, timing: Timing, strings: dict[str, str]) -> np.ndarray:
+    """Zeroed ROS 1 records of a topic (toolkit.ros layout) with the header (seq, stamp, frame) filled."""
+    rec, _lay = records_for(msgtype, "ros1", len(timing), strings)
+    rec["header.seq"] = timing.seq
+    set_stamps(rec, timing.stamp_ns)
+    return rec
 
 
-def _fill_header(a: np.ndarray, timing: Timing, frame: str) -> None:
-    a["seq"] = timing.seq
-    a["sec"] = timing.stamp_ns // 1_000_000_000
-    a["nsec"] = timing.stamp_ns % 1_000_000_000
-    a["frame_len"] = len(frame)
-    a["frame"] = frame.encode()
-
-
-def _as_rows(a: np.ndarray) -> np.ndarray:
-    return a.view(np.uint8).reshape(len(a), a.dtype.itemsize)
-
-
-def encode_pose_stamped(timing: Timing, p: np.ndarray, q: np.ndarray, frame: str = schema.WORLD_FRAME) -> np.ndarray:
+def pose_stamped(timing: Timing, p: np.ndarray, q: np.ndarray, frame: str = schema.WORLD_FRAME) -> np.ndarray:
     """geometry_msgs/PoseStamped, (N, L) uint8."""
-    a = np.empty(len(timing), dtype=np.dtype([*_header_dtype(frame), ("p", "<f8", (3,)), ("q", "<f8", (4,))]))
-    _fill_header(a, timing, frame)
-    a["p"] = p
-    a["q"] = q
-    return _as_rows(a)
+    rec = _records("geometry_msgs/msg/PoseStamped", timing, {"header.frame_id": frame})
+    set_vector(rec, "pose.position", p)
+    set_vector(rec, "pose.orientation", q)
+    return rows(rec)
 
 
-def encode_tf(
+def tf_message(
     timing: Timing, p: np.ndarray, q: np.ndarray, frame: str = schema.WORLD_FRAME, child: str = schema.BODY_FRAME
 ) -> np.ndarray:
     """tf2_msgs/TFMessage with one geometry_msgs/TransformStamped frame -> child."""
-    dt = np.dtype(
-        [
-            ("count", "<u4"),
-            *_header_dtype(frame),
-            ("child_len", "<u4"),
-            ("child", f"S{len(child)}"),
-            ("t", "<f8", (3,)),
-            ("q", "<f8", (4,)),
-        ]
-    )
-    a = np.empty(len(timing), dtype=dt)
-    a["count"] = 1
-    _fill_header(a, timing, frame)
-    a["child_len"] = len(child)
-    a["child"] = child.encode()
-    a["t"] = p
-    a["q"] = q
-    return _as_rows(a)
+    tr = "transforms.0"
+    sizes = {"transforms": 1, f"{tr}.header.frame_id": frame, f"{tr}.child_frame_id": child}
+    rec, _lay = records_for("tf2_msgs/msg/TFMessage", "ros1", len(timing), sizes)
+    rec[f"{tr}.header.seq"] = timing.seq
+    set_stamps(rec, timing.stamp_ns, header=f"{tr}.header")
+    set_vector(rec, f"{tr}.transform.translation", p)
+    set_vector(rec, f"{tr}.transform.rotation", q)
+    return rows(rec)
 
 
-def encode_vector3_stamped(timing: Timing, v: np.ndarray, frame: str = VELOCITY_FRAME) -> np.ndarray:
+def vector3_stamped(timing: Timing, v: np.ndarray, frame: str = VELOCITY_FRAME) -> np.ndarray:
     """geometry_msgs/Vector3Stamped."""
-    a = np.empty(len(timing), dtype=np.dtype([*_header_dtype(frame), ("v", "<f8", (3,))]))
-    _fill_header(a, timing, frame)
-    a["v"] = v
-    return _as_rows(a)
+    rec = _records("geometry_msgs/msg/Vector3Stamped", timing, {"header.frame_id": frame})
+    set_vector(rec, "vector", v)
+    return rows(rec)
 
 
-def encode_imu(
+def imu(
     timing: Timing,
     q: np.ndarray,
     q_cov: np.ndarray,
@@ -135,97 +115,63 @@ def encode_imu(
     frame: str = IMU_FRAME,
 ) -> np.ndarray:
     """sensor_msgs/Imu."""
-    dt = np.dtype(
-        [
-            *_header_dtype(frame),
-            ("q", "<f8", (4,)),
-            ("q_cov", "<f8", (9,)),
-            ("w", "<f8", (3,)),
-            ("w_cov", "<f8", (9,)),
-            ("f", "<f8", (3,)),
-            ("f_cov", "<f8", (9,)),
-        ]
-    )
-    a = np.empty(len(timing), dtype=dt)
-    _fill_header(a, timing, frame)
-    a["q"] = q
-    a["q_cov"] = q_cov
-    a["w"] = w
-    a["w_cov"] = w_cov
-    a["f"] = f
-    a["f_cov"] = f_cov
-    return _as_rows(a)
+    rec = _records("sensor_msgs/msg/Imu", timing, {"header.frame_id": frame})
+    set_vector(rec, "orientation", q)
+    rec["orientation_covariance"] = q_cov
+    set_vector(rec, "angular_velocity", w)
+    rec["angular_velocity_covariance"] = w_cov
+    set_vector(rec, "linear_acceleration", f)
+    rec["linear_acceleration_covariance"] = f_cov
+    return rows(rec)
 
 
-def encode_navsatfix(
+def navsatfix(
     timing: Timing, lat: np.ndarray, lon: np.ndarray, alt: np.ndarray, cov: np.ndarray, frame: str = GPS_FRAME
 ) -> np.ndarray:
     """sensor_msgs/NavSatFix (status GBAS fix, GPS service, diagonal known covariance)."""
-    dt = np.dtype(
-        [
-            *_header_dtype(frame),
-            ("status", "i1"),
-            ("service", "<u2"),
-            ("lat", "<f8"),
-            ("lon", "<f8"),
-            ("alt", "<f8"),
-            ("cov", "<f8", (9,)),
-            ("cov_type", "u1"),
-        ]
-    )
-    a = np.empty(len(timing), dtype=dt)
-    _fill_header(a, timing, frame)
-    a["status"] = NAVSAT_STATUS_GBAS_FIX
-    a["service"] = NAVSAT_SERVICE_GPS
-    a["lat"] = lat
-    a["lon"] = lon
-    a["alt"] = alt
-    a["cov"] = cov
-    a["cov_type"] = COVARIANCE_TYPE_DIAGONAL_KNOWN
-    return _as_rows(a)
+    rec = _records("sensor_msgs/msg/NavSatFix", timing, {"header.frame_id": frame})
+    rec["status.status"] = NAVSAT_STATUS_GBAS_FIX
+    rec["status.service"] = NAVSAT_SERVICE_GPS
+    rec["latitude"] = lat
+    rec["longitude"] = lon
+    rec["altitude"] = alt
+    rec["position_covariance"] = cov
+    rec["position_covariance_type"] = COVARIANCE_TYPE_DIAGONAL_KNOWN
+    return rows(rec)
 
 
-def encode_time_reference(timing: Timing, source: str = GPS_TIME_SOURCE, frame: str = GPS_FRAME) -> np.ndarray:
+def time_reference(timing: Timing, source: str = GPS_TIME_SOURCE, frame: str = GPS_FRAME) -> np.ndarray:
     """sensor_msgs/TimeReference: header.stamp the host clock, time_ref the GPS time."""
-    dt = np.dtype(
-        [*_header_dtype(frame), ("ref_sec", "<u4"), ("ref_nsec", "<u4"), ("src_len", "<u4"), ("src", f"S{len(source)}")]
-    )
-    a = np.empty(len(timing), dtype=dt)
-    _fill_header(a, timing, frame)
-    a["ref_sec"] = timing.t_gps_ns // 1_000_000_000
-    a["ref_nsec"] = timing.t_gps_ns % 1_000_000_000
-    a["src_len"] = len(source)
-    a["src"] = source.encode()
-    return _as_rows(a)
+    rec = _records("sensor_msgs/msg/TimeReference", timing, {"header.frame_id": frame, "source": source})
+    set_time(rec, "time_ref", timing.t_gps_ns)
+    return rows(rec)
 
 
 def ford_topics(sensors: VehicleSensors) -> list[RawTopic]:
     """The Ford topics of one vehicle, serialized, in schema.TOPICS order."""
-    store = schema.ros1_typestore()
+    store = ros1_typestore()
     s = sensors
     payload: dict[str, tuple[np.ndarray, np.ndarray]] = {
         "/pose_ground_truth": (
             s.ground_truth.timing.record_ns,
-            encode_pose_stamped(s.ground_truth.timing, s.ground_truth.p_ned, s.ground_truth.q_ned),
+            pose_stamped(s.ground_truth.timing, s.ground_truth.p_ned, s.ground_truth.q_ned),
         ),
-        "/pose_raw": (s.raw.timing.record_ns, encode_pose_stamped(s.raw.timing, s.raw.p_ned, s.raw.q_ned)),
+        "/pose_raw": (s.raw.timing.record_ns, pose_stamped(s.raw.timing, s.raw.p_ned, s.raw.q_ned)),
         "/pose_localized": (
             s.localized.timing.record_ns,
-            encode_pose_stamped(s.localized.timing, s.localized.p_ned, s.localized.q_ned),
+            pose_stamped(s.localized.timing, s.localized.p_ned, s.localized.q_ned),
         ),
-        "/tf": (s.tf_timing.record_ns, encode_tf(s.tf_timing, s.ground_truth.p_ned, s.ground_truth.q_ned)),
-        "/velocity_raw": (s.velocity.timing.record_ns, encode_vector3_stamped(s.velocity.timing, s.velocity.v)),
+        "/tf": (s.tf_timing.record_ns, tf_message(s.tf_timing, s.ground_truth.p_ned, s.ground_truth.q_ned)),
+        "/velocity_raw": (s.velocity.timing.record_ns, vector3_stamped(s.velocity.timing, s.velocity.v)),
         "/imu": (
             s.imu.timing.record_ns,
-            encode_imu(
-                s.imu.timing, s.imu.q_ned, s.imu.orientation_cov, s.imu.w_frd, s.imu.w_cov, s.imu.f_frd, s.imu.f_cov
-            ),
+            imu(s.imu.timing, s.imu.q_ned, s.imu.orientation_cov, s.imu.w_frd, s.imu.w_cov, s.imu.f_frd, s.imu.f_cov),
         ),
         "/gps": (
             s.gps.timing.record_ns,
-            encode_navsatfix(s.gps.timing, s.gps.lat_deg, s.gps.lon_deg, s.gps.alt_m, s.gps.cov_enu),
+            navsatfix(s.gps.timing, s.gps.lat_deg, s.gps.lon_deg, s.gps.alt_m, s.gps.cov_enu),
         ),
-        "/gps_time": (s.gps_time.record_ns, encode_time_reference(s.gps_time)),
+        "/gps_time": (s.gps_time.record_ns, time_reference(s.gps_time)),
     }
     out = []
     for spec in schema.TOPICS:

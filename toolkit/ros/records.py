@@ -65,18 +65,27 @@ def records_for(
     return new_records(layout, n, strings, buffer), layout
 
 
-def set_stamps(rec: np.ndarray, t_ns: np.ndarray, header: str = "header") -> None:
-    """A Header's stamp (sec, nanosec) from int64 ns (floor division: negative times keep nanosec >= 0)."""
+def set_time(rec: np.ndarray, path: str, t_ns: np.ndarray) -> None:
+    """A time field (`<path>.sec`, `<path>.nanosec`) from int64 ns (floor division: nanosec stays >= 0)."""
     t = np.asarray(t_ns, dtype=np.int64)
     sec = np.floor_divide(t, 1_000_000_000)
-    rec[f"{header}.stamp.sec"] = sec
-    rec[f"{header}.stamp.nanosec"] = t - sec * 1_000_000_000
+    rec[f"{path}.sec"] = sec
+    rec[f"{path}.nanosec"] = t - sec * 1_000_000_000
+
+
+def time_ns(rec: np.ndarray, path: str) -> np.ndarray:
+    """A time field as int64 ns."""
+    return rec[f"{path}.sec"].astype(np.int64) * 1_000_000_000 + rec[f"{path}.nanosec"].astype(np.int64)
+
+
+def set_stamps(rec: np.ndarray, t_ns: np.ndarray, header: str = "header") -> None:
+    """A Header's stamp from int64 ns."""
+    set_time(rec, f"{header}.stamp", t_ns)
 
 
 def stamps_ns(rec: np.ndarray, header: str = "header") -> np.ndarray:
     """A Header's stamps as int64 ns."""
-    sec = rec[f"{header}.stamp.sec"].astype(np.int64)
-    return sec * 1_000_000_000 + rec[f"{header}.stamp.nanosec"].astype(np.int64)
+    return time_ns(rec, f"{header}.stamp")
 
 
 def rows(rec: np.ndarray) -> np.ndarray:
@@ -96,3 +105,21 @@ def view_records(payloads: np.ndarray, layout: Layout) -> np.ndarray | None:
     if layout.encoding == "cdr" and len(rec) and np.any(rec["cdr_header"] != np.frombuffer(CDR_LE_HEADER, np.uint8)):
         return None
     return rec
+
+
+def _axes(k: int) -> str:
+    if k not in (3, 4):
+        raise ValueError(f"a vector has 3 (x, y, z) or 4 (x, y, z, w) components, not {k}")
+    return "xyzw"[:k]
+
+
+def set_vector(rec: np.ndarray, path: str, values: np.ndarray) -> None:
+    """Fill `<path>.x/.y/.z` (and `.w` for 4 columns: a quaternion) from an (n, 3|4) array."""
+    v = np.asarray(values)
+    for i, a in enumerate(_axes(v.shape[1])):
+        rec[f"{path}.{a}"] = v[:, i]
+
+
+def get_vector(rec: np.ndarray, path: str, k: int = 3) -> np.ndarray:
+    """(n, k) float64 from `<path>.x/.y/.z` (and `.w` for k = 4)."""
+    return np.stack([rec[f"{path}.{a}"] for a in _axes(k)], axis=1).astype(np.float64)
