@@ -156,7 +156,7 @@ def write_bag(path: Path, seconds: float) -> None:
     """A 200 Hz odometry + 200 Hz IMU ROS 1 bag of a vehicle on a curve (serialized with rosbags)."""
     from rosbags.rosbag1 import Writer
 
-    from toolkit.ford.schema import ros1_typestore
+    from toolkit.ros.typestores import ros1_typestore
 
     store = ros1_typestore()
     T = store.types

@@ -27,9 +27,9 @@ import numpy as np
 
 def stages(duration: float) -> dict[str, float]:
     from toolkit.ford import sensors as sen
-    from toolkit.ford.bagwrite import write_bag
     from toolkit.ford.scenario import generate_scenario
     from toolkit.ford.synth import ford_topics
+    from toolkit.io.bag1_write import write_bag
 
     out = {}
     t0 = time.perf_counter()
@@ -54,7 +54,7 @@ def rosbags_raw(topics, path: Path) -> int:
     """rosbags Writer with pre-serialized bytes, one call per message, in record-time order."""
     from rosbags.rosbag1 import Writer
 
-    from toolkit.ford.schema import ros1_typestore
+    from toolkit.ros.typestores import ros1_typestore
 
     store = ros1_typestore()
     items = []
@@ -72,7 +72,7 @@ def rosbags_objects(topics, path: Path) -> int:
     """The usual rosbags route: deserialize-equivalent message objects, serialize_ros1 and write each."""
     from rosbags.rosbag1 import Writer
 
-    from toolkit.ford.schema import ros1_typestore
+    from toolkit.ros.typestores import ros1_typestore
 
     store = ros1_typestore()
     # Build message objects from our bytes (not timed as part of the peer's cost below).
@@ -107,8 +107,8 @@ def main() -> None:
 
     import resource
 
-    from toolkit.ford.bagwrite import write_bag
     from toolkit.ford.synth import ford_topics, simulate, write_ford_bags
+    from toolkit.io.bag1_write import write_bag
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)

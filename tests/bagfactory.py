@@ -27,7 +27,7 @@ def _writer(path: Path, compression: str):
 def _store():
     from rosbags.typesys import get_types_from_msg
 
-    from toolkit.ford.schema import ros1_typestore
+    from toolkit.ros.typestores import ros1_typestore
 
     store = ros1_typestore()
     if CUSTOM_TYPE not in store.fielddefs:

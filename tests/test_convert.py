@@ -65,13 +65,13 @@ def read_mcap(path: Path) -> tuple[dict[str, list], dict[str, dict[str, str]], d
 
 
 def ros1_store():
-    from toolkit.ford.schema import ros1_typestore
+    from toolkit.ros.typestores import ros1_typestore
 
     return ros1_typestore()
 
 
 def ros2_store():
-    from toolkit.ford.schema import ros2_typestore
+    from toolkit.ros.typestores import ros2_typestore
 
     return ros2_typestore()
 

@@ -15,9 +15,9 @@ from typer.testing import CliRunner
 from toolkit import geometry as geo
 from toolkit.cli import app
 from toolkit.evaluate import evaluate
-from toolkit.ford.schema import ros2_typestore
 from toolkit.io.mcap_writer import McapWriter
 from toolkit.io.trajectory_io import read_trajectory, write_tum
+from toolkit.ros.typestores import ros2_typestore
 from toolkit.trajectory import Trajectory
 
 runner = CliRunner()

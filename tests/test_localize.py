@@ -17,7 +17,7 @@ T0 = 1_000_000_000
 
 
 def _stores():
-    from toolkit.ford.schema import ros1_typestore, ros2_typestore
+    from toolkit.ros.typestores import ros1_typestore, ros2_typestore
 
     return ros1_typestore(), ros2_typestore()
 

@@ -326,8 +326,8 @@ def test_cli_end_to_end(scenario, tmp_path):
 
 def _write_mcap(path: Path, topics: dict[str, tuple[float, float]], rate_hz: float = 50.0) -> Path:
     """A small ROS 2 MCAP of PoseStamped topics, each over its (t0_s, t1_s), written with rosbags' types."""
-    from toolkit.ford.schema import ros2_typestore
     from toolkit.io.mcap_writer import McapWriter
+    from toolkit.ros.typestores import ros2_typestore
 
     T = ros2_typestore().types
     with McapWriter(path) as w:
@@ -472,8 +472,8 @@ def test_evo_reads_the_recording_and_agrees_on_the_error(result, tmp_path):
 @pytest.mark.parametrize("ros1", [False, True])
 def test_columnar_codec_is_byte_identical_to_rosbags(ros1):
     """toolkit.io.cdr_columns (the bulk path of the MCAP reader and writer) against rosbags' serializer."""
-    from toolkit.ford.schema import ros1_typestore, ros2_typestore
     from toolkit.io import cdr_columns as cc
+    from toolkit.ros.typestores import ros1_typestore, ros2_typestore
 
     ts = ros1_typestore() if ros1 else ros2_typestore()
     T = ts.types

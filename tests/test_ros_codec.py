@@ -13,7 +13,15 @@ import pytest
 from toolkit.ros import columns as rc
 from toolkit.ros import layout as rl
 from toolkit.ros import records as rr
-from toolkit.ros.typestores import ros1_typestore, typestore_for
+from toolkit.ros.typestores import new_ros1_typestore, ros1_typestore, typestore_for
+
+_ROS1_WITH_VISION = new_ros1_typestore(vision=True)
+
+
+def _store(encoding: str):
+    """The shared store of the encoding (ROS 1: a private one that also has the Humble vision_msgs types)."""
+    return _ROS1_WITH_VISION if encoding == "ros1" else typestore_for("cdr")
+
 
 TYPES = [
     "geometry_msgs/msg/PoseStamped",
@@ -125,13 +133,13 @@ def _payloads(blobs: list[bytes]) -> rc.Payloads:
 @pytest.mark.parametrize("encoding", ENCODINGS)
 @pytest.mark.parametrize("typename", TYPES)
 def test_columns_round_trip_byte_identical_to_rosbags(typename, encoding):
-    store = typestore_for(encoding)
+    store = _store(encoding)
     rng = np.random.default_rng([7, TYPES.index(typename), ENCODINGS.index(encoding)])
     msgs = [random_message(store, typename, rng) for _ in range(12)]
     blobs = [_serialize(store, encoding, m, typename) for m in msgs]
     p = _payloads(blobs)
 
-    cols = rc.decode(p.buf, p.off, p.length, typename, encoding)
+    cols = rc.decode(p.buf, p.off, p.length, typename, encoding, store)
     want = expected_columns(store, typename, msgs)
     assert set(want) <= set(cols), set(want) - set(cols)
     for key, vals in want.items():
@@ -141,7 +149,7 @@ def test_columns_round_trip_byte_identical_to_rosbags(typename, encoding):
         else:
             np.testing.assert_array_equal(got, np.array(vals, dtype=got.dtype).reshape(got.shape), err_msg=key)
 
-    out = rc.encode(cols, typename, encoding, n=len(msgs))
+    out = rc.encode(cols, typename, encoding, n=len(msgs), store=store)
     assert [out.message(i) for i in range(len(msgs))] == blobs
     # rosbags reads back what we wrote, field for field
     de = store.deserialize_ros1 if encoding == "ros1" else store.deserialize_cdr
@@ -155,12 +163,12 @@ def test_columns_round_trip_byte_identical_to_rosbags(typename, encoding):
 @pytest.mark.parametrize("typename", TYPES)
 def test_fixed_layout_records_match_rosbags(typename, encoding):
     """plan() from a message's shape: its records view parses rosbags' bytes, and rebuilt records are identical."""
-    store = typestore_for(encoding)
+    store = _store(encoding)
     rng = np.random.default_rng([11, TYPES.index(typename), ENCODINGS.index(encoding)])
     msg = random_message(store, typename, rng)
     raw = _serialize(store, encoding, msg, typename)
-    shape = rl.shape_of(raw, typename, encoding)
-    lay = rl.plan(typename, encoding, shape)
+    shape = rl.shape_of(raw, typename, encoding, store)
+    lay = rl.plan(typename, encoding, shape, store)
     assert lay.size == len(raw)
     mat = np.frombuffer(raw * 3, np.uint8).reshape(3, -1)
     rec = rr.view_records(mat, lay)
@@ -195,6 +203,7 @@ def test_typestores_know_the_extra_types_with_published_md5s():
     assert store.generate_msgdef("velodyne_msgs/msg/VelodyneScan")[1] == "50804fc9533a0e579e6322c04ae70566"
     assert store.generate_msgdef("tf2_msgs/msg/TFMessage")[1] == "94810edda583a504dfda3829e70d7eec"
     assert "vision_msgs/msg/Detection3DArray" in typestore_for("cdr").fielddefs
+    assert "vision_msgs/msg/Detection3DArray" not in store.fielddefs  # ROS 1 bags bring their own (0.x) definition
 
 
 def test_list_fields_alignment_and_paths():

@@ -13,7 +13,6 @@ from typer.testing import CliRunner
 
 from toolkit.errors import ConfigError, OutputExistsError, ToolkitError
 from toolkit.ford import schema
-from toolkit.ford.bagwrite import RawTopic, write_bag
 from toolkit.ford.scenario import PERIOD_NS, generate_scenario
 from toolkit.ford.sensors import GRAVITY_MPS2, ar1_filter, gauss_markov, simulate_sensors, specific_force
 from toolkit.ford.synth import DEFAULT_SEED, simulate, write_ford_bags
@@ -27,6 +26,8 @@ from toolkit.geometry import (
     rotvec_from_quat,
     wrap_angle,
 )
+from toolkit.io.bag1_write import RawTopic, write_bag
+from toolkit.ros.typestores import ros1_typestore
 
 DURATION_S = 20.0
 SEED = 3
@@ -50,7 +51,7 @@ def _read_bag(path: Path) -> dict[str, list[tuple[int, object]]]:
     """Every message of a bag, deserialized with rosbags: topic -> [(record time, message)]."""
     from rosbags.rosbag1 import Reader
 
-    store = schema.ros1_typestore()
+    store = ros1_typestore()
     out: dict[str, list[tuple[int, object]]] = {}
     with Reader(path) as reader:
         for conn, t, raw in reader.messages():
@@ -76,7 +77,7 @@ def test_file_names_topics_types_md5(synth):
     assert result.bags[1].name == "2017-07-24-V1-Log1.bag"
     assert result.bags[2].name == "2017-07-24-V2-Log1.bag"
     assert schema.parse_log_name(result.bags[2]).vehicle == 2
-    store = schema.ros1_typestore()
+    store = ros1_typestore()
     for path in result.bags.values():
         with Reader(path) as reader:
             conns = {c.topic: c for c in reader.connections}
@@ -101,7 +102,7 @@ def test_anyreader_reads_both_bags(synth):
     from rosbags.highlevel import AnyReader
 
     result, msgs = synth
-    with AnyReader(list(result.bags.values()), default_typestore=schema.ros1_typestore()) as reader:
+    with AnyReader(list(result.bags.values()), default_typestore=ros1_typestore()) as reader:
         assert reader.message_count == sum(len(v) for m in msgs.values() for v in m.values())
         seen = {}
         for conn, t, raw in reader.messages():
@@ -472,7 +473,7 @@ def test_bag_writer_matches_rosbags_writer(tmp_path):
     """Generic messages through our writer and rosbags' Writer read back identically."""
     from rosbags.rosbag1 import Reader, Writer
 
-    store = schema.ros1_typestore()
+    store = ros1_typestore()
     Float64 = store.types["std_msgs/msg/Float64"]
     Vec = store.types["geometry_msgs/msg/Vector3"]
     rng = np.random.default_rng(0)
@@ -525,7 +526,7 @@ def test_bag_writer_round_trip_property(tmp_path, sizes, counts, chunk_bytes, co
     from rosbags.rosbag1 import Reader
 
     rng = np.random.default_rng(seed)
-    store = schema.ros1_typestore()
+    store = ros1_typestore()
     msgdef, md5 = store.generate_msgdef("std_msgs/msg/Float64")
     topics = []
     for i, size in enumerate(sizes):
@@ -547,7 +548,7 @@ def test_bag_writer_round_trip_property(tmp_path, sizes, counts, chunk_bytes, co
 
 
 def test_bag_writer_rejects_bad_topics(tmp_path):
-    store = schema.ros1_typestore()
+    store = ros1_typestore()
     msgdef, md5 = store.generate_msgdef("std_msgs/msg/Float64")
     good = RawTopic("/a", "std_msgs/msg/Float64", msgdef, md5, np.array([1, 2]), np.zeros((2, 8), np.uint8))
     with pytest.raises(ConfigError, match="duplicate"):

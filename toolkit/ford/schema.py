@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
-from functools import lru_cache
 from pathlib import Path
 
 # Map origin of the Ford poses (a local NED linearization around it); no altitude datum is published.
@@ -39,9 +38,6 @@ TOPICS: tuple[TopicSpec, ...] = (
 )
 TOPIC_TYPES: dict[str, str] = {t.topic: t.msgtype for t in TOPICS}
 
-# tf2_msgs/TFMessage is missing from rosbags' ROS 1 typestore; its definition (md5 94810edda583a504dfda3829e70d7eec).
-TFMESSAGE_MSGDEF = "geometry_msgs/TransformStamped[] transforms\n"
-
 _FILE_RE = re.compile(r"(?P<date>\d{4}-\d{2}-\d{2})-V(?P<vehicle>\d+)-Log(?P<log>\d+)", re.IGNORECASE)
 
 
@@ -69,21 +65,3 @@ def parse_log_name(path: str | Path) -> FordLogName | None:
     if m is None:
         return None
     return FordLogName(m["date"], int(m["vehicle"]), int(m["log"]))
-
-
-@lru_cache(maxsize=1)
-def ros1_typestore():
-    """rosbags' ROS 1 (noetic) typestore with tf2_msgs/TFMessage registered."""
-    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
-
-    store = get_typestore(Stores.ROS1_NOETIC)
-    store.register(get_types_from_msg(TFMESSAGE_MSGDEF, "tf2_msgs/msg/TFMessage"))
-    return store
-
-
-@lru_cache(maxsize=1)
-def ros2_typestore():
-    """rosbags' ROS 2 (humble) typestore, used for CDR output."""
-    from rosbags.typesys import Stores, get_typestore
-
-    return get_typestore(Stores.ROS2_HUMBLE)

@@ -3,7 +3,7 @@
 The scenario (toolkit.ford.scenario) gives the truth, the sensor models (toolkit.ford.sensors)
 the per-topic values and timing; here each topic becomes one numpy structured array laid out
 exactly as its ROS 1 serialization (fixed size, since every frame id is constant), and the
-fast writer (toolkit.ford.bagwrite) writes the bag. Message definitions and MD5 sums come from
+fast writer (toolkit.io.bag1_write) writes the bag. Message definitions and MD5 sums come from
 rosbags' noetic typestore, so the bags are indistinguishable in format from the real logs.
 
 Frames (NED world, FRD body): /pose_ground_truth, /pose_raw, /pose_localized in `map`; /tf one
@@ -24,7 +24,6 @@ import numpy as np
 
 from toolkit.errors import ConfigError, OutputExistsError, ToolkitError
 from toolkit.ford import schema
-from toolkit.ford.bagwrite import COMPRESSIONS, RawTopic, write_bag
 from toolkit.ford.scenario import Scenario, check_scenario_args, generate_scenario
 from toolkit.ford.sensors import (
     GPS_FRAME,
@@ -37,6 +36,7 @@ from toolkit.ford.sensors import (
     simulate_sensors,
 )
 from toolkit.io.atomic import atomic_output, check_writable
+from toolkit.io.bag1_write import COMPRESSIONS, RawTopic, write_bag
 from toolkit.ros.records import records_for, rows, set_stamps, set_time, set_vector
 from toolkit.ros.typestores import ros1_typestore
 

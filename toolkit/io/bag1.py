@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 
 from toolkit.errors import InputError
+from toolkit.io.opcodes import Ros1Op
 
 _MAGIC = b"#ROSBAG V2.0\n"
-OP_MSGDATA, OP_BAGHEADER, OP_IDXDATA, OP_CHUNK, OP_CHUNK_INFO, OP_CONNECTION = 2, 3, 4, 5, 6, 7
 _INDEX_DTYPE = np.dtype([("sec", "<u4"), ("nsec", "<u4"), ("offset", "<u4")])
 _READ_ERRORS = (
     InputError,
@@ -265,7 +265,7 @@ class Bag1:
             m = re.match(rb"#ROSBAG V(\d+\.\d+)", magic)
             raise InputError(f"not a ROS 1 bag v2.0 (version {m.group(1).decode()})" if m else "not a ROS 1 bag")
         header, _ = self._read_record()
-        if header.get("op") != bytes([OP_BAGHEADER]):
+        if header.get("op") != Ros1Op.BAG_HEADER.field:
             raise InputError("first record is not a bag header")
         (index_pos,) = struct.unpack("<Q", header["index_pos"])
         (conn_count,) = struct.unpack("<I", header["conn_count"])
@@ -280,7 +280,7 @@ class Bag1:
         self._f.seek(index_pos)
         for _ in range(conn_count):
             h, data = self._read_record()
-            if h.get("op") != bytes([OP_CONNECTION]):
+            if h.get("op") != Ros1Op.CONNECTION.field:
                 raise InputError("expected a connection record in the index")
             (cid,) = struct.unpack("<I", h["conn"])
             ch = _parse_header(data)
@@ -297,7 +297,7 @@ class Bag1:
             )
         for _ in range(chunk_count):
             h, data = self._read_record()
-            if h.get("op") != bytes([OP_CHUNK_INFO]):
+            if h.get("op") != Ros1Op.CHUNK_INFO.field:
                 raise InputError("expected a chunk info record in the index")
             (pos,) = struct.unpack("<Q", h["chunk_pos"])
             (count,) = struct.unpack("<I", h["count"])
@@ -345,7 +345,7 @@ class Bag1:
     def _read_chunk(self, info: BagChunkInfo, conns: Collection[int] | None) -> ChunkMessages:
         self._f.seek(info.pos)
         h, raw = self._read_record()
-        if h.get("op") != bytes([OP_CHUNK]):
+        if h.get("op") != Ros1Op.CHUNK.field:
             raise InputError("expected a chunk record")
         kind = h["compression"].decode()
         (size,) = struct.unpack("<I", h["size"])
@@ -353,7 +353,7 @@ class Bag1:
         parts: list[tuple[int, np.ndarray]] = []
         for _ in range(len(info.counts)):
             ih, idata = self._read_record()
-            if ih.get("op") != bytes([OP_IDXDATA]):
+            if ih.get("op") != Ros1Op.INDEX_DATA.field:
                 raise InputError("expected an index data record after the chunk")
             (cid,) = struct.unpack("<I", ih["conn"])
             (count,) = struct.unpack("<I", ih["count"])
@@ -387,7 +387,7 @@ class Bag1:
             raise InputError("record header runs past the chunk")
         fields = _parse_header(buf[first + 4 : first + 4 + int(hlen[0])].tobytes())
         ok = np.zeros(len(rec), bool)
-        if fields.get("op") == bytes([OP_MSGDATA]):
+        if fields.get("op") == Ros1Op.MSG_DATA.field:
             blob = buf[first + 4 : first + 4 + int(hlen[0])].tobytes()
             op_pos = blob.find(b"op=") + 3
             conn_pos = blob.find(b"conn=") + 5
@@ -395,11 +395,11 @@ class Bag1:
             if fn and op_pos < len(blob) and conn_pos + 4 <= len(blob) and rec.dtype == np.int64:
                 data_off = np.empty(len(rec), np.int64)
                 data_len = np.empty(len(rec), np.int64)
-                fn(buf, rec, conn, int(hlen[0]), op_pos, conn_pos, OP_MSGDATA, data_off, data_len, ok)
+                fn(buf, rec, conn, int(hlen[0]), op_pos, conn_pos, int(Ros1Op.MSG_DATA), data_off, data_len, ok)
                 return self._finish_locate(buf, rec, ok, data_off, data_len)
             same = (hlen == hlen[0]) & (rec + 8 + hlen <= n)
             base = np.where(same, rec + 4, 0)
-            ok = same & (buf[base + op_pos] == OP_MSGDATA)
+            ok = same & (buf[base + op_pos] == Ros1Op.MSG_DATA)
             ok &= u32_at(buf, base + conn_pos) == conn.astype(np.int64)
         dlen_pos = rec + 4 + hlen
         data_off = dlen_pos + 4
@@ -422,9 +422,9 @@ class Bag1:
             (hlen,) = struct.unpack_from("<I", raw, pos)
             fields = _parse_header(bytes(raw[pos + 4 : pos + 4 + hlen]))
             (dlen,) = struct.unpack_from("<I", raw, pos + 4 + hlen)
-            if fields.get("op") == bytes([OP_MSGDATA]):
+            if fields.get("op") == Ros1Op.MSG_DATA.field:
                 return pos + 8 + hlen, dlen
-            if fields.get("op") != bytes([OP_CONNECTION]):
+            if fields.get("op") != Ros1Op.CONNECTION.field:
                 raise InputError("index points at a record that is not message data")
             pos += 8 + hlen + dlen
 

@@ -179,7 +179,7 @@ def _as_payloads(parts: list) -> np.ndarray | list[bytes]:
 
 
 def _deserialize(msgtype: str, data: list[bytes], ros1: bool) -> list:
-    from toolkit.ford.schema import ros1_typestore, ros2_typestore
+    from toolkit.ros.typestores import ros1_typestore, ros2_typestore
 
     store = ros1_typestore() if ros1 else ros2_typestore()
     fn = store.deserialize_ros1 if ros1 else store.deserialize_cdr

@@ -10,6 +10,7 @@ import numpy as np
 
 from toolkit.errors import InputError
 from toolkit.io.atomic import atomic_output
+from toolkit.io.opcodes import McapOp
 
 
 class McapWriter:
@@ -52,7 +53,7 @@ class McapWriter:
     @property
     def typestore(self):
         if self._typestore is None:
-            from toolkit.ford.schema import ros1_typestore, ros2_typestore
+            from toolkit.ros.typestores import ros1_typestore, ros2_typestore
 
             self._typestore = ros2_typestore() if self.profile == "ros2" else ros1_typestore()
         return self._typestore
@@ -162,7 +163,6 @@ class McapWriter:
 # ----------------------------------------------------------------------------- batched chunks (additive)
 
 _MSG_HEADER = np.dtype([("op", "u1"), ("len", "<u8"), ("ch", "<u2"), ("seq", "<u4"), ("lt", "<u8"), ("pt", "<u8")])
-_OP_MESSAGE, _OP_CHUNK, _OP_MESSAGE_INDEX = 0x05, 0x06, 0x07
 
 
 _KERNELS: dict[str, Any] = {}
@@ -200,7 +200,7 @@ def build_message_records(channel_ids, log_time_ns, data, offsets, lengths) -> t
     n = len(log_time_ns)
     lengths = np.asarray(lengths, dtype=np.int64)
     hdr = np.empty(n, dtype=_MSG_HEADER)
-    hdr["op"] = _OP_MESSAGE
+    hdr["op"] = McapOp.MESSAGE
     hdr["len"] = lengths + 22
     hdr["ch"] = channel_ids
     hdr["seq"] = 0
@@ -231,7 +231,7 @@ def fixed_records(channel_ids, log_time_ns, widths) -> tuple[np.ndarray, list[np
     pos = 0
     hdr = np.empty(n, dtype=_MSG_HEADER)
     for cid, w in zip(channel_ids, widths, strict=True):
-        hdr["op"] = _OP_MESSAGE
+        hdr["op"] = McapOp.MESSAGE
         hdr["len"] = int(w) + 22
         hdr["ch"] = cid
         hdr["seq"] = 0
@@ -344,7 +344,7 @@ class BatchChunker:
         w._Writer__flush()
         stream = w._Writer__stream
         chunk_start = stream.tell()
-        stream.write(struct.pack("<BQ", _OP_CHUNK, len(body) + len(comp)))
+        stream.write(struct.pack("<BQ", McapOp.CHUNK, len(body) + len(comp)))
         stream.write(body)
         stream.write(comp)
         chunk_len = stream.tell() - chunk_start
@@ -357,7 +357,7 @@ class BatchChunker:
             pairs[:, 0] = t[sel]
             pairs[:, 1] = starts[sel]
             index_offsets[int(cid)] = stream.tell()
-            stream.write(struct.pack("<BQHI", _OP_MESSAGE_INDEX, 6 + pairs.nbytes, int(cid), pairs.nbytes))
+            stream.write(struct.pack("<BQHI", McapOp.MESSAGE_INDEX, 6 + pairs.nbytes, int(cid), pairs.nbytes))
             stream.write(pairs.tobytes())
             st.channel_message_counts[int(cid)] += len(pairs)
         w._Writer__chunk_indices.append(

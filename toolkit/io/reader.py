@@ -66,7 +66,7 @@ def check_input(path: str | Path) -> Path:
 @contextlib.contextmanager
 def open_reader(paths: Path | str | Sequence[Path | str]) -> Iterator[Any]:
     """An open rosbags AnyReader over one MCAP or one or more ROS 1 bags, errors mapped to InputError."""
-    from toolkit.ford.schema import ros1_typestore
+    from toolkit.ros.typestores import ros1_typestore
 
     if isinstance(paths, str | Path):
         paths = [paths]

@@ -1,10 +1,11 @@
 """The ROS 1 (noetic) and ROS 2 (humble) typestores, with the message types rosbags lacks registered.
 
-Registered in both: tf2_msgs/TFMessage (ROS 1 only; humble has it), velodyne_msgs/VelodynePacket and
-VelodyneScan (the published definitions: ROS 1 md5s ae4f90a23256f44e82baa08dd45c3456 and
-50804fc9533a0e579e6322c04ae70566), and the vision_msgs 3D detection types in their ROS 2 Humble form
-(vision_msgs 4.x; registered in the ROS 1 store with the same fields, so a detection array has one shape
-in both encodings).
+ROS 1: tf2_msgs/TFMessage, velodyne_msgs/VelodynePacket and VelodyneScan (the published definitions: md5s
+ae4f90a23256f44e82baa08dd45c3456 and 50804fc9533a0e579e6322c04ae70566). ROS 2: the velodyne_msgs types
+and the vision_msgs 3D detection types (vision_msgs 4.x, as in Humble). The vision types are not in the
+shared ROS 1 store: ROS 1 vision_msgs (0.x) differ, and bags carrying them must keep their own definitions;
+`new_ros1_typestore(vision=True)` gives a ROS 1 store with the Humble fields (a detection array has one
+shape in both encodings).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from typing import Any
 TFMESSAGE_MSGDEF = "geometry_msgs/TransformStamped[] transforms\n"
 
 # type name -> (ROS 1 definition, ROS 2 definition)
-EXTRA_MSGDEFS: dict[str, tuple[str, str]] = {
+VELODYNE_MSGDEFS: dict[str, tuple[str, str]] = {
     "velodyne_msgs/msg/VelodynePacket": (
         "time stamp\nuint8[1206] data\n",
         "builtin_interfaces/Time stamp\nuint8[1206] data\n",
@@ -25,6 +26,8 @@ EXTRA_MSGDEFS: dict[str, tuple[str, str]] = {
         "Header header\nvelodyne_msgs/VelodynePacket[] packets\n",
         "std_msgs/Header header\nvelodyne_msgs/VelodynePacket[] packets\n",
     ),
+}
+VISION_MSGDEFS: dict[str, tuple[str, str]] = {
     "vision_msgs/msg/ObjectHypothesis": ("string class_id\nfloat64 score\n",) * 2,
     "vision_msgs/msg/ObjectHypothesisWithPose": (
         "vision_msgs/ObjectHypothesis hypothesis\ngeometry_msgs/PoseWithCovariance pose\n",
@@ -42,30 +45,39 @@ EXTRA_MSGDEFS: dict[str, tuple[str, str]] = {
     ),
 }
 
+EXTRA_MSGDEFS: dict[str, tuple[str, str]] = {**VELODYNE_MSGDEFS, **VISION_MSGDEFS}
 
-def _register(store: Any, ros1: bool) -> Any:
+
+def _register(store: Any, defs: dict[str, tuple[str, str]], ros1: bool) -> None:
     from rosbags.typesys import get_types_from_msg
 
-    if ros1:
-        store.register(get_types_from_msg(TFMESSAGE_MSGDEF, "tf2_msgs/msg/TFMessage"))
-    for name, defs in EXTRA_MSGDEFS.items():
+    for name, (text1, text2) in defs.items():
         if name not in store.fielddefs:
-            store.register(get_types_from_msg(defs[0 if ros1 else 1], name))
+            store.register(get_types_from_msg(text1 if ros1 else text2, name))
+
+
+def new_ros1_typestore(extras: bool = True, vision: bool = False) -> Any:
+    """A fresh ROS 1 (noetic) typestore with tf2_msgs/TFMessage; `extras`: the velodyne types; `vision`: the
+    Humble vision_msgs detection types too. For callers that register their own types."""
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    store = get_typestore(Stores.ROS1_NOETIC)
+    store.register(get_types_from_msg(TFMESSAGE_MSGDEF, "tf2_msgs/msg/TFMessage"))
+    if extras:
+        _register(store, VELODYNE_MSGDEFS, ros1=True)
+    if vision:
+        _register(store, VISION_MSGDEFS, ros1=True)
     return store
 
 
-def new_ros1_typestore() -> Any:
-    """A fresh ROS 1 (noetic) typestore with the extra types (for callers that register their own types)."""
+def new_ros2_typestore(extras: bool = True) -> Any:
+    """A fresh ROS 2 (humble) typestore; `extras`: with the velodyne and vision types."""
     from rosbags.typesys import Stores, get_typestore
 
-    return _register(get_typestore(Stores.ROS1_NOETIC), ros1=True)
-
-
-def new_ros2_typestore() -> Any:
-    """A fresh ROS 2 (humble) typestore with the extra types."""
-    from rosbags.typesys import Stores, get_typestore
-
-    return _register(get_typestore(Stores.ROS2_HUMBLE), ros1=False)
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    if extras:
+        _register(store, {**VELODYNE_MSGDEFS, **VISION_MSGDEFS}, ros1=False)
+    return store
 
 
 @lru_cache(maxsize=1)

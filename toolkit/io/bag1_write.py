@@ -24,13 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from toolkit.errors import ConfigError
-
-OP_MSG_DATA = 0x02
-OP_BAG_HEADER = 0x03
-OP_INDEX_DATA = 0x04
-OP_CHUNK = 0x05
-OP_CHUNK_INFO = 0x06
-OP_CONNECTION = 0x07
+from toolkit.io.opcodes import Ros1Op
 
 COMPRESSIONS = ("none", "bz2", "lz4")
 DEFAULT_CHUNK_BYTES = 768 * 1024  # ROS 1 rosbag's default chunk threshold
@@ -80,7 +74,7 @@ def _ros1_type_name(msgtype: str) -> str:
 
 
 def _connection_record(conn_id: int, t: RawTopic) -> bytes:
-    head = _header([("op", bytes([OP_CONNECTION])), ("conn", struct.pack("<I", conn_id)), ("topic", t.topic.encode())])
+    head = _header([("op", Ros1Op.CONNECTION.field), ("conn", struct.pack("<I", conn_id)), ("topic", t.topic.encode())])
     fields = [
         ("topic", t.topic.encode()),
         ("type", _ros1_type_name(t.msgtype).encode()),
@@ -98,7 +92,7 @@ def _connection_record(conn_id: int, t: RawTopic) -> bytes:
 def _bag_header(index_pos: int, conn_count: int, chunk_count: int) -> bytes:
     head = _header(
         [
-            ("op", bytes([OP_BAG_HEADER])),
+            ("op", Ros1Op.BAG_HEADER.field),
             ("index_pos", struct.pack("<Q", index_pos)),
             ("conn_count", struct.pack("<I", conn_count)),
             ("chunk_count", struct.pack("<I", chunk_count)),
@@ -137,7 +131,7 @@ def _message_records(conn_id: int, record_ns: np.ndarray, data: np.ndarray) -> n
     pre["hlen"] = 38
     pre["op_len"] = 4
     pre["op_key"] = b"op="
-    pre["op"] = OP_MSG_DATA
+    pre["op"] = Ros1Op.MSG_DATA
     pre["conn_len"] = 9
     pre["conn_key"] = b"conn="
     pre["conn"] = conn_id
@@ -247,7 +241,7 @@ def write_bag(
                 entries["offset"] = offs
                 head = _header(
                     [
-                        ("op", bytes([OP_INDEX_DATA])),
+                        ("op", Ros1Op.INDEX_DATA.field),
                         ("ver", struct.pack("<I", 1)),
                         ("conn", struct.pack("<I", int(c))),
                         ("count", struct.pack("<I", len(offs))),
@@ -260,7 +254,7 @@ def write_bag(
             f.write(
                 _header(
                     [
-                        ("op", bytes([OP_CHUNK])),
+                        ("op", Ros1Op.CHUNK.field),
                         ("compression", compression.encode()),
                         ("size", struct.pack("<I", total)),
                     ]
@@ -278,7 +272,7 @@ def write_bag(
             f.write(
                 _header(
                     [
-                        ("op", bytes([OP_CHUNK_INFO])),
+                        ("op", Ros1Op.CHUNK_INFO.field),
                         ("ver", struct.pack("<I", 1)),
                         ("chunk_pos", struct.pack("<Q", chunk_pos)),
                         ("start_time", _time(t_start)),
