@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from toolkit.errors import InputError, MissingTopicError
-from toolkit.ford.schema import ros1_typestore, ros2_typestore
 from toolkit.io.mcap_writer import McapWriter
 from toolkit.io.topics import open_topics
+from toolkit.ros.typestores import ros1_typestore, ros2_typestore
 
 ROS1 = ros1_typestore()
 ROS2 = ros2_typestore()

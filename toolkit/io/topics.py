@@ -21,8 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from toolkit.errors import InputError, MissingTopicError
-from toolkit.io.bag1 import normalize_msgtype
 from toolkit.ros import decode as dec
+from toolkit.ros.typestores import norm_type
 
 # message types that carry a pose (a tf topic needs the transform named: parent->child)
 POSE_TYPES = (
@@ -46,7 +46,7 @@ def norm_topic(topic: str) -> str:
 class TopicArrays:
     """One topic's messages as whole-topic arrays (for a sequence type such as TFMessage: one row per element).
 
-    fields: name -> (n, k) values (toolkit.ros.decode.LAYOUTS names: pose, pose_cov, twist, lla, ...);
+    fields: name -> (n, k) values (toolkit.ros.decode.GROUPS names: pose, pose_cov, twist, lla, ...);
     strings: "frame" (header.frame_id) and e.g. "child" -> (unique values, (n,) index into them);
     message: for a sequence type, the index of the message each row came from, else None.
     """
@@ -91,7 +91,7 @@ class _Rows:
     whole: bool = True
 
     def __post_init__(self) -> None:
-        self.whole = self.msgtype not in dec.SEQUENCES
+        self.whole = dec.sequence_element(self.msgtype) is None
         if self.whole:
             self.arrays["stamp_ns"] = np.empty(self.capacity, np.int64)
             for name, dt, k in dec.fields(self.msgtype, self.skip):
@@ -101,7 +101,7 @@ class _Rows:
         """Decode n messages (payload i = buf[off[i] : off[i] + length[i]]) logged at log_t."""
         n = len(off)
         self.log_t.append(np.asarray(log_t, np.int64))
-        if self.msgtype in dec.SEQUENCES:
+        if dec.sequence_element(self.msgtype) is not None:
             part = dec.decode_sequence(buf, off, length, self.msgtype, encoding, topic)
             part["n_messages"] = n
             self.parts.append(part)
@@ -119,7 +119,7 @@ class _Rows:
         """The topic's arrays, in log-time order (stable: ties keep the file's order)."""
         log_t = self.log_t[0] if len(self.log_t) == 1 else np.concatenate(self.log_t)
         message = None
-        if self.msgtype in dec.SEQUENCES:
+        if dec.sequence_element(self.msgtype) is not None:
             counts = np.cumsum([0] + [p.pop("n_messages") for p in self.parts[:-1]])
             message = np.concatenate([p.pop("message") + c for p, c in zip(self.parts, counts, strict=True)])
             row_log_t = log_t[message]
@@ -265,7 +265,7 @@ class _McapSource(TopicSource):
                 sch = summary.schemas.get(ch.schema_id)
                 self._channels[cid] = (
                     ch.topic,
-                    normalize_msgtype(sch.name) if sch is not None else "",
+                    norm_type(sch.name) if sch is not None else "",
                     ch.message_encoding,
                 )
             self.topics = {norm_topic(t): mt for t, mt, _e in self._channels.values()}

@@ -1,9 +1,10 @@
 """Whole-topic decoding of serialized ROS messages (ROS 1 or CDR) in one compiled, bounds-checked pass.
 
-A message type is a header followed by a fixed list of items: strings and fixed-size primitive fields
-(float64 vectors, small integers). Every message's fields are copied straight from the serialized bytes
-into one (n, k) array per field; a message whose strings or fields run past its end is an InputError.
-`decode_sequence` reads a sequence of such messages per message (tf2_msgs/TFMessage's transforms).
+A message type is a std_msgs/Header followed by strings and fixed-size values, laid out as the typestore
+defines it (toolkit.ros.layout); runs of values get reader names (GROUPS: "pose" is position and
+orientation, 7 float64). Every message's values are copied straight from the serialized bytes into one
+(n, k) array per run; a message whose strings or values run past its end is an InputError.
+`decode_sequence` reads a message that is a sequence of such messages (tf2_msgs/TFMessage's transforms).
 """
 
 from __future__ import annotations
@@ -14,52 +15,99 @@ import numpy as np
 from numba import njit, types
 from numba.core import cgutils
 from numba.extending import intrinsic
+from rosbags.typesys.base import TypesysError
 
 from toolkit.errors import InputError
+from toolkit.ros.layout import list_fields
 
-# message layouts after the header: ("s", name) a string, (name, dtype, k) k values of dtype
-_F8 = "<f8"
-LAYOUTS: dict[str, tuple] = {
-    "geometry_msgs/msg/PoseWithCovarianceStamped": (("pose", _F8, 7), ("pose_cov", _F8, 36)),
-    "geometry_msgs/msg/PoseStamped": (("pose", _F8, 7),),
-    "geometry_msgs/msg/TransformStamped": (("s", "child"), ("pose", _F8, 7)),
-    "nav_msgs/msg/Odometry": (
-        ("s", "child"),
-        ("pose", _F8, 7),
-        ("pose_cov", _F8, 36),
-        ("twist", _F8, 6),
-        ("twist_cov", _F8, 36),
-    ),
-    "geometry_msgs/msg/TwistWithCovarianceStamped": (("twist", _F8, 6), ("twist_cov", _F8, 36)),
-    "geometry_msgs/msg/TwistStamped": (("twist", _F8, 6),),
-    "sensor_msgs/msg/Imu": (
-        ("orientation", _F8, 4),
-        ("orientation_cov", _F8, 9),
-        ("angular_velocity", _F8, 3),
-        ("angular_velocity_cov", _F8, 9),
-        ("linear_acceleration", _F8, 3),
-        ("linear_acceleration_cov", _F8, 9),
-    ),
-    "sensor_msgs/msg/NavSatFix": (
-        ("status", "i1", 1),
-        ("service", "<u2", 1),
-        ("lla", _F8, 3),
-        ("position_cov", _F8, 9),
-        ("position_cov_type", "u1", 1),
-    ),
+# reader names for runs of values: type -> name -> (path of the first value, number of values); the layout
+# itself (order, types, alignment, strings) comes from the typestore (toolkit.ros.layout.list_fields)
+_POSE = {"pose": ("pose.position.x", 7)}
+_POSE_COV = {"pose": ("pose.pose.position.x", 7), "pose_cov": ("pose.covariance", 36)}
+_TWIST_COV = {"twist": ("twist.twist.linear.x", 6), "twist_cov": ("twist.covariance", 36)}
+GROUPS: dict[str, dict[str, tuple[str, int]]] = {
+    "geometry_msgs/msg/PoseStamped": _POSE,
+    "geometry_msgs/msg/PoseWithCovarianceStamped": _POSE_COV,
+    "geometry_msgs/msg/TransformStamped": {"pose": ("transform.translation.x", 7)},
+    "nav_msgs/msg/Odometry": {**_POSE_COV, **_TWIST_COV},
+    "geometry_msgs/msg/TwistWithCovarianceStamped": _TWIST_COV,
+    "geometry_msgs/msg/TwistStamped": {"twist": ("twist.linear.x", 6)},
+    "sensor_msgs/msg/Imu": {
+        "orientation": ("orientation.x", 4),
+        "orientation_cov": ("orientation_covariance", 9),
+        "angular_velocity": ("angular_velocity.x", 3),
+        "angular_velocity_cov": ("angular_velocity_covariance", 9),
+        "linear_acceleration": ("linear_acceleration.x", 3),
+        "linear_acceleration_cov": ("linear_acceleration_covariance", 9),
+    },
+    "sensor_msgs/msg/NavSatFix": {
+        "status": ("status.status", 1),
+        "service": ("status.service", 1),
+        "lla": ("latitude", 3),
+        "position_cov": ("position_covariance", 9),
+        "position_cov_type": ("position_covariance_type", 1),
+    },
 }
-# message types that are a sequence of another type (of LAYOUTS) and nothing else
-SEQUENCES: dict[str, str] = {"tf2_msgs/msg/TFMessage": "geometry_msgs/msg/TransformStamped"}
+STRING_NAMES = {"child_frame_id": "child"}  # header.frame_id is "frame"
+_HEADER = ("header.seq", "header.stamp.sec", "header.stamp.nanosec")
+
+
+@functools.cache
+def layout_items(msgtype: str, encoding: str) -> tuple[tuple, ...]:
+    """The items after the header of a message type: ("s", name) a string, (name, dtype, k, align) a run of
+    k values (GROUPS names, else the field's path). ValueError for a type that does not start with a
+    std_msgs/Header or holds sequences (see `sequence_element`)."""
+    flat = list_fields(msgtype, encoding)
+    paths = [f.path for f in flat]
+    head = [p for p in paths[:4] if p in _HEADER]
+    if head != [p for p in _HEADER if encoding == "ros1" or p != "header.seq"] or paths[len(head)] != "header.frame_id":
+        raise ValueError(f"{msgtype}: does not start with a std_msgs/Header")
+    starts = {first: (name, k) for name, (first, k) in GROUPS.get(msgtype, {}).items()}
+    items: list[tuple] = []
+    i = len(head) + 1
+    while i < len(flat):
+        f = flat[i]
+        if f.kind == "string":
+            items.append(("s", STRING_NAMES.get(f.path, f.path)))
+            i += 1
+            continue
+        if f.kind not in ("primitive", "array"):
+            raise ValueError(f"{msgtype}: {f.path} is a {f.kind}")
+        name, k = starts.get(f.path, (f.path, f.count))
+        got = 0
+        while got < k:  # a run of values of one type: no padding between them
+            g = flat[i]
+            if g.kind not in ("primitive", "array") or g.dtype != f.dtype:
+                raise ValueError(f"{msgtype}: {name} is not {k} values of one type")
+            got += g.count
+            i += 1
+        items.append((name, np.dtype(f.dtype), k, f.align))
+    return tuple(items)
+
+
+@functools.cache
+def sequence_element(msgtype: str) -> str | None:
+    """The element type of a message that is one sequence of messages and nothing else (tf2_msgs/TFMessage)."""
+    flat = list_fields(msgtype, "cdr")
+    seq = flat[0]
+    if seq.kind != "sequence" or "/" not in seq.ros_type or any(f.within != seq.path for f in flat[1:]):
+        return None
+    return seq.ros_type
 
 
 def can_decode(msgtype: str) -> bool:
-    """Whether `decode` (or `decode_sequence`) reads this message type."""
-    return msgtype in LAYOUTS or msgtype in SEQUENCES
+    """Whether `decode` (or, for a sequence, `decode_sequence`) reads this message type."""
+    try:
+        elem = sequence_element(msgtype)
+        layout_items(elem or msgtype, "cdr")
+    except (ValueError, KeyError, TypesysError):
+        return False
+    return True
 
 
 def fields(msgtype: str, skip: frozenset[str] = frozenset()) -> list[tuple[str, np.dtype, int]]:
-    """(name, dtype, count) of the fixed-size fields of `msgtype` that are copied out (not in `skip`)."""
-    return [(it[0], np.dtype(it[1]), it[2]) for it in LAYOUTS[msgtype] if it[0] != "s" and it[0] not in skip]
+    """(name, dtype, count) of the runs of values of `msgtype` that are copied out (not in `skip`)."""
+    return [(it[0], it[1], it[2]) for it in layout_items(msgtype, "cdr") if it[0] != "s" and it[0] not in skip]
 
 
 @intrinsic
@@ -208,12 +256,12 @@ def _decode_impl(buf, head, base, end, cdr, nbytes, align, keep, outs, stamp, st
 
 
 @functools.cache
-def _plan(msgtype: str, skip: frozenset[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray, list, int]:
+def _plan(msgtype: str, encoding: str, skip: frozenset[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray, list, int]:
     """The compiled pass's item tables for a message type: sizes, alignments, output slots, kept fields, strings."""
-    layout = LAYOUTS[msgtype]
-    nbytes = np.array([0 if it[0] == "s" else np.dtype(it[1]).itemsize * it[2] for it in layout], np.int64)
-    align = np.array([1 if it[0] == "s" else np.dtype(it[1]).itemsize for it in layout], np.int64)
-    kept = [(j, it[0], np.dtype(it[1]), it[2]) for j, it in enumerate(layout) if it[0] != "s" and it[0] not in skip]
+    layout = layout_items(msgtype, encoding)
+    nbytes = np.array([0 if it[0] == "s" else it[1].itemsize * it[2] for it in layout], np.int64)
+    align = np.array([1 if it[0] == "s" else it[3] for it in layout], np.int64)
+    kept = [(j, it[0], it[1], it[2]) for j, it in enumerate(layout) if it[0] != "s" and it[0] not in skip]
     keep = np.full(len(layout), -1, np.int64)
     for slot, (j, _name, _dt, _k) in enumerate(kept):
         keep[j] = slot
@@ -222,10 +270,10 @@ def _plan(msgtype: str, skip: frozenset[str]) -> tuple[np.ndarray, np.ndarray, n
 
 def _run(buf, head, base, end, msgtype, encoding, topic, skip, dest) -> tuple[dict, np.ndarray]:
     """decode() on messages whose header stamps start at `head`; also returns where each message's items end."""
-    layout = LAYOUTS[msgtype]
+    layout = layout_items(msgtype, encoding)
     n = len(head)
     cdr = encoding == "cdr"
-    nbytes, align, keep, kept, n_str = _plan(msgtype, frozenset(skip))
+    nbytes, align, keep, kept, n_str = _plan(msgtype, encoding, frozenset(skip))
     outs = [np.empty((n, dt.itemsize * k), np.uint8) if dest is None else dest[name] for _j, name, dt, k in kept]
     stamp = np.empty(n, np.int64) if dest is None else dest["stamp_ns"]
     str_pos = np.zeros((n, n_str), np.int64)
@@ -286,9 +334,11 @@ def decode(
 def decode_sequence(
     buf: np.ndarray, off: np.ndarray, length: np.ndarray, msgtype: str, encoding: str, topic: str
 ) -> dict:
-    """The elements of n messages that are one sequence of a LAYOUTS type (SEQUENCES): decode()'s fields
+    """The elements of n messages that are one sequence of messages (sequence_element): decode()'s fields
     per element, in message order, plus `message` (n_elements,) int64, the message each came from."""
-    elem = SEQUENCES[msgtype]
+    elem = sequence_element(msgtype)
+    if elem is None:
+        raise ValueError(f"{msgtype} is not a sequence of messages")
     buf = np.ascontiguousarray(buf, np.uint8)
     off = np.ascontiguousarray(off, np.int64)
     end = off + np.asarray(length, np.int64)
