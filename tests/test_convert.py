@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 
 from toolkit.cli import app
 from toolkit.errors import ConfigError, InputError, OutputExistsError
-from toolkit.io.convert import ConvertOptions, convert
+from toolkit.ford.convert import ConvertOptions, convert
 
 C = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 D = np.diag([1.0, -1.0, -1.0])
@@ -333,9 +333,9 @@ def test_generic_bag_copied_as_is(tmp_path, compression):
     from rosbags.rosbag1 import Reader
 
     from toolkit.io.bag1 import Bag1
-    from toolkit.io.convert import _fresh_stores, _register_connection_types
+    from toolkit.io.convert import _register_connection_types, new_stores
 
-    s1, s2 = _fresh_stores()
+    s1, s2 = new_stores()
     with Bag1(bag) as b:
         for c in b.connections:
             _register_connection_types(s1, s2, c, bag)

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
+from toolkit.ford.convert import ConvertOptions, convert
 from toolkit.ford.synth import write_ford_bags
-from toolkit.io.convert import ConvertOptions, convert
 
 
 @pytest.fixture(scope="module")

@@ -50,7 +50,7 @@ def test_bag_info_matches_rosbags(bags):
 def test_mcap_info_matches_mcap_reader(bags, tmp_path):
     from mcap.reader import make_reader
 
-    from toolkit.io.convert import convert
+    from toolkit.ford.convert import convert
 
     out = tmp_path / "x.mcap"
     convert([bags.bags[1], bags.bags[2]], out)

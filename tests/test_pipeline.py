@@ -27,8 +27,8 @@ DURATION_S = 40.0
 @pytest.fixture(scope="module")
 def scenario(tmp_path_factory):
     """Synth bags (40 s) and their converted MCAP, made once for the module."""
+    from toolkit.ford.convert import ConvertOptions, convert
     from toolkit.ford.synth import write_ford_bags
-    from toolkit.io.convert import ConvertOptions, convert
 
     d = tmp_path_factory.mktemp("scenario")
     res = write_ford_bags(d / "bags", duration_s=DURATION_S, seed=3)
@@ -420,7 +420,7 @@ def test_result_with_replaced_streams_is_still_recordable(result, tmp_path):
 
 def test_bad_input_ros1_encoded_mcap(scenario, tmp_path):
     # `convert --encoding ros1` keeps NED poses and host-clock header stamps: not what fuse can use
-    from toolkit.io.convert import ConvertOptions, convert
+    from toolkit.ford.convert import ConvertOptions, convert
 
     src = tmp_path / "ros1.mcap"
     convert(scenario["bags"], src, ConvertOptions(encoding="ros1"))
@@ -467,79 +467,6 @@ def test_evo_reads_the_recording_and_agrees_on_the_error(result, tmp_path):
     ape.process_data((g, e))
     ours = result.errors["node2"].trans_err_m
     assert ape.get_statistic(metrics.StatisticsType.rmse) == pytest.approx(np.sqrt(np.mean(ours**2)), rel=0.01)
-
-
-@pytest.mark.parametrize("ros1", [False, True])
-def test_columnar_codec_is_byte_identical_to_rosbags(ros1):
-    """toolkit.io.cdr_columns (the bulk path of the MCAP reader and writer) against rosbags' serializer."""
-    from toolkit.io import cdr_columns as cc
-    from toolkit.ros.typestores import ros1_typestore, ros2_typestore
-
-    ts = ros1_typestore() if ros1 else ros2_typestore()
-    T = ts.types
-
-    def hdr(frame):
-        stamp = T["builtin_interfaces/msg/Time"](sec=5, nanosec=7)
-        return T["std_msgs/msg/Header"](**({"seq": 3} if ros1 else {}), stamp=stamp, frame_id=frame)
-
-    pose = T["geometry_msgs/msg/Pose"](
-        position=T["geometry_msgs/msg/Point"](x=1.0, y=-2.0, z=3.5),
-        orientation=T["geometry_msgs/msg/Quaternion"](x=0.1, y=0.2, z=0.3, w=0.9),
-    )
-    cov = np.arange(36, dtype=np.float64) * 0.5
-    pwc = T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=cov)
-    vec = T["geometry_msgs/msg/Vector3"]
-    twist = T["geometry_msgs/msg/Twist"](linear=vec(x=4.0, y=5.0, z=6.0), angular=vec(x=7.0, y=8.0, z=9.0))
-    tr = T["geometry_msgs/msg/Transform"](
-        translation=vec(x=1.0, y=2.0, z=3.0), rotation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)
-    )
-    msgs = {
-        "geometry_msgs/msg/PoseStamped": T["geometry_msgs/msg/PoseStamped"](header=hdr("map"), pose=pose),
-        "geometry_msgs/msg/PoseWithCovarianceStamped": T["geometry_msgs/msg/PoseWithCovarianceStamped"](
-            header=hdr("map"), pose=pwc
-        ),
-        "nav_msgs/msg/Odometry": T["nav_msgs/msg/Odometry"](
-            header=hdr("odom"),
-            child_frame_id="base_link",
-            pose=pwc,
-            twist=T["geometry_msgs/msg/TwistWithCovariance"](twist=twist, covariance=cov * 2),
-        ),
-        "tf2_msgs/msg/TFMessage": T["tf2_msgs/msg/TFMessage"](
-            transforms=[T["geometry_msgs/msg/TransformStamped"](header=hdr("map"), child_frame_id="odom", transform=tr)]
-        ),
-        "sensor_msgs/msg/NavSatFix": T["sensor_msgs/msg/NavSatFix"](
-            header=hdr("gps"),
-            status=T["sensor_msgs/msg/NavSatStatus"](status=-1, service=3),
-            latitude=42.29,
-            longitude=-83.22,
-            altitude=180.5,
-            position_covariance=np.arange(9.0),
-            position_covariance_type=2,
-        ),
-    }
-    for msgtype, msg in msgs.items():
-        ref = bytes(ts.serialize_ros1(msg, msgtype) if ros1 else ts.serialize_cdr(msg, msgtype))
-        rec, strings = cc.decode(msgtype, [ref, ref], ros1=ros1)
-        assert cc.stamps_ns(rec).tolist() == [5_000_000_007] * 2
-        new, lay = cc.new_records(msgtype, 1, strings, ros1)
-        for name in rec.dtype.names:
-            new[name] = rec[name][0]
-        assert cc.to_payloads(new, lay)[0] == ref, msgtype
-    # payloads of another layout (a different frame id length) are refused, not misread
-    longer = (
-        bytes(ts.serialize_cdr(msgs["geometry_msgs/msg/PoseStamped"], "geometry_msgs/msg/PoseStamped"))
-        if not ros1
-        else None
-    )
-    if longer is not None:
-        other = T["geometry_msgs/msg/PoseStamped"](header=hdr("a_longer_frame"), pose=pose)
-        assert (
-            cc.decode(
-                "geometry_msgs/msg/PoseStamped",
-                [longer, bytes(ts.serialize_cdr(other, "geometry_msgs/msg/PoseStamped"))],
-            )
-            is None
-        )
 
 
 def test_a_failed_recording_leaves_no_output(scenario, tmp_path):

@@ -89,8 +89,8 @@ def default_scenario_mcap(duration_s: float = 300.0, seed: int = 0, progress: Pr
         return out
     import tempfile
 
+    from toolkit.ford.convert import ConvertOptions, convert
     from toolkit.ford.synth import write_ford_bags
-    from toolkit.io.convert import ConvertOptions, convert
 
     out.parent.mkdir(parents=True, exist_ok=True)
     progress("generate")
@@ -105,7 +105,7 @@ def converted_bags_mcap(bags: list[Path], progress: Progress = _noop) -> Path:
     """Ford bags converted to an MCAP in the cache (keyed by the bags' names, sizes and mtimes)."""
     import hashlib
 
-    from toolkit.io.convert import ConvertOptions, convert
+    from toolkit.ford.convert import ConvertOptions, convert
     from toolkit.io.reader import check_input
 
     key = hashlib.sha256()

@@ -55,7 +55,7 @@ def command(
 ) -> None:
     """Convert Ford ROS 1 bags to one MCAP: namespaced per vehicle, clock-synced to GPS time, NED to ENU."""
     from toolkit.errors import ConfigError
-    from toolkit.io.convert import ConvertOptions, convert
+    from toolkit.ford.convert import ConvertOptions, convert
 
     vehicles = {}
     for bag, val in _pairs(vehicle, "vehicle").items():

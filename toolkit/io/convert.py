@@ -1,109 +1,63 @@
-"""Ford ROS 1 bags (one per vehicle) -> one MCAP: namespaced, on the GPS timeline, NED/FRD -> ENU/FLU.
+"""Generic ROS 1 bags -> one MCAP transcoder: topics renamed, clocks shifted, frames changed as the caller rules.
 
-The Python equivalent of `mcap convert`, specialised for the Ford Multi-AV data and built for speed with
-bounded memory. Bags are read one chunk at a time (toolkit.io.bag1); the messages of a connection that share
-a byte layout (same length, same string lengths and sequence counts, checked per message) are converted
-together as rows of a numpy byte matrix: ROS 1 -> CDR is a handful of column copies (ROS 2 Header has no
-seq; CDR aligns each primitive relative to the end of the 4-byte encapsulation header), header stamps are
-shifted onto GPS time column-wise, frame changes are vectorized (toolkit.io.frames), and whole zstd chunks
-are built with numpy (McapWriter.write_batch). Large messages (images, scans) go through rosbags'
-ros1_to_cdr one at a time. Output chunks are time-ordered across bags by a watermark merge over the bags'
-chunks sorted by (clock-synced) start time.
-
-Bags that are not Ford bags are copied generically: every topic, no clock sync, no frame change.
+The Python equivalent of `mcap convert`, built for speed with bounded memory; which bags, which topics under
+which names, which clock offset and whether to change frames is decided by the caller (the Ford policy lives
+in toolkit.ford.convert) and handed over as one `BagRules` per bag. Bags are read one chunk at a time
+(toolkit.io.bag1); the messages of a connection that share a byte layout (same length, same string lengths
+and sequence counts, checked per message) are converted together as rows of a numpy byte matrix: ROS 1 ->
+CDR is a handful of column copies (toolkit.ros.transcode: layouts from the typestore), header stamps are
+shifted column-wise, frame changes are vectorized (toolkit.io.frames), and whole zstd chunks are built with
+numpy (McapWriter.write_batch). Large messages (images, scans) go through rosbags' ros1_to_cdr one at a time.
+Output chunks are time-ordered across bags by a watermark merge over the bags' chunks sorted by (shifted)
+start time.
 """
 
 from __future__ import annotations
 
-import fnmatch
-import os
 import struct
-import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from toolkit.errors import ConfigError, InputError
+from toolkit.errors import InputError
 from toolkit.io import frames as fr
-from toolkit.io.atomic import check_writable
 from toolkit.io.bag1 import Bag1, BagConnection, ChunkMessages
-from toolkit.io.clock import ClockOffset, estimate_offset
 from toolkit.io.mcap_writer import copy_segments
+from toolkit.ros.transcode import Ros1ToCdr, ros1_to_cdr_plan
+from toolkit.ros.typestores import new_ros1_typestore, new_ros2_typestore
 
 BIG_MESSAGE_BYTES = 256 * 1024  # larger payloads are converted one at a time (a byte matrix would not pay)
 MAX_LAYOUTS_PER_CONNECTION = 1024
-GPS_TIME_TOPIC = "/gps_time"
-CLOCK_SAMPLE_CHUNKS = 64
 # converted messages held back for time ordering are written anyway past this size (bags whose chunks overlap
 # heavily in time): memory stays bounded, and MCAP readers order overlapping chunks themselves
-MAX_PENDING_BYTES = 256 * 1024 * 1024  # /gps_time is read from at most this many chunks spread over the bag
-CDR_LE_HEADER = np.array([0, 1, 0, 0], dtype=np.uint8)
-
-# --------------------------------------------------------------------------------------------- options / results
+MAX_PENDING_BYTES = 256 * 1024 * 1024
 
 
 @dataclass(frozen=True)
-class ConvertOptions:
-    """What to convert and how. `frame`/`clock_sync` None means: the default for each bag's kind."""
+class BagRules:
+    """How one input bag is transcoded: which connections under which output topics, the clock shift, frames.
 
-    encoding: str = "ros2"
-    frame: str | None = None
-    clock_sync: bool | None = None
-    topics: tuple[str, ...] = ()
-    exclude: tuple[str, ...] = ()
-    vehicles: dict[str, int] = field(default_factory=dict)
-    namespaces: dict[str, str] = field(default_factory=dict)
-    force: bool = False
-    chunk_size: int = 4 * 1024 * 1024
-
-
-@dataclass(frozen=True)
-class BagReport:
-    """What was done with one input bag."""
+    offset_ns: subtracted from log times, and (CDR output) from header stamps; None: times as recorded.
+    convert_frames: change NED/FRD fields to ENU/FLU (toolkit.io.frames rules) in CDR output.
+    """
 
     path: Path
-    kind: str  # "ford" or "generic"
-    namespace: str
-    vehicle: int | None
-    clock: ClockOffset | None
-    frame: str  # "enu" (converted) or "as-recorded"
-    messages: int
-    topics: dict[str, int]
-    gps_start_ns: int | None
-    gps_end_ns: int | None
-
-
-@dataclass(frozen=True)
-class ConvertResult:
-    """The outcome of a conversion: per bag reports, per output topic counts, sizes and time."""
-
-    output: Path
-    encoding: str
-    bags: list[BagReport]
-    topic_counts: dict[str, int]
-    messages: int
-    input_bytes: int
-    output_bytes: int
-    seconds: float
-    warnings: list[str]
+    bag: Bag1
+    wanted: dict[int, str]  # connection id -> output topic
+    offset_ns: int | None = None
+    convert_frames: bool = False
 
 
 # --------------------------------------------------------------------------------------------- typestores
 
 
-def _fresh_stores() -> tuple[Any, Any]:
-    """New ROS 1 (noetic + TFMessage) and ROS 2 (humble) typestores, private to one conversion."""
-    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
-
-    from toolkit.ford.schema import TFMESSAGE_MSGDEF
-
-    s1 = get_typestore(Stores.ROS1_NOETIC)
-    s1.register(get_types_from_msg(TFMESSAGE_MSGDEF, "tf2_msgs/msg/TFMessage"))
-    s2 = get_typestore(Stores.ROS2_HUMBLE)
-    return s1, s2
+def new_stores() -> tuple[Any, Any]:
+    """New ROS 1 (noetic + TFMessage) and ROS 2 (humble) typestores, private to one conversion (the bags' own
+    definitions of other types are registered into them)."""
+    return new_ros1_typestore(extras=False), new_ros2_typestore(extras=False)
 
 
 def _register_connection_types(s1: Any, s2: Any, conn: BagConnection, path: Path) -> None:
@@ -124,166 +78,6 @@ def _register_connection_types(s1: Any, s2: Any, conn: BagConnection, path: Path
 
 # --------------------------------------------------------------------------------------------- byte layouts
 
-_PRIM_SIZE = {
-    "bool": 1,
-    "byte": 1,
-    "char": 1,
-    "int8": 1,
-    "uint8": 1,
-    "int16": 2,
-    "uint16": 2,
-    "int32": 4,
-    "uint32": 4,
-    "float32": 4,
-    "int64": 8,
-    "uint64": 8,
-    "float64": 8,
-}
-_PRIM_DTYPE = {
-    "bool": "u1",
-    "byte": "u1",
-    "char": "u1",
-    "int8": "i1",
-    "uint8": "u1",
-    "int16": "<i2",
-    "uint16": "<u2",
-    "int32": "<i4",
-    "uint32": "<u4",
-    "float32": "<f4",
-    "int64": "<i8",
-    "uint64": "<u8",
-    "float64": "<f8",
-}
-
-
-@dataclass
-class Layout:
-    """The exact byte layout of a group of messages in ROS 1 and in CDR (offsets include the CDR header).
-
-    `checks` are the (ROS 1 offset, value) of every string length and sequence count: a message of the same
-    length that matches all of them has this layout.
-    """
-
-    in_len: int
-    out_len: int
-    copies: list[tuple[int, int, int]]
-    consts: list[tuple[int, bytes]]
-    checks: list[tuple[int, int]]
-    fields: dict[str, tuple[int, int, str, int]]  # path -> (in offset, out offset, dtype, count)
-    strings: dict[str, tuple[int, int]]  # path -> (in offset of the characters, length)
-    stamps: list[tuple[int, int]]  # (in offset, out offset) of every std_msgs/Header stamp.sec
-
-    def matches(self, rows: np.ndarray) -> np.ndarray:
-        ok = np.ones(len(rows), dtype=bool)
-        for off, val in self.checks:
-            ok &= rows[:, off : off + 4].view("<u4")[:, 0] == val
-        return ok
-
-    def encode(self, rows: np.ndarray) -> np.ndarray:
-        """CDR bytes of ROS 1 `rows` (n, in_len) as an (n, out_len) matrix."""
-        out = np.zeros((len(rows), self.out_len), dtype=np.uint8)
-        out[:, :4] = CDR_LE_HEADER
-        for i, o, n in self.copies:
-            out[:, o : o + n] = rows[:, i : i + n]
-        for o, b in self.consts:
-            out[:, o : o + len(b)] = np.frombuffer(b, dtype=np.uint8)
-        return out
-
-
-def plan_layout(store: Any, msgtype: str, raw: bytes) -> Layout:
-    """Walk one ROS 1 message of `msgtype` and derive its ROS 1 and CDR layout."""
-    st = {"ip": 0, "op": 0}
-    copies: list[tuple[int, int, int]] = []
-    consts: list[tuple[int, bytes]] = []
-    checks: list[tuple[int, int]] = []
-    fields: dict[str, tuple[int, int, str, int]] = {}
-    strings: dict[str, tuple[int, int]] = {}
-    headers: list[str] = []
-
-    def u32() -> int:
-        (v,) = struct.unpack_from("<I", raw, st["ip"])
-        checks.append((st["ip"], v))
-        st["ip"] += 4
-        return v
-
-    def align(a: int) -> None:
-        st["op"] = (st["op"] + a - 1) & -a
-
-    def prim(path: str, typ: str, n: int) -> None:
-        size = _PRIM_SIZE[typ]
-        if n:
-            align(size)
-        fields[path] = (st["ip"], st["op"] + 4, _PRIM_DTYPE[typ], n)
-        if n:
-            copies.append((st["ip"], st["op"] + 4, size * n))
-        st["ip"] += size * n
-        st["op"] += size * n
-
-    def string(path: str) -> None:
-        n = u32()
-        align(4)
-        consts.append((st["op"] + 4, struct.pack("<I", n + 1)))
-        st["op"] += 4
-        strings[path] = (st["ip"], n)
-        if n:
-            copies.append((st["ip"], st["op"] + 4, n))
-        st["ip"] += n
-        st["op"] += n + 1
-
-    def elements(sub: tuple, n: int, path: str) -> None:
-        kind, desc = sub
-        if kind == 1 and desc[0] != "string":
-            prim(path, desc[0], n)
-        elif kind == 1:
-            for k in range(n):
-                string(f"{path}.{k}")
-        else:
-            for k in range(n):
-                node(desc, f"{path}.{k}")
-
-    def node(typename: str, path: str) -> None:
-        if typename == "std_msgs/msg/Header":
-            headers.append(path)
-        walk(typename, path + ".")
-
-    def walk(typename: str, prefix: str) -> None:
-        for name, (kind, desc) in store.fielddefs[typename][1]:
-            path = prefix + name
-            if kind == 1:  # BASE
-                if typename == "std_msgs/msg/Header" and name == "seq":
-                    st["ip"] += 4  # ROS 2 headers have no seq
-                elif desc[0] == "string":
-                    string(path)
-                else:
-                    prim(path, desc[0], 1)
-            elif kind == 2:  # NAME
-                node(desc, path)
-            elif kind == 3:  # ARRAY
-                sub, n = desc
-                elements(sub, n, path)
-            else:  # SEQUENCE
-                sub = desc[0]
-                n = u32()
-                align(4)
-                consts.append((st["op"] + 4, struct.pack("<I", n)))
-                st["op"] += 4
-                elements(sub, n, path)
-
-    try:
-        walk(msgtype, "")
-    except (struct.error, KeyError) as err:
-        raise InputError(f"a {msgtype} message does not match its definition ({err})") from None
-    if st["ip"] != len(raw):
-        raise InputError(f"a {msgtype} message has {len(raw)} bytes, its definition accounts for {st['ip']}")
-    merged: list[list[int]] = []
-    for i, o, n in sorted(copies):
-        if merged and merged[-1][0] + merged[-1][2] == i and merged[-1][1] + merged[-1][2] == o:
-            merged[-1][2] += n
-        else:
-            merged.append([i, o, n])
-    stamps = [(fields[f"{h}.stamp.sec"][0], fields[f"{h}.stamp.sec"][1]) for h in headers]
-    return Layout(len(raw), st["op"] + 4, [tuple(m) for m in merged], consts, checks, fields, strings, stamps)  # type: ignore[arg-type]
-
 
 def gather_rows(buf: np.ndarray, offsets: np.ndarray, width: int) -> np.ndarray:
     """(n, width) matrix of the byte runs buf[offsets[i]:+width]."""
@@ -298,7 +92,7 @@ def f64_columns(mat: np.ndarray, out_off: int, count: int) -> np.ndarray:
     return mat[:, out_off : out_off + 8 * count].view("<f8")
 
 
-def _resolve(layout: Layout, path: str, count: int) -> int | None:
+def _resolve(layout: Ros1ToCdr, path: str, count: int) -> int | None:
     """CDR offset of `count` contiguous float64 at `path` (a vector/quaternion/array field), or None."""
     f = layout.fields.get(path)
     if f is None:
@@ -328,7 +122,7 @@ class _ConnPlan:
     ros2: bool
     offset_ns: int | None  # host - GPS, when clock-synced
     frame_rules: list[tuple[str, str]]
-    layouts: dict[int, list[Layout]] = field(default_factory=dict)
+    layouts: dict[int, list[Ros1ToCdr]] = field(default_factory=dict)
     n_layouts: int = 0
     header_first: bool = False
 
@@ -344,7 +138,7 @@ class _Batch:
     length: np.ndarray
 
 
-def _shift_stamps(mat: np.ndarray, layout: Layout, offset_ns: int, what: str) -> None:
+def _shift_stamps(mat: np.ndarray, layout: Ros1ToCdr, offset_ns: int, what: str) -> None:
     for _, o in layout.stamps:
         sec = mat[:, o : o + 4].view("<i4")
         nsec = mat[:, o + 4 : o + 8].view("<u4")
@@ -355,7 +149,7 @@ def _shift_stamps(mat: np.ndarray, layout: Layout, offset_ns: int, what: str) ->
         nsec[:, 0] = t % 1_000_000_000
 
 
-def _convert_frames(mat: np.ndarray, rows: np.ndarray, layout: Layout, rules: list[tuple[str, str]]) -> None:
+def _convert_frames(mat: np.ndarray, rows: np.ndarray, layout: Ros1ToCdr, rules: list[tuple[str, str]]) -> None:
     world = None
     for pattern, kind in rules:
         count = fr.KIND_SIZE[kind]
@@ -378,7 +172,7 @@ def _convert_frames(mat: np.ndarray, rows: np.ndarray, layout: Layout, rules: li
             cols[:] = fr.convert_field(kind, cols, world if world is not None else False)
 
 
-def _world_rows(rows: np.ndarray, layout: Layout) -> np.ndarray:
+def _world_rows(rows: np.ndarray, layout: Ros1ToCdr) -> np.ndarray:
     s = layout.strings.get("header.frame_id")
     if s is None:
         return np.zeros(len(rows), dtype=bool)
@@ -458,7 +252,7 @@ class _Converter:
                 yield self._one_by_one(plan, cm, sub[remaining])
                 return
             try:
-                layout = plan_layout(self.store1, plan.conn.msgtype, rows[remaining[0]].tobytes())
+                layout = ros1_to_cdr_plan(self.store1, plan.conn.msgtype, rows[remaining[0]].tobytes())
             except InputError as err:
                 raise InputError(f"{self.path}: {plan.conn.topic}: {err}; the bag may be corrupt") from None
             if plan.n_layouts < MAX_LAYOUTS_PER_CONNECTION:
@@ -469,7 +263,7 @@ class _Converter:
             yield sub[remaining[m]], self._encode(plan, layout, rows[remaining[m]]), layout.out_len
             remaining = remaining[~m]
 
-    def _encode(self, plan: _ConnPlan, layout: Layout, rows: np.ndarray) -> np.ndarray:
+    def _encode(self, plan: _ConnPlan, layout: Ros1ToCdr, rows: np.ndarray) -> np.ndarray:
         mat = layout.encode(rows)
         if plan.offset_ns is not None:
             _shift_stamps(mat, layout, plan.offset_ns, f"{self.path} {plan.conn.topic}")
@@ -497,166 +291,6 @@ class _Converter:
             blobs.append(np.frombuffer(bytes(data), dtype=np.uint8))
         sizes = np.array([b.size for b in blobs], dtype=np.int64)
         return (sub, sizes), np.concatenate(blobs), None
-
-
-# --------------------------------------------------------------------------------------------- bag analysis
-
-
-@dataclass
-class _BagPlan:
-    path: Path
-    bag: Bag1
-    kind: str
-    vehicle: int | None
-    namespace: str
-    clock: ClockOffset | None
-    convert_frames: bool
-    wanted: dict[int, str]  # connection id -> output topic
-    size: int
-
-
-def is_ford_bag(conns: Sequence[BagConnection]) -> bool:
-    """Whether a bag has the Ford topics (at least two of them, with their Ford types)."""
-    from toolkit.ford.schema import TOPIC_TYPES
-
-    have = {(c.topic, c.msgtype) for c in conns}
-    return sum((t, m) in have for t, m in TOPIC_TYPES.items()) >= 2
-
-
-def _lookup(mapping: dict[str, Any], path: Path) -> Any:
-    for key in (str(path), path.name, path.stem, str(path.resolve())):
-        if key in mapping:
-            return mapping[key]
-    return None
-
-
-def _selected(topic: str, out_topic: str, options: ConvertOptions) -> bool:
-    def hit(pats: Sequence[str]) -> bool:
-        return any(fnmatch.fnmatchcase(t, p) for p in pats for t in (topic, out_topic))
-
-    if options.topics and not hit(options.topics):
-        return False
-    return not hit(options.exclude)
-
-
-def read_gps_time(bag: Bag1, store1: Any, max_chunks: int = CLOCK_SAMPLE_CHUNKS) -> tuple[np.ndarray, np.ndarray]:
-    """(host header stamps, GPS time_ref) of /gps_time messages from up to `max_chunks` chunks spread evenly."""
-    ids = {c.id for c in bag.connections if c.topic == GPS_TIME_TOPIC}
-    chunks = [c for c in bag.chunks if any(i in ids for i in c.counts)]
-    if len(chunks) > max_chunks:
-        pick = np.unique(np.linspace(0, len(chunks) - 1, max_chunks).round().astype(int))
-        chunks = [chunks[i] for i in pick]
-    host, gps = [], []
-    msgtype = "sensor_msgs/msg/TimeReference"
-    layouts: dict[int, Layout] = {}
-    for info in chunks:
-        cm = bag.read_chunk(info, ids)
-        for L in np.unique(cm.data_len):
-            sel = np.flatnonzero(cm.data_len == L)
-            rows = gather_rows(cm.buf, cm.data_off[sel], int(L))
-            remaining = np.arange(len(sel))
-            while remaining.size:
-                lay = layouts.get(int(L))
-                if lay is None or not lay.matches(rows[remaining[:1]])[0]:
-                    lay = plan_layout(store1, msgtype, rows[remaining[0]].tobytes())
-                    layouts[int(L)] = lay
-                m = lay.matches(rows[remaining])
-                r = rows[remaining[m]]
-                for dst, name in ((host, "header.stamp"), (gps, "time_ref")):
-                    o = lay.fields[f"{name}.sec"][0]
-                    sec = r[:, o : o + 4].view("<u4")[:, 0].astype(np.int64)
-                    nsec = r[:, o + 4 : o + 8].view("<u4")[:, 0].astype(np.int64)
-                    dst.append(sec * 1_000_000_000 + nsec)
-                remaining = remaining[~m]
-    if not host:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    return np.concatenate(host), np.concatenate(gps)
-
-
-def _analyse(paths: Sequence[Path], options: ConvertOptions, store1: Any, warnings: list[str]) -> list[_BagPlan]:
-    plans: list[_BagPlan] = []
-    from toolkit.ford.schema import parse_log_name
-
-    for path in paths:
-        bag = Bag1(path)
-        bag.open()
-        kind = "ford" if is_ford_bag(bag.connections) else "generic"
-        vehicle = _lookup(options.vehicles, path)
-        if vehicle is None and kind == "ford":
-            name = parse_log_name(path)
-            vehicle = name.vehicle if name else None
-        ns = _lookup(options.namespaces, path)
-        if ns is None:
-            if kind == "ford":
-                if vehicle is None:
-                    raise InputError(
-                        f"{path}: cannot tell which vehicle this Ford bag is; name it like 2017-07-24-V1-Log1.bag "
-                        f"or pass --vehicle {path.name}=1"
-                    )
-                ns = f"/v{int(vehicle)}"
-            else:
-                ns = f"/v{int(vehicle)}" if vehicle is not None else ""
-        ns = "/" + ns.strip("/") if ns.strip("/") else ""
-        clock = None
-        sync = options.clock_sync
-        if kind == "generic":
-            if sync:
-                raise ConfigError(
-                    f"{path} is not a Ford bag (no Ford topics); clock sync needs /gps_time from a Ford bag"
-                )
-            if options.frame == "enu":
-                raise ConfigError(f"{path} is not a Ford bag (no Ford topics); --frame enu applies to Ford bags only")
-            warnings.append(
-                f"{path.name} is not a Ford bag: copied generically (every topic as is, no clock sync, no frame change)"
-            )
-        elif sync is not False:
-            counts = bag.counts_by_connection()
-            if not any(c.topic == GPS_TIME_TOPIC and counts[c.id] for c in bag.connections):
-                raise InputError(
-                    f"{path}: no /gps_time messages, so its clock cannot be put on the GPS timeline "
-                    "(pass --no-clock-sync to convert it on its own host clock)"
-                )
-            host, gps = read_gps_time(bag, store1)
-            clock = estimate_offset(host, gps, name=str(path))
-            if clock.spread_ns > 1e6 or clock.n_outliers > 0.1 * clock.n_samples:
-                warnings.append(
-                    f"{path.name}: the host-GPS offset is uncertain (spread {clock.spread_ns / 1e3:.0f} us, "
-                    f"{clock.n_outliers} of {clock.n_samples} pairs rejected)"
-                )
-        convert_frames = kind == "ford" and options.encoding == "ros2" and options.frame in (None, "enu")
-        wanted = {}
-        for c in bag.connections:
-            out = f"{ns}{c.topic}" if c.topic.startswith("/") else f"{ns}/{c.topic}"
-            if _selected(c.topic, out, options):
-                wanted[c.id] = out
-        plans.append(_BagPlan(path, bag, kind, vehicle, ns, clock, convert_frames, wanted, path.stat().st_size))
-    return plans
-
-
-def _check_plans(plans: list[_BagPlan], warnings: list[str]) -> None:
-    seen: dict[int, Path] = {}
-    for p in plans:
-        if p.kind != "ford" or p.vehicle is None:
-            continue
-        if p.vehicle in seen:
-            raise InputError(
-                f"{seen[p.vehicle].name} and {p.path.name} are both vehicle V{p.vehicle}; give one bag per vehicle "
-                "(or set --vehicle BAG=N)"
-            )
-        seen[p.vehicle] = p.path
-    synced = [p for p in plans if p.clock is not None and p.bag.chunks]
-    if synced and any(p.clock is None for p in plans):
-        warnings.append("some bags are on GPS time and some on their host clock; their times are not comparable")
-    if len(synced) > 1:
-        lo = max(p.bag.start_ns - p.clock.host_minus_gps_ns for p in synced)
-        hi = min(p.bag.end_ns - p.clock.host_minus_gps_ns for p in synced)
-        if lo >= hi:
-            spans = ", ".join(
-                f"{p.path.name} GPS {(p.bag.start_ns - p.clock.host_minus_gps_ns) / 1e9:.1f}-"
-                f"{(p.bag.end_ns - p.clock.host_minus_gps_ns) / 1e9:.1f} s"
-                for p in synced
-            )
-            raise InputError(f"the logs do not overlap in GPS time ({spans}); convert bags of the same drive together")
 
 
 # --------------------------------------------------------------------------------------------- the conversion
@@ -756,104 +390,48 @@ def _same_shape(s1: Any, s2: Any, typename: str) -> bool:
         return False
 
 
-def convert(
-    inputs: Sequence[str | os.PathLike[str]],
-    output: str | os.PathLike[str],
-    options: ConvertOptions | None = None,
+def transcode(
+    bags: list[BagRules],
+    writer: Any,
+    stores: tuple[Any, Any],
+    ros2: bool,
+    warnings: list[str],
+    metadata: Callable[[Any], None] | None = None,
     progress: Callable[[int, int], None] | None = None,
-) -> ConvertResult:
-    """Convert ROS 1 bags to one MCAP file (see the module docstring); returns what was done."""
-    from toolkit.io.mcap_writer import McapWriter
+) -> list[dict[str, int]]:
+    """Transcode the bags into an open McapWriter (batched); returns each bag's message count per output topic.
 
-    options = options or ConvertOptions()
-    t_start = time.perf_counter()
-    if options.encoding not in ("ros2", "ros1"):
-        raise ConfigError(f"unknown encoding {options.encoding!r}; use ros2 or ros1")
-    if options.frame not in (None, "enu", "ned"):
-        raise ConfigError(f"unknown frame {options.frame!r}; use enu or ned")
-    if options.encoding == "ros1" and options.frame == "enu":
-        raise ConfigError("--encoding ros1 copies the ROS 1 bytes losslessly; frame conversion needs --encoding ros2")
-    out = Path(output)
-    paths = [Path(p) for p in inputs]
-    if not paths:
-        raise ConfigError("no input bags given")
-    for p in paths:
-        if p.suffix != ".bag":
-            raise InputError(f"{p}: expected a ROS 1 .bag file")
-        if p.exists() and out.exists() and p.resolve() == out.resolve():
-            raise InputError(f"{out} is also an input; choose another output name")
-    if len({p.resolve() for p in paths}) != len(paths):
-        raise InputError("the same bag is given twice")
-    check_writable(out, options.force)
-    warnings: list[str] = []
-    store1, store2 = _fresh_stores()
-    plans: list[_BagPlan] = []
-    try:
-        plans = _analyse(paths, options, store1, warnings)
-        _check_plans(plans, warnings)
-        ros2 = options.encoding == "ros2"
-        profile = "ros2" if ros2 else "ros1"
-        with McapWriter(out, force=options.force, profile=profile, chunk_size=options.chunk_size, batched=True) as w:
-            converters, per_bag_channels = _open_channels(w, plans, store1, store2, ros2, warnings)
-            _write_metadata(w, plans, options)
-            merger = _Merger(w, max((p.channel for cv in converters for p in cv.plans.values()), default=0))
-            work = []
-            for bi, plan in enumerate(plans):
-                shift = plan.clock.host_minus_gps_ns if plan.clock else 0
-                ids = set(plan.wanted)
-                for info in plan.bag.chunks:
-                    if any(c in ids for c in info.counts):
-                        work.append((info.start_ns - shift, bi, info))
-            work.sort(key=lambda x: (x[0], x[1], x[2].pos))
-            total = sum(info.message_count for _, _, info in work)  # progress in messages read
-            done = 0
-            for k, (_, bi, info) in enumerate(work):
-                plan = plans[bi]
-                cm = plan.bag.read_chunk(info, set(plan.wanted))
-                merger.add(converters[bi].convert(cm))
-                merger.emit(work[k + 1][0] if k + 1 < len(work) else None)
-                done += info.message_count
-                if progress is not None:
-                    progress(min(done, total), total)
-            merger.emit(None)
-            counts = merger.counts
-    finally:
-        for p in plans:
-            p.bag.close()
-    reports = []
-    topic_counts: dict[str, int] = {}
-    for bi, plan in enumerate(plans):
-        tc = {topic: int(counts[ch]) for topic, ch in per_bag_channels[bi].items()}
-        topic_counts.update(tc)
-        off = plan.clock.host_minus_gps_ns if plan.clock else None
-        reports.append(
-            BagReport(
-                plan.path,
-                plan.kind,
-                plan.namespace,
-                plan.vehicle,
-                plan.clock,
-                "enu" if plan.convert_frames else "as-recorded",
-                sum(tc.values()),
-                tc,
-                plan.bag.start_ns - off if off is not None else None,
-                plan.bag.end_ns - off if off is not None else None,
-            )
-        )
-    return ConvertResult(
-        out,
-        options.encoding,
-        reports,
-        topic_counts,
-        int(sum(topic_counts.values())),
-        sum(p.size for p in plans),
-        out.stat().st_size,
-        time.perf_counter() - t_start,
-        warnings,
-    )
+    stores: (ROS 1, ROS 2) typestores from new_stores(); ros2: CDR output (else the ROS 1 bytes are copied);
+    metadata(writer) is called once the channels exist, before any message is written."""
+    store1, store2 = stores
+    converters, per_bag_channels = _open_channels(writer, bags, store1, store2, ros2, warnings)
+    if metadata is not None:
+        metadata(writer)
+    merger = _Merger(writer, max((p.channel for cv in converters for p in cv.plans.values()), default=0))
+    work = []
+    for bi, rules in enumerate(bags):
+        shift = rules.offset_ns or 0
+        ids = set(rules.wanted)
+        for info in rules.bag.chunks:
+            if any(c in ids for c in info.counts):
+                work.append((info.start_ns - shift, bi, info))
+    work.sort(key=lambda x: (x[0], x[1], x[2].pos))
+    total = sum(info.message_count for _, _, info in work)  # progress in messages read
+    done = 0
+    for k, (_, bi, info) in enumerate(work):
+        rules = bags[bi]
+        cm = rules.bag.read_chunk(info, set(rules.wanted))
+        merger.add(converters[bi].convert(cm))
+        merger.emit(work[k + 1][0] if k + 1 < len(work) else None)
+        done += info.message_count
+        if progress is not None:
+            progress(min(done, total), total)
+    merger.emit(None)
+    counts = merger.counts
+    return [{topic: int(counts[ch]) for topic, ch in chans.items()} for chans in per_bag_channels]
 
 
-def _open_channels(w: Any, plans: list[_BagPlan], s1: Any, s2: Any, ros2: bool, warnings: list[str]):
+def _open_channels(w: Any, plans: list[BagRules], s1: Any, s2: Any, ros2: bool, warnings: list[str]):
     converters = []
     per_bag: list[dict[str, int]] = []
     for plan in plans:
@@ -886,45 +464,13 @@ def _open_channels(w: Any, plans: list[_BagPlan], s1: Any, s2: Any, ros2: bool, 
                 channel=cid,
                 out_topic=plan.wanted[c.id],
                 ros2=conn_ros2,
-                offset_ns=plan.clock.host_minus_gps_ns if (plan.clock and conn_ros2) else None,
+                offset_ns=plan.offset_ns if conn_ros2 else None,
                 frame_rules=fr.rules_for(c.msgtype) if (plan.convert_frames and conn_ros2) else [],
                 header_first=bool(first and first[1] == (2, "std_msgs/msg/Header")),
             )
         conv = _Converter(plan.path, cplans, s1, s2)
         # log times are synced even when payloads are copied byte for byte (ros1)
-        conv.offset_ns = plan.clock.host_minus_gps_ns if plan.clock else None
+        conv.offset_ns = plan.offset_ns
         converters.append(conv)
         per_bag.append(chans)
     return converters, per_bag
-
-
-def _write_metadata(w: Any, plans: list[_BagPlan], options: ConvertOptions) -> None:
-    from toolkit import __version__ as version
-
-    ros2 = options.encoding == "ros2"
-    w.metadata(
-        "toolkit.convert",
-        {
-            "inputs": ",".join(p.path.name for p in plans),
-            "encoding": options.encoding,
-            "frame": "enu" if any(p.convert_frames for p in plans) else "as-recorded",
-            "timeline": "gps" if any(p.clock for p in plans) else "host",
-            "header_stamps": "gps" if ros2 and any(p.clock for p in plans) else "as-recorded",
-            "toolkit_version": version,
-        },
-    )
-    for p in plans:
-        vals = {
-            "bag": p.path.name,
-            "kind": p.kind,
-            "namespace": p.namespace,
-            "vehicle": "" if p.vehicle is None else str(p.vehicle),
-            "clock_sync": "yes" if p.clock else "no",
-        }
-        if p.clock:
-            vals.update(p.clock.as_metadata())
-            vals["timeline"] = "GPS time from /gps_time time_ref; log_time = record time - host_minus_gps_ns"
-            vals["header_stamps"] = "shifted to GPS time" if ros2 else "host clock (ros1 bytes copied unchanged)"
-        w.metadata(f"clock_sync{p.namespace or '/' + p.path.stem}", vals)
-    frames_meta = fr.FRAME_METADATA_ENU if any(p.convert_frames for p in plans) else fr.FRAME_METADATA_NED
-    w.metadata("frames", {**frames_meta, "bags": ",".join(p.path.name for p in plans if p.kind == "ford")})

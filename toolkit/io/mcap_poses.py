@@ -1,6 +1,6 @@
 """Read pose and GPS topics of an MCAP in one pass, columnar (no per-message deserialization).
 
-The payloads of a topic are gathered as bytes and parsed in one numpy view (toolkit.io.cdr_columns);
+The payloads of a topic are gathered as bytes and parsed in one numpy view (toolkit.ros.records);
 a topic whose messages do not share one layout falls back to rosbags' deserializer. Both ROS 2
 (cdr) and ROS 1 (ros1) encoded channels are read. A missing required topic is an InputError naming
 it and listing the topics present.
@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from toolkit.errors import InputError
-from toolkit.io import cdr_columns as cc
+from toolkit.ros.records import first_strings, get_vector, stamps_ns, uniform_records
 from toolkit.trajectory import Trajectory
 
 POSE_TYPES = (
@@ -187,16 +187,18 @@ def _deserialize(msgtype: str, data: list[bytes], ros1: bool) -> list:
 
 
 def _decode_poses(topic: str, msgtype: str, data: list[bytes], ros1: bool) -> Trajectory:
-    dec = cc.decode(msgtype, data, ros1)
+    dec = uniform_records(data, msgtype, "ros1" if ros1 else "cdr")
     cov = None
     if dec is not None:
-        rec, strings = dec
-        t = cc.stamps_ns(rec)
-        pos = np.stack([rec["px"], rec["py"], rec["pz"]], axis=1).astype(np.float64)
-        q = np.stack([rec["qx"], rec["qy"], rec["qz"], rec["qw"]], axis=1).astype(np.float64)
-        if "pose_cov" in rec.dtype.names:
-            cov = np.asarray(rec["pose_cov"], dtype=np.float64).reshape(-1, 6, 6)
-        frame = strings.get("frame_id", "map")
+        rec, lay = dec
+        strings = first_strings(rec, lay)
+        t = stamps_ns(rec)
+        pose = "pose" if msgtype == "geometry_msgs/msg/PoseStamped" else "pose.pose"
+        pos = get_vector(rec, f"{pose}.position")
+        q = get_vector(rec, f"{pose}.orientation", 4)
+        if "pose.covariance" in rec.dtype.names:
+            cov = np.asarray(rec["pose.covariance"], dtype=np.float64).reshape(-1, 6, 6)
+        frame = strings.get("header.frame_id", "map")
         child = strings.get("child_frame_id", "base_link")
     else:
         msgs = _deserialize(msgtype, data, ros1)
@@ -232,11 +234,11 @@ def _nsec(stamp) -> int:
 
 
 def _decode_gps(data: list[bytes], ros1: bool) -> tuple[np.ndarray, np.ndarray]:
-    dec = cc.decode(GPS_TYPE, data, ros1)
+    dec = uniform_records(data, GPS_TYPE, "ros1" if ros1 else "cdr")
     if dec is not None:
         rec, _ = dec
-        t = cc.stamps_ns(rec)
-        lla = np.stack([rec["lat"], rec["lon"], rec["alt"]], axis=1).astype(np.float64)
+        t = stamps_ns(rec)
+        lla = np.stack([rec["latitude"], rec["longitude"], rec["altitude"]], axis=1).astype(np.float64)
     else:
         msgs = _deserialize(GPS_TYPE, data, ros1)
         t = np.array([int(m.header.stamp.sec) * 1_000_000_000 + int(_nsec(m.header.stamp)) for m in msgs], np.int64)

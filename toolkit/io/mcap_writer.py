@@ -245,6 +245,11 @@ def fixed_records(channel_ids, log_time_ns, widths) -> tuple[np.ndarray, list[np
     return recs, views, starts
 
 
+# mcap.writer.Writer's private attributes the batched path uses (mcap 1.6; tests/test_mcap_contract.py checks them):
+# __stream (tell, write), __chunk_indices (list of ChunkIndex), __statistics (Statistics), __flush()
+PRIVATE_WRITER_ATTRS = ("stream", "chunk_indices", "statistics", "flush")
+
+
 class BatchChunker:
     """Writes numpy-built zstd chunks (with message indexes) into an unchunked mcap Writer and keeps its
     summary (chunk indexes, statistics) up to date, so the file is a normal indexed MCAP."""
@@ -252,7 +257,7 @@ class BatchChunker:
     def __init__(self, writer: Any, chunk_size: int, level: int = 1, checksum_in_caller: bool = False) -> None:
         import zstandard
 
-        for attr in ("stream", "chunk_indices", "statistics", "flush"):
+        for attr in PRIVATE_WRITER_ATTRS:
             if not hasattr(writer, f"_Writer__{attr}"):
                 raise RuntimeError(f"this mcap version has no Writer.__{attr}; batched writing is unavailable")
         self.writer = writer

@@ -8,7 +8,7 @@ Topics ("/" + the FuseResult stream name, all in the global `map` frame):
 - /tf: tf2_msgs/TFMessage, map -> odom (from node 2 and node 1) and odom -> base_link (node 1)
 The resolved configuration, the metrics and the run facts are MCAP metadata records (`fuse_config`
 with dotted keys, `fuse_metrics`, `fuse_run`). Messages are serialized columnar
-(toolkit.io.cdr_columns: byte-identical to rosbags' serializer) and the file is written atomically.
+(toolkit.ros.records: byte-identical to rosbags' serializer) and the file is written atomically.
 """
 
 from __future__ import annotations
@@ -22,9 +22,10 @@ import numpy as np
 
 from toolkit import geometry as geo
 from toolkit.errors import InputError
-from toolkit.io import cdr_columns as cc
 from toolkit.io.atomic import check_writable
 from toolkit.record.model import FuseResult
+from toolkit.ros import layout as rl
+from toolkit.ros.records import records_for, set_stamps, set_vector
 from toolkit.trajectory import Trajectory
 
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
@@ -57,39 +58,38 @@ def flat_config(config: dict, prefix: str = "") -> dict[str, str]:
     return out
 
 
-def _strings(msgtype: str, frame: str, child: str = "") -> dict[str, str]:
-    if msgtype in (ODOMETRY, TF):
-        return {"frame_id": frame, "child_frame_id": child}
-    return {"frame_id": frame}
+def _strings(msgtype: str, frame: str, child: str = "") -> dict[str, str | int]:
+    if msgtype == TF:
+        return {"transforms": 1, "transforms.0.header.frame_id": frame, "transforms.0.child_frame_id": child}
+    if msgtype == ODOMETRY:
+        return {"header.frame_id": frame, "child_frame_id": child}
+    return {"header.frame_id": frame}
 
 
 def _fill_pose(rec: np.ndarray, msgtype: str, traj: Trajectory) -> None:
-    cc.set_stamps(rec, traj.t_ns)
-    for i, k in enumerate(("px", "py", "pz")):
-        rec[k] = traj.p[:, i]
-    for i, k in enumerate(("qx", "qy", "qz", "qw")):
-        rec[k] = traj.q[:, i]
+    set_stamps(rec, traj.t_ns)
+    pose = "pose" if msgtype == POSE_STAMPED else "pose.pose"
+    set_vector(rec, f"{pose}.position", traj.p)
+    set_vector(rec, f"{pose}.orientation", traj.q)
     if msgtype != POSE_STAMPED and traj.cov is not None:
-        rec["pose_cov"] = traj.cov.reshape(-1, 36)
+        rec["pose.covariance"] = traj.cov.reshape(-1, 36)
 
 
 def _fill_odometry(rec: np.ndarray, traj: Trajectory) -> None:
     _fill_pose(rec, ODOMETRY, traj)
     twist = traj.meta.get("twist")
     if twist is not None:
-        for i, k in enumerate(("vx", "vy", "vz", "wx", "wy", "wz")):
-            rec[k] = twist[:, i]
+        set_vector(rec, "twist.twist.linear", twist[:, :3])
+        set_vector(rec, "twist.twist.angular", twist[:, 3:6])
     tcov = traj.meta.get("twist_cov")
     if tcov is not None:
-        rec["twist_cov"] = np.asarray(tcov).reshape(-1, 36)
+        rec["twist.covariance"] = np.asarray(tcov).reshape(-1, 36)
 
 
 def _fill_tf(rec: np.ndarray, t_ns: np.ndarray, p: np.ndarray, q: np.ndarray) -> None:
-    cc.set_stamps(rec, t_ns)
-    for i, k in enumerate(("tx", "ty", "tz")):
-        rec[k] = p[:, i]
-    for i, k in enumerate(("qx", "qy", "qz", "qw")):
-        rec[k] = q[:, i]
+    set_stamps(rec, t_ns, header="transforms.0.header")
+    set_vector(rec, "transforms.0.transform.translation", p)
+    set_vector(rec, "transforms.0.transform.rotation", q)
 
 
 def tf_series(result: FuseResult) -> list[tuple[str, str, np.ndarray, np.ndarray, np.ndarray]]:
@@ -142,14 +142,14 @@ def write_fuse_mcap(path: Path | str, result: FuseResult, force: bool = True, ch
     plan = _message_plan(result)
     # every message of the file serialized into one zeroed buffer, topic after topic (each topic's records are
     # fixed-size rows: CDR header + fields), so the chunks below are cut out of it without further copies
-    widths = [len(cc.CDR_LE_HEADER) + cc.build_layout(mt, st).dtype.itemsize for _tp, mt, _t, st, _f in plan]
+    widths = [rl.plan(mt, "cdr", st).size for _tp, mt, _t, st, _f in plan]
     counts = [len(t) for _tp, _mt, t, _st, _f in plan]
     sizes = np.array(widths, dtype=np.int64) * np.array(counts, dtype=np.int64)
     base = np.zeros(len(plan) + 1, dtype=np.int64)
     np.cumsum(sizes, out=base[1:])
     data = np.zeros(int(base[-1]), dtype=np.uint8)
     for i, (_tp, mt, _t, st, fill) in enumerate(plan):
-        rec, _lay = cc.new_messages(mt, counts[i], st, data[base[i] : base[i + 1]])
+        rec, _lay = records_for(mt, "cdr", counts[i], st, buffer=data[base[i] : base[i + 1]])
         fill(rec)
     lengths = np.repeat(np.array(widths, dtype=np.int64), counts)
     offsets = np.concatenate(

@@ -178,13 +178,17 @@ def _walk_sizes(msgtype: str, encoding: str, store: Any, size_of: Any) -> Iterat
 
     kind: "prim" (count values), "string" (count bytes), "seq" (a sequence count prefix of count elements),
     "header" (marks a std_msgs/Header path; no bytes). size_of(path, kind) -> the string's byte length or
-    the sequence's element count."""
+    the sequence's element count. In CDR a ROS 1 store's Header.seq is skipped (ROS 2 headers have none; as
+    rosbags' ros1_to_cdr does), so a ROS 1 store plans the CDR form of its messages."""
+    drop_seq = encoding == "cdr"
 
     def walk(typename: str, prefix: str, depth: int) -> Iterator[tuple[str, str, str, int]]:
         if depth > 32:
             raise ValueError(f"{msgtype}: message definitions nest too deeply")
         for name, (kind, desc) in store.fielddefs[typename][1]:
             path = prefix + name
+            if drop_seq and typename == HEADER_TYPE and name == "seq":
+                continue
             if kind == _BASE:
                 if desc[0] == "string":
                     yield path, "string", "string", size_of(path, "string")
