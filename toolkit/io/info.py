@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from toolkit.errors import InputError
+from toolkit.io.opcodes import McapOp
 
 
 @dataclass(frozen=True)
@@ -149,7 +150,7 @@ def _mcap_channel_ranges(f, summary) -> dict[int, tuple[int, int]]:
         for cid, off in ci.message_index_offsets.items():
             f.seek(off)
             op, _length, _ch, nbytes = struct.unpack("<BQHI", f.read(15))
-            if op != 0x07:
+            if op != McapOp.MESSAGE_INDEX:
                 raise ValueError("message index offset does not point at a message index")
             pairs = np.frombuffer(f.read(nbytes), dtype="<u8").reshape(-1, 2)
             if not len(pairs):

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from toolkit.errors import InputError, MissingTopicError
+from toolkit.io.opcodes import McapOp
 from toolkit.ros import decode as dec
 from toolkit.ros.typestores import norm_type
 
@@ -326,7 +327,7 @@ class _McapSource(TopicSource):
                 for cid in mine:
                     fh.seek(ci.message_index_offsets[cid])
                     h = fh.read(15)
-                    if len(h) < 15 or h[0] != 0x07:
+                    if len(h) < 15 or h[0] != McapOp.MESSAGE_INDEX:
                         raise ValueError("message index offset does not point at a message index")
                     (nbytes,) = struct.unpack_from("<I", h, 11)
                     pairs = np.frombuffer(fh.read(nbytes), dtype="<u8").reshape(-1, 2)
@@ -337,7 +338,7 @@ class _McapSource(TopicSource):
                     if np.any(off[1:] < off[:-1]):  # record order in the chunk
                         order = np.argsort(off, kind="stable")
                         off, log_t = off[order], log_t[order]
-                    if off[-1] + 31 > len(chunk) or off[0] < 0 or np.any(chunk[off] != 0x05):
+                    if off[-1] + 31 > len(chunk) or off[0] < 0 or np.any(chunk[off] != McapOp.MESSAGE):
                         raise ValueError("message index entry does not point at a message record")
                     rec_len = gather_u64(chunk, off + 1)
                     topic = norm_topic(chans[cid][0])
@@ -371,7 +372,7 @@ def _read_chunk(fh, ci) -> np.ndarray:
     """The decompressed records of one MCAP chunk."""
     fh.seek(ci.chunk_start_offset)
     head = fh.read(9 + 8 + 8 + 8 + 4 + 4)
-    if len(head) < 41 or head[0] != 0x06:
+    if len(head) < 41 or head[0] != McapOp.CHUNK:
         raise ValueError("chunk index offset does not point at a chunk")
     clen = struct.unpack_from("<I", head, 37)[0]
     comp = fh.read(clen).decode()

@@ -1,32 +1,58 @@
-"""The output of `toolkit localize`: nav_msgs/Odometry and tf2_msgs/TFMessage CDR records, built all at once."""
+"""The output of `toolkit localize`: nav_msgs/Odometry and tf2_msgs/TFMessage CDR records, built all at once.
+
+The layouts come from the typestore (toolkit.ros): every message of a run has the same frame ids, so
+each is one constant prefix (CDR header, stamp slot, strings) followed by a block of float64 values.
+"""
 
 from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
 
 import numpy as np
 
 from toolkit.io.mcap_writer import fixed_records
+from toolkit.ros.layout import plan
+from toolkit.ros.records import new_records, rows
+
+ODOMETRY = "nav_msgs/msg/Odometry"
+TF = "tf2_msgs/msg/TFMessage"
 
 
-def _cdr_string_bytes(s: str, pos: int) -> tuple[bytes, int]:
-    """A CDR string at relative position `pos` (aligned to 4 first): bytes and the new position."""
-    pad = (-pos) % 4
-    raw = s.encode() + b"\x00"
-    return b"\x00" * pad + len(raw).to_bytes(4, "little") + raw, pos + pad + 4 + len(raw)
+@dataclass(frozen=True)
+class _Template:
+    """Messages of one type and frames: the constant bytes, where the stamp and the float64 block start."""
+
+    head: np.ndarray  # the bytes before the float64 block
+    stamp: int
+    doubles: int
+    size: int
 
 
-def _cdr_template(frame: str, child: str, n_doubles: int, prefix: bytes = b"") -> tuple[bytes, int, int]:
-    """Encapsulation + prefix + stamp + frame + child, aligned for doubles: (bytes, stamp_pos, double_pos)."""
-    body = bytearray(prefix)
-    stamp_pos = 4 + len(body)
-    body += b"\x00" * 8
-    s, pos = _cdr_string_bytes(frame, len(body))
-    body += s
-    s, pos = _cdr_string_bytes(child, pos)
-    body += s
-    pad = (-pos) % 8
-    body += b"\x00" * pad
-    head = b"\x00\x01\x00\x00" + bytes(body)
-    return head, stamp_pos, len(head)
+@functools.cache
+def _template(msgtype: str, frame: str, child: str) -> _Template:
+    if msgtype == TF:
+        pre, first, n = "transforms.0.", "transforms.0.transform.translation.x", 7
+        sizes = {"transforms": 1, f"{pre}header.frame_id": frame, f"{pre}child_frame_id": child}
+    else:
+        pre, first, n = "", "pose.pose.position.x", 85
+        sizes = {"header.frame_id": frame, "child_frame_id": child}
+    layout = plan(msgtype, "cdr", sizes)
+    start = layout.offset(first)
+    if start + 8 * n != layout.size:
+        raise AssertionError(f"{msgtype}: the float64 values are not one block at the end")
+    row = rows(new_records(layout, 1, {k: v for k, v in sizes.items() if isinstance(v, str)}))[0]
+    return _Template(row[:start].copy(), layout.offset(f"{pre}header.stamp.sec"), start, layout.size)
+
+
+def _build(msgtype: str, frame: str, child: str, t_ns: np.ndarray, values: np.ndarray, out: np.ndarray | None):
+    tpl = _template(msgtype, frame, child)
+    n = len(t_ns)
+    arr = np.zeros((n, tpl.size), np.uint8) if out is None else out
+    arr[:, : tpl.doubles] = tpl.head
+    _fill_stamp(arr, tpl.stamp, t_ns)
+    arr[:, tpl.doubles :] = np.ascontiguousarray(values, np.float64).view(np.uint8).reshape(n, -1)
+    return arr
 
 
 def encode_odometry_cdr(
@@ -41,33 +67,21 @@ def encode_odometry_cdr(
 ) -> np.ndarray:
     """(n, size) uint8: nav_msgs/msg/Odometry CDR messages, all built at once (into `out` when given: every
     byte of it is written)."""
-    head, sp, dp = _cdr_template(frame, child, 85)
     n = len(t_ns)
-    arr = np.zeros((n, dp + 85 * 8), np.uint8) if out is None else out
-    arr[:, :dp] = np.frombuffer(head, np.uint8)
-    _fill_stamp(arr, sp, t_ns)
     d = np.empty((n, 85))
     d[:, 0:3] = state[:, 0:3]
     d[:, 3:7] = q
     d[:, 7:43] = pose_cov.reshape(n, 36)
     d[:, 43:49] = state[:, 6:12]
     d[:, 49:85] = twist_cov.reshape(n, 36)
-    arr[:, dp:] = d.view(np.uint8).reshape(n, -1)
-    return arr
+    return _build(ODOMETRY, frame, child, t_ns, d, out)
 
 
 def encode_tf_cdr(
     t_ns: np.ndarray, p: np.ndarray, q: np.ndarray, frame: str, child: str, out: np.ndarray | None = None
 ) -> np.ndarray:
     """(n, size) uint8: tf2_msgs/msg/TFMessage CDR messages with one transform each (into `out` when given)."""
-    head, sp, dp = _cdr_template(frame, child, 7, prefix=(1).to_bytes(4, "little"))
-    n = len(t_ns)
-    arr = np.zeros((n, dp + 56), np.uint8) if out is None else out
-    arr[:, :dp] = np.frombuffer(head, np.uint8)
-    _fill_stamp(arr, sp, t_ns)
-    d = np.concatenate([p, q], axis=1)
-    arr[:, dp:] = np.ascontiguousarray(d).view(np.uint8).reshape(n, -1)
-    return arr
+    return _build(TF, frame, child, t_ns, np.concatenate([p, q], axis=1), out)
 
 
 def _fill_stamp(arr: np.ndarray, pos: int, t_ns: np.ndarray) -> None:
@@ -82,11 +96,11 @@ def write_output(w, t_ns, state, q, pose_cov, twist_cov, frame, child, publish_t
     """The published states as Odometry (and, with publish_tf, odom->base_link TFMessage) records, one batch:
     odometry_i, tf_i interleaved, encoded straight into the MCAP records (zstd chunks written at once)."""
     n = len(t_ns)
-    chans = [w.channel_id(topic_out, "nav_msgs/msg/Odometry")]
-    widths = [_cdr_template(frame, child, 85)[2] + 85 * 8]
+    chans = [w.channel_id(topic_out, ODOMETRY)]
+    widths = [_template(ODOMETRY, frame, child).size]
     if publish_tf:
-        chans.append(w.channel_id("/tf", "tf2_msgs/msg/TFMessage"))
-        widths.append(_cdr_template(frame, child, 7, prefix=(1).to_bytes(4, "little"))[2] + 56)
+        chans.append(w.channel_id("/tf", TF))
+        widths.append(_template(TF, frame, child).size)
     recs, views, starts = fixed_records(chans, t_ns, widths)
     encode_odometry_cdr(t_ns, state, q, pose_cov, twist_cov, frame, child, out=views[0])
     if publish_tf:
