@@ -211,3 +211,25 @@ def test_truncated_messages_and_files_are_input_errors(tmp_path):
     with pytest.raises(InputError, match="no such file"):
         with open_topics(tmp_path / "none.bag"):
             pass
+
+
+def test_fuse_and_evaluate_readers_raise_the_typed_error(tmp_path):
+    from toolkit.io.mcap_poses import read_topics
+    from toolkit.io.trajectory_io import read_trajectory
+
+    path = tmp_path / "in.mcap"
+    _write(path, "mcap_cdr")
+    with pytest.raises(
+        MissingTopicError, match=r"missing the topic\(s\) fuse needs: /v1/pose_raw; present: /gps"
+    ) as info:
+        read_topics(path, ["/odom", "/v1/pose_raw"])
+    assert info.value.missing == ("/v1/pose_raw",) and info.value.present == TYPES
+    with pytest.raises(MissingTopicError, match=r"no topic /nope \(pose topics: /odom \(Odometry\), /tf") as info:
+        read_trajectory(f"{path}:/nope")
+    assert info.value.present == TYPES
+    data = read_topics(path, ["/odom"], optional=["/gps", "/v9/gps"])
+    assert set(data.streams) == {"/odom"} and set(data.gps) == {"/gps"}
+    t, lla = data.gps["/gps"]
+    np.testing.assert_array_equal(lla[:, 0], [42.0 + k * 1e-5 for k in range(N)])
+    assert len(t) == N and np.all(np.diff(t) > 0)
+    assert data.streams["/odom"].frame == "odom" and data.streams["/odom"].child_frame == "base_link"
