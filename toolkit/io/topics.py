@@ -21,7 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from toolkit.errors import InputError, MissingTopicError
+from toolkit.io.bag1 import Bag1
 from toolkit.io.opcodes import McapOp
+from toolkit.io.reader import check_input
 from toolkit.ros import decode as dec
 from toolkit.ros.typestores import norm_type
 
@@ -141,7 +143,7 @@ class _Rows:
             cols = {k: self.parts[0][k] for k in keys}
         else:
             cols = {k: np.concatenate([p[k] for p in self.parts]) for k in keys}
-        texts = {k: _merge_strings([p[k] for p in self.parts]) for k in strs}
+        texts = {k: dec.merge_strings([p[k] for p in self.parts]) for k in strs}
         if len(row_log_t) > 1 and np.any(np.diff(row_log_t) < 0):
             order = np.argsort(row_log_t, kind="stable")
             row_log_t = row_log_t[order]
@@ -151,17 +153,6 @@ class _Rows:
                 message = message[order]
         stamp = cols.pop("stamp_ns")
         return TopicArrays(topic, self.msgtype, encoding, row_log_t, stamp, cols, texts, message)
-
-
-def _merge_strings(parts: list[tuple[list[str], np.ndarray]]) -> tuple[list[str], np.ndarray]:
-    if len(parts) == 1:
-        return parts[0]
-    index: dict[str, int] = {}
-    invs = []
-    for local, inv in parts:
-        remap = np.array([index.setdefault(s, len(index)) for s in local], np.int64)
-        invs.append(remap[inv] if len(inv) else inv)
-    return list(index), (np.concatenate(invs) if invs else np.zeros(0, np.int64))
 
 
 class TopicSource:
@@ -206,8 +197,6 @@ def _check_decodable(topic: str, msgtype: str) -> None:
 
 class _BagSource(TopicSource):
     def __init__(self, path: Path) -> None:
-        from toolkit.io.bag1 import Bag1
-
         self.path = path
         self._bag = Bag1(path)
         self._bag.__enter__()
@@ -340,7 +329,7 @@ class _McapSource(TopicSource):
                         off, log_t = off[order], log_t[order]
                     if off[-1] + 31 > len(chunk) or off[0] < 0 or np.any(chunk[off] != McapOp.MESSAGE):
                         raise ValueError("message index entry does not point at a message record")
-                    rec_len = gather_u64(chunk, off + 1)
+                    rec_len = dec.uint_at(chunk, off + 1, 8)
                     topic = norm_topic(chans[cid][0])
                     rows[topic].add(chans[cid][0], kinds[topic][1], chunk, off + 31, rec_len - 22, log_t)
             if progress is not None:
@@ -361,11 +350,6 @@ class _McapSource(TopicSource):
                 offs = np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
                 buf = np.frombuffer(b"".join(parts), np.uint8)
                 rows[topic].add(topic, kinds[topic][1], buf, offs, lens, np.asarray(logs[topic], np.int64))
-
-
-def gather_u64(buf: np.ndarray, pos: np.ndarray) -> np.ndarray:
-    """Little-endian uint64 values at `pos` (as int64)."""
-    return dec.gather_rows(buf, pos, 8).view("<u8")[:, 0].astype(np.int64)
 
 
 def _read_chunk(fh, ci) -> np.ndarray:
@@ -400,8 +384,6 @@ def _mcap_error(path: Path, err: BaseException) -> InputError:
 @contextlib.contextmanager
 def open_topics(path: str | os.PathLike[str]) -> Iterator[TopicSource]:
     """The topics of a .bag or .mcap file, open for reading (InputError if missing, unreadable or another kind)."""
-    from toolkit.io.reader import check_input
-
     p = check_input(path)
     src: TopicSource = _BagSource(p) if p.suffix == ".bag" else _McapSource(p)
     try:

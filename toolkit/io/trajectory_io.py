@@ -25,7 +25,6 @@ import numpy as np
 
 from toolkit.errors import InputError, MissingTopicError
 from toolkit.io.rrd_read import read_stream_trajectory
-from toolkit.io.topics import POSE_TYPES, norm_topic, open_topics, pose_columns
 from toolkit.trajectory import Trajectory
 
 RPG_GT_NAME = "stamped_groundtruth.txt"
@@ -229,6 +228,8 @@ def write_tum(traj: Trajectory, path: str | os.PathLike[str], *, force: bool = T
 
 
 def _topic_hint(path: Path) -> str:
+    from toolkit.io.topics import POSE_TYPES, open_topics  # numba-compiled decoder: not for TUM files
+
     try:
         with open_topics(path) as src:
             return "pose topics: " + src.present(POSE_TYPES)
@@ -247,6 +248,8 @@ def _last_set(values: list[str], default: str) -> str:
 
 def read_bag_topic(path: str | os.PathLike[str], topic: str, tf_pair: str | None = None) -> Trajectory:
     """Poses of `topic` in a bag or MCAP (stamps from the message headers)."""
+    from toolkit.io.topics import POSE_TYPES, norm_topic, open_topics, pose_columns  # numba: not for TUM files
+
     p = Path(path)
     parent = child = None
     if tf_pair is not None:

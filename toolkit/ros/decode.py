@@ -347,7 +347,7 @@ def decode_sequence(
     base = off + 4 if cdr else off
     if np.any(base + 4 > np.minimum(end, len(buf))):
         raise InputError(f"{topic}: a message is shorter than a {msgtype} (truncated or wrong type)")
-    count = _u32_vec(buf, base)
+    count = uint_at(buf, base, 4)
     pos = base + 4  # the first element's header
     idx = np.arange(len(off), dtype=np.int64)
     parts: list[dict] = []
@@ -377,21 +377,27 @@ def decode_sequence(
         return merged
     for key, val in parts[0].items():
         if isinstance(val, tuple):
-            merged[key] = _merge_strings([p[key] for p in parts], order)
+            merged[key] = merge_strings([p[key] for p in parts], order)
         else:
             merged[key] = np.concatenate([p[key] for p in parts])[order]
     return merged
 
 
-def _u32_vec(buf: np.ndarray, pos: np.ndarray) -> np.ndarray:
-    return gather_rows(buf, pos, 4).view("<u4")[:, 0].astype(np.int64)
+def uint_at(buf: np.ndarray, pos: np.ndarray, nbytes: int) -> np.ndarray:
+    """Little-endian unsigned integers of 4 or 8 bytes at `pos` of a uint8 buffer, as int64."""
+    return gather_rows(buf, pos, nbytes).view("<u4" if nbytes == 4 else "<u8")[:, 0].astype(np.int64)
 
 
-def _merge_strings(parts: list[tuple[list[str], np.ndarray]], order: np.ndarray) -> tuple[list[str], np.ndarray]:
-    """Several (names, index) string columns as one, rows reordered by `order`."""
+def merge_strings(
+    parts: list[tuple[list[str], np.ndarray]], order: np.ndarray | None = None
+) -> tuple[list[str], np.ndarray]:
+    """Several (unique names, per-row index) string columns as one, rows reordered by `order` when given."""
+    if len(parts) == 1 and order is None:
+        return parts[0]
     index: dict[str, int] = {}
     invs = []
     for local, inv in parts:
         remap = np.array([index.setdefault(s, len(index)) for s in local], np.int64)
         invs.append(remap[inv] if len(inv) else inv)
-    return list(index), np.concatenate(invs)[order]
+    cat = np.concatenate(invs) if invs else np.zeros(0, np.int64)
+    return list(index), cat if order is None else cat[order]
