@@ -148,6 +148,8 @@ def test_every_field_as_rosbags_reads_it(tmp_path, fmt):
         got = [_pose(tr.transform.translation, tr.transform.rotation) for _k, tr in expect]
         np.testing.assert_array_equal(td.fields["pose"], got)
     np.testing.assert_array_equal(tf.message, [k for k, _tr in rows[: len(rows) - N]])
+    assert set(tf.fields) == {"pose"} and set(tf.strings) == {"frame", "child"}
+    assert set(odom.fields) == {"pose", "pose_cov", "twist", "twist_cov"} and tf.encoding == odom.encoding
     np.testing.assert_array_equal(tf.log_t_ns, [_log_time(k) for k, _tr in rows[: len(rows) - N]])
 
 

@@ -123,7 +123,7 @@ class _Rows:
         log_t = self.log_t[0] if len(self.log_t) == 1 else np.concatenate(self.log_t)
         message = None
         if dec.sequence_element(self.msgtype) is not None:
-            counts = np.cumsum([0] + [p.pop("n_messages") for p in self.parts[:-1]])
+            counts = np.cumsum([0] + [p.pop("n_messages") for p in self.parts])[:-1]
             message = np.concatenate([p.pop("message") + c for p, c in zip(self.parts, counts, strict=True)])
             row_log_t = log_t[message]
         else:
@@ -144,13 +144,15 @@ class _Rows:
         else:
             cols = {k: np.concatenate([p[k] for p in self.parts]) for k in keys}
         texts = {k: dec.merge_strings([p[k] for p in self.parts]) for k in strs}
-        if len(row_log_t) > 1 and np.any(np.diff(row_log_t) < 0):
+        if len(log_t) > 1 and np.any(np.diff(log_t) < 0):  # messages (so rows) out of log-time order
             order = np.argsort(row_log_t, kind="stable")
             row_log_t = row_log_t[order]
             cols = {k: v[order] for k, v in cols.items()}
             texts = {k: (names, inv[order]) for k, (names, inv) in texts.items()}
-            if message is not None:
-                message = message[order]
+            if message is not None:  # numbered in log-time order too
+                rank = np.empty(len(log_t), np.int64)
+                rank[np.argsort(log_t, kind="stable")] = np.arange(len(log_t))
+                message = rank[message][order]
         stamp = cols.pop("stamp_ns")
         return TopicArrays(topic, self.msgtype, encoding, row_log_t, stamp, cols, texts, message)
 
