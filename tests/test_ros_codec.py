@@ -13,6 +13,7 @@ import pytest
 from toolkit.ros import columns as rc
 from toolkit.ros import layout as rl
 from toolkit.ros import records as rr
+from toolkit.ros.transcode import ros1_to_cdr_plan
 from toolkit.ros.typestores import new_ros1_typestore, ros1_typestore, typestore_for
 
 _ROS1_WITH_VISION = new_ros1_typestore(vision=True)
@@ -64,25 +65,26 @@ def _random_value(rng: np.random.Generator, ros_type: str):
     return int(rng.integers(lo, hi, endpoint=True, dtype=np.int64 if hi < 2**63 else np.uint64))
 
 
-def random_message(store, typename: str, rng: np.random.Generator, depth: int = 0):
-    """A random instance of `typename`: strings of 0-8 letters, sequences of 0-3 elements (uint8[] up to 40)."""
+def random_message(store, typename: str, rng: np.random.Generator, depth: int = 0, empty: bool = False):
+    """A random instance of `typename`: strings of 0-8 letters, sequences of 0-3 elements (uint8[] up to 40);
+    `empty`: every sequence empty."""
     kwargs = {}
     for name, (kind, desc) in store.fielddefs[typename][1]:
         if kind == 1:
             kwargs[name] = _random_value(rng, desc[0])
         elif kind == 2:
-            kwargs[name] = random_message(store, desc, rng, depth + 1)
+            kwargs[name] = random_message(store, desc, rng, depth + 1, empty)
         else:
             (skind, sdesc), n = desc
             if kind == 4:
-                n = int(rng.integers(0, 41 if sdesc == ("uint8", 0) else 4))
+                n = 0 if empty else int(rng.integers(0, 41 if sdesc == ("uint8", 0) else 4))
             if skind == 1 and sdesc[0] != "string":
                 dt = rl.PRIMITIVE_DTYPES[sdesc[0]]
                 kwargs[name] = np.array([_random_value(rng, sdesc[0]) for _ in range(n)], dtype=dt)
             elif skind == 1:
                 kwargs[name] = [_random_value(rng, "string") for _ in range(n)]
             else:
-                kwargs[name] = [random_message(store, sdesc, rng, depth + 1) for _ in range(n)]
+                kwargs[name] = [random_message(store, sdesc, rng, depth + 1, empty) for _ in range(n)]
     return store.types[typename](**kwargs)
 
 
@@ -136,6 +138,7 @@ def test_columns_round_trip_byte_identical_to_rosbags(typename, encoding):
     store = _store(encoding)
     rng = np.random.default_rng([7, TYPES.index(typename), ENCODINGS.index(encoding)])
     msgs = [random_message(store, typename, rng) for _ in range(12)]
+    msgs.insert(3, random_message(store, typename, rng, empty=True))
     blobs = [_serialize(store, encoding, m, typename) for m in msgs]
     p = _payloads(blobs)
 
@@ -226,3 +229,35 @@ def test_truncated_message_is_an_input_error():
     p = _payloads([raw])
     with pytest.raises(InputError, match="shorter"):
         rc.decode(p.buf, p.off, p.length, "nav_msgs/msg/Odometry", "ros1")
+
+
+@pytest.mark.parametrize("typename", TYPES)
+def test_ros1_to_cdr_plan_matches_rosbags(typename):
+    """The transcoder's byte plan (layouts of both forms from one ROS 1 store) equals rosbags' ros1_to_cdr."""
+    s1, s2 = _store("ros1"), typestore_for("cdr")
+    rng = np.random.default_rng([13, TYPES.index(typename)])
+    for _ in range(4):
+        raw = _serialize(s1, "ros1", random_message(s1, typename, rng), typename)
+        tp = ros1_to_cdr_plan(s1, typename, raw)
+        rows = np.frombuffer(raw * 2, np.uint8).reshape(2, -1)
+        assert tp.matches(rows).all()
+        want = bytes(s2.ros1_to_cdr(raw, typename))
+        assert bytes(tp.encode(rows)[1]) == want
+        # the CDR layout planned on the ROS 1 store is the one planned on the ROS 2 store
+        shape = rl.shape_of(raw, typename, "ros1", s1)
+        assert tp.cdr.dtype == rl.plan(typename, "cdr", shape, s2).dtype
+        cols = rc.decode(np.frombuffer(want, np.uint8), [0], [len(want)], typename, "cdr", s1)
+        assert rc.encode(cols, typename, "cdr", n=1, store=s1).message(0) == want
+
+
+@pytest.mark.parametrize("encoding", ENCODINGS)
+@pytest.mark.parametrize("typename", TYPES)
+def test_topic_with_every_sequence_empty(typename, encoding):
+    store = _store(encoding)
+    rng = np.random.default_rng([17, TYPES.index(typename)])
+    blobs = [_serialize(store, encoding, random_message(store, typename, rng, empty=True), typename) for _ in range(3)]
+    p = _payloads(blobs)
+    cols = rc.decode(p.buf, p.off, p.length, typename, encoding, store)
+    assert all(len(v) == 0 for k, v in cols.items() if "[]" in k)
+    out = rc.encode(cols, typename, encoding, n=3, store=store)
+    assert [out.message(i) for i in range(3)] == blobs

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from toolkit.errors import InputError
-from toolkit.ros.layout import CDR_LE_HEADER, PRIMITIVE_DTYPES, list_fields
+from toolkit.ros.layout import CDR_LE_HEADER, HEADER_TYPE, PRIMITIVE_DTYPES, list_fields
 from toolkit.ros.typestores import typestore_for
 
 _BASE, _NAME, _ARRAY, _SEQUENCE = 1, 2, 3, 4
@@ -136,6 +136,8 @@ class _Decoder:
     def walk(self, typename, prefix, level, ids, pos, base, end):
         for name, (kind, desc) in _fields(self.store, typename):
             path = prefix + name
+            if self.cdr and typename == HEADER_TYPE and name == "seq":
+                continue  # a ROS 1 store's Header in CDR (see layout._walk_sizes)
             if kind == _BASE:
                 if desc[0] == "string":
                     pos = self.string(path, level, ids, pos, base, end)
@@ -234,20 +236,20 @@ def decode(
         level = f.within
         if f.kind in ("sequence", "message_array") and f.dtype is None and f.ros_type != "string":
             if f.kind == "sequence":
-                out[f.path + "#n"] = _place(dec.values.get(f.path + "#n", []), final, sizes[level], np.int64, ())
+                out[f.path + "#n"] = _place(dec.values.get(f.path + "#n", []), final, sizes.get(level, 0), np.int64, ())
             continue
         if f.kind == "string" or (f.ros_type == "string" and f.kind in ("sequence", "array")):
             lev = level if f.kind == "string" else f.path
             if f.kind == "sequence":
-                out[f.path + "#n"] = _place(dec.values.get(f.path + "#n", []), final, sizes[level], np.int64, ())
-            out[f.path] = _place_strings(buf, dec.ragged.get(f.path, []), final, sizes[lev])
+                out[f.path + "#n"] = _place(dec.values.get(f.path + "#n", []), final, sizes.get(level, 0), np.int64, ())
+            out[f.path] = _place_strings(buf, dec.ragged.get(f.path, []), final, sizes.get(lev, 0))
         elif f.kind == "sequence":
-            counts = _place(dec.values.get(f.path + "#n", []), final, sizes[level], np.int64, ())
+            counts = _place(dec.values.get(f.path + "#n", []), final, sizes.get(level, 0), np.int64, ())
             out[f.path + "#n"] = counts
-            out[f.path] = _place_ragged(buf, dec.ragged.get(f.path, []), final, sizes[level], np.dtype(f.dtype))
+            out[f.path] = _place_ragged(buf, dec.ragged.get(f.path, []), final, sizes.get(level, 0), np.dtype(f.dtype))
         else:
             shape = (f.count,) if f.kind == "array" else ()
-            out[f.path] = _place(dec.values.get(f.path, []), final, sizes[level], np.dtype(f.dtype), shape)
+            out[f.path] = _place(dec.values.get(f.path, []), final, sizes.get(level, 0), np.dtype(f.dtype), shape)
     return out
 
 
@@ -333,6 +335,8 @@ class _Encoder:
     def walk(self, typename, prefix, ids, msg, pos, base):
         for name, (kind, desc) in _fields(self.store, typename):
             path = prefix + name
+            if self.cdr and typename == HEADER_TYPE and name == "seq":
+                continue  # a ROS 1 store's Header in CDR (see layout._walk_sizes)
             if kind == _BASE:
                 if desc[0] == "string":
                     pos = self.string(msg, pos, base, np.asarray(self.col(path))[ids])

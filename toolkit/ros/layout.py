@@ -104,6 +104,8 @@ def _list_fields(msgtype: str, encoding: str, store: Any) -> tuple[FlatField, ..
             raise ValueError(f"{msgtype}: message definitions nest too deeply")
         for name, (kind, desc) in store.fielddefs[typename][1]:
             path = prefix + name
+            if cdr and typename == HEADER_TYPE and name == "seq":
+                continue  # a ROS 1 store's Header in CDR (see _walk_sizes)
             if kind == _BASE:
                 t = desc[0]
                 if t == "string":
