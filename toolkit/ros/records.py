@@ -37,17 +37,20 @@ def new_records(
     strings: Mapping[str, str | bytes] | None = None,
     buffer: np.ndarray | None = None,
 ) -> np.ndarray:
-    """(n,) records of `layout`, zero padding, constants filled (see fill_constants).
+    """(n,) records of `layout`: every byte written, from one template record (zero padding, constants filled as
+    in fill_constants); the values are the caller's to fill.
 
-    buffer: a zeroed uint8 array of n * layout.size bytes to build them in (e.g. a slice of one buffer for
-    every topic of a file), else a new one; `rec.view(np.uint8)` is then the messages back to back."""
+    buffer: a uint8 array of n * layout.size bytes to build them in (e.g. a slice of one buffer for every topic
+    of a file), else a new one; `rec.view(np.uint8)` is then the messages back to back."""
     if buffer is None:
-        buffer = np.zeros(n * layout.size, dtype=np.uint8)
+        buffer = np.empty(n * layout.size, dtype=np.uint8)
     if buffer.dtype != np.uint8 or buffer.shape != (n * layout.size,):
         raise ValueError(f"buffer: need {n * layout.size} uint8, got {buffer.shape} {buffer.dtype}")
-    rec = buffer.view(layout.dtype)
-    fill_constants(rec, layout, strings)
-    return rec
+    template = np.zeros(1, dtype=layout.dtype)
+    fill_constants(template, layout, strings)
+    if n:
+        buffer.reshape(n, layout.size)[:] = template.view(np.uint8)
+    return buffer.view(layout.dtype)
 
 
 def records_for(
@@ -58,7 +61,7 @@ def records_for(
     store: Any = None,
     buffer: np.ndarray | None = None,
 ) -> tuple[np.ndarray, Layout]:
-    """(records, layout) of n messages whose strings have these values (and sequences these counts)."""
+    """(records, layout) of n messages whose strings have these values (and sequences these counts): see new_records."""
     sizes = sizes or {}
     layout = plan(msgtype, encoding, sizes, store)
     strings = {k: v for k, v in sizes.items() if isinstance(v, str | bytes)}
@@ -113,15 +116,35 @@ def _axes(k: int) -> str:
     return "xyzw"[:k]
 
 
+def _vector_view(rec: np.ndarray, path: str, k: int) -> np.ndarray | None:
+    """An (n, k) view of `<path>.x/.y/...` when they are k contiguous values of one dtype, else None."""
+    fields = rec.dtype.fields
+    names = [f"{path}.{a}" for a in _axes(k)]
+    dt, off = fields[names[0]][:2]
+    if dt.subdtype is not None or any(
+        fields[nm][0] != dt or fields[nm][1] != off + i * dt.itemsize for i, nm in enumerate(names)
+    ):
+        return None
+    one = np.dtype({"names": ["v"], "formats": [(dt, (k,))], "offsets": [off], "itemsize": rec.dtype.itemsize})
+    return rec.view(one)["v"]
+
+
 def set_vector(rec: np.ndarray, path: str, values: np.ndarray) -> None:
     """Fill `<path>.x/.y/.z` (and `.w` for 4 columns: a quaternion) from an (n, 3|4) array."""
     v = np.asarray(values)
+    view = _vector_view(rec, path, v.shape[1])
+    if view is not None:
+        view[:] = v
+        return
     for i, a in enumerate(_axes(v.shape[1])):
         rec[f"{path}.{a}"] = v[:, i]
 
 
 def get_vector(rec: np.ndarray, path: str, k: int = 3) -> np.ndarray:
     """(n, k) float64 from `<path>.x/.y/.z` (and `.w` for k = 4)."""
+    view = _vector_view(rec, path, k)
+    if view is not None:
+        return view.astype(np.float64)
     return np.stack([rec[f"{path}.{a}"] for a in _axes(k)], axis=1).astype(np.float64)
 
 
