@@ -392,9 +392,8 @@ def encode(cols: Columns, msgtype: str, encoding: str, n: int | None = None, sto
     store = typestore_for(encoding) if store is None else store
     cdr = encoding == "cdr"
     if n is None:
-        top = next((f.path for f in list_fields(msgtype, encoding, store) if not f.within), None)
-        key = top if top in cols else f"{top}#n"
-        n = len(cols[key]) if top is not None else 0
+        tops = [k for f in list_fields(msgtype, encoding, store) if not f.within for k in (f.path, f.path + "#n")]
+        n = next((len(cols[k]) for k in tops if k in cols), 0)
     enc = _Encoder(cols, msgtype, encoding, store)
     start = np.full(n, 4 if cdr else 0, np.int64)
     msg = np.arange(n, dtype=np.int64)
