@@ -261,3 +261,25 @@ def test_topic_with_every_sequence_empty(typename, encoding):
     assert all(len(v) == 0 for k, v in cols.items() if "[]" in k)
     out = rc.encode(cols, typename, encoding, n=3, store=store)
     assert [out.message(i) for i in range(3)] == blobs
+
+
+@pytest.mark.parametrize("encoding", ENCODINGS)
+@pytest.mark.parametrize("typename", TYPES)
+def test_uniform_topic_fast_path_equals_the_general_walk(typename, encoding):
+    """A topic whose messages share one shape is read through one records view: same columns as the walk."""
+    store = _store(encoding)
+    rng = np.random.default_rng([19, TYPES.index(typename)])
+    msg = random_message(store, typename, rng)
+    blobs = [_serialize(store, encoding, msg, typename)] * 4
+    p = _payloads(blobs)
+    assert rc._decode_uniform(p.buf, p.off, p.length, typename, encoding, store) is not None
+    fast = rc.decode(p.buf, p.off, p.length, typename, encoding, store)
+    slow = rc._decode_general(p.buf, p.off, p.length, typename, encoding, store)
+    assert fast.keys() == slow.keys()
+    for k in slow:
+        assert fast[k].dtype == slow[k].dtype and fast[k].shape == slow[k].shape, k
+        np.testing.assert_array_equal(fast[k], slow[k], err_msg=k)
+    assert rc._encode_uniform(fast, typename, encoding, 4, store) is not None
+    assert [rc.encode(fast, typename, encoding, store=store).message(i) for i in range(4)] == blobs
+    walk = rc._encode_rows(rc._Encoder(fast, typename, encoding, store), typename, encoding, np.arange(4))
+    assert [walk.message(i) for i in range(4)] == blobs

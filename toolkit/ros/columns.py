@@ -22,7 +22,8 @@ from typing import Any
 import numpy as np
 
 from toolkit.errors import InputError
-from toolkit.ros.layout import CDR_LE_HEADER, HEADER_TYPE, PRIMITIVE_DTYPES, list_fields
+from toolkit.ros.layout import CDR_LE_HEADER, HEADER_TYPE, PRIMITIVE_DTYPES, generic_path, list_fields, plan, shape_of
+from toolkit.ros.records import view_records
 from toolkit.ros.typestores import typestore_for
 
 _BASE, _NAME, _ARRAY, _SEQUENCE = 1, 2, 3, 4
@@ -215,7 +216,66 @@ def decode(
     store = typestore_for(encoding) if store is None else store
     buf = np.ascontiguousarray(buf, np.uint8)
     off = np.asarray(off, np.int64)
-    end = off + np.asarray(length, np.int64)
+    length = np.asarray(length, np.int64)
+    fast = _decode_uniform(buf, off, length, msgtype, encoding, store)
+    return fast if fast is not None else _decode_general(buf, off, length, msgtype, encoding, store)
+
+
+def _decode_uniform(buf, off, length, msgtype: str, encoding: str, store: Any) -> Columns | None:
+    """Columns of messages that all have the first one's shape, read through one records view; else None."""
+    n = len(off)
+    if n == 0 or np.any(length != length[0]):
+        return None
+    size = int(length[0])
+    try:
+        lay = plan(msgtype, encoding, shape_of(buf[off[0] : off[0] + size], msgtype, encoding, store), store)
+    except (ValueError, KeyError):
+        return None
+    if lay.size != size:
+        return None
+    if np.array_equal(off, off[0] + np.arange(n, dtype=np.int64) * size):
+        mat = buf[off[0] : off[0] + n * size].reshape(n, size)
+    else:
+        mat = _gather(buf, off, size)
+    rec = view_records(mat, lay)
+    if rec is None:
+        return None
+    groups = _instances(lay)
+    names = set(lay.dtype.names)
+
+    def stacked(key: str, dtype: Any, shape: tuple) -> np.ndarray:
+        inst = groups.get(key, [])
+        if not inst:
+            return np.zeros((0, *shape), dtype)
+        return np.stack([rec[p] for p in inst], axis=1).astype(dtype, copy=False).reshape(-1, *shape)
+
+    out: Columns = {}
+    for f in list_fields(msgtype, encoding, store):
+        if f.kind == "sequence":
+            out[f.path + "#n"] = stacked(f.path + "#n", np.int64, ())
+        if f.ros_type == "string" and f.kind != "string":
+            key = f.path + "[]"
+        elif f.kind in ("sequence", "message_array") and f.dtype is None:
+            continue
+        else:
+            key = f.path
+        if f.ros_type == "string":
+            inst = groups.get(key, [])
+            width = max([lay.strings[p][1] for p in inst] + [1])
+            cols = [rec[p] if p in names else np.full(n, b"", "S1") for p in inst]
+            out[f.path] = np.stack(cols, axis=1).astype(f"S{width}").reshape(-1) if cols else np.zeros(0, "S1")
+        elif f.kind == "sequence":  # primitives: each message's instances' values, concatenated
+            inst = [p for p in groups.get(key, []) if p in names]
+            vals = np.concatenate([rec[p] for p in inst], axis=1).reshape(-1) if inst else np.zeros(0)
+            out[f.path] = vals.astype(f.dtype, copy=False)
+        else:
+            out[f.path] = stacked(key, np.dtype(f.dtype), (f.count,) if f.kind == "array" else ())
+    return out
+
+
+def _decode_general(buf, off, length, msgtype: str, encoding: str, store: Any) -> Columns:
+    """Columns of messages of any shapes: one walk over all messages at once."""
+    end = off + length
     n = len(off)
     cdr = encoding == "cdr"
     if cdr and n:
@@ -285,6 +345,16 @@ def _place_ragged(buf, pieces, final, size: int, dtype: np.dtype) -> np.ndarray:
 # --------------------------------------------------------------------------------------------- encoding
 
 
+def _as_bytes(values: Any) -> np.ndarray:
+    """Strings (numpy bytes or str, or a sequence of str/bytes) as a numpy bytes array."""
+    s = np.asarray(values)
+    if s.dtype.kind == "U":
+        return np.char.encode(s, "utf-8")
+    if s.dtype.kind != "S":
+        return np.array([v.encode() if isinstance(v, str) else bytes(v) for v in s], dtype="S")
+    return s
+
+
 class _Encoder:
     def __init__(self, cols: Columns, msgtype: str, encoding: str, store: Any) -> None:
         self.cols = cols
@@ -319,11 +389,7 @@ class _Encoder:
         return pos + 4
 
     def string(self, msg, pos, base, values: np.ndarray) -> np.ndarray:
-        s = np.asarray(values)
-        if s.dtype.kind == "U":
-            s = np.char.encode(s, "utf-8")
-        elif s.dtype.kind != "S":
-            s = np.array([v.encode() if isinstance(v, str) else bytes(v) for v in s], dtype="S")
+        s = _as_bytes(values)
         n = np.char.str_len(s).astype(np.int64) if len(s) else np.zeros(0, np.int64)
         pos = self.u32(msg, pos, base, n + 1 if self.cdr else n)
         width = max(s.dtype.itemsize, 1)
@@ -390,14 +456,21 @@ def encode(cols: Columns, msgtype: str, encoding: str, n: int | None = None, sto
     """Serialize n messages of `msgtype` from columns (see the module docstring); n defaults to the length
     of the first top-level column."""
     store = typestore_for(encoding) if store is None else store
-    cdr = encoding == "cdr"
     if n is None:
         tops = [k for f in list_fields(msgtype, encoding, store) if not f.within for k in (f.path, f.path + "#n")]
         n = next((len(cols[k]) for k in tops if k in cols), 0)
-    enc = _Encoder(cols, msgtype, encoding, store)
+    fast = _encode_uniform(cols, msgtype, encoding, n, store)
+    if fast is not None:
+        return fast
+    return _encode_rows(_Encoder(cols, msgtype, encoding, store), msgtype, encoding, np.arange(n, dtype=np.int64))
+
+
+def _encode_rows(enc: _Encoder, msgtype: str, encoding: str, msg: np.ndarray) -> Payloads:
+    """The general walk: messages `msg` (indices into the top-level columns) serialized back to back."""
+    cdr = encoding == "cdr"
+    n = len(msg)
     start = np.full(n, 4 if cdr else 0, np.int64)
-    msg = np.arange(n, dtype=np.int64)
-    end = enc.walk(msgtype, "", msg, msg, start.copy(), start)
+    end = enc.walk(msgtype, "", msg, np.arange(n, dtype=np.int64), start.copy(), start)
     off = np.zeros(n, np.int64)
     np.cumsum(end[:-1], out=off[1:])
     buf = np.zeros(int(end.sum()), np.uint8)
@@ -408,3 +481,63 @@ def encode(cols: Columns, msgtype: str, encoding: str, n: int | None = None, sto
     for m, pos, nbytes, data in enc.ragged_ops:
         buf[_ragged_index(off[m] + pos, nbytes)] = data
     return Payloads(buf, off, end)
+
+
+def _instances(lay: Any) -> dict[str, list[str]]:
+    """list_fields path -> the Layout's unrolled instances of it, in wire order (string and sequence paths
+    included even when empty; "#n" keys for the prefixes)."""
+    groups: dict[str, list[str]] = {}
+    for name in (*lay.dtype.names, *lay.strings, *(p + "#n" for p in lay.prefixes)):
+        if name != "cdr_header":
+            g = generic_path(name[:-2]) + "#n" if name.endswith("#n") else generic_path(name)
+            if name not in groups.get(g, ()):
+                groups.setdefault(g, []).append(name)
+    return groups
+
+
+def _encode_uniform(cols: Columns, msgtype: str, encoding: str, n: int, store: Any) -> Payloads | None:
+    """Messages that all have one shape (equal counts and string lengths, item for item), built as records of
+    one layout; else None."""
+    if n == 0:
+        return None
+    fields = list_fields(msgtype, encoding, store)
+    for f in fields:
+        keys = [f.path + "#n"] if f.kind == "sequence" else []
+        if f.ros_type == "string":
+            keys.append(f.path)
+        for key in keys:
+            if key not in cols:
+                return None
+            v = np.char.str_len(_as_bytes(cols[key])) if key == f.path else np.asarray(cols[key])
+            if v.size % n or (v.size and np.any(v.reshape(n, -1) != v.reshape(n, -1)[:1])):
+                return None
+    one = _Encoder(cols, msgtype, encoding, store)
+    first = _encode_rows(one, msgtype, encoding, np.zeros(1, np.int64))
+    lay = plan(msgtype, encoding, shape_of(first.message(0), msgtype, encoding, store), store)
+    rec = np.empty(n, lay.dtype)
+    template = first.buf[: lay.size].view(lay.dtype)
+    rows_view = rec.view(np.uint8).reshape(n, lay.size)
+    rows_view[:] = template.view(np.uint8)  # message 0 everywhere: constants, padding, prefixes
+    names = set(lay.dtype.names)
+    for key, inst in _instances(lay).items():
+        if key.endswith("#n"):
+            continue
+        f = next((x for x in fields if x.path == key or (x.ros_type == "string" and x.path + "[]" == key)), None)
+        if f is None:
+            continue
+        col = np.asarray(cols[f.path]) if f.ros_type != "string" else _as_bytes(cols[f.path])
+        present = [p for p in inst if p in names]
+        if f.kind == "sequence" and f.ros_type != "string":  # primitives: each message's values concatenated
+            per = col.reshape(n, -1)
+            a = 0
+            for p in present:
+                k = rec.dtype.fields[p][0].shape[0]
+                rec[p] = per[:, a : a + k]
+                a += k
+            continue
+        per = col.reshape(n, len(inst), *col.shape[1:])
+        for i, p in enumerate(inst):
+            if p in names:
+                rec[p] = per[:, i]
+    buf = rec.view(np.uint8).reshape(-1)
+    return Payloads(buf, np.arange(n, dtype=np.int64) * lay.size, np.full(n, lay.size, np.int64))

@@ -319,11 +319,12 @@ def _plan(msgtype: str, encoding: str, shape: Shape, store: Any) -> Layout:
 
 def _is_array_path(store: Any, msgtype: str, path: str) -> bool:
     """Whether the primitive at `path` is a fixed array or sequence (a subarray field) rather than one value."""
-    return _field_kind(store, msgtype, _generic_path(path)) in ("array", "sequence")
+    return _field_kind(store, msgtype, generic_path(path)) in ("array", "sequence")
 
 
-def _generic_path(path: str) -> str:
-    """`transforms.0.header.frame_id` -> `transforms[].header.frame_id`."""
+def generic_path(path: str) -> str:
+    """An unrolled Layout path -> its list_fields path: `transforms.0.header.frame_id` ->
+    `transforms[].header.frame_id`."""
     parts = path.split(".")
     out: list[str] = []
     for p in parts:
