@@ -62,3 +62,4 @@ class FuseResult:
     config: dict = field(default_factory=dict)
     origin_enu_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
     transforms: tuple[Trajectory, ...] = ()
+    warnings: tuple[str, ...] = ()  # what the run noticed about its input (the CLI prints them)

@@ -64,7 +64,7 @@ _OS_HINTS = {
     errno.ENOENT: "check that the folder exists",
     errno.ENOTDIR: "a part of the path is a file, not a folder",
     errno.EISDIR: "give a file name, not a folder",
-    errno.EEXIST: "remove it or use --force",
+    errno.EEXIST: "a file is in the way of an output; remove it or write elsewhere",
     errno.ENAMETOOLONG: "use a shorter name",
 }
 

@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from toolkit.cli.common import echo_err, fast_exit, user_errors
+from toolkit.cli.common import echo_err, fast_exit, user_errors, warn
 from toolkit.cli.progress import Progress
 
 STAGE_LABELS = {
@@ -80,6 +80,8 @@ def command(
         if notice := compile_notice():  # a first run compiles the EKF kernels (numba), then they are cached
             echo_err(notice)
         result = run_fuse(inp, cfg, progress)
+        for message in result.warnings:
+            warn(message)
         written = write_outputs(result, cfg, rrd=record, mcap=mcap, force=force, progress=progress)
     finally:
         bars.close()

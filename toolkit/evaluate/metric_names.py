@@ -129,3 +129,22 @@ def fuse_metric_names(lengths_m: Iterable[float] = (), perception: bool = True, 
     per_stream = evaluation_names(tuple(lengths_m), nees)
     names = [stream_metric(prefix, n) for prefix in STREAM_PREFIXES for n in per_stream]
     return (*names, RAW_COUNT, *(PERCEPTION_COUNT_NAMES if perception else ()), DURATION_S)
+
+
+def is_fuse_metric(name: str) -> bool:
+    """Whether `name` is one of a fuse run's metrics, for any sub-trajectory length (re_<len>m_...)."""
+    if name in fuse_metric_names((), perception=True, nees=True):
+        return True
+    rel = relative_names(1.0)
+    head = rel[0][: -len(RELATIVE_NUM_SAMPLES)]  # "re_1m_"
+    suffixes = {r[len(head) :] for r in rel}
+    for prefix in STREAM_PREFIXES:
+        start = f"{prefix}_re_"
+        if name.startswith(start):
+            length, sep, suffix = name[len(start) :].partition("m_")
+            try:
+                ok = sep and float(length) > 0
+            except ValueError:
+                ok = False
+            return bool(ok) and suffix in suffixes
+    return False

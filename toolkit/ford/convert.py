@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import fnmatch
 import os
+import re
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -160,6 +161,26 @@ def read_gps_time(bag: Bag1, store1: Any, max_chunks: int = CLOCK_SAMPLE_CHUNKS)
     return np.concatenate(host), np.concatenate(gps)
 
 
+# a ROS name: tokens of letters, digits and underscores, each starting with a letter or underscore
+_NAMESPACE = re.compile(r"^(/[A-Za-z_][A-Za-z0-9_]*)*$")
+
+
+def _check_options(paths: Sequence[Path], options: ConvertOptions) -> None:
+    """ConfigError for a --vehicle / --namespace naming no given bag, and for a namespace that is no ROS name."""
+    names = {k for p in paths for k in (str(p), p.name, p.stem, str(p.resolve()))}
+    given = ", ".join(p.name for p in paths)
+    for flag, mapping in (("--vehicle", options.vehicles), ("--namespace", options.namespaces)):
+        for key, val in mapping.items():
+            if key not in names:
+                raise ConfigError(f"{flag} {key}={val}: {key} is not one of the bags given ({given})")
+    for key, ns in options.namespaces.items():
+        norm = "/" + ns.strip("/") if ns.strip("/") else ""
+        if not _NAMESPACE.match(norm):
+            raise ConfigError(
+                f"--namespace {key}={ns}: not a ROS namespace (letters, digits and _, separated by /, e.g. /v1)"
+            )
+
+
 def _analyse(paths: Sequence[Path], options: ConvertOptions, store1: Any, warnings: list[str]) -> list[_BagPlan]:
     plans: list[_BagPlan] = []
     for path in paths:
@@ -218,6 +239,30 @@ def _analyse(paths: Sequence[Path], options: ConvertOptions, store1: Any, warnin
     return plans
 
 
+def _check_topics(plans: list[_BagPlan], options: ConvertOptions, warnings: list[str]) -> None:
+    """InputError when two bags would write the same output topic (a shared namespace merges two vehicles) or
+    when --topics selects nothing; a warning for each --topics pattern that matches no topic."""
+    owner: dict[str, Path] = {}
+    for p in plans:
+        for out in p.wanted.values():
+            first = owner.setdefault(out, p.path)
+            if first != p.path:
+                raise InputError(
+                    f"{first.name} and {p.path.name} would both write {out} (namespace {p.namespace or '(none)'}); "
+                    "give each bag its own --namespace"
+                )
+    if options.topics:
+        every = sorted({c.topic for p in plans for c in p.bag.connections})
+        if not owner:
+            raise ConfigError(
+                f"--topics {','.join(options.topics)} matches no topic of the bags; topics: {', '.join(every)}"
+            )
+        for pat in options.topics:
+            outs = [out for p in plans for c in p.bag.connections for out in (c.topic, p.wanted.get(c.id, ""))]
+            if not any(fnmatch.fnmatchcase(t, pat) for t in outs if t):
+                warnings.append(f"--topics {pat} matches no topic of the bags")
+
+
 def _check_plans(plans: list[_BagPlan], warnings: list[str]) -> None:
     seen: dict[int, Path] = {}
     for p in plans:
@@ -272,6 +317,7 @@ def convert(
             raise InputError(f"{out} is also an input; choose another output name")
     if len({p.resolve() for p in paths}) != len(paths):
         raise InputError("the same bag is given twice")
+    _check_options(paths, options)
     check_writable(out, options.force)
     warnings: list[str] = []
     stores = new_stores()
@@ -279,6 +325,7 @@ def convert(
     try:
         plans = _analyse(paths, options, stores[0], warnings)
         _check_plans(plans, warnings)
+        _check_topics(plans, options, warnings)
         ros2 = options.encoding == "ros2"
         profile = "ros2" if ros2 else "ros1"
         rules = [p.rules() for p in plans]

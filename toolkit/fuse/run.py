@@ -159,6 +159,7 @@ def run_fuse(
         config=config_to_dict(config),
         origin_enu_m=origin,
         transforms=transforms,
+        warnings=win.warnings,
     )
 
 

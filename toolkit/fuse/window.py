@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+
+import numpy as np
 
 from toolkit.errors import ConfigError, InputError
 from toolkit.fuse.load import FuseInput
@@ -20,6 +22,12 @@ class Windowed:
     follower_raw: Trajectory
     t0_ns: int
     t1_ns: int
+    warnings: tuple[str, ...] = ()
+
+
+# Beyond this distance a vehicle is no plausible perception target (a camera's or lidar's useful detection
+# range for a car: the Ford vehicles' Velodyne HDL-32E reaches ~100 m, the driver's max_range 130 m).
+PLAUSIBLE_PERCEPTION_RANGE_M = 100.0
 
 
 def _span(t: Trajectory) -> str:
@@ -48,7 +56,33 @@ def window_streams(inp: FuseInput, start_s: float = 0.0, duration_s: float = 0.0
             f"input.start_s / input.duration_s leave {(t1 - t0) * 1e-9:.3f} s of the {(hi - lo) * 1e-9:.1f} s overlap; "
             "need at least 1 s"
         )
-    return Windowed(st.window(t0, t1), sr.window(t0, t1), ft.window(t0, t1), fr.window(t0, t1), int(t0), int(t1))
+    notes = []
+    if duration_s > 0 and t0 + round(duration_s * 1e9) > hi:
+        notes.append(
+            f"input.duration_s = {duration_s:g} s is longer than the {(hi - t0) * 1e-9:.1f} s of data after "
+            f"input.start_s = {start_s:g} s; using those {(t1 - t0) * 1e-9:.1f} s"
+        )
+    win = Windowed(st.window(t0, t1), sr.window(t0, t1), ft.window(t0, t1), fr.window(t0, t1), int(t0), int(t1))
+    far = _too_far_apart(win, inp)
+    return replace(win, warnings=tuple(notes + ([far] if far else [])))
+
+
+def _too_far_apart(win: Windowed, inp: FuseInput) -> str | None:
+    """A warning when the vehicles are farther apart than any plausible perception range for most of the
+    window (two different drives, or the wrong vehicle numbers), else None."""
+    s, f = win.smart_truth, win.follower_truth
+    if len(s) == 0 or len(f) == 0:
+        return None
+    i = np.clip(np.searchsorted(s.t_ns, f.t_ns), 0, len(s) - 1)
+    dist = np.linalg.norm(s.p[i] - f.p, axis=1)
+    share = float(np.mean(dist > PLAUSIBLE_PERCEPTION_RANGE_M))
+    if share <= 0.5:
+        return None
+    return (
+        f"{inp.source}: the vehicles V{inp.smart_vehicle} and V{inp.follower_vehicle} are {dist.min():.0f}-"
+        f"{dist.max():.0f} m apart, farther than a plausible perception range ({PLAUSIBLE_PERCEPTION_RANGE_M:g} m) "
+        f"for {share:.0%} of the run; are both logs of the same drive?"
+    )
 
 
 def window_track(g: GpsTrack, t0: int, t1: int) -> GpsTrack:

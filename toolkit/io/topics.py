@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import os
 import struct
+import zlib
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -247,7 +248,7 @@ class _McapSource(TopicSource):
         self.path = path
         self._fh = open(path, "rb")
         try:
-            self._reader = make_reader(self._fh)
+            self._reader = make_reader(self._fh, validate_crcs=True)
             summary = self._reader.get_summary()
             if summary is None:
                 raise InputError(f"{path}: MCAP without a summary section (truncated?); is it complete?")
@@ -314,7 +315,7 @@ class _McapSource(TopicSource):
         for k, ci in enumerate(cis):
             mine = sorted(cid for cid in chans if cid in ci.message_index_offsets)
             if mine:
-                chunk = _read_chunk(fh, ci)
+                chunk = _read_chunk(fh, ci, self.path)
                 for cid in mine:
                     fh.seek(ci.message_index_offsets[cid])
                     h = fh.read(15)
@@ -354,28 +355,42 @@ class _McapSource(TopicSource):
                 rows[topic].add(topic, kinds[topic][1], buf, offs, lens, np.asarray(logs[topic], np.int64))
 
 
-def _read_chunk(fh, ci) -> np.ndarray:
-    """The decompressed records of one MCAP chunk."""
+def _read_chunk(fh, ci, path: Path) -> np.ndarray:
+    """The decompressed records of one MCAP chunk, checked against the chunk's CRC (when it has one): a
+    flipped byte is an InputError naming the chunk, never decoded into wrong values."""
     fh.seek(ci.chunk_start_offset)
     head = fh.read(9 + 8 + 8 + 8 + 4 + 4)
     if len(head) < 41 or head[0] != McapOp.CHUNK:
         raise ValueError("chunk index offset does not point at a chunk")
+    (crc,) = struct.unpack_from("<I", head, 33)
     clen = struct.unpack_from("<I", head, 37)[0]
-    comp = fh.read(clen).decode()
+    comp = fh.read(clen).decode(errors="replace")
     (rec_len,) = struct.unpack("<Q", fh.read(8))
     data = fh.read(rec_len)
-    if comp == "":
-        out = data
-    elif comp == "zstd":
-        import zstandard
+    where = f"{path}: MCAP chunk at byte {ci.chunk_start_offset}"
+    if len(data) != rec_len:
+        raise InputError(f"{where} is cut short ({len(data)} of {rec_len} bytes); the file is truncated")
+    try:
+        if comp == "":
+            out = data
+        elif comp == "zstd":
+            import zstandard
 
-        out = zstandard.ZstdDecompressor().decompress(data, max_output_size=ci.uncompressed_size)
-    elif comp == "lz4":
-        import lz4.frame
+            out = zstandard.ZstdDecompressor().decompress(data, max_output_size=ci.uncompressed_size)
+        elif comp == "lz4":
+            import lz4.frame
 
-        out = lz4.frame.decompress(data)
-    else:
-        raise InputError(f"unsupported MCAP chunk compression {comp!r}")
+            out = lz4.frame.decompress(data)
+        else:
+            raise InputError(f"{where}: unsupported chunk compression {comp!r}")
+    except InputError:
+        raise
+    except Exception as err:  # zstandard.ZstdError, lz4's RuntimeError: corrupt compressed data
+        raise InputError(f"{where} does not decompress ({type(err).__name__}: {err}); the file is corrupt") from None
+    if len(out) != ci.uncompressed_size:
+        raise InputError(f"{where} holds {len(out)} bytes, its index says {ci.uncompressed_size}; the file is corrupt")
+    if crc and zlib.crc32(out) != crc:
+        raise InputError(f"{where} fails its CRC check (a changed byte); the file is corrupt: copy or convert it again")
     return np.frombuffer(out, dtype=np.uint8)
 
 

@@ -31,6 +31,7 @@ lists, in file order, plus explicit extra cells. Everything specific to the swee
 from __future__ import annotations
 
 import copy
+import difflib
 import itertools
 import math
 import tomllib
@@ -368,6 +369,9 @@ def _table(where: str, i: int, t: Any, swept_keys: tuple[str, ...], defaults: Ma
             raise ConfigError(
                 f"{where}: {name}.{k} = '{t[k]}' is not a configuration key (swept: {', '.join(swept_keys) or 'none'})"
             )
+    for k in ("metric", "baseline"):
+        if k in t:
+            _check_metric(where, f"{name}.{k}", t[k])
     paper = None
     if "paper" in t:
         paper = _paper(where, f"{name}.paper", t["paper"])
@@ -380,6 +384,16 @@ def _table(where: str, i: int, t: Any, swept_keys: tuple[str, ...], defaults: Ma
         paper=paper,
         fmt=str(t.get("format", ".3f")),
     )
+
+
+def _check_metric(where: str, key: str, metric: Any) -> None:
+    """ConfigError unless `metric` names a fuse run's metric (a misspelt one would give a column of n/a)."""
+    from toolkit.evaluate import metric_names as mn
+
+    if not isinstance(metric, str) or not mn.is_fuse_metric(metric):
+        near = difflib.get_close_matches(str(metric), mn.fuse_metric_names((10.0,)), n=1)
+        hint = f"; did you mean {near[0]!r}?" if near else " (see toolkit.evaluate.metric_names)"
+        raise ConfigError(f"{where}: {key} = {metric!r} is not a metric of a fuse run{hint}")
 
 
 def _paper(where: str, name: str, p: Any) -> PaperTable:
