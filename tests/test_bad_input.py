@@ -374,3 +374,31 @@ def test_vehicles_never_within_perception_range_warn(mcaps):
     (message,) = far.warnings
     assert "farther than a plausible perception range (100 m) for 100% of the run" in message
     assert "are both logs of the same drive?" in message
+
+
+@pytest.mark.parametrize(
+    ("option", "match"),
+    [
+        ("--max-diff=1e300", "max_diff 1e+300 s is out of range"),
+        ("--offset=-1e300", "offset -1e+300 s is out of range"),
+    ],
+)
+def test_evaluate_time_options_do_not_overflow(mcaps, option, match):
+    """round(1e300 * 1e9) as an int64 stamp offset: OverflowError traceback."""
+    gt, est = f"{mcaps['good']}:/v2/pose_ground_truth", f"{mcaps['good']}:/v2/pose_raw"
+    cli_error(["evaluate", "--gt", gt, "--est", est, "--distances", "5", option], match)
+
+
+@pytest.mark.parametrize(
+    ("line", "match"),
+    [
+        ("sensor_timeout: 1.0e+300", "sensor_timeout: 1e+300 s is out of range"),
+        ("history_length: .inf", "history_length"),
+    ],
+)
+def test_localize_time_parameters_do_not_overflow(mcaps, tmp_path, line, match, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    params = tmp_path / "ekf.yaml"
+    params.write_text(EKF_YAML.replace("    frequency: 30.0\n", f"    frequency: 30.0\n    {line}\n"))
+    cli_error(["localize", str(mcaps["good"]), "--params", str(params), "-o", "l.mcap"], match)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ekf.yaml"]

@@ -124,6 +124,9 @@ def _range_text(t_ns: np.ndarray) -> str:
     return f"{t_ns[0] * 1e-9:.3f}..{t_ns[-1] * 1e-9:.3f} s"
 
 
+MAX_TIME_S = 1e9
+
+
 def associate(
     gt: Trajectory,
     est: Trajectory,
@@ -137,6 +140,9 @@ def associate(
         raise InputError(f"max_diff must be a positive number of seconds, got {max_diff_s}")
     if not np.isfinite(offset_s):
         raise InputError(f"offset must be finite, got {offset_s}")
+    for name, v in (("max_diff", max_diff_s), ("offset", offset_s)):
+        if abs(v) > MAX_TIME_S:  # beyond this the int64 ns stamps would overflow
+            raise InputError(f"{name} {v:g} s is out of range (at most {MAX_TIME_S:g} s, ~30 years)")
     if len(gt) == 0 or len(est) == 0:
         raise InputError(f"nothing to associate: ground truth has {len(gt)} poses, estimate {len(est)}")
     if not gt.is_sorted():

@@ -130,6 +130,11 @@ def select_node(doc: dict, node: str | None, where: str = "params") -> dict[str,
     return dict(nodes[key])
 
 
+# physical bounds of the node's times and rate: beyond them the nanosecond clock (int64) overflows
+MAX_TIME_PARAM_S = 1e6
+MAX_FREQUENCY_HZ = 1e6
+
+
 def _typed(key: str, value: Any, kind: str) -> Any:
     if kind == "number":
         if isinstance(value, bool) or not isinstance(value, int | float):
@@ -250,6 +255,12 @@ def parse_params(params: dict[str, Any]) -> tuple[EkfConfig, list[str]]:
         raise ConfigError(f"frequency: must be positive, got {kw['frequency']}")
     if "history_length" in kw:
         kw["history_length"] = abs(kw["history_length"])
+    for key in ("sensor_timeout", "history_length", "transform_timeout"):
+        v = kw.get(key)
+        if v is not None and not (-MAX_TIME_PARAM_S <= v <= MAX_TIME_PARAM_S):  # NaN fails too
+            raise ConfigError(f"{key}: {v!r} s is out of range (at most {MAX_TIME_PARAM_S:g} s)")
+    if "frequency" in kw and not kw["frequency"] <= MAX_FREQUENCY_HZ:
+        raise ConfigError(f"frequency: {kw['frequency']!r} Hz is out of range (at most {MAX_FREQUENCY_HZ:g} Hz)")
     if glob.get("history_length") and not glob.get("smooth_lagged_data", False):
         warnings.append(
             f"Filter history interval of {glob['history_length']} specified, but smooth_lagged_data is set to "
