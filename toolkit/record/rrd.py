@@ -70,6 +70,11 @@ def write_rrd(path: Path | str, result: FuseResult, force: bool = True, options:
                 rec.save(tmp, default_blueprint=fuse_blueprint(result))
                 _log_result(rec, rr, result, opts)
                 rec.flush()
+            except RuntimeError as err:  # rerun's file sink died (its thread hides the OS error: ENOSPC, EFBIG)
+                raise ToolkitError(
+                    f"cannot write {target}: the recording's file writer stopped ({err}); the disk may be full or "
+                    "the file too large: free some space or write elsewhere"
+                ) from None
             finally:
                 rec.disconnect()
             if tmp.stat().st_size == 0:
