@@ -223,60 +223,71 @@ def _coerce(key: str, hint: Any, value: Any, meta: dict) -> Any:
     if origin is Literal:
         choices = typing.get_args(hint)
         if value not in choices:
-            raise ConfigError(f"{key}: {value!r} is not one of {', '.join(repr(c) for c in choices)}")
+            raise ConfigError(
+                f"{key}: {value!r} is not one of {', '.join(repr(c) for c in choices)}", key=key, value=value
+            )
         return value
     if hint is bool:
         if not isinstance(value, bool):
-            raise ConfigError(f"{key}: expected true or false, got {value!r}")
+            raise ConfigError(f"{key}: expected true or false, got {value!r}", key=key, value=value)
         return value
     if hint is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+            raise ConfigError(f"{key}: expected an integer, got {value!r}", key=key, value=value)
         out: Any = value
     elif hint is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(f"{key}: expected a number, got {value!r}")
+            raise ConfigError(f"{key}: expected a number, got {value!r}", key=key, value=value)
         out = float(value)
         if math.isnan(out):
-            raise ConfigError(f"{key}: NaN is not allowed")
+            raise ConfigError(f"{key}: NaN is not allowed", key=key, value=value)
     elif hint is str:
         if not isinstance(value, str):
-            raise ConfigError(f"{key}: expected a string, got {value!r}")
+            raise ConfigError(f"{key}: expected a string, got {value!r}", key=key, value=value)
         return value
     elif origin is tuple:
         (elem, _ellipsis) = typing.get_args(hint)
         if not isinstance(value, list | tuple):
-            raise ConfigError(f"{key}: expected a list, got {value!r}")
+            raise ConfigError(f"{key}: expected a list, got {value!r}", key=key, value=value)
         items = tuple(_coerce(f"{key}[{i}]", elem, v, {"lo": meta.get("lo")}) for i, v in enumerate(value))
         if elem is bool and len(items) != 15:
-            raise ConfigError(f"{key}: expected 15 booleans (robot_localization's update vector), got {len(items)}")
+            raise ConfigError(
+                f"{key}: expected 15 booleans (robot_localization's update vector), got {len(items)}",
+                key=key,
+                value=value,
+            )
         if meta.get("kind") == "cov":
             if len(items) not in (15, 225):
-                raise ConfigError(f"{key}: expected 15 (diagonal) or 225 (full 15x15) numbers, got {len(items)}")
+                raise ConfigError(
+                    f"{key}: expected 15 (diagonal) or 225 (full 15x15) numbers, got {len(items)}", key=key, value=value
+                )
             if any(v < 0 for v in items[:: (16 if len(items) == 225 else 1)]):
-                raise ConfigError(f"{key}: diagonal values must be >= 0")
+                raise ConfigError(f"{key}: diagonal values must be >= 0", key=key, value=value)
         if meta.get("nonempty") and not items:
-            raise ConfigError(f"{key}: give at least one value")
+            raise ConfigError(f"{key}: give at least one value", key=key, value=value)
         return items
     else:  # pragma: no cover - a field type this module does not handle is a programming error
         raise TypeError(f"{key}: unsupported field type {hint!r}")
     lo, hi = meta.get("lo"), meta.get("hi")
     if lo is not None and out < lo:
-        raise ConfigError(f"{key}: {value!r} is out of range (must be >= {lo:g})")
+        raise ConfigError(f"{key}: {value!r} is out of range (must be >= {lo:g})", key=key, value=value)
     if hi is not None and out > hi:
-        raise ConfigError(f"{key}: {value!r} is out of range (must be <= {hi:g})")
+        raise ConfigError(f"{key}: {value!r} is out of range (must be <= {hi:g})", key=key, value=value)
     return out
 
 
 def _from_dict(cls: type, data: Any, prefix: str) -> Any:
     if not isinstance(data, dict):
-        raise ConfigError(f"{prefix.rstrip('.') or 'config'}: expected a table, got {data!r}")
+        raise ConfigError(f"{prefix.rstrip('.') or 'config'}: expected a table, got {data!r}", key=prefix, value=data)
     hints = _hints(cls)
     known = {f.name: f for f in fields(cls)}
     for k in data:
         if k not in known:
             where = prefix.rstrip(".") or "the top level"
-            raise ConfigError(f"unknown configuration key {prefix}{k!s} (known in {where}: {', '.join(sorted(known))})")
+            raise ConfigError(
+                f"unknown configuration key {prefix}{k!s} (known in {where}: {', '.join(sorted(known))})",
+                key=f"{prefix}{k!s}",
+            )
     kwargs = {}
     for name, f in known.items():
         if name not in data:
@@ -403,9 +414,10 @@ def load_config(recipe: Path | None = None, overrides: list[str] | tuple[str, ..
         try:
             config_from_dict(data)
         except ConfigError as err_recipe:
-            if str(err_recipe) == str(err):  # the recipe's own value is at fault: say where it is
+            same = err_recipe.key is not None and (err_recipe.key, repr(err_recipe.value)) == (err.key, repr(err.value))
+            if same:  # the recipe's own entry is at fault: say where it is
                 hint = ""
-                if is_grid and "got [" in str(err):
+                if is_grid and isinstance(err.value, list):
                     hint = "; this recipe is a grid: run it with `toolkit sweep`, or pick one value with --set"
                 raise ConfigError(f"{recipe}: {err}{hint}") from None
         raise

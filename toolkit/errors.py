@@ -12,7 +12,17 @@ class InputError(ToolkitError):
 
 
 class ConfigError(ToolkitError):
-    """A configuration key or value is unknown, of the wrong type or out of range."""
+    """A configuration key or value is unknown, of the wrong type or out of range; `key` and `value` name the
+    offending entry when there is one (callers decide by them, never by the message text)."""
+
+    def __init__(self, message: str, *, key: str | None = None, value: object = None) -> None:
+        super().__init__(message)
+        self.key = key
+        self.value = value
+
+
+class AlignmentError(InputError):
+    """Trajectories cannot be aligned (the matched positions do not spread)."""
 
 
 class OutputExistsError(ToolkitError):

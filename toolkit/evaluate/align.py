@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from toolkit import geometry as geo
-from toolkit.errors import ConfigError, InputError
+from toolkit.errors import AlignmentError, ConfigError
 
 METHODS = ("none", "se3", "sim3", "posyaw")
 
@@ -81,7 +81,7 @@ def umeyama(gt_p: np.ndarray, est_p: np.ndarray, *, with_scale: bool, yaw_only: 
     u, d, vt = np.linalg.svd(cov)
     tol = max(d[0], 1e-300) * 1e-10
     if d[0] <= 1e-24 or sigma2 <= 1e-24:
-        raise InputError(
+        raise AlignmentError(
             "cannot align: the matched estimate positions do not spread (all at one point); "
             "use --align none, or --align-frames 1 with se3/posyaw"
         )

@@ -6,7 +6,7 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from toolkit.errors import InputError
+from toolkit.errors import InputError, MissingTopicError
 from toolkit.model import GpsTrack
 from toolkit.trajectory import Trajectory
 
@@ -38,12 +38,14 @@ def load_fuse_input(path: Path, smart_vehicle: int, follower_vehicle: int) -> Fu
     gps = [f"/v{v}/{GPS_TOPIC}" for v in (smart_vehicle, follower_vehicle)]
     try:
         data = read_topics(path, list(need), optional=gps)
-    except InputError as err:
-        found = sorted({int(v) for v in re.findall(r"/v(\d+)/pose_ground_truth", str(err).partition("present:")[2])})
-        if "missing the topic" in str(err) and found:
-            raise InputError(
+    except MissingTopicError as err:
+        found = sorted({int(m[1]) for t in err.present if (m := re.fullmatch(r"/v(\d+)/pose_ground_truth", t))})
+        if found:
+            raise MissingTopicError(
                 f"{err}; vehicles with ground truth here: {', '.join(f'V{v}' for v in found)} "
-                "(choose them with --set input.smart_vehicle=N --set input.follower_vehicle=M)"
+                "(choose them with --set input.smart_vehicle=N --set input.follower_vehicle=M)",
+                err.missing,
+                err.present,
             ) from None
         raise
     conv = data.metadata.get("toolkit.convert", {})

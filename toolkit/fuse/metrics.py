@@ -7,7 +7,7 @@ import numpy as np
 
 from toolkit import geometry as geo
 from toolkit.config import FuseConfig
-from toolkit.errors import ConfigError, InputError
+from toolkit.errors import AlignmentError, ConfigError
 from toolkit.evaluate.api import evaluate
 from toolkit.fuse.nodes import NodeRun
 from toolkit.model import ErrorSeries
@@ -37,8 +37,8 @@ def evaluate_estimate(cfg: FuseConfig, truth: Trajectory, est: Trajectory) -> di
             distances_m=list(cfg.evaluate.distances_m),
             relative=cfg.evaluate.relative and truth.path_length() > 1.0,  # a standing vehicle has no RE
         )
-    except InputError as err:
-        if "align" in str(err) and cfg.evaluate.align != "none":
+    except AlignmentError as err:
+        if cfg.evaluate.align != "none":
             raise ConfigError(
                 f"evaluate.align = {cfg.evaluate.align}: {str(err).split(';')[0]} (the follower hardly moves in "
                 "this window); set evaluate.align=none or choose a longer input.duration_s"
