@@ -280,6 +280,24 @@ def test_file_too_large_is_a_one_line_error(mcaps, tmp_path, cache, command):
     assert_one_line_error(proc.returncode, proc.stderr, "file too large")
 
 
+@pytest.mark.parametrize("output", ["--record", "--mcap"])
+def test_fuse_output_too_large_is_a_one_line_error(mcaps, tmp_path, cache, output):
+    """fuse --record: rerun's "File-writer thread shut down prematurely" traceback when the disk is full."""
+    suffix = ".rrd" if output == "--record" else ".mcap"
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "TOOLKIT_CACHE_DIR": str(cache)}
+    proc = subprocess.run(
+        [sys.executable, "-m", "toolkit", "fuse", str(mcaps["good"]), output, f"out{suffix}"],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=240,
+        preexec_fn=_efbig(100_000),
+    )
+    match = "the disk may be full or the file too large" if output == "--record" else "file too large"
+    assert_one_line_error(proc.returncode, proc.stderr, match)
+
+
 def test_malformed_scheduler_fails_at_once(tmp_path, monkeypatch):
     """`--scheduler 'not a url'`: the right error came after distributed's 10 s connect timeout and a traceback."""
     import time
