@@ -6,6 +6,7 @@ Layers, lowest first (a module may import from its own layer and any lower one):
     L1  toolkit.trajectory, toolkit.model      core values and the domain model (SensorDiagnostics, FuseResult, ...)
     L2  toolkit.ros                            generic ROS: message definitions, typestores, the one codec
     L3  toolkit.io                             bag / MCAP / TUM / .rrd reading and writing, the one topic reader
+    L3b toolkit.lidar                          sensor formats: the HDL-32E packets and calibration
     L4  toolkit.ford                           Ford specifics: schema, scenario, synth, conversion policy
     L5  toolkit.sim                            perception simulator
     L6  toolkit.filter                         the EKF alone
@@ -46,6 +47,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("model", ("toolkit.trajectory", "toolkit.model")),
     ("ros", ("toolkit.ros",)),
     ("io", ("toolkit.io",)),
+    ("lidar", ("toolkit.lidar",)),
     ("ford", ("toolkit.ford",)),
     ("sim", ("toolkit.sim",)),
     ("filter", ("toolkit.filter",)),
