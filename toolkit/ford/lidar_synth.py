@@ -1,0 +1,197 @@
+"""One roof HDL-32E of a scenario vehicle, simulated revolution by revolution: ray-cast returns -> packets.
+
+The head spins at 600 rpm from a random azimuth; packet k's first firing is at t_start + k * 552.96 us
+(GPS time), its blocks 46.08 us apart (toolkit.lidar.hdl32e). Each block's sensor pose is the vehicle's
+ground truth (200 Hz, toolkit.ford.scenario) interpolated at the block's time and composed with the
+mount's extrinsics; each laser's origin moves on with the sensor's velocity to its own firing time.
+A revolution is the run of packets whose first block azimuth lies in one turn (the scan boundary is the
+azimuth wrap, as the driver's cut at 0 deg). The moving cars (the other vehicle, oncoming traffic) are
+posed at the revolution's start and move at their velocity during it. Noise and dropouts draw from the
+simulator's numpy Generator; memory is one revolution's arrays, whatever the duration.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from toolkit.ford import lidar_rig
+from toolkit.ford.raycast import N_AZIMUTH_BINS, N_ELEVATION_BANDS, bin_primitives, cast_blocks, ego_table
+from toolkit.ford.scenario import PERIOD_NS
+from toolkit.ford.scene import EGO_REFLECTIVITY, GROUND_REFLECTIVITY, Scene, car_primitives, concat_primitives
+from toolkit.ford.scene import ego_primitives
+from toolkit.geometry import quat_to_matrix, slerp
+from toolkit.lidar import hdl32e
+
+CULL_RANGE_M = hdl32e.MAX_RANGE_M + 10.0
+
+
+@dataclass(frozen=True)
+class Revolution:
+    """One revolution of one sensor: its packets and what every ray hit (for tests and ground truth)."""
+
+    index: int
+    packets: np.ndarray  # (n, 1206) uint8
+    t_first_ns: np.ndarray  # (n,) GPS time of each packet's first firing
+    range_m: np.ndarray  # (n, 12, 32) float32 as encoded before quantization (0 = no return)
+    hit: np.ndarray  # (n, 12, 32) int32: primitive index, or raycast.HIT_GROUND / HIT_EGO / HIT_NONE
+    block_origin: np.ndarray  # (n*12, 3) sensor origin (NED) at each block's first firing
+    block_rot: np.ndarray  # (n*12, 3, 3) world <- sensor at each block
+    block_vel: np.ndarray  # (n*12, 3) sensor velocity (NED)
+    primitives: object  # the Primitives table `hit` indexes (static + this revolution's moving cars)
+    t_ref_ns: int  # time at which the moving primitives' centres hold
+
+
+def _interp_truth(truth, t_ns: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Ground truth (p, q, v_body, w_body) at arbitrary times inside the 200 Hz grid."""
+    t0 = int(truth.t_ns[0])
+    f = (t_ns - t0) / PERIOD_NS
+    i0 = np.clip(np.floor(f).astype(np.int64), 0, len(truth.t_ns) - 2)
+    a = np.clip(f - i0, 0.0, 1.0)
+    i1 = i0 + 1
+    lin = a[:, None]
+    p = truth.p_ned[i0] + lin * (truth.p_ned[i1] - truth.p_ned[i0])
+    q = slerp(truth.q_ned[i0], truth.q_ned[i1], a)
+    v = truth.v_body[i0] + lin * (truth.v_body[i1] - truth.v_body[i0])
+    w = truth.w_body[i0] + lin * (truth.w_body[i1] - truth.w_body[i0])
+    return p, q, v, w
+
+
+class LidarSimulator:
+    """The revolutions of sensor `color` on vehicle `vehicle` (1 lead, 2 follower) of a scene."""
+
+    def __init__(
+        self,
+        scene: Scene,
+        vehicle: int,
+        color: str,
+        rng: np.random.Generator,
+        rpm: float = hdl32e.DEFAULT_RPM,
+        sigma_m: float = hdl32e.RANGE_NOISE_SIGMA_M,
+        max_range_m: float = hdl32e.MAX_RANGE_M,
+    ) -> None:
+        self.scene = scene
+        self.vehicle = vehicle
+        self.mount = lidar_rig.MOUNTS[color]
+        self.rng = rng
+        self.rpm = rpm
+        self.sigma_m = sigma_m
+        self.max_range_m = max_range_m
+        self.truth = scene.scenario.truth(vehicle)
+        ext = self.mount.extrinsics()
+        self.r_bs = quat_to_matrix(ext.rotation_xyzw)
+        self.t_bs = ext.translation_m
+        self.azimuth0_deg = float(rng.uniform(0.0, 360.0))
+        self.t0_ns = int(self.truth.t_ns[0]) + int(rng.integers(0, 552_960))
+        az = np.radians(np.arange(hdl32e.AZIMUTH_UNITS_PER_REV) * 0.01)
+        self.cos_az, self.sin_az = np.cos(az), np.sin(az)
+        self.cos_w, self.sin_w = np.cos(hdl32e.VERTICAL_ANGLE_RAD), np.sin(hdl32e.VERTICAL_ANGLE_RAD)
+        self.laser_dt_s = np.ascontiguousarray(hdl32e.firing_offsets_us()[0] * 1e-6)
+        ego = ego_primitives()
+        self.ego_range = np.empty((hdl32e.AZIMUTH_UNITS_PER_REV, hdl32e.N_LASERS))
+        ego_table(self.r_bs, self.t_bs, ego.center, ego.axes, ego.half, self.cos_w, self.sin_w, self.cos_az,
+                  self.sin_az, self.ego_range)  # fmt: skip
+        w = hdl32e.VERTICAL_ANGLE_RAD
+        edges = np.linspace(w.min() - 1e-6, w.max() + 1e-6, N_ELEVATION_BANDS + 1)
+        self.laser_band = np.clip(np.searchsorted(edges, w, side="right") - 1, 0, N_ELEVATION_BANDS - 1)
+        self.band_lo, self.band_hi = edges[:-1], edges[1:]
+        n_cells = N_AZIMUTH_BINS * N_ELEVATION_BANDS
+        self._bin_start = np.zeros(n_cells + 1, np.int64)
+        self._bin_items = np.zeros(1 << 15, np.int64)
+        self._counts = np.zeros(n_cells, np.int64)
+        self._units_per_packet = hdl32e.PACKET_DURATION_US * 1e-6 * rpm / 60.0 * hdl32e.AZIMUTH_UNITS_PER_REV
+
+    def packet_range(self, t_start_ns: int, t_end_ns: int) -> range:
+        """Packet indices whose firings all lie in [t_start, t_end] (and in the truth's span)."""
+        t_lo = max(t_start_ns, int(self.truth.t_ns[0]))
+        t_hi = min(t_end_ns, int(self.truth.t_ns[-1])) - 552_960
+        k0 = max(0, math.ceil((t_lo - self.t0_ns) / 552_960))
+        k1 = max(k0, math.floor((t_hi - self.t0_ns) / 552_960) + 1)
+        return range(k0, k1)
+
+    def revolution_bounds(self, t_start_ns: int, t_end_ns: int) -> list[tuple[int, int, int]]:
+        """(revolution number, first packet, end packet) of each complete revolution inside the time span."""
+        ks = self.packet_range(t_start_ns, t_end_ns)
+        if len(ks) == 0:
+            return []
+        unwrapped = np.rint(self.azimuth0_deg * 100.0 + np.arange(ks.start, ks.stop) * self._units_per_packet)
+        rev = (unwrapped // hdl32e.AZIMUTH_UNITS_PER_REV).astype(np.int64)
+        cuts = np.flatnonzero(np.diff(rev)) + 1
+        out = []
+        for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+            out.append((int(rev[a]), ks.start + int(a), ks.start + int(b)))
+        return out
+
+    def revolutions(self, t_start_ns: int, t_end_ns: int) -> Iterator[Revolution]:
+        """Every complete revolution in the span, in order."""
+        for number, k0, k1 in self.revolution_bounds(t_start_ns, t_end_ns):
+            yield self.revolution(number, k0, k1)
+
+    def revolution(self, number: int, k0: int, k1: int) -> Revolution:
+        """Packets k0..k1-1 cast and encoded."""
+        n = k1 - k0
+        sched = hdl32e.firing_schedule(self.t0_ns, self.azimuth0_deg, k0, n, self.rpm)
+        t_block = (sched.t_first_ns[:, None] + np.rint(np.arange(12) * hdl32e.FIRING_CYCLE_US * 1e3)).reshape(-1)
+        t_block = t_block.astype(np.int64)
+        p, q, v_body, w_body = _interp_truth(self.truth, t_block)
+        r_wb = quat_to_matrix(q)
+        origin = p + r_wb @ self.t_bs
+        vel = np.einsum("nij,nj->ni", r_wb, v_body + np.cross(w_body, self.t_bs))
+        r_ws = r_wb @ self.r_bs
+        t_ref = int(t_block[0])
+        mid = len(t_block) // 2
+        cars = self.scene.cars_near(self.vehicle, t_ref, origin[mid, :2], CULL_RANGE_M)
+        moving = car_primitives(cars, np.arange(len(cars)))
+        prims = concat_primitives([self.scene.static, moving])
+        block_t = (t_block - t_ref) * 1e-9
+        # cull from the mid-revolution pose, with margins for the sensor's and the cars' motion in a revolution
+        span_s = float(block_t[-1])
+        centre_mid = prims.center + prims.vel * block_t[mid]
+        rel_speed = np.linalg.norm(prims.vel - vel[mid], axis=1)
+        bound = prims.bound + rel_speed * span_s + 0.2
+        yaw_margin = float(np.abs(w_body).max()) * span_s + 0.01
+        # a lower bound of the distance of any hit on each primitive: from the mid pose, less the sensor's travel
+        travel = float(np.linalg.norm(origin[-1] - origin[0])) + 0.05
+        near_key = np.linalg.norm(centre_mid - origin[mid], axis=1) - bound - travel
+        order = np.argsort(near_key, kind="stable")
+        while True:
+            need = bin_primitives(origin[mid], r_ws[mid], centre_mid, bound, order, CULL_RANGE_M, yaw_margin,
+                                  self.band_lo, self.band_hi, self._bin_start, self._bin_items, self._counts)  # fmt: skip
+            if need <= len(self._bin_items):
+                break
+            self._bin_items = np.zeros(2 * need, np.int64)
+        nb = n * hdl32e.BLOCKS_PER_PACKET
+        gauss = self.rng.standard_normal((nb, hdl32e.N_LASERS), dtype=np.float32)
+        bits = self.rng.integers(0, 1 << 32, size=(nb, hdl32e.N_LASERS), dtype=np.uint32)
+        out_range = np.empty((nb, hdl32e.N_LASERS), np.float32)
+        out_int = np.empty((nb, hdl32e.N_LASERS), np.uint8)
+        out_hit = np.empty((nb, hdl32e.N_LASERS), np.int32)
+        g = self.scene.ground
+        cast_blocks(
+            origin, vel, r_ws, sched.azimuth_cdeg.reshape(-1).astype(np.int64), block_t, self.laser_dt_s,
+            self.laser_band, N_ELEVATION_BANDS, self.cos_w, self.sin_w, self.cos_az, self.sin_az, self.ego_range, EGO_REFLECTIVITY,
+            g.down_m, g.cls, g.x0_m, g.y0_m, 1.0 / g.cell_m, GROUND_REFLECTIVITY,
+            prims.kind, prims.center, prims.vel, prims.axes, prims.half, prims.bound, near_key, prims.refl,
+            prims.hit_prob, prims.extra_sigma, self._bin_start, self._bin_items, gauss, bits,
+            self.max_range_m, self.sigma_m, out_range, out_int, out_hit,
+        )  # fmt: skip
+        shape = (n, hdl32e.BLOCKS_PER_PACKET, hdl32e.N_LASERS)
+        packets = hdl32e.encode_packets(
+            sched.azimuth_cdeg, out_range.reshape(shape), out_int.reshape(shape),
+            hdl32e.timestamp_us_past_hour(sched.t_first_ns),
+        )  # fmt: skip
+        return Revolution(
+            index=number,
+            packets=packets,
+            t_first_ns=sched.t_first_ns,
+            range_m=out_range.reshape(shape),
+            hit=out_hit.reshape(shape),
+            block_origin=origin,
+            block_rot=r_ws,
+            block_vel=vel,
+            primitives=prims,
+            t_ref_ns=t_ref,
+        )

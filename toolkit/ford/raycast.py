@@ -1,0 +1,435 @@
+"""The compiled LiDAR ray caster: one call casts every firing of a run of HDL-32E blocks into the scene.
+
+Rays (all in the NED world frame): laser j of block b leaves the sensor origin at its firing time,
+o = o_b + v_b dt_j, along R_b (cos w_j cos a_b, -cos w_j sin a_b, sin w_j) (toolkit.lidar.hdl32e's geometry),
+where the block pose (o_b, R_b) and sensor velocity v_b are the ground truth interpolated at the block's
+first firing. The nearest hit wins among: the own vehicle (a per-sensor table by azimuth and laser, in the
+body frame, so the roof occludes and is later masked by the 3 m minimum range), the primitives (oriented
+boxes, vertical cylinders, spheres; moving ones translate with their velocity during the run), and the
+ground (a bilinear height grid, hit by Newton steps from the local tangent plane). Primitives are culled
+per block by azimuth bins (built per run by `bin_primitives`) and per ray by their bounding sphere.
+
+A hit becomes a return with probability min(1, cos(incidence) / GRAZING_COS) (dropouts at grazing angles)
+times the primitive's hit probability (foliage, glass), and only within the maximum range; its range gets
+Gaussian noise (sigma plus the primitive's extra sigma) and its intensity is the surface's reflectivity
+scaled by (0.35 + 0.65 cos(incidence)) with a little jitter. Everything is compiled with numba (cache=True)
+and allocation-free inside the loops; the caller owns every array.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+KIND_BOX = 0
+KIND_CYLINDER = 1
+KIND_SPHERE = 2
+
+HIT_NONE = -3
+HIT_EGO = -2
+HIT_GROUND = -1
+
+GRAZING_COS = 0.06  # below ~86.6 deg of incidence the return probability falls linearly to 0
+GROUND_TOLERANCE_M = 2e-3  # Newton stops within 2 mm (vertically) of the ground, a tenth of the range noise
+N_AZIMUTH_BINS = 720
+N_ELEVATION_BANDS = 8
+_INF = np.inf
+
+
+@njit(cache=True, nogil=True)
+def _box_hit(ox, oy, oz, dx, dy, dz, cx, cy, cz, a, hx, hy, hz):
+    """Entry distance and cos(incidence) of a ray into an oriented box (axes = columns of a); inf if none."""
+    px, py, pz = ox - cx, oy - cy, oz - cz
+    tmin = -_INF
+    tmax = _INF
+    cosi = 0.0
+    # axis 0
+    o = a[0, 0] * px + a[1, 0] * py + a[2, 0] * pz
+    d = a[0, 0] * dx + a[1, 0] * dy + a[2, 0] * dz
+    if abs(d) < 1e-12:
+        if abs(o) > hx:
+            return _INF, 0.0
+    else:
+        inv = 1.0 / d
+        t1 = (-hx - o) * inv
+        t2 = (hx - o) * inv
+        if t1 > t2:
+            t1, t2 = t2, t1
+        if t1 > tmin:
+            tmin = t1
+            cosi = abs(d)
+        if t2 < tmax:
+            tmax = t2
+    o = a[0, 1] * px + a[1, 1] * py + a[2, 1] * pz
+    d = a[0, 1] * dx + a[1, 1] * dy + a[2, 1] * dz
+    if abs(d) < 1e-12:
+        if abs(o) > hy:
+            return _INF, 0.0
+    else:
+        inv = 1.0 / d
+        t1 = (-hy - o) * inv
+        t2 = (hy - o) * inv
+        if t1 > t2:
+            t1, t2 = t2, t1
+        if t1 > tmin:
+            tmin = t1
+            cosi = abs(d)
+        if t2 < tmax:
+            tmax = t2
+    o = a[0, 2] * px + a[1, 2] * py + a[2, 2] * pz
+    d = a[0, 2] * dx + a[1, 2] * dy + a[2, 2] * dz
+    if abs(d) < 1e-12:
+        if abs(o) > hz:
+            return _INF, 0.0
+    else:
+        inv = 1.0 / d
+        t1 = (-hz - o) * inv
+        t2 = (hz - o) * inv
+        if t1 > t2:
+            t1, t2 = t2, t1
+        if t1 > tmin:
+            tmin = t1
+            cosi = abs(d)
+        if t2 < tmax:
+            tmax = t2
+    if tmax < tmin or tmin <= 0.0:
+        return _INF, 0.0
+    return tmin, cosi
+
+
+@njit(cache=True, nogil=True)
+def _cylinder_hit(ox, oy, oz, dx, dy, dz, cx, cy, cz, r, hz):
+    """Entry distance and cos(incidence) of a ray into a vertical (world z) cylinder's side; inf if none."""
+    px, py = ox - cx, oy - cy
+    a = dx * dx + dy * dy
+    if a < 1e-12:
+        return _INF, 0.0
+    b = px * dx + py * dy
+    c = px * px + py * py - r * r
+    disc = b * b - a * c
+    if disc < 0.0:
+        return _INF, 0.0
+    t = (-b - math.sqrt(disc)) / a
+    if t <= 0.0:
+        return _INF, 0.0
+    z = oz + t * dz - cz
+    if abs(z) > hz:
+        return _INF, 0.0
+    return t, abs((px + t * dx) * dx + (py + t * dy) * dy) / r
+
+
+@njit(cache=True, nogil=True)
+def _sphere_hit(ox, oy, oz, dx, dy, dz, cx, cy, cz, r):
+    """Entry distance and cos(incidence) of a ray into a sphere; inf if none."""
+    px, py, pz = ox - cx, oy - cy, oz - cz
+    b = px * dx + py * dy + pz * dz
+    c = px * px + py * py + pz * pz - r * r
+    disc = b * b - c
+    if disc < 0.0:
+        return _INF, 0.0
+    t = -b - math.sqrt(disc)
+    if t <= 0.0:
+        return _INF, 0.0
+    return t, abs((px + t * dx) * dx + (py + t * dy) * dy + (pz + t * dz) * dz) / r
+
+
+@njit(cache=True, nogil=True)
+def _ground_at(x, y, down, x0, y0, inv_cell):
+    """Bilinear ground (down coordinate) and its gradient at world (x, y); the grid's edge extends outward."""
+    ny, nx = down.shape
+    fx = (x - x0) * inv_cell
+    fy = (y - y0) * inv_cell
+    if fx < 0.0:
+        fx = 0.0
+    if fy < 0.0:
+        fy = 0.0
+    if fx > nx - 1.000001:
+        fx = nx - 1.000001
+    if fy > ny - 1.000001:
+        fy = ny - 1.000001
+    i = int(fx)
+    j = int(fy)
+    u = fx - i
+    v = fy - j
+    # down[j, i]: row j along y (east), column i along x (north)
+    h00 = down[j, i]
+    h10 = down[j, i + 1]
+    h01 = down[j + 1, i]
+    h11 = down[j + 1, i + 1]
+    a = h00 + (h10 - h00) * u
+    b = h01 + (h11 - h01) * u
+    h = a + (b - a) * v
+    gx = ((h10 - h00) * (1.0 - v) + (h11 - h01) * v) * inv_cell
+    gy = (b - a) * inv_cell
+    return h, gx, gy
+
+
+@njit(cache=True, nogil=True)
+def _ground_hit(ox, oy, oz, dx, dy, dz, t_limit, t_start, h0, gx0, gy0, down, x0, y0, inv_cell):
+    """Distance along the ray to the height grid and cos(incidence): Newton steps from t_start, where the
+    ground is h0 with gradient (gx0, gy0) (the block origin's tangent plane for t_start = 0)."""
+    h, gx, gy = h0, gx0, gy0
+    t = t_start
+    f = oz + t * dz - h  # < 0: above the ground (NED down)
+    for _ in range(8):
+        fp = dz - gx * dx - gy * dy
+        if fp <= 1e-6:
+            return _INF, 0.0
+        t -= f / fp
+        if t > t_limit or t <= 0.0:
+            return _INF, 0.0
+        h, gx, gy = _ground_at(ox + t * dx, oy + t * dy, down, x0, y0, inv_cell)
+        f = oz + t * dz - h
+        if abs(f) < GROUND_TOLERANCE_M:
+            n = math.sqrt(1.0 + gx * gx + gy * gy)
+            return t, abs(dz - gx * dx - gy * dy) / n
+    return _INF, 0.0
+
+
+@njit(cache=True, nogil=True)
+def primitive_hit(k, ox, oy, oz, dx, dy, dz, kind, center, axes, half):
+    """Distance and cos(incidence) of the ray to primitive k at its given center."""
+    cx, cy, cz = center[k, 0], center[k, 1], center[k, 2]
+    if kind[k] == KIND_BOX:
+        return _box_hit(ox, oy, oz, dx, dy, dz, cx, cy, cz, axes[k], half[k, 0], half[k, 1], half[k, 2])
+    if kind[k] == KIND_CYLINDER:
+        return _cylinder_hit(ox, oy, oz, dx, dy, dz, cx, cy, cz, half[k, 0], half[k, 2])
+    return _sphere_hit(ox, oy, oz, dx, dy, dz, cx, cy, cz, half[k, 0])
+
+
+@njit(cache=True, nogil=True)
+def bin_primitives(
+    origin, r_ws, center, bound, order, max_range_m, margin_rad, band_lo, band_hi, bin_start, bin_items, counts
+) -> int:
+    """Cells (azimuth bin x elevation band, sensor frame at `origin`, rotation world <- sensor `r_ws`) of the
+    primitives in range, as CSR: cell = azimuth bin * n_bands + band; band b spans [band_lo[b], band_hi[b]] rad.
+    Primitives enter each cell in the given `order` (the caller sorts them by their nearest possible range).
+
+    Returns the number of items needed (if larger than bin_items, nothing usable was written: grow and retry).
+    """
+    n_bands = band_lo.shape[0]
+    n_cells = bin_start.shape[0] - 1
+    nb = n_cells // n_bands
+    for i in range(n_cells):
+        counts[i] = 0
+    two_pi = 2.0 * math.pi
+    need = 0
+    for pass_ in range(2):
+        if pass_ == 1:
+            if need > bin_items.shape[0]:
+                return need
+            bin_start[0] = 0
+            for i in range(n_cells):
+                bin_start[i + 1] = bin_start[i] + counts[i]
+                counts[i] = 0
+        for kk in range(order.shape[0]):
+            k = order[kk]
+            ux = center[k, 0] - origin[0]
+            uy = center[k, 1] - origin[1]
+            uz = center[k, 2] - origin[2]
+            dist = math.sqrt(ux * ux + uy * uy + uz * uz)
+            r = bound[k]
+            if dist - r > max_range_m:
+                continue
+            # into the sensor frame: s = R^T u
+            sx = r_ws[0, 0] * ux + r_ws[1, 0] * uy + r_ws[2, 0] * uz
+            sy = r_ws[0, 1] * ux + r_ws[1, 1] * uy + r_ws[2, 1] * uz
+            sz = r_ws[0, 2] * ux + r_ws[1, 2] * uy + r_ws[2, 2] * uz
+            horiz = math.sqrt(sx * sx + sy * sy)
+            lo, hi = 0, nb - 1
+            e_lo, e_hi = -10.0, 10.0
+            if dist > r + 0.05:
+                ang = math.asin(min(1.0, r / dist)) + margin_rad
+                el = math.atan2(sz, horiz)
+                e_lo, e_hi = el - ang, el + ang
+                if horiz > r + 0.5:
+                    half = math.asin(min(1.0, r / horiz)) + margin_rad
+                    if half < math.pi:
+                        az = math.atan2(-sy, sx)
+                        if az < 0.0:
+                            az += two_pi
+                        lo = math.floor((az - half) / two_pi * nb)
+                        hi = math.floor((az + half) / two_pi * nb)
+                        if hi - lo >= nb - 1:
+                            lo, hi = 0, nb - 1
+            for band in range(n_bands):
+                if band_hi[band] < e_lo or band_lo[band] > e_hi:
+                    continue
+                for ib in range(lo, hi + 1):
+                    i = (ib % nb) * n_bands + band
+                    if pass_ == 0:
+                        counts[i] += 1
+                        need += 1
+                    else:
+                        bin_items[bin_start[i] + counts[i]] = k
+                        counts[i] += 1
+    return need
+
+
+@njit(cache=True, nogil=True)
+def ego_table(r_bs, t_bs, box_center, box_axes, box_half, cos_w, sin_w, cos_az, sin_az, out):
+    """(36000, 32) range to the own vehicle's boxes (body frame) of each azimuth unit and laser; inf if none."""
+    n_az = out.shape[0]
+    for ia in range(n_az):
+        ca, sa = cos_az[ia], sin_az[ia]
+        for j in range(out.shape[1]):
+            sx, sy, sz = cos_w[j] * ca, -cos_w[j] * sa, sin_w[j]
+            dx = r_bs[0, 0] * sx + r_bs[0, 1] * sy + r_bs[0, 2] * sz
+            dy = r_bs[1, 0] * sx + r_bs[1, 1] * sy + r_bs[1, 2] * sz
+            dz = r_bs[2, 0] * sx + r_bs[2, 1] * sy + r_bs[2, 2] * sz
+            best = _INF
+            for k in range(box_center.shape[0]):
+                t, _ = _box_hit(
+                    t_bs[0], t_bs[1], t_bs[2], dx, dy, dz,
+                    box_center[k, 0], box_center[k, 1], box_center[k, 2],
+                    box_axes[k], box_half[k, 0], box_half[k, 1], box_half[k, 2],
+                )  # fmt: skip
+                if t < best:
+                    best = t
+            out[ia, j] = best
+
+
+@njit(cache=True, nogil=True)
+def cast_blocks(
+    block_origin,
+    block_vel,
+    block_r,
+    block_az,
+    block_t,
+    laser_dt,
+    laser_band,
+    n_bands,
+    cos_w,
+    sin_w,
+    cos_az,
+    sin_az,
+    ego_range,
+    ego_refl,
+    down,
+    ground_cls,
+    x0,
+    y0,
+    inv_cell,
+    cls_refl,
+    kind,
+    center,
+    vel,
+    axes,
+    half,
+    bound,
+    near_key,
+    refl,
+    hit_prob,
+    extra_sigma,
+    bin_start,
+    bin_items,
+    gauss,
+    bits,
+    max_range_m,
+    sigma_m,
+    out_range,
+    out_intensity,
+    out_hit,
+):
+    """Cast the 32 rays of each block; write range (m, 0 = no return), intensity and what was hit.
+
+    near_key[k]: a lower bound of any hit distance on primitive k during the run (the cells are sorted by it).
+    A primitive's centre during block b is center + vel * block_t[b] (block_t: s after the run's reference time).
+    `bits` (nb, 32) uint32 random words: high 16 bits decide the return, low 16 bits porous pass-through,
+    bits 8..15 jitter the intensity. `gauss` (nb, 32) standard normals for the range noise.
+    """
+    nb = block_az.shape[0]
+    n_lasers = cos_w.shape[0]
+    n_bins = (bin_start.shape[0] - 1) // n_bands
+    t_limit = max_range_m + 5.0
+    ny, nx = ground_cls.shape
+    for b in range(nb):
+        ia = block_az[b]
+        ca, sa = cos_az[ia], sin_az[ia]
+        r = block_r[b]
+        tb = block_t[b]
+        cell0 = (ia * n_bins // 36000) * n_bands
+        h0, gx0, gy0 = _ground_at(block_origin[b, 0], block_origin[b, 1], down, x0, y0, inv_cell)
+        for j in range(n_lasers):
+            sx, sy, sz = cos_w[j] * ca, -cos_w[j] * sa, sin_w[j]
+            dx = r[0, 0] * sx + r[0, 1] * sy + r[0, 2] * sz
+            dy = r[1, 0] * sx + r[1, 1] * sy + r[1, 2] * sz
+            dz = r[2, 0] * sx + r[2, 1] * sy + r[2, 2] * sz
+            dt = laser_dt[j]
+            ox = block_origin[b, 0] + block_vel[b, 0] * dt
+            oy = block_origin[b, 1] + block_vel[b, 1] * dt
+            oz = block_origin[b, 2] + block_vel[b, 2] * dt
+            word = bits[b, j]
+            u_ret = (word >> 16) * (1.0 / 65536.0)
+            u_por = (word & 0xFFFF) * (1.0 / 65536.0)
+            best = ego_range[ia, j]
+            hit = HIT_EGO
+            cosi = 1.0
+            reflect = ego_refl
+            extra = 0.0
+            if best == _INF:
+                hit = HIT_NONE
+                tg, cg = _ground_hit(ox, oy, oz, dx, dy, dz, t_limit, 0.0, h0, gx0, gy0, down, x0, y0, inv_cell)
+                if tg < best:
+                    best = tg
+                    cosi = cg
+                    hit = HIT_GROUND
+                cell = cell0 + laser_band[j]
+                for q in range(bin_start[cell], bin_start[cell + 1]):
+                    k = bin_items[q]
+                    if near_key[k] > best:
+                        break  # the cell is sorted by near_key: nothing further can be nearer
+                    cx = center[k, 0] + vel[k, 0] * tb
+                    cy = center[k, 1] + vel[k, 1] * tb
+                    cz = center[k, 2] + vel[k, 2] * tb
+                    ux, uy, uz = cx - ox, cy - oy, cz - oz
+                    tc = ux * dx + uy * dy + uz * dz
+                    rb = bound[k]
+                    if tc < -rb or tc - rb > best:
+                        continue
+                    if ux * ux + uy * uy + uz * uz - tc * tc > rb * rb:
+                        continue
+                    if kind[k] == KIND_BOX:
+                        t, ci = _box_hit(
+                            ox, oy, oz, dx, dy, dz, cx, cy, cz, axes[k], half[k, 0], half[k, 1], half[k, 2]
+                        )
+                    elif kind[k] == KIND_CYLINDER:
+                        t, ci = _cylinder_hit(ox, oy, oz, dx, dy, dz, cx, cy, cz, half[k, 0], half[k, 2])
+                    else:
+                        t, ci = _sphere_hit(ox, oy, oz, dx, dy, dz, cx, cy, cz, half[k, 0])
+                    if t < best:
+                        if hit_prob[k] < 1.0 and u_por >= hit_prob[k]:
+                            continue
+                        best = t
+                        cosi = ci
+                        hit = k
+                if hit == HIT_GROUND:
+                    gx = ox + best * dx
+                    gy = oy + best * dy
+                    ci_ = int((gx - x0) * inv_cell + 0.5)
+                    cj_ = int((gy - y0) * inv_cell + 0.5)
+                    ci_ = min(max(ci_, 0), nx - 1)
+                    cj_ = min(max(cj_, 0), ny - 1)
+                    reflect = cls_refl[ground_cls[cj_, ci_]]
+                elif hit >= 0:
+                    reflect = refl[hit]
+                    extra = extra_sigma[hit]
+            out_hit[b, j] = hit
+            if hit == HIT_NONE or best > max_range_m:
+                out_range[b, j] = 0.0
+                out_intensity[b, j] = 0
+                if hit != HIT_NONE:
+                    out_hit[b, j] = HIT_NONE
+                continue
+            p = cosi / GRAZING_COS
+            if hit != HIT_EGO and p < 1.0 and u_ret >= p:
+                out_range[b, j] = 0.0
+                out_intensity[b, j] = 0
+                out_hit[b, j] = HIT_NONE
+                continue
+            rng_m = best + (sigma_m + extra) * gauss[b, j]
+            out_range[b, j] = rng_m if rng_m > 0.0 else 0.0
+            level = reflect * (0.35 + 0.65 * cosi) + (((word >> 8) & 0xFF) * (1.0 / 256.0) - 0.5) * 4.0
+            out_intensity[b, j] = np.uint8(min(255.0, max(0.0, level)))
