@@ -19,14 +19,40 @@ def command(
     log: Annotated[int, typer.Option("--log", help="Log number in the file names.")] = 1,
     compression: Annotated[str, typer.Option("--compression", help="Chunk compression: none, bz2 or lz4.")] = "none",
     force: Annotated[bool, typer.Option("--force", help="Overwrite existing bags.")] = False,
+    lidar: Annotated[
+        str,
+        typer.Option(
+            "--lidar",
+            help="Roof HDL-32E LiDARs to simulate: a comma list of red, blue, green, yellow, or all, or none.",
+        ),
+    ] = "none",
 ) -> None:
     """Write a realistic two-vehicle scenario as two Ford Multi-AV ROS 1 bags (V1 smart lead, V2 follower)."""
+    from toolkit.cli.progress import Progress
+    from toolkit.ford.lidar_rig import parse_lidar_arg
     from toolkit.ford.synth import write_ford_bags
 
-    result = write_ford_bags(
-        out_dir, duration_s=duration, seed=seed, date=date, log=log, force=force, compression=compression
-    )
+    colors = parse_lidar_arg(lidar)
+    bars = Progress(enabled=bool(colors))
+    if colors:
+        bars.stage("LiDAR revolutions")
+    try:
+        result = write_ford_bags(
+            out_dir,
+            duration_s=duration,
+            seed=seed,
+            date=date,
+            log=log,
+            force=force,
+            compression=compression,
+            lidar=colors,
+            progress=bars.update if bars.enabled else None,
+        )
+    finally:
+        bars.close()
     for vehicle, path in result.bags.items():
         offset_s = result.host_minus_gps_ns[vehicle] / 1e9
         size_mb = path.stat().st_size / 1e6
         typer.echo(f"V{vehicle}: {path} ({size_mb:.1f} MB, host clock {offset_s:+.3f} s from GPS time)")
+    for path in result.lidar_files:
+        typer.echo(f"LiDAR: {path}")

@@ -11,6 +11,7 @@ fixed-size messages or a list of bytes.
 
 from __future__ import annotations
 
+import itertools
 import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -110,7 +111,7 @@ class BagStreamWriter:
         self._last_ns = -1
         self._pending: list[tuple[_Window, int, int]] = []  # slices of windows forming the open chunk
         self._pending_chunk = -1
-        self._f = open(path, "wb")  # noqa: SIM115 (closed by close())
+        self._f = open(path, "wb")  # closed by close()
         self._f.write(MAGIC)
         self._f.write(_bag_header(0, 0, 0))
 
@@ -176,7 +177,7 @@ class BagStreamWriter:
         chunk_of = start // self._chunk_bytes
         self._offset = int(end[-1])
         cuts = np.concatenate([[0], np.flatnonzero(np.diff(chunk_of)) + 1, [len(chunk_of)]])
-        for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+        for a, b in itertools.pairwise(cuts):
             k = int(chunk_of[a])
             if k != self._pending_chunk:
                 self._flush()

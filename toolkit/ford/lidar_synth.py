@@ -12,6 +12,7 @@ simulator's numpy Generator; memory is one revolution's arrays, whatever the dur
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -21,8 +22,14 @@ import numpy as np
 from toolkit.ford import lidar_rig
 from toolkit.ford.raycast import N_AZIMUTH_BINS, N_ELEVATION_BANDS, bin_primitives, cast_blocks, ego_table
 from toolkit.ford.scenario import PERIOD_NS
-from toolkit.ford.scene import EGO_REFLECTIVITY, GROUND_REFLECTIVITY, Scene, car_primitives, concat_primitives
-from toolkit.ford.scene import ego_primitives
+from toolkit.ford.scene import (
+    EGO_REFLECTIVITY,
+    GROUND_REFLECTIVITY,
+    Scene,
+    car_primitives,
+    concat_primitives,
+    ego_primitives,
+)
 from toolkit.geometry import quat_to_matrix, slerp
 from toolkit.lidar import hdl32e
 
@@ -121,7 +128,7 @@ class LidarSimulator:
         rev = (unwrapped // hdl32e.AZIMUTH_UNITS_PER_REV).astype(np.int64)
         cuts = np.flatnonzero(np.diff(rev)) + 1
         out = []
-        for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+        for a, b in itertools.pairwise(cuts):
             out.append((int(rev[a]), ks.start + int(a), ks.start + int(b)))
         return out
 
@@ -159,7 +166,8 @@ class LidarSimulator:
         order = np.argsort(near_key, kind="stable")
         while True:
             need = bin_primitives(origin[mid], r_ws[mid], centre_mid, bound, order, CULL_RANGE_M, yaw_margin,
-                                  self.band_lo, self.band_hi, self._bin_start, self._bin_items, self._counts)  # fmt: skip
+                                  self.band_lo, self.band_hi, self._bin_start, self._bin_items,
+                                  self._counts)  # fmt: skip
             if need <= len(self._bin_items):
                 break
             self._bin_items = np.zeros(2 * need, np.int64)
@@ -172,7 +180,8 @@ class LidarSimulator:
         g = self.scene.ground
         cast_blocks(
             origin, vel, r_ws, sched.azimuth_cdeg.reshape(-1).astype(np.int64), block_t, self.laser_dt_s,
-            self.laser_band, N_ELEVATION_BANDS, self.cos_w, self.sin_w, self.cos_az, self.sin_az, self.ego_range, EGO_REFLECTIVITY,
+            self.laser_band, N_ELEVATION_BANDS, self.cos_w, self.sin_w, self.cos_az, self.sin_az, self.ego_range,
+            EGO_REFLECTIVITY,
             g.down_m, g.cls, g.x0_m, g.y0_m, 1.0 / g.cell_m, GROUND_REFLECTIVITY,
             prims.kind, prims.center, prims.vel, prims.axes, prims.half, prims.bound, near_key, prims.refl,
             prims.hit_prob, prims.extra_sigma, self._bin_start, self._bin_items, gauss, bits,

@@ -17,13 +17,14 @@ vehicle's host clock; /gps_time time_ref and the truth on the GPS timeline (Unix
 from __future__ import annotations
 
 import re
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from toolkit.errors import ConfigError, OutputExistsError, ToolkitError
-from toolkit.ford import schema
+from toolkit.ford import lidar_rig, schema
 from toolkit.ford.bagwrite import COMPRESSIONS, RawTopic, write_bag
 from toolkit.ford.scenario import Scenario, check_scenario_args, generate_scenario
 from toolkit.ford.sensors import (
@@ -62,6 +63,8 @@ class SynthResult:
     host_minus_gps_ns: dict[int, int]
     scenario: Scenario
     sensors: dict[int, VehicleSensors] | None = None
+    lidar_files: tuple[Path, ...] = ()  # calibration and extrinsics YAML files (with --lidar)
+    lidar_scans: dict[int, dict[str, int]] | None = None  # scans per LiDAR topic, per vehicle
 
 
 # --------------------------------------------------------------------------- ROS 1 layouts
@@ -272,24 +275,72 @@ def write_ford_bags(
     log: int = 1,
     force: bool = False,
     compression: str = "none",
+    lidar: Sequence[str] = (),
+    progress: Callable[[float, float], None] | None = None,
 ) -> SynthResult:
     """Generate the scenario and write `{date}-V1-Log{log}.bag` (smart) and `-V2-` (follower) into out_dir.
 
+    `lidar`: roof HDL-32E colours (toolkit.ford.lidar_rig.COLORS) to simulate into both bags, with the
+    calibration and extrinsics files beside them; none by default (the bags are then as without it).
     Both bags are written to temporary names and renamed only when both are complete; existing
-    bags are refused unless `force`.
+    bags are refused unless `force`. `progress(done, total)` follows the LiDAR revolutions.
     """
     out = Path(out_dir)
     check_scenario_args(duration_s, seed)
     _check_args(out, date, log, compression)
+    colors = tuple(lidar)
+    bad = [c for c in colors if c not in lidar_rig.COLORS]
+    if bad:
+        raise ConfigError(f"unknown LiDAR {bad[0]!r}; use some of {', '.join(lidar_rig.COLORS)}")
     paths = bag_paths(out, date, int(log))
     for p in paths.values():
         check_writable(p, force)
+    if colors:
+        from toolkit.ford.lidar_write import lidar_file_paths
+
+        for p in lidar_file_paths(out, colors):
+            check_writable(p, force)
     scenario, offsets, sensors = simulate(duration_s, seed, date)
+    files: tuple[Path, ...] = ()
+    scans = None
     try:
         out.mkdir(parents=True, exist_ok=True)
         with atomic_output(paths[1], force) as tmp1, atomic_output(paths[2], force) as tmp2:
-            write_bag(tmp1, ford_topics(sensors[1]), compression=compression)
-            write_bag(tmp2, ford_topics(sensors[2]), compression=compression)
+            if not colors:
+                write_bag(tmp1, ford_topics(sensors[1]), compression=compression)
+                write_bag(tmp2, ford_topics(sensors[2]), compression=compression)
+            else:
+                scans = _write_lidar_bags({1: tmp1, 2: tmp2}, scenario, sensors, offsets, colors, seed,
+                                          compression, progress)  # fmt: skip
+        if colors:
+            from toolkit.ford.lidar_write import write_lidar_files
+
+            files = tuple(write_lidar_files(out, colors))
     except OSError as err:
         raise ToolkitError(f"cannot write the bags into {out}: {err.strerror or err}") from err
-    return SynthResult(bags=paths, host_minus_gps_ns=offsets, scenario=scenario, sensors=sensors)
+    return SynthResult(
+        bags=paths,
+        host_minus_gps_ns=offsets,
+        scenario=scenario,
+        sensors=sensors,
+        lidar_files=files,
+        lidar_scans=scans,
+    )
+
+
+def _write_lidar_bags(tmp, scenario, sensors, offsets, colors, seed, compression, progress):
+    """Both vehicles' bags with LiDAR (toolkit.ford.lidar_write), progress over both."""
+    from toolkit.ford.lidar_write import write_lidar_bag
+    from toolkit.ford.scene import Scene
+
+    scene = Scene(scenario)
+    scans = {}
+    for v in (1, 2):
+
+        def part(done, total, v=v):
+            if progress is not None:
+                progress((v - 1) * total + done, 2 * total)
+
+        scans[v] = write_lidar_bag(tmp[v], ford_topics(sensors[v]), scene, v, colors, offsets[v], seed,
+                                   compression=compression, callerid=CALLER_ID, progress=part)  # fmt: skip
+    return scans

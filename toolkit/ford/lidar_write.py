@@ -1,0 +1,141 @@
+"""A vehicle's bag with LiDAR: the Ford topics, `/lidar_<color>_scan` per sensor and `/ground_truth/objects`,
+streamed window by window (memory flat in duration), plus the calibration and extrinsics files.
+
+Timing: a scan's packets are stamped with the host clock at their first firing (GPS time + the vehicle's
+host-clock offset); the scan is recorded 1-3 ms after its last packet ends. The ground truth is a 10 Hz
+grid of GPS times, stamped on the host clock, recorded 1-3 ms later (toolkit.ford.lidar_msgs).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from toolkit.ford import lidar_msgs, lidar_rig
+from toolkit.ford.bag_stream import BagStreamWriter, Connection
+from toolkit.ford.bagwrite import RawTopic
+from toolkit.ford.lidar_synth import LidarSimulator
+from toolkit.ford.scene import Scene
+from toolkit.geometry import matrix_to_quat
+from toolkit.lidar import hdl32e
+from toolkit.lidar.extrinsics import write_extrinsics
+
+WINDOW_NS = 1_000_000_000
+OBJECTS_PERIOD_NS = 100_000_000
+OBJECTS_RANGE_M = hdl32e.MAX_RANGE_M
+PACKET_NS = 552_960
+
+
+@dataclass(frozen=True)
+class LidarSchedule:
+    """The revolutions of one sensor: (number, first packet, end packet) and their record times."""
+
+    sim: LidarSimulator
+    bounds: list[tuple[int, int, int]]
+    record_ns: np.ndarray
+
+
+def _schedule(sim: LidarSimulator, host_offset_ns: int, rng: np.random.Generator) -> LidarSchedule:
+    truth = sim.truth
+    bounds = sim.revolution_bounds(int(truth.t_ns[0]), int(truth.t_ns[-1]))
+    last = np.array([sim.t0_ns + (k1 - 1) * PACKET_NS for _, _, k1 in bounds], dtype=np.int64)
+    latency = rng.integers(1_000_000, 3_000_000, size=len(bounds))
+    return LidarSchedule(sim, bounds, last + PACKET_NS + host_offset_ns + latency)
+
+
+def lidar_connections(colors: Sequence[str], callerid: str | None) -> list[Connection]:
+    """The scan connections (COLORS order) and the ground-truth connection."""
+    out = [lidar_msgs.connection(lidar_rig.MOUNTS[c].topic, lidar_msgs.SCAN_MSGTYPE, callerid) for c in colors]
+    return [*out, lidar_msgs.connection(lidar_msgs.OBJECTS_TOPIC, lidar_msgs.OBJECTS_MSGTYPE, callerid)]
+
+
+def objects_message(scene: Scene, vehicle: int, seq: int, t_gps_ns: int, host_offset_ns: int) -> bytes:
+    """The ground-truth MarkerArray of the cars around `vehicle` at GPS time t."""
+    me = scene.vehicle_car(vehicle, t_gps_ns)
+    cars = scene.cars_near(vehicle, t_gps_ns, me.bottom[0, :2], OBJECTS_RANGE_M)
+    names = [str(n) for n in cars.ids]
+    roles = [str(r) for r in cars.role]
+    numbers = np.array([lidar_msgs.object_number(n, r) for n, r in zip(names, roles, strict=True)], np.int64)
+    quat = matrix_to_quat(cars.rot) if len(cars) else np.zeros((0, 4))
+    return lidar_msgs.encode_objects(seq, t_gps_ns + host_offset_ns, names, roles, numbers, cars.center, quat,
+                                     cars.size_m)  # fmt: skip
+
+
+def write_lidar_bag(
+    path: str | Path,
+    topics: Sequence[RawTopic],
+    scene: Scene,
+    vehicle: int,
+    colors: Sequence[str],
+    host_offset_ns: int,
+    seed: int,
+    *,
+    compression: str = "none",
+    callerid: str | None = None,
+    progress: Callable[[float, float], None] | None = None,
+) -> dict[str, int]:
+    """Write the bag; returns the number of scans per LiDAR topic."""
+    conns = [Connection(t.topic, t.msgtype, t.msgdef, t.md5sum, t.callerid, t.latching) for t in topics]
+    conns += lidar_connections(colors, callerid)
+    rng = np.random.default_rng([int(seed), 20, int(vehicle)])
+    scheds = []
+    for i, color in enumerate(colors):
+        sim = LidarSimulator(scene, vehicle, color, np.random.default_rng([int(seed), 21, int(vehicle), i]))
+        scheds.append(_schedule(sim, host_offset_ns, rng))
+    truth = scene.scenario.truth(vehicle)
+    gt_gps = np.arange(int(truth.t_ns[0]), int(truth.t_ns[-1]) + 1, OBJECTS_PERIOD_NS, dtype=np.int64)
+    gt_rec = gt_gps + host_offset_ns + rng.integers(1_000_000, 3_000_000, size=len(gt_gps))
+    n_fixed = len(topics)
+    gt_conn = n_fixed + len(colors)
+    starts = [int(np.asarray(t.record_ns).min()) for t in topics if len(t.record_ns)]
+    ends = [int(np.asarray(t.record_ns).max()) for t in topics if len(t.record_ns)]
+    for s in scheds:
+        if len(s.record_ns):
+            starts.append(int(s.record_ns[0]))
+            ends.append(int(s.record_ns[-1]))
+    t_lo, t_hi = min(*starts, int(gt_rec[0])), max(*ends, int(gt_rec[-1]))
+    total = sum(len(s.bounds) for s in scheds)
+    done = 0
+    with BagStreamWriter(path, conns, compression=compression) as writer:
+        for w0 in range(t_lo, t_hi + 1, WINDOW_NS):
+            w1 = w0 + WINDOW_NS
+            batches = []
+            for i, t in enumerate(topics):
+                rec = np.asarray(t.record_ns)
+                a, b = np.searchsorted(rec, [w0, w1])
+                batches.append((i, rec[a:b], t.data[a:b]))
+            for i, s in enumerate(scheds):
+                a, b = np.searchsorted(s.record_ns, [w0, w1])
+                msgs = []
+                frame = lidar_rig.MOUNTS[colors[i]].frame
+                for j in range(a, b):
+                    rev = s.sim.revolution(*s.bounds[j])
+                    stamps = rev.t_first_ns + host_offset_ns
+                    msgs.append(lidar_msgs.encode_scan(j, frame, stamps, rev.packets))
+                done += b - a
+                batches.append((n_fixed + i, s.record_ns[a:b], msgs))
+            a, b = np.searchsorted(gt_rec, [w0, w1])
+            gt = [objects_message(scene, vehicle, j, int(gt_gps[j]), host_offset_ns) for j in range(a, b)]
+            batches.append((gt_conn, gt_rec[a:b], gt))
+            writer.write(batches)
+            if progress is not None:
+                progress(done, total)
+    return {lidar_rig.MOUNTS[c].topic: len(s.bounds) for c, s in zip(colors, scheds, strict=True)}
+
+
+def lidar_file_paths(out_dir: str | Path, colors: Sequence[str]) -> list[Path]:
+    """Where the calibration YAML and the sensors' extrinsics YAML files go: beside the bags."""
+    out = Path(out_dir)
+    return [out / lidar_rig.CALIBRATION_FILE, *(out / lidar_rig.MOUNTS[c].extrinsics_file for c in colors)]
+
+
+def write_lidar_files(out_dir: str | Path, colors: Sequence[str]) -> list[Path]:
+    """The calibration YAML and one extrinsics YAML per sensor (atomic each)."""
+    paths = lidar_file_paths(out_dir, colors)
+    hdl32e.write_calibration(paths[0])
+    for c, path in zip(colors, paths[1:], strict=True):
+        write_extrinsics(path, lidar_rig.MOUNTS[c].extrinsics())
+    return paths
