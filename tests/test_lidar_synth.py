@@ -132,3 +132,193 @@ def test_extrinsics_yaml_round_trip_and_errors(tmp_path):
         read_extrinsics(path, "red")
     with pytest.raises(InputError, match="not found"):
         read_extrinsics(tmp_path / "nope.yaml", "blue")
+
+
+# --------------------------------------------------------------------------- ray-cast scene
+
+
+@pytest.fixture(scope="module")
+def short_scene():
+    from toolkit.ford.scenario import generate_scenario
+    from toolkit.ford.scene import Scene
+
+    scenario = generate_scenario(4.0, seed=5)
+    return Scene(scenario)
+
+
+def _revolutions(scene, vehicle, color, sigma_m, n=3, seed=0):
+    from toolkit.ford.lidar_synth import LidarSimulator
+
+    sim = LidarSimulator(scene, vehicle, color, np.random.default_rng(seed), sigma_m=sigma_m)
+    t = scene.scenario.truth(vehicle).t_ns
+    return sim, list(sim.revolutions(int(t[0]) + 500_000_000, int(t[0]) + 500_000_000 + n * 100_000_000))
+
+
+def _world_points(rev):
+    """Decoded returns (reference decode, no range limits) in the world frame at their firing, with hit ids."""
+    f = hdl32e.decode_packets(rev.packets)
+    pts = hdl32e.packet_points(f, min_range_m=0.0, max_range_m=1e9)
+    # block index of each point: packet * 12 + its block (points are in packet, block, laser order)
+    keep = (f.distance_m > 0).reshape(-1)
+    block = np.repeat(np.arange(f.distance_m.shape[0] * 12), 32)[keep]
+    dt = hdl32e.firing_offsets_us()[0][pts.laser] * 1e-6
+    origin = rev.block_origin[block] + rev.block_vel[block] * dt[:, None]
+    world = origin + np.einsum("nij,nj->ni", rev.block_rot[block], pts.xyz_m)
+    t_block_s = (rev.t_first_ns[block // 12] + np.rint((block % 12) * 46080) - rev.t_ref_ns) * 1e-9
+    return world, rev.hit.reshape(-1)[keep], t_block_s, np.linalg.norm(pts.xyz_m, axis=1)
+
+
+def _surface_distance(prims, k, p, t_s):
+    """Unsigned distance of world points p to primitive k's surface (centres moved to time t_s)."""
+    from toolkit.ford.raycast import KIND_BOX, KIND_CYLINDER
+
+    c = prims.center[k] + prims.vel[k] * t_s[:, None]
+    d = p - c
+    if prims.kind[k] == KIND_BOX:
+        local = np.abs(np.einsum("ji,nj->ni", prims.axes[k], d)) - prims.half[k]
+        outside = np.linalg.norm(np.maximum(local, 0.0), axis=1)
+        inside = np.minimum(local.max(axis=1), 0.0)
+        return np.abs(outside + inside)
+    if prims.kind[k] == KIND_CYLINDER:
+        radial = np.hypot(d[:, 0], d[:, 1]) - prims.half[k, 0]
+        return np.maximum(np.abs(radial), np.abs(d[:, 2]) - prims.half[k, 2])
+    return np.abs(np.linalg.norm(d, axis=1) - prims.half[k, 0])
+
+
+def test_returns_lie_on_the_scene_surfaces(short_scene):
+    for sigma, tol in ((0.0, 2.5e-3), (hdl32e.RANGE_NOISE_SIGMA_M, None)):
+        _, revs = _revolutions(short_scene, 2, "red", sigma, n=2)
+        residuals = []
+        for rev in revs:
+            world, hit, t_s, _ = _world_points(rev)
+            ground = hit == -1
+            assert ground.sum() > 5000
+            g = short_scene.ground
+            dz = world[ground, 2] - g.height(world[ground, 0], world[ground, 1])
+            residuals.append(dz)
+            objs = np.flatnonzero(hit >= 0)
+            assert len(objs) > 2000
+            solid = objs[rev.primitives.extra_sigma[hit[objs]] == 0.0]
+            ws, hs, ts = world[solid], hit[solid], t_s[solid]
+            dist = np.concatenate(
+                [_surface_distance(rev.primitives, k, ws[hs == k], ts[hs == k]) for k in np.unique(hs)]
+            )
+            if tol is not None:
+                assert np.abs(dz).max() < tol  # 2 mm range units + the 2 mm Newton tolerance (vertical)
+                assert dist.max() < tol
+            else:
+                assert 0.012 < np.sqrt(np.mean(dist**2)) < 0.03  # noise of ~2 cm, seen along the ray
+        if tol is None:
+            r = np.concatenate(residuals)
+            assert np.abs(r).max() < 1.0 and np.std(r) < 0.05
+
+
+def test_the_lead_vehicle_is_seen_and_the_own_roof_is_masked(short_scene):
+    _, revs = _revolutions(short_scene, 2, "red", hdl32e.RANGE_NOISE_SIGMA_M, n=3)
+    for rev in revs:
+        hit = rev.hit.reshape(-1)
+        moving = hit >= rev.n_static
+        owner = rev.primitives.owner[hit[moving]]
+        lead = np.asarray(rev.cars.ids)[owner] == "V1"
+        assert lead.sum() > 150  # the lead, 10-20 m ahead, gets hundreds of returns per revolution
+        rng_m = rev.range_m.reshape(-1)
+        ego = hit == -2
+        assert ego.sum() > 1000  # the own vehicle's body is in view of the low lasers...
+        assert rng_m[ego].max() < hdl32e.MIN_RANGE_M  # ...and closer than the 3 m minimum range: masked
+        pts = hdl32e.packet_points(hdl32e.decode_packets(rev.packets))
+        assert len(pts.xyz_m) == int(((rng_m >= hdl32e.MIN_RANGE_M) & (rng_m > 0)).sum())
+        assert (rng_m[hit == -3] == 0).all()
+
+
+# --------------------------------------------------------------------------- synth --lidar bags
+
+PUBLISHED_MD5 = {
+    "velodyne_msgs/msg/VelodyneScan": "50804fc9533a0e579e6322c04ae70566",
+    "visualization_msgs/msg/MarkerArray": "d155b9ce5188fbaf89745847fd5882d7",
+}
+
+
+@pytest.fixture(scope="module")
+def lidar_bags(tmp_path_factory):
+    from toolkit.ford.synth import write_ford_bags
+
+    out = tmp_path_factory.mktemp("lidar")
+    plain = tmp_path_factory.mktemp("plain")
+    return write_ford_bags(out, duration_s=2.0, seed=3, lidar=("red",)), write_ford_bags(plain, duration_s=2.0, seed=3)
+
+
+def _read(path, topic):
+    from rosbags.highlevel import AnyReader
+
+    from toolkit.ford.lidar_msgs import lidar_typestore
+
+    with AnyReader([path], default_typestore=lidar_typestore()) as r:
+        conns = {c.topic: c for c in r.connections}
+        msgs = [(t, r.deserialize(raw, c.msgtype)) for c, t, raw in r.messages(connections=[conns[topic]])]
+        return conns, msgs, [raw for _, _, raw in r.messages(connections=[conns[topic]])]
+
+
+def test_synth_lidar_bag_types_md5s_and_scans(lidar_bags):
+    res, plain = lidar_bags
+    for v in (1, 2):
+        conns, scans, _ = _read(res.bags[v], "/lidar_red_scan")
+        c = conns["/lidar_red_scan"]
+        assert (c.msgtype, c.digest) == ("velodyne_msgs/msg/VelodyneScan", PUBLISHED_MD5[c.msgtype])
+        o = conns["/ground_truth/objects"]
+        assert o.digest == PUBLISHED_MD5[o.msgtype] and o.msgcount >= 19
+        assert 17 <= len(scans) <= 20 and res.lidar_scans[v]["/lidar_red_scan"] == len(scans)  # ~10 Hz
+        for k, (t_rec, m) in enumerate(scans):
+            assert m.header.seq == k and m.header.frame_id == "lidar_red"
+            assert len(m.packets) in (180, 181)
+            stamps = np.array([p.stamp.sec * 10**9 + p.stamp.nanosec for p in m.packets])
+            assert np.all(np.diff(stamps) == 552_960)
+            assert m.header.stamp.sec * 10**9 + m.header.stamp.nanosec == stamps[-1] < t_rec
+            f = hdl32e.decode_packets(np.stack([p.data for p in m.packets]))
+            az = f.azimuth_cdeg[:, 0].astype(int)
+            assert np.count_nonzero(np.diff(az) < 0) == 0  # one revolution: no wrap inside a scan
+            # the packet timestamp is the GPS time of the first firing: host stamp - the host clock offset
+            gps_us = (stamps - res.host_minus_gps_ns[v]) // 1000 % 3_600_000_000
+            np.testing.assert_array_equal(f.timestamp_us, gps_us)
+        # the Ford topics are exactly those of the same scenario without LiDAR
+        _, _, raw_l = _read(res.bags[v], "/pose_ground_truth")
+        _, _, raw_p = _read(plain.bags[v], "/pose_ground_truth")
+        assert raw_l == raw_p
+
+
+def test_ground_truth_objects_name_the_lead_with_its_box(lidar_bags):
+    res, _ = lidar_bags
+    _, msgs, _ = _read(res.bags[2], "/ground_truth/objects")
+    truth = res.scenario.truth(1)
+    for _, m in msgs[::5]:
+        lead = [k for k in m.markers if k.text == "V1"]
+        assert len(lead) == 1 and lead[0].ns == "lead" and lead[0].id == 1 and lead[0].header.frame_id == "map"
+        assert (lead[0].scale.x, lead[0].scale.y, lead[0].scale.z) == (4.87, 1.85, 1.48)
+        t_gps = m.markers[0].header.stamp.sec * 10**9 + m.markers[0].header.stamp.nanosec - res.host_minus_gps_ns[2]
+        i = np.searchsorted(truth.t_ns, t_gps)
+        # the box centre is 1.435 m ahead of the rear axle and 0.44 m above the body origin
+        from toolkit.geometry import quat_rotate
+
+        expect = truth.p_ned[i] + quat_rotate(truth.q_ned[i], np.array([1.435, 0.0, 0.30 - 0.74]))
+        got = np.array([lead[0].pose.position.x, lead[0].pose.position.y, lead[0].pose.position.z])
+        np.testing.assert_allclose(got, expect, atol=1e-6)
+        assert all(k.ns in ("lead", "oncoming", "parked") for k in m.markers)
+
+
+def test_synth_writes_calibration_and_extrinsics_files(lidar_bags):
+    res, _ = lidar_bags
+    names = sorted(p.name for p in res.lidar_files)
+    assert names == ["calibration_hdl32e.yaml", "extrinsics_lidar_red.yaml"]
+    ext = yaml.safe_load((res.bags[1].parent / "extrinsics_lidar_red.yaml").read_text())
+    assert ext["header"]["frame_id"] == "body" and ext["child_frame_id"] == "lidar_red"
+    q = ext["transform"]["rotation"]
+    assert abs(math.sqrt(sum(q[k] ** 2 for k in "xyzw")) - 1.0) < 1e-12
+
+
+def test_cli_lidar_option_errors(tmp_path):
+    from typer.testing import CliRunner
+
+    from toolkit.cli import app
+
+    r = CliRunner().invoke(app, ["synth", str(tmp_path / "o"), "--duration", "1", "--lidar", "red,purple"])
+    assert r.exit_code == 2 and "unknown sensor 'purple'" in r.output
+    assert not (tmp_path / "o").exists() or not list((tmp_path / "o").iterdir())

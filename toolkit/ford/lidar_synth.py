@@ -48,8 +48,10 @@ class Revolution:
     block_origin: np.ndarray  # (n*12, 3) sensor origin (NED) at each block's first firing
     block_rot: np.ndarray  # (n*12, 3, 3) world <- sensor at each block
     block_vel: np.ndarray  # (n*12, 3) sensor velocity (NED)
-    primitives: object  # the Primitives table `hit` indexes (static + this revolution's moving cars)
-    t_ref_ns: int  # time at which the moving primitives' centres hold
+    primitives: object  # the Primitives table `hit` indexes: the scene's static ones, then the moving cars'
+    n_static: int  # hits >= n_static are on `cars[primitives.owner[hit]]`
+    cars: object  # the moving cars of this revolution (toolkit.ford.scene.Cars)
+    t_ref_ns: int  # time at which the moving primitives' centres hold (they move on at their vel)
 
 
 def _interp_truth(truth, t_ns: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -150,7 +152,7 @@ class LidarSimulator:
         r_ws = r_wb @ self.r_bs
         t_ref = int(t_block[0])
         mid = len(t_block) // 2
-        cars = self.scene.cars_near(self.vehicle, t_ref, origin[mid, :2], CULL_RANGE_M)
+        cars = self.scene.moving_cars(self.vehicle, t_ref, origin[mid, :2], CULL_RANGE_M)
         moving = car_primitives(cars, np.arange(len(cars)))
         prims = concat_primitives([self.scene.static, moving])
         block_t = (t_block - t_ref) * 1e-9
@@ -202,5 +204,7 @@ class LidarSimulator:
             block_rot=r_ws,
             block_vel=vel,
             primitives=prims,
+            n_static=len(self.scene.static),
+            cars=cars,
             t_ref_ns=t_ref,
         )

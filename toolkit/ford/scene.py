@@ -489,13 +489,19 @@ class Scene:
         name = {1: "lead", 2: "follower"}[vehicle]
         return body_cars(tr.p_ned, tr.q_ned, v_ned, [f"V{vehicle}"], [name], {1: 62.0, 2: 48.0}[vehicle])
 
+    def moving_cars(self, ego: int, t_ns: int, xy: np.ndarray, range_m: float) -> Cars:
+        """The cars that move, as seen from `ego`: the other scenario vehicle and the oncoming traffic near xy."""
+        return _cat_cars([self.vehicle_car(3 - ego, t_ns), self.oncoming_cars(t_ns, xy, range_m)])
+
     def cars_near(self, ego: int, t_ns: int, xy: np.ndarray, range_m: float) -> Cars:
         """Every car but the ego within range_m of xy at t_ns: the other vehicle, oncoming traffic, parked cars."""
-        other = self.vehicle_car(3 - ego, t_ns)
-        onc = self.oncoming_cars(t_ns, xy, range_m)
-        pk = self.parked
-        near = np.hypot(*(pk.bottom[:, :2] - xy).T) <= range_m if len(pk) else np.zeros(0, bool)
-        parts = [other, onc, Cars(*(getattr(pk, f)[near] for f in Cars.__dataclass_fields__))]
-        out = Cars(*(np.concatenate([getattr(c, f) for c in parts]) for f in Cars.__dataclass_fields__))
-        keep = np.hypot(*(out.bottom[:, :2] - xy).T) <= range_m
-        return Cars(*(getattr(out, f)[keep] for f in Cars.__dataclass_fields__))
+        out = _cat_cars([self.moving_cars(ego, t_ns, xy, range_m), self.parked])
+        return _select_cars(out, np.hypot(*(out.bottom[:, :2] - xy).T) <= range_m)
+
+
+def _cat_cars(parts: list[Cars]) -> Cars:
+    return Cars(*(np.concatenate([getattr(c, f) for c in parts]) for f in Cars.__dataclass_fields__))
+
+
+def _select_cars(cars: Cars, keep: np.ndarray) -> Cars:
+    return Cars(*(getattr(cars, f)[keep] for f in Cars.__dataclass_fields__))
