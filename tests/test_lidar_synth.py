@@ -322,3 +322,33 @@ def test_cli_lidar_option_errors(tmp_path):
     r = CliRunner().invoke(app, ["synth", str(tmp_path / "o"), "--duration", "1", "--lidar", "red,purple"])
     assert r.exit_code == 2 and "unknown sensor 'purple'" in r.output
     assert not (tmp_path / "o").exists() or not list((tmp_path / "o").iterdir())
+
+
+def test_ranges_agree_with_open3d_embree_on_the_same_rays(short_scene):
+    """An independent ray caster (Open3D's RaycastingScene, Embree) on the same rays and the scene as triangles."""
+    o3d = pytest.importorskip("open3d")
+    from toolkit.ford.lidar_synth import LidarSimulator
+    from toolkit.ford.raycast import KIND_BOX
+    from toolkit.ford.scene_mesh import ground_triangles, primitive_triangles
+
+    sim = LidarSimulator(short_scene, 2, "red", np.random.default_rng(0))
+    t0 = int(short_scene.scenario.t0_gps_ns)
+    rev = sim.revolution(*sim.revolution_bounds(t0 + 500_000_000, t0 + 800_000_000)[0], ideal=True)
+    v, f, _ = primitive_triangles(rev.primitives)
+    gv, gf = ground_triangles(short_scene.ground, rev.block_origin[0, :2], 150.0)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(
+        o3d.core.Tensor(np.concatenate([v, gv]).astype(np.float32)),
+        o3d.core.Tensor(np.concatenate([f, gf + len(v)]).astype(np.uint32)),
+    )
+    az = rev.packets.reshape(-1).view(hdl32e.PACKET_DTYPE)["blocks"]["azimuth"].reshape(-1)
+    d = np.einsum("bij,bkj->bki", rev.block_rot, hdl32e.laser_directions(az))
+    rays = np.concatenate([np.broadcast_to(rev.block_origin[:, None], d.shape), d], axis=-1).reshape(-1, 6)
+    t_peer = scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)), nthreads=1)["t_hit"].numpy()
+    hit, r = rev.hit.reshape(-1), rev.range_m.reshape(-1)
+    exact = (hit == -1) | ((hit >= 0) & (rev.primitives.kind[np.maximum(hit, 0)] == KIND_BOX))
+    diff = np.abs(t_peer[exact] - r[exact])
+    assert exact.sum() > 30000
+    assert np.median(diff) < 1e-4 and np.quantile(diff, 0.99) < 0.02 and (diff > 0.05).mean() < 0.002
+    # where we see nothing, Embree sees nothing within range either, but for a few far grazing ground rays
+    assert ((hit == -3) & (t_peer < hdl32e.MAX_RANGE_M)).sum() < 0.002 * len(hit)

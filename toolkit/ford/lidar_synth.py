@@ -15,25 +15,35 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from toolkit.ford import lidar_rig
-from toolkit.ford.raycast import N_AZIMUTH_BINS, N_ELEVATION_BANDS, bin_primitives, cast_blocks, ego_table
+from toolkit.ford.raycast import (
+    GRAZING_COS,
+    N_AZIMUTH_BINS,
+    N_ELEVATION_BANDS,
+    bin_primitives,
+    block_poses,
+    cast_blocks,
+    ego_table,
+)
 from toolkit.ford.scenario import PERIOD_NS
 from toolkit.ford.scene import (
     EGO_REFLECTIVITY,
     GROUND_REFLECTIVITY,
+    Primitives,
     Scene,
     car_primitives,
     concat_primitives,
     ego_primitives,
 )
-from toolkit.geometry import quat_to_matrix, slerp
+from toolkit.geometry import quat_to_matrix
 from toolkit.lidar import hdl32e
 
 CULL_RANGE_M = hdl32e.MAX_RANGE_M + 10.0
+STATIC_REUSE_M = 25.0  # the static primitives in reach are re-selected when the sensor has moved this far
 
 
 @dataclass(frozen=True)
@@ -52,21 +62,6 @@ class Revolution:
     n_static: int  # hits >= n_static are on `cars[primitives.owner[hit]]`
     cars: object  # the moving cars of this revolution (toolkit.ford.scene.Cars)
     t_ref_ns: int  # time at which the moving primitives' centres hold (they move on at their vel)
-
-
-def _interp_truth(truth, t_ns: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Ground truth (p, q, v_body, w_body) at arbitrary times inside the 200 Hz grid."""
-    t0 = int(truth.t_ns[0])
-    f = (t_ns - t0) / PERIOD_NS
-    i0 = np.clip(np.floor(f).astype(np.int64), 0, len(truth.t_ns) - 2)
-    a = np.clip(f - i0, 0.0, 1.0)
-    i1 = i0 + 1
-    lin = a[:, None]
-    p = truth.p_ned[i0] + lin * (truth.p_ned[i1] - truth.p_ned[i0])
-    q = slerp(truth.q_ned[i0], truth.q_ned[i1], a)
-    v = truth.v_body[i0] + lin * (truth.v_body[i1] - truth.v_body[i0])
-    w = truth.w_body[i0] + lin * (truth.w_body[i1] - truth.w_body[i0])
-    return p, q, v, w
 
 
 class LidarSimulator:
@@ -90,6 +85,9 @@ class LidarSimulator:
         self.sigma_m = sigma_m
         self.max_range_m = max_range_m
         self.truth = scene.scenario.truth(vehicle)
+        self._static_xy: np.ndarray | None = None
+        self._static: Primitives | None = None
+        self._max_rate = float(np.abs(self.truth.w_body).max())
         ext = self.mount.extrinsics()
         self.r_bs = quat_to_matrix(ext.rotation_xyzw)
         self.t_bs = ext.translation_m
@@ -112,6 +110,16 @@ class LidarSimulator:
         self._bin_items = np.zeros(1 << 15, np.int64)
         self._counts = np.zeros(n_cells, np.int64)
         self._units_per_packet = hdl32e.PACKET_DURATION_US * 1e-6 * rpm / 60.0 * hdl32e.AZIMUTH_UNITS_PER_REV
+
+    def _static_near(self, xy: np.ndarray) -> Primitives:
+        """The scene's static primitives that can be in range of a sensor within STATIC_REUSE_M of xy (cached)."""
+        if self._static_xy is None or np.hypot(*(xy - self._static_xy)) > STATIC_REUSE_M:
+            st = self.scene.static
+            reach = np.hypot(*(st.center[:, :2] - xy).T) - st.bound
+            keep = np.flatnonzero(reach <= CULL_RANGE_M + STATIC_REUSE_M)
+            self._static = Primitives(*(getattr(st, f)[keep] for f in Primitives.__dataclass_fields__))
+            self._static_xy = np.array(xy, dtype=np.float64)
+        return self._static
 
     def packet_range(self, t_start_ns: int, t_end_ns: int) -> range:
         """Packet indices whose firings all lie in [t_start, t_end] (and in the truth's span)."""
@@ -139,29 +147,38 @@ class LidarSimulator:
         for number, k0, k1 in self.revolution_bounds(t_start_ns, t_end_ns):
             yield self.revolution(number, k0, k1)
 
-    def revolution(self, number: int, k0: int, k1: int) -> Revolution:
-        """Packets k0..k1-1 cast and encoded."""
+    def revolution(self, number: int, k0: int, k1: int, ideal: bool = False) -> Revolution:
+        """Packets k0..k1-1 cast and encoded. `ideal`: a frozen, noise-free snapshot (no sensor or car motion
+        during the revolution, no range noise, no dropouts, solid foliage and glass), for independent checks."""
         n = k1 - k0
         sched = hdl32e.firing_schedule(self.t0_ns, self.azimuth0_deg, k0, n, self.rpm)
         t_block = (sched.t_first_ns[:, None] + np.rint(np.arange(12) * hdl32e.FIRING_CYCLE_US * 1e3)).reshape(-1)
         t_block = t_block.astype(np.int64)
-        p, q, v_body, w_body = _interp_truth(self.truth, t_block)
-        r_wb = quat_to_matrix(q)
-        origin = p + r_wb @ self.t_bs
-        vel = np.einsum("nij,nj->ni", r_wb, v_body + np.cross(w_body, self.t_bs))
-        r_ws = r_wb @ self.r_bs
+        nb = len(t_block)
+        origin = np.empty((nb, 3))
+        r_ws = np.empty((nb, 3, 3))
+        vel = np.empty((nb, 3))
+        tr = self.truth
+        block_poses(int(tr.t_ns[0]), float(PERIOD_NS), tr.p_ned, tr.q_ned, tr.v_body, tr.w_body, t_block, self.r_bs,
+                    self.t_bs, origin, r_ws, vel)  # fmt: skip
+        if ideal:
+            vel[:] = 0.0
         t_ref = int(t_block[0])
         mid = len(t_block) // 2
         cars = self.scene.moving_cars(self.vehicle, t_ref, origin[mid, :2], CULL_RANGE_M)
         moving = car_primitives(cars, np.arange(len(cars)))
-        prims = concat_primitives([self.scene.static, moving])
+        static = self._static_near(origin[mid, :2])
+        prims = concat_primitives([static, moving])
+        if ideal:
+            prims = replace(prims, vel=np.zeros_like(prims.vel), hit_prob=np.ones(len(prims)),
+                            extra_sigma=np.zeros(len(prims)))  # fmt: skip
         block_t = (t_block - t_ref) * 1e-9
         # cull from the mid-revolution pose, with margins for the sensor's and the cars' motion in a revolution
         span_s = float(block_t[-1])
         centre_mid = prims.center + prims.vel * block_t[mid]
         rel_speed = np.linalg.norm(prims.vel - vel[mid], axis=1)
         bound = prims.bound + rel_speed * span_s + 0.2
-        yaw_margin = float(np.abs(w_body).max()) * span_s + 0.01
+        yaw_margin = self._max_rate * span_s + 0.01
         # a lower bound of the distance of any hit on each primitive: from the mid pose, less the sensor's travel
         travel = float(np.linalg.norm(origin[-1] - origin[0])) + 0.05
         near_key = np.linalg.norm(centre_mid - origin[mid], axis=1) - bound - travel
@@ -173,10 +190,10 @@ class LidarSimulator:
             if need <= len(self._bin_items):
                 break
             self._bin_items = np.zeros(2 * need, np.int64)
-        nb = n * hdl32e.BLOCKS_PER_PACKET
         gauss = self.rng.standard_normal((nb, hdl32e.N_LASERS), dtype=np.float32)
         bits = self.rng.integers(0, 1 << 32, size=(nb, hdl32e.N_LASERS), dtype=np.uint32)
         out_range = np.empty((nb, hdl32e.N_LASERS), np.float32)
+        out_units = np.empty((nb, hdl32e.N_LASERS), np.uint16)
         out_int = np.empty((nb, hdl32e.N_LASERS), np.uint8)
         out_hit = np.empty((nb, hdl32e.N_LASERS), np.int32)
         g = self.scene.ground
@@ -187,13 +204,13 @@ class LidarSimulator:
             g.down_m, g.cls, g.x0_m, g.y0_m, 1.0 / g.cell_m, GROUND_REFLECTIVITY,
             prims.kind, prims.center, prims.vel, prims.axes, prims.half, prims.bound, near_key, prims.refl,
             prims.hit_prob, prims.extra_sigma, self._bin_start, self._bin_items, gauss, bits,
-            self.max_range_m, self.sigma_m, out_range, out_int, out_hit,
+            self.max_range_m, 0.0 if ideal else self.sigma_m, 0.0 if ideal else GRAZING_COS, out_range, out_units,
+            out_int, out_hit,
         )  # fmt: skip
         shape = (n, hdl32e.BLOCKS_PER_PACKET, hdl32e.N_LASERS)
-        packets = hdl32e.encode_packets(
-            sched.azimuth_cdeg, out_range.reshape(shape), out_int.reshape(shape),
-            hdl32e.timestamp_us_past_hour(sched.t_first_ns),
-        )  # fmt: skip
+        packets = hdl32e.encode_packets(sched.azimuth_cdeg, None, out_int.reshape(shape),
+                                        hdl32e.timestamp_us_past_hour(sched.t_first_ns),
+                                        units=out_units.reshape(shape))  # fmt: skip
         return Revolution(
             index=number,
             packets=packets,
@@ -204,7 +221,7 @@ class LidarSimulator:
             block_rot=r_ws,
             block_vel=vel,
             primitives=prims,
-            n_static=len(self.scene.static),
+            n_static=len(static),
             cars=cars,
             t_ref_ns=t_ref,
         )

@@ -9,7 +9,7 @@ boxes, vertical cylinders, spheres; moving ones translate with their velocity du
 ground (a bilinear height grid, hit by Newton steps from the local tangent plane). Primitives are culled
 per block by azimuth bins (built per run by `bin_primitives`) and per ray by their bounding sphere.
 
-A hit becomes a return with probability min(1, cos(incidence) / GRAZING_COS) (dropouts at grazing angles)
+A hit becomes a return with probability min(1, cos(incidence) / grazing_cos) (GRAZING_COS) (dropouts at grazing angles)
 times the primitive's hit probability (foliage, glass), and only within the maximum range; its range gets
 Gaussian noise (sigma plus the primitive's extra sigma) and its intensity is the surface's reflectivity
 scaled by (0.35 + 0.65 cos(incidence)) with a little jitter. Everything is compiled with numba (cache=True)
@@ -22,6 +22,8 @@ import math
 
 import numpy as np
 from numba import njit
+
+from toolkit.lidar.hdl32e import DISTANCE_RESOLUTION_M
 
 KIND_BOX = 0
 KIND_CYLINDER = 1
@@ -178,8 +180,15 @@ def _ground_hit(ox, oy, oz, dx, dy, dz, t_limit, t_start, h0, gx0, gy0, down, x0
         if fp <= 1e-6:
             return _INF, 0.0
         t -= f / fp
-        if t > t_limit or t <= 0.0:
+        if t <= 0.0:
             return _INF, 0.0
+        if t > t_limit:  # past the limit: a hit within it only if the ray is below the ground there
+            t = t_limit
+            h, gx, gy = _ground_at(ox + t * dx, oy + t * dy, down, x0, y0, inv_cell)
+            f = oz + t * dz - h
+            if f < 0.0:
+                return _INF, 0.0
+            continue
         h, gx, gy = _ground_at(ox + t * dx, oy + t * dy, down, x0, y0, inv_cell)
         f = oz + t * dz - h
         if abs(f) < GROUND_TOLERANCE_M:
@@ -292,6 +301,65 @@ def ego_table(r_bs, t_bs, box_center, box_axes, box_half, cos_w, sin_w, cos_az, 
 
 
 @njit(cache=True, nogil=True)
+def block_poses(t0_ns, period_ns, p, q, v_body, w_body, t_ns, r_bs, t_bs, out_origin, out_rot, out_vel):
+    """Sensor origin, world <- sensor rotation and velocity at times t_ns from a regularly sampled body truth
+    (positions p, quaternions q (x, y, z, w), FRD body velocity and rate): linear in position, velocity and
+    rate, normalized linear in the quaternion (over 5 ms the difference to slerp is below 1e-9 rad)."""
+    n_truth = p.shape[0]
+    for b in range(t_ns.shape[0]):
+        f = (t_ns[b] - t0_ns) / period_ns
+        i = math.floor(f)
+        if i < 0:
+            i = 0
+        if i > n_truth - 2:
+            i = n_truth - 2
+        a = f - i
+        if a < 0.0:
+            a = 0.0
+        if a > 1.0:
+            a = 1.0
+        s = (
+            1.0
+            if q[i, 0] * q[i + 1, 0] + q[i, 1] * q[i + 1, 1] + q[i, 2] * q[i + 1, 2] + q[i, 3] * q[i + 1, 3] >= 0
+            else -1.0
+        )
+        x = q[i, 0] + a * (s * q[i + 1, 0] - q[i, 0])
+        y = q[i, 1] + a * (s * q[i + 1, 1] - q[i, 1])
+        z = q[i, 2] + a * (s * q[i + 1, 2] - q[i, 2])
+        w = q[i, 3] + a * (s * q[i + 1, 3] - q[i, 3])
+        nrm = 1.0 / math.sqrt(x * x + y * y + z * z + w * w)
+        x, y, z, w = x * nrm, y * nrm, z * nrm, w * nrm
+        r00 = 1 - 2 * (y * y + z * z)
+        r01 = 2 * (x * y - z * w)
+        r02 = 2 * (x * z + y * w)
+        r10 = 2 * (x * y + z * w)
+        r11 = 1 - 2 * (x * x + z * z)
+        r12 = 2 * (y * z - x * w)
+        r20 = 2 * (x * z - y * w)
+        r21 = 2 * (y * z + x * w)
+        r22 = 1 - 2 * (x * x + y * y)
+        # velocity of the sensor point in the body: v + w x t_bs
+        wx = w_body[i, 0] + a * (w_body[i + 1, 0] - w_body[i, 0])
+        wy = w_body[i, 1] + a * (w_body[i + 1, 1] - w_body[i, 1])
+        wz = w_body[i, 2] + a * (w_body[i + 1, 2] - w_body[i, 2])
+        vx = v_body[i, 0] + a * (v_body[i + 1, 0] - v_body[i, 0]) + wy * t_bs[2] - wz * t_bs[1]
+        vy = v_body[i, 1] + a * (v_body[i + 1, 1] - v_body[i, 1]) + wz * t_bs[0] - wx * t_bs[2]
+        vz = v_body[i, 2] + a * (v_body[i + 1, 2] - v_body[i, 2]) + wx * t_bs[1] - wy * t_bs[0]
+        for k in range(3):
+            out_origin[b, k] = p[i, k] + a * (p[i + 1, k] - p[i, k])
+        out_origin[b, 0] += r00 * t_bs[0] + r01 * t_bs[1] + r02 * t_bs[2]
+        out_origin[b, 1] += r10 * t_bs[0] + r11 * t_bs[1] + r12 * t_bs[2]
+        out_origin[b, 2] += r20 * t_bs[0] + r21 * t_bs[1] + r22 * t_bs[2]
+        out_vel[b, 0] = r00 * vx + r01 * vy + r02 * vz
+        out_vel[b, 1] = r10 * vx + r11 * vy + r12 * vz
+        out_vel[b, 2] = r20 * vx + r21 * vy + r22 * vz
+        for c in range(3):
+            out_rot[b, 0, c] = r00 * r_bs[0, c] + r01 * r_bs[1, c] + r02 * r_bs[2, c]
+            out_rot[b, 1, c] = r10 * r_bs[0, c] + r11 * r_bs[1, c] + r12 * r_bs[2, c]
+            out_rot[b, 2, c] = r20 * r_bs[0, c] + r21 * r_bs[1, c] + r22 * r_bs[2, c]
+
+
+@njit(cache=True, nogil=True)
 def cast_blocks(
     block_origin,
     block_vel,
@@ -329,11 +397,14 @@ def cast_blocks(
     bits,
     max_range_m,
     sigma_m,
+    grazing_cos,
     out_range,
+    out_units,
     out_intensity,
     out_hit,
 ):
-    """Cast the 32 rays of each block; write range (m, 0 = no return), intensity and what was hit.
+    """Cast the 32 rays of each block; write range (m, 0 = no return), its packet units (2 mm, rounded to the
+    nearest; 0 = no return), intensity and what was hit.
 
     near_key[k]: a lower bound of any hit distance on primitive k during the run (the cells are sorted by it).
     A primitive's centre during block b is center + vel * block_t[b] (block_t: s after the run's reference time).
@@ -419,17 +490,23 @@ def cast_blocks(
             out_hit[b, j] = hit
             if hit == HIT_NONE or best > max_range_m:
                 out_range[b, j] = 0.0
+                out_units[b, j] = 0
                 out_intensity[b, j] = 0
                 if hit != HIT_NONE:
                     out_hit[b, j] = HIT_NONE
                 continue
-            p = cosi / GRAZING_COS
+            p = cosi / grazing_cos if grazing_cos > 0.0 else 1.0
             if hit != HIT_EGO and p < 1.0 and u_ret >= p:
                 out_range[b, j] = 0.0
+                out_units[b, j] = 0
                 out_intensity[b, j] = 0
                 out_hit[b, j] = HIT_NONE
                 continue
             rng_m = best + (sigma_m + extra) * gauss[b, j]
-            out_range[b, j] = rng_m if rng_m > 0.0 else 0.0
+            if rng_m < 0.0:
+                rng_m = 0.0
+            out_range[b, j] = rng_m
+            u = math.floor(rng_m * (1.0 / DISTANCE_RESOLUTION_M) + 0.5)
+            out_units[b, j] = np.uint16(u if u <= 65535.0 else 0.0)
             level = reflect * (0.35 + 0.65 * cosi) + (((word >> 8) & 0xFF) * (1.0 / 256.0) - 0.5) * 4.0
             out_intensity[b, j] = np.uint8(min(255.0, max(0.0, level)))

@@ -38,6 +38,7 @@ GRID_CELL_M = 2.0
 GRID_MARGIN_M = 170.0
 CAR_CLEARANCE_M = 0.15
 LOWER_BODY_FRACTION = 0.64  # top of the lower body / height
+PATH_TABLE_STEP_M = 0.25  # the lead's path tabulated for the traffic (chord error < 1 mm)
 BUILDING_PIECE_M = 10.0  # buildings are cut into boxes of at most this size (tight culling)
 
 # ground classes and their reflectivity (intensity byte at normal incidence)
@@ -255,6 +256,9 @@ class Scene:
         self._centre = pos[:, :2] + CENTRE_OFFSET_M * self._right
         self._road_down = pos[:, 2] + lidar_rig.BODY_ORIGIN_ABOVE_ROAD_M
         self._tree = cKDTree(self._centre)
+        self._tab_s = np.arange(0.0, self.s_max_m + PATH_TABLE_STEP_M, PATH_TABLE_STEP_M).clip(max=self.s_max_m)
+        self._tab_pos = self.path.pos(self._tab_s)
+        self._tab_d1 = self.path.pos(self._tab_s, 1)
         self.ground = self._ground()
         parked = self._parked_cars(rng)
         self.parked = parked
@@ -461,8 +465,14 @@ class Scene:
         live = (s >= 0.0) & (s <= self.s_max_m)
         idx = np.flatnonzero(live)
         s = s[idx]
-        pos = self.path.pos(s).reshape(-1, 3)
-        d1 = self.path.pos(s, 1).reshape(-1, 3)  # d(pos)/ds, unit horizontal part
+        tab = self._tab_s
+        if near_xy is not None:  # approximate (centre-line) positions first, to interpolate only the near ones
+            x = np.interp(s, tab, self._tab_pos[:, 0])
+            y = np.interp(s, tab, self._tab_pos[:, 1])
+            near = np.hypot(x - near_xy[0], y - near_xy[1]) <= near_m + 10.0
+            idx, s = idx[near], s[near]
+        pos = np.column_stack([np.interp(s, tab, self._tab_pos[:, k]) for k in range(3)])
+        d1 = np.column_stack([np.interp(s, tab, self._tab_d1[:, k]) for k in range(3)])  # d(pos)/ds
         h = np.arctan2(d1[:, 1], d1[:, 0])
         right = np.column_stack([-np.sin(h), np.cos(h), np.zeros(len(s))])
         bottom = pos + (CENTRE_OFFSET_M + ONCOMING_OFFSET_M) * right
@@ -483,11 +493,23 @@ class Scene:
         )
 
     def vehicle_car(self, vehicle: int, t_ns: int) -> Cars:
-        """Scenario vehicle 1 (lead) or 2 (follower) as a car at GPS time t_ns."""
-        tr = self.scenario.sample(vehicle, np.array([t_ns], dtype=np.int64))
-        v_ned = np.einsum("nij,nj->ni", quat_to_matrix(tr.q_ned), tr.v_body)
+        """Scenario vehicle 1 (lead) or 2 (follower) as a car at GPS time t_ns (its 200 Hz truth interpolated)."""
+        p, q, v_ned = self.truth_at(vehicle, t_ns)
         name = {1: "lead", 2: "follower"}[vehicle]
-        return body_cars(tr.p_ned, tr.q_ned, v_ned, [f"V{vehicle}"], [name], {1: 62.0, 2: 48.0}[vehicle])
+        return body_cars(p[None], q[None], v_ned[None], [f"V{vehicle}"], [name], {1: 62.0, 2: 48.0}[vehicle])
+
+    def truth_at(self, vehicle: int, t_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Position, orientation (normalized linear between the 5 ms samples) and NED velocity of a vehicle."""
+        tr = self.scenario.truth(vehicle)
+        f = (int(t_ns) - int(tr.t_ns[0])) / (int(tr.t_ns[1]) - int(tr.t_ns[0]))
+        i = min(max(int(np.floor(f)), 0), len(tr.t_ns) - 2)
+        a = min(max(f - i, 0.0), 1.0)
+        p = tr.p_ned[i] + a * (tr.p_ned[i + 1] - tr.p_ned[i])
+        q1 = tr.q_ned[i + 1] if np.dot(tr.q_ned[i], tr.q_ned[i + 1]) >= 0 else -tr.q_ned[i + 1]
+        q = tr.q_ned[i] + a * (q1 - tr.q_ned[i])
+        q = q / np.linalg.norm(q)
+        v_body = tr.v_body[i] + a * (tr.v_body[i + 1] - tr.v_body[i])
+        return p, q, quat_to_matrix(q) @ v_body
 
     def moving_cars(self, ego: int, t_ns: int, xy: np.ndarray, range_m: float) -> Cars:
         """The cars that move, as seen from `ego`: the other scenario vehicle and the oncoming traffic near xy."""

@@ -328,19 +328,42 @@ def write_ford_bags(
     )
 
 
-def _write_lidar_bags(tmp, scenario, sensors, offsets, colors, seed, compression, progress):
-    """Both vehicles' bags with LiDAR (toolkit.ford.lidar_write), progress over both."""
+_LIDAR_JOB: dict = {}  # what a forked worker writing the other vehicle's bag inherits
+
+
+def _lidar_job(v: int) -> dict[str, int]:
+    """Write vehicle v's bag with LiDAR from the state the parent left in _LIDAR_JOB (a forked worker)."""
     from toolkit.ford.lidar_write import write_lidar_bag
+
+    j = _LIDAR_JOB
+    return write_lidar_bag(j["tmp"][v], ford_topics(j["sensors"][v]), j["scene"], v, j["colors"], j["offsets"][v],
+                           j["seed"], compression=j["compression"], callerid=CALLER_ID,
+                           progress=j["progress"] if v == 1 else None)  # fmt: skip
+
+
+def _write_lidar_bags(tmp, scenario, sensors, offsets, colors, seed, compression, progress):
+    """Both vehicles' bags with LiDAR (toolkit.ford.lidar_write): vehicle 2 in a forked process when the machine
+    has a second core (the two bags are independent), vehicle 1 here; progress follows vehicle 1's revolutions."""
+    import multiprocessing
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+
     from toolkit.ford.scene import Scene
 
-    scene = Scene(scenario)
-    scans = {}
-    for v in (1, 2):
+    def report(done, total):
+        if progress is not None:
+            progress(done, total)
 
-        def part(done, total, v=v):
-            if progress is not None:
-                progress((v - 1) * total + done, 2 * total)
-
-        scans[v] = write_lidar_bag(tmp[v], ford_topics(sensors[v]), scene, v, colors, offsets[v], seed,
-                                   compression=compression, callerid=CALLER_ID, progress=part)  # fmt: skip
+    _LIDAR_JOB.update(tmp=tmp, sensors=sensors, scene=Scene(scenario), colors=colors, offsets=offsets, seed=seed,
+                      compression=compression, progress=report)  # fmt: skip
+    try:
+        if (os.cpu_count() or 1) >= 2 and "fork" in multiprocessing.get_all_start_methods():
+            with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("fork")) as pool:
+                other = pool.submit(_lidar_job, 2)
+                scans = {1: _lidar_job(1)}
+                scans[2] = other.result()
+        else:
+            scans = {v: _lidar_job(v) for v in (1, 2)}
+    finally:
+        _LIDAR_JOB.clear()
     return scans

@@ -106,17 +106,19 @@ def distance_units(distance_m: np.ndarray) -> np.ndarray:
 
 def encode_packets(
     azimuth_cdeg: np.ndarray,
-    distance_m: np.ndarray,
+    distance_m: np.ndarray | None,
     intensity: np.ndarray,
     timestamp_us: np.ndarray,
     return_mode: int = RETURN_MODE_STRONGEST,
     product_id: int = PRODUCT_ID_HDL32E,
     out: np.ndarray | None = None,
+    *,
+    units: np.ndarray | None = None,
 ) -> np.ndarray:
     """(n, 1206) uint8 packet bytes from (n, 12) azimuths, (n, 12, 32) ranges/intensities and (n,) timestamps.
 
-    `azimuth_cdeg` is taken modulo 36000; ranges go through `distance_units`. `out`: an (n, 1206) uint8
-    buffer to fill instead of allocating one.
+    `azimuth_cdeg` is taken modulo 36000; ranges go through `distance_units` (or give the uint16 2 mm
+    `units` directly, with distance_m None). `out`: an (n, 1206) uint8 buffer to fill instead of allocating one.
     """
     az = np.asarray(azimuth_cdeg)
     n = az.shape[0]
@@ -128,7 +130,7 @@ def encode_packets(
     blocks = rec["blocks"]
     blocks["flag"] = BLOCK_FLAG
     blocks["azimuth"] = np.mod(np.rint(az).astype(np.int64), AZIMUTH_UNITS_PER_REV)
-    blocks["returns"]["distance"] = distance_units(distance_m)
+    blocks["returns"]["distance"] = distance_units(distance_m) if units is None else units
     blocks["returns"]["intensity"] = intensity
     rec["timestamp"] = np.asarray(timestamp_us, dtype=np.int64) % US_PER_HOUR
     rec["return_mode"] = return_mode
