@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from toolkit.cli.common import fast_exit, user_errors
+from toolkit.cli.common import echo_err, fast_exit, user_errors
 from toolkit.cli.progress import Progress
 
 STAGE_LABELS = {
@@ -47,6 +47,7 @@ def command(
     t_start = time.perf_counter()
     from toolkit.config import load_config, set_dotted
     from toolkit.errors import ConfigError
+    from toolkit.filter.warmth import compile_notice
     from toolkit.fuse import config_path_for, prepare_input, run_fuse, write_outputs
     from toolkit.io.atomic import check_writable
 
@@ -76,6 +77,8 @@ def command(
 
     try:
         inp = prepare_input(list(inputs) if inputs else None, cfg, progress)
+        if notice := compile_notice():  # a first run compiles the EKF kernels (numba), then they are cached
+            echo_err(notice)
         result = run_fuse(inp, cfg, progress)
         written = write_outputs(result, cfg, rrd=record, mcap=mcap, force=force, progress=progress)
     finally:
