@@ -169,32 +169,32 @@ def _ground_at(x, y, down, x0, y0, inv_cell):
 
 
 @njit(cache=True, nogil=True)
-def _ground_hit(ox, oy, oz, dx, dy, dz, t_limit, t_start, h0, gx0, gy0, down, x0, y0, inv_cell):
-    """Distance along the ray to the height grid and cos(incidence): Newton steps from t_start, where the
-    ground is h0 with gradient (gx0, gy0) (the block origin's tangent plane for t_start = 0)."""
+def _ground_hit(ox, oy, oz, dx, dy, dz, t_limit, h0, gx0, gy0, down, x0, y0, inv_cell):
+    """Distance along the ray to the height grid, cos(incidence), and the ground and its gradient there:
+    Newton steps from the tangent plane that has height h0 at the origin (x, y) and gradient (gx0, gy0)."""
     h, gx, gy = h0, gx0, gy0
-    t = t_start
-    f = oz + t * dz - h  # < 0: above the ground (NED down)
+    t = 0.0
+    f = oz - h  # < 0: above the ground (NED down)
     for _ in range(8):
         fp = dz - gx * dx - gy * dy
         if fp <= 1e-6:
-            return _INF, 0.0
+            return _INF, 0.0, 0.0, 0.0, 0.0
         t -= f / fp
         if t <= 0.0:
-            return _INF, 0.0
+            return _INF, 0.0, 0.0, 0.0, 0.0
         if t > t_limit:  # past the limit: a hit within it only if the ray is below the ground there
             t = t_limit
             h, gx, gy = _ground_at(ox + t * dx, oy + t * dy, down, x0, y0, inv_cell)
             f = oz + t * dz - h
             if f < 0.0:
-                return _INF, 0.0
+                return _INF, 0.0, 0.0, 0.0, 0.0
             continue
         h, gx, gy = _ground_at(ox + t * dx, oy + t * dy, down, x0, y0, inv_cell)
         f = oz + t * dz - h
         if abs(f) < GROUND_TOLERANCE_M:
             n = math.sqrt(1.0 + gx * gx + gy * gy)
-            return t, abs(dz - gx * dx - gy * dy) / n
-    return _INF, 0.0
+            return t, abs(dz - gx * dx - gy * dy) / n, h, gx, gy
+    return _INF, 0.0, 0.0, 0.0, 0.0
 
 
 @njit(cache=True, nogil=True)
@@ -413,6 +413,10 @@ def cast_blocks(
     """
     nb = block_az.shape[0]
     n_lasers = cos_w.shape[0]
+    # each laser's last ground hit (x, y, height, gradient): the tangent plane there starts the next block's
+    # Newton steps for the same laser (a few centimetres away), one grid evaluation instead of two or three
+    prev = np.zeros((n_lasers, 5))
+    has_prev = np.zeros(n_lasers, np.bool_)
     n_bins = (bin_start.shape[0] - 1) // n_bands
     t_limit = max_range_m + 5.0
     ny, nx = ground_cls.shape
@@ -442,7 +446,22 @@ def cast_blocks(
             extra = 0.0
             if best == _INF:
                 hit = HIT_NONE
-                tg, cg = _ground_hit(ox, oy, oz, dx, dy, dz, t_limit, 0.0, h0, gx0, gy0, down, x0, y0, inv_cell)
+                if has_prev[j]:
+                    pgx, pgy = prev[j, 3], prev[j, 4]
+                    ph = prev[j, 2] + pgx * (ox - prev[j, 0]) + pgy * (oy - prev[j, 1])
+                else:
+                    ph, pgx, pgy = h0, gx0, gy0
+                tg, cg, gh, ggx, ggy = _ground_hit(ox, oy, oz, dx, dy, dz, t_limit, ph, pgx, pgy, down, x0, y0,
+                                                   inv_cell)  # fmt: skip
+                if tg < _INF:
+                    has_prev[j] = True
+                    prev[j, 0] = ox + tg * dx
+                    prev[j, 1] = oy + tg * dy
+                    prev[j, 2] = gh
+                    prev[j, 3] = ggx
+                    prev[j, 4] = ggy
+                else:
+                    has_prev[j] = False
                 if tg < best:
                     best = tg
                     cosi = cg
