@@ -21,7 +21,6 @@ from toolkit.geometry import quat_from_rpy, quat_multiply
 from toolkit.lidar.extrinsics import Extrinsics
 
 COLORS: tuple[str, ...] = ("red", "blue", "green", "yellow")
-SCAN_MSGTYPE = "velodyne_msgs/msg/VelodyneScan"
 CALIBRATION_FILE = "calibration_hdl32e.yaml"
 BODY_ORIGIN_ABOVE_ROAD_M = 0.30  # rear axle centre
 # the vehicle body (a Ford Fusion) in the FRD body frame: length x width x height, rear bumper x

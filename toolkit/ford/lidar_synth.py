@@ -33,6 +33,7 @@ from toolkit.ford.scenario import PERIOD_NS
 from toolkit.ford.scene import (
     EGO_REFLECTIVITY,
     GROUND_REFLECTIVITY,
+    Cars,
     Primitives,
     Scene,
     car_primitives,
@@ -58,9 +59,9 @@ class Revolution:
     block_origin: np.ndarray  # (n*12, 3) sensor origin (NED) at each block's first firing
     block_rot: np.ndarray  # (n*12, 3, 3) world <- sensor at each block
     block_vel: np.ndarray  # (n*12, 3) sensor velocity (NED)
-    primitives: object  # the Primitives table `hit` indexes: the scene's static ones, then the moving cars'
+    primitives: Primitives  # the Primitives table `hit` indexes: the scene's static ones, then the moving cars'
     n_static: int  # hits >= n_static are on `cars[primitives.owner[hit]]`
-    cars: object  # the moving cars of this revolution (toolkit.ford.scene.Cars)
+    cars: Cars  # the moving cars of this revolution
     t_ref_ns: int  # time at which the moving primitives' centres hold (they move on at their vel)
 
 

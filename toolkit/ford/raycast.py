@@ -198,17 +198,6 @@ def _ground_hit(ox, oy, oz, dx, dy, dz, t_limit, h0, gx0, gy0, down, x0, y0, inv
 
 
 @njit(cache=True, nogil=True)
-def primitive_hit(k, ox, oy, oz, dx, dy, dz, kind, center, axes, half):
-    """Distance and cos(incidence) of the ray to primitive k at its given center."""
-    cx, cy, cz = center[k, 0], center[k, 1], center[k, 2]
-    if kind[k] == KIND_BOX:
-        return _box_hit(ox, oy, oz, dx, dy, dz, cx, cy, cz, axes[k], half[k, 0], half[k, 1], half[k, 2])
-    if kind[k] == KIND_CYLINDER:
-        return _cylinder_hit(ox, oy, oz, dx, dy, dz, cx, cy, cz, half[k, 0], half[k, 2])
-    return _sphere_hit(ox, oy, oz, dx, dy, dz, cx, cy, cz, half[k, 0])
-
-
-@njit(cache=True, nogil=True)
 def bin_primitives(
     origin, r_ws, center, bound, order, max_range_m, margin_rad, band_lo, band_hi, bin_start, bin_items, counts
 ) -> int:

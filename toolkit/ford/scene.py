@@ -336,7 +336,7 @@ class Scene:
             length, start = length[keep], start[keep]
             n = len(start)
             mid = start + length / 2
-            c, down, right = self._along(mid)
+            c, _, right = self._along(mid)
             fwd = np.stack([right[:, 1], -right[:, 0]], axis=1)
             setback = rng.uniform(11.0, 16.0, n)
             depth = rng.uniform(10.0, 25.0, n)
@@ -348,7 +348,6 @@ class Scene:
             rot = _frame_rot(np.column_stack([fwd, np.zeros(n)]))
             half = np.column_stack([length / 2, depth / 2, height / 2 + 0.5])
             refl = rng.uniform(30.0, 90.0, n)
-            del down
             parts.append(_split_boxes(c3[ok], rot[ok], half[ok], refl[ok]))
         return concat_primitives(parts)
 
@@ -417,7 +416,7 @@ class Scene:
                 continue
             s_c = np.array(s_list)
             size = np.array(size_list)
-            c, down, right = self._along(s_c)
+            c, _, right = self._along(s_c)
             fwd = np.stack([right[:, 1], -right[:, 0]], axis=1) * side  # parked along that side's traffic
             xy = c + side * PARKING_OFFSET_M * right
             ok = self._clear(self._footprint(xy, fwd, right, size[:, 0] / 2, size[:, 1] / 2), 3.7)
@@ -428,7 +427,6 @@ class Scene:
             sizes_all.append(size[ok])
             bottoms.append(np.column_stack([xy, base])[ok])
             rots.append(_frame_rot(np.column_stack([fwd, np.zeros(len(fwd))]))[ok])
-            del down
         n = len(ids)
         return Cars(
             ids=np.array(ids, dtype=object),
