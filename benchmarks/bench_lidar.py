@@ -94,8 +94,9 @@ def ray_casting(n_revs: int) -> dict[str, float]:
     }
 
 
-def synth(duration: float, lidar: str) -> tuple[float, float]:
-    """Wall seconds and peak RSS (MB, largest child) of `toolkit synth` in a subprocess."""
+def synth(duration: float, lidar: str) -> tuple[float, float, float]:
+    """Wall seconds, CPU seconds (user + system, all its processes) and peak RSS (MB, largest process) of
+    `toolkit synth` in a subprocess."""
     with tempfile.TemporaryDirectory() as tmp:
         env = dict(os.environ, TOOLKIT_CACHE_DIR=str(Path(tmp) / "cache"))
         cmd = [sys.executable, "-m", "toolkit", "synth", str(Path(tmp) / "out"), "--duration", str(duration)]
@@ -103,11 +104,12 @@ def synth(duration: float, lidar: str) -> tuple[float, float]:
             cmd += ["--lidar", lidar]
         code = (
             "import resource, subprocess, sys, time; t = time.perf_counter(); subprocess.run(sys.argv[1:], check=True);"
-            " print(time.perf_counter() - t, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)"
+            " r = resource.getrusage(resource.RUSAGE_CHILDREN);"
+            " print(time.perf_counter() - t, r.ru_utime + r.ru_stime, r.ru_maxrss)"
         )
         out = subprocess.run([sys.executable, "-c", code, *cmd], env=env, capture_output=True, text=True, check=True)
-        wall, rss_kb = out.stdout.split()[-2:]
-        return float(wall), float(rss_kb) / 1024
+        wall, cpu, rss_kb = out.stdout.split()[-3:]
+        return float(wall), float(cpu), float(rss_kb) / 1024
 
 
 def main() -> None:
@@ -132,8 +134,9 @@ def main() -> None:
         return
     d = args.duration
     for dur, lidar in ((d, "none"), (d / 5, "red"), (d, "red")):
-        wall, rss = synth(dur, lidar)
-        print(f"toolkit synth --duration {dur:g} --lidar {lidar:5s}: {wall:6.1f} s wall, peak RSS {rss:6.0f} MB")
+        wall, cpu, rss = synth(dur, lidar)
+        print(f"toolkit synth --duration {dur:g} --lidar {lidar:5s}: {wall:6.1f} s wall, {cpu:6.1f} s CPU, "
+              f"peak RSS {rss:6.0f} MB")  # fmt: skip
 
 
 if __name__ == "__main__":
