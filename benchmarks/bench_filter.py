@@ -156,7 +156,7 @@ def write_bag(path: Path, seconds: float) -> None:
     """A 200 Hz odometry + 200 Hz IMU ROS 1 bag of a vehicle on a curve (serialized with rosbags)."""
     from rosbags.rosbag1 import Writer
 
-    from toolkit.ford.schema import ros1_typestore
+    from toolkit.ros.typestores import ros1_typestore
 
     store = ros1_typestore()
     T = store.types
@@ -225,8 +225,8 @@ PARAMS = """ekf_filter_node:
 
 
 def bench_localize(seconds: float, repeat: int = 3) -> None:
-    from toolkit.filter.localize import localize
     from toolkit.filter.params import parse_params, select_node
+    from toolkit.localize import localize
 
     with tempfile.TemporaryDirectory() as d:
         d = Path(d)
@@ -284,7 +284,7 @@ def bench_localize(seconds: float, repeat: int = 3) -> None:
 FIRST_CALL = """
 import sys, time
 t0 = time.perf_counter()
-from toolkit.filter.localize import localize
+from toolkit.localize import localize
 from toolkit.filter.params import load_params, parse_params
 t1 = time.perf_counter()
 cfg, _ = parse_params(load_params(sys.argv[2]))

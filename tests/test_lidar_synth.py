@@ -250,9 +250,9 @@ def lidar_bags(tmp_path_factory):
 def _read(path, topic):
     from rosbags.highlevel import AnyReader
 
-    from toolkit.ford.lidar_msgs import lidar_typestore
+    from toolkit.ros.typestores import ros1_typestore
 
-    with AnyReader([path], default_typestore=lidar_typestore()) as r:
+    with AnyReader([path], default_typestore=ros1_typestore()) as r:
         conns = {c.topic: c for c in r.connections}
         msgs = [(t, r.deserialize(raw, c.msgtype)) for c, t, raw in r.messages(connections=[conns[topic]])]
         return conns, msgs, [raw for _, _, raw in r.messages(connections=[conns[topic]])]
@@ -352,3 +352,28 @@ def test_ranges_agree_with_open3d_embree_on_the_same_rays(short_scene):
     assert np.median(diff) < 1e-4 and np.quantile(diff, 0.99) < 0.02 and (diff > 0.05).mean() < 0.002
     # where we see nothing, Embree sees nothing within range either, but for a few far grazing ground rays
     assert ((hit == -3) & (t_peer < hdl32e.MAX_RANGE_M)).sum() < 0.002 * len(hit)
+
+
+def test_scan_encoder_matches_the_ros_codec():
+    """The fast VelodyneScan encoder (one numpy record per packet) writes what toolkit.ros.columns.encode writes."""
+    from toolkit.ford.lidar_msgs import SCAN_MSGTYPE, encode_scan
+    from toolkit.ros.columns import encode
+
+    rng = np.random.default_rng(2)
+    counts = np.array([181, 180])
+    packets = rng.integers(0, 256, size=(counts.sum(), 1206), dtype=np.uint8)
+    stamps = 1_500_000_000 * 10**9 + np.arange(counts.sum(), dtype=np.int64) * 552_960
+    last = stamps[np.cumsum(counts) - 1]
+    cols = {
+        "header.seq": np.array([7, 8], np.uint32),
+        "header.stamp.sec": (last // 10**9).astype(np.int32),
+        "header.stamp.nanosec": (last % 10**9).astype(np.uint32),
+        "header.frame_id": np.array([b"lidar_blue"] * 2),
+        "packets#n": counts.astype(np.int64),
+        "packets[].stamp.sec": (stamps // 10**9).astype(np.int32),
+        "packets[].stamp.nanosec": (stamps % 10**9).astype(np.uint32),
+        "packets[].data": packets,
+    }
+    ref = encode(cols, SCAN_MSGTYPE, "ros1")
+    assert encode_scan(7, "lidar_blue", stamps[:181], packets[:181]) == ref.message(0)
+    assert encode_scan(8, "lidar_blue", stamps[181:], packets[181:]) == ref.message(1)

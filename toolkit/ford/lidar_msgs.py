@@ -15,13 +15,12 @@
 from __future__ import annotations
 
 import struct
-from functools import lru_cache
 
 import numpy as np
 
-from toolkit.ford.bag_stream import Connection
-from toolkit.ford.schema import TFMESSAGE_MSGDEF
+from toolkit.io.bag1_stream import Connection
 from toolkit.lidar import hdl32e
+from toolkit.ros.typestores import ros1_typestore
 
 SCAN_MSGTYPE = "velodyne_msgs/msg/VelodyneScan"
 PACKET_MSGTYPE = "velodyne_msgs/msg/VelodynePacket"
@@ -29,10 +28,6 @@ OBJECTS_TOPIC = "/ground_truth/objects"
 OBJECTS_MSGTYPE = "visualization_msgs/msg/MarkerArray"
 OBJECTS_FRAME = "map"
 OBJECTS_LIFETIME_NS = 200_000_000
-VELODYNE_MSGDEFS = {
-    PACKET_MSGTYPE: "time stamp\nuint8[1206] data\n",
-    SCAN_MSGTYPE: "Header header\nvelodyne_msgs/VelodynePacket[] packets\n",
-}
 ROLE_IDS = {"lead": 0, "follower": 0, "oncoming": 1000, "parked": 100000}
 ROLE_COLORS = {
     "lead": (1.0, 0.2, 0.2, 0.8),
@@ -44,21 +39,9 @@ _MARKER_CUBE = 1
 _MARKER_ADD = 0
 
 
-@lru_cache(maxsize=1)
-def lidar_typestore():
-    """A private ROS 1 (noetic) store with tf2_msgs/TFMessage and the velodyne_msgs types registered."""
-    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
-
-    store = get_typestore(Stores.ROS1_NOETIC)
-    store.register(get_types_from_msg(TFMESSAGE_MSGDEF, "tf2_msgs/msg/TFMessage"))
-    for name, text in VELODYNE_MSGDEFS.items():
-        store.register(get_types_from_msg(text, name))
-    return store
-
-
 def connection(topic: str, msgtype: str, callerid: str | None = None) -> Connection:
     """A bag connection with the type's ROS 1 definition and md5 from the store."""
-    msgdef, md5 = lidar_typestore().generate_msgdef(msgtype)
+    msgdef, md5 = ros1_typestore().generate_msgdef(msgtype)
     return Connection(topic, msgtype, msgdef, md5, callerid=callerid)
 
 

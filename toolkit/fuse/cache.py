@@ -27,9 +27,8 @@ def generator_version() -> str:
     """A short hash of the scenario generator's and converter's sources: a cached default scenario made
     by other code is not reused."""
     io = ROOT / "io"
-    return source_hash(
-        [*sorted((ROOT / "ford").glob("*.py")), io / "convert.py", io / "frames.py", io / "clock.py"], 10
-    )
+    writers = [io / "convert.py", io / "frames.py", io / "clock.py", io / "bag1_write.py", io / "mcap_writer.py"]
+    return source_hash([*sorted((ROOT / "ford").glob("*.py")), *writers, *sorted((ROOT / "ros").glob("*.py"))], 10)
 
 
 def default_scenario_mcap(duration_s: float = 300.0, seed: int = 0, progress: Progress = no_progress) -> Path:
@@ -38,8 +37,8 @@ def default_scenario_mcap(duration_s: float = 300.0, seed: int = 0, progress: Pr
     out = cache_dir() / f"default-s{seed}-d{duration_s:g}-{generator_version()}.mcap"
     if out.is_file():
         return out
+    from toolkit.ford.convert import ConvertOptions, convert
     from toolkit.ford.synth import write_ford_bags  # lazy: the generator and converter, only on a cache miss
-    from toolkit.io.convert import ConvertOptions, convert
 
     out.parent.mkdir(parents=True, exist_ok=True)
     progress("generate")
@@ -52,7 +51,7 @@ def default_scenario_mcap(duration_s: float = 300.0, seed: int = 0, progress: Pr
 
 def converted_bags_mcap(bags: list[Path], progress: Progress = no_progress) -> Path:
     """Ford bags converted to an MCAP in the cache (keyed by the bags' names, sizes and mtimes)."""
-    from toolkit.io.convert import ConvertOptions, convert
+    from toolkit.ford.convert import ConvertOptions, convert
     from toolkit.io.reader import check_input
 
     key = hashlib.sha256()
@@ -71,7 +70,8 @@ def loader_version() -> str:
     """A short hash of the sources that decode an MCAP into a FuseInput (and define what it holds)."""
     defining = (FuseInput, Trajectory, GpsTrack)  # found by module: the hash follows a moved file
     decode = [Path(sys.modules[obj.__module__].__file__).resolve() for obj in defining] + [Path(__file__).resolve()]
-    return source_hash([*dict.fromkeys(decode), *sorted((ROOT / "io").glob("*.py"))], 10)
+    readers = [*sorted((ROOT / "io").glob("*.py")), *sorted((ROOT / "ros").glob("*.py"))]
+    return source_hash([*dict.fromkeys(decode), *readers], 10)
 
 
 def load_cached(path: Path, smart_vehicle: int, follower_vehicle: int) -> FuseInput:

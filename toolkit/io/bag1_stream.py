@@ -1,6 +1,6 @@
 """A streaming ROS 1 bag (format 2.0) writer: messages arrive window by window, memory stays one window.
 
-The chunking rule is write_bag's (toolkit.ford.bagwrite): messages in record-time order (ties in
+The chunking rule is write_bag's (toolkit.io.bag1_write): messages in record-time order (ties in
 connection order, then arrival order), chunk k holding the messages whose record starts at a byte
 offset in [k * chunk_bytes, (k + 1) * chunk_bytes) of the message stream, connection records in the
 chunk where a connection first appears, one index data record per connection and chunk, and the
@@ -20,23 +20,20 @@ from pathlib import Path
 import numpy as np
 
 from toolkit.errors import ConfigError
-from toolkit.ford.bagwrite import (
+from toolkit.io.bag1_write import (
     _INDEX_ENTRY_DTYPE,
     _MSG_PREFIX_DTYPE,
     COMPRESSIONS,
     DEFAULT_CHUNK_BYTES,
     MAGIC,
     MSG_RECORD_OVERHEAD,
-    OP_CHUNK,
-    OP_CHUNK_INFO,
-    OP_INDEX_DATA,
-    OP_MSG_DATA,
     _bag_header,
     _compressor,
     _connection_record,
     _header,
     _time,
 )
+from toolkit.io.opcodes import Ros1Op
 
 
 @dataclass(frozen=True)
@@ -58,7 +55,7 @@ def _prefixes(conn: np.ndarray, record_ns: np.ndarray, lengths: np.ndarray) -> n
     pre["hlen"] = 38
     pre["op_len"] = 4
     pre["op_key"] = b"op="
-    pre["op"] = OP_MSG_DATA
+    pre["op"] = Ros1Op.MSG_DATA
     pre["conn_len"] = 9
     pre["conn_key"] = b"conn="
     pre["conn"] = conn
@@ -233,7 +230,7 @@ class BagStreamWriter:
             entries["offset"] = offs
             head = _header(
                 [
-                    ("op", bytes([OP_INDEX_DATA])),
+                    ("op", Ros1Op.INDEX_DATA.field),
                     ("ver", struct.pack("<I", 1)),
                     ("conn", struct.pack("<I", int(c))),
                     ("count", struct.pack("<I", len(offs))),
@@ -247,7 +244,7 @@ class BagStreamWriter:
         f.write(
             _header(
                 [
-                    ("op", bytes([OP_CHUNK])),
+                    ("op", Ros1Op.CHUNK.field),
                     ("compression", self._compression.encode()),
                     ("size", struct.pack("<I", total)),
                 ]
@@ -271,7 +268,7 @@ class BagStreamWriter:
             f.write(
                 _header(
                     [
-                        ("op", bytes([OP_CHUNK_INFO])),
+                        ("op", Ros1Op.CHUNK_INFO.field),
                         ("ver", struct.pack("<I", 1)),
                         ("chunk_pos", struct.pack("<Q", chunk_pos)),
                         ("start_time", _time(t_start)),
