@@ -18,7 +18,7 @@ import struct
 
 import numpy as np
 
-from toolkit.io.bag1_stream import Connection
+from toolkit.io.bag1_write import Connection
 from toolkit.lidar import hdl32e
 from toolkit.ros.typestores import ros1_typestore
 

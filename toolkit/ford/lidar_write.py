@@ -18,8 +18,7 @@ from toolkit.ford import lidar_msgs, lidar_rig
 from toolkit.ford.lidar_synth import LidarSimulator
 from toolkit.ford.scene import Scene
 from toolkit.geometry import matrix_to_quat
-from toolkit.io.bag1_stream import BagStreamWriter, Connection
-from toolkit.io.bag1_write import RawTopic
+from toolkit.io.bag1_write import BagStreamWriter, Connection, RawTopic
 from toolkit.lidar import hdl32e
 from toolkit.lidar.extrinsics import write_extrinsics
 

@@ -1,4 +1,4 @@
-"""A fast ROS 1 bag (format 2.0) writer for messages that are already serialized, in bulk.
+"""A fast ROS 1 bag (format 2.0) writer for messages that are already serialized, in bulk or window by window.
 
 rosbags' Writer handles one message per Python call; for the ~800k messages of a synthetic
 Ford scenario that costs tens of seconds. Here each topic arrives as one (N, L) uint8 array of
@@ -124,9 +124,9 @@ MSG_RECORD_OVERHEAD = _MSG_PREFIX_DTYPE.itemsize  # 46 bytes
 _INDEX_ENTRY_DTYPE = np.dtype([("sec", "<u4"), ("nsec", "<u4"), ("offset", "<u4")])
 
 
-def _message_records(conn_id: int, record_ns: np.ndarray, data: np.ndarray) -> np.ndarray:
-    """(N, 46 + L) uint8: the message data records of one connection, in input order."""
-    n, size = data.shape
+def _prefixes(conn: np.ndarray, record_ns: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """(n, 46) uint8: message data record headers {op, conn, time} and data lengths."""
+    n = len(conn)
     pre = np.empty(n, dtype=_MSG_PREFIX_DTYPE)
     pre["hlen"] = 38
     pre["op_len"] = 4
@@ -134,14 +134,20 @@ def _message_records(conn_id: int, record_ns: np.ndarray, data: np.ndarray) -> n
     pre["op"] = Ros1Op.MSG_DATA
     pre["conn_len"] = 9
     pre["conn_key"] = b"conn="
-    pre["conn"] = conn_id
+    pre["conn"] = conn
     pre["time_len"] = 13
     pre["time_key"] = b"time="
     pre["sec"] = record_ns // 1_000_000_000
     pre["nsec"] = record_ns % 1_000_000_000
-    pre["dlen"] = size
+    pre["dlen"] = lengths
+    return pre.view(np.uint8).reshape(n, MSG_RECORD_OVERHEAD)
+
+
+def _message_records(conn_id: int, record_ns: np.ndarray, data: np.ndarray) -> np.ndarray:
+    """(N, 46 + L) uint8: the message data records of one connection, in input order."""
+    n, size = data.shape
     out = np.empty((n, MSG_RECORD_OVERHEAD + size), dtype=np.uint8)
-    out[:, :MSG_RECORD_OVERHEAD] = pre.view(np.uint8).reshape(n, MSG_RECORD_OVERHEAD)
+    out[:, :MSG_RECORD_OVERHEAD] = _prefixes(np.full(n, conn_id), record_ns, np.full(n, size))
     out[:, MSG_RECORD_OVERHEAD:] = data
     return out
 
@@ -180,95 +186,223 @@ def write_bag(
     """Write `topics` as a ROS 1 bag at `path` (overwriting; callers make it atomic).
 
     Messages of all topics are merged in record-time order (ties keep topic order), cut into
-    chunks of about `chunk_bytes` uncompressed bytes and indexed per connection.
+    chunks of about `chunk_bytes` uncompressed bytes and indexed per connection: one window of
+    `BagStreamWriter`.
     """
-    if compression not in COMPRESSIONS:
-        raise ConfigError(f"unknown bag compression {compression!r}; use one of {', '.join(COMPRESSIONS)}")
-    if chunk_bytes < 1024:
-        raise ConfigError(f"chunk size {chunk_bytes} is too small; use at least 1024 bytes")
     _validate(topics)
-    compress = _compressor(compression)
+    conns = [Connection(t.topic, t.msgtype, t.msgdef, t.md5sum, t.callerid, t.latching) for t in topics]
+    with BagStreamWriter(path, conns, compression=compression, chunk_bytes=chunk_bytes) as writer:
+        writer.write([(i, np.asarray(t.record_ns, np.int64), t.data) for i, t in enumerate(topics)])
 
-    records = [_message_records(i, np.asarray(t.record_ns, np.int64), t.data) for i, t in enumerate(topics)]
-    sizes = np.array([r.shape[1] for r in records], dtype=np.int64)
-    times = np.concatenate([np.asarray(t.record_ns, np.int64) for t in topics])
-    conn = np.concatenate([np.full(len(r), i, dtype=np.int64) for i, r in enumerate(records)])
-    row = np.concatenate([np.arange(len(r), dtype=np.int64) for r in records])
-    order = np.lexsort((conn, times))  # by time, then topic
-    times, conn, row = times[order], conn[order], row[order]
-    rec_size = sizes[conn]
-    end = np.cumsum(rec_size)
-    start = end - rec_size
-    # Chunk k holds the messages whose record starts in [k * chunk_bytes, (k + 1) * chunk_bytes).
-    chunk_of = start // chunk_bytes
-    bounds = np.flatnonzero(np.diff(chunk_of)) + 1
-    cuts = np.concatenate([[0], bounds, [len(times)]]).astype(np.int64)
 
-    conn_records = [_connection_record(i, t) for i, t in enumerate(topics)]
-    seen: set[int] = set()
-    chunk_infos: list[tuple[int, int, int, list[tuple[int, int]]]] = []
-    with open(path, "wb") as f:
-        f.write(MAGIC)
-        f.write(_bag_header(0, 0, 0))
-        for a, b in itertools.pairwise(cuts):
-            if a == b:
+@dataclass(frozen=True)
+class Connection:
+    """One connection of a bag (what its connection record says)."""
+
+    topic: str
+    msgtype: str
+    msgdef: str
+    md5sum: str
+    callerid: str | None = None
+    latching: int | None = None
+
+
+@dataclass
+class _Window:
+    """The messages of one write() call, sorted: where each one's data lives."""
+
+    conn: np.ndarray  # (m,) connection id
+    times: np.ndarray  # (m,) record time
+    batch: np.ndarray  # (m,) index into data
+    row: np.ndarray  # (m,) row in its batch
+    size: np.ndarray  # (m,) record size (46 + payload)
+    data: list  # per batch: (n, L) uint8 matrix or list of bytes
+
+
+class BagStreamWriter:
+    """Write a ROS 1 bag at `path` from windows of messages in record-time order (see the module doc)."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        connections: Sequence[Connection],
+        *,
+        compression: str = "none",
+        chunk_bytes: int = DEFAULT_CHUNK_BYTES,
+    ) -> None:
+        if compression not in COMPRESSIONS:
+            raise ConfigError(f"unknown bag compression {compression!r}; use one of {', '.join(COMPRESSIONS)}")
+        if chunk_bytes < 1024:
+            raise ConfigError(f"chunk size {chunk_bytes} is too small; use at least 1024 bytes")
+        names = [c.topic for c in connections]
+        if len(set(names)) != len(names):
+            raise ConfigError(f"duplicate topics in bag: {names}")
+        self._conns = list(connections)
+        self._conn_records = [_connection_record(i, c) for i, c in enumerate(self._conns)]
+        self._compress = _compressor(compression)
+        self._compression = compression
+        self._chunk_bytes = chunk_bytes
+        self._seen: set[int] = set()
+        self._chunk_infos: list[tuple[int, int, int, list[tuple[int, int]]]] = []
+        self._offset = 0  # byte offset of the next message record in the message stream
+        self._last_ns = -1
+        self._pending: list[tuple[_Window, int, int]] = []  # slices of windows forming the open chunk
+        self._pending_chunk = -1
+        self._f = open(path, "wb")  # closed by close()
+        self._f.write(MAGIC)
+        self._f.write(_bag_header(0, 0, 0))
+
+    def __enter__(self) -> BagStreamWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self._f.close()
+
+    def write(self, batches: Sequence[tuple[int, np.ndarray, np.ndarray | list[bytes]]]) -> None:
+        """Append messages: batches of (connection id, record_ns (n,), data: (n, L) uint8 or n bytes objects).
+
+        Every record time must be at least the latest one already written.
+        """
+        conn, times, batch, row, size, data = [], [], [], [], [], []
+        for b, (c, rec, payload) in enumerate(batches):
+            rec = np.asarray(rec, np.int64)
+            n = len(rec)
+            if n == 0:
+                data.append(payload)
                 continue
-            c_conn = conn[a:b]
-            present = np.unique(c_conn)
-            prefix = b"".join(conn_records[c] for c in present if c not in seen)
-            seen.update(int(c) for c in present)
-            base = len(prefix)
-            local = start[a:b] - start[a] + base
-            total = base + int(end[b - 1] - start[a])
-            buf = np.empty(total, dtype=np.uint8)
-            buf[:base] = np.frombuffer(prefix, dtype=np.uint8)
-            index_blocks = []
-            counts = []
-            for c in present:
-                sel = c_conn == c
-                offs = local[sel]
-                rows = row[a:b][sel]
-                width = int(sizes[c])
-                idx = offs[:, None] + np.arange(width, dtype=np.intp)
-                if rows[-1] - rows[0] + 1 == len(rows):  # the usual case: a run of consecutive messages
-                    buf[idx] = records[c][rows[0] : rows[-1] + 1]
-                else:
-                    buf[idx] = records[c][rows]
-                t_c = times[a:b][sel]
-                entries = np.empty(len(offs), dtype=_INDEX_ENTRY_DTYPE)
-                entries["sec"] = t_c // 1_000_000_000
-                entries["nsec"] = t_c % 1_000_000_000
-                entries["offset"] = offs
-                head = _header(
-                    [
-                        ("op", Ros1Op.INDEX_DATA.field),
-                        ("ver", struct.pack("<I", 1)),
-                        ("conn", struct.pack("<I", int(c))),
-                        ("count", struct.pack("<I", len(offs))),
-                    ]
-                )
-                index_blocks.append(head + struct.pack("<I", entries.nbytes) + entries.tobytes())
-                counts.append((int(c), len(offs)))
-            payload = compress(buf.tobytes())
-            chunk_pos = f.tell()
-            f.write(
-                _header(
-                    [
-                        ("op", Ros1Op.CHUNK.field),
-                        ("compression", compression.encode()),
-                        ("size", struct.pack("<I", total)),
-                    ]
-                )
-            )
-            f.write(struct.pack("<I", len(payload)))
-            f.write(payload)
-            f.write(b"".join(index_blocks))
-            chunk_infos.append((chunk_pos, int(times[a]), int(times[b - 1]), counts))
+            if isinstance(payload, np.ndarray):
+                if payload.ndim != 2 or payload.dtype != np.uint8 or payload.shape[0] != n:
+                    raise ConfigError(f"connection {c}: data must be an ({n}, L) uint8 array")
+                records = _message_records(c, rec, payload)
+                size.append(np.full(n, records.shape[1], np.int64))
+            else:
+                if len(payload) != n:
+                    raise ConfigError(f"connection {c}: {n} record times for {len(payload)} messages")
+                lens = np.array([len(p) for p in payload], np.int64)
+                pre = _prefixes(np.full(n, c), rec, lens)
+                records = [pre[i].tobytes() + bytes(payload[i]) for i in range(n)]
+                size.append(lens + MSG_RECORD_OVERHEAD)
+            data.append(records)
+            conn.append(np.full(n, c, np.int64))
+            times.append(rec)
+            batch.append(np.full(n, b, np.int64))
+            row.append(np.arange(n, dtype=np.int64))
+        if not conn:
+            return
+        conn_a, times_a = np.concatenate(conn), np.concatenate(times)
+        if times_a.min() < self._last_ns:
+            raise ConfigError("bag stream: a message's record time precedes one already written")
+        if times_a.min() < 0 or times_a.max() >= 2**32 * 1_000_000_000:
+            raise ConfigError("bag stream: record times outside the ROS 1 time range")
+        order = np.lexsort((conn_a, times_a))
+        w = _Window(
+            conn_a[order],
+            times_a[order],
+            np.concatenate(batch)[order],
+            np.concatenate(row)[order],
+            np.concatenate(size)[order],
+            data,
+        )
+        self._last_ns = int(w.times[-1])
+        end = self._offset + np.cumsum(w.size)
+        start = end - w.size
+        chunk_of = start // self._chunk_bytes
+        self._offset = int(end[-1])
+        cuts = np.concatenate([[0], np.flatnonzero(np.diff(chunk_of)) + 1, [len(chunk_of)]])
+        for a, b in itertools.pairwise(cuts):
+            k = int(chunk_of[a])
+            if k != self._pending_chunk:
+                self._flush()
+                self._pending_chunk = k
+            self._pending.append((w, int(a), int(b)))
 
+    def _flush(self) -> None:
+        if not self._pending:
+            return
+        parts = self._pending
+        self._pending = []
+        c_conn = np.concatenate([w.conn[a:b] for w, a, b in parts])
+        c_times = np.concatenate([w.times[a:b] for w, a, b in parts])
+        c_size = np.concatenate([w.size[a:b] for w, a, b in parts])
+        present = np.unique(c_conn)
+        prefix = b"".join(self._conn_records[c] for c in present if c not in self._seen)
+        self._seen.update(int(c) for c in present)
+        base = len(prefix)
+        local = base + np.cumsum(c_size) - c_size
+        total = base + int(c_size.sum())
+        buf = np.empty(total, dtype=np.uint8)
+        buf[:base] = np.frombuffer(prefix, dtype=np.uint8)
+        pos = 0
+        for w, a, b in parts:
+            offs = local[pos : pos + (b - a)]
+            pos += b - a
+            bat = w.batch[a:b]
+            for bi in np.unique(bat):
+                sel = bat == bi
+                rows = w.row[a:b][sel]
+                src = w.data[bi]
+                o = offs[sel]
+                if isinstance(src, np.ndarray):
+                    width = src.shape[1]
+                    idx = o[:, None] + np.arange(width, dtype=np.intp)
+                    if rows[-1] - rows[0] + 1 == len(rows):
+                        buf[idx] = src[rows[0] : rows[-1] + 1]
+                    else:
+                        buf[idx] = src[rows]
+                else:
+                    for r, off in zip(rows.tolist(), o.tolist(), strict=True):
+                        rec = src[r]
+                        buf[off : off + len(rec)] = np.frombuffer(rec, np.uint8)
+        index_blocks = []
+        counts = []
+        for c in present:
+            sel = c_conn == c
+            offs = local[sel]
+            t_c = c_times[sel]
+            entries = np.empty(len(offs), dtype=_INDEX_ENTRY_DTYPE)
+            entries["sec"] = t_c // 1_000_000_000
+            entries["nsec"] = t_c % 1_000_000_000
+            entries["offset"] = offs
+            head = _header(
+                [
+                    ("op", Ros1Op.INDEX_DATA.field),
+                    ("ver", struct.pack("<I", 1)),
+                    ("conn", struct.pack("<I", int(c))),
+                    ("count", struct.pack("<I", len(offs))),
+                ]
+            )
+            index_blocks.append(head + struct.pack("<I", entries.nbytes) + entries.tobytes())
+            counts.append((int(c), len(offs)))
+        payload = self._compress(buf.tobytes())
+        f = self._f
+        chunk_pos = f.tell()
+        f.write(
+            _header(
+                [
+                    ("op", Ros1Op.CHUNK.field),
+                    ("compression", self._compression.encode()),
+                    ("size", struct.pack("<I", total)),
+                ]
+            )
+        )
+        f.write(struct.pack("<I", len(payload)))
+        f.write(payload)
+        f.write(b"".join(index_blocks))
+        self._chunk_infos.append((chunk_pos, int(c_times[0]), int(c_times[-1]), counts))
+
+    def close(self) -> None:
+        """Flush the open chunk, write the index section and the final bag header."""
+        if self._f.closed:
+            return
+        self._flush()
+        f = self._f
         index_pos = f.tell()
-        for rec in conn_records:
+        for rec in self._conn_records:
             f.write(rec)
-        for chunk_pos, t_start, t_end, counts in chunk_infos:
+        for chunk_pos, t_start, t_end, counts in self._chunk_infos:
             f.write(
                 _header(
                     [
@@ -284,4 +418,5 @@ def write_bag(
             f.write(struct.pack("<I", 8 * len(counts)))
             f.write(b"".join(struct.pack("<II", c, n) for c, n in counts))
         f.seek(len(MAGIC))
-        f.write(_bag_header(index_pos, len(topics), len(chunk_infos)))
+        f.write(_bag_header(index_pos, len(self._conns), len(self._chunk_infos)))
+        f.close()
