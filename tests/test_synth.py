@@ -86,9 +86,9 @@ def test_file_names_topics_types_md5(synth):
                 assert c.msgtype == spec.msgtype
                 assert c.digest == FORD_MD5[spec.msgtype]
                 assert c.msgdef.data == store.generate_msgdef(spec.msgtype)[0]
-                # a few percent dropped, never more than the nominal count
+                # about 10 % dropped (8 % of the intervals, as on the real V2), never more than the nominal count
                 nominal = spec.rate_hz * DURATION_S
-                assert 0.93 * nominal <= c.msgcount <= nominal, (spec.topic, c.msgcount)
+                assert 0.8 * nominal <= c.msgcount <= 0.97 * nominal, (spec.topic, c.msgcount)
             counts = {t: c.msgcount for t, c in conns.items()}
             assert counts["/tf"] == counts["/pose_ground_truth"]
             assert counts["/velocity_raw"] == counts["/pose_raw"]
@@ -200,7 +200,8 @@ def test_timing_jitter_drops_latency(synth):
         dt = np.diff(stamp)
         assert abs(np.median(dt) - 5_000_000) < 50_000
         missing = np.diff(seq) - 1
-        assert 0.005 < missing.sum() / seq[-1] < 0.06  # a few percent dropped
+        assert 0.04 < missing.sum() / seq[-1] < 0.18  # about a tenth of the messages dropped ...
+        assert 0.05 < np.mean(dt > 7_500_000) < 0.11  # ... in gaps: 7.8 % of the real V2's intervals are > 7.5 ms
         assert 0 < (record - stamp).min() and (record - stamp).max() < 20_000_000
         loc = m["/pose_localized"]
         loc_latency = np.array([t - _stamp_ns(x.header.stamp) for t, x in loc])
@@ -401,7 +402,7 @@ def test_raw_error_magnitude_and_correlation():
         truth = sc.truth(v)
         e = s.raw.p_ned - truth.p_ned[s.raw.timing.seq]
         rms = np.sqrt(np.mean(e**2, axis=0))
-        assert np.all((rms[:2] > 0.08) & (rms[:2] < 0.6))  # a few decimetres
+        assert np.all((rms[:2] > 0.03) & (rms[:2] < 0.25))  # about a decimetre (the paper's basic experiment)
         # slowly varying: errors 1 s apart nearly equal; white part at the centimetre level
         k = s.raw.timing.seq.astype(np.int64)
         pos = np.searchsorted(k, k + 200)

@@ -111,6 +111,15 @@ PERCEPTION_COUNT_NAMES = (
     "baseline_raw_gated",
 )  # fmt: skip
 DURATION_S = "duration_s"
+# each stream's error in the map frame (no alignment) beside the aligned metrics: relative raw-pose fusion
+# inherits the first noisy raw pose as a constant offset that alignment removes, and the NEES shows whether
+# the covariance covers it; `map_` + an evaluator name
+MAP_FRAME_ATE_NAMES = ("map_ate_trans_rmse", "map_ate_trans_mean", "map_ate_yaw_rmse_deg")
+MAP_FRAME_NEES_NAMES = ("map_nees_pos_mean", "map_nees_pose_mean")
+FUSED_NEES_POS_MEAN = "fused_nees_pos_mean"
+BASELINE_NEES_POS_MEAN = "baseline_nees_pos_mean"
+FUSED_MAP_ATE_TRANS_RMSE = "fused_map_ate_trans_rmse"
+BASELINE_MAP_ATE_TRANS_RMSE = "baseline_map_ate_trans_rmse"
 
 
 def stream_metric(prefix: str, name: str) -> str:
@@ -126,6 +135,7 @@ def baseline_of(metric: str) -> str | None:
 
 def fuse_metric_names(lengths_m: Iterable[float] = (), perception: bool = True, nees: bool = True) -> tuple[str, ...]:
     """Every name of a fuse run's metrics, in `FuseResult.metrics` order."""
-    per_stream = evaluation_names(tuple(lengths_m), nees)
+    map_frame = (*MAP_FRAME_ATE_NAMES, *(MAP_FRAME_NEES_NAMES if nees else ()))
+    per_stream = (*evaluation_names(tuple(lengths_m), nees), *map_frame)
     names = [stream_metric(prefix, n) for prefix in STREAM_PREFIXES for n in per_stream]
     return (*names, RAW_COUNT, *(PERCEPTION_COUNT_NAMES if perception else ()), DURATION_S)

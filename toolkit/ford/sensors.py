@@ -1,9 +1,10 @@
 """Sensor and timing models of a Ford vehicle: what its bag records, given the ground truth.
 
 - /pose_ground_truth, /tf: the true pose.
-- /pose_raw: truth + first-order Gauss-Markov error (a few decimetres horizontally, tens of
-  seconds correlation) + centimetre white noise; attitude errors the same way (hundredths of a
-  degree). The follower's raw z is far noisier (the paper saw this on the real V2).
+- /pose_raw: truth + first-order Gauss-Markov error (0.1 m per horizontal axis, 40 s correlation:
+  calibrated to the paper's basic experiment, RAW_XY_GM_SIGMA_M) + centimetre white noise; attitude
+  errors the same way (0.02 deg roll/pitch, 0.08-0.12 deg yaw). The follower's raw z is far noisier
+  (the paper saw this on the real V2): decimetres of white and 5 s Gauss-Markov noise.
 - /pose_localized (20 Hz): map-based localization, x, y, yaw corrected to centimetres; z, roll,
   pitch as the raw pose; stamped at scan time, recorded 30-80 ms later (processing).
 - /velocity_raw: FRD body velocity + white noise (frame `body`).
@@ -14,9 +15,10 @@
   origin, since none is published), /gps_time: header.stamp host clock, time_ref GPS time.
 
 Timing: topic groups share a nominal grid and drop pattern (200 Hz truth + tf, 200 Hz raw +
-velocity, 180 Hz imu + gps + gps_time, 20 Hz localized), with 1-4 % of the messages dropped
-(isolated, short bursts, rarely an outage of 50-200 ms); header stamps = GPS time + the vehicle's
-constant host-clock offset + tens of microseconds of jitter (0.2 % of /gps_time stamps are
+velocity, 180 Hz imu + gps + gps_time, 20 Hz localized), with 7-9 % of the intervals longer than
+nominal (the real V2 /pose_ground_truth: 7.8 % of its intervals > 7.5 ms), i.e. about a tenth of
+the messages dropped (mostly single, short bursts, rarely an outage of 50-200 ms); header stamps =
+GPS time + the vehicle's constant host-clock offset + tens of microseconds of jitter (0.2 % of /gps_time stamps are
 2-30 ms late, as a robust offset estimate must tolerate); record time = stamp + a sub-millisecond
 latency (FIFO per topic, so record times never go backwards within a topic).
 """
@@ -46,6 +48,14 @@ VELOCITY_FRAME = "body"
 GPS_TIME_SOURCE = "gps"
 IMU_RATE_HZ = 180.0
 LOCALIZED_RATE_HZ = 20.0
+# Horizontal Gauss-Markov error of /pose_raw (1-sigma per axis), calibrated to the paper's basic experiment:
+# on the real V2, raw poses without added noise fused with 5 m / 5 deg perception gave a mean translation
+# error of 0.127 m, so the real-time Applanix solution is accurate to about a decimetre.
+RAW_XY_GM_SIGMA_M = (0.1, 0.1)
+# Roll and pitch Gauss-Markov error of /pose_raw: a real-time POS LV class solution, a few hundredths of a
+# degree. It matters beyond its size: relative raw-pose fusion anchors at the first raw pose, so its tilt
+# turns the whole trajectory (z error growing with the distance driven).
+RAW_RP_GM_SIGMA_RAD = (np.radians(0.02), np.radians(0.02))
 
 
 @dataclass(frozen=True)
@@ -69,7 +79,7 @@ class NoiseModel:
     gyro_bias_sigma_rps: float
     gyro_white_sigma_rps: float
     gyro_vib_per_mps: float
-    drop_fraction: tuple[float, float]  # range of the fraction of messages dropped per topic group
+    gap_fraction: tuple[float, float]  # range of the fraction of intervals with dropped messages, per topic group
     jitter_sigma_ns: float
     latency_min_ns: float
     latency_mean_ns: float
@@ -82,9 +92,9 @@ def noise_model(vehicle: int) -> NoiseModel:
     common = dict(
         raw_att_gm_tau_s=60.0,
         raw_att_white_sigma_rad=0.005 * deg,
-        loc_xy_gm_sigma_m=0.05,
+        loc_xy_gm_sigma_m=0.03,
         loc_xy_gm_tau_s=3.0,
-        loc_xy_white_sigma_m=0.02,
+        loc_xy_white_sigma_m=0.015,
         loc_yaw_sigma_rad=0.05 * deg,
         vel_white_sigma_mps=0.015,
         acc_bias_sigma_mps2=0.003,
@@ -93,7 +103,7 @@ def noise_model(vehicle: int) -> NoiseModel:
         gyro_bias_sigma_rps=5e-5,
         gyro_white_sigma_rps=0.001,
         gyro_vib_per_mps=0.0002,
-        drop_fraction=(0.01, 0.04),
+        gap_fraction=(0.07, 0.09),  # the real V2 /pose_ground_truth: 7.8 % of intervals > 7.5 ms
         jitter_sigma_ns=25_000.0,
         latency_min_ns=300_000.0,
         latency_mean_ns=700_000.0,
@@ -101,17 +111,19 @@ def noise_model(vehicle: int) -> NoiseModel:
     )
     if vehicle == 1:
         return NoiseModel(
-            raw_pos_gm_sigma_m=(0.25, 0.25, 0.15),
+            raw_pos_gm_sigma_m=(*RAW_XY_GM_SIGMA_M, 0.15),
             raw_pos_gm_tau_s=(40.0, 40.0, 60.0),
             raw_pos_white_sigma_m=(0.01, 0.01, 0.015),
-            raw_att_gm_sigma_rad=(0.03 * deg, 0.03 * deg, 0.08 * deg),
+            raw_att_gm_sigma_rad=(*RAW_RP_GM_SIGMA_RAD, 0.08 * deg),
             **common,
         )
+    # V2's z: "very noisy and uncharacteristic of the sensor specifications" (paper, Results): mostly fast
+    # noise (decimetres, white and a 5 s Gauss-Markov part) that a filter averages, not a slow offset
     return NoiseModel(
-        raw_pos_gm_sigma_m=(0.3, 0.3, 0.6),
+        raw_pos_gm_sigma_m=(*RAW_XY_GM_SIGMA_M, 0.25),
         raw_pos_gm_tau_s=(40.0, 40.0, 5.0),
-        raw_pos_white_sigma_m=(0.012, 0.012, 0.10),
-        raw_att_gm_sigma_rad=(0.05 * deg, 0.05 * deg, 0.12 * deg),
+        raw_pos_white_sigma_m=(0.012, 0.012, 0.30),
+        raw_att_gm_sigma_rad=(*RAW_RP_GM_SIGMA_RAD, 0.12 * deg),
         **common,
     )
 
@@ -198,17 +210,17 @@ def gauss_markov(rng: np.random.Generator, n: int, dt_s: float, sigma: float, ta
     return ar1_filter(w, phi)
 
 
-def _drop_mask(rng: np.random.Generator, n: int, fraction: float, rate_hz: float) -> np.ndarray:
-    """Keep-mask with about `fraction` dropped: isolated drops, short bursts, rarely a 50-200 ms outage."""
+def _drop_mask(rng: np.random.Generator, n: int, gap_fraction: float, rate_hz: float) -> np.ndarray:
+    """Keep-mask with about `gap_fraction` of the intervals longer than nominal: each gap one dropped message
+    (mostly), a short burst, or rarely a 50-200 ms outage. Overlapping gaps merge, hence the 1.04."""
     p_long = 0.01
     long_lo, long_hi = max(2, round(0.05 * rate_hz)), max(3, round(0.2 * rate_hz))
-    mean_burst = (1.0 - p_long) * 1.6 + p_long * 0.5 * (long_lo + long_hi)
-    n_bursts = rng.binomial(n, fraction / mean_burst)
+    n_bursts = rng.binomial(n, min(1.0, 1.04 * gap_fraction))
     starts = rng.integers(1, max(n - 1, 2), size=n_bursts)
     lengths = np.where(
         rng.random(n_bursts) < p_long,
         rng.integers(long_lo, long_hi + 1, n_bursts),
-        rng.geometric(1.0 / 1.6, size=n_bursts),
+        rng.geometric(1.0 / 1.25, size=n_bursts),
     )
     idx = np.repeat(starts, lengths) + (np.arange(lengths.sum()) - np.repeat(np.cumsum(lengths) - lengths, lengths))
     keep = np.ones(n, dtype=bool)
@@ -251,7 +263,7 @@ def _group_timing(
     Returns the kept indices into t_nominal and the Timing of the group's first topic.
     """
     rate_hz = 1e9 / np.median(np.diff(t_nominal)) if len(t_nominal) > 1 else 1.0
-    keep = np.flatnonzero(_drop_mask(rng, len(t_nominal), rng.uniform(*noise.drop_fraction), rate_hz))
+    keep = np.flatnonzero(_drop_mask(rng, len(t_nominal), rng.uniform(*noise.gap_fraction), rate_hz))
     keep = keep[(t_nominal[keep] >= window_ns[0]) & (t_nominal[keep] < window_ns[1])]
     t = t_nominal[keep]
     stamp, record = _stamps(rng, t, host_offset_ns, noise)

@@ -40,7 +40,7 @@ from toolkit.io.atomic import atomic_output, check_writable
 
 DEFAULT_SEED = 0
 # Bump whenever the generated data change for a given seed (caches of converted scenarios should key on it).
-GENERATOR_VERSION = 3
+GENERATOR_VERSION = 4
 DEFAULT_DATE = "2017-07-24"
 CALLER_ID = "/ford_synth"
 NAVSAT_STATUS_GBAS_FIX = 2  # differentially corrected fix

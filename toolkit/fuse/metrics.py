@@ -8,6 +8,7 @@ import numpy as np
 from toolkit import geometry as geo
 from toolkit.config import FuseConfig
 from toolkit.errors import ConfigError, InputError
+from toolkit.evaluate import metric_names as mn
 from toolkit.evaluate.api import evaluate
 from toolkit.fuse.nodes import NodeRun
 from toolkit.model import ErrorSeries
@@ -45,6 +46,15 @@ def evaluate_estimate(cfg: FuseConfig, truth: Trajectory, est: Trajectory) -> di
             ) from None
         raise
     return ev.flat()
+
+
+def map_frame_metrics(cfg: FuseConfig, truth: Trajectory, est: Trajectory) -> dict[str, float]:
+    """The map-frame (unaligned) ATE and NEES of one estimate, named `map_` + the evaluator's name."""
+    e = cfg.evaluate
+    ev = evaluate(truth, est, max_diff_s=e.max_diff_s, interpolate=e.interpolate, align="none", relative=False)
+    flat = ev.flat()
+    names = (*mn.MAP_FRAME_ATE_NAMES, *(mn.MAP_FRAME_NEES_NAMES if ev.nees is not None else ()))
+    return {n: flat[n.removeprefix("map_")] for n in names}
 
 
 def count_metrics(

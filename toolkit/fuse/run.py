@@ -20,7 +20,7 @@ from toolkit.evaluate.api import evaluate
 from toolkit.evaluate.metric_names import STREAM_PREFIXES, stream_metric
 from toolkit.fuse.frames import BODY_FRAME, LOCAL_FRAME, WORLD_FRAME, start_transform, to_frame, transform_tree
 from toolkit.fuse.load import FuseInput
-from toolkit.fuse.metrics import ERROR_STREAMS, count_metrics, error_series, evaluate_estimate
+from toolkit.fuse.metrics import ERROR_STREAMS, count_metrics, error_series, evaluate_estimate, map_frame_metrics
 from toolkit.fuse.nodes import NodeRun, fused_stream, run_node1, run_node2, run_nodes
 from toolkit.fuse.progress import Progress, no_progress
 from toolkit.fuse.window import window_streams, window_track
@@ -142,6 +142,8 @@ def run_fuse(
     metrics: dict[str, float] = {}
     for prefix, name in STREAM_PREFIXES.items():
         for k, v in evaluate_estimate(config, truth, streams[name]).items():
+            metrics[stream_metric(prefix, k)] = v
+        for k, v in map_frame_metrics(config, truth, streams[name]).items():
             metrics[stream_metric(prefix, k)] = v
     metrics.update(count_metrics(noisy_dec, perc, perceived, node2, base))
     diagnostics = {**(node1.diagnostics if node1 else {}), **node2.diagnostics, **base.diagnostics}
