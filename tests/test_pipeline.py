@@ -51,6 +51,12 @@ def result(inp):
 # --------------------------------------------------------------------------- the pipeline
 
 
+def _near(t_ns: np.ndarray, ref_ns: np.ndarray, max_ns: int) -> np.ndarray:
+    """Which stamps have a reference stamp within max_ns (where an associating evaluator has a pair)."""
+    i = np.clip(np.searchsorted(ref_ns, t_ns), 1, len(ref_ns) - 1)
+    return np.minimum(np.abs(ref_ns[i] - t_ns), np.abs(ref_ns[i - 1] - t_ns)) <= max_ns
+
+
 def test_fused_with_perception_beats_the_baseline_under_high_raw_noise(inp, result):
     m = result.metrics
     assert m["fused_ate_trans_rmse"] < 0.3, m["fused_ate_trans_rmse"]
@@ -58,10 +64,17 @@ def test_fused_with_perception_beats_the_baseline_under_high_raw_noise(inp, resu
     # still with even noisier odometry and a noisier perception
     hi = run_fuse(inp, load_config(None, ["raw_noise.sigma_m=5", "perception.sigma_m=0.9", "perception.gamma_deg=15"]))
     assert hi.metrics["fused_ate_trans_rmse"] < hi.metrics["baseline_ate_trans_rmse"] / 3
-    # without alignment, the evaluator agrees with the pipeline's own error series (association differs slightly)
+    # without alignment, the evaluator agrees with the pipeline's own error series where both have the pose (the
+    # evaluator associates within max_diff_s; the series interpolates across ground-truth outages too)
     plain = run_fuse(inp, load_config(None, ["evaluate.align=none"]))
     e = plain.errors["node2"]
-    assert np.sqrt(np.mean(e.trans_err_m**2)) == pytest.approx(plain.metrics["fused_ate_trans_rmse"], rel=0.02)
+    near = _near(e.t_ns, plain.streams["follower/ground_truth"].t_ns, 10_000_000)
+    assert np.sqrt(np.mean(e.trans_err_m[near] ** 2)) == pytest.approx(plain.metrics["fused_ate_trans_rmse"], rel=0.02)
+    # the map-frame metrics of every run are exactly the unaligned evaluation's
+    for stream in ("fused", "baseline"):
+        for name in ("ate_trans_rmse", "ate_yaw_rmse_deg", "nees_pos_mean"):
+            assert m[f"{stream}_map_{name}"] == pytest.approx(plain.metrics[f"{stream}_{name}"], rel=1e-12)
+    assert m["baseline_map_ate_trans_rmse"] > 2 * m["baseline_ate_trans_rmse"]  # the anchor's offset
     # unaligned, the relative-mode baseline keeps the first raw pose's error as an offset
     assert plain.metrics["baseline_ate_trans_rmse"] > m["baseline_ate_trans_rmse"]
 
@@ -471,7 +484,8 @@ def test_evo_reads_the_recording_and_agrees_on_the_error(result, tmp_path):
     g, e = sync.associate_trajectories(gt, est, max_diff=0.003)
     ape = metrics.APE(metrics.PoseRelation.translation_part)
     ape.process_data((g, e))
-    ours = result.errors["node2"].trans_err_m
+    err = result.errors["node2"]
+    ours = err.trans_err_m[_near(err.t_ns, result.streams["follower/ground_truth"].t_ns, 3_000_000)]
     assert ape.get_statistic(metrics.StatisticsType.rmse) == pytest.approx(np.sqrt(np.mean(ours**2)), rel=0.01)
 
 

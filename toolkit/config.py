@@ -90,6 +90,12 @@ class RawNoiseConfig:
     z_sigma_m: float = _f(1.0, "z std in the message covariance (m); raw z is not perturbed", 0.0)
     fixed_sigma_m: float = _f(1.0, "x, y std when covariance = 'fixed' (m)", 0.0)
     fixed_sigma_deg: float = _f(1.0, "roll, pitch, yaw std when covariance = 'fixed' (deg)", 0.0)
+    correlation_time_s: float = _f(
+        0.0,
+        "correlation time of /pose_raw's own error (the floors); > 0: the floor variances inflated to their "
+        "white equivalent, x (1 + 2 tau f) at the raw rate f (honest); 0: white, as the paper's filter assumed",
+        0.0,
+    )
 
 
 @dataclass(frozen=True)
@@ -155,6 +161,12 @@ class Node2Config(_EkfNodeConfig):
 
     raw_fusion: Literal["relative", "absolute", "differential"] = _f(
         "relative", "how node 2 fuses the raw poses (relative is the paper's; see the module docs)"
+    )
+    initial_covariance: Literal["configured", "anchor"] = _f(
+        "anchor",
+        "'anchor' (honest): with relative raw fusion the pose block of the initial covariance is the first raw "
+        "pose's covariance, and the baseline (no absolute input) keeps it in its map-frame covariance for good; "
+        "'configured': initial_estimate_covariance as given (1e-9, robot_localization's; the paper's setting)",
     )
     pose0_config: tuple[bool, ...] = _f(POSE6_CONFIG, "15 bools: state entries the raw poses update")
     pose0_rejection_threshold: float = _f(math.inf, "Mahalanobis gate of the raw poses (sigmas)", 0.0)

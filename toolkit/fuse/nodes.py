@@ -10,6 +10,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from toolkit import geometry as geo
 from toolkit.config import FuseConfig
 from toolkit.fuse.frames import BODY_FRAME, LOCAL_FRAME, WORLD_FRAME
 from toolkit.model import SensorDiagnostics
@@ -134,7 +135,51 @@ def run_node2(
         inputs["pose1"] = perceived
         names["pose1"] = f"{label}/perception"
     static = (_static_map_odom(p_wl, q_wl),)
-    return run_node(node_params(n2, WORLD_FRAME, sensors), inputs, names, static)
+    params = node_params(n2, WORLD_FRAME, sensors)
+    if mode == "relative" and n2.initial_covariance == "anchor" and len(noisy_local) and noisy_local.cov is not None:
+        params["initial_estimate_covariance"] = anchor_initial_covariance(n2, noisy_local.cov[0], q_wl)
+    return run_node(params, inputs, names, static)
+
+
+def anchor_initial_covariance(node_cfg, anchor_cov: np.ndarray, q_wl: np.ndarray) -> list[float]:
+    """Node 2's initial covariance (225 values) with the pose block set to the anchor's: the first raw pose's
+    (local frame) covariance turned into the world frame. A relatively fused track starts at the first raw
+    pose and carries its error for good, so that is how uncertain its start is (the rest as configured)."""
+    p0 = np.asarray(node_cfg.initial_estimate_covariance, dtype=np.float64)
+    p0 = np.diag(p0) if p0.size == 15 else p0.reshape(15, 15).copy()
+    r = geo.quat_to_matrix(np.asarray(q_wl, dtype=np.float64))
+    rot = np.zeros((6, 6))
+    rot[:3, :3] = r
+    rot[3:, 3:] = r
+    p0[:6, :] = 0.0
+    p0[:, :6] = 0.0
+    p0[:6, :6] = rot @ np.asarray(anchor_cov, dtype=np.float64) @ rot.T
+    return [float(x) for x in p0.ravel()]
+
+
+def anchored_track_covariance(tr: Trajectory, anchor_p: np.ndarray, anchor_cov: np.ndarray) -> Trajectory:
+    """A relatively fused track without any absolute input, its covariance made honest in the map frame.
+
+    The track is the raw poses relative to the first one (the anchor), mapped through the known start: the
+    anchor's error (position dp, small attitude rotation dth, world frame) stays in every pose for good, as
+    p + dp + dth x (p - p_anchor), while the filter's own covariance only knows the noise since the start.
+    So the anchor's covariance is added, its attitude part through the lever arm r = p - p_anchor:
+    C_pp += C_dp + [r]x C_th [r]x^T, C_p,th += -[r]x C_th, C_th,th += C_th (the anchor's own cross terms kept)."""
+    if tr.cov is None or len(tr) == 0:
+        return tr
+    c = np.asarray(anchor_cov, dtype=np.float64).reshape(6, 6)
+    r = tr.p - np.asarray(anchor_p, dtype=np.float64)
+    rx = np.zeros((len(tr), 3, 3))
+    rx[:, 0, 1], rx[:, 0, 2], rx[:, 1, 2] = -r[:, 2], r[:, 1], -r[:, 0]
+    rx[:, 1, 0], rx[:, 2, 0], rx[:, 2, 1] = r[:, 2], -r[:, 1], r[:, 0]
+    c_th = c[3:, 3:]
+    cross = -rx @ c_th
+    add = np.zeros((len(tr), 6, 6))
+    add[:, :3, :3] = c[:3, :3] + rx @ c_th @ np.swapaxes(rx, 1, 2) - rx @ c[3:, :3] - c[:3, 3:] @ np.swapaxes(rx, 1, 2)
+    add[:, :3, 3:] = c[:3, 3:] + cross
+    add[:, 3:, :3] = np.swapaxes(add[:, :3, 3:], 1, 2)
+    add[:, 3:, 3:] = c_th
+    return replace(tr, cov=tr.cov + add)
 
 
 def fused_stream(run: NodeRun, frame_transform: tuple[np.ndarray, np.ndarray] | None = None) -> Trajectory:

@@ -21,12 +21,12 @@ from toolkit.evaluate.metric_names import STREAM_PREFIXES, stream_metric
 from toolkit.fuse.frames import BODY_FRAME, LOCAL_FRAME, WORLD_FRAME, start_transform, to_frame, transform_tree
 from toolkit.fuse.load import FuseInput
 from toolkit.fuse.metrics import ERROR_STREAMS, count_metrics, error_series, evaluate_estimate, map_frame_metrics
-from toolkit.fuse.nodes import NodeRun, fused_stream, run_node1, run_node2, run_nodes
+from toolkit.fuse.nodes import NodeRun, anchored_track_covariance, fused_stream, run_node1, run_node2, run_nodes
 from toolkit.fuse.progress import Progress, no_progress
 from toolkit.fuse.window import window_streams, window_track
 from toolkit.model import FuseResult
 from toolkit.sim.decimate import keep_every
-from toolkit.sim.noise import add_raw_noise
+from toolkit.sim.noise import add_raw_noise, raw_covariance
 from toolkit.sim.perception import simulate_perception
 from toolkit.trajectory import Trajectory
 
@@ -86,6 +86,8 @@ def run_fuse(
 
     progress("decimate")
     noisy_dec = keep_every(noisy, config.decimate.raw_keep_every)
+    if config.raw_noise.correlation_time_s > 0 and config.decimate.raw_keep_every > 1:
+        noisy_dec = replace(noisy_dec, cov=raw_covariance(noisy_dec, config.raw_noise))  # inflation at the new rate
     if perceived is not None:
         perceived = keep_every(perceived, config.decimate.perception_keep_every)
         if len(perceived) == 0:
@@ -129,6 +131,10 @@ def run_fuse(
         streams["follower/node1"] = fused_stream(node1, (p_wl, q_wl))
     streams["follower/node2"] = fused_stream(node2)
     streams["follower/baseline"] = fused_stream(base)
+    if config.node2.raw_fusion == "relative" and config.node2.initial_covariance == "anchor":
+        # the baseline has no absolute input: its map-frame uncertainty keeps the first raw pose's for good
+        b = streams["follower/baseline"]
+        streams["follower/baseline"] = anchored_track_covariance(b, noisy_dec.p[0], noisy_dec.cov[0])
     transforms = (
         () if node1 is None else transform_tree(streams["follower/node1"], streams["follower/node2"], p_wl, q_wl)
     )

@@ -66,22 +66,37 @@ def covariance_sigmas(
     return xy, z_sigma_m, rp, yaw
 
 
+def correlated_floor_inflation(correlation_time_s: float, rate_hz: float) -> float:
+    """Variance factor that makes a first-order Gauss-Markov error of correlation time tau, sampled at rate f,
+    as informative to a filter that takes it for white noise as it really is: 1 + 2 tau f (the number of
+    samples one correlation time spans, counted both ways; 1 for white noise, tau = 0)."""
+    return 1.0 + 2.0 * max(correlation_time_s, 0.0) * max(rate_hz, 0.0)
+
+
+def raw_covariance(traj: Trajectory, cfg) -> np.ndarray:
+    """(n, 6, 6) message covariance of noisy raw poses at their own rate (`cfg` a RawNoiseConfig): the added
+    noise and the floors, the floors inflated for their correlation (correlated_floor_inflation)."""
+    rate_hz = 1e9 / float(np.median(np.diff(traj.t_ns))) if len(traj) > 1 else 0.0
+    k = np.sqrt(correlated_floor_inflation(cfg.correlation_time_s, rate_hz))
+    sig = covariance_sigmas(
+        cfg.sigma_m,
+        cfg.gamma_deg,
+        cfg.covariance,
+        k * cfg.floor_sigma_m,
+        k * cfg.floor_sigma_deg,
+        cfg.z_sigma_m,
+        cfg.fixed_sigma_m,
+        cfg.fixed_sigma_deg,
+    )
+    return pose_covariance(len(traj), *sig)
+
+
 def add_raw_noise(traj: Trajectory, cfg, rng: np.random.Generator) -> Trajectory:
     """The follower's noisy raw poses (paper, "Raw Poses") with their message covariance.
 
     `cfg` is a RawNoiseConfig (sigma_m, gamma_deg and the covariance settings)."""
     draws = standard_draws(rng, len(traj))
     p, q = perturb_xy_yaw(traj.p, traj.q, draws, cfg.sigma_m, np.radians(cfg.gamma_deg))
-    sig = covariance_sigmas(
-        cfg.sigma_m,
-        cfg.gamma_deg,
-        cfg.covariance,
-        cfg.floor_sigma_m,
-        cfg.floor_sigma_deg,
-        cfg.z_sigma_m,
-        cfg.fixed_sigma_m,
-        cfg.fixed_sigma_deg,
-    )
-    cov = pose_covariance(len(traj), *sig)
+    cov = raw_covariance(traj, cfg)
     meta = {**traj.meta, "noise_sigma_m": cfg.sigma_m, "noise_gamma_deg": cfg.gamma_deg}
     return replace(traj, p=p, q=q, cov=cov, meta=meta)
