@@ -82,6 +82,11 @@ class RawNoiseConfig:
 
     sigma_m: float = _f(2.5, "std of the noise added to x and y of the follower's raw poses (m)", 0.0, 1000.0)
     gamma_deg: float = _f(0.0, "std of the yaw rotation added to the follower's raw poses (deg)", 0.0, 180.0)
+    yaw_pivot: Literal["body", "start"] = _f(
+        "body",
+        "what the yaw noise turns about: 'body' (the paper's R' = R q(theta): the orientation only) or 'start' "
+        "(the whole pose about the first raw pose, as a rotation of the start frame: the position moves too)",
+    )
     covariance: Literal["known", "fixed"] = _f(
         "known", "message covariance: 'known' = from the added noise (plus the floors), 'fixed' = the fixed_* values"
     )

@@ -35,6 +35,16 @@ def perturb_xy_yaw(
     return p2, q2
 
 
+def turn_about(p: np.ndarray, pivot: np.ndarray, yaw_rad: np.ndarray) -> np.ndarray:
+    """Positions turned about a vertical axis through `pivot` by per-row yaw angles."""
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    d = p - pivot
+    out = np.array(p, dtype=np.float64, copy=True)
+    out[:, 0] = pivot[0] + c * d[:, 0] - s * d[:, 1]
+    out[:, 1] = pivot[1] + s * d[:, 0] + c * d[:, 1]
+    return out
+
+
 def pose_covariance(
     n: int, sigma_xy_m: float, sigma_z_m: float, sigma_rp_rad: float, sigma_yaw_rad: float
 ) -> np.ndarray:
@@ -97,6 +107,8 @@ def add_raw_noise(traj: Trajectory, cfg, rng: np.random.Generator) -> Trajectory
     `cfg` is a RawNoiseConfig (sigma_m, gamma_deg and the covariance settings)."""
     draws = standard_draws(rng, len(traj))
     p, q = perturb_xy_yaw(traj.p, traj.q, draws, cfg.sigma_m, np.radians(cfg.gamma_deg))
+    if cfg.yaw_pivot == "start" and cfg.gamma_deg > 0 and len(traj):
+        p = turn_about(p, p[0], np.radians(cfg.gamma_deg) * draws[:, 2])
     cov = raw_covariance(traj, cfg)
     meta = {**traj.meta, "noise_sigma_m": cfg.sigma_m, "noise_gamma_deg": cfg.gamma_deg}
     return replace(traj, p=p, q=q, cov=cov, meta=meta)

@@ -43,6 +43,9 @@ DEFAULT_METRICS = (
     mn.BASELINE_ATE_TRANS_RMSE,
     mn.FUSED_ATE_ROT_RMSE_DEG,
     mn.BASELINE_ATE_ROT_RMSE_DEG,
+    mn.FUSED_MAP_ATE_TRANS_RMSE,
+    mn.FUSED_NEES_POS_MEAN,
+    "fused_map_nees_pos_mean",
 )
 
 
@@ -160,6 +163,7 @@ class Grid:
         self.cols = cols
         self.values: dict[tuple[int, int], MetricStats] = {}
         self.baseline: dict[int, MetricStats] = {}
+        self.cell_stats: dict[tuple[int, int], dict[str, MetricStats]] = {}  # every metric of each cell
 
     @property
     def title(self) -> str:
@@ -207,6 +211,7 @@ def build_grids(result: SweepResult, spec: TableSpec) -> list[Grid]:
             i = _pos(rows, c.value(spec.rows))
             j = _pos(cols, c.value(spec.columns))
             st = result.stats(c)
+            grid.cell_stats[(i, j)] = st
             if spec.metric in st:
                 grid.values[(i, j)] = st[spec.metric]
             if spec.baseline:
@@ -241,27 +246,121 @@ def grid_markdown(grid: Grid) -> str:
     for c in grid.cols:
         header.append(key_label(spec.columns, c))
         if has_paper:
-            header.append("paper")
+            header += ["paper", "ours ÷ paper"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     if spec.baseline:
         row = ["w/o perception"]
         for j in range(len(grid.cols)):
-            row.append(_fmt(grid.baseline.get(j), spec.fmt))
+            ours = grid.baseline.get(j)
+            row.append(_fmt(ours, spec.fmt))
             if has_paper:
                 pb = spec.paper.baseline if spec.paper else None
-                row.append("" if pb is None else format(pb, spec.fmt))
+                row += ["" if pb is None else format(pb, spec.fmt), _ratio(ours, pb)]
         lines.append("| " + " | ".join(row) + " |")
     for i, r in enumerate(grid.rows):
         row = [key_label(spec.rows, r)]
         for j in range(len(grid.cols)):
-            row.append(_fmt(grid.values.get((i, j)), spec.fmt))
+            ours = grid.values.get((i, j))
+            row.append(_fmt(ours, spec.fmt))
             if has_paper:
                 p = grid.paper(i, j)
-                row.append("" if p is None else format(p, spec.fmt))
+                row += ["" if p is None else format(p, spec.fmt), _ratio(ours, p)]
         lines.append("| " + " | ".join(row) + " |")
     lines.append("")
     lines.extend(_ratio_lines(grid))
+    lines.extend(_agreement_lines(grid))
+    lines.extend(_consistency_lines(grid))
     return "\n".join(lines)
+
+
+def _ratio(ours: MetricStats | None, paper: float | None) -> str:
+    if ours is None or paper is None or paper == 0 or not math.isfinite(ours.mean):
+        return ""
+    return f"{ours.mean / paper:.2f}"
+
+
+def agreement(grid: Grid) -> tuple[float, str, int, int] | None:
+    """How closely the grid agrees with the paper: the largest relative difference |ours - paper| / paper over
+    every cell with a published value (the baseline row included) and where it is, and in how many of the cells
+    perception lowers the metric in both (the paper's ordering of with and without) out of how many."""
+    spec = grid.spec
+    if spec.paper is None:
+        return None
+    pairs: list[tuple[float, float, str]] = []
+    pb = spec.paper.baseline
+    for j, c in enumerate(grid.cols):
+        b = grid.baseline.get(j)
+        if b is not None and pb and math.isfinite(b.mean):
+            pairs.append((b.mean, pb, f"w/o perception, {key_label(spec.columns, c)}"))
+    same = total = 0
+    for (i, j), st in grid.values.items():
+        p = grid.paper(i, j)
+        if p is None or not p or not math.isfinite(st.mean):
+            continue
+        pairs.append((st.mean, p, f"{key_label(spec.rows, grid.rows[i])}, {key_label(spec.columns, grid.cols[j])}"))
+        b = grid.baseline.get(j)
+        if b is not None and pb:
+            total += 1
+            same += (st.mean < b.mean) == (p < pb)
+    if not pairs:
+        return None
+    worst = max(pairs, key=lambda x: abs(x[0] - x[1]) / x[1])
+    return abs(worst[0] - worst[1]) / worst[1], worst[2], same, total
+
+
+def _agreement_lines(grid: Grid) -> list[str]:
+    a = agreement(grid)
+    if a is None:
+        return []
+    worst, where, same, total = a
+    text = f"Agreement with the paper: largest relative difference {100 * worst:.0f} % ({where})"
+    if total:
+        text += f"; perception lowers the error as in the paper in {same} of {total} cells"
+    return [text + ".", ""]
+
+
+# the consistency of each cell: node 2's (and, in the baseline row, the baseline's) map-frame error and NEES
+CONSISTENCY = (
+    ("map-frame RMSE", "{p}_map_ate_trans_rmse", ".3f"),
+    ("NEES", "{p}_nees_pos_mean", ".1f"),
+    ("map-frame NEES", "{p}_map_nees_pos_mean", ".1f"),
+)
+
+
+def _consistency_lines(grid: Grid) -> list[str]:
+    """The same layout with, per cell, the map-frame (unaligned) translation RMSE and the position NEES after
+    alignment and in the map frame (3 DoF: 3 when the covariance is honest), node 2's and the baseline's."""
+    spec = grid.spec
+    if not spec.metric.startswith("fused_") or not grid.cell_stats:
+        return []
+    names = {s for st in grid.cell_stats.values() for s in st}
+    if mn.FUSED_MAP_ATE_TRANS_RMSE not in names:
+        return []
+
+    def cell(st: Mapping[str, MetricStats], prefix: str) -> str:
+        return " / ".join(_mean(st.get(tpl.format(p=prefix)), fmt) for _, tpl, fmt in CONSISTENCY)
+
+    head = " / ".join(label for label, _, _ in CONSISTENCY)
+    rsym = KEY_LABELS.get(spec.rows, (spec.rows, ""))[0]
+    csym = KEY_LABELS.get(spec.columns, (spec.columns, ""))[0]
+    header = [f"{rsym} \\ {csym}", *(key_label(spec.columns, c) for c in grid.cols)]
+    lines = [f"Consistency ({head}; position NEES, 3 when honest):", ""]
+    lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    if spec.baseline:
+        row = ["w/o perception"]
+        for j in range(len(grid.cols)):
+            st = next((grid.cell_stats[(i, jj)] for (i, jj) in sorted(grid.cell_stats) if jj == j), {})
+            row.append(cell(st, "baseline"))
+        lines.append("| " + " | ".join(row) + " |")
+    for i, r in enumerate(grid.rows):
+        row = [key_label(spec.rows, r)]
+        row += [cell(grid.cell_stats.get((i, j), {}), "fused") for j in range(len(grid.cols))]
+        lines.append("| " + " | ".join(row) + " |")
+    return [*lines, ""]
+
+
+def _mean(s: MetricStats | None, fmt: str) -> str:
+    return "n/a" if s is None or s.n == 0 or not math.isfinite(s.mean) else format(s.mean, fmt)
 
 
 def _ratio_lines(grid: Grid) -> list[str]:
