@@ -156,9 +156,17 @@ def _fmt(s: MetricStats | None, fmt: str) -> str:
 class Grid:
     """One laid-out table: metric means over rows x columns, the baseline per column, the paper's values."""
 
-    def __init__(self, spec: TableSpec, facet: Mapping[str, Any], rows: list[Any], cols: list[Any]) -> None:
+    def __init__(
+        self,
+        spec: TableSpec,
+        facet: Mapping[str, Any],
+        rows: list[Any],
+        cols: list[Any],
+        base: Mapping[str, Any] | None = None,
+    ) -> None:
         self.spec = spec
         self.facet = dict(facet)
+        self.base = dict(base or {})  # facet keys at these values go unnamed in the title (the recipe's own)
         self.rows = rows
         self.cols = cols
         self.values: dict[tuple[int, int], MetricStats] = {}
@@ -167,7 +175,9 @@ class Grid:
 
     @property
     def title(self) -> str:
-        extra = ", ".join(key_label(k, v) for k, v in self.facet.items())
+        extra = ", ".join(
+            key_label(k, v) for k, v in self.facet.items() if not (k in self.base and _same(self.base[k], v))
+        )
         return f"{self.spec.title}" + (f" ({extra})" if extra else "")
 
     def paper(self, i: int, j: int) -> float | None:
@@ -193,6 +203,10 @@ def build_grids(result: SweepResult, spec: TableSpec) -> list[Grid]:
     """The table `spec` for every combination of the swept keys it does not lay out (one grid each)."""
     cells = list(result.recipe.cells)
     others = [k for k in result.recipe.swept_keys if k not in (spec.rows, spec.columns)]
+    # a key that only extra cells set keeps the recipe's own value in the grid's cells (which come first): a
+    # facet at that value goes unnamed in the title
+    axes = {k for k, _ in result.recipe.axes}
+    base = {k: cells[0].swept[k] for k in others if k not in axes} if axes and cells else {}
     facet_values = [_unique(c.swept[k] for c in cells) for k in others]
     grids: list[Grid] = []
     for combo in itertools.product(*facet_values):
@@ -203,7 +217,7 @@ def build_grids(result: SweepResult, spec: TableSpec) -> list[Grid]:
         # the recipe's order (grid values as listed, then extra cells), not sorted: `[inf, 4.0]` reads "off, on"
         rows = _unique(c.value(spec.rows) for c in members)
         cols = _unique(c.value(spec.columns) for c in members)
-        grid = Grid(spec, facet, rows, cols)
+        grid = Grid(spec, facet, rows, cols, base)
         # baseline per column and seed: the cells of a column share it (same seed, same raw noise), so
         # average over the cells first and take the Monte-Carlo statistics over the seeds only
         base_by_seed: dict[int, dict[int, list[float]]] = {}
