@@ -97,10 +97,10 @@ def test_table1_baseline_varies_with_the_seed(default_input) -> None:
 
 def test_honest_covariances_and_why_not_everywhere(default_input) -> None:
     honest = _metrics(default_input, [])
-    paper = _metrics(default_input, ["node2.initial_covariance=configured"])
+    paper = _metrics(default_input, ["node2.baseline_covariance=filter"])
     # the baseline (no absolute input) carries the anchor's error in the map frame: honest there ...
     assert 1.5 < honest["baseline_map_nees_pos_mean"] < 6.0, honest["baseline_map_nees_pos_mean"]
-    assert paper["baseline_map_nees_pos_mean"] > 30.0  # robot_localization's 1e-9 start: metres off, sure of cm
+    assert paper["baseline_map_nees_pos_mean"] > 30.0  # the filter's own: metres off, sure of centimetres
     # ... while alignment removes the very offset its covariance holds, so aligned it is (honestly) cautious
     assert honest["baseline_nees_pos_mean"] < 1.0 < paper["baseline_nees_pos_mean"]
     # the estimates are the same: only the covariance changed

@@ -167,11 +167,10 @@ class Node2Config(_EkfNodeConfig):
     raw_fusion: Literal["relative", "absolute", "differential"] = _f(
         "relative", "how node 2 fuses the raw poses (relative is the paper's; see the module docs)"
     )
-    initial_covariance: Literal["configured", "anchor"] = _f(
-        "anchor",
-        "'anchor' (honest): with relative raw fusion the pose block of the initial covariance is the first raw "
-        "pose's covariance, and the baseline (no absolute input) keeps it in its map-frame covariance for good; "
-        "'configured': initial_estimate_covariance as given (1e-9, robot_localization's; the paper's setting)",
+    baseline_covariance: Literal["anchored", "filter"] = _f(
+        "anchored",
+        "'anchored' (honest): with relative raw fusion the baseline's map-frame covariance keeps the first raw "
+        "pose's (the anchor's) for good; 'filter': the filter's own, as robot_localization publishes it (the paper)",
     )
     pose0_config: tuple[bool, ...] = _f(POSE6_CONFIG, "15 bools: state entries the raw poses update")
     pose0_rejection_threshold: float = _f(math.inf, "Mahalanobis gate of the raw poses (sigmas)", 0.0)

@@ -10,7 +10,6 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from toolkit import geometry as geo
 from toolkit.config import FuseConfig
 from toolkit.fuse.frames import BODY_FRAME, LOCAL_FRAME, WORLD_FRAME
 from toolkit.model import SensorDiagnostics
@@ -135,26 +134,7 @@ def run_node2(
         inputs["pose1"] = perceived
         names["pose1"] = f"{label}/perception"
     static = (_static_map_odom(p_wl, q_wl),)
-    params = node_params(n2, WORLD_FRAME, sensors)
-    if mode == "relative" and n2.initial_covariance == "anchor" and len(noisy_local) and noisy_local.cov is not None:
-        params["initial_estimate_covariance"] = anchor_initial_covariance(n2, noisy_local.cov[0], q_wl)
-    return run_node(params, inputs, names, static)
-
-
-def anchor_initial_covariance(node_cfg, anchor_cov: np.ndarray, q_wl: np.ndarray) -> list[float]:
-    """Node 2's initial covariance (225 values) with the pose block set to the anchor's: the first raw pose's
-    (local frame) covariance turned into the world frame. A relatively fused track starts at the first raw
-    pose and carries its error for good, so that is how uncertain its start is (the rest as configured)."""
-    p0 = np.asarray(node_cfg.initial_estimate_covariance, dtype=np.float64)
-    p0 = np.diag(p0) if p0.size == 15 else p0.reshape(15, 15).copy()
-    r = geo.quat_to_matrix(np.asarray(q_wl, dtype=np.float64))
-    rot = np.zeros((6, 6))
-    rot[:3, :3] = r
-    rot[3:, 3:] = r
-    p0[:6, :] = 0.0
-    p0[:, :6] = 0.0
-    p0[:6, :6] = rot @ np.asarray(anchor_cov, dtype=np.float64) @ rot.T
-    return [float(x) for x in p0.ravel()]
+    return run_node(node_params(n2, WORLD_FRAME, sensors), inputs, names, static)
 
 
 def anchored_track_covariance(tr: Trajectory, anchor_p: np.ndarray, anchor_cov: np.ndarray) -> Trajectory:

@@ -131,7 +131,7 @@ def run_fuse(
         streams["follower/node1"] = fused_stream(node1, (p_wl, q_wl))
     streams["follower/node2"] = fused_stream(node2)
     streams["follower/baseline"] = fused_stream(base)
-    if config.node2.raw_fusion == "relative" and config.node2.initial_covariance == "anchor":
+    if config.node2.raw_fusion == "relative" and config.node2.baseline_covariance == "anchored":
         # the baseline has no absolute input: its map-frame uncertainty keeps the first raw pose's for good
         b = streams["follower/baseline"]
         streams["follower/baseline"] = anchored_track_covariance(b, noisy_dec.p[0], noisy_dec.cov[0])
