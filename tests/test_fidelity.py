@@ -63,6 +63,26 @@ def test_raw_covariance_inflates_the_floors_at_the_raw_rate() -> None:
     assert np.sqrt(raw_covariance(slow, cfg)[0, 0, 0]) == pytest.approx(np.hypot(2.5, 0.1 * np.sqrt(1 + 400)))
 
 
+def test_yaw_noise_about_the_start_moves_the_position_with_it() -> None:
+    from toolkit import geometry as geo
+    from toolkit.sim.noise import add_raw_noise
+
+    n = 400
+    p = np.zeros((n, 3))
+    p[:, 0] = np.linspace(0.0, 1000.0, n)  # a straight 1 km drive along x
+    tr = _track(p, np.zeros((n, 6, 6)))
+    body = load_config(None, ["raw_noise.sigma_m=0", "raw_noise.gamma_deg=1"]).raw_noise
+    start = load_config(None, ["raw_noise.sigma_m=0", "raw_noise.gamma_deg=1", "raw_noise.yaw_pivot=start"]).raw_noise
+    a = add_raw_noise(tr, body, np.random.default_rng(4))
+    b = add_raw_noise(tr, start, np.random.default_rng(4))
+    np.testing.assert_array_equal(a.p, p)  # the paper's R' = R q(theta): orientation only
+    np.testing.assert_allclose(a.q, b.q)  # the same yaw draws
+    yaw = geo.yaw_from_quat(b.q)
+    np.testing.assert_allclose(b.p[:, 0], p[:, 0] * np.cos(yaw), atol=1e-9)
+    np.testing.assert_allclose(b.p[:, 1], p[:, 0] * np.sin(yaw), atol=1e-9)  # 1 km x 1 deg: ~17 m
+    assert np.std(b.p[-50:, 1]) > 10.0
+
+
 # ------------------------------------------------------------------- the calibrated default scenario
 
 

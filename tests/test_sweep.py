@@ -281,6 +281,15 @@ def test_local_sweep_outputs_and_paper_qualitative_result(reference, env) -> Non
     table = (res.out_dir / "table.md").read_text(encoding="utf-8")
     assert "| w/o perception |" in table and "| γ = 10° |" in table and "σ = 0.9 m" in table
     assert "0.183" in table and "0.846" in table  # the paper's values beside ours
+    # ours / paper beside each published value, the agreement line and the consistency table
+    fused = {float(r["perception.sigma_m"]): float(r["fused_ate_trans_rmse_mean"]) for r in summary}
+    base = float(summary[0]["baseline_ate_trans_rmse_mean"])
+    assert f"| 0.095 | {fused[0.3] / 0.095:.2f} |" in table and f"| 0.846 | {base / 0.846:.2f} |" in table
+    worst = max(abs(fused[0.3] / 0.095 - 1), abs(fused[0.9] / 0.183 - 1), abs(base / 0.846 - 1))
+    assert f"largest relative difference {100 * worst:.0f} %" in table
+    assert "perception lowers the error as in the paper in 2 of 2 cells" in table
+    map_nees = np.mean([by[(0, s)]["fused_map_nees_pos_mean"] for s in res.seeds])
+    assert "Consistency (" in table and f" / {map_nees:.1f} |" in table
     mean0 = np.mean([by[(0, s)]["fused_ate_trans_rmse"] for s in res.seeds])
     assert f"{mean0:.3f} ± " in table
     import matplotlib.image
