@@ -296,6 +296,8 @@ def test_local_sweep_outputs_and_paper_qualitative_result(reference, env) -> Non
 
     img = matplotlib.image.imread(res.out_dir / "table1_heatmap.png")
     assert img.ndim == 3 and img.shape[0] > 100 and img.shape[1] > 300
+    img = matplotlib.image.imread(res.out_dir / "table1_agreement.png")  # ours against the paper's, per cell
+    assert img.ndim == 3 and img.shape[0] > 300 and img.shape[1] > 300
 
 
 def _shared_pickles() -> set[Path]:

@@ -69,6 +69,9 @@ def write_report(result: SweepResult) -> dict[str, Path]:
     paths["table.md"] = _write_text(out / "table.md", table_markdown(result))
     for name, grid in table_grids(result):
         paths[name] = write_heatmap(out / name, grid)
+        if agreement(grid) is not None:
+            ag = name.replace("_heatmap.png", "_agreement.png")
+            paths[ag] = write_agreement_plot(out / ag, grid)
     paths[MANIFEST] = _write_text(out / MANIFEST, manifest_json(result) + "\n")
     return paths
 
@@ -508,6 +511,53 @@ def write_heatmap(path: Path, grid: Grid) -> Path:
     if image is not None:
         fig.colorbar(image, ax=axes[0].tolist(), label=grid.spec.metric, fraction=0.05, pad=0.03)
     fig.suptitle("\n".join(title), fontsize=9)
+    with atomic_output(path, force=True) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write_agreement_plot(path: Path, grid: Grid) -> Path:
+    """Ours against the paper's value for every published cell (the baseline row too), with the 95 %
+    intervals and the line of equality: the agreement of a table at a glance."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    spec = grid.spec
+    points: list[tuple[float, float, float, str]] = []  # paper, ours, half-width, label
+    pb = spec.paper.baseline if spec.paper else None
+    for j in range(len(grid.cols)):
+        b = grid.baseline.get(j)
+        if b is not None and pb:
+            points.append((pb, b.mean, b.half_width if b.n > 1 else 0.0, "w/o perception"))
+    for (i, j), st in sorted(grid.values.items()):
+        p = grid.paper(i, j)
+        if p is not None:
+            points.append((p, st.mean, st.half_width if st.n > 1 else 0.0, key_label(spec.rows, grid.rows[i])))
+    fig, ax = plt.subplots(figsize=(4.6, 4.2))
+    fig.subplots_adjust(left=0.17, right=0.96, bottom=0.13, top=0.86)
+    labels = list(dict.fromkeys(lab for *_, lab in points))
+    for k, lab in enumerate(labels):
+        pts = [x for x in points if x[3] == lab]
+        ax.errorbar(
+            [x[0] for x in pts], [x[1] for x in pts], yerr=[x[2] for x in pts], fmt="os^v"[k % 4], capsize=3, label=lab
+        )
+    values = [v for x in points for v in (x[0], x[1] + x[2], max(x[1] - x[2], 1e-6))]
+    lo, hi = min(values) / 1.3, max(values) * 1.3
+    ax.plot([lo, hi], [lo, hi], "k--", lw=0.8, label="ours = paper")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlim(lo, hi)
+    ax.set_ylim(lo, hi)
+    ax.set_xlabel(f"paper: {spec.metric}")
+    ax.set_ylabel(f"ours: {spec.metric}")
+    ax.legend(fontsize=7, loc="upper left")
+    worst, _, same, total = agreement(grid) or (math.nan, "", 0, 0)
+    title = textwrap.wrap(grid.title, 60)[0]
+    note = f"largest difference {100 * worst:.0f} %; ordering as the paper's in {same} of {total}"
+    ax.set_title(f"{title}\n{note}", fontsize=8)
     with atomic_output(path, force=True) as tmp:
         fig.savefig(tmp, format="png", dpi=110)
     plt.close(fig)
