@@ -42,7 +42,8 @@ def test_bag_info_matches_rosbags(bags):
         expect = (t.count - 1) / ((last[t.topic] - first[t.topic]) / 1e9)
         assert t.rate_hz == pytest.approx(expect)
     rates = {t.topic: t.rate_hz for t in info.topics}
-    assert 180 < rates["/pose_raw"] < 201 and 18 < rates["/pose_localized"] < 20.1
+    # nominal 200 and 20 Hz, less the dropped messages (8 % of the intervals, as the real V2's)
+    assert 170 < rates["/pose_raw"] < 201 and 17 < rates["/pose_localized"] < 20.1
     assert info.details["compression"] == "lz4"
     assert info.duration_s == pytest.approx(10.0, abs=0.1)
 
