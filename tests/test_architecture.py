@@ -8,6 +8,7 @@ Layers, lowest first (a module may import from its own layer and any lower one):
     L3  toolkit.io                             bag / MCAP / TUM / .rrd reading and writing, the one topic reader
     L4  toolkit.ford                           Ford specifics: schema, scenario, synth, conversion policy
     L5  toolkit.sim                            perception simulator
+    L5b toolkit.detect                         perception on LiDAR points: ground, clusters, boxes, association
     L6  toolkit.filter                         the EKF alone
     L7  toolkit.evaluate                       rpg-style evaluation
     L8  toolkit.record                         writers of results: .rrd, MCAP
@@ -48,6 +49,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("io", ("toolkit.io",)),
     ("ford", ("toolkit.ford",)),
     ("sim", ("toolkit.sim",)),
+    ("detect", ("toolkit.detect",)),
     ("filter", ("toolkit.filter",)),
     ("evaluate", ("toolkit.evaluate",)),
     ("record", ("toolkit.record",)),

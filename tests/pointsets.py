@@ -1,0 +1,99 @@
+"""Test-only point sets: a 32-beam spinning sensor (HDL-32E geometry) ray-cast onto a sloped road and boxes.
+
+Independent of toolkit.detect: plain numpy slab intersections, nearest hit per ray, seeded range noise.
+The sensor sits at `sensor` in the follower's body frame (x forward, y left, z up; the body origin on the
+road); boxes are (centre x, y, z, length, width, height, yaw)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+# HDL-32E: 32 lasers from -30.67 deg to +10.67 deg, 1.333 deg apart; ~2170 firings per revolution at 600 rpm
+ELEVATION_DEG = np.linspace(-30.67, 10.67, 32)
+AZIMUTH_STEP_DEG = 0.166
+
+
+@dataclass(frozen=True)
+class Box:
+    """An oriented box: centre, extents, heading (rad)."""
+
+    x: float
+    y: float
+    z: float
+    length: float
+    width: float
+    height: float
+    yaw: float
+
+
+def car_box(
+    origin_x: float,
+    origin_y: float,
+    yaw: float,
+    center_offset=(1.35, 0.0, 0.74),
+    size=(4.87, 1.85, 1.48),
+    ground_z: float = 0.0,
+) -> Box:
+    """The box of a car whose body origin is at (origin_x, origin_y, ground_z) heading `yaw`."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    ox, oy, oz = center_offset
+    return Box(origin_x + c * ox - s * oy, origin_y + s * ox + c * oy, ground_z + oz, *size, yaw)
+
+
+def rays(azimuth_step_deg: float = AZIMUTH_STEP_DEG) -> tuple[np.ndarray, np.ndarray]:
+    """(directions (R, 3) unit, ring (R,)) of one revolution."""
+    az = np.radians(np.arange(0.0, 360.0, azimuth_step_deg))
+    el = np.radians(ELEVATION_DEG)
+    a, e = np.meshgrid(az, el, indexing="ij")
+    d = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], axis=-1).reshape(-1, 3)
+    ring = np.broadcast_to(np.arange(32), a.shape).reshape(-1)
+    return d, ring
+
+
+def _box_hits(origin: np.ndarray, d: np.ndarray, box: Box) -> np.ndarray:
+    """Distance along each ray to the box (inf: no hit), by the slab method in the box's frame."""
+    c, s = np.cos(box.yaw), np.sin(box.yaw)
+    o = origin - np.array([box.x, box.y, box.z])
+    ol = np.array([c * o[0] + s * o[1], -s * o[0] + c * o[1], o[2]])
+    dl = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]], axis=-1)
+    half = np.array([box.length, box.width, box.height]) / 2.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1 = (-half - ol) / dl
+        t2 = (half - ol) / dl
+    tmin = np.nanmax(np.minimum(t1, t2), axis=1)
+    tmax = np.nanmin(np.maximum(t1, t2), axis=1)
+    hit = (tmax >= tmin) & (tmin > 0)
+    return np.where(hit, tmin, np.inf)
+
+
+def scan(
+    boxes: list[Box],
+    rng: np.random.Generator,
+    sensor=(0.0, 0.0, 1.9),
+    slope: float = 0.0,
+    range_sigma_m: float = 0.02,
+    min_range_m: float = 3.0,
+    max_range_m: float = 100.0,
+    azimuth_step_deg: float = AZIMUTH_STEP_DEG,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(points (M, 3) float32, ring (M,), hit (M,): -1 ground, else the box index) of one revolution.
+
+    The road is the plane z = slope * x (a grade along the follower's heading)."""
+    d, ring = rays(azimuth_step_deg)
+    origin = np.asarray(sensor, dtype=np.float64)
+    denom = d[:, 2] - slope * d[:, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_ground = (slope * origin[0] - origin[2]) / denom
+    t_best = np.where(t_ground > 0, t_ground, np.inf)
+    hit = np.full(len(d), -1)
+    for k, box in enumerate(boxes):
+        t = _box_hits(origin, d, box)
+        closer = t < t_best
+        t_best = np.where(closer, t, t_best)
+        hit = np.where(closer, k, hit)
+    ok = np.isfinite(t_best) & (t_best >= min_range_m) & (t_best <= max_range_m)
+    t = t_best[ok] + range_sigma_m * rng.standard_normal(int(ok.sum()))
+    pts = origin + d[ok] * t[:, None]
+    return pts.astype(np.float32), ring[ok], hit[ok]

@@ -1,0 +1,115 @@
+"""Which box is the smart vehicle: gate by Mahalanobis distance around the V2V prediction and the track,
+refuse ambiguous cases, and track across revolutions so short occlusions are bridged.
+
+Per revolution: the V2V prediction of the smart vehicle's relative pose (the follower's estimate and the
+smart vehicle's broadcast, see v2v and se2.relative), and, while the track is alive (last association
+within max_coast_s), the track's constant-velocity prediction. A box is a candidate when its body origin
+lies inside every available gate: d^2 = e^T (P + R)^-1 e <= gate_d2 over (x, y), P the prediction's and R
+the box's covariance. One candidate: associated, the track updated. None: a miss (the track coasts).
+Two or more: ambiguous, refused (counted, the track coasts)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from toolkit.detect.boxfit import Boxes
+
+ASSOCIATED, NO_CANDIDATE, AMBIGUOUS, NO_PREDICTION = 0, 1, 2, 3
+STATUS_NAMES = ("associated", "no candidate", "ambiguous", "no prediction")
+
+
+@dataclass(frozen=True)
+class AssociateParams:
+    """The gate and the track."""
+
+    gate_d2: float = 13.82  # chi-square(2) 99.9 % quantile
+    max_coast_s: float = 1.0  # the track predicts this long past its last association
+    rel_speed_sigma_mps: float = 1.0  # the track's relative-velocity uncertainty growth
+    rel_yaw_rate_sigma_rps: float = 0.1
+    velocity_smoothing: float = 0.5  # weight of the newest finite-difference velocity
+
+
+@dataclass(frozen=True)
+class Association:
+    """One revolution's outcome."""
+
+    status: int  # ASSOCIATED, NO_CANDIDATE, AMBIGUOUS or NO_PREDICTION
+    index: int  # the box associated, -1 otherwise
+    n_candidates: int
+    d2: np.ndarray  # (K,) squared Mahalanobis distance of each box to the decisive prediction
+
+
+def gate_d2(boxes: Boxes, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """Squared Mahalanobis distances (K,) of the boxes' body origins (x, y) to a predicted pose `mean` (3,)."""
+    e = boxes.origin[:, :2] - mean[:2]
+    s = boxes.cov[:, :2, :2] + cov[:2, :2]
+    return np.einsum("ki,kij,kj->k", e, np.linalg.inv(s), e)
+
+
+class Tracker:
+    """The smart vehicle's relative pose across revolutions (stateful; one per follower and smart vehicle pair)."""
+
+    def __init__(self, params: AssociateParams) -> None:
+        self.params = params
+        self.t_ns: int | None = None
+        self.mean = np.zeros(3)
+        self.cov = np.zeros((3, 3))
+        self.vel = np.zeros(3)
+        self.has_vel = False
+
+    def predict(self, t_ns: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """The track's relative pose and covariance at `t_ns`, or None when it is dead (or never began)."""
+        if self.t_ns is None:
+            return None
+        dt = (t_ns - self.t_ns) * 1e-9
+        if dt > self.params.max_coast_s or dt < 0:
+            return None
+        mean = self.mean + (self.vel * dt if self.has_vel else 0.0)
+        cov = self.cov.copy()
+        cov[0, 0] += (self.params.rel_speed_sigma_mps * dt) ** 2
+        cov[1, 1] += (self.params.rel_speed_sigma_mps * dt) ** 2
+        cov[2, 2] += (self.params.rel_yaw_rate_sigma_rps * dt) ** 2
+        return mean, cov
+
+    def yaw_prior(self, t_ns: int, v2v: tuple[np.ndarray, np.ndarray] | None) -> float | None:
+        """The heading to resolve the boxes' 180 deg ambiguity: the V2V prediction's, else the track's."""
+        if v2v is not None:
+            return float(v2v[0][2])
+        track = self.predict(t_ns)
+        return None if track is None else float(track[0][2])
+
+    def step(self, t_ns: int, boxes: Boxes, v2v: tuple[np.ndarray, np.ndarray] | None) -> Association:
+        """Associate one revolution's boxes with the V2V prediction `v2v` (mean (3,), cov (3, 3)) or None."""
+        track = self.predict(t_ns)
+        gates = [g for g in (v2v, track) if g is not None]
+        if not gates:
+            return Association(NO_PREDICTION, -1, 0, np.zeros(len(boxes)))
+        inside = np.ones(len(boxes), dtype=bool)
+        d2 = np.zeros(len(boxes))
+        for mean, cov in gates:
+            d2 = gate_d2(boxes, mean, cov)  # the last gate (the track's when alive: the tighter) is reported
+            inside &= d2 <= self.params.gate_d2
+        n = int(inside.sum())
+        if n == 0:
+            return Association(NO_CANDIDATE, -1, 0, d2)
+        if n > 1:
+            return Association(AMBIGUOUS, -1, n, d2)
+        k = int(np.flatnonzero(inside)[0])
+        self._update(t_ns, np.array([*boxes.origin[k, :2], boxes.yaw_rad[k]]), boxes.cov[k])
+        return Association(ASSOCIATED, k, 1, d2)
+
+    def _update(self, t_ns: int, mean: np.ndarray, cov: np.ndarray) -> None:
+        if self.t_ns is not None and 0 < (t_ns - self.t_ns) * 1e-9 <= self.params.max_coast_s:
+            dt = (t_ns - self.t_ns) * 1e-9
+            d = mean - self.mean
+            d[2] = (d[2] + np.pi) % (2 * np.pi) - np.pi
+            v = d / dt
+            a = self.params.velocity_smoothing
+            self.vel = a * v + (1 - a) * self.vel if self.has_vel else v
+            self.has_vel = True
+        else:
+            self.has_vel = False
+            self.vel = np.zeros(3)
+        self.t_ns, self.mean, self.cov = t_ns, mean, cov

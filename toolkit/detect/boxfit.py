@@ -1,0 +1,486 @@
+"""Vehicle fitting: an oriented box per car-sized cluster, mapped to the lead vehicle's body origin, with a covariance.
+
+1. Rectangle search (Zhang et al., "Efficient L-shape fitting for vehicle detection using laser scanners",
+   2017): the rectangle orientation theta in [0, 90) deg maximizing the closeness criterion (points near
+   an edge score high), coarse then fine.
+2. Refinement: the faces turned to the sensor (one or two) get a least-squares line each; theta moves by
+   their information-weighted angle; the same line fits give the yaw variance 12 s^2 / (n l^2) per face.
+3. Heading: of the four headings theta + k 90 deg whose seen extents fit the model's (a side longer than
+   the model width is a length), the one closest to a prior: the V2V-predicted heading of the smart
+   vehicle if given, otherwise the follower's own heading (traffic on the same road).
+4. Vehicle model (params.VehicleModel): along each box axis, if both ends are seen the centre is their
+   middle; otherwise the visible near end (the end face's line when it has points, else the last return,
+   corrected by half a point spacing) plus half the model extent. The variance follows: the point
+   spacing at that range and incidence, the face fit, the model's extent uncertainty.
+5. Body origin o = c - R(psi) box_center; its (x, y, yaw) covariance is J diag(sigma_u^2, sigma_v^2 in
+   the box frame, sigma_yaw^2) J^T.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba as nb
+import numpy as np
+
+from toolkit.detect.params import FitParams, VehicleModel
+
+
+@dataclass(frozen=True)
+class Boxes:
+    """Fitted vehicle boxes of one revolution, in the follower's body frame (K rows)."""
+
+    cluster: np.ndarray  # (K,) int32 cluster label
+    n_points: np.ndarray  # (K,) int32
+    n_faces: np.ndarray  # (K,) int32 visible faces with points (0, 1, 2)
+    range_m: np.ndarray  # (K,) distance from the sensor to the box centre
+    center_xy: np.ndarray  # (K, 2) box centre
+    yaw_rad: np.ndarray  # (K,) heading of the box's length axis
+    extent_m: np.ndarray  # (K, 2) seen extents along the length and width axes
+    top_z_m: np.ndarray  # (K,) highest point
+    origin: np.ndarray  # (K, 3) the vehicle's body origin (x, y, z) by the vehicle model
+    cov: np.ndarray  # (K, 3, 3) covariance of (origin x, origin y, yaw)
+
+    def __len__(self) -> int:
+        return len(self.cluster)
+
+
+@nb.njit(cache=True)
+def _closeness(px: np.ndarray, py: np.ndarray, theta: float, d0: float) -> float:
+    c = np.cos(theta)
+    s = np.sin(theta)
+    n = px.shape[0]
+    a0 = np.inf
+    a1 = -np.inf
+    b0 = np.inf
+    b1 = -np.inf
+    for i in range(n):
+        a = px[i] * c + py[i] * s
+        b = -px[i] * s + py[i] * c
+        a0 = min(a0, a)
+        a1 = max(a1, a)
+        b0 = min(b0, b)
+        b1 = max(b1, b)
+    score = 0.0
+    for i in range(n):
+        a = px[i] * c + py[i] * s
+        b = -px[i] * s + py[i] * c
+        d = min(min(a1 - a, a - a0), min(b1 - b, b - b0))
+        score += 1.0 / max(d, d0)
+    return score
+
+
+@nb.njit(cache=True)
+def _search_theta(px: np.ndarray, py: np.ndarray, coarse: float, fine: float) -> float:
+    best = 0.0
+    best_s = -1.0
+    n_c = int(np.ceil(0.5 * np.pi / coarse))
+    for k in range(n_c):
+        th = k * coarse
+        sc = _closeness(px, py, th, 0.01)
+        if sc > best_s:
+            best_s = sc
+            best = th
+    center = best
+    n_f = int(np.ceil(coarse / fine))
+    for k in range(-n_f, n_f + 1):
+        th = center + k * fine
+        sc = _closeness(px, py, th, 0.01)
+        if sc > best_s:
+            best_s = sc
+            best = th
+    return best
+
+
+@nb.njit(cache=True)
+def _extents(px, py, c, s):
+    a0 = np.inf
+    a1 = -np.inf
+    b0 = np.inf
+    b1 = -np.inf
+    for i in range(px.shape[0]):
+        a = px[i] * c + py[i] * s
+        b = -px[i] * s + py[i] * c
+        a0 = min(a0, a)
+        a1 = max(a1, a)
+        b0 = min(b0, b)
+        b1 = max(b1, b)
+    return a0, a1, b0, b1
+
+
+@nb.njit(cache=True)
+def _near(s_proj: float, lo: float, hi: float) -> float:
+    """The end of [lo, hi] facing a sensor at s_proj, or nan when the sensor is alongside."""
+    if s_proj < lo:
+        return lo
+    if s_proj > hi:
+        return hi
+    return np.nan
+
+
+@nb.njit(cache=True)
+def _face_fits(px, py, c, s, a_near, b_near, band):
+    """Least-squares lines of the two near faces in the (e1, e2) frame of angle theta = atan2(s, c).
+
+    Returns (dtheta_A, info_A, n_A, mean_A, resid_A, dtheta_B, info_B, n_B, mean_B, resid_B): face A is
+    e1 = a_near (a line along e2), face B is e2 = b_near; info = n var(t) (divide by sigma^2 for the
+    slope's information); mean: the face's mean offset; resid: the rms residual about the line."""
+    n = px.shape[0]
+    sa = saa = st = stt = sat = 0.0
+    sb = sbb = su = suu = sbu = 0.0
+    na = 0
+    nb_ = 0
+    for i in range(n):
+        a = px[i] * c + py[i] * s
+        b = -px[i] * s + py[i] * c
+        da = abs(a - a_near) if not np.isnan(a_near) else np.inf
+        db = abs(b - b_near) if not np.isnan(b_near) else np.inf
+        if da < band and da <= db:
+            na += 1
+            sa += a
+            saa += a * a
+            st += b
+            stt += b * b
+            sat += a * b
+        elif db < band:
+            nb_ += 1
+            sb += b
+            sbb += b * b
+            su += a
+            suu += a * a
+            sbu += a * b
+    out = np.full(10, np.nan)
+    out[2] = na
+    out[7] = nb_
+    if na >= 2:
+        mt = st / na
+        vt = stt / na - mt * mt
+        ma = sa / na
+        cov_at = sat / na - ma * mt
+        va = saa / na - ma * ma
+        if vt > 1e-9:
+            m = cov_at / vt
+            out[0] = -m  # a = a0 - dtheta * b
+            out[1] = na * vt
+            out[4] = np.sqrt(max(va - m * cov_at, 0.0) * na / max(na - 2, 1))
+        out[3] = ma
+    if nb_ >= 2:
+        mu = su / nb_
+        vu = suu / nb_ - mu * mu
+        mb = sb / nb_
+        cov_bu = sbu / nb_ - mb * mu
+        vb = sbb / nb_ - mb * mb
+        if vu > 1e-9:
+            m = cov_bu / vu
+            out[5] = m  # b = b0 + dtheta * a
+            out[6] = nb_ * vu
+            out[9] = np.sqrt(max(vb - m * cov_bu, 0.0) * nb_ / max(nb_ - 2, 1))
+        out[8] = mb
+    return out
+
+
+@nb.njit(cache=True)
+def _axis_center(lo, hi, s_proj, face_n, face_mean, face_sigma2, spacing, model_ext, model_sigma, full_frac, corner):
+    """(centre, variance) along one box axis: both ends seen, or the near end plus half the model extent."""
+    ext = hi - lo + spacing
+    end_var = spacing * spacing / 12.0 + corner * corner
+    if ext >= full_frac * model_ext:
+        return 0.5 * (lo + hi), 0.5 * end_var
+    near = _near(s_proj, lo, hi)
+    if np.isnan(near):
+        miss = max(model_ext - ext, 0.0)
+        return 0.5 * (lo + hi), miss * miss / 12.0 + 0.5 * end_var
+    sign = 1.0 if near == lo else -1.0  # the box extends away from the sensor
+    if face_n > 0:
+        pos = face_mean
+        var = face_sigma2 + corner * corner
+    else:
+        pos = near - sign * 0.5 * spacing
+        var = end_var
+    return pos + sign * 0.5 * model_ext, var + 0.25 * model_sigma * model_sigma
+
+
+@nb.njit(cache=True)
+def _fit_all(
+    x,
+    y,
+    z,
+    labels,
+    n_clusters,
+    sx,
+    sy,
+    yaw_prior,
+    ip,  # int params: min_points, min_face_points
+    fp,  # float params, see fit_boxes
+    out_i,  # (n_clusters, 3) cluster, n_points, n_faces
+    out_f,  # (n_clusters, 13) range, cx, cy, yaw, ext_u, ext_v, top_z, ox, oy, oz, and cov diag helpers
+    out_cov,  # (n_clusters, 3, 3)
+):
+    n = x.shape[0]
+    counts = np.zeros(n_clusters + 1, dtype=np.int64)
+    for i in range(n):
+        counts[labels[i] + 1] += 1
+    for k in range(n_clusters):
+        counts[k + 1] += counts[k]
+    order = np.empty(n, dtype=np.int64)
+    fill = counts[:-1].copy()
+    for i in range(n):
+        lab = labels[i]
+        order[fill[lab]] = i
+        fill[lab] += 1
+    (
+        max_ext,
+        min_ext,
+        min_hspan,
+        coarse,
+        fine,
+        band,
+        full_frac,
+        sigma_s0,
+        daz,
+        corner,
+        yaw_floor,
+        length,
+        width,
+        height,
+        bcx,
+        bcy,
+        bcz,
+        sig_l,
+        sig_w,
+        slack,
+    ) = (
+        fp[0],
+        fp[1],
+        fp[2],
+        fp[3],
+        fp[4],
+        fp[5],
+        fp[6],
+        fp[7],
+        fp[8],
+        fp[9],
+        fp[10],
+        fp[11],
+        fp[12],
+        fp[13],
+        fp[14],
+        fp[15],
+        fp[16],
+        fp[17],
+        fp[18],
+        fp[19],
+    )
+    min_points = ip[0]
+    min_face = ip[1]
+    k_out = 0
+    for lab in range(n_clusters):
+        i0 = counts[lab]
+        i1 = counts[lab + 1]
+        m = i1 - i0
+        if m < min_points:
+            continue
+        px = np.empty(m)
+        py = np.empty(m)
+        x0 = y0 = zlo = np.inf
+        x1 = y1 = zhi = -np.inf
+        for j in range(m):
+            i = order[i0 + j]
+            px[j] = x[i] - sx
+            py[j] = y[i] - sy
+            x0 = min(x0, px[j])
+            x1 = max(x1, px[j])
+            y0 = min(y0, py[j])
+            y1 = max(y1, py[j])
+            zlo = min(zlo, z[i])
+            zhi = max(zhi, z[i])
+        span = max(x1 - x0, y1 - y0)
+        if span > max_ext or span < min_ext or zhi - zlo < min_hspan:
+            continue
+        # 1. rectangle search, 2. refinement by the near faces' lines (sensor at the origin of px, py)
+        th = _search_theta(px, py, coarse, fine)
+        ff = np.full(10, np.nan)
+        for _ in range(2):
+            c = np.cos(th)
+            s = np.sin(th)
+            a0, a1, b0, b1 = _extents(px, py, c, s)
+            ff = _face_fits(px, py, c, s, _near(0.0, a0, a1), _near(0.0, b0, b1), band)
+            wa = ff[1] if ff[2] >= min_face and not np.isnan(ff[1]) else 0.0
+            wb = ff[6] if ff[7] >= min_face and not np.isnan(ff[6]) else 0.0
+            if wa + wb <= 0.0:
+                break
+            d = ((wa * ff[0]) if wa > 0 else 0.0) + ((wb * ff[5]) if wb > 0 else 0.0)
+            th += d / (wa + wb)
+        c = np.cos(th)
+        s = np.sin(th)
+        a0, a1, b0, b1 = _extents(px, py, c, s)
+        ff = _face_fits(px, py, c, s, _near(0.0, a0, a1), _near(0.0, b0, b1), band)
+        na = int(ff[2]) if ff[2] >= min_face else 0
+        nbf = int(ff[7]) if ff[7] >= min_face else 0
+        sig_a = max(sigma_s0, ff[4]) if na > 2 and not np.isnan(ff[4]) else sigma_s0
+        sig_b = max(sigma_s0, ff[9]) if nbf > 2 and not np.isnan(ff[9]) else sigma_s0
+        info = 0.0
+        if na > 0 and not np.isnan(ff[1]):
+            info += ff[1] / (sig_a * sig_a)
+        if nbf > 0 and not np.isnan(ff[6]):
+            info += ff[6] / (sig_b * sig_b)
+        yaw_var = (1.0 / info if info > 0 else (20.0 * np.pi / 180.0) ** 2) + yaw_floor * yaw_floor
+        # 3. heading: theta + k 90 deg, the feasible one closest to the prior (none: the follower's heading)
+        ext_a = a1 - a0
+        ext_b = b1 - b0
+        # feasible headings: the seen extents fit the model's (a seen side longer than the width is a length)
+        prior = 0.0 if np.isnan(yaw_prior) else yaw_prior
+        best_k = 0
+        best_d = np.inf
+        for feasible_only in (True, False):
+            for k in range(4):
+                eu = ext_a if k % 2 == 0 else ext_b
+                ev = ext_b if k % 2 == 0 else ext_a
+                if feasible_only and (eu > length + slack or ev > width + slack):
+                    continue
+                dk = (th + k * 0.5 * np.pi - prior + np.pi) % (2.0 * np.pi) - np.pi
+                if abs(dk) < best_d:
+                    best_d = abs(dk)
+                    best_k = k
+            if best_d < np.inf:
+                break
+        yaw = (th + best_k * 0.5 * np.pi + np.pi) % (2.0 * np.pi) - np.pi
+        # 4. the box axes u (length), v (width) in terms of e1, e2 and the faces along them
+        if best_k % 2 == 0:
+            lo_u, hi_u, lo_v, hi_v = a0, a1, b0, b1
+            fu_n, fu_mean, fu_sig = na, ff[3], sig_a
+            fv_n, fv_mean, fv_sig = nbf, ff[8], sig_b
+        else:
+            lo_u, hi_u, lo_v, hi_v = b0, b1, a0, a1
+            fu_n, fu_mean, fu_sig = nbf, ff[8], sig_b
+            fv_n, fv_mean, fv_sig = na, ff[3], sig_a
+        sgn_u = 1.0 if best_k in (0, 1) else -1.0  # e-axis orientation relative to u, v
+        if sgn_u < 0:
+            lo_u, hi_u = -hi_u, -lo_u
+            lo_v, hi_v = -hi_v, -lo_v
+            fu_mean = -fu_mean
+            fv_mean = -fv_mean
+        if best_k == 1 or best_k == 3:  # v = -e1 when u = e2 (k = 1), v = e1 when u = -e2 (k = 3)
+            lo_v, hi_v = -hi_v, -lo_v
+            fv_mean = -fv_mean
+        cu_ = 0.5 * (lo_u + hi_u)
+        cv_ = 0.5 * (lo_v + hi_v)
+        rng = np.sqrt(cu_ * cu_ + cv_ * cv_)
+        # incidence of the line of sight on the faces: spacing of returns along each face
+        dir_u = abs(cu_) / max(rng, 1e-6)  # |d . u|
+        dir_v = abs(cv_) / max(rng, 1e-6)
+        spacing_u = rng * daz / max(dir_v, 0.2)  # along u: the side face (normal v)
+        spacing_v = rng * daz / max(dir_u, 0.2)  # along v: the end face (normal u)
+        cu, var_u = _axis_center(
+            lo_u, hi_u, 0.0, fu_n, fu_mean, fu_sig * fu_sig / max(fu_n, 1), spacing_u, length, sig_l, full_frac, corner
+        )
+        cv, var_v = _axis_center(
+            lo_v, hi_v, 0.0, fv_n, fv_mean, fv_sig * fv_sig / max(fv_n, 1), spacing_v, width, sig_w, full_frac, corner
+        )
+        cy_ = np.cos(yaw)
+        sy_ = np.sin(yaw)
+        # centre in the follower frame: cu along u = (cos yaw, sin yaw), cv along v = (-sin yaw, cos yaw)
+        cx = sx + cu * cy_ - cv * sy_
+        cyy = sy + cu * sy_ + cv * cy_
+        # 5. body origin and covariance
+        ox = cx - (cy_ * bcx - sy_ * bcy)
+        oy = cyy - (sy_ * bcx + cy_ * bcy)
+        oz = zhi - (bcz + 0.5 * height)
+        j0 = sy_ * bcx + cy_ * bcy  # d ox / d yaw
+        j1 = -(cy_ * bcx - sy_ * bcy)  # d oy / d yaw
+        sxx = cy_ * cy_ * var_u + sy_ * sy_ * var_v
+        syy = sy_ * sy_ * var_u + cy_ * cy_ * var_v
+        sxy = cy_ * sy_ * (var_u - var_v)
+        out_cov[k_out, 0, 0] = sxx + j0 * j0 * yaw_var
+        out_cov[k_out, 1, 1] = syy + j1 * j1 * yaw_var
+        out_cov[k_out, 0, 1] = out_cov[k_out, 1, 0] = sxy + j0 * j1 * yaw_var
+        out_cov[k_out, 0, 2] = out_cov[k_out, 2, 0] = j0 * yaw_var
+        out_cov[k_out, 1, 2] = out_cov[k_out, 2, 1] = j1 * yaw_var
+        out_cov[k_out, 2, 2] = yaw_var
+        out_i[k_out, 0] = lab
+        out_i[k_out, 1] = m
+        out_i[k_out, 2] = (na > 0) + (nbf > 0)
+        out_f[k_out, 0] = np.sqrt((cx - sx) ** 2 + (cyy - sy) ** 2)
+        out_f[k_out, 1] = cx
+        out_f[k_out, 2] = cyy
+        out_f[k_out, 3] = yaw
+        out_f[k_out, 4] = hi_u - lo_u
+        out_f[k_out, 5] = hi_v - lo_v
+        out_f[k_out, 6] = zhi
+        out_f[k_out, 7] = ox
+        out_f[k_out, 8] = oy
+        out_f[k_out, 9] = oz
+        k_out += 1
+    return k_out
+
+
+def fit_boxes(
+    xyz: np.ndarray,
+    labels: np.ndarray,
+    n_clusters: int,
+    sensor_xy: tuple[float, float],
+    fit: FitParams,
+    vehicle: VehicleModel,
+    yaw_prior_rad: float | None = None,
+) -> Boxes:
+    """Vehicle boxes of the car-sized clusters among `labels` of obstacle points `xyz` (N, 3), seen from a
+    sensor at `sensor_xy` (body frame); `yaw_prior_rad` picks among the four headings (see the module)."""
+    x = np.ascontiguousarray(xyz[:, 0], dtype=np.float64)
+    y = np.ascontiguousarray(xyz[:, 1], dtype=np.float64)
+    z = np.ascontiguousarray(xyz[:, 2], dtype=np.float64)
+    ip = np.array([fit.min_points, fit.min_face_points], dtype=np.int64)
+    fp = np.array(
+        [
+            fit.max_extent_m,
+            fit.min_extent_m,
+            fit.min_height_span_m,
+            np.radians(fit.coarse_step_deg),
+            np.radians(fit.fine_step_deg),
+            fit.face_band_m,
+            fit.full_extent_fraction,
+            fit.surface_sigma_m,
+            np.radians(fit.azimuth_step_deg),
+            fit.corner_sigma_m,
+            np.radians(fit.yaw_floor_deg),
+            vehicle.length_m,
+            vehicle.width_m,
+            vehicle.height_m,
+            *vehicle.box_center_m,
+            vehicle.length_sigma_m,
+            vehicle.width_sigma_m,
+            fit.extent_slack_m,
+        ],
+        dtype=np.float64,
+    )
+    out_i = np.empty((n_clusters, 3), dtype=np.int32)
+    out_f = np.empty((n_clusters, 10))
+    out_cov = np.zeros((n_clusters, 3, 3))
+    prior = np.nan if yaw_prior_rad is None else float(yaw_prior_rad)
+    k = _fit_all(
+        x,
+        y,
+        z,
+        labels.astype(np.int32),
+        int(n_clusters),
+        float(sensor_xy[0]),
+        float(sensor_xy[1]),
+        prior,
+        ip,
+        fp,
+        out_i,
+        out_f,
+        out_cov,
+    )
+    out_i, out_f, out_cov = out_i[:k], out_f[:k], out_cov[:k]
+    return Boxes(
+        cluster=out_i[:, 0].copy(),
+        n_points=out_i[:, 1].copy(),
+        n_faces=out_i[:, 2].copy(),
+        range_m=out_f[:, 0].copy(),
+        center_xy=out_f[:, 1:3].copy(),
+        yaw_rad=out_f[:, 3].copy(),
+        extent_m=out_f[:, 4:6].copy(),
+        top_z_m=out_f[:, 6].copy(),
+        origin=out_f[:, 7:10].copy(),
+        cov=out_cov.copy(),
+    )

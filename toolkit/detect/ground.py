@@ -1,0 +1,136 @@
+"""Ground and clutter removal for a roof-mounted sensor on a road: a ground line per azimuth sector.
+
+The x, y plane around the sensor is cut into azimuth sectors (a pseudo-angle, no atan2) and range bins.
+Walking each sector outward, a bin whose lowest point lies within a tolerance of the ground line
+extrapolated from the previous ground bins is ground and moves the line (its slope measured over at
+least slope_base_m and limited to a road grade; the extrapolation and the tolerance stop growing past
+max_gap_m); a bin whose lowest point is higher (a car's side, a wall) keeps the extrapolated line. A point is
+kept when it lies between min_height_m and max_height_m above its bin's ground and inside the range
+limits. One compiled pass over the points, one over the bins, one over the points again.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+from toolkit.detect.params import GroundParams
+
+
+@nb.njit(cache=True, inline="always")
+def _pseudo_angle(dx: float, dy: float) -> float:
+    """A monotonic stand-in for atan2(dy, dx) in [0, 4): the 'diamond angle'."""
+    s = abs(dx) + abs(dy)
+    if s == 0.0:
+        return 0.0
+    a = dy / s
+    if dx >= 0.0:
+        return a if dy >= 0.0 else 4.0 + a
+    return 2.0 - a
+
+
+@nb.njit(cache=True)
+def _ground_mask(
+    xyz: np.ndarray,
+    cx: float,
+    cy: float,
+    n_sec: int,
+    bin_m: float,
+    z0: float,
+    tol: float,
+    tol_per_m: float,
+    max_slope: float,
+    h_min: float,
+    h_max: float,
+    r_min: float,
+    r_max: float,
+    slope_base: float,
+    max_gap: float,
+    keep: np.ndarray,
+    ground_z: np.ndarray,
+) -> int:
+    n = xyz.shape[0]
+    n_bin = ground_z.shape[1]
+    zmin = np.full((n_sec, n_bin), np.inf)
+    cell = np.empty(n, dtype=np.int32)
+    inv_bin = 1.0 / bin_m
+    sec_scale = n_sec / 4.0
+    for i in range(n):
+        dx = xyz[i, 0] - cx
+        dy = xyz[i, 1] - cy
+        r = np.sqrt(dx * dx + dy * dy)
+        if r < r_min or r >= r_max:
+            cell[i] = -1
+            continue
+        s = int(_pseudo_angle(dx, dy) * sec_scale)
+        if s >= n_sec:
+            s = n_sec - 1
+        b = int(r * inv_bin)
+        if b >= n_bin:
+            b = n_bin - 1
+        cell[i] = s * n_bin + b
+        z = xyz[i, 2]
+        if z < zmin[s, b]:
+            zmin[s, b] = z
+    for s in range(n_sec):
+        g = z0  # last ground cell's height and range
+        rg = 0.0
+        g_ref = z0  # the slope's anchor, at least slope_base_m behind
+        r_ref = 0.0
+        slope = 0.0
+        for b in range(n_bin):
+            r = (b + 0.5) * bin_m
+            gap = min(r - rg, max_gap)
+            pred = g + slope * gap
+            zm = zmin[s, b]
+            if zm <= pred + tol + tol_per_m * gap:
+                if r - r_ref >= slope_base:
+                    slope = min(max((zm - g_ref) / (r - r_ref), -max_slope), max_slope)
+                    g_ref = zm
+                    r_ref = r
+                g = zm
+                rg = r
+                ground_z[s, b] = zm
+            else:
+                ground_z[s, b] = pred
+    n_keep = 0
+    for i in range(n):
+        c = cell[i]
+        if c < 0:
+            keep[i] = False
+            continue
+        h = xyz[i, 2] - ground_z[c // n_bin, c % n_bin]
+        k = h > h_min and h < h_max
+        keep[i] = k
+        n_keep += k
+    return n_keep
+
+
+def remove_ground(xyz: np.ndarray, params: GroundParams) -> tuple[np.ndarray, np.ndarray]:
+    """(keep mask (N,) bool: obstacle points, ground_z (sectors, bins): the ground height estimate) of one
+    revolution's points `xyz` (N, 3) float32/float64 in the body frame."""
+    xyz = np.ascontiguousarray(xyz)
+    n_bin = max(1, int(np.ceil(params.max_range_m / params.bin_m)))
+    keep = np.empty(len(xyz), dtype=np.bool_)
+    ground_z = np.empty((params.n_sectors, n_bin))
+    cx, cy = params.center_xy_m
+    _ground_mask(
+        xyz,
+        float(cx),
+        float(cy),
+        int(params.n_sectors),
+        float(params.bin_m),
+        float(params.ground_z0_m),
+        float(params.tolerance_m),
+        float(params.slope_change_per_m),
+        float(params.max_slope),
+        float(params.min_height_m),
+        float(params.max_height_m),
+        float(params.min_range_m),
+        float(params.max_range_m),
+        float(params.slope_base_m),
+        float(params.max_gap_m),
+        keep,
+        ground_z,
+    )
+    return keep, ground_z

@@ -1,0 +1,78 @@
+"""The detector's settings and the vehicle model, as frozen dataclasses (the app config maps its keys onto these)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class VehicleModel:
+    """The lead vehicle's body as a box in its own body frame (x forward, y left, z up; Ford Fusion defaults).
+
+    The box centre sits at `box_center_m` from the body origin; a fitted box centre c with yaw psi maps to the
+    body origin c - R(psi) box_center_m. `length_sigma_m`, `width_sigma_m`: how far a real body's extents may be
+    off the model (used where only one end of an axis is seen and the centre is placed by the model)."""
+
+    length_m: float = 4.87
+    width_m: float = 1.85
+    height_m: float = 1.48
+    box_center_m: tuple[float, float, float] = (1.35, 0.0, 0.74)
+    length_sigma_m: float = 0.05
+    width_sigma_m: float = 0.03
+
+
+@dataclass(frozen=True)
+class GroundParams:
+    """Polar-grid ground estimation for a roof-mounted sensor on a road (points in the body frame)."""
+
+    center_xy_m: tuple[float, float] = (0.0, 0.0)  # polar grid origin (the sensor's x, y in the body frame)
+    n_sectors: int = 256  # azimuth sectors (pseudo-angle, about 1.4 deg each)
+    bin_m: float = 1.0  # range bin length
+    ground_z0_m: float = 0.0  # ground height under the vehicle in the body frame
+    tolerance_m: float = 0.15  # a cell's lowest point within this of the predicted ground is ground
+    slope_change_per_m: float = 0.02  # the tolerance grows by this per metre past the last ground cell
+    max_slope: float = 0.15  # road grade the ground line may follow (rise over run)
+    slope_base_m: float = 4.0  # the slope is measured between ground cells at least this far apart
+    max_gap_m: float = 8.0  # past this beyond the last ground cell, neither extrapolation nor tolerance grows
+    min_height_m: float = 0.2  # points lower than this above the ground are ground
+    max_height_m: float = 2.6  # points higher than this above the ground are clutter (canopy, signs)
+    min_range_m: float = 2.5
+    max_range_m: float = 80.0
+
+
+@dataclass(frozen=True)
+class ClusterParams:
+    """Connected components on an x, y occupancy grid of the non-ground points."""
+
+    cell_m: float = 0.3
+    reach_cells: int = 1  # neighbourhood radius in cells (1: 8-connected)
+
+
+@dataclass(frozen=True)
+class FitParams:
+    """Which clusters are vehicle candidates, the rectangle search and the covariance model's constants."""
+
+    min_points: int = 6
+    max_extent_m: float = 7.0  # longest x, y span of a candidate
+    min_extent_m: float = 0.8  # a candidate spans at least this in x or y
+    min_height_span_m: float = 0.0  # far cars show one ring: no height span
+    coarse_step_deg: float = 2.0
+    fine_step_deg: float = 0.1
+    face_band_m: float = 0.2  # points this close to a rectangle edge support that face
+    min_face_points: int = 4
+    extent_slack_m: float = 0.3  # a seen extent may exceed the model's by this (noise, mirrors)
+    full_extent_fraction: float = 0.92  # an axis seen over this fraction of the model extent: both ends seen
+    surface_sigma_m: float = 0.03  # spread of a face's points about its line (range noise, panel shape)
+    azimuth_step_deg: float = 0.166  # HDL-32E at 600 rpm: the spacing of returns along a ring
+    corner_sigma_m: float = 0.05  # a body is not a box: rounded corners, mirrors
+    yaw_floor_deg: float = 0.3
+
+
+@dataclass(frozen=True)
+class DetectParams:
+    """Everything one revolution's detection needs."""
+
+    ground: GroundParams = field(default_factory=GroundParams)
+    cluster: ClusterParams = field(default_factory=ClusterParams)
+    fit: FitParams = field(default_factory=FitParams)
+    vehicle: VehicleModel = field(default_factory=VehicleModel)

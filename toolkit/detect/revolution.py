@@ -1,0 +1,42 @@
+"""One revolution's detection: ground removal, clustering, vehicle boxes (the three compiled stages in a row)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from toolkit.detect.boxfit import Boxes, fit_boxes
+from toolkit.detect.cluster import cluster_points
+from toolkit.detect.ground import remove_ground
+from toolkit.detect.params import DetectParams
+from toolkit.errors import InputError
+
+
+@dataclass(frozen=True)
+class RevolutionDetections:
+    """What one revolution gave: the vehicle boxes and the counts behind them."""
+
+    boxes: Boxes
+    n_points: int
+    n_obstacle: int
+    n_clusters: int
+
+
+def detect_revolution(
+    xyz: np.ndarray, params: DetectParams, yaw_prior_rad: float | None = None
+) -> RevolutionDetections:
+    """Vehicle boxes in one revolution's points `xyz` (N, 3) in the follower's body frame.
+
+    `yaw_prior_rad`: the expected heading of the vehicles in the body frame (the V2V-predicted heading of
+    the smart vehicle) to resolve the 180 deg ambiguity; None: the heading within +-90 deg of the follower's."""
+    xyz = np.asarray(xyz)
+    if xyz.ndim != 2 or xyz.shape[1] < 3:
+        raise InputError(f"a revolution's points must be an (N, 3) array, got shape {xyz.shape}")
+    keep, _ = remove_ground(xyz, params.ground)
+    obstacle = xyz[keep]
+    labels, n_clusters = cluster_points(obstacle, params.cluster)
+    boxes = fit_boxes(
+        obstacle, labels, n_clusters, params.ground.center_xy_m, params.fit, params.vehicle, yaw_prior_rad
+    )
+    return RevolutionDetections(boxes=boxes, n_points=len(xyz), n_obstacle=len(obstacle), n_clusters=n_clusters)

@@ -1,0 +1,71 @@
+"""The V2V link: the smart vehicle's broadcast poses as the follower receives them (latency, loss), and the
+smart vehicle's pose predicted at a revolution's stamp from the last message received by then."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from toolkit.detect.se2 import pose2_of, xy_yaw_block
+from toolkit.trajectory import Trajectory
+
+
+@dataclass(frozen=True)
+class V2VParams:
+    """Latency and loss of the link, and how far a message may be extrapolated."""
+
+    latency_s: float = 0.05
+    loss_fraction: float = 0.0
+    max_age_s: float = 1.0  # no prediction from a message older than this
+    speed_sigma_mps: float = 0.5  # the constant-velocity extrapolation's error growth
+    yaw_rate_sigma_rps: float = 0.05
+
+
+@dataclass(frozen=True)
+class V2VStream:
+    """The messages received: the smart pose (x, y, yaw) as sent, its covariance, sent and arrival stamps."""
+
+    sent_ns: np.ndarray
+    arrival_ns: np.ndarray
+    pose: np.ndarray  # (M, 3)
+    cov: np.ndarray  # (M, 3, 3)
+
+
+def receive(smart: Trajectory, params: V2VParams, rng: np.random.Generator) -> V2VStream:
+    """The smart vehicle's poses `smart` (ground truth or its raw pose, with or without covariance) as they
+    arrive: a seeded fraction lost, the rest latency_s late."""
+    kept = rng.random(len(smart)) >= params.loss_fraction
+    cov = xy_yaw_block(smart.cov[kept]) if smart.cov is not None else np.zeros((int(kept.sum()), 3, 3))
+    sent = smart.t_ns[kept]
+    return V2VStream(sent, sent + round(params.latency_s * 1e9), pose2_of(smart.p[kept], smart.q[kept]), cov)
+
+
+def predict(stream: V2VStream, t_ns: np.ndarray, params: V2VParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(ok (N,), pose (N, 3), cov (N, 3, 3)) of the smart vehicle at stamps `t_ns` from the last message
+    arrived by then, extrapolated at the velocity between it and the message before it (vectorized)."""
+    t_ns = np.asarray(t_ns, dtype=np.int64)
+    i = np.searchsorted(stream.arrival_ns, t_ns, side="right") - 1
+    n = len(t_ns)
+    pose = np.full((n, 3), np.nan)
+    cov = np.full((n, 3, 3), np.nan)
+    ic = np.clip(i, 0, None)
+    dt = (t_ns - stream.sent_ns[ic]) * 1e-9 if len(stream.sent_ns) else np.full(n, np.inf)
+    ok = (i >= 0) & (dt <= params.max_age_s)
+    if not ok.any():
+        return ok, pose, cov
+    ii = i[ok]
+    prev = np.clip(ii - 1, 0, None)
+    span = (stream.sent_ns[ii] - stream.sent_ns[prev]) * 1e-9
+    has = (ii > 0) & (span > 0)
+    safe = np.where(has, span, 1.0)
+    vel = np.where(has[:, None], (stream.pose[ii] - stream.pose[prev]) / safe[:, None], 0.0)
+    dyaw = np.mod(stream.pose[ii, 2] - stream.pose[prev, 2] + np.pi, 2 * np.pi) - np.pi
+    vel[:, 2] = np.where(has, dyaw / safe, 0.0)
+    d = dt[ok]
+    pose[ok] = stream.pose[ii] + vel * d[:, None]
+    grow = np.zeros((len(ii), 3, 3))
+    grow[:, 0, 0] = grow[:, 1, 1] = (params.speed_sigma_mps * d) ** 2
+    grow[:, 2, 2] = (params.yaw_rate_sigma_rps * d) ** 2
+    cov[ok] = stream.cov[ii] + grow
+    return ok, pose, cov
