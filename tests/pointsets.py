@@ -42,9 +42,16 @@ def car_box(
     return Box(origin_x + c * ox - s * oy, origin_y + s * ox + c * oy, ground_z + oz, *size, yaw)
 
 
-def rays(azimuth_step_deg: float = AZIMUTH_STEP_DEG) -> tuple[np.ndarray, np.ndarray]:
-    """(directions (R, 3) unit, ring (R,)) of one revolution."""
-    az = np.radians(np.arange(0.0, 360.0, azimuth_step_deg))
+def rays(
+    azimuth_step_deg: float = AZIMUTH_STEP_DEG, window_deg: tuple[float, float] | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """(directions (R, 3) unit, ring (R,)) of one revolution, or of its firings with azimuths inside
+    `window_deg` (lo, hi), on the same azimuth grid."""
+    az = np.arange(0.0, 360.0, azimuth_step_deg)
+    if window_deg is not None:
+        lo, hi = window_deg
+        az = az[((az - lo) % 360.0) <= ((hi - lo) % 360.0)]
+    az = np.radians(az)
     el = np.radians(ELEVATION_DEG)
     a, e = np.meshgrid(az, el, indexing="ij")
     d = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], axis=-1).reshape(-1, 3)
@@ -77,11 +84,13 @@ def scan(
     min_range_m: float = 3.0,
     max_range_m: float = 100.0,
     azimuth_step_deg: float = AZIMUTH_STEP_DEG,
+    window_deg: tuple[float, float] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(points (M, 3) float32, ring (M,), hit (M,): -1 ground, else the box index) of one revolution.
 
-    The road is the plane z = slope * x (a grade along the follower's heading)."""
-    d, ring = rays(azimuth_step_deg)
+    The road is the plane z = slope * x (a grade along the follower's heading). `window_deg`: cast only the
+    firings inside this azimuth window (a test about one object need not cast the whole revolution)."""
+    d, ring = rays(azimuth_step_deg, window_deg)
     origin = np.asarray(sensor, dtype=np.float64)
     denom = d[:, 2] - slope * d[:, 0]
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -97,3 +106,11 @@ def scan(
     t = t_best[ok] + range_sigma_m * rng.standard_normal(int(ok.sum()))
     pts = origin + d[ok] * t[:, None]
     return pts.astype(np.float32), ring[ok], hit[ok]
+
+
+def window_around(box: Box, sensor=(0.0, 0.0), margin_deg: float = 8.0) -> tuple[float, float]:
+    """An azimuth window (deg) that holds the whole box as seen from `sensor`, with a margin."""
+    r = np.hypot(box.x - sensor[0], box.y - sensor[1])
+    bearing = np.degrees(np.arctan2(box.y - sensor[1], box.x - sensor[0]))
+    half = np.degrees(np.arcsin(min(1.0, 0.5 * np.hypot(box.length, box.width) / r))) + margin_deg
+    return (bearing - half) % 360.0, (bearing + half) % 360.0

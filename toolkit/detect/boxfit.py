@@ -4,13 +4,15 @@
    2017): the rectangle orientation theta in [0, 90) deg maximizing the closeness criterion (points near
    an edge score high), coarse then fine.
 2. Refinement: the faces turned to the sensor (one or two) get a least-squares line each; theta moves by
-   their information-weighted angle; the same line fits give the yaw variance 12 s^2 / (n l^2) per face.
+   their information-weighted angle; the same line fits give the yaw variance s^2 / (n var(t)) per face,
+   s the face's residual spread pooled with the prior surface_sigma_m.
 3. Heading: of the four headings theta + k 90 deg whose seen extents fit the model's (a side longer than
    the model width is a length), the one closest to a prior: the V2V-predicted heading of the smart
    vehicle if given, otherwise the follower's own heading (traffic on the same road).
-4. Vehicle model (params.VehicleModel): along each box axis, if both ends are seen the centre is their
-   middle; otherwise the visible near end (the end face's line when it has points, else the last return,
-   corrected by half a point spacing) plus half the model extent. The variance follows: the point
+4. Vehicle model (params.VehicleModel): along each box axis, the near face's line plus half the model
+   extent when that face has points (its offset is far better known than where the returns along the
+   other face stop); else the middle of both ends when both are seen; else the last return at the near end,
+   corrected by half a point spacing, plus half the model extent. The variance follows: the point
    spacing at that range and incidence, the face fit, the model's extent uncertainty.
 5. Body origin o = c - R(psi) box_center; its (x, y, yaw) covariance is J diag(sigma_u^2, sigma_v^2 in
    the box frame, sigma_yaw^2) J^T.
@@ -24,6 +26,8 @@ import numba as nb
 import numpy as np
 
 from toolkit.detect.params import FitParams, VehicleModel
+
+PRIOR_DOF = 4.0  # weight of surface_sigma_m, in points, against a face's own residuals
 
 
 @dataclass(frozen=True)
@@ -119,18 +123,21 @@ def _near(s_proj: float, lo: float, hi: float) -> float:
 
 
 @nb.njit(cache=True)
-def _face_fits(px, py, c, s, a_near, b_near, band):
+def _face_fits(px, py, pz, z_cut, c, s, a_near, b_near, band):
     """Least-squares lines of the two near faces in the (e1, e2) frame of angle theta = atan2(s, c).
 
     Returns (dtheta_A, info_A, n_A, mean_A, resid_A, dtheta_B, info_B, n_B, mean_B, resid_B): face A is
     e1 = a_near (a line along e2), face B is e2 = b_near; info = n var(t) (divide by sigma^2 for the
-    slope's information); mean: the face's mean offset; resid: the rms residual about the line."""
+    slope's information); mean: the face's mean offset; resid: the rms residual about the line. Points
+    above z_cut (a roof seen from above, inside the footprint) belong to no face."""
     n = px.shape[0]
     sa = saa = st = stt = sat = 0.0
     sb = sbb = su = suu = sbu = 0.0
     na = 0
     nb_ = 0
     for i in range(n):
+        if pz[i] > z_cut:
+            continue
         a = px[i] * c + py[i] * s
         b = -px[i] * s + py[i] * c
         da = abs(a - a_near) if not np.isnan(a_near) else np.inf
@@ -181,13 +188,15 @@ def _face_fits(px, py, c, s, a_near, b_near, band):
 
 @nb.njit(cache=True)
 def _axis_center(lo, hi, s_proj, face_n, face_mean, face_sigma2, spacing, model_ext, model_sigma, full_frac, corner):
-    """(centre, variance) along one box axis: both ends seen, or the near end plus half the model extent."""
+    """(centre, variance) along one box axis: the near face's line plus half the model extent when that face
+    has points; else the middle when both ends are seen; else the last return at the near end (corrected
+    by half a point spacing) plus half the model extent."""
     ext = hi - lo + spacing
     end_var = spacing * spacing / 12.0 + corner * corner
-    if ext >= full_frac * model_ext:
-        return 0.5 * (lo + hi), 0.5 * end_var
     near = _near(s_proj, lo, hi)
-    if np.isnan(near):
+    if np.isnan(near) or (face_n == 0 and ext >= full_frac * model_ext):
+        if ext >= full_frac * model_ext:
+            return 0.5 * (lo + hi), 0.5 * end_var
         miss = max(model_ext - ext, 0.0)
         return 0.5 * (lo + hi), miss * miss / 12.0 + 0.5 * end_var
     sign = 1.0 if near == lo else -1.0  # the box extends away from the sensor
@@ -205,6 +214,7 @@ def _fit_all(
     x,
     y,
     z,
+    h,
     labels,
     n_clusters,
     sx,
@@ -249,6 +259,8 @@ def _fit_all(
         sig_l,
         sig_w,
         slack,
+        roof_band,
+        max_bottom,
     ) = (
         fp[0],
         fp[1],
@@ -270,6 +282,8 @@ def _fit_all(
         fp[17],
         fp[18],
         fp[19],
+        fp[20],
+        fp[21],
     )
     min_points = ip[0]
     min_face = ip[1]
@@ -282,21 +296,25 @@ def _fit_all(
             continue
         px = np.empty(m)
         py = np.empty(m)
-        x0 = y0 = zlo = np.inf
+        pz = np.empty(m)
+        x0 = y0 = zlo = hlo = np.inf
         x1 = y1 = zhi = -np.inf
         for j in range(m):
             i = order[i0 + j]
             px[j] = x[i] - sx
             py[j] = y[i] - sy
+            pz[j] = z[i]
             x0 = min(x0, px[j])
             x1 = max(x1, px[j])
             y0 = min(y0, py[j])
             y1 = max(y1, py[j])
             zlo = min(zlo, z[i])
             zhi = max(zhi, z[i])
+            hlo = min(hlo, h[i])
         span = max(x1 - x0, y1 - y0)
-        if span > max_ext or span < min_ext or zhi - zlo < min_hspan:
+        if span > max_ext or span < min_ext or zhi - zlo < min_hspan or hlo > max_bottom:
             continue
+        z_cut = zhi - roof_band if zhi - zlo > 3.0 * roof_band else np.inf
         # 1. rectangle search, 2. refinement by the near faces' lines (sensor at the origin of px, py)
         th = _search_theta(px, py, coarse, fine)
         ff = np.full(10, np.nan)
@@ -304,7 +322,7 @@ def _fit_all(
             c = np.cos(th)
             s = np.sin(th)
             a0, a1, b0, b1 = _extents(px, py, c, s)
-            ff = _face_fits(px, py, c, s, _near(0.0, a0, a1), _near(0.0, b0, b1), band)
+            ff = _face_fits(px, py, pz, z_cut, c, s, _near(0.0, a0, a1), _near(0.0, b0, b1), band)
             wa = ff[1] if ff[2] >= min_face and not np.isnan(ff[1]) else 0.0
             wb = ff[6] if ff[7] >= min_face and not np.isnan(ff[6]) else 0.0
             if wa + wb <= 0.0:
@@ -314,11 +332,16 @@ def _fit_all(
         c = np.cos(th)
         s = np.sin(th)
         a0, a1, b0, b1 = _extents(px, py, c, s)
-        ff = _face_fits(px, py, c, s, _near(0.0, a0, a1), _near(0.0, b0, b1), band)
+        ff = _face_fits(px, py, pz, z_cut, c, s, _near(0.0, a0, a1), _near(0.0, b0, b1), band)
         na = int(ff[2]) if ff[2] >= min_face else 0
         nbf = int(ff[7]) if ff[7] >= min_face else 0
-        sig_a = max(sigma_s0, ff[4]) if na > 2 and not np.isnan(ff[4]) else sigma_s0
-        sig_b = max(sigma_s0, ff[9]) if nbf > 2 and not np.isnan(ff[9]) else sigma_s0
+        # each face's spread about its line: its residuals pooled with the prior (PRIOR_DOF pseudo-points)
+        sig_a = sigma_s0
+        if na > 2 and not np.isnan(ff[4]):
+            sig_a = np.sqrt(((na - 2) * ff[4] ** 2 + PRIOR_DOF * sigma_s0**2) / (na - 2 + PRIOR_DOF))
+        sig_b = sigma_s0
+        if nbf > 2 and not np.isnan(ff[9]):
+            sig_b = np.sqrt(((nbf - 2) * ff[9] ** 2 + PRIOR_DOF * sigma_s0**2) / (nbf - 2 + PRIOR_DOF))
         info = 0.0
         if na > 0 and not np.isnan(ff[1]):
             info += ff[1] / (sig_a * sig_a)
@@ -416,6 +439,7 @@ def _fit_all(
 
 def fit_boxes(
     xyz: np.ndarray,
+    height_m: np.ndarray,
     labels: np.ndarray,
     n_clusters: int,
     sensor_xy: tuple[float, float],
@@ -423,11 +447,13 @@ def fit_boxes(
     vehicle: VehicleModel,
     yaw_prior_rad: float | None = None,
 ) -> Boxes:
-    """Vehicle boxes of the car-sized clusters among `labels` of obstacle points `xyz` (N, 3), seen from a
-    sensor at `sensor_xy` (body frame); `yaw_prior_rad` picks among the four headings (see the module)."""
+    """Vehicle boxes of the car-sized clusters among `labels` of obstacle points `xyz` (N, 3) with their
+    heights above the ground `height_m` (N,), seen from a sensor at `sensor_xy` (body frame);
+    `yaw_prior_rad` picks among the four headings (see the module)."""
     x = np.ascontiguousarray(xyz[:, 0], dtype=np.float64)
     y = np.ascontiguousarray(xyz[:, 1], dtype=np.float64)
     z = np.ascontiguousarray(xyz[:, 2], dtype=np.float64)
+    h = np.ascontiguousarray(height_m, dtype=np.float64)
     ip = np.array([fit.min_points, fit.min_face_points], dtype=np.int64)
     fp = np.array(
         [
@@ -449,6 +475,8 @@ def fit_boxes(
             vehicle.length_sigma_m,
             vehicle.width_sigma_m,
             fit.extent_slack_m,
+            fit.roof_band_m,
+            fit.max_bottom_m,
         ],
         dtype=np.float64,
     )
@@ -460,6 +488,7 @@ def fit_boxes(
         x,
         y,
         z,
+        h,
         labels.astype(np.int32),
         int(n_clusters),
         float(sensor_xy[0]),

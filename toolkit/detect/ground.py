@@ -3,10 +3,10 @@
 The x, y plane around the sensor is cut into azimuth sectors (a pseudo-angle, no atan2) and range bins.
 Walking each sector outward, a bin whose lowest point lies within a tolerance of the ground line
 extrapolated from the previous ground bins is ground and moves the line (its slope measured over at
-least slope_base_m and limited to a road grade; the extrapolation and the tolerance stop growing past
-max_gap_m); a bin whose lowest point is higher (a car's side, a wall) keeps the extrapolated line. A point is
-kept when it lies between min_height_m and max_height_m above its bin's ground and inside the range
-limits. One compiled pass over the points, one over the bins, one over the points again.
+least slope_base_m and limited to a road grade; the tolerance stops growing past max_gap_m); a bin
+whose lowest point is higher (a car's side, a wall) keeps the extrapolated line. A point is kept when
+it lies between min_height_m and max_height_m above its bin's ground and inside the range limits. One
+compiled pass over the points, one over the bins, one over the points again.
 """
 
 from __future__ import annotations
@@ -47,6 +47,7 @@ def _ground_mask(
     slope_base: float,
     max_gap: float,
     keep: np.ndarray,
+    height: np.ndarray,
     ground_z: np.ndarray,
 ) -> int:
     n = xyz.shape[0]
@@ -80,10 +81,9 @@ def _ground_mask(
         slope = 0.0
         for b in range(n_bin):
             r = (b + 0.5) * bin_m
-            gap = min(r - rg, max_gap)
-            pred = g + slope * gap
+            pred = g + slope * (r - rg)
             zm = zmin[s, b]
-            if zm <= pred + tol + tol_per_m * gap:
+            if zm <= pred + tol + tol_per_m * min(r - rg, max_gap):
                 if r - r_ref >= slope_base:
                     slope = min(max((zm - g_ref) / (r - r_ref), -max_slope), max_slope)
                     g_ref = zm
@@ -98,20 +98,24 @@ def _ground_mask(
         c = cell[i]
         if c < 0:
             keep[i] = False
+            height[i] = np.nan
             continue
         h = xyz[i, 2] - ground_z[c // n_bin, c % n_bin]
+        height[i] = h
         k = h > h_min and h < h_max
         keep[i] = k
         n_keep += k
     return n_keep
 
 
-def remove_ground(xyz: np.ndarray, params: GroundParams) -> tuple[np.ndarray, np.ndarray]:
-    """(keep mask (N,) bool: obstacle points, ground_z (sectors, bins): the ground height estimate) of one
-    revolution's points `xyz` (N, 3) float32/float64 in the body frame."""
+def remove_ground(xyz: np.ndarray, params: GroundParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(keep mask (N,) bool: obstacle points, height (N,) above the estimated ground (NaN out of range),
+    ground_z (sectors, bins): the ground height estimate) of one revolution's points `xyz` (N, 3) in the
+    body frame."""
     xyz = np.ascontiguousarray(xyz)
     n_bin = max(1, int(np.ceil(params.max_range_m / params.bin_m)))
     keep = np.empty(len(xyz), dtype=np.bool_)
+    height = np.empty(len(xyz))
     ground_z = np.empty((params.n_sectors, n_bin))
     cx, cy = params.center_xy_m
     _ground_mask(
@@ -131,6 +135,7 @@ def remove_ground(xyz: np.ndarray, params: GroundParams) -> tuple[np.ndarray, np
         float(params.slope_base_m),
         float(params.max_gap_m),
         keep,
+        height,
         ground_z,
     )
-    return keep, ground_z
+    return keep, height, ground_z

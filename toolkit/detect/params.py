@@ -33,7 +33,7 @@ class GroundParams:
     slope_change_per_m: float = 0.02  # the tolerance grows by this per metre past the last ground cell
     max_slope: float = 0.15  # road grade the ground line may follow (rise over run)
     slope_base_m: float = 4.0  # the slope is measured between ground cells at least this far apart
-    max_gap_m: float = 8.0  # past this beyond the last ground cell, neither extrapolation nor tolerance grows
+    max_gap_m: float = 8.0  # past this beyond the last ground cell, the tolerance stops growing
     min_height_m: float = 0.2  # points lower than this above the ground are ground
     max_height_m: float = 2.6  # points higher than this above the ground are clutter (canopy, signs)
     min_range_m: float = 2.5
@@ -46,6 +46,7 @@ class ClusterParams:
 
     cell_m: float = 0.3
     reach_cells: int = 1  # neighbourhood radius in cells (1: 8-connected)
+    merge_gap_m: float = 2.0  # clusters this close merge when together they fit the vehicle's diagonal
 
 
 @dataclass(frozen=True)
@@ -55,11 +56,13 @@ class FitParams:
     min_points: int = 6
     max_extent_m: float = 7.0  # longest x, y span of a candidate
     min_extent_m: float = 0.8  # a candidate spans at least this in x or y
+    max_bottom_m: float = 1.0  # a candidate reaches down to this above the road (not a roof fragment, a canopy)
     min_height_span_m: float = 0.0  # far cars show one ring: no height span
     coarse_step_deg: float = 2.0
     fine_step_deg: float = 0.1
     face_band_m: float = 0.2  # points this close to a rectangle edge support that face
     min_face_points: int = 4
+    roof_band_m: float = 0.15  # points this close to a cluster's top are roof, not face (when it is 3x taller)
     extent_slack_m: float = 0.3  # a seen extent may exceed the model's by this (noise, mirrors)
     full_extent_fraction: float = 0.92  # an axis seen over this fraction of the model extent: both ends seen
     surface_sigma_m: float = 0.03  # spread of a face's points about its line (range noise, panel shape)

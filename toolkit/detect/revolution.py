@@ -1,4 +1,4 @@
-"""One revolution's detection: ground removal, clustering, vehicle boxes (the three compiled stages in a row)."""
+"""One revolution's detection: ground removal, clustering and fragment merging, vehicle boxes (compiled stages)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from toolkit.detect.boxfit import Boxes, fit_boxes
-from toolkit.detect.cluster import cluster_points
+from toolkit.detect.cluster import cluster_points, merge_fragments
 from toolkit.detect.ground import remove_ground
 from toolkit.detect.params import DetectParams
 from toolkit.errors import InputError
@@ -33,10 +33,20 @@ def detect_revolution(
     xyz = np.asarray(xyz)
     if xyz.ndim != 2 or xyz.shape[1] < 3:
         raise InputError(f"a revolution's points must be an (N, 3) array, got shape {xyz.shape}")
-    keep, _ = remove_ground(xyz, params.ground)
+    keep, height, _ = remove_ground(xyz, params.ground)
     obstacle = xyz[keep]
     labels, n_clusters = cluster_points(obstacle, params.cluster)
+    v = params.vehicle
+    diagonal = float(np.hypot(v.length_m, v.width_m)) + params.fit.extent_slack_m
+    labels, n_clusters = merge_fragments(obstacle, labels, n_clusters, diagonal, params.cluster.merge_gap_m)
     boxes = fit_boxes(
-        obstacle, labels, n_clusters, params.ground.center_xy_m, params.fit, params.vehicle, yaw_prior_rad
+        obstacle,
+        height[keep],
+        labels,
+        n_clusters,
+        params.ground.center_xy_m,
+        params.fit,
+        params.vehicle,
+        yaw_prior_rad,
     )
     return RevolutionDetections(boxes=boxes, n_points=len(xyz), n_obstacle=len(obstacle), n_clusters=n_clusters)

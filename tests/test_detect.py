@@ -1,0 +1,326 @@
+"""toolkit.detect against hand-built and ray-cast point sets (tests/pointsets.py: an independent HDL-32E-like
+ray caster onto a sloped road and boxes): ground removal, box fit with one and two sides and far away, the
+180 deg ambiguity, association with a distractor inside and outside the gate, tracking through an
+occlusion, the V2V link, the perceived pose's covariance against Monte Carlo, and NEES against truth."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from pointsets import Box, car_box, scan, window_around
+from scipy.stats import chi2
+
+from toolkit import geometry as geo
+from toolkit.detect import se2
+from toolkit.detect.associate import AMBIGUOUS, ASSOCIATED, NO_CANDIDATE, NO_PREDICTION, AssociateParams, Tracker
+from toolkit.detect.boxfit import Boxes
+from toolkit.detect.ground import remove_ground
+from toolkit.detect.params import DetectParams, GroundParams
+from toolkit.detect.perceived import perceived_poses
+from toolkit.detect.revolution import detect_revolution
+from toolkit.detect.v2v import V2VParams, predict, receive
+from toolkit.errors import InputError
+from toolkit.evaluate.detection import score_detections
+from toolkit.trajectory import Trajectory
+
+PARAMS = DetectParams()
+# the generator's bodies are exact boxes of the model's size: model-extent and corner uncertainties near zero,
+# the surface spread about the range noise seen across a face
+EXACT = replace(
+    PARAMS,
+    fit=replace(PARAMS.fit, corner_sigma_m=0.004, yaw_floor_deg=0.02, surface_sigma_m=0.005),
+    vehicle=replace(PARAMS.vehicle, length_sigma_m=0.004, width_sigma_m=0.004),
+)
+
+
+def _detect_one(origin_x, origin_y, yaw, prior=None, rng_seed=0, params=PARAMS, slope=0.0):
+    """Ray-cast one car (body origin, heading) and return the detected box nearest to it (and the box count)."""
+    rng = np.random.default_rng(rng_seed)
+    box = car_box(origin_x, origin_y, yaw, ground_z=slope * origin_x)
+    pts, _, _ = scan([box], rng, slope=slope, window_deg=window_around(box))
+    det = detect_revolution(pts, params, yaw_prior_rad=prior)
+    b = det.boxes
+    assert len(b) >= 1, "the car was not detected"
+    k = int(np.argmin(np.hypot(b.origin[:, 0] - origin_x, b.origin[:, 1] - origin_y)))
+    return b, k
+
+
+def _err(b: Boxes, k: int, x: float, y: float, yaw: float) -> tuple[float, float]:
+    return float(np.hypot(b.origin[k, 0] - x, b.origin[k, 1] - y)), float(abs(geo.wrap_angle(b.yaw_rad[k] - yaw)))
+
+
+# --------------------------------------------------------------------------- ground removal
+
+
+@pytest.mark.parametrize("slope", [0.06, -0.06, 0.0])
+def test_ground_removal_on_a_sloped_road_keeps_the_car_and_drops_the_road(slope: float) -> None:
+    rng = np.random.default_rng(3)
+    boxes = [car_box(22.0, 3.0, 0.2, ground_z=slope * 22.0), car_box(-15.0, -4.0, 2.0, ground_z=slope * -15.0)]
+    pts, _, hit = scan(boxes, rng, slope=slope)
+    keep, _, _ = remove_ground(pts, PARAMS.ground)
+    road = hit == -1
+    car_high = (hit >= 0) & (pts[:, 2] - slope * pts[:, 0] > 0.3)  # car returns clearly above the road
+    assert road.sum() > 20000
+    assert keep[road].mean() < 0.002, f"{keep[road].sum()} road points kept"
+    assert keep[car_high].mean() > 0.97
+    # a flat-ground assumption would keep the uphill road 22 m ahead (1.3 m above the body origin's plane)
+    flat = replace(PARAMS.ground, max_slope=0.0)
+    keep_flat, _, _ = remove_ground(pts, flat)
+    if slope > 0:
+        assert keep_flat[road & (pts[:, 0] > 20)].mean() > 0.5
+
+
+def test_ground_removal_drops_points_outside_the_range_and_height_band() -> None:
+    p = GroundParams(min_range_m=3.0, max_range_m=40.0, max_height_m=2.5)
+    ring = np.linspace(0, 2 * np.pi, 400, endpoint=False)
+    road = np.column_stack([10 * np.cos(ring), 10 * np.sin(ring), np.zeros_like(ring)])
+    pts = np.vstack(
+        [road, [[10.0, 0.0, 1.0], [10.0, 0.0, 3.5], [50.0, 0.0, 1.0], [2.0, 0.0, 1.0]]]  # keep, canopy, far, near
+    ).astype(np.float32)
+    keep, _, _ = remove_ground(pts, p)
+    assert not keep[:400].any()
+    assert keep[400:].tolist() == [True, False, False, False]
+
+
+# --------------------------------------------------------------------------- box fit
+
+
+def test_box_fit_two_visible_sides() -> None:
+    b, k = _detect_one(9.0, 5.0, 0.7, prior=0.7 + 0.1)
+    d, dyaw = _err(b, k, 9.0, 5.0, 0.7)
+    assert b.n_faces[k] == 2
+    assert d < 0.05 and np.degrees(dyaw) < 0.5
+    # the seen extents: most of both sides, never more than the body
+    assert 0.8 * 4.87 < b.extent_m[k, 0] < 4.87 + 0.1 and 0.8 * 1.85 < b.extent_m[k, 1] < 1.85 + 0.1
+
+
+@pytest.mark.parametrize(
+    ("x", "y", "yaw", "seen"),
+    [(14.0, 0.0, 0.0, "rear"), (1.0, 6.5, 0.0, "left side"), (-13.0, 0.3, 0.0, "front")],
+)
+def test_box_fit_one_visible_side_places_the_body_by_the_vehicle_model(x, y, yaw, seen) -> None:
+    b, k = _detect_one(x, y, yaw, prior=0.05)
+    d, dyaw = _err(b, k, x, y, yaw)
+    assert b.n_faces[k] == 1, seen
+    # the hidden extent comes from the model: the body origin still lands within a few cm
+    assert d < 0.08, (seen, d)
+    assert np.degrees(dyaw) < 1.0, seen
+
+
+def test_box_fit_sparse_far_car() -> None:
+    b, k = _detect_one(55.0, -6.0, 0.3, prior=0.3)
+    d, dyaw = _err(b, k, 55.0, -6.0, 0.3)
+    assert b.n_points[k] < 60  # one or two rings
+    assert d < 0.4 and np.degrees(dyaw) < 3.0
+    # the covariance says it is far and sparse (model floors aside): less certain than a near car's
+    bf, kf = _detect_one(55.0, -6.0, 0.3, prior=0.3, params=EXACT)
+    bn, kn = _detect_one(12.0, -3.0, 0.3, prior=0.3, params=EXACT)
+    assert bf.cov[kf][2, 2] > 3 * bn.cov[kn][2, 2]
+    assert np.trace(bf.cov[kf][:2, :2]) > 1.5 * np.trace(bn.cov[kn][:2, :2])
+
+
+def test_the_180_degree_ambiguity_is_resolved_by_the_predicted_heading() -> None:
+    # an oncoming car seen end-on: its front face looks exactly like a rear face
+    x, y, yaw = 24.0, -3.5, np.pi - 0.05
+    b0, k0 = _detect_one(x, y, yaw, prior=None)  # no prior: the follower's own heading is assumed
+    d0, dyaw0 = _err(b0, k0, x, y, yaw)
+    assert np.degrees(dyaw0) > 170.0
+    assert d0 > 2.0  # the body origin is put at the wrong end
+    b1, k1 = _detect_one(x, y, yaw, prior=np.pi + 0.4)  # a V2V heading 23 deg off still picks the right end
+    d1, dyaw1 = _err(b1, k1, x, y, yaw)
+    assert np.degrees(dyaw1) < 1.0 and d1 < 0.1
+
+
+def test_a_revolution_without_points_gives_no_boxes_and_a_malformed_one_a_clear_error() -> None:
+    det = detect_revolution(np.zeros((0, 3), np.float32), PARAMS)
+    assert len(det.boxes) == 0 and det.n_points == 0
+    with pytest.raises(InputError, match=r"\(N, 3\)"):
+        detect_revolution(np.zeros((5, 2)), PARAMS)
+
+
+def test_walls_poles_and_kerbs_are_not_vehicles() -> None:
+    rng = np.random.default_rng(5)
+    wall = Box(20.0, 12.0, 2.0, 30.0, 0.3, 4.0, 0.0)
+    pole = Box(10.0, -5.0, 2.5, 0.2, 0.2, 5.0, 0.0)
+    kerb = Box(15.0, -7.0, 0.06, 20.0, 0.3, 0.12, 0.0)
+    car = car_box(18.0, -2.0, 0.1)
+    pts, _, _ = scan([wall, pole, kerb, car], rng)
+    b = detect_revolution(pts, PARAMS, yaw_prior_rad=0.0).boxes
+    assert len(b) == 1
+    assert _err(b, 0, 18.0, -2.0, 0.1)[0] < 0.08
+
+
+# --------------------------------------------------------------------------- NEES
+
+
+def test_relative_pose_nees_is_consistent_against_truth() -> None:
+    """Random cars 6-60 m around, random headings, a V2V heading prior 0.2 rad off; the model: EXACT."""
+    rng = np.random.default_rng(11)
+    params = EXACT
+    n = 200
+    nees, ranges, faces = [], [], []
+    for _ in range(n):
+        r, bearing, yaw = rng.uniform(6, 60), rng.uniform(-np.pi, np.pi), rng.uniform(-np.pi, np.pi)
+        x, y = r * np.cos(bearing), r * np.sin(bearing)
+        box = car_box(x, y, yaw)
+        pts, _, _ = scan([box], rng, window_deg=window_around(box))
+        b = detect_revolution(pts, params, yaw_prior_rad=yaw + rng.normal(0.0, 0.2)).boxes
+        assert len(b) == 1
+        e = np.array([b.origin[0, 0] - x, b.origin[0, 1] - y, (b.yaw_rad[0] - yaw + np.pi) % (2 * np.pi) - np.pi])
+        nees.append(float(e @ np.linalg.solve(b.cov[0], e)))
+        ranges.append(r)
+        faces.append(int(b.n_faces[0]))
+    nees = np.array(nees)
+    lo, hi = chi2.ppf([0.025, 0.975], 3 * n) / n
+    assert lo <= nees.mean() <= hi, (nees.mean(), lo, hi)
+    # per range bin and per number of visible sides: no bin far off (each holds 30-90 samples)
+    ranges, faces = np.array(ranges), np.array(faces)
+    for sel in [ranges < 30, ranges >= 30, faces == 1, faces == 2]:
+        assert 1.5 < nees[sel].mean() < 5.0
+    assert np.mean(nees <= chi2.ppf(0.95, 3)) > 0.88
+
+
+# --------------------------------------------------------------------------- association
+
+
+def _boxes(origins: list[tuple[float, float, float]], sigma_m: float = 0.05, sigma_yaw: float = 0.01) -> Boxes:
+    """Hand-built boxes at body origins (x, y, yaw) with a diagonal covariance."""
+    k = len(origins)
+    o = np.array(origins, dtype=np.float64).reshape(k, 3)
+    cov = np.tile(np.diag([sigma_m**2, sigma_m**2, sigma_yaw**2]), (k, 1, 1))
+    return Boxes(
+        cluster=np.arange(k, dtype=np.int32),
+        n_points=np.full(k, 100, dtype=np.int32),
+        n_faces=np.full(k, 2, dtype=np.int32),
+        range_m=np.hypot(o[:, 0], o[:, 1]),
+        center_xy=o[:, :2].copy(),
+        yaw_rad=o[:, 2].copy(),
+        extent_m=np.tile([4.87, 1.85], (k, 1)),
+        top_z_m=np.full(k, 1.48),
+        origin=np.column_stack([o[:, :2], np.zeros(k)]),
+        cov=cov,
+    )
+
+
+def _pred(x: float, y: float, sigma_m: float) -> tuple[np.ndarray, np.ndarray]:
+    return np.array([x, y, 0.0]), np.diag([sigma_m**2, sigma_m**2, 0.05**2])
+
+
+def test_association_with_a_distractor_outside_and_inside_the_gate() -> None:
+    params = AssociateParams()
+    # the lead at (15, 0), V2V prediction 0.8 m off with sigma 1 m; a same-size distractor in the next lane
+    lead, far = (15.0, 0.0, 0.0), (15.0, 7.0, 0.0)
+    a = Tracker(params).step(0, _boxes([far, lead]), _pred(15.5, 0.6, 1.0))
+    assert a.status == ASSOCIATED and a.index == 1
+    assert a.d2[0] > params.gate_d2 >= a.d2[1]
+    # the distractor 2.5 m away: inside the 1 m-sigma gate too -> refused, not guessed
+    near = (15.0, 2.5, 0.0)
+    a = Tracker(params).step(0, _boxes([lead, near]), _pred(15.5, 0.6, 1.0))
+    assert a.status == AMBIGUOUS and a.index == -1 and a.n_candidates == 2
+    # nothing in the gate
+    a = Tracker(params).step(0, _boxes([far]), _pred(15.5, 0.6, 1.0))
+    assert a.status == NO_CANDIDATE
+    assert Tracker(params).step(0, _boxes([lead]), None).status == NO_PREDICTION
+
+
+def test_the_track_resolves_an_ambiguity_and_bridges_an_occlusion() -> None:
+    params = AssociateParams(max_coast_s=1.0)
+    tr = Tracker(params)
+    dt = 100_000_000  # 10 Hz
+    # lead 15 m ahead closing at 1 m/s; associated twice alone (the track gets a velocity)
+    for i in range(2):
+        a = tr.step(i * dt, _boxes([(15.0 - 0.1 * i, 0.0, 0.0)]), _pred(15.5, 0.6, 1.0))
+        assert a.status == ASSOCIATED
+    # a distractor 2.5 m away joins the (loose) V2V gate: the track's gate (cm) keeps only the lead
+    a = tr.step(2 * dt, _boxes([(15.0, 2.5, 0.0), (14.8, 0.0, 0.0)]), _pred(15.5, 0.6, 1.0))
+    assert a.status == ASSOCIATED and a.index == 1
+    # occluded for 5 revolutions (no V2V either): misses, the track coasts
+    for i in range(3, 8):
+        assert tr.step(i * dt, _boxes([]), None).status == NO_CANDIDATE
+    # back, with V2V lost: the track alone associates it where the constant velocity put it
+    a = tr.step(8 * dt, _boxes([(14.2, 0.0, 0.0), (14.2, 3.0, 0.0)]), None)
+    assert a.status == ASSOCIATED and a.index == 0
+    # after more than max_coast_s without the lead and without V2V: no prediction left
+    assert tr.step(8 * dt + 1_100_000_000, _boxes([(14.2, 0.0, 0.0)]), None).status == NO_PREDICTION
+
+
+def test_yaw_prior_comes_from_v2v_then_from_the_track() -> None:
+    tr = Tracker(AssociateParams())
+    assert tr.yaw_prior(0, None) is None
+    assert tr.yaw_prior(0, (np.array([1.0, 2.0, 0.3]), np.eye(3))) == 0.3
+    tr.step(0, _boxes([(10.0, 0.0, 2.9)]), (np.array([10.0, 0.0, 2.8]), np.eye(3)))
+    assert tr.yaw_prior(100_000_000, None) == pytest.approx(2.9)
+
+
+# --------------------------------------------------------------------------- V2V, relative and perceived poses
+
+
+def _trajectory(t_s: np.ndarray, x: np.ndarray, y: np.ndarray, yaw: np.ndarray, cov=None) -> Trajectory:
+    p = np.column_stack([x, y, np.zeros_like(x)])
+    return Trajectory((t_s * 1e9).astype(np.int64), p, geo.quat_from_yaw(yaw), cov)
+
+
+def test_v2v_latency_loss_and_extrapolation() -> None:
+    t = np.arange(0, 10, 0.2)  # 5 Hz broadcast, 10 m/s along x
+    smart = _trajectory(t, 10.0 * t, np.zeros_like(t), np.zeros_like(t))
+    link = V2VParams(latency_s=0.15, loss_fraction=0.3, max_age_s=1.0)
+    stream = receive(smart, link, np.random.default_rng(0))
+    assert 0.6 * len(t) < len(stream.sent_ns) < 0.8 * len(t)
+    assert np.all(stream.arrival_ns - stream.sent_ns == 150_000_000)
+    q = np.array([5.05, 7.33]) * 1e9
+    ok, pose, cov = predict(stream, q.astype(np.int64), link)
+    assert ok.all()
+    assert pose[:, 0] == pytest.approx(10.0 * q * 1e-9, abs=1e-6)  # constant velocity: exact
+    assert np.all(cov[:, 0, 0] > 0)  # grows with the extrapolated time
+    ok, _, _ = predict(stream, np.array([0, 20_000_000_000]), link)  # before the first arrival, far past the last
+    assert not ok.any()
+
+
+def test_relative_and_perceived_pose_invert_each_other_and_match_monte_carlo() -> None:
+    rng = np.random.default_rng(2)
+    follower = np.array([[100.0, 50.0, 0.4]])
+    smart = np.array([[112.0, 57.0, 0.6]])
+    cov_c = np.diag([2.5**2, 2.5**2, np.radians(3) ** 2])[None]
+    cov_s = np.diag([0.3**2, 0.2**2, np.radians(2) ** 2])[None]
+    rel, _ = se2.relative(follower, cov_c, smart, cov_s)
+    back, _ = se2.follower_from_relative(smart, np.zeros((1, 3, 3)), rel, np.zeros((1, 3, 3)))
+    assert back[0] == pytest.approx(follower[0])
+    # Monte Carlo of the perceived pose from a noisy relative pose and a noisy smart pose
+    rel_cov = np.diag([0.05**2, 0.08**2, np.radians(1.0) ** 2])[None]
+    n = 40000
+    rs = rel + rng.multivariate_normal(np.zeros(3), rel_cov[0], n)
+    ss = smart + rng.multivariate_normal(np.zeros(3), cov_s[0], n)
+    samples, _ = se2.follower_from_relative(ss, np.zeros((n, 3, 3)), rs, np.zeros((n, 3, 3)))
+    _, cov_lin = se2.follower_from_relative(smart, cov_s, rel, rel_cov)
+    d = samples - follower
+    d[:, 2] = geo.wrap_angle(d[:, 2])
+    np.testing.assert_allclose(np.cov(d.T), cov_lin[0], rtol=0.05, atol=1e-6)
+    # the 3-D perceived pose (PoseWithCovarianceStamped-shaped): same x, y, yaw, covariance in ROS order
+    p_s = np.array([[112.0, 57.0, 3.0]])
+    q_s = geo.quat_from_yaw(np.array([0.6]))
+    cov6 = np.zeros((1, 6, 6))
+    cov6[0][np.ix_([0, 1, 5], [0, 1, 5])] = cov_s[0]
+    out = perceived_poses(np.array([7]), p_s, q_s, cov6, rel, np.array([0.0]), rel_cov)
+    assert out.p[0, :2] == pytest.approx(follower[0, :2])
+    assert geo.yaw_from_quat(out.q)[0] == pytest.approx(0.4)
+    assert out.p[0, 2] == pytest.approx(3.0)
+    np.testing.assert_allclose(out.cov[0][np.ix_([0, 1, 5], [0, 1, 5])], cov_lin[0])
+    assert out.cov[0, 2, 2] == pytest.approx(1.0)  # z: the box fit does not see it
+
+
+# --------------------------------------------------------------------------- scoring
+
+
+def test_detection_scoring_counts_wrong_associations_misses_and_nees_per_range_bin() -> None:
+    truth = np.array([[10.0, 0, 0], [12, 0, 0], [30, 0, 0], [31, 0, 0], [33, 0, 0]])
+    est = truth + np.array([[0.1, 0, 0], [0, 0, 0], [5.0, 0, 0], [0, 0, 0], [0, -0.2, 0]])
+    cov = np.tile(np.diag([0.01, 0.01, 0.01]), (5, 1, 1))
+    visible = np.array([True, True, True, True, False])
+    associated = np.array([True, False, True, False, True])
+    near, far = score_detections(truth, visible, associated, est, cov, np.array([0.0, 20.0, 40.0]))
+    assert (near.visible, near.associated, near.wrong, near.missed) == (2, 1, 0, 1)
+    assert (far.visible, far.associated, far.wrong, far.missed) == (2, 2, 1, 1)
+    assert near.rmse_xy_m == pytest.approx(0.1) and near.nees_mean == pytest.approx(1.0)
+    assert far.rmse_xy_m == pytest.approx(0.2) and far.nees_mean == pytest.approx(4.0)
