@@ -114,3 +114,18 @@ def window_around(box: Box, sensor=(0.0, 0.0), margin_deg: float = 8.0) -> tuple
     bearing = np.degrees(np.arctan2(box.y - sensor[1], box.x - sensor[0]))
     half = np.degrees(np.arcsin(min(1.0, 0.5 * np.hypot(box.length, box.width) / r))) + margin_deg
     return (bearing - half) % 360.0, (bearing + half) % 360.0
+
+
+def street(rng: np.random.Generator, lead_x: float = 15.0) -> tuple[list[Box], int]:
+    """A street around the follower: the lead car ahead in its lane, rows of parked cars (the lead's size),
+    an oncoming car, building facades and poles. Returns (boxes, index of the lead)."""
+    boxes = [car_box(lead_x, 0.2, 0.02)]
+    for side in (-1.0, 1.0):
+        for x in np.arange(-45.0, 60.0, 6.5):
+            if rng.random() < 0.7:
+                boxes.append(car_box(x + rng.uniform(-0.5, 0.5), side * 5.5, rng.normal(0.0, 0.05), ground_z=0.0))
+        boxes.append(Box(10.0, side * 12.0, 3.0, 140.0, 0.4, 6.0, 0.0))  # facade
+        for x in np.arange(-40.0, 60.0, 20.0):
+            boxes.append(Box(x, side * 8.0, 3.0, 0.25, 0.25, 6.0, 0.0))  # pole
+    boxes.append(car_box(35.0, -2.8, np.pi))  # oncoming
+    return boxes, 0

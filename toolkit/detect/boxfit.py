@@ -2,7 +2,7 @@
 
 1. Rectangle search (Zhang et al., "Efficient L-shape fitting for vehicle detection using laser scanners",
    2017): the rectangle orientation theta in [0, 90) deg maximizing the closeness criterion (points near
-   an edge score high), coarse then fine.
+   an edge score high), coarse then fine, on at most max_search_points of the cluster.
 2. Refinement: the faces turned to the sensor (one or two) get a least-squares line each; theta moves by
    their information-weighted angle; the same line fits give the yaw variance s^2 / (n var(t)) per face,
    s the face's residual spread pooled with the prior surface_sigma_m.
@@ -86,7 +86,7 @@ def _search_theta(px: np.ndarray, py: np.ndarray, coarse: float, fine: float) ->
             best_s = sc
             best = th
     center = best
-    n_f = int(np.ceil(coarse / fine))
+    n_f = int(np.ceil(0.5 * coarse / fine))
     for k in range(-n_f, n_f + 1):
         th = center + k * fine
         sc = _closeness(px, py, th, 0.01)
@@ -287,6 +287,7 @@ def _fit_all(
     )
     min_points = ip[0]
     min_face = ip[1]
+    max_search = ip[2]
     k_out = 0
     for lab in range(n_clusters):
         i0 = counts[lab]
@@ -316,7 +317,11 @@ def _fit_all(
             continue
         z_cut = zhi - roof_band if zhi - zlo > 3.0 * roof_band else np.inf
         # 1. rectangle search, 2. refinement by the near faces' lines (sensor at the origin of px, py)
-        th = _search_theta(px, py, coarse, fine)
+        if m > max_search:  # the search on an even subsample; the line fits below use every point
+            step = (m + max_search - 1) // max_search
+            th = _search_theta(px[::step].copy(), py[::step].copy(), coarse, fine)
+        else:
+            th = _search_theta(px, py, coarse, fine)
         ff = np.full(10, np.nan)
         for _ in range(2):
             c = np.cos(th)
@@ -454,7 +459,7 @@ def fit_boxes(
     y = np.ascontiguousarray(xyz[:, 1], dtype=np.float64)
     z = np.ascontiguousarray(xyz[:, 2], dtype=np.float64)
     h = np.ascontiguousarray(height_m, dtype=np.float64)
-    ip = np.array([fit.min_points, fit.min_face_points], dtype=np.int64)
+    ip = np.array([fit.min_points, fit.min_face_points, fit.max_search_points], dtype=np.int64)
     fp = np.array(
         [
             fit.max_extent_m,

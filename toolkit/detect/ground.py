@@ -52,7 +52,8 @@ def _ground_mask(
 ) -> int:
     n = xyz.shape[0]
     n_bin = ground_z.shape[1]
-    zmin = np.full((n_sec, n_bin), np.inf)
+    zmin = np.full(n_sec * n_bin, np.inf)
+    gz = ground_z.reshape(-1)
     cell = np.empty(n, dtype=np.int32)
     inv_bin = 1.0 / bin_m
     sec_scale = n_sec / 4.0
@@ -69,10 +70,11 @@ def _ground_mask(
         b = int(r * inv_bin)
         if b >= n_bin:
             b = n_bin - 1
-        cell[i] = s * n_bin + b
+        c = s * n_bin + b
+        cell[i] = c
         z = xyz[i, 2]
-        if z < zmin[s, b]:
-            zmin[s, b] = z
+        if z < zmin[c]:
+            zmin[c] = z
     for s in range(n_sec):
         g = z0  # last ground cell's height and range
         rg = 0.0
@@ -82,7 +84,7 @@ def _ground_mask(
         for b in range(n_bin):
             r = (b + 0.5) * bin_m
             pred = g + slope * (r - rg)
-            zm = zmin[s, b]
+            zm = zmin[s * n_bin + b]
             if zm <= pred + tol + tol_per_m * min(r - rg, max_gap):
                 if r - r_ref >= slope_base:
                     slope = min(max((zm - g_ref) / (r - r_ref), -max_slope), max_slope)
@@ -100,7 +102,7 @@ def _ground_mask(
             keep[i] = False
             height[i] = np.nan
             continue
-        h = xyz[i, 2] - ground_z[c // n_bin, c % n_bin]
+        h = xyz[i, 2] - gz[c]
         height[i] = h
         k = h > h_min and h < h_max
         keep[i] = k

@@ -58,8 +58,9 @@ class FitParams:
     min_extent_m: float = 0.8  # a candidate spans at least this in x or y
     max_bottom_m: float = 1.0  # a candidate reaches down to this above the road (not a roof fragment, a canopy)
     min_height_span_m: float = 0.0  # far cars show one ring: no height span
-    coarse_step_deg: float = 2.0
-    fine_step_deg: float = 0.1
+    coarse_step_deg: float = 3.0
+    fine_step_deg: float = 0.5  # within +-coarse/2 of the coarse best; the face line fits refine further
+    max_search_points: int = 200
     face_band_m: float = 0.2  # points this close to a rectangle edge support that face
     min_face_points: int = 4
     roof_band_m: float = 0.15  # points this close to a cluster's top are roof, not face (when it is 3x taller)
