@@ -95,9 +95,7 @@ def main() -> None:
             f"{name:52s} {1e3 * t / args.revolutions:8.2f} {rate / 1e6:8.2f} {rate / HDL32E_POINTS_PER_S:12.1f}  {note}"
         )
     if t_o3d is not None:
-        print(
-            f"ratio Open3D / toolkit: ground + clusters {t_o3d / t_gc:.1f}x, whole module {t_o3d / t_mod:.1f}x"
-        )
+        print(f"ratio Open3D / toolkit: ground + clusters {t_o3d / t_gc:.1f}x, whole module {t_o3d / t_mod:.1f}x")
 
 
 if __name__ == "__main__":
