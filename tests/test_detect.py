@@ -14,7 +14,15 @@ from scipy.stats import chi2
 
 from toolkit import geometry as geo
 from toolkit.detect import se2
-from toolkit.detect.associate import AMBIGUOUS, ASSOCIATED, NO_CANDIDATE, NO_PREDICTION, AssociateParams, Tracker
+from toolkit.detect.associate import (
+    AMBIGUOUS,
+    ASSOCIATED,
+    NO_CANDIDATE,
+    NO_PREDICTION,
+    AssociateParams,
+    Tracker,
+    gate_d2,
+)
 from toolkit.detect.boxfit import Boxes
 from toolkit.detect.ground import remove_ground
 from toolkit.detect.params import DetectParams, GroundParams
@@ -209,7 +217,7 @@ def _pred(x: float, y: float, sigma_m: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def test_association_with_a_distractor_outside_and_inside_the_gate() -> None:
-    params = AssociateParams()
+    params = AssociateParams(confirm_revolutions=1)  # one revolution: no acquisition history
     # the lead at (15, 0), V2V prediction 0.8 m off with sigma 1 m; a same-size distractor in the next lane
     lead, far = (15.0, 0.0, 0.0), (15.0, 7.0, 0.0)
     a = Tracker(params).step(0, _boxes([far, lead]), _pred(15.5, 0.6, 1.0))
@@ -226,7 +234,7 @@ def test_association_with_a_distractor_outside_and_inside_the_gate() -> None:
 
 
 def test_the_track_resolves_an_ambiguity_and_bridges_an_occlusion() -> None:
-    params = AssociateParams(max_coast_s=1.0)
+    params = AssociateParams(max_coast_s=1.0, confirm_revolutions=1)
     tr = Tracker(params)
     dt = 100_000_000  # 10 Hz
     # lead 15 m ahead closing at 1 m/s; associated twice alone (the track gets a velocity)
@@ -247,7 +255,7 @@ def test_the_track_resolves_an_ambiguity_and_bridges_an_occlusion() -> None:
 
 
 def test_yaw_prior_comes_from_v2v_then_from_the_track() -> None:
-    tr = Tracker(AssociateParams())
+    tr = Tracker(AssociateParams(confirm_revolutions=1))
     assert tr.yaw_prior(0, None) is None
     assert tr.yaw_prior(0, (np.array([1.0, 2.0, 0.3]), np.eye(3))) == 0.3
     tr.step(0, _boxes([(10.0, 0.0, 2.9)]), (np.array([10.0, 0.0, 2.8]), np.eye(3)))
@@ -324,3 +332,127 @@ def test_detection_scoring_counts_wrong_associations_misses_and_nees_per_range_b
     assert (far.visible, far.associated, far.wrong, far.missed) == (2, 2, 1, 1)
     assert near.rmse_xy_m == pytest.approx(0.1) and near.nees_mean == pytest.approx(1.0)
     assert far.rmse_xy_m == pytest.approx(0.2) and far.nees_mean == pytest.approx(4.0)
+
+
+# --------------------------------------------------------------------------- a sequence: acquisition, occlusion
+
+
+def _drive(
+    moving: bool, n_rev: int = 80, occluded=range(40, 45), seed: int = 4
+) -> tuple[np.ndarray, list[Boxes], Trajectory, Trajectory, np.ndarray, np.ndarray]:
+    """A follower behind the lead (15 m, same speed) past rows of parked cars of the lead's size and an
+    oncoming car; boxes as a detector would give them (truth + noise, each with its covariance). The follower's
+    estimate is metres off (a slowly drifting bias) with a 2.5 m sigma. Returns (t_ns, boxes per revolution,
+    follower estimate, smart truth, true relative pose of the lead (N, 3), lead visible (N,))."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n_rev) * 0.1
+    speed = 10.0 if moving else 0.0
+    fx = speed * t
+    parked = [(x, side * 5.5) for x in np.arange(-60.0, 140.0, 6.5) for side in (-1, 1)]
+    boxes, truth_rel, visible = [], [], []
+    sigma = 0.05
+    for i, ti in enumerate(t):
+        objects = [(fx[i] + 15.0 - 0.5 * ti, 0.0, 0.0)]  # the lead, closing at 0.5 m/s
+        objects += [(x, y, 0.0) for x, y in parked] + [(120.0 - 10.0 * ti, -3.0, np.pi)]
+        rel = [(x - fx[i], y, yaw) for x, y, yaw in objects]
+        truth_rel.append(rel[0])
+        vis = [k for k, (x, y, _) in enumerate(rel) if np.hypot(x, y) < 50.0 and not (k == 0 and i in occluded)]
+        visible.append(0 in vis)
+        noisy = [
+            (x + rng.normal(0, sigma), y + rng.normal(0, sigma), yaw + rng.normal(0, 0.01))
+            for x, y, yaw in (rel[k] for k in vis)
+        ]
+        boxes.append(_boxes(noisy, sigma, 0.01))
+    t_ns = (t * 1e9).astype(np.int64) + 1_000_000_000
+    bias = np.column_stack([2.0 + 0.1 * t, -1.5 + 0.05 * t])
+    cov = np.tile(np.diag([2.5**2, 2.5**2, 0.0, 0.0, 0.0, np.radians(1.0) ** 2]), (n_rev, 1, 1))
+    fp = np.column_stack([fx + bias[:, 0], bias[:, 1], np.zeros(n_rev)])
+    follower_est = Trajectory(t_ns, fp, geo.quat_from_yaw(np.zeros(n_rev)), cov)
+    st = np.arange(-5, n_rev + 5) * 0.1  # the smart vehicle broadcasts at 10 Hz from before the first revolution
+    sx = speed * st + 15.0 - 0.5 * st
+    smart = Trajectory(
+        (st * 1e9).astype(np.int64) + 1_000_000_000, np.column_stack([sx, 0 * st, 0 * st]), geo.quat_from_yaw(0 * st)
+    )
+    return t_ns, boxes, follower_est, smart, np.array(truth_rel), np.array(visible)
+
+
+def test_sequence_acquires_the_lead_among_parked_cars_never_a_wrong_one_and_bridges_an_occlusion() -> None:
+    from toolkit.detect.run import associate_sequence
+
+    t_ns, boxes, est, smart, truth_rel, visible = _drive(moving=True)
+    # the smart vehicle drives at constant velocity: extrapolating its broadcast is exact (no error growth)
+    link = V2VParams(latency_s=0.05, loss_fraction=0.2, speed_sigma_mps=1e-3, yaw_rate_sigma_rps=1e-4)
+    stream = receive(smart, link, np.random.default_rng(1))
+    out = associate_sequence(t_ns, boxes, est, stream, link, AssociateParams())
+    assoc = out.associated
+    err = np.hypot(*(out.rel[assoc, :2] - truth_rel[assoc, :2]).T)
+    assert np.all(err < 0.5), "a wrong association"  # the parked cars are 5.5 m off
+    # parked cars share the loose V2V gate with the lead: the gate alone would refuse every revolution
+    in_gate = [int((gate_d2(b, out.predicted[i], out.predicted_cov[i]) <= 13.82).sum()) for i, b in enumerate(boxes)]
+    assert min(in_gate[:40]) >= 2
+    first = int(np.flatnonzero(assoc)[0])
+    assert first <= AssociateParams().confirm_revolutions + 1  # acquired after the confirmation revolutions
+    assert assoc[first:].sum() == visible[first:].sum()  # then every visible revolution, through the occlusion
+    assert assoc[45] and not assoc[40:45].any()
+    # the perceived follower poses against the follower's truth: T_W^C from the smart pose and the detection
+    fx_true = 10.0 * (out.perceived.t_ns - 1_000_000_000) * 1e-9
+    e = np.column_stack(
+        [out.perceived.p[:, 0] - fx_true, out.perceived.p[:, 1], geo.wrap_angle(geo.yaw_from_quat(out.perceived.q))]
+    )
+    c = out.perceived.cov[:, [[0], [1], [5]], [[0, 1, 5]]]
+    nees = np.einsum("ni,ni->n", e, np.linalg.solve(c, e[..., None])[..., 0])
+    lo, hi = chi2.ppf([0.005, 0.995], 3 * len(nees)) / len(nees)
+    assert lo <= nees.mean() <= hi, nees.mean()
+
+
+def test_sequence_standing_still_next_to_parked_cars_is_refused_not_guessed() -> None:
+    from toolkit.detect.run import associate_sequence
+
+    t_ns, boxes, est, smart, _, _ = _drive(moving=False, n_rev=30, occluded=range(0, 30))
+    link = V2VParams()
+    stream = receive(smart, link, np.random.default_rng(1))
+    out = associate_sequence(t_ns, boxes, est, stream, link, AssociateParams())
+    # the lead is hidden the whole time and a parked car sits inside the 2.5 m-sigma gate, motionless like the
+    # prediction's error: nothing tells them apart, so nothing is associated
+    assert not out.associated.any()
+    assert len(out.perceived) == 0
+
+
+def test_detect_sequence_on_ray_cast_revolutions() -> None:
+    """The whole module: points -> boxes (heading prior from V2V) -> association -> perceived poses."""
+    from toolkit.detect.run import detect_sequence
+
+    rng = np.random.default_rng(8)
+    n = 8
+    t = np.arange(n) * 0.1
+    revs, truth = [], []
+    for ti in t:  # follower at x = 10 t, lead 14 m ahead heading 5 deg left, a parked car, an oncoming car
+        lead = (14.0, 0.4, np.radians(5.0))
+        boxes = [car_box(*lead), car_box(20.0 - 10.0 * ti, 5.5, 0.0), car_box(40.0 - 20.0 * ti, -3.5, np.pi)]
+        pts, _, _ = scan(boxes, rng)
+        revs.append((int(ti * 1e9) + 1_000_000_000, pts))
+        truth.append(lead)
+    t_ns = np.array([r[0] for r in revs])
+    fx = 10.0 * t
+    est = Trajectory(
+        t_ns,
+        np.column_stack([fx + 1.0, -0.8 + 0 * t, 0 * t]),
+        geo.quat_from_yaw(0 * t),
+        np.tile(np.diag([2.0**2, 2.0**2, 1.0, 1.0, 1.0, np.radians(1.0) ** 2]), (n, 1, 1)),
+    )
+    st = np.arange(-3, n + 3) * 0.1
+    smart = Trajectory(
+        (st * 1e9).astype(np.int64) + 1_000_000_000,
+        np.column_stack([10.0 * st + 14.0, 0.4 + 0 * st, 0 * st]),
+        geo.quat_from_yaw(np.full(len(st), np.radians(5.0))),
+    )
+    link = V2VParams(latency_s=0.05)
+    out = detect_sequence(revs, est, receive(smart, link, np.random.default_rng(0)), PARAMS, link, AssociateParams())
+    assert out.n_boxes.min() >= 2
+    assoc = out.associated
+    assert assoc.sum() >= n - AssociateParams().confirm_revolutions
+    err = out.rel[assoc] - np.array(truth)[assoc]
+    assert np.abs(err[:, :2]).max() < 0.1 and np.degrees(np.abs(geo.wrap_angle(err[:, 2]))).max() < 1.0
+    # perceived follower: x = 10 t, y = 0, yaw = 0 (the estimate was 1 m and 0.8 m off)
+    px = 10.0 * (out.perceived.t_ns - 1_000_000_000) * 1e-9
+    assert np.abs(out.perceived.p[:, 0] - px).max() < 0.1 and np.abs(out.perceived.p[:, 1]).max() < 0.1

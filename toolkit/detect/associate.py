@@ -6,7 +6,15 @@ smart vehicle's broadcast, see v2v and se2.relative), and, while the track is al
 within max_coast_s), the track's constant-velocity prediction. A box is a candidate when its body origin
 lies inside every available gate: d^2 = e^T (P + R)^-1 e <= gate_d2 over (x, y), P the prediction's and R
 the box's covariance. One candidate: associated, the track updated. None: a miss (the track coasts).
-Two or more: ambiguous, refused (counted, the track coasts)."""
+Two or more: ambiguous, refused (counted, the track coasts).
+
+Acquisition (no live track) with a loose V2V gate (the follower's own estimate may be metres off): the
+prediction's error is common to all boxes and drifts slowly, so the lead vehicle's offset from the
+prediction (its bias) stays put from revolution to revolution while a parked car's moves with the
+follower's own motion. Every box in the V2V gate starts or extends a hypothesis whose bias must stay
+within the gate of its last and of its first value (drift allowed: bias_drift_mps per second); the
+track starts only when exactly one hypothesis has lasted confirm_revolutions. A follower standing
+still next to parked cars stays refused: the cue needs motion."""
 
 from __future__ import annotations
 
@@ -16,8 +24,8 @@ import numpy as np
 
 from toolkit.detect.boxfit import Boxes
 
-ASSOCIATED, NO_CANDIDATE, AMBIGUOUS, NO_PREDICTION = 0, 1, 2, 3
-STATUS_NAMES = ("associated", "no candidate", "ambiguous", "no prediction")
+ASSOCIATED, NO_CANDIDATE, AMBIGUOUS, NO_PREDICTION, ACQUIRING = 0, 1, 2, 3, 4
+STATUS_NAMES = ("associated", "no candidate", "ambiguous", "no prediction", "acquiring")
 
 
 @dataclass(frozen=True)
@@ -29,16 +37,35 @@ class AssociateParams:
     rel_speed_sigma_mps: float = 1.0  # the track's relative-velocity uncertainty growth
     rel_yaw_rate_sigma_rps: float = 0.1
     velocity_smoothing: float = 0.5  # weight of the newest finite-difference velocity
+    confirm_revolutions: int = 4  # an acquisition hypothesis lasts this many revolutions before the track starts
+    bias_drift_mps: float = 0.3  # how fast the V2V prediction's error may drift (the follower estimate's error)
 
 
 @dataclass(frozen=True)
 class Association:
     """One revolution's outcome."""
 
-    status: int  # ASSOCIATED, NO_CANDIDATE, AMBIGUOUS or NO_PREDICTION
+    status: int  # ASSOCIATED, NO_CANDIDATE, AMBIGUOUS, NO_PREDICTION or ACQUIRING (hypotheses not confirmed yet)
     index: int  # the box associated, -1 otherwise
     n_candidates: int
     d2: np.ndarray  # (K,) squared Mahalanobis distance of each box to the decisive prediction
+
+
+@dataclass
+class _Hypothesis:
+    """A box seen at a steady offset from the V2V prediction, revolution after revolution."""
+
+    first_bias: np.ndarray
+    first_cov: np.ndarray
+    first_t_ns: int
+    bias: np.ndarray
+    cov: np.ndarray
+    t_ns: int
+    count: int = 1
+
+
+def _d2(e: np.ndarray, s: np.ndarray) -> float:
+    return float(e @ np.linalg.solve(s, e))
 
 
 def gate_d2(boxes: Boxes, mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
@@ -58,6 +85,7 @@ class Tracker:
         self.cov = np.zeros((3, 3))
         self.vel = np.zeros(3)
         self.has_vel = False
+        self.hypotheses: list[_Hypothesis] = []
 
     def predict(self, t_ns: int) -> tuple[np.ndarray, np.ndarray] | None:
         """The track's relative pose and covariance at `t_ns`, or None when it is dead (or never began)."""
@@ -92,11 +120,57 @@ class Tracker:
             d2 = gate_d2(boxes, mean, cov)  # the last gate (the track's when alive: the tighter) is reported
             inside &= d2 <= self.params.gate_d2
         n = int(inside.sum())
+        if track is None:
+            return self._acquire(t_ns, boxes, v2v, inside, d2)
         if n == 0:
             return Association(NO_CANDIDATE, -1, 0, d2)
         if n > 1:
             return Association(AMBIGUOUS, -1, n, d2)
         k = int(np.flatnonzero(inside)[0])
+        self._update(t_ns, np.array([*boxes.origin[k, :2], boxes.yaw_rad[k]]), boxes.cov[k])
+        return Association(ASSOCIATED, k, 1, d2)
+
+    def _acquire(self, t_ns: int, boxes: Boxes, v2v, inside: np.ndarray, d2: np.ndarray) -> Association:
+        """No live track: extend or start a hypothesis per box in the V2V gate; start the track when exactly
+        one hypothesis is confirmed."""
+        mean = v2v[0]
+        old = self.hypotheses
+        used = np.zeros(len(old), dtype=bool)
+        new: list[_Hypothesis] = []
+        confirmed: list[tuple[int, _Hypothesis]] = []
+        drift = self.params.bias_drift_mps
+        for k in np.flatnonzero(inside):
+            bias = boxes.origin[k, :2] - mean[:2]
+            cov = boxes.cov[k, :2, :2]
+            best, best_d2 = -1, np.inf
+            for j, h in enumerate(old):
+                if used[j]:
+                    continue
+                q_last = np.eye(2) * (drift * (t_ns - h.t_ns) * 1e-9) ** 2
+                q_first = np.eye(2) * (drift * (t_ns - h.first_t_ns) * 1e-9) ** 2
+                d_last = _d2(bias - h.bias, cov + h.cov + q_last)
+                d_first = _d2(bias - h.first_bias, cov + h.first_cov + q_first)
+                if d_last <= self.params.gate_d2 and d_first <= self.params.gate_d2 and d_last < best_d2:
+                    best, best_d2 = j, d_last
+            if best >= 0:
+                used[best] = True
+                h = old[best]
+                h.bias, h.cov, h.t_ns, h.count = bias, cov, t_ns, h.count + 1
+            else:
+                h = _Hypothesis(bias, cov, t_ns, bias, cov, t_ns)
+            new.append(h)
+            if h.count >= self.params.confirm_revolutions:
+                confirmed.append((int(k), h))
+        self.hypotheses = new
+        n = int(inside.sum())
+        if n == 0:
+            return Association(NO_CANDIDATE, -1, 0, d2)
+        if len(confirmed) > 1:
+            return Association(AMBIGUOUS, -1, len(confirmed), d2)
+        if not confirmed:
+            return Association(ACQUIRING, -1, n, d2)
+        k = confirmed[0][0]
+        self.hypotheses = []
         self._update(t_ns, np.array([*boxes.origin[k, :2], boxes.yaw_rad[k]]), boxes.cov[k])
         return Association(ASSOCIATED, k, 1, d2)
 
