@@ -33,7 +33,7 @@ def main() -> None:
 
     from toolkit.detect.cluster import cluster_points, merge_fragments
     from toolkit.detect.ground import remove_ground
-    from toolkit.detect.params import DetectParams
+    from toolkit.detect.params import DetectParams, GroundParams, VehicleModel
     from toolkit.detect.revolution import detect_revolution
 
     rng = np.random.default_rng(1)
@@ -44,7 +44,8 @@ def main() -> None:
         revs.append((pts, hit, boxes[lead]))
     n_points = sum(len(r[0]) for r in revs[1:])
     print(f"{args.revolutions} revolutions, {n_points / args.revolutions:.0f} points each, threads {args.threads}")
-    params = DetectParams()
+    # the generator's body frame: origin on the road, box centre 1.35 m ahead and 0.74 m up (pointsets.car_box)
+    params = DetectParams(ground=GroundParams(ground_z0_m=0.0), vehicle=VehicleModel(box_center_m=(1.35, 0.0, 0.74)))
 
     def ground_cluster(pts):
         keep, _, _ = remove_ground(pts, params.ground)

@@ -25,7 +25,7 @@ from toolkit.detect.associate import (
 )
 from toolkit.detect.boxfit import Boxes
 from toolkit.detect.ground import remove_ground
-from toolkit.detect.params import DetectParams, GroundParams
+from toolkit.detect.params import DetectParams, GroundParams, VehicleModel
 from toolkit.detect.perceived import perceived_poses
 from toolkit.detect.revolution import detect_revolution
 from toolkit.detect.v2v import V2VParams, predict, receive
@@ -33,7 +33,9 @@ from toolkit.errors import InputError
 from toolkit.evaluate.detection import score_detections
 from toolkit.trajectory import Trajectory
 
-PARAMS = DetectParams()
+# the generator's body frame: origin on the road (not 0.30 m above it as the toolkit's Ford frame), box centre
+# 1.35 m ahead of it and 0.74 m up (tests/pointsets.car_box)
+PARAMS = DetectParams(ground=GroundParams(ground_z0_m=0.0), vehicle=VehicleModel(box_center_m=(1.35, 0.0, 0.74)))
 # the generator's bodies are exact boxes of the model's size: model-extent and corner uncertainties near zero,
 # the surface spread about the range noise seen across a face
 EXACT = replace(

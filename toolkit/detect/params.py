@@ -9,14 +9,16 @@ from dataclasses import dataclass, field
 class VehicleModel:
     """The lead vehicle's body as a box in its own body frame (x forward, y left, z up; Ford Fusion defaults).
 
-    The box centre sits at `box_center_m` from the body origin; a fitted box centre c with yaw psi maps to the
-    body origin c - R(psi) box_center_m. `length_sigma_m`, `width_sigma_m`: how far a real body's extents may be
-    off the model (used where only one end of an axis is seen and the centre is placed by the model)."""
+    The toolkit's Ford body origin is the rear axle centre, 0.30 m above the road, with the rear bumper 1.00 m
+    behind it (toolkit.ford.lidar_rig): the box centre is at x = -1.00 + 4.87 / 2 = 1.435 m, z = 1.48 / 2 -
+    0.30 = 0.44 m from it. A fitted box centre c with yaw psi maps to the body origin c - R(psi) box_center_m.
+    `length_sigma_m`, `width_sigma_m`: how far a real body's extents may be off the model (used where only
+    one end of an axis is seen and the centre is placed by the model)."""
 
     length_m: float = 4.87
     width_m: float = 1.85
     height_m: float = 1.48
-    box_center_m: tuple[float, float, float] = (1.35, 0.0, 0.74)
+    box_center_m: tuple[float, float, float] = (1.435, 0.0, 0.44)
     length_sigma_m: float = 0.05
     width_sigma_m: float = 0.03
 
@@ -28,7 +30,7 @@ class GroundParams:
     center_xy_m: tuple[float, float] = (0.0, 0.0)  # polar grid origin (the sensor's x, y in the body frame)
     n_sectors: int = 256  # azimuth sectors (pseudo-angle, about 1.4 deg each)
     bin_m: float = 1.0  # range bin length
-    ground_z0_m: float = 0.0  # ground height under the vehicle in the body frame
+    ground_z0_m: float = -0.30  # the road under the follower in its body frame (rear axle 0.30 m above it)
     tolerance_m: float = 0.15  # a cell's lowest point within this of the predicted ground is ground
     slope_change_per_m: float = 0.02  # the tolerance grows by this per metre past the last ground cell
     max_slope: float = 0.15  # road grade the ground line may follow (rise over run)
