@@ -53,14 +53,21 @@ def main() -> None:
         labels, n = cluster_points(obstacle, params.cluster)
         return merge_fragments(obstacle, labels, n, 5.5, params.cluster.merge_gap_m)[1]
 
+    cpu = {}
+
     def timed(fn):
+        """Wall time of fn over the revolutions (after one warm-up); the process CPU time goes to `cpu`."""
         fn(revs[0][0])
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = [fn(r[0]) for r in revs[1:]]
+        cpu[fn] = time.process_time() - c0
         return time.perf_counter() - t0, out
 
+    def module(p):
+        return detect_revolution(p, params, yaw_prior_rad=0.0)
+
     t_gc, n_clusters = timed(ground_cluster)
-    t_mod, dets = timed(lambda p: detect_revolution(p, params, yaw_prior_rad=0.0))
+    t_mod, dets = timed(module)
     found = 0
     for (_, _, lead), d in zip(revs[1:], dets, strict=True):
         b = d.boxes
@@ -68,8 +75,13 @@ def main() -> None:
         ox, oy = lead.x - 1.35 * c, lead.y - 1.35 * s
         found += bool(len(b)) and float(np.min(np.hypot(b.origin[:, 0] - ox, b.origin[:, 1] - oy))) < 0.2
     rows = [
-        ("toolkit ground + clusters", t_gc, f"{np.mean(n_clusters):.0f} clusters"),
-        ("toolkit whole module", t_mod, f"{np.mean([len(d.boxes) for d in dets]):.1f} boxes, lead {found}/{len(dets)}"),
+        ("toolkit ground + clusters", t_gc, cpu[ground_cluster], f"{np.mean(n_clusters):.0f} clusters"),
+        (
+            "toolkit whole module",
+            t_mod,
+            cpu[module],
+            f"{np.mean([len(d.boxes) for d in dets]):.1f} boxes, lead {found}/{len(dets)}",
+        ),
     ]
     try:
         import open3d as o3d
@@ -83,18 +95,82 @@ def main() -> None:
 
         o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
         t_o3d, n_o3d = timed(o3d_run)
+        # clustering alone, on the same obstacle points (the toolkit's ground removal first, untimed)
+        obstacles = [np.compress(remove_ground(r[0], params.ground)[0], r[0], axis=0) for r in revs]
+        n_obst = sum(len(o) for o in obstacles[1:])
+
+        def timed_obst(fn):
+            fn(obstacles[0])
+            t0 = time.perf_counter()
+            out = [fn(o) for o in obstacles[1:]]
+            return time.perf_counter() - t0, out
+
+        def ours_cluster(o):
+            labels, n = cluster_points(o, params.cluster)
+            return merge_fragments(o, labels, n, 5.5, params.cluster.merge_gap_m)[1]
+
+        def o3d_cluster(o):
+            pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(o.astype(np.float64)))
+            return int(np.asarray(pc.cluster_dbscan(eps=0.5, min_points=5)).max()) + 1
+
+        def scipy_cluster(o):
+            """The library alternative to the grid: k-d tree pairs within 0.45 m, sparse connected components."""
+            from scipy.sparse import coo_matrix
+            from scipy.sparse.csgraph import connected_components
+            from scipy.spatial import cKDTree
+
+            pairs = cKDTree(o[:, :2]).query_pairs(0.45, output_type="ndarray")
+            g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(o), len(o)))
+            return connected_components(g, directed=False)[0]
+
+        def o3d_plane(pts):
+            pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts.astype(np.float64)))
+            return len(pc.segment_plane(distance_threshold=0.2, ransac_n=3, num_iterations=100)[1])
+
+        def ours_ground(pts):
+            return int(remove_ground(pts, params.ground)[0].sum())
+
+        t_og, _ = timed(ours_ground)
+        t_pg, _ = timed(o3d_plane)
+        print(
+            f"ground alone: toolkit polar ground lines {1e3 * t_og / args.revolutions:.2f} ms, Open3D segment_plane "
+            f"{1e3 * t_pg / args.revolutions:.2f} ms: ratio {t_pg / t_og:.0f}x"
+        )
+        t_sc, n_sc = timed_obst(scipy_cluster)
+        print(
+            f"scipy cKDTree.query_pairs + connected_components {1e3 * t_sc / args.revolutions:.2f} ms "
+            f"({np.mean(n_sc):.0f} components, no merging)"
+        )
+        t_oc, n_oc = timed_obst(ours_cluster)
+        t_dc, n_dc = timed_obst(o3d_cluster)
+        print(
+            f"clustering alone on the same {n_obst / args.revolutions:.0f} obstacle points per revolution: "
+            f"toolkit grid components + merge {1e3 * t_oc / args.revolutions:.2f} ms ({np.mean(n_oc):.0f} clusters), "
+            f"Open3D cluster_dbscan {1e3 * t_dc / args.revolutions:.2f} ms ({np.mean(n_dc):.0f} clusters): "
+            f"ratio {t_dc / t_oc:.0f}x (scipy / toolkit {t_sc / t_oc:.1f}x)"
+        )
         rows.append(
-            (f"Open3D {o3d.__version__} segment_plane + cluster_dbscan", t_o3d, f"{np.mean(n_o3d):.0f} clusters")
+            (
+                f"Open3D {o3d.__version__} segment_plane + cluster_dbscan",
+                t_o3d,
+                cpu[o3d_run],
+                f"{np.mean(n_o3d):.0f} clusters",
+            )
         )
     except ImportError as exc:
         t_o3d = None
         print(f"Open3D not available ({exc}); no peer figure")
-    print(f"{'method':52s} {'ms/rev':>8s} {'Mpts/s':>8s} {'x real time':>12s}  result")
-    for name, t, note in rows:
+    print(f"{'method':52s} {'ms/rev':>8s} {'cpu ms':>8s} {'Mpts/s':>8s} {'x real time':>12s}  result")
+    for name, t, c, note in rows:
         rate = n_points / t
         print(
-            f"{name:52s} {1e3 * t / args.revolutions:8.2f} {rate / 1e6:8.2f} {rate / HDL32E_POINTS_PER_S:12.1f}  {note}"
+            f"{name:52s} {1e3 * t / args.revolutions:8.2f} {1e3 * c / args.revolutions:8.2f} {rate / 1e6:8.2f} "
+            f"{rate / HDL32E_POINTS_PER_S:12.1f}  {note}"
         )
+    print(
+        f"(x real time from the wall time; on CPU time the module runs at {n_points / cpu[module] / 1e6:.1f} "
+        f"M points/s, {n_points / cpu[module] / HDL32E_POINTS_PER_S:.0f}x; load average {os.getloadavg()[0]:.1f})"
+    )
     if t_o3d is not None:
         print(f"ratio Open3D / toolkit: ground + clusters {t_o3d / t_gc:.1f}x, whole module {t_o3d / t_mod:.1f}x")
 
