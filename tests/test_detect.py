@@ -36,12 +36,14 @@ from toolkit.trajectory import Trajectory
 # the generator's body frame: origin on the road (not 0.30 m above it as the toolkit's Ford frame), box centre
 # 1.35 m ahead of it and 0.74 m up (tests/pointsets.car_box)
 PARAMS = DetectParams(ground=GroundParams(ground_z0_m=0.0), vehicle=VehicleModel(box_center_m=(1.35, 0.0, 0.74)))
-# the generator's bodies are exact boxes of the model's size: model-extent and corner uncertainties near zero,
-# the surface spread about the range noise seen across a face
+# the generator's bodies are exact boxes of the model's size (no inset cabin): model-extent and corner
+# uncertainties near zero, the surface spread about the range noise seen across a face
 EXACT = replace(
     PARAMS,
     fit=replace(PARAMS.fit, corner_sigma_m=0.004, yaw_floor_deg=0.02, surface_sigma_m=0.005),
-    vehicle=replace(PARAMS.vehicle, length_sigma_m=0.004, width_sigma_m=0.004),
+    vehicle=replace(
+        PARAMS.vehicle, length_sigma_m=0.004, width_sigma_m=0.004, cabin_length_m=4.87, cabin_width_m=1.85
+    ),  # one box, no inset cabin
 )
 
 

@@ -27,6 +27,7 @@ import numpy as np
 
 from toolkit.detect.params import FitParams, VehicleModel
 
+BODY_BAND_M = 0.1  # a cluster whose lowest return is above lower_body_top_m - this saw the cabin only
 PRIOR_DOF = 4.0  # weight of surface_sigma_m, in points, against a face's own residuals
 
 
@@ -261,6 +262,9 @@ def _fit_all(
         slack,
         roof_band,
         max_bottom,
+        body_top,
+        cab_len,
+        cab_wid,
     ) = (
         fp[0],
         fp[1],
@@ -284,6 +288,9 @@ def _fit_all(
         fp[19],
         fp[20],
         fp[21],
+        fp[22],
+        fp[23],
+        fp[24],
     )
     min_points = ip[0]
     min_face = ip[1]
@@ -405,6 +412,11 @@ def _fit_all(
         cv, var_v = _axis_center(
             lo_v, hi_v, 0.0, fv_n, fv_mean, fv_sig * fv_sig / max(fv_n, 1), spacing_v, width, sig_w, full_frac, corner
         )
+        if hlo > body_top - BODY_BAND_M:
+            # no return from below the windows: the ends seen may be the cabin's, shorter and narrower than
+            # the body by (length - cabin_length) / 2 and (width - cabin_width) / 2 at each end
+            var_u += (0.5 * (length - cab_len)) ** 2
+            var_v += (0.5 * (width - cab_wid)) ** 2
         cy_ = np.cos(yaw)
         sy_ = np.sin(yaw)
         # centre in the follower frame: cu along u = (cos yaw, sin yaw), cv along v = (-sin yaw, cos yaw)
@@ -482,6 +494,9 @@ def fit_boxes(
             fit.extent_slack_m,
             fit.roof_band_m,
             fit.max_bottom_m,
+            vehicle.lower_body_top_m,
+            vehicle.cabin_length_m,
+            vehicle.cabin_width_m,
         ],
         dtype=np.float64,
     )

@@ -4,9 +4,11 @@ The x, y plane around the sensor is cut into azimuth sectors (a pseudo-angle, no
 Walking each sector outward, a bin whose lowest point lies within a tolerance of the ground line
 extrapolated from the previous ground bins is ground and moves the line (its slope measured over at
 least slope_base_m and limited to a road grade; the tolerance stops growing past max_gap_m); a bin
-whose lowest point is higher (a car's side, a wall) keeps the extrapolated line. A point is kept when
-it lies between min_height_m and max_height_m above its bin's ground and inside the range limits. One
-compiled pass over the points, one over the bins, one over the points again.
+whose lowest point is higher (a car's side, a wall), or whose points span more than max_cell_spread_m
+in height (a far car's lower-body ring just above the road, its cabin ring above), keeps the
+extrapolated line. A point is kept when it lies between min_height_m and max_height_m above its
+bin's ground and inside the range limits. One compiled pass over the points, one over the bins, one
+over the points again.
 """
 
 from __future__ import annotations
@@ -46,6 +48,7 @@ def _ground_mask(
     r_max: float,
     slope_base: float,
     max_gap: float,
+    max_spread: float,
     keep: np.ndarray,
     height: np.ndarray,
     ground_z: np.ndarray,
@@ -53,6 +56,7 @@ def _ground_mask(
     n = xyz.shape[0]
     n_bin = ground_z.shape[1]
     zmin = np.full(n_sec * n_bin, np.inf)
+    zmax = np.full(n_sec * n_bin, -np.inf)
     gz = ground_z.reshape(-1)
     cell = np.empty(n, dtype=np.int32)
     inv_bin = 1.0 / bin_m
@@ -75,6 +79,8 @@ def _ground_mask(
         z = xyz[i, 2]
         if z < zmin[c]:
             zmin[c] = z
+        if z > zmax[c]:
+            zmax[c] = z
     for s in range(n_sec):
         g = z0  # last ground cell's height and range
         rg = 0.0
@@ -85,7 +91,8 @@ def _ground_mask(
             r = (b + 0.5) * bin_m
             pred = g + slope * (r - rg)
             zm = zmin[s * n_bin + b]
-            if zm <= pred + tol + tol_per_m * min(r - rg, max_gap):
+            flat = zmax[s * n_bin + b] - zm <= max_spread
+            if flat and zm <= pred + tol + tol_per_m * min(r - rg, max_gap):
                 if r - r_ref >= slope_base:
                     slope = min(max((zm - g_ref) / (r - r_ref), -max_slope), max_slope)
                     g_ref = zm
@@ -136,6 +143,7 @@ def remove_ground(xyz: np.ndarray, params: GroundParams) -> tuple[np.ndarray, np
         float(params.max_range_m),
         float(params.slope_base_m),
         float(params.max_gap_m),
+        float(params.max_cell_spread_m),
         keep,
         height,
         ground_z,

@@ -21,6 +21,13 @@ class VehicleModel:
     box_center_m: tuple[float, float, float] = (1.435, 0.0, 0.44)
     length_sigma_m: float = 0.05
     width_sigma_m: float = 0.03
+    # the lower body spans the full length and width up to lower_body_top_m above the road; the cabin above
+    # it is shorter and narrower (defaults: the toolkit's synthetic Fusion, toolkit.ford.scene: 0.64 of the
+    # height, 0.51 of the length, 0.10 m in from each side). A car seen through its cabin only gets the
+    # difference in its covariance.
+    lower_body_top_m: float = 0.95
+    cabin_length_m: float = 2.48
+    cabin_width_m: float = 1.65
 
 
 @dataclass(frozen=True)
@@ -35,6 +42,7 @@ class GroundParams:
     slope_change_per_m: float = 0.02  # the tolerance grows by this per metre past the last ground cell
     max_slope: float = 0.15  # road grade the ground line may follow (rise over run)
     slope_base_m: float = 4.0  # the slope is measured between ground cells at least this far apart
+    max_cell_spread_m: float = 0.3  # a bin whose points span more height than this is no ground bin
     max_gap_m: float = 8.0  # past this beyond the last ground cell, the tolerance stops growing
     min_height_m: float = 0.2  # points lower than this above the ground are ground
     max_height_m: float = 2.6  # points higher than this above the ground are clutter (canopy, signs)
@@ -58,7 +66,7 @@ class FitParams:
     min_points: int = 6
     max_extent_m: float = 7.0  # longest x, y span of a candidate
     min_extent_m: float = 0.8  # a candidate spans at least this in x or y
-    max_bottom_m: float = 1.0  # a candidate reaches down to this above the road (not a roof fragment, a canopy)
+    max_bottom_m: float = 1.25  # a candidate reaches down to this above the road (not a roof fragment, a canopy)
     min_height_span_m: float = 0.0  # far cars show one ring: no height span
     coarse_step_deg: float = 3.0
     fine_step_deg: float = 0.5  # within +-coarse/2 of the coarse best; the face line fits refine further
