@@ -265,6 +265,7 @@ def _fit_all(
         body_top,
         cab_len,
         cab_wid,
+        min_top,
     ) = (
         fp[0],
         fp[1],
@@ -291,6 +292,7 @@ def _fit_all(
         fp[22],
         fp[23],
         fp[24],
+        fp[25],
     )
     min_points = ip[0]
     min_face = ip[1]
@@ -306,7 +308,7 @@ def _fit_all(
         py = np.empty(m)
         pz = np.empty(m)
         x0 = y0 = zlo = hlo = np.inf
-        x1 = y1 = zhi = -np.inf
+        x1 = y1 = zhi = hhi = -np.inf
         for j in range(m):
             i = order[i0 + j]
             px[j] = x[i] - sx
@@ -319,8 +321,9 @@ def _fit_all(
             zlo = min(zlo, z[i])
             zhi = max(zhi, z[i])
             hlo = min(hlo, h[i])
+            hhi = max(hhi, h[i])
         span = max(x1 - x0, y1 - y0)
-        if span > max_ext or span < min_ext or zhi - zlo < min_hspan or hlo > max_bottom:
+        if span > max_ext or span < min_ext or zhi - zlo < min_hspan or hlo > max_bottom or hhi < min_top:
             continue
         z_cut = zhi - roof_band if zhi - zlo > 3.0 * roof_band else np.inf
         # 1. rectangle search, 2. refinement by the near faces' lines (sensor at the origin of px, py)
@@ -497,6 +500,7 @@ def fit_boxes(
             vehicle.lower_body_top_m,
             vehicle.cabin_length_m,
             vehicle.cabin_width_m,
+            fit.min_top_m,
         ],
         dtype=np.float64,
     )

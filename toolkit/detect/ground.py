@@ -2,8 +2,9 @@
 
 The x, y plane around the sensor is cut into azimuth sectors (a pseudo-angle, no atan2) and range bins.
 Walking each sector outward, a bin whose lowest point lies within a tolerance of the ground line
-extrapolated from the previous ground bins is ground and moves the line (its slope measured over at
-least slope_base_m and limited to a road grade; the tolerance stops growing past max_gap_m); a bin
+extrapolated from the previous ground bins (the first one: within first_tolerance_m of ground_z0_m) is
+ground and moves the line (its slope measured over at least slope_base_m and limited to a road grade;
+the tolerance stops growing past max_gap_m); a bin
 whose lowest point is higher (a car's side, a wall), or whose points span more than max_cell_spread_m
 in height (a far car's lower-body ring just above the road, its cabin ring above), keeps the
 extrapolated line. A point is kept when it lies between min_height_m and max_height_m above its
@@ -49,6 +50,7 @@ def _ground_mask(
     slope_base: float,
     max_gap: float,
     max_spread: float,
+    tol0: float,
     keep: np.ndarray,
     height: np.ndarray,
     ground_z: np.ndarray,
@@ -92,7 +94,8 @@ def _ground_mask(
             pred = g + slope * (r - rg)
             zm = zmin[s * n_bin + b]
             flat = zmax[s * n_bin + b] - zm <= max_spread
-            if flat and zm <= pred + tol + tol_per_m * min(r - rg, max_gap):
+            allowed = tol + tol_per_m * min(r - rg, max_gap) if rg > 0.0 else tol0
+            if flat and abs(zm - pred) <= allowed if rg == 0.0 else flat and zm <= pred + allowed:
                 if r - r_ref >= slope_base:
                     slope = min(max((zm - g_ref) / (r - r_ref), -max_slope), max_slope)
                     g_ref = zm
@@ -144,6 +147,7 @@ def remove_ground(xyz: np.ndarray, params: GroundParams) -> tuple[np.ndarray, np
         float(params.slope_base_m),
         float(params.max_gap_m),
         float(params.max_cell_spread_m),
+        float(params.first_tolerance_m),
         keep,
         height,
         ground_z,

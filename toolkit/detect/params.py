@@ -38,13 +38,14 @@ class GroundParams:
     n_sectors: int = 256  # azimuth sectors (pseudo-angle, about 1.4 deg each)
     bin_m: float = 1.0  # range bin length
     ground_z0_m: float = -0.30  # the road under the follower in its body frame (rear axle 0.30 m above it)
-    tolerance_m: float = 0.15  # a cell's lowest point within this of the predicted ground is ground
-    slope_change_per_m: float = 0.02  # the tolerance grows by this per metre past the last ground cell
+    tolerance_m: float = 0.1  # a cell's lowest point within this of the predicted ground is ground
+    first_tolerance_m: float = 0.4  # a sector's first ground cell: within this of ground_z0_m (grade, mounting)
+    slope_change_per_m: float = 0.01  # the tolerance grows by this per metre past the last ground cell
     max_slope: float = 0.15  # road grade the ground line may follow (rise over run)
     slope_base_m: float = 4.0  # the slope is measured between ground cells at least this far apart
     max_cell_spread_m: float = 0.3  # a bin whose points span more height than this is no ground bin
     max_gap_m: float = 8.0  # past this beyond the last ground cell, the tolerance stops growing
-    min_height_m: float = 0.2  # points lower than this above the ground are ground
+    min_height_m: float = 0.15  # points lower than this above the ground are ground
     max_height_m: float = 2.6  # points higher than this above the ground are clutter (canopy, signs)
     min_range_m: float = 2.5
     max_range_m: float = 80.0
@@ -66,6 +67,7 @@ class FitParams:
     min_points: int = 6
     max_extent_m: float = 7.0  # longest x, y span of a candidate
     min_extent_m: float = 0.8  # a candidate spans at least this in x or y
+    min_top_m: float = 0.4  # a candidate's highest return is at least this above the road (not a kerb, a patch)
     max_bottom_m: float = 1.25  # a candidate reaches down to this above the road (not a roof fragment, a canopy)
     min_height_span_m: float = 0.0  # far cars show one ring: no height span
     coarse_step_deg: float = 3.0
