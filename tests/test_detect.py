@@ -89,7 +89,7 @@ def test_ground_removal_drops_points_outside_the_range_and_height_band() -> None
     ring = np.linspace(0, 2 * np.pi, 400, endpoint=False)
     road = np.column_stack([10 * np.cos(ring), 10 * np.sin(ring), np.zeros_like(ring)])
     pts = np.vstack(
-        [road, [[10.0, 0.0, 1.0], [10.0, 0.0, 3.5], [50.0, 0.0, 1.0], [2.0, 0.0, 1.0]]]  # keep, canopy, far, near
+        [road, [[10.0, 0.0, 1.0], [10.0, 0.0, 4.0], [50.0, 0.0, 1.0], [2.0, 0.0, 1.0]]]  # keep, canopy, far, near
     ).astype(np.float32)
     keep, _, _ = remove_ground(pts, p)
     assert not keep[:400].any()
@@ -152,16 +152,21 @@ def test_a_revolution_without_points_gives_no_boxes_and_a_malformed_one_a_clear_
         detect_revolution(np.zeros((5, 2)), PARAMS)
 
 
-def test_walls_poles_and_kerbs_are_not_vehicles() -> None:
+def test_walls_facades_poles_and_kerbs_are_not_vehicles_and_a_car_under_a_tree_is() -> None:
     rng = np.random.default_rng(5)
     wall = Box(20.0, 12.0, 2.0, 30.0, 0.3, 4.0, 0.0)
     pole = Box(10.0, -5.0, 2.5, 0.2, 0.2, 5.0, 0.0)
     kerb = Box(15.0, -7.0, 0.06, 20.0, 0.3, 0.12, 0.0)
     car = car_box(18.0, -2.0, 0.1)
-    pts, _, _ = scan([wall, pole, kerb, car], rng)
+    facade_piece = Box(-20.0, 8.0, 3.0, 4.5, 0.4, 6.0, 0.3)  # a car-long piece of a building: a car's side?
+    canopy = Box(-12.0, -6.0, 5.0, 6.0, 6.0, 1.5, 0.0)  # a tree crown 4.25-5.75 m up, over a parked car
+    parked = car_box(-14.0, -6.0, 0.0)
+    pts, _, _ = scan([wall, pole, kerb, car, facade_piece, canopy, parked], rng)
     b = detect_revolution(pts, PARAMS, yaw_prior_rad=0.0).boxes
-    assert len(b) == 1
-    assert _err(b, 0, 18.0, -2.0, 0.1)[0] < 0.08
+    assert len(b) == 2
+    k = int(np.argmin(b.range_m))
+    assert _err(b, 1 - k, 18.0, -2.0, 0.1)[0] < 0.08
+    assert _err(b, k, -14.0, -6.0, 0.0)[0] < 0.1  # under the canopy
 
 
 # --------------------------------------------------------------------------- NEES

@@ -8,8 +8,9 @@ the tolerance stops growing past max_gap_m); a bin
 whose lowest point is higher (a car's side, a wall), or whose points span more than max_cell_spread_m
 in height (a far car's lower-body ring just above the road, its cabin ring above), keeps the
 extrapolated line. A point is kept when it lies between min_height_m and max_height_m above its
-bin's ground and inside the range limits. One compiled pass over the points, one over the bins, one
-over the points again.
+bin's ground, inside the range limits, and its bin has no return between structure_min_m and
+structure_max_m (higher than any car's roof, lower than most canopies: a facade, a pole, a truck).
+Compiled passes: the points, the bins, the points twice.
 """
 
 from __future__ import annotations
@@ -51,6 +52,8 @@ def _ground_mask(
     max_gap: float,
     max_spread: float,
     tol0: float,
+    s_lo: float,
+    s_hi: float,
     keep: np.ndarray,
     height: np.ndarray,
     ground_z: np.ndarray,
@@ -105,16 +108,20 @@ def _ground_mask(
                 ground_z[s, b] = zm
             else:
                 ground_z[s, b] = pred
-    n_keep = 0
+    tall = np.zeros(n_sec * n_bin, dtype=np.bool_)  # bins with returns between s_lo and s_hi: a structure
     for i in range(n):
         c = cell[i]
         if c < 0:
-            keep[i] = False
             height[i] = np.nan
             continue
         h = xyz[i, 2] - gz[c]
         height[i] = h
-        k = h > h_min and h < h_max
+        if s_lo < h < s_hi:
+            tall[c] = True
+    n_keep = 0
+    for i in range(n):
+        c = cell[i]
+        k = c >= 0 and height[i] > h_min and height[i] < h_max and not tall[c]
         keep[i] = k
         n_keep += k
     return n_keep
@@ -148,6 +155,8 @@ def remove_ground(xyz: np.ndarray, params: GroundParams) -> tuple[np.ndarray, np
         float(params.max_gap_m),
         float(params.max_cell_spread_m),
         float(params.first_tolerance_m),
+        float(params.structure_min_m),
+        float(params.structure_max_m),
         keep,
         height,
         ground_z,

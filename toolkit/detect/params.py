@@ -47,6 +47,8 @@ class GroundParams:
     max_gap_m: float = 8.0  # past this beyond the last ground cell, the tolerance stops growing
     min_height_m: float = 0.15  # points lower than this above the ground are ground
     max_height_m: float = 2.6  # points higher than this above the ground are clutter (canopy, signs)
+    structure_min_m: float = 2.2  # a bin with returns between these heights is a structure (facade, pole,
+    structure_max_m: float = 3.5  # truck), none of its points an obstacle; car roofs stay below, canopies above
     min_range_m: float = 2.5
     max_range_m: float = 80.0
 
