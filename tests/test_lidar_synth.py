@@ -326,7 +326,10 @@ def test_cli_lidar_option_errors(tmp_path):
 
 def test_ranges_agree_with_open3d_embree_on_the_same_rays(short_scene):
     """An independent ray caster (Open3D's RaycastingScene, Embree) on the same rays and the scene as triangles."""
-    o3d = pytest.importorskip("open3d")
+    try:
+        import open3d as o3d  # the optional `bench` extra; its import also needs the system's libusb-1.0
+    except (ImportError, OSError) as err:
+        pytest.skip(f"open3d unavailable ({err}); pip install -e '.[bench]'")
     from toolkit.ford.lidar_synth import LidarSimulator
     from toolkit.ford.raycast import KIND_BOX
     from toolkit.ford.scene_mesh import ground_triangles, primitive_triangles
