@@ -89,6 +89,11 @@ class RawNoiseConfig:
 
     sigma_m: float = _f(2.5, "std of the noise added to x and y of the follower's raw poses (m)", 0.0, 1000.0)
     gamma_deg: float = _f(0.0, "std of the yaw rotation added to the follower's raw poses (deg)", 0.0, 180.0)
+    yaw_pivot: Literal["body", "start"] = _f(
+        "body",
+        "what the yaw noise turns about: 'body' (the paper's R' = R q(theta): the orientation only) or 'start' "
+        "(the whole pose about the first raw pose, as a rotation of the start frame: the position moves too)",
+    )
     covariance: Literal["known", "fixed"] = _f(
         "known", "message covariance: 'known' = from the added noise (plus the floors), 'fixed' = the fixed_* values"
     )
@@ -97,6 +102,13 @@ class RawNoiseConfig:
     z_sigma_m: float = _f(1.0, "z std in the message covariance (m); raw z is not perturbed", 0.0, 1000.0)
     fixed_sigma_m: float = _f(1.0, "x, y std when covariance = 'fixed' (m)", 0.0, 1000.0)
     fixed_sigma_deg: float = _f(1.0, "roll, pitch, yaw std when covariance = 'fixed' (deg)", 0.0, 180.0)
+    correlation_time_s: float = _f(
+        0.0,
+        "correlation time of /pose_raw's own error (the floors); > 0: the floor variances inflated to their "
+        "white equivalent, x (1 + 2 tau f) at the raw rate f (honest); 0: white, as the paper's filter assumed",
+        0.0,
+        MAX_SPAN_S,
+    )
 
 
 @dataclass(frozen=True)
@@ -166,6 +178,11 @@ class Node2Config(_EkfNodeConfig):
 
     raw_fusion: Literal["relative", "absolute", "differential"] = _f(
         "relative", "how node 2 fuses the raw poses (relative is the paper's; see the module docs)"
+    )
+    baseline_covariance: Literal["anchored", "filter"] = _f(
+        "anchored",
+        "'anchored' (honest): with relative raw fusion the baseline's map-frame covariance keeps the first raw "
+        "pose's (the anchor's) for good; 'filter': the filter's own, as robot_localization publishes it (the paper)",
     )
     pose0_config: tuple[bool, ...] = _f(POSE6_CONFIG, "15 bools: state entries the raw poses update")
     pose0_rejection_threshold: float = _f(math.inf, "Mahalanobis gate of the raw poses (sigmas)", 0.0)
