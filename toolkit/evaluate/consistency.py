@@ -67,7 +67,14 @@ def _quad_form(cov: np.ndarray, err: np.ndarray) -> np.ndarray:
         ok = eig_min > 0
         chol = np.zeros_like(c)
         if ok.any():
-            chol[ok] = np.linalg.cholesky(c[ok])
+            try:
+                chol[ok] = np.linalg.cholesky(c[ok])
+            except np.linalg.LinAlgError:  # a positive eigenvalue yet no Cholesky (ill-conditioned): one by one
+                for i in np.flatnonzero(ok):
+                    try:
+                        chol[i] = np.linalg.cholesky(c[i])
+                    except np.linalg.LinAlgError:
+                        ok[i] = False
     if not ok.any():
         return out
     y = np.linalg.solve(chol[ok], err[idx[ok]][..., None])[..., 0]
