@@ -17,3 +17,7 @@ class ConfigError(ToolkitError):
 
 class OutputExistsError(ToolkitError):
     """An output file exists and overwriting was not asked for."""
+
+
+class DependencyError(ToolkitError):
+    """An optional dependency that the requested feature needs is not installed."""

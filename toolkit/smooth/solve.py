@@ -1,0 +1,334 @@
+"""The factor graph in gtsam and its two solvers: batch Levenberg-Marquardt and fixed-lag iSAM2.
+
+Two ways to put the measurements into the graph, with the same optimum:
+- "batched" (the default): one gtsam CustomFactor per keyframe holding that keyframe's motion-prior step
+  and every measurement attached to it; its residual and Jacobian are computed for all of them at once
+  with numpy (robust losses as per-measurement IRLS weights, exactly as gtsam's mEstimators weigh).
+- "per_measurement": one CustomFactor per measurement (robust losses through gtsam's own noiseModel.Robust)
+  plus one per motion step: the plain Python loop over every factor, kept to measure against and to
+  cross-check the batched weights with gtsam's.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from toolkit.smooth.backend import require_gtsam
+from toolkit.smooth.factors import (
+    MeasurementRows,
+    inverse_sqrt,
+    measurement_rows,
+    motion_model,
+    robust_cost,
+    robust_weights,
+    whitened_residuals,
+)
+from toolkit.smooth.model import POSE, RATE, STATE_DIM, Problem, SmootherSettings, Solution
+
+PATHS = ("batched", "per_measurement")
+
+
+class _Graph:
+    """The problem's whitened pieces (prior, motion step, measurement rows) and the gtsam factors made of them."""
+
+    def __init__(self, problem: Problem, settings: SmootherSettings) -> None:
+        self.problem = problem
+        self.settings = settings
+        t = problem.keyframe_t_ns
+        steps = np.diff(t)
+        if np.any(steps <= 0):
+            raise ValueError("keyframe stamps must increase")
+        self.dt_s = float(np.median(steps)) * 1e-9
+        self.uniform = bool(np.all(steps == steps[0]))
+        self.motion = {}
+        self.prior_w = inverse_sqrt(problem.prior_cov)
+        self.rows: MeasurementRows = measurement_rows(t, problem.measurements, float(problem.prior_mean[5]))
+
+    def motion_step(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """(W_Q, W_Q F) of the step k-1 -> k (cached per step length)."""
+        dt_ns = int(self.problem.keyframe_t_ns[k] - self.problem.keyframe_t_ns[k - 1])
+        hit = self.motion.get(dt_ns)
+        if hit is None:
+            f, q = motion_model(self.settings, dt_ns * 1e-9)
+            w = inverse_sqrt(q)
+            hit = self.motion[dt_ns] = (w, w @ f)
+        return hit
+
+    # ------------------------------------------------------------------ costs (independent of gtsam)
+
+    def head_residual(self, k: int, state: np.ndarray) -> np.ndarray:
+        """The prior's (k = 0) or the motion step's (k > 0) whitened residual."""
+        if k == 0:
+            return self.prior_w @ (state[0] - self.problem.prior_mean)
+        w, wf = self.motion_step(k)
+        return w @ state[k] - wf @ state[k - 1]
+
+    def cost(self, state: np.ndarray) -> float:
+        """The objective at `state` (K, 18): 0.5 |r|^2 of the prior and motion steps, plus rho(|r_j|) of every
+        measurement (the robust loss where one is set)."""
+        total = 0.0
+        for k in range(len(state)):
+            r = self.head_residual(k, state)
+            total += 0.5 * float(r @ r)
+        rows = self.rows
+        if len(rows.key):
+            norms = np.empty(len(rows.key))
+            for k in np.flatnonzero(np.diff(rows.start)):
+                sl = rows.rows(k)
+                norms[sl] = np.linalg.norm(whitened_residuals(state[k], rows, sl), axis=1)
+            total += float(robust_cost(norms, self.settings.robust, self.settings.robust_k).sum())
+        return total
+
+    # ------------------------------------------------------------------ gtsam factors
+
+    def keyframe_factor(self, gtsam, k: int):
+        """One CustomFactor: the prior (k = 0) or the motion step into k, and every measurement of keyframe k."""
+        rows, sl = self.rows, self.rows.rows(k)
+        jac = rows.jacobian[sl].reshape(-1, STATE_DIM)
+        loss, kk = self.settings.robust, self.settings.robust_k
+        m = sl.stop - sl.start
+        if k == 0:
+            keys = [0]
+            w0, mean = self.prior_w, self.problem.prior_mean
+
+            def head(values, h):
+                s = values.atVector(0)
+                if h is not None:
+                    return w0 @ (s - mean), s, [w0]
+                return w0 @ (s - mean), s, None
+        else:
+            keys = [k - 1, k]
+            w, wf = self.motion_step(k)
+
+            def head(values, h):
+                sp, s = values.atVector(k - 1), values.atVector(k)
+                return w @ s - wf @ sp, s, ([-wf, w] if h is not None else None)
+
+        def error(_factor, values, h):
+            r_head, s, jh = head(values, h)
+            if m == 0:
+                if h is not None:
+                    for i, j in enumerate(jh):
+                        h[i] = j
+                return r_head
+            r = whitened_residuals(s, rows, sl)
+            jm = jac
+            if loss != "none":
+                sw = np.sqrt(robust_weights(np.linalg.norm(r, axis=1), loss, kk))
+                r = r * sw[:, None]
+                if h is not None:
+                    jm = jac * np.repeat(sw, 6)[:, None]
+            if h is not None:
+                if k == 0:
+                    h[0] = np.vstack([jh[0], jm])
+                else:
+                    h[0] = np.vstack([jh[0], np.zeros((6 * m, STATE_DIM))])
+                    h[1] = np.vstack([jh[1], jm])
+            return np.concatenate([r_head, r.ravel()])
+
+        noise = gtsam.noiseModel.Unit.Create(STATE_DIM + 6 * m)
+        return gtsam.CustomFactor(noise, keys, error)
+
+    def per_measurement_factors(self, gtsam, k: int) -> list:
+        """The Python-loop path: the prior or motion step into k, then one CustomFactor per measurement."""
+        out = []
+        if k == 0:
+            w0, mean = self.prior_w, self.problem.prior_mean
+
+            def prior(_f, values, h):
+                s = values.atVector(0)
+                if h is not None:
+                    h[0] = w0
+                return w0 @ (s - mean)
+
+            out.append(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(STATE_DIM), [0], prior))
+        else:
+            w, wf = self.motion_step(k)
+
+            def step(_f, values, h):
+                if h is not None:
+                    h[0], h[1] = -wf, w
+                return w @ values.atVector(k) - wf @ values.atVector(k - 1)
+
+            out.append(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(STATE_DIM), [k - 1, k], step))
+        rows = self.rows
+        unit = gtsam.noiseModel.Unit.Create(6)
+        noise = unit
+        if self.settings.robust == "huber":
+            noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(self.settings.robust_k), unit)
+        elif self.settings.robust == "cauchy":
+            noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(self.settings.robust_k), unit)
+        for j in range(rows.start[k], rows.start[k + 1]):
+            sl = slice(j, j + 1)
+            jj = rows.jacobian[j]
+
+            def meas(_f, values, h, sl=sl, jj=jj):
+                if h is not None:
+                    h[0] = jj
+                return whitened_residuals(values.atVector(k), rows, sl)[0]
+
+            out.append(gtsam.CustomFactor(noise, [k], meas))
+        return out
+
+    def factors(self, gtsam, k: int, path: str) -> list:
+        return [self.keyframe_factor(gtsam, k)] if path == "batched" else self.per_measurement_factors(gtsam, k)
+
+    # ------------------------------------------------------------------ initial values
+
+    def initial_state(self) -> np.ndarray:
+        """A starting point: per keyframe the information-weighted mean of its measurements (interpolated over
+        keyframes without any), rates from its differences, zero raw-pose error; the prior at keyframe 0."""
+        num_k = len(self.problem.keyframe_t_ns)
+        out = np.zeros((num_k, STATE_DIM))
+        out[:] = self.problem.prior_mean
+        rows = self.rows
+        if len(rows.key):
+            info = np.einsum("jab,jab->jb", rows.whiten, rows.whiten)  # diag of W^T W
+            wsum = np.zeros((num_k, 6))
+            zsum = np.zeros((num_k, 6))
+            np.add.at(wsum, rows.key, info)
+            np.add.at(zsum, rows.key, info * rows.z)
+            kt = self.problem.keyframe_t_ns.astype(np.float64)
+            for c in range(6):
+                have = wsum[:, c] > 0
+                if have.sum() >= 2:
+                    out[:, c] = np.interp(kt, kt[have], zsum[have, c] / wsum[have, c])
+            out[0, POSE] = self.problem.prior_mean[POSE]
+            out[:, RATE] = np.gradient(out[:, POSE], kt * 1e-9, axis=0)
+        return out
+
+
+def covariance_rows(keyframe_t_ns: np.ndarray, rate_hz: float) -> np.ndarray:
+    """Keyframes that get a marginal covariance: about `rate_hz` per second (0: none; the last one always)."""
+    n = len(keyframe_t_ns)
+    if not rate_hz > 0 or n == 0:
+        return np.zeros(0, dtype=int)
+    span = max((keyframe_t_ns[-1] - keyframe_t_ns[0]) * 1e-9, 1e-9)
+    every = max(1, round((n - 1) / span / rate_hz)) if n > 1 else 1
+    idx = np.arange(0, n, every)
+    return idx if idx[-1] == n - 1 else np.append(idx, n - 1)
+
+
+def smooth(
+    problem: Problem, settings: SmootherSettings, path: str = "batched", progress: Callable[[float], None] | None = None
+) -> Solution:
+    """Solve the problem with the settings' solver (batch LM or fixed-lag iSAM2); see the package docstring."""
+    if path not in PATHS:
+        raise ValueError(f"path {path!r}: one of {PATHS}")
+    gtsam = require_gtsam()
+    t0 = time.perf_counter()
+    g = _Graph(problem, settings)
+    if settings.solver == "fixed_lag":
+        return _fixed_lag(gtsam, g, path, t0, progress)
+    return _batch(gtsam, g, path, t0)
+
+
+def _batch(gtsam, g: _Graph, path: str, t0: float) -> Solution:
+    num_k = len(g.problem.keyframe_t_ns)
+    graph = gtsam.NonlinearFactorGraph()
+    for k in range(num_k):
+        for f in g.factors(gtsam, k, path):
+            graph.add(f)
+    guess = g.initial_state()
+    values = gtsam.Values()
+    for k in range(num_k):
+        values.insert(k, guess[k])
+    t_build = time.perf_counter()
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(g.settings.max_iterations)
+    params.setRelativeErrorTol(1e-12)
+    params.setAbsoluteErrorTol(1e-12)
+    params.setlambdaInitial(1e-12)
+    params.setlambdaLowerBound(0.0)
+    opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+    result = opt.optimize()
+    iterations = int(opt.iterations())
+    state = np.stack([result.atVector(k) for k in range(num_k)])
+    t_solve = time.perf_counter()
+    rows = covariance_rows(g.problem.keyframe_t_ns, g.settings.covariance_rate_hz)
+    cov = np.zeros((len(rows), STATE_DIM, STATE_DIM))
+    if len(rows):
+        marginals = gtsam.Marginals(graph, result)
+        for i, k in enumerate(rows):
+            cov[i] = marginals.marginalCovariance(int(k))
+    t_cov = time.perf_counter()
+    converged = iterations < g.settings.max_iterations
+    return Solution(
+        t_ns=g.problem.keyframe_t_ns.copy(),
+        state=state,
+        covariance_rows=rows,
+        covariance=cov,
+        solver="batch",
+        converged=converged,
+        iterations=iterations,
+        initial_error=g.cost(guess),
+        final_error=g.cost(state),
+        num_factors=int(graph.size()),
+        num_measurements=len(g.rows.key),
+        timings_s={"build": t_build - t0, "solve": t_solve - t_build, "marginals": t_cov - t_solve},
+    )
+
+
+def _fixed_lag(gtsam, g: _Graph, path: str, t0: float, progress) -> Solution:
+    settings = g.settings
+    t_ns = g.problem.keyframe_t_ns
+    t_s = (t_ns - t_ns[0]).astype(np.float64) * 1e-9
+    num_k = len(t_ns)
+    params = gtsam.ISAM2Params()
+    if settings.robust != "none":  # the IRLS weights follow the estimate only when factors are relinearized
+        params.setRelinearizeSkip(1)
+    smoother = gtsam.IncrementalFixedLagSmoother(settings.lag_s, params)
+    state = np.zeros((num_k, STATE_DIM))
+    guess0 = g.initial_state()
+    rows = covariance_rows(t_ns, settings.covariance_rate_hz)
+    want = set(int(k) for k in rows)
+    cov = np.zeros((len(rows), STATE_DIM, STATE_DIM))
+    cov_at = {int(k): i for i, k in enumerate(rows)}
+    emitted = 0
+    num_factors = 0
+    last = g.problem.prior_mean
+    for k in range(num_k):
+        graph = gtsam.NonlinearFactorGraph()
+        for f in g.factors(gtsam, k, path):
+            graph.add(f)
+        num_factors += int(graph.size())
+        values = gtsam.Values()
+        if k == 0:
+            guess = guess0[0]
+        else:
+            _w, wf = g.motion_step(k)
+            guess = np.linalg.solve(_w, wf @ last)  # F s_{k-1}
+        values.insert(k, guess)
+        smoother.update(graph, values, {k: float(t_s[k])})
+        last = smoother.calculateEstimateVector(k)
+        next_t = t_s[k + 1] if k + 1 < num_k else np.inf
+        # keyframes older than the lag at the next update are marginalized then: read them now
+        while emitted <= k and t_s[emitted] < next_t - settings.lag_s:
+            state[emitted] = smoother.calculateEstimateVector(emitted)
+            if emitted in want:
+                cov[cov_at[emitted]] = smoother.marginalCovariance(emitted)
+            emitted += 1
+        if progress is not None and k % 256 == 0:
+            progress(k / num_k)
+    for j in range(emitted, num_k):
+        state[j] = smoother.calculateEstimateVector(j)
+        if j in want:
+            cov[cov_at[j]] = smoother.marginalCovariance(j)
+    t_solve = time.perf_counter()
+    return Solution(
+        t_ns=t_ns.copy(),
+        state=state,
+        covariance_rows=rows,
+        covariance=cov,
+        solver="fixed_lag",
+        converged=True,
+        iterations=num_k,
+        initial_error=g.cost(guess0),
+        final_error=g.cost(state),
+        num_factors=num_factors,
+        num_measurements=len(g.rows.key),
+        timings_s={"solve": t_solve - t0},
+    )
