@@ -173,7 +173,8 @@ def test_fuse_refuses_node1_relative_and_differential_together():
 
 def test_the_pipelines_node_parameters_parse_without_a_warning():
     from toolkit.filter.params import parse_params
-    from toolkit.pipeline import LOCAL_FRAME, node_params
+    from toolkit.fuse.frames import LOCAL_FRAME
+    from toolkit.fuse.nodes import node_params
 
     cfg = FuseConfig()
     sensor = {"name": "pose0", "topic": "/raw", "config": cfg.node1.pose0_config, "rejection_threshold": 3.0}
@@ -185,7 +186,8 @@ def test_the_pipelines_node_parameters_parse_without_a_warning():
 
 def test_a_misspelled_key_in_node_parameters_is_a_config_error():
     from toolkit.filter.api import ekf_config_from_params
-    from toolkit.pipeline import LOCAL_FRAME, node_params
+    from toolkit.fuse.frames import LOCAL_FRAME
+    from toolkit.fuse.nodes import node_params
 
     cfg = FuseConfig()
     sensor = {"name": "pose0", "topic": "/raw", "config": cfg.node1.pose0_config}

@@ -50,7 +50,7 @@ def test_declared_tables_are_literal_full_names() -> None:
 @pytest.fixture(scope="module")
 def fuse_input(tmp_path_factory: pytest.TempPathFactory):
     """The embedded scenario (20 s), generated into a private cache."""
-    from toolkit.pipeline import prepare_input
+    from toolkit.fuse import prepare_input
 
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("TOOLKIT_CACHE_DIR", str(tmp_path_factory.mktemp("cache")))
@@ -63,7 +63,7 @@ def fuse_input(tmp_path_factory: pytest.TempPathFactory):
     [([], True), (["perception.enabled=false", "evaluate.distances_m=[5.0, 12.5]"], False)],
 )
 def test_fuse_metrics_are_the_declared_names_in_order(fuse_input, overrides: list[str], perception: bool) -> None:
-    from toolkit.pipeline import run_fuse
+    from toolkit.fuse import run_fuse
 
     cfg = load_config(None, ["input.scenario_duration_s=20", *overrides])
     metrics = run_fuse(fuse_input, cfg, metrics_only=True).metrics
