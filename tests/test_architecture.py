@@ -9,11 +9,12 @@ Layers, lowest first (a module may import from its own layer and any lower one):
     L4  toolkit.ford                           Ford specifics: schema, scenario, synth, conversion policy
     L5  toolkit.sim                            perception simulator
     L6  toolkit.filter                         the EKF alone
-    L7  toolkit.evaluate                       rpg-style evaluation
-    L8  toolkit.record                         writers of results: .rrd, MCAP
-    L9  toolkit.config, toolkit.fuse, toolkit.localize, toolkit.info   applications
-    L10 toolkit.sweep
-    L11 toolkit.cli, toolkit.__main__
+    L7  toolkit.smooth                         the factor-graph smoother (gtsam, an optional extra)
+    L8  toolkit.evaluate                       rpg-style evaluation
+    L9  toolkit.record                         writers of results: .rrd, MCAP
+    L10 toolkit.config, toolkit.fuse, toolkit.localize, toolkit.info   applications
+    L11 toolkit.sweep
+    L12 toolkit.cli, toolkit.__main__
 
 What counts as an import: every `import` and `from ... import` statement anywhere in a module, at module
 level, inside functions and inside `if TYPE_CHECKING:` blocks alike (a type-only import still couples
@@ -49,6 +50,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("ford", ("toolkit.ford",)),
     ("sim", ("toolkit.sim",)),
     ("filter", ("toolkit.filter",)),
+    ("smooth", ("toolkit.smooth",)),
     ("evaluate", ("toolkit.evaluate",)),
     ("record", ("toolkit.record",)),
     ("app", ("toolkit.config", "toolkit.fuse", "toolkit.localize", "toolkit.info")),

@@ -196,6 +196,37 @@ class RecordConfig:
 
 
 @dataclass(frozen=True)
+class SmootherConfig:
+    """The factor-graph smoother over the same measurements as node 2 (toolkit.smooth; needs gtsam): the
+    reference for what filtering costs. Its model: constant velocity with white acceleration, the raw poses
+    as measurements of the pose plus a Gauss-Markov raw-pose error state, the perceived poses as pose
+    measurements (node 2's pose0_config / pose1_config say which coordinates)."""
+
+    enabled: bool = _f(False, "run the smoother (needs gtsam: pip install 'gtsam>=4.3')")
+    solver: Literal["batch", "fixed_lag"] = _f(
+        "batch", "batch: Levenberg-Marquardt over the whole run; fixed_lag: iSAM2 keeping lag_s seconds"
+    )
+    lag_s: float = _f(2.0, "window of the fixed-lag smoother (s); must be > 0")
+    keyframe_hz: float = _f(0.0, "keyframes per second; 0: node 2's output rate (node2.frequency)", 0.0, 1000.0)
+    robust: Literal["none", "huber", "cauchy"] = _f("none", "robust loss on every measurement")
+    robust_k: float = _f(3.0, "robust loss threshold (whitened residual norm, sigmas)")
+    accel_psd: tuple[float, ...] = _f(
+        (1.0, 1.0, 0.1, 0.01, 0.01, 0.1),
+        "white-acceleration PSD of the motion prior: x, y, z ((m/s^2)^2/Hz), roll, pitch, yaw ((rad/s^2)^2/Hz)",
+    )
+    raw_bias_sigma: tuple[float, ...] = _f(
+        (0.3, 0.3, 0.6, 0.05, 0.05, 0.12),
+        "std of the raw poses' slowly varying error: x, y, z (m), roll, pitch, yaw (deg)",
+    )
+    raw_bias_tau_s: tuple[float, ...] = _f(
+        (40.0, 40.0, 5.0, 60.0, 60.0, 60.0), "correlation time of that error per coordinate (s; inf: constant)"
+    )
+    start_sigma_m: float = _f(0.001, "std of the known start position (the map -> odom transform, m)", 0.0)
+    start_sigma_deg: float = _f(0.01, "std of the known start orientation (deg)", 0.0)
+    max_iterations: int = _f(30, "Levenberg-Marquardt iterations before giving up (reported as not converged)", 1)
+
+
+@dataclass(frozen=True)
 class FuseConfig:
     """The whole configuration of one fuse run."""
 
@@ -208,6 +239,7 @@ class FuseConfig:
     node2: Node2Config = field(default_factory=Node2Config)
     evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)
     record: RecordConfig = field(default_factory=RecordConfig)
+    smoother: SmootherConfig = field(default_factory=SmootherConfig)
 
 
 # --------------------------------------------------------------------------- validation
@@ -447,6 +479,7 @@ __all__ = [
     "PerceptionConfig",
     "RawNoiseConfig",
     "RecordConfig",
+    "SmootherConfig",
     "config_from_dict",
     "config_to_dict",
     "config_to_toml",

@@ -50,7 +50,9 @@ class FuseResult:
     "follower/noisy_raw", "follower/perceived", "follower/node1", "follower/node2",
     "follower/baseline" (fused estimates carry their pose covariance and twist). `transforms`: the /tf
     series, each a Trajectory from its `frame` to its `child_frame` (map -> odom implied by node 2, then
-    odom -> base_link of node 1); empty when node 1 was not run.
+    odom -> base_link of node 1); empty when node 1 was not run. With the smoother on, the stream
+    "follower/smoother" (its pose covariance at the ellipsoid rate, NaN between). `notes`: one-line
+    remarks a user must see (a smoother that did not converge).
     """
 
     streams: dict[str, Trajectory]
@@ -62,3 +64,4 @@ class FuseResult:
     config: dict = field(default_factory=dict)
     origin_enu_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
     transforms: tuple[Trajectory, ...] = ()
+    notes: tuple[str, ...] = ()

@@ -20,6 +20,7 @@ STAGE_LABELS = {
     "perception": "perception simulator",
     "decimate": "decimate",
     "filter": "EKF node 1, node 2 and the baseline",
+    "smoother": "factor-graph smoother (gtsam)",
     "evaluate": "errors and metrics",
     "record": "write the recordings",
 }
@@ -101,6 +102,13 @@ def summary_text(result, source: str, wall_s: float, written: list[Path]) -> str
         row("with perception (node 2)", mn.FUSED_ATE_TRANS_RMSE, mn.FUSED_ATE_YAW_RMSE_DEG),
         row("without perception (baseline)", mn.BASELINE_ATE_TRANS_RMSE, mn.BASELINE_ATE_YAW_RMSE_DEG),
     ]
+    if mn.SMOOTHER_ATE_TRANS_RMSE in m:
+        lines.append(row("smoother (same measurements)", mn.SMOOTHER_ATE_TRANS_RMSE, mn.SMOOTHER_ATE_YAW_RMSE_DEG))
+        lines.append(
+            f"  node 2 / smoother trans RMSE: {m[mn.FUSED_OVER_SMOOTHER_ATE_TRANS_RMSE]:.2f} (what filtering costs); "
+            f"smoother {m['smoother_wall_s']:.2f} s, {int(m['smoother_iterations'])} iterations"
+        )
+    lines.extend(f"  note: {n}" for n in getattr(result, "notes", ()))
     if "perceived_count" in m:
         lines.append(
             f"  perceived poses: {int(m['perceived_fused'])} used, {int(m['perceived_gated'])} gated "

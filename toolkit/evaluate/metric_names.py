@@ -111,6 +111,18 @@ PERCEPTION_COUNT_NAMES = (
     "baseline_raw_gated",
 )  # fmt: skip
 DURATION_S = "duration_s"
+# the smoother (toolkit.smooth, [smoother] enabled): its stream's evaluator metrics, then how its solve went
+SMOOTHER_PREFIX = "smoother"
+SMOOTHER_STREAM = "follower/smoother"
+SMOOTHER_ATE_TRANS_RMSE = "smoother_ate_trans_rmse"
+SMOOTHER_ATE_YAW_RMSE_DEG = "smoother_ate_yaw_rmse_deg"
+FUSED_OVER_SMOOTHER_ATE_TRANS_RMSE = "fused_over_smoother_ate_trans_rmse"  # what filtering costs (>= 1 expected)
+SMOOTHER_RUN_NAMES = (
+    "smoother_converged", "smoother_iterations", "smoother_initial_error", "smoother_final_error",
+    "smoother_num_factors", "smoother_num_measurements", "smoother_wall_s", FUSED_OVER_SMOOTHER_ATE_TRANS_RMSE,
+)  # fmt: skip
+# prefix -> stream of the metrics that are there only when the stage that makes the stream runs
+OPTIONAL_STREAM_PREFIXES = {SMOOTHER_PREFIX: SMOOTHER_STREAM}
 
 
 def stream_metric(prefix: str, name: str) -> str:
@@ -124,8 +136,12 @@ def baseline_of(metric: str) -> str | None:
     return stream_metric("baseline", metric[len(head) :]) if metric.startswith(head) else None
 
 
-def fuse_metric_names(lengths_m: Iterable[float] = (), perception: bool = True, nees: bool = True) -> tuple[str, ...]:
+def fuse_metric_names(
+    lengths_m: Iterable[float] = (), perception: bool = True, nees: bool = True, smoother: bool = False
+) -> tuple[str, ...]:
     """Every name of a fuse run's metrics, in `FuseResult.metrics` order."""
     per_stream = evaluation_names(tuple(lengths_m), nees)
-    names = [stream_metric(prefix, n) for prefix in STREAM_PREFIXES for n in per_stream]
-    return (*names, RAW_COUNT, *(PERCEPTION_COUNT_NAMES if perception else ()), DURATION_S)
+    prefixes = [*STREAM_PREFIXES, *((SMOOTHER_PREFIX,) if smoother else ())]
+    names = [stream_metric(prefix, n) for prefix in prefixes for n in per_stream]
+    counts = (RAW_COUNT, *(PERCEPTION_COUNT_NAMES if perception else ()))
+    return (*names, *counts, *(SMOOTHER_RUN_NAMES if smoother else ()), DURATION_S)

@@ -14,7 +14,10 @@ from toolkit.model import ErrorSeries
 from toolkit.sim.pairing import interpolate_poses
 from toolkit.trajectory import Trajectory
 
-ERROR_STREAMS = ("follower/noisy_raw", "follower/perceived", "follower/node1", "follower/node2", "follower/baseline")
+ERROR_STREAMS = (
+    "follower/noisy_raw", "follower/perceived", "follower/node1", "follower/node2", "follower/baseline",
+    "follower/smoother",
+)  # fmt: skip
 
 
 def error_series(name: str, est: Trajectory, truth: Trajectory) -> ErrorSeries:

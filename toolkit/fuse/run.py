@@ -17,7 +17,15 @@ import numpy as np
 from toolkit.config import FuseConfig, config_to_dict
 from toolkit.errors import ConfigError, InputError
 from toolkit.evaluate.api import evaluate
-from toolkit.evaluate.metric_names import STREAM_PREFIXES, stream_metric
+from toolkit.evaluate.metric_names import (
+    FUSED_ATE_TRANS_RMSE,
+    FUSED_OVER_SMOOTHER_ATE_TRANS_RMSE,
+    SMOOTHER_ATE_TRANS_RMSE,
+    SMOOTHER_PREFIX,
+    SMOOTHER_STREAM,
+    STREAM_PREFIXES,
+    stream_metric,
+)
 from toolkit.fuse.frames import BODY_FRAME, LOCAL_FRAME, WORLD_FRAME, start_transform, to_frame, transform_tree
 from toolkit.fuse.load import FuseInput
 from toolkit.fuse.metrics import ERROR_STREAMS, count_metrics, error_series, evaluate_estimate
@@ -115,6 +123,14 @@ def run_fuse(
     if node2 is None:
         node2 = replace(base, diagnostics={})
 
+    smoother = None
+    if config.smoother.enabled:
+        progress("smoother")
+        from toolkit.fuse.smoother import run_smoother  # gtsam is an optional extra: imported when asked for
+
+        smoother = run_smoother(config, noisy_dec, perceived, int(win.follower_truth.t_ns[0]), p_wl, q_wl)
+        lap("smoother")
+
     progress("evaluate")
     streams: dict[str, Trajectory] = {
         "smart/ground_truth": win.smart_truth,
@@ -129,6 +145,8 @@ def run_fuse(
         streams["follower/node1"] = fused_stream(node1, (p_wl, q_wl))
     streams["follower/node2"] = fused_stream(node2)
     streams["follower/baseline"] = fused_stream(base)
+    if smoother is not None:
+        streams[SMOOTHER_STREAM] = smoother.trajectory
     transforms = (
         () if node1 is None else transform_tree(streams["follower/node1"], streams["follower/node2"], p_wl, q_wl)
     )
@@ -143,7 +161,15 @@ def run_fuse(
     for prefix, name in STREAM_PREFIXES.items():
         for k, v in evaluate_estimate(config, truth, streams[name]).items():
             metrics[stream_metric(prefix, k)] = v
+    if smoother is not None:
+        from toolkit.fuse.smoother import smoother_run_metrics
+
+        for k, v in evaluate_estimate(config, truth, smoother.trajectory).items():
+            metrics[stream_metric(SMOOTHER_PREFIX, k)] = v
     metrics.update(count_metrics(noisy_dec, perc, perceived, node2, base))
+    if smoother is not None:
+        metrics.update(smoother_run_metrics(smoother))
+        metrics[FUSED_OVER_SMOOTHER_ATE_TRANS_RMSE] = metrics[FUSED_ATE_TRANS_RMSE] / metrics[SMOOTHER_ATE_TRANS_RMSE]
     diagnostics = {**(node1.diagnostics if node1 else {}), **node2.diagnostics, **base.diagnostics}
     gps = {} if metrics_only else {k: window_track(g, win.t0_ns, win.t1_ns) for k, g in inp.gps.items()}
     lap("evaluate")
@@ -159,6 +185,7 @@ def run_fuse(
         config=config_to_dict(config),
         origin_enu_m=origin,
         transforms=transforms,
+        notes=() if smoother is None or smoother.solution.converged else (smoother.solution.message(),),
     )
 
 

@@ -5,6 +5,8 @@ Topics ("/" + the FuseResult stream name, all in the global `map` frame):
 - /smart/raw, /follower/raw, /follower/noisy_raw, /follower/perceived: geometry_msgs/PoseWithCovarianceStamped
 - /follower/node1, /follower/node2, /follower/baseline: nav_msgs/Odometry with pose and twist covariance
   (child frame base_link; the twist in the body frame, as robot_localization publishes it)
+- /follower/smoother (with [smoother] on): nav_msgs/Odometry at the keyframes, the pose covariance its
+  marginal at the ellipsoid rate (record.covariance_rate_hz) and NaN between, no twist
 - /tf: tf2_msgs/TFMessage, map -> odom (from node 2 and node 1) and odom -> base_link (node 1)
 The resolved configuration, the metrics and the run facts are MCAP metadata records (`fuse_config`
 with dotted keys, toolkit.record.flatten, `fuse_metrics`, `fuse_run`). Messages are serialized columnar
@@ -30,7 +32,7 @@ POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
 POSE_COV = "geometry_msgs/msg/PoseWithCovarianceStamped"
 ODOMETRY = "nav_msgs/msg/Odometry"
 TF = "tf2_msgs/msg/TFMessage"
-FUSED = ("follower/node1", "follower/node2", "follower/baseline")
+FUSED = ("follower/node1", "follower/node2", "follower/baseline", "follower/smoother")
 TRUTH = ("smart/ground_truth", "follower/ground_truth")
 
 

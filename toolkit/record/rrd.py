@@ -30,7 +30,7 @@ from toolkit.trajectory import Trajectory
 if TYPE_CHECKING:
     import rerun as rr
 
-FUSED_STREAMS = ("follower/node1", "follower/node2", "follower/baseline")
+FUSED_STREAMS = ("follower/node1", "follower/node2", "follower/baseline", "follower/smoother")
 BOXED_STREAMS = ("smart/ground_truth", "follower/ground_truth", "follower/node2")
 BOX_LABELS = {"smart/ground_truth": "smart", "follower/ground_truth": "follower", "follower/node2": "node 2"}
 VEHICLE_HALF_SIZE_M = (2.4, 0.95, 0.75)  # a mid-size sedan, for the vehicle boxes in the 3D view

@@ -28,6 +28,7 @@ STREAMS = (
     "follower/perceived",
     "follower/node1",
     "follower/baseline",
+    "follower/smoother",
     "follower/node2",
 )
 
@@ -44,6 +45,7 @@ STREAM_COLORS: dict[str, tuple[int, int, int]] = {
     "follower/node1": (190, 120, 255),
     "follower/baseline": (255, 95, 85),
     "follower/node2": (60, 215, 120),
+    "follower/smoother": (40, 200, 255),
 }
 GATED_COLOR = (255, 0, 200)
 _FALLBACK = ((0, 200, 200), (200, 200, 0), (200, 0, 200), (120, 200, 255), (255, 180, 180))

@@ -159,3 +159,46 @@ def robust_cost(norm: np.ndarray, loss: str, k: float) -> np.ndarray:
     if loss == "cauchy":
         return 0.5 * k * k * np.log1p(norm * norm / (k * k))
     return 0.5 * norm * norm
+
+
+def row_residuals(state: np.ndarray, rows: MeasurementRows) -> np.ndarray:
+    """(M, 6) whitened residuals W (h(s_k) - z) of every measurement row at the states (K, 18), vectorized."""
+    s = state[rows.key]
+    d = s[:, POSE] + rows.dt_s[:, None] * s[:, RATE] + rows.biased[:, None] * s[:, BIAS] - rows.z
+    d[:, ANGLES] = geo.wrap_angle(d[:, ANGLES])
+    return np.einsum("jab,jb->ja", rows.whiten, d)
+
+
+def keyframe_information(
+    rows: MeasurementRows, num_keyframes: int, weights: np.ndarray | None = None, chunk: int = 32768
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per keyframe the measurements' information form (G, g, f) of sum_j w_j |W_j (H_j s - z_j)|^2 =
+    s^T G s - 2 s^T g + f, summed over its rows in one vectorized pass (chunks of rows bound the memory).
+
+    H_j = [I, dt_j I, biased_j I], so H_j^T L_j H_j = (c_j c_j^T) kron L_j with c_j = (1, dt_j, biased_j) and
+    L_j = W_j^T W_j: each of the 3 x 3 blocks of G is a per-keyframe sum of c_a c_b L_j (no (M, 18, 18) array)."""
+    big_g = np.zeros((num_keyframes, 3, 6, 3, 6))
+    small_g = np.zeros((num_keyframes, 3, 6))
+    f = np.zeros(num_keyframes)
+    for a in range(0, len(rows.key), chunk):
+        sl = slice(a, a + chunk)
+        w = rows.whiten[sl]
+        m = len(w)
+        lw = np.matmul(np.swapaxes(w, 1, 2), w)
+        if weights is not None:
+            lw = lw * weights[sl, None, None]
+        z = rows.z[sl]
+        lz = np.matmul(lw, z[:, :, None])[:, :, 0]
+        c = (np.ones(m), rows.dt_s[sl], rows.biased[sl])
+        key = rows.key[sl]
+        uniq, first = np.unique(key, return_index=True)
+        flat = lw.reshape(m, 36)
+        for i in range(3):
+            small_g[uniq, i] += np.add.reduceat(lz * c[i][:, None], first, axis=0)
+            for j in range(i, 3):
+                block = np.add.reduceat(flat * (c[i] * c[j])[:, None], first, axis=0).reshape(-1, 6, 6)
+                big_g[uniq, i, :, j, :] += block
+                if j != i:
+                    big_g[uniq, j, :, i, :] += np.swapaxes(block, 1, 2)
+        f[uniq] += np.add.reduceat(np.sum(z * lz, axis=1), first, axis=0)
+    return big_g.reshape(num_keyframes, STATE_DIM, STATE_DIM), small_g.reshape(num_keyframes, STATE_DIM), f

@@ -50,8 +50,8 @@ class SmootherSettings:
             raise ConfigError(f"smoother.solver = {self.solver!r}; choose one of {', '.join(SOLVERS)}")
         if self.robust not in ROBUST_LOSSES:
             raise ConfigError(f"smoother.robust = {self.robust!r}; choose one of {', '.join(ROBUST_LOSSES)}")
-        if self.solver == "fixed_lag" and not self.lag_s > 0:
-            raise ConfigError(f"smoother.lag_s = {self.lag_s:g}; the fixed-lag smoother needs a lag > 0 s")
+        if not self.lag_s > 0:
+            raise ConfigError(f"smoother.lag_s = {self.lag_s:g}; the smoother's lag must be > 0 s (e.g. 2.0)")
         if not self.keyframe_hz > 0:
             raise ConfigError(f"smoother.keyframe_hz = {self.keyframe_hz:g}; need a rate > 0 Hz")
         if not self.robust_k > 0:

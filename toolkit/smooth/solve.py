@@ -1,12 +1,18 @@
 """The factor graph in gtsam and its two solvers: batch Levenberg-Marquardt and fixed-lag iSAM2.
 
-Two ways to put the measurements into the graph, with the same optimum:
-- "batched" (the default): one gtsam CustomFactor per keyframe holding that keyframe's motion-prior step
-  and every measurement attached to it; its residual and Jacobian are computed for all of them at once
-  with numpy (robust losses as per-measurement IRLS weights, exactly as gtsam's mEstimators weigh).
+Three ways to put the measurements into the graph, with the same optimum:
+- "linear" (the default): every factor is linear in the state (yaw put on the state's branch beforehand),
+  so each keyframe's motion step and all its measurements are summed, vectorized over all rows at once
+  (factors.keyframe_information), into one gtsam HessianFactor held by a LinearContainerFactor: gtsam's
+  optimizers then run without a Python callback. A robust loss is iteratively reweighted (IRLS) around
+  it: weights from the residuals, solve, repeat until the weights settle; the fixed point is the robust
+  optimum, the same one gtsam's noiseModel.Robust reaches (tests/test_smoother.py checks it).
+- "custom": one gtsam CustomFactor per keyframe computing its rows' residuals and Jacobian with numpy
+  (robust losses as per-row IRLS weights, as gtsam's mEstimators weigh); a Python callback per keyframe
+  and linearization. The fixed-lag smoother with a robust loss uses it (the weights follow the estimate).
 - "per_measurement": one CustomFactor per measurement (robust losses through gtsam's own noiseModel.Robust)
   plus one per motion step: the plain Python loop over every factor, kept to measure against and to
-  cross-check the batched weights with gtsam's.
+  cross-check the weights with gtsam's.
 """
 
 from __future__ import annotations
@@ -20,15 +26,17 @@ from toolkit.smooth.backend import require_gtsam
 from toolkit.smooth.factors import (
     MeasurementRows,
     inverse_sqrt,
+    keyframe_information,
     measurement_rows,
     motion_model,
     robust_cost,
     robust_weights,
+    row_residuals,
     whitened_residuals,
 )
 from toolkit.smooth.model import POSE, RATE, STATE_DIM, Problem, SmootherSettings, Solution
 
-PATHS = ("batched", "per_measurement")
+PATHS = ("linear", "custom", "per_measurement")
 
 
 class _Graph:
@@ -69,18 +77,47 @@ class _Graph:
     def cost(self, state: np.ndarray) -> float:
         """The objective at `state` (K, 18): 0.5 |r|^2 of the prior and motion steps, plus rho(|r_j|) of every
         measurement (the robust loss where one is set)."""
-        total = 0.0
-        for k in range(len(state)):
-            r = self.head_residual(k, state)
-            total += 0.5 * float(r @ r)
-        rows = self.rows
-        if len(rows.key):
-            norms = np.empty(len(rows.key))
-            for k in np.flatnonzero(np.diff(rows.start)):
-                sl = rows.rows(k)
-                norms[sl] = np.linalg.norm(whitened_residuals(state[k], rows, sl), axis=1)
-            total += float(robust_cost(norms, self.settings.robust, self.settings.robust_k).sum())
-        return total
+        r0 = self.prior_w @ (state[0] - self.problem.prior_mean)
+        total = 0.5 * float(r0 @ r0)
+        if self.uniform:
+            w, wf = self.motion_step(1)
+            rm = state[1:] @ w.T - state[:-1] @ wf.T
+            total += 0.5 * float(np.sum(rm * rm))
+        else:
+            for k in range(1, len(state)):
+                r = self.head_residual(k, state)
+                total += 0.5 * float(r @ r)
+        return total + float(robust_cost(self.norms(state), self.settings.robust, self.settings.robust_k).sum())
+
+    def norms(self, state: np.ndarray) -> np.ndarray:
+        """(M,) whitened residual norm of every measurement row."""
+        return np.linalg.norm(row_residuals(state, self.rows), axis=1)
+
+    # ------------------------------------------------------------------ linear factors (the default path)
+
+    def information(self, weights: np.ndarray | None = None) -> None:
+        """Sum the measurements per keyframe into information form (after which linear_factor(k) is cheap)."""
+        self.info = keyframe_information(self.rows, len(self.problem.keyframe_t_ns), weights)
+
+    def linear_factor(self, gtsam, k: int):
+        """Keyframe k's prior (k = 0) or motion step, plus its measurements, as one HessianFactor (in a
+        LinearContainerFactor linearized at zero: its variables are plain vectors, so x - 0 = x)."""
+        big_g, small_g, f = self.info[0][k], self.info[1][k], self.info[2][k]
+        zero = gtsam.Values()
+        if k == 0:
+            w0, m0 = self.prior_w, self.problem.prior_mean
+            l0 = w0.T @ w0
+            fac = gtsam.HessianFactor(0, l0 + big_g, l0 @ m0 + small_g, float(m0 @ l0 @ m0 + f))
+            zero.insert(0, np.zeros(STATE_DIM))
+        else:
+            w, wf = self.motion_step(k)
+            g11 = wf.T @ wf
+            g12 = -wf.T @ w
+            g22 = w.T @ w + big_g
+            fac = gtsam.HessianFactor(k - 1, k, g11, g12, np.zeros(STATE_DIM), g22, small_g, float(f))
+            zero.insert(k - 1, np.zeros(STATE_DIM))
+            zero.insert(k, np.zeros(STATE_DIM))
+        return gtsam.LinearContainerFactor(fac, zero)
 
     # ------------------------------------------------------------------ gtsam factors
 
@@ -174,7 +211,9 @@ class _Graph:
         return out
 
     def factors(self, gtsam, k: int, path: str) -> list:
-        return [self.keyframe_factor(gtsam, k)] if path == "batched" else self.per_measurement_factors(gtsam, k)
+        if path == "linear":
+            return [self.linear_factor(gtsam, k)]
+        return [self.keyframe_factor(gtsam, k)] if path == "custom" else self.per_measurement_factors(gtsam, k)
 
     # ------------------------------------------------------------------ initial values
 
@@ -213,49 +252,98 @@ def covariance_rows(keyframe_t_ns: np.ndarray, rate_hz: float) -> np.ndarray:
 
 
 def smooth(
-    problem: Problem, settings: SmootherSettings, path: str = "batched", progress: Callable[[float], None] | None = None
+    problem: Problem, settings: SmootherSettings, path: str | None = None, progress: Callable[[float], None] | None = None
 ) -> Solution:
-    """Solve the problem with the settings' solver (batch LM or fixed-lag iSAM2); see the package docstring."""
+    """Solve the problem with the settings' solver (batch LM or fixed-lag iSAM2); see the module docstring for
+    `path` (default "linear"; "custom" for the fixed-lag smoother with a robust loss)."""
+    if path is None:
+        path = "custom" if settings.solver == "fixed_lag" and settings.robust != "none" else "linear"
     if path not in PATHS:
         raise ValueError(f"path {path!r}: one of {PATHS}")
     gtsam = require_gtsam()
     t0 = time.perf_counter()
     g = _Graph(problem, settings)
     if settings.solver == "fixed_lag":
+        if path == "linear" and settings.robust != "none":
+            raise ValueError("the fixed-lag smoother takes a robust loss on the 'custom' path only")
         return _fixed_lag(gtsam, g, path, t0, progress)
     return _batch(gtsam, g, path, t0)
 
 
-def _batch(gtsam, g: _Graph, path: str, t0: float) -> Solution:
-    num_k = len(g.problem.keyframe_t_ns)
-    graph = gtsam.NonlinearFactorGraph()
-    for k in range(num_k):
-        for f in g.factors(gtsam, k, path):
-            graph.add(f)
-    guess = g.initial_state()
-    values = gtsam.Values()
-    for k in range(num_k):
-        values.insert(k, guess[k])
-    t_build = time.perf_counter()
+def _lm(gtsam, graph, values, max_iterations: int, step_tol: float = 1e-9):
+    """Levenberg-Marquardt, one iteration at a time, until the Gauss-Newton step at the estimate is below
+    `step_tol` in every coordinate (the converged test; a linear problem needs one iteration). gtsam's own
+    stopping rule at an optimum tries a dozen damped steps that cannot lower the error any more; this ends
+    there. Returns (estimate, iterations, converged)."""
     params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(g.settings.max_iterations)
-    params.setRelativeErrorTol(1e-12)
-    params.setAbsoluteErrorTol(1e-12)
+    params.setMaxIterations(1)
+    params.setRelativeErrorTol(0.0)
+    params.setAbsoluteErrorTol(0.0)
     params.setlambdaInitial(1e-12)
     params.setlambdaLowerBound(0.0)
-    opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-    result = opt.optimize()
-    iterations = int(opt.iterations())
+    for it in range(1, max_iterations + 1):
+        values = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+        step = graph.linearize(values).optimize()
+        if float(np.max(np.abs(step.vector()), initial=0.0)) < step_tol:
+            return values, it, True
+    return values, max_iterations, False
+
+
+def _graph_of(gtsam, g: _Graph, path: str):
+    graph = gtsam.NonlinearFactorGraph()
+    for k in range(len(g.problem.keyframe_t_ns)):
+        for f in g.factors(gtsam, k, path):
+            graph.add(f)
+    return graph
+
+
+def _values_of(gtsam, state: np.ndarray):
+    values = gtsam.Values()
+    for k in range(len(state)):
+        values.insert(k, state[k])
+    return values
+
+
+def _batch(gtsam, g: _Graph, path: str, t0: float) -> Solution:
+    num_k = len(g.problem.keyframe_t_ns)
+    guess = g.initial_state()
+    settings = g.settings
+    robust_irls = path == "linear" and settings.robust != "none"
+    weights = None
+    if path == "linear":
+        g.information()
+    graph = _graph_of(gtsam, g, path)
+    t_build = time.perf_counter()
+    result, iterations, converged = _lm(gtsam, graph, _values_of(gtsam, guess), settings.max_iterations)
     state = np.stack([result.atVector(k) for k in range(num_k)])
+    if robust_irls:  # reweight until the weights settle (each round a linear solve)
+        converged = False
+        rounds = 0
+        weights = np.ones(len(g.rows.key))
+        while rounds < settings.max_iterations:
+            rounds += 1
+            new = robust_weights(g.norms(state), settings.robust, settings.robust_k)
+            change = float(np.max(np.abs(new - weights))) if len(new) else 0.0
+            weights = new
+            if change < 1e-9:
+                converged = True
+                break
+            g.information(weights)
+            graph = _graph_of(gtsam, g, path)
+            result, _it, _ok = _lm(gtsam, graph, _values_of(gtsam, state), settings.max_iterations)
+            state = np.stack([result.atVector(k) for k in range(num_k)])
+        iterations = rounds
     t_solve = time.perf_counter()
     rows = covariance_rows(g.problem.keyframe_t_ns, g.settings.covariance_rate_hz)
     cov = np.zeros((len(rows), STATE_DIM, STATE_DIM))
     if len(rows):
-        marginals = gtsam.Marginals(graph, result)
-        for i, k in enumerate(rows):
-            cov[i] = marginals.marginalCovariance(int(k))
+        try:
+            marginals = gtsam.Marginals(graph, result)
+            for i, k in enumerate(rows):
+                cov[i] = marginals.marginalCovariance(int(k))
+        except RuntimeError:  # gtsam's IndeterminateLinearSystemException: a coordinate nothing observes
+            cov[:] = np.nan
     t_cov = time.perf_counter()
-    converged = iterations < g.settings.max_iterations
     return Solution(
         t_ns=g.problem.keyframe_t_ns.copy(),
         state=state,
@@ -266,7 +354,7 @@ def _batch(gtsam, g: _Graph, path: str, t0: float) -> Solution:
         iterations=iterations,
         initial_error=g.cost(guess),
         final_error=g.cost(state),
-        num_factors=int(graph.size()),
+        num_factors=num_k + len(g.rows.key),
         num_measurements=len(g.rows.key),
         timings_s={"build": t_build - t0, "solve": t_solve - t_build, "marginals": t_cov - t_solve},
     )
@@ -288,13 +376,13 @@ def _fixed_lag(gtsam, g: _Graph, path: str, t0: float, progress) -> Solution:
     cov = np.zeros((len(rows), STATE_DIM, STATE_DIM))
     cov_at = {int(k): i for i, k in enumerate(rows)}
     emitted = 0
-    num_factors = 0
+    if path == "linear":
+        g.information()
     last = g.problem.prior_mean
     for k in range(num_k):
         graph = gtsam.NonlinearFactorGraph()
         for f in g.factors(gtsam, k, path):
             graph.add(f)
-        num_factors += int(graph.size())
         values = gtsam.Values()
         if k == 0:
             guess = guess0[0]
@@ -328,7 +416,7 @@ def _fixed_lag(gtsam, g: _Graph, path: str, t0: float, progress) -> Solution:
         iterations=num_k,
         initial_error=g.cost(guess0),
         final_error=g.cost(state),
-        num_factors=num_factors,
+        num_factors=num_k + len(g.rows.key),
         num_measurements=len(g.rows.key),
         timings_s={"solve": t_solve - t0},
     )
