@@ -96,7 +96,9 @@ def measurement_rows(
 ) -> MeasurementRows:
     """Every measurement attached to its nearest keyframe, whitened, sorted by keyframe (vectorized)."""
     ref_t, ref_yaw = yaw_reference(measurements, start_yaw)
-    t0, t1 = int(keyframe_t_ns[0]), int(keyframe_t_ns[-1])
+    # a measurement belongs to its nearest keyframe: up to half a step beyond the first and the last one
+    t0 = int(keyframe_t_ns[0]) - int(keyframe_t_ns[1] - keyframe_t_ns[0]) // 2
+    t1 = int(keyframe_t_ns[-1]) + int(keyframe_t_ns[-1] - keyframe_t_ns[-2]) // 2
     parts = []
     for i, m in enumerate(measurements):
         inside = (m.t_ns >= t0) & (m.t_ns <= t1)

@@ -270,7 +270,7 @@ def smooth(
     return _batch(gtsam, g, path, t0)
 
 
-def _lm(gtsam, graph, values, max_iterations: int, step_tol: float = 1e-9):
+def _lm(gtsam, graph, values, max_iterations: int, step_tol: float = 1e-9, check: bool = True):
     """Levenberg-Marquardt, one iteration at a time, until the Gauss-Newton step at the estimate is below
     `step_tol` in every coordinate (the converged test; a linear problem needs one iteration). gtsam's own
     stopping rule at an optimum tries a dozen damped steps that cannot lower the error any more; this ends
@@ -283,6 +283,8 @@ def _lm(gtsam, graph, values, max_iterations: int, step_tol: float = 1e-9):
     params.setlambdaLowerBound(0.0)
     for it in range(1, max_iterations + 1):
         values = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+        if not check:  # a linear graph (an IRLS round): one iteration solves it
+            return values, it, True
         step = graph.linearize(values).optimize()
         if float(np.max(np.abs(step.vector()), initial=0.0)) < step_tol:
             return values, it, True
@@ -320,18 +322,18 @@ def _batch(gtsam, g: _Graph, path: str, t0: float) -> Solution:
         converged = False
         rounds = 0
         weights = np.ones(len(g.rows.key))
-        while rounds < settings.max_iterations:
+        while rounds < 4 * settings.max_iterations:  # IRLS converges linearly: rounds are cheap, allow more
             rounds += 1
-            new = robust_weights(g.norms(state), settings.robust, settings.robust_k)
-            change = float(np.max(np.abs(new - weights))) if len(new) else 0.0
-            weights = new
+            weights = robust_weights(g.norms(state), settings.robust, settings.robust_k)
+            g.information(weights)
+            graph = _graph_of(gtsam, g, path)
+            result, _it, _ok = _lm(gtsam, graph, _values_of(gtsam, state), 1, check=False)
+            new = np.stack([result.atVector(k) for k in range(num_k)])
+            change = float(np.max(np.abs(new - state)))
+            state = new
             if change < 1e-9:
                 converged = True
                 break
-            g.information(weights)
-            graph = _graph_of(gtsam, g, path)
-            result, _it, _ok = _lm(gtsam, graph, _values_of(gtsam, state), settings.max_iterations)
-            state = np.stack([result.atVector(k) for k in range(num_k)])
         iterations = rounds
     t_solve = time.perf_counter()
     rows = covariance_rows(g.problem.keyframe_t_ns, g.settings.covariance_rate_hz)
@@ -366,6 +368,9 @@ def _fixed_lag(gtsam, g: _Graph, path: str, t0: float, progress) -> Solution:
     t_s = (t_ns - t_ns[0]).astype(np.float64) * 1e-9
     num_k = len(t_ns)
     params = gtsam.ISAM2Params()
+    gn = gtsam.ISAM2GaussNewtonParams()
+    gn.setWildfireThreshold(0.0)  # back-substitute every update fully: the estimates read are exact, not stale
+    params.setOptimizationParams(gn)
     if settings.robust != "none":  # the IRLS weights follow the estimate only when factors are relinearized
         params.setRelinearizeSkip(1)
     smoother = gtsam.IncrementalFixedLagSmoother(settings.lag_s, params)
