@@ -329,6 +329,8 @@ def _check_consistency(cfg: FuseConfig) -> FuseConfig:
     for node, key in (("node1", "pose0_config"), ("node2", "pose0_config"), ("node2", "pose1_config")):
         if not any(getattr(getattr(cfg, node), key)):
             raise ConfigError(f"{node}.{key}: updates no state entry; set at least one true")
+    if cfg.smoother.enabled and not cfg.smoother.lag_s > 0:
+        raise ConfigError(f"smoother.lag_s = {cfg.smoother.lag_s:g}; the smoother's lag must be > 0 s (e.g. 2.0)")
     if cfg.node1.pose0_relative and cfg.node1.pose0_differential:  # robot_localization: differential wins
         raise ConfigError("node1.pose0_relative and node1.pose0_differential are both true; set at most one")
     return cfg

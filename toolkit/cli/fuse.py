@@ -54,6 +54,10 @@ def command(
     cfg = load_config(recipe, overrides or [])
     if seed is not None:
         cfg = set_dotted(cfg, "seed", seed)
+    if cfg.smoother.enabled:  # an optional extra: say so before any work is done
+        from toolkit.smooth.backend import require_gtsam
+
+        require_gtsam()
     outputs = [p for p in (record, mcap) if p is not None]
     if record is not None and record.suffix != ".rrd":
         raise ConfigError(f"--record {record}: give a .rrd file name")

@@ -270,7 +270,7 @@ def smooth(
     return _batch(gtsam, g, path, t0)
 
 
-def _lm(gtsam, graph, values, max_iterations: int, step_tol: float = 1e-9, check: bool = True):
+def _lm(gtsam, graph, values, max_iterations: int, step_tol: float = 1e-6, check: bool = True):
     """Levenberg-Marquardt, one iteration at a time, until the Gauss-Newton step at the estimate is below
     `step_tol` in every coordinate (the converged test; a linear problem needs one iteration). gtsam's own
     stopping rule at an optimum tries a dozen damped steps that cannot lower the error any more; this ends

@@ -1,0 +1,172 @@
+"""The smoother as a fuse stage on a short generated scenario: consistency (NEES) with the true noise models,
+no worse than node 2, its stream in the .rrd and the MCAP read back, `toolkit evaluate` on it, bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+pytest.importorskip("gtsam")
+
+from toolkit.cli import app  # noqa: E402
+from toolkit.config import load_config  # noqa: E402
+from toolkit.evaluate.api import evaluate  # noqa: E402
+from toolkit.evaluate.metric_names import fuse_metric_names  # noqa: E402
+from toolkit.fuse import prepare_input, run_fuse, write_outputs  # noqa: E402
+
+DURATION_S = 40.0
+ON = ["smoother.enabled=true"]
+# "True" noise models of the synthetic scenario (toolkit/ford/sensors.py, follower V2; toolkit/sim): the raw
+# pose = truth + a Gauss-Markov error (x, y 0.3 m / 40 s; z 0.6 m / 5 s; roll, pitch 0.05 deg, yaw 0.12 deg /
+# 60 s: the smoother's raw_bias_* defaults) + white noise (x, y 0.012 m, z 0.10 m, attitude 0.005 deg) + the
+# added raw_noise (sigma_m on x, y): the raw message covariance is set to exactly that white part. The
+# perceived pose = truth + white noise on the relative x, y (perception.sigma_m) and a rotation about the body
+# z axis (gamma_deg): in the world frame that is x, y and yaw noise as the message covariance says, but it
+# also leaks into z, roll and pitch through the vehicles' tilt (not in the simulator's diagonal covariance), so
+# the perceived poses are fused for x, y and yaw only (node2.pose1_config) and the floor is near zero.
+TRUE_NOISE = [
+    "raw_noise.floor_sigma_m=0.012",
+    "raw_noise.floor_sigma_deg=0.005",
+    "raw_noise.z_sigma_m=0.10",
+    "perception.floor_sigma_m=0.001",
+    "perception.floor_sigma_deg=0.001",
+    "node2.pose1_config=[true, true, false, false, false, true, false, false, false, false, false, false, false, "
+    "false, false]",
+]
+
+
+@pytest.fixture(scope="module")
+def scenario(tmp_path_factory):
+    from toolkit.ford.synth import write_ford_bags
+    from toolkit.io.convert import ConvertOptions, convert
+
+    d = tmp_path_factory.mktemp("scenario")
+    res = write_ford_bags(d / "bags", duration_s=DURATION_S, seed=3)
+    mcap = d / "both.mcap"
+    convert(sorted(res.bags.values()), mcap, ConvertOptions())
+    return mcap
+
+
+@pytest.fixture(scope="module")
+def inp(scenario):
+    return prepare_input(scenario, load_config(None, []))
+
+
+@pytest.fixture(scope="module")
+def result(inp):
+    return run_fuse(inp, load_config(None, ON))
+
+
+def test_consistent_with_the_true_noise_models(inp):
+    """Map-frame NEES (no alignment) of the batch smoother, Monte-Carlo over 3 seeds of the fuse noise.
+
+    What this resolves: x and y (perception-driven, fresh noise per seed) come out slightly conservative,
+    e^2 / P ~ 0.75 per axis; z, roll and pitch are set by the raw poses' slow Gauss-Markov error, of which one
+    scenario holds a single realization (the same for every fuse seed), so their NEES is one draw, not a
+    mean. The evaluator's chi-square band treats the 2 Hz samples as independent; it is asserted on the
+    horizontal position (x, y: 2 DoF) over all seeds, and the 3-DoF position and 6-DoF pose NEES are held
+    within a factor 2 of their degrees of freedom (both sides: neither over- nor under-confident)."""
+    from toolkit.evaluate.consistency import _bounds
+
+    pos, pose, xy = [], [], []
+    for seed in range(3):
+        cfg = load_config(None, [*ON, *TRUE_NOISE, "record.covariance_rate_hz=2", f"seed={seed}"])
+        res = run_fuse(inp, cfg, metrics_only=True)
+        truth = res.streams["follower/ground_truth"]
+        est = res.streams["follower/smoother"]
+        ev = evaluate(truth, est, align="none", interpolate=True, relative=False)
+        pos.append(ev.nees.pos[np.isfinite(ev.nees.pos)])
+        pose.append(ev.nees.pose[np.isfinite(ev.nees.pose)])
+        rows = np.flatnonzero(np.isfinite(est.cov[:, 0, 0]))
+        from toolkit.sim.pairing import interpolate_poses
+
+        _ok, p, _q = interpolate_poses(truth, est.t_ns[rows])
+        e = est.p[rows, :2] - p[:, :2]
+        xy.append(np.einsum("ni,nij,nj->n", e, np.linalg.inv(est.cov[rows, :2, :2]), e))
+    pos, pose, xy = np.concatenate(pos), np.concatenate(pose), np.concatenate(xy)
+    assert len(pos) >= 3 * (2 * DURATION_S - 1)
+    lo, hi = _bounds(2, len(xy), 0.95)
+    assert 0.5 * 2 <= xy.mean() <= hi, (xy.mean(), lo, hi)
+    assert 1.5 <= pos.mean() <= 6.0 and 3.0 <= pose.mean() <= 12.0, (pos.mean(), pose.mean())
+
+
+def test_no_worse_than_node2_and_its_metrics_declared(result):
+    m = result.metrics
+    assert m["smoother_converged"] == 1.0
+    assert m["smoother_ate_trans_rmse"] <= m["fused_ate_trans_rmse"]
+    assert m["fused_over_smoother_ate_trans_rmse"] == pytest.approx(
+        m["fused_ate_trans_rmse"] / m["smoother_ate_trans_rmse"]
+    )
+    cfg = load_config(None, ON)
+    assert list(m) == list(fuse_metric_names(cfg.evaluate.distances_m, smoother=True))
+    st = result.streams["follower/smoother"]
+    assert st.frame == "map" and len(st) == pytest.approx(DURATION_S * cfg.node2.frequency, abs=2)
+    finite = np.isfinite(st.cov[:, 0, 0])
+    assert 1 <= finite.sum() <= DURATION_S + 2  # marginals at the ellipsoid rate (1 Hz), NaN between
+    assert "smoother" in result.errors and len(result.errors["smoother"].t_ns) == len(st)
+
+
+def test_recordings_hold_the_smoother_and_evaluate_reads_it(result, tmp_path):
+    from rerun.chunk import RrdReader  # noqa: F401  (the real reader; rrd_inspect uses it)
+
+    from toolkit.record.rrd_inspect import inspect_rrd
+
+    cfg = load_config(None, ON)
+    rrd, mcap = tmp_path / "run.rrd", tmp_path / "run.mcap"
+    write_outputs(result, cfg, rrd=rrd, mcap=mcap)
+    entities = set(inspect_rrd(rrd))
+    assert any("smoother" in p for p in entities), sorted(entities)
+    assert any("smoother" in p and "cov" in p for p in entities)
+    from rosbags.highlevel import AnyReader
+
+    st = result.streams["follower/smoother"]
+    with AnyReader([mcap]) as reader:
+        conns = [c for c in reader.connections if c.topic == "/follower/smoother"]
+        assert conns and conns[0].msgtype == "nav_msgs/msg/Odometry"
+        msgs = [reader.deserialize(raw, c.msgtype) for c, _t, raw in reader.messages(connections=conns)]
+    pos = np.array([(m.pose.pose.position.x, m.pose.pose.position.y, m.pose.pose.position.z) for m in msgs])
+    np.testing.assert_array_equal(pos, st.p)
+    gt = f"{mcap}:/follower/ground_truth"
+    out = CliRunner().invoke(app, ["evaluate", "--gt", gt, "--est", f"{mcap}:/follower/smoother", "--json"])
+    assert out.exit_code == 0, out.output
+    import json
+
+    ev = json.loads(out.output)
+    assert ev["nees"]["num_samples"] == int(np.isfinite(st.cov[:, 0, 0]).sum())
+    assert ev["metrics"]["ate_trans_rmse"] == pytest.approx(result.metrics["smoother_ate_trans_rmse"], rel=1e-6)
+
+
+@pytest.mark.parametrize(
+    "overrides, pattern",
+    [
+        (["smoother.lag_s=0"], "lag must be > 0"),
+        (["smoother.lag_s=-1", "smoother.solver=fixed_lag"], "lag must be > 0"),
+        (["smoother.solver=ukf"], "smoother.solver"),
+    ],
+)
+def test_bad_config_is_a_one_line_error(scenario, tmp_path, overrides, pattern):
+    args = ["fuse", str(scenario), "--mcap", str(tmp_path / "o.mcap")]
+    for o in [*ON, *overrides]:
+        args += ["--set", o]
+    out = CliRunner().invoke(app, args)
+    assert out.exit_code == 2 and pattern in out.output and out.output.count("\n") == 1, out.output
+    assert not (tmp_path / "o.mcap").exists()
+
+
+def test_gtsam_missing_is_a_one_line_error(scenario, tmp_path, monkeypatch):
+    monkeypatch.setitem(__import__("sys").modules, "gtsam", None)
+    out = CliRunner().invoke(app, ["fuse", str(scenario), "--set", ON[0], "--mcap", str(tmp_path / "o.mcap")])
+    assert out.exit_code == 2 and "pip install 'gtsam>=4.3'" in out.output and out.output.count("\n") == 1
+    assert not (tmp_path / "o.mcap").exists()
+
+
+def test_not_converged_is_reported_and_outputs_are_written(inp, tmp_path):
+    cfg = load_config(
+        None, [*ON, "smoother.robust=cauchy", "smoother.robust_k=0.5", "smoother.max_iterations=1"]
+    )
+    res = run_fuse(inp, cfg)
+    assert res.metrics["smoother_converged"] == 0.0
+    assert res.notes and "did NOT converge" in res.notes[0] and "error" in res.notes[0]
+    written = write_outputs(res, cfg, mcap=tmp_path / "o.mcap")
+    assert (tmp_path / "o.mcap").is_file() and written
