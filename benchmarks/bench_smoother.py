@@ -76,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
         sols["batch"], w, c = _timed(lambda: smooth(problem, settings))
         rows.setdefault("smoother batch (LM)", []).append((w, c))
         fl = dataclasses.replace(settings, solver="fixed_lag", lag_s=args.lag)
-        sols["fixed_lag"], w, c = _timed(lambda: smooth(problem, fl))
+        sols["fixed_lag"], w, c = _timed(lambda fl=fl: smooth(problem, fl))
         rows.setdefault(f"smoother fixed-lag {args.lag:g} s (iSAM2)", []).append((w, c))
     n_factors = sols["batch"].num_factors
     print(f"  {'':<34} {'wall s':>8} {'cpu s':>8} {'x real time':>12} {'factors/s':>12}")

@@ -7,9 +7,9 @@ import pytest
 
 pytest.importorskip("gtsam")
 
-from toolkit.smooth.factors import motion_model  # noqa: E402
-from toolkit.smooth.model import STATE_DIM, PoseMeasurements, Problem, SmootherSettings  # noqa: E402
-from toolkit.smooth.solve import smooth  # noqa: E402
+from toolkit.smooth.factors import motion_model
+from toolkit.smooth.model import STATE_DIM, PoseMeasurements, Problem, SmootherSettings
+from toolkit.smooth.solve import smooth
 
 
 def _cv_truth(rng, n, dt, q):
@@ -149,7 +149,9 @@ def _dense_reference(problem, settings):
     a, b = np.vstack(rows_a), np.concatenate(rows_b)
     x = np.linalg.lstsq(a, b, rcond=None)[0].reshape(n, STATE_DIM)
     cov = np.linalg.inv(a.T @ a)
-    return x, np.stack([cov[k * STATE_DIM : (k + 1) * STATE_DIM, k * STATE_DIM : (k + 1) * STATE_DIM] for k in range(n)])
+    return x, np.stack(
+        [cov[k * STATE_DIM : (k + 1) * STATE_DIM, k * STATE_DIM : (k + 1) * STATE_DIM] for k in range(n)]
+    )
 
 
 @pytest.mark.parametrize("path", ["linear", "custom", "per_measurement"])
@@ -222,7 +224,7 @@ def test_bad_input_is_a_one_line_error(monkeypatch):
     for lag in (0.0, -1.0):
         with pytest.raises(ConfigError, match="lag must be > 0"):
             SmootherSettings(solver="fixed_lag", lag_s=lag)
-    with pytest.raises(ConfigError, match="smoother.solver"):
+    with pytest.raises(ConfigError, match=r"smoother\.solver"):
         SmootherSettings(solver="ukf")
     monkeypatch.setitem(__import__("sys").modules, "gtsam", None)  # import gtsam -> ImportError
     with pytest.raises(DependencyError) as err:

@@ -9,11 +9,11 @@ from typer.testing import CliRunner
 
 pytest.importorskip("gtsam")
 
-from toolkit.cli import app  # noqa: E402
-from toolkit.config import load_config  # noqa: E402
-from toolkit.evaluate.api import evaluate  # noqa: E402
-from toolkit.evaluate.metric_names import fuse_metric_names  # noqa: E402
-from toolkit.fuse import prepare_input, run_fuse, write_outputs  # noqa: E402
+from toolkit.cli import app
+from toolkit.config import load_config
+from toolkit.evaluate.api import evaluate
+from toolkit.evaluate.metric_names import fuse_metric_names
+from toolkit.fuse import prepare_input, run_fuse, write_outputs
 
 DURATION_S = 40.0
 ON = ["smoother.enabled=true"]
@@ -62,11 +62,13 @@ def test_consistent_with_the_true_noise_models(inp):
     """Map-frame NEES (no alignment) of the batch smoother, Monte-Carlo over 3 seeds of the fuse noise.
 
     What this resolves: x and y (perception-driven, fresh noise per seed) come out slightly conservative,
-    e^2 / P ~ 0.75 per axis; z, roll and pitch are set by the raw poses' slow Gauss-Markov error, of which one
-    scenario holds a single realization (the same for every fuse seed), so their NEES is one draw, not a
-    mean. The evaluator's chi-square band treats the 2 Hz samples as independent; it is asserted on the
-    horizontal position (x, y: 2 DoF) over all seeds, and the 3-DoF position and 6-DoF pose NEES are held
-    within a factor 2 of their degrees of freedom (both sides: neither over- nor under-confident)."""
+    e^2 / P ~ 0.75 per axis (the motion prior's variance is not all realized by a smooth scenario path); z, roll
+    and pitch are set by the raw poses' slow Gauss-Markov error, of which one scenario holds one realization
+    (the same for every fuse seed), so their NEES is one draw, not a mean. Asserted: the horizontal NEES
+    (x, y: 2 DoF, all seeds) under the upper bound of the evaluator's chi-square 95 % band (not over-confident)
+    and above half its DoF (its lower bound, which treats the 2 Hz samples as independent, is missed on the
+    conservative side: a finding); the 3-DoF position and 6-DoF pose NEES within a factor 2 of their DoF.
+    """
     from toolkit.evaluate.consistency import _bounds
 
     pos, pose, xy = [], [], []
@@ -128,7 +130,11 @@ def test_recordings_hold_the_smoother_and_evaluate_reads_it(result, tmp_path):
     pos = np.array([(m.pose.pose.position.x, m.pose.pose.position.y, m.pose.pose.position.z) for m in msgs])
     np.testing.assert_array_equal(pos, st.p)
     gt = f"{mcap}:/follower/ground_truth"
-    out = CliRunner().invoke(app, ["evaluate", "--gt", gt, "--est", f"{mcap}:/follower/smoother", "--json"])
+    est = f"{mcap}:/follower/smoother"
+    out = CliRunner().invoke(
+        app,
+        ["evaluate", "--gt", gt, "--est", est, "--align", "posyaw", "--interpolate", "--max-diff", "0.01", "--json"],
+    )
     assert out.exit_code == 0, out.output
     import json
 
@@ -162,9 +168,7 @@ def test_gtsam_missing_is_a_one_line_error(scenario, tmp_path, monkeypatch):
 
 
 def test_not_converged_is_reported_and_outputs_are_written(inp, tmp_path):
-    cfg = load_config(
-        None, [*ON, "smoother.robust=cauchy", "smoother.robust_k=0.5", "smoother.max_iterations=1"]
-    )
+    cfg = load_config(None, [*ON, "smoother.robust=cauchy", "smoother.robust_k=0.5", "smoother.max_iterations=1"])
     res = run_fuse(inp, cfg)
     assert res.metrics["smoother_converged"] == 0.0
     assert res.notes and "did NOT converge" in res.notes[0] and "error" in res.notes[0]

@@ -6,7 +6,7 @@ from types import ModuleType
 
 from toolkit.errors import DependencyError
 
-INSTALL_HINT = "pip install 'gtsam>=4.3'  (or the toolkit's extra: pip install 'toolkit[smoother]')"
+INSTALL_HINT = "install it with: pip install 'gtsam>=4.3' (or the extra: pip install -e '.[smoother]')"
 
 
 def require_gtsam() -> ModuleType:
@@ -14,5 +14,7 @@ def require_gtsam() -> ModuleType:
     try:
         import gtsam
     except ImportError as err:
-        raise DependencyError(f"the smoother needs the gtsam package, which is not installed ({err}); {INSTALL_HINT}") from None
+        raise DependencyError(
+            f"the smoother needs the gtsam package, which is not installed ({err}); {INSTALL_HINT}"
+        ) from None
     return gtsam

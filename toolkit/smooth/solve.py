@@ -195,9 +195,13 @@ class _Graph:
         unit = gtsam.noiseModel.Unit.Create(6)
         noise = unit
         if self.settings.robust == "huber":
-            noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(self.settings.robust_k), unit)
+            noise = gtsam.noiseModel.Robust.Create(
+                gtsam.noiseModel.mEstimator.Huber.Create(self.settings.robust_k), unit
+            )
         elif self.settings.robust == "cauchy":
-            noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(self.settings.robust_k), unit)
+            noise = gtsam.noiseModel.Robust.Create(
+                gtsam.noiseModel.mEstimator.Cauchy.Create(self.settings.robust_k), unit
+            )
         for j in range(rows.start[k], rows.start[k + 1]):
             sl = slice(j, j + 1)
             jj = rows.jacobian[j]
@@ -252,7 +256,10 @@ def covariance_rows(keyframe_t_ns: np.ndarray, rate_hz: float) -> np.ndarray:
 
 
 def smooth(
-    problem: Problem, settings: SmootherSettings, path: str | None = None, progress: Callable[[float], None] | None = None
+    problem: Problem,
+    settings: SmootherSettings,
+    path: str | None = None,
+    progress: Callable[[float], None] | None = None,
 ) -> Solution:
     """Solve the problem with the settings' solver (batch LM or fixed-lag iSAM2); see the module docstring for
     `path` (default "linear"; "custom" for the fixed-lag smoother with a robust loss)."""
