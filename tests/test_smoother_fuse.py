@@ -174,3 +174,11 @@ def test_not_converged_is_reported_and_outputs_are_written(inp, tmp_path):
     assert res.notes and "did NOT converge" in res.notes[0] and "error" in res.notes[0]
     written = write_outputs(res, cfg, mcap=tmp_path / "o.mcap")
     assert (tmp_path / "o.mcap").is_file() and written
+
+
+def test_fixed_lag_sits_between_the_batch_smoother_and_the_filter(inp, result):
+    """What lag buys: iSAM2 with a 2 s lag uses less future data than the batch smoother and more than node 2."""
+    fl = run_fuse(inp, load_config(None, [*ON, "smoother.solver=fixed_lag", "smoother.lag_s=2.0"]), metrics_only=True)
+    m, b = fl.metrics, result.metrics
+    assert m["smoother_converged"] == 1.0
+    assert 0.98 * b["smoother_ate_trans_rmse"] <= m["smoother_ate_trans_rmse"] <= b["fused_ate_trans_rmse"]
