@@ -37,6 +37,7 @@ from toolkit.smooth.factors import (
 from toolkit.smooth.model import POSE, RATE, STATE_DIM, Problem, SmootherSettings, Solution
 
 PATHS = ("linear", "custom", "per_measurement")
+IRLS_STEP_TOL = 1e-7  # IRLS rounds stop when no state coordinate moves more than this (m, rad, m/s, ...)
 
 
 class _Graph:
@@ -338,7 +339,7 @@ def _batch(gtsam, g: _Graph, path: str, t0: float) -> Solution:
             new = np.stack([result.atVector(k) for k in range(num_k)])
             change = float(np.max(np.abs(new - state)))
             state = new
-            if change < 1e-9:
+            if change < IRLS_STEP_TOL:
                 converged = True
                 break
         iterations = rounds
