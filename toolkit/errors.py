@@ -19,5 +19,14 @@ class OutputExistsError(ToolkitError):
     """An output file exists and overwriting was not asked for."""
 
 
+class MissingTopicError(InputError):
+    """An input lacks topics that are needed; `missing` names them, `present` maps every topic there to its type."""
+
+    def __init__(self, message: str, missing: tuple[str, ...], present: dict[str, str]) -> None:
+        super().__init__(message)
+        self.missing = tuple(missing)
+        self.present = dict(present)
+
+
 class DependencyError(ToolkitError):
     """An optional dependency that the requested feature needs is not installed."""
