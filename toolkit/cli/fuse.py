@@ -113,7 +113,7 @@ def summary_text(result, source: str, wall_s: float, written: list[Path]) -> str
         lines.append(row("smoother (same measurements)", mn.SMOOTHER_ATE_TRANS_RMSE, mn.SMOOTHER_ATE_YAW_RMSE_DEG))
         lines.append(
             f"  node 2 / smoother trans RMSE: {m[mn.FUSED_OVER_SMOOTHER_ATE_TRANS_RMSE]:.2f} (what filtering costs); "
-            f"smoother {m['smoother_wall_s']:.2f} s, {int(m['smoother_iterations'])} iterations"
+            f"smoother {m['smoother_wall_s']:.2f} s, {int(m['smoother_iterations'])} iteration(s)"
         )
     lines.extend(f"  note: {n}" for n in getattr(result, "notes", ()))
     if "perceived_count" in m:
