@@ -14,6 +14,7 @@ import numpy as np
 
 from toolkit import geometry as geo
 from toolkit.config import FuseConfig
+from toolkit.evaluate.metric_names import SMOOTHER_RUN_NAMES
 from toolkit.fuse.frames import BODY_FRAME, WORLD_FRAME
 from toolkit.smooth.model import BIAS, POSE, RATE, STATE_DIM, PoseMeasurements, Problem, SmootherSettings, Solution
 from toolkit.smooth.solve import smooth
@@ -103,14 +104,16 @@ def run_smoother(
 
 
 def smoother_run_metrics(run: SmootherRun) -> dict[str, float]:
-    """How the solve went, as metrics (declared in toolkit.evaluate.metric_names.SMOOTHER_RUN_NAMES)."""
+    """How the solve went, under the names metric_names.SMOOTHER_RUN_NAMES declares (their order; the last one,
+    the node 2 / smoother ratio, is the run's to add once both are evaluated)."""
     sol = run.solution
-    return {
-        "smoother_converged": float(sol.converged),
-        "smoother_iterations": float(sol.iterations),
-        "smoother_initial_error": float(sol.initial_error),
-        "smoother_final_error": float(sol.final_error),
-        "smoother_num_factors": float(sol.num_factors),
-        "smoother_num_measurements": float(sol.num_measurements),
-        "smoother_wall_s": float(run.wall_s),
-    }
+    values = (
+        float(sol.converged),
+        float(sol.iterations),
+        float(sol.initial_error),
+        float(sol.final_error),
+        float(sol.num_factors),
+        float(sol.num_measurements),
+        float(run.wall_s),
+    )
+    return dict(zip(SMOOTHER_RUN_NAMES[: len(values)], values, strict=True))
