@@ -219,9 +219,12 @@ def test_scalar_config_names_nested_keys() -> None:
 
 
 def test_every_stream_has_its_poses_and_path(recording: Path, result: FuseResult) -> None:
-    assert set(result.streams) == set(paths.STREAMS)
+    from toolkit.evaluate.metric_names import OPTIONAL_STREAM_PREFIXES
+
+    optional = set(OPTIONAL_STREAM_PREFIXES.values())  # the smoother's stream: only with [smoother] on
+    assert set(paths.STREAMS) - optional <= set(result.streams) <= set(paths.STREAMS)
     counts = summarize_rrd(recording)
-    for name in paths.STREAMS:
+    for name in result.streams:
         traj = result.streams[name]
         pose = read_entity(recording, paths.pose_entity(name))
         assert counts["/" + paths.pose_entity(name)] == len(traj) > 0

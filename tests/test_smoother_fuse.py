@@ -38,8 +38,8 @@ TRUE_NOISE = [
 
 @pytest.fixture(scope="module")
 def scenario(tmp_path_factory):
+    from toolkit.ford.convert import ConvertOptions, convert
     from toolkit.ford.synth import write_ford_bags
-    from toolkit.io.convert import ConvertOptions, convert
 
     d = tmp_path_factory.mktemp("scenario")
     res = write_ford_bags(d / "bags", duration_s=DURATION_S, seed=3)
@@ -111,7 +111,6 @@ def test_no_worse_than_node2_and_its_metrics_declared(result):
 
 def test_recordings_hold_the_smoother_and_evaluate_reads_it(result, tmp_path):
     from rerun.chunk import RrdReader  # noqa: F401  (the real reader; rrd_inspect uses it)
-
     from toolkit.record.rrd_inspect import inspect_rrd
 
     cfg = load_config(None, ON)

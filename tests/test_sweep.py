@@ -173,7 +173,9 @@ def test_shipped_recipes_carry_the_paper_values() -> None:
     for name, (baseline, gamma_raw, values, keep) in expected.items():
         r = load_recipe(REPO / "recipes" / f"{name}.toml")
         assert r.name == name and len(r.cells) == 6
-        (t,) = r.tables
+        t, *smoother_tables = r.tables  # the paper's table, then the smoother's and the node 2 / smoother ratio
+        assert [x.metric for x in smoother_tables] == ["smoother_ate_trans_rmse", "fused_over_smoother_ate_trans_rmse"]
+        assert all(c.config.smoother.enabled for c in r.cells)
         assert t.paper is not None and t.paper.baseline == baseline and [list(v) for v in t.paper.values] == values
         assert t.paper.rows == (10.0, 15.0) and t.paper.columns == (0.3, 0.6, 0.9)
         assert t.paper.value(15, 0.6) == values[1][1]
