@@ -111,7 +111,8 @@ def test_no_worse_than_node2_and_its_metrics_declared(result):
 
 def test_recordings_hold_the_smoother_and_evaluate_reads_it(result, tmp_path):
     from rerun.chunk import RrdReader  # noqa: F401  (the real reader; rrd_inspect uses it)
-    from toolkit.record.rrd_inspect import inspect_rrd
+
+    from toolkit.io.rrd_read import inspect_rrd
 
     cfg = load_config(None, ON)
     rrd, mcap = tmp_path / "run.rrd", tmp_path / "run.mcap"
