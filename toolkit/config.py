@@ -223,7 +223,9 @@ class SmootherConfig:
     )
     start_sigma_m: float = _f(0.001, "std of the known start position (the map -> odom transform, m)", 0.0)
     start_sigma_deg: float = _f(0.01, "std of the known start orientation (deg)", 0.0)
-    max_iterations: int = _f(30, "Levenberg-Marquardt iterations before giving up (reported as not converged)", 1)
+    max_iterations: int = _f(
+        30, "Levenberg-Marquardt iterations (IRLS rounds: 4x) before giving up, reported as not converged", 1
+    )
 
 
 @dataclass(frozen=True)
