@@ -82,6 +82,11 @@ class RawNoiseConfig:
 
     sigma_m: float = _f(2.5, "std of the noise added to x and y of the follower's raw poses (m)", 0.0, 1000.0)
     gamma_deg: float = _f(0.0, "std of the yaw rotation added to the follower's raw poses (deg)", 0.0, 180.0)
+    yaw_pivot: Literal["body", "start"] = _f(
+        "body",
+        "what the yaw noise turns about: 'body' (the paper's R' = R q(theta): the orientation only) or 'start' "
+        "(the whole pose about the first raw pose, as a rotation of the start frame: the position moves too)",
+    )
     covariance: Literal["known", "fixed"] = _f(
         "known", "message covariance: 'known' = from the added noise (plus the floors), 'fixed' = the fixed_* values"
     )
@@ -90,6 +95,12 @@ class RawNoiseConfig:
     z_sigma_m: float = _f(1.0, "z std in the message covariance (m); raw z is not perturbed", 0.0)
     fixed_sigma_m: float = _f(1.0, "x, y std when covariance = 'fixed' (m)", 0.0)
     fixed_sigma_deg: float = _f(1.0, "roll, pitch, yaw std when covariance = 'fixed' (deg)", 0.0)
+    correlation_time_s: float = _f(
+        0.0,
+        "correlation time of /pose_raw's own error (the floors); > 0: the floor variances inflated to their "
+        "white equivalent, x (1 + 2 tau f) at the raw rate f (honest); 0: white, as the paper's filter assumed",
+        0.0,
+    )
 
 
 @dataclass(frozen=True)
@@ -155,6 +166,11 @@ class Node2Config(_EkfNodeConfig):
 
     raw_fusion: Literal["relative", "absolute", "differential"] = _f(
         "relative", "how node 2 fuses the raw poses (relative is the paper's; see the module docs)"
+    )
+    baseline_covariance: Literal["anchored", "filter"] = _f(
+        "anchored",
+        "'anchored' (honest): with relative raw fusion the baseline's map-frame covariance keeps the first raw "
+        "pose's (the anchor's) for good; 'filter': the filter's own, as robot_localization publishes it (the paper)",
     )
     pose0_config: tuple[bool, ...] = _f(POSE6_CONFIG, "15 bools: state entries the raw poses update")
     pose0_rejection_threshold: float = _f(math.inf, "Mahalanobis gate of the raw poses (sigmas)", 0.0)
@@ -257,60 +273,71 @@ def _coerce(key: str, hint: Any, value: Any, meta: dict) -> Any:
     if origin is Literal:
         choices = typing.get_args(hint)
         if value not in choices:
-            raise ConfigError(f"{key}: {value!r} is not one of {', '.join(repr(c) for c in choices)}")
+            raise ConfigError(
+                f"{key}: {value!r} is not one of {', '.join(repr(c) for c in choices)}", key=key, value=value
+            )
         return value
     if hint is bool:
         if not isinstance(value, bool):
-            raise ConfigError(f"{key}: expected true or false, got {value!r}")
+            raise ConfigError(f"{key}: expected true or false, got {value!r}", key=key, value=value)
         return value
     if hint is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+            raise ConfigError(f"{key}: expected an integer, got {value!r}", key=key, value=value)
         out: Any = value
     elif hint is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(f"{key}: expected a number, got {value!r}")
+            raise ConfigError(f"{key}: expected a number, got {value!r}", key=key, value=value)
         out = float(value)
         if math.isnan(out):
-            raise ConfigError(f"{key}: NaN is not allowed")
+            raise ConfigError(f"{key}: NaN is not allowed", key=key, value=value)
     elif hint is str:
         if not isinstance(value, str):
-            raise ConfigError(f"{key}: expected a string, got {value!r}")
+            raise ConfigError(f"{key}: expected a string, got {value!r}", key=key, value=value)
         return value
     elif origin is tuple:
         (elem, _ellipsis) = typing.get_args(hint)
         if not isinstance(value, list | tuple):
-            raise ConfigError(f"{key}: expected a list, got {value!r}")
+            raise ConfigError(f"{key}: expected a list, got {value!r}", key=key, value=value)
         items = tuple(_coerce(f"{key}[{i}]", elem, v, {"lo": meta.get("lo")}) for i, v in enumerate(value))
         if elem is bool and len(items) != 15:
-            raise ConfigError(f"{key}: expected 15 booleans (robot_localization's update vector), got {len(items)}")
+            raise ConfigError(
+                f"{key}: expected 15 booleans (robot_localization's update vector), got {len(items)}",
+                key=key,
+                value=value,
+            )
         if meta.get("kind") == "cov":
             if len(items) not in (15, 225):
-                raise ConfigError(f"{key}: expected 15 (diagonal) or 225 (full 15x15) numbers, got {len(items)}")
+                raise ConfigError(
+                    f"{key}: expected 15 (diagonal) or 225 (full 15x15) numbers, got {len(items)}", key=key, value=value
+                )
             if any(v < 0 for v in items[:: (16 if len(items) == 225 else 1)]):
-                raise ConfigError(f"{key}: diagonal values must be >= 0")
+                raise ConfigError(f"{key}: diagonal values must be >= 0", key=key, value=value)
         if meta.get("nonempty") and not items:
-            raise ConfigError(f"{key}: give at least one value")
+            raise ConfigError(f"{key}: give at least one value", key=key, value=value)
         return items
     else:  # pragma: no cover - a field type this module does not handle is a programming error
         raise TypeError(f"{key}: unsupported field type {hint!r}")
     lo, hi = meta.get("lo"), meta.get("hi")
     if lo is not None and out < lo:
-        raise ConfigError(f"{key}: {value!r} is out of range (must be >= {lo:g})")
+        raise ConfigError(f"{key}: {value!r} is out of range (must be >= {lo:g})", key=key, value=value)
     if hi is not None and out > hi:
-        raise ConfigError(f"{key}: {value!r} is out of range (must be <= {hi:g})")
+        raise ConfigError(f"{key}: {value!r} is out of range (must be <= {hi:g})", key=key, value=value)
     return out
 
 
 def _from_dict(cls: type, data: Any, prefix: str) -> Any:
     if not isinstance(data, dict):
-        raise ConfigError(f"{prefix.rstrip('.') or 'config'}: expected a table, got {data!r}")
+        raise ConfigError(f"{prefix.rstrip('.') or 'config'}: expected a table, got {data!r}", key=prefix, value=data)
     hints = _hints(cls)
     known = {f.name: f for f in fields(cls)}
     for k in data:
         if k not in known:
             where = prefix.rstrip(".") or "the top level"
-            raise ConfigError(f"unknown configuration key {prefix}{k!s} (known in {where}: {', '.join(sorted(known))})")
+            raise ConfigError(
+                f"unknown configuration key {prefix}{k!s} (known in {where}: {', '.join(sorted(known))})",
+                key=f"{prefix}{k!s}",
+            )
     kwargs = {}
     for name, f in known.items():
         if name not in data:
@@ -439,9 +466,10 @@ def load_config(recipe: Path | None = None, overrides: list[str] | tuple[str, ..
         try:
             config_from_dict(data)
         except ConfigError as err_recipe:
-            if str(err_recipe) == str(err):  # the recipe's own value is at fault: say where it is
+            same = err_recipe.key is not None and (err_recipe.key, repr(err_recipe.value)) == (err.key, repr(err.value))
+            if same:  # the recipe's own entry is at fault: say where it is
                 hint = ""
-                if is_grid and "got [" in str(err):
+                if is_grid and isinstance(err.value, list):
                     hint = "; this recipe is a grid: run it with `toolkit sweep`, or pick one value with --set"
                 raise ConfigError(f"{recipe}: {err}{hint}") from None
         raise
