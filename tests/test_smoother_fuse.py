@@ -139,7 +139,9 @@ def test_recordings_hold_the_smoother_and_evaluate_reads_it(result, tmp_path):
     import json
 
     ev = json.loads(out.output)
-    assert ev["nees"]["num_samples"] == int(np.isfinite(st.cov[:, 0, 0]).sum())
+    # NEES on the rows with a marginal (the ellipsoid rate), as the run's own evaluation counts them
+    assert 0 < ev["nees"]["num_samples"] == result.metrics["smoother_nees_num_samples"]
+    assert ev["nees"]["num_samples"] <= int(np.isfinite(st.cov[:, 0, 0]).sum())
     assert ev["metrics"]["ate_trans_rmse"] == pytest.approx(result.metrics["smoother_ate_trans_rmse"], rel=1e-6)
 
 
