@@ -6,8 +6,10 @@ Layers, lowest first (a module may import from its own layer and any lower one):
     L1  toolkit.trajectory, toolkit.model      core values and the domain model (SensorDiagnostics, FuseResult, ...)
     L2  toolkit.ros                            generic ROS: message definitions, typestores, the one codec
     L3  toolkit.io                             bag / MCAP / TUM / .rrd reading and writing, the one topic reader
+    L3b toolkit.lidar                          sensor formats: the HDL-32E packets and calibration
     L4  toolkit.ford                           Ford specifics: schema, scenario, synth, conversion policy
     L5  toolkit.sim                            perception simulator
+    L5b toolkit.detect                         perception on LiDAR points: ground, clusters, boxes, association
     L6  toolkit.filter                         the EKF alone
     L7  toolkit.smooth                         the factor-graph smoother (gtsam, an optional extra)
     L8  toolkit.evaluate                       rpg-style evaluation
@@ -47,8 +49,10 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("model", ("toolkit.trajectory", "toolkit.model")),
     ("ros", ("toolkit.ros",)),
     ("io", ("toolkit.io",)),
+    ("lidar", ("toolkit.lidar",)),
     ("ford", ("toolkit.ford",)),
     ("sim", ("toolkit.sim",)),
+    ("detect", ("toolkit.detect",)),
     ("filter", ("toolkit.filter",)),
     ("smooth", ("toolkit.smooth",)),
     ("evaluate", ("toolkit.evaluate",)),
