@@ -86,7 +86,10 @@ def in_process(mcap_in: Path, cfg, repeat: int, tmp: Path) -> tuple[dict[str, fl
     return med, res.metrics["duration_s"], {k: _med(v) for k, v in cpu.items()}
 
 
-_LINE = re.compile(r"^\s*(?P<label>.+?): (?P<s>\d+\.\d+) s\s*$")
+# a finished stage of the progress display (toolkit/cli/progress.py), escape sequences removed:
+# "  <label> <bar> [count] <seconds> s"
+_LINE = re.compile(r"^\s*(?P<label>.+?)\s+[\u2501\u2578\u257a]+\s+(?:\S+\s+)?(?P<s>\d+\.\d+) s\s*$")
+_ESCAPE = re.compile(r"\x1b\[[0-9;?]*[A-Za-z]")
 
 
 def run_command(cmd: list[str]) -> tuple[float, float, dict[str, float]]:
@@ -122,7 +125,7 @@ def run_command(cmd: list[str]) -> tuple[float, float, dict[str, float]]:
     if proc.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed ({proc.returncode}):\n{b''.join(chunks).decode(errors='replace')}")
     stages: dict[str, float] = {"start-up": first_stage_at or 0.0}
-    text = b"".join(chunks).decode(errors="replace").replace("\x1b[K", "")
+    text = _ESCAPE.sub("", b"".join(chunks).decode(errors="replace"))
     for line in re.split(r"[\r\n]+", text):
         m = _LINE.match(line)
         if m and m["label"] in by_label:
