@@ -371,8 +371,8 @@ def test_fuse_says_when_duration_s_is_longer_than_the_data(mcaps, tmp_path, cach
     """input.duration_s = 100 on 6 s of data silently used the 6 s."""
     proc = toolkit("fuse", str(mcaps["good"]), "--set", "input.duration_s=100", cwd=tmp_path, cache=cache)
     assert proc.returncode == 0, proc.stderr
-    warns = [ln for ln in proc.stderr.splitlines() if ln.startswith("warning: ")]
-    assert len(warns) == 1 and "input.duration_s = 100 s is longer than the" in warns[0], proc.stderr
+    notes = [ln for ln in proc.stdout.splitlines() if ln.startswith("  note: ")]
+    assert len(notes) == 1 and "input.duration_s = 100 s is longer than the" in notes[0], proc.stdout
     dur = float(proc.stdout.split("s of data")[0].rsplit(",", 1)[1])
     assert 4.0 < dur < 6.5  # what there is, said on the summary line too
 
@@ -385,11 +385,11 @@ def test_vehicles_never_within_perception_range_warn(mcaps):
     from toolkit.fuse.window import PLAUSIBLE_PERCEPTION_RANGE_M, window_streams
 
     inp = load_fuse_input(mcaps["good"], 1, 2)
-    assert window_streams(inp).warnings == ()  # the scenario's vehicles are ~11 m apart
+    assert window_streams(inp).notes == ()  # the scenario's vehicles are ~11 m apart
     ft = inp.follower_truth
     shifted = replace(ft, p=ft.p + np.array([0.0, 3 * PLAUSIBLE_PERCEPTION_RANGE_M, 0.0]))
     far = window_streams(replace(inp, follower_truth=shifted))
-    (message,) = far.warnings
+    (message,) = far.notes
     assert "farther than a plausible perception range (100 m) for 100% of the run" in message
     assert "are both logs of the same drive?" in message
 

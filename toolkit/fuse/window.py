@@ -22,7 +22,7 @@ class Windowed:
     follower_raw: Trajectory
     t0_ns: int
     t1_ns: int
-    warnings: tuple[str, ...] = ()
+    notes: tuple[str, ...] = ()  # what the window noticed (said on the fuse summary)
 
 
 # Beyond this distance a vehicle is no plausible perception target (a camera's or lidar's useful detection
@@ -64,7 +64,7 @@ def window_streams(inp: FuseInput, start_s: float = 0.0, duration_s: float = 0.0
         )
     win = Windowed(st.window(t0, t1), sr.window(t0, t1), ft.window(t0, t1), fr.window(t0, t1), int(t0), int(t1))
     far = _too_far_apart(win, inp)
-    return replace(win, warnings=tuple(notes + ([far] if far else [])))
+    return replace(win, notes=tuple(notes + ([far] if far else [])))
 
 
 def _too_far_apart(win: Windowed, inp: FuseInput) -> str | None:
