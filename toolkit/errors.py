@@ -17,3 +17,7 @@ class ConfigError(ToolkitError):
 
 class OutputExistsError(ToolkitError):
     """An output file exists and overwriting was not asked for."""
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM arrived: unwound like Ctrl-C (temporary outputs removed), reported as `error: terminated`, exit 143."""

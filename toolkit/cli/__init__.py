@@ -26,4 +26,7 @@ for _name in COMMANDS:
 
 
 def main() -> None:
+    from toolkit.cli.common import terminate_like_interrupt
+
+    terminate_like_interrupt()
     app()

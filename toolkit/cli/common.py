@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import functools
 import os
 import sys
@@ -12,6 +13,10 @@ from typing import Any, TypeVar
 import typer
 
 F = TypeVar("F", bound=Callable[..., Any])
+
+# a full disk, a file-size or disk quota, a read-only filesystem: the output is not written (and nothing of it
+# is left, toolkit.io.atomic), the user is told on one line
+WRITE_FAULTS = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT, errno.EROFS)
 
 
 def fail(message: str, code: int = 2) -> typer.Exit:
@@ -35,16 +40,43 @@ def user_errors(fn: F) -> F:
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
-        from toolkit.errors import ToolkitError
+        from toolkit.errors import Terminated, ToolkitError
 
         try:
             return fn(*args, **kwargs)
         except ToolkitError as err:
             raise fail(str(err)) from None
+        except Terminated:
+            raise fail("terminated", 143) from None
         except KeyboardInterrupt:
             raise fail("interrupted", 130) from None
+        except OSError as err:
+            if err.errno not in WRITE_FAULTS:
+                raise
+            raise fail(f"cannot write {err.filename or 'an output'}: {err.strerror or err}") from None
 
     return wrapper  # type: ignore[return-value]
+
+
+def terminate_like_interrupt() -> None:
+    """SIGTERM raises `Terminated` in the main thread, so it unwinds like Ctrl-C: every temporary output is
+    removed and the command ends with `error: terminated`, exit 143."""
+    import signal
+
+    from toolkit.errors import Terminated
+
+    def on_term(signum: int, frame: Any) -> None:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # once: the clean-up is not interrupted again
+        raise Terminated()
+
+    if threading_main():
+        signal.signal(signal.SIGTERM, on_term)
+
+
+def threading_main() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
 
 
 def is_terminal() -> bool:

@@ -63,10 +63,10 @@ def command(
     extra: Annotated[list[str] | None, typer.Argument(hidden=True)] = None,
 ) -> None:
     """Trajectory metrics as rpg_trajectory_evaluation computes them (ATE, relative errors), plus NEES."""
-    from toolkit.errors import ConfigError
+    from toolkit.errors import ConfigError, ToolkitError
     from toolkit.evaluate import evaluate
     from toolkit.evaluate.align import METHODS
-    from toolkit.io.atomic import check_writable
+    from toolkit.io.atomic import atomic_folder, check_not_input, check_writable
     from toolkit.io.trajectory_io import read_trajectory
 
     if align not in METHODS:
@@ -78,6 +78,7 @@ def command(
         if record.suffix != ".rrd":
             raise ConfigError(f"--record wants a .rrd file name, got {record}")
         check_writable(record, force)
+        check_not_input([record], [_file_of(gt), _file_of(est)])
     g = read_trajectory(gt, role="gt")
     e = read_trajectory(est, role="est")
     ev = evaluate(
@@ -102,11 +103,17 @@ def command(
 
             names += plot_names(ev)
         report.check_outputs(out, names, force)
-        report.write_outputs(ev, out, force=force)
-        if plots is None or plots:
-            from toolkit.evaluate.plots import write_plots
+        check_not_input([out / n for n in names], [_file_of(gt), _file_of(est)])
+        # the folder's files are written into a staging folder and published together (a new folder whole)
+        try:
+            with atomic_folder(out, names, force=force) as stage:
+                report.write_outputs(ev, stage, force=True)
+                if plots is None or plots:
+                    from toolkit.evaluate.plots import write_plots
 
-            write_plots(ev, out, force=force)
+                    write_plots(ev, stage, force=True)
+        except OSError as err:
+            raise ToolkitError(f"cannot write into {out}/: {err.strerror or err}") from err
     if record is not None:
         from toolkit.evaluate.record import write_recording
 
@@ -119,3 +126,8 @@ def command(
             typer.echo(f"\nwrote {out}/")
         if record is not None:
             typer.echo(f"recorded {record}")
+
+
+def _file_of(spec: str) -> str:
+    """The file of a trajectory argument (`file.mcap:/topic`, `file.bag:/tf:a->b`, a TUM file, an rpg folder)."""
+    return spec if Path(spec).exists() or ":/" not in spec else spec.split(":/", 1)[0]

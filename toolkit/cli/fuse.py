@@ -49,7 +49,7 @@ def command(
     from toolkit.errors import ConfigError
     from toolkit.filter.warmth import compile_notice
     from toolkit.fuse import config_path_for, prepare_input, run_fuse, write_outputs
-    from toolkit.io.atomic import check_writable
+    from toolkit.io.atomic import check_not_input, check_writable
 
     cfg = load_config(recipe, overrides or [])
     if seed is not None:
@@ -62,6 +62,7 @@ def command(
     if record is not None and mcap is not None and record.resolve() == mcap.resolve():
         raise ConfigError("--record and --mcap name the same file")
     config_files = list(dict.fromkeys(config_path_for(p) for p in outputs))
+    check_not_input([*outputs, *config_files], [*(inputs or []), *([recipe] if recipe else [])])
     for p in [*outputs, *config_files]:  # fail before any work is done
         check_writable(p, force)
         folder = p.parent

@@ -705,7 +705,7 @@ def localize(
     `timings`, when given, receives the wall seconds of "read" (decoding the input), "prepare",
     "filter" (see run_ekf) and "write" (encoding and writing the MCAP).
     """
-    from toolkit.io.atomic import check_writable
+    from toolkit.io.atomic import check_not_input, check_writable
     from toolkit.io.mcap_writer import McapWriter
     from toolkit.io.reader import check_input
 
@@ -713,6 +713,7 @@ def localize(
     path = check_input(input_path)
     out = Path(output)
     check_writable(out, force)
+    check_not_input([out], [path])
     if not config.sensors:
         raise ConfigError("the parameters configure no sensor (odom0, pose0, twist0, imu0)")
     wanted: dict[str, str] = {}
@@ -754,7 +755,7 @@ def localize(
             raise InputError(f"{path}: the filter published no state (no usable measurement)")
         st = o.state
         q = geo.quat_from_rpy(st[:, 3], st[:, 4], st[:, 5])  # as EkfResult.trajectory.q
-        w = McapWriter(out, force=True, batched=True, checksum_in_caller=True)
+        w = McapWriter(out, force=force, batched=True, checksum_in_caller=True)
         w.__enter__()
         writer.append(w)
         _write_output(w, o.t_ns, st, q, o.pose_cov, o.twist_cov, cfg.world, cfg.child_frame, cfg.publish_tf, topic_out)

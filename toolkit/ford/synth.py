@@ -36,7 +36,7 @@ from toolkit.ford.sensors import (
     draw_host_offsets,
     simulate_sensors,
 )
-from toolkit.io.atomic import atomic_output, check_writable
+from toolkit.io.atomic import check_writable, output_group
 
 DEFAULT_SEED = 0
 # Bump whenever the generated data change for a given seed (caches of converted scenarios should key on it).
@@ -287,9 +287,9 @@ def write_ford_bags(
     scenario, offsets, sensors = simulate(duration_s, seed, date)
     try:
         out.mkdir(parents=True, exist_ok=True)
-        with atomic_output(paths[1], force) as tmp1, atomic_output(paths[2], force) as tmp2:
-            write_bag(tmp1, ford_topics(sensors[1]), compression=compression)
-            write_bag(tmp2, ford_topics(sensors[2]), compression=compression)
+        with output_group([paths[1], paths[2]], force) as group:  # both bags or neither
+            write_bag(group.temp(paths[1]), ford_topics(sensors[1]), compression=compression)
+            write_bag(group.temp(paths[2]), ford_topics(sensors[2]), compression=compression)
     except OSError as err:
         raise ToolkitError(f"cannot write the bags into {out}: {err.strerror or err}") from err
     return SynthResult(bags=paths, host_minus_gps_ns=offsets, scenario=scenario, sensors=sensors)

@@ -3,8 +3,11 @@ where that is safe, else in threads), each file atomically, and the resolved con
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import os
 import pickle
+import signal
 import sys
 import threading
 import time
@@ -15,7 +18,7 @@ from pathlib import Path
 from toolkit.config import FuseConfig, write_config_toml
 from toolkit.errors import ToolkitError
 from toolkit.fuse.progress import Progress, no_progress
-from toolkit.io.atomic import check_writable
+from toolkit.io.atomic import output_group
 from toolkit.model import FuseResult
 
 
@@ -41,49 +44,50 @@ def write_outputs(
     so a failed run leaves no output behind."""
     outputs = [Path(p) for p in (rrd, mcap) if p is not None]
     configs = list(dict.fromkeys(config_path_for(p) for p in outputs))
-    for p in [*outputs, *configs]:
-        check_writable(p, force)
-
-    def do_rrd() -> None:
-        from toolkit.record.rrd import RrdOptions, write_rrd  # lazy: the writers load only when asked for
-
-        t = time.perf_counter()
-        opts = RrdOptions(
-            covariance_rate_hz=config.record.covariance_rate_hz, covariance_sigma=config.record.covariance_sigma
-        )
-        write_rrd(rrd, result, force=force, options=opts)
-        result.timings_s["record_rrd"] = time.perf_counter() - t
-
-    def do_mcap() -> None:
-        from toolkit.record.mcap_out import write_fuse_mcap
-
-        t = time.perf_counter()
-        write_fuse_mcap(mcap, result, force=force)
-        result.timings_s["record_mcap"] = time.perf_counter() - t
-
-    jobs = [(fn, Path(p)) for fn, p in ((do_rrd, rrd), (do_mcap, mcap)) if p is not None]
-    if not jobs:
+    if not outputs:
         return []
-    progress("record")
-    t0 = time.perf_counter()
-    if len(jobs) == 2 and _can_fork_writer():
-        # the two writers hold the GIL most of the time (rerun's Python layer and imports; numpy copies):
-        # threads would take turns; a forked child writes the .rrd on the other core while this process
-        # writes the MCAP
-        errors = _run_forked_and_here(do_rrd, do_mcap, result)
-        futures = [(e, p) for e, (_fn, p) in zip(errors, jobs, strict=True)]
-    else:
-        with ThreadPoolExecutor(max_workers=len(jobs)) as pool:
-            done = [(pool.submit(fn), p) for fn, p in jobs]
-        futures = [(f.exception(), p) for f, p in done]
-    errors = [e for e, _p in futures if e is not None]
-    if errors:
-        for e, p in futures:
-            if e is None and p.exists():
-                p.unlink()  # its sibling failed: leave nothing of this run behind
-        raise errors[0]
-    for p in configs:
-        write_config_toml(p, config, force=force)
+    # every file of the run is written under a temporary name and all are published together at the end,
+    # exclusively unless --force: a run that fails, or loses a race for the names, leaves nothing behind
+    with output_group([*outputs, *configs], force) as group:
+        rrd_tmp = group.temp(rrd) if rrd is not None else None
+        mcap_tmp = group.temp(mcap) if mcap is not None else None
+
+        def do_rrd() -> None:
+            from toolkit.record.rrd import RrdOptions, write_rrd  # lazy: the writers load only when asked for
+
+            t = time.perf_counter()
+            opts = RrdOptions(
+                covariance_rate_hz=config.record.covariance_rate_hz, covariance_sigma=config.record.covariance_sigma
+            )
+            write_rrd(rrd_tmp, result, force=True, options=opts, name=rrd)
+            result.timings_s["record_rrd"] = time.perf_counter() - t
+
+        def do_mcap() -> None:
+            from toolkit.record.mcap_out import write_fuse_mcap
+
+            t = time.perf_counter()
+            write_fuse_mcap(mcap_tmp, result, force=True, name=mcap)
+            result.timings_s["record_mcap"] = time.perf_counter() - t
+
+        jobs = [fn for fn, p in ((do_rrd, rrd), (do_mcap, mcap)) if p is not None]
+        progress("record")
+        t0 = time.perf_counter()
+        if len(jobs) == 2 and _can_fork_writer():
+            # the two writers hold the GIL most of the time (rerun's Python layer and imports; numpy copies):
+            # threads would take turns; a forked child writes the .rrd on the other core while this process
+            # writes the MCAP
+            errors = [e for e in _run_forked_and_here(do_rrd, do_mcap, result) if e is not None]
+        else:
+            with ThreadPoolExecutor(max_workers=len(jobs)) as pool:
+                done = [pool.submit(fn) for fn in jobs]
+            errors = [e for e in (f.exception() for f in done) if e is not None]
+        if errors:
+            raise errors[0]
+        for p in configs:
+            try:
+                write_config_toml(group.temp(p), config, force=True)
+            except OSError as err:
+                raise ToolkitError(f"cannot write {p}: {err.strerror or err}") from err
     result.timings_s["record"] = time.perf_counter() - t0
     return [*outputs, *configs]
 
@@ -114,12 +118,14 @@ def _run_forked_and_here(
     sys.stdout.flush()
     sys.stderr.flush()
     r_fd, w_fd = os.pipe()
+    parent = os.getpid()
     pid = os.fork()
     if pid == 0:  # the child: write, report, leave without running the parent's exit handlers
         code = 0
         try:
             os.close(r_fd)
             try:
+                _die_with_parent(parent)
                 in_child()
                 msg: tuple = (None, {k: v for k, v in result.timings_s.items() if k.startswith("record_")})
             except BaseException as err:  # handed to the parent, which raises it
@@ -140,6 +146,9 @@ def _run_forked_and_here(
         here()
     except BaseException as err:  # raised by the caller once the child is done
         here_err = err
+        if isinstance(err, KeyboardInterrupt):  # Ctrl-C or SIGTERM: the child stops too (and removes its temp)
+            with contextlib.suppress(OSError):
+                os.kill(pid, signal.SIGTERM)
     with os.fdopen(r_fd, "rb") as fh:
         raw = fh.read()
     _, status = os.waitpid(pid, 0)
@@ -149,3 +158,13 @@ def _run_forked_and_here(
     except Exception:
         child_err = ToolkitError(f"the .rrd writer process ended without a report (status {status})")
     return [child_err, here_err]
+
+
+def _die_with_parent(parent: int) -> None:
+    """In the forked writer: receive SIGTERM when the parent dies (Linux PR_SET_PDEATHSIG), so a killed run
+    leaves no writer behind; the writer only ever writes the parent's temporary name, the parent publishes."""
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+    if os.getppid() != parent:  # the parent died before the line above
+        raise ToolkitError("the run that started this writer has ended")

@@ -28,7 +28,7 @@ import numpy as np
 
 from toolkit.errors import ConfigError, InputError
 from toolkit.io import frames as fr
-from toolkit.io.atomic import check_writable
+from toolkit.io.atomic import check_not_input, check_writable
 from toolkit.io.bag1 import Bag1, BagConnection, ChunkMessages
 from toolkit.io.clock import ClockOffset, estimate_offset
 from toolkit.io.mcap_writer import copy_segments
@@ -780,11 +780,10 @@ def convert(
     for p in paths:
         if p.suffix != ".bag":
             raise InputError(f"{p}: expected a ROS 1 .bag file")
-        if p.exists() and out.exists() and p.resolve() == out.resolve():
-            raise InputError(f"{out} is also an input; choose another output name")
     if len({p.resolve() for p in paths}) != len(paths):
         raise InputError("the same bag is given twice")
     check_writable(out, options.force)
+    check_not_input([out], paths)
     warnings: list[str] = []
     store1, store2 = _fresh_stores()
     plans: list[_BagPlan] = []

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from toolkit.errors import InputError
+from toolkit.errors import InputError, ToolkitError
 from toolkit.io.atomic import atomic_output
 
 
@@ -28,10 +28,12 @@ class McapWriter:
         typestore: Any = None,
         batched: bool = False,
         checksum_in_caller: bool = False,
+        name: str | os.PathLike[str] | None = None,
     ) -> None:
         if profile not in ("ros1", "ros2"):
             raise InputError(f"unknown MCAP profile {profile!r}; use ros1 or ros2")
         self.path = Path(path)
+        self.name = Path(name) if name is not None else self.path  # named in messages (`path` may be a temp)
         self.force = force
         self.profile = profile
         self.chunk_size = chunk_size
@@ -62,26 +64,42 @@ class McapWriter:
 
         self._ctx = atomic_output(self.path, force=self.force)
         tmp = self._ctx.__enter__()
-        self._file = open(tmp, "wb")
-        self._writer = Writer(
-            self._file, chunk_size=self.chunk_size, compression=CompressionType.ZSTD, use_chunking=not self.batched
-        )
-        self._writer.start(profile=self.profile, library="toolkit")
+        try:
+            self._file = open(tmp, "wb")
+            self._writer = Writer(
+                self._file, chunk_size=self.chunk_size, compression=CompressionType.ZSTD, use_chunking=not self.batched
+            )
+            self._writer.start(profile=self.profile, library="toolkit")
+        except BaseException as err:
+            if self._file is not None:
+                self._file.close()
+            self._ctx.__exit__(type(err), err, err.__traceback__)
+            raise
         if self.batched:
             self._batch = BatchChunker(self._writer, self.chunk_size, checksum_in_caller=self.checksum_in_caller)
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
+        # the file is published only when the block, the last chunks, the summary and the close all succeeded;
+        # any failure on the way (a full disk) hands that exception to the atomic context, which discards it
         try:
-            if exc_type is None:
+            try:
+                if exc_type is None:
+                    if self._batch is not None:
+                        self._batch.close()
+                    self._writer.finish()
+            finally:
                 if self._batch is not None:
-                    self._batch.close()
-                self._writer.finish()
-        finally:
-            if self._batch is not None:
-                self._batch.shutdown()
-            self._file.close()
-            self._ctx.__exit__(exc_type, exc, tb)
+                    self._batch.shutdown()
+                self._file.close()
+        except BaseException as err:
+            self._ctx.__exit__(type(err), err, err.__traceback__)
+            if isinstance(err, OSError) and exc_type is None:
+                raise ToolkitError(f"cannot write {self.name}: {err.strerror or err}") from err
+            raise
+        self._ctx.__exit__(exc_type, exc, tb)
+        if isinstance(exc, OSError) and exc.errno is not None:  # a write in the block failed (a full disk)
+            raise ToolkitError(f"cannot write {self.name}: {exc.strerror or exc}") from exc
 
     def schema_id(self, msgtype: str, msgdef: str | None = None, profile: str | None = None) -> int:
         """Register (once) the schema of `msgtype` (rosbags name, e.g. `nav_msgs/msg/Odometry`).

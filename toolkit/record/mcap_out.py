@@ -96,8 +96,11 @@ def _message_plan(result: FuseResult) -> list[tuple[str, str, np.ndarray, dict[s
     return plan
 
 
-def write_fuse_mcap(path: Path | str, result: FuseResult, force: bool = True, chunk_bytes: int = 4 << 20) -> Path:
-    """Write every stream of `result` as ROS 2 messages to `path` (atomic; see the module docstring)."""
+def write_fuse_mcap(
+    path: Path | str, result: FuseResult, force: bool = True, chunk_bytes: int = 4 << 20, name: Path | None = None
+) -> Path:
+    """Write every stream of `result` as ROS 2 messages to `path` (atomic; see the module docstring); `name`:
+    the file named in messages when `path` is a temporary name."""
     from toolkit.io.mcap_writer import McapWriter
 
     target = Path(path)
@@ -121,7 +124,7 @@ def write_fuse_mcap(path: Path | str, result: FuseResult, force: bool = True, ch
         [base[i] + np.arange(n, dtype=np.int64) * w for i, (w, n) in enumerate(zip(widths, counts, strict=True))]
     )
     t_all = np.concatenate([t for _tp, _mt, t, _st, _f in plan]).astype(np.int64, copy=False)
-    with McapWriter(target, force=force, profile="ros2", batched=True, chunk_size=chunk_bytes) as w:
+    with McapWriter(target, force=force, profile="ros2", batched=True, chunk_size=chunk_bytes, name=name) as w:
         cids = np.array([w.channel_id(tp, mt) for tp, mt, _t, _st, _f in plan], dtype=np.int64)
         ch = np.repeat(cids, counts)
         # messages in log-time order across topics (what players and Foxglove expect), ~chunk_bytes a chunk

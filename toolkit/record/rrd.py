@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,16 +49,26 @@ class RrdOptions:
     recording_id: str | None = None  # None: a fresh random id (two runs never merge in the viewer)
 
 
-def write_rrd(path: Path | str, result: FuseResult, force: bool = True, options: RrdOptions | None = None) -> None:
+def write_rrd(
+    path: Path | str,
+    result: FuseResult,
+    force: bool = True,
+    options: RrdOptions | None = None,
+    name: Path | str | None = None,
+) -> None:
     """Write `result` to `path` (.rrd) atomically: a temporary name in the same folder, renamed on success.
 
     Raises OutputExistsError when `path` exists and not `force`, InputError when `result` holds no
-    stream, ToolkitError when the file cannot be written.
+    stream, ToolkitError when the file cannot be written. `name`: the file named in messages (default `path`;
+    a caller writing a temporary name gives the final one).
     """
     opts = options or RrdOptions()
     target = Path(path)
+    shown = Path(name) if name is not None else target
     check_writable(target, force)
     _check_result(result)
+    # rerun's native logger would print its own lines about a failed write; the failure is raised below instead
+    os.environ.setdefault("RUST_LOG", "off")
     import rerun as rr  # lazy: ~0.4 s and hundreds of MB
 
     from toolkit.record.blueprint import fuse_blueprint
@@ -73,9 +84,13 @@ def write_rrd(path: Path | str, result: FuseResult, force: bool = True, options:
             finally:
                 rec.disconnect()
             if tmp.stat().st_size == 0:
-                raise ToolkitError(f"cannot write {target}: the recording came out empty")
+                raise ToolkitError(f"cannot write {shown}: the recording came out empty")
     except OSError as err:
-        raise ToolkitError(f"cannot write {target}: {err.strerror or err}") from err
+        raise ToolkitError(f"cannot write {shown}: {err.strerror or err}") from err
+    except RuntimeError as err:  # rerun's file writer stopped (a full disk, a file-size limit): nothing published
+        raise ToolkitError(
+            f"cannot write {shown}: the recording's file writer failed ({err}); is the disk full?"
+        ) from err
 
 
 def _check_result(result: FuseResult) -> None:

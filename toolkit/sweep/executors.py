@@ -22,6 +22,7 @@ import multiprocessing
 import multiprocessing.forkserver
 import os
 import pickle
+import signal
 import sys
 import tempfile
 import threading
@@ -319,9 +320,25 @@ def _pool_context(warm: str | None) -> multiprocessing.context.BaseContext:
     ctx = multiprocessing.get_context("forkserver")
     # read when the server starts (the first pool of this process); later pools reuse it as it is
     ctx.set_forkserver_preload(["__main__", *([warm] if warm else [])])
-    with _process_environment():
+    with _process_environment(), _interrupts_ignored_by_children():
         multiprocessing.forkserver.ensure_running()  # starts it (and its imports) without waiting for them
     return ctx
+
+
+@contextlib.contextmanager
+def _interrupts_ignored_by_children():
+    """Start the fork server with SIGINT ignored (an ignored signal stays ignored across exec, and Python then
+    installs no KeyboardInterrupt handler): Ctrl-C reaches the whole process group, and the server, busy with
+    its imports, and the workers it forks would each print a KeyboardInterrupt traceback; the caller handles
+    the interrupt and stops them (`_abort_pool`)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
 
 
 class _PoolSession(Session):

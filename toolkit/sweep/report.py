@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from toolkit.evaluate import metric_names as mn
-from toolkit.io.atomic import atomic_output
+from toolkit.io.atomic import atomic_output, output_group
 from toolkit.sweep.recipe import TableSpec, format_value
 from toolkit.sweep.result import MANIFEST, SweepResult, manifest_json
 from toolkit.sweep.stats import MetricStats, monte_carlo
@@ -60,14 +60,17 @@ def write_report(result: SweepResult) -> dict[str, Path]:
     """Write every output of `result` into its out_dir; returns name -> path."""
     out = result.out_dir
     out.mkdir(parents=True, exist_ok=True)
-    paths: dict[str, Path] = {}
-    paths["results.csv"] = _write_text(out / "results.csv", results_csv(result))
-    paths["summary.csv"] = _write_text(out / "summary.csv", summary_csv(result))
-    paths["table.md"] = _write_text(out / "table.md", table_markdown(result))
-    for name, grid in table_grids(result):
-        paths[name] = write_heatmap(out / name, grid)
-    paths[MANIFEST] = _write_text(out / MANIFEST, manifest_json(result) + "\n")
-    return paths
+    grids = list(table_grids(result))
+    names = ["results.csv", "summary.csv", "table.md", *(n for n, _g in grids), MANIFEST]
+    # written under temporary names and published together: a failed write leaves the previous report whole
+    with output_group([out / n for n in names], force=True) as group:
+        _write_text(group.temp(out / "results.csv"), results_csv(result))
+        _write_text(group.temp(out / "summary.csv"), summary_csv(result))
+        _write_text(group.temp(out / "table.md"), table_markdown(result))
+        for name, grid in grids:
+            write_heatmap(group.temp(out / name), grid)
+        _write_text(group.temp(out / MANIFEST), manifest_json(result) + "\n")
+    return {n: out / n for n in names}
 
 
 def _write_text(path: Path, text: str) -> Path:
