@@ -12,11 +12,30 @@ class InputError(ToolkitError):
 
 
 class ConfigError(ToolkitError):
-    """A configuration key or value is unknown, of the wrong type or out of range."""
+    """A configuration key or value is unknown, of the wrong type or out of range; `key` and `value` name the
+    offending entry when there is one (callers decide by them, never by the message text)."""
+
+    def __init__(self, message: str, *, key: str | None = None, value: object = None) -> None:
+        super().__init__(message)
+        self.key = key
+        self.value = value
+
+
+class AlignmentError(InputError):
+    """Trajectories cannot be aligned (the matched positions do not spread)."""
 
 
 class OutputExistsError(ToolkitError):
     """An output file exists and overwriting was not asked for."""
+
+
+class MissingTopicError(InputError):
+    """An input lacks topics that are needed; `missing` names them, `present` maps every topic there to its type."""
+
+    def __init__(self, message: str, missing: tuple[str, ...], present: dict[str, str]) -> None:
+        super().__init__(message)
+        self.missing = tuple(missing)
+        self.present = dict(present)
 
 
 class Terminated(KeyboardInterrupt):

@@ -1,4 +1,4 @@
-"""`toolkit localize`: thin CLI over toolkit.filter.localize (parse, call the library, print)."""
+"""`toolkit localize`: thin CLI over toolkit.localize (parse, call the library, print)."""
 
 from __future__ import annotations
 
@@ -29,8 +29,8 @@ def command(
     from dataclasses import replace
 
     from toolkit.errors import ConfigError
-    from toolkit.filter.localize import localize, parse_tf_arg
     from toolkit.filter.params import load_params, parse_params
+    from toolkit.localize import localize, parse_tf_arg
 
     if output.suffix != ".mcap":
         raise ConfigError(f"-o wants an .mcap file name, got {output}")
