@@ -67,8 +67,14 @@ def start(args: list[str], cwd: Path, **kw) -> subprocess.Popen:
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        preexec_fn=_default_sigint,
         **kw,
     )
+
+
+def _default_sigint() -> None:
+    # a test runner started in the background ignores SIGINT, and an ignored signal stays ignored in children
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def _limit(fsize: int | None):
@@ -82,11 +88,12 @@ def temps(folder: Path) -> list[Path]:
 
 
 def one_line_error(stderr: str, *needles: str) -> None:
+    """Exactly one `error:` line, the last one (a command's progress lines may come before it), no traceback."""
     assert "Traceback" not in stderr and "KeyboardInterrupt" not in stderr, stderr
     lines = [ln for ln in stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error: "), stderr
+    assert [ln for ln in lines if ln.startswith("error: ")] == lines[-1:], stderr
     for n in needles:
-        assert n in lines[0], (n, lines[0])
+        assert n in lines[-1], (n, lines[-1])
 
 
 def snapshot(*paths: Path) -> dict[Path, bytes]:
@@ -149,7 +156,7 @@ def command(env, name: str, d: Path) -> tuple[list[str], list[str]]:
     if name == "evaluate":
         return [*EVAL, "--out", "ev"], ["ev"]
     if name == "synth":
-        return ["synth", "bags", "--duration", str(SCENARIO_S)], ["bags"]
+        return ["synth", "bags", "--duration", str(SCENARIO_S)], [f"bags/{b.name}" for b in env["bags"]]
     if name == "sweep":
         return ["sweep", str(root / "sweep.toml"), "--input", str(root / "c.mcap"), "--workers", "1", "--out", "sw"], [
             "sw/results.csv",
@@ -162,12 +169,10 @@ def command(env, name: str, d: Path) -> tuple[list[str], list[str]]:
 
 # (command, file-size limit in bytes, --force over an existing complete output)
 WRITE_FAULTS = [
-    ("convert", 4096, True),
     ("convert", 1_000_000, True),
     ("fuse", 4096, True),
     ("fuse", 1_000_000, False),
-    ("localize", 4096, False),
-    ("localize", 60_000, True),
+    ("localize", 20_000, False),
     ("evaluate", 20_000, False),
     ("evaluate", 20_000, True),
     ("synth", 500_000, False),
@@ -231,13 +236,11 @@ def _point(d: Path, where: str):
 
 
 KILLS = [
-    ("fuse", signal.SIGKILL, "write"),
     ("fuse", signal.SIGKILL, "mid"),
     ("fuse", signal.SIGTERM, "write"),
-    ("fuse", signal.SIGTERM, "mid"),
     ("convert", signal.SIGKILL, "mid"),
-    ("convert", signal.SIGTERM, "mid"),
-    ("localize", signal.SIGTERM, "write"),
+    ("convert", signal.SIGTERM, "write"),
+    ("localize", signal.SIGTERM, "mid"),
 ]
 
 

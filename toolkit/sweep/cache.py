@@ -20,6 +20,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from toolkit.io.atomic import atomic_output
 from toolkit.sources import ROOT, source_hash
 
 CACHE_FORMAT = 1
@@ -92,13 +93,8 @@ class CellCache:
         path = self.path(key)
         path.parent.mkdir(parents=True, exist_ok=True)
         data = {"format": CACHE_FORMAT, "key": key, **record}
-        tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
-        try:
+        with atomic_output(path, force=True) as tmp:
             tmp.write_text(json.dumps(data, sort_keys=True, indent=1, allow_nan=True), encoding="utf-8")
-            os.replace(tmp, path)
-        finally:
-            if tmp.exists():
-                tmp.unlink()
         return path
 
     def __contains__(self, key: str) -> bool:
