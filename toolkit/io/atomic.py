@@ -147,7 +147,10 @@ class OutputGroup:
         """The temporary path to write `target` into (its folder is created; dead runs' temps there removed)."""
         target = Path(target)
         if target not in self.temps:
-            target.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                target.parent.mkdir(parents=True, exist_ok=True)
+            except OSError as err:
+                raise ToolkitError(f"cannot write {target}: {err.strerror or err}") from err
             remove_stale_temps(target.parent)
             tmp = temp_name(target)
             _remove(tmp)
