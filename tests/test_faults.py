@@ -240,7 +240,7 @@ KILLS = [
     ("fuse", signal.SIGTERM, "write"),
     ("convert", signal.SIGKILL, "mid"),
     ("convert", signal.SIGTERM, "write"),
-    ("localize", signal.SIGTERM, "mid"),
+    ("localize", signal.SIGTERM, "write"),
 ]
 
 
