@@ -56,6 +56,7 @@ def toolkit(args: list[str], cwd: Path, fsize: int | None = None, **kw) -> subpr
         capture_output=True,
         text=True,
         preexec_fn=_limit(fsize),
+        timeout=240,  # a hung writer fails the test instead of hanging it
         **kw,
     )
 
