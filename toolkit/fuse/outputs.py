@@ -18,7 +18,7 @@ from pathlib import Path
 from toolkit.config import FuseConfig, write_config_toml
 from toolkit.errors import ToolkitError
 from toolkit.fuse.progress import Progress, no_progress
-from toolkit.io.atomic import output_group
+from toolkit.io.atomic import output_group, remove_stale_temps
 from toolkit.model import FuseResult
 
 
@@ -82,7 +82,10 @@ def write_outputs(
                 done = [pool.submit(fn) for fn in jobs]
             errors = [e for e in (f.exception() for f in done) if e is not None]
         if errors:
-            raise errors[0]
+            for p in outputs:  # a killed writer's own temporaries (its PID is dead by now)
+                remove_stale_temps(p.parent)
+            # Ctrl-C or SIGTERM first: the writer that was stopped for it reports only that it ended
+            raise next((e for e in errors if isinstance(e, KeyboardInterrupt)), errors[0])
         for p in configs:
             try:
                 write_config_toml(group.temp(p), config, force=True)
@@ -146,9 +149,9 @@ def _run_forked_and_here(
         here()
     except BaseException as err:  # raised by the caller once the child is done
         here_err = err
-        if isinstance(err, KeyboardInterrupt):  # Ctrl-C or SIGTERM: the child stops too (and removes its temp)
+        if isinstance(err, KeyboardInterrupt):  # Ctrl-C or SIGTERM: the writer stops now (its temps are removed)
             with contextlib.suppress(OSError):
-                os.kill(pid, signal.SIGTERM)
+                os.kill(pid, signal.SIGKILL)
     with os.fdopen(r_fd, "rb") as fh:
         raw = fh.read()
     _, status = os.waitpid(pid, 0)
@@ -161,10 +164,11 @@ def _run_forked_and_here(
 
 
 def _die_with_parent(parent: int) -> None:
-    """In the forked writer: receive SIGTERM when the parent dies (Linux PR_SET_PDEATHSIG), so a killed run
-    leaves no writer behind; the writer only ever writes the parent's temporary name, the parent publishes."""
+    """In the forked writer: be killed when the parent dies (Linux PR_SET_PDEATHSIG; SIGKILL, as a writer stuck in
+    native code would never run a Python handler), so a killed run leaves no writer behind; the writer only ever
+    writes the parent's temporary name, the parent publishes, and the next run removes what a dead one left."""
     if sys.platform.startswith("linux"):
         with contextlib.suppress(OSError, AttributeError):
-            ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+            ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
     if os.getppid() != parent:  # the parent died before the line above
         raise ToolkitError("the run that started this writer has ended")
