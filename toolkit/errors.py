@@ -38,5 +38,9 @@ class MissingTopicError(InputError):
         self.present = dict(present)
 
 
+class DependencyError(ToolkitError):
+    """An optional dependency that the requested feature needs is not installed."""
+
+
 class Terminated(KeyboardInterrupt):
     """SIGTERM arrived: unwound like Ctrl-C (temporary outputs removed), reported as `error: terminated`, exit 143."""
