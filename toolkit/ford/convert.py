@@ -24,7 +24,7 @@ import numpy as np
 from toolkit.errors import ConfigError, InputError
 from toolkit.ford.schema import TOPIC_TYPES, parse_log_name
 from toolkit.io import frames as fr
-from toolkit.io.atomic import check_writable
+from toolkit.io.atomic import check_not_input, check_writable
 from toolkit.io.bag1 import Bag1, BagConnection
 from toolkit.io.clock import ClockOffset, estimate_offset
 from toolkit.io.convert import BagRules, gather_rows, new_stores, transcode
@@ -313,12 +313,11 @@ def convert(
     for p in paths:
         if p.suffix != ".bag":
             raise InputError(f"{p}: expected a ROS 1 .bag file")
-        if p.exists() and out.exists() and p.resolve() == out.resolve():
-            raise InputError(f"{out} is also an input; choose another output name")
     if len({p.resolve() for p in paths}) != len(paths):
         raise InputError("the same bag is given twice")
     _check_options(paths, options)
     check_writable(out, options.force)
+    check_not_input([out], paths)
     warnings: list[str] = []
     stores = new_stores()
     plans: list[_BagPlan] = []

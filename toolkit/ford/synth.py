@@ -36,7 +36,7 @@ from toolkit.ford.sensors import (
     draw_host_offsets,
     simulate_sensors,
 )
-from toolkit.io.atomic import atomic_output, check_writable
+from toolkit.io.atomic import check_writable, output_group
 from toolkit.io.bag1_write import COMPRESSIONS, RawTopic, write_bag
 from toolkit.ros.records import records_for, rows, set_stamps, set_time, set_vector
 from toolkit.ros.typestores import ros1_typestore
@@ -251,7 +251,8 @@ def write_ford_bags(
     scans = None
     try:
         out.mkdir(parents=True, exist_ok=True)
-        with atomic_output(paths[1], force) as tmp1, atomic_output(paths[2], force) as tmp2:
+        with output_group([paths[1], paths[2]], force) as group:  # both bags or neither
+            tmp1, tmp2 = group.temp(paths[1]), group.temp(paths[2])
             if not colors:
                 write_bag(tmp1, ford_topics(sensors[1]), compression=compression)
                 write_bag(tmp2, ford_topics(sensors[2]), compression=compression)
