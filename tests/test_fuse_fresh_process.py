@@ -58,7 +58,10 @@ def test_a_failing_recording_removes_its_sibling(mcap, tmp_path):
     r = _fuse(str(mcap), "--record", "dangling/run.rrd", "--mcap", "run.mcap", cwd=tmp_path)
     assert r.returncode == 2
     # the error is the .rrd writer's (write_rrd wraps the OS error), not one of the CLI's pre-checks
-    assert r.stderr == "error: cannot write dangling/run.rrd: File exists\n", r.stderr
+    assert r.stderr == (
+        "error: cannot write dangling/run.rrd: file exists; "
+        "a file is in the way of an output; remove it or write elsewhere\n"
+    ), r.stderr
     assert "fuse:" not in r.stdout  # no summary: the run failed
     assert not (tmp_path / "run.mcap").exists()  # the MCAP was written, then removed with its failed sibling
     assert sorted(p.name for p in tmp_path.iterdir()) == ["dangling"]

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import errno
 import functools
 import os
 import sys
@@ -13,10 +12,6 @@ from typing import Any, TypeVar
 import typer
 
 F = TypeVar("F", bound=Callable[..., Any])
-
-# a full disk, a file-size or disk quota, a read-only filesystem: the output is not written (and nothing of it
-# is left, toolkit.io.atomic), the user is told on one line
-WRITE_FAULTS = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT, errno.EROFS)
 
 
 def fail(message: str, code: int = 2) -> typer.Exit:
@@ -40,7 +35,7 @@ def user_errors(fn: F) -> F:
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
-        from toolkit.errors import Terminated, ToolkitError
+        from toolkit.errors import Terminated, ToolkitError, os_error_message
 
         try:
             return fn(*args, **kwargs)
@@ -57,35 +52,6 @@ def user_errors(fn: F) -> F:
             raise fail(message) from None
 
     return wrapper  # type: ignore[return-value]
-
-
-# errors of the file system, not of the toolkit: said on one line with what to do
-_OS_HINTS = {
-    errno.ENOSPC: "free some space or write elsewhere",
-    errno.EDQUOT: "free some space or write elsewhere",
-    errno.EFBIG: "the file system (or a file-size limit) refuses a file this large; write elsewhere",
-    errno.EACCES: "check the permissions, or write elsewhere",
-    errno.EPERM: "check the permissions, or write elsewhere",
-    errno.EROFS: "write elsewhere",
-    errno.ENOENT: "check that the folder exists",
-    errno.ENOTDIR: "a part of the path is a file, not a folder",
-    errno.EISDIR: "give a file name, not a folder",
-    errno.EEXIST: "a file is in the way of an output; remove it or write elsewhere",
-    errno.ENAMETOOLONG: "use a shorter name",
-}
-
-
-def os_error_message(err: OSError) -> str | None:
-    """One line for a file-system error (disk full, file too large, permission, missing folder), or None
-    for an error that is not one of these (a bug: let its traceback show)."""
-    hint = _OS_HINTS.get(err.errno) if isinstance(err.errno, int) else None
-    if hint is None:
-        return None
-    what = err.strerror or os.strerror(err.errno)
-    where = f"{err.filename}: " if err.filename is not None else "writing an output: "
-    if err.errno in WRITE_FAULTS:  # the output could not be written (disk full, file too large, read-only)
-        where = f"cannot write {where}"
-    return f"{where}{what.lower() if what else 'cannot write'}; {hint}"
 
 
 def terminate_like_interrupt() -> None:

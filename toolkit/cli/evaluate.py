@@ -8,6 +8,7 @@ from typing import Annotated
 import typer
 
 from toolkit.cli.common import user_errors, warn
+from toolkit.errors import write_error
 
 
 def _parse_distances(first: list[str] | None, extra: list[str] | None) -> list[float] | None:
@@ -63,7 +64,7 @@ def command(
     extra: Annotated[list[str] | None, typer.Argument(hidden=True)] = None,
 ) -> None:
     """Trajectory metrics as rpg_trajectory_evaluation computes them (ATE, relative errors), plus NEES."""
-    from toolkit.errors import ConfigError, ToolkitError
+    from toolkit.errors import ConfigError
     from toolkit.evaluate import evaluate
     from toolkit.evaluate.align import METHODS
     from toolkit.io.atomic import atomic_folder, check_not_input, check_writable
@@ -113,7 +114,7 @@ def command(
 
                     write_plots(ev, stage, force=True)
         except OSError as err:
-            raise ToolkitError(f"cannot write into {out}/: {err.strerror or err}") from err
+            raise write_error(err, f"into {out}/") from err
     if record is not None:
         from toolkit.evaluate.record import write_recording
 

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from toolkit.errors import ConfigError, OutputExistsError, ToolkitError
+from toolkit.errors import ConfigError, OutputExistsError, write_error
 from toolkit.ford import lidar_rig, schema
 from toolkit.ford.scenario import Scenario, check_scenario_args, generate_scenario
 from toolkit.ford.sensors import (
@@ -264,7 +264,7 @@ def write_ford_bags(
 
             files = tuple(write_lidar_files(out, colors))
     except OSError as err:
-        raise ToolkitError(f"cannot write the bags into {out}: {err.strerror or err}") from err
+        raise write_error(err, f"the bags into {out}") from err
     return SynthResult(
         bags=paths,
         host_minus_gps_ns=offsets,

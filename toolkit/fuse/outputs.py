@@ -16,7 +16,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from toolkit.config import FuseConfig, write_config_toml
-from toolkit.errors import ToolkitError
+from toolkit.errors import ToolkitError, write_error
 from toolkit.fuse.progress import Progress, no_progress
 from toolkit.io.atomic import output_group, remove_stale_temps
 from toolkit.model import FuseResult
@@ -90,7 +90,7 @@ def write_outputs(
             try:
                 write_config_toml(group.temp(p), config, force=True)
             except OSError as err:
-                raise ToolkitError(f"cannot write {p}: {err.strerror or err}") from err
+                raise write_error(err, p) from err
     result.timings_s["record"] = time.perf_counter() - t0
     return [*outputs, *configs]
 

@@ -13,7 +13,7 @@ import shutil
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
-from toolkit.errors import InputError, OutputExistsError, ToolkitError
+from toolkit.errors import InputError, OutputExistsError, ToolkitError, write_error
 
 TEMP_RE = re.compile(r"^\..+\.partial-(\d+)$")
 _RENAME_NOREPLACE = 1
@@ -150,7 +150,7 @@ class OutputGroup:
             try:
                 target.parent.mkdir(parents=True, exist_ok=True)
             except OSError as err:
-                raise ToolkitError(f"cannot write {target}: {err.strerror or err}") from err
+                raise write_error(err, target) from err
             remove_stale_temps(target.parent)
             tmp = temp_name(target)
             _remove(tmp)

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from toolkit.errors import InputError, ToolkitError
+from toolkit.errors import InputError, write_error
 from toolkit.io.atomic import atomic_output
 from toolkit.io.opcodes import McapOp
 
@@ -96,11 +96,11 @@ class McapWriter:
         except BaseException as err:
             self._ctx.__exit__(type(err), err, err.__traceback__)
             if isinstance(err, OSError) and exc_type is None:
-                raise ToolkitError(f"cannot write {self.name}: {err.strerror or err}") from err
+                raise write_error(err, self.name) from err
             raise
         self._ctx.__exit__(exc_type, exc, tb)
         if isinstance(exc, OSError) and exc.errno is not None:  # a write in the block failed (a full disk)
-            raise ToolkitError(f"cannot write {self.name}: {exc.strerror or exc}") from exc
+            raise write_error(exc, self.name) from exc
 
     def schema_id(self, msgtype: str, msgdef: str | None = None, profile: str | None = None) -> int:
         """Register (once) the schema of `msgtype` (rosbags name, e.g. `nav_msgs/msg/Odometry`).

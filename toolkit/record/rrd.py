@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from toolkit import geometry as geo
-from toolkit.errors import InputError, ToolkitError
+from toolkit.errors import InputError, ToolkitError, write_error
 from toolkit.io.atomic import atomic_output, check_writable
 from toolkit.model import ErrorSeries, FuseResult, GpsTrack, SensorDiagnostics
 from toolkit.record import rrd_paths as paths
@@ -91,7 +91,7 @@ def write_rrd(
             if tmp.stat().st_size == 0:
                 raise ToolkitError(f"cannot write {shown}: the recording came out empty")
     except OSError as err:
-        raise ToolkitError(f"cannot write {shown}: {err.strerror or err}") from err
+        raise write_error(err, shown) from err
     except RuntimeError as err:  # rerun's file writer stopped (a full disk, a file-size limit): nothing published
         raise ToolkitError(
             f"cannot write {shown}: the recording's file writer failed ({err}); is the disk full?"
