@@ -39,16 +39,31 @@ def command(
     mcap: Annotated[
         Path | None, typer.Option("--mcap", help="Write every stream as ROS 2 messages to this MCAP.")
     ] = None,
+    spawn: Annotated[
+        bool, typer.Option("--spawn", help="Start a Rerun viewer (or use the one on --spawn-port) and stream to it.")
+    ] = False,
+    connect: Annotated[
+        str | None,
+        typer.Option(
+            "--connect",
+            metavar="URL",
+            help="Stream to a running viewer or gRPC proxy (`rerun --serve-grpc`), "
+            "e.g. rerun+http://127.0.0.1:9876/proxy.",
+        ),
+    ] = None,
+    spawn_port: Annotated[int, typer.Option("--spawn-port", help="Port of the viewer --spawn starts.")] = 9876,
     seed: Annotated[int | None, typer.Option("--seed", help="Seed of the simulator's random draws.")] = None,
     force: Annotated[bool, typer.Option("--force", help="Overwrite existing outputs.")] = False,
 ) -> None:
     """Simulate perception of the lead vehicle and fuse it with the follower's noisy odometry (two EKF nodes,
-    paper's pipeline), against a baseline without perception; record every stream to .rrd and MCAP."""
+    paper's pipeline), against a baseline without perception; record every stream to .rrd and MCAP, and stream
+    the recording to a live Rerun viewer (--spawn, --connect)."""
     t_start = time.perf_counter()
     from toolkit.config import load_config, set_dotted
     from toolkit.errors import ConfigError
     from toolkit.fuse import config_path_for, prepare_input, run_fuse, write_outputs
     from toolkit.io.atomic import check_writable
+    from toolkit.record.live import LiveTarget, check_live_target
 
     cfg = load_config(recipe, overrides or [])
     if seed is not None:
@@ -69,6 +84,9 @@ def command(
         if not folder.is_dir():
             raise ConfigError(f"cannot write {p}: {folder} is a file, not a folder")
 
+    live = LiveTarget(spawn=spawn, spawn_port=spawn_port, connect_url=connect)
+    check_live_target(live)
+
     bars = Progress()
 
     def progress(stage: str) -> None:
@@ -77,15 +95,15 @@ def command(
     try:
         inp = prepare_input(list(inputs) if inputs else None, cfg, progress)
         result = run_fuse(inp, cfg, progress)
-        written = write_outputs(result, cfg, rrd=record, mcap=mcap, force=force, progress=progress)
+        written = write_outputs(result, cfg, rrd=record, mcap=mcap, force=force, progress=progress, live=live)
     finally:
         bars.close()
     wall = time.perf_counter() - t_start
-    typer.echo(summary_text(result, inp.source, wall, written))
+    typer.echo(summary_text(result, inp.source, wall, written, live.urls()))
     fast_exit()
 
 
-def summary_text(result, source: str, wall_s: float, written: list[Path]) -> str:
+def summary_text(result, source: str, wall_s: float, written: list[Path], streamed: tuple[str, ...] = ()) -> str:
     """The compact end-of-run table."""
     from toolkit.evaluate import metric_names as mn  # as the command's imports: not at `toolkit --help`
 
@@ -117,4 +135,6 @@ def summary_text(result, source: str, wall_s: float, written: list[Path]) -> str
     )
     if written:
         lines.append("  wrote: " + ", ".join(str(p) for p in written))
+    if streamed:
+        lines.append("  streamed to: " + ", ".join(streamed))
     return "\n".join(lines)

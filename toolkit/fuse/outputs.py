@@ -17,6 +17,7 @@ from toolkit.errors import ToolkitError
 from toolkit.fuse.progress import Progress, no_progress
 from toolkit.io.atomic import check_writable
 from toolkit.model import FuseResult
+from toolkit.record.live import LiveTarget
 
 
 def config_path_for(output: Path) -> Path:
@@ -32,10 +33,12 @@ def write_outputs(
     mcap: Path | None = None,
     force: bool = False,
     progress: Progress = no_progress,
+    live: LiveTarget | None = None,
 ) -> list[Path]:
     """Write the .rrd and MCAP recordings (at the same time: the .rrd in a forked child process where that is
     safe, see `_can_fork_writer`, else in threads) and the resolved configuration next to each; returns the
-    paths written.
+    paths written. The .rrd writer also streams the recording to the live viewers of `live` (with no `rrd`:
+    only streams it).
 
     Each file is written atomically; when one recording fails, the other one of this call is removed too,
     so a failed run leaves no output behind."""
@@ -51,7 +54,7 @@ def write_outputs(
         opts = RrdOptions(
             covariance_rate_hz=config.record.covariance_rate_hz, covariance_sigma=config.record.covariance_sigma
         )
-        write_rrd(rrd, result, force=force, options=opts)
+        write_rrd(rrd, result, force=force, options=opts, live=live)
         result.timings_s["record_rrd"] = time.perf_counter() - t
 
     def do_mcap() -> None:
@@ -61,7 +64,9 @@ def write_outputs(
         write_fuse_mcap(mcap, result, force=force)
         result.timings_s["record_mcap"] = time.perf_counter() - t
 
-    jobs = [(fn, Path(p)) for fn, p in ((do_rrd, rrd), (do_mcap, mcap)) if p is not None]
+    streaming = live is not None and live.active
+    wanted = ((do_rrd, rrd, rrd is not None or streaming), (do_mcap, mcap, mcap is not None))
+    jobs = [(fn, Path(p) if p is not None else None) for fn, p, want in wanted if want]
     if not jobs:
         return []
     progress("record")
@@ -79,7 +84,7 @@ def write_outputs(
     errors = [e for e, _p in futures if e is not None]
     if errors:
         for e, p in futures:
-            if e is None and p.exists():
+            if e is None and p is not None and p.exists():
                 p.unlink()  # its sibling failed: leave nothing of this run behind
         raise errors[0]
     for p in configs:

@@ -25,6 +25,7 @@ from toolkit.io.atomic import atomic_output, check_writable
 from toolkit.model import ErrorSeries, FuseResult, GpsTrack, SensorDiagnostics
 from toolkit.record import rrd_paths as paths
 from toolkit.record.flatten import scalar_config
+from toolkit.record.live import LiveTarget
 from toolkit.trajectory import Trajectory
 
 if TYPE_CHECKING:
@@ -34,6 +35,7 @@ FUSED_STREAMS = ("follower/node1", "follower/node2", "follower/baseline")
 BOXED_STREAMS = ("smart/ground_truth", "follower/ground_truth", "follower/node2")
 BOX_LABELS = {"smart/ground_truth": "smart", "follower/ground_truth": "follower", "follower/node2": "node 2"}
 VEHICLE_HALF_SIZE_M = (2.4, 0.95, 0.75)  # a mid-size sedan, for the vehicle boxes in the 3D view
+LIVE_FLUSH_TIMEOUT_S = 120.0  # streaming to a live viewer: longest wait for the whole recording to be sent
 
 
 @dataclass(frozen=True)
@@ -48,30 +50,55 @@ class RrdOptions:
     recording_id: str | None = None  # None: a fresh random id (two runs never merge in the viewer)
 
 
-def write_rrd(path: Path | str, result: FuseResult, force: bool = True, options: RrdOptions | None = None) -> None:
-    """Write `result` to `path` (.rrd) atomically: a temporary name in the same folder, renamed on success.
+def write_rrd(
+    path: Path | str | None,
+    result: FuseResult,
+    force: bool = True,
+    options: RrdOptions | None = None,
+    live: LiveTarget | None = None,
+) -> None:
+    """Write `result` to `path` (.rrd) atomically (a temporary name in the same folder, renamed on success) and
+    stream the same recording, blueprint included, to the live viewers of `live` (rerun's tee of sinks); `path`
+    None: stream only.
 
     Raises OutputExistsError when `path` exists and not `force`, InputError when `result` holds no
-    stream, ToolkitError when the file cannot be written.
+    stream, ToolkitError when the file cannot be written or a viewer does not take the whole recording.
     """
     opts = options or RrdOptions()
-    target = Path(path)
-    check_writable(target, force)
+    urls = live.urls() if live is not None else ()
+    if path is None and not urls:
+        raise ValueError("write_rrd needs a path or a live target")
+    target = Path(path) if path is not None else None
+    if target is not None:
+        check_writable(target, force)
     _check_result(result)
     import rerun as rr  # lazy: ~0.4 s and hundreds of MB
 
     from toolkit.record.blueprint import fuse_blueprint
 
+    def record(tmp: Path | None) -> None:
+        rec = rr.RecordingStream(opts.application_id, recording_id=opts.recording_id)
+        try:
+            if live is not None and live.spawn:
+                rec.spawn(port=live.spawn_port, connect=False)  # reuses a viewer already on the port
+            sinks = [rr.GrpcSink(url) for url in urls] + ([rr.FileSink(tmp)] if tmp is not None else [])
+            rec.set_sinks(*sinks, default_blueprint=fuse_blueprint(result))
+            _log_result(rec, rr, result, opts)
+            # a finite timeout: with none, a gRPC sink whose viewer went away mid-run makes flush wait forever
+            rec.flush(timeout_sec=LIVE_FLUSH_TIMEOUT_S) if urls else rec.flush()
+        except RuntimeError as err:  # the gRPC client's: a viewer went away, or never came up
+            where = ", ".join(urls) or str(target)
+            raise ToolkitError(f"cannot stream the recording to {where}: {str(err).splitlines()[0]}") from err
+        finally:
+            rec.disconnect()
+
+    if target is None:
+        record(None)
+        return
     try:
         with atomic_output(target, force) as tmp:
             tmp.write_bytes(b"")  # fail here, with the OS's reason, rather than inside the rerun sink
-            rec = rr.RecordingStream(opts.application_id, recording_id=opts.recording_id)
-            try:
-                rec.save(tmp, default_blueprint=fuse_blueprint(result))
-                _log_result(rec, rr, result, opts)
-                rec.flush()
-            finally:
-                rec.disconnect()
+            record(tmp)
             if tmp.stat().st_size == 0:
                 raise ToolkitError(f"cannot write {target}: the recording came out empty")
     except OSError as err:

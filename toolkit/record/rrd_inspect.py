@@ -1,7 +1,8 @@
 """Read a Rerun .rrd recording back: entity paths, row counts, time ranges and decoded columns.
 
-For `toolkit info FILE.rrd` and for tests that check what the writer stored. Works on any .rrd with a
-footer (rerun 0.41 `rerun.chunk.RrdReader`); rerun is imported lazily.
+For `toolkit info FILE.rrd` and for tests that check what the writer stored. Works on any .rrd (rerun 0.41
+`rerun.chunk.RrdReader`), with a footer (what the SDK's file sink writes) or without one (a stream saved as it
+arrived: `rerun --save`, read by a whole-file scan); rerun is imported lazily.
 """
 
 from __future__ import annotations
@@ -49,13 +50,17 @@ class EntityData:
 
 
 def _reader(path: Path | str) -> Any:
+    import warnings
+
     from rerun.chunk import RrdReader
 
     p = Path(path)
     if not p.is_file():
         raise InputError(f"{p}: no such recording")
     try:
-        return RrdReader(p)
+        with warnings.catch_warnings():  # a footer-less stream is read by a scan: fine for these readers
+            warnings.filterwarnings("ignore", message="RRD file has no footer")
+            return RrdReader(p)
     except (RuntimeError, ValueError, OSError) as err:
         raise InputError(f"{p}: not a readable .rrd recording ({str(err).splitlines()[0]})") from err
 
@@ -67,7 +72,7 @@ def _chunks(path: Path | str, blueprint: bool = False, content: str | None = Non
         stores = reader.blueprints() if blueprint else reader.recordings()
         if not stores:
             return []
-        stream = reader.store(store=stores[0]).stream()
+        stream = reader.stream(store=stores[0])
         if content is not None:
             stream = stream.filter(content=content)
         return stream.to_chunks()
