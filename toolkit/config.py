@@ -193,6 +193,9 @@ class RecordConfig:
 
     covariance_rate_hz: float = _f(1.0, "position covariance ellipsoids per second per fused stream (.rrd)", 0.0, 200.0)
     covariance_sigma: float = _f(3.0, "ellipsoid half-axes in standard deviations", 0.1, 10.0)
+    lidar: bool = _f(True, "add the follower's LiDAR point clouds to the .rrd when the input has them")
+    lidar_every_n: int = _f(10, "record every n-th revolution of each LiDAR (10: 1 Hz at 600 rpm)", 1)
+    lidar_color: Literal["height", "intensity"] = _f("height", "colour the points by height or by intensity")
 
 
 @dataclass(frozen=True)

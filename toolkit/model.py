@@ -42,6 +42,17 @@ class GpsTrack:
     alt_m: np.ndarray
 
 
+@dataclass(frozen=True)
+class PointCloudSeries:
+    """The point clouds of one LiDAR, one revolution per row, in the vehicle's body frame (FLU) at each stamp."""
+
+    name: str  # the sensor's frame, e.g. "lidar_red"
+    t_ns: np.ndarray  # (R,) revolution stamps
+    counts: np.ndarray  # (R,) points per revolution
+    xyz_m: np.ndarray  # (sum(counts), 3) float32, body frame
+    intensity: np.ndarray  # (sum(counts),) float32
+
+
 @dataclass
 class FuseResult:
     """Every intermediate stream of one fuse run, on the GPS timeline, in the global ENU frame.
@@ -50,7 +61,8 @@ class FuseResult:
     "follower/noisy_raw", "follower/perceived", "follower/node1", "follower/node2",
     "follower/baseline" (fused estimates carry their pose covariance and twist). `transforms`: the /tf
     series, each a Trajectory from its `frame` to its `child_frame` (map -> odom implied by node 2, then
-    odom -> base_link of node 1); empty when node 1 was not run.
+    odom -> base_link of node 1); empty when node 1 was not run. `clouds`: the follower's LiDAR point
+    clouds by sensor (every n-th revolution, for the .rrd), when the input has them.
     """
 
     streams: dict[str, Trajectory]
@@ -62,3 +74,4 @@ class FuseResult:
     config: dict = field(default_factory=dict)
     origin_enu_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
     transforms: tuple[Trajectory, ...] = ()
+    clouds: dict[str, PointCloudSeries] = field(default_factory=dict)

@@ -21,6 +21,7 @@ STAGE_LABELS = {
     "decimate": "decimate",
     "filter": "EKF node 1, node 2 and the baseline",
     "evaluate": "errors and metrics",
+    "clouds": "read the follower's point clouds",
     "record": "write the recordings",
 }
 
@@ -61,7 +62,7 @@ def command(
     t_start = time.perf_counter()
     from toolkit.config import load_config, set_dotted
     from toolkit.errors import ConfigError
-    from toolkit.fuse import config_path_for, prepare_input, run_fuse, write_outputs
+    from toolkit.fuse import add_follower_clouds, config_path_for, prepare_input, run_fuse, write_outputs
     from toolkit.io.atomic import check_writable
     from toolkit.record.live import LiveTarget, check_live_target
 
@@ -95,6 +96,9 @@ def command(
     try:
         inp = prepare_input(list(inputs) if inputs else None, cfg, progress)
         result = run_fuse(inp, cfg, progress)
+        if record is not None or live.active:
+            progress("clouds")
+            add_follower_clouds(result, inp, cfg)
         written = write_outputs(result, cfg, rrd=record, mcap=mcap, force=force, progress=progress, live=live)
     finally:
         bars.close()

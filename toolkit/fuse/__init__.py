@@ -4,10 +4,12 @@
 cells) -> `run_fuse` (toolkit.fuse.run) -> `write_outputs` (the .rrd and MCAP recordings). One module
 per job: progress (the stage callback), load (reading the streams), cache (the default scenario, converted
 bags and decoded inputs), prepare (which input), window, frames (map / odom / base_link and the /tf
-series), nodes (EKF parameters and threads), metrics, run (the wiring), outputs (the recordings).
+series), nodes (EKF parameters and threads), metrics, run (the wiring), clouds (the follower's point clouds
+for a recording), outputs (the recordings).
 """
 
 from toolkit.fuse.cache import cache_dir, default_scenario_mcap
+from toolkit.fuse.clouds import add_follower_clouds
 from toolkit.fuse.load import FuseInput, load_fuse_input
 from toolkit.fuse.outputs import config_path_for, write_outputs
 from toolkit.fuse.prepare import prepare_input
@@ -17,6 +19,7 @@ from toolkit.fuse.run import run_fuse, warm_up
 __all__ = [
     "FuseInput",
     "Progress",
+    "add_follower_clouds",
     "cache_dir",
     "config_path_for",
     "default_scenario_mcap",

@@ -28,6 +28,7 @@ class FuseInput:
     gps: dict[str, GpsTrack] = field(default_factory=dict)
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     load_s: float = 0.0
+    mcap: str = ""  # the MCAP the streams came from (a recording reads the point clouds from it)
 
 
 def load_fuse_input(path: Path, smart_vehicle: int, follower_vehicle: int) -> FuseInput:
@@ -68,4 +69,5 @@ def load_fuse_input(path: Path, smart_vehicle: int, follower_vehicle: int) -> Fu
         follower_raw=traj[(follower_vehicle, "pose_raw")],
         gps=tracks,
         metadata=data.metadata,
+        mcap=str(path),
     )

@@ -52,7 +52,9 @@ def write_outputs(
 
         t = time.perf_counter()
         opts = RrdOptions(
-            covariance_rate_hz=config.record.covariance_rate_hz, covariance_sigma=config.record.covariance_sigma
+            covariance_rate_hz=config.record.covariance_rate_hz,
+            covariance_sigma=config.record.covariance_sigma,
+            cloud_color=config.record.lidar_color,
         )
         write_rrd(rrd, result, force=force, options=opts, live=live)
         result.timings_s["record_rrd"] = time.perf_counter() - t

@@ -37,4 +37,4 @@ def prepare_input(input: Path | list[Path] | None, config: FuseConfig, progress:
             )
     progress("load")
     inp = load_cached(path, config.input.smart_vehicle, config.input.follower_vehicle)
-    return replace(inp, source=source, load_s=time.perf_counter() - t0)
+    return replace(inp, source=source, load_s=time.perf_counter() - t0, mcap=str(path))

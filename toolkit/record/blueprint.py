@@ -1,7 +1,8 @@
 """Default viewer layout of a fuse recording, so it opens ready to read.
 
 Left: a 3D view riding with the follower (its ground-truth frame is the view's origin, so the camera
-follows it through the run) with a tab for the whole run, above the map of the GPS tracks. Right:
+follows it through the run; its LiDAR point clouds, when recorded, ride along in it) with a tab for the whole
+run, above the map of the GPS tracks. Right:
 translation and yaw error over time, then tabs with NIS and innovations per sensor and the run's
 metrics and config. The time cursor opens at the end of the run (converged filters, every plot drawn).
 """
@@ -52,6 +53,8 @@ def fuse_blueprint(result: FuseResult) -> rrb.Blueprint:
     )
     overview = rrb.Spatial3DView(
         origin=paths.WORLD,
+        # the point clouds belong to the close-up riding with the follower; from afar they hide the paths
+        contents=[f"/{paths.WORLD}/**", f"- /{paths.cloud_entity('')}**"],
         name="3D, whole run",
         line_grid=rrb.LineGrid3D(visible=True, spacing=50.0, color=(90, 90, 90, 90)),
     )

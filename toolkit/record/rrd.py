@@ -22,7 +22,7 @@ import numpy as np
 from toolkit import geometry as geo
 from toolkit.errors import InputError, ToolkitError
 from toolkit.io.atomic import atomic_output, check_writable
-from toolkit.model import ErrorSeries, FuseResult, GpsTrack, SensorDiagnostics
+from toolkit.model import ErrorSeries, FuseResult, GpsTrack, PointCloudSeries, SensorDiagnostics
 from toolkit.record import rrd_paths as paths
 from toolkit.record.flatten import scalar_config
 from toolkit.record.live import LiveTarget
@@ -45,6 +45,7 @@ class RrdOptions:
     covariance_rate_hz: float = 1.0  # ellipsoids per second per fused stream; 0: none
     covariance_sigma: float = 3.0  # ellipsoid half axes = sigma * sqrt(eigenvalue)
     covariance_streams: tuple[str, ...] = FUSED_STREAMS
+    cloud_color: str = "height"  # LiDAR points coloured by "height" (body z) or "intensity"
     application_id: str = "toolkit_fuse"
     recording_name: str | None = None
     recording_id: str | None = None  # None: a fresh random id (two runs never merge in the viewer)
@@ -154,6 +155,27 @@ def covariance_rows(traj: Trajectory, rate_hz: float) -> np.ndarray:
     return finite[decimate_by_period(traj.t_ns[finite], max(1, round(1e9 / rate_hz)))]
 
 
+# a perceptually ordered colour ramp (dark blue -> cyan -> green -> yellow -> red), for heights and intensities
+RAMP = np.array([(48, 18, 59), (40, 120, 230), (30, 210, 200), (120, 250, 90), (245, 200, 40), (225, 60, 20)], float)
+
+
+def ramp_colors(values: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """(N, 3) uint8 colours of `values` on RAMP, lo -> its first colour, hi -> its last (clipped)."""
+    v = np.asarray(values, np.float64)
+    f = np.clip((v - lo) / (hi - lo) if hi > lo else np.zeros_like(v), 0.0, 1.0) * (len(RAMP) - 1)
+    knots = np.arange(len(RAMP))
+    return np.column_stack([np.interp(f, knots, RAMP[:, c]) for c in range(3)]).round().astype(np.uint8)
+
+
+def cloud_colors(cloud: PointCloudSeries, by: str) -> np.ndarray:
+    """Per-point colours of a series: by body-frame height or by intensity, over their 1-99 % range."""
+    values = cloud.xyz_m[:, 2] if by == "height" else cloud.intensity
+    if len(values) == 0:
+        return np.zeros((0, 3), np.uint8)
+    lo, hi = np.percentile(values, [1.0, 99.0])
+    return ramp_colors(values, float(lo), float(hi))
+
+
 def measurement_stream(sensor: str) -> str | None:
     """The FuseResult stream whose poses a sensor input of an EKF node consumed (for placing gated points)."""
     s = sensor.lower()
@@ -194,6 +216,8 @@ def _log_result(rec: rr.RecordingStream, rr: Any, result: FuseResult, opts: RrdO
         _log_diagnostics(rec, rr, name, diag, result, origin)
     for name, track in result.gps.items():
         _log_gps(rec, rr, name, track)
+    for name, cloud in result.clouds.items():
+        _log_cloud(rec, rr, name, cloud, opts.cloud_color)
     _log_run_info(rec, rr, result)
 
 
@@ -238,6 +262,22 @@ def _log_stream(rec: rr.RecordingStream, rr: Any, name: str, traj: Trajectory, o
             ),
             static=True,
         )
+
+
+def _log_cloud(rec: rr.RecordingStream, rr: Any, name: str, cloud: PointCloudSeries, by: str) -> None:
+    """One row per revolution (columnar: Points3D partitioned by the revolutions' point counts)."""
+    if len(cloud.t_ns) == 0:
+        return
+    entity = paths.cloud_entity(name)
+    counts = np.asarray(cloud.counts, np.int64)
+    rec.send_columns(
+        entity,
+        indexes=[_time(rr, cloud.t_ns)],
+        columns=rr.Points3D.columns(
+            positions=np.ascontiguousarray(cloud.xyz_m, np.float32), colors=cloud_colors(cloud, by)
+        ).partition(counts),
+    )
+    rec.log(entity, rr.Points3D.from_fields(radii=rr.Radius.ui_points(1.5)), static=True)
 
 
 def _log_covariance(rec: rr.RecordingStream, rr: Any, name: str, traj: Trajectory, opts: RrdOptions) -> None:

@@ -89,6 +89,14 @@ def covariance_entity(stream: str) -> str:
     return f"{pose_entity(stream)}/covariance"
 
 
+CLOUD_CARRIER = "follower/ground_truth"  # the clouds are in this vehicle's body frame, riding with its pose
+
+
+def cloud_entity(sensor: str) -> str:
+    """Per-time Points3D of one LiDAR's revolutions, in the follower's body frame (child of its pose entity)."""
+    return f"{pose_entity(CLOUD_CARRIER)}/lidar/{sensor}"
+
+
 def gated_entity(sensor: str) -> str:
     """Static 3D points of measurements rejected by the gate."""
     return f"{WORLD}/gated/{sensor}"
