@@ -1,8 +1,12 @@
 """The follower's LiDAR point clouds for a recording: PointCloud2 topics of a converted MCAP, every n-th revolution
 of the fuse window, moved into the vehicle's body frame with the /tf_static extrinsics (as ROS tf would).
 
-Only a recording uses them (the metrics do not), so they are read after the run, revolution by revolution,
-straight from the file: nothing of them is kept in the decoded-input cache.
+An MCAP that carries the raw velodyne_msgs/VelodyneScan packets instead (what `convert` copies through today)
+is decoded with the reference HDL-32E decoder (toolkit.lidar.hdl32e: velodyne_pointcloud's geometry and range
+limits), its extrinsics taken from /tf_static or else from the `extrinsics_<frame>.yaml` files beside the input
+(Ford's FRD body, turned into FLU like every converted frame). Only a recording uses the clouds (the metrics do
+not), so they are read after the run, revolution by revolution, straight from the file: nothing of them is kept
+in the decoded-input cache.
 """
 
 from __future__ import annotations
@@ -18,15 +22,55 @@ from toolkit.fuse.load import FuseInput
 from toolkit.model import FuseResult, PointCloudSeries
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
+VELODYNE_SCAN = "velodyne_msgs/msg/VelodyneScan"
 TFMESSAGE = "tf2_msgs/msg/TFMessage"
+# the published velodyne_msgs definitions, ROS 2 form (until the typestores register them)
+VELODYNE_MSGDEFS = {
+    "velodyne_msgs/msg/VelodynePacket": "builtin_interfaces/Time stamp\nuint8[1206] data\n",
+    VELODYNE_SCAN: "std_msgs/Header header\nvelodyne_msgs/VelodynePacket[] packets\n",
+}
+FRD_TO_FLU = np.diag([1.0, -1.0, -1.0])  # p_flu = D p_frd (Ford's body frame to REP-103)
 # sensor_msgs/PointField datatypes -> numpy (little-endian, as every Ford log and the driver write them)
 POINTFIELD_DTYPES = {1: "i1", 2: "u1", 3: "<i2", 4: "<u2", 5: "<i4", 6: "<u4", 7: "<f4", 8: "<f8"}
 
 
 def cloud_topics(channels: dict[str, str], follower_vehicle: int) -> list[str]:
-    """The follower's PointCloud2 topics (`/v<N>/...`), sorted: topic -> type in `channels`."""
+    """The follower's PointCloud2 topics (`/v<N>/...`), sorted; its VelodyneScan topics when it has none."""
     prefix = f"/v{follower_vehicle}/"
-    return sorted(t for t, ty in channels.items() if t.startswith(prefix) and _norm(ty) == POINTCLOUD2)
+    mine = {t: _norm(ty) for t, ty in channels.items() if t.startswith(prefix)}
+    clouds = sorted(t for t, ty in mine.items() if ty == POINTCLOUD2)
+    return clouds or sorted(t for t, ty in mine.items() if ty == VELODYNE_SCAN)
+
+
+def _velodyne_store():
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    store = get_typestore(Stores.ROS2_HUMBLE)  # a private store: nothing registered into the shared one
+    for name, text in VELODYNE_MSGDEFS.items():
+        store.register(get_types_from_msg(text, name))
+    return store
+
+
+def scan_points(msg) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) points in the sensor frame and (N,) float32 intensities of a deserialized VelodyneScan, decoded as
+    velodyne_pointcloud's Transform nodelet does (model 32E, min_range 3.0, max_range 130.0)."""
+    from toolkit.lidar import hdl32e
+
+    if not msg.packets:
+        return np.zeros((0, 3)), np.zeros(0, np.float32)
+    pts = hdl32e.packet_points(hdl32e.decode_packets(np.stack([np.asarray(p.data, np.uint8) for p in msg.packets])))
+    return pts.xyz_m, pts.intensity.astype(np.float32)
+
+
+def file_extrinsics(folder: Path, frame: str) -> tuple[np.ndarray, np.ndarray] | None:
+    """(R, t) body FLU <- sensor from Ford's `extrinsics_<frame>.yaml` (FRD body) in `folder`; None if absent."""
+    from toolkit.lidar.extrinsics import read_extrinsics
+
+    path = folder / f"extrinsics_{frame}.yaml"
+    if not path.is_file():
+        return None
+    e = read_extrinsics(path, frame)
+    return FRD_TO_FLU @ geo.quat_to_matrix(e.rotation_xyzw), FRD_TO_FLU @ np.asarray(e.translation_m, np.float64)
 
 
 def _norm(msgtype: str) -> str:
@@ -80,10 +124,16 @@ def static_transforms(msgs) -> dict[str, tuple[str, np.ndarray, np.ndarray]]:
 
 
 def load_follower_clouds(
-    path: Path | str, follower_vehicle: int, t0_ns: int, t1_ns: int, every_n: int
+    path: Path | str,
+    follower_vehicle: int,
+    t0_ns: int,
+    t1_ns: int,
+    every_n: int,
+    calibration_dir: Path | str | None = None,
 ) -> dict[str, PointCloudSeries]:
-    """Every `every_n`-th revolution stamped in [t0_ns, t1_ns] of each of the follower's PointCloud2 topics in
-    the MCAP at `path`, in the body frame (the parent of the sensor's frame in /tf_static); {} without any."""
+    """Every `every_n`-th revolution stamped in [t0_ns, t1_ns] of each of the follower's PointCloud2 topics (or,
+    without any, VelodyneScan topics) in the MCAP at `path`, in the body frame (the parent of the sensor's frame in
+    /tf_static, else the extrinsics files in `calibration_dir`); {} without any."""
     from mcap.reader import make_reader
 
     from toolkit.ford.schema import ros2_typestore
@@ -103,7 +153,11 @@ def load_follower_clouds(
                 return {}
             tf_topics = [t for t in (f"/v{follower_vehicle}/tf_static", "/tf_static") if t in channels]
             tf_msgs = [store.deserialize_cdr(m.data, TFMESSAGE) for _s, _c, m in reader.iter_messages(tf_topics)]
-            extrinsics = static_transforms(tf_msgs)
+            extrinsics = {
+                child: (geo.quat_to_matrix(q), t) for child, (_parent, t, q) in static_transforms(tf_msgs).items()
+            }
+            scans = _norm(channels[topics[0]]) == VELODYNE_SCAN
+            scan_store = _velodyne_store() if scans else None
             seen: dict[str, int] = {}
             parts: dict[str, list] = {}
             for _s, channel, m in reader.iter_messages(topics, log_time_order=True):
@@ -111,19 +165,27 @@ def load_follower_clouds(
                 seen[channel.topic] = k + 1
                 if k % every_n:
                     continue
-                msg = store.deserialize_cdr(m.data, POINTCLOUD2)
+                msg = (
+                    scan_store.deserialize_cdr(m.data, VELODYNE_SCAN)
+                    if scans
+                    else store.deserialize_cdr(m.data, POINTCLOUD2)
+                )
                 t_ns = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
                 if not t0_ns <= t_ns <= t1_ns:
                     continue
                 frame = msg.header.frame_id.lstrip("/")
+                if frame not in extrinsics and calibration_dir is not None:
+                    found = file_extrinsics(Path(calibration_dir), frame)
+                    if found is not None:
+                        extrinsics[frame] = found
                 if frame not in extrinsics:
                     raise InputError(
-                        f"{path}: no /tf_static transform to the LiDAR frame {frame!r} of {channel.topic}; "
-                        "convert the bags with their extrinsics files (--calibration DIR)"
+                        f"{path}: no /tf_static transform to the LiDAR frame {frame!r} of {channel.topic} (nor an "
+                        f"extrinsics_{frame}.yaml beside the input); convert the bags with their extrinsics files"
                     )
-                _parent, t_bs, q_bs = extrinsics[frame]
-                xyz, inten = cloud_fields(msg)
-                body = xyz @ geo.quat_to_matrix(q_bs).T + t_bs  # p_body = R p_lidar + t
+                r_bs, t_bs = extrinsics[frame]
+                xyz, inten = scan_points(msg) if scans else cloud_fields(msg)
+                body = xyz @ r_bs.T + t_bs  # p_body = R p_lidar + t
                 parts.setdefault(frame, []).append((t_ns, body.astype(np.float32), inten))
     except InputError:
         raise
@@ -149,5 +211,10 @@ def add_follower_clouds(result: FuseResult, inp: FuseInput, config: FuseConfig) 
     if not config.record.lidar or not inp.mcap or truth is None or len(truth) == 0:
         return
     result.clouds = load_follower_clouds(
-        inp.mcap, inp.follower_vehicle, int(truth.t_ns[0]), int(truth.t_ns[-1]), config.record.lidar_every_n
+        inp.mcap,
+        inp.follower_vehicle,
+        int(truth.t_ns[0]),
+        int(truth.t_ns[-1]),
+        config.record.lidar_every_n,
+        calibration_dir=inp.calibration_dir or None,
     )

@@ -29,6 +29,7 @@ class FuseInput:
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     load_s: float = 0.0
     mcap: str = ""  # the MCAP the streams came from (a recording reads the point clouds from it)
+    calibration_dir: str = ""  # the folder of the input (bags or MCAP): the LiDAR extrinsics files beside it
 
 
 def load_fuse_input(path: Path, smart_vehicle: int, follower_vehicle: int) -> FuseInput:

@@ -18,6 +18,7 @@ def prepare_input(input: Path | list[Path] | None, config: FuseConfig, progress:
     MCAP, from Ford bags (converted on the fly, cached) or, with no input, from the embedded default
     scenario (generated and converted once, cached)."""
     t0 = time.perf_counter()
+    calibration_dir = ""
     if input is None:
         path = default_scenario_mcap(config.input.scenario_duration_s, config.input.scenario_seed, progress)
         source = f"default scenario (seed {config.input.scenario_seed}, {config.input.scenario_duration_s:g} s)"
@@ -25,6 +26,7 @@ def prepare_input(input: Path | list[Path] | None, config: FuseConfig, progress:
         paths = [Path(p) for p in ([input] if isinstance(input, str | Path) else input)]
         if not paths:
             raise InputError("no input given")
+        calibration_dir = str(paths[0].parent)
         if all(p.suffix == ".bag" for p in paths):
             path = converted_bags_mcap(paths, progress)
             source = ", ".join(str(p) for p in paths)
@@ -37,4 +39,4 @@ def prepare_input(input: Path | list[Path] | None, config: FuseConfig, progress:
             )
     progress("load")
     inp = load_cached(path, config.input.smart_vehicle, config.input.follower_vehicle)
-    return replace(inp, source=source, load_s=time.perf_counter() - t0, mcap=str(path))
+    return replace(inp, source=source, load_s=time.perf_counter() - t0, mcap=str(path), calibration_dir=calibration_dir)
