@@ -143,3 +143,68 @@ def test_clouds_ride_with_the_follower_in_the_recording(tmp_path: Path) -> None:
     rgb = np.column_stack([(colors >> 24) & 255, (colors >> 16) & 255, (colors >> 8) & 255]).astype(np.uint8)
     np.testing.assert_array_equal(rgb, cloud_colors(cloud, "intensity"))
     assert summarize_rrd(out)[f"/{entity}"] == 4
+
+
+# --------------------------------------------------------------------------- raw packets of a synthetic Ford bag
+
+
+@pytest.fixture(scope="module")
+def lidar_input(tmp_path_factory: pytest.TempPathFactory):
+    """A 3 s two-vehicle scenario with the red roof LiDAR, prepared as `toolkit fuse BAGS` prepares it."""
+    import os
+    from dataclasses import replace
+
+    from toolkit.config import FuseConfig
+    from toolkit.ford.synth import write_ford_bags
+    from toolkit.fuse import prepare_input, run_fuse
+
+    d = tmp_path_factory.mktemp("lidar_bags")
+    res = write_ford_bags(d / "bags", duration_s=3.0, seed=4, lidar=("red",))
+    old = os.environ.get("TOOLKIT_CACHE_DIR")
+    os.environ["TOOLKIT_CACHE_DIR"] = str(d / "cache")
+    try:
+        cfg = FuseConfig()  # the vehicles start from standing: nothing to align in 3 s
+        cfg = replace(cfg, evaluate=replace(cfg.evaluate, align="none", relative=False))
+        inp = prepare_input(sorted(res.bags.values()), cfg)
+        return res, inp, run_fuse(inp, cfg), cfg
+    finally:
+        if old is None:
+            os.environ.pop("TOOLKIT_CACHE_DIR")
+        else:
+            os.environ["TOOLKIT_CACHE_DIR"] = old
+
+
+def test_raw_scans_decode_into_the_body_frame(lidar_input) -> None:
+    from dataclasses import replace
+
+    from toolkit.fuse import add_follower_clouds
+    from toolkit.lidar import hdl32e
+
+    res, inp, result, cfg = lidar_input
+    add_follower_clouds(result, inp, cfg)
+    c = result.clouds["lidar_red"]
+    every = cfg.record.lidar_every_n
+    scans = res.lidar_scans[2]["/lidar_red_scan"]
+    assert len(c.t_ns) in (scans // every, scans // every + 1)  # every n-th revolution of the window
+    assert np.all(np.diff(c.t_ns) > (every - 1) * 95_000_000)  # ~n revolutions apart at 600 rpm
+    assert np.all(c.counts > 20_000)  # an HDL-32E revolution in a street: tens of thousands of returns
+    # the road: in FLU body coordinates (origin at the rear axle, 0.30 m above the road) it lies at z = -0.30; a
+    # wrong FRD -> FLU turn of the extrinsics would put it above the car
+    near = np.hypot(c.xyz_m[:, 0], c.xyz_m[:, 1])
+    ground = c.xyz_m[(near > 5.0) & (near < 9.0), 2]
+    assert abs(np.median(ground) + 0.30) < 0.08
+    dist = np.linalg.norm(c.xyz_m - np.array([1.45, 0.55, 1.55]), axis=1)  # from the red sensor (FLU)
+    assert dist.min() >= hdl32e.MIN_RANGE_M - 0.05  # the driver's range limits hold
+    off = replace(cfg, record=replace(cfg.record, lidar=False))
+    result.clouds = {}
+    add_follower_clouds(result, inp, off)
+    assert result.clouds == {}
+
+
+def test_raw_scans_without_extrinsics_name_the_sensor(lidar_input, tmp_path: Path) -> None:
+    _res, inp, result, _cfg = lidar_input
+    truth = result.streams["follower/ground_truth"]
+    with pytest.raises(
+        InputError, match=r"no /tf_static transform to the LiDAR frame 'lidar_red'.*extrinsics_lidar_red"
+    ):
+        load_follower_clouds(inp.mcap, 2, int(truth.t_ns[0]), int(truth.t_ns[-1]), 10, calibration_dir=tmp_path)
