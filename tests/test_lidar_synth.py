@@ -250,9 +250,9 @@ def lidar_bags(tmp_path_factory):
 def _read(path, topic):
     from rosbags.highlevel import AnyReader
 
-    from toolkit.ford.lidar_msgs import lidar_typestore
+    from toolkit.ros.typestores import ros1_typestore
 
-    with AnyReader([path], default_typestore=lidar_typestore()) as r:
+    with AnyReader([path], default_typestore=ros1_typestore()) as r:
         conns = {c.topic: c for c in r.connections}
         msgs = [(t, r.deserialize(raw, c.msgtype)) for c, t, raw in r.messages(connections=[conns[topic]])]
         return conns, msgs, [raw for _, _, raw in r.messages(connections=[conns[topic]])]
@@ -322,3 +322,58 @@ def test_cli_lidar_option_errors(tmp_path):
     r = CliRunner().invoke(app, ["synth", str(tmp_path / "o"), "--duration", "1", "--lidar", "red,purple"])
     assert r.exit_code == 2 and "unknown sensor 'purple'" in r.output
     assert not (tmp_path / "o").exists() or not list((tmp_path / "o").iterdir())
+
+
+def test_ranges_agree_with_open3d_embree_on_the_same_rays(short_scene):
+    """An independent ray caster (Open3D's RaycastingScene, Embree) on the same rays and the scene as triangles."""
+    o3d = pytest.importorskip("open3d")
+    from toolkit.ford.lidar_synth import LidarSimulator
+    from toolkit.ford.raycast import KIND_BOX
+    from toolkit.ford.scene_mesh import ground_triangles, primitive_triangles
+
+    sim = LidarSimulator(short_scene, 2, "red", np.random.default_rng(0))
+    t0 = int(short_scene.scenario.t0_gps_ns)
+    rev = sim.revolution(*sim.revolution_bounds(t0 + 500_000_000, t0 + 800_000_000)[0], ideal=True)
+    v, f, _ = primitive_triangles(rev.primitives)
+    gv, gf = ground_triangles(short_scene.ground, rev.block_origin[0, :2], 150.0)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(
+        o3d.core.Tensor(np.concatenate([v, gv]).astype(np.float32)),
+        o3d.core.Tensor(np.concatenate([f, gf + len(v)]).astype(np.uint32)),
+    )
+    az = rev.packets.reshape(-1).view(hdl32e.PACKET_DTYPE)["blocks"]["azimuth"].reshape(-1)
+    d = np.einsum("bij,bkj->bki", rev.block_rot, hdl32e.laser_directions(az))
+    rays = np.concatenate([np.broadcast_to(rev.block_origin[:, None], d.shape), d], axis=-1).reshape(-1, 6)
+    t_peer = scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)), nthreads=1)["t_hit"].numpy()
+    hit, r = rev.hit.reshape(-1), rev.range_m.reshape(-1)
+    exact = (hit == -1) | ((hit >= 0) & (rev.primitives.kind[np.maximum(hit, 0)] == KIND_BOX))
+    diff = np.abs(t_peer[exact] - r[exact])
+    assert exact.sum() > 30000
+    assert np.median(diff) < 1e-4 and np.quantile(diff, 0.99) < 0.02 and (diff > 0.05).mean() < 0.002
+    # where we see nothing, Embree sees nothing within range either, but for a few far grazing ground rays
+    assert ((hit == -3) & (t_peer < hdl32e.MAX_RANGE_M)).sum() < 0.002 * len(hit)
+
+
+def test_scan_encoder_matches_the_ros_codec():
+    """The fast VelodyneScan encoder (one numpy record per packet) writes what toolkit.ros.columns.encode writes."""
+    from toolkit.ford.lidar_msgs import SCAN_MSGTYPE, encode_scan
+    from toolkit.ros.columns import encode
+
+    rng = np.random.default_rng(2)
+    counts = np.array([181, 180])
+    packets = rng.integers(0, 256, size=(counts.sum(), 1206), dtype=np.uint8)
+    stamps = 1_500_000_000 * 10**9 + np.arange(counts.sum(), dtype=np.int64) * 552_960
+    last = stamps[np.cumsum(counts) - 1]
+    cols = {
+        "header.seq": np.array([7, 8], np.uint32),
+        "header.stamp.sec": (last // 10**9).astype(np.int32),
+        "header.stamp.nanosec": (last % 10**9).astype(np.uint32),
+        "header.frame_id": np.array([b"lidar_blue"] * 2),
+        "packets#n": counts.astype(np.int64),
+        "packets[].stamp.sec": (stamps // 10**9).astype(np.int32),
+        "packets[].stamp.nanosec": (stamps % 10**9).astype(np.uint32),
+        "packets[].data": packets,
+    }
+    ref = encode(cols, SCAN_MSGTYPE, "ros1")
+    assert encode_scan(7, "lidar_blue", stamps[:181], packets[:181]) == ref.message(0)
+    assert encode_scan(8, "lidar_blue", stamps[181:], packets[181:]) == ref.message(1)

@@ -18,7 +18,7 @@ from toolkit.io.mcap_writer import McapWriter
 from toolkit.model import PointCloudSeries
 from toolkit.record import rrd_paths as paths
 from toolkit.record.rrd import RAMP, RrdOptions, cloud_colors, ramp_colors, write_rrd
-from toolkit.record.rrd_inspect import read_entity, summarize_rrd
+from toolkit.io.rrd_read import read_entity, summarize_rrd
 
 T0_NS = 1_500_000_000_000_000_000
 REV_NS = 100_000_000  # 600 rpm

@@ -24,7 +24,7 @@ from toolkit.model import FuseResult
 from toolkit.record import rrd_paths as paths
 from toolkit.record.live import LiveTarget, check_live_target, parse_viewer_url, spawn_url
 from toolkit.record.rrd import RrdOptions, write_rrd
-from toolkit.record.rrd_inspect import blueprint_views, read_entity, summarize_rrd
+from toolkit.io.rrd_read import blueprint_views, read_entity, summarize_rrd
 
 
 def _rerun_binary() -> str | None:
