@@ -12,13 +12,13 @@ from test_record_rrd import sample_result
 
 from toolkit import geometry as geo
 from toolkit.errors import InputError
-from toolkit.ford.schema import ros2_typestore
 from toolkit.fuse.clouds import POINTCLOUD2, TFMESSAGE, cloud_fields, load_follower_clouds
 from toolkit.io.mcap_writer import McapWriter
+from toolkit.io.rrd_read import read_entity, summarize_rrd
 from toolkit.model import PointCloudSeries
 from toolkit.record import rrd_paths as paths
 from toolkit.record.rrd import RAMP, RrdOptions, cloud_colors, ramp_colors, write_rrd
-from toolkit.io.rrd_read import read_entity, summarize_rrd
+from toolkit.ros.typestores import ros2_typestore
 
 T0_NS = 1_500_000_000_000_000_000
 REV_NS = 100_000_000  # 600 rpm

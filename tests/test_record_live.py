@@ -20,11 +20,11 @@ import pytest
 from test_record_rrd import sample_result
 
 from toolkit.errors import ConfigError
+from toolkit.io.rrd_read import blueprint_views, read_entity, summarize_rrd
 from toolkit.model import FuseResult
 from toolkit.record import rrd_paths as paths
 from toolkit.record.live import LiveTarget, check_live_target, parse_viewer_url, spawn_url
 from toolkit.record.rrd import RrdOptions, write_rrd
-from toolkit.io.rrd_read import blueprint_views, read_entity, summarize_rrd
 
 
 def _rerun_binary() -> str | None:
@@ -235,7 +235,7 @@ def test_bad_live_targets_fail_before_any_work(tmp_path: Path, monkeypatch: pyte
 @pytest.fixture(scope="module")
 def mcap(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from toolkit.ford.synth import write_ford_bags
-    from toolkit.io.convert import ConvertOptions, convert
+    from toolkit.ford.convert import ConvertOptions, convert
 
     d = tmp_path_factory.mktemp("live")
     res = write_ford_bags(d / "bags", duration_s=12.0, seed=3)

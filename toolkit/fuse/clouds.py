@@ -24,11 +24,6 @@ from toolkit.model import FuseResult, PointCloudSeries
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 VELODYNE_SCAN = "velodyne_msgs/msg/VelodyneScan"
 TFMESSAGE = "tf2_msgs/msg/TFMessage"
-# the published velodyne_msgs definitions, ROS 2 form (until the typestores register them)
-VELODYNE_MSGDEFS = {
-    "velodyne_msgs/msg/VelodynePacket": "builtin_interfaces/Time stamp\nuint8[1206] data\n",
-    VELODYNE_SCAN: "std_msgs/Header header\nvelodyne_msgs/VelodynePacket[] packets\n",
-}
 FRD_TO_FLU = np.diag([1.0, -1.0, -1.0])  # p_flu = D p_frd (Ford's body frame to REP-103)
 # sensor_msgs/PointField datatypes -> numpy (little-endian, as every Ford log and the driver write them)
 POINTFIELD_DTYPES = {1: "i1", 2: "u1", 3: "<i2", 4: "<u2", 5: "<i4", 6: "<u4", 7: "<f4", 8: "<f8"}
@@ -40,15 +35,6 @@ def cloud_topics(channels: dict[str, str], follower_vehicle: int) -> list[str]:
     mine = {t: _norm(ty) for t, ty in channels.items() if t.startswith(prefix)}
     clouds = sorted(t for t, ty in mine.items() if ty == POINTCLOUD2)
     return clouds or sorted(t for t, ty in mine.items() if ty == VELODYNE_SCAN)
-
-
-def _velodyne_store():
-    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
-
-    store = get_typestore(Stores.ROS2_HUMBLE)  # a private store: nothing registered into the shared one
-    for name, text in VELODYNE_MSGDEFS.items():
-        store.register(get_types_from_msg(text, name))
-    return store
 
 
 def scan_points(msg) -> tuple[np.ndarray, np.ndarray]:
@@ -136,7 +122,7 @@ def load_follower_clouds(
     /tf_static, else the extrinsics files in `calibration_dir`); {} without any."""
     from mcap.reader import make_reader
 
-    from toolkit.ford.schema import ros2_typestore
+    from toolkit.ros.typestores import ros2_typestore  # velodyne_msgs registered
 
     store = ros2_typestore()
     path = Path(path)
@@ -157,7 +143,6 @@ def load_follower_clouds(
                 child: (geo.quat_to_matrix(q), t) for child, (_parent, t, q) in static_transforms(tf_msgs).items()
             }
             scans = _norm(channels[topics[0]]) == VELODYNE_SCAN
-            scan_store = _velodyne_store() if scans else None
             seen: dict[str, int] = {}
             parts: dict[str, list] = {}
             for _s, channel, m in reader.iter_messages(topics, log_time_order=True):
@@ -165,11 +150,7 @@ def load_follower_clouds(
                 seen[channel.topic] = k + 1
                 if k % every_n:
                     continue
-                msg = (
-                    scan_store.deserialize_cdr(m.data, VELODYNE_SCAN)
-                    if scans
-                    else store.deserialize_cdr(m.data, POINTCLOUD2)
-                )
+                msg = store.deserialize_cdr(m.data, VELODYNE_SCAN if scans else POINTCLOUD2)
                 t_ns = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
                 if not t0_ns <= t_ns <= t1_ns:
                     continue
