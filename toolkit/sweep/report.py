@@ -43,6 +43,9 @@ DEFAULT_METRICS = (
     mn.BASELINE_ATE_TRANS_RMSE,
     mn.FUSED_ATE_ROT_RMSE_DEG,
     mn.BASELINE_ATE_ROT_RMSE_DEG,
+    mn.FUSED_MAP_ATE_TRANS_RMSE,
+    mn.FUSED_NEES_POS_MEAN,
+    "fused_map_nees_pos_mean",
 )
 
 
@@ -66,6 +69,9 @@ def write_report(result: SweepResult) -> dict[str, Path]:
     paths["table.md"] = _write_text(out / "table.md", table_markdown(result))
     for name, grid in table_grids(result):
         paths[name] = write_heatmap(out / name, grid)
+        if agreement(grid) is not None:
+            ag = name.replace("_heatmap.png", "_agreement.png")
+            paths[ag] = write_agreement_plot(out / ag, grid)
     paths[MANIFEST] = _write_text(out / MANIFEST, manifest_json(result) + "\n")
     return paths
 
@@ -153,17 +159,28 @@ def _fmt(s: MetricStats | None, fmt: str) -> str:
 class Grid:
     """One laid-out table: metric means over rows x columns, the baseline per column, the paper's values."""
 
-    def __init__(self, spec: TableSpec, facet: Mapping[str, Any], rows: list[Any], cols: list[Any]) -> None:
+    def __init__(
+        self,
+        spec: TableSpec,
+        facet: Mapping[str, Any],
+        rows: list[Any],
+        cols: list[Any],
+        base: Mapping[str, Any] | None = None,
+    ) -> None:
         self.spec = spec
         self.facet = dict(facet)
+        self.base = dict(base or {})  # facet keys at these values go unnamed in the title (the recipe's own)
         self.rows = rows
         self.cols = cols
         self.values: dict[tuple[int, int], MetricStats] = {}
         self.baseline: dict[int, MetricStats] = {}
+        self.cell_stats: dict[tuple[int, int], dict[str, MetricStats]] = {}  # every metric of each cell
 
     @property
     def title(self) -> str:
-        extra = ", ".join(key_label(k, v) for k, v in self.facet.items())
+        extra = ", ".join(
+            key_label(k, v) for k, v in self.facet.items() if not (k in self.base and _same(self.base[k], v))
+        )
         return f"{self.spec.title}" + (f" ({extra})" if extra else "")
 
     def paper(self, i: int, j: int) -> float | None:
@@ -189,6 +206,10 @@ def build_grids(result: SweepResult, spec: TableSpec) -> list[Grid]:
     """The table `spec` for every combination of the swept keys it does not lay out (one grid each)."""
     cells = list(result.recipe.cells)
     others = [k for k in result.recipe.swept_keys if k not in (spec.rows, spec.columns)]
+    # a key that only extra cells set keeps the recipe's own value in the grid's cells (which come first): a
+    # facet at that value goes unnamed in the title
+    axes = {k for k, _ in result.recipe.axes}
+    base = {k: cells[0].swept[k] for k in others if k not in axes} if axes and cells else {}
     facet_values = [_unique(c.swept[k] for c in cells) for k in others]
     grids: list[Grid] = []
     for combo in itertools.product(*facet_values):
@@ -199,7 +220,7 @@ def build_grids(result: SweepResult, spec: TableSpec) -> list[Grid]:
         # the recipe's order (grid values as listed, then extra cells), not sorted: `[inf, 4.0]` reads "off, on"
         rows = _unique(c.value(spec.rows) for c in members)
         cols = _unique(c.value(spec.columns) for c in members)
-        grid = Grid(spec, facet, rows, cols)
+        grid = Grid(spec, facet, rows, cols, base)
         # baseline per column and seed: the cells of a column share it (same seed, same raw noise), so
         # average over the cells first and take the Monte-Carlo statistics over the seeds only
         base_by_seed: dict[int, dict[int, list[float]]] = {}
@@ -207,6 +228,7 @@ def build_grids(result: SweepResult, spec: TableSpec) -> list[Grid]:
             i = _pos(rows, c.value(spec.rows))
             j = _pos(cols, c.value(spec.columns))
             st = result.stats(c)
+            grid.cell_stats[(i, j)] = st
             if spec.metric in st:
                 grid.values[(i, j)] = st[spec.metric]
             if spec.baseline:
@@ -241,27 +263,121 @@ def grid_markdown(grid: Grid) -> str:
     for c in grid.cols:
         header.append(key_label(spec.columns, c))
         if has_paper:
-            header.append("paper")
+            header += ["paper", "ours ÷ paper"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     if spec.baseline:
         row = ["w/o perception"]
         for j in range(len(grid.cols)):
-            row.append(_fmt(grid.baseline.get(j), spec.fmt))
+            ours = grid.baseline.get(j)
+            row.append(_fmt(ours, spec.fmt))
             if has_paper:
                 pb = spec.paper.baseline if spec.paper else None
-                row.append("" if pb is None else format(pb, spec.fmt))
+                row += ["" if pb is None else format(pb, spec.fmt), _ratio(ours, pb)]
         lines.append("| " + " | ".join(row) + " |")
     for i, r in enumerate(grid.rows):
         row = [key_label(spec.rows, r)]
         for j in range(len(grid.cols)):
-            row.append(_fmt(grid.values.get((i, j)), spec.fmt))
+            ours = grid.values.get((i, j))
+            row.append(_fmt(ours, spec.fmt))
             if has_paper:
                 p = grid.paper(i, j)
-                row.append("" if p is None else format(p, spec.fmt))
+                row += ["" if p is None else format(p, spec.fmt), _ratio(ours, p)]
         lines.append("| " + " | ".join(row) + " |")
     lines.append("")
     lines.extend(_ratio_lines(grid))
+    lines.extend(_agreement_lines(grid))
+    lines.extend(_consistency_lines(grid))
     return "\n".join(lines)
+
+
+def _ratio(ours: MetricStats | None, paper: float | None) -> str:
+    if ours is None or paper is None or paper == 0 or not math.isfinite(ours.mean):
+        return ""
+    return f"{ours.mean / paper:.2f}"
+
+
+def agreement(grid: Grid) -> tuple[float, str, int, int] | None:
+    """How closely the grid agrees with the paper: the largest relative difference |ours - paper| / paper over
+    every cell with a published value (the baseline row included) and where it is, and in how many of the cells
+    perception lowers the metric in both (the paper's ordering of with and without) out of how many."""
+    spec = grid.spec
+    if spec.paper is None:
+        return None
+    pairs: list[tuple[float, float, str]] = []
+    pb = spec.paper.baseline
+    for j, c in enumerate(grid.cols):
+        b = grid.baseline.get(j)
+        if b is not None and pb and math.isfinite(b.mean):
+            pairs.append((b.mean, pb, f"w/o perception, {key_label(spec.columns, c)}"))
+    same = total = 0
+    for (i, j), st in grid.values.items():
+        p = grid.paper(i, j)
+        if p is None or not p or not math.isfinite(st.mean):
+            continue
+        pairs.append((st.mean, p, f"{key_label(spec.rows, grid.rows[i])}, {key_label(spec.columns, grid.cols[j])}"))
+        b = grid.baseline.get(j)
+        if b is not None and pb:
+            total += 1
+            same += (st.mean < b.mean) == (p < pb)
+    if not pairs:
+        return None
+    worst = max(pairs, key=lambda x: abs(x[0] - x[1]) / x[1])
+    return abs(worst[0] - worst[1]) / worst[1], worst[2], same, total
+
+
+def _agreement_lines(grid: Grid) -> list[str]:
+    a = agreement(grid)
+    if a is None:
+        return []
+    worst, where, same, total = a
+    text = f"Agreement with the paper: largest relative difference {100 * worst:.0f} % ({where})"
+    if total:
+        text += f"; perception lowers the error as in the paper in {same} of {total} cells"
+    return [text + ".", ""]
+
+
+# the consistency of each cell: node 2's (and, in the baseline row, the baseline's) map-frame error and NEES
+CONSISTENCY = (
+    ("map-frame RMSE", "{p}_map_ate_trans_rmse", ".3f"),
+    ("NEES", "{p}_nees_pos_mean", ".1f"),
+    ("map-frame NEES", "{p}_map_nees_pos_mean", ".1f"),
+)
+
+
+def _consistency_lines(grid: Grid) -> list[str]:
+    """The same layout with, per cell, the map-frame (unaligned) translation RMSE and the position NEES after
+    alignment and in the map frame (3 DoF: 3 when the covariance is honest), node 2's and the baseline's."""
+    spec = grid.spec
+    if not spec.metric.startswith("fused_") or not grid.cell_stats:
+        return []
+    names = {s for st in grid.cell_stats.values() for s in st}
+    if mn.FUSED_MAP_ATE_TRANS_RMSE not in names:
+        return []
+
+    def cell(st: Mapping[str, MetricStats], prefix: str) -> str:
+        return " / ".join(_mean(st.get(tpl.format(p=prefix)), fmt) for _, tpl, fmt in CONSISTENCY)
+
+    head = " / ".join(label for label, _, _ in CONSISTENCY)
+    rsym = KEY_LABELS.get(spec.rows, (spec.rows, ""))[0]
+    csym = KEY_LABELS.get(spec.columns, (spec.columns, ""))[0]
+    header = [f"{rsym} \\ {csym}", *(key_label(spec.columns, c) for c in grid.cols)]
+    lines = [f"Consistency ({head}; position NEES, 3 when honest):", ""]
+    lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    if spec.baseline:
+        row = ["w/o perception"]
+        for j in range(len(grid.cols)):
+            st = next((grid.cell_stats[(i, jj)] for (i, jj) in sorted(grid.cell_stats) if jj == j), {})
+            row.append(cell(st, "baseline"))
+        lines.append("| " + " | ".join(row) + " |")
+    for i, r in enumerate(grid.rows):
+        row = [key_label(spec.rows, r)]
+        row += [cell(grid.cell_stats.get((i, j), {}), "fused") for j in range(len(grid.cols))]
+        lines.append("| " + " | ".join(row) + " |")
+    return [*lines, ""]
+
+
+def _mean(s: MetricStats | None, fmt: str) -> str:
+    return "n/a" if s is None or s.n == 0 or not math.isfinite(s.mean) else format(s.mean, fmt)
 
 
 def _ratio_lines(grid: Grid) -> list[str]:
@@ -395,6 +511,53 @@ def write_heatmap(path: Path, grid: Grid) -> Path:
     if image is not None:
         fig.colorbar(image, ax=axes[0].tolist(), label=grid.spec.metric, fraction=0.05, pad=0.03)
     fig.suptitle("\n".join(title), fontsize=9)
+    with atomic_output(path, force=True) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write_agreement_plot(path: Path, grid: Grid) -> Path:
+    """Ours against the paper's value for every published cell (the baseline row too), with the 95 %
+    intervals and the line of equality: the agreement of a table at a glance."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    spec = grid.spec
+    points: list[tuple[float, float, float, str]] = []  # paper, ours, half-width, label
+    pb = spec.paper.baseline if spec.paper else None
+    for j in range(len(grid.cols)):
+        b = grid.baseline.get(j)
+        if b is not None and pb:
+            points.append((pb, b.mean, b.half_width if b.n > 1 else 0.0, "w/o perception"))
+    for (i, j), st in sorted(grid.values.items()):
+        p = grid.paper(i, j)
+        if p is not None:
+            points.append((p, st.mean, st.half_width if st.n > 1 else 0.0, key_label(spec.rows, grid.rows[i])))
+    fig, ax = plt.subplots(figsize=(4.6, 4.2))
+    fig.subplots_adjust(left=0.17, right=0.96, bottom=0.13, top=0.86)
+    labels = list(dict.fromkeys(lab for *_, lab in points))
+    for k, lab in enumerate(labels):
+        pts = [x for x in points if x[3] == lab]
+        ax.errorbar(
+            [x[0] for x in pts], [x[1] for x in pts], yerr=[x[2] for x in pts], fmt="os^v"[k % 4], capsize=3, label=lab
+        )
+    values = [v for x in points for v in (x[0], x[1] + x[2], max(x[1] - x[2], 1e-6))]
+    lo, hi = min(values) / 1.3, max(values) * 1.3
+    ax.plot([lo, hi], [lo, hi], "k--", lw=0.8, label="ours = paper")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlim(lo, hi)
+    ax.set_ylim(lo, hi)
+    ax.set_xlabel(f"paper: {spec.metric}")
+    ax.set_ylabel(f"ours: {spec.metric}")
+    ax.legend(fontsize=7, loc="upper left")
+    worst, _, same, total = agreement(grid) or (math.nan, "", 0, 0)
+    title = textwrap.wrap(grid.title, 60)[0]
+    note = f"largest difference {100 * worst:.0f} %; ordering as the paper's in {same} of {total}"
+    ax.set_title(f"{title}\n{note}", fontsize=8)
     with atomic_output(path, force=True) as tmp:
         fig.savefig(tmp, format="png", dpi=110)
     plt.close(fig)
