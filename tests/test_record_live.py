@@ -234,8 +234,8 @@ def test_bad_live_targets_fail_before_any_work(tmp_path: Path, monkeypatch: pyte
 
 @pytest.fixture(scope="module")
 def mcap(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from toolkit.ford.synth import write_ford_bags
     from toolkit.ford.convert import ConvertOptions, convert
+    from toolkit.ford.synth import write_ford_bags
 
     d = tmp_path_factory.mktemp("live")
     res = write_ford_bags(d / "bags", duration_s=12.0, seed=3)
