@@ -36,3 +36,7 @@ class MissingTopicError(InputError):
         super().__init__(message)
         self.missing = tuple(missing)
         self.present = dict(present)
+
+
+class DependencyError(ToolkitError):
+    """An optional dependency that the requested feature needs is not installed."""

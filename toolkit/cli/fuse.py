@@ -20,6 +20,7 @@ STAGE_LABELS = {
     "perception": "perception simulator",
     "decimate": "decimate",
     "filter": "EKF node 1, node 2 and the baseline",
+    "smoother": "factor-graph smoother (gtsam)",
     "evaluate": "errors and metrics",
     "clouds": "read the follower's point clouds",
     "record": "write the recordings",
@@ -70,6 +71,10 @@ def command(
     cfg = load_config(recipe, overrides or [])
     if seed is not None:
         cfg = set_dotted(cfg, "seed", seed)
+    if cfg.smoother.enabled:  # an optional extra: say so before any work is done
+        from toolkit.smooth.backend import require_gtsam
+
+        require_gtsam()
     outputs = [p for p in (record, mcap) if p is not None]
     if record is not None and record.suffix != ".rrd":
         raise ConfigError(f"--record {record}: give a .rrd file name")
@@ -126,6 +131,13 @@ def summary_text(result, source: str, wall_s: float, written: list[Path], stream
         row("with perception (node 2)", mn.FUSED_ATE_TRANS_RMSE, mn.FUSED_ATE_YAW_RMSE_DEG),
         row("without perception (baseline)", mn.BASELINE_ATE_TRANS_RMSE, mn.BASELINE_ATE_YAW_RMSE_DEG),
     ]
+    if mn.SMOOTHER_ATE_TRANS_RMSE in m:
+        lines.append(row("smoother (same measurements)", mn.SMOOTHER_ATE_TRANS_RMSE, mn.SMOOTHER_ATE_YAW_RMSE_DEG))
+        lines.append(
+            f"  node 2 / smoother trans RMSE: {m[mn.FUSED_OVER_SMOOTHER_ATE_TRANS_RMSE]:.2f} (what filtering costs); "
+            f"smoother {m['smoother_wall_s']:.2f} s, {int(m['smoother_iterations'])} iteration(s)"
+        )
+    lines.extend(f"  note: {n}" for n in getattr(result, "notes", ()))
     if "perceived_count" in m:
         lines.append(
             f"  perceived poses: {int(m['perceived_fused'])} used, {int(m['perceived_gated'])} gated "
