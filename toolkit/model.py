@@ -42,6 +42,17 @@ class GpsTrack:
     alt_m: np.ndarray
 
 
+@dataclass(frozen=True)
+class PointCloudSeries:
+    """The point clouds of one LiDAR, one revolution per row, in the vehicle's body frame (FLU) at each stamp."""
+
+    name: str  # the sensor's frame, e.g. "lidar_red"
+    t_ns: np.ndarray  # (R,) revolution stamps
+    counts: np.ndarray  # (R,) points per revolution
+    xyz_m: np.ndarray  # (sum(counts), 3) float32, body frame
+    intensity: np.ndarray  # (sum(counts),) float32
+
+
 @dataclass
 class FuseResult:
     """Every intermediate stream of one fuse run, on the GPS timeline, in the global ENU frame.
@@ -52,7 +63,8 @@ class FuseResult:
     series, each a Trajectory from its `frame` to its `child_frame` (map -> odom implied by node 2, then
     odom -> base_link of node 1); empty when node 1 was not run. With the smoother on, the stream
     "follower/smoother" (its pose covariance at the ellipsoid rate, NaN between). `notes`: one-line
-    remarks a user must see (a smoother that did not converge).
+    remarks a user must see (a smoother that did not converge). `clouds`: the follower's LiDAR point
+    clouds by sensor (every n-th revolution, for the .rrd), when the input has them.
     """
 
     streams: dict[str, Trajectory]
@@ -65,3 +77,4 @@ class FuseResult:
     origin_enu_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
     transforms: tuple[Trajectory, ...] = ()
     notes: tuple[str, ...] = ()  # what the run noticed (input shorter than asked, vehicles far apart, ...)
+    clouds: dict[str, PointCloudSeries] = field(default_factory=dict)
