@@ -101,7 +101,7 @@ def test_bad_packets_are_refused(revs):
     dec = Decoder()
     other = rev.packets.copy()
     other[3, hdl32e.PRODUCT_ID_OFFSET] = 0x22  # a VLP-16
-    with pytest.raises(InputError, match="packet 3 is not from an HDL-32E.*0x22"):
+    with pytest.raises(InputError, match=r"packet 3 is not from an HDL-32E.*0x22"):
         dec.decode(other, rev.t_first_ns, "/lidar_red_scan")
     with pytest.raises(InputError, match="1206 bytes"):
         dec.decode(rev.packets[:, :1205], rev.t_first_ns)
@@ -114,9 +114,9 @@ def test_bad_packets_are_refused(revs):
 
 
 def test_calibration_file_errors(tmp_path):
-    with pytest.raises(InputError, match="missing.yaml: LiDAR calibration file not found"):
+    with pytest.raises(InputError, match=r"missing\.yaml: LiDAR calibration file not found"):
         read_calibration(tmp_path / "missing.yaml")
     bad = tmp_path / "bad.yaml"
     bad.write_text("lasers: 3\n")
-    with pytest.raises(InputError, match="bad.yaml: not a velodyne_pointcloud calibration"):
+    with pytest.raises(InputError, match=r"bad\.yaml: not a velodyne_pointcloud calibration"):
         read_calibration(bad)
