@@ -51,6 +51,18 @@ def command(
         bool | None,
         typer.Option("--clock-sync/--no-clock-sync", help="Put Ford bags on GPS time from /gps_time (default: on)."),
     ] = None,
+    lidar: Annotated[
+        str,
+        typer.Option(
+            "--lidar", help="VelodyneScan topics: points (PointCloud2, default), packets (copied as is) or both."
+        ),
+    ] = "points",
+    calibration: Annotated[
+        Path | None,
+        typer.Option(
+            "--calibration", help="Directory of the LiDAR calibration and extrinsics files (default: beside the bags)."
+        ),
+    ] = None,
     force: Annotated[bool, typer.Option("--force", help="Overwrite an existing output file.")] = False,
 ) -> None:
     """Convert Ford ROS 1 bags to one MCAP: namespaced per vehicle, clock-synced to GPS time, NED to ENU."""
@@ -72,6 +84,8 @@ def command(
         vehicles=vehicles,
         namespaces=_pairs(namespace, "namespace"),
         force=force,
+        lidar=lidar,
+        calibration=calibration,
     )
     bars = Progress()
     bars.stage("converting")

@@ -49,6 +49,8 @@ class ConvertOptions:
     namespaces: dict[str, str] = field(default_factory=dict)
     force: bool = False
     chunk_size: int = 4 * 1024 * 1024
+    lidar: str = "points"  # VelodyneScan topics: points (PointCloud2) | packets (copied) | both
+    calibration: Path | None = None  # directory of the LiDAR calibration/extrinsics files; None: beside each bag
 
 
 @dataclass(frozen=True)
@@ -96,11 +98,13 @@ class _BagPlan:
     convert_frames: bool
     wanted: dict[int, str]  # connection id -> output topic
     size: int
+    derived: dict = field(default_factory=dict)  # connection id -> (output topic, ScanToCloud)
+    statics: list = field(default_factory=list)  # StaticMessage (/tf_static)
 
     def rules(self) -> BagRules:
         """What the transcoder does with this bag."""
         offset = self.clock.host_minus_gps_ns if self.clock else None
-        return BagRules(self.path, self.bag, self.wanted, offset, self.convert_frames)
+        return BagRules(self.path, self.bag, self.wanted, offset, self.convert_frames, self.derived, self.statics)
 
 
 def is_ford_bag(conns: Sequence[BagConnection]) -> bool:
@@ -214,8 +218,40 @@ def _analyse(paths: Sequence[Path], options: ConvertOptions, store1: Any, warnin
             out = f"{ns}{c.topic}" if c.topic.startswith("/") else f"{ns}/{c.topic}"
             if _selected(c.topic, out, options):
                 wanted[c.id] = out
-        plans.append(_BagPlan(path, bag, kind, vehicle, ns, clock, convert_frames, wanted, path.stat().st_size))
+        plan = _BagPlan(path, bag, kind, vehicle, ns, clock, convert_frames, wanted, path.stat().st_size)
+        if kind == "ford":
+            _plan_lidar(plan, options)
+        plans.append(plan)
     return plans
+
+
+def _plan_lidar(plan: _BagPlan, options: ConvertOptions) -> None:
+    """VelodyneScan topics of a Ford bag: clouds derived and/or scans copied per --lidar, and /tf_static."""
+    from toolkit.ford import lidar_convert as lc
+    from toolkit.io.convert import StaticMessage
+
+    if options.lidar not in lc.LIDAR_MODES:
+        raise ConfigError(f"unknown --lidar {options.lidar!r}; use one of {', '.join(lc.LIDAR_MODES)}")
+    scans = [c for c in plan.bag.connections if c.msgtype == lc.SCAN_MSGTYPE and c.id in plan.wanted]
+    if not scans:
+        return
+    directory = Path(options.calibration) if options.calibration is not None else plan.path.parent
+    sensors = sorted({lc.sensor_name(c.topic) for c in scans})
+    ros2 = options.encoding == "ros2"
+    extr = lc.static_transforms(directory, sensors, plan.convert_frames)
+    if options.lidar != "packets":
+        decoder = lc.load_calibration(directory)
+        offset = plan.clock.host_minus_gps_ns if (plan.clock and ros2) else None
+        for c in scans:
+            out = plan.wanted[c.id]
+            fn = lc.ScanToCloud(decoder, f"{plan.path.name} {c.topic}", "cdr" if ros2 else "ros1", offset)
+            plan.derived[c.id] = (lc.cloud_topic(out), fn)
+            if options.lidar == "points":
+                del plan.wanted[c.id]
+    t0 = plan.bag.start_ns - (plan.clock.host_minus_gps_ns if plan.clock else 0)
+    stamp = t0 if ros2 else plan.bag.start_ns
+    payload = lc.tf_static_payload(extr, stamp, "cdr" if ros2 else "ros1")
+    plan.statics.append(StaticMessage(f"{plan.namespace}{lc.TF_STATIC_TOPIC}", lc.TF_MSGTYPE, t0, payload))
 
 
 def _check_plans(plans: list[_BagPlan], warnings: list[str]) -> None:

@@ -18,7 +18,7 @@ import struct
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -42,6 +42,8 @@ class BagRules:
 
     offset_ns: subtracted from log times, and (CDR output) from header stamps; None: times as recorded.
     convert_frames: change NED/FRD fields to ENU/FLU (toolkit.io.frames rules) in CDR output.
+    derived: connection id -> (output topic, Derivation): messages computed from the connection's (a
+    connection may be both copied, via `wanted`, and derived from). statics: messages written once.
     """
 
     path: Path
@@ -49,6 +51,27 @@ class BagRules:
     wanted: dict[int, str]  # connection id -> output topic
     offset_ns: int | None = None
     convert_frames: bool = False
+    derived: dict[int, tuple[str, Derivation]] = field(default_factory=dict)
+    statics: list[StaticMessage] = field(default_factory=list)
+
+
+class Derivation(Protocol):
+    """Computes output messages (of `msgtype`, in the output encoding, stamps final) from a connection's ROS 1
+    payloads buf[off[i] : off[i] + length[i]]; returns (payloads back to back, their sizes)."""
+
+    msgtype: str
+
+    def __call__(self, buf: np.ndarray, off: np.ndarray, length: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+@dataclass(frozen=True)
+class StaticMessage:
+    """One message the caller adds to the output (e.g. /tf_static), payload already in the output encoding."""
+
+    topic: str
+    msgtype: str
+    log_time_ns: int
+    payload: bytes
 
 
 # --------------------------------------------------------------------------------------------- typestores
@@ -185,18 +208,40 @@ def _world_rows(rows: np.ndarray, layout: Ros1ToCdr) -> np.ndarray:
 class _Converter:
     """Turns chunks of one bag into batches of output messages."""
 
-    def __init__(self, path: Path, plans: dict[int, _ConnPlan], store1: Any, store2: Any) -> None:
+    def __init__(
+        self, path: Path, plans: dict[int, _ConnPlan], store1: Any, store2: Any,
+        derived: dict[int, tuple[int, Derivation]] | None = None,
+    ) -> None:  # fmt: skip
         self.path = path
         self.plans = plans
+        self.derived = derived or {}
         self.store1 = store1  # ROS 1 definitions (Header with seq): to walk the ROS 1 bytes
         self.store2 = store2  # ROS 2 definitions: rosbags' ros1_to_cdr expects the destination store
         self.offset_ns = next((p.offset_ns for p in plans.values() if p.offset_ns is not None), None)
-        maxc = max(plans) + 1 if plans else 1
+        maxc = max([*plans, *self.derived]) + 1 if (plans or self.derived) else 1
         self.chan_of = np.zeros(maxc, dtype=np.int64)
         for cid, p in plans.items():
             self.chan_of[cid] = p.channel
 
+    def convert_derived(self, cm: ChunkMessages) -> list[_Batch]:
+        """The messages derived from this chunk's messages (BagRules.derived)."""
+        out = []
+        t = cm.t_ns if self.offset_ns is None else cm.t_ns - self.offset_ns
+        for cid, (channel, fn) in self.derived.items():
+            idx = np.flatnonzero(cm.conn == cid)
+            if not idx.size:
+                continue
+            pool, sizes = fn(cm.buf, cm.data_off[idx], cm.data_len[idx])
+            off = np.zeros(len(sizes), dtype=np.int64)
+            np.cumsum(sizes[:-1], out=off[1:])
+            out.append(_Batch(t[idx], np.full(len(idx), channel, np.int64), pool, off, sizes))
+        return out
+
     def convert(self, cm: ChunkMessages) -> _Batch:
+        if self.derived:
+            keep = np.isin(cm.conn, np.fromiter(self.plans, dtype=np.int64, count=len(self.plans)))
+            if not keep.all():
+                cm = ChunkMessages(cm.buf, cm.conn[keep], cm.t_ns[keep], cm.data_off[keep], cm.data_len[keep])
         t = cm.t_ns if self.offset_ns is None else cm.t_ns - self.offset_ns
         if t.size and t.min() < 0:
             raise InputError(f"{self.path}: a message falls before time zero on the GPS timeline; wrong /gps_time?")
@@ -407,11 +452,18 @@ def transcode(
     converters, per_bag_channels = _open_channels(writer, bags, store1, store2, ros2, warnings)
     if metadata is not None:
         metadata(writer)
-    merger = _Merger(writer, max((p.channel for cv in converters for p in cv.plans.values()), default=0))
+    n_channels = max([0, *per_bag_max(per_bag_channels)])
+    merger = _Merger(writer, n_channels)
+    for bi, rules in enumerate(bags):
+        for st in rules.statics:
+            ch = per_bag_channels[bi][st.topic]
+            pool = np.frombuffer(st.payload, dtype=np.uint8)
+            merger.add(_Batch(np.array([st.log_time_ns], np.int64), np.array([ch], np.int64), pool,
+                              np.zeros(1, np.int64), np.array([pool.size], np.int64)))  # fmt: skip
     work = []
     for bi, rules in enumerate(bags):
         shift = rules.offset_ns or 0
-        ids = set(rules.wanted)
+        ids = set(rules.wanted) | set(rules.derived)
         for info in rules.bag.chunks:
             if any(c in ids for c in info.counts):
                 work.append((info.start_ns - shift, bi, info))
@@ -420,8 +472,10 @@ def transcode(
     done = 0
     for k, (_, bi, info) in enumerate(work):
         rules = bags[bi]
-        cm = rules.bag.read_chunk(info, set(rules.wanted))
+        cm = rules.bag.read_chunk(info, set(rules.wanted) | set(rules.derived))
         merger.add(converters[bi].convert(cm))
+        for b in converters[bi].convert_derived(cm):
+            merger.add(b)
         merger.emit(work[k + 1][0] if k + 1 < len(work) else None)
         done += info.message_count
         if progress is not None:
@@ -429,6 +483,11 @@ def transcode(
     merger.emit(None)
     counts = merger.counts
     return [{topic: int(counts[ch]) for topic, ch in chans.items()} for chans in per_bag_channels]
+
+
+def per_bag_max(per_bag: list[dict[str, int]]) -> list[int]:
+    """The largest channel id of each bag's channels."""
+    return [max(ch.values()) for ch in per_bag if ch]
 
 
 def _open_channels(w: Any, plans: list[BagRules], s1: Any, s2: Any, ros2: bool, warnings: list[str]):
@@ -468,7 +527,25 @@ def _open_channels(w: Any, plans: list[BagRules], s1: Any, s2: Any, ros2: bool, 
                 frame_rules=fr.rules_for(c.msgtype) if (plan.convert_frames and conn_ros2) else [],
                 header_first=bool(first and first[1] == (2, "std_msgs/msg/Header")),
             )
-        conv = _Converter(plan.path, cplans, s1, s2)
+        derived: dict[int, tuple[int, Derivation]] = {}
+        for cid, (topic, fn) in plan.derived.items():
+            c = next(c for c in plan.bag.connections if c.id == cid)
+            store = s2 if ros2 else s1
+            text, md5 = store.generate_msgdef(fn.msgtype, ros_version=2 if ros2 else 1)
+            meta = {"source_bag": plan.path.name, "source_topic": c.topic, "derived_from": c.msgtype}
+            if not ros2:
+                meta["md5sum"] = md5
+            chans[topic] = w.channel_id(
+                topic, fn.msgtype, msgdef=text, metadata=meta, profile="ros2" if ros2 else "ros1"
+            )
+            derived[cid] = (chans[topic], fn)
+        for st in plan.statics:
+            store = s2 if ros2 else s1
+            text, md5 = store.generate_msgdef(st.msgtype, ros_version=2 if ros2 else 1)
+            meta = {"source_bag": plan.path.name} if ros2 else {"source_bag": plan.path.name, "md5sum": md5}
+            chans[st.topic] = w.channel_id(st.topic, st.msgtype, msgdef=text, metadata=meta,
+                                           profile="ros2" if ros2 else "ros1")  # fmt: skip
+        conv = _Converter(plan.path, cplans, s1, s2, derived)
         # log times are synced even when payloads are copied byte for byte (ros1)
         conv.offset_ns = plan.offset_ns
         converters.append(conv)
