@@ -227,3 +227,32 @@ def test_bad_scans_fail_cleanly(bags, tmp_path, damage, match):
         convert([d / "2017-07-24-V1-Log1.bag"], out, ConvertOptions())
     assert "lidar_red_scan" in str(e.value) and "\n" not in str(e.value)
     assert not out.exists() and not list(tmp_path.glob("*.mcap*"))
+
+
+def test_info_reports_lidar_topics(bags, converted):
+    from toolkit.ford.lidar_info import format_lidar, lidar_topics
+
+    out, _res, msgs = converted
+    bag = bags[0] / "2017-07-24-V2-Log1.bag"
+    scans = _bag_scans(bag)
+    (t,) = lidar_topics(bag)
+    pk = np.array([len(s.packets) for s in scans])
+    assert (t.topic, t.revolutions) == ("/lidar_red_scan", len(scans))
+    assert t.packets_per_rev == (pytest.approx(pk.mean()), pk.min(), pk.max())
+    assert 180 <= pk.min() and pk.max() <= 181
+    store = ros2_typestore()
+    widths = np.array(
+        [
+            store.deserialize_cdr(m.data, "sensor_msgs/msg/PointCloud2").width
+            for _c, m in msgs["/v2/lidar_red_pointcloud"]
+        ]
+    )
+    mc = {x.topic: x for x in lidar_topics(out)}
+    cloud = mc["/v2/lidar_red_pointcloud"]
+    assert cloud.revolutions == len(widths) and cloud.points_per_rev == (
+        pytest.approx(widths.mean()),
+        widths.min(),
+        widths.max(),
+    )
+    assert widths.min() <= t.points_per_rev[1] <= t.points_per_rev[2] <= widths.max()  # sampled scans, same decode
+    assert "/v2/lidar_red_pointcloud" in format_lidar(list(mc.values()))
