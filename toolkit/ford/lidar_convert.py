@@ -19,8 +19,10 @@ from toolkit.errors import InputError
 from toolkit.geometry import FRD_TO_FLU, matrix_to_quat, quat_to_matrix
 from toolkit.lidar.decode import POINT_DTYPE, POINT_FIELDS, Decoder, read_calibration
 from toolkit.lidar.extrinsics import Extrinsics, read_extrinsics
-from toolkit.ros.columns import decode, encode
-from toolkit.ros.typestores import ros1_typestore
+from toolkit.ros import layout as rl
+from toolkit.ros.columns import Payloads, decode, encode
+from toolkit.ros.records import records_for, set_stamps
+from toolkit.ros.typestores import ros1_typestore, ros2_typestore
 
 SCAN_MSGTYPE = "velodyne_msgs/msg/VelodyneScan"
 CLOUD_MSGTYPE = "sensor_msgs/msg/PointCloud2"
@@ -80,40 +82,57 @@ class ScanToCloud:
         self.scans += len(n_pk)
         self.packets += int(n_pk.sum())
         self.points += sum(len(c) for c in clouds)
-        pay = encode_clouds(t, cols["header.frame_id"], clouds, self.encoding)
-        sizes = np.asarray(pay.length, dtype=np.int64)
-        pool = np.asarray(pay.buf, dtype=np.uint8)
-        if len(sizes) and not (np.asarray(pay.off)[0] == 0 and (np.diff(pay.off) == sizes[:-1]).all()):
-            pool = np.concatenate([pay.message(i) for i in range(len(sizes))])
-        return pool, sizes
+        pay = encode_clouds(t, cols["header.frame_id"], clouds, self.encoding, cols["header.seq"])
+        return pay.buf, pay.length
 
 
-def encode_clouds(t_ns: np.ndarray, frames: np.ndarray, clouds: list[np.ndarray], encoding: str):
-    """PointCloud2 messages (unorganized, height 1, XYZIRT) of point arrays through the codec."""
+def _cloud_sizes(frame: str, n_points: int) -> dict:
+    sizes: dict = {"header.frame_id": frame, "fields": len(POINT_FIELDS), "data": n_points * POINT_DTYPE.itemsize}
+    for i, f in enumerate(POINT_FIELDS):
+        sizes[f"fields.{i}.name"] = f[0]
+    return sizes
+
+
+def encode_clouds(t_ns: np.ndarray, frames: np.ndarray, clouds: list[np.ndarray], encoding: str, seq=None) -> Payloads:
+    """PointCloud2 messages (unorganized, height 1, XYZIRT) of point arrays: records of the codec's layouts,
+    built in one buffer (one layout per point count, from the typestore)."""
     n = len(clouds)
-    width = np.array([len(c) for c in clouds], dtype=np.int64)
-    f = len(POINT_FIELDS)
-    cols = {
-        "header.stamp.sec": (t_ns // 1_000_000_000).astype(np.int32),
-        "header.stamp.nanosec": (t_ns % 1_000_000_000).astype(np.uint32),
-        "header.frame_id": np.asarray(frames),
-        "height": np.ones(n, np.uint32),
-        "width": width.astype(np.uint32),
-        "fields#n": np.full(n, f, np.int64),
-        "fields[].name": np.tile(np.array([x[0] for x in POINT_FIELDS], dtype="S"), n),
-        "fields[].offset": np.tile(np.array([x[1] for x in POINT_FIELDS], np.uint32), n),
-        "fields[].datatype": np.tile(np.array([x[2] for x in POINT_FIELDS], np.uint8), n),
-        "fields[].count": np.tile(np.array([x[3] for x in POINT_FIELDS], np.uint32), n),
-        "is_bigendian": np.zeros(n, np.uint8),
-        "point_step": np.full(n, POINT_DTYPE.itemsize, np.uint32),
-        "row_step": (width * POINT_DTYPE.itemsize).astype(np.uint32),
-        "data#n": width * POINT_DTYPE.itemsize,
-        "data": np.concatenate([c.view(np.uint8).reshape(-1) for c in clouds]) if n else np.zeros(0, np.uint8),
-        "is_dense": np.ones(n, np.uint8),
-    }
-    if encoding == "ros1":
-        cols["header.seq"] = np.arange(n, dtype=np.uint32)
-    return encode(cols, CLOUD_MSGTYPE, encoding, n=n)
+    layouts = [
+        rl.plan(CLOUD_MSGTYPE, encoding, _cloud_sizes(_text(frames[i]), len(clouds[i])), ros_store(encoding))
+        for i in range(n)
+    ]
+    length = np.array([lay.size for lay in layouts], dtype=np.int64)
+    off = np.zeros(n, dtype=np.int64)
+    np.cumsum(length[:-1], out=off[1:])
+    buf = np.empty(int(length.sum()), dtype=np.uint8)
+    for i, cloud in enumerate(clouds):
+        sizes = _cloud_sizes(_text(frames[i]), len(cloud))
+        rec, _ = records_for(CLOUD_MSGTYPE, encoding, 1, sizes, ros_store(encoding), buf[off[i] : off[i] + length[i]])
+        set_stamps(rec, t_ns[i : i + 1])
+        if encoding == "ros1":
+            rec["header.seq"] = 0 if seq is None else seq[i]
+        rec["height"] = 1
+        rec["width"] = len(cloud)
+        for k, (_name, f_off, dtype, count) in enumerate(POINT_FIELDS):
+            rec[f"fields.{k}.offset"] = f_off
+            rec[f"fields.{k}.datatype"] = dtype
+            rec[f"fields.{k}.count"] = count
+        rec["is_bigendian"] = 0
+        rec["point_step"] = POINT_DTYPE.itemsize
+        rec["row_step"] = POINT_DTYPE.itemsize * len(cloud)
+        if len(cloud):
+            rec["data"][0] = cloud.view(np.uint8).reshape(-1)
+        rec["is_dense"] = 1
+    return Payloads(buf, off, length)
+
+
+def _text(frame: object) -> str:
+    return frame.decode() if isinstance(frame, bytes) else str(frame)
+
+
+def ros_store(encoding: str):
+    """The codec's shared store of an encoding."""
+    return ros1_typestore() if encoding == "ros1" else ros2_typestore()
 
 
 def load_calibration(directory: Path) -> Decoder:
