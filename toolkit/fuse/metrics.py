@@ -7,7 +7,8 @@ import numpy as np
 
 from toolkit import geometry as geo
 from toolkit.config import FuseConfig
-from toolkit.errors import ConfigError, InputError
+from toolkit.errors import AlignmentError, ConfigError
+from toolkit.evaluate import metric_names as mn
 from toolkit.evaluate.api import evaluate
 from toolkit.fuse.nodes import NodeRun
 from toolkit.model import ErrorSeries
@@ -37,14 +38,23 @@ def evaluate_estimate(cfg: FuseConfig, truth: Trajectory, est: Trajectory) -> di
             distances_m=list(cfg.evaluate.distances_m),
             relative=cfg.evaluate.relative and truth.path_length() > 1.0,  # a standing vehicle has no RE
         )
-    except InputError as err:
-        if "align" in str(err) and cfg.evaluate.align != "none":
+    except AlignmentError as err:
+        if cfg.evaluate.align != "none":
             raise ConfigError(
                 f"evaluate.align = {cfg.evaluate.align}: {str(err).split(';')[0]} (the follower hardly moves in "
                 "this window); set evaluate.align=none or choose a longer input.duration_s"
             ) from None
         raise
     return ev.flat()
+
+
+def map_frame_metrics(cfg: FuseConfig, truth: Trajectory, est: Trajectory) -> dict[str, float]:
+    """The map-frame (unaligned) ATE and NEES of one estimate, named `map_` + the evaluator's name."""
+    e = cfg.evaluate
+    ev = evaluate(truth, est, max_diff_s=e.max_diff_s, interpolate=e.interpolate, align="none", relative=False)
+    flat = ev.flat()
+    names = (*mn.MAP_FRAME_ATE_NAMES, *(mn.MAP_FRAME_NEES_NAMES if ev.nees is not None else ()))
+    return {n: flat[n.removeprefix("map_")] for n in names}
 
 
 def count_metrics(

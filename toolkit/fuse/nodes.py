@@ -137,6 +137,31 @@ def run_node2(
     return run_node(node_params(n2, WORLD_FRAME, sensors), inputs, names, static)
 
 
+def anchored_track_covariance(tr: Trajectory, anchor_p: np.ndarray, anchor_cov: np.ndarray) -> Trajectory:
+    """A relatively fused track without any absolute input, its covariance made honest in the map frame.
+
+    The track is the raw poses relative to the first one (the anchor), mapped through the known start: the
+    anchor's error (position dp, small attitude rotation dth, world frame) stays in every pose for good, as
+    p + dp + dth x (p - p_anchor), while the filter's own covariance only knows the noise since the start.
+    So the anchor's covariance is added, its attitude part through the lever arm r = p - p_anchor:
+    C_pp += C_dp + [r]x C_th [r]x^T, C_p,th += -[r]x C_th, C_th,th += C_th (the anchor's own cross terms kept)."""
+    if tr.cov is None or len(tr) == 0:
+        return tr
+    c = np.asarray(anchor_cov, dtype=np.float64).reshape(6, 6)
+    r = tr.p - np.asarray(anchor_p, dtype=np.float64)
+    rx = np.zeros((len(tr), 3, 3))
+    rx[:, 0, 1], rx[:, 0, 2], rx[:, 1, 2] = -r[:, 2], r[:, 1], -r[:, 0]
+    rx[:, 1, 0], rx[:, 2, 0], rx[:, 2, 1] = r[:, 2], -r[:, 1], r[:, 0]
+    c_th = c[3:, 3:]
+    cross = -rx @ c_th
+    add = np.zeros((len(tr), 6, 6))
+    add[:, :3, :3] = c[:3, :3] + rx @ c_th @ np.swapaxes(rx, 1, 2) - rx @ c[3:, :3] - c[:3, 3:] @ np.swapaxes(rx, 1, 2)
+    add[:, :3, 3:] = c[:3, 3:] + cross
+    add[:, 3:, :3] = np.swapaxes(add[:, :3, 3:], 1, 2)
+    add[:, 3:, 3:] = c_th
+    return replace(tr, cov=tr.cov + add)
+
+
 def fused_stream(run: NodeRun, frame_transform: tuple[np.ndarray, np.ndarray] | None = None) -> Trajectory:
     """A node's trajectory as a result stream in the global frame, with its twist (body frame)."""
     tr = run.trajectory
