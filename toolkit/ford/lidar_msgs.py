@@ -18,7 +18,7 @@ import struct
 
 import numpy as np
 
-from toolkit.ford.bag_stream import Connection
+from toolkit.io.bag1_write import Connection
 from toolkit.lidar import hdl32e
 from toolkit.ros.typestores import ros1_typestore
 
@@ -39,14 +39,9 @@ _MARKER_CUBE = 1
 _MARKER_ADD = 0
 
 
-def lidar_typestore():
-    """The ROS 1 (noetic) store of the one codec (toolkit.ros.typestores): TFMessage and velodyne_msgs registered."""
-    return ros1_typestore()
-
-
 def connection(topic: str, msgtype: str, callerid: str | None = None) -> Connection:
     """A bag connection with the type's ROS 1 definition and md5 from the store."""
-    msgdef, md5 = lidar_typestore().generate_msgdef(msgtype)
+    msgdef, md5 = ros1_typestore().generate_msgdef(msgtype)
     return Connection(topic, msgtype, msgdef, md5, callerid=callerid)
 
 
