@@ -129,6 +129,16 @@ def env(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
             os.environ["TOOLKIT_CACHE_DIR"] = old
 
 
+def long_bags(env) -> list[Path]:
+    """A 120 s drive's bags (made once, on first use): a conversion long enough to be killed mid-write."""
+    folder = env["root"] / "long_bags"
+    if not folder.is_dir():
+        from toolkit.ford.synth import write_ford_bags
+
+        write_ford_bags(folder, duration_s=120.0, seed=3)
+    return sorted(folder.glob("*.bag"))
+
+
 def _work(env, name: str) -> Path:
     d = env["root"] / name
     shutil.rmtree(d, ignore_errors=True)
@@ -249,6 +259,8 @@ KILLS = [
 def test_a_killed_run_leaves_nothing_and_no_writer(env, name: str, sig: signal.Signals, where: str) -> None:
     d = _work(env, f"kill-{name}-{sig.name}-{where}")
     args, outs = command(env, name, d)
+    if name == "convert":  # 10 s of bags convert in a blink on an idle machine: kill a longer conversion
+        args = ["convert", *map(str, long_bags(env)), "-o", "out.mcap"]
     p = start(args, d)
     _wait_for(_point(d, where), p)
     kids = _children(p.pid)
