@@ -64,4 +64,4 @@ class FuseResult:
     config: dict = field(default_factory=dict)
     origin_enu_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
     transforms: tuple[Trajectory, ...] = ()
-    notes: tuple[str, ...] = ()
+    notes: tuple[str, ...] = ()  # what the run noticed (input shorter than asked, vehicles far apart, ...)

@@ -195,7 +195,10 @@ def run_fuse(
         config=config_to_dict(config),
         origin_enu_m=origin,
         transforms=transforms,
-        notes=() if smoother is None or smoother.solution.converged else (smoother.solution.message(),),
+        notes=(
+            *win.notes,
+            *(() if smoother is None or smoother.solution.converged else (smoother.solution.message(),)),
+        ),
     )
 
 
