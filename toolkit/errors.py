@@ -40,3 +40,7 @@ class MissingTopicError(InputError):
 
 class DependencyError(ToolkitError):
     """An optional dependency that the requested feature needs is not installed."""
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM arrived: unwound like Ctrl-C (temporary outputs removed), reported as `error: terminated`, exit 143."""

@@ -14,6 +14,10 @@ import typer
 
 F = TypeVar("F", bound=Callable[..., Any])
 
+# a full disk, a file-size or disk quota, a read-only filesystem: the output is not written (and nothing of it
+# is left, toolkit.io.atomic), the user is told on one line
+WRITE_FAULTS = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT, errno.EROFS)
+
 
 def fail(message: str, code: int = 2) -> typer.Exit:
     """Print `error: message` on one line to stderr and return the Exit to raise."""
@@ -36,19 +40,21 @@ def user_errors(fn: F) -> F:
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
-        from toolkit.errors import ToolkitError
+        from toolkit.errors import Terminated, ToolkitError
 
         try:
             return fn(*args, **kwargs)
         except ToolkitError as err:
             raise fail(str(err)) from None
+        except Terminated:
+            raise fail("terminated", 143) from None
+        except KeyboardInterrupt:
+            raise fail("interrupted", 130) from None
         except OSError as err:
             message = os_error_message(err)
             if message is None:
                 raise
             raise fail(message) from None
-        except KeyboardInterrupt:
-            raise fail("interrupted", 130) from None
 
     return wrapper  # type: ignore[return-value]
 
@@ -77,7 +83,30 @@ def os_error_message(err: OSError) -> str | None:
         return None
     what = err.strerror or os.strerror(err.errno)
     where = f"{err.filename}: " if err.filename is not None else "writing an output: "
+    if err.errno in WRITE_FAULTS:  # the output could not be written (disk full, file too large, read-only)
+        where = f"cannot write {where}"
     return f"{where}{what.lower() if what else 'cannot write'}; {hint}"
+
+
+def terminate_like_interrupt() -> None:
+    """SIGTERM raises `Terminated` in the main thread, so it unwinds like Ctrl-C: every temporary output is
+    removed and the command ends with `error: terminated`, exit 143."""
+    import signal
+
+    from toolkit.errors import Terminated
+
+    def on_term(signum: int, frame: Any) -> None:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # once: the clean-up is not interrupted again
+        raise Terminated()
+
+    if threading_main():
+        signal.signal(signal.SIGTERM, on_term)
+
+
+def threading_main() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
 
 
 def is_terminal() -> bool:
