@@ -22,6 +22,7 @@ STAGE_LABELS = {
     "filter": "EKF node 1, node 2 and the baseline",
     "smoother": "factor-graph smoother (gtsam)",
     "evaluate": "errors and metrics",
+    "clouds": "read the follower's point clouds",
     "record": "write the recordings",
 }
 
@@ -40,17 +41,32 @@ def command(
     mcap: Annotated[
         Path | None, typer.Option("--mcap", help="Write every stream as ROS 2 messages to this MCAP.")
     ] = None,
+    spawn: Annotated[
+        bool, typer.Option("--spawn", help="Start a Rerun viewer (or use the one on --spawn-port) and stream to it.")
+    ] = False,
+    connect: Annotated[
+        str | None,
+        typer.Option(
+            "--connect",
+            metavar="URL",
+            help="Stream to a running viewer or gRPC proxy (`rerun --serve-grpc`), "
+            "e.g. rerun+http://127.0.0.1:9876/proxy.",
+        ),
+    ] = None,
+    spawn_port: Annotated[int, typer.Option("--spawn-port", help="Port of the viewer --spawn starts.")] = 9876,
     seed: Annotated[int | None, typer.Option("--seed", help="Seed of the simulator's random draws.")] = None,
     force: Annotated[bool, typer.Option("--force", help="Overwrite existing outputs.")] = False,
 ) -> None:
     """Simulate perception of the lead vehicle and fuse it with the follower's noisy odometry (two EKF nodes,
-    paper's pipeline), against a baseline without perception; record every stream to .rrd and MCAP."""
+    paper's pipeline), against a baseline without perception; record every stream to .rrd and MCAP, and stream
+    the recording to a live Rerun viewer (--spawn, --connect)."""
     t_start = time.perf_counter()
     from toolkit.config import load_config, set_dotted
     from toolkit.errors import ConfigError
     from toolkit.filter.warmth import compile_notice
-    from toolkit.fuse import config_path_for, prepare_input, run_fuse, write_outputs
+    from toolkit.fuse import add_follower_clouds, config_path_for, prepare_input, run_fuse, write_outputs
     from toolkit.io.atomic import check_not_input, check_writable
+    from toolkit.record.live import LiveTarget, check_live_target
 
     cfg = load_config(recipe, overrides or [])
     if seed is not None:
@@ -76,6 +92,9 @@ def command(
         if not folder.is_dir():
             raise ConfigError(f"cannot write {p}: {folder} is a file, not a folder")
 
+    live = LiveTarget(spawn=spawn, spawn_port=spawn_port, connect_url=connect)
+    check_live_target(live)
+
     bars = Progress()
 
     def progress(stage: str) -> None:
@@ -86,15 +105,18 @@ def command(
         if notice := compile_notice():  # a first run compiles the EKF kernels (numba), then they are cached
             echo_err(notice)
         result = run_fuse(inp, cfg, progress)
-        written = write_outputs(result, cfg, rrd=record, mcap=mcap, force=force, progress=progress)
+        if record is not None or live.active:
+            progress("clouds")
+            add_follower_clouds(result, inp, cfg)
+        written = write_outputs(result, cfg, rrd=record, mcap=mcap, force=force, progress=progress, live=live)
     finally:
         bars.close()
     wall = time.perf_counter() - t_start
-    typer.echo(summary_text(result, inp.source, wall, written))
+    typer.echo(summary_text(result, inp.source, wall, written, live.urls()))
     fast_exit()
 
 
-def summary_text(result, source: str, wall_s: float, written: list[Path]) -> str:
+def summary_text(result, source: str, wall_s: float, written: list[Path], streamed: tuple[str, ...] = ()) -> str:
     """The compact end-of-run table."""
     from toolkit.evaluate import metric_names as mn  # as the command's imports: not at `toolkit --help`
 
@@ -133,4 +155,6 @@ def summary_text(result, source: str, wall_s: float, written: list[Path]) -> str
     )
     if written:
         lines.append("  wrote: " + ", ".join(str(p) for p in written))
+    if streamed:
+        lines.append("  streamed to: " + ", ".join(streamed))
     return "\n".join(lines)

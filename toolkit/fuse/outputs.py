@@ -20,6 +20,7 @@ from toolkit.errors import ToolkitError, write_error
 from toolkit.fuse.progress import Progress, no_progress
 from toolkit.io.atomic import output_group, remove_stale_temps
 from toolkit.model import FuseResult
+from toolkit.record.live import LiveTarget
 
 
 def config_path_for(output: Path) -> Path:
@@ -35,16 +36,19 @@ def write_outputs(
     mcap: Path | None = None,
     force: bool = False,
     progress: Progress = no_progress,
+    live: LiveTarget | None = None,
 ) -> list[Path]:
     """Write the .rrd and MCAP recordings (at the same time: the .rrd in a forked child process where that is
     safe, see `_can_fork_writer`, else in threads) and the resolved configuration next to each; returns the
-    paths written.
+    paths written. The .rrd writer also streams the recording to the live viewers of `live` (with no `rrd`:
+    only streams it).
 
     Each file is written atomically; when one recording fails, the other one of this call is removed too,
     so a failed run leaves no output behind."""
     outputs = [Path(p) for p in (rrd, mcap) if p is not None]
     configs = list(dict.fromkeys(config_path_for(p) for p in outputs))
-    if not outputs:
+    streaming = live is not None and live.active
+    if not outputs and not streaming:
         return []
     # every file of the run is written under a temporary name and all are published together at the end,
     # exclusively unless --force: a run that fails, or loses a race for the names, leaves nothing behind
@@ -57,9 +61,11 @@ def write_outputs(
 
             t = time.perf_counter()
             opts = RrdOptions(
-                covariance_rate_hz=config.record.covariance_rate_hz, covariance_sigma=config.record.covariance_sigma
+                covariance_rate_hz=config.record.covariance_rate_hz,
+                covariance_sigma=config.record.covariance_sigma,
+                cloud_color=config.record.lidar_color,
             )
-            write_rrd(rrd_tmp, result, force=True, options=opts, name=rrd)
+            write_rrd(rrd_tmp, result, force=True, options=opts, live=live, name=rrd)
             result.timings_s["record_rrd"] = time.perf_counter() - t
 
         def do_mcap() -> None:
@@ -69,7 +75,7 @@ def write_outputs(
             write_fuse_mcap(mcap_tmp, result, force=True, name=mcap)
             result.timings_s["record_mcap"] = time.perf_counter() - t
 
-        jobs = [fn for fn, p in ((do_rrd, rrd), (do_mcap, mcap)) if p is not None]
+        jobs = [fn for fn, want in ((do_rrd, rrd is not None or streaming), (do_mcap, mcap is not None)) if want]
         progress("record")
         t0 = time.perf_counter()
         if len(jobs) == 2 and _can_fork_writer():

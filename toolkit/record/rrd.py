@@ -23,9 +23,10 @@ import numpy as np
 from toolkit import geometry as geo
 from toolkit.errors import InputError, ToolkitError, write_error
 from toolkit.io.atomic import atomic_output, check_writable
-from toolkit.model import ErrorSeries, FuseResult, GpsTrack, SensorDiagnostics
+from toolkit.model import ErrorSeries, FuseResult, GpsTrack, PointCloudSeries, SensorDiagnostics
 from toolkit.record import rrd_paths as paths
 from toolkit.record.flatten import scalar_config
+from toolkit.record.live import LiveTarget
 from toolkit.trajectory import Trajectory
 
 if TYPE_CHECKING:
@@ -35,6 +36,7 @@ FUSED_STREAMS = ("follower/node1", "follower/node2", "follower/baseline", "follo
 BOXED_STREAMS = ("smart/ground_truth", "follower/ground_truth", "follower/node2")
 BOX_LABELS = {"smart/ground_truth": "smart", "follower/ground_truth": "follower", "follower/node2": "node 2"}
 VEHICLE_HALF_SIZE_M = (2.4, 0.95, 0.75)  # a mid-size sedan, for the vehicle boxes in the 3D view
+LIVE_FLUSH_TIMEOUT_S = 120.0  # streaming to a live viewer: longest wait for the whole recording to be sent
 
 
 @dataclass(frozen=True)
@@ -44,28 +46,36 @@ class RrdOptions:
     covariance_rate_hz: float = 1.0  # ellipsoids per second per fused stream; 0: none
     covariance_sigma: float = 3.0  # ellipsoid half axes = sigma * sqrt(eigenvalue)
     covariance_streams: tuple[str, ...] = FUSED_STREAMS
+    cloud_color: str = "height"  # LiDAR points coloured by "height" (body z) or "intensity"
     application_id: str = "toolkit_fuse"
     recording_name: str | None = None
     recording_id: str | None = None  # None: a fresh random id (two runs never merge in the viewer)
 
 
 def write_rrd(
-    path: Path | str,
+    path: Path | str | None,
     result: FuseResult,
     force: bool = True,
     options: RrdOptions | None = None,
+    live: LiveTarget | None = None,
     name: Path | str | None = None,
 ) -> None:
-    """Write `result` to `path` (.rrd) atomically: a temporary name in the same folder, renamed on success.
+    """Write `result` to `path` (.rrd) atomically (a temporary name in the same folder, renamed on success) and
+    stream the same recording, blueprint included, to the live viewers of `live` (rerun's tee of sinks); `path`
+    None: stream only.
 
     Raises OutputExistsError when `path` exists and not `force`, InputError when `result` holds no
-    stream, ToolkitError when the file cannot be written. `name`: the file named in messages (default `path`;
-    a caller writing a temporary name gives the final one).
+    stream, ToolkitError when the file cannot be written or a viewer does not take the whole recording.
+    `name`: the file named in messages (default `path`; a caller writing a temporary name gives the final one).
     """
     opts = options or RrdOptions()
-    target = Path(path)
+    urls = live.urls() if live is not None else ()
+    if path is None and not urls:
+        raise ValueError("write_rrd needs a path or a live target")
+    target = Path(path) if path is not None else None
     shown = Path(name) if name is not None else target
-    check_writable(target, force)
+    if target is not None:
+        check_writable(target, force)
     _check_result(result)
     # rerun's native logger would print its own lines about a failed write; the failure is raised below instead
     os.environ.setdefault("RUST_LOG", "off")
@@ -73,21 +83,36 @@ def write_rrd(
 
     from toolkit.record.blueprint import fuse_blueprint
 
+    def record(tmp: Path | None) -> None:
+        rec = rr.RecordingStream(opts.application_id, recording_id=opts.recording_id)
+        try:
+            if live is not None and live.spawn:
+                rec.spawn(port=live.spawn_port, connect=False)  # reuses a viewer already on the port
+            sinks = [rr.GrpcSink(url) for url in urls] + ([rr.FileSink(tmp)] if tmp is not None else [])
+            rec.set_sinks(*sinks, default_blueprint=fuse_blueprint(result))
+            _log_result(rec, rr, result, opts)
+            # a finite timeout: with none, a gRPC sink whose viewer went away mid-run makes flush wait forever
+            rec.flush(timeout_sec=LIVE_FLUSH_TIMEOUT_S) if urls else rec.flush()
+        except RuntimeError as err:
+            if urls:  # the gRPC client's: a viewer went away, or never came up
+                raise ToolkitError(
+                    f"cannot stream the recording to {', '.join(urls)}: {str(err).splitlines()[0]}"
+                ) from err
+            # rerun's file sink died (its thread hides the OS error: ENOSPC, EFBIG)
+            raise ToolkitError(
+                f"cannot write {shown}: the recording's file writer stopped ({err}); the disk may be full or "
+                "the file too large: free some space or write elsewhere"
+            ) from None
+        finally:
+            rec.disconnect()
+
+    if target is None:
+        record(None)
+        return
     try:
         with atomic_output(target, force) as tmp:
             tmp.write_bytes(b"")  # fail here, with the OS's reason, rather than inside the rerun sink
-            rec = rr.RecordingStream(opts.application_id, recording_id=opts.recording_id)
-            try:
-                rec.save(tmp, default_blueprint=fuse_blueprint(result))
-                _log_result(rec, rr, result, opts)
-                rec.flush()
-            except RuntimeError as err:  # rerun's file sink died (its thread hides the OS error: ENOSPC, EFBIG)
-                raise ToolkitError(
-                    f"cannot write {shown}: the recording's file writer stopped ({err}); the disk may be full or "
-                    "the file too large: free some space or write elsewhere"
-                ) from None
-            finally:
-                rec.disconnect()
+            record(tmp)
             if tmp.stat().st_size == 0:
                 raise ToolkitError(f"cannot write {shown}: the recording came out empty")
     except OSError as err:
@@ -147,6 +172,27 @@ def covariance_rows(traj: Trajectory, rate_hz: float) -> np.ndarray:
     return finite[decimate_by_period(traj.t_ns[finite], max(1, round(1e9 / rate_hz)))]
 
 
+# a perceptually ordered colour ramp (dark blue -> cyan -> green -> yellow -> red), for heights and intensities
+RAMP = np.array([(48, 18, 59), (40, 120, 230), (30, 210, 200), (120, 250, 90), (245, 200, 40), (225, 60, 20)], float)
+
+
+def ramp_colors(values: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """(N, 3) uint8 colours of `values` on RAMP, lo -> its first colour, hi -> its last (clipped)."""
+    v = np.asarray(values, np.float64)
+    f = np.clip((v - lo) / (hi - lo) if hi > lo else np.zeros_like(v), 0.0, 1.0) * (len(RAMP) - 1)
+    knots = np.arange(len(RAMP))
+    return np.column_stack([np.interp(f, knots, RAMP[:, c]) for c in range(3)]).round().astype(np.uint8)
+
+
+def cloud_colors(cloud: PointCloudSeries, by: str) -> np.ndarray:
+    """Per-point colours of a series: by body-frame height or by intensity, over their 1-99 % range."""
+    values = cloud.xyz_m[:, 2] if by == "height" else cloud.intensity
+    if len(values) == 0:
+        return np.zeros((0, 3), np.uint8)
+    lo, hi = np.percentile(values, [1.0, 99.0])
+    return ramp_colors(values, float(lo), float(hi))
+
+
 def measurement_stream(sensor: str) -> str | None:
     """The FuseResult stream whose poses a sensor input of an EKF node consumed (for placing gated points)."""
     s = sensor.lower()
@@ -187,6 +233,8 @@ def _log_result(rec: rr.RecordingStream, rr: Any, result: FuseResult, opts: RrdO
         _log_diagnostics(rec, rr, name, diag, result, origin)
     for name, track in result.gps.items():
         _log_gps(rec, rr, name, track)
+    for name, cloud in result.clouds.items():
+        _log_cloud(rec, rr, name, cloud, opts.cloud_color)
     _log_run_info(rec, rr, result)
 
 
@@ -231,6 +279,22 @@ def _log_stream(rec: rr.RecordingStream, rr: Any, name: str, traj: Trajectory, o
             ),
             static=True,
         )
+
+
+def _log_cloud(rec: rr.RecordingStream, rr: Any, name: str, cloud: PointCloudSeries, by: str) -> None:
+    """One row per revolution (columnar: Points3D partitioned by the revolutions' point counts)."""
+    if len(cloud.t_ns) == 0:
+        return
+    entity = paths.cloud_entity(name)
+    counts = np.asarray(cloud.counts, np.int64)
+    rec.send_columns(
+        entity,
+        indexes=[_time(rr, cloud.t_ns)],
+        columns=rr.Points3D.columns(
+            positions=np.ascontiguousarray(cloud.xyz_m, np.float32), colors=cloud_colors(cloud, by)
+        ).partition(counts),
+    )
+    rec.log(entity, rr.Points3D.from_fields(radii=rr.Radius.ui_points(1.5)), static=True)
 
 
 def _log_covariance(rec: rr.RecordingStream, rr: Any, name: str, traj: Trajectory, opts: RrdOptions) -> None:
