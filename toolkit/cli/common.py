@@ -41,10 +41,12 @@ def user_errors(fn: F) -> F:
             return fn(*args, **kwargs)
         except ToolkitError as err:
             raise fail(str(err)) from None
-        except Terminated:
-            raise fail("terminated", 143) from None
-        except KeyboardInterrupt:
-            raise fail("interrupted", 130) from None
+        except KeyboardInterrupt as err:  # Ctrl-C, or SIGTERM (Terminated): the temporaries are removed by now
+            code, word = (143, "terminated") if isinstance(err, Terminated) else (130, "interrupted")
+            # the signal may have cut an object short (e.g. numba's compiler mid-build): its finalizer's complaint
+            # at exit is not the user's business, the one-line error is
+            sys.unraisablehook = lambda _unraisable: None
+            raise fail(word, code) from None
         except OSError as err:
             message = os_error_message(err)
             if message is None:

@@ -376,7 +376,10 @@ class _PoolSession(Session):
         )
         self._start_error: BaseException | None = None
         if ctx.get_start_method() == "forkserver":  # a fork waits for the server's imports: not this thread
-            self._starter: threading.Thread | None = threading.Thread(target=self._start, name="pool-start")
+            # a daemon: an interrupted sweep does not wait at exit for a fork server still busy with its imports
+            self._starter: threading.Thread | None = threading.Thread(
+                target=self._start, name="pool-start", daemon=True
+            )
             self._starter.start()
         else:
             self._starter = None
@@ -392,11 +395,12 @@ class _PoolSession(Session):
         except BaseException as err:  # raised in the caller's thread by _started_pool
             self._start_error = err
 
-    def _join_starter(self) -> None:
-        """Wait for the starting thread (at most the fork server's start-up)."""
+    def _join_starter(self, timeout_s: float | None = None) -> None:
+        """Wait for the starting thread (at most the fork server's start-up; `timeout_s`: give up waiting then)."""
         if self._starter is not None:
-            self._starter.join()
-            self._starter = None
+            self._starter.join(timeout_s)
+            if not self._starter.is_alive():
+                self._starter = None
 
     def _started_pool(self) -> ProcessPoolExecutor:
         self._join_starter()
@@ -426,7 +430,7 @@ class _PoolSession(Session):
 
     def abort(self) -> None:
         try:
-            self._join_starter()
+            self._join_starter(timeout_s=1.0)  # interrupted: a cold fork server may still be importing for seconds
             _abort_pool(self.pool)
         finally:
             self._remove_files()
