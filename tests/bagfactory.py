@@ -215,3 +215,14 @@ def write_ford_like_bag(
                     )
                     put("/image_front_left", host + 800, img, "sensor_msgs/msg/Image")
     return counts
+
+
+def synth_mcap(folder: Path, duration_s: float, seed: int) -> tuple[list[Path], Path]:
+    """A synthetic two-vehicle drive as Ford bags (toolkit synth) and their converted MCAP (toolkit convert)."""
+    from toolkit.ford.convert import ConvertOptions, convert
+    from toolkit.ford.synth import write_ford_bags
+
+    bags = sorted(write_ford_bags(folder / "bags", duration_s=duration_s, seed=seed).bags.values())
+    mcap = folder / "both.mcap"
+    convert(bags, mcap, ConvertOptions())
+    return bags, mcap

@@ -28,14 +28,10 @@ DURATION_S = 40.0
 @pytest.fixture(scope="module")
 def scenario(tmp_path_factory):
     """Synth bags (40 s) and their converted MCAP, made once for the module."""
-    from toolkit.ford.convert import ConvertOptions, convert
-    from toolkit.ford.synth import write_ford_bags
+    from bagfactory import synth_mcap
 
-    d = tmp_path_factory.mktemp("scenario")
-    res = write_ford_bags(d / "bags", duration_s=DURATION_S, seed=3)
-    mcap = d / "both.mcap"
-    convert(sorted(res.bags.values()), mcap, ConvertOptions())
-    return {"bags": sorted(res.bags.values()), "mcap": mcap}
+    bags, mcap = synth_mcap(tmp_path_factory.mktemp("scenario"), DURATION_S, seed=3)
+    return {"bags": bags, "mcap": mcap}
 
 
 @pytest.fixture(scope="module")

@@ -38,14 +38,9 @@ TRUE_NOISE = [
 
 @pytest.fixture(scope="module")
 def scenario(tmp_path_factory):
-    from toolkit.ford.convert import ConvertOptions, convert
-    from toolkit.ford.synth import write_ford_bags
+    from bagfactory import synth_mcap
 
-    d = tmp_path_factory.mktemp("scenario")
-    res = write_ford_bags(d / "bags", duration_s=DURATION_S, seed=3)
-    mcap = d / "both.mcap"
-    convert(sorted(res.bags.values()), mcap, ConvertOptions())
-    return mcap
+    return synth_mcap(tmp_path_factory.mktemp("scenario"), DURATION_S, seed=3)[1]
 
 
 @pytest.fixture(scope="module")
