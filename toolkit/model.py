@@ -53,6 +53,32 @@ class PointCloudSeries:
     intensity: np.ndarray  # (sum(counts),) float32
 
 
+@dataclass(frozen=True)
+class DetectionSeries:
+    """Lead-vehicle detection per LiDAR revolution of the follower (R rows), in the follower's body frame (FLU)
+    at each revolution's stamp; the fitted boxes of all revolutions flattened (B rows, `counts` per revolution).
+
+    `status` codes are toolkit.detect.associate's (0 associated, 1 no candidate, 2 ambiguous, 3 no prediction,
+    4 acquiring). Relative poses are the smart vehicle's body origin (x, y, yaw) in the follower's body frame;
+    `truth_rel` is the ground truth's (NaN where unknown); `visible` whether the scene's ground truth says the
+    lead vehicle was in view (all True where unknown)."""
+
+    t_ns: np.ndarray  # (R,) revolution stamps
+    status: np.ndarray  # (R,) int8
+    counts: np.ndarray  # (R,) boxes per revolution
+    associated_box: np.ndarray  # (R,) index of the associated box within its revolution, -1 otherwise
+    rel: np.ndarray  # (R, 3) associated relative pose, NaN where none
+    rel_cov: np.ndarray  # (R, 3, 3)
+    predicted: np.ndarray  # (R, 3) the V2V prediction of the relative pose, NaN where none
+    predicted_cov: np.ndarray  # (R, 3, 3) its covariance (the gate is drawn from it)
+    truth_rel: np.ndarray  # (R, 3)
+    visible: np.ndarray  # (R,) bool
+    box_center_m: np.ndarray  # (B, 3) box centres
+    box_size_m: np.ndarray  # (B, 3) full extents along the box's length, width and height axes
+    box_yaw_rad: np.ndarray  # (B,) heading of each box's length axis
+    gate_d2: float = 13.82  # the association gate (squared Mahalanobis distance) the run used
+
+
 @dataclass
 class FuseResult:
     """Every intermediate stream of one fuse run, on the GPS timeline, in the global ENU frame.
@@ -78,3 +104,6 @@ class FuseResult:
     transforms: tuple[Trajectory, ...] = ()
     notes: tuple[str, ...] = ()  # what the run noticed (input shorter than asked, vehicles far apart, ...)
     clouds: dict[str, PointCloudSeries] = field(default_factory=dict)
+    detections: DetectionSeries | None = (
+        None  # with perception.source = "lidar": what detection made of each revolution
+    )
