@@ -81,6 +81,18 @@ class InputConfig:
     duration_s: float = _f(0.0, "use this many seconds of the overlap (0: all of it)", 0.0, MAX_SPAN_S)
     scenario_duration_s: float = _f(300.0, "length of the embedded default scenario (no INPUT)", 1.0, 7200.0)
     scenario_seed: int = _f(0, "seed of the embedded default scenario's generator", 0)
+    scenario_lidar: str = _f(
+        "none",
+        "roof LiDARs simulated into the embedded scenario: none, all or a comma list of red, blue, green, yellow "
+        "(with LiDAR it is generated, converted with its point clouds and cached apart from the default)",
+    )
+    scenario_distractors: float = _f(
+        1.0,
+        "density of the LiDAR scenario's parked and oncoming cars, a multiplier of the generator's (0: none; the "
+        "parking lanes are full from about 2.2)",
+        0.0,
+        10.0,
+    )
 
 
 @dataclass(frozen=True)
@@ -381,6 +393,9 @@ def _from_dict(cls: type, data: Any, prefix: str) -> Any:
 
 
 def _check_consistency(cfg: FuseConfig) -> FuseConfig:
+    from toolkit.ford.lidar_rig import parse_lidar_arg  # lazy: the rig's names, only to check the key
+
+    parse_lidar_arg(cfg.input.scenario_lidar, "input.scenario_lidar")
     if cfg.input.smart_vehicle == cfg.input.follower_vehicle:
         raise ConfigError(
             f"input.follower_vehicle: the follower must differ from the smart vehicle (both {cfg.input.smart_vehicle})"

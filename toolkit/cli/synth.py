@@ -26,6 +26,13 @@ def command(
             help="Roof HDL-32E LiDARs to simulate: a comma list of red, blue, green, yellow, or all, or none.",
         ),
     ] = "none",
+    distractors: Annotated[
+        float,
+        typer.Option(
+            "--distractors",
+            help="Density of the LiDAR scene's parked and oncoming cars: a multiplier (1: default, 0: none).",
+        ),
+    ] = 1.0,
 ) -> None:
     """Write a realistic two-vehicle scenario as two Ford Multi-AV ROS 1 bags (V1 smart lead, V2 follower)."""
     from toolkit.cli.progress import Progress
@@ -46,6 +53,7 @@ def command(
             force=force,
             compression=compression,
             lidar=colors,
+            distractors=distractors,
             progress=bars.update if bars.enabled else None,
         )
     finally:

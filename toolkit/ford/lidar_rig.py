@@ -65,8 +65,8 @@ MOUNTS: dict[str, LidarMount] = {
 }
 
 
-def parse_lidar_arg(value: str | None) -> tuple[str, ...]:
-    """'red,blue' | 'all' | 'none' (or empty) -> the colours, in COLORS order."""
+def parse_lidar_arg(value: str | None, what: str = "--lidar") -> tuple[str, ...]:
+    """'red,blue' | 'all' | 'none' (or empty) -> the colours, in COLORS order; `what` names the option in errors."""
     text = (value or "none").strip().lower()
     if text == "none" or not text:
         return ()
@@ -75,5 +75,5 @@ def parse_lidar_arg(value: str | None) -> tuple[str, ...]:
     names = [s.strip() for s in text.split(",") if s.strip()]
     bad = [s for s in names if s not in COLORS]
     if bad:
-        raise ConfigError(f"--lidar: unknown sensor {bad[0]!r}; use a comma list of {', '.join(COLORS)}, all or none")
+        raise ConfigError(f"{what}: unknown sensor {bad[0]!r}; use a comma list of {', '.join(COLORS)}, all or none")
     return tuple(c for c in COLORS if c in names)

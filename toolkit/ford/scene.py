@@ -8,7 +8,7 @@ Built from the lead vehicle's path (it drives the centre of the right lane; NED 
 - buildings: boxes set back 11-16 m from the centre line on both sides, with gaps (the facades);
 - street lights (8 m poles, 7 m out), trees (a trunk cylinder and a porous crown sphere);
 - parked cars in the parking lanes, and oncoming traffic in the left lane; some of both have the
-  lead vehicle's size (a Ford Fusion, 4.87 x 1.85 x 1.48 m);
+  lead vehicle's size (a Ford Fusion, 4.87 x 1.85 x 1.48 m); their density is a knob (`distractors`);
 - the two scenario vehicles themselves. Every car is a lower body box and an inset cabin box (glass:
   dark, and porous), not a single cuboid.
 Objects are placed only where they stay clear of every stretch of road (the route may pass a place twice).
@@ -23,6 +23,7 @@ import numpy as np
 from scipy.ndimage import distance_transform_edt
 from scipy.spatial import cKDTree
 
+from toolkit.errors import ConfigError
 from toolkit.ford import lidar_rig
 from toolkit.ford.raycast import KIND_BOX, KIND_CYLINDER, KIND_SPHERE
 from toolkit.ford.scenario import Scenario
@@ -40,6 +41,8 @@ CAR_CLEARANCE_M = 0.15
 LOWER_BODY_FRACTION = 0.64  # top of the lower body / height
 PATH_TABLE_STEP_M = 0.25  # the lead's path tabulated for the traffic (chord error < 1 mm)
 BUILDING_PIECE_M = 10.0  # buildings are cut into boxes of at most this size (tight culling)
+PARKED_PROBABILITY = 0.45  # a parking slot holds a car (times the distractor density)
+MAX_DISTRACTORS = 10.0
 
 # ground classes and their reflectivity (intensity byte at normal incidence)
 GROUND_ASPHALT, GROUND_CONCRETE, GROUND_GRASS = 0, 1, 2
@@ -57,6 +60,16 @@ CAR_TYPES = (
     ("suv", 4.75, 1.92, 1.72, 0.25),
     ("pickup", 5.85, 2.03, 1.92, 0.15),
 )
+
+
+def check_distractors(distractors: float) -> None:
+    """The distractor density must be a number in [0, MAX_DISTRACTORS] (checked before anything is written)."""
+    ok = isinstance(distractors, int | float) and not isinstance(distractors, bool)
+    if not ok or not 0.0 <= distractors <= MAX_DISTRACTORS:
+        raise ConfigError(
+            f"distractor density {distractors!r} is out of range; give a multiplier from 0 (none) to "
+            f"{MAX_DISTRACTORS:g} (1: the generator's parked and oncoming cars)"
+        )
 
 
 @dataclass(frozen=True)
@@ -242,8 +255,12 @@ class Traffic:
 class Scene:
     """Ground, static primitives (buildings, poles, trees, parked cars) and the moving cars of a scenario."""
 
-    def __init__(self, scenario: Scenario, seed: int | None = None) -> None:
+    def __init__(self, scenario: Scenario, seed: int | None = None, distractors: float = 1.0) -> None:
+        """`distractors`: the density of parked and oncoming cars, a multiplier of the generator's (1: as drawn
+        by default, the same draws; 0: none)."""
+        check_distractors(distractors)
         self.scenario = scenario
+        self.distractors = float(distractors)
         rng = np.random.default_rng([int(scenario.seed if seed is None else seed), 13])
         self.path = scenario.smart_motion.path
         self.s_max_m = float(self.path.pos.t[-1])
@@ -405,7 +422,7 @@ class Scene:
             s_list, size_list = [], []
             s = rng.uniform(0.0, 20.0)
             while s < self.s_max_m - 10.0:
-                if rng.random() < 0.45:
+                if rng.random() < PARKED_PROBABILITY * self.distractors:
                     size, _ = self._car_sizes(rng, 1)
                     s_list.append(s + size[0, 0] / 2)
                     size_list.append(size[0])
@@ -440,9 +457,12 @@ class Scene:
 
     def _traffic(self, rng) -> Traffic:
         horizon = self.s_max_m + 14.0 * (self.scenario.duration_s + 10.0)
-        gaps = rng.uniform(60.0, 250.0, size=int(horizon / 60.0) + 2)
+        m = self.distractors
+        gaps = rng.uniform(60.0, 250.0, size=int(horizon * m / 60.0) + 2)
+        if m > 0.0 and m != 1.0:
+            gaps = gaps / m  # m times as many cars on the road
         s0 = rng.uniform(0.0, 100.0) + np.cumsum(gaps)
-        s0 = s0[s0 < horizon]
+        s0 = s0[s0 < horizon] if m > 0.0 else s0[:0]
         n = len(s0)
         size, _ = self._car_sizes(rng, n)
         return Traffic(

@@ -223,11 +223,13 @@ def write_ford_bags(
     compression: str = "none",
     lidar: Sequence[str] = (),
     progress: Callable[[float, float], None] | None = None,
+    distractors: float = 1.0,
 ) -> SynthResult:
     """Generate the scenario and write `{date}-V1-Log{log}.bag` (smart) and `-V2-` (follower) into out_dir.
 
     `lidar`: roof HDL-32E colours (toolkit.ford.lidar_rig.COLORS) to simulate into both bags, with the
     calibration and extrinsics files beside them; none by default (the bags are then as without it).
+    `distractors`: the density of the LiDAR scene's parked and oncoming cars (toolkit.ford.scene.Scene).
     Both bags are written to temporary names and renamed only when both are complete; existing
     bags are refused unless `force`. `progress(done, total)` follows the LiDAR revolutions.
     """
@@ -238,6 +240,10 @@ def write_ford_bags(
     bad = [c for c in colors if c not in lidar_rig.COLORS]
     if bad:
         raise ConfigError(f"unknown LiDAR {bad[0]!r}; use some of {', '.join(lidar_rig.COLORS)}")
+    if colors or distractors != 1.0:
+        from toolkit.ford.scene import check_distractors  # lazy: the scene (scipy) only with LiDAR
+
+        check_distractors(distractors)
     paths = bag_paths(out, date, int(log))
     for p in paths.values():
         check_writable(p, force)
@@ -258,7 +264,7 @@ def write_ford_bags(
                 write_bag(tmp2, ford_topics(sensors[2]), compression=compression)
             else:
                 scans = _write_lidar_bags({1: tmp1, 2: tmp2}, scenario, sensors, offsets, colors, seed,
-                                          compression, progress)  # fmt: skip
+                                          compression, progress, distractors)  # fmt: skip
         if colors:
             from toolkit.ford.lidar_write import write_lidar_files
 
@@ -288,7 +294,7 @@ def _lidar_job(v: int) -> dict[str, int]:
                            progress=j["progress"] if v == 1 else None)  # fmt: skip
 
 
-def _write_lidar_bags(tmp, scenario, sensors, offsets, colors, seed, compression, progress):
+def _write_lidar_bags(tmp, scenario, sensors, offsets, colors, seed, compression, progress, distractors=1.0):
     """Both vehicles' bags with LiDAR (toolkit.ford.lidar_write): vehicle 2 in a forked process when the machine
     has a second core (the two bags are independent), vehicle 1 here; progress follows vehicle 1's revolutions."""
     import multiprocessing
@@ -301,7 +307,8 @@ def _write_lidar_bags(tmp, scenario, sensors, offsets, colors, seed, compression
         if progress is not None:
             progress(done, total)
 
-    _LIDAR_JOB.update(tmp=tmp, sensors=sensors, scene=Scene(scenario), colors=colors, offsets=offsets, seed=seed,
+    scene = Scene(scenario, distractors=distractors)
+    _LIDAR_JOB.update(tmp=tmp, sensors=sensors, scene=scene, colors=colors, offsets=offsets, seed=seed,
                       compression=compression, progress=report)  # fmt: skip
     try:
         if (os.cpu_count() or 1) >= 2 and "fork" in multiprocessing.get_all_start_methods():

@@ -31,10 +31,27 @@ def generator_version() -> str:
     return source_hash([*sorted((ROOT / "ford").glob("*.py")), *writers, *sorted((ROOT / "ros").glob("*.py"))], 10)
 
 
-def default_scenario_mcap(duration_s: float = 300.0, seed: int = 0, progress: Progress = no_progress) -> Path:
-    """The embedded default scenario as an MCAP: `synth` (seeded) -> `convert`, cached after the first run
-    (keyed by seed, duration and the generator's source, so a changed generator regenerates it)."""
-    out = cache_dir() / f"default-s{seed}-d{duration_s:g}-{generator_version()}.mcap"
+def scenario_name(duration_s: float, seed: int, lidar: tuple[str, ...] = (), distractors: float = 1.0) -> str:
+    """The cached scenario's file stem: `default-s<seed>-d<duration>` without LiDAR (as it always was), else
+    `lidar-<sensors>-x<distractor density>-s<seed>-d<duration>` (each LiDAR variant its own file)."""
+    base = f"s{seed}-d{duration_s:g}"
+    if not lidar:
+        return f"default-{base}"
+    return f"lidar-{'+'.join(lidar)}-x{distractors:g}-{base}"
+
+
+def default_scenario_mcap(
+    duration_s: float = 300.0,
+    seed: int = 0,
+    progress: Progress = no_progress,
+    lidar: tuple[str, ...] = (),
+    distractors: float = 1.0,
+) -> Path:
+    """The embedded scenario as an MCAP: `synth` (seeded) -> `convert`, cached after the first run (keyed by
+    seed, duration, the LiDARs and distractor density, and the generator's source, so a changed generator
+    regenerates it). With `lidar` (colours, toolkit.ford.lidar_rig) the bags carry those roof LiDARs and the
+    MCAP their point clouds (convert --lidar points) and /tf_static; without, it is the default scenario."""
+    out = cache_dir() / f"{scenario_name(duration_s, seed, tuple(lidar), distractors)}-{generator_version()}.mcap"
     if out.is_file():
         return out
     from toolkit.ford.convert import ConvertOptions, convert
@@ -43,9 +60,10 @@ def default_scenario_mcap(duration_s: float = 300.0, seed: int = 0, progress: Pr
     out.parent.mkdir(parents=True, exist_ok=True)
     progress("generate")
     with tempfile.TemporaryDirectory(dir=out.parent, prefix=".synth-") as tmp:
-        res = write_ford_bags(Path(tmp), duration_s=duration_s, seed=seed, force=True)
+        extra = {"lidar": tuple(lidar), "distractors": distractors} if lidar else {}
+        res = write_ford_bags(Path(tmp), duration_s=duration_s, seed=seed, force=True, **extra)
         progress("convert")
-        convert(sorted(res.bags.values()), out, ConvertOptions(force=True))
+        convert(sorted(res.bags.values()), out, ConvertOptions(force=True, lidar="points"))
     return out
 
 

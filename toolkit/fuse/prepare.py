@@ -20,8 +20,16 @@ def prepare_input(input: Path | list[Path] | None, config: FuseConfig, progress:
     t0 = time.perf_counter()
     calibration_dir = ""
     if input is None:
-        path = default_scenario_mcap(config.input.scenario_duration_s, config.input.scenario_seed, progress)
-        source = f"default scenario (seed {config.input.scenario_seed}, {config.input.scenario_duration_s:g} s)"
+        from toolkit.ford.lidar_rig import parse_lidar_arg
+
+        ic = config.input
+        lidar = parse_lidar_arg(ic.scenario_lidar, "input.scenario_lidar")
+        path = default_scenario_mcap(ic.scenario_duration_s, ic.scenario_seed, progress, lidar,
+                                     ic.scenario_distractors)  # fmt: skip
+        source = f"default scenario (seed {ic.scenario_seed}, {ic.scenario_duration_s:g} s)"
+        if lidar:
+            source = (f"LiDAR scenario (seed {ic.scenario_seed}, {ic.scenario_duration_s:g} s, --lidar "
+                      f"{','.join(lidar)}, distractors x{ic.scenario_distractors:g})")  # fmt: skip
     else:
         paths = [Path(p) for p in ([input] if isinstance(input, str | Path) else input)]
         if not paths:
