@@ -1,0 +1,117 @@
+"""The cached LiDAR scenario (issue 13): the scenario keys, the distractor density, one cached MCAP per key set."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from toolkit.config import config_from_dict
+from toolkit.errors import ConfigError
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    from toolkit.ford.scenario import generate_scenario
+
+    return generate_scenario(30.0, seed=2)
+
+
+def test_distractor_density_scales_parked_and_oncoming_cars(scenario):
+    from toolkit.ford.scene import Scene
+
+    base, same, none, dense = (Scene(scenario, distractors=m) for m in (1.0, 1.0, 0.0, 2.0))
+    default = Scene(scenario)  # 1.0 is the generator's own: the same draws as without the knob
+    for s in (same, default):
+        np.testing.assert_array_equal(s.parked.bottom, base.parked.bottom)
+        np.testing.assert_array_equal(s.traffic.s0_m, base.traffic.s0_m)
+        np.testing.assert_array_equal(s.static.center, base.static.center)
+    assert len(none.parked) == 0 and len(none.traffic.ids) == 0
+    assert len(base.parked) > 10 and len(base.traffic.ids) > 3
+    # twice the density: ~0.9 of the parking slots filled instead of 0.45, twice the oncoming cars per km
+    assert 1.5 * len(base.parked) < len(dense.parked)
+    per_m = [len(s.traffic.s0_m) / s.traffic.s0_m.max() for s in (base, dense)]
+    assert 1.6 < per_m[1] / per_m[0] < 2.5
+    # the rest of the scene (buildings, poles, trees) does not depend on it: same ground
+    np.testing.assert_array_equal(dense.ground.down_m, base.ground.down_m)
+
+
+def test_distractor_density_errors(scenario, tmp_path):
+    from typer.testing import CliRunner
+
+    from toolkit.cli import app
+    from toolkit.ford.scene import Scene
+
+    with pytest.raises(ConfigError, match=r"distractor density -1\.0 is out of range"):
+        Scene(scenario, distractors=-1.0)
+    r = CliRunner().invoke(app, ["synth", str(tmp_path / "o"), "--duration", "1", "--lidar", "red",
+                                 "--distractors", "11"])  # fmt: skip
+    assert r.exit_code == 2 and "distractor density 11.0 is out of range" in r.output
+    assert not (tmp_path / "o").exists()
+
+
+def test_scenario_keys_are_checked():
+    cfg = config_from_dict({"input": {"scenario_lidar": "red,green", "scenario_distractors": 0.5}})
+    assert cfg.input.scenario_lidar == "red,green" and cfg.input.scenario_distractors == 0.5
+    assert config_from_dict({}).input.scenario_lidar == "none"
+    with pytest.raises(ConfigError, match=r"input\.scenario_lidar: unknown sensor 'purple'"):
+        config_from_dict({"input": {"scenario_lidar": "red,purple"}})
+    with pytest.raises(ConfigError, match=r"input\.scenario_distractors"):
+        config_from_dict({"input": {"scenario_distractors": -0.1}})
+
+
+def test_scenario_names_keep_the_default_and_separate_the_variants():
+    from toolkit.fuse.cache import scenario_name
+
+    assert scenario_name(300.0, 0) == "default-s0-d300"  # the embedded default's cache file as it always was
+    names = {
+        scenario_name(60.0, 0, ("red",)),
+        scenario_name(60.0, 0, ("red", "blue", "green", "yellow")),
+        scenario_name(60.0, 0, ("red",), 2.0),
+        scenario_name(60.0, 1, ("red",)),
+        scenario_name(30.0, 0, ("red",)),
+    }
+    assert len(names) == 5 and scenario_name(60.0, 0, ("red",), 0.5) == "lidar-red-x0.5-s0-d60"
+
+
+def test_lidar_scenario_is_generated_once_per_key_set_and_reused(tmp_path, monkeypatch):
+    """A sweep whose cells differ in the scenario keys prepares one input per cell group, each from its own
+    cached MCAP (with the follower's point clouds and /tf_static); preparing again reuses the files."""
+    from mcap.reader import make_reader
+
+    from toolkit.config import config_to_dict
+    from toolkit.fuse.cache import default_scenario_mcap
+    from toolkit.fuse.clouds import cloud_topics
+    from toolkit.sweep.recipe import parse_recipe
+    from toolkit.sweep.run import _input_group, prepare_shared
+
+    monkeypatch.setenv("TOOLKIT_CACHE_DIR", str(tmp_path / "cache"))
+    recipe = parse_recipe(
+        {
+            "input": {"scenario_duration_s": 2.0, "scenario_seed": 4, "scenario_lidar": "red",
+                      "scenario_distractors": [1.0, 0.0]},
+            "perception": {"sigma_m": [0.3, 0.6]},
+        }
+    )  # fmt: skip
+    configs = {}
+    for cell in recipe.cells:  # as run_sweep groups its cells: by the [input] section
+        configs.setdefault(_input_group(config_to_dict(cell.config)), cell.config)
+    assert len(recipe.cells) == 4 and len(configs) == 2
+    shared, bad = prepare_shared(None, configs)
+    assert not bad
+    files = sorted((tmp_path / "cache").glob("*.mcap"))
+    assert [f.name.rsplit("-", 1)[0] for f in files] == ["lidar-red-x0-s4-d2", "lidar-red-x1-s4-d2"]
+    a, b = (shared[g] for g in configs)
+    assert {a.mcap, b.mcap} == {str(f) for f in files} and "LiDAR scenario" in a.source
+    with open(files[0], "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    channels = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
+    assert cloud_topics(channels, 2) == ["/v2/lidar_red_pointcloud"] and "/v1/lidar_red_pointcloud" in channels
+    assert any(t.endswith("tf_static") for t in channels)
+    np.testing.assert_array_equal(a.follower_truth.t_ns, b.follower_truth.t_ns)  # the same drive
+    stamp = [f.stat().st_mtime_ns for f in files]
+    calls = []
+    import toolkit.ford.synth as synth
+
+    monkeypatch.setattr(synth, "write_ford_bags", lambda *a, **k: calls.append(a))
+    again = default_scenario_mcap(2.0, 4, lidar=("red",))
+    assert again == files[1] and [f.stat().st_mtime_ns for f in files] == stamp and not calls
