@@ -115,3 +115,18 @@ def test_lidar_scenario_is_generated_once_per_key_set_and_reused(tmp_path, monke
     monkeypatch.setattr(synth, "write_ford_bags", lambda *a, **k: calls.append(a))
     again = default_scenario_mcap(2.0, 4, lidar=("red",))
     assert again == files[1] and [f.stat().st_mtime_ns for f in files] == stamp and not calls
+
+
+def test_lidar_bags_are_the_same_bytes_on_one_or_two_cores(tmp_path, monkeypatch):
+    """synth --lidar writes the second vehicle's bag in a forked worker when there are two cores; every random draw
+    is seeded per vehicle and sensor, so one core (both bags in this process) writes the same bytes."""
+    import os
+
+    from toolkit.ford.synth import write_ford_bags
+
+    two = write_ford_bags(tmp_path / "two", duration_s=1.0, seed=6, lidar=("red",), distractors=1.5)
+    monkeypatch.setattr(os, "cpu_count", lambda: 1)
+    one = write_ford_bags(tmp_path / "one", duration_s=1.0, seed=6, lidar=("red",), distractors=1.5)
+    assert two.lidar_scans == one.lidar_scans and two.lidar_scans[2]["/lidar_red_scan"] >= 7
+    for v in (1, 2):
+        assert two.bags[v].read_bytes() == one.bags[v].read_bytes()
