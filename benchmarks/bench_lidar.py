@@ -8,9 +8,12 @@ Run: NUMBA_NUM_THREADS=1 python benchmarks/bench_lidar.py [--revolutions 60] [--
   culling, casting, noise, packet encoding); peer: Open3D's RaycastingScene (Embree, nthreads=1) on the same rays
   against the same scene as triangles (ideal snapshots: no motion, no noise), CPU time, BVH built beforehand.
   CPU time, not wall: on a shared machine the wall time mostly measures the other processes.
+- where the time goes: the CPU time of each part of consecutive revolutions (casting, binning, poses, the moving
+  cars, packet encoding, the ground-truth objects message), as synth runs them.
 - synth: `toolkit synth OUT --duration D --lidar red` as a subprocess (imports, both vehicles' bags; the second
-  vehicle's bag is written by a forked worker when there are two cores), wall time and the peak RSS of the
-  largest process, at D and D/5 (memory must not grow with the duration); plain `toolkit synth` for reference.
+  vehicle's bag is written by a forked worker when there are two cores), wall time, CPU time (all processes and
+  the busiest one: the wall time on an idle 2-core machine) and the peak RSS of the largest process, at D and
+  D/5 (memory must not grow with the duration); plain `toolkit synth` for reference.
 """
 
 from __future__ import annotations
@@ -94,22 +97,85 @@ def ray_casting(n_revs: int) -> dict[str, float]:
     }
 
 
-def synth(duration: float, lidar: str) -> tuple[float, float, float]:
-    """Wall seconds, CPU seconds (user + system, all its processes) and peak RSS (MB, largest process) of
-    `toolkit synth` in a subprocess."""
+def revolution_stages(n_revs: int) -> tuple[dict[str, float], int]:
+    """CPU seconds of each part of `n_revs` consecutive revolutions of the follower's red sensor (as synth runs
+    them, 10 Hz) and of the ground-truth objects message written beside each: where synth --lidar's time goes."""
+    import toolkit.ford.lidar_synth as ls
+    from toolkit.ford import lidar_write
+    from toolkit.ford.scenario import generate_scenario
+    from toolkit.ford.scene import Scene
+    from toolkit.lidar import hdl32e
+
+    sc = generate_scenario(n_revs / 10.0 + 4.0, seed=0)
+    scene = Scene(sc)
+    sim = ls.LidarSimulator(scene, 2, "red", np.random.default_rng(0))
+    bounds = sim.revolution_bounds(sc.t0_gps_ns, sc.t0_gps_ns + int((n_revs / 10.0 + 4.0) * 1e9))[10 : 10 + n_revs]
+    spent: dict[str, float] = {}
+
+    def timed(name, f):
+        def run(*a, **k):
+            t = time.process_time()
+            out = f(*a, **k)
+            spent[name] = spent.get(name, 0.0) + time.process_time() - t
+            return out
+
+        return run
+
+    patched = [(ls, n) for n in ("cast_blocks", "bin_primitives", "block_poses", "car_primitives")]
+    patched += [(hdl32e, "encode_packets"), (hdl32e, "firing_schedule")]
+    saved = [(m, n, getattr(m, n)) for m, n in patched]
+    for m, n, f in saved:
+        setattr(m, n, timed(n, f))
+    scene.moving_cars = timed("moving cars", scene.moving_cars)
+    try:
+        sim.revolution(*bounds[0])  # compile / load the cache
+        spent.clear()
+        t = time.process_time()
+        for b in bounds:
+            sim.revolution(*b)
+        total = time.process_time() - t
+        del scene.moving_cars  # the objects message's own calls count as its time
+        t = time.process_time()
+        for i, b in enumerate(bounds):
+            lidar_write.objects_message(scene, 2, i, sim.t0_ns + b[1] * 552_960, 0)
+        spent["objects message"] = time.process_time() - t
+    finally:
+        for m, n, f in saved:
+            setattr(m, n, f)
+    spent["rest of revolution"] = total - sum(v for k, v in spent.items() if k != "objects message")
+    return spent, sum(12 * 32 * (k1 - k0) for _, k0, k1 in bounds)
+
+
+def synth(duration: float, lidar: str) -> tuple[float, float, float, float]:
+    """Wall seconds, CPU seconds (user + system, all its processes), the CPU seconds of its busiest process (the
+    synth process itself or the forked worker writing the second vehicle's bag: on an idle 2-core machine the
+    wall time is about this) and peak RSS (MB, largest process) of `toolkit synth` in a subprocess."""
     with tempfile.TemporaryDirectory() as tmp:
         env = dict(os.environ, TOOLKIT_CACHE_DIR=str(Path(tmp) / "cache"))
-        cmd = [sys.executable, "-m", "toolkit", "synth", str(Path(tmp) / "out"), "--duration", str(duration)]
+        args = ["synth", str(Path(tmp) / "out"), "--duration", str(duration)]
         if lidar != "none":
-            cmd += ["--lidar", lidar]
-        code = (
-            "import resource, subprocess, sys, time; t = time.perf_counter(); subprocess.run(sys.argv[1:], check=True);"
-            " r = resource.getrusage(resource.RUSAGE_CHILDREN);"
-            " print(time.perf_counter() - t, r.ru_utime + r.ru_stime, r.ru_maxrss)"
+            args += ["--lidar", lidar]
+        inner = (
+            "import atexit, resource, sys\n"
+            "def report():\n"
+            "    s, c = (resource.getrusage(w) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))\n"
+            "    print('cpu', s.ru_utime + s.ru_stime, c.ru_utime + c.ru_stime, file=sys.stderr)\n"
+            "atexit.register(report)\n"
+            "sys.argv = ['toolkit', *sys.argv[1:]]\n"
+            "from toolkit.cli import main\n"
+            "main()\n"
         )
+        code = (
+            "import resource, subprocess, sys, time; t = time.perf_counter();"
+            " p = subprocess.run(sys.argv[1:], check=True, capture_output=True, text=True);"
+            " r = resource.getrusage(resource.RUSAGE_CHILDREN);"
+            " own = [float(x) for x in p.stderr.split('cpu')[-1].split()[:2]];"
+            " print(time.perf_counter() - t, r.ru_utime + r.ru_stime, max(own), r.ru_maxrss)"
+        )
+        cmd = [sys.executable, "-c", inner, *args]
         out = subprocess.run([sys.executable, "-c", code, *cmd], env=env, capture_output=True, text=True, check=True)
-        wall, cpu, rss_kb = out.stdout.split()[-3:]
-        return float(wall), float(cpu), float(rss_kb) / 1024
+        wall, cpu, busiest, rss_kb = out.stdout.split()[-4:]
+        return float(wall), float(cpu), float(busiest), float(rss_kb) / 1024
 
 
 def main() -> None:
@@ -130,13 +196,20 @@ def main() -> None:
     )
     print(f"  Open3D Embree (peer)  {r['embree_rays_per_s'] / 1e6:6.1f} M rays/s  -> toolkit kernel / Embree = "
           f"{r['kernel_rays_per_s'] / r['embree_rays_per_s']:.2f}")  # fmt: skip
+    stages, n_rays = revolution_stages(args.revolutions)
+    total = sum(stages.values())
+    print(f"where a revolution's time goes ({args.revolutions} consecutive revolutions of one sensor and their "
+          f"ground-truth messages, {total / args.revolutions * 1e3:.1f} ms CPU each, "
+          f"{n_rays / total / 1e6:.1f} M rays/s):")  # fmt: skip
+    for name, sec in sorted(stages.items(), key=lambda kv: -kv[1]):
+        print(f"  {name:20s} {sec / args.revolutions * 1e3:6.2f} ms  {100 * sec / total:5.1f} %")
     if args.skip_synth:
         return
     d = args.duration
     for dur, lidar in ((d, "none"), (d / 5, "red"), (d, "red")):
-        wall, cpu, rss = synth(dur, lidar)
-        print(f"toolkit synth --duration {dur:g} --lidar {lidar:5s}: {wall:6.1f} s wall, {cpu:6.1f} s CPU, "
-              f"peak RSS {rss:6.0f} MB")  # fmt: skip
+        wall, cpu, busiest, rss = synth(dur, lidar)
+        print(f"toolkit synth --duration {dur:g} --lidar {lidar:5s}: {wall:6.1f} s wall, {cpu:6.1f} s CPU "
+              f"(busiest process {busiest:5.1f} s), peak RSS {rss:6.0f} MB")  # fmt: skip
 
 
 if __name__ == "__main__":
