@@ -348,10 +348,13 @@ def test_dask_local_cluster_two_workers_same_numbers(reference, env) -> None:
             out_dir=env["root"] / "dask",
             on_message=messages.append,
         )
+        workers = set(cluster.scheduler_info["workers"])
     assert res.failed == 0 and res.computed == 4
     assert any("2 workers" in m for m in messages)
     assert _numbers(res) == _numbers(reference)
-    assert {r.worker[:6] for r in res.runs} == {"tcp://"} and len({r.worker for r in res.runs}) == 2
+    # every cell ran on one of the cluster's two workers (which ones is the scheduler's choice: a loaded machine
+    # may hand all four to the worker that started first)
+    assert len(workers) == 2 and {r.worker for r in res.runs} <= workers
 
 
 def test_dask_without_address_starts_a_local_cluster() -> None:
