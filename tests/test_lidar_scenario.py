@@ -130,3 +130,17 @@ def test_lidar_bags_are_the_same_bytes_on_one_or_two_cores(tmp_path, monkeypatch
     assert two.lidar_scans == one.lidar_scans and two.lidar_scans[2]["/lidar_red_scan"] >= 7
     for v in (1, 2):
         assert two.bags[v].read_bytes() == one.bags[v].read_bytes()
+
+
+def test_the_lidar_recipe_pins_the_scenario():
+    from pathlib import Path
+
+    from toolkit.config import load_config
+    from toolkit.sweep.recipe import load_recipe
+
+    path = Path(__file__).resolve().parents[1] / "recipes" / "lidar.toml"
+    cfg = load_config(path)  # what `toolkit fuse --recipe recipes/lidar.toml` runs
+    ic = cfg.input
+    assert (ic.scenario_duration_s, ic.scenario_lidar, ic.scenario_distractors) == (60.0, "all", 1.0)
+    assert (cfg.raw_noise.sigma_m, cfg.raw_noise.gamma_deg) == (2.5, 0.0)  # Table I
+    assert len(load_recipe(path).cells) >= 1
