@@ -393,9 +393,10 @@ def _from_dict(cls: type, data: Any, prefix: str) -> Any:
 
 
 def _check_consistency(cfg: FuseConfig) -> FuseConfig:
-    from toolkit.ford.lidar_rig import parse_lidar_arg  # lazy: the rig's names, only to check the key
+    if cfg.input.scenario_lidar.strip().lower() not in ("", "none"):
+        from toolkit.ford.lidar_rig import parse_lidar_arg  # lazy: the rig's names, only to check the key
 
-    parse_lidar_arg(cfg.input.scenario_lidar, "input.scenario_lidar")
+        parse_lidar_arg(cfg.input.scenario_lidar, "input.scenario_lidar")
     if cfg.input.smart_vehicle == cfg.input.follower_vehicle:
         raise ConfigError(
             f"input.follower_vehicle: the follower must differ from the smart vehicle (both {cfg.input.smart_vehicle})"

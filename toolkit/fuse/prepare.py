@@ -20,10 +20,12 @@ def prepare_input(input: Path | list[Path] | None, config: FuseConfig, progress:
     t0 = time.perf_counter()
     calibration_dir = ""
     if input is None:
-        from toolkit.ford.lidar_rig import parse_lidar_arg
-
         ic = config.input
-        lidar = parse_lidar_arg(ic.scenario_lidar, "input.scenario_lidar")
+        lidar: tuple[str, ...] = ()
+        if ic.scenario_lidar.strip().lower() not in ("", "none"):
+            from toolkit.ford.lidar_rig import parse_lidar_arg  # lazy: only for a LiDAR scenario
+
+            lidar = parse_lidar_arg(ic.scenario_lidar, "input.scenario_lidar")
         path = default_scenario_mcap(ic.scenario_duration_s, ic.scenario_seed, progress, lidar,
                                      ic.scenario_distractors)  # fmt: skip
         source = f"default scenario (seed {ic.scenario_seed}, {ic.scenario_duration_s:g} s)"
