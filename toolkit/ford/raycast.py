@@ -171,31 +171,37 @@ def _ground_at(x, y, down, x0, y0, inv_cell):
 
 @njit(cache=True, nogil=True, inline="always")
 def _ground_hit(ox, oy, oz, dx, dy, dz, t_limit, h0, gx0, gy0, down, x0, y0, inv_cell):
-    """Distance along the ray to the height grid, cos(incidence), and the ground and its gradient there:
-    Newton steps from the tangent plane that has height h0 at the origin (x, y) and gradient (gx0, gy0)."""
+    """Distance along the ray to the height grid, and the ground and its gradient there: Newton steps from the
+    tangent plane that has height h0 at the origin (x, y) and gradient (gx0, gy0). (cos(incidence) is
+    _ground_cos, taken only for the rays the ground ends up returning.)"""
     h, gx, gy = h0, gx0, gy0
     t = 0.0
     f = oz - h  # < 0: above the ground (NED down)
     for _ in range(8):
         fp = dz - gx * dx - gy * dy
         if fp <= 1e-6:
-            return _INF, 0.0, 0.0, 0.0, 0.0
+            return _INF, 0.0, 0.0, 0.0
         t -= f / fp
         if t <= 0.0:
-            return _INF, 0.0, 0.0, 0.0, 0.0
+            return _INF, 0.0, 0.0, 0.0
         if t > t_limit:  # past the limit: a hit within it only if the ray is below the ground there
             t = t_limit
             h, gx, gy = _ground_at(ox + t * dx, oy + t * dy, down, x0, y0, inv_cell)
             f = oz + t * dz - h
             if f < 0.0:
-                return _INF, 0.0, 0.0, 0.0, 0.0
+                return _INF, 0.0, 0.0, 0.0
             continue
         h, gx, gy = _ground_at(ox + t * dx, oy + t * dy, down, x0, y0, inv_cell)
         f = oz + t * dz - h
         if abs(f) < GROUND_TOLERANCE_M:
-            n = math.sqrt(1.0 + gx * gx + gy * gy)
-            return t, abs(dz - gx * dx - gy * dy) / n, h, gx, gy
-    return _INF, 0.0, 0.0, 0.0, 0.0
+            return t, h, gx, gy
+    return _INF, 0.0, 0.0, 0.0
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _ground_cos(dx, dy, dz, gx, gy):
+    """cos(incidence) of a ray on the ground whose gradient is (gx, gy) where it hits."""
+    return abs(dz - gx * dx - gy * dy) / math.sqrt(1.0 + gx * gx + gy * gy)
 
 
 @njit(cache=True, nogil=True)
@@ -441,8 +447,8 @@ def cast_blocks(
                     ph = prev[j, 2] + pgx * (ox - prev[j, 0]) + pgy * (oy - prev[j, 1])
                 else:
                     ph, pgx, pgy = h0, gx0, gy0
-                tg, cg, gh, ggx, ggy = _ground_hit(ox, oy, oz, dx, dy, dz, t_limit, ph, pgx, pgy, down, x0, y0,
-                                                   inv_cell)  # fmt: skip
+                tg, gh, ggx, ggy = _ground_hit(ox, oy, oz, dx, dy, dz, t_limit, ph, pgx, pgy, down, x0, y0,
+                                              inv_cell)  # fmt: skip
                 if tg < _INF:
                     has_prev[j] = True
                     prev[j, 0] = ox + tg * dx
@@ -454,7 +460,6 @@ def cast_blocks(
                     has_prev[j] = False
                 if tg < best:
                     best = tg
-                    cosi = cg
                     hit = HIT_GROUND
                 cell = cell0 + laser_band[j]
                 for q in range(bin_start[cell], bin_start[cell + 1]):
@@ -486,6 +491,7 @@ def cast_blocks(
                         cosi = ci
                         hit = k
                 if hit == HIT_GROUND:
+                    cosi = _ground_cos(dx, dy, dz, prev[j, 3], prev[j, 4])  # the gradient at this hit
                     gx = ox + best * dx
                     gy = oy + best * dy
                     ci_ = int((gx - x0) * inv_cell + 0.5)
