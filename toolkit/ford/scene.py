@@ -232,12 +232,20 @@ def _split_boxes(center: np.ndarray, rot: np.ndarray, half: np.ndarray, refl: np
     )
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """np.cross of (..., 3) vectors with its arithmetic (the same bits), without its axis handling: the moving cars
+    are placed every revolution and every ground-truth message, where np.cross's overhead was a sixth of the time."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def _frame_rot(fwd: np.ndarray) -> np.ndarray:
     """(n, 3, 3) world <- FRD rotations whose x is the unit vector fwd and whose z is as close to down as can be."""
     x = fwd / np.linalg.norm(fwd, axis=1, keepdims=True)
-    y = np.cross(np.array([0.0, 0.0, 1.0]), x)
+    y = _cross(np.array([0.0, 0.0, 1.0]), x)
     y /= np.linalg.norm(y, axis=1, keepdims=True)
-    z = np.cross(x, y)
+    z = _cross(x, y)
     return np.stack([x, y, z], axis=2)
 
 
