@@ -251,11 +251,14 @@ class SmootherConfig:
         "white-acceleration PSD of the motion prior: x, y, z ((m/s^2)^2/Hz), roll, pitch, yaw ((rad/s^2)^2/Hz)",
     )
     raw_bias_sigma: tuple[float, ...] = _f(
-        (0.3, 0.3, 0.6, 0.05, 0.05, 0.12),
-        "std of the raw poses' slowly varying error: x, y, z (m), roll, pitch, yaw (deg)",
+        (),
+        "std of the raw poses' slowly varying error: x, y, z (m), roll, pitch, yaw (deg); empty: the synthetic "
+        "follower's /pose_raw Gauss-Markov error (toolkit/ford/sensors.py: 0.1, 0.1, 0.25 m, 0.02, 0.02, 0.12 deg)",
     )
     raw_bias_tau_s: tuple[float, ...] = _f(
-        (40.0, 40.0, 5.0, 60.0, 60.0, 60.0), "correlation time of that error per coordinate (s; inf: constant)"
+        (),
+        "correlation time of that error per coordinate (s; inf: constant); empty: the synthetic follower's "
+        "(40, 40, 5, 60, 60, 60 s)",
     )
     start_sigma_m: float = _f(0.001, "std of the known start position (the map -> odom transform, m)", 0.0)
     start_sigma_deg: float = _f(0.01, "std of the known start orientation (deg)", 0.0)

@@ -16,7 +16,18 @@ from toolkit import geometry as geo
 from toolkit.config import FuseConfig
 from toolkit.evaluate.metric_names import SMOOTHER_RUN_NAMES
 from toolkit.fuse.frames import BODY_FRAME, WORLD_FRAME
-from toolkit.smooth.model import BIAS, POSE, RATE, STATE_DIM, PoseMeasurements, Problem, SmootherSettings, Solution
+from toolkit.smooth.model import (
+    BIAS,
+    POSE,
+    RATE,
+    RAW_BIAS_SIGMA,
+    RAW_BIAS_TAU_S,
+    STATE_DIM,
+    PoseMeasurements,
+    Problem,
+    SmootherSettings,
+    Solution,
+)
 from toolkit.smooth.solve import smooth
 from toolkit.trajectory import Trajectory
 
@@ -33,10 +44,12 @@ class SmootherRun:
 
 
 def settings_of(cfg: FuseConfig) -> SmootherSettings:
-    """toolkit.smooth's settings from the [smoother] section (degrees to radians, keyframe rate defaulted)."""
+    """toolkit.smooth's settings from the [smoother] section (degrees to radians; the keyframe rate and an empty
+    raw_bias_sigma / raw_bias_tau_s defaulted: node 2's rate, the synthetic follower's raw-pose error)."""
     s = cfg.smoother
     deg = np.pi / 180.0
-    sigma = tuple(float(v) * (deg if i >= 3 else 1.0) for i, v in enumerate(s.raw_bias_sigma))
+    sigma = tuple(float(v) * (deg if i >= 3 else 1.0) for i, v in enumerate(s.raw_bias_sigma)) or RAW_BIAS_SIGMA
+    tau = tuple(float(v) for v in s.raw_bias_tau_s) or RAW_BIAS_TAU_S
     return SmootherSettings(
         solver=s.solver,
         lag_s=s.lag_s,
@@ -45,7 +58,7 @@ def settings_of(cfg: FuseConfig) -> SmootherSettings:
         robust_k=s.robust_k,
         accel_psd=tuple(float(v) for v in s.accel_psd),
         raw_bias_sigma=sigma,
-        raw_bias_tau_s=tuple(float(v) for v in s.raw_bias_tau_s),
+        raw_bias_tau_s=tau,
         max_iterations=s.max_iterations,
         covariance_rate_hz=cfg.record.covariance_rate_hz,
     )

@@ -13,6 +13,7 @@ import numpy as np
 
 from toolkit import geometry as geo
 from toolkit.errors import ConfigError, InputError
+from toolkit.ford.sensors import noise_model
 from toolkit.trajectory import Trajectory
 
 POSE_DIM = 6
@@ -23,6 +24,20 @@ BIAS = slice(12, 18)
 ANGLES = slice(3, 6)
 SOLVERS = ("batch", "fixed_lag")
 ROBUST_LOSSES = ("none", "huber", "cauchy")
+FOLLOWER_VEHICLE = 2  # the synthetic scenario's follower (V2), whose /pose_raw error the defaults describe
+
+
+def follower_raw_error(vehicle: int = FOLLOWER_VEHICLE) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """(sigma, tau_s) per pose coordinate (m, rad; s) of the synthetic vehicle's slowly varying /pose_raw error:
+    its Gauss-Markov part (toolkit.ford.sensors.noise_model, the one definition: 0.1 m / 40 s per horizontal
+    axis, V2's z 0.25 m / 5 s, roll and pitch 0.02 deg, yaw 0.12 deg / 60 s). The white part is the message's."""
+    n = noise_model(vehicle)
+    sigma = (*n.raw_pos_gm_sigma_m, *n.raw_att_gm_sigma_rad)
+    tau = (*n.raw_pos_gm_tau_s, *(n.raw_att_gm_tau_s,) * 3)
+    return tuple(float(v) for v in sigma), tuple(float(v) for v in tau)
+
+
+RAW_BIAS_SIGMA, RAW_BIAS_TAU_S = follower_raw_error()
 
 
 @dataclass(frozen=True)
@@ -32,7 +47,7 @@ class SmootherSettings:
     accel_psd: white-acceleration power spectral density per pose coordinate, (m/s^2)^2/Hz for x, y, z and
     (rad/s^2)^2/Hz for roll, pitch, yaw (the constant-velocity prior). raw_bias_sigma / raw_bias_tau_s: the
     raw poses' slowly varying error (stationary Gauss-Markov: std and correlation time per coordinate; inf
-    tau: a constant offset)."""
+    tau: a constant offset; defaults: the synthetic follower's, follower_raw_error)."""
 
     solver: str = "batch"
     lag_s: float = 2.0
@@ -40,8 +55,8 @@ class SmootherSettings:
     robust: str = "none"
     robust_k: float = 3.0
     accel_psd: tuple[float, ...] = (1.0, 1.0, 0.1, 0.01, 0.01, 0.1)
-    raw_bias_sigma: tuple[float, ...] = (0.3, 0.3, 0.6, 0.05 * np.pi / 180, 0.05 * np.pi / 180, 0.12 * np.pi / 180)
-    raw_bias_tau_s: tuple[float, ...] = (40.0, 40.0, 5.0, 60.0, 60.0, 60.0)
+    raw_bias_sigma: tuple[float, ...] = RAW_BIAS_SIGMA
+    raw_bias_tau_s: tuple[float, ...] = RAW_BIAS_TAU_S
     max_iterations: int = 30
     covariance_rate_hz: float = 1.0
 
