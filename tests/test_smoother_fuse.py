@@ -17,23 +17,42 @@ from toolkit.fuse import prepare_input, run_fuse, write_outputs
 
 DURATION_S = 40.0
 ON = ["smoother.enabled=true"]
-# "True" noise models of the synthetic scenario (toolkit/ford/sensors.py, follower V2; toolkit/sim): the raw
-# pose = truth + a Gauss-Markov error (x, y 0.3 m / 40 s; z 0.6 m / 5 s; roll, pitch 0.05 deg, yaw 0.12 deg /
-# 60 s: the smoother's raw_bias_* defaults) + white noise (x, y 0.012 m, z 0.10 m, attitude 0.005 deg) + the
-# added raw_noise (sigma_m on x, y): the raw message covariance is set to exactly that white part. The
-# perceived pose = truth + white noise on the relative x, y (perception.sigma_m) and a rotation about the body
-# z axis (gamma_deg): in the world frame that is x, y and yaw noise as the message covariance says, but it
-# also leaks into z, roll and pitch through the vehicles' tilt (not in the simulator's diagonal covariance), so
-# the perceived poses are fused for x, y and yaw only (node2.pose1_config) and the floor is near zero.
+# "True" noise models of the synthetic scenario (toolkit/ford/sensors.py, follower V2; toolkit/sim). The raw pose
+# = truth + a Gauss-Markov error (x, y 0.1 m / 40 s; z 0.25 m / 5 s; roll, pitch 0.02 deg, yaw 0.12 deg / 60 s:
+# the smoother's raw_bias_* defaults, derived from the same model) + white noise (x, y 0.012 m, z 0.30 m,
+# attitude 0.005 deg) + the added raw_noise (sigma_m on x, y): the raw message covariance is set to exactly that
+# white part. The perceived pose = truth + white noise on the relative x, y (perception.sigma_m) and a rotation
+# about the body z axis (gamma_deg): in the world frame that is x, y and yaw noise as the message covariance
+# says, but it also leaks into z, roll and pitch through the vehicles' tilt (not in the simulator's diagonal
+# covariance), so the perceived poses are fused for x, y and yaw only (node2.pose1_config) and the floor is
+# near zero. The motion has no "true" noise model: the scenario's path is smooth (jerk-limited plans, splines),
+# see PRIOR_SHARE.
 TRUE_NOISE = [
     "raw_noise.floor_sigma_m=0.012",
     "raw_noise.floor_sigma_deg=0.005",
-    "raw_noise.z_sigma_m=0.10",
+    "raw_noise.z_sigma_m=0.30",
     "perception.floor_sigma_m=0.001",
     "perception.floor_sigma_deg=0.001",
     "node2.pose1_config=[true, true, false, false, false, true, false, false, false, false, false, false, false, "
     "false, false]",
 ]
+
+
+def _prior_share() -> float:
+    """The share of a constant-velocity smoother's position variance that its white-acceleration prior (PSD q)
+    contributes, in steady state with dense position measurements (noise density r): the smoother is the Wiener
+    filter H = q / (q + r w^4) and its variance density r H, of which the measurement noise passed through is
+    r H^2; the ratio of the integrals does not depend on q or r (u = w (r/q)^(1/4)):
+    1 - int (1 + u^4)^-2 du / int (1 + u^4)^-1 du = 1 - 3/4 = 1/4. A truth that is smooth at the smoother's
+    bandwidth realizes none of it: e^2 / P = 3/4 per axis, whatever q."""
+    from scipy.integrate import quad
+
+    noise = quad(lambda u: (1 + u**4) ** -2, 0, np.inf)[0]
+    total = quad(lambda u: 1 / (1 + u**4), 0, np.inf)[0]
+    return 1.0 - noise / total
+
+
+PRIOR_SHARE = _prior_share()
 
 
 @pytest.fixture(scope="module")
@@ -56,36 +75,47 @@ def result(inp):
 def test_consistent_with_the_true_noise_models(inp):
     """Map-frame NEES (no alignment) of the batch smoother, Monte-Carlo over 3 seeds of the fuse noise.
 
-    What this resolves: x and y (perception-driven, fresh noise per seed) come out slightly conservative,
-    e^2 / P ~ 0.75 per axis (the motion prior's variance is not all realized by a smooth scenario path); z, roll
-    and pitch are set by the raw poses' slow Gauss-Markov error, of which one scenario holds one realization
-    (the same for every fuse seed), so their NEES is one draw, not a mean. Asserted: the horizontal NEES
-    (x, y: 2 DoF, all seeds) under the upper bound of the evaluator's chi-square 95 % band (not over-confident)
-    and above half its DoF (its lower bound, which treats the 2 Hz samples as independent, is missed on the
-    conservative side: a finding); the 3-DoF position and 6-DoF pose NEES within a factor 2 of their DoF.
+    x and y are perception-driven (fresh noise per seed). The scenario's path is smooth at the smoother's
+    bandwidth (~1 Hz here), so of the claimed variance only the measurement noise's part is realized: e^2 / P
+    = 1 - PRIOR_SHARE = 3/4 per axis, for any accel_psd (tests below: two values a decade apart). So the
+    horizontal NEES divided by 3/4 must be inside the evaluator's chi-square 95 % band of 2 DoF over its
+    samples (2 Hz: the smoother's errors decorrelate within ~0.3 s, so the samples are nearly independent).
+    z, roll and pitch are set by the raw poses' slow Gauss-Markov error, of which one scenario holds one
+    realization (the same for every fuse seed: one draw, not a mean), so the 3-DoF position and 6-DoF pose NEES
+    are asserted within a factor 2 of their DoF only.
     """
     from toolkit.evaluate.consistency import _bounds
+    from toolkit.sim.pairing import interpolate_poses
 
-    pos, pose, xy = [], [], []
-    for seed in range(3):
-        cfg = load_config(None, [*ON, *TRUE_NOISE, "record.covariance_rate_hz=2", f"seed={seed}"])
-        res = run_fuse(inp, cfg, metrics_only=True)
-        truth = res.streams["follower/ground_truth"]
-        est = res.streams["follower/smoother"]
-        ev = evaluate(truth, est, align="none", interpolate=True, relative=False)
-        pos.append(ev.nees.pos[np.isfinite(ev.nees.pos)])
-        pose.append(ev.nees.pose[np.isfinite(ev.nees.pose)])
-        rows = np.flatnonzero(np.isfinite(est.cov[:, 0, 0]))
-        from toolkit.sim.pairing import interpolate_poses
-
-        _ok, p, _q = interpolate_poses(truth, est.t_ns[rows])
-        e = est.p[rows, :2] - p[:, :2]
-        xy.append(np.einsum("ni,nij,nj->n", e, np.linalg.inv(est.cov[rows, :2, :2]), e))
-    pos, pose, xy = np.concatenate(pos), np.concatenate(pose), np.concatenate(xy)
-    assert len(pos) >= 3 * (2 * DURATION_S - 1)
-    lo, hi = _bounds(2, len(xy), 0.95)
-    assert 0.5 * 2 <= xy.mean() <= hi, (xy.mean(), lo, hi)
-    assert 1.5 <= pos.mean() <= 6.0 and 3.0 <= pose.mean() <= 12.0, (pos.mean(), pose.mean())
+    assert PRIOR_SHARE == pytest.approx(0.25, abs=1e-9)
+    for psd in (1.0, 0.1):
+        pos, pose, xy = [], [], []
+        for seed in range(3):
+            cfg = load_config(
+                None,
+                [
+                    *ON,
+                    *TRUE_NOISE,
+                    f"smoother.accel_psd=[{psd}, {psd}, 0.1, 0.01, 0.01, 0.1]",
+                    "record.covariance_rate_hz=2",
+                    f"seed={seed}",
+                ],
+            )
+            res = run_fuse(inp, cfg, metrics_only=True)
+            truth = res.streams["follower/ground_truth"]
+            est = res.streams["follower/smoother"]
+            ev = evaluate(truth, est, align="none", interpolate=True, relative=False)
+            pos.append(ev.nees.pos[np.isfinite(ev.nees.pos)])
+            pose.append(ev.nees.pose[np.isfinite(ev.nees.pose)])
+            rows = np.flatnonzero(np.isfinite(est.cov[:, 0, 0]))
+            _ok, p, _q = interpolate_poses(truth, est.t_ns[rows])
+            e = est.p[rows, :2] - p[:, :2]
+            xy.append(np.einsum("ni,nij,nj->n", e, np.linalg.inv(est.cov[rows, :2, :2]), e))
+        pos, pose, xy = np.concatenate(pos), np.concatenate(pose), np.concatenate(xy)
+        assert len(xy) >= 3 * (2 * DURATION_S - 1)
+        lo, hi = _bounds(2, len(xy), 0.95)
+        assert lo <= xy.mean() / (1.0 - PRIOR_SHARE) <= hi, (psd, xy.mean(), lo, hi)
+        assert 1.5 <= pos.mean() <= 6.0 and 3.0 <= pose.mean() <= 12.0, (psd, pos.mean(), pose.mean())
 
 
 def test_no_worse_than_node2_and_its_metrics_declared(result):

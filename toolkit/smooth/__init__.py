@@ -22,11 +22,22 @@ The factor model (what `toolkit fuse` with `[smoother] enabled = true` builds, t
   one (relative mode: every one of them shares the first pose's error) are fused as if independent: the
   shared part is the state b, the unknown map -> odom offset of the raw poses, which drifts as a
   first-order Gauss-Markov process (std `raw_bias_sigma`, correlation time `raw_bias_tau_s`; defaults: the
-  synthetic follower's /pose_raw error, toolkit/ford/sensors.py; tau = inf makes it a constant offset), with
-  the stationary prior on b_0. Each raw pose's own white noise then enters once, exactly.
+  synthetic follower's /pose_raw Gauss-Markov error, toolkit/ford/sensors.py, read from there by
+  model.follower_raw_error: 0.1 m / 40 s per horizontal axis, 0.25 m / 5 s in z, 0.02 deg roll and pitch,
+  0.12 deg yaw / 60 s; tau = inf makes it a constant offset), with the stationary prior on b_0. Each raw
+  pose's own white noise then enters once, exactly. (The generator's attitude error is a small rotation in
+  the world frame, the state's in roll, pitch, yaw: the same for a level vehicle, roll and pitch exchanged
+  with the heading otherwise; equal roll and pitch sigmas make the stationary variance the same.)
 - Perceived poses: z = pose(t) + v, v white with the message covariance (x, y, yaw as the simulator
   perturbs them; z, roll, pitch at its floors), the coordinates node2.pose1_config selects (the rest free,
-  as node 2 leaves them).
+  as node 2 leaves them). The simulator's noise on the relative x, y and its rotation about the body z axis
+  also move the perceived z, roll and pitch through the vehicles' tilt, which its diagonal covariance does
+  not say: the smoother takes the message covariance as it is, like node 2, and node2.pose1_config decides
+  whether those coordinates are used. With the recipes' 6-DoF pose1_config they are, and the leak is not
+  inside every floor: on the default scenario (follower pitch 1.2 deg rms, roll 0.5 deg) a 10 deg yaw noise
+  moves the perceived roll by 0.20 deg rms (floor 0.1 deg; pitch 0.09 deg), and a 5 m x, y noise (the basic
+  experiment) the perceived z by 0.11 m rms (floor 0.05 m): those coordinates are over-confident there. A
+  consistency check with exact covariances therefore fuses x, y and yaw only (tests/test_smoother_fuse.py).
 - A measurement at time t between keyframes is attached to the nearest keyframe k through the motion model:
   pose(t) = pose_k + (t - t_k) rate_k, linear in s_k (every factor is linear: yaw measurements are put on the
   branch of a continuous reference yaw beforehand).
@@ -34,6 +45,14 @@ The factor model (what `toolkit fuse` with `[smoother] enabled = true` builds, t
   to 1e-9), the start rate unknown (30 m/s, 2 rad/s std), the raw error at its stationary std.
 - Robust losses (`robust = "huber" | "cauchy"`, threshold `robust_k` on the whitened residual norm of each
   measurement, as gtsam's mEstimators): iteratively reweighted least squares (toolkit.smooth.solve).
+
+Consistency: with the true measurement noise the NEES per horizontal axis is 3/4, not 1, on the synthetic
+scenario, and that is exact, not a defect: the white-acceleration prior contributes a quarter of the smoothed
+position variance in steady state whatever its PSD (Wiener filter H = q / (q + r w^4): the noise passed
+through is r H^2 of the claimed r H, and int (1 + u^4)^-2 / int (1 + u^4)^-1 = 3/4), and the scenario's
+jerk-limited path is smooth at the smoother's bandwidth, so it realizes none of it. Lowering accel_psd does
+not change the 3/4 until the path's own curvature shows through as a bias (on the default scenario: 0.74 at
+0.1, 1.2 at 0.01 (m/s^2)^2/Hz), which is scenario-specific: the default PSD stays the EKF-comparable 1.0.
 
 Solvers: batch (gtsam's Levenberg-Marquardt over the whole run) or fixed-lag (gtsam's
 IncrementalFixedLagSmoother, iSAM2 keeping `lag_s` seconds; each keyframe's estimate is read when it leaves
