@@ -209,3 +209,23 @@ def test_fixed_lag_sits_between_the_batch_smoother_and_the_filter(inp, result):
     m, b = fl.metrics, result.metrics
     assert m["smoother_converged"] == 1.0
     assert 0.98 * b["smoother_ate_trans_rmse"] <= m["smoother_ate_trans_rmse"] <= b["fused_ate_trans_rmse"]
+
+
+def test_raw_error_defaults_are_the_generators():
+    """An empty [smoother] raw_bias_sigma / raw_bias_tau_s is the synthetic follower's /pose_raw Gauss-Markov
+    error as toolkit/ford/sensors.py defines it (one definition); six values override it (degrees for angles)."""
+    from toolkit.ford.sensors import noise_model
+    from toolkit.fuse.smoother import settings_of
+
+    v2 = noise_model(2)
+    s = settings_of(load_config(None, []))
+    np.testing.assert_allclose(s.raw_bias_sigma[:3], v2.raw_pos_gm_sigma_m, rtol=0, atol=0)
+    np.testing.assert_allclose(s.raw_bias_sigma[:3], (0.1, 0.1, 0.25), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(np.degrees(s.raw_bias_sigma[3:]), (0.02, 0.02, 0.12), rtol=1e-12)
+    assert s.raw_bias_tau_s == (40.0, 40.0, 5.0, 60.0, 60.0, 60.0)
+    mine = settings_of(load_config(None, ["smoother.raw_bias_sigma=[0.3, 0.3, 0.6, 0.05, 0.05, 0.1]"]))
+    np.testing.assert_allclose(mine.raw_bias_sigma, (0.3, 0.3, 0.6, *np.radians([0.05, 0.05, 0.1])), rtol=1e-12)
+    from toolkit.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"smoother\.raw_bias_sigma"):
+        settings_of(load_config(None, ["smoother.raw_bias_sigma=[0.3, 0.3]"]))
