@@ -79,7 +79,7 @@ def test_consistent_with_the_true_noise_models(inp):
     bandwidth (~1 Hz here), so of the claimed variance only the measurement noise's part is realized: e^2 / P
     = 1 - PRIOR_SHARE = 3/4 per axis, for any accel_psd (tests below: two values a decade apart). So the
     horizontal NEES divided by 3/4 must be inside the evaluator's chi-square 95 % band of 2 DoF over its
-    samples (2 Hz: the smoother's errors decorrelate within ~0.3 s, so the samples are nearly independent).
+    samples (2 Hz: the smoother's error autocorrelation is 0.05 at 0.5 s, so the samples are nearly independent).
     z, roll and pitch are set by the raw poses' slow Gauss-Markov error, of which one scenario holds one
     realization (the same for every fuse seed: one draw, not a mean), so the 3-DoF position and 6-DoF pose NEES
     are asserted within a factor 2 of their DoF only.
