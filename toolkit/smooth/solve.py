@@ -5,8 +5,10 @@ Three ways to put the measurements into the graph, with the same optimum:
   so each keyframe's motion step and all its measurements are summed, vectorized over all rows at once
   (factors.keyframe_information), into one gtsam HessianFactor held by a LinearContainerFactor: gtsam's
   optimizers then run without a Python callback. A robust loss is iteratively reweighted (IRLS) around
-  it: weights from the residuals, solve, repeat until the weights settle; the fixed point is the robust
-  optimum, the same one gtsam's noiseModel.Robust reaches (tests/test_smoother.py checks it).
+  it: weights from the residuals, solve the weighted linear system (the HessianFactors in a
+  GaussianFactorGraph, eliminated directly: no optimizer around a system that is linear), repeat until the
+  weights settle; the fixed point is the robust optimum, the same one gtsam's noiseModel.Robust reaches
+  (tests/test_smoother.py checks it).
 - "custom": one gtsam CustomFactor per keyframe computing its rows' residuals and Jacobian with numpy
   (robust losses as per-row IRLS weights, as gtsam's mEstimators weigh); a Python callback per keyframe
   and linearization. The fixed-lag smoother with a robust loss uses it (the weights follow the estimate).
@@ -100,25 +102,35 @@ class _Graph:
         """Sum the measurements per keyframe into information form (after which linear_factor(k) is cheap)."""
         self.info = keyframe_information(self.rows, len(self.problem.keyframe_t_ns), weights)
 
-    def linear_factor(self, gtsam, k: int):
-        """Keyframe k's prior (k = 0) or motion step, plus its measurements, as one HessianFactor (in a
-        LinearContainerFactor linearized at zero: its variables are plain vectors, so x - 0 = x)."""
+    def hessian_factor(self, gtsam, k: int):
+        """Keyframe k's prior (k = 0) or motion step, plus its measurements, as one gtsam HessianFactor in the
+        state itself (information form of the summed squares: 0.5 x^T G x - x^T g + 0.5 f)."""
         big_g, small_g, f = self.info[0][k], self.info[1][k], self.info[2][k]
-        zero = gtsam.Values()
         if k == 0:
             w0, m0 = self.prior_w, self.problem.prior_mean
             l0 = w0.T @ w0
-            fac = gtsam.HessianFactor(0, l0 + big_g, l0 @ m0 + small_g, float(m0 @ l0 @ m0 + f))
-            zero.insert(0, np.zeros(STATE_DIM))
-        else:
-            w, wf = self.motion_step(k)
-            g11 = wf.T @ wf
-            g12 = -wf.T @ w
-            g22 = w.T @ w + big_g
-            fac = gtsam.HessianFactor(k - 1, k, g11, g12, np.zeros(STATE_DIM), g22, small_g, float(f))
-            zero.insert(k - 1, np.zeros(STATE_DIM))
-            zero.insert(k, np.zeros(STATE_DIM))
-        return gtsam.LinearContainerFactor(fac, zero)
+            return gtsam.HessianFactor(0, l0 + big_g, l0 @ m0 + small_g, float(m0 @ l0 @ m0 + f))
+        w, wf = self.motion_step(k)
+        g11 = wf.T @ wf
+        g12 = -wf.T @ w
+        g22 = w.T @ w + big_g
+        return gtsam.HessianFactor(k - 1, k, g11, g12, np.zeros(STATE_DIM), g22, small_g, float(f))
+
+    def linear_factor(self, gtsam, k: int):
+        """hessian_factor(k) in a LinearContainerFactor linearized at zero (its variables are plain vectors, so
+        x - 0 = x): what the nonlinear optimizers take."""
+        zero = gtsam.Values()
+        for key in (0,) if k == 0 else (k - 1, k):
+            zero.insert(key, np.zeros(STATE_DIM))
+        return gtsam.LinearContainerFactor(self.hessian_factor(gtsam, k), zero)
+
+    def gaussian_graph(self, gtsam):
+        """Every keyframe's hessian_factor in one GaussianFactorGraph: the linear system itself, which an IRLS
+        round solves directly (one elimination, no optimizer around it)."""
+        graph = gtsam.GaussianFactorGraph()
+        for k in range(len(self.problem.keyframe_t_ns)):
+            graph.push_back(self.hessian_factor(gtsam, k))
+        return graph
 
     # ------------------------------------------------------------------ gtsam factors
 
@@ -278,7 +290,7 @@ def smooth(
     return _batch(gtsam, g, path, t0)
 
 
-def _lm(gtsam, graph, values, max_iterations: int, step_tol: float = 1e-6, check: bool = True):
+def _lm(gtsam, graph, values, max_iterations: int, step_tol: float = 1e-6):
     """Levenberg-Marquardt, one iteration at a time, until the Gauss-Newton step at the estimate is below
     `step_tol` in every coordinate (the converged test; a linear problem needs one iteration). gtsam's own
     stopping rule at an optimum tries a dozen damped steps that cannot lower the error any more; this ends
@@ -291,8 +303,6 @@ def _lm(gtsam, graph, values, max_iterations: int, step_tol: float = 1e-6, check
     params.setlambdaLowerBound(0.0)
     for it in range(1, max_iterations + 1):
         values = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
-        if not check:  # a linear graph (an IRLS round): one iteration solves it
-            return values, it, True
         step = graph.linearize(values).optimize()
         if float(np.max(np.abs(step.vector()), initial=0.0)) < step_tol:
             return values, it, True
@@ -326,7 +336,8 @@ def _batch(gtsam, g: _Graph, path: str, t0: float) -> Solution:
     t_build = time.perf_counter()
     result, iterations, converged = _lm(gtsam, graph, _values_of(gtsam, guess), settings.max_iterations)
     state = np.stack([result.atVector(k) for k in range(num_k)])
-    if robust_irls:  # reweight until the weights settle (each round a linear solve)
+    marginal_of = (graph, result)
+    if robust_irls:  # reweight until the weights settle (each round the weighted linear system, solved directly)
         converged = False
         rounds = 0
         weights = np.ones(len(g.rows.key))
@@ -334,9 +345,10 @@ def _batch(gtsam, g: _Graph, path: str, t0: float) -> Solution:
             rounds += 1
             weights = robust_weights(g.norms(state), settings.robust, settings.robust_k)
             g.information(weights)
-            graph = _graph_of(gtsam, g, path)
-            result, _it, _ok = _lm(gtsam, graph, _values_of(gtsam, state), 1, check=False)
-            new = np.stack([result.atVector(k) for k in range(num_k)])
+            linear = g.gaussian_graph(gtsam)
+            solved = linear.optimize()
+            marginal_of = (linear, solved)
+            new = np.stack([solved.at(k) for k in range(num_k)])
             change = float(np.max(np.abs(new - state)))
             state = new
             if change < IRLS_STEP_TOL:
@@ -348,7 +360,7 @@ def _batch(gtsam, g: _Graph, path: str, t0: float) -> Solution:
     cov = np.zeros((len(rows), STATE_DIM, STATE_DIM))
     if len(rows):
         try:
-            marginals = gtsam.Marginals(graph, result)
+            marginals = gtsam.Marginals(*marginal_of)
             for i, k in enumerate(rows):
                 cov[i] = marginals.marginalCovariance(int(k))
         except RuntimeError:  # gtsam's IndeterminateLinearSystemException: a coordinate nothing observes
