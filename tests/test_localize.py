@@ -457,7 +457,7 @@ def test_params_defaults_are_robot_localizations(tmp_path):
 @pytest.mark.parametrize("ros1", [True, False])
 def test_decode_reads_fields_and_checks_every_message_length(ros1):
     from toolkit.errors import InputError
-    from toolkit.ros.decode import decode
+    from toolkit.io.topic_fields import decode
 
     store = _stores()[0 if ros1 else 1]
     T = store.types
@@ -478,11 +478,16 @@ def test_decode_reads_fields_and_checks_every_message_length(ros1):
     assert out["frame"][0] == ["odom"]
     short = lens.copy()
     short[3] -= 8  # the last covariance value is missing
-    with pytest.raises(InputError, match="shorter than a nav_msgs/msg/Odometry"):
+    with pytest.raises(InputError, match="/odom: a nav_msgs/msg/Odometry message is shorter than its definition"):
         decode(buf, off, short, typ, enc, "/odom", frozenset({"pose_cov", "twist_cov"}))  # skipped: still checked
-    short[2] = 25 if ros1 else 29  # cut inside the child frame id ("cc"): that failure comes first
-    with pytest.raises(InputError, match="string runs past its message"):
+    short = lens.copy()
+    short[2] = 25 if ros1 else 29  # cut inside the child frame id ("cc")
+    with pytest.raises(InputError, match="/odom: a nav_msgs/msg/Odometry message is shorter than its definition"):
         decode(buf, off, short, typ, enc, "/odom")
+    long = lens.copy()
+    long[0] += 8  # message 0 takes message 1's first 8 bytes: longer than its definition
+    with pytest.raises(InputError, match="/odom: a nav_msgs/msg/Odometry message is longer than its definition"):
+        decode(buf, off, long, typ, enc, "/odom")
 
 
 def test_fixed_records_write_the_same_file_as_write_batch(tmp_path):

@@ -2,7 +2,7 @@
 
 `open_topics(path)` reads the file's index (topics and types, time range, metadata); `require` raises
 MissingTopicError naming what is absent and carrying every topic present; `read` decodes the wanted
-topics straight from the serialized bytes (toolkit.ros.decode), chunk by chunk, into one array per
+topics straight from the serialized bytes (toolkit.ros.columns), chunk by chunk, into one array per
 field for the whole topic, with the log times and header stamps. Bags are read with Bag1 (the chunks'
 own index), MCAPs through their chunk and message indexes (mcap's reader when there is no index).
 Messages come per topic in log-time order, ties in the file's order (as rosbags' and mcap's readers
@@ -22,10 +22,11 @@ from pathlib import Path
 import numpy as np
 
 from toolkit.errors import InputError, MissingTopicError
+from toolkit.io import topic_fields as tf
 from toolkit.io.bag1 import Bag1
 from toolkit.io.opcodes import McapOp
 from toolkit.io.reader import check_input
-from toolkit.ros import decode as dec
+from toolkit.ros.columns import pack
 from toolkit.ros.typestores import norm_type
 
 # message types that carry a pose (a tf topic needs the transform named: parent->child)
@@ -50,7 +51,7 @@ def norm_topic(topic: str) -> str:
 class TopicArrays:
     """One topic's messages as whole-topic arrays (for a sequence type such as TFMessage: one row per element).
 
-    fields: name -> (n, k) values (toolkit.ros.decode.GROUPS names: pose, pose_cov, twist, lla, ...);
+    fields: name -> (n, k) values (toolkit.io.topic_fields.GROUPS names: pose, pose_cov, twist, lla, ...);
     strings: "frame" (header.frame_id) and e.g. "child" -> (unique values, (n,) index into them);
     message: for a sequence type, the index of the message each row came from, else None.
     """
@@ -83,79 +84,38 @@ class TopicArrays:
 
 @dataclass
 class _Rows:
-    """A topic's decoded parts, written into whole-topic arrays while they fit the expected message count."""
+    """A topic's messages, copied out chunk by chunk and decoded once, as a whole topic, at the end."""
 
+    topic: str
     msgtype: str
+    encoding: str  # "ros1" or "cdr"
     skip: frozenset[str]
-    capacity: int
-    arrays: dict[str, np.ndarray] = field(default_factory=dict)
-    parts: list[dict] = field(default_factory=list)
+    payloads: list[np.ndarray] = field(default_factory=list)
+    lengths: list[np.ndarray] = field(default_factory=list)
     log_t: list[np.ndarray] = field(default_factory=list)
-    filled: int = 0
-    whole: bool = True
 
-    def __post_init__(self) -> None:
-        self.whole = dec.sequence_element(self.msgtype) is None
-        if self.whole:
-            self.arrays["stamp_ns"] = np.empty(self.capacity, np.int64)
-            for name, dt, k in dec.fields(self.msgtype, self.skip):
-                self.arrays[name] = np.empty((self.capacity, dt.itemsize * k), np.uint8)
-
-    def add(self, topic: str, encoding: str, buf: np.ndarray, off: np.ndarray, length: np.ndarray, log_t) -> None:
-        """Decode n messages (payload i = buf[off[i] : off[i] + length[i]]) logged at log_t."""
-        n = len(off)
+    def add(self, buf: np.ndarray, off: np.ndarray, length: np.ndarray, log_t) -> None:
+        """Keep n messages (payload i = buf[off[i] : off[i] + length[i]]) logged at log_t."""
+        if len(off) and (np.min(off) < 0 or np.max(off + length) > len(buf)):
+            raise InputError(f"{self.topic}: a message runs past the end of its data (truncated or corrupt file)")
+        self.payloads.append(pack(buf, off, length))
+        self.lengths.append(np.asarray(length, np.int64))
         self.log_t.append(np.asarray(log_t, np.int64))
-        if dec.sequence_element(self.msgtype) is not None:
-            part = dec.decode_sequence(buf, off, length, self.msgtype, encoding, topic)
-            part["n_messages"] = n
-            self.parts.append(part)
-            return
-        dest = None
-        if self.whole and self.filled + n <= self.capacity:
-            a, b = self.filled, self.filled + n
-            dest = {k: v[a:b] for k, v in self.arrays.items()}
-            self.filled = b
-        else:
-            self.whole = False
-        self.parts.append(dec.decode(buf, off, length, self.msgtype, encoding, topic, self.skip, dest))
 
-    def finish(self, topic: str, encoding: str) -> TopicArrays:
+    def finish(self) -> TopicArrays:
         """The topic's arrays, in log-time order (stable: ties keep the file's order)."""
-        log_t = self.log_t[0] if len(self.log_t) == 1 else np.concatenate(self.log_t)
-        message = None
-        if dec.sequence_element(self.msgtype) is not None:
-            counts = np.cumsum([0] + [p.pop("n_messages") for p in self.parts])[:-1]
-            message = np.concatenate([p.pop("message") + c for p, c in zip(self.parts, counts, strict=True)])
-            row_log_t = log_t[message]
-        else:
-            row_log_t = log_t
-        keys = [k for k in self.parts[0] if not isinstance(self.parts[0][k], tuple)]
-        strs = [k for k in self.parts[0] if isinstance(self.parts[0][k], tuple)]
-        if self.whole and self.parts:
-            n = self.filled
-            cols = {"stamp_ns": self.arrays["stamp_ns"][:n]}
-            cols.update(
-                {
-                    name: self.arrays[name][:n].view(dt).reshape(n, k)
-                    for name, dt, k in dec.fields(self.msgtype, self.skip)
-                }
-            )
-        elif len(self.parts) == 1:
-            cols = {k: self.parts[0][k] for k in keys}
-        else:
-            cols = {k: np.concatenate([p[k] for p in self.parts]) for k in keys}
-        texts = {k: dec.merge_strings([p[k] for p in self.parts]) for k in strs}
-        if len(log_t) > 1 and np.any(np.diff(log_t) < 0):  # messages (so rows) out of log-time order
-            order = np.argsort(row_log_t, kind="stable")
-            row_log_t = row_log_t[order]
-            cols = {k: v[order] for k, v in cols.items()}
-            texts = {k: (names, inv[order]) for k, (names, inv) in texts.items()}
-            if message is not None:  # numbered in log-time order too
-                rank = np.empty(len(log_t), np.int64)
-                rank[np.argsort(log_t, kind="stable")] = np.arange(len(log_t))
-                message = rank[message][order]
+        buf, length, log_t = (np.concatenate(p) for p in (self.payloads, self.lengths, self.log_t))
+        off = np.zeros(len(length), np.int64)
+        np.cumsum(length[:-1], out=off[1:])
+        if len(log_t) > 1 and np.any(np.diff(log_t) < 0):  # messages out of log-time order
+            order = np.argsort(log_t, kind="stable")
+            off, length, log_t = off[order], length[order], log_t[order]
+        cols = tf.decode(buf, off, length, self.msgtype, self.encoding, self.topic, self.skip)
+        message = cols.pop("message", None)
+        texts = {k: cols.pop(k) for k in [k for k, v in cols.items() if isinstance(v, tuple)]}
         stamp = cols.pop("stamp_ns")
-        return TopicArrays(topic, self.msgtype, encoding, row_log_t, stamp, cols, texts, message)
+        row_log_t = log_t if message is None else log_t[message]
+        return TopicArrays(self.topic, self.msgtype, self.encoding, row_log_t, stamp, cols, texts, message)
 
 
 class TopicSource:
@@ -194,7 +154,7 @@ class TopicSource:
 
 
 def _check_decodable(topic: str, msgtype: str) -> None:
-    if not dec.can_decode(msgtype):
+    if not tf.can_decode(msgtype):
         raise InputError(f"{topic}: cannot decode {msgtype} messages")
 
 
@@ -220,12 +180,6 @@ class _BagSource(TopicSource):
             if len(types) > 1:
                 raise InputError(f"{self.path}: topic {t} carries several types ({', '.join(sorted(types))})")
             _check_decodable(t, types.pop())
-        capacity: dict[str, int] = {}
-        for info in bag.chunks:
-            for cid, count in info.counts.items():
-                if cid in conns:
-                    key = norm_topic(conns[cid].topic)
-                    capacity[key] = capacity.get(key, 0) + count
         rows: dict[str, _Rows] = {}
         total = max(len(bag.chunks), 1)
         for k, (_info, chunk) in enumerate(bag.iter_chunks(set(conns))):
@@ -234,11 +188,11 @@ class _BagSource(TopicSource):
                 topic = norm_topic(c.topic)
                 sel = np.flatnonzero(chunk.conn == cid)
                 if topic not in rows:
-                    rows[topic] = _Rows(c.msgtype, (skip or {}).get(topic, frozenset()), capacity.get(topic, 0))
-                rows[topic].add(c.topic, "ros1", chunk.buf, chunk.data_off[sel], chunk.data_len[sel], chunk.t_ns[sel])
+                    rows[topic] = _Rows(topic, c.msgtype, "ros1", (skip or {}).get(topic, frozenset()))
+                rows[topic].add(chunk.buf, chunk.data_off[sel], chunk.data_len[sel], chunk.t_ns[sel])
             if progress is not None:
                 progress((k + 1) / total)
-        return {t: r.finish(t, "ros1") for t, r in rows.items()}
+        return {t: r.finish() for t, r in rows.items()}
 
 
 class _McapSource(TopicSource):
@@ -284,12 +238,7 @@ class _McapSource(TopicSource):
                 raise InputError(f"{self.path}: topic {norm_topic(topic)} carries several types ({prev[0]}, {mt})")
         for topic, (mt, _e) in kinds.items():
             _check_decodable(topic, mt)
-        st = self._summary.statistics
-        capacity: dict[str, int] = {}
-        for cid, c in chans.items():
-            key = norm_topic(c[0])
-            capacity[key] = capacity.get(key, 0) + (st.channel_message_counts.get(cid, 0) if st else 0)
-        rows = {t: _Rows(mt, (skip or {}).get(t, frozenset()), capacity[t]) for t, (mt, _e) in kinds.items()}
+        rows = {t: _Rows(t, mt, e, (skip or {}).get(t, frozenset())) for t, (mt, e) in kinds.items()}
         try:
             if self._summary.chunk_indexes:
                 self._read_indexed(chans, rows, kinds, progress)
@@ -305,7 +254,7 @@ class _McapSource(TopicSource):
             if isinstance(err, McapError):
                 raise _mcap_error(self.path, err) from None
             raise
-        return {t: r.finish(t, kinds[t][1]) for t, r in rows.items() if r.parts}
+        return {t: r.finish() for t, r in rows.items() if r.payloads}
 
     def _read_indexed(self, chans, rows, kinds, progress) -> None:
         """Through the chunk and message indexes: only the wanted messages are located in each decompressed
@@ -332,9 +281,9 @@ class _McapSource(TopicSource):
                         off, log_t = off[order], log_t[order]
                     if off[-1] + 31 > len(chunk) or off[0] < 0 or np.any(chunk[off] != McapOp.MESSAGE):
                         raise ValueError("message index entry does not point at a message record")
-                    rec_len = dec.uint_at(chunk, off + 1, 8)
+                    rec_len = chunk[(off + 1)[:, None] + np.arange(8)].view("<u8")[:, 0].astype(np.int64)
                     topic = norm_topic(chans[cid][0])
-                    rows[topic].add(chans[cid][0], kinds[topic][1], chunk, off + 31, rec_len - 22, log_t)
+                    rows[topic].add(chunk, off + 31, rec_len - 22, log_t)
             if progress is not None:
                 progress((k + 1) / len(cis))
 
@@ -352,7 +301,7 @@ class _McapSource(TopicSource):
                 lens = np.fromiter((len(b) for b in parts), np.int64, len(parts))
                 offs = np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
                 buf = np.frombuffer(b"".join(parts), np.uint8)
-                rows[topic].add(topic, kinds[topic][1], buf, offs, lens, np.asarray(logs[topic], np.int64))
+                rows[topic].add(buf, offs, lens, np.asarray(logs[topic], np.int64))
 
 
 def _read_chunk(fh, ci, path: Path) -> np.ndarray:

@@ -16,6 +16,7 @@ message of a topic has the same shape, toolkit.ros.records (one structured array
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -58,8 +59,22 @@ def _align(pos: np.ndarray, base: np.ndarray, a: int, cdr: bool) -> np.ndarray:
 
 
 def _gather(buf: np.ndarray, pos: np.ndarray, width: int) -> np.ndarray:
-    """(m, width) bytes at buf[pos[i] : pos[i] + width]."""
-    return buf[pos[:, None] + np.arange(width)]
+    """(m, width) bytes at buf[pos[i] : pos[i] + width] (a window of `width` bytes at every byte of buf, read
+    as one value each: one copy per row)."""
+    if width == 0 or len(buf) < width:
+        return buf[pos[:, None] + np.arange(width)]
+    windows = np.ndarray((len(buf) - width + 1,), f"V{width}", buf, strides=(1,))
+    return windows[pos].view(np.uint8).reshape(len(pos), width)
+
+
+def pack(buf: np.ndarray, off: np.ndarray, length: np.ndarray) -> np.ndarray:
+    """The messages buf[off[i] : off[i] + length[i]] copied back to back into one uint8 array."""
+    buf = np.ascontiguousarray(buf, np.uint8)
+    off = np.asarray(off, np.int64)
+    length = np.asarray(length, np.int64)
+    if len(length) and np.all(length == length[0]):
+        return _gather(buf, off, int(length[0])).reshape(-1)
+    return buf[_ragged_index(off, length)]
 
 
 def _ragged_index(start: np.ndarray, count: np.ndarray) -> np.ndarray:
@@ -227,50 +242,74 @@ def _decode_uniform(buf, off, length, msgtype: str, encoding: str, store: Any) -
     if n == 0 or np.any(length != length[0]):
         return None
     size = int(length[0])
-    try:
-        lay = plan(msgtype, encoding, shape_of(buf[off[0] : off[0] + size], msgtype, encoding, store), store)
-    except (ValueError, KeyError):
-        return None
-    if lay.size != size:
-        return None
     if np.array_equal(off, off[0] + np.arange(n, dtype=np.int64) * size):
         mat = buf[off[0] : off[0] + n * size].reshape(n, size)
     else:
         mat = _gather(buf, off, size)
-    rec = view_records(mat, lay)
+    last = _LAST_SHAPE.get((msgtype, encoding, size, store))
+    rec = None if last is None else view_records(mat, last[0])  # equal prefixes: the same shape
     if rec is None:
-        return None
+        try:
+            shape = shape_of(mat[0], msgtype, encoding, store)
+        except (ValueError, KeyError):
+            return None
+        last = _uniform_recipe(msgtype, encoding, shape, store)
+        rec = view_records(mat, last[0])
+        if rec is None:
+            return None
+        _LAST_SHAPE[(msgtype, encoding, size, store)] = last
+    recipe = last[1]
+    out: Columns = {}
+    for key, how, inst, dtype, shape_ in recipe:
+        if how == "strings" and len(inst) == 1:
+            out[key] = rec[inst[0]].astype(dtype) if inst[0] else np.zeros(n, dtype)
+        elif how == "strings":
+            out[key] = (
+                np.stack([rec[p] if p else np.full(n, b"", "S1") for p in inst], axis=1).astype(dtype).reshape(-1)
+                if inst
+                else np.zeros(0, "S1")
+            )
+        elif how == "concat":  # primitive sequences: each message's instances' values, concatenated
+            vals = np.concatenate([rec[p] for p in inst], axis=1).reshape(-1) if inst else np.zeros(0)
+            out[key] = vals.astype(dtype, copy=False)
+        elif not inst:
+            out[key] = np.zeros((0, *shape_), dtype)
+        elif len(inst) == 1:
+            out[key] = rec[inst[0]].astype(dtype).reshape(-1, *shape_)
+        else:
+            out[key] = np.stack([rec[p] for p in inst], axis=1).astype(dtype, copy=False).reshape(-1, *shape_)
+    return out
+
+
+_LAST_SHAPE: dict[tuple, tuple] = {}  # (type, encoding, size, store) -> the last shape's _uniform_recipe
+
+
+@functools.cache
+def _uniform_recipe(msgtype: str, encoding: str, shape: tuple, store: Any) -> tuple[Any, tuple]:
+    """The Layout of one shape and, per column, (key, how, record fields, dtype, shape) to read it from records."""
+    lay = plan(msgtype, encoding, shape, store)
     groups = _instances(lay)
     names = set(lay.dtype.names)
-
-    def stacked(key: str, dtype: Any, shape: tuple) -> np.ndarray:
-        inst = groups.get(key, [])
-        if not inst:
-            return np.zeros((0, *shape), dtype)
-        return np.stack([rec[p] for p in inst], axis=1).astype(dtype, copy=False).reshape(-1, *shape)
-
-    out: Columns = {}
+    recipe: list[tuple] = []
     for f in list_fields(msgtype, encoding, store):
         if f.kind == "sequence":
-            out[f.path + "#n"] = stacked(f.path + "#n", np.int64, ())
+            recipe.append((f.path + "#n", "stack", tuple(groups.get(f.path + "#n", [])), np.dtype(np.int64), ()))
         if f.ros_type == "string" and f.kind != "string":
             key = f.path + "[]"
         elif f.kind in ("sequence", "message_array") and f.dtype is None:
             continue
         else:
             key = f.path
+        inst = groups.get(key, [])
         if f.ros_type == "string":
-            inst = groups.get(key, [])
             width = max([lay.strings[p][1] for p in inst] + [1])
-            cols = [rec[p] if p in names else np.full(n, b"", "S1") for p in inst]
-            out[f.path] = np.stack(cols, axis=1).astype(f"S{width}").reshape(-1) if cols else np.zeros(0, "S1")
-        elif f.kind == "sequence":  # primitives: each message's instances' values, concatenated
-            inst = [p for p in groups.get(key, []) if p in names]
-            vals = np.concatenate([rec[p] for p in inst], axis=1).reshape(-1) if inst else np.zeros(0)
-            out[f.path] = vals.astype(f.dtype, copy=False)
+            recipe.append((f.path, "strings", tuple(p if p in names else "" for p in inst), np.dtype(f"S{width}"), ()))
+        elif f.kind == "sequence":
+            recipe.append((f.path, "concat", tuple(p for p in inst if p in names), np.dtype(f.dtype), ()))
         else:
-            out[f.path] = stacked(key, np.dtype(f.dtype), (f.count,) if f.kind == "array" else ())
-    return out
+            shape_ = (f.count,) if f.kind == "array" else ()
+            recipe.append((f.path, "stack", tuple(inst), np.dtype(f.dtype), shape_))
+    return lay, tuple(recipe)
 
 
 def _decode_general(buf, off, length, msgtype: str, encoding: str, store: Any) -> Columns:
