@@ -28,9 +28,6 @@ class ClockOffset:
     n_samples: int
     n_outliers: int
 
-    def to_gps(self, host_ns: np.ndarray | int) -> np.ndarray | int:
-        return host_ns - self.host_minus_gps_ns
-
     def as_metadata(self, prefix: str = "") -> dict[str, str]:
         return {
             f"{prefix}host_minus_gps_ns": str(self.host_minus_gps_ns),

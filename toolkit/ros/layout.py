@@ -165,11 +165,6 @@ class Layout:
         """Bytes of one message (CDR header included)."""
         return self.dtype.itemsize
 
-    @property
-    def body_offset(self) -> int:
-        """Where the message body starts (4 in CDR, after the encapsulation header; 0 in ROS 1)."""
-        return 4 if self.encoding == "cdr" else 0
-
     def offset(self, path: str) -> int:
         """Byte offset of a field (a primitive/array path, a string's bytes, or "<path>#n")."""
         return self.dtype.fields[path][1]

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from toolkit.ros.layout import CDR_LE_HEADER, Layout, plan, shape_of
+from toolkit.ros.layout import CDR_LE_HEADER, Layout, plan
 
 
 def fill_constants(rec: np.ndarray, layout: Layout, strings: Mapping[str, str | bytes] | None = None) -> None:
@@ -140,48 +140,9 @@ def set_vector(rec: np.ndarray, path: str, values: np.ndarray) -> None:
         rec[f"{path}.{a}"] = v[:, i]
 
 
-def get_vector(rec: np.ndarray, path: str, k: int = 3) -> np.ndarray:
-    """(n, k) float64 from `<path>.x/.y/.z` (and `.w` for k = 4)."""
-    view = _vector_view(rec, path, k)
-    if view is not None:
-        return view.astype(np.float64)
-    return np.stack([rec[f"{path}.{a}"] for a in _axes(k)], axis=1).astype(np.float64)
-
-
 def matching_rows(payloads: np.ndarray, layout: Layout) -> np.ndarray:
     """Which rows of an (n, layout.size) uint8 matrix of messages have the layout's prefixes (its shape)."""
     ok = np.ones(len(payloads), dtype=bool)
     for off, value in layout.prefixes.values():
         ok &= payloads[:, off : off + 4].view("<u4")[:, 0] == value
     return ok
-
-
-def uniform_records(
-    payloads: list[bytes] | np.ndarray, msgtype: str, encoding: str, store: Any = None
-) -> tuple[np.ndarray, Layout] | None:
-    """(records, layout) of serialized messages (a list of bytes, or an (n, L) uint8 matrix) that all have the
-    first one's shape, or None when they do not (then decode them with toolkit.ros.columns)."""
-    if len(payloads) == 0:
-        return None
-    try:
-        shape = shape_of(bytes(payloads[0]), msgtype, encoding, store)
-    except (ValueError, KeyError):
-        return None
-    lay = plan(msgtype, encoding, shape, store)
-    if isinstance(payloads, np.ndarray):
-        mat = payloads
-    else:
-        if any(len(p) != lay.size for p in payloads):
-            return None
-        mat = np.frombuffer(b"".join(payloads), dtype=np.uint8).reshape(len(payloads), lay.size)
-    rec = view_records(mat, lay)
-    return None if rec is None else (rec, lay)
-
-
-def first_strings(rec: np.ndarray, layout: Layout) -> dict[str, str]:
-    """The string fields of the first record (path -> text), empty ones included."""
-    out = {}
-    for path in layout.strings:
-        raw = rec[path][0] if len(rec) and path in layout.dtype.names else b""
-        out[path] = bytes(raw).rstrip(b"\x00").decode(errors="replace")
-    return out
