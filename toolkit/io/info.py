@@ -188,53 +188,31 @@ def _mcap_info_by_scan(p: Path, profile: str) -> FileInfo:
 
 
 def _rrd_info(p: Path) -> FileInfo:
+    from toolkit.io.rrd_read import recording_stats
+
     try:
-        from rerun.chunk import RrdReader
-    except ImportError as err:  # pragma: no cover - rerun-sdk is a core dependency
-        raise InputError(f"{p}: reading .rrd needs rerun-sdk ({err})") from None
-    rows: dict[str, int] = {}
-    comps: dict[str, set[str]] = {}
-    timelines: dict[str, list[int]] = {}
-    ent_ranges: dict[tuple[str, str], list[int]] = {}
-    try:
-        reader = RrdReader(p)
-        recs = reader.recordings()
-        if not recs:
-            raise InputError(f"{p}: the .rrd file holds no recording")
-        for chunk in reader.stream():
-            ent = chunk.entity_path
-            rows[ent] = rows.get(ent, 0) + chunk.num_rows
-            rb = chunk.to_record_batch()
-            names = set(chunk.timeline_names)
-            comps.setdefault(ent, set()).update(
-                n for n in rb.schema.names if n not in names and not n.startswith("rerun.")
-            )
-            for tl in names:
-                col = rb.column(tl)
-                if len(col) == 0:
-                    continue
-                vals = np.asarray(col.cast("int64").to_numpy(zero_copy_only=False))
-                lo, hi = int(vals.min()), int(vals.max())
-                a = timelines.setdefault(tl, [lo, hi])
-                a[0], a[1] = min(a[0], lo), max(a[1], hi)
-                e = ent_ranges.setdefault((ent, tl), [lo, hi])
-                e[0], e[1] = min(e[0], lo), max(e[1], hi)
+        rec = recording_stats(p)
     except InputError:
         raise
     except Exception as err:  # rerun raises ValueError / RuntimeError / its own errors on bad files
         raise InputError(f"{p}: cannot read the .rrd recording ({type(err).__name__}: {err})") from None
+    timelines: dict[str, tuple[int, int]] = {}
+    for s in rec.entities.values():
+        for tl, (lo, hi) in s.ranges.items():
+            old = timelines.get(tl, (lo, hi))
+            timelines[tl] = (min(old[0], lo), max(old[1], hi))
     # The timeline that dates the recording: the toolkit's GPS timeline, a conventional name, or the only one.
     primary = next((tl for tl in ("gps_time", "log_time", "t", "time") if tl in timelines), None)
     if primary is None and len(timelines) == 1:
         primary = next(iter(timelines))
     topics = []
-    for e, n in sorted(rows.items()):
-        lo, hi = ent_ranges.get((e, primary), (None, None)) if primary else (None, None)
-        topics.append(TopicInfo(e, ",".join(sorted(comps.get(e, ()))), n, lo, hi))
+    for e, s in rec.entities.items():
+        lo, hi = s.ranges.get(primary, (None, None)) if primary else (None, None)
+        topics.append(TopicInfo(e, ",".join(sorted(s.components)), s.rows + s.static_rows, lo, hi))
     details = {
         "format": "Rerun recording",
-        "application_id": recs[0].application_id,
-        "recording_id": recs[0].recording_id,
+        "application_id": rec.application_id,
+        "recording_id": rec.recording_id,
         "timelines": ",".join(sorted(timelines)),
     }
     for tl, (lo, hi) in sorted(timelines.items()):

@@ -28,10 +28,28 @@ class EntityStats:
     entity_path: str
     rows: int = 0  # time-indexed rows (all chunks)
     static_rows: int = 0
-    components: set[str] = field(default_factory=set)
+    components: set[str] = field(default_factory=set)  # columns that are not timelines or rerun's controls
     timelines: set[str] = field(default_factory=set)
-    t_min: int | None = None  # on the first timeline seen, int64 (ns for timestamp timelines)
-    t_max: int | None = None
+    ranges: dict[str, tuple[int, int]] = field(default_factory=dict)  # timeline -> (min, max), int64
+
+    @property
+    def t_min(self) -> int | None:
+        """Earliest time on the first timeline seen (ns for timestamp timelines)."""
+        return next(iter(self.ranges.values()))[0] if self.ranges else None
+
+    @property
+    def t_max(self) -> int | None:
+        """Latest time on the first timeline seen."""
+        return next(iter(self.ranges.values()))[1] if self.ranges else None
+
+
+@dataclass(frozen=True)
+class RecordingStats:
+    """A recording's ids and what each of its entities holds (recording properties included)."""
+
+    application_id: str
+    recording_id: str
+    entities: dict[str, EntityStats]
 
 
 @dataclass(frozen=True)
@@ -84,29 +102,39 @@ def _chunks(path: Path | str, blueprint: bool = False, content: str | None = Non
         raise InputError(f"{path}: cannot read the recording ({str(err).splitlines()[0]})") from err
 
 
-def inspect_rrd(path: Path | str, include_properties: bool = False) -> dict[str, EntityStats]:
-    """Per entity path: time-indexed rows, static rows, components, timelines, time range."""
+def recording_stats(path: Path | str) -> RecordingStats:
+    """The first recording's ids and, per entity path (sorted), its rows, components, timelines and ranges."""
+    reader = _reader(path)
+    try:
+        recs = reader.recordings()
+    except (RuntimeError, ValueError) as err:
+        raise InputError(f"{path}: cannot read the recording ({str(err).splitlines()[0]})") from err
+    if not recs:
+        raise InputError(f"{path}: the .rrd file holds no recording")
     stats: dict[str, EntityStats] = {}
     for chunk in _chunks(path):
-        entity = chunk.entity_path
-        if not include_properties and entity.startswith("/__properties"):
-            continue
-        s = stats.setdefault(entity, EntityStats(entity))
+        s = stats.setdefault(chunk.entity_path, EntityStats(chunk.entity_path))
         rb = chunk.to_record_batch()
         names = [f.name for f in rb.schema]
         timelines = [n for n in chunk.timeline_names if n in names]
         s.timelines.update(timelines)
-        s.components.update(n for n in names if ":" in n and n not in timelines)
+        s.components.update(n for n in names if n not in timelines and not n.startswith("rerun."))
         if chunk.is_static:
             s.static_rows += chunk.num_rows
             continue
         s.rows += chunk.num_rows
-        if timelines and chunk.num_rows:
-            t = _int64(rb.column(timelines[0]))
+        for tl in timelines if chunk.num_rows else ():
+            t = _int64(rb.column(tl))
             lo, hi = int(t.min()), int(t.max())
-            s.t_min = lo if s.t_min is None else min(s.t_min, lo)
-            s.t_max = hi if s.t_max is None else max(s.t_max, hi)
-    return dict(sorted(stats.items()))
+            old = s.ranges.get(tl, (lo, hi))
+            s.ranges[tl] = (min(old[0], lo), max(old[1], hi))
+    return RecordingStats(recs[0].application_id, recs[0].recording_id, dict(sorted(stats.items())))
+
+
+def inspect_rrd(path: Path | str, include_properties: bool = False) -> dict[str, EntityStats]:
+    """Per entity path: time-indexed rows, static rows, components, timelines, time ranges."""
+    entities = recording_stats(path).entities
+    return {e: s for e, s in entities.items() if include_properties or not e.startswith("/__properties")}
 
 
 def summarize_rrd(path: Path | str) -> dict[str, int]:
