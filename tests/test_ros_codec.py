@@ -283,3 +283,18 @@ def test_uniform_topic_fast_path_equals_the_general_walk(typename, encoding):
     assert [rc.encode(fast, typename, encoding, store=store).message(i) for i in range(4)] == blobs
     walk = rc._encode_rows(rc._Encoder(fast, typename, encoding, store), typename, encoding, np.arange(4))
     assert [walk.message(i) for i in range(4)] == blobs
+
+
+def test_memcpy_copies_the_byte_range_inside_compiled_code():
+    from numba import njit
+
+    from toolkit.ros.memcpy import memcpy
+
+    @njit
+    def copy(dst, d, src, s, n):
+        memcpy(dst, d, src, s, n)
+
+    src = np.arange(10, dtype=np.uint8)
+    dst = np.zeros(8, np.uint8)
+    copy(dst, 2, src, 5, 4)
+    np.testing.assert_array_equal(dst, [0, 0, 5, 6, 7, 8, 0, 0])
