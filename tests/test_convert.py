@@ -538,4 +538,3 @@ def test_frame_rules_hand_cases():
     assert fr.is_world_frame("map") and fr.is_world_frame("/odom") and not fr.is_world_frame("body")
     cov = np.arange(9.0)[None]
     np.testing.assert_array_equal(fr.convert_field(fr.BODY_COV3, cov), [[0, -1, -2, -3, 4, 5, -6, 7, 8]])
-    np.testing.assert_array_equal(fr.cov3_world_ned_to_enu(cov), [[4, 3, -5, 1, 0, -2, -7, -6, 8]])

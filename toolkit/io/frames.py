@@ -12,7 +12,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from toolkit.geometry import FRD_TO_FLU, NED_TO_ENU, frd_to_flu_vector, ned_frd_to_enu_flu_quat, ned_to_enu_vector
+from toolkit.geometry import FRD_TO_FLU, frd_to_flu_vector, ned_frd_to_enu_flu_quat, ned_to_enu_vector
 
 # kinds of field; `vector?` is a world vector when the message's frame_id names a world frame, else a body vector
 POSITION, QUAT, BODY_VEC, BODY_COV3, VECTOR_BY_FRAME = "position", "quat", "body_vector", "body_cov3", "vector_by_frame"
@@ -46,37 +46,16 @@ def is_world_frame(frame_id: str) -> bool:
     return frame_id.strip("/").lower() in WORLD_FRAME_IDS
 
 
-def position_ned_to_enu(p: np.ndarray) -> np.ndarray:
-    """(N, 3) NED positions or world vectors -> ENU."""
-    return ned_to_enu_vector(p)
-
-
-def quat_ned_frd_to_enu_flu(q: np.ndarray) -> np.ndarray:
-    """(N, 4) x, y, z, w orientations of an FRD body in NED -> of the FLU body in ENU."""
-    return ned_frd_to_enu_flu_quat(q)
-
-
-def body_frd_to_flu(v: np.ndarray) -> np.ndarray:
-    """(N, 3) body vectors (rates, specific force, body velocity) FRD -> FLU."""
-    return frd_to_flu_vector(v)
-
-
 def cov3_body_frd_to_flu(cov_flat: np.ndarray) -> np.ndarray:
     """(N, 9) row-major 3x3 covariances of body vectors FRD -> FLU (D S D^T, exact sign flips)."""
     c = cov_flat.reshape(-1, 3, 3)
     return (FRD_TO_FLU @ c @ FRD_TO_FLU.T).reshape(-1, 9)
 
 
-def cov3_world_ned_to_enu(cov_flat: np.ndarray) -> np.ndarray:
-    """(N, 9) row-major 3x3 covariances of world vectors NED -> ENU (C S C^T, an exact permutation)."""
-    c = cov_flat.reshape(-1, 3, 3)
-    return (NED_TO_ENU @ c @ NED_TO_ENU.T).reshape(-1, 9)
-
-
 _CONVERT: dict[str, Callable[[np.ndarray], np.ndarray]] = {
-    POSITION: position_ned_to_enu,
-    QUAT: quat_ned_frd_to_enu_flu,
-    BODY_VEC: body_frd_to_flu,
+    POSITION: ned_to_enu_vector,
+    QUAT: ned_frd_to_enu_flu_quat,
+    BODY_VEC: frd_to_flu_vector,
     BODY_COV3: cov3_body_frd_to_flu,
 }
 
@@ -85,7 +64,7 @@ def convert_field(kind: str, values: np.ndarray, world: np.ndarray | bool = Fals
     """Converted copy of an (N, k) float64 field of `kind`; `world` (per row) decides VECTOR_BY_FRAME."""
     if kind == VECTOR_BY_FRAME:
         w = np.broadcast_to(np.asarray(world, bool), (len(values),))
-        return np.where(w[:, None], position_ned_to_enu(values), body_frd_to_flu(values))
+        return np.where(w[:, None], ned_to_enu_vector(values), frd_to_flu_vector(values))
     return _CONVERT[kind](values)
 
 
