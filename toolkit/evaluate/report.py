@@ -17,7 +17,7 @@ from pathlib import Path
 import yaml
 
 from toolkit.evaluate.api import Evaluation
-from toolkit.io.atomic import atomic_output, check_writable
+from toolkit.io.atomic import check_writable, write_text
 
 
 def _clean(obj):
@@ -53,11 +53,6 @@ def check_outputs(out_dir: Path, names: list[str], force: bool) -> None:
         check_writable(out_dir / n, force)
 
 
-def _write_text(path: Path, text: str, force: bool) -> None:
-    with atomic_output(path, force=force) as tmp:
-        tmp.write_text(text, encoding="utf-8")
-
-
 def write_outputs(ev: Evaluation, out_dir: str | Path, *, force: bool = False) -> list[Path]:
     """rpg YAML statistics and evaluation.json under `out_dir` (created); returns the paths."""
     out = Path(out_dir)
@@ -66,17 +61,17 @@ def write_outputs(ev: Evaluation, out_dir: str | Path, *, force: bool = False) -
     a = ev.ate.stats
     abs_doc = {k: _clean(a[k].to_dict()) for k in ("trans", "rot", "scale", "yaw", "roll", "pitch", "x", "y", "z")}
     p = out / rpg_absolute_name(ev)
-    _write_text(p, yaml.safe_dump(abs_doc, default_flow_style=False), force)
+    write_text(p, yaml.safe_dump(abs_doc, default_flow_style=False), force)
     written.append(p)
     for r in ev.relative:
         doc = {
             k: _clean(r.stats[k].to_dict()) for k in ("trans", "trans_perc", "yaw", "rot", "gravity", "rot_deg_per_m")
         }
         p = out / rpg_relative_name(r.length_m)
-        _write_text(p, yaml.safe_dump(doc, default_flow_style=False), force)
+        write_text(p, yaml.safe_dump(doc, default_flow_style=False), force)
         written.append(p)
     p = out / "evaluation.json"
-    _write_text(p, to_json(ev, indent=2) + "\n", force)
+    write_text(p, to_json(ev, indent=2) + "\n", force)
     written.append(p)
     return written
 

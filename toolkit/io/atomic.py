@@ -213,6 +213,13 @@ def atomic_output(path: str | os.PathLike[str], force: bool = True) -> Iterator[
         yield group.temp(path)
 
 
+def write_text(path: str | os.PathLike[str], text: str, force: bool = True) -> Path:
+    """Write a UTF-8 text file all-or-nothing (atomic_output); returns its path."""
+    with atomic_output(path, force) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+    return Path(path)
+
+
 @contextlib.contextmanager
 def atomic_folder(path: str | os.PathLike[str], names: Iterable[str], force: bool = False) -> Iterator[Path]:
     """Yield a folder to write the files `names` into, published as the folder `path` when the body succeeds.

@@ -44,10 +44,9 @@ def write_extrinsics(path: str | os.PathLike[str], e: Extrinsics) -> None:
     """Write one extrinsics YAML file atomically."""
     import yaml
 
-    from toolkit.io.atomic import atomic_output
+    from toolkit.io.atomic import write_text
 
-    with atomic_output(path) as tmp:
-        tmp.write_text(yaml.safe_dump(extrinsics_dict(e), sort_keys=False))
+    write_text(path, yaml.safe_dump(extrinsics_dict(e), sort_keys=False))
 
 
 def read_extrinsics(path: str | os.PathLike[str], sensor: str = "") -> Extrinsics:

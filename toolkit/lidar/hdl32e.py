@@ -276,7 +276,6 @@ def calibration_yaml() -> str:
 
 def write_calibration(path: str | os.PathLike[str]) -> None:
     """Write the calibration YAML atomically."""
-    from toolkit.io.atomic import atomic_output
+    from toolkit.io.atomic import write_text
 
-    with atomic_output(path) as tmp:
-        tmp.write_text(calibration_yaml())
+    write_text(path, calibration_yaml())

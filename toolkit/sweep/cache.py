@@ -20,7 +20,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from toolkit.io.atomic import atomic_output
+from toolkit.io.atomic import write_text
 from toolkit.sources import ROOT, source_hash
 
 CACHE_FORMAT = 1
@@ -93,9 +93,7 @@ class CellCache:
         path = self.path(key)
         path.parent.mkdir(parents=True, exist_ok=True)
         data = {"format": CACHE_FORMAT, "key": key, **record}
-        with atomic_output(path, force=True) as tmp:
-            tmp.write_text(json.dumps(data, sort_keys=True, indent=1, allow_nan=True), encoding="utf-8")
-        return path
+        return write_text(path, json.dumps(data, sort_keys=True, indent=1, allow_nan=True))
 
     def __contains__(self, key: str) -> bool:
         return self.get(key) is not None

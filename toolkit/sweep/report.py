@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from toolkit.evaluate import metric_names as mn
-from toolkit.io.atomic import atomic_output, output_group
+from toolkit.io.atomic import atomic_output, output_group, write_text
 from toolkit.sweep.recipe import TableSpec, format_value
 from toolkit.sweep.result import MANIFEST, SweepResult, manifest_json
 from toolkit.sweep.stats import MetricStats, monte_carlo
@@ -72,22 +72,16 @@ def write_report(result: SweepResult) -> dict[str, Path]:
     names.append(MANIFEST)
     # written under temporary names and published together: a failed write leaves the previous report whole
     with output_group([out / n for n in names], force=True) as group:
-        _write_text(group.temp(out / "results.csv"), results_csv(result))
-        _write_text(group.temp(out / "summary.csv"), summary_csv(result))
-        _write_text(group.temp(out / "table.md"), table_markdown(result))
+        write_text(group.temp(out / "results.csv"), results_csv(result))
+        write_text(group.temp(out / "summary.csv"), summary_csv(result))
+        write_text(group.temp(out / "table.md"), table_markdown(result))
         for name, grid in grids:
             write_heatmap(group.temp(out / name), grid)
             if agreement(grid) is not None:
                 ag = name.replace("_heatmap.png", "_agreement.png")
                 write_agreement_plot(group.temp(out / ag), grid)
-        _write_text(group.temp(out / MANIFEST), manifest_json(result) + "\n")
+        write_text(group.temp(out / MANIFEST), manifest_json(result) + "\n")
     return {n: out / n for n in names}
-
-
-def _write_text(path: Path, text: str) -> Path:
-    with atomic_output(path, force=True) as tmp:
-        tmp.write_text(text, encoding="utf-8")
-    return path
 
 
 def _cell_value(v: Any) -> str:
