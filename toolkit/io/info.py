@@ -11,10 +11,8 @@ import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
 from toolkit.errors import InputError
-from toolkit.io.opcodes import McapOp
+from toolkit.io.opcodes import message_index
 
 
 @dataclass(frozen=True)
@@ -148,11 +146,7 @@ def _mcap_channel_ranges(f, summary) -> dict[int, tuple[int, int]]:
     out: dict[int, tuple[int, int]] = {}
     for ci in summary.chunk_indexes:
         for cid, off in ci.message_index_offsets.items():
-            f.seek(off)
-            op, _length, _ch, nbytes = struct.unpack("<BQHI", f.read(15))
-            if op != McapOp.MESSAGE_INDEX:
-                raise ValueError("message index offset does not point at a message index")
-            pairs = np.frombuffer(f.read(nbytes), dtype="<u8").reshape(-1, 2)
+            pairs = message_index(f, off)
             if not len(pairs):
                 continue
             t0, t1 = int(pairs[:, 0].min()), int(pairs[:, 0].max())

@@ -1,8 +1,13 @@
-"""Record opcodes of the two container formats: ROS 1 bag 2.0 and MCAP (one table each)."""
+"""Record opcodes of the two container formats: ROS 1 bag 2.0 and MCAP (one table each), and the reader of
+MCAP message index records (info and the topic reader both locate messages through them)."""
 
 from __future__ import annotations
 
+import struct
 from enum import IntEnum
+from typing import BinaryIO
+
+import numpy as np
 
 
 class Ros1Op(IntEnum):
@@ -39,3 +44,13 @@ class McapOp(IntEnum):
     METADATA_INDEX = 0x0D
     SUMMARY_OFFSET = 0x0E
     DATA_END = 0x0F
+
+
+def message_index(fh: BinaryIO, offset: int) -> np.ndarray:
+    """(n, 2) uint64 (log time, offset in the chunk) of the MCAP message index record at `offset`."""
+    fh.seek(offset)
+    head = fh.read(15)
+    if len(head) < 15 or head[0] != McapOp.MESSAGE_INDEX:
+        raise ValueError("message index offset does not point at a message index")
+    (nbytes,) = struct.unpack_from("<I", head, 11)
+    return np.frombuffer(fh.read(nbytes), dtype="<u8").reshape(-1, 2)

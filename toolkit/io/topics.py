@@ -24,7 +24,7 @@ import numpy as np
 from toolkit.errors import InputError, MissingTopicError
 from toolkit.io import topic_fields as tf
 from toolkit.io.bag1 import Bag1
-from toolkit.io.opcodes import McapOp
+from toolkit.io.opcodes import McapOp, message_index
 from toolkit.io.reader import check_input
 from toolkit.ros.columns import pack
 from toolkit.ros.typestores import norm_type
@@ -266,12 +266,7 @@ class _McapSource(TopicSource):
             if mine:
                 chunk = _read_chunk(fh, ci, self.path)
                 for cid in mine:
-                    fh.seek(ci.message_index_offsets[cid])
-                    h = fh.read(15)
-                    if len(h) < 15 or h[0] != McapOp.MESSAGE_INDEX:
-                        raise ValueError("message index offset does not point at a message index")
-                    (nbytes,) = struct.unpack_from("<I", h, 11)
-                    pairs = np.frombuffer(fh.read(nbytes), dtype="<u8").reshape(-1, 2)
+                    pairs = message_index(fh, ci.message_index_offsets[cid])
                     if not len(pairs):
                         continue
                     off = pairs[:, 1].astype(np.int64)
