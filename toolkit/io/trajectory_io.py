@@ -278,7 +278,7 @@ def write_tum(traj: Trajectory, path: str | os.PathLike[str], *, force: bool = T
 
 
 def _topic_hint(path: Path) -> str:
-    from toolkit.io.topics import POSE_TYPES, open_topics  # numba-compiled decoder: not for TUM files
+    from toolkit.io.topics import POSE_TYPES, open_topics  # the bag/MCAP reader: not loaded for TUM files
 
     try:
         with open_topics(path) as src:
@@ -298,7 +298,7 @@ def _last_set(values: list[str], default: str) -> str:
 
 def read_bag_topic(path: str | os.PathLike[str], topic: str, tf_pair: str | None = None) -> Trajectory:
     """Poses of `topic` in a bag or MCAP (stamps from the message headers)."""
-    from toolkit.io.topics import POSE_TYPES, norm_topic, open_topics, pose_columns  # numba: not for TUM files
+    from toolkit.io.topics import POSE_TYPES, norm_topic, open_topics, pose_columns  # not loaded for TUM files
 
     p = Path(path)
     parent = child = None
