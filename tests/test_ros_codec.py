@@ -14,7 +14,7 @@ from toolkit.ros import columns as rc
 from toolkit.ros import layout as rl
 from toolkit.ros import records as rr
 from toolkit.ros.transcode import ros1_to_cdr_plan
-from toolkit.ros.typestores import new_ros1_typestore, ros1_typestore, typestore_for
+from toolkit.ros.typestores import new_ros1_typestore, ros1_typestore, ros2_typestore, typestore_for
 
 _ROS1_WITH_VISION = new_ros1_typestore(vision=True)
 
@@ -298,3 +298,49 @@ def test_memcpy_copies_the_byte_range_inside_compiled_code():
     dst = np.zeros(8, np.uint8)
     copy(dst, 2, src, 5, 4)
     np.testing.assert_array_equal(dst, [0, 0, 5, 6, 7, 8, 0, 0])
+
+
+@pytest.mark.parametrize("msgtype", ["geometry_msgs/msg/PoseStamped", "tf2_msgs/msg/TFMessage"])
+def test_cdr_alignment_padding_after_the_last_field_is_read_past(msgtype):
+    """Some ROS 2 writers pad a CDR message to a multiple of 4 or 8 bytes; ROS 1 has no padding."""
+    from toolkit.errors import InputError
+
+    store = ros2_typestore()
+    frames = ["map", "odom_frame"]  # two shapes (general walk) and one (records view)
+    for names in (frames, frames[:1] * 2):
+        msgs = [_tf_or_pose(store, msgtype, name, i) for i, name in enumerate(names)]
+        blobs = [bytes(store.serialize_cdr(m, msgtype)) for m in msgs]
+        padded = [b + bytes(4) for b in blobs]
+        want = rc.decode(*_packed(blobs), msgtype, "cdr")
+        got = rc.decode(*_packed(padded), msgtype, "cdr")
+        assert want.keys() == got.keys()
+        for k in want:
+            np.testing.assert_array_equal(got[k], want[k])
+    store1 = ros1_typestore()
+    raw = [bytes(store1.serialize_ros1(_tf_or_pose(store1, msgtype, "map", 0), msgtype)) + bytes(4)]
+    with pytest.raises(InputError, match="longer than its definition"):
+        rc.decode(*_packed(raw), msgtype, "ros1")
+
+
+def _packed(blobs: list[bytes]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    lens = np.array([len(b) for b in blobs], np.int64)
+    return np.frombuffer(b"".join(blobs), np.uint8), np.concatenate([[0], np.cumsum(lens)[:-1]]), lens
+
+
+def _tf_or_pose(store, msgtype: str, frame: str, i: int):
+    T = store.types
+    stamp = T["builtin_interfaces/msg/Time"](sec=i, nanosec=7)
+    seq = {"seq": i} if "seq" in T["std_msgs/msg/Header"].__dataclass_fields__ else {}
+    header = T["std_msgs/msg/Header"](stamp=stamp, frame_id=frame, **seq)
+    pose = T["geometry_msgs/msg/Pose"](
+        position=T["geometry_msgs/msg/Point"](x=1.0 + i, y=2.0, z=3.0),
+        orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
+    )
+    if msgtype == "geometry_msgs/msg/PoseStamped":
+        return T[msgtype](header=header, pose=pose)
+    tr = T["geometry_msgs/msg/Transform"](
+        translation=T["geometry_msgs/msg/Vector3"](x=1.0 + i, y=2.0, z=3.0), rotation=pose.orientation
+    )
+    return T[msgtype](
+        transforms=[T["geometry_msgs/msg/TransformStamped"](header=header, child_frame_id="b", transform=tr)]
+    )

@@ -247,14 +247,14 @@ def _decode_uniform(buf, off, length, msgtype: str, encoding: str, store: Any) -
     else:
         mat = _gather(buf, off, size)
     last = _LAST_SHAPE.get((msgtype, encoding, size, store))
-    rec = None if last is None else view_records(mat, last[0])  # equal prefixes: the same shape
+    rec = None if last is None else view_records(_unpadded(mat, last[0]), last[0])  # equal prefixes: same shape
     if rec is None:
         try:
             shape = shape_of(mat[0], msgtype, encoding, store)
         except (ValueError, KeyError):
             return None
         last = _uniform_recipe(msgtype, encoding, shape, store)
-        rec = view_records(mat, last[0])
+        rec = view_records(_unpadded(mat, last[0]), last[0])
         if rec is None:
             return None
         _LAST_SHAPE[(msgtype, encoding, size, store)] = last
@@ -279,6 +279,12 @@ def _decode_uniform(buf, off, length, msgtype: str, encoding: str, store: Any) -
         else:
             out[key] = np.stack([rec[p] for p in inst], axis=1).astype(dtype, copy=False).reshape(-1, *shape_)
     return out
+
+
+def _unpadded(mat: np.ndarray, lay: Any) -> np.ndarray:
+    """Rows without the alignment padding (up to 7 bytes) a CDR writer may leave after the last field."""
+    pad = mat.shape[1] - lay.size
+    return mat[:, : lay.size] if lay.encoding == "cdr" and 0 < pad < 8 else mat
 
 
 _LAST_SHAPE: dict[tuple, tuple] = {}  # (type, encoding, size, store) -> the last shape's _uniform_recipe
@@ -325,7 +331,8 @@ def _decode_general(buf, off, length, msgtype: str, encoding: str, store: Any) -
     base = off + 4 if cdr else off
     dec = _Decoder(buf, msgtype, encoding, store)
     pos = dec.walk(msgtype, "", "", np.arange(n, dtype=np.int64), base.copy(), base, end)
-    if np.any(pos != end):
+    pad = end - pos  # CDR: up to 7 bytes of alignment padding may follow the last field
+    if np.any((pad != 0) & ~(cdr & (pad > 0) & (pad < 8))):
         raise InputError(f"a {msgtype} message is longer than its definition (wrong type?)")
     final = dec.final_order(n)
     sizes = {name: lev.n for name, lev in dec.levels.items()}
