@@ -29,7 +29,8 @@ def plot_names(ev: Evaluation) -> list[str]:
     return names + (["nees.png"] if ev.nees is not None else [])
 
 
-def _plt():
+def pyplot():
+    """matplotlib.pyplot on the Agg backend, without LaTeX (imported on first use)."""
     import matplotlib
 
     matplotlib.use("Agg", force=True)
@@ -39,14 +40,16 @@ def _plt():
     return plt
 
 
-def _save(fig, path: Path, force: bool) -> None:
+def save_png(fig, path: Path, force: bool = True, tight: bool = True) -> Path:
+    """The figure as a 110 dpi PNG, written all-or-nothing (tight: cropped to what is drawn)."""
     with atomic_output(path, force=force) as tmp:
-        fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
+        fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight" if tight else None)
+    return path
 
 
 def write_plots(ev: Evaluation, out_dir: str | Path, *, force: bool = False) -> list[Path]:
     """Write the plots into `out_dir`; returns their paths."""
-    plt = _plt()
+    plt = pyplot()
     out = Path(out_dir)
     gt, es = ev.gt, ev.est_aligned
     d = ev.ate.distance_m
@@ -61,7 +64,7 @@ def write_plots(ev: Evaluation, out_dir: str | Path, *, force: bool = False) -> 
         ax.set_aspect("equal", adjustable="datalim")
         ax.grid(alpha=0.3)
         ax.legend(loc="best", fontsize=8)
-        _save(fig, out / name, force)
+        save_png(fig, out / name, force)
         plt.close(fig)
         paths.append(out / name)
 
@@ -76,7 +79,7 @@ def write_plots(ev: Evaluation, out_dir: str | Path, *, force: bool = False) -> 
         ax.set_ylabel(f"error ({unit})")
         ax.grid(alpha=0.3)
         ax.legend(loc="best", fontsize=8)
-        _save(fig, out / name, force)
+        save_png(fig, out / name, force)
         plt.close(fig)
         paths.append(out / name)
 
@@ -93,7 +96,7 @@ def write_plots(ev: Evaluation, out_dir: str | Path, *, force: bool = False) -> 
             ax.set_xlabel("distance travelled (m)")
             ax.set_ylabel(ylab)
             ax.grid(alpha=0.3)
-        _save(fig, out / "relative_errors.png", force)
+        save_png(fig, out / "relative_errors.png", force)
         plt.close(fig)
         paths.append(out / "relative_errors.png")
 
@@ -112,7 +115,7 @@ def write_plots(ev: Evaluation, out_dir: str | Path, *, force: bool = False) -> 
             ax.grid(alpha=0.3)
             ax.legend(loc="best", fontsize=8)
         axes[1].set_xlabel("time (s)")
-        _save(fig, out / "nees.png", force)
+        save_png(fig, out / "nees.png", force)
         plt.close(fig)
         paths.append(out / "nees.png")
     return paths

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from toolkit.evaluate import metric_names as mn
-from toolkit.io.atomic import atomic_output, output_group, write_text
+from toolkit.io.atomic import output_group, write_text
 from toolkit.sweep.recipe import TableSpec, format_value
 from toolkit.sweep.result import MANIFEST, SweepResult, manifest_json
 from toolkit.sweep.stats import MetricStats, monte_carlo
@@ -52,11 +52,11 @@ DEFAULT_METRICS = (
 def preload() -> None:
     """Import what the report needs (matplotlib, scipy.special: ~0.5 s), so that a sweep can do it while
     its workers start instead of after the last cell."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot
     import scipy.special  # noqa: F401
+
+    from toolkit.evaluate.plots import pyplot
+
+    pyplot()
 
 
 def write_report(result: SweepResult) -> dict[str, Path]:
@@ -478,11 +478,11 @@ def _pos(values: Sequence[Any], v: Any) -> int:
 
 def write_heatmap(path: Path, grid: Grid) -> Path:
     """A heatmap of the table (and of the paper's values beside it, on the same colour scale)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import numpy as np
+
+    from toolkit.evaluate.plots import pyplot, save_png
+
+    plt = pyplot()
 
     ours = np.array(grid.matrix(), dtype=float)
     paper = grid.paper_matrix()
@@ -513,8 +513,7 @@ def write_heatmap(path: Path, grid: Grid) -> Path:
     if image is not None:
         fig.colorbar(image, ax=axes[0].tolist(), label=grid.spec.metric, fraction=0.05, pad=0.03)
     fig.suptitle("\n".join(title), fontsize=9)
-    with atomic_output(path, force=True) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
+    save_png(fig, path, tight=False)
     plt.close(fig)
     return path
 
@@ -522,10 +521,9 @@ def write_heatmap(path: Path, grid: Grid) -> Path:
 def write_agreement_plot(path: Path, grid: Grid) -> Path:
     """Ours against the paper's value for every published cell (the baseline row too), with the 95 %
     intervals and the line of equality: the agreement of a table at a glance."""
-    import matplotlib
+    from toolkit.evaluate.plots import pyplot, save_png
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     spec = grid.spec
     points: list[tuple[float, float, float, str]] = []  # paper, ours, half-width, label
@@ -560,7 +558,6 @@ def write_agreement_plot(path: Path, grid: Grid) -> Path:
     title = textwrap.wrap(grid.title, 60)[0]
     note = f"largest difference {100 * worst:.0f} %; ordering as the paper's in {same} of {total}"
     ax.set_title(f"{title}\n{note}", fontsize=8)
-    with atomic_output(path, force=True) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
+    save_png(fig, path, tight=False)
     plt.close(fig)
     return path
