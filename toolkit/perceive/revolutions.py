@@ -1,0 +1,264 @@
+"""The one streaming reader of a vehicle's LiDAR revolutions in its body frame: PointCloud2 topics of a converted
+MCAP (or the raw velodyne_msgs/VelodyneScan packets, decoded with toolkit.lidar.hdl32e), moved into the body frame
+with the /tf_static extrinsics (else the `extrinsics_<frame>.yaml` files beside the input), one revolution at a
+time, so memory stays flat in the recording's length. The recording (fuse/clouds.py) and the detector
+(perceive/lidar.py) both read through it.
+
+For detection the sensors' revolutions are merged, one body-frame cloud per revolution of the rig
+(`merge_revolutions`): the sensors spin at the same rate with fixed phase offsets (the synthetic rig: ~55 ms
+between front and rear), so a group starts at a revolution and takes the next revolution of every other sensor
+stamped within one period of it (a sensor never twice). The points are NOT de-skewed: each stays in the body frame
+of its own firing time, as velodyne_pointcloud publishes them. For the lead vehicle, which moves with the
+follower, that is the consistent choice: a point of it in the body frame at its firing time is the relative
+geometry at that time, which changes slowly; de-skewing by the ego motion alone would shift it by the lead's own
+motion (~1.5 m in 100 ms at 15 m/s). Every point keeps its time (`t_rel_s`, relative to the group's stamp), so
+a detection can be stamped when its points were seen.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from toolkit import geometry as geo
+from toolkit.errors import InputError
+
+POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
+VELODYNE_SCAN = "velodyne_msgs/msg/VelodyneScan"
+TFMESSAGE = "tf2_msgs/msg/TFMessage"
+LIDAR_TYPES = (POINTCLOUD2, VELODYNE_SCAN)
+FRD_TO_FLU = np.diag([1.0, -1.0, -1.0])  # p_flu = D p_frd (Ford's body frame to REP-103)
+REVOLUTION_NS = 100_000_000  # HDL-32E at 600 rpm
+# sensor_msgs/PointField datatypes -> numpy (little-endian, as every Ford log and the driver write them)
+POINTFIELD_DTYPES = {1: "i1", 2: "u1", 3: "<i2", 4: "<u2", 5: "<i4", 6: "<u4", 7: "<f4", 8: "<f8"}
+
+
+@dataclass(frozen=True)
+class SensorRevolution:
+    """One revolution of one LiDAR in the vehicle's body frame (FLU)."""
+
+    frame: str  # the sensor's frame, e.g. "lidar_red"
+    topic: str
+    t_ns: int  # header stamp (the first firing)
+    xyz_m: np.ndarray  # (N, 3) float32, body frame
+    intensity: np.ndarray  # (N,) float32
+    t_rel_s: np.ndarray  # (N,) float32 firing time of each point after t_ns (0 where the cloud has no time field)
+
+
+@dataclass(frozen=True)
+class Revolution:
+    """One revolution of the rig: the chosen sensors' revolutions merged in the body frame."""
+
+    t_ns: int  # the earliest member's stamp
+    xyz_m: np.ndarray  # (N, 3) float32
+    t_rel_s: np.ndarray  # (N,) float32 firing time after t_ns
+    frames: tuple[str, ...]  # the sensors merged, in the order of their points
+    counts: tuple[int, ...]  # points per sensor
+
+    def __len__(self) -> int:
+        return len(self.xyz_m)
+
+
+def norm_type(msgtype: str) -> str:
+    parts = msgtype.split("/")
+    return f"{parts[0]}/msg/{parts[-1]}" if len(parts) == 2 else msgtype
+
+
+def lidar_topics(channels: dict[str, str], vehicle: int) -> list[str]:
+    """The vehicle's PointCloud2 topics (`/v<N>/...`), sorted; its VelodyneScan topics when it has none."""
+    prefix = f"/v{vehicle}/"
+    mine = {t: norm_type(ty) for t, ty in channels.items() if t.startswith(prefix)}
+    clouds = sorted(t for t, ty in mine.items() if ty == POINTCLOUD2)
+    return clouds or sorted(t for t, ty in mine.items() if ty == VELODYNE_SCAN)
+
+
+def select_sensors(topics: list[str], sensors: Iterable[str] | None) -> list[str]:
+    """The topics of the chosen sensors (colours such as "red", or frames "lidar_red"; None or empty: all)."""
+    wanted = [s.strip().removeprefix("lidar_") for s in sensors or () if s.strip()]
+    if not wanted or wanted == ["all"]:
+        return topics
+    out = [t for t in topics if any(f"lidar_{c}_" in t.rsplit("/", 1)[-1] for c in wanted)]
+    missing = [c for c in wanted if not any(f"lidar_{c}_" in t for t in out)]
+    if missing:
+        have = ", ".join(topics) or "none"
+        raise InputError(f"no LiDAR topic of the sensor(s) {', '.join(missing)} (LiDAR topics here: {have})")
+    return out
+
+
+def scan_points(msg) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(N, 3) points in the sensor frame, (N,) float32 intensities and (N,) float32 firing times after the header
+    stamp of a deserialized VelodyneScan, decoded as velodyne_pointcloud's Transform nodelet does (model 32E,
+    min_range 3.0, max_range 130.0)."""
+    from toolkit.lidar import hdl32e
+
+    if not msg.packets:
+        return np.zeros((0, 3)), np.zeros(0, np.float32), np.zeros(0, np.float32)
+    pts = hdl32e.packet_points(hdl32e.decode_packets(np.stack([np.asarray(p.data, np.uint8) for p in msg.packets])))
+    stamp_ns = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+    pk_ns = np.array([int(p.stamp.sec) * 1_000_000_000 + int(p.stamp.nanosec) for p in msg.packets], np.int64)
+    t_rel = (pk_ns[pts.packet] - stamp_ns) * 1e-9 + pts.time_offset_us * 1e-6
+    return pts.xyz_m, pts.intensity.astype(np.float32), t_rel.astype(np.float32)
+
+
+def cloud_points(msg) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(N, 3) float64 x, y, z, (N,) float32 intensity (0 without one) and (N,) float32 time after the header stamp
+    (0 without a `time` field) of a deserialized PointCloud2; rows of NaN coordinates (a non-dense cloud's holes)
+    dropped."""
+    fields = {f.name: f for f in msg.fields}
+    if not {"x", "y", "z"} <= set(fields):
+        raise InputError(f"a PointCloud2 in frame {msg.header.frame_id!r} has no x, y, z fields")
+    if msg.is_bigendian:
+        raise InputError(f"a PointCloud2 in frame {msg.header.frame_id!r} is big-endian; convert it little-endian")
+    names = [n for n in ("x", "y", "z", "intensity", "time") if n in fields]
+    formats = []
+    for n in names:
+        if fields[n].datatype not in POINTFIELD_DTYPES:
+            raise InputError(f"PointCloud2 field {n} has an unknown datatype {fields[n].datatype}")
+        formats.append(POINTFIELD_DTYPES[fields[n].datatype])
+    n_points = int(msg.width) * int(msg.height)
+    step = int(msg.point_step)
+    data = np.asarray(msg.data, dtype=np.uint8)
+    if n_points == 0 or step == 0:
+        return np.zeros((0, 3)), np.zeros(0, np.float32), np.zeros(0, np.float32)
+    if len(data) < n_points * step:
+        raise InputError(f"a PointCloud2 in frame {msg.header.frame_id!r} has fewer data bytes than its points")
+    dtype = np.dtype(
+        {"names": names, "formats": formats, "offsets": [fields[n].offset for n in names], "itemsize": step}
+    )
+    rec = data[: n_points * step].view(dtype)
+    xyz = np.column_stack([rec["x"], rec["y"], rec["z"]]).astype(np.float64)
+    inten = rec["intensity"].astype(np.float32) if "intensity" in names else np.zeros(n_points, np.float32)
+    t_rel = rec["time"].astype(np.float32) if "time" in names else np.zeros(n_points, np.float32)
+    keep = np.isfinite(xyz).all(axis=1)
+    return xyz[keep], inten[keep], t_rel[keep]
+
+
+def static_transforms(msgs) -> dict[str, tuple[str, np.ndarray, np.ndarray]]:
+    """child frame -> (parent frame, translation (3,), quaternion xyzw (4,)) of deserialized TFMessages."""
+    out: dict[str, tuple[str, np.ndarray, np.ndarray]] = {}
+    for msg in msgs:
+        for tf in msg.transforms:
+            t, r = tf.transform.translation, tf.transform.rotation
+            out[tf.child_frame_id.lstrip("/")] = (
+                tf.header.frame_id.lstrip("/"),
+                np.array([t.x, t.y, t.z]),
+                np.array([r.x, r.y, r.z, r.w]),
+            )
+    return out
+
+
+def file_extrinsics(folder: Path, frame: str) -> tuple[np.ndarray, np.ndarray] | None:
+    """(R, t) body FLU <- sensor from Ford's `extrinsics_<frame>.yaml` (FRD body) in `folder`; None if absent."""
+    from toolkit.lidar.extrinsics import read_extrinsics
+
+    path = folder / f"extrinsics_{frame}.yaml"
+    if not path.is_file():
+        return None
+    e = read_extrinsics(path, frame)
+    return FRD_TO_FLU @ geo.quat_to_matrix(e.rotation_xyzw), FRD_TO_FLU @ np.asarray(e.translation_m, np.float64)
+
+
+def mcap_channels(path: Path | str) -> dict[str, str]:
+    """topic -> message type of an MCAP's channels (InputError on a file that is not a readable MCAP)."""
+    from mcap.reader import make_reader
+
+    try:
+        with open(path, "rb") as fh:
+            summary = make_reader(fh).get_summary()
+    except Exception as err:  # mcap errors on a damaged file
+        raise InputError(f"{path}: cannot read its index ({type(err).__name__}: {err})") from err
+    if summary is None:
+        return {}
+    return {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
+
+
+def iter_sensor_revolutions(
+    path: Path | str,
+    vehicle: int,
+    t0_ns: int,
+    t1_ns: int,
+    sensors: Iterable[str] | None = None,
+    every_n: int = 1,
+    calibration_dir: Path | str | None = None,
+) -> Iterator[SensorRevolution]:
+    """Every `every_n`-th revolution (counted per topic from the topic's start) stamped in [t0_ns, t1_ns] of the
+    vehicle's chosen LiDAR topics (PointCloud2, else VelodyneScan), in log-time order, in the body frame (the
+    parent of the sensor's frame in /tf_static, else the extrinsics files in `calibration_dir`). Nothing without
+    LiDAR topics (see `lidar_topics` to tell)."""
+    from mcap.reader import make_reader
+
+    from toolkit.ros.typestores import ros2_typestore  # velodyne_msgs registered
+
+    store = ros2_typestore()
+    path = Path(path)
+    try:
+        with open(path, "rb") as fh:
+            reader = make_reader(fh)
+            summary = reader.get_summary()
+            if summary is None:
+                return
+            channels = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
+            topics = select_sensors(lidar_topics(channels, vehicle), sensors)
+            if not topics:
+                return
+            tf_topics = [t for t in (f"/v{vehicle}/tf_static", "/tf_static") if t in channels]
+            tf_msgs = [store.deserialize_cdr(m.data, TFMESSAGE) for _s, _c, m in reader.iter_messages(tf_topics)]
+            extrinsics = {
+                child: (geo.quat_to_matrix(q), t) for child, (_parent, t, q) in static_transforms(tf_msgs).items()
+            }
+            scans = norm_type(channels[topics[0]]) == VELODYNE_SCAN
+            seen: dict[str, int] = {}
+            for _s, channel, m in reader.iter_messages(topics, log_time_order=True):
+                k = seen.get(channel.topic, 0)
+                seen[channel.topic] = k + 1
+                if k % every_n:
+                    continue
+                msg = store.deserialize_cdr(m.data, VELODYNE_SCAN if scans else POINTCLOUD2)
+                t_ns = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+                if not t0_ns <= t_ns <= t1_ns:
+                    continue
+                frame = msg.header.frame_id.lstrip("/")
+                if frame not in extrinsics and calibration_dir is not None:
+                    found = file_extrinsics(Path(calibration_dir), frame)
+                    if found is not None:
+                        extrinsics[frame] = found
+                if frame not in extrinsics:
+                    raise InputError(
+                        f"{path}: no /tf_static transform to the LiDAR frame {frame!r} of {channel.topic} (nor an "
+                        f"extrinsics_{frame}.yaml beside the input); convert the bags with their extrinsics files"
+                    )
+                r_bs, t_bs = extrinsics[frame]
+                xyz, inten, t_rel = scan_points(msg) if scans else cloud_points(msg)
+                body = xyz @ r_bs.T + t_bs  # p_body = R p_lidar + t
+                yield SensorRevolution(frame, channel.topic, t_ns, body.astype(np.float32), inten, t_rel)
+    except InputError:
+        raise
+    except Exception as err:  # mcap / rosbags errors on a damaged file
+        raise InputError(f"{path}: cannot read its point clouds ({type(err).__name__}: {err})") from err
+
+
+def merge_revolutions(revolutions: Iterable[SensorRevolution], period_ns: int = REVOLUTION_NS) -> Iterator[Revolution]:
+    """The sensors' revolutions grouped into revolutions of the rig (see the module docstring): a group opens at a
+    revolution and takes every other sensor's next one stamped less than `period_ns` after it."""
+    group: list[SensorRevolution] = []
+    for rev in revolutions:
+        if group and (rev.t_ns - group[0].t_ns >= period_ns or any(g.frame == rev.frame for g in group)):
+            yield _merged(group)
+            group = []
+        group.append(rev)
+    if group:
+        yield _merged(group)
+
+
+def _merged(group: list[SensorRevolution]) -> Revolution:
+    t0 = min(g.t_ns for g in group)
+    return Revolution(
+        t_ns=t0,
+        xyz_m=np.concatenate([g.xyz_m for g in group]).reshape(-1, 3),
+        t_rel_s=np.concatenate([g.t_rel_s + np.float32((g.t_ns - t0) * 1e-9) for g in group]).astype(np.float32),
+        frames=tuple(g.frame for g in group),
+        counts=tuple(len(g.xyz_m) for g in group),
+    )
