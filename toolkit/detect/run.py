@@ -3,13 +3,13 @@ associate and track, and turn the associated relative poses into the follower's 
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from toolkit.detect import se2
-from toolkit.detect.associate import ASSOCIATED, AssociateParams, Tracker
+from toolkit.detect.associate import ASSOCIATED, AssociateParams, Association, Tracker
 from toolkit.detect.boxfit import Boxes
 from toolkit.detect.params import DetectParams
 from toolkit.detect.perceived import perceived_poses
@@ -55,6 +55,78 @@ def _follower_at(est: Trajectory, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndar
     return ok, pose, cov
 
 
+class SequenceAssociator:
+    """Association revolution after revolution, streaming (one revolution's points in memory at a time): `step`
+    per revolution, `result` at the end. `associate_sequence` is this over a known sequence."""
+
+    def __init__(
+        self,
+        follower_estimate: Trajectory,
+        v2v: V2VStream,
+        v2v_params: V2VParams,
+        assoc: AssociateParams,
+        z_sigma_m: float = 1.0,
+    ) -> None:
+        self.follower_estimate, self.v2v, self.v2v_params = follower_estimate, v2v, v2v_params
+        self.z_sigma_m = z_sigma_m
+        self.tracker = Tracker(assoc)
+        self.rows: list[tuple] = []  # (t_ns, status, index, rel, rel_cov, rel_z, pred, pred_cov, boxes)
+
+    def step(self, t_ns: int, detect: Callable[[float | None], Boxes]) -> Association:
+        """One revolution stamped `t_ns`: predict, detect (`detect(yaw prior or None)` -> its boxes; the V2V
+        heading resolves the 180 deg ambiguity), associate."""
+        t = np.array([t_ns], dtype=np.int64)
+        f_ok, f_pose, f_cov = _follower_at(self.follower_estimate, t)
+        s_ok, s_pose, s_cov = predict(self.v2v, t, self.v2v_params)
+        v = None
+        pred, pred_cov = np.full(3, np.nan), np.full((3, 3), np.nan)
+        if f_ok[0] and s_ok[0]:
+            r, rc = se2.relative(f_pose, f_cov, s_pose, s_cov)
+            pred, pred_cov = r[0], rc[0]
+            v = (pred, pred_cov)
+        b = detect(self.tracker.yaw_prior(int(t_ns), v))
+        a = self.tracker.step(int(t_ns), b, v)
+        rel, rel_cov, rel_z = np.full(3, np.nan), np.full((3, 3), np.nan), 0.0
+        if a.status == ASSOCIATED:
+            rel = np.array([b.origin[a.index, 0], b.origin[a.index, 1], b.yaw_rad[a.index]])
+            rel_cov, rel_z = b.cov[a.index], float(b.origin[a.index, 2])
+        self.rows.append((int(t_ns), a.status, a.index, rel, rel_cov, rel_z, pred, pred_cov, b))
+        return a
+
+    def result(self, observed_t_ns: np.ndarray | None = None) -> SequenceResult:
+        """Every revolution's outcome and the perceived poses of the associated ones, stamped `observed_t_ns`
+        (N,) when given (when the associated box's points were seen; the smart pose predicted then), else at the
+        revolutions' stamps."""
+        n = len(self.rows)
+        t_ns = np.array([r[0] for r in self.rows], dtype=np.int64)
+        status = np.array([r[1] for r in self.rows], dtype=np.int8)
+        rel = np.array([r[3] for r in self.rows]).reshape(n, 3)
+        rel_cov = np.array([r[4] for r in self.rows]).reshape(n, 3, 3)
+        rel_z = np.array([r[5] for r in self.rows], dtype=np.float64)
+        t_obs = t_ns if observed_t_ns is None else np.asarray(observed_t_ns, dtype=np.int64)
+        s_ok, s_pose, s_cov = predict(self.v2v, t_obs, self.v2v_params)
+        m = (status == ASSOCIATED) & s_ok
+        smart_cov6 = np.zeros((int(m.sum()), 6, 6))
+        smart_cov6[:, [[0], [1], [5]], [[0, 1, 5]]] = s_cov[m]
+        smart_p = np.column_stack([s_pose[m, :2], np.zeros(int(m.sum()))])
+        perceived = perceived_poses(
+            t_obs[m], smart_p, quat_from_yaw(s_pose[m, 2]), smart_cov6, rel[m], rel_z[m], rel_cov[m], self.z_sigma_m
+        )
+        boxes = [r[8] for r in self.rows]
+        return SequenceResult(
+            t_ns=t_ns,
+            status=status,
+            index=np.array([r[2] for r in self.rows], dtype=np.int64),
+            n_boxes=np.array([len(b) for b in boxes], dtype=np.int64),
+            rel=rel,
+            rel_cov=rel_cov,
+            predicted=np.array([r[6] for r in self.rows]).reshape(n, 3),
+            predicted_cov=np.array([r[7] for r in self.rows]).reshape(n, 3, 3),
+            boxes=boxes,
+            perceived=perceived,
+        )
+
+
 def associate_sequence(
     t_ns: np.ndarray,
     boxes: Sequence[Boxes] | None,
@@ -67,51 +139,10 @@ def associate_sequence(
 ) -> SequenceResult:
     """Associate revolution after revolution. `boxes`: each revolution's boxes; or None and `detect`, a
     callable (revolution index, yaw prior or None) -> Boxes, so the V2V heading resolves the 180 deg ambiguity."""
-    t_ns = np.asarray(t_ns, dtype=np.int64)
-    n = len(t_ns)
-    f_ok, f_pose, f_cov = _follower_at(follower_estimate, t_ns)
-    s_ok, s_pose, s_cov = predict(v2v, t_ns, v2v_params)
-    ok = f_ok & s_ok
-    pred = np.full((n, 3), np.nan)
-    pred_cov = np.full((n, 3, 3), np.nan)
-    if ok.any():
-        pred[ok], pred_cov[ok] = se2.relative(f_pose[ok], f_cov[ok], s_pose[ok], s_cov[ok])
-    tracker = Tracker(assoc)
-    status = np.zeros(n, dtype=np.int8)
-    index = np.full(n, -1)
-    rel = np.full((n, 3), np.nan)
-    rel_cov = np.full((n, 3, 3), np.nan)
-    rel_z = np.zeros(n)
-    all_boxes: list[Boxes] = []
-    for i in range(n):
-        v = (pred[i], pred_cov[i]) if ok[i] else None
-        b = boxes[i] if boxes is not None else detect(i, tracker.yaw_prior(int(t_ns[i]), v))
-        all_boxes.append(b)
-        a = tracker.step(int(t_ns[i]), b, v)
-        status[i], index[i] = a.status, a.index
-        if a.status == ASSOCIATED:
-            rel[i] = [b.origin[a.index, 0], b.origin[a.index, 1], b.yaw_rad[a.index]]
-            rel_cov[i] = b.cov[a.index]
-            rel_z[i] = b.origin[a.index, 2]
-    m = (status == ASSOCIATED) & s_ok
-    smart_cov6 = np.zeros((int(m.sum()), 6, 6))
-    smart_cov6[:, [[0], [1], [5]], [[0, 1, 5]]] = s_cov[m]
-    smart_p = np.column_stack([s_pose[m, :2], np.zeros(int(m.sum()))])
-    perceived = perceived_poses(
-        t_ns[m], smart_p, quat_from_yaw(s_pose[m, 2]), smart_cov6, rel[m], rel_z[m], rel_cov[m], z_sigma_m
-    )
-    return SequenceResult(
-        t_ns=t_ns,
-        status=status,
-        index=index,
-        n_boxes=np.array([len(b) for b in all_boxes]),
-        rel=rel,
-        rel_cov=rel_cov,
-        predicted=pred,
-        predicted_cov=pred_cov,
-        boxes=all_boxes,
-        perceived=perceived,
-    )
+    run = SequenceAssociator(follower_estimate, v2v, v2v_params, assoc, z_sigma_m)
+    for i, t in enumerate(np.asarray(t_ns, dtype=np.int64)):
+        run.step(int(t), (lambda _prior, i=i: boxes[i]) if boxes is not None else (lambda prior, i=i: detect(i, prior)))
+    return run.result()
 
 
 def detect_sequence(
