@@ -133,6 +133,68 @@ class PerceptionConfig:
     outlier_offset_m: float = _f(
         10.0, "distance of an outlier from the true pose, random direction (m)", 0.0, MAX_DISTANCE_M
     )
+    source: Literal["simulated", "lidar", "topic"] = _f(
+        "simulated",
+        "where the perceived poses come from: 'simulated' (the paper's simulator, the keys above), 'lidar' (the "
+        "lead vehicle detected in the follower's LiDAR of the input, [detect]), 'topic' (perception.topic)",
+    )
+    topic: str = _f(
+        "", "with source = 'topic': the input's geometry_msgs/PoseWithCovarianceStamped topic of perceived poses"
+    )
+    lidar: str = _f(
+        "all", "with source = 'lidar': the follower's LiDARs to use: 'all' or a comma list of red, blue, green, yellow"
+    )
+    v2v_latency_s: float = _f(
+        0.05, "with source = 'lidar': delay of the smart vehicle's broadcast pose (V2V) at the follower (s)", 0.0, 10.0
+    )
+    v2v_loss_fraction: float = _f(
+        0.0, "with source = 'lidar': fraction of the smart vehicle's broadcast poses lost on the link", 0.0, 0.99
+    )
+
+
+@dataclass(frozen=True)
+class DetectConfig:
+    """The lead-vehicle detector of perception.source = 'lidar' (toolkit.detect.params; defaults: a Ford Fusion
+    and the toolkit's synthetic Ford body frame, origin at the rear axle centre 0.30 m above the road)."""
+
+    vehicle_length_m: float = _f(4.87, "the lead vehicle's length (m)", 0.5, 30.0)
+    vehicle_width_m: float = _f(1.85, "the lead vehicle's width (m)", 0.3, 5.0)
+    vehicle_height_m: float = _f(1.48, "the lead vehicle's height (m)", 0.3, 6.0)
+    vehicle_box_center_m: tuple[float, ...] = _f(
+        (1.435, 0.0, 0.44),
+        "x, y, z of the box centre from the vehicle's body origin in its body frame (FLU, m): a fitted box maps "
+        "to the body origin through it",
+        -30.0,
+        30.0,
+    )
+    vehicle_length_sigma_m: float = _f(0.05, "how far a real body's length may be off the model (m)", 0.0, 5.0)
+    vehicle_width_sigma_m: float = _f(0.03, "how far a real body's width may be off the model (m)", 0.0, 5.0)
+    gate_d2: float = _f(
+        13.82, "association gate: squared Mahalanobis distance over x, y (13.82: chi-square(2) 99.9 %)", 0.1, 1000.0
+    )
+    confirm_revolutions: int = _f(4, "revolutions a candidate must persist before a track starts", 1, 1000)
+    max_coast_s: float = _f(1.0, "the track bridges occlusions this long (s)", 0.0, 60.0)
+    ground_tolerance_m: float = _f(
+        0.1, "a grid cell's lowest point within this of the ground line is ground (m)", 0.0, 2.0
+    )
+    ground_max_slope: float = _f(0.15, "road grade the ground line may follow (rise over run)", 0.0, 1.0)
+    min_height_m: float = _f(0.15, "points lower than this above the ground are ground (m)", 0.0, 2.0)
+    max_height_m: float = _f(2.6, "points higher than this above the ground are clutter: canopy, signs (m)", 0.1, 10.0)
+    min_range_m: float = _f(2.5, "points nearer the body origin than this are dropped (m)", 0.0, 100.0)
+    max_range_m: float = _f(80.0, "points farther than this are dropped (m)", 1.0, 300.0)
+    cluster_cell_m: float = _f(0.3, "cell of the occupancy grid the points are clustered on (m)", 0.05, 5.0)
+    merge_gap_m: float = _f(
+        2.0, "clusters this close merge when together they fit the vehicle's diagonal (m)", 0.0, 20.0
+    )
+    min_points: int = _f(6, "a vehicle candidate has at least this many points", 1)
+    max_extent_m: float = _f(7.0, "a vehicle candidate's longest x, y span is at most this (m)", 0.5, 50.0)
+    range_bins_m: tuple[float, ...] = _f(
+        (0.0, 10.0, 20.0, 30.0, 50.0, 80.0, 130.0), "edges of the range bins detection is scored in (m)", 0.0, 1e4
+    )
+    wrong_m: float = _f(
+        2.0, "an association farther than this from the lead's true body origin is wrong (m)", 0.0, 100.0
+    )
+    visible_min_points: int = _f(10, "the lead counts as visible with this many points inside its true box", 1)
 
 
 @dataclass(frozen=True)
@@ -272,6 +334,7 @@ class FuseConfig:
     input: InputConfig = field(default_factory=InputConfig)
     raw_noise: RawNoiseConfig = field(default_factory=RawNoiseConfig)
     perception: PerceptionConfig = field(default_factory=PerceptionConfig)
+    detect: DetectConfig = field(default_factory=DetectConfig)
     decimate: DecimateConfig = field(default_factory=DecimateConfig)
     node1: Node1Config = field(default_factory=Node1Config)
     node2: Node2Config = field(default_factory=Node2Config)
@@ -390,9 +453,67 @@ def _check_consistency(cfg: FuseConfig) -> FuseConfig:
             raise ConfigError(f"{node}.{key}: updates no state entry; set at least one true")
     if cfg.smoother.enabled and not cfg.smoother.lag_s > 0:
         raise ConfigError(f"smoother.lag_s = {cfg.smoother.lag_s:g}; the smoother's lag must be > 0 s (e.g. 2.0)")
+    _check_perception(cfg)
     if cfg.node1.pose0_relative and cfg.node1.pose0_differential:  # robot_localization: differential wins
         raise ConfigError("node1.pose0_relative and node1.pose0_differential are both true; set at most one")
     return cfg
+
+
+LIDAR_SENSORS = ("red", "blue", "green", "yellow")  # the Ford vehicles' roof HDL-32Es
+
+
+def lidar_sensors(value: str) -> tuple[str, ...]:
+    """perception.lidar ('all' or a comma list of colours) -> the colours; () for all."""
+    text = value.strip().lower()
+    if text == "all":
+        return ()
+    names = tuple(s.strip() for s in text.split(",") if s.strip())
+    bad = [n for n in names if n not in LIDAR_SENSORS]
+    if bad or not names:
+        raise ConfigError(
+            f"perception.lidar: {value!r} names {'no sensor' if not names else f'an unknown sensor {bad[0]!r}'}; use "
+            f"all or a comma list of {', '.join(LIDAR_SENSORS)}",
+            key="perception.lidar",
+            value=value,
+        )
+    return tuple(c for c in LIDAR_SENSORS if c in names)
+
+
+def _check_perception(cfg: FuseConfig) -> None:
+    p, d = cfg.perception, cfg.detect
+    lidar_sensors(p.lidar)
+    if p.source == "topic" and not p.topic.strip():
+        raise ConfigError(
+            "perception.source = 'topic' needs perception.topic: the input's PoseWithCovarianceStamped topic of "
+            "perceived poses (e.g. --set perception.topic=/v2/perceived_pose)",
+            key="perception.topic",
+            value=p.topic,
+        )
+    if len(d.vehicle_box_center_m) != 3:
+        raise ConfigError(
+            f"detect.vehicle_box_center_m: expected 3 numbers (x, y, z in m), got {len(d.vehicle_box_center_m)}",
+            key="detect.vehicle_box_center_m",
+            value=list(d.vehicle_box_center_m),
+        )
+    bins = d.range_bins_m
+    if len(bins) < 2 or list(bins) != sorted(set(bins)):
+        raise ConfigError(
+            f"detect.range_bins_m: {list(bins)} must be at least 2 increasing edges (m)",
+            key="detect.range_bins_m",
+            value=list(bins),
+        )
+    if d.min_range_m >= d.max_range_m:
+        raise ConfigError(
+            f"detect.min_range_m = {d.min_range_m:g} must be below detect.max_range_m = {d.max_range_m:g}",
+            key="detect.min_range_m",
+            value=d.min_range_m,
+        )
+    if d.min_height_m >= d.max_height_m:
+        raise ConfigError(
+            f"detect.min_height_m = {d.min_height_m:g} must be below detect.max_height_m = {d.max_height_m:g}",
+            key="detect.min_height_m",
+            value=d.min_height_m,
+        )
 
 
 def config_from_dict(data: dict) -> FuseConfig:
@@ -537,6 +658,7 @@ def field_docs(cls: type = FuseConfig, prefix: str = "") -> dict[str, str]:
 __all__ = [
     "DEFAULT_SEED",
     "DecimateConfig",
+    "DetectConfig",
     "EvaluateConfig",
     "FuseConfig",
     "InputConfig",
@@ -550,6 +672,7 @@ __all__ = [
     "config_to_dict",
     "config_to_toml",
     "field_docs",
+    "lidar_sensors",
     "load_config",
     "parse_override",
     "set_dotted",
