@@ -17,7 +17,8 @@ STAGE_LABELS = {
     "load": "load poses",
     "window": "window",
     "raw_noise": "raw-pose noise",
-    "perception": "perception simulator",
+    "perception": "perception (simulator, LiDAR detection or topic)",
+    "baseline": "EKF baseline (the LiDAR's V2V prediction starts from it)",
     "decimate": "decimate",
     "filter": "EKF node 1, node 2 and the baseline",
     "smoother": "factor-graph smoother (gtsam)",
@@ -139,14 +140,27 @@ def summary_text(result, source: str, wall_s: float, written: list[Path], stream
             f"smoother {m['smoother_wall_s']:.2f} s, {int(m['smoother_iterations'])} iteration(s)"
         )
     lines.extend(f"  note: {n}" for n in getattr(result, "notes", ()))
-    if "perceived_count" in m:
+    if "perception_unpaired" in m:
         lines.append(
             f"  perceived poses: {int(m['perceived_fused'])} used, {int(m['perceived_gated'])} gated "
             f"(of {int(m['perceived_count'])}; {int(m['perception_unpaired'])} unpaired, "
             f"{int(m['perception_out_of_range'])} out of range, {int(m['perception_out_of_fov'])} out of view)"
         )
+    elif "perceived_count" in m:
+        lines.append(
+            f"  perceived poses: {int(m['perceived_fused'])} used, {int(m['perceived_gated'])} gated "
+            f"(of {int(m['perceived_count'])})"
+        )
     else:
         lines.append("  perception disabled: node 2 is the baseline")
+    if "detection_revolutions" in m:
+        lines.append(
+            f"  LiDAR detection: {int(m['detection_revolutions'])} revolutions, {int(m['detection_associated'])} "
+            f"associated, {int(m['detection_wrong'])} wrong, {int(m['detection_missed'])} missed (of "
+            f"{int(m['detection_visible'])} with the lead visible), {int(m['detection_ambiguous'])} ambiguous, "
+            f"{int(m['detection_empty'])} without points; relative pose RMSE {m['detection_rel_rmse_xy_m']:.3f} m, "
+            f"NEES {m['detection_rel_nees_mean']:.2f} (3 DoF: 3 is consistent)"
+        )
     filt = result.timings_s.get("filter", 0.0)
     speed = dur / wall_s if wall_s > 0 else float("inf")
     fspeed = dur / filt if filt > 0 else float("inf")

@@ -110,6 +110,16 @@ PERCEPTION_COUNT_NAMES = (
     "perception_outliers", "perceived_count", "perceived_fused", "perceived_gated", "raw_gated",
     "baseline_raw_gated",
 )  # fmt: skip
+# with perception from LiDAR or a topic (perception.source = "lidar" | "topic"): the simulator's own counts
+# (candidates, unpaired, out of range / view, outliers) do not exist, the fusion's do
+PERCEIVED_COUNT_NAMES = PERCEPTION_COUNT_NAMES[5:]
+# with perception.source = "lidar": what detection made of the follower's revolutions (toolkit.perceive.lidar);
+# wrong / missed / visible and the relative-pose NEES and RMSE (x, y, yaw against the ground truth) need truth
+DETECTION_NAMES = (
+    "detection_revolutions", "detection_associated", "detection_wrong", "detection_missed", "detection_ambiguous",
+    "detection_empty", "detection_visible", "detection_rel_nees_mean", "detection_rel_rmse_xy_m",
+)  # fmt: skip
+PERCEPTION_SOURCES = ("simulated", "lidar", "topic")
 DURATION_S = "duration_s"
 # each stream's error in the map frame (no alignment) beside the aligned metrics: relative raw-pose fusion
 # inherits the first noisy raw pose as a constant offset that alignment removes, and the NEES shows whether
@@ -145,21 +155,34 @@ def baseline_of(metric: str) -> str | None:
     return stream_metric("baseline", metric[len(head) :]) if metric.startswith(head) else None
 
 
+def perception_count_names(perception: bool = True, source: str = "simulated") -> tuple[str, ...]:
+    """The count metrics of a run's perception (none without it), by perception.source."""
+    if not perception:
+        return ()
+    if source == "simulated":
+        return PERCEPTION_COUNT_NAMES
+    return (*PERCEIVED_COUNT_NAMES, *(DETECTION_NAMES if source == "lidar" else ()))
+
+
 def fuse_metric_names(
-    lengths_m: Iterable[float] = (), perception: bool = True, nees: bool = True, smoother: bool = False
+    lengths_m: Iterable[float] = (),
+    perception: bool = True,
+    nees: bool = True,
+    smoother: bool = False,
+    source: str = "simulated",
 ) -> tuple[str, ...]:
-    """Every name of a fuse run's metrics, in `FuseResult.metrics` order."""
+    """Every name of a fuse run's metrics, in `FuseResult.metrics` order (`source`: perception.source)."""
     map_frame = (*MAP_FRAME_ATE_NAMES, *(MAP_FRAME_NEES_NAMES if nees else ()))
     per_stream = (*evaluation_names(tuple(lengths_m), nees), *map_frame)
     prefixes = [*STREAM_PREFIXES, *((SMOOTHER_PREFIX,) if smoother else ())]
     names = [stream_metric(prefix, n) for prefix in prefixes for n in per_stream]
-    counts = (RAW_COUNT, *(PERCEPTION_COUNT_NAMES if perception else ()))
+    counts = (RAW_COUNT, *perception_count_names(perception, source))
     return (*names, *counts, *(SMOOTHER_RUN_NAMES if smoother else ()), DURATION_S)
 
 
 def is_fuse_metric(name: str) -> bool:
     """Whether `name` is one of a fuse run's metrics, for any sub-trajectory length (re_<len>m_...)."""
-    if name in fuse_metric_names((), perception=True, nees=True, smoother=True):
+    if name in fuse_metric_names((), perception=True, nees=True, smoother=True) or name in DETECTION_NAMES:
         return True
     rel = relative_names(1.0)
     head = rel[0][: -len(RELATIVE_NUM_SAMPLES)]  # "re_1m_"

@@ -61,22 +61,29 @@ def map_frame_metrics(cfg: FuseConfig, truth: Trajectory, est: Trajectory) -> di
 
 
 def count_metrics(
-    noisy: Trajectory, perc, perceived: Trajectory | None, node2: NodeRun, base: NodeRun
+    noisy: Trajectory, perc, perceived: Trajectory | None, node2: NodeRun, base: NodeRun, detection=None
 ) -> dict[str, float]:
-    """The counts of a run: raw poses, and with perception its candidates, rejections and gated poses."""
+    """The counts of a run: raw poses, and with perception its candidates (the simulator's; `perc` None for
+    perceived poses from LiDAR or a topic), rejections and gated poses, and the LiDAR `detection`'s counts
+    (a toolkit.perceive.lidar.LidarPerception) after them."""
     out = {"raw_count": float(len(noisy))}
-    if perc is None:
+    if perceived is None:
         return out
+    if perc is not None:
+        out.update(
+            perception_candidates=float(perc.n_candidates),
+            perception_unpaired=float(perc.n_unpaired),
+            perception_out_of_range=float(perc.n_out_of_range),
+            perception_out_of_fov=float(perc.n_out_of_fov),
+            perception_outliers=float(perc.outlier.sum()),
+        )
     out.update(
-        perception_candidates=float(perc.n_candidates),
-        perception_unpaired=float(perc.n_unpaired),
-        perception_out_of_range=float(perc.n_out_of_range),
-        perception_out_of_fov=float(perc.n_out_of_fov),
-        perception_outliers=float(perc.outlier.sum()),
         perceived_count=float(len(perceived)),
         perceived_fused=float(node2.fused.get("node2/perception", 0)),
         perceived_gated=float(node2.rejected.get("node2/perception", 0)),
         raw_gated=float(node2.rejected.get("node2/raw", 0)),
         baseline_raw_gated=float(base.rejected.get("baseline/raw", 0)),
     )
+    if detection is not None:
+        out.update(detection.counts())
     return out

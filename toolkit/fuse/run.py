@@ -1,5 +1,9 @@
 """`run_fuse`: the paper's perception simulator and two-node EKF pipeline on a prepared input.
 
+With perception.source = "lidar" or "topic" the perceived poses come from the follower's LiDAR (the baseline
+runs first: the V2V prediction starts from it) or from a topic of the input (toolkit.fuse.perception) instead of
+the simulator; everything after them is the same.
+
 Data flows one way: window -> raw-pose noise -> perception simulator -> rate decimation -> EKF node 1
 -> EKF node 2 and the baseline (node 2 without perception) -> errors and metrics. Every intermediate
 stream is returned in a FuseResult (toolkit/model.py), for the recorders (.rrd, MCAP) and the
@@ -83,7 +87,8 @@ def run_fuse(
 
     perceived = None
     perc = None
-    if config.perception.enabled:
+    sourced = config.perception.enabled and config.perception.source != "simulated"
+    if config.perception.enabled and not sourced:
         progress("perception")
         smart_world = win.smart_raw if config.perception.smart_pose == "raw" else None
         perc = simulate_perception(win.smart_truth, win.follower_truth, config.perception, rng_perc, smart_world)
@@ -110,17 +115,44 @@ def run_fuse(
     p_wl, q_wl = start_transform(win.follower_truth)
     noisy_local = to_frame(noisy_dec, p_wl, q_wl, LOCAL_FRAME)
 
+    detection = None
+    base_first: NodeRun | None = None
+    if sourced:  # LiDAR or a topic: the baseline first (LiDAR's V2V prediction starts from it; see fuse.perception)
+        from toolkit.fuse.perception import follower_estimate, sourced_perception
+
+        estimate = None
+        if config.perception.source == "lidar":
+            progress("baseline")
+            base_first = run_node2(config, noisy_dec, noisy_local, p_wl, q_wl, None, label="baseline")
+            estimate = follower_estimate(config, base_first, noisy_dec)
+            lap("baseline_first")
+        progress("perception")
+        perceived, detection = sourced_perception(inp, config, win, estimate, rng_perc)
+        n_sourced = len(perceived)
+        perceived = keep_every(perceived, config.decimate.perception_keep_every)
+        if len(perceived) == 0:
+            raise ConfigError(
+                f"decimate.perception_keep_every = {config.decimate.perception_keep_every} keeps none of the "
+                f"{n_sourced} perceived poses"
+            )
+        lap("perception")
+
     progress("filter")
     jobs: dict[str, Callable[[], NodeRun]] = {}
     if not metrics_only:
         jobs["node1"] = lambda: run_node1(config, noisy_local)
-    jobs["baseline"] = lambda: run_node2(config, noisy_dec, noisy_local, p_wl, q_wl, None, label="baseline")
+    if base_first is not None:
+        jobs["baseline"] = lambda: base_first
+    else:
+        jobs["baseline"] = lambda: run_node2(config, noisy_dec, noisy_local, p_wl, q_wl, None, label="baseline")
     if perceived is not None:
         jobs["node2"] = lambda: run_node2(config, noisy_dec, noisy_local, p_wl, q_wl, perceived)
     runs, node_s = run_nodes(jobs, ("node2", "baseline"), node_threads)  # node 1 has the fewest inputs
     node1, base, node2 = runs.get("node1"), runs["baseline"], runs.get("node2")
     lap("filter")
     timings.update(node_s)
+    if base_first is not None:
+        timings["baseline"] = timings.pop("baseline_first")
     timings.setdefault("node2", 0.0)
     if node2 is None:
         node2 = replace(base, diagnostics={})
@@ -176,7 +208,7 @@ def run_fuse(
             metrics[stream_metric(SMOOTHER_PREFIX, k)] = v
         for k, v in map_frame_metrics(config, truth, smoother.trajectory).items():
             metrics[stream_metric(SMOOTHER_PREFIX, k)] = v
-    metrics.update(count_metrics(noisy_dec, perc, perceived, node2, base))
+    metrics.update(count_metrics(noisy_dec, perc, perceived, node2, base, detection))
     if smoother is not None:
         metrics.update(smoother_run_metrics(smoother))
         metrics[FUSED_OVER_SMOOTHER_ATE_TRANS_RMSE] = metrics[FUSED_ATE_TRANS_RMSE] / metrics[SMOOTHER_ATE_TRANS_RMSE]
@@ -195,6 +227,7 @@ def run_fuse(
         config=config_to_dict(config),
         origin_enu_m=origin,
         transforms=transforms,
+        detections=None if detection is None else detection.series,
         notes=(
             *win.notes,
             *(() if smoother is None or smoother.solution.converged else (smoother.solution.message(),)),
