@@ -13,8 +13,13 @@ prediction's error is common to all boxes and drifts slowly, so the lead vehicle
 prediction (its bias) stays put from revolution to revolution while a parked car's moves with the
 follower's own motion. Every box in the V2V gate starts or extends a hypothesis whose bias must stay
 within the gate of its last and of its first value (drift allowed: bias_drift_mps per second); the
-track starts only when exactly one hypothesis has lasted confirm_revolutions. A follower standing
-still next to parked cars stays refused: the cue needs motion."""
+track starts only when exactly one hypothesis has lasted confirm_revolutions and, when the smart
+vehicle's broadcast position is given, the smart vehicle has moved at least min_lead_motion_m plus the
+allowed drift (bias_drift_mps over the hypothesis's age) since the hypothesis began: a parked car's offset
+from the prediction changes by the lead's own motion, so only then would a parked car's hypothesis have
+broken. Standing still (both vehicles waiting next to parked cars), nothing is confirmed, even when the
+lead's own box drops out for a revolution and leaves a parked car's hypothesis the only one: refused, never
+guessed."""
 
 from __future__ import annotations
 
@@ -39,6 +44,7 @@ class AssociateParams:
     velocity_smoothing: float = 0.5  # weight of the newest finite-difference velocity
     confirm_revolutions: int = 4  # an acquisition hypothesis lasts this many revolutions before the track starts
     bias_drift_mps: float = 0.3  # how fast the V2V prediction's error may drift (the follower estimate's error)
+    min_lead_motion_m: float = 1.0  # the smart vehicle moves this far (plus the drift) before a hypothesis counts
 
 
 @dataclass(frozen=True)
@@ -62,6 +68,7 @@ class _Hypothesis:
     cov: np.ndarray
     t_ns: int
     count: int = 1
+    first_smart_xy: np.ndarray | None = None  # the smart vehicle's broadcast position when it began
 
 
 def _d2(e: np.ndarray, s: np.ndarray) -> float:
@@ -108,8 +115,15 @@ class Tracker:
         track = self.predict(t_ns)
         return None if track is None else float(track[0][2])
 
-    def step(self, t_ns: int, boxes: Boxes, v2v: tuple[np.ndarray, np.ndarray] | None) -> Association:
-        """Associate one revolution's boxes with the V2V prediction `v2v` (mean (3,), cov (3, 3)) or None."""
+    def step(
+        self,
+        t_ns: int,
+        boxes: Boxes,
+        v2v: tuple[np.ndarray, np.ndarray] | None,
+        smart_xy: np.ndarray | None = None,
+    ) -> Association:
+        """Associate one revolution's boxes with the V2V prediction `v2v` (mean (3,), cov (3, 3)) or None;
+        `smart_xy`: the smart vehicle's world position by its broadcast (acquisition waits for its motion)."""
         track = self.predict(t_ns)
         gates = [g for g in (v2v, track) if g is not None]
         if not gates:
@@ -121,7 +135,7 @@ class Tracker:
             inside &= d2 <= self.params.gate_d2
         n = int(inside.sum())
         if track is None:
-            return self._acquire(t_ns, boxes, v2v, inside, d2)
+            return self._acquire(t_ns, boxes, v2v, inside, d2, smart_xy)
         if n == 0:
             return Association(NO_CANDIDATE, -1, 0, d2)
         if n > 1:
@@ -130,7 +144,9 @@ class Tracker:
         self._update(t_ns, np.array([*boxes.origin[k, :2], boxes.yaw_rad[k]]), boxes.cov[k])
         return Association(ASSOCIATED, k, 1, d2)
 
-    def _acquire(self, t_ns: int, boxes: Boxes, v2v, inside: np.ndarray, d2: np.ndarray) -> Association:
+    def _acquire(
+        self, t_ns: int, boxes: Boxes, v2v, inside: np.ndarray, d2: np.ndarray, smart_xy: np.ndarray | None = None
+    ) -> Association:
         """No live track: extend or start a hypothesis per box in the V2V gate; start the track when exactly
         one hypothesis is confirmed."""
         mean = v2v[0]
@@ -157,9 +173,10 @@ class Tracker:
                 h = old[best]
                 h.bias, h.cov, h.t_ns, h.count = bias, cov, t_ns, h.count + 1
             else:
-                h = _Hypothesis(bias, cov, t_ns, bias, cov, t_ns)
+                first_xy = None if smart_xy is None else np.asarray(smart_xy, dtype=np.float64)[:2].copy()
+                h = _Hypothesis(bias, cov, t_ns, bias, cov, t_ns, first_smart_xy=first_xy)
             new.append(h)
-            if h.count >= self.params.confirm_revolutions:
+            if h.count >= self.params.confirm_revolutions and self._lead_moved(h, t_ns, smart_xy):
                 confirmed.append((int(k), h))
         self.hypotheses = new
         n = int(inside.sum())
@@ -173,6 +190,14 @@ class Tracker:
         self.hypotheses = []
         self._update(t_ns, np.array([*boxes.origin[k, :2], boxes.yaw_rad[k]]), boxes.cov[k])
         return Association(ASSOCIATED, k, 1, d2)
+
+    def _lead_moved(self, h: _Hypothesis, t_ns: int, smart_xy: np.ndarray | None) -> bool:
+        """Whether the smart vehicle moved far enough during the hypothesis for a parked car's to have broken
+        (always true without broadcast positions)."""
+        if smart_xy is None or h.first_smart_xy is None:
+            return True
+        moved = float(np.hypot(*(np.asarray(smart_xy, dtype=np.float64)[:2] - h.first_smart_xy)))
+        return moved >= self.params.min_lead_motion_m + self.params.bias_drift_mps * (t_ns - h.first_t_ns) * 1e-9
 
     def _update(self, t_ns: int, mean: np.ndarray, cov: np.ndarray) -> None:
         if self.t_ns is not None and 0 < (t_ns - self.t_ns) * 1e-9 <= self.params.max_coast_s:

@@ -85,7 +85,7 @@ class SequenceAssociator:
             pred, pred_cov = r[0], rc[0]
             v = (pred, pred_cov)
         b = detect(self.tracker.yaw_prior(int(t_ns), v))
-        a = self.tracker.step(int(t_ns), b, v)
+        a = self.tracker.step(int(t_ns), b, v, s_pose[0, :2] if s_ok[0] else None)
         rel, rel_cov, rel_z = np.full(3, np.nan), np.full((3, 3), np.nan), 0.0
         if a.status == ASSOCIATED:
             rel = np.array([b.origin[a.index, 0], b.origin[a.index, 1], b.yaw_rad[a.index]])
