@@ -226,3 +226,15 @@ def synth_mcap(folder: Path, duration_s: float, seed: int) -> tuple[list[Path], 
     mcap = folder / "both.mcap"
     convert(bags, mcap, ConvertOptions())
     return bags, mcap
+
+
+def synth_lidar_mcap(folder: Path, duration_s: float, seed: int, lidar: tuple[str, ...]) -> Path:
+    """A synthetic drive with the given roof LiDARs (toolkit synth --lidar), converted with its point clouds and
+    /tf_static (toolkit convert); the extrinsics files stay beside the bags."""
+    from toolkit.ford.convert import ConvertOptions, convert
+    from toolkit.ford.synth import write_ford_bags
+
+    bags = sorted(write_ford_bags(folder / "bags", duration_s=duration_s, seed=seed, lidar=lidar).bags.values())
+    mcap = folder / "lidar.mcap"
+    convert(bags, mcap, ConvertOptions())
+    return mcap

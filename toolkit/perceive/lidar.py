@@ -41,6 +41,7 @@ from toolkit.perceive.revolutions import (
     lidar_topics,
     mcap_channels,
     merge_revolutions,
+    recut_revolutions,
     select_sensors,
 )
 from toolkit.sim.pairing import interpolate_at
@@ -147,7 +148,7 @@ def lidar_perception(
     n_empty = n_points = 0
     frames: set[str] = set()
     revs = iter_sensor_revolutions(mcap, follower_vehicle, t0_ns, t1_ns, settings.sensors, 1, calibration_dir)
-    for rev in merge_revolutions(revs):
+    for rev in merge_revolutions(recut_revolutions(revs)):
         frames.update(rev.frames)
         n_points += len(rev)
         n_empty += len(rev) == 0

@@ -4,15 +4,17 @@ with the /tf_static extrinsics (else the `extrinsics_<frame>.yaml` files beside 
 time, so memory stays flat in the recording's length. The recording (fuse/clouds.py) and the detector
 (perceive/lidar.py) both read through it.
 
-For detection the sensors' revolutions are merged, one body-frame cloud per revolution of the rig
-(`merge_revolutions`): the sensors spin at the same rate with fixed phase offsets (the synthetic rig: ~55 ms
-between front and rear), so a group starts at a revolution and takes the next revolution of every other sensor
-stamped within one period of it (a sensor never twice). The points are NOT de-skewed: each stays in the body frame
+For detection each sensor's revolutions are first re-cut so their seam lies behind the vehicle
+(`recut_revolutions`), then merged, one body-frame cloud per revolution of the rig (`merge_revolutions`): the
+sensors spin at the same rate with fixed phase offsets (the synthetic rig: ~55 ms between front and rear), so a
+group starts at a revolution and takes the next revolution of every other sensor stamped within one period of
+it (a sensor never twice). The points are NOT de-skewed: each stays in the body frame
 of its own firing time, as velodyne_pointcloud publishes them. For the lead vehicle, which moves with the
 follower, that is the consistent choice: a point of it in the body frame at its firing time is the relative
 geometry at that time, which changes slowly; de-skewing by the ego motion alone would shift it by the lead's own
 motion (~1.5 m in 100 ms at 15 m/s). Every point keeps its time (`t_rel_s`, relative to the group's stamp), so
-a detection can be stamped when its points were seen.
+a detection can be stamped when its points were seen. Stamps: velodyne_driver stamps a scan with its last
+packet's time, and velodyne_pointcloud's `time` field counts from the first packet (see SensorRevolution).
 """
 
 from __future__ import annotations
@@ -42,10 +44,14 @@ class SensorRevolution:
 
     frame: str  # the sensor's frame, e.g. "lidar_red"
     topic: str
-    t_ns: int  # header stamp (the first firing)
+    t_ns: int  # header stamp: velodyne_driver stamps a scan with its LAST packet's time
     xyz_m: np.ndarray  # (N, 3) float32, body frame
     intensity: np.ndarray  # (N,) float32
-    t_rel_s: np.ndarray  # (N,) float32 firing time of each point after t_ns (0 where the cloud has no time field)
+    # (N,) float32 firing time of each point relative to t_ns (mostly negative: before the stamp). From a
+    # VelodyneScan: its packets' stamps and the 32E firing offsets. From a PointCloud2: velodyne_pointcloud's
+    # `time` counts from the scan's first packet, so time - max(time) (the last packet's points at ~0; off by
+    # less than one packet, 0.55 ms); 0 where the cloud has no time field
+    t_rel_s: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -54,7 +60,7 @@ class Revolution:
 
     t_ns: int  # the earliest member's stamp
     xyz_m: np.ndarray  # (N, 3) float32
-    t_rel_s: np.ndarray  # (N,) float32 firing time after t_ns
+    t_rel_s: np.ndarray  # (N,) float32 firing time relative to t_ns
     frames: tuple[str, ...]  # the sensors merged, in the order of their points
     counts: tuple[int, ...]  # points per sensor
 
@@ -232,12 +238,55 @@ def iter_sensor_revolutions(
                     )
                 r_bs, t_bs = extrinsics[frame]
                 xyz, inten, t_rel = scan_points(msg) if scans else cloud_points(msg)
+                if not scans and len(t_rel):  # `time` counts from the first packet, the stamp is the last's
+                    t_rel = t_rel - t_rel.max()
                 body = xyz @ r_bs.T + t_bs  # p_body = R p_lidar + t
                 yield SensorRevolution(frame, channel.topic, t_ns, body.astype(np.float32), inten, t_rel)
     except InputError:
         raise
     except Exception as err:  # mcap / rosbags errors on a damaged file
         raise InputError(f"{path}: cannot read its point clouds ({type(err).__name__}: {err})") from err
+
+
+def recut_revolutions(revolutions: Iterable[SensorRevolution], seam_rad: float = np.pi) -> Iterator[SensorRevolution]:
+    """Each sensor's revolutions re-cut where it looks towards body azimuth `seam_rad` (default: straight back),
+    so what lies ahead is scanned in one sweep: a message's revolution starts wherever the spin happened to be
+    (ahead, in the synthetic rig and often on a real one), and a lead vehicle straight ahead then has half its
+    rear face from the start and half from the end of the revolution, 100 ms apart, sheared by the relative
+    motion (degrees of yaw at a few m/s). A re-cut revolution is the previous message's points after its seam
+    time and this message's before its own, stamped at the previous seam; the first message's head and the
+    last one's tail (partial revolutions) are dropped. Per sensor, one message held."""
+    held: dict[str, tuple[SensorRevolution, float]] = {}
+    for rev in revolutions:
+        cut = _seam_time_s(rev, seam_rad)
+        prev = held.get(rev.frame)
+        held[rev.frame] = (rev, cut)
+        if prev is None:
+            continue
+        p, p_cut = prev
+        t0 = p.t_ns + round(p_cut * 1e9)
+        tail = p.t_rel_s >= p_cut
+        head = rev.t_rel_s < cut
+        shift_prev = np.float32((p.t_ns - t0) * 1e-9)
+        shift_now = np.float32((rev.t_ns - t0) * 1e-9)
+        yield SensorRevolution(
+            frame=rev.frame,
+            topic=rev.topic,
+            t_ns=t0,
+            xyz_m=np.concatenate([p.xyz_m[tail], rev.xyz_m[head]]).reshape(-1, 3),
+            intensity=np.concatenate([p.intensity[tail], rev.intensity[head]]),
+            t_rel_s=np.concatenate([p.t_rel_s[tail] + shift_prev, rev.t_rel_s[head] + shift_now]).astype(np.float32),
+        )
+
+
+def _seam_time_s(rev: SensorRevolution, seam_rad: float) -> float:
+    """When in its revolution the sensor looked towards body azimuth `seam_rad` (the median firing time of the
+    returns within 5 deg of it; the median of all without any; half a revolution before the stamp without points)."""
+    if len(rev.xyz_m) == 0:
+        return -REVOLUTION_NS * 0.5e-9
+    az = np.arctan2(rev.xyz_m[:, 1], rev.xyz_m[:, 0])
+    near = np.abs(np.angle(np.exp(1j * (az - seam_rad)))) < np.radians(5.0)
+    return float(np.median(rev.t_rel_s[near] if near.any() else rev.t_rel_s))
 
 
 def merge_revolutions(revolutions: Iterable[SensorRevolution], period_ns: int = REVOLUTION_NS) -> Iterator[Revolution]:
