@@ -14,7 +14,7 @@ from toolkit.detect.boxfit import Boxes
 from toolkit.detect.params import DetectParams
 from toolkit.detect.perceived import perceived_poses
 from toolkit.detect.revolution import detect_revolution
-from toolkit.detect.v2v import V2VParams, V2VStream, predict
+from toolkit.detect.v2v import V2VParams, V2VStream, last_height, predict
 from toolkit.geometry import quat_from_yaw
 from toolkit.sim.pairing import interpolate_at
 from toolkit.trajectory import Trajectory
@@ -108,7 +108,7 @@ class SequenceAssociator:
         m = (status == ASSOCIATED) & s_ok
         smart_cov6 = np.zeros((int(m.sum()), 6, 6))
         smart_cov6[:, [[0], [1], [5]], [[0, 1, 5]]] = s_cov[m]
-        smart_p = np.column_stack([s_pose[m, :2], np.zeros(int(m.sum()))])
+        smart_p = np.column_stack([s_pose[m, :2], last_height(self.v2v, t_obs[m])])
         perceived = perceived_poses(
             t_obs[m], smart_p, quat_from_yaw(s_pose[m, 2]), smart_cov6, rel[m], rel_z[m], rel_cov[m], self.z_sigma_m
         )

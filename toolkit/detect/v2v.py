@@ -30,6 +30,7 @@ class V2VStream:
     arrival_ns: np.ndarray
     pose: np.ndarray  # (M, 3)
     cov: np.ndarray  # (M, 3, 3)
+    z_m: np.ndarray | None = None  # (M,) the smart vehicle's height as sent (the perceived pose's z comes from it)
 
 
 def receive(smart: Trajectory, params: V2VParams, rng: np.random.Generator) -> V2VStream:
@@ -38,7 +39,18 @@ def receive(smart: Trajectory, params: V2VParams, rng: np.random.Generator) -> V
     kept = rng.random(len(smart)) >= params.loss_fraction
     cov = xy_yaw_block(smart.cov[kept]) if smart.cov is not None else np.zeros((int(kept.sum()), 3, 3))
     sent = smart.t_ns[kept]
-    return V2VStream(sent, sent + round(params.latency_s * 1e9), pose2_of(smart.p[kept], smart.q[kept]), cov)
+    return V2VStream(
+        sent, sent + round(params.latency_s * 1e9), pose2_of(smart.p[kept], smart.q[kept]), cov, smart.p[kept, 2].copy()
+    )
+
+
+def last_height(stream: V2VStream, t_ns: np.ndarray) -> np.ndarray:
+    """(N,) the smart vehicle's height in the last message arrived by each stamp (0 without heights or message)."""
+    t_ns = np.asarray(t_ns, dtype=np.int64)
+    if stream.z_m is None or len(stream.z_m) == 0:
+        return np.zeros(len(t_ns))
+    i = np.searchsorted(stream.arrival_ns, t_ns, side="right") - 1
+    return np.where(i >= 0, stream.z_m[np.clip(i, 0, None)], 0.0)
 
 
 def predict(stream: V2VStream, t_ns: np.ndarray, params: V2VParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
