@@ -78,7 +78,7 @@ class LidarPerception:
     n_revolutions: int
     n_associated: int
     n_ambiguous: int
-    n_empty: int  # revolutions without a point (counted as misses where the lead was visible... or not known)
+    n_empty: int  # sensor revolutions (messages) without a point: a miss where they leave the lead unseen
     n_points: int
     n_wrong: int = 0  # with truth only
     n_missed: int = 0  # with truth only: visible, not associated
@@ -145,13 +145,19 @@ def lidar_perception(
     truth = smart_truth is not None and follower_truth is not None
     observed: list[int] = []
     visible: list[bool] = []
-    n_empty = n_points = 0
+    n_points = 0
     frames: set[str] = set()
+    empty = [0]
+
+    def counted(revs):
+        for r in revs:
+            empty[0] += len(r.xyz_m) == 0
+            yield r
+
     revs = iter_sensor_revolutions(mcap, follower_vehicle, t0_ns, t1_ns, settings.sensors, 1, calibration_dir)
-    for rev in merge_revolutions(recut_revolutions(revs)):
+    for rev in merge_revolutions(recut_revolutions(counted(revs))):
         frames.update(rev.frames)
         n_points += len(rev)
-        n_empty += len(rev) == 0
         a = run.step(rev.t_ns, lambda prior, rev=rev: detect_revolution(rev.xyz_m, settings.detect, prior).boxes)
         boxes = run.rows[-1][8]
         t_obs = rev.t_ns + HALF_REVOLUTION_NS
@@ -162,6 +168,7 @@ def lidar_perception(
             visible.append(_visible(rev, t_obs, smart_truth, follower_truth, settings))
         if progress is not None and t1_ns > t0_ns:
             progress(min(1.0, (rev.t_ns - t0_ns) / (t1_ns - t0_ns)))
+    n_empty = empty[0]
     t_obs_arr = np.array(observed, dtype=np.int64)
     seq = run.result(t_obs_arr)
     n = len(seq.t_ns)
