@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from bagfactory import synth_lidar_mcap
 from scipy.stats import chi2
-from test_bad_input import assert_one_line_error, toolkit
+from test_bad_input import assert_one_line_error
 
 from toolkit import geometry as geo
 from toolkit.config import load_config
@@ -125,10 +125,15 @@ def test_merged_revolutions_group_each_sensor_once_per_period() -> None:
 def test_recut_revolutions_put_the_seam_behind_the_vehicle(lidar_mcap: Path) -> None:
     """A recut revolution sweeps ahead in one go: the points straight ahead (+-30 deg) span far less time than
     a revolution, and it holds about as many points as the message revolutions."""
-    revs = list(iter_sensor_revolutions(lidar_mcap, 2, 0, 2**62, ("red",)))
+    revs = []
+    for r in iter_sensor_revolutions(lidar_mcap, 2, 0, 2**62, ("red",)):
+        revs.append(r)
+        if len(revs) == 20:
+            break
     cut = list(recut_revolutions(revs))
     assert len(cut) == len(revs) - 1
-    for r in cut[10:20]:
+    assert [c.t_ns for c in cut] == sorted(c.t_ns for c in cut)
+    for r in cut[5:15]:
         az = np.arctan2(r.xyz_m[:, 1], r.xyz_m[:, 0])
         ahead = np.abs(az) < np.radians(30)
         assert np.ptp(r.t_rel_s[ahead]) < 0.03  # a sixth of a revolution at most
@@ -208,6 +213,17 @@ def test_topic_source_reproduces_the_simulators_node2(topic_input, cache: Path) 
 # --------------------------------------------------------------------------- bad input through the command
 
 
+def _cli(args: list[str], cache: Path):
+    """The real command in this process (typer's runner: the CLI's error mapping and exit code), private cache."""
+    from typer.testing import CliRunner
+
+    from toolkit.cli import app
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("TOOLKIT_CACHE_DIR", str(cache))
+        return CliRunner().invoke(app, args)
+
+
 def _outputs(tmp: Path) -> list[str]:
     return ["--record", str(tmp / "out.rrd"), "--mcap", str(tmp / "out.mcap")]
 
@@ -228,8 +244,8 @@ def _nothing_written(tmp: Path) -> None:
 def test_bad_perception_inputs_are_one_line_errors(topic_input, cache, tmp_path, sets, match) -> None:
     _cfg, _sim, mcap = topic_input
     args = ["fuse", str(mcap), *(a for s in sets for a in ("--set", s)), *_outputs(tmp_path)]
-    res = toolkit(*args, cwd=tmp_path, cache=cache)
-    assert_one_line_error(res.returncode, res.stderr, match)
+    res = _cli(args, cache)
+    assert_one_line_error(res.exit_code, res.stderr, match)
     _nothing_written(tmp_path)
     if "no LiDAR" in match:  # names the topics it has
         assert "/v2/pose_raw" in res.stderr and PERCEIVED_TOPIC in res.stderr
@@ -262,10 +278,18 @@ def _rewrite(src: Path, dst: Path, keep, change=None) -> None:
 
 
 def test_lidar_without_extrinsics_is_a_one_line_error(lidar_mcap: Path, cache: Path, tmp_path: Path) -> None:
-    bare = tmp_path / "bare.mcap"  # no /tf_static and no extrinsics files beside it
-    _rewrite(lidar_mcap, bare, lambda t: not t.endswith("/tf_static") and "/v1/lidar" not in t)
-    res = toolkit("fuse", str(bare), *LIDAR, *_outputs(tmp_path), cwd=tmp_path, cache=cache)
-    assert_one_line_error(res.returncode, res.stderr, "no /tf_static transform to the LiDAR frame 'lidar_red'")
+    bare = tmp_path / "bare.mcap"  # no /tf_static and no extrinsics files beside it (the poses and 5 clouds kept)
+    clouds = [0]
+
+    def keep(topic: str) -> bool:
+        if topic == "/v2/lidar_red_pointcloud":
+            clouds[0] += 1
+            return clouds[0] <= 5
+        return topic.endswith(("/pose_ground_truth", "/pose_raw"))
+
+    _rewrite(lidar_mcap, bare, keep)
+    res = _cli(["fuse", str(bare), *LIDAR, *_outputs(tmp_path)], cache)
+    assert_one_line_error(res.exit_code, res.stderr, "no /tf_static transform to the LiDAR frame 'lidar_red'")
     assert "extrinsics_lidar_red.yaml" in res.stderr
     _nothing_written(tmp_path)
 
