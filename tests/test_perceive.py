@@ -99,6 +99,20 @@ def test_lidar_perception_associates_the_lead_never_a_wrong_box_and_beats_the_ba
     assert m["perceived_count"] == len(perceived) == assoc.sum()
 
 
+def test_lidar_and_topic_runs_give_the_declared_metric_names(lidar_run, topic_input, cache: Path) -> None:
+    from toolkit.evaluate.metric_names import fuse_metric_names
+    from toolkit.fuse import prepare_input, run_fuse
+
+    _inp, cfg, res = lidar_run
+    assert list(res.metrics) == list(fuse_metric_names(cfg.evaluate.distances_m, source="lidar"))
+    _cfg, _sim, mcap = topic_input
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("TOOLKIT_CACHE_DIR", str(cache))
+        cfg_t = load_config(None, ["perception.source=topic", f"perception.topic={PERCEIVED_TOPIC}"])
+        m = run_fuse(prepare_input([mcap], cfg_t), cfg_t, metrics_only=True).metrics
+    assert list(m) == list(fuse_metric_names(cfg_t.evaluate.distances_m, source="topic"))
+
+
 def test_the_summary_has_a_detection_line(lidar_run) -> None:
     from toolkit.cli.fuse import summary_text
 
