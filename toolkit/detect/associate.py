@@ -5,8 +5,8 @@ Per revolution: the V2V prediction of the smart vehicle's relative pose (the fol
 smart vehicle's broadcast, see v2v and se2.relative), and, while the track is alive (last association
 within max_coast_s), the track's constant-velocity prediction. A box is a candidate when its body origin
 lies inside every available gate: d^2 = e^T (P + R)^-1 e <= gate_d2 over (x, y), P the prediction's and R
-the box's covariance. One candidate: associated, the track updated. None: a miss (the track coasts).
-Two or more: ambiguous, refused (counted, the track coasts).
+the box's covariance, and its heading within yaw_gate_deg of the prediction's. One candidate: associated,
+the track updated. None: a miss (the track coasts). Two or more: ambiguous, refused (counted, the track coasts).
 
 Acquisition (no live track) with a loose V2V gate (the follower's own estimate may be metres off): the
 prediction's error is common to all boxes and drifts slowly, so the lead vehicle's offset from the
@@ -45,6 +45,10 @@ class AssociateParams:
     confirm_revolutions: int = 4  # an acquisition hypothesis lasts this many revolutions before the track starts
     bias_drift_mps: float = 0.3  # how fast the V2V prediction's error may drift (the follower estimate's error)
     min_lead_motion_m: float = 1.0  # the smart vehicle moves this far (plus the drift) before a hypothesis counts
+    # a box heading farther than this from the prediction's is no candidate: the V2V heading is good to a degree,
+    # while a box fitted to a merged cluster (the lead and a passing car) or turned by 90 deg is degrees off with a
+    # small covariance, and through the lever arm of the range it would move the perceived pose by metres
+    yaw_gate_deg: float = 6.0
 
 
 @dataclass(frozen=True)
@@ -92,16 +96,27 @@ class Tracker:
         self.cov = np.zeros((3, 3))
         self.vel = np.zeros(3)
         self.has_vel = False
+        self.v2v_at_update: np.ndarray | None = None  # the V2V prediction at the last association
         self.hypotheses: list[_Hypothesis] = []
 
-    def predict(self, t_ns: int) -> tuple[np.ndarray, np.ndarray] | None:
-        """The track's relative pose and covariance at `t_ns`, or None when it is dead (or never began)."""
+    def predict(
+        self, t_ns: int, v2v: tuple[np.ndarray, np.ndarray] | None = None
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """The track's relative pose and covariance at `t_ns`, or None when it is dead (or never began). With the
+        V2V prediction `v2v` now and at the last association, the track moves as the V2V prediction moved (its
+        error is a slow bias: the relative motion is the follower's and the smart vehicle's own, well known);
+        else at the finite-difference velocity of its associations (which a poor box or two can throw off)."""
         if self.t_ns is None:
             return None
         dt = (t_ns - self.t_ns) * 1e-9
         if dt > self.params.max_coast_s or dt < 0:
             return None
-        mean = self.mean + (self.vel * dt if self.has_vel else 0.0)
+        if v2v is not None and self.v2v_at_update is not None:
+            step = v2v[0] - self.v2v_at_update
+            step[2] = (step[2] + np.pi) % (2 * np.pi) - np.pi
+            mean = self.mean + step
+        else:
+            mean = self.mean + (self.vel * dt if self.has_vel else 0.0)
         cov = self.cov.copy()
         cov[0, 0] += (self.params.rel_speed_sigma_mps * dt) ** 2
         cov[1, 1] += (self.params.rel_speed_sigma_mps * dt) ** 2
@@ -124,15 +139,17 @@ class Tracker:
     ) -> Association:
         """Associate one revolution's boxes with the V2V prediction `v2v` (mean (3,), cov (3, 3)) or None;
         `smart_xy`: the smart vehicle's world position by its broadcast (acquisition waits for its motion)."""
-        track = self.predict(t_ns)
+        track = self.predict(t_ns, v2v)
         gates = [g for g in (v2v, track) if g is not None]
         if not gates:
             return Association(NO_PREDICTION, -1, 0, np.zeros(len(boxes)))
         inside = np.ones(len(boxes), dtype=bool)
         d2 = np.zeros(len(boxes))
+        yaw_gate = np.radians(self.params.yaw_gate_deg)
         for mean, cov in gates:
             d2 = gate_d2(boxes, mean, cov)  # the last gate (the track's when alive: the tighter) is reported
             inside &= d2 <= self.params.gate_d2
+            inside &= np.abs(np.angle(np.exp(1j * (boxes.yaw_rad - mean[2])))) <= yaw_gate
         n = int(inside.sum())
         if track is None:
             return self._acquire(t_ns, boxes, v2v, inside, d2, smart_xy)
@@ -141,7 +158,7 @@ class Tracker:
         if n > 1:
             return Association(AMBIGUOUS, -1, n, d2)
         k = int(np.flatnonzero(inside)[0])
-        self._update(t_ns, np.array([*boxes.origin[k, :2], boxes.yaw_rad[k]]), boxes.cov[k])
+        self._update(t_ns, np.array([*boxes.origin[k, :2], boxes.yaw_rad[k]]), boxes.cov[k], v2v)
         return Association(ASSOCIATED, k, 1, d2)
 
     def _acquire(
@@ -188,7 +205,7 @@ class Tracker:
             return Association(ACQUIRING, -1, n, d2)
         k = confirmed[0][0]
         self.hypotheses = []
-        self._update(t_ns, np.array([*boxes.origin[k, :2], boxes.yaw_rad[k]]), boxes.cov[k])
+        self._update(t_ns, np.array([*boxes.origin[k, :2], boxes.yaw_rad[k]]), boxes.cov[k], v2v)
         return Association(ASSOCIATED, k, 1, d2)
 
     def _lead_moved(self, h: _Hypothesis, t_ns: int, smart_xy: np.ndarray | None) -> bool:
@@ -199,7 +216,8 @@ class Tracker:
         moved = float(np.hypot(*(np.asarray(smart_xy, dtype=np.float64)[:2] - h.first_smart_xy)))
         return moved >= self.params.min_lead_motion_m + self.params.bias_drift_mps * (t_ns - h.first_t_ns) * 1e-9
 
-    def _update(self, t_ns: int, mean: np.ndarray, cov: np.ndarray) -> None:
+    def _update(self, t_ns: int, mean: np.ndarray, cov: np.ndarray, v2v=None) -> None:
+        self.v2v_at_update = None if v2v is None else np.array(v2v[0], dtype=np.float64)
         if self.t_ns is not None and 0 < (t_ns - self.t_ns) * 1e-9 <= self.params.max_coast_s:
             dt = (t_ns - self.t_ns) * 1e-9
             d = mean - self.mean
