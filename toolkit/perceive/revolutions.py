@@ -109,8 +109,8 @@ def scan_points(msg) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return pts.xyz_m, pts.intensity.astype(np.float32), t_rel.astype(np.float32)
 
 
-def cloud_points(msg) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(N, 3) float64 x, y, z, (N,) float32 intensity (0 without one) and (N,) float32 time after the header stamp
+def cloud_points(msg, xyz_dtype=np.float64) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(N, 3) x, y, z (`xyz_dtype`), (N,) float32 intensity (0 without one) and (N,) float32 time after the header stamp
     (0 without a `time` field) of a deserialized PointCloud2; rows of NaN coordinates (a non-dense cloud's holes)
     dropped."""
     fields = {f.name: f for f in msg.fields}
@@ -135,7 +135,8 @@ def cloud_points(msg) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         {"names": names, "formats": formats, "offsets": [fields[n].offset for n in names], "itemsize": step}
     )
     rec = data[: n_points * step].view(dtype)
-    xyz = np.column_stack([rec["x"], rec["y"], rec["z"]]).astype(np.float64)
+    xyz = np.empty((n_points, 3), xyz_dtype)
+    xyz[:, 0], xyz[:, 1], xyz[:, 2] = rec["x"], rec["y"], rec["z"]
     inten = rec["intensity"].astype(np.float32) if "intensity" in names else np.zeros(n_points, np.float32)
     t_rel = rec["time"].astype(np.float32) if "time" in names else np.zeros(n_points, np.float32)
     keep = np.isfinite(xyz).all(axis=1)
@@ -237,11 +238,12 @@ def iter_sensor_revolutions(
                         f"extrinsics_{frame}.yaml beside the input); convert the bags with their extrinsics files"
                     )
                 r_bs, t_bs = extrinsics[frame]
-                xyz, inten, t_rel = scan_points(msg) if scans else cloud_points(msg)
+                xyz, inten, t_rel = scan_points(msg) if scans else cloud_points(msg, np.float32)
                 if not scans and len(t_rel):  # `time` counts from the first packet, the stamp is the last's
                     t_rel = t_rel - t_rel.max()
-                body = xyz @ r_bs.T + t_bs  # p_body = R p_lidar + t
-                yield SensorRevolution(frame, channel.topic, t_ns, body.astype(np.float32), inten, t_rel)
+                # p_body = R p_lidar + t (float32 like the points: their 2 mm resolution is far above its epsilon)
+                body = xyz.astype(np.float32) @ r_bs.T.astype(np.float32) + t_bs.astype(np.float32)
+                yield SensorRevolution(frame, channel.topic, t_ns, body, inten, t_rel)
     except InputError:
         raise
     except Exception as err:  # mcap / rosbags errors on a damaged file
@@ -284,8 +286,10 @@ def _seam_time_s(rev: SensorRevolution, seam_rad: float) -> float:
     returns within 5 deg of it; the median of all without any; half a revolution before the stamp without points)."""
     if len(rev.xyz_m) == 0:
         return -REVOLUTION_NS * 0.5e-9
-    az = np.arctan2(rev.xyz_m[:, 1], rev.xyz_m[:, 0])
-    near = np.abs(np.angle(np.exp(1j * (az - seam_rad)))) < np.radians(5.0)
+    c, s = np.float32(np.cos(seam_rad)), np.float32(np.sin(seam_rad))
+    x, y = rev.xyz_m[:, 0], rev.xyz_m[:, 1]
+    u = x * c + y * s  # along the seam direction
+    near = (u > 0) & (np.abs(y * c - x * s) < np.float32(np.tan(np.radians(5.0))) * u)
     return float(np.median(rev.t_rel_s[near] if near.any() else rev.t_rel_s))
 
 
