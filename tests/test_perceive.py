@@ -350,5 +350,34 @@ def test_lidar_source_on_an_unknown_sensor_names_the_ones_there_are(lidar_mcap: 
         select_sensors(topics, ("blue",))
 
 
+@pytest.mark.parametrize(
+    ("setting", "match"),
+    [
+        ("perception.lidar=purple", "perception.lidar: 'purple' names an unknown sensor"),
+        ("perception.source=topic", "perception.source = 'topic' needs perception.topic"),
+        ("perception.source=camera", "perception.source: 'camera' is not one of"),
+        ("detect.vehicle_box_center_m=[1.0, 0.0]", "detect.vehicle_box_center_m: expected 3 numbers"),
+        ("detect.range_bins_m=[10.0, 5.0]", "detect.range_bins_m"),
+        ("perception.v2v_loss_fraction=1.5", "perception.v2v_loss_fraction: 1.5 is out of range"),
+    ],
+)
+def test_bad_perception_keys_are_config_errors(setting: str, match: str) -> None:
+    from toolkit.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=match.replace("(", r"\(").replace("[", r"\[")):
+        load_config(None, [setting])
+
+
+def test_the_config_maps_onto_the_detectors_defaults_and_keys() -> None:
+    from toolkit.perceive.lidar import LidarPerceptionSettings
+    from toolkit.perceive.settings import lidar_settings
+
+    assert lidar_settings(load_config(None, [])) == LidarPerceptionSettings()
+    s = lidar_settings(
+        load_config(None, ["perception.lidar=yellow,red", "detect.gate_d2=9.21", "detect.vehicle_length_m=4.5"])
+    )
+    assert s.sensors == ("red", "yellow") and s.associate.gate_d2 == 9.21 and s.detect.vehicle.length_m == 4.5
+
+
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(pytest.main([__file__, "-q"]))
