@@ -5,7 +5,8 @@ cells) -> `run_fuse` (toolkit.fuse.run) -> `write_outputs` (the .rrd and MCAP re
 per job: progress (the stage callback), load (reading the streams), cache (the default scenario, converted
 bags and decoded inputs), prepare (which input), window, frames (map / odom / base_link and the /tf
 series), nodes (EKF parameters and threads), metrics, run (the wiring), clouds (the follower's point clouds
-for a recording), outputs (the recordings).
+for a recording), perception (the perceived poses of perception.source = lidar or topic), outputs (the
+recordings).
 """
 
 from toolkit.fuse.cache import cache_dir, default_scenario_mcap
