@@ -379,5 +379,41 @@ def test_the_config_maps_onto_the_detectors_defaults_and_keys() -> None:
     assert s.sensors == ("red", "yellow") and s.associate.gate_d2 == 9.21 and s.detect.vehicle.length_m == 4.5
 
 
+def test_v2v_velocity_over_a_baseline_is_not_thrown_off_by_pose_noise() -> None:
+    """The smart vehicle's raw pose at 200 Hz with 1 cm of noise: the prediction 0.1 s ahead stays within a few
+    cm of the truth (from consecutive messages the velocity noise alone would be ~3 m/s, 0.3 m ahead)."""
+    from toolkit.detect.v2v import V2VParams, predict, receive
+
+    rng = np.random.default_rng(5)
+    t_s = np.arange(0, 4, 0.005)
+    x = 10.0 * t_s
+    noisy = Trajectory(
+        (t_s * 1e9).astype(np.int64),
+        np.column_stack([x + rng.normal(0, 0.01, len(t_s)), rng.normal(0, 0.01, len(t_s)), 0 * t_s]),
+        geo.quat_from_yaw(np.zeros(len(t_s))),
+    )
+    link = V2VParams(latency_s=0.05)
+    stream = receive(noisy, link, np.random.default_rng(0))
+    tq = (np.arange(1.0, 3.9, 0.1) * 1e9).astype(np.int64)
+    ok, pose, _cov = predict(stream, tq, link)
+    assert ok.all()
+    err = pose[:, 0] - 10.0 * tq * 1e-9
+    assert np.sqrt(np.mean(err**2)) < 0.05
+    _ok1, pose1, _ = predict(stream, tq, V2VParams(latency_s=0.05, velocity_baseline_s=0.0))
+    assert np.sqrt(np.mean((pose1[:, 0] - 10.0 * tq * 1e-9) ** 2)) > 0.1  # the consecutive-message velocity
+
+
+def test_lidar_with_the_smart_vehicles_raw_pose_broadcast(lidar_run, cache: Path) -> None:
+    from toolkit.fuse import prepare_input, run_fuse
+
+    inp, _cfg, full = lidar_run
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("TOOLKIT_CACHE_DIR", str(cache))
+        cfg = load_config(None, ["perception.source=lidar", "evaluate.align=none", "perception.smart_pose=raw"])
+        m = run_fuse(prepare_input([Path(inp.mcap)], cfg), cfg, metrics_only=True).metrics
+    assert m["detection_wrong"] == 0 and m["detection_associated"] >= 0.8 * full.metrics["detection_associated"]
+    assert m["fused_ate_trans_rmse"] < m["baseline_ate_trans_rmse"]
+
+
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(pytest.main([__file__, "-q"]))

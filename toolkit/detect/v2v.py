@@ -20,6 +20,9 @@ class V2VParams:
     max_age_s: float = 1.0  # no prediction from a message older than this
     speed_sigma_mps: float = 0.5  # the constant-velocity extrapolation's error growth
     yaw_rate_sigma_rps: float = 0.05
+    # the extrapolation's velocity is taken over at least this much of the link's history: between consecutive
+    # 200 Hz messages (5 ms) a centimetre of pose noise (a raw pose) is metres per second of velocity
+    velocity_baseline_s: float = 0.2
 
 
 @dataclass(frozen=True)
@@ -55,7 +58,8 @@ def last_height(stream: V2VStream, t_ns: np.ndarray) -> np.ndarray:
 
 def predict(stream: V2VStream, t_ns: np.ndarray, params: V2VParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(ok (N,), pose (N, 3), cov (N, 3, 3)) of the smart vehicle at stamps `t_ns` from the last message
-    arrived by then, extrapolated at the velocity between it and the message before it (vectorized)."""
+    arrived by then, extrapolated at the velocity between it and the last message sent at least
+    velocity_baseline_s before it (the one before it when there is none that old; vectorized)."""
     t_ns = np.asarray(t_ns, dtype=np.int64)
     i = np.searchsorted(stream.arrival_ns, t_ns, side="right") - 1
     n = len(t_ns)
@@ -67,7 +71,8 @@ def predict(stream: V2VStream, t_ns: np.ndarray, params: V2VParams) -> tuple[np.
     if not ok.any():
         return ok, pose, cov
     ii = i[ok]
-    prev = np.clip(ii - 1, 0, None)
+    older = np.searchsorted(stream.sent_ns, stream.sent_ns[ii] - round(params.velocity_baseline_s * 1e9), "right") - 1
+    prev = np.where(older >= 0, older, np.clip(ii - 1, 0, None))
     span = (stream.sent_ns[ii] - stream.sent_ns[prev]) * 1e-9
     has = (ii > 0) & (span > 0)
     safe = np.where(has, span, 1.0)
