@@ -68,11 +68,13 @@ def test_lidar_perception_associates_the_lead_never_a_wrong_box_and_beats_the_ba
     assoc = det.status == ASSOCIATED
     assert m["detection_associated"] == assoc.sum() >= 30
     assert m["detection_wrong"] == 0 and m["detection_ambiguous"] == 0
-    # standing still at the start next to parked cars nothing is associated (refused, not guessed)
+    # both vehicles stand still at the start next to parked cars; the follower's own localization (its raw poses
+    # fused absolutely, ~0.3 m) makes a V2V gate that holds the lead's box alone, so the track starts after the
+    # confirmation revolutions, standing still (the parked cars stay out of the gate: no wrong association)
     truth = res.streams["follower/ground_truth"]
     first = int(det.t_ns[np.flatnonzero(assoc)[0]])
     moved = np.hypot(*(truth.p[np.searchsorted(truth.t_ns, first)] - truth.p[0])[:2])
-    assert moved > 0.5
+    assert moved < 0.1 and (first - int(det.t_ns[0])) * 1e-9 < 1.0
     # the relative pose against the two ground truths, computed here: T_C^S = (T_W^C)^-1 T_W^S at the stamps
     # the perceived poses carry (when the lead's points were seen)
     smart = res.streams["smart/ground_truth"]

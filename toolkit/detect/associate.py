@@ -19,7 +19,9 @@ allowed drift (bias_drift_mps over the hypothesis's age) since the hypothesis be
 from the prediction changes by the lead's own motion, so only then would a parked car's hypothesis have
 broken. Standing still (both vehicles waiting next to parked cars), nothing is confirmed, even when the
 lead's own box drops out for a revolution and leaves a parked car's hypothesis the only one: refused, never
-guessed."""
+guessed. Except where the hypothesis's box was the only box in the V2V gate at every one of its revolutions:
+a gate that holds one box and nothing else is no ambiguity, moving or not (with the follower's own
+localization at ~0.3 m the gate is about a metre across, and no parked car can stand where the lead is)."""
 
 from __future__ import annotations
 
@@ -73,6 +75,7 @@ class _Hypothesis:
     t_ns: int
     count: int = 1
     first_smart_xy: np.ndarray | None = None  # the smart vehicle's broadcast position when it began
+    exclusive: bool = True  # the only box in the V2V gate at every revolution so far
 
 
 def _d2(e: np.ndarray, s: np.ndarray) -> float:
@@ -172,6 +175,7 @@ class Tracker:
         new: list[_Hypothesis] = []
         confirmed: list[tuple[int, _Hypothesis]] = []
         drift = self.params.bias_drift_mps
+        alone = int(inside.sum()) == 1
         for k in np.flatnonzero(inside):
             bias = boxes.origin[k, :2] - mean[:2]
             cov = boxes.cov[k, :2, :2]
@@ -189,11 +193,12 @@ class Tracker:
                 used[best] = True
                 h = old[best]
                 h.bias, h.cov, h.t_ns, h.count = bias, cov, t_ns, h.count + 1
+                h.exclusive = h.exclusive and alone
             else:
                 first_xy = None if smart_xy is None else np.asarray(smart_xy, dtype=np.float64)[:2].copy()
-                h = _Hypothesis(bias, cov, t_ns, bias, cov, t_ns, first_smart_xy=first_xy)
+                h = _Hypothesis(bias, cov, t_ns, bias, cov, t_ns, first_smart_xy=first_xy, exclusive=alone)
             new.append(h)
-            if h.count >= self.params.confirm_revolutions and self._lead_moved(h, t_ns, smart_xy):
+            if h.count >= self.params.confirm_revolutions and (h.exclusive or self._lead_moved(h, t_ns, smart_xy)):
                 confirmed.append((int(k), h))
         self.hypotheses = new
         n = int(inside.sum())

@@ -1,33 +1,39 @@
 """The perceived poses of perception.source = "lidar" or "topic" (the simulator's are toolkit.sim.perception's).
 
-"lidar" runs the LiDAR perception (toolkit.perceive.lidar) with the baseline as the follower's own estimate
-that the V2V prediction starts from: node 2 without perception, which is causal (each estimate uses only the
-raw poses up to then) and independent of perception, so the prediction that gates a detection never contains
-that detection or any before it (no feedback loop: a wrong association cannot pull the prediction towards
-itself). Its map-frame covariance is the honest one (the relatively fused track's anchored covariance), so the
-gate is as wide as the estimate's real error. "topic" reads perception.topic through the one topic reader.
+"lidar" runs the LiDAR perception (toolkit.perceive.lidar) with the follower's own localization as the estimate
+that the V2V prediction starts from: an EKF fusing the follower's noisy raw poses absolutely (node 2's settings,
+raw_fusion = "absolute", no perception), which is what a follower's own localization stack would publish. It is
+causal (each estimate uses only the raw poses up to then) and independent of perception, so the prediction that
+gates a detection never contains that detection or any before it (no feedback loop: a wrong association cannot
+pull the prediction towards itself). The baseline (relative raw fusion, the paper's) is no such estimate: it
+keeps its first raw pose's error for good (2.5 m in Table I's noise), so its honest gate would hold every parked
+car near the lead and acquisition would wait for motion; fused absolutely, the same raw poses give ~0.3 m.
+"topic" reads perception.topic through the one topic reader.
 """
 
 from __future__ import annotations
+
+from dataclasses import replace
 
 import numpy as np
 
 from toolkit.config import FuseConfig
 from toolkit.errors import InputError
 from toolkit.fuse.load import FuseInput
-from toolkit.fuse.nodes import NodeRun, anchored_track_covariance, fused_stream
+from toolkit.fuse.nodes import fused_stream, run_node2
 from toolkit.perceive.lidar import LidarPerception, lidar_perception
 from toolkit.perceive.settings import lidar_settings
 from toolkit.perceive.topic import read_perceived_topic
 from toolkit.trajectory import Trajectory
 
 
-def follower_estimate(config: FuseConfig, baseline: NodeRun, noisy: Trajectory) -> Trajectory:
-    """The baseline as the V2V prediction's follower estimate, with its honest map-frame covariance."""
-    tr = fused_stream(baseline)
-    if config.node2.raw_fusion == "relative":
-        tr = anchored_track_covariance(tr, noisy.p[0], noisy.cov[0])
-    return tr
+def follower_estimate(
+    config: FuseConfig, noisy: Trajectory, noisy_local: Trajectory, p_wl: np.ndarray, q_wl: np.ndarray
+) -> Trajectory:
+    """The follower's own localization for the V2V prediction: its noisy raw poses fused absolutely by an EKF
+    with node 2's settings and no perception (see the module docstring), with the filter's covariance."""
+    own = replace(config, node2=replace(config.node2, raw_fusion="absolute"))
+    return fused_stream(run_node2(own, noisy, noisy_local, p_wl, q_wl, None, label="own"))
 
 
 def sourced_perception(

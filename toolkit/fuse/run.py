@@ -1,8 +1,8 @@
 """`run_fuse`: the paper's perception simulator and two-node EKF pipeline on a prepared input.
 
-With perception.source = "lidar" or "topic" the perceived poses come from the follower's LiDAR (the baseline
-runs first: the V2V prediction starts from it) or from a topic of the input (toolkit.fuse.perception) instead of
-the simulator; everything after them is the same.
+With perception.source = "lidar" or "topic" the perceived poses come from the follower's LiDAR (the V2V
+prediction starts from the follower's own localization, its raw poses fused absolutely) or from a topic of the
+input (toolkit.fuse.perception) instead of the simulator; everything after them is the same.
 
 Data flows one way: window -> raw-pose noise -> perception simulator -> rate decimation -> EKF node 1
 -> EKF node 2 and the baseline (node 2 without perception) -> errors and metrics. Every intermediate
@@ -116,16 +116,14 @@ def run_fuse(
     noisy_local = to_frame(noisy_dec, p_wl, q_wl, LOCAL_FRAME)
 
     detection = None
-    base_first: NodeRun | None = None
-    if sourced:  # LiDAR or a topic: the baseline first (LiDAR's V2V prediction starts from it; see fuse.perception)
+    if sourced:  # LiDAR or a topic (LiDAR's V2V prediction starts from the follower's own localization)
         from toolkit.fuse.perception import follower_estimate, sourced_perception
 
         estimate = None
         if config.perception.source == "lidar":
-            progress("baseline")
-            base_first = run_node2(config, noisy_dec, noisy_local, p_wl, q_wl, None, label="baseline")
-            estimate = follower_estimate(config, base_first, noisy_dec)
-            lap("baseline_first")
+            progress("own localization")
+            estimate = follower_estimate(config, noisy_dec, noisy_local, p_wl, q_wl)
+            lap("own_localization")
         progress("perception")
         perceived, detection = sourced_perception(inp, config, win, estimate, rng_perc)
         n_sourced = len(perceived)
@@ -141,18 +139,13 @@ def run_fuse(
     jobs: dict[str, Callable[[], NodeRun]] = {}
     if not metrics_only:
         jobs["node1"] = lambda: run_node1(config, noisy_local)
-    if base_first is not None:
-        jobs["baseline"] = lambda: base_first
-    else:
-        jobs["baseline"] = lambda: run_node2(config, noisy_dec, noisy_local, p_wl, q_wl, None, label="baseline")
+    jobs["baseline"] = lambda: run_node2(config, noisy_dec, noisy_local, p_wl, q_wl, None, label="baseline")
     if perceived is not None:
         jobs["node2"] = lambda: run_node2(config, noisy_dec, noisy_local, p_wl, q_wl, perceived)
     runs, node_s = run_nodes(jobs, ("node2", "baseline"), node_threads)  # node 1 has the fewest inputs
     node1, base, node2 = runs.get("node1"), runs["baseline"], runs.get("node2")
     lap("filter")
     timings.update(node_s)
-    if base_first is not None:
-        timings["baseline"] = timings.pop("baseline_first")
     timings.setdefault("node2", 0.0)
     if node2 is None:
         node2 = replace(base, diagnostics={})
