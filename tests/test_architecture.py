@@ -57,7 +57,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("smooth", ("toolkit.smooth",)),
     ("evaluate", ("toolkit.evaluate",)),
     ("record", ("toolkit.record",)),
-    ("app", ("toolkit.config", "toolkit.fuse", "toolkit.localize", "toolkit.info")),
+    ("app", ("toolkit.config", "toolkit.perceive", "toolkit.fuse", "toolkit.localize", "toolkit.info")),
     ("sweep", ("toolkit.sweep",)),
     ("cli", ("toolkit.cli", "toolkit.__main__")),
 )

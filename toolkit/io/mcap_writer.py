@@ -177,6 +177,24 @@ class McapWriter:
             raise RuntimeError("write_records needs McapWriter(..., batched=True)")
         self._batch.add_records(channel_ids, log_time_ns, np.asarray(records, np.uint8).reshape(-1), starts)
 
+    def write_in_time_order(self, channel_ids, log_time_ns, data, offsets, lengths) -> None:
+        """write_batch of messages in any order: sorted by log time (stable: ties keep the order given, e.g.
+        topic after topic) and cut into batches of about `chunk_size` bytes, one chunk each."""
+        t = np.asarray(log_time_ns, np.int64)
+        if len(t) == 0:
+            return
+        order = np.argsort(t, kind="stable")
+        ch, off, ln = np.asarray(channel_ids)[order], np.asarray(offsets)[order], np.asarray(lengths)[order]
+        cum = np.cumsum(ln)
+        cuts = np.searchsorted(
+            cum, np.arange(self.chunk_size, int(cum[-1]) + self.chunk_size, self.chunk_size), side="right"
+        )
+        lo = 0
+        for hi in [*np.unique(np.clip(cuts, 1, len(order))).tolist(), len(order)]:
+            if hi > lo:
+                self.write_batch(ch[lo:hi], t[order[lo:hi]], data, off[lo:hi], ln[lo:hi])
+                lo = hi
+
 
 # ----------------------------------------------------------------------------- batched chunks (additive)
 
