@@ -16,7 +16,7 @@ app = typer.Typer(
 )
 
 # command name -> module under toolkit.cli that defines `command` (a thin function: parse, call, print)
-COMMANDS = ("synth", "convert", "info", "localize", "fuse", "evaluate", "sweep")
+COMMANDS = ("synth", "convert", "info", "localize", "fuse", "detect", "evaluate", "sweep")
 
 for _name in COMMANDS:
     if importlib.util.find_spec(f"toolkit.cli.{_name}") is None:

@@ -1,0 +1,88 @@
+"""`toolkit detect`: thin layer over toolkit.perceive (parse, call, print)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from toolkit.cli.common import echo_err, fast_exit, user_errors
+from toolkit.cli.progress import Progress
+
+STAGE_LABELS = {
+    "read": "read the follower's LiDAR revolutions",
+    "detect": "detect, associate, perceive",
+    "write": "write the detections MCAP",
+}
+
+
+@user_errors
+def command(
+    input_path: Annotated[Path, typer.Argument(metavar="INPUT", help="A converted MCAP (toolkit convert).")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="The detections MCAP to write (ROS 2).")],
+    lidar: Annotated[
+        str | None,
+        typer.Option("--lidar", help="The follower's sensors: a comma list (red,blue,...) or all (default)."),
+    ] = None,
+    follower_topic: Annotated[
+        str | None,
+        typer.Option(
+            "--follower-topic",
+            help="The follower's estimate for the V2V prediction (PoseStamped, PoseWithCovarianceStamped or "
+            "Odometry); default /v<F>/pose_raw.",
+        ),
+    ] = None,
+    recipe: Annotated[Path | None, typer.Option("--recipe", help="TOML configuration (see recipes/).")] = None,
+    overrides: Annotated[
+        list[str] | None, typer.Option("--set", help="section.key=value (TOML value syntax), repeatable.")
+    ] = None,
+    seed: Annotated[int | None, typer.Option("--seed", help="Seed of the V2V link's message loss.")] = None,
+    json_path: Annotated[Path | None, typer.Option("--json", help="Also write the report as JSON here.")] = None,
+    force: Annotated[bool, typer.Option("--force", help="Overwrite existing outputs.")] = False,
+) -> None:
+    """Find the lead vehicle in the follower's LiDAR revolutions, associate it with the V2V broadcast and write
+    every fitted box, the associated relative pose and the perceived pose (T_W^C, with covariance) to an MCAP;
+    print the detection report (scored against the ground truth when the input has it)."""
+    import json
+
+    from toolkit.config import load_config, set_dotted
+    from toolkit.errors import ConfigError
+    from toolkit.io.atomic import atomic_output, check_writable
+    from toolkit.perceive.report import report_text
+    from toolkit.perceive.run import DetectOptions, check_output, run_detect
+
+    cfg = load_config(recipe, overrides or [])
+    if seed is not None:
+        cfg = set_dotted(cfg, "seed", seed)
+    check_output(output, force)
+    if json_path is not None:
+        if json_path.suffix != ".json":
+            raise ConfigError(f"--json {json_path}: give a .json file name")
+        if json_path.resolve() == output.resolve():
+            raise ConfigError("--json and -o name the same file")
+        check_writable(json_path, force)
+    bars = Progress()
+
+    def progress(stage: str, fraction: float) -> None:
+        if fraction == 0.0:
+            bars.stage(STAGE_LABELS.get(stage, stage))
+        else:
+            bars.fraction(fraction)
+
+    try:
+        run = run_detect(input_path, output, cfg, DetectOptions(lidar, follower_topic, force), progress)
+    finally:
+        bars.close()
+    for note in run.notes:
+        echo_err(f"note: {note}")
+    written = [run.output]
+    if json_path is not None:
+        with atomic_output(json_path, force=force) as tmp:
+            tmp.write_text(json.dumps(run.report.to_dict(), indent=2) + "\n")
+        written.append(json_path)
+    typer.echo(report_text(run.report))
+    speed = run.duration_s / run.wall_s if run.wall_s > 0 else float("inf")
+    typer.echo(f"  {run.duration_s:.1f} s of data in {run.wall_s:.2f} s ({speed:.1f}x real time)")
+    typer.echo("  wrote: " + ", ".join(str(p) for p in written))
+    fast_exit()

@@ -1,0 +1,394 @@
+"""`toolkit detect`: LiDAR detection of the lead vehicle over a converted MCAP, written as a detections MCAP
+(toolkit.perceive.write) with a detection report (toolkit.perceive.report).
+
+Inputs read from the MCAP (vehicles by `input.smart_vehicle` / `input.follower_vehicle`):
+- the follower's LiDAR revolutions (its PointCloud2 topics, `--lidar` choosing the sensors; default all of them),
+  moved into its body frame through /tf_static (or the extrinsics files beside the input);
+- the follower's own estimate for the V2V prediction: /v<F>/pose_raw (its own localization) by default, or
+  any PoseStamped / PoseWithCovarianceStamped / Odometry topic (`--follower-topic`); a topic without
+  covariance gets the /pose_raw floors (raw_noise.floor_sigma_m, raw_noise.floor_sigma_deg);
+- the smart vehicle's broadcast per perception.smart_pose (its /pose_ground_truth or its /pose_raw);
+- both vehicles' /pose_ground_truth, when present, to score the detections (else the report says it is unscored).
+Every check that can fail runs before any revolution is read; the output appears only when complete.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from toolkit.config import FuseConfig
+from toolkit.errors import ConfigError, InputError
+from toolkit.io.topics import norm_topic
+from toolkit.model import DetectionSeries
+from toolkit.perceive.report import DetectionReport, detection_report
+from toolkit.trajectory import Trajectory
+
+POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
+FOLLOWER_TYPES = (
+    "geometry_msgs/msg/PoseStamped",
+    "geometry_msgs/msg/PoseWithCovarianceStamped",
+    "nav_msgs/msg/Odometry",
+)
+BAG_MAGIC = b"#ROSBAG"
+
+Progress = Callable[[str, float], None]  # (stage, fraction done)
+
+
+def no_progress(stage: str, fraction: float) -> None:
+    """The default progress callback: nothing."""
+
+
+@dataclass(frozen=True)
+class DetectOptions:
+    """What the command line adds to the configuration."""
+
+    lidar: str | None = None  # "red,blue" | "all"; None: all of the follower's sensors
+    follower_topic: str | None = None  # None: /v<F>/pose_raw
+    force: bool = False
+
+
+@dataclass(frozen=True)
+class DetectInput:
+    """Everything read from the input before detection (the LiDAR revolutions are streamed later)."""
+
+    path: Path
+    lidar_topics: tuple[str, ...]
+    follower_topic: str
+    follower_estimate: Trajectory
+    smart_broadcast: Trajectory
+    smart_truth: Trajectory | None
+    follower_truth: Trajectory | None
+    t0_ns: int
+    t1_ns: int
+    calibration_dir: Path
+    notes: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class DetectRun:
+    """One `toolkit detect` run: what was read, what detection made of it, what was written."""
+
+    input: DetectInput
+    output: Path
+    series: DetectionSeries
+    perceived: Trajectory
+    report: DetectionReport
+    wall_s: float
+    notes: tuple[str, ...] = field(default_factory=tuple)
+
+    @property
+    def duration_s(self) -> float:
+        return (self.input.t1_ns - self.input.t0_ns) * 1e-9
+
+
+# --------------------------------------------------------------------------- checks, before any work
+
+
+def check_output(output: Path, force: bool) -> None:
+    """A .mcap name in an existing folder, not in the way of anything unless --force."""
+    from toolkit.io.atomic import check_writable
+
+    output = Path(output)
+    if output.suffix != ".mcap":
+        raise ConfigError(f"-o {output}: give a .mcap file name")
+    folder = output.parent
+    if not folder.exists():
+        raise InputError(f"cannot write {output}: the folder {folder} does not exist; create it or choose another -o")
+    if not folder.is_dir():
+        raise InputError(f"cannot write {output}: {folder} is a file, not a folder")
+    check_writable(output, force)
+
+
+def check_converted(path: Path) -> Path:
+    """The input as a Path if it is an MCAP; a ROS 1 bag (by name or by its first bytes) is refused with the
+    command that converts it."""
+    from toolkit.io.reader import check_input
+
+    p = Path(path)
+    if p.is_file():
+        with open(p, "rb") as fh:
+            head = fh.read(len(BAG_MAGIC))
+        if p.suffix == ".bag" or head == BAG_MAGIC:
+            raise InputError(
+                f"{p} is a ROS 1 bag; detect reads a converted MCAP: run `toolkit convert {p} [the other "
+                "vehicle's bag] -o converted.mcap` first"
+            )
+    p = check_input(p)
+    if p.suffix != ".mcap":
+        raise InputError(f"{p}: detect reads a converted .mcap")
+    return p
+
+
+def lidar_topics(topics: dict[str, str], follower_vehicle: int, lidar: str | None) -> tuple[str, ...]:
+    """The follower's PointCloud2 topics the `--lidar` choice names (None or "all": every one it has)."""
+    prefix = f"/v{follower_vehicle}/"
+    clouds = sorted(t for t, ty in topics.items() if ty == POINTCLOUD2 and t.startswith(prefix))
+    if not clouds:
+        others = sorted(t for t, ty in topics.items() if ty == POINTCLOUD2)
+        hint = (
+            f"; other vehicles' clouds: {', '.join(others)} (choose the follower with --set input.follower_vehicle=N)"
+            if others
+            else "; convert the bags of a `synth --lidar` run or a Ford log with its LiDAR scans"
+        )
+        present = ", ".join(f"{t} ({ty.rsplit('/', 1)[-1]})" for t, ty in sorted(topics.items())) or "none"
+        raise InputError(
+            f"no LiDAR point clouds (PointCloud2) of the follower V{follower_vehicle} in the input; its topics: "
+            f"{present}{hint}"
+        )
+    text = (lidar or "all").strip().lower()
+    if text == "all":
+        return tuple(clouds)
+    from toolkit.ford.lidar_rig import parse_lidar_arg
+
+    chosen = []
+    for color in parse_lidar_arg(text):
+        found = [t for t in clouds if t.rsplit("/", 1)[-1].startswith(f"lidar_{color}_")]
+        if not found:
+            raise InputError(f"--lidar {color}: the follower has no {color} LiDAR; its clouds: {', '.join(clouds)}")
+        chosen.extend(found)
+    if not chosen:
+        raise ConfigError("--lidar: choose at least one sensor (a comma list of colours, or all)")
+    return tuple(chosen)
+
+
+def _with_floor_cov(traj: Trajectory, sigma_m: float, sigma_deg: float) -> Trajectory:
+    """`traj` with the floors as its covariance when it has none (x, y, z: sigma_m; roll, pitch, yaw: sigma_deg)."""
+    if traj.cov is not None:
+        return traj
+    cov = np.zeros((len(traj), 6, 6))
+    cov[:, [0, 1, 2], [0, 1, 2]] = sigma_m**2
+    cov[:, [3, 4, 5], [3, 4, 5]] = np.radians(sigma_deg) ** 2
+    return Trajectory(traj.t_ns, traj.p, traj.q, cov, frame=traj.frame, child_frame=traj.child_frame, meta=traj.meta)
+
+
+def read_detect_input(path: Path, cfg: FuseConfig, options: DetectOptions) -> DetectInput:
+    """Check the input and read its poses (see the module docstring); InputError naming what is wrong."""
+    from toolkit.io.mcap_poses import read_topics
+    from toolkit.io.topics import open_topics
+
+    path = check_converted(path)
+    smart, follower = cfg.input.smart_vehicle, cfg.input.follower_vehicle
+    with open_topics(path) as src:
+        topics = dict(src.topics)
+    clouds = lidar_topics(topics, follower, options.lidar)
+    f_topic = norm_topic(options.follower_topic or f"/v{follower}/pose_raw")
+    if f_topic not in topics:
+        poses = sorted(t for t, ty in topics.items() if ty in FOLLOWER_TYPES)
+        raise InputError(
+            f"no follower estimate {f_topic} in the input; pose topics there: {', '.join(poses) or 'none'} "
+            "(choose one with --follower-topic)"
+        )
+    if topics[f_topic] not in FOLLOWER_TYPES:
+        raise InputError(
+            f"--follower-topic {f_topic} carries {topics[f_topic]}; it must be a PoseStamped, "
+            "PoseWithCovarianceStamped or Odometry"
+        )
+    s_name = "pose_ground_truth" if cfg.perception.smart_pose == "ground_truth" else "pose_raw"
+    s_topic = f"/v{smart}/{s_name}"
+    if s_topic not in topics:
+        other = "raw" if s_name == "pose_ground_truth" else "ground_truth"
+        raise InputError(
+            f"no smart-vehicle broadcast {s_topic} in the input (perception.smart_pose = "
+            f'"{cfg.perception.smart_pose}"); use --set perception.smart_pose=\'"{other}"\' or another '
+            "input.smart_vehicle"
+        )
+    truths = [f"/v{v}/pose_ground_truth" for v in (smart, follower)]
+    data = read_topics(path, [f_topic, s_topic], optional=truths)
+    floor = (cfg.raw_noise.floor_sigma_m, cfg.raw_noise.floor_sigma_deg)
+    est = _with_floor_cov(data.streams[f_topic], *floor)
+    broadcast = data.streams[s_topic]
+    if s_name == "pose_raw":
+        broadcast = _with_floor_cov(broadcast, *floor)
+    s_truth, f_truth = (data.streams.get(t) for t in truths)
+    notes = []
+    if s_truth is None or f_truth is None:
+        s_truth = f_truth = None
+        notes.append("no scoring: the input lacks " + " and ".join(t for t in truths if t not in data.streams))
+    t0 = max(int(est.t_ns[0]), int(broadcast.t_ns[0]))
+    t1 = min(int(est.t_ns[-1]), int(broadcast.t_ns[-1]))
+    t0 += round(cfg.input.start_s * 1e9)
+    if cfg.input.duration_s > 0:
+        t1 = min(t1, t0 + round(cfg.input.duration_s * 1e9))
+    if t1 <= t0:
+        raise InputError(
+            f"{path}: the follower estimate {f_topic} and the broadcast {s_topic} do not overlap in time"
+            + (" after input.start_s" if cfg.input.start_s > 0 else "")
+        )
+    return DetectInput(
+        path=path,
+        lidar_topics=clouds,
+        follower_topic=f_topic,
+        follower_estimate=est,
+        smart_broadcast=broadcast,
+        smart_truth=s_truth,
+        follower_truth=f_truth,
+        t0_ns=t0,
+        t1_ns=t1,
+        calibration_dir=path.parent,
+        notes=tuple(notes),
+    )
+
+
+# --------------------------------------------------------------------------- the run
+
+
+def run_detect(
+    input_path: str | os.PathLike[str],
+    output: str | os.PathLike[str],
+    cfg: FuseConfig,
+    options: DetectOptions | None = None,
+    progress: Progress = no_progress,
+) -> DetectRun:
+    """Detect the lead vehicle in every revolution of the input, write the detections MCAP, report."""
+    from toolkit.perceive.write import encode_detections, topics_for, write_detections_mcap
+
+    t_start = time.perf_counter()
+    options = options or DetectOptions()
+    output = Path(output)
+    check_output(output, options.force)
+    inp = read_detect_input(Path(input_path), cfg, options)
+    from toolkit.io.atomic import check_not_input
+
+    check_not_input([output], [inp.path])
+    perception = _perceive(inp, cfg, progress)
+    series = perception.series
+    report = detection_report(series, len(perception.perceived))
+    progress("write", 0.0)
+    est_at = _estimate_at(inp.follower_estimate, series.t_ns)
+    encoded = encode_detections(
+        series,
+        perception.perceived,
+        topics_for(cfg.input.follower_vehicle),
+        box_origin_m=perception.box_origin_m,
+        box_cov=perception.box_cov,
+        follower_estimate=est_at,
+    )
+    write_detections_mcap(output, encoded, _metadata(inp, cfg, report), force=options.force)
+    progress("write", 1.0)
+    return DetectRun(
+        input=inp,
+        output=output,
+        series=series,
+        perceived=perception.perceived,
+        report=report,
+        wall_s=time.perf_counter() - t_start,
+        notes=inp.notes,
+    )
+
+
+def _estimate_at(est: Trajectory, t_ns: np.ndarray) -> Trajectory:
+    """The follower estimate interpolated at the revolution stamps it covers (for the output's /tf)."""
+    from toolkit.sim.pairing import interpolate_at
+
+    it = interpolate_at(est, np.asarray(t_ns, np.int64), 200_000_000)
+    return Trajectory(np.asarray(t_ns, np.int64)[it.query_idx], it.p, it.q, frame="map", child_frame="base_link")
+
+
+def _metadata(inp: DetectInput, cfg: FuseConfig, report: DetectionReport) -> dict[str, dict[str, str]]:
+    import json
+
+    from toolkit.config import config_to_dict
+    from toolkit.record.flatten import text_config
+
+    return {
+        "detect_report": {"json": json.dumps(report.to_dict())},
+        "detect_config": text_config(config_to_dict(cfg)),
+        "detect_run": {
+            "input": str(inp.path),
+            "lidar_topics": ",".join(inp.lidar_topics),
+            "follower_topic": inp.follower_topic,
+            "t0_ns": str(inp.t0_ns),
+            "t1_ns": str(inp.t1_ns),
+            "scored": json.dumps(report.scored),
+        },
+    }
+
+
+# --------------------------------------------------------------------------- provisional perception
+
+
+@dataclass(frozen=True)
+class _Perception:
+    series: DetectionSeries
+    perceived: Trajectory
+    box_origin_m: np.ndarray
+    box_cov: np.ndarray
+
+
+def _perceive(inp: DetectInput, cfg: FuseConfig, progress: Progress) -> _Perception:
+    """PROVISIONAL until toolkit.perceive.lidar.lidar_perception (task A) lands: the detection library over
+    the follower's revolutions, the sensors merged by nearest stamp (within 50 ms)."""
+    from toolkit.detect import se2
+    from toolkit.detect.associate import AssociateParams
+    from toolkit.detect.params import DetectParams
+    from toolkit.detect.run import detect_sequence
+    from toolkit.detect.v2v import V2VParams, receive
+    from toolkit.fuse.clouds import load_follower_clouds
+    from toolkit.sim.pairing import interpolate_at
+
+    progress("read", 0.0)
+    clouds = load_follower_clouds(
+        inp.path, cfg.input.follower_vehicle, inp.t0_ns, inp.t1_ns, 1, calibration_dir=inp.calibration_dir
+    )
+    wanted = {t.rsplit("/", 1)[-1].removesuffix("_pointcloud") for t in inp.lidar_topics}
+    clouds = {k: v for k, v in clouds.items() if k in wanted}
+    if not clouds:
+        raise InputError(f"{inp.path}: no revolutions of {', '.join(inp.lidar_topics)} in the window")
+    names = sorted(clouds)
+    base = clouds[names[0]]
+    revs = []
+    offsets = {n: np.concatenate([[0], np.cumsum(clouds[n].counts)]) for n in names}
+    for t in base.t_ns:
+        parts = []
+        for n in names:
+            c = clouds[n]
+            j = int(np.argmin(np.abs(c.t_ns - t)))
+            if abs(int(c.t_ns[j]) - int(t)) < 50_000_000:
+                parts.append(c.xyz_m[offsets[n][j] : offsets[n][j + 1]].astype(np.float64))
+        revs.append((int(t), np.concatenate(parts) if parts else np.zeros((0, 3))))
+    progress("detect", 0.0)
+    rng = np.random.default_rng(cfg.seed)
+    v2v = receive(inp.smart_broadcast, V2VParams(), rng)
+    res = detect_sequence(revs, inp.follower_estimate, v2v, DetectParams(), V2VParams(), AssociateParams())
+    progress("detect", 1.0)
+    r = len(res.t_ns)
+    truth = np.full((r, 3), np.nan)
+    if inp.smart_truth is not None and inp.follower_truth is not None:
+        a = interpolate_at(inp.follower_truth, res.t_ns, 200_000_000)
+        b = interpolate_at(inp.smart_truth, res.t_ns, 200_000_000)
+        common = np.intersect1d(a.query_idx, b.query_idx)
+        ia = np.searchsorted(a.query_idx, common)
+        ib = np.searchsorted(b.query_idx, common)
+        fa = se2.pose2_of(a.p[ia], a.q[ia])
+        sb = se2.pose2_of(b.p[ib], b.q[ib])
+        z = np.zeros((len(common), 3, 3))
+        truth[common], _ = se2.relative(fa, z, sb, z)
+    boxes = res.boxes
+    center = np.concatenate([np.column_stack([bx.center_xy, bx.top_z_m / 2]) for bx in boxes] or [np.zeros((0, 3))])
+    size = np.concatenate([np.column_stack([bx.extent_m, bx.top_z_m]) for bx in boxes] or [np.zeros((0, 3))])
+    yaw = np.concatenate([bx.yaw_rad for bx in boxes] or [np.zeros(0)])
+    series = DetectionSeries(
+        t_ns=res.t_ns,
+        status=res.status,
+        counts=res.n_boxes,
+        associated_box=res.index,
+        rel=res.rel,
+        rel_cov=res.rel_cov,
+        predicted=res.predicted,
+        predicted_cov=res.predicted_cov,
+        truth_rel=truth,
+        visible=np.ones(r, bool),
+        box_center_m=center,
+        box_size_m=size,
+        box_yaw_rad=yaw,
+        gate_d2=AssociateParams().gate_d2,
+    )
+    origin = np.concatenate([bx.origin for bx in boxes] or [np.zeros((0, 3))])
+    cov = np.concatenate([bx.cov for bx in boxes] or [np.zeros((0, 3, 3))])
+    return _Perception(series, res.perceived, origin, cov)
