@@ -246,7 +246,8 @@ def run_detect(
     progress: Progress = no_progress,
 ) -> DetectRun:
     """Detect the lead vehicle in every revolution of the input, write the detections MCAP, report."""
-    from toolkit.perceive.write import encode_detections, topics_for, write_detections_mcap
+    from toolkit.perceive.write import encode_detections, write_detections_mcap
+    from toolkit.record.detection_msgs import topics_for
 
     t_start = time.perf_counter()
     options = options or DetectOptions()
