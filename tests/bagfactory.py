@@ -217,12 +217,15 @@ def write_ford_like_bag(
     return counts
 
 
-def synth_mcap(folder: Path, duration_s: float, seed: int) -> tuple[list[Path], Path]:
-    """A synthetic two-vehicle drive as Ford bags (toolkit synth) and their converted MCAP (toolkit convert)."""
+def synth_mcap(
+    folder: Path, duration_s: float, seed: int, lidar: tuple[str, ...] = ()
+) -> tuple[list[Path], Path]:
+    """A synthetic two-vehicle drive as Ford bags (toolkit synth, with the roof LiDARs `lidar`) and their
+    converted MCAP (toolkit convert: point clouds and /tf_static when there are LiDARs)."""
     from toolkit.ford.convert import ConvertOptions, convert
     from toolkit.ford.synth import write_ford_bags
 
-    bags = sorted(write_ford_bags(folder / "bags", duration_s=duration_s, seed=seed).bags.values())
+    bags = sorted(write_ford_bags(folder / "bags", duration_s=duration_s, seed=seed, lidar=lidar).bags.values())
     mcap = folder / "both.mcap"
     convert(bags, mcap, ConvertOptions())
     return bags, mcap
