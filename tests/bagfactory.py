@@ -217,9 +217,7 @@ def write_ford_like_bag(
     return counts
 
 
-def synth_mcap(
-    folder: Path, duration_s: float, seed: int, lidar: tuple[str, ...] = ()
-) -> tuple[list[Path], Path]:
+def synth_mcap(folder: Path, duration_s: float, seed: int, lidar: tuple[str, ...] = ()) -> tuple[list[Path], Path]:
     """A synthetic two-vehicle drive as Ford bags (toolkit synth, with the roof LiDARs `lidar`) and their
     converted MCAP (toolkit convert: point clouds and /tf_static when there are LiDARs)."""
     from toolkit.ford.convert import ConvertOptions, convert

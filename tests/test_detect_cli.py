@@ -242,7 +242,7 @@ def test_an_mcap_without_lidar_names_its_topics(scene, tmp_path: Path) -> None:
     _d, _bags, mcap = scene
     bare = _rewrite(mcap, tmp_path / "bare.mcap", keep=lambda t: "lidar" not in t)
     res = runner.invoke(app, ["detect", str(bare), "-o", str(tmp_path / "out.mcap")])
-    _one_line_error(res.exit_code, res.stderr, "no LiDAR point clouds", "V2", "/v2/pose_raw (PoseStamped)")
+    _one_line_error(res.exit_code, res.stderr, "no LiDAR of the follower V2", "/v2/pose_raw")
     _nothing_written(tmp_path, "out.mcap")
 
 
@@ -268,11 +268,11 @@ def test_a_bag_is_refused_with_the_convert_command(scene, tmp_path: Path) -> Non
 @pytest.mark.parametrize(
     ("args", "needles"),
     [
-        (["--lidar", "green"], ("--lidar green", "/v2/lidar_red_pointcloud")),
+        (["--lidar", "green"], ("sensor(s) green", "/v2/lidar_red_pointcloud")),
         (["--lidar", "purple"], ("unknown sensor 'purple'",)),
         (["--follower-topic", "/v2/gps"], ("/v2/gps", "NavSatFix")),
         (["--follower-topic", "/v2/nothing"], ("/v2/nothing", "--follower-topic")),
-        (["--set", "input.follower_vehicle=3"], ("follower V3", "other vehicles' clouds")),
+        (["--set", "input.follower_vehicle=3"], ("follower V3", "none of V3")),
         (["--json", "report.txt"], (".json",)),
     ],
 )

@@ -59,9 +59,14 @@ class DetectionReport:
 
 
 def detection_report(
-    series: DetectionSeries, perceived_count: int, bins_m: tuple[float, ...] = RANGE_BINS_M
+    series: DetectionSeries,
+    perceived_count: int,
+    bins: list[DetectionBin] | None = None,
+    bins_m: tuple[float, ...] = RANGE_BINS_M,
+    wrong_m: float = 2.0,
 ) -> DetectionReport:
-    """The report of `series`; scored on the revolutions whose true relative pose is known."""
+    """The report of `series`; scored on the revolutions whose true relative pose is known: per range bin
+    (`bins` as the perception scored them, else scored here on the edges `bins_m`) and over all ranges."""
     st = np.asarray(series.status)
     counts = {
         "revolutions": len(st),
@@ -84,8 +89,9 @@ def detection_report(
         np.where(np.isfinite(series.rel), series.rel, 0.0)[known],
         np.where(np.isfinite(series.rel_cov), series.rel_cov, 0.0)[known],
     )
-    overall = score_detections(*args, np.array([0.0, math.inf]))[0]
-    bins = score_detections(*args, np.asarray(bins_m, np.float64))
+    overall = score_detections(*args, np.array([0.0, math.inf]), wrong_m)[0]
+    if bins is None:
+        bins = score_detections(*args, np.asarray(bins_m, np.float64), wrong_m)
     return DetectionReport(
         **counts,
         scored=True,

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from toolkit.config import FuseConfig
+from toolkit.config import FuseConfig, set_dotted
 from toolkit.errors import ConfigError, InputError
 from toolkit.io.topics import norm_topic
 from toolkit.model import DetectionSeries
@@ -125,36 +125,17 @@ def check_converted(path: Path) -> Path:
     return p
 
 
-def lidar_topics(topics: dict[str, str], follower_vehicle: int, lidar: str | None) -> tuple[str, ...]:
-    """The follower's PointCloud2 topics the `--lidar` choice names (None or "all": every one it has)."""
-    prefix = f"/v{follower_vehicle}/"
-    clouds = sorted(t for t, ty in topics.items() if ty == POINTCLOUD2 and t.startswith(prefix))
-    if not clouds:
-        others = sorted(t for t, ty in topics.items() if ty == POINTCLOUD2)
-        hint = (
-            f"; other vehicles' clouds: {', '.join(others)} (choose the follower with --set input.follower_vehicle=N)"
-            if others
-            else "; convert the bags of a `synth --lidar` run or a Ford log with its LiDAR scans"
-        )
-        present = ", ".join(f"{t} ({ty.rsplit('/', 1)[-1]})" for t, ty in sorted(topics.items())) or "none"
-        raise InputError(
-            f"no LiDAR point clouds (PointCloud2) of the follower V{follower_vehicle} in the input; its topics: "
-            f"{present}{hint}"
-        )
-    text = (lidar or "all").strip().lower()
-    if text == "all":
-        return tuple(clouds)
-    from toolkit.ford.lidar_rig import parse_lidar_arg
+def follower_lidar_topics(path: Path, topics: dict[str, str], cfg: FuseConfig) -> tuple[str, ...]:
+    """The follower's LiDAR topics perception.lidar chooses (toolkit.perceive.revolutions' rule; InputError naming
+    the topics present when it has none, or none of the chosen sensors)."""
+    from toolkit.config import lidar_sensors
+    from toolkit.perceive.lidar import no_lidar_message
+    from toolkit.perceive.revolutions import lidar_topics, select_sensors
 
-    chosen = []
-    for color in parse_lidar_arg(text):
-        found = [t for t in clouds if t.rsplit("/", 1)[-1].startswith(f"lidar_{color}_")]
-        if not found:
-            raise InputError(f"--lidar {color}: the follower has no {color} LiDAR; its clouds: {', '.join(clouds)}")
-        chosen.extend(found)
-    if not chosen:
-        raise ConfigError("--lidar: choose at least one sensor (a comma list of colours, or all)")
-    return tuple(chosen)
+    found = lidar_topics(topics, cfg.input.follower_vehicle)
+    if not found:
+        raise InputError(no_lidar_message(path, cfg.input.follower_vehicle, topics))
+    return tuple(select_sensors(found, lidar_sensors(cfg.perception.lidar)))
 
 
 def _with_floor_cov(traj: Trajectory, sigma_m: float, sigma_deg: float) -> Trajectory:
@@ -176,7 +157,7 @@ def read_detect_input(path: Path, cfg: FuseConfig, options: DetectOptions) -> De
     smart, follower = cfg.input.smart_vehicle, cfg.input.follower_vehicle
     with open_topics(path) as src:
         topics = dict(src.topics)
-    clouds = lidar_topics(topics, follower, options.lidar)
+    clouds = follower_lidar_topics(path, topics, cfg)
     f_topic = norm_topic(options.follower_topic or f"/v{follower}/pose_raw")
     if f_topic not in topics:
         poses = sorted(t for t, ty in topics.items() if ty in FOLLOWER_TYPES)
@@ -251,6 +232,8 @@ def run_detect(
 
     t_start = time.perf_counter()
     options = options or DetectOptions()
+    if options.lidar is not None:
+        cfg = set_dotted(cfg, "perception.lidar", options.lidar)
     output = Path(output)
     check_output(output, options.force)
     inp = read_detect_input(Path(input_path), cfg, options)
@@ -259,15 +242,16 @@ def run_detect(
     check_not_input([output], [inp.path])
     perception = _perceive(inp, cfg, progress)
     series = perception.series
-    report = detection_report(series, len(perception.perceived))
+    report = detection_report(series, len(perception.perceived), perception.bins, wrong_m=cfg.detect.wrong_m)
     progress("write", 0.0)
     est_at = _estimate_at(inp.follower_estimate, series.t_ns)
     encoded = encode_detections(
         series,
         perception.perceived,
         topics_for(cfg.input.follower_vehicle),
-        box_origin_m=perception.box_origin_m,
-        box_cov=perception.box_cov,
+        box_origin_m=getattr(series, "box_origin_m", None),
+        box_cov=getattr(series, "box_cov", None),
+        observed_t_ns=perception.observed_t_ns,
         follower_estimate=est_at,
     )
     write_detections_mcap(output, encoded, _metadata(inp, cfg, report), force=options.force)
@@ -311,85 +295,26 @@ def _metadata(inp: DetectInput, cfg: FuseConfig, report: DetectionReport) -> dic
     }
 
 
-# --------------------------------------------------------------------------- provisional perception
+def _perceive(inp: DetectInput, cfg: FuseConfig, progress: Progress):
+    """toolkit.perceive.lidar over the input's window, with the configuration's settings (perceive.settings)."""
+    from toolkit.perceive.lidar import lidar_perception
+    from toolkit.perceive.settings import lidar_settings
 
-
-@dataclass(frozen=True)
-class _Perception:
-    series: DetectionSeries
-    perceived: Trajectory
-    box_origin_m: np.ndarray
-    box_cov: np.ndarray
-
-
-def _perceive(inp: DetectInput, cfg: FuseConfig, progress: Progress) -> _Perception:
-    """PROVISIONAL until toolkit.perceive.lidar.lidar_perception (task A) lands: the detection library over
-    the follower's revolutions, the sensors merged by nearest stamp (within 50 ms)."""
-    from toolkit.detect import se2
-    from toolkit.detect.associate import AssociateParams
-    from toolkit.detect.params import DetectParams
-    from toolkit.detect.run import detect_sequence
-    from toolkit.detect.v2v import V2VParams, receive
-    from toolkit.fuse.clouds import load_follower_clouds
-    from toolkit.sim.pairing import interpolate_at
-
-    progress("read", 0.0)
-    clouds = load_follower_clouds(
-        inp.path, cfg.input.follower_vehicle, inp.t0_ns, inp.t1_ns, 1, calibration_dir=inp.calibration_dir
-    )
-    wanted = {t.rsplit("/", 1)[-1].removesuffix("_pointcloud") for t in inp.lidar_topics}
-    clouds = {k: v for k, v in clouds.items() if k in wanted}
-    if not clouds:
-        raise InputError(f"{inp.path}: no revolutions of {', '.join(inp.lidar_topics)} in the window")
-    names = sorted(clouds)
-    base = clouds[names[0]]
-    revs = []
-    offsets = {n: np.concatenate([[0], np.cumsum(clouds[n].counts)]) for n in names}
-    for t in base.t_ns:
-        parts = []
-        for n in names:
-            c = clouds[n]
-            j = int(np.argmin(np.abs(c.t_ns - t)))
-            if abs(int(c.t_ns[j]) - int(t)) < 50_000_000:
-                parts.append(c.xyz_m[offsets[n][j] : offsets[n][j + 1]].astype(np.float64))
-        revs.append((int(t), np.concatenate(parts) if parts else np.zeros((0, 3))))
     progress("detect", 0.0)
-    rng = np.random.default_rng(cfg.seed)
-    v2v = receive(inp.smart_broadcast, V2VParams(), rng)
-    res = detect_sequence(revs, inp.follower_estimate, v2v, DetectParams(), V2VParams(), AssociateParams())
-    progress("detect", 1.0)
-    r = len(res.t_ns)
-    truth = np.full((r, 3), np.nan)
-    if inp.smart_truth is not None and inp.follower_truth is not None:
-        a = interpolate_at(inp.follower_truth, res.t_ns, 200_000_000)
-        b = interpolate_at(inp.smart_truth, res.t_ns, 200_000_000)
-        common = np.intersect1d(a.query_idx, b.query_idx)
-        ia = np.searchsorted(a.query_idx, common)
-        ib = np.searchsorted(b.query_idx, common)
-        fa = se2.pose2_of(a.p[ia], a.q[ia])
-        sb = se2.pose2_of(b.p[ib], b.q[ib])
-        z = np.zeros((len(common), 3, 3))
-        truth[common], _ = se2.relative(fa, z, sb, z)
-    boxes = res.boxes
-    center = np.concatenate([np.column_stack([bx.center_xy, bx.top_z_m / 2]) for bx in boxes] or [np.zeros((0, 3))])
-    size = np.concatenate([np.column_stack([bx.extent_m, bx.top_z_m]) for bx in boxes] or [np.zeros((0, 3))])
-    yaw = np.concatenate([bx.yaw_rad for bx in boxes] or [np.zeros(0)])
-    series = DetectionSeries(
-        t_ns=res.t_ns,
-        status=res.status,
-        counts=res.n_boxes,
-        associated_box=res.index,
-        rel=res.rel,
-        rel_cov=res.rel_cov,
-        predicted=res.predicted,
-        predicted_cov=res.predicted_cov,
-        truth_rel=truth,
-        visible=np.ones(r, bool),
-        box_center_m=center,
-        box_size_m=size,
-        box_yaw_rad=yaw,
-        gate_d2=AssociateParams().gate_d2,
+    result = lidar_perception(
+        inp.path,
+        cfg.input.smart_vehicle,
+        cfg.input.follower_vehicle,
+        inp.follower_estimate,
+        inp.smart_broadcast,
+        inp.t0_ns,
+        inp.t1_ns,
+        lidar_settings(cfg),
+        np.random.default_rng(cfg.seed),
+        smart_truth=inp.smart_truth,
+        follower_truth=inp.follower_truth,
+        calibration_dir=inp.calibration_dir,
+        progress=lambda f: progress("detect", max(f, 1e-9)),
     )
-    origin = np.concatenate([bx.origin for bx in boxes] or [np.zeros((0, 3))])
-    cov = np.concatenate([bx.cov for bx in boxes] or [np.zeros((0, 3, 3))])
-    return _Perception(series, res.perceived, origin, cov)
+    progress("detect", 1.0)
+    return result

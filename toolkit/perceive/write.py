@@ -41,10 +41,11 @@ def encode_detections(
     box_origin_m: np.ndarray | None = None,
     box_cov: np.ndarray | None = None,
     follower_estimate: Trajectory | None = None,
+    observed_t_ns: np.ndarray | None = None,
 ) -> list[Encoded]:
     """Every topic of the detections MCAP, serialized: the series' (encode_series), the perceived poses and,
     with `follower_estimate` (the follower's poses at the revolutions), /tf map -> base_link."""
-    out = encode_series(series, topics, box_origin_m, box_cov)
+    out = encode_series(series, topics, box_origin_m, box_cov, observed_t_ns)
     pcov = perceived.cov if perceived.cov is not None else np.zeros((len(perceived), 6, 6))
     payloads = pose_cov_payloads(perceived.t_ns, perceived.p, perceived.q, pcov, perceived.frame or WORLD_FRAME)
     out.append(Encoded(topics.perceived, POSE_COV, perceived.t_ns, payloads))

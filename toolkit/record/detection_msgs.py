@@ -268,10 +268,12 @@ def encode_series(
     topics: DetectionTopics,
     box_origin_m: np.ndarray | None = None,
     box_cov: np.ndarray | None = None,
+    observed_t_ns: np.ndarray | None = None,
 ) -> list[Encoded]:
     """The detections, markers, relative and predicted relative poses of `series`, serialized. `box_origin_m`
     (B, 3) and `box_cov` (B, 3, 3): each box's body origin and (x, y, yaw) covariance (None: the box centre and
-    a covariance of -1, ROS's "unknown")."""
+    a covariance of -1, ROS's "unknown"); `observed_t_ns` (R,): when each revolution's associated box was seen,
+    the relative poses' stamps (None: the revolution stamps)."""
     r, b = len(series.t_ns), len(series.box_yaw_rad)
     origin = series.box_center_m if box_origin_m is None else np.asarray(box_origin_m, np.float64)
     cov3 = np.full((b, 3, 3), -1.0) if box_cov is None else np.asarray(box_cov, np.float64)
@@ -283,15 +285,16 @@ def encode_series(
     _, _, lead = _box_rows(series)
     rel_z = np.zeros(r)  # the associated box's body-origin height
     rel_z[np.repeat(np.arange(r), series.counts)[lead]] = origin[lead, 2]
-    for topic, rel, cov, z in (
-        (topics.relative, series.rel, series.rel_cov, rel_z),
-        (topics.predicted, series.predicted, series.predicted_cov, np.zeros(r)),
+    t_seen = series.t_ns if observed_t_ns is None else np.asarray(observed_t_ns, np.int64)
+    for topic, rel, cov, z, t in (
+        (topics.relative, series.rel, series.rel_cov, rel_z, t_seen),
+        (topics.predicted, series.predicted, series.predicted_cov, np.zeros(r), series.t_ns),
     ):
         ok = np.isfinite(rel).all(axis=1) & np.isfinite(cov).all(axis=(1, 2))
         p = np.column_stack([rel[ok, :2], z[ok]])
         q = geo.quat_from_yaw(rel[ok, 2])
-        payloads = pose_cov_payloads(series.t_ns[ok], p, q, cov6(cov[ok]), BODY_FRAME)
-        out.append(Encoded(topic, POSE_COV, series.t_ns[ok], payloads))
+        payloads = pose_cov_payloads(t[ok], p, q, cov6(cov[ok]), BODY_FRAME)
+        out.append(Encoded(topic, POSE_COV, t[ok], payloads))
     return out
 
 
