@@ -227,6 +227,7 @@ def run_detect(
     progress: Progress = no_progress,
 ) -> DetectRun:
     """Detect the lead vehicle in every revolution of the input, write the detections MCAP, report."""
+    from toolkit.perceive.settings import lidar_settings
     from toolkit.perceive.write import encode_detections, write_detections_mcap
     from toolkit.record.detection_msgs import topics_for
 
@@ -249,8 +250,7 @@ def run_detect(
         series,
         perception.perceived,
         topics_for(cfg.input.follower_vehicle),
-        box_origin_m=getattr(series, "box_origin_m", None),
-        box_cov=getattr(series, "box_cov", None),
+        *_box_origins(series, lidar_settings(cfg).detect.vehicle),
         observed_t_ns=perception.observed_t_ns,
         follower_estimate=est_at,
     )
@@ -265,6 +265,32 @@ def run_detect(
         wall_s=time.perf_counter() - t_start,
         notes=inp.notes,
     )
+
+
+def _box_origins(series: DetectionSeries, vehicle) -> tuple[np.ndarray, np.ndarray]:
+    """Each box's body origin (B, 3) and (x, y, yaw) covariance (B, 3, 3): the series' own when it carries them,
+    else the origin by the vehicle model (o = c - R(yaw) box_center_m, as toolkit.detect.boxfit maps it) and the
+    covariance known for the associated box only (its relative pose's), -1 ("unknown") for the others."""
+    origin = getattr(series, "box_origin_m", None)
+    cov = getattr(series, "box_cov", None)
+    if origin is not None and cov is not None:
+        return origin, cov
+    c = np.asarray(series.box_center_m, np.float64)
+    yaw = np.asarray(series.box_yaw_rad, np.float64)
+    dx, dy, dz = vehicle.box_center_m
+    origin = np.column_stack(
+        [
+            c[:, 0] - (np.cos(yaw) * dx - np.sin(yaw) * dy),
+            c[:, 1] - (np.sin(yaw) * dx + np.cos(yaw) * dy),
+            c[:, 2] - dz,
+        ]
+    )
+    cov = np.full((len(yaw), 3, 3), -1.0)
+    first = np.concatenate([[0], np.cumsum(series.counts)[:-1]]).astype(np.int64)
+    assoc = np.flatnonzero(series.associated_box >= 0)
+    lead = first[assoc] + series.associated_box[assoc]
+    cov[lead] = series.rel_cov[assoc]
+    return origin, cov
 
 
 def _estimate_at(est: Trajectory, t_ns: np.ndarray) -> Trajectory:
