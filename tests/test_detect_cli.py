@@ -71,30 +71,40 @@ def _stamp(h) -> int:
     return h.stamp.sec * 1_000_000_000 + h.stamp.nanosec
 
 
-def _pose_rows(msgs: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(t_ns, (N, 3) x, y, z, (N,) yaw) of PoseStamped / PoseWithCovarianceStamped messages."""
+def _pose_rows(msgs: list) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(t_ns, (N, 3) x, y, z, (N,) yaw, (N, 4) quaternion) of PoseStamped / PoseWithCovarianceStamped messages."""
     t = np.array([_stamp(m.header) for _t, m in msgs], np.int64)
     poses = [m.pose.pose if hasattr(m.pose, "pose") else m.pose for _t, m in msgs]
     p = np.array([[x.position.x, x.position.y, x.position.z] for x in poses])
     q = np.array([[x.orientation.x, x.orientation.y, x.orientation.z, x.orientation.w] for x in poses])
     yaw = np.arctan2(2 * (q[:, 3] * q[:, 2] + q[:, 0] * q[:, 1]), 1 - 2 * (q[:, 1] ** 2 + q[:, 2] ** 2))
     order = np.argsort(t)
-    return t[order], p[order], yaw[order]
+    return t[order], p[order], yaw[order], q[order]
 
 
 def _truth_at(truth: tuple, t_ns: np.ndarray) -> np.ndarray:
     """(x, y, yaw) of a ground-truth track at `t_ns`: linear in x, y and in the unwrapped yaw."""
-    t, p, yaw = truth
+    t, p, yaw, _q = truth
     tq = (t_ns - t[0]) * 1e-9
     ts = (t - t[0]) * 1e-9
     return np.column_stack([np.interp(tq, ts, p[:, 0]), np.interp(tq, ts, p[:, 1]), np.interp(tq, ts, np.unwrap(yaw))])
 
 
-def _relative(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Pose b in the frame of pose a, (x, y, yaw) rows."""
-    d = b[:, :2] - a[:, :2]
-    c, s = np.cos(a[:, 2]), np.sin(a[:, 2])
-    return np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], geo.wrap_angle(b[:, 2] - a[:, 2])])
+def _true_relative(follower: tuple, lead: tuple, t_ns: np.ndarray) -> np.ndarray:
+    """(x, y, yaw) of the lead's body origin in the follower's body frame (3-D: R_f^T (p_s - p_f), the yaw of
+    R_f^T R_s) from the two ground truths at `t_ns`: positions linear, orientations by scipy's Slerp."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    def at(track):
+        t, p, _yaw, q = track
+        tq, ts = (t_ns - t[0]) * 1e-9, (t - t[0]) * 1e-9
+        pos = np.column_stack([np.interp(tq, ts, p[:, k]) for k in range(3)])
+        return pos, Slerp(ts, Rotation.from_quat(q))(tq)
+
+    pf, rf = at(follower)
+    ps, rs = at(lead)
+    d = rf.inv().apply(ps - pf)
+    return np.column_stack([d[:, :2], (rf.inv() * rs).as_euler("ZYX")[:, 0]])
 
 
 def _input_messages(path: Path, topics: tuple[str, ...]) -> dict[str, list]:
@@ -172,7 +182,7 @@ def _errors(path: Path, truth) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     t, est, cov = _relative_poses(path)
     keep = _inside(truth, t)
     t, est, cov = t[keep], est[keep], cov[keep]
-    err = est - _relative(_truth_at(follower, t), _truth_at(lead, t))
+    err = est - _true_relative(follower, lead, t)
     err[:, 2] = geo.wrap_angle(err[:, 2])
     return t, err, cov
 
@@ -234,7 +244,7 @@ def test_perceived_poses_compose_the_broadcast_with_the_relative_pose(detected, 
     path, _report, _stdout = detected
     lead, _follower = truth
     per = _messages(path, ("/v2/perceived_pose",))["/v2/perceived_pose"]
-    t, p, yaw = _pose_rows(per)
+    t, p, yaw, _q = _pose_rows(per)
     t_rel, est, _cov = _relative_poses(path)
     np.testing.assert_array_equal(t, t_rel)
     # where the broadcast (the lead's truth) covers the stamp less its 50 ms latency: not extrapolated past its end
@@ -256,7 +266,7 @@ def test_perceived_poses_within_five_sigma_of_the_followers_truth(detected, trut
     path, _report, _stdout = detected
     _lead, follower = truth
     per = _messages(path, ("/v2/perceived_pose",))["/v2/perceived_pose"]
-    t, p, yaw = _pose_rows(per)
+    t, p, yaw, _q = _pose_rows(per)
     cov = np.array([np.asarray(m.pose.covariance).reshape(6, 6) for _t, m in per])
     keep = _inside(truth, t)
     t, p, yaw, cov = t[keep], p[keep], yaw[keep], cov[keep]
@@ -419,3 +429,34 @@ def test_a_write_past_the_file_size_limit_leaves_nothing(scene, tmp_path: Path) 
     )
     _one_line_error(r.returncode, r.stderr, "cannot write")
     assert list(out.parent.iterdir()) == []  # neither the MCAP, nor the JSON, nor a temporary
+
+
+def test_scene_objects_name_what_a_box_was(scene, truth) -> None:
+    """/v2/ground_truth/objects (ROS 1 bytes in the converted MCAP, NED): the lead's true relative pose names V1,
+    a body origin placed at a parked car's box (computed here) names that car."""
+    from toolkit.perceive.objects import nearest_objects, read_scene_objects
+    from toolkit.trajectory import Trajectory
+
+    _d, _bags, mcap = scene
+    lead, follower = truth
+    objects = read_scene_objects(mcap, 2)
+    assert objects is not None and len(objects.t_ns) >= DURATION_S * 10 - 1
+    t, p, _yaw, q = follower
+    f_truth = Trajectory(t, p, q)
+    m = 30
+    t_obj = objects.t_ns[m : m + 1] - 2_000_000  # recorded 1-3 ms after its GPS tick
+    first = int(objects.counts[:m].sum())
+    names = objects.name[first : first + objects.counts[m]]
+    centers = objects.center_m[first : first + objects.counts[m]]
+    dx, dy, _dz = (1.435, 0.0, 0.44)  # detect.vehicle_box_center_m
+    rel_lead = _true_relative(follower, lead, t_obj)
+    ((name, role, d),) = nearest_objects(objects, f_truth, t_obj, rel_lead, (dx, dy, 0.44))
+    assert (name, role) == ("V1", "lead") and d < 0.3
+    k = next(i for i, n in enumerate(names) if n.startswith("parked"))
+    f = _truth_at(follower, t_obj)[0]
+    c, s = np.cos(f[2]), np.sin(f[2])
+    off = centers[k, :2] - f[:2]
+    rel_center = np.array([c * off[0] + s * off[1], -s * off[0] + c * off[1]])
+    rel = np.array([[rel_center[0] - dx, rel_center[1] - dy, 0.0]])  # heading along the follower's
+    ((name, role, d),) = nearest_objects(objects, f_truth, t_obj, rel, (dx, dy, 0.44))
+    assert (name, role) == (names[k], "parked") and d < 0.05

@@ -34,6 +34,7 @@ class DetectionReport:
     visible: int = 0  # revolutions in which the lead vehicle was visible
     wrong: int = 0
     missed: int = 0
+    wrong_to: tuple[tuple[str, int], ...] = ()  # the scene objects wrong associations went to, with counts
     overall: DetectionBin | None = None  # every range in one bin
     bins: tuple[DetectionBin, ...] = ()  # per range bin (RANGE_BINS_M)
 
@@ -58,15 +59,24 @@ class DetectionReport:
         return clean(d)
 
 
+def wrong_associations(series: DetectionSeries, wrong_m: float = 2.0) -> np.ndarray:
+    """Revolution indices associated with a box farther than `wrong_m` from the lead's true body origin (the
+    rule of toolkit.evaluate.detection)."""
+    d = np.hypot(*(series.rel[:, :2] - series.truth_rel[:, :2]).T)
+    return np.flatnonzero((np.asarray(series.status) == ASSOCIATED) & np.isfinite(d) & (d > wrong_m))
+
+
 def detection_report(
     series: DetectionSeries,
     perceived_count: int,
     bins: list[DetectionBin] | None = None,
     bins_m: tuple[float, ...] = RANGE_BINS_M,
     wrong_m: float = 2.0,
+    wrong_to: tuple[tuple[str, int], ...] = (),
 ) -> DetectionReport:
     """The report of `series`; scored on the revolutions whose true relative pose is known: per range bin
-    (`bins` as the perception scored them, else scored here on the edges `bins_m`) and over all ranges."""
+    (`bins` as the perception scored them, else scored here on the edges `bins_m`) and over all ranges;
+    `wrong_to`: the objects the wrong associations went to (toolkit.perceive.objects), when known."""
     st = np.asarray(series.status)
     counts = {
         "revolutions": len(st),
@@ -98,6 +108,7 @@ def detection_report(
         visible=overall.visible,
         wrong=overall.wrong,
         missed=overall.missed,
+        wrong_to=tuple(wrong_to),
         overall=overall,
         bins=tuple(bins),
     )
@@ -128,8 +139,9 @@ def report_text(report: DetectionReport, width: int = 110) -> str:
     if not r.scored:
         lines.append("  no scoring: the input lacks the two vehicles' /pose_ground_truth")
         return "\n".join(lines)
+    to = f" (to {', '.join(f'{n} x{k}' for n, k in r.wrong_to)})" if r.wrong_to else ""
     lines.append(
-        f"  against ground truth: lead visible in {r.visible}, wrong associations {r.wrong}, missed {r.missed}"
+        f"  against ground truth: lead visible in {r.visible}, wrong associations {r.wrong}{to}, missed {r.missed}"
     )
     table = Table(box=None, pad_edge=False, show_edge=False)
     for name in ("range m", "visible", "assoc", "wrong", "missed", "RMSE xy m", "RMSE yaw deg", "NEES", "95% band", ""):

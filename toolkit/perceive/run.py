@@ -243,7 +243,10 @@ def run_detect(
     check_not_input([output], [inp.path])
     perception = _perceive(inp, cfg, progress)
     series = perception.series
-    report = detection_report(series, len(perception.perceived), perception.bins, wrong_m=cfg.detect.wrong_m)
+    wrong_to = _wrong_to(inp, series, cfg) if inp.follower_truth is not None else ()
+    report = detection_report(
+        series, len(perception.perceived), perception.bins, wrong_m=cfg.detect.wrong_m, wrong_to=wrong_to
+    )
     progress("write", 0.0)
     est_at = _estimate_at(inp.follower_estimate, series.t_ns)
     encoded = encode_detections(
@@ -265,6 +268,35 @@ def run_detect(
         wall_s=time.perf_counter() - t_start,
         notes=inp.notes,
     )
+
+
+def _wrong_to(inp: DetectInput, series: DetectionSeries, cfg: FuseConfig) -> tuple[tuple[str, int], ...]:
+    """(name, count) of the scene objects the wrong associations went to, most frequent first (the input's
+    /v<F>/ground_truth/objects): a distractor's name when its box centre is within half a vehicle length of the
+    associated box's, "the lead, misplaced" when the nearest is the lead itself, "nothing" when no object is near;
+    () without wrong associations or objects."""
+    from collections import Counter
+
+    from toolkit.perceive.objects import nearest_objects, read_scene_objects
+    from toolkit.perceive.report import wrong_associations
+
+    wrong = wrong_associations(series, cfg.detect.wrong_m)
+    if len(wrong) == 0:
+        return ()
+    objects = read_scene_objects(inp.path, cfg.input.follower_vehicle)
+    if objects is None:
+        return ()
+    vehicle = cfg.detect.vehicle_box_center_m
+    found = nearest_objects(objects, inp.follower_truth, series.t_ns[wrong], series.rel[wrong], vehicle)
+    near = 0.5 * cfg.detect.vehicle_length_m
+
+    def label(name: str, role: str, d: float) -> str:
+        if role == "lead":
+            return "the lead, misplaced"
+        return name if np.isfinite(d) and d < near else "nothing"
+
+    names = [label(*f) for f in found]
+    return tuple(Counter(names).most_common())
 
 
 def _box_origins(series: DetectionSeries, vehicle) -> tuple[np.ndarray, np.ndarray]:
