@@ -217,13 +217,12 @@ def write_ford_like_bag(
     return counts
 
 
-def synth_mcap(folder: Path, duration_s: float, seed: int, lidar: tuple[str, ...] = ()) -> tuple[list[Path], Path]:
-    """A synthetic two-vehicle drive as Ford bags (toolkit synth, with the roof LiDARs `lidar`) and their
-    converted MCAP (toolkit convert: point clouds and /tf_static when there are LiDARs)."""
+def synth_mcap(folder: Path, duration_s: float, seed: int) -> tuple[list[Path], Path]:
+    """A synthetic two-vehicle drive as Ford bags (toolkit synth) and their converted MCAP (toolkit convert)."""
     from toolkit.ford.convert import ConvertOptions, convert
     from toolkit.ford.synth import write_ford_bags
 
-    bags = sorted(write_ford_bags(folder / "bags", duration_s=duration_s, seed=seed, lidar=lidar).bags.values())
+    bags = sorted(write_ford_bags(folder / "bags", duration_s=duration_s, seed=seed).bags.values())
     mcap = folder / "both.mcap"
     convert(bags, mcap, ConvertOptions())
     return bags, mcap
@@ -238,4 +237,15 @@ def synth_lidar_mcap(folder: Path, duration_s: float, seed: int, lidar: tuple[st
     bags = sorted(write_ford_bags(folder / "bags", duration_s=duration_s, seed=seed, lidar=lidar).bags.values())
     mcap = folder / "lidar.mcap"
     convert(bags, mcap, ConvertOptions())
+    return mcap
+
+
+def shared_lidar_mcap(tmp_path_factory, duration_s: float, seed: int, lidar: tuple[str, ...]) -> Path:
+    """synth_lidar_mcap made once per test session for each (duration, seed, sensors), under the session's base
+    temporary folder, so test modules asking for the same drive share it (the LiDAR drive costs a minute)."""
+    folder = tmp_path_factory.getbasetemp() / f"shared-lidar-{duration_s:g}s-seed{seed}-{'-'.join(lidar)}"
+    mcap = folder / "lidar.mcap"
+    if not mcap.is_file():
+        folder.mkdir(parents=True, exist_ok=True)
+        synth_lidar_mcap(folder, duration_s, seed, lidar)
     return mcap

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bagfactory import synth_mcap
+from bagfactory import shared_lidar_mcap
 from scipy.stats import chi2
 from typer.testing import CliRunner
 
@@ -25,7 +25,7 @@ from toolkit.cli import app
 
 ROOT = Path(__file__).resolve().parents[1]
 runner = CliRunner()
-DURATION_S = 10.0
+DURATION_S = 15.0  # both vehicles wait ~5 s at the start; acquisition needs the lead to move
 CUT_S = 3.0  # the short copies of the bad-input cases
 
 
@@ -40,9 +40,8 @@ def _one_line_error(code: int, stderr: str, *needles: str) -> None:
 
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory: pytest.TempPathFactory):
-    d = tmp_path_factory.mktemp("detect_scene")
-    bags, mcap = synth_mcap(d, DURATION_S, seed=5, lidar=("red", "blue"))
-    return d, bags, mcap
+    mcap = shared_lidar_mcap(tmp_path_factory, DURATION_S, 0, ("red", "blue"))
+    return mcap.parent, sorted((mcap.parent / "bags").glob("*.bag")), mcap
 
 
 @pytest.fixture(scope="module")
@@ -140,7 +139,7 @@ def test_the_reports_counts_are_the_mcaps(detected) -> None:
     assert report["boxes"] == sum(len(m.detections) for _t, m in det)
     assert report["with_boxes"] == sum(len(m.detections) > 0 for _t, m in det)
     leads = [d for _t, m in det for d in m.detections if d.results[0].hypothesis.class_id == "lead"]
-    assert report["associated"] == len(leads) == len(msgs["/v2/lead/relative_pose"]) > 0.5 * len(det)
+    assert report["associated"] == len(leads) == len(msgs["/v2/lead/relative_pose"]) >= 30  # from ~11 s on
     assert report["perceived"] == len(msgs["/v2/perceived_pose"])
     assert report["scored"]
     assert (
@@ -188,15 +187,15 @@ def _errors(path: Path, truth) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def test_associated_relative_poses_against_the_truth_computed_here(detected, truth) -> None:
-    """x, y within a few sigma of the truth; the report's wrong associations, RMSE, NEES and its band are the
-    ones computed here from the MCAP and the input's ground truth."""
+    """Every one within five sigma of the truth in x, y and yaw, none wrong; the report's wrong associations,
+    RMSE, NEES and its band are the ones computed here from the MCAP and the input's ground truth."""
     path, report, _stdout = detected
     _t, err, cov = _errors(path, truth)
     sigma = np.sqrt(np.diagonal(cov, axis1=1, axis2=2))
-    assert np.abs(err[:, :2] / sigma[:, :2]).max() < 5.0, np.abs(err / sigma).max(axis=0)
+    assert np.abs(err / sigma).max() < 5.0, np.abs(err / sigma).max(axis=0)
     dist = np.hypot(err[:, 0], err[:, 1])
     wrong = dist > 2.0  # detect.wrong_m
-    assert report["wrong"] == int(wrong.sum()) <= 0.05 * len(err)
+    assert report["wrong"] == int(wrong.sum()) == 0
     right = ~wrong
     nees = np.einsum("ni,ni->n", err[right], np.linalg.solve(cov[right], err[right][..., None])[..., 0])
     o = report["overall"]
@@ -206,19 +205,6 @@ def test_associated_relative_poses_against_the_truth_computed_here(detected, tru
     lo, hi = chi2.ppf([0.025, 0.975], 3 * len(nees)) / len(nees)
     assert (o["nees_lo"], o["nees_hi"]) == pytest.approx((lo, hi), rel=1e-6)
     assert o["consistent"] == bool(lo <= o["nees_mean"] <= hi)
-
-
-@pytest.mark.xfail(
-    reason="toolkit.detect/perceive (tasks A, D), found here: the yaw is biased by ~0.03-0.04 rad (4-8 sigma) while "
-    "the lead pulls away (its rear face seen by the two merged sensors ~50 ms apart, points not de-skewed), and a "
-    "standing lead seen by its rear face only was placed 3.3 m off (sigma 1.1 m) in seed 5",
-    strict=False,
-)
-def test_every_relative_pose_within_five_sigma_and_no_wrong_association(detected, truth) -> None:
-    path, report, _stdout = detected
-    _t, err, cov = _errors(path, truth)
-    assert report["wrong"] == 0
-    assert np.abs(err / np.sqrt(np.diagonal(cov, axis1=1, axis2=2))).max() < 5.0
 
 
 def test_the_lead_box_of_each_revolution_is_its_relative_pose(detected) -> None:
@@ -261,7 +247,6 @@ def test_perceived_poses_compose_the_broadcast_with_the_relative_pose(detected, 
     assert np.all(np.linalg.eigvalsh(cov[:, :2, :2]) > 0)
 
 
-@pytest.mark.xfail(reason="the relative poses' yaw bias (see above) moves the perceived position", strict=False)
 def test_perceived_poses_within_five_sigma_of_the_followers_truth(detected, truth) -> None:
     path, _report, _stdout = detected
     _lead, follower = truth
@@ -377,14 +362,14 @@ def test_outputs_in_the_way_or_nowhere(scene, tmp_path: Path) -> None:
     assert mcap.stat().st_size > 1_000_000
 
 
-def _empty_cloud(k_empty: int):
-    """An edit emptying revolution k_empty of every follower cloud topic (width 0, no data)."""
+def _empty_clouds(k_empty: tuple[int, ...]):
+    """An edit emptying the messages k_empty of every follower cloud topic (width 0, no data)."""
     from toolkit.ros.typestores import ros2_typestore
 
     store = ros2_typestore()
 
     def edit(topic: str, k: int, data: bytes) -> bytes:
-        if not (topic.startswith("/v2/") and topic.endswith("_pointcloud")) or k != k_empty:
+        if not (topic.startswith("/v2/") and topic.endswith("_pointcloud")) or k not in k_empty:
             return data
         msg = store.deserialize_cdr(data, "sensor_msgs/msg/PointCloud2")
         msg = replace(msg, width=0, row_step=0, data=np.zeros(0, np.uint8))
@@ -395,7 +380,9 @@ def _empty_cloud(k_empty: int):
 
 def test_a_revolution_without_points_is_a_counted_miss(scene, tmp_path: Path) -> None:
     _d, _bags, mcap = scene
-    holed = _rewrite(mcap, tmp_path / "holed.mcap", edit=_empty_cloud(12))
+    # two messages in a row of both sensors: the revolution re-cut from the second's tail and the third's head
+    # (perceive.revolutions puts the seam behind the vehicle) has no point
+    holed = _rewrite(mcap, tmp_path / "holed.mcap", edit=_empty_clouds((12, 13)))
     out = tmp_path / "out.mcap"
     res = runner.invoke(
         app, ["detect", str(holed), "-o", str(out), "--lidar", "red,blue", "--json", str(tmp_path / "r.json")]
