@@ -447,3 +447,25 @@ def test_scene_objects_name_what_a_box_was(scene, truth) -> None:
     rel = np.array([[rel_center[0] - dx, rel_center[1] - dy, 0.0]])  # heading along the follower's
     ((name, role, d),) = nearest_objects(objects, f_truth, t_obj, rel, (dx, dy, 0.44))
     assert (name, role) == (names[k], "parked") and d < 0.05
+
+
+def test_the_follower_topic_and_the_raw_broadcast_are_used(scene, truth, tmp_path: Path) -> None:
+    """--follower-topic: its poses are the /tf of the output (the estimate the V2V prediction starts from);
+    perception.smart_pose = "raw": the run reads the smart vehicle's /pose_raw."""
+    from mcap.reader import make_reader
+
+    _d, _bags, mcap = scene
+    cut = _rewrite(mcap, tmp_path / "cut.mcap")
+    out = tmp_path / "out.mcap"
+    args = ["--follower-topic", "/v2/pose_ground_truth", "--set", 'perception.smart_pose="raw"']
+    res = runner.invoke(app, ["detect", str(cut), "-o", str(out), *args])
+    assert res.exit_code == 0, res.stderr
+    with open(out, "rb") as fh:
+        meta = {m.name: m.metadata for m in make_reader(fh).iter_metadata()}
+    assert meta["detect_run"]["follower_topic"] == "/v2/pose_ground_truth"
+    assert meta["detect_config"]["perception.smart_pose"] == "raw"
+    tf = _messages(out, ("/tf",))["/tf"]
+    t = np.array([_stamp(m.transforms[0].header) for _t, m in tf], np.int64)
+    p = np.array([[m.transforms[0].transform.translation.x, m.transforms[0].transform.translation.y] for _t, m in tf])
+    assert len(t) >= CUT_S * 10 - 3
+    np.testing.assert_allclose(p, _truth_at(truth[1], t)[:, :2], atol=1e-3)
