@@ -227,6 +227,7 @@ def run_detect(
     progress: Progress = no_progress,
 ) -> DetectRun:
     """Detect the lead vehicle in every revolution of the input, write the detections MCAP, report."""
+    from toolkit.io.atomic import check_not_input
     from toolkit.perceive.settings import lidar_settings
     from toolkit.perceive.write import encode_detections, write_detections_mcap
     from toolkit.record.detection_msgs import topics_for
@@ -238,8 +239,6 @@ def run_detect(
     output = Path(output)
     check_output(output, options.force)
     inp = read_detect_input(Path(input_path), cfg, options)
-    from toolkit.io.atomic import check_not_input
-
     check_not_input([output], [inp.path])
     perception = _perceive(inp, cfg, progress)
     series = perception.series
