@@ -415,7 +415,7 @@ def test_a_write_past_the_file_size_limit_leaves_nothing(scene, tmp_path: Path) 
         preexec_fn=fsize,
     )
     _one_line_error(r.returncode, r.stderr, "cannot write")
-    assert list(out.parent.iterdir()) == []  # neither the MCAP, nor the JSON, nor a temporary
+    assert list(out.parent.iterdir()) == []  # neither the MCAP nor the JSON (committed together), no temporary
 
 
 def test_scene_objects_name_what_a_box_was(scene, truth) -> None:

@@ -44,24 +44,15 @@ def command(
     """Find the lead vehicle in the follower's LiDAR revolutions, associate it with the V2V broadcast and write
     every fitted box, the associated relative pose and the perceived pose (T_W^C, with covariance) to an MCAP;
     print the detection report (scored against the ground truth when the input has it)."""
-    import json
-
     from toolkit.config import load_config, set_dotted
-    from toolkit.errors import ConfigError
-    from toolkit.io.atomic import atomic_output, check_writable
     from toolkit.perceive.report import report_text
-    from toolkit.perceive.run import DetectOptions, check_output, run_detect
+    from toolkit.perceive.run import DetectOptions, check_outputs, run_detect
 
     cfg = load_config(recipe, overrides or [])
     if seed is not None:
         cfg = set_dotted(cfg, "seed", seed)
-    check_output(output, force)
-    if json_path is not None:
-        if json_path.suffix != ".json":
-            raise ConfigError(f"--json {json_path}: give a .json file name")
-        if json_path.resolve() == output.resolve():
-            raise ConfigError("--json and -o name the same file")
-        check_writable(json_path, force)
+    options = DetectOptions(lidar, follower_topic, force, json_path)
+    check_outputs(output, options)  # before any work is done
     bars = Progress()
 
     def progress(stage: str, fraction: float) -> None:
@@ -71,16 +62,12 @@ def command(
             bars.fraction(fraction)
 
     try:
-        run = run_detect(input_path, output, cfg, DetectOptions(lidar, follower_topic, force), progress)
+        run = run_detect(input_path, output, cfg, options, progress)
     finally:
         bars.close()
     for note in run.notes:
         echo_err(f"note: {note}")
-    written = [run.output]
-    if json_path is not None:
-        with atomic_output(json_path, force=force) as tmp:
-            tmp.write_text(json.dumps(run.report.to_dict(), indent=2) + "\n")
-        written.append(json_path)
+    written = [run.output, *([json_path] if json_path is not None else [])]
     typer.echo(report_text(run.report))
     speed = run.duration_s / run.wall_s if run.wall_s > 0 else float("inf")
     typer.echo(f"  {run.duration_s:.1f} s of data in {run.wall_s:.2f} s ({speed:.1f}x real time)")

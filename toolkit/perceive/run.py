@@ -14,6 +14,7 @@ Every check that can fail runs before any revolution is read; the output appears
 
 from __future__ import annotations
 
+import json
 import os
 import time
 from collections.abc import Callable
@@ -51,6 +52,7 @@ class DetectOptions:
     lidar: str | None = None  # "red,blue" | "all"; None: all of the follower's sensors
     follower_topic: str | None = None  # None: /v<F>/pose_raw
     force: bool = False
+    json: Path | None = None  # also write the report as JSON here (committed together with the MCAP)
 
 
 @dataclass(frozen=True)
@@ -90,19 +92,30 @@ class DetectRun:
 # --------------------------------------------------------------------------- checks, before any work
 
 
-def check_output(output: Path, force: bool) -> None:
-    """A .mcap name in an existing folder, not in the way of anything unless --force."""
+def check_output(output: Path, force: bool, suffix: str = ".mcap", option: str = "-o") -> None:
+    """A `suffix` file name in an existing folder, not in the way of anything unless --force."""
     from toolkit.io.atomic import check_writable
 
     output = Path(output)
-    if output.suffix != ".mcap":
-        raise ConfigError(f"-o {output}: give a .mcap file name")
+    if output.suffix != suffix:
+        raise ConfigError(f"{option} {output}: give a {suffix} file name")
     folder = output.parent
     if not folder.exists():
-        raise InputError(f"cannot write {output}: the folder {folder} does not exist; create it or choose another -o")
+        raise InputError(
+            f"cannot write {output}: the folder {folder} does not exist; create it or choose another {option}"
+        )
     if not folder.is_dir():
         raise InputError(f"cannot write {output}: {folder} is a file, not a folder")
     check_writable(output, force)
+
+
+def check_outputs(output: Path, options: DetectOptions) -> None:
+    """The detections MCAP and the optional JSON report: writable names, not the same file."""
+    check_output(output, options.force)
+    if options.json is not None:
+        check_output(options.json, options.force, ".json", "--json")
+        if Path(options.json).resolve() == Path(output).resolve():
+            raise ConfigError("--json and -o name the same file")
 
 
 def check_converted(path: Path) -> Path:
@@ -227,7 +240,7 @@ def run_detect(
     progress: Progress = no_progress,
 ) -> DetectRun:
     """Detect the lead vehicle in every revolution of the input, write the detections MCAP, report."""
-    from toolkit.io.atomic import check_not_input
+    from toolkit.io.atomic import check_not_input, output_group
     from toolkit.perceive.settings import lidar_settings
     from toolkit.perceive.write import encode_detections, write_detections_mcap
     from toolkit.record.detection_msgs import topics_for
@@ -237,9 +250,9 @@ def run_detect(
     if options.lidar is not None:
         cfg = set_dotted(cfg, "perception.lidar", options.lidar)
     output = Path(output)
-    check_output(output, options.force)
+    check_outputs(output, options)
     inp = read_detect_input(Path(input_path), cfg, options)
-    check_not_input([output], [inp.path])
+    check_not_input([output, *([options.json] if options.json else [])], [inp.path])
     perception = _perceive(inp, cfg, progress)
     series = perception.series
     wrong_to = _wrong_to(inp, series, cfg) if inp.follower_truth is not None else ()
@@ -256,7 +269,11 @@ def run_detect(
         observed_t_ns=perception.observed_t_ns,
         follower_estimate=est_at,
     )
-    write_detections_mcap(output, encoded, _metadata(inp, cfg, report), force=options.force)
+    targets = [output, *([options.json] if options.json is not None else [])]
+    with output_group(targets, options.force) as group:  # the MCAP and the JSON: both or neither
+        write_detections_mcap(group.temp(output), encoded, _metadata(inp, cfg, report), force=True, name=output)
+        if options.json is not None:
+            group.temp(options.json).write_text(json.dumps(report.to_dict(), indent=2) + "\n")
     progress("write", 1.0)
     return DetectRun(
         input=inp,

@@ -61,9 +61,11 @@ def write_detections_mcap(
     metadata: dict[str, dict[str, str]] | None = None,
     force: bool = False,
     chunk_bytes: int = 4 << 20,
+    name: Path | None = None,
 ) -> Path:
     """Write the encoded topics to `path` (atomic: nothing under that name unless all of it is written), messages
-    in log-time order across topics, plus the metadata records."""
+    in log-time order across topics, plus the metadata records; `name`: the file named in messages when `path`
+    is a temporary name (toolkit.io.atomic.OutputGroup)."""
     from toolkit.io.mcap_writer import McapWriter
 
     target = Path(path)
@@ -74,7 +76,7 @@ def write_detections_mcap(
     )
     lengths = np.concatenate([e.payloads.length for e in encoded] or [np.zeros(0, np.int64)])
     t_all = np.concatenate([np.asarray(e.t_ns, np.int64) for e in encoded] or [np.zeros(0, np.int64)])
-    with McapWriter(target, force=force, profile="ros2", batched=True, chunk_size=chunk_bytes) as w:
+    with McapWriter(target, force=force, profile="ros2", batched=True, chunk_size=chunk_bytes, name=name) as w:
         cids = np.array([w.channel_id(e.topic, e.msgtype) for e in encoded], dtype=np.int64)
         ch = np.repeat(cids, [len(e.t_ns) for e in encoded])
         w.write_in_time_order(ch, t_all, data, offsets, lengths)
