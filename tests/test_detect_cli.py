@@ -469,3 +469,18 @@ def test_the_follower_topic_and_the_raw_broadcast_are_used(scene, truth, tmp_pat
     p = np.array([[m.transforms[0].transform.translation.x, m.transforms[0].transform.translation.y] for _t, m in tf])
     assert len(t) >= CUT_S * 10 - 3
     np.testing.assert_allclose(p, _truth_at(truth[1], t)[:, :2], atol=1e-3)
+
+
+def test_without_ground_truth_the_run_is_unscored(scene, tmp_path: Path) -> None:
+    """No /pose_ground_truth: the default broadcast (the smart vehicle's ground truth) is missing, a one-line
+    error says how to use its raw pose; with it, the run completes and says it is unscored."""
+    _d, _bags, mcap = scene
+    bare = _rewrite(mcap, tmp_path / "no_truth.mcap", keep=lambda t: not t.endswith("/pose_ground_truth"))
+    out = tmp_path / "out.mcap"
+    res = runner.invoke(app, ["detect", str(bare), "-o", str(out)])
+    _one_line_error(res.exit_code, res.stderr, "/v1/pose_ground_truth", "perception.smart_pose")
+    _nothing_written(tmp_path, "out.mcap")
+    res = runner.invoke(app, ["detect", str(bare), "-o", str(out), "--set", 'perception.smart_pose="raw"'])
+    assert res.exit_code == 0, res.stderr
+    assert "no scoring" in res.stdout and "note: no scoring" in res.stderr
+    assert "/v2/detections" in _messages(out, ("/v2/detections",))

@@ -11,7 +11,6 @@ from toolkit.cli.common import echo_err, fast_exit, user_errors
 from toolkit.cli.progress import Progress
 
 STAGE_LABELS = {
-    "read": "read the follower's LiDAR revolutions",
     "detect": "detect, associate, perceive",
     "write": "write the detections MCAP",
 }
