@@ -189,8 +189,7 @@ def read_detect_input(path: Path, cfg: FuseConfig, options: DetectOptions) -> De
         other = "raw" if s_name == "pose_ground_truth" else "ground_truth"
         raise InputError(
             f"no smart-vehicle broadcast {s_topic} in the input (perception.smart_pose = "
-            f'"{cfg.perception.smart_pose}"); use --set perception.smart_pose=\'"{other}"\' or another '
-            "input.smart_vehicle"
+            f'"{cfg.perception.smart_pose}"); use --set perception.smart_pose={other} or another input.smart_vehicle'
         )
     truths = [f"/v{v}/pose_ground_truth" for v in (smart, follower)]
     data = read_topics(path, [f_topic, s_topic], optional=truths)
