@@ -392,6 +392,8 @@ def test_a_revolution_without_points_is_a_counted_miss(scene, tmp_path: Path) ->
     det = _messages(out, ("/v2/detections",))["/v2/detections"]
     assert report["revolutions"] == len(det) >= CUT_S * 10 - 2
     assert [len(m.detections) for _t, m in det].count(0) >= 1  # the empty revolution: no box
+    assert report["empty_scans"] == 4  # two messages of each sensor, counted
+    assert "4 sensor revolution(s) without a point" in res.stdout
     assert report["with_boxes"] == report["revolutions"] - [len(m.detections) for _t, m in det].count(0)
 
 

@@ -35,6 +35,7 @@ class DetectionReport:
     wrong: int = 0
     missed: int = 0
     wrong_to: tuple[tuple[str, int], ...] = ()  # the scene objects wrong associations went to, with counts
+    empty_scans: int = 0  # sensor revolutions (messages) without a point: misses where they left the lead unseen
     overall: DetectionBin | None = None  # every range in one bin
     bins: tuple[DetectionBin, ...] = ()  # per range bin (RANGE_BINS_M)
 
@@ -73,6 +74,7 @@ def detection_report(
     bins_m: tuple[float, ...] = RANGE_BINS_M,
     wrong_m: float = 2.0,
     wrong_to: tuple[tuple[str, int], ...] = (),
+    empty_scans: int = 0,
 ) -> DetectionReport:
     """The report of `series`; scored on the revolutions whose true relative pose is known: per range bin
     (`bins` as the perception scored them, else scored here on the edges `bins_m`) and over all ranges;
@@ -88,6 +90,7 @@ def detection_report(
         "no_prediction": int((st == NO_PREDICTION).sum()),
         "acquiring": int((st == ACQUIRING).sum()),
         "perceived": int(perceived_count),
+        "empty_scans": int(empty_scans),
     }
     known = np.isfinite(series.truth_rel).all(axis=1)
     if not known.any():
@@ -134,7 +137,8 @@ def report_text(report: DetectionReport, width: int = 110) -> str:
         f"detect: {r.revolutions} revolutions, {r.boxes} vehicle boxes ({r.with_boxes} revolutions with boxes), "
         f"{r.perceived} perceived poses",
         f"  associated {r.associated}, ambiguous (refused) {r.ambiguous}, no candidate {r.no_candidate}, "
-        f"acquiring {r.acquiring}, no prediction {r.no_prediction}",
+        f"acquiring {r.acquiring}, no prediction {r.no_prediction}"
+        + (f"; {r.empty_scans} sensor revolution(s) without a point" if r.empty_scans else ""),
     ]
     if not r.scored:
         lines.append("  no scoring: the input lacks the two vehicles' /pose_ground_truth")

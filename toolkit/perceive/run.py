@@ -256,7 +256,12 @@ def run_detect(
     series = perception.series
     wrong_to = _wrong_to(inp, series, cfg) if inp.follower_truth is not None else ()
     report = detection_report(
-        series, len(perception.perceived), perception.bins, wrong_m=cfg.detect.wrong_m, wrong_to=wrong_to
+        series,
+        len(perception.perceived),
+        perception.bins,
+        wrong_m=cfg.detect.wrong_m,
+        wrong_to=wrong_to,
+        empty_scans=perception.n_empty,
     )
     progress("write", 0.0)
     est_at = _estimate_at(inp.follower_estimate, series.t_ns)
