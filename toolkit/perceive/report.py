@@ -141,7 +141,8 @@ def report_text(report: DetectionReport, width: int = 110) -> str:
         + (f"; {r.empty_scans} sensor revolution(s) without a point" if r.empty_scans else ""),
     ]
     if not r.scored:
-        lines.append("  no scoring: the input lacks the two vehicles' /pose_ground_truth")
+        why = "no revolution to score" if r.revolutions == 0 else "the input lacks the two vehicles' /pose_ground_truth"
+        lines.append(f"  no scoring: {why}")
         return "\n".join(lines)
     to = f" (to {', '.join(f'{n} x{k}' for n, k in r.wrong_to)})" if r.wrong_to else ""
     lines.append(
