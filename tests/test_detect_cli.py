@@ -397,7 +397,8 @@ def test_a_revolution_without_points_is_a_counted_miss(scene, tmp_path: Path) ->
     assert report["with_boxes"] == report["revolutions"] - [len(m.detections) for _t, m in det].count(0)
 
 
-def test_a_write_past_the_file_size_limit_leaves_nothing(scene, tmp_path: Path) -> None:
+def test_a_write_past_the_file_size_limit_leaves_nothing(scene, detected, tmp_path: Path) -> None:
+    """`detected` ran first: numba's on-disk cache of the detector is written before writes are limited."""
     _d, _bags, mcap = scene
     cut = _rewrite(mcap, tmp_path / "cut.mcap", until_s=2.0)
     env = {**os.environ, "PYTHONPATH": str(ROOT), "TOOLKIT_CACHE_DIR": str(tmp_path / "cache")}
