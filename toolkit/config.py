@@ -81,6 +81,18 @@ class InputConfig:
     duration_s: float = _f(0.0, "use this many seconds of the overlap (0: all of it)", 0.0, MAX_SPAN_S)
     scenario_duration_s: float = _f(300.0, "length of the embedded default scenario (no INPUT)", 1.0, 7200.0)
     scenario_seed: int = _f(0, "seed of the embedded default scenario's generator", 0)
+    scenario_lidar: str = _f(
+        "none",
+        "roof LiDARs simulated into the embedded scenario: none, all or a comma list of red, blue, green, yellow "
+        "(with LiDAR it is generated, converted with its point clouds and cached apart from the default)",
+    )
+    scenario_distractors: float = _f(
+        1.0,
+        "density of the LiDAR scenario's parked and oncoming cars, a multiplier of the generator's (0: none; the "
+        "parking lanes are full from about 2.2)",
+        0.0,
+        10.0,
+    )
 
 
 @dataclass(frozen=True)
@@ -313,11 +325,14 @@ class SmootherConfig:
         "white-acceleration PSD of the motion prior: x, y, z ((m/s^2)^2/Hz), roll, pitch, yaw ((rad/s^2)^2/Hz)",
     )
     raw_bias_sigma: tuple[float, ...] = _f(
-        (0.3, 0.3, 0.6, 0.05, 0.05, 0.12),
-        "std of the raw poses' slowly varying error: x, y, z (m), roll, pitch, yaw (deg)",
+        (),
+        "std of the raw poses' slowly varying error: x, y, z (m), roll, pitch, yaw (deg); empty: the synthetic "
+        "follower's /pose_raw Gauss-Markov error (toolkit/ford/sensors.py: 0.1, 0.1, 0.25 m, 0.02, 0.02, 0.12 deg)",
     )
     raw_bias_tau_s: tuple[float, ...] = _f(
-        (40.0, 40.0, 5.0, 60.0, 60.0, 60.0), "correlation time of that error per coordinate (s; inf: constant)"
+        (),
+        "correlation time of that error per coordinate (s; inf: constant); empty: the synthetic follower's "
+        "(40, 40, 5, 60, 60, 60 s)",
     )
     start_sigma_m: float = _f(0.001, "std of the known start position (the map -> odom transform, m)", 0.0)
     start_sigma_deg: float = _f(0.01, "std of the known start orientation (deg)", 0.0)
@@ -444,6 +459,10 @@ def _from_dict(cls: type, data: Any, prefix: str) -> Any:
 
 
 def _check_consistency(cfg: FuseConfig) -> FuseConfig:
+    if cfg.input.scenario_lidar.strip().lower() not in ("", "none"):
+        from toolkit.ford.lidar_rig import parse_lidar_arg  # lazy: the rig's names, only to check the key
+
+        parse_lidar_arg(cfg.input.scenario_lidar, "input.scenario_lidar")
     if cfg.input.smart_vehicle == cfg.input.follower_vehicle:
         raise ConfigError(
             f"input.follower_vehicle: the follower must differ from the smart vehicle (both {cfg.input.smart_vehicle})"
