@@ -1,10 +1,10 @@
 """Default viewer layout of a fuse recording, so it opens ready to read.
 
 Left: a 3D view riding with the follower (its ground-truth frame is the view's origin, so the camera
-follows it through the run; its LiDAR point clouds, when recorded, ride along in it) with a tab for the whole
-run, above the map of the GPS tracks. Right:
-translation and yaw error over time, then tabs with NIS and innovations per sensor and the run's
-metrics and config. The time cursor opens at the end of the run (converged filters, every plot drawn).
+follows it through the run; its LiDAR point clouds and detected boxes, when recorded, ride along in it) with a
+tab for the whole run, above the map of the GPS tracks. Right: translation and yaw error over time, then tabs
+with LiDAR detection (when the run detected), NIS and innovations per sensor and the run's metrics and config.
+The time cursor opens at the end of the run (converged filters, every plot drawn).
 """
 
 from __future__ import annotations
@@ -53,8 +53,8 @@ def fuse_blueprint(result: FuseResult) -> rrb.Blueprint:
     )
     overview = rrb.Spatial3DView(
         origin=paths.WORLD,
-        # the point clouds belong to the close-up riding with the follower; from afar they hide the paths
-        contents=[f"/{paths.WORLD}/**", f"- /{paths.cloud_entity('')}**"],
+        # the point clouds and boxes belong to the close-up riding with the follower; from afar they hide the paths
+        contents=[f"/{paths.WORLD}/**", f"- /{paths.cloud_entity('')}**", f"- /{paths.DETECTION_3D}/**"],
         name="3D, whole run",
         line_grid=rrb.LineGrid3D(visible=True, spacing=50.0, color=(90, 90, 90, 90)),
     )
@@ -70,7 +70,7 @@ def fuse_blueprint(result: FuseResult) -> rrb.Blueprint:
             rrb.TimeSeriesView(origin=paths.TRANSLATION_ERROR, name="Translation error (m)", plot_legend=legend)
         )
         right.append(rrb.TimeSeriesView(origin=paths.YAW_ERROR, name="Yaw error (deg)", plot_legend=legend))
-    tabs: list = []
+    tabs: list = [detection_tab(legend)] if result.detections is not None else []
     sensors = sorted(result.diagnostics, key=_sensor_rank)
     for sensor in sensors:
         tabs.append(rrb.TimeSeriesView(origin=paths.nis_entity(sensor), name=f"NIS {sensor}", plot_legend=legend))
@@ -89,6 +89,31 @@ def fuse_blueprint(result: FuseResult) -> rrb.Blueprint:
         rrb.SelectionPanel(state="collapsed"),
         rrb.TimePanel(state="collapsed", timeline=paths.TIMELINE, play_state="following"),
         collapse_panels=False,
+    )
+
+
+def detection_tab(legend: rrb.PlotLegend) -> rrb.Vertical:
+    """LiDAR detection over time: the associated relative pose's error against the truth, its NEES inside the
+    chi-square band, and what each revolution gave (boxes, association, the lead's visibility, the status)."""
+    import rerun.blueprint as rrb
+
+    return rrb.Vertical(
+        rrb.TimeSeriesView(
+            origin=paths.DETECTION,
+            contents=[f"/{paths.DETECTION_ERROR_XY}", f"/{paths.DETECTION_ERROR_YAW}"],
+            name="Relative pose error (m, deg)",
+            plot_legend=legend,
+        ),
+        rrb.TimeSeriesView(
+            origin=paths.DETECTION, contents=[f"/{paths.DETECTION}/nees/**"], name="NEES (3 DoF)", plot_legend=legend
+        ),
+        rrb.TimeSeriesView(
+            origin=paths.DETECTION,
+            contents=[f"/{paths.DETECTION_COUNTS}", f"/{paths.DETECTION_STATUS}"],
+            name="Per revolution",
+            plot_legend=legend,
+        ),
+        name="Detection",
     )
 
 

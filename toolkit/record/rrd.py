@@ -27,6 +27,7 @@ from toolkit.model import ErrorSeries, FuseResult, GpsTrack, PointCloudSeries, S
 from toolkit.record import rrd_paths as paths
 from toolkit.record.flatten import scalar_config
 from toolkit.record.live import LiveTarget
+from toolkit.record.rrd_detection import log_detections, vehicle_model_of
 from toolkit.trajectory import Trajectory
 
 if TYPE_CHECKING:
@@ -235,6 +236,8 @@ def _log_result(rec: rr.RecordingStream, rr: Any, result: FuseResult, opts: RrdO
         _log_gps(rec, rr, name, track)
     for name, cloud in result.clouds.items():
         _log_cloud(rec, rr, name, cloud, opts.cloud_color)
+    if result.detections is not None:
+        log_detections(rec, rr, result.detections, vehicle_model_of(result.config))
     _log_run_info(rec, rr, result)
 
 

@@ -132,3 +132,24 @@ def gps_track_entity(name: str) -> str:
 
 def gps_position_entity(name: str) -> str:
     return f"{MAP}/position/{name}"
+
+
+# --- LiDAR detection (FuseResult.detections): 3D parts ride in the follower's body frame, like its clouds -------
+
+DETECTION = "detection"  # time series root of the detection view
+DETECTION_3D = f"{pose_entity(CLOUD_CARRIER)}/detection"
+DETECTION_BOXES = f"{DETECTION_3D}/boxes"  # every fitted box of each revolution (the associated one marked)
+DETECTION_PREDICTED = f"{DETECTION_3D}/predicted"  # the V2V-predicted box (vehicle model at the predicted pose)
+DETECTION_GATE = f"{DETECTION_3D}/gate"  # the prediction's Mahalanobis gate ellipse on the road plane
+DETECTION_ERROR_XY = f"{DETECTION}/error_m"  # associated relative pose - truth: x, y (m)
+DETECTION_ERROR_YAW = f"{DETECTION}/error_yaw_deg"
+DETECTION_NEES = f"{DETECTION}/nees/value"  # relative-pose NEES (3 DoF) of each associated revolution
+DETECTION_NEES_LO = f"{DETECTION}/nees/band_lo"  # per-sample chi-square(3) 2.5 % and 97.5 % quantiles
+DETECTION_NEES_HI = f"{DETECTION}/nees/band_hi"
+DETECTION_COUNTS = f"{DETECTION}/counts"  # boxes, associated (0/1), lead visible (0/1) per revolution
+DETECTION_STATUS = f"{DETECTION}/status"  # toolkit.detect.associate status code per revolution
+
+ASSOCIATED_COLOR = (255, 225, 70)  # the perceived stream's yellow: the associated box is what perception reports
+CANDIDATE_COLOR = (150, 150, 150)  # the other fitted boxes
+PREDICTED_COLOR = (255, 120, 220)  # the V2V prediction and its gate
+NEES_BAND_COLOR = (200, 200, 200)

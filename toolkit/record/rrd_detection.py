@@ -1,0 +1,285 @@
+"""LiDAR detection in a fuse recording: the fitted boxes, the V2V prediction and its gate, error and NEES series.
+
+The 3D parts are children of the follower's frame (rrd_paths.DETECTION_3D), the frame its point clouds ride in:
+a DetectionSeries is in the follower's body frame (FLU) at each revolution's stamp. Every entity gets one row per
+revolution (an empty row where there is nothing to draw, so a box never outlives its revolution), written
+columnar. The pure helpers (no rerun) are what the tests check the recording against.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import fields, replace
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from toolkit import geometry as geo
+from toolkit.detect.associate import STATUS_NAMES
+from toolkit.detect.params import VehicleModel
+from toolkit.evaluate.consistency import chi2_ppf
+from toolkit.evaluate.detection import nees3
+from toolkit.ford.lidar_rig import BODY_ORIGIN_ABOVE_ROAD_M
+from toolkit.model import DetectionSeries
+from toolkit.record import rrd_paths as paths
+
+if TYPE_CHECKING:
+    import rerun as rr
+
+GATE_POINTS = 64  # vertices of a gate ellipse (closed: the first repeated at the end)
+ROAD_Z_M = -BODY_ORIGIN_ABOVE_ROAD_M + 0.03  # the road in the follower's body frame, the gate just above it
+NEES_DOF = 3
+
+
+# --- pure helpers --------------------------------------------------------------------------------------------
+
+
+def vehicle_model_of(config: Mapping[str, Any]) -> VehicleModel:
+    """The vehicle model the run's detection used: VehicleModel's defaults, overridden by the resolved config's
+    [detect] keys named after its fields (flat with a `vehicle_` prefix, or in a [detect.vehicle] table)."""
+    detect = config.get("detect") if isinstance(config, Mapping) else None
+    if not isinstance(detect, Mapping):
+        return VehicleModel()
+    nested = detect.get("vehicle") if isinstance(detect.get("vehicle"), Mapping) else {}
+    values: dict[str, Any] = {}
+    for f in fields(VehicleModel):
+        for key, table in ((f"vehicle_{f.name}", detect), (f.name, nested)):
+            if key in table and table[key] is not None:
+                v = table[key]
+                values[f.name] = tuple(float(x) for x in v) if isinstance(v, list | tuple) else float(v)
+    return replace(VehicleModel(), **values)
+
+
+def relative_error(series: DetectionSeries) -> np.ndarray:
+    """(R, 3) associated relative pose minus truth (x, y m, yaw rad wrapped); NaN where either is unknown."""
+    err = np.asarray(series.rel, np.float64) - np.asarray(series.truth_rel, np.float64)
+    err[:, 2] = geo.wrap_angle(err[:, 2])
+    return err
+
+
+def relative_nees(series: DetectionSeries) -> np.ndarray:
+    """(R,) NEES of the associated relative poses against the truth (3 DoF); NaN where not associated."""
+    return nees3(relative_error(series), np.asarray(series.rel_cov, np.float64))
+
+
+def nees_band(confidence: float = 0.95, dof: int = NEES_DOF) -> tuple[float, float]:
+    """The two-sided per-sample chi-square interval a consistent NEES falls in with `confidence`."""
+    a = 1.0 - confidence
+    lo, hi = chi2_ppf(np.array([a / 2.0, 1.0 - a / 2.0]), dof)
+    return float(lo), float(hi)
+
+
+def box_quaternions(yaw_rad: np.ndarray) -> np.ndarray:
+    """(N, 4) xyzw rotations about z of boxes whose length axis points along `yaw_rad`."""
+    return geo.quat_from_yaw(np.asarray(yaw_rad, np.float64).reshape(-1))
+
+
+def predicted_box_centers(predicted: np.ndarray, model: VehicleModel) -> np.ndarray:
+    """(N, 3) centres of the vehicle model's box at predicted body-origin poses (x, y, yaw), on the road height."""
+    pred = np.asarray(predicted, np.float64).reshape(-1, 3)
+    cx, cy, cz = model.box_center_m
+    c, s = np.cos(pred[:, 2]), np.sin(pred[:, 2])
+    # the prediction's body origin is taken at the follower's own height: both on the same road
+    return np.column_stack([pred[:, 0] + c * cx - s * cy, pred[:, 1] + s * cx + c * cy, np.full(len(pred), cz)])
+
+
+def gate_ellipses(mean_xy: np.ndarray, cov_xy: np.ndarray, gate_d2: float, n: int = GATE_POINTS) -> np.ndarray:
+    """(N, n + 1, 2) closed outlines of {p : (p - m)^T C^-1 (p - m) = gate_d2} for means (N, 2), covariances
+    (N, 2, 2): the unit circle mapped by sqrt(gate_d2) * L, L L^T = C (any square root draws the same set)."""
+    c = np.asarray(cov_xy, np.float64)
+    c = 0.5 * (c + np.swapaxes(c, -1, -2))
+    w, v = np.linalg.eigh(c)
+    root = v * np.sqrt(np.clip(w, 0.0, None))[:, None, :]  # V diag(sqrt w): root @ root^T = C
+    a = np.linspace(0.0, 2.0 * np.pi, n + 1)
+    a[-1] = 0.0  # closed exactly
+    circle = np.stack([np.cos(a), np.sin(a)], axis=-1)  # (n + 1, 2)
+    return np.asarray(mean_xy, np.float64)[:, None, :] + np.sqrt(gate_d2) * np.einsum("nij,kj->nki", root, circle)
+
+
+def box_colors(series: DetectionSeries) -> np.ndarray:
+    """(B, 4) RGBA per fitted box: the associated box of each revolution in ASSOCIATED_COLOR, the others grey."""
+    marked = associated_mask(series)
+    out = np.empty((len(marked), 4), np.uint8)
+    out[:] = (*paths.CANDIDATE_COLOR, 200)
+    out[marked] = (*paths.ASSOCIATED_COLOR, 255)
+    return out
+
+
+def associated_mask(series: DetectionSeries) -> np.ndarray:
+    """(B,) whether each flattened box is its revolution's associated one."""
+    counts = np.asarray(series.counts, np.int64)
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    assoc = np.asarray(series.associated_box, np.int64)
+    ok = (assoc >= 0) & (assoc < counts)
+    marked = np.zeros(int(counts.sum()), bool)
+    marked[(start + assoc)[ok]] = True
+    return marked
+
+
+# --- logging ---------------------------------------------------------------------------------------------------
+
+
+def log_detections(
+    rec: rr.RecordingStream, rr: Any, series: DetectionSeries, model: VehicleModel | None = None
+) -> None:
+    """Every entity of rrd_paths' detection section, from one DetectionSeries (columnar, one call each)."""
+    t = np.asarray(series.t_ns, np.int64)
+    if len(t) == 0:
+        return
+    model = model or VehicleModel()
+    time = rr.TimeColumn(paths.TIMELINE, timestamp=np.ascontiguousarray(t).view("datetime64[ns]"))
+    _log_boxes(rec, rr, series, time)
+    _log_prediction(rec, rr, series, model, time)
+    _log_series(rec, rr, series)
+
+
+def _log_boxes(rec: rr.RecordingStream, rr: Any, series: DetectionSeries, time: Any) -> None:
+    counts = np.asarray(series.counts, np.int64)
+    marked = associated_mask(series)
+    labels = np.where(marked, "lead (associated)", "")
+    rec.send_columns(
+        paths.DETECTION_BOXES,
+        indexes=[time],
+        columns=rr.Boxes3D.columns(
+            centers=np.asarray(series.box_center_m, np.float32).reshape(-1, 3),
+            half_sizes=(0.5 * np.asarray(series.box_size_m, np.float32)).reshape(-1, 3),
+            quaternions=box_quaternions(series.box_yaw_rad).astype(np.float32),
+            colors=box_colors(series),
+            labels=labels.tolist(),
+        ).partition(counts),
+    )
+    rec.log(
+        paths.DETECTION_BOXES,
+        rr.Boxes3D.from_fields(
+            radii=rr.Radius.ui_points(1.5), fill_mode=rr.components.FillMode.MajorWireframe, show_labels=True
+        ),
+        static=True,
+    )
+
+
+def _log_prediction(rec: rr.RecordingStream, rr: Any, series: DetectionSeries, model: VehicleModel, time: Any) -> None:
+    pred = np.asarray(series.predicted, np.float64).reshape(-1, 3)
+    cov = np.asarray(series.predicted_cov, np.float64).reshape(-1, 3, 3)
+    have = np.isfinite(pred).all(axis=1) & np.isfinite(cov[:, :2, :2]).all(axis=(1, 2))
+    rows = have.astype(np.int64)  # one box and one gate per revolution with a prediction, an empty row elsewhere
+    n = int(have.sum())
+    half = 0.5 * np.array([model.length_m, model.width_m, model.height_m], np.float32)
+    rec.send_columns(
+        paths.DETECTION_PREDICTED,
+        indexes=[time],
+        columns=rr.Boxes3D.columns(
+            centers=predicted_box_centers(pred[have], model).astype(np.float32),
+            quaternions=box_quaternions(pred[have, 2]).astype(np.float32),
+        ).partition(rows),
+    )
+    rec.log(
+        paths.DETECTION_PREDICTED,
+        rr.Boxes3D.from_fields(
+            half_sizes=[half],
+            colors=[(*paths.PREDICTED_COLOR, 255)],
+            radii=rr.Radius.ui_points(1.0),
+            fill_mode=rr.components.FillMode.MajorWireframe,
+            labels=["V2V prediction"],
+            show_labels=False,
+        ),
+        static=True,
+    )
+    ring = gate_ellipses(pred[have, :2], cov[have, :2, :2], float(series.gate_d2))
+    strips = np.concatenate([ring, np.full((n, ring.shape[1], 1), ROAD_Z_M)], axis=2).astype(np.float32)
+    rec.send_columns(
+        paths.DETECTION_GATE, indexes=[time], columns=rr.LineStrips3D.columns(strips=list(strips)).partition(rows)
+    )
+    rec.log(
+        paths.DETECTION_GATE,
+        rr.LineStrips3D.from_fields(
+            colors=[(*paths.PREDICTED_COLOR, 220)],
+            radii=rr.Radius.ui_points(1.5),
+            labels=[f"gate d2 = {series.gate_d2:.4g}"],
+            show_labels=False,
+        ),
+        static=True,
+    )
+
+
+def _scalars(rec: rr.RecordingStream, rr: Any, entity: str, t_ns: np.ndarray, values: np.ndarray, style: Any) -> None:
+    """Rows of k scalars each (one series per column), rows without any finite value dropped (a gap)."""
+    v = np.asarray(values, np.float64).reshape(len(t_ns), -1)
+    keep = np.isfinite(v).any(axis=1)
+    if not keep.any():
+        return
+    k = v.shape[1]
+    rec.send_columns(
+        entity,
+        indexes=[rr.TimeColumn(paths.TIMELINE, timestamp=np.ascontiguousarray(t_ns[keep]).view("datetime64[ns]"))],
+        columns=rr.Scalars.columns(scalars=v[keep].reshape(-1)).partition(np.full(int(keep.sum()), k)),
+    )
+    rec.log(entity, style, static=True)
+
+
+def _log_series(rec: rr.RecordingStream, rr: Any, series: DetectionSeries) -> None:
+    t = np.asarray(series.t_ns, np.int64)
+    err = relative_error(series)
+    _scalars(
+        rec,
+        rr,
+        paths.DETECTION_ERROR_XY,
+        t,
+        err[:, :2],
+        rr.SeriesLines(colors=[(255, 110, 110), (110, 220, 110)], names=["x error (m)", "y error (m)"]),
+    )
+    _scalars(
+        rec,
+        rr,
+        paths.DETECTION_ERROR_YAW,
+        t,
+        np.degrees(err[:, 2]),
+        rr.SeriesLines(colors=[(110, 160, 255)], names=["yaw error (deg)"]),
+    )
+    nees = relative_nees(series)
+    _scalars(
+        rec,
+        rr,
+        paths.DETECTION_NEES,
+        t,
+        nees,
+        rr.SeriesPoints(colors=[paths.ASSOCIATED_COLOR], names=["NEES (x, y, yaw)"], marker_sizes=[2.0]),
+    )
+    lo, hi = nees_band()
+    ends = t[[0, -1]]
+    for entity, value, name in ((paths.DETECTION_NEES_LO, lo, "2.5 %"), (paths.DETECTION_NEES_HI, hi, "97.5 %")):
+        _scalars(
+            rec,
+            rr,
+            entity,
+            ends,
+            np.full(2, value),
+            rr.SeriesLines(colors=[paths.NEES_BAND_COLOR], names=[f"chi2(3) {name}"], widths=[1.0]),
+        )
+    counts = np.column_stack(
+        [
+            np.asarray(series.counts, np.float64),
+            (np.asarray(series.associated_box) >= 0).astype(np.float64),
+            np.asarray(series.visible, bool).astype(np.float64),
+        ]
+    )
+    _scalars(
+        rec,
+        rr,
+        paths.DETECTION_COUNTS,
+        t,
+        counts,
+        rr.SeriesLines(
+            colors=[paths.CANDIDATE_COLOR, paths.ASSOCIATED_COLOR, (80, 150, 255)],
+            names=["boxes", "associated", "lead visible (truth)"],
+            widths=[1.0, 1.5, 1.0],
+        ),
+    )
+    legend = ", ".join(f"{i} {name}" for i, name in enumerate(STATUS_NAMES))
+    _scalars(
+        rec,
+        rr,
+        paths.DETECTION_STATUS,
+        t,
+        np.asarray(series.status, np.float64),
+        rr.SeriesPoints(colors=[paths.PREDICTED_COLOR], names=[f"status ({legend})"], marker_sizes=[2.0]),
+    )
