@@ -200,8 +200,11 @@ def test_blueprint_gains_the_detection_views(detected, tmp_path: Path) -> None:
 
 
 def test_vehicle_model_follows_the_config() -> None:
+    from toolkit.config import config_to_dict, load_config
+
     assert vehicle_model_of({}) == VehicleModel()
-    m = vehicle_model_of({"detect": {"vehicle_length_m": 4.5, "vehicle_box_center_m": [1.2, 0.0, 0.5]}})
+    cfg = config_to_dict(load_config(None, ["detect.vehicle_length_m=4.5", "detect.vehicle_box_center_m=[1.2,0,0.5]"]))
+    m = vehicle_model_of(cfg)
     assert (m.length_m, m.box_center_m, m.width_m) == (4.5, (1.2, 0.0, 0.5), VehicleModel().width_m)
 
 
@@ -211,3 +214,50 @@ def test_rerun_rrd_verify_accepts_detections(detected) -> None:
     subprocess.run([rerun_bin, "analytics", "disable"], capture_output=True, check=False, timeout=60)
     proc = subprocess.run([rerun_bin, "rrd", "verify", str(out)], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
+
+
+def test_fuse_mcap_carries_the_detections(detected, tmp_path: Path) -> None:
+    from rosbags.highlevel import AnyReader
+
+    from toolkit.record.mcap_out import DETECTION_TOPICS, write_fuse_mcap
+
+    result, _rrd = detected
+    det = result.detections
+    out = write_fuse_mcap(tmp_path / "run.mcap", result)
+    msgs: dict[str, list] = {}
+    log_t: list[int] = []
+    with AnyReader([out]) as reader:
+        types = {c.topic: c.msgtype for c in reader.connections}
+        for conn, t, raw in reader.messages():
+            log_t.append(t)
+            if conn.topic.startswith(("/follower/detections", "/follower/lead")):
+                msgs.setdefault(conn.topic, []).append((t, reader.deserialize(raw, conn.msgtype)))
+    assert np.all(np.diff(log_t) >= 0)  # one time order across the pose and detection topics
+    assert types[DETECTION_TOPICS.detections] == "vision_msgs/msg/Detection3DArray"
+    assert types[DETECTION_TOPICS.markers] == "visualization_msgs/msg/MarkerArray"
+    assert types[DETECTION_TOPICS.relative] == "geometry_msgs/msg/PoseWithCovarianceStamped"
+    arrays = msgs[DETECTION_TOPICS.detections]
+    np.testing.assert_array_equal([t for t, _ in arrays], det.t_ns)  # one per revolution, at its stamp
+    assert [len(m.detections) for _, m in arrays] == det.counts.tolist()
+    lead = [[d.results[0].hypothesis.class_id == "lead" for d in m.detections] for _, m in arrays]
+    assert [row.index(True) if True in row else -1 for row in lead] == det.associated_box.tolist()
+    centres = np.array([[d.bbox.center.position.x, d.bbox.center.position.y] for _, m in arrays for d in m.detections])
+    np.testing.assert_allclose(centres, det.box_center_m[:, :2])
+    rel = msgs[DETECTION_TOPICS.relative]
+    have = np.isfinite(det.rel).all(axis=1)
+    np.testing.assert_array_equal([t for t, _ in rel], det.t_ns[have])
+    xy = np.array([[m.pose.pose.position.x, m.pose.pose.position.y] for _, m in rel])
+    np.testing.assert_allclose(xy, det.rel[have, :2])
+    cov = np.array([np.asarray(m.pose.covariance).reshape(6, 6) for _, m in rel])
+    np.testing.assert_allclose(cov[:, [0, 1, 5]][:, :, [0, 1, 5]], det.rel_cov[have])  # x, y, yaw slots
+    assert len(msgs[DETECTION_TOPICS.predicted]) == int(np.isfinite(det.predicted).all(axis=1).sum())
+
+
+def test_fuse_mcap_without_detections_has_no_detection_topic(tmp_path: Path) -> None:
+    from rosbags.highlevel import AnyReader
+
+    from toolkit.record.mcap_out import write_fuse_mcap
+
+    out = write_fuse_mcap(tmp_path / "plain.mcap", sample_result(duration_s=2.0))
+    with AnyReader([out]) as reader:
+        assert not [c.topic for c in reader.connections if "detection" in c.topic or "/lead/" in c.topic]

@@ -8,6 +8,12 @@ Topics ("/" + the FuseResult stream name, all in the global `map` frame):
 - /follower/smoother (with [smoother] on): nav_msgs/Odometry at the keyframes, the pose covariance its
   marginal at the ellipsoid rate (record.covariance_rate_hz) and NaN between, no twist
 - /tf: tf2_msgs/TFMessage, map -> odom (from node 2 and node 1) and odom -> base_link (node 1)
+- with perception.source = "lidar" (FuseResult.detections), one message per LiDAR revolution, the types and
+  layout of `toolkit detect`'s file (toolkit.record.detection_msgs), frame base_link (the follower's body):
+  /follower/detections (vision_msgs/Detection3DArray: every fitted box, class_id lead for the associated one),
+  /follower/detections/markers (visualization_msgs/MarkerArray: the boxes as CUBEs and the V2V gate),
+  /follower/lead/relative_pose and /follower/lead/predicted_relative_pose (PoseWithCovarianceStamped: the
+  associated relative pose and its V2V prediction)
 The resolved configuration, the metrics and the run facts are MCAP metadata records (`fuse_config`
 with dotted keys, toolkit.record.flatten, `fuse_metrics`, `fuse_run`). Messages are serialized columnar
 (toolkit.ros.records: byte-identical to rosbags' serializer) and the file is written atomically.
@@ -24,6 +30,7 @@ import numpy as np
 from toolkit.errors import InputError
 from toolkit.io.atomic import check_writable
 from toolkit.model import FuseResult
+from toolkit.record.detection_msgs import DetectionTopics, Encoded, encode_series
 from toolkit.record.flatten import text_config
 from toolkit.ros import layout as rl
 from toolkit.ros.records import records_for, set_stamps, set_vector
@@ -35,6 +42,14 @@ ODOMETRY = "nav_msgs/msg/Odometry"
 TF = "tf2_msgs/msg/TFMessage"
 FUSED = ("follower/node1", "follower/node2", "follower/baseline", "follower/smoother")
 TRUTH = ("smart/ground_truth", "follower/ground_truth")
+# with LiDAR perception: the messages of `toolkit detect` (toolkit.record.detection_msgs), under the role's name
+DETECTION_TOPICS = DetectionTopics(
+    detections="/follower/detections",
+    markers="/follower/detections/markers",
+    relative="/follower/lead/relative_pose",
+    predicted="/follower/lead/predicted_relative_pose",
+    perceived="/follower/perceived",
+)
 
 
 def topic_of(stream: str) -> str:
@@ -126,24 +141,37 @@ def write_fuse_mcap(
         [base[i] + np.arange(n, dtype=np.int64) * w for i, (w, n) in enumerate(zip(widths, counts, strict=True))]
     )
     t_all = np.concatenate([t for _tp, _mt, t, _st, _f in plan]).astype(np.int64, copy=False)
+    encoded = detection_topics(result)
+    if encoded:  # the detections' messages (variable-size, serialized by record.detection_msgs) after the poses'
+        base_det = np.cumsum([len(data)] + [len(e.payloads.buf) for e in encoded])
+        data = np.concatenate([data, *(e.payloads.buf for e in encoded)])
+        offsets = np.concatenate([offsets, *(e.payloads.off + b for e, b in zip(encoded, base_det, strict=False))])
+        lengths = np.concatenate([lengths, *(e.payloads.length for e in encoded)])
+        t_all = np.concatenate([t_all, *(np.asarray(e.t_ns, np.int64) for e in encoded)])
     with McapWriter(target, force=force, profile="ros2", batched=True, chunk_size=chunk_bytes, name=name) as w:
-        cids = np.array([w.channel_id(tp, mt) for tp, mt, _t, _st, _f in plan], dtype=np.int64)
-        ch = np.repeat(cids, counts)
+        cids = [w.channel_id(tp, mt) for tp, mt, _t, _st, _f in plan]
+        cids += [w.channel_id(e.topic, e.msgtype) for e in encoded]
+        ch = np.repeat(np.array(cids, dtype=np.int64), counts + [len(e.t_ns) for e in encoded])
         # messages in log-time order across topics (what players and Foxglove expect), ~chunk_bytes a chunk
-        order = np.argsort(t_all, kind="stable")
-        cum = np.cumsum(lengths[order])
-        cuts = np.searchsorted(cum, np.arange(chunk_bytes, int(cum[-1]) + chunk_bytes, chunk_bytes), side="right")
-        lo = 0
-        for hi in [*np.unique(np.clip(cuts, 1, len(order))).tolist(), len(order)]:
-            if hi <= lo:
-                continue
-            sel = order[lo:hi]
-            w.write_batch(ch[sel], t_all[sel], data, offsets[sel], lengths[sel])
-            lo = hi
+        w.write_in_time_order(ch, t_all, data, offsets, lengths)
         w.metadata("fuse_config", text_config(result.config))
         w.metadata("fuse_metrics", {k: repr(float(v)) for k, v in result.metrics.items()})
         w.metadata("fuse_run", _run_facts(result))
     return target
+
+
+def detection_topics(result: FuseResult) -> list[Encoded]:
+    """The detections' topics of the run (none without `result.detections`), named by role like the rest of the
+    file: the boxes, markers and relative poses in the follower's body frame `base_link`."""
+    series = result.detections
+    if series is None or len(series.t_ns) == 0:
+        return []
+    return encode_series(
+        series,
+        DETECTION_TOPICS,
+        box_origin_m=getattr(series, "box_origin_m", None),
+        box_cov=getattr(series, "box_cov", None),
+    )
 
 
 def _run_facts(result: FuseResult) -> dict[str, Any]:

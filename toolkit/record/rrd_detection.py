@@ -36,17 +36,15 @@ NEES_DOF = 3
 
 def vehicle_model_of(config: Mapping[str, Any]) -> VehicleModel:
     """The vehicle model the run's detection used: VehicleModel's defaults, overridden by the resolved config's
-    [detect] keys named after its fields (flat with a `vehicle_` prefix, or in a [detect.vehicle] table)."""
+    [detect] vehicle_* keys (vehicle_length_m, vehicle_box_center_m, ...; toolkit.perceive.settings' mapping)."""
     detect = config.get("detect") if isinstance(config, Mapping) else None
     if not isinstance(detect, Mapping):
         return VehicleModel()
-    nested = detect.get("vehicle") if isinstance(detect.get("vehicle"), Mapping) else {}
     values: dict[str, Any] = {}
     for f in fields(VehicleModel):
-        for key, table in ((f"vehicle_{f.name}", detect), (f.name, nested)):
-            if key in table and table[key] is not None:
-                v = table[key]
-                values[f.name] = tuple(float(x) for x in v) if isinstance(v, list | tuple) else float(v)
+        v = detect.get(f"vehicle_{f.name}")
+        if v is not None:
+            values[f.name] = tuple(float(x) for x in v) if isinstance(v, list | tuple) else float(v)
     return replace(VehicleModel(), **values)
 
 
