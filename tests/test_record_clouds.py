@@ -121,7 +121,7 @@ def test_ramp_colours_span_the_range() -> None:
     np.testing.assert_array_equal(c[2], np.round((RAMP[2] + RAMP[3]) / 2))  # halfway: between knots 2 and 3
 
 
-def test_clouds_ride_with_the_follower_in_the_recording(tmp_path: Path) -> None:
+def test_clouds_are_placed_where_the_follower_saw_them(tmp_path: Path) -> None:
     result = sample_result(duration_s=4.0)
     truth = result.streams["follower/ground_truth"]
     rng = np.random.default_rng(1)
@@ -134,8 +134,15 @@ def test_clouds_ride_with_the_follower_in_the_recording(tmp_path: Path) -> None:
     out = tmp_path / "run.rrd"
     write_rrd(out, result, options=RrdOptions(cloud_color="intensity"))
     entity = paths.cloud_entity("lidar_red")
-    assert entity.startswith(paths.pose_entity("follower/ground_truth") + "/")  # a child of the follower's frame
+    assert entity.startswith(paths.cloud_frame_entity("lidar_red") + "/")
     data = read_entity(out, entity)
+    # each revolution placed at the follower's pose at its stamp (these stamps are pose stamps: exact poses)
+    frame = read_entity(out, paths.cloud_frame_entity("lidar_red"))
+    np.testing.assert_array_equal(frame.t, cloud.t_ns)
+    placed = frame.components["Transform3D:translation"].values.astype(np.float64)
+    np.testing.assert_allclose(placed, truth.p[[0, 200, 400, 600]] - result.origin_enu_m, atol=1e-3)
+    q = frame.components["Transform3D:quaternion"].values.astype(np.float64)
+    np.testing.assert_allclose(np.abs(np.sum(q * truth.q[[0, 200, 400, 600]], axis=1)), 1.0, atol=1e-6)
     np.testing.assert_array_equal(data.t, cloud.t_ns)
     np.testing.assert_array_equal(data.components["Points3D:positions"].lengths, counts)
     np.testing.assert_array_equal(data.components["Points3D:positions"].values, xyz)

@@ -92,7 +92,15 @@ def detected(tmp_path_factory: pytest.TempPathFactory) -> tuple[FuseResult, Path
 def test_every_box_per_revolution_rides_with_the_follower(detected) -> None:
     result, out = detected
     det = result.detections
-    assert paths.DETECTION_BOXES.startswith(paths.pose_entity("follower/ground_truth") + "/")
+    # the boxes' parent is placed at the follower's pose at each revolution (a pose stamp here: exactly it)
+    assert paths.DETECTION_BOXES.startswith(paths.DETECTION_3D + "/")
+    truth = result.streams["follower/ground_truth"]
+    rows = np.searchsorted(truth.t_ns, det.t_ns)
+    placed = read_entity(out, paths.DETECTION_3D)
+    np.testing.assert_array_equal(placed.t, det.t_ns)
+    np.testing.assert_allclose(
+        placed.components["Transform3D:translation"].values, truth.p[rows] - result.origin_enu_m, atol=1e-3
+    )
     boxes = read_entity(out, paths.DETECTION_BOXES)
     np.testing.assert_array_equal(boxes.t, det.t_ns)
     c = boxes.components

@@ -1,7 +1,7 @@
 """Default viewer layout of a fuse recording, so it opens ready to read.
 
 Left: a 3D view riding with the follower (its ground-truth frame is the view's origin, so the camera
-follows it through the run; its LiDAR point clouds and detected boxes, when recorded, ride along in it) with a
+follows it through the run; its LiDAR point clouds and detected boxes, when recorded, show where it saw them) with a
 tab for the whole run, above the map of the GPS tracks. Right: translation and yaw error over time, then tabs
 with LiDAR detection (when the run detected), NIS and innovations per sensor and the run's metrics and config.
 The time cursor opens at the end of the run (converged filters, every plot drawn).
@@ -11,7 +11,9 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from toolkit.model import FuseResult
+import numpy as np
+
+from toolkit.model import DetectionSeries, FuseResult
 from toolkit.record import rrd_paths as paths
 
 if TYPE_CHECKING:
@@ -20,6 +22,9 @@ if TYPE_CHECKING:
 FOLLOW_STREAM = "follower/ground_truth"  # the 3D view rides along with this vehicle's frame
 EYE_IN_BODY_M = (-10.0, -7.0, 8.0)  # initial eye: behind, right of and above the follower (FLU)
 LOOK_IN_BODY_M = (6.0, 0.0, 0.0)  # between the follower and a leader some 20 m ahead
+# with LiDAR detection: higher and looking further ahead, the lead's boxes and gate in the middle of the view
+EYE_DETECTION_M = (-12.0, -12.0, 13.0)
+LOOK_DETECTION_M = (12.0, -7.0, 0.0)
 # measurement points of the last seconds stay visible in the 3D view (a trail)
 TRAIL_S = {"follower/noisy_raw": 1.0, "follower/perceived": 3.0}
 
@@ -40,13 +45,15 @@ def fuse_blueprint(result: FuseResult) -> rrb.Blueprint:
         if stream in result.streams
     }
     follow = FOLLOW_STREAM if FOLLOW_STREAM in result.streams else next(iter(result.streams), None)
+    detecting = result.detections is not None
+    eye, look = (EYE_DETECTION_M, LOOK_DETECTION_M) if detecting else (EYE_IN_BODY_M, LOOK_IN_BODY_M)
     view3d = rrb.Spatial3DView(
         origin=paths.pose_entity(follow) if follow else paths.WORLD,
         # the noisy raw poses as a line are a zigzag hiding the rest: here only their trail of points
         contents=[f"/{paths.WORLD}/**", f"- /{paths.path_entity('follower/noisy_raw')}"],
         name=f"3D, riding with {follow} (ENU, local origin)",
         eye_controls=rrb.EyeControls3D(
-            kind=rrb.Eye3DKind.Orbital, position=EYE_IN_BODY_M, look_target=LOOK_IN_BODY_M, eye_up=(0.0, 0.0, 1.0)
+            kind=rrb.Eye3DKind.Orbital, position=eye, look_target=look, eye_up=(0.0, 0.0, 1.0)
         ),
         line_grid=rrb.LineGrid3D(visible=True, spacing=10.0, color=(90, 90, 90, 90)),
         overrides=trails,
@@ -54,7 +61,7 @@ def fuse_blueprint(result: FuseResult) -> rrb.Blueprint:
     overview = rrb.Spatial3DView(
         origin=paths.WORLD,
         # the point clouds and boxes belong to the close-up riding with the follower; from afar they hide the paths
-        contents=[f"/{paths.WORLD}/**", f"- /{paths.cloud_entity('')}**", f"- /{paths.DETECTION_3D}/**"],
+        contents=[f"/{paths.WORLD}/**", f"- /{paths.CLOUDS}/**", f"- /{paths.DETECTION_3D}/**"],
         name="3D, whole run",
         line_grid=rrb.LineGrid3D(visible=True, spacing=50.0, color=(90, 90, 90, 90)),
     )
@@ -70,7 +77,7 @@ def fuse_blueprint(result: FuseResult) -> rrb.Blueprint:
             rrb.TimeSeriesView(origin=paths.TRANSLATION_ERROR, name="Translation error (m)", plot_legend=legend)
         )
         right.append(rrb.TimeSeriesView(origin=paths.YAW_ERROR, name="Yaw error (deg)", plot_legend=legend))
-    tabs: list = [detection_tab(legend)] if result.detections is not None else []
+    tabs: list = [detection_tab(result.detections, legend)] if result.detections is not None else []
     sensors = sorted(result.diagnostics, key=_sensor_rank)
     for sensor in sensors:
         tabs.append(rrb.TimeSeriesView(origin=paths.nis_entity(sensor), name=f"NIS {sensor}", plot_legend=legend))
@@ -81,7 +88,9 @@ def fuse_blueprint(result: FuseResult) -> rrb.Blueprint:
     tabs.append(rrb.TextDocumentView(origin=paths.METRICS_DOC, name="Metrics"))
     tabs.append(rrb.TextDocumentView(origin=paths.CONFIG_DOC, name="Config"))
     right.append(rrb.Tabs(*tabs, active_tab=0))
-    right_col = rrb.Vertical(*right, row_shares=[1] * (len(right) - 1) + [1.2])
+    # with detection, its three plots share the tabs' row: a larger one
+    last = 2.4 if result.detections is not None else 1.2
+    right_col = rrb.Vertical(*right, row_shares=[1] * (len(right) - 1) + [last])
 
     return rrb.Blueprint(
         rrb.Horizontal(left_col, right_col, column_shares=[3, 2]),
@@ -92,26 +101,43 @@ def fuse_blueprint(result: FuseResult) -> rrb.Blueprint:
     )
 
 
-def detection_tab(legend: rrb.PlotLegend) -> rrb.Vertical:
+def detection_tab(series: DetectionSeries, legend: rrb.PlotLegend) -> rrb.Vertical:
     """LiDAR detection over time: the associated relative pose's error against the truth, its NEES inside the
-    chi-square band, and what each revolution gave (boxes, association, the lead's visibility, the status)."""
+    chi-square band, and what each revolution gave (boxes, association, the lead's visibility, the status).
+    The y ranges are set from the data (the viewer's own fit of a small plot can miss most of it)."""
     import rerun.blueprint as rrb
 
+    from toolkit.record.rrd_detection import nees_band, relative_error, relative_nees
+
+    err = relative_error(series)
+    err = np.column_stack([err[:, :2], np.degrees(err[:, 2])])
+    err = np.abs(err[np.isfinite(err)])
+    err_max = 1.15 * max(0.25, float(err.max(initial=0.0)))
+    nees = relative_nees(series)
+    nees = nees[np.isfinite(nees)]
+    nees_max = 1.15 * max(nees_band()[1], float(np.percentile(nees, 98.0)) if len(nees) else 0.0)
+    boxes_max = float(np.max(series.counts, initial=0))
     return rrb.Vertical(
         rrb.TimeSeriesView(
             origin=paths.DETECTION,
             contents=[f"/{paths.DETECTION_ERROR_XY}", f"/{paths.DETECTION_ERROR_YAW}"],
             name="Relative pose error (m, deg)",
             plot_legend=legend,
+            axis_y=rrb.ScalarAxis(range=(-err_max, err_max)),
         ),
         rrb.TimeSeriesView(
-            origin=paths.DETECTION, contents=[f"/{paths.DETECTION}/nees/**"], name="NEES (3 DoF)", plot_legend=legend
+            origin=paths.DETECTION,
+            contents=[f"/{paths.DETECTION}/nees/**"],
+            name="Relative pose NEES (3 DoF), chi2(3) 95 % band",
+            plot_legend=legend,
+            axis_y=rrb.ScalarAxis(range=(0.0, nees_max)),
         ),
         rrb.TimeSeriesView(
             origin=paths.DETECTION,
             contents=[f"/{paths.DETECTION_COUNTS}", f"/{paths.DETECTION_STATUS}"],
-            name="Per revolution",
+            name="Per revolution: boxes, associated, lead visible, status",
             plot_legend=legend,
+            axis_y=rrb.ScalarAxis(range=(-0.5, max(4.5, boxes_max + 1.0))),
         ),
         name="Detection",
     )

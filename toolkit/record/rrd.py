@@ -28,6 +28,7 @@ from toolkit.record import rrd_paths as paths
 from toolkit.record.flatten import scalar_config
 from toolkit.record.live import LiveTarget
 from toolkit.record.rrd_detection import log_detections, vehicle_model_of
+from toolkit.sim.pairing import interpolate_poses
 from toolkit.trajectory import Trajectory
 
 if TYPE_CHECKING:
@@ -235,8 +236,9 @@ def _log_result(rec: rr.RecordingStream, rr: Any, result: FuseResult, opts: RrdO
     for name, track in result.gps.items():
         _log_gps(rec, rr, name, track)
     for name, cloud in result.clouds.items():
-        _log_cloud(rec, rr, name, cloud, opts.cloud_color)
+        _log_cloud(rec, rr, name, cloud, opts.cloud_color, result)
     if result.detections is not None:
+        log_placement(rec, rr, paths.DETECTION_3D, result, result.detections.t_ns)
         log_detections(rec, rr, result.detections, vehicle_model_of(result.config))
     _log_run_info(rec, rr, result)
 
@@ -284,12 +286,37 @@ def _log_stream(rec: rr.RecordingStream, rr: Any, name: str, traj: Trajectory, o
         )
 
 
-def _log_cloud(rec: rr.RecordingStream, rr: Any, name: str, cloud: PointCloudSeries, by: str) -> None:
-    """One row per revolution (columnar: Points3D partitioned by the revolutions' point counts)."""
+def carrier_poses(result: FuseResult, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """(positions (N, 3) float32 relative to the local origin, quaternions (N, 4) float32) of the vehicle whose
+    body frame the clouds and detections are in (rrd_paths.CLOUD_CARRIER), interpolated at `t_ns` (the nearest
+    end outside its span); None when the result has no such stream."""
+    traj = result.streams.get(paths.CLOUD_CARRIER)
+    if traj is None or len(traj) == 0:
+        return None
+    _valid, p, q = interpolate_poses(traj if traj.is_sorted() else traj.sorted(), np.asarray(t_ns, np.int64))
+    return local_positions(p, result.origin_enu_m), q.astype(np.float32)
+
+
+def log_placement(rec: rr.RecordingStream, rr: Any, entity: str, result: FuseResult, t_ns: np.ndarray) -> None:
+    """A Transform3D per stamp on `entity`: the carrier's pose then, so body-frame data logged at the same stamps
+    stays where it was seen while the carrier drives on (a 1 Hz cloud must not ride along for a second)."""
+    placed = carrier_poses(result, t_ns)
+    if placed is None:
+        return
+    p, q = placed
+    rec.send_columns(entity, indexes=[_time(rr, t_ns)], columns=rr.Transform3D.columns(translation=p, quaternion=q))
+
+
+def _log_cloud(
+    rec: rr.RecordingStream, rr: Any, name: str, cloud: PointCloudSeries, by: str, result: FuseResult
+) -> None:
+    """One row per revolution (columnar: Points3D partitioned by the revolutions' point counts), placed at the
+    follower's pose at the revolution's stamp."""
     if len(cloud.t_ns) == 0:
         return
     entity = paths.cloud_entity(name)
     counts = np.asarray(cloud.counts, np.int64)
+    log_placement(rec, rr, paths.cloud_frame_entity(name), result, cloud.t_ns)
     rec.send_columns(
         entity,
         indexes=[_time(rr, cloud.t_ns)],

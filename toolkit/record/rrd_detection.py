@@ -1,9 +1,10 @@
 """LiDAR detection in a fuse recording: the fitted boxes, the V2V prediction and its gate, error and NEES series.
 
-The 3D parts are children of the follower's frame (rrd_paths.DETECTION_3D), the frame its point clouds ride in:
-a DetectionSeries is in the follower's body frame (FLU) at each revolution's stamp. Every entity gets one row per
-revolution (an empty row where there is nothing to draw, so a box never outlives its revolution), written
-columnar. The pure helpers (no rerun) are what the tests check the recording against.
+The 3D parts are children of rrd_paths.DETECTION_3D, which the .rrd writer places at the follower's (ground-truth)
+pose at each revolution's stamp, as it places the point clouds: a DetectionSeries is in the follower's body frame
+(FLU) at each revolution's stamp. Every entity gets one row per revolution (an empty row where there is nothing
+to draw, so a box never outlives its revolution), written columnar. The pure helpers (no rerun) are what the
+tests check the recording against.
 """
 
 from __future__ import annotations

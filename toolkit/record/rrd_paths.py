@@ -91,12 +91,19 @@ def covariance_entity(stream: str) -> str:
     return f"{pose_entity(stream)}/covariance"
 
 
-CLOUD_CARRIER = "follower/ground_truth"  # the clouds are in this vehicle's body frame, riding with its pose
+CLOUD_CARRIER = "follower/ground_truth"  # the vehicle whose body frame the clouds and detections are in
+CLOUDS = f"{WORLD}/lidar"
+
+
+def cloud_frame_entity(sensor: str) -> str:
+    """Per-time Transform3D of one LiDAR's revolutions: the carrier's pose at each revolution's stamp (an older
+    revolution stays where it was seen while the carrier drives on)."""
+    return f"{CLOUDS}/{sensor}"
 
 
 def cloud_entity(sensor: str) -> str:
-    """Per-time Points3D of one LiDAR's revolutions, in the follower's body frame (child of its pose entity)."""
-    return f"{pose_entity(CLOUD_CARRIER)}/lidar/{sensor}"
+    """Per-time Points3D of one LiDAR's revolutions in the follower's body frame (child of cloud_frame_entity)."""
+    return f"{cloud_frame_entity(sensor)}/points"
 
 
 def gated_entity(sensor: str) -> str:
@@ -134,10 +141,10 @@ def gps_position_entity(name: str) -> str:
     return f"{MAP}/position/{name}"
 
 
-# --- LiDAR detection (FuseResult.detections): 3D parts ride in the follower's body frame, like its clouds -------
+# --- LiDAR detection (FuseResult.detections): 3D parts in the follower's body frame at each revolution, like clouds
 
 DETECTION = "detection"  # time series root of the detection view
-DETECTION_3D = f"{pose_entity(CLOUD_CARRIER)}/detection"
+DETECTION_3D = f"{WORLD}/detection"  # Transform3D per revolution: the carrier's pose at the revolution's stamp
 DETECTION_BOXES = f"{DETECTION_3D}/boxes"  # every fitted box of each revolution (the associated one marked)
 DETECTION_PREDICTED = f"{DETECTION_3D}/predicted"  # the V2V-predicted box (vehicle model at the predicted pose)
 DETECTION_GATE = f"{DETECTION_3D}/gate"  # the prediction's Mahalanobis gate ellipse on the road plane
