@@ -24,7 +24,7 @@ EYE_IN_BODY_M = (-10.0, -7.0, 8.0)  # initial eye: behind, right of and above th
 LOOK_IN_BODY_M = (6.0, 0.0, 0.0)  # between the follower and a leader some 20 m ahead
 # with LiDAR detection: higher and looking further ahead, the lead's boxes and gate in the middle of the view
 EYE_DETECTION_M = (-12.0, -12.0, 13.0)
-LOOK_DETECTION_M = (12.0, -7.0, 0.0)
+LOOK_DETECTION_M = (14.0, -11.0, 0.0)
 # measurement points of the last seconds stay visible in the 3D view (a trail)
 TRAIL_S = {"follower/noisy_raw": 1.0, "follower/perceived": 3.0}
 
