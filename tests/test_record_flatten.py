@@ -68,6 +68,8 @@ def test_scalar_spelling_of_the_rrd_properties() -> None:
 def test_the_default_configuration_spells_inf_per_recording() -> None:
     cfg = config_to_dict(FuseConfig())
     text, scalars = text_config(cfg), scalar_config(cfg)
-    assert list(text) == list(scalars)  # every key in both, in the same order
+    # every key in both, in the same order, but an empty string (rerun's properties cannot hold one)
+    assert [k for k, v in text.items() if v != ""] == list(scalars)
+    assert text["perception.topic"] == "" and "perception.topic" not in scalars
     assert text["perception.max_range_m"] == "inf" and scalars["perception.max_range_m"] == math.inf
     assert text["node2.pose1_rejection_threshold"] == "inf"

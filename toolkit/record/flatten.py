@@ -42,7 +42,10 @@ def text_value(value: Any) -> str:
 
 def scalar_value(value: Any) -> Scalar | None:
     """A value as a Rerun property scalar (the .rrd's `config`): scalars as they are (numpy ones unwrapped),
-    others as JSON text, None for a missing value (left out)."""
+    others as JSON text, None for a missing value (left out); an empty string is left out too (rerun's
+    AnyValues drops it: perception.topic = "" would read back absent)."""
+    if isinstance(value, str) and value == "":
+        return None
     if isinstance(value, Scalar):
         return value
     if isinstance(value, np.generic):
