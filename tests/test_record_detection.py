@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import test_perceive
 from test_record_rrd import sample_result
 
 from toolkit.detect.params import VehicleModel
@@ -20,6 +21,8 @@ from toolkit.record import rrd_paths as paths
 from toolkit.record.rrd import write_rrd
 from toolkit.record.rrd_detection import gate_ellipses, nees_band, vehicle_model_of
 
+# the real LiDAR run of test_perceive (a 15 s synthetic drive, fuse with perception.source = lidar)
+cache, lidar_mcap, lidar_run = test_perceive.cache, test_perceive.lidar_mcap, test_perceive.lidar_run
 GATE_D2 = 13.82
 SIGMA_PRED = np.array([3.0, 1.5])  # the V2V prediction's x, y sigma (m), turned by PRED_TILT_RAD
 PRED_TILT_RAD = 0.4
@@ -269,3 +272,34 @@ def test_fuse_mcap_without_detections_has_no_detection_topic(tmp_path: Path) -> 
     out = write_fuse_mcap(tmp_path / "plain.mcap", sample_result(duration_s=2.0))
     with AnyReader([out]) as reader:
         assert not [c.topic for c in reader.connections if "detection" in c.topic or "/lead/" in c.topic]
+
+
+# --------------------------------------------------------------------------- a real LiDAR fuse run
+
+
+def test_a_real_lidar_run_records_what_detection_made(lidar_run, tmp_path: Path) -> None:
+    """fuse with perception.source = lidar on a synthetic 15 s drive (test_perceive's run): the recording holds
+    every revolution's boxes, the associated ones marked, and the NEES recomputed here from the series."""
+    _inp, _cfg, res = lidar_run
+    det = res.detections
+    out = tmp_path / "lidar.rrd"
+    write_rrd(out, res)
+    boxes = read_entity(out, paths.DETECTION_BOXES)
+    np.testing.assert_array_equal(boxes.t, det.t_ns)
+    np.testing.assert_array_equal(boxes.components["Boxes3D:centers"].lengths, det.counts)
+    np.testing.assert_allclose(boxes.components["Boxes3D:centers"].values, det.box_center_m, atol=1e-5)
+    lead = _rgb(boxes.components["Boxes3D:colors"].values)[:, :3] == paths.ASSOCIATED_COLOR
+    assert lead.all(axis=1).sum() == (det.associated_box >= 0).sum() > 0
+    assoc = np.isfinite(det.rel).all(axis=1) & np.isfinite(det.truth_rel).all(axis=1)
+    err = det.rel[assoc] - det.truth_rel[assoc]
+    err[:, 2] = np.angle(np.exp(1j * err[:, 2]))
+    nees = np.einsum("ni,nij,nj->n", err, np.linalg.inv(det.rel_cov[assoc]), err)
+    got = read_entity(out, paths.DETECTION_NEES).components["Scalars:scalars"].values
+    np.testing.assert_allclose(got, nees, rtol=1e-9)
+    # the boxes' frame is the follower's true pose at each revolution, within the truth's 5 ms sampling
+    truth = res.streams["follower/ground_truth"]
+    placed = read_entity(out, paths.DETECTION_3D).components["Transform3D:translation"].values
+    i = np.searchsorted(truth.t_ns, det.t_ns).clip(1, len(truth) - 1)
+    step = np.linalg.norm(truth.p[i] - truth.p[i - 1], axis=1)
+    gap = np.linalg.norm(placed - (truth.p[i] - res.origin_enu_m), axis=1)
+    assert np.all(gap <= step + 1e-3)
