@@ -10,9 +10,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+import numba
 import numpy as np
 
 from toolkit.errors import InputError
+from toolkit.ros.decode import _memcpy
 from toolkit.ros.layout import CDR_LE_HEADER, Layout, plan, shape_of
 
 _CDR_HEADER = np.frombuffer(CDR_LE_HEADER, dtype=np.uint8)
@@ -36,6 +38,8 @@ class Ros1ToCdr:
     fields: dict[str, tuple[int, int, str, int]]
     strings: dict[str, tuple[int, int]]
     stamps: list[tuple[int, int]]
+    segments: np.ndarray  # (k, 4) int64 rows (from_ros1, source offset, CDR offset, bytes) covering the CDR form
+    template: np.ndarray  # (out_len,) uint8: the CDR header, the prefixes, zero padding
 
     @property
     def in_len(self) -> int:
@@ -52,15 +56,60 @@ class Ros1ToCdr:
             ok &= rows[:, off : off + 4].view("<u4")[:, 0] == val
         return ok
 
+    def matches_at(self, buf: np.ndarray, src_off: np.ndarray) -> np.ndarray:
+        """Which ROS 1 messages starting at buf[src_off] (all in_len long) have this shape."""
+        ok = np.ones(len(src_off), dtype=bool)
+        for off, val in self.checks:
+            ok &= _u32_at(buf, src_off + off) == val
+        return ok
+
     def encode(self, rows: np.ndarray) -> np.ndarray:
         """CDR bytes of ROS 1 `rows` (n, in_len) as an (n, out_len) matrix."""
-        out = np.zeros((len(rows), self.out_len), dtype=np.uint8)
-        out[:, :4] = _CDR_HEADER
-        for i, o, n in self.copies:
-            out[:, o : o + n] = rows[:, i : i + n]
-        for o, b in self.consts:
-            out[:, o : o + len(b)] = np.frombuffer(b, dtype=np.uint8)
+        rows = np.ascontiguousarray(rows, dtype=np.uint8)
+        out = np.empty((len(rows), self.out_len), dtype=np.uint8)
+        src_off = np.arange(len(rows), dtype=np.int64) * self.in_len
+        self.encode_into(rows.reshape(-1), src_off, out.reshape(-1), np.arange(len(rows), dtype=np.int64) * self.out_len)
         return out
+
+    def encode_into(self, buf: np.ndarray, src_off: np.ndarray, dst: np.ndarray, dst_off: np.ndarray) -> None:
+        """CDR bytes of the ROS 1 messages at buf[src_off[i]:+in_len] written to dst[dst_off[i]:+out_len]
+        (one compiled pass over every message: no per-field numpy call, no intermediate matrix)."""
+        if len(src_off):
+            _transcode(buf, np.ascontiguousarray(src_off, np.int64), dst, np.ascontiguousarray(dst_off, np.int64),
+                       self.segments, self.template)  # fmt: skip
+
+
+@numba.njit(cache=True, nogil=True)
+def _transcode(buf, src_off, dst, dst_off, segments, template):  # pragma: no cover - compiled
+    for i in range(src_off.shape[0]):
+        s = src_off[i]
+        d = dst_off[i]
+        for k in range(segments.shape[0]):
+            n = segments[k, 3]
+            o = d + segments[k, 2]
+            if segments[k, 0]:
+                _memcpy(dst, o, buf, s + segments[k, 1], n)
+            else:
+                _memcpy(dst, o, template, segments[k, 1], n)
+
+
+@numba.njit(cache=True, nogil=True)
+def _u32_at_kernel(buf, offsets, out):  # pragma: no cover - compiled
+    for i in range(offsets.shape[0]):
+        o = offsets[i]
+        out[i] = np.int64(buf[o]) | (np.int64(buf[o + 1]) << 8) | (np.int64(buf[o + 2]) << 16) | (
+            np.int64(buf[o + 3]) << 24
+        )
+
+
+def _u32_at(buf: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """Little-endian uint32 at byte offsets of a uint8 buffer (offsets checked to lie inside it)."""
+    offsets = np.ascontiguousarray(offsets, np.int64)
+    if offsets.size and (offsets.min() < 0 or offsets.max() + 4 > len(buf)):
+        raise InputError("a message runs past its buffer")
+    out = np.empty(len(offsets), np.int64)
+    _u32_at_kernel(buf, offsets, out)
+    return out
 
 
 def ros1_to_cdr_plan(store1: Any, msgtype: str, raw: bytes) -> Ros1ToCdr:
@@ -100,4 +149,19 @@ def _transcode_plan(a: Layout, b: Layout) -> Ros1ToCdr:
     consts = [(o, int(v).to_bytes(4, "little")) for o, v in b.prefixes.values()]
     checks = [(o, v) for o, v in a.prefixes.values()]
     stamps = [(a.offset(f"{h}.stamp.sec"), b.offset(f"{h}.stamp.sec")) for h in b.headers]
-    return Ros1ToCdr(a, b, [(i, o, n) for i, o, n in merged], consts, checks, fields, dict(a.strings), stamps)
+    template = np.zeros(b.size, dtype=np.uint8)
+    template[:4] = _CDR_HEADER
+    for o, v in consts:
+        template[o : o + 4] = np.frombuffer(v, dtype=np.uint8)
+    segments = []
+    pos = 0
+    for i, o, n in sorted(merged, key=lambda c: c[1]):
+        if o > pos:
+            segments.append((0, pos, pos, o - pos))
+        segments.append((1, i, o, n))
+        pos = o + n
+    if pos < b.size:
+        segments.append((0, pos, pos, b.size - pos))
+    seg = np.array(segments, dtype=np.int64).reshape(-1, 4)
+    copies = [(i, o, n) for i, o, n in merged]
+    return Ros1ToCdr(a, b, copies, consts, checks, fields, dict(a.strings), stamps, seg, template)
