@@ -9,10 +9,11 @@ Every low-level failure is re-raised as InputError naming the file (the rosbags 
 from __future__ import annotations
 
 import bz2
+import itertools
 import os
 import re
 import struct
-from collections.abc import Collection, Iterator
+from collections.abc import Collection, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -69,6 +70,9 @@ class ChunkMessages:
     """The messages of one chunk (of the requested connections), sorted by record time.
 
     `buf` is the decompressed chunk; message i's ROS 1 payload is buf[data_off[i] : data_off[i] + data_len[i]].
+    Read by `Bag1.read_chunks`, `buf` holds several chunks back to back: `chunk[i]` is the position of message
+    i's chunk in the list read (messages are ordered by chunk, then time) and `chunk_bytes[j]` is chunk j's
+    decompressed size.
     """
 
     buf: np.ndarray
@@ -76,6 +80,8 @@ class ChunkMessages:
     t_ns: np.ndarray
     data_off: np.ndarray
     data_len: np.ndarray
+    chunk: np.ndarray | None = None
+    chunk_bytes: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.t_ns)
@@ -213,6 +219,7 @@ class Bag1:
         self.connections: list[BagConnection] = []
         self.chunks: list[BagChunkInfo] = []
         self.compressions: set[str] = set()
+        self._extent: dict[int, int] = {}
         self._f = None
 
     # ------------------------------------------------------------------ open / close
@@ -306,6 +313,8 @@ class Bag1:
             pairs = np.frombuffer(data, dtype="<u4", count=2 * count).reshape(count, 2)
             counts = {int(c): int(n) for c, n in pairs}
             self.chunks.append(BagChunkInfo(pos, _time_ns(h["start_time"]), _time_ns(h["end_time"]), counts))
+        ends = [*sorted(c.pos for c in self.chunks), index_pos]
+        self._extent = {a: b - a for a, b in itertools.pairwise(ends)}
         self.chunks.sort(key=lambda c: (c.start_ns, c.pos))
         known = {c.id for c in self.connections}
         for c in self.chunks:
@@ -374,6 +383,99 @@ class Bag1:
         conn, t_ns, rec = conn[order], t_ns[order], rec[order]
         data_off, data_len = self._locate(buf, rec, conn)
         return ChunkMessages(buf, conn, t_ns, data_off, data_len)
+
+    def chunk_disk_bytes(self, info: BagChunkInfo) -> int:
+        """Bytes the chunk takes in the file (its record and its index records)."""
+        return self._extent.get(info.pos, 0)
+
+    def read_chunks(self, infos: Sequence[BagChunkInfo], conns: Collection[int] | None = None) -> ChunkMessages:
+        """The messages of `conns` (all when None) in several chunks, read into one buffer (uncompressed chunks
+        straight from the file, no copy): what read_chunk gives for each, back to back (see ChunkMessages)."""
+        cap = max(sum(self.chunk_disk_bytes(i) for i in infos), 1)
+        buf = np.empty(cap, np.uint8)
+        used = 0
+        conn_p, t_p, off_p, len_p, chunk_p, sizes = [], [], [], [], [], []
+        for j, info in enumerate(infos):
+            try:
+                buf, size, idx_parts = self._read_chunk_into(info, conns, buf, used)
+                view = buf[used : used + size]
+                if idx_parts:
+                    conn, t_ns, data_off, data_len = self._messages(view, idx_parts)
+                    conn_p.append(conn)
+                    t_p.append(t_ns)
+                    off_p.append(data_off + used)
+                    len_p.append(data_len)
+                    chunk_p.append(np.full(len(conn), j, np.int64))
+            except _READ_ERRORS as err:
+                raise self._fail(f"chunk at byte {info.pos} is unreadable", err) from None
+            sizes.append(size)
+            used += size
+        empty = np.zeros(0, np.int64)
+        if not conn_p:
+            return ChunkMessages(buf[:used], empty.astype(np.uint32), empty, empty, empty, empty, np.array(sizes))
+        return ChunkMessages(
+            buf[:used],
+            np.concatenate(conn_p),
+            np.concatenate(t_p),
+            np.concatenate(off_p),
+            np.concatenate(len_p),
+            np.concatenate(chunk_p),
+            np.array(sizes, np.int64),
+        )
+
+    def _read_chunk_into(self, info: BagChunkInfo, conns, buf: np.ndarray, used: int):
+        """Read one chunk's data into buf[used:] (grown when short) and its index records; returns
+        (buf, decompressed size, [(connection, index entries)] of the wanted connections)."""
+        self._f.seek(info.pos)
+        (hlen,) = struct.unpack("<I", self._read_exact(4))
+        h = _parse_header(self._read_exact(hlen))
+        if h.get("op") != Ros1Op.CHUNK.field:
+            raise InputError("expected a chunk record")
+        kind = h["compression"].decode()
+        (size,) = struct.unpack("<I", h["size"])
+        (dlen,) = struct.unpack("<I", self._read_exact(4))
+        self.compressions.add(kind)
+        if used + size > len(buf):
+            grown = np.empty(max(2 * len(buf), used + size), np.uint8)
+            grown[:used] = buf[:used]
+            buf = grown
+        if kind == "none":
+            if dlen != size:
+                raise InputError(f"uncompressed chunk of {dlen} bytes, header says {size}")
+            got = self._f.readinto(memoryview(buf)[used : used + size])
+            while got < size:
+                more = self._f.readinto(memoryview(buf)[used + got : used + size])
+                if not more:
+                    raise InputError(f"file ends early (wanted {size} bytes, got {got})")
+                got += more
+        else:
+            data = _decompress(kind, self._read_exact(dlen))
+            if len(data) != size:
+                raise InputError(f"chunk decompresses to {len(data)} bytes, header says {size}")
+            buf[used : used + size] = np.frombuffer(data, np.uint8)
+        parts: list[tuple[int, np.ndarray]] = []
+        for _ in range(len(info.counts)):
+            ih, idata = self._read_record()
+            if ih.get("op") != Ros1Op.INDEX_DATA.field:
+                raise InputError("expected an index data record after the chunk")
+            (cid,) = struct.unpack("<I", ih["conn"])
+            (count,) = struct.unpack("<I", ih["count"])
+            if conns is None or cid in conns:
+                parts.append((cid, np.frombuffer(idata, dtype=_INDEX_DTYPE, count=count)))
+        return buf, size, parts
+
+    def _messages(self, buf: np.ndarray, parts: list[tuple[int, np.ndarray]]):
+        """(connection, record time, payload offset, payload length) of the indexed messages, by record time."""
+        idx = np.concatenate([p for _, p in parts])
+        conn = np.concatenate([np.full(len(p), cid, np.uint32) for cid, p in parts])
+        t_ns = idx["sec"].astype(np.int64) * 1_000_000_000 + idx["nsec"].astype(np.int64)
+        rec = idx["offset"].astype(np.int64)
+        order = np.argsort(t_ns, kind="stable")
+        conn, t_ns, rec = conn[order], t_ns[order], rec[order]
+        if not len(rec):
+            return conn, t_ns, rec, rec.copy()
+        data_off, data_len = self._locate(buf, rec, conn)
+        return conn, t_ns, data_off, data_len
 
     def _locate(self, buf: np.ndarray, rec: np.ndarray, conn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Payload offsets and lengths of the message records starting at `rec` (vectorized, then verified)."""

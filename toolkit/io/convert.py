@@ -31,6 +31,8 @@ from toolkit.ros.typestores import new_ros1_typestore, new_ros2_typestore
 
 BIG_MESSAGE_BYTES = 256 * 1024  # larger payloads are converted one at a time (a byte matrix would not pay)
 MAX_LAYOUTS_PER_CONNECTION = 1024
+GROUP_BYTES = 16 * 1024 * 1024  # chunks read and converted together, in file bytes (memory stays bounded)
+GROUP_CHUNKS = 256
 # converted messages held back for time ordering are written anyway past this size (bags whose chunks overlap
 # heavily in time): memory stays bounded, and MCAP readers order overlapping chunks themselves
 MAX_PENDING_BYTES = 256 * 1024 * 1024
@@ -152,13 +154,29 @@ class _ConnPlan:
 
 @dataclass
 class _Batch:
-    """Converted messages ready to write: GPS/log times, channels and payloads in `pool`."""
+    """Messages ready to write: GPS/log times, channels, and payloads pools[src[i]][off[i] : off[i] + length[i]].
+
+    nbytes: the memory the batch stands for (what MAX_PENDING_BYTES counts).
+    """
 
     t_ns: np.ndarray
     channel: np.ndarray
-    pool: np.ndarray
+    pools: list[np.ndarray]
+    src: np.ndarray
     off: np.ndarray
     length: np.ndarray
+    nbytes: int
+
+    @classmethod
+    def of(cls, t_ns, channel, pool, off, length, nbytes=None) -> _Batch:
+        """A batch of one pool (nbytes: the pool's size unless given)."""
+        n = len(t_ns)
+        return cls(t_ns, channel, [pool], np.zeros(n, np.int64), off, length, pool.size if nbytes is None else nbytes)
+
+    def part(self, a: int, b: int, nbytes: int) -> _Batch:
+        """Messages a..b-1 (views, same pools)."""
+        return _Batch(self.t_ns[a:b], self.channel[a:b], self.pools, self.src[a:b], self.off[a:b], self.length[a:b],
+                      nbytes)  # fmt: skip
 
 
 def _shift_stamps(mat: np.ndarray, layout: Ros1ToCdr, offset_ns: int, what: str) -> None:
@@ -172,7 +190,7 @@ def _shift_stamps(mat: np.ndarray, layout: Ros1ToCdr, offset_ns: int, what: str)
         nsec[:, 0] = t % 1_000_000_000
 
 
-def _convert_frames(mat: np.ndarray, rows: np.ndarray, layout: Ros1ToCdr, rules: list[tuple[str, str]]) -> None:
+def _convert_frames(mat: np.ndarray, layout: Ros1ToCdr, rules: list[tuple[str, str]]) -> None:
     world = None
     for pattern, kind in rules:
         count = fr.KIND_SIZE[kind]
@@ -190,19 +208,25 @@ def _convert_frames(mat: np.ndarray, rows: np.ndarray, layout: Ros1ToCdr, rules:
             if off is None:
                 continue
             if kind == fr.VECTOR_BY_FRAME and world is None:
-                world = _world_rows(rows, layout)
+                world = _world_rows(mat, layout)
             cols = f64_columns(mat, off, count)
             cols[:] = fr.convert_field(kind, cols, world if world is not None else False)
 
 
-def _world_rows(rows: np.ndarray, layout: Ros1ToCdr) -> np.ndarray:
-    s = layout.strings.get("header.frame_id")
-    if s is None:
-        return np.zeros(len(rows), dtype=bool)
+def _world_rows(mat: np.ndarray, layout: Ros1ToCdr) -> np.ndarray:
+    """Per CDR row: whether its header.frame_id names a world frame."""
+    s = layout.cdr.strings.get("header.frame_id")
+    if s is None or not s[1]:
+        return np.zeros(len(mat), dtype=bool)
     off, n = s
-    ids, inv = np.unique(rows[:, off : off + n], axis=0, return_inverse=True)
+    ids, inv = np.unique(mat[:, off : off + n], axis=0, return_inverse=True)
     flags = np.array([fr.is_world_frame(bytes(r).decode("utf-8", "replace")) for r in ids], dtype=bool)
     return flags[inv.ravel()]
+
+
+# one group of messages of a connection and its way out: ("cdr", rows, layout) | ("copy", rows, width) |
+# ("blob", rows, (sizes, bytes)) with rows the messages' indices in the chunk
+_Group = tuple[str, np.ndarray, Any]
 
 
 class _Converter:
@@ -222,9 +246,11 @@ class _Converter:
         self.chan_of = np.zeros(maxc, dtype=np.int64)
         for cid, p in plans.items():
             self.chan_of[cid] = p.channel
+        self.plan_ids = np.fromiter(plans, dtype=np.int64, count=len(plans))
 
-    def convert_derived(self, cm: ChunkMessages) -> list[_Batch]:
-        """The messages derived from this chunk's messages (BagRules.derived)."""
+    def convert_derived(self, cm: ChunkMessages) -> list[tuple[np.ndarray, _Batch]]:
+        """The messages derived from this chunk's messages (BagRules.derived), each set with the index of the
+        chunk every message comes from (see ChunkMessages.chunk)."""
         out = []
         t = cm.t_ns if self.offset_ns is None else cm.t_ns - self.offset_ns
         for cid, (channel, fn) in self.derived.items():
@@ -234,89 +260,102 @@ class _Converter:
             pool, sizes = fn(cm.buf, cm.data_off[idx], cm.data_len[idx])
             off = np.zeros(len(sizes), dtype=np.int64)
             np.cumsum(sizes[:-1], out=off[1:])
-            out.append(_Batch(t[idx], np.full(len(idx), channel, np.int64), pool, off, sizes))
+            chunk = cm.chunk[idx] if cm.chunk is not None else np.zeros(len(idx), np.int64)
+            out.append((chunk, _Batch.of(t[idx], np.full(len(idx), channel, np.int64), pool, off, sizes)))
         return out
 
-    def convert(self, cm: ChunkMessages) -> _Batch:
+    def convert(self, cm: ChunkMessages) -> tuple[ChunkMessages, _Batch]:
+        """The converted messages of the chunk(s) `cm` (in cm's order; the ChunkMessages of the copied ones)."""
         if self.derived:
-            keep = np.isin(cm.conn, np.fromiter(self.plans, dtype=np.int64, count=len(self.plans)))
+            keep = np.isin(cm.conn, self.plan_ids)
             if not keep.all():
-                cm = ChunkMessages(cm.buf, cm.conn[keep], cm.t_ns[keep], cm.data_off[keep], cm.data_len[keep])
+                chunk = cm.chunk[keep] if cm.chunk is not None else None
+                cm = ChunkMessages(cm.buf, cm.conn[keep], cm.t_ns[keep], cm.data_off[keep], cm.data_len[keep],
+                                   chunk, cm.chunk_bytes)  # fmt: skip
         t = cm.t_ns if self.offset_ns is None else cm.t_ns - self.offset_ns
         if t.size and t.min() < 0:
             raise InputError(f"{self.path}: a message falls before time zero on the GPS timeline; wrong /gps_time?")
         chan = self.chan_of[cm.conn]
         if not any(p.ros2 for p in self.plans.values()):
-            return _Batch(t, chan, cm.buf, cm.data_off, cm.data_len)
+            return cm, _Batch.of(t, chan, cm.buf, cm.data_off, cm.data_len)
+        groups: list[_Group] = []
+        conn = cm.conn.astype(np.int64)
+        for cid in np.unique(conn):
+            plan = self.plans[int(cid)]
+            idx = np.flatnonzero(conn == cid)
+            lens = cm.data_len[idx]
+            for L in np.unique(lens):
+                groups.extend(self._plan_group(plan, cm, idx[lens == L], int(L)))
+        # every group's bytes go straight to their place in one pool
         n = len(cm)
         off = np.zeros(n, dtype=np.int64)
         length = np.zeros(n, dtype=np.int64)
-        pieces: list[np.ndarray] = []
         base = 0
-        for cid in np.unique(cm.conn):
-            plan = self.plans[int(cid)]
-            idx = np.flatnonzero(cm.conn == cid)
-            lens = cm.data_len[idx]
-            for L in np.unique(lens):
-                sub = idx[lens == L]
-                for rows_idx, blob, width in self._convert_group(plan, cm, sub, int(L)):
-                    pieces.append(blob)
-                    if width is None:  # variable sizes: blob is (payloads concatenated), rows_idx carries sizes
-                        sizes = rows_idx[1]
-                        starts = np.zeros(len(sizes), dtype=np.int64)
-                        np.cumsum(sizes[:-1], out=starts[1:])
-                        off[rows_idx[0]] = base + starts
-                        length[rows_idx[0]] = sizes
-                    else:
-                        off[rows_idx] = base + np.arange(len(rows_idx), dtype=np.int64) * width
-                        length[rows_idx] = width
-                    base += blob.size
-        pool = np.concatenate(pieces) if pieces else np.zeros(0, np.uint8)
-        return _Batch(t, chan, pool, off, length)
+        for kind, rows, what in groups:
+            if kind == "blob":
+                sizes = what[0]
+                starts = np.zeros(len(sizes), dtype=np.int64)
+                np.cumsum(sizes[:-1], out=starts[1:])
+                off[rows] = base + starts
+                length[rows] = sizes
+                base += int(sizes.sum())
+            else:
+                width = what.out_len if kind == "cdr" else what
+                off[rows] = base + np.arange(len(rows), dtype=np.int64) * width
+                length[rows] = width
+                base += len(rows) * width
+        pool = np.empty(base, np.uint8)
+        for kind, rows, what in groups:
+            plan = self.plans[int(cm.conn[rows[0]])]
+            if kind == "blob":
+                pool[off[rows[0]] : off[rows[0]] + what[1].size] = what[1]
+            elif kind == "copy":
+                copy_segments(pool, off[rows], cm.buf, cm.data_off[rows], length[rows])
+            else:
+                a = int(off[rows[0]])
+                what.encode_into(cm.buf, cm.data_off[rows], pool, off[rows])
+                mat = pool[a : a + len(rows) * what.out_len].reshape(len(rows), what.out_len)
+                if plan.offset_ns is not None:
+                    _shift_stamps(mat, what, plan.offset_ns, f"{self.path} {plan.conn.topic}")
+                if plan.frame_rules:
+                    _convert_frames(mat, what, plan.frame_rules)
+        return cm, _Batch.of(t, chan, pool, off, length)
 
-    def _convert_group(self, plan: _ConnPlan, cm: ChunkMessages, sub: np.ndarray, L: int):
-        """Yield (rows, bytes, width) for messages `sub` (all of payload length L) of one connection."""
+    def _plan_group(self, plan: _ConnPlan, cm: ChunkMessages, sub: np.ndarray, L: int) -> list[_Group]:
+        """How the messages `sub` (all of payload length L) of one connection are converted."""
         if not plan.ros2:  # copied through byte for byte
-            yield sub, gather_rows(cm.buf, cm.data_off[sub], L).ravel(), L
-            return
+            return [("copy", sub, L)]
         if L > BIG_MESSAGE_BYTES:
-            yield self._one_by_one(plan, cm, sub)
-            return
-        rows = gather_rows(cm.buf, cm.data_off[sub], L)
+            return [self._one_by_one(plan, cm, sub)]
+        out: list[_Group] = []
+        src = cm.data_off[sub]
         remaining = np.arange(len(sub))
         cache = plan.layouts.setdefault(L, [])
         for layout in cache:
             if not remaining.size:
                 break
-            m = layout.matches(rows[remaining])
+            m = layout.matches_at(cm.buf, src[remaining])
             if m.any():
-                yield sub[remaining[m]], self._encode(plan, layout, rows[remaining[m]]), layout.out_len
+                out.append(("cdr", sub[remaining[m]], layout))
                 remaining = remaining[~m]
         while remaining.size:
             if plan.n_layouts >= MAX_LAYOUTS_PER_CONNECTION and not plan.frame_rules:
-                yield self._one_by_one(plan, cm, sub[remaining])
-                return
+                out.append(self._one_by_one(plan, cm, sub[remaining]))
+                return out
             try:
-                layout = ros1_to_cdr_plan(self.store1, plan.conn.msgtype, rows[remaining[0]].tobytes())
+                layout = ros1_to_cdr_plan(self.store1, plan.conn.msgtype, cm.payload(int(sub[remaining[0]])))
             except InputError as err:
                 raise InputError(f"{self.path}: {plan.conn.topic}: {err}; the bag may be corrupt") from None
             if plan.n_layouts < MAX_LAYOUTS_PER_CONNECTION:
                 cache.append(layout)
                 plan.n_layouts += 1
-            m = layout.matches(rows[remaining])
+            m = layout.matches_at(cm.buf, src[remaining])
             m[0] = True
-            yield sub[remaining[m]], self._encode(plan, layout, rows[remaining[m]]), layout.out_len
+            out.append(("cdr", sub[remaining[m]], layout))
             remaining = remaining[~m]
+        return out
 
-    def _encode(self, plan: _ConnPlan, layout: Ros1ToCdr, rows: np.ndarray) -> np.ndarray:
-        mat = layout.encode(rows)
-        if plan.offset_ns is not None:
-            _shift_stamps(mat, layout, plan.offset_ns, f"{self.path} {plan.conn.topic}")
-        if plan.frame_rules:
-            _convert_frames(mat, rows, layout, plan.frame_rules)
-        return mat.ravel()
-
-    def _one_by_one(self, plan: _ConnPlan, cm: ChunkMessages, sub: np.ndarray):
+    def _one_by_one(self, plan: _ConnPlan, cm: ChunkMessages, sub: np.ndarray) -> _Group:
         """rosbags' ros1_to_cdr per message (big payloads); a leading header stamp is shifted in place."""
         blobs = []
         for i in sub:
@@ -335,21 +374,25 @@ class _Converter:
                 struct.pack_into("<iI", data, 4, t // 1_000_000_000, t % 1_000_000_000)
             blobs.append(np.frombuffer(bytes(data), dtype=np.uint8))
         sizes = np.array([b.size for b in blobs], dtype=np.int64)
-        return (sub, sizes), np.concatenate(blobs), None
+        return ("blob", sub, (sizes, np.concatenate(blobs)))
 
 
 # --------------------------------------------------------------------------------------------- the conversion
 
 
-def _compact(b: _Batch, keep: np.ndarray) -> _Batch:
-    """The kept messages of a batch with their payloads gathered into a fresh, tight pool."""
-    off, length = b.off[keep], b.length[keep]
-    total = int(length.sum())
-    starts = np.zeros(len(length), dtype=np.int64)
-    np.cumsum(length[:-1], out=starts[1:])
-    pool = np.empty(total, dtype=np.uint8)
-    copy_segments(pool, starts, b.pool, off, length)
-    return _Batch(b.t_ns[keep], b.channel[keep], pool, starts, length)
+def _per_chunk(cm: ChunkMessages, b: _Batch, n_chunks: int, copied: bool) -> list[_Batch]:
+    """A converted batch of several chunks split back into one batch per chunk (views, nothing copied).
+
+    nbytes of each: its payload bytes, or (ROS 1 bytes copied from the chunk buffer) the chunk's size."""
+    chunk = cm.chunk if cm.chunk is not None else np.zeros(len(b.t_ns), np.int64)
+    bounds = np.searchsorted(chunk, np.arange(n_chunks + 1))
+    ends = np.concatenate([[0], np.cumsum(b.length)])
+    out = []
+    for j in range(n_chunks):
+        a, e = int(bounds[j]), int(bounds[j + 1])
+        nbytes = int(cm.chunk_bytes[j]) if copied and cm.chunk_bytes is not None else int(ends[e] - ends[a])
+        out.append(b.part(a, e, nbytes))
+    return out
 
 
 class _Merger:
@@ -368,27 +411,33 @@ class _Merger:
         if not self.pending:
             return
         bs = self.pending
-        if sum(b.pool.size for b in bs) > MAX_PENDING_BYTES:
+        if sum(b.nbytes for b in bs) > MAX_PENDING_BYTES:
             watermark_ns = None
-        t = np.concatenate([b.t_ns for b in bs])
+        t = np.concatenate([b.t_ns for b in bs]) if len(bs) > 1 else bs[0].t_ns
         sel = np.ones(len(t), bool) if watermark_ns is None else t < watermark_ns
         if not sel.any():
             return
         if len(bs) == 1:
-            pool, off = bs[0].pool, bs[0].off
+            pools, src, off, ch, length = bs[0].pools, bs[0].src, bs[0].off, bs[0].channel, bs[0].length
         else:
-            bases = np.cumsum([0] + [b.pool.size for b in bs[:-1]])
-            pool = np.concatenate([b.pool for b in bs])
-            off = np.concatenate([b.off + base for b, base in zip(bs, bases, strict=True)])
-        ch = np.concatenate([b.channel for b in bs])
-        length = np.concatenate([b.length for b in bs])
+            pools, srcs = [], []
+            for b in bs:
+                srcs.append(b.src + len(pools))
+                pools.extend(b.pools)
+            src = np.concatenate(srcs)
+            off = np.concatenate([b.off for b in bs])
+            ch = np.concatenate([b.channel for b in bs])
+            length = np.concatenate([b.length for b in bs])
         idx = np.flatnonzero(sel)
         order = idx[np.argsort(t[idx], kind="stable")]
-        self.writer.write_batch(ch[order], t[order], pool, off[order], length[order])
+        self.writer.write_gather(ch[order], t[order], pools, src[order], off[order], length[order])
         self.counts += np.bincount(ch[order], minlength=len(self.counts))[: len(self.counts)]
         rest = np.flatnonzero(~sel)
-        merged = _Batch(t, ch, pool, off, length)
-        self.pending = [_compact(merged, rest)] if rest.size else []
+        self.pending = []
+        if rest.size:  # the rest stays where it is; only the pools it still uses are kept
+            used, inv = np.unique(src[rest], return_inverse=True)
+            self.pending = [_Batch(t[rest], ch[rest], [pools[int(u)] for u in used], inv.reshape(-1).astype(np.int64),
+                                   off[rest], length[rest], int(length[rest].sum()))]  # fmt: skip
 
 
 def _schema_text(s1: Any, s2: Any, conn: BagConnection, path: Path, ros2: bool) -> str:
@@ -458,8 +507,8 @@ def transcode(
         for st in rules.statics:
             ch = per_bag_channels[bi][st.topic]
             pool = np.frombuffer(st.payload, dtype=np.uint8)
-            merger.add(_Batch(np.array([st.log_time_ns], np.int64), np.array([ch], np.int64), pool,
-                              np.zeros(1, np.int64), np.array([pool.size], np.int64)))  # fmt: skip
+            merger.add(_Batch.of(np.array([st.log_time_ns], np.int64), np.array([ch], np.int64), pool,
+                                 np.zeros(1, np.int64), np.array([pool.size], np.int64)))  # fmt: skip
     work = []
     for bi, rules in enumerate(bags):
         shift = rules.offset_ns or 0
@@ -470,19 +519,50 @@ def transcode(
     work.sort(key=lambda x: (x[0], x[1], x[2].pos))
     total = sum(info.message_count for _, _, info in work)  # progress in messages read
     done = 0
-    for k, (_, bi, info) in enumerate(work):
-        rules = bags[bi]
-        cm = rules.bag.read_chunk(info, set(rules.wanted) | set(rules.derived))
-        merger.add(converters[bi].convert(cm))
-        for b in converters[bi].convert_derived(cm):
-            merger.add(b)
-        merger.emit(work[k + 1][0] if k + 1 < len(work) else None)
-        done += info.message_count
-        if progress is not None:
-            progress(min(done, total), total)
+    k = 0
+    while k < len(work):
+        # several chunks are read and converted at once (the per-call work is paid once for all), then
+        # written chunk by chunk as if converted one at a time (the same output, chunk for chunk)
+        group = _next_group(work, k, bags)
+        parts: dict[int, list[list[_Batch]]] = {}
+        for bi in sorted({work[j][1] for j in group}):
+            rules = bags[bi]
+            mine = [j for j in group if work[j][1] == bi]
+            cm = rules.bag.read_chunks([work[j][2] for j in mine], set(rules.wanted) | set(rules.derived))
+            conv = converters[bi]
+            kept, batch = conv.convert(cm)
+            copied = not any(p.ros2 for p in conv.plans.values())
+            per = [[b] for b in _per_chunk(kept, batch, len(mine), copied)]
+            for chunk, db in conv.convert_derived(cm):
+                bounds = np.searchsorted(chunk, np.arange(len(mine) + 1))
+                ends = np.concatenate([[0], np.cumsum(db.length)])
+                for i in range(len(mine)):
+                    a, e = int(bounds[i]), int(bounds[i + 1])
+                    if e > a:
+                        per[i].append(db.part(a, e, int(ends[e] - ends[a])))
+            for i, j in enumerate(mine):
+                parts[j] = per[i]
+        for j in group:
+            for b in parts.pop(j):
+                merger.add(b)
+            merger.emit(work[j + 1][0] if j + 1 < len(work) else None)
+            done += work[j][2].message_count
+            if progress is not None:
+                progress(min(done, total), total)
+        k = group[-1] + 1
     merger.emit(None)
     counts = merger.counts
     return [{topic: int(counts[ch]) for topic, ch in chans.items()} for chans in per_bag_channels]
+
+
+def _next_group(work: list, k: int, bags: list[BagRules]) -> list[int]:
+    """The work items from k on read together: up to GROUP_BYTES of chunks in the files (at least one)."""
+    size = 0
+    j = k
+    while j < len(work) and (j == k or size < GROUP_BYTES) and j - k < GROUP_CHUNKS:
+        size += bags[work[j][1]].bag.chunk_disk_bytes(work[j][2])
+        j += 1
+    return list(range(k, j))
 
 
 def per_bag_max(per_bag: list[dict[str, int]]) -> list[int]:

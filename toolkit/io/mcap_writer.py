@@ -6,11 +6,13 @@ import os
 from pathlib import Path
 from typing import Any
 
+import numba
 import numpy as np
 
 from toolkit.errors import InputError, write_error
 from toolkit.io.atomic import atomic_output
 from toolkit.io.opcodes import McapOp
+from toolkit.ros.decode import _memcpy
 
 
 class McapWriter:
@@ -170,6 +172,12 @@ class McapWriter:
             raise RuntimeError("write_batch needs McapWriter(..., batched=True)")
         self._batch.add(channel_ids, log_time_ns, data, offsets, lengths)
 
+    def write_gather(self, channel_ids, log_time_ns, pools, source, offsets, lengths) -> None:
+        """Like write_batch, with message i's payload in pools[source[i]] (several arrays, nothing concatenated)."""
+        if self._batch is None:
+            raise RuntimeError("write_gather needs McapWriter(..., batched=True)")
+        self._batch.add_gather(channel_ids, log_time_ns, pools, source, offsets, lengths)
+
     def write_records(self, channel_ids, log_time_ns, records, starts) -> None:
         """Like write_batch, with the MCAP Message records already built (uint8 `records`, e.g. from
         `fixed_records`, record i starting at starts[i]); the file is the same as write_batch's."""
@@ -183,34 +191,44 @@ class McapWriter:
 _MSG_HEADER = np.dtype([("op", "u1"), ("len", "<u8"), ("ch", "<u2"), ("seq", "<u4"), ("lt", "<u8"), ("pt", "<u8")])
 
 
-_KERNELS: dict[str, Any] = {}
-
-
-def _copy_segments_py(dst, dst_off, src, src_off, length) -> None:  # pragma: no cover - numba fallback
-    for i in range(len(length)):
-        n = length[i]
-        dst[dst_off[i] : dst_off[i] + n] = src[src_off[i] : src_off[i] + n]
+@numba.njit(cache=True, nogil=True)
+def _copy_segments(dst, dst_off, src, src_off, length):  # pragma: no cover - compiled
+    for i in range(length.shape[0]):
+        _memcpy(dst, dst_off[i], src, src_off[i], length[i])
 
 
 def copy_segments(dst: np.ndarray, dst_off: np.ndarray, src: np.ndarray, src_off: np.ndarray, length: np.ndarray):
-    """dst[dst_off[i]:+length[i]] = src[src_off[i]:+length[i]] for every i (uint8 arrays; a compiled loop)."""
-    fn = _KERNELS.get("copy_segments")
-    if fn is None:
-        try:
-            import numba
-
-            fn = numba.njit(cache=True, nogil=True)(_copy_segments_py)
-        except ImportError:  # pragma: no cover
-            fn = _copy_segments_py
-        _KERNELS["copy_segments"] = fn
+    """dst[dst_off[i]:+length[i]] = src[src_off[i]:+length[i]] for every i (uint8 arrays; compiled memcpys)."""
     if len(length):
-        fn(
+        _copy_segments(
             dst,
             np.ascontiguousarray(dst_off, dtype=np.int64),
             np.ascontiguousarray(src, dtype=np.uint8),
             np.ascontiguousarray(src_off, dtype=np.int64),
             np.ascontiguousarray(length, dtype=np.int64),
         )
+
+
+@numba.njit(cache=True, nogil=True)
+def _put_headers(dst, starts, ch, t, lengths):  # pragma: no cover - compiled
+    """The 31-byte MCAP Message record header of message i at dst[starts[i]]: op, record length, channel,
+    sequence 0, log time, publish time (= log time), little-endian."""
+    for i in range(starts.shape[0]):
+        o = starts[i]
+        dst[o] = 5  # McapOp.MESSAGE
+        v = lengths[i] + 22
+        for k in range(8):
+            dst[o + 1 + k] = (v >> (8 * k)) & 0xFF
+        c = ch[i]
+        dst[o + 9] = c & 0xFF
+        dst[o + 10] = (c >> 8) & 0xFF
+        for k in range(4):
+            dst[o + 11 + k] = 0
+        v = t[i]
+        for k in range(8):
+            b = (v >> (8 * k)) & 0xFF
+            dst[o + 15 + k] = b
+            dst[o + 23 + k] = b
 
 
 def build_message_records(channel_ids, log_time_ns, data, offsets, lengths) -> tuple[np.ndarray, np.ndarray]:
@@ -281,23 +299,71 @@ class BatchChunker:
         self.writer = writer
         self.chunk_size = chunk_size
         self._zstd = zstandard.ZstdCompressor(level=level)
-        self._parts: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+        self._parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # starts, channels, log times
         self._size = 0
+        self._buf: np.ndarray | None = None  # the chunk being filled (message records back to back)
+        self._spare: np.ndarray | None = None
         self._crc_in_caller = checksum_in_caller
         self._pool = None
         self._job = None
 
     def add(self, channel_ids, log_time_ns, data, offsets, lengths) -> None:
-        if len(log_time_ns) == 0:
+        n = len(log_time_ns)
+        self.add_gather(channel_ids, log_time_ns, [data], np.zeros(n, np.int64), offsets, lengths)
+
+    def add_gather(self, channel_ids, log_time_ns, pools, source, offsets, lengths) -> None:
+        """Message records built straight into the chunk being filled: headers by one compiled pass, payloads
+        copied from pools[source[i]][offsets[i]:+lengths[i]] (one compiled copy per pool)."""
+        n = len(log_time_ns)
+        if n == 0:
             return
-        recs, starts = build_message_records(channel_ids, log_time_ns, data, offsets, lengths)
-        self.add_records(channel_ids, log_time_ns, recs, starts)
+        lengths = np.ascontiguousarray(lengths, dtype=np.int64)
+        t = np.ascontiguousarray(log_time_ns, dtype=np.int64)
+        ch = np.ascontiguousarray(channel_ids, dtype=np.int64)
+        rec_len = lengths + _MSG_HEADER.itemsize
+        starts = np.empty(n, dtype=np.int64)
+        starts[0] = self._size
+        np.cumsum(rec_len[:-1], out=starts[1:])
+        starts[1:] += self._size
+        buf = self._room(int(rec_len.sum()))
+        _put_headers(buf, starts, ch, t, lengths)
+        body = starts + _MSG_HEADER.itemsize
+        offsets = np.asarray(offsets, dtype=np.int64)
+        if len(pools) == 1:
+            copy_segments(buf, body, pools[0], offsets, lengths)
+        else:
+            source = np.asarray(source, dtype=np.int64)
+            for k, pool in enumerate(pools):
+                sel = np.flatnonzero(source == k)
+                if sel.size:
+                    copy_segments(buf, body[sel], pool, offsets[sel], lengths[sel])
+        self._commit(starts, ch, t, int(rec_len.sum()))
 
     def add_records(self, channel_ids, log_time_ns, recs, starts) -> None:
         if len(log_time_ns) == 0:
             return
-        self._parts.append((recs, starts, np.asarray(channel_ids, np.uint16), np.asarray(log_time_ns, np.int64)))
-        self._size += len(recs)
+        recs = np.asarray(recs, np.uint8).reshape(-1)
+        buf = self._room(len(recs))
+        buf[self._size : self._size + len(recs)] = recs
+        self._commit(np.asarray(starts, np.int64) + self._size, channel_ids, log_time_ns, len(recs))
+
+    def _room(self, nbytes: int) -> np.ndarray:
+        """The chunk buffer, with room for nbytes more (a spare buffer reused, grown when short)."""
+        need = self._size + nbytes
+        if self._buf is None:
+            self._buf = self._spare if self._spare is not None and len(self._spare) >= need else None
+            self._spare = None
+            if self._buf is None:
+                self._buf = np.empty(max(need, 2 * self.chunk_size, 1 << 20), np.uint8)
+        elif need > len(self._buf):
+            grown = np.empty(max(need, 2 * len(self._buf)), np.uint8)
+            grown[: self._size] = self._buf[: self._size]
+            self._buf = grown
+        return self._buf
+
+    def _commit(self, starts, channel_ids, log_time_ns, nbytes: int) -> None:
+        self._parts.append((starts, np.asarray(channel_ids, np.uint16), np.asarray(log_time_ns, np.int64)))
+        self._size += nbytes
         if self._size >= self.chunk_size:
             self.flush()
 
@@ -308,16 +374,14 @@ class BatchChunker:
             return
         import zlib
 
-        if len(self._parts) == 1:  # the usual case (one batch a chunk): no concatenation copies
-            recs, starts, ch, t = self._parts[0]
+        if len(self._parts) == 1:
+            starts, ch, t = self._parts[0]
         else:
-            shift = np.cumsum([0] + [len(p[0]) for p in self._parts[:-1]])
-            recs = np.concatenate([p[0] for p in self._parts])
-            starts = np.concatenate([p[1] + s for p, s in zip(self._parts, shift, strict=True)])
-            ch = np.concatenate([p[2] for p in self._parts])
-            t = np.concatenate([p[3] for p in self._parts])
-        self._parts, self._size = [], 0
-        raw = np.ascontiguousarray(recs, dtype=np.uint8)  # zstd and crc32 read its buffer: no bytes copy
+            starts = np.concatenate([p[0] for p in self._parts])
+            ch = np.concatenate([p[1] for p in self._parts])
+            t = np.concatenate([p[2] for p in self._parts])
+        buf, raw = self._buf, self._buf[: self._size]  # zstd and crc32 read its buffer: no bytes copy
+        self._parts, self._size, self._buf = [], 0, None
         if self._pool is None:
             from concurrent.futures import ThreadPoolExecutor
 
@@ -329,7 +393,7 @@ class BatchChunker:
         else:
             future = self._pool.submit(lambda: (self._zstd.compress(raw), zlib.crc32(raw)))
         self._drain()
-        self._job = (future, raw, starts, ch, t)
+        self._job = (future, raw, starts, ch, t, buf)
 
     def close(self) -> None:
         """Write everything still buffered or being compressed."""
@@ -345,7 +409,7 @@ class BatchChunker:
     def _drain(self) -> None:
         if self._job is not None:
             job, self._job = self._job, None
-            future, raw, starts, ch, t = job
+            future, raw, starts, ch, t, buf = job
             if self._crc_in_caller:
                 import zlib
 
@@ -354,6 +418,7 @@ class BatchChunker:
             else:
                 comp, crc = future.result()
             self._write_chunk(comp, len(raw), crc, starts, ch, t)
+            self._spare = buf  # free again: the next chunk is built in it
 
     def _write_chunk(self, comp: bytes, raw_len: int, crc: int, starts, ch, t) -> None:
         import struct

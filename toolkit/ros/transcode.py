@@ -67,8 +67,8 @@ class Ros1ToCdr:
         """CDR bytes of ROS 1 `rows` (n, in_len) as an (n, out_len) matrix."""
         rows = np.ascontiguousarray(rows, dtype=np.uint8)
         out = np.empty((len(rows), self.out_len), dtype=np.uint8)
-        src_off = np.arange(len(rows), dtype=np.int64) * self.in_len
-        self.encode_into(rows.reshape(-1), src_off, out.reshape(-1), np.arange(len(rows), dtype=np.int64) * self.out_len)
+        k = np.arange(len(rows), dtype=np.int64)
+        self.encode_into(rows.reshape(-1), k * self.in_len, out.reshape(-1), k * self.out_len)
         return out
 
     def encode_into(self, buf: np.ndarray, src_off: np.ndarray, dst: np.ndarray, dst_off: np.ndarray) -> None:
@@ -97,8 +97,8 @@ def _transcode(buf, src_off, dst, dst_off, segments, template):  # pragma: no co
 def _u32_at_kernel(buf, offsets, out):  # pragma: no cover - compiled
     for i in range(offsets.shape[0]):
         o = offsets[i]
-        out[i] = np.int64(buf[o]) | (np.int64(buf[o + 1]) << 8) | (np.int64(buf[o + 2]) << 16) | (
-            np.int64(buf[o + 3]) << 24
+        out[i] = (
+            np.int64(buf[o]) | (np.int64(buf[o + 1]) << 8) | (np.int64(buf[o + 2]) << 16) | (np.int64(buf[o + 3]) << 24)
         )
 
 
