@@ -179,6 +179,90 @@ def _locate_py(buf, rec, conn, hlen0, op_pos, conn_pos, op_msg, data_off, data_l
             data_len[i] = 0
 
 
+def _index_records_py(blob, conn, count, data_off) -> int:  # pragma: no cover - compiled by _index_records_kernel
+    """Parse len(conn) index data records (op 0x04: header fields op, ver, conn, count; then count entries of
+    12 bytes) back to back in blob: each one's connection, entry count and entries' offset. 0, or an error code
+    (_INDEX_ERRORS)."""
+    n = blob.shape[0]
+    pos = 0
+    for k in range(conn.shape[0]):
+        if pos + 4 > n:
+            return 1
+        hlen = (
+            np.int64(blob[pos])
+            | (np.int64(blob[pos + 1]) << 8)
+            | (np.int64(blob[pos + 2]) << 16)
+            | (np.int64(blob[pos + 3]) << 24)
+        )
+        h = pos + 4
+        end = h + hlen
+        if end + 4 > n:
+            return 1
+        op = -1
+        c = -1
+        m = -1
+        while h < end:
+            if h + 4 > end:
+                return 1
+            flen = (
+                np.int64(blob[h])
+                | (np.int64(blob[h + 1]) << 8)
+                | (np.int64(blob[h + 2]) << 16)
+                | (np.int64(blob[h + 3]) << 24)
+            )
+            f = h + 4
+            if f + flen > end:
+                return 1
+            eq = -1
+            for q in range(f, f + flen):
+                if blob[q] == 61:  # '='
+                    eq = q
+                    break
+            if eq < 0:
+                return 1
+            name_len = eq - f
+            v = eq + 1
+            if name_len == 2 and blob[f] == 111 and blob[f + 1] == 112 and flen == 4:  # op
+                op = np.int64(blob[v])
+            elif name_len == 4 and blob[f] == 99 and blob[f + 1] == 111 and blob[f + 2] == 110 and flen == 9:
+                c = (
+                    np.int64(blob[v])
+                    | (np.int64(blob[v + 1]) << 8)
+                    | (np.int64(blob[v + 2]) << 16)
+                    | (np.int64(blob[v + 3]) << 24)
+                )  # conn
+            elif name_len == 5 and blob[f] == 99 and blob[f + 1] == 111 and blob[f + 2] == 117 and flen == 10:
+                m = (
+                    np.int64(blob[v])
+                    | (np.int64(blob[v + 1]) << 8)
+                    | (np.int64(blob[v + 2]) << 16)
+                    | (np.int64(blob[v + 3]) << 24)
+                )  # count
+            h = f + flen
+        if op != 4:
+            return 2
+        if c < 0 or m < 0:
+            return 3
+        dlen = (
+            np.int64(blob[end])
+            | (np.int64(blob[end + 1]) << 8)
+            | (np.int64(blob[end + 2]) << 16)
+            | (np.int64(blob[end + 3]) << 24)
+        )
+        if dlen < 12 * m or end + 4 + dlen > n:
+            return 1
+        conn[k] = c
+        count[k] = m
+        data_off[k] = end + 4
+        pos = end + 4 + dlen
+    return 0
+
+
+_INDEX_ERRORS = {
+    1: "an index data record runs past its end",
+    2: "expected an index data record after the chunk",
+    3: "an index data record lacks its conn or count field",
+}
 _KERNELS: dict[str, object] = {}
 
 
@@ -198,6 +282,11 @@ def _kernel(name: str, py_fn):
 
 def _u32_at_kernel():
     return _kernel("u32_at", _u32_at_py)
+
+
+def _index_records_kernel():
+    fn = _kernel("index_records", _index_records_py)
+    return fn if fn else _index_records_py
 
 
 def u32_at(buf: np.ndarray, offsets: np.ndarray) -> np.ndarray:
@@ -397,10 +486,10 @@ class Bag1:
         conn_p, t_p, off_p, len_p, chunk_p, sizes = [], [], [], [], [], []
         for j, info in enumerate(infos):
             try:
-                buf, size, idx_parts = self._read_chunk_into(info, conns, buf, used)
+                buf, size, entries = self._read_chunk_into(info, conns, buf, used)
                 view = buf[used : used + size]
-                if idx_parts:
-                    conn, t_ns, data_off, data_len = self._messages(view, idx_parts)
+                if entries is not None:
+                    conn, t_ns, data_off, data_len = self._messages(view, entries)
                     conn_p.append(conn)
                     t_p.append(t_ns)
                     off_p.append(data_off + used)
@@ -453,27 +542,37 @@ class Bag1:
             if len(data) != size:
                 raise InputError(f"chunk decompresses to {len(data)} bytes, header says {size}")
             buf[used : used + size] = np.frombuffer(data, np.uint8)
-        parts: list[tuple[int, np.ndarray]] = []
-        for _ in range(len(info.counts)):
-            ih, idata = self._read_record()
-            if ih.get("op") != Ros1Op.INDEX_DATA.field:
-                raise InputError("expected an index data record after the chunk")
-            (cid,) = struct.unpack("<I", ih["conn"])
-            (count,) = struct.unpack("<I", ih["count"])
-            if conns is None or cid in conns:
-                parts.append((cid, np.frombuffer(idata, dtype=_INDEX_DTYPE, count=count)))
-        return buf, size, parts
+        tail = self.chunk_disk_bytes(info) - (4 + hlen + 4 + dlen)
+        entries = self._index_entries(tail, len(info.counts), conns)
+        return buf, size, entries
 
-    def _messages(self, buf: np.ndarray, parts: list[tuple[int, np.ndarray]]):
+    def _index_entries(self, tail: int, n_records: int, conns) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """(connection, record time ns, record offset) of the wanted messages in the index data records that
+        follow a chunk (read as one block of `tail` bytes, parsed by one compiled pass), None when none."""
+        blob = np.frombuffer(self._read_exact(tail), np.uint8) if tail > 0 else np.zeros(0, np.uint8)
+        conn = np.empty(n_records, np.int64)
+        count = np.empty(n_records, np.int64)
+        data_off = np.empty(n_records, np.int64)
+        status = _index_records_kernel()(blob, conn, count, data_off)
+        if status:
+            raise InputError(_INDEX_ERRORS[status])
+        keep = np.ones(n_records, bool) if conns is None else np.isin(conn, np.fromiter(conns, np.int64))
+        conn, count, data_off = conn[keep], count[keep], data_off[keep]
+        total = int(count.sum())
+        if not total:
+            return None
+        first = np.zeros(len(count), np.int64)
+        np.cumsum(count[:-1], out=first[1:])
+        k = np.arange(total, dtype=np.int64) - np.repeat(first, count)
+        at = np.repeat(data_off, count) + 12 * k
+        t_ns = u32_at(blob, at) * 1_000_000_000 + u32_at(blob, at + 4)
+        return np.repeat(conn, count).astype(np.uint32), t_ns, u32_at(blob, at + 8)
+
+    def _messages(self, buf: np.ndarray, entries: tuple[np.ndarray, np.ndarray, np.ndarray]):
         """(connection, record time, payload offset, payload length) of the indexed messages, by record time."""
-        idx = np.concatenate([p for _, p in parts])
-        conn = np.concatenate([np.full(len(p), cid, np.uint32) for cid, p in parts])
-        t_ns = idx["sec"].astype(np.int64) * 1_000_000_000 + idx["nsec"].astype(np.int64)
-        rec = idx["offset"].astype(np.int64)
+        conn, t_ns, rec = entries
         order = np.argsort(t_ns, kind="stable")
         conn, t_ns, rec = conn[order], t_ns[order], rec[order]
-        if not len(rec):
-            return conn, t_ns, rec, rec.copy()
         data_off, data_len = self._locate(buf, rec, conn)
         return conn, t_ns, data_off, data_len
 
