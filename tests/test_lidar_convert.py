@@ -256,3 +256,90 @@ def test_info_reports_lidar_topics(bags, converted):
     )
     assert widths.min() <= t.points_per_rev[1] <= t.points_per_rev[2] <= widths.max()  # sampled scans, same decode
     assert "/v2/lidar_red_pointcloud" in format_lidar(list(mc.values()))
+
+
+def _one_marker_array(stamp_ns: int, center_ned, yaw_ned_rad: float, frame: str = "map") -> bytes:
+    from toolkit.ford import lidar_msgs
+
+    half = 0.5 * yaw_ned_rad
+    q = np.array([[0.0, 0.0, np.sin(half), np.cos(half)]])  # FRD car axes turned by yaw about NED down
+    raw = lidar_msgs.encode_objects(7, stamp_ns, ["V1"], ["lead"], np.array([1]), np.array([center_ned], float), q,
+                                    np.array([[4.87, 1.85, 1.48]]))  # fmt: skip
+    if frame != "map":  # the same marker in another frame (the frame_id string is the marker's last header field)
+        raw = raw.replace(b"\x03\x00\x00\x00map", len(frame).to_bytes(4, "little") + frame.encode())
+    return raw
+
+
+def test_objects_marker_by_hand():
+    """A lead car 10 m north, 20 m east, 1 m up (NED z = -1), heading 30 deg east of north: in ENU it is at
+    (20, 10, 1) with yaw 90 - 30 = 60 deg about up; the stamp moves to the GPS timeline; the ROS 2 fields that
+    ROS 1 lacks are empty; the bytes are what rosbags serializes for the message built by hand."""
+    from toolkit.ford.objects_convert import MARKERS_MSGTYPE, MarkersToCdr
+
+    raw = _one_marker_array(1_500_000_010_250_000_000, (10.0, 20.0, -1.0), np.radians(30.0))
+    fn = MarkersToCdr("test", offset_ns=10_000_000_000, to_enu=True)
+    pool, sizes = fn(np.frombuffer(raw, np.uint8), np.array([0]), np.array([len(raw)]))
+    store = ros2_typestore()
+    msg = store.deserialize_cdr(pool[: sizes[0]].tobytes(), MARKERS_MSGTYPE)
+    (mk,) = msg.markers
+    assert (mk.header.frame_id, mk.ns, mk.id, mk.type, mk.text) == ("map", "lead", 1, 1, "V1")
+    assert (mk.header.stamp.sec, mk.header.stamp.nanosec) == (1_500_000_000, 250_000_000)
+    p = mk.pose.position
+    np.testing.assert_allclose([p.x, p.y, p.z], [20.0, 10.0, 1.0], atol=1e-12)
+    o = mk.pose.orientation
+    want = np.array([0.0, 0.0, np.sin(np.radians(30.0)), np.cos(np.radians(30.0))])
+    got = np.array([o.x, o.y, o.z, o.w])
+    np.testing.assert_allclose(got * np.sign(got[3]), want, atol=1e-12)
+    # the FLU car's forward axis points 60 deg from east towards north; its left axis has no up component
+    r = _quat_matrix(*got)
+    np.testing.assert_allclose(r[:, 0], [np.cos(np.radians(60)), np.sin(np.radians(60)), 0.0], atol=1e-12)
+    np.testing.assert_allclose(r[:, 2], [0.0, 0.0, 1.0], atol=1e-12)
+    assert (mk.scale.x, mk.scale.y, mk.scale.z) == (4.87, 1.85, 1.48)
+    assert mk.texture_resource == "" and len(mk.texture.data) == 0 and mk.mesh_file.filename == ""
+    assert len(mk.uv_coordinates) == 0 and len(mk.points) == 0 and fn.markers == 1
+    assert pool[: sizes[0]].tobytes() == bytes(store.serialize_cdr(msg, MARKERS_MSGTYPE))
+
+
+def test_objects_body_frame_marker_and_ned_kept():
+    """A marker in a body frame turns FRD -> FLU (p' = D p, R' = D R D); with --frame ned nothing turns."""
+    from toolkit.ford.objects_convert import MARKERS_MSGTYPE, MarkersToCdr
+
+    store = ros2_typestore()
+    raw = _one_marker_array(2_000_000_000, (5.0, 2.0, 0.5), np.radians(30.0), frame="base_link")
+    pool, sizes = MarkersToCdr("t")(np.frombuffer(raw, np.uint8), np.array([0]), np.array([len(raw)]))
+    (mk,) = store.deserialize_cdr(pool[: sizes[0]].tobytes(), MARKERS_MSGTYPE).markers
+    assert mk.header.frame_id == "base_link"
+    np.testing.assert_allclose([mk.pose.position.x, mk.pose.position.y, mk.pose.position.z], [5.0, -2.0, -0.5])
+    o = mk.pose.orientation  # yaw 30 deg about FRD down = -30 deg about FLU up
+    np.testing.assert_allclose([o.x, o.y, o.z, o.w], [0, 0, -np.sin(np.radians(15)), np.cos(np.radians(15))])
+    raw = _one_marker_array(2_000_000_000, (5.0, 2.0, 0.5), np.radians(30.0))
+    pool, sizes = MarkersToCdr("t", to_enu=False)(np.frombuffer(raw, np.uint8), np.array([0]), np.array([len(raw)]))
+    (mk,) = store.deserialize_cdr(pool[: sizes[0]].tobytes(), MARKERS_MSGTYPE).markers
+    assert (mk.pose.position.x, mk.pose.position.y, mk.pose.position.z) == (5.0, 2.0, 0.5)
+    assert (mk.header.stamp.sec, mk.header.stamp.nanosec) == (2, 0)
+
+
+def test_objects_topic_converted_to_enu(bags, converted):
+    """Every marker of the bag's /ground_truth/objects is in the MCAP as CDR, at C p_ned, stamps on GPS time."""
+    from rosbags.highlevel import AnyReader
+
+    _out, res, msgs = converted
+    bag = bags[0] / "2017-07-24-V2-Log1.bag"
+    with AnyReader([bag], default_typestore=ros1_typestore()) as r:
+        cons = [c for c in r.connections if c.topic == "/ground_truth/objects"]
+        theirs = [r.deserialize(raw, c.msgtype).markers for c, _t, raw in r.messages(connections=cons)]
+    ours = msgs["/v2/ground_truth/objects"]
+    assert len(ours) == len(theirs) >= 20
+    assert not any("ground_truth/objects" in w for w in res.warnings)  # converted, not copied as ROS 1 bytes
+    offset = next(b.clock.host_minus_gps_ns for b in res.bags if b.vehicle == 2)
+    store = ros2_typestore()
+    for (ch, m), want in zip(ours, theirs, strict=True):
+        assert ch.message_encoding == "cdr"
+        got = store.deserialize_cdr(m.data, "visualization_msgs/msg/MarkerArray").markers
+        assert [g.text for g in got] == [w.text for w in want] and len(got) >= 1
+        for g, w in zip(got, want, strict=True):
+            assert (g.pose.position.x, g.pose.position.y, g.pose.position.z) == (
+                w.pose.position.y, w.pose.position.x, -w.pose.position.z)  # fmt: skip
+            t = g.header.stamp.sec * 10**9 + g.header.stamp.nanosec
+            assert t == w.header.stamp.sec * 10**9 + w.header.stamp.nanosec - offset
+            assert g.header.frame_id == "map"

@@ -242,6 +242,7 @@ def _analyse(paths: Sequence[Path], options: ConvertOptions, store1: Any, warnin
         plan = _BagPlan(path, bag, kind, vehicle, ns, clock, convert_frames, wanted, path.stat().st_size)
         if kind == "ford":
             _plan_lidar(plan, options)
+            _plan_objects(plan, options)
         plans.append(plan)
     return plans
 
@@ -297,6 +298,20 @@ def _plan_lidar(plan: _BagPlan, options: ConvertOptions) -> None:
     stamp = t0 if ros2 else plan.bag.start_ns
     payload = lc.tf_static_payload(extr, stamp, "cdr" if ros2 else "ros1")
     plan.statics.append(StaticMessage(f"{plan.namespace}{lc.TF_STATIC_TOPIC}", lc.TF_MSGTYPE, t0, payload))
+
+
+def _plan_objects(plan: _BagPlan, options: ConvertOptions) -> None:
+    """MarkerArray topics of a Ford bag (synth's /ground_truth/objects) in CDR output: re-encoded for ROS 2,
+    on the GPS timeline, ENU/FLU when frames are converted (toolkit.ford.objects_convert)."""
+    from toolkit.ford.objects_convert import MARKERS_MSGTYPE, MarkersToCdr
+
+    if options.encoding != "ros2":
+        return  # ROS 1 output copies the bytes as they are
+    offset = plan.clock.host_minus_gps_ns if plan.clock else None
+    for c in plan.bag.connections:
+        if c.msgtype == MARKERS_MSGTYPE and c.id in plan.wanted and c.id not in plan.derived:
+            fn = MarkersToCdr(f"{plan.path.name} {c.topic}", offset, plan.convert_frames)
+            plan.derived[c.id] = (plan.wanted.pop(c.id), fn)
 
 
 def _check_plans(plans: list[_BagPlan], warnings: list[str]) -> None:
@@ -433,4 +448,19 @@ def _write_metadata(w: Any, plans: list[_BagPlan], options: ConvertOptions) -> N
             vals["header_stamps"] = "shifted to GPS time" if ros2 else "host clock (ros1 bytes copied unchanged)"
         w.metadata(f"clock_sync{p.namespace or '/' + p.path.stem}", vals)
     frames_meta = fr.FRAME_METADATA_ENU if any(p.convert_frames for p in plans) else fr.FRAME_METADATA_NED
-    w.metadata("frames", {**frames_meta, "bags": ",".join(p.path.name for p in plans if p.kind == "ford")})
+    frames_meta = {**frames_meta, "bags": ",".join(p.path.name for p in plans if p.kind == "ford")}
+    if any(p.convert_frames and _has_markers(p) for p in plans):
+        frames_meta["markers"] = MARKERS_FRAME_NOTE
+    w.metadata("frames", frames_meta)
+
+
+MARKERS_FRAME_NOTE = (
+    "visualization_msgs/MarkerArray (/ground_truth/objects): pose.position p_enu = C p_ned, pose.orientation "
+    "R' = C R D (body frame_id: D p, D R D), points D p, scale kept, frame_id kept (map is then ENU)"
+)
+
+
+def _has_markers(p: _BagPlan) -> bool:
+    from toolkit.ford.objects_convert import MarkersToCdr
+
+    return any(isinstance(fn, MarkersToCdr) for _topic, fn in p.derived.values())
