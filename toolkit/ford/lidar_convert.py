@@ -11,17 +11,20 @@ tf2_msgs/TFMessage on `/tf_static` at the bag's start, turned into the FLU body 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
 from toolkit.errors import InputError
 from toolkit.geometry import FRD_TO_FLU, matrix_to_quat, quat_to_matrix
+from toolkit.io.bag1 import u32_at
+from toolkit.io.mcap_writer import copy_segments
 from toolkit.lidar.decode import POINT_DTYPE, POINT_FIELDS, Decoder, read_calibration
 from toolkit.lidar.extrinsics import Extrinsics, read_extrinsics
 from toolkit.ros import layout as rl
-from toolkit.ros.columns import Payloads, decode, encode
-from toolkit.ros.records import records_for, set_stamps
+from toolkit.ros.columns import Payloads, encode
+from toolkit.ros.records import records_for
 from toolkit.ros.typestores import ros1_typestore, ros2_typestore
 
 SCAN_MSGTYPE = "velodyne_msgs/msg/VelodyneScan"
@@ -64,26 +67,84 @@ class ScanToCloud:
     msgtype = CLOUD_MSGTYPE
 
     def __call__(self, buf: np.ndarray, off: np.ndarray, length: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(pool, sizes) of the clouds of the scans buf[off:off+length]."""
-        cols = decode(buf, off, length, SCAN_MSGTYPE, "ros1", ros1_typestore())
-        n_pk = cols["packets#n"].astype(np.int64)
-        data = cols["packets[].data"].reshape(-1, 1206)
-        pk_t = cols["packets[].stamp.sec"].astype(np.int64) * 1_000_000_000 + cols["packets[].stamp.nanosec"]
-        starts = np.concatenate([[0], np.cumsum(n_pk)])
-        clouds = []
-        for i in range(len(n_pk)):
-            what = f"{self.topic} scan {int(cols['header.seq'][i])}"
-            clouds.append(self.decoder.decode(data[starts[i] : starts[i + 1]], pk_t[starts[i] : starts[i + 1]], what))
-        t = cols["header.stamp.sec"].astype(np.int64) * 1_000_000_000 + cols["header.stamp.nanosec"]
+        """(pool, sizes) of the clouds of the scans buf[off:off+length]: every scan's points decoded straight
+        into its PointCloud2 message (no per-scan arrays), the messages' constant bytes from the codec."""
+        sc = scan_index(buf, off, length)
+        t = sc.stamp_ns
         if self.offset_ns is not None:
             t = t - self.offset_ns
             if t.size and t.min() < 0:
                 raise InputError(f"{self.topic}: a header stamp falls before time zero on the GPS timeline")
-        self.scans += len(n_pk)
-        self.packets += int(n_pk.sum())
-        self.points += sum(len(c) for c in clouds)
-        pay = encode_clouds(t, cols["header.frame_id"], clouds, self.encoding, cols["header.seq"])
+        names = [f"{self.topic} scan {int(q)}" for q in sc.seq]
+        counts = self.decoder.count(buf, sc.pk_data, sc.scan_start, names)
+        pay, data_off = cloud_messages(t, sc.frame, counts, self.encoding, sc.seq)
+        self.decoder.fill(buf, sc.pk_data, sc.scan_start, sc.pk_stamp_ns, pay.buf, data_off, counts)
+        self.scans += len(counts)
+        self.packets += len(sc.pk_data)
+        self.points += int(counts.sum())
         return pay.buf, pay.length
+
+
+@dataclass(frozen=True)
+class ScanIndex:
+    """Where the parts of n VelodyneScan ROS 1 messages lie in their buffer (layouts from the codec)."""
+
+    seq: np.ndarray  # (n,) header.seq
+    stamp_ns: np.ndarray  # (n,) header.stamp
+    frame: np.ndarray  # (n,) header.frame_id (bytes)
+    scan_start: np.ndarray  # (n + 1,) scan i's packets are pk_*[scan_start[i] : scan_start[i + 1]]
+    pk_data: np.ndarray  # offset of each packet's 1206 data bytes
+    pk_stamp_ns: np.ndarray  # each packet's stamp
+
+
+def scan_index(buf: np.ndarray, off: np.ndarray, length: np.ndarray) -> ScanIndex:
+    """The ScanIndex of the VelodyneScan messages buf[off[i]:+length[i]]: messages of one length share a
+    shape (string length, packet count), checked per message against the codec's layout of that shape."""
+    store = ros1_typestore()
+    n = len(off)
+    seq = np.zeros(n, np.int64)
+    stamp = np.zeros(n, np.int64)
+    frame = np.zeros(n, dtype=object)
+    n_pk = np.zeros(n, np.int64)
+    pk0 = np.zeros(n, np.int64)
+    stride = data_rel = 0
+    todo = np.arange(n)
+    while todo.size:
+        i0 = int(todo[0])
+        raw = buf[off[i0] : off[i0] + length[i0]].tobytes()
+        try:
+            lay = rl.plan(SCAN_MSGTYPE, "ros1", rl.shape_of(raw, SCAN_MSGTYPE, "ros1", store), store)
+        except (ValueError, KeyError) as err:
+            raise InputError(f"a VelodyneScan message does not match its definition ({err})") from None
+        same = todo[length[todo] == lay.size]
+        src = off[same]
+        ok = np.ones(len(same), bool)
+        for o, v in lay.prefixes.values():
+            ok &= u32_at(buf, src + o) == v
+        mine, src = same[ok], src[ok]
+        todo = np.setdiff1d(todo, mine, assume_unique=True)
+        seq[mine] = u32_at(buf, src + lay.offset("header.seq"))
+        stamp[mine] = _time_at(buf, src + lay.offset("header.stamp.sec"))
+        so, sn = lay.strings.get("header.frame_id", (0, 0))
+        chars = buf[(src[:, None] + so + np.arange(sn)).reshape(-1)].reshape(len(src), sn)
+        frame[mine] = [bytes(r) for r in chars] if sn else b""
+        k = lay.prefixes["packets"][1]
+        n_pk[mine] = k
+        if k:
+            base = lay.offset("packets.0.stamp.sec")
+            pk0[mine] = src + base
+            data_rel = lay.offset("packets.0.data") - base
+            stride = lay.offset("packets.1.stamp.sec") - base if k > 1 else stride
+    scan_start = np.zeros(n + 1, np.int64)
+    np.cumsum(n_pk, out=scan_start[1:])
+    k = np.arange(int(scan_start[-1]), dtype=np.int64) - np.repeat(scan_start[:-1], n_pk)
+    pk_stamp = np.repeat(pk0, n_pk) + k * stride
+    return ScanIndex(seq, stamp, frame, scan_start, pk_stamp + data_rel, _time_at(buf, pk_stamp))
+
+
+def _time_at(buf: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """ns of the ROS time (u32 sec, u32 nsec) at byte offsets `at`."""
+    return u32_at(buf, at) * 1_000_000_000 + u32_at(buf, at + 4)
 
 
 def _cloud_sizes(frame: str, n_points: int) -> dict:
@@ -93,37 +154,71 @@ def _cloud_sizes(frame: str, n_points: int) -> dict:
     return sizes
 
 
-def encode_clouds(t_ns: np.ndarray, frames: np.ndarray, clouds: list[np.ndarray], encoding: str, seq=None) -> Payloads:
-    """PointCloud2 messages (unorganized, height 1, XYZIRT) of point arrays: records of the codec's layouts,
-    built in one buffer (one layout per point count, from the typestore)."""
-    n = len(clouds)
-    layouts = [
-        rl.plan(CLOUD_MSGTYPE, encoding, _cloud_sizes(_text(frames[i]), len(clouds[i])), ros_store(encoding))
-        for i in range(n)
-    ]
-    length = np.array([lay.size for lay in layouts], dtype=np.int64)
+@lru_cache(maxsize=64)
+def _cloud_template(frame: str, encoding: str) -> tuple[np.ndarray, dict[str, int]]:
+    """The bytes of a PointCloud2 of no points in `frame` (height 1, XYZIRT fields, point_step 22, dense),
+    through the codec, and the offsets to patch: width, row_step, the data length prefix (the points follow
+    it, then is_dense), header stamp, seq (ROS 1)."""
+    rec, lay = records_for(CLOUD_MSGTYPE, encoding, 1, _cloud_sizes(frame, 0), ros_store(encoding))
+    rec["height"] = 1
+    for k, (_name, f_off, dtype, count) in enumerate(POINT_FIELDS):
+        rec[f"fields.{k}.offset"] = f_off
+        rec[f"fields.{k}.datatype"] = dtype
+        rec[f"fields.{k}.count"] = count
+    rec["is_bigendian"] = 0
+    rec["point_step"] = POINT_DTYPE.itemsize
+    rec["is_dense"] = 1
+    at = {name: lay.offset(name) for name in ("width", "row_step", "header.stamp.sec", "header.stamp.nanosec")}
+    at["data#n"] = lay.prefixes["data"][0]
+    if encoding == "ros1":
+        at["header.seq"] = lay.offset("header.seq")
+    return rec.view(np.uint8).reshape(-1).copy(), at
+
+
+def cloud_messages(t_ns, frames, counts, encoding: str, seq=None) -> tuple[Payloads, np.ndarray]:
+    """PointCloud2 messages (unorganized, height 1, XYZIRT) of counts[i] points each, all but the points
+    written, and where each message's point bytes go (for Decoder.fill)."""
+    counts = np.asarray(counts, np.int64)
+    n = len(counts)
+    frames = np.asarray(frames, dtype=object)
+    names = [_text(f) for f in frames]
+    temp = {f: _cloud_template(f, encoding) for f in dict.fromkeys(names)}
+    size_t = np.array([temp[f][0].size for f in names], np.int64)
+    head = np.array([temp[f][1]["data#n"] + 4 for f in names], np.int64)
+    data = counts * POINT_DTYPE.itemsize
+    length = size_t + data
     off = np.zeros(n, dtype=np.int64)
     np.cumsum(length[:-1], out=off[1:])
     buf = np.empty(int(length.sum()), dtype=np.uint8)
-    for i, cloud in enumerate(clouds):
-        sizes = _cloud_sizes(_text(frames[i]), len(cloud))
-        rec, _ = records_for(CLOUD_MSGTYPE, encoding, 1, sizes, ros_store(encoding), buf[off[i] : off[i] + length[i]])
-        set_stamps(rec, t_ns[i : i + 1])
+    for f, (tb, at) in temp.items():
+        sel = np.flatnonzero(np.array([x == f for x in names], bool))
+        o, h = off[sel], at["data#n"] + 4
+        copy_segments(buf, o, tb, np.zeros(len(o), np.int64), np.full(len(o), h, np.int64))
+        copy_segments(buf, o + h + data[sel], tb, np.full(len(o), h, np.int64), np.full(len(o), tb.size - h, np.int64))
+        _put_u32(buf, o + at["width"], counts[sel])
+        _put_u32(buf, o + at["row_step"], data[sel])
+        _put_u32(buf, o + at["data#n"], data[sel])
+        t = np.asarray(t_ns, np.int64)[sel]
+        _put_u32(buf, o + at["header.stamp.sec"], t // 1_000_000_000)
+        _put_u32(buf, o + at["header.stamp.nanosec"], t % 1_000_000_000)
         if encoding == "ros1":
-            rec["header.seq"] = 0 if seq is None else seq[i]
-        rec["height"] = 1
-        rec["width"] = len(cloud)
-        for k, (_name, f_off, dtype, count) in enumerate(POINT_FIELDS):
-            rec[f"fields.{k}.offset"] = f_off
-            rec[f"fields.{k}.datatype"] = dtype
-            rec[f"fields.{k}.count"] = count
-        rec["is_bigendian"] = 0
-        rec["point_step"] = POINT_DTYPE.itemsize
-        rec["row_step"] = POINT_DTYPE.itemsize * len(cloud)
-        if len(cloud):
-            rec["data"][0] = cloud.view(np.uint8).reshape(-1)
-        rec["is_dense"] = 1
-    return Payloads(buf, off, length)
+            _put_u32(buf, o + at["header.seq"], np.zeros(len(o), np.int64) if seq is None else np.asarray(seq)[sel])
+    return Payloads(buf, off, length), off + head
+
+
+def _put_u32(buf: np.ndarray, at: np.ndarray, values: np.ndarray) -> None:
+    """Little-endian uint32 values written at byte offsets `at` (any alignment)."""
+    v = np.asarray(values).astype("<u4").view(np.uint8).reshape(-1, 4)
+    buf[(np.asarray(at, np.int64)[:, None] + np.arange(4)).reshape(-1)] = v.reshape(-1)
+
+
+def encode_clouds(t_ns: np.ndarray, frames: np.ndarray, clouds: list[np.ndarray], encoding: str, seq=None) -> Payloads:
+    """PointCloud2 messages (unorganized, height 1, XYZIRT) of point arrays (cloud_messages, points copied in)."""
+    counts = np.array([len(c) for c in clouds], np.int64)
+    pay, data_off = cloud_messages(t_ns, frames, counts, encoding, seq)
+    for c, o in zip(clouds, data_off, strict=True):
+        pay.buf[o : o + c.nbytes] = np.ascontiguousarray(c).view(np.uint8).reshape(-1)
+    return pay
 
 
 def _text(frame: object) -> str:

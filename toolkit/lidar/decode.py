@@ -30,6 +30,7 @@ POINT_DTYPE = np.dtype(
         "itemsize": 22,
     }
 )
+_POINT_BYTES = POINT_DTYPE.itemsize
 # sensor_msgs/PointField: name, offset, datatype (7 = FLOAT32, 4 = UINT16), count
 POINT_FIELDS = (("x", 0, 7, 1), ("y", 4, 7, 1), ("z", 8, 7, 1), ("intensity", 12, 7, 1), ("ring", 16, 4, 1),
                 ("time", 18, 7, 1))  # fmt: skip
@@ -93,42 +94,66 @@ def read_calibration(path: str | os.PathLike[str]) -> Calibration:
     return calibration_from_dict(d, str(p))
 
 
-@numba.njit(cache=True)
-def _count(units: np.ndarray, lo: int, hi: int) -> int:
-    n = 0
-    for u in units.ravel():
-        if u >= lo and u <= hi and u > 0:
-            n += 1
-    return n
-
-
-@numba.njit(cache=True)
-def _fill(mat, t_rel_s, cos_rot, sin_rot, cos_vert, sin_vert, ring, offsets_s, lo, hi, res, x, y, z, inten, rg, tm):
-    k = 0
-    for p in range(mat.shape[0]):
-        row = mat[p]
+@numba.njit(cache=True, nogil=True)
+def _scan_counts(buf, pk_off, scan_start, lo, hi, pid, counts):  # pragma: no cover - compiled
+    """Points of every scan (packets pk_off[scan_start[s]:scan_start[s + 1]], each the offset of its 1206 bytes
+    in buf) within [lo, hi] distance units; checks every packet first: returns -1, or 2 * p (+1) for packet p
+    with another product id (a block flag other than 0xEEFF)."""
+    for p in range(pk_off.shape[0]):
+        o = pk_off[p]
+        if buf[o + 1205] != pid:
+            return 2 * p
         for b in range(12):
-            base = b * 100
-            az = np.int64(row[base + 2]) | (np.int64(row[base + 3]) << 8)
-            if az >= 36000:
-                az = az % 36000
-            cr = cos_rot[az]
-            sr = sin_rot[az]
-            for j in range(32):
-                o = base + 4 + 3 * j
-                u = np.int64(row[o]) | (np.int64(row[o + 1]) << 8)
-                if u == 0 or u < lo or u > hi:
-                    continue
-                d = np.float32(u) * res
-                xy = d * cos_vert[j]
-                x[k] = xy * cr
-                y[k] = -(xy * sr)
-                z[k] = d * sin_vert[j]
-                inten[k] = np.float32(row[o + 2])
-                rg[k] = ring[j]
-                tm[k] = np.float32(offsets_s[b, j] + t_rel_s[p])
-                k += 1
-    return k
+            if buf[o + 100 * b] != 0xFF or buf[o + 100 * b + 1] != 0xEE:
+                return 2 * p + 1
+    for s in range(scan_start.shape[0] - 1):
+        n = 0
+        for p in range(scan_start[s], scan_start[s + 1]):
+            o = pk_off[p]
+            for b in range(12):
+                base = o + b * 100 + 4
+                for j in range(32):
+                    u = np.int64(buf[base + 3 * j]) | (np.int64(buf[base + 3 * j + 1]) << 8)
+                    if u >= lo and u <= hi and u > 0:
+                        n += 1
+        counts[s] = n
+    return -1
+
+
+@numba.njit(cache=True, nogil=True)
+def _fill(
+    buf, pk_off, scan_start, t_rel_s, tables, ring, offsets_s, lo, hi, res, out, out_start, counts
+):  # pragma: no cover
+    """Scan s's counts[s] points as XYZIRT records (POINT_DTYPE) in the bytes out[out_start[s]:], firing order."""
+    cos_rot, sin_rot, cos_vert, sin_vert = tables
+    for s in range(scan_start.shape[0] - 1):
+        a = out_start[s]
+        pts = out[a : a + counts[s] * _POINT_BYTES].view(POINT_DTYPE)
+        k = 0
+        for p in range(scan_start[s], scan_start[s + 1]):
+            row = pk_off[p]
+            for b in range(12):
+                base = row + b * 100
+                az = np.int64(buf[base + 2]) | (np.int64(buf[base + 3]) << 8)
+                if az >= 36000:
+                    az = az % 36000
+                cr = cos_rot[az]
+                sr = sin_rot[az]
+                for j in range(32):
+                    o = base + 4 + 3 * j
+                    u = np.int64(buf[o]) | (np.int64(buf[o + 1]) << 8)
+                    if u == 0 or u < lo or u > hi:
+                        continue
+                    d = np.float32(u) * res
+                    xy = d * cos_vert[j]
+                    pt = pts[k]
+                    pt.x = xy * cr
+                    pt.y = -(xy * sr)
+                    pt.z = d * sin_vert[j]
+                    pt.intensity = np.float32(buf[o + 2])
+                    pt.ring = ring[j]
+                    pt.time = np.float32(offsets_s[b, j] + t_rel_s[p])
+                    k += 1
 
 
 class Decoder:
@@ -163,38 +188,49 @@ class Decoder:
         m = np.ascontiguousarray(packets, dtype=np.uint8)
         if m.ndim != 2 or m.shape[1] != h.PACKET_BYTES:
             raise InputError(f"{what}: HDL-32E packets are {h.PACKET_BYTES} bytes, got an array of shape {m.shape}")
-        if m.shape[0] == 0:
-            raise InputError(f"{what}: a VelodyneScan with zero packets; the bag is damaged or not an HDL-32E log")
-        check_packets(m, what)
-        t = np.asarray(stamps_ns, dtype=np.int64)
-        t_rel = (t - t[0]).astype(np.float64) * 1e-9
-        rec = m.reshape(-1).view(h.PACKET_DTYPE)
-        units = rec["blocks"]["returns"]["distance"]
-        n = _count(units, self.lo, self.hi)
-        out = np.empty(n, dtype=POINT_DTYPE)
-        cols = [np.empty(n, np.float32) for _ in range(4)]
-        rg = np.empty(n, np.uint16)
-        tm = np.empty(n, np.float32)
-        _fill(m, t_rel, self.cos_rot, self.sin_rot, self.cos_vert, self.sin_vert, self.ring, self.offsets_s,
-              self.lo, self.hi, self.res, *cols, rg, tm)  # fmt: skip
-        for name, c in zip(("x", "y", "z", "intensity"), cols, strict=True):
-            out[name] = c
-        out["ring"] = rg
-        out["time"] = tm
+        pk_off = np.arange(m.shape[0], dtype=np.int64) * h.PACKET_BYTES
+        counts = self.count(m.reshape(-1), pk_off, np.array([0, m.shape[0]], np.int64), [what])  # checks too
+        out = np.empty(int(counts[0]), dtype=POINT_DTYPE)
+        one = np.array([0, m.shape[0]], np.int64)
+        self.fill(m.reshape(-1), pk_off, one, stamps_ns, out.view(np.uint8), np.zeros(1, np.int64), counts)
         return out
 
+    def count(self, buf: np.ndarray, pk_off: np.ndarray, scan_start: np.ndarray, names: list[str]) -> np.ndarray:
+        """Points of each scan of packets at buf[pk_off] (scan s: packets scan_start[s] to scan_start[s + 1]),
+        after checking the packets (InputError naming the scan, names[s], for another model or a damaged one)."""
+        sizes = np.diff(scan_start)
+        if (sizes == 0).any():
+            s = int(np.flatnonzero(sizes == 0)[0])
+            raise InputError(f"{names[s]}: a VelodyneScan with zero packets; the bag is damaged or not an HDL-32E log")
+        if pk_off.size and (pk_off.min() < 0 or pk_off.max() + h.PACKET_BYTES > len(buf)):
+            raise InputError(f"{names[0]}: a packet runs past its message")
+        counts = np.empty(len(sizes), np.int64)
+        bad = _scan_counts(buf, pk_off, scan_start, self.lo, self.hi, h.PRODUCT_ID_HDL32E, counts)
+        if bad >= 0:
+            p = bad // 2
+            s = int(np.searchsorted(scan_start, p, side="right") - 1)
+            k = p - int(scan_start[s])
+            if bad % 2 == 0:
+                pid = int(buf[pk_off[p] + h.PRODUCT_ID_OFFSET])
+                raise InputError(
+                    f"{names[s]}: packet {k} is not from an HDL-32E (product id 0x{pid:02x}, expected "
+                    f"0x{h.PRODUCT_ID_HDL32E:02x}); only HDL-32E logs are decoded (convert with --lidar packets to "
+                    "copy them)"
+                )
+            raise InputError(
+                f"{names[s]}: packet {k} has a block flag other than 0xEEFF: not HDL-32E single-return data"
+            )
+        return counts
 
-def check_packets(m: np.ndarray, what: str = "scan") -> None:
-    """InputError unless every packet is HDL-32E single-return data (product id 0x21, block flags 0xEEFF)."""
-    pid = m[:, h.PRODUCT_ID_OFFSET]
-    bad = np.flatnonzero(pid != h.PRODUCT_ID_HDL32E)
-    if bad.size:
-        raise InputError(
-            f"{what}: packet {bad[0]} is not from an HDL-32E (product id 0x{pid[bad[0]]:02x}, expected "
-            f"0x{h.PRODUCT_ID_HDL32E:02x}); only HDL-32E logs are decoded (convert with --lidar packets to copy them)"
-        )
-    flags = m[:, : h.BLOCKS_PER_PACKET * h.BLOCK_BYTES].reshape(len(m), h.BLOCKS_PER_PACKET, h.BLOCK_BYTES)[:, :, :2]
-    ok = (flags[..., 0] == 0xFF) & (flags[..., 1] == 0xEE)
-    bad = np.flatnonzero(~ok.all(axis=1))
-    if bad.size:
-        raise InputError(f"{what}: packet {bad[0]} has a block flag other than 0xEEFF: not HDL-32E single-return data")
+    def fill(self, buf, pk_off, scan_start, stamps_ns, out: np.ndarray, out_start: np.ndarray, counts) -> None:
+        """Write the points of every scan (counts[s] of them, from `count`) as POINT_DTYPE records into the bytes
+        out[out_start[s]:] (e.g. straight into PointCloud2 messages); each point's time is relative to its scan's
+        first packet stamp (stamps_ns, one per packet)."""
+        scan_start = np.asarray(scan_start, np.int64)
+        t = np.asarray(stamps_ns, dtype=np.int64)
+        first = np.repeat(t[scan_start[:-1]], np.diff(scan_start))
+        t_rel = (t - first).astype(np.float64) * 1e-9
+        tables = (self.cos_rot, self.sin_rot, self.cos_vert, self.sin_vert)
+        _fill(buf, np.ascontiguousarray(pk_off, np.int64), scan_start, t_rel, tables, self.ring, self.offsets_s,
+              self.lo, self.hi, self.res, out, np.ascontiguousarray(out_start, np.int64),
+              np.ascontiguousarray(counts, np.int64))  # fmt: skip
