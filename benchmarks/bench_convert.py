@@ -22,11 +22,19 @@ from pathlib import Path
 GNU_TIME = Path("/usr/bin/time")
 
 
-def run_measured(cmd: list[str]) -> tuple[float, int]:
-    """(wall seconds, peak RSS bytes) of one subprocess.
+def run_measured(cmd: list[str], env: dict[str, str] | None = None) -> tuple[float, int]:
+    """(wall seconds, peak RSS bytes) of one subprocess (see run_measured_cpu)."""
+    wall, rss, _cpu = run_measured_cpu(cmd, env)
+    return wall, rss
+
+
+def run_measured_cpu(cmd: list[str], env: dict[str, str] | None = None) -> tuple[float, int, float]:
+    """(wall seconds, peak RSS bytes, CPU seconds user + system of all its threads) of one subprocess.
 
     The peak RSS comes from GNU time when present (its child is forked from a tiny process; a child forked
-    from this Python process would count our own pages too), else from wait4.
+    from this Python process would count our own pages too), else from wait4; the CPU time from wait4 (it
+    counts the children GNU time waited for). CPU time is the figure to compare on a shared machine, where
+    wall time measures the neighbours too.
     """
     rss_file = None
     if GNU_TIME.exists():
@@ -34,9 +42,10 @@ def run_measured(cmd: list[str]) -> tuple[float, int]:
         os.close(fd)
         cmd = [str(GNU_TIME), "-f", "%M", "-o", rss_file, *cmd]
     t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
     _, status, usage = os.wait4(proc.pid, 0)
     wall = time.perf_counter() - t0
+    cpu = usage.ru_utime + usage.ru_stime
     err = proc.stderr.read().decode() if proc.stderr else ""
     code = os.waitstatus_to_exitcode(status)
     if code != 0:
@@ -44,8 +53,8 @@ def run_measured(cmd: list[str]) -> tuple[float, int]:
     if rss_file is not None:
         rss = int(Path(rss_file).read_text().split()[-1]) * 1024
         os.unlink(rss_file)
-        return wall, rss
-    return wall, usage.ru_maxrss * 1024
+        return wall, rss, cpu
+    return wall, usage.ru_maxrss * 1024, cpu
 
 
 def message_count(bags: list[Path]) -> int:

@@ -1,19 +1,24 @@
 """LiDAR convert speed: the HDL-32E decoder beside velodyne-decoder, and whole `convert` beside rosbags-convert.
 
-1. Decode: the same revolutions (packets of a `synth --lidar red` bag) decoded by toolkit.lidar.decode and by
+1. Decode: the same revolutions (packets of the V2 bag) decoded by toolkit.lidar.decode and by
    velodyne-decoder's ScanDecoder (C++), interleaved in one process, best of --repeat: points/s and the ratio.
-2. Convert: for each scenario length, `synth --lidar red` writes the two bags; `toolkit convert` with
-   --lidar points, --lidar packets and with the LiDAR topics excluded, and `rosbags-convert --dst-storage mcap`,
-   each in its own process: wall s, input MB/s, peak RSS (flat in bag size?). The points run's time split
-   (codec decode of the scans, decoder, codec encode of the clouds) is measured in this process on the
-   same scans.
+2. Convert: for each scenario length, `synth --lidar LIDAR` writes the two bags (reused when the work
+   directory has them); `toolkit convert` with --lidar points, --lidar packets and with the LiDAR topics
+   excluded, the same commands on a --baseline tree ("before"), and `rosbags-convert --dst-storage mcap`, each
+   in its own process: wall s, CPU s (user + system, all threads), input MB/s by wall and by CPU, peak RSS
+   (flat in bag size?). On a shared machine the CPU figures are the ones to compare. With two scenarios the
+   marginal CPU rate (extra MB / extra CPU s) is the steady-state speed, start-up costs taken out. The points
+   path's time split per revolution (scan index, check + count, message bytes, decode into the messages) is
+   measured in this process on the same scans.
 
-    python benchmarks/bench_lidar_convert.py [--durations 10 30] [--repeat 3]
+    python benchmarks/bench_lidar_convert.py [--durations 10 30] [--lidar red] [--repeat 3]
+    python benchmarks/bench_lidar_convert.py --durations 60 120 --lidar all --repeat 1 --baseline /work/main
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import subprocess
 import sys
@@ -24,7 +29,12 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-from bench_convert import run_measured
+from bench_convert import run_measured_cpu
+
+ROOT = Path(__file__).resolve().parents[1]
+# in-process timings are CPU time of this thread (both decoders run in it): wall time on a shared machine
+# would time the neighbours too
+CLOCK = time.thread_time
 
 
 def scans_of(bag: Path, topic: str = "/lidar_red_scan", limit: int = 100) -> list[tuple[bytes, np.ndarray, np.ndarray]]:
@@ -66,89 +76,104 @@ def bench_decode(scans, cal: Path, repeat: int) -> dict:
     best = {"toolkit": np.inf, "velodyne-decoder": np.inf}
     points = {}
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0 = CLOCK()
         points["toolkit"] = sum(len(dec.decode(pk, t)) for _, pk, t in scans)
-        best["toolkit"] = min(best["toolkit"], time.perf_counter() - t0)
-        t0 = time.perf_counter()
+        best["toolkit"] = min(best["toolkit"], CLOCK() - t0)
+        t0 = CLOCK()
         points["velodyne-decoder"] = sum(len(vdec.decode(p)[1]) for p in vpk)
-        best["velodyne-decoder"] = min(best["velodyne-decoder"], time.perf_counter() - t0)
+        best["velodyne-decoder"] = min(best["velodyne-decoder"], CLOCK() - t0)
     assert points["toolkit"] == points["velodyne-decoder"]
     return {k: {"s": best[k], "points": points[k], "points_per_s": points[k] / best[k]} for k in best}
 
 
 def time_split(scans, cal: Path, repeat: int) -> dict:
-    """Seconds per scan of the points path's three steps, on these scans."""
-    from toolkit.ford.lidar_convert import encode_clouds
+    """Seconds per revolution of the points path's steps, on these scans."""
+    from toolkit.ford.lidar_convert import cloud_messages, scan_index
     from toolkit.lidar.decode import Decoder, read_calibration
-    from toolkit.ros.columns import decode
-    from toolkit.ros.typestores import ros1_typestore
 
     dec = Decoder(read_calibration(cal))
     buf = np.frombuffer(b"".join(p for p, _, _ in scans), np.uint8)
     lens = np.array([len(p) for p, _, _ in scans], np.int64)
     off = np.concatenate([[0], np.cumsum(lens)[:-1]])
-    best = {"codec decode (scans)": np.inf, "decoder (points)": np.inf, "codec encode (clouds)": np.inf}
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        decode(buf, off, lens, "velodyne_msgs/msg/VelodyneScan", "ros1", ros1_typestore())
-        t1 = time.perf_counter()
-        clouds = [dec.decode(pk, t) for _, pk, t in scans]
-        t2 = time.perf_counter()
-        encode_clouds(np.zeros(len(clouds), np.int64), np.array([b"lidar_red"] * len(clouds)), clouds, "cdr")
-        t3 = time.perf_counter()
-        for k, v in zip(best, (t1 - t0, t2 - t1, t3 - t2), strict=True):
-            best[k] = min(best[k], v / len(scans))
+    steps = ("scan index (codec layouts)", "check + count", "message bytes", "decode into the messages")
+    best = dict.fromkeys(steps, np.inf)
+    for r in range(repeat + 1):  # the first round loads the compiled kernels and is not counted
+        t0 = CLOCK()
+        sc = scan_index(buf, off, lens)
+        t1 = CLOCK()
+        counts = dec.count(buf, sc.pk_data, sc.scan_start, ["scan"] * len(lens))
+        t2 = CLOCK()
+        pay, data_off = cloud_messages(sc.stamp_ns, sc.frame, counts, "cdr", sc.seq)
+        t3 = CLOCK()
+        dec.fill(buf, sc.pk_data, sc.scan_start, sc.pk_stamp_ns, pay.buf, data_off, counts)
+        t4 = CLOCK()
+        if r > 0:
+            for k, v in zip(steps, (t1 - t0, t2 - t1, t3 - t2, t4 - t3), strict=True):
+                best[k] = min(best[k], v / len(scans))
     return best
 
 
-def bench_convert(d: Path, repeat: int) -> dict:
-    venv_bin = Path(sys.executable).parent
+def bench_convert(d: Path, repeat: int, baseline: Path | None) -> dict:
     bags = sorted(d.glob("*-V[12]-Log1.bag"))
     in_mb = sum(b.stat().st_size for b in bags) / 1e6
-    runs = {
-        "toolkit --lidar points": ["convert", *map(str, bags), "-o", str(d / "p.mcap"), "--force"],
-        "toolkit --lidar packets": ["convert", *map(str, bags), "-o", str(d / "k.mcap"), "--force", "--lidar",
-                                    "packets"],
-        "toolkit, LiDAR excluded": ["convert", *map(str, bags), "-o", str(d / "x.mcap"), "--force", "--exclude",
-                                    "*lidar*"],
-    }  # fmt: skip
+    modes = {
+        "--lidar points": ["-o", str(d / "p.mcap")],
+        "--lidar packets": ["-o", str(d / "k.mcap"), "--lidar", "packets"],
+        "LiDAR excluded": ["-o", str(d / "x.mcap"), "--exclude", "*lidar*"],
+    }
+    trees = [("toolkit", ROOT)] + ([("before", baseline)] if baseline else [])
+    runs = [(f"{who} {mode}", tree, args) for who, tree in trees for mode, args in modes.items()]
+    runs.append(("rosbags-convert", None, None))
+    cache = tempfile.mkdtemp(prefix="bench_lidar_cache_")
     rows = {}
-    for name, args in [*runs.items(), ("rosbags-convert", None)]:
+    for name, tree, args in runs:
         best = None
         for _ in range(repeat):
+            env = {**os.environ, "TOOLKIT_CACHE_DIR": cache}
             if args is None:
                 out = d / "rosbags_out"
                 shutil.rmtree(out, ignore_errors=True)
-                cmd = [str(venv_bin / "rosbags-convert"), "--src", *map(str, bags), "--dst", str(out),
-                       "--dst-storage", "mcap"]  # fmt: skip
+                cmd = [str(Path(sys.executable).parent / "rosbags-convert"), "--src", *map(str, bags), "--dst",
+                       str(out), "--dst-storage", "mcap"]  # fmt: skip
             else:
                 out = Path(args[args.index("-o") + 1])
-                cmd = [str(venv_bin / "toolkit"), *args]
-            wall, rss = run_measured(cmd)
+                env["PYTHONPATH"] = str(tree)
+                cmd = [sys.executable, "-m", "toolkit", "convert", *map(str, bags), *args, "--force"]
+            wall, rss, cpu = run_measured_cpu(cmd, env)
             size = out.stat().st_size if out.is_file() else sum(p.stat().st_size for p in out.rglob("*"))
-            if best is None or wall < best["wall_s"]:
-                best = {"wall_s": wall, "peak_rss_mb": rss / 1e6, "out_mb": size / 1e6}
+            if best is None or cpu < best["cpu_s"]:
+                best = {"wall_s": wall, "cpu_s": cpu, "peak_rss_mb": rss / 1e6, "out_mb": size / 1e6}
+            if out.is_file():
+                out.unlink()
+            else:
+                shutil.rmtree(out, ignore_errors=True)
         best["in_mb_per_s"] = in_mb / best["wall_s"]
+        best["in_mb_per_cpu_s"] = in_mb / best["cpu_s"]
         rows[name] = best
+    shutil.rmtree(cache, ignore_errors=True)
     return {"input_mb": in_mb, **rows}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--durations", type=float, nargs="+", default=[10.0, 30.0])
+    ap.add_argument("--lidar", default="red", help="synth --lidar (red, all, ...)")
     ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--workdir", type=Path, default=None)
+    ap.add_argument("--workdir", type=Path, default=None, help="keeps (and reuses) the synthesized bags")
+    ap.add_argument("--baseline", type=Path, default=None, help="another checkout: its convert runs as 'before'")
     args = ap.parse_args()
     work = args.workdir or Path(tempfile.mkdtemp(prefix="bench_lidar_convert_"))
-    venv_bin = Path(sys.executable).parent
     results = []
     try:
         for i, dur in enumerate(args.durations):
             d = work / f"d{int(dur)}"
-            subprocess.run([str(venv_bin / "toolkit"), "synth", str(d), "--duration", str(dur), "--lidar", "red",
-                            "--force"], check=True, stdout=subprocess.DEVNULL)  # fmt: skip
+            if len(list(d.glob("*-V[12]-Log1.bag"))) != 2:
+                subprocess.run([sys.executable, "-m", "toolkit", "synth", str(d), "--duration", str(dur), "--lidar",
+                                args.lidar, "--force"], check=True, stdout=subprocess.DEVNULL)  # fmt: skip
             if i == 0:
-                scans = scans_of(d / "2017-07-24-V2-Log1.bag")
+                topic = next(f"/lidar_{c}_scan" for c in ("red", "blue", "green", "yellow")
+                             if args.lidar in ("all", c) or c in args.lidar.split(","))  # fmt: skip
+                scans = scans_of(d / "2017-07-24-V2-Log1.bag", topic)
                 cal = d / "calibration_hdl32e.yaml"
                 dec = bench_decode(scans, cal, args.repeat)
                 print(f"decode, {len(scans)} revolutions of one HDL-32E, best of {args.repeat}:")
@@ -159,20 +184,32 @@ def main() -> None:
                 ratio = dec["toolkit"]["points_per_s"] / dec["velodyne-decoder"]["points_per_s"]
                 print(f"  toolkit / velodyne-decoder: {ratio:.2f}x")
                 split = time_split(scans, cal, args.repeat)
-                print("points path per revolution: " + ", ".join(f"{k} {v * 1e3:.2f} ms" for k, v in split.items()))
-            r = bench_convert(d, args.repeat)
-            results.append((dur, r))
-            shutil.rmtree(d, ignore_errors=True)
+                print("points path per revolution: " + ", ".join(f"{k} {v * 1e3:.3f} ms" for k, v in split.items()))
+            results.append((dur, bench_convert(d, args.repeat, args.baseline)))
+            if args.workdir is None:
+                shutil.rmtree(d, ignore_errors=True)
     finally:
         if args.workdir is None:
             shutil.rmtree(work, ignore_errors=True)
-    print(f"{'scenario':>9} {'in MB':>7} | {'tool':<24} {'wall s':>7} {'in MB/s':>8} {'peak RSS MB':>11} {'out MB':>7}")
+    print(f"{'scenario':>9} {'in MB':>7} | {'tool':<32} {'wall s':>7} {'CPU s':>7} {'MB/s wall':>9} {'MB/s CPU':>9} "
+          f"{'peak RSS MB':>11} {'out MB':>7}")  # fmt: skip
     for dur, r in results:
         for name, x in r.items():
             if name == "input_mb":
                 continue
-            print(f"{dur:>8.0f}s {r['input_mb']:>7.1f} | {name:<24} {x['wall_s']:>7.2f} {x['in_mb_per_s']:>8.1f} "
-                  f"{x['peak_rss_mb']:>11.0f} {x['out_mb']:>7.1f}")  # fmt: skip
+            print(f"{dur:>8.0f}s {r['input_mb']:>7.1f} | {name:<32} {x['wall_s']:>7.2f} {x['cpu_s']:>7.2f} "
+                  f"{x['in_mb_per_s']:>9.1f} {x['in_mb_per_cpu_s']:>9.1f} {x['peak_rss_mb']:>11.0f} "
+                  f"{x['out_mb']:>7.1f}")  # fmt: skip
+    if len(results) > 1:
+        (d0, a), (d1, b) = results[0], results[-1]
+        print(f"from {d0:.0f}s to {d1:.0f}s ({b['input_mb'] / a['input_mb']:.1f}x input): marginal MB per CPU s, "
+              "peak RSS growth")  # fmt: skip
+        for name in a:
+            if name != "input_mb":
+                extra = b[name]["cpu_s"] - a[name]["cpu_s"]
+                rate = f"{(b['input_mb'] - a['input_mb']) / extra:>9.1f}" if extra > 0 else f"{'n/a':>9}"
+                growth = b[name]["peak_rss_mb"] / a[name]["peak_rss_mb"]
+                print(f"  {name:<32} {rate} MB/s CPU   RSS {growth:.2f}x")
 
 
 if __name__ == "__main__":
