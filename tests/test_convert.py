@@ -539,3 +539,38 @@ def test_frame_rules_hand_cases():
     cov = np.arange(9.0)[None]
     np.testing.assert_array_equal(fr.convert_field(fr.BODY_COV3, cov), [[0, -1, -2, -3, 4, 5, -6, 7, 8]])
     np.testing.assert_array_equal(fr.cov3_world_ned_to_enu(cov), [[4, 3, -5, 1, 0, -2, -7, -6, 8]])
+
+
+@pytest.mark.parametrize("compression", ["none", "lz4"])
+def test_read_chunks_is_read_chunk_back_to_back(tmp_path, compression):
+    """Several chunks read into one buffer give each chunk's messages as read_chunk does (same payloads, record
+    times, connections, order), the chunk of every message and each chunk's size; the index records are
+    parsed by the compiled pass, checked here against rosbags' reader."""
+    from rosbags.rosbag1 import Reader
+
+    from toolkit.ford.synth import write_ford_bags
+    from toolkit.io.bag1 import Bag1
+
+    res = write_ford_bags(tmp_path, duration_s=20.0, seed=1, compression=compression)
+    path = res.bags[1]
+    with Bag1(path) as b:
+        infos = b.chunks[1:]
+        assert len(infos) >= 3
+        wanted = {c.id for c in b.connections if c.topic != "/imu"}
+        many = b.read_chunks(infos, wanted)
+        got = [(int(c), int(t), many.buf[o : o + n].tobytes()) for c, t, o, n in
+               zip(many.conn, many.t_ns, many.data_off, many.data_len, strict=True)]  # fmt: skip
+        want, chunk = [], []
+        for j, info in enumerate(infos):
+            cm = b.read_chunk(info, wanted)
+            want += [(int(cm.conn[i]), int(cm.t_ns[i]), cm.payload(i)) for i in range(len(cm))]
+            chunk += [j] * len(cm)
+            assert many.chunk_bytes[j] == len(cm.buf)
+        assert got == want and many.chunk.tolist() == chunk and len(got) > 100
+        every = b.read_chunks(b.chunks)
+        assert len(every.t_ns) == b.message_count
+    with Reader(path) as r:
+        theirs = sorted((m[1], m[2]) for m in r.messages())
+    ours = sorted(zip(every.t_ns.tolist(), [every.buf[o : o + n].tobytes() for o, n in
+                                           zip(every.data_off, every.data_len, strict=True)], strict=True))  # fmt: skip
+    assert ours == theirs
