@@ -13,11 +13,16 @@
 
     python benchmarks/bench_lidar_convert.py [--durations 10 30] [--lidar red] [--repeat 3]
     python benchmarks/bench_lidar_convert.py --durations 60 120 --lidar all --repeat 1 --baseline /work/main
+
+3. The same conversions in a warm process: the CPU time of the `convert` call alone (imports and compiled
+   kernels' loading from the cache excluded only as far as they happen at import), as the earlier figures were
+   measured, for both trees.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shutil
 import subprocess
@@ -113,6 +118,37 @@ def time_split(scans, cal: Path, repeat: int) -> dict:
     return best
 
 
+# run in a fresh process of the tree under test: the CPU time of the convert call alone (the modules imported
+# first), and how it splits between the converting thread and the others (the chunk compression)
+IN_PROCESS = """
+import json, sys, time
+from toolkit.ford.convert import ConvertOptions, convert
+bags, out, lidar = sys.argv[1].split(","), sys.argv[2], sys.argv[3]
+c0, m0 = time.process_time(), time.thread_time()
+convert(bags, out, ConvertOptions(lidar=lidar, force=True))
+print(json.dumps({"cpu_s": time.process_time() - c0, "main_s": time.thread_time() - m0}))
+"""
+
+
+def bench_in_process(d: Path, repeat: int, baseline: Path | None) -> dict:
+    """CPU seconds of the convert call in a warm process (imports excluded), per tree and --lidar mode."""
+    bags = ",".join(map(str, sorted(d.glob("*-V[12]-Log1.bag"))))
+    trees = [("toolkit", ROOT)] + ([("before", baseline)] if baseline else [])
+    rows = {}
+    for who, tree in trees:
+        for mode in ("packets", "points"):
+            env = {**os.environ, "PYTHONPATH": str(tree)}
+            best = None
+            for _ in range(repeat):
+                r = subprocess.run([sys.executable, "-c", IN_PROCESS, bags, str(d / "ip.mcap"), mode], env=env,
+                                   check=True, capture_output=True, text=True)  # fmt: skip
+                got = json.loads(r.stdout.strip().splitlines()[-1])
+                best = got if best is None or got["cpu_s"] < best["cpu_s"] else best
+            (d / "ip.mcap").unlink(missing_ok=True)
+            rows[f"{who} --lidar {mode}"] = best
+    return rows
+
+
 def bench_convert(d: Path, repeat: int, baseline: Path | None) -> dict:
     bags = sorted(d.glob("*-V[12]-Log1.bag"))
     in_mb = sum(b.stat().st_size for b in bags) / 1e6
@@ -186,6 +222,13 @@ def main() -> None:
                 split = time_split(scans, cal, args.repeat)
                 print("points path per revolution: " + ", ".join(f"{k} {v * 1e3:.3f} ms" for k, v in split.items()))
             results.append((dur, bench_convert(d, args.repeat, args.baseline)))
+            in_mb = results[-1][1]["input_mb"]
+            print(f"{dur:.0f}s, {in_mb:.0f} MB: CPU of the convert call in a warm process (imports excluded):")
+            for name, x in bench_in_process(d, args.repeat, args.baseline).items():
+                print(
+                    f"  {name:<26} {x['cpu_s']:6.2f} s CPU ({x['main_s']:5.2f} s converting thread, "
+                    f"{x['cpu_s'] - x['main_s']:5.2f} s compression thread): {in_mb / x['cpu_s']:6.1f} MB/s"
+                )
             if args.workdir is None:
                 shutil.rmtree(d, ignore_errors=True)
     finally:
