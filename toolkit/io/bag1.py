@@ -21,6 +21,7 @@ import numpy as np
 
 from toolkit.errors import InputError
 from toolkit.io.opcodes import Ros1Op
+from toolkit.ros import transcode
 
 _MAGIC = b"#ROSBAG V2.0\n"
 _INDEX_DTYPE = np.dtype([("sec", "<u4"), ("nsec", "<u4"), ("offset", "<u4")])
@@ -133,19 +134,6 @@ def _decompress(kind: str, data: bytes) -> bytes:
 def _u32_at_numpy(buf: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     idx = offsets[:, None] + np.arange(4, dtype=np.int64)
     return buf[idx].view("<u4")[:, 0].astype(np.int64)
-
-
-def _u32_at_py(buf, offsets, out) -> bool:  # pragma: no cover - compiled by _u32_at_kernel
-    n = buf.shape[0]
-    for i in range(offsets.shape[0]):
-        if offsets[i] < 0 or offsets[i] > n - 4:
-            return False
-    for i in range(offsets.shape[0]):
-        o = offsets[i]
-        out[i] = (
-            np.int64(buf[o]) | (np.int64(buf[o + 1]) << 8) | (np.int64(buf[o + 2]) << 16) | (np.int64(buf[o + 3]) << 24)
-        )
-    return True
 
 
 def _locate_py(buf, rec, conn, hlen0, op_pos, conn_pos, op_msg, data_off, data_len, ok) -> None:  # pragma: no cover
@@ -280,23 +268,17 @@ def _kernel(name: str, py_fn):
     return fn
 
 
-def _u32_at_kernel():
-    return _kernel("u32_at", _u32_at_py)
-
-
 def _index_records_kernel():
     fn = _kernel("index_records", _index_records_py)
     return fn if fn else _index_records_py
 
 
 def u32_at(buf: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-    """Little-endian uint32 values at byte `offsets` of a uint8 buffer, as int64 (a compiled loop for the
-    common case of offsets inside the buffer; numpy's indexing, with its errors, otherwise)."""
-    fn = _u32_at_kernel()
-    if fn and buf.dtype == np.uint8 and buf.ndim == 1 and offsets.dtype == np.int64 and offsets.ndim == 1:
-        out = np.empty(len(offsets), np.int64)
-        if fn(buf, offsets, out):
-            return out
+    """Little-endian uint32 values at byte `offsets` of a uint8 buffer, as int64 (the codec's compiled loop for
+    the common case of offsets inside the buffer; numpy's indexing, with its errors, otherwise)."""
+    ok = buf.dtype == np.uint8 and buf.ndim == 1 and offsets.dtype == np.int64 and offsets.ndim == 1
+    if ok and (not offsets.size or (offsets.min() >= 0 and offsets.max() + 4 <= len(buf))):
+        return transcode.u32_at(buf, offsets)
     return _u32_at_numpy(buf, offsets)
 
 

@@ -60,7 +60,7 @@ class Ros1ToCdr:
         """Which ROS 1 messages starting at buf[src_off] (all in_len long) have this shape."""
         ok = np.ones(len(src_off), dtype=bool)
         for off, val in self.checks:
-            ok &= _u32_at(buf, src_off + off) == val
+            ok &= u32_at(buf, src_off + off) == val
         return ok
 
     def encode(self, rows: np.ndarray) -> np.ndarray:
@@ -102,8 +102,9 @@ def _u32_at_kernel(buf, offsets, out):  # pragma: no cover - compiled
         )
 
 
-def _u32_at(buf: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-    """Little-endian uint32 at byte offsets of a uint8 buffer (offsets checked to lie inside it)."""
+def u32_at(buf: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """Little-endian uint32 values at byte `offsets` of a uint8 buffer, as int64 (one compiled loop;
+    InputError when an offset lies outside the buffer)."""
     offsets = np.ascontiguousarray(offsets, np.int64)
     if offsets.size and (offsets.min() < 0 or offsets.max() + 4 > len(buf)):
         raise InputError("a message runs past its buffer")
