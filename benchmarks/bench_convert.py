@@ -28,7 +28,9 @@ def run_measured(cmd: list[str], env: dict[str, str] | None = None) -> tuple[flo
     return wall, rss
 
 
-def run_measured_cpu(cmd: list[str], env: dict[str, str] | None = None) -> tuple[float, int, float]:
+def run_measured_cpu(
+    cmd: list[str], env: dict[str, str] | None = None, cwd: Path | None = None
+) -> tuple[float, int, float]:
     """(wall seconds, peak RSS bytes, CPU seconds user + system of all its threads) of one subprocess.
 
     The peak RSS comes from GNU time when present (its child is forked from a tiny process; a child forked
@@ -42,7 +44,7 @@ def run_measured_cpu(cmd: list[str], env: dict[str, str] | None = None) -> tuple
         os.close(fd)
         cmd = [str(GNU_TIME), "-f", "%M", "-o", rss_file, *cmd]
     t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env, cwd=cwd)
     _, status, usage = os.wait4(proc.pid, 0)
     wall = time.perf_counter() - t0
     cpu = usage.ru_utime + usage.ru_stime

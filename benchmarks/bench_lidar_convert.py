@@ -140,8 +140,9 @@ def bench_in_process(d: Path, repeat: int, baseline: Path | None) -> dict:
             env = {**os.environ, "PYTHONPATH": str(tree)}
             best = None
             for _ in range(repeat):
+                # cwd = the tree too: `python -c` / `-m` put the working directory first on the path
                 r = subprocess.run([sys.executable, "-c", IN_PROCESS, bags, str(d / "ip.mcap"), mode], env=env,
-                                   check=True, capture_output=True, text=True)  # fmt: skip
+                                   check=True, capture_output=True, text=True, cwd=tree)  # fmt: skip
                 got = json.loads(r.stdout.strip().splitlines()[-1])
                 best = got if best is None or got["cpu_s"] < best["cpu_s"] else best
             (d / "ip.mcap").unlink(missing_ok=True)
@@ -175,7 +176,7 @@ def bench_convert(d: Path, repeat: int, baseline: Path | None) -> dict:
                 out = Path(args[args.index("-o") + 1])
                 env["PYTHONPATH"] = str(tree)
                 cmd = [sys.executable, "-m", "toolkit", "convert", *map(str, bags), *args, "--force"]
-            wall, rss, cpu = run_measured_cpu(cmd, env)
+            wall, rss, cpu = run_measured_cpu(cmd, env, cwd=tree)
             size = out.stat().st_size if out.is_file() else sum(p.stat().st_size for p in out.rglob("*"))
             if best is None or cpu < best["cpu_s"]:
                 best = {"wall_s": wall, "cpu_s": cpu, "peak_rss_mb": rss / 1e6, "out_mb": size / 1e6}
