@@ -12,7 +12,7 @@ import numpy as np
 from toolkit.errors import InputError, write_error
 from toolkit.io.atomic import atomic_output
 from toolkit.io.opcodes import McapOp
-from toolkit.ros.decode import _memcpy
+from toolkit.ros.memcpy import memcpy
 
 
 class McapWriter:
@@ -194,7 +194,7 @@ _MSG_HEADER = np.dtype([("op", "u1"), ("len", "<u8"), ("ch", "<u2"), ("seq", "<u
 @numba.njit(cache=True, nogil=True)
 def _copy_segments(dst, dst_off, src, src_off, length):  # pragma: no cover - compiled
     for i in range(length.shape[0]):
-        _memcpy(dst, dst_off[i], src, src_off[i], length[i])
+        memcpy(dst, dst_off[i], src, src_off[i], length[i])
 
 
 def copy_segments(dst: np.ndarray, dst_off: np.ndarray, src: np.ndarray, src_off: np.ndarray, length: np.ndarray):

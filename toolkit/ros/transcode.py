@@ -14,8 +14,8 @@ import numba
 import numpy as np
 
 from toolkit.errors import InputError
-from toolkit.ros.decode import _memcpy
 from toolkit.ros.layout import CDR_LE_HEADER, Layout, plan, shape_of
+from toolkit.ros.memcpy import memcpy
 
 _CDR_HEADER = np.frombuffer(CDR_LE_HEADER, dtype=np.uint8)
 
@@ -88,9 +88,9 @@ def _transcode(buf, src_off, dst, dst_off, segments, template):  # pragma: no co
             n = segments[k, 3]
             o = d + segments[k, 2]
             if segments[k, 0]:
-                _memcpy(dst, o, buf, s + segments[k, 1], n)
+                memcpy(dst, o, buf, s + segments[k, 1], n)
             else:
-                _memcpy(dst, o, template, segments[k, 1], n)
+                memcpy(dst, o, template, segments[k, 1], n)
 
 
 @numba.njit(cache=True, nogil=True)
