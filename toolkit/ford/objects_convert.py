@@ -18,8 +18,6 @@ import numpy as np
 from toolkit.errors import InputError
 from toolkit.geometry import frd_to_flu_vector, ned_frd_to_enu_flu_quat, ned_to_enu_vector
 from toolkit.io.frames import is_world_frame
-from toolkit.ros.columns import Columns, decode, encode
-from toolkit.ros.layout import list_fields
 from toolkit.ros.typestores import ros1_typestore, ros2_typestore
 
 MARKERS_MSGTYPE = "visualization_msgs/msg/MarkerArray"
@@ -27,7 +25,11 @@ MARKERS_MSGTYPE = "visualization_msgs/msg/MarkerArray"
 
 @dataclass
 class MarkersToCdr:
-    """Turns a connection's MarkerArray ROS 1 payloads into CDR payloads (ENU/FLU when `to_enu`)."""
+    """Turns a connection's MarkerArray ROS 1 payloads into CDR payloads (ENU/FLU when `to_enu`).
+
+    rosbags' message objects, not the columns codec: a MarkerArray's shape changes with every message (the
+    number of cars, their names), which sends the codec down its general walk, per call (tens of ms each) for
+    a few kB of markers; the frame math is vectorized over all markers of the call."""
 
     topic: str
     offset_ns: int | None = None  # subtracted from header stamps (GPS timeline)
@@ -38,64 +40,65 @@ class MarkersToCdr:
 
     def __call__(self, buf: np.ndarray, off: np.ndarray, length: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(pool, sizes) of the CDR MarkerArrays of the ROS 1 ones buf[off:off+length]."""
-        cols = decode(buf, off, length, MARKERS_MSGTYPE, "ros1", ros1_typestore())
-        out = markers_to_cdr_columns(cols, self.offset_ns, self.to_enu, self.topic)
-        self.markers += len(out["markers[].id"])
-        pay = encode(out, MARKERS_MSGTYPE, "cdr", n=len(off), store=ros2_typestore())
-        return pay.buf, pay.length
+        s1, s2 = ros1_typestore(), ros2_typestore()
+        try:
+            msgs = [
+                s1.deserialize_ros1(buf[o : o + n].tobytes(), MARKERS_MSGTYPE) for o, n in zip(off, length, strict=True)
+            ]
+        except Exception as err:  # rosbags' SerdeError, struct errors on corrupt bytes
+            raise InputError(f"{self.topic}: a MarkerArray does not match its definition ({err})") from None
+        flat = [m for msg in msgs for m in msg.markers]
+        pos, quat, pts = _converted(flat, self.to_enu)
+        stamps = np.array([m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec for m in flat], np.int64)
+        if self.offset_ns is not None:
+            stamps = stamps - self.offset_ns
+            if stamps.size and stamps.min() < 0:
+                raise InputError(f"{self.topic}: a marker stamp falls before time zero on the GPS timeline")
+        t = s2.types
+        blobs, k, j = [], 0, 0
+        for msg in msgs:
+            out = []
+            for m in msg.markers:
+                sec, nsec = divmod(int(stamps[k]), 1_000_000_000)
+                header = t["std_msgs/msg/Header"](t["builtin_interfaces/msg/Time"](sec, nsec), m.header.frame_id)
+                p, q = pos[k], quat[k]
+                pose = t["geometry_msgs/msg/Pose"](
+                    t["geometry_msgs/msg/Point"](*p), t["geometry_msgs/msg/Quaternion"](*q)
+                )
+                points = [t["geometry_msgs/msg/Point"](*pts[j + i]) for i in range(len(m.points))]
+                j += len(m.points)
+                color = lambda c: t["std_msgs/msg/ColorRGBA"](c.r, c.g, c.b, c.a)  # noqa: E731
+                empty_header = t["std_msgs/msg/Header"](t["builtin_interfaces/msg/Time"](0, 0), "")
+                out.append(
+                    t["visualization_msgs/msg/Marker"](
+                        header=header, ns=m.ns, id=m.id, type=m.type, action=m.action, pose=pose,
+                        scale=t["geometry_msgs/msg/Vector3"](m.scale.x, m.scale.y, m.scale.z), color=color(m.color),
+                        lifetime=t["builtin_interfaces/msg/Duration"](m.lifetime.sec, m.lifetime.nanosec),
+                        frame_locked=m.frame_locked, points=points, colors=[color(c) for c in m.colors],
+                        texture_resource="",
+                        texture=t["sensor_msgs/msg/CompressedImage"](empty_header, "", np.zeros(0, np.uint8)),
+                        uv_coordinates=[], text=m.text, mesh_resource=m.mesh_resource,
+                        mesh_file=t["visualization_msgs/msg/MeshFile"]("", np.zeros(0, np.uint8)),
+                        mesh_use_embedded_materials=m.mesh_use_embedded_materials,
+                    )
+                )  # fmt: skip
+                k += 1
+            blobs.append(np.frombuffer(bytes(s2.serialize_cdr(t[MARKERS_MSGTYPE](out), MARKERS_MSGTYPE)), np.uint8))
+        self.markers += len(flat)
+        sizes = np.array([b.size for b in blobs], np.int64)
+        return (np.concatenate(blobs) if blobs else np.zeros(0, np.uint8)), sizes
 
 
-def markers_to_cdr_columns(cols: Columns, offset_ns: int | None, to_enu: bool, what: str = "markers") -> Columns:
-    """The ROS 2 columns of decoded ROS 1 MarkerArray columns: frames changed, stamps shifted, new fields empty."""
-    out = {k: v for k, v in cols.items() if k != "markers[].header.seq"}
-    m = "markers[]."
-    if offset_ns is not None:
-        t = out[m + "header.stamp.sec"].astype(np.int64) * 1_000_000_000 + out[m + "header.stamp.nanosec"]
-        t = t - offset_ns
-        if t.size and t.min() < 0:
-            raise InputError(f"{what}: a marker stamp falls before time zero on the GPS timeline; wrong /gps_time?")
-        out[m + "header.stamp.sec"] = (t // 1_000_000_000).astype(np.int32)
-        out[m + "header.stamp.nanosec"] = (t % 1_000_000_000).astype(np.uint32)
-    if to_enu:
-        p = _stack(out, m + "pose.position", "xyz")
-        q = _stack(out, m + "pose.orientation", "xyzw")
-        frames = out[m + "header.frame_id"]
-        world = np.array([is_world_frame(f.decode("utf-8", "replace")) for f in frames], dtype=bool)
-        p2 = np.where(world[:, None], ned_to_enu_vector(p), frd_to_flu_vector(p))
-        body_q = q * np.array([1.0, -1.0, -1.0, 1.0])  # D R D: the vector part turned by D
-        q2 = np.where(world[:, None], ned_frd_to_enu_flu_quat(q), body_q)
-        _unstack(out, m + "pose.position", "xyz", p2)
-        _unstack(out, m + "pose.orientation", "xyzw", q2)
-        pts = _stack(out, m + "points[]", "xyz")
-        _unstack(out, m + "points[]", "xyz", frd_to_flu_vector(pts))
-    _fill_missing(out, MARKERS_MSGTYPE, len(cols["markers#n"]))
-    return out
-
-
-def _stack(cols: Columns, path: str, comps: str) -> np.ndarray:
-    return np.stack([cols[f"{path}.{c}"].astype(np.float64) for c in comps], axis=-1).reshape(-1, len(comps))
-
-
-def _unstack(cols: Columns, path: str, comps: str, values: np.ndarray) -> None:
-    for j, c in enumerate(comps):
-        cols[f"{path}.{c}"] = np.ascontiguousarray(values[:, j])
-
-
-def _fill_missing(cols: Columns, msgtype: str, n: int) -> None:
-    """Empty / zero columns for the fields of the ROS 2 type that the ROS 1 columns lack."""
-    items = {"": n}
-    for f in list_fields(msgtype, "cdr", ros2_typestore()):
-        count = items.get(f.within, 0)
-        if f.kind == "sequence":
-            cols.setdefault(f.path + "#n", np.zeros(count, np.int64))
-            items[f.path] = int(cols[f.path + "#n"].sum())
-            if f.dtype is not None:
-                cols.setdefault(f.path, np.zeros(0, f.dtype))
-            elif f.ros_type == "string":
-                cols.setdefault(f.path, np.zeros(0, "S1"))
-        elif f.kind == "string":
-            cols.setdefault(f.path, np.zeros(count, "S1"))
-        elif f.kind == "array":
-            cols.setdefault(f.path, np.zeros((count, f.count), f.dtype))
-        elif f.kind == "primitive":
-            cols.setdefault(f.path, np.zeros(count, f.dtype))
+def _converted(markers: list, to_enu: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Positions (k, 3), orientations (k, 4) and all points (m, 3) of the markers, in ENU/FLU when to_enu."""
+    p = np.array([[m.pose.position.x, m.pose.position.y, m.pose.position.z] for m in markers], float).reshape(-1, 3)
+    q = np.array([[m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z, m.pose.orientation.w]
+                  for m in markers], float).reshape(-1, 4)  # fmt: skip
+    pts = np.array([[v.x, v.y, v.z] for m in markers for v in m.points], float).reshape(-1, 3)
+    if not to_enu:
+        return p, q, pts
+    world = np.array([is_world_frame(m.header.frame_id) for m in markers], dtype=bool)
+    p2 = np.where(world[:, None], ned_to_enu_vector(p), frd_to_flu_vector(p))
+    body_q = q * np.array([1.0, -1.0, -1.0, 1.0])  # D R D: the vector part turned by D
+    q2 = np.where(world[:, None], ned_frd_to_enu_flu_quat(q), body_q)
+    return p2, q2, frd_to_flu_vector(pts)
