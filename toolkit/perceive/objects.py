@@ -1,8 +1,8 @@
 """Which scene object a wrong association went to: the follower's /ground_truth/objects (the CUBE markers `synth
---lidar` writes, toolkit.ford.lidar_msgs: one per car within 130 m, ns = role, text = name, pose = box centre in
-the NED `map` frame, 10 Hz on GPS time) read from a converted MCAP, where convert copies them through as ROS 1
-bytes with the header stamps on the host clock but the log times on the GPS timeline (so the log time, 1-3 ms
-after the GPS tick, is the object's time here)."""
+--lidar` writes, toolkit.ford.lidar_msgs: one per car within 130 m, ns = role, text = name, pose = box centre,
+10 Hz on GPS time) read from a converted MCAP: convert turns them into CDR in the ENU `map` frame on the GPS
+timeline like every other frame (toolkit.ford.objects_convert); an MCAP converted with `--encoding ros1` keeps
+them as ROS 1 bytes in Ford's NED `map` frame, turned into ENU here. The log time is the object's time."""
 
 from __future__ import annotations
 
@@ -56,7 +56,7 @@ def read_scene_objects(path: Path | str, follower_vehicle: int) -> SceneObjects 
     store = ros1_typestore() if encoding == "ros1" else ros2_typestore()
     cols = rc.decode(np.frombuffer(b"".join(data), np.uint8), off, length, MARKER_ARRAY, encoding, store)
     p = np.column_stack([cols[f"markers[].pose.position.{a}"] for a in "xyz"])
-    # copied through as ROS 1 bytes: the Ford NED map frame, untouched by convert
+    # ROS 1 bytes (--encoding ros1): Ford's NED map frame, untouched by convert
     center = geo.ned_to_enu_vector(p) if encoding == "ros1" else p
     return SceneObjects(
         t_ns=np.asarray(t, np.int64),
