@@ -249,3 +249,37 @@ def shared_lidar_mcap(tmp_path_factory, duration_s: float, seed: int, lidar: tup
         folder.mkdir(parents=True, exist_ok=True)
         synth_lidar_mcap(folder, duration_s, seed, lidar)
     return mcap
+
+
+def rewrite_mcap(src: Path, dst: Path, keep=lambda topic: True, edit=None, until_s: float | None = None) -> Path:
+    """A copy of the MCAP `src` in `dst` (the tests' damaged and trimmed inputs): the topics `keep(topic)` keeps,
+    the first `until_s` seconds when given, messages through `edit(topic, index in its topic, data) -> data` when
+    given; schemas, channels and metadata as they are."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    with open(src, "rb") as fin, open(dst, "wb") as fout:
+        reader = make_reader(fin)
+        end = None if until_s is None else reader.get_summary().statistics.message_start_time + int(until_s * 1e9)
+        w = Writer(fout)
+        w.start("ros2", "test")
+        schemas: dict[int, int] = {}
+        channels: dict[int, int] = {}
+        seen: dict[str, int] = {}
+        for schema, channel, message in reader.iter_messages(ending_before=end):
+            if not keep(channel.topic):
+                continue
+            if schema.id not in schemas:
+                schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
+            if channel.id not in channels:
+                channels[channel.id] = w.register_channel(
+                    channel.topic, channel.message_encoding, schemas[schema.id], channel.metadata
+                )
+            k = seen.get(channel.topic, 0)
+            seen[channel.topic] = k + 1
+            data = message.data if edit is None else edit(channel.topic, k, message.data)
+            w.add_message(channels[channel.id], message.log_time, data, message.publish_time)
+        for m in reader.iter_metadata():
+            w.add_metadata(m.name, m.metadata)
+        w.finish()
+    return dst

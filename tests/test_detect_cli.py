@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bagfactory import shared_lidar_mcap
+from bagfactory import rewrite_mcap, shared_lidar_mcap
 from scipy.stats import chi2
 from typer.testing import CliRunner
 
@@ -263,46 +263,13 @@ def test_perceived_poses_within_five_sigma_of_the_followers_truth(detected, trut
 # --------------------------------------------------------------------------- bad input
 
 
-def _rewrite(src: Path, dst: Path, keep=lambda topic: True, edit=None, until_s: float = CUT_S) -> Path:
-    """The first `until_s` seconds of the MCAP `src` in `dst`: topics `keep` keeps, messages through
-    `edit(topic, index, data) -> data` when given; schemas, channels and metadata as they are."""
-    from mcap.reader import make_reader
-    from mcap.writer import Writer
-
-    with open(src, "rb") as fin, open(dst, "wb") as fout:
-        reader = make_reader(fin)
-        start = reader.get_summary().statistics.message_start_time
-        w = Writer(fout)
-        w.start("ros2", "test")
-        schemas: dict[int, int] = {}
-        channels: dict[int, int] = {}
-        seen: dict[str, int] = {}
-        for schema, channel, message in reader.iter_messages(ending_before=start + int(until_s * 1e9)):
-            if not keep(channel.topic):
-                continue
-            if schema.id not in schemas:
-                schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
-            if channel.id not in channels:
-                channels[channel.id] = w.register_channel(
-                    channel.topic, channel.message_encoding, schemas[schema.id], channel.metadata
-                )
-            k = seen.get(channel.topic, 0)
-            seen[channel.topic] = k + 1
-            data = message.data if edit is None else edit(channel.topic, k, message.data)
-            w.add_message(channels[channel.id], message.log_time, data, message.publish_time)
-        for m in reader.iter_metadata():
-            w.add_metadata(m.name, m.metadata)
-        w.finish()
-    return dst
-
-
 def _nothing_written(folder: Path, *names: str) -> None:
     assert [p.name for p in folder.iterdir() if p.name in names or ".partial-" in p.name] == []
 
 
 def test_an_mcap_without_lidar_names_its_topics(scene, tmp_path: Path) -> None:
     _d, _bags, mcap = scene
-    bare = _rewrite(mcap, tmp_path / "bare.mcap", keep=lambda t: "lidar" not in t)
+    bare = rewrite_mcap(mcap, tmp_path / "bare.mcap", keep=lambda t: "lidar" not in t, until_s=CUT_S)
     res = runner.invoke(app, ["detect", str(bare), "-o", str(tmp_path / "out.mcap")])
     _one_line_error(res.exit_code, res.stderr, "no LiDAR of the follower V2", "/v2/pose_raw")
     _nothing_written(tmp_path, "out.mcap")
@@ -310,7 +277,7 @@ def test_an_mcap_without_lidar_names_its_topics(scene, tmp_path: Path) -> None:
 
 def test_missing_extrinsics_name_the_sensor_frame(scene, tmp_path: Path) -> None:
     _d, _bags, mcap = scene
-    bare = _rewrite(mcap, tmp_path / "no_tf.mcap", keep=lambda t: not t.endswith("/tf_static"))
+    bare = rewrite_mcap(mcap, tmp_path / "no_tf.mcap", keep=lambda t: not t.endswith("/tf_static"), until_s=CUT_S)
     res = runner.invoke(app, ["detect", str(bare), "-o", str(tmp_path / "out.mcap")])
     _one_line_error(res.exit_code, res.stderr, "lidar_", "extrinsics")
     _nothing_written(tmp_path, "out.mcap")
@@ -382,7 +349,7 @@ def test_a_revolution_without_points_is_a_counted_miss(scene, tmp_path: Path) ->
     _d, _bags, mcap = scene
     # two messages in a row of both sensors: the revolution re-cut from the second's tail and the third's head
     # (perceive.revolutions puts the seam behind the vehicle) has no point
-    holed = _rewrite(mcap, tmp_path / "holed.mcap", edit=_empty_clouds((12, 13)))
+    holed = rewrite_mcap(mcap, tmp_path / "holed.mcap", edit=_empty_clouds((12, 13)), until_s=CUT_S)
     out = tmp_path / "out.mcap"
     res = runner.invoke(
         app, ["detect", str(holed), "-o", str(out), "--lidar", "red,blue", "--json", str(tmp_path / "r.json")]
@@ -400,7 +367,7 @@ def test_a_revolution_without_points_is_a_counted_miss(scene, tmp_path: Path) ->
 def test_a_write_past_the_file_size_limit_leaves_nothing(scene, detected, tmp_path: Path) -> None:
     """`detected` ran first: numba's on-disk cache of the detector is written before writes are limited."""
     _d, _bags, mcap = scene
-    cut = _rewrite(mcap, tmp_path / "cut.mcap", until_s=2.0)
+    cut = rewrite_mcap(mcap, tmp_path / "cut.mcap", until_s=2.0)
     env = {**os.environ, "PYTHONPATH": str(ROOT), "TOOLKIT_CACHE_DIR": str(tmp_path / "cache")}
     limit = 8192  # reads are not limited; the detections file (schemas alone: ~10 kB) is larger than this
 
@@ -458,7 +425,7 @@ def test_the_follower_topic_and_the_raw_broadcast_are_used(scene, truth, tmp_pat
     from mcap.reader import make_reader
 
     _d, _bags, mcap = scene
-    cut = _rewrite(mcap, tmp_path / "cut.mcap")
+    cut = rewrite_mcap(mcap, tmp_path / "cut.mcap", until_s=CUT_S)
     out = tmp_path / "out.mcap"
     args = ["--follower-topic", "/v2/pose_ground_truth", "--set", 'perception.smart_pose="raw"']
     res = runner.invoke(app, ["detect", str(cut), "-o", str(out), *args])
@@ -478,7 +445,9 @@ def test_without_ground_truth_the_run_is_unscored(scene, tmp_path: Path) -> None
     """No /pose_ground_truth: the default broadcast (the smart vehicle's ground truth) is missing, a one-line
     error says how to use its raw pose; with it, the run completes and says it is unscored."""
     _d, _bags, mcap = scene
-    bare = _rewrite(mcap, tmp_path / "no_truth.mcap", keep=lambda t: not t.endswith("/pose_ground_truth"))
+    bare = rewrite_mcap(
+        mcap, tmp_path / "no_truth.mcap", keep=lambda t: not t.endswith("/pose_ground_truth"), until_s=CUT_S
+    )
     out = tmp_path / "out.mcap"
     res = runner.invoke(app, ["detect", str(bare), "-o", str(out)])
     _one_line_error(res.exit_code, res.stderr, "/v1/pose_ground_truth", "perception.smart_pose")

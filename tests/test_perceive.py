@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bagfactory import synth_lidar_mcap
+from bagfactory import rewrite_mcap, synth_lidar_mcap
 from scipy.stats import chi2
 from test_bad_input import assert_one_line_error
 
@@ -269,30 +269,6 @@ def test_bad_perception_inputs_are_one_line_errors(topic_input, cache, tmp_path,
         assert PERCEIVED_TOPIC in res.stderr
 
 
-def _rewrite(src: Path, dst: Path, keep, change=None) -> None:
-    """A copy of the MCAP `src` with the messages `keep(topic)` refuses dropped and `change(topic, data)` applied."""
-    from mcap.reader import make_reader
-    from mcap.writer import Writer
-
-    with open(src, "rb") as fin, open(dst, "wb") as fout:
-        w = Writer(fout)
-        w.start("ros2", "test")
-        schemas: dict[int, int] = {}
-        channels: dict[int, int] = {}
-        for schema, channel, message in make_reader(fin).iter_messages(log_time_order=False):
-            if not keep(channel.topic):
-                continue
-            if schema.id not in schemas:
-                schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
-            if channel.id not in channels:
-                channels[channel.id] = w.register_channel(
-                    channel.topic, channel.message_encoding, schemas[schema.id], channel.metadata
-                )
-            data = message.data if change is None else change(channel.topic, message.data)
-            w.add_message(channels[channel.id], message.log_time, data, message.publish_time)
-        w.finish()
-
-
 def test_lidar_without_extrinsics_is_a_one_line_error(lidar_mcap: Path, cache: Path, tmp_path: Path) -> None:
     bare = tmp_path / "bare.mcap"  # no /tf_static and no extrinsics files beside it (the poses and 5 clouds kept)
     clouds = [0]
@@ -303,7 +279,7 @@ def test_lidar_without_extrinsics_is_a_one_line_error(lidar_mcap: Path, cache: P
             return clouds[0] <= 5
         return topic.endswith(("/pose_ground_truth", "/pose_raw"))
 
-    _rewrite(lidar_mcap, bare, keep)
+    rewrite_mcap(lidar_mcap, bare, keep)
     res = _cli(["fuse", str(bare), *LIDAR, *_outputs(tmp_path)], cache)
     assert_one_line_error(res.exit_code, res.stderr, "no /tf_static transform to the LiDAR frame 'lidar_red'")
     assert "extrinsics_lidar_red.yaml" in res.stderr
@@ -330,7 +306,7 @@ def test_revolutions_without_points_are_counted_misses(lidar_mcap: Path, lidar_r
         return bytes(store.serialize_cdr(msg, "sensor_msgs/msg/PointCloud2"))
 
     holes = tmp_path / "holes.mcap"
-    _rewrite(lidar_mcap, holes, lambda t: "/v1/lidar" not in t, empty_some)
+    rewrite_mcap(lidar_mcap, holes, lambda t: "/v1/lidar" not in t, lambda t, _k, d: empty_some(t, d))
     _inp, cfg, full = lidar_run
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("TOOLKIT_CACHE_DIR", str(tmp_path / "cache"))

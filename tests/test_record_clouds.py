@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from bagfactory import rewrite_mcap
 from test_record_rrd import sample_result
 
 from toolkit import geometry as geo
@@ -208,36 +209,13 @@ def test_raw_scans_decode_into_the_body_frame(lidar_input) -> None:
     assert result.clouds == {}
 
 
-def _without_topic(src: Path, dst: Path, suffix: str) -> None:
-    """A copy of the MCAP `src` without the topics ending in `suffix` (schemas, channels, messages as they are)."""
-    from mcap.reader import make_reader
-    from mcap.writer import Writer
-
-    with open(src, "rb") as fin, open(dst, "wb") as fout:
-        w = Writer(fout)
-        w.start("ros2", "test")
-        schemas: dict[int, int] = {}
-        channels: dict[int, int] = {}
-        for schema, channel, message in make_reader(fin).iter_messages():
-            if channel.topic.endswith(suffix):
-                continue
-            if schema.id not in schemas:
-                schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
-            if channel.id not in channels:
-                channels[channel.id] = w.register_channel(
-                    channel.topic, channel.message_encoding, schemas[schema.id], channel.metadata
-                )
-            w.add_message(channels[channel.id], message.log_time, message.data, message.publish_time)
-        w.finish()
-
-
 def test_clouds_without_extrinsics_name_the_sensor(lidar_input, tmp_path: Path) -> None:
     """convert writes /tf_static from the extrinsics files; an MCAP without it, and no extrinsics file beside
     it, is refused with the sensor and the file it would need named."""
     _res, inp, result, _cfg = lidar_input
     truth = result.streams["follower/ground_truth"]
     bare = tmp_path / "no_tf_static.mcap"
-    _without_topic(Path(inp.mcap), bare, "/tf_static")
+    rewrite_mcap(Path(inp.mcap), bare, keep=lambda t: not t.endswith("/tf_static"))
     with pytest.raises(
         InputError, match=r"no /tf_static transform to the LiDAR frame 'lidar_red'.*extrinsics_lidar_red"
     ):
