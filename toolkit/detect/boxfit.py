@@ -3,12 +3,18 @@
 1. Rectangle search (Zhang et al., "Efficient L-shape fitting for vehicle detection using laser scanners",
    2017): the rectangle orientation theta in [0, 90) deg maximizing the closeness criterion (points near
    an edge score high), coarse then fine, on at most max_search_points of the cluster.
-2. Refinement: the faces turned to the sensor (one or two) get a least-squares line each; theta moves by
-   their information-weighted angle; the same line fits give the yaw variance s^2 / (n var(t)) per face,
-   s the face's residual spread pooled with the prior surface_sigma_m.
+2. Refinement: the faces turned to the sensor (one or two) get a least-squares line each, its offset
+   drifting linearly with the points' firing time (a face seen on both sides of the revolution's seam, or
+   by two sensors of a merged rig, up to 0.16 s apart, has moved by the relative motion; the drift has a
+   ridge prior, relative_speed_sigma_mps, and the points are moved back to the cluster's mean firing time
+   by it); theta moves by their information-weighted angle; the same fits give the yaw variance
+   s^2 C_slope per face (C: the inverse normal matrix, so a slope confounded with the drift is as uncertain
+   as it is), s the face's residual spread pooled with the prior surface_sigma_m.
 3. Heading: of the four headings theta + k 90 deg whose seen extents fit the model's (a side longer than
    the model width is a length), the one closest to a prior: the V2V-predicted heading of the smart
-   vehicle if given, otherwise the follower's own heading (traffic on the same road).
+   vehicle if given, otherwise the follower's own heading (traffic on the same road). A cluster that fits
+   none (longer and wider than the model: a larger vehicle, or the lead and a parked car merged into one
+   cluster at range) gives no box: a miss rather than a box metres off.
 4. Vehicle model (params.VehicleModel): along each box axis, the near face's line plus half the model
    extent when that face has points (its offset is far better known than where the returns along the
    other face stop); else the middle of both ends when both are seen; else the last return at the near end,
@@ -45,6 +51,15 @@ class Boxes:
     top_z_m: np.ndarray  # (K,) highest point
     origin: np.ndarray  # (K, 3) the vehicle's body origin (x, y, z) by the vehicle model
     cov: np.ndarray  # (K, 3, 3) covariance of (origin x, origin y, yaw)
+    t_s: np.ndarray | None = None  # (K,) when the pose holds: s after the revolution's stamp (mean firing time)
+    cabin_only: np.ndarray | None = None  # (K,) bool: no return from below the windows (the cabin seen only)
+
+    def __post_init__(self) -> None:
+        k = len(self.cluster)
+        if self.t_s is None:
+            object.__setattr__(self, "t_s", np.zeros(k))
+        if self.cabin_only is None:
+            object.__setattr__(self, "cabin_only", np.zeros(k, dtype=bool))
 
     def __len__(self) -> int:
         return len(self.cluster)
@@ -124,18 +139,71 @@ def _near(s_proj: float, lo: float, hi: float) -> float:
 
 
 @nb.njit(cache=True)
-def _face_fits(px, py, pz, z_cut, c, s, a_near, b_near, band):
-    """Least-squares lines of the two near faces in the (e1, e2) frame of angle theta = atan2(s, c).
+def _line_time_fit(n, s_t, s_tt, s_b, s_bb, s_bt, s_a, s_aa, s_ab, s_at, lam, out, o):
+    """Least squares a = alpha + beta (b - mean b) + gamma t of one face from its sums (t: firing time after
+    the cluster's reference time; gamma, the relative speed along the face's normal, has the ridge lam).
 
-    Returns (dtheta_A, info_A, n_A, mean_A, resid_A, dtheta_B, info_B, n_B, mean_B, resid_B): face A is
-    e1 = a_near (a line along e2), face B is e2 = b_near; info = n var(t) (divide by sigma^2 for the
-    slope's information); mean: the face's mean offset; resid: the rms residual about the line. Points
-    above z_cut (a roof seen from above, inside the footprint) belong to no face."""
+    Writes at out[o:o + 7]: -beta... as (beta, 1 / C_beta, alpha, rms residual, gamma, C_alpha, unused), with C
+    the inverse of the normal matrix (var = sigma^2 C)."""
+    mb = s_b / n
+    sbb = s_bb - n * mb * mb
+    sbt = s_bt - mb * s_t
+    sab = s_ab - mb * s_a
+    # normal matrix [[n, 0, s_t], [0, sbb, sbt], [s_t, sbt, s_tt + lam]]
+    m00 = n
+    m02 = s_t
+    m11 = sbb
+    m12 = sbt
+    m22 = s_tt + lam
+    det = m00 * (m11 * m22 - m12 * m12) - m02 * m02 * m11
+    if sbb <= 1e-9 * n or det <= 0.0:
+        return
+    c00 = (m11 * m22 - m12 * m12) / det
+    c01 = (m02 * m12) / det
+    c02 = -(m02 * m11) / det
+    c11 = (m00 * m22 - m02 * m02) / det
+    c12 = -(m00 * m12) / det
+    c22 = (m00 * m11) / det
+    alpha = c00 * s_a + c01 * sab + c02 * s_at
+    beta = c01 * s_a + c11 * sab + c12 * s_at
+    gamma = c02 * s_a + c12 * sab + c22 * s_at
+    # residual sum of squares (the ridge term's pseudo-observation left out)
+    rss = (
+        s_aa
+        - 2.0 * (alpha * s_a + beta * sab + gamma * s_at)
+        + alpha * alpha * n
+        + beta * beta * sbb
+        + gamma * gamma * s_tt
+        + 2.0 * alpha * gamma * s_t
+        + 2.0 * beta * gamma * sbt
+    )
+    out[o] = beta
+    out[o + 1] = 1.0 / c11
+    out[o + 3] = alpha
+    out[o + 4] = np.sqrt(max(rss, 0.0) / max(n - 3, 1))
+    out[o + 5] = gamma
+    out[o + 6] = c00
+
+
+@nb.njit(cache=True)
+def _face_fits(px, py, pz, pt, z_cut, c, s, a_near, b_near, band, lam):
+    """Least-squares lines of the two near faces in the (e1, e2) frame of angle theta = atan2(s, c), each with
+    its offset drifting linearly in the firing time `pt` (a revolution's seam, or several sensors' passes,
+    show the same face at times up to 0.16 s apart, moved by the relative motion).
+
+    Returns 16 values, (dtheta, info, n, mean, resid, speed, c_mean, -) for face A then face B: face A is
+    e1 = a_near (a line along e2), face B is e2 = b_near; info = 1 / C_slope (divide by sigma^2 for the slope's
+    information); mean: the face's offset at the mean along-face position and time 0; resid: the rms residual;
+    speed: the offset's rate (m/s); c_mean: the offset's variance factor (var = sigma^2 c_mean). Points above
+    z_cut (a roof seen from above, inside the footprint) belong to no face."""
     n = px.shape[0]
-    sa = saa = st = stt = sat = 0.0
-    sb = sbb = su = suu = sbu = 0.0
+    sa = saa = st = stt = sat = ta = taa = tat = 0.0
+    sb = sbb = su = suu = sbu = tb = tbb = tbt = 0.0
+    ua = ub = 0.0
     na = 0
     nb_ = 0
+    a_ref = a_near if not np.isnan(a_near) else 0.0
+    b_ref = b_near if not np.isnan(b_near) else 0.0
     for i in range(n):
         if pz[i] > z_cut:
             continue
@@ -143,47 +211,42 @@ def _face_fits(px, py, pz, z_cut, c, s, a_near, b_near, band):
         b = -px[i] * s + py[i] * c
         da = abs(a - a_near) if not np.isnan(a_near) else np.inf
         db = abs(b - b_near) if not np.isnan(b_near) else np.inf
+        t = pt[i]
         if da < band and da <= db:
             na += 1
-            sa += a
-            saa += a * a
+            x = a - a_ref
+            sa += x
+            saa += x * x
             st += b
             stt += b * b
-            sat += a * b
+            sat += x * b
+            ta += t
+            taa += t * t
+            tat += t * b
+            ua += x * t
         elif db < band:
             nb_ += 1
-            sb += b
-            sbb += b * b
+            x = b - b_ref
+            sb += x
+            sbb += x * x
             su += a
             suu += a * a
-            sbu += a * b
-    out = np.full(10, np.nan)
+            sbu += a * x
+            tb += t
+            tbb += t * t
+            tbt += t * a
+            ub += x * t
+    out = np.full(16, np.nan)
     out[2] = na
-    out[7] = nb_
-    if na >= 2:
-        mt = st / na
-        vt = stt / na - mt * mt
-        ma = sa / na
-        cov_at = sat / na - ma * mt
-        va = saa / na - ma * ma
-        if vt > 1e-9:
-            m = cov_at / vt
-            out[0] = -m  # a = a0 - dtheta * b
-            out[1] = na * vt
-            out[4] = np.sqrt(max(va - m * cov_at, 0.0) * na / max(na - 2, 1))
-        out[3] = ma
-    if nb_ >= 2:
-        mu = su / nb_
-        vu = suu / nb_ - mu * mu
-        mb = sb / nb_
-        cov_bu = sbu / nb_ - mb * mu
-        vb = sbb / nb_ - mb * mb
-        if vu > 1e-9:
-            m = cov_bu / vu
-            out[5] = m  # b = b0 + dtheta * a
-            out[6] = nb_ * vu
-            out[9] = np.sqrt(max(vb - m * cov_bu, 0.0) * nb_ / max(nb_ - 2, 1))
-        out[8] = mb
+    out[10] = nb_
+    if na >= 3:
+        # face A: offset a along e1 as a function of b (along the face) and t
+        _line_time_fit(na, ta, taa, st, stt, tat, sa, saa, sat, ua, lam, out, 0)
+        out[0] = -out[0]  # a = a0 - dtheta * b
+        out[3] += a_ref
+    if nb_ >= 3:
+        _line_time_fit(nb_, tb, tbb, su, suu, tbt, sb, sbb, sbu, ub, lam, out, 8)
+        out[11] += b_ref  # b = b0 + dtheta * a
     return out
 
 
@@ -216,6 +279,7 @@ def _fit_all(
     y,
     z,
     h,
+    t,
     labels,
     n_clusters,
     sx,
@@ -266,6 +330,7 @@ def _fit_all(
         cab_len,
         cab_wid,
         min_top,
+        lam,
     ) = (
         fp[0],
         fp[1],
@@ -293,6 +358,7 @@ def _fit_all(
         fp[23],
         fp[24],
         fp[25],
+        fp[26],
     )
     min_points = ip[0]
     min_face = ip[1]
@@ -304,20 +370,24 @@ def _fit_all(
         m = i1 - i0
         if m < min_points:
             continue
-        px = np.empty(m)
-        py = np.empty(m)
+        px0 = np.empty(m)
+        py0 = np.empty(m)
         pz = np.empty(m)
+        pt = np.empty(m)
         x0 = y0 = zlo = hlo = np.inf
         x1 = y1 = zhi = hhi = -np.inf
+        t_ref = 0.0
         for j in range(m):
             i = order[i0 + j]
-            px[j] = x[i] - sx
-            py[j] = y[i] - sy
+            px0[j] = x[i] - sx
+            py0[j] = y[i] - sy
             pz[j] = z[i]
-            x0 = min(x0, px[j])
-            x1 = max(x1, px[j])
-            y0 = min(y0, py[j])
-            y1 = max(y1, py[j])
+            pt[j] = t[i]
+            t_ref += t[i]
+            x0 = min(x0, px0[j])
+            x1 = max(x1, px0[j])
+            y0 = min(y0, py0[j])
+            y1 = max(y1, py0[j])
             zlo = min(zlo, z[i])
             zhi = max(zhi, z[i])
             hlo = min(hlo, h[i])
@@ -325,73 +395,89 @@ def _fit_all(
         span = max(x1 - x0, y1 - y0)
         if span > max_ext or span < min_ext or zhi - zlo < min_hspan or hlo > max_bottom or hhi < min_top:
             continue
+        t_ref /= m
+        for j in range(m):
+            pt[j] -= t_ref
+        px = px0.copy()
+        py = py0.copy()
         z_cut = zhi - roof_band if zhi - zlo > 3.0 * roof_band else np.inf
-        # 1. rectangle search, 2. refinement by the near faces' lines (sensor at the origin of px, py)
+        # 1. rectangle search, 2. refinement by the near faces' lines (sensor at the origin of px, py), each
+        # face's offset drifting with the firing time: the points are moved back to t_ref by the drift found
         if m > max_search:  # the search on an even subsample; the line fits below use every point
             step = (m + max_search - 1) // max_search
             th = _search_theta(px[::step].copy(), py[::step].copy(), coarse, fine)
         else:
             th = _search_theta(px, py, coarse, fine)
-        ff = np.full(10, np.nan)
-        for _ in range(2):
+        ff = np.full(16, np.nan)
+        vx = vy = 0.0
+        for _ in range(3):
             c = np.cos(th)
             s = np.sin(th)
             a0, a1, b0, b1 = _extents(px, py, c, s)
-            ff = _face_fits(px, py, pz, z_cut, c, s, _near(0.0, a0, a1), _near(0.0, b0, b1), band)
-            wa = ff[1] if ff[2] >= min_face and not np.isnan(ff[1]) else 0.0
-            wb = ff[6] if ff[7] >= min_face and not np.isnan(ff[6]) else 0.0
+            ff = _face_fits(px, py, pz, pt, z_cut, c, s, _near(0.0, a0, a1), _near(0.0, b0, b1), band, lam)
+            ok_a = ff[2] >= min_face and not np.isnan(ff[1])
+            ok_b = ff[10] >= min_face and not np.isnan(ff[9])
+            wa = ff[1] if ok_a else 0.0
+            wb = ff[9] if ok_b else 0.0
             if wa + wb <= 0.0:
                 break
-            d = ((wa * ff[0]) if wa > 0 else 0.0) + ((wb * ff[5]) if wb > 0 else 0.0)
+            d = ((wa * ff[0]) if wa > 0 else 0.0) + ((wb * ff[8]) if wb > 0 else 0.0)
             th += d / (wa + wb)
+            va = ff[5] if ok_a else 0.0  # drift along e1 (face A's normal), along e2 (face B's)
+            vb = ff[13] if ok_b else 0.0
+            vx += va * c - vb * s
+            vy += va * s + vb * c
+            for j in range(m):
+                px[j] = px0[j] - vx * pt[j]
+                py[j] = py0[j] - vy * pt[j]
         c = np.cos(th)
         s = np.sin(th)
         a0, a1, b0, b1 = _extents(px, py, c, s)
-        ff = _face_fits(px, py, pz, z_cut, c, s, _near(0.0, a0, a1), _near(0.0, b0, b1), band)
-        na = int(ff[2]) if ff[2] >= min_face else 0
-        nbf = int(ff[7]) if ff[7] >= min_face else 0
+        ff = _face_fits(px, py, pz, pt, z_cut, c, s, _near(0.0, a0, a1), _near(0.0, b0, b1), band, lam)
+        na = int(ff[2]) if ff[2] >= min_face and not np.isnan(ff[1]) else 0
+        nbf = int(ff[10]) if ff[10] >= min_face and not np.isnan(ff[9]) else 0
         # each face's spread about its line: its residuals pooled with the prior (PRIOR_DOF pseudo-points)
         sig_a = sigma_s0
-        if na > 2 and not np.isnan(ff[4]):
-            sig_a = np.sqrt(((na - 2) * ff[4] ** 2 + PRIOR_DOF * sigma_s0**2) / (na - 2 + PRIOR_DOF))
+        if na > 3 and not np.isnan(ff[4]):
+            sig_a = np.sqrt(((na - 3) * ff[4] ** 2 + PRIOR_DOF * sigma_s0**2) / (na - 3 + PRIOR_DOF))
         sig_b = sigma_s0
-        if nbf > 2 and not np.isnan(ff[9]):
-            sig_b = np.sqrt(((nbf - 2) * ff[9] ** 2 + PRIOR_DOF * sigma_s0**2) / (nbf - 2 + PRIOR_DOF))
+        if nbf > 3 and not np.isnan(ff[12]):
+            sig_b = np.sqrt(((nbf - 3) * ff[12] ** 2 + PRIOR_DOF * sigma_s0**2) / (nbf - 3 + PRIOR_DOF))
         info = 0.0
-        if na > 0 and not np.isnan(ff[1]):
+        if na > 0:
             info += ff[1] / (sig_a * sig_a)
-        if nbf > 0 and not np.isnan(ff[6]):
-            info += ff[6] / (sig_b * sig_b)
+        if nbf > 0:
+            info += ff[9] / (sig_b * sig_b)
         yaw_var = (1.0 / info if info > 0 else (20.0 * np.pi / 180.0) ** 2) + yaw_floor * yaw_floor
-        # 3. heading: theta + k 90 deg, the feasible one closest to the prior (none: the follower's heading)
+        # 3. heading: theta + k 90 deg, the feasible one closest to the prior (none: the follower's heading);
+        # no feasible heading: no box
         ext_a = a1 - a0
         ext_b = b1 - b0
         # feasible headings: the seen extents fit the model's (a seen side longer than the width is a length)
         prior = 0.0 if np.isnan(yaw_prior) else yaw_prior
         best_k = 0
         best_d = np.inf
-        for feasible_only in (True, False):
-            for k in range(4):
-                eu = ext_a if k % 2 == 0 else ext_b
-                ev = ext_b if k % 2 == 0 else ext_a
-                if feasible_only and (eu > length + slack or ev > width + slack):
-                    continue
-                dk = (th + k * 0.5 * np.pi - prior + np.pi) % (2.0 * np.pi) - np.pi
-                if abs(dk) < best_d:
-                    best_d = abs(dk)
-                    best_k = k
-            if best_d < np.inf:
-                break
+        for k in range(4):
+            eu = ext_a if k % 2 == 0 else ext_b
+            ev = ext_b if k % 2 == 0 else ext_a
+            if eu > length + slack or ev > width + slack:
+                continue
+            dk = (th + k * 0.5 * np.pi - prior + np.pi) % (2.0 * np.pi) - np.pi
+            if abs(dk) < best_d:
+                best_d = abs(dk)
+                best_k = k
+        if best_d == np.inf:
+            continue  # larger than the model both ways: another vehicle, or two objects in one cluster
         yaw = (th + best_k * 0.5 * np.pi + np.pi) % (2.0 * np.pi) - np.pi
         # 4. the box axes u (length), v (width) in terms of e1, e2 and the faces along them
         if best_k % 2 == 0:
             lo_u, hi_u, lo_v, hi_v = a0, a1, b0, b1
-            fu_n, fu_mean, fu_sig = na, ff[3], sig_a
-            fv_n, fv_mean, fv_sig = nbf, ff[8], sig_b
+            fu_n, fu_mean, fu_var = na, ff[3], sig_a * sig_a * ff[6]
+            fv_n, fv_mean, fv_var = nbf, ff[11], sig_b * sig_b * ff[14]
         else:
             lo_u, hi_u, lo_v, hi_v = b0, b1, a0, a1
-            fu_n, fu_mean, fu_sig = nbf, ff[8], sig_b
-            fv_n, fv_mean, fv_sig = na, ff[3], sig_a
+            fu_n, fu_mean, fu_var = nbf, ff[11], sig_b * sig_b * ff[14]
+            fv_n, fv_mean, fv_var = na, ff[3], sig_a * sig_a * ff[6]
         sgn_u = 1.0 if best_k in (0, 1) else -1.0  # e-axis orientation relative to u, v
         if sgn_u < 0:
             lo_u, hi_u = -hi_u, -lo_u
@@ -410,10 +496,10 @@ def _fit_all(
         spacing_u = rng * daz / max(dir_v, 0.2)  # along u: the side face (normal v)
         spacing_v = rng * daz / max(dir_u, 0.2)  # along v: the end face (normal u)
         cu, var_u = _axis_center(
-            lo_u, hi_u, 0.0, fu_n, fu_mean, fu_sig * fu_sig / max(fu_n, 1), spacing_u, length, sig_l, full_frac, corner
+            lo_u, hi_u, 0.0, fu_n, fu_mean, fu_var, spacing_u, length, sig_l, full_frac, corner
         )
         cv, var_v = _axis_center(
-            lo_v, hi_v, 0.0, fv_n, fv_mean, fv_sig * fv_sig / max(fv_n, 1), spacing_v, width, sig_w, full_frac, corner
+            lo_v, hi_v, 0.0, fv_n, fv_mean, fv_var, spacing_v, width, sig_w, full_frac, corner
         )
         if hlo > body_top - BODY_BAND_M:
             # no return from below the windows: the ends seen may be the cabin's, shorter and narrower than
@@ -453,6 +539,8 @@ def _fit_all(
         out_f[k_out, 7] = ox
         out_f[k_out, 8] = oy
         out_f[k_out, 9] = oz
+        out_f[k_out, 10] = t_ref
+        out_f[k_out, 11] = 1.0 if hlo > body_top - BODY_BAND_M else 0.0
         k_out += 1
     return k_out
 
@@ -466,14 +554,17 @@ def fit_boxes(
     fit: FitParams,
     vehicle: VehicleModel,
     yaw_prior_rad: float | None = None,
+    t_rel_s: np.ndarray | None = None,
 ) -> Boxes:
     """Vehicle boxes of the car-sized clusters among `labels` of obstacle points `xyz` (N, 3) with their
     heights above the ground `height_m` (N,), seen from a sensor at `sensor_xy` (body frame);
-    `yaw_prior_rad` picks among the four headings (see the module)."""
+    `yaw_prior_rad` picks among the four headings (see the module); `t_rel_s` (N,): each point's firing time
+    after the revolution's stamp (None: all at the stamp), so a face seen at several times is fitted as moving."""
     x = np.ascontiguousarray(xyz[:, 0], dtype=np.float64)
     y = np.ascontiguousarray(xyz[:, 1], dtype=np.float64)
     z = np.ascontiguousarray(xyz[:, 2], dtype=np.float64)
     h = np.ascontiguousarray(height_m, dtype=np.float64)
+    t = np.zeros(len(x)) if t_rel_s is None else np.ascontiguousarray(t_rel_s, dtype=np.float64)
     ip = np.array([fit.min_points, fit.min_face_points, fit.max_search_points], dtype=np.int64)
     fp = np.array(
         [
@@ -501,11 +592,12 @@ def fit_boxes(
             vehicle.cabin_length_m,
             vehicle.cabin_width_m,
             fit.min_top_m,
+            (fit.surface_sigma_m / fit.relative_speed_sigma_mps) ** 2,
         ],
         dtype=np.float64,
     )
     out_i = np.empty((n_clusters, 3), dtype=np.int32)
-    out_f = np.empty((n_clusters, 10))
+    out_f = np.empty((n_clusters, 12))
     out_cov = np.zeros((n_clusters, 3, 3))
     prior = np.nan if yaw_prior_rad is None else float(yaw_prior_rad)
     k = _fit_all(
@@ -513,6 +605,7 @@ def fit_boxes(
         y,
         z,
         h,
+        t,
         labels.astype(np.int32),
         int(n_clusters),
         float(sensor_xy[0]),
@@ -536,4 +629,6 @@ def fit_boxes(
         top_z_m=out_f[:, 6].copy(),
         origin=out_f[:, 7:10].copy(),
         cov=out_cov.copy(),
+        t_s=out_f[:, 10].copy(),
+        cabin_only=out_f[:, 11] > 0.5,
     )

@@ -24,15 +24,20 @@ class RevolutionDetections:
 
 
 def detect_revolution(
-    xyz: np.ndarray, params: DetectParams, yaw_prior_rad: float | None = None
+    xyz: np.ndarray, params: DetectParams, yaw_prior_rad: float | None = None, t_rel_s: np.ndarray | None = None
 ) -> RevolutionDetections:
     """Vehicle boxes in one revolution's points `xyz` (N, 3) in the follower's body frame.
 
     `yaw_prior_rad`: the expected heading of the vehicles in the body frame (the V2V-predicted heading of
-    the smart vehicle) to resolve the 180 deg ambiguity; None: the heading within +-90 deg of the follower's."""
+    the smart vehicle) to resolve the 180 deg ambiguity; None: the heading within +-90 deg of the follower's.
+    `t_rel_s` (N,): each point's firing time after the revolution's stamp (toolkit.perceive's Revolution.t_rel_s);
+    each box's pose then holds at its `t_s` (the mean firing time of its points), a face seen on both sides of
+    the revolution's seam (or by two sensors of a merged rig) fitted as moving. None: all points at the stamp."""
     xyz = np.asarray(xyz)
     if xyz.ndim != 2 or xyz.shape[1] < 3:
         raise InputError(f"a revolution's points must be an (N, 3) array, got shape {xyz.shape}")
+    if t_rel_s is not None and np.shape(t_rel_s) != (len(xyz),):
+        raise InputError(f"a revolution's firing times must be one per point ({len(xyz)}), got shape {np.shape(t_rel_s)}")
     keep, height, _ = remove_ground(xyz, params.ground)
     obstacle = np.compress(keep, xyz, axis=0)  # 5x faster than xyz[keep] on (N, 3)
     labels, n_clusters = cluster_points(obstacle, params.cluster)
@@ -48,5 +53,6 @@ def detect_revolution(
         params.fit,
         params.vehicle,
         yaw_prior_rad,
+        None if t_rel_s is None else np.compress(keep, np.asarray(t_rel_s), axis=0),
     )
     return RevolutionDetections(boxes=boxes, n_points=len(xyz), n_obstacle=len(obstacle), n_clusters=n_clusters)

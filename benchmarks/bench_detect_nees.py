@@ -1,0 +1,196 @@
+"""Relative-pose NEES of the detector on a synthetic LiDAR drive, per range bin (is the covariance honest?).
+
+Run:
+    python -m toolkit synth OUT --duration 60 --lidar all
+    python -m toolkit convert OUT/*-V1-*.bag OUT/*-V2-*.bag -o OUT.mcap --calibration OUT
+    python benchmarks/bench_detect_nees.py OUT.mcap [--lidar all] [--cache wedges.npz]
+
+The follower's revolutions (all chosen sensors merged in its body frame, toolkit.perceive.revolutions) are cut to
+an azimuth wedge around the lead vehicle's true bearing (the polar ground grid works per sector, so the wedge
+detects as the whole revolution does; `--cache` keeps the wedges for the next run), detect_revolution runs on
+each with a V2V-like heading prior (truth + 0.1 rad), and the box nearest the lead's true body origin (within
+2 m) is scored against the truth: the lead's body origin and heading in the follower's body frame from the two
+/pose_ground_truth streams, at the box's time (the mean firing time of its points; `--at-stamp`: at the revolution
+stamp; `--no-times`: the detector not told the firing times, as before). NEES of (x, y, yaw), mean per range bin against the 95 % band, and per kind of view (faces, cabin only).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+BINS_M = np.array([0.0, 10.0, 20.0, 30.0, 40.0, 60.0, 100.0])
+WEDGE_DEG = 25.0
+
+
+def _truth(path: Path) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    from toolkit.io.topics import open_topics, pose_columns
+
+    out = {}
+    with open_topics(path) as src:
+        arrays = src.read(["/v1/pose_ground_truth", "/v2/pose_ground_truth"])
+    for v in (1, 2):
+        t, p, q, _ = pose_columns(arrays[f"/v{v}/pose_ground_truth"])
+        out[v] = (t, p, q)
+    return out
+
+
+def _pose_at(tr, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    from toolkit import geometry as geo
+
+    t, p, q = tr
+    i = np.clip(np.searchsorted(t, t_ns) - 1, 0, len(t) - 2)
+    return geo.interpolate_pose(t, p, q, i, i + 1, t_ns)
+
+
+def relative_truth(truth, t_ns: np.ndarray) -> np.ndarray:
+    """(N, 3) the lead's body origin (x, y) and heading in the follower's body frame at times t_ns."""
+    from toolkit import geometry as geo
+
+    pf, qf = _pose_at(truth[2], t_ns)
+    ps, qs = _pose_at(truth[1], t_ns)
+    p_rel, q_rel = geo.relative(pf, qf, ps, qs)
+    return np.column_stack([p_rel[:, :2], geo.yaw_from_quat(q_rel)])
+
+
+def _stamp_fixed(rev):
+    """A converted cloud's `time` counts from the scan's first packet while its stamp is the last packet's (the
+    driver's convention): times made relative to the stamp (the last firing ~0), as the reader documents them."""
+    from dataclasses import replace
+
+    if len(rev.t_rel_s) and rev.t_rel_s.min() >= 0.0:
+        return replace(rev, t_rel_s=rev.t_rel_s - rev.t_rel_s.max())
+    return rev
+
+
+def _wedges(path: Path, sensors: str, truth, max_revs: int | None):
+    """Per revolution: stamp, wedge points, their firing times after the stamp."""
+    from toolkit.perceive.revolutions import iter_sensor_revolutions, merge_revolutions
+
+    t0 = int(max(truth[1][0][0], truth[2][0][0]))
+    t1 = int(min(truth[1][0][-1], truth[2][0][-1]))
+    stamps, pts, times = [], [], []
+    sensor_revs = iter_sensor_revolutions(path, 2, t0, t1, sensors.split(","), calibration_dir=path.parent)
+    revs = merge_revolutions(_stamp_fixed(r) for r in sensor_revs)
+    for rev in revs:
+        rel = relative_truth(truth, np.array([rev.t_ns]))[0]
+        bearing = np.arctan2(rel[1], rel[0])
+        az = np.arctan2(rev.xyz_m[:, 1], rev.xyz_m[:, 0])
+        keep = np.abs((az - bearing + np.pi) % (2 * np.pi) - np.pi) < np.radians(WEDGE_DEG)
+        stamps.append(rev.t_ns)
+        pts.append(rev.xyz_m[keep])
+        times.append(rev.t_rel_s[keep])
+        if max_revs and len(stamps) >= max_revs:
+            break
+    return np.array(stamps, np.int64), pts, times
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("mcap", type=Path)
+    ap.add_argument("--lidar", default="all")
+    ap.add_argument("--cache", type=Path, help="npz of the wedges: written if absent, read if present")
+    ap.add_argument("--max-revolutions", type=int, default=None)
+    ap.add_argument("--at-stamp", action="store_true", help="truth at the revolution stamp, not the box's time")
+    ap.add_argument("--no-times", action="store_true", help="detect without the points' firing times")
+    ap.add_argument("--set", action="append", default=[], help="FitParams/VehicleModel override, e.g. fit.x=1")
+    args = ap.parse_args()
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from dataclasses import replace
+
+    from scipy.stats import chi2
+
+    from toolkit.detect.params import DetectParams
+    from toolkit.detect.revolution import detect_revolution
+    from toolkit.evaluate.detection import nees3
+
+    truth = _truth(args.mcap)
+    t_start = time.perf_counter()
+    if args.cache and args.cache.exists():
+        z = np.load(args.cache)
+        stamps, counts = z["stamps"], z["counts"]
+        split = np.cumsum(counts)[:-1]
+        pts, times = np.split(z["xyz"], split), np.split(z["t_rel"], split)
+    else:
+        stamps, pts, times = _wedges(args.mcap, args.lidar, truth, args.max_revolutions)
+        if args.cache:
+            np.savez(
+                args.cache,
+                stamps=stamps,
+                counts=np.array([len(p) for p in pts]),
+                xyz=np.concatenate(pts),
+                t_rel=np.concatenate(times),
+            )
+    print(f"{len(stamps)} revolutions read in {time.perf_counter() - t_start:.0f} s")
+    params = DetectParams()
+    for kv in args.set:
+        key, val = kv.split("=", 1)
+        part, name = key.split(".")
+        sub = getattr(params, part)
+        params = replace(params, **{part: replace(sub, **{name: type(getattr(sub, name))(float(val))})})
+    rng = np.random.default_rng(0)
+    rel0 = relative_truth(truth, stamps)
+    rows = []  # range, err (3), cov (3, 3), n_points, n_faces, cabin_only, dt
+    missed = 0
+    for i, (t_ns, p, tr) in enumerate(zip(stamps, pts, times, strict=True)):
+        prior = float(rel0[i, 2] + rng.normal(0.0, 0.1))
+        det = detect_revolution(p, params, yaw_prior_rad=prior, t_rel_s=None if args.no_times else tr)
+        b = det.boxes
+        if not len(b):
+            missed += 1
+            continue
+        d = np.hypot(b.origin[:, 0] - rel0[i, 0], b.origin[:, 1] - rel0[i, 1])
+        k = int(np.argmin(d))
+        if d[k] > 2.5:
+            missed += 1
+            continue
+        dt = float(b.t_s[k])
+        ref = rel0[i] if args.at_stamp else relative_truth(truth, np.array([t_ns + int(dt * 1e9)]))[0]
+        e = np.array([b.origin[k, 0] - ref[0], b.origin[k, 1] - ref[1], b.yaw_rad[k] - ref[2]])
+        cabin = bool(getattr(b, "cabin_only", np.zeros(len(b), bool))[k])
+        rows.append((np.hypot(*ref[:2]), e, b.cov[k], int(b.n_points[k]), int(b.n_faces[k]), cabin, dt))
+    rng_m = np.array([r[0] for r in rows])
+    err = np.array([r[1] for r in rows])
+    cov = np.array([r[2] for r in rows])
+    npts = np.array([r[3] for r in rows])
+    faces = np.array([r[4] for r in rows])
+    cabin = np.array([r[5] for r in rows])
+    nees = nees3(err, cov)
+    err[:, 2] = (err[:, 2] + np.pi) % (2 * np.pi) - np.pi
+
+    def line(name: str, sel: np.ndarray) -> str:
+        n = int(sel.sum())
+        if n == 0:
+            return f"{name:18s} {0:5d}"
+        lo, hi = chi2.ppf([0.025, 0.975], 3 * n) / n
+        e = err[sel]
+        sd = np.sqrt(cov[sel][:, [0, 1, 2], [0, 1, 2]].mean(axis=0))
+        nx = np.mean(e[:, 0] ** 2 / cov[sel][:, 0, 0])
+        ny = np.mean(e[:, 1] ** 2 / cov[sel][:, 1, 1])
+        nyaw = np.mean(e[:, 2] ** 2 / cov[sel][:, 2, 2])
+        flag = "ok" if lo <= nees[sel].mean() <= hi else "OUT"
+        return (
+            f"{name:18s} {n:5d} {nees[sel].mean():7.2f} [{lo:4.2f},{hi:4.2f}] {flag:3s}  "
+            f"bias x {e[:, 0].mean():+6.3f} y {e[:, 1].mean():+6.3f} yaw {np.degrees(e[:, 2].mean()):+5.2f}d  "
+            f"rms {np.sqrt((e[:, 0] ** 2).mean()):5.3f} {np.sqrt((e[:, 1] ** 2).mean()):5.3f} "
+            f"{np.degrees(np.sqrt((e[:, 2] ** 2).mean())):5.2f}d  sd {sd[0]:5.3f} {sd[1]:5.3f} {np.degrees(sd[2]):5.2f}d"
+            f"  nees x {nx:5.2f} y {ny:5.2f} yaw {nyaw:5.2f}  pts {np.median(npts[sel]):.0f}"
+        )
+
+    print(f"missed {missed} of {len(stamps)}; truth at {'the stamp' if args.at_stamp else 'the firing time'}")
+    print(f"{'bin':18s} {'n':>5s} {'NEES':>7s} {'95% band':11s}")
+    print(line("all", np.ones(len(rows), bool)))
+    for lo, hi in zip(BINS_M[:-1], BINS_M[1:], strict=True):
+        print(line(f"{lo:.0f}-{hi:.0f} m", (rng_m >= lo) & (rng_m < hi)))
+    for f in (1, 2):
+        print(line(f"{f} face(s)", faces == f))
+    print(line("cabin only", cabin))
+    print(line("body seen", ~cabin))
+
+
+if __name__ == "__main__":
+    main()
