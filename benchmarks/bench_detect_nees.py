@@ -5,18 +5,22 @@ Run:
     python -m toolkit convert OUT/*-V1-*.bag OUT/*-V2-*.bag -o OUT.mcap --calibration OUT
     python benchmarks/bench_detect_nees.py OUT.mcap [--lidar all] [--cache wedges.npz]
 
-The follower's revolutions (all chosen sensors merged in its body frame, toolkit.perceive.revolutions) are cut to
+The follower's revolutions (re-cut with the seam behind, all chosen sensors merged in its body frame, as
+toolkit.perceive.lidar reads them with toolkit.perceive.revolutions) are cut to
 an azimuth wedge around the lead vehicle's true bearing (the polar ground grid works per sector, so the wedge
 detects as the whole revolution does; `--cache` keeps the wedges for the next run), detect_revolution runs on
-each with a V2V-like heading prior (truth + 0.1 rad), and the box nearest the lead's true body origin (within
-2 m) is scored against the truth: the lead's body origin and heading in the follower's body frame from the two
-/pose_ground_truth streams, at the box's time (the mean firing time of its points; `--at-stamp`: at the revolution
-stamp; `--no-times`: the detector not told the firing times, as before). NEES of (x, y, yaw), mean per range bin against the 95 % band, and per kind of view (faces, cabin only).
+each with a V2V-like heading prior (truth + 0.1 rad) and the points' firing times, and the box nearest the lead's
+true pose (Mahalanobis, under its covariance plus a V2V-like prediction's, inside a 99.9 % gate as association
+would need) is scored against the truth: the lead's body origin and heading in the follower's body frame from the two
+/pose_ground_truth streams, at the box's time (the mean firing time of its points; `--at-stamp`: at the
+revolution stamp; `--no-times`: the detector not told the firing times, as before). NEES of (x, y, yaw), mean
+per range bin against the 95 % band, and per kind of view (faces, cabin only).
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import sys
 import time
 from pathlib import Path
@@ -25,6 +29,9 @@ import numpy as np
 
 BINS_M = np.array([0.0, 10.0, 20.0, 30.0, 40.0, 60.0, 100.0])
 WEDGE_DEG = 25.0
+PREDICTION_COV = np.diag([1.0, 1.0, np.radians(3.0) ** 2])
+GATE_D2 = 16.27  # chi-square 3 DoF, 99.9 %
+WRONG_M = 2.0  # toolkit.evaluate.detection's default
 
 
 def _truth(path: Path) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -57,25 +64,15 @@ def relative_truth(truth, t_ns: np.ndarray) -> np.ndarray:
     return np.column_stack([p_rel[:, :2], geo.yaw_from_quat(q_rel)])
 
 
-def _stamp_fixed(rev):
-    """A converted cloud's `time` counts from the scan's first packet while its stamp is the last packet's (the
-    driver's convention): times made relative to the stamp (the last firing ~0), as the reader documents them."""
-    from dataclasses import replace
-
-    if len(rev.t_rel_s) and rev.t_rel_s.min() >= 0.0:
-        return replace(rev, t_rel_s=rev.t_rel_s - rev.t_rel_s.max())
-    return rev
-
-
 def _wedges(path: Path, sensors: str, truth, max_revs: int | None):
     """Per revolution: stamp, wedge points, their firing times after the stamp."""
-    from toolkit.perceive.revolutions import iter_sensor_revolutions, merge_revolutions
+    from toolkit.perceive.revolutions import iter_sensor_revolutions, merge_revolutions, recut_revolutions
 
     t0 = int(max(truth[1][0][0], truth[2][0][0]))
     t1 = int(min(truth[1][0][-1], truth[2][0][-1]))
     stamps, pts, times = [], [], []
     sensor_revs = iter_sensor_revolutions(path, 2, t0, t1, sensors.split(","), calibration_dir=path.parent)
-    revs = merge_revolutions(_stamp_fixed(r) for r in sensor_revs)
+    revs = merge_revolutions(recut_revolutions(sensor_revs))  # as toolkit.perceive.lidar reads them
     for rev in revs:
         rel = relative_truth(truth, np.array([rev.t_ns]))[0]
         bearing = np.arctan2(rel[1], rel[0])
@@ -97,6 +94,7 @@ def main() -> None:
     ap.add_argument("--max-revolutions", type=int, default=None)
     ap.add_argument("--at-stamp", action="store_true", help="truth at the revolution stamp, not the box's time")
     ap.add_argument("--no-times", action="store_true", help="detect without the points' firing times")
+    ap.add_argument("--worst", type=int, default=0, help="print the revolutions of the N largest NEES")
     ap.add_argument("--set", action="append", default=[], help="FitParams/VehicleModel override, e.g. fit.x=1")
     args = ap.parse_args()
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -135,7 +133,7 @@ def main() -> None:
     rng = np.random.default_rng(0)
     rel0 = relative_truth(truth, stamps)
     rows = []  # range, err (3), cov (3, 3), n_points, n_faces, cabin_only, dt
-    missed = 0
+    missed = wrong = 0
     for i, (t_ns, p, tr) in enumerate(zip(stamps, pts, times, strict=True)):
         prior = float(rel0[i, 2] + rng.normal(0.0, 0.1))
         det = detect_revolution(p, params, yaw_prior_rad=prior, t_rel_s=None if args.no_times else tr)
@@ -143,16 +141,22 @@ def main() -> None:
         if not len(b):
             missed += 1
             continue
-        d = np.hypot(b.origin[:, 0] - rel0[i, 0], b.origin[:, 1] - rel0[i, 1])
-        k = int(np.argmin(d))
-        if d[k] > 2.5:
+        # the box nearest the truth in the association's sense: Mahalanobis under the box's covariance plus a
+        # V2V-like prediction's (1 m, 1 m, 3 deg), within its 99.9 % gate (a box 90 deg off is no candidate)
+        e_all = np.column_stack([b.origin[:, :2] - rel0[i, :2], (b.yaw_rad - rel0[i, 2] + np.pi) % (2 * np.pi) - np.pi])
+        d2 = nees3(e_all, b.cov + PREDICTION_COV)
+        k = int(np.nanargmin(d2)) if np.isfinite(d2).any() else 0
+        if not d2[k] <= GATE_D2:
             missed += 1
             continue
         dt = float(b.t_s[k])
         ref = rel0[i] if args.at_stamp else relative_truth(truth, np.array([t_ns + int(dt * 1e9)]))[0]
         e = np.array([b.origin[k, 0] - ref[0], b.origin[k, 1] - ref[1], b.yaw_rad[k] - ref[2]])
-        cabin = bool(getattr(b, "cabin_only", np.zeros(len(b), bool))[k])
-        rows.append((np.hypot(*ref[:2]), e, b.cov[k], int(b.n_points[k]), int(b.n_faces[k]), cabin, dt))
+        if np.hypot(e[0], e[1]) > WRONG_M:  # another object (evaluate.detection's wrong association)
+            wrong += 1
+            continue
+        cabin = bool(b.cabin_only[k])
+        rows.append((np.hypot(*ref[:2]), e, b.cov[k], int(b.n_points[k]), int(b.n_faces[k]), cabin, dt, i, b, k))
     rng_m = np.array([r[0] for r in rows])
     err = np.array([r[1] for r in rows])
     cov = np.array([r[2] for r in rows])
@@ -177,19 +181,30 @@ def main() -> None:
             f"{name:18s} {n:5d} {nees[sel].mean():7.2f} [{lo:4.2f},{hi:4.2f}] {flag:3s}  "
             f"bias x {e[:, 0].mean():+6.3f} y {e[:, 1].mean():+6.3f} yaw {np.degrees(e[:, 2].mean()):+5.2f}d  "
             f"rms {np.sqrt((e[:, 0] ** 2).mean()):5.3f} {np.sqrt((e[:, 1] ** 2).mean()):5.3f} "
-            f"{np.degrees(np.sqrt((e[:, 2] ** 2).mean())):5.2f}d  sd {sd[0]:5.3f} {sd[1]:5.3f} {np.degrees(sd[2]):5.2f}d"
+            f"{np.degrees(np.sqrt((e[:, 2] ** 2).mean())):5.2f}d  "
+            f"sd {sd[0]:5.3f} {sd[1]:5.3f} {np.degrees(sd[2]):5.2f}d"
             f"  nees x {nx:5.2f} y {ny:5.2f} yaw {nyaw:5.2f}  pts {np.median(npts[sel]):.0f}"
         )
 
-    print(f"missed {missed} of {len(stamps)}; truth at {'the stamp' if args.at_stamp else 'the firing time'}")
+    when = "the stamp" if args.at_stamp else "the box's time"
+    print(f"missed {missed}, wrong (> {WRONG_M} m) {wrong} of {len(stamps)}; truth at {when}")
     print(f"{'bin':18s} {'n':>5s} {'NEES':>7s} {'95% band':11s}")
     print(line("all", np.ones(len(rows), bool)))
-    for lo, hi in zip(BINS_M[:-1], BINS_M[1:], strict=True):
+    for lo, hi in itertools.pairwise(BINS_M):
         print(line(f"{lo:.0f}-{hi:.0f} m", (rng_m >= lo) & (rng_m < hi)))
     for f in (1, 2):
         print(line(f"{f} face(s)", faces == f))
     print(line("cabin only", cabin))
     print(line("body seen", ~cabin))
+    for j in np.argsort(-nees)[: args.worst]:
+        r = rows[j]
+        b, k = r[8], r[9]
+        sd = np.sqrt(np.diag(r[2]))
+        print(
+            f"rev {r[7]:4d} range {r[0]:5.1f} NEES {nees[j]:8.1f} err {r[1][0]:+.3f} {r[1][1]:+.3f} "
+            f"{np.degrees(r[1][2]):+6.2f}d sd {sd[0]:.3f} {sd[1]:.3f} {np.degrees(sd[2]):.2f}d pts {r[3]} faces {r[4]} "
+            f"extent {b.extent_m[k, 0]:.2f} x {b.extent_m[k, 1]:.2f} cabin {r[5]} t {r[6]:+.3f}"
+        )
 
 
 if __name__ == "__main__":

@@ -40,9 +40,15 @@ PARAMS = DetectParams(ground=GroundParams(ground_z0_m=0.0), vehicle=VehicleModel
 # uncertainties near zero, the surface spread about the range noise seen across a face
 EXACT = replace(
     PARAMS,
-    fit=replace(PARAMS.fit, corner_sigma_m=0.004, yaw_floor_deg=0.02, surface_sigma_m=0.005),
+    fit=replace(PARAMS.fit, corner_sigma_m=0.004, yaw_floor_deg=0.02, surface_sigma_m=0.02),
     vehicle=replace(
-        PARAMS.vehicle, length_sigma_m=0.004, width_sigma_m=0.004, cabin_length_m=4.87, cabin_width_m=1.85
+        PARAMS.vehicle,
+        length_sigma_m=0.004,
+        width_sigma_m=0.004,
+        cabin_length_m=4.87,
+        cabin_width_m=1.85,
+        cabin_center_x_m=0.0,
+        cabin_sigma_m=0.004,
     ),  # one box, no inset cabin
 )
 

@@ -19,9 +19,14 @@
    extent when that face has points (its offset is far better known than where the returns along the
    other face stop); else the middle of both ends when both are seen; else the last return at the near end,
    corrected by half a point spacing, plus half the model extent. The variance follows: the point
-   spacing at that range and incidence, the face fit, the model's extent uncertainty.
+   spacing (one ring's at that range and incidence, or the finer mean spacing of the distinct positions
+   the points show, where tilted rings or several sensors interleave), the face fit, the model's extent
+   uncertainty. A cluster without a return below the windows is the cabin seen alone: fitted as the
+   model's cabin box (shorter, narrower, its centre behind the body's), not as the body.
 5. Body origin o = c - R(psi) box_center; its (x, y, yaw) covariance is J diag(sigma_u^2, sigma_v^2 in
-   the box frame, sigma_yaw^2) J^T.
+   the box frame, sigma_yaw^2) J^T, the yaw's column taken about the anchor (the seen faces' lines, or the
+   middle of the seen extents: what the points fix), not the box centre: seen from behind, a heading error
+   turns the body about its rear face, so the origin's lateral error follows the yaw error's sign.
 """
 
 from __future__ import annotations
@@ -35,6 +40,7 @@ from toolkit.detect.params import FitParams, VehicleModel
 
 BODY_BAND_M = 0.1  # a cluster whose lowest return is above lower_body_top_m - this saw the cabin only
 PRIOR_DOF = 4.0  # weight of surface_sigma_m, in points, against a face's own residuals
+MIN_GAP_M = 0.004  # positions along an edge closer than this are one (returns of one azimuth, several rings)
 
 
 @dataclass(frozen=True)
@@ -251,6 +257,35 @@ def _face_fits(px, py, pz, pt, z_cut, c, s, a_near, b_near, band, lam):
 
 
 @nb.njit(cache=True)
+def _mean_gap(px, py, c, s, min_gap):
+    """Mean spacing of the distinct positions of points along the direction (c, s): the effective spacing of the
+    returns across an edge (one ring's at one sensor's azimuth step; finer where tilted rings or several sensors
+    interleave), inf with fewer than three distinct positions."""
+    n = px.shape[0]
+    w = np.empty(n)
+    for i in range(n):
+        w[i] = px[i] * c + py[i] * s
+    w.sort()
+    gaps = 0
+    for i in range(1, n):
+        if w[i] - w[i - 1] > min_gap:
+            gaps += 1
+    if gaps < 2:
+        return np.inf
+    return (w[n - 1] - w[0]) / gaps
+
+
+@nb.njit(cache=True)
+def _anchor(lo, hi, spacing, model_ext, full_frac):
+    """Where along an axis without a face the points fix the box: the near end when only it is seen (the centre
+    is placed from it by the model), else the middle of the seen extent."""
+    near = _near(0.0, lo, hi)
+    if np.isnan(near) or hi - lo + spacing >= full_frac * model_ext:
+        return 0.5 * (lo + hi)
+    return near
+
+
+@nb.njit(cache=True)
 def _axis_center(lo, hi, s_proj, face_n, face_mean, face_sigma2, spacing, model_ext, model_sigma, full_frac, corner):
     """(centre, variance) along one box axis: the near face's line plus half the model extent when that face
     has points; else the middle when both ends are seen; else the last return at the near end (corrected
@@ -331,6 +366,8 @@ def _fit_all(
         cab_wid,
         min_top,
         lam,
+        cab_dx,
+        cab_sig,
     ) = (
         fp[0],
         fp[1],
@@ -359,6 +396,8 @@ def _fit_all(
         fp[24],
         fp[25],
         fp[26],
+        fp[27],
+        fp[28],
     )
     min_points = ip[0]
     min_face = ip[1]
@@ -493,30 +532,37 @@ def _fit_all(
         # incidence of the line of sight on the faces: spacing of returns along each face
         dir_u = abs(cu_) / max(rng, 1e-6)  # |d . u|
         dir_v = abs(cv_) / max(rng, 1e-6)
-        spacing_u = rng * daz / max(dir_v, 0.2)  # along u: the side face (normal v)
-        spacing_v = rng * daz / max(dir_u, 0.2)  # along v: the end face (normal u)
-        cu, var_u = _axis_center(
-            lo_u, hi_u, 0.0, fu_n, fu_mean, fu_var, spacing_u, length, sig_l, full_frac, corner
-        )
-        cv, var_v = _axis_center(
-            lo_v, hi_v, 0.0, fv_n, fv_mean, fv_var, spacing_v, width, sig_w, full_frac, corner
-        )
-        if hlo > body_top - BODY_BAND_M:
-            # no return from below the windows: the ends seen may be the cabin's, shorter and narrower than
-            # the body by (length - cabin_length) / 2 and (width - cabin_width) / 2 at each end
-            var_u += (0.5 * (length - cab_len)) ** 2
-            var_v += (0.5 * (width - cab_wid)) ** 2
         cy_ = np.cos(yaw)
         sy_ = np.sin(yaw)
+        # the spacing of one ring's returns at this range and incidence, or the finer one the points show
+        spacing_u = min(rng * daz / max(dir_v, 0.2), _mean_gap(px, py, cy_, sy_, MIN_GAP_M))  # along u
+        spacing_v = min(rng * daz / max(dir_u, 0.2), _mean_gap(px, py, -sy_, cy_, MIN_GAP_M))  # along v
+        cabin = hlo > body_top - BODY_BAND_M
+        if cabin and na + nbf == 0:
+            continue  # a few returns through the glass, no face: no pose worth a box
+        # no return from below the windows: what is seen is the cabin, a box shorter and narrower than the body,
+        # its centre cab_dx along the length from the body box's (the model of the cabin takes the body's place)
+        m_len, m_wid = (cab_len, cab_wid) if cabin else (length, width)
+        s_len, s_wid = (cab_sig, cab_sig) if cabin else (sig_l, sig_w)
+        bcx_m = bcx + cab_dx if cabin else bcx
+        cu, var_u = _axis_center(lo_u, hi_u, 0.0, fu_n, fu_mean, fu_var, spacing_u, m_len, s_len, full_frac, corner)
+        cv, var_v = _axis_center(lo_v, hi_v, 0.0, fv_n, fv_mean, fv_var, spacing_v, m_wid, s_wid, full_frac, corner)
         # centre in the follower frame: cu along u = (cos yaw, sin yaw), cv along v = (-sin yaw, cos yaw)
         cx = sx + cu * cy_ - cv * sy_
         cyy = sy + cu * sy_ + cv * cy_
         # 5. body origin and covariance
-        ox = cx - (cy_ * bcx - sy_ * bcy)
-        oy = cyy - (sy_ * bcx + cy_ * bcy)
+        ox = cx - (cy_ * bcx_m - sy_ * bcy)
+        oy = cyy - (sy_ * bcx_m + cy_ * bcy)
         oz = zhi - (bcz + 0.5 * height)
-        j0 = sy_ * bcx + cy_ * bcy  # d ox / d yaw
-        j1 = -(cy_ * bcx - sy_ * bcy)  # d oy / d yaw
+        # the yaw's lever: what was measured is where the seen faces are (the near faces' lines, or the middle of
+        # the seen extents), the anchor; the centre and the origin are placed from it along the box axes, so a
+        # heading error moves the origin by the anchor-to-origin arm, not by the centre's box_center_m
+        a_u = fu_mean if fu_n > 0 else _anchor(lo_u, hi_u, spacing_u, m_len, full_frac)
+        a_v = fv_mean if fv_n > 0 else _anchor(lo_v, hi_v, spacing_v, m_wid, full_frac)
+        wx = bcx_m + (a_u - cu)  # the anchor from the body origin, box frame
+        wy = bcy + (a_v - cv)
+        j0 = sy_ * wx + cy_ * wy  # d ox / d yaw (anchor fixed)
+        j1 = -(cy_ * wx - sy_ * wy)  # d oy / d yaw
         sxx = cy_ * cy_ * var_u + sy_ * sy_ * var_v
         syy = sy_ * sy_ * var_u + cy_ * cy_ * var_v
         sxy = cy_ * sy_ * (var_u - var_v)
@@ -540,7 +586,7 @@ def _fit_all(
         out_f[k_out, 8] = oy
         out_f[k_out, 9] = oz
         out_f[k_out, 10] = t_ref
-        out_f[k_out, 11] = 1.0 if hlo > body_top - BODY_BAND_M else 0.0
+        out_f[k_out, 11] = 1.0 if cabin else 0.0
         k_out += 1
     return k_out
 
@@ -593,6 +639,8 @@ def fit_boxes(
             vehicle.cabin_width_m,
             fit.min_top_m,
             (fit.surface_sigma_m / fit.relative_speed_sigma_mps) ** 2,
+            vehicle.cabin_center_x_m,
+            vehicle.cabin_sigma_m,
         ],
         dtype=np.float64,
     )

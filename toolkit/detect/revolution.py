@@ -37,7 +37,9 @@ def detect_revolution(
     if xyz.ndim != 2 or xyz.shape[1] < 3:
         raise InputError(f"a revolution's points must be an (N, 3) array, got shape {xyz.shape}")
     if t_rel_s is not None and np.shape(t_rel_s) != (len(xyz),):
-        raise InputError(f"a revolution's firing times must be one per point ({len(xyz)}), got shape {np.shape(t_rel_s)}")
+        raise InputError(
+            f"a revolution's firing times must be one per point ({len(xyz)}), got shape {np.shape(t_rel_s)}"
+        )
     keep, height, _ = remove_ground(xyz, params.ground)
     obstacle = np.compress(keep, xyz, axis=0)  # 5x faster than xyz[keep] on (N, 3)
     labels, n_clusters = cluster_points(obstacle, params.cluster)
