@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from toolkit.evaluate import metric_names as mn
-from toolkit.io.atomic import atomic_output, output_group
+from toolkit.io.atomic import output_group, write_text
 from toolkit.sweep.recipe import TableSpec, format_value
 from toolkit.sweep.result import MANIFEST, SweepResult, manifest_json
 from toolkit.sweep.stats import MetricStats, monte_carlo
@@ -52,11 +52,11 @@ DEFAULT_METRICS = (
 def preload() -> None:
     """Import what the report needs (matplotlib, scipy.special: ~0.5 s), so that a sweep can do it while
     its workers start instead of after the last cell."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot
     import scipy.special  # noqa: F401
+
+    from toolkit.evaluate.plots import pyplot
+
+    pyplot()
 
 
 def write_report(result: SweepResult) -> dict[str, Path]:
@@ -72,22 +72,16 @@ def write_report(result: SweepResult) -> dict[str, Path]:
     names.append(MANIFEST)
     # written under temporary names and published together: a failed write leaves the previous report whole
     with output_group([out / n for n in names], force=True) as group:
-        _write_text(group.temp(out / "results.csv"), results_csv(result))
-        _write_text(group.temp(out / "summary.csv"), summary_csv(result))
-        _write_text(group.temp(out / "table.md"), table_markdown(result))
+        write_text(group.temp(out / "results.csv"), results_csv(result))
+        write_text(group.temp(out / "summary.csv"), summary_csv(result))
+        write_text(group.temp(out / "table.md"), table_markdown(result))
         for name, grid in grids:
             write_heatmap(group.temp(out / name), grid)
             if agreement(grid) is not None:
                 ag = name.replace("_heatmap.png", "_agreement.png")
                 write_agreement_plot(group.temp(out / ag), grid)
-        _write_text(group.temp(out / MANIFEST), manifest_json(result) + "\n")
+        write_text(group.temp(out / MANIFEST), manifest_json(result) + "\n")
     return {n: out / n for n in names}
-
-
-def _write_text(path: Path, text: str) -> Path:
-    with atomic_output(path, force=True) as tmp:
-        tmp.write_text(text, encoding="utf-8")
-    return path
 
 
 def _cell_value(v: Any) -> str:
@@ -484,11 +478,11 @@ def _pos(values: Sequence[Any], v: Any) -> int:
 
 def write_heatmap(path: Path, grid: Grid) -> Path:
     """A heatmap of the table (and of the paper's values beside it, on the same colour scale)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import numpy as np
+
+    from toolkit.evaluate.plots import pyplot, save_png
+
+    plt = pyplot()
 
     ours = np.array(grid.matrix(), dtype=float)
     paper = grid.paper_matrix()
@@ -519,8 +513,7 @@ def write_heatmap(path: Path, grid: Grid) -> Path:
     if image is not None:
         fig.colorbar(image, ax=axes[0].tolist(), label=grid.spec.metric, fraction=0.05, pad=0.03)
     fig.suptitle("\n".join(title), fontsize=9)
-    with atomic_output(path, force=True) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
+    save_png(fig, path, tight=False)
     plt.close(fig)
     return path
 
@@ -528,10 +521,9 @@ def write_heatmap(path: Path, grid: Grid) -> Path:
 def write_agreement_plot(path: Path, grid: Grid) -> Path:
     """Ours against the paper's value for every published cell (the baseline row too), with the 95 %
     intervals and the line of equality: the agreement of a table at a glance."""
-    import matplotlib
+    from toolkit.evaluate.plots import pyplot, save_png
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     spec = grid.spec
     points: list[tuple[float, float, float, str]] = []  # paper, ours, half-width, label
@@ -566,7 +558,6 @@ def write_agreement_plot(path: Path, grid: Grid) -> Path:
     title = textwrap.wrap(grid.title, 60)[0]
     note = f"largest difference {100 * worst:.0f} %; ordering as the paper's in {same} of {total}"
     ax.set_title(f"{title}\n{note}", fontsize=8)
-    with atomic_output(path, force=True) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
+    save_png(fig, path, tight=False)
     plt.close(fig)
     return path
