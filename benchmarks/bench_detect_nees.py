@@ -136,7 +136,7 @@ def main() -> None:
     missed = wrong = 0
     for i, (t_ns, p, tr) in enumerate(zip(stamps, pts, times, strict=True)):
         prior = float(rel0[i, 2] + rng.normal(0.0, 0.1))
-        det = detect_revolution(p, params, yaw_prior_rad=prior, t_rel_s=None if args.no_times else tr)
+        det = detect_revolution(p, params, prior) if args.no_times else detect_revolution(p, params, prior, tr)
         b = det.boxes
         if not len(b):
             missed += 1
@@ -149,13 +149,13 @@ def main() -> None:
         if not d2[k] <= GATE_D2:
             missed += 1
             continue
-        dt = float(b.t_s[k])
+        dt = float(b.t_s[k]) if getattr(b, "t_s", None) is not None else 0.0
         ref = rel0[i] if args.at_stamp else relative_truth(truth, np.array([t_ns + int(dt * 1e9)]))[0]
         e = np.array([b.origin[k, 0] - ref[0], b.origin[k, 1] - ref[1], b.yaw_rad[k] - ref[2]])
         if np.hypot(e[0], e[1]) > WRONG_M:  # another object (evaluate.detection's wrong association)
             wrong += 1
             continue
-        cabin = bool(b.cabin_only[k])
+        cabin = bool(b.cabin_only[k]) if getattr(b, "cabin_only", None) is not None else False
         rows.append((np.hypot(*ref[:2]), e, b.cov[k], int(b.n_points[k]), int(b.n_faces[k]), cabin, dt, i, b, k))
     rng_m = np.array([r[0] for r in rows])
     err = np.array([r[1] for r in rows])
