@@ -205,6 +205,80 @@ def test_relative_pose_nees_is_consistent_against_truth() -> None:
     assert np.mean(nees <= chi2.ppf(0.95, 3)) > 0.88
 
 
+def _seam_scan(x: float, rng: np.random.Generator, closing_mps: float, params=EXACT):
+    """A car straight ahead whose rear face is swept in two passes 0.1 s apart (a revolution's seam, or two sensors
+    of a rig): the left half at t = 0, the right half at t = 0.1 s, the car `closing_mps` nearer by then. Returns
+    (points, firing times, true body origin x at t = 0)."""
+    box0 = car_box(x, 0.0, 0.0)
+    box1 = car_box(x - 0.1 * closing_mps, 0.0, 0.0)
+    p0, _, _ = scan([box0], rng, window_deg=window_around(box0))
+    p1, _, _ = scan([box1], rng, window_deg=window_around(box1))
+    left, right = p0[p0[:, 1] >= 0.0], p1[p1[:, 1] < 0.0]  # the ground too: both halves of the wedge
+    pts = np.vstack([left, right])
+    t = np.concatenate([np.zeros(len(left)), np.full(len(right), 0.1)]).astype(np.float32)
+    return pts, t
+
+
+def test_a_face_seen_in_two_passes_is_fitted_as_moving_with_the_firing_times() -> None:
+    """Without the times the two halves of the rear face, 0.17 m apart, read as a turned face; with them the
+    fit finds the drift and places the body at the cluster's mean firing time (Boxes.t_s), its NEES in chi2(3)."""
+    x, v = 20.0, 1.7
+    rng = np.random.default_rng(21)
+    pts, t = _seam_scan(x, rng, v)
+    b0 = detect_revolution(pts, EXACT, yaw_prior_rad=0.0).boxes
+    b1 = detect_revolution(pts, EXACT, yaw_prior_rad=0.0, t_rel_s=t).boxes
+    assert len(b0) == 1 and len(b1) == 1
+    assert np.degrees(abs(b0.yaw_rad[0])) > 3.0  # the shear, read as yaw
+    assert np.degrees(abs(b1.yaw_rad[0])) < 0.5
+    t_s = float(b1.t_s[0])
+    assert 0.02 < t_s < 0.08  # between the passes, weighted by their points
+    assert b1.origin[0, 0] == pytest.approx(x - v * t_s, abs=0.03)  # where the car was at t_s
+    # NEES against the truth at t_s over seeds, computed here
+    nees = []
+    for seed in range(30):
+        pts, t = _seam_scan(x, np.random.default_rng(100 + seed), v)
+        b = detect_revolution(pts, EXACT, yaw_prior_rad=0.0, t_rel_s=t).boxes
+        e = np.array([b.origin[0, 0] - (x - v * float(b.t_s[0])), b.origin[0, 1], b.yaw_rad[0]])
+        nees.append(float(e @ np.linalg.solve(b.cov[0], e)))
+    assert 1.0 < np.mean(nees) < 6.0, np.mean(nees)
+    with pytest.raises(InputError, match="one per point"):
+        detect_revolution(pts, EXACT, t_rel_s=t[:-1])
+
+
+def test_a_car_seen_through_its_cabin_only_is_fitted_as_the_cabin() -> None:
+    """The lower body hidden (behind a wall as high as the windows): only the cabin box answers. The fit uses the
+    model's cabin (shorter, narrower, its centre behind the body's) and flags the box; the body origin lands
+    where the truth is, within the cabin's uncertainty."""
+    v = PARAMS.vehicle
+    x = 14.0
+    rng = np.random.default_rng(31)
+    c = car_box(x, 0.0, 0.0)
+    cabin = Box(c.x + v.cabin_center_x_m, 0.0, 1.2, v.cabin_length_m, v.cabin_width_m, 0.5, 0.0)
+    wall = Box(x - 3.0, 0.0, 0.45, 0.2, 6.0, 0.9, 0.0)  # hides everything below 0.9 m of the car
+    pts, _, hit = scan([cabin, wall], rng, window_deg=window_around(c))
+    pts = pts[hit != 1]  # the wall itself is not what this test is about
+    b = detect_revolution(pts, PARAMS, yaw_prior_rad=0.0).boxes
+    assert len(b) == 1 and bool(b.cabin_only[0])
+    e = np.array([b.origin[0, 0] - x, b.origin[0, 1], b.yaw_rad[0]])
+    sd = np.sqrt(np.diag(b.cov[0]))
+    assert abs(e[0]) < 3 * sd[0] and abs(e[0]) < 0.3  # not the 1 m of a body fitted to the cabin's rear face
+    assert sd[0] > 0.05  # the cabin's model uncertainty is in the covariance
+
+
+def test_two_cars_merged_into_one_cluster_give_no_box_rather_than_one_between_them() -> None:
+    """The lead and a car of its size 2.6 m to its side, 30 m ahead: the clustering merges their returns into one
+    cluster wider than any car; no box comes of it (a miss), not a box a metre and a half off."""
+    rng = np.random.default_rng(41)
+    lead, side = car_box(30.0, 0.0, 0.0), car_box(30.5, -2.6, 0.0)
+    pts, _, _ = scan([lead, side], rng, window_deg=window_around(lead, margin_deg=12.0))
+    b = detect_revolution(pts, PARAMS, yaw_prior_rad=0.0).boxes
+    wide = b.extent_m[:, 1] > PARAMS.vehicle.width_m + PARAMS.fit.extent_slack_m if len(b) else np.zeros(0, bool)
+    assert not wide.any()
+    for k in range(len(b)):  # whatever boxes there are sit on one of the two cars
+        d = min(np.hypot(b.origin[k, 0] - 30.0, b.origin[k, 1]), np.hypot(b.origin[k, 0] - 30.5, b.origin[k, 1] + 2.6))
+        assert d < 0.2
+
+
 # --------------------------------------------------------------------------- association
 
 
