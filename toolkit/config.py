@@ -180,10 +180,10 @@ class DetectConfig:
         30.0,
     )
     vehicle_length_sigma_m: float = _f(
-        0.0045, "how far the body's length may be off the model (m; the synthetic Fusion's; real: ~0.05)", 0.0, 5.0
+        0.05, "how far the body's length may be off the model (m; the synthetic Fusion: 0.0045)", 0.0, 5.0
     )
     vehicle_width_sigma_m: float = _f(
-        0.0045, "how far the body's width may be off the model (m; the synthetic Fusion's; real: ~0.05)", 0.0, 5.0
+        0.03, "how far the body's width may be off the model (m; the synthetic Fusion: 0.0045)", 0.0, 5.0
     )
     gate_d2: float = _f(
         13.82, "association gate: squared Mahalanobis distance over x, y (13.82: chi-square(2) 99.9 %)", 0.1, 1000.0

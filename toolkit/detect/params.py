@@ -13,16 +13,17 @@ class VehicleModel:
     behind it (toolkit.ford.lidar_rig): the box centre is at x = -1.00 + 4.87 / 2 = 1.435 m, z = 1.48 / 2 -
     0.30 = 0.44 m from it. A fitted box centre c with yaw psi maps to the body origin c - R(psi) box_center_m.
     `length_sigma_m`, `width_sigma_m`: how far the body's extents may be off the model (used where only
-    one end of an axis is seen and the centre is placed by the model). The defaults fit the toolkit's synthetic
-    Fusion, which is exactly this model (benchmarks/bench_detect_nees.py: NEES 3.0 over 535 revolutions); a real
-    body (rounded corners, mirrors, another trim) wants ~0.05 m here and in FitParams.corner_sigma_m."""
+    one end of an axis is seen and the centre is placed by the model). The defaults are a real body's (rounded
+    corners, mirrors, another trim); the toolkit's synthetic Fusion is exactly this model, and 0.0045 m here and
+    in FitParams.corner_sigma_m, with FitParams.yaw_floor_deg = 0.2, give a relative-pose NEES of 3.0 over 535
+    revolutions of it (benchmarks/bench_detect_nees.py; the association's acquisition is tuned to the defaults)."""
 
     length_m: float = 4.87
     width_m: float = 1.85
     height_m: float = 1.48
     box_center_m: tuple[float, float, float] = (1.435, 0.0, 0.44)
-    length_sigma_m: float = 0.0045
-    width_sigma_m: float = 0.0045
+    length_sigma_m: float = 0.05
+    width_sigma_m: float = 0.03
     # the lower body spans the full length and width up to lower_body_top_m above the road; the cabin above
     # it is shorter and narrower (defaults: the toolkit's synthetic Fusion, toolkit.ford.scene: 0.64 of the
     # height, 0.51 of the length, 0.10 m in from each side, its centre 0.04 of the length behind the body's).
@@ -87,8 +88,8 @@ class FitParams:
     full_extent_fraction: float = 0.92  # an axis seen over this fraction of the model extent: both ends seen
     surface_sigma_m: float = 0.02  # spread of a face's points about its line (range noise, panel shape)
     azimuth_step_deg: float = 0.166  # HDL-32E at 600 rpm: the spacing of returns along a ring
-    corner_sigma_m: float = 0.0045  # a body is not a box: rounded corners, mirrors (a real car: ~0.05)
-    yaw_floor_deg: float = 0.2
+    corner_sigma_m: float = 0.05  # a body is not a box: rounded corners, mirrors (the synthetic one is: 0.0045)
+    yaw_floor_deg: float = 0.3
     relative_speed_sigma_mps: float = 3.0  # prior on how fast a face moves relative to the sensor (its drift
     # between passes: a revolution's seam, the next sensor of a merged rig)
 
