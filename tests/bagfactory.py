@@ -238,3 +238,14 @@ def synth_lidar_mcap(folder: Path, duration_s: float, seed: int, lidar: tuple[st
     mcap = folder / "lidar.mcap"
     convert(bags, mcap, ConvertOptions())
     return mcap
+
+
+def shared_lidar_mcap(tmp_path_factory, duration_s: float, seed: int, lidar: tuple[str, ...]) -> Path:
+    """synth_lidar_mcap made once per test session for each (duration, seed, sensors), under the session's base
+    temporary folder, so test modules asking for the same drive share it (the LiDAR drive costs a minute)."""
+    folder = tmp_path_factory.getbasetemp() / f"shared-lidar-{duration_s:g}s-seed{seed}-{'-'.join(lidar)}"
+    mcap = folder / "lidar.mcap"
+    if not mcap.is_file():
+        folder.mkdir(parents=True, exist_ok=True)
+        synth_lidar_mcap(folder, duration_s, seed, lidar)
+    return mcap

@@ -9,10 +9,11 @@ Every low-level failure is re-raised as InputError naming the file (the rosbags 
 from __future__ import annotations
 
 import bz2
+import itertools
 import os
 import re
 import struct
-from collections.abc import Collection, Iterator
+from collections.abc import Collection, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,6 +21,7 @@ import numpy as np
 
 from toolkit.errors import InputError
 from toolkit.io.opcodes import Ros1Op
+from toolkit.ros import transcode
 
 _MAGIC = b"#ROSBAG V2.0\n"
 _INDEX_DTYPE = np.dtype([("sec", "<u4"), ("nsec", "<u4"), ("offset", "<u4")])
@@ -69,6 +71,9 @@ class ChunkMessages:
     """The messages of one chunk (of the requested connections), sorted by record time.
 
     `buf` is the decompressed chunk; message i's ROS 1 payload is buf[data_off[i] : data_off[i] + data_len[i]].
+    Read by `Bag1.read_chunks`, `buf` holds several chunks back to back: `chunk[i]` is the position of message
+    i's chunk in the list read (messages are ordered by chunk, then time) and `chunk_bytes[j]` is chunk j's
+    decompressed size.
     """
 
     buf: np.ndarray
@@ -76,6 +81,8 @@ class ChunkMessages:
     t_ns: np.ndarray
     data_off: np.ndarray
     data_len: np.ndarray
+    chunk: np.ndarray | None = None
+    chunk_bytes: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.t_ns)
@@ -129,19 +136,6 @@ def _u32_at_numpy(buf: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     return buf[idx].view("<u4")[:, 0].astype(np.int64)
 
 
-def _u32_at_py(buf, offsets, out) -> bool:  # pragma: no cover - compiled by _u32_at_kernel
-    n = buf.shape[0]
-    for i in range(offsets.shape[0]):
-        if offsets[i] < 0 or offsets[i] > n - 4:
-            return False
-    for i in range(offsets.shape[0]):
-        o = offsets[i]
-        out[i] = (
-            np.int64(buf[o]) | (np.int64(buf[o + 1]) << 8) | (np.int64(buf[o + 2]) << 16) | (np.int64(buf[o + 3]) << 24)
-        )
-    return True
-
-
 def _locate_py(buf, rec, conn, hlen0, op_pos, conn_pos, op_msg, data_off, data_len, ok) -> None:  # pragma: no cover
     """Bag1._locate's vectorized pass as one loop (compiled by _kernel): rec[i] + 4 <= len(buf) for all i."""
     n = buf.shape[0]
@@ -173,6 +167,90 @@ def _locate_py(buf, rec, conn, hlen0, op_pos, conn_pos, op_msg, data_off, data_l
             data_len[i] = 0
 
 
+def _index_records_py(blob, conn, count, data_off) -> int:  # pragma: no cover - compiled by _index_records_kernel
+    """Parse len(conn) index data records (op 0x04: header fields op, ver, conn, count; then count entries of
+    12 bytes) back to back in blob: each one's connection, entry count and entries' offset. 0, or an error code
+    (_INDEX_ERRORS)."""
+    n = blob.shape[0]
+    pos = 0
+    for k in range(conn.shape[0]):
+        if pos + 4 > n:
+            return 1
+        hlen = (
+            np.int64(blob[pos])
+            | (np.int64(blob[pos + 1]) << 8)
+            | (np.int64(blob[pos + 2]) << 16)
+            | (np.int64(blob[pos + 3]) << 24)
+        )
+        h = pos + 4
+        end = h + hlen
+        if end + 4 > n:
+            return 1
+        op = -1
+        c = -1
+        m = -1
+        while h < end:
+            if h + 4 > end:
+                return 1
+            flen = (
+                np.int64(blob[h])
+                | (np.int64(blob[h + 1]) << 8)
+                | (np.int64(blob[h + 2]) << 16)
+                | (np.int64(blob[h + 3]) << 24)
+            )
+            f = h + 4
+            if f + flen > end:
+                return 1
+            eq = -1
+            for q in range(f, f + flen):
+                if blob[q] == 61:  # '='
+                    eq = q
+                    break
+            if eq < 0:
+                return 1
+            name_len = eq - f
+            v = eq + 1
+            if name_len == 2 and blob[f] == 111 and blob[f + 1] == 112 and flen == 4:  # op
+                op = np.int64(blob[v])
+            elif name_len == 4 and blob[f] == 99 and blob[f + 1] == 111 and blob[f + 2] == 110 and flen == 9:
+                c = (
+                    np.int64(blob[v])
+                    | (np.int64(blob[v + 1]) << 8)
+                    | (np.int64(blob[v + 2]) << 16)
+                    | (np.int64(blob[v + 3]) << 24)
+                )  # conn
+            elif name_len == 5 and blob[f] == 99 and blob[f + 1] == 111 and blob[f + 2] == 117 and flen == 10:
+                m = (
+                    np.int64(blob[v])
+                    | (np.int64(blob[v + 1]) << 8)
+                    | (np.int64(blob[v + 2]) << 16)
+                    | (np.int64(blob[v + 3]) << 24)
+                )  # count
+            h = f + flen
+        if op != 4:
+            return 2
+        if c < 0 or m < 0:
+            return 3
+        dlen = (
+            np.int64(blob[end])
+            | (np.int64(blob[end + 1]) << 8)
+            | (np.int64(blob[end + 2]) << 16)
+            | (np.int64(blob[end + 3]) << 24)
+        )
+        if dlen < 12 * m or end + 4 + dlen > n:
+            return 1
+        conn[k] = c
+        count[k] = m
+        data_off[k] = end + 4
+        pos = end + 4 + dlen
+    return 0
+
+
+_INDEX_ERRORS = {
+    1: "an index data record runs past its end",
+    2: "expected an index data record after the chunk",
+    3: "an index data record lacks its conn or count field",
+}
 _KERNELS: dict[str, object] = {}
 
 
@@ -190,18 +268,17 @@ def _kernel(name: str, py_fn):
     return fn
 
 
-def _u32_at_kernel():
-    return _kernel("u32_at", _u32_at_py)
+def _index_records_kernel():
+    fn = _kernel("index_records", _index_records_py)
+    return fn if fn else _index_records_py
 
 
 def u32_at(buf: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-    """Little-endian uint32 values at byte `offsets` of a uint8 buffer, as int64 (a compiled loop for the
-    common case of offsets inside the buffer; numpy's indexing, with its errors, otherwise)."""
-    fn = _u32_at_kernel()
-    if fn and buf.dtype == np.uint8 and buf.ndim == 1 and offsets.dtype == np.int64 and offsets.ndim == 1:
-        out = np.empty(len(offsets), np.int64)
-        if fn(buf, offsets, out):
-            return out
+    """Little-endian uint32 values at byte `offsets` of a uint8 buffer, as int64 (the codec's compiled loop for
+    the common case of offsets inside the buffer; numpy's indexing, with its errors, otherwise)."""
+    ok = buf.dtype == np.uint8 and buf.ndim == 1 and offsets.dtype == np.int64 and offsets.ndim == 1
+    if ok and (not offsets.size or (offsets.min() >= 0 and offsets.max() + 4 <= len(buf))):
+        return transcode.u32_at(buf, offsets)
     return _u32_at_numpy(buf, offsets)
 
 
@@ -213,6 +290,7 @@ class Bag1:
         self.connections: list[BagConnection] = []
         self.chunks: list[BagChunkInfo] = []
         self.compressions: set[str] = set()
+        self._extent: dict[int, int] = {}
         self._f = None
 
     # ------------------------------------------------------------------ open / close
@@ -306,6 +384,8 @@ class Bag1:
             pairs = np.frombuffer(data, dtype="<u4", count=2 * count).reshape(count, 2)
             counts = {int(c): int(n) for c, n in pairs}
             self.chunks.append(BagChunkInfo(pos, _time_ns(h["start_time"]), _time_ns(h["end_time"]), counts))
+        ends = [*sorted(c.pos for c in self.chunks), index_pos]
+        self._extent = {a: b - a for a, b in itertools.pairwise(ends)}
         self.chunks.sort(key=lambda c: (c.start_ns, c.pos))
         known = {c.id for c in self.connections}
         for c in self.chunks:
@@ -374,6 +454,109 @@ class Bag1:
         conn, t_ns, rec = conn[order], t_ns[order], rec[order]
         data_off, data_len = self._locate(buf, rec, conn)
         return ChunkMessages(buf, conn, t_ns, data_off, data_len)
+
+    def chunk_disk_bytes(self, info: BagChunkInfo) -> int:
+        """Bytes the chunk takes in the file (its record and its index records)."""
+        return self._extent.get(info.pos, 0)
+
+    def read_chunks(self, infos: Sequence[BagChunkInfo], conns: Collection[int] | None = None) -> ChunkMessages:
+        """The messages of `conns` (all when None) in several chunks, read into one buffer (uncompressed chunks
+        straight from the file, no copy): what read_chunk gives for each, back to back (see ChunkMessages)."""
+        cap = max(sum(self.chunk_disk_bytes(i) for i in infos), 1)
+        buf = np.empty(cap, np.uint8)
+        used = 0
+        conn_p, t_p, off_p, len_p, chunk_p, sizes = [], [], [], [], [], []
+        for j, info in enumerate(infos):
+            try:
+                buf, size, entries = self._read_chunk_into(info, conns, buf, used)
+                view = buf[used : used + size]
+                if entries is not None:
+                    conn, t_ns, data_off, data_len = self._messages(view, entries)
+                    conn_p.append(conn)
+                    t_p.append(t_ns)
+                    off_p.append(data_off + used)
+                    len_p.append(data_len)
+                    chunk_p.append(np.full(len(conn), j, np.int64))
+            except _READ_ERRORS as err:
+                raise self._fail(f"chunk at byte {info.pos} is unreadable", err) from None
+            sizes.append(size)
+            used += size
+        empty = np.zeros(0, np.int64)
+        if not conn_p:
+            return ChunkMessages(buf[:used], empty.astype(np.uint32), empty, empty, empty, empty, np.array(sizes))
+        return ChunkMessages(
+            buf[:used],
+            np.concatenate(conn_p),
+            np.concatenate(t_p),
+            np.concatenate(off_p),
+            np.concatenate(len_p),
+            np.concatenate(chunk_p),
+            np.array(sizes, np.int64),
+        )
+
+    def _read_chunk_into(self, info: BagChunkInfo, conns, buf: np.ndarray, used: int):
+        """Read one chunk's data into buf[used:] (grown when short) and its index records; returns
+        (buf, decompressed size, [(connection, index entries)] of the wanted connections)."""
+        self._f.seek(info.pos)
+        (hlen,) = struct.unpack("<I", self._read_exact(4))
+        h = _parse_header(self._read_exact(hlen))
+        if h.get("op") != Ros1Op.CHUNK.field:
+            raise InputError("expected a chunk record")
+        kind = h["compression"].decode()
+        (size,) = struct.unpack("<I", h["size"])
+        (dlen,) = struct.unpack("<I", self._read_exact(4))
+        self.compressions.add(kind)
+        if used + size > len(buf):
+            grown = np.empty(max(2 * len(buf), used + size), np.uint8)
+            grown[:used] = buf[:used]
+            buf = grown
+        if kind == "none":
+            if dlen != size:
+                raise InputError(f"uncompressed chunk of {dlen} bytes, header says {size}")
+            got = self._f.readinto(memoryview(buf)[used : used + size])
+            while got < size:
+                more = self._f.readinto(memoryview(buf)[used + got : used + size])
+                if not more:
+                    raise InputError(f"file ends early (wanted {size} bytes, got {got})")
+                got += more
+        else:
+            data = _decompress(kind, self._read_exact(dlen))
+            if len(data) != size:
+                raise InputError(f"chunk decompresses to {len(data)} bytes, header says {size}")
+            buf[used : used + size] = np.frombuffer(data, np.uint8)
+        tail = self.chunk_disk_bytes(info) - (4 + hlen + 4 + dlen)
+        entries = self._index_entries(tail, len(info.counts), conns)
+        return buf, size, entries
+
+    def _index_entries(self, tail: int, n_records: int, conns) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """(connection, record time ns, record offset) of the wanted messages in the index data records that
+        follow a chunk (read as one block of `tail` bytes, parsed by one compiled pass), None when none."""
+        blob = np.frombuffer(self._read_exact(tail), np.uint8) if tail > 0 else np.zeros(0, np.uint8)
+        conn = np.empty(n_records, np.int64)
+        count = np.empty(n_records, np.int64)
+        data_off = np.empty(n_records, np.int64)
+        status = _index_records_kernel()(blob, conn, count, data_off)
+        if status:
+            raise InputError(_INDEX_ERRORS[status])
+        keep = np.ones(n_records, bool) if conns is None else np.isin(conn, np.fromiter(conns, np.int64))
+        conn, count, data_off = conn[keep], count[keep], data_off[keep]
+        total = int(count.sum())
+        if not total:
+            return None
+        first = np.zeros(len(count), np.int64)
+        np.cumsum(count[:-1], out=first[1:])
+        k = np.arange(total, dtype=np.int64) - np.repeat(first, count)
+        at = np.repeat(data_off, count) + 12 * k
+        t_ns = u32_at(blob, at) * 1_000_000_000 + u32_at(blob, at + 4)
+        return np.repeat(conn, count).astype(np.uint32), t_ns, u32_at(blob, at + 8)
+
+    def _messages(self, buf: np.ndarray, entries: tuple[np.ndarray, np.ndarray, np.ndarray]):
+        """(connection, record time, payload offset, payload length) of the indexed messages, by record time."""
+        conn, t_ns, rec = entries
+        order = np.argsort(t_ns, kind="stable")
+        conn, t_ns, rec = conn[order], t_ns[order], rec[order]
+        data_off, data_len = self._locate(buf, rec, conn)
+        return conn, t_ns, data_off, data_len
 
     def _locate(self, buf: np.ndarray, rec: np.ndarray, conn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Payload offsets and lengths of the message records starting at `rec` (vectorized, then verified)."""
