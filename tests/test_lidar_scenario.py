@@ -70,12 +70,14 @@ def test_scenario_names_keep_the_default_and_separate_the_variants():
         scenario_name(60.0, 1, ("red",)),
         scenario_name(30.0, 0, ("red",)),
     }
-    assert len(names) == 5 and scenario_name(60.0, 0, ("red",), 0.5) == "lidar-red-x0.5-s0-d60"
+    names.add(scenario_name(60.0, 0, ("red",), lidar_vehicle=1))  # the follower's LiDAR: vehicle 1 when it follows
+    assert len(names) == 6 and scenario_name(60.0, 0, ("red",), 0.5) == "lidar-v2-red-x0.5-s0-d60"
 
 
 def test_lidar_scenario_is_generated_once_per_key_set_and_reused(tmp_path, monkeypatch):
     """A sweep whose cells differ in the scenario keys prepares one input per cell group, each from its own
-    cached MCAP (with the follower's point clouds and /tf_static); preparing again reuses the files."""
+    cached MCAP (with the follower's point clouds and /tf_static, and no smart-vehicle LiDAR); preparing again
+    reuses the files."""
     from mcap.reader import make_reader
 
     from toolkit.config import config_to_dict
@@ -99,21 +101,21 @@ def test_lidar_scenario_is_generated_once_per_key_set_and_reused(tmp_path, monke
     shared, bad = prepare_shared(None, configs)
     assert not bad
     files = sorted((tmp_path / "cache").glob("*.mcap"))
-    assert [f.name.rsplit("-", 1)[0] for f in files] == ["lidar-red-x0-s4-d2", "lidar-red-x1-s4-d2"]
+    assert [f.name.rsplit("-", 1)[0] for f in files] == ["lidar-v2-red-x0-s4-d2", "lidar-v2-red-x1-s4-d2"]
     a, b = (shared[g] for g in configs)
     assert {a.mcap, b.mcap} == {str(f) for f in files} and "LiDAR scenario" in a.source
     with open(files[0], "rb") as fh:
         summary = make_reader(fh).get_summary()
     channels = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
-    assert cloud_topics(channels, 2) == ["/v2/lidar_red_pointcloud"] and "/v1/lidar_red_pointcloud" in channels
-    assert any(t.endswith("tf_static") for t in channels)
+    assert cloud_topics(channels, 2) == ["/v2/lidar_red_pointcloud"] and cloud_topics(channels, 1) == []
+    assert "/v2/tf_static" in channels and not [t for t in channels if t.startswith("/v1/") and "lidar" in t]
     np.testing.assert_array_equal(a.follower_truth.t_ns, b.follower_truth.t_ns)  # the same drive
     stamp = [f.stat().st_mtime_ns for f in files]
     calls = []
     import toolkit.ford.synth as synth
 
     monkeypatch.setattr(synth, "write_ford_bags", lambda *a, **k: calls.append(a))
-    again = default_scenario_mcap(2.0, 4, lidar=("red",))
+    again = default_scenario_mcap(2.0, 4, lidar=("red",))  # the follower (vehicle 2) by default
     assert again == files[1] and [f.stat().st_mtime_ns for f in files] == stamp and not calls
 
 
@@ -130,6 +132,56 @@ def test_lidar_bags_are_the_same_bytes_on_one_or_two_cores(tmp_path, monkeypatch
     assert two.lidar_scans == one.lidar_scans and two.lidar_scans[2]["/lidar_red_scan"] >= 7
     for v in (1, 2):
         assert two.bags[v].read_bytes() == one.bags[v].read_bytes()
+
+
+def test_follower_only_lidar_bags_are_the_plain_smart_bag_and_the_same_follower_bag(tmp_path):
+    """lidar_vehicles=(2,): the smart vehicle's bag is byte for byte its bag without LiDAR, the follower's the
+    same bytes as when both vehicles carry LiDAR (every draw is seeded per vehicle and sensor)."""
+    from toolkit.ford.synth import write_ford_bags
+
+    both = write_ford_bags(tmp_path / "both", duration_s=1.0, seed=6, lidar=("red",), distractors=1.5)
+    plain = write_ford_bags(tmp_path / "plain", duration_s=1.0, seed=6)
+    mine = write_ford_bags(tmp_path / "mine", duration_s=1.0, seed=6, lidar=("red",), distractors=1.5,
+                           lidar_vehicles=(2,))  # fmt: skip
+    assert mine.bags[1].read_bytes() == plain.bags[1].read_bytes()
+    assert mine.bags[2].read_bytes() == both.bags[2].read_bytes()
+    assert mine.lidar_scans == {2: both.lidar_scans[2]}
+    assert mine.bags[1].stat().st_size < both.bags[1].stat().st_size / 5
+    with pytest.raises(ConfigError, match=r"lidar_vehicles \(3,\) must name vehicle 1"):
+        write_ford_bags(tmp_path / "bad", duration_s=1.0, lidar=("red",), lidar_vehicles=(3,))
+    assert not (tmp_path / "bad").exists()
+
+
+def test_cached_lidar_scenario_smart_bag_has_no_lidar_follower_all_four(tmp_path, monkeypatch):
+    """The cached `--lidar all` scenario: the follower's four sensors' point clouds and /tf_static, each revolution
+    a full cloud; nothing of LiDAR for the smart vehicle (no clouds, scans, /ground_truth/objects, /tf_static)."""
+    from mcap.reader import make_reader
+
+    from toolkit.ford.lidar_rig import COLORS
+    from toolkit.fuse.cache import default_scenario_mcap
+    from toolkit.fuse.clouds import cloud_fields, cloud_topics
+    from toolkit.ros.typestores import ros2_typestore
+
+    monkeypatch.setenv("TOOLKIT_CACHE_DIR", str(tmp_path / "cache"))
+    path = default_scenario_mcap(1.5, 5, lidar=COLORS)
+    assert path.name.startswith("lidar-v2-red+blue+green+yellow-x1-s5-d1.5-")
+    store = ros2_typestore()
+    counts: dict[str, list[int]] = {}
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        channels = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
+        clouds = cloud_topics(channels, 2)
+        for _s, ch, m in reader.iter_messages(clouds):
+            xyz, _i = cloud_fields(store.deserialize_cdr(m.data, "sensor_msgs/msg/PointCloud2"))
+            counts.setdefault(ch.topic, []).append(len(xyz))
+    assert clouds == sorted(f"/v2/lidar_{c}_pointcloud" for c in COLORS)
+    assert "/v2/tf_static" in channels and "/v2/ground_truth/objects" in channels
+    smart = sorted(t for t in channels if t.startswith("/v1/"))
+    assert smart and not [t for t in smart if "lidar" in t or "objects" in t or "tf_static" in t]
+    assert "/v1/pose_ground_truth" in channels
+    for topic in clouds:  # ~10 Hz, each revolution ~20-50 k points of an HDL-32E
+        assert 13 <= len(counts[topic]) <= 16 and min(counts[topic]) > 10_000, (topic, counts[topic])
 
 
 def test_the_lidar_recipe_pins_the_scenario():

@@ -224,12 +224,16 @@ def write_ford_bags(
     lidar: Sequence[str] = (),
     progress: Callable[[float, float], None] | None = None,
     distractors: float = 1.0,
+    lidar_vehicles: Sequence[int] = (1, 2),
 ) -> SynthResult:
     """Generate the scenario and write `{date}-V1-Log{log}.bag` (smart) and `-V2-` (follower) into out_dir.
 
     `lidar`: roof HDL-32E colours (toolkit.ford.lidar_rig.COLORS) to simulate into both bags, with the
     calibration and extrinsics files beside them; none by default (the bags are then as without it).
     `distractors`: the density of the LiDAR scene's parked and oncoming cars (toolkit.ford.scene.Scene).
+    `lidar_vehicles`: the vehicles that carry those LiDARs (both by default); another vehicle's bag is then
+    exactly its bag without LiDAR (no scans, no /ground_truth/objects), and a LiDAR vehicle's bag is the same
+    bytes whichever others carry one (every draw is seeded per vehicle and sensor).
     Both bags are written to temporary names and renamed only when both are complete; existing
     bags are refused unless `force`. `progress(done, total)` follows the LiDAR revolutions.
     """
@@ -240,6 +244,9 @@ def write_ford_bags(
     bad = [c for c in colors if c not in lidar_rig.COLORS]
     if bad:
         raise ConfigError(f"unknown LiDAR {bad[0]!r}; use some of {', '.join(lidar_rig.COLORS)}")
+    lidar_on = tuple(sorted({int(v) for v in lidar_vehicles}))
+    if not lidar_on or any(v not in (1, 2) for v in lidar_on):
+        raise ConfigError(f"lidar_vehicles {tuple(lidar_vehicles)} must name vehicle 1 (smart), 2 (follower) or both")
     if colors or distractors != 1.0:
         from toolkit.ford.scene import check_distractors  # lazy: the scene (scipy) only with LiDAR
 
@@ -263,8 +270,10 @@ def write_ford_bags(
                 write_bag(tmp1, ford_topics(sensors[1]), compression=compression)
                 write_bag(tmp2, ford_topics(sensors[2]), compression=compression)
             else:
-                scans = _write_lidar_bags({1: tmp1, 2: tmp2}, scenario, sensors, offsets, colors, seed,
-                                          compression, progress, distractors)  # fmt: skip
+                for v in {1, 2} - set(lidar_on):  # a vehicle without LiDAR: its plain bag
+                    write_bag(group.temp(paths[v]), ford_topics(sensors[v]), compression=compression)
+                scans = _write_lidar_bags({v: group.temp(paths[v]) for v in lidar_on}, scenario, sensors, offsets,
+                                          colors, seed, compression, progress, distractors)  # fmt: skip
         if colors:
             from toolkit.ford.lidar_write import write_lidar_files
 
@@ -291,12 +300,13 @@ def _lidar_job(v: int) -> dict[str, int]:
     j = _LIDAR_JOB
     return write_lidar_bag(j["tmp"][v], ford_topics(j["sensors"][v]), j["scene"], v, j["colors"], j["offsets"][v],
                            j["seed"], compression=j["compression"], callerid=CALLER_ID,
-                           progress=j["progress"] if v == 1 else None)  # fmt: skip
+                           progress=j["progress"] if v == min(j["tmp"]) else None)  # fmt: skip
 
 
 def _write_lidar_bags(tmp, scenario, sensors, offsets, colors, seed, compression, progress, distractors=1.0):
-    """Both vehicles' bags with LiDAR (toolkit.ford.lidar_write): vehicle 2 in a forked process when the machine
-    has a second core (the two bags are independent), vehicle 1 here; progress follows vehicle 1's revolutions."""
+    """The bags with LiDAR (toolkit.ford.lidar_write) of the vehicles in `tmp` (vehicle -> temporary path): with
+    both, vehicle 2 in a forked process when the machine has a second core (the two bags are independent), vehicle
+    1 here; progress follows the first vehicle's revolutions. Returns scans per LiDAR topic, per vehicle."""
     import multiprocessing
     import os
     from concurrent.futures import ProcessPoolExecutor
@@ -311,13 +321,13 @@ def _write_lidar_bags(tmp, scenario, sensors, offsets, colors, seed, compression
     _LIDAR_JOB.update(tmp=tmp, sensors=sensors, scene=scene, colors=colors, offsets=offsets, seed=seed,
                       compression=compression, progress=report)  # fmt: skip
     try:
-        if (os.cpu_count() or 1) >= 2 and "fork" in multiprocessing.get_all_start_methods():
+        if len(tmp) == 2 and (os.cpu_count() or 1) >= 2 and "fork" in multiprocessing.get_all_start_methods():
             with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("fork")) as pool:
                 other = pool.submit(_lidar_job, 2)
                 scans = {1: _lidar_job(1)}
                 scans[2] = other.result()
         else:
-            scans = {v: _lidar_job(v) for v in (1, 2)}
+            scans = {v: _lidar_job(v) for v in sorted(tmp)}
     finally:
         _LIDAR_JOB.clear()
     return scans

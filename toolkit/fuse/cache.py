@@ -31,13 +31,16 @@ def generator_version() -> str:
     return source_hash([*sorted((ROOT / "ford").glob("*.py")), *writers, *sorted((ROOT / "ros").glob("*.py"))], 10)
 
 
-def scenario_name(duration_s: float, seed: int, lidar: tuple[str, ...] = (), distractors: float = 1.0) -> str:
+def scenario_name(
+    duration_s: float, seed: int, lidar: tuple[str, ...] = (), distractors: float = 1.0, lidar_vehicle: int = 2
+) -> str:
     """The cached scenario's file stem: `default-s<seed>-d<duration>` without LiDAR (as it always was), else
-    `lidar-<sensors>-x<distractor density>-s<seed>-d<duration>` (each LiDAR variant its own file)."""
+    `lidar-v<vehicle>-<sensors>-x<distractor density>-s<seed>-d<duration>` (each LiDAR variant its own file; only
+    that vehicle, the follower, carries the LiDARs)."""
     base = f"s{seed}-d{duration_s:g}"
     if not lidar:
         return f"default-{base}"
-    return f"lidar-{'+'.join(lidar)}-x{distractors:g}-{base}"
+    return f"lidar-v{lidar_vehicle}-{'+'.join(lidar)}-x{distractors:g}-{base}"
 
 
 def default_scenario_mcap(
@@ -46,12 +49,15 @@ def default_scenario_mcap(
     progress: Progress = no_progress,
     lidar: tuple[str, ...] = (),
     distractors: float = 1.0,
+    lidar_vehicle: int = 2,
 ) -> Path:
     """The embedded scenario as an MCAP: `synth` (seeded) -> `convert`, cached after the first run (keyed by
     seed, duration, the LiDARs and distractor density, and the generator's source, so a changed generator
-    regenerates it). With `lidar` (colours, toolkit.ford.lidar_rig) the bags carry those roof LiDARs and the
-    MCAP their point clouds (convert --lidar points) and /tf_static; without, it is the default scenario."""
-    out = cache_dir() / f"{scenario_name(duration_s, seed, tuple(lidar), distractors)}-{generator_version()}.mcap"
+    regenerates it). With `lidar` (colours, toolkit.ford.lidar_rig) the bag of `lidar_vehicle` (the follower: the
+    only one whose LiDAR fuse reads) carries those roof LiDARs and the MCAP their point clouds (convert --lidar
+    points) and /tf_static; the other vehicle's bag is as without LiDAR. Without, it is the default scenario."""
+    name = scenario_name(duration_s, seed, tuple(lidar), distractors, lidar_vehicle)
+    out = cache_dir() / f"{name}-{generator_version()}.mcap"
     if out.is_file():
         return out
     from toolkit.ford.convert import ConvertOptions, convert
@@ -60,7 +66,7 @@ def default_scenario_mcap(
     out.parent.mkdir(parents=True, exist_ok=True)
     progress("generate")
     with tempfile.TemporaryDirectory(dir=out.parent, prefix=".synth-") as tmp:
-        extra = {"lidar": tuple(lidar), "distractors": distractors} if lidar else {}
+        extra = {"lidar": tuple(lidar), "distractors": distractors, "lidar_vehicles": (lidar_vehicle,)} if lidar else {}
         res = write_ford_bags(Path(tmp), duration_s=duration_s, seed=seed, force=True, **extra)
         progress("convert")
         convert(sorted(res.bags.values()), out, ConvertOptions(force=True, lidar="points"))

@@ -27,7 +27,7 @@ def prepare_input(input: Path | list[Path] | None, config: FuseConfig, progress:
 
             lidar = parse_lidar_arg(ic.scenario_lidar, "input.scenario_lidar")
         path = default_scenario_mcap(ic.scenario_duration_s, ic.scenario_seed, progress, lidar,
-                                     ic.scenario_distractors)  # fmt: skip
+                                     ic.scenario_distractors, ic.follower_vehicle)  # fmt: skip
         source = f"default scenario (seed {ic.scenario_seed}, {ic.scenario_duration_s:g} s)"
         if lidar:
             source = (f"LiDAR scenario (seed {ic.scenario_seed}, {ic.scenario_duration_s:g} s, --lidar "
