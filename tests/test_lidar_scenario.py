@@ -134,6 +134,32 @@ def test_lidar_bags_are_the_same_bytes_on_one_or_two_cores(tmp_path, monkeypatch
         assert two.bags[v].read_bytes() == one.bags[v].read_bytes()
 
 
+def test_follower_only_lidar_sensors_split_over_two_cores_write_the_same_bytes(tmp_path, monkeypatch):
+    """With LiDAR on one vehicle only, the second half of its sensors is cast in a forked worker (two cores); each
+    sensor's draws are its own, so one core writes the same bytes."""
+    import os
+
+    import toolkit.ford.lidar_write as lw
+    from toolkit.ford.synth import write_ford_bags
+
+    started = []
+    real = lw._ScanWorker.__init__
+
+    def spy(self, scheds, sensors, *a):
+        real(self, scheds, sensors, *a)
+        started.append((list(sensors), self.proc is not None))
+
+    monkeypatch.setattr(lw._ScanWorker, "__init__", spy)
+    colors = ("red", "blue", "yellow")
+    two = write_ford_bags(tmp_path / "two", duration_s=1.0, seed=7, lidar=colors, lidar_vehicles=(2,))
+    monkeypatch.setattr(os, "cpu_count", lambda: 1)
+    one = write_ford_bags(tmp_path / "one", duration_s=1.0, seed=7, lidar=colors, lidar_vehicles=(2,))
+    assert started == [([1, 2], True), ([], False)]  # red here, blue and yellow in the worker; then all here
+    assert set(two.lidar_scans[2]) == {"/lidar_red_scan", "/lidar_blue_scan", "/lidar_yellow_scan"}
+    assert two.lidar_scans == one.lidar_scans and min(two.lidar_scans[2].values()) >= 7
+    assert two.bags[2].read_bytes() == one.bags[2].read_bytes()
+
+
 def test_follower_only_lidar_bags_are_the_plain_smart_bag_and_the_same_follower_bag(tmp_path):
     """lidar_vehicles=(2,): the smart vehicle's bag is byte for byte its bag without LiDAR, the follower's the
     same bytes as when both vehicles carry LiDAR (every draw is seeded per vehicle and sensor)."""

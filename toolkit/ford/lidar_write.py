@@ -75,8 +75,10 @@ def write_lidar_bag(
     compression: str = "none",
     callerid: str | None = None,
     progress: Callable[[float, float], None] | None = None,
+    split: bool = False,
 ) -> dict[str, int]:
-    """Write the bag; returns the number of scans per LiDAR topic."""
+    """Write the bag; returns the number of scans per LiDAR topic. `split`: cast the second half of the sensors in a
+    forked process when the machine has a second core (the same bytes: each sensor's draws are its own)."""
     conns = [Connection(t.topic, t.msgtype, t.msgdef, t.md5sum, t.callerid, t.latching) for t in topics]
     conns += lidar_connections(colors, callerid)
     rng = np.random.default_rng([int(seed), 20, int(vehicle)])
@@ -98,24 +100,24 @@ def write_lidar_bag(
     t_lo, t_hi = min(*starts, int(gt_rec[0])), max(*ends, int(gt_rec[-1]))
     total = sum(len(s.bounds) for s in scheds)
     done = 0
-    with BagStreamWriter(path, conns, compression=compression) as writer:
-        for w0 in range(t_lo, t_hi + 1, WINDOW_NS):
-            w1 = w0 + WINDOW_NS
+    windows = [(w0, w0 + WINDOW_NS) for w0 in range(t_lo, t_hi + 1, WINDOW_NS)]
+    sensors = list(range(len(colors)))
+    remote = sensors[len(sensors) // 2 :] if split and len(sensors) >= 2 and _can_fork() else []
+    local = [i for i in sensors if i not in remote]
+    with (
+        BagStreamWriter(path, conns, compression=compression) as writer,
+        _ScanWorker(scheds, remote, colors, host_offset_ns, windows) as worker,
+    ):
+        for w0, w1 in windows:
             batches = []
             for i, t in enumerate(topics):
                 rec = np.asarray(t.record_ns)
                 a, b = np.searchsorted(rec, [w0, w1])
                 batches.append((i, rec[a:b], t.data[a:b]))
-            for i, s in enumerate(scheds):
-                a, b = np.searchsorted(s.record_ns, [w0, w1])
-                msgs = []
-                frame = lidar_rig.MOUNTS[colors[i]].frame
-                for j in range(a, b):
-                    rev = s.sim.revolution(*s.bounds[j])
-                    stamps = rev.t_first_ns + host_offset_ns
-                    msgs.append(lidar_msgs.encode_scan(j, frame, stamps, rev.packets))
-                done += b - a
-                batches.append((n_fixed + i, s.record_ns[a:b], msgs))
+            scans = [*_window_scans(scheds, local, colors, host_offset_ns, w0, w1), *worker.next()]
+            for i, rec, msgs in sorted(scans, key=lambda x: x[0]):
+                done += len(msgs)
+                batches.append((n_fixed + i, rec, msgs))
             a, b = np.searchsorted(gt_rec, [w0, w1])
             gt = [objects_message(scene, vehicle, j, int(gt_gps[j]), host_offset_ns) for j in range(a, b)]
             batches.append((gt_conn, gt_rec[a:b], gt))
@@ -123,6 +125,81 @@ def write_lidar_bag(
             if progress is not None:
                 progress(done, total)
     return {lidar_rig.MOUNTS[c].topic: len(s.bounds) for c, s in zip(colors, scheds, strict=True)}
+
+
+def _window_scans(scheds, sensors, colors, host_offset_ns: int, w0: int, w1: int) -> list:
+    """[(sensor index, record times, encoded VelodyneScans)] of `sensors`' revolutions recorded in [w0, w1)."""
+    out = []
+    for i in sensors:
+        s = scheds[i]
+        a, b = np.searchsorted(s.record_ns, [w0, w1])
+        frame = lidar_rig.MOUNTS[colors[i]].frame
+        msgs = []
+        for j in range(a, b):
+            rev = s.sim.revolution(*s.bounds[j])
+            msgs.append(lidar_msgs.encode_scan(j, frame, rev.t_first_ns + host_offset_ns, rev.packets))
+        out.append((i, s.record_ns[a:b], msgs))
+    return out
+
+
+def _can_fork() -> bool:
+    """A second core and the fork start method: worth a worker process."""
+    import multiprocessing
+    import os
+
+    return (os.cpu_count() or 1) >= 2 and "fork" in multiprocessing.get_all_start_methods()
+
+
+class _ScanWorker:
+    """Some sensors' scans cast in a forked process, window by window, handed over through a bounded queue (a few
+    windows ahead: memory stays flat); no process (and no scans) without sensors."""
+
+    def __init__(self, scheds, sensors, colors, host_offset_ns: int, windows) -> None:
+        import multiprocessing
+
+        self.proc = None
+        if not sensors:
+            return
+        ctx = multiprocessing.get_context("fork")
+        self.queue = ctx.Queue(maxsize=3)
+        args = (self.queue, scheds, sensors, colors, host_offset_ns, windows)
+        self.proc = ctx.Process(target=_scan_worker_main, args=args, daemon=True)
+        self.proc.start()
+
+    def __enter__(self) -> _ScanWorker:
+        return self
+
+    def next(self) -> list:
+        """The worker's scans of the next window (waits for it; a dead worker is an error, not a hang)."""
+        import queue
+
+        if self.proc is None:
+            return []
+        while True:
+            try:
+                item = self.queue.get(timeout=5.0)
+                break
+            except queue.Empty:
+                if not self.proc.is_alive():
+                    raise RuntimeError(f"the LiDAR worker process died (exit code {self.proc.exitcode})") from None
+        if isinstance(item, BaseException):
+            raise item
+        return item
+
+    def __exit__(self, *exc) -> None:
+        if self.proc is not None:
+            if self.proc.is_alive():
+                self.proc.terminate()
+            self.proc.join()
+            self.queue.close()
+
+
+def _scan_worker_main(q, scheds, sensors, colors, host_offset_ns: int, windows) -> None:
+    try:
+        for w0, w1 in windows:
+            q.put(_window_scans(scheds, sensors, colors, host_offset_ns, w0, w1))
+    except BaseException as err:  # handed to the parent, which raises it
+        q.put(err)
 
 
 def lidar_file_paths(out_dir: str | Path, colors: Sequence[str]) -> list[Path]:

@@ -300,13 +300,15 @@ def _lidar_job(v: int) -> dict[str, int]:
     j = _LIDAR_JOB
     return write_lidar_bag(j["tmp"][v], ford_topics(j["sensors"][v]), j["scene"], v, j["colors"], j["offsets"][v],
                            j["seed"], compression=j["compression"], callerid=CALLER_ID,
-                           progress=j["progress"] if v == min(j["tmp"]) else None)  # fmt: skip
+                           progress=j["progress"] if v == min(j["tmp"]) else None,
+                           split=len(j["tmp"]) == 1)  # fmt: skip
 
 
 def _write_lidar_bags(tmp, scenario, sensors, offsets, colors, seed, compression, progress, distractors=1.0):
     """The bags with LiDAR (toolkit.ford.lidar_write) of the vehicles in `tmp` (vehicle -> temporary path): with
     both, vehicle 2 in a forked process when the machine has a second core (the two bags are independent), vehicle
-    1 here; progress follows the first vehicle's revolutions. Returns scans per LiDAR topic, per vehicle."""
+    1 here; with one vehicle, half its sensors cast in a forked process (lidar_write's split). Progress follows
+    the first vehicle's revolutions. Returns scans per LiDAR topic, per vehicle."""
     import multiprocessing
     import os
     from concurrent.futures import ProcessPoolExecutor
