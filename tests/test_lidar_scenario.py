@@ -71,12 +71,12 @@ def test_scenario_names_keep_the_default_and_separate_the_variants():
         scenario_name(30.0, 0, ("red",)),
     }
     names.add(scenario_name(60.0, 0, ("red",), lidar_vehicle=1))  # the follower's LiDAR: vehicle 1 when it follows
-    assert len(names) == 6 and scenario_name(60.0, 0, ("red",), 0.5) == "lidar-v2-red-x0.5-s0-d60"
+    assert len(names) == 6 and scenario_name(60.0, 0, ("red",), 0.5) == "lidar-v2-packets-red-x0.5-s0-d60"
 
 
 def test_lidar_scenario_is_generated_once_per_key_set_and_reused(tmp_path, monkeypatch):
     """A sweep whose cells differ in the scenario keys prepares one input per cell group, each from its own
-    cached MCAP (with the follower's point clouds and /tf_static, and no smart-vehicle LiDAR); preparing again
+    cached MCAP (with the follower's LiDAR packets and /tf_static, and no smart-vehicle LiDAR); preparing again
     reuses the files."""
     from mcap.reader import make_reader
 
@@ -101,13 +101,14 @@ def test_lidar_scenario_is_generated_once_per_key_set_and_reused(tmp_path, monke
     shared, bad = prepare_shared(None, configs)
     assert not bad
     files = sorted((tmp_path / "cache").glob("*.mcap"))
-    assert [f.name.rsplit("-", 1)[0] for f in files] == ["lidar-v2-red-x0-s4-d2", "lidar-v2-red-x1-s4-d2"]
+    stems = [f.name.rsplit("-", 1)[0] for f in files]
+    assert stems == ["lidar-v2-packets-red-x0-s4-d2", "lidar-v2-packets-red-x1-s4-d2"]
     a, b = (shared[g] for g in configs)
     assert {a.mcap, b.mcap} == {str(f) for f in files} and "LiDAR scenario" in a.source
     with open(files[0], "rb") as fh:
         summary = make_reader(fh).get_summary()
     channels = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
-    assert cloud_topics(channels, 2) == ["/v2/lidar_red_pointcloud"] and cloud_topics(channels, 1) == []
+    assert cloud_topics(channels, 2) == ["/v2/lidar_red_scan"] and cloud_topics(channels, 1) == []
     assert "/v2/tf_static" in channels and not [t for t in channels if t.startswith("/v1/") and "lidar" in t]
     np.testing.assert_array_equal(a.follower_truth.t_ns, b.follower_truth.t_ns)  # the same drive
     stamp = [f.stat().st_mtime_ns for f in files]
@@ -179,35 +180,53 @@ def test_follower_only_lidar_bags_are_the_plain_smart_bag_and_the_same_follower_
 
 
 def test_cached_lidar_scenario_smart_bag_has_no_lidar_follower_all_four(tmp_path, monkeypatch):
-    """The cached `--lidar all` scenario: the follower's four sensors' point clouds and /tf_static, each revolution
-    a full cloud; nothing of LiDAR for the smart vehicle (no clouds, scans, /ground_truth/objects, /tf_static)."""
-    from mcap.reader import make_reader
-
+    """The cached `--lidar all` scenario: the follower's four sensors' packets (VelodyneScan, as recorded) and
+    /tf_static, each revolution a full cloud when decoded; nothing of LiDAR for the smart vehicle (no scans,
+    /ground_truth/objects or /tf_static)."""
     from toolkit.ford.lidar_rig import COLORS
     from toolkit.fuse.cache import default_scenario_mcap
-    from toolkit.fuse.clouds import cloud_fields, cloud_topics
-    from toolkit.ros.typestores import ros2_typestore
+    from toolkit.perceive.revolutions import iter_sensor_revolutions, mcap_channels
 
     monkeypatch.setenv("TOOLKIT_CACHE_DIR", str(tmp_path / "cache"))
     path = default_scenario_mcap(1.5, 5, lidar=COLORS)
-    assert path.name.startswith("lidar-v2-red+blue+green+yellow-x1-s5-d1.5-")
-    store = ros2_typestore()
-    counts: dict[str, list[int]] = {}
-    with open(path, "rb") as fh:
-        reader = make_reader(fh)
-        summary = reader.get_summary()
-        channels = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
-        clouds = cloud_topics(channels, 2)
-        for _s, ch, m in reader.iter_messages(clouds):
-            xyz, _i = cloud_fields(store.deserialize_cdr(m.data, "sensor_msgs/msg/PointCloud2"))
-            counts.setdefault(ch.topic, []).append(len(xyz))
-    assert clouds == sorted(f"/v2/lidar_{c}_pointcloud" for c in COLORS)
+    assert path.name.startswith("lidar-v2-packets-red+blue+green+yellow-x1-s5-d1.5-")
+    channels = mcap_channels(path)
+    scans = sorted(t for t, ty in channels.items() if ty.endswith("VelodyneScan"))
+    assert scans == sorted(f"/v2/lidar_{c}_scan" for c in COLORS)
     assert "/v2/tf_static" in channels and "/v2/ground_truth/objects" in channels
+    assert not [t for t in channels if "pointcloud" in t]
     smart = sorted(t for t in channels if t.startswith("/v1/"))
-    assert smart and not [t for t in smart if "lidar" in t or "objects" in t or "tf_static" in t]
-    assert "/v1/pose_ground_truth" in channels
-    for topic in clouds:  # ~10 Hz, each revolution ~20-50 k points of an HDL-32E
-        assert 13 <= len(counts[topic]) <= 16 and min(counts[topic]) > 10_000, (topic, counts[topic])
+    assert "/v1/pose_ground_truth" in smart and not [t for t in smart if "lidar" in t or "objects" in t or "tf_s" in t]
+    counts: dict[str, list[int]] = {}
+    for rev in iter_sensor_revolutions(path, 2, 0, 2**62):
+        counts.setdefault(rev.frame, []).append(len(rev.xyz_m))
+    assert sorted(counts) == sorted(f"lidar_{c}" for c in COLORS)
+    for frame, n in counts.items():  # ~10 Hz, each revolution ~20-50 k points of an HDL-32E
+        assert 13 <= len(n) <= 16 and min(n) > 10_000, (frame, n)
+
+
+def test_packets_and_points_give_the_same_revolutions(tmp_path):
+    """The reader decodes a packets MCAP (the cache's form) into what the points MCAP holds: the same points per
+    revolution (float32), stamps, and firing times on the stamp's clock (convert moves the header to GPS time
+    but copies the packets, whose stamps stay on the host clock; velodyne_pointcloud's `time` is within a packet
+    of the last packet's stamp)."""
+    from toolkit.ford.convert import ConvertOptions, convert
+    from toolkit.ford.synth import write_ford_bags
+    from toolkit.perceive.revolutions import iter_sensor_revolutions
+
+    res = write_ford_bags(tmp_path / "bags", duration_s=1.0, seed=8, lidar=("blue",), lidar_vehicles=(2,))
+    assert abs(res.host_minus_gps_ns[2]) > 10_000_000  # the clocks differ: a mixed-up stamp shows
+    revs = {}
+    for form in ("packets", "points"):
+        convert(sorted(res.bags.values()), tmp_path / f"{form}.mcap", ConvertOptions(lidar=form))
+        revs[form] = list(iter_sensor_revolutions(tmp_path / f"{form}.mcap", 2, 0, 2**62))
+    assert len(revs["packets"]) == len(revs["points"]) >= 7
+    for a, b in zip(revs["packets"], revs["points"], strict=True):
+        assert a.t_ns == b.t_ns and a.frame == b.frame == "lidar_blue" and len(a.xyz_m) == len(b.xyz_m) > 10_000
+        np.testing.assert_allclose(a.xyz_m, b.xyz_m, atol=1e-4)  # float32 in the cloud and the body move: 0.1 mm
+        np.testing.assert_allclose(a.intensity, b.intensity)
+        np.testing.assert_allclose(a.t_rel_s, b.t_rel_s, atol=6e-4)  # less than one packet (0.553 ms)
+        assert -0.101 < a.t_rel_s.min() < -0.09 and a.t_rel_s.max() < 6e-4
 
 
 def test_the_lidar_recipe_pins_the_scenario():

@@ -31,16 +31,19 @@ def generator_version() -> str:
     return source_hash([*sorted((ROOT / "ford").glob("*.py")), *writers, *sorted((ROOT / "ros").glob("*.py"))], 10)
 
 
+SCENARIO_LIDAR_FORM = "packets"  # convert --lidar of the cached LiDAR scenario (README: why packets, not points)
+
+
 def scenario_name(
     duration_s: float, seed: int, lidar: tuple[str, ...] = (), distractors: float = 1.0, lidar_vehicle: int = 2
 ) -> str:
     """The cached scenario's file stem: `default-s<seed>-d<duration>` without LiDAR (as it always was), else
-    `lidar-v<vehicle>-<sensors>-x<distractor density>-s<seed>-d<duration>` (each LiDAR variant its own file; only
-    that vehicle, the follower, carries the LiDARs)."""
+    `lidar-v<vehicle>-<form>-<sensors>-x<distractor density>-s<seed>-d<duration>` (each LiDAR variant its own
+    file; only that vehicle, the follower, carries the LiDARs; form: how convert kept them, SCENARIO_LIDAR_FORM)."""
     base = f"s{seed}-d{duration_s:g}"
     if not lidar:
         return f"default-{base}"
-    return f"lidar-v{lidar_vehicle}-{'+'.join(lidar)}-x{distractors:g}-{base}"
+    return f"lidar-v{lidar_vehicle}-{SCENARIO_LIDAR_FORM}-{'+'.join(lidar)}-x{distractors:g}-{base}"
 
 
 def default_scenario_mcap(
@@ -54,8 +57,9 @@ def default_scenario_mcap(
     """The embedded scenario as an MCAP: `synth` (seeded) -> `convert`, cached after the first run (keyed by
     seed, duration, the LiDARs and distractor density, and the generator's source, so a changed generator
     regenerates it). With `lidar` (colours, toolkit.ford.lidar_rig) the bag of `lidar_vehicle` (the follower: the
-    only one whose LiDAR fuse reads) carries those roof LiDARs and the MCAP their point clouds (convert --lidar
-    points) and /tf_static; the other vehicle's bag is as without LiDAR. Without, it is the default scenario."""
+    only one whose LiDAR fuse reads) carries those roof LiDARs and the MCAP their raw packets (convert --lidar
+    packets: a quarter of the point clouds' bytes, decoded when read) and /tf_static; the other vehicle's bag is as
+    without LiDAR. Without, it is the default scenario."""
     name = scenario_name(duration_s, seed, tuple(lidar), distractors, lidar_vehicle)
     out = cache_dir() / f"{name}-{generator_version()}.mcap"
     if out.is_file():
@@ -69,7 +73,8 @@ def default_scenario_mcap(
         extra = {"lidar": tuple(lidar), "distractors": distractors, "lidar_vehicles": (lidar_vehicle,)} if lidar else {}
         res = write_ford_bags(Path(tmp), duration_s=duration_s, seed=seed, force=True, **extra)
         progress("convert")
-        convert(sorted(res.bags.values()), out, ConvertOptions(force=True, lidar="points"))
+        lidar_form = SCENARIO_LIDAR_FORM if lidar else "points"  # (no LiDAR topics: the same either way)
+        convert(sorted(res.bags.values()), out, ConvertOptions(force=True, lidar=lidar_form))
     return out
 
 

@@ -97,15 +97,15 @@ def select_sensors(topics: list[str], sensors: Iterable[str] | None) -> list[str
 def scan_points(msg) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(N, 3) points in the sensor frame, (N,) float32 intensities and (N,) float32 firing times after the header
     stamp of a deserialized VelodyneScan, decoded as velodyne_pointcloud's Transform nodelet does (model 32E,
-    min_range 3.0, max_range 130.0)."""
+    min_range 3.0, max_range 130.0). The times count from the last packet's stamp, which velodyne_driver gives the
+    scan: the packets keep the host clock, while convert moves the header to GPS time."""
     from toolkit.lidar import hdl32e
 
     if not msg.packets:
         return np.zeros((0, 3)), np.zeros(0, np.float32), np.zeros(0, np.float32)
     pts = hdl32e.packet_points(hdl32e.decode_packets(np.stack([np.asarray(p.data, np.uint8) for p in msg.packets])))
-    stamp_ns = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
     pk_ns = np.array([int(p.stamp.sec) * 1_000_000_000 + int(p.stamp.nanosec) for p in msg.packets], np.int64)
-    t_rel = (pk_ns[pts.packet] - stamp_ns) * 1e-9 + pts.time_offset_us * 1e-6
+    t_rel = (pk_ns[pts.packet] - pk_ns[-1]) * 1e-9 + pts.time_offset_us * 1e-6
     return pts.xyz_m, pts.intensity.astype(np.float32), t_rel.astype(np.float32)
 
 
