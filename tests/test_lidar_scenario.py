@@ -70,12 +70,14 @@ def test_scenario_names_keep_the_default_and_separate_the_variants():
         scenario_name(60.0, 1, ("red",)),
         scenario_name(30.0, 0, ("red",)),
     }
-    assert len(names) == 5 and scenario_name(60.0, 0, ("red",), 0.5) == "lidar-red-x0.5-s0-d60"
+    names.add(scenario_name(60.0, 0, ("red",), lidar_vehicle=1))  # the follower's LiDAR: vehicle 1 when it follows
+    assert len(names) == 6 and scenario_name(60.0, 0, ("red",), 0.5) == "lidar-v2-packets-red-x0.5-s0-d60"
 
 
 def test_lidar_scenario_is_generated_once_per_key_set_and_reused(tmp_path, monkeypatch):
     """A sweep whose cells differ in the scenario keys prepares one input per cell group, each from its own
-    cached MCAP (with the follower's point clouds and /tf_static); preparing again reuses the files."""
+    cached MCAP (with the follower's LiDAR packets and /tf_static, and no smart-vehicle LiDAR); preparing again
+    reuses the files."""
     from mcap.reader import make_reader
 
     from toolkit.config import config_to_dict
@@ -99,21 +101,22 @@ def test_lidar_scenario_is_generated_once_per_key_set_and_reused(tmp_path, monke
     shared, bad = prepare_shared(None, configs)
     assert not bad
     files = sorted((tmp_path / "cache").glob("*.mcap"))
-    assert [f.name.rsplit("-", 1)[0] for f in files] == ["lidar-red-x0-s4-d2", "lidar-red-x1-s4-d2"]
+    stems = [f.name.rsplit("-", 1)[0] for f in files]
+    assert stems == ["lidar-v2-packets-red-x0-s4-d2", "lidar-v2-packets-red-x1-s4-d2"]
     a, b = (shared[g] for g in configs)
     assert {a.mcap, b.mcap} == {str(f) for f in files} and "LiDAR scenario" in a.source
     with open(files[0], "rb") as fh:
         summary = make_reader(fh).get_summary()
     channels = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
-    assert cloud_topics(channels, 2) == ["/v2/lidar_red_pointcloud"] and "/v1/lidar_red_pointcloud" in channels
-    assert any(t.endswith("tf_static") for t in channels)
+    assert cloud_topics(channels, 2) == ["/v2/lidar_red_scan"] and cloud_topics(channels, 1) == []
+    assert "/v2/tf_static" in channels and not [t for t in channels if t.startswith("/v1/") and "lidar" in t]
     np.testing.assert_array_equal(a.follower_truth.t_ns, b.follower_truth.t_ns)  # the same drive
     stamp = [f.stat().st_mtime_ns for f in files]
     calls = []
     import toolkit.ford.synth as synth
 
     monkeypatch.setattr(synth, "write_ford_bags", lambda *a, **k: calls.append(a))
-    again = default_scenario_mcap(2.0, 4, lidar=("red",))
+    again = default_scenario_mcap(2.0, 4, lidar=("red",))  # the follower (vehicle 2) by default
     assert again == files[1] and [f.stat().st_mtime_ns for f in files] == stamp and not calls
 
 
@@ -130,6 +133,100 @@ def test_lidar_bags_are_the_same_bytes_on_one_or_two_cores(tmp_path, monkeypatch
     assert two.lidar_scans == one.lidar_scans and two.lidar_scans[2]["/lidar_red_scan"] >= 7
     for v in (1, 2):
         assert two.bags[v].read_bytes() == one.bags[v].read_bytes()
+
+
+def test_follower_only_lidar_sensors_split_over_two_cores_write_the_same_bytes(tmp_path, monkeypatch):
+    """With LiDAR on one vehicle only, the second half of its sensors is cast in a forked worker (two cores); each
+    sensor's draws are its own, so one core writes the same bytes."""
+    import os
+
+    import toolkit.ford.lidar_write as lw
+    from toolkit.ford.synth import write_ford_bags
+
+    started = []
+    real = lw._ScanWorker.__init__
+
+    def spy(self, scheds, sensors, *a):
+        real(self, scheds, sensors, *a)
+        started.append((list(sensors), self.proc is not None))
+
+    monkeypatch.setattr(lw._ScanWorker, "__init__", spy)
+    colors = ("red", "blue", "yellow")
+    two = write_ford_bags(tmp_path / "two", duration_s=1.0, seed=7, lidar=colors, lidar_vehicles=(2,))
+    monkeypatch.setattr(os, "cpu_count", lambda: 1)
+    one = write_ford_bags(tmp_path / "one", duration_s=1.0, seed=7, lidar=colors, lidar_vehicles=(2,))
+    assert started == [([1, 2], True), ([], False)]  # red here, blue and yellow in the worker; then all here
+    assert set(two.lidar_scans[2]) == {"/lidar_red_scan", "/lidar_blue_scan", "/lidar_yellow_scan"}
+    assert two.lidar_scans == one.lidar_scans and min(two.lidar_scans[2].values()) >= 7
+    assert two.bags[2].read_bytes() == one.bags[2].read_bytes()
+
+
+def test_follower_only_lidar_bags_are_the_plain_smart_bag_and_the_same_follower_bag(tmp_path):
+    """lidar_vehicles=(2,): the smart vehicle's bag is byte for byte its bag without LiDAR, the follower's the
+    same bytes as when both vehicles carry LiDAR (every draw is seeded per vehicle and sensor)."""
+    from toolkit.ford.synth import write_ford_bags
+
+    both = write_ford_bags(tmp_path / "both", duration_s=1.0, seed=6, lidar=("red",), distractors=1.5)
+    plain = write_ford_bags(tmp_path / "plain", duration_s=1.0, seed=6)
+    mine = write_ford_bags(tmp_path / "mine", duration_s=1.0, seed=6, lidar=("red",), distractors=1.5,
+                           lidar_vehicles=(2,))  # fmt: skip
+    assert mine.bags[1].read_bytes() == plain.bags[1].read_bytes()
+    assert mine.bags[2].read_bytes() == both.bags[2].read_bytes()
+    assert mine.lidar_scans == {2: both.lidar_scans[2]}
+    assert mine.bags[1].stat().st_size < both.bags[1].stat().st_size / 5
+    with pytest.raises(ConfigError, match=r"lidar_vehicles \(3,\) must name vehicle 1"):
+        write_ford_bags(tmp_path / "bad", duration_s=1.0, lidar=("red",), lidar_vehicles=(3,))
+    assert not (tmp_path / "bad").exists()
+
+
+def test_cached_lidar_scenario_smart_bag_has_no_lidar_follower_all_four(tmp_path, monkeypatch):
+    """The cached `--lidar all` scenario: the follower's four sensors' packets (VelodyneScan, as recorded) and
+    /tf_static, each revolution a full cloud when decoded; nothing of LiDAR for the smart vehicle (no scans,
+    /ground_truth/objects or /tf_static)."""
+    from toolkit.ford.lidar_rig import COLORS
+    from toolkit.fuse.cache import default_scenario_mcap
+    from toolkit.perceive.revolutions import iter_sensor_revolutions, mcap_channels
+
+    monkeypatch.setenv("TOOLKIT_CACHE_DIR", str(tmp_path / "cache"))
+    path = default_scenario_mcap(1.5, 5, lidar=COLORS)
+    assert path.name.startswith("lidar-v2-packets-red+blue+green+yellow-x1-s5-d1.5-")
+    channels = mcap_channels(path)
+    scans = sorted(t for t, ty in channels.items() if ty.endswith("VelodyneScan"))
+    assert scans == sorted(f"/v2/lidar_{c}_scan" for c in COLORS)
+    assert "/v2/tf_static" in channels and "/v2/ground_truth/objects" in channels
+    assert not [t for t in channels if "pointcloud" in t]
+    smart = sorted(t for t in channels if t.startswith("/v1/"))
+    assert "/v1/pose_ground_truth" in smart and not [t for t in smart if "lidar" in t or "objects" in t or "tf_s" in t]
+    counts: dict[str, list[int]] = {}
+    for rev in iter_sensor_revolutions(path, 2, 0, 2**62):
+        counts.setdefault(rev.frame, []).append(len(rev.xyz_m))
+    assert sorted(counts) == sorted(f"lidar_{c}" for c in COLORS)
+    for frame, n in counts.items():  # ~10 Hz, each revolution ~20-50 k points of an HDL-32E
+        assert 13 <= len(n) <= 16 and min(n) > 10_000, (frame, n)
+
+
+def test_packets_and_points_give_the_same_revolutions(tmp_path):
+    """The reader decodes a packets MCAP (the cache's form) into what the points MCAP holds: the same points per
+    revolution (float32), stamps, and firing times on the stamp's clock (convert moves the header to GPS time
+    but copies the packets, whose stamps stay on the host clock; velodyne_pointcloud's `time` is within a packet
+    of the last packet's stamp)."""
+    from toolkit.ford.convert import ConvertOptions, convert
+    from toolkit.ford.synth import write_ford_bags
+    from toolkit.perceive.revolutions import iter_sensor_revolutions
+
+    res = write_ford_bags(tmp_path / "bags", duration_s=1.0, seed=8, lidar=("blue",), lidar_vehicles=(2,))
+    assert abs(res.host_minus_gps_ns[2]) > 10_000_000  # the clocks differ: a mixed-up stamp shows
+    revs = {}
+    for form in ("packets", "points"):
+        convert(sorted(res.bags.values()), tmp_path / f"{form}.mcap", ConvertOptions(lidar=form))
+        revs[form] = list(iter_sensor_revolutions(tmp_path / f"{form}.mcap", 2, 0, 2**62))
+    assert len(revs["packets"]) == len(revs["points"]) >= 7
+    for a, b in zip(revs["packets"], revs["points"], strict=True):
+        assert a.t_ns == b.t_ns and a.frame == b.frame == "lidar_blue" and len(a.xyz_m) == len(b.xyz_m) > 10_000
+        np.testing.assert_allclose(a.xyz_m, b.xyz_m, atol=1e-4)  # float32 in the cloud and the body move: 0.1 mm
+        np.testing.assert_allclose(a.intensity, b.intensity)
+        np.testing.assert_allclose(a.t_rel_s, b.t_rel_s, atol=6e-4)  # less than one packet (0.553 ms)
+        assert -0.101 < a.t_rel_s.min() < -0.09 and a.t_rel_s.max() < 6e-4
 
 
 def test_the_lidar_recipe_pins_the_scenario():
