@@ -156,6 +156,11 @@ class PerceptionConfig:
     lidar: str = _f(
         "all", "with source = 'lidar': the follower's LiDARs to use: 'all' or a comma list of red, blue, green, yellow"
     )
+    lidar_merge: Literal["rig", "sensor"] = _f(
+        "rig",
+        "with source = 'lidar': 'rig' detects once per revolution of the rig, the sensors' points merged (~10 Hz); "
+        "'sensor' detects in each sensor's revolution on its own (four sensors: ~40 Hz of perceived poses)",
+    )
     v2v_latency_s: float = _f(
         0.05, "with source = 'lidar': delay of the smart vehicle's broadcast pose (V2V) at the follower (s)", 0.0, 10.0
     )
@@ -185,8 +190,22 @@ class DetectConfig:
     vehicle_width_sigma_m: float = _f(
         0.03, "how far the body's width may be off the model (m; the synthetic Fusion: 0.0045)", 0.0, 5.0
     )
+    corner_sigma_m: float = _f(
+        0.05,
+        "how far a body's corners may be off a box: rounded corners, mirrors (m; the synthetic Fusion: 0.0045)",
+        0.0,
+        5.0,
+    )
+    yaw_floor_deg: float = _f(0.3, "the smallest yaw std a box claims (deg; the synthetic Fusion: 0.2)", 0.0, 90.0)
     gate_d2: float = _f(
         13.82, "association gate: squared Mahalanobis distance over x, y (13.82: chi-square(2) 99.9 %)", 0.1, 1000.0
+    )
+    acquire_jitter_m: float = _f(
+        0.0,
+        "acquisition: how much a candidate's offset from the V2V prediction may move between revolutions beyond the "
+        "boxes' covariances (the follower estimate's own jitter, m)",
+        0.0,
+        10.0,
     )
     confirm_revolutions: int = _f(4, "revolutions a candidate must persist before a track starts", 1, 1000)
     max_coast_s: float = _f(1.0, "the track bridges occlusions this long (s)", 0.0, 60.0)

@@ -46,6 +46,7 @@ class AssociateParams:
     velocity_smoothing: float = 0.5  # weight of the newest finite-difference velocity
     confirm_revolutions: int = 4  # an acquisition hypothesis lasts this many revolutions before the track starts
     bias_drift_mps: float = 0.3  # how fast the V2V prediction's error may drift (the follower estimate's error)
+    acquire_jitter_m: float = 0.0  # how far a hypothesis's bias may jump between revolutions (estimate jitter)
     min_lead_motion_m: float = 1.0  # the smart vehicle moves this far (plus the drift) before a hypothesis counts
     # a box heading farther than this from the prediction's is no candidate: the V2V heading is good to a degree,
     # while a box fitted to a merged cluster (the lead and a passing car) or turned by 90 deg is degrees off with a
@@ -183,8 +184,9 @@ class Tracker:
             for j, h in enumerate(old):
                 if used[j]:
                     continue
-                q_last = np.eye(2) * (drift * (t_ns - h.t_ns) * 1e-9) ** 2
-                q_first = np.eye(2) * (drift * (t_ns - h.first_t_ns) * 1e-9) ** 2
+                jitter = self.params.acquire_jitter_m**2
+                q_last = np.eye(2) * ((drift * (t_ns - h.t_ns) * 1e-9) ** 2 + jitter)
+                q_first = np.eye(2) * ((drift * (t_ns - h.first_t_ns) * 1e-9) ** 2 + jitter)
                 d_last = _d2(bias - h.bias, cov + h.cov + q_last)
                 d_first = _d2(bias - h.first_bias, cov + h.first_cov + q_first)
                 if d_last <= self.params.gate_d2 and d_first <= self.params.gate_d2 and d_last < best_d2:

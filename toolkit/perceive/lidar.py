@@ -43,6 +43,7 @@ from toolkit.perceive.revolutions import (
     merge_revolutions,
     recut_revolutions,
     select_sensors,
+    single_revolutions,
 )
 from toolkit.sim.pairing import interpolate_at
 from toolkit.trajectory import Trajectory
@@ -55,6 +56,7 @@ class LidarPerceptionSettings:
     """Which sensors, the detector, the V2V link, the association and the scoring."""
 
     sensors: tuple[str, ...] = ()  # the follower's LiDARs by colour ("red", ...); (): all it has
+    merge: str = "rig"  # "rig": the sensors' revolutions merged per rig revolution (~10 Hz); "sensor": each alone
     detect: DetectParams = field(default_factory=DetectParams)
     v2v: V2VParams = field(default_factory=V2VParams)
     associate: AssociateParams = field(default_factory=AssociateParams)
@@ -155,14 +157,25 @@ def lidar_perception(
             yield r
 
     revs = iter_sensor_revolutions(mcap, follower_vehicle, t0_ns, t1_ns, settings.sensors, 1, calibration_dir)
-    for rev in merge_revolutions(recut_revolutions(counted(revs))):
+    recut = recut_revolutions(counted(revs))
+    rig = merge_revolutions(recut) if settings.merge == "rig" else single_revolutions(recut)
+    for rev in rig:
         frames.update(rev.frames)
         n_points += len(rev)
-        a = run.step(rev.t_ns, lambda prior, rev=rev: detect_revolution(rev.xyz_m, settings.detect, prior).boxes)
+        # each point's firing time: the fit undoes the lead's motion across the revolution (the four sensors fire
+        # ~55 ms apart), and a box's pose holds at its points' mean firing time (Boxes.t_s)
+        a = run.step(
+            rev.t_ns, lambda prior, rev=rev: detect_revolution(rev.xyz_m, settings.detect, prior, rev.t_rel_s).boxes
+        )
         boxes = run.rows[-1][8]
         t_obs = rev.t_ns + HALF_REVOLUTION_NS
         if a.status == ASSOCIATED:
-            t_obs = _seen_at(rev, boxes, a.index, settings.detect.vehicle)
+            t_s = float(boxes.t_s[a.index])
+            t_obs = (
+                rev.t_ns + round(t_s * 1e9)
+                if np.isfinite(t_s)
+                else _seen_at(rev, boxes, a.index, settings.detect.vehicle)
+            )
         observed.append(t_obs)
         if truth:
             visible.append(_visible(rev, t_obs, smart_truth, follower_truth, settings))

@@ -306,6 +306,20 @@ def merge_revolutions(revolutions: Iterable[SensorRevolution], period_ns: int = 
         yield _merged(group)
 
 
+def single_revolutions(revolutions: Iterable[SensorRevolution], window: int = 8) -> Iterator[Revolution]:
+    """Each sensor's revolution on its own, in stamp order (a reorder buffer of `window` revolutions: the sensors'
+    re-cut stamps interleave): with four sensors a perceived pose every ~25 ms instead of every 100 ms."""
+    import heapq
+
+    heap: list[tuple[int, int, SensorRevolution]] = []
+    for k, rev in enumerate(revolutions):
+        heapq.heappush(heap, (rev.t_ns, k, rev))
+        if len(heap) > window:
+            yield _merged([heapq.heappop(heap)[2]])
+    while heap:
+        yield _merged([heapq.heappop(heap)[2]])
+
+
 def _merged(group: list[SensorRevolution]) -> Revolution:
     t0 = min(g.t_ns for g in group)
     return Revolution(

@@ -34,9 +34,16 @@ def lidar_settings(config: FuseConfig) -> LidarPerceptionSettings:
         max_range_m=d.max_range_m,
     )
     cluster = replace(ClusterParams(), cell_m=d.cluster_cell_m, merge_gap_m=d.merge_gap_m)
-    fit = replace(FitParams(), min_points=d.min_points, max_extent_m=d.max_extent_m)
+    fit = replace(
+        FitParams(),
+        min_points=d.min_points,
+        max_extent_m=d.max_extent_m,
+        corner_sigma_m=d.corner_sigma_m,
+        yaw_floor_deg=d.yaw_floor_deg,
+    )
     return LidarPerceptionSettings(
         sensors=lidar_sensors(p.lidar),
+        merge=p.lidar_merge,
         detect=DetectParams(ground=ground, cluster=cluster, fit=fit, vehicle=vehicle),
         v2v=replace(V2VParams(), latency_s=p.v2v_latency_s, loss_fraction=p.v2v_loss_fraction),
         associate=replace(
@@ -44,6 +51,7 @@ def lidar_settings(config: FuseConfig) -> LidarPerceptionSettings:
             gate_d2=d.gate_d2,
             max_coast_s=d.max_coast_s,
             confirm_revolutions=d.confirm_revolutions,
+            acquire_jitter_m=d.acquire_jitter_m,
         ),
         range_bins_m=tuple(d.range_bins_m),
         wrong_m=d.wrong_m,
