@@ -241,7 +241,9 @@ def test_perceived_poses_compose_the_broadcast_with_the_relative_pose(detected, 
     c = np.cos(s[:, 2] - est[:, 2])
     n = np.sin(s[:, 2] - est[:, 2])
     expect_xy = s[:, :2] - np.column_stack([c * est[:, 0] - n * est[:, 1], n * est[:, 0] + c * est[:, 1]])
-    assert np.abs(p[:, :2] - expect_xy).max() < 0.02
+    # the broadcast is extrapolated at constant velocity over the latency and the message's age (V2V): up to a few
+    # cm off the truth at the scenario's accelerations; a wrong composition would be metres off
+    assert np.abs(p[:, :2] - expect_xy).max() < 0.05
     assert np.abs(geo.wrap_angle(yaw - (s[:, 2] - est[:, 2]))).max() < 0.005
     cov = np.array([np.asarray(m.pose.covariance).reshape(6, 6) for _t, m in per])
     assert np.all(np.linalg.eigvalsh(cov[:, :2, :2]) > 0)
