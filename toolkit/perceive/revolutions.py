@@ -32,7 +32,7 @@ POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 VELODYNE_SCAN = "velodyne_msgs/msg/VelodyneScan"
 TFMESSAGE = "tf2_msgs/msg/TFMessage"
 LIDAR_TYPES = (POINTCLOUD2, VELODYNE_SCAN)
-FRD_TO_FLU = np.diag([1.0, -1.0, -1.0])  # p_flu = D p_frd (Ford's body frame to REP-103)
+FRD_TO_FLU = geo.FRD_TO_FLU  # p_flu = D p_frd (Ford's body frame to REP-103)
 REVOLUTION_NS = 100_000_000  # HDL-32E at 600 rpm
 # sensor_msgs/PointField datatypes -> numpy (little-endian, as every Ford log and the driver write them)
 POINTFIELD_DTYPES = {1: "i1", 2: "u1", 3: "<i2", 4: "<u2", 5: "<i4", 6: "<u4", 7: "<f4", 8: "<f8"}
