@@ -35,8 +35,7 @@ def ray_casting(n_revs: int) -> dict[str, float]:
     import toolkit.ford.lidar_synth as ls
     from toolkit.ford.scenario import generate_scenario
     from toolkit.ford.scene import Scene
-    from toolkit.ford.scene_mesh import ground_triangles, primitive_triangles
-    from toolkit.lidar import hdl32e
+    from toolkit.ford.scene_mesh import revolution_mesh, revolution_rays
 
     sc = generate_scenario(60.0, seed=0)
     scene = Scene(sc)
@@ -73,17 +72,11 @@ def ray_casting(n_revs: int) -> dict[str, float]:
     peer_cpu, peer_rays = 0.0, 0
     for b in pick[:: max(1, len(pick) // 10)]:
         rev = sim.revolution(*b, ideal=True)
-        v, f, _ = primitive_triangles(rev.primitives)
-        gv, gf = ground_triangles(scene.ground, rev.block_origin[0, :2], 150.0)
+        v, f = revolution_mesh(rev, scene.ground)
         rs = o3d.t.geometry.RaycastingScene()
-        rs.add_triangles(
-            o3d.core.Tensor(np.concatenate([v, gv]).astype(np.float32)),
-            o3d.core.Tensor(np.concatenate([f, gf + len(v)]).astype(np.uint32)),
-        )
-        az = rev.packets.reshape(-1).view(hdl32e.PACKET_DTYPE)["blocks"]["azimuth"].reshape(-1)
-        d = np.einsum("bij,bkj->bki", rev.block_rot, hdl32e.laser_directions(az))
-        rays = np.concatenate([np.broadcast_to(rev.block_origin[:, None], d.shape), d], axis=-1).reshape(-1, 6)
-        tensor = o3d.core.Tensor(rays.astype(np.float32))
+        rs.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(f))
+        rays = revolution_rays(rev)
+        tensor = o3d.core.Tensor(rays)
         rs.cast_rays(tensor[:1], nthreads=1)  # build the BVH
         t = time.process_time()
         rs.cast_rays(tensor, nthreads=1)

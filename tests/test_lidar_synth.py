@@ -332,22 +332,15 @@ def test_ranges_agree_with_open3d_embree_on_the_same_rays(short_scene):
         pytest.skip(f"open3d unavailable ({err}); pip install -e '.[bench]'")
     from toolkit.ford.lidar_synth import LidarSimulator
     from toolkit.ford.raycast import KIND_BOX
-    from toolkit.ford.scene_mesh import ground_triangles, primitive_triangles
+    from toolkit.ford.scene_mesh import revolution_mesh, revolution_rays
 
     sim = LidarSimulator(short_scene, 2, "red", np.random.default_rng(0))
     t0 = int(short_scene.scenario.t0_gps_ns)
     rev = sim.revolution(*sim.revolution_bounds(t0 + 500_000_000, t0 + 800_000_000)[0], ideal=True)
-    v, f, _ = primitive_triangles(rev.primitives)
-    gv, gf = ground_triangles(short_scene.ground, rev.block_origin[0, :2], 150.0)
+    v, f = revolution_mesh(rev, short_scene.ground)
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(
-        o3d.core.Tensor(np.concatenate([v, gv]).astype(np.float32)),
-        o3d.core.Tensor(np.concatenate([f, gf + len(v)]).astype(np.uint32)),
-    )
-    az = rev.packets.reshape(-1).view(hdl32e.PACKET_DTYPE)["blocks"]["azimuth"].reshape(-1)
-    d = np.einsum("bij,bkj->bki", rev.block_rot, hdl32e.laser_directions(az))
-    rays = np.concatenate([np.broadcast_to(rev.block_origin[:, None], d.shape), d], axis=-1).reshape(-1, 6)
-    t_peer = scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)), nthreads=1)["t_hit"].numpy()
+    scene.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(f))
+    t_peer = scene.cast_rays(o3d.core.Tensor(revolution_rays(rev)), nthreads=1)["t_hit"].numpy()
     hit, r = rev.hit.reshape(-1), rev.range_m.reshape(-1)
     exact = (hit == -1) | ((hit >= 0) & (rev.primitives.kind[np.maximum(hit, 0)] == KIND_BOX))
     diff = np.abs(t_peer[exact] - r[exact])

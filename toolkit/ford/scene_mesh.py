@@ -83,3 +83,25 @@ def ground_triangles(ground: Ground, xy: np.ndarray, radius_m: float) -> tuple[n
     a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
     f = np.concatenate([np.stack([a, b, d], -1).reshape(-1, 3), np.stack([a, d, c], -1).reshape(-1, 3)])
     return v, f
+
+
+def revolution_mesh(rev, ground: Ground, radius_m: float = 150.0) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices (n, 3) float32, faces (m, 3) uint32): a synthetic revolution's primitives and the ground within
+    `radius_m` of its first block, one mesh, as Open3D's RaycastingScene.add_triangles takes it."""
+    v, f, _ = primitive_triangles(rev.primitives)
+    gv, gf = ground_triangles(ground, rev.block_origin[0, :2], radius_m)
+    return np.concatenate([v, gv]).astype(np.float32), np.concatenate([f, gf + len(v)]).astype(np.uint32)
+
+
+def revolution_rays(rev) -> np.ndarray:
+    """(blocks * 32, 6) float32 origin and world direction of every firing of a synthetic revolution: the rays its
+    ray caster cast (the block azimuth for all 32 lasers, as toolkit.lidar.hdl32e)."""
+    from toolkit.lidar import hdl32e
+
+    az = rev.packets.reshape(-1).view(hdl32e.PACKET_DTYPE)["blocks"]["azimuth"].reshape(-1)
+    d = np.einsum("bij,bkj->bki", rev.block_rot, hdl32e.laser_directions(az))
+    return (
+        np.concatenate([np.broadcast_to(rev.block_origin[:, None], d.shape), d], axis=-1)
+        .reshape(-1, 6)
+        .astype(np.float32)
+    )
