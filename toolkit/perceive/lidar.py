@@ -4,8 +4,8 @@ frame) -> boxes (toolkit.detect.revolution) -> association with the V2V-predicte
 -> the follower's perceived world pose T_W^C with covariance, and, where the ground truth is given, the score
 (toolkit.evaluate.detection) per range bin.
 
-Stamps: a detection is stamped when the lead vehicle's points were seen (the median firing time of the points
-inside the associated box), not at the revolution's stamp: a revolution lasts 100 ms (and the merged sensors'
+Stamps: a detection is stamped when the lead vehicle's points were seen (the mean firing time of the associated
+box's points, at which the fit places its pose: Boxes.t_s), not at the revolution's stamp: a revolution lasts 100 ms (and the merged sensors'
 are offset by up to one more), in which the smart vehicle moves ~1.5 m at 15 m/s. The smart pose composed with
 it is the V2V prediction at that time.
 
@@ -170,12 +170,7 @@ def lidar_perception(
         boxes = run.rows[-1][8]
         t_obs = rev.t_ns + HALF_REVOLUTION_NS
         if a.status == ASSOCIATED:
-            t_s = float(boxes.t_s[a.index])
-            t_obs = (
-                rev.t_ns + round(t_s * 1e9)
-                if np.isfinite(t_s)
-                else _seen_at(rev, boxes, a.index, settings.detect.vehicle)
-            )
+            t_obs = rev.t_ns + round(float(boxes.t_s[a.index]) * 1e9)
         observed.append(t_obs)
         if truth:
             visible.append(_visible(rev, t_obs, smart_truth, follower_truth, settings))
@@ -286,14 +281,6 @@ def _in_box(xy: np.ndarray, origin: np.ndarray, yaw: float, v: VehicleModel, mar
     u = d[:, 0] * c + d[:, 1] * s - v.box_center_m[0]
     w = -d[:, 0] * s + d[:, 1] * c - v.box_center_m[1]
     return (np.abs(u) <= v.length_m / 2 + margin_m) & (np.abs(w) <= v.width_m / 2 + margin_m)
-
-
-def _seen_at(rev: Revolution, boxes: Boxes, k: int, v: VehicleModel) -> int:
-    """When the associated box's points were seen: the median firing time of the points in its footprint."""
-    inside = _in_box(rev.xyz_m[:, :2].astype(np.float64), boxes.origin[k], float(boxes.yaw_rad[k]), v, 0.3)
-    if not inside.any():
-        return rev.t_ns + HALF_REVOLUTION_NS
-    return rev.t_ns + round(float(np.median(rev.t_rel_s[inside])) * 1e9)
 
 
 def _visible(
