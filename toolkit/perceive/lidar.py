@@ -5,9 +5,9 @@ frame) -> boxes (toolkit.detect.revolution) -> association with the V2V-predicte
 (toolkit.evaluate.detection) per range bin.
 
 Stamps: a detection is stamped when the lead vehicle's points were seen (the mean firing time of the associated
-box's points, at which the fit places its pose: Boxes.t_s), not at the revolution's stamp: a revolution lasts 100 ms (and the merged sensors'
-are offset by up to one more), in which the smart vehicle moves ~1.5 m at 15 m/s. The smart pose composed with
-it is the V2V prediction at that time.
+box's points, at which the fit places its pose: Boxes.t_s), not at the revolution's stamp: a revolution lasts
+100 ms (and the merged sensors' are offset by up to one more), in which the smart vehicle moves ~1.5 m at 15 m/s.
+The smart pose composed with it is the V2V prediction at that time.
 
 Truth (when `smart_truth` and `follower_truth` are given): the lead's relative pose is T_C^S from the two
 ground-truth body origins at the detection's stamp (at the revolution's middle where nothing was associated);

@@ -19,6 +19,7 @@ packet's time, and velodyne_pointcloud's `time` field counts from the first pack
 
 from __future__ import annotations
 
+import heapq
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -309,8 +310,6 @@ def merge_revolutions(revolutions: Iterable[SensorRevolution], period_ns: int = 
 def single_revolutions(revolutions: Iterable[SensorRevolution], window: int = 8) -> Iterator[Revolution]:
     """Each sensor's revolution on its own, in stamp order (a reorder buffer of `window` revolutions: the sensors'
     re-cut stamps interleave): with four sensors a perceived pose every ~25 ms instead of every 100 ms."""
-    import heapq
-
     heap: list[tuple[int, int, SensorRevolution]] = []
     for k, rev in enumerate(revolutions):
         heapq.heappush(heap, (rev.t_ns, k, rev))
