@@ -14,7 +14,9 @@ times the primitive's hit probability (foliage, glass), and only within the maxi
 Gaussian noise (sigma plus the primitive's extra sigma) and its intensity is the surface's reflectivity
 scaled by (0.35 + 0.65 cos(incidence)) with a little jitter. Everything is compiled with numba (cache=True;
 the per-ray helpers inlined into the kernel at numba's IR level, ~6 % faster than calls) and allocation-free
-inside the loops; the caller owns every array.
+inside the loops (per call it allocates only the per-laser ground state and the primitives' culling rows);
+the caller owns every other array. Hot-loop indices are unsigned where numba would otherwise emit negative-index
+wraparound code.
 """
 
 from __future__ import annotations
@@ -139,9 +141,10 @@ def _sphere_hit(ox, oy, oz, dx, dy, dz, cx, cy, cz, r):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _ground_at(x, y, down, x0, y0, inv_cell):
-    """Bilinear ground (down coordinate) and its gradient at world (x, y); the grid's edge extends outward."""
-    ny, nx = down.shape
+def _ground_at(x, y, flat, nx, ny, x0, y0, inv_cell):
+    """Bilinear ground (down coordinate) and its gradient at world (x, y); the grid's edge extends outward.
+    `flat` is the (ny, nx) height grid flattened (down[j, i] at j * nx + i), indexed unsigned: numba then emits
+    no negative-index wraparound for the four loads (with the culling rows below, ~9 % of the kernel's time)."""
     fx = (x - x0) * inv_cell
     fy = (y - y0) * inv_cell
     if fx < 0.0:
@@ -157,10 +160,11 @@ def _ground_at(x, y, down, x0, y0, inv_cell):
     u = fx - i
     v = fy - j
     # down[j, i]: row j along y (east), column i along x (north)
-    h00 = down[j, i]
-    h10 = down[j, i + 1]
-    h01 = down[j + 1, i]
-    h11 = down[j + 1, i + 1]
+    o = np.uint64(j * nx + i)
+    h00 = flat[o]
+    h10 = flat[o + np.uint64(1)]
+    h01 = flat[o + np.uint64(nx)]
+    h11 = flat[o + np.uint64(nx + 1)]
     a = h00 + (h10 - h00) * u
     b = h01 + (h11 - h01) * u
     h = a + (b - a) * v
@@ -170,7 +174,7 @@ def _ground_at(x, y, down, x0, y0, inv_cell):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _ground_hit(ox, oy, oz, dx, dy, dz, t_limit, h0, gx0, gy0, down, x0, y0, inv_cell):
+def _ground_hit(ox, oy, oz, dx, dy, dz, t_limit, h0, gx0, gy0, flat, nx, ny, x0, y0, inv_cell):
     """Distance along the ray to the height grid, and the ground and its gradient there: Newton steps from the
     tangent plane that has height h0 at the origin (x, y) and gradient (gx0, gy0). (cos(incidence) is
     _ground_cos, taken only for the rays the ground ends up returning.)"""
@@ -186,12 +190,12 @@ def _ground_hit(ox, oy, oz, dx, dy, dz, t_limit, h0, gx0, gy0, down, x0, y0, inv
             return _INF, 0.0, 0.0, 0.0
         if t > t_limit:  # past the limit: a hit within it only if the ray is below the ground there
             t = t_limit
-            h, gx, gy = _ground_at(ox + t * dx, oy + t * dy, down, x0, y0, inv_cell)
+            h, gx, gy = _ground_at(ox + t * dx, oy + t * dy, flat, nx, ny, x0, y0, inv_cell)
             f = oz + t * dz - h
             if f < 0.0:
                 return _INF, 0.0, 0.0, 0.0
             continue
-        h, gx, gy = _ground_at(ox + t * dx, oy + t * dy, down, x0, y0, inv_cell)
+        h, gx, gy = _ground_at(ox + t * dx, oy + t * dy, flat, nx, ny, x0, y0, inv_cell)
         f = oz + t * dz - h
         if abs(f) < GROUND_TOLERANCE_M:
             return t, h, gx, gy
@@ -416,13 +420,26 @@ def cast_blocks(
     n_bins = (bin_start.shape[0] - 1) // n_bands
     t_limit = max_range_m + 5.0
     ny, nx = ground_cls.shape
+    # each primitive's culling data in one 64-byte row (centre, velocity, bounding radius, near key), read with
+    # unsigned indices in the candidate loop, the kernel's hottest: no wraparound selects, one cache line
+    n_prim = kind.shape[0]
+    pk = np.empty(n_prim * 8)
+    for k in range(n_prim):
+        for c in range(3):
+            pk[8 * k + c] = center[k, c]
+            pk[8 * k + 3 + c] = vel[k, c]
+        pk[8 * k + 6] = bound[k]
+        pk[8 * k + 7] = near_key[k]
+    u8 = np.uint64(8)
+    gny, gnx = down.shape
+    gflat = down.reshape(-1)
     for b in range(nb):
         ia = block_az[b]
         ca, sa = cos_az[ia], sin_az[ia]
         r = block_r[b]
         tb = block_t[b]
         cell0 = (ia * n_bins // 36000) * n_bands
-        h0, gx0, gy0 = _ground_at(block_origin[b, 0], block_origin[b, 1], down, x0, y0, inv_cell)
+        h0, gx0, gy0 = _ground_at(block_origin[b, 0], block_origin[b, 1], gflat, gnx, gny, x0, y0, inv_cell)
         for j in range(n_lasers):
             sx, sy, sz = cos_w[j] * ca, -cos_w[j] * sa, sin_w[j]
             dx = r[0, 0] * sx + r[0, 1] * sy + r[0, 2] * sz
@@ -447,8 +464,8 @@ def cast_blocks(
                     ph = prev[j, 2] + pgx * (ox - prev[j, 0]) + pgy * (oy - prev[j, 1])
                 else:
                     ph, pgx, pgy = h0, gx0, gy0
-                tg, gh, ggx, ggy = _ground_hit(ox, oy, oz, dx, dy, dz, t_limit, ph, pgx, pgy, down, x0, y0,
-                                              inv_cell)  # fmt: skip
+                tg, gh, ggx, ggy = _ground_hit(ox, oy, oz, dx, dy, dz, t_limit, ph, pgx, pgy, gflat, gnx, gny, x0,
+                                              y0, inv_cell)  # fmt: skip
                 if tg < _INF:
                     has_prev[j] = True
                     prev[j, 0] = ox + tg * dx
@@ -462,16 +479,17 @@ def cast_blocks(
                     best = tg
                     hit = HIT_GROUND
                 cell = cell0 + laser_band[j]
-                for q in range(bin_start[cell], bin_start[cell + 1]):
-                    k = bin_items[q]
-                    if near_key[k] > best:
+                for q in range(np.uint64(bin_start[cell]), np.uint64(bin_start[cell + 1])):
+                    k = np.uint64(bin_items[q])
+                    k8 = k * u8
+                    if pk[k8 + np.uint64(7)] > best:
                         break  # the cell is sorted by near_key: nothing further can be nearer
-                    cx = center[k, 0] + vel[k, 0] * tb
-                    cy = center[k, 1] + vel[k, 1] * tb
-                    cz = center[k, 2] + vel[k, 2] * tb
+                    cx = pk[k8] + pk[k8 + np.uint64(3)] * tb
+                    cy = pk[k8 + np.uint64(1)] + pk[k8 + np.uint64(4)] * tb
+                    cz = pk[k8 + np.uint64(2)] + pk[k8 + np.uint64(5)] * tb
                     ux, uy, uz = cx - ox, cy - oy, cz - oz
                     tc = ux * dx + uy * dy + uz * dz
-                    rb = bound[k]
+                    rb = pk[k8 + np.uint64(6)]
                     if tc < -rb or tc - rb > best:
                         continue
                     if ux * ux + uy * uy + uz * uz - tc * tc > rb * rb:
@@ -489,7 +507,7 @@ def cast_blocks(
                             continue
                         best = t
                         cosi = ci
-                        hit = k
+                        hit = np.int64(k)
                 if hit == HIT_GROUND:
                     cosi = _ground_cos(dx, dy, dz, prev[j, 3], prev[j, 4])  # the gradient at this hit
                     gx = ox + best * dx
