@@ -174,15 +174,19 @@ class LidarSimulator:
             prims = replace(prims, vel=np.zeros_like(prims.vel), hit_prob=np.ones(len(prims)),
                             extra_sigma=np.zeros(len(prims)))  # fmt: skip
         block_t = (t_block - t_ref) * 1e-9
-        # cull from the mid-revolution pose, with margins for the sensor's and the cars' motion in a revolution
+        # cull from the mid-revolution pose, each bounding sphere grown by how far the primitive can move relative
+        # to a ray's origin between the mid pose and any firing: its velocity relative to the sensor's at mid over
+        # the farther half of the revolution, plus the sensor's departure from that straight line and its motion
+        # within a firing (a tight bound: a hit's distance stays >= near_key, its direction inside the cells)
         span_s = float(block_t[-1])
         centre_mid = prims.center + prims.vel * block_t[mid]
         rel_speed = np.linalg.norm(prims.vel - vel[mid], axis=1)
-        bound = prims.bound + rel_speed * span_s + 0.2
+        dt_mid = block_t - block_t[mid]
+        wobble = float(np.linalg.norm(origin - origin[mid] - vel[mid] * dt_mid[:, None], axis=1).max())
+        wobble += float(np.linalg.norm(vel, axis=1).max()) * float(np.abs(self.laser_dt_s).max()) + 0.05
+        bound = prims.bound + rel_speed * float(np.abs(dt_mid).max()) + wobble
         yaw_margin = self._max_rate * span_s + 0.01
-        # a lower bound of the distance of any hit on each primitive: from the mid pose, less the sensor's travel
-        travel = float(np.linalg.norm(origin[-1] - origin[0])) + 0.05
-        near_key = np.linalg.norm(centre_mid - origin[mid], axis=1) - bound - travel
+        near_key = np.linalg.norm(centre_mid - origin[mid], axis=1) - bound
         order = np.argsort(near_key, kind="stable")
         while True:
             need = bin_primitives(origin[mid], r_ws[mid], centre_mid, bound, order, CULL_RANGE_M, yaw_margin,
