@@ -29,7 +29,19 @@ from pathlib import Path
 import numpy as np
 
 
-def ray_casting(n_revs: int) -> dict[str, float]:
+def _median_cpu(run, repeats: int = 5) -> float:
+    """Median CPU seconds of `repeats` calls of run()."""
+    spent = []
+    for _ in range(repeats):
+        t = time.process_time()
+        run()
+        spent.append(time.process_time() - t)
+    return float(np.median(spent))
+
+
+def ray_casting(n_revs: int) -> tuple[dict[str, float], list[tuple], list]:
+    """Rays/s of the kernel (median of 5 rounds over the captured calls), of whole revolutions, and of Embree on
+    the same rays (median of 5 rounds); also the captured kernel calls and their revolutions, for the profile."""
     import open3d as o3d
 
     import toolkit.ford.lidar_synth as ls
@@ -62,32 +74,100 @@ def ray_casting(n_revs: int) -> dict[str, float]:
     finally:
         ls.cast_blocks = kernel
     n_rays = sum(r.hit.size for r in revs)
-    best = np.inf
-    for _ in range(3):
-        t = time.process_time()
-        for args in captured:
-            kernel(*args)
-        best = min(best, time.process_time() - t)
+    kernel_cpu = _median_cpu(lambda: [kernel(*args) for args in captured])
     # peer: Embree on ideal snapshots of the same revolutions (a fresh scene per revolution, BVH built before timing)
-    peer_cpu, peer_rays = 0.0, 0
+    peers, peer_rays = [], 0
     for b in pick[:: max(1, len(pick) // 10)]:
         rev = sim.revolution(*b, ideal=True)
         v, f = revolution_mesh(rev, scene.ground)
         rs = o3d.t.geometry.RaycastingScene()
         rs.add_triangles(o3d.core.Tensor(v), o3d.core.Tensor(f))
-        rays = revolution_rays(rev)
-        tensor = o3d.core.Tensor(rays)
-        rs.cast_rays(tensor[:1], nthreads=1)  # build the BVH
-        t = time.process_time()
-        rs.cast_rays(tensor, nthreads=1)
-        peer_cpu += time.process_time() - t
+        rays = o3d.core.Tensor(revolution_rays(rev))
+        rs.cast_rays(rays[:1], nthreads=1)  # build the BVH
+        peers.append((rs, rays))
         peer_rays += len(rays)
-    return {
+    peer_cpu = _median_cpu(lambda: [rs.cast_rays(rays, nthreads=1) for rs, rays in peers])
+    stats = {
         "rays": n_rays,
-        "kernel_rays_per_s": n_rays / best,
+        "kernel_rays_per_s": n_rays / kernel_cpu,
         "revolution_rays_per_s": n_rays / whole_cpu,
         "embree_rays_per_s": peer_rays / peer_cpu,
     }
+    return stats, captured, revs
+
+
+def kernel_profile(captured: list[tuple], revs: list) -> tuple[dict[str, float], dict[str, float], float]:
+    """Where the kernel's time goes, measured with the kernel itself on the same rays: CPU ns per ray of the kernel
+    with parts of the scene taken away (nothing but the own vehicle; plus the ground; everything; everything but
+    one class of primitives: the difference is that class's cost), the rays' outcomes, and the cell entries
+    (culling candidates) per ray that does not hit the own vehicle."""
+    import inspect
+
+    import toolkit.ford.lidar_synth as ls
+    from toolkit.ford.raycast import HIT_EGO, HIT_GROUND, HIT_NONE, KIND_BOX, KIND_CYLINDER
+
+    kernel = ls.cast_blocks
+    at = {name: i for i, name in enumerate(inspect.signature(kernel.py_func).parameters)}
+    n_rays = sum(r.hit.size for r in revs)
+
+    def classes(rev) -> dict[str, np.ndarray]:
+        p = rev.primitives
+        car = p.owner >= 0
+        return {
+            "facades": (p.kind == KIND_BOX) & ~car,
+            "cars": car,
+            "poles, trunks": p.kind == KIND_CYLINDER,
+            "tree crowns": ~car & (p.kind != KIND_BOX) & (p.kind != KIND_CYLINDER),
+        }
+
+    lifted: dict[int, np.ndarray] = {}
+
+    def without(args, drop: np.ndarray | None, ground: bool = True) -> tuple:
+        a = list(args)
+        if drop is not None:  # the cells' entries of the dropped primitives removed, the order kept
+            start, items = a[at["bin_start"]], a[at["bin_items"]]
+            n = int(start[-1])
+            cell = np.repeat(np.arange(len(start) - 1), np.diff(start))
+            keep = ~drop[items[:n]]
+            counts = np.bincount(cell[keep], minlength=len(start) - 1)
+            a[at["bin_start"]] = np.concatenate([[0], np.cumsum(counts)]).astype(start.dtype)
+            a[at["bin_items"]] = np.ascontiguousarray(items[:n][keep])
+        if not ground:  # the ground 10 km up (NED): the first Newton step of every ray leaves it behind
+            down = a[at["down"]]
+            a[at["down"]] = lifted.setdefault(id(down), down - 1e4)
+        return tuple(a)
+
+    def ns_per_ray(variant: list[tuple]) -> float:
+        kernel(*variant[0])
+        return _median_cpu(lambda: [kernel(*a) for a in variant]) / n_rays * 1e9
+
+    # first the outcomes: the revolutions' hit arrays are the kernel's output arrays, which the variants overwrite
+    outcome = {"own vehicle (< 3 m)": 0, "ground": 0, **{name: 0 for name in classes(revs[0])}, "no return": 0}
+    entries, searched = 0, 0
+    for a, r in zip(captured, revs, strict=True):
+        hit = r.hit.reshape(-1)
+        outcome["own vehicle (< 3 m)"] += int((hit == HIT_EGO).sum())
+        outcome["ground"] += int((hit == HIT_GROUND).sum())
+        outcome["no return"] += int((hit == HIT_NONE).sum())
+        for name, member in classes(r).items():
+            outcome[name] += int(member[hit[hit >= 0]].sum())
+        start, n_bands = a[at["bin_start"]], a[at["n_bands"]]
+        n_bins = (len(start) - 1) // n_bands
+        cell = (a[at["block_az"]][:, None] * n_bins // 36000) * n_bands + a[at["laser_band"]][None, :]
+        open_ = np.isinf(a[at["ego_range"]][a[at["block_az"]]])
+        entries += int((start[cell + 1] - start[cell])[open_].sum())
+        searched += int(open_.sum())
+    every = [np.ones(len(r.primitives), bool) for r in revs]
+    times = {
+        "own vehicle only": ns_per_ray([without(a, d, ground=False) for a, d in zip(captured, every, strict=True)]),
+        "+ ground": ns_per_ray([without(a, d) for a, d in zip(captured, every, strict=True)]),
+    }
+    for name in classes(revs[0]):
+        times[f"full without {name}"] = ns_per_ray(
+            [without(a, classes(r)[name]) for a, r in zip(captured, revs, strict=True)]
+        )
+    times["full scene"] = ns_per_ray(captured)  # last: leaves the outputs as they were
+    return times, {k: v / n_rays for k, v in outcome.items()}, entries / searched
 
 
 def revolution_stages(n_revs: int) -> tuple[dict[str, float], int]:
@@ -178,9 +258,9 @@ def main() -> None:
     ap.add_argument("--skip-synth", action="store_true")
     args = ap.parse_args()
     print(f"NUMBA_NUM_THREADS={os.environ.get('NUMBA_NUM_THREADS', '(unset)')}, load average {os.getloadavg()}")
-    r = ray_casting(args.revolutions)
+    r, captured, revs = ray_casting(args.revolutions)
     target = 20e6
-    print(f"ray casting, {r['rays']} rays ({args.revolutions} revolutions, one core, CPU time):")
+    print(f"ray casting, {r['rays']} rays ({args.revolutions} revolutions, one core, CPU time, median of 5):")
     k = r["kernel_rays_per_s"]
     print(f"  toolkit kernel        {k / 1e6:6.1f} M rays/s  ({k / target:.2f} x the 20 M target)")
     print(
@@ -189,6 +269,20 @@ def main() -> None:
     )
     print(f"  Open3D Embree (peer)  {r['embree_rays_per_s'] / 1e6:6.1f} M rays/s  -> toolkit kernel / Embree = "
           f"{r['kernel_rays_per_s'] / r['embree_rays_per_s']:.2f}")  # fmt: skip
+    times, outcome, entries = kernel_profile(captured, revs)
+    del captured, revs
+    print("where the kernel's time goes (the kernel on the same rays with parts of the scene taken away; CPU ns/ray):")
+    full = times["full scene"]
+    base, ground = times["own vehicle only"], times["+ ground"]
+    print(f"  rays, own vehicle, noise, encoding   {base:5.1f} ns  {100 * base / full:5.1f} %")
+    print(f"  ground (Newton on the height grid)   {ground - base:5.1f} ns  {100 * (ground - base) / full:5.1f} %")
+    print(f"  primitives                           {full - ground:5.1f} ns  {100 * (full - ground) / full:5.1f} %  "
+          f"({entries:.1f} cell entries per ray past the own vehicle)")  # fmt: skip
+    for name in ("facades", "cars", "poles, trunks", "tree crowns"):
+        d = full - times[f"full without {name}"]
+        print(f"    of which {name:14s}            {d:5.1f} ns  {100 * d / full:5.1f} %  (the kernel without them)")
+    print(f"  full kernel                          {full:5.1f} ns  -> {1e3 / full:.1f} M rays/s")
+    print("  what the rays hit: " + ", ".join(f"{k} {100 * v:.1f} %" for k, v in outcome.items()))
     stages, n_rays = revolution_stages(args.revolutions)
     total = sum(stages.values())
     print(f"where a revolution's time goes ({args.revolutions} consecutive revolutions of one sensor and their "
