@@ -40,7 +40,9 @@ GRID_MARGIN_M = 170.0
 CAR_CLEARANCE_M = 0.15
 LOWER_BODY_FRACTION = 0.64  # top of the lower body / height
 PATH_TABLE_STEP_M = 0.25  # the lead's path tabulated for the traffic (chord error < 1 mm)
-BUILDING_PIECE_M = 10.0  # buildings are cut into boxes of at most this size (tight culling)
+# buildings are cut into boxes of at most this size (tighter bounding spheres for the ray caster's culling); 20 m
+# beats 5, 7, 10, 14 m and whole buildings (fewer cell entries against looser spheres; same packet bytes)
+BUILDING_PIECE_M = 20.0
 PARKED_PROBABILITY = 0.45  # a parking slot holds a car (times the distractor density)
 MAX_DISTRACTORS = 10.0
 
