@@ -14,7 +14,7 @@ times the primitive's hit probability (foliage, glass), and only within the maxi
 Gaussian noise (sigma plus the primitive's extra sigma) and its intensity is the surface's reflectivity
 scaled by (0.35 + 0.65 cos(incidence)) with a little jitter. Everything is compiled with numba (cache=True;
 the per-ray helpers inlined into the kernel at numba's IR level, ~6 % faster than calls) and allocation-free
-inside the loops (per call it allocates only the per-laser ground state and the primitives' culling rows);
+inside the loops (per call it allocates only per-laser state and the primitives' culling rows);
 the caller owns every other array. Hot-loop indices are unsigned where numba would otherwise emit negative-index
 wraparound code.
 """
@@ -433,6 +433,14 @@ def cast_blocks(
     u8 = np.uint64(8)
     gny, gnx = down.shape
     gflat = down.reshape(-1)
+    # each laser's outcome in the current block: distance, hit, cos(incidence), reflectivity, extra range sigma
+    l_best = np.empty(n_lasers)
+    l_hit = np.empty(n_lasers, np.int64)
+    l_cos = np.empty(n_lasers)
+    l_refl = np.empty(n_lasers)
+    l_extra = np.empty(n_lasers)
+    grazing = grazing_cos > 0.0
+    grazing_div = grazing_cos if grazing else 1.0
     for b in range(nb):
         ia = block_az[b]
         ca, sa = cos_az[ia], sin_az[ia]
@@ -449,9 +457,7 @@ def cast_blocks(
             ox = block_origin[b, 0] + block_vel[b, 0] * dt
             oy = block_origin[b, 1] + block_vel[b, 1] * dt
             oz = block_origin[b, 2] + block_vel[b, 2] * dt
-            word = bits[b, j]
-            u_ret = (word >> 16) * (1.0 / 65536.0)
-            u_por = (word & 0xFFFF) * (1.0 / 65536.0)
+            u_por = (bits[b, j] & 0xFFFF) * (1.0 / 65536.0)
             best = ego_range[ia, j]
             hit = HIT_EGO
             cosi = 1.0
@@ -520,26 +526,28 @@ def cast_blocks(
                 elif hit >= 0:
                     reflect = refl[hit]
                     extra = extra_sigma[hit]
-            out_hit[b, j] = hit
-            if hit == HIT_NONE or best > max_range_m:
-                out_range[b, j] = 0.0
-                out_units[b, j] = 0
-                out_intensity[b, j] = 0
-                if hit != HIT_NONE:
-                    out_hit[b, j] = HIT_NONE
-                continue
-            p = cosi / grazing_cos if grazing_cos > 0.0 else 1.0
-            if hit != HIT_EGO and p < 1.0 and u_ret >= p:
-                out_range[b, j] = 0.0
-                out_units[b, j] = 0
-                out_intensity[b, j] = 0
-                out_hit[b, j] = HIT_NONE
-                continue
-            rng_m = best + (sigma_m + extra) * gauss[b, j]
-            if rng_m < 0.0:
-                rng_m = 0.0
-            out_range[b, j] = rng_m
+            l_best[j] = best
+            l_hit[j] = hit
+            l_cos[j] = cosi
+            l_refl[j] = reflect
+            l_extra[j] = extra
+        # the block's returns, without branches (selects; ~3 % faster than the per-ray early exits)
+        for j in range(n_lasers):
+            best = l_best[j]
+            hit = l_hit[j]
+            cosi = l_cos[j]
+            word = bits[b, j]
+            u_ret = (word >> 16) * (1.0 / 65536.0)
+            p = cosi / grazing_div if grazing else 1.0
+            drop = (hit == HIT_NONE) | (best > max_range_m) | ((hit != HIT_EGO) & (p < 1.0) & (u_ret >= p))
+            rng_m = best + (sigma_m + l_extra[j]) * gauss[b, j]
+            rng_m = 0.0 if rng_m < 0.0 else rng_m
+            rng_m = 0.0 if drop else rng_m
             u = math.floor(rng_m * (1.0 / DISTANCE_RESOLUTION_M) + 0.5)
-            out_units[b, j] = np.uint16(u if u <= 65535.0 else 0.0)
-            level = reflect * (0.35 + 0.65 * cosi) + (((word >> 8) & 0xFF) * (1.0 / 256.0) - 0.5) * 4.0
-            out_intensity[b, j] = np.uint8(min(255.0, max(0.0, level)))
+            u = u if u <= 65535.0 else 0.0
+            level = l_refl[j] * (0.35 + 0.65 * cosi) + (((word >> 8) & 0xFF) * (1.0 / 256.0) - 0.5) * 4.0
+            level = 0.0 if drop else min(255.0, max(0.0, level))
+            out_hit[b, j] = HIT_NONE if drop else hit
+            out_range[b, j] = rng_m
+            out_units[b, j] = np.uint16(u)
+            out_intensity[b, j] = np.uint8(level)
