@@ -449,6 +449,14 @@ def cast_blocks(
         cell0 = (ia * n_bins // 36000) * n_bands
         h0, gx0, gy0 = _ground_at(block_origin[b, 0], block_origin[b, 1], gflat, gnx, gny, x0, y0, inv_cell)
         for j in range(n_lasers):
+            best = ego_range[ia, j]
+            if best < _INF:  # the own vehicle (its table): no ray to set up, nothing else to look for
+                l_best[j] = best
+                l_hit[j] = HIT_EGO
+                l_cos[j] = 1.0
+                l_refl[j] = ego_refl
+                l_extra[j] = 0.0
+                continue
             sx, sy, sz = cos_w[j] * ca, -cos_w[j] * sa, sin_w[j]
             dx = r[0, 0] * sx + r[0, 1] * sy + r[0, 2] * sz
             dy = r[1, 0] * sx + r[1, 1] * sy + r[1, 2] * sz
@@ -458,74 +466,70 @@ def cast_blocks(
             oy = block_origin[b, 1] + block_vel[b, 1] * dt
             oz = block_origin[b, 2] + block_vel[b, 2] * dt
             u_por = (bits[b, j] & 0xFFFF) * (1.0 / 65536.0)
-            best = ego_range[ia, j]
-            hit = HIT_EGO
+            hit = HIT_NONE
             cosi = 1.0
             reflect = ego_refl
             extra = 0.0
-            if best == _INF:
-                hit = HIT_NONE
-                if has_prev[j]:
-                    pgx, pgy = prev[j, 3], prev[j, 4]
-                    ph = prev[j, 2] + pgx * (ox - prev[j, 0]) + pgy * (oy - prev[j, 1])
+            if has_prev[j]:
+                pgx, pgy = prev[j, 3], prev[j, 4]
+                ph = prev[j, 2] + pgx * (ox - prev[j, 0]) + pgy * (oy - prev[j, 1])
+            else:
+                ph, pgx, pgy = h0, gx0, gy0
+            tg, gh, ggx, ggy = _ground_hit(
+                ox, oy, oz, dx, dy, dz, t_limit, ph, pgx, pgy, gflat, gnx, gny, x0, y0, inv_cell
+            )
+            if tg < _INF:
+                has_prev[j] = True
+                prev[j, 0] = ox + tg * dx
+                prev[j, 1] = oy + tg * dy
+                prev[j, 2] = gh
+                prev[j, 3] = ggx
+                prev[j, 4] = ggy
+            else:
+                has_prev[j] = False
+            if tg < best:
+                best = tg
+                hit = HIT_GROUND
+            cell = cell0 + laser_band[j]
+            for q in range(np.uint64(bin_start[cell]), np.uint64(bin_start[cell + 1])):
+                k = np.uint64(bin_items[q])
+                k8 = k * u8
+                if pk[k8 + np.uint64(7)] > best:
+                    break  # the cell is sorted by near_key: nothing further can be nearer
+                cx = pk[k8] + pk[k8 + np.uint64(3)] * tb
+                cy = pk[k8 + np.uint64(1)] + pk[k8 + np.uint64(4)] * tb
+                cz = pk[k8 + np.uint64(2)] + pk[k8 + np.uint64(5)] * tb
+                ux, uy, uz = cx - ox, cy - oy, cz - oz
+                tc = ux * dx + uy * dy + uz * dz
+                rb = pk[k8 + np.uint64(6)]
+                if tc < -rb or tc - rb > best:
+                    continue
+                if ux * ux + uy * uy + uz * uz - tc * tc > rb * rb:
+                    continue
+                if kind[k] == KIND_BOX:
+                    t, ci = _box_hit(ox, oy, oz, dx, dy, dz, cx, cy, cz, axes[k], half[k, 0], half[k, 1], half[k, 2])
+                elif kind[k] == KIND_CYLINDER:
+                    t, ci = _cylinder_hit(ox, oy, oz, dx, dy, dz, cx, cy, cz, half[k, 0], half[k, 2])
                 else:
-                    ph, pgx, pgy = h0, gx0, gy0
-                tg, gh, ggx, ggy = _ground_hit(ox, oy, oz, dx, dy, dz, t_limit, ph, pgx, pgy, gflat, gnx, gny, x0,
-                                              y0, inv_cell)  # fmt: skip
-                if tg < _INF:
-                    has_prev[j] = True
-                    prev[j, 0] = ox + tg * dx
-                    prev[j, 1] = oy + tg * dy
-                    prev[j, 2] = gh
-                    prev[j, 3] = ggx
-                    prev[j, 4] = ggy
-                else:
-                    has_prev[j] = False
-                if tg < best:
-                    best = tg
-                    hit = HIT_GROUND
-                cell = cell0 + laser_band[j]
-                for q in range(np.uint64(bin_start[cell]), np.uint64(bin_start[cell + 1])):
-                    k = np.uint64(bin_items[q])
-                    k8 = k * u8
-                    if pk[k8 + np.uint64(7)] > best:
-                        break  # the cell is sorted by near_key: nothing further can be nearer
-                    cx = pk[k8] + pk[k8 + np.uint64(3)] * tb
-                    cy = pk[k8 + np.uint64(1)] + pk[k8 + np.uint64(4)] * tb
-                    cz = pk[k8 + np.uint64(2)] + pk[k8 + np.uint64(5)] * tb
-                    ux, uy, uz = cx - ox, cy - oy, cz - oz
-                    tc = ux * dx + uy * dy + uz * dz
-                    rb = pk[k8 + np.uint64(6)]
-                    if tc < -rb or tc - rb > best:
+                    t, ci = _sphere_hit(ox, oy, oz, dx, dy, dz, cx, cy, cz, half[k, 0])
+                if t < best:
+                    if hit_prob[k] < 1.0 and u_por >= hit_prob[k]:
                         continue
-                    if ux * ux + uy * uy + uz * uz - tc * tc > rb * rb:
-                        continue
-                    if kind[k] == KIND_BOX:
-                        t, ci = _box_hit(
-                            ox, oy, oz, dx, dy, dz, cx, cy, cz, axes[k], half[k, 0], half[k, 1], half[k, 2]
-                        )
-                    elif kind[k] == KIND_CYLINDER:
-                        t, ci = _cylinder_hit(ox, oy, oz, dx, dy, dz, cx, cy, cz, half[k, 0], half[k, 2])
-                    else:
-                        t, ci = _sphere_hit(ox, oy, oz, dx, dy, dz, cx, cy, cz, half[k, 0])
-                    if t < best:
-                        if hit_prob[k] < 1.0 and u_por >= hit_prob[k]:
-                            continue
-                        best = t
-                        cosi = ci
-                        hit = np.int64(k)
-                if hit == HIT_GROUND:
-                    cosi = _ground_cos(dx, dy, dz, prev[j, 3], prev[j, 4])  # the gradient at this hit
-                    gx = ox + best * dx
-                    gy = oy + best * dy
-                    ci_ = int((gx - x0) * inv_cell + 0.5)
-                    cj_ = int((gy - y0) * inv_cell + 0.5)
-                    ci_ = min(max(ci_, 0), nx - 1)
-                    cj_ = min(max(cj_, 0), ny - 1)
-                    reflect = cls_refl[ground_cls[cj_, ci_]]
-                elif hit >= 0:
-                    reflect = refl[hit]
-                    extra = extra_sigma[hit]
+                    best = t
+                    cosi = ci
+                    hit = np.int64(k)
+            if hit == HIT_GROUND:
+                cosi = _ground_cos(dx, dy, dz, prev[j, 3], prev[j, 4])  # the gradient at this hit
+                gx = ox + best * dx
+                gy = oy + best * dy
+                ci_ = int((gx - x0) * inv_cell + 0.5)
+                cj_ = int((gy - y0) * inv_cell + 0.5)
+                ci_ = min(max(ci_, 0), nx - 1)
+                cj_ = min(max(cj_, 0), ny - 1)
+                reflect = cls_refl[ground_cls[cj_, ci_]]
+            elif hit >= 0:
+                reflect = refl[hit]
+                extra = extra_sigma[hit]
             l_best[j] = best
             l_hit[j] = hit
             l_cos[j] = cosi
