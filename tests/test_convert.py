@@ -212,7 +212,9 @@ def test_imu_velocity_tf_converted_navsat_untouched(synth, converted):
         off = next(x.clock.host_minus_gps_ns for x in converted.bags if x.vehicle == 1)
         stamp_a = a.header.stamp.sec * 10**9 + a.header.stamp.nanosec
         assert b.header.stamp.sec * 10**9 + b.header.stamp.nanosec == stamp_a - off  # nested headers synced too
-        assert (a.header.frame_id, a.child_frame_id) == (b.header.frame_id, b.child_frame_id)
+        # the vehicle's frames under its tf prefix (its namespace), the shared map as it is
+        assert (a.header.frame_id, a.child_frame_id) == ("map", "body")
+        assert (b.header.frame_id, b.child_frame_id) == ("map", "v1/body")
     for (_, r1, _), (_, r2) in zip(src["/gps"][:50], msgs["/v1/gps"][:50], strict=True):
         a = s1.deserialize_ros1(r1, "sensor_msgs/msg/NavSatFix")
         b = s2.deserialize_cdr(r2, "sensor_msgs/msg/NavSatFix")
@@ -425,7 +427,7 @@ def test_bag_without_gps_time(tmp_path):
     write_ford_like_bag(bag, 0, n=10, with_gps_time=False)
     _cli_fails([str(bag), "-o", str(tmp_path / "o.mcap")], tmp_path, {bag.name}, "/gps_time")
     res = convert([bag], tmp_path / "o.mcap", ConvertOptions(clock_sync=False))  # the explicit way out
-    assert res.bags[0].clock is None and res.messages == 60
+    assert res.bags[0].clock is None and res.messages == 60 + 1  # and /v1/tf_static (body -> imu, gps)
 
 
 def test_two_bags_of_one_vehicle(synth, tmp_path):

@@ -82,7 +82,7 @@ def test_clouds_are_the_decoded_scans(bags, converted):
         np.testing.assert_array_equal(got, want)
         theirs = vd.ScanDecoder(cfg).decode([vd.VelodynePacket(x * 1e-9, p) for x, p in zip(t, pk, strict=True)])[1]
         assert cloud.width == len(theirs) and cloud.height == 1  # velodyne-decoder's point count
-        assert cloud.header.frame_id == "lidar_red"
+        assert cloud.header.frame_id == "v2/lidar_red"  # the scan's frame under the vehicle's tf prefix
         stamp = scan.header.stamp.sec * 10**9 + scan.header.stamp.nanosec
         assert cloud.header.stamp.sec * 10**9 + cloud.header.stamp.nanosec == stamp - offset  # GPS timeline
         assert [(f.name, f.offset, f.datatype, f.count) for f in cloud.fields] == [
@@ -111,8 +111,15 @@ def test_tf_static_is_the_extrinsics_in_flu(bags, converted):
         (_ch, m), *rest = msgs[f"/v{v}/tf_static"]
         assert not rest
         tf = store.deserialize_cdr(m.data, "tf2_msgs/msg/TFMessage").transforms
-        assert [(x.header.frame_id, x.child_frame_id) for x in tf] == [("body", "lidar_red")]
-        tr, q = tf[0].transform.translation, tf[0].transform.rotation
+        # every frame of the vehicle in one tree under its tf prefix: body -> imu, gps, lidar_red
+        body = f"v{v}/body"
+        assert [(x.header.frame_id, x.child_frame_id) for x in tf] == [
+            (body, f"v{v}/imu"), (body, f"v{v}/gps"), (body, f"v{v}/lidar_red")]  # fmt: skip
+        # the IMU's lever arm (-0.10, 0.02, -0.40) m FRD, axes aligned: (-0.10, -0.02, 0.40) in FLU; GPS at the body
+        for x, t_flu in ((tf[0], (-0.10, -0.02, 0.40)), (tf[1], (0.0, 0.0, 0.0))):
+            tr, q = x.transform.translation, x.transform.rotation
+            assert (tr.x, tr.y, tr.z, q.x, q.y, q.z, q.w) == (*t_flu, 0.0, 0.0, 0.0, 1.0)
+        tr, q = tf[2].transform.translation, tf[2].transform.rotation
         # a point 10 m ahead of the sensor on its horizontal laser (azimuth 0): in the sensor frame (10, 0, 0)
         p_lidar = np.array([10.0, 0.0, 0.0])
         p_frd = r_frd @ p_lidar + t_frd  # what tf gives in Ford's FRD body

@@ -63,6 +63,14 @@ def command(
             "--calibration", help="Directory of the LiDAR calibration and extrinsics files (default: beside the bags)."
         ),
     ] = None,
+    frame_prefix: Annotated[
+        list[str],
+        typer.Option(
+            "--frame-prefix",
+            help="tf prefix of the frame ids: BAG=PREFIX for one bag, PREFIX for all; empty ('' or BAG=) keeps the "
+            "bare Ford names (default: a Ford bag's namespace, v2/body; map stays shared).",
+        ),
+    ] = [],  # noqa: B006
     force: Annotated[bool, typer.Option("--force", help="Overwrite an existing output file.")] = False,
 ) -> None:
     """Convert Ford ROS 1 bags to one MCAP: namespaced per vehicle, clock-synced to GPS time, NED to ENU."""
@@ -75,6 +83,13 @@ def command(
             vehicles[bag] = int(val.lstrip("vV"))
         except ValueError:
             raise ConfigError(f"--vehicle {bag}={val}: the vehicle must be a number") from None
+    every, per_bag = None, {}
+    for v in frame_prefix:
+        bag, sep, val = v.rpartition("=")
+        if sep and bag:
+            per_bag[bag] = val
+        else:
+            every = v
     options = ConvertOptions(
         encoding=encoding,
         frame=frame,
@@ -86,6 +101,8 @@ def command(
         force=force,
         lidar=lidar,
         calibration=calibration,
+        frame_prefix=every,
+        frame_prefixes=per_bag,
     )
     bars = Progress()
     bars.stage("converting")

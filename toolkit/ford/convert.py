@@ -6,6 +6,13 @@ topics) gets its vehicle's namespace (`/v2`, from the file name or --vehicle), i
 timeline from /gps_time (host - GPS offset, toolkit.io.clock), and its fields changed to ENU/FLU; other
 bags are copied generically: every topic, no clock sync, no frame change. Also checks the set of bags (one
 per vehicle, overlapping in GPS time) and writes the conversion's metadata records.
+
+Frames (CDR output), as a multi-robot ROS setup names them: a Ford bag's frame ids get its vehicle's tf prefix
+(the namespace without its slash: `v2/body`, `v2/imu`, `v2/gps`, `v2/lidar_red`; --frame-prefix), the shared
+world frame `map` stays, and `<ns>/tf_static` holds the vehicle's static transforms: body -> imu (the IMU's
+lever arm, axes aligned: schema.IMU_LEVER_ARM_FRD_M), body -> gps (identity: /gps reports the position of
+the body's reference point, like /pose_raw) and body -> lidar_* (the extrinsics files), so each vehicle's
+frames are one tree under map (map -> body from /tf).
 """
 
 from __future__ import annotations
@@ -22,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from toolkit.errors import ConfigError, InputError
-from toolkit.ford.schema import TOPIC_TYPES, parse_log_name
+from toolkit.ford.schema import BODY_FRAME, IMU_LEVER_ARM_FRD_M, TOPIC_TYPES, parse_log_name
 from toolkit.io import frames as fr
 from toolkit.io.atomic import check_not_input, check_writable
 from toolkit.io.bag1 import Bag1, BagConnection
@@ -52,6 +59,10 @@ class ConvertOptions:
     chunk_size: int = 4 * 1024 * 1024
     lidar: str = "points"  # VelodyneScan topics: points (PointCloud2) | packets (copied) | both
     calibration: Path | None = None  # directory of the LiDAR calibration/extrinsics files; None: beside each bag
+    # tf prefix of every bag's frame ids (CDR output); None: a Ford bag's namespace without its slash ("v2"),
+    # a generic bag's frames as recorded; "": every bag's frames as recorded. frame_prefixes: per bag.
+    frame_prefix: str | None = None
+    frame_prefixes: dict[str, str] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -101,11 +112,16 @@ class _BagPlan:
     size: int
     derived: dict = field(default_factory=dict)  # connection id -> (output topic, ScanToCloud)
     statics: list = field(default_factory=list)  # StaticMessage (/tf_static)
+    frame_prefix: str = ""  # tf prefix of the bag's frame ids ("": as recorded)
 
     def rules(self) -> BagRules:
-        """What the transcoder does with this bag."""
+        """What the transcoder does with this bag (VelodyneScan packet stamps move with the header stamps)."""
+        from toolkit.ford.lidar_convert import PACKET_STAMPS, SCAN_MSGTYPE
+
         offset = self.clock.host_minus_gps_ns if self.clock else None
-        return BagRules(self.path, self.bag, self.wanted, offset, self.convert_frames, self.derived, self.statics)
+        shift = {SCAN_MSGTYPE: (PACKET_STAMPS,)} if self.kind == "ford" else {}
+        return BagRules(self.path, self.bag, self.wanted, offset, self.convert_frames, self.derived, self.statics,
+                        self.frame_prefix, shift)  # fmt: skip
 
 
 def is_ford_bag(conns: Sequence[BagConnection]) -> bool:
@@ -170,10 +186,13 @@ _NAMESPACE = re.compile(r"^(/[A-Za-z_][A-Za-z0-9_]*)*$")
 
 
 def _check_options(paths: Sequence[Path], options: ConvertOptions) -> None:
-    """ConfigError for a --vehicle / --namespace naming no given bag, and for a namespace that is no ROS name."""
+    """ConfigError for a --vehicle / --namespace / --frame-prefix naming no given bag, for a namespace or prefix
+    that is no ROS name, and for a frame prefix with ROS 1 output (its bytes are copied as recorded)."""
     names = {k for p in paths for k in (str(p), p.name, p.stem, str(p.resolve()))}
     given = ", ".join(p.name for p in paths)
-    for flag, mapping in (("--vehicle", options.vehicles), ("--namespace", options.namespaces)):
+    flags = (("--vehicle", options.vehicles), ("--namespace", options.namespaces),
+             ("--frame-prefix", options.frame_prefixes))  # fmt: skip
+    for flag, mapping in flags:
         for key, val in mapping.items():
             if key not in names:
                 raise ConfigError(f"{flag} {key}={val}: {key} is not one of the bags given ({given})")
@@ -182,6 +201,18 @@ def _check_options(paths: Sequence[Path], options: ConvertOptions) -> None:
         if not _NAMESPACE.match(norm):
             raise ConfigError(
                 f"--namespace {key}={ns}: not a ROS namespace (letters, digits and _, separated by /, e.g. /v1)"
+            )
+    prefixes = [("", options.frame_prefix or ""), *options.frame_prefixes.items()]
+    for key, pre in prefixes:
+        shown = f"{key}={pre}" if key else pre
+        if pre.strip("/") and not _NAMESPACE.match("/" + pre.strip("/")):
+            raise ConfigError(
+                f"--frame-prefix {shown}: not a ROS name (letters, digits and _, separated by /, e.g. v1)"
+            )
+        if pre.strip("/") and options.encoding == "ros1":
+            raise ConfigError(
+                f"--frame-prefix {shown}: --encoding ros1 copies the ROS 1 bytes as recorded; "
+                "renaming frames needs --encoding ros2"
             )
 
 
@@ -240,11 +271,25 @@ def _analyse(paths: Sequence[Path], options: ConvertOptions, store1: Any, warnin
             if _selected(c.topic, out, options):
                 wanted[c.id] = out
         plan = _BagPlan(path, bag, kind, vehicle, ns, clock, convert_frames, wanted, path.stat().st_size)
+        plan.frame_prefix = _frame_prefix(plan, options)
         if kind == "ford":
-            _plan_lidar(plan, options)
+            extrinsics = _plan_lidar(plan, options)
+            _plan_statics(plan, options, extrinsics)
             _plan_objects(plan, options)
         plans.append(plan)
     return plans
+
+
+def _frame_prefix(plan: _BagPlan, options: ConvertOptions) -> str:
+    """The bag's tf prefix (see ConvertOptions.frame_prefix); always "" for ROS 1 output (bytes as recorded)."""
+    if options.encoding != "ros2":
+        return ""
+    pre = _lookup(options.frame_prefixes, plan.path)
+    if pre is None:
+        pre = options.frame_prefix
+    if pre is None:
+        pre = plan.namespace if plan.kind == "ford" else ""
+    return pre.strip("/")
 
 
 def _check_topics(plans: list[_BagPlan], options: ConvertOptions, warnings: list[str]) -> None:
@@ -271,16 +316,16 @@ def _check_topics(plans: list[_BagPlan], options: ConvertOptions, warnings: list
                 warnings.append(f"--topics {pat} matches no topic of the bags")
 
 
-def _plan_lidar(plan: _BagPlan, options: ConvertOptions) -> None:
-    """VelodyneScan topics of a Ford bag: clouds derived and/or scans copied per --lidar, and /tf_static."""
+def _plan_lidar(plan: _BagPlan, options: ConvertOptions) -> list:
+    """VelodyneScan topics of a Ford bag: clouds derived and/or scans copied per --lidar; returns the LiDARs'
+    extrinsics (body <- lidar_*, FLU when frames are converted) for /tf_static."""
     from toolkit.ford import lidar_convert as lc
-    from toolkit.io.convert import StaticMessage
 
     if options.lidar not in lc.LIDAR_MODES:
         raise ConfigError(f"unknown --lidar {options.lidar!r}; use one of {', '.join(lc.LIDAR_MODES)}")
     scans = [c for c in plan.bag.connections if c.msgtype == lc.SCAN_MSGTYPE and c.id in plan.wanted]
     if not scans:
-        return
+        return []
     directory = Path(options.calibration) if options.calibration is not None else plan.path.parent
     sensors = sorted({lc.sensor_name(c.topic) for c in scans})
     ros2 = options.encoding == "ros2"
@@ -290,14 +335,41 @@ def _plan_lidar(plan: _BagPlan, options: ConvertOptions) -> None:
         offset = plan.clock.host_minus_gps_ns if (plan.clock and ros2) else None
         for c in scans:
             out = plan.wanted[c.id]
-            fn = lc.ScanToCloud(decoder, f"{plan.path.name} {c.topic}", "cdr" if ros2 else "ros1", offset)
+            fn = lc.ScanToCloud(decoder, f"{plan.path.name} {c.topic}", "cdr" if ros2 else "ros1", offset,
+                                plan.frame_prefix)  # fmt: skip
             plan.derived[c.id] = (lc.cloud_topic(out), fn)
             if options.lidar == "points":
                 del plan.wanted[c.id]
+    return extr
+
+
+def _plan_statics(plan: _BagPlan, options: ConvertOptions, lidars: list) -> None:
+    """`<ns>/tf_static` of a Ford bag: body -> imu, body -> gps and body -> each LiDAR, under the bag's tf prefix
+    (see the module docstring), at the bag's start; written unless --topics / --exclude leave it out."""
+    from toolkit.ford import lidar_convert as lc
+    from toolkit.ford.sensors import GPS_FRAME, IMU_FRAME
+    from toolkit.geometry import FRD_TO_FLU
+    from toolkit.io.convert import StaticMessage
+    from toolkit.io.frames import prefixed_frame
+    from toolkit.lidar.extrinsics import Extrinsics
+
+    topic = f"{plan.namespace}{lc.TF_STATIC_TOPIC}"
+    if not _selected(lc.TF_STATIC_TOPIC, topic, options) and not lidars:
+        return
+    imu_m = np.asarray(IMU_LEVER_ARM_FRD_M, np.float64)
+    if plan.convert_frames:
+        imu_m = FRD_TO_FLU @ imu_m
+    identity = (0.0, 0.0, 0.0, 1.0)
+    extr = [Extrinsics(BODY_FRAME, IMU_FRAME, tuple(imu_m.tolist()), identity),
+            Extrinsics(BODY_FRAME, GPS_FRAME, (0.0, 0.0, 0.0), identity), *lidars]  # fmt: skip
+    pre = plan.frame_prefix
+    extr = [Extrinsics(prefixed_frame(e.parent_frame, pre), prefixed_frame(e.child_frame, pre), e.translation_m,
+                       e.rotation_xyzw) for e in extr]  # fmt: skip
+    ros2 = options.encoding == "ros2"
     t0 = plan.bag.start_ns - (plan.clock.host_minus_gps_ns if plan.clock else 0)
     stamp = t0 if ros2 else plan.bag.start_ns
     payload = lc.tf_static_payload(extr, stamp, "cdr" if ros2 else "ros1")
-    plan.statics.append(StaticMessage(f"{plan.namespace}{lc.TF_STATIC_TOPIC}", lc.TF_MSGTYPE, t0, payload))
+    plan.statics.append(StaticMessage(topic, lc.TF_MSGTYPE, t0, payload))
 
 
 def _plan_objects(plan: _BagPlan, options: ConvertOptions) -> None:
@@ -310,11 +382,19 @@ def _plan_objects(plan: _BagPlan, options: ConvertOptions) -> None:
     offset = plan.clock.host_minus_gps_ns if plan.clock else None
     for c in plan.bag.connections:
         if c.msgtype == MARKERS_MSGTYPE and c.id in plan.wanted and c.id not in plan.derived:
-            fn = MarkersToCdr(f"{plan.path.name} {c.topic}", offset, plan.convert_frames)
+            fn = MarkersToCdr(f"{plan.path.name} {c.topic}", offset, plan.convert_frames, plan.frame_prefix)
             plan.derived[c.id] = (plan.wanted.pop(c.id), fn)
 
 
 def _check_plans(plans: list[_BagPlan], warnings: list[str]) -> None:
+    by_prefix: dict[str, Path] = {}
+    for p in plans:
+        if p.kind == "ford" and (first := by_prefix.setdefault(p.frame_prefix, p.path)) != p.path:
+            shown = f"the frame prefix {p.frame_prefix!r}" if p.frame_prefix else "no frame prefix"
+            warnings.append(
+                f"{first.name} and {p.path.name} both name their frames with {shown} (body, imu, ...): viewers and "
+                "tf will mix the two vehicles' frames; give each bag its own --frame-prefix BAG=PREFIX"
+            )
     seen: dict[int, Path] = {}
     for p in plans:
         if p.kind != "ford" or p.vehicle is None:
@@ -441,6 +521,7 @@ def _write_metadata(w: Any, plans: list[_BagPlan], options: ConvertOptions) -> N
             "namespace": p.namespace,
             "vehicle": "" if p.vehicle is None else str(p.vehicle),
             "clock_sync": "yes" if p.clock else "no",
+            "frame_prefix": p.frame_prefix,
         }
         if p.clock:
             vals.update(p.clock.as_metadata())
@@ -449,6 +530,12 @@ def _write_metadata(w: Any, plans: list[_BagPlan], options: ConvertOptions) -> N
         w.metadata(f"clock_sync{p.namespace or '/' + p.path.stem}", vals)
     frames_meta = fr.FRAME_METADATA_ENU if any(p.convert_frames for p in plans) else fr.FRAME_METADATA_NED
     frames_meta = {**frames_meta, "bags": ",".join(p.path.name for p in plans if p.kind == "ford")}
+    if any(p.frame_prefix for p in plans):
+        frames_meta["frame_ids"] = (
+            "each vehicle's frames under its tf prefix (clock_sync records: frame_prefix), e.g. v2/body, v2/imu, "
+            "v2/gps, v2/lidar_red; map is shared; <ns>/tf_static: body -> imu, gps, lidar_*"
+        )
+        frames_meta["untouched"] = "NavSatFix (geodetic)"
     if any(p.convert_frames and _has_markers(p) for p in plans):
         frames_meta["markers"] = MARKERS_FRAME_NOTE
     w.metadata("frames", frames_meta)

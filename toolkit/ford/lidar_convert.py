@@ -2,8 +2,10 @@
 
 A scan topic `/lidar_<color>_scan` becomes `/lidar_<color>_pointcloud` (velodyne_pointcloud's Transform
 nodelet, model 32E, min_range 3.0, max_range 130.0, as Ford's launch file: toolkit.lidar.decode), in the
-sensor's own frame (the scan's header.frame_id) and with the scan's header stamp (shifted to GPS time with
-every other stamp). The extrinsics files (`extrinsics_lidar_<color>.yaml`, parent `body` FRD) become one
+sensor's own frame (the scan's header.frame_id, under the vehicle's tf prefix: `v2/lidar_red`) and with the
+scan's header stamp (shifted to GPS time with every other stamp). Scans copied as they are (--lidar packets)
+have their packets' stamps shifted with the header's (PACKET_STAMPS), so a driver sees one clock. The
+extrinsics files (`extrinsics_lidar_<color>.yaml`, parent `body` FRD) become one
 tf2_msgs/TFMessage on `/tf_static` at the bag's start, turned into the FLU body like every other frame
 (p_flu = D p_frd, R' = D R, D = diag(1, -1, -1)) when frames are converted. Messages go through the one codec.
 """
@@ -19,6 +21,7 @@ import numpy as np
 from toolkit.errors import InputError
 from toolkit.geometry import FRD_TO_FLU, matrix_to_quat, quat_to_matrix
 from toolkit.io.bag1 import u32_at
+from toolkit.io.frames import prefixed_frame
 from toolkit.io.mcap_writer import copy_segments
 from toolkit.lidar.decode import POINT_DTYPE, POINT_FIELDS, Decoder, read_calibration
 from toolkit.lidar.extrinsics import Extrinsics, read_extrinsics
@@ -33,6 +36,7 @@ TF_MSGTYPE = "tf2_msgs/msg/TFMessage"
 TF_STATIC_TOPIC = "/tf_static"
 CALIBRATION_FILE = "calibration_hdl32e.yaml"
 LIDAR_MODES = ("points", "packets", "both")
+PACKET_STAMPS = "packets[].stamp"  # each packet's own time (host clock as recorded), shifted like the header
 
 
 def sensor_name(scan_topic: str) -> str:
@@ -60,6 +64,7 @@ class ScanToCloud:
     topic: str
     encoding: str  # "cdr" or "ros1"
     offset_ns: int | None = None  # subtracted from header stamps (CDR output on the GPS timeline)
+    frame_prefix: str = ""  # the vehicle's tf prefix of the clouds' frame ids ("": the scans' own)
     points: int = 0
     scans: int = 0
     packets: int = 0
@@ -77,7 +82,11 @@ class ScanToCloud:
                 raise InputError(f"{self.topic}: a header stamp falls before time zero on the GPS timeline")
         names = [f"{self.topic} scan {int(q)}" for q in sc.seq]
         counts = self.decoder.count(buf, sc.pk_data, sc.scan_start, names)
-        pay, data_off = cloud_messages(t, sc.frame, counts, self.encoding, sc.seq)
+        frames = sc.frame
+        if self.frame_prefix:
+            names = {f: prefixed_frame(_text(f), self.frame_prefix) for f in dict.fromkeys(frames)}
+            frames = np.array([names[f] for f in frames], dtype=object)
+        pay, data_off = cloud_messages(t, frames, counts, self.encoding, sc.seq)
         self.decoder.fill(buf, sc.pk_data, sc.scan_start, sc.pk_stamp_ns, pay.buf, data_off, counts)
         self.scans += len(counts)
         self.packets += len(sc.pk_data)

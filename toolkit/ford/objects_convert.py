@@ -6,7 +6,8 @@ orientations R' = C R D (the FLU car axes in ENU), header stamps shifted to the 
 (`map` is then ENU). A marker whose frame_id names no world frame is in a body frame: p' = D p, R' = D R D.
 Marker `points` are in the marker's own (FRD car) axes: p' = D p. Scale (length, width, height) is a size and
 stays. The ROS 2 Marker has fields the ROS 1 one lacks (texture_resource, texture, uv_coordinates, mesh_file):
-they are written empty. With --frame ned the markers keep NED/FRD and are only re-encoded.
+they are written empty. With --frame ned the markers keep NED/FRD and are only re-encoded. Frame ids get the
+vehicle's tf prefix (toolkit.io.frames.prefixed_frame: `map` is shared and stays, a body frame becomes `v2/body`).
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import numpy as np
 
 from toolkit.errors import InputError
 from toolkit.geometry import frd_to_flu_vector, ned_frd_to_enu_flu_quat, ned_to_enu_vector
-from toolkit.io.frames import is_world_frame
+from toolkit.io.frames import is_world_frame, prefixed_frame
 from toolkit.ros.typestores import ros1_typestore, ros2_typestore
 
 MARKERS_MSGTYPE = "visualization_msgs/msg/MarkerArray"
@@ -28,12 +29,15 @@ class MarkersToCdr:
     """Turns a connection's MarkerArray ROS 1 payloads into CDR payloads (ENU/FLU when `to_enu`).
 
     rosbags' message objects, not the columns codec: a MarkerArray's shape changes with every message (the
-    number of cars, their names), which sends the codec down its general walk, per call (tens of ms each) for
-    a few kB of markers; the frame math is vectorized over all markers of the call."""
+    number of cars, their names), which sends the codec down its general walk, whose cost is per field and
+    marker index, not per message: ~24 ms per call of ~10 arrays of ~12 markers (the transcoder's chunk group of
+    a LiDAR bag) against ~1 ms per array here (measured on a 60 s `synth --lidar all` pair: 2.98 s against
+    1.27 s for both bags). The frame math is vectorized over all markers of the call."""
 
     topic: str
     offset_ns: int | None = None  # subtracted from header stamps (GPS timeline)
     to_enu: bool = True
+    frame_prefix: str = ""  # the vehicle's tf prefix of non-shared frame ids ("": as recorded)
     markers: int = 0
 
     msgtype = MARKERS_MSGTYPE
@@ -60,7 +64,8 @@ class MarkersToCdr:
             out = []
             for m in msg.markers:
                 sec, nsec = divmod(int(stamps[k]), 1_000_000_000)
-                header = t["std_msgs/msg/Header"](t["builtin_interfaces/msg/Time"](sec, nsec), m.header.frame_id)
+                frame = prefixed_frame(m.header.frame_id, self.frame_prefix)
+                header = t["std_msgs/msg/Header"](t["builtin_interfaces/msg/Time"](sec, nsec), frame)
                 p, q = pos[k], quat[k]
                 pose = t["geometry_msgs/msg/Pose"](
                     t["geometry_msgs/msg/Point"](*p), t["geometry_msgs/msg/Quaternion"](*q)

@@ -20,12 +20,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
+import numba
 import numpy as np
 
 from toolkit.errors import InputError
 from toolkit.io import frames as fr
 from toolkit.io.bag1 import Bag1, BagConnection, ChunkMessages
 from toolkit.io.mcap_writer import copy_segments
+from toolkit.ros.layout import generic_path
 from toolkit.ros.transcode import Ros1ToCdr, ros1_to_cdr_plan
 from toolkit.ros.typestores import new_ros1_typestore, new_ros2_typestore
 
@@ -46,6 +48,10 @@ class BagRules:
     convert_frames: change NED/FRD fields to ENU/FLU (toolkit.io.frames rules) in CDR output.
     derived: connection id -> (output topic, Derivation): messages computed from the connection's (a
     connection may be both copied, via `wanted`, and derived from). statics: messages written once.
+    frame_prefix: CDR output's frame id strings (header.frame_id, child_frame_id, ...) become
+    `<prefix>/<id>` (toolkit.io.frames.prefixed_frame: shared world frames and empty ids stay); "": as recorded.
+    shift_times: msgtype -> generic paths of builtin_interfaces/Time fields besides the header stamps that
+    move with them onto the GPS timeline (CDR output), e.g. VelodyneScan's "packets[].stamp".
     """
 
     path: Path
@@ -55,6 +61,8 @@ class BagRules:
     convert_frames: bool = False
     derived: dict[int, tuple[str, Derivation]] = field(default_factory=dict)
     statics: list[StaticMessage] = field(default_factory=list)
+    frame_prefix: str = ""
+    shift_times: dict[str, tuple[str, ...]] = field(default_factory=dict)
 
 
 class Derivation(Protocol):
@@ -150,6 +158,19 @@ class _ConnPlan:
     layouts: dict[int, list[Ros1ToCdr]] = field(default_factory=dict)
     n_layouts: int = 0
     header_first: bool = False
+    rename: Callable[[str], str] | None = None  # new frame ids (CDR output), None: as recorded
+    extra_times: tuple[str, ...] = ()  # generic paths of Time fields shifted with the header stamps
+    time_offsets: dict[int, np.ndarray] = field(default_factory=dict)  # id(layout) -> CDR offsets of every time
+
+    def times_at(self, layout: Ros1ToCdr) -> np.ndarray:
+        """CDR offsets of the sec fields of every time this layout's messages shift (header stamps first)."""
+        at = self.time_offsets.get(id(layout))
+        if at is None:
+            extra = {p + ".sec" for p in self.extra_times}
+            more = [f[1] for name, f in layout.fields.items() if extra and generic_path(name) in extra]
+            at = np.array([o for _, o in layout.stamps] + more, np.int64)
+            self.time_offsets[id(layout)] = at
+        return at
 
 
 @dataclass
@@ -179,15 +200,36 @@ class _Batch:
                       nbytes)  # fmt: skip
 
 
-def _shift_stamps(mat: np.ndarray, layout: Ros1ToCdr, offset_ns: int, what: str) -> None:
-    for _, o in layout.stamps:
-        sec = mat[:, o : o + 4].view("<i4")
-        nsec = mat[:, o + 4 : o + 8].view("<u4")
-        t = sec[:, 0].astype(np.int64) * 1_000_000_000 + nsec[:, 0].astype(np.int64) - offset_ns
-        if t.size and t.min() < 0:
+def _shift_times(pool: np.ndarray, off: np.ndarray, at: np.ndarray, offset_ns: int, what: str) -> None:
+    """The CDR times (int32 sec, uint32 nanosec) at pool[off[i] + at[k]] moved back by offset_ns (one compiled
+    pass over the messages); InputError when one falls before time zero."""
+    if len(off) and len(at):
+        lo = _shift_times_kernel(pool, np.ascontiguousarray(off, np.int64), at, np.int64(offset_ns))
+        if lo < 0:
             raise InputError(f"{what}: a header stamp falls before time zero on the GPS timeline; wrong /gps_time?")
-        sec[:, 0] = t // 1_000_000_000
-        nsec[:, 0] = t % 1_000_000_000
+
+
+@numba.njit(cache=True, nogil=True)
+def _shift_times_kernel(pool, off, at, offset_ns):  # pragma: no cover - compiled
+    lo = np.int64(0x7FFFFFFFFFFFFFFF)
+    for i in range(off.shape[0]):
+        for k in range(at.shape[0]):
+            o = off[i] + at[k]
+            sec = np.int64(0)
+            nsec = np.int64(0)
+            for b in range(4):
+                sec |= np.int64(pool[o + b]) << (8 * b)
+                nsec |= np.int64(pool[o + 4 + b]) << (8 * b)
+            if sec >= 0x80000000:  # int32
+                sec -= 0x100000000
+            t = sec * 1_000_000_000 + nsec - offset_ns
+            lo = min(lo, t)
+            s2 = (t // 1_000_000_000) & 0xFFFFFFFF
+            n2 = t % 1_000_000_000
+            for b in range(4):
+                pool[o + b] = (s2 >> (8 * b)) & 0xFF
+                pool[o + 4 + b] = (n2 >> (8 * b)) & 0xFF
+    return lo
 
 
 def _convert_frames(mat: np.ndarray, layout: Ros1ToCdr, rules: list[tuple[str, str]]) -> None:
@@ -316,7 +358,7 @@ class _Converter:
                 what.encode_into(cm.buf, cm.data_off[rows], pool, off[rows])
                 mat = pool[a : a + len(rows) * what.out_len].reshape(len(rows), what.out_len)
                 if plan.offset_ns is not None:
-                    _shift_stamps(mat, what, plan.offset_ns, f"{self.path} {plan.conn.topic}")
+                    _shift_times(pool, off[rows], plan.times_at(what), plan.offset_ns, f"{self.path} {plan.conn.topic}")
                 if plan.frame_rules:
                     _convert_frames(mat, what, plan.frame_rules)
         return cm, _Batch.of(t, chan, pool, off, length)
@@ -325,7 +367,7 @@ class _Converter:
         """How the messages `sub` (all of payload length L) of one connection are converted."""
         if not plan.ros2:  # copied through byte for byte
             return [("copy", sub, L)]
-        if L > BIG_MESSAGE_BYTES:
+        if L > BIG_MESSAGE_BYTES and not plan.extra_times:
             return [self._one_by_one(plan, cm, sub)]
         out: list[_Group] = []
         src = cm.data_off[sub]
@@ -339,11 +381,12 @@ class _Converter:
                 out.append(("cdr", sub[remaining[m]], layout))
                 remaining = remaining[~m]
         while remaining.size:
-            if plan.n_layouts >= MAX_LAYOUTS_PER_CONNECTION and not plan.frame_rules:
+            if plan.n_layouts >= MAX_LAYOUTS_PER_CONNECTION and not plan.frame_rules and not plan.extra_times:
                 out.append(self._one_by_one(plan, cm, sub[remaining]))
                 return out
             try:
-                layout = ros1_to_cdr_plan(self.store1, plan.conn.msgtype, cm.payload(int(sub[remaining[0]])))
+                raw = cm.payload(int(sub[remaining[0]]))
+                layout = ros1_to_cdr_plan(self.store1, plan.conn.msgtype, raw, plan.rename)
             except InputError as err:
                 raise InputError(f"{self.path}: {plan.conn.topic}: {err}; the bag may be corrupt") from None
             if plan.n_layouts < MAX_LAYOUTS_PER_CONNECTION:
@@ -356,11 +399,15 @@ class _Converter:
         return out
 
     def _one_by_one(self, plan: _ConnPlan, cm: ChunkMessages, sub: np.ndarray) -> _Group:
-        """rosbags' ros1_to_cdr per message (big payloads); a leading header stamp is shifted in place."""
+        """rosbags' ros1_to_cdr per message (big payloads); a leading header stamp is shifted in place, a leading
+        header's frame_id renamed in the ROS 1 bytes (packed: no alignment to keep) before the conversion."""
         blobs = []
         for i in sub:
+            raw = cm.payload(int(i))
+            if plan.rename is not None and plan.header_first:
+                raw = _renamed_header(raw, plan.rename)
             try:
-                data = bytearray(self.store2.ros1_to_cdr(cm.payload(int(i)), plan.conn.msgtype))
+                data = bytearray(self.store2.ros1_to_cdr(raw, plan.conn.msgtype))
             except Exception as err:  # rosbags' SerdeError, struct/index errors on corrupt bytes
                 raise InputError(
                     f"{self.path}: {plan.conn.topic}: a message does not match its definition "
@@ -375,6 +422,16 @@ class _Converter:
             blobs.append(np.frombuffer(bytes(data), dtype=np.uint8))
         sizes = np.array([b.size for b in blobs], dtype=np.int64)
         return ("blob", sub, (sizes, np.concatenate(blobs)))
+
+
+def _renamed_header(raw: bytes, rename: Callable[[str], str]) -> bytes:
+    """A ROS 1 message whose leading std_msgs/Header (seq, stamp, frame_id) has its frame_id renamed."""
+    if len(raw) < 16:
+        return raw  # too short for a header: the conversion reports it
+    (n,) = struct.unpack_from("<I", raw, 12)
+    old = raw[16 : 16 + n]
+    new = rename(old.decode("utf-8", "surrogateescape")).encode("utf-8", "surrogateescape")
+    return raw if new == old else raw[:12] + struct.pack("<I", len(new)) + new + raw[16 + n :]
 
 
 # --------------------------------------------------------------------------------------------- the conversion
@@ -555,6 +612,11 @@ def transcode(
     return [{topic: int(counts[ch]) for topic, ch in chans.items()} for chans in per_bag_channels]
 
 
+def _renamer(prefix: str) -> Callable[[str], str]:
+    """Frame id -> the id under `prefix` (toolkit.io.frames.prefixed_frame)."""
+    return lambda frame_id: fr.prefixed_frame(frame_id, prefix)
+
+
 def _next_group(work: list, k: int, bags: list[BagRules]) -> list[int]:
     """The work items from k on read together: up to GROUP_BYTES of chunks in the files (at least one)."""
     size = 0
@@ -606,6 +668,8 @@ def _open_channels(w: Any, plans: list[BagRules], s1: Any, s2: Any, ros2: bool, 
                 offset_ns=plan.offset_ns if conn_ros2 else None,
                 frame_rules=fr.rules_for(c.msgtype) if (plan.convert_frames and conn_ros2) else [],
                 header_first=bool(first and first[1] == (2, "std_msgs/msg/Header")),
+                rename=_renamer(plan.frame_prefix) if (plan.frame_prefix and conn_ros2) else None,
+                extra_times=plan.shift_times.get(c.msgtype, ()) if conn_ros2 else (),
             )
         derived: dict[int, tuple[int, Derivation]] = {}
         for cid, (topic, fn) in plan.derived.items():

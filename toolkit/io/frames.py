@@ -41,9 +41,24 @@ KIND_SIZE = {POSITION: 3, QUAT: 4, BODY_VEC: 3, BODY_COV3: 9, VECTOR_BY_FRAME: 3
 WORLD_FRAME_IDS = frozenset({"map", "world", "odom", "ned", "enu", "earth", "local"})
 
 
+# world frames every vehicle shares (REP-105: map and earth are world-fixed for all robots): never tf-prefixed;
+# a vehicle's own frames (body, imu, gps, lidar_*, and odom, which REP-105 gives each robot) are
+SHARED_FRAME_IDS = frozenset({"map", "world", "earth", "ned", "enu"})
+
+
 def is_world_frame(frame_id: str) -> bool:
-    """Whether a header frame_id names a world frame (vectors in it are NED), rather than the vehicle body."""
-    return frame_id.strip("/").lower() in WORLD_FRAME_IDS
+    """Whether a header frame_id names a world frame (vectors in it are NED), rather than the vehicle body
+    (a tf prefix aside: `v1/odom` is a world frame, `v1/body` is not)."""
+    return frame_id.strip("/").rsplit("/", 1)[-1].lower() in WORLD_FRAME_IDS
+
+
+def prefixed_frame(frame_id: str, prefix: str) -> str:
+    """`frame_id` under a vehicle's tf prefix, as a multi-robot ROS setup names frames (`body` -> `v1/body`):
+    shared world frames (SHARED_FRAME_IDS), empty ids and ids already under the prefix stay as they are."""
+    bare = frame_id.lstrip("/")
+    if not prefix or not bare or bare.lower() in SHARED_FRAME_IDS or bare.startswith(prefix + "/"):
+        return frame_id
+    return f"{prefix}/{bare}"
 
 
 def cov3_body_frd_to_flu(cov_flat: np.ndarray) -> np.ndarray:

@@ -43,7 +43,7 @@ POINTFIELD_DTYPES = {1: "i1", 2: "u1", 3: "<i2", 4: "<u2", 5: "<i4", 6: "<u4", 7
 class SensorRevolution:
     """One revolution of one LiDAR in the vehicle's body frame (FLU)."""
 
-    frame: str  # the sensor's frame, e.g. "lidar_red"
+    frame: str  # the sensor's frame without the vehicle's tf prefix, e.g. "lidar_red" (of `v2/lidar_red`)
     topic: str
     t_ns: int  # header stamp: velodyne_driver stamps a scan with its LAST packet's time
     xyz_m: np.ndarray  # (N, 3) float32, body frame
@@ -99,7 +99,7 @@ def scan_points(msg) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(N, 3) points in the sensor frame, (N,) float32 intensities and (N,) float32 firing times after the header
     stamp of a deserialized VelodyneScan, decoded as velodyne_pointcloud's Transform nodelet does (model 32E,
     min_range 3.0, max_range 130.0). The times count from the last packet's stamp, which velodyne_driver gives the
-    scan: the packets keep the host clock, while convert moves the header to GPS time."""
+    scan (differences of packet stamps: the same whether convert moved them to GPS time with the header or not)."""
     from toolkit.lidar import hdl32e
 
     if not msg.packets:
@@ -229,14 +229,15 @@ def iter_sensor_revolutions(
                 if not t0_ns <= t_ns <= t1_ns:
                     continue
                 frame = msg.header.frame_id.lstrip("/")
+                sensor = frame.rsplit("/", 1)[-1]  # `v2/lidar_red` (convert's tf prefix) -> lidar_red
                 if frame not in extrinsics and calibration_dir is not None:
-                    found = file_extrinsics(Path(calibration_dir), frame)
+                    found = file_extrinsics(Path(calibration_dir), sensor)
                     if found is not None:
                         extrinsics[frame] = found
                 if frame not in extrinsics:
                     raise InputError(
                         f"{path}: no /tf_static transform to the LiDAR frame {frame!r} of {channel.topic} (nor an "
-                        f"extrinsics_{frame}.yaml beside the input); convert the bags with their extrinsics files"
+                        f"extrinsics_{sensor}.yaml beside the input); convert the bags with their extrinsics files"
                     )
                 r_bs, t_bs = extrinsics[frame]
                 xyz, inten, t_rel = scan_points(msg) if scans else cloud_points(msg, np.float32)
@@ -244,7 +245,7 @@ def iter_sensor_revolutions(
                     t_rel = t_rel - t_rel.max()
                 # p_body = R p_lidar + t (float32 like the points: their 2 mm resolution is far above its epsilon)
                 body = xyz.astype(np.float32) @ r_bs.T.astype(np.float32) + t_bs.astype(np.float32)
-                yield SensorRevolution(frame, channel.topic, t_ns, body, inten, t_rel)
+                yield SensorRevolution(sensor, channel.topic, t_ns, body, inten, t_rel)
     except InputError:
         raise
     except Exception as err:  # mcap / rosbags errors on a damaged file

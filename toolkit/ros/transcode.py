@@ -7,7 +7,8 @@ count prefixes of the CDR form are constants, and the padding stays zero.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Any
 
 import numba
@@ -40,6 +41,9 @@ class Ros1ToCdr:
     stamps: list[tuple[int, int]]
     segments: np.ndarray  # (k, 4) int64 rows (from_ros1, source offset, CDR offset, bytes) covering the CDR form
     template: np.ndarray  # (out_len,) uint8: the CDR header, the prefixes, zero padding
+    # (ROS 1 offset, bytes) of strings whose content is part of the shape (renamed frame ids: their new value
+    # is a constant of the template)
+    texts: list[tuple[int, bytes]] = field(default_factory=list)
 
     @property
     def in_len(self) -> int:
@@ -54,6 +58,8 @@ class Ros1ToCdr:
         ok = np.ones(len(rows), dtype=bool)
         for off, val in self.checks:
             ok &= rows[:, off : off + 4].view("<u4")[:, 0] == val
+        for off, text in self.texts:
+            ok &= (rows[:, off : off + len(text)] == np.frombuffer(text, np.uint8)).all(axis=1)
         return ok
 
     def matches_at(self, buf: np.ndarray, src_off: np.ndarray) -> np.ndarray:
@@ -61,6 +67,10 @@ class Ros1ToCdr:
         ok = np.ones(len(src_off), dtype=bool)
         for off, val in self.checks:
             ok &= u32_at(buf, src_off + off) == val
+        for off, text in self.texts:
+            if text:
+                at = np.asarray(src_off, np.int64)[:, None] + off + np.arange(len(text))
+                ok &= (buf[at] == np.frombuffer(text, np.uint8)).all(axis=1)
         return ok
 
     def encode(self, rows: np.ndarray) -> np.ndarray:
@@ -113,18 +123,37 @@ def u32_at(buf: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     return out
 
 
-def ros1_to_cdr_plan(store1: Any, msgtype: str, raw: bytes) -> Ros1ToCdr:
-    """The plan for messages shaped like the ROS 1 message `raw` (store1: a ROS 1 typestore knowing msgtype)."""
+def is_frame_path(path: str) -> bool:
+    """Whether a string field holds a tf frame id (`header.frame_id`, `child_frame_id`, `transforms.0....`)."""
+    name = path.rsplit(".", 1)[-1]
+    return name == "frame_id" or name.endswith("_frame_id")
+
+
+def ros1_to_cdr_plan(store1: Any, msgtype: str, raw: bytes, rename: Callable[[str], str] | None = None) -> Ros1ToCdr:
+    """The plan for messages shaped like the ROS 1 message `raw` (store1: a ROS 1 typestore knowing msgtype).
+
+    rename: a new value for each frame id string (is_frame_path); the plan then matches messages with the same
+    frame ids as `raw` only, and writes the renamed ones as constants."""
     try:
         shape = shape_of(raw, msgtype, "ros1", store1)
     except (ValueError, KeyError) as err:
         raise InputError(f"a {msgtype} message does not match its definition ({err})") from None
     a = plan(msgtype, "ros1", shape, store1)
-    b = plan(msgtype, "cdr", shape, store1)
-    return _transcode_plan(a, b)
+    renamed: dict[str, tuple[bytes, bytes]] = {}
+    if rename is not None:
+        for path, (o, n) in a.strings.items():
+            if is_frame_path(path):
+                old = bytes(raw[o : o + n])
+                renamed[path] = (old, rename(old.decode("utf-8", "surrogateescape")).encode("utf-8", "surrogateescape"))
+    if not renamed:
+        return _transcode_plan(a, plan(msgtype, "cdr", shape, store1))
+    # the CDR shape: the same sizes in wire order (one prefix each), the renamed strings at their new lengths
+    shape_b = tuple(len(renamed[p][1]) if p in renamed else v for p, (_o, v) in a.prefixes.items())
+    return _transcode_plan(a, plan(msgtype, "cdr", shape_b, store1), renamed)
 
 
-def _transcode_plan(a: Layout, b: Layout) -> Ros1ToCdr:
+def _transcode_plan(a: Layout, b: Layout, renamed: dict[str, tuple[bytes, bytes]] | None = None) -> Ros1ToCdr:
+    renamed = renamed or {}
     copies: list[tuple[int, int, int]] = []
     fields: dict[str, tuple[int, int, str, int]] = {}
     for name in b.dtype.names:
@@ -133,7 +162,7 @@ def _transcode_plan(a: Layout, b: Layout) -> Ros1ToCdr:
         dt, o = b.dtype.fields[name][:2]
         if name in b.strings:
             n = b.strings[name][1]
-            if n:
+            if n and name not in renamed:
                 copies.append((a.strings[name][0], o, n))
             continue
         i = a.dtype.fields[name][1]
@@ -154,6 +183,9 @@ def _transcode_plan(a: Layout, b: Layout) -> Ros1ToCdr:
     template[:4] = _CDR_HEADER
     for o, v in consts:
         template[o : o + 4] = np.frombuffer(v, dtype=np.uint8)
+    for name, (_old, new) in renamed.items():
+        o = b.strings[name][0]  # where the characters start
+        template[o : o + len(new)] = np.frombuffer(new, dtype=np.uint8)
     segments = []
     pos = 0
     for i, o, n in sorted(merged, key=lambda c: c[1]):
@@ -165,4 +197,5 @@ def _transcode_plan(a: Layout, b: Layout) -> Ros1ToCdr:
         segments.append((0, pos, pos, b.size - pos))
     seg = np.array(segments, dtype=np.int64).reshape(-1, 4)
     copies = [(i, o, n) for i, o, n in merged]
-    return Ros1ToCdr(a, b, copies, consts, checks, fields, dict(a.strings), stamps, seg, template)
+    texts = [(a.strings[p][0], old) for p, (old, _new) in renamed.items()]
+    return Ros1ToCdr(a, b, copies, consts, checks, fields, dict(a.strings), stamps, seg, template, texts)
