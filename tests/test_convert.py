@@ -293,6 +293,7 @@ def test_hand_computed_frames_and_unknown_topic_copied(tmp_path):
     img = s2.deserialize_cdr(msgs["/v3/image_front_left"][1][1], "sensor_msgs/msg/Image")
     assert (img.header.stamp.sec, img.header.stamp.nanosec) == (1_500_900_000, 100_000_000)  # on GPS time
     assert img.width == 640 and img.data.size == 384_000 and np.all(img.data == 10)
+    assert img.header.frame_id == "v3/camera"  # a big message (one by one): its header renamed in the ROS 1 bytes
     p0 = s2.deserialize_cdr(msgs["/v3/pose_raw"][0][1], "geometry_msgs/msg/PoseStamped")
     # pose 0: NED (0, 0, -3), facing north, level -> ENU (0, 0, 3), yaw +90 deg
     assert (p0.pose.position.x, p0.pose.position.y, p0.pose.position.z) == (0.0, 0.0, 3.0)
@@ -575,3 +576,71 @@ def test_read_chunks_is_read_chunk_back_to_back(tmp_path, compression):
     ours = sorted(zip(every.t_ns.tolist(), [every.buf[o : o + n].tobytes() for o, n in
                                            zip(every.data_off, every.data_len, strict=True)], strict=True))  # fmt: skip
     assert ours == theirs
+
+
+def test_frame_prefix_plan_matches_rosbags_and_frame_contents():
+    """The transcoder's renamed frame ids: the byte plan's output is what rosbags serializes for the renamed
+    message, and messages whose frame ids differ only in content (map / imu, both 3 bytes) get their own plans:
+    map is shared and stays, the vehicle's frames get the prefix, empty ids stay empty."""
+    from toolkit.io.frames import prefixed_frame
+    from toolkit.ros.transcode import ros1_to_cdr_plan
+
+    s1, s2 = ros1_store(), ros2_store()
+    T1, T2 = s1.types, s2.types
+
+    def tf(T, child, parent="map", ros1=True):
+        head = (T["std_msgs/msg/Header"](3, T["builtin_interfaces/msg/Time"](5, 6), parent) if ros1 else
+                T["std_msgs/msg/Header"](T["builtin_interfaces/msg/Time"](5, 6), parent))  # fmt: skip
+        tr = T["geometry_msgs/msg/Transform"](T["geometry_msgs/msg/Vector3"](1.0, 2.0, 3.0),
+                                              T["geometry_msgs/msg/Quaternion"](0.0, 0.0, 0.6, 0.8))  # fmt: skip
+        return T["tf2_msgs/msg/TFMessage"]([T["geometry_msgs/msg/TransformStamped"](head, child, tr)])
+
+    rename = lambda f: prefixed_frame(f, "v1")  # noqa: E731
+    cases = {"body": "v1/body", "imu": "v1/imu", "map": "map", "/gps": "v1/gps", "": "", "v1/body": "v1/body"}
+    raws = {c: bytes(s1.serialize_ros1(tf(T1, c), "tf2_msgs/msg/TFMessage")) for c in cases}
+    for child, want in cases.items():
+        plan = ros1_to_cdr_plan(s1, "tf2_msgs/msg/TFMessage", raws[child], rename)
+        out = plan.encode(np.frombuffer(raws[child], np.uint8)[None])[0].tobytes()
+        assert out == bytes(s2.serialize_cdr(tf(T2, want, ros1=False), "tf2_msgs/msg/TFMessage")), child
+        for other, raw in raws.items():  # a plan takes only messages with its frame ids
+            same = plan.matches(np.frombuffer(raw, np.uint8)[None])[0] if len(raw) == len(raws[child]) else False
+            assert same == (other == child), (child, other)
+    # a body-frame parent is renamed too
+    raw = bytes(s1.serialize_ros1(tf(T1, "lidar_red", "body"), "tf2_msgs/msg/TFMessage"))
+    out = ros1_to_cdr_plan(s1, "tf2_msgs/msg/TFMessage", raw, rename).encode(np.frombuffer(raw, np.uint8)[None])
+    msg = s2.deserialize_cdr(out[0].tobytes(), "tf2_msgs/msg/TFMessage").transforms[0]
+    assert (msg.header.frame_id, msg.child_frame_id) == ("v1/body", "v1/lidar_red")
+
+
+def test_frame_prefix_options(tmp_path):
+    """--frame-prefix: '' keeps the bare Ford names (two vehicles alike: a warning), BAG=PREFIX renames one bag,
+    a prefix that is no ROS name or one with --encoding ros1 is refused; the CLI takes both forms."""
+    b1, b2 = tmp_path / "2017-07-24-V1-Log1.bag", tmp_path / "2017-07-24-V2-Log1.bag"
+    write_ford_like_bag(b1, 500_000_000, n=10)
+    write_ford_like_bag(b2, -300_000_000, n=10)
+
+    def frames(path, topic):
+        msgs, _, _ = read_mcap(path)
+        m = ros2_store().deserialize_cdr(msgs[topic][0][1], "tf2_msgs/msg/TFMessage")
+        return [(t.header.frame_id, t.child_frame_id) for t in m.transforms]
+
+    res = convert([b1, b2], tmp_path / "bare.mcap", ConvertOptions(frame_prefix=""))
+    assert frames(tmp_path / "bare.mcap", "/v1/tf") == [("map", "body")]
+    assert frames(tmp_path / "bare.mcap", "/v2/tf_static") == [("body", "imu"), ("body", "gps")]
+    assert any("both name their frames with no frame prefix" in w for w in res.warnings)
+    res = convert([b1, b2], tmp_path / "own.mcap", ConvertOptions(frame_prefixes={b2.name: "fleet/car_b"}))
+    assert frames(tmp_path / "own.mcap", "/v1/tf") == [("map", "v1/body")]
+    assert frames(tmp_path / "own.mcap", "/v2/tf") == [("map", "fleet/car_b/body")]
+    assert not any("frame prefix" in w for w in res.warnings)
+    with pytest.raises(ConfigError, match="not a ROS name"):
+        convert([b1], tmp_path / "x.mcap", ConvertOptions(frame_prefix="v 1"))
+    with pytest.raises(ConfigError, match="needs --encoding ros2"):
+        convert([b1], tmp_path / "x.mcap", ConvertOptions(encoding="ros1", frame_prefix="v1"))
+    runner = CliRunner()
+    r = runner.invoke(app, ["convert", str(b1), "-o", str(tmp_path / "c.mcap"), "--frame-prefix", f"{b1.name}=car"])
+    assert r.exit_code == 0, r.output
+    assert frames(tmp_path / "c.mcap", "/v1/tf") == [("map", "car/body")]
+    r = runner.invoke(app, ["convert", str(b1), "-o", str(tmp_path / "d.mcap"), "--frame-prefix", ""])
+    assert r.exit_code == 0, r.output
+    assert frames(tmp_path / "d.mcap", "/v1/tf") == [("map", "body")]
+    assert not (tmp_path / "x.mcap").exists()

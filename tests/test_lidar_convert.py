@@ -137,6 +137,11 @@ def test_packets_and_both_modes(bags, tmp_path):
     got = ros2_typestore().deserialize_cdr(msgs["/v1/lidar_red_scan"][3][1].data, SCAN)
     assert len(msgs["/v1/lidar_red_scan"]) == len(scans)
     np.testing.assert_array_equal(np.stack([p.data for p in got.packets]), np.stack([p.data for p in scans[3].packets]))
+    # one clock: every packet's stamp moved onto the GPS timeline with the header's (host - GPS offset)
+    offset = next(b.clock.host_minus_gps_ns for b in res.bags if b.vehicle == 1)
+    ns = lambda st: st.sec * 10**9 + st.nanosec  # noqa: E731
+    assert [ns(p.stamp) for p in got.packets] == [ns(p.stamp) - offset for p in scans[3].packets]
+    assert ns(got.header.stamp) == ns(scans[3].header.stamp) - offset == ns(got.packets[-1].stamp)
     _convert(bags[0], tmp_path / "both.mcap", lidar="both")
     both = _mcap_messages(tmp_path / "both.mcap")
     assert len(both["/v1/lidar_red_scan"]) == len(both["/v1/lidar_red_pointcloud"]) == len(scans)
