@@ -170,6 +170,24 @@ EKF_YAML = """ekf_filter_node:
 """
 
 
+def _decompressing_flip(data: bytes, records: int, ci) -> int:
+    """A byte of the chunk's zstd data (from its middle on) whose flip still decompresses to the chunk's size:
+    a corruption only the CRC catches."""
+    import zstandard
+
+    end = ci.chunk_start_offset + ci.chunk_length
+    for at in range((records + end) // 2, end):
+        trial = bytearray(data[records:end])
+        trial[at - records] ^= 0x10
+        try:
+            out = zstandard.ZstdDecompressor().decompress(bytes(trial), max_output_size=ci.uncompressed_size)
+        except zstandard.ZstdError:
+            continue
+        if len(out) == ci.uncompressed_size:
+            return at
+    raise AssertionError("no byte of the chunk flips into a decompressible corruption")
+
+
 @pytest.fixture(scope="module")
 def mcaps(tmp_path_factory, cache) -> dict[str, Path]:
     """A converted two-vehicle MCAP (the embedded scenario, 6 s), one with a flipped byte inside its chunk
@@ -190,7 +208,7 @@ def mcaps(tmp_path_factory, cache) -> dict[str, Path]:
         (ci,) = make_reader(f).get_summary().chunk_indexes
     records = ci.chunk_start_offset + 1 + 8 + 8 + 8 + 8 + 4 + 4 + len(ci.compression) + 8
     flipped = bytearray(data)
-    flipped[ci.chunk_start_offset + ci.chunk_length // 2] ^= 0x10
+    flipped[_decompressing_flip(data, records, ci)] ^= 0x10
     frame = bytearray(data)
     frame[records : records + 4] = b"\0\0\0\0"  # the zstd magic number
     out = {"good": d / "good.mcap", "crc": d / "crc.mcap", "zstd": d / "zstd.mcap", "ekf": d / "ekf.yaml"}

@@ -182,7 +182,7 @@ def test_follower_only_lidar_bags_are_the_plain_smart_bag_and_the_same_follower_
 def test_cached_lidar_scenario_smart_bag_has_no_lidar_follower_all_four(tmp_path, monkeypatch):
     """The cached `--lidar all` scenario: the follower's four sensors' packets (VelodyneScan, as recorded) and
     /tf_static, each revolution a full cloud when decoded; nothing of LiDAR for the smart vehicle (no scans,
-    /ground_truth/objects or /tf_static)."""
+    /ground_truth/objects, no LiDAR in its /tf_static: body -> imu, gps only)."""
     from toolkit.ford.lidar_rig import COLORS
     from toolkit.fuse.cache import default_scenario_mcap
     from toolkit.perceive.revolutions import iter_sensor_revolutions, mcap_channels
@@ -196,7 +196,15 @@ def test_cached_lidar_scenario_smart_bag_has_no_lidar_follower_all_four(tmp_path
     assert "/v2/tf_static" in channels and "/v2/ground_truth/objects" in channels
     assert not [t for t in channels if "pointcloud" in t]
     smart = sorted(t for t in channels if t.startswith("/v1/"))
-    assert "/v1/pose_ground_truth" in smart and not [t for t in smart if "lidar" in t or "objects" in t or "tf_s" in t]
+    assert "/v1/pose_ground_truth" in smart and not [t for t in smart if "lidar" in t or "objects" in t]
+    from mcap.reader import make_reader
+
+    from toolkit.ros.typestores import ros2_typestore
+
+    with open(path, "rb") as f:
+        (_s, _c, m), *_ = make_reader(f).iter_messages(["/v1/tf_static"])
+    tf = ros2_typestore().deserialize_cdr(m.data, "tf2_msgs/msg/TFMessage").transforms
+    assert [(t.header.frame_id, t.child_frame_id) for t in tf] == [("v1/body", "v1/imu"), ("v1/body", "v1/gps")]
     counts: dict[str, list[int]] = {}
     for rev in iter_sensor_revolutions(path, 2, 0, 2**62):
         counts.setdefault(rev.frame, []).append(len(rev.xyz_m))

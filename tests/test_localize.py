@@ -608,3 +608,23 @@ def test_threaded_preparation_and_output_hook_change_nothing(tmp_path, monkeypat
     bad_cfg = replace(cfg, sensors=(*cfg.sensors, replace(cfg.sensors[0], name="odom9")))
     with pytest.raises(InputError, match="'odom0'"):
         api.run_ekf(bad_cfg, bad)
+
+
+def test_tf_prefixed_frames_resolve_against_the_params_names():
+    """convert names a vehicle's frames `v2/imu` on /v2/imu: params written for the bare names (base_link_frame
+    body, --tf '... body imu') resolve them relative to the topic's namespace; params naming the prefixed
+    frames, unknown frames and frames of another namespace are taken as recorded."""
+    from toolkit.filter.config import EkfConfig
+    from toolkit.filter.sensors import StaticTransform
+    from toolkit.localize.inputs import known_frames, resolve_frame
+
+    cfg = EkfConfig(base_link_frame="body", world_frame="map")
+    bare = known_frames(cfg, (StaticTransform("body", "imu", (-0.1, 0.02, -0.4), (0.0, 0.0, 0.0, 1.0)),))
+    assert {"map", "odom", "body", "imu"} <= bare
+    assert resolve_frame("v2/imu", "/v2/imu", bare) == "imu"
+    assert resolve_frame("v2/body", "v2/velocity_raw", bare) == "body"
+    assert resolve_frame("map", "/v2/pose_raw", bare) == "map"
+    assert resolve_frame("v1/imu", "/v2/imu", bare) == "v1/imu"  # another vehicle's frame: not this namespace's
+    assert resolve_frame("v2/gps", "/v2/gps", bare) == "v2/gps"  # no bare `gps` known either
+    prefixed = known_frames(EkfConfig(base_link_frame="v2/body"), (StaticTransform("v2/body", "v2/imu"),))
+    assert resolve_frame("v2/imu", "/v2/imu", prefixed) == "v2/imu"

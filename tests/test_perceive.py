@@ -281,7 +281,7 @@ def test_lidar_without_extrinsics_is_a_one_line_error(lidar_mcap: Path, cache: P
 
     rewrite_mcap(lidar_mcap, bare, keep)
     res = _cli(["fuse", str(bare), *LIDAR, *_outputs(tmp_path)], cache)
-    assert_one_line_error(res.exit_code, res.stderr, "no /tf_static transform to the LiDAR frame 'lidar_red'")
+    assert_one_line_error(res.exit_code, res.stderr, "no /tf_static transform to the LiDAR frame 'v2/lidar_red'")
     assert "extrinsics_lidar_red.yaml" in res.stderr
     _nothing_written(tmp_path)
 

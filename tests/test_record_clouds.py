@@ -217,6 +217,6 @@ def test_clouds_without_extrinsics_name_the_sensor(lidar_input, tmp_path: Path) 
     bare = tmp_path / "no_tf_static.mcap"
     rewrite_mcap(Path(inp.mcap), bare, keep=lambda t: not t.endswith("/tf_static"))
     with pytest.raises(
-        InputError, match=r"no /tf_static transform to the LiDAR frame 'lidar_red'.*extrinsics_lidar_red"
+        InputError, match=r"no /tf_static transform to the LiDAR frame 'v2/lidar_red'.*extrinsics_lidar_red"
     ):
         load_follower_clouds(bare, 2, int(truth.t_ns[0]), int(truth.t_ns[-1]), 10, calibration_dir=tmp_path)

@@ -36,13 +36,34 @@ def skipped_fields(sensors: list[SensorConfig]) -> frozenset[str]:
     return frozenset(out or ())
 
 
-def sensor_series(sensor: SensorConfig, td: TopicArrays):
-    """The sensor's input series from a decoded topic (stamps in record order)."""
+def known_frames(config, transforms=()) -> frozenset[str]:
+    """The frame names the parameters and static transforms (the file's, --tf, the params') speak of."""
+    names = {config.map_frame, config.odom_frame, config.base_link_frame, config.world}
+    for t in (*config.static_transforms, *transforms):
+        names |= {t.parent, t.child}
+    return frozenset(names)
+
+
+def resolve_frame(frame: str, topic: str, known: frozenset[str]) -> str:
+    """A message's frame id as the parameters name it: convert gives each vehicle's frames the tf prefix of its
+    namespace (`v2/imu` on /v2/imu), as a multi-robot ROS setup does; params written for the bare Ford names
+    (base_link_frame body, --tf '... body imu') resolve it relative to the topic's namespace, as tf_prefix did.
+    As recorded when the names known include it or lack its bare form."""
+    ns = topic.strip("/").rpartition("/")[0]
+    if frame in known or not ns or not frame.startswith(ns + "/"):
+        return frame
+    bare = frame[len(ns) + 1 :]
+    return bare if bare in known else frame
+
+
+def sensor_series(sensor: SensorConfig, td: TopicArrays, known: frozenset[str] = frozenset()):
+    """The sensor's input series from a decoded topic (stamps in record order); frame ids resolved against the
+    `known` frame names (resolve_frame)."""
     log_t = td.log_t_ns
     cat = dict(td.fields)
     if sensor.kind == "odom" and not np.any(np.asarray(sensor.update_vector, bool)[:6]):
         cat.pop("pose_cov", None)  # no pose stream: odom_streams never reads the pose covariance
-    frame = td.one_string("frame", "frame_id")
+    frame = resolve_frame(td.one_string("frame", "frame_id"), sensor.topic, known)
     t = td.stamp_ns
     n = len(t)
     if sensor.kind == "odom":  # fields left undecoded (skipped_fields): never read, stand-ins without copies
@@ -58,7 +79,7 @@ def sensor_series(sensor: SensorConfig, td: TopicArrays):
         cov = cat["twist_cov"].reshape(n, 6, 6) if "twist_cov" in cat else None
         return TwistSeries(t, tw[:, :3], tw[:, 3:], cov, frame, log_t)
     if sensor.kind == "odom":
-        child = td.one_string("child", "child_frame_id")
+        child = resolve_frame(td.one_string("child", "child_frame_id"), sensor.topic, known)
         pose = cat["pose"]
         pose_cov = cat["pose_cov"].reshape(n, 6, 6) if "pose_cov" in cat else None
         traj = Trajectory(t, pose[:, :3], pose[:, 3:7], pose_cov, frame=frame, child_frame=child)

@@ -70,9 +70,13 @@ class LocalizeSummary:
 
 
 def read_inputs(
-    path: Path, config: EkfConfig, progress: Callable[[float], None] | None = None
+    path: Path,
+    config: EkfConfig,
+    progress: Callable[[float], None] | None = None,
+    extra_transforms: tuple[StaticTransform, ...] = (),
 ) -> tuple[dict, tuple[StaticTransform, ...], int, int]:
-    """The sensors' input series (by sensor name), the file's /tf_static transforms and its time range."""
+    """The sensors' input series (by sensor name), the file's /tf_static transforms and its time range; the
+    inputs' frame ids resolved against the frames the params, /tf_static and `extra_transforms` (--tf) name."""
     wanted: dict[str, str] = {}
     for s in config.sensors:
         wanted.setdefault(norm_topic(s.topic), s.name)
@@ -95,8 +99,10 @@ def read_inputs(
     empty = [f"{norm_topic(s.topic)} ({s.name})" for s in config.sensors if norm_topic(s.topic) not in data]
     if empty:
         raise InputError(f"{path}: no messages on {', '.join(empty)}")
-    series = {s.name: li.sensor_series(s, data[norm_topic(s.topic)]) for s in config.sensors}
-    return series, tuple(li.static_transforms(data.get(li.TF_STATIC))), start_ns, end_ns
+    file_tf = tuple(li.static_transforms(data.get(li.TF_STATIC)))
+    known = li.known_frames(config, file_tf + tuple(extra_transforms))
+    series = {s.name: li.sensor_series(s, data[norm_topic(s.topic)], known) for s in config.sensors}
+    return series, file_tf, start_ns, end_ns
 
 
 def localize(
@@ -122,7 +128,7 @@ def localize(
     check_not_input([out], [path])
     if not config.sensors:
         raise ConfigError("the parameters configure no sensor (odom0, pose0, twist0, imu0)")
-    inputs, statics, start_ns, end_ns = read_inputs(path, config, progress)
+    inputs, statics, start_ns, end_ns = read_inputs(path, config, progress, tuple(extra_transforms))
     ranges = {s.name: (int(inputs[s.name].t_ns.min()), int(inputs[s.name].t_ns.max())) for s in config.sensors}
     lo = max(r[0] for r in ranges.values())
     hi = min(r[1] for r in ranges.values())
