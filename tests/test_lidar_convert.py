@@ -355,3 +355,78 @@ def test_objects_topic_converted_to_enu(bags, converted):
             t = g.header.stamp.sec * 10**9 + g.header.stamp.nanosec
             assert t == w.header.stamp.sec * 10**9 + w.header.stamp.nanosec - offset
             assert g.header.frame_id == "map"
+
+
+def _rosbags_markers_cdr(raw: bytes, prefix: str) -> bytes:
+    """The reference: the ROS 1 MarkerArray deserialized by rosbags, rebuilt as the ROS 2 message (the fields
+    ROS 1 lacks empty, frame ids under the prefix) and serialized by rosbags (--frame ned: no value turned)."""
+    from toolkit.io.frames import prefixed_frame
+
+    msg = ros1_typestore().deserialize_ros1(raw, "visualization_msgs/msg/MarkerArray")
+    T = ros2_typestore().types
+    t0 = T["builtin_interfaces/msg/Time"](0, 0)
+    out = []
+    for m in msg.markers:
+        color = lambda c: T["std_msgs/msg/ColorRGBA"](c.r, c.g, c.b, c.a)  # noqa: E731
+        stamp = lambda t: T["builtin_interfaces/msg/Time"](t.sec, t.nanosec)  # noqa: E731
+        out.append(T["visualization_msgs/msg/Marker"](
+            header=T["std_msgs/msg/Header"](stamp(m.header.stamp), prefixed_frame(m.header.frame_id, prefix)),
+            ns=m.ns, id=m.id, type=m.type, action=m.action,
+            pose=T["geometry_msgs/msg/Pose"](T["geometry_msgs/msg/Point"](m.pose.position.x, m.pose.position.y,
+                                                                          m.pose.position.z),
+                                             T["geometry_msgs/msg/Quaternion"](m.pose.orientation.x,
+                                                                               m.pose.orientation.y,
+                                                                               m.pose.orientation.z,
+                                                                               m.pose.orientation.w)),
+            scale=T["geometry_msgs/msg/Vector3"](m.scale.x, m.scale.y, m.scale.z), color=color(m.color),
+            lifetime=T["builtin_interfaces/msg/Duration"](m.lifetime.sec, m.lifetime.nanosec),
+            frame_locked=m.frame_locked, points=[T["geometry_msgs/msg/Point"](p.x, p.y, p.z) for p in m.points],
+            colors=[color(c) for c in m.colors], texture_resource="",
+            texture=T["sensor_msgs/msg/CompressedImage"](T["std_msgs/msg/Header"](t0, ""), "", np.zeros(0, np.uint8)),
+            uv_coordinates=[], text=m.text, mesh_resource=m.mesh_resource,
+            mesh_file=T["visualization_msgs/msg/MeshFile"]("", np.zeros(0, np.uint8)),
+            mesh_use_embedded_materials=m.mesh_use_embedded_materials))  # fmt: skip
+    return bytes(ros2_typestore().serialize_cdr(T["visualization_msgs/msg/MarkerArray"](out),
+                                                "visualization_msgs/msg/MarkerArray"))  # fmt: skip
+
+
+def test_objects_columnar_bytes_equal_rosbags_for_every_shape():
+    """Arrays of 0-4 markers with strings of every length modulo 8 (so markers start at both CDR phases),
+    points, colors, body and world frames: the columnar conversion (markers cut out of the ROS 1 bytes, encoded
+    at both phases, assembled) gives rosbags' bytes for each, in one call; a corrupt array is refused."""
+    from toolkit.ford.objects_convert import MARKERS_MSGTYPE, MarkersToCdr
+
+    rng = np.random.default_rng(3)
+    T = ros1_typestore().types
+    raws = []
+    for i in range(40):
+        markers = []
+        for k in range(int(rng.integers(0, 5))):
+            frame = ["map", "body", "", "lidar_red"][int(rng.integers(0, 4))]
+            pts = [T["geometry_msgs/msg/Point"](*rng.normal(size=3)) for _ in range(int(rng.integers(0, 3)))]
+            n_col = int(rng.integers(0, 2))
+            cols = [T["std_msgs/msg/ColorRGBA"](*rng.random(4).astype(np.float32)) for _ in range(n_col)]
+            markers.append(T["visualization_msgs/msg/Marker"](
+                header=T["std_msgs/msg/Header"](i, T["builtin_interfaces/msg/Time"](100 + i, 7 * k), frame),
+                ns="n" * int(rng.integers(0, 9)), id=k, type=1, action=0,
+                pose=T["geometry_msgs/msg/Pose"](T["geometry_msgs/msg/Point"](*rng.normal(size=3)),
+                                                 T["geometry_msgs/msg/Quaternion"](0.0, 0.0, 0.6, 0.8)),
+                scale=T["geometry_msgs/msg/Vector3"](4.87, 1.85, 1.48),
+                color=T["std_msgs/msg/ColorRGBA"](1.0, 0.2, 0.2, 0.8),
+                lifetime=T["builtin_interfaces/msg/Duration"](0, 200_000_000), frame_locked=bool(k % 2),
+                points=pts, colors=cols, text="t" * int(rng.integers(0, 9)), mesh_resource="m" * (i % 3),
+                mesh_use_embedded_materials=False))  # fmt: skip
+        raws.append(bytes(ros1_typestore().serialize_ros1(T[MARKERS_MSGTYPE](markers), MARKERS_MSGTYPE)))
+    buf = np.frombuffer(b"".join(raws), np.uint8)
+    lens = np.array([len(r) for r in raws], np.int64)
+    off = np.concatenate([[0], np.cumsum(lens)[:-1]])
+    fn = MarkersToCdr("t", to_enu=False, frame_prefix="v2")
+    pool, sizes = fn(buf, off, lens)
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    for raw, a, n in zip(raws, starts, sizes, strict=True):
+        assert pool[a : a + n].tobytes() == _rosbags_markers_cdr(raw, "v2")
+    assert fn.markers == sum(len(ros1_typestore().deserialize_ros1(r, MARKERS_MSGTYPE).markers) for r in raws)
+    cut = raws[5][:-3] if len(raws[5]) > 8 else raws[6][:-3]
+    for bad in (cut, raws[7] + b"\0", b"\xff\xff\xff\x0f" + raws[8][4:]):
+        with pytest.raises(InputError, match="MarkerArray"):
+            fn(np.frombuffer(bad, np.uint8), np.array([0]), np.array([len(bad)]))
