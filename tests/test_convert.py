@@ -644,3 +644,11 @@ def test_frame_prefix_options(tmp_path):
     assert r.exit_code == 0, r.output
     assert frames(tmp_path / "d.mcap", "/v1/tf") == [("map", "body")]
     assert not (tmp_path / "x.mcap").exists()
+    # --frame ned: the IMU's lever arm stays FRD; --encoding ros1: bare names, no prefix warning (none to give)
+    convert([b1], tmp_path / "ned.mcap", ConvertOptions(frame="ned"))
+    msgs, _, _ = read_mcap(tmp_path / "ned.mcap")
+    imu = ros2_store().deserialize_cdr(msgs["/v1/tf_static"][0][1], "tf2_msgs/msg/TFMessage").transforms[0]
+    tr = imu.transform.translation
+    assert (imu.child_frame_id, tr.x, tr.y, tr.z) == ("v1/imu", -0.10, 0.02, -0.40)
+    res = convert([b1, b2], tmp_path / "r1.mcap", ConvertOptions(encoding="ros1"))
+    assert not any("frame prefix" in w for w in res.warnings)

@@ -386,10 +386,10 @@ def _plan_objects(plan: _BagPlan, options: ConvertOptions) -> None:
             plan.derived[c.id] = (plan.wanted.pop(c.id), fn)
 
 
-def _check_plans(plans: list[_BagPlan], warnings: list[str]) -> None:
+def _check_plans(plans: list[_BagPlan], warnings: list[str], ros2: bool = True) -> None:
     by_prefix: dict[str, Path] = {}
     for p in plans:
-        if p.kind == "ford" and (first := by_prefix.setdefault(p.frame_prefix, p.path)) != p.path:
+        if ros2 and p.kind == "ford" and (first := by_prefix.setdefault(p.frame_prefix, p.path)) != p.path:
             shown = f"the frame prefix {p.frame_prefix!r}" if p.frame_prefix else "no frame prefix"
             warnings.append(
                 f"{first.name} and {p.path.name} both name their frames with {shown} (body, imu, ...): viewers and "
@@ -454,7 +454,7 @@ def convert(
     plans: list[_BagPlan] = []
     try:
         plans = _analyse(paths, options, stores[0], warnings)
-        _check_plans(plans, warnings)
+        _check_plans(plans, warnings, options.encoding == "ros2")
         _check_topics(plans, options, warnings)
         ros2 = options.encoding == "ros2"
         profile = "ros2" if ros2 else "ros1"

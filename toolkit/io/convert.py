@@ -159,6 +159,7 @@ class _ConnPlan:
     n_layouts: int = 0
     header_first: bool = False
     rename: Callable[[str], str] | None = None  # new frame ids (CDR output), None: as recorded
+    nested_frames: bool = False  # renamed frame ids besides a leading header's (one by one would miss them)
     extra_times: tuple[str, ...] = ()  # generic paths of Time fields shifted with the header stamps
     time_offsets: dict[int, np.ndarray] = field(default_factory=dict)  # id(layout) -> CDR offsets of every time
 
@@ -381,7 +382,9 @@ class _Converter:
                 out.append(("cdr", sub[remaining[m]], layout))
                 remaining = remaining[~m]
         while remaining.size:
-            if plan.n_layouts >= MAX_LAYOUTS_PER_CONNECTION and not plan.frame_rules and not plan.extra_times:
+            if plan.n_layouts >= MAX_LAYOUTS_PER_CONNECTION and not (
+                plan.frame_rules or plan.extra_times or plan.nested_frames
+            ):
                 out.append(self._one_by_one(plan, cm, sub[remaining]))
                 return out
             try:
@@ -612,6 +615,17 @@ def transcode(
     return [{topic: int(counts[ch]) for topic, ch in chans.items()} for chans in per_bag_channels]
 
 
+def _nested_frames(store1: Any, msgtype: str) -> bool:
+    """Whether a type has frame id strings besides a leading header's (TFMessage's transforms, Odometry's child)."""
+    from toolkit.ros.layout import list_fields
+    from toolkit.ros.transcode import is_frame_path
+
+    try:
+        return any(is_frame_path(f.path) and f.path != "header.frame_id" for f in list_fields(msgtype, "ros1", store1))
+    except KeyError:
+        return False
+
+
 def _renamer(prefix: str) -> Callable[[str], str]:
     """Frame id -> the id under `prefix` (toolkit.io.frames.prefixed_frame)."""
     return lambda frame_id: fr.prefixed_frame(frame_id, prefix)
@@ -669,6 +683,7 @@ def _open_channels(w: Any, plans: list[BagRules], s1: Any, s2: Any, ros2: bool, 
                 frame_rules=fr.rules_for(c.msgtype) if (plan.convert_frames and conn_ros2) else [],
                 header_first=bool(first and first[1] == (2, "std_msgs/msg/Header")),
                 rename=_renamer(plan.frame_prefix) if (plan.frame_prefix and conn_ros2) else None,
+                nested_frames=bool(plan.frame_prefix and conn_ros2 and _nested_frames(s1, c.msgtype)),
                 extra_times=plan.shift_times.get(c.msgtype, ()) if conn_ros2 else (),
             )
         derived: dict[int, tuple[int, Derivation]] = {}
