@@ -375,6 +375,42 @@ def test_v2v_latency_loss_and_extrapolation() -> None:
     assert not ok.any()
 
 
+@pytest.mark.parametrize("slope", [0.0, 0.04, -0.04])
+def test_the_body_origin_height_comes_from_the_road_under_the_car(slope: float) -> None:
+    # the generator's body origin is on the road (PARAMS: box bottom at the origin); the road under a car 40 m
+    # ahead is 1.6 m off the follower's plane on a 4 % grade; its roof's highest return is a ring spacing (0.7 m
+    # at 40 m) or less below the roof, so the roof would place the origin up to that far off
+    for x in (12.0, 25.0, 40.0):
+        b, k = _detect_one(x, 2.0, 0.1, slope=slope)
+        assert b.origin[k, 2] == pytest.approx(slope * x, abs=0.05), (x, b.origin[k, 2])
+    assert b.top_z_m[k] < slope * 40.0 + 1.48 - 0.2  # the roof's estimate at 40 m
+
+
+def test_a_tilted_follower_is_perceived_at_its_height_through_its_own_tilt() -> None:
+    from scipy.spatial.transform import Rotation
+
+    # the follower pitched 1 deg nose-down and rolled 0.5 deg (the road's grade and camber), the lead 30 m ahead
+    # and 1 m left in its body frame, 0.2 m lower (a body-frame measurement), turned 10 deg
+    roll, pitch, yaw = np.radians([0.5, 1.0, 25.0])
+    r_c = Rotation.from_euler("ZYX", [yaw, pitch, roll])
+    p_c = np.array([100.0, 50.0, 3.0])
+    p_cs = np.array([30.0, 1.0, -0.2])
+    rel_yaw = np.radians(10.0)
+    p_s = p_c + r_c.apply(p_cs)
+    r_s = r_c * Rotation.from_euler("z", rel_yaw)
+    yaw_s = r_s.as_euler("ZYX")[0]
+    rel = np.array([[p_cs[0], p_cs[1], rel_yaw]])
+    rel_cov = np.diag([0.05**2, 0.08**2, np.radians(0.3) ** 2])[None]
+    tilt_var = np.radians([[0.1, 0.2]]) ** 2
+    args = (np.array([7]), p_s[None], geo.quat_from_yaw(np.array([yaw_s])), None, rel, np.array([p_cs[2]]), rel_cov)
+    out = perceived_poses(*args, z_sigma_m=0.01, follower_tilt=(np.array([[roll, pitch]]), tilt_var))
+    np.testing.assert_allclose(out.p[0], p_c, atol=0.005)  # small-angle yaw coupling: ~1e-4 rad x 30 m
+    np.testing.assert_allclose(geo.rpy_from_quat(out.q)[0], [roll, pitch, yaw], atol=2e-4)
+    assert out.cov[0, 2, 2] == pytest.approx(0.01**2 + 30.0**2 * tilt_var[0, 1] + 1.0**2 * tilt_var[0, 0])
+    level = perceived_poses(*args, z_sigma_m=0.01)  # both vehicles taken as level: z off by 30 m x sin(1 deg)
+    assert level.p[0, 2] - p_c[2] == pytest.approx(-30.0 * np.sin(pitch), abs=0.02)
+
+
 def test_relative_and_perceived_pose_invert_each_other_and_match_monte_carlo() -> None:
     rng = np.random.default_rng(2)
     follower = np.array([[100.0, 50.0, 0.4]])

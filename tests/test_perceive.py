@@ -92,6 +92,10 @@ def test_lidar_perception_associates_the_lead_never_a_wrong_box_and_beats_the_ba
     hi = chi2.ppf(0.9995, 3 * len(nees)) / len(nees)
     assert 0.1 < nees.mean() < hi, nees.mean()
     assert abs(m["detection_rel_nees_mean"] - nees.mean()) < 0.05 * nees.mean()
+    # the perceived height: the road under the lead's box (the ground estimate) and the follower's own tilt (its
+    # estimate's roll and pitch) carry it; as level vehicles, a 0.3 deg pitch would put it 0.15 m off at 30 m
+    dz = perceived.p[:, 2] - p_c[:, 2]
+    assert np.sqrt(np.mean(dz**2)) < 0.03 and np.all(dz**2 < 9.0 * perceived.cov[:, 2, 2]), np.abs(dz).max()
     # fused: the baseline keeps its first raw pose's metres of map error; with the detections node 2 loses it
     after = int(perceived.t_ns[0]) + 500_000_000
     fused = _xy_rmse(res.streams["follower/node2"], truth, after)

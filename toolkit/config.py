@@ -197,6 +197,13 @@ class DetectConfig:
         5.0,
     )
     yaw_floor_deg: float = _f(0.3, "the smallest yaw std a box claims (deg; the synthetic Fusion: 0.2)", 0.0, 90.0)
+    height_sigma_m: float = _f(
+        0.05,
+        "std of the lead's body origin height over the road under it: tyres, suspension, load (m; the synthetic "
+        "Fusion: 0.01); the road's height is the ground estimate under the box",
+        0.0,
+        10.0,
+    )
     gate_d2: float = _f(
         13.82, "association gate: squared Mahalanobis distance over x, y (13.82: chi-square(2) 99.9 %)", 0.1, 1000.0
     )

@@ -162,3 +162,19 @@ def remove_ground(xyz: np.ndarray, params: GroundParams) -> tuple[np.ndarray, np
         ground_z,
     )
     return keep, height, ground_z
+
+
+def ground_height_at(xy: np.ndarray, ground_z: np.ndarray, params: GroundParams) -> np.ndarray:
+    """The ground estimate `ground_z` (remove_ground's) at body-frame positions `xy` (K, 2): the height of the road
+    there, the ground line extrapolated under whatever stands on it (NaN outside the range limits)."""
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    dx, dy = xy[:, 0] - params.center_xy_m[0], xy[:, 1] - params.center_xy_m[1]
+    r = np.hypot(dx, dy)
+    s1 = np.abs(dx) + np.abs(dy)
+    a = np.divide(dy, s1, out=np.zeros_like(dy), where=s1 > 0)
+    angle = np.where(dx >= 0.0, np.where(dy >= 0.0, a, 4.0 + a), 2.0 - a)  # _pseudo_angle, vectorized
+    n_sec, n_bin = ground_z.shape
+    sec = np.minimum((angle * (n_sec / 4.0)).astype(np.int64), n_sec - 1)
+    b = np.minimum((r / params.bin_m).astype(np.int64), n_bin - 1)
+    out = ground_z[sec, b]
+    return np.where((r >= params.min_range_m) & (r < params.max_range_m), out, np.nan)

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from toolkit.detect.boxfit import Boxes, fit_boxes
 from toolkit.detect.cluster import cluster_points, merge_fragments
-from toolkit.detect.ground import remove_ground
+from toolkit.detect.ground import ground_height_at, remove_ground
 from toolkit.detect.params import DetectParams
 from toolkit.errors import InputError
 
@@ -40,7 +40,7 @@ def detect_revolution(
         raise InputError(
             f"a revolution's firing times must be one per point ({len(xyz)}), got shape {np.shape(t_rel_s)}"
         )
-    keep, height, _ = remove_ground(xyz, params.ground)
+    keep, height, ground_z = remove_ground(xyz, params.ground)
     obstacle = np.compress(keep, xyz, axis=0)  # 5x faster than xyz[keep] on (N, 3)
     labels, n_clusters = cluster_points(obstacle, params.cluster)
     v = params.vehicle
@@ -57,4 +57,20 @@ def detect_revolution(
         yaw_prior_rad,
         None if t_rel_s is None else np.compress(keep, np.asarray(t_rel_s), axis=0),
     )
+    boxes = _ground_origin_z(boxes, ground_z, params)
     return RevolutionDetections(boxes=boxes, n_points=len(xyz), n_obstacle=len(obstacle), n_clusters=n_clusters)
+
+
+def _ground_origin_z(boxes: Boxes, ground_z: np.ndarray, params: DetectParams) -> Boxes:
+    """Each box's body origin height from the road under the origin (the ground line extrapolated under the car)
+    plus the vehicle model's origin height above it: the roof's top return sits up to a ring spacing below the
+    roof (0.7 m at 30 m), the road's line is fitted to thousands of returns. Boxes outside the ground's range
+    keep the roof's estimate."""
+    if not len(boxes):
+        return boxes
+    v = params.vehicle
+    road = ground_height_at(boxes.origin[:, :2], ground_z, params.ground)
+    origin = boxes.origin.copy()
+    ok = np.isfinite(road)
+    origin[ok, 2] = road[ok] + (v.height_m / 2 - v.box_center_m[2])  # the box's bottom on the road
+    return replace(boxes, origin=origin)

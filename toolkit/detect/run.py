@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from toolkit import geometry as geo
 from toolkit.detect import se2
 from toolkit.detect.associate import ASSOCIATED, AssociateParams, Association, Tracker
 from toolkit.detect.boxfit import Boxes
@@ -53,6 +54,19 @@ def _follower_at(est: Trajectory, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndar
     j = np.where(np.abs(est.t_ns[jm] - t_ns) < np.abs(est.t_ns[j] - t_ns), jm, j)
     cov = se2.xy_yaw_block(est.cov[j]) if est.cov is not None else np.zeros((len(t_ns), 3, 3))
     return ok, pose, cov
+
+
+def _tilt_at(est: Trajectory, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """((N, 2) roll, pitch, (N, 2) their variances) of the follower's estimate at `t_ns` (level, variance 0
+    where it has no pose within 0.2 s); the nearest sample's covariance."""
+    it = interpolate_at(est, t_ns, 200_000_000)
+    tilt = np.zeros((len(t_ns), 2))
+    tilt[it.query_idx] = geo.rpy_from_quat(it.q)[:, :2]
+    var = np.zeros((len(t_ns), 2))
+    if est.cov is not None and len(est):
+        j = np.clip(np.searchsorted(est.t_ns, t_ns), 0, len(est) - 1)
+        var[it.query_idx] = est.cov[j[it.query_idx]][:, [3, 4], [3, 4]]
+    return tilt, var
 
 
 class SequenceAssociator:
@@ -110,8 +124,9 @@ class SequenceAssociator:
         smart_cov6[:, [[0], [1], [5]], [[0, 1, 5]]] = s_cov[m]
         smart_p = np.column_stack([s_pose[m, :2], last_height(self.v2v, t_obs[m])])
         perceived = perceived_poses(
-            t_obs[m], smart_p, quat_from_yaw(s_pose[m, 2]), smart_cov6, rel[m], rel_z[m], rel_cov[m], self.z_sigma_m
-        )
+            t_obs[m], smart_p, quat_from_yaw(s_pose[m, 2]), smart_cov6, rel[m], rel_z[m], rel_cov[m], self.z_sigma_m,
+            follower_tilt=_tilt_at(self.follower_estimate, t_obs[m]),
+        )  # fmt: skip
         boxes = [r[8] for r in self.rows]
         return SequenceResult(
             t_ns=t_ns,

@@ -60,7 +60,7 @@ class LidarPerceptionSettings:
     detect: DetectParams = field(default_factory=DetectParams)
     v2v: V2VParams = field(default_factory=V2VParams)
     associate: AssociateParams = field(default_factory=AssociateParams)
-    z_sigma_m: float = 1.0  # std of the perceived pose's z (a box fit barely sees it)
+    z_sigma_m: float = 0.05  # std of the lead's body origin height over the road under its box
     range_bins_m: tuple[float, ...] = (0.0, 10.0, 20.0, 30.0, 50.0, 80.0, 130.0)
     wrong_m: float = 2.0  # an association farther than this from the lead's true body origin is wrong
     visible_min_points: int = 10

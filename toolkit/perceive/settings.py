@@ -56,4 +56,5 @@ def lidar_settings(config: FuseConfig) -> LidarPerceptionSettings:
         range_bins_m=tuple(d.range_bins_m),
         wrong_m=d.wrong_m,
         visible_min_points=d.visible_min_points,
+        z_sigma_m=d.height_sigma_m,
     )
