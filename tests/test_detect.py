@@ -375,6 +375,28 @@ def test_v2v_latency_loss_and_extrapolation() -> None:
     assert not ok.any()
 
 
+def test_v2v_extrapolation_error_is_what_its_covariance_says_under_acceleration() -> None:
+    # the lead brakes at exactly accel_sigma_mps2 from 15 m/s, broadcasting at 100 Hz, 0.1 s of latency: the
+    # secant velocity over the 0.2 s baseline holds 0.1 s before the last message, so the extrapolation is
+    # a d (0.2 + d) / 2 ahead of the truth, which is the claimed std along x (the message itself exact)
+    a = 1.5
+    t = np.arange(0, 5, 0.01)
+    smart = _trajectory(t, 15.0 * t - 0.5 * a * t**2, np.zeros_like(t), np.zeros_like(t))
+    link = V2VParams(latency_s=0.1, accel_sigma_mps2=a)
+    stream = receive(smart, link, np.random.default_rng(0))
+    q = np.array([1.003, 2.5, 3.71])
+    ok, pose, cov = predict(stream, (q * 1e9).astype(np.int64), link)
+    assert ok.all()
+    err = pose[:, 0] - (15.0 * q - 0.5 * a * q**2)
+    np.testing.assert_allclose(err, np.sqrt(cov[:, 0, 0]), rtol=0.02)
+    # a message's own covariance enters through the extrapolation's lever: p_i (1 + d/span) - p_prev d/span
+    noisy = replace(smart, cov=np.tile(np.diag([0.04, 0.01, 0.0, 0.0, 0.0, 1e-4]), (len(t), 1, 1)))
+    _ok, _p, cov_n = predict(receive(noisy, link, np.random.default_rng(0)), (q * 1e9).astype(np.int64), link)
+    d = q - (np.floor(q * 100 + 1e-9) / 100 - 0.1)  # the last message arrived: sent 0.1 s before
+    lever = d / 0.2
+    np.testing.assert_allclose(cov_n[:, 0, 0] - cov[:, 0, 0], 0.04 * ((1 + lever) ** 2 + lever**2), rtol=1e-6)
+
+
 @pytest.mark.parametrize("slope", [0.0, 0.04, -0.04])
 def test_the_body_origin_height_comes_from_the_road_under_the_car(slope: float) -> None:
     # the generator's body origin is on the road (PARAMS: box bottom at the origin); the road under a car 40 m
@@ -506,7 +528,7 @@ def test_sequence_acquires_the_lead_among_parked_cars_never_a_wrong_one_and_brid
 
     t_ns, boxes, est, smart, truth_rel, visible = _drive(moving=True)
     # the smart vehicle drives at constant velocity: extrapolating its broadcast is exact (no error growth)
-    link = V2VParams(latency_s=0.05, loss_fraction=0.2, speed_sigma_mps=1e-3, yaw_rate_sigma_rps=1e-4)
+    link = V2VParams(latency_s=0.05, loss_fraction=0.2, accel_sigma_mps2=1e-3, yaw_accel_sigma_rps2=1e-4)
     stream = receive(smart, link, np.random.default_rng(1))
     out = associate_sequence(t_ns, boxes, est, stream, link, AssociateParams())
     assoc = out.associated

@@ -18,8 +18,11 @@ class V2VParams:
     latency_s: float = 0.05
     loss_fraction: float = 0.0
     max_age_s: float = 1.0  # no prediction from a message older than this
-    speed_sigma_mps: float = 0.5  # the constant-velocity extrapolation's error growth
-    yaw_rate_sigma_rps: float = 0.05
+    # what the constant-velocity extrapolation misses: the lead's acceleration (braking, and v^2 / R in a curve:
+    # 1.7 m/s^2 at 13 m/s on a 100 m radius) and yaw acceleration (entering and leaving curves)
+    accel_sigma_mps2: float = 1.5
+    yaw_accel_sigma_rps2: float = 0.2
+    speed_prior_sigma_mps: float = 20.0  # with one message received, no velocity: the pose held, this uncertain
     # the extrapolation's velocity is taken over at least this much of the link's history: between consecutive
     # 200 Hz messages (5 ms) a centimetre of pose noise (a raw pose) is metres per second of velocity
     velocity_baseline_s: float = 0.2
@@ -81,8 +84,15 @@ def predict(stream: V2VStream, t_ns: np.ndarray, params: V2VParams) -> tuple[np.
     vel[:, 2] = np.where(has, dyaw / safe, 0.0)
     d = dt[ok]
     pose[ok] = stream.pose[ii] + vel * d[:, None]
+    # the secant velocity holds at the middle of its span: extrapolated d past its end under an acceleration a,
+    # the pose is a d (span + d) / 2 off; the two messages' own errors enter as p_i (1 + d/span) - p_prev d/span
+    # (independent: the larger, safe side for slowly varying errors)
+    lever = np.where(has, d / safe, 0.0)
+    drift = d * (np.where(has, span, 0.0) + d) / 2.0
     grow = np.zeros((len(ii), 3, 3))
-    grow[:, 0, 0] = grow[:, 1, 1] = (params.speed_sigma_mps * d) ** 2
-    grow[:, 2, 2] = (params.yaw_rate_sigma_rps * d) ** 2
-    cov[ok] = stream.cov[ii] + grow
+    grow[:, 0, 0] = grow[:, 1, 1] = (params.accel_sigma_mps2 * drift) ** 2
+    grow[:, 2, 2] = (params.yaw_accel_sigma_rps2 * drift) ** 2
+    grow[~has, 0, 0] = grow[~has, 1, 1] = (params.speed_prior_sigma_mps * d[~has]) ** 2
+    w_i, w_prev = (1.0 + lever) ** 2, lever**2
+    cov[ok] = w_i[:, None, None] * stream.cov[ii] + w_prev[:, None, None] * stream.cov[prev] + grow
     return ok, pose, cov

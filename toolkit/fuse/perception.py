@@ -19,6 +19,7 @@ import numpy as np
 
 from toolkit.config import FuseConfig
 from toolkit.errors import InputError
+from toolkit.ford.sensors import noise_model
 from toolkit.fuse.load import FuseInput
 from toolkit.fuse.nodes import fused_stream, run_node2
 from toolkit.perceive.lidar import LidarPerception, lidar_perception
@@ -36,6 +37,19 @@ def follower_estimate(
     return fused_stream(run_node2(own, noisy, noisy_local, p_wl, q_wl, None, label="own"))
 
 
+def _with_raw_covariance(raw: Trajectory, vehicle: int) -> Trajectory:
+    """The smart vehicle's raw poses with a covariance: their own, or (a Ford /pose_raw carries none) the
+    stationary covariance of the synthetic vehicle's raw-pose error (toolkit.ford.sensors.noise_model, calibrated
+    to the paper's basic experiment: 0.1 m per horizontal axis), so the V2V prediction and the perceived pose
+    claim the smart pose's error instead of none."""
+    if raw.cov is not None or len(raw) == 0:
+        return raw
+    n = noise_model(vehicle)
+    var = np.square([*n.raw_pos_gm_sigma_m, *n.raw_att_gm_sigma_rad])
+    var += np.square([*n.raw_pos_white_sigma_m, *(n.raw_att_white_sigma_rad,) * 3])
+    return replace(raw, cov=np.broadcast_to(np.diag(var), (len(raw), 6, 6)).copy())
+
+
 def sourced_perception(
     inp: FuseInput,
     config: FuseConfig,
@@ -50,7 +64,7 @@ def sourced_perception(
         raise InputError(f"{inp.source}: perception.source = {p.source!r} reads the input MCAP; give a converted MCAP")
     if p.source == "topic":
         return read_perceived_topic(inp.mcap, p.topic, win.t0_ns, win.t1_ns, frame, child), None
-    smart = win.smart_raw if p.smart_pose == "raw" else win.smart_truth
+    smart = _with_raw_covariance(win.smart_raw, inp.smart_vehicle) if p.smart_pose == "raw" else win.smart_truth
     out = lidar_perception(
         inp.mcap,
         inp.smart_vehicle,
