@@ -84,8 +84,8 @@ class ScanToCloud:
         counts = self.decoder.count(buf, sc.pk_data, sc.scan_start, names)
         frames = sc.frame
         if self.frame_prefix:
-            names = {f: prefixed_frame(_text(f), self.frame_prefix) for f in dict.fromkeys(frames)}
-            frames = np.array([names[f] for f in frames], dtype=object)
+            renamed = {f: prefixed_frame(_text(f), self.frame_prefix) for f in dict.fromkeys(frames)}
+            frames = np.array([renamed[f] for f in frames], dtype=object)
         pay, data_off = cloud_messages(t, frames, counts, self.encoding, sc.seq)
         self.decoder.fill(buf, sc.pk_data, sc.scan_start, sc.pk_stamp_ns, pay.buf, data_off, counts)
         self.scans += len(counts)
