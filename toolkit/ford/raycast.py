@@ -448,6 +448,12 @@ def cast_blocks(
         tb = block_t[b]
         cell0 = (ia * n_bins // 36000) * n_bands
         h0, gx0, gy0 = _ground_at(block_origin[b, 0], block_origin[b, 1], gflat, gnx, gny, x0, y0, inv_cell)
+        # the block's pose as scalars: read once, not per laser (stores to the outputs could alias them; ~3 %)
+        r00, r01, r02 = r[0, 0], r[0, 1], r[0, 2]
+        r10, r11, r12 = r[1, 0], r[1, 1], r[1, 2]
+        r20, r21, r22 = r[2, 0], r[2, 1], r[2, 2]
+        bx, by, bz = block_origin[b, 0], block_origin[b, 1], block_origin[b, 2]
+        vx, vy, vz = block_vel[b, 0], block_vel[b, 1], block_vel[b, 2]
         for j in range(n_lasers):
             best = ego_range[ia, j]
             if best < _INF:  # the own vehicle (its table): no ray to set up, nothing else to look for
@@ -458,13 +464,13 @@ def cast_blocks(
                 l_extra[j] = 0.0
                 continue
             sx, sy, sz = cos_w[j] * ca, -cos_w[j] * sa, sin_w[j]
-            dx = r[0, 0] * sx + r[0, 1] * sy + r[0, 2] * sz
-            dy = r[1, 0] * sx + r[1, 1] * sy + r[1, 2] * sz
-            dz = r[2, 0] * sx + r[2, 1] * sy + r[2, 2] * sz
+            dx = r00 * sx + r01 * sy + r02 * sz
+            dy = r10 * sx + r11 * sy + r12 * sz
+            dz = r20 * sx + r21 * sy + r22 * sz
             dt = laser_dt[j]
-            ox = block_origin[b, 0] + block_vel[b, 0] * dt
-            oy = block_origin[b, 1] + block_vel[b, 1] * dt
-            oz = block_origin[b, 2] + block_vel[b, 2] * dt
+            ox = bx + vx * dt
+            oy = by + vy * dt
+            oz = bz + vz * dt
             u_por = (bits[b, j] & 0xFFFF) * (1.0 / 65536.0)
             hit = HIT_NONE
             cosi = 1.0
