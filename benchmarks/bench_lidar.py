@@ -4,12 +4,15 @@ wall time and memory of `toolkit synth --lidar red`.
 Run: NUMBA_NUM_THREADS=1 python benchmarks/bench_lidar.py [--revolutions 60] [--duration 300] [--skip-synth]
 
 - ray casting: the kernel alone (toolkit.ford.raycast.cast_blocks) on --revolutions revolutions of the follower's
-  red sensor (a 60 s scenario), CPU time of this process (best of 3 rounds), and the whole revolution (poses,
+  red sensor (a 60 s scenario), CPU time of this process (median of 5 rounds), and the whole revolution (poses,
   culling, casting, noise, packet encoding); peer: Open3D's RaycastingScene (Embree, nthreads=1) on the same rays
-  against the same scene as triangles (ideal snapshots: no motion, no noise), CPU time, BVH built beforehand.
-  CPU time, not wall: on a shared machine the wall time mostly measures the other processes.
-- where the time goes: the CPU time of each part of consecutive revolutions (casting, binning, poses, the moving
-  cars, packet encoding, the ground-truth objects message), as synth runs them.
+  against the same scene as triangles (ideal snapshots: no motion, no noise), CPU time (median of 5 rounds), BVH
+  built beforehand. CPU time, not wall: on a shared machine the wall time mostly measures the other processes.
+- where the kernel's time goes: the kernel on the same rays with parts of the scene taken away (all but the own
+  vehicle; all primitives; each class of primitives), the rays' outcomes and the culling candidates per ray. Runs
+  against any tree: PYTHONPATH=<tree> python benchmarks/bench_lidar.py (the kernel's signature is read by name).
+- where a revolution's time goes: the CPU time of each part of consecutive revolutions (casting, binning, poses,
+  the moving cars, packet encoding, the ground-truth objects message), as synth runs them.
 - synth: `toolkit synth OUT --duration D --lidar red` as a subprocess (imports, both vehicles' bags; the second
   vehicle's bag is written by a forked worker when there are two cores), wall time, CPU time (all processes and
   the busiest one: the wall time on an idle 2-core machine) and the peak RSS of the largest process, at D and
