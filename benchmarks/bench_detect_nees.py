@@ -86,6 +86,34 @@ def _wedges(path: Path, sensors: str, truth, max_revs: int | None):
     return np.array(stamps, np.int64), pts, times
 
 
+def box_components(err: np.ndarray, cov: np.ndarray, yaw_rad: np.ndarray) -> np.ndarray:
+    """(N, 3, 2) per box: (error, variance) of the anchor along the box's length u and width v with the yaw's lever
+    taken out, and of the yaw; the three NEES terms err^2 / var sum to the box's NEES (the detector's covariance is
+    R diag(var_u, var_v) R^T + j j^T var_yaw)."""
+    var_yaw = cov[:, 2, 2]
+    j = cov[:, :2, 2] / var_yaw[:, None]
+    p = cov[:, :2, :2] - j[:, :, None] * j[:, None, :] * var_yaw[:, None, None]
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    r = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # columns u, v
+    p_box = np.einsum("nji,njk,nkl->nil", r, p, r)
+    d = np.einsum("nji,nj->ni", r, err[:, :2] - j * err[:, 2:3])
+    out = np.empty((len(err), 3, 2))
+    out[:, 0] = np.column_stack([d[:, 0], p_box[:, 0, 0]])
+    out[:, 1] = np.column_stack([d[:, 1], p_box[:, 1, 1]])
+    out[:, 2] = np.column_stack([err[:, 2], var_yaw])
+    return out
+
+
+def component_line(name: str, comp: np.ndarray) -> str:
+    """rms, median sd and mean NEES term of u, v, yaw (mm, mm, deg)."""
+    parts = []
+    for i, (label, scale) in enumerate((("u", 1e3), ("v", 1e3), ("yaw", np.degrees(1.0)))):
+        e, var = comp[:, i, 0], comp[:, i, 1]
+        rms, sd = scale * np.sqrt(np.mean(e**2)), scale * np.median(np.sqrt(var))
+        parts.append(f"{label} {rms:6.2f} {sd:6.2f} {np.mean(e**2 / var):5.2f}")
+    return f"{name:18s} {len(comp):5d}  " + "   ".join(parts)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("mcap", type=Path)
@@ -96,6 +124,9 @@ def main() -> None:
     ap.add_argument("--no-times", action="store_true", help="detect without the points' firing times")
     ap.add_argument("--worst", type=int, default=0, help="print the revolutions of the N largest NEES")
     ap.add_argument("--set", action="append", default=[], help="FitParams/VehicleModel override, e.g. fit.x=1")
+    ap.add_argument(
+        "--dump", type=Path, help="npz of the scored boxes (range, error, covariance, yaw, points, extents)"
+    )
     args = ap.parse_args()
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from dataclasses import replace
@@ -196,6 +227,25 @@ def main() -> None:
         print(line(f"{f} face(s)", faces == f))
     print(line("cabin only", cabin))
     print(line("body seen", ~cabin))
+    print("components in the box frame (u: length, v: width; the yaw's lever taken out): rms / median sd / NEES")
+    comp = box_components(err, cov, np.array([r[8].yaw_rad[r[9]] for r in rows]))
+    for lo, hi in itertools.pairwise(BINS_M):
+        sel = (rng_m >= lo) & (rng_m < hi)
+        if sel.any():
+            print(component_line(f"{lo:.0f}-{hi:.0f} m", comp[sel]))
+    if args.dump:
+        np.savez(
+            args.dump,
+            range_m=rng_m,
+            err=err,
+            cov=cov,
+            n_points=npts,
+            n_faces=faces,
+            cabin=cabin,
+            yaw=np.array([r[8].yaw_rad[r[9]] for r in rows]),
+            extent=np.array([r[8].extent_m[r[9]] for r in rows]),
+            rev=np.array([r[7] for r in rows]),
+        )
     for j in np.argsort(-nees)[: args.worst]:
         r = rows[j]
         b, k = r[8], r[9]

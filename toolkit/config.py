@@ -197,6 +197,13 @@ class DetectConfig:
         5.0,
     )
     yaw_floor_deg: float = _f(0.3, "the smallest yaw std a box claims (deg; the synthetic Fusion: 0.2)", 0.0, 90.0)
+    time_sigma_s: float = _f(
+        0.0025,
+        "how well a box's time (its points' mean firing time) is known: the body moves by the fitted relative speed "
+        "times this (s; the synthetic scene lags its truth by ~2 ms)",
+        0.0,
+        1.0,
+    )
     gate_d2: float = _f(
         13.82, "association gate: squared Mahalanobis distance over x, y (13.82: chi-square(2) 99.9 %)", 0.1, 1000.0
     )

@@ -17,12 +17,18 @@
    cluster at range) gives no box: a miss rather than a box metres off.
 4. Vehicle model (params.VehicleModel): along each box axis, the near face's line plus half the model
    extent when that face has points (its offset is far better known than where the returns along the
-   other face stop); else the middle of both ends when both are seen; else the last return at the near end,
-   corrected by half a point spacing, plus half the model extent. The variance follows: the point
-   spacing (one ring's at that range and incidence, or the finer mean spacing of the distinct positions
-   the points show, where tilted rings or several sensors interleave), the face fit, the model's extent
-   uncertainty. A cluster without a return below the windows is the cabin seen alone: fitted as the
-   model's cabin box (shorter, narrower, its centre behind the body's), not as the body.
+   other face stop); else the middle of both ends when both are seen; else the near end plus half the model
+   extent. An end is where the returns stop: each scan line (a ring of one sensor) that reaches it leaves a
+   gap to the body's edge uniform over one ring's return spacing (the azimuth step times the range, over the
+   incidence), the lines' phases independent (several sensors, tilted rings), so the outermost return lies
+   inside the edge by the nearest of m such gaps, m the lines that reach the end (counted in the points):
+   mean s / (m + 1), variance m s^2 / ((m + 1)^2 (m + 2)): one line at a far car's edge, several at a near
+   one's. The range noise moves each return along its ray: across a face it is the face fit's spread,
+   along the axis that times the line of sight's component along it (largest at a near car's edges). The
+   variance also holds the face fit, the model's extent uncertainty, and how well the box's time is known
+   (time_sigma_s: the body moves by the faces' fitted relative speed). A cluster without a return below the
+   windows is the cabin seen alone: fitted as the model's cabin box (shorter, narrower, its centre behind the
+   body's), not as the body.
 5. Body origin o = c - R(psi) box_center; its (x, y, yaw) covariance is J diag(sigma_u^2, sigma_v^2 in
    the box frame, sigma_yaw^2) J^T, the yaw's column taken about the anchor (the seen faces' lines, or the
    middle of the seen extents: what the points fix), not the box centre: seen from behind, a heading error
@@ -192,7 +198,7 @@ def _line_time_fit(n, s_t, s_tt, s_b, s_bb, s_bt, s_a, s_aa, s_ab, s_at, lam, ou
 
 
 @nb.njit(cache=True)
-def _face_fits(px, py, pz, pt, z_cut, c, s, a_near, b_near, band, lam):
+def _face_fits(px, py, pz, ph, pt, z_cut, h_cut, c, s, a_near, b_near, band, lam):
     """Least-squares lines of the two near faces in the (e1, e2) frame of angle theta = atan2(s, c), each with
     its offset drifting linearly in the firing time `pt` (a revolution's seam, or several sensors' passes,
     show the same face at times up to 0.16 s apart, moved by the relative motion).
@@ -201,7 +207,8 @@ def _face_fits(px, py, pz, pt, z_cut, c, s, a_near, b_near, band, lam):
     e1 = a_near (a line along e2), face B is e2 = b_near; info = 1 / C_slope (divide by sigma^2 for the slope's
     information); mean: the face's offset at the mean along-face position and time 0; resid: the rms residual;
     speed: the offset's rate (m/s); c_mean: the offset's variance factor (var = sigma^2 c_mean). Points above
-    z_cut (a roof seen from above, inside the footprint) belong to no face."""
+    z_cut (a roof seen from above, inside the footprint), or higher than h_cut above the ground `ph` (the cabin, set in
+    from the lower body's faces), belong to no face."""
     n = px.shape[0]
     sa = saa = st = stt = sat = ta = taa = tat = 0.0
     sb = sbb = su = suu = sbu = tb = tbb = tbt = 0.0
@@ -211,7 +218,7 @@ def _face_fits(px, py, pz, pt, z_cut, c, s, a_near, b_near, band, lam):
     a_ref = a_near if not np.isnan(a_near) else 0.0
     b_ref = b_near if not np.isnan(b_near) else 0.0
     for i in range(n):
-        if pz[i] > z_cut:
+        if pz[i] > z_cut or ph[i] > h_cut:
             continue
         a = px[i] * c + py[i] * s
         b = -px[i] * s + py[i] * c
@@ -257,25 +264,6 @@ def _face_fits(px, py, pz, pt, z_cut, c, s, a_near, b_near, band, lam):
 
 
 @nb.njit(cache=True)
-def _mean_gap(px, py, c, s, min_gap):
-    """Mean spacing of the distinct positions of points along the direction (c, s): the effective spacing of the
-    returns across an edge (one ring's at one sensor's azimuth step; finer where tilted rings or several sensors
-    interleave), inf with fewer than three distinct positions."""
-    n = px.shape[0]
-    w = np.empty(n)
-    for i in range(n):
-        w[i] = px[i] * c + py[i] * s
-    w.sort()
-    gaps = 0
-    for i in range(1, n):
-        if w[i] - w[i - 1] > min_gap:
-            gaps += 1
-    if gaps < 2:
-        return np.inf
-    return (w[n - 1] - w[0]) / gaps
-
-
-@nb.njit(cache=True)
 def _anchor(lo, hi, spacing, model_ext, full_frac):
     """Where along an axis without a face the points fix the box: the near end when only it is seen (the centre
     is placed from it by the model), else the middle of the seen extent."""
@@ -286,25 +274,81 @@ def _anchor(lo, hi, spacing, model_ext, full_frac):
 
 
 @nb.njit(cache=True)
-def _axis_center(lo, hi, s_proj, face_n, face_mean, face_sigma2, spacing, model_ext, model_sigma, full_frac, corner):
+def _axis_lines(px, py, c, s, window, min_gap):
+    """(mean gap, low-end lines, high-end lines) of the points projected on the direction (c, s), positions closer
+    than min_gap counted as one (returns of one azimuth by several rings). The mean spacing of the distinct
+    positions is the effective spacing of the returns along the axis (finer than one ring's where tilted rings or
+    several sensors interleave; inf with fewer than three); the lines at an end: the distinct positions within
+    `window` (one ring's return spacing) of it, as each scan line (a ring of one sensor) that reaches the end puts
+    one return in any stretch of one spacing."""
+    n = px.shape[0]
+    w = np.empty(n)
+    for i in range(n):
+        w[i] = px[i] * c + py[i] * s
+    w.sort()
+    gaps = 0
+    for i in range(1, n):
+        if w[i] - w[i - 1] > min_gap:
+            gaps += 1
+    gap = np.inf if gaps < 2 else (w[n - 1] - w[0]) / gaps
+    m_lo = 1
+    last = w[0]
+    for i in range(1, n):
+        if w[i] - w[0] >= window:
+            break
+        if w[i] - last > min_gap:
+            m_lo += 1
+            last = w[i]
+    m_hi = 1
+    last = w[n - 1]
+    for i in range(n - 2, -1, -1):
+        if w[n - 1] - w[i] >= window:
+            break
+        if last - w[i] > min_gap:
+            m_hi += 1
+            last = w[i]
+    return gap, m_lo, m_hi
+
+
+@nb.njit(cache=True)
+def _end_moments(m, spacing, along_sigma):
+    """(mean, variance) of how far inside the body's edge its outermost return lies, seen by m scan lines whose
+    returns are `spacing` apart along the axis: each line's nearest return lies uniformly within one spacing of the
+    edge, the lines' phases independent (sensors, tilted rings), the outermost the nearest of the m (mean s / (m + 1),
+    variance m s^2 / ((m + 1)^2 (m + 2))); plus the range noise's component along the axis, `along_sigma`."""
+    mean = spacing / (m + 1.0)
+    var = m * spacing * spacing / ((m + 1.0) * (m + 1.0) * (m + 2.0))
+    return mean, var + along_sigma * along_sigma
+
+
+@nb.njit(cache=True)
+def _axis_center(
+    lo, hi, face_n, face_mean, face_sigma2, spacing, e_lo, v_lo, e_hi, v_hi, model_ext, model_sigma, full_frac, corner
+):
     """(centre, variance) along one box axis: the near face's line plus half the model extent when that face
-    has points; else the middle when both ends are seen; else the last return at the near end (corrected
-    by half a point spacing) plus half the model extent."""
+    has points; else the middle when both ends are seen; else the near end plus half the model extent. An end
+    is its outermost return moved out by e_lo (e_hi), the mean gap between it and the edge, of variance v_lo
+    (v_hi) (_end_moments); `spacing`: the mean spacing of the returns, which says whether both ends are seen."""
     ext = hi - lo + spacing
-    end_var = spacing * spacing / 12.0 + corner * corner
-    near = _near(s_proj, lo, hi)
+    near = _near(0.0, lo, hi)
+    corner2 = corner * corner
     if np.isnan(near) or (face_n == 0 and ext >= full_frac * model_ext):
+        mid = 0.5 * ((lo - e_lo) + (hi + e_hi))
+        var = 0.25 * (v_lo + v_hi) + 0.5 * corner2
         if ext >= full_frac * model_ext:
-            return 0.5 * (lo + hi), 0.5 * end_var
+            return mid, var
         miss = max(model_ext - ext, 0.0)
-        return 0.5 * (lo + hi), miss * miss / 12.0 + 0.5 * end_var
+        return mid, miss * miss / 12.0 + var
     sign = 1.0 if near == lo else -1.0  # the box extends away from the sensor
     if face_n > 0:
         pos = face_mean
-        var = face_sigma2 + corner * corner
+        var = face_sigma2 + corner2
+    elif sign > 0:
+        pos = lo - e_lo
+        var = v_lo + corner2
     else:
-        pos = near - sign * 0.5 * spacing
-        var = end_var
+        pos = hi + e_hi
+        var = v_hi + corner2
     return pos + sign * 0.5 * model_ext, var + 0.25 * model_sigma * model_sigma
 
 
@@ -368,6 +412,7 @@ def _fit_all(
         lam,
         cab_dx,
         cab_sig,
+        time_sigma,
     ) = (
         fp[0],
         fp[1],
@@ -398,6 +443,7 @@ def _fit_all(
         fp[26],
         fp[27],
         fp[28],
+        fp[29],
     )
     min_points = ip[0]
     min_face = ip[1]
@@ -412,6 +458,7 @@ def _fit_all(
         px0 = np.empty(m)
         py0 = np.empty(m)
         pz = np.empty(m)
+        ph = np.empty(m)
         pt = np.empty(m)
         x0 = y0 = zlo = hlo = np.inf
         x1 = y1 = zhi = hhi = -np.inf
@@ -421,6 +468,7 @@ def _fit_all(
             px0[j] = x[i] - sx
             py0[j] = y[i] - sy
             pz[j] = z[i]
+            ph[j] = h[i]
             pt[j] = t[i]
             t_ref += t[i]
             x0 = min(x0, px0[j])
@@ -440,6 +488,10 @@ def _fit_all(
         px = px0.copy()
         py = py0.copy()
         z_cut = zhi - roof_band if zhi - zlo > 3.0 * roof_band else np.inf
+        # the faces are the lower body's (full length and width) when it is seen: the cabin's sides are set in from
+        # them, so its returns would pull a side face's line inwards; a cabin seen alone gives the faces itself
+        cabin = hlo > body_top - BODY_BAND_M
+        h_cut = np.inf if cabin else body_top
         # 1. rectangle search, 2. refinement by the near faces' lines (sensor at the origin of px, py), each
         # face's offset drifting with the firing time: the points are moved back to t_ref by the drift found
         if m > max_search:  # the search on an even subsample; the line fits below use every point
@@ -453,7 +505,7 @@ def _fit_all(
             c = np.cos(th)
             s = np.sin(th)
             a0, a1, b0, b1 = _extents(px, py, c, s)
-            ff = _face_fits(px, py, pz, pt, z_cut, c, s, _near(0.0, a0, a1), _near(0.0, b0, b1), band, lam)
+            ff = _face_fits(px, py, pz, ph, pt, z_cut, h_cut, c, s, _near(0.0, a0, a1), _near(0.0, b0, b1), band, lam)
             ok_a = ff[2] >= min_face and not np.isnan(ff[1])
             ok_b = ff[10] >= min_face and not np.isnan(ff[9])
             wa = ff[1] if ok_a else 0.0
@@ -472,7 +524,7 @@ def _fit_all(
         c = np.cos(th)
         s = np.sin(th)
         a0, a1, b0, b1 = _extents(px, py, c, s)
-        ff = _face_fits(px, py, pz, pt, z_cut, c, s, _near(0.0, a0, a1), _near(0.0, b0, b1), band, lam)
+        ff = _face_fits(px, py, pz, ph, pt, z_cut, h_cut, c, s, _near(0.0, a0, a1), _near(0.0, b0, b1), band, lam)
         na = int(ff[2]) if ff[2] >= min_face and not np.isnan(ff[1]) else 0
         nbf = int(ff[10]) if ff[10] >= min_face and not np.isnan(ff[9]) else 0
         # each face's spread about its line: its residuals pooled with the prior (PRIOR_DOF pseudo-points)
@@ -535,9 +587,18 @@ def _fit_all(
         cy_ = np.cos(yaw)
         sy_ = np.sin(yaw)
         # the spacing of one ring's returns at this range and incidence, or the finer one the points show
-        spacing_u = min(rng * daz / max(dir_v, 0.2), _mean_gap(px, py, cy_, sy_, MIN_GAP_M))  # along u
-        spacing_v = min(rng * daz / max(dir_u, 0.2), _mean_gap(px, py, -sy_, cy_, MIN_GAP_M))  # along v
-        cabin = hlo > body_top - BODY_BAND_M
+        ring_u = rng * daz / max(dir_v, 0.2)  # one ring's return spacing along u, along v
+        ring_v = rng * daz / max(dir_u, 0.2)
+        gap_u, m_ulo, m_uhi = _axis_lines(px, py, cy_, sy_, ring_u, MIN_GAP_M)
+        gap_v, m_vlo, m_vhi = _axis_lines(px, py, -sy_, cy_, ring_v, MIN_GAP_M)
+        spacing_u = min(ring_u, gap_u)  # the spacing the points show (whether both ends are seen)
+        spacing_v = min(ring_v, gap_v)
+        # each end: the scan lines reaching it (m), the gap to the edge they leave (_end_moments), and the range
+        # noise along the axis (sigma times the line of sight's component along it, at that end)
+        e_ulo, v_ulo = _end_moments(m_ulo, ring_u, sigma_s0 * abs(lo_u) / max(np.hypot(lo_u, cv_), 1e-6))
+        e_uhi, v_uhi = _end_moments(m_uhi, ring_u, sigma_s0 * abs(hi_u) / max(np.hypot(hi_u, cv_), 1e-6))
+        e_vlo, v_vlo = _end_moments(m_vlo, ring_v, sigma_s0 * abs(lo_v) / max(np.hypot(cu_, lo_v), 1e-6))
+        e_vhi, v_vhi = _end_moments(m_vhi, ring_v, sigma_s0 * abs(hi_v) / max(np.hypot(cu_, hi_v), 1e-6))
         if cabin and na + nbf == 0:
             continue  # a few returns through the glass, no face: no pose worth a box
         # no return from below the windows: what is seen is the cabin, a box shorter and narrower than the body,
@@ -545,8 +606,19 @@ def _fit_all(
         m_len, m_wid = (cab_len, cab_wid) if cabin else (length, width)
         s_len, s_wid = (cab_sig, cab_sig) if cabin else (sig_l, sig_w)
         bcx_m = bcx + cab_dx if cabin else bcx
-        cu, var_u = _axis_center(lo_u, hi_u, 0.0, fu_n, fu_mean, fu_var, spacing_u, m_len, s_len, full_frac, corner)
-        cv, var_v = _axis_center(lo_v, hi_v, 0.0, fv_n, fv_mean, fv_var, spacing_v, m_wid, s_wid, full_frac, corner)
+        # how far the surface the returns stop at may be off the box: the body's corners, or the cabin's glass
+        # (porous, dark: its returns stop anywhere up to cabin_sigma_m short of the cabin's edges)
+        end_sig = cab_sig if cabin else corner
+        cu, var_u = _axis_center(
+            lo_u, hi_u, fu_n, fu_mean, fu_var, spacing_u, e_ulo, v_ulo, e_uhi, v_uhi, m_len, s_len, full_frac, end_sig
+        )
+        cv, var_v = _axis_center(
+            lo_v, hi_v, fv_n, fv_mean, fv_var, spacing_v, e_vlo, v_vlo, e_vhi, v_vhi, m_wid, s_wid, full_frac, end_sig
+        )
+        # when the points were seen is known to time_sigma_s only: the body moved by the faces' fitted relative
+        # speed (vx, vy, sensor frame) times that along each axis
+        var_u += (time_sigma * (vx * cy_ + vy * sy_)) ** 2
+        var_v += (time_sigma * (-vx * sy_ + vy * cy_)) ** 2
         # centre in the follower frame: cu along u = (cos yaw, sin yaw), cv along v = (-sin yaw, cos yaw)
         cx = sx + cu * cy_ - cv * sy_
         cyy = sy + cu * sy_ + cv * cy_
@@ -641,6 +713,7 @@ def fit_boxes(
             (fit.surface_sigma_m / fit.relative_speed_sigma_mps) ** 2,
             vehicle.cabin_center_x_m,
             vehicle.cabin_sigma_m,
+            fit.time_sigma_s,
         ],
         dtype=np.float64,
     )

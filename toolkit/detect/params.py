@@ -90,6 +90,7 @@ class FitParams:
     azimuth_step_deg: float = 0.166  # HDL-32E at 600 rpm: the spacing of returns along a ring
     corner_sigma_m: float = 0.05  # a body is not a box: rounded corners, mirrors (the synthetic one is: 0.0045)
     yaw_floor_deg: float = 0.3
+    time_sigma_s: float = 0.0025  # when a box's points were seen (its t_s), known to this: stamps, the scene's motion
     relative_speed_sigma_mps: float = 3.0  # prior on how fast a face moves relative to the sensor (its drift
     # between passes: a revolution's seam, the next sensor of a merged rig)
 

@@ -40,6 +40,7 @@ def lidar_settings(config: FuseConfig) -> LidarPerceptionSettings:
         max_extent_m=d.max_extent_m,
         corner_sigma_m=d.corner_sigma_m,
         yaw_floor_deg=d.yaw_floor_deg,
+        time_sigma_s=d.time_sigma_s,
     )
     return LidarPerceptionSettings(
         sensors=lidar_sensors(p.lidar),
