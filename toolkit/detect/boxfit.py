@@ -328,13 +328,17 @@ def _axis_center(
     """(centre, variance) along one box axis: the near face's line plus half the model extent when that face
     has points; else the middle when both ends are seen; else the near end plus half the model extent. An end
     is its outermost return moved out by e_lo (e_hi), the mean gap between it and the edge, of variance v_lo
-    (v_hi) (_end_moments); `spacing`: the mean spacing of the returns, which says whether both ends are seen."""
+    (v_hi) (_end_moments); `spacing`: the mean spacing of the returns, which says whether both ends are seen;
+    both ends seen farther apart than the model extent: the middle uncertain by half the excess."""
     ext = hi - lo + spacing
     near = _near(0.0, lo, hi)
     corner2 = corner * corner
     if np.isnan(near) or (face_n == 0 and ext >= full_frac * model_ext):
         mid = 0.5 * ((lo - e_lo) + (hi + e_hi))
-        var = 0.25 * (v_lo + v_hi) + 0.5 * corner2
+        # seen longer than the model: one end is not the body's (a neighbour's returns merged in), which one is
+        # unknown, so the middle is off by up to half the excess
+        over = max(hi - lo - model_ext, 0.0)
+        var = 0.25 * (v_lo + v_hi) + 0.5 * corner2 + 0.25 * over * over
         if ext >= full_frac * model_ext:
             return mid, var
         miss = max(model_ext - ext, 0.0)
