@@ -47,6 +47,8 @@ from toolkit.detect.params import FitParams, VehicleModel
 BODY_BAND_M = 0.1  # a cluster whose lowest return is above lower_body_top_m - this saw the cabin only
 PRIOR_DOF = 4.0  # weight of surface_sigma_m, in points, against a face's own residuals
 MIN_GAP_M = 0.004  # positions along an edge closer than this are one (returns of one azimuth, several rings)
+N_LINES = 32  # a sensor's rings interleave at most this finely within one ring's return spacing (32 lasers): an end's
+# lines are told apart down to min(MIN_GAP_M, spacing / N_LINES)
 
 
 @dataclass(frozen=True)
@@ -274,13 +276,13 @@ def _anchor(lo, hi, spacing, model_ext, full_frac):
 
 
 @nb.njit(cache=True)
-def _axis_lines(px, py, c, s, window, min_gap):
-    """(mean gap, low-end lines, high-end lines) of the points projected on the direction (c, s), positions closer
-    than min_gap counted as one (returns of one azimuth by several rings). The mean spacing of the distinct
-    positions is the effective spacing of the returns along the axis (finer than one ring's where tilted rings or
-    several sensors interleave; inf with fewer than three); the lines at an end: the distinct positions within
-    `window` (one ring's return spacing) of it, as each scan line (a ring of one sensor) that reaches the end puts
-    one return in any stretch of one spacing."""
+def _axis_lines(px, py, c, s, window, min_gap, line_gap):
+    """(mean gap, low-end lines, high-end lines) of the points projected on the direction (c, s). The mean spacing
+    of the positions more than min_gap apart (closer ones: returns of one azimuth by several rings) is the effective
+    spacing of the returns along the axis (finer than one ring's where tilted rings or several sensors interleave;
+    inf with fewer than three). The lines at an end: the positions more than line_gap apart within `window` (one
+    ring's return spacing) of it, as each scan line (a ring of one sensor) that reaches the end puts one return in
+    any stretch of one spacing."""
     n = px.shape[0]
     w = np.empty(n)
     for i in range(n):
@@ -296,7 +298,7 @@ def _axis_lines(px, py, c, s, window, min_gap):
     for i in range(1, n):
         if w[i] - w[0] >= window:
             break
-        if w[i] - last > min_gap:
+        if w[i] - last > line_gap:
             m_lo += 1
             last = w[i]
     m_hi = 1
@@ -304,7 +306,7 @@ def _axis_lines(px, py, c, s, window, min_gap):
     for i in range(n - 2, -1, -1):
         if w[n - 1] - w[i] >= window:
             break
-        if last - w[i] > min_gap:
+        if last - w[i] > line_gap:
             m_hi += 1
             last = w[i]
     return gap, m_lo, m_hi
@@ -593,8 +595,8 @@ def _fit_all(
         # the spacing of one ring's returns at this range and incidence, or the finer one the points show
         ring_u = rng * daz / max(dir_v, 0.2)  # one ring's return spacing along u, along v
         ring_v = rng * daz / max(dir_u, 0.2)
-        gap_u, m_ulo, m_uhi = _axis_lines(px, py, cy_, sy_, ring_u, MIN_GAP_M)
-        gap_v, m_vlo, m_vhi = _axis_lines(px, py, -sy_, cy_, ring_v, MIN_GAP_M)
+        gap_u, m_ulo, m_uhi = _axis_lines(px, py, cy_, sy_, ring_u, MIN_GAP_M, min(MIN_GAP_M, ring_u / N_LINES))
+        gap_v, m_vlo, m_vhi = _axis_lines(px, py, -sy_, cy_, ring_v, MIN_GAP_M, min(MIN_GAP_M, ring_v / N_LINES))
         spacing_u = min(ring_u, gap_u)  # the spacing the points show (whether both ends are seen)
         spacing_v = min(ring_v, gap_v)
         # each end: the scan lines reaching it (m), the gap to the edge they leave (_end_moments), and the range
