@@ -43,11 +43,13 @@ def car_box(
 
 
 def rays(
-    azimuth_step_deg: float = AZIMUTH_STEP_DEG, window_deg: tuple[float, float] | None = None
+    azimuth_step_deg: float = AZIMUTH_STEP_DEG,
+    window_deg: tuple[float, float] | None = None,
+    azimuth0_deg: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(directions (R, 3) unit, ring (R,)) of one revolution, or of its firings with azimuths inside
-    `window_deg` (lo, hi), on the same azimuth grid."""
-    az = np.arange(0.0, 360.0, azimuth_step_deg)
+    `window_deg` (lo, hi), on the same azimuth grid (its first firing at azimuth0_deg: the head's phase)."""
+    az = np.arange(0.0, 360.0, azimuth_step_deg) + azimuth0_deg % azimuth_step_deg
     if window_deg is not None:
         lo, hi = window_deg
         az = az[((az - lo) % 360.0) <= ((hi - lo) % 360.0)]
@@ -85,12 +87,20 @@ def scan(
     max_range_m: float = 100.0,
     azimuth_step_deg: float = AZIMUTH_STEP_DEG,
     window_deg: tuple[float, float] | None = None,
+    azimuth0_deg: float = 0.0,
+    tilt_deg: tuple[float, float] = (0.0, 0.0),
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(points (M, 3) float32, ring (M,), hit (M,): -1 ground, else the box index) of one revolution.
 
     The road is the plane z = slope * x (a grade along the follower's heading). `window_deg`: cast only the
-    firings inside this azimuth window (a test about one object need not cast the whole revolution)."""
-    d, ring = rays(azimuth_step_deg, window_deg)
+    firings inside this azimuth window (a test about one object need not cast the whole revolution);
+    `azimuth0_deg`: the head's phase, where its azimuth grid starts; `tilt_deg`: the head's roll and pitch."""
+    d, ring = rays(azimuth_step_deg, window_deg, azimuth0_deg)
+    if tilt_deg != (0.0, 0.0):  # the head rolled about x, then pitched about y (a tilted mount)
+        r, p = np.radians(tilt_deg)
+        rx = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(r), -np.sin(r)], [0.0, np.sin(r), np.cos(r)]])
+        ry = np.array([[np.cos(p), 0.0, np.sin(p)], [0.0, 1.0, 0.0], [-np.sin(p), 0.0, np.cos(p)]])
+        d = d @ (ry @ rx).T
     origin = np.asarray(sensor, dtype=np.float64)
     denom = d[:, 2] - slope * d[:, 0]
     with np.errstate(divide="ignore", invalid="ignore"):

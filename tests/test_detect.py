@@ -37,14 +37,15 @@ from toolkit.trajectory import Trajectory
 # 1.35 m ahead of it and 0.74 m up (tests/pointsets.car_box)
 PARAMS = DetectParams(ground=GroundParams(ground_z0_m=0.0), vehicle=VehicleModel(box_center_m=(1.35, 0.0, 0.74)))
 # the generator's bodies are exact boxes of the model's size (no inset cabin): model-extent and corner
-# uncertainties near zero, the surface spread about the range noise seen across a face
+# uncertainties near zero (3 mm: the L-shape's two lines share the corner's returns), the surface spread about
+# the range noise seen across a face
 EXACT = replace(
     PARAMS,
-    fit=replace(PARAMS.fit, corner_sigma_m=0.004, yaw_floor_deg=0.02, surface_sigma_m=0.02),
+    fit=replace(PARAMS.fit, corner_sigma_m=0.003, yaw_floor_deg=0.02, surface_sigma_m=0.02),
     vehicle=replace(
         PARAMS.vehicle,
-        length_sigma_m=0.004,
-        width_sigma_m=0.004,
+        length_sigma_m=0.003,
+        width_sigma_m=0.003,
         cabin_length_m=4.87,
         cabin_width_m=1.85,
         cabin_center_x_m=0.0,
@@ -203,6 +204,44 @@ def test_relative_pose_nees_is_consistent_against_truth() -> None:
     for sel in [ranges < 30, ranges >= 30, faces == 1, faces == 2]:
         assert 1.5 < nees[sel].mean() < 5.0
     assert np.mean(nees <= chi2.ppf(0.95, 3)) > 0.88
+
+
+# four roof sensors as the Ford rig's: x, y, roll outward and pitch (the front pair nose-down) in deg
+NO_FLOORS = replace(EXACT, fit=replace(EXACT.fit, corner_sigma_m=0.0))  # the ends alone place the width's middle
+RIG = ((0.6, 0.55, -10.0, 4.0), (0.6, -0.55, 10.0, 4.0), (-0.6, 0.55, -10.0, 0.0), (-0.6, -0.55, 10.0, 0.0))
+
+
+def _lateral_terms(x: float, rng: np.random.Generator) -> tuple[float, float]:
+    """A car `x` ahead, its rear face seen by the four tilted sensors of RIG, each head at its own random phase (their
+    returns merged): the squared lateral error of its body origin and that error's variance, both given the yaw
+    error (the yaw's lever out)."""
+    y = rng.uniform(-0.3, 0.3)
+    box = car_box(x, y, 0.0)
+    pts = np.vstack([scan([box], rng, sensor=(sx, sy, 1.9), window_deg=window_around(box, (sx, sy)),
+                          azimuth0_deg=rng.uniform(0.0, 360.0), tilt_deg=(roll, pitch))[0]
+                     for sx, sy, roll, pitch in RIG])  # fmt: skip
+    b = detect_revolution(pts, NO_FLOORS, yaw_prior_rad=0.0).boxes
+    k = int(np.argmin(np.hypot(b.origin[:, 0] - x, b.origin[:, 1] - y)))
+    c = b.cov[k]
+    e_y = b.origin[k, 1] - y - c[1, 2] / c[2, 2] * b.yaw_rad[k]
+    return e_y**2, c[1, 1] - c[1, 2] ** 2 / c[2, 2]
+
+
+def test_a_rear_faces_lateral_error_grows_with_range_as_its_ends_scan_lines_say() -> None:
+    """Across the rear face the body is placed by where the returns stop at both ends; four sensors' scan lines
+    reach each end with independent phases, so the outermost return is the nearest of four gaps of one ring's
+    spacing (which grows with range): its variance is m s^2 / ((m + 1)^2 (m + 2)), not the (s / m)^2 / 12 of evenly
+    interleaved lines. The lateral NEES (given the yaw) is chi-square(1) at 12 m and at 40 m, and the claimed std
+    grows with range as the error does."""
+    rng = np.random.default_rng(5)
+    n = 60
+    lo, hi = chi2.ppf([0.005, 0.995], n) / n
+    sd = {}
+    for x in (12.0, 40.0):
+        e2, var = np.array([_lateral_terms(x, rng) for _ in range(n)]).T
+        assert lo <= np.mean(e2 / var) <= hi, (x, np.mean(e2 / var), lo, hi)
+        sd[x] = (np.sqrt(e2.mean()), np.sqrt(var.mean()))
+    assert sd[40.0][0] > 2.0 * sd[12.0][0] and sd[40.0][1] > 2.0 * sd[12.0][1], sd
 
 
 def _seam_scan(x: float, rng: np.random.Generator, closing_mps: float, params=EXACT):

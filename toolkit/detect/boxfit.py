@@ -200,7 +200,7 @@ def _line_time_fit(n, s_t, s_tt, s_b, s_bb, s_bt, s_a, s_aa, s_ab, s_at, lam, ou
 
 
 @nb.njit(cache=True)
-def _face_fits(px, py, pz, ph, pt, z_cut, h_cut, c, s, a_near, b_near, band, lam):
+def _face_fits(px, py, pz, ph, pt, z_cut, h_cut, c, s, a_near, b_near, band, band_up, lam):
     """Least-squares lines of the two near faces in the (e1, e2) frame of angle theta = atan2(s, c), each with
     its offset drifting linearly in the firing time `pt` (a revolution's seam, or several sensors' passes,
     show the same face at times up to 0.16 s apart, moved by the relative motion).
@@ -209,8 +209,8 @@ def _face_fits(px, py, pz, ph, pt, z_cut, h_cut, c, s, a_near, b_near, band, lam
     e1 = a_near (a line along e2), face B is e2 = b_near; info = 1 / C_slope (divide by sigma^2 for the slope's
     information); mean: the face's offset at the mean along-face position and time 0; resid: the rms residual;
     speed: the offset's rate (m/s); c_mean: the offset's variance factor (var = sigma^2 c_mean). Points above
-    z_cut (a roof seen from above, inside the footprint), or higher than h_cut above the ground `ph` (the cabin, set in
-    from the lower body's faces), belong to no face."""
+    z_cut (a roof seen from above, inside the footprint) belong to no face; higher than h_cut above the ground `ph`
+    (the cabin, set in from the lower body's faces) a point joins a face within band_up of its line only."""
     n = px.shape[0]
     sa = saa = st = stt = sat = ta = taa = tat = 0.0
     sb = sbb = su = suu = sbu = tb = tbb = tbt = 0.0
@@ -220,14 +220,15 @@ def _face_fits(px, py, pz, ph, pt, z_cut, h_cut, c, s, a_near, b_near, band, lam
     a_ref = a_near if not np.isnan(a_near) else 0.0
     b_ref = b_near if not np.isnan(b_near) else 0.0
     for i in range(n):
-        if pz[i] > z_cut or ph[i] > h_cut:
+        if pz[i] > z_cut:
             continue
         a = px[i] * c + py[i] * s
         b = -px[i] * s + py[i] * c
         da = abs(a - a_near) if not np.isnan(a_near) else np.inf
         db = abs(b - b_near) if not np.isnan(b_near) else np.inf
         t = pt[i]
-        if da < band and da <= db:
+        bnd = band_up if ph[i] > h_cut else band
+        if da < bnd and da <= db:
             na += 1
             x = a - a_ref
             sa += x
@@ -239,7 +240,7 @@ def _face_fits(px, py, pz, ph, pt, z_cut, h_cut, c, s, a_near, b_near, band, lam
             taa += t * t
             tat += t * b
             ua += x * t
-        elif db < band:
+        elif db < bnd:
             nb_ += 1
             x = b - b_ref
             sb += x
@@ -495,9 +496,12 @@ def _fit_all(
         py = py0.copy()
         z_cut = zhi - roof_band if zhi - zlo > 3.0 * roof_band else np.inf
         # the faces are the lower body's (full length and width) when it is seen: the cabin's sides are set in from
-        # them, so its returns would pull a side face's line inwards; a cabin seen alone gives the faces itself
+        # them, so above the lower body a return joins a face within half that inset only (a cabin's would pull a
+        # side face's line inwards; a body without one keeps its upper returns); a cabin seen alone gives the faces
         cabin = hlo > body_top - BODY_BAND_M
         h_cut = np.inf if cabin else body_top
+        inset = 0.5 * (width - cab_wid)  # the cabin's sides from the lower body's
+        band_up = min(band, 0.5 * inset) if inset > 0.0 else band
         # 1. rectangle search, 2. refinement by the near faces' lines (sensor at the origin of px, py), each
         # face's offset drifting with the firing time: the points are moved back to t_ref by the drift found
         if m > max_search:  # the search on an even subsample; the line fits below use every point
@@ -511,7 +515,9 @@ def _fit_all(
             c = np.cos(th)
             s = np.sin(th)
             a0, a1, b0, b1 = _extents(px, py, c, s)
-            ff = _face_fits(px, py, pz, ph, pt, z_cut, h_cut, c, s, _near(0.0, a0, a1), _near(0.0, b0, b1), band, lam)
+            ff = _face_fits(
+                px, py, pz, ph, pt, z_cut, h_cut, c, s, _near(0.0, a0, a1), _near(0.0, b0, b1), band, band_up, lam
+            )
             ok_a = ff[2] >= min_face and not np.isnan(ff[1])
             ok_b = ff[10] >= min_face and not np.isnan(ff[9])
             wa = ff[1] if ok_a else 0.0
@@ -530,7 +536,9 @@ def _fit_all(
         c = np.cos(th)
         s = np.sin(th)
         a0, a1, b0, b1 = _extents(px, py, c, s)
-        ff = _face_fits(px, py, pz, ph, pt, z_cut, h_cut, c, s, _near(0.0, a0, a1), _near(0.0, b0, b1), band, lam)
+        ff = _face_fits(
+            px, py, pz, ph, pt, z_cut, h_cut, c, s, _near(0.0, a0, a1), _near(0.0, b0, b1), band, band_up, lam
+        )
         na = int(ff[2]) if ff[2] >= min_face and not np.isnan(ff[1]) else 0
         nbf = int(ff[10]) if ff[10] >= min_face and not np.isnan(ff[9]) else 0
         # each face's spread about its line: its residuals pooled with the prior (PRIOR_DOF pseudo-points)
