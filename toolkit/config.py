@@ -200,9 +200,16 @@ class DetectConfig:
     time_sigma_s: float = _f(
         0.0025,
         "how well a box's time (its points' mean firing time) is known: the body moves by the fitted relative speed "
-        "times this (s; the synthetic scene lags its truth by ~2 ms)",
+        "times this (s; the synthetic scene moves the other cars linearly from each revolution's start: ~2.5 ms)",
         0.0,
         1.0,
+    )
+    height_sigma_m: float = _f(
+        0.05,
+        "std of the lead's body origin height over the road under it: tyres, suspension, load (m; the synthetic "
+        "Fusion: 0.01); the road's height is the ground estimate under the box",
+        0.0,
+        10.0,
     )
     gate_d2: float = _f(
         13.82, "association gate: squared Mahalanobis distance over x, y (13.82: chi-square(2) 99.9 %)", 0.1, 1000.0
