@@ -185,18 +185,18 @@ class DetectConfig:
         30.0,
     )
     vehicle_length_sigma_m: float = _f(
-        0.05, "how far the body's length may be off the model (m; the synthetic Fusion: 0.0045)", 0.0, 5.0
+        0.05, "how far the body's length may be off the model (m; the synthetic Fusion: 0)", 0.0, 5.0
     )
     vehicle_width_sigma_m: float = _f(
-        0.03, "how far the body's width may be off the model (m; the synthetic Fusion: 0.0045)", 0.0, 5.0
+        0.03, "how far the body's width may be off the model (m; the synthetic Fusion: 0)", 0.0, 5.0
     )
     corner_sigma_m: float = _f(
         0.05,
-        "how far a body's corners may be off a box: rounded corners, mirrors (m; the synthetic Fusion: 0.0045)",
+        "how far a body's corners may be off a box: rounded corners, mirrors (m; the synthetic Fusion: 0)",
         0.0,
         5.0,
     )
-    yaw_floor_deg: float = _f(0.3, "the smallest yaw std a box claims (deg; the synthetic Fusion: 0.2)", 0.0, 90.0)
+    yaw_floor_deg: float = _f(0.3, "the smallest yaw std a box claims (deg; the synthetic Fusion: 0.05)", 0.0, 90.0)
     time_sigma_s: float = _f(
         0.0025,
         "how well a box's time (its points' mean firing time) is known: the body moves by the fitted relative speed "

@@ -14,9 +14,10 @@ class VehicleModel:
     0.30 = 0.44 m from it. A fitted box centre c with yaw psi maps to the body origin c - R(psi) box_center_m.
     `length_sigma_m`, `width_sigma_m`: how far the body's extents may be off the model (used where only
     one end of an axis is seen and the centre is placed by the model). The defaults are a real body's (rounded
-    corners, mirrors, another trim); the toolkit's synthetic Fusion is exactly this model, and 0.0045 m here and
-    in FitParams.corner_sigma_m, with FitParams.yaw_floor_deg = 0.2, give a relative-pose NEES of 3.0 over 535
-    revolutions of it (benchmarks/bench_detect_nees.py; the association's acquisition is tuned to the defaults)."""
+    corners, mirrors, another trim); the toolkit's synthetic Fusion is exactly this model: 0 here and in
+    FitParams.corner_sigma_m, with FitParams.yaw_floor_deg = 0.05, give a relative-pose NEES of 3.0 over 535
+    revolutions of it, each range bin inside its band (benchmarks/bench_detect_nees.py; the association's
+    acquisition is tuned to the defaults)."""
 
     length_m: float = 4.87
     width_m: float = 1.85
@@ -88,7 +89,7 @@ class FitParams:
     full_extent_fraction: float = 0.92  # an axis seen over this fraction of the model extent: both ends seen
     surface_sigma_m: float = 0.02  # spread of a face's points about its line (range noise, panel shape)
     azimuth_step_deg: float = 0.166  # HDL-32E at 600 rpm: the spacing of returns along a ring
-    corner_sigma_m: float = 0.05  # a body is not a box: rounded corners, mirrors (the synthetic one is: 0.0045)
+    corner_sigma_m: float = 0.05  # a body is not a box: rounded corners, mirrors (the synthetic one is one: 0)
     yaw_floor_deg: float = 0.3
     time_sigma_s: float = 0.0025  # how well a box's time (t_s) is known (the synthetic scene: ~2.5 ms, see README)
     relative_speed_sigma_mps: float = 3.0  # prior on how fast a face moves relative to the sensor (its drift
