@@ -14,7 +14,9 @@ true pose (Mahalanobis, under its covariance plus a V2V-like prediction's, insid
 would need) is scored against the truth: the lead's body origin and heading in the follower's body frame from the two
 /pose_ground_truth streams, at the box's time (the mean firing time of its points; `--at-stamp`: at the
 revolution stamp; `--no-times`: the detector not told the firing times, as before). NEES of (x, y, yaw), mean
-per range bin against the 95 % band, and per kind of view (faces, cabin only).
+per range bin against the 95 % band, and per kind of view (faces, cabin only); then per range bin the three terms
+it is made of, in the box's frame (box_components): the anchor's error along the length u and the width v with the
+yaw's lever taken out, and the yaw's (rms, median claimed std, mean NEES term). `--dump`: the scored boxes as npz.
 """
 
 from __future__ import annotations
