@@ -281,7 +281,7 @@ def test_uniform_topic_fast_path_equals_the_general_walk(typename, encoding):
         np.testing.assert_array_equal(fast[k], slow[k], err_msg=k)
     assert rc._encode_uniform(fast, typename, encoding, 4, store) is not None
     assert [rc.encode(fast, typename, encoding, store=store).message(i) for i in range(4)] == blobs
-    walk = rc._encode_rows(rc._Encoder(fast, typename, encoding, store), typename, encoding, np.arange(4))
+    walk = rc._encode_general(fast, typename, encoding, np.arange(4), store)
     assert [walk.message(i) for i in range(4)] == blobs
 
 

@@ -96,6 +96,63 @@ def _strings_array(buf: np.ndarray, pos: np.ndarray, length: np.ndarray) -> np.n
     return mat.view(f"S{width}").reshape(-1)
 
 
+# --------------------------------------------------------------------------------------------- the walk
+
+
+@dataclass(frozen=True)
+class _Items:
+    """What one step of the walk covers: items (messages, or elements of a sequence of messages) by their ids at
+    `level`, where each message's body starts (CDR alignment), and its end (decoding) or index (encoding)."""
+
+    ids: np.ndarray
+    base: np.ndarray
+    level: str = ""
+    end: np.ndarray | None = None
+    msg: np.ndarray | None = None
+
+    def take(self, act: np.ndarray, level: str, ids: np.ndarray) -> _Items:
+        end = None if self.end is None else self.end[act]
+        return _Items(ids, self.base[act], level, end, None if self.msg is None else self.msg[act])
+
+
+class _Walk:
+    """One walk of a message type's field tree over all messages at once (the elements of sequences of messages
+    index by index), the one both directions take: the decoder reads at each leaf, the encoder writes."""
+
+    def __init__(self, msgtype: str, encoding: str, store: Any) -> None:
+        self.msgtype = msgtype
+        self.cdr = encoding == "cdr"
+        self.store = store
+
+    def walk(self, typename: str, prefix: str, it: _Items, pos: np.ndarray) -> np.ndarray:
+        for name, (kind, desc) in _fields(self.store, typename):
+            path = prefix + name
+            if self.cdr and typename == HEADER_TYPE and name == "seq":
+                continue  # a ROS 1 store's Header in CDR (see layout._walk_sizes)
+            if kind == _NAME:
+                pos = self.walk(desc, path + ".", it, pos)
+                continue
+            (skind, sdesc), count = ((kind, desc), None) if kind == _BASE else desc
+            if kind == _SEQUENCE:
+                count, pos = self.count(path, it, pos)
+            if skind == _BASE and sdesc[0] != "string":
+                pos = self.prim(path, it, pos, sdesc[0], count)
+            elif kind == _BASE:
+                pos = self.string(path, it, pos)
+            else:  # a sequence or fixed array of strings or messages: element k of every item that has one
+                counts = count if kind == _SEQUENCE else np.full(len(it.ids), count, np.int64)
+                element = self.elements(path, it, None if kind == _SEQUENCE else count)
+                pos = pos.copy()
+                for k in range(int(counts.max()) if len(counts) else 0):
+                    act = np.flatnonzero(counts > k)
+                    sub = element(act, k)
+                    if skind == _BASE:
+                        pos[act] = self.string(path, sub, pos[act])
+                    else:
+                        pos[act] = self.walk(sdesc, path + "[].", sub, pos[act])
+        return pos
+
+
 # --------------------------------------------------------------------------------------------- decoding
 
 
@@ -116,93 +173,55 @@ class _Level:
         return ids
 
 
-class _Decoder:
+class _Decoder(_Walk):
     def __init__(self, buf: np.ndarray, msgtype: str, encoding: str, store: Any) -> None:
+        super().__init__(msgtype, encoding, store)
         self.buf = buf
-        self.msgtype = msgtype
-        self.cdr = encoding == "cdr"
-        self.store = store
         self.levels: dict[str, _Level] = {}
         self.values: dict[str, list[tuple[str, np.ndarray, np.ndarray]]] = {}  # path -> (level, ids, values)
         self.ragged: dict[str, list[tuple[str, np.ndarray, np.ndarray, np.ndarray]]] = {}  # (level, ids, pos, n)
 
-    def short(self) -> InputError:
-        return InputError(f"a {self.msgtype} message is shorter than its definition (truncated or wrong type)")
-
     def check(self, pos: np.ndarray, end: np.ndarray) -> None:
         if np.any(pos > end):
-            raise self.short()
+            raise InputError(f"a {self.msgtype} message is shorter than its definition (truncated or wrong type)")
 
-    def u32(self, pos: np.ndarray, base: np.ndarray, end: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        pos = _align(pos, base, 4, self.cdr)
-        self.check(pos + 4, end)
-        v = _gather(self.buf, pos, 4).view("<u4")[:, 0].astype(np.int64)
-        return v, pos + 4
+    def u32(self, pos: np.ndarray, it: _Items) -> tuple[np.ndarray, np.ndarray]:
+        pos = _align(pos, it.base, 4, self.cdr)
+        self.check(pos + 4, it.end)
+        return _gather(self.buf, pos, 4).view("<u4")[:, 0].astype(np.int64), pos + 4
 
-    def put(self, path: str, level: str, ids: np.ndarray, values: np.ndarray) -> None:
-        self.values.setdefault(path, []).append((level, ids, values))
+    def count(self, path: str, it: _Items, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        counts, pos = self.u32(pos, it)
+        self.values.setdefault(path + "#n", []).append((it.level, it.ids, counts))
+        return counts, pos
 
-    def string(self, path, level, ids, pos, base, end):
-        v, pos = self.u32(pos, base, end)
-        n = np.maximum(v - 1, 0) if self.cdr else v
-        self.check(pos + v, end)
-        self.ragged.setdefault(path, []).append((level, ids, pos, n))
+    def string(self, path: str, it: _Items, pos: np.ndarray) -> np.ndarray:
+        v, pos = self.u32(pos, it)
+        self.check(pos + v, it.end)
+        self.ragged.setdefault(path, []).append((it.level, it.ids, pos, np.maximum(v - 1, 0) if self.cdr else v))
         return pos + v
 
-    def walk(self, typename, prefix, level, ids, pos, base, end):
-        for name, (kind, desc) in _fields(self.store, typename):
-            path = prefix + name
-            if self.cdr and typename == HEADER_TYPE and name == "seq":
-                continue  # a ROS 1 store's Header in CDR (see layout._walk_sizes)
-            if kind == _BASE:
-                if desc[0] == "string":
-                    pos = self.string(path, level, ids, pos, base, end)
-                else:
-                    pos = self.prim(path, level, ids, pos, base, end, desc[0], None)
-            elif kind == _NAME:
-                pos = self.walk(desc, path + ".", level, ids, pos, base, end)
-            else:
-                (skind, sdesc), n = desc
-                if kind == _SEQUENCE:
-                    counts, pos = self.u32(pos, base, end)
-                    self.put(path + "#n", level, ids, counts)
-                else:
-                    counts = np.full(len(ids), n, np.int64)
-                if skind == _BASE and sdesc[0] != "string":
-                    pos = self.prim(path, level, ids, pos, base, end, sdesc[0], counts if kind == _SEQUENCE else n)
-                else:
-                    pos = self.elements(path, skind, sdesc, level, ids, pos, base, end, counts)
-        return pos
-
-    def prim(self, path, level, ids, pos, base, end, ros_type, count):
+    def prim(self, path: str, it: _Items, pos: np.ndarray, ros_type: str, count: Any) -> np.ndarray:
         dt = np.dtype(PRIMITIVE_DTYPES[ros_type])
         a = min(dt.itemsize, 8)
         if isinstance(count, np.ndarray):  # a sequence: values of every item concatenated
-            pos = np.where(count > 0, _align(pos, base, a, self.cdr), pos)
+            pos = np.where(count > 0, _align(pos, it.base, a, self.cdr), pos)
             nbytes = count * dt.itemsize
-            self.check(pos + nbytes, end)
-            self.ragged.setdefault(path, []).append((level, ids, pos, nbytes))
+            self.check(pos + nbytes, it.end)
+            self.ragged.setdefault(path, []).append((it.level, it.ids, pos, nbytes))
             return pos + nbytes
-        width = dt.itemsize * (count or 1)
         if count == 0:
             return pos
-        pos = _align(pos, base, a, self.cdr)
-        self.check(pos + width, end)
+        width = dt.itemsize * (count or 1)
+        pos = _align(pos, it.base, a, self.cdr)
+        self.check(pos + width, it.end)
         vals = np.ascontiguousarray(_gather(self.buf, pos, width)).view(dt)
-        self.put(path, level, ids, vals if count else vals[:, 0])
+        self.values.setdefault(path, []).append((it.level, it.ids, vals if count else vals[:, 0]))
         return pos + width
 
-    def elements(self, path, skind, sdesc, parent_level, ids, pos, base, end, counts):
-        lev = self.levels.setdefault(path, _Level(parent_level))
-        pos = pos.copy()
-        for k in range(int(counts.max()) if len(counts) else 0):
-            act = np.flatnonzero(counts > k)
-            sub = lev.add(ids[act], k)
-            if skind == _BASE:  # a string element
-                pos[act] = self.string(path, path, sub, pos[act], base[act], end[act])
-            else:
-                pos[act] = self.walk(sdesc, path + "[].", path, sub, pos[act], base[act], end[act])
-        return pos
+    def elements(self, path: str, it: _Items, _n_fixed: int | None):
+        lev = self.levels.setdefault(path, _Level(it.level))
+        return lambda act, k: it.take(act, path, lev.add(it.ids[act], k))
 
     def final_order(self, n_messages: int) -> dict[str, np.ndarray]:
         """level -> final index of each walk-numbered item (message order, then element order)."""
@@ -330,7 +349,7 @@ def _decode_general(buf, off, length, msgtype: str, encoding: str, store: Any) -
             raise InputError(f"{msgtype}: only little-endian plain CDR is supported")
     base = off + 4 if cdr else off
     dec = _Decoder(buf, msgtype, encoding, store)
-    pos = dec.walk(msgtype, "", "", np.arange(n, dtype=np.int64), base.copy(), base, end)
+    pos = dec.walk(msgtype, "", _Items(np.arange(n, dtype=np.int64), base, end=end), base.copy())
     pad = end - pos  # CDR: up to 7 bytes of alignment padding may follow the last field
     if np.any((pad != 0) & ~(cdr & (pad > 0) & (pad < 8))):
         raise InputError(f"a {msgtype} message is longer than its definition (wrong type?)")
@@ -339,23 +358,17 @@ def _decode_general(buf, off, length, msgtype: str, encoding: str, store: Any) -
     sizes[""] = n
     out: Columns = {}
     for f in list_fields(msgtype, encoding, store):
-        level = f.within
-        if f.kind in ("sequence", "message_array") and f.dtype is None and f.ros_type != "string":
-            if f.kind == "sequence":
-                out[f.path + "#n"] = _place(dec.values.get(f.path + "#n", []), final, sizes.get(level, 0), np.int64, ())
-            continue
-        if f.kind == "string" or (f.ros_type == "string" and f.kind in ("sequence", "array")):
-            lev = level if f.kind == "string" else f.path
-            if f.kind == "sequence":
-                out[f.path + "#n"] = _place(dec.values.get(f.path + "#n", []), final, sizes.get(level, 0), np.int64, ())
-            out[f.path] = _place_strings(buf, dec.ragged.get(f.path, []), final, sizes.get(lev, 0))
-        elif f.kind == "sequence":
-            counts = _place(dec.values.get(f.path + "#n", []), final, sizes.get(level, 0), np.int64, ())
-            out[f.path + "#n"] = counts
-            out[f.path] = _place_ragged(buf, dec.ragged.get(f.path, []), final, sizes.get(level, 0), np.dtype(f.dtype))
-        else:
+        size, ragged = sizes.get(f.within, 0), dec.ragged.get(f.path, [])
+        if f.kind == "sequence":
+            out[f.path + "#n"] = _place(dec.values.get(f.path + "#n", []), final, size, np.int64, ())
+        if f.ros_type == "string":  # one string, or the elements of a sequence or array of them
+            n_strings = size if f.kind == "string" else sizes.get(f.path, 0)
+            out[f.path] = _strings_array(buf, *_ordered(ragged, final, n_strings))
+        elif f.kind == "sequence" and f.dtype is not None:
+            out[f.path] = buf[_ragged_index(*_ordered(ragged, final, size))].view(f.dtype)
+        elif f.dtype is not None:
             shape = (f.count,) if f.kind == "array" else ()
-            out[f.path] = _place(dec.values.get(f.path, []), final, sizes.get(level, 0), np.dtype(f.dtype), shape)
+            out[f.path] = _place(dec.values.get(f.path, []), final, size, np.dtype(f.dtype), shape)
     return out
 
 
@@ -366,26 +379,14 @@ def _place(pieces, final, size: int, dtype, shape: tuple) -> np.ndarray:
     return out
 
 
-def _place_strings(buf, pieces, final, size: int) -> np.ndarray:
+def _ordered(pieces, final, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """(positions, byte counts) of the `size` ragged values of one field, in final order."""
     if not pieces:
-        return np.zeros(size, "S1")
+        return np.zeros(size, np.int64), np.zeros(size, np.int64)
     idx = np.concatenate([final[lv][ids] for lv, ids, _p, _n in pieces])
-    pos = np.concatenate([p for _lv, _ids, p, _n in pieces])
-    n = np.concatenate([n for _lv, _ids, _p, n in pieces])
     order = np.empty(size, np.int64)
     order[idx] = np.arange(len(idx))
-    return _strings_array(buf, pos[order], n[order])
-
-
-def _place_ragged(buf, pieces, final, size: int, dtype: np.dtype) -> np.ndarray:
-    if not pieces:
-        return np.zeros(0, dtype)
-    idx = np.concatenate([final[lv][ids] for lv, ids, _p, _n in pieces])
-    pos = np.concatenate([p for _lv, _ids, p, _n in pieces])
-    nbytes = np.concatenate([n for _lv, _ids, _p, n in pieces])
-    order = np.empty(size, np.int64)
-    order[idx] = np.arange(len(idx))
-    return buf[_ragged_index(pos[order], nbytes[order])].view(dtype)
+    return np.concatenate([p for *_, p, _n in pieces])[order], np.concatenate([n for *_, n in pieces])[order]
 
 
 # --------------------------------------------------------------------------------------------- encoding
@@ -401,12 +402,10 @@ def _as_bytes(values: Any) -> np.ndarray:
     return s
 
 
-class _Encoder:
+class _Encoder(_Walk):
     def __init__(self, cols: Columns, msgtype: str, encoding: str, store: Any) -> None:
+        super().__init__(msgtype, encoding, store)
         self.cols = cols
-        self.msgtype = msgtype
-        self.cdr = encoding == "cdr"
-        self.store = store
         self.ops: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (message, position, bytes (m, w))
         self.ragged_ops: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []  # (msg, pos, len, bytes)
         self.starts: dict[str, np.ndarray] = {}  # a sequence path -> first element index of each item
@@ -417,9 +416,6 @@ class _Encoder:
         except KeyError:
             raise KeyError(f"{self.msgtype}: no column {path!r}") from None
 
-    def counts(self, path: str, ids: np.ndarray) -> np.ndarray:
-        return np.asarray(self.col(path + "#n"), np.int64)[ids]
-
     def first(self, path: str) -> np.ndarray:
         """First element index of every item of the sequence at `path` (exclusive cumsum of its counts)."""
         if path not in self.starts:
@@ -429,73 +425,46 @@ class _Encoder:
             self.starts[path] = s
         return self.starts[path]
 
-    def u32(self, msg, pos, base, values) -> np.ndarray:
-        pos = _align(pos, base, 4, self.cdr)
-        self.ops.append((msg, pos, np.asarray(values, "<u4").reshape(-1, 1).view(np.uint8)))
+    def u32(self, pos: np.ndarray, it: _Items, values: np.ndarray) -> np.ndarray:
+        pos = _align(pos, it.base, 4, self.cdr)
+        self.ops.append((it.msg, pos, np.asarray(values, "<u4").reshape(-1, 1).view(np.uint8)))
         return pos + 4
 
-    def string(self, msg, pos, base, values: np.ndarray) -> np.ndarray:
-        s = _as_bytes(values)
+    def count(self, path: str, it: _Items, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        counts = np.asarray(self.col(path + "#n"), np.int64)[it.ids]
+        return counts, self.u32(pos, it, counts)
+
+    def string(self, path: str, it: _Items, pos: np.ndarray) -> np.ndarray:
+        s = _as_bytes(np.asarray(self.col(path))[it.ids])
         n = np.char.str_len(s).astype(np.int64) if len(s) else np.zeros(0, np.int64)
-        pos = self.u32(msg, pos, base, n + 1 if self.cdr else n)
+        pos = self.u32(pos, it, n + 1 if self.cdr else n)
         width = max(s.dtype.itemsize, 1)
         mat = np.ascontiguousarray(s).view(np.uint8).reshape(len(s), -1) if s.dtype.itemsize else np.zeros((len(s), 1))
         mask = np.arange(width) < n[:, None]
-        self.ragged_ops.append((msg, pos, n, mat[mask].astype(np.uint8)))
+        self.ragged_ops.append((it.msg, pos, n, mat[mask].astype(np.uint8)))
         return pos + n + (1 if self.cdr else 0)
 
-    def walk(self, typename, prefix, ids, msg, pos, base):
-        for name, (kind, desc) in _fields(self.store, typename):
-            path = prefix + name
-            if self.cdr and typename == HEADER_TYPE and name == "seq":
-                continue  # a ROS 1 store's Header in CDR (see layout._walk_sizes)
-            if kind == _BASE:
-                if desc[0] == "string":
-                    pos = self.string(msg, pos, base, np.asarray(self.col(path))[ids])
-                else:
-                    pos = self.prim(path, ids, msg, pos, base, desc[0], None)
-            elif kind == _NAME:
-                pos = self.walk(desc, path + ".", ids, msg, pos, base)
-            else:
-                (skind, sdesc), n = desc
-                seq = kind == _SEQUENCE
-                if seq:
-                    counts = self.counts(path, ids)
-                    pos = self.u32(msg, pos, base, counts)
-                else:
-                    counts = np.full(len(ids), n, np.int64)
-                if skind == _BASE and sdesc[0] != "string":
-                    pos = self.prim(path, ids, msg, pos, base, sdesc[0], counts if seq else n)
-                else:
-                    first = self.first(path)[ids] if seq else ids * n
-                    pos = pos.copy()
-                    for k in range(int(counts.max()) if len(counts) else 0):
-                        act = np.flatnonzero(counts > k)
-                        sub = first[act] + k
-                        if skind == _BASE:
-                            vals = np.asarray(self.col(path))[sub]
-                            pos[act] = self.string(msg[act], pos[act], base[act], vals)
-                        else:
-                            pos[act] = self.walk(sdesc, path + "[].", sub, msg[act], pos[act], base[act])
-        return pos
-
-    def prim(self, path, ids, msg, pos, base, ros_type, count):
+    def prim(self, path: str, it: _Items, pos: np.ndarray, ros_type: str, count: Any) -> np.ndarray:
         dt = np.dtype(PRIMITIVE_DTYPES[ros_type])
         a = min(dt.itemsize, 8)
         if isinstance(count, np.ndarray):  # a sequence: this item's slice of the flat values
-            pos = np.where(count > 0, _align(pos, base, a, self.cdr), pos)
+            pos = np.where(count > 0, _align(pos, it.base, a, self.cdr), pos)
             vals = np.ascontiguousarray(np.asarray(self.col(path)), dtype=dt).view(np.uint8)
-            first = self.first(path)[ids] * dt.itemsize
+            first = self.first(path)[it.ids] * dt.itemsize
             nbytes = count * dt.itemsize
-            self.ragged_ops.append((msg, pos, nbytes, vals[_ragged_index(first, nbytes)]))
+            self.ragged_ops.append((it.msg, pos, nbytes, vals[_ragged_index(first, nbytes)]))
             return pos + nbytes
         if count == 0:
             return pos
         width = dt.itemsize * (count or 1)
-        pos = _align(pos, base, a, self.cdr)
-        vals = np.ascontiguousarray(np.asarray(self.col(path))[ids], dtype=dt).reshape(len(ids), -1)
-        self.ops.append((msg, pos, vals.view(np.uint8).reshape(len(ids), width)))
+        pos = _align(pos, it.base, a, self.cdr)
+        vals = np.ascontiguousarray(np.asarray(self.col(path))[it.ids], dtype=dt).reshape(len(it.ids), -1)
+        self.ops.append((it.msg, pos, vals.view(np.uint8).reshape(len(it.ids), width)))
         return pos + width
+
+    def elements(self, path: str, it: _Items, n_fixed: int | None):
+        first = self.first(path)[it.ids] if n_fixed is None else it.ids * n_fixed
+        return lambda act, k: it.take(act, path, first[act] + k)
 
 
 def encode(cols: Columns, msgtype: str, encoding: str, n: int | None = None, store: Any = None) -> Payloads:
@@ -506,21 +475,19 @@ def encode(cols: Columns, msgtype: str, encoding: str, n: int | None = None, sto
         tops = [k for f in list_fields(msgtype, encoding, store) if not f.within for k in (f.path, f.path + "#n")]
         n = next((len(cols[k]) for k in tops if k in cols), 0)
     fast = _encode_uniform(cols, msgtype, encoding, n, store)
-    if fast is not None:
-        return fast
-    return _encode_rows(_Encoder(cols, msgtype, encoding, store), msgtype, encoding, np.arange(n, dtype=np.int64))
+    return fast if fast is not None else _encode_general(cols, msgtype, encoding, np.arange(n, dtype=np.int64), store)
 
 
-def _encode_rows(enc: _Encoder, msgtype: str, encoding: str, msg: np.ndarray) -> Payloads:
-    """The general walk: messages `msg` (indices into the top-level columns) serialized back to back."""
-    cdr = encoding == "cdr"
+def _encode_general(cols: Columns, msgtype: str, encoding: str, msg: np.ndarray, store: Any) -> Payloads:
+    """The walk: messages `msg` (indices into the top-level columns) serialized back to back."""
+    enc = _Encoder(cols, msgtype, encoding, store)
     n = len(msg)
-    start = np.full(n, 4 if cdr else 0, np.int64)
-    end = enc.walk(msgtype, "", msg, np.arange(n, dtype=np.int64), start.copy(), start)
+    start = np.full(n, 4 if enc.cdr else 0, np.int64)
+    end = enc.walk(msgtype, "", _Items(msg, start, msg=np.arange(n, dtype=np.int64)), start.copy())
     off = np.zeros(n, np.int64)
     np.cumsum(end[:-1], out=off[1:])
     buf = np.zeros(int(end.sum()), np.uint8)
-    if cdr:
+    if enc.cdr:
         buf[(off[:, None] + np.arange(4)).reshape(-1)] = np.tile(np.frombuffer(CDR_LE_HEADER, np.uint8), n)
     for m, pos, data in enc.ops:
         buf[(off[m] + pos)[:, None] + np.arange(data.shape[1])] = data
@@ -557,8 +524,7 @@ def _encode_uniform(cols: Columns, msgtype: str, encoding: str, n: int, store: A
             v = np.char.str_len(_as_bytes(cols[key])) if key == f.path else np.asarray(cols[key])
             if v.size % n or (v.size and np.any(v.reshape(n, -1) != v.reshape(n, -1)[:1])):
                 return None
-    one = _Encoder(cols, msgtype, encoding, store)
-    first = _encode_rows(one, msgtype, encoding, np.zeros(1, np.int64))
+    first = _encode_general(cols, msgtype, encoding, np.zeros(1, np.int64), store)
     lay = plan(msgtype, encoding, shape_of(first.message(0), msgtype, encoding, store), store)
     rec = np.empty(n, lay.dtype)
     template = first.buf[: lay.size].view(lay.dtype)
