@@ -26,6 +26,7 @@ from toolkit.errors import InputError
 from toolkit.io import frames as fr
 from toolkit.io.bag1 import Bag1, BagConnection, ChunkMessages
 from toolkit.io.mcap_writer import copy_segments
+from toolkit.ros.columns import gather_rows as gather_rows  # the codec's, for toolkit.ford.convert
 from toolkit.ros.transcode import Ros1ToCdr, ros1_to_cdr_plan
 from toolkit.ros.typestores import new_ros1_typestore, new_ros2_typestore
 
@@ -102,14 +103,6 @@ def _register_connection_types(s1: Any, s2: Any, conn: BagConnection, path: Path
 
 
 # --------------------------------------------------------------------------------------------- byte layouts
-
-
-def gather_rows(buf: np.ndarray, offsets: np.ndarray, width: int) -> np.ndarray:
-    """(n, width) matrix of the byte runs buf[offsets[i]:+width]."""
-    n = len(offsets)
-    out = np.empty(n * width, dtype=np.uint8)
-    copy_segments(out, np.arange(n, dtype=np.int64) * width, buf, offsets, np.full(n, width, dtype=np.int64))
-    return out.reshape(n, width)
 
 
 def f64_columns(mat: np.ndarray, out_off: int, count: int) -> np.ndarray:

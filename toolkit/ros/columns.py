@@ -58,9 +58,9 @@ def _align(pos: np.ndarray, base: np.ndarray, a: int, cdr: bool) -> np.ndarray:
     return base + (pos - base + a - 1) // a * a
 
 
-def _gather(buf: np.ndarray, pos: np.ndarray, width: int) -> np.ndarray:
-    """(m, width) bytes at buf[pos[i] : pos[i] + width] (a window of `width` bytes at every byte of buf, read
-    as one value each: one copy per row)."""
+def gather_rows(buf: np.ndarray, pos: np.ndarray, width: int) -> np.ndarray:
+    """(m, width) matrix of the byte runs buf[pos[i] : pos[i] + width] (a window of `width` bytes at every byte
+    of buf, read as one value each: one copy per row)."""
     if width == 0 or len(buf) < width:
         return buf[pos[:, None] + np.arange(width)]
     windows = np.ndarray((len(buf) - width + 1,), f"V{width}", buf, strides=(1,))
@@ -73,7 +73,7 @@ def pack(buf: np.ndarray, off: np.ndarray, length: np.ndarray) -> np.ndarray:
     off = np.asarray(off, np.int64)
     length = np.asarray(length, np.int64)
     if len(length) and np.all(length == length[0]):
-        return _gather(buf, off, int(length[0])).reshape(-1)
+        return gather_rows(buf, off, int(length[0])).reshape(-1)
     return buf[_ragged_index(off, length)]
 
 
@@ -188,7 +188,7 @@ class _Decoder(_Walk):
     def u32(self, pos: np.ndarray, it: _Items) -> tuple[np.ndarray, np.ndarray]:
         pos = _align(pos, it.base, 4, self.cdr)
         self.check(pos + 4, it.end)
-        return _gather(self.buf, pos, 4).view("<u4")[:, 0].astype(np.int64), pos + 4
+        return gather_rows(self.buf, pos, 4).view("<u4")[:, 0].astype(np.int64), pos + 4
 
     def count(self, path: str, it: _Items, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         counts, pos = self.u32(pos, it)
@@ -215,7 +215,7 @@ class _Decoder(_Walk):
         width = dt.itemsize * (count or 1)
         pos = _align(pos, it.base, a, self.cdr)
         self.check(pos + width, it.end)
-        vals = np.ascontiguousarray(_gather(self.buf, pos, width)).view(dt)
+        vals = np.ascontiguousarray(gather_rows(self.buf, pos, width)).view(dt)
         self.values.setdefault(path, []).append((it.level, it.ids, vals if count else vals[:, 0]))
         return pos + width
 
@@ -264,7 +264,7 @@ def _decode_uniform(buf, off, length, msgtype: str, encoding: str, store: Any) -
     if np.array_equal(off, off[0] + np.arange(n, dtype=np.int64) * size):
         mat = buf[off[0] : off[0] + n * size].reshape(n, size)
     else:
-        mat = _gather(buf, off, size)
+        mat = gather_rows(buf, off, size)
     last = _LAST_SHAPE.get((msgtype, encoding, size, store))
     rec = None if last is None else view_records(_unpadded(mat, last[0]), last[0])  # equal prefixes: same shape
     if rec is None:
@@ -345,7 +345,7 @@ def _decode_general(buf, off, length, msgtype: str, encoding: str, store: Any) -
     if cdr and n:
         if np.any(end - off < 4):
             raise InputError(f"a {msgtype} message is shorter than its CDR header")
-        if np.any(_gather(buf, off, 4) != np.frombuffer(CDR_LE_HEADER, np.uint8)):
+        if np.any(gather_rows(buf, off, 4) != np.frombuffer(CDR_LE_HEADER, np.uint8)):
             raise InputError(f"{msgtype}: only little-endian plain CDR is supported")
     base = off + 4 if cdr else off
     dec = _Decoder(buf, msgtype, encoding, store)
