@@ -240,7 +240,7 @@ def test_ros1_to_cdr_plan_matches_rosbags(typename):
         raw = _serialize(s1, "ros1", random_message(s1, typename, rng), typename)
         tp = ros1_to_cdr_plan(s1, typename, raw)
         rows = np.frombuffer(raw * 2, np.uint8).reshape(2, -1)
-        assert tp.matches(rows).all()
+        assert rr.matching_rows(rows, tp.ros1).all() and tp.matches_at(rows.reshape(-1), np.array([0, len(raw)])).all()
         want = bytes(s2.ros1_to_cdr(raw, typename))
         assert bytes(tp.encode(rows)[1]) == want
         # the CDR layout planned on the ROS 1 store is the one planned on the ROS 2 store

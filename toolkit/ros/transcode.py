@@ -24,22 +24,17 @@ _CDR_HEADER = np.frombuffer(CDR_LE_HEADER, dtype=np.uint8)
 class Ros1ToCdr:
     """The byte plan of one shape of a message type (offsets in the CDR message include its header).
 
-    `checks` are the (ROS 1 offset, value) of every string length and sequence count: a message of the same
-    length that matches all of them has this shape. fields: path -> (ROS 1 offset, CDR offset, dtype, count);
-    strings: path -> (ROS 1 offset of the characters, length); stamps: (ROS 1, CDR) offsets of every
-    std_msgs/Header's stamp.sec.
+    fields: path -> (ROS 1 offset, CDR offset, dtype, count); stamps: (ROS 1, CDR) offsets of every
+    std_msgs/Header's stamp.sec; segments: (k, 4) int64 rows (from_ros1, source offset, CDR offset, bytes)
+    covering the CDR form; template: (out_len,) uint8, the CDR header, the prefixes and zero padding.
     """
 
     ros1: Layout
     cdr: Layout
-    copies: list[tuple[int, int, int]]
-    consts: list[tuple[int, bytes]]
-    checks: list[tuple[int, int]]
     fields: dict[str, tuple[int, int, str, int]]
-    strings: dict[str, tuple[int, int]]
     stamps: list[tuple[int, int]]
-    segments: np.ndarray  # (k, 4) int64 rows (from_ros1, source offset, CDR offset, bytes) covering the CDR form
-    template: np.ndarray  # (out_len,) uint8: the CDR header, the prefixes, zero padding
+    segments: np.ndarray
+    template: np.ndarray
 
     @property
     def in_len(self) -> int:
@@ -49,17 +44,11 @@ class Ros1ToCdr:
     def out_len(self) -> int:
         return self.cdr.size
 
-    def matches(self, rows: np.ndarray) -> np.ndarray:
-        """Which ROS 1 rows (n, in_len) have this shape."""
-        ok = np.ones(len(rows), dtype=bool)
-        for off, val in self.checks:
-            ok &= rows[:, off : off + 4].view("<u4")[:, 0] == val
-        return ok
-
     def matches_at(self, buf: np.ndarray, src_off: np.ndarray) -> np.ndarray:
-        """Which ROS 1 messages starting at buf[src_off] (all in_len long) have this shape."""
+        """Which ROS 1 messages starting at buf[src_off] (all in_len long) have this shape: their string lengths
+        and sequence counts are the layout's (records.matching_rows for rows of a matrix)."""
         ok = np.ones(len(src_off), dtype=bool)
-        for off, val in self.checks:
+        for off, val in self.ros1.prefixes.values():
             ok &= u32_at(buf, src_off + off) == val
         return ok
 
@@ -147,13 +136,11 @@ def _transcode_plan(a: Layout, b: Layout) -> Ros1ToCdr:
             merged[-1][2] += n
         else:
             merged.append([i, o, n])
-    consts = [(o, int(v).to_bytes(4, "little")) for o, v in b.prefixes.values()]
-    checks = [(o, v) for o, v in a.prefixes.values()]
     stamps = [(a.offset(f"{h}.stamp.sec"), b.offset(f"{h}.stamp.sec")) for h in b.headers]
     template = np.zeros(b.size, dtype=np.uint8)
     template[:4] = _CDR_HEADER
-    for o, v in consts:
-        template[o : o + 4] = np.frombuffer(v, dtype=np.uint8)
+    for o, v in b.prefixes.values():
+        template[o : o + 4] = np.frombuffer(int(v).to_bytes(4, "little"), dtype=np.uint8)
     segments = []
     pos = 0
     for i, o, n in sorted(merged, key=lambda c: c[1]):
@@ -163,6 +150,4 @@ def _transcode_plan(a: Layout, b: Layout) -> Ros1ToCdr:
         pos = o + n
     if pos < b.size:
         segments.append((0, pos, pos, b.size - pos))
-    seg = np.array(segments, dtype=np.int64).reshape(-1, 4)
-    copies = [(i, o, n) for i, o, n in merged]
-    return Ros1ToCdr(a, b, copies, consts, checks, fields, dict(a.strings), stamps, seg, template)
+    return Ros1ToCdr(a, b, fields, stamps, np.array(segments, dtype=np.int64).reshape(-1, 4), template)
