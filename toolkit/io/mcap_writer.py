@@ -19,7 +19,7 @@ class McapWriter:
     """Write messages to an MCAP file: `with McapWriter(path) as w: w.write(topic, msgtype, t_ns, msg)`.
 
     The file appears under `path` only when the block finishes without an exception. ROS 2 messages
-    are serialized with rosbags' typestore; `write_raw` takes already-serialized bytes.
+    are serialized with rosbags' typestore; the write_* methods of batched mode take serialized bytes.
     """
 
     def __init__(
@@ -152,11 +152,6 @@ class McapWriter:
             data = self.typestore.serialize_ros1(msg, msgtype)
         self._writer.add_message(cid, log_time=int(t_ns), data=bytes(data), publish_time=int(t_ns))
 
-    def write_raw(self, channel_id: int, t_ns: int, data: bytes, publish_time_ns: int | None = None) -> None:
-        """Write already-serialized bytes on a registered channel."""
-        pt = int(t_ns) if publish_time_ns is None else int(publish_time_ns)
-        self._writer.add_message(channel_id, log_time=int(t_ns), data=data, publish_time=pt)
-
     def metadata(self, name: str, values: dict[str, str]) -> None:
         """An MCAP metadata record (string to string map)."""
         self._writer.add_metadata(name, {str(k): str(v) for k, v in values.items()})
@@ -249,33 +244,10 @@ def _put_headers(dst, starts, ch, t, lengths):  # pragma: no cover - compiled
             dst[o + 23 + k] = b
 
 
-def build_message_records(channel_ids, log_time_ns, data, offsets, lengths) -> tuple[np.ndarray, np.ndarray]:
-    """MCAP Message records of many messages, concatenated (uint8), and the start offset of each record."""
-    n = len(log_time_ns)
-    lengths = np.asarray(lengths, dtype=np.int64)
-    hdr = np.empty(n, dtype=_MSG_HEADER)
-    hdr["op"] = McapOp.MESSAGE
-    hdr["len"] = lengths + 22
-    hdr["ch"] = channel_ids
-    hdr["seq"] = 0
-    hdr["lt"] = log_time_ns
-    hdr["pt"] = log_time_ns
-    rec_len = lengths + _MSG_HEADER.itemsize
-    starts = np.zeros(n, dtype=np.int64)
-    np.cumsum(rec_len[:-1], out=starts[1:])
-    out = np.empty(int(rec_len.sum()), dtype=np.uint8)
-    width = _MSG_HEADER.itemsize
-    copy_segments(out, starts, hdr.view(np.uint8), np.arange(n, dtype=np.int64) * width, np.full(n, width))
-    copy_segments(out, starts + width, data, offsets, lengths)
-    return out, starts
-
-
 def fixed_records(channel_ids, log_time_ns, widths) -> tuple[np.ndarray, list[np.ndarray], np.ndarray]:
     """MCAP Message records of n rows of k fixed-size messages (message j of row i: channel channel_ids[j],
-    payload widths[j] bytes, log and publish time log_time_ns[i]), laid out row after row as
-    build_message_records would: (records (n, W) uint8, the k payload views (n, widths[j]) for the caller
-    to fill in place, which saves assembling the payloads and copying them into the records), and each
-    record's start offset (n * k,), row after row)."""
+    widths[j] bytes, times log_time_ns[i]): (records (n, W) uint8, the k payload views (n, widths[j]) the
+    caller fills in place, each record's start offset (n * k,)), laid out row after row."""
     t = np.asarray(log_time_ns, np.int64)
     n = len(t)
     hw = _MSG_HEADER.itemsize
