@@ -17,11 +17,13 @@ from collections.abc import Collection, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import numba
 import numpy as np
 
 from toolkit.errors import InputError
 from toolkit.io.opcodes import Ros1Op
 from toolkit.ros import transcode
+from toolkit.ros.transcode import u32le
 
 _MAGIC = b"#ROSBAG V2.0\n"
 _INDEX_DTYPE = np.dtype([("sec", "<u4"), ("nsec", "<u4"), ("offset", "<u4")])
@@ -141,33 +143,15 @@ def _locate_py(buf, rec, conn, hlen0, op_pos, conn_pos, op_msg, data_off, data_l
     n = buf.shape[0]
     for i in range(rec.shape[0]):
         r = rec[i]
-        h = np.int64(buf[r]) | (np.int64(buf[r + 1]) << 8) | (np.int64(buf[r + 2]) << 16) | (np.int64(buf[r + 3]) << 24)
+        h = u32le(buf, r)
         data_off[i] = r + 8 + h
-        good = False
-        if h == hlen0 and r + 8 + h <= n:
-            b = r + 4
-            c = b + conn_pos
-            cv = (
-                np.int64(buf[c])
-                | (np.int64(buf[c + 1]) << 8)
-                | (np.int64(buf[c + 2]) << 16)
-                | (np.int64(buf[c + 3]) << 24)
-            )
-            good = buf[b + op_pos] == op_msg and cv == np.int64(conn[i])
+        good = h == hlen0 and r + 8 + h <= n and buf[r + 4 + op_pos] == op_msg
+        good = good and u32le(buf, r + 4 + conn_pos) == np.int64(conn[i])
         ok[i] = good
-        if good:
-            d = r + 4 + h
-            data_len[i] = (
-                np.int64(buf[d])
-                | (np.int64(buf[d + 1]) << 8)
-                | (np.int64(buf[d + 2]) << 16)
-                | (np.int64(buf[d + 3]) << 24)
-            )
-        else:
-            data_len[i] = 0
+        data_len[i] = u32le(buf, r + 4 + h) if good else 0
 
 
-def _index_records_py(blob, conn, count, data_off) -> int:  # pragma: no cover - compiled by _index_records_kernel
+def _index_records_py(blob, conn, count, data_off) -> int:  # pragma: no cover - compiled by _kernel
     """Parse len(conn) index data records (op 0x04: header fields op, ver, conn, count; then count entries of
     12 bytes) back to back in blob: each one's connection, entry count and entries' offset. 0, or an error code
     (_INDEX_ERRORS)."""
@@ -176,12 +160,7 @@ def _index_records_py(blob, conn, count, data_off) -> int:  # pragma: no cover -
     for k in range(conn.shape[0]):
         if pos + 4 > n:
             return 1
-        hlen = (
-            np.int64(blob[pos])
-            | (np.int64(blob[pos + 1]) << 8)
-            | (np.int64(blob[pos + 2]) << 16)
-            | (np.int64(blob[pos + 3]) << 24)
-        )
+        hlen = u32le(blob, pos)
         h = pos + 4
         end = h + hlen
         if end + 4 > n:
@@ -192,12 +171,7 @@ def _index_records_py(blob, conn, count, data_off) -> int:  # pragma: no cover -
         while h < end:
             if h + 4 > end:
                 return 1
-            flen = (
-                np.int64(blob[h])
-                | (np.int64(blob[h + 1]) << 8)
-                | (np.int64(blob[h + 2]) << 16)
-                | (np.int64(blob[h + 3]) << 24)
-            )
+            flen = u32le(blob, h)
             f = h + 4
             if f + flen > end:
                 return 1
@@ -213,30 +187,15 @@ def _index_records_py(blob, conn, count, data_off) -> int:  # pragma: no cover -
             if name_len == 2 and blob[f] == 111 and blob[f + 1] == 112 and flen == 4:  # op
                 op = np.int64(blob[v])
             elif name_len == 4 and blob[f] == 99 and blob[f + 1] == 111 and blob[f + 2] == 110 and flen == 9:
-                c = (
-                    np.int64(blob[v])
-                    | (np.int64(blob[v + 1]) << 8)
-                    | (np.int64(blob[v + 2]) << 16)
-                    | (np.int64(blob[v + 3]) << 24)
-                )  # conn
+                c = u32le(blob, v)  # conn
             elif name_len == 5 and blob[f] == 99 and blob[f + 1] == 111 and blob[f + 2] == 117 and flen == 10:
-                m = (
-                    np.int64(blob[v])
-                    | (np.int64(blob[v + 1]) << 8)
-                    | (np.int64(blob[v + 2]) << 16)
-                    | (np.int64(blob[v + 3]) << 24)
-                )  # count
+                m = u32le(blob, v)  # count
             h = f + flen
         if op != 4:
             return 2
         if c < 0 or m < 0:
             return 3
-        dlen = (
-            np.int64(blob[end])
-            | (np.int64(blob[end + 1]) << 8)
-            | (np.int64(blob[end + 2]) << 16)
-            | (np.int64(blob[end + 3]) << 24)
-        )
+        dlen = u32le(blob, end)
         if dlen < 12 * m or end + 4 + dlen > n:
             return 1
         conn[k] = c
@@ -255,22 +214,10 @@ _KERNELS: dict[str, object] = {}
 
 
 def _kernel(name: str, py_fn):
-    """py_fn compiled with numba (once per process, cached on disk), or False without numba."""
-    fn = _KERNELS.get(name)
-    if fn is None:
-        try:
-            import numba
-
-            fn = numba.njit(cache=True, nogil=True)(py_fn)
-        except ImportError:  # pragma: no cover
-            fn = False
-        _KERNELS[name] = fn
-    return fn
-
-
-def _index_records_kernel():
-    fn = _kernel("index_records", _index_records_py)
-    return fn if fn else _index_records_py
+    """py_fn compiled with numba, once per process (cached on disk); an entry set to False takes the numpy path."""
+    if name not in _KERNELS:
+        _KERNELS[name] = numba.njit(cache=True, nogil=True)(py_fn)
+    return _KERNELS[name]
 
 
 def u32_at(buf: np.ndarray, offsets: np.ndarray) -> np.ndarray:
@@ -535,7 +482,7 @@ class Bag1:
         conn = np.empty(n_records, np.int64)
         count = np.empty(n_records, np.int64)
         data_off = np.empty(n_records, np.int64)
-        status = _index_records_kernel()(blob, conn, count, data_off)
+        status = _kernel("index_records", _index_records_py)(blob, conn, count, data_off)
         if status:
             raise InputError(_INDEX_ERRORS[status])
         keep = np.ones(n_records, bool) if conns is None else np.isin(conn, np.fromiter(conns, np.int64))

@@ -83,12 +83,15 @@ def _transcode(buf, src_off, dst, dst_off, segments, template):  # pragma: no co
 
 
 @numba.njit(cache=True, nogil=True)
+def u32le(buf, o):  # pragma: no cover - compiled
+    """The little-endian uint32 at byte o of a uint8 array, as int64 (for compiled loops)."""
+    return np.int64(buf[o]) | (np.int64(buf[o + 1]) << 8) | (np.int64(buf[o + 2]) << 16) | (np.int64(buf[o + 3]) << 24)
+
+
+@numba.njit(cache=True, nogil=True)
 def _u32_at_kernel(buf, offsets, out):  # pragma: no cover - compiled
     for i in range(offsets.shape[0]):
-        o = offsets[i]
-        out[i] = (
-            np.int64(buf[o]) | (np.int64(buf[o + 1]) << 8) | (np.int64(buf[o + 2]) << 16) | (np.int64(buf[o + 3]) << 24)
-        )
+        out[i] = u32le(buf, offsets[i])
 
 
 def u32_at(buf: np.ndarray, offsets: np.ndarray) -> np.ndarray:
