@@ -119,19 +119,16 @@ def _list_fields(msgtype: str, encoding: str, store: Any) -> tuple[FlatField, ..
             else:
                 (skind, sdesc), n = desc
                 seq = kind == _SEQUENCE
+                count = None if seq else n
                 if skind == _BASE:
                     t = sdesc[0]
-                    if t == "string":
-                        k = "sequence" if seq else "array"
-                        out.append(FlatField(path, k, t, None, None if seq else n, al(4), al(4), within))
-                    else:
-                        ea = al(_size(t))
-                        k = "sequence" if seq else "array"
-                        dt = PRIMITIVE_DTYPES[t]
-                        out.append(FlatField(path, k, t, dt, None if seq else n, al(4) if seq else ea, ea, within))
+                    k = "sequence" if seq else "array"
+                    ea = al(4) if t == "string" else al(_size(t))
+                    dt = None if t == "string" else PRIMITIVE_DTYPES[t]
+                    out.append(FlatField(path, k, t, dt, count, al(4) if seq else ea, ea, within))
                 else:
-                    k = "sequence" if seq else "message_array"
-                    out.append(FlatField(path, k, sdesc, None, None if seq else n, al(4) if seq else 1, 1, within))
+                    out.append(FlatField(path, "sequence" if seq else "message_array", sdesc, None, count,
+                                         al(4) if seq else 1, 1, within))  # fmt: skip
                     walk(sdesc, path + "[].", path, depth + 1)
 
     walk(msgtype, "", "", 0)
@@ -173,10 +170,10 @@ class Layout:
 def _walk_sizes(msgtype: str, encoding: str, store: Any, size_of: Any) -> Iterator[tuple[str, str, str, int]]:
     """(path, kind, ros_type, count) of every leaf of one message, unrolled, in wire order.
 
-    kind: "prim" (count values), "string" (count bytes), "seq" (a sequence count prefix of count elements),
-    "header" (marks a std_msgs/Header path; no bytes). size_of(path, kind) -> the string's byte length or
-    the sequence's element count. In CDR a ROS 1 store's Header.seq is skipped (ROS 2 headers have none; as
-    rosbags' ros1_to_cdr does), so a ROS 1 store plans the CDR form of its messages."""
+    kind: "prim" (one value), "array" (count values: a fixed array or sequence of primitives), "string" (count
+    bytes), "seq" (a sequence's count prefix), "header" (a std_msgs/Header's path; no bytes). size_of(path,
+    kind) -> the string's byte length or the sequence's element count. In CDR a ROS 1 store's Header.seq is
+    skipped (ROS 2 headers have none; as rosbags' ros1_to_cdr does), so a ROS 1 store plans the CDR form too."""
     drop_seq = encoding == "cdr"
 
     def walk(typename: str, prefix: str, depth: int) -> Iterator[tuple[str, str, str, int]]:
@@ -201,7 +198,7 @@ def _walk_sizes(msgtype: str, encoding: str, store: Any, size_of: Any) -> Iterat
                     n = size_of(path, "seq")
                     yield path, "seq", str(sdesc if skind == _NAME else sdesc[0]), n
                 if skind == _BASE and sdesc[0] != "string":
-                    yield path, "prim", sdesc[0], n
+                    yield path, "array", sdesc[0], n
                 elif skind == _BASE:
                     for k in range(n):
                         yield f"{path}.{k}", "string", "string", size_of(f"{path}.{k}", "string")
@@ -286,14 +283,13 @@ def _plan(msgtype: str, encoding: str, shape: Shape, store: Any) -> Layout:
     for path, kind, ros_type, count in _walk_sizes(msgtype, encoding, store, size_of):
         if kind == "header":
             headers.append(path)
-        elif kind == "prim":
+        elif kind in ("prim", "array"):
             if count == 0:
                 continue
             dt = PRIMITIVE_DTYPES[ros_type]
             sz = _size(ros_type)
             align(min(sz, 8))
-            is_array = _is_array_path(store, msgtype, path)
-            add(path, (dt, (count,)) if is_array else dt, sz * count)
+            add(path, (dt, (count,)) if kind == "array" else dt, sz * count)
         elif kind == "string":
             align(4)
             stored = count + 1 if cdr else count
@@ -312,11 +308,6 @@ def _plan(msgtype: str, encoding: str, shape: Shape, store: Any) -> Layout:
     return Layout(msgtype, encoding, shape, dtype, strings, prefixes, tuple(headers))
 
 
-def _is_array_path(store: Any, msgtype: str, path: str) -> bool:
-    """Whether the primitive at `path` is a fixed array or sequence (a subarray field) rather than one value."""
-    return _field_kind(store, msgtype, generic_path(path)) in ("array", "sequence")
-
-
 def generic_path(path: str) -> str:
     """An unrolled Layout path -> its list_fields path: `transforms.0.header.frame_id` ->
     `transforms[].header.frame_id`."""
@@ -328,14 +319,6 @@ def generic_path(path: str) -> str:
         else:
             out.append(p)
     return ".".join(out)
-
-
-@lru_cache(maxsize=4096)
-def _field_kind(store: Any, msgtype: str, generic: str) -> str:
-    for f in _list_fields(msgtype, "ros1", store):
-        if f.path == generic:
-            return f.kind
-    raise KeyError(generic)
 
 
 def shape_of(raw: bytes | np.ndarray, msgtype: str, encoding: str, store: Any = None) -> Shape:
@@ -370,7 +353,7 @@ def shape_of(raw: bytes | np.ndarray, msgtype: str, encoding: str, store: Any = 
         return v
 
     for _path, kind, ros_type, count in _walk_sizes(msgtype, encoding, store, size_of):
-        if kind == "prim" and count:
+        if kind in ("prim", "array") and count:
             sz = _size(ros_type)
             if cdr:
                 pos = base + (pos - base + min(sz, 8) - 1) // min(sz, 8) * min(sz, 8)
