@@ -525,24 +525,17 @@ def _encode_uniform(cols: Columns, msgtype: str, encoding: str, n: int, store: A
             if v.size % n or (v.size and np.any(v.reshape(n, -1) != v.reshape(n, -1)[:1])):
                 return None
     first = _encode_general(cols, msgtype, encoding, np.zeros(1, np.int64), store)
-    lay = plan(msgtype, encoding, shape_of(first.message(0), msgtype, encoding, store), store)
+    lay, recipe = _uniform_recipe(msgtype, encoding, shape_of(first.message(0), msgtype, encoding, store), store)
     rec = np.empty(n, lay.dtype)
-    template = first.buf[: lay.size].view(lay.dtype)
-    rows_view = rec.view(np.uint8).reshape(n, lay.size)
-    rows_view[:] = template.view(np.uint8)  # message 0 everywhere: constants, padding, prefixes
+    rec.view(np.uint8).reshape(n, lay.size)[:] = first.buf[: lay.size]  # message 0 everywhere: constants, padding
     names = set(lay.dtype.names)
-    for key, inst in _instances(lay).items():
+    for key, how, inst, _dtype, _shape in recipe:  # the decoder's recipe, backwards
         if key.endswith("#n"):
             continue
-        f = next((x for x in fields if x.path == key or (x.ros_type == "string" and x.path + "[]" == key)), None)
-        if f is None:
-            continue
-        col = np.asarray(cols[f.path]) if f.ros_type != "string" else _as_bytes(cols[f.path])
-        present = [p for p in inst if p in names]
-        if f.kind == "sequence" and f.ros_type != "string":  # primitives: each message's values concatenated
-            per = col.reshape(n, -1)
-            a = 0
-            for p in present:
+        col = _as_bytes(cols[key]) if how == "strings" else np.asarray(cols[key])
+        if how == "concat":  # primitive sequences: each message's values concatenated
+            per, a = col.reshape(n, -1), 0
+            for p in inst:
                 k = rec.dtype.fields[p][0].shape[0]
                 rec[p] = per[:, a : a + k]
                 a += k
