@@ -38,7 +38,7 @@ from typing import Any, Literal
 import tomli_w
 
 from toolkit.errors import ConfigError
-from toolkit.io.atomic import atomic_output
+from toolkit.io.atomic import write_text
 
 DEFAULT_SEED = 0
 
@@ -678,11 +678,8 @@ def config_to_toml(cfg: FuseConfig) -> str:
 
 
 def write_config_toml(path: Path, cfg: FuseConfig | dict, force: bool = True) -> Path:
-    """Write the resolved configuration as TOML, atomically."""
-    data = cfg if isinstance(cfg, dict) else config_to_dict(cfg)
-    with atomic_output(path, force=force) as tmp:
-        tmp.write_text(tomli_w.dumps(data))
-    return Path(path)
+    """Write the resolved configuration as TOML, atomically (toolkit.io.atomic.write_text)."""
+    return write_text(path, tomli_w.dumps(cfg if isinstance(cfg, dict) else config_to_dict(cfg)), force)
 
 
 def field_docs(cls: type = FuseConfig, prefix: str = "") -> dict[str, str]:
