@@ -188,14 +188,10 @@ def _convert_frames(mat: np.ndarray, layout: Ros1ToCdr, rules: list[tuple[str, s
     for pattern, kind in rules:
         count = fr.KIND_SIZE[kind]
         paths = [pattern]
-        if "{k}" in pattern:
+        if "{k}" in pattern:  # every element the layout has: 0, 1, ...
             paths = []
-            k = 0
-            while (off := _resolve(layout, pattern.replace("{k}", str(k)), count)) is not None or k == 0:
-                if off is None:
-                    break
-                paths.append(pattern.replace("{k}", str(k)))
-                k += 1
+            while _resolve(layout, p := pattern.replace("{k}", str(len(paths))), count) is not None:
+                paths.append(p)
         for path in paths:
             off = _resolve(layout, path, count)
             if off is None:
