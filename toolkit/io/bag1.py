@@ -24,6 +24,7 @@ from toolkit.errors import InputError
 from toolkit.io.opcodes import Ros1Op
 from toolkit.ros import transcode
 from toolkit.ros.transcode import u32le
+from toolkit.ros.typestores import norm_type
 
 _MAGIC = b"#ROSBAG V2.0\n"
 _INDEX_DTYPE = np.dtype([("sec", "<u4"), ("nsec", "<u4"), ("offset", "<u4")])
@@ -113,12 +114,6 @@ def _parse_header(blob: bytes) -> dict[str, bytes]:
 def _time_ns(v: bytes) -> int:
     sec, nsec = struct.unpack("<II", v)
     return sec * 1_000_000_000 + nsec
-
-
-def normalize_msgtype(name: str) -> str:
-    """`geometry_msgs/PoseStamped` -> `geometry_msgs/msg/PoseStamped` (rosbags' naming)."""
-    pkg, _, typ = name.partition("/")
-    return name if "/msg/" in name else f"{pkg}/msg/{typ}"
 
 
 def _decompress(kind: str, data: bytes) -> bytes:
@@ -313,7 +308,7 @@ class Bag1:
                 BagConnection(
                     id=cid,
                     topic=h["topic"].decode(),
-                    msgtype=normalize_msgtype(ch["type"].decode()),
+                    msgtype=norm_type(ch["type"].decode()),
                     md5sum=ch["md5sum"].decode(),
                     msgdef=ch["message_definition"].decode(),
                     callerid=ch["callerid"].decode() if "callerid" in ch else None,
