@@ -23,6 +23,7 @@ import numpy as np
 from toolkit.errors import InputError
 from toolkit.io.opcodes import Ros1Op
 from toolkit.ros import transcode
+from toolkit.ros.columns import starts_of
 from toolkit.ros.transcode import u32le
 from toolkit.ros.typestores import norm_type
 
@@ -485,9 +486,7 @@ class Bag1:
         total = int(count.sum())
         if not total:
             return None
-        first = np.zeros(len(count), np.int64)
-        np.cumsum(count[:-1], out=first[1:])
-        k = np.arange(total, dtype=np.int64) - np.repeat(first, count)
+        k = np.arange(total, dtype=np.int64) - np.repeat(starts_of(count), count)
         at = np.repeat(data_off, count) + 12 * k
         t_ns = u32_at(blob, at) * 1_000_000_000 + u32_at(blob, at + 4)
         return np.repeat(conn, count).astype(np.uint32), t_ns, u32_at(blob, at + 8)

@@ -27,6 +27,7 @@ from toolkit.io import frames as fr
 from toolkit.io.bag1 import Bag1, BagConnection, ChunkMessages
 from toolkit.io.mcap_writer import copy_segments
 from toolkit.ros.columns import gather_rows as gather_rows  # the codec's, for toolkit.ford.convert
+from toolkit.ros.columns import starts_of
 from toolkit.ros.transcode import Ros1ToCdr, ros1_to_cdr_plan
 from toolkit.ros.typestores import new_ros1_typestore, new_ros2_typestore
 
@@ -247,8 +248,7 @@ class _Converter:
             if not idx.size:
                 continue
             pool, sizes = fn(cm.buf, cm.data_off[idx], cm.data_len[idx])
-            off = np.zeros(len(sizes), dtype=np.int64)
-            np.cumsum(sizes[:-1], out=off[1:])
+            off = starts_of(sizes)
             chunk = cm.chunk[idx] if cm.chunk is not None else np.zeros(len(idx), np.int64)
             out.append((chunk, _Batch.of(t[idx], np.full(len(idx), channel, np.int64), pool, off, sizes)))
         return out
@@ -283,9 +283,7 @@ class _Converter:
         for kind, rows, what in groups:
             if kind == "blob":
                 sizes = what[0]
-                starts = np.zeros(len(sizes), dtype=np.int64)
-                np.cumsum(sizes[:-1], out=starts[1:])
-                off[rows] = base + starts
+                off[rows] = base + starts_of(sizes)
                 length[rows] = sizes
                 base += int(sizes.sum())
             else:

@@ -26,7 +26,7 @@ from toolkit.io import topic_fields as tf
 from toolkit.io.bag1 import Bag1
 from toolkit.io.opcodes import McapOp, message_index
 from toolkit.io.reader import check_input
-from toolkit.ros.columns import pack
+from toolkit.ros.columns import pack, starts_of
 from toolkit.ros.typestores import norm_type
 
 # message types that carry a pose (a tf topic needs the transform named: parent->child)
@@ -105,8 +105,7 @@ class _Rows:
     def finish(self) -> TopicArrays:
         """The topic's arrays, in log-time order (stable: ties keep the file's order)."""
         buf, length, log_t = (np.concatenate(p) for p in (self.payloads, self.lengths, self.log_t))
-        off = np.zeros(len(length), np.int64)
-        np.cumsum(length[:-1], out=off[1:])
+        off = starts_of(length)
         if len(log_t) > 1 and np.any(np.diff(log_t) < 0):  # messages out of log-time order
             order = np.argsort(log_t, kind="stable")
             off, length, log_t = off[order], length[order], log_t[order]

@@ -77,14 +77,19 @@ def pack(buf: np.ndarray, off: np.ndarray, length: np.ndarray) -> np.ndarray:
     return buf[_ragged_index(off, length)]
 
 
+def starts_of(lengths: np.ndarray) -> np.ndarray:
+    """Where each item starts when items of these lengths lie back to back (the exclusive cumsum, int64)."""
+    out = np.zeros(len(lengths), np.int64)
+    np.cumsum(lengths[:-1], out=out[1:])
+    return out
+
+
 def _ragged_index(start: np.ndarray, count: np.ndarray) -> np.ndarray:
     """Concatenated ranges start[i] .. start[i] + count[i] (int64)."""
     total = int(count.sum())
     if total == 0:
         return np.zeros(0, np.int64)
-    first = np.zeros(len(count), np.int64)
-    np.cumsum(count[:-1], out=first[1:])
-    return np.repeat(start - first, count) + np.arange(total, dtype=np.int64)
+    return np.repeat(start - starts_of(count), count) + np.arange(total, dtype=np.int64)
 
 
 def _strings_array(buf: np.ndarray, pos: np.ndarray, length: np.ndarray) -> np.ndarray:
@@ -419,10 +424,7 @@ class _Encoder(_Walk):
     def first(self, path: str) -> np.ndarray:
         """First element index of every item of the sequence at `path` (exclusive cumsum of its counts)."""
         if path not in self.starts:
-            c = np.asarray(self.col(path + "#n"), np.int64)
-            s = np.zeros(len(c), np.int64)
-            np.cumsum(c[:-1], out=s[1:])
-            self.starts[path] = s
+            self.starts[path] = starts_of(np.asarray(self.col(path + "#n"), np.int64))
         return self.starts[path]
 
     def u32(self, pos: np.ndarray, it: _Items, values: np.ndarray) -> np.ndarray:
@@ -484,8 +486,7 @@ def _encode_general(cols: Columns, msgtype: str, encoding: str, msg: np.ndarray,
     n = len(msg)
     start = np.full(n, 4 if enc.cdr else 0, np.int64)
     end = enc.walk(msgtype, "", _Items(msg, start, msg=np.arange(n, dtype=np.int64)), start.copy())
-    off = np.zeros(n, np.int64)
-    np.cumsum(end[:-1], out=off[1:])
+    off = starts_of(end)
     buf = np.zeros(int(end.sum()), np.uint8)
     if enc.cdr:
         buf[(off[:, None] + np.arange(4)).reshape(-1)] = np.tile(np.frombuffer(CDR_LE_HEADER, np.uint8), n)
