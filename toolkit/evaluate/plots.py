@@ -41,9 +41,12 @@ def pyplot():
 
 
 def save_png(fig, path: Path, force: bool = True, tight: bool = True) -> Path:
-    """The figure as a 110 dpi PNG, written all-or-nothing (tight: cropped to what is drawn)."""
+    """The figure as a 110 dpi PNG, written all-or-nothing (tight: cropped to what is drawn), then closed."""
     with atomic_output(path, force=force) as tmp:
         fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight" if tight else None)
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
     return path
 
 
@@ -64,9 +67,7 @@ def write_plots(ev: Evaluation, out_dir: str | Path, *, force: bool = False) -> 
         ax.set_aspect("equal", adjustable="datalim")
         ax.grid(alpha=0.3)
         ax.legend(loc="best", fontsize=8)
-        save_png(fig, out / name, force)
-        plt.close(fig)
-        paths.append(out / name)
+        paths.append(save_png(fig, out / name, force))
 
     for name, series, labels, unit in (
         ("translation_error.png", ev.ate.trans_vec_m, ("x", "y", "z"), "m"),
@@ -79,9 +80,7 @@ def write_plots(ev: Evaluation, out_dir: str | Path, *, force: bool = False) -> 
         ax.set_ylabel(f"error ({unit})")
         ax.grid(alpha=0.3)
         ax.legend(loc="best", fontsize=8)
-        save_png(fig, out / name, force)
-        plt.close(fig)
-        paths.append(out / name)
+        paths.append(save_png(fig, out / name, force))
 
     if ev.relative:
         fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
@@ -96,9 +95,7 @@ def write_plots(ev: Evaluation, out_dir: str | Path, *, force: bool = False) -> 
             ax.set_xlabel("distance travelled (m)")
             ax.set_ylabel(ylab)
             ax.grid(alpha=0.3)
-        save_png(fig, out / "relative_errors.png", force)
-        plt.close(fig)
-        paths.append(out / "relative_errors.png")
+        paths.append(save_png(fig, out / "relative_errors.png", force))
 
     if ev.nees is not None:
         n = ev.nees
@@ -115,7 +112,5 @@ def write_plots(ev: Evaluation, out_dir: str | Path, *, force: bool = False) -> 
             ax.grid(alpha=0.3)
             ax.legend(loc="best", fontsize=8)
         axes[1].set_xlabel("time (s)")
-        save_png(fig, out / "nees.png", force)
-        plt.close(fig)
-        paths.append(out / "nees.png")
+        paths.append(save_png(fig, out / "nees.png", force))
     return paths

@@ -514,7 +514,6 @@ def write_heatmap(path: Path, grid: Grid) -> Path:
         fig.colorbar(image, ax=axes[0].tolist(), label=grid.spec.metric, fraction=0.05, pad=0.03)
     fig.suptitle("\n".join(title), fontsize=9)
     save_png(fig, path, tight=False)
-    plt.close(fig)
     return path
 
 
@@ -559,5 +558,4 @@ def write_agreement_plot(path: Path, grid: Grid) -> Path:
     note = f"largest difference {100 * worst:.0f} %; ordering as the paper's in {same} of {total}"
     ax.set_title(f"{title}\n{note}", fontsize=8)
     save_png(fig, path, tight=False)
-    plt.close(fig)
     return path
