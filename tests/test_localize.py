@@ -535,7 +535,7 @@ def test_compiled_record_location_matches_numpy(tmp_path, monkeypatch):
         index = []
         for _ in range(len(info.counts)):
             ih, idata = b._read_record()
-            index.append((int.from_bytes(ih["conn"], "little"), np.frombuffer(idata, dtype=bag1._INDEX_DTYPE)))
+            index.append((int.from_bytes(ih["conn"], "little"), np.frombuffer(idata, dtype=bag1.BAG_INDEX_ENTRY)))
     rec0 = np.concatenate([p["offset"] for _, p in index]).astype(np.int64)
     conn0 = np.concatenate([np.full(len(p), c, np.uint32) for c, p in index])
     assert len(rec0) > 100

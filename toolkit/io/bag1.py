@@ -21,14 +21,12 @@ import numba
 import numpy as np
 
 from toolkit.errors import InputError
-from toolkit.io.opcodes import Ros1Op
+from toolkit.io.opcodes import BAG_INDEX_ENTRY, BAG_MAGIC, Ros1Op
 from toolkit.ros import transcode
 from toolkit.ros.columns import starts_of
 from toolkit.ros.transcode import u32le
 from toolkit.ros.typestores import norm_type
 
-_MAGIC = b"#ROSBAG V2.0\n"
-_INDEX_DTYPE = np.dtype([("sec", "<u4"), ("nsec", "<u4"), ("offset", "<u4")])
 _READ_ERRORS = (
     InputError,
     AssertionError,
@@ -282,7 +280,7 @@ class Bag1:
 
     def _read_index(self) -> None:
         magic = self._f.readline()
-        if magic != _MAGIC:
+        if magic != BAG_MAGIC:
             m = re.match(rb"#ROSBAG V(\d+\.\d+)", magic)
             raise InputError(f"not a ROS 1 bag v2.0 (version {m.group(1).decode()})" if m else "not a ROS 1 bag")
         header, _ = self._read_record()
@@ -381,7 +379,7 @@ class Bag1:
             (cid,) = struct.unpack("<I", ih["conn"])
             (count,) = struct.unpack("<I", ih["count"])
             if conns is None or cid in conns:
-                parts.append((cid, np.frombuffer(idata, dtype=_INDEX_DTYPE, count=count)))
+                parts.append((cid, np.frombuffer(idata, dtype=BAG_INDEX_ENTRY, count=count)))
         empty = np.zeros(0, np.int64)
         if not parts:
             return ChunkMessages(np.zeros(0, np.uint8), empty.astype(np.uint32), empty, empty, empty)
@@ -582,7 +580,7 @@ class Bag1:
                 (count,) = struct.unpack("<I", ih["count"])
                 if not count:
                     continue
-                idx = np.frombuffer(idata, dtype=_INDEX_DTYPE, count=count)
+                idx = np.frombuffer(idata, dtype=BAG_INDEX_ENTRY, count=count)
                 t = idx["sec"].astype(np.int64) * 1_000_000_000 + idx["nsec"].astype(np.int64)
                 a = acc.setdefault(cid, [0, int(t.min()), int(t.max())])
                 a[0] += count

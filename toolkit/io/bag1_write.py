@@ -24,12 +24,11 @@ from pathlib import Path
 import numpy as np
 
 from toolkit.errors import ConfigError
-from toolkit.io.opcodes import Ros1Op
+from toolkit.io.opcodes import BAG_INDEX_ENTRY, BAG_MAGIC, Ros1Op
 
 COMPRESSIONS = ("none", "bz2", "lz4")
 DEFAULT_CHUNK_BYTES = 768 * 1024  # ROS 1 rosbag's default chunk threshold
 
-MAGIC = b"#ROSBAG V2.0\n"
 BAG_HEADER_BYTES = 4096  # the bag header record is padded so it can be rewritten in place
 
 
@@ -85,8 +84,7 @@ def _connection_record(conn_id: int, t: RawTopic) -> bytes:
         fields.append(("callerid", t.callerid.encode()))
     if t.latching is not None:
         fields.append(("latching", str(t.latching).encode()))
-    data = b"".join(_field(k, v) for k, v in fields)
-    return head + struct.pack("<I", len(data)) + data
+    return head + _header(fields)  # the data: the connection's fields, length first as a header's
 
 
 def _bag_header(index_pos: int, conn_count: int, chunk_count: int) -> bytes:
@@ -120,8 +118,6 @@ _MSG_PREFIX_DTYPE = np.dtype(
     ]
 )
 MSG_RECORD_OVERHEAD = _MSG_PREFIX_DTYPE.itemsize  # 46 bytes
-
-_INDEX_ENTRY_DTYPE = np.dtype([("sec", "<u4"), ("nsec", "<u4"), ("offset", "<u4")])
 
 
 def _prefixes(conn: np.ndarray, record_ns: np.ndarray, lengths: np.ndarray) -> np.ndarray:
@@ -249,7 +245,7 @@ class BagStreamWriter:
         self._pending: list[tuple[_Window, int, int]] = []  # slices of windows forming the open chunk
         self._pending_chunk = -1
         self._f = open(path, "wb")  # closed by close()
-        self._f.write(MAGIC)
+        self._f.write(BAG_MAGIC)
         self._f.write(_bag_header(0, 0, 0))
 
     def __enter__(self) -> BagStreamWriter:
@@ -362,7 +358,7 @@ class BagStreamWriter:
             sel = c_conn == c
             offs = local[sel]
             t_c = c_times[sel]
-            entries = np.empty(len(offs), dtype=_INDEX_ENTRY_DTYPE)
+            entries = np.empty(len(offs), dtype=BAG_INDEX_ENTRY)
             entries["sec"] = t_c // 1_000_000_000
             entries["nsec"] = t_c % 1_000_000_000
             entries["offset"] = offs
@@ -417,6 +413,6 @@ class BagStreamWriter:
             )
             f.write(struct.pack("<I", 8 * len(counts)))
             f.write(b"".join(struct.pack("<II", c, n) for c, n in counts))
-        f.seek(len(MAGIC))
+        f.seek(len(BAG_MAGIC))
         f.write(_bag_header(index_pos, len(self._conns), len(self._chunk_infos)))
         f.close()

@@ -1,5 +1,6 @@
-"""Record opcodes of the two container formats: ROS 1 bag 2.0 and MCAP (one table each), and the reader of
-MCAP message index records (info and the topic reader both locate messages through them)."""
+"""Record opcodes of the two container formats: ROS 1 bag 2.0 (with its magic and index entry) and MCAP (one
+table each), and the reader of MCAP message index records (info and the topic reader both locate messages
+through them)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,9 @@ from enum import IntEnum
 from typing import BinaryIO
 
 import numpy as np
+
+BAG_MAGIC = b"#ROSBAG V2.0\n"  # a ROS 1 bag's first line
+BAG_INDEX_ENTRY = np.dtype([("sec", "<u4"), ("nsec", "<u4"), ("offset", "<u4")])  # of an index data record
 
 
 class Ros1Op(IntEnum):
