@@ -76,7 +76,7 @@ def new_ros2_typestore(extras: bool = True) -> Any:
 
     store = get_typestore(Stores.ROS2_HUMBLE)
     if extras:
-        _register(store, {**VELODYNE_MSGDEFS, **VISION_MSGDEFS}, ros1=False)
+        _register(store, EXTRA_MSGDEFS, ros1=False)
     return store
 
 
