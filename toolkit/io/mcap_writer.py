@@ -12,6 +12,7 @@ import numpy as np
 from toolkit.errors import InputError, write_error
 from toolkit.io.atomic import atomic_output
 from toolkit.io.opcodes import McapOp
+from toolkit.ros.columns import starts_of
 from toolkit.ros.memcpy import memcpy
 
 
@@ -311,10 +312,7 @@ class BatchChunker:
         t = np.ascontiguousarray(log_time_ns, dtype=np.int64)
         ch = np.ascontiguousarray(channel_ids, dtype=np.int64)
         rec_len = lengths + _MSG_HEADER.itemsize
-        starts = np.empty(n, dtype=np.int64)
-        starts[0] = self._size
-        np.cumsum(rec_len[:-1], out=starts[1:])
-        starts[1:] += self._size
+        starts = starts_of(rec_len) + self._size
         buf = self._room(int(rec_len.sum()))
         _put_headers(buf, starts, ch, t, lengths)
         body = starts + _MSG_HEADER.itemsize
