@@ -101,10 +101,9 @@ def view_records(payloads: np.ndarray, layout: Layout) -> np.ndarray | None:
     prefixes (string lengths, sequence counts) differ from the layout's (another shape)."""
     if payloads.ndim != 2 or payloads.shape[1] != layout.size:
         return None
+    if not matching_rows(payloads, layout).all():
+        return None
     rec = np.ascontiguousarray(payloads).view(layout.dtype).reshape(-1)
-    for path, (_off, value) in layout.prefixes.items():
-        if np.any(rec[path + "#n"] != value):
-            return None
     if layout.encoding == "cdr" and len(rec) and np.any(rec["cdr_header"] != np.frombuffer(CDR_LE_HEADER, np.uint8)):
         return None
     return rec
