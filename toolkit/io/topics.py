@@ -293,9 +293,8 @@ class _McapSource(TopicSource):
         for topic, parts in blobs.items():
             if parts:
                 lens = np.fromiter((len(b) for b in parts), np.int64, len(parts))
-                offs = np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
                 buf = np.frombuffer(b"".join(parts), np.uint8)
-                rows[topic].add(buf, offs, lens, np.asarray(logs[topic], np.int64))
+                rows[topic].add(buf, starts_of(lens), lens, np.asarray(logs[topic], np.int64))
 
 
 def _read_chunk(fh, ci, path: Path) -> np.ndarray:
