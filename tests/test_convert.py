@@ -603,7 +603,8 @@ def test_frame_prefix_plan_matches_rosbags_and_frame_contents():
         out = plan.encode(np.frombuffer(raws[child], np.uint8)[None])[0].tobytes()
         assert out == bytes(s2.serialize_cdr(tf(T2, want, ros1=False), "tf2_msgs/msg/TFMessage")), child
         for other, raw in raws.items():  # a plan takes only messages with its frame ids
-            same = plan.matches(np.frombuffer(raw, np.uint8)[None])[0] if len(raw) == len(raws[child]) else False
+            buf = np.frombuffer(raw, np.uint8)
+            same = plan.matches_at(buf, np.zeros(1, np.int64))[0] if len(raw) == len(raws[child]) else False
             assert same == (other == child), (child, other)
     # a body-frame parent is renamed too
     raw = bytes(s1.serialize_ros1(tf(T1, "lidar_red", "body"), "tf2_msgs/msg/TFMessage"))
