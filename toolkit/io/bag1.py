@@ -17,14 +17,16 @@ from collections.abc import Collection, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import numba
 import numpy as np
 
 from toolkit.errors import InputError
-from toolkit.io.opcodes import Ros1Op
+from toolkit.io.opcodes import BAG_INDEX_ENTRY, BAG_MAGIC, Ros1Op
 from toolkit.ros import transcode
+from toolkit.ros.columns import starts_of
+from toolkit.ros.transcode import u32le
+from toolkit.ros.typestores import norm_type
 
-_MAGIC = b"#ROSBAG V2.0\n"
-_INDEX_DTYPE = np.dtype([("sec", "<u4"), ("nsec", "<u4"), ("offset", "<u4")])
 _READ_ERRORS = (
     InputError,
     AssertionError,
@@ -113,12 +115,6 @@ def _time_ns(v: bytes) -> int:
     return sec * 1_000_000_000 + nsec
 
 
-def normalize_msgtype(name: str) -> str:
-    """`geometry_msgs/PoseStamped` -> `geometry_msgs/msg/PoseStamped` (rosbags' naming)."""
-    pkg, _, typ = name.partition("/")
-    return name if "/msg/" in name else f"{pkg}/msg/{typ}"
-
-
 def _decompress(kind: str, data: bytes) -> bytes:
     if kind == "none":
         return data
@@ -141,33 +137,15 @@ def _locate_py(buf, rec, conn, hlen0, op_pos, conn_pos, op_msg, data_off, data_l
     n = buf.shape[0]
     for i in range(rec.shape[0]):
         r = rec[i]
-        h = np.int64(buf[r]) | (np.int64(buf[r + 1]) << 8) | (np.int64(buf[r + 2]) << 16) | (np.int64(buf[r + 3]) << 24)
+        h = u32le(buf, r)
         data_off[i] = r + 8 + h
-        good = False
-        if h == hlen0 and r + 8 + h <= n:
-            b = r + 4
-            c = b + conn_pos
-            cv = (
-                np.int64(buf[c])
-                | (np.int64(buf[c + 1]) << 8)
-                | (np.int64(buf[c + 2]) << 16)
-                | (np.int64(buf[c + 3]) << 24)
-            )
-            good = buf[b + op_pos] == op_msg and cv == np.int64(conn[i])
+        good = h == hlen0 and r + 8 + h <= n and buf[r + 4 + op_pos] == op_msg
+        good = good and u32le(buf, r + 4 + conn_pos) == np.int64(conn[i])
         ok[i] = good
-        if good:
-            d = r + 4 + h
-            data_len[i] = (
-                np.int64(buf[d])
-                | (np.int64(buf[d + 1]) << 8)
-                | (np.int64(buf[d + 2]) << 16)
-                | (np.int64(buf[d + 3]) << 24)
-            )
-        else:
-            data_len[i] = 0
+        data_len[i] = u32le(buf, r + 4 + h) if good else 0
 
 
-def _index_records_py(blob, conn, count, data_off) -> int:  # pragma: no cover - compiled by _index_records_kernel
+def _index_records_py(blob, conn, count, data_off) -> int:  # pragma: no cover - compiled by _kernel
     """Parse len(conn) index data records (op 0x04: header fields op, ver, conn, count; then count entries of
     12 bytes) back to back in blob: each one's connection, entry count and entries' offset. 0, or an error code
     (_INDEX_ERRORS)."""
@@ -176,12 +154,7 @@ def _index_records_py(blob, conn, count, data_off) -> int:  # pragma: no cover -
     for k in range(conn.shape[0]):
         if pos + 4 > n:
             return 1
-        hlen = (
-            np.int64(blob[pos])
-            | (np.int64(blob[pos + 1]) << 8)
-            | (np.int64(blob[pos + 2]) << 16)
-            | (np.int64(blob[pos + 3]) << 24)
-        )
+        hlen = u32le(blob, pos)
         h = pos + 4
         end = h + hlen
         if end + 4 > n:
@@ -192,12 +165,7 @@ def _index_records_py(blob, conn, count, data_off) -> int:  # pragma: no cover -
         while h < end:
             if h + 4 > end:
                 return 1
-            flen = (
-                np.int64(blob[h])
-                | (np.int64(blob[h + 1]) << 8)
-                | (np.int64(blob[h + 2]) << 16)
-                | (np.int64(blob[h + 3]) << 24)
-            )
+            flen = u32le(blob, h)
             f = h + 4
             if f + flen > end:
                 return 1
@@ -213,30 +181,15 @@ def _index_records_py(blob, conn, count, data_off) -> int:  # pragma: no cover -
             if name_len == 2 and blob[f] == 111 and blob[f + 1] == 112 and flen == 4:  # op
                 op = np.int64(blob[v])
             elif name_len == 4 and blob[f] == 99 and blob[f + 1] == 111 and blob[f + 2] == 110 and flen == 9:
-                c = (
-                    np.int64(blob[v])
-                    | (np.int64(blob[v + 1]) << 8)
-                    | (np.int64(blob[v + 2]) << 16)
-                    | (np.int64(blob[v + 3]) << 24)
-                )  # conn
+                c = u32le(blob, v)  # conn
             elif name_len == 5 and blob[f] == 99 and blob[f + 1] == 111 and blob[f + 2] == 117 and flen == 10:
-                m = (
-                    np.int64(blob[v])
-                    | (np.int64(blob[v + 1]) << 8)
-                    | (np.int64(blob[v + 2]) << 16)
-                    | (np.int64(blob[v + 3]) << 24)
-                )  # count
+                m = u32le(blob, v)  # count
             h = f + flen
         if op != 4:
             return 2
         if c < 0 or m < 0:
             return 3
-        dlen = (
-            np.int64(blob[end])
-            | (np.int64(blob[end + 1]) << 8)
-            | (np.int64(blob[end + 2]) << 16)
-            | (np.int64(blob[end + 3]) << 24)
-        )
+        dlen = u32le(blob, end)
         if dlen < 12 * m or end + 4 + dlen > n:
             return 1
         conn[k] = c
@@ -255,22 +208,10 @@ _KERNELS: dict[str, object] = {}
 
 
 def _kernel(name: str, py_fn):
-    """py_fn compiled with numba (once per process, cached on disk), or False without numba."""
-    fn = _KERNELS.get(name)
-    if fn is None:
-        try:
-            import numba
-
-            fn = numba.njit(cache=True, nogil=True)(py_fn)
-        except ImportError:  # pragma: no cover
-            fn = False
-        _KERNELS[name] = fn
-    return fn
-
-
-def _index_records_kernel():
-    fn = _kernel("index_records", _index_records_py)
-    return fn if fn else _index_records_py
+    """py_fn compiled with numba, once per process (cached on disk); an entry set to False takes the numpy path."""
+    if name not in _KERNELS:
+        _KERNELS[name] = numba.njit(cache=True, nogil=True)(py_fn)
+    return _KERNELS[name]
 
 
 def u32_at(buf: np.ndarray, offsets: np.ndarray) -> np.ndarray:
@@ -339,7 +280,7 @@ class Bag1:
 
     def _read_index(self) -> None:
         magic = self._f.readline()
-        if magic != _MAGIC:
+        if magic != BAG_MAGIC:
             m = re.match(rb"#ROSBAG V(\d+\.\d+)", magic)
             raise InputError(f"not a ROS 1 bag v2.0 (version {m.group(1).decode()})" if m else "not a ROS 1 bag")
         header, _ = self._read_record()
@@ -366,7 +307,7 @@ class Bag1:
                 BagConnection(
                     id=cid,
                     topic=h["topic"].decode(),
-                    msgtype=normalize_msgtype(ch["type"].decode()),
+                    msgtype=norm_type(ch["type"].decode()),
                     md5sum=ch["md5sum"].decode(),
                     msgdef=ch["message_definition"].decode(),
                     callerid=ch["callerid"].decode() if "callerid" in ch else None,
@@ -438,7 +379,7 @@ class Bag1:
             (cid,) = struct.unpack("<I", ih["conn"])
             (count,) = struct.unpack("<I", ih["count"])
             if conns is None or cid in conns:
-                parts.append((cid, np.frombuffer(idata, dtype=_INDEX_DTYPE, count=count)))
+                parts.append((cid, np.frombuffer(idata, dtype=BAG_INDEX_ENTRY, count=count)))
         empty = np.zeros(0, np.int64)
         if not parts:
             return ChunkMessages(np.zeros(0, np.uint8), empty.astype(np.uint32), empty, empty, empty)
@@ -535,7 +476,7 @@ class Bag1:
         conn = np.empty(n_records, np.int64)
         count = np.empty(n_records, np.int64)
         data_off = np.empty(n_records, np.int64)
-        status = _index_records_kernel()(blob, conn, count, data_off)
+        status = _kernel("index_records", _index_records_py)(blob, conn, count, data_off)
         if status:
             raise InputError(_INDEX_ERRORS[status])
         keep = np.ones(n_records, bool) if conns is None else np.isin(conn, np.fromiter(conns, np.int64))
@@ -543,9 +484,7 @@ class Bag1:
         total = int(count.sum())
         if not total:
             return None
-        first = np.zeros(len(count), np.int64)
-        np.cumsum(count[:-1], out=first[1:])
-        k = np.arange(total, dtype=np.int64) - np.repeat(first, count)
+        k = np.arange(total, dtype=np.int64) - np.repeat(starts_of(count), count)
         at = np.repeat(data_off, count) + 12 * k
         t_ns = u32_at(blob, at) * 1_000_000_000 + u32_at(blob, at + 4)
         return np.repeat(conn, count).astype(np.uint32), t_ns, u32_at(blob, at + 8)
@@ -641,7 +580,7 @@ class Bag1:
                 (count,) = struct.unpack("<I", ih["count"])
                 if not count:
                     continue
-                idx = np.frombuffer(idata, dtype=_INDEX_DTYPE, count=count)
+                idx = np.frombuffer(idata, dtype=BAG_INDEX_ENTRY, count=count)
                 t = idx["sec"].astype(np.int64) * 1_000_000_000 + idx["nsec"].astype(np.int64)
                 a = acc.setdefault(cid, [0, int(t.min()), int(t.max())])
                 a[0] += count

@@ -26,7 +26,7 @@ from toolkit.io import topic_fields as tf
 from toolkit.io.bag1 import Bag1
 from toolkit.io.opcodes import McapOp, message_index
 from toolkit.io.reader import check_input
-from toolkit.ros.columns import pack
+from toolkit.ros.columns import pack, starts_of
 from toolkit.ros.typestores import norm_type
 
 # message types that carry a pose (a tf topic needs the transform named: parent->child)
@@ -105,8 +105,7 @@ class _Rows:
     def finish(self) -> TopicArrays:
         """The topic's arrays, in log-time order (stable: ties keep the file's order)."""
         buf, length, log_t = (np.concatenate(p) for p in (self.payloads, self.lengths, self.log_t))
-        off = np.zeros(len(length), np.int64)
-        np.cumsum(length[:-1], out=off[1:])
+        off = starts_of(length)
         if len(log_t) > 1 and np.any(np.diff(log_t) < 0):  # messages out of log-time order
             order = np.argsort(log_t, kind="stable")
             off, length, log_t = off[order], length[order], log_t[order]
@@ -294,9 +293,8 @@ class _McapSource(TopicSource):
         for topic, parts in blobs.items():
             if parts:
                 lens = np.fromiter((len(b) for b in parts), np.int64, len(parts))
-                offs = np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
                 buf = np.frombuffer(b"".join(parts), np.uint8)
-                rows[topic].add(buf, offs, lens, np.asarray(logs[topic], np.int64))
+                rows[topic].add(buf, starts_of(lens), lens, np.asarray(logs[topic], np.int64))
 
 
 def _read_chunk(fh, ci, path: Path) -> np.ndarray:
