@@ -38,7 +38,7 @@ from typing import Any, Literal
 import tomli_w
 
 from toolkit.errors import ConfigError
-from toolkit.io.atomic import atomic_output
+from toolkit.io.atomic import write_text
 
 DEFAULT_SEED = 0
 
@@ -185,18 +185,25 @@ class DetectConfig:
         30.0,
     )
     vehicle_length_sigma_m: float = _f(
-        0.05, "how far the body's length may be off the model (m; the synthetic Fusion: 0.0045)", 0.0, 5.0
+        0.05, "how far the body's length may be off the model (m; the synthetic Fusion: 0)", 0.0, 5.0
     )
     vehicle_width_sigma_m: float = _f(
-        0.03, "how far the body's width may be off the model (m; the synthetic Fusion: 0.0045)", 0.0, 5.0
+        0.03, "how far the body's width may be off the model (m; the synthetic Fusion: 0)", 0.0, 5.0
     )
     corner_sigma_m: float = _f(
         0.05,
-        "how far a body's corners may be off a box: rounded corners, mirrors (m; the synthetic Fusion: 0.0045)",
+        "how far a body's corners may be off a box: rounded corners, mirrors (m; the synthetic Fusion: 0)",
         0.0,
         5.0,
     )
-    yaw_floor_deg: float = _f(0.3, "the smallest yaw std a box claims (deg; the synthetic Fusion: 0.2)", 0.0, 90.0)
+    yaw_floor_deg: float = _f(0.3, "the smallest yaw std a box claims (deg; the synthetic Fusion: 0.05)", 0.0, 90.0)
+    time_sigma_s: float = _f(
+        0.0025,
+        "how well a box's time (its points' mean firing time) is known: the body moves by the fitted relative speed "
+        "times this (s; the synthetic scene moves the other cars linearly from each revolution's start: ~2.5 ms)",
+        0.0,
+        1.0,
+    )
     height_sigma_m: float = _f(
         0.05,
         "std of the lead's body origin height over the road under it: tyres, suspension, load (m; the synthetic "
@@ -685,11 +692,8 @@ def config_to_toml(cfg: FuseConfig) -> str:
 
 
 def write_config_toml(path: Path, cfg: FuseConfig | dict, force: bool = True) -> Path:
-    """Write the resolved configuration as TOML, atomically."""
-    data = cfg if isinstance(cfg, dict) else config_to_dict(cfg)
-    with atomic_output(path, force=force) as tmp:
-        tmp.write_text(tomli_w.dumps(data))
-    return Path(path)
+    """Write the resolved configuration as TOML, atomically (toolkit.io.atomic.write_text)."""
+    return write_text(path, tomli_w.dumps(cfg if isinstance(cfg, dict) else config_to_dict(cfg)), force)
 
 
 def field_docs(cls: type = FuseConfig, prefix: str = "") -> dict[str, str]:

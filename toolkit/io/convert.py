@@ -27,6 +27,8 @@ from toolkit.errors import InputError
 from toolkit.io import frames as fr
 from toolkit.io.bag1 import Bag1, BagConnection, ChunkMessages
 from toolkit.io.mcap_writer import copy_segments
+from toolkit.ros.columns import gather_rows as gather_rows  # the codec's, for toolkit.ford.convert
+from toolkit.ros.columns import starts_of
 from toolkit.ros.layout import generic_path
 from toolkit.ros.transcode import Ros1ToCdr, ros1_to_cdr_plan
 from toolkit.ros.typestores import new_ros1_typestore, new_ros2_typestore
@@ -110,14 +112,6 @@ def _register_connection_types(s1: Any, s2: Any, conn: BagConnection, path: Path
 
 
 # --------------------------------------------------------------------------------------------- byte layouts
-
-
-def gather_rows(buf: np.ndarray, offsets: np.ndarray, width: int) -> np.ndarray:
-    """(n, width) matrix of the byte runs buf[offsets[i]:+width]."""
-    n = len(offsets)
-    out = np.empty(n * width, dtype=np.uint8)
-    copy_segments(out, np.arange(n, dtype=np.int64) * width, buf, offsets, np.full(n, width, dtype=np.int64))
-    return out.reshape(n, width)
 
 
 def f64_columns(mat: np.ndarray, out_off: int, count: int) -> np.ndarray:
@@ -238,14 +232,10 @@ def _convert_frames(mat: np.ndarray, layout: Ros1ToCdr, rules: list[tuple[str, s
     for pattern, kind in rules:
         count = fr.KIND_SIZE[kind]
         paths = [pattern]
-        if "{k}" in pattern:
+        if "{k}" in pattern:  # every element the layout has: 0, 1, ...
             paths = []
-            k = 0
-            while (off := _resolve(layout, pattern.replace("{k}", str(k)), count)) is not None or k == 0:
-                if off is None:
-                    break
-                paths.append(pattern.replace("{k}", str(k)))
-                k += 1
+            while _resolve(layout, p := pattern.replace("{k}", str(len(paths))), count) is not None:
+                paths.append(p)
         for path in paths:
             off = _resolve(layout, path, count)
             if off is None:
@@ -301,8 +291,7 @@ class _Converter:
             if not idx.size:
                 continue
             pool, sizes = fn(cm.buf, cm.data_off[idx], cm.data_len[idx])
-            off = np.zeros(len(sizes), dtype=np.int64)
-            np.cumsum(sizes[:-1], out=off[1:])
+            off = starts_of(sizes)
             chunk = cm.chunk[idx] if cm.chunk is not None else np.zeros(len(idx), np.int64)
             out.append((chunk, _Batch.of(t[idx], np.full(len(idx), channel, np.int64), pool, off, sizes)))
         return out
@@ -337,9 +326,7 @@ class _Converter:
         for kind, rows, what in groups:
             if kind == "blob":
                 sizes = what[0]
-                starts = np.zeros(len(sizes), dtype=np.int64)
-                np.cumsum(sizes[:-1], out=starts[1:])
-                off[rows] = base + starts
+                off[rows] = base + starts_of(sizes)
                 length[rows] = sizes
                 base += int(sizes.sum())
             else:
