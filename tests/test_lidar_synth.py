@@ -164,8 +164,20 @@ def _world_points(rev):
     dt = hdl32e.firing_offsets_us()[0][pts.laser] * 1e-6
     origin = rev.block_origin[block] + rev.block_vel[block] * dt[:, None]
     world = origin + np.einsum("nij,nj->ni", rev.block_rot[block], pts.xyz_m)
-    t_block_s = (rev.t_first_ns[block // 12] + np.rint((block % 12) * 46080) - rev.t_ref_ns) * 1e-9
-    return world, rev.hit.reshape(-1)[keep], t_block_s, np.linalg.norm(pts.xyz_m, axis=1)
+    sub = rev.block_sub(block)
+    t_block_s = (rev.t_first_ns[block // 12] + np.rint((block % 12) * 46080) - rev.sub_t_ref_ns[sub]) * 1e-9
+    return world, rev.hit.reshape(-1)[keep], t_block_s, np.linalg.norm(pts.xyz_m, axis=1), sub
+
+
+def _on_surfaces(rev, world, hit, t_s, sub) -> np.ndarray:
+    """Each point's distance to the surface of the primitive it hit, as posed in its block's sub-batch."""
+    out = np.empty(len(hit))
+    for i in np.unique(sub):
+        prims = rev.primitives_at(int(i))
+        for k in np.unique(hit[sub == i]):
+            sel = (sub == i) & (hit == k)
+            out[sel] = _surface_distance(prims, k, world[sel], t_s[sel])
+    return out
 
 
 def _surface_distance(prims, k, p, t_s):
@@ -190,7 +202,7 @@ def test_returns_lie_on_the_scene_surfaces(short_scene):
         _, revs = _revolutions(short_scene, 2, "red", sigma, n=2)
         residuals = []
         for rev in revs:
-            world, hit, t_s, _ = _world_points(rev)
+            world, hit, t_s, _, sub = _world_points(rev)
             ground = hit == -1
             assert ground.sum() > 5000
             g = short_scene.ground
@@ -199,10 +211,7 @@ def test_returns_lie_on_the_scene_surfaces(short_scene):
             objs = np.flatnonzero(hit >= 0)
             assert len(objs) > 2000
             solid = objs[rev.primitives.extra_sigma[hit[objs]] == 0.0]
-            ws, hs, ts = world[solid], hit[solid], t_s[solid]
-            dist = np.concatenate(
-                [_surface_distance(rev.primitives, k, ws[hs == k], ts[hs == k]) for k in np.unique(hs)]
-            )
+            dist = _on_surfaces(rev, world[solid], hit[solid], t_s[solid], sub[solid])
             if tol is not None:
                 assert np.abs(dz).max() < tol  # 2 mm range units + the 2 mm Newton tolerance (vertical)
                 assert dist.max() < tol
@@ -228,6 +237,62 @@ def test_the_lead_vehicle_is_seen_and_the_own_roof_is_masked(short_scene):
         pts = hdl32e.packet_points(hdl32e.decode_packets(rev.packets))
         assert len(pts.xyz_m) == int(((rng_m >= hdl32e.MIN_RANGE_M) & (rng_m > 0)).sum())
         assert (rng_m[hit == -3] == 0).all()
+
+
+def _box_distance(center, axes, half, p):
+    """Unsigned distance of points p to the surfaces of boxes (one per point: centres, axes, half sizes)."""
+    local = np.abs(np.einsum("nji,nj->ni", axes, p - center)) - half
+    return np.abs(np.linalg.norm(np.maximum(local, 0.0), axis=1) + np.minimum(local.max(axis=1), 0.0))
+
+
+def test_a_turning_lead_is_cast_at_each_firing_s_truth_pose():
+    """Seed 1 turns at ~21 deg/s at 41.8 s: every return on the lead lies on its truth box at the return's own
+    firing time (noise-free: within the 2 mm range units' rounding and the lead's turn during its own ~2 ms sweep),
+    where the lead posed once at the revolution's start and moved on at its velocity (heading frozen), as before
+    the sub-batches, is 3 cm off at its far corners."""
+    from toolkit.ford.lidar_synth import LidarSimulator
+    from toolkit.ford.scenario import generate_scenario
+    from toolkit.ford.scene import Scene, car_primitives
+
+    scene = Scene(generate_scenario(44.0, seed=1))
+    sim = LidarSimulator(scene, 2, "red", np.random.default_rng(1), sigma_m=0.0)
+    t0 = int(scene.scenario.t0_gps_ns)
+    rate = np.degrees(np.abs(scene.scenario.truth(1).w_body[:, 2]))
+    t_turn = int(scene.scenario.truth(1).t_ns[np.argmax(rate)])
+    assert rate.max() > 18.0 and t_turn - t0 > 40_000_000_000
+    revs = list(sim.revolutions(t_turn - 100_000_000, t_turn + 200_000_000))
+    assert len(revs) >= 2
+    err_now, err_frozen = [], []
+    for rev in revs:
+        world, hit, _, _, _ = _world_points(rev)
+        n_cars = len(rev.cars)
+        local = hit - rev.n_static
+        on = hit >= rev.n_static
+        on[on] = np.asarray(rev.cars.ids)[rev.primitives.owner[hit[on]]] == "V1"
+        f = hdl32e.decode_packets(rev.packets)
+        laser = np.tile(np.arange(32), f.distance_m.size // 32)[(f.distance_m > 0).reshape(-1)]
+        block = np.repeat(np.arange(f.distance_m.shape[0] * 12), 32)[(f.distance_m > 0).reshape(-1)]
+        t_fire = (
+            rev.t_first_ns[block // 12] + np.rint((block % 12) * 46080) + hdl32e.firing_offsets_us()[0][laser] * 1e3
+        )
+        idx = np.flatnonzero(on)
+        assert len(idx) > 50  # the lead ~22 m ahead
+        # the truth box of each return, at its firing time: the lower body or the cabin, as the hit says
+        truth = [car_primitives(scene.vehicle_car(1, int(t_fire[i])), np.zeros(1, np.int64)) for i in idx]
+        which = local[idx] // n_cars  # car_primitives lists every car's lower body, then every cabin
+        c = np.array([p.center[w] for p, w in zip(truth, which, strict=True)])
+        a = np.array([p.axes[w] for p, w in zip(truth, which, strict=True)])
+        h = np.array([p.half[w] for p, w in zip(truth, which, strict=True)])
+        err_now.append(_box_distance(c, a, h, world[idx]))
+        # the revolution-start pose moved on linearly, as the ray caster cast it before the sub-batches
+        p0 = rev.primitives
+        k = hit[idx]
+        dt_s = (t_fire[idx] - rev.t_ref_ns) * 1e-9
+        err_frozen.append(_box_distance(p0.center[k] + p0.vel[k] * dt_s[:, None], p0.axes[k], p0.half[k], world[idx]))
+    now, frozen = np.concatenate(err_now), np.concatenate(err_frozen)
+    assert len(now) > 150
+    assert now.max() < 3.5e-3  # the 2 mm range unit's rounding, the lead's turn during its own sweep (~2 ms)
+    assert frozen.max() > 2.0e-2  # posed at the revolution's start, heading frozen: centimetres off the truth
 
 
 # --------------------------------------------------------------------------- synth --lidar bags

@@ -6,8 +6,11 @@ ground truth (200 Hz, toolkit.ford.scenario) interpolated at the block's time an
 mount's extrinsics; each laser's origin moves on with the sensor's velocity to its own firing time.
 A revolution is the run of packets whose first block azimuth lies in one turn (the scan boundary is the
 azimuth wrap, as the driver's cut at 0 deg). The moving cars (the other vehicle, oncoming traffic) are
-posed at the revolution's start and move at their velocity during it. Noise and dropouts draw from the
-simulator's numpy Generator; memory is one revolution's arrays, whatever the duration.
+re-posed from their truth for each of SUB_BATCHES runs of whole packets (~12.5 ms) at the run's middle
+time, and move at that velocity within it (so a turning or accelerating car is off its truth by under a
+millimetre and 0.01 deg at any firing, not 1.6 deg and 1/2 a t^2 by the revolution's end); the culling is
+once per revolution, with the moving cars' bounds grown by how far the re-posing moves them. Noise and
+dropouts draw from the simulator's numpy Generator; memory is one revolution's arrays, whatever the duration.
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ from toolkit.lidar import hdl32e
 
 CULL_RANGE_M = hdl32e.MAX_RANGE_M + 10.0
 STATIC_REUSE_M = 25.0  # the static primitives in reach are re-selected when the sensor has moved this far
+SUB_BATCHES = 8  # runs of whole packets per revolution, each with the moving cars re-posed at its middle time
 
 
 @dataclass(frozen=True)
@@ -61,8 +65,28 @@ class Revolution:
     block_vel: np.ndarray  # (n*12, 3) sensor velocity (NED)
     primitives: Primitives  # the Primitives table `hit` indexes: the scene's static ones, then the moving cars'
     n_static: int  # hits >= n_static are on `cars[primitives.owner[hit]]`
-    cars: Cars  # the moving cars of this revolution
-    t_ref_ns: int  # time at which the moving primitives' centres hold (they move on at their vel)
+    cars: Cars  # the moving cars of this revolution, posed at t_ref_ns (as `primitives`)
+    t_ref_ns: int  # the revolution's first firing: `primitives` are posed then (the culling's pose)
+    sub_start: np.ndarray  # (s+1,) first block of each sub-batch, then the block count
+    sub_t_ref_ns: np.ndarray  # (s,) each sub-batch's middle time, at which its moving primitives are posed
+    moving_center: np.ndarray  # (s, m, 3) the moving primitives' centres in each sub-batch (at sub_t_ref_ns)
+    moving_axes: np.ndarray  # (s, m, 3, 3)
+    moving_vel: np.ndarray  # (s, m, 3)
+
+    def block_sub(self, block: np.ndarray) -> np.ndarray:
+        """The sub-batch of each block index."""
+        return np.searchsorted(self.sub_start, block, side="right") - 1
+
+    def primitives_at(self, sub: int) -> Primitives:
+        """The table the ray caster saw in sub-batch `sub`: its centres hold at sub_t_ref_ns[sub], moving at vel."""
+        n = self.n_static
+        p = self.primitives
+        return replace(
+            p,
+            center=np.concatenate([p.center[:n], self.moving_center[sub]]),
+            axes=np.concatenate([p.axes[:n], self.moving_axes[sub]]),
+            vel=np.concatenate([p.vel[:n], self.moving_vel[sub]]),
+        )
 
 
 class LidarSimulator:
@@ -169,11 +193,15 @@ class LidarSimulator:
         cars = self.scene.moving_cars(self.vehicle, t_ref, origin[mid, :2], CULL_RANGE_M)
         moving = car_primitives(cars, np.arange(len(cars)))
         static = self._static_near(origin[mid, :2])
+        n_static = len(static)
         prims = concat_primitives([static, moving])
         if ideal:
             prims = replace(prims, vel=np.zeros_like(prims.vel), hit_prob=np.ones(len(prims)),
                             extra_sigma=np.zeros(len(prims)))  # fmt: skip
         block_t = (t_block - t_ref) * 1e-9
+        sub_start, sub_t, sub_center, sub_axes, sub_vel = self._sub_batches(
+            t_block, block_t, sched.azimuth_cdeg.reshape(-1), origin[mid], r_ws[mid], cars, prims, n_static, ideal
+        )
         # cull from the mid-revolution pose, each bounding sphere grown by how far the primitive can move relative
         # to a ray's origin between the mid pose and any firing: its velocity relative to the sensor's at mid over
         # the farther half of the revolution, plus the sensor's departure from that straight line and its motion
@@ -185,6 +213,9 @@ class LidarSimulator:
         wobble = float(np.linalg.norm(origin - origin[mid] - vel[mid] * dt_mid[:, None], axis=1).max())
         wobble += float(np.linalg.norm(vel, axis=1).max()) * float(np.abs(self.laser_dt_s).max()) + 0.05
         bound = prims.bound + rel_speed * float(np.abs(dt_mid).max()) + wobble
+        # the re-posed moving cars leave the revolution's straight lines by at most their departure at a
+        # sub-batch's ends (both paths are linear within a sub-batch): grow their bounds by that
+        bound[n_static:] += _departure(t_block, block_t, sub_start, sub_t, sub_center, sub_vel, prims, n_static)
         yaw_margin = self._max_rate * span_s + 0.01
         near_key = np.linalg.norm(centre_mid - origin[mid], axis=1) - bound
         order = np.argsort(near_key, kind="stable")
@@ -202,16 +233,21 @@ class LidarSimulator:
         out_int = np.empty((nb, hdl32e.N_LASERS), np.uint8)
         out_hit = np.empty((nb, hdl32e.N_LASERS), np.int32)
         g = self.scene.ground
-        cast_blocks(
-            origin, vel, r_ws, sched.azimuth_cdeg.reshape(-1).astype(np.int64), block_t, self.laser_dt_s,
-            self.laser_band, N_ELEVATION_BANDS, self.cos_w, self.sin_w, self.cos_az, self.sin_az, self.ego_range,
-            EGO_REFLECTIVITY,
-            g.down_m, g.cls, g.x0_m, g.y0_m, 1.0 / g.cell_m, GROUND_REFLECTIVITY,
-            prims.kind, prims.center, prims.vel, prims.axes, prims.half, prims.bound, near_key, prims.refl,
-            prims.hit_prob, prims.extra_sigma, self._bin_start, self._bin_items, gauss, bits,
-            self.max_range_m, 0.0 if ideal else self.sigma_m, 0.0 if ideal else GRAZING_COS, out_range, out_units,
-            out_int, out_hit,
-        )  # fmt: skip
+        azimuth = sched.azimuth_cdeg.reshape(-1).astype(np.int64)
+        center, axes, pvel = prims.center.copy(), prims.axes.copy(), prims.vel.copy()
+        for i in range(len(sub_t)):
+            a, b = int(sub_start[i]), int(sub_start[i + 1])
+            center[n_static:], axes[n_static:], pvel[n_static:] = sub_center[i], sub_axes[i], sub_vel[i]
+            cast_blocks(
+                origin[a:b], vel[a:b], r_ws[a:b], azimuth[a:b], (t_block[a:b] - sub_t[i]) * 1e-9, self.laser_dt_s,
+                self.laser_band, N_ELEVATION_BANDS, self.cos_w, self.sin_w, self.cos_az, self.sin_az,
+                self.ego_range, EGO_REFLECTIVITY,
+                g.down_m, g.cls, g.x0_m, g.y0_m, 1.0 / g.cell_m, GROUND_REFLECTIVITY,
+                prims.kind, center, pvel, axes, prims.half, prims.bound, near_key, prims.refl,
+                prims.hit_prob, prims.extra_sigma, self._bin_start, self._bin_items, gauss[a:b], bits[a:b],
+                self.max_range_m, 0.0 if ideal else self.sigma_m, 0.0 if ideal else GRAZING_COS, out_range[a:b],
+                out_units[a:b], out_int[a:b], out_hit[a:b],
+            )  # fmt: skip
         shape = (n, hdl32e.BLOCKS_PER_PACKET, hdl32e.N_LASERS)
         packets = hdl32e.encode_packets(sched.azimuth_cdeg, None, out_int.reshape(shape),
                                         hdl32e.timestamp_us_past_hour(sched.t_first_ns),
@@ -229,4 +265,51 @@ class LidarSimulator:
             n_static=len(static),
             cars=cars,
             t_ref_ns=t_ref,
+            sub_start=sub_start,
+            sub_t_ref_ns=sub_t,
+            moving_center=sub_center,
+            moving_axes=sub_axes,
+            moving_vel=sub_vel,
         )
+
+    def _sub_batches(self, t_block, block_t, block_az, origin, r_ws, cars, prims, n_static, ideal):
+        """Block bounds (whole packets), middle times and the moving primitives' centre, axes and velocity of each
+        sub-batch: the same cars re-posed from their truth. The grid of SUB_BATCHES is shifted so that the other
+        scenario vehicle's centre is swept in the middle of one (its own heading then within its sweep's few ms:
+        < 0.05 deg at 20 deg/s, where a sub-batch's ends are 0.13 deg off). `ideal`: one batch, frozen."""
+        nb = len(t_block)
+        n = nb // hdl32e.BLOCKS_PER_PACKET
+        if ideal or n < 2:
+            m = prims
+            sub_start = np.array([0, nb], np.int64)
+            return (sub_start, t_block[:1].copy(), m.center[None, n_static:], m.axes[None, n_static:],
+                    m.vel[None, n_static:])  # fmt: skip
+        length = n / SUB_BATCHES
+        centre = 0.5 * n
+        other = np.flatnonzero(np.asarray(cars.ids) == f"V{3 - self.vehicle}")
+        if len(other):
+            mid = nb // 2
+            u = r_ws.T @ (cars.center[other[0]] + cars.vel[other[0]] * block_t[mid] - origin)
+            az = math.degrees(math.atan2(-u[1], u[0])) * 100.0 % hdl32e.AZIMUTH_UNITS_PER_REV
+            gap = np.abs((block_az.astype(np.float64) - az + 18000.0) % 36000.0 - 18000.0)
+            centre = int(np.argmin(gap)) // hdl32e.BLOCKS_PER_PACKET + 0.5
+        edges = np.rint(centre - length / 2 + length * np.arange(-SUB_BATCHES - 1, SUB_BATCHES + 2))
+        edges = np.unique(np.clip(np.concatenate([[0.0, n], edges]), 0, n)).astype(np.int64)
+        sub_start = hdl32e.BLOCKS_PER_PACKET * edges
+        sub_start[-1] = nb
+        sub_t = (t_block[sub_start[:-1]] + t_block[sub_start[1:] - 1]) // 2
+        posed = [car_primitives(self.scene.moving_cars_at(self.vehicle, int(t), cars), np.arange(len(cars)))
+                 for t in sub_t]  # fmt: skip
+        return (sub_start, sub_t, np.stack([p.center for p in posed]), np.stack([p.axes for p in posed]),
+                np.stack([p.vel for p in posed]))  # fmt: skip
+
+
+def _departure(t_block, block_t, sub_start, sub_t, sub_center, sub_vel, prims, n_static) -> np.ndarray:
+    """(m,) the farthest each moving primitive's sub-batch path (centre + vel * (t - sub_t)) gets from the
+    revolution's straight line (centre + vel * block_t) at any block: at a sub-batch's first or last block."""
+    ends = np.stack([sub_start[:-1], sub_start[1:] - 1], axis=1)  # (s, 2)
+    dt_sub = (t_block[ends] - sub_t[:, None]) * 1e-9  # (s, 2)
+    path = sub_center[:, None] + sub_vel[:, None] * dt_sub[:, :, None, None]  # (s, 2, m, 3)
+    line = prims.center[n_static:] + prims.vel[n_static:] * block_t[ends][:, :, None, None]
+    dev = np.linalg.norm(path - line, axis=-1)  # (s, 2, m)
+    return dev.max(axis=(0, 1)) + 1e-6 if dev.size else np.zeros(len(prims) - n_static)

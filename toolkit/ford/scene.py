@@ -17,7 +17,8 @@ All randomness comes from a numpy Generator seeded from the scenario's seed.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from functools import cached_property
 
 import numpy as np
 from scipy.ndimage import distance_transform_edt
@@ -499,14 +500,7 @@ class Scene:
             y = np.interp(s, tab, self._tab_pos[:, 1])
             near = np.hypot(x - near_xy[0], y - near_xy[1]) <= near_m + 10.0
             idx, s = idx[near], s[near]
-        pos = np.column_stack([np.interp(s, tab, self._tab_pos[:, k]) for k in range(3)])
-        d1 = np.column_stack([np.interp(s, tab, self._tab_d1[:, k]) for k in range(3)])  # d(pos)/ds
-        h = np.arctan2(d1[:, 1], d1[:, 0])
-        right = np.column_stack([-np.sin(h), np.cos(h), np.zeros(len(s))])
-        bottom = pos + (CENTRE_OFFSET_M + ONCOMING_OFFSET_M) * right
-        bottom[:, 2] += lidar_rig.BODY_ORIGIN_ABOVE_ROAD_M
-        vel = -tr.speed_mps[idx, None] * d1
-        rot = _frame_rot(-d1)
+        bottom, rot, vel = self._oncoming_pose(idx, s)
         if near_xy is not None:
             keep = np.hypot(*(bottom[:, :2] - near_xy).T) <= near_m
             idx, bottom, vel, rot = idx[keep], bottom[keep], vel[keep], rot[keep]
@@ -519,6 +513,38 @@ class Scene:
             vel=vel,
             refl=tr.refl[idx],
         )
+
+    def _oncoming_pose(self, idx: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Bottom centre, world <- car rotation and NED velocity of traffic cars idx at road distances s."""
+        tab = self._tab_s
+        pos = np.column_stack([np.interp(s, tab, self._tab_pos[:, k]) for k in range(3)])
+        d1 = np.column_stack([np.interp(s, tab, self._tab_d1[:, k]) for k in range(3)])  # d(pos)/ds
+        h = np.arctan2(d1[:, 1], d1[:, 0])
+        right = np.column_stack([-np.sin(h), np.cos(h), np.zeros(len(s))])
+        bottom = pos + (CENTRE_OFFSET_M + ONCOMING_OFFSET_M) * right
+        bottom[:, 2] += lidar_rig.BODY_ORIGIN_ABOVE_ROAD_M
+        vel = -self.traffic.speed_mps[idx, None] * d1
+        return bottom, _frame_rot(-d1), vel
+
+    @cached_property
+    def _traffic_index(self) -> dict[str, int]:
+        return {name: i for i, name in enumerate(self.traffic.ids)}
+
+    def moving_cars_at(self, ego: int, t_ns: int, cars: Cars) -> Cars:
+        """The same moving cars (matched by id, in their order) re-posed at GPS time t_ns from their truth."""
+        out = replace(cars, bottom=cars.bottom.copy(), rot=cars.rot.copy(), vel=cars.vel.copy())
+        other = f"V{3 - ego}"
+        ids = np.asarray(cars.ids)
+        for i in np.flatnonzero(ids == other):
+            car = self.vehicle_car(3 - ego, t_ns)
+            out.bottom[i], out.rot[i], out.vel[i] = car.bottom[0], car.rot[0], car.vel[0]
+        rows = np.flatnonzero(ids != other)
+        if len(rows):
+            tr = self.traffic
+            idx = np.array([self._traffic_index[i] for i in ids[rows]], np.int64)
+            s = tr.s0_m[idx] - tr.speed_mps[idx] * ((int(t_ns) - self.scenario.t0_gps_ns) * 1e-9)
+            out.bottom[rows], out.rot[rows], out.vel[rows] = self._oncoming_pose(idx, s)
+        return out
 
     def vehicle_car(self, vehicle: int, t_ns: int) -> Cars:
         """Scenario vehicle 1 (lead) or 2 (follower) as a car at GPS time t_ns (its 200 Hz truth interpolated)."""
