@@ -438,3 +438,27 @@ def test_scan_encoder_matches_the_ros_codec():
     ref = encode(cols, SCAN_MSGTYPE, "ros1")
     assert encode_scan(7, "lidar_blue", stamps[:181], packets[:181]) == ref.message(0)
     assert encode_scan(8, "lidar_blue", stamps[181:], packets[181:]) == ref.message(1)
+
+
+def test_moving_cars_re_posed_by_id_match_the_scene_at_each_time():
+    """Scene.moving_cars_at (vectorized over times) poses each car as Scene.moving_cars does at that time."""
+    from toolkit.ford.scenario import generate_scenario
+    from toolkit.ford.scene import Scene
+
+    scene = Scene(generate_scenario(30.0, seed=2), distractors=3.0)
+    tr = scene.scenario.truth(2)
+    t_ns = np.array([int(tr.t_ns[0]) + 20_000_000_000, int(tr.t_ns[0]) + 20_012_345_678], np.int64)
+    xy = tr.p_ned[4000, :2]
+    cars = scene.moving_cars(2, int(t_ns[0]), xy, 140.0)
+    assert len(cars) >= 3 and cars.ids[0] == "V1"
+    many = scene.moving_cars_at(2, t_ns, cars)
+    assert len(many) == 2 * len(cars)
+    for i, t in enumerate(t_ns):
+        one = scene.moving_cars(2, int(t), xy, 1e9)
+        j = [list(one.ids).index(c) for c in cars.ids]
+        rows = i * len(cars) + np.arange(len(cars))
+        np.testing.assert_allclose(many.bottom[rows], one.bottom[j], atol=1e-9)
+        np.testing.assert_allclose(many.rot[rows], one.rot[j], atol=1e-12)
+        np.testing.assert_allclose(many.vel[rows], one.vel[j], atol=1e-9)
+    moved = np.linalg.norm(many.bottom[len(cars) :] - many.bottom[: len(cars)], axis=1)
+    assert (moved > 0.05).all()  # 12 ms at 8-14 m/s

@@ -298,10 +298,15 @@ class LidarSimulator:
         sub_start = hdl32e.BLOCKS_PER_PACKET * edges
         sub_start[-1] = nb
         sub_t = (t_block[sub_start[:-1]] + t_block[sub_start[1:] - 1]) // 2
-        posed = [car_primitives(self.scene.moving_cars_at(self.vehicle, int(t), cars), np.arange(len(cars)))
-                 for t in sub_t]  # fmt: skip
-        return (sub_start, sub_t, np.stack([p.center for p in posed]), np.stack([p.axes for p in posed]),
-                np.stack([p.vel for p in posed]))  # fmt: skip
+        n_sub, m = len(sub_t), len(cars)
+        posed = car_primitives(self.scene.moving_cars_at(self.vehicle, sub_t, cars), np.tile(np.arange(m), n_sub))
+
+        def per_sub(a: np.ndarray) -> np.ndarray:  # rows [lower bodies of all, cabins of all] -> (n_sub, 2m, ...)
+            lower, cabin = a[: n_sub * m], a[n_sub * m :]
+            shape = (n_sub, m, *a.shape[1:])
+            return np.concatenate([lower.reshape(shape), cabin.reshape(shape)], axis=1)
+
+        return sub_start, sub_t, per_sub(posed.center), per_sub(posed.axes), per_sub(posed.vel)
 
 
 def _departure(t_block, block_t, sub_start, sub_t, sub_center, sub_vel, prims, n_static) -> np.ndarray:

@@ -17,7 +17,7 @@ All randomness comes from a numpy Generator seeded from the scenario's seed.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
@@ -530,21 +530,56 @@ class Scene:
     def _traffic_index(self) -> dict[str, int]:
         return {name: i for i, name in enumerate(self.traffic.ids)}
 
-    def moving_cars_at(self, ego: int, t_ns: int, cars: Cars) -> Cars:
-        """The same moving cars (matched by id, in their order) re-posed at GPS time t_ns from their truth."""
-        out = replace(cars, bottom=cars.bottom.copy(), rot=cars.rot.copy(), vel=cars.vel.copy())
-        other = f"V{3 - ego}"
+    def moving_cars_at(self, ego: int, t_ns: np.ndarray, cars: Cars) -> Cars:
+        """The same moving cars (matched by id) re-posed from their truth at each GPS time of t_ns: len(t_ns) *
+        len(cars) rows, time-major (row i * len(cars) + c is car c at t_ns[i])."""
+        t_ns = np.asarray(t_ns, np.int64)
+        n_t, n = len(t_ns), len(cars)
         ids = np.asarray(cars.ids)
-        for i in np.flatnonzero(ids == other):
-            car = self.vehicle_car(3 - ego, t_ns)
-            out.bottom[i], out.rot[i], out.vel[i] = car.bottom[0], car.rot[0], car.vel[0]
+        bottom = np.empty((n_t, n, 3))
+        rot = np.empty((n_t, n, 3, 3))
+        vel = np.empty((n_t, n, 3))
+        other = f"V{3 - ego}"
+        rows = np.flatnonzero(ids == other)
+        if len(rows):
+            p, q, v_ned = self.truth_at_many(3 - ego, t_ns)
+            car = body_cars(p, q, v_ned, [other] * n_t, ["-"] * n_t, 0.0)
+            bottom[:, rows], rot[:, rows], vel[:, rows] = car.bottom[:, None], car.rot[:, None], car.vel[:, None]
         rows = np.flatnonzero(ids != other)
         if len(rows):
             tr = self.traffic
             idx = np.array([self._traffic_index[i] for i in ids[rows]], np.int64)
-            s = tr.s0_m[idx] - tr.speed_mps[idx] * ((int(t_ns) - self.scenario.t0_gps_ns) * 1e-9)
-            out.bottom[rows], out.rot[rows], out.vel[rows] = self._oncoming_pose(idx, s)
-        return out
+            t_s = (t_ns - self.scenario.t0_gps_ns) * 1e-9
+            s = tr.s0_m[idx] - tr.speed_mps[idx] * t_s[:, None]
+            b, r, v = self._oncoming_pose(np.tile(idx, n_t), s.reshape(-1))
+            bottom[:, rows], rot[:, rows], vel[:, rows] = (
+                b.reshape(n_t, -1, 3),
+                r.reshape(n_t, -1, 3, 3),
+                v.reshape(n_t, -1, 3),
+            )
+        return Cars(
+            ids=np.tile(ids, n_t),
+            role=np.tile(np.asarray(cars.role), n_t),
+            size_m=np.tile(cars.size_m, (n_t, 1)),
+            bottom=bottom.reshape(-1, 3),
+            rot=rot.reshape(-1, 3, 3),
+            vel=vel.reshape(-1, 3),
+            refl=np.tile(cars.refl, n_t),
+        )
+
+    def truth_at_many(self, vehicle: int, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """truth_at at each of several times: positions, orientations and NED velocities, (n, 3), (n, 4), (n, 3)."""
+        tr = self.scenario.truth(vehicle)
+        f = (np.asarray(t_ns, np.int64) - int(tr.t_ns[0])) / (int(tr.t_ns[1]) - int(tr.t_ns[0]))
+        i = np.clip(np.floor(f).astype(np.int64), 0, len(tr.t_ns) - 2)
+        a = np.clip(f - i, 0.0, 1.0)[:, None]
+        p = tr.p_ned[i] + a * (tr.p_ned[i + 1] - tr.p_ned[i])
+        q0, q1 = tr.q_ned[i], tr.q_ned[i + 1]
+        q1 = np.where((np.sum(q0 * q1, axis=1) >= 0)[:, None], q1, -q1)
+        q = q0 + a * (q1 - q0)
+        q = q / np.linalg.norm(q, axis=1, keepdims=True)
+        v_body = tr.v_body[i] + a * (tr.v_body[i + 1] - tr.v_body[i])
+        return p, q, np.einsum("nij,nj->ni", quat_to_matrix(q), v_body)
 
     def vehicle_car(self, vehicle: int, t_ns: int) -> Cars:
         """Scenario vehicle 1 (lead) or 2 (follower) as a car at GPS time t_ns (its 200 Hz truth interpolated)."""
