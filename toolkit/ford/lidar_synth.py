@@ -234,10 +234,12 @@ class LidarSimulator:
         out_hit = np.empty((nb, hdl32e.N_LASERS), np.int32)
         g = self.scene.ground
         azimuth = sched.azimuth_cdeg.reshape(-1).astype(np.int64)
-        center, axes, pvel = prims.center.copy(), prims.axes.copy(), prims.vel.copy()
         for i in range(len(sub_t)):
             a, b = int(sub_start[i]), int(sub_start[i + 1])
-            center[n_static:], axes[n_static:], pvel[n_static:] = sub_center[i], sub_axes[i], sub_vel[i]
+            # fresh arrays per call (a caller capturing the kernel's arguments sees each sub-batch's own)
+            center = np.concatenate([prims.center[:n_static], sub_center[i]])
+            axes = np.concatenate([prims.axes[:n_static], sub_axes[i]])
+            pvel = np.concatenate([prims.vel[:n_static], sub_vel[i]])
             cast_blocks(
                 origin[a:b], vel[a:b], r_ws[a:b], azimuth[a:b], (t_block[a:b] - sub_t[i]) * 1e-9, self.laser_dt_s,
                 self.laser_band, N_ELEVATION_BANDS, self.cos_w, self.sin_w, self.cos_az, self.sin_az,
