@@ -34,8 +34,9 @@ from toolkit.io import frames as fr
 from toolkit.io.atomic import check_not_input, check_writable
 from toolkit.io.bag1 import Bag1, BagConnection
 from toolkit.io.clock import ClockOffset, estimate_offset
-from toolkit.io.convert import BagRules, gather_rows, new_stores, transcode
+from toolkit.io.convert import BagRules, new_stores, transcode
 from toolkit.ros import layout as rl
+from toolkit.ros.columns import gather_rows
 from toolkit.ros.records import matching_rows, time_ns
 
 GPS_TIME_TOPIC = "/gps_time"

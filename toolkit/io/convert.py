@@ -27,7 +27,6 @@ from toolkit.errors import InputError
 from toolkit.io import frames as fr
 from toolkit.io.bag1 import Bag1, BagConnection, ChunkMessages
 from toolkit.io.mcap_writer import copy_segments
-from toolkit.ros.columns import gather_rows as gather_rows  # the codec's, for toolkit.ford.convert
 from toolkit.ros.columns import starts_of
 from toolkit.ros.layout import generic_path
 from toolkit.ros.transcode import Ros1ToCdr, ros1_to_cdr_plan
