@@ -3,25 +3,11 @@
 Steps: associate by time (`associate.py`), align (`align.py`), absolute errors (`absolute.py`),
 relative errors (`relative.py`), NEES when the estimate carries covariance (`consistency.py`).
 
-`Evaluation.flat()` names (stable; the fuse pipeline and the sweep rely on them; declared in
-metric_names.py). <stat> is one of
-rmse, mean, median, std, min, max; angles in degrees, lengths in metres:
-
-- assoc_num_gt, assoc_num_est, assoc_num_matched
-- align_scale, align_yaw_deg, align_tx, align_ty, align_tz
-- ate_num_samples
-- ate_trans_<stat>                         |p_est_aligned - p_gt| (m)
-- ate_rot_<stat>_deg                       angle of R_est_aligned R_gt^T
-- ate_yaw_<stat>_deg, ate_roll_<stat>_deg, ate_pitch_<stat>_deg   |Euler angles| of that rotation
-- ate_x_<stat>, ate_y_<stat>, ate_z_<stat>  |per-axis position error| (m)
-- ate_scale_<stat>_perc                    step-length scale error (%)
-- re_<len>m_num_samples                    <len>: the length in metres, e.g. re_10m_, re_12.5m_
-- re_<len>m_trans_<stat>, re_<len>m_trans_perc_<stat>
-- re_<len>m_rot_<stat>_deg, re_<len>m_yaw_<stat>_deg, re_<len>m_gravity_<stat>_deg
-- re_<len>m_rot_per_m_<stat>_deg
-- nees_pos_mean, nees_pos_lo, nees_pos_hi, nees_pos_within95,
-  nees_pose_mean, nees_pose_lo, nees_pose_hi, nees_pose_within95, nees_num_samples
-  (only when the estimate has covariance)
+`Evaluation.flat()` names are declared in metric_names.py (stable: fuse and the sweep rely on them). Angles in
+degrees, lengths in metres: ate_* are errors of the aligned estimate (trans |p_est_aligned - p_gt|, rot the angle
+of R_est_aligned R_gt^T, yaw/roll/pitch its |Euler angles|, x/y/z per axis, scale the step-length error in %),
+re_<len>m_* those of sub-trajectories <len> metres long (e.g. re_10m_, re_12.5m_), nees_* only when the estimate
+has covariance.
 
 Default relative lengths are rpg's (10..50 % of the ground-truth path length, truncated to cm), so
 their key names depend on the ground truth; pass `distances_m` for names that are the same across runs.
