@@ -28,6 +28,7 @@ from toolkit.lidar.extrinsics import Extrinsics, read_extrinsics
 from toolkit.ros import layout as rl
 from toolkit.ros.columns import Payloads, encode
 from toolkit.ros.records import records_for
+from toolkit.ros.transcode import prefixes_match_at
 from toolkit.ros.typestores import ros1_typestore, ros2_typestore
 
 SCAN_MSGTYPE = "velodyne_msgs/msg/VelodyneScan"
@@ -127,9 +128,7 @@ def scan_index(buf: np.ndarray, off: np.ndarray, length: np.ndarray) -> ScanInde
             raise InputError(f"a VelodyneScan message does not match its definition ({err})") from None
         same = todo[length[todo] == lay.size]
         src = off[same]
-        ok = np.ones(len(same), bool)
-        for o, v in lay.prefixes.values():
-            ok &= u32_at(buf, src + o) == v
+        ok = prefixes_match_at(buf, src, lay)
         mine, src = same[ok], src[ok]
         todo = np.setdiff1d(todo, mine, assume_unique=True)
         seq[mine] = u32_at(buf, src + lay.offset("header.seq"))
@@ -219,15 +218,6 @@ def _put_u32(buf: np.ndarray, at: np.ndarray, values: np.ndarray) -> None:
     """Little-endian uint32 values written at byte offsets `at` (any alignment)."""
     v = np.asarray(values).astype("<u4").view(np.uint8).reshape(-1, 4)
     buf[(np.asarray(at, np.int64)[:, None] + np.arange(4)).reshape(-1)] = v.reshape(-1)
-
-
-def encode_clouds(t_ns: np.ndarray, frames: np.ndarray, clouds: list[np.ndarray], encoding: str, seq=None) -> Payloads:
-    """PointCloud2 messages (unorganized, height 1, XYZIRT) of point arrays (cloud_messages, points copied in)."""
-    counts = np.array([len(c) for c in clouds], np.int64)
-    pay, data_off = cloud_messages(t_ns, frames, counts, encoding, seq)
-    for c, o in zip(clouds, data_off, strict=True):
-        pay.buf[o : o + c.nbytes] = np.ascontiguousarray(c).view(np.uint8).reshape(-1)
-    return pay
 
 
 def _text(frame: object) -> str:

@@ -51,9 +51,7 @@ class Ros1ToCdr:
     def matches_at(self, buf: np.ndarray, src_off: np.ndarray) -> np.ndarray:
         """Which ROS 1 messages starting at buf[src_off] (all in_len long) have this shape: their string lengths
         and sequence counts are the layout's (records.matching_rows for rows of a matrix)."""
-        ok = np.ones(len(src_off), dtype=bool)
-        for off, val in self.ros1.prefixes.values():
-            ok &= u32_at(buf, src_off + off) == val
+        ok = prefixes_match_at(buf, src_off, self.ros1)
         for off, text in self.texts:
             if text:
                 at = np.asarray(src_off, np.int64)[:, None] + off + np.arange(len(text))
@@ -111,6 +109,14 @@ def u32_at(buf: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     out = np.empty(len(offsets), np.int64)
     _u32_at_kernel(buf, offsets, out)
     return out
+
+
+def prefixes_match_at(buf: np.ndarray, src_off: np.ndarray, layout: Layout) -> np.ndarray:
+    """Which messages starting at buf[src_off] have the layout's string lengths and sequence counts (its shape)."""
+    ok = np.ones(len(src_off), dtype=bool)
+    for off, val in layout.prefixes.values():
+        ok &= u32_at(buf, src_off + off) == val
+    return ok
 
 
 def is_frame_path(path: str) -> bool:
