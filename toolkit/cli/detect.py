@@ -10,10 +10,7 @@ import typer
 from toolkit.cli.common import echo_err, fast_exit, user_errors
 from toolkit.cli.progress import Progress
 
-STAGE_LABELS = {
-    "detect": "detect, associate, perceive",
-    "write": "write the detections MCAP",
-}
+STAGE_LABELS = {"detect": "detect, associate, perceive", "write": "write the detections MCAP"}
 
 
 @user_errors

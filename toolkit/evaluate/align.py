@@ -101,12 +101,7 @@ def umeyama(gt_p: np.ndarray, est_p: np.ndarray, *, with_scale: bool, yaw_only: 
 
 
 def align(
-    gt_p: np.ndarray,
-    gt_q: np.ndarray,
-    est_p: np.ndarray,
-    est_q: np.ndarray,
-    method: str = "se3",
-    num_frames: int = -1,
+    gt_p: np.ndarray, gt_q: np.ndarray, est_p: np.ndarray, est_q: np.ndarray, method: str = "se3", num_frames: int = -1
 ) -> Alignment:
     """The transform taking the estimate onto the ground truth (see module doc)."""
     if method not in METHODS:

@@ -104,11 +104,7 @@ class Evaluation:
             "alignment": self.alignment.summary(),
             "ate": {k: v.to_dict() for k, v in self.ate.stats.items()},
             "relative": [
-                {
-                    "length_m": r.length_m,
-                    "num_samples": r.num_samples,
-                    **{k: v.to_dict() for k, v in r.stats.items()},
-                }
+                {"length_m": r.length_m, "num_samples": r.num_samples, **{k: v.to_dict() for k, v in r.stats.items()}}
                 for r in self.relative
             ],
             "lengths_from_fractions": self.lengths_from_fractions,

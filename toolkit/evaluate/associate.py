@@ -128,12 +128,7 @@ MAX_TIME_S = 1e9
 
 
 def associate(
-    gt: Trajectory,
-    est: Trajectory,
-    *,
-    max_diff_s: float = 0.02,
-    offset_s: float = 0.0,
-    interpolate: bool = False,
+    gt: Trajectory, est: Trajectory, *, max_diff_s: float = 0.02, offset_s: float = 0.0, interpolate: bool = False
 ) -> Association:
     """Match `est` to `gt` by time (see module doc); an InputError when nothing matches."""
     if max_diff_s <= 0 or not np.isfinite(max_diff_s):

@@ -36,12 +36,7 @@ import numpy as np
 
 from toolkit import geometry as geo
 from toolkit.errors import InputError
-from toolkit.filter.kernel import (
-    FLAG_ACC_CENTRIPETAL,
-    FLAG_ACC_GRAVITY_FROM_STATE,
-    FLAG_TWIST_LEVER,
-    _all_rows_equal,
-)
+from toolkit.filter.kernel import FLAG_ACC_CENTRIPETAL, FLAG_ACC_GRAVITY_FROM_STATE, FLAG_TWIST_LEVER, _all_rows_equal
 from toolkit.trajectory import Trajectory
 
 TWO_D_FORCED = (2, 3, 4, 8, 9, 10, 14)  # z, roll, pitch, vz, vroll, vpitch, az

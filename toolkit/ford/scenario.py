@@ -462,10 +462,7 @@ class VehicleMotion:
         cf, sf, ct, st = np.cos(phi), np.sin(phi), np.cos(th), np.sin(th)
         dphi, dth, dpsi = rate.T
         ddphi, ddth, ddpsi = racc.T
-        w = np.stack(
-            [dphi - dpsi * st, dth * cf + dpsi * sf * ct, -dth * sf + dpsi * cf * ct],
-            axis=1,
-        )
+        w = np.stack([dphi - dpsi * st, dth * cf + dpsi * sf * ct, -dth * sf + dpsi * cf * ct], axis=1)
         dw = np.stack(
             [
                 ddphi - ddpsi * st - dpsi * dth * ct,

@@ -252,11 +252,7 @@ def _latency(rng: np.random.Generator, n: int, noise: NoiseModel) -> np.ndarray:
 
 
 def _group_timing(
-    rng: np.random.Generator,
-    t_nominal: np.ndarray,
-    host_offset_ns: int,
-    noise: NoiseModel,
-    window_ns: tuple[int, int],
+    rng: np.random.Generator, t_nominal: np.ndarray, host_offset_ns: int, noise: NoiseModel, window_ns: tuple[int, int]
 ) -> tuple[np.ndarray, Timing]:
     """Drop a few percent, keep the recording window [lo, hi) of GPS time, stamp on the host clock.
 
@@ -327,12 +323,10 @@ def simulate_sensors(
 
     # Raw error processes on the full 200 Hz grid (so other rates can interpolate them).
     gm_pos = np.stack(
-        [gauss_markov(rng, n, dt, noise.raw_pos_gm_sigma_m[i], noise.raw_pos_gm_tau_s[i]) for i in range(3)],
-        axis=1,
+        [gauss_markov(rng, n, dt, noise.raw_pos_gm_sigma_m[i], noise.raw_pos_gm_tau_s[i]) for i in range(3)], axis=1
     )
     gm_att = np.stack(
-        [gauss_markov(rng, n, dt, noise.raw_att_gm_sigma_rad[i], noise.raw_att_gm_tau_s) for i in range(3)],
-        axis=1,
+        [gauss_markov(rng, n, dt, noise.raw_att_gm_sigma_rad[i], noise.raw_att_gm_tau_s) for i in range(3)], axis=1
     )
     keep_raw, raw_timing = _group_timing(rng, truth.t_ns, host_minus_gps_ns, noise, window)
     white_p = rng.standard_normal((len(keep_raw), 3)) * np.asarray(noise.raw_pos_white_sigma_m)
@@ -344,8 +338,7 @@ def simulate_sensors(
     )
     vel_timing = _relatency(rng, raw_timing, noise)
     velocity = VectorStream(
-        vel_timing,
-        truth.v_body[keep_raw] + rng.standard_normal((len(keep_raw), 3)) * noise.vel_white_sigma_mps,
+        vel_timing, truth.v_body[keep_raw] + rng.standard_normal((len(keep_raw), 3)) * noise.vel_white_sigma_mps
     )
 
     # IMU, GPS and GPS time: one 180 Hz packet.

@@ -281,12 +281,7 @@ def write_ford_bags(
     except OSError as err:
         raise write_error(err, f"the bags into {out}") from err
     return SynthResult(
-        bags=paths,
-        host_minus_gps_ns=offsets,
-        scenario=scenario,
-        sensors=sensors,
-        lidar_files=files,
-        lidar_scans=scans,
+        bags=paths, host_minus_gps_ns=offsets, scenario=scenario, sensors=sensors, lidar_files=files, lidar_scans=scans
     )
 
 

@@ -51,11 +51,7 @@ def _with_raw_covariance(raw: Trajectory, vehicle: int) -> Trajectory:
 
 
 def sourced_perception(
-    inp: FuseInput,
-    config: FuseConfig,
-    win,
-    estimate: Trajectory | None,
-    rng: np.random.Generator,
+    inp: FuseInput, config: FuseConfig, win, estimate: Trajectory | None, rng: np.random.Generator
 ) -> tuple[Trajectory, LidarPerception | None]:
     """(perceived T_W^C with covariance, the LiDAR perception or None) of the window `win` (fuse.window)."""
     p = config.perception

@@ -90,11 +90,7 @@ def _bag_info(p: Path) -> FileInfo:
                 a[1] = t0 if a[1] is None else min(a[1], t0)
                 a[2] = t1 if a[2] is None else max(a[2], t1)
         topics = [TopicInfo(t, m, v[0], v[1], v[2]) for (t, m), v in sorted(by_topic.items())]
-        details = {
-            "format": "ROS 1 bag v2.0",
-            "chunks": str(len(bag.chunks)),
-            "connections": str(len(bag.connections)),
-        }
+        details = {"format": "ROS 1 bag v2.0", "chunks": str(len(bag.chunks)), "connections": str(len(bag.connections))}
         starts = [t.first_ns for t in topics if t.first_ns is not None]
         ends = [t.last_ns for t in topics if t.last_ns is not None]
         if bag.chunks:

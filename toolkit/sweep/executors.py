@@ -501,11 +501,7 @@ def connect_dask(
     env = {f"distributed.nanny.pre-spawn-environ.{k}": os.environ.get(k, v) for k, v in wenv.items()}
     with dask.config.set(env):
         cluster = distributed.LocalCluster(
-            n_workers=workers,
-            threads_per_worker=1,
-            processes=True,
-            dashboard_address=None,
-            silence_logs=logging.ERROR,
+            n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None, silence_logs=logging.ERROR
         )
     try:
         client = distributed.Client(cluster, set_as_default=False)

@@ -21,13 +21,7 @@ from typing import Any
 from toolkit.config import config_to_dict, set_dotted
 from toolkit.errors import ConfigError, InputError, OutputExistsError, ToolkitError
 from toolkit.sweep.cache import CellCache, canonical_json, cell_key
-from toolkit.sweep.executors import (
-    Task,
-    TaskOutcome,
-    check_options,
-    open_executor,
-    require_dask,
-)
+from toolkit.sweep.executors import Task, TaskOutcome, check_options, open_executor, require_dask
 from toolkit.sweep.recipe import Recipe
 from toolkit.sweep.report import preload, write_report
 from toolkit.sweep.result import MANIFEST, CellRun, SweepResult
