@@ -294,11 +294,13 @@ def _finish(
     mask: np.ndarray,
     cov6: np.ndarray,
     off: int,
-    flags: np.ndarray,
-    lever: np.ndarray,
     frames: Frames,
     counts: dict[str, int],
+    flags: np.ndarray | None = None,
+    lever: np.ndarray | None = None,
 ) -> Stream:
+    """The Stream of prepared measurements: two_d_mode's forced entries set, non-finite entries dropped from
+    the update (counted); flags none and lever zero unless given."""
     n = len(t)
     dex = np.zeros(15)
     if frames.two_d:
@@ -337,8 +339,8 @@ def _finish(
         cov6=np.ascontiguousarray(cov6, float),
         off=off,
         dex=dex,
-        flags=np.asarray(flags, np.int32),
-        lever=np.asarray(lever, float),
+        flags=np.zeros(n, np.int32) if flags is None else np.asarray(flags, np.int32),
+        lever=np.zeros(3) if lever is None else np.asarray(lever, float),
         counts=counts,
     )
 
@@ -358,7 +360,7 @@ def _lookup(frames: Frames, target: str, source: str, what: str) -> tuple[np.nda
 
 def _pose_part(
     name: str,
-    input_name: str,
+    sensor,
     part: int,
     t: np.ndarray,
     log_t: np.ndarray,
@@ -368,14 +370,15 @@ def _pose_part(
     cov: np.ndarray,
     msg_frame: str,
     upd: np.ndarray,
-    differential: bool,
-    relative: bool,
     threshold: float,
     frames: Frames,
     counts: dict[str, int],
     imu_mount: np.ndarray | None = None,
 ) -> Stream:
-    """preparePose for accepted messages (pose in `msg_frame`; IMU orientation when imu_mount is given)."""
+    """preparePose for the accepted messages `idx` of t, log_t (p, q, cov already taken; pose in `msg_frame`;
+    IMU orientation when imu_mount is given)."""
+    t, log_t = _take(t, idx), _take(log_t, idx)
+    differential, relative = sensor.differential, sensor.relative
     n = len(t)
     q = _clean_quat(q)
     upd = np.asarray(upd, bool)
@@ -426,21 +429,7 @@ def _pose_part(
             cov6 = c
             keep = slice(1, n)
         return _finish(
-            name,
-            input_name,
-            threshold,
-            t[keep],
-            log_t[keep],
-            idx[keep],
-            part,
-            z,
-            mask,
-            cov6,
-            6,
-            np.zeros(len(t[keep]), np.int32),
-            np.zeros(3),
-            frames,
-            counts,
+            name, sensor.name, threshold, t[keep], log_t[keep], idx[keep], part, z, mask, cov6, 6, frames, counts
         )
 
     if relative and n:
@@ -453,28 +442,12 @@ def _pose_part(
     mask = np.zeros((n, 15), bool)
     mask[:, 0:3] = upd_pos
     mask[:, 3:6] = upd_rot
-    return _finish(
-        name,
-        input_name,
-        threshold,
-        t,
-        log_t,
-        idx,
-        part,
-        z,
-        mask,
-        cov,
-        0,
-        np.zeros(n, np.int32),
-        np.zeros(3),
-        frames,
-        counts,
-    )
+    return _finish(name, sensor.name, threshold, t, log_t, idx, part, z, mask, cov, 0, frames, counts)
 
 
 def _twist_part(
     name: str,
-    input_name: str,
+    sensor,
     part: int,
     t: np.ndarray,
     log_t: np.ndarray,
@@ -488,7 +461,9 @@ def _twist_part(
     frames: Frames,
     counts: dict[str, int],
 ) -> Stream:
-    """prepareTwist: rotate into base_link; lever arm r x omega added at correction time."""
+    """prepareTwist for the accepted messages `idx` of t, log_t (lin, ang, cov already taken): rotate into
+    base_link; lever arm r x omega added at correction time."""
+    t, log_t = _take(t, idx), _take(log_t, idx)
     n = len(t)
     p_tf, q_tf = _lookup(frames, frames.base_link, msg_frame, name)
     r = geo.quat_to_matrix(q_tf)
@@ -502,7 +477,7 @@ def _twist_part(
     cov6 = _rotate_stack(_rot6(r), cov)
     lever = np.asarray(p_tf, float)
     flags = np.full(n, FLAG_TWIST_LEVER if np.any(lever != 0.0) else 0, np.int32)
-    return _finish(name, input_name, threshold, t, log_t, idx, part, z, mask, cov6, 6, flags, lever, frames, counts)
+    return _finish(name, sensor.name, threshold, t, log_t, idx, part, z, mask, cov6, 6, frames, counts, flags, lever)
 
 
 def _log_times(series_log: np.ndarray | None, t: np.ndarray) -> np.ndarray:
@@ -532,47 +507,18 @@ def _pose_input(
 ) -> Stream:
     """The pose stream of a pose or odometry input (accepted messages `idx`)."""
     cov = pose.cov if pose.cov is not None else np.zeros((len(t), 6, 6))
-    return _pose_part(
-        name,
-        sensor.name,
-        part,
-        _take(t, idx),
-        _take(log_t, idx),
-        idx,
-        _take(pose.p, idx),
-        _take(pose.q, idx),
-        _take(cov, idx) if sensor.differential else _take_cov(cov, idx),
-        pose.frame,
-        upd,
-        sensor.differential,
-        sensor.relative,
-        threshold,
-        frames,
-        counts,
-    )
+    cov = _take(cov, idx) if sensor.differential else _take_cov(cov, idx)
+    p, q = _take(pose.p, idx), _take(pose.q, idx)
+    return _pose_part(name, sensor, part, t, log_t, idx, p, q, cov, pose.frame, upd, threshold, frames, counts)
 
 
 def _twist_input(
     name: str, sensor, part: int, threshold: float, tw: TwistSeries, upd: np.ndarray, t, log_t, idx, frames, counts
 ) -> Stream:
     """The twist stream of a twist or odometry input (accepted messages `idx`)."""
-    cov = tw.cov if tw.cov is not None else np.zeros((len(t), 6, 6))
-    return _twist_part(
-        name,
-        sensor.name,
-        part,
-        _take(t, idx),
-        _take(log_t, idx),
-        idx,
-        _take(np.asarray(tw.linear, float), idx),
-        _take(np.asarray(tw.angular, float), idx),
-        _take_cov(cov, idx),
-        tw.frame,
-        upd,
-        threshold,
-        frames,
-        counts,
-    )
+    cov = _take_cov(tw.cov if tw.cov is not None else np.zeros((len(t), 6, 6)), idx)
+    lin, ang = _take(np.asarray(tw.linear, float), idx), _take(np.asarray(tw.angular, float), idx)
+    return _twist_part(name, sensor, part, t, log_t, idx, lin, ang, cov, tw.frame, upd, threshold, frames, counts)
 
 
 def pose_streams(sensor, data: Trajectory, frames: Frames) -> list[Stream]:
@@ -669,27 +615,10 @@ def imu_streams(sensor, data: ImuSeries, frames: Frames) -> list[Stream]:
         cov = np.zeros((len(c3), 6, 6))
         cov[:, 3:, 3:] = c3
         counts = {"old_stamp": n_old, "ignored": int((ok & absent).sum()), "messages": len(t)}
-        out.append(
-            _pose_part(
-                f"{sensor.name}_pose",
-                sensor.name,
-                0,
-                _take(t, idx),
-                _take(log_t, idx),
-                idx,
-                np.zeros((len(idx), 3)),
-                _take(q_msg, idx),
-                cov,
-                data.frame,
-                pu,
-                sensor.differential,
-                sensor.relative,
-                _thr(sensor.pose_rejection_threshold, sensor.rejection_threshold),
-                frames,
-                counts,
-                imu_mount=q_m,
-            )
-        )
+        thr = _thr(sensor.pose_rejection_threshold, sensor.rejection_threshold)
+        p0, q = np.zeros((len(idx), 3)), _take(q_msg, idx)
+        name = f"{sensor.name}_pose"
+        out.append(_pose_part(name, sensor, 0, t, log_t, idx, p0, q, cov, data.frame, pu, thr, frames, counts, q_m))
     tu = _part_update(upd, 6, 12)
     if tu.any():
         absent = _not_provided(wc)
@@ -698,24 +627,10 @@ def imu_streams(sensor, data: ImuSeries, frames: Frames) -> list[Stream]:
         cov = np.zeros((len(c3), 6, 6))
         cov[:, 3:, 3:] = c3
         counts = {"old_stamp": n_old, "ignored": int((ok & absent).sum()), "messages": len(t)}
-        out.append(
-            _twist_part(
-                f"{sensor.name}_twist",
-                sensor.name,
-                1,
-                _take(t, idx),
-                _take(log_t, idx),
-                idx,
-                np.zeros((len(idx), 3)),
-                _take(np.asarray(data.angular_velocity, float), idx),
-                cov,
-                data.frame,
-                tu,
-                _thr(sensor.twist_rejection_threshold, sensor.rejection_threshold),
-                frames,
-                counts,
-            )
-        )
+        thr = _thr(sensor.twist_rejection_threshold, sensor.rejection_threshold)
+        lin, ang = np.zeros((len(idx), 3)), _take(np.asarray(data.angular_velocity, float), idx)
+        name = f"{sensor.name}_twist"
+        out.append(_twist_part(name, sensor, 1, t, log_t, idx, lin, ang, cov, data.frame, tu, thr, frames, counts))
     au = _part_update(upd, 12, 15)
     if au.any():
         absent = _not_provided(ac)
@@ -740,25 +655,9 @@ def imu_streams(sensor, data: ImuSeries, frames: Frames) -> list[Stream]:
         if frames.acceleration_lever_arm and np.any(lever != 0.0):
             flags |= FLAG_ACC_CENTRIPETAL
         counts = {"old_stamp": n_old, "ignored": int((ok & absent).sum()), "messages": len(t)}
-        out.append(
-            _finish(
-                f"{sensor.name}_acceleration",
-                sensor.name,
-                _thr(sensor.linear_acceleration_rejection_threshold, sensor.rejection_threshold),
-                _take(t, idx),
-                _take(log_t, idx),
-                idx,
-                2,
-                z,
-                mask,
-                cov6,
-                12,
-                flags,
-                lever,
-                frames,
-                counts,
-            )
-        )
+        thr = _thr(sensor.linear_acceleration_rejection_threshold, sensor.rejection_threshold)
+        name, ti, li = f"{sensor.name}_acceleration", _take(t, idx), _take(log_t, idx)
+        out.append(_finish(name, sensor.name, thr, ti, li, idx, 2, z, mask, cov6, 12, frames, counts, flags, lever))
     return out
 
 
