@@ -395,72 +395,71 @@ def _hints(cls: type) -> dict[str, Any]:
     return typing.get_type_hints(cls)
 
 
+def _invalid(key: str, value: Any, message: str) -> ConfigError:
+    """The ConfigError of a key's bad value: `key: message`, carrying both (load_config's hint reads them)."""
+    return ConfigError(f"{key}: {message}", key=key, value=value)
+
+
 def _coerce(key: str, hint: Any, value: Any, meta: dict) -> Any:
     """The value checked against the field's type and range, converted (int -> float, list -> tuple)."""
     origin = typing.get_origin(hint)
+
+    def bad(message: str) -> ConfigError:
+        return _invalid(key, value, message)
+
     if origin is Literal:
         choices = typing.get_args(hint)
         if value not in choices:
-            raise ConfigError(
-                f"{key}: {value!r} is not one of {', '.join(repr(c) for c in choices)}", key=key, value=value
-            )
+            raise bad(f"{value!r} is not one of {', '.join(repr(c) for c in choices)}")
         return value
     if hint is bool:
         if not isinstance(value, bool):
-            raise ConfigError(f"{key}: expected true or false, got {value!r}", key=key, value=value)
+            raise bad(f"expected true or false, got {value!r}")
         return value
     if hint is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{key}: expected an integer, got {value!r}", key=key, value=value)
+            raise bad(f"expected an integer, got {value!r}")
         out: Any = value
     elif hint is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(f"{key}: expected a number, got {value!r}", key=key, value=value)
+            raise bad(f"expected a number, got {value!r}")
         out = float(value)
         if math.isnan(out):
-            raise ConfigError(f"{key}: NaN is not allowed", key=key, value=value)
+            raise bad("NaN is not allowed")
     elif hint is str:
         if not isinstance(value, str):
-            raise ConfigError(f"{key}: expected a string, got {value!r}", key=key, value=value)
+            raise bad(f"expected a string, got {value!r}")
         return value
     elif origin is tuple:
         (elem, _ellipsis) = typing.get_args(hint)
         if not isinstance(value, list | tuple):
-            raise ConfigError(f"{key}: expected a list, got {value!r}", key=key, value=value)
+            raise bad(f"expected a list, got {value!r}")
         items = tuple(
             _coerce(f"{key}[{i}]", elem, v, {"lo": meta.get("lo"), "hi": meta.get("hi")}) for i, v in enumerate(value)
         )
         if elem is bool and len(items) != 15:
-            raise ConfigError(
-                f"{key}: expected 15 booleans (robot_localization's update vector), got {len(items)}",
-                key=key,
-                value=value,
-            )
+            raise bad(f"expected 15 booleans (robot_localization's update vector), got {len(items)}")
         if meta.get("kind") == "cov":
             if len(items) not in (15, 225):
-                raise ConfigError(
-                    f"{key}: expected 15 (diagonal) or 225 (full 15x15) numbers, got {len(items)}", key=key, value=value
-                )
+                raise bad(f"expected 15 (diagonal) or 225 (full 15x15) numbers, got {len(items)}")
             if any(v < 0 for v in items[:: (16 if len(items) == 225 else 1)]):
-                raise ConfigError(f"{key}: diagonal values must be >= 0", key=key, value=value)
+                raise bad("diagonal values must be >= 0")
             big = next((v for v in items if not abs(v) <= MAX_COVARIANCE), None)
             if big is not None:
-                raise ConfigError(
-                    f"{key}: {big!r} is out of range (entries must lie within +-{MAX_COVARIANCE:g}: a std of "
-                    f"{math.sqrt(MAX_COVARIANCE):g} m or rad)",
-                    key=key,
-                    value=value,
+                raise bad(
+                    f"{big!r} is out of range (entries must lie within +-{MAX_COVARIANCE:g}: a std of "
+                    f"{math.sqrt(MAX_COVARIANCE):g} m or rad)"
                 )
         if meta.get("nonempty") and not items:
-            raise ConfigError(f"{key}: give at least one value", key=key, value=value)
+            raise bad("give at least one value")
         return items
     else:  # pragma: no cover - a field type this module does not handle is a programming error
         raise TypeError(f"{key}: unsupported field type {hint!r}")
     lo, hi = meta.get("lo"), meta.get("hi")
     if lo is not None and out < lo:
-        raise ConfigError(f"{key}: {value!r} is out of range (must be >= {lo:g})", key=key, value=value)
+        raise bad(f"{value!r} is out of range (must be >= {lo:g})")
     if hi is not None and out > hi:
-        raise ConfigError(f"{key}: {value!r} is out of range (must be <= {hi:g})", key=key, value=value)
+        raise bad(f"{value!r} is out of range (must be <= {hi:g})")
     return out
 
 
@@ -539,30 +538,17 @@ def _check_perception(cfg: FuseConfig) -> None:
             value=p.topic,
         )
     if len(d.vehicle_box_center_m) != 3:
-        raise ConfigError(
-            f"detect.vehicle_box_center_m: expected 3 numbers (x, y, z in m), got {len(d.vehicle_box_center_m)}",
-            key="detect.vehicle_box_center_m",
-            value=list(d.vehicle_box_center_m),
+        n = len(d.vehicle_box_center_m)
+        raise _invalid(
+            "detect.vehicle_box_center_m", list(d.vehicle_box_center_m), f"expected 3 numbers (x, y, z in m), got {n}"
         )
     bins = d.range_bins_m
     if len(bins) < 2 or list(bins) != sorted(set(bins)):
-        raise ConfigError(
-            f"detect.range_bins_m: {list(bins)} must be at least 2 increasing edges (m)",
-            key="detect.range_bins_m",
-            value=list(bins),
-        )
-    if d.min_range_m >= d.max_range_m:
-        raise ConfigError(
-            f"detect.min_range_m = {d.min_range_m:g} must be below detect.max_range_m = {d.max_range_m:g}",
-            key="detect.min_range_m",
-            value=d.min_range_m,
-        )
-    if d.min_height_m >= d.max_height_m:
-        raise ConfigError(
-            f"detect.min_height_m = {d.min_height_m:g} must be below detect.max_height_m = {d.max_height_m:g}",
-            key="detect.min_height_m",
-            value=d.min_height_m,
-        )
+        raise _invalid("detect.range_bins_m", list(bins), f"{list(bins)} must be at least 2 increasing edges (m)")
+    for lo, hi in (("min_range_m", "max_range_m"), ("min_height_m", "max_height_m")):
+        if getattr(d, lo) >= getattr(d, hi):
+            text = f"= {getattr(d, lo):g} must be below detect.{hi} = {getattr(d, hi):g}"
+            raise ConfigError(f"detect.{lo} {text}", key=f"detect.{lo}", value=getattr(d, lo))
 
 
 def config_from_dict(data: dict) -> FuseConfig:
