@@ -119,7 +119,6 @@ DETECTION_NAMES = (
     "detection_revolutions", "detection_associated", "detection_wrong", "detection_missed", "detection_ambiguous",
     "detection_empty", "detection_visible", "detection_rel_nees_mean", "detection_rel_rmse_xy_m",
 )  # fmt: skip
-PERCEPTION_SOURCES = ("simulated", "lidar", "topic")
 DURATION_S = "duration_s"
 # each stream's error in the map frame (no alignment) beside the aligned metrics: relative raw-pose fusion
 # inherits the first noisy raw pose as a constant offset that alignment removes, and the NEES shows whether
@@ -127,9 +126,7 @@ DURATION_S = "duration_s"
 MAP_FRAME_ATE_NAMES = ("map_ate_trans_rmse", "map_ate_trans_mean", "map_ate_yaw_rmse_deg")
 MAP_FRAME_NEES_NAMES = ("map_nees_pos_mean", "map_nees_pose_mean")
 FUSED_NEES_POS_MEAN = "fused_nees_pos_mean"
-BASELINE_NEES_POS_MEAN = "baseline_nees_pos_mean"
 FUSED_MAP_ATE_TRANS_RMSE = "fused_map_ate_trans_rmse"
-BASELINE_MAP_ATE_TRANS_RMSE = "baseline_map_ate_trans_rmse"
 # the smoother (toolkit.smooth, [smoother] enabled): its stream's evaluator metrics, then how its solve went
 SMOOTHER_PREFIX = "smoother"
 SMOOTHER_STREAM = "follower/smoother"

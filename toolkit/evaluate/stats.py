@@ -6,8 +6,6 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-STAT_NAMES = ("rmse", "mean", "median", "std", "min", "max", "num_samples")
-
 
 @dataclass(frozen=True)
 class Stats:
