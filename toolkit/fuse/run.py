@@ -102,12 +102,7 @@ def run_fuse(
     if config.raw_noise.correlation_time_s > 0 and config.decimate.raw_keep_every > 1:
         noisy_dec = replace(noisy_dec, cov=raw_covariance(noisy_dec, config.raw_noise))  # inflation at the new rate
     if perceived is not None:
-        perceived = keep_every(perceived, config.decimate.perception_keep_every)
-        if len(perceived) == 0:
-            raise ConfigError(
-                f"decimate.perception_keep_every = {config.decimate.perception_keep_every} keeps none of the "
-                f"{len(perc.perceived)} perceived poses"
-            )
+        perceived = _decimated_perception(perceived, config)
     if len(noisy_dec) < 2:
         raise ConfigError(f"decimate.raw_keep_every = {config.decimate.raw_keep_every} leaves fewer than 2 raw poses")
     lap("decimate")
@@ -126,13 +121,7 @@ def run_fuse(
             lap("own_localization")
         progress("perception")
         perceived, detection = sourced_perception(inp, config, win, estimate, rng_perc)
-        n_sourced = len(perceived)
-        perceived = keep_every(perceived, config.decimate.perception_keep_every)
-        if len(perceived) == 0:
-            raise ConfigError(
-                f"decimate.perception_keep_every = {config.decimate.perception_keep_every} keeps none of the "
-                f"{n_sourced} perceived poses"
-            )
+        perceived = _decimated_perception(perceived, config)
         lap("perception")
 
     progress("filter")
@@ -189,20 +178,15 @@ def run_fuse(
         if name in streams and not metrics_only
     }
     metrics: dict[str, float] = {}
-    for prefix, name in STREAM_PREFIXES.items():
-        for k, v in evaluate_estimate(config, truth, streams[name]).items():
-            metrics[stream_metric(prefix, k)] = v
-        for k, v in map_frame_metrics(config, truth, streams[name]).items():
-            metrics[stream_metric(prefix, k)] = v
+    evaluated = {**STREAM_PREFIXES, **({SMOOTHER_PREFIX: SMOOTHER_STREAM} if smoother is not None else {})}
+    for prefix, name in evaluated.items():
+        est = streams[name]
+        values = {**evaluate_estimate(config, truth, est), **map_frame_metrics(config, truth, est)}
+        metrics.update({stream_metric(prefix, k): v for k, v in values.items()})
+    metrics.update(count_metrics(noisy_dec, perc, perceived, node2, base, detection))
     if smoother is not None:
         from toolkit.fuse.smoother import smoother_run_metrics
 
-        for k, v in evaluate_estimate(config, truth, smoother.trajectory).items():
-            metrics[stream_metric(SMOOTHER_PREFIX, k)] = v
-        for k, v in map_frame_metrics(config, truth, smoother.trajectory).items():
-            metrics[stream_metric(SMOOTHER_PREFIX, k)] = v
-    metrics.update(count_metrics(noisy_dec, perc, perceived, node2, base, detection))
-    if smoother is not None:
         metrics.update(smoother_run_metrics(smoother))
         metrics[FUSED_OVER_SMOOTHER_ATE_TRANS_RMSE] = metrics[FUSED_ATE_TRANS_RMSE] / metrics[SMOOTHER_ATE_TRANS_RMSE]
     diagnostics = {**(node1.diagnostics if node1 else {}), **node2.diagnostics, **base.diagnostics}
@@ -226,6 +210,17 @@ def run_fuse(
             *(() if smoother is None or smoother.solution.converged else (smoother.solution.message(),)),
         ),
     )
+
+
+def _decimated_perception(perceived: Trajectory, config: FuseConfig) -> Trajectory:
+    """The perceived poses at decimate.perception_keep_every (ConfigError when it keeps none)."""
+    kept = keep_every(perceived, config.decimate.perception_keep_every)
+    if len(kept) == 0:
+        raise ConfigError(
+            f"decimate.perception_keep_every = {config.decimate.perception_keep_every} keeps none of the "
+            f"{len(perceived)} perceived poses"
+        )
+    return kept
 
 
 def _no_perception_message(inp: FuseInput, cfg: FuseConfig, perc) -> str:
