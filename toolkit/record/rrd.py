@@ -368,22 +368,9 @@ def _log_error(rec: rr.RecordingStream, rr: Any, name: str, err: ErrorSeries) ->
     color = paths.stream_color(err.name or name)
     # the raw measurements' errors dwarf the estimates' ones: listed in the legend, hidden until clicked
     shown = [not any(s.endswith(f"/{name}") for s in paths.MEASUREMENT_STREAMS)]
-    _series(
-        rec,
-        rr,
-        paths.translation_error_entity(name),
-        err.t_ns,
-        err.trans_err_m,
-        rr.SeriesLines(colors=[color], names=[name], widths=[1.5], visible_series=shown),
-    )
-    _series(
-        rec,
-        rr,
-        paths.yaw_error_entity(name),
-        err.t_ns,
-        np.degrees(err.yaw_err_rad),
-        rr.SeriesLines(colors=[color], names=[name], widths=[1.5], visible_series=shown),
-    )
+    style = rr.SeriesLines(colors=[color], names=[name], widths=[1.5], visible_series=shown)
+    _series(rec, rr, paths.translation_error_entity(name), err.t_ns, err.trans_err_m, style)
+    _series(rec, rr, paths.yaw_error_entity(name), err.t_ns, np.degrees(err.yaw_err_rad), style)
 
 
 def _log_diagnostics(
@@ -393,14 +380,10 @@ def _log_diagnostics(
     _series(rec, rr, paths.nis_entity(name), diag.t_ns, diag.nis, rr.SeriesLines(colors=[color], names=[f"{name} NIS"]))
     gated = np.asarray(diag.gated, bool).reshape(-1)
     if gated.any():
-        _series(
-            rec,
-            rr,
-            paths.nis_gated_entity(name),
-            diag.t_ns[gated],
-            diag.nis[gated],
-            rr.SeriesPoints(colors=[paths.GATED_COLOR], names=[f"{name} gated"], markers=["cross"], marker_sizes=[4.0]),
+        style = rr.SeriesPoints(
+            colors=[paths.GATED_COLOR], names=[f"{name} gated"], markers=["cross"], marker_sizes=[4.0]
         )
+        _series(rec, rr, paths.nis_gated_entity(name), diag.t_ns[gated], diag.nis[gated], style)
         _log_gated_points(rec, rr, name, diag.t_ns[gated], result, origin)
     innovation = np.asarray(diag.innovation, np.float64).reshape(len(diag.t_ns), -1)
     _log_innovation(rec, rr, name, np.asarray(diag.t_ns, np.int64), innovation, diag.labels)
