@@ -90,7 +90,8 @@ def chi2_ppf(p, dof) -> np.ndarray:
     return 2.0 * gammaincinv(np.asarray(dof, dtype=np.float64) / 2.0, np.asarray(p, dtype=np.float64))
 
 
-def _bounds(mean_dof: int, n: int, confidence: float) -> tuple[float, float]:
+def mean_nees_band(mean_dof: int, n: int, confidence: float) -> tuple[float, float]:
+    """The two-sided interval the mean of n consistent NEES samples (mean_dof each) falls in with `confidence`."""
     a = 1.0 - confidence
     if n == 0:
         return (float("nan"), float("nan"))
@@ -127,8 +128,8 @@ def nees(
         pose=pose,
         pos_mean=pos_mean,
         pose_mean=pose_mean,
-        pos_bounds=_bounds(3, n_pos, confidence),
-        pose_bounds=_bounds(6, n_pose, confidence),
+        pos_bounds=mean_nees_band(3, n_pos, confidence),
+        pose_bounds=mean_nees_band(6, n_pose, confidence),
         pos_within_95=float(np.mean(pos[ok_pos] <= q3)),
         pose_within_95=float(np.mean(pose[ok_pose] <= q6)) if n_pose else float("nan"),
         num_samples=n_pos,

@@ -18,7 +18,7 @@ import numpy as np
 from toolkit import geometry as geo
 from toolkit.detect.associate import STATUS_NAMES
 from toolkit.detect.params import VehicleModel
-from toolkit.evaluate.consistency import chi2_ppf
+from toolkit.evaluate.consistency import mean_nees_band
 from toolkit.evaluate.detection import nees3
 from toolkit.ford.lidar_rig import BODY_ORIGIN_ABOVE_ROAD_M
 from toolkit.model import DetectionSeries
@@ -63,9 +63,7 @@ def relative_nees(series: DetectionSeries) -> np.ndarray:
 
 def nees_band(confidence: float = 0.95, dof: int = NEES_DOF) -> tuple[float, float]:
     """The two-sided per-sample chi-square interval a consistent NEES falls in with `confidence`."""
-    a = 1.0 - confidence
-    lo, hi = chi2_ppf(np.array([a / 2.0, 1.0 - a / 2.0]), dof)
-    return float(lo), float(hi)
+    return mean_nees_band(dof, 1, confidence)
 
 
 def box_quaternions(yaw_rad: np.ndarray) -> np.ndarray:
