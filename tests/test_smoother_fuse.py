@@ -84,7 +84,7 @@ def test_consistent_with_the_true_noise_models(inp):
     realization (the same for every fuse seed: one draw, not a mean), so the 3-DoF position and 6-DoF pose NEES
     are asserted within a factor 2 of their DoF only.
     """
-    from toolkit.evaluate.consistency import _bounds
+    from toolkit.evaluate.consistency import mean_nees_band
     from toolkit.sim.pairing import interpolate_poses
 
     assert PRIOR_SHARE == pytest.approx(0.25, abs=1e-9)
@@ -113,7 +113,7 @@ def test_consistent_with_the_true_noise_models(inp):
             xy.append(np.einsum("ni,nij,nj->n", e, np.linalg.inv(est.cov[rows, :2, :2]), e))
         pos, pose, xy = np.concatenate(pos), np.concatenate(pose), np.concatenate(xy)
         assert len(xy) >= 3 * (2 * DURATION_S - 1)
-        lo, hi = _bounds(2, len(xy), 0.95)
+        lo, hi = mean_nees_band(2, len(xy), 0.95)
         assert lo <= xy.mean() / (1.0 - PRIOR_SHARE) <= hi, (psd, xy.mean(), lo, hi)
         assert 1.5 <= pos.mean() <= 6.0 and 3.0 <= pose.mean() <= 12.0, (psd, pos.mean(), pose.mean())
 

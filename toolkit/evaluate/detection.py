@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from toolkit import geometry as geo
-from toolkit.evaluate.consistency import _bounds, _quad_form
+from toolkit.evaluate.consistency import _quad_form, mean_nees_band
 
 
 @dataclass(frozen=True)
@@ -66,7 +66,7 @@ def score_detections(
         n = int(r.sum())
         nees = nees3(err[r], est_cov[r]) if n else np.zeros(0)
         ok = np.isfinite(nees)
-        lo_b, hi_b = _bounds(3, int(ok.sum()), confidence)
+        lo_b, hi_b = mean_nees_band(3, int(ok.sum()), confidence)
         out.append(
             DetectionBin(
                 lo_m=float(lo),
