@@ -308,12 +308,7 @@ def _result(config: EkfConfig, streams: list[Stream], packed: Packed, out: node.
         meta={"source": "ekf"},
     )
     diagnostics: dict[str, SensorDiagnostics] = {}
-    fused: dict[str, int] = {}
-    rejected: dict[str, int] = {}
-    dropped: dict[str, int] = {}
-    old: dict[str, int] = {}
-    ignored: dict[str, int] = {}
-    unprocessed: dict[str, int] = {}
+    fused, rejected, dropped, old, ignored, unprocessed = ({} for _ in range(6))  # stream name -> count
     ends = np.cumsum([len(s) for s in streams])  # pack_streams lays the streams out one after another
     for i, s in enumerate(streams):
         sel = slice(int(ends[i]) - len(s), int(ends[i]))
