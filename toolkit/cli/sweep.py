@@ -49,9 +49,6 @@ def command(
             warn(f"cell {run.cell.index} ({run.cell.label}) seed {run.seed} failed: {run.error}")
         bars.update(done, total)
 
-    def on_message(text: str) -> None:
-        echo_err(text)
-
     try:
         result = run_sweep(
             rec,
@@ -63,7 +60,7 @@ def command(
             input_path=input_path,
             record=record,
             force=force,
-            on_message=on_message,
+            on_message=echo_err,
             on_cell=on_cell,
         )
     finally:
