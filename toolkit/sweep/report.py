@@ -439,7 +439,7 @@ def cells_markdown(result: SweepResult) -> list[str]:
     lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for cell in r.cells:
         st = result.stats(cell)
-        row = [str(cell.index), *(_short(cell.swept[k]) for k in keys), *(_fmt(st.get(m), ".3f") for m in wanted)]
+        row = [str(cell.index), *(format_value(cell.swept[k]) for k in keys), *(_fmt(st.get(m), ".3f") for m in wanted)]
         lines.append("| " + " | ".join(row) + " |")
     if r.reference:
         lines.append(
@@ -449,10 +449,6 @@ def cells_markdown(result: SweepResult) -> list[str]:
         )
     lines.append("")
     return lines
-
-
-def _short(v: Any) -> str:
-    return format_value(v)
 
 
 def _unique(values: Any) -> list[Any]:
@@ -501,8 +497,8 @@ def write_heatmap(path: Path, grid: Grid) -> Path:
     image = None
     for ax, (name, m) in zip(axes[0], panels, strict=True):
         image = ax.imshow(m, cmap="viridis", vmin=vmin, vmax=vmax, aspect="auto")
-        ax.set_xticks(range(len(grid.cols)), [_short(c) for c in grid.cols])
-        ax.set_yticks(range(len(grid.rows)), [_short(r) for r in grid.rows])
+        ax.set_xticks(range(len(grid.cols)), [format_value(c) for c in grid.cols])
+        ax.set_yticks(range(len(grid.rows)), [format_value(r) for r in grid.rows])
         ax.set_xlabel(grid.spec.columns)
         ax.set_ylabel(grid.spec.rows)
         ax.set_title(name)
