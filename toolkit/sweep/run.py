@@ -53,10 +53,8 @@ def derive_seeds(base: int, n: int) -> list[int]:
 
     if n < 1:
         raise ConfigError(f"--seeds must be at least 1, got {n}")
-    seeds = [int(base)]
-    for i in range(1, n):
-        seeds.append(int(np.random.SeedSequence([int(base), i]).generate_state(1, dtype=np.uint32)[0]))
-    return seeds
+    drawn = (np.random.SeedSequence([int(base), i]).generate_state(1, dtype=np.uint32)[0] for i in range(1, n))
+    return [int(base), *(int(s) for s in drawn)]
 
 
 # ---------------------------------------------------------------------------------------- input identity
