@@ -603,38 +603,35 @@ def imu_streams(sensor, data: ImuSeries, frames: Frames) -> list[Stream]:
     q_msg = _clean_quat(np.asarray(data.orientation, float).reshape(-1, 4))
     out = []
 
-    def order(sel: np.ndarray) -> np.ndarray:
-        i = np.flatnonzero(sel)
-        return _by_arrival(i, log_t)
+    def accepted(cov3: np.ndarray) -> tuple[np.ndarray, dict[str, int]]:
+        """The accepted messages that provide this part (in arrival order), and the part's counts."""
+        absent = _not_provided(cov3)
+        counts = {"old_stamp": n_old, "ignored": int((ok & absent).sum()), "messages": len(t)}
+        return _by_arrival(np.flatnonzero(ok & ~absent), log_t), counts
 
     pu = _part_update(upd, 0, 6)
     if pu.any():
-        absent = _not_provided(oc)
-        idx = order(ok & ~absent)
+        idx, counts = accepted(oc)
         c3 = _take(oc, idx) if sensor.differential else _take_cov(oc, idx)  # differential: every block
         cov = np.zeros((len(c3), 6, 6))
         cov[:, 3:, 3:] = c3
-        counts = {"old_stamp": n_old, "ignored": int((ok & absent).sum()), "messages": len(t)}
         thr = _thr(sensor.pose_rejection_threshold, sensor.rejection_threshold)
         p0, q = np.zeros((len(idx), 3)), _take(q_msg, idx)
         name = f"{sensor.name}_pose"
         out.append(_pose_part(name, sensor, 0, t, log_t, idx, p0, q, cov, data.frame, pu, thr, frames, counts, q_m))
     tu = _part_update(upd, 6, 12)
     if tu.any():
-        absent = _not_provided(wc)
-        idx = order(ok & ~absent)
+        idx, counts = accepted(wc)
         c3 = _take_cov(wc, idx)
         cov = np.zeros((len(c3), 6, 6))
         cov[:, 3:, 3:] = c3
-        counts = {"old_stamp": n_old, "ignored": int((ok & absent).sum()), "messages": len(t)}
         thr = _thr(sensor.twist_rejection_threshold, sensor.rejection_threshold)
         lin, ang = np.zeros((len(idx), 3)), _take(np.asarray(data.angular_velocity, float), idx)
         name = f"{sensor.name}_twist"
         out.append(_twist_part(name, sensor, 1, t, log_t, idx, lin, ang, cov, data.frame, tu, thr, frames, counts))
     au = _part_update(upd, 12, 15)
     if au.any():
-        absent = _not_provided(ac)
-        idx = order(ok & ~absent)
+        idx, counts = accepted(ac)
         acc = np.array(_take(np.asarray(data.linear_acceleration, float), idx))
         n = len(idx)
         flags = np.zeros(n, np.int32)
@@ -654,7 +651,6 @@ def imu_streams(sensor, data: ImuSeries, frames: Frames) -> list[Stream]:
         lever = np.asarray(p_m, float)
         if frames.acceleration_lever_arm and np.any(lever != 0.0):
             flags |= FLAG_ACC_CENTRIPETAL
-        counts = {"old_stamp": n_old, "ignored": int((ok & absent).sum()), "messages": len(t)}
         thr = _thr(sensor.linear_acceleration_rejection_threshold, sensor.rejection_threshold)
         name, ti, li = f"{sensor.name}_acceleration", _take(t, idx), _take(log_t, idx)
         out.append(_finish(name, sensor.name, thr, ti, li, idx, 2, z, mask, cov6, 12, frames, counts, flags, lever))
