@@ -163,15 +163,9 @@ def _mcap_info_by_scan(p: Path, profile: str) -> FileInfo:
             a[1] = min(a[1], msg.log_time)
             a[2] = max(a[2], msg.log_time)
     topics = [TopicInfo(t, m, v[0], v[1], v[2]) for (t, m), v in sorted(acc.items())]
-    return FileInfo(
-        p,
-        "mcap",
-        topics,
-        min((t.first_ns for t in topics), default=None),
-        max((t.last_ns for t in topics), default=None),
-        p.stat().st_size,
-        {"format": "MCAP (no summary; scanned)", "profile": profile},
-    )
+    first, last = min((t.first_ns for t in topics), default=None), max((t.last_ns for t in topics), default=None)
+    details = {"format": "MCAP (no summary; scanned)", "profile": profile}
+    return FileInfo(p, "mcap", topics, first, last, p.stat().st_size, details)
 
 
 # --------------------------------------------------------------------------------------------- rrd
