@@ -88,16 +88,9 @@ def raw_covariance(traj: Trajectory, cfg) -> np.ndarray:
     noise and the floors, the floors inflated for their correlation (correlated_floor_inflation)."""
     rate_hz = 1e9 / float(np.median(np.diff(traj.t_ns))) if len(traj) > 1 else 0.0
     k = np.sqrt(correlated_floor_inflation(cfg.correlation_time_s, rate_hz))
-    sig = covariance_sigmas(
-        cfg.sigma_m,
-        cfg.gamma_deg,
-        cfg.covariance,
-        k * cfg.floor_sigma_m,
-        k * cfg.floor_sigma_deg,
-        cfg.z_sigma_m,
-        cfg.fixed_sigma_m,
-        cfg.fixed_sigma_deg,
-    )
+    floor_m, floor_deg = k * cfg.floor_sigma_m, k * cfg.floor_sigma_deg
+    fixed = (cfg.z_sigma_m, cfg.fixed_sigma_m, cfg.fixed_sigma_deg)
+    sig = covariance_sigmas(cfg.sigma_m, cfg.gamma_deg, cfg.covariance, floor_m, floor_deg, *fixed)
     return pose_covariance(len(traj), *sig)
 
 
