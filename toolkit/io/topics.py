@@ -7,6 +7,11 @@ field for the whole topic, with the log times and header stamps. Bags are read w
 own index), MCAPs through their chunk and message indexes (mcap's reader when there is no index).
 Messages come per topic in log-time order, ties in the file's order (as rosbags' and mcap's readers
 yield them).
+
+`iter_message_batches(path, topics)` is the streaming form for large topics (point clouds, LiDAR packets): only
+the chunks whose index lists a wanted channel are read, each decompressed into one reused buffer, and the wanted
+messages are handed over as offsets into it, batch by batch in log-time order across the topics, for a caller
+that decodes them straight from the bytes.
 """
 
 from __future__ import annotations
@@ -266,19 +271,9 @@ class _McapSource(TopicSource):
             if mine:
                 chunk = _read_chunk(fh, ci, self.path)
                 for cid in mine:
-                    pairs = message_index(fh, ci.message_index_offsets[cid])
-                    if not len(pairs):
-                        continue
-                    off = pairs[:, 1].astype(np.int64)
-                    log_t = pairs[:, 0].astype(np.int64)
-                    if np.any(off[1:] < off[:-1]):  # record order in the chunk
-                        order = np.argsort(off, kind="stable")
-                        off, log_t = off[order], log_t[order]
-                    if off[-1] + 31 > len(chunk) or off[0] < 0 or np.any(chunk[off] != McapOp.MESSAGE):
-                        raise ValueError("message index entry does not point at a message record")
-                    rec_len = chunk[(off + 1)[:, None] + np.arange(8)].view("<u8")[:, 0].astype(np.int64)
-                    topic = norm_topic(chans[cid][0])
-                    rows[topic].add(chunk, off + 31, rec_len - 22, log_t)
+                    found = _chunk_messages(fh, ci, cid, chunk)
+                    if found is not None:
+                        rows[norm_topic(chans[cid][0])].add(chunk, *found)
             if progress is not None:
                 progress((k + 1) / len(cis))
 
@@ -299,9 +294,27 @@ class _McapSource(TopicSource):
                 rows[topic].add(buf, offs, lens, np.asarray(logs[topic], np.int64))
 
 
-def _read_chunk(fh, ci, path: Path) -> np.ndarray:
+def _chunk_messages(fh, ci, cid: int, chunk: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(payload offsets, lengths, log times) of channel `cid`'s messages in a decompressed chunk, in record order,
+    from the chunk's message index (None without any); ValueError when the index does not match the records."""
+    pairs = message_index(fh, ci.message_index_offsets[cid])
+    if not len(pairs):
+        return None
+    off = pairs[:, 1].astype(np.int64)
+    log_t = pairs[:, 0].astype(np.int64)
+    if np.any(off[1:] < off[:-1]):  # record order in the chunk
+        order = np.argsort(off, kind="stable")
+        off, log_t = off[order], log_t[order]
+    if off[-1] + 31 > len(chunk) or off[0] < 0 or np.any(chunk[off] != McapOp.MESSAGE):
+        raise ValueError("message index entry does not point at a message record")
+    rec_len = chunk[(off + 1)[:, None] + np.arange(8)].view("<u8")[:, 0].astype(np.int64)
+    return off + 31, rec_len - 22, log_t
+
+
+def _read_chunk(fh, ci, path: Path, into: ChunkBuffer | None = None) -> np.ndarray:
     """The decompressed records of one MCAP chunk, checked against the chunk's CRC (when it has one): a
-    flipped byte is an InputError naming the chunk, never decoded into wrong values."""
+    flipped byte is an InputError naming the chunk, never decoded into wrong values. `into`: the buffer to
+    decompress zstd chunks into (the result is then a view of it, valid until its next use)."""
     fh.seek(ci.chunk_start_offset)
     head = fh.read(9 + 8 + 8 + 8 + 4 + 4)
     if len(head) < 41 or head[0] != McapOp.CHUNK:
@@ -317,6 +330,8 @@ def _read_chunk(fh, ci, path: Path) -> np.ndarray:
     try:
         if comp == "":
             out = data
+        elif comp == "zstd" and into is not None:
+            out = _zstd_into(data, into, ci.uncompressed_size)
         elif comp == "zstd":
             import zstandard
 
@@ -336,6 +351,159 @@ def _read_chunk(fh, ci, path: Path) -> np.ndarray:
     if crc and zlib.crc32(out) != crc:
         raise InputError(f"{where} fails its CRC check (a changed byte); the file is corrupt: copy or convert it again")
     return np.frombuffer(out, dtype=np.uint8)
+
+
+class ChunkBuffer:
+    """One reusable decompression buffer: `view(size)` is its first `size` bytes (a new, larger one when it is
+    smaller: views of the old stay valid)."""
+
+    def __init__(self) -> None:
+        self._buf = bytearray()
+
+    def view(self, size: int) -> memoryview:
+        if len(self._buf) < size:
+            self._buf = bytearray(size + size // 8)
+        return memoryview(self._buf)[:size]
+
+
+def _zstd_into(data: bytes, into: ChunkBuffer, size: int) -> memoryview:
+    """zstd frame(s) `data` decompressed into the reused buffer: the bytes it holds, `size` at most (fewer when
+    the data is short, for the caller's size check); ValueError when it holds more."""
+    import zstandard
+
+    view = into.view(size)
+    done = 0
+    with zstandard.ZstdDecompressor().stream_reader(data, read_across_frames=True) as reader:
+        while done < size:
+            got = reader.readinto(view[done:])
+            if not got:
+                break
+            done += got
+        if done == size and reader.read(1):
+            raise ValueError(f"the chunk holds more than the {size} bytes its index says")
+    return view[:done]
+
+
+@dataclass(frozen=True)
+class MessageBatch:
+    """Messages of the wanted topics in log-time order (ties in file order), as offsets into `buf`: valid until
+    the iterator moves on (the buffer is reused)."""
+
+    buf: np.ndarray  # uint8, decompressed records
+    topics: tuple[str, ...]  # the wanted topics present, in the order `topic` indexes
+    topic: np.ndarray  # (n,) int64 index into `topics`
+    off: np.ndarray  # (n,) int64 payload offset in buf
+    length: np.ndarray  # (n,) int64 payload bytes
+    log_t_ns: np.ndarray  # (n,) int64
+
+    def __len__(self) -> int:
+        return len(self.off)
+
+
+def iter_message_batches(path: str | os.PathLike[str], topics: Iterable[str]) -> Iterator[MessageBatch]:
+    """The messages of `topics` in an MCAP, batch by batch in log-time order: one batch per chunk that holds any
+    of them (the chunk indexes say which; the others are never read), chunks whose time ranges overlap read
+    together so the order holds across them; a file without chunk indexes in batches of mcap's reader. Chunks are
+    CRC-checked; InputError naming the file on a damaged or unreadable one."""
+    from mcap.reader import make_reader
+
+    p = check_input(path)
+    want = {norm_topic(t) for t in topics}
+    try:
+        with open(p, "rb") as fh:
+            summary = make_reader(fh).get_summary()
+            if summary is None:
+                raise InputError(f"{p}: MCAP without a summary section (truncated?); is it complete?")
+            chans = {cid: norm_topic(c.topic) for cid, c in summary.channels.items() if norm_topic(c.topic) in want}
+            names = tuple(sorted(set(chans.values())))
+            index = {t: i for i, t in enumerate(names)}
+            if not summary.chunk_indexes:
+                yield from _stream_batches(fh, names, index)
+                return
+            cis = [ci for ci in summary.chunk_indexes if any(cid in ci.message_index_offsets for cid in chans)]
+            cis.sort(key=lambda c: (c.message_start_time, c.chunk_start_offset))
+            into = ChunkBuffer()
+            for group in _overlapping(cis):
+                yield _batch(fh, group, chans, names, index, p, into)
+    except InputError:
+        raise
+    except (OSError, ValueError, KeyError, EOFError, AssertionError, struct.error) as err:
+        raise _mcap_error(p, err) from None
+    except Exception as err:
+        from mcap.exceptions import McapError
+
+        if isinstance(err, McapError):
+            raise _mcap_error(p, err) from None
+        raise
+
+
+def _overlapping(cis: list) -> Iterator[list]:
+    """Runs of chunks (sorted by start time) whose log-time ranges overlap, one run at a time."""
+    group: list = []
+    end = -1
+    for ci in cis:
+        if group and ci.message_start_time > end:
+            yield group
+            group = []
+        group.append(ci)
+        end = max(end, ci.message_end_time)
+    if group:
+        yield group
+
+
+def _batch(fh, group: list, chans: dict, names: tuple, index: dict, path: Path, into: ChunkBuffer) -> MessageBatch:
+    """The wanted messages of a run of chunks, sorted by log time (stable: ties in file order)."""
+    group = sorted(group, key=lambda c: c.chunk_start_offset)  # file order for the ties
+    parts, base = [], 0
+    offs, lens, logs, tops = [], [], [], []
+    for ci in group:
+        chunk = _read_chunk(fh, ci, path, into if len(group) == 1 else None)
+        parts.append(chunk)
+        for cid in sorted(c for c in chans if c in ci.message_index_offsets):
+            found = _chunk_messages(fh, ci, cid, chunk)
+            if found is not None:
+                offs.append(found[0] + base)
+                lens.append(found[1])
+                logs.append(found[2])
+                tops.append(np.full(len(found[0]), index[chans[cid]], np.int64))
+        base += len(chunk)
+    chunk = parts[0] if len(parts) == 1 else np.concatenate(parts)
+    if not offs:
+        e = np.zeros(0, np.int64)
+        return MessageBatch(chunk, names, e, e, e, e)
+    off, length, log_t, topic = (np.concatenate(a) for a in (offs, lens, logs, tops))
+    if np.any(off + length > len(chunk)) or np.any(length < 0):
+        raise InputError(f"{path}: a message runs past the end of its chunk (truncated or corrupt file)")
+    order = np.lexsort((off, log_t))  # log time, then file order
+    return MessageBatch(chunk, names, topic[order], off[order], length[order], log_t[order])
+
+
+def _stream_batches(fh, names: tuple, index: dict, batch_bytes: int = 1 << 26) -> Iterator[MessageBatch]:
+    """No chunk index: mcap's reader in log-time order, joined into batches of about `batch_bytes`."""
+    from mcap.reader import make_reader
+
+    fh.seek(0)
+    blobs: list[bytes] = []
+    tops: list[int] = []
+    logs: list[int] = []
+    size = 0
+
+    def flush() -> MessageBatch:
+        lens = np.fromiter((len(b) for b in blobs), np.int64, len(blobs))
+        offs = np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
+        buf = np.frombuffer(b"".join(blobs), np.uint8)
+        return MessageBatch(buf, names, np.asarray(tops, np.int64), offs, lens, np.asarray(logs, np.int64))
+
+    for _schema, channel, message in make_reader(fh).iter_messages(topics=list(names), log_time_order=True):
+        blobs.append(message.data)
+        tops.append(index[norm_topic(channel.topic)])
+        logs.append(message.log_time)
+        size += len(message.data)
+        if size >= batch_bytes:
+            yield flush()
+            blobs, tops, logs, size = [], [], [], 0
+    if blobs:
+        yield flush()
 
 
 def _mcap_error(path: Path, err: BaseException) -> InputError:

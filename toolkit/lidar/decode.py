@@ -234,3 +234,150 @@ class Decoder:
         _fill(buf, np.ascontiguousarray(pk_off, np.int64), scan_start, t_rel, tables, self.ring, self.offsets_s,
               self.lo, self.hi, self.res, out, np.ascontiguousarray(out_start, np.int64),
               np.ascontiguousarray(counts, np.int64))  # fmt: skip
+
+
+# --------------------------------------------------------------------------- points in a vehicle's body frame
+# toolkit.perceive's reading of VelodyneScan packets: hdl32e.packet_points' float64 arithmetic (the reference:
+# d = units * 0.002, d * (cos w cos a, -cos w sin a, sin w) with a = radians(azimuth * 0.01)), rounded to float32,
+# then p_body = R p + t in float32 exactly as numpy's float32 matmul computes it (OpenBLAS sgemm: the products
+# accumulated by fused multiply-adds in k order), so the points are bit-identical to that numpy pipeline.
+
+
+@numba.extending.intrinsic
+def _fma32(typingctx, a, b, c):  # pragma: no cover - compiled
+    """float32 fused multiply-add a * b + c (one rounding), as the BLAS kernels compute."""
+    sig = numba.types.float32(numba.types.float32, numba.types.float32, numba.types.float32)
+
+    def codegen(context, builder, signature, args):
+        return builder.fma(*args)
+
+    return sig, codegen
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _body(x, y, z, rot, trans, out, k):  # pragma: no cover - compiled
+    """out[k] = rot @ (x, y, z) + trans in float32, numpy's (N, 3) @ rot.T + trans."""
+    for j in range(3):
+        out[k, j] = _fma32(z, rot[j, 2], _fma32(y, rot[j, 1], x * rot[j, 0])) + trans[j]
+
+
+@numba.njit(cache=True, nogil=True)
+def to_body_frame(xyz, rot, trans):  # pragma: no cover - compiled
+    """(N, 3) float32 points -> rot @ p + trans (float32 (3, 3), (3,)), bit-identical to numpy's
+    `xyz @ rot.T + trans` in float32."""
+    out = np.empty((xyz.shape[0], 3), np.float32)
+    for k in range(xyz.shape[0]):
+        _body(xyz[k, 0], xyz[k, 1], xyz[k, 2], rot, trans, out, k)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _scan_body(
+    buf, data_off, stamp_off, cos_a, sin_a, cw, sw, offset_s, lo, hi, res, pid, rot, trans
+):  # pragma: no cover
+    """One VelodyneScan's packets (data at buf[data_off[p]:], stamp sec/nanosec at buf[stamp_off[p]:]) ->
+    (status, xyz (N, 3) f32 body frame, intensity f32, t_rel f32 after the last packet's stamp); status -1, or
+    2 * p (+1) for packet p with another product id (a block flag other than 0xEEFF)."""
+    n_pk = data_off.shape[0]
+    n = 0
+    for p in range(n_pk):
+        o = data_off[p]
+        if buf[o + 1205] != pid:
+            return 2 * p, np.empty((0, 3), np.float32), np.empty(0, np.float32), np.empty(0, np.float32)
+        for b in range(12):
+            if buf[o + 100 * b] != 0xFF or buf[o + 100 * b + 1] != 0xEE:
+                return 2 * p + 1, np.empty((0, 3), np.float32), np.empty(0, np.float32), np.empty(0, np.float32)
+            base = o + b * 100 + 4
+            for j in range(32):
+                u = np.int64(buf[base + 3 * j]) | (np.int64(buf[base + 3 * j + 1]) << 8)
+                if u >= lo and u <= hi:
+                    n += 1
+    xyz = np.empty((n, 3), np.float32)
+    inten = np.empty(n, np.float32)
+    t_rel = np.empty(n, np.float32)
+    so = stamp_off[n_pk - 1]
+    last = _stamp_ns(buf, so)
+    k = 0
+    for p in range(n_pk):
+        o = data_off[p]
+        dt = np.float64(_stamp_ns(buf, stamp_off[p]) - last) * 1e-9
+        for b in range(12):
+            base = o + b * 100
+            az = np.int64(buf[base + 2]) | (np.int64(buf[base + 3]) << 8)
+            ca = cos_a[az]
+            sa = sin_a[az]
+            for j in range(32):
+                q = base + 4 + 3 * j
+                u = np.int64(buf[q]) | (np.int64(buf[q + 1]) << 8)
+                if u < lo or u > hi:
+                    continue
+                d = np.float64(u) * res
+                x = np.float32(d * (cw[j] * ca))
+                y = np.float32(d * (-cw[j] * sa))
+                z = np.float32(d * sw[j])
+                _body(x, y, z, rot, trans, xyz, k)
+                inten[k] = np.float32(buf[q + 2])
+                t_rel[k] = np.float32(dt + offset_s[b, j])
+                k += 1
+    return -1, xyz, inten, t_rel
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _u32(buf, o):  # pragma: no cover - compiled
+    """The little-endian uint32 at buf[o:]."""
+    return np.int64(buf[o]) | (np.int64(buf[o + 1]) << 8) | (np.int64(buf[o + 2]) << 16) | (np.int64(buf[o + 3]) << 24)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _stamp_ns(buf, o):  # pragma: no cover - compiled
+    """builtin_interfaces/Time (int32 sec, uint32 nanosec, little-endian) at buf[o:] in ns."""
+    sec = _u32(buf, o)
+    if sec >= 2**31:
+        sec -= 2**32
+    return sec * 1_000_000_000 + _u32(buf, o + 4)
+
+
+class BodyDecoder:
+    """VelodyneScan packets straight from their message bytes to body-frame points (see above): the points
+    `hdl32e.packet_points` gives (min_range 3.0, max_range 130.0), as float32, moved by one extrinsic."""
+
+    def __init__(self, min_range_m: float = h.MIN_RANGE_M, max_range_m: float = h.MAX_RANGE_M) -> None:
+        a = np.radians(np.arange(65536, dtype=np.float64) * 0.01)  # every raw azimuth (no wrap, as the reference)
+        self.cos_a, self.sin_a = np.cos(a), np.sin(a)
+        self.cw, self.sw = np.cos(h.VERTICAL_ANGLE_RAD), np.sin(h.VERTICAL_ANGLE_RAD)
+        self.offset_s = h.firing_offsets_us() * 1e-6
+        d = np.arange(65536, dtype=np.float64) * h.DISTANCE_RESOLUTION_M  # the reference's range test, per unit
+        idx = np.flatnonzero((d > 0) & (d >= min_range_m) & (d <= max_range_m))
+        self.lo, self.hi = (int(idx[0]), int(idx[-1])) if idx.size else (1, 0)
+
+    def decode(
+        self,
+        buf: np.ndarray,
+        data_off: np.ndarray,
+        stamp_off: np.ndarray,
+        rot: np.ndarray,
+        trans: np.ndarray,
+        what: str,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(N, 3) float32 body-frame points, (N,) float32 intensities, (N,) float32 firing times after the last
+        packet's stamp of one scan's packets in `buf` (uint8; packet p's 1206 bytes at data_off[p], its stamp at
+        stamp_off[p]); `rot`, `trans`: body <- sensor. InputError naming `what` for another model or damage."""
+        if len(data_off) == 0:
+            return np.zeros((0, 3), np.float32), np.zeros(0, np.float32), np.zeros(0, np.float32)
+        if data_off.min() < 0 or data_off.max() + h.PACKET_BYTES > len(buf) or stamp_off.max() + 8 > len(buf):
+            raise InputError(f"{what}: a packet runs past its message (truncated or corrupt file)")
+        status, xyz, inten, t_rel = _scan_body(
+            buf, np.ascontiguousarray(data_off, np.int64), np.ascontiguousarray(stamp_off, np.int64), self.cos_a,
+            self.sin_a, self.cw, self.sw, self.offset_s, self.lo, self.hi, h.DISTANCE_RESOLUTION_M,
+            h.PRODUCT_ID_HDL32E, np.ascontiguousarray(rot, np.float32), np.ascontiguousarray(trans, np.float32),
+        )  # fmt: skip
+        if status >= 0:
+            p = status // 2
+            if status % 2 == 0:
+                pid = int(buf[data_off[p] + h.PRODUCT_ID_OFFSET])
+                raise InputError(
+                    f"{what}: packet {p} is not from an HDL-32E (product id 0x{pid:02x}, expected "
+                    f"0x{h.PRODUCT_ID_HDL32E:02x}): give packets of the right sensor model"
+                )
+            raise InputError(f"{what}: packet {p} has a block flag other than 0xEEFF: not HDL-32E single-return data")
+        return xyz, inten, t_rel

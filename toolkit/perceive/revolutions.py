@@ -22,6 +22,7 @@ from __future__ import annotations
 import heapq
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +36,7 @@ TFMESSAGE = "tf2_msgs/msg/TFMessage"
 LIDAR_TYPES = (POINTCLOUD2, VELODYNE_SCAN)
 FRD_TO_FLU = geo.FRD_TO_FLU  # p_flu = D p_frd (Ford's body frame to REP-103)
 REVOLUTION_NS = 100_000_000  # HDL-32E at 600 rpm
+PACKET_BYTES = 1206  # toolkit.lidar.hdl32e.PACKET_BYTES (VelodynePacket.data: uint8[1206])
 # sensor_msgs/PointField datatypes -> numpy (little-endian, as every Ford log and the driver write them)
 POINTFIELD_DTYPES = {1: "i1", 2: "u1", 3: "<i2", 4: "<u2", 5: "<i4", 6: "<u4", 7: "<f4", 8: "<f8"}
 
@@ -195,60 +197,133 @@ def iter_sensor_revolutions(
     """Every `every_n`-th revolution (counted per topic from the topic's start) stamped in [t0_ns, t1_ns] of the
     vehicle's chosen LiDAR topics (PointCloud2, else VelodyneScan), in log-time order, in the body frame (the
     parent of the sensor's frame in /tf_static, else the extrinsics files in `calibration_dir`). Nothing without
-    LiDAR topics (see `lidar_topics` to tell)."""
-    from mcap.reader import make_reader
+    LiDAR topics (see `lidar_topics` to tell).
 
+    Read straight from the MCAP's chunks (toolkit.io.topics.iter_message_batches: only the chunks holding these
+    topics, into one reused buffer): a VelodyneScan's packets are decoded from the message bytes by the compiled
+    decoder (toolkit.lidar.decode.BodyDecoder, no message objects), a PointCloud2's fields viewed in place; the
+    points are those of `scan_points` / `cloud_points` moved by `R p + t` in float32, bit for bit."""
+    from toolkit.io.topics import iter_message_batches
+    from toolkit.lidar.decode import BodyDecoder, to_body_frame
     from toolkit.ros.typestores import ros2_typestore  # velodyne_msgs registered
 
     store = ros2_typestore()
     path = Path(path)
     try:
-        with open(path, "rb") as fh:
-            reader = make_reader(fh)
-            summary = reader.get_summary()
-            if summary is None:
-                return
-            channels = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
-            topics = select_sensors(lidar_topics(channels, vehicle), sensors)
-            if not topics:
-                return
-            tf_topics = [t for t in (f"/v{vehicle}/tf_static", "/tf_static") if t in channels]
-            tf_msgs = [store.deserialize_cdr(m.data, TFMESSAGE) for _s, _c, m in reader.iter_messages(tf_topics)]
-            extrinsics = {
-                child: (geo.quat_to_matrix(q), t) for child, (_parent, t, q) in static_transforms(tf_msgs).items()
-            }
-            scans = norm_type(channels[topics[0]]) == VELODYNE_SCAN
-            seen: dict[str, int] = {}
-            for _s, channel, m in reader.iter_messages(topics, log_time_order=True):
-                k = seen.get(channel.topic, 0)
-                seen[channel.topic] = k + 1
+        channels = mcap_channels(path)
+        topics = select_sensors(lidar_topics(channels, vehicle), sensors)
+        if not topics:
+            return
+        tf_topics = [t for t in (f"/v{vehicle}/tf_static", "/tf_static") if t in channels]
+        tf_msgs = [
+            store.deserialize_cdr(_payload(b, i), TFMESSAGE) for b in iter_message_batches(path, tf_topics) for i in
+            range(len(b))
+        ]  # fmt: skip
+        extrinsics = {
+            child: (geo.quat_to_matrix(q), t) for child, (_parent, t, q) in static_transforms(tf_msgs).items()
+        }
+        scans = norm_type(channels[topics[0]]) == VELODYNE_SCAN
+        decoder = BodyDecoder() if scans else None
+        body32: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        seen: dict[str, int] = {}
+        for batch in iter_message_batches(path, topics):
+            buf = batch.buf
+            for i in range(len(batch)):
+                topic = batch.topics[batch.topic[i]]
+                k = seen.get(topic, 0)
+                seen[topic] = k + 1
                 if k % every_n:
                     continue
-                msg = store.deserialize_cdr(m.data, VELODYNE_SCAN if scans else POINTCLOUD2)
-                t_ns = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+                off, n = int(batch.off[i]), int(batch.length[i])
+                if n < 12 or buf[off] != 0 or buf[off + 1] != 1:
+                    raise InputError(f"{path}: a {topic} message is not little-endian CDR (or is cut short)")
+                t_ns = _stamp(buf, off)
                 if not t0_ns <= t_ns <= t1_ns:
                     continue
-                frame = msg.header.frame_id.lstrip("/")
-                if frame not in extrinsics and calibration_dir is not None:
-                    found = file_extrinsics(Path(calibration_dir), frame)
-                    if found is not None:
-                        extrinsics[frame] = found
-                if frame not in extrinsics:
-                    raise InputError(
-                        f"{path}: no /tf_static transform to the LiDAR frame {frame!r} of {channel.topic} (nor an "
-                        f"extrinsics_{frame}.yaml beside the input); convert the bags with their extrinsics files"
-                    )
-                r_bs, t_bs = extrinsics[frame]
-                xyz, inten, t_rel = scan_points(msg) if scans else cloud_points(msg, np.float32)
-                if not scans and len(t_rel):  # `time` counts from the first packet, the stamp is the last's
-                    t_rel = t_rel - t_rel.max()
-                # p_body = R p_lidar + t (float32 like the points: their 2 mm resolution is far above its epsilon)
-                body = xyz.astype(np.float32) @ r_bs.T.astype(np.float32) + t_bs.astype(np.float32)
-                yield SensorRevolution(frame, channel.topic, t_ns, body, inten, t_rel)
+                msg = None if scans else store.deserialize_cdr(_payload(batch, i), POINTCLOUD2)
+                frame = (_scan_frame(buf, off, n) if scans else msg.header.frame_id).lstrip("/")
+                if frame not in body32:
+                    if frame not in extrinsics and calibration_dir is not None:
+                        found = file_extrinsics(Path(calibration_dir), frame)
+                        if found is not None:
+                            extrinsics[frame] = found
+                    if frame not in extrinsics:
+                        raise InputError(
+                            f"{path}: no /tf_static transform to the LiDAR frame {frame!r} of {topic} (nor an "
+                            f"extrinsics_{frame}.yaml beside the input); convert the bags with their extrinsics files"
+                        )
+                    r_bs, t_bs = extrinsics[frame]
+                    # p_body = R p_lidar + t in float32 (the points' 2 mm resolution is far above its epsilon)
+                    body32[frame] = (r_bs.astype(np.float32), t_bs.astype(np.float32))
+                rot, trans = body32[frame]
+                if scans:
+                    data_off, stamp_off = _packet_offsets(buf, off, n, topic)
+                    body, inten, t_rel = decoder.decode(buf, data_off, stamp_off, rot, trans, topic)
+                else:
+                    xyz, inten, t_rel = cloud_points(msg, np.float32)
+                    if len(t_rel):  # `time` counts from the first packet, the stamp is the last's
+                        t_rel = t_rel - t_rel.max()
+                    body = to_body_frame(xyz, rot, trans)
+                yield SensorRevolution(frame, topic, t_ns, body, inten, t_rel)
     except InputError:
         raise
     except Exception as err:  # mcap / rosbags errors on a damaged file
         raise InputError(f"{path}: cannot read its point clouds ({type(err).__name__}: {err})") from err
+
+
+def _payload(batch, i: int) -> memoryview:
+    """Message i of a batch, as a view of its bytes (valid until the batch's buffer is reused)."""
+    off = int(batch.off[i])
+    return memoryview(batch.buf)[off : off + int(batch.length[i])]
+
+
+def _stamp(buf: np.ndarray, off: int) -> int:
+    """header.stamp (ns) of the CDR message at buf[off:] (the header's place is the same in every layout)."""
+    o = off + _header_offsets()[0]
+    sec, nsec = buf[o : o + 8].view("<i4")[0], buf[o + 4 : o + 8].view("<u4")[0]
+    return int(sec) * 1_000_000_000 + int(nsec)
+
+
+def _scan_frame(buf: np.ndarray, off: int, n: int) -> str:
+    """header.frame_id of the CDR message at buf[off:]."""
+    o = off + _header_offsets()[1]
+    size = int(buf[o : o + 4].view("<u4")[0])  # CDR string length, with its NUL
+    if o + 4 + size > off + n:
+        raise ValueError("a string runs past its message")
+    return bytes(buf[o + 4 : o + 3 + size]).decode()
+
+
+@lru_cache(maxsize=1)
+def _header_offsets() -> tuple[int, int]:
+    """Byte offsets (CDR header included) of header.stamp.sec and of header.frame_id's length prefix, the same
+    for every message type with a std_msgs/Header first (toolkit.ros.layout's plan of VelodyneScan)."""
+    from toolkit.ros.layout import plan
+
+    lay = plan(VELODYNE_SCAN, "cdr", (0, 0))
+    return lay.offset("header.stamp.sec"), lay.offset("header.frame_id#n")
+
+
+@lru_cache(maxsize=64)
+def _scan_layout(frame_len: int) -> tuple[int, int, int, int]:
+    """(offset of the packet count, of packet 0's stamp, of packet 0's data, bytes from one packet to the next) in
+    a CDR VelodyneScan whose frame_id has `frame_len` bytes (toolkit.ros.layout's plan)."""
+    from toolkit.ros.layout import plan
+
+    lay = plan(VELODYNE_SCAN, "cdr", (frame_len, 2))
+    stamp0 = lay.offset("packets.0.stamp.sec")
+    return lay.offset("packets#n"), stamp0, lay.offset("packets.0.data"), lay.offset("packets.1.stamp.sec") - stamp0
+
+
+def _packet_offsets(buf: np.ndarray, off: int, n: int, topic: str) -> tuple[np.ndarray, np.ndarray]:
+    """Offsets in buf of every packet's data and stamp of the CDR VelodyneScan at buf[off : off + n]."""
+    o = off + _header_offsets()[1]
+    frame_len = int(buf[o : o + 4].view("<u4")[0]) - 1
+    count_off, stamp0, data0, stride = _scan_layout(max(frame_len, 0))
+    n_pk = int(buf[off + count_off : off + count_off + 4].view("<u4")[0])
+    if n_pk and data0 + (n_pk - 1) * stride + PACKET_BYTES > n:
+        raise InputError(f"{topic}: a VelodyneScan with {n_pk} packets has only {n} bytes (truncated or corrupt file)")
+    k = np.arange(n_pk, dtype=np.int64) * stride + off
+    return k + data0, k + stamp0
 
 
 def recut_revolutions(revolutions: Iterable[SensorRevolution], seam_rad: float = np.pi) -> Iterator[SensorRevolution]:
