@@ -23,6 +23,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numba
 import numpy as np
 
 from toolkit import geometry as geo
@@ -292,8 +293,24 @@ def _visible(
     rel = true_relative(smart_truth, follower_truth, np.array([t_ns], dtype=np.int64))[0]
     if not np.isfinite(rel[0]):
         return False
-    inside = _in_box(rev.xyz_m[:, :2].astype(np.float64), rel, float(rel[2]), s.detect.vehicle, s.visible_margin_m)
+    v = s.detect.vehicle
+    # only the points near the box are tested: within its farthest corner's distance (+1 cm) in x and in y
+    reach = np.hypot(abs(v.box_center_m[0]) + v.length_m / 2, abs(v.box_center_m[1]) + v.width_m / 2)
+    near = _near(rev.xyz_m, np.float32(rel[0]), np.float32(rel[1]), np.float32(reach + s.visible_margin_m + 0.01))
+    inside = _in_box(rev.xyz_m[near, :2].astype(np.float64), rel, float(rel[2]), v, s.visible_margin_m)
     if inside.sum() < s.visible_min_points:
         return False
-    z = rev.xyz_m[inside, 2]
+    z = rev.xyz_m[near[inside], 2]
     return int((z > z.min() + s.visible_above_ground_m).sum()) >= s.visible_min_points
+
+
+@numba.njit(cache=True, nogil=True)
+def _near(xyz, x0, y0, reach):  # pragma: no cover - compiled
+    """Indices of the points within `reach` of (x0, y0) in x and in y."""
+    out = np.empty(xyz.shape[0], np.int64)
+    m = 0
+    for i in range(xyz.shape[0]):
+        if abs(xyz[i, 0] - x0) <= reach and abs(xyz[i, 1] - y0) <= reach:
+            out[m] = i
+            m += 1
+    return out[:m]

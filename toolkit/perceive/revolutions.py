@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
+import numba
 import numpy as np
 
 from toolkit import geometry as geo
@@ -343,8 +344,8 @@ def recut_revolutions(revolutions: Iterable[SensorRevolution], seam_rad: float =
             continue
         p, p_cut = prev
         t0 = p.t_ns + round(p_cut * 1e9)
-        tail = p.t_rel_s >= p_cut
-        head = rev.t_rel_s < cut
+        tail = _after(p.t_rel_s, p_cut)
+        head = _before(rev.t_rel_s, cut)
         shift_prev = np.float32((p.t_ns - t0) * 1e-9)
         shift_now = np.float32((rev.t_ns - t0) * 1e-9)
         yield SensorRevolution(
@@ -357,16 +358,61 @@ def recut_revolutions(revolutions: Iterable[SensorRevolution], seam_rad: float =
         )
 
 
+def _after(t_s: np.ndarray, cut_s: float) -> slice | np.ndarray:
+    """The points fired at or after `cut_s` (compared in float32, as numpy compares the float32 times with a
+    float): a slice when the times are in firing order (a scan's always are), else a mask."""
+    if _sorted(t_s):
+        return slice(int(np.searchsorted(t_s, np.float32(cut_s), side="left")), None)
+    return t_s >= cut_s
+
+
+def _before(t_s: np.ndarray, cut_s: float) -> slice | np.ndarray:
+    """The points fired before `cut_s` (see `_after`)."""
+    if _sorted(t_s):
+        return slice(0, int(np.searchsorted(t_s, np.float32(cut_s), side="left")))
+    return t_s < cut_s
+
+
+@numba.njit(cache=True, nogil=True)
+def _sorted(t_s):  # pragma: no cover - compiled
+    """Whether the times never decrease."""
+    for i in range(1, t_s.shape[0]):
+        if t_s[i] < t_s[i - 1]:
+            return False
+    return True
+
+
 def _seam_time_s(rev: SensorRevolution, seam_rad: float) -> float:
     """When in its revolution the sensor looked towards body azimuth `seam_rad` (the median firing time of the
     returns within 5 deg of it; the median of all without any; half a revolution before the stamp without points)."""
     if len(rev.xyz_m) == 0:
         return -REVOLUTION_NS * 0.5e-9
     c, s = np.float32(np.cos(seam_rad)), np.float32(np.sin(seam_rad))
-    x, y = rev.xyz_m[:, 0], rev.xyz_m[:, 1]
-    u = x * c + y * s  # along the seam direction
-    near = (u > 0) & (np.abs(y * c - x * s) < np.float32(np.tan(np.radians(5.0))) * u)
-    return float(np.median(rev.t_rel_s[near] if near.any() else rev.t_rel_s))
+    return float(_seam_median(rev.xyz_m, rev.t_rel_s, c, s, np.float32(np.tan(np.radians(5.0)))))
+
+
+@numba.njit(cache=True, nogil=True)
+def _seam_median(xyz, t_s, c, s, tan_half):  # pragma: no cover - compiled
+    """np.median (float32) of the times of the points within the wedge |y c - x s| < tan_half * (x c + y s),
+    x c + y s > 0 (float32 arithmetic, as numpy's on the float32 columns); of all the times when none is in it."""
+    n = t_s.shape[0]
+    sel = np.empty(n, np.float32)
+    m = 0
+    for i in range(n):
+        x = xyz[i, 0]
+        y = xyz[i, 1]
+        u = x * c + y * s
+        if u > 0 and abs(y * c - x * s) < tan_half * u:
+            sel[m] = t_s[i]
+            m += 1
+    if m == 0:
+        sel[:] = t_s
+        m = n
+    v = np.sort(sel[:m])
+    h = m // 2
+    if m % 2:
+        return v[h]
+    return (v[h - 1] + v[h]) / np.float32(2.0)
 
 
 def merge_revolutions(revolutions: Iterable[SensorRevolution], period_ns: int = REVOLUTION_NS) -> Iterator[Revolution]:
