@@ -276,33 +276,29 @@ def _scan_body(
     buf, data_off, stamp_off, cos_a, sin_a, cw, sw, offset_s, lo, hi, res, pid, rot, trans
 ):  # pragma: no cover
     """One VelodyneScan's packets (data at buf[data_off[p]:], stamp sec/nanosec at buf[stamp_off[p]:]) ->
-    (status, xyz (N, 3) f32 body frame, intensity f32, t_rel f32 after the last packet's stamp); status -1, or
-    2 * p (+1) for packet p with another product id (a block flag other than 0xEEFF)."""
+    (status, xyz (N, 3) f32 body frame, intensity f32, t_rel f32 after the last packet's stamp), in one pass into
+    arrays of the packets' capacity (views of their first N); status -1, or 2 * p (+1) for packet p with another
+    product id (a block flag other than 0xEEFF)."""
     n_pk = data_off.shape[0]
-    n = 0
-    for p in range(n_pk):
-        o = data_off[p]
-        if buf[o + 1205] != pid:
-            return 2 * p, np.empty((0, 3), np.float32), np.empty(0, np.float32), np.empty(0, np.float32)
-        for b in range(12):
-            if buf[o + 100 * b] != 0xFF or buf[o + 100 * b + 1] != 0xEE:
-                return 2 * p + 1, np.empty((0, 3), np.float32), np.empty(0, np.float32), np.empty(0, np.float32)
-            base = o + b * 100 + 4
-            for j in range(32):
-                u = np.int64(buf[base + 3 * j]) | (np.int64(buf[base + 3 * j + 1]) << 8)
-                if u >= lo and u <= hi:
-                    n += 1
-    xyz = np.empty((n, 3), np.float32)
-    inten = np.empty(n, np.float32)
-    t_rel = np.empty(n, np.float32)
-    so = stamp_off[n_pk - 1]
-    last = _stamp_ns(buf, so)
+    cap = n_pk * 12 * 32
+    xyz = np.empty((cap, 3), np.float32)
+    inten = np.empty(cap, np.float32)
+    t_rel = np.empty(cap, np.float32)
+    last = _stamp_ns(buf, stamp_off[n_pk - 1])
+    r00, r01, r02 = rot[0, 0], rot[0, 1], rot[0, 2]
+    r10, r11, r12 = rot[1, 0], rot[1, 1], rot[1, 2]
+    r20, r21, r22 = rot[2, 0], rot[2, 1], rot[2, 2]
+    t0, t1, t2 = trans[0], trans[1], trans[2]
     k = 0
     for p in range(n_pk):
         o = data_off[p]
+        if buf[o + 1205] != pid:
+            return 2 * p, xyz[:0], inten[:0], t_rel[:0]
         dt = np.float64(_stamp_ns(buf, stamp_off[p]) - last) * 1e-9
         for b in range(12):
             base = o + b * 100
+            if buf[base] != 0xFF or buf[base + 1] != 0xEE:
+                return 2 * p + 1, xyz[:0], inten[:0], t_rel[:0]
             az = np.int64(buf[base + 2]) | (np.int64(buf[base + 3]) << 8)
             ca = cos_a[az]
             sa = sin_a[az]
@@ -315,11 +311,14 @@ def _scan_body(
                 x = np.float32(d * (cw[j] * ca))
                 y = np.float32(d * (-cw[j] * sa))
                 z = np.float32(d * sw[j])
-                _body(x, y, z, rot, trans, xyz, k)
+                # numpy's float32 (N, 3) @ rot.T + trans: OpenBLAS sgemm's FMA chain over k, then the add
+                xyz[k, 0] = _fma32(z, r02, _fma32(y, r01, x * r00)) + t0
+                xyz[k, 1] = _fma32(z, r12, _fma32(y, r11, x * r10)) + t1
+                xyz[k, 2] = _fma32(z, r22, _fma32(y, r21, x * r20)) + t2
                 inten[k] = np.float32(buf[q + 2])
                 t_rel[k] = np.float32(dt + offset_s[b, j])
                 k += 1
-    return -1, xyz, inten, t_rel
+    return -1, xyz[:k], inten[:k], t_rel[:k]
 
 
 @numba.njit(cache=True, nogil=True, inline="always")

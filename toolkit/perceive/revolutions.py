@@ -373,13 +373,9 @@ def _before(t_s: np.ndarray, cut_s: float) -> slice | np.ndarray:
     return t_s < cut_s
 
 
-@numba.njit(cache=True, nogil=True)
-def _sorted(t_s):  # pragma: no cover - compiled
+def _sorted(t_s: np.ndarray) -> bool:
     """Whether the times never decrease."""
-    for i in range(1, t_s.shape[0]):
-        if t_s[i] < t_s[i - 1]:
-            return False
-    return True
+    return bool(np.all(t_s[1:] >= t_s[:-1]))
 
 
 def _seam_time_s(rev: SensorRevolution, seam_rad: float) -> float:
