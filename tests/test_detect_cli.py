@@ -47,9 +47,10 @@ def scene(tmp_path_factory: pytest.TempPathFactory):
 @pytest.fixture(scope="module")
 def detected(scene, tmp_path_factory: pytest.TempPathFactory):
     _d, _bags, mcap = scene
-    out = tmp_path_factory.mktemp("detect_out")
+    out = tmp_path_factory.mktemp("detect_out") / "new" / "folder"  # made by detect, as fuse and convert make theirs
     res = runner.invoke(app, ["detect", str(mcap), "-o", str(out / "det.mcap"), "--json", str(out / "report.json")])
     assert res.exit_code == 0, (res.stdout, res.stderr)
+    assert sorted(p.name for p in out.iterdir()) == ["det.mcap", "report.json"]
     return out / "det.mcap", json.loads((out / "report.json").read_text()), res.stdout
 
 
@@ -321,8 +322,11 @@ def test_outputs_in_the_way_or_nowhere(scene, tmp_path: Path) -> None:
     res = runner.invoke(app, ["detect", str(mcap), "-o", str(out)])
     _one_line_error(res.exit_code, res.stderr, "exists", "--force")
     assert out.read_bytes() == b"keep"
-    res = runner.invoke(app, ["detect", str(mcap), "-o", str(tmp_path / "no" / "such" / "out.mcap")])
-    _one_line_error(res.exit_code, res.stderr, "does not exist")
+    res = runner.invoke(app, ["detect", str(mcap), "-o", str(out / "sub" / "det.mcap")])  # a file where a folder goes
+    _one_line_error(res.exit_code, res.stderr, "is a file, not a folder")
+    assert out.read_bytes() == b"keep"
+    res = runner.invoke(app, ["detect", str(mcap), "-o", str(tmp_path / "no" / "such" / "out.mcap"), "--lidar", "x"])
+    _one_line_error(res.exit_code, res.stderr, "sensor")  # failed before writing: no folder made
     assert not (tmp_path / "no").exists()
     res = runner.invoke(app, ["detect", str(mcap), "-o", str(tmp_path / "out.txt")])
     _one_line_error(res.exit_code, res.stderr, ".mcap")
@@ -376,8 +380,7 @@ def test_a_write_past_the_file_size_limit_leaves_nothing(scene, detected, tmp_pa
     def fsize() -> None:
         resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
 
-    out = tmp_path / "out" / "det.mcap"
-    out.parent.mkdir()
+    out = tmp_path / "out" / "det.mcap"  # a folder detect makes, and removes again when the write fails
     r = subprocess.run(
         [sys.executable, "-m", "toolkit", "detect", str(cut), "-o", str(out), "--json", str(out.parent / "r.json")],
         env=env,
@@ -387,7 +390,7 @@ def test_a_write_past_the_file_size_limit_leaves_nothing(scene, detected, tmp_pa
         preexec_fn=fsize,
     )
     _one_line_error(r.returncode, r.stderr, "cannot write")
-    assert list(out.parent.iterdir()) == []  # neither the MCAP nor the JSON (committed together), no temporary
+    assert not (tmp_path / "out").exists()  # neither the MCAP nor the JSON (committed together), nor their folder
 
 
 def test_scene_objects_name_what_a_box_was(scene, truth) -> None:

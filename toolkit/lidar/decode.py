@@ -240,7 +240,8 @@ class Decoder:
 # toolkit.perceive's reading of VelodyneScan packets: hdl32e.packet_points' float64 arithmetic (the reference:
 # d = units * 0.002, d * (cos w cos a, -cos w sin a, sin w) with a = radians(azimuth * 0.01)), rounded to float32,
 # then p_body = R p + t in float32 exactly as numpy's float32 matmul computes it (OpenBLAS sgemm: the products
-# accumulated by fused multiply-adds in k order), so the points are bit-identical to that numpy pipeline.
+# accumulated by fused multiply-adds in k order), so the points are bit-identical to that numpy pipeline (for
+# two points or more: numpy multiplies a single row by gemv, which sums in another order, ~1 ulp apart).
 
 
 @numba.extending.intrinsic

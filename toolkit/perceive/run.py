@@ -14,6 +14,7 @@ Every check that can fail runs before any revolution is read; the output appears
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import time
@@ -93,20 +94,32 @@ class DetectRun:
 
 
 def check_output(output: Path, force: bool, suffix: str = ".mcap", option: str = "-o") -> None:
-    """A `suffix` file name in an existing folder, not in the way of anything unless --force."""
+    """A `suffix` file name whose folder is one or can be made (its nearest existing ancestor is a folder; the
+    missing ones are created when the outputs are written), not in the way of anything unless --force."""
     from toolkit.io.atomic import check_writable
 
     output = Path(output)
     if output.suffix != suffix:
         raise ConfigError(f"{option} {output}: give a {suffix} file name")
     folder = output.parent
-    if not folder.exists():
-        raise InputError(
-            f"cannot write {output}: the folder {folder} does not exist; create it or choose another {option}"
-        )
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
     if not folder.is_dir():
-        raise InputError(f"cannot write {output}: {folder} is a file, not a folder")
+        raise InputError(f"cannot write {output}: {folder} is a file, not a folder; choose another {option}")
     check_writable(output, force)
+
+
+def missing_folders(paths: list[Path]) -> list[Path]:
+    """The folders of `paths` that do not exist yet, each with its missing ancestors, outermost first."""
+    out: list[Path] = []
+    for p in paths:
+        chain = []
+        folder = Path(p).parent
+        while not folder.exists() and folder != folder.parent:
+            chain.append(folder)
+            folder = folder.parent
+        out += [f for f in reversed(chain) if f not in out]
+    return out
 
 
 def check_outputs(output: Path, options: DetectOptions) -> None:
@@ -274,10 +287,17 @@ def run_detect(
         follower_estimate=est_at,
     )
     targets = [output, *([options.json] if options.json is not None else [])]
-    with output_group(targets, options.force) as group:  # the MCAP and the JSON: both or neither
-        write_detections_mcap(group.temp(output), encoded, _metadata(inp, cfg, report), force=True, name=output)
-        if options.json is not None:
-            group.temp(options.json).write_text(json.dumps(report.to_dict(), indent=2) + "\n")
+    created = missing_folders(targets)  # made by the write (as fuse and convert make theirs); removed if it fails
+    try:
+        with output_group(targets, options.force) as group:  # the MCAP and the JSON: both or neither
+            write_detections_mcap(group.temp(output), encoded, _metadata(inp, cfg, report), force=True, name=output)
+            if options.json is not None:
+                group.temp(options.json).write_text(json.dumps(report.to_dict(), indent=2) + "\n")
+    except BaseException:
+        for folder in reversed(created):
+            with contextlib.suppress(OSError):  # only an empty one: nothing of another writer's goes
+                folder.rmdir()
+        raise
     progress("write", 1.0)
     return DetectRun(
         input=inp,
