@@ -321,7 +321,7 @@ def _read_chunk(fh, ci, path: Path, into: ChunkBuffer | None = None) -> np.ndarr
         raise ValueError("chunk index offset does not point at a chunk")
     (crc,) = struct.unpack_from("<I", head, 33)
     clen = struct.unpack_from("<I", head, 37)[0]
-    comp = fh.read(clen).decode(errors="replace")
+    comp = bytes(fh.read(clen)).decode(errors="replace")
     (rec_len,) = struct.unpack("<Q", fh.read(8))
     data = fh.read(rec_len)
     where = f"{path}: MCAP chunk at byte {ci.chunk_start_offset}"
@@ -410,15 +410,15 @@ def iter_message_batches(path: str | os.PathLike[str], topics: Iterable[str]) ->
     p = check_input(path)
     want = {norm_topic(t) for t in topics}
     try:
-        with open(p, "rb") as fh:
-            summary = make_reader(fh).get_summary()
+        with open(p, "rb") as raw, _MappedFile(raw) as fh:
+            summary = make_reader(raw).get_summary()
             if summary is None:
                 raise InputError(f"{p}: MCAP without a summary section (truncated?); is it complete?")
             chans = {cid: norm_topic(c.topic) for cid, c in summary.channels.items() if norm_topic(c.topic) in want}
             names = tuple(sorted(set(chans.values())))
             index = {t: i for i, t in enumerate(names)}
             if not summary.chunk_indexes:
-                yield from _stream_batches(fh, names, index)
+                yield from _stream_batches(raw, names, index)
                 return
             cis = [ci for ci in summary.chunk_indexes if any(cid in ci.message_index_offsets for cid in chans)]
             cis.sort(key=lambda c: (c.message_start_time, c.chunk_start_offset))
@@ -435,6 +435,36 @@ def iter_message_batches(path: str | os.PathLike[str], topics: Iterable[str]) ->
         if isinstance(err, McapError):
             raise _mcap_error(p, err) from None
         raise
+
+
+class _MappedFile:
+    """A file read through a memory map: `read` gives views of the mapped bytes (no copy), for the compressed
+    chunks and the message indexes; the map closes with the last view gone (or when collected)."""
+
+    def __init__(self, fh) -> None:
+        import mmap
+
+        size = os.fstat(fh.fileno()).st_size
+        self._map = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) if size else None
+        self._view = memoryview(self._map) if self._map is not None else memoryview(b"")
+        self._pos = 0
+
+    def seek(self, pos: int) -> None:
+        self._pos = pos
+
+    def read(self, n: int) -> memoryview:
+        out = self._view[self._pos : self._pos + n]
+        self._pos += len(out)
+        return out
+
+    def __enter__(self) -> _MappedFile:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._view.release()
+        if self._map is not None:
+            with contextlib.suppress(BufferError):  # a view still held (an exception's frame): closed when collected
+                self._map.close()
 
 
 def _overlapping(cis: list) -> Iterator[list]:
