@@ -146,13 +146,13 @@ def main() -> None:
         return wrapped
 
     real = {k: getattr(pl, k) for k in ("iter_sensor_revolutions", "recut_revolutions", "merge_revolutions",
-                                         "single_revolutions", "detect_revolution", "_visible")}  # fmt: skip
+                                         "single_revolutions", "detect_revolution", "_visible_many")}  # fmt: skip
     pl.iter_sensor_revolutions = lambda *a, **k: timed_gen("read", real["iter_sensor_revolutions"](*a, **k))
     pl.recut_revolutions = lambda g: timed_gen("recut+", real["recut_revolutions"](g))
     pl.merge_revolutions = lambda g: timed_gen("merge+", real["merge_revolutions"](g))
     pl.single_revolutions = lambda g: timed_gen("merge+", real["single_revolutions"](g))
     pl.detect_revolution = timed_fn("detect", real["detect_revolution"])
-    pl._visible = timed_fn("truth", real["_visible"])
+    pl._visible_many = timed_fn("truth", real["_visible_many"])
     c0, w0 = time.process_time(), time.perf_counter()
     res = perceive(inp.t1_ns)
     total, wall = time.process_time() - c0, time.perf_counter() - w0

@@ -50,6 +50,7 @@ from toolkit.sim.pairing import interpolate_at
 from toolkit.trajectory import Trajectory
 
 HALF_REVOLUTION_NS = 50_000_000
+VISIBLE_GROUP = 16  # revolutions held for one truth interpolation of the visibility test
 
 
 @dataclass(frozen=True)
@@ -148,6 +149,7 @@ def lidar_perception(
     truth = smart_truth is not None and follower_truth is not None
     observed: list[int] = []
     visible: list[bool] = []
+    pending: list[tuple[Revolution, int]] = []
     n_points = 0
     frames: set[str] = set()
     empty = [0]
@@ -173,10 +175,15 @@ def lidar_perception(
         if a.status == ASSOCIATED:
             t_obs = rev.t_ns + round(float(boxes.t_s[a.index]) * 1e9)
         observed.append(t_obs)
-        if truth:
-            visible.append(_visible(rev, t_obs, smart_truth, follower_truth, settings))
+        if truth:  # tested in groups: one truth interpolation for VISIBLE_GROUP revolutions
+            pending.append((rev, t_obs))
+            if len(pending) == VISIBLE_GROUP:
+                visible += _visible_many(pending, smart_truth, follower_truth, settings)
+                pending = []
         if progress is not None and t1_ns > t0_ns:
             progress(min(1.0, (rev.t_ns - t0_ns) / (t1_ns - t0_ns)))
+    if pending:
+        visible += _visible_many(pending, smart_truth, follower_truth, settings)
     n_empty = empty[0]
     t_obs_arr = np.array(observed, dtype=np.int64)
     seq = run.result(t_obs_arr)
@@ -284,14 +291,18 @@ def _in_box(xy: np.ndarray, origin: np.ndarray, yaw: float, v: VehicleModel, mar
     return (np.abs(u) <= v.length_m / 2 + margin_m) & (np.abs(w) <= v.width_m / 2 + margin_m)
 
 
-def _visible(
-    rev: Revolution, t_ns: int, smart_truth: Trajectory, follower_truth: Trajectory, s: LidarPerceptionSettings
-) -> bool:
-    """Whether enough of the revolution's points lie in the lead vehicle's true box (module docstring)."""
-    if len(rev) == 0:
-        return False
-    rel = true_relative(smart_truth, follower_truth, np.array([t_ns], dtype=np.int64))[0]
-    if not np.isfinite(rel[0]):
+def _visible_many(
+    group: list[tuple[Revolution, int]], smart_truth: Trajectory, follower_truth: Trajectory, s: LidarPerceptionSettings
+) -> list[bool]:
+    """Whether enough of each revolution's points lie in the lead vehicle's true box at its time (module
+    docstring), for (revolution, t_ns) pairs: the truth interpolated once for all of them."""
+    rels = true_relative(smart_truth, follower_truth, np.array([t for _r, t in group], dtype=np.int64))
+    return [_visible(rev, rel, s) for (rev, _t), rel in zip(group, rels, strict=True)]
+
+
+def _visible(rev: Revolution, rel: np.ndarray, s: LidarPerceptionSettings) -> bool:
+    """Whether enough of the revolution's points lie in the lead's true box at relative pose `rel` (x, y, yaw)."""
+    if len(rev) == 0 or not np.isfinite(rel[0]):
         return False
     v = s.detect.vehicle
     # only the points near the box are tested: within its farthest corner's distance (+1 cm) in x and in y
