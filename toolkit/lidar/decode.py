@@ -273,6 +273,39 @@ def to_body_frame(xyz, rot, trans):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
+def cloud_to_body(x, y, z, intensity, time_s, rot, trans):  # pragma: no cover - compiled
+    """A point cloud's fields (any numeric dtypes, strided views of its data; `intensity` / `time_s` empty when the
+    cloud has none) -> (N, 3) float32 body-frame points (`rot @ p + trans`, numpy's float32 matmul), float32
+    intensities (0 without), float32 times (0 without), the rows whose float32 x, y, z are not all finite dropped."""
+    n = x.shape[0]
+    xyz = np.empty((n, 3), np.float32)
+    inten = np.zeros(n, np.float32)
+    t_out = np.zeros(n, np.float32)
+    has_i = intensity.shape[0] == n
+    has_t = time_s.shape[0] == n
+    r00, r01, r02 = rot[0, 0], rot[0, 1], rot[0, 2]
+    r10, r11, r12 = rot[1, 0], rot[1, 1], rot[1, 2]
+    r20, r21, r22 = rot[2, 0], rot[2, 1], rot[2, 2]
+    t0, t1, t2 = trans[0], trans[1], trans[2]
+    k = 0
+    for i in range(n):
+        px = np.float32(x[i])
+        py = np.float32(y[i])
+        pz = np.float32(z[i])
+        if not (np.isfinite(px) and np.isfinite(py) and np.isfinite(pz)):
+            continue
+        xyz[k, 0] = _fma32(pz, r02, _fma32(py, r01, px * r00)) + t0
+        xyz[k, 1] = _fma32(pz, r12, _fma32(py, r11, px * r10)) + t1
+        xyz[k, 2] = _fma32(pz, r22, _fma32(py, r21, px * r20)) + t2
+        if has_i:
+            inten[k] = np.float32(intensity[i])
+        if has_t:
+            t_out[k] = np.float32(time_s[i])
+        k += 1
+    return xyz[:k], inten[:k], t_out[:k]
+
+
+@numba.njit(cache=True, nogil=True)
 def _scan_body(
     buf, data_off, stamp_off, cos_a, sin_a, cw, sw, offset_s, lo, hi, res, pid, rot, trans
 ):  # pragma: no cover

@@ -117,6 +117,22 @@ def cloud_points(msg, xyz_dtype=np.float64) -> tuple[np.ndarray, np.ndarray, np.
     """(N, 3) x, y, z (`xyz_dtype`), (N,) float32 intensity (0 without one) and (N,) float32 time after the header stamp
     (0 without a `time` field) of a deserialized PointCloud2; rows of NaN coordinates (a non-dense cloud's holes)
     dropped."""
+    rec = cloud_record(msg)
+    if rec is None:
+        return np.zeros((0, 3)), np.zeros(0, np.float32), np.zeros(0, np.float32)
+    n_points = len(rec)
+    names = rec.dtype.names
+    xyz = np.empty((n_points, 3), xyz_dtype)
+    xyz[:, 0], xyz[:, 1], xyz[:, 2] = rec["x"], rec["y"], rec["z"]
+    inten = rec["intensity"].astype(np.float32) if "intensity" in names else np.zeros(n_points, np.float32)
+    t_rel = rec["time"].astype(np.float32) if "time" in names else np.zeros(n_points, np.float32)
+    keep = np.isfinite(xyz).all(axis=1)
+    return xyz[keep], inten[keep], t_rel[keep]
+
+
+def cloud_record(msg) -> np.ndarray | None:
+    """The points of a deserialized PointCloud2 as a structured view of its data (fields x, y, z and, when
+    present, intensity and time; no copy), None without points; InputError for a cloud that cannot be read."""
     fields = {f.name: f for f in msg.fields}
     if not {"x", "y", "z"} <= set(fields):
         raise InputError(f"a PointCloud2 in frame {msg.header.frame_id!r} has no x, y, z fields")
@@ -132,19 +148,31 @@ def cloud_points(msg, xyz_dtype=np.float64) -> tuple[np.ndarray, np.ndarray, np.
     step = int(msg.point_step)
     data = np.asarray(msg.data, dtype=np.uint8)
     if n_points == 0 or step == 0:
-        return np.zeros((0, 3)), np.zeros(0, np.float32), np.zeros(0, np.float32)
+        return None
     if len(data) < n_points * step:
         raise InputError(f"a PointCloud2 in frame {msg.header.frame_id!r} has fewer data bytes than its points")
     dtype = np.dtype(
         {"names": names, "formats": formats, "offsets": [fields[n].offset for n in names], "itemsize": step}
     )
-    rec = data[: n_points * step].view(dtype)
-    xyz = np.empty((n_points, 3), xyz_dtype)
-    xyz[:, 0], xyz[:, 1], xyz[:, 2] = rec["x"], rec["y"], rec["z"]
-    inten = rec["intensity"].astype(np.float32) if "intensity" in names else np.zeros(n_points, np.float32)
-    t_rel = rec["time"].astype(np.float32) if "time" in names else np.zeros(n_points, np.float32)
-    keep = np.isfinite(xyz).all(axis=1)
-    return xyz[keep], inten[keep], t_rel[keep]
+    return data[: n_points * step].view(dtype)
+
+
+def cloud_body_points(msg, rot: np.ndarray, trans: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`cloud_points(msg, np.float32)` with the points moved to the body frame (float32 `R p + t`, as numpy's
+    float32 matmul) and the times counted from the last point's (`time` counts from the scan's first packet, the
+    stamp is its last's), in one compiled pass over the cloud's fields in place."""
+    from toolkit.lidar.decode import cloud_to_body
+
+    rec = cloud_record(msg)
+    if rec is None:
+        return np.zeros((0, 3), np.float32), np.zeros(0, np.float32), np.zeros(0, np.float32)
+    names = rec.dtype.names
+    none = np.zeros(0, np.float32)
+    inten, t = rec["intensity"] if "intensity" in names else none, rec["time"] if "time" in names else none
+    body, inten, t_rel = cloud_to_body(rec["x"], rec["y"], rec["z"], inten, t, rot, trans)
+    if len(t_rel):
+        t_rel = t_rel - t_rel.max()
+    return body, inten, t_rel
 
 
 def static_transforms(msgs) -> dict[str, tuple[str, np.ndarray, np.ndarray]]:
@@ -205,7 +233,7 @@ def iter_sensor_revolutions(
     decoder (toolkit.lidar.decode.BodyDecoder, no message objects), a PointCloud2's fields viewed in place; the
     points are those of `scan_points` / `cloud_points` moved by `R p + t` in float32, bit for bit."""
     from toolkit.io.topics import iter_message_batches
-    from toolkit.lidar.decode import BodyDecoder, to_body_frame
+    from toolkit.lidar.decode import BodyDecoder
     from toolkit.ros.typestores import ros2_typestore  # velodyne_msgs registered
 
     store = ros2_typestore()
@@ -261,10 +289,7 @@ def iter_sensor_revolutions(
                     data_off, stamp_off = _packet_offsets(buf, off, n, topic)
                     body, inten, t_rel = decoder.decode(buf, data_off, stamp_off, rot, trans, topic)
                 else:
-                    xyz, inten, t_rel = cloud_points(msg, np.float32)
-                    if len(t_rel):  # `time` counts from the first packet, the stamp is the last's
-                        t_rel = t_rel - t_rel.max()
-                    body = to_body_frame(xyz, rot, trans)
+                    body, inten, t_rel = cloud_body_points(msg, rot, trans)
                 yield SensorRevolution(frame, topic, t_ns, body, inten, t_rel)
     except InputError:
         raise
