@@ -148,7 +148,7 @@ def main() -> None:
     real = {k: getattr(pl, k) for k in ("iter_sensor_revolutions", "recut_revolutions", "merge_revolutions",
                                          "single_revolutions", "detect_revolution", "_visible_many")}  # fmt: skip
     pl.iter_sensor_revolutions = lambda *a, **k: timed_gen("read", real["iter_sensor_revolutions"](*a, **k))
-    pl.recut_revolutions = lambda g: timed_gen("recut+", real["recut_revolutions"](g))
+    pl.recut_revolutions = lambda g, **k: timed_gen("recut+", real["recut_revolutions"](g, **k))
     pl.merge_revolutions = lambda g: timed_gen("merge+", real["merge_revolutions"](g))
     pl.single_revolutions = lambda g: timed_gen("merge+", real["single_revolutions"](g))
     pl.detect_revolution = timed_fn("detect", real["detect_revolution"])

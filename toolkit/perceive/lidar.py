@@ -160,7 +160,7 @@ def lidar_perception(
             yield r
 
     revs = iter_sensor_revolutions(mcap, follower_vehicle, t0_ns, t1_ns, settings.sensors, 1, calibration_dir)
-    recut = recut_revolutions(counted(revs))
+    recut = recut_revolutions(counted(revs), joined=False)  # joined by the merge: the points copied once
     rig = merge_revolutions(recut) if settings.merge == "rig" else single_revolutions(recut)
     for rev in rig:
         frames.update(rev.frames)

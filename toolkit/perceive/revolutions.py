@@ -352,14 +352,17 @@ def _packet_offsets(buf: np.ndarray, off: int, n: int, topic: str) -> tuple[np.n
     return k + data0, k + stamp0
 
 
-def recut_revolutions(revolutions: Iterable[SensorRevolution], seam_rad: float = np.pi) -> Iterator[SensorRevolution]:
+def recut_revolutions(
+    revolutions: Iterable[SensorRevolution], seam_rad: float = np.pi, joined: bool = True
+) -> Iterator[SensorRevolution | RecutParts]:
     """Each sensor's revolutions re-cut where it looks towards body azimuth `seam_rad` (default: straight back),
     so what lies ahead is scanned in one sweep: a message's revolution starts wherever the spin happened to be
     (ahead, in the synthetic rig and often on a real one), and a lead vehicle straight ahead then has half its
     rear face from the start and half from the end of the revolution, 100 ms apart, sheared by the relative
     motion (degrees of yaw at a few m/s). A re-cut revolution is the previous message's points after its seam
     time and this message's before its own, stamped at the previous seam; the first message's head and the
-    last one's tail (partial revolutions) are dropped. Per sensor, one message held."""
+    last one's tail (partial revolutions) are dropped. Per sensor, one message held. `joined=False`: each as its
+    RecutParts, which `merge_revolutions` / `single_revolutions` join with the rest of the rig in one copy."""
     held: dict[str, tuple[SensorRevolution, float]] = {}
     for rev in revolutions:
         cut = _seam_time_s(rev, seam_rad)
@@ -373,13 +376,33 @@ def recut_revolutions(revolutions: Iterable[SensorRevolution], seam_rad: float =
         head = _before(rev.t_rel_s, cut)
         shift_prev = np.float32((p.t_ns - t0) * 1e-9)
         shift_now = np.float32((rev.t_ns - t0) * 1e-9)
-        yield SensorRevolution(
-            frame=rev.frame,
-            topic=rev.topic,
-            t_ns=t0,
-            xyz_m=np.concatenate([p.xyz_m[tail], rev.xyz_m[head]]).reshape(-1, 3),
-            intensity=np.concatenate([p.intensity[tail], rev.intensity[head]]),
-            t_rel_s=np.concatenate([p.t_rel_s[tail] + shift_prev, rev.t_rel_s[head] + shift_now]).astype(np.float32),
+        parts = RecutParts(rev.frame, rev.topic, t0, ((p, tail, shift_prev), (rev, head, shift_now)))
+        yield parts.join() if joined else parts
+
+
+@dataclass(frozen=True)
+class RecutParts:
+    """A re-cut revolution before its points are copied together: the previous message's tail and this one's head,
+    each with the shift of its firing times to the new stamp."""
+
+    frame: str
+    topic: str
+    t_ns: int
+    parts: tuple[tuple[SensorRevolution, slice | np.ndarray, np.float32], ...]  # (message, its points, shift)
+
+    def __len__(self) -> int:
+        return sum(len(r.t_rel_s[sel]) for r, sel, _s in self.parts)
+
+    def join(self) -> SensorRevolution:
+        """The re-cut revolution as one SensorRevolution."""
+        ps = self.parts
+        return SensorRevolution(
+            frame=self.frame,
+            topic=self.topic,
+            t_ns=self.t_ns,
+            xyz_m=np.concatenate([r.xyz_m[sel] for r, sel, _s in ps]).reshape(-1, 3),
+            intensity=np.concatenate([r.intensity[sel] for r, sel, _s in ps]),
+            t_rel_s=np.concatenate([r.t_rel_s[sel] + shift for r, sel, shift in ps]).astype(np.float32),
         )
 
 
@@ -436,10 +459,12 @@ def _seam_median(xyz, t_s, c, s, tan_half):  # pragma: no cover - compiled
     return (v[h - 1] + v[h]) / np.float32(2.0)
 
 
-def merge_revolutions(revolutions: Iterable[SensorRevolution], period_ns: int = REVOLUTION_NS) -> Iterator[Revolution]:
+def merge_revolutions(
+    revolutions: Iterable[SensorRevolution | RecutParts], period_ns: int = REVOLUTION_NS
+) -> Iterator[Revolution]:
     """The sensors' revolutions grouped into revolutions of the rig (see the module docstring): a group opens at a
     revolution and takes every other sensor's next one stamped less than `period_ns` after it."""
-    group: list[SensorRevolution] = []
+    group: list[SensorRevolution | RecutParts] = []
     for rev in revolutions:
         if group and (rev.t_ns - group[0].t_ns >= period_ns or any(g.frame == rev.frame for g in group)):
             yield _merged(group)
@@ -449,10 +474,10 @@ def merge_revolutions(revolutions: Iterable[SensorRevolution], period_ns: int = 
         yield _merged(group)
 
 
-def single_revolutions(revolutions: Iterable[SensorRevolution], window: int = 8) -> Iterator[Revolution]:
+def single_revolutions(revolutions: Iterable[SensorRevolution | RecutParts], window: int = 8) -> Iterator[Revolution]:
     """Each sensor's revolution on its own, in stamp order (a reorder buffer of `window` revolutions: the sensors'
     re-cut stamps interleave): with four sensors a perceived pose every ~25 ms instead of every 100 ms."""
-    heap: list[tuple[int, int, SensorRevolution]] = []
+    heap: list[tuple[int, int, SensorRevolution | RecutParts]] = []
     for k, rev in enumerate(revolutions):
         heapq.heappush(heap, (rev.t_ns, k, rev))
         if len(heap) > window:
@@ -461,12 +486,25 @@ def single_revolutions(revolutions: Iterable[SensorRevolution], window: int = 8)
         yield _merged([heapq.heappop(heap)[2]])
 
 
-def _merged(group: list[SensorRevolution]) -> Revolution:
+def _merged(group: list[SensorRevolution | RecutParts]) -> Revolution:
+    """The group's points in one body-frame cloud, times relative to the earliest stamp: copied once from the
+    messages (a RecutParts' two parts directly), times shifted as the joined revolutions' would be (float32)."""
     t0 = min(g.t_ns for g in group)
-    return Revolution(
-        t_ns=t0,
-        xyz_m=np.concatenate([g.xyz_m for g in group]).reshape(-1, 3),
-        t_rel_s=np.concatenate([g.t_rel_s + np.float32((g.t_ns - t0) * 1e-9) for g in group]).astype(np.float32),
-        frames=tuple(g.frame for g in group),
-        counts=tuple(len(g.xyz_m) for g in group),
-    )
+    pieces = []  # (points of one message, selection, the re-cut's shift or None, the group's shift)
+    for g in group:
+        shift = np.float32((g.t_ns - t0) * 1e-9)
+        if isinstance(g, RecutParts):
+            pieces += [(r, sel, s, shift) for r, sel, s in g.parts]
+        else:
+            pieces.append((g, slice(None), None, shift))
+    sizes = [len(r.t_rel_s[sel]) for r, sel, _s, _g in pieces]
+    xyz = np.empty((sum(sizes), 3), np.float32)
+    t_rel = np.empty(sum(sizes), np.float32)
+    o = 0
+    for (r, sel, s, shift), n in zip(pieces, sizes, strict=True):
+        xyz[o : o + n] = r.xyz_m[sel]
+        t = r.t_rel_s[sel] if s is None else r.t_rel_s[sel] + s
+        np.add(t, shift, out=t_rel[o : o + n])
+        o += n
+    counts = [len(g) if isinstance(g, RecutParts) else len(g.xyz_m) for g in group]
+    return Revolution(t_ns=t0, xyz_m=xyz, t_rel_s=t_rel, frames=tuple(g.frame for g in group), counts=tuple(counts))
