@@ -425,6 +425,8 @@ def iter_message_batches(path: str | os.PathLike[str], topics: Iterable[str]) ->
             into = ChunkBuffer()
             for group in _overlapping(cis):
                 yield _batch(fh, group, chans, names, index, p, into)
+    except GeneratorExit:  # closed early (first: at interpreter exit the module's names may be gone)
+        raise
     except InputError:
         raise
     except (OSError, ValueError, KeyError, EOFError, AssertionError, struct.error) as err:

@@ -291,6 +291,8 @@ def iter_sensor_revolutions(
                 else:
                     body, inten, t_rel = cloud_body_points(msg, rot, trans)
                 yield SensorRevolution(frame, topic, t_ns, body, inten, t_rel)
+    except GeneratorExit:  # closed early (first: at interpreter exit the module's names may be gone)
+        raise
     except InputError:
         raise
     except Exception as err:  # mcap / rosbags errors on a damaged file
