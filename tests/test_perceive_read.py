@@ -207,3 +207,19 @@ def test_a_packet_of_another_model_names_it(converted: dict[str, Path], tmp_path
     with pytest.raises(InputError) as err:
         list(iter_sensor_revolutions(bad, 2, 0, 2**62, ("blue",)))
     assert "/v2/lidar_blue_scan" in str(err.value) and "0x22" in str(err.value), str(err.value)
+
+
+@pytest.mark.parametrize("merge", ["rig", "sensor"])
+def test_the_merge_joins_the_recut_parts_as_the_joined_revolutions(converted: dict[str, Path], merge: str) -> None:
+    """The merge of the re-cut parts (one copy) gives the clouds of the re-cut revolutions joined first."""
+    from toolkit.perceive.revolutions import merge_revolutions, recut_revolutions, single_revolutions
+
+    combine = merge_revolutions if merge == "rig" else single_revolutions
+    revs = list(iter_sensor_revolutions(converted["packets"], 2, 0, 2**62))
+    joined = list(combine(recut_revolutions(revs)))
+    parts = list(combine(recut_revolutions(revs, joined=False)))
+    assert len(joined) == len(parts) >= (5 if merge == "rig" else 10)
+    for a, b in zip(joined, parts, strict=True):
+        assert (a.t_ns, a.frames, a.counts) == (b.t_ns, b.frames, b.counts) and len(a) > 10_000
+        np.testing.assert_array_equal(a.xyz_m, b.xyz_m)
+        np.testing.assert_array_equal(a.t_rel_s, b.t_rel_s)
