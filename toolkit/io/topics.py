@@ -465,8 +465,10 @@ class _MappedFile:
     def __exit__(self, *exc) -> None:
         self._view.release()
         if self._map is not None:
-            with contextlib.suppress(BufferError):  # a view still held (an exception's frame): closed when collected
+            try:  # (no contextlib here: this may run at interpreter exit, when a generator is collected)
                 self._map.close()
+            except BufferError:  # a view still held (an exception's frame): closed when collected
+                pass
 
 
 def _overlapping(cis: list) -> Iterator[list]:
