@@ -223,3 +223,23 @@ def test_the_merge_joins_the_recut_parts_as_the_joined_revolutions(converted: di
         assert (a.t_ns, a.frames, a.counts) == (b.t_ns, b.frames, b.counts) and len(a) > 10_000
         np.testing.assert_array_equal(a.xyz_m, b.xyz_m)
         np.testing.assert_array_equal(a.t_rel_s, b.t_rel_s)
+
+
+def test_a_cloud_out_of_firing_order_is_recut_the_same(converted: dict[str, Path]) -> None:
+    """Points not in firing order (a user's PointCloud2): the re-cut selects by comparing times (a mask, not a
+    slice) and keeps the same points of each re-cut revolution."""
+    from dataclasses import replace
+
+    from toolkit.perceive.revolutions import recut_revolutions
+
+    rng = np.random.default_rng(6)
+    revs = list(iter_sensor_revolutions(converted["points"], 2, 0, 2**62, ("blue",)))
+    shuffled = []
+    for r in revs:
+        k = rng.permutation(len(r.t_rel_s))
+        shuffled.append(replace(r, xyz_m=r.xyz_m[k], intensity=r.intensity[k], t_rel_s=r.t_rel_s[k]))
+    for a, b in zip(recut_revolutions(revs), recut_revolutions(shuffled), strict=True):
+        assert a.t_ns == b.t_ns and len(a.xyz_m) == len(b.xyz_m) > 10_000
+        ka, kb = np.lexsort((a.xyz_m[:, 0], a.t_rel_s)), np.lexsort((b.xyz_m[:, 0], b.t_rel_s))
+        np.testing.assert_array_equal(a.xyz_m[ka], b.xyz_m[kb])
+        np.testing.assert_array_equal(a.t_rel_s[ka], b.t_rel_s[kb])

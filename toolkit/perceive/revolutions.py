@@ -365,17 +365,18 @@ def recut_revolutions(
     time and this message's before its own, stamped at the previous seam; the first message's head and the
     last one's tail (partial revolutions) are dropped. Per sensor, one message held. `joined=False`: each as its
     RecutParts, which `merge_revolutions` / `single_revolutions` join with the rest of the rig in one copy."""
-    held: dict[str, tuple[SensorRevolution, float]] = {}
+    held: dict[str, tuple[SensorRevolution, float, bool]] = {}
     for rev in revolutions:
         cut = _seam_time_s(rev, seam_rad)
+        in_order = _sorted(rev.t_rel_s)
         prev = held.get(rev.frame)
-        held[rev.frame] = (rev, cut)
+        held[rev.frame] = (rev, cut, in_order)
         if prev is None:
             continue
-        p, p_cut = prev
+        p, p_cut, p_in_order = prev
         t0 = p.t_ns + round(p_cut * 1e9)
-        tail = _after(p.t_rel_s, p_cut)
-        head = _before(rev.t_rel_s, cut)
+        tail = _after(p.t_rel_s, p_cut, p_in_order)
+        head = _before(rev.t_rel_s, cut, in_order)
         shift_prev = np.float32((p.t_ns - t0) * 1e-9)
         shift_now = np.float32((rev.t_ns - t0) * 1e-9)
         parts = RecutParts(rev.frame, rev.topic, t0, ((p, tail, shift_prev), (rev, head, shift_now)))
@@ -408,17 +409,17 @@ class RecutParts:
         )
 
 
-def _after(t_s: np.ndarray, cut_s: float) -> slice | np.ndarray:
+def _after(t_s: np.ndarray, cut_s: float, in_order: bool) -> slice | np.ndarray:
     """The points fired at or after `cut_s` (compared in float32, as numpy compares the float32 times with a
-    float): a slice when the times are in firing order (a scan's always are), else a mask."""
-    if _sorted(t_s):
+    float): a slice when the times are `in_order` (firing order: a scan's always are), else a mask."""
+    if in_order:
         return slice(int(np.searchsorted(t_s, np.float32(cut_s), side="left")), None)
     return t_s >= cut_s
 
 
-def _before(t_s: np.ndarray, cut_s: float) -> slice | np.ndarray:
+def _before(t_s: np.ndarray, cut_s: float, in_order: bool) -> slice | np.ndarray:
     """The points fired before `cut_s` (see `_after`)."""
-    if _sorted(t_s):
+    if in_order:
         return slice(0, int(np.searchsorted(t_s, np.float32(cut_s), side="left")))
     return t_s < cut_s
 
