@@ -400,18 +400,19 @@ class MessageBatch:
         return len(self.off)
 
 
-def iter_message_batches(path: str | os.PathLike[str], topics: Iterable[str]) -> Iterator[MessageBatch]:
+def iter_message_batches(path: str | os.PathLike[str], topics: Iterable[str], summary=None) -> Iterator[MessageBatch]:
     """The messages of `topics` in an MCAP, batch by batch in log-time order: one batch per chunk that holds any
     of them (the chunk indexes say which; the others are never read), chunks whose time ranges overlap read
     together so the order holds across them; a file without chunk indexes in batches of mcap's reader. Chunks are
-    CRC-checked; InputError naming the file on a damaged or unreadable one."""
+    CRC-checked; InputError naming the file on a damaged or unreadable one. `summary`: the file's mcap Summary when
+    the caller has it (parsing it again costs ~0.1 s on a large file), else read here."""
     from mcap.reader import make_reader
 
     p = check_input(path)
     want = {norm_topic(t) for t in topics}
     try:
         with open(p, "rb") as raw, _MappedFile(raw) as fh:
-            summary = make_reader(raw).get_summary()
+            summary = make_reader(raw).get_summary() if summary is None else summary
             if summary is None:
                 raise InputError(f"{p}: MCAP without a summary section (truncated?); is it complete?")
             chans = {cid: norm_topic(c.topic) for cid, c in summary.channels.items() if norm_topic(c.topic) in want}

@@ -202,13 +202,21 @@ def file_extrinsics(folder: Path, frame: str) -> tuple[np.ndarray, np.ndarray] |
 
 def mcap_channels(path: Path | str) -> dict[str, str]:
     """topic -> message type of an MCAP's channels (InputError on a file that is not a readable MCAP)."""
+    return _channels(_summary(path))
+
+
+def _summary(path: Path | str):
+    """The MCAP's summary (None without one; InputError on a file that is not a readable MCAP)."""
     from mcap.reader import make_reader
 
     try:
         with open(path, "rb") as fh:
-            summary = make_reader(fh).get_summary()
+            return make_reader(fh).get_summary()
     except Exception as err:  # mcap errors on a damaged file
         raise InputError(f"{path}: cannot read its index ({type(err).__name__}: {err})") from err
+
+
+def _channels(summary) -> dict[str, str]:
     if summary is None:
         return {}
     return {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
@@ -239,14 +247,15 @@ def iter_sensor_revolutions(
     store = ros2_typestore()
     path = Path(path)
     try:
-        channels = mcap_channels(path)
+        summary = _summary(path)  # parsed once for the three reads
+        channels = _channels(summary)
         topics = select_sensors(lidar_topics(channels, vehicle), sensors)
         if not topics:
             return
         tf_topics = [t for t in (f"/v{vehicle}/tf_static", "/tf_static") if t in channels]
         tf_msgs = [
-            store.deserialize_cdr(_payload(b, i), TFMESSAGE) for b in iter_message_batches(path, tf_topics) for i in
-            range(len(b))
+            store.deserialize_cdr(_payload(b, i), TFMESSAGE) for b in iter_message_batches(path, tf_topics, summary)
+            for i in range(len(b))
         ]  # fmt: skip
         extrinsics = {
             child: (geo.quat_to_matrix(q), t) for child, (_parent, t, q) in static_transforms(tf_msgs).items()
@@ -255,7 +264,7 @@ def iter_sensor_revolutions(
         decoder = BodyDecoder() if scans else None
         body32: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         seen: dict[str, int] = {}
-        for batch in iter_message_batches(path, topics):
+        for batch in iter_message_batches(path, topics, summary):
             buf = batch.buf
             for i in range(len(batch)):
                 topic = batch.topics[batch.topic[i]]
@@ -506,8 +515,10 @@ def _merged(group: list[SensorRevolution | RecutParts]) -> Revolution:
     o = 0
     for (r, sel, s, shift), n in zip(pieces, sizes, strict=True):
         xyz[o : o + n] = r.xyz_m[sel]
-        t = r.t_rel_s[sel] if s is None else r.t_rel_s[sel] + s
-        np.add(t, shift, out=t_rel[o : o + n])
+        out = t_rel[o : o + n]
+        np.add(r.t_rel_s[sel], shift if s is None else s, out=out)
+        if s is not None:
+            out += shift  # two float32 roundings, as the joined revolution's times shifted again
         o += n
     counts = [len(g) if isinstance(g, RecutParts) else len(g.xyz_m) for g in group]
     return Revolution(t_ns=t0, xyz_m=xyz, t_rel_s=t_rel, frames=tuple(g.frame for g in group), counts=tuple(counts))
