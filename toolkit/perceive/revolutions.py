@@ -46,7 +46,7 @@ POINTFIELD_DTYPES = {1: "i1", 2: "u1", 3: "<i2", 4: "<u2", 5: "<i4", 6: "<u4", 7
 class SensorRevolution:
     """One revolution of one LiDAR in the vehicle's body frame (FLU)."""
 
-    frame: str  # the sensor's frame, e.g. "lidar_red"
+    frame: str  # the sensor's frame without the vehicle's tf prefix, e.g. "lidar_red" (of `v2/lidar_red`)
     topic: str
     t_ns: int  # header stamp: velodyne_driver stamps a scan with its LAST packet's time
     xyz_m: np.ndarray  # (N, 3) float32, body frame
@@ -102,7 +102,7 @@ def scan_points(msg) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(N, 3) points in the sensor frame, (N,) float32 intensities and (N,) float32 firing times after the header
     stamp of a deserialized VelodyneScan, decoded as velodyne_pointcloud's Transform nodelet does (model 32E,
     min_range 3.0, max_range 130.0). The times count from the last packet's stamp, which velodyne_driver gives the
-    scan: the packets keep the host clock, while convert moves the header to GPS time."""
+    scan (differences of packet stamps: the same whether convert moved them to GPS time with the header or not)."""
     from toolkit.lidar import hdl32e
 
     if not msg.packets:
@@ -280,15 +280,16 @@ def iter_sensor_revolutions(
                     continue
                 msg = None if scans else store.deserialize_cdr(_payload(batch, i), POINTCLOUD2)
                 frame = (_scan_frame(buf, off, n) if scans else msg.header.frame_id).lstrip("/")
+                sensor = frame.rsplit("/", 1)[-1]  # `v2/lidar_red` (convert's tf prefix) -> lidar_red
                 if frame not in body32:
                     if frame not in extrinsics and calibration_dir is not None:
-                        found = file_extrinsics(Path(calibration_dir), frame)
+                        found = file_extrinsics(Path(calibration_dir), sensor)
                         if found is not None:
                             extrinsics[frame] = found
                     if frame not in extrinsics:
                         raise InputError(
                             f"{path}: no /tf_static transform to the LiDAR frame {frame!r} of {topic} (nor an "
-                            f"extrinsics_{frame}.yaml beside the input); convert the bags with their extrinsics files"
+                            f"extrinsics_{sensor}.yaml beside the input); convert the bags with their extrinsics files"
                         )
                     r_bs, t_bs = extrinsics[frame]
                     # p_body = R p_lidar + t in float32 (the points' 2 mm resolution is far above its epsilon)
@@ -299,7 +300,7 @@ def iter_sensor_revolutions(
                     body, inten, t_rel = decoder.decode(buf, data_off, stamp_off, rot, trans, topic)
                 else:
                     body, inten, t_rel = cloud_body_points(msg, rot, trans)
-                yield SensorRevolution(frame, topic, t_ns, body, inten, t_rel)
+                yield SensorRevolution(sensor, topic, t_ns, body, inten, t_rel)
     except GeneratorExit:  # closed early (first: at interpreter exit the module's names may be gone)
         raise
     except InputError:

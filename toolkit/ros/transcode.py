@@ -7,7 +7,8 @@ count prefixes of the CDR form are constants, and the padding stays zero.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Any
 
 import numba
@@ -24,22 +25,20 @@ _CDR_HEADER = np.frombuffer(CDR_LE_HEADER, dtype=np.uint8)
 class Ros1ToCdr:
     """The byte plan of one shape of a message type (offsets in the CDR message include its header).
 
-    `checks` are the (ROS 1 offset, value) of every string length and sequence count: a message of the same
-    length that matches all of them has this shape. fields: path -> (ROS 1 offset, CDR offset, dtype, count);
-    strings: path -> (ROS 1 offset of the characters, length); stamps: (ROS 1, CDR) offsets of every
-    std_msgs/Header's stamp.sec.
+    fields: path -> (ROS 1 offset, CDR offset, dtype, count); stamps: (ROS 1, CDR) offsets of every
+    std_msgs/Header's stamp.sec; segments: (k, 4) int64 rows (from_ros1, source offset, CDR offset, bytes)
+    covering the CDR form; template: (out_len,) uint8, the CDR header, the prefixes and zero padding.
     """
 
     ros1: Layout
     cdr: Layout
-    copies: list[tuple[int, int, int]]
-    consts: list[tuple[int, bytes]]
-    checks: list[tuple[int, int]]
     fields: dict[str, tuple[int, int, str, int]]
-    strings: dict[str, tuple[int, int]]
     stamps: list[tuple[int, int]]
     segments: np.ndarray  # (k, 4) int64 rows (from_ros1, source offset, CDR offset, bytes) covering the CDR form
     template: np.ndarray  # (out_len,) uint8: the CDR header, the prefixes, zero padding
+    # (ROS 1 offset, bytes) of strings whose content is part of the shape (renamed frame ids: their new value
+    # is a constant of the template)
+    texts: list[tuple[int, bytes]] = field(default_factory=list)
 
     @property
     def in_len(self) -> int:
@@ -49,18 +48,16 @@ class Ros1ToCdr:
     def out_len(self) -> int:
         return self.cdr.size
 
-    def matches(self, rows: np.ndarray) -> np.ndarray:
-        """Which ROS 1 rows (n, in_len) have this shape."""
-        ok = np.ones(len(rows), dtype=bool)
-        for off, val in self.checks:
-            ok &= rows[:, off : off + 4].view("<u4")[:, 0] == val
-        return ok
-
     def matches_at(self, buf: np.ndarray, src_off: np.ndarray) -> np.ndarray:
-        """Which ROS 1 messages starting at buf[src_off] (all in_len long) have this shape."""
+        """Which ROS 1 messages starting at buf[src_off] (all in_len long) have this shape: their string lengths
+        and sequence counts are the layout's (records.matching_rows for rows of a matrix)."""
         ok = np.ones(len(src_off), dtype=bool)
-        for off, val in self.checks:
+        for off, val in self.ros1.prefixes.values():
             ok &= u32_at(buf, src_off + off) == val
+        for off, text in self.texts:
+            if text:
+                at = np.asarray(src_off, np.int64)[:, None] + off + np.arange(len(text))
+                ok &= (buf[at] == np.frombuffer(text, np.uint8)).all(axis=1)
         return ok
 
     def encode(self, rows: np.ndarray) -> np.ndarray:
@@ -94,12 +91,15 @@ def _transcode(buf, src_off, dst, dst_off, segments, template):  # pragma: no co
 
 
 @numba.njit(cache=True, nogil=True)
+def u32le(buf, o):  # pragma: no cover - compiled
+    """The little-endian uint32 at byte o of a uint8 array, as int64 (for compiled loops)."""
+    return np.int64(buf[o]) | (np.int64(buf[o + 1]) << 8) | (np.int64(buf[o + 2]) << 16) | (np.int64(buf[o + 3]) << 24)
+
+
+@numba.njit(cache=True, nogil=True)
 def _u32_at_kernel(buf, offsets, out):  # pragma: no cover - compiled
     for i in range(offsets.shape[0]):
-        o = offsets[i]
-        out[i] = (
-            np.int64(buf[o]) | (np.int64(buf[o + 1]) << 8) | (np.int64(buf[o + 2]) << 16) | (np.int64(buf[o + 3]) << 24)
-        )
+        out[i] = u32le(buf, offsets[i])
 
 
 def u32_at(buf: np.ndarray, offsets: np.ndarray) -> np.ndarray:
@@ -113,18 +113,37 @@ def u32_at(buf: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     return out
 
 
-def ros1_to_cdr_plan(store1: Any, msgtype: str, raw: bytes) -> Ros1ToCdr:
-    """The plan for messages shaped like the ROS 1 message `raw` (store1: a ROS 1 typestore knowing msgtype)."""
+def is_frame_path(path: str) -> bool:
+    """Whether a string field holds a tf frame id (`header.frame_id`, `child_frame_id`, `transforms.0....`)."""
+    name = path.rsplit(".", 1)[-1]
+    return name == "frame_id" or name.endswith("_frame_id")
+
+
+def ros1_to_cdr_plan(store1: Any, msgtype: str, raw: bytes, rename: Callable[[str], str] | None = None) -> Ros1ToCdr:
+    """The plan for messages shaped like the ROS 1 message `raw` (store1: a ROS 1 typestore knowing msgtype).
+
+    rename: a new value for each frame id string (is_frame_path); the plan then matches messages with the same
+    frame ids as `raw` only, and writes the renamed ones as constants."""
     try:
         shape = shape_of(raw, msgtype, "ros1", store1)
     except (ValueError, KeyError) as err:
         raise InputError(f"a {msgtype} message does not match its definition ({err})") from None
     a = plan(msgtype, "ros1", shape, store1)
-    b = plan(msgtype, "cdr", shape, store1)
-    return _transcode_plan(a, b)
+    renamed: dict[str, tuple[bytes, bytes]] = {}
+    if rename is not None:
+        for path, (o, n) in a.strings.items():
+            if is_frame_path(path):
+                old = bytes(raw[o : o + n])
+                renamed[path] = (old, rename(old.decode("utf-8", "surrogateescape")).encode("utf-8", "surrogateescape"))
+    if not renamed:
+        return _transcode_plan(a, plan(msgtype, "cdr", shape, store1))
+    # the CDR shape: the same sizes in wire order (one prefix each), the renamed strings at their new lengths
+    shape_b = tuple(len(renamed[p][1]) if p in renamed else v for p, (_o, v) in a.prefixes.items())
+    return _transcode_plan(a, plan(msgtype, "cdr", shape_b, store1), renamed)
 
 
-def _transcode_plan(a: Layout, b: Layout) -> Ros1ToCdr:
+def _transcode_plan(a: Layout, b: Layout, renamed: dict[str, tuple[bytes, bytes]] | None = None) -> Ros1ToCdr:
+    renamed = renamed or {}
     copies: list[tuple[int, int, int]] = []
     fields: dict[str, tuple[int, int, str, int]] = {}
     for name in b.dtype.names:
@@ -133,7 +152,7 @@ def _transcode_plan(a: Layout, b: Layout) -> Ros1ToCdr:
         dt, o = b.dtype.fields[name][:2]
         if name in b.strings:
             n = b.strings[name][1]
-            if n:
+            if n and name not in renamed:
                 copies.append((a.strings[name][0], o, n))
             continue
         i = a.dtype.fields[name][1]
@@ -147,13 +166,14 @@ def _transcode_plan(a: Layout, b: Layout) -> Ros1ToCdr:
             merged[-1][2] += n
         else:
             merged.append([i, o, n])
-    consts = [(o, int(v).to_bytes(4, "little")) for o, v in b.prefixes.values()]
-    checks = [(o, v) for o, v in a.prefixes.values()]
     stamps = [(a.offset(f"{h}.stamp.sec"), b.offset(f"{h}.stamp.sec")) for h in b.headers]
     template = np.zeros(b.size, dtype=np.uint8)
     template[:4] = _CDR_HEADER
-    for o, v in consts:
-        template[o : o + 4] = np.frombuffer(v, dtype=np.uint8)
+    for o, v in b.prefixes.values():
+        template[o : o + 4] = np.frombuffer(int(v).to_bytes(4, "little"), dtype=np.uint8)
+    for name, (_old, new) in renamed.items():
+        o = b.strings[name][0]  # where the characters start
+        template[o : o + len(new)] = np.frombuffer(new, dtype=np.uint8)
     segments = []
     pos = 0
     for i, o, n in sorted(merged, key=lambda c: c[1]):
@@ -163,6 +183,5 @@ def _transcode_plan(a: Layout, b: Layout) -> Ros1ToCdr:
         pos = o + n
     if pos < b.size:
         segments.append((0, pos, pos, b.size - pos))
-    seg = np.array(segments, dtype=np.int64).reshape(-1, 4)
-    copies = [(i, o, n) for i, o, n in merged]
-    return Ros1ToCdr(a, b, copies, consts, checks, fields, dict(a.strings), stamps, seg, template)
+    texts = [(a.strings[p][0], old) for p, (old, _new) in renamed.items()]
+    return Ros1ToCdr(a, b, fields, stamps, np.array(segments, dtype=np.int64).reshape(-1, 4), template, texts)
