@@ -71,7 +71,7 @@ def usual_revolutions(path: Path, topics: list[str], t0_ns: int, t1_ns: int):
                 xyz = np.column_stack([rec["x"], rec["y"], rec["z"]])
                 inten, t_rel = rec["intensity"].copy(), rec["time"] - rec["time"].max()
             rot, trans = ext[msg.header.frame_id]
-            yield msg.header.frame_id, stamp, xyz @ rot.T + trans, inten, t_rel
+            yield msg.header.frame_id.rsplit("/", 1)[-1], stamp, xyz @ rot.T + trans, inten, t_rel  # `v2/lidar_red`
 
 
 def digest(frame: str, stamp: int, *arrays: np.ndarray) -> str:

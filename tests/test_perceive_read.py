@@ -70,7 +70,8 @@ def _usual_way(path: Path) -> list[tuple[str, int, np.ndarray, np.ndarray, np.nd
                 xyz = np.column_stack([rec["x"], rec["y"], rec["z"]])
                 inten, t_rel = rec["intensity"].copy(), rec["time"] - rec["time"].max()
             r, t = ext[msg.header.frame_id]
-            out.append((msg.header.frame_id, stamp, xyz @ r.T.astype(np.float32) + t.astype(np.float32), inten, t_rel))
+            body = xyz @ r.T.astype(np.float32) + t.astype(np.float32)
+            out.append((msg.header.frame_id.rsplit("/", 1)[-1], stamp, body, inten, t_rel))  # `v2/lidar_blue`
     return out
 
 
