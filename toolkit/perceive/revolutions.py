@@ -22,8 +22,10 @@ from __future__ import annotations
 import heapq
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
+import numba
 import numpy as np
 
 from toolkit import geometry as geo
@@ -35,6 +37,7 @@ TFMESSAGE = "tf2_msgs/msg/TFMessage"
 LIDAR_TYPES = (POINTCLOUD2, VELODYNE_SCAN)
 FRD_TO_FLU = geo.FRD_TO_FLU  # p_flu = D p_frd (Ford's body frame to REP-103)
 REVOLUTION_NS = 100_000_000  # HDL-32E at 600 rpm
+PACKET_BYTES = 1206  # toolkit.lidar.hdl32e.PACKET_BYTES (VelodynePacket.data: uint8[1206])
 # sensor_msgs/PointField datatypes -> numpy (little-endian, as every Ford log and the driver write them)
 POINTFIELD_DTYPES = {1: "i1", 2: "u1", 3: "<i2", 4: "<u2", 5: "<i4", 6: "<u4", 7: "<f4", 8: "<f8"}
 
@@ -114,6 +117,22 @@ def cloud_points(msg, xyz_dtype=np.float64) -> tuple[np.ndarray, np.ndarray, np.
     """(N, 3) x, y, z (`xyz_dtype`), (N,) float32 intensity (0 without one) and (N,) float32 time after the header stamp
     (0 without a `time` field) of a deserialized PointCloud2; rows of NaN coordinates (a non-dense cloud's holes)
     dropped."""
+    rec = cloud_record(msg)
+    if rec is None:
+        return np.zeros((0, 3)), np.zeros(0, np.float32), np.zeros(0, np.float32)
+    n_points = len(rec)
+    names = rec.dtype.names
+    xyz = np.empty((n_points, 3), xyz_dtype)
+    xyz[:, 0], xyz[:, 1], xyz[:, 2] = rec["x"], rec["y"], rec["z"]
+    inten = rec["intensity"].astype(np.float32) if "intensity" in names else np.zeros(n_points, np.float32)
+    t_rel = rec["time"].astype(np.float32) if "time" in names else np.zeros(n_points, np.float32)
+    keep = np.isfinite(xyz).all(axis=1)
+    return xyz[keep], inten[keep], t_rel[keep]
+
+
+def cloud_record(msg) -> np.ndarray | None:
+    """The points of a deserialized PointCloud2 as a structured view of its data (fields x, y, z and, when
+    present, intensity and time; no copy), None without points; InputError for a cloud that cannot be read."""
     fields = {f.name: f for f in msg.fields}
     if not {"x", "y", "z"} <= set(fields):
         raise InputError(f"a PointCloud2 in frame {msg.header.frame_id!r} has no x, y, z fields")
@@ -129,19 +148,31 @@ def cloud_points(msg, xyz_dtype=np.float64) -> tuple[np.ndarray, np.ndarray, np.
     step = int(msg.point_step)
     data = np.asarray(msg.data, dtype=np.uint8)
     if n_points == 0 or step == 0:
-        return np.zeros((0, 3)), np.zeros(0, np.float32), np.zeros(0, np.float32)
+        return None
     if len(data) < n_points * step:
         raise InputError(f"a PointCloud2 in frame {msg.header.frame_id!r} has fewer data bytes than its points")
     dtype = np.dtype(
         {"names": names, "formats": formats, "offsets": [fields[n].offset for n in names], "itemsize": step}
     )
-    rec = data[: n_points * step].view(dtype)
-    xyz = np.empty((n_points, 3), xyz_dtype)
-    xyz[:, 0], xyz[:, 1], xyz[:, 2] = rec["x"], rec["y"], rec["z"]
-    inten = rec["intensity"].astype(np.float32) if "intensity" in names else np.zeros(n_points, np.float32)
-    t_rel = rec["time"].astype(np.float32) if "time" in names else np.zeros(n_points, np.float32)
-    keep = np.isfinite(xyz).all(axis=1)
-    return xyz[keep], inten[keep], t_rel[keep]
+    return data[: n_points * step].view(dtype)
+
+
+def cloud_body_points(msg, rot: np.ndarray, trans: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`cloud_points(msg, np.float32)` with the points moved to the body frame (float32 `R p + t`, as numpy's
+    float32 matmul) and the times counted from the last point's (`time` counts from the scan's first packet, the
+    stamp is its last's), in one compiled pass over the cloud's fields in place."""
+    from toolkit.lidar.decode import cloud_to_body
+
+    rec = cloud_record(msg)
+    if rec is None:
+        return np.zeros((0, 3), np.float32), np.zeros(0, np.float32), np.zeros(0, np.float32)
+    names = rec.dtype.names
+    none = np.zeros(0, np.float32)
+    inten, t = rec["intensity"] if "intensity" in names else none, rec["time"] if "time" in names else none
+    body, inten, t_rel = cloud_to_body(rec["x"], rec["y"], rec["z"], inten, t, rot, trans)
+    if len(t_rel):
+        t_rel = t_rel - t_rel.max()
+    return body, inten, t_rel
 
 
 def static_transforms(msgs) -> dict[str, tuple[str, np.ndarray, np.ndarray]]:
@@ -171,13 +202,21 @@ def file_extrinsics(folder: Path, frame: str) -> tuple[np.ndarray, np.ndarray] |
 
 def mcap_channels(path: Path | str) -> dict[str, str]:
     """topic -> message type of an MCAP's channels (InputError on a file that is not a readable MCAP)."""
+    return _channels(_summary(path))
+
+
+def _summary(path: Path | str):
+    """The MCAP's summary (None without one; InputError on a file that is not a readable MCAP)."""
     from mcap.reader import make_reader
 
     try:
         with open(path, "rb") as fh:
-            summary = make_reader(fh).get_summary()
+            return make_reader(fh).get_summary()
     except Exception as err:  # mcap errors on a damaged file
         raise InputError(f"{path}: cannot read its index ({type(err).__name__}: {err})") from err
+
+
+def _channels(summary) -> dict[str, str]:
     if summary is None:
         return {}
     return {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
@@ -195,92 +234,209 @@ def iter_sensor_revolutions(
     """Every `every_n`-th revolution (counted per topic from the topic's start) stamped in [t0_ns, t1_ns] of the
     vehicle's chosen LiDAR topics (PointCloud2, else VelodyneScan), in log-time order, in the body frame (the
     parent of the sensor's frame in /tf_static, else the extrinsics files in `calibration_dir`). Nothing without
-    LiDAR topics (see `lidar_topics` to tell)."""
-    from mcap.reader import make_reader
+    LiDAR topics (see `lidar_topics` to tell).
 
+    Read straight from the MCAP's chunks (toolkit.io.topics.iter_message_batches: only the chunks holding these
+    topics, into one reused buffer): a VelodyneScan's packets are decoded from the message bytes by the compiled
+    decoder (toolkit.lidar.decode.BodyDecoder, no message objects), a PointCloud2's fields viewed in place; the
+    points are those of `scan_points` / `cloud_points` moved by `R p + t` in float32, bit for bit."""
+    from toolkit.io.topics import iter_message_batches
+    from toolkit.lidar.decode import BodyDecoder
     from toolkit.ros.typestores import ros2_typestore  # velodyne_msgs registered
 
     store = ros2_typestore()
     path = Path(path)
     try:
-        with open(path, "rb") as fh:
-            reader = make_reader(fh)
-            summary = reader.get_summary()
-            if summary is None:
-                return
-            channels = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
-            topics = select_sensors(lidar_topics(channels, vehicle), sensors)
-            if not topics:
-                return
-            tf_topics = [t for t in (f"/v{vehicle}/tf_static", "/tf_static") if t in channels]
-            tf_msgs = [store.deserialize_cdr(m.data, TFMESSAGE) for _s, _c, m in reader.iter_messages(tf_topics)]
-            extrinsics = {
-                child: (geo.quat_to_matrix(q), t) for child, (_parent, t, q) in static_transforms(tf_msgs).items()
-            }
-            scans = norm_type(channels[topics[0]]) == VELODYNE_SCAN
-            seen: dict[str, int] = {}
-            for _s, channel, m in reader.iter_messages(topics, log_time_order=True):
-                k = seen.get(channel.topic, 0)
-                seen[channel.topic] = k + 1
+        summary = _summary(path)  # parsed once for the three reads
+        channels = _channels(summary)
+        topics = select_sensors(lidar_topics(channels, vehicle), sensors)
+        if not topics:
+            return
+        tf_topics = [t for t in (f"/v{vehicle}/tf_static", "/tf_static") if t in channels]
+        tf_msgs = [
+            store.deserialize_cdr(_payload(b, i), TFMESSAGE) for b in iter_message_batches(path, tf_topics, summary)
+            for i in range(len(b))
+        ]  # fmt: skip
+        extrinsics = {
+            child: (geo.quat_to_matrix(q), t) for child, (_parent, t, q) in static_transforms(tf_msgs).items()
+        }
+        scans = norm_type(channels[topics[0]]) == VELODYNE_SCAN
+        decoder = BodyDecoder() if scans else None
+        body32: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        seen: dict[str, int] = {}
+        for batch in iter_message_batches(path, topics, summary):
+            buf = batch.buf
+            for i in range(len(batch)):
+                topic = batch.topics[batch.topic[i]]
+                k = seen.get(topic, 0)
+                seen[topic] = k + 1
                 if k % every_n:
                     continue
-                msg = store.deserialize_cdr(m.data, VELODYNE_SCAN if scans else POINTCLOUD2)
-                t_ns = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+                off, n = int(batch.off[i]), int(batch.length[i])
+                if n < 12 or buf[off] != 0 or buf[off + 1] != 1:
+                    raise InputError(f"{path}: a {topic} message is not little-endian CDR (or is cut short)")
+                t_ns = _stamp(buf, off)
                 if not t0_ns <= t_ns <= t1_ns:
                     continue
-                frame = msg.header.frame_id.lstrip("/")
+                msg = None if scans else store.deserialize_cdr(_payload(batch, i), POINTCLOUD2)
+                frame = (_scan_frame(buf, off, n) if scans else msg.header.frame_id).lstrip("/")
                 sensor = frame.rsplit("/", 1)[-1]  # `v2/lidar_red` (convert's tf prefix) -> lidar_red
-                if frame not in extrinsics and calibration_dir is not None:
-                    found = file_extrinsics(Path(calibration_dir), sensor)
-                    if found is not None:
-                        extrinsics[frame] = found
-                if frame not in extrinsics:
-                    raise InputError(
-                        f"{path}: no /tf_static transform to the LiDAR frame {frame!r} of {channel.topic} (nor an "
-                        f"extrinsics_{sensor}.yaml beside the input); convert the bags with their extrinsics files"
-                    )
-                r_bs, t_bs = extrinsics[frame]
-                xyz, inten, t_rel = scan_points(msg) if scans else cloud_points(msg, np.float32)
-                if not scans and len(t_rel):  # `time` counts from the first packet, the stamp is the last's
-                    t_rel = t_rel - t_rel.max()
-                # p_body = R p_lidar + t (float32 like the points: their 2 mm resolution is far above its epsilon)
-                body = xyz.astype(np.float32) @ r_bs.T.astype(np.float32) + t_bs.astype(np.float32)
-                yield SensorRevolution(sensor, channel.topic, t_ns, body, inten, t_rel)
+                if frame not in body32:
+                    if frame not in extrinsics and calibration_dir is not None:
+                        found = file_extrinsics(Path(calibration_dir), sensor)
+                        if found is not None:
+                            extrinsics[frame] = found
+                    if frame not in extrinsics:
+                        raise InputError(
+                            f"{path}: no /tf_static transform to the LiDAR frame {frame!r} of {topic} (nor an "
+                            f"extrinsics_{sensor}.yaml beside the input); convert the bags with their extrinsics files"
+                        )
+                    r_bs, t_bs = extrinsics[frame]
+                    # p_body = R p_lidar + t in float32 (the points' 2 mm resolution is far above its epsilon)
+                    body32[frame] = (r_bs.astype(np.float32), t_bs.astype(np.float32))
+                rot, trans = body32[frame]
+                if scans:
+                    data_off, stamp_off = _packet_offsets(buf, off, n, topic)
+                    body, inten, t_rel = decoder.decode(buf, data_off, stamp_off, rot, trans, topic)
+                else:
+                    body, inten, t_rel = cloud_body_points(msg, rot, trans)
+                yield SensorRevolution(sensor, topic, t_ns, body, inten, t_rel)
+    except GeneratorExit:  # closed early (first: at interpreter exit the module's names may be gone)
+        raise
     except InputError:
         raise
     except Exception as err:  # mcap / rosbags errors on a damaged file
         raise InputError(f"{path}: cannot read its point clouds ({type(err).__name__}: {err})") from err
 
 
-def recut_revolutions(revolutions: Iterable[SensorRevolution], seam_rad: float = np.pi) -> Iterator[SensorRevolution]:
+def _payload(batch, i: int) -> memoryview:
+    """Message i of a batch, as a view of its bytes (valid until the batch's buffer is reused)."""
+    off = int(batch.off[i])
+    return memoryview(batch.buf)[off : off + int(batch.length[i])]
+
+
+def _stamp(buf: np.ndarray, off: int) -> int:
+    """header.stamp (ns) of the CDR message at buf[off:] (the header's place is the same in every layout)."""
+    o = off + _header_offsets()[0]
+    sec, nsec = buf[o : o + 8].view("<i4")[0], buf[o + 4 : o + 8].view("<u4")[0]
+    return int(sec) * 1_000_000_000 + int(nsec)
+
+
+def _scan_frame(buf: np.ndarray, off: int, n: int) -> str:
+    """header.frame_id of the CDR message at buf[off:]."""
+    o = off + _header_offsets()[1]
+    size = int(buf[o : o + 4].view("<u4")[0])  # CDR string length, with its NUL
+    if o + 4 + size > off + n:
+        raise ValueError("a string runs past its message")
+    return bytes(buf[o + 4 : o + 3 + size]).decode()
+
+
+@lru_cache(maxsize=1)
+def _header_offsets() -> tuple[int, int]:
+    """Byte offsets (CDR header included) of header.stamp.sec and of header.frame_id's length prefix, the same
+    for every message type with a std_msgs/Header first (toolkit.ros.layout's plan of VelodyneScan)."""
+    from toolkit.ros.layout import plan
+
+    lay = plan(VELODYNE_SCAN, "cdr", (0, 0))
+    return lay.offset("header.stamp.sec"), lay.offset("header.frame_id#n")
+
+
+@lru_cache(maxsize=64)
+def _scan_layout(frame_len: int) -> tuple[int, int, int, int]:
+    """(offset of the packet count, of packet 0's stamp, of packet 0's data, bytes from one packet to the next) in
+    a CDR VelodyneScan whose frame_id has `frame_len` bytes (toolkit.ros.layout's plan)."""
+    from toolkit.ros.layout import plan
+
+    lay = plan(VELODYNE_SCAN, "cdr", (frame_len, 2))
+    stamp0 = lay.offset("packets.0.stamp.sec")
+    return lay.offset("packets#n"), stamp0, lay.offset("packets.0.data"), lay.offset("packets.1.stamp.sec") - stamp0
+
+
+def _packet_offsets(buf: np.ndarray, off: int, n: int, topic: str) -> tuple[np.ndarray, np.ndarray]:
+    """Offsets in buf of every packet's data and stamp of the CDR VelodyneScan at buf[off : off + n]."""
+    o = off + _header_offsets()[1]
+    frame_len = int(buf[o : o + 4].view("<u4")[0]) - 1
+    count_off, stamp0, data0, stride = _scan_layout(max(frame_len, 0))
+    n_pk = int(buf[off + count_off : off + count_off + 4].view("<u4")[0])
+    if n_pk and data0 + (n_pk - 1) * stride + PACKET_BYTES > n:
+        raise InputError(f"{topic}: a VelodyneScan with {n_pk} packets has only {n} bytes (truncated or corrupt file)")
+    k = np.arange(n_pk, dtype=np.int64) * stride + off
+    return k + data0, k + stamp0
+
+
+def recut_revolutions(
+    revolutions: Iterable[SensorRevolution], seam_rad: float = np.pi, joined: bool = True
+) -> Iterator[SensorRevolution | RecutParts]:
     """Each sensor's revolutions re-cut where it looks towards body azimuth `seam_rad` (default: straight back),
     so what lies ahead is scanned in one sweep: a message's revolution starts wherever the spin happened to be
     (ahead, in the synthetic rig and often on a real one), and a lead vehicle straight ahead then has half its
     rear face from the start and half from the end of the revolution, 100 ms apart, sheared by the relative
     motion (degrees of yaw at a few m/s). A re-cut revolution is the previous message's points after its seam
     time and this message's before its own, stamped at the previous seam; the first message's head and the
-    last one's tail (partial revolutions) are dropped. Per sensor, one message held."""
-    held: dict[str, tuple[SensorRevolution, float]] = {}
+    last one's tail (partial revolutions) are dropped. Per sensor, one message held. `joined=False`: each as its
+    RecutParts, which `merge_revolutions` / `single_revolutions` join with the rest of the rig in one copy."""
+    held: dict[str, tuple[SensorRevolution, float, bool]] = {}
     for rev in revolutions:
         cut = _seam_time_s(rev, seam_rad)
+        in_order = _sorted(rev.t_rel_s)
         prev = held.get(rev.frame)
-        held[rev.frame] = (rev, cut)
+        held[rev.frame] = (rev, cut, in_order)
         if prev is None:
             continue
-        p, p_cut = prev
+        p, p_cut, p_in_order = prev
         t0 = p.t_ns + round(p_cut * 1e9)
-        tail = p.t_rel_s >= p_cut
-        head = rev.t_rel_s < cut
+        tail = _after(p.t_rel_s, p_cut, p_in_order)
+        head = _before(rev.t_rel_s, cut, in_order)
         shift_prev = np.float32((p.t_ns - t0) * 1e-9)
         shift_now = np.float32((rev.t_ns - t0) * 1e-9)
-        yield SensorRevolution(
-            frame=rev.frame,
-            topic=rev.topic,
-            t_ns=t0,
-            xyz_m=np.concatenate([p.xyz_m[tail], rev.xyz_m[head]]).reshape(-1, 3),
-            intensity=np.concatenate([p.intensity[tail], rev.intensity[head]]),
-            t_rel_s=np.concatenate([p.t_rel_s[tail] + shift_prev, rev.t_rel_s[head] + shift_now]).astype(np.float32),
+        parts = RecutParts(rev.frame, rev.topic, t0, ((p, tail, shift_prev), (rev, head, shift_now)))
+        yield parts.join() if joined else parts
+
+
+@dataclass(frozen=True)
+class RecutParts:
+    """A re-cut revolution before its points are copied together: the previous message's tail and this one's head,
+    each with the shift of its firing times to the new stamp."""
+
+    frame: str
+    topic: str
+    t_ns: int
+    parts: tuple[tuple[SensorRevolution, slice | np.ndarray, np.float32], ...]  # (message, its points, shift)
+
+    def __len__(self) -> int:
+        return sum(len(r.t_rel_s[sel]) for r, sel, _s in self.parts)
+
+    def join(self) -> SensorRevolution:
+        """The re-cut revolution as one SensorRevolution."""
+        ps = self.parts
+        return SensorRevolution(
+            frame=self.frame,
+            topic=self.topic,
+            t_ns=self.t_ns,
+            xyz_m=np.concatenate([r.xyz_m[sel] for r, sel, _s in ps]).reshape(-1, 3),
+            intensity=np.concatenate([r.intensity[sel] for r, sel, _s in ps]),
+            t_rel_s=np.concatenate([r.t_rel_s[sel] + shift for r, sel, shift in ps]).astype(np.float32),
         )
+
+
+def _after(t_s: np.ndarray, cut_s: float, in_order: bool) -> slice | np.ndarray:
+    """The points fired at or after `cut_s` (compared in float32, as numpy compares the float32 times with a
+    float): a slice when the times are `in_order` (firing order: a scan's always are), else a mask."""
+    if in_order:
+        return slice(int(np.searchsorted(t_s, np.float32(cut_s), side="left")), None)
+    return t_s >= cut_s
+
+
+def _before(t_s: np.ndarray, cut_s: float, in_order: bool) -> slice | np.ndarray:
+    """The points fired before `cut_s` (see `_after`)."""
+    if in_order:
+        return slice(0, int(np.searchsorted(t_s, np.float32(cut_s), side="left")))
+    return t_s < cut_s
+
+
+def _sorted(t_s: np.ndarray) -> bool:
+    """Whether the times never decrease."""
+    return bool(np.all(t_s[1:] >= t_s[:-1]))
 
 
 def _seam_time_s(rev: SensorRevolution, seam_rad: float) -> float:
@@ -289,16 +445,39 @@ def _seam_time_s(rev: SensorRevolution, seam_rad: float) -> float:
     if len(rev.xyz_m) == 0:
         return -REVOLUTION_NS * 0.5e-9
     c, s = np.float32(np.cos(seam_rad)), np.float32(np.sin(seam_rad))
-    x, y = rev.xyz_m[:, 0], rev.xyz_m[:, 1]
-    u = x * c + y * s  # along the seam direction
-    near = (u > 0) & (np.abs(y * c - x * s) < np.float32(np.tan(np.radians(5.0))) * u)
-    return float(np.median(rev.t_rel_s[near] if near.any() else rev.t_rel_s))
+    return float(_seam_median(rev.xyz_m, rev.t_rel_s, c, s, np.float32(np.tan(np.radians(5.0)))))
 
 
-def merge_revolutions(revolutions: Iterable[SensorRevolution], period_ns: int = REVOLUTION_NS) -> Iterator[Revolution]:
+@numba.njit(cache=True, nogil=True)
+def _seam_median(xyz, t_s, c, s, tan_half):  # pragma: no cover - compiled
+    """np.median (float32) of the times of the points within the wedge |y c - x s| < tan_half * (x c + y s),
+    x c + y s > 0 (float32 arithmetic, as numpy's on the float32 columns); of all the times when none is in it."""
+    n = t_s.shape[0]
+    sel = np.empty(n, np.float32)
+    m = 0
+    for i in range(n):
+        x = xyz[i, 0]
+        y = xyz[i, 1]
+        u = x * c + y * s
+        if u > 0 and abs(y * c - x * s) < tan_half * u:
+            sel[m] = t_s[i]
+            m += 1
+    if m == 0:
+        sel[:] = t_s
+        m = n
+    v = np.sort(sel[:m])
+    h = m // 2
+    if m % 2:
+        return v[h]
+    return (v[h - 1] + v[h]) / np.float32(2.0)
+
+
+def merge_revolutions(
+    revolutions: Iterable[SensorRevolution | RecutParts], period_ns: int = REVOLUTION_NS
+) -> Iterator[Revolution]:
     """The sensors' revolutions grouped into revolutions of the rig (see the module docstring): a group opens at a
     revolution and takes every other sensor's next one stamped less than `period_ns` after it."""
-    group: list[SensorRevolution] = []
+    group: list[SensorRevolution | RecutParts] = []
     for rev in revolutions:
         if group and (rev.t_ns - group[0].t_ns >= period_ns or any(g.frame == rev.frame for g in group)):
             yield _merged(group)
@@ -308,10 +487,10 @@ def merge_revolutions(revolutions: Iterable[SensorRevolution], period_ns: int = 
         yield _merged(group)
 
 
-def single_revolutions(revolutions: Iterable[SensorRevolution], window: int = 8) -> Iterator[Revolution]:
+def single_revolutions(revolutions: Iterable[SensorRevolution | RecutParts], window: int = 8) -> Iterator[Revolution]:
     """Each sensor's revolution on its own, in stamp order (a reorder buffer of `window` revolutions: the sensors'
     re-cut stamps interleave): with four sensors a perceived pose every ~25 ms instead of every 100 ms."""
-    heap: list[tuple[int, int, SensorRevolution]] = []
+    heap: list[tuple[int, int, SensorRevolution | RecutParts]] = []
     for k, rev in enumerate(revolutions):
         heapq.heappush(heap, (rev.t_ns, k, rev))
         if len(heap) > window:
@@ -320,12 +499,27 @@ def single_revolutions(revolutions: Iterable[SensorRevolution], window: int = 8)
         yield _merged([heapq.heappop(heap)[2]])
 
 
-def _merged(group: list[SensorRevolution]) -> Revolution:
+def _merged(group: list[SensorRevolution | RecutParts]) -> Revolution:
+    """The group's points in one body-frame cloud, times relative to the earliest stamp: copied once from the
+    messages (a RecutParts' two parts directly), times shifted as the joined revolutions' would be (float32)."""
     t0 = min(g.t_ns for g in group)
-    return Revolution(
-        t_ns=t0,
-        xyz_m=np.concatenate([g.xyz_m for g in group]).reshape(-1, 3),
-        t_rel_s=np.concatenate([g.t_rel_s + np.float32((g.t_ns - t0) * 1e-9) for g in group]).astype(np.float32),
-        frames=tuple(g.frame for g in group),
-        counts=tuple(len(g.xyz_m) for g in group),
-    )
+    pieces = []  # (points of one message, selection, the re-cut's shift or None, the group's shift)
+    for g in group:
+        shift = np.float32((g.t_ns - t0) * 1e-9)
+        if isinstance(g, RecutParts):
+            pieces += [(r, sel, s, shift) for r, sel, s in g.parts]
+        else:
+            pieces.append((g, slice(None), None, shift))
+    sizes = [len(r.t_rel_s[sel]) for r, sel, _s, _g in pieces]
+    xyz = np.empty((sum(sizes), 3), np.float32)
+    t_rel = np.empty(sum(sizes), np.float32)
+    o = 0
+    for (r, sel, s, shift), n in zip(pieces, sizes, strict=True):
+        xyz[o : o + n] = r.xyz_m[sel]
+        out = t_rel[o : o + n]
+        np.add(r.t_rel_s[sel], shift if s is None else s, out=out)
+        if s is not None:
+            out += shift  # two float32 roundings, as the joined revolution's times shifted again
+        o += n
+    counts = [len(g) if isinstance(g, RecutParts) else len(g.xyz_m) for g in group]
+    return Revolution(t_ns=t0, xyz_m=xyz, t_rel_s=t_rel, frames=tuple(g.frame for g in group), counts=tuple(counts))
