@@ -36,12 +36,7 @@ import numpy as np
 
 from toolkit import geometry as geo
 from toolkit.errors import InputError
-from toolkit.filter.kernel import (
-    FLAG_ACC_CENTRIPETAL,
-    FLAG_ACC_GRAVITY_FROM_STATE,
-    FLAG_TWIST_LEVER,
-    _all_rows_equal,
-)
+from toolkit.filter.kernel import FLAG_ACC_CENTRIPETAL, FLAG_ACC_GRAVITY_FROM_STATE, FLAG_TWIST_LEVER, _all_rows_equal
 from toolkit.trajectory import Trajectory
 
 TWO_D_FORCED = (2, 3, 4, 8, 9, 10, 14)  # z, roll, pitch, vz, vroll, vpitch, az
@@ -299,11 +294,13 @@ def _finish(
     mask: np.ndarray,
     cov6: np.ndarray,
     off: int,
-    flags: np.ndarray,
-    lever: np.ndarray,
     frames: Frames,
     counts: dict[str, int],
+    flags: np.ndarray | None = None,
+    lever: np.ndarray | None = None,
 ) -> Stream:
+    """The Stream of prepared measurements: two_d_mode's forced entries set, non-finite entries dropped from
+    the update (counted); flags none and lever zero unless given."""
     n = len(t)
     dex = np.zeros(15)
     if frames.two_d:
@@ -342,8 +339,8 @@ def _finish(
         cov6=np.ascontiguousarray(cov6, float),
         off=off,
         dex=dex,
-        flags=np.asarray(flags, np.int32),
-        lever=np.asarray(lever, float),
+        flags=np.zeros(n, np.int32) if flags is None else np.asarray(flags, np.int32),
+        lever=np.zeros(3) if lever is None else np.asarray(lever, float),
         counts=counts,
     )
 
@@ -363,7 +360,7 @@ def _lookup(frames: Frames, target: str, source: str, what: str) -> tuple[np.nda
 
 def _pose_part(
     name: str,
-    input_name: str,
+    sensor,
     part: int,
     t: np.ndarray,
     log_t: np.ndarray,
@@ -373,14 +370,15 @@ def _pose_part(
     cov: np.ndarray,
     msg_frame: str,
     upd: np.ndarray,
-    differential: bool,
-    relative: bool,
     threshold: float,
     frames: Frames,
     counts: dict[str, int],
     imu_mount: np.ndarray | None = None,
 ) -> Stream:
-    """preparePose for accepted messages (pose in `msg_frame`; IMU orientation when imu_mount is given)."""
+    """preparePose for the accepted messages `idx` of t, log_t (p, q, cov already taken; pose in `msg_frame`;
+    IMU orientation when imu_mount is given)."""
+    t, log_t = _take(t, idx), _take(log_t, idx)
+    differential, relative = sensor.differential, sensor.relative
     n = len(t)
     q = _clean_quat(q)
     upd = np.asarray(upd, bool)
@@ -431,21 +429,7 @@ def _pose_part(
             cov6 = c
             keep = slice(1, n)
         return _finish(
-            name,
-            input_name,
-            threshold,
-            t[keep],
-            log_t[keep],
-            idx[keep],
-            part,
-            z,
-            mask,
-            cov6,
-            6,
-            np.zeros(len(t[keep]), np.int32),
-            np.zeros(3),
-            frames,
-            counts,
+            name, sensor.name, threshold, t[keep], log_t[keep], idx[keep], part, z, mask, cov6, 6, frames, counts
         )
 
     if relative and n:
@@ -458,28 +442,12 @@ def _pose_part(
     mask = np.zeros((n, 15), bool)
     mask[:, 0:3] = upd_pos
     mask[:, 3:6] = upd_rot
-    return _finish(
-        name,
-        input_name,
-        threshold,
-        t,
-        log_t,
-        idx,
-        part,
-        z,
-        mask,
-        cov,
-        0,
-        np.zeros(n, np.int32),
-        np.zeros(3),
-        frames,
-        counts,
-    )
+    return _finish(name, sensor.name, threshold, t, log_t, idx, part, z, mask, cov, 0, frames, counts)
 
 
 def _twist_part(
     name: str,
-    input_name: str,
+    sensor,
     part: int,
     t: np.ndarray,
     log_t: np.ndarray,
@@ -493,7 +461,9 @@ def _twist_part(
     frames: Frames,
     counts: dict[str, int],
 ) -> Stream:
-    """prepareTwist: rotate into base_link; lever arm r x omega added at correction time."""
+    """prepareTwist for the accepted messages `idx` of t, log_t (lin, ang, cov already taken): rotate into
+    base_link; lever arm r x omega added at correction time."""
+    t, log_t = _take(t, idx), _take(log_t, idx)
     n = len(t)
     p_tf, q_tf = _lookup(frames, frames.base_link, msg_frame, name)
     r = geo.quat_to_matrix(q_tf)
@@ -507,7 +477,7 @@ def _twist_part(
     cov6 = _rotate_stack(_rot6(r), cov)
     lever = np.asarray(p_tf, float)
     flags = np.full(n, FLAG_TWIST_LEVER if np.any(lever != 0.0) else 0, np.int32)
-    return _finish(name, input_name, threshold, t, log_t, idx, part, z, mask, cov6, 6, flags, lever, frames, counts)
+    return _finish(name, sensor.name, threshold, t, log_t, idx, part, z, mask, cov6, 6, frames, counts, flags, lever)
 
 
 def _log_times(series_log: np.ndarray | None, t: np.ndarray) -> np.ndarray:
@@ -537,47 +507,18 @@ def _pose_input(
 ) -> Stream:
     """The pose stream of a pose or odometry input (accepted messages `idx`)."""
     cov = pose.cov if pose.cov is not None else np.zeros((len(t), 6, 6))
-    return _pose_part(
-        name,
-        sensor.name,
-        part,
-        _take(t, idx),
-        _take(log_t, idx),
-        idx,
-        _take(pose.p, idx),
-        _take(pose.q, idx),
-        _take(cov, idx) if sensor.differential else _take_cov(cov, idx),
-        pose.frame,
-        upd,
-        sensor.differential,
-        sensor.relative,
-        threshold,
-        frames,
-        counts,
-    )
+    cov = _take(cov, idx) if sensor.differential else _take_cov(cov, idx)
+    p, q = _take(pose.p, idx), _take(pose.q, idx)
+    return _pose_part(name, sensor, part, t, log_t, idx, p, q, cov, pose.frame, upd, threshold, frames, counts)
 
 
 def _twist_input(
     name: str, sensor, part: int, threshold: float, tw: TwistSeries, upd: np.ndarray, t, log_t, idx, frames, counts
 ) -> Stream:
     """The twist stream of a twist or odometry input (accepted messages `idx`)."""
-    cov = tw.cov if tw.cov is not None else np.zeros((len(t), 6, 6))
-    return _twist_part(
-        name,
-        sensor.name,
-        part,
-        _take(t, idx),
-        _take(log_t, idx),
-        idx,
-        _take(np.asarray(tw.linear, float), idx),
-        _take(np.asarray(tw.angular, float), idx),
-        _take_cov(cov, idx),
-        tw.frame,
-        upd,
-        threshold,
-        frames,
-        counts,
-    )
+    cov = _take_cov(tw.cov if tw.cov is not None else np.zeros((len(t), 6, 6)), idx)
+    lin, ang = _take(np.asarray(tw.linear, float), idx), _take(np.asarray(tw.angular, float), idx)
+    return _twist_part(name, sensor, part, t, log_t, idx, lin, ang, cov, tw.frame, upd, threshold, frames, counts)
 
 
 def pose_streams(sensor, data: Trajectory, frames: Frames) -> list[Stream]:
@@ -662,69 +603,35 @@ def imu_streams(sensor, data: ImuSeries, frames: Frames) -> list[Stream]:
     q_msg = _clean_quat(np.asarray(data.orientation, float).reshape(-1, 4))
     out = []
 
-    def order(sel: np.ndarray) -> np.ndarray:
-        i = np.flatnonzero(sel)
-        return _by_arrival(i, log_t)
+    def accepted(cov3: np.ndarray) -> tuple[np.ndarray, dict[str, int]]:
+        """The accepted messages that provide this part (in arrival order), and the part's counts."""
+        absent = _not_provided(cov3)
+        counts = {"old_stamp": n_old, "ignored": int((ok & absent).sum()), "messages": len(t)}
+        return _by_arrival(np.flatnonzero(ok & ~absent), log_t), counts
 
     pu = _part_update(upd, 0, 6)
     if pu.any():
-        absent = _not_provided(oc)
-        idx = order(ok & ~absent)
+        idx, counts = accepted(oc)
         c3 = _take(oc, idx) if sensor.differential else _take_cov(oc, idx)  # differential: every block
         cov = np.zeros((len(c3), 6, 6))
         cov[:, 3:, 3:] = c3
-        counts = {"old_stamp": n_old, "ignored": int((ok & absent).sum()), "messages": len(t)}
-        out.append(
-            _pose_part(
-                f"{sensor.name}_pose",
-                sensor.name,
-                0,
-                _take(t, idx),
-                _take(log_t, idx),
-                idx,
-                np.zeros((len(idx), 3)),
-                _take(q_msg, idx),
-                cov,
-                data.frame,
-                pu,
-                sensor.differential,
-                sensor.relative,
-                _thr(sensor.pose_rejection_threshold, sensor.rejection_threshold),
-                frames,
-                counts,
-                imu_mount=q_m,
-            )
-        )
+        thr = _thr(sensor.pose_rejection_threshold, sensor.rejection_threshold)
+        p0, q = np.zeros((len(idx), 3)), _take(q_msg, idx)
+        name = f"{sensor.name}_pose"
+        out.append(_pose_part(name, sensor, 0, t, log_t, idx, p0, q, cov, data.frame, pu, thr, frames, counts, q_m))
     tu = _part_update(upd, 6, 12)
     if tu.any():
-        absent = _not_provided(wc)
-        idx = order(ok & ~absent)
+        idx, counts = accepted(wc)
         c3 = _take_cov(wc, idx)
         cov = np.zeros((len(c3), 6, 6))
         cov[:, 3:, 3:] = c3
-        counts = {"old_stamp": n_old, "ignored": int((ok & absent).sum()), "messages": len(t)}
-        out.append(
-            _twist_part(
-                f"{sensor.name}_twist",
-                sensor.name,
-                1,
-                _take(t, idx),
-                _take(log_t, idx),
-                idx,
-                np.zeros((len(idx), 3)),
-                _take(np.asarray(data.angular_velocity, float), idx),
-                cov,
-                data.frame,
-                tu,
-                _thr(sensor.twist_rejection_threshold, sensor.rejection_threshold),
-                frames,
-                counts,
-            )
-        )
+        thr = _thr(sensor.twist_rejection_threshold, sensor.rejection_threshold)
+        lin, ang = np.zeros((len(idx), 3)), _take(np.asarray(data.angular_velocity, float), idx)
+        name = f"{sensor.name}_twist"
+        out.append(_twist_part(name, sensor, 1, t, log_t, idx, lin, ang, cov, data.frame, tu, thr, frames, counts))
     au = _part_update(upd, 12, 15)
     if au.any():
-        absent = _not_provided(ac)
-        idx = order(ok & ~absent)
+        idx, counts = accepted(ac)
         acc = np.array(_take(np.asarray(data.linear_acceleration, float), idx))
         n = len(idx)
         flags = np.zeros(n, np.int32)
@@ -744,26 +651,9 @@ def imu_streams(sensor, data: ImuSeries, frames: Frames) -> list[Stream]:
         lever = np.asarray(p_m, float)
         if frames.acceleration_lever_arm and np.any(lever != 0.0):
             flags |= FLAG_ACC_CENTRIPETAL
-        counts = {"old_stamp": n_old, "ignored": int((ok & absent).sum()), "messages": len(t)}
-        out.append(
-            _finish(
-                f"{sensor.name}_acceleration",
-                sensor.name,
-                _thr(sensor.linear_acceleration_rejection_threshold, sensor.rejection_threshold),
-                _take(t, idx),
-                _take(log_t, idx),
-                idx,
-                2,
-                z,
-                mask,
-                cov6,
-                12,
-                flags,
-                lever,
-                frames,
-                counts,
-            )
-        )
+        thr = _thr(sensor.linear_acceleration_rejection_threshold, sensor.rejection_threshold)
+        name, ti, li = f"{sensor.name}_acceleration", _take(t, idx), _take(log_t, idx)
+        out.append(_finish(name, sensor.name, thr, ti, li, idx, 2, z, mask, cov6, 12, frames, counts, flags, lever))
     return out
 
 

@@ -21,13 +21,7 @@ from typing import Any
 from toolkit.config import config_to_dict, set_dotted
 from toolkit.errors import ConfigError, InputError, OutputExistsError, ToolkitError
 from toolkit.sweep.cache import CellCache, canonical_json, cell_key
-from toolkit.sweep.executors import (
-    Task,
-    TaskOutcome,
-    check_options,
-    open_executor,
-    require_dask,
-)
+from toolkit.sweep.executors import Task, TaskOutcome, check_options, open_executor, require_dask
 from toolkit.sweep.recipe import Recipe
 from toolkit.sweep.report import preload, write_report
 from toolkit.sweep.result import MANIFEST, CellRun, SweepResult
@@ -59,10 +53,8 @@ def derive_seeds(base: int, n: int) -> list[int]:
 
     if n < 1:
         raise ConfigError(f"--seeds must be at least 1, got {n}")
-    seeds = [int(base)]
-    for i in range(1, n):
-        seeds.append(int(np.random.SeedSequence([int(base), i]).generate_state(1, dtype=np.uint32)[0]))
-    return seeds
+    drawn = (np.random.SeedSequence([int(base), i]).generate_state(1, dtype=np.uint32)[0] for i in range(1, n))
+    return [int(base), *(int(s) for s in drawn)]
 
 
 # ---------------------------------------------------------------------------------------- input identity
