@@ -147,13 +147,16 @@ def kernel_profile(captured: list[tuple], revs: list) -> tuple[dict[str, float],
     # first the outcomes: the revolutions' hit arrays are the kernel's output arrays, which the variants overwrite
     outcome = {"own vehicle (< 3 m)": 0, "ground": 0, **{name: 0 for name in classes(revs[0])}, "no return": 0}
     entries, searched = 0, 0
-    for a, r in zip(captured, revs, strict=True):
+    for r in revs:
         hit = r.hit.reshape(-1)
         outcome["own vehicle (< 3 m)"] += int((hit == HIT_EGO).sum())
         outcome["ground"] += int((hit == HIT_GROUND).sum())
         outcome["no return"] += int((hit == HIT_NONE).sum())
         for name, member in classes(r).items():
             outcome[name] += int(member[hit[hit >= 0]].sum())
+    # a revolution is cast in one call per sub-batch (the moving cars re-posed): each call's revolution
+    revs = [r for r in revs for _ in r.sub_t_ref_ns]
+    for a in captured:
         start, n_bands = a[at["bin_start"]], a[at["n_bands"]]
         n_bins = (len(start) - 1) // n_bands
         cell = (a[at["block_az"]][:, None] * n_bins // 36000) * n_bands + a[at["laser_band"]][None, :]
