@@ -234,6 +234,7 @@ class LidarSimulator:
         out_hit = np.empty((nb, hdl32e.N_LASERS), np.int32)
         g = self.scene.ground
         azimuth = sched.azimuth_cdeg.reshape(-1).astype(np.int64)
+        prev, has_prev = np.zeros((hdl32e.N_LASERS, 5)), np.zeros(hdl32e.N_LASERS, np.bool_)  # carried across calls
         for i in range(len(sub_t)):
             a, b = int(sub_start[i]), int(sub_start[i + 1])
             # fresh arrays per call (a caller capturing the kernel's arguments sees each sub-batch's own)
@@ -248,7 +249,7 @@ class LidarSimulator:
                 prims.kind, center, pvel, axes, prims.half, prims.bound, near_key, prims.refl,
                 prims.hit_prob, prims.extra_sigma, self._bin_start, self._bin_items, gauss[a:b], bits[a:b],
                 self.max_range_m, 0.0 if ideal else self.sigma_m, 0.0 if ideal else GRAZING_COS, out_range[a:b],
-                out_units[a:b], out_int[a:b], out_hit[a:b],
+                out_units[a:b], out_int[a:b], out_hit[a:b], prev, has_prev,
             )  # fmt: skip
         shape = (n, hdl32e.BLOCKS_PER_PACKET, hdl32e.N_LASERS)
         packets = hdl32e.encode_packets(sched.azimuth_cdeg, None, out_int.reshape(shape),

@@ -402,12 +402,16 @@ def cast_blocks(
     out_units,
     out_intensity,
     out_hit,
+    prev,
+    has_prev,
 ):
     """Cast the 32 rays of each block; write range (m, 0 = no return), its packet units (2 mm, rounded to the
     nearest; 0 = no return), intensity and what was hit.
 
     near_key[k]: a lower bound of any hit distance on primitive k during the run (the cells are sorted by it).
     A primitive's centre during block b is center + vel * block_t[b] (block_t: s after the run's reference time).
+    `prev` (32, 5) / `has_prev` (32,) bool: each laser's last ground hit, carried from call to call (the caller
+    zeroes has_prev before a run's first call), so a run cast in several calls is cast as in one.
     `bits` (nb, 32) uint32 random words: high 16 bits decide the return, low 16 bits porous pass-through,
     bits 8..15 jitter the intensity. `gauss` (nb, 32) standard normals for the range noise.
     """
@@ -415,8 +419,6 @@ def cast_blocks(
     n_lasers = cos_w.shape[0]
     # each laser's last ground hit (x, y, height, gradient): the tangent plane there starts the next block's
     # Newton steps for the same laser (a few centimetres away), one grid evaluation instead of two or three
-    prev = np.zeros((n_lasers, 5))
-    has_prev = np.zeros(n_lasers, np.bool_)
     n_bins = (bin_start.shape[0] - 1) // n_bands
     t_limit = max_range_m + 5.0
     ny, nx = ground_cls.shape
