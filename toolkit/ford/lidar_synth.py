@@ -235,22 +235,20 @@ class LidarSimulator:
         g = self.scene.ground
         azimuth = sched.azimuth_cdeg.reshape(-1).astype(np.int64)
         prev, has_prev = np.zeros((hdl32e.N_LASERS, 5)), np.zeros(hdl32e.N_LASERS, np.bool_)  # carried across calls
-        for i in range(len(sub_t)):
-            a, b = int(sub_start[i]), int(sub_start[i + 1])
-            # fresh arrays per call (a caller capturing the kernel's arguments sees each sub-batch's own)
-            center = np.concatenate([prims.center[:n_static], sub_center[i]])
-            axes = np.concatenate([prims.axes[:n_static], sub_axes[i]])
-            pvel = np.concatenate([prims.vel[:n_static], sub_vel[i]])
-            cast_blocks(
-                origin[a:b], vel[a:b], r_ws[a:b], azimuth[a:b], (t_block[a:b] - sub_t[i]) * 1e-9, self.laser_dt_s,
-                self.laser_band, N_ELEVATION_BANDS, self.cos_w, self.sin_w, self.cos_az, self.sin_az,
-                self.ego_range, EGO_REFLECTIVITY,
-                g.down_m, g.cls, g.x0_m, g.y0_m, 1.0 / g.cell_m, GROUND_REFLECTIVITY,
-                prims.kind, center, pvel, axes, prims.half, prims.bound, near_key, prims.refl,
-                prims.hit_prob, prims.extra_sigma, self._bin_start, self._bin_items, gauss[a:b], bits[a:b],
-                self.max_range_m, 0.0 if ideal else self.sigma_m, 0.0 if ideal else GRAZING_COS, out_range[a:b],
-                out_units[a:b], out_int[a:b], out_hit[a:b], prev, has_prev,
-            )  # fmt: skip
+        # one kernel call: the moving rows are swapped in at each sub-batch's first block, and each block's time
+        # counts from its sub-batch's reference time
+        sub_of = np.repeat(np.arange(len(sub_t)), np.diff(sub_start))
+        cast_blocks(
+            origin, vel, r_ws, azimuth, (t_block - np.asarray(sub_t)[sub_of]) * 1e-9, self.laser_dt_s,
+            self.laser_band, N_ELEVATION_BANDS, self.cos_w, self.sin_w, self.cos_az, self.sin_az,
+            self.ego_range, EGO_REFLECTIVITY,
+            g.down_m, g.cls, g.x0_m, g.y0_m, 1.0 / g.cell_m, GROUND_REFLECTIVITY,
+            prims.kind, prims.center, prims.vel, prims.axes, prims.half, prims.bound, near_key, prims.refl,
+            prims.hit_prob, prims.extra_sigma, self._bin_start, self._bin_items, gauss, bits,
+            self.max_range_m, 0.0 if ideal else self.sigma_m, 0.0 if ideal else GRAZING_COS, out_range,
+            out_units, out_int, out_hit, prev, has_prev, np.asarray(sub_start, np.int64),
+            np.ascontiguousarray(sub_center), np.ascontiguousarray(sub_axes), np.ascontiguousarray(sub_vel),
+        )  # fmt: skip
         shape = (n, hdl32e.BLOCKS_PER_PACKET, hdl32e.N_LASERS)
         packets = hdl32e.encode_packets(sched.azimuth_cdeg, None, out_int.reshape(shape),
                                         hdl32e.timestamp_us_past_hour(sched.t_first_ns),

@@ -404,6 +404,10 @@ def cast_blocks(
     out_hit,
     prev,
     has_prev,
+    sub_start,
+    sub_center,
+    sub_axes,
+    sub_vel,
 ):
     """Cast the 32 rays of each block; write range (m, 0 = no return), its packet units (2 mm, rounded to the
     nearest; 0 = no return), intensity and what was hit.
@@ -412,6 +416,9 @@ def cast_blocks(
     A primitive's centre during block b is center + vel * block_t[b] (block_t: s after the run's reference time).
     `prev` (32, 5) / `has_prev` (32,) bool: each laser's last ground hit, carried from call to call (the caller
     zeroes has_prev before a run's first call), so a run cast in several calls is cast as in one.
+    The last M primitives move: from block sub_start[i] on (sub_start: S + 1 block indices), their centres,
+    axes and velocities are sub_center[i], sub_axes[i], sub_vel[i] ((S, M, 3), (S, M, 3, 3), (S, M, 3)), and
+    block_t counts from the time those hold; M = 0 (empty sub arrays) keeps center, axes, vel throughout.
     `bits` (nb, 32) uint32 random words: high 16 bits decide the return, low 16 bits porous pass-through,
     bits 8..15 jitter the intensity. `gauss` (nb, 32) standard normals for the range noise.
     """
@@ -432,6 +439,10 @@ def cast_blocks(
             pk[8 * k + 3 + c] = vel[k, c]
         pk[8 * k + 6] = bound[k]
         pk[8 * k + 7] = near_key[k]
+    ax = axes.copy()
+    n_moving = sub_center.shape[1]
+    n_fixed = n_prim - n_moving
+    sub = -1
     u8 = np.uint64(8)
     gny, gnx = down.shape
     gflat = down.reshape(-1)
@@ -444,6 +455,15 @@ def cast_blocks(
     grazing = grazing_cos > 0.0
     grazing_div = grazing_cos if grazing else 1.0
     for b in range(nb):
+        while n_moving > 0 and sub + 1 < sub_start.shape[0] - 1 and b >= sub_start[sub + 1]:
+            sub += 1  # the moving primitives re-posed for this run of blocks
+            for m in range(n_moving):
+                k = n_fixed + m
+                for c in range(3):
+                    pk[8 * k + c] = sub_center[sub, m, c]
+                    pk[8 * k + 3 + c] = sub_vel[sub, m, c]
+                    for e in range(3):
+                        ax[k, c, e] = sub_axes[sub, m, c, e]
         ia = block_az[b]
         ca, sa = cos_az[ia], sin_az[ia]
         r = block_r[b]
@@ -515,7 +535,7 @@ def cast_blocks(
                 if ux * ux + uy * uy + uz * uz - tc * tc > rb * rb:
                     continue
                 if kind[k] == KIND_BOX:
-                    t, ci = _box_hit(ox, oy, oz, dx, dy, dz, cx, cy, cz, axes[k], half[k, 0], half[k, 1], half[k, 2])
+                    t, ci = _box_hit(ox, oy, oz, dx, dy, dz, cx, cy, cz, ax[k], half[k, 0], half[k, 1], half[k, 2])
                 elif kind[k] == KIND_CYLINDER:
                     t, ci = _cylinder_hit(ox, oy, oz, dx, dy, dz, cx, cy, cz, half[k, 0], half[k, 2])
                 else:
