@@ -198,9 +198,9 @@ class DetectConfig:
     )
     yaw_floor_deg: float = _f(0.3, "the smallest yaw std a box claims (deg; the synthetic Fusion: 0.05)", 0.0, 90.0)
     time_sigma_s: float = _f(
-        0.0025,
+        0.0,
         "how well a box's time (its points' mean firing time) is known: the body moves by the fitted relative speed "
-        "times this (s; the synthetic scene moves the other cars linearly from each revolution's start: ~2.5 ms)",
+        "times this (s; the firing times are the packets' own: 0)",
         0.0,
         1.0,
     )

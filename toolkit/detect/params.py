@@ -91,7 +91,7 @@ class FitParams:
     azimuth_step_deg: float = 0.166  # HDL-32E at 600 rpm: the spacing of returns along a ring
     corner_sigma_m: float = 0.05  # a body is not a box: rounded corners, mirrors (the synthetic one is one: 0)
     yaw_floor_deg: float = 0.3
-    time_sigma_s: float = 0.0025  # how well a box's time (t_s) is known (the synthetic scene: ~2.5 ms, see README)
+    time_sigma_s: float = 0.0  # how well a box's time (t_s) is known (the firing times are the packets' own)
     relative_speed_sigma_mps: float = 3.0  # prior on how fast a face moves relative to the sensor (its drift
     # between passes: a revolution's seam, the next sensor of a merged rig)
 
