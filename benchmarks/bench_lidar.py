@@ -154,8 +154,7 @@ def kernel_profile(captured: list[tuple], revs: list) -> tuple[dict[str, float],
         outcome["no return"] += int((hit == HIT_NONE).sum())
         for name, member in classes(r).items():
             outcome[name] += int(member[hit[hit >= 0]].sum())
-    # a revolution is cast in one call per sub-batch (the moving cars re-posed): each call's revolution
-    revs = [r for r in revs for _ in r.sub_t_ref_ns]
+    # one kernel call per revolution (its sub-batches' moving cars swapped in inside the kernel)
     for a in captured:
         start, n_bands = a[at["bin_start"]], a[at["n_bands"]]
         n_bins = (len(start) - 1) // n_bands
