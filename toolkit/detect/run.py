@@ -17,7 +17,7 @@ from toolkit.detect.perceived import perceived_poses
 from toolkit.detect.revolution import detect_revolution
 from toolkit.detect.v2v import V2VParams, V2VStream, last_height, predict
 from toolkit.geometry import quat_from_yaw
-from toolkit.sim.pairing import interpolate_at
+from toolkit.sim.pairing import interpolate_at, nearest_pairs
 from toolkit.trajectory import Trajectory
 
 
@@ -41,6 +41,11 @@ class SequenceResult:
         return self.status == ASSOCIATED
 
 
+def _nearest_sample(est: Trajectory, t_ns: np.ndarray) -> np.ndarray:
+    """(N,) index of the estimate's sample nearest each stamp (its covariance is the one that holds there)."""
+    return nearest_pairs(t_ns, est.t_ns, np.iinfo(np.int64).max).ref_idx
+
+
 def _follower_at(est: Trajectory, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(ok, pose (N, 3), cov (N, 3, 3)) of the follower's estimate at `t_ns`: interpolated pose (within 0.2 s
     of a sample), the nearest sample's covariance."""
@@ -49,10 +54,7 @@ def _follower_at(est: Trajectory, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndar
     ok[it.query_idx] = True
     pose = np.full((len(t_ns), 3), np.nan)
     pose[it.query_idx] = se2.pose2_of(it.p, it.q)
-    j = np.clip(np.searchsorted(est.t_ns, t_ns), 0, len(est) - 1)
-    jm = np.clip(j - 1, 0, None)
-    j = np.where(np.abs(est.t_ns[jm] - t_ns) < np.abs(est.t_ns[j] - t_ns), jm, j)
-    cov = se2.xy_yaw_block(est.cov[j]) if est.cov is not None else np.zeros((len(t_ns), 3, 3))
+    cov = se2.xy_yaw_block(est.cov[_nearest_sample(est, t_ns)]) if est.cov is not None else np.zeros((len(t_ns), 3, 3))
     return ok, pose, cov
 
 
@@ -63,9 +65,9 @@ def _tilt_at(est: Trajectory, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     tilt = np.zeros((len(t_ns), 2))
     tilt[it.query_idx] = geo.rpy_from_quat(it.q)[:, :2]
     var = np.zeros((len(t_ns), 2))
-    if est.cov is not None and len(est):
-        j = np.clip(np.searchsorted(est.t_ns, t_ns), 0, len(est) - 1)
-        var[it.query_idx] = est.cov[j[it.query_idx]][:, [3, 4], [3, 4]]
+    if est.cov is not None and len(it.query_idx):
+        j = _nearest_sample(est, t_ns[it.query_idx])
+        var[it.query_idx] = est.cov[j][:, [3, 4], [3, 4]]
     return tilt, var
 
 
