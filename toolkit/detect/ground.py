@@ -33,6 +33,18 @@ def _pseudo_angle(dx: float, dy: float) -> float:
     return 2.0 - a
 
 
+@nb.njit(cache=True, inline="always")
+def _cell(dx: float, dy: float, r: float, sec_scale: float, inv_bin: float, n_sec: int, n_bin: int) -> int:
+    """The polar grid cell (sector * n_bin + range bin) of an offset (dx, dy) at range r from the grid's centre."""
+    s = int(_pseudo_angle(dx, dy) * sec_scale)
+    if s >= n_sec:
+        s = n_sec - 1
+    b = int(r * inv_bin)
+    if b >= n_bin:
+        b = n_bin - 1
+    return s * n_bin + b
+
+
 @nb.njit(cache=True)
 def _ground_mask(
     xyz: np.ndarray,
@@ -73,13 +85,7 @@ def _ground_mask(
         if r < r_min or r >= r_max:
             cell[i] = -1
             continue
-        s = int(_pseudo_angle(dx, dy) * sec_scale)
-        if s >= n_sec:
-            s = n_sec - 1
-        b = int(r * inv_bin)
-        if b >= n_bin:
-            b = n_bin - 1
-        c = s * n_bin + b
+        c = _cell(dx, dy, r, sec_scale, inv_bin, n_sec, n_bin)
         cell[i] = c
         z = xyz[i, 2]
         if z < zmin[c]:
@@ -164,17 +170,27 @@ def remove_ground(xyz: np.ndarray, params: GroundParams) -> tuple[np.ndarray, np
     return keep, height, ground_z
 
 
+@nb.njit(cache=True)
+def _ground_at(xy, cx, cy, ground_z, bin_m, r_min, r_max, out):  # pragma: no cover - compiled
+    n_sec, n_bin = ground_z.shape
+    gz = ground_z.reshape(-1)
+    for k in range(xy.shape[0]):
+        dx = xy[k, 0] - cx
+        dy = xy[k, 1] - cy
+        r = np.sqrt(dx * dx + dy * dy)
+        if r < r_min or r >= r_max:
+            out[k] = np.nan
+        else:
+            out[k] = gz[_cell(dx, dy, r, n_sec / 4.0, 1.0 / bin_m, n_sec, n_bin)]
+
+
 def ground_height_at(xy: np.ndarray, ground_z: np.ndarray, params: GroundParams) -> np.ndarray:
     """The ground estimate `ground_z` (remove_ground's) at body-frame positions `xy` (K, 2): the height of the road
-    there, the ground line extrapolated under whatever stands on it (NaN outside the range limits)."""
-    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
-    dx, dy = xy[:, 0] - params.center_xy_m[0], xy[:, 1] - params.center_xy_m[1]
-    r = np.hypot(dx, dy)
-    s1 = np.abs(dx) + np.abs(dy)
-    a = np.divide(dy, s1, out=np.zeros_like(dy), where=s1 > 0)
-    angle = np.where(dx >= 0.0, np.where(dy >= 0.0, a, 4.0 + a), 2.0 - a)  # _pseudo_angle, vectorized
-    n_sec, n_bin = ground_z.shape
-    sec = np.minimum((angle * (n_sec / 4.0)).astype(np.int64), n_sec - 1)
-    b = np.minimum((r / params.bin_m).astype(np.int64), n_bin - 1)
-    out = ground_z[sec, b]
-    return np.where((r >= params.min_range_m) & (r < params.max_range_m), out, np.nan)
+    there, the ground line extrapolated under whatever stands on it (NaN outside the range limits); the cells
+    are remove_ground's own (one cell function)."""
+    xy = np.ascontiguousarray(np.asarray(xy, dtype=np.float64).reshape(-1, 2))
+    out = np.empty(len(xy))
+    cx, cy = params.center_xy_m
+    _ground_at(xy, float(cx), float(cy), np.ascontiguousarray(ground_z), float(params.bin_m),
+               float(params.min_range_m), float(params.max_range_m), out)  # fmt: skip
+    return out
