@@ -85,6 +85,17 @@ class NoiseModel:
     latency_mean_ns: float
     localized_latency_ns: tuple[float, float]  # map matching: scan time stamp, published after processing
 
+    @property
+    def raw_gm_sigma(self) -> tuple[float, ...]:
+        """The /pose_raw error's slowly varying (Gauss-Markov) part, per pose coordinate (x, y, z, roll, pitch,
+        yaw; m and rad)."""
+        return (*self.raw_pos_gm_sigma_m, *self.raw_att_gm_sigma_rad)
+
+    @property
+    def raw_white_sigma(self) -> tuple[float, ...]:
+        """The /pose_raw error's white part, per pose coordinate (m and rad)."""
+        return (*self.raw_pos_white_sigma_m, *(self.raw_att_white_sigma_rad,) * 3)
+
 
 def noise_model(vehicle: int) -> NoiseModel:
     """V1 (smart) and V2 (follower) differ in the raw z (V2's is visibly noisy)."""

@@ -45,8 +45,7 @@ def _with_raw_covariance(raw: Trajectory, vehicle: int) -> Trajectory:
     if raw.cov is not None or len(raw) == 0:
         return raw
     n = noise_model(vehicle)
-    var = np.square([*n.raw_pos_gm_sigma_m, *n.raw_att_gm_sigma_rad])
-    var += np.square([*n.raw_pos_white_sigma_m, *(n.raw_att_white_sigma_rad,) * 3])
+    var = np.square(n.raw_gm_sigma) + np.square(n.raw_white_sigma)
     return replace(raw, cov=np.broadcast_to(np.diag(var), (len(raw), 6, 6)).copy())
 
 

@@ -32,7 +32,7 @@ def follower_raw_error(vehicle: int = FOLLOWER_VEHICLE) -> tuple[tuple[float, ..
     its Gauss-Markov part (toolkit.ford.sensors.noise_model, the one definition: 0.1 m / 40 s per horizontal
     axis, V2's z 0.25 m / 5 s, roll and pitch 0.02 deg, yaw 0.12 deg / 60 s). The white part is the message's."""
     n = noise_model(vehicle)
-    sigma = (*n.raw_pos_gm_sigma_m, *n.raw_att_gm_sigma_rad)
+    sigma = n.raw_gm_sigma
     tau = (*n.raw_pos_gm_tau_s, *(n.raw_att_gm_tau_s,) * 3)
     return tuple(float(v) for v in sigma), tuple(float(v) for v in tau)
 
