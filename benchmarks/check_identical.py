@@ -1,13 +1,14 @@
 """Hash every output of the toolkit's commands on fixed inputs, to prove a refactoring changed no output bit.
 
-Runs synth, convert (ros2, ros1 + ned, lz4 bags with topic filters), fuse (converted MCAP with both
-recordings, Ford bags), localize (timer and per-message modes), evaluate (--json, --out) and info, each as
+Runs synth (with and without LiDAR), convert (ros2, ros1 + ned, lz4 bags with topic filters, LiDAR points and
+packets), detect, fuse (converted MCAP with both recordings, Ford bags, LiDAR perception, the smoother), localize
+(timer and per-message modes), evaluate (--json, --out) and info, each as
 `python -m toolkit ...` in a subprocess with PYTHONPATH=<tree>, a private TOOLKIT_CACHE_DIR and a temp cwd,
 so the same script runs against any checkout. Hashes:
   - stdout of every command (wall times, speeds and other run-dependent figures masked), its exit code;
   - .bag / .toml / .json / .yaml / .png / .txt: the file bytes;
-  - .mcap: every record's fields, except the file offsets of summary records and `timing_s.*` metadata values
-    (fuse's stage timings), which vary from run to run; chunk data (compressed bytes) is included;
+  - .mcap: every record's fields, except the file offsets of summary records and the `timing_s.*` / `*_wall_s`
+    metadata values (fuse's stage timings), which vary from run to run; chunk data (compressed bytes) is included;
   - .rrd: the decoded content of every chunk (entity path, static flag, every column's values, rows sorted),
     excluding rerun's row ids, wall-clock `log_time`/`log_tick` columns, recording ids, chunk ids, the
     wall-clock RecordingInfo:start_time, and the blueprint's random view/container UUIDs.
@@ -42,6 +43,8 @@ MASKS: list[tuple[re.Pattern[str], str]] = [
     (re.compile(r"[\d.,]+x real time"), "<n>x real time"),
     (re.compile(r"in [\d.,]+ s \([\d.,]+ msg/s\)"), "in <t> s (<n> msg/s)"),
     (re.compile(r"in [\d.,]+ s wall"), "in <t> s wall"),
+    (re.compile(r"of data in [\d.,]+ s"), "of data in <t> s"),
+    (re.compile(r"smoother [\d.,]+ s"), "smoother <t> s"),
     (re.compile(r"recording_id:\s*\S+"), "recording_id: <id>"),
     (re.compile(r"(timing_s\.\w+):\s*\S+"), r"\1: <t>"),
     (re.compile(r"^(\s*size:\s*).*$", re.M), r"\1<size>"),
@@ -88,7 +91,9 @@ def _mcap_fields(record: Any) -> dict[str, Any]:
     name = type(record).__name__
     fields = {k: v for k, v in vars(record).items() if k not in _POSITIONS.get(name, ())}
     if name == "Metadata":
-        fields["metadata"] = {k: ("<t>" if k.startswith("timing_s.") else v) for k, v in record.metadata.items()}
+        fields["metadata"] = {
+            k: ("<t>" if k.startswith("timing_s.") or k.endswith("_wall_s") else v) for k, v in record.metadata.items()
+        }
     return fields
 
 
@@ -206,6 +211,7 @@ EKF_YAML = """ekf_filter_node:
 IMU_TF = "-0.1 0.02 -0.4 0 0 0 body imu"
 V2 = "sc/2017-07-24-V2-Log1.bag"
 BAGS = ["sc/2017-07-24-V1-Log1.bag", V2]
+LIDAR_BAGS = ["li/2017-07-24-V1-Log1.bag", "li/2017-07-24-V2-Log1.bag"]
 
 # (name, toolkit arguments, output files or folders written)
 STEPS: list[tuple[str, list[str], list[str]]] = [
@@ -301,12 +307,27 @@ STEPS: list[tuple[str, list[str], list[str]]] = [
         ],
         [],
     ),
+    ("synth_lidar", ["synth", "li", "--duration", "10", "--seed", "2", "--lidar", "red,blue"], ["li"]),
+    ("convert_lidar_points", ["convert", *LIDAR_BAGS, "-o", "li.mcap"], ["li.mcap"]),
+    ("convert_lidar_packets", ["convert", *LIDAR_BAGS, "-o", "lip.mcap", "--lidar", "packets"], ["lip.mcap"]),
+    ("detect", ["detect", "li.mcap", "-o", "det.mcap", "--json", "det.json"], ["det.mcap", "det.json"]),
+    (
+        "fuse_lidar",
+        ["fuse", "li.mcap", "--set", "perception.source=lidar", "--record", "lif.rrd", "--mcap", "lif.mcap"],
+        ["lif.rrd", "lif.mcap", "lif.config.toml"],
+    ),
+    (
+        "fuse_smoother",
+        ["fuse", "ros2.mcap", "--set", "smoother.enabled=true", "--mcap", "sm.mcap"],
+        ["sm.mcap", "sm.config.toml"],
+    ),
     ("info_bag", ["info", V2], []),
     ("info_mcap", ["info", "ros2.mcap"], []),
     ("info_mcap_ros1", ["info", "ros1.mcap"], []),
     ("info_fuse_mcap", ["info", "fuse.mcap"], []),
     ("info_rrd", ["info", "fuse.rrd"], []),
     ("info_loc", ["info", "loc.mcap"], []),
+    ("info_lidar", ["info", "li.mcap"], []),
 ]
 
 
