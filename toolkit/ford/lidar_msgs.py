@@ -23,7 +23,6 @@ from toolkit.lidar import hdl32e
 from toolkit.ros.typestores import ros1_typestore
 
 SCAN_MSGTYPE = "velodyne_msgs/msg/VelodyneScan"
-PACKET_MSGTYPE = "velodyne_msgs/msg/VelodynePacket"
 OBJECTS_TOPIC = "/ground_truth/objects"
 OBJECTS_MSGTYPE = "visualization_msgs/msg/MarkerArray"
 OBJECTS_FRAME = "map"

@@ -104,12 +104,8 @@ class SpeedPlan:
     v_b: np.ndarray
     s_start: np.ndarray
 
-    @property
-    def t_end(self) -> float:
-        return float(self.t_start[-1] + self.dur[-1])
-
-    def evaluate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(s, ds/dt, d2s/dt2, d3s/dt3) at times t (s)."""
+    def evaluate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(s, ds/dt, d2s/dt2) at times t (s)."""
         t = np.asarray(t, dtype=np.float64)
         k = np.clip(np.searchsorted(self.t_start, t, side="right") - 1, 0, len(self.t_start) - 1)
         T = self.dur[k]
@@ -120,11 +116,9 @@ class SpeedPlan:
         h = u3 * (10.0 - 15.0 * u + 6.0 * u2)
         hint = u2 * u2 * (2.5 - 3.0 * u + u2)
         h1 = 30.0 * u2 * (1.0 - u) ** 2
-        h2 = 60.0 * u * (1.0 - 3.0 * u + 2.0 * u2)
         s = self.s_start[k] + va * T * u + dv * T * hint
         v = va + dv * h
         a = dv * h1 / T
-        j = dv * h2 / (T * T)
         before = t < self.t_start[0]
         after = u_raw > 1.0
         # Beyond the plan: constant final speed; before it: at rest.
@@ -132,8 +126,7 @@ class SpeedPlan:
         s = np.where(before, self.s_start[0], s)
         v = np.where(before, self.v_a[0] * 0.0, v)
         a = np.where(before | after, 0.0, a)
-        j = np.where(before | after, 0.0, j)
-        return s, v, a, j
+        return s, v, a
 
 
 def _ramp_duration(va: float, vb: float, accel: float, decel: float) -> float:
@@ -388,10 +381,6 @@ class VehicleTruth:
     def __len__(self) -> int:
         return len(self.t_ns)
 
-    def select(self, idx: np.ndarray) -> VehicleTruth:
-        """The rows `idx` (an index or boolean array)."""
-        return VehicleTruth(**{k: (None if v is None else v[idx]) for k, v in self.__dict__.items()})
-
 
 @dataclass(frozen=True)
 class Suspension:
@@ -447,8 +436,7 @@ class VehicleMotion:
 
     def _sample_road(self, t_s: np.ndarray) -> tuple[np.ndarray, ...]:
         """The same, for a body fixed to the road frame (no suspension)."""
-        s, sd, sdd, sddd = self.plan.evaluate(t_s - self.delay_s)
-        del sddd
+        s, sd, sdd = self.plan.evaluate(t_s - self.delay_s)
         s = s - self.gap_m
         g1 = self.path.pos(s, 1)
         g2 = self.path.pos(s, 2)
@@ -493,8 +481,6 @@ class Scenario:
     t0_gps_ns: int
     smart_motion: VehicleMotion
     follower_motion: VehicleMotion
-    headway_s: float
-    standstill_gap_m: float
 
     def motion(self, vehicle: int) -> VehicleMotion:
         """Vehicle 1 is the smart lead vehicle, 2 the follower."""
@@ -610,6 +596,4 @@ def generate_scenario(duration_s: float = 300.0, seed: int = 0, date: str = "201
         t0_gps_ns=t0,
         smart_motion=smart_m,
         follower_motion=follower_m,
-        headway_s=float(headway),
-        standstill_gap_m=float(gap0),
     )

@@ -49,15 +49,6 @@ class FordLogName:
     vehicle: int
     log: int
 
-    @property
-    def stem(self) -> str:
-        return f"{self.date}-V{self.vehicle}-Log{self.log}"
-
-    @property
-    def namespace(self) -> str:
-        """Topic prefix of this vehicle in converted files: `/v2`."""
-        return f"/v{self.vehicle}"
-
 
 def parse_log_name(path: str | Path) -> FordLogName | None:
     """The Ford date, vehicle and log of a file name, or None if it is not named like one."""

@@ -52,7 +52,6 @@ class Interpolated:
     query_idx: np.ndarray  # (M,) query rows that got a pose
     p: np.ndarray  # (M, 3)
     q: np.ndarray  # (M, 4)
-    gap_ns: np.ndarray  # (M,) distance to the nearer bracketing sample
 
 
 def interpolate_at(traj: Trajectory, t_query_ns: np.ndarray, max_dt_ns: int) -> Interpolated:
@@ -61,7 +60,7 @@ def interpolate_at(traj: Trajectory, t_query_ns: np.ndarray, max_dt_ns: int) -> 
     tq = np.asarray(t_query_ns, dtype=np.int64)
     t = traj.t_ns
     if len(t) == 0 or len(tq) == 0:
-        return Interpolated(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 4)), np.zeros(0, np.int64))
+        return Interpolated(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 4)))
     inside = (tq >= t[0]) & (tq <= t[-1])
     i1 = np.searchsorted(t, tq, side="left").clip(1, max(len(t) - 1, 1))
     i0 = i1 - 1
@@ -73,7 +72,7 @@ def interpolate_at(traj: Trajectory, t_query_ns: np.ndarray, max_dt_ns: int) -> 
     ok = inside & (gap < int(max_dt_ns))
     idx = np.flatnonzero(ok)
     p, q = geo.interpolate_pose(t, traj.p, traj.q, i0[idx], i1[idx], tq[idx])
-    return Interpolated(idx.astype(np.int64), p, q, gap[idx])
+    return Interpolated(idx.astype(np.int64), p, q)
 
 
 def interpolate_poses(traj: Trajectory, t_query_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
