@@ -30,14 +30,15 @@ import numpy as np
 
 from toolkit.errors import ConfigError, InputError
 from toolkit.ford.schema import BODY_FRAME, IMU_LEVER_ARM_FRD_M, TOPIC_TYPES, parse_log_name
+from toolkit.geometry import FRD_TO_FLU
 from toolkit.io import frames as fr
 from toolkit.io.atomic import check_not_input, check_writable
 from toolkit.io.bag1 import Bag1, BagConnection
 from toolkit.io.clock import ClockOffset, estimate_offset
-from toolkit.io.convert import BagRules, new_stores, transcode
-from toolkit.ros import layout as rl
-from toolkit.ros.columns import gather_rows
-from toolkit.ros.records import matching_rows, time_ns
+from toolkit.io.convert import BagRules, StaticMessage, new_stores, transcode
+from toolkit.lidar.extrinsics import Extrinsics
+from toolkit.ros.columns import decode
+from toolkit.ros.records import time_ns
 
 GPS_TIME_TOPIC = "/gps_time"
 CLOCK_SAMPLE_CHUNKS = 64  # /gps_time is read from at most this many chunks spread over the bag
@@ -78,8 +79,6 @@ class BagReport:
     frame: str  # "enu" (converted) or "as-recorded"
     messages: int
     topics: dict[str, int]
-    gps_start_ns: int | None
-    gps_end_ns: int | None
 
 
 @dataclass(frozen=True)
@@ -91,7 +90,6 @@ class ConvertResult:
     bags: list[BagReport]
     topic_counts: dict[str, int]
     messages: int
-    input_bytes: int
     output_bytes: int
     seconds: float
     warnings: list[str]
@@ -110,7 +108,6 @@ class _BagPlan:
     clock: ClockOffset | None
     convert_frames: bool
     wanted: dict[int, str]  # connection id -> output topic
-    size: int
     derived: dict = field(default_factory=dict)  # connection id -> (output topic, ScanToCloud)
     statics: list = field(default_factory=list)  # StaticMessage (/tf_static)
     frame_prefix: str = ""  # tf prefix of the bag's frame ids ("": as recorded)
@@ -154,31 +151,12 @@ def read_gps_time(bag: Bag1, store1: Any, max_chunks: int = CLOCK_SAMPLE_CHUNKS)
     if len(chunks) > max_chunks:
         pick = np.unique(np.linspace(0, len(chunks) - 1, max_chunks).round().astype(int))
         chunks = [chunks[i] for i in pick]
-    host, gps = [], []
-    msgtype = "sensor_msgs/msg/TimeReference"
-    layouts: dict[int, Any] = {}
+    host, gps = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)]
     for info in chunks:
         cm = bag.read_chunk(info, ids)
-        for L in np.unique(cm.data_len):
-            sel = np.flatnonzero(cm.data_len == L)
-            rows = gather_rows(cm.buf, cm.data_off[sel], int(L))
-            remaining = np.arange(len(sel))
-            while remaining.size:
-                lay = layouts.get(int(L))
-                if lay is None or not matching_rows(rows[remaining[:1]], lay)[0]:
-                    try:
-                        shape = rl.shape_of(rows[remaining[0]].tobytes(), msgtype, "ros1", store1)
-                    except (ValueError, KeyError) as err:
-                        raise InputError(f"a {msgtype} message does not match its definition ({err})") from None
-                    lay = rl.plan(msgtype, "ros1", shape, store1)
-                    layouts[int(L)] = lay
-                m = matching_rows(rows[remaining], lay)
-                rec = np.ascontiguousarray(rows[remaining[m]]).view(lay.dtype).reshape(-1)
-                host.append(time_ns(rec, "header.stamp"))
-                gps.append(time_ns(rec, "time_ref"))
-                remaining = remaining[~m]
-    if not host:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        cols = decode(cm.buf, cm.data_off, cm.data_len, "sensor_msgs/msg/TimeReference", "ros1", store1)
+        host.append(time_ns(cols, "header.stamp"))
+        gps.append(time_ns(cols, "time_ref"))
     return np.concatenate(host), np.concatenate(gps)
 
 
@@ -271,7 +249,7 @@ def _analyse(paths: Sequence[Path], options: ConvertOptions, store1: Any, warnin
             out = f"{ns}{c.topic}" if c.topic.startswith("/") else f"{ns}/{c.topic}"
             if _selected(c.topic, out, options):
                 wanted[c.id] = out
-        plan = _BagPlan(path, bag, kind, vehicle, ns, clock, convert_frames, wanted, path.stat().st_size)
+        plan = _BagPlan(path, bag, kind, vehicle, ns, clock, convert_frames, wanted)
         plan.frame_prefix = _frame_prefix(plan, options)
         if kind == "ford":
             extrinsics = _plan_lidar(plan, options)
@@ -349,10 +327,6 @@ def _plan_statics(plan: _BagPlan, options: ConvertOptions, lidars: list) -> None
     (see the module docstring), at the bag's start; written unless --topics / --exclude leave it out."""
     from toolkit.ford import lidar_convert as lc
     from toolkit.ford.sensors import GPS_FRAME, IMU_FRAME
-    from toolkit.geometry import FRD_TO_FLU
-    from toolkit.io.convert import StaticMessage
-    from toolkit.io.frames import prefixed_frame
-    from toolkit.lidar.extrinsics import Extrinsics
 
     topic = f"{plan.namespace}{lc.TF_STATIC_TOPIC}"
     if not _selected(lc.TF_STATIC_TOPIC, topic, options) and not lidars:
@@ -364,7 +338,7 @@ def _plan_statics(plan: _BagPlan, options: ConvertOptions, lidars: list) -> None
     extr = [Extrinsics(BODY_FRAME, IMU_FRAME, tuple(imu_m.tolist()), identity),
             Extrinsics(BODY_FRAME, GPS_FRAME, (0.0, 0.0, 0.0), identity), *lidars]  # fmt: skip
     pre = plan.frame_prefix
-    extr = [Extrinsics(prefixed_frame(e.parent_frame, pre), prefixed_frame(e.child_frame, pre), e.translation_m,
+    extr = [Extrinsics(fr.prefixed_frame(e.parent_frame, pre), fr.prefixed_frame(e.child_frame, pre), e.translation_m,
                        e.rotation_xyzw) for e in extr]  # fmt: skip
     ros2 = options.encoding == "ros2"
     t0 = plan.bag.start_ns - (plan.clock.host_minus_gps_ns if plan.clock else 0)
@@ -467,33 +441,16 @@ def convert(
     finally:
         for p in plans:
             p.bag.close()
-    reports = []
-    topic_counts: dict[str, int] = {}
-    for bi, plan in enumerate(plans):
-        tc = per_bag[bi]
-        topic_counts.update(tc)
-        off = plan.clock.host_minus_gps_ns if plan.clock else None
-        reports.append(
-            BagReport(
-                plan.path,
-                plan.kind,
-                plan.namespace,
-                plan.vehicle,
-                plan.clock,
-                "enu" if plan.convert_frames else "as-recorded",
-                sum(tc.values()),
-                tc,
-                plan.bag.start_ns - off if off is not None else None,
-                plan.bag.end_ns - off if off is not None else None,
-            )
-        )
+    topic_counts = {topic: n for tc in per_bag for topic, n in tc.items()}
+    frame = {True: "enu", False: "as-recorded"}
+    reports = [BagReport(p.path, p.kind, p.namespace, p.vehicle, p.clock, frame[p.convert_frames], sum(tc.values()), tc)
+               for p, tc in zip(plans, per_bag, strict=True)]  # fmt: skip
     return ConvertResult(
         out,
         options.encoding,
         reports,
         topic_counts,
         int(sum(topic_counts.values())),
-        sum(p.size for p in plans),
         out.stat().st_size,
         time.perf_counter() - t_start,
         warnings,
