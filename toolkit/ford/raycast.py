@@ -50,55 +50,24 @@ def _box_hit(ox, oy, oz, dx, dy, dz, cx, cy, cz, a, hx, hy, hz):
     tmin = -_INF
     tmax = _INF
     cosi = 0.0
-    # axis 0
-    o = a[0, 0] * px + a[1, 0] * py + a[2, 0] * pz
-    d = a[0, 0] * dx + a[1, 0] * dy + a[2, 0] * dz
-    if abs(d) < 1e-12:
-        if abs(o) > hx:
-            return _INF, 0.0
-    else:
-        inv = 1.0 / d
-        t1 = (-hx - o) * inv
-        t2 = (hx - o) * inv
-        if t1 > t2:
-            t1, t2 = t2, t1
-        if t1 > tmin:
-            tmin = t1
-            cosi = abs(d)
-        if t2 < tmax:
-            tmax = t2
-    o = a[0, 1] * px + a[1, 1] * py + a[2, 1] * pz
-    d = a[0, 1] * dx + a[1, 1] * dy + a[2, 1] * dz
-    if abs(d) < 1e-12:
-        if abs(o) > hy:
-            return _INF, 0.0
-    else:
-        inv = 1.0 / d
-        t1 = (-hy - o) * inv
-        t2 = (hy - o) * inv
-        if t1 > t2:
-            t1, t2 = t2, t1
-        if t1 > tmin:
-            tmin = t1
-            cosi = abs(d)
-        if t2 < tmax:
-            tmax = t2
-    o = a[0, 2] * px + a[1, 2] * py + a[2, 2] * pz
-    d = a[0, 2] * dx + a[1, 2] * dy + a[2, 2] * dz
-    if abs(d) < 1e-12:
-        if abs(o) > hz:
-            return _INF, 0.0
-    else:
-        inv = 1.0 / d
-        t1 = (-hz - o) * inv
-        t2 = (hz - o) * inv
-        if t1 > t2:
-            t1, t2 = t2, t1
-        if t1 > tmin:
-            tmin = t1
-            cosi = abs(d)
-        if t2 < tmax:
-            tmax = t2
+    for i in range(3):  # the slab of each box axis (unrolled by the compiler)
+        h = (hx, hy, hz)[i]
+        o = a[0, i] * px + a[1, i] * py + a[2, i] * pz
+        d = a[0, i] * dx + a[1, i] * dy + a[2, i] * dz
+        if abs(d) < 1e-12:
+            if abs(o) > h:
+                return _INF, 0.0
+        else:
+            inv = 1.0 / d
+            t1 = (-h - o) * inv
+            t2 = (h - o) * inv
+            if t1 > t2:
+                t1, t2 = t2, t1
+            if t1 > tmin:
+                tmin = t1
+                cosi = abs(d)
+            if t2 < tmax:
+                tmax = t2
     if tmax < tmin or tmin <= 0.0:
         return _INF, 0.0
     return tmin, cosi
