@@ -40,7 +40,6 @@ from toolkit.ford.scene import (
     Primitives,
     Scene,
     car_primitives,
-    concat_primitives,
     ego_primitives,
 )
 from toolkit.geometry import quat_to_matrix
@@ -142,7 +141,7 @@ class LidarSimulator:
             st = self.scene.static
             reach = np.hypot(*(st.center[:, :2] - xy).T) - st.bound
             keep = np.flatnonzero(reach <= CULL_RANGE_M + STATIC_REUSE_M)
-            self._static = Primitives(*(getattr(st, f)[keep] for f in Primitives.__dataclass_fields__))
+            self._static = st.rows(keep)
             self._static_xy = np.array(xy, dtype=np.float64)
         return self._static
 
@@ -194,7 +193,7 @@ class LidarSimulator:
         moving = car_primitives(cars, np.arange(len(cars)))
         static = self._static_near(origin[mid, :2])
         n_static = len(static)
-        prims = concat_primitives([static, moving])
+        prims = Primitives.concat([static, moving])
         if ideal:
             prims = replace(prims, vel=np.zeros_like(prims.vel), hit_prob=np.ones(len(prims)),
                             extra_sigma=np.zeros(len(prims)))  # fmt: skip

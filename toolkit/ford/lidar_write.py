@@ -53,8 +53,8 @@ def lidar_connections(colors: Sequence[str], callerid: str | None) -> list[Conne
 
 def objects_message(scene: Scene, vehicle: int, seq: int, t_gps_ns: int, host_offset_ns: int) -> bytes:
     """The ground-truth MarkerArray of the cars around `vehicle` at GPS time t."""
-    p, _, _ = scene.truth_at(vehicle, t_gps_ns)
-    cars = scene.cars_near(vehicle, t_gps_ns, p[:2], OBJECTS_RANGE_M)
+    p, _, _ = scene.truth_at(vehicle, [t_gps_ns])
+    cars = scene.cars_near(vehicle, t_gps_ns, p[0, :2], OBJECTS_RANGE_M)
     names = [str(n) for n in cars.ids]
     roles = [str(r) for r in cars.role]
     numbers = np.array([lidar_msgs.object_number(n, r) for n, r in zip(names, roles, strict=True)], np.int64)
@@ -102,7 +102,7 @@ def write_lidar_bag(
     done = 0
     windows = [(w0, w0 + WINDOW_NS) for w0 in range(t_lo, t_hi + 1, WINDOW_NS)]
     sensors = list(range(len(colors)))
-    remote = sensors[len(sensors) // 2 :] if split and len(sensors) >= 2 and _can_fork() else []
+    remote = sensors[len(sensors) // 2 :] if split and len(sensors) >= 2 and can_fork() else []
     local = [i for i in sensors if i not in remote]
     with (
         BagStreamWriter(path, conns, compression=compression) as writer,
@@ -142,7 +142,7 @@ def _window_scans(scheds, sensors, colors, host_offset_ns: int, w0: int, w1: int
     return out
 
 
-def _can_fork() -> bool:
+def can_fork() -> bool:
     """A second core and the fork start method: worth a worker process."""
     import multiprocessing
     import os

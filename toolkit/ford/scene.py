@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
+from typing import Self
 
 import numpy as np
 from scipy.ndimage import distance_transform_edt
@@ -98,8 +99,22 @@ class Ground:
         return a + (b - a) * v
 
 
+class _Table:
+    """A dataclass of per-row arrays (its first field has one entry per row): rows of it, tables joined."""
+
+    def __len__(self) -> int:
+        return len(getattr(self, next(iter(self.__dataclass_fields__))))
+
+    def rows(self, keep: np.ndarray) -> Self:
+        return type(self)(*(getattr(self, f)[keep] for f in self.__dataclass_fields__))
+
+    @classmethod
+    def concat(cls, parts: list[Self]) -> Self:
+        return cls(*(np.concatenate([getattr(p, f) for p in parts]) for f in cls.__dataclass_fields__))
+
+
 @dataclass(frozen=True)
-class Primitives:
+class Primitives(_Table):
     """Ray-castable shapes (see toolkit.ford.raycast): boxes (axes = columns of a rotation, half sizes),
     vertical cylinders (half = (radius, -, half height)), spheres (half = (radius, -, -)); centres move with vel."""
 
@@ -113,14 +128,6 @@ class Primitives:
     hit_prob: np.ndarray  # (n,)
     extra_sigma: np.ndarray  # (n,) m
     owner: np.ndarray  # (n,) int64: index of the car (scene ground-truth object) or -1
-
-    def __len__(self) -> int:
-        return len(self.kind)
-
-
-def concat_primitives(parts: list[Primitives]) -> Primitives:
-    """One table of several."""
-    return Primitives(*(np.concatenate([getattr(p, f) for p in parts]) for f in Primitives.__dataclass_fields__))
 
 
 def _primitives(kind, center, axes, half, refl, hit_prob=1.0, extra_sigma=0.0, owner=-1, vel=None) -> Primitives:
@@ -148,7 +155,7 @@ def _primitives(kind, center, axes, half, refl, hit_prob=1.0, extra_sigma=0.0, o
 
 
 @dataclass(frozen=True)
-class Cars:
+class Cars(_Table):
     """Car-shaped objects: bottom centre on the road, FRD axes (x forward, z down), size (length, width, height)."""
 
     ids: np.ndarray  # (n,) str
@@ -159,9 +166,6 @@ class Cars:
     vel: np.ndarray  # (n, 3) NED m/s
     refl: np.ndarray  # (n,) paint reflectivity
 
-    def __len__(self) -> int:
-        return len(self.ids)
-
     @property
     def center(self) -> np.ndarray:
         """Centres of the ground-truth boxes (NED)."""
@@ -171,8 +175,6 @@ class Cars:
 def car_primitives(cars: Cars, owner: np.ndarray) -> Primitives:
     """Two boxes per car: the lower body (full length and width, from the clearance up) and the inset glass cabin."""
     n = len(cars)
-    if n == 0:
-        return _primitives(KIND_BOX, np.zeros((0, 3)), np.eye(3), np.zeros((0, 3)), 0.0)
     length, width, height = cars.size_m.T
     top = LOWER_BODY_FRACTION * height
     lower_local = np.stack([np.zeros(n), np.zeros(n), -(CAR_CLEARANCE_M + top) / 2], axis=1)
@@ -194,7 +196,7 @@ def car_primitives(cars: Cars, owner: np.ndarray) -> Primitives:
         owner=owner,
         vel=cars.vel,
     )
-    return concat_primitives([lower, cabin])
+    return Primitives.concat([lower, cabin])
 
 
 def body_cars(p: np.ndarray, q: np.ndarray, v_ned: np.ndarray, ids, role, refl) -> Cars:
@@ -231,7 +233,7 @@ def _split_boxes(center: np.ndarray, rot: np.ndarray, half: np.ndarray, refl: np
         local = np.stack(np.meshgrid(*grids, indexing="ij"), axis=-1).reshape(-1, 3)
         parts.append(_primitives(KIND_BOX, c + local @ r.T, r, np.tile(ph, (len(local), 1)), f))
     return (
-        concat_primitives(parts) if parts else _primitives(KIND_BOX, np.zeros((0, 3)), np.eye(3), np.zeros((0, 3)), 0.0)
+        Primitives.concat(parts) if parts else _primitives(KIND_BOX, np.zeros((0, 3)), np.eye(3), np.zeros((0, 3)), 0.0)
     )
 
 
@@ -275,28 +277,15 @@ class Scene:
         rng = np.random.default_rng([int(scenario.seed if seed is None else seed), 13])
         self.path = scenario.smart_motion.path
         self.s_max_m = float(self.path.pos.t[-1])
-        s = np.arange(0.0, self.s_max_m, 0.5)
-        self._s = s
-        pos = self.path.pos(s)
-        d1 = self.path.pos(s, 1)
-        heading = np.arctan2(d1[:, 1], d1[:, 0])
-        self._right = np.stack([-np.sin(heading), np.cos(heading)], axis=1)
-        self._centre = pos[:, :2] + CENTRE_OFFSET_M * self._right
-        self._road_down = pos[:, 2] + lidar_rig.BODY_ORIGIN_ABOVE_ROAD_M
+        self._centre, self._road_down, _ = self._along(np.arange(0.0, self.s_max_m, 0.5))
         self._tree = cKDTree(self._centre)
         self._tab_s = np.arange(0.0, self.s_max_m + PATH_TABLE_STEP_M, PATH_TABLE_STEP_M).clip(max=self.s_max_m)
         self._tab_pos = self.path.pos(self._tab_s)
         self._tab_d1 = self.path.pos(self._tab_s, 1)
         self.ground = self._ground()
-        parked = self._parked_cars(rng)
-        self.parked = parked
-        static = [
-            self._buildings(rng),
-            self._poles(rng),
-            self._trees(rng),
-            car_primitives(parked, np.arange(len(parked))),
-        ]
-        self.static = concat_primitives(static)
+        self.parked = self._parked_cars(rng)
+        parked = car_primitives(self.parked, np.arange(len(self.parked)))
+        self.static = Primitives.concat([self._buildings(rng), self._poles(rng), self._trees(rng), parked])
         self.traffic = self._traffic(rng)
 
     # ----------------------------------------------------------------- layout helpers
@@ -377,7 +366,7 @@ class Scene:
             half = np.column_stack([length / 2, depth / 2, height / 2 + 0.5])
             refl = rng.uniform(30.0, 90.0, n)
             parts.append(_split_boxes(c3[ok], rot[ok], half[ok], refl[ok]))
-        return concat_primitives(parts)
+        return Primitives.concat(parts)
 
     def _poles(self, rng) -> Primitives:
         parts = []
@@ -389,7 +378,7 @@ class Scene:
             base = self.ground.height(xy[:, 0], xy[:, 1])
             c3 = np.column_stack([xy, base - 4.0])[ok]
             parts.append(_primitives(KIND_CYLINDER, c3, np.eye(3), np.tile([0.12, 0.12, 4.0], (len(c3), 1)), 70.0))
-        return concat_primitives(parts)
+        return Primitives.concat(parts)
 
     def _trees(self, rng) -> Primitives:
         parts = []
@@ -418,7 +407,7 @@ class Scene:
                     extra_sigma=FOLIAGE_EXTRA_SIGMA_M,
                 )
             )
-        return concat_primitives(parts)
+        return Primitives.concat(parts)
 
     def _car_sizes(self, rng, n: int) -> tuple[np.ndarray, np.ndarray]:
         p = np.array([t[4] for t in CAR_TYPES])
@@ -542,7 +531,7 @@ class Scene:
         other = f"V{3 - ego}"
         rows = np.flatnonzero(ids == other)
         if len(rows):
-            p, q, v_ned = self.truth_at_many(3 - ego, t_ns)
+            p, q, v_ned = self.truth_at(3 - ego, t_ns)
             car = body_cars(p, q, v_ned, [other] * n_t, ["-"] * n_t, 0.0)
             bottom[:, rows], rot[:, rows], vel[:, rows] = car.bottom[:, None], car.rot[:, None], car.vel[:, None]
         rows = np.flatnonzero(ids != other)
@@ -567,8 +556,9 @@ class Scene:
             refl=np.tile(cars.refl, n_t),
         )
 
-    def truth_at_many(self, vehicle: int, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """truth_at at each of several times: positions, orientations and NED velocities, (n, 3), (n, 4), (n, 3)."""
+    def truth_at(self, vehicle: int, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Positions, orientations (normalized linear between the 5 ms samples) and NED velocities of a vehicle at GPS
+        times t_ns, (n, 3), (n, 4), (n, 3)."""
         tr = self.scenario.truth(vehicle)
         f = (np.asarray(t_ns, np.int64) - int(tr.t_ns[0])) / (int(tr.t_ns[1]) - int(tr.t_ns[0]))
         i = np.clip(np.floor(f).astype(np.int64), 0, len(tr.t_ns) - 2)
@@ -583,36 +573,15 @@ class Scene:
 
     def vehicle_car(self, vehicle: int, t_ns: int) -> Cars:
         """Scenario vehicle 1 (lead) or 2 (follower) as a car at GPS time t_ns (its 200 Hz truth interpolated)."""
-        p, q, v_ned = self.truth_at(vehicle, t_ns)
+        p, q, v_ned = self.truth_at(vehicle, [t_ns])
         name = {1: "lead", 2: "follower"}[vehicle]
-        return body_cars(p[None], q[None], v_ned[None], [f"V{vehicle}"], [name], {1: 62.0, 2: 48.0}[vehicle])
-
-    def truth_at(self, vehicle: int, t_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Position, orientation (normalized linear between the 5 ms samples) and NED velocity of a vehicle."""
-        tr = self.scenario.truth(vehicle)
-        f = (int(t_ns) - int(tr.t_ns[0])) / (int(tr.t_ns[1]) - int(tr.t_ns[0]))
-        i = min(max(int(np.floor(f)), 0), len(tr.t_ns) - 2)
-        a = min(max(f - i, 0.0), 1.0)
-        p = tr.p_ned[i] + a * (tr.p_ned[i + 1] - tr.p_ned[i])
-        q1 = tr.q_ned[i + 1] if np.dot(tr.q_ned[i], tr.q_ned[i + 1]) >= 0 else -tr.q_ned[i + 1]
-        q = tr.q_ned[i] + a * (q1 - tr.q_ned[i])
-        q = q / np.linalg.norm(q)
-        v_body = tr.v_body[i] + a * (tr.v_body[i + 1] - tr.v_body[i])
-        return p, q, quat_to_matrix(q) @ v_body
+        return body_cars(p, q, v_ned, [f"V{vehicle}"], [name], {1: 62.0, 2: 48.0}[vehicle])
 
     def moving_cars(self, ego: int, t_ns: int, xy: np.ndarray, range_m: float) -> Cars:
         """The cars that move, as seen from `ego`: the other scenario vehicle and the oncoming traffic near xy."""
-        return _cat_cars([self.vehicle_car(3 - ego, t_ns), self.oncoming_cars(t_ns, xy, range_m)])
+        return Cars.concat([self.vehicle_car(3 - ego, t_ns), self.oncoming_cars(t_ns, xy, range_m)])
 
     def cars_near(self, ego: int, t_ns: int, xy: np.ndarray, range_m: float) -> Cars:
         """Every car but the ego within range_m of xy at t_ns: the other vehicle, oncoming traffic, parked cars."""
-        out = _cat_cars([self.moving_cars(ego, t_ns, xy, range_m), self.parked])
-        return _select_cars(out, np.hypot(*(out.bottom[:, :2] - xy).T) <= range_m)
-
-
-def _cat_cars(parts: list[Cars]) -> Cars:
-    return Cars(*(np.concatenate([getattr(c, f) for c in parts]) for f in Cars.__dataclass_fields__))
-
-
-def _select_cars(cars: Cars, keep: np.ndarray) -> Cars:
-    return Cars(*(getattr(cars, f)[keep] for f in Cars.__dataclass_fields__))
+        out = Cars.concat([self.moving_cars(ego, t_ns, xy, range_m), self.parked])
+        return out.rows(np.hypot(*(out.bottom[:, :2] - xy).T) <= range_m)

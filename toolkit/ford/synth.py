@@ -16,7 +16,6 @@ vehicle's host clock; /gps_time time_ref and the truth on the GPS timeline (Unix
 
 from __future__ import annotations
 
-import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,7 +24,7 @@ import numpy as np
 
 from toolkit.errors import ConfigError, OutputExistsError, write_error
 from toolkit.ford import lidar_rig, schema
-from toolkit.ford.scenario import Scenario, check_scenario_args, generate_scenario
+from toolkit.ford.scenario import Scenario, check_scenario_args, default_t0_gps_ns, generate_scenario
 from toolkit.ford.sensors import (
     GPS_FRAME,
     GPS_TIME_SOURCE,
@@ -47,8 +46,6 @@ CALLER_ID = "/ford_synth"
 NAVSAT_STATUS_GBAS_FIX = 2  # differentially corrected fix
 NAVSAT_SERVICE_GPS = 1
 COVARIANCE_TYPE_DIAGONAL_KNOWN = 2
-
-_DATE_RE = re.compile(r"^\d{4}-\d{2}-\d{2}$")
 
 
 @dataclass(frozen=True)
@@ -193,8 +190,7 @@ def bag_paths(out_dir: str | Path, date: str = DEFAULT_DATE, log: int = 1) -> di
 
 
 def _check_args(out_dir: Path, date: str, log: int, compression: str) -> None:
-    if not isinstance(date, str) or not _DATE_RE.match(date):
-        raise ConfigError(f"bad date {date!r}; give it as YYYY-MM-DD, like 2017-07-24")
+    default_t0_gps_ns(date)  # a ConfigError for a bad date
     if isinstance(log, bool) or not isinstance(log, int | np.integer) or log < 0:
         raise ConfigError(f"log must be a non-negative integer, got {log}")
     if compression not in COMPRESSIONS:
@@ -305,20 +301,16 @@ def _write_lidar_bags(tmp, scenario, sensors, offsets, colors, seed, compression
     1 here; with one vehicle, half its sensors cast in a forked process (lidar_write's split). Progress follows
     the first vehicle's revolutions. Returns scans per LiDAR topic, per vehicle."""
     import multiprocessing
-    import os
     from concurrent.futures import ProcessPoolExecutor
 
+    from toolkit.ford.lidar_write import can_fork
     from toolkit.ford.scene import Scene
-
-    def report(done, total):
-        if progress is not None:
-            progress(done, total)
 
     scene = Scene(scenario, distractors=distractors)
     _LIDAR_JOB.update(tmp=tmp, sensors=sensors, scene=scene, colors=colors, offsets=offsets, seed=seed,
-                      compression=compression, progress=report)  # fmt: skip
+                      compression=compression, progress=progress)  # fmt: skip
     try:
-        if len(tmp) == 2 and (os.cpu_count() or 1) >= 2 and "fork" in multiprocessing.get_all_start_methods():
+        if len(tmp) == 2 and can_fork():
             with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("fork")) as pool:
                 other = pool.submit(_lidar_job, 2)
                 scans = {1: _lidar_job(1)}
