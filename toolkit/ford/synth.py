@@ -30,7 +30,11 @@ from toolkit.ford.sensors import (
     GPS_TIME_SOURCE,
     IMU_FRAME,
     VELOCITY_FRAME,
+    GpsStream,
+    ImuStream,
+    PoseStream,
     Timing,
+    VectorStream,
     VehicleSensors,
     draw_host_offsets,
     simulate_sensors,
@@ -75,74 +79,61 @@ def _records(msgtype: str, timing: Timing, strings: dict[str, str]) -> np.ndarra
     return rec
 
 
-def pose_stamped(timing: Timing, p: np.ndarray, q: np.ndarray, frame: str = schema.WORLD_FRAME) -> np.ndarray:
-    """geometry_msgs/PoseStamped, (N, L) uint8."""
-    rec = _records("geometry_msgs/msg/PoseStamped", timing, {"header.frame_id": frame})
-    set_vector(rec, "pose.position", p)
-    set_vector(rec, "pose.orientation", q)
+def pose_stamped(s: PoseStream) -> np.ndarray:
+    """geometry_msgs/PoseStamped in `map`, (N, L) uint8."""
+    rec = _records("geometry_msgs/msg/PoseStamped", s.timing, {"header.frame_id": schema.WORLD_FRAME})
+    set_vector(rec, "pose.position", s.p_ned)
+    set_vector(rec, "pose.orientation", s.q_ned)
     return rows(rec)
 
 
-def tf_message(
-    timing: Timing, p: np.ndarray, q: np.ndarray, frame: str = schema.WORLD_FRAME, child: str = schema.BODY_FRAME
-) -> np.ndarray:
-    """tf2_msgs/TFMessage with one geometry_msgs/TransformStamped frame -> child."""
+def tf_message(timing: Timing, s: PoseStream) -> np.ndarray:
+    """tf2_msgs/TFMessage with one geometry_msgs/TransformStamped map -> body: the pose s at `timing`."""
     tr = "transforms.0"
-    sizes = {"transforms": 1, f"{tr}.header.frame_id": frame, f"{tr}.child_frame_id": child}
+    sizes = {"transforms": 1, f"{tr}.header.frame_id": schema.WORLD_FRAME, f"{tr}.child_frame_id": schema.BODY_FRAME}
     rec, _lay = records_for("tf2_msgs/msg/TFMessage", "ros1", len(timing), sizes)
     rec[f"{tr}.header.seq"] = timing.seq
     set_stamps(rec, timing.stamp_ns, header=f"{tr}.header")
-    set_vector(rec, f"{tr}.transform.translation", p)
-    set_vector(rec, f"{tr}.transform.rotation", q)
+    set_vector(rec, f"{tr}.transform.translation", s.p_ned)
+    set_vector(rec, f"{tr}.transform.rotation", s.q_ned)
     return rows(rec)
 
 
-def vector3_stamped(timing: Timing, v: np.ndarray, frame: str = VELOCITY_FRAME) -> np.ndarray:
-    """geometry_msgs/Vector3Stamped."""
-    rec = _records("geometry_msgs/msg/Vector3Stamped", timing, {"header.frame_id": frame})
-    set_vector(rec, "vector", v)
+def vector3_stamped(s: VectorStream) -> np.ndarray:
+    """geometry_msgs/Vector3Stamped in `body`."""
+    rec = _records("geometry_msgs/msg/Vector3Stamped", s.timing, {"header.frame_id": VELOCITY_FRAME})
+    set_vector(rec, "vector", s.v)
     return rows(rec)
 
 
-def imu(
-    timing: Timing,
-    q: np.ndarray,
-    q_cov: np.ndarray,
-    w: np.ndarray,
-    w_cov: np.ndarray,
-    f: np.ndarray,
-    f_cov: np.ndarray,
-    frame: str = IMU_FRAME,
-) -> np.ndarray:
-    """sensor_msgs/Imu."""
-    rec = _records("sensor_msgs/msg/Imu", timing, {"header.frame_id": frame})
-    set_vector(rec, "orientation", q)
-    rec["orientation_covariance"] = q_cov
-    set_vector(rec, "angular_velocity", w)
-    rec["angular_velocity_covariance"] = w_cov
-    set_vector(rec, "linear_acceleration", f)
-    rec["linear_acceleration_covariance"] = f_cov
+def imu(s: ImuStream) -> np.ndarray:
+    """sensor_msgs/Imu in `imu`."""
+    rec = _records("sensor_msgs/msg/Imu", s.timing, {"header.frame_id": IMU_FRAME})
+    set_vector(rec, "orientation", s.q_ned)
+    rec["orientation_covariance"] = s.orientation_cov
+    set_vector(rec, "angular_velocity", s.w_frd)
+    rec["angular_velocity_covariance"] = s.w_cov
+    set_vector(rec, "linear_acceleration", s.f_frd)
+    rec["linear_acceleration_covariance"] = s.f_cov
     return rows(rec)
 
 
-def navsatfix(
-    timing: Timing, lat: np.ndarray, lon: np.ndarray, alt: np.ndarray, cov: np.ndarray, frame: str = GPS_FRAME
-) -> np.ndarray:
-    """sensor_msgs/NavSatFix (status GBAS fix, GPS service, diagonal known covariance)."""
-    rec = _records("sensor_msgs/msg/NavSatFix", timing, {"header.frame_id": frame})
+def navsatfix(s: GpsStream) -> np.ndarray:
+    """sensor_msgs/NavSatFix in `gps` (status GBAS fix, GPS service, diagonal known covariance)."""
+    rec = _records("sensor_msgs/msg/NavSatFix", s.timing, {"header.frame_id": GPS_FRAME})
     rec["status.status"] = NAVSAT_STATUS_GBAS_FIX
     rec["status.service"] = NAVSAT_SERVICE_GPS
-    rec["latitude"] = lat
-    rec["longitude"] = lon
-    rec["altitude"] = alt
-    rec["position_covariance"] = cov
+    rec["latitude"] = s.lat_deg
+    rec["longitude"] = s.lon_deg
+    rec["altitude"] = s.alt_m
+    rec["position_covariance"] = s.cov_enu
     rec["position_covariance_type"] = COVARIANCE_TYPE_DIAGONAL_KNOWN
     return rows(rec)
 
 
-def time_reference(timing: Timing, source: str = GPS_TIME_SOURCE, frame: str = GPS_FRAME) -> np.ndarray:
-    """sensor_msgs/TimeReference: header.stamp the host clock, time_ref the GPS time."""
-    rec = _records("sensor_msgs/msg/TimeReference", timing, {"header.frame_id": frame, "source": source})
+def time_reference(timing: Timing) -> np.ndarray:
+    """sensor_msgs/TimeReference in `gps`, source `gps`: header.stamp the host clock, time_ref the GPS time."""
+    rec = _records("sensor_msgs/msg/TimeReference", timing, {"header.frame_id": GPS_FRAME, "source": GPS_TIME_SOURCE})
     set_time(rec, "time_ref", timing.t_gps_ns)
     return rows(rec)
 
@@ -151,33 +142,21 @@ def ford_topics(sensors: VehicleSensors) -> list[RawTopic]:
     """The Ford topics of one vehicle, serialized, in schema.TOPICS order."""
     store = ros1_typestore()
     s = sensors
-    payload: dict[str, tuple[np.ndarray, np.ndarray]] = {
-        "/pose_ground_truth": (
-            s.ground_truth.timing.record_ns,
-            pose_stamped(s.ground_truth.timing, s.ground_truth.p_ned, s.ground_truth.q_ned),
-        ),
-        "/pose_raw": (s.raw.timing.record_ns, pose_stamped(s.raw.timing, s.raw.p_ned, s.raw.q_ned)),
-        "/pose_localized": (
-            s.localized.timing.record_ns,
-            pose_stamped(s.localized.timing, s.localized.p_ned, s.localized.q_ned),
-        ),
-        "/tf": (s.tf_timing.record_ns, tf_message(s.tf_timing, s.ground_truth.p_ned, s.ground_truth.q_ned)),
-        "/velocity_raw": (s.velocity.timing.record_ns, vector3_stamped(s.velocity.timing, s.velocity.v)),
-        "/imu": (
-            s.imu.timing.record_ns,
-            imu(s.imu.timing, s.imu.q_ned, s.imu.orientation_cov, s.imu.w_frd, s.imu.w_cov, s.imu.f_frd, s.imu.f_cov),
-        ),
-        "/gps": (
-            s.gps.timing.record_ns,
-            navsatfix(s.gps.timing, s.gps.lat_deg, s.gps.lon_deg, s.gps.alt_m, s.gps.cov_enu),
-        ),
-        "/gps_time": (s.gps_time.record_ns, time_reference(s.gps_time)),
+    payload: dict[str, tuple[Timing, np.ndarray]] = {
+        "/pose_ground_truth": (s.ground_truth.timing, pose_stamped(s.ground_truth)),
+        "/pose_raw": (s.raw.timing, pose_stamped(s.raw)),
+        "/pose_localized": (s.localized.timing, pose_stamped(s.localized)),
+        "/tf": (s.tf_timing, tf_message(s.tf_timing, s.ground_truth)),
+        "/velocity_raw": (s.velocity.timing, vector3_stamped(s.velocity)),
+        "/imu": (s.imu.timing, imu(s.imu)),
+        "/gps": (s.gps.timing, navsatfix(s.gps)),
+        "/gps_time": (s.gps_time, time_reference(s.gps_time)),
     }
     out = []
     for spec in schema.TOPICS:
         msgdef, md5 = store.generate_msgdef(spec.msgtype)
-        record_ns, data = payload[spec.topic]
-        out.append(RawTopic(spec.topic, spec.msgtype, msgdef, md5, record_ns, data, callerid=CALLER_ID))
+        timing, data = payload[spec.topic]
+        out.append(RawTopic(spec.topic, spec.msgtype, msgdef, md5, timing.record_ns, data, callerid=CALLER_ID))
     return out
 
 
