@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -164,7 +165,7 @@ def _world_points(rev):
     dt = hdl32e.firing_offsets_us()[0][pts.laser] * 1e-6
     origin = rev.block_origin[block] + rev.block_vel[block] * dt[:, None]
     world = origin + np.einsum("nij,nj->ni", rev.block_rot[block], pts.xyz_m)
-    sub = rev.block_sub(block)
+    sub = np.searchsorted(rev.sub_start, block, side="right") - 1  # the sub-batch of each block
     t_block_s = (rev.t_first_ns[block // 12] + np.rint((block % 12) * 46080) - rev.sub_t_ref_ns[sub]) * 1e-9
     return world, rev.hit.reshape(-1)[keep], t_block_s, np.linalg.norm(pts.xyz_m, axis=1), sub
 
@@ -172,8 +173,11 @@ def _world_points(rev):
 def _on_surfaces(rev, world, hit, t_s, sub) -> np.ndarray:
     """Each point's distance to the surface of the primitive it hit, as posed in its block's sub-batch."""
     out = np.empty(len(hit))
-    for i in np.unique(sub):
-        prims = rev.primitives_at(int(i))
+    n, p = rev.n_static, rev.primitives
+    for i in np.unique(sub):  # the table the ray caster saw in sub-batch i (centres at sub_t_ref_ns[i])
+        prims = replace(p, center=np.concatenate([p.center[:n], rev.moving_center[i]]),
+                        axes=np.concatenate([p.axes[:n], rev.moving_axes[i]]),
+                        vel=np.concatenate([p.vel[:n], rev.moving_vel[i]]))  # fmt: skip
         for k in np.unique(hit[sub == i]):
             sel = (sub == i) & (hit == k)
             out[sel] = _surface_distance(prims, k, world[sel], t_s[sel])

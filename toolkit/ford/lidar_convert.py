@@ -19,6 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from toolkit.errors import InputError
+from toolkit.ford.lidar_msgs import SCAN_MSGTYPE
+from toolkit.ford.lidar_rig import CALIBRATION_FILE
 from toolkit.geometry import FRD_TO_FLU, matrix_to_quat, quat_to_matrix
 from toolkit.io.bag1 import u32_at
 from toolkit.io.frames import prefixed_frame
@@ -29,13 +31,11 @@ from toolkit.ros import layout as rl
 from toolkit.ros.columns import Payloads, encode
 from toolkit.ros.records import records_for
 from toolkit.ros.transcode import prefixes_match_at
-from toolkit.ros.typestores import ros1_typestore, ros2_typestore
+from toolkit.ros.typestores import ros1_typestore, typestore_for
 
-SCAN_MSGTYPE = "velodyne_msgs/msg/VelodyneScan"
 CLOUD_MSGTYPE = "sensor_msgs/msg/PointCloud2"
 TF_MSGTYPE = "tf2_msgs/msg/TFMessage"
 TF_STATIC_TOPIC = "/tf_static"
-CALIBRATION_FILE = "calibration_hdl32e.yaml"
 LIDAR_MODES = ("points", "packets", "both")
 PACKET_STAMPS = "packets[].stamp"  # each packet's own time (host clock as recorded), shifted like the header
 
@@ -155,19 +155,14 @@ def _time_at(buf: np.ndarray, at: np.ndarray) -> np.ndarray:
     return u32_at(buf, at) * 1_000_000_000 + u32_at(buf, at + 4)
 
 
-def _cloud_sizes(frame: str, n_points: int) -> dict:
-    sizes: dict = {"header.frame_id": frame, "fields": len(POINT_FIELDS), "data": n_points * POINT_DTYPE.itemsize}
-    for i, f in enumerate(POINT_FIELDS):
-        sizes[f"fields.{i}.name"] = f[0]
-    return sizes
-
-
 @lru_cache(maxsize=64)
 def _cloud_template(frame: str, encoding: str) -> tuple[np.ndarray, dict[str, int]]:
     """The bytes of a PointCloud2 of no points in `frame` (height 1, XYZIRT fields, point_step 22, dense),
     through the codec, and the offsets to patch: width, row_step, the data length prefix (the points follow
     it, then is_dense), header stamp, seq (ROS 1)."""
-    rec, lay = records_for(CLOUD_MSGTYPE, encoding, 1, _cloud_sizes(frame, 0), ros_store(encoding))
+    sizes = {"header.frame_id": frame, "fields": len(POINT_FIELDS), "data": 0}
+    sizes.update({f"fields.{i}.name": f[0] for i, f in enumerate(POINT_FIELDS)})
+    rec, lay = records_for(CLOUD_MSGTYPE, encoding, 1, sizes, typestore_for(encoding))
     rec["height"] = 1
     for k, (_name, f_off, dtype, count) in enumerate(POINT_FIELDS):
         rec[f"fields.{k}.offset"] = f_off
@@ -222,11 +217,6 @@ def _put_u32(buf: np.ndarray, at: np.ndarray, values: np.ndarray) -> None:
 
 def _text(frame: object) -> str:
     return frame.decode() if isinstance(frame, bytes) else str(frame)
-
-
-def ros_store(encoding: str):
-    """The codec's shared store of an encoding."""
-    return ros1_typestore() if encoding == "ros1" else ros2_typestore()
 
 
 def load_calibration(directory: Path) -> Decoder:

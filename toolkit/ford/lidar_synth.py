@@ -72,21 +72,6 @@ class Revolution:
     moving_axes: np.ndarray  # (s, m, 3, 3)
     moving_vel: np.ndarray  # (s, m, 3)
 
-    def block_sub(self, block: np.ndarray) -> np.ndarray:
-        """The sub-batch of each block index."""
-        return np.searchsorted(self.sub_start, block, side="right") - 1
-
-    def primitives_at(self, sub: int) -> Primitives:
-        """The table the ray caster saw in sub-batch `sub`: its centres hold at sub_t_ref_ns[sub], moving at vel."""
-        n = self.n_static
-        p = self.primitives
-        return replace(
-            p,
-            center=np.concatenate([p.center[:n], self.moving_center[sub]]),
-            axes=np.concatenate([p.axes[:n], self.moving_axes[sub]]),
-            vel=np.concatenate([p.vel[:n], self.moving_vel[sub]]),
-        )
-
 
 class LidarSimulator:
     """The revolutions of sensor `color` on vehicle `vehicle` (1 lead, 2 follower) of a scene."""

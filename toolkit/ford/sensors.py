@@ -245,13 +245,6 @@ def _nominal_times(t0_ns: int, duration_s: float, rate_hz: float, phase_ns: int)
     return t0_ns + phase_ns + np.round(k * (1e9 / rate_hz)).astype(np.int64)
 
 
-def _stamps(
-    rng: np.random.Generator, t_gps: np.ndarray, host_offset_ns: int, noise: NoiseModel
-) -> tuple[np.ndarray, np.ndarray]:
-    stamp = t_gps + host_offset_ns + np.round(rng.normal(0.0, noise.jitter_sigma_ns, len(t_gps))).astype(np.int64)
-    return stamp, _fifo(stamp + _latency(rng, len(t_gps), noise))
-
-
 def _fifo(record_ns: np.ndarray) -> np.ndarray:
     """A topic's messages arrive in publish order (one FIFO queue): a late one holds up those behind it."""
     return np.maximum.accumulate(record_ns)
@@ -273,8 +266,8 @@ def _group_timing(
     keep = np.flatnonzero(_drop_mask(rng, len(t_nominal), rng.uniform(*noise.gap_fraction), rate_hz))
     keep = keep[(t_nominal[keep] >= window_ns[0]) & (t_nominal[keep] < window_ns[1])]
     t = t_nominal[keep]
-    stamp, record = _stamps(rng, t, host_offset_ns, noise)
-    return keep, Timing(keep.astype(np.uint32), t, stamp, record)
+    stamp = t + host_offset_ns + np.round(rng.normal(0.0, noise.jitter_sigma_ns, len(t))).astype(np.int64)
+    return keep, Timing(keep.astype(np.uint32), t, stamp, _fifo(stamp + _latency(rng, len(t), noise)))
 
 
 def _relatency(rng: np.random.Generator, timing: Timing, noise: NoiseModel) -> Timing:
