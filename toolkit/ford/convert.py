@@ -207,15 +207,12 @@ def _analyse(paths: Sequence[Path], options: ConvertOptions, store1: Any, warnin
             vehicle = name.vehicle if name else None
         ns = _lookup(options.namespaces, path)
         if ns is None:
-            if kind == "ford":
-                if vehicle is None:
-                    raise InputError(
-                        f"{path}: cannot tell which vehicle this Ford bag is; name it like 2017-07-24-V1-Log1.bag "
-                        f"or pass --vehicle {path.name}=1"
-                    )
-                ns = f"/v{int(vehicle)}"
-            else:
-                ns = f"/v{int(vehicle)}" if vehicle is not None else ""
+            if kind == "ford" and vehicle is None:
+                raise InputError(
+                    f"{path}: cannot tell which vehicle this Ford bag is; name it like 2017-07-24-V1-Log1.bag "
+                    f"or pass --vehicle {path.name}=1"
+                )
+            ns = f"/v{int(vehicle)}" if vehicle is not None else ""
         ns = "/" + ns.strip("/") if ns.strip("/") else ""
         clock = None
         sync = options.clock_sync

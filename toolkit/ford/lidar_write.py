@@ -91,13 +91,8 @@ def write_lidar_bag(
     gt_rec = gt_gps + host_offset_ns + rng.integers(1_000_000, 3_000_000, size=len(gt_gps))
     n_fixed = len(topics)
     gt_conn = n_fixed + len(colors)
-    starts = [int(np.asarray(t.record_ns).min()) for t in topics if len(t.record_ns)]
-    ends = [int(np.asarray(t.record_ns).max()) for t in topics if len(t.record_ns)]
-    for s in scheds:
-        if len(s.record_ns):
-            starts.append(int(s.record_ns[0]))
-            ends.append(int(s.record_ns[-1]))
-    t_lo, t_hi = min(*starts, int(gt_rec[0])), max(*ends, int(gt_rec[-1]))
+    times = [np.asarray(r) for r in [*(t.record_ns for t in topics), *(s.record_ns for s in scheds), gt_rec] if len(r)]
+    t_lo, t_hi = min(int(r.min()) for r in times), max(int(r.max()) for r in times)
     total = sum(len(s.bounds) for s in scheds)
     done = 0
     windows = [(w0, w0 + WINDOW_NS) for w0 in range(t_lo, t_hi + 1, WINDOW_NS)]

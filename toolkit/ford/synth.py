@@ -240,13 +240,9 @@ def write_ford_bags(
     try:
         out.mkdir(parents=True, exist_ok=True)
         with output_group([paths[1], paths[2]], force) as group:  # both bags or neither
-            tmp1, tmp2 = group.temp(paths[1]), group.temp(paths[2])
-            if not colors:
-                write_bag(tmp1, ford_topics(sensors[1]), compression=compression)
-                write_bag(tmp2, ford_topics(sensors[2]), compression=compression)
-            else:
-                for v in {1, 2} - set(lidar_on):  # a vehicle without LiDAR: its plain bag
-                    write_bag(group.temp(paths[v]), ford_topics(sensors[v]), compression=compression)
+            for v in sorted({1, 2} - set(lidar_on if colors else ())):  # a vehicle without LiDAR: its plain bag
+                write_bag(group.temp(paths[v]), ford_topics(sensors[v]), compression=compression)
+            if colors:
                 scans = _write_lidar_bags({v: group.temp(paths[v]) for v in lidar_on}, scenario, sensors, offsets,
                                           colors, seed, compression, progress, distractors)  # fmt: skip
         if colors:
