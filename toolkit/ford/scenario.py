@@ -309,17 +309,20 @@ def _heading_integral(
         return yaw_start[k] + ka[k] * d + 0.5 * dk[k] * d * d
 
     # Position: 3-point Gauss-Legendre per grid interval on the exact heading, then cumulative sums.
-    gl_x = np.array([-np.sqrt(0.6), 0.0, np.sqrt(0.6)])
-    gl_w = np.array([5.0, 8.0, 5.0]) / 9.0
-    mid = 0.5 * (s[1:] + s[:-1])
-    half = 0.5 * np.diff(s)
-    pts = mid[:, None] + half[:, None] * gl_x[None, :]
+    pts, gl_w, half = _gauss_legendre(s)
     hd = heading(pts)
     dn = np.sum(gl_w * np.cos(hd), axis=1) * half
     de = np.sum(gl_w * np.sin(hd), axis=1) * half
     north = np.concatenate([[0.0], np.cumsum(dn)])
     east = np.concatenate([[0.0], np.cumsum(de)])
     return heading(s), np.stack([north, east], axis=1)
+
+
+def _gauss_legendre(s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """3-point Gauss-Legendre nodes in each interval of the grid s, (n - 1, 3); the weights; the half widths."""
+    half = 0.5 * np.diff(s)
+    gl_x = np.array([-np.sqrt(0.6), 0.0, np.sqrt(0.6)])
+    return 0.5 * (s[1:] + s[:-1])[:, None] + half[:, None] * gl_x[None, :], np.array([5.0, 8.0, 5.0]) / 9.0, half
 
 
 def _smooth_noise(rng: np.random.Generator, s: np.ndarray, n: int, amp: tuple[float, float], wl: tuple[float, float]):
@@ -332,12 +335,8 @@ def _smooth_noise(rng: np.random.Generator, s: np.ndarray, n: int, amp: tuple[fl
 
 def _horizontal_arc_length(s: np.ndarray, pos: BSpline) -> np.ndarray:
     """Arc length of the horizontal projection of pos(s) at the grid s (3-point Gauss-Legendre per interval)."""
-    gl_x = np.array([-np.sqrt(0.6), 0.0, np.sqrt(0.6)])
-    gl_w = np.array([5.0, 8.0, 5.0]) / 9.0
-    mid = 0.5 * (s[1:] + s[:-1])
-    half = 0.5 * np.diff(s)
-    pts = (mid[:, None] + half[:, None] * gl_x[None, :]).ravel()
-    d1 = pos(pts, 1)
+    pts, gl_w, half = _gauss_legendre(s)
+    d1 = pos(pts.ravel(), 1)
     speed = np.hypot(d1[:, 0], d1[:, 1]).reshape(-1, 3)
     return s[0] + np.concatenate([[0.0], np.cumsum(np.sum(gl_w * speed, axis=1) * half)])
 
