@@ -115,12 +115,8 @@ def _type(summary, ch) -> str:
 
 def lidar_topics(path: str | Path) -> list[LidarTopic]:
     """LiDAR topics of a .bag or .mcap (none for other files)."""
-    suffix = Path(path).suffix
-    if suffix == ".bag":
-        return bag_lidar_topics(path)
-    if suffix == ".mcap":
-        return mcap_lidar_topics(path)
-    return []
+    read = {".bag": bag_lidar_topics, ".mcap": mcap_lidar_topics}.get(Path(path).suffix)
+    return read(path) if read else []
 
 
 def format_lidar(topics: list[LidarTopic]) -> str:

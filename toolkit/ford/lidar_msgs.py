@@ -78,21 +78,15 @@ def encode_objects(
     """visualization_msgs/MarkerArray (ROS 1 bytes) of CUBE markers, one per object (see the module doc)."""
     sec, nsec = stamp_ns // 1_000_000_000, stamp_ns % 1_000_000_000
     header = struct.pack("<III", seq, sec, nsec) + _string(OBJECTS_FRAME)
-    life = struct.pack("<ii", OBJECTS_LIFETIME_NS // 1_000_000_000, OBJECTS_LIFETIME_NS % 1_000_000_000)
+    # lifetime, frame_locked 0, no points, no colors
+    life = struct.pack("<iiBII", OBJECTS_LIFETIME_NS // 1_000_000_000, OBJECTS_LIFETIME_NS % 1_000_000_000, 0, 0, 0)
     parts = [struct.pack("<I", len(names))]
     for i, (name, role) in enumerate(zip(names, roles, strict=True)):
-        parts.append(header)
-        parts.append(_string(role))
-        parts.append(struct.pack("<iii", int(numbers[i]), _MARKER_CUBE, _MARKER_ADD))
-        parts.append(struct.pack("<7d", *center[i], *quat_xyzw[i]))
-        parts.append(struct.pack("<3d", *size_m[i]))
-        parts.append(struct.pack("<4f", *ROLE_COLORS[role]))
-        parts.append(life)
-        parts.append(b"\x00")  # frame_locked
-        parts.append(struct.pack("<II", 0, 0))  # points, colors
-        parts.append(_string(name))
-        parts.append(_string(""))  # mesh_resource
-        parts.append(b"\x00")  # mesh_use_embedded_materials
+        # id, type, action, pose (position, orientation), scale, color
+        body = struct.pack("<iii10d4f", int(numbers[i]), _MARKER_CUBE, _MARKER_ADD, *center[i], *quat_xyzw[i],
+                           *size_m[i], *ROLE_COLORS[role])  # fmt: skip
+        # header, ns, id .. color, lifetime .. colors, text, mesh_resource, mesh_use_embedded_materials
+        parts += [header, _string(role), body, life, _string(name), _string(""), b"\x00"]
     return b"".join(parts)
 
 

@@ -146,10 +146,7 @@ class LidarSimulator:
         unwrapped = np.rint(self.azimuth0_deg * 100.0 + np.arange(ks.start, ks.stop) * self._units_per_packet)
         rev = (unwrapped // hdl32e.AZIMUTH_UNITS_PER_REV).astype(np.int64)
         cuts = np.flatnonzero(np.diff(rev)) + 1
-        out = []
-        for a, b in itertools.pairwise(cuts):
-            out.append((int(rev[a]), ks.start + int(a), ks.start + int(b)))
-        return out
+        return [(int(rev[a]), ks.start + int(a), ks.start + int(b)) for a, b in itertools.pairwise(cuts)]
 
     def revolutions(self, t_start_ns: int, t_end_ns: int) -> Iterator[Revolution]:
         """Every complete revolution in the span, in order."""

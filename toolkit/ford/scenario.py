@@ -184,10 +184,8 @@ class _Plan:
         v_c = rng.uniform(*CRUISE_SPEED_MPS)
         d1 = self.ramp(v_c, accel, decel)
         cruise = rng.uniform(60.0, 260.0)
-        dur_ramp_down = _ramp_duration(v_c, v_end, accel, decel)
-        d3 = 0.5 * (v_c + v_end) * dur_ramp_down
         self.hold(cruise / v_c, v_c)
-        self.ramp(v_end, accel, decel)
+        d3 = self.ramp(v_end, accel, decel)
         self.straight(d1)
         if cruise > 120.0 and rng.random() < 0.6:
             radius = rng.uniform(max(160.0, v_c**2 / 1.2), 450.0)

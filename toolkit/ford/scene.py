@@ -409,11 +409,10 @@ class Scene:
             )
         return Primitives.concat(parts)
 
-    def _car_sizes(self, rng, n: int) -> tuple[np.ndarray, np.ndarray]:
+    def _car_sizes(self, rng, n: int) -> np.ndarray:
+        """(n, 3) sizes of cars drawn from CAR_TYPES by their probabilities."""
         p = np.array([t[4] for t in CAR_TYPES])
-        kind = rng.choice(len(CAR_TYPES), size=n, p=p / p.sum())
-        sizes = np.array([t[1:4] for t in CAR_TYPES])[kind]
-        return sizes, kind
+        return np.array([t[1:4] for t in CAR_TYPES])[rng.choice(len(CAR_TYPES), size=n, p=p / p.sum())]
 
     def _parked_cars(self, rng) -> Cars:
         ids, sizes_all, bottoms, rots = [], [], [], []
@@ -423,7 +422,7 @@ class Scene:
             s = rng.uniform(0.0, 20.0)
             while s < self.s_max_m - 10.0:
                 if rng.random() < PARKED_PROBABILITY * self.distractors:
-                    size, _ = self._car_sizes(rng, 1)
+                    size = self._car_sizes(rng, 1)
                     s_list.append(s + size[0, 0] / 2)
                     size_list.append(size[0])
                     s += size[0, 0] + rng.uniform(0.8, 3.0)
@@ -464,7 +463,7 @@ class Scene:
         s0 = rng.uniform(0.0, 100.0) + np.cumsum(gaps)
         s0 = s0[s0 < horizon] if m > 0.0 else s0[:0]
         n = len(s0)
-        size, _ = self._car_sizes(rng, n)
+        size = self._car_sizes(rng, n)
         return Traffic(
             ids=np.array([f"oncoming_{i}" for i in range(n)], dtype=object),
             size_m=size,
@@ -541,11 +540,9 @@ class Scene:
             t_s = (t_ns - self.scenario.t0_gps_ns) * 1e-9
             s = tr.s0_m[idx] - tr.speed_mps[idx] * t_s[:, None]
             b, r, v = self._oncoming_pose(np.tile(idx, n_t), s.reshape(-1))
-            bottom[:, rows], rot[:, rows], vel[:, rows] = (
-                b.reshape(n_t, -1, 3),
-                r.reshape(n_t, -1, 3, 3),
-                v.reshape(n_t, -1, 3),
-            )
+            bottom[:, rows] = b.reshape(n_t, -1, 3)
+            rot[:, rows] = r.reshape(n_t, -1, 3, 3)
+            vel[:, rows] = v.reshape(n_t, -1, 3)
         return Cars(
             ids=np.tile(ids, n_t),
             role=np.tile(np.asarray(cars.role), n_t),

@@ -25,7 +25,7 @@ latency (FIFO per topic, so record times never go backwards within a topic).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -272,8 +272,7 @@ def _group_timing(
 
 def _relatency(rng: np.random.Generator, timing: Timing, noise: NoiseModel) -> Timing:
     """Another topic of the same packet: same stamps, its own arrival latency."""
-    record = _fifo(timing.stamp_ns + _latency(rng, len(timing), noise))
-    return Timing(timing.seq, timing.t_gps_ns, timing.stamp_ns, record)
+    return replace(timing, record_ns=_fifo(timing.stamp_ns + _latency(rng, len(timing), noise)))
 
 
 def draw_host_offsets(rng: np.random.Generator) -> dict[int, int]:
@@ -393,9 +392,7 @@ def simulate_sensors(
     t_loc_nom = _nominal_times(t0, dur, LOCALIZED_RATE_HZ, phase)
     keep_loc, loc_timing = _group_timing(rng, t_loc_nom, host_minus_gps_ns, noise, window)
     processing = np.round(rng.uniform(*noise.localized_latency_ns, len(keep_loc))).astype(np.int64)
-    loc_timing = Timing(
-        loc_timing.seq, loc_timing.t_gps_ns, loc_timing.stamp_ns, _fifo(loc_timing.record_ns + processing)
-    )
+    loc_timing = replace(loc_timing, record_ns=_fifo(loc_timing.record_ns + processing))
     t_loc = loc_timing.t_gps_ns
     tr_loc = scenario.sample(vehicle, t_loc)
     k = len(t_loc)
