@@ -129,10 +129,7 @@ def is_ford_bag(conns: Sequence[BagConnection]) -> bool:
 
 
 def _lookup(mapping: dict[str, Any], path: Path) -> Any:
-    for key in (str(path), path.name, path.stem, str(path.resolve())):
-        if key in mapping:
-            return mapping[key]
-    return None
+    return next((mapping[k] for k in (str(path), path.name, path.stem, str(path.resolve())) if k in mapping), None)
 
 
 def _selected(topic: str, out_topic: str, options: ConvertOptions) -> bool:

@@ -13,6 +13,7 @@ import numpy as np
 
 from toolkit.ford.lidar_convert import CLOUD_MSGTYPE, SCAN_MSGTYPE
 from toolkit.ros.columns import decode
+from toolkit.ros.records import time_ns
 
 SAMPLE_REVOLUTIONS = 50
 
@@ -40,7 +41,7 @@ def _scan_points(cols: dict, pick: np.ndarray) -> np.ndarray:
     n = cols["packets#n"].astype(np.int64)
     s = np.concatenate([[0], np.cumsum(n)])
     data = cols["packets[].data"].reshape(-1, 1206)
-    t = cols["packets[].stamp.sec"].astype(np.int64) * 10**9 + cols["packets[].stamp.nanosec"]
+    t = time_ns(cols, "packets[].stamp")
     return np.array([len(dec.decode(data[s[i] : s[i + 1]], t[s[i] : s[i + 1]])) for i in pick if n[i]], np.int64)
 
 

@@ -161,9 +161,7 @@ class LidarSimulator:
         t_block = (sched.t_first_ns[:, None] + np.rint(np.arange(12) * hdl32e.FIRING_CYCLE_US * 1e3)).reshape(-1)
         t_block = t_block.astype(np.int64)
         nb = len(t_block)
-        origin = np.empty((nb, 3))
-        r_ws = np.empty((nb, 3, 3))
-        vel = np.empty((nb, 3))
+        origin, r_ws, vel = np.empty((nb, 3)), np.empty((nb, 3, 3)), np.empty((nb, 3))
         tr = self.truth
         block_poses(int(tr.t_ns[0]), float(PERIOD_NS), tr.p_ned, tr.q_ned, tr.v_body, tr.w_body, t_block, self.r_bs,
                     self.t_bs, origin, r_ws, vel)  # fmt: skip
@@ -209,10 +207,8 @@ class LidarSimulator:
             self._bin_items = np.zeros(2 * need, np.int64)
         gauss = self.rng.standard_normal((nb, hdl32e.N_LASERS), dtype=np.float32)
         bits = self.rng.integers(0, 1 << 32, size=(nb, hdl32e.N_LASERS), dtype=np.uint32)
-        out_range = np.empty((nb, hdl32e.N_LASERS), np.float32)
-        out_units = np.empty((nb, hdl32e.N_LASERS), np.uint16)
-        out_int = np.empty((nb, hdl32e.N_LASERS), np.uint8)
-        out_hit = np.empty((nb, hdl32e.N_LASERS), np.int32)
+        kinds = (np.float32, np.uint16, np.uint8, np.int32)
+        out_range, out_units, out_int, out_hit = (np.empty((nb, hdl32e.N_LASERS), k) for k in kinds)
         g = self.scene.ground
         azimuth = sched.azimuth_cdeg.reshape(-1).astype(np.int64)
         prev, has_prev = np.zeros((hdl32e.N_LASERS, 5)), np.zeros(hdl32e.N_LASERS, np.bool_)  # carried across calls

@@ -32,6 +32,7 @@ from toolkit.io.bag1 import u32_at
 from toolkit.io.frames import is_world_frame, prefixed_frame
 from toolkit.ros.columns import decode, encode
 from toolkit.ros.layout import CDR_LE_HEADER, list_fields
+from toolkit.ros.records import time_ns
 from toolkit.ros.typestores import ros1_typestore, ros2_typestore
 
 MARKERS_MSGTYPE = "visualization_msgs/msg/MarkerArray"
@@ -65,7 +66,7 @@ class MarkersToCdr:
         cols.pop("header.seq")
         k = len(m_off)
         frames = cols["header.frame_id"]
-        stamps = cols["header.stamp.sec"].astype(np.int64) * 1_000_000_000 + cols["header.stamp.nanosec"]
+        stamps = time_ns(cols, "header.stamp")
         if self.offset_ns is not None:
             stamps = stamps - self.offset_ns
             if stamps.size and stamps.min() < 0:

@@ -225,16 +225,14 @@ def ego_primitives() -> Primitives:
 def _split_boxes(center: np.ndarray, rot: np.ndarray, half: np.ndarray, refl: np.ndarray) -> Primitives:
     """Boxes cut into pieces of at most BUILDING_PIECE_M per side: the same solid, with tight bounding spheres
     (what the ray caster's culling works with)."""
-    parts = []
+    parts = [_primitives(KIND_BOX, np.zeros((0, 3)), np.eye(3), np.zeros((0, 3)), 0.0)]  # an empty table, for none
     for c, r, h, f in zip(center, rot, half, refl, strict=True):
         n = np.maximum(1, np.ceil(2 * h / BUILDING_PIECE_M).astype(int))
         ph = h / n
         grids = [(np.arange(k) * 2 + 1 - k) * q for k, q in zip(n, ph, strict=True)]
         local = np.stack(np.meshgrid(*grids, indexing="ij"), axis=-1).reshape(-1, 3)
         parts.append(_primitives(KIND_BOX, c + local @ r.T, r, np.tile(ph, (len(local), 1)), f))
-    return (
-        Primitives.concat(parts) if parts else _primitives(KIND_BOX, np.zeros((0, 3)), np.eye(3), np.zeros((0, 3)), 0.0)
-    )
+    return Primitives.concat(parts)
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -524,9 +522,7 @@ class Scene:
         t_ns = np.asarray(t_ns, np.int64)
         n_t, n = len(t_ns), len(cars)
         ids = np.asarray(cars.ids)
-        bottom = np.empty((n_t, n, 3))
-        rot = np.empty((n_t, n, 3, 3))
-        vel = np.empty((n_t, n, 3))
+        bottom, rot, vel = np.empty((n_t, n, 3)), np.empty((n_t, n, 3, 3)), np.empty((n_t, n, 3))
         other = f"V{3 - ego}"
         rows = np.flatnonzero(ids == other)
         if len(rows):

@@ -33,6 +33,7 @@ from toolkit.ford.scenario import PERIOD_NS, Scenario, VehicleTruth, ar1_filter
 from toolkit.ford.schema import IMU_LEVER_ARM_FRD_M, ORIGIN_LAT_DEG, ORIGIN_LON_DEG
 from toolkit.geometry import (
     enu_to_geodetic,
+    ned_to_enu_vector,
     quat_conjugate,
     quat_from_rotvec,
     quat_multiply,
@@ -377,8 +378,7 @@ def simulate_sensors(
         + _interp_rows(t_imu, truth.t_ns, gm_pos)
         + rng.standard_normal((m, 3)) * np.asarray(noise.raw_pos_white_sigma_m)
     )
-    enu = np.stack([p_gps[:, 1], p_gps[:, 0], -p_gps[:, 2]], axis=1)
-    geo = enu_to_geodetic(enu, ORIGIN_LAT_DEG, ORIGIN_LON_DEG, GPS_ORIGIN_ALT_M)
+    geo = enu_to_geodetic(ned_to_enu_vector(p_gps), ORIGIN_LAT_DEG, ORIGIN_LON_DEG, GPS_ORIGIN_ALT_M)
     pos_sd = np.sqrt(np.asarray(noise.raw_pos_gm_sigma_m) ** 2 + np.asarray(noise.raw_pos_white_sigma_m) ** 2)
     gps = GpsStream(gps_timing, geo[:, 0], geo[:, 1], geo[:, 2], np.diag(pos_sd[[1, 0, 2]] ** 2).ravel())
     gps_time = _relatency(rng, imu_timing, noise)
