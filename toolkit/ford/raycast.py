@@ -114,16 +114,8 @@ def _ground_at(x, y, flat, nx, ny, x0, y0, inv_cell):
     """Bilinear ground (down coordinate) and its gradient at world (x, y); the grid's edge extends outward.
     `flat` is the (ny, nx) height grid flattened (down[j, i] at j * nx + i), indexed unsigned: numba then emits
     no negative-index wraparound for the four loads (with the culling rows below, ~9 % of the kernel's time)."""
-    fx = (x - x0) * inv_cell
-    fy = (y - y0) * inv_cell
-    if fx < 0.0:
-        fx = 0.0
-    if fy < 0.0:
-        fy = 0.0
-    if fx > nx - 1.000001:
-        fx = nx - 1.000001
-    if fy > ny - 1.000001:
-        fy = ny - 1.000001
+    fx = min(max((x - x0) * inv_cell, 0.0), nx - 1.000001)
+    fy = min(max((y - y0) * inv_cell, 0.0), ny - 1.000001)
     i = int(fx)
     j = int(fy)
     u = fx - i
@@ -277,16 +269,8 @@ def block_poses(t0_ns, period_ns, p, q, v_body, w_body, t_ns, r_bs, t_bs, out_or
     n_truth = p.shape[0]
     for b in range(t_ns.shape[0]):
         f = (t_ns[b] - t0_ns) / period_ns
-        i = math.floor(f)
-        if i < 0:
-            i = 0
-        if i > n_truth - 2:
-            i = n_truth - 2
-        a = f - i
-        if a < 0.0:
-            a = 0.0
-        if a > 1.0:
-            a = 1.0
+        i = min(max(math.floor(f), 0), n_truth - 2)
+        a = min(max(f - i, 0.0), 1.0)
         s = (
             1.0
             if q[i, 0] * q[i + 1, 0] + q[i, 1] * q[i + 1, 1] + q[i, 2] * q[i + 1, 2] + q[i, 3] * q[i + 1, 3] >= 0
