@@ -45,12 +45,6 @@ def _schedule(sim: LidarSimulator, host_offset_ns: int, rng: np.random.Generator
     return LidarSchedule(sim, bounds, last + PACKET_NS + host_offset_ns + latency)
 
 
-def lidar_connections(colors: Sequence[str], callerid: str | None) -> list[Connection]:
-    """The scan connections (COLORS order) and the ground-truth connection."""
-    out = [lidar_msgs.connection(lidar_rig.MOUNTS[c].topic, lidar_msgs.SCAN_MSGTYPE, callerid) for c in colors]
-    return [*out, lidar_msgs.connection(lidar_msgs.OBJECTS_TOPIC, lidar_msgs.OBJECTS_MSGTYPE, callerid)]
-
-
 def objects_message(scene: Scene, vehicle: int, seq: int, t_gps_ns: int, host_offset_ns: int) -> bytes:
     """The ground-truth MarkerArray of the cars around `vehicle` at GPS time t."""
     p, _, _ = scene.truth_at(vehicle, [t_gps_ns])
@@ -80,7 +74,8 @@ def write_lidar_bag(
     """Write the bag; returns the number of scans per LiDAR topic. `split`: cast the second half of the sensors in a
     forked process when the machine has a second core (the same bytes: each sensor's draws are its own)."""
     conns = [Connection(t.topic, t.msgtype, t.msgdef, t.md5sum, t.callerid, t.latching) for t in topics]
-    conns += lidar_connections(colors, callerid)
+    conns += [lidar_msgs.connection(lidar_rig.MOUNTS[c].topic, lidar_msgs.SCAN_MSGTYPE, callerid) for c in colors]
+    conns.append(lidar_msgs.connection(lidar_msgs.OBJECTS_TOPIC, lidar_msgs.OBJECTS_MSGTYPE, callerid))  # ground truth
     rng = np.random.default_rng([int(seed), 20, int(vehicle)])
     scheds = []
     for i, color in enumerate(colors):
