@@ -66,9 +66,6 @@ class ScanToCloud:
     encoding: str  # "cdr" or "ros1"
     offset_ns: int | None = None  # subtracted from header stamps (CDR output on the GPS timeline)
     frame_prefix: str = ""  # the vehicle's tf prefix of the clouds' frame ids ("": the scans' own)
-    points: int = 0
-    scans: int = 0
-    packets: int = 0
 
     msgtype = CLOUD_MSGTYPE
 
@@ -89,9 +86,6 @@ class ScanToCloud:
             frames = np.array([renamed[f] for f in frames], dtype=object)
         pay, data_off = cloud_messages(t, frames, counts, self.encoding, sc.seq)
         self.decoder.fill(buf, sc.pk_data, sc.scan_start, sc.pk_stamp_ns, pay.buf, data_off, counts)
-        self.scans += len(counts)
-        self.packets += len(sc.pk_data)
-        self.points += int(counts.sum())
         return pay.buf, pay.length
 
 

@@ -503,10 +503,8 @@ def cast_blocks(
                 cosi = _ground_cos(dx, dy, dz, prev[j, 3], prev[j, 4])  # the gradient at this hit
                 gx = ox + best * dx
                 gy = oy + best * dy
-                ci_ = int((gx - x0) * inv_cell + 0.5)
-                cj_ = int((gy - y0) * inv_cell + 0.5)
-                ci_ = min(max(ci_, 0), nx - 1)
-                cj_ = min(max(cj_, 0), ny - 1)
+                ci_ = min(max(int((gx - x0) * inv_cell + 0.5), 0), nx - 1)
+                cj_ = min(max(int((gy - y0) * inv_cell + 0.5), 0), ny - 1)
                 reflect = cls_refl[ground_cls[cj_, ci_]]
             elif hit >= 0:
                 reflect = refl[hit]
