@@ -52,6 +52,7 @@ class MarkersToCdr:
     offset_ns: int | None = None  # subtracted from header stamps (GPS timeline)
     to_enu: bool = True
     frame_prefix: str = ""  # the vehicle's tf prefix of non-shared frame ids ("": as recorded)
+    markers: int = 0
 
     msgtype = MARKERS_MSGTYPE
 
@@ -92,6 +93,7 @@ class MarkersToCdr:
         at0 = encode(cols, MARKER_MSGTYPE, "cdr", n=k, store=store2)  # each marker starting at 0 (mod 8)
         one = {"markers#n": np.ones(k, np.int64), **{"markers[]." + key: v for key, v in cols.items()}}
         at4 = encode(one, MARKERS_MSGTYPE, "cdr", n=k, store=store2)  # ... at 4: after a count
+        self.markers += k
         return assemble_arrays(counts, at0.buf, at0.off + 4, at0.length - 4, at4.buf, at4.off + 8, at4.length - 8)
 
 
