@@ -109,10 +109,11 @@ def main() -> None:
     t0 = time.perf_counter()
     run_fuse(inp, recipe.cells[0].config)  # numba's on-disk cache up to date: workers load, never compile
     print(f"warm-up fuse run in this process: {time.perf_counter() - t0:.1f} s")
-    from toolkit.sweep.executors import Task, run_tasks
+    from toolkit.sweep.executors import Task, open_executor
 
     t0 = time.perf_counter()
-    run_tasks(divmod, 7, [Task("start", 2)], workers=1)  # every in-process round then meets a warm fork server
+    with open_executor(workers=1) as session:  # every in-process round then meets a warm fork server
+        session.run(divmod, 7, [Task("start", 2)])
     print(f"this process's fork server started and warmed up in {time.perf_counter() - t0:.1f} s")
     print(
         "this machine's own 2-process scaling right now: pure Python {:.2f}x, memory-bound numpy {:.2f}x".format(

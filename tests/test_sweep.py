@@ -24,7 +24,7 @@ import pytest
 from toolkit.errors import ConfigError, OutputExistsError
 from toolkit.sweep import executors
 from toolkit.sweep.cache import CellCache, cell_key
-from toolkit.sweep.executors import ExecutorError, Task, default_workers, filter_threads_per_worker, run_tasks
+from toolkit.sweep.executors import ExecutorError, Task, default_workers, filter_threads_per_worker, open_executor
 from toolkit.sweep.recipe import load_recipe, parse_recipe
 from toolkit.sweep.run import derive_seeds, run_sweep
 from toolkit.sweep.stats import monte_carlo
@@ -363,6 +363,12 @@ def test_dask_without_address_starts_a_local_cluster() -> None:
     assert out[0].ok and out[0].value == (3, 1) and out[0].worker.startswith("tcp://")
     assert not out[1].ok and "ZeroDivisionError" in out[1].error and "Traceback" in out[1].traceback
     assert "LocalCluster, 1 workers" in seen[0]
+
+
+def run_tasks(fn, shared, tasks: list[Task], **options) -> list[executors.TaskOutcome]:
+    """The tasks on a fresh executor (open_executor), their outcomes in task order."""
+    with open_executor(n_tasks=len(tasks), **options) as session:
+        return session.run(fn, shared, tasks)
 
 
 def _filter_threads(_shared, _payload) -> str:

@@ -202,33 +202,6 @@ def open_executor(
     session.close()
 
 
-def run_tasks(
-    fn: Callable[[Any, Any], Any],
-    shared: Any,
-    tasks: Sequence[Task],
-    *,
-    executor: str = "local",
-    workers: int | None = None,
-    scheduler: str | None = None,
-    on_done: Callable[[TaskOutcome], None] | None = None,
-    connect_timeout_s: float = DEFAULT_CONNECT_TIMEOUT_S,
-    on_start: Callable[[str], None] | None = None,
-) -> list[TaskOutcome]:
-    """Run `tasks` on a fresh executor (open_executor) and return their outcomes in task order."""
-    check_options(executor, workers, scheduler)
-    if not tasks:
-        return []
-    with open_executor(
-        executor,
-        workers=workers,
-        scheduler=scheduler,
-        n_tasks=len(tasks),
-        connect_timeout_s=connect_timeout_s,
-        on_start=on_start,
-    ) as session:
-        return session.run(fn, shared, tasks, on_done)
-
-
 # ----------------------------------------------------------------------------------------- local pool
 
 _WORKER_SHARED: tuple[str, Any] | None = None  # (file, value) of the shared input this worker loaded
