@@ -158,16 +158,6 @@ def set_dotted_dict(data: dict[str, Any], key: str, value: Any) -> None:
     node[parts[-1]] = value
 
 
-def deep_merge(base: dict[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:
-    out = copy.deepcopy(base)
-    for k, v in top.items():
-        if isinstance(v, Mapping) and isinstance(out.get(k), dict):
-            out[k] = deep_merge(out[k], v)
-        else:
-            out[k] = copy.deepcopy(v)
-    return out
-
-
 # --------------------------------------------------------------------------------------------- parsing
 
 
