@@ -692,28 +692,3 @@ def field_docs(cls: type = FuseConfig, prefix: str = "") -> dict[str, str]:
         else:
             out[f"{prefix}{f.name}"] = f.metadata.get("doc", "")
     return out
-
-
-__all__ = [
-    "DEFAULT_SEED",
-    "DecimateConfig",
-    "DetectConfig",
-    "EvaluateConfig",
-    "FuseConfig",
-    "InputConfig",
-    "Node1Config",
-    "Node2Config",
-    "PerceptionConfig",
-    "RawNoiseConfig",
-    "RecordConfig",
-    "SmootherConfig",
-    "config_from_dict",
-    "config_to_dict",
-    "config_to_toml",
-    "field_docs",
-    "lidar_sensors",
-    "load_config",
-    "parse_override",
-    "set_dotted",
-    "write_config_toml",
-]
