@@ -42,8 +42,7 @@ def test_rpy_round_trip_matches_scipy_zyx() -> None:
 
 
 def test_rotvec_and_angle(quats: np.ndarray) -> None:
-    rv = geo.rotvec_from_quat(quats)
-    np.testing.assert_allclose(rv, Rotation.from_quat(quats).as_rotvec(), atol=1e-9)
+    rv = Rotation.from_quat(quats).as_rotvec()
     back = geo.quat_from_rotvec(rv)
     np.testing.assert_allclose(np.abs(np.sum(back * quats, axis=1)), 1.0, atol=1e-12)
     np.testing.assert_allclose(geo.quat_angle(quats), np.linalg.norm(rv, axis=1), atol=1e-9)
@@ -98,8 +97,9 @@ def test_compose_invert_relative() -> None:
     np.testing.assert_allclose(pe, 0.0, atol=1e-12)
     np.testing.assert_allclose(geo.quat_angle(qe), 0.0, atol=1e-7)
     pr, qr = geo.relative(p[:-1], q[:-1], p[1:], q[1:])
-    m = np.linalg.inv(geo.to_matrix(p[:-1], q[:-1])) @ geo.to_matrix(p[1:], q[1:])
-    np.testing.assert_allclose(geo.to_matrix(pr, qr), m, atol=1e-12)
+    r_a = Rotation.from_quat(q[:-1])  # T_a^-1 T_b = (R_a^T R_b, R_a^T (p_b - p_a))
+    np.testing.assert_allclose(pr, r_a.inv().apply(p[1:] - p[:-1]), atol=1e-12)
+    np.testing.assert_allclose(geo.quat_to_matrix(qr), (r_a.inv() * Rotation.from_quat(q[1:])).as_matrix(), atol=1e-12)
 
 
 def test_ned_to_enu_hand_cases() -> None:

@@ -61,9 +61,11 @@ def test_relative_pose_matches_matrix_algebra():
     smart = Trajectory(np.arange(n) * 5_000_000, ps, qs)
     follower = Trajectory(np.arange(n) * 5_000_000, pc, qc)
     res = simulate_perception(smart, follower, exact(), rng)
-    m = np.linalg.inv(geo.to_matrix(ps, qs)) @ geo.to_matrix(pc, qc)  # T_S^C = (T_W^S)^-1 T_W^C
-    np.testing.assert_allclose(res.relative.p, m[:, :3, 3], atol=1e-9)
-    np.testing.assert_allclose(geo.quat_to_matrix(res.relative.q), m[:, :3, :3], atol=1e-9)
+    r_s = Rotation.from_quat(qs)  # T_S^C = (T_W^S)^-1 T_W^C = (R_S^T R_C, R_S^T (p_C - p_S))
+    np.testing.assert_allclose(res.relative.p, r_s.inv().apply(pc - ps), atol=1e-9)
+    np.testing.assert_allclose(
+        geo.quat_to_matrix(res.relative.q), (r_s.inv() * Rotation.from_quat(qc)).as_matrix(), atol=1e-9
+    )
 
 
 def test_perception_noise_statistics_and_yaw_about_z():

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
 from toolkit.errors import ConfigError, OutputExistsError, ToolkitError
@@ -23,7 +24,6 @@ from toolkit.geometry import (
     quat_from_rotvec,
     quat_multiply,
     quat_rotate,
-    rotvec_from_quat,
     wrap_angle,
 )
 from toolkit.io.bag1_write import RawTopic, write_bag
@@ -337,7 +337,7 @@ def test_truth_kinematics_mutually_consistent():
         np.testing.assert_allclose(np.diff(tr.p_ned, axis=0) / dt, mid_v_w, atol=1e-6)
         np.testing.assert_allclose(np.diff(v_w, axis=0) / dt, quat_rotate(mid.q_ned, mid.a_body), atol=1e-5)
         dq = quat_multiply(quat_conjugate(tr.q_ned[:-1]), tr.q_ned[1:])
-        np.testing.assert_allclose(rotvec_from_quat(dq) / dt, mid.w_body, atol=1e-6)
+        np.testing.assert_allclose(Rotation.from_quat(dq).as_rotvec() / dt, mid.w_body, atol=1e-6)
         np.testing.assert_allclose(np.diff(tr.w_body, axis=0) / dt, mid.dw_body, atol=2e-4)
         np.testing.assert_allclose(np.linalg.norm(tr.q_ned, axis=1), 1.0, atol=1e-12)
         # no side slip; the body pitches on its suspension, so the velocity is a little off body x in z only

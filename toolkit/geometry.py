@@ -171,15 +171,6 @@ def quat_from_rotvec(rv: np.ndarray) -> np.ndarray:
     return np.concatenate([rv * k, np.cos(half)], axis=-1)
 
 
-def rotvec_from_quat(q: np.ndarray) -> np.ndarray:
-    """Rotation vectors (axis * angle, angle in [0, pi]) of unit quaternions."""
-    q = quat_normalize(q)
-    s = np.linalg.norm(q[..., :3], axis=-1, keepdims=True)
-    angle = 2.0 * np.arctan2(s, q[..., 3:4])
-    k = np.where(s > 1e-12, angle / np.where(s > 1e-12, s, 1.0), 2.0)
-    return q[..., :3] * k
-
-
 def quat_angle(q: np.ndarray) -> np.ndarray:
     """Rotation angle (rad, in [0, pi]) of unit quaternions."""
     q = np.asarray(q, dtype=np.float64)
@@ -238,21 +229,10 @@ def relative(p_a: np.ndarray, q_a: np.ndarray, p_b: np.ndarray, q_b: np.ndarray)
     return compose(pi, qi, p_b, q_b)
 
 
-def to_matrix(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Homogeneous 4x4 matrices (..., 4, 4) from positions and quaternions."""
-    p = np.asarray(p, dtype=np.float64)
-    m = np.zeros((*p.shape[:-1], 4, 4))
-    m[..., :3, :3] = quat_to_matrix(q)
-    m[..., :3, 3] = p
-    m[..., 3, 3] = 1.0
-    return m
-
-
 # --------------------------------------------------------------------------- NED/FRD <-> ENU/FLU (REP-103)
 
-# Coordinates of a vector: ENU = C @ NED (x north -> y, y east -> x, z down -> -z); C = C^T = C^-1,
-# a proper rotation (180 deg about (1, 1, 0)/sqrt 2).
-NED_TO_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+# Coordinates of a vector: ENU = C NED (x north -> y, y east -> x, z down -> -z); C = C^T = C^-1,
+# a proper rotation (180 deg about (1, 1, 0)/sqrt 2), Q_NED_TO_ENU as a quaternion.
 # Body axes: FLU = D @ FRD (180 deg about x); D = D^T = D^-1.
 FRD_TO_FLU = np.diag([1.0, -1.0, -1.0])
 Q_NED_TO_ENU = np.array([np.sqrt(0.5), np.sqrt(0.5), 0.0, 0.0])
