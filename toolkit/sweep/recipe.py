@@ -121,16 +121,6 @@ class Recipe:
 # --------------------------------------------------------------------------------------------- config
 
 
-def default_config_dict() -> dict[str, Any]:
-    """The fuse configuration's defaults as a nested dict."""
-    return config_api.config_to_dict(config_api.load_config(None, []))
-
-
-def build_config(data: Mapping[str, Any]) -> Any:
-    """A validated FuseConfig from a nested dict (ConfigError naming the dotted key when wrong)."""
-    return config_api.config_from_dict(copy.deepcopy(dict(data)))
-
-
 def get_dotted(data: Mapping[str, Any], key: str) -> Any:
     node: Any = data
     for part in key.split("."):
@@ -186,14 +176,9 @@ def parse_recipe(
     """Validate and expand a parsed recipe (a dict as tomllib returns it)."""
     where = f"recipe {path}" if path else f"recipe '{name}'"
     data = copy.deepcopy(dict(data))
-    sweep = data.pop("sweep", {})
-    if not isinstance(sweep, Mapping):
-        raise ConfigError(f"{where}: 'sweep' must be a table")
-    for k in sweep:
-        if k not in SWEEP_KEYS:
-            raise ConfigError(f"{where}: unknown recipe key 'sweep.{k}' (known: {', '.join(sorted(SWEEP_KEYS))})")
+    sweep = _check_table(where, "sweep", data.pop("sweep", {}), SWEEP_KEYS)
 
-    defaults = default_config_dict()
+    defaults = config_api.config_to_dict(config_api.FuseConfig())
     flat = flatten(data, defaults)
     grid_table = sweep.get("grid", {})
     if not isinstance(grid_table, Mapping):
@@ -224,7 +209,7 @@ def parse_recipe(
     for key, value in base.items():
         set_dotted_dict(base_dict, key, value)
     try:
-        base_config = build_config(base_dict)
+        base_config = config_api.config_from_dict(base_dict)
     except ConfigError as err:
         raise ConfigError(f"{where}: {err}") from err
     base_dict = config_api.config_to_dict(base_config)
@@ -233,7 +218,6 @@ def parse_recipe(
     swept_keys = tuple(dict.fromkeys([k for k, _ in axes] + [k for e in extras for k in e]))
     cells = _expand(where, base_dict, axes, extras, swept_keys)
 
-    seed = _recipe_seed(base_dict)
     seeds = sweep.get("seeds", 1)
     if not isinstance(seeds, int) or isinstance(seeds, bool) or seeds < 1:
         raise ConfigError(f"{where}: 'sweep.seeds' must be a positive integer, got {seeds!r}")
@@ -251,7 +235,7 @@ def parse_recipe(
         axes=tuple(axes),
         swept_keys=swept_keys,
         cells=cells,
-        seed=seed,
+        seed=base_config.seed,
         seeds=seeds,
         tables=tables,
         reference={k: float(v) for k, v in reference.items()},
@@ -313,7 +297,7 @@ def _expand(
             set_dotted_dict(d, key, value)
         label = ",".join(f"{k}={_fmt_value(v)}" for k, v in setting.items()) or "base"
         try:
-            cfg = build_config(d)
+            cfg = config_api.config_from_dict(d)
         except ConfigError as err:
             raise ConfigError(f"{where}: cell {label}: {err}") from err
         resolved = config_api.config_to_dict(cfg)
@@ -324,15 +308,6 @@ def _expand(
         swept = {k: get_dotted(resolved, k) for k in swept_keys}
         cells.append(Cell(index=len(cells), swept=swept, config=cfg, config_dict=resolved))
     return tuple(cells)
-
-
-def _recipe_seed(config_dict: Mapping[str, Any]) -> int:
-    for key in ("seed", "simulation.seed", "sim.seed"):
-        if has_dotted(config_dict, key):
-            value = get_dotted(config_dict, key)
-            if isinstance(value, int):
-                return value
-    return 0
 
 
 def _as_list(where: str, key: str, sweep: Mapping[str, Any]) -> list[Any]:
@@ -346,11 +321,7 @@ def _as_list(where: str, key: str, sweep: Mapping[str, Any]) -> list[Any]:
 
 def _table(where: str, i: int, t: Any, swept_keys: tuple[str, ...], defaults: Mapping[str, Any]) -> TableSpec:
     name = f"sweep.tables[{i}]"
-    if not isinstance(t, Mapping):
-        raise ConfigError(f"{where}: {name} must be a table")
-    for k in t:
-        if k not in TABLE_KEYS:
-            raise ConfigError(f"{where}: unknown recipe key '{name}.{k}' (known: {', '.join(sorted(TABLE_KEYS))})")
+    _check_table(where, name, t, TABLE_KEYS)
     for k in ("metric", "rows", "columns"):
         if not isinstance(t.get(k), str):
             raise ConfigError(f"{where}: {name}.{k} is required (a string)")
@@ -387,11 +358,7 @@ def _check_metric(where: str, key: str, metric: Any) -> None:
 
 
 def _paper(where: str, name: str, p: Any) -> PaperTable:
-    if not isinstance(p, Mapping):
-        raise ConfigError(f"{where}: {name} must be a table")
-    for k in p:
-        if k not in PAPER_KEYS:
-            raise ConfigError(f"{where}: unknown recipe key '{name}.{k}' (known: {', '.join(sorted(PAPER_KEYS))})")
+    _check_table(where, name, p, PAPER_KEYS)
     rows, cols, values = p.get("rows"), p.get("columns"), p.get("values")
     if not (_numbers(rows) and _numbers(cols) and isinstance(values, list)):
         raise ConfigError(f"{where}: {name} needs rows, columns (number lists) and values (a list of rows)")
@@ -407,6 +374,16 @@ def _paper(where: str, name: str, p: Any) -> PaperTable:
         baseline=None if baseline is None else float(baseline),
         source=str(p.get("source", "")),
     )
+
+
+def _check_table(where: str, name: str, table: Any, known: frozenset[str]) -> Mapping[str, Any]:
+    """`table` itself, or a ConfigError unless it is a table of the `known` keys only."""
+    if not isinstance(table, Mapping):
+        raise ConfigError(f"{where}: '{name}' must be a table")
+    for k in table:
+        if k not in known:
+            raise ConfigError(f"{where}: unknown recipe key '{name}.{k}' (known: {', '.join(sorted(known))})")
+    return table
 
 
 def _is_number(v: Any) -> bool:
