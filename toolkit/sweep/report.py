@@ -17,6 +17,7 @@ import itertools
 import math
 import textwrap
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -63,23 +64,19 @@ def write_report(result: SweepResult) -> dict[str, Path]:
     """Write every output of `result` into its out_dir; returns name -> path."""
     out = result.out_dir
     out.mkdir(parents=True, exist_ok=True)
-    grids = list(table_grids(result))
-    names = ["results.csv", "summary.csv", "table.md"]
-    for name, grid in grids:
-        names.append(name)
+    plots: list[tuple[str, Any, Grid]] = []  # file name, writer, grid
+    for name, grid in table_grids(result):
+        plots.append((name, write_heatmap, grid))
         if agreement(grid) is not None:
-            names.append(name.replace("_heatmap.png", "_agreement.png"))
-    names.append(MANIFEST)
+            plots.append((name.replace("_heatmap.png", "_agreement.png"), write_agreement_plot, grid))
+    texts = {"results.csv": results_csv(result), "summary.csv": summary_csv(result), "table.md": table_markdown(result)}
+    names = [*texts, *(name for name, _, _ in plots), MANIFEST]
     # written under temporary names and published together: a failed write leaves the previous report whole
     with output_group([out / n for n in names], force=True) as group:
-        write_text(group.temp(out / "results.csv"), results_csv(result))
-        write_text(group.temp(out / "summary.csv"), summary_csv(result))
-        write_text(group.temp(out / "table.md"), table_markdown(result))
-        for name, grid in grids:
-            write_heatmap(group.temp(out / name), grid)
-            if agreement(grid) is not None:
-                ag = name.replace("_heatmap.png", "_agreement.png")
-                write_agreement_plot(group.temp(out / ag), grid)
+        for name, text in texts.items():
+            write_text(group.temp(out / name), text)
+        for name, write, grid in plots:
+            write(group.temp(out / name), grid)
         write_text(group.temp(out / MANIFEST), manifest_json(result) + "\n")
     return {n: out / n for n in names}
 
@@ -140,6 +137,19 @@ def summary_csv(result: SweepResult) -> str:
 # ------------------------------------------------------------------------------------------- tables
 
 
+def _symbol(key: str) -> str:
+    return KEY_LABELS.get(key, (key, ""))[0]
+
+
+def _md_row(cells: Sequence[str]) -> str:
+    return "| " + " | ".join(cells) + " |"
+
+
+def _md_head(cells: Sequence[str]) -> list[str]:
+    """A markdown table's header row and rule."""
+    return [_md_row(cells), "|" + "---|" * len(cells)]
+
+
 def key_label(key: str, value: Any) -> str:
     sym, unit = KEY_LABELS.get(key, (key, ""))
     if isinstance(value, float):
@@ -149,34 +159,28 @@ def key_label(key: str, value: Any) -> str:
     return f"{sym} = {value}{unit}"
 
 
-def _fmt(s: MetricStats | None, fmt: str) -> str:
+def _fmt(s: MetricStats | None, fmt: str, interval: bool = True) -> str:
+    """The mean (with the half-width of its 95 % interval), n/a where there is none."""
     if s is None or s.n == 0 or not math.isfinite(s.mean):
         return "n/a"
     text = format(s.mean, fmt)
-    if s.n > 1 and math.isfinite(s.half_width):
+    if interval and s.n > 1 and math.isfinite(s.half_width):
         text += f" ± {format(s.half_width, fmt)}"
     return text
 
 
+@dataclass
 class Grid:
     """One laid-out table: metric means over rows x columns, the baseline per column, the paper's values."""
 
-    def __init__(
-        self,
-        spec: TableSpec,
-        facet: Mapping[str, Any],
-        rows: list[Any],
-        cols: list[Any],
-        base: Mapping[str, Any] | None = None,
-    ) -> None:
-        self.spec = spec
-        self.facet = dict(facet)
-        self.base = dict(base or {})  # facet keys at these values go unnamed in the title (the recipe's own)
-        self.rows = rows
-        self.cols = cols
-        self.values: dict[tuple[int, int], MetricStats] = {}
-        self.baseline: dict[int, MetricStats] = {}
-        self.cell_stats: dict[tuple[int, int], dict[str, MetricStats]] = {}  # every metric of each cell
+    spec: TableSpec
+    facet: dict[str, Any]
+    rows: list[Any]
+    cols: list[Any]
+    base: dict[str, Any]  # facet keys at these values go unnamed in the title (the recipe's own)
+    values: dict[tuple[int, int], MetricStats] = field(default_factory=dict)
+    baseline: dict[int, MetricStats] = field(default_factory=dict)
+    cell_stats: dict[tuple[int, int], dict[str, MetricStats]] = field(default_factory=dict)  # every metric of each cell
 
     @property
     def title(self) -> str:
@@ -259,14 +263,12 @@ def table_grids(result: SweepResult) -> list[tuple[str, Grid]]:
 def grid_markdown(grid: Grid) -> str:
     spec = grid.spec
     has_paper = spec.paper is not None
-    rsym = KEY_LABELS.get(spec.rows, (spec.rows, ""))[0]
-    csym = KEY_LABELS.get(spec.columns, (spec.columns, ""))[0]
-    header = [f"{rsym} \\ {csym}"]
+    header = [f"{_symbol(spec.rows)} \\ {_symbol(spec.columns)}"]
     for c in grid.cols:
         header.append(key_label(spec.columns, c))
         if has_paper:
             header += ["paper", "ours ÷ paper"]
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines = _md_head(header)
     if spec.baseline:
         row = ["w/o perception"]
         for j in range(len(grid.cols)):
@@ -275,7 +277,7 @@ def grid_markdown(grid: Grid) -> str:
             if has_paper:
                 pb = spec.paper.baseline if spec.paper else None
                 row += ["" if pb is None else format(pb, spec.fmt), _ratio(ours, pb)]
-        lines.append("| " + " | ".join(row) + " |")
+        lines.append(_md_row(row))
     for i, r in enumerate(grid.rows):
         row = [key_label(spec.rows, r)]
         for j in range(len(grid.cols)):
@@ -284,7 +286,7 @@ def grid_markdown(grid: Grid) -> str:
             if has_paper:
                 p = grid.paper(i, j)
                 row += ["" if p is None else format(p, spec.fmt), _ratio(ours, p)]
-        lines.append("| " + " | ".join(row) + " |")
+        lines.append(_md_row(row))
     lines.append("")
     lines.extend(_ratio_lines(grid))
     lines.extend(_agreement_lines(grid))
@@ -357,29 +359,22 @@ def _consistency_lines(grid: Grid) -> list[str]:
         return []
 
     def cell(st: Mapping[str, MetricStats], prefix: str) -> str:
-        return " / ".join(_mean(st.get(tpl.format(p=prefix)), fmt) for _, tpl, fmt in CONSISTENCY)
+        return " / ".join(_fmt(st.get(tpl.format(p=prefix)), fmt, interval=False) for _, tpl, fmt in CONSISTENCY)
 
     head = " / ".join(label for label, _, _ in CONSISTENCY)
-    rsym = KEY_LABELS.get(spec.rows, (spec.rows, ""))[0]
-    csym = KEY_LABELS.get(spec.columns, (spec.columns, ""))[0]
-    header = [f"{rsym} \\ {csym}", *(key_label(spec.columns, c) for c in grid.cols)]
-    lines = [f"Consistency ({head}; position NEES, 3 when honest):", ""]
-    lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    header = [f"{_symbol(spec.rows)} \\ {_symbol(spec.columns)}", *(key_label(spec.columns, c) for c in grid.cols)]
+    lines = [f"Consistency ({head}; position NEES, 3 when honest):", "", *_md_head(header)]
     if spec.baseline:
         row = ["w/o perception"]
         for j in range(len(grid.cols)):
             st = next((grid.cell_stats[(i, jj)] for (i, jj) in sorted(grid.cell_stats) if jj == j), {})
             row.append(cell(st, "baseline"))
-        lines.append("| " + " | ".join(row) + " |")
+        lines.append(_md_row(row))
     for i, r in enumerate(grid.rows):
         row = [key_label(spec.rows, r)]
         row += [cell(grid.cell_stats.get((i, j), {}), "fused") for j in range(len(grid.cols))]
-        lines.append("| " + " | ".join(row) + " |")
+        lines.append(_md_row(row))
     return [*lines, ""]
-
-
-def _mean(s: MetricStats | None, fmt: str) -> str:
-    return "n/a" if s is None or s.n == 0 or not math.isfinite(s.mean) else format(s.mean, fmt)
 
 
 def _ratio_lines(grid: Grid) -> list[str]:
@@ -434,19 +429,14 @@ def cells_markdown(result: SweepResult) -> list[str]:
     if not wanted:
         return []
     keys = list(r.swept_keys)
-    lines = ["## All cells", ""]
-    header = ["cell", *(KEY_LABELS.get(k, (k, ""))[0] for k in keys), *wanted]
-    lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines = ["## All cells", "", *_md_head(["cell", *(_symbol(k) for k in keys), *wanted])]
     for cell in r.cells:
         st = result.stats(cell)
         row = [str(cell.index), *(format_value(cell.swept[k]) for k in keys), *(_fmt(st.get(m), ".3f") for m in wanted)]
-        lines.append("| " + " | ".join(row) + " |")
+        lines.append(_md_row(row))
     if r.reference:
-        lines.append(
-            "| paper | "
-            + " | ".join([""] * len(keys) + [format(r.reference[m], ".3f") if m in r.reference else "" for m in wanted])
-            + " |"
-        )
+        paper = [format(r.reference[m], ".3f") if m in r.reference else "" for m in wanted]
+        lines.append(_md_row(["paper", *[""] * len(keys), *paper]))
     lines.append("")
     return lines
 
