@@ -1,4 +1,4 @@
-"""What every command shares: one-line errors, progress on a terminal, path options."""
+"""What every command shares: one-line errors and warnings, SIGTERM as an interrupt, the fast exit."""
 
 from __future__ import annotations
 
@@ -60,6 +60,7 @@ def terminate_like_interrupt() -> None:
     """SIGTERM raises `Terminated` in the main thread, so it unwinds like Ctrl-C: every temporary output is
     removed and the command ends with `error: terminated`, exit 143."""
     import signal
+    import threading
 
     from toolkit.errors import Terminated
 
@@ -67,18 +68,8 @@ def terminate_like_interrupt() -> None:
         signal.signal(signal.SIGTERM, signal.SIG_IGN)  # once: the clean-up is not interrupted again
         raise Terminated()
 
-    if threading_main():
+    if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, on_term)
-
-
-def threading_main() -> bool:
-    import threading
-
-    return threading.current_thread() is threading.main_thread()
-
-
-def is_terminal() -> bool:
-    return sys.stderr.isatty()
 
 
 def fast_exit(code: int = 0) -> None:

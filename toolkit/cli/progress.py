@@ -9,10 +9,9 @@ is told something (at most ten times a second), which keeps `toolkit fuse` free 
 
 from __future__ import annotations
 
+import sys
 import time
 from typing import TYPE_CHECKING, Any
-
-from toolkit.cli.common import is_terminal
 
 if TYPE_CHECKING:
     from rich.console import Console
@@ -55,7 +54,7 @@ class Progress:
         self._bars: Any = None
         self._task: Any = None
         self._drawn = 0.0
-        if console is None and not (enabled and is_terminal()):
+        if console is None and not (enabled and sys.stderr.isatty()):
             return
         from rich.console import Console
         from rich.progress import Progress as RichProgress
