@@ -278,11 +278,6 @@ def filter_threads_per_worker(n_workers: int, explicit: bool) -> int:
     return max(1, default_workers() // max(1, n_workers))
 
 
-def worker_env(n_workers: int, explicit: bool = True) -> dict[str, str]:
-    """WORKER_ENV plus the EKF threads of each of `n_workers` workers (filter_threads_per_worker)."""
-    return {**WORKER_ENV, "TOOLKIT_FILTER_THREADS": str(filter_threads_per_worker(n_workers, explicit))}
-
-
 def _toolkit_env(n_workers: int, explicit: bool) -> dict[str, str]:
     """The TOOLKIT_* variables of a pool's workers: the caller's, and the EKF threads of each worker."""
     env = {k: v for k, v in os.environ.items() if k.startswith("TOOLKIT_")}
@@ -436,13 +431,9 @@ def _abort_pool(pool: ProcessPoolExecutor) -> None:
 # ----------------------------------------------------------------------------------------------- dask
 
 
-def dask_available() -> bool:
-    return importlib.util.find_spec("distributed") is not None
-
-
 def require_dask() -> Any:
     """Import dask.distributed or say how to install it."""
-    if not dask_available():
+    if importlib.util.find_spec("distributed") is None:
         raise ExecutorError(f"--executor dask needs Dask distributed, which is not installed: {DASK_INSTALL_HINT}")
     try:
         import distributed
@@ -470,7 +461,7 @@ def connect_dask(
     # Dask's nanny exports MALLOC_TRIM_THRESHOLD_=65536 to its workers: glibc then returns memory to the
     # OS after almost every large free, which makes the pipeline's array-heavy cells ~2x slower (measured:
     # 1.75 s -> 3.30 s per fuse run). Our LocalCluster lives for one sweep only: it gets WORKER_ENV.
-    wenv = worker_env(workers, explicit)
+    wenv = {**WORKER_ENV, "TOOLKIT_FILTER_THREADS": str(filter_threads_per_worker(workers, explicit))}
     env = {f"distributed.nanny.pre-spawn-environ.{k}": os.environ.get(k, v) for k, v in wenv.items()}
     with dask.config.set(env):
         cluster = distributed.LocalCluster(
