@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import tomllib
 from pathlib import Path
@@ -12,8 +13,6 @@ from toolkit.config import (
     FuseConfig,
     config_from_dict,
     config_to_dict,
-    config_to_toml,
-    field_docs,
     load_config,
     parse_override,
     set_dotted,
@@ -39,8 +38,21 @@ def test_shipped_default_recipe_equals_the_defaults():
     assert load_config(RECIPES / "fuse_default.toml", []) == FuseConfig()
 
 
+def _field_docs(cls: type, prefix: str = "") -> dict[str, str]:
+    """Dotted key -> its description (the field's metadata)."""
+    out: dict[str, str] = {}
+    for f in dataclasses.fields(cls):
+        sub = getattr(cls(), f.name)
+        out.update(
+            _field_docs(type(sub), f"{prefix}{f.name}.")
+            if dataclasses.is_dataclass(sub)
+            else {prefix + f.name: f.metadata.get("doc")}
+        )
+    return out
+
+
 def test_every_key_is_documented():
-    docs = field_docs()
+    docs = _field_docs(FuseConfig)
     flat = {f"{s}.{k}" for s, sub in config_to_dict(FuseConfig()).items() if isinstance(sub, dict) for k in sub}
     assert flat | {"seed"} == set(docs)
     assert all(docs.values())
@@ -48,10 +60,10 @@ def test_every_key_is_documented():
 
 def test_toml_round_trip_including_inf(tmp_path):
     cfg = load_config(None, ["perception.max_range_m=80", "node2.pose1_rejection_threshold=5", "seed=7"])
-    text = config_to_toml(cfg)
+    out = write_config_toml(tmp_path / "run.config.toml", cfg)
+    text = out.read_text()
     assert config_from_dict(tomllib.loads(text)) == cfg
     assert "inf" in text  # the other thresholds stay unlimited, written as TOML's inf
-    out = write_config_toml(tmp_path / "run.config.toml", cfg)
     assert load_config(out, []) == cfg
     with pytest.raises(OutputExistsError):
         write_config_toml(out, cfg, force=False)

@@ -22,8 +22,8 @@ Node 2 fuses the follower's raw poses in one of three modes (`node2.raw_fusion`)
 
 Node 2 fuses the perceived poses as absolute 6-DoF poses (`pose1_config`), as the paper does. Its
 simulator perturbs only x, y and yaw, so a perceived pose's z, roll and pitch are those of the ground
-truth (covariance: the perception floors); set `pose1_config` to x, y, yaw only (POSE_XY_YAW_CONFIG)
-for a test in which perception carries no height or tilt information.
+truth (covariance: the perception floors); set `pose1_config` to x, y, yaw only for a test in which
+perception carries no height or tilt information.
 """
 
 from __future__ import annotations
@@ -58,9 +58,6 @@ MAX_COVARIANCE = 1e6
 _T, _F = True, False
 # x, y, z, roll, pitch, yaw of a pose; the rest (rates, accelerations) never measured by a pose.
 POSE6_CONFIG: tuple[bool, ...] = (_T, _T, _T, _T, _T, _T, _F, _F, _F, _F, _F, _F, _F, _F, _F)
-# x, y, yaw only: what the perception simulator perturbs (a stricter alternative for pose1_config:
-# z, roll and pitch of a perceived pose are the ground truth's, as in the paper's simulator).
-POSE_XY_YAW_CONFIG: tuple[bool, ...] = (_T, _T, _F, _F, _F, _T, _F, _F, _F, _F, _F, _F, _F, _F, _F)
 
 
 def _f(default: Any, doc: str, lo: float | None = None, hi: float | None = None, **kw: Any) -> Any:
@@ -398,13 +395,18 @@ class FuseConfig:
 # --------------------------------------------------------------------------- validation
 
 
-def _hints(cls: type) -> dict[str, Any]:
-    return typing.get_type_hints(cls)
-
-
 def _invalid(key: str, value: Any, message: str) -> ConfigError:
     """The ConfigError of a key's bad value: `key: message`, carrying both (load_config's hint reads them)."""
     return ConfigError(f"{key}: {message}", key=key, value=value)
+
+
+# a scalar field's type -> the TOML values it takes (an int for a float; a bool is neither) and their name
+_SCALARS: dict[type, tuple[tuple[type, ...], str]] = {
+    bool: ((bool,), "true or false"),
+    int: ((int,), "an integer"),
+    float: ((int, float), "a number"),
+    str: ((str,), "a string"),
+}
 
 
 def _coerce(key: str, hint: Any, value: Any, meta: dict) -> Any:
@@ -419,24 +421,13 @@ def _coerce(key: str, hint: Any, value: Any, meta: dict) -> Any:
         if value not in choices:
             raise bad(f"{value!r} is not one of {', '.join(repr(c) for c in choices)}")
         return value
-    if hint is bool:
-        if not isinstance(value, bool):
-            raise bad(f"expected true or false, got {value!r}")
-        return value
-    if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise bad(f"expected an integer, got {value!r}")
-        out: Any = value
-    elif hint is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise bad(f"expected a number, got {value!r}")
-        out = float(value)
-        if math.isnan(out):
+    if hint in _SCALARS:
+        types, what = _SCALARS[hint]
+        if not isinstance(value, types) or (isinstance(value, bool) and hint is not bool):
+            raise bad(f"expected {what}, got {value!r}")
+        out: Any = float(value) if hint is float else value
+        if hint is float and math.isnan(out):
             raise bad("NaN is not allowed")
-    elif hint is str:
-        if not isinstance(value, str):
-            raise bad(f"expected a string, got {value!r}")
-        return value
     elif origin is tuple:
         (elem, _ellipsis) = typing.get_args(hint)
         if not isinstance(value, list | tuple):
@@ -473,7 +464,7 @@ def _coerce(key: str, hint: Any, value: Any, meta: dict) -> Any:
 def _from_dict(cls: type, data: Any, prefix: str) -> Any:
     if not isinstance(data, dict):
         raise ConfigError(f"{prefix.rstrip('.') or 'config'}: expected a table, got {data!r}", key=prefix, value=data)
-    hints = _hints(cls)
+    hints = typing.get_type_hints(cls)
     known = {f.name: f for f in fields(cls)}
     for k in data:
         if k not in known:
@@ -672,23 +663,6 @@ def load_config(recipe: Path | None = None, overrides: list[str] | tuple[str, ..
         raise
 
 
-def config_to_toml(cfg: FuseConfig) -> str:
-    """The resolved configuration as TOML text (inf written as TOML's `inf`)."""
-    return tomli_w.dumps(config_to_dict(cfg))
-
-
 def write_config_toml(path: Path, cfg: FuseConfig | dict, force: bool = True) -> Path:
-    """Write the resolved configuration as TOML, atomically (toolkit.io.atomic.write_text)."""
+    """Write the resolved configuration as TOML (inf as TOML's `inf`), atomically (toolkit.io.atomic.write_text)."""
     return write_text(path, tomli_w.dumps(cfg if isinstance(cfg, dict) else config_to_dict(cfg)), force)
-
-
-def field_docs(cls: type = FuseConfig, prefix: str = "") -> dict[str, str]:
-    """Dotted key -> its one-line description (for recipes, help and docs)."""
-    out: dict[str, str] = {}
-    hints = _hints(cls)
-    for f in fields(cls):
-        if is_dataclass(hints[f.name]):
-            out.update(field_docs(hints[f.name], f"{prefix}{f.name}."))
-        else:
-            out[f"{prefix}{f.name}"] = f.metadata.get("doc", "")
-    return out
