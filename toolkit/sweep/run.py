@@ -35,8 +35,6 @@ DEFAULT_OUTPUTS = Path("outputs")
 class CellPayload:
     """What a worker needs for one (cell, seed): the resolved config, which shared input, where to record."""
 
-    cell_index: int
-    seed: int
     config: Any  # FuseConfig with its seed set
     input_group: str
     record_path: str | None = None
@@ -128,10 +126,6 @@ def _input_group(config_dict: Mapping[str, Any]) -> str:
 # ---------------------------------------------------------------------------------------------- sweep
 
 
-def default_out_dir(recipe: Recipe) -> Path:
-    return DEFAULT_OUTPUTS / recipe.name
-
-
 def check_out_dir(out_dir: Path, force: bool) -> None:
     """Refuse a folder that holds something other than a sweep's outputs, unless `force`."""
     if out_dir.exists() and not out_dir.is_dir():
@@ -167,7 +161,7 @@ def run_sweep(
     check_options(executor, workers, scheduler)
     if executor == "dask":
         require_dask()  # say how to install the extra before any work is done
-    out = Path(out_dir) if out_dir is not None else default_out_dir(recipe)
+    out = Path(out_dir) if out_dir is not None else DEFAULT_OUTPUTS / recipe.name
     check_out_dir(out, force)
     inp_path = Path(input_path) if input_path is not None else None
     if inp_path is not None and not inp_path.exists():
@@ -203,7 +197,7 @@ def run_sweep(
                 continue
             group = _input_group(cfg_dict)
             group_configs.setdefault(group, cfg)
-            payload = CellPayload(cell.index, seed, cfg, group, None if rrd is None else str(rrd))
+            payload = CellPayload(cfg, group, None if rrd is None else str(rrd))
             todo.append(Task(key=key, payload=payload))
             runs[key] = CellRun(cell=cell, seed=seed, key=key, ok=False, cached=False, rrd=rrd)
 
@@ -211,11 +205,16 @@ def run_sweep(
     n_cached = n_total - len(todo)
     nc, ns = len(recipe.cells), len(seed_list)
     say(f"{recipe.name}: {nc} cell{'s' * (nc != 1)} x {ns} seed{'s' * (ns != 1)} = {n_total} runs, {n_cached} cached")
-    done = [n_cached]
-    if on_cell is not None:
-        for key in order:
-            if runs[key].cached:
-                on_cell(runs[key], done[0], n_total)
+    done = [0]
+
+    def finished(run: CellRun) -> None:
+        done[0] += 1
+        if on_cell is not None:
+            on_cell(run, done[0], n_total)
+
+    for key in order:
+        if runs[key].cached:
+            finished(runs[key])
 
     prepare_s = 0.0
     if todo:
@@ -243,9 +242,7 @@ def run_sweep(
             else:
                 run.error = outcome.error
                 run.traceback = outcome.traceback
-            done[0] += 1
-            if on_cell is not None:
-                on_cell(run, done[0], n_total)
+            finished(run)
 
         # the workers start (and warm up) while this process prepares the input they share
         with open_executor(
@@ -265,11 +262,8 @@ def run_sweep(
             say(f"input prepared in {prepare_s:.1f} s")
             if bad:  # an [input] section that cannot be loaded fails its cells only
                 for task in [t for t in todo if t.payload.input_group in bad]:
-                    run = runs[task.key]
-                    run.error = bad[task.payload.input_group]
-                    done[0] += 1
-                    if on_cell is not None:
-                        on_cell(run, done[0], n_total)
+                    runs[task.key].error = bad[task.payload.input_group]
+                    finished(runs[task.key])
             todo_run = [t for t in todo if t.payload.input_group not in bad]
             threads = session.last_round_threads()
             if threads is not None:  # the tasks start in order: the final n_workers ones are the last round
