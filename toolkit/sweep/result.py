@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from toolkit.evaluate.metric_names import STREAM_PREFIXES, stream_metric
 from toolkit.sweep.recipe import Cell, Recipe
@@ -71,10 +70,10 @@ def _metric_order(name: str) -> tuple[int, str]:
     return next((i for i, h in enumerate(heads) if name.startswith(h)), len(heads)), name
 
 
-def manifest(result: SweepResult) -> dict[str, Any]:
-    """What sweep.json records about a run (enough to know what produced the folder)."""
+def manifest_json(result: SweepResult) -> str:
+    """The text of sweep.json: what the run was (enough to know what produced the folder)."""
     r = result.recipe
-    return {
+    manifest = {
         "recipe": r.name,
         "recipe_path": str(r.path) if r.path else None,
         "description": r.description,
@@ -92,8 +91,4 @@ def manifest(result: SweepResult) -> dict[str, Any]:
         ],
         "recipe_text": r.source_text,
     }
-
-
-def manifest_json(result: SweepResult) -> str:
-    """The manifest as the text of sweep.json."""
-    return json.dumps(manifest(result), indent=1, default=str)
+    return json.dumps(manifest, indent=1, default=str)
