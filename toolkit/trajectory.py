@@ -68,11 +68,6 @@ class Trajectory:
         return len(self.t_ns)
 
     @property
-    def t_s(self) -> np.ndarray:
-        """Stamps in seconds (float64), for plots and printing only."""
-        return self.t_ns.astype(np.float64) * 1e-9
-
-    @property
     def duration_s(self) -> float:
         return float(self.t_ns[-1] - self.t_ns[0]) * 1e-9 if len(self) else 0.0
 

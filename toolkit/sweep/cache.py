@@ -95,9 +95,6 @@ class CellCache:
         data = {"format": CACHE_FORMAT, "key": key, **record}
         return write_text(path, json.dumps(data, sort_keys=True, indent=1, allow_nan=True))
 
-    def __contains__(self, key: str) -> bool:
-        return self.get(key) is not None
-
 
 def _parse_constant(name: str) -> float:
     return {"Infinity": math.inf, "-Infinity": -math.inf, "NaN": math.nan}[name]
