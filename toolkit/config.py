@@ -432,9 +432,7 @@ def _coerce(key: str, hint: Any, value: Any, meta: dict) -> Any:
         (elem, _ellipsis) = typing.get_args(hint)
         if not isinstance(value, list | tuple):
             raise bad(f"expected a list, got {value!r}")
-        items = tuple(
-            _coerce(f"{key}[{i}]", elem, v, {"lo": meta.get("lo"), "hi": meta.get("hi")}) for i, v in enumerate(value)
-        )
+        items = tuple(_coerce(f"{key}[{i}]", elem, v, meta) for i, v in enumerate(value))  # each in the range
         if elem is bool and len(items) != 15:
             raise bad(f"expected 15 booleans (robot_localization's update vector), got {len(items)}")
         if meta.get("kind") == "cov":
@@ -448,8 +446,6 @@ def _coerce(key: str, hint: Any, value: Any, meta: dict) -> Any:
                     f"{big!r} is out of range (entries must lie within +-{MAX_COVARIANCE:g}: a std of "
                     f"{math.sqrt(MAX_COVARIANCE):g} m or rad)"
                 )
-        if meta.get("nonempty") and not items:
-            raise bad("give at least one value")
         return items
     else:  # pragma: no cover - a field type this module does not handle is a programming error
         raise TypeError(f"{key}: unsupported field type {hint!r}")
