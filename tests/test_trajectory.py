@@ -43,9 +43,9 @@ def test_row_fields_are_optional_and_typed() -> None:
     assert _traj(twist=np.zeros(30)).twist.shape == (5, 6)  # flat rows reshaped
 
 
-@pytest.mark.parametrize("field", ["log_t_ns", "twist", "twist_cov"])
+@pytest.mark.parametrize("field", ["cov", "log_t_ns", "twist", "twist_cov"])
 def test_a_row_field_of_another_length_is_refused(field: str) -> None:
-    shape = {"log_t_ns": (4,), "twist": (4, 6), "twist_cov": (4, 6, 6)}[field]
+    shape = {"cov": (4, 6, 6), "log_t_ns": (4,), "twist": (4, 6), "twist_cov": (4, 6, 6)}[field]
     with pytest.raises(InputError, match=f"{field} has 4 rows for 5 poses"):
         _traj(**{field: np.zeros(shape)})
 

@@ -11,6 +11,7 @@ from toolkit.errors import InputError
 
 # the optional per-row fields of a Trajectory: (name, dtype, shape of one row)
 _ROW_FIELDS: tuple[tuple[str, type, tuple[int, ...]], ...] = (
+    ("cov", np.float64, (6, 6)),
     ("log_t_ns", np.int64, ()),
     ("twist", np.float64, (6,)),
     ("twist_cov", np.float64, (6, 6)),
@@ -26,7 +27,7 @@ class Trajectory:
     (x, y, z, roll, pitch, yaw); frame: the world frame the poses are expressed in.
 
     Optional per-row fields (each None or one row per pose; `select`, `window`, `sorted` keep them in step):
-    log_t_ns: int64 (N,) record (arrival) times, where they differ from the stamps (a filter input read
+    cov; log_t_ns: int64 (N,) record (arrival) times, where they differ from the stamps (a filter input read
     from a log); twist: float64 (N, 6) body-frame linear and angular velocity and twist_cov: float64
     (N, 6, 6) its covariance (an EKF estimate). `meta` holds free-form annotations only (source, warnings).
     """
@@ -51,11 +52,6 @@ class Trajectory:
         object.__setattr__(self, "t_ns", t)
         object.__setattr__(self, "p", p)
         object.__setattr__(self, "q", q)
-        if self.cov is not None:
-            cov = np.asarray(self.cov, dtype=np.float64).reshape(-1, 6, 6)
-            if len(cov) != len(t):
-                raise InputError(f"trajectory covariance has {len(cov)} rows for {len(t)} poses")
-            object.__setattr__(self, "cov", cov)
         for name, dtype, shape in _ROW_FIELDS:
             value = getattr(self, name)
             if value is not None:
@@ -79,7 +75,6 @@ class Trajectory:
             t_ns=self.t_ns[index],
             p=self.p[index],
             q=self.q[index],
-            cov=None if self.cov is None else self.cov[index],
             **{name: None if v is None else v[index] for name, v in rows.items()},
         )
 
