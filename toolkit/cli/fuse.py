@@ -140,17 +140,15 @@ def summary_text(result, source: str, wall_s: float, written: list[Path], stream
             f"smoother {m['smoother_wall_s']:.2f} s, {int(m['smoother_iterations'])} iteration(s)"
         )
     lines.extend(f"  note: {n}" for n in getattr(result, "notes", ()))
-    if "perception_unpaired" in m:
-        lines.append(
-            f"  perceived poses: {int(m['perceived_fused'])} used, {int(m['perceived_gated'])} gated "
-            f"(of {int(m['perceived_count'])}; {int(m['perception_unpaired'])} unpaired, "
-            f"{int(m['perception_out_of_range'])} out of range, {int(m['perception_out_of_fov'])} out of view)"
-        )
-    elif "perceived_count" in m:
-        lines.append(
-            f"  perceived poses: {int(m['perceived_fused'])} used, {int(m['perceived_gated'])} gated "
-            f"(of {int(m['perceived_count'])})"
-        )
+    if "perceived_count" in m:
+        text = f"  perceived poses: {int(m['perceived_fused'])} used, {int(m['perceived_gated'])} gated "
+        text += f"(of {int(m['perceived_count'])}"
+        if "perception_unpaired" in m:  # the simulator's
+            text += (
+                f"; {int(m['perception_unpaired'])} unpaired, {int(m['perception_out_of_range'])} out of range, "
+                f"{int(m['perception_out_of_fov'])} out of view"
+            )
+        lines.append(text + ")")
     else:
         lines.append("  perception disabled: node 2 is the baseline")
     if "detection_revolutions" in m:
