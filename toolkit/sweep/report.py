@@ -269,24 +269,20 @@ def grid_markdown(grid: Grid) -> str:
         if has_paper:
             header += ["paper", "ours ÷ paper"]
     lines = _md_head(header)
+
+    def cells(ours: MetricStats | None, paper: float | None) -> list[str]:
+        """Our value, and beside it the paper's and the ratio of the two (when the table has the paper's)."""
+        if not has_paper:
+            return [_fmt(ours, spec.fmt)]
+        return [_fmt(ours, spec.fmt), "" if paper is None else format(paper, spec.fmt), _ratio(ours, paper)]
+
+    cols = range(len(grid.cols))
     if spec.baseline:
-        row = ["w/o perception"]
-        for j in range(len(grid.cols)):
-            ours = grid.baseline.get(j)
-            row.append(_fmt(ours, spec.fmt))
-            if has_paper:
-                pb = spec.paper.baseline if spec.paper else None
-                row += ["" if pb is None else format(pb, spec.fmt), _ratio(ours, pb)]
-        lines.append(_md_row(row))
+        pb = spec.paper.baseline if spec.paper else None
+        lines.append(_md_row(["w/o perception", *(c for j in cols for c in cells(grid.baseline.get(j), pb))]))
     for i, r in enumerate(grid.rows):
-        row = [key_label(spec.rows, r)]
-        for j in range(len(grid.cols)):
-            ours = grid.values.get((i, j))
-            row.append(_fmt(ours, spec.fmt))
-            if has_paper:
-                p = grid.paper(i, j)
-                row += ["" if p is None else format(p, spec.fmt), _ratio(ours, p)]
-        lines.append(_md_row(row))
+        row = [c for j in cols for c in cells(grid.values.get((i, j)), grid.paper(i, j))]
+        lines.append(_md_row([key_label(spec.rows, r), *row]))
     lines.append("")
     lines.extend(_ratio_lines(grid))
     lines.extend(_agreement_lines(grid))
