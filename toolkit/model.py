@@ -104,6 +104,4 @@ class FuseResult:
     transforms: tuple[Trajectory, ...] = ()
     notes: tuple[str, ...] = ()  # what the run noticed (input shorter than asked, vehicles far apart, ...)
     clouds: dict[str, PointCloudSeries] = field(default_factory=dict)
-    detections: DetectionSeries | None = (
-        None  # with perception.source = "lidar": what detection made of each revolution
-    )
+    detections: DetectionSeries | None = None  # with perception.source = "lidar": each revolution's detection
