@@ -95,28 +95,15 @@ def matrix_to_quat(m: np.ndarray) -> np.ndarray:
     # Shepperd's method: pick the largest of w, x, y, z to divide by.
     cands = np.stack([tr, m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]], axis=1)
     k = np.argmax(cands, axis=1)
-    q = np.empty((m.shape[0], 4))
-    s = np.sqrt(np.maximum(1.0 + 2.0 * cands[np.arange(len(k)), k] - tr, 1e-300)) * 2.0
-    i0 = k == 0
-    q[i0, 3] = 0.25 * s[i0]
-    q[i0, 0] = (m[i0, 2, 1] - m[i0, 1, 2]) / s[i0]
-    q[i0, 1] = (m[i0, 0, 2] - m[i0, 2, 0]) / s[i0]
-    q[i0, 2] = (m[i0, 1, 0] - m[i0, 0, 1]) / s[i0]
-    i1 = k == 1
-    q[i1, 3] = (m[i1, 2, 1] - m[i1, 1, 2]) / s[i1]
-    q[i1, 0] = 0.25 * s[i1]
-    q[i1, 1] = (m[i1, 0, 1] + m[i1, 1, 0]) / s[i1]
-    q[i1, 2] = (m[i1, 0, 2] + m[i1, 2, 0]) / s[i1]
-    i2 = k == 2
-    q[i2, 3] = (m[i2, 0, 2] - m[i2, 2, 0]) / s[i2]
-    q[i2, 0] = (m[i2, 0, 1] + m[i2, 1, 0]) / s[i2]
-    q[i2, 1] = 0.25 * s[i2]
-    q[i2, 2] = (m[i2, 1, 2] + m[i2, 2, 1]) / s[i2]
-    i3 = k == 3
-    q[i3, 3] = (m[i3, 1, 0] - m[i3, 0, 1]) / s[i3]
-    q[i3, 0] = (m[i3, 0, 2] + m[i3, 2, 0]) / s[i3]
-    q[i3, 1] = (m[i3, 1, 2] + m[i3, 2, 1]) / s[i3]
-    q[i3, 2] = 0.25 * s[i3]
+    rows = np.arange(len(k))
+    s = np.sqrt(np.maximum(1.0 + 2.0 * cands[rows, k] - tr, 1e-300)) * 2.0
+    d0, d1, d2 = m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]
+    xy, xz, yz = m[:, 0, 1] + m[:, 1, 0], m[:, 0, 2] + m[:, 2, 0], m[:, 1, 2] + m[:, 2, 1]
+    zero = np.zeros_like(tr)
+    # s (x, y, z, w) on the branch of each largest component (w, x, y, z), that one itself s^2 / 4 (set below)
+    branches = np.stack([[d0, d1, d2, zero], [zero, xy, xz, d0], [xy, zero, yz, d1], [xz, yz, zero, d2]])
+    q = branches[k, :, rows] / s[:, None]
+    q[rows, np.array([3, 0, 1, 2])[k]] = 0.25 * s
     return quat_normalize(q).reshape((*shape, 4))
 
 
