@@ -181,25 +181,17 @@ def run_sweep(
             key = cell_key(cfg_dict, seed, input_id)
             order.append(key)
             rrd = out / "rrd" / f"cell{cell.index:03d}_seed{seed}.rrd" if record else None
+            runs[key] = run = CellRun(cell=cell, seed=seed, key=key, ok=False, cached=False, rrd=rrd)
             hit = None if force else cache.get(key)
             if hit is not None and (rrd is None or rrd.exists()):
-                runs[key] = CellRun(
-                    cell=cell,
-                    seed=seed,
-                    key=key,
-                    ok=True,
-                    cached=True,
-                    metrics=dict(hit.get("metrics", {})),
-                    timings_s=dict(hit.get("timings_s", {})),
-                    wall_s=float(hit.get("wall_s", 0.0)),
-                    rrd=rrd,
-                )
+                run.ok = run.cached = True
+                run.metrics = dict(hit.get("metrics", {}))
+                run.timings_s = dict(hit.get("timings_s", {}))
+                run.wall_s = float(hit.get("wall_s", 0.0))
                 continue
             group = _input_group(cfg_dict)
             group_configs.setdefault(group, cfg)
-            payload = CellPayload(cfg, group, None if rrd is None else str(rrd))
-            todo.append(Task(key=key, payload=payload))
-            runs[key] = CellRun(cell=cell, seed=seed, key=key, ok=False, cached=False, rrd=rrd)
+            todo.append(Task(key=key, payload=CellPayload(cfg, group, None if rrd is None else str(rrd))))
 
     n_total = len(order)
     n_cached = n_total - len(todo)
