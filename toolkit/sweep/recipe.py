@@ -96,9 +96,7 @@ class Cell:
 
     @property
     def label(self) -> str:
-        if not self.swept:
-            return "base"
-        return ",".join(f"{k}={_fmt_value(v)}" for k, v in self.swept.items())
+        return _label(self.swept)
 
 
 @dataclass(frozen=True)
@@ -284,22 +282,18 @@ def _expand(
     extras: list[dict[str, Any]],
     swept_keys: tuple[str, ...],
 ) -> tuple[Cell, ...]:
-    settings: list[dict[str, Any]] = []
     keys = [k for k, _ in axes]
-    for combo in itertools.product(*(vals for _, vals in axes)):
-        settings.append(dict(zip(keys, combo, strict=True)))
-    settings.extend(extras)
+    settings = [dict(zip(keys, combo, strict=True)) for combo in itertools.product(*(v for _, v in axes))] + extras
     cells: list[Cell] = []
     seen: set[str] = set()
     for setting in settings:
         d = copy.deepcopy(base_dict)
         for key, value in setting.items():
             set_dotted_dict(d, key, value)
-        label = ",".join(f"{k}={_fmt_value(v)}" for k, v in setting.items()) or "base"
         try:
             cfg = config_api.config_from_dict(d)
         except ConfigError as err:
-            raise ConfigError(f"{where}: cell {label}: {err}") from err
+            raise ConfigError(f"{where}: cell {_label(setting)}: {err}") from err
         resolved = config_api.config_to_dict(cfg)
         ident = repr(sorted(flatten(resolved).items()))
         if ident in seen:
@@ -333,9 +327,7 @@ def _table(where: str, i: int, t: Any, swept_keys: tuple[str, ...], defaults: Ma
     for k in ("metric", "baseline"):
         if k in t:
             _check_metric(where, f"{name}.{k}", t[k])
-    paper = None
-    if "paper" in t:
-        paper = _paper(where, f"{name}.paper", t["paper"])
+    paper = _paper(where, f"{name}.paper", t["paper"]) if "paper" in t else None
     return TableSpec(
         title=str(t.get("title", t["metric"])),
         metric=t["metric"],
@@ -404,6 +396,11 @@ def _index_of(values: Iterable[float], x: Any) -> int | None:
 
 
 STATE_NAMES = ("x", "y", "z", "roll", "pitch", "yaw", "vx", "vy", "vz", "vroll", "vpitch", "vyaw", "ax", "ay", "az")
+
+
+def _label(setting: Mapping[str, Any]) -> str:
+    """A cell's name: the values it sets (`base` for none)."""
+    return ",".join(f"{k}={_fmt_value(v)}" for k, v in setting.items()) or "base"
 
 
 def _fmt_value(v: Any) -> str:
