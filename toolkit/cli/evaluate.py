@@ -98,20 +98,17 @@ def command(
     from toolkit.evaluate import report
 
     if out is not None:
-        names = report.output_names(ev)
-        if plots is None or plots:
-            from toolkit.evaluate.plots import plot_names
+        from toolkit.evaluate.plots import plot_names, write_plots
 
-            names += plot_names(ev)
+        plots = plots is not False  # default: on with --out
+        names = report.output_names(ev) + (plot_names(ev) if plots else [])
         report.check_outputs(out, names, force)
         check_not_input([out / n for n in names], [_file_of(gt), _file_of(est)])
         # the folder's files are written into a staging folder and published together (a new folder whole)
         try:
             with atomic_folder(out, names, force=force) as stage:
                 report.write_outputs(ev, stage, force=True)
-                if plots is None or plots:
-                    from toolkit.evaluate.plots import write_plots
-
+                if plots:
                     write_plots(ev, stage, force=True)
         except OSError as err:
             raise write_error(err, f"into {out}/") from err
