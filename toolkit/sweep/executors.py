@@ -31,7 +31,7 @@ import time
 import traceback
 import uuid
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from typing import Any
 
@@ -410,11 +410,13 @@ class _PoolSession(Session):
         self._files.clear()
 
 
-def _future_outcome(fut: Future[TaskOutcome], task: Task) -> TaskOutcome:
+def _future_outcome(fut: Any, task: Task) -> TaskOutcome:
+    """A future's outcome (a local or a Dask one); a failed one when the task could not run at all (its worker
+    died, BrokenProcessPool, or the task could not be pickled)."""
     try:
         return fut.result()
-    except Exception as err:  # the worker process died (BrokenProcessPool) or the task could not be pickled
-        return TaskOutcome(key=task.key, ok=False, error=f"{type(err).__name__}: {err}", traceback=None)
+    except Exception as err:
+        return TaskOutcome(key=task.key, ok=False, error=f"{type(err).__name__}: {err}")
 
 
 def _abort_pool(pool: ProcessPoolExecutor) -> None:
@@ -521,11 +523,7 @@ class _DaskSession(Session):
                 )
                 futures[fut] = t
             for fut in self._distributed.as_completed(list(futures), loop=client.loop):
-                task = futures.pop(fut)
-                try:
-                    yield fut.result()
-                except Exception as err:  # a worker died or the task could not run at all
-                    yield TaskOutcome(key=task.key, ok=False, error=f"{type(err).__name__}: {err}")
+                yield _future_outcome(fut, futures.pop(fut))
         finally:
             if futures:
                 client.cancel(list(futures), force=True)
