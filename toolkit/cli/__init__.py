@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import importlib
-import importlib.util
 
 import typer
 
@@ -19,8 +18,6 @@ app = typer.Typer(
 COMMANDS = ("synth", "convert", "info", "localize", "fuse", "detect", "evaluate", "sweep")
 
 for _name in COMMANDS:
-    if importlib.util.find_spec(f"toolkit.cli.{_name}") is None:
-        continue
     _mod = importlib.import_module(f"toolkit.cli.{_name}")
     app.command(_name, help=_mod.command.__doc__)(_mod.command)
 

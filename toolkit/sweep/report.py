@@ -469,7 +469,7 @@ def write_heatmap(path: Path, grid: Grid) -> Path:
     ours = np.array(grid.matrix(), dtype=float)
     paper = grid.paper_matrix()
     panels = [("ours", ours)] + ([("paper", np.array(paper, dtype=float))] if paper is not None else [])
-    finite = np.concatenate([p[np.isfinite(p)] for _, p in panels]) if panels else np.array([])
+    finite = np.concatenate([p[np.isfinite(p)] for _, p in panels])
     vmin, vmax = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
     if vmax <= vmin:
         vmax = vmin + 1e-9
