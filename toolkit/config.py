@@ -604,14 +604,14 @@ def parse_override(text: str) -> tuple[str, Any]:
     return key, value
 
 
-def load_toml(path: Path) -> dict:
-    """A TOML file as a dict, errors as ConfigError naming the file."""
+def load_toml(path: str | Path) -> tuple[dict, str]:
+    """A TOML file as a dict, and its text; errors as ConfigError naming the file."""
     path = Path(path)
     if not path.is_file():
-        raise ConfigError(f"{path}: no such recipe file")
+        raise ConfigError(f"{path}: no such recipe file (see recipes/ for examples)")
     try:
-        with open(path, "rb") as fh:
-            return tomllib.load(fh)
+        text = path.read_text(encoding="utf-8")
+        return tomllib.loads(text), text
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{path}: not valid TOML ({err})") from None
     except UnicodeDecodeError as err:
@@ -632,7 +632,7 @@ def load_config(recipe: Path | None = None, overrides: list[str] | tuple[str, ..
 
     A recipe's `[sweep]` table (toolkit sweep's) is ignored, so a single-cell recipe runs as is (and a
     grid recipe's list-valued key can be pinned with an override)."""
-    data = load_toml(recipe) if recipe is not None else {}
+    data = load_toml(recipe)[0] if recipe is not None else {}
     is_grid = data.pop("sweep", None) is not None
     merged = _deep_merge(config_to_dict(FuseConfig()), data)
     for text in overrides:  # all set first, validated together (so V1/V2 can be swapped in one go)

@@ -34,7 +34,6 @@ import copy
 import difflib
 import itertools
 import math
-import tomllib
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -151,17 +150,8 @@ def set_dotted_dict(data: dict[str, Any], key: str, value: Any) -> None:
 
 def load_recipe(path: str | Path, overrides: Sequence[str] = ()) -> Recipe:
     """Read, validate and expand a recipe file; `overrides` (`key=value`) replace base values or axes."""
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"recipe {path} does not exist (see recipes/ for examples)")
-    try:
-        text = path.read_text(encoding="utf-8")
-        data = tomllib.loads(text)
-    except (OSError, UnicodeDecodeError) as err:
-        raise ConfigError(f"cannot read recipe {path}: {err}") from err
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"recipe {path} is not valid TOML: {err}") from err
-    return parse_recipe(data, name=path.stem, path=path, overrides=overrides, source_text=text)
+    data, text = config_api.load_toml(path)
+    return parse_recipe(data, name=Path(path).stem, path=Path(path), overrides=overrides, source_text=text)
 
 
 def parse_recipe(
