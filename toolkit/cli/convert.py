@@ -104,12 +104,9 @@ def command(
         frame_prefix=every,
         frame_prefixes=per_bag,
     )
-    bars = Progress()
-    bars.stage("converting")
-    try:
+    with Progress() as bars:
+        bars.stage("converting")
         result = convert(bags, output, options, progress=bars.update if bars.enabled else None)
-    finally:
-        bars.close()
     for w in result.warnings:
         warn(w)
     for b in result.bags:

@@ -49,18 +49,15 @@ def command(
         cfg = set_dotted(cfg, "seed", seed)
     options = DetectOptions(lidar, follower_topic, force, json_path)
     check_outputs(output, options)  # before any work is done
-    bars = Progress()
+    with Progress() as bars:
 
-    def progress(stage: str, fraction: float) -> None:
-        if fraction == 0.0:
-            bars.stage(STAGE_LABELS.get(stage, stage))
-        else:
-            bars.fraction(fraction)
+        def progress(stage: str, fraction: float) -> None:
+            if fraction == 0.0:
+                bars.stage(STAGE_LABELS.get(stage, stage))
+            else:
+                bars.fraction(fraction)
 
-    try:
         run = run_detect(input_path, output, cfg, options, progress)
-    finally:
-        bars.close()
     for note in run.notes:
         echo_err(f"note: {note}")
     written = [run.output, *([json_path] if json_path is not None else [])]

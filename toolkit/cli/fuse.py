@@ -96,12 +96,11 @@ def command(
     live = LiveTarget(spawn=spawn, spawn_port=spawn_port, connect_url=connect)
     check_live_target(live)
 
-    bars = Progress()
+    with Progress() as bars:
 
-    def progress(stage: str) -> None:
-        bars.stage(STAGE_LABELS.get(stage, stage))
+        def progress(stage: str) -> None:
+            bars.stage(STAGE_LABELS.get(stage, stage))
 
-    try:
         inp = prepare_input(list(inputs) if inputs else None, cfg, progress)
         if notice := compile_notice():  # a first run compiles the EKF kernels (numba), then they are cached
             echo_err(notice)
@@ -110,8 +109,6 @@ def command(
             progress("clouds")
             add_follower_clouds(result, inp, cfg)
         written = write_outputs(result, cfg, rrd=record, mcap=mcap, force=force, progress=progress, live=live)
-    finally:
-        bars.close()
     wall = time.perf_counter() - t_start
     typer.echo(summary_text(result, inp.source, wall, written, live.urls()))
     fast_exit()

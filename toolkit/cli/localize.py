@@ -43,14 +43,11 @@ def command(
     for w in warnings:
         warn(w)
     big = input_path.is_file() and input_path.stat().st_size > 20_000_000
-    bars = Progress(enabled=big)
-    bars.stage("reading")
-    bar = bars.fraction if bars.enabled else None
-    try:
+    with Progress(enabled=big) as bars:
+        bars.stage("reading")
+        bar = bars.fraction if bars.enabled else None
         summary = localize(
             input_path, config, output, force=force, extra_transforms=extra, topic_out=topic, progress=bar
         )
-    finally:
-        bars.close()
     for line in summary.lines():
         typer.echo(line)

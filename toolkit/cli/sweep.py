@@ -41,15 +41,14 @@ def command(
     from toolkit.sweep.run import CellRun, run_sweep
 
     rec = load_recipe(recipe, overrides or [])
-    bars = Progress()
-    bars.stage("sweep", unit="cells")
+    with Progress() as bars:
+        bars.stage("sweep", unit="cells")
 
-    def on_cell(run: CellRun, done: int, total: int) -> None:
-        if not run.ok:
-            warn(f"cell {run.cell.index} ({run.cell.label}) seed {run.seed} failed: {run.error}")
-        bars.update(done, total)
+        def on_cell(run: CellRun, done: int, total: int) -> None:
+            if not run.ok:
+                warn(f"cell {run.cell.index} ({run.cell.label}) seed {run.seed} failed: {run.error}")
+            bars.update(done, total)
 
-    try:
         result = run_sweep(
             rec,
             seeds=seeds,
@@ -63,8 +62,6 @@ def command(
             on_message=echo_err,
             on_cell=on_cell,
         )
-    finally:
-        bars.close()
     typer.echo((result.out_dir / "table.md").read_text(encoding="utf-8"))
     typer.echo(
         f"{result.computed} computed, {result.cached} cached, {result.failed} failed in {result.wall_s:.1f} s;"

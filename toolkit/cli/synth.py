@@ -40,10 +40,9 @@ def command(
     from toolkit.ford.synth import write_ford_bags
 
     colors = parse_lidar_arg(lidar)
-    bars = Progress(enabled=bool(colors))
-    if colors:
-        bars.stage("LiDAR revolutions")
-    try:
+    with Progress(enabled=bool(colors)) as bars:
+        if colors:
+            bars.stage("LiDAR revolutions")
         result = write_ford_bags(
             out_dir,
             duration_s=duration,
@@ -56,8 +55,6 @@ def command(
             distractors=distractors,
             progress=bars.update if bars.enabled else None,
         )
-    finally:
-        bars.close()
     for vehicle, path in result.bags.items():
         offset_s = result.host_minus_gps_ns[vehicle] / 1e9
         size_mb = path.stat().st_size / 1e6
