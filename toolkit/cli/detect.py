@@ -40,13 +40,11 @@ def command(
     """Find the lead vehicle in the follower's LiDAR revolutions, associate it with the V2V broadcast and write
     every fitted box, the associated relative pose and the perceived pose (T_W^C, with covariance) to an MCAP;
     print the detection report (scored against the ground truth when the input has it)."""
-    from toolkit.config import load_config, set_dotted
+    from toolkit.config import load_config
     from toolkit.perceive.report import report_text
     from toolkit.perceive.run import DetectOptions, check_outputs, run_detect
 
-    cfg = load_config(recipe, overrides or [])
-    if seed is not None:
-        cfg = set_dotted(cfg, "seed", seed)
+    cfg = load_config(recipe, [*(overrides or []), *([f"seed={seed}"] if seed is not None else [])])  # --set seed=N
     options = DetectOptions(lidar, follower_topic, force, json_path)
     check_outputs(output, options)  # before any work is done
     with Progress() as bars:

@@ -62,16 +62,14 @@ def command(
     paper's pipeline), against a baseline without perception; record every stream to .rrd and MCAP, and stream
     the recording to a live Rerun viewer (--spawn, --connect)."""
     t_start = time.perf_counter()
-    from toolkit.config import load_config, set_dotted
+    from toolkit.config import load_config
     from toolkit.errors import ConfigError
     from toolkit.filter.warmth import compile_notice
     from toolkit.fuse import add_follower_clouds, config_path_for, prepare_input, run_fuse, write_outputs
     from toolkit.io.atomic import check_not_input, check_writable
     from toolkit.record.live import LiveTarget, check_live_target
 
-    cfg = load_config(recipe, overrides or [])
-    if seed is not None:
-        cfg = set_dotted(cfg, "seed", seed)
+    cfg = load_config(recipe, [*(overrides or []), *([f"seed={seed}"] if seed is not None else [])])  # --set seed=N
     if cfg.smoother.enabled:  # an optional extra: say so before any work is done
         from toolkit.smooth.backend import require_gtsam
 
