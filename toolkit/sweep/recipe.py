@@ -135,14 +135,22 @@ def has_dotted(data: Mapping[str, Any], key: str) -> bool:
     return True
 
 
-def set_dotted_dict(data: dict[str, Any], key: str, value: Any) -> None:
-    parts = key.split(".")
-    node = data
-    for part in parts[:-1]:
-        node = node.setdefault(part, {})
-        if not isinstance(node, dict):
-            raise ConfigError(f"configuration key '{key}': '{part}' is not a section")
-    node[parts[-1]] = value
+def _resolve(where: str, base: Mapping[str, Any], setting: Mapping[str, Any]) -> tuple[Any, dict[str, Any]]:
+    """The validated FuseConfig of `base` (a config dict) with the dotted keys of `setting` set, and its dict."""
+    data = copy.deepcopy(dict(base))
+    for key, value in setting.items():
+        *sections, leaf = key.split(".")
+        node = data
+        for part in sections:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"configuration key '{key}': '{part}' is not a section")
+        node[leaf] = value
+    try:
+        cfg = config_api.config_from_dict(data)
+    except ConfigError as err:
+        raise ConfigError(f"{where}: {err}") from err
+    return cfg, config_api.config_to_dict(cfg)
 
 
 # --------------------------------------------------------------------------------------------- parsing
@@ -193,14 +201,7 @@ def parse_recipe(
             raise ConfigError(f"{where}: 'sweep.grid.{key}' must be a list of values")
         axes.append((key, _axis_values(where, key, value)))
 
-    base_dict = defaults
-    for key, value in base.items():
-        set_dotted_dict(base_dict, key, value)
-    try:
-        base_config = config_api.config_from_dict(base_dict)
-    except ConfigError as err:
-        raise ConfigError(f"{where}: {err}") from err
-    base_dict = config_api.config_to_dict(base_config)
+    base_config, base_dict = _resolve(where, defaults, base)
 
     extras = _extra_cells(where, sweep.get("cells", []), defaults)
     swept_keys = tuple(dict.fromkeys([k for k, _ in axes] + [k for e in extras for k in e]))
@@ -277,14 +278,7 @@ def _expand(
     cells: list[Cell] = []
     seen: set[str] = set()
     for setting in settings:
-        d = copy.deepcopy(base_dict)
-        for key, value in setting.items():
-            set_dotted_dict(d, key, value)
-        try:
-            cfg = config_api.config_from_dict(d)
-        except ConfigError as err:
-            raise ConfigError(f"{where}: cell {_label(setting)}: {err}") from err
-        resolved = config_api.config_to_dict(cfg)
+        cfg, resolved = _resolve(f"{where}: cell {_label(setting)}", base_dict, setting)
         ident = repr(sorted(flatten(resolved).items()))
         if ident in seen:
             continue
