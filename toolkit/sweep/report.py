@@ -417,11 +417,8 @@ def cells_markdown(result: SweepResult) -> list[str]:
     """Every cell with the headline metrics (fused vs baseline) and the recipe's scalar reference values."""
     r = result.recipe
     present = set(result.metric_names())
-    wanted: list[str] = []
-    for m in [*DEFAULT_METRICS, *(t.metric for t in r.tables), *r.reference]:
-        for name in (m, mn.baseline_of(m)):
-            if name and name in present and name not in wanted:
-                wanted.append(name)
+    heads = [*DEFAULT_METRICS, *(t.metric for t in r.tables), *r.reference]
+    wanted = list(dict.fromkeys(n for m in heads for n in (m, mn.baseline_of(m)) if n and n in present))
     if not wanted:
         return []
     keys = list(r.swept_keys)

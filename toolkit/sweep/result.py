@@ -58,10 +58,7 @@ class SweepResult:
         return self._stats[cell.index]
 
     def metric_names(self) -> list[str]:
-        names: dict[str, None] = {}
-        for r in self.runs:
-            names.update(dict.fromkeys(r.metrics))
-        return sorted(names, key=_metric_order)
+        return sorted({name for r in self.runs for name in r.metrics}, key=_metric_order)
 
 
 def _metric_order(name: str) -> tuple[int, str]:

@@ -45,9 +45,7 @@ def monte_carlo(samples: Sequence[Mapping[str, float]]) -> dict[str, MetricStats
     """Mean, sample std and the 95 % confidence interval of the mean (Student t) of every metric."""
     import numpy as np
 
-    names: dict[str, None] = {}
-    for s in samples:
-        names.update(dict.fromkeys(s))
+    names = dict.fromkeys(name for s in samples for name in s)
     if not names:
         return {}
     # one (metric, sample) matrix, reduced along its contiguous rows: the sums are numpy's pairwise sums of
