@@ -360,16 +360,14 @@ def _consistency_lines(grid: Grid) -> list[str]:
     head = " / ".join(label for label, _, _ in CONSISTENCY)
     header = [f"{_symbol(spec.rows)} \\ {_symbol(spec.columns)}", *(key_label(spec.columns, c) for c in grid.cols)]
     lines = [f"Consistency ({head}; position NEES, 3 when honest):", "", *_md_head(header)]
-    if spec.baseline:
-        row = ["w/o perception"]
-        for j in range(len(grid.cols)):
-            st = next((grid.cell_stats[(i, jj)] for (i, jj) in sorted(grid.cell_stats) if jj == j), {})
-            row.append(cell(st, "baseline"))
-        lines.append(_md_row(row))
+    cols = range(len(grid.cols))
+    if spec.baseline:  # a column's baseline: that of its first cell
+        firsts = [next((st for (_, jj), st in sorted(grid.cell_stats.items()) if jj == j), {}) for j in cols]
+        lines.append(_md_row(["w/o perception", *(cell(st, "baseline") for st in firsts)]))
     for i, r in enumerate(grid.rows):
-        row = [key_label(spec.rows, r)]
-        row += [cell(grid.cell_stats.get((i, j), {}), "fused") for j in range(len(grid.cols))]
-        lines.append(_md_row(row))
+        lines.append(
+            _md_row([key_label(spec.rows, r), *(cell(grid.cell_stats.get((i, j), {}), "fused") for j in cols)])
+        )
     return [*lines, ""]
 
 
