@@ -82,7 +82,7 @@ def test_lidar_scenario_is_generated_once_per_key_set_and_reused(tmp_path, monke
 
     from toolkit.config import config_to_dict
     from toolkit.fuse.cache import default_scenario_mcap
-    from toolkit.fuse.clouds import cloud_topics
+    from toolkit.perceive.revolutions import lidar_topics
     from toolkit.sweep.recipe import parse_recipe
     from toolkit.sweep.run import _input_group, prepare_shared
 
@@ -108,7 +108,7 @@ def test_lidar_scenario_is_generated_once_per_key_set_and_reused(tmp_path, monke
     with open(files[0], "rb") as fh:
         summary = make_reader(fh).get_summary()
     channels = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
-    assert cloud_topics(channels, 2) == ["/v2/lidar_red_scan"] and cloud_topics(channels, 1) == []
+    assert lidar_topics(channels, 2) == ["/v2/lidar_red_scan"] and lidar_topics(channels, 1) == []
     assert "/v2/tf_static" in channels and not [t for t in channels if t.startswith("/v1/") and "lidar" in t]
     np.testing.assert_array_equal(a.follower_truth.t_ns, b.follower_truth.t_ns)  # the same drive
     stamp = [f.stat().st_mtime_ns for f in files]

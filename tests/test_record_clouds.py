@@ -13,10 +13,11 @@ from test_record_rrd import sample_result
 
 from toolkit import geometry as geo
 from toolkit.errors import InputError
-from toolkit.fuse.clouds import POINTCLOUD2, TFMESSAGE, cloud_fields, load_follower_clouds
+from toolkit.fuse.clouds import load_follower_clouds
 from toolkit.io.mcap_writer import McapWriter
 from toolkit.io.rrd_read import read_entity, summarize_rrd
 from toolkit.model import PointCloudSeries
+from toolkit.perceive.revolutions import POINTCLOUD2, TFMESSAGE, cloud_points
 from toolkit.record import rrd_paths as paths
 from toolkit.record.rrd import RAMP, RrdOptions, cloud_colors, ramp_colors, write_rrd
 from toolkit.ros.typestores import ros2_typestore
@@ -110,7 +111,7 @@ def test_a_cloud_without_its_extrinsics_names_the_frame(tmp_path: Path) -> None:
 
 def test_holes_of_a_non_dense_cloud_are_dropped() -> None:
     xyz = np.array([[1.0, 2.0, 3.0], [np.nan, np.nan, np.nan], [4.0, 5.0, 6.0]], np.float32)
-    got, inten = cloud_fields(_cloud_msg(T0_NS, xyz, np.array([7.0, 8.0, 9.0], np.float32), dense=False))
+    got, inten, _t = cloud_points(_cloud_msg(T0_NS, xyz, np.array([7.0, 8.0, 9.0], np.float32), dense=False))
     np.testing.assert_array_equal(got, xyz[[0, 2]])
     np.testing.assert_array_equal(inten, [7.0, 9.0])
 

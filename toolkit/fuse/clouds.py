@@ -18,44 +18,7 @@ import numpy as np
 from toolkit.config import FuseConfig
 from toolkit.fuse.load import FuseInput
 from toolkit.model import FuseResult, PointCloudSeries
-from toolkit.perceive.revolutions import (  # the one reader; names kept here for the callers of this module
-    FRD_TO_FLU,
-    POINTCLOUD2,
-    POINTFIELD_DTYPES,
-    TFMESSAGE,
-    VELODYNE_SCAN,
-    cloud_points,
-    file_extrinsics,
-    iter_sensor_revolutions,
-    lidar_topics,
-    static_transforms,
-)
-
-__all__ = [
-    "FRD_TO_FLU",
-    "POINTCLOUD2",
-    "POINTFIELD_DTYPES",
-    "TFMESSAGE",
-    "VELODYNE_SCAN",
-    "add_follower_clouds",
-    "cloud_fields",
-    "cloud_topics",
-    "file_extrinsics",
-    "load_follower_clouds",
-    "static_transforms",
-]
-
-
-def cloud_topics(channels: dict[str, str], follower_vehicle: int) -> list[str]:
-    """The follower's PointCloud2 topics (`/v<N>/...`), sorted; its VelodyneScan topics when it has none."""
-    return lidar_topics(channels, follower_vehicle)
-
-
-def cloud_fields(msg) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 3) float64 x, y, z and (N,) float32 intensity (0 without one) of a deserialized PointCloud2; rows of
-    NaN coordinates (a non-dense cloud's holes) dropped."""
-    xyz, inten, _t = cloud_points(msg)
-    return xyz, inten
+from toolkit.perceive.revolutions import iter_sensor_revolutions
 
 
 def load_follower_clouds(
