@@ -122,7 +122,7 @@ def _stamp_columns(prefix: str, t_ns: np.ndarray, frame: str) -> dict[str, np.nd
     }
 
 
-def _box_rows(series: DetectionSeries) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def box_rows(series: DetectionSeries) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per box (B,): its revolution, its index within it, whether it is the associated one."""
     rev = np.repeat(np.arange(len(series.t_ns)), series.counts)
     first = np.concatenate([[0], np.cumsum(series.counts)[:-1]]).astype(np.int64)
@@ -146,7 +146,7 @@ def detection_array_columns(
     series: DetectionSeries, box_origin_m: np.ndarray, box_cov: np.ndarray, frame: str = BODY_FRAME
 ) -> dict[str, np.ndarray]:
     """Columns of one Detection3DArray per revolution (see the module docstring)."""
-    rev, index, lead = _box_rows(series)
+    rev, index, lead = box_rows(series)
     b = len(rev)
     q = geo.quat_from_yaw(series.box_yaw_rad) if b else np.zeros((0, 4))
     cols = _stamp_columns("", series.t_ns, frame)
@@ -179,7 +179,7 @@ def _gate_ellipses(mean: np.ndarray, cov: np.ndarray, gate_d2: float) -> tuple[n
 def marker_array_columns(series: DetectionSeries, frame: str = BODY_FRAME) -> dict[str, np.ndarray]:
     """Columns of one MarkerArray per revolution: DELETEALL, the boxes' CUBEs, the V2V gate (module docstring)."""
     r = len(series.t_ns)
-    rev, index, lead = _box_rows(series)
+    rev, index, lead = box_rows(series)
     gate = np.flatnonzero(
         np.isfinite(series.predicted).all(axis=1) & np.isfinite(series.predicted_cov).all(axis=(1, 2))
     )
@@ -198,15 +198,15 @@ def marker_array_columns(series: DetectionSeries, frame: str = BODY_FRAME) -> di
     mtype = np.zeros(m, np.int32)
     action = np.full(m, MARKER_ADD, np.int32)
     action[k == 0] = MARKER_DELETEALL
-    box_rows = np.flatnonzero(k == 1)
-    j = order[box_rows] - r  # the box behind each box marker
-    pos[box_rows] = series.box_center_m[j]
-    yaw[box_rows] = series.box_yaw_rad[j]
-    scale[box_rows] = series.box_size_m[j]
-    mtype[box_rows] = MARKER_CUBE
-    ids[box_rows] = index[j]
-    ns[box_rows] = np.where(lead[j], LEAD_CLASS.encode(), OTHER_CLASS.encode())
-    rgba[box_rows] = np.where(lead[j][:, None], LEAD_RGBA, OTHER_RGBA)
+    boxed = np.flatnonzero(k == 1)
+    j = order[boxed] - r  # the box behind each box marker
+    pos[boxed] = series.box_center_m[j]
+    yaw[boxed] = series.box_yaw_rad[j]
+    scale[boxed] = series.box_size_m[j]
+    mtype[boxed] = MARKER_CUBE
+    ids[boxed] = index[j]
+    ns[boxed] = np.where(lead[j], LEAD_CLASS.encode(), OTHER_CLASS.encode())
+    rgba[boxed] = np.where(lead[j][:, None], LEAD_RGBA, OTHER_RGBA)
     gate_rows = np.flatnonzero(k == 2)
     g = own[gate_rows]
     if len(g):
@@ -282,7 +282,7 @@ def encode_series(
         Encoded(topics.detections, DETECTION_ARRAY, series.t_ns, _encode(det, DETECTION_ARRAY, r)),
         Encoded(topics.markers, MARKER_ARRAY, series.t_ns, _encode(marker_array_columns(series), MARKER_ARRAY, r)),
     ]
-    _, _, lead = _box_rows(series)
+    _, _, lead = box_rows(series)
     rel_z = np.zeros(r)  # the associated box's body-origin height
     rel_z[np.repeat(np.arange(r), series.counts)[lead]] = origin[lead, 2]
     t_seen = series.t_ns if observed_t_ns is None else np.asarray(observed_t_ns, np.int64)

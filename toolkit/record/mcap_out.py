@@ -166,12 +166,7 @@ def detection_topics(result: FuseResult) -> list[Encoded]:
     series = result.detections
     if series is None or len(series.t_ns) == 0:
         return []
-    return encode_series(
-        series,
-        DETECTION_TOPICS,
-        box_origin_m=getattr(series, "box_origin_m", None),
-        box_cov=getattr(series, "box_cov", None),
-    )
+    return encode_series(series, DETECTION_TOPICS)
 
 
 def _run_facts(result: FuseResult) -> dict[str, Any]:

@@ -27,7 +27,6 @@ from toolkit.model import ErrorSeries, FuseResult, GpsTrack, PointCloudSeries, S
 from toolkit.record import rrd_paths as paths
 from toolkit.record.flatten import scalar_config
 from toolkit.record.live import LiveTarget
-from toolkit.record.rrd_detection import log_detections, vehicle_model_of
 from toolkit.sim.pairing import interpolate_poses
 from toolkit.trajectory import Trajectory
 
@@ -238,6 +237,8 @@ def _log_result(rec: rr.RecordingStream, rr: Any, result: FuseResult, opts: RrdO
     for name, cloud in result.clouds.items():
         _log_cloud(rec, rr, name, cloud, opts.cloud_color, result)
     if result.detections is not None:
+        from toolkit.record.rrd_detection import log_detections, vehicle_model_of  # (it logs through this module)
+
         log_placement(rec, rr, paths.DETECTION_3D, result, result.detections.t_ns)
         log_detections(rec, rr, result.detections, vehicle_model_of(result.config))
     _log_run_info(rec, rr, result)
@@ -352,16 +353,22 @@ def _log_covariance(rec: rr.RecordingStream, rr: Any, name: str, traj: Trajector
     )
 
 
-def _series(rec: rr.RecordingStream, rr: Any, entity: str, t_ns: np.ndarray, values: np.ndarray, style: Any) -> int:
-    """One scalar series, non-finite values dropped (a gap, not a spike); returns rows written."""
-    v = np.asarray(values, np.float64).reshape(-1)
-    t = np.asarray(t_ns, np.int64).reshape(-1)
-    keep = np.isfinite(v)
+def log_scalars(
+    rec: rr.RecordingStream, rr: Any, entity: str, t_ns: np.ndarray, values: np.ndarray, style: Any
+) -> None:
+    """Rows of k scalars each (one series per column; 1-D values: one series), rows without any finite value
+    dropped (a gap, not a spike), and the series' `style`."""
+    v = np.asarray(values, np.float64)
+    v = v[:, None] if v.ndim == 1 else v
+    keep = np.isfinite(v).any(axis=1)
     if not keep.any():
-        return 0
-    rec.send_columns(entity, indexes=[_time(rr, t[keep])], columns=rr.Scalars.columns(scalars=v[keep]))
+        return
+    rec.send_columns(
+        entity,
+        indexes=[_time(rr, np.asarray(t_ns, np.int64)[keep])],
+        columns=rr.Scalars.columns(scalars=v[keep].reshape(-1)).partition(np.full(int(keep.sum()), v.shape[1])),
+    )
     rec.log(entity, style, static=True)
-    return int(keep.sum())
 
 
 def _log_error(rec: rr.RecordingStream, rr: Any, name: str, err: ErrorSeries) -> None:
@@ -369,48 +376,32 @@ def _log_error(rec: rr.RecordingStream, rr: Any, name: str, err: ErrorSeries) ->
     # the raw measurements' errors dwarf the estimates' ones: listed in the legend, hidden until clicked
     shown = [not any(s.endswith(f"/{name}") for s in paths.MEASUREMENT_STREAMS)]
     style = rr.SeriesLines(colors=[color], names=[name], widths=[1.5], visible_series=shown)
-    _series(rec, rr, paths.translation_error_entity(name), err.t_ns, err.trans_err_m, style)
-    _series(rec, rr, paths.yaw_error_entity(name), err.t_ns, np.degrees(err.yaw_err_rad), style)
+    log_scalars(rec, rr, paths.translation_error_entity(name), err.t_ns, err.trans_err_m, style)
+    log_scalars(rec, rr, paths.yaw_error_entity(name), err.t_ns, np.degrees(err.yaw_err_rad), style)
 
 
 def _log_diagnostics(
     rec: rr.RecordingStream, rr: Any, name: str, diag: SensorDiagnostics, result: FuseResult, origin: np.ndarray
 ) -> None:
     color = paths.stream_color(name)
-    _series(rec, rr, paths.nis_entity(name), diag.t_ns, diag.nis, rr.SeriesLines(colors=[color], names=[f"{name} NIS"]))
+    nis_style = rr.SeriesLines(colors=[color], names=[f"{name} NIS"])
+    log_scalars(rec, rr, paths.nis_entity(name), diag.t_ns, diag.nis, nis_style)
     gated = np.asarray(diag.gated, bool).reshape(-1)
     if gated.any():
         style = rr.SeriesPoints(
             colors=[paths.GATED_COLOR], names=[f"{name} gated"], markers=["cross"], marker_sizes=[4.0]
         )
-        _series(rec, rr, paths.nis_gated_entity(name), diag.t_ns[gated], diag.nis[gated], style)
+        log_scalars(rec, rr, paths.nis_gated_entity(name), diag.t_ns[gated], diag.nis[gated], style)
         _log_gated_points(rec, rr, name, diag.t_ns[gated], result, origin)
     innovation = np.asarray(diag.innovation, np.float64).reshape(len(diag.t_ns), -1)
-    _log_innovation(rec, rr, name, np.asarray(diag.t_ns, np.int64), innovation, diag.labels)
+    k = innovation.shape[1]  # one entity per sensor, k scalars per row: 6x fewer rows than an entity each
+    names = [f"{name} {diag.labels[j] if j < len(diag.labels) else j}" for j in range(k)]
+    colors = [INNOVATION_COLORS[j % len(INNOVATION_COLORS)] for j in range(k)]
+    style = rr.SeriesLines(colors=colors, names=names, widths=[1.0] * k)
+    log_scalars(rec, rr, paths.innovation_entity(name), diag.t_ns, innovation, style)
 
 
 INNOVATION_COLORS = ((255, 110, 110), (110, 220, 110), (110, 160, 255), (255, 200, 80), (220, 120, 255), (80, 220, 220))
-
-
-def _log_innovation(
-    rec: rr.RecordingStream, rr: Any, name: str, t_ns: np.ndarray, innovation: np.ndarray, labels: tuple[str, ...]
-) -> None:
-    """One entity per sensor, k scalars per row (one series per component): 6x fewer rows than an entity each."""
-    k = innovation.shape[1]
-    if k == 0:
-        return
-    keep = np.isfinite(innovation).any(axis=1)
-    if not keep.any():
-        return
-    entity = paths.innovation_entity(name)
-    rec.send_columns(
-        entity,
-        indexes=[_time(rr, t_ns[keep])],
-        columns=rr.Scalars.columns(scalars=innovation[keep].reshape(-1)).partition(np.full(int(keep.sum()), k)),
-    )
-    names = [f"{name} {labels[j] if j < len(labels) else j}" for j in range(k)]
-    colors = [INNOVATION_COLORS[j % len(INNOVATION_COLORS)] for j in range(k)]
-    rec.log(entity, rr.SeriesLines(colors=colors, names=names, widths=[1.0] * k), static=True)
 
 
 def _log_gated_points(

@@ -23,6 +23,8 @@ from toolkit.evaluate.detection import nees3
 from toolkit.ford.lidar_rig import BODY_ORIGIN_ABOVE_ROAD_M
 from toolkit.model import DetectionSeries
 from toolkit.record import rrd_paths as paths
+from toolkit.record.detection_msgs import box_rows
+from toolkit.record.rrd import _time, log_scalars
 
 if TYPE_CHECKING:
     import rerun as rr
@@ -66,11 +68,6 @@ def nees_band(confidence: float = 0.95, dof: int = NEES_DOF) -> tuple[float, flo
     return mean_nees_band(dof, 1, confidence)
 
 
-def box_quaternions(yaw_rad: np.ndarray) -> np.ndarray:
-    """(N, 4) xyzw rotations about z of boxes whose length axis points along `yaw_rad`."""
-    return geo.quat_from_yaw(np.asarray(yaw_rad, np.float64).reshape(-1))
-
-
 def predicted_box_centers(predicted: np.ndarray, model: VehicleModel) -> np.ndarray:
     """(N, 3) centres of the vehicle model's box at predicted body-origin poses (x, y, yaw), on the road height."""
     pred = np.asarray(predicted, np.float64).reshape(-1, 3)
@@ -93,26 +90,6 @@ def gate_ellipses(mean_xy: np.ndarray, cov_xy: np.ndarray, gate_d2: float, n: in
     return np.asarray(mean_xy, np.float64)[:, None, :] + np.sqrt(gate_d2) * np.einsum("nij,kj->nki", root, circle)
 
 
-def box_colors(series: DetectionSeries) -> np.ndarray:
-    """(B, 4) RGBA per fitted box: the associated box of each revolution in ASSOCIATED_COLOR, the others grey."""
-    marked = associated_mask(series)
-    out = np.empty((len(marked), 4), np.uint8)
-    out[:] = (*paths.CANDIDATE_COLOR, 200)
-    out[marked] = (*paths.ASSOCIATED_COLOR, 255)
-    return out
-
-
-def associated_mask(series: DetectionSeries) -> np.ndarray:
-    """(B,) whether each flattened box is its revolution's associated one."""
-    counts = np.asarray(series.counts, np.int64)
-    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    assoc = np.asarray(series.associated_box, np.int64)
-    ok = (assoc >= 0) & (assoc < counts)
-    marked = np.zeros(int(counts.sum()), bool)
-    marked[(start + assoc)[ok]] = True
-    return marked
-
-
 # --- logging ---------------------------------------------------------------------------------------------------
 
 
@@ -124,7 +101,7 @@ def log_detections(
     if len(t) == 0:
         return
     model = model or VehicleModel()
-    time = rr.TimeColumn(paths.TIMELINE, timestamp=np.ascontiguousarray(t).view("datetime64[ns]"))
+    time = _time(rr, t)
     _log_boxes(rec, rr, series, time)
     _log_prediction(rec, rr, series, model, time)
     _log_series(rec, rr, series)
@@ -132,17 +109,18 @@ def log_detections(
 
 def _log_boxes(rec: rr.RecordingStream, rr: Any, series: DetectionSeries, time: Any) -> None:
     counts = np.asarray(series.counts, np.int64)
-    marked = associated_mask(series)
-    labels = np.where(marked, "lead (associated)", "")
+    _rev, _index, lead = box_rows(series)
+    # the associated box of each revolution in the perceived stream's colour, the other candidates grey
+    colors = np.where(lead[:, None], np.uint8((*paths.ASSOCIATED_COLOR, 255)), np.uint8((*paths.CANDIDATE_COLOR, 200)))
     rec.send_columns(
         paths.DETECTION_BOXES,
         indexes=[time],
         columns=rr.Boxes3D.columns(
             centers=np.asarray(series.box_center_m, np.float32).reshape(-1, 3),
             half_sizes=(0.5 * np.asarray(series.box_size_m, np.float32)).reshape(-1, 3),
-            quaternions=box_quaternions(series.box_yaw_rad).astype(np.float32),
-            colors=box_colors(series),
-            labels=labels.tolist(),
+            quaternions=geo.quat_from_yaw(series.box_yaw_rad).astype(np.float32),
+            colors=colors,
+            labels=np.where(lead, "lead (associated)", "").tolist(),
         ).partition(counts),
     )
     rec.log(
@@ -166,7 +144,7 @@ def _log_prediction(rec: rr.RecordingStream, rr: Any, series: DetectionSeries, m
         indexes=[time],
         columns=rr.Boxes3D.columns(
             centers=predicted_box_centers(pred[have], model).astype(np.float32),
-            quaternions=box_quaternions(pred[have, 2]).astype(np.float32),
+            quaternions=geo.quat_from_yaw(pred[have, 2]).astype(np.float32),
         ).partition(rows),
     )
     rec.log(
@@ -198,25 +176,10 @@ def _log_prediction(rec: rr.RecordingStream, rr: Any, series: DetectionSeries, m
     )
 
 
-def _scalars(rec: rr.RecordingStream, rr: Any, entity: str, t_ns: np.ndarray, values: np.ndarray, style: Any) -> None:
-    """Rows of k scalars each (one series per column), rows without any finite value dropped (a gap)."""
-    v = np.asarray(values, np.float64).reshape(len(t_ns), -1)
-    keep = np.isfinite(v).any(axis=1)
-    if not keep.any():
-        return
-    k = v.shape[1]
-    rec.send_columns(
-        entity,
-        indexes=[rr.TimeColumn(paths.TIMELINE, timestamp=np.ascontiguousarray(t_ns[keep]).view("datetime64[ns]"))],
-        columns=rr.Scalars.columns(scalars=v[keep].reshape(-1)).partition(np.full(int(keep.sum()), k)),
-    )
-    rec.log(entity, style, static=True)
-
-
 def _log_series(rec: rr.RecordingStream, rr: Any, series: DetectionSeries) -> None:
     t = np.asarray(series.t_ns, np.int64)
     err = relative_error(series)
-    _scalars(
+    log_scalars(
         rec,
         rr,
         paths.DETECTION_ERROR_XY,
@@ -224,7 +187,7 @@ def _log_series(rec: rr.RecordingStream, rr: Any, series: DetectionSeries) -> No
         err[:, :2],
         rr.SeriesLines(colors=[(255, 110, 110), (110, 220, 110)], names=["x error (m)", "y error (m)"]),
     )
-    _scalars(
+    log_scalars(
         rec,
         rr,
         paths.DETECTION_ERROR_YAW,
@@ -233,7 +196,7 @@ def _log_series(rec: rr.RecordingStream, rr: Any, series: DetectionSeries) -> No
         rr.SeriesLines(colors=[(110, 160, 255)], names=["yaw error (deg)"]),
     )
     nees = relative_nees(series)
-    _scalars(
+    log_scalars(
         rec,
         rr,
         paths.DETECTION_NEES,
@@ -244,7 +207,7 @@ def _log_series(rec: rr.RecordingStream, rr: Any, series: DetectionSeries) -> No
     lo, hi = nees_band()
     ends = t[[0, -1]]
     for entity, value, name in ((paths.DETECTION_NEES_LO, lo, "2.5 %"), (paths.DETECTION_NEES_HI, hi, "97.5 %")):
-        _scalars(
+        log_scalars(
             rec,
             rr,
             entity,
@@ -259,7 +222,7 @@ def _log_series(rec: rr.RecordingStream, rr: Any, series: DetectionSeries) -> No
             np.asarray(series.visible, bool).astype(np.float64),
         ]
     )
-    _scalars(
+    log_scalars(
         rec,
         rr,
         paths.DETECTION_COUNTS,
@@ -272,7 +235,7 @@ def _log_series(rec: rr.RecordingStream, rr: Any, series: DetectionSeries) -> No
         ),
     )
     legend = ", ".join(f"{i} {name}" for i, name in enumerate(STATUS_NAMES))
-    _scalars(
+    log_scalars(
         rec,
         rr,
         paths.DETECTION_STATUS,
