@@ -12,19 +12,9 @@ has covariance.
 Default relative lengths are rpg's (10..50 % of the ground-truth path length, truncated to cm), so
 their key names depend on the ground truth; pass `distances_m` for names that are the same across runs.
 
-Where the numbers differ from rpg_trajectory_evaluation (on purpose):
-- relative error: rpg pairs the k-th found end with start k, wrong once a start has no valid end
-  (sparse or gappy ground truth); here each end stays with its start. Closeness test as evo's
-  (|(D_j - D_i) - L| <= 0.2 L; rpg: < 0.2 L): differs only at exact float ties.
-- scale error: rpg's divides distances from the world origin (np.diff(p, 0) is p); here step lengths.
-- single-frame se3 alignment: rpg's crashes; here R = R_gt0 R_est0^T, t = p_gt0 - R p_est0.
-- association: identical matches (rpg's greedy, ties by lower estimate then ground-truth index),
-  computed on int64 ns instead of float seconds; offset is added to the estimate (rpg: to the truth).
-- rpg skips a length with fewer than 2 pairs; here it is reported (0 pairs: NaN statistics).
-Where evo differs: its association maps every pose of the shorter trajectory to its nearest
-neighbour (not one-to-one, `<=` max_diff); its RPE (meters, all_pairs, pairs_from_reference,
-rel_delta_tol=0.2) on the aligned estimate equals our relative translation / rotation errors to
-1e-9 (tests/test_evaluate_evo.py); it has no 4-DoF alignment, yaw/gravity split, % or deg/m.
+Where the numbers differ from rpg_trajectory_evaluation and evo, on purpose, each module says why:
+association (associate.py; evo's is not one-to-one), single-frame alignment (align.py), the scale error
+(absolute.py), the relative errors' pairs and closeness test (relative.py: evo's RPE agrees to 1e-9).
 """
 
 from __future__ import annotations

@@ -42,13 +42,10 @@ def write_recording(ev: Evaluation, path: str | Path, *, force: bool = False, ap
             "errors/ate/z_m": ev.ate.trans_vec_m[:, 2],
         }
         if ev.nees is not None:
-            nt = rr.TimeColumn(TIMELINE, timestamp=ev.nees.t_ns.astype("datetime64[ns]"))
             for name, vals in (("errors/nees/pos", ev.nees.pos), ("errors/nees/pose", ev.nees.pose)):
                 ok = np.isfinite(vals)
-                nt_ok = rr.TimeColumn(TIMELINE, timestamp=ev.nees.t_ns[ok].astype("datetime64[ns]"))
-                rec.send_columns(
-                    name, indexes=[nt_ok if not ok.all() else nt], columns=rr.Scalars.columns(scalars=vals[ok])
-                )
+                nt = rr.TimeColumn(TIMELINE, timestamp=ev.nees.t_ns[ok].astype("datetime64[ns]"))
+                rec.send_columns(name, indexes=[nt], columns=rr.Scalars.columns(scalars=vals[ok]))
         for name, vals in series.items():
             rec.send_columns(name, indexes=[time], columns=rr.Scalars.columns(scalars=np.asarray(vals, np.float64)))
         for r in ev.relative:

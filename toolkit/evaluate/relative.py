@@ -34,16 +34,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from toolkit import geometry as geo
-from toolkit.errors import InputError
 from toolkit.evaluate.stats import Stats, compute_stats
 
 DEFAULT_FRACTIONS = (0.1, 0.2, 0.3, 0.4, 0.5)
-REL_METRICS = ("trans", "trans_perc", "yaw", "gravity", "rot", "rot_deg_per_m")
 
 
 @dataclass(frozen=True, eq=False)
 class RelativeErrors:
-    """Relative errors of all sub-trajectories of one length (`stats` keys: REL_METRICS)."""
+    """Relative errors of all sub-trajectories of one length (`stats` keys: trans, trans_perc, yaw, gravity, rot,
+    rot_deg_per_m)."""
 
     length_m: float
     start_index: np.ndarray
@@ -109,40 +108,6 @@ def pairs_by_length(dist: np.ndarray, length: float, tol: float) -> tuple[np.nda
     return i[ok], best[ok]
 
 
-def relative_errors_at(
-    gt_p: np.ndarray,
-    gt_q: np.ndarray,
-    est_p: np.ndarray,
-    est_q: np.ndarray,
-    length_m: float,
-    *,
-    scale: float = 1.0,
-    rel_tol: float = 0.2,
-    dist: np.ndarray | None = None,
-) -> RelativeErrors:
-    """Relative errors for one sub-trajectory length (see module doc); est unaligned, `scale` applied."""
-    if not (length_m > 0 and np.isfinite(length_m)):
-        raise InputError(f"sub-trajectory length must be a positive number of metres, got {length_m}")
-    d = cumulative_distance(gt_p) if dist is None else dist
-    i, j = pairs_by_length(d, float(length_m), rel_tol * float(length_m))
-    pg, qg = geo.relative(gt_p[i], gt_q[i], gt_p[j], gt_q[j])
-    pe, qe = geo.relative(est_p[i], est_q[i], est_p[j], est_q[j])
-    pe = pe * scale
-    p_err, q_err = geo.relative(pg, qg, pe, qe)
-    q_end = est_q[j]
-    q_w = geo.quat_multiply(geo.quat_multiply(q_end, q_err), geo.quat_conjugate(q_end))
-    trans = np.linalg.norm(p_err, axis=1)
-    rot = np.degrees(geo.quat_angle(q_err))
-    rpy = geo.rpy_from_quat(q_w)
-    yaw = np.degrees(np.abs(rpy[:, 2]))
-    grav = np.degrees(np.hypot(rpy[:, 0], rpy[:, 1]))
-    perc = trans / length_m * 100.0
-    per_m = rot / length_m
-    series = {"trans": trans, "trans_perc": perc, "yaw": yaw, "gravity": grav, "rot": rot, "rot_deg_per_m": per_m}
-    stats = {k: compute_stats(v) for k, v in series.items()}
-    return RelativeErrors(float(length_m), i, j, trans, perc, yaw, grav, rot, per_m, stats)
-
-
 def relative_errors(
     gt_p: np.ndarray,
     gt_q: np.ndarray,
@@ -153,8 +118,26 @@ def relative_errors(
     scale: float = 1.0,
     rel_tol: float = 0.2,
 ) -> tuple[RelativeErrors, ...]:
-    """Relative errors for every length (one cumulative distance shared by all)."""
+    """Relative errors for every (positive) sub-trajectory length (see module doc; one cumulative distance shared
+    by all); est unaligned, `scale` applied."""
     d = cumulative_distance(gt_p)
-    return tuple(
-        relative_errors_at(gt_p, gt_q, est_p, est_q, float(L), scale=scale, rel_tol=rel_tol, dist=d) for L in lengths_m
-    )
+    out = []
+    for length_m in map(float, lengths_m):
+        i, j = pairs_by_length(d, length_m, rel_tol * length_m)
+        pg, qg = geo.relative(gt_p[i], gt_q[i], gt_p[j], gt_q[j])
+        pe, qe = geo.relative(est_p[i], est_q[i], est_p[j], est_q[j])
+        pe = pe * scale
+        p_err, q_err = geo.relative(pg, qg, pe, qe)
+        q_end = est_q[j]
+        q_w = geo.quat_multiply(geo.quat_multiply(q_end, q_err), geo.quat_conjugate(q_end))
+        trans = np.linalg.norm(p_err, axis=1)
+        rot = np.degrees(geo.quat_angle(q_err))
+        rpy = geo.rpy_from_quat(q_w)
+        yaw = np.degrees(np.abs(rpy[:, 2]))
+        grav = np.degrees(np.hypot(rpy[:, 0], rpy[:, 1]))
+        perc = trans / length_m * 100.0
+        per_m = rot / length_m
+        series = {"trans": trans, "trans_perc": perc, "yaw": yaw, "gravity": grav, "rot": rot, "rot_deg_per_m": per_m}
+        stats = {k: compute_stats(v) for k, v in series.items()}
+        out.append(RelativeErrors(length_m, i, j, trans, perc, yaw, grav, rot, per_m, stats))
+    return tuple(out)

@@ -19,6 +19,10 @@ import yaml
 from toolkit.evaluate.api import Evaluation
 from toolkit.io.atomic import check_writable, write_text
 
+# the statistics of each YAML file: rpg's keys, then the ones rpg does not have
+ABSOLUTE_KEYS = ("trans", "rot", "scale", "yaw", "roll", "pitch", "x", "y", "z")
+RELATIVE_KEYS = ("trans", "trans_perc", "yaw", "rot", "gravity", "rot_deg_per_m")
+
 
 def _clean(obj):
     """NaN/inf -> None, so the JSON is strict."""
@@ -57,23 +61,16 @@ def write_outputs(ev: Evaluation, out_dir: str | Path, *, force: bool = False) -
     """rpg YAML statistics and evaluation.json under `out_dir` (created); returns the paths."""
     out = Path(out_dir)
     check_outputs(out, output_names(ev), force)
+    docs = [(rpg_absolute_name(ev), ev.ate.stats, ABSOLUTE_KEYS)]
+    docs += [(rpg_relative_name(r.length_m), r.stats, RELATIVE_KEYS) for r in ev.relative]
     written = []
-    a = ev.ate.stats
-    abs_doc = {k: _clean(a[k].to_dict()) for k in ("trans", "rot", "scale", "yaw", "roll", "pitch", "x", "y", "z")}
-    p = out / rpg_absolute_name(ev)
-    write_text(p, yaml.safe_dump(abs_doc, default_flow_style=False), force)
-    written.append(p)
-    for r in ev.relative:
-        doc = {
-            k: _clean(r.stats[k].to_dict()) for k in ("trans", "trans_perc", "yaw", "rot", "gravity", "rot_deg_per_m")
-        }
-        p = out / rpg_relative_name(r.length_m)
-        write_text(p, yaml.safe_dump(doc, default_flow_style=False), force)
-        written.append(p)
+    for name, stats, keys in docs:
+        doc = {k: _clean(stats[k].to_dict()) for k in keys}
+        write_text(out / name, yaml.safe_dump(doc, default_flow_style=False), force)
+        written.append(out / name)
     p = out / "evaluation.json"
     write_text(p, to_json(ev, indent=2) + "\n", force)
-    written.append(p)
-    return written
+    return [*written, p]
 
 
 def _f(x: float, nd: int = 4) -> str:
