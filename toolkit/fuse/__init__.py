@@ -9,22 +9,16 @@ for a recording), perception (the perceived poses of perception.source = lidar o
 recordings).
 """
 
-from toolkit.fuse.cache import cache_dir, default_scenario_mcap
+from toolkit.fuse.cache import default_scenario_mcap
 from toolkit.fuse.clouds import add_follower_clouds
-from toolkit.fuse.load import FuseInput, load_fuse_input
 from toolkit.fuse.outputs import config_path_for, write_outputs
 from toolkit.fuse.prepare import prepare_input
-from toolkit.fuse.progress import Progress
 from toolkit.fuse.run import run_fuse, warm_up
 
 __all__ = [
-    "FuseInput",
-    "Progress",
     "add_follower_clouds",
-    "cache_dir",
     "config_path_for",
     "default_scenario_mcap",
-    "load_fuse_input",
     "prepare_input",
     "run_fuse",
     "warm_up",

@@ -80,19 +80,16 @@ def _static_map_odom(p_wl: np.ndarray, q_wl: np.ndarray):
     return StaticTransform(WORLD_FRAME, LOCAL_FRAME, tuple(map(float, p_wl)), tuple(map(float, q_wl)))
 
 
+def _sensor(name: str, topic: str, config: tuple, rejection_threshold: float) -> dict:
+    """One pose input of node_params (absolute unless the caller adds relative / differential)."""
+    return {"name": name, "topic": topic, "config": config, "rejection_threshold": rejection_threshold}
+
+
 def run_node1(cfg: FuseConfig, noisy_local: Trajectory) -> NodeRun:
     """Node 1: the follower's noisy raw poses, in the local (start) frame -> odom_T_base_link."""
     n1 = cfg.node1
-    sensors = [
-        {
-            "name": "pose0",
-            "topic": "/follower/noisy_raw",
-            "config": n1.pose0_config,
-            "relative": n1.pose0_relative,
-            "differential": n1.pose0_differential,
-            "rejection_threshold": n1.pose0_rejection_threshold,
-        }
-    ]
+    raw = _sensor("pose0", "/follower/noisy_raw", n1.pose0_config, n1.pose0_rejection_threshold)
+    sensors = [{**raw, "relative": n1.pose0_relative, "differential": n1.pose0_differential}]
     return run_node(node_params(n1, LOCAL_FRAME, sensors), {"pose0": noisy_local}, {"pose0": "node1/raw"})
 
 
@@ -110,27 +107,12 @@ def run_node2(
     n2 = cfg.node2
     mode = n2.raw_fusion
     raw_input = noisy_local if mode == "relative" else noisy_world
-    sensors = [
-        {
-            "name": "pose0",
-            "topic": "/follower/noisy_raw",
-            "config": n2.pose0_config,
-            "relative": mode == "relative",
-            "differential": mode == "differential",
-            "rejection_threshold": n2.pose0_rejection_threshold,
-        }
-    ]
+    raw = _sensor("pose0", "/follower/noisy_raw", n2.pose0_config, n2.pose0_rejection_threshold)
+    sensors = [{**raw, "relative": mode == "relative", "differential": mode == "differential"}]
     inputs = {"pose0": raw_input}
     names = {"pose0": f"{label}/raw"}
     if perceived is not None:
-        sensors.append(
-            {
-                "name": "pose1",
-                "topic": "/follower/perceived",
-                "config": n2.pose1_config,
-                "rejection_threshold": n2.pose1_rejection_threshold,
-            }
-        )
+        sensors.append(_sensor("pose1", "/follower/perceived", n2.pose1_config, n2.pose1_rejection_threshold))
         inputs["pose1"] = perceived
         names["pose1"] = f"{label}/perception"
     static = (_static_map_odom(p_wl, q_wl),)
