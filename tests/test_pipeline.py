@@ -142,9 +142,7 @@ def test_map_to_odom_chains_node1_into_node2(result):
     with np.interp and scipy's Slerp (not the toolkit's geometry or interpolation)."""
     from scipy.spatial.transform import Rotation, Slerp
 
-    from toolkit.record.mcap_out import tf_series
-
-    tfs = {(a, b): (t, p, q) for a, b, t, p, q in tf_series(result)}
+    tfs = {(tf.frame, tf.child_frame): (tf.t_ns, tf.p, tf.q) for tf in result.transforms}
     t_mo, p_mo, q_mo = tfs[("map", "odom")]
     t_ob, p_ob, q_ob = tfs[("odom", "base_link")]
     n1 = result.streams["follower/node1"]

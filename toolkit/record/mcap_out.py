@@ -52,10 +52,6 @@ DETECTION_TOPICS = DetectionTopics(
 )
 
 
-def topic_of(stream: str) -> str:
-    return "/" + stream
-
-
 def _strings(msgtype: str, frame: str, child: str = "") -> dict[str, str | int]:
     if msgtype == TF:
         return {"transforms": 1, "transforms.0.header.frame_id": frame, "transforms.0.child_frame_id": child}
@@ -88,28 +84,23 @@ def _fill_tf(rec: np.ndarray, t_ns: np.ndarray, p: np.ndarray, q: np.ndarray) ->
     set_vector(rec, "transforms.0.transform.rotation", q)
 
 
-def tf_series(result: FuseResult) -> list[tuple[str, str, np.ndarray, np.ndarray, np.ndarray]]:
-    """(parent, child, t_ns, p, q) of each /tf series of the run (map -> odom, odom -> base_link)."""
-    return [(tr.frame, tr.child_frame, tr.t_ns, tr.p, tr.q) for tr in result.transforms]
-
-
 def _message_plan(result: FuseResult) -> list[tuple[str, str, np.ndarray, dict[str, str], Any]]:
     """(topic, msgtype, t_ns, string fields, fill(rec)) of every topic of the file, in file order."""
     plan: list[tuple[str, str, np.ndarray, dict[str, str], Any]] = []
     for name, traj in result.streams.items():
         if len(traj) == 0:
             continue
-        frame = traj.frame or "map"
+        frame, topic = traj.frame or "map", "/" + name
         if name in FUSED:
             strings = _strings(ODOMETRY, frame, traj.child_frame or "base_link")
-            plan.append((topic_of(name), ODOMETRY, traj.t_ns, strings, lambda r, tr=traj: _fill_odometry(r, tr)))
+            plan.append((topic, ODOMETRY, traj.t_ns, strings, lambda r, tr=traj: _fill_odometry(r, tr)))
         else:
             msgtype = POSE_STAMPED if name in TRUTH else POSE_COV
             fill = lambda r, tr=traj, mt=msgtype: _fill_pose(r, mt, tr)  # noqa: E731
-            plan.append((topic_of(name), msgtype, traj.t_ns, _strings(msgtype, frame), fill))
-    for parent, child, t, p, q in tf_series(result):
-        fill = lambda r, t=t, p=p, q=q: _fill_tf(r, t, p, q)  # noqa: E731
-        plan.append(("/tf", TF, t, _strings(TF, parent, child), fill))
+            plan.append((topic, msgtype, traj.t_ns, _strings(msgtype, frame), fill))
+    for tf in result.transforms:  # map -> odom, odom -> base_link
+        fill = lambda r, tf=tf: _fill_tf(r, tf.t_ns, tf.p, tf.q)  # noqa: E731
+        plan.append(("/tf", TF, tf.t_ns, _strings(TF, tf.frame, tf.child_frame), fill))
     return plan
 
 
