@@ -19,6 +19,7 @@ linear position, slerp rotation.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -59,6 +60,7 @@ class Association:
         }
 
 
+@functools.cache
 def _greedy_kernel():
     import numba
 
@@ -81,12 +83,8 @@ def _greedy_kernel():
     return greedy
 
 
-_GREEDY = None
-
-
 def greedy_match(t_est_ns: np.ndarray, t_gt_ns: np.ndarray, max_diff_ns: int) -> tuple[np.ndarray, np.ndarray]:
     """rpg's one-to-one greedy matching of two sorted stamp arrays; pairs sorted by estimate index."""
-    global _GREEDY
     te = np.asarray(t_est_ns, dtype=np.int64)
     tg = np.asarray(t_gt_ns, dtype=np.int64)
     lo = np.searchsorted(tg, te - max_diff_ns, side="right")
@@ -110,11 +108,9 @@ def greedy_match(t_est_ns: np.ndarray, t_gt_ns: np.ndarray, max_diff_ns: int) ->
     if len(np.unique(best_g)) == len(best_g):
         e, g = best_e, best_g
     else:
-        if _GREEDY is None:
-            _GREEDY = _greedy_kernel()
         out_e = np.empty(min(len(te), len(tg)), np.int64)
         out_g = np.empty_like(out_e)
-        m = _GREEDY(order, ie, jg, len(te), len(tg), out_e, out_g)
+        m = _greedy_kernel()(order, ie, jg, len(te), len(tg), out_e, out_g)
         e, g = out_e[:m], out_g[:m]
     idx = np.lexsort((g, e))
     return e[idx], g[idx]
