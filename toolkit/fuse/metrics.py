@@ -29,35 +29,31 @@ def error_series(name: str, est: Trajectory, truth: Trajectory) -> ErrorSeries:
     return ErrorSeries(name, est.t_ns[valid], np.linalg.norm(d, axis=1), yaw)
 
 
-def evaluate_estimate(cfg: FuseConfig, truth: Trajectory, est: Trajectory) -> dict[str, float]:
-    """The evaluator's flat metrics (toolkit.evaluate) of one estimate against the ground truth."""
+def stream_metrics(cfg: FuseConfig, truth: Trajectory, est: Trajectory) -> dict[str, float]:
+    """The evaluator's flat metrics (toolkit.evaluate) of one estimate against the ground truth, then its map-frame
+    (unaligned) ATE and NEES, named `map_` + the evaluator's name."""
+    e = cfg.evaluate
     try:
         ev = evaluate(
             truth,
             est,
-            max_diff_s=cfg.evaluate.max_diff_s,
-            interpolate=cfg.evaluate.interpolate,
-            align=cfg.evaluate.align,
-            distances_m=list(cfg.evaluate.distances_m),
-            relative=cfg.evaluate.relative and truth.path_length() > 1.0,  # a standing vehicle has no RE
+            max_diff_s=e.max_diff_s,
+            interpolate=e.interpolate,
+            align=e.align,
+            distances_m=list(e.distances_m),
+            relative=e.relative and truth.path_length() > 1.0,  # a standing vehicle has no RE
         )
     except AlignmentError as err:
-        if cfg.evaluate.align != "none":
+        if e.align != "none":
             raise ConfigError(
-                f"evaluate.align = {cfg.evaluate.align}: {str(err).split(';')[0]} (the follower hardly moves in "
+                f"evaluate.align = {e.align}: {str(err).split(';')[0]} (the follower hardly moves in "
                 "this window); set evaluate.align=none or choose a longer input.duration_s"
             ) from None
         raise
-    return ev.flat()
-
-
-def map_frame_metrics(cfg: FuseConfig, truth: Trajectory, est: Trajectory) -> dict[str, float]:
-    """The map-frame (unaligned) ATE and NEES of one estimate, named `map_` + the evaluator's name."""
-    e = cfg.evaluate
-    ev = evaluate(truth, est, max_diff_s=e.max_diff_s, interpolate=e.interpolate, align="none", relative=False)
-    flat = ev.flat()
-    names = (*mn.MAP_FRAME_ATE_NAMES, *(mn.MAP_FRAME_NEES_NAMES if ev.nees is not None else ()))
-    return {n: flat[n.removeprefix("map_")] for n in names}
+    unaligned = evaluate(truth, est, max_diff_s=e.max_diff_s, interpolate=e.interpolate, align="none", relative=False)
+    flat = unaligned.flat()
+    names = (*mn.MAP_FRAME_ATE_NAMES, *(mn.MAP_FRAME_NEES_NAMES if unaligned.nees is not None else ()))
+    return {**ev.flat(), **{n: flat[n.removeprefix("map_")] for n in names}}
 
 
 def count_metrics(
@@ -66,24 +62,20 @@ def count_metrics(
     """The counts of a run: raw poses, and with perception its candidates (the simulator's; `perc` None for
     perceived poses from LiDAR or a topic), rejections and gated poses, and the LiDAR `detection`'s counts
     (a toolkit.perceive.lidar.LidarPerception) after them."""
-    out = {"raw_count": float(len(noisy))}
+    out = {mn.RAW_COUNT: float(len(noisy))}
     if perceived is None:
         return out
-    if perc is not None:
-        out.update(
-            perception_candidates=float(perc.n_candidates),
-            perception_unpaired=float(perc.n_unpaired),
-            perception_out_of_range=float(perc.n_out_of_range),
-            perception_out_of_fov=float(perc.n_out_of_fov),
-            perception_outliers=float(perc.outlier.sum()),
-        )
-    out.update(
-        perceived_count=float(len(perceived)),
-        perceived_fused=float(node2.fused.get("node2/perception", 0)),
-        perceived_gated=float(node2.rejected.get("node2/perception", 0)),
-        raw_gated=float(node2.rejected.get("node2/raw", 0)),
-        baseline_raw_gated=float(base.rejected.get("baseline/raw", 0)),
+    if perc is not None:  # the simulator's counts, then the fusion's
+        sim = (perc.n_candidates, perc.n_unpaired, perc.n_out_of_range, perc.n_out_of_fov, perc.outlier.sum())
+        out.update(zip(mn.PERCEPTION_COUNT_NAMES[: len(sim)], map(float, sim), strict=True))
+    fusion = (
+        len(perceived),
+        node2.fused.get("node2/perception", 0),
+        node2.rejected.get("node2/perception", 0),
+        node2.rejected.get("node2/raw", 0),
+        base.rejected.get("baseline/raw", 0),
     )
+    out.update(zip(mn.PERCEIVED_COUNT_NAMES, map(float, fusion), strict=True))
     if detection is not None:
         out.update(detection.counts())
     return out

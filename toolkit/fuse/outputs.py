@@ -38,13 +38,9 @@ def write_outputs(
     progress: Progress = no_progress,
     live: LiveTarget | None = None,
 ) -> list[Path]:
-    """Write the .rrd and MCAP recordings (at the same time: the .rrd in a forked child process where that is
-    safe, see `_can_fork_writer`, else in threads) and the resolved configuration next to each; returns the
-    paths written. The .rrd writer also streams the recording to the live viewers of `live` (with no `rrd`:
-    only streams it).
-
-    Each file is written atomically; when one recording fails, the other one of this call is removed too,
-    so a failed run leaves no output behind."""
+    """Write the .rrd and MCAP recordings and the resolved configuration next to each (see the module docstring);
+    returns the paths written. The .rrd writer also streams the recording to the live viewers of `live` (with no
+    `rrd`: only streams it). When one recording fails, no file of the call is left behind."""
     outputs = [Path(p) for p in (rrd, mcap) if p is not None]
     configs = list(dict.fromkeys(config_path_for(p) for p in outputs))
     streaming = live is not None and live.active

@@ -22,6 +22,7 @@ from toolkit.config import FuseConfig, config_to_dict
 from toolkit.errors import ConfigError, InputError
 from toolkit.evaluate.api import evaluate
 from toolkit.evaluate.metric_names import (
+    DURATION_S,
     FUSED_ATE_TRANS_RMSE,
     FUSED_OVER_SMOOTHER_ATE_TRANS_RMSE,
     SMOOTHER_ATE_TRANS_RMSE,
@@ -32,7 +33,7 @@ from toolkit.evaluate.metric_names import (
 )
 from toolkit.fuse.frames import BODY_FRAME, LOCAL_FRAME, WORLD_FRAME, start_transform, to_frame, transform_tree
 from toolkit.fuse.load import FuseInput
-from toolkit.fuse.metrics import ERROR_STREAMS, count_metrics, error_series, evaluate_estimate, map_frame_metrics
+from toolkit.fuse.metrics import ERROR_STREAMS, count_metrics, error_series, stream_metrics
 from toolkit.fuse.nodes import NodeRun, anchored_track_covariance, fused_stream, run_node1, run_node2, run_nodes
 from toolkit.fuse.progress import Progress, no_progress
 from toolkit.fuse.window import window_streams, window_track
@@ -180,8 +181,7 @@ def run_fuse(
     metrics: dict[str, float] = {}
     evaluated = {**STREAM_PREFIXES, **({SMOOTHER_PREFIX: SMOOTHER_STREAM} if smoother is not None else {})}
     for prefix, name in evaluated.items():
-        est = streams[name]
-        values = {**evaluate_estimate(config, truth, est), **map_frame_metrics(config, truth, est)}
+        values = stream_metrics(config, truth, streams[name])
         metrics.update({stream_metric(prefix, k): v for k, v in values.items()})
     metrics.update(count_metrics(noisy_dec, perc, perceived, node2, base, detection))
     if smoother is not None:
@@ -192,7 +192,7 @@ def run_fuse(
     diagnostics = {**(node1.diagnostics if node1 else {}), **node2.diagnostics, **base.diagnostics}
     gps = {} if metrics_only else {k: window_track(g, win.t0_ns, win.t1_ns) for k, g in inp.gps.items()}
     lap("evaluate")
-    metrics["duration_s"] = (win.t1_ns - win.t0_ns) * 1e-9
+    metrics[DURATION_S] = (win.t1_ns - win.t0_ns) * 1e-9
     origin = np.round(truth.p[0], 0)
     return FuseResult(
         streams=streams,
