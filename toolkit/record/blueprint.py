@@ -79,12 +79,8 @@ def fuse_blueprint(result: FuseResult) -> rrb.Blueprint:
         right.append(rrb.TimeSeriesView(origin=paths.YAW_ERROR, name="Yaw error (deg)", plot_legend=legend))
     tabs: list = [detection_tab(result.detections, legend)] if result.detections is not None else []
     sensors = sorted(result.diagnostics, key=_sensor_rank)
-    for sensor in sensors:
-        tabs.append(rrb.TimeSeriesView(origin=paths.nis_entity(sensor), name=f"NIS {sensor}", plot_legend=legend))
-    for sensor in sensors:
-        tabs.append(
-            rrb.TimeSeriesView(origin=paths.innovation_entity(sensor), name=f"Innovation {sensor}", plot_legend=legend)
-        )
+    for entity, title in ((paths.nis_entity, "NIS"), (paths.innovation_entity, "Innovation")):
+        tabs += [rrb.TimeSeriesView(origin=entity(s), name=f"{title} {s}", plot_legend=legend) for s in sensors]
     tabs.append(rrb.TextDocumentView(origin=paths.METRICS_DOC, name="Metrics"))
     tabs.append(rrb.TextDocumentView(origin=paths.CONFIG_DOC, name="Config"))
     right.append(rrb.Tabs(*tabs, active_tab=0))

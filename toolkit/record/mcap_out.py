@@ -33,6 +33,7 @@ from toolkit.model import FuseResult
 from toolkit.record.detection_msgs import DetectionTopics, Encoded, encode_series
 from toolkit.record.flatten import text_config
 from toolkit.ros import layout as rl
+from toolkit.ros.columns import starts_of
 from toolkit.ros.records import records_for, set_stamps, set_vector
 from toolkit.trajectory import Trajectory
 
@@ -128,9 +129,7 @@ def write_fuse_mcap(
         rec, _lay = records_for(mt, "cdr", counts[i], st, buffer=data[base[i] : base[i + 1]])
         fill(rec)
     lengths = np.repeat(np.array(widths, dtype=np.int64), counts)
-    offsets = np.concatenate(
-        [base[i] + np.arange(n, dtype=np.int64) * w for i, (w, n) in enumerate(zip(widths, counts, strict=True))]
-    )
+    offsets = starts_of(lengths)  # the records lie back to back
     t_all = np.concatenate([t for _tp, _mt, t, _st, _f in plan]).astype(np.int64, copy=False)
     encoded = detection_topics(result)
     if encoded:  # the detections' messages (variable-size, serialized by record.detection_msgs) after the poses'

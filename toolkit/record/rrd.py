@@ -46,10 +46,7 @@ class RrdOptions:
 
     covariance_rate_hz: float = 1.0  # ellipsoids per second per fused stream; 0: none
     covariance_sigma: float = 3.0  # ellipsoid half axes = sigma * sqrt(eigenvalue)
-    covariance_streams: tuple[str, ...] = FUSED_STREAMS
     cloud_color: str = "height"  # LiDAR points coloured by "height" (body z) or "intensity"
-    application_id: str = "toolkit_fuse"
-    recording_name: str | None = None
     recording_id: str | None = None  # None: a fresh random id (two runs never merge in the viewer)
 
 
@@ -85,7 +82,7 @@ def write_rrd(
     from toolkit.record.blueprint import fuse_blueprint
 
     def record(tmp: Path | None) -> None:
-        rec = rr.RecordingStream(opts.application_id, recording_id=opts.recording_id)
+        rec = rr.RecordingStream("toolkit_fuse", recording_id=opts.recording_id)
         try:
             if live is not None and live.spawn:
                 rec.spawn(port=live.spawn_port, connect=False)  # reuses a viewer already on the port
@@ -214,7 +211,7 @@ def _time(rr: Any, t_ns: np.ndarray) -> rr.TimeColumn:
 def _log_result(rec: rr.RecordingStream, rr: Any, result: FuseResult, opts: RrdOptions) -> None:
     starts = [int(tr.t_ns.min()) for tr in result.streams.values() if len(tr)]
     rec.send_recording_start_time_nanos(min(starts))
-    rec.send_recording_name(opts.recording_name or "toolkit fuse")
+    rec.send_recording_name("toolkit fuse")
     rec.log(paths.WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     origin = np.asarray(result.origin_enu_m, np.float64).reshape(3)
     ordered = [s for s in paths.STREAMS if s in result.streams]
@@ -226,7 +223,7 @@ def _log_result(rec: rr.RecordingStream, rr: Any, result: FuseResult, opts: RrdO
         if not traj.is_sorted():
             traj = traj.sorted()
         _log_stream(rec, rr, name, traj, origin)
-        if name in opts.covariance_streams:
+        if name in FUSED_STREAMS:  # the estimates get covariance ellipsoids
             _log_covariance(rec, rr, name, traj, opts)
     for name, err in result.errors.items():
         _log_error(rec, rr, name, err)
@@ -287,25 +284,18 @@ def _log_stream(rec: rr.RecordingStream, rr: Any, name: str, traj: Trajectory, o
         )
 
 
-def carrier_poses(result: FuseResult, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-    """(positions (N, 3) float32 relative to the local origin, quaternions (N, 4) float32) of the vehicle whose
-    body frame the clouds and detections are in (rrd_paths.CLOUD_CARRIER), interpolated at `t_ns` (the nearest
-    end outside its span); None when the result has no such stream."""
+def log_placement(rec: rr.RecordingStream, rr: Any, entity: str, result: FuseResult, t_ns: np.ndarray) -> None:
+    """A Transform3D per stamp on `entity`: the pose then (interpolated; the nearest end outside its span) of the
+    vehicle whose body frame the clouds and detections are in (rrd_paths.CLOUD_CARRIER), so body-frame data logged
+    at the same stamps stays where it was seen while the carrier drives on (a 1 Hz cloud must not ride along for a
+    second); nothing when the result has no such stream."""
     traj = result.streams.get(paths.CLOUD_CARRIER)
     if traj is None or len(traj) == 0:
-        return None
-    _valid, p, q = interpolate_poses(traj if traj.is_sorted() else traj.sorted(), np.asarray(t_ns, np.int64))
-    return local_positions(p, result.origin_enu_m), q.astype(np.float32)
-
-
-def log_placement(rec: rr.RecordingStream, rr: Any, entity: str, result: FuseResult, t_ns: np.ndarray) -> None:
-    """A Transform3D per stamp on `entity`: the carrier's pose then, so body-frame data logged at the same stamps
-    stays where it was seen while the carrier drives on (a 1 Hz cloud must not ride along for a second)."""
-    placed = carrier_poses(result, t_ns)
-    if placed is None:
         return
-    p, q = placed
-    rec.send_columns(entity, indexes=[_time(rr, t_ns)], columns=rr.Transform3D.columns(translation=p, quaternion=q))
+    _valid, p, q = interpolate_poses(traj if traj.is_sorted() else traj.sorted(), np.asarray(t_ns, np.int64))
+    p = local_positions(p, result.origin_enu_m)
+    placed = rr.Transform3D.columns(translation=p, quaternion=q.astype(np.float32))
+    rec.send_columns(entity, indexes=[_time(rr, t_ns)], columns=placed)
 
 
 def _log_cloud(

@@ -179,42 +179,7 @@ def _log_prediction(rec: rr.RecordingStream, rr: Any, series: DetectionSeries, m
 def _log_series(rec: rr.RecordingStream, rr: Any, series: DetectionSeries) -> None:
     t = np.asarray(series.t_ns, np.int64)
     err = relative_error(series)
-    log_scalars(
-        rec,
-        rr,
-        paths.DETECTION_ERROR_XY,
-        t,
-        err[:, :2],
-        rr.SeriesLines(colors=[(255, 110, 110), (110, 220, 110)], names=["x error (m)", "y error (m)"]),
-    )
-    log_scalars(
-        rec,
-        rr,
-        paths.DETECTION_ERROR_YAW,
-        t,
-        np.degrees(err[:, 2]),
-        rr.SeriesLines(colors=[(110, 160, 255)], names=["yaw error (deg)"]),
-    )
-    nees = relative_nees(series)
-    log_scalars(
-        rec,
-        rr,
-        paths.DETECTION_NEES,
-        t,
-        nees,
-        rr.SeriesPoints(colors=[paths.ASSOCIATED_COLOR], names=["NEES (x, y, yaw)"], marker_sizes=[2.0]),
-    )
     lo, hi = nees_band()
-    ends = t[[0, -1]]
-    for entity, value, name in ((paths.DETECTION_NEES_LO, lo, "2.5 %"), (paths.DETECTION_NEES_HI, hi, "97.5 %")):
-        log_scalars(
-            rec,
-            rr,
-            entity,
-            ends,
-            np.full(2, value),
-            rr.SeriesLines(colors=[paths.NEES_BAND_COLOR], names=[f"chi2(3) {name}"], widths=[1.0]),
-        )
     counts = np.column_stack(
         [
             np.asarray(series.counts, np.float64),
@@ -222,24 +187,25 @@ def _log_series(rec: rr.RecordingStream, rr: Any, series: DetectionSeries) -> No
             np.asarray(series.visible, bool).astype(np.float64),
         ]
     )
-    log_scalars(
-        rec,
-        rr,
-        paths.DETECTION_COUNTS,
-        t,
-        counts,
-        rr.SeriesLines(
-            colors=[paths.CANDIDATE_COLOR, paths.ASSOCIATED_COLOR, (80, 150, 255)],
-            names=["boxes", "associated", "lead visible (truth)"],
-            widths=[1.0, 1.5, 1.0],
-        ),
-    )
     legend = ", ".join(f"{i} {name}" for i, name in enumerate(STATUS_NAMES))
-    log_scalars(
-        rec,
-        rr,
-        paths.DETECTION_STATUS,
-        t,
-        np.asarray(series.status, np.float64),
-        rr.SeriesPoints(colors=[paths.PREDICTED_COLOR], names=[f"status ({legend})"], marker_sizes=[2.0]),
+    xy = rr.SeriesLines(colors=[(255, 110, 110), (110, 220, 110)], names=["x error (m)", "y error (m)"])
+    yaw = rr.SeriesLines(colors=[(110, 160, 255)], names=["yaw error (deg)"])
+    nees = rr.SeriesPoints(colors=[paths.ASSOCIATED_COLOR], names=["NEES (x, y, yaw)"], marker_sizes=[2.0])
+    band = [rr.SeriesLines(colors=[paths.NEES_BAND_COLOR], names=[f"chi2(3) {q} %"], widths=[1.0]) for q in (2.5, 97.5)]
+    boxes = rr.SeriesLines(
+        colors=[paths.CANDIDATE_COLOR, paths.ASSOCIATED_COLOR, (80, 150, 255)],
+        names=["boxes", "associated", "lead visible (truth)"],
+        widths=[1.0, 1.5, 1.0],
     )
+    status = rr.SeriesPoints(colors=[paths.PREDICTED_COLOR], names=[f"status ({legend})"], marker_sizes=[2.0])
+    plots = (  # (entity, stamps, values: one series per column, style)
+        (paths.DETECTION_ERROR_XY, t, err[:, :2], xy),
+        (paths.DETECTION_ERROR_YAW, t, np.degrees(err[:, 2]), yaw),
+        (paths.DETECTION_NEES, t, relative_nees(series), nees),
+        (paths.DETECTION_NEES_LO, t[[0, -1]], np.full(2, lo), band[0]),
+        (paths.DETECTION_NEES_HI, t[[0, -1]], np.full(2, hi), band[1]),
+        (paths.DETECTION_COUNTS, t, counts, boxes),
+        (paths.DETECTION_STATUS, t, np.asarray(series.status, np.float64), status),
+    )
+    for entity, stamps, values, style in plots:
+        log_scalars(rec, rr, entity, stamps, values, style)
