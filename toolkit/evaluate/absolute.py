@@ -53,15 +53,7 @@ def absolute_errors(
     moving = d_gt > 0
     scale = np.abs(d_est[moving] / d_gt[moving] - 1.0) * 100.0
     dist = np.concatenate([[0.0], np.cumsum(d_gt)])
-    stats = {
-        "trans": compute_stats(trans),
-        "rot": compute_stats(rot),
-        "yaw": compute_stats(np.abs(rpy[:, 2])),
-        "roll": compute_stats(np.abs(rpy[:, 0])),
-        "pitch": compute_stats(np.abs(rpy[:, 1])),
-        "x": compute_stats(np.abs(vec[:, 0])),
-        "y": compute_stats(np.abs(vec[:, 1])),
-        "z": compute_stats(np.abs(vec[:, 2])),
-        "scale": compute_stats(scale),
-    }
+    signed = {"yaw": rpy[:, 2], "roll": rpy[:, 0], "pitch": rpy[:, 1], "x": vec[:, 0], "y": vec[:, 1], "z": vec[:, 2]}
+    series = {"trans": trans, "rot": rot, **{k: np.abs(v) for k, v in signed.items()}, "scale": scale}
+    stats = {k: compute_stats(v) for k, v in series.items()}
     return AbsoluteErrors(np.asarray(t_ns), dist, vec, trans, rot, rpy, scale, stats)

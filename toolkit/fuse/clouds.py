@@ -37,17 +37,16 @@ def load_follower_clouds(
         path, follower_vehicle, t0_ns, t1_ns, every_n=every_n, calibration_dir=calibration_dir
     ):
         parts.setdefault(rev.frame, []).append((rev.t_ns, rev.xyz_m, rev.intensity))
-    return {name: _series(name, rows) for name, rows in sorted(parts.items())}
-
-
-def _series(name: str, rows: list) -> PointCloudSeries:
-    return PointCloudSeries(
-        name=name,
-        t_ns=np.array([r[0] for r in rows], np.int64),
-        counts=np.array([len(r[1]) for r in rows], np.int64),
-        xyz_m=np.concatenate([r[1] for r in rows]).reshape(-1, 3),
-        intensity=np.concatenate([r[2] for r in rows]),
-    )
+    return {
+        name: PointCloudSeries(
+            name=name,
+            t_ns=np.array([r[0] for r in rows], np.int64),
+            counts=np.array([len(r[1]) for r in rows], np.int64),
+            xyz_m=np.concatenate([r[1] for r in rows]).reshape(-1, 3),
+            intensity=np.concatenate([r[2] for r in rows]),
+        )
+        for name, rows in sorted(parts.items())
+    }
 
 
 def add_follower_clouds(result: FuseResult, inp: FuseInput, config: FuseConfig) -> None:

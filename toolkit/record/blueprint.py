@@ -113,30 +113,20 @@ def detection_tab(series: DetectionSeries, legend: rrb.PlotLegend) -> rrb.Vertic
     nees = nees[np.isfinite(nees)]
     nees_max = 1.15 * max(nees_band()[1], float(np.percentile(nees, 98.0)) if len(nees) else 0.0)
     boxes_max = float(np.max(series.counts, initial=0))
-    return rrb.Vertical(
-        rrb.TimeSeriesView(
-            origin=paths.DETECTION,
-            contents=[f"/{paths.DETECTION_ERROR_XY}", f"/{paths.DETECTION_ERROR_YAW}"],
-            name="Relative pose error (m, deg)",
-            plot_legend=legend,
-            axis_y=rrb.ScalarAxis(range=(-err_max, err_max)),
-        ),
-        rrb.TimeSeriesView(
-            origin=paths.DETECTION,
-            contents=[f"/{paths.DETECTION}/nees/**"],
-            name="Relative pose NEES (3 DoF), chi2(3) 95 % band",
-            plot_legend=legend,
-            axis_y=rrb.ScalarAxis(range=(0.0, nees_max)),
-        ),
-        rrb.TimeSeriesView(
-            origin=paths.DETECTION,
-            contents=[f"/{paths.DETECTION_COUNTS}", f"/{paths.DETECTION_STATUS}"],
-            name="Per revolution: boxes, associated, lead visible, status",
-            plot_legend=legend,
-            axis_y=rrb.ScalarAxis(range=(-0.5, max(4.5, boxes_max + 1.0))),
-        ),
-        name="Detection",
+    error = [f"/{paths.DETECTION_ERROR_XY}", f"/{paths.DETECTION_ERROR_YAW}"]
+    counts = [f"/{paths.DETECTION_COUNTS}", f"/{paths.DETECTION_STATUS}"]
+    views = (  # (contents, title, y range)
+        (error, "Relative pose error (m, deg)", (-err_max, err_max)),
+        ([f"/{paths.DETECTION}/nees/**"], "Relative pose NEES (3 DoF), chi2(3) 95 % band", (0.0, nees_max)),
+        (counts, "Per revolution: boxes, associated, lead visible, status", (-0.5, max(4.5, boxes_max + 1.0))),
     )
+    plots = [
+        rrb.TimeSeriesView(
+            origin=paths.DETECTION, contents=c, name=n, plot_legend=legend, axis_y=rrb.ScalarAxis(range=y)
+        )
+        for c, n, y in views
+    ]
+    return rrb.Vertical(*plots, name="Detection")
 
 
 def _sensor_rank(sensor: str) -> tuple[int, str]:

@@ -88,17 +88,12 @@ class Encoded:
 # --------------------------------------------------------------------------- columns of the array types
 
 
-def _items(cols: dict[str, np.ndarray], within: str, n: int) -> int:
-    """How many items a field inside the sequence `within` has over the topic ("" = messages)."""
-    return n if not within else int(np.asarray(cols[within + "#n"]).sum())
-
-
 def with_defaults(cols: dict[str, np.ndarray], msgtype: str, n: int) -> dict[str, np.ndarray]:
     """`cols` completed with zeros, empty strings and empty sequences for every field of `msgtype` it lacks
     (toolkit.ros.columns.encode wants them all), outer sequences before inner ones."""
     out = dict(cols)
     for f in list_fields(msgtype, "cdr"):
-        m = _items(out, f.within, n)
+        m = int(np.asarray(out[f.within + "#n"]).sum()) if f.within else n  # items over the topic
         if f.kind == "sequence":
             out.setdefault(f.path + "#n", np.zeros(m, np.int64))
             if f.dtype is not None or f.ros_type == "string":

@@ -138,12 +138,10 @@ def local_positions(p: np.ndarray, origin_enu_m: np.ndarray) -> np.ndarray:
 
 
 def decimate_by_period(t_ns: np.ndarray, period_ns: int) -> np.ndarray:
-    """Indices of the first sample in each `period_ns` bucket counted from the first stamp (sorted input)."""
+    """Indices of the first sample in each `period_ns` (> 0) bucket counted from the first stamp (sorted input)."""
     t = np.asarray(t_ns, np.int64)
     if len(t) == 0:
         return np.zeros(0, dtype=np.int64)
-    if period_ns <= 0:
-        return np.arange(len(t))
     _, first = np.unique((t - t[0]) // int(period_ns), return_index=True)
     return first.astype(np.int64)
 

@@ -31,7 +31,6 @@ if TYPE_CHECKING:
 
 GATE_POINTS = 64  # vertices of a gate ellipse (closed: the first repeated at the end)
 ROAD_Z_M = -BODY_ORIGIN_ABOVE_ROAD_M + 0.03  # the road in the follower's body frame, the gate just above it
-NEES_DOF = 3
 
 
 # --- pure helpers --------------------------------------------------------------------------------------------
@@ -40,7 +39,7 @@ NEES_DOF = 3
 def vehicle_model_of(config: Mapping[str, Any]) -> VehicleModel:
     """The vehicle model the run's detection used: VehicleModel's defaults, overridden by the resolved config's
     [detect] vehicle_* keys (vehicle_length_m, vehicle_box_center_m, ...; toolkit.perceive.settings' mapping)."""
-    detect = config.get("detect") if isinstance(config, Mapping) else None
+    detect = config.get("detect")
     if not isinstance(detect, Mapping):
         return VehicleModel()
     values: dict[str, Any] = {}
@@ -63,9 +62,9 @@ def relative_nees(series: DetectionSeries) -> np.ndarray:
     return nees3(relative_error(series), np.asarray(series.rel_cov, np.float64))
 
 
-def nees_band(confidence: float = 0.95, dof: int = NEES_DOF) -> tuple[float, float]:
-    """The two-sided per-sample chi-square interval a consistent NEES falls in with `confidence`."""
-    return mean_nees_band(dof, 1, confidence)
+def nees_band(confidence: float = 0.95) -> tuple[float, float]:
+    """The two-sided per-sample chi-square interval a consistent NEES (3 DoF) falls in with `confidence`."""
+    return mean_nees_band(3, 1, confidence)
 
 
 def predicted_box_centers(predicted: np.ndarray, model: VehicleModel) -> np.ndarray:
