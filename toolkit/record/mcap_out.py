@@ -121,9 +121,7 @@ def write_fuse_mcap(
     # fixed-size rows: CDR header + fields), so the chunks below are cut out of it without further copies
     widths = [rl.plan(mt, "cdr", st).size for _tp, mt, _t, st, _f in plan]
     counts = [len(t) for _tp, _mt, t, _st, _f in plan]
-    sizes = np.array(widths, dtype=np.int64) * np.array(counts, dtype=np.int64)
-    base = np.zeros(len(plan) + 1, dtype=np.int64)
-    np.cumsum(sizes, out=base[1:])
+    base = np.cumsum([0, *(np.array(widths, dtype=np.int64) * np.array(counts, dtype=np.int64))])  # topic starts
     data = np.zeros(int(base[-1]), dtype=np.uint8)
     for i, (_tp, mt, _t, st, fill) in enumerate(plan):
         rec, _lay = records_for(mt, "cdr", counts[i], st, buffer=data[base[i] : base[i + 1]])

@@ -415,12 +415,11 @@ def _log_gated_points(
 
 
 def _log_gps(rec: rr.RecordingStream, rr: Any, name: str, track: GpsTrack) -> None:
-    lat = np.asarray(track.lat_deg, np.float64)
-    lon = np.asarray(track.lon_deg, np.float64)
-    keep = np.isfinite(lat) & np.isfinite(lon)
+    latlon = np.column_stack([track.lat_deg, track.lon_deg]).astype(np.float64)
+    keep = np.isfinite(latlon).all(axis=1)
     if not keep.any():
         return
-    latlon = np.column_stack([lat[keep], lon[keep]])
+    latlon = latlon[keep]
     color = paths.stream_color(name)
     rec.log(
         paths.gps_track_entity(name),
