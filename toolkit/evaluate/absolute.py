@@ -34,10 +34,6 @@ class AbsoluteErrors:
     scale_perc: np.ndarray
     stats: dict[str, Stats]
 
-    @property
-    def yaw_deg(self) -> np.ndarray:
-        return self.rpy_deg[:, 2]
-
 
 def absolute_errors(
     t_ns: np.ndarray, gt_p: np.ndarray, gt_q: np.ndarray, est_p: np.ndarray, est_q: np.ndarray
