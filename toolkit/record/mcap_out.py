@@ -30,18 +30,16 @@ import numpy as np
 from toolkit.errors import InputError
 from toolkit.io.atomic import check_writable
 from toolkit.model import FuseResult
-from toolkit.record.detection_msgs import DetectionTopics, Encoded, encode_series
+from toolkit.record.detection_msgs import POSE_COV, TF, DetectionTopics, Encoded, encode_series
 from toolkit.record.flatten import text_config
+from toolkit.record.rrd_paths import FUSED_STREAMS
 from toolkit.ros import layout as rl
 from toolkit.ros.columns import starts_of
 from toolkit.ros.records import records_for, set_stamps, set_vector
 from toolkit.trajectory import Trajectory
 
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
-POSE_COV = "geometry_msgs/msg/PoseWithCovarianceStamped"
 ODOMETRY = "nav_msgs/msg/Odometry"
-TF = "tf2_msgs/msg/TFMessage"
-FUSED = ("follower/node1", "follower/node2", "follower/baseline", "follower/smoother")
 TRUTH = ("smart/ground_truth", "follower/ground_truth")
 # with LiDAR perception: the messages of `toolkit detect` (toolkit.record.detection_msgs), under the role's name
 DETECTION_TOPICS = DetectionTopics(
@@ -92,7 +90,7 @@ def _message_plan(result: FuseResult) -> list[tuple[str, str, np.ndarray, dict[s
         if len(traj) == 0:
             continue
         frame, topic = traj.frame or "map", "/" + name
-        if name in FUSED:
+        if name in FUSED_STREAMS:
             strings = _strings(ODOMETRY, frame, traj.child_frame or "base_link")
             plan.append((topic, ODOMETRY, traj.t_ns, strings, lambda r, tr=traj: _fill_odometry(r, tr)))
         else:

@@ -27,13 +27,14 @@ from toolkit.model import ErrorSeries, FuseResult, GpsTrack, PointCloudSeries, S
 from toolkit.record import rrd_paths as paths
 from toolkit.record.flatten import scalar_config
 from toolkit.record.live import LiveTarget
+from toolkit.record.rrd_columns import log_scalars, time_column
+from toolkit.record.rrd_detection import log_detections, vehicle_model_of
 from toolkit.sim.pairing import interpolate_poses
 from toolkit.trajectory import Trajectory
 
 if TYPE_CHECKING:
     import rerun as rr
 
-FUSED_STREAMS = ("follower/node1", "follower/node2", "follower/baseline", "follower/smoother")
 BOXED_STREAMS = ("smart/ground_truth", "follower/ground_truth", "follower/node2")
 BOX_LABELS = {"smart/ground_truth": "smart", "follower/ground_truth": "follower", "follower/node2": "node 2"}
 VEHICLE_HALF_SIZE_M = (2.4, 0.95, 0.75)  # a mid-size sedan, for the vehicle boxes in the 3D view
@@ -74,7 +75,11 @@ def write_rrd(
     shown = Path(name) if name is not None else target
     if target is not None:
         check_writable(target, force)
-    _check_result(result)
+    if not any(len(tr) for tr in result.streams.values()):
+        raise InputError("nothing to record: the fuse result holds no poses")
+    origin = np.asarray(result.origin_enu_m, dtype=np.float64).reshape(-1)
+    if origin.shape != (3,) or not np.all(np.isfinite(origin)):
+        raise InputError(f"origin_enu_m must be 3 finite numbers, got {result.origin_enu_m!r}")
     # rerun's native logger would print its own lines about a failed write; the failure is raised below instead
     os.environ.setdefault("RUST_LOG", "off")
     import rerun as rr  # lazy: ~0.4 s and hundreds of MB
@@ -119,14 +124,6 @@ def write_rrd(
         raise ToolkitError(
             f"cannot write {shown}: the recording's file writer failed ({err}); is the disk full?"
         ) from err
-
-
-def _check_result(result: FuseResult) -> None:
-    if not any(len(tr) for tr in result.streams.values()):
-        raise InputError("nothing to record: the fuse result holds no poses")
-    origin = np.asarray(result.origin_enu_m, dtype=np.float64).reshape(-1)
-    if origin.shape != (3,) or not np.all(np.isfinite(origin)):
-        raise InputError(f"origin_enu_m must be 3 finite numbers, got {result.origin_enu_m!r}")
 
 
 # --- pure array helpers (tested without rerun) ---------------------------------------------------------------
@@ -202,10 +199,6 @@ def measurement_stream(sensor: str) -> str | None:
 # --- logging ---------------------------------------------------------------------------------------------------
 
 
-def _time(rr: Any, t_ns: np.ndarray) -> rr.TimeColumn:
-    return rr.TimeColumn(paths.TIMELINE, timestamp=np.ascontiguousarray(t_ns, dtype=np.int64).view("datetime64[ns]"))
-
-
 def _log_result(rec: rr.RecordingStream, rr: Any, result: FuseResult, opts: RrdOptions) -> None:
     starts = [int(tr.t_ns.min()) for tr in result.streams.values() if len(tr)]
     rec.send_recording_start_time_nanos(min(starts))
@@ -221,7 +214,7 @@ def _log_result(rec: rr.RecordingStream, rr: Any, result: FuseResult, opts: RrdO
         if not traj.is_sorted():
             traj = traj.sorted()
         _log_stream(rec, rr, name, traj, origin)
-        if name in FUSED_STREAMS:  # the estimates get covariance ellipsoids
+        if name in paths.FUSED_STREAMS:  # the estimates get covariance ellipsoids
             _log_covariance(rec, rr, name, traj, opts)
     for name, err in result.errors.items():
         _log_error(rec, rr, name, err)
@@ -232,8 +225,6 @@ def _log_result(rec: rr.RecordingStream, rr: Any, result: FuseResult, opts: RrdO
     for name, cloud in result.clouds.items():
         _log_cloud(rec, rr, name, cloud, opts.cloud_color, result)
     if result.detections is not None:
-        from toolkit.record.rrd_detection import log_detections, vehicle_model_of  # (it logs through this module)
-
         log_placement(rec, rr, paths.DETECTION_3D, result, result.detections.t_ns)
         log_detections(rec, rr, result.detections, vehicle_model_of(result.config))
     _log_run_info(rec, rr, result)
@@ -250,7 +241,7 @@ def _log_stream(rec: rr.RecordingStream, rr: Any, name: str, traj: Trajectory, o
         rr.LineStrips3D([p], colors=[line_color], radii=rr.Radius.ui_points(width), labels=[name], show_labels=False),
         static=True,
     )
-    time = _time(rr, traj.t_ns)
+    time = time_column(rr, traj.t_ns)
     q = np.asarray(traj.q, np.float32)
     rec.send_columns(
         paths.pose_entity(name), indexes=[time], columns=rr.Transform3D.columns(translation=p, quaternion=q)
@@ -293,7 +284,7 @@ def log_placement(rec: rr.RecordingStream, rr: Any, entity: str, result: FuseRes
     _valid, p, q = interpolate_poses(traj if traj.is_sorted() else traj.sorted(), np.asarray(t_ns, np.int64))
     p = local_positions(p, result.origin_enu_m)
     placed = rr.Transform3D.columns(translation=p, quaternion=q.astype(np.float32))
-    rec.send_columns(entity, indexes=[_time(rr, t_ns)], columns=placed)
+    rec.send_columns(entity, indexes=[time_column(rr, t_ns)], columns=placed)
 
 
 def _log_cloud(
@@ -308,7 +299,7 @@ def _log_cloud(
     log_placement(rec, rr, paths.cloud_frame_entity(name), result, cloud.t_ns)
     rec.send_columns(
         entity,
-        indexes=[_time(rr, cloud.t_ns)],
+        indexes=[time_column(rr, cloud.t_ns)],
         columns=rr.Points3D.columns(
             positions=np.ascontiguousarray(cloud.xyz_m, np.float32), colors=cloud_colors(cloud, by)
         ).partition(counts),
@@ -327,7 +318,7 @@ def _log_covariance(rec: rr.RecordingStream, rr: Any, name: str, traj: Trajector
     entity = paths.covariance_entity(name)
     rec.send_columns(
         entity,
-        indexes=[_time(rr, traj.t_ns[rows])],
+        indexes=[time_column(rr, traj.t_ns[rows])],
         columns=rr.Ellipsoids3D.columns(half_sizes=half.astype(np.float32), quaternions=quat.astype(np.float32)),
     )
     rec.log(
@@ -339,24 +330,6 @@ def _log_covariance(rec: rr.RecordingStream, rr: Any, name: str, traj: Trajector
         ),
         static=True,
     )
-
-
-def log_scalars(
-    rec: rr.RecordingStream, rr: Any, entity: str, t_ns: np.ndarray, values: np.ndarray, style: Any
-) -> None:
-    """Rows of k scalars each (one series per column; 1-D values: one series), rows without any finite value
-    dropped (a gap, not a spike), and the series' `style`."""
-    v = np.asarray(values, np.float64)
-    v = v[:, None] if v.ndim == 1 else v
-    keep = np.isfinite(v).any(axis=1)
-    if not keep.any():
-        return
-    rec.send_columns(
-        entity,
-        indexes=[_time(rr, np.asarray(t_ns, np.int64)[keep])],
-        columns=rr.Scalars.columns(scalars=v[keep].reshape(-1)).partition(np.full(int(keep.sum()), v.shape[1])),
-    )
-    rec.log(entity, style, static=True)
 
 
 def _log_error(rec: rr.RecordingStream, rr: Any, name: str, err: ErrorSeries) -> None:
@@ -428,7 +401,7 @@ def _log_gps(rec: rr.RecordingStream, rr: Any, name: str, track: GpsTrack) -> No
     )
     entity = paths.gps_position_entity(name)
     rec.send_columns(
-        entity, indexes=[_time(rr, np.asarray(track.t_ns)[keep])], columns=rr.GeoPoints.columns(positions=latlon)
+        entity, indexes=[time_column(rr, np.asarray(track.t_ns)[keep])], columns=rr.GeoPoints.columns(positions=latlon)
     )
     rec.log(entity, rr.GeoPoints.from_fields(colors=[color], radii=rr.Radius.ui_points(7.0)), static=True)
 

@@ -24,7 +24,7 @@ from toolkit.ford.lidar_rig import BODY_ORIGIN_ABOVE_ROAD_M
 from toolkit.model import DetectionSeries
 from toolkit.record import rrd_paths as paths
 from toolkit.record.detection_msgs import box_rows
-from toolkit.record.rrd import _time, log_scalars
+from toolkit.record.rrd_columns import log_scalars, time_column
 
 if TYPE_CHECKING:
     import rerun as rr
@@ -100,7 +100,7 @@ def log_detections(
     if len(t) == 0:
         return
     model = model or VehicleModel()
-    time = _time(rr, t)
+    time = time_column(rr, t)
     _log_boxes(rec, rr, series, time)
     _log_prediction(rec, rr, series, model, time)
     _log_series(rec, rr, series)

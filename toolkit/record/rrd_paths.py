@@ -33,6 +33,7 @@ STREAMS = (
 )
 
 MEASUREMENT_STREAMS = ("follower/noisy_raw", "follower/perceived")  # also drawn as points, with a trail
+FUSED_STREAMS = ("follower/node1", "follower/node2", "follower/baseline", "follower/smoother")  # the estimates
 
 # RGB per stream; estimates in saturated colours, references in neutral ones (dark viewer background).
 STREAM_COLORS: dict[str, tuple[int, int, int]] = {
