@@ -324,9 +324,8 @@ def test_interrupt_resume_and_instant_rerun_same_numbers_any_worker_count(refere
     second = run_sweep(recipe, seeds=2, workers=2, out_dir=out)
     assert _shared_pickles() == before
     assert (second.computed, second.cached, second.failed) == (3, 1, 0)
-    t0 = time.perf_counter()
     third = run_sweep(recipe, seeds=2, workers=2, out_dir=out)
-    assert (third.computed, third.cached) == (0, 4) and time.perf_counter() - t0 < 5.0
+    assert (third.computed, third.cached) == (0, 4)  # nothing recomputed (not timed: the machine may be loaded)
     # 1 worker process, then resumed on 2, and the 2-worker reference: bit-identical numbers
     assert _numbers(second) == _numbers(reference) == _numbers(third)
     # a third seed only computes the new seed's runs
