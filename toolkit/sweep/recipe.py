@@ -34,7 +34,6 @@ import copy
 import difflib
 import itertools
 import math
-import tomllib
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -96,9 +95,7 @@ class Cell:
 
     @property
     def label(self) -> str:
-        if not self.swept:
-            return "base"
-        return ",".join(f"{k}={_fmt_value(v)}" for k, v in self.swept.items())
+        return _label(self.swept)
 
 
 @dataclass(frozen=True)
@@ -121,16 +118,6 @@ class Recipe:
 # --------------------------------------------------------------------------------------------- config
 
 
-def default_config_dict() -> dict[str, Any]:
-    """The fuse configuration's defaults as a nested dict."""
-    return config_api.config_to_dict(config_api.load_config(None, []))
-
-
-def build_config(data: Mapping[str, Any]) -> Any:
-    """A validated FuseConfig from a nested dict (ConfigError naming the dotted key when wrong)."""
-    return config_api.config_from_dict(copy.deepcopy(dict(data)))
-
-
 def get_dotted(data: Mapping[str, Any], key: str) -> Any:
     node: Any = data
     for part in key.split("."):
@@ -148,24 +135,22 @@ def has_dotted(data: Mapping[str, Any], key: str) -> bool:
     return True
 
 
-def set_dotted_dict(data: dict[str, Any], key: str, value: Any) -> None:
-    parts = key.split(".")
-    node = data
-    for part in parts[:-1]:
-        node = node.setdefault(part, {})
-        if not isinstance(node, dict):
-            raise ConfigError(f"configuration key '{key}': '{part}' is not a section")
-    node[parts[-1]] = value
-
-
-def deep_merge(base: dict[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:
-    out = copy.deepcopy(base)
-    for k, v in top.items():
-        if isinstance(v, Mapping) and isinstance(out.get(k), dict):
-            out[k] = deep_merge(out[k], v)
-        else:
-            out[k] = copy.deepcopy(v)
-    return out
+def _resolve(where: str, base: Mapping[str, Any], setting: Mapping[str, Any]) -> tuple[Any, dict[str, Any]]:
+    """The validated FuseConfig of `base` (a config dict) with the dotted keys of `setting` set, and its dict."""
+    data = copy.deepcopy(dict(base))
+    for key, value in setting.items():
+        *sections, leaf = key.split(".")
+        node = data
+        for part in sections:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"configuration key '{key}': '{part}' is not a section")
+        node[leaf] = value
+    try:
+        cfg = config_api.config_from_dict(data)
+    except ConfigError as err:
+        raise ConfigError(f"{where}: {err}") from err
+    return cfg, config_api.config_to_dict(cfg)
 
 
 # --------------------------------------------------------------------------------------------- parsing
@@ -173,17 +158,8 @@ def deep_merge(base: dict[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:
 
 def load_recipe(path: str | Path, overrides: Sequence[str] = ()) -> Recipe:
     """Read, validate and expand a recipe file; `overrides` (`key=value`) replace base values or axes."""
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"recipe {path} does not exist (see recipes/ for examples)")
-    try:
-        text = path.read_text(encoding="utf-8")
-        data = tomllib.loads(text)
-    except (OSError, UnicodeDecodeError) as err:
-        raise ConfigError(f"cannot read recipe {path}: {err}") from err
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"recipe {path} is not valid TOML: {err}") from err
-    return parse_recipe(data, name=path.stem, path=path, overrides=overrides, source_text=text)
+    data, text = config_api.load_toml(path)
+    return parse_recipe(data, name=Path(path).stem, path=Path(path), overrides=overrides, source_text=text)
 
 
 def parse_recipe(
@@ -196,14 +172,9 @@ def parse_recipe(
     """Validate and expand a parsed recipe (a dict as tomllib returns it)."""
     where = f"recipe {path}" if path else f"recipe '{name}'"
     data = copy.deepcopy(dict(data))
-    sweep = data.pop("sweep", {})
-    if not isinstance(sweep, Mapping):
-        raise ConfigError(f"{where}: 'sweep' must be a table")
-    for k in sweep:
-        if k not in SWEEP_KEYS:
-            raise ConfigError(f"{where}: unknown recipe key 'sweep.{k}' (known: {', '.join(sorted(SWEEP_KEYS))})")
+    sweep = _check_table(where, "sweep", data.pop("sweep", {}), SWEEP_KEYS)
 
-    defaults = default_config_dict()
+    defaults = config_api.config_to_dict(config_api.FuseConfig())
     flat = flatten(data, defaults)
     grid_table = sweep.get("grid", {})
     if not isinstance(grid_table, Mapping):
@@ -230,20 +201,12 @@ def parse_recipe(
             raise ConfigError(f"{where}: 'sweep.grid.{key}' must be a list of values")
         axes.append((key, _axis_values(where, key, value)))
 
-    base_dict = defaults
-    for key, value in base.items():
-        set_dotted_dict(base_dict, key, value)
-    try:
-        base_config = build_config(base_dict)
-    except ConfigError as err:
-        raise ConfigError(f"{where}: {err}") from err
-    base_dict = config_api.config_to_dict(base_config)
+    base_config, base_dict = _resolve(where, defaults, base)
 
     extras = _extra_cells(where, sweep.get("cells", []), defaults)
     swept_keys = tuple(dict.fromkeys([k for k, _ in axes] + [k for e in extras for k in e]))
     cells = _expand(where, base_dict, axes, extras, swept_keys)
 
-    seed = _recipe_seed(base_dict)
     seeds = sweep.get("seeds", 1)
     if not isinstance(seeds, int) or isinstance(seeds, bool) or seeds < 1:
         raise ConfigError(f"{where}: 'sweep.seeds' must be a positive integer, got {seeds!r}")
@@ -261,7 +224,7 @@ def parse_recipe(
         axes=tuple(axes),
         swept_keys=swept_keys,
         cells=cells,
-        seed=seed,
+        seed=base_config.seed,
         seeds=seeds,
         tables=tables,
         reference={k: float(v) for k, v in reference.items()},
@@ -310,23 +273,12 @@ def _expand(
     extras: list[dict[str, Any]],
     swept_keys: tuple[str, ...],
 ) -> tuple[Cell, ...]:
-    settings: list[dict[str, Any]] = []
     keys = [k for k, _ in axes]
-    for combo in itertools.product(*(vals for _, vals in axes)):
-        settings.append(dict(zip(keys, combo, strict=True)))
-    settings.extend(extras)
+    settings = [dict(zip(keys, combo, strict=True)) for combo in itertools.product(*(v for _, v in axes))] + extras
     cells: list[Cell] = []
     seen: set[str] = set()
     for setting in settings:
-        d = copy.deepcopy(base_dict)
-        for key, value in setting.items():
-            set_dotted_dict(d, key, value)
-        label = ",".join(f"{k}={_fmt_value(v)}" for k, v in setting.items()) or "base"
-        try:
-            cfg = build_config(d)
-        except ConfigError as err:
-            raise ConfigError(f"{where}: cell {label}: {err}") from err
-        resolved = config_api.config_to_dict(cfg)
+        cfg, resolved = _resolve(f"{where}: cell {_label(setting)}", base_dict, setting)
         ident = repr(sorted(flatten(resolved).items()))
         if ident in seen:
             continue
@@ -334,15 +286,6 @@ def _expand(
         swept = {k: get_dotted(resolved, k) for k in swept_keys}
         cells.append(Cell(index=len(cells), swept=swept, config=cfg, config_dict=resolved))
     return tuple(cells)
-
-
-def _recipe_seed(config_dict: Mapping[str, Any]) -> int:
-    for key in ("seed", "simulation.seed", "sim.seed"):
-        if has_dotted(config_dict, key):
-            value = get_dotted(config_dict, key)
-            if isinstance(value, int):
-                return value
-    return 0
 
 
 def _as_list(where: str, key: str, sweep: Mapping[str, Any]) -> list[Any]:
@@ -356,11 +299,7 @@ def _as_list(where: str, key: str, sweep: Mapping[str, Any]) -> list[Any]:
 
 def _table(where: str, i: int, t: Any, swept_keys: tuple[str, ...], defaults: Mapping[str, Any]) -> TableSpec:
     name = f"sweep.tables[{i}]"
-    if not isinstance(t, Mapping):
-        raise ConfigError(f"{where}: {name} must be a table")
-    for k in t:
-        if k not in TABLE_KEYS:
-            raise ConfigError(f"{where}: unknown recipe key '{name}.{k}' (known: {', '.join(sorted(TABLE_KEYS))})")
+    _check_table(where, name, t, TABLE_KEYS)
     for k in ("metric", "rows", "columns"):
         if not isinstance(t.get(k), str):
             raise ConfigError(f"{where}: {name}.{k} is required (a string)")
@@ -372,9 +311,7 @@ def _table(where: str, i: int, t: Any, swept_keys: tuple[str, ...], defaults: Ma
     for k in ("metric", "baseline"):
         if k in t:
             _check_metric(where, f"{name}.{k}", t[k])
-    paper = None
-    if "paper" in t:
-        paper = _paper(where, f"{name}.paper", t["paper"])
+    paper = _paper(where, f"{name}.paper", t["paper"]) if "paper" in t else None
     return TableSpec(
         title=str(t.get("title", t["metric"])),
         metric=t["metric"],
@@ -397,11 +334,7 @@ def _check_metric(where: str, key: str, metric: Any) -> None:
 
 
 def _paper(where: str, name: str, p: Any) -> PaperTable:
-    if not isinstance(p, Mapping):
-        raise ConfigError(f"{where}: {name} must be a table")
-    for k in p:
-        if k not in PAPER_KEYS:
-            raise ConfigError(f"{where}: unknown recipe key '{name}.{k}' (known: {', '.join(sorted(PAPER_KEYS))})")
+    _check_table(where, name, p, PAPER_KEYS)
     rows, cols, values = p.get("rows"), p.get("columns"), p.get("values")
     if not (_numbers(rows) and _numbers(cols) and isinstance(values, list)):
         raise ConfigError(f"{where}: {name} needs rows, columns (number lists) and values (a list of rows)")
@@ -417,6 +350,16 @@ def _paper(where: str, name: str, p: Any) -> PaperTable:
         baseline=None if baseline is None else float(baseline),
         source=str(p.get("source", "")),
     )
+
+
+def _check_table(where: str, name: str, table: Any, known: frozenset[str]) -> Mapping[str, Any]:
+    """`table` itself, or a ConfigError unless it is a table of the `known` keys only."""
+    if not isinstance(table, Mapping):
+        raise ConfigError(f"{where}: '{name}' must be a table")
+    for k in table:
+        if k not in known:
+            raise ConfigError(f"{where}: unknown recipe key '{name}.{k}' (known: {', '.join(sorted(known))})")
+    return table
 
 
 def _is_number(v: Any) -> bool:
@@ -437,6 +380,11 @@ def _index_of(values: Iterable[float], x: Any) -> int | None:
 
 
 STATE_NAMES = ("x", "y", "z", "roll", "pitch", "yaw", "vx", "vy", "vz", "vroll", "vpitch", "vyaw", "ax", "ay", "az")
+
+
+def _label(setting: Mapping[str, Any]) -> str:
+    """A cell's name: the values it sets (`base` for none)."""
+    return ",".join(f"{k}={_fmt_value(v)}" for k, v in setting.items()) or "base"
 
 
 def _fmt_value(v: Any) -> str:
