@@ -47,8 +47,8 @@ def _schedule(sim: LidarSimulator, host_offset_ns: int, rng: np.random.Generator
 
 def objects_message(scene: Scene, vehicle: int, seq: int, t_gps_ns: int, host_offset_ns: int) -> bytes:
     """The ground-truth MarkerArray of the cars around `vehicle` at GPS time t."""
-    p, _, _ = scene.truth_at(vehicle, [t_gps_ns])
-    cars = scene.cars_near(vehicle, t_gps_ns, p[0, :2], OBJECTS_RANGE_M)
+    p, _, _ = scene.truth_at(vehicle, t_gps_ns)
+    cars = scene.cars_near(vehicle, t_gps_ns, p[:2], OBJECTS_RANGE_M)
     names = [str(n) for n in cars.ids]
     roles = [str(r) for r in cars.role]
     numbers = np.array([lidar_msgs.object_number(n, r) for n, r in zip(names, roles, strict=True)], np.int64)

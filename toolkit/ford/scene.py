@@ -526,7 +526,7 @@ class Scene:
         other = f"V{3 - ego}"
         rows = np.flatnonzero(ids == other)
         if len(rows):
-            p, q, v_ned = self.truth_at(3 - ego, t_ns)
+            p, q, v_ned = self.truth_at_many(3 - ego, t_ns)
             car = body_cars(p, q, v_ned, [other] * n_t, ["-"] * n_t, 0.0)
             bottom[:, rows], rot[:, rows], vel[:, rows] = car.bottom[:, None], car.rot[:, None], car.vel[:, None]
         rows = np.flatnonzero(ids != other)
@@ -549,9 +549,8 @@ class Scene:
             refl=np.tile(cars.refl, n_t),
         )
 
-    def truth_at(self, vehicle: int, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Positions, orientations (normalized linear between the 5 ms samples) and NED velocities of a vehicle at GPS
-        times t_ns, (n, 3), (n, 4), (n, 3)."""
+    def truth_at_many(self, vehicle: int, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """truth_at at each of several times: positions, orientations and NED velocities, (n, 3), (n, 4), (n, 3)."""
         tr = self.scenario.truth(vehicle)
         f = (np.asarray(t_ns, np.int64) - int(tr.t_ns[0])) / (int(tr.t_ns[1]) - int(tr.t_ns[0]))
         i = np.clip(np.floor(f).astype(np.int64), 0, len(tr.t_ns) - 2)
@@ -566,9 +565,23 @@ class Scene:
 
     def vehicle_car(self, vehicle: int, t_ns: int) -> Cars:
         """Scenario vehicle 1 (lead) or 2 (follower) as a car at GPS time t_ns (its 200 Hz truth interpolated)."""
-        p, q, v_ned = self.truth_at(vehicle, [t_ns])
+        p, q, v_ned = self.truth_at(vehicle, t_ns)
         name = {1: "lead", 2: "follower"}[vehicle]
-        return body_cars(p, q, v_ned, [f"V{vehicle}"], [name], {1: 62.0, 2: 48.0}[vehicle])
+        return body_cars(p[None], q[None], v_ned[None], [f"V{vehicle}"], [name], {1: 62.0, 2: 48.0}[vehicle])
+
+    def truth_at(self, vehicle: int, t_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Position, orientation (normalized linear between the 5 ms samples) and NED velocity of a vehicle (scalar
+        arithmetic: a third of truth_at_many's time for one stamp, and it runs for every ground-truth message)."""
+        tr = self.scenario.truth(vehicle)
+        f = (int(t_ns) - int(tr.t_ns[0])) / (int(tr.t_ns[1]) - int(tr.t_ns[0]))
+        i = min(max(int(np.floor(f)), 0), len(tr.t_ns) - 2)
+        a = min(max(f - i, 0.0), 1.0)
+        p = tr.p_ned[i] + a * (tr.p_ned[i + 1] - tr.p_ned[i])
+        q1 = tr.q_ned[i + 1] if np.dot(tr.q_ned[i], tr.q_ned[i + 1]) >= 0 else -tr.q_ned[i + 1]
+        q = tr.q_ned[i] + a * (q1 - tr.q_ned[i])
+        q = q / np.linalg.norm(q)
+        v_body = tr.v_body[i] + a * (tr.v_body[i + 1] - tr.v_body[i])
+        return p, q, quat_to_matrix(q) @ v_body
 
     def moving_cars(self, ego: int, t_ns: int, xy: np.ndarray, range_m: float) -> Cars:
         """The cars that move, as seen from `ego`: the other scenario vehicle and the oncoming traffic near xy."""
