@@ -16,7 +16,7 @@ from toolkit import geometry as geo
 from toolkit.errors import InputError
 from toolkit.io.topics import iter_message_batches
 from toolkit.lidar import hdl32e
-from toolkit.lidar.decode import to_body_frame
+from toolkit.lidar.decode import cloud_to_body
 from toolkit.perceive.revolutions import iter_sensor_revolutions
 
 
@@ -108,7 +108,9 @@ def test_the_body_frame_move_is_numpys_float32_matmul() -> None:
         q = rng.standard_normal(4)
         r = geo.quat_to_matrix(q / np.linalg.norm(q)).astype(np.float32)
         t = rng.standard_normal(3).astype(np.float32)
-        np.testing.assert_array_equal(to_body_frame(xyz, r, t), xyz @ r.T + t)
+        none = np.zeros(0, np.float32)
+        body = cloud_to_body(xyz[:, 0], xyz[:, 1], xyz[:, 2], none, none, r, t)[0]
+        np.testing.assert_array_equal(body, xyz @ r.T + t)
 
 
 def _write_mcap(path: Path, msgs: list[tuple[str, int, bytes]], chunked: bool, chunk_size: int = 1024) -> None:

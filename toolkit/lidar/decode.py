@@ -255,23 +255,6 @@ def _fma32(typingctx, a, b, c):  # pragma: no cover - compiled
     return sig, codegen
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
-def _body(x, y, z, rot, trans, out, k):  # pragma: no cover - compiled
-    """out[k] = rot @ (x, y, z) + trans in float32, numpy's (N, 3) @ rot.T + trans."""
-    for j in range(3):
-        out[k, j] = _fma32(z, rot[j, 2], _fma32(y, rot[j, 1], x * rot[j, 0])) + trans[j]
-
-
-@numba.njit(cache=True, nogil=True)
-def to_body_frame(xyz, rot, trans):  # pragma: no cover - compiled
-    """(N, 3) float32 points -> rot @ p + trans (float32 (3, 3), (3,)), bit-identical to numpy's
-    `xyz @ rot.T + trans` in float32."""
-    out = np.empty((xyz.shape[0], 3), np.float32)
-    for k in range(xyz.shape[0]):
-        _body(xyz[k, 0], xyz[k, 1], xyz[k, 2], rot, trans, out, k)
-    return out
-
-
 @numba.njit(cache=True, nogil=True)
 def cloud_to_body(x, y, z, intensity, time_s, rot, trans):  # pragma: no cover - compiled
     """A point cloud's fields (any numeric dtypes, strided views of its data; `intensity` / `time_s` empty when the

@@ -28,16 +28,10 @@ from toolkit.errors import InputError
 
 N_LASERS = 32
 BLOCKS_PER_PACKET = 12
-BLOCK_BYTES = 100
 PACKET_BYTES = 1206
 BLOCK_FLAG = 0xEEFF
-BLOCK_FLAG_BYTES = b"\xff\xee"
-TIMESTAMP_OFFSET = 1200
-RETURN_MODE_OFFSET = 1204
 PRODUCT_ID_OFFSET = 1205
 RETURN_MODE_STRONGEST = 0x37
-RETURN_MODE_LAST = 0x38
-RETURN_MODE_DUAL = 0x39
 PRODUCT_ID_HDL32E = 0x21
 
 DISTANCE_RESOLUTION_M = 0.002
@@ -220,7 +214,6 @@ class FiringSchedule:
     """When each firing of n consecutive packets happens and at which block azimuth."""
 
     t_first_ns: np.ndarray  # (n,) int64 time of each packet's first firing
-    t_offset_ns: np.ndarray  # (12, 32) float64 firing time after the packet's first firing
     azimuth_cdeg: np.ndarray  # (n, 12) uint16 block azimuths, 0..35999
 
 
@@ -238,12 +231,7 @@ def firing_schedule(
     block_us = k[:, None] * PACKET_DURATION_US + np.arange(BLOCKS_PER_PACKET)[None, :] * FIRING_CYCLE_US
     az = azimuth0_deg * 100.0 + block_us * 1e-6 * (rpm / 60.0) * AZIMUTH_UNITS_PER_REV
     az_units = np.mod(np.rint(az).astype(np.int64), AZIMUTH_UNITS_PER_REV).astype(np.uint16)
-    return FiringSchedule(t_first_ns=t_first, t_offset_ns=firing_offsets_us() * 1e3, azimuth_cdeg=az_units)
-
-
-def packets_per_revolution(rpm: float = DEFAULT_RPM) -> float:
-    """Mean packets in one revolution (180.84 at 600 rpm)."""
-    return PACKETS_PER_S * 60.0 / rpm
+    return FiringSchedule(t_first_ns=t_first, azimuth_cdeg=az_units)
 
 
 def calibration_dict() -> dict:
@@ -266,16 +254,11 @@ def calibration_dict() -> dict:
     return {"lasers": lasers, "num_lasers": N_LASERS, "distance_resolution": DISTANCE_RESOLUTION_M}
 
 
-def calibration_yaml() -> str:
-    """The calibration file's text."""
-    import yaml
-
-    head = "# Velodyne HDL-32E calibration (velodyne_pointcloud format), written by toolkit\n"
-    return head + yaml.safe_dump(calibration_dict(), sort_keys=False, default_flow_style=None, width=120)
-
-
 def write_calibration(path: str | os.PathLike[str]) -> None:
     """Write the calibration YAML atomically."""
+    import yaml
+
     from toolkit.io.atomic import write_text
 
-    write_text(path, calibration_yaml())
+    head = "# Velodyne HDL-32E calibration (velodyne_pointcloud format), written by toolkit\n"
+    write_text(path, head + yaml.safe_dump(calibration_dict(), sort_keys=False, default_flow_style=None, width=120))
