@@ -30,11 +30,11 @@ import numpy as np
 
 from toolkit import geometry as geo
 from toolkit.errors import InputError
+from toolkit.ros.typestores import norm_type
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 VELODYNE_SCAN = "velodyne_msgs/msg/VelodyneScan"
 TFMESSAGE = "tf2_msgs/msg/TFMessage"
-LIDAR_TYPES = (POINTCLOUD2, VELODYNE_SCAN)
 FRD_TO_FLU = geo.FRD_TO_FLU  # p_flu = D p_frd (Ford's body frame to REP-103)
 REVOLUTION_NS = 100_000_000  # HDL-32E at 600 rpm
 PACKET_BYTES = 1206  # toolkit.lidar.hdl32e.PACKET_BYTES (VelodynePacket.data: uint8[1206])
@@ -70,11 +70,6 @@ class Revolution:
 
     def __len__(self) -> int:
         return len(self.xyz_m)
-
-
-def norm_type(msgtype: str) -> str:
-    parts = msgtype.split("/")
-    return f"{parts[0]}/msg/{parts[-1]}" if len(parts) == 2 else msgtype
 
 
 def lidar_topics(channels: dict[str, str], vehicle: int) -> list[str]:
