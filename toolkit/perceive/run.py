@@ -340,13 +340,9 @@ def _wrong_to(inp: DetectInput, series: DetectionSeries, cfg: FuseConfig) -> tup
 
 
 def _box_origins(series: DetectionSeries, vehicle) -> tuple[np.ndarray, np.ndarray]:
-    """Each box's body origin (B, 3) and (x, y, yaw) covariance (B, 3, 3): the series' own when it carries them,
-    else the origin by the vehicle model (o = c - R(yaw) box_center_m, as toolkit.detect.boxfit maps it) and the
-    covariance known for the associated box only (its relative pose's), -1 ("unknown") for the others."""
-    origin = getattr(series, "box_origin_m", None)
-    cov = getattr(series, "box_cov", None)
-    if origin is not None and cov is not None:
-        return origin, cov
+    """Each box's body origin (B, 3) by the vehicle model (o = c - R(yaw) box_center_m, as toolkit.detect.boxfit
+    maps it) and (x, y, yaw) covariance (B, 3, 3), known for the associated box only (its relative pose's), -1
+    ("unknown") for the others."""
     c = np.asarray(series.box_center_m, np.float64)
     yaw = np.asarray(series.box_yaw_rad, np.float64)
     dx, dy, dz = vehicle.box_center_m
@@ -374,8 +370,6 @@ def _estimate_at(est: Trajectory, t_ns: np.ndarray) -> Trajectory:
 
 
 def _metadata(inp: DetectInput, cfg: FuseConfig, report: DetectionReport) -> dict[str, dict[str, str]]:
-    import json
-
     from toolkit.config import config_to_dict
     from toolkit.record.flatten import text_config
 
