@@ -3,8 +3,6 @@ perception's settings (toolkit.detect.params and friends): the one mapping, for 
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 from toolkit.config import FuseConfig, lidar_sensors
 from toolkit.detect.associate import AssociateParams
 from toolkit.detect.params import ClusterParams, DetectParams, FitParams, GroundParams, VehicleModel
@@ -15,8 +13,7 @@ from toolkit.perceive.lidar import LidarPerceptionSettings
 def lidar_settings(config: FuseConfig) -> LidarPerceptionSettings:
     """LidarPerceptionSettings of a configuration (every key not in the config keeps toolkit.detect's default)."""
     p, d = config.perception, config.detect
-    vehicle = replace(
-        VehicleModel(),
+    vehicle = VehicleModel(
         length_m=d.vehicle_length_m,
         width_m=d.vehicle_width_m,
         height_m=d.vehicle_height_m,
@@ -24,8 +21,7 @@ def lidar_settings(config: FuseConfig) -> LidarPerceptionSettings:
         length_sigma_m=d.vehicle_length_sigma_m,
         width_sigma_m=d.vehicle_width_sigma_m,
     )
-    ground = replace(
-        GroundParams(),
+    ground = GroundParams(
         tolerance_m=d.ground_tolerance_m,
         max_slope=d.ground_max_slope,
         min_height_m=d.min_height_m,
@@ -33,9 +29,8 @@ def lidar_settings(config: FuseConfig) -> LidarPerceptionSettings:
         min_range_m=d.min_range_m,
         max_range_m=d.max_range_m,
     )
-    cluster = replace(ClusterParams(), cell_m=d.cluster_cell_m, merge_gap_m=d.merge_gap_m)
-    fit = replace(
-        FitParams(),
+    cluster = ClusterParams(cell_m=d.cluster_cell_m, merge_gap_m=d.merge_gap_m)
+    fit = FitParams(
         min_points=d.min_points,
         max_extent_m=d.max_extent_m,
         corner_sigma_m=d.corner_sigma_m,
@@ -46,9 +41,8 @@ def lidar_settings(config: FuseConfig) -> LidarPerceptionSettings:
         sensors=lidar_sensors(p.lidar),
         merge=p.lidar_merge,
         detect=DetectParams(ground=ground, cluster=cluster, fit=fit, vehicle=vehicle),
-        v2v=replace(V2VParams(), latency_s=p.v2v_latency_s, loss_fraction=p.v2v_loss_fraction),
-        associate=replace(
-            AssociateParams(),
+        v2v=V2VParams(latency_s=p.v2v_latency_s, loss_fraction=p.v2v_loss_fraction),
+        associate=AssociateParams(
             gate_d2=d.gate_d2,
             max_coast_s=d.max_coast_s,
             confirm_revolutions=d.confirm_revolutions,
