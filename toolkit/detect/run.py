@@ -146,19 +146,16 @@ class SequenceAssociator:
 
 def associate_sequence(
     t_ns: np.ndarray,
-    boxes: Sequence[Boxes] | None,
+    boxes: Sequence[Boxes],
     follower_estimate: Trajectory,
     v2v: V2VStream,
     v2v_params: V2VParams,
     assoc: AssociateParams,
-    detect=None,
-    z_sigma_m: float = 1.0,
 ) -> SequenceResult:
-    """Associate revolution after revolution. `boxes`: each revolution's boxes; or None and `detect`, a
-    callable (revolution index, yaw prior or None) -> Boxes, so the V2V heading resolves the 180 deg ambiguity."""
-    run = SequenceAssociator(follower_estimate, v2v, v2v_params, assoc, z_sigma_m)
-    for i, t in enumerate(np.asarray(t_ns, dtype=np.int64)):
-        run.step(int(t), (lambda _prior, i=i: boxes[i]) if boxes is not None else (lambda prior, i=i: detect(i, prior)))
+    """Associate revolution after revolution, each revolution's `boxes` given."""
+    run = SequenceAssociator(follower_estimate, v2v, v2v_params, assoc)
+    for t, b in zip(np.asarray(t_ns, dtype=np.int64), boxes, strict=True):
+        run.step(int(t), lambda _prior, b=b: b)
     return run.result()
 
 
@@ -170,11 +167,9 @@ def detect_sequence(
     v2v_params: V2VParams,
     assoc: AssociateParams,
 ) -> SequenceResult:
-    """The whole module on (t_ns, points (N, 3) in the follower's body frame) revolutions."""
-    revs = list(revolutions)
-    t_ns = np.array([t for t, _ in revs], dtype=np.int64)
-
-    def detect(i: int, prior: float | None) -> Boxes:
-        return detect_revolution(revs[i][1], params, prior).boxes
-
-    return associate_sequence(t_ns, None, follower_estimate, v2v, v2v_params, assoc, detect=detect)
+    """The whole module on (t_ns, points (N, 3) in the follower's body frame) revolutions: each detected with
+    the V2V heading as its yaw prior (the 180 deg ambiguity resolved)."""
+    run = SequenceAssociator(follower_estimate, v2v, v2v_params, assoc)
+    for t, xyz in revolutions:
+        run.step(int(t), lambda prior, xyz=xyz: detect_revolution(xyz, params, prior).boxes)
+    return run.result()
