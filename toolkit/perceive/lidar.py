@@ -233,22 +233,15 @@ def lidar_perception(
 def detection_series(seq, truth_rel: np.ndarray, visible: np.ndarray, settings: LidarPerceptionSettings):
     """The recorders' DetectionSeries of a SequenceResult (boxes flattened; sizes from the seen extents and the
     model's height)."""
-    v = settings.detect.vehicle
+    h = settings.detect.vehicle.height_m
     boxes: list[Boxes] = seq.boxes
-    k = sum(len(b) for b in boxes)
-    center = np.zeros((k, 3))
-    size = np.zeros((k, 3))
-    yaw = np.zeros(k)
-    i = 0
-    for b in boxes:
-        m = len(b)
-        if m:
-            center[i : i + m, :2] = b.center_xy
-            center[i : i + m, 2] = b.top_z_m - v.height_m / 2
-            size[i : i + m, :2] = b.extent_m
-            size[i : i + m, 2] = v.height_m
-            yaw[i : i + m] = b.yaw_rad
-        i += m
+
+    def cat(name: str, width: int) -> np.ndarray:
+        return np.concatenate([getattr(b, name).reshape(-1, width) for b in boxes] or [np.zeros((0, width))])
+
+    top, yaw = cat("top_z_m", 1), cat("yaw_rad", 1)[:, 0]
+    center = np.column_stack([cat("center_xy", 2), top - h / 2])
+    size = np.column_stack([cat("extent_m", 2), np.full(len(top), h)])
     return DetectionSeries(
         t_ns=seq.t_ns,
         status=seq.status,
