@@ -80,21 +80,27 @@ class Boxes:
 
 
 @nb.njit(cache=True)
-def _closeness(px: np.ndarray, py: np.ndarray, theta: float, d0: float) -> float:
-    c = np.cos(theta)
-    s = np.sin(theta)
-    n = px.shape[0]
+def _extents(px, py, c, s):
     a0 = np.inf
     a1 = -np.inf
     b0 = np.inf
     b1 = -np.inf
-    for i in range(n):
+    for i in range(px.shape[0]):
         a = px[i] * c + py[i] * s
         b = -px[i] * s + py[i] * c
         a0 = min(a0, a)
         a1 = max(a1, a)
         b0 = min(b0, b)
         b1 = max(b1, b)
+    return a0, a1, b0, b1
+
+
+@nb.njit(cache=True)
+def _closeness(px: np.ndarray, py: np.ndarray, theta: float, d0: float) -> float:
+    c = np.cos(theta)
+    s = np.sin(theta)
+    n = px.shape[0]
+    a0, a1, b0, b1 = _extents(px, py, c, s)
     score = 0.0
     for i in range(n):
         a = px[i] * c + py[i] * s
@@ -124,22 +130,6 @@ def _search_theta(px: np.ndarray, py: np.ndarray, coarse: float, fine: float) ->
             best_s = sc
             best = th
     return best
-
-
-@nb.njit(cache=True)
-def _extents(px, py, c, s):
-    a0 = np.inf
-    a1 = -np.inf
-    b0 = np.inf
-    b1 = -np.inf
-    for i in range(px.shape[0]):
-        a = px[i] * c + py[i] * s
-        b = -px[i] * s + py[i] * c
-        a0 = min(a0, a)
-        a1 = max(a1, a)
-        b0 = min(b0, b)
-        b1 = max(b1, b)
-    return a0, a1, b0, b1
 
 
 @nb.njit(cache=True)
@@ -360,23 +350,10 @@ def _axis_center(
 
 
 @nb.njit(cache=True)
-def _fit_all(
-    x,
-    y,
-    z,
-    h,
-    t,
-    labels,
-    n_clusters,
-    sx,
-    sy,
-    yaw_prior,
-    ip,  # int params: min_points, min_face_points
-    fp,  # float params, see fit_boxes
-    out_i,  # (n_clusters, 3) cluster, n_points, n_faces
-    out_f,  # (n_clusters, 13) range, cx, cy, yaw, ext_u, ext_v, top_z, ox, oy, oz, and cov diag helpers
-    out_cov,  # (n_clusters, 3, 3)
-):
+def _fit_all(x, y, z, h, t, labels, n_clusters, sx, sy, yaw_prior, ip, fp, out_i, out_f, out_cov):
+    """Every car-sized cluster's box (the module's steps) into out_i (cluster, n_points, n_faces), out_f (range,
+    centre x, y, yaw, extents u, v, top z, origin x, y, z, t_s, cabin) and out_cov; returns how many. ip, fp: the
+    int and float params in fit_boxes' order."""
     n = x.shape[0]
     counts = np.zeros(n_clusters + 1, dtype=np.int64)
     for i in range(n):
@@ -420,41 +397,8 @@ def _fit_all(
         cab_dx,
         cab_sig,
         time_sigma,
-    ) = (
-        fp[0],
-        fp[1],
-        fp[2],
-        fp[3],
-        fp[4],
-        fp[5],
-        fp[6],
-        fp[7],
-        fp[8],
-        fp[9],
-        fp[10],
-        fp[11],
-        fp[12],
-        fp[13],
-        fp[14],
-        fp[15],
-        fp[16],
-        fp[17],
-        fp[18],
-        fp[19],
-        fp[20],
-        fp[21],
-        fp[22],
-        fp[23],
-        fp[24],
-        fp[25],
-        fp[26],
-        fp[27],
-        fp[28],
-        fp[29],
-    )
-    min_points = ip[0]
-    min_face = ip[1]
-    max_search = ip[2]
+    ) = fp
+    min_points, min_face, max_search = ip
     k_out = 0
     for lab in range(n_clusters):
         i0 = counts[lab]
@@ -735,23 +679,8 @@ def fit_boxes(
     out_f = np.empty((n_clusters, 12))
     out_cov = np.zeros((n_clusters, 3, 3))
     prior = np.nan if yaw_prior_rad is None else float(yaw_prior_rad)
-    k = _fit_all(
-        x,
-        y,
-        z,
-        h,
-        t,
-        labels.astype(np.int32),
-        int(n_clusters),
-        float(sensor_xy[0]),
-        float(sensor_xy[1]),
-        prior,
-        ip,
-        fp,
-        out_i,
-        out_f,
-        out_cov,
-    )
+    sx, sy = float(sensor_xy[0]), float(sensor_xy[1])
+    k = _fit_all(x, y, z, h, t, labels.astype(np.int32), int(n_clusters), sx, sy, prior, ip, fp, out_i, out_f, out_cov)
     out_i, out_f, out_cov = out_i[:k], out_f[:k], out_cov[:k]
     return Boxes(
         cluster=out_i[:, 0].copy(),
