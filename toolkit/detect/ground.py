@@ -133,6 +133,13 @@ def _ground_mask(
     return n_keep
 
 
+# the GroundParams floats _ground_mask takes, in its argument order (bin_m .. s_hi)
+_MASK_PARAMS = (
+    "bin_m ground_z0_m tolerance_m slope_change_per_m max_slope min_height_m max_height_m min_range_m max_range_m "
+    "slope_base_m max_gap_m max_cell_spread_m first_tolerance_m structure_min_m structure_max_m"
+).split()
+
+
 def remove_ground(xyz: np.ndarray, params: GroundParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(keep mask (N,) bool: obstacle points, height (N,) above the estimated ground (NaN out of range),
     ground_z (sectors, bins): the ground height estimate) of one revolution's points `xyz` (N, 3) in the
@@ -143,30 +150,8 @@ def remove_ground(xyz: np.ndarray, params: GroundParams) -> tuple[np.ndarray, np
     height = np.empty(len(xyz))
     ground_z = np.empty((params.n_sectors, n_bin))
     cx, cy = params.center_xy_m
-    _ground_mask(
-        xyz,
-        float(cx),
-        float(cy),
-        int(params.n_sectors),
-        float(params.bin_m),
-        float(params.ground_z0_m),
-        float(params.tolerance_m),
-        float(params.slope_change_per_m),
-        float(params.max_slope),
-        float(params.min_height_m),
-        float(params.max_height_m),
-        float(params.min_range_m),
-        float(params.max_range_m),
-        float(params.slope_base_m),
-        float(params.max_gap_m),
-        float(params.max_cell_spread_m),
-        float(params.first_tolerance_m),
-        float(params.structure_min_m),
-        float(params.structure_max_m),
-        keep,
-        height,
-        ground_z,
-    )
+    floats = (float(getattr(params, k)) for k in _MASK_PARAMS)
+    _ground_mask(xyz, float(cx), float(cy), int(params.n_sectors), *floats, keep, height, ground_z)
     return keep, height, ground_z
 
 
