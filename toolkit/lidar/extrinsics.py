@@ -26,11 +26,15 @@ class Extrinsics:
     rotation_xyzw: np.ndarray  # (4,) unit quaternion
 
 
-def extrinsics_dict(e: Extrinsics) -> dict:
-    """The TransformStamped-shaped mapping of one transform (header with seq 0 and a zero stamp)."""
+def write_extrinsics(path: str | os.PathLike[str], e: Extrinsics) -> None:
+    """Write one extrinsics YAML file atomically (the TransformStamped shape, header seq 0 and a zero stamp)."""
+    import yaml
+
+    from toolkit.io.atomic import write_text
+
     t = [float(v) for v in e.translation_m]
     q = [float(v) for v in e.rotation_xyzw]
-    return {
+    doc = {
         "header": {"seq": 0, "stamp": {"secs": 0, "nsecs": 0}, "frame_id": e.parent_frame},
         "child_frame_id": e.child_frame,
         "transform": {
@@ -38,15 +42,7 @@ def extrinsics_dict(e: Extrinsics) -> dict:
             "rotation": {"x": q[0], "y": q[1], "z": q[2], "w": q[3]},
         },
     }
-
-
-def write_extrinsics(path: str | os.PathLike[str], e: Extrinsics) -> None:
-    """Write one extrinsics YAML file atomically."""
-    import yaml
-
-    from toolkit.io.atomic import write_text
-
-    write_text(path, yaml.safe_dump(extrinsics_dict(e), sort_keys=False))
+    write_text(path, yaml.safe_dump(doc, sort_keys=False))
 
 
 def read_extrinsics(path: str | os.PathLike[str], sensor: str = "") -> Extrinsics:
