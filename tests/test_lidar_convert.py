@@ -142,10 +142,6 @@ def test_packets_and_both_modes(bags, tmp_path):
     ns = lambda st: st.sec * 10**9 + st.nanosec  # noqa: E731
     assert [ns(p.stamp) for p in got.packets] == [ns(p.stamp) - offset for p in scans[3].packets]
     assert ns(got.header.stamp) == ns(scans[3].header.stamp) - offset == ns(got.packets[-1].stamp)
-    from toolkit.perceive.revolutions import scan_points  # firing times count from the last packet: unchanged
-
-    for a, b in zip(scan_points(got), scan_points(scans[3]), strict=True):
-        np.testing.assert_array_equal(a, b)
     _convert(bags[0], tmp_path / "both.mcap", lidar="both")
     both = _mcap_messages(tmp_path / "both.mcap")
     assert len(both["/v1/lidar_red_scan"]) == len(both["/v1/lidar_red_pointcloud"]) == len(scans)

@@ -93,23 +93,8 @@ def select_sensors(topics: list[str], sensors: Iterable[str] | None) -> list[str
     return out
 
 
-def scan_points(msg) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(N, 3) points in the sensor frame, (N,) float32 intensities and (N,) float32 firing times after the header
-    stamp of a deserialized VelodyneScan, decoded as velodyne_pointcloud's Transform nodelet does (model 32E,
-    min_range 3.0, max_range 130.0). The times count from the last packet's stamp, which velodyne_driver gives the
-    scan (differences of packet stamps: the same whether convert moved them to GPS time with the header or not)."""
-    from toolkit.lidar import hdl32e
-
-    if not msg.packets:
-        return np.zeros((0, 3)), np.zeros(0, np.float32), np.zeros(0, np.float32)
-    pts = hdl32e.packet_points(hdl32e.decode_packets(np.stack([np.asarray(p.data, np.uint8) for p in msg.packets])))
-    pk_ns = np.array([int(p.stamp.sec) * 1_000_000_000 + int(p.stamp.nanosec) for p in msg.packets], np.int64)
-    t_rel = (pk_ns[pts.packet] - pk_ns[-1]) * 1e-9 + pts.time_offset_us * 1e-6
-    return pts.xyz_m, pts.intensity.astype(np.float32), t_rel.astype(np.float32)
-
-
-def cloud_points(msg, xyz_dtype=np.float64) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(N, 3) x, y, z (`xyz_dtype`), (N,) float32 intensity (0 without one) and (N,) float32 time after the header stamp
+def cloud_points(msg) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(N, 3) float64 x, y, z, (N,) float32 intensity (0 without one) and (N,) float32 time after the header stamp
     (0 without a `time` field) of a deserialized PointCloud2; rows of NaN coordinates (a non-dense cloud's holes)
     dropped."""
     rec = cloud_record(msg)
@@ -117,7 +102,7 @@ def cloud_points(msg, xyz_dtype=np.float64) -> tuple[np.ndarray, np.ndarray, np.
         return np.zeros((0, 3)), np.zeros(0, np.float32), np.zeros(0, np.float32)
     n_points = len(rec)
     names = rec.dtype.names
-    xyz = np.empty((n_points, 3), xyz_dtype)
+    xyz = np.empty((n_points, 3))
     xyz[:, 0], xyz[:, 1], xyz[:, 2] = rec["x"], rec["y"], rec["z"]
     inten = rec["intensity"].astype(np.float32) if "intensity" in names else np.zeros(n_points, np.float32)
     t_rel = rec["time"].astype(np.float32) if "time" in names else np.zeros(n_points, np.float32)
@@ -153,7 +138,7 @@ def cloud_record(msg) -> np.ndarray | None:
 
 
 def cloud_body_points(msg, rot: np.ndarray, trans: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """`cloud_points(msg, np.float32)` with the points moved to the body frame (float32 `R p + t`, as numpy's
+    """`cloud_points(msg)` in float32 with the points moved to the body frame (float32 `R p + t`, as numpy's
     float32 matmul) and the times counted from the last point's (`time` counts from the scan's first packet, the
     stamp is its last's), in one compiled pass over the cloud's fields in place."""
     from toolkit.lidar.decode import cloud_to_body
@@ -233,8 +218,8 @@ def iter_sensor_revolutions(
 
     Read straight from the MCAP's chunks (toolkit.io.topics.iter_message_batches: only the chunks holding these
     topics, into one reused buffer): a VelodyneScan's packets are decoded from the message bytes by the compiled
-    decoder (toolkit.lidar.decode.BodyDecoder, no message objects), a PointCloud2's fields viewed in place; the
-    points are those of `scan_points` / `cloud_points` moved by `R p + t` in float32, bit for bit."""
+    decoder (toolkit.lidar.decode.BodyDecoder, no message objects; the points of hdl32e.packet_points), a
+    PointCloud2's fields viewed in place; moved by `R p + t` in float32, bit for bit."""
     from toolkit.io.topics import iter_message_batches
     from toolkit.lidar.decode import BodyDecoder
     from toolkit.ros.typestores import ros2_typestore  # velodyne_msgs registered
