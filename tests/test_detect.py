@@ -337,6 +337,8 @@ def _boxes(origins: list[tuple[float, float, float]], sigma_m: float = 0.05, sig
         top_z_m=np.full(k, 1.48),
         origin=np.column_stack([o[:, :2], np.zeros(k)]),
         cov=cov,
+        t_s=np.zeros(k),
+        cabin_only=np.zeros(k, dtype=bool),
     )
 
 

@@ -65,15 +65,8 @@ class Boxes:
     top_z_m: np.ndarray  # (K,) highest point
     origin: np.ndarray  # (K, 3) the vehicle's body origin (x, y, z) by the vehicle model
     cov: np.ndarray  # (K, 3, 3) covariance of (origin x, origin y, yaw)
-    t_s: np.ndarray | None = None  # (K,) when the pose holds: s after the revolution's stamp (mean firing time)
-    cabin_only: np.ndarray | None = None  # (K,) bool: no return from below the windows (the cabin seen only)
-
-    def __post_init__(self) -> None:
-        k = len(self.cluster)
-        if self.t_s is None:
-            object.__setattr__(self, "t_s", np.zeros(k))
-        if self.cabin_only is None:
-            object.__setattr__(self, "cabin_only", np.zeros(k, dtype=bool))
+    t_s: np.ndarray  # (K,) when the pose holds: s after the revolution's stamp (mean firing time)
+    cabin_only: np.ndarray  # (K,) bool: no return from below the windows (the cabin seen only)
 
     def __len__(self) -> int:
         return len(self.cluster)
