@@ -70,7 +70,7 @@ def main() -> None:
     t_mod, dets = timed(module)
     found = 0
     for (_, _, lead), d in zip(revs[1:], dets, strict=True):
-        b = d.boxes
+        b = d
         c, s = np.cos(lead.yaw), np.sin(lead.yaw)
         ox, oy = lead.x - 1.35 * c, lead.y - 1.35 * s
         found += bool(len(b)) and float(np.min(np.hypot(b.origin[:, 0] - ox, b.origin[:, 1] - oy))) < 0.2
@@ -80,7 +80,7 @@ def main() -> None:
             "toolkit whole module",
             t_mod,
             cpu[module],
-            f"{np.mean([len(d.boxes) for d in dets]):.1f} boxes, lead {found}/{len(dets)}",
+            f"{np.mean([len(d) for d in dets]):.1f} boxes, lead {found}/{len(dets)}",
         ),
     ]
     try:

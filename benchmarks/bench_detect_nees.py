@@ -170,7 +170,7 @@ def main() -> None:
     for i, (t_ns, p, tr) in enumerate(zip(stamps, pts, times, strict=True)):
         prior = float(rel0[i, 2] + rng.normal(0.0, 0.1))
         det = detect_revolution(p, params, prior) if args.no_times else detect_revolution(p, params, prior, tr)
-        b = det.boxes
+        b = det
         if not len(b):
             missed += 1
             continue

@@ -59,8 +59,7 @@ def _detect_one(origin_x, origin_y, yaw, prior=None, rng_seed=0, params=PARAMS, 
     rng = np.random.default_rng(rng_seed)
     box = car_box(origin_x, origin_y, yaw, ground_z=slope * origin_x)
     pts, _, _ = scan([box], rng, slope=slope, window_deg=window_around(box))
-    det = detect_revolution(pts, params, yaw_prior_rad=prior)
-    b = det.boxes
+    b = detect_revolution(pts, params, yaw_prior_rad=prior)
     assert len(b) >= 1, "the car was not detected"
     k = int(np.argmin(np.hypot(b.origin[:, 0] - origin_x, b.origin[:, 1] - origin_y)))
     return b, k
@@ -154,7 +153,7 @@ def test_the_180_degree_ambiguity_is_resolved_by_the_predicted_heading() -> None
 
 def test_a_revolution_without_points_gives_no_boxes_and_a_malformed_one_a_clear_error() -> None:
     det = detect_revolution(np.zeros((0, 3), np.float32), PARAMS)
-    assert len(det.boxes) == 0 and det.n_points == 0
+    assert len(det) == 0
     with pytest.raises(InputError, match=r"\(N, 3\)"):
         detect_revolution(np.zeros((5, 2)), PARAMS)
 
@@ -169,7 +168,7 @@ def test_walls_facades_poles_and_kerbs_are_not_vehicles_and_a_car_under_a_tree_i
     canopy = Box(-12.0, -6.0, 5.0, 6.0, 6.0, 1.5, 0.0)  # a tree crown 4.25-5.75 m up, over a parked car
     parked = car_box(-14.0, -6.0, 0.0)
     pts, _, _ = scan([wall, pole, kerb, car, facade_piece, canopy, parked], rng)
-    b = detect_revolution(pts, PARAMS, yaw_prior_rad=0.0).boxes
+    b = detect_revolution(pts, PARAMS, yaw_prior_rad=0.0)
     assert len(b) == 2
     k = int(np.argmin(b.range_m))
     assert _err(b, 1 - k, 18.0, -2.0, 0.1)[0] < 0.08
@@ -190,7 +189,7 @@ def test_relative_pose_nees_is_consistent_against_truth() -> None:
         x, y = r * np.cos(bearing), r * np.sin(bearing)
         box = car_box(x, y, yaw)
         pts, _, _ = scan([box], rng, window_deg=window_around(box))
-        b = detect_revolution(pts, params, yaw_prior_rad=yaw + rng.normal(0.0, 0.2)).boxes
+        b = detect_revolution(pts, params, yaw_prior_rad=yaw + rng.normal(0.0, 0.2))
         assert len(b) == 1
         e = np.array([b.origin[0, 0] - x, b.origin[0, 1] - y, (b.yaw_rad[0] - yaw + np.pi) % (2 * np.pi) - np.pi])
         nees.append(float(e @ np.linalg.solve(b.cov[0], e)))
@@ -220,7 +219,7 @@ def _lateral_terms(x: float, rng: np.random.Generator) -> tuple[float, float]:
     pts = np.vstack([scan([box], rng, sensor=(sx, sy, 1.9), window_deg=window_around(box, (sx, sy)),
                           azimuth0_deg=rng.uniform(0.0, 360.0), tilt_deg=(roll, pitch))[0]
                      for sx, sy, roll, pitch in RIG])  # fmt: skip
-    b = detect_revolution(pts, NO_FLOORS, yaw_prior_rad=0.0).boxes
+    b = detect_revolution(pts, NO_FLOORS, yaw_prior_rad=0.0)
     k = int(np.argmin(np.hypot(b.origin[:, 0] - x, b.origin[:, 1] - y)))
     c = b.cov[k]
     e_y = b.origin[k, 1] - y - c[1, 2] / c[2, 2] * b.yaw_rad[k]
@@ -264,8 +263,8 @@ def test_a_face_seen_in_two_passes_is_fitted_as_moving_with_the_firing_times() -
     x, v = 20.0, 1.7
     rng = np.random.default_rng(21)
     pts, t = _seam_scan(x, rng, v)
-    b0 = detect_revolution(pts, EXACT, yaw_prior_rad=0.0).boxes
-    b1 = detect_revolution(pts, EXACT, yaw_prior_rad=0.0, t_rel_s=t).boxes
+    b0 = detect_revolution(pts, EXACT, yaw_prior_rad=0.0)
+    b1 = detect_revolution(pts, EXACT, yaw_prior_rad=0.0, t_rel_s=t)
     assert len(b0) == 1 and len(b1) == 1
     assert np.degrees(abs(b0.yaw_rad[0])) > 3.0  # the shear, read as yaw
     assert np.degrees(abs(b1.yaw_rad[0])) < 0.5
@@ -276,7 +275,7 @@ def test_a_face_seen_in_two_passes_is_fitted_as_moving_with_the_firing_times() -
     nees = []
     for seed in range(30):
         pts, t = _seam_scan(x, np.random.default_rng(100 + seed), v)
-        b = detect_revolution(pts, EXACT, yaw_prior_rad=0.0, t_rel_s=t).boxes
+        b = detect_revolution(pts, EXACT, yaw_prior_rad=0.0, t_rel_s=t)
         e = np.array([b.origin[0, 0] - (x - v * float(b.t_s[0])), b.origin[0, 1], b.yaw_rad[0]])
         nees.append(float(e @ np.linalg.solve(b.cov[0], e)))
     assert 1.0 < np.mean(nees) < 6.0, np.mean(nees)
@@ -296,7 +295,7 @@ def test_a_car_seen_through_its_cabin_only_is_fitted_as_the_cabin() -> None:
     wall = Box(x - 3.0, 0.0, 0.45, 0.2, 6.0, 0.9, 0.0)  # hides everything below 0.9 m of the car
     pts, _, hit = scan([cabin, wall], rng, window_deg=window_around(c))
     pts = pts[hit != 1]  # the wall itself is not what this test is about
-    b = detect_revolution(pts, PARAMS, yaw_prior_rad=0.0).boxes
+    b = detect_revolution(pts, PARAMS, yaw_prior_rad=0.0)
     assert len(b) == 1 and bool(b.cabin_only[0])
     e = np.array([b.origin[0, 0] - x, b.origin[0, 1], b.yaw_rad[0]])
     sd = np.sqrt(np.diag(b.cov[0]))
@@ -310,7 +309,7 @@ def test_two_cars_merged_into_one_cluster_give_no_box_rather_than_one_between_th
     rng = np.random.default_rng(41)
     lead, side = car_box(30.0, 0.0, 0.0), car_box(30.5, -2.6, 0.0)
     pts, _, _ = scan([lead, side], rng, window_deg=window_around(lead, margin_deg=12.0))
-    b = detect_revolution(pts, PARAMS, yaw_prior_rad=0.0).boxes
+    b = detect_revolution(pts, PARAMS, yaw_prior_rad=0.0)
     wide = b.extent_m[:, 1] > PARAMS.vehicle.width_m + PARAMS.fit.extent_slack_m if len(b) else np.zeros(0, bool)
     assert not wide.any()
     for k in range(len(b)):  # whatever boxes there are sit on one of the two cars

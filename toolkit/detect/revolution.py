@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import numpy as np
 
@@ -13,19 +13,9 @@ from toolkit.detect.params import DetectParams
 from toolkit.errors import InputError
 
 
-@dataclass(frozen=True)
-class RevolutionDetections:
-    """What one revolution gave: the vehicle boxes and the counts behind them."""
-
-    boxes: Boxes
-    n_points: int
-    n_obstacle: int
-    n_clusters: int
-
-
 def detect_revolution(
     xyz: np.ndarray, params: DetectParams, yaw_prior_rad: float | None = None, t_rel_s: np.ndarray | None = None
-) -> RevolutionDetections:
+) -> Boxes:
     """Vehicle boxes in one revolution's points `xyz` (N, 3) in the follower's body frame.
 
     `yaw_prior_rad`: the expected heading of the vehicles in the body frame (the V2V-predicted heading of
@@ -57,8 +47,7 @@ def detect_revolution(
         yaw_prior_rad,
         None if t_rel_s is None else np.compress(keep, np.asarray(t_rel_s), axis=0),
     )
-    boxes = _ground_origin_z(boxes, ground_z, params)
-    return RevolutionDetections(boxes=boxes, n_points=len(xyz), n_obstacle=len(obstacle), n_clusters=n_clusters)
+    return _ground_origin_z(boxes, ground_z, params)
 
 
 def _ground_origin_z(boxes: Boxes, ground_z: np.ndarray, params: DetectParams) -> Boxes:

@@ -171,5 +171,5 @@ def detect_sequence(
     the V2V heading as its yaw prior (the 180 deg ambiguity resolved)."""
     run = SequenceAssociator(follower_estimate, v2v, v2v_params, assoc)
     for t, xyz in revolutions:
-        run.step(int(t), lambda prior, xyz=xyz: detect_revolution(xyz, params, prior).boxes)
+        run.step(int(t), lambda prior, xyz=xyz: detect_revolution(xyz, params, prior))
     return run.result()

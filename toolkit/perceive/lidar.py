@@ -167,9 +167,7 @@ def lidar_perception(
         n_points += len(rev)
         # each point's firing time: the fit undoes the lead's motion across the revolution (the four sensors fire
         # ~55 ms apart), and a box's pose holds at its points' mean firing time (Boxes.t_s)
-        a = run.step(
-            rev.t_ns, lambda prior, rev=rev: detect_revolution(rev.xyz_m, settings.detect, prior, rev.t_rel_s).boxes
-        )
+        a = run.step(rev.t_ns, lambda prior, rev=rev: detect_revolution(rev.xyz_m, settings.detect, prior, rev.t_rel_s))
         boxes = run.rows[-1][8]
         t_obs = rev.t_ns + HALF_REVOLUTION_NS
         if a.status == ASSOCIATED:
