@@ -35,6 +35,7 @@ from toolkit.detect.run import SequenceAssociator
 from toolkit.detect.v2v import V2VParams, receive
 from toolkit.errors import InputError
 from toolkit.evaluate.detection import DetectionBin, nees3, score_detections
+from toolkit.evaluate.metric_names import DETECTION_NAMES
 from toolkit.model import DetectionSeries
 from toolkit.perceive.revolutions import (
     Revolution,
@@ -92,18 +93,10 @@ class LidarPerception:
     seconds: float = 0.0
 
     def counts(self) -> dict[str, float]:
-        """The counts a fuse run reports (toolkit.evaluate.metric_names.DETECTION_NAMES order)."""
-        return {
-            "detection_revolutions": float(self.n_revolutions),
-            "detection_associated": float(self.n_associated),
-            "detection_wrong": float(self.n_wrong),
-            "detection_missed": float(self.n_missed),
-            "detection_ambiguous": float(self.n_ambiguous),
-            "detection_empty": float(self.n_empty),
-            "detection_visible": float(self.n_visible),
-            "detection_rel_nees_mean": self.rel_nees_mean,
-            "detection_rel_rmse_xy_m": self.rel_rmse_xy_m,
-        }
+        """The counts a fuse run reports, toolkit.evaluate.metric_names.DETECTION_NAMES: `detection_<x>` is the
+        field `n_<x>`, or `rel_<x>` itself."""
+        keys = (name.removeprefix("detection_") for name in DETECTION_NAMES)
+        return {f"detection_{k}": float(getattr(self, k if k.startswith("rel_") else f"n_{k}")) for k in keys}
 
 
 def no_lidar_message(path: Path | str, follower_vehicle: int, channels: dict[str, str]) -> str:
