@@ -40,16 +40,8 @@ class DetectionReport:
     bins: tuple[DetectionBin, ...] = ()  # per range bin (RANGE_BINS_M)
 
     def to_dict(self) -> dict:
-        """A JSON-ready dict (NaN and infinity as None), with `consistent` per bin."""
-
-        def clean(v):
-            if isinstance(v, float) and not math.isfinite(v):
-                return None
-            if isinstance(v, dict):
-                return {k: clean(x) for k, x in v.items()}
-            if isinstance(v, list | tuple):
-                return [clean(x) for x in v]
-            return v
+        """A JSON-ready dict (NaN and infinity as None, toolkit.evaluate.report's rule), with `consistent` per bin."""
+        from toolkit.evaluate.report import _clean
 
         def one(b: DetectionBin) -> dict:
             return {**asdict(b), "consistent": b.consistent if math.isfinite(b.nees_mean) else None}
@@ -57,7 +49,7 @@ class DetectionReport:
         d = {k: v for k, v in asdict(self).items() if k not in ("overall", "bins")}
         d["overall"] = one(self.overall) if self.overall is not None else None
         d["bins"] = [one(b) for b in self.bins]
-        return clean(d)
+        return _clean(d)
 
 
 def wrong_associations(series: DetectionSeries, wrong_m: float = 2.0) -> np.ndarray:
