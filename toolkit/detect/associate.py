@@ -122,8 +122,7 @@ class Tracker:
         else:
             mean = self.mean + (self.vel * dt if self.has_vel else 0.0)
         cov = self.cov.copy()
-        cov[0, 0] += (self.params.rel_speed_sigma_mps * dt) ** 2
-        cov[1, 1] += (self.params.rel_speed_sigma_mps * dt) ** 2
+        cov[[0, 1], [0, 1]] += (self.params.rel_speed_sigma_mps * dt) ** 2
         cov[2, 2] += (self.params.rel_yaw_rate_sigma_rps * dt) ** 2
         return mean, cov
 
