@@ -72,7 +72,7 @@ class Boxes:
         return len(self.cluster)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def _extents(px, py, c, s):
     a0 = np.inf
     a1 = -np.inf
