@@ -214,12 +214,9 @@ def iter_sensor_revolutions(
     """Every `every_n`-th revolution (counted per topic from the topic's start) stamped in [t0_ns, t1_ns] of the
     vehicle's chosen LiDAR topics (PointCloud2, else VelodyneScan), in log-time order, in the body frame (the
     parent of the sensor's frame in /tf_static, else the extrinsics files in `calibration_dir`). Nothing without
-    LiDAR topics (see `lidar_topics` to tell).
-
-    Read straight from the MCAP's chunks (toolkit.io.topics.iter_message_batches: only the chunks holding these
-    topics, into one reused buffer): a VelodyneScan's packets are decoded from the message bytes by the compiled
-    decoder (toolkit.lidar.decode.BodyDecoder, no message objects; the points of hdl32e.packet_points), a
-    PointCloud2's fields viewed in place; moved by `R p + t` in float32, bit for bit."""
+    LiDAR topics (see `lidar_topics` to tell). Read straight from the MCAP's chunks (io.topics.iter_message_batches,
+    one reused buffer): a VelodyneScan's packets decoded from the bytes (lidar.decode.BodyDecoder: hdl32e's points),
+    a PointCloud2's fields viewed in place; moved by `R p + t` in float32."""
     from toolkit.io.topics import iter_message_batches
     from toolkit.lidar.decode import BodyDecoder
     from toolkit.ros.typestores import ros2_typestore  # velodyne_msgs registered
@@ -262,18 +259,16 @@ def iter_sensor_revolutions(
                 frame = (_scan_frame(buf, off, n) if scans else msg.header.frame_id).lstrip("/")
                 sensor = frame.rsplit("/", 1)[-1]  # `v2/lidar_red` (convert's tf prefix) -> lidar_red
                 if frame not in body32:
-                    if frame not in extrinsics and calibration_dir is not None:
+                    found = extrinsics.get(frame)
+                    if found is None and calibration_dir is not None:
                         found = file_extrinsics(Path(calibration_dir), sensor)
-                        if found is not None:
-                            extrinsics[frame] = found
-                    if frame not in extrinsics:
+                    if found is None:
                         raise InputError(
                             f"{path}: no /tf_static transform to the LiDAR frame {frame!r} of {topic} (nor an "
                             f"extrinsics_{sensor}.yaml beside the input); convert the bags with their extrinsics files"
                         )
-                    r_bs, t_bs = extrinsics[frame]
                     # p_body = R p_lidar + t in float32 (the points' 2 mm resolution is far above its epsilon)
-                    body32[frame] = (r_bs.astype(np.float32), t_bs.astype(np.float32))
+                    body32[frame] = (found[0].astype(np.float32), found[1].astype(np.float32))
                 rot, trans = body32[frame]
                 if scans:
                     data_off, stamp_off = _packet_offsets(buf, off, n, topic)
@@ -347,14 +342,12 @@ def _packet_offsets(buf: np.ndarray, off: int, n: int, topic: str) -> tuple[np.n
 def recut_revolutions(
     revolutions: Iterable[SensorRevolution], seam_rad: float = np.pi, joined: bool = True
 ) -> Iterator[SensorRevolution | RecutParts]:
-    """Each sensor's revolutions re-cut where it looks towards body azimuth `seam_rad` (default: straight back),
-    so what lies ahead is scanned in one sweep: a message's revolution starts wherever the spin happened to be
-    (ahead, in the synthetic rig and often on a real one), and a lead vehicle straight ahead then has half its
-    rear face from the start and half from the end of the revolution, 100 ms apart, sheared by the relative
-    motion (degrees of yaw at a few m/s). A re-cut revolution is the previous message's points after its seam
-    time and this message's before its own, stamped at the previous seam; the first message's head and the
-    last one's tail (partial revolutions) are dropped. Per sensor, one message held. `joined=False`: each as its
-    RecutParts, which `merge_revolutions` / `single_revolutions` join with the rest of the rig in one copy."""
+    """Each sensor's revolutions re-cut where it looks towards body azimuth `seam_rad` (default: straight back), so
+    what lies ahead is scanned in one sweep (a message's revolution starts wherever the spin was, often ahead: a lead
+    straight ahead would show half its rear face 100 ms after the other half, sheared by the relative motion). A
+    re-cut revolution is the previous message's points after its seam time and this message's before its own,
+    stamped at the previous seam; the first head and last tail (partial revolutions) are dropped, one message held
+    per sensor. `joined=False`: each as its RecutParts, which the merges join with the rig's others in one copy."""
     held: dict[str, tuple[SensorRevolution, float, bool]] = {}
     for rev in revolutions:
         cut = _seam_time_s(rev, seam_rad)
@@ -365,8 +358,8 @@ def recut_revolutions(
             continue
         p, p_cut, p_in_order = prev
         t0 = p.t_ns + round(p_cut * 1e9)
-        tail = _after(p.t_rel_s, p_cut, p_in_order)
-        head = _before(rev.t_rel_s, cut, in_order)
+        tail = _side(p.t_rel_s, p_cut, p_in_order, after=True)
+        head = _side(rev.t_rel_s, cut, in_order, after=False)
         shift_prev = np.float32((p.t_ns - t0) * 1e-9)
         shift_now = np.float32((rev.t_ns - t0) * 1e-9)
         parts = RecutParts(rev.frame, rev.topic, t0, ((p, tail, shift_prev), (rev, head, shift_now)))
@@ -399,19 +392,13 @@ class RecutParts:
         )
 
 
-def _after(t_s: np.ndarray, cut_s: float, in_order: bool) -> slice | np.ndarray:
-    """The points fired at or after `cut_s` (compared in float32, as numpy compares the float32 times with a
-    float): a slice when the times are `in_order` (firing order: a scan's always are), else a mask."""
+def _side(t_s: np.ndarray, cut_s: float, in_order: bool, after: bool) -> slice | np.ndarray:
+    """The points fired at or `after` `cut_s`, else before it (compared in float32, as numpy compares the float32
+    times with a float): a slice when the times are `in_order` (firing order: a scan's always are), else a mask."""
     if in_order:
-        return slice(int(np.searchsorted(t_s, np.float32(cut_s), side="left")), None)
-    return t_s >= cut_s
-
-
-def _before(t_s: np.ndarray, cut_s: float, in_order: bool) -> slice | np.ndarray:
-    """The points fired before `cut_s` (see `_after`)."""
-    if in_order:
-        return slice(0, int(np.searchsorted(t_s, np.float32(cut_s), side="left")))
-    return t_s < cut_s
+        k = int(np.searchsorted(t_s, np.float32(cut_s), side="left"))
+        return slice(k, None) if after else slice(0, k)
+    return t_s >= cut_s if after else t_s < cut_s
 
 
 def _sorted(t_s: np.ndarray) -> bool:
