@@ -137,11 +137,9 @@ def _near(s_proj: float, lo: float, hi: float) -> float:
 
 @nb.njit(cache=True)
 def _line_time_fit(n, s_t, s_tt, s_b, s_bb, s_bt, s_a, s_aa, s_ab, s_at, lam, out, o):
-    """Least squares a = alpha + beta (b - mean b) + gamma t of one face from its sums (t: firing time after
-    the cluster's reference time; gamma, the relative speed along the face's normal, has the ridge lam).
-
-    Writes at out[o:o + 7]: -beta... as (beta, 1 / C_beta, alpha, rms residual, gamma, C_alpha, unused), with C
-    the inverse of the normal matrix (var = sigma^2 C)."""
+    """Least squares a = alpha + beta (b - mean b) + gamma t of one face from its sums (t: firing time after the
+    cluster's reference time; gamma, the relative speed along the face's normal, has the ridge lam). Writes (beta,
+    1 / C_beta, -, alpha, rms residual, gamma, C_alpha) at out[o:], C the inverse normal matrix (var = sigma^2 C)."""
     mb = s_b / n
     sbb = s_bb - n * mb * mb
     sbt = s_bt - mb * s_t
@@ -184,16 +182,11 @@ def _line_time_fit(n, s_t, s_tt, s_b, s_bb, s_bt, s_a, s_aa, s_ab, s_at, lam, ou
 
 @nb.njit(cache=True)
 def _face_fits(px, py, pz, ph, pt, z_cut, h_cut, c, s, a_near, b_near, band, band_up, lam):
-    """Least-squares lines of the two near faces in the (e1, e2) frame of angle theta = atan2(s, c), each with
-    its offset drifting linearly in the firing time `pt` (a revolution's seam, or several sensors' passes,
-    show the same face at times up to 0.16 s apart, moved by the relative motion).
-
-    Returns 16 values, (dtheta, info, n, mean, resid, speed, c_mean, -) for face A then face B: face A is
-    e1 = a_near (a line along e2), face B is e2 = b_near; info = 1 / C_slope (divide by sigma^2 for the slope's
-    information); mean: the face's offset at the mean along-face position and time 0; resid: the rms residual;
-    speed: the offset's rate (m/s); c_mean: the offset's variance factor (var = sigma^2 c_mean). Points above
-    z_cut (a roof seen from above, inside the footprint) belong to no face; higher than h_cut above the ground `ph`
-    (the cabin, set in from the lower body's faces) a point joins a face within band_up of its line only."""
+    """Least-squares lines of the two near faces in the (e1, e2) frame of angle atan2(s, c), each offset drifting
+    linearly in the firing time `pt` (module step 2). Returns 16 values, (dtheta, 1 / C_slope, n, offset at the mean
+    along-face position and time 0, rms residual, offset rate m/s, C_offset, -) for face A (e1 = a_near) then face B
+    (e2 = b_near). Points above z_cut (a roof seen from above) join no face; higher than h_cut above the ground `ph`
+    (the cabin, set in from the lower body's faces), only within band_up of a face's line."""
     n = px.shape[0]
     sa = saa = st = stt = sat = ta = taa = tat = 0.0
     sb = sbb = su = suu = sbu = tb = tbb = tbt = 0.0
@@ -261,12 +254,9 @@ def _anchor(lo, hi, spacing, model_ext, full_frac):
 
 @nb.njit(cache=True)
 def _axis_lines(px, py, c, s, window, min_gap, line_gap):
-    """(mean gap, low-end lines, high-end lines) of the points projected on the direction (c, s). The mean spacing
-    of the positions more than min_gap apart (closer ones: returns of one azimuth by several rings) is the effective
-    spacing of the returns along the axis (finer than one ring's where tilted rings or several sensors interleave;
-    inf with fewer than three). The lines at an end: the positions more than line_gap apart within `window` (one
-    ring's return spacing) of it, as each scan line (a ring of one sensor) that reaches the end puts one return in
-    any stretch of one spacing."""
+    """(mean gap, low-end lines, high-end lines) of the points projected on (c, s): the mean spacing of positions
+    more than min_gap apart (closer: one azimuth's rings; inf with fewer than three), and at each end the positions
+    more than line_gap apart within `window` (one ring's return spacing) of it: one per scan line reaching it."""
     n = px.shape[0]
     w = np.empty(n)
     for i in range(n):
@@ -298,10 +288,8 @@ def _axis_lines(px, py, c, s, window, min_gap, line_gap):
 
 @nb.njit(cache=True)
 def _end_moments(m, spacing, along_sigma):
-    """(mean, variance) of how far inside the body's edge its outermost return lies, seen by m scan lines whose
-    returns are `spacing` apart along the axis: each line's nearest return lies uniformly within one spacing of the
-    edge, the lines' phases independent (sensors, tilted rings), the outermost the nearest of the m (mean s / (m + 1),
-    variance m s^2 / ((m + 1)^2 (m + 2))); plus the range noise's component along the axis, `along_sigma`."""
+    """(mean, variance) of how far inside the body's edge its outermost return lies, m scan lines reaching it with
+    returns `spacing` apart (the nearest of m uniform gaps, module step 4), plus the range noise along the axis."""
     mean = spacing / (m + 1.0)
     var = m * spacing * spacing / ((m + 1.0) * (m + 1.0) * (m + 2.0))
     return mean, var + along_sigma * along_sigma
@@ -311,11 +299,9 @@ def _end_moments(m, spacing, along_sigma):
 def _axis_center(
     lo, hi, face_n, face_mean, face_sigma2, spacing, e_lo, v_lo, e_hi, v_hi, model_ext, model_sigma, full_frac, corner
 ):
-    """(centre, variance) along one box axis: the near face's line plus half the model extent when that face
-    has points; else the middle when both ends are seen; else the near end plus half the model extent. An end
-    is its outermost return moved out by e_lo (e_hi), the mean gap between it and the edge, of variance v_lo
-    (v_hi) (_end_moments); `spacing`: the mean spacing of the returns, which says whether both ends are seen;
-    both ends seen farther apart than the model extent: the middle uncertain by half the excess."""
+    """(centre, variance) along one box axis by module step 4; an end is its outermost return moved out by e_lo
+    (e_hi) of variance v_lo (v_hi) (_end_moments); `spacing`, the returns' mean spacing, says whether both ends are
+    seen; both seen farther apart than the model extent: the middle uncertain by half the excess."""
     ext = hi - lo + spacing
     near = _near(0.0, lo, hi)
     corner2 = corner * corner
