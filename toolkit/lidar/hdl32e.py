@@ -109,11 +109,9 @@ def encode_packets(
     *,
     units: np.ndarray | None = None,
 ) -> np.ndarray:
-    """(n, 1206) uint8 packet bytes from (n, 12) azimuths, (n, 12, 32) ranges/intensities and (n,) timestamps.
-
-    `azimuth_cdeg` is taken modulo 36000; ranges go through `distance_units` (or give the uint16 2 mm
-    `units` directly, with distance_m None). `out`: an (n, 1206) uint8 buffer to fill instead of allocating one.
-    """
+    """(n, 1206) uint8 packet bytes from (n, 12) azimuths (modulo 36000), (n, 12, 32) ranges (through
+    `distance_units`; or the uint16 2 mm `units`, distance_m None) and intensities, and (n,) timestamps; `out`: an
+    (n, 1206) uint8 buffer to fill instead of allocating one."""
     az = np.asarray(azimuth_cdeg)
     n = az.shape[0]
     if az.shape != (n, BLOCKS_PER_PACKET):
@@ -220,12 +218,9 @@ class FiringSchedule:
 def firing_schedule(
     t0_ns: int, azimuth0_deg: float, first_packet: int, n_packets: int, rpm: float = DEFAULT_RPM
 ) -> FiringSchedule:
-    """Packets first_packet .. first_packet+n-1 of a head spinning at `rpm` that fired packet 0 at t0 and azimuth0.
-
-    Packets are counted from 0 so that long runs do not accumulate rounding: packet k starts at
-    t0 + k * 552.96 us exactly (rounded to the ns); the block azimuth is the head angle at the block's
-    first firing, rounded to 0.01 deg.
-    """
+    """Packets first_packet .. first_packet+n-1 of a head spinning at `rpm` that fired packet 0 at t0 and azimuth0:
+    packet k starts at t0 + k * 552.96 us exactly (counted from 0, so no rounding accumulates; to the ns), a block's
+    azimuth is the head angle at its first firing, to 0.01 deg."""
     k = np.arange(first_packet, first_packet + n_packets, dtype=np.int64)
     t_first = t0_ns + (k * 552_960_000) // 1000  # 552.96 us in ps, exact integer arithmetic
     block_us = k[:, None] * PACKET_DURATION_US + np.arange(BLOCKS_PER_PACKET)[None, :] * FIRING_CYCLE_US
