@@ -101,9 +101,8 @@ def check_output(output: Path, force: bool, suffix: str = ".mcap", option: str =
     output = Path(output)
     if output.suffix != suffix:
         raise ConfigError(f"{option} {output}: give a {suffix} file name")
-    folder = output.parent
-    while not folder.exists() and folder != folder.parent:
-        folder = folder.parent
+    missing = missing_folders([output])
+    folder = missing[0].parent if missing else output.parent
     if not folder.is_dir():
         raise InputError(f"cannot write {output}: {folder} is a file, not a folder; choose another {option}")
     check_writable(output, force)
@@ -329,13 +328,10 @@ def _wrong_to(inp: DetectInput, series: DetectionSeries, cfg: FuseConfig) -> tup
     vehicle = cfg.detect.vehicle_box_center_m
     found = nearest_objects(objects, inp.follower_truth, series.t_ns[wrong], series.rel[wrong], vehicle)
     near = 0.5 * cfg.detect.vehicle_length_m
-
-    def label(name: str, role: str, d: float) -> str:
-        if role == "lead":
-            return "the lead, misplaced"
-        return name if np.isfinite(d) and d < near else "nothing"
-
-    names = [label(*f) for f in found]
+    names = [
+        "the lead, misplaced" if role == "lead" else (name if np.isfinite(d) and d < near else "nothing")
+        for name, role, d in found
+    ]
     return tuple(Counter(names).most_common())
 
 
