@@ -10,7 +10,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from toolkit.detect.associate import ACQUIRING, AMBIGUOUS, ASSOCIATED, NO_CANDIDATE, NO_PREDICTION
+from toolkit.detect.associate import ASSOCIATED, STATUS_NAMES
 from toolkit.evaluate.detection import DetectionBin, score_detections
 from toolkit.model import DetectionSeries
 
@@ -76,11 +76,7 @@ def detection_report(
         "revolutions": len(st),
         "with_boxes": int((np.asarray(series.counts) > 0).sum()),
         "boxes": int(np.asarray(series.counts).sum()),
-        "associated": int((st == ASSOCIATED).sum()),
-        "ambiguous": int((st == AMBIGUOUS).sum()),
-        "no_candidate": int((st == NO_CANDIDATE).sum()),
-        "no_prediction": int((st == NO_PREDICTION).sum()),
-        "acquiring": int((st == ACQUIRING).sum()),
+        **{name.replace(" ", "_"): int((st == code).sum()) for code, name in enumerate(STATUS_NAMES)},
         "perceived": int(perceived_count),
         "empty_scans": int(empty_scans),
     }
