@@ -23,13 +23,14 @@ from toolkit.evaluate.detection import nees3
 from toolkit.ford.lidar_rig import BODY_ORIGIN_ABOVE_ROAD_M
 from toolkit.model import DetectionSeries
 from toolkit.record import rrd_paths as paths
+from toolkit.record.detection_msgs import box_rows
+from toolkit.record.rrd_columns import log_scalars, time_column
 
 if TYPE_CHECKING:
     import rerun as rr
 
 GATE_POINTS = 64  # vertices of a gate ellipse (closed: the first repeated at the end)
 ROAD_Z_M = -BODY_ORIGIN_ABOVE_ROAD_M + 0.03  # the road in the follower's body frame, the gate just above it
-NEES_DOF = 3
 
 
 # --- pure helpers --------------------------------------------------------------------------------------------
@@ -38,7 +39,7 @@ NEES_DOF = 3
 def vehicle_model_of(config: Mapping[str, Any]) -> VehicleModel:
     """The vehicle model the run's detection used: VehicleModel's defaults, overridden by the resolved config's
     [detect] vehicle_* keys (vehicle_length_m, vehicle_box_center_m, ...; toolkit.perceive.settings' mapping)."""
-    detect = config.get("detect") if isinstance(config, Mapping) else None
+    detect = config.get("detect")
     if not isinstance(detect, Mapping):
         return VehicleModel()
     values: dict[str, Any] = {}
@@ -61,14 +62,9 @@ def relative_nees(series: DetectionSeries) -> np.ndarray:
     return nees3(relative_error(series), np.asarray(series.rel_cov, np.float64))
 
 
-def nees_band(confidence: float = 0.95, dof: int = NEES_DOF) -> tuple[float, float]:
-    """The two-sided per-sample chi-square interval a consistent NEES falls in with `confidence`."""
-    return mean_nees_band(dof, 1, confidence)
-
-
-def box_quaternions(yaw_rad: np.ndarray) -> np.ndarray:
-    """(N, 4) xyzw rotations about z of boxes whose length axis points along `yaw_rad`."""
-    return geo.quat_from_yaw(np.asarray(yaw_rad, np.float64).reshape(-1))
+def nees_band(confidence: float = 0.95) -> tuple[float, float]:
+    """The two-sided per-sample chi-square interval a consistent NEES (3 DoF) falls in with `confidence`."""
+    return mean_nees_band(3, 1, confidence)
 
 
 def predicted_box_centers(predicted: np.ndarray, model: VehicleModel) -> np.ndarray:
@@ -93,26 +89,6 @@ def gate_ellipses(mean_xy: np.ndarray, cov_xy: np.ndarray, gate_d2: float, n: in
     return np.asarray(mean_xy, np.float64)[:, None, :] + np.sqrt(gate_d2) * np.einsum("nij,kj->nki", root, circle)
 
 
-def box_colors(series: DetectionSeries) -> np.ndarray:
-    """(B, 4) RGBA per fitted box: the associated box of each revolution in ASSOCIATED_COLOR, the others grey."""
-    marked = associated_mask(series)
-    out = np.empty((len(marked), 4), np.uint8)
-    out[:] = (*paths.CANDIDATE_COLOR, 200)
-    out[marked] = (*paths.ASSOCIATED_COLOR, 255)
-    return out
-
-
-def associated_mask(series: DetectionSeries) -> np.ndarray:
-    """(B,) whether each flattened box is its revolution's associated one."""
-    counts = np.asarray(series.counts, np.int64)
-    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    assoc = np.asarray(series.associated_box, np.int64)
-    ok = (assoc >= 0) & (assoc < counts)
-    marked = np.zeros(int(counts.sum()), bool)
-    marked[(start + assoc)[ok]] = True
-    return marked
-
-
 # --- logging ---------------------------------------------------------------------------------------------------
 
 
@@ -124,7 +100,7 @@ def log_detections(
     if len(t) == 0:
         return
     model = model or VehicleModel()
-    time = rr.TimeColumn(paths.TIMELINE, timestamp=np.ascontiguousarray(t).view("datetime64[ns]"))
+    time = time_column(rr, t)
     _log_boxes(rec, rr, series, time)
     _log_prediction(rec, rr, series, model, time)
     _log_series(rec, rr, series)
@@ -132,17 +108,18 @@ def log_detections(
 
 def _log_boxes(rec: rr.RecordingStream, rr: Any, series: DetectionSeries, time: Any) -> None:
     counts = np.asarray(series.counts, np.int64)
-    marked = associated_mask(series)
-    labels = np.where(marked, "lead (associated)", "")
+    _rev, _index, lead = box_rows(series)
+    # the associated box of each revolution in the perceived stream's colour, the other candidates grey
+    colors = np.where(lead[:, None], np.uint8((*paths.ASSOCIATED_COLOR, 255)), np.uint8((*paths.CANDIDATE_COLOR, 200)))
     rec.send_columns(
         paths.DETECTION_BOXES,
         indexes=[time],
         columns=rr.Boxes3D.columns(
             centers=np.asarray(series.box_center_m, np.float32).reshape(-1, 3),
             half_sizes=(0.5 * np.asarray(series.box_size_m, np.float32)).reshape(-1, 3),
-            quaternions=box_quaternions(series.box_yaw_rad).astype(np.float32),
-            colors=box_colors(series),
-            labels=labels.tolist(),
+            quaternions=geo.quat_from_yaw(series.box_yaw_rad).astype(np.float32),
+            colors=colors,
+            labels=np.where(lead, "lead (associated)", "").tolist(),
         ).partition(counts),
     )
     rec.log(
@@ -166,7 +143,7 @@ def _log_prediction(rec: rr.RecordingStream, rr: Any, series: DetectionSeries, m
         indexes=[time],
         columns=rr.Boxes3D.columns(
             centers=predicted_box_centers(pred[have], model).astype(np.float32),
-            quaternions=box_quaternions(pred[have, 2]).astype(np.float32),
+            quaternions=geo.quat_from_yaw(pred[have, 2]).astype(np.float32),
         ).partition(rows),
     )
     rec.log(
@@ -198,60 +175,10 @@ def _log_prediction(rec: rr.RecordingStream, rr: Any, series: DetectionSeries, m
     )
 
 
-def _scalars(rec: rr.RecordingStream, rr: Any, entity: str, t_ns: np.ndarray, values: np.ndarray, style: Any) -> None:
-    """Rows of k scalars each (one series per column), rows without any finite value dropped (a gap)."""
-    v = np.asarray(values, np.float64).reshape(len(t_ns), -1)
-    keep = np.isfinite(v).any(axis=1)
-    if not keep.any():
-        return
-    k = v.shape[1]
-    rec.send_columns(
-        entity,
-        indexes=[rr.TimeColumn(paths.TIMELINE, timestamp=np.ascontiguousarray(t_ns[keep]).view("datetime64[ns]"))],
-        columns=rr.Scalars.columns(scalars=v[keep].reshape(-1)).partition(np.full(int(keep.sum()), k)),
-    )
-    rec.log(entity, style, static=True)
-
-
 def _log_series(rec: rr.RecordingStream, rr: Any, series: DetectionSeries) -> None:
     t = np.asarray(series.t_ns, np.int64)
     err = relative_error(series)
-    _scalars(
-        rec,
-        rr,
-        paths.DETECTION_ERROR_XY,
-        t,
-        err[:, :2],
-        rr.SeriesLines(colors=[(255, 110, 110), (110, 220, 110)], names=["x error (m)", "y error (m)"]),
-    )
-    _scalars(
-        rec,
-        rr,
-        paths.DETECTION_ERROR_YAW,
-        t,
-        np.degrees(err[:, 2]),
-        rr.SeriesLines(colors=[(110, 160, 255)], names=["yaw error (deg)"]),
-    )
-    nees = relative_nees(series)
-    _scalars(
-        rec,
-        rr,
-        paths.DETECTION_NEES,
-        t,
-        nees,
-        rr.SeriesPoints(colors=[paths.ASSOCIATED_COLOR], names=["NEES (x, y, yaw)"], marker_sizes=[2.0]),
-    )
     lo, hi = nees_band()
-    ends = t[[0, -1]]
-    for entity, value, name in ((paths.DETECTION_NEES_LO, lo, "2.5 %"), (paths.DETECTION_NEES_HI, hi, "97.5 %")):
-        _scalars(
-            rec,
-            rr,
-            entity,
-            ends,
-            np.full(2, value),
-            rr.SeriesLines(colors=[paths.NEES_BAND_COLOR], names=[f"chi2(3) {name}"], widths=[1.0]),
-        )
     counts = np.column_stack(
         [
             np.asarray(series.counts, np.float64),
@@ -259,24 +186,25 @@ def _log_series(rec: rr.RecordingStream, rr: Any, series: DetectionSeries) -> No
             np.asarray(series.visible, bool).astype(np.float64),
         ]
     )
-    _scalars(
-        rec,
-        rr,
-        paths.DETECTION_COUNTS,
-        t,
-        counts,
-        rr.SeriesLines(
-            colors=[paths.CANDIDATE_COLOR, paths.ASSOCIATED_COLOR, (80, 150, 255)],
-            names=["boxes", "associated", "lead visible (truth)"],
-            widths=[1.0, 1.5, 1.0],
-        ),
-    )
     legend = ", ".join(f"{i} {name}" for i, name in enumerate(STATUS_NAMES))
-    _scalars(
-        rec,
-        rr,
-        paths.DETECTION_STATUS,
-        t,
-        np.asarray(series.status, np.float64),
-        rr.SeriesPoints(colors=[paths.PREDICTED_COLOR], names=[f"status ({legend})"], marker_sizes=[2.0]),
+    xy = rr.SeriesLines(colors=[(255, 110, 110), (110, 220, 110)], names=["x error (m)", "y error (m)"])
+    yaw = rr.SeriesLines(colors=[(110, 160, 255)], names=["yaw error (deg)"])
+    nees = rr.SeriesPoints(colors=[paths.ASSOCIATED_COLOR], names=["NEES (x, y, yaw)"], marker_sizes=[2.0])
+    band = [rr.SeriesLines(colors=[paths.NEES_BAND_COLOR], names=[f"chi2(3) {q} %"], widths=[1.0]) for q in (2.5, 97.5)]
+    boxes = rr.SeriesLines(
+        colors=[paths.CANDIDATE_COLOR, paths.ASSOCIATED_COLOR, (80, 150, 255)],
+        names=["boxes", "associated", "lead visible (truth)"],
+        widths=[1.0, 1.5, 1.0],
     )
+    status = rr.SeriesPoints(colors=[paths.PREDICTED_COLOR], names=[f"status ({legend})"], marker_sizes=[2.0])
+    plots = (  # (entity, stamps, values: one series per column, style)
+        (paths.DETECTION_ERROR_XY, t, err[:, :2], xy),
+        (paths.DETECTION_ERROR_YAW, t, np.degrees(err[:, 2]), yaw),
+        (paths.DETECTION_NEES, t, relative_nees(series), nees),
+        (paths.DETECTION_NEES_LO, t[[0, -1]], np.full(2, lo), band[0]),
+        (paths.DETECTION_NEES_HI, t[[0, -1]], np.full(2, hi), band[1]),
+        (paths.DETECTION_COUNTS, t, counts, boxes),
+        (paths.DETECTION_STATUS, t, np.asarray(series.status, np.float64), status),
+    )
+    for entity, stamps, values, style in plots:
+        log_scalars(rec, rr, entity, stamps, values, style)
