@@ -35,17 +35,6 @@ _POINT_BYTES = POINT_DTYPE.itemsize
 POINT_FIELDS = (("x", 0, 7, 1), ("y", 4, 7, 1), ("z", 8, 7, 1), ("intensity", 12, 7, 1), ("ring", 16, 4, 1),
                 ("time", 18, 7, 1))  # fmt: skip
 
-_CORRECTIONS = (
-    "dist_correction",
-    "dist_correction_x",
-    "dist_correction_y",
-    "focal_distance",
-    "focal_slope",
-    "horiz_offset_correction",
-    "rot_correction",
-    "vert_offset_correction",
-)
-
 
 @dataclass(frozen=True)
 class Calibration:
@@ -67,7 +56,7 @@ def calibration_from_dict(d: object, name: str) -> Calibration:
         lasers = sorted(d["lasers"], key=lambda x: int(x["laser_id"]))  # type: ignore[index]
         vert = np.array([float(x["vert_correction"]) for x in lasers], dtype=np.float64)
         res = float(d.get("distance_resolution", h.DISTANCE_RESOLUTION_M))  # type: ignore[union-attr]
-        nonzero = [k for x in lasers for k in _CORRECTIONS if float(x.get(k, 0.0)) != 0.0]
+        nonzero = [k for x in lasers for k in h.CORRECTIONS if float(x.get(k, 0.0)) != 0.0]
     except (KeyError, TypeError, ValueError, AttributeError) as err:
         raise InputError(f"{name}: not a velodyne_pointcloud calibration file ({type(err).__name__}: {err})") from None
     if len(vert) != h.N_LASERS or [int(x["laser_id"]) for x in lasers] != list(range(h.N_LASERS)):

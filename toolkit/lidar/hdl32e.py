@@ -47,6 +47,11 @@ US_PER_HOUR = 3_600_000_000
 MIN_RANGE_M = 3.0
 MAX_RANGE_M = 130.0
 RANGE_NOISE_SIGMA_M = 0.02  # the manual's "< 2 cm" accuracy
+# velodyne_pointcloud's per-laser calibration corrections besides vert_correction (all 0 for the HDL-32E)
+CORRECTIONS = tuple(
+    "dist_correction dist_correction_x dist_correction_y focal_distance focal_slope horiz_offset_correction "
+    "rot_correction vert_offset_correction".split()
+)
 
 # vertical angle of laser_id 0..31 in packet (firing) order, degrees (HDL-32E manual; = 32db.yaml)
 VERTICAL_ANGLE_DEG = np.array(
@@ -231,21 +236,12 @@ def firing_schedule(
 
 def calibration_dict() -> dict:
     """The 32E calibration in the ROS velodyne driver's YAML layout (as 32db.yaml; read by velodyne-decoder too)."""
-    lasers = [
-        {
-            "dist_correction": 0.0,
-            "dist_correction_x": 0.0,
-            "dist_correction_y": 0.0,
-            "focal_distance": 0.0,
-            "focal_slope": 0.0,
-            "horiz_offset_correction": 0.0,
-            "laser_id": i,
-            "rot_correction": 0.0,
-            "vert_correction": float(math.radians(float(VERTICAL_ANGLE_DEG[i]))),
-            "vert_offset_correction": 0.0,
-        }
-        for i in range(N_LASERS)
-    ]
+
+    def laser(i: int) -> dict:  # its keys in alphabetical order, as 32db.yaml lists them
+        vert = float(math.radians(float(VERTICAL_ANGLE_DEG[i])))
+        return dict(sorted({**dict.fromkeys(CORRECTIONS, 0.0), "laser_id": i, "vert_correction": vert}.items()))
+
+    lasers = [laser(i) for i in range(N_LASERS)]
     return {"lasers": lasers, "num_lasers": N_LASERS, "distance_resolution": DISTANCE_RESOLUTION_M}
 
 
