@@ -160,9 +160,7 @@ class Tracker:
             return Association(NO_CANDIDATE, -1, 0, d2)
         if n > 1:
             return Association(AMBIGUOUS, -1, n, d2)
-        k = int(np.flatnonzero(inside)[0])
-        self._update(t_ns, np.array([*boxes.origin[k, :2], boxes.yaw_rad[k]]), boxes.cov[k], v2v)
-        return Association(ASSOCIATED, k, 1, d2)
+        return self._associate(t_ns, boxes, int(np.flatnonzero(inside)[0]), v2v, d2)
 
     def _acquire(
         self, t_ns: int, boxes: Boxes, v2v, inside: np.ndarray, d2: np.ndarray, smart_xy: np.ndarray | None = None
@@ -209,10 +207,8 @@ class Tracker:
             return Association(AMBIGUOUS, -1, len(confirmed), d2)
         if not confirmed:
             return Association(ACQUIRING, -1, n, d2)
-        k = confirmed[0][0]
         self.hypotheses = []
-        self._update(t_ns, np.array([*boxes.origin[k, :2], boxes.yaw_rad[k]]), boxes.cov[k], v2v)
-        return Association(ASSOCIATED, k, 1, d2)
+        return self._associate(t_ns, boxes, confirmed[0][0], v2v, d2)
 
     def _lead_moved(self, h: _Hypothesis, t_ns: int, smart_xy: np.ndarray | None) -> bool:
         """Whether the smart vehicle moved far enough during the hypothesis for a parked car's to have broken
@@ -222,7 +218,9 @@ class Tracker:
         moved = float(np.hypot(*(np.asarray(smart_xy, dtype=np.float64)[:2] - h.first_smart_xy)))
         return moved >= self.params.min_lead_motion_m + self.params.bias_drift_mps * (t_ns - h.first_t_ns) * 1e-9
 
-    def _update(self, t_ns: int, mean: np.ndarray, cov: np.ndarray, v2v=None) -> None:
+    def _associate(self, t_ns: int, boxes: Boxes, k: int, v2v, d2: np.ndarray) -> Association:
+        """Box k associated: the track updated to its pose (and velocity), the V2V prediction at it kept."""
+        mean, cov = np.array([*boxes.origin[k, :2], boxes.yaw_rad[k]]), boxes.cov[k]
         self.v2v_at_update = None if v2v is None else np.array(v2v[0], dtype=np.float64)
         if self.t_ns is not None and 0 < (t_ns - self.t_ns) * 1e-9 <= self.params.max_coast_s:
             dt = (t_ns - self.t_ns) * 1e-9
@@ -236,3 +234,4 @@ class Tracker:
             self.has_vel = False
             self.vel = np.zeros(3)
         self.t_ns, self.mean, self.cov = t_ns, mean, cov
+        return Association(ASSOCIATED, k, 1, d2)
