@@ -175,7 +175,6 @@ def lidar_perception(
             progress(min(1.0, (rev.t_ns - t0_ns) / (t1_ns - t0_ns)))
     if pending:
         visible += _visible_many(pending, smart_truth, follower_truth, settings)
-    n_empty = empty[0]
     t_obs_arr = np.array(observed, dtype=np.int64)
     seq = run.result(t_obs_arr)
     n = len(seq.t_ns)
@@ -214,7 +213,7 @@ def lidar_perception(
         n_revolutions=n,
         n_associated=int(seq.associated.sum()),
         n_ambiguous=int((seq.status == AMBIGUOUS).sum()),
-        n_empty=n_empty,
+        n_empty=empty[0],
         n_points=n_points,
         seconds=time.perf_counter() - start,
         **extra,
