@@ -62,16 +62,14 @@ def command(
     paper's pipeline), against a baseline without perception; record every stream to .rrd and MCAP, and stream
     the recording to a live Rerun viewer (--spawn, --connect)."""
     t_start = time.perf_counter()
-    from toolkit.config import load_config, set_dotted
+    from toolkit.config import load_config
     from toolkit.errors import ConfigError
     from toolkit.filter.warmth import compile_notice
     from toolkit.fuse import add_follower_clouds, config_path_for, prepare_input, run_fuse, write_outputs
     from toolkit.io.atomic import check_not_input, check_writable
     from toolkit.record.live import LiveTarget, check_live_target
 
-    cfg = load_config(recipe, overrides or [])
-    if seed is not None:
-        cfg = set_dotted(cfg, "seed", seed)
+    cfg = load_config(recipe, [*(overrides or []), *([f"seed={seed}"] if seed is not None else [])])  # --set seed=N
     if cfg.smoother.enabled:  # an optional extra: say so before any work is done
         from toolkit.smooth.backend import require_gtsam
 
@@ -96,12 +94,11 @@ def command(
     live = LiveTarget(spawn=spawn, spawn_port=spawn_port, connect_url=connect)
     check_live_target(live)
 
-    bars = Progress()
+    with Progress() as bars:
 
-    def progress(stage: str) -> None:
-        bars.stage(STAGE_LABELS.get(stage, stage))
+        def progress(stage: str) -> None:
+            bars.stage(STAGE_LABELS.get(stage, stage))
 
-    try:
         inp = prepare_input(list(inputs) if inputs else None, cfg, progress)
         if notice := compile_notice():  # a first run compiles the EKF kernels (numba), then they are cached
             echo_err(notice)
@@ -110,8 +107,6 @@ def command(
             progress("clouds")
             add_follower_clouds(result, inp, cfg)
         written = write_outputs(result, cfg, rrd=record, mcap=mcap, force=force, progress=progress, live=live)
-    finally:
-        bars.close()
     wall = time.perf_counter() - t_start
     typer.echo(summary_text(result, inp.source, wall, written, live.urls()))
     fast_exit()
@@ -140,17 +135,15 @@ def summary_text(result, source: str, wall_s: float, written: list[Path], stream
             f"smoother {m['smoother_wall_s']:.2f} s, {int(m['smoother_iterations'])} iteration(s)"
         )
     lines.extend(f"  note: {n}" for n in getattr(result, "notes", ()))
-    if "perception_unpaired" in m:
-        lines.append(
-            f"  perceived poses: {int(m['perceived_fused'])} used, {int(m['perceived_gated'])} gated "
-            f"(of {int(m['perceived_count'])}; {int(m['perception_unpaired'])} unpaired, "
-            f"{int(m['perception_out_of_range'])} out of range, {int(m['perception_out_of_fov'])} out of view)"
-        )
-    elif "perceived_count" in m:
-        lines.append(
-            f"  perceived poses: {int(m['perceived_fused'])} used, {int(m['perceived_gated'])} gated "
-            f"(of {int(m['perceived_count'])})"
-        )
+    if "perceived_count" in m:
+        text = f"  perceived poses: {int(m['perceived_fused'])} used, {int(m['perceived_gated'])} gated "
+        text += f"(of {int(m['perceived_count'])}"
+        if "perception_unpaired" in m:  # the simulator's
+            text += (
+                f"; {int(m['perception_unpaired'])} unpaired, {int(m['perception_out_of_range'])} out of range, "
+                f"{int(m['perception_out_of_fov'])} out of view"
+            )
+        lines.append(text + ")")
     else:
         lines.append("  perception disabled: node 2 is the baseline")
     if "detection_revolutions" in m:
