@@ -523,8 +523,10 @@ def test_fixed_records_write_the_same_file_as_write_batch(tmp_path):
 
 
 def test_compiled_record_location_matches_numpy(tmp_path, monkeypatch):
-    """Bag1._locate / u32_at: the compiled loops give what the numpy path gives, errors included."""
+    """Bag1._locate: the compiled loop gives what the numpy path gives, errors included."""
+    from toolkit.errors import InputError
     from toolkit.io import bag1
+    from toolkit.ros.transcode import u32_at
 
     bag = tmp_path / "in.bag"
     write_bag(bag, n=300)
@@ -562,15 +564,13 @@ def test_compiled_record_location_matches_numpy(tmp_path, monkeypatch):
             conn[rng.integers(0, len(conn))] += 1
         fast = run(buf, rec, conn)
         monkeypatch.setitem(bag1._KERNELS, "locate", False)
-        monkeypatch.setitem(bag1._KERNELS, "u32_at", False)
         slow = run(buf, rec, conn)
         monkeypatch.delitem(bag1._KERNELS, "locate")
-        monkeypatch.delitem(bag1._KERNELS, "u32_at")
         assert fast == slow
         kinds.add(fast[0] if isinstance(fast[0], str) else "ok")
     assert "ok" in kinds and len(kinds) > 1  # both clean and failing chunks were compared
-    with pytest.raises(IndexError):
-        bag1.u32_at(np.zeros(8, np.uint8), np.array([5], np.int64))
+    with pytest.raises(InputError, match="runs past its buffer"):
+        u32_at(np.zeros(8, np.uint8), np.array([5], np.int64))
 
 
 def test_threaded_preparation_and_output_hook_change_nothing(tmp_path, monkeypatch):

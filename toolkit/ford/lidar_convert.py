@@ -20,7 +20,6 @@ import numpy as np
 
 from toolkit.errors import InputError
 from toolkit.geometry import FRD_TO_FLU, matrix_to_quat, quat_to_matrix
-from toolkit.io.bag1 import u32_at
 from toolkit.io.frames import prefixed_frame
 from toolkit.io.mcap_writer import copy_segments
 from toolkit.lidar.decode import POINT_DTYPE, POINT_FIELDS, Decoder, read_calibration
@@ -28,7 +27,7 @@ from toolkit.lidar.extrinsics import Extrinsics, read_extrinsics
 from toolkit.ros import layout as rl
 from toolkit.ros.columns import Payloads, encode
 from toolkit.ros.records import records_for
-from toolkit.ros.transcode import prefixes_match_at
+from toolkit.ros.transcode import prefixes_match_at, u32_at
 from toolkit.ros.typestores import ros1_typestore, ros2_typestore
 
 SCAN_MSGTYPE = "velodyne_msgs/msg/VelodyneScan"

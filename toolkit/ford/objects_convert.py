@@ -28,10 +28,10 @@ import numpy as np
 
 from toolkit.errors import InputError
 from toolkit.geometry import frd_to_flu_vector, ned_frd_to_enu_flu_quat, ned_to_enu_vector
-from toolkit.io.bag1 import u32_at
 from toolkit.io.frames import is_world_frame, prefixed_frame
 from toolkit.ros.columns import decode, encode
 from toolkit.ros.layout import CDR_LE_HEADER, list_fields
+from toolkit.ros.transcode import u32_at
 from toolkit.ros.typestores import ros1_typestore, ros2_typestore
 
 MARKERS_MSGTYPE = "visualization_msgs/msg/MarkerArray"

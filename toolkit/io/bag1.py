@@ -22,9 +22,8 @@ import numpy as np
 
 from toolkit.errors import InputError
 from toolkit.io.opcodes import BAG_INDEX_ENTRY, BAG_MAGIC, Ros1Op
-from toolkit.ros import transcode
 from toolkit.ros.columns import starts_of
-from toolkit.ros.transcode import u32le
+from toolkit.ros.transcode import u32_at, u32le
 from toolkit.ros.typestores import norm_type
 
 _READ_ERRORS = (
@@ -127,11 +126,6 @@ def _decompress(kind: str, data: bytes) -> bytes:
     raise InputError(f"unsupported chunk compression {kind!r}")
 
 
-def _u32_at_numpy(buf: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-    idx = offsets[:, None] + np.arange(4, dtype=np.int64)
-    return buf[idx].view("<u4")[:, 0].astype(np.int64)
-
-
 def _locate_py(buf, rec, conn, hlen0, op_pos, conn_pos, op_msg, data_off, data_len, ok) -> None:  # pragma: no cover
     """Bag1._locate's vectorized pass as one loop (compiled by _kernel): rec[i] + 4 <= len(buf) for all i."""
     n = buf.shape[0]
@@ -212,15 +206,6 @@ def _kernel(name: str, py_fn):
     if name not in _KERNELS:
         _KERNELS[name] = numba.njit(cache=True, nogil=True)(py_fn)
     return _KERNELS[name]
-
-
-def u32_at(buf: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-    """Little-endian uint32 values at byte `offsets` of a uint8 buffer, as int64 (the codec's compiled loop for
-    the common case of offsets inside the buffer; numpy's indexing, with its errors, otherwise)."""
-    ok = buf.dtype == np.uint8 and buf.ndim == 1 and offsets.dtype == np.int64 and offsets.ndim == 1
-    if ok and (not offsets.size or (offsets.min() >= 0 and offsets.max() + 4 <= len(buf))):
-        return transcode.u32_at(buf, offsets)
-    return _u32_at_numpy(buf, offsets)
 
 
 class Bag1:
@@ -358,43 +343,7 @@ class Bag1:
 
     def read_chunk(self, info: BagChunkInfo, conns: Collection[int] | None = None) -> ChunkMessages:
         """The messages of `conns` (all when None) in one chunk, sorted by record time."""
-        try:
-            return self._read_chunk(info, conns)
-        except _READ_ERRORS as err:
-            raise self._fail(f"chunk at byte {info.pos} is unreadable", err) from None
-
-    def _read_chunk(self, info: BagChunkInfo, conns: Collection[int] | None) -> ChunkMessages:
-        self._f.seek(info.pos)
-        h, raw = self._read_record()
-        if h.get("op") != Ros1Op.CHUNK.field:
-            raise InputError("expected a chunk record")
-        kind = h["compression"].decode()
-        (size,) = struct.unpack("<I", h["size"])
-        self.compressions.add(kind)
-        parts: list[tuple[int, np.ndarray]] = []
-        for _ in range(len(info.counts)):
-            ih, idata = self._read_record()
-            if ih.get("op") != Ros1Op.INDEX_DATA.field:
-                raise InputError("expected an index data record after the chunk")
-            (cid,) = struct.unpack("<I", ih["conn"])
-            (count,) = struct.unpack("<I", ih["count"])
-            if conns is None or cid in conns:
-                parts.append((cid, np.frombuffer(idata, dtype=BAG_INDEX_ENTRY, count=count)))
-        empty = np.zeros(0, np.int64)
-        if not parts:
-            return ChunkMessages(np.zeros(0, np.uint8), empty.astype(np.uint32), empty, empty, empty)
-        data = _decompress(kind, raw)
-        if len(data) != size:
-            raise InputError(f"chunk decompresses to {len(data)} bytes, header says {size}")
-        buf = np.frombuffer(data, dtype=np.uint8)
-        idx = np.concatenate([p for _, p in parts])
-        conn = np.concatenate([np.full(len(p), cid, np.uint32) for cid, p in parts])
-        t_ns = idx["sec"].astype(np.int64) * 1_000_000_000 + idx["nsec"].astype(np.int64)
-        rec = idx["offset"].astype(np.int64)
-        order = np.argsort(t_ns, kind="stable")
-        conn, t_ns, rec = conn[order], t_ns[order], rec[order]
-        data_off, data_len = self._locate(buf, rec, conn)
-        return ChunkMessages(buf, conn, t_ns, data_off, data_len)
+        return self.read_chunks([info], conns)
 
     def chunk_disk_bytes(self, info: BagChunkInfo) -> int:
         """Bytes the chunk takes in the file (its record and its index records)."""

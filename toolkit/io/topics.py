@@ -245,22 +245,14 @@ class _McapSource(TopicSource):
         rows = {t: _Rows(t, mt, e, (skip or {}).get(t, frozenset())) for t, (mt, e) in kinds.items()}
         try:
             if self._summary.chunk_indexes:
-                self._read_indexed(chans, rows, kinds, progress)
+                self._read_indexed(chans, rows, progress)
             else:
-                self._read_stream(chans, rows, kinds)
-        except InputError:
-            raise
-        except (OSError, ValueError, KeyError, EOFError, AssertionError, struct.error) as err:
-            raise _mcap_error(self.path, err) from None
+                self._read_stream(chans, rows)
         except Exception as err:
-            from mcap.exceptions import McapError
-
-            if isinstance(err, McapError):
-                raise _mcap_error(self.path, err) from None
-            raise
+            raise _read_failure(self.path, err) from None
         return {t: r.finish() for t, r in rows.items() if r.payloads}
 
-    def _read_indexed(self, chans, rows, kinds, progress) -> None:
+    def _read_indexed(self, chans, rows, progress) -> None:
         """Through the chunk and message indexes: only the wanted messages are located in each decompressed
         chunk (vectorized), no record-by-record parsing."""
         fh = self._fh
@@ -276,20 +268,14 @@ class _McapSource(TopicSource):
             if progress is not None:
                 progress((k + 1) / len(cis))
 
-    def _read_stream(self, chans, rows, kinds) -> None:
+    def _read_stream(self, chans, rows) -> None:
         """No chunk index: mcap's reader, every wanted message in log-time order."""
-        blobs: dict[str, list[bytes]] = {t: [] for t in rows}
-        logs: dict[str, list[int]] = {t: [] for t in rows}
-        names = sorted({c[0] for c in chans.values()})
-        for _schema, channel, message in self._reader.iter_messages(topics=names):
-            key = norm_topic(channel.topic)
-            blobs[key].append(message.data)
-            logs[key].append(message.log_time)
-        for topic, parts in blobs.items():
-            if parts:
-                lens = np.fromiter((len(b) for b in parts), np.int64, len(parts))
-                buf = np.frombuffer(b"".join(parts), np.uint8)
-                rows[topic].add(buf, starts_of(lens), lens, np.asarray(logs[topic], np.int64))
+        names = tuple(rows)
+        for b in _stream_batches(self._fh, sorted({c[0] for c in chans.values()}), names):
+            for i, topic in enumerate(names):
+                sel = np.flatnonzero(b.topic == i)
+                if sel.size:
+                    rows[topic].add(b.buf, b.off[sel], b.length[sel], b.log_t_ns[sel])
 
 
 def _chunk_messages(fh, ci, cid: int, chunk: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
@@ -417,7 +403,8 @@ def iter_message_batches(path: str | os.PathLike[str], topics: Iterable[str], su
             names = tuple(sorted(set(chans.values())))
             index = {t: i for i, t in enumerate(names)}
             if not summary.chunk_indexes:
-                yield from _stream_batches(raw, names, index)
+                topics = sorted({summary.channels[cid].topic for cid in chans})
+                yield from _stream_batches(raw, topics, names)
                 return
             cis = [ci for ci in summary.chunk_indexes if any(cid in ci.message_index_offsets for cid in chans)]
             cis.sort(key=lambda c: (c.message_start_time, c.chunk_start_offset))
@@ -426,16 +413,8 @@ def iter_message_batches(path: str | os.PathLike[str], topics: Iterable[str], su
                 yield _batch(fh, group, chans, names, index, p, into)
     except GeneratorExit:  # closed early (first: at interpreter exit the module's names may be gone)
         raise
-    except InputError:
-        raise
-    except (OSError, ValueError, KeyError, EOFError, AssertionError, struct.error) as err:
-        raise _mcap_error(p, err) from None
     except Exception as err:
-        from mcap.exceptions import McapError
-
-        if isinstance(err, McapError):
-            raise _mcap_error(p, err) from None
-        raise
+        raise _read_failure(p, err) from None
 
 
 class _MappedFile:
@@ -511,10 +490,12 @@ def _batch(fh, group: list, chans: dict, names: tuple, index: dict, path: Path, 
     return MessageBatch(chunk, names, topic[order], off[order], length[order], log_t[order])
 
 
-def _stream_batches(fh, names: tuple, index: dict, batch_bytes: int = 1 << 26) -> Iterator[MessageBatch]:
-    """No chunk index: mcap's reader in log-time order, joined into batches of about `batch_bytes`."""
+def _stream_batches(fh, topics: list[str], names: tuple, batch_bytes: int = 1 << 26) -> Iterator[MessageBatch]:
+    """No chunk index: mcap's reader in log-time order, the messages of `topics` (channel topics as written)
+    joined into batches of about `batch_bytes`, `topic` indexing `names` (the normalized topics)."""
     from mcap.reader import make_reader
 
+    index = {t: i for i, t in enumerate(names)}
     fh.seek(0)
     blobs: list[bytes] = []
     tops: list[int] = []
@@ -523,11 +504,10 @@ def _stream_batches(fh, names: tuple, index: dict, batch_bytes: int = 1 << 26) -
 
     def flush() -> MessageBatch:
         lens = np.fromiter((len(b) for b in blobs), np.int64, len(blobs))
-        offs = np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
         buf = np.frombuffer(b"".join(blobs), np.uint8)
-        return MessageBatch(buf, names, np.asarray(tops, np.int64), offs, lens, np.asarray(logs, np.int64))
+        return MessageBatch(buf, names, np.asarray(tops, np.int64), starts_of(lens), lens, np.asarray(logs, np.int64))
 
-    for _schema, channel, message in make_reader(fh).iter_messages(topics=list(names), log_time_order=True):
+    for _schema, channel, message in make_reader(fh).iter_messages(topics=topics, log_time_order=True):
         blobs.append(message.data)
         tops.append(index[norm_topic(channel.topic)])
         logs.append(message.log_time)
@@ -541,6 +521,15 @@ def _stream_batches(fh, names: tuple, index: dict, batch_bytes: int = 1 << 26) -
 
 def _mcap_error(path: Path, err: BaseException) -> InputError:
     return InputError(f"{path}: cannot read as MCAP ({type(err).__name__}: {err})")
+
+
+def _read_failure(path: Path, err: Exception) -> Exception:
+    """A low-level failure while reading an MCAP (mcap's own errors included) as an InputError naming the file;
+    an InputError or any other exception as it is."""
+    from mcap.exceptions import McapError
+
+    low_level = (OSError, ValueError, KeyError, EOFError, AssertionError, struct.error, McapError)
+    return _mcap_error(path, err) if isinstance(err, low_level) and not isinstance(err, InputError) else err
 
 
 @contextlib.contextmanager
