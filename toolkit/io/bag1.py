@@ -22,6 +22,7 @@ import numpy as np
 
 from toolkit.errors import InputError
 from toolkit.io.opcodes import BAG_INDEX_ENTRY, BAG_MAGIC, Ros1Op
+from toolkit.io.reader import check_input
 from toolkit.ros.columns import starts_of
 from toolkit.ros.transcode import u32_at, u32le
 from toolkit.ros.typestores import norm_type
@@ -235,10 +236,7 @@ class Bag1:
         return InputError(f"{self.path}: {what}{detail}; is the bag complete and valid? (try `rosbag reindex`)")
 
     def open(self) -> None:
-        if not self.path.exists():
-            raise InputError(f"{self.path}: no such file")
-        if self.path.is_dir():
-            raise InputError(f"{self.path} is a directory; give a .bag file")
+        check_input(self.path, (), ".bag file")
         try:
             self._f = open(self.path, "rb")
             self._read_index()

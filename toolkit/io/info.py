@@ -13,6 +13,7 @@ from pathlib import Path
 
 from toolkit.errors import InputError
 from toolkit.io.opcodes import message_index
+from toolkit.io.reader import check_input
 
 
 @dataclass(frozen=True)
@@ -58,19 +59,8 @@ class FileInfo:
 
 def file_info(path: str | os.PathLike[str]) -> FileInfo:
     """Summarize a .bag, .mcap or .rrd file; InputError if it is missing, of another kind or unreadable."""
-    p = Path(path)
-    if not p.exists():
-        raise InputError(f"{p}: no such file")
-    if p.is_dir():
-        raise InputError(f"{p} is a directory; give a .bag, .mcap or .rrd file")
-    suffix = p.suffix.lower()
-    if suffix == ".bag":
-        return _bag_info(p)
-    if suffix == ".mcap":
-        return _mcap_info(p)
-    if suffix == ".rrd":
-        return _rrd_info(p)
-    raise InputError(f"{p}: unsupported file type {p.suffix!r}; expected .bag, .mcap or .rrd")
+    p = check_input(path, (".bag", ".mcap", ".rrd"))
+    return {".bag": _bag_info, ".mcap": _mcap_info, ".rrd": _rrd_info}[p.suffix.lower()](p)
 
 
 # --------------------------------------------------------------------------------------------- bag

@@ -30,8 +30,6 @@ class TopicData:
 def read_topics(path: str | Path, topics: list[str], optional: list[str] | tuple[str, ...] = ()) -> TopicData:
     """Poses of every topic in `topics` (all required) and of `optional` pose/GPS topics that exist."""
     p = Path(path)
-    if not p.is_file():
-        raise InputError(f"{p}: no such file")
     out = TopicData()
     with open_topics(p) as src:
         try:

@@ -536,7 +536,7 @@ def _read_failure(path: Path, err: Exception) -> Exception:
 def open_topics(path: str | os.PathLike[str]) -> Iterator[TopicSource]:
     """The topics of a .bag or .mcap file, open for reading (InputError if missing, unreadable or another kind)."""
     p = check_input(path)
-    src: TopicSource = _BagSource(p) if p.suffix == ".bag" else _McapSource(p)
+    src: TopicSource = _BagSource(p) if p.suffix.lower() == ".bag" else _McapSource(p)
     try:
         yield src
     finally:

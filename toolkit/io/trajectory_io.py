@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from toolkit.errors import InputError, MissingTopicError
+from toolkit.io.reader import check_input
 from toolkit.io.rrd_read import read_stream_trajectory
 from toolkit.trajectory import Trajectory
 
@@ -49,9 +50,7 @@ def read_trajectory(src: str | os.PathLike[str], *, role: str | None = None) -> 
     if m is not None:
         traj = read_bag_topic(m["path"], m["topic"], m["tf"])
     elif r is not None:
-        if not Path(r["path"]).is_file():
-            raise InputError(f"{r['path']}: no such file")
-        traj = read_stream_trajectory(r["path"], r["stream"])
+        traj = read_stream_trajectory(check_input(r["path"], (".rrd",)), r["stream"])
     else:
         p = Path(s)
         if p.suffix.lower() in (".mcap", ".bag"):
@@ -219,11 +218,7 @@ def read_tum(path: str | os.PathLike[str]) -> Trajectory:
     import io
     import warnings
 
-    p = Path(path)
-    if not p.exists():
-        raise InputError(f"{p}: no such file")
-    if p.is_dir():
-        raise InputError(f"{p} is a folder; give a trajectory file")
+    p = check_input(path, (), "trajectory file")
     try:
         text = p.read_text(encoding="utf-8", errors="strict")
     except (OSError, UnicodeDecodeError) as err:
