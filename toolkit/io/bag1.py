@@ -83,8 +83,8 @@ class ChunkMessages:
     t_ns: np.ndarray
     data_off: np.ndarray
     data_len: np.ndarray
-    chunk: np.ndarray | None = None
-    chunk_bytes: np.ndarray | None = None
+    chunk: np.ndarray
+    chunk_bytes: np.ndarray
 
     def __len__(self) -> int:
         return len(self.t_ns)

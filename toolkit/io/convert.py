@@ -1,19 +1,16 @@
-"""Generic ROS 1 bags -> one MCAP transcoder: topics renamed, clocks shifted, frames changed as the caller rules.
+"""Generic ROS 1 bags -> one MCAP transcoder (`mcap convert`, fast, bounded memory), per the caller's `BagRules`.
 
-The Python equivalent of `mcap convert`, built for speed with bounded memory; which bags, which topics under
-which names, which clock offset and whether to change frames is decided by the caller (the Ford policy lives
-in toolkit.ford.convert) and handed over as one `BagRules` per bag. Bags are read one chunk at a time
-(toolkit.io.bag1); the messages of a connection that share a byte layout (same length, same string lengths
-and sequence counts, checked per message) are converted together as rows of a numpy byte matrix: ROS 1 ->
-CDR is a handful of column copies (toolkit.ros.transcode: layouts from the typestore), header stamps are
-shifted column-wise, frame changes are vectorized (toolkit.io.frames), and whole zstd chunks are built with
-numpy (McapWriter.write_batch). Large messages (images, scans) go through rosbags' ros1_to_cdr one at a time.
-Output chunks are time-ordered across bags by a watermark merge over the bags' chunks sorted by (shifted)
-start time.
+The caller (the Ford policy: toolkit.ford.convert) says which topics go under which names, the clock offset
+and frame changes. Messages of a connection that share a byte layout (checked per message) are converted
+together as rows of a byte matrix (toolkit.ros.transcode's column copies, stamps shifted and frames changed
+column-wise); large ones go through rosbags' ros1_to_cdr one at a time. Output chunks are time-ordered across
+bags by a watermark merge over the bags' chunks sorted by (shifted) start time.
 """
 
 from __future__ import annotations
 
+import functools
+import itertools
 import struct
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -46,13 +43,11 @@ class BagRules:
     """How one input bag is transcoded: which connections under which output topics, the clock shift, frames.
 
     offset_ns: subtracted from log times, and (CDR output) from header stamps; None: times as recorded.
-    convert_frames: change NED/FRD fields to ENU/FLU (toolkit.io.frames rules) in CDR output.
-    derived: connection id -> (output topic, Derivation): messages computed from the connection's (a
-    connection may be both copied, via `wanted`, and derived from). statics: messages written once.
-    frame_prefix: CDR output's frame id strings (header.frame_id, child_frame_id, ...) become
-    `<prefix>/<id>` (toolkit.io.frames.prefixed_frame: shared world frames and empty ids stay); "": as recorded.
-    shift_times: msgtype -> generic paths of builtin_interfaces/Time fields besides the header stamps that
-    move with them onto the GPS timeline (CDR output), e.g. VelodyneScan's "packets[].stamp".
+    convert_frames: NED/FRD fields to ENU/FLU (toolkit.io.frames rules) in CDR output. derived: connection id
+    -> (output topic, Derivation) (a connection may be both copied and derived from). statics: written once.
+    frame_prefix: CDR output's frame ids become toolkit.io.frames.prefixed_frame's; "": as recorded.
+    shift_times: msgtype -> generic paths of other Time fields shifted with the header stamps (CDR output),
+    e.g. VelodyneScan's "packets[].stamp".
     """
 
     path: Path
@@ -111,11 +106,6 @@ def _register_connection_types(s1: Any, s2: Any, conn: BagConnection, path: Path
 
 
 # --------------------------------------------------------------------------------------------- byte layouts
-
-
-def f64_columns(mat: np.ndarray, out_off: int, count: int) -> np.ndarray:
-    """An (n, count) float64 view into byte matrix columns starting at `out_off` (writable)."""
-    return mat[:, out_off : out_off + 8 * count].view("<f8")
 
 
 def _resolve(layout: Ros1ToCdr, path: str, count: int) -> int | None:
@@ -241,7 +231,7 @@ def _convert_frames(mat: np.ndarray, layout: Ros1ToCdr, rules: list[tuple[str, s
                 continue
             if kind == fr.VECTOR_BY_FRAME and world is None:
                 world = _world_rows(mat, layout)
-            cols = f64_columns(mat, off, count)
+            cols = mat[:, off : off + 8 * count].view("<f8")  # (n, count) float64, writable
             cols[:] = fr.convert_field(kind, cols, world if world is not None else False)
 
 
@@ -266,14 +256,14 @@ class _Converter:
 
     def __init__(
         self, path: Path, plans: dict[int, _ConnPlan], store1: Any, store2: Any,
-        derived: dict[int, tuple[int, Derivation]] | None = None,
+        derived: dict[int, tuple[int, Derivation]], offset_ns: int | None,
     ) -> None:  # fmt: skip
         self.path = path
         self.plans = plans
-        self.derived = derived or {}
+        self.derived = derived
         self.store1 = store1  # ROS 1 definitions (Header with seq): to walk the ROS 1 bytes
         self.store2 = store2  # ROS 2 definitions: rosbags' ros1_to_cdr expects the destination store
-        self.offset_ns = next((p.offset_ns for p in plans.values() if p.offset_ns is not None), None)
+        self.offset_ns = offset_ns  # log times are synced even when payloads are copied byte for byte (ros1)
         maxc = max([*plans, *self.derived]) + 1 if (plans or self.derived) else 1
         self.chan_of = np.zeros(maxc, dtype=np.int64)
         for cid, p in plans.items():
@@ -291,8 +281,7 @@ class _Converter:
                 continue
             pool, sizes = fn(cm.buf, cm.data_off[idx], cm.data_len[idx])
             off = starts_of(sizes)
-            chunk = cm.chunk[idx] if cm.chunk is not None else np.zeros(len(idx), np.int64)
-            out.append((chunk, _Batch.of(t[idx], np.full(len(idx), channel, np.int64), pool, off, sizes)))
+            out.append((cm.chunk[idx], _Batch.of(t[idx], np.full(len(idx), channel, np.int64), pool, off, sizes)))
         return out
 
     def convert(self, cm: ChunkMessages) -> tuple[ChunkMessages, _Batch]:
@@ -300,9 +289,8 @@ class _Converter:
         if self.derived:
             keep = np.isin(cm.conn, self.plan_ids)
             if not keep.all():
-                chunk = cm.chunk[keep] if cm.chunk is not None else None
                 cm = ChunkMessages(cm.buf, cm.conn[keep], cm.t_ns[keep], cm.data_off[keep], cm.data_len[keep],
-                                   chunk, cm.chunk_bytes)  # fmt: skip
+                                   cm.chunk[keep], cm.chunk_bytes)  # fmt: skip
         t = cm.t_ns if self.offset_ns is None else cm.t_ns - self.offset_ns
         if t.size and t.min() < 0:
             raise InputError(f"{self.path}: a message falls before time zero on the GPS timeline; wrong /gps_time?")
@@ -426,19 +414,13 @@ def _renamed_header(raw: bytes, rename: Callable[[str], str]) -> bytes:
 # --------------------------------------------------------------------------------------------- the conversion
 
 
-def _per_chunk(cm: ChunkMessages, b: _Batch, n_chunks: int, copied: bool) -> list[_Batch]:
-    """A converted batch of several chunks split back into one batch per chunk (views, nothing copied).
-
-    nbytes of each: its payload bytes, or (ROS 1 bytes copied from the chunk buffer) the chunk's size."""
-    chunk = cm.chunk if cm.chunk is not None else np.zeros(len(b.t_ns), np.int64)
-    bounds = np.searchsorted(chunk, np.arange(n_chunks + 1))
+def _per_chunk(chunk: np.ndarray, b: _Batch, n_chunks: int, chunk_bytes: np.ndarray | None = None) -> list[_Batch]:
+    """A converted batch of several chunks (chunk: each message's) split back into one batch per chunk (views,
+    nothing copied); nbytes of each: its payload bytes, or the chunk's size when given (ROS 1 bytes copied)."""
+    bounds = np.searchsorted(chunk, np.arange(n_chunks + 1)).tolist()
     ends = np.concatenate([[0], np.cumsum(b.length)])
-    out = []
-    for j in range(n_chunks):
-        a, e = int(bounds[j]), int(bounds[j + 1])
-        nbytes = int(cm.chunk_bytes[j]) if copied and cm.chunk_bytes is not None else int(ends[e] - ends[a])
-        out.append(b.part(a, e, nbytes))
-    return out
+    sizes = [int(ends[e] - ends[a]) for a, e in itertools.pairwise(bounds)] if chunk_bytes is None else chunk_bytes
+    return [b.part(a, e, int(n)) for (a, e), n in zip(itertools.pairwise(bounds), sizes, strict=True)]
 
 
 class _Merger:
@@ -547,7 +529,7 @@ def transcode(
     converters, per_bag_channels = _open_channels(writer, bags, store1, store2, ros2, warnings)
     if metadata is not None:
         metadata(writer)
-    n_channels = max([0, *per_bag_max(per_bag_channels)])
+    n_channels = max([0, *(max(ch.values()) for ch in per_bag_channels if ch)])
     merger = _Merger(writer, n_channels)
     for bi, rules in enumerate(bags):
         for st in rules.statics:
@@ -578,14 +560,10 @@ def transcode(
             conv = converters[bi]
             kept, batch = conv.convert(cm)
             copied = not any(p.ros2 for p in conv.plans.values())
-            per = [[b] for b in _per_chunk(kept, batch, len(mine), copied)]
+            per = [[b] for b in _per_chunk(kept.chunk, batch, len(mine), kept.chunk_bytes if copied else None)]
             for chunk, db in conv.convert_derived(cm):
-                bounds = np.searchsorted(chunk, np.arange(len(mine) + 1))
-                ends = np.concatenate([[0], np.cumsum(db.length)])
-                for i in range(len(mine)):
-                    a, e = int(bounds[i]), int(bounds[i + 1])
-                    if e > a:
-                        per[i].append(db.part(a, e, int(ends[e] - ends[a])))
+                for i, b in enumerate(_per_chunk(chunk, db, len(mine))):
+                    per[i].append(b)
             for i, j in enumerate(mine):
                 parts[j] = per[i]
         for j in group:
@@ -612,11 +590,6 @@ def _nested_frames(store1: Any, msgtype: str) -> bool:
         return False
 
 
-def _renamer(prefix: str) -> Callable[[str], str]:
-    """Frame id -> the id under `prefix` (toolkit.io.frames.prefixed_frame)."""
-    return lambda frame_id: fr.prefixed_frame(frame_id, prefix)
-
-
 def _next_group(work: list, k: int, bags: list[BagRules]) -> list[int]:
     """The work items from k on read together: up to GROUP_BYTES of chunks in the files (at least one)."""
     size = 0
@@ -627,14 +600,17 @@ def _next_group(work: list, k: int, bags: list[BagRules]) -> list[int]:
     return list(range(k, j))
 
 
-def per_bag_max(per_bag: list[dict[str, int]]) -> list[int]:
-    """The largest channel id of each bag's channels."""
-    return [max(ch.values()) for ch in per_bag if ch]
+def _made_channel(w: Any, store: Any, ros2: bool, topic: str, msgtype: str, meta: dict[str, str]) -> int:
+    """The channel of messages the conversion makes (derived, static), its schema generated from the output store."""
+    text, md5 = store.generate_msgdef(msgtype, ros_version=2 if ros2 else 1)
+    meta = meta if ros2 else {**meta, "md5sum": md5}
+    return w.channel_id(topic, msgtype, msgdef=text, metadata=meta, profile="ros2" if ros2 else "ros1")
 
 
 def _open_channels(w: Any, plans: list[BagRules], s1: Any, s2: Any, ros2: bool, warnings: list[str]):
     converters = []
     per_bag: list[dict[str, int]] = []
+    out_store = s2 if ros2 else s1
     for plan in plans:
         cplans: dict[int, _ConnPlan] = {}
         chans: dict[str, int] = {}
@@ -668,31 +644,20 @@ def _open_channels(w: Any, plans: list[BagRules], s1: Any, s2: Any, ros2: bool, 
                 offset_ns=plan.offset_ns if conn_ros2 else None,
                 frame_rules=fr.rules_for(c.msgtype) if (plan.convert_frames and conn_ros2) else [],
                 header_first=bool(first and first[1] == (2, "std_msgs/msg/Header")),
-                rename=_renamer(plan.frame_prefix) if (plan.frame_prefix and conn_ros2) else None,
+                rename=functools.partial(fr.prefixed_frame, prefix=plan.frame_prefix)
+                if (plan.frame_prefix and conn_ros2)
+                else None,
                 nested_frames=bool(plan.frame_prefix and conn_ros2 and _nested_frames(s1, c.msgtype)),
                 extra_times=plan.shift_times.get(c.msgtype, ()) if conn_ros2 else (),
             )
         derived: dict[int, tuple[int, Derivation]] = {}
         for cid, (topic, fn) in plan.derived.items():
             c = next(c for c in plan.bag.connections if c.id == cid)
-            store = s2 if ros2 else s1
-            text, md5 = store.generate_msgdef(fn.msgtype, ros_version=2 if ros2 else 1)
             meta = {"source_bag": plan.path.name, "source_topic": c.topic, "derived_from": c.msgtype}
-            if not ros2:
-                meta["md5sum"] = md5
-            chans[topic] = w.channel_id(
-                topic, fn.msgtype, msgdef=text, metadata=meta, profile="ros2" if ros2 else "ros1"
-            )
+            chans[topic] = _made_channel(w, out_store, ros2, topic, fn.msgtype, meta)
             derived[cid] = (chans[topic], fn)
         for st in plan.statics:
-            store = s2 if ros2 else s1
-            text, md5 = store.generate_msgdef(st.msgtype, ros_version=2 if ros2 else 1)
-            meta = {"source_bag": plan.path.name} if ros2 else {"source_bag": plan.path.name, "md5sum": md5}
-            chans[st.topic] = w.channel_id(st.topic, st.msgtype, msgdef=text, metadata=meta,
-                                           profile="ros2" if ros2 else "ros1")  # fmt: skip
-        conv = _Converter(plan.path, cplans, s1, s2, derived)
-        # log times are synced even when payloads are copied byte for byte (ros1)
-        conv.offset_ns = plan.offset_ns
-        converters.append(conv)
+            chans[st.topic] = _made_channel(w, out_store, ros2, st.topic, st.msgtype, {"source_bag": plan.path.name})
+        converters.append(_Converter(plan.path, cplans, s1, s2, derived, plan.offset_ns))
         per_bag.append(chans)
     return converters, per_bag
