@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import test_perceive
-from test_record_rrd import sample_result
+from test_record_rrd import blueprint_views, sample_result
 
 from toolkit.detect.params import VehicleModel
-from toolkit.io.rrd_read import blueprint_views, inspect_rrd, read_entity
+from toolkit.io.rrd_read import inspect_rrd, read_entity
 from toolkit.model import DetectionSeries, FuseResult
 from toolkit.record import rrd_paths as paths
 from toolkit.record.rrd import write_rrd

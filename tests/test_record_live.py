@@ -17,10 +17,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_record_rrd import sample_result
+from test_record_rrd import blueprint_views, sample_result
 
 from toolkit.errors import ConfigError
-from toolkit.io.rrd_read import blueprint_views, read_entity, summarize_rrd
+from toolkit.io.rrd_read import read_entity, summarize_rrd
 from toolkit.model import FuseResult
 from toolkit.record import rrd_paths as paths
 from toolkit.record.live import LiveTarget, check_live_target, parse_viewer_url, spawn_url

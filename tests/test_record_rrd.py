@@ -15,7 +15,6 @@ from toolkit import geometry as geo
 from toolkit.errors import InputError, OutputExistsError, ToolkitError
 from toolkit.ford.schema import ORIGIN_LAT_DEG, ORIGIN_LON_DEG
 from toolkit.io.rrd_read import (
-    blueprint_views,
     inspect_rrd,
     read_entity,
     read_properties,
@@ -35,6 +34,24 @@ from toolkit.trajectory import Trajectory
 
 T0_NS = 1_500_000_000_123_456_789  # 2017-07-14, GPS-timeline-like absolute stamps
 OFFSET_M = np.array([1234.5, -5678.25, 180.0])  # far from the map origin: float32 would lose cm without a local origin
+
+
+def blueprint_views(path: Path | str) -> dict[str, str]:
+    """View id -> view class ("3D", "TimeSeries", "Map", ...) of the recording's default blueprint (rerun's reader)."""
+    import warnings
+
+    from rerun.chunk import RrdReader
+
+    with warnings.catch_warnings():  # a stream saved as it arrived has no footer: read by a scan, fine here
+        warnings.filterwarnings("ignore", message="RRD file has no footer")
+        reader = RrdReader(Path(path))
+    views: dict[str, str] = {}
+    for chunk in reader.stream(store=reader.blueprints()[0]).to_chunks():
+        rb = chunk.to_record_batch()
+        if "ViewBlueprint:class_identifier" in rb.schema.names:
+            cls = rb.column("ViewBlueprint:class_identifier").to_pylist()[-1]
+            views[chunk.entity_path] = cls[0] if isinstance(cls, list) else cls
+    return views
 
 
 def _road(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -351,7 +368,7 @@ def test_config_metrics_and_blueprint(recording: Path, result: FuseResult) -> No
     stats = inspect_rrd(recording)
     gt = stats["/" + paths.pose_entity("follower/ground_truth")]
     t = result.streams["follower/ground_truth"].t_ns
-    assert gt.timelines == {paths.TIMELINE} and (gt.t_min, gt.t_max) == (int(t.min()), int(t.max()))
+    assert gt.timelines == {paths.TIMELINE} and gt.ranges == {paths.TIMELINE: (int(t.min()), int(t.max()))}
 
 
 def test_rerun_rrd_verify_accepts_it(recording: Path) -> None:

@@ -32,16 +32,6 @@ class EntityStats:
     timelines: set[str] = field(default_factory=set)
     ranges: dict[str, tuple[int, int]] = field(default_factory=dict)  # timeline -> (min, max), int64
 
-    @property
-    def t_min(self) -> int | None:
-        """Earliest time on the first timeline seen (ns for timestamp timelines)."""
-        return next(iter(self.ranges.values()))[0] if self.ranges else None
-
-    @property
-    def t_max(self) -> int | None:
-        """Latest time on the first timeline seen."""
-        return next(iter(self.ranges.values()))[1] if self.ranges else None
-
 
 @dataclass(frozen=True)
 class RecordingStats:
@@ -87,11 +77,11 @@ def _reader(path: Path | str) -> Any:
         raise InputError(f"{p}: not a readable .rrd recording ({str(err).splitlines()[0]})") from err
 
 
-def _chunks(path: Path | str, blueprint: bool = False, content: str | None = None) -> list[Any]:
-    """The chunks of the first recording (or blueprint) store, optionally of the entities matching `content`."""
+def _chunks(path: Path | str, content: str | None = None) -> list[Any]:
+    """The chunks of the first recording store, optionally of the entities matching `content`."""
     reader = _reader(path)
     try:
-        stores = reader.blueprints() if blueprint else reader.recordings()
+        stores = reader.recordings()
         if not stores:
             return []
         stream = reader.stream(store=stores[0])
@@ -212,17 +202,6 @@ def read_stream_trajectory(path: Path | str, stream: str) -> Trajectory:
     q = np.asarray(data.components["Transform3D:quaternion"].values, np.float64).reshape(-1, 4)
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     return Trajectory(data.t, p, q, frame="map", meta={"stream": name})
-
-
-def blueprint_views(path: Path | str) -> dict[str, str]:
-    """View id -> view class ("3D", "TimeSeries", "Map", ...) of the recording's default blueprint."""
-    views: dict[str, str] = {}
-    for chunk in _chunks(path, blueprint=True):
-        rb = chunk.to_record_batch()
-        if "ViewBlueprint:class_identifier" in rb.schema.names:
-            cls = rb.column("ViewBlueprint:class_identifier").to_pylist()[-1]
-            views[chunk.entity_path] = cls[0] if isinstance(cls, list) else cls
-    return views
 
 
 def _int64(col: Any) -> np.ndarray:

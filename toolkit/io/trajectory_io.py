@@ -1,4 +1,4 @@
-"""Read a Trajectory from any source the evaluator accepts, and write TUM text files.
+"""Read a Trajectory from any source the evaluator accepts.
 
 Sources (`read_trajectory(src)`):
 - a TUM text file, one pose a line: `t x y z qx qy qz qw` (t in seconds; spaces, tabs or commas;
@@ -249,24 +249,6 @@ def read_tum(path: str | os.PathLike[str]) -> Trajectory:
     if as_ns:
         meta["warnings"] = [f"{p}: integer stamps beyond the seconds range; read them as nanoseconds"]
     return Trajectory(t, vals[:, 1:4], vals[:, 4:8], meta=meta)
-
-
-def write_tum(traj: Trajectory, path: str | os.PathLike[str], *, force: bool = True) -> Path:
-    """Write `traj` as TUM text (stamps exact to the ns), atomically."""
-    from toolkit.io.atomic import atomic_output
-
-    target = Path(path)
-    t = traj.t_ns
-    sec = np.floor_divide(t, 1_000_000_000)
-    nsec = t - sec * 1_000_000_000
-    vals = np.concatenate([traj.p, traj.q], axis=1)
-    body = np.char.mod("%.9f", vals)
-    with atomic_output(target, force=force) as tmp:
-        with open(tmp, "w", encoding="utf-8") as f:
-            f.write("# timestamp tx ty tz qx qy qz qw\n")
-            for s, n, row in zip(sec.tolist(), nsec.tolist(), body, strict=True):
-                f.write(f"{s}.{n:09d} {' '.join(row)}\n")
-    return target
 
 
 # --------------------------------------------------------------------------- bags and MCAP
