@@ -522,10 +522,40 @@ def test_fixed_records_write_the_same_file_as_write_batch(tmp_path):
     assert len(got) == 2 * n and got[1] == ("/b", int(t[0]), pay[1][0].tobytes())
 
 
-def test_compiled_record_location_matches_numpy(tmp_path, monkeypatch):
-    """Bag1._locate: the compiled loop gives what the numpy path gives, errors included."""
+def _numpy_locate(buf, rec, conn):
+    """Bag1._locate by numpy indexing (the reference for its compiled pass): records whose header has the first one's
+    length, op and connection read in place, the others by Bag1's record-by-record path."""
+    from toolkit.errors import InputError
+    from toolkit.io.bag1 import Bag1, _parse_header
+    from toolkit.ros.transcode import u32_at
+
+    n = len(buf)
+    if rec.size and (rec.min() < 0 or rec.max() + 4 > n):
+        raise InputError("index offset outside the chunk")
+    hlen = u32_at(buf, rec)
+    if int(rec[0]) + 4 + int(hlen[0]) > n:
+        raise InputError("record header runs past the chunk")
+    blob = buf[int(rec[0]) + 4 : int(rec[0]) + 4 + int(hlen[0])].tobytes()
+    ok = np.zeros(len(rec), bool)
+    if _parse_header(blob).get("op") == b"\x02":
+        same = (hlen == hlen[0]) & (rec + 8 + hlen <= n)
+        base = np.where(same, rec + 4, 0)
+        ok = same & (buf[base + blob.find(b"op=") + 3] == 2)
+        ok &= u32_at(buf, base + blob.find(b"conn=") + 5) == conn.astype(np.int64)
+    data_off, data_len = rec + 8 + hlen, np.zeros(len(rec), np.int64)
+    data_len[ok] = u32_at(buf, (rec + 4 + hlen)[ok])
+    for i in np.flatnonzero(~ok):
+        data_off[i], data_len[i] = Bag1._locate_one(buf, int(rec[i]))
+    if len(data_len) and int((data_off + data_len).max()) > n:
+        raise InputError("message data runs past the chunk")
+    return data_off, data_len
+
+
+def test_compiled_record_location_matches_numpy(tmp_path):
+    """Bag1._locate: the compiled pass gives what numpy indexing gives (_numpy_locate), errors included."""
     from toolkit.errors import InputError
     from toolkit.io import bag1
+    from toolkit.io.opcodes import BAG_INDEX_ENTRY
     from toolkit.ros.transcode import u32_at
 
     bag = tmp_path / "in.bag"
@@ -537,14 +567,14 @@ def test_compiled_record_location_matches_numpy(tmp_path, monkeypatch):
         index = []
         for _ in range(len(info.counts)):
             ih, idata = b._read_record()
-            index.append((int.from_bytes(ih["conn"], "little"), np.frombuffer(idata, dtype=bag1.BAG_INDEX_ENTRY)))
+            index.append((int.from_bytes(ih["conn"], "little"), np.frombuffer(idata, dtype=BAG_INDEX_ENTRY)))
     rec0 = np.concatenate([p["offset"] for _, p in index]).astype(np.int64)
     conn0 = np.concatenate([np.full(len(p), c, np.uint32) for c, p in index])
     assert len(rec0) > 100
 
-    def run(buf, rec, conn):
+    def run(locate, buf, rec, conn):
         try:
-            o, n = bag1.Bag1.__new__(bag1.Bag1)._locate(buf, rec, conn)
+            o, n = locate(buf, rec, conn)
             return o.tolist(), n.tolist()
         except Exception as err:  # compared, not hidden
             return type(err).__name__, str(err)
@@ -562,11 +592,8 @@ def test_compiled_record_location_matches_numpy(tmp_path, monkeypatch):
             buf = buf[: rng.integers(len(buf) // 2, len(buf))]
         elif k == 3:
             conn[rng.integers(0, len(conn))] += 1
-        fast = run(buf, rec, conn)
-        monkeypatch.setitem(bag1._KERNELS, "locate", False)
-        slow = run(buf, rec, conn)
-        monkeypatch.delitem(bag1._KERNELS, "locate")
-        assert fast == slow
+        fast = run(bag1.Bag1.__new__(bag1.Bag1)._locate, buf, rec, conn)
+        assert fast == run(_numpy_locate, buf, rec, conn)
         kinds.add(fast[0] if isinstance(fast[0], str) else "ok")
     assert "ok" in kinds and len(kinds) > 1  # both clean and failing chunks were compared
     with pytest.raises(InputError, match="runs past its buffer"):

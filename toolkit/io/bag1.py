@@ -21,7 +21,7 @@ import numba
 import numpy as np
 
 from toolkit.errors import InputError
-from toolkit.io.opcodes import BAG_INDEX_ENTRY, BAG_MAGIC, Ros1Op
+from toolkit.io.opcodes import BAG_MAGIC, Ros1Op
 from toolkit.io.reader import check_input
 from toolkit.ros.columns import starts_of
 from toolkit.ros.transcode import u32_at, u32le
@@ -127,8 +127,10 @@ def _decompress(kind: str, data: bytes) -> bytes:
     raise InputError(f"unsupported chunk compression {kind!r}")
 
 
-def _locate_py(buf, rec, conn, hlen0, op_pos, conn_pos, op_msg, data_off, data_len, ok) -> None:  # pragma: no cover
-    """Bag1._locate's vectorized pass as one loop (compiled by _kernel): rec[i] + 4 <= len(buf) for all i."""
+@numba.njit(cache=True, nogil=True)
+def _locate_kernel(buf, rec, conn, hlen0, op_pos, conn_pos, op_msg, data_off, data_len, ok) -> None:  # pragma: no cover
+    """Bag1._locate's pass over the records (rec[i] + 4 <= len(buf) for all i): payload offset and length of each
+    one whose header has the first one's layout, op and connection (ok), the others left to the slow path."""
     n = buf.shape[0]
     for i in range(rec.shape[0]):
         r = rec[i]
@@ -140,7 +142,8 @@ def _locate_py(buf, rec, conn, hlen0, op_pos, conn_pos, op_msg, data_off, data_l
         data_len[i] = u32le(buf, r + 4 + h) if good else 0
 
 
-def _index_records_py(blob, conn, count, data_off) -> int:  # pragma: no cover - compiled by _kernel
+@numba.njit(cache=True, nogil=True)
+def _index_records_kernel(blob, conn, count, data_off) -> int:  # pragma: no cover - compiled
     """Parse len(conn) index data records (op 0x04: header fields op, ver, conn, count; then count entries of
     12 bytes) back to back in blob: each one's connection, entry count and entries' offset. 0, or an error code
     (_INDEX_ERRORS)."""
@@ -199,14 +202,6 @@ _INDEX_ERRORS = {
     2: "expected an index data record after the chunk",
     3: "an index data record lacks its conn or count field",
 }
-_KERNELS: dict[str, object] = {}
-
-
-def _kernel(name: str, py_fn):
-    """py_fn compiled with numba, once per process (cached on disk); an entry set to False takes the numpy path."""
-    if name not in _KERNELS:
-        _KERNELS[name] = numba.njit(cache=True, nogil=True)(py_fn)
-    return _KERNELS[name]
 
 
 class Bag1:
@@ -385,14 +380,9 @@ class Bag1:
     def _read_chunk_into(self, info: BagChunkInfo, conns, buf: np.ndarray, used: int):
         """Read one chunk's data into buf[used:] (grown when short) and its index records; returns
         (buf, decompressed size, [(connection, index entries)] of the wanted connections)."""
-        self._f.seek(info.pos)
-        (hlen,) = struct.unpack("<I", self._read_exact(4))
-        h = _parse_header(self._read_exact(hlen))
-        if h.get("op") != Ros1Op.CHUNK.field:
-            raise InputError("expected a chunk record")
+        h, hlen, dlen = self._chunk_header(info)
         kind = h["compression"].decode()
         (size,) = struct.unpack("<I", h["size"])
-        (dlen,) = struct.unpack("<I", self._read_exact(4))
         self.compressions.add(kind)
         if used + size > len(buf):
             grown = np.empty(max(2 * len(buf), used + size), np.uint8)
@@ -416,6 +406,16 @@ class Bag1:
         entries = self._index_entries(tail, len(info.counts), conns)
         return buf, size, entries
 
+    def _chunk_header(self, info: BagChunkInfo) -> tuple[dict[str, bytes], int, int]:
+        """A chunk record's header fields, header length and data length; the file is then at the chunk's data."""
+        self._f.seek(info.pos)
+        (hlen,) = struct.unpack("<I", self._read_exact(4))
+        h = _parse_header(self._read_exact(hlen))
+        if h.get("op") != Ros1Op.CHUNK.field:
+            raise InputError("expected a chunk record")
+        (dlen,) = struct.unpack("<I", self._read_exact(4))
+        return h, hlen, dlen
+
     def _index_entries(self, tail: int, n_records: int, conns) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """(connection, record time ns, record offset) of the wanted messages in the index data records that
         follow a chunk (read as one block of `tail` bytes, parsed by one compiled pass), None when none."""
@@ -423,7 +423,7 @@ class Bag1:
         conn = np.empty(n_records, np.int64)
         count = np.empty(n_records, np.int64)
         data_off = np.empty(n_records, np.int64)
-        status = _kernel("index_records", _index_records_py)(blob, conn, count, data_off)
+        status = _index_records_kernel(blob, conn, count, data_off)
         if status:
             raise InputError(_INDEX_ERRORS[status])
         keep = np.ones(n_records, bool) if conns is None else np.isin(conn, np.fromiter(conns, np.int64))
@@ -445,42 +445,25 @@ class Bag1:
         return conn, t_ns, data_off, data_len
 
     def _locate(self, buf: np.ndarray, rec: np.ndarray, conn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Payload offsets and lengths of the message records starting at `rec` (vectorized, then verified)."""
+        """Payload offsets and lengths of the message records starting at `rec`: one compiled pass for the records
+        whose header has the first one's layout, record by record for the others (connection records first)."""
         n = len(buf)
         if rec.size and (rec.min() < 0 or rec.max() + 4 > n):
             raise InputError("index offset outside the chunk")
-        hlen = u32_at(buf, rec)
-        # learn the field layout of a message data header from the first record, then check all against it
         first = int(rec[0])
-        if first + 4 + int(hlen[0]) > n:
+        hlen0 = int(u32_at(buf, rec[:1])[0])
+        if first + 4 + hlen0 > n:
             raise InputError("record header runs past the chunk")
-        fields = _parse_header(buf[first + 4 : first + 4 + int(hlen[0])].tobytes())
+        blob = buf[first + 4 : first + 4 + hlen0].tobytes()
         ok = np.zeros(len(rec), bool)
-        if fields.get("op") == Ros1Op.MSG_DATA.field:
-            blob = buf[first + 4 : first + 4 + int(hlen[0])].tobytes()
-            op_pos = blob.find(b"op=") + 3
-            conn_pos = blob.find(b"conn=") + 5
-            fn = _kernel("locate", _locate_py)
-            if fn and op_pos < len(blob) and conn_pos + 4 <= len(blob) and rec.dtype == np.int64:
-                data_off = np.empty(len(rec), np.int64)
-                data_len = np.empty(len(rec), np.int64)
-                fn(buf, rec, conn, int(hlen[0]), op_pos, conn_pos, int(Ros1Op.MSG_DATA), data_off, data_len, ok)
-                return self._finish_locate(buf, rec, ok, data_off, data_len)
-            same = (hlen == hlen[0]) & (rec + 8 + hlen <= n)
-            base = np.where(same, rec + 4, 0)
-            ok = same & (buf[base + op_pos] == Ros1Op.MSG_DATA)
-            ok &= u32_at(buf, base + conn_pos) == conn.astype(np.int64)
-        dlen_pos = rec + 4 + hlen
-        data_off = dlen_pos + 4
+        data_off = np.zeros(len(rec), np.int64)
         data_len = np.zeros(len(rec), np.int64)
-        good = np.flatnonzero(ok)
-        data_len[good] = u32_at(buf, dlen_pos[good])
-        return self._finish_locate(buf, rec, ok, data_off, data_len)
-
-    def _finish_locate(self, buf, rec, ok, data_off, data_len) -> tuple[np.ndarray, np.ndarray]:
-        for i in np.flatnonzero(~ok):  # slow path: connection records before the message, other header layouts
+        op_pos, conn_pos = blob.find(b"op=") + 3, blob.find(b"conn=") + 5
+        if _parse_header(blob).get("op") == Ros1Op.MSG_DATA.field and op_pos < len(blob) and conn_pos + 4 <= len(blob):
+            _locate_kernel(buf, rec, conn, hlen0, op_pos, conn_pos, int(Ros1Op.MSG_DATA), data_off, data_len, ok)
+        for i in np.flatnonzero(~ok):
             data_off[i], data_len[i] = self._locate_one(buf, int(rec[i]))
-        if data_len.size and int((data_off + data_len).max()) > len(buf):
+        if data_len.size and int((data_off + data_len).max()) > n:
             raise InputError("message data runs past the chunk")
         return data_off, data_len
 
@@ -500,9 +483,7 @@ class Bag1:
     def chunk_compression(self, info: BagChunkInfo) -> str:
         """The compression of one chunk (`none`, `bz2`, `lz4`), from its header only."""
         try:
-            self._f.seek(info.pos)
-            (hlen,) = struct.unpack("<I", self._read_exact(4))
-            return _parse_header(self._read_exact(hlen))["compression"].decode()
+            return self._chunk_header(info)[0]["compression"].decode()
         except _READ_ERRORS as err:
             raise self._fail(f"chunk at byte {info.pos} is unreadable", err) from None
 
@@ -514,26 +495,17 @@ class Bag1:
             raise self._fail("cannot read the message index", err) from None
 
     def _index_summary(self) -> dict[int, tuple[int, int, int]]:
-        acc: dict[int, list[int]] = {}
+        acc: dict[int, tuple[int, int, int]] = {}
         for info in self.chunks:
-            self._f.seek(info.pos)
-            (hlen,) = struct.unpack("<I", self._read_exact(4))
-            self._f.seek(hlen, os.SEEK_CUR)
-            (dlen,) = struct.unpack("<I", self._read_exact(4))
+            _h, hlen, dlen = self._chunk_header(info)
             self._f.seek(dlen, os.SEEK_CUR)
-            for _ in range(len(info.counts)):
-                ih, idata = self._read_record()
-                (cid,) = struct.unpack("<I", ih["conn"])
-                (count,) = struct.unpack("<I", ih["count"])
-                if not count:
-                    continue
-                idx = np.frombuffer(idata, dtype=BAG_INDEX_ENTRY, count=count)
-                t = idx["sec"].astype(np.int64) * 1_000_000_000 + idx["nsec"].astype(np.int64)
-                a = acc.setdefault(cid, [0, int(t.min()), int(t.max())])
-                a[0] += count
-                a[1] = min(a[1], int(t.min()))
-                a[2] = max(a[2], int(t.max()))
-        return {k: (v[0], v[1], v[2]) for k, v in acc.items()}
+            entries = self._index_entries(self.chunk_disk_bytes(info) - (8 + hlen + dlen), len(info.counts), None)
+            conn, t, _rec = entries if entries is not None else (np.zeros(0, np.uint32), None, None)
+            for cid in np.unique(conn).tolist():
+                tc = t[conn == cid]
+                n, lo, hi = acc.get(cid, (0, int(tc.min()), int(tc.max())))
+                acc[cid] = (n + len(tc), min(lo, int(tc.min())), max(hi, int(tc.max())))
+        return acc
 
     def iter_chunks(self, conns: Collection[int] | None = None) -> Iterator[tuple[BagChunkInfo, ChunkMessages]]:
         """Every chunk holding messages of `conns` (all when None), in start-time order."""
