@@ -1,15 +1,10 @@
-"""A fast ROS 1 bag (format 2.0) writer for messages that are already serialized, in bulk or window by window.
+"""A fast ROS 1 bag (format 2.0) writer for already serialized messages, in bulk or window by window.
 
-rosbags' Writer handles one message per Python call; for the ~800k messages of a synthetic
-Ford scenario that costs tens of seconds. Here each topic arrives as one (N, L) uint8 array of
-fixed-size serialized messages (fixed layouts are the rule for the Ford topics, whose frame ids
-are constant), so every record header, chunk and index is built with numpy at once.
-
-File layout (http://wiki.ros.org/Bags/Format/2.0): magic, a bag header record padded to 4096
-bytes, chunks (each: a chunk record holding connection records for connections that first
-appear in it and message data records in record-time order, then one index data record per
-connection in the chunk), then the index section: every connection record and one chunk info
-record per chunk. Chunks are uncompressed by default; bz2 and lz4 are supported.
+rosbags' Writer costs one Python call per message (tens of seconds for a synthetic Ford scenario); here a
+topic arrives as one (N, L) uint8 array of fixed-size messages and every record is built with numpy at once.
+Layout (http://wiki.ros.org/Bags/Format/2.0): magic, a bag header record padded to 4096 bytes, chunks (the
+connection records first seen in it, message data records in record-time order, then one index data record
+per connection), then every connection record and one chunk info record per chunk. Compression: none, bz2, lz4.
 """
 
 from __future__ import annotations
@@ -64,19 +59,11 @@ def _time(ns: int) -> bytes:
     return struct.pack("<II", ns // 1_000_000_000, ns % 1_000_000_000)
 
 
-def _ros1_type_name(msgtype: str) -> str:
-    """`geometry_msgs/msg/PoseStamped` -> `geometry_msgs/PoseStamped` (ROS 1 spelling)."""
-    parts = msgtype.split("/")
-    if len(parts) == 3 and parts[1] == "msg":
-        return f"{parts[0]}/{parts[2]}"
-    return msgtype
-
-
 def _connection_record(conn_id: int, t: RawTopic) -> bytes:
     head = _header([("op", Ros1Op.CONNECTION.field), ("conn", struct.pack("<I", conn_id)), ("topic", t.topic.encode())])
     fields = [
         ("topic", t.topic.encode()),
-        ("type", _ros1_type_name(t.msgtype).encode()),
+        ("type", t.msgtype.replace("/msg/", "/").encode()),  # the ROS 1 spelling
         ("md5sum", t.md5sum.encode()),
         ("message_definition", t.msgdef.encode()),
     ]
@@ -159,10 +146,7 @@ def _compressor(compression: str):
 
 
 def _validate(topics: Sequence[RawTopic]) -> None:
-    names = [t.topic for t in topics]
-    if len(set(names)) != len(names):
-        raise ConfigError(f"duplicate topics in bag: {names}")
-    for t in topics:
+    for t in topics:  # (duplicate topics: BagStreamWriter's check)
         rec = np.asarray(t.record_ns)
         if t.data.ndim != 2 or t.data.dtype != np.uint8:
             raise ConfigError(f"{t.topic}: data must be an (N, L) uint8 array, got {t.data.dtype} {t.data.shape}")

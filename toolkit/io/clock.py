@@ -28,13 +28,13 @@ class ClockOffset:
     n_samples: int
     n_outliers: int
 
-    def as_metadata(self, prefix: str = "") -> dict[str, str]:
+    def as_metadata(self) -> dict[str, str]:
         return {
-            f"{prefix}host_minus_gps_ns": str(self.host_minus_gps_ns),
-            f"{prefix}host_minus_gps_s": f"{self.host_minus_gps_ns / 1e9:.9f}",
-            f"{prefix}spread_ns": f"{self.spread_ns:.1f}",
-            f"{prefix}samples": str(self.n_samples),
-            f"{prefix}outliers": str(self.n_outliers),
+            "host_minus_gps_ns": str(self.host_minus_gps_ns),
+            "host_minus_gps_s": f"{self.host_minus_gps_ns / 1e9:.9f}",
+            "spread_ns": f"{self.spread_ns:.1f}",
+            "samples": str(self.n_samples),
+            "outliers": str(self.n_outliers),
         }
 
 

@@ -217,30 +217,22 @@ def format_info(info: FileInfo, show_metadata: bool = True) -> str:
     """A human-readable table of a FileInfo."""
     lines = [f"path:      {info.path}", f"kind:      {info.kind} ({info.details.get('format', '')})"]
     lines.append(f"size:      {info.size_bytes / 1e6:.1f} MB")
-    for k, v in info.details.items():
-        if k != "format":
-            lines.append(f"{k + ':':<10} {v}")
+    lines += [f"{k + ':':<10} {v}" for k, v in info.details.items() if k != "format"]
     dur = info.duration_s
-    lines.append(f"start:     {_fmt_t(info.start_ns)} s")
-    lines.append(f"end:       {_fmt_t(info.end_ns)} s")
+    lines += [f"start:     {_fmt_t(info.start_ns)} s", f"end:       {_fmt_t(info.end_ns)} s"]
     lines.append(f"duration:  {'-' if dur is None else f'{dur:.3f} s'}")
-    what = "rows" if info.kind == "rrd" else "messages"
-    lines.append(f"{what + ':':<10} {info.messages}")
+    lines.append(f"{('rows' if info.kind == 'rrd' else 'messages') + ':':<10} {info.messages}")
     kinds = {t.topic: _archetypes(t.msgtype) if info.kind == "rrd" else t.msgtype for t in info.topics}
     name_w = max([len(t.topic) for t in info.topics] + [5])
     type_w = max([len(k) for k in kinds.values()] + [4])
     head = "entity" if info.kind == "rrd" else "topic"
     typ = "archetypes" if info.kind == "rrd" else "type"
-    lines.append("")
-    lines.append(f"{head:<{name_w}}  {typ:<{type_w}}  {'count':>9}  {'rate Hz':>9}")
+    lines += ["", f"{head:<{name_w}}  {typ:<{type_w}}  {'count':>9}  {'rate Hz':>9}"]
     for t in info.topics:
         rate = "-" if t.rate_hz is None else f"{t.rate_hz:.2f}"
         lines.append(f"{t.topic:<{name_w}}  {kinds[t.topic]:<{type_w}}  {t.count:>9}  {rate:>9}")
     if show_metadata and info.metadata:
-        lines.append("")
-        lines.append("metadata:")
+        lines += ["", "metadata:"]
         for name, vals in info.metadata.items():
-            lines.append(f"  {name}")
-            for k, v in vals.items():
-                lines.append(f"    {k}: {v}")
+            lines += [f"  {name}", *(f"    {k}: {v}" for k, v in vals.items())]
     return "\n".join(lines)

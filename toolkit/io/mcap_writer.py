@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import struct
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -157,6 +159,11 @@ class McapWriter:
         """An MCAP metadata record (string to string map)."""
         self._writer.add_metadata(name, {str(k): str(v) for k, v in values.items()})
 
+    def _chunker(self, what: str) -> BatchChunker:
+        if self._batch is None:
+            raise RuntimeError(f"{what} needs McapWriter(..., batched=True)")
+        return self._batch
+
     def write_batch(self, channel_ids, log_time_ns, data, offsets, lengths) -> None:
         """Many already-serialized messages at once (batched mode): numpy arrays of channel ids, log times
         (also the publish times) and offsets/lengths of each payload in the uint8 array `data`.
@@ -164,22 +171,17 @@ class McapWriter:
         Messages are appended to zstd chunks of about `chunk_size` bytes in the order given; pass them sorted
         by log time for a time-ordered file.
         """
-        if self._batch is None:
-            raise RuntimeError("write_batch needs McapWriter(..., batched=True)")
-        self._batch.add(channel_ids, log_time_ns, data, offsets, lengths)
+        source = np.zeros(len(log_time_ns), np.int64)
+        self._chunker("write_batch").add_gather(channel_ids, log_time_ns, [data], source, offsets, lengths)
 
     def write_gather(self, channel_ids, log_time_ns, pools, source, offsets, lengths) -> None:
         """Like write_batch, with message i's payload in pools[source[i]] (several arrays, nothing concatenated)."""
-        if self._batch is None:
-            raise RuntimeError("write_gather needs McapWriter(..., batched=True)")
-        self._batch.add_gather(channel_ids, log_time_ns, pools, source, offsets, lengths)
+        self._chunker("write_gather").add_gather(channel_ids, log_time_ns, pools, source, offsets, lengths)
 
     def write_records(self, channel_ids, log_time_ns, records, starts) -> None:
         """Like write_batch, with the MCAP Message records already built (uint8 `records`, e.g. from
         `fixed_records`, record i starting at starts[i]); the file is the same as write_batch's."""
-        if self._batch is None:
-            raise RuntimeError("write_records needs McapWriter(..., batched=True)")
-        self._batch.add_records(channel_ids, log_time_ns, np.asarray(records, np.uint8).reshape(-1), starts)
+        self._chunker("write_records").add_records(channel_ids, log_time_ns, records, starts)
 
     def write_in_time_order(self, channel_ids, log_time_ns, data, offsets, lengths) -> None:
         """write_batch of messages in any order: sorted by log time (stable: ties keep the order given, e.g.
@@ -298,10 +300,6 @@ class BatchChunker:
         self._pool = None
         self._job = None
 
-    def add(self, channel_ids, log_time_ns, data, offsets, lengths) -> None:
-        n = len(log_time_ns)
-        self.add_gather(channel_ids, log_time_ns, [data], np.zeros(n, np.int64), offsets, lengths)
-
     def add_gather(self, channel_ids, log_time_ns, pools, source, offsets, lengths) -> None:
         """Message records built straight into the chunk being filled: headers by one compiled pass, payloads
         copied from pools[source[i]][offsets[i]:+lengths[i]] (one compiled copy per pool)."""
@@ -360,8 +358,6 @@ class BatchChunker:
         converting; the previous chunk is written first, so chunks stay in order."""
         if not self._parts:
             return
-        import zlib
-
         if len(self._parts) == 1:
             starts, ch, t = self._parts[0]
         else:
@@ -399,8 +395,6 @@ class BatchChunker:
             job, self._job = self._job, None
             future, raw, starts, ch, t, buf = job
             if self._crc_in_caller:
-                import zlib
-
                 crc = zlib.crc32(raw)
                 comp = future.result()
             else:
@@ -409,8 +403,6 @@ class BatchChunker:
             self._spare = buf  # free again: the next chunk is built in it
 
     def _write_chunk(self, comp: bytes, raw_len: int, crc: int, starts, ch, t) -> None:
-        import struct
-
         from mcap.records import ChunkIndex
 
         t0, t1 = int(t.min()), int(t.max())

@@ -79,15 +79,16 @@ def _size(ros_type: str) -> int:
     return np.dtype(PRIMITIVE_DTYPES[ros_type]).itemsize
 
 
-def _check_encoding(encoding: str) -> None:
+def _store_for(encoding: str, store: Any) -> Any:
+    """`store`, else the shared typestore of the encoding; ValueError for an unknown encoding."""
     if encoding not in ENCODINGS:
         raise ValueError(f"unknown encoding {encoding!r}; use ros1 or cdr")
+    return typestore_for(encoding) if store is None else store
 
 
 def list_fields(msgtype: str, encoding: str, store: Any = None) -> list[FlatField]:
     """The flattened fields of `msgtype` in wire order (see FlatField), for "ros1" or "cdr"."""
-    _check_encoding(encoding)
-    store = typestore_for(encoding) if store is None else store
+    store = _store_for(encoding, store)
     return list(_list_fields(msgtype, encoding, store))
 
 
@@ -222,16 +223,14 @@ def plan(
     sizes: a mapping path -> string value (str/bytes) or byte length (int, without NUL) for strings, element
     count for sequences (unrolled paths: "transforms", "transforms.0.child_frame_id"; missing ones are
     empty), or a Shape tuple (the sizes in wire order, as `shape_of` reads them from a message)."""
-    _check_encoding(encoding)
-    store = typestore_for(encoding) if store is None else store
+    store = _store_for(encoding, store)
     if isinstance(sizes, tuple):
         return _plan(msgtype, encoding, tuple(int(v) for v in sizes), store)
-    return _plan(msgtype, encoding, shape_from_sizes(msgtype, sizes, store_or_encoding=store), store)
+    return _plan(msgtype, encoding, _shape_from_sizes(msgtype, sizes, store), store)
 
 
-def shape_from_sizes(msgtype: str, sizes: Mapping[str, int | str | bytes], store_or_encoding: Any = "cdr") -> Shape:
+def _shape_from_sizes(msgtype: str, sizes: Mapping[str, int | str | bytes], store: Any) -> Shape:
     """The Shape (sizes in wire order) of messages with these string values/lengths and sequence counts."""
-    store = typestore_for(store_or_encoding) if isinstance(store_or_encoding, str) else store_or_encoding
 
     def size_of(path: str, kind: str) -> int:
         v = sizes.get(path, 0)
@@ -323,8 +322,7 @@ def generic_path(path: str) -> str:
 
 def shape_of(raw: bytes | np.ndarray, msgtype: str, encoding: str, store: Any = None) -> Shape:
     """The Shape (string byte lengths and sequence counts in wire order) of one serialized message."""
-    _check_encoding(encoding)
-    store = typestore_for(encoding) if store is None else store
+    store = _store_for(encoding, store)
     cdr = encoding == "cdr"
     buf = bytes(raw)
     base = 4 if cdr else 0
