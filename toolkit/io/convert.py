@@ -25,8 +25,8 @@ from toolkit.io import frames as fr
 from toolkit.io.bag1 import Bag1, BagConnection, ChunkMessages
 from toolkit.io.mcap_writer import copy_segments
 from toolkit.ros.columns import starts_of
-from toolkit.ros.layout import generic_path
-from toolkit.ros.transcode import Ros1ToCdr, ros1_to_cdr_plan
+from toolkit.ros.layout import generic_path, list_fields
+from toolkit.ros.transcode import Ros1ToCdr, is_frame_path, ros1_to_cdr_plan
 from toolkit.ros.typestores import new_ros1_typestore, new_ros2_typestore
 
 BIG_MESSAGE_BYTES = 256 * 1024  # larger payloads are converted one at a time (a byte matrix would not pay)
@@ -110,9 +110,7 @@ def _register_connection_types(s1: Any, s2: Any, conn: BagConnection, path: Path
 
 def _resolve(layout: Ros1ToCdr, path: str, count: int) -> int | None:
     """CDR offset of `count` contiguous float64 at `path` (a vector/quaternion/array field), or None."""
-    f = layout.fields.get(path)
-    if f is None:
-        f = layout.fields.get(path + ".x")
+    f = layout.fields.get(path) or layout.fields.get(path + ".x")
     if f is None:
         return None
     if path + ".x" in layout.fields:
@@ -581,9 +579,6 @@ def transcode(
 
 def _nested_frames(store1: Any, msgtype: str) -> bool:
     """Whether a type has frame id strings besides a leading header's (TFMessage's transforms, Odometry's child)."""
-    from toolkit.ros.layout import list_fields
-    from toolkit.ros.transcode import is_frame_path
-
     try:
         return any(is_frame_path(f.path) and f.path != "header.frame_id" for f in list_fields(msgtype, "ros1", store1))
     except KeyError:
@@ -642,7 +637,7 @@ def _open_channels(w: Any, plans: list[BagRules], s1: Any, s2: Any, ros2: bool, 
                 out_topic=plan.wanted[c.id],
                 ros2=conn_ros2,
                 offset_ns=plan.offset_ns if conn_ros2 else None,
-                frame_rules=fr.rules_for(c.msgtype) if (plan.convert_frames and conn_ros2) else [],
+                frame_rules=fr.FRAME_RULES.get(c.msgtype, []) if (plan.convert_frames and conn_ros2) else [],
                 header_first=bool(first and first[1] == (2, "std_msgs/msg/Header")),
                 rename=functools.partial(fr.prefixed_frame, prefix=plan.frame_prefix)
                 if (plan.frame_prefix and conn_ros2)

@@ -83,11 +83,6 @@ def convert_field(kind: str, values: np.ndarray, world: np.ndarray | bool = Fals
     return _CONVERT[kind](values)
 
 
-def rules_for(msgtype: str) -> list[tuple[str, str]]:
-    """The frame rules of a message type ([] when it has no frame-dependent field)."""
-    return FRAME_RULES.get(msgtype, [])
-
-
 FRAME_METADATA_ENU = {
     "world_frame": "ENU (x east, y north, z up), REP-103; converted from the Ford NED map frame",
     "body_frame": "FLU (x forward, y left, z up), REP-103; converted from the Ford FRD body frame",

@@ -66,15 +66,10 @@ def _poses(topic: str, td: TopicArrays) -> Trajectory:
     child = td.strings["child"][0][td.strings["child"][1][0]] if "child" in td.strings else "base_link"
     if cov is not None and not np.any(cov):
         cov = None
-    order = np.argsort(t, kind="stable")
-    if np.any(np.diff(t) < 0):
-        t, pos, q = t[order], pos[order], q[order]
-        cov = None if cov is None else cov[order]
     bad = ~(np.isfinite(pos).all(axis=1) & np.isfinite(q).all(axis=1))
-    if bad.any():
-        keep = ~bad
-        t, pos, q = t[keep], pos[keep], q[keep]
-        cov = None if cov is None else cov[keep]
+    keep = np.argsort(t, kind="stable")
+    keep = keep[~bad[keep]]
+    t, pos, q, cov = t[keep], pos[keep], q[keep], None if cov is None else cov[keep]
     qn = np.linalg.norm(q, axis=1, keepdims=True)
     if np.any(qn < 1e-6):
         raise InputError(f"topic {topic}: zero quaternion in {int((qn < 1e-6).sum())} message(s)")

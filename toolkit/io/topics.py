@@ -1,17 +1,12 @@
 """The one topic reader: whole topics of a ROS 1 bag or an MCAP (ROS 1 or CDR) as columnar arrays.
 
-`open_topics(path)` reads the file's index (topics and types, time range, metadata); `require` raises
-MissingTopicError naming what is absent and carrying every topic present; `read` decodes the wanted
-topics straight from the serialized bytes (toolkit.ros.columns), chunk by chunk, into one array per
-field for the whole topic, with the log times and header stamps. Bags are read with Bag1 (the chunks'
-own index), MCAPs through their chunk and message indexes (mcap's reader when there is no index).
-Messages come per topic in log-time order, ties in the file's order (as rosbags' and mcap's readers
-yield them).
+`open_topics(path)` reads the file's index (topics, types, time range, metadata); `require` raises
+MissingTopicError carrying every topic present; `read` decodes the wanted topics from the serialized bytes
+(toolkit.ros.columns), chunk by chunk, into one array per field, with log times and header stamps, per topic
+in log-time order, ties in file order (as rosbags' and mcap's readers yield them).
 
-`iter_message_batches(path, topics)` is the streaming form for large topics (point clouds, LiDAR packets): only
-the chunks whose index lists a wanted channel are read, each decompressed into one reused buffer, and the wanted
-messages are handed over as offsets into it, batch by batch in log-time order across the topics, for a caller
-that decodes them straight from the bytes.
+`iter_message_batches(path, topics)` streams large topics (point clouds, LiDAR packets): only chunks whose
+index lists a wanted channel are read, into one reused buffer, messages handed over as offsets into it.
 """
 
 from __future__ import annotations
@@ -157,9 +152,18 @@ class TopicSource:
         raise NotImplementedError
 
 
-def _check_decodable(topic: str, msgtype: str) -> None:
-    if not tf.can_decode(msgtype):
-        raise InputError(f"{topic}: cannot decode {msgtype} messages")
+def _kinds(path: Path, channels: Iterable[tuple[str, str, str]]) -> dict[str, tuple[str, str]]:
+    """Normalized topic -> (type, "ros1" | "cdr") of (topic, type, encoding) channels; InputError for a topic of
+    several types or of a type the decoder does not read."""
+    kinds: dict[str, tuple[str, str]] = {}
+    for topic, mt, enc in channels:
+        prev = kinds.setdefault(norm_topic(topic), (mt, "cdr" if enc == "cdr" else "ros1"))
+        if prev[0] != mt:
+            raise InputError(f"{path}: topic {norm_topic(topic)} carries several types ({prev[0]}, {mt})")
+    for topic, (mt, _e) in kinds.items():
+        if not tf.can_decode(mt):
+            raise InputError(f"{topic}: cannot decode {mt} messages")
+    return kinds
 
 
 class _BagSource(TopicSource):
@@ -179,11 +183,7 @@ class _BagSource(TopicSource):
         bag = self._bag
         want = {norm_topic(t) for t in wanted}
         conns = {c.id: c for c in bag.connections if norm_topic(c.topic) in want}
-        for t in {norm_topic(c.topic) for c in conns.values()}:
-            types = {c.msgtype for c in conns.values() if norm_topic(c.topic) == t}
-            if len(types) > 1:
-                raise InputError(f"{self.path}: topic {t} carries several types ({', '.join(sorted(types))})")
-            _check_decodable(t, types.pop())
+        _kinds(self.path, ((c.topic, c.msgtype, "ros1") for c in conns.values()))
         rows: dict[str, _Rows] = {}
         total = max(len(bag.chunks), 1)
         for k, (_info, chunk) in enumerate(bag.iter_chunks(set(conns))):
@@ -235,13 +235,7 @@ class _McapSource(TopicSource):
     def read(self, wanted, skip=None, progress=None):
         want = {norm_topic(t) for t in wanted}
         chans = {cid: c for cid, c in self._channels.items() if norm_topic(c[0]) in want}
-        kinds: dict[str, tuple[str, str]] = {}
-        for topic, mt, enc in chans.values():
-            prev = kinds.setdefault(norm_topic(topic), (mt, "cdr" if enc == "cdr" else "ros1"))
-            if prev[0] != mt:
-                raise InputError(f"{self.path}: topic {norm_topic(topic)} carries several types ({prev[0]}, {mt})")
-        for topic, (mt, _e) in kinds.items():
-            _check_decodable(topic, mt)
+        kinds = _kinds(self.path, chans.values())
         rows = {t: _Rows(t, mt, e, (skip or {}).get(t, frozenset())) for t, (mt, e) in kinds.items()}
         try:
             if self._summary.chunk_indexes:
