@@ -31,23 +31,12 @@ class Ros1Op(IntEnum):
 
 
 class McapOp(IntEnum):
-    """The opcode byte that starts an MCAP record."""
+    """The opcode byte that starts an MCAP record (the records the toolkit builds or locates itself; mcap's
+    reader and writer handle the others)."""
 
-    HEADER = 0x01
-    FOOTER = 0x02
-    SCHEMA = 0x03
-    CHANNEL = 0x04
     MESSAGE = 0x05
     CHUNK = 0x06
     MESSAGE_INDEX = 0x07
-    CHUNK_INDEX = 0x08
-    ATTACHMENT = 0x09
-    ATTACHMENT_INDEX = 0x0A
-    STATISTICS = 0x0B
-    METADATA = 0x0C
-    METADATA_INDEX = 0x0D
-    SUMMARY_OFFSET = 0x0E
-    DATA_END = 0x0F
 
 
 def message_index(fh: BinaryIO, offset: int) -> np.ndarray:

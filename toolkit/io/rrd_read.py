@@ -77,32 +77,28 @@ def _reader(path: Path | str) -> Any:
         raise InputError(f"{p}: not a readable .rrd recording ({str(err).splitlines()[0]})") from err
 
 
-def _chunks(path: Path | str, content: str | None = None) -> list[Any]:
-    """The chunks of the first recording store, optionally of the entities matching `content`."""
+def _chunks(path: Path | str, content: str | None = None) -> tuple[Any, list[Any]]:
+    """The first recording store (None without one) and its chunks, optionally of the entities matching `content`."""
     reader = _reader(path)
     try:
         stores = reader.recordings()
         if not stores:
-            return []
+            return None, []
         stream = reader.stream(store=stores[0])
         if content is not None:
             stream = stream.filter(content=content)
-        return stream.to_chunks()
+        return stores[0], stream.to_chunks()
     except (RuntimeError, ValueError) as err:
         raise InputError(f"{path}: cannot read the recording ({str(err).splitlines()[0]})") from err
 
 
 def recording_stats(path: Path | str) -> RecordingStats:
     """The first recording's ids and, per entity path (sorted), its rows, components, timelines and ranges."""
-    reader = _reader(path)
-    try:
-        recs = reader.recordings()
-    except (RuntimeError, ValueError) as err:
-        raise InputError(f"{path}: cannot read the recording ({str(err).splitlines()[0]})") from err
-    if not recs:
+    rec, chunks = _chunks(path)
+    if rec is None:
         raise InputError(f"{path}: the .rrd file holds no recording")
     stats: dict[str, EntityStats] = {}
-    for chunk in _chunks(path):
+    for chunk in chunks:
         s = stats.setdefault(chunk.entity_path, EntityStats(chunk.entity_path))
         rb = chunk.to_record_batch()
         names = [f.name for f in rb.schema]
@@ -118,7 +114,7 @@ def recording_stats(path: Path | str) -> RecordingStats:
             lo, hi = int(t.min()), int(t.max())
             old = s.ranges.get(tl, (lo, hi))
             s.ranges[tl] = (min(old[0], lo), max(old[1], hi))
-    return RecordingStats(recs[0].application_id, recs[0].recording_id, dict(sorted(stats.items())))
+    return RecordingStats(rec.application_id, rec.recording_id, dict(sorted(stats.items())))
 
 
 def inspect_rrd(path: Path | str, include_properties: bool = False) -> dict[str, EntityStats]:
@@ -137,7 +133,7 @@ def read_entity(path: Path | str, entity_path: str, timeline: str = "gps_time", 
     entity = entity_path if entity_path.startswith("/") else f"/{entity_path}"
     batches = [
         c.to_record_batch()
-        for c in _chunks(path, content=entity)
+        for c in _chunks(path, content=entity)[1]
         if c.entity_path == entity and c.is_static == static and c.num_rows
     ]
     if not static:
@@ -167,7 +163,7 @@ def read_entity(path: Path | str, entity_path: str, timeline: str = "gps_time", 
 def read_properties(path: Path | str, name: str) -> dict[str, Any]:
     """Recording property `name` (as written by `send_property`) as {field: first value}."""
     out: dict[str, Any] = {}
-    for chunk in _chunks(path, content=f"/__properties/{name}"):
+    for chunk in _chunks(path, content=f"/__properties/{name}")[1]:
         if chunk.entity_path != f"/__properties/{name}":
             continue
         rb = chunk.to_record_batch()
