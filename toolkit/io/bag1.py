@@ -348,34 +348,22 @@ class Bag1:
         cap = max(sum(self.chunk_disk_bytes(i) for i in infos), 1)
         buf = np.empty(cap, np.uint8)
         used = 0
-        conn_p, t_p, off_p, len_p, chunk_p, sizes = [], [], [], [], [], []
+        parts = [(np.zeros(0, np.uint32), *[np.zeros(0, np.int64)] * 4)]  # conn, t_ns, data_off, data_len, chunk
+        sizes = []
         for j, info in enumerate(infos):
             try:
                 buf, size, entries = self._read_chunk_into(info, conns, buf, used)
-                view = buf[used : used + size]
-                if entries is not None:
-                    conn, t_ns, data_off, data_len = self._messages(view, entries)
-                    conn_p.append(conn)
-                    t_p.append(t_ns)
-                    off_p.append(data_off + used)
-                    len_p.append(data_len)
-                    chunk_p.append(np.full(len(conn), j, np.int64))
+                if entries is not None:  # the chunk's messages by record time
+                    order = np.argsort(entries[1], kind="stable")
+                    conn, t_ns, rec = (a[order] for a in entries)
+                    data_off, data_len = self._locate(buf[used : used + size], rec, conn)
+                    parts.append((conn, t_ns, data_off + used, data_len, np.full(len(conn), j, np.int64)))
             except _READ_ERRORS as err:
                 raise self._fail(f"chunk at byte {info.pos} is unreadable", err) from None
             sizes.append(size)
             used += size
-        empty = np.zeros(0, np.int64)
-        if not conn_p:
-            return ChunkMessages(buf[:used], empty.astype(np.uint32), empty, empty, empty, empty, np.array(sizes))
-        return ChunkMessages(
-            buf[:used],
-            np.concatenate(conn_p),
-            np.concatenate(t_p),
-            np.concatenate(off_p),
-            np.concatenate(len_p),
-            np.concatenate(chunk_p),
-            np.array(sizes, np.int64),
-        )
+        conn, t_ns, data_off, data_len, chunk = (np.concatenate(p) for p in zip(*parts, strict=True))
+        return ChunkMessages(buf[:used], conn, t_ns, data_off, data_len, chunk, np.array(sizes, np.int64))
 
     def _read_chunk_into(self, info: BagChunkInfo, conns, buf: np.ndarray, used: int):
         """Read one chunk's data into buf[used:] (grown when short) and its index records; returns
@@ -435,14 +423,6 @@ class Bag1:
         at = np.repeat(data_off, count) + 12 * k
         t_ns = u32_at(blob, at) * 1_000_000_000 + u32_at(blob, at + 4)
         return np.repeat(conn, count).astype(np.uint32), t_ns, u32_at(blob, at + 8)
-
-    def _messages(self, buf: np.ndarray, entries: tuple[np.ndarray, np.ndarray, np.ndarray]):
-        """(connection, record time, payload offset, payload length) of the indexed messages, by record time."""
-        conn, t_ns, rec = entries
-        order = np.argsort(t_ns, kind="stable")
-        conn, t_ns, rec = conn[order], t_ns[order], rec[order]
-        data_off, data_len = self._locate(buf, rec, conn)
-        return conn, t_ns, data_off, data_len
 
     def _locate(self, buf: np.ndarray, rec: np.ndarray, conn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Payload offsets and lengths of the message records starting at `rec`: one compiled pass for the records

@@ -211,14 +211,11 @@ class _McapSource(TopicSource):
             if summary is None:
                 raise InputError(f"{path}: MCAP without a summary section (truncated?); is it complete?")
             self._summary = summary
-            self._channels: dict[int, tuple[str, str, str]] = {}
-            for cid, ch in summary.channels.items():
-                sch = summary.schemas.get(ch.schema_id)
-                self._channels[cid] = (
-                    ch.topic,
-                    norm_type(sch.name) if sch is not None else "",
-                    ch.message_encoding,
-                )
+            schema = {sid: norm_type(s.name) for sid, s in summary.schemas.items()}
+            self._channels = {  # channel id -> (topic, type, encoding)
+                cid: (ch.topic, schema.get(ch.schema_id, ""), ch.message_encoding)
+                for cid, ch in summary.channels.items()
+            }
             self.topics = {norm_topic(t): mt for t, mt, _e in self._channels.values()}
             st = summary.statistics
             self.start_ns, self.end_ns = (int(st.message_start_time), int(st.message_end_time)) if st else (0, 0)
