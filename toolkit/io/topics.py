@@ -262,7 +262,7 @@ class _McapSource(TopicSource):
     def _read_stream(self, chans, rows) -> None:
         """No chunk index: mcap's reader, every wanted message in log-time order."""
         names = tuple(rows)
-        for b in _stream_batches(self._fh, sorted({c[0] for c in chans.values()}), names):
+        for b in _stream_batches(self._fh, sorted({c[0] for c in chans.values()}), names, validate_crcs=True):
             for i, topic in enumerate(names):
                 sel = np.flatnonzero(b.topic == i)
                 if sel.size:
@@ -481,7 +481,9 @@ def _batch(fh, group: list, chans: dict, names: tuple, index: dict, path: Path, 
     return MessageBatch(chunk, names, topic[order], off[order], length[order], log_t[order])
 
 
-def _stream_batches(fh, topics: list[str], names: tuple, batch_bytes: int = 1 << 26) -> Iterator[MessageBatch]:
+def _stream_batches(
+    fh, topics: list[str], names: tuple, validate_crcs: bool = False, batch_bytes: int = 1 << 26
+) -> Iterator[MessageBatch]:
     """No chunk index: mcap's reader in log-time order, the messages of `topics` (channel topics as written)
     joined into batches of about `batch_bytes`, `topic` indexing `names` (the normalized topics)."""
     from mcap.reader import make_reader
@@ -498,7 +500,8 @@ def _stream_batches(fh, topics: list[str], names: tuple, batch_bytes: int = 1 <<
         buf = np.frombuffer(b"".join(blobs), np.uint8)
         return MessageBatch(buf, names, np.asarray(tops, np.int64), starts_of(lens), lens, np.asarray(logs, np.int64))
 
-    for _schema, channel, message in make_reader(fh).iter_messages(topics=topics, log_time_order=True):
+    reader = make_reader(fh, validate_crcs=validate_crcs)
+    for _schema, channel, message in reader.iter_messages(topics=topics, log_time_order=True):
         blobs.append(message.data)
         tops.append(index[norm_topic(channel.topic)])
         logs.append(message.log_time)

@@ -27,17 +27,17 @@ class Ros1ToCdr:
 
     fields: path -> (ROS 1 offset, CDR offset, dtype, count); stamps: (ROS 1, CDR) offsets of every
     std_msgs/Header's stamp.sec; segments: (k, 4) int64 rows (from_ros1, source offset, CDR offset, bytes)
-    covering the CDR form; template: (out_len,) uint8, the CDR header, the prefixes and zero padding.
+    covering the CDR form; template: (out_len,) uint8, the CDR header, the prefixes and zero padding; texts:
+    (ROS 1 offset, bytes) of strings whose content is part of the shape (renamed frame ids, whose new value is a
+    constant of the template).
     """
 
     ros1: Layout
     cdr: Layout
     fields: dict[str, tuple[int, int, str, int]]
     stamps: list[tuple[int, int]]
-    segments: np.ndarray  # (k, 4) int64 rows (from_ros1, source offset, CDR offset, bytes) covering the CDR form
-    template: np.ndarray  # (out_len,) uint8: the CDR header, the prefixes, zero padding
-    # (ROS 1 offset, bytes) of strings whose content is part of the shape (renamed frame ids: their new value
-    # is a constant of the template)
+    segments: np.ndarray
+    template: np.ndarray
     texts: list[tuple[int, bytes]] = field(default_factory=list)
 
     @property
