@@ -30,17 +30,16 @@ import numpy as np
 from toolkit.errors import InputError
 from toolkit.io.atomic import check_writable
 from toolkit.model import FuseResult
-from toolkit.record.detection_msgs import DetectionTopics, Encoded, encode_series
+from toolkit.record.detection_msgs import POSE_COV, TF, DetectionTopics, Encoded, encode_series
 from toolkit.record.flatten import text_config
+from toolkit.record.rrd_paths import FUSED_STREAMS
 from toolkit.ros import layout as rl
+from toolkit.ros.columns import starts_of
 from toolkit.ros.records import records_for, set_stamps, set_vector
 from toolkit.trajectory import Trajectory
 
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
-POSE_COV = "geometry_msgs/msg/PoseWithCovarianceStamped"
 ODOMETRY = "nav_msgs/msg/Odometry"
-TF = "tf2_msgs/msg/TFMessage"
-FUSED = ("follower/node1", "follower/node2", "follower/baseline", "follower/smoother")
 TRUTH = ("smart/ground_truth", "follower/ground_truth")
 # with LiDAR perception: the messages of `toolkit detect` (toolkit.record.detection_msgs), under the role's name
 DETECTION_TOPICS = DetectionTopics(
@@ -50,10 +49,6 @@ DETECTION_TOPICS = DetectionTopics(
     predicted="/follower/lead/predicted_relative_pose",
     perceived="/follower/perceived",
 )
-
-
-def topic_of(stream: str) -> str:
-    return "/" + stream
 
 
 def _strings(msgtype: str, frame: str, child: str = "") -> dict[str, str | int]:
@@ -88,28 +83,23 @@ def _fill_tf(rec: np.ndarray, t_ns: np.ndarray, p: np.ndarray, q: np.ndarray) ->
     set_vector(rec, "transforms.0.transform.rotation", q)
 
 
-def tf_series(result: FuseResult) -> list[tuple[str, str, np.ndarray, np.ndarray, np.ndarray]]:
-    """(parent, child, t_ns, p, q) of each /tf series of the run (map -> odom, odom -> base_link)."""
-    return [(tr.frame, tr.child_frame, tr.t_ns, tr.p, tr.q) for tr in result.transforms]
-
-
 def _message_plan(result: FuseResult) -> list[tuple[str, str, np.ndarray, dict[str, str], Any]]:
     """(topic, msgtype, t_ns, string fields, fill(rec)) of every topic of the file, in file order."""
     plan: list[tuple[str, str, np.ndarray, dict[str, str], Any]] = []
     for name, traj in result.streams.items():
         if len(traj) == 0:
             continue
-        frame = traj.frame or "map"
-        if name in FUSED:
+        frame, topic = traj.frame or "map", "/" + name
+        if name in FUSED_STREAMS:
             strings = _strings(ODOMETRY, frame, traj.child_frame or "base_link")
-            plan.append((topic_of(name), ODOMETRY, traj.t_ns, strings, lambda r, tr=traj: _fill_odometry(r, tr)))
+            plan.append((topic, ODOMETRY, traj.t_ns, strings, lambda r, tr=traj: _fill_odometry(r, tr)))
         else:
             msgtype = POSE_STAMPED if name in TRUTH else POSE_COV
             fill = lambda r, tr=traj, mt=msgtype: _fill_pose(r, mt, tr)  # noqa: E731
-            plan.append((topic_of(name), msgtype, traj.t_ns, _strings(msgtype, frame), fill))
-    for parent, child, t, p, q in tf_series(result):
-        fill = lambda r, t=t, p=p, q=q: _fill_tf(r, t, p, q)  # noqa: E731
-        plan.append(("/tf", TF, t, _strings(TF, parent, child), fill))
+            plan.append((topic, msgtype, traj.t_ns, _strings(msgtype, frame), fill))
+    for tf in result.transforms:  # map -> odom, odom -> base_link
+        fill = lambda r, tf=tf: _fill_tf(r, tf.t_ns, tf.p, tf.q)  # noqa: E731
+        plan.append(("/tf", TF, tf.t_ns, _strings(TF, tf.frame, tf.child_frame), fill))
     return plan
 
 
@@ -129,17 +119,13 @@ def write_fuse_mcap(
     # fixed-size rows: CDR header + fields), so the chunks below are cut out of it without further copies
     widths = [rl.plan(mt, "cdr", st).size for _tp, mt, _t, st, _f in plan]
     counts = [len(t) for _tp, _mt, t, _st, _f in plan]
-    sizes = np.array(widths, dtype=np.int64) * np.array(counts, dtype=np.int64)
-    base = np.zeros(len(plan) + 1, dtype=np.int64)
-    np.cumsum(sizes, out=base[1:])
+    base = np.cumsum([0, *(np.array(widths, dtype=np.int64) * np.array(counts, dtype=np.int64))])  # topic starts
     data = np.zeros(int(base[-1]), dtype=np.uint8)
     for i, (_tp, mt, _t, st, fill) in enumerate(plan):
         rec, _lay = records_for(mt, "cdr", counts[i], st, buffer=data[base[i] : base[i + 1]])
         fill(rec)
     lengths = np.repeat(np.array(widths, dtype=np.int64), counts)
-    offsets = np.concatenate(
-        [base[i] + np.arange(n, dtype=np.int64) * w for i, (w, n) in enumerate(zip(widths, counts, strict=True))]
-    )
+    offsets = starts_of(lengths)  # the records lie back to back
     t_all = np.concatenate([t for _tp, _mt, t, _st, _f in plan]).astype(np.int64, copy=False)
     encoded = detection_topics(result)
     if encoded:  # the detections' messages (variable-size, serialized by record.detection_msgs) after the poses'
@@ -166,12 +152,7 @@ def detection_topics(result: FuseResult) -> list[Encoded]:
     series = result.detections
     if series is None or len(series.t_ns) == 0:
         return []
-    return encode_series(
-        series,
-        DETECTION_TOPICS,
-        box_origin_m=getattr(series, "box_origin_m", None),
-        box_cov=getattr(series, "box_cov", None),
-    )
+    return encode_series(series, DETECTION_TOPICS)
 
 
 def _run_facts(result: FuseResult) -> dict[str, Any]:
