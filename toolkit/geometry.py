@@ -95,28 +95,15 @@ def matrix_to_quat(m: np.ndarray) -> np.ndarray:
     # Shepperd's method: pick the largest of w, x, y, z to divide by.
     cands = np.stack([tr, m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]], axis=1)
     k = np.argmax(cands, axis=1)
-    q = np.empty((m.shape[0], 4))
-    s = np.sqrt(np.maximum(1.0 + 2.0 * cands[np.arange(len(k)), k] - tr, 1e-300)) * 2.0
-    i0 = k == 0
-    q[i0, 3] = 0.25 * s[i0]
-    q[i0, 0] = (m[i0, 2, 1] - m[i0, 1, 2]) / s[i0]
-    q[i0, 1] = (m[i0, 0, 2] - m[i0, 2, 0]) / s[i0]
-    q[i0, 2] = (m[i0, 1, 0] - m[i0, 0, 1]) / s[i0]
-    i1 = k == 1
-    q[i1, 3] = (m[i1, 2, 1] - m[i1, 1, 2]) / s[i1]
-    q[i1, 0] = 0.25 * s[i1]
-    q[i1, 1] = (m[i1, 0, 1] + m[i1, 1, 0]) / s[i1]
-    q[i1, 2] = (m[i1, 0, 2] + m[i1, 2, 0]) / s[i1]
-    i2 = k == 2
-    q[i2, 3] = (m[i2, 0, 2] - m[i2, 2, 0]) / s[i2]
-    q[i2, 0] = (m[i2, 0, 1] + m[i2, 1, 0]) / s[i2]
-    q[i2, 1] = 0.25 * s[i2]
-    q[i2, 2] = (m[i2, 1, 2] + m[i2, 2, 1]) / s[i2]
-    i3 = k == 3
-    q[i3, 3] = (m[i3, 1, 0] - m[i3, 0, 1]) / s[i3]
-    q[i3, 0] = (m[i3, 0, 2] + m[i3, 2, 0]) / s[i3]
-    q[i3, 1] = (m[i3, 1, 2] + m[i3, 2, 1]) / s[i3]
-    q[i3, 2] = 0.25 * s[i3]
+    rows = np.arange(len(k))
+    s = np.sqrt(np.maximum(1.0 + 2.0 * cands[rows, k] - tr, 1e-300)) * 2.0
+    d0, d1, d2 = m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]
+    xy, xz, yz = m[:, 0, 1] + m[:, 1, 0], m[:, 0, 2] + m[:, 2, 0], m[:, 1, 2] + m[:, 2, 1]
+    zero = np.zeros_like(tr)
+    # s (x, y, z, w) on the branch of each largest component (w, x, y, z), that one itself s^2 / 4 (set below)
+    branches = np.stack([[d0, d1, d2, zero], [zero, xy, xz, d0], [xy, zero, yz, d1], [xz, yz, zero, d2]])
+    q = branches[k, :, rows] / s[:, None]
+    q[rows, np.array([3, 0, 1, 2])[k]] = 0.25 * s
     return quat_normalize(q).reshape((*shape, 4))
 
 
@@ -169,15 +156,6 @@ def quat_from_rotvec(rv: np.ndarray) -> np.ndarray:
     # sin(half)/angle -> 1/2 as angle -> 0
     k = np.where(angle > 1e-12, np.sin(half) / np.where(angle > 1e-12, angle, 1.0), 0.5)
     return np.concatenate([rv * k, np.cos(half)], axis=-1)
-
-
-def rotvec_from_quat(q: np.ndarray) -> np.ndarray:
-    """Rotation vectors (axis * angle, angle in [0, pi]) of unit quaternions."""
-    q = quat_normalize(q)
-    s = np.linalg.norm(q[..., :3], axis=-1, keepdims=True)
-    angle = 2.0 * np.arctan2(s, q[..., 3:4])
-    k = np.where(s > 1e-12, angle / np.where(s > 1e-12, s, 1.0), 2.0)
-    return q[..., :3] * k
 
 
 def quat_angle(q: np.ndarray) -> np.ndarray:
@@ -238,21 +216,10 @@ def relative(p_a: np.ndarray, q_a: np.ndarray, p_b: np.ndarray, q_b: np.ndarray)
     return compose(pi, qi, p_b, q_b)
 
 
-def to_matrix(p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Homogeneous 4x4 matrices (..., 4, 4) from positions and quaternions."""
-    p = np.asarray(p, dtype=np.float64)
-    m = np.zeros((*p.shape[:-1], 4, 4))
-    m[..., :3, :3] = quat_to_matrix(q)
-    m[..., :3, 3] = p
-    m[..., 3, 3] = 1.0
-    return m
-
-
 # --------------------------------------------------------------------------- NED/FRD <-> ENU/FLU (REP-103)
 
-# Coordinates of a vector: ENU = C @ NED (x north -> y, y east -> x, z down -> -z); C = C^T = C^-1,
-# a proper rotation (180 deg about (1, 1, 0)/sqrt 2).
-NED_TO_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+# Coordinates of a vector: ENU = C NED (x north -> y, y east -> x, z down -> -z); C = C^T = C^-1,
+# a proper rotation (180 deg about (1, 1, 0)/sqrt 2), Q_NED_TO_ENU as a quaternion.
 # Body axes: FLU = D @ FRD (180 deg about x); D = D^T = D^-1.
 FRD_TO_FLU = np.diag([1.0, -1.0, -1.0])
 Q_NED_TO_ENU = np.array([np.sqrt(0.5), np.sqrt(0.5), 0.0, 0.0])

@@ -31,7 +31,7 @@ import time
 import traceback
 import uuid
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from typing import Any
 
@@ -202,33 +202,6 @@ def open_executor(
     session.close()
 
 
-def run_tasks(
-    fn: Callable[[Any, Any], Any],
-    shared: Any,
-    tasks: Sequence[Task],
-    *,
-    executor: str = "local",
-    workers: int | None = None,
-    scheduler: str | None = None,
-    on_done: Callable[[TaskOutcome], None] | None = None,
-    connect_timeout_s: float = DEFAULT_CONNECT_TIMEOUT_S,
-    on_start: Callable[[str], None] | None = None,
-) -> list[TaskOutcome]:
-    """Run `tasks` on a fresh executor (open_executor) and return their outcomes in task order."""
-    check_options(executor, workers, scheduler)
-    if not tasks:
-        return []
-    with open_executor(
-        executor,
-        workers=workers,
-        scheduler=scheduler,
-        n_tasks=len(tasks),
-        connect_timeout_s=connect_timeout_s,
-        on_start=on_start,
-    ) as session:
-        return session.run(fn, shared, tasks, on_done)
-
-
 # ----------------------------------------------------------------------------------------- local pool
 
 _WORKER_SHARED: tuple[str, Any] | None = None  # (file, value) of the shared input this worker loaded
@@ -303,11 +276,6 @@ def filter_threads_per_worker(n_workers: int, explicit: bool) -> int:
     if explicit:
         return 1
     return max(1, default_workers() // max(1, n_workers))
-
-
-def worker_env(n_workers: int, explicit: bool = True) -> dict[str, str]:
-    """WORKER_ENV plus the EKF threads of each of `n_workers` workers (filter_threads_per_worker)."""
-    return {**WORKER_ENV, "TOOLKIT_FILTER_THREADS": str(filter_threads_per_worker(n_workers, explicit))}
 
 
 def _toolkit_env(n_workers: int, explicit: bool) -> dict[str, str]:
@@ -442,11 +410,13 @@ class _PoolSession(Session):
         self._files.clear()
 
 
-def _future_outcome(fut: Future[TaskOutcome], task: Task) -> TaskOutcome:
+def _future_outcome(fut: Any, task: Task) -> TaskOutcome:
+    """A future's outcome (a local or a Dask one); a failed one when the task could not run at all (its worker
+    died, BrokenProcessPool, or the task could not be pickled)."""
     try:
         return fut.result()
-    except Exception as err:  # the worker process died (BrokenProcessPool) or the task could not be pickled
-        return TaskOutcome(key=task.key, ok=False, error=f"{type(err).__name__}: {err}", traceback=None)
+    except Exception as err:
+        return TaskOutcome(key=task.key, ok=False, error=f"{type(err).__name__}: {err}")
 
 
 def _abort_pool(pool: ProcessPoolExecutor) -> None:
@@ -463,13 +433,9 @@ def _abort_pool(pool: ProcessPoolExecutor) -> None:
 # ----------------------------------------------------------------------------------------------- dask
 
 
-def dask_available() -> bool:
-    return importlib.util.find_spec("distributed") is not None
-
-
 def require_dask() -> Any:
     """Import dask.distributed or say how to install it."""
-    if not dask_available():
+    if importlib.util.find_spec("distributed") is None:
         raise ExecutorError(f"--executor dask needs Dask distributed, which is not installed: {DASK_INSTALL_HINT}")
     try:
         import distributed
@@ -497,7 +463,7 @@ def connect_dask(
     # Dask's nanny exports MALLOC_TRIM_THRESHOLD_=65536 to its workers: glibc then returns memory to the
     # OS after almost every large free, which makes the pipeline's array-heavy cells ~2x slower (measured:
     # 1.75 s -> 3.30 s per fuse run). Our LocalCluster lives for one sweep only: it gets WORKER_ENV.
-    wenv = worker_env(workers, explicit)
+    wenv = {**WORKER_ENV, "TOOLKIT_FILTER_THREADS": str(filter_threads_per_worker(workers, explicit))}
     env = {f"distributed.nanny.pre-spawn-environ.{k}": os.environ.get(k, v) for k, v in wenv.items()}
     with dask.config.set(env):
         cluster = distributed.LocalCluster(
@@ -557,11 +523,7 @@ class _DaskSession(Session):
                 )
                 futures[fut] = t
             for fut in self._distributed.as_completed(list(futures), loop=client.loop):
-                task = futures.pop(fut)
-                try:
-                    yield fut.result()
-                except Exception as err:  # a worker died or the task could not run at all
-                    yield TaskOutcome(key=task.key, ok=False, error=f"{type(err).__name__}: {err}")
+                yield _future_outcome(fut, futures.pop(fut))
         finally:
             if futures:
                 client.cancel(list(futures), force=True)
