@@ -18,14 +18,18 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parent.parent  # the tree measured: this checkout, or $PYTHONPATH's
 
 
 def toolkit_read(path: Path) -> int:
     from toolkit.io.topics import open_topics
 
-    with open_topics(path) as src:
-        return sum(len(td.log_t_ns) for td in src.read(list(src.topics)).values())
+    with open_topics(path) as src:  # messages, not rows: a TFMessage has a row per transform
+        return sum(
+            len(td) if td.message is None else len(np.unique(td.message)) for td in src.read(list(src.topics)).values()
+        )
 
 
 def rosbags_read(path: Path) -> int:
