@@ -24,19 +24,19 @@ ABSOLUTE_KEYS = ("trans", "rot", "scale", "yaw", "roll", "pitch", "x", "y", "z")
 RELATIVE_KEYS = ("trans", "trans_perc", "yaw", "rot", "gravity", "rot_deg_per_m")
 
 
-def _clean(obj):
+def strict_json(obj: object) -> object:
     """NaN/inf -> None, so the JSON is strict."""
     if isinstance(obj, float):
         return obj if math.isfinite(obj) else None
     if isinstance(obj, dict):
-        return {k: _clean(v) for k, v in obj.items()}
+        return {k: strict_json(v) for k, v in obj.items()}
     if isinstance(obj, list | tuple):
-        return [_clean(v) for v in obj]
+        return [strict_json(v) for v in obj]
     return obj
 
 
 def to_json(ev: Evaluation, indent: int | None = None) -> str:
-    return json.dumps(_clean(ev.to_dict()), indent=indent, allow_nan=False)
+    return json.dumps(strict_json(ev.to_dict()), indent=indent, allow_nan=False)
 
 
 def rpg_absolute_name(ev: Evaluation) -> str:
@@ -65,7 +65,7 @@ def write_outputs(ev: Evaluation, out_dir: str | Path, *, force: bool = False) -
     docs += [(rpg_relative_name(r.length_m), r.stats, RELATIVE_KEYS) for r in ev.relative]
     written = []
     for name, stats, keys in docs:
-        doc = {k: _clean(stats[k].to_dict()) for k in keys}
+        doc = {k: strict_json(stats[k].to_dict()) for k in keys}
         write_text(out / name, yaml.safe_dump(doc, default_flow_style=False), force)
         written.append(out / name)
     p = out / "evaluation.json"

@@ -41,7 +41,7 @@ class DetectionReport:
 
     def to_dict(self) -> dict:
         """A JSON-ready dict (NaN and infinity as None, toolkit.evaluate.report's rule), with `consistent` per bin."""
-        from toolkit.evaluate.report import _clean
+        from toolkit.evaluate.report import strict_json
 
         def one(b: DetectionBin) -> dict:
             return {**asdict(b), "consistent": b.consistent if math.isfinite(b.nees_mean) else None}
@@ -49,7 +49,7 @@ class DetectionReport:
         d = {k: v for k, v in asdict(self).items() if k not in ("overall", "bins")}
         d["overall"] = one(self.overall) if self.overall is not None else None
         d["bins"] = [one(b) for b in self.bins]
-        return _clean(d)
+        return strict_json(d)
 
 
 def wrong_associations(series: DetectionSeries, wrong_m: float = 2.0) -> np.ndarray:
