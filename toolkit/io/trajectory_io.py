@@ -1,4 +1,4 @@
-"""Read a Trajectory from any source the evaluator accepts, and write TUM text files.
+"""Read a Trajectory from any source the evaluator accepts.
 
 Sources (`read_trajectory(src)`):
 - a TUM text file, one pose a line: `t x y z qx qy qz qw` (t in seconds; spaces, tabs or commas;
@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from toolkit.errors import InputError, MissingTopicError
+from toolkit.io.reader import check_input
 from toolkit.io.rrd_read import read_stream_trajectory
 from toolkit.trajectory import Trajectory
 
@@ -49,9 +50,7 @@ def read_trajectory(src: str | os.PathLike[str], *, role: str | None = None) -> 
     if m is not None:
         traj = read_bag_topic(m["path"], m["topic"], m["tf"])
     elif r is not None:
-        if not Path(r["path"]).is_file():
-            raise InputError(f"{r['path']}: no such file")
-        traj = read_stream_trajectory(r["path"], r["stream"])
+        traj = read_stream_trajectory(check_input(r["path"], (".rrd",)), r["stream"])
     else:
         p = Path(s)
         if p.suffix.lower() in (".mcap", ".bag"):
@@ -219,11 +218,7 @@ def read_tum(path: str | os.PathLike[str]) -> Trajectory:
     import io
     import warnings
 
-    p = Path(path)
-    if not p.exists():
-        raise InputError(f"{p}: no such file")
-    if p.is_dir():
-        raise InputError(f"{p} is a folder; give a trajectory file")
+    p = check_input(path, (), "trajectory file")
     try:
         text = p.read_text(encoding="utf-8", errors="strict")
     except (OSError, UnicodeDecodeError) as err:
@@ -254,24 +249,6 @@ def read_tum(path: str | os.PathLike[str]) -> Trajectory:
     if as_ns:
         meta["warnings"] = [f"{p}: integer stamps beyond the seconds range; read them as nanoseconds"]
     return Trajectory(t, vals[:, 1:4], vals[:, 4:8], meta=meta)
-
-
-def write_tum(traj: Trajectory, path: str | os.PathLike[str], *, force: bool = True) -> Path:
-    """Write `traj` as TUM text (stamps exact to the ns), atomically."""
-    from toolkit.io.atomic import atomic_output
-
-    target = Path(path)
-    t = traj.t_ns
-    sec = np.floor_divide(t, 1_000_000_000)
-    nsec = t - sec * 1_000_000_000
-    vals = np.concatenate([traj.p, traj.q], axis=1)
-    body = np.char.mod("%.9f", vals)
-    with atomic_output(target, force=force) as tmp:
-        with open(tmp, "w", encoding="utf-8") as f:
-            f.write("# timestamp tx ty tz qx qy qz qw\n")
-            for s, n, row in zip(sec.tolist(), nsec.tolist(), body, strict=True):
-                f.write(f"{s}.{n:09d} {' '.join(row)}\n")
-    return target
 
 
 # --------------------------------------------------------------------------- bags and MCAP

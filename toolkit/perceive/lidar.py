@@ -35,6 +35,7 @@ from toolkit.detect.run import SequenceAssociator
 from toolkit.detect.v2v import V2VParams, receive
 from toolkit.errors import InputError
 from toolkit.evaluate.detection import DetectionBin, nees3, score_detections
+from toolkit.evaluate.metric_names import DETECTION_NAMES
 from toolkit.model import DetectionSeries
 from toolkit.perceive.revolutions import (
     Revolution,
@@ -92,18 +93,10 @@ class LidarPerception:
     seconds: float = 0.0
 
     def counts(self) -> dict[str, float]:
-        """The counts a fuse run reports (toolkit.evaluate.metric_names.DETECTION_NAMES order)."""
-        return {
-            "detection_revolutions": float(self.n_revolutions),
-            "detection_associated": float(self.n_associated),
-            "detection_wrong": float(self.n_wrong),
-            "detection_missed": float(self.n_missed),
-            "detection_ambiguous": float(self.n_ambiguous),
-            "detection_empty": float(self.n_empty),
-            "detection_visible": float(self.n_visible),
-            "detection_rel_nees_mean": self.rel_nees_mean,
-            "detection_rel_rmse_xy_m": self.rel_rmse_xy_m,
-        }
+        """The counts a fuse run reports, toolkit.evaluate.metric_names.DETECTION_NAMES: `detection_<x>` is the
+        field `n_<x>`, or `rel_<x>` itself."""
+        keys = (name.removeprefix("detection_") for name in DETECTION_NAMES)
+        return {f"detection_{k}": float(getattr(self, k if k.startswith("rel_") else f"n_{k}")) for k in keys}
 
 
 def no_lidar_message(path: Path | str, follower_vehicle: int, channels: dict[str, str]) -> str:
@@ -167,9 +160,7 @@ def lidar_perception(
         n_points += len(rev)
         # each point's firing time: the fit undoes the lead's motion across the revolution (the four sensors fire
         # ~55 ms apart), and a box's pose holds at its points' mean firing time (Boxes.t_s)
-        a = run.step(
-            rev.t_ns, lambda prior, rev=rev: detect_revolution(rev.xyz_m, settings.detect, prior, rev.t_rel_s).boxes
-        )
+        a = run.step(rev.t_ns, lambda prior, rev=rev: detect_revolution(rev.xyz_m, settings.detect, prior, rev.t_rel_s))
         boxes = run.rows[-1][8]
         t_obs = rev.t_ns + HALF_REVOLUTION_NS
         if a.status == ASSOCIATED:
@@ -184,7 +175,6 @@ def lidar_perception(
             progress(min(1.0, (rev.t_ns - t0_ns) / (t1_ns - t0_ns)))
     if pending:
         visible += _visible_many(pending, smart_truth, follower_truth, settings)
-    n_empty = empty[0]
     t_obs_arr = np.array(observed, dtype=np.int64)
     seq = run.result(t_obs_arr)
     n = len(seq.t_ns)
@@ -223,7 +213,7 @@ def lidar_perception(
         n_revolutions=n,
         n_associated=int(seq.associated.sum()),
         n_ambiguous=int((seq.status == AMBIGUOUS).sum()),
-        n_empty=n_empty,
+        n_empty=empty[0],
         n_points=n_points,
         seconds=time.perf_counter() - start,
         **extra,
@@ -233,22 +223,15 @@ def lidar_perception(
 def detection_series(seq, truth_rel: np.ndarray, visible: np.ndarray, settings: LidarPerceptionSettings):
     """The recorders' DetectionSeries of a SequenceResult (boxes flattened; sizes from the seen extents and the
     model's height)."""
-    v = settings.detect.vehicle
+    h = settings.detect.vehicle.height_m
     boxes: list[Boxes] = seq.boxes
-    k = sum(len(b) for b in boxes)
-    center = np.zeros((k, 3))
-    size = np.zeros((k, 3))
-    yaw = np.zeros(k)
-    i = 0
-    for b in boxes:
-        m = len(b)
-        if m:
-            center[i : i + m, :2] = b.center_xy
-            center[i : i + m, 2] = b.top_z_m - v.height_m / 2
-            size[i : i + m, :2] = b.extent_m
-            size[i : i + m, 2] = v.height_m
-            yaw[i : i + m] = b.yaw_rad
-        i += m
+
+    def cat(name: str, width: int) -> np.ndarray:
+        return np.concatenate([getattr(b, name).reshape(-1, width) for b in boxes] or [np.zeros((0, width))])
+
+    top, yaw = cat("top_z_m", 1), cat("yaw_rad", 1)[:, 0]
+    center = np.column_stack([cat("center_xy", 2), top - h / 2])
+    size = np.column_stack([cat("extent_m", 2), np.full(len(top), h)])
     return DetectionSeries(
         t_ns=seq.t_ns,
         status=seq.status,
