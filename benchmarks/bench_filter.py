@@ -26,6 +26,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
 from toolkit import geometry as geo
 from toolkit.filter import kernel as K
@@ -83,6 +84,14 @@ def run_ours(z: np.ndarray, c: np.ndarray, publish: bool):
     return out, time.perf_counter() - w0, time.process_time() - c0
 
 
+@njit(cache=True)
+def _model(x: np.ndarray, dt: float, A: np.ndarray, J: np.ndarray) -> None:
+    """The kernel's transfer function and Jacobian at x (what its predict inlines), for filterpy's F."""
+    sr, cr, sp, cp, sy, cy = np.sin(x[3]), np.cos(x[3]), np.sin(x[4]), np.cos(x[4]), np.sin(x[5]), np.cos(x[5])
+    K._transfer(sr, cr, sp, cp, sy, cy, dt, A)
+    K._jacobian(x, sr, cr, sp, cp, sy, cy, dt, A, J, False)
+
+
 def run_filterpy(z: np.ndarray, c: np.ndarray):
     from filterpy.kalman import ExtendedKalmanFilter
 
@@ -117,8 +126,7 @@ def run_filterpy(z: np.ndarray, c: np.ndarray):
     w0, c0 = time.perf_counter(), time.process_time()
     for i in range(1, n):
         xs = f.x[:, 0]
-        K.fill_transfer(xs, dt, A)
-        K.fill_jacobian(xs, dt, A, J, False)
+        _model(np.ascontiguousarray(xs), dt, A, J)
         f.F = J
         f.predict()
         f.x[3:6, 0] = (f.x[3:6, 0] + np.pi) % (2 * np.pi) - np.pi

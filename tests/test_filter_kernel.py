@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from kernelcalls import correct, fill_transfer, predict, run_ops
 
 from toolkit.filter import kernel as K
 
@@ -16,7 +17,7 @@ def _state(rng: np.random.Generator) -> np.ndarray:
 
 def _f(x: np.ndarray, dt: float) -> np.ndarray:
     a = np.eye(15)
-    K.fill_transfer(x, dt, a)
+    fill_transfer(x, dt, a)
     return a @ x
 
 
@@ -27,8 +28,7 @@ def test_jacobian_matches_finite_differences():
         dt = rng.uniform(0.005, 0.5)
         a = np.eye(15)
         j = np.zeros((15, 15))
-        K.fill_transfer(x, dt, a)
-        K.fill_jacobian(x, dt, a, j)
+        fill_transfer(x, dt, a, j)
         num = np.zeros((15, 15))
         h = 1e-6
         for k in range(15):
@@ -43,10 +43,9 @@ def test_ros_jacobian_differs_only_in_its_known_sign_defect():
     x = _state(rng)
     dt = 0.1
     a = np.eye(15)
-    K.fill_transfer(x, dt, a)
     j, jr = np.zeros((15, 15)), np.zeros((15, 15))
-    K.fill_jacobian(x, dt, a, j, False)
-    K.fill_jacobian(x, dt, a, jr, True)
+    fill_transfer(x, dt, a, j, False)
+    fill_transfer(x, dt, a, jr, True)
     diff = np.argwhere(j != jr)
     assert diff.tolist() == [[K.YAW, K.PITCH]]
     tp, cpi, cr = np.tan(x[4]), 1 / np.cos(x[4]), np.cos(x[3])
@@ -87,13 +86,12 @@ def test_predict_propagates_covariance_and_wraps():
     dt = 0.05
     a = np.eye(15)
     j = np.zeros((15, 15))
-    K.fill_transfer(x, dt, a)
-    K.fill_jacobian(x, dt, a, j)
+    fill_transfer(x, dt, a, j)
     want_x = a @ x
     want_x[3:6] = (want_x[3:6] + np.pi) % (2 * np.pi) - np.pi
     want_P = j @ P @ j.T + dt * Q
     xx, PP = x.copy(), P.copy()
-    K.predict(xx, PP, dt, Q, False, K.make_work())
+    predict(xx, PP, dt, Q, False)
     np.testing.assert_allclose(xx, want_x, atol=1e-12)
     assert -np.pi <= xx[5] <= np.pi and xx[5] < 0  # wrapped
     np.testing.assert_allclose(PP, want_P, rtol=1e-12, atol=1e-12)
@@ -107,13 +105,12 @@ def test_dynamic_process_noise_scales_the_pose_block_by_speed_squared():
     dt = 0.01
     a = np.eye(15)
     j = np.zeros((15, 15))
-    K.fill_transfer(x, dt, a)
-    K.fill_jacobian(x, dt, a, j)
+    fill_transfer(x, dt, a, j)
     qd = Q.copy()
     qd[:6, :6] *= 9.0
     want = j @ P @ j.T + dt * qd
     PP = P.copy()
-    K.predict(x.copy(), PP, dt, Q, True, K.make_work())
+    predict(x.copy(), PP, dt, Q, True)
     np.testing.assert_allclose(PP, want, rtol=1e-12, atol=1e-14)
 
 
@@ -152,7 +149,7 @@ def test_correct_equals_reference_and_filterpy():
     want_x, want_P, want_d2 = _reference_correct(x, P, z, idx, R)
     xx, PP = x.copy(), P.copy()
     innov = np.zeros(15)
-    st, d2 = K.correct(xx, PP, *_meas(z, mask, cov6), np.inf, K.make_work(), innov)
+    st, d2 = correct(xx, PP, *_meas(z, mask, cov6), np.inf, innov)
     assert st == K.ST_FUSED
     np.testing.assert_allclose(xx, want_x, atol=1e-12)
     np.testing.assert_allclose(PP, want_P, atol=1e-12)
@@ -182,7 +179,7 @@ def test_predict_matches_filterpy_on_a_linear_step():
     Q = np.diag(K.DEFAULT_PROCESS_NOISE_DIAG)
     dt = 0.02
     a = np.eye(15)
-    K.fill_transfer(x, dt, a)
+    fill_transfer(x, dt, a)
     kf = KalmanFilter(dim_x=15, dim_z=1)
     kf.x = x.reshape(15, 1).copy()
     kf.P = P.copy()
@@ -190,7 +187,7 @@ def test_predict_matches_filterpy_on_a_linear_step():
     kf.Q = dt * Q
     kf.predict()
     xx, PP = x.copy(), P.copy()
-    K.predict(xx, PP, dt, Q, False, K.make_work())
+    predict(xx, PP, dt, Q, False)
     np.testing.assert_allclose(xx, kf.x.ravel(), atol=1e-12)
     np.testing.assert_allclose(PP, kf.P, rtol=1e-12, atol=1e-13)
 
@@ -205,7 +202,7 @@ def test_mahalanobis_gate_rejects_whole_measurement():
     cov6 = np.eye(6)
     for thr, status in ((7.0, K.ST_GATED), (7.1, K.ST_FUSED)):  # 7^2 = 49 < 50 <= 7.1^2
         xx, PP = x.copy(), P.copy()
-        st, d2 = K.correct(xx, PP, *_meas(z, mask, cov6), thr, K.make_work(), np.zeros(15))
+        st, d2 = correct(xx, PP, *_meas(z, mask, cov6), thr, np.zeros(15))
         assert st == status
         assert d2 == pytest.approx(50.0)
         if status == K.ST_GATED:
@@ -225,7 +222,7 @@ def test_measurement_variance_is_made_positive_and_clamped():
     cov6[0, 0] = -0.5  # negative: absolute value used
     cov6[1, 1] = 0.0  # zero: clamped to 1e-9
     xx, PP = x.copy(), P.copy()
-    K.correct(xx, PP, *_meas(z, mask, cov6), np.inf, K.make_work(), np.zeros(15))
+    correct(xx, PP, *_meas(z, mask, cov6), np.inf, np.zeros(15))
     want_x, want_P, _ = _reference_correct(x, P, z, np.array([0, 1]), np.diag([0.5, 1e-9]))
     np.testing.assert_allclose(xx, want_x, rtol=1e-9)
     np.testing.assert_allclose(PP, want_P, rtol=1e-9, atol=1e-24)
@@ -242,10 +239,10 @@ def test_nonfinite_entries_are_left_out_of_the_update():
     mask[[0, 1]] = True
     cov6 = np.eye(6)
     xx, PP = x.copy(), P.copy()
-    st, _ = K.correct(xx, PP, *_meas(z, mask, cov6), np.inf, K.make_work(), np.zeros(15))
+    st, _ = correct(xx, PP, *_meas(z, mask, cov6), np.inf, np.zeros(15))
     assert st == K.ST_FUSED and xx[0] == 0.0 and xx[1] == pytest.approx(1.0)
     z[1] = np.inf
-    st, _ = K.correct(xx, PP, *_meas(z, mask, cov6), np.inf, K.make_work(), np.zeros(15))
+    st, _ = correct(xx, PP, *_meas(z, mask, cov6), np.inf, np.zeros(15))
     assert st == K.ST_EMPTY
 
 
@@ -258,7 +255,7 @@ def test_angle_innovation_and_state_wrap():
     mask = np.zeros(15, bool)
     mask[5] = True
     innov = np.zeros(15)
-    K.correct(x, P, *_meas(z, mask, np.eye(6)), np.inf, K.make_work(), innov)
+    correct(x, P, *_meas(z, mask, np.eye(6)), np.inf, innov)
     assert innov[5] == pytest.approx(2 * np.pi - 6.2)  # +0.083, not -6.2
     # halfway between 3.1 and -3.1 across pi: the state is wrapped into [-pi, pi]
     assert abs(abs(x[5]) - np.pi) < 1e-9 and -np.pi <= x[5] <= np.pi
@@ -273,12 +270,15 @@ def _run(ops, t, z, mask, cov6, x0=None, P0=None, dex=None, n_pub=10):
     tt = np.array([o[2] if len(o) > 2 else 0 for o in ops], np.int64)
     out = (np.zeros(n_pub, np.int64), np.zeros((n_pub, 15)), np.zeros((n_pub, 6, 6)), np.zeros((n_pub, 6, 6)))
     d = (np.zeros((n, 15)), np.zeros(n), np.zeros(n, np.int8))
-    npub = K.run_ops(
+    npub = run_ops(
         code,
         arg,
         tt,
         np.asarray(t, np.int64),
-        *K.typed_lists([z], [mask], [cov6], [np.zeros(n, np.int64)]),  # one stream; flags 0
+        [z],
+        [mask],
+        [cov6],
+        [np.zeros(n, np.int64)],  # one stream; flags 0
         np.zeros(n, np.int64),  # stream
         np.arange(n, dtype=np.int64),  # row
         np.zeros(1, np.int64),  # block offset

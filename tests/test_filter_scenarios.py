@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from kernelcalls import run_ops
 
 from toolkit import geometry as geo
 from toolkit.filter import kernel as K
@@ -354,8 +355,8 @@ def test_covariance_stays_symmetric_positive_definite_over_a_million_steps():
     t_meas = np.zeros(m, np.int64)  # older than every prediction target: corrected after each predict
     out = (np.zeros(n_pub, np.int64), np.zeros((n_pub, 15)), np.zeros((n_pub, 6, 6)), np.zeros((n_pub, 6, 6)))
     d = (np.zeros((m, 15)), np.zeros(m), np.zeros(m, np.int8))
-    npub = K.run_ops(
-        code, arg, tt, t_meas, *K.typed_lists([z] * 3, [mask] * 3, [cov6] * 3, [np.zeros(m, np.int64)] * 3),
+    npub = run_ops(
+        code, arg, tt, t_meas, [z] * 3, [mask] * 3, [cov6] * 3, [np.zeros(m, np.int64)] * 3,
         np.arange(m) % 3, np.arange(m), np.array([0, 6, 12]), np.zeros((3, 15)), np.zeros((3, 3)),
         np.full(3, np.inf), np.zeros(15), np.eye(15), np.diag(K.DEFAULT_PROCESS_NOISE_DIAG), False, False,
         9.80665, 1, False, *out, *d,

@@ -1,6 +1,7 @@
 """The vectorized pieces of the EKF kernel: bit-exact against scalar loops, and the flat measurement packing."""
 
 import numpy as np
+from kernelcalls import correct
 from numba import njit
 
 from toolkit.filter import kernel as K
@@ -74,7 +75,7 @@ def test_correct_matches_the_scalar_joseph_update():
         z[3:6] = x[3:6] + rng.normal(size=3) * 0.05  # no wrap involved
         want_x, want_P = _scalar_correct(x, P, z, mask, R)
         xx, PP = x.copy(), P.copy()
-        st, _ = K.correct(xx, PP, z, mask, cov6, off, dex, np.inf, K.make_work(), np.zeros(15))
+        st, _ = correct(xx, PP, z, mask, cov6, off, dex, np.inf, np.zeros(15))
         assert st == K.ST_FUSED
         np.testing.assert_allclose(xx, want_x, rtol=0, atol=1e-12)
         np.testing.assert_allclose(PP, want_P, rtol=0, atol=1e-12)

@@ -64,7 +64,7 @@ class EkfConfig:
     and corrects at every measurement in stamp order and publishes after each.
     differential_covariance: "correct" (default; velocity covariance propagated with 1/dt^2 in the body
     frame) or "ros" (robot_localization's (C_k + C_k-1) * dt). jacobian: "correct" (default) or "ros"
-    (ekf.cpp's sign defect in d yaw / d pitch, see kernel.fill_jacobian). acceleration_lever_arm: subtract the
+    (ekf.cpp's sign defect in d yaw / d pitch, see kernel._jacobian). acceleration_lever_arm: subtract the
     centripetal term omega x (omega x r) of an IMU mounted at r (robot_localization ignores it).
     """
 

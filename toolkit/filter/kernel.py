@@ -4,7 +4,7 @@ State order (robot_localization's `StateMembers`): x, y, z, roll, pitch, yaw (wo
 vx, vy, vz, vroll, vpitch, vyaw (body frame), ax, ay, az (body frame).
 
 Everything here is numba-compiled (cache=True, no fastmath) and allocation-free in the per-measurement
-path: callers hand in preallocated work arrays (`make_work`). `run_ops_flat` executes a whole schedule of
+path (work arrays from `_new_work`). `run_ops_flat` executes a whole schedule of
 operations (process a measurement, predict to a time, save/restore a history state, publish) in one
 compiled call over flat measurement arrays (`flatten_streams`), so Python is never entered per message.
 Inside, the covariance is kept padded to 16x16 and the O(n^2 k) algebra runs as 16-lane vector row
@@ -28,14 +28,14 @@ DEFAULT_PROCESS_NOISE_DIAG = np.array(
 )
 DEFAULT_INITIAL_COVARIANCE_DIAG = np.full(15, 1e-9)
 
-# operation codes of a schedule (see run_ops)
+# operation codes of a schedule (see run_ops_flat)
 OP_PROCESS = 0  # arg: measurement index
 OP_PREDICT_TO = 1  # t: target time
 OP_SAVE = 2  # arg: history id
 OP_RESTORE = 3  # arg: history id
 OP_PUBLISH = 4  # arg: output row
 
-# status of a measurement after run_ops
+# status of a measurement after run_ops_flat
 ST_UNPROCESSED = 0
 ST_FUSED = 1
 ST_GATED = 2
@@ -101,16 +101,10 @@ def wrap_state_angles(x: np.ndarray) -> None:
     x[YAW] = clamp_rotation(x[YAW])
 
 
-@njit(cache=True)
-def fill_transfer(x: np.ndarray, dt: float, A: np.ndarray) -> None:
-    """The transfer function A(x, dt) of ekf.cpp (x_next = A x). A must start as (or stay) identity elsewhere."""
-    _transfer(
-        np.sin(x[ROLL]), np.cos(x[ROLL]), np.sin(x[PITCH]), np.cos(x[PITCH]), np.sin(x[YAW]), np.cos(x[YAW]), dt, A
-    )
-
-
 @njit(cache=True, inline="always")
 def _transfer(sr: float, cr: float, sp: float, cp: float, sy: float, cy: float, dt: float, A: np.ndarray) -> None:
+    """The transfer function A(x, dt) of ekf.cpp (x_next = A x) from x's roll, pitch, yaw sines and cosines; A must
+    start as (or stay) identity elsewhere."""
     cpi = 1.0 / cp
     tp = sp * cpi
     A[X, VX] = cy * cp * dt
@@ -143,20 +137,6 @@ def _transfer(sr: float, cr: float, sp: float, cp: float, sy: float, cy: float, 
     A[VZ, AZ] = dt
 
 
-@njit(cache=True)
-def fill_jacobian(x: np.ndarray, dt: float, A: np.ndarray, J: np.ndarray, ros_jacobian: bool = False) -> None:
-    """The analytic Jacobian of A(x, dt) x as ekf.cpp builds it (A filled first by fill_transfer).
-
-    ekf.cpp has one sign defect, in d(yaw)/d(pitch): it writes -cos(r) tan(p)/cos(p) vyaw where the
-    derivative of cos(r)/cos(p) vyaw is +cos(r) tan(p)/cos(p) vyaw. The correct term is the default;
-    `ros_jacobian=True` reproduces robot_localization's (EkfConfig.jacobian = "ros").
-    """
-    _jacobian(
-        x, np.sin(x[ROLL]), np.cos(x[ROLL]), np.sin(x[PITCH]), np.cos(x[PITCH]), np.sin(x[YAW]), np.cos(x[YAW]),
-        dt, A, J, ros_jacobian,
-    )  # fmt: skip
-
-
 @njit(cache=True, inline="always")
 def _jacobian(
     x: np.ndarray,
@@ -171,6 +151,12 @@ def _jacobian(
     J: np.ndarray,
     ros_jacobian: bool,
 ) -> None:
+    """The analytic Jacobian of A(x, dt) x into J as ekf.cpp builds it (A filled first by _transfer).
+
+    ekf.cpp has one sign defect, in d(yaw)/d(pitch): it writes -cos(r) tan(p)/cos(p) vyaw where the
+    derivative of cos(r)/cos(p) vyaw is +cos(r) tan(p)/cos(p) vyaw. The correct term is the default;
+    `ros_jacobian=True` reproduces robot_localization's (EkfConfig.jacobian = "ros").
+    """
     xv = x[VX]
     yv = x[VY]
     zv = x[VZ]
@@ -248,15 +234,6 @@ def _jacobian(
     J[YAW, PITCH] = dfyaw_dp
 
 
-def typed_lists(*arrays_per_stream: list[np.ndarray]) -> tuple:
-    """The per-stream arrays as plain lists, the form `run_ops` takes its measurement data in.
-
-    (Kept for callers of the former numba-typed-List interface; run_ops now concatenates the streams
-    into flat arrays, which avoids numba.typed's uncached compilation at every process start.)
-    """
-    return tuple(list(arrays) for arrays in arrays_per_stream)
-
-
 # --------------------------------------------------------------------------- padded work storage
 #
 # Inside the compiled loop the covariance lives in a 16x16 array (row/column 15 zero) and every work
@@ -295,13 +272,9 @@ def _o(plane: int, row: int) -> int:
     return (plane * W + row) * W
 
 
-def make_work() -> tuple[np.ndarray, ...]:
-    """Preallocated work arrays for predict/correct (one set per filter)."""
-    return _new_work()
-
-
 @njit(cache=True)
-def _new_work() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _new_work() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The work planes of predict and correct: float (N_WORK, 16, 16), int (N_IWORK, 16, 16), vectors (4, 16)."""
     mats = np.zeros((N_WORK, W, W))
     for i in range(STATE_SIZE):
         mats[WK_A, i, i] = 1.0
@@ -312,8 +285,7 @@ def _new_work() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     for a in range(W):
         imats[IM_SEQ, 0, a] = a
     vecs = np.zeros((4, W))  # 1: innovation, 2: state scratch (0, 3 spare)
-    P16 = np.zeros((W, W))
-    return (mats, imats, vecs, P16)
+    return (mats, imats, vecs)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -383,38 +355,6 @@ def _set_q(mats: np.ndarray, Q: np.ndarray) -> None:
             v = Q[i, j] if i < STATE_SIZE and j < STATE_SIZE else 0.0
             mats[WK_Q, j, i] = v
             mats[WK_QD, j, i] = v
-
-
-@njit(cache=True)
-def predict(
-    x: np.ndarray,
-    P: np.ndarray,
-    dt: float,
-    Q: np.ndarray,
-    dynamic_q: bool,
-    work: tuple[np.ndarray, ...],
-    ros_jacobian: bool = False,
-) -> None:
-    """ekf.cpp predict(): x = A(x) x, angles wrapped, P = J P J^T + dt Q (Q scaled by |v|^2 if dynamic)."""
-    mats, imats, vecs, P16 = work
-    _pad_in(P, P16)
-    _set_q(mats, Q)
-    _predict16(x, P16, dt, dynamic_q, mats, imats, vecs[2], ros_jacobian, mats[WK_A], mats[WK_J])
-    _pad_out(P16, P)
-
-
-@njit(cache=True)
-def _pad_in(P: np.ndarray, P16: np.ndarray) -> None:
-    for i in range(W):
-        for j in range(W):
-            P16[i, j] = P[i, j] if i < STATE_SIZE and j < STATE_SIZE else 0.0
-
-
-@njit(cache=True)
-def _pad_out(P16: np.ndarray, P: np.ndarray) -> None:
-    for i in range(STATE_SIZE):
-        for j in range(STATE_SIZE):
-            P[i, j] = P16[i, j]
 
 
 @njit(cache=True)
@@ -494,9 +434,14 @@ def _correct16(
     innov_out: np.ndarray,
     m: int,
 ) -> tuple[int, float]:
-    """correct() on the padded covariance P (16x16) with row `row` of mask (N, 15), block `crow` of cov6
-    (M, 6, 6) and the diagonal dex[sid]; the innovation goes to row m of innov_out. (Indexing the whole
-    arrays, rather than taking row views, keeps reference counting out of the per-measurement path.)"""
+    """ekf.cpp correct() on the padded covariance P (16x16) with row `row` of mask (N, 15), block `crow` of cov6
+    (M, 6, 6) and the diagonal dex[sid]; returns (status, squared Mahalanobis distance), the innovation (angles
+    wrapped, NaN where unused) in row m of innov_out. (Indexing the whole arrays, rather than taking row views,
+    keeps reference counting out of the per-measurement path.)
+
+    Entries selected by the mask whose value is NaN/inf are left out. The measurement covariance diagonal is made
+    positive and clamped to >= 1e-9. A measurement whose squared Mahalanobis distance is >= threshold^2 is
+    rejected whole (ST_GATED, state untouched). The covariance update is the Joseph form, see below."""
     n = STATE_SIZE
     for i in range(n):
         innov_out[m, i] = np.nan
@@ -580,39 +525,6 @@ def _correct16(
     return ST_FUSED, d2
 
 
-@njit(cache=True)
-def correct(
-    x: np.ndarray,
-    P: np.ndarray,
-    z: np.ndarray,
-    mask: np.ndarray,
-    cov6: np.ndarray,
-    off: int,
-    dex: np.ndarray,
-    threshold: float,
-    work: tuple[np.ndarray, ...],
-    innov_out: np.ndarray,
-) -> tuple[int, float]:
-    """ekf.cpp correct(): subset update with Joseph form; returns (status, squared Mahalanobis distance).
-
-    Entries selected by `mask` whose value is NaN/inf are left out. The measurement covariance diagonal
-    is made positive and clamped to >= 1e-9. The innovation's angles are wrapped. A measurement whose
-    squared Mahalanobis distance is >= threshold^2 is rejected whole (status ST_GATED, state untouched).
-    `innov_out` (15,) receives the innovation, NaN where unused. The covariance update is the Joseph
-    form (I - KH) P (I - KH)^T + K R K^T, evaluated as M - (M H^T - K R) K^T with M = (I - KH) P
-    and M H^T - K R = P H^T - K S.
-    """
-    mats, imats, vecs, P16 = work
-    _pad_in(P, P16)
-    st, d2 = _correct16(
-        x, P16, z, mask.reshape(1, -1), cov6.reshape(1, 6, 6), 0, 0, off, dex.reshape(1, -1), 0, threshold, mats, imats,
-        vecs[1], innov_out.reshape(1, -1), 0,
-    )  # fmt: skip
-    if st == ST_FUSED:
-        _pad_out(P16, P)
-    return st, d2
-
-
 @njit(cache=True, inline="always")
 def _adjust(z: np.ndarray, x: np.ndarray, flags: int, lever: np.ndarray, sid: int, g: float) -> None:
     """State-dependent parts of the sensor models, applied at correction time (r = lever[sid])."""
@@ -641,26 +553,6 @@ def _adjust(z: np.ndarray, x: np.ndarray, flags: int, lever: np.ndarray, sid: in
         z[AX] -= wy * c2 - wz * c1
         z[AY] -= wz * c0 - wx * c2
         z[AZ] -= wx * c1 - wy * c0
-
-
-def run_ops(
-    op_code: np.ndarray,
-    op_arg: np.ndarray,
-    op_t: np.ndarray,
-    t_ns: np.ndarray,
-    z_l,
-    mask_l,
-    cov_l,
-    flags_l,
-    stream_all: np.ndarray,
-    row_all: np.ndarray,
-    *rest,
-) -> int:
-    """`run_ops_flat` with the measurement data given per stream: z_l[s] (n_s, 15), mask_l[s] (n_s, 15),
-    cov_l[s] (n_s, 6, 6), flags_l[s] (n_s,) sequences, measurement m being row row_all[m] of stream
-    stream_all[m]. The streams are concatenated (one copy) and the rows made global."""
-    z, mask, cov6, flags, row, cov_row = flatten_streams(z_l, mask_l, cov_l, flags_l, stream_all, row_all)
-    return run_ops_flat(op_code, op_arg, op_t, t_ns, z, mask, cov6, flags, stream_all, row, cov_row, *rest)
 
 
 @njit(cache=True, nogil=True)
@@ -795,7 +687,7 @@ def run_ops_flat(
     for i in range(n):
         for j in range(n):
             P[i, j] = P0[i, j]
-    mats_mem, imats_mem, vecs_mem, _P16 = _new_work()
+    mats_mem, imats_mem, vecs_mem = _new_work()
     mats, imats, vecs = unmanaged(mats_mem), unmanaged(imats_mem), unmanaged(vecs_mem)
     _set_q(mats, Q)
     inn = vecs[1]
