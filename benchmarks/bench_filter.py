@@ -31,6 +31,7 @@ from numba import njit
 from toolkit import geometry as geo
 from toolkit.filter import kernel as K
 from toolkit.filter import node
+from toolkit.filter.config import EkfConfig
 
 DT_NS = 5_000_000
 
@@ -60,27 +61,24 @@ def run_ours(z: np.ndarray, c: np.ndarray, publish: bool):
         keep = sched.code == K.OP_PROCESS
         sched = node.Schedule(sched.code[keep], sched.arg[keep], sched.t[keep], 0, 0)
     cov6 = np.ascontiguousarray(np.broadcast_to(c, (n, 6, 6)))
-    args = (
-        t,
-        [z],
-        [mask],
-        [cov6],
-        [np.zeros(n, np.int64)],
-        np.zeros(n, np.int64),
-        np.arange(n, dtype=np.int64),
-        np.zeros(1, np.int64),
-        np.zeros((1, 15)),
-        np.zeros((1, 3)),
-        np.full(1, np.inf),
-        np.zeros(15),
-        np.eye(15) * 1e-9,
-        np.diag(K.DEFAULT_PROCESS_NOISE_DIAG),
-        False,
-        False,
-        9.80665,
+    packed = node.Packed(
+        t_ns=t,
+        log_t_ns=t,
+        seq=np.arange(n),
+        stream=np.zeros(n, np.int64),
+        row=np.arange(n, dtype=np.int64),
+        z=[z],
+        mask=[mask],
+        cov6=[cov6],
+        flags=[np.zeros(n, np.int64)],
+        off_s=np.zeros(1, np.int64),
+        dex_s=np.zeros((1, 15)),
+        lever_s=np.zeros((1, 3)),
+        thresh_s=np.full(1, np.inf),
     )
+    config = EkfConfig()  # robot_localization's defaults: P0 1e-9 I, its process noise, no 2D mode
     w0, c0 = time.perf_counter(), time.process_time()
-    out = node.execute(sched, *args)
+    out = node.execute(sched, packed, config)
     return out, time.perf_counter() - w0, time.process_time() - c0
 
 

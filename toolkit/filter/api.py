@@ -92,27 +92,7 @@ def ekf_config_from_params(params: dict, **overrides) -> EkfConfig:
     return replace(cfg, **overrides) if overrides else cfg
 
 
-@dataclass(frozen=True)
-class Packed:
-    """Every stream's measurements indexed together (the kernel's inputs): per-measurement stamps,
-    order and (stream, row); the streams' value arrays stay per stream (no concatenated copies)."""
-
-    t_ns: np.ndarray
-    log_t_ns: np.ndarray
-    seq: np.ndarray
-    stream: np.ndarray
-    row: np.ndarray
-    z: list[np.ndarray]
-    mask: list[np.ndarray]
-    cov6: list[np.ndarray]
-    flags: list[np.ndarray]
-    off_s: np.ndarray  # (S,) per stream
-    dex_s: np.ndarray  # (S, 15)
-    lever_s: np.ndarray  # (S, 3)
-    thresh_s: np.ndarray  # (S,)
-
-
-def pack_streams(streams: list[Stream]) -> Packed:
+def pack_streams(streams: list[Stream]) -> node.Packed:
     """Index the streams' measurements; `seq` orders ties like message delivery (arrival, input, part)."""
     if not streams:
         raise InputError("no measurements: no configured sensor has data")
@@ -134,7 +114,7 @@ def pack_streams(streams: list[Stream]) -> Packed:
         order = np.lexsort((key, log_t))
     seq = np.empty(len(order), np.int64)
     seq[order] = np.arange(len(order))
-    return Packed(
+    return node.Packed(
         t_ns=cat([s.t_ns for s in streams]),
         log_t_ns=log_t,
         seq=seq,
@@ -208,7 +188,7 @@ def _build_streams(sensors: tuple[SensorConfig, ...], inputs: dict, frames: Fram
     return first() + rest
 
 
-def make_schedule(config: EkfConfig, packed: Packed) -> node.Schedule:
+def make_schedule(config: EkfConfig, packed: node.Packed) -> node.Schedule:
     if config.mode == "per_message":
         return node.per_message_schedule(packed.t_ns, packed.seq)
     return node.timer_schedule(
@@ -261,28 +241,7 @@ def run_ekf(
     schedule = make_schedule(config, packed)
     flat = flatten() if flatten is not None else K.flatten_streams(*flat_args)
     t1 = time.perf_counter()
-    out = node.execute(
-        schedule,
-        packed.t_ns,
-        packed.z,
-        packed.mask,
-        packed.cov6,
-        packed.flags,
-        packed.stream,
-        packed.row,
-        packed.off_s,
-        packed.dex_s,
-        packed.lever_s,
-        packed.thresh_s,
-        config.initial_state,
-        config.initial_estimate_covariance,
-        config.process_noise,
-        config.dynamic_process_noise_covariance,
-        config.two_d_mode,
-        config.gravitational_acceleration,
-        config.jacobian == "ros",
-        flat,
-    )
+    out = node.execute(schedule, packed, config, flat)
     hook_s = 0.0
     if on_output is not None:
         th = time.perf_counter()
@@ -295,7 +254,7 @@ def run_ekf(
     return result
 
 
-def _result(config: EkfConfig, streams: list[Stream], packed: Packed, out: node.NodeOutput) -> EkfResult:
+def _result(config: EkfConfig, streams: list[Stream], packed: node.Packed, out: node.NodeOutput) -> EkfResult:
     st = out.state
     q = geo.quat_from_rpy(st[:, 3], st[:, 4], st[:, 5]) if len(st) else np.zeros((0, 4))
     traj = Trajectory(

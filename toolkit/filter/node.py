@@ -23,6 +23,27 @@ import numpy as np
 from numba import njit
 
 from toolkit.filter import kernel as K
+from toolkit.filter.config import EkfConfig
+
+
+@dataclass(frozen=True)
+class Packed:
+    """Every stream's measurements indexed together (the kernel's inputs): per-measurement stamps,
+    order and (stream, row); the streams' value arrays stay per stream (no concatenated copies)."""
+
+    t_ns: np.ndarray
+    log_t_ns: np.ndarray
+    seq: np.ndarray
+    stream: np.ndarray
+    row: np.ndarray
+    z: list[np.ndarray]
+    mask: list[np.ndarray]
+    cov6: list[np.ndarray]
+    flags: list[np.ndarray]
+    off_s: np.ndarray  # (S,) per stream
+    dex_s: np.ndarray  # (S, 15)
+    lever_s: np.ndarray  # (S, 3)
+    thresh_s: np.ndarray  # (S,)
 
 
 @dataclass(frozen=True)
@@ -320,31 +341,12 @@ class NodeOutput:
 
 
 def execute(
-    schedule: Schedule,
-    t_ns: np.ndarray,
-    z: list[np.ndarray],
-    mask: list[np.ndarray],
-    cov6: list[np.ndarray],
-    flags: list[np.ndarray],
-    stream: np.ndarray,
-    row: np.ndarray,
-    off_s: np.ndarray,
-    dex_s: np.ndarray,
-    lever_s: np.ndarray,
-    thresh_s: np.ndarray,
-    x0: np.ndarray,
-    P0: np.ndarray,
-    Q: np.ndarray,
-    dynamic_q: bool,
-    two_d: bool,
-    gravity: float,
-    ros_jacobian: bool = False,
-    flat: tuple[np.ndarray, ...] | None = None,
+    schedule: Schedule, packed: Packed, config: EkfConfig, flat: tuple[np.ndarray, ...] | None = None
 ) -> NodeOutput:
-    """Run a schedule in one compiled call. Measurement m is row `row[m]` of stream `stream[m]`, whose
-    arrays are z[s] (n_s, 15), mask[s] (n_s, 15) bool, cov6[s] (n_s, 6, 6), flags[s] (n_s,) int64.
-    `flat`: kernel.flatten_streams of those, when the caller already has it."""
-    n = len(t_ns)
+    """Run a schedule over the packed measurements in one compiled call, with the node's parameters from config.
+    `flat`: kernel.flatten_streams of the packed per-stream arrays, when the caller already has it."""
+    p = packed
+    n = len(p.t_ns)
     m = schedule.n_publish
     out_t = np.zeros(m, np.int64)
     out_x = np.zeros((m, 15))
@@ -353,31 +355,31 @@ def execute(
     d_innov = np.empty((n, 15))  # every processed row is written; the rest set to NaN below
     d_nis = np.empty(n)
     d_status = np.zeros(n, np.int8)
-    zf, mf, cf, ff, rf, crf = K.flatten_streams(z, mask, cov6, flags, stream, row) if flat is None else flat
+    zf, mf, cf, ff, rf, crf = K.flatten_streams(p.z, p.mask, p.cov6, p.flags, p.stream, p.row) if flat is None else flat
     n_pub = K.run_ops_flat(
         schedule.code,
         schedule.arg,
         schedule.t,
-        np.ascontiguousarray(t_ns, np.int64),
+        np.ascontiguousarray(p.t_ns, np.int64),
         zf,
         mf,
         cf,
         ff,
-        np.ascontiguousarray(stream, np.int64),
+        np.ascontiguousarray(p.stream, np.int64),
         rf,
         crf,
-        np.ascontiguousarray(off_s, np.int64),
-        np.ascontiguousarray(dex_s, np.float64).reshape(-1, 15),
-        np.ascontiguousarray(lever_s, np.float64).reshape(-1, 3),
-        np.ascontiguousarray(thresh_s, np.float64),
-        np.ascontiguousarray(x0, np.float64),
-        np.ascontiguousarray(P0, np.float64),
-        np.ascontiguousarray(Q, np.float64),
-        bool(dynamic_q),
-        bool(two_d),
-        float(gravity),
+        np.ascontiguousarray(p.off_s, np.int64),
+        np.ascontiguousarray(p.dex_s, np.float64).reshape(-1, 15),
+        np.ascontiguousarray(p.lever_s, np.float64).reshape(-1, 3),
+        np.ascontiguousarray(p.thresh_s, np.float64),
+        np.ascontiguousarray(config.initial_state, np.float64),
+        np.ascontiguousarray(config.initial_estimate_covariance, np.float64),
+        np.ascontiguousarray(config.process_noise, np.float64),
+        bool(config.dynamic_process_noise_covariance),
+        bool(config.two_d_mode),
+        float(config.gravitational_acceleration),
         int(schedule.n_slots),
-        bool(ros_jacobian),
+        config.jacobian == "ros",
         out_t,
         out_x,
         out_pc,
