@@ -132,14 +132,11 @@ def measurement_rows(
     return MeasurementRows(key, dt, z, w, biased, jac, start, stream)
 
 
-def predicted(state: np.ndarray, dt_s: np.ndarray, biased: np.ndarray) -> np.ndarray:
-    """(M, 6) predicted measurements h(s) = pose + dt rate + biased bias, of one keyframe's state."""
-    return state[POSE][None, :] + dt_s[:, None] * state[RATE][None, :] + biased[:, None] * state[BIAS][None, :]
-
-
-def whitened_residuals(state: np.ndarray, rows: MeasurementRows, sl: slice) -> np.ndarray:
-    """(m, 6) W (h(s) - z) of the rows `sl` (angle differences wrapped)."""
-    d = predicted(state, rows.dt_s[sl], rows.biased[sl]) - rows.z[sl]
+def whitened_residuals(state: np.ndarray, rows: MeasurementRows, sl: slice = slice(None)) -> np.ndarray:
+    """(m, 6) W (h(s) - z) of the rows `sl`, angle differences wrapped: h(s) = pose + dt rate + biased bias of one
+    keyframe's state (18,), or of each row's own keyframe when `state` holds every keyframe's (K, 18)."""
+    s = state[rows.key[sl]] if state.ndim == 2 else state
+    d = s[..., POSE] + rows.dt_s[sl, None] * s[..., RATE] + rows.biased[sl, None] * s[..., BIAS] - rows.z[sl]
     d[:, ANGLES] = geo.wrap_angle(d[:, ANGLES])
     return np.einsum("jab,jb->ja", rows.whiten[sl], d)
 
@@ -161,14 +158,6 @@ def robust_cost(norm: np.ndarray, loss: str, k: float) -> np.ndarray:
     if loss == "cauchy":
         return 0.5 * k * k * np.log1p(norm * norm / (k * k))
     return 0.5 * norm * norm
-
-
-def row_residuals(state: np.ndarray, rows: MeasurementRows) -> np.ndarray:
-    """(M, 6) whitened residuals W (h(s_k) - z) of every measurement row at the states (K, 18), vectorized."""
-    s = state[rows.key]
-    d = s[:, POSE] + rows.dt_s[:, None] * s[:, RATE] + rows.biased[:, None] * s[:, BIAS] - rows.z
-    d[:, ANGLES] = geo.wrap_angle(d[:, ANGLES])
-    return np.einsum("jab,jb->ja", rows.whiten, d)
 
 
 def keyframe_information(

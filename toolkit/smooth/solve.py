@@ -33,7 +33,6 @@ from toolkit.smooth.factors import (
     motion_model,
     robust_cost,
     robust_weights,
-    row_residuals,
     whitened_residuals,
 )
 from toolkit.smooth.model import POSE, RATE, STATE_DIM, Problem, SmootherSettings, Solution
@@ -80,7 +79,7 @@ class _Graph:
     def cost(self, state: np.ndarray) -> float:
         """The objective at `state` (K, 18): 0.5 |r|^2 of the prior and motion steps, plus rho(|r_j|) of every
         measurement (the robust loss where one is set)."""
-        r0 = self.prior_w @ (state[0] - self.problem.prior_mean)
+        r0 = self.head_residual(0, state)
         total = 0.5 * float(r0 @ r0)
         if self.uniform:
             w, wf = self.motion_step(1)
@@ -94,7 +93,7 @@ class _Graph:
 
     def norms(self, state: np.ndarray) -> np.ndarray:
         """(M,) whitened residual norm of every measurement row."""
-        return np.linalg.norm(row_residuals(state, self.rows), axis=1)
+        return np.linalg.norm(whitened_residuals(state, self.rows), axis=1)
 
     # ------------------------------------------------------------------ linear factors (the default path)
 
@@ -146,9 +145,7 @@ class _Graph:
 
             def head(values, h):
                 s = values.atVector(0)
-                if h is not None:
-                    return w0 @ (s - mean), s, [w0]
-                return w0 @ (s - mean), s, None
+                return w0 @ (s - mean), s, ([w0] if h is not None else None)
         else:
             keys = [k - 1, k]
             w, wf = self.motion_step(k)
@@ -205,16 +202,10 @@ class _Graph:
 
             out.append(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(STATE_DIM), [k - 1, k], step))
         rows = self.rows
-        unit = gtsam.noiseModel.Unit.Create(6)
-        noise = unit
-        if self.settings.robust == "huber":
-            noise = gtsam.noiseModel.Robust.Create(
-                gtsam.noiseModel.mEstimator.Huber.Create(self.settings.robust_k), unit
-            )
-        elif self.settings.robust == "cauchy":
-            noise = gtsam.noiseModel.Robust.Create(
-                gtsam.noiseModel.mEstimator.Cauchy.Create(self.settings.robust_k), unit
-            )
+        noise = unit = gtsam.noiseModel.Unit.Create(6)
+        if self.settings.robust != "none":  # gtsam's mEstimator.Huber or .Cauchy
+            estimator = getattr(gtsam.noiseModel.mEstimator, self.settings.robust.capitalize())
+            noise = gtsam.noiseModel.Robust.Create(estimator.Create(self.settings.robust_k), unit)
         for j in range(rows.start[k], rows.start[k + 1]):
             sl = slice(j, j + 1)
             jj = rows.jacobian[j]
@@ -309,9 +300,10 @@ def _lm(gtsam, graph, values, max_iterations: int, step_tol: float = 1e-6):
     return values, max_iterations, False
 
 
-def _graph_of(gtsam, g: _Graph, path: str):
+def _graph_of(gtsam, g: _Graph, path: str, keyframes: range):
+    """The factors of `keyframes` (each keyframe's prior or motion step into it, and its measurements)."""
     graph = gtsam.NonlinearFactorGraph()
-    for k in range(len(g.problem.keyframe_t_ns)):
+    for k in keyframes:
         for f in g.factors(gtsam, k, path):
             graph.add(f)
     return graph
@@ -332,7 +324,7 @@ def _batch(gtsam, g: _Graph, path: str, t0: float) -> Solution:
     weights = None
     if path == "linear":
         g.information()
-    graph = _graph_of(gtsam, g, path)
+    graph = _graph_of(gtsam, g, path, range(num_k))
     t_build = time.perf_counter()
     result, iterations, converged = _lm(gtsam, graph, _values_of(gtsam, guess), settings.max_iterations)
     state = np.stack([result.atVector(k) for k in range(num_k)])
@@ -365,21 +357,8 @@ def _batch(gtsam, g: _Graph, path: str, t0: float) -> Solution:
                 cov[i] = marginals.marginalCovariance(int(k))
         except RuntimeError:  # gtsam's IndeterminateLinearSystemException: a coordinate nothing observes
             cov[:] = np.nan
-    t_cov = time.perf_counter()
-    return Solution(
-        t_ns=g.problem.keyframe_t_ns.copy(),
-        state=state,
-        covariance_rows=rows,
-        covariance=cov,
-        solver="batch",
-        converged=converged,
-        iterations=iterations,
-        initial_error=g.cost(guess),
-        final_error=g.cost(state),
-        num_factors=num_k + len(g.rows.key),
-        num_measurements=len(g.rows.key),
-        timings_s={"build": t_build - t0, "solve": t_solve - t_build, "marginals": t_cov - t_solve},
-    )
+    timings = {"build": t_build - t0, "solve": t_solve - t_build, "marginals": time.perf_counter() - t_solve}
+    return _solution(g, "batch", state, rows, cov, converged, iterations, guess, timings)
 
 
 def _fixed_lag(gtsam, g: _Graph, path: str, t0: float, progress) -> Solution:
@@ -405,17 +384,14 @@ def _fixed_lag(gtsam, g: _Graph, path: str, t0: float, progress) -> Solution:
         g.information()
     last = g.problem.prior_mean
     for k in range(num_k):
-        graph = gtsam.NonlinearFactorGraph()
-        for f in g.factors(gtsam, k, path):
-            graph.add(f)
-        values = gtsam.Values()
         if k == 0:
             guess = guess0[0]
         else:
             _w, wf = g.motion_step(k)
             guess = np.linalg.solve(_w, wf @ last)  # F s_{k-1}
+        values = gtsam.Values()
         values.insert(k, guess)
-        smoother.update(graph, values, {k: float(t_s[k])})
+        smoother.update(_graph_of(gtsam, g, path, range(k, k + 1)), values, {k: float(t_s[k])})
         last = smoother.calculateEstimateVector(k)
         next_t = t_s[k + 1] if k + 1 < num_k else np.inf
         # keyframes older than the lag at the next update are marginalized then: read them now
@@ -430,18 +406,22 @@ def _fixed_lag(gtsam, g: _Graph, path: str, t0: float, progress) -> Solution:
         state[j] = smoother.calculateEstimateVector(j)
         if j in want:
             cov[cov_at[j]] = smoother.marginalCovariance(j)
-    t_solve = time.perf_counter()
+    return _solution(g, "fixed_lag", state, rows, cov, True, num_k, guess0, {"solve": time.perf_counter() - t0})
+
+
+def _solution(g: _Graph, solver: str, state, rows, cov, converged: bool, iterations: int, guess, timings) -> Solution:
+    """The Solution of a solve: the estimate and marginals, with the objective at the initial guess and at the end."""
     return Solution(
-        t_ns=t_ns.copy(),
+        t_ns=g.problem.keyframe_t_ns.copy(),
         state=state,
         covariance_rows=rows,
         covariance=cov,
-        solver="fixed_lag",
-        converged=True,
-        iterations=num_k,
-        initial_error=g.cost(guess0),
+        solver=solver,
+        converged=converged,
+        iterations=iterations,
+        initial_error=g.cost(guess),
         final_error=g.cost(state),
-        num_factors=num_k + len(g.rows.key),
+        num_factors=len(g.problem.keyframe_t_ns) + len(g.rows.key),
         num_measurements=len(g.rows.key),
-        timings_s={"solve": t_solve - t0},
+        timings_s=timings,
     )
