@@ -8,8 +8,8 @@ a ConfigError naming the key.
 
 from __future__ import annotations
 
-import math
 import re
+from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
@@ -82,6 +82,8 @@ SENSOR_SUFFIXES = {
     "remove_gravitational_acceleration": "bool",
     "pose_use_child_frame": "bool",
 }
+_SENSOR_FIELDS = {f.name for f in fields(SensorConfig)} - {"name", "kind", "update_vector"}  # suffixes, and topic
+_POSE_MODES = ("differential", "relative")
 _SENSOR_RE = re.compile(r"^(odom|pose|twist|imu)(\d+)(?:_(.+))?$")
 
 
@@ -227,22 +229,10 @@ def parse_params(params: dict[str, Any]) -> tuple[EkfConfig, list[str]]:
                 continue
             expected += 1
             cfg = d.get("config", (False,) * 15)
-            thr = d.get("rejection_threshold", math.inf)
-            sensors.append(
-                SensorConfig(
-                    name=name,
-                    kind=kind,
-                    update_vector=cfg,
-                    differential=d.get("differential", False) if kind != "twist" else False,
-                    relative=d.get("relative", False) if kind != "twist" else False,
-                    rejection_threshold=thr,
-                    pose_rejection_threshold=d.get("pose_rejection_threshold"),
-                    twist_rejection_threshold=d.get("twist_rejection_threshold"),
-                    linear_acceleration_rejection_threshold=d.get("linear_acceleration_rejection_threshold"),
-                    remove_gravitational_acceleration=d.get("remove_gravitational_acceleration", False),
-                    topic=d["topic"],
-                )
-            )
+            # the keys that are SensorConfig fields (the rest at its defaults); a twist input has no
+            # differential or relative mode
+            kw = {k: v for k, v in d.items() if k in _SENSOR_FIELDS and not (kind == "twist" and k in _POSE_MODES)}
+            sensors.append(SensorConfig(name=name, kind=kind, update_vector=cfg, **kw))
             if d.get("differential") and d.get("relative"):
                 warnings.append(
                     f"Both {name}_differential and {name}_relative were set to true. Using differential mode."
