@@ -135,17 +135,24 @@ def _grow(code, arg, tt):
 
 
 @njit(cache=True, inline="always")
-def _emit_process(code, arg, tt, no, i, t, initialized, last_t):
-    """Append OP_PROCESS i (stamp t), growing the buffers when needed; the last measurement time advances
-    only forward (the first measurement sets it). Returns the buffers, the new length and last time."""
+def _emit(code, arg, tt, no, op, a, t):
+    """Append operation `op` (argument a, time t), growing the buffers when needed; returns them and the new length."""
     if no + 3 >= code.shape[0]:
         code, arg, tt = _grow(code, arg, tt)
-    code[no] = K.OP_PROCESS
-    arg[no] = i
+    code[no] = op
+    arg[no] = a
     tt[no] = t
+    return code, arg, tt, no + 1
+
+
+@njit(cache=True, inline="always")
+def _emit_process(code, arg, tt, no, i, t, initialized, last_t):
+    """Append OP_PROCESS i (stamp t); the last measurement time advances only forward (the first measurement
+    sets it). Returns the buffers, the new length and last time."""
+    code, arg, tt, no = _emit(code, arg, tt, no, K.OP_PROCESS, i, t)
     if not initialized or t >= last_t:
         last_t = t
-    return code, arg, tt, no + 1, last_t
+    return code, arg, tt, no, last_t
 
 
 @njit(cache=True, nogil=True)
@@ -220,12 +227,7 @@ def _timer_schedule(
                 if rid >= 0:
                     n_rev += 1
                     rt = st_t[rid % ring]
-                    if no + 2 >= code.shape[0]:
-                        code, arg, tt = _grow(code, arg, tt)
-                    code[no] = K.OP_RESTORE
-                    arg[no] = rid
-                    tt[no] = rt
-                    no += 1
+                    code, arg, tt, no = _emit(code, arg, tt, no, K.OP_RESTORE, rid, rt)
                     last_t = rt
                     while m_hi > m_lo and t_ns[mh[(m_hi - 1) % (n + 1)]] > rt:
                         m_hi -= 1
@@ -246,10 +248,7 @@ def _timer_schedule(
                     if m_hi - m_lo > n + 1:
                         m_lo = m_hi - (n + 1)
                     if hsize == 0 or abs(ht[0] - last_t) > 1:
-                        code[no] = K.OP_SAVE
-                        arg[no] = s_hi
-                        tt[no] = last_t
-                        no += 1
+                        code, arg, tt, no = _emit(code, arg, tt, no, K.OP_SAVE, s_hi, last_t)
                         st_t[s_hi % ring] = last_t
                         s_hi += 1
                         if s_hi - s_lo > ring:
@@ -260,21 +259,11 @@ def _timer_schedule(
             if now - last_t >= timeout_ns:
                 predict_flag = True
         if initialized and predict_flag:
-            if no + 2 >= code.shape[0]:
-                code, arg, tt = _grow(code, arg, tt)
             if now != last_t:
-                code[no] = K.OP_PREDICT_TO
-                arg[no] = 0
-                tt[no] = now
-                no += 1
+                code, arg, tt, no = _emit(code, arg, tt, no, K.OP_PREDICT_TO, 0, now)
             last_t = now
         if initialized and (last_t > last_pub or permit):
-            if no + 2 >= code.shape[0]:
-                code, arg, tt = _grow(code, arg, tt)
-            code[no] = K.OP_PUBLISH
-            arg[no] = n_pub
-            tt[no] = last_t
-            no += 1
+            code, arg, tt, no = _emit(code, arg, tt, no, K.OP_PUBLISH, n_pub, last_t)
             n_pub += 1
             last_pub = last_t
         if smooth:
