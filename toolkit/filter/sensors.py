@@ -382,24 +382,17 @@ def _pose_part(
     n = len(t)
     q = _clean_quat(q)
     upd = np.asarray(upd, bool)
+    p_tf, q_tf, r_mask = np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]), np.eye(3)  # mask and covariance rotation
     if imu_mount is not None:
         # body attitude from the IMU's: R_wb = R_wi R_bi^T; mask and covariance turned by the mounting yaw
         q = geo.quat_multiply(q, np.broadcast_to(geo.quat_conjugate(imu_mount), q.shape))
         r_mask = _yaw_matrix(imu_mount)
-        r_tf = np.eye(3)
-        p_tf = np.zeros(3)
-        q_tf = np.array([0.0, 0.0, 0.0, 1.0])
-    elif differential:
-        r_mask = np.eye(3)
-        r_tf = np.eye(3)
-        p_tf, q_tf = np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0])
-    else:
+    elif not differential:
         p_tf, q_tf = _lookup(frames, frames.world, msg_frame, name)
-        r_tf = geo.quat_to_matrix(q_tf)
-        r_mask = r_tf
+        r_mask = geo.quat_to_matrix(q_tf)
     upd_pos = _mask_rows(r_mask, upd[0:3])
     upd_rot = _mask_rows(r_mask, upd[3:6])
-    cov = _rotate_stack(_rot6(r_mask if imu_mount is not None else r_tf), cov)
+    cov = _rotate_stack(_rot6(r_mask), cov)
 
     if differential:
         # consecutive accepted poses -> body-frame velocity (ros_filter.cpp 7a-7e)
@@ -489,10 +482,12 @@ def _log_times(series_log: np.ndarray | None, t: np.ndarray) -> np.ndarray:
     return lt
 
 
-def _accepted(t: np.ndarray, log_t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(ok, idx): which messages robot_localization accepts, and their indices in arrival order."""
+def _accepted(t: np.ndarray, series_log: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
+    """(log_t, idx, counts) of an input stamped t: its arrival times, the indices of the messages robot_localization
+    accepts in arrival order, and the counts of messages and of those it drops for an old stamp."""
+    log_t = _log_times(series_log, t)
     ok = accepted_in_arrival_order(t, log_t)
-    return ok, _by_arrival(np.flatnonzero(ok), log_t)
+    return log_t, _by_arrival(np.flatnonzero(ok), log_t), {"old_stamp": int((~ok).sum()), "messages": len(t)}
 
 
 def _part_update(upd: np.ndarray, lo: int, hi: int) -> np.ndarray:
@@ -524,9 +519,7 @@ def _twist_input(
 def pose_streams(sensor, data: Trajectory, frames: Frames) -> list[Stream]:
     """A `poseN` input (PoseWithCovarianceStamped): one stream."""
     t = data.t_ns
-    log_t = _log_times(data.log_t_ns, t)
-    ok, idx = _accepted(t, log_t)
-    counts = {"old_stamp": int((~ok).sum()), "messages": len(t)}
+    log_t, idx, counts = _accepted(t, data.log_t_ns)
     upd = _part_update(sensor.update_vector, 0, 6)
     return [_pose_input(sensor.name, sensor, 0, sensor.rejection_threshold, data, upd, t, log_t, idx, frames, counts)]
 
@@ -534,9 +527,7 @@ def pose_streams(sensor, data: Trajectory, frames: Frames) -> list[Stream]:
 def twist_streams(sensor, data: TwistSeries, frames: Frames) -> list[Stream]:
     """A `twistN` input (TwistWithCovarianceStamped): one stream."""
     t = np.asarray(data.t_ns, np.int64)
-    log_t = _log_times(data.log_t_ns, t)
-    ok, idx = _accepted(t, log_t)
-    counts = {"old_stamp": int((~ok).sum()), "messages": len(t)}
+    log_t, idx, counts = _accepted(t, data.log_t_ns)
     upd = _part_update(sensor.update_vector, 6, 12)
     return [_twist_input(sensor.name, sensor, 0, sensor.rejection_threshold, data, upd, t, log_t, idx, frames, counts)]
 
@@ -544,9 +535,7 @@ def twist_streams(sensor, data: TwistSeries, frames: Frames) -> list[Stream]:
 def odom_streams(sensor, data: OdometrySeries, frames: Frames) -> list[Stream]:
     """An `odomN` input: a pose stream (`NAME_pose`) and a twist stream (`NAME_twist`)."""
     t = data.pose.t_ns
-    log_t = _log_times(data.log_t_ns if data.log_t_ns is not None else data.pose.log_t_ns, t)
-    ok, idx = _accepted(t, log_t)
-    counts = {"old_stamp": int((~ok).sum()), "messages": len(t)}
+    log_t, idx, counts = _accepted(t, data.log_t_ns if data.log_t_ns is not None else data.pose.log_t_ns)
     common = (t, log_t, idx, frames, counts)
     out = []
     pu = _part_update(sensor.update_vector, 0, 6)
