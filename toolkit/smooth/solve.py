@@ -133,9 +133,10 @@ class _Graph:
 
     # ------------------------------------------------------------------ gtsam factors
 
-    def keyframe_factor(self, gtsam, k: int):
-        """One CustomFactor: the prior (k = 0) or the motion step into k, and every measurement of keyframe k."""
-        rows, sl = self.rows, self.rows.rows(k)
+    def keyframe_factor(self, gtsam, k: int, measurements: bool = True):
+        """One CustomFactor: the prior (k = 0) or the motion step into k, and every measurement of keyframe k
+        (none with measurements=False)."""
+        rows, sl = self.rows, (self.rows.rows(k) if measurements else slice(0, 0))
         jac = rows.jacobian[sl].reshape(-1, STATE_DIM)
         loss, kk = self.settings.robust, self.settings.robust_k
         m = sl.stop - sl.start
@@ -181,26 +182,7 @@ class _Graph:
 
     def per_measurement_factors(self, gtsam, k: int) -> list:
         """The Python-loop path: the prior or motion step into k, then one CustomFactor per measurement."""
-        out = []
-        if k == 0:
-            w0, mean = self.prior_w, self.problem.prior_mean
-
-            def prior(_f, values, h):
-                s = values.atVector(0)
-                if h is not None:
-                    h[0] = w0
-                return w0 @ (s - mean)
-
-            out.append(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(STATE_DIM), [0], prior))
-        else:
-            w, wf = self.motion_step(k)
-
-            def step(_f, values, h):
-                if h is not None:
-                    h[0], h[1] = -wf, w
-                return w @ values.atVector(k) - wf @ values.atVector(k - 1)
-
-            out.append(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(STATE_DIM), [k - 1, k], step))
+        out = [self.keyframe_factor(gtsam, k, measurements=False)]
         rows = self.rows
         noise = unit = gtsam.noiseModel.Unit.Create(6)
         if self.settings.robust != "none":  # gtsam's mEstimator.Huber or .Cauchy
