@@ -52,10 +52,6 @@ class SensorConfig:
             object.__setattr__(self, "relative", False)
 
 
-def _diag(values) -> np.ndarray:
-    return np.diag(np.asarray(values, float))
-
-
 @dataclass(frozen=True)
 class EkfConfig:
     """The parameters of one robot_localization EKF node (defaults are robot_localization's).
@@ -76,8 +72,8 @@ class EkfConfig:
     base_link_frame: str = "base_link"
     base_link_frame_output: str | None = None
     world_frame: str | None = None  # default odom_frame
-    process_noise: np.ndarray = field(default_factory=lambda: _diag(K.DEFAULT_PROCESS_NOISE_DIAG))
-    initial_estimate_covariance: np.ndarray = field(default_factory=lambda: _diag(K.DEFAULT_INITIAL_COVARIANCE_DIAG))
+    process_noise: np.ndarray = field(default_factory=lambda: K.DEFAULT_PROCESS_NOISE_DIAG.copy())  # diagonals: 15x15
+    initial_estimate_covariance: np.ndarray = field(default_factory=lambda: K.DEFAULT_INITIAL_COVARIANCE_DIAG.copy())
     initial_state: np.ndarray = field(default_factory=lambda: np.zeros(15))
     dynamic_process_noise_covariance: bool = False
     smooth_lagged_data: bool = False

@@ -581,9 +581,7 @@ def flatten_streams(z_l, mask_l, cov_l, flags_l, stream: np.ndarray, row: np.nda
     its covariance row: a stream whose covariance blocks are all equal (typical of IMUs and wheel
     odometry), or given as one block (1, 6, 6), keeps one block, which saves the copy and the memory
     traffic of the others."""
-    lens = np.array([len(a) for a in z_l], np.int64)
-    start = np.zeros(len(lens), np.int64)
-    start[1:] = np.cumsum(lens)[:-1]
+    start = np.cumsum([0, *map(len, z_l[:-1])], dtype=np.int64)[: len(z_l)]  # each stream's first row
 
     def cat(arrays, dtype, shape):
         if len(arrays) == 1:
@@ -594,9 +592,7 @@ def flatten_streams(z_l, mask_l, cov_l, flags_l, stream: np.ndarray, row: np.nda
     # one block for a stream (sensors.Stream.cov6 (1, 6, 6)) serves every one of its measurements
     const = [len(a) == 1 or (len(a) > 1 and _all_rows_equal(a.reshape(len(a), 36))) for a in arrays]
     arrays = [a[:1] if c else a for a, c in zip(arrays, const, strict=True)]
-    clens = np.array([len(a) for a in arrays], np.int64)
-    cstart = np.zeros(len(clens), np.int64)
-    cstart[1:] = np.cumsum(clens)[:-1]
+    cstart = np.cumsum([0, *map(len, arrays[:-1])], dtype=np.int64)[: len(arrays)]
     z = cat([np.asarray(a, np.float64).reshape(-1, 15) for a in z_l], np.float64, (15,))
     mask = cat([np.asarray(a, np.bool_).reshape(-1, 15) for a in mask_l], np.bool_, (15,))
     cov6 = cat(arrays, np.float64, (6, 6))

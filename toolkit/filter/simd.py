@@ -28,13 +28,16 @@ from numba.extending import intrinsic
 LANES = 16
 
 
+def _f64_c(*arrs) -> bool:
+    return all(isinstance(a, types.Array) and a.dtype == types.float64 and a.layout == "C" for a in arrs)
+
+
 def _make_comb(nrows: int):
     """The intrinsic for `nrows` rows at once (independent accumulator chains hide the add latency)."""
 
     def impl(typingctx, dst, d, base, b, src, s, rows, r, coef, c, k):
-        for arr in (dst, base, src, coef):
-            if not (isinstance(arr, types.Array) and arr.dtype == types.float64 and arr.layout == "C"):
-                return None
+        if not _f64_c(dst, base, src, coef):
+            return None
         if not (isinstance(rows, types.Array) and rows.dtype == types.int64 and rows.layout == "C"):
             return None
         ip = types.intp
@@ -191,10 +194,6 @@ def _transposed(builder, rows: list) -> list:
             for c in range(8):
                 out[2 * (8 * bj + c) + bi] = cols[c]
     return out
-
-
-def _f64_c(*arrs) -> bool:
-    return all(isinstance(a, types.Array) and a.dtype == types.float64 and a.layout == "C" for a in arrs)
 
 
 @intrinsic
