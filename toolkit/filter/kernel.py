@@ -42,6 +42,8 @@ ST_GATED = 2
 ST_INIT = 3
 ST_EMPTY = 4  # no finite value left to fuse
 
+TWO_D_FORCED = (Z, ROLL, PITCH, VZ, VROLL, VPITCH, AZ)  # two_d_mode's entries: zero, with a tiny variance
+
 # per-measurement flags for state-dependent adjustments applied at correction time
 FLAG_TWIST_LEVER = 1  # linear velocity += r x omega_state (sensor offset r in the body frame)
 FLAG_ACC_GRAVITY_FROM_STATE = 2  # acceleration -= R(state rpy)^T (0, 0, g) (IMU without orientation)
@@ -784,27 +786,12 @@ def run_ops_flat(
                         out_pose_cov[r, i, j] = P[i, j]
                         out_twist_cov[r, i, j] = P[6 + i, 6 + j]
                 n_pub += 1
-    keep_alive(x_mem)
-    keep_alive(P_mem)
-    keep_alive(mats_mem)
-    keep_alive(imats_mem)
-    keep_alive(vecs_mem)
-    keep_alive(A_mem)
-    keep_alive(J_mem)
-    keep_alive(z_mem)
-    keep_alive(hx_mem)
-    keep_alive(hP_mem)
-    keep_alive(ht_mem)
-    keep_alive(hi_mem)
+    keep_alive((x_mem, P_mem, mats_mem, imats_mem, vecs_mem, A_mem, J_mem, z_mem, hx_mem, hP_mem, ht_mem, hi_mem))
     return n_pub
 
 
 @njit(cache=True, inline="always")
 def _two_d(z: np.ndarray) -> None:
-    z[Z] = 0.0
-    z[ROLL] = 0.0
-    z[PITCH] = 0.0
-    z[VZ] = 0.0
-    z[VROLL] = 0.0
-    z[VPITCH] = 0.0
-    z[AZ] = 0.0
+    """two_d_mode: the entries the plane fixes measured as zero (after the state-dependent adjustments)."""
+    for i in TWO_D_FORCED:
+        z[i] = 0.0

@@ -36,10 +36,9 @@ import numpy as np
 
 from toolkit import geometry as geo
 from toolkit.errors import InputError
-from toolkit.filter.kernel import FLAG_ACC_CENTRIPETAL, FLAG_ACC_GRAVITY_FROM_STATE, FLAG_TWIST_LEVER, _all_rows_equal
+from toolkit.filter import kernel as K
 from toolkit.trajectory import Trajectory
 
-TWO_D_FORCED = (2, 3, 4, 8, 9, 10, 14)  # z, roll, pitch, vz, vroll, vpitch, az
 TWO_D_VARIANCE = 1e-6
 
 
@@ -304,9 +303,9 @@ def _finish(
     n = len(t)
     dex = np.zeros(15)
     if frames.two_d:
-        z[:, list(TWO_D_FORCED)] = 0.0
-        mask[:, list(TWO_D_FORCED)] = True
-        for s in TWO_D_FORCED:
+        z[:, list(K.TWO_D_FORCED)] = 0.0
+        mask[:, list(K.TWO_D_FORCED)] = True
+        for s in K.TWO_D_FORCED:
             if off <= s < off + 6:
                 cov6[:, s - off, s - off] = TWO_D_VARIANCE
             else:
@@ -469,7 +468,7 @@ def _twist_part(
     mask[:, 9:12] = _mask_rows(r, upd[9:12])
     cov6 = _rotate_stack(_rot6(r), cov)
     lever = np.asarray(p_tf, float)
-    flags = np.full(n, FLAG_TWIST_LEVER if np.any(lever != 0.0) else 0, np.int32)
+    flags = np.full(n, K.FLAG_TWIST_LEVER if np.any(lever != 0.0) else 0, np.int32)
     return _finish(name, sensor.name, threshold, t, log_t, idx, part, z, mask, cov6, 6, frames, counts, flags, lever)
 
 
@@ -556,7 +555,7 @@ def _take_cov(c: np.ndarray, idx: np.ndarray) -> np.ndarray:
     c = np.asarray(c, float)
     if len(idx) > 1 and len(c) > 1:
         flat = c.reshape(len(c), -1)
-        if flat.flags.c_contiguous and _all_rows_equal(flat):
+        if flat.flags.c_contiguous and K._all_rows_equal(flat):
             return c[idx[:1]]
     return _take(c, idx)
 
@@ -629,7 +628,7 @@ def imu_streams(sensor, data: ImuSeries, frames: Frames) -> list[Stream]:
             # noetic: gravity removed in the IMU frame with the message's orientation, before rotating
             g_imu = geo.quat_rotate(geo.quat_conjugate(_take(q_msg, idx)), np.array([0.0, 0.0, frames.gravity]))
             acc = np.where(no_orient[:, None], acc, acc - g_imu)
-            flags[no_orient] |= FLAG_ACC_GRAVITY_FROM_STATE
+            flags[no_orient] |= K.FLAG_ACC_GRAVITY_FROM_STATE
         z = np.zeros((n, 15))
         z[:, 12:15] = _rows_matmul(acc, r_m.T)
         mask = np.zeros((n, 15), bool)
@@ -639,7 +638,7 @@ def imu_streams(sensor, data: ImuSeries, frames: Frames) -> list[Stream]:
         cov6[:, :3, :3] = c3
         lever = np.asarray(p_m, float)
         if frames.acceleration_lever_arm and np.any(lever != 0.0):
-            flags |= FLAG_ACC_CENTRIPETAL
+            flags |= K.FLAG_ACC_CENTRIPETAL
         thr = _thr(sensor.linear_acceleration_rejection_threshold, sensor.rejection_threshold)
         name, ti, li = f"{sensor.name}_acceleration", _take(t, idx), _take(log_t, idx)
         out.append(_finish(name, sensor.name, thr, ti, li, idx, 2, z, mask, cov6, 12, frames, counts, flags, lever))
