@@ -394,35 +394,25 @@ def _pose_part(
     cov = _rotate_stack(_rot6(r_mask), cov)
 
     if differential:
-        # consecutive accepted poses -> body-frame velocity (ros_filter.cpp 7a-7e)
-        if n < 2:
-            z = np.zeros((0, 15))
-            mask = np.zeros((0, 15), bool)
-            cov6 = np.zeros((0, 6, 6))
-            keep = slice(0, 0)
-        else:
-            pp, qp = p[:-1], q[:-1]
-            dp, dq = geo.relative(pp, qp, p[1:], q[1:])
-            dt = (t[1:] - t[:-1]).astype(float) * 1e-9
-            with np.errstate(divide="ignore", invalid="ignore"):
-                v = dp / dt[:, None]
-                w = geo.rpy_from_quat(dq) / dt[:, None]
-                if frames.differential_covariance == "ros":
-                    c = (cov[1:] + cov[:-1]) * dt[:, None, None]
-                else:
-                    rb = _rot6(np.swapaxes(geo.quat_to_matrix(qp), -1, -2))
-                    c = rb @ (cov[1:] + cov[:-1]) @ np.swapaxes(rb, -1, -2) / (dt * dt)[:, None, None]
-            z = np.zeros((n - 1, 15))
-            z[:, 6:9] = v
-            z[:, 9:12] = w
-            mask = np.zeros((n - 1, 15), bool)
-            mask[:, 6:9] = upd_pos
-            mask[:, 9:12] = upd_rot
-            cov6 = c
-            keep = slice(1, n)
-        return _finish(
-            name, sensor.name, threshold, t[keep], log_t[keep], idx[keep], part, z, mask, cov6, 6, frames, counts
-        )
+        # consecutive accepted poses -> body-frame velocity (ros_filter.cpp 7a-7e); none from fewer than two
+        pp, qp = p[:-1], q[:-1]
+        dp, dq = geo.relative(pp, qp, p[1:], q[1:])
+        dt = (t[1:] - t[:-1]).astype(float) * 1e-9
+        with np.errstate(divide="ignore", invalid="ignore"):
+            v = dp / dt[:, None]
+            w = geo.rpy_from_quat(dq) / dt[:, None]
+            if frames.differential_covariance == "ros":
+                cov6 = (cov[1:] + cov[:-1]) * dt[:, None, None]
+            else:
+                rb = _rot6(np.swapaxes(geo.quat_to_matrix(qp), -1, -2))
+                cov6 = rb @ (cov[1:] + cov[:-1]) @ np.swapaxes(rb, -1, -2) / (dt * dt)[:, None, None]
+        z = np.zeros((len(dt), 15))
+        z[:, 6:9] = v
+        z[:, 9:12] = w
+        mask = np.zeros((len(dt), 15), bool)
+        mask[:, 6:9] = upd_pos
+        mask[:, 9:12] = upd_rot
+        return _finish(name, sensor.name, threshold, t[1:], log_t[1:], idx[1:], part, z, mask, cov6, 6, frames, counts)
 
     if relative and n:
         p, q = geo.relative(np.broadcast_to(p[0], p.shape), np.broadcast_to(q[0], q.shape), p, q)
