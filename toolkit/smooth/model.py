@@ -94,12 +94,10 @@ class PoseMeasurements:
     biased: bool = False
 
     @classmethod
-    def from_trajectory(
-        cls, name: str, traj: Trajectory, mask=(True,) * 6, biased: bool = False, default_sigma: float = 1.0
-    ) -> PoseMeasurements:
-        """The poses of `traj` as measurements (its covariance, or `default_sigma` on every coordinate)."""
+    def from_trajectory(cls, name: str, traj: Trajectory, mask=(True,) * 6, biased: bool = False) -> PoseMeasurements:
+        """The poses of `traj` as measurements (its covariance, or a unit one on every coordinate)."""
         z = np.concatenate([traj.p, geo.rpy_from_quat(traj.q)], axis=1)
-        cov = traj.cov if traj.cov is not None else np.broadcast_to(np.eye(6) * default_sigma**2, (len(traj), 6, 6))
+        cov = traj.cov if traj.cov is not None else np.broadcast_to(np.eye(6), (len(traj), 6, 6))
         return cls(
             name, np.asarray(traj.t_ns, np.int64), z, np.asarray(cov, np.float64), np.asarray(mask[:6], bool), biased
         )
