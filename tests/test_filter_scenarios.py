@@ -426,7 +426,10 @@ def test_timer_schedule_matches_a_plain_priority_queue(case):
         seq = rng.permutation(n).astype(np.int64)
     freq, timeout = (30.0, 1 / 30.0) if case % 3 else (50.0, 0.2)
     predict_now, permit = case == 5, case == 3
-    sch = node.timer_schedule(t, log_t, seq, freq, timeout, False, 0.0, predict_now, permit)
+    cfg = EkfConfig(
+        frequency=freq, sensor_timeout=timeout, predict_to_current_time=predict_now, permit_corrected_publication=permit
+    )
+    sch = node.timer_schedule(t, log_t, seq, cfg)
     want = _reference_timer_ops(t, log_t, seq, round(1e9 / freq), round(timeout * 1e9), predict_now, permit)
     got = list(zip(sch.code.tolist(), sch.arg.tolist(), sch.t.tolist(), strict=True))
     assert got == want

@@ -188,22 +188,6 @@ def _build_streams(sensors: tuple[SensorConfig, ...], inputs: dict, frames: Fram
     return first() + rest
 
 
-def make_schedule(config: EkfConfig, packed: node.Packed) -> node.Schedule:
-    if config.mode == "per_message":
-        return node.per_message_schedule(packed.t_ns, packed.seq)
-    return node.timer_schedule(
-        packed.t_ns,
-        packed.log_t_ns,
-        packed.seq,
-        config.frequency,
-        config.timeout_s,
-        config.smooth_lagged_data,
-        config.history_length,
-        config.predict_to_current_time,
-        config.permit_corrected_publication,
-    )
-
-
 def run_ekf(
     config: EkfConfig,
     inputs: dict[str, Trajectory | TwistSeries | ImuSeries | OdometrySeries],
@@ -238,7 +222,7 @@ def run_ekf(
     flat_args = (packed.z, packed.mask, packed.cov6, packed.flags, packed.stream, packed.row)
     overlap = len(packed.t_ns) >= _OVERLAP_MIN and filter_threads() > 1
     flatten = _in_thread(K.flatten_streams, *flat_args) if overlap else None
-    schedule = make_schedule(config, packed)
+    schedule = node.make_schedule(config, packed)
     flat = flatten() if flatten is not None else K.flatten_streams(*flat_args)
     t1 = time.perf_counter()
     out = node.execute(schedule, packed, config, flat)

@@ -275,22 +275,20 @@ def _timer_schedule(
     return code[:no], arg[:no], tt[:no], n_pub, max_states, n_rev
 
 
-def timer_schedule(
-    t_ns: np.ndarray,
-    log_t_ns: np.ndarray,
-    seq: np.ndarray,
-    frequency_hz: float,
-    sensor_timeout_s: float,
-    smooth_lagged_data: bool = False,
-    history_length_s: float = 0.0,
-    predict_to_current_time: bool = False,
-    permit_corrected_publication: bool = False,
-) -> Schedule:
-    """The operations of robot_localization's timer loop over a bag played with sim time."""
+def make_schedule(config: EkfConfig, packed: Packed) -> Schedule:
+    """The node's operations over the packed measurements: robot_localization's timer loop, or per message."""
+    if config.mode == "per_message":
+        return per_message_schedule(packed.t_ns, packed.seq)
+    return timer_schedule(packed.t_ns, packed.log_t_ns, packed.seq, config)
+
+
+def timer_schedule(t_ns: np.ndarray, log_t_ns: np.ndarray, seq: np.ndarray, config: EkfConfig) -> Schedule:
+    """The operations of robot_localization's timer loop over a bag played with sim time (config's frequency,
+    sensor_timeout, smooth_lagged_data and history_length, predict_to_current_time, permit_corrected_publication)."""
     n = len(t_ns)
     if n == 0:
         return Schedule(np.zeros(0, np.int8), np.zeros(0, np.int64), np.zeros(0, np.int64), 0, 0)
-    period = round(1e9 / float(frequency_hz))
+    period = round(1e9 / float(config.frequency))
     if period <= 0:
         period = 1
     arrival = np.lexsort((seq, log_t_ns)).astype(np.int64)
@@ -308,11 +306,11 @@ def timer_schedule(
         tick0,
         period,
         n_ticks,
-        bool(smooth_lagged_data),
-        round(abs(history_length_s) * 1e9),
-        round(sensor_timeout_s * 1e9),
-        bool(predict_to_current_time),
-        bool(permit_corrected_publication),
+        bool(config.smooth_lagged_data),
+        round(abs(config.history_length) * 1e9),
+        round(config.timeout_s * 1e9),
+        bool(config.predict_to_current_time),
+        bool(config.permit_corrected_publication),
     )
     return Schedule(code, arg, tt, int(n_pub), int(n_slots) + 1, int(n_rev))
 
