@@ -17,17 +17,11 @@ def fill_transfer(x: np.ndarray, dt: float, a: np.ndarray, j: np.ndarray | None 
         K._jacobian(np.ascontiguousarray(x, float), *sc, dt, a, j, ros)
 
 
-def _padded(P: np.ndarray) -> np.ndarray:
-    P16 = np.zeros((K.W, K.W))
-    P16[:15, :15] = P
-    return P16
-
-
 def predict(x: np.ndarray, P: np.ndarray, dt: float, Q: np.ndarray, dynamic_q: bool) -> None:
     """ekf.cpp predict() on x (15,) and P (15, 15) in place, through the kernel's padded predict."""
-    mats, imats, vecs = K._new_work()
+    mats, imats, vecs, P16 = K._new_work()
     K._set_q(mats, np.ascontiguousarray(Q, float))
-    P16 = _padded(P)
+    P16[:15, :15] = P
     K._predict16(x, P16, dt, dynamic_q, mats, imats, vecs[2], False, mats[K.WK_A], mats[K.WK_J])
     P[:] = P16[:15, :15]
 
@@ -35,8 +29,8 @@ def predict(x: np.ndarray, P: np.ndarray, dt: float, Q: np.ndarray, dynamic_q: b
 def correct(x, P, z, mask, cov6, off: int, dex, threshold: float, innov: np.ndarray) -> tuple[int, float]:
     """ekf.cpp correct() on x and P in place (one measurement: cov6 (6, 6) at offset off, diagonal dex outside it),
     through the kernel's padded correct; returns (status, squared Mahalanobis distance)."""
-    mats, imats, vecs = K._new_work()
-    P16 = _padded(P)
+    mats, imats, vecs, P16 = K._new_work()
+    P16[:15, :15] = P
     st, d2 = K._correct16(
         x, P16, np.ascontiguousarray(z, float), np.asarray(mask, bool).reshape(1, 15),
         np.ascontiguousarray(cov6, float).reshape(1, 6, 6), 0, 0, off, np.asarray(dex, float).reshape(1, 15), 0,

@@ -275,8 +275,9 @@ def _o(plane: int, row: int) -> int:
 
 
 @njit(cache=True)
-def _new_work() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The work planes of predict and correct: float (N_WORK, 16, 16), int (N_IWORK, 16, 16), vectors (4, 16)."""
+def _new_work() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The work planes of predict and correct: float (N_WORK, 16, 16), int (N_IWORK, 16, 16), vectors (4, 16), and a
+    padded 16x16 covariance."""
     mats = np.zeros((N_WORK, W, W))
     for i in range(STATE_SIZE):
         mats[WK_A, i, i] = 1.0
@@ -287,7 +288,8 @@ def _new_work() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     for a in range(W):
         imats[IM_SEQ, 0, a] = a
     vecs = np.zeros((4, W))  # 1: innovation, 2: state scratch (0, 3 spare)
-    return (mats, imats, vecs)
+    P16 = np.zeros((W, W))
+    return (mats, imats, vecs, P16)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -685,7 +687,7 @@ def run_ops_flat(
     for i in range(n):
         for j in range(n):
             P[i, j] = P0[i, j]
-    mats_mem, imats_mem, vecs_mem = _new_work()
+    mats_mem, imats_mem, vecs_mem, _P16 = _new_work()
     mats, imats, vecs = unmanaged(mats_mem), unmanaged(imats_mem), unmanaged(vecs_mem)
     _set_q(mats, Q)
     inn = vecs[1]
@@ -786,12 +788,27 @@ def run_ops_flat(
                         out_pose_cov[r, i, j] = P[i, j]
                         out_twist_cov[r, i, j] = P[6 + i, 6 + j]
                 n_pub += 1
-    keep_alive((x_mem, P_mem, mats_mem, imats_mem, vecs_mem, A_mem, J_mem, z_mem, hx_mem, hP_mem, ht_mem, hi_mem))
+    keep_alive(x_mem)
+    keep_alive(P_mem)
+    keep_alive(mats_mem)
+    keep_alive(imats_mem)
+    keep_alive(vecs_mem)
+    keep_alive(A_mem)
+    keep_alive(J_mem)
+    keep_alive(z_mem)
+    keep_alive(hx_mem)
+    keep_alive(hP_mem)
+    keep_alive(ht_mem)
+    keep_alive(hi_mem)
     return n_pub
 
 
 @njit(cache=True, inline="always")
 def _two_d(z: np.ndarray) -> None:
-    """two_d_mode: the entries the plane fixes measured as zero (after the state-dependent adjustments)."""
-    for i in TWO_D_FORCED:
-        z[i] = 0.0
+    z[Z] = 0.0
+    z[ROLL] = 0.0
+    z[PITCH] = 0.0
+    z[VZ] = 0.0
+    z[VROLL] = 0.0
+    z[VPITCH] = 0.0
+    z[AZ] = 0.0

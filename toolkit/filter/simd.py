@@ -129,15 +129,15 @@ def unmanaged(typingctx, arr):
 
 
 @intrinsic
-def keep_alive(typingctx, arrs):
-    """A no-op use of `arrs`, a tuple of arrays: they stay referenced (alive) up to this point of the function."""
-    if not (isinstance(arrs, types.BaseTuple) and all(isinstance(a, types.Array) for a in arrs)):
+def keep_alive(typingctx, arr):
+    """A no-op use of `arr`: it stays referenced (alive) up to this point of the function."""
+    if not isinstance(arr, types.Array):
         return None
 
     def codegen(context, builder, signature, args):
         return context.get_dummy_value()
 
-    return types.void(arrs), codegen
+    return types.void(arr), codegen
 
 
 # ----------------------------------------------------------------------------- 16x16 transposes
