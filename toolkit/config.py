@@ -22,8 +22,8 @@ Node 2 fuses the follower's raw poses in one of three modes (`node2.raw_fusion`)
 
 Node 2 fuses the perceived poses as absolute 6-DoF poses (`pose1_config`), as the paper does. Its
 simulator perturbs only x, y and yaw, so a perceived pose's z, roll and pitch are those of the ground
-truth (covariance: the perception floors); set `pose1_config` to x, y, yaw only (POSE_XY_YAW_CONFIG)
-for a test in which perception carries no height or tilt information.
+truth (covariance: the perception floors); set `pose1_config` to x, y, yaw only for a test in which
+perception carries no height or tilt information.
 """
 
 from __future__ import annotations
@@ -58,9 +58,6 @@ MAX_COVARIANCE = 1e6
 _T, _F = True, False
 # x, y, z, roll, pitch, yaw of a pose; the rest (rates, accelerations) never measured by a pose.
 POSE6_CONFIG: tuple[bool, ...] = (_T, _T, _T, _T, _T, _T, _F, _F, _F, _F, _F, _F, _F, _F, _F)
-# x, y, yaw only: what the perception simulator perturbs (a stricter alternative for pose1_config:
-# z, roll and pitch of a perceived pose are the ground truth's, as in the paper's simulator).
-POSE_XY_YAW_CONFIG: tuple[bool, ...] = (_T, _T, _F, _F, _F, _T, _F, _F, _F, _F, _F, _F, _F, _F, _F)
 
 
 def _f(default: Any, doc: str, lo: float | None = None, hi: float | None = None, **kw: Any) -> Any:
@@ -398,13 +395,18 @@ class FuseConfig:
 # --------------------------------------------------------------------------- validation
 
 
-def _hints(cls: type) -> dict[str, Any]:
-    return typing.get_type_hints(cls)
-
-
 def _invalid(key: str, value: Any, message: str) -> ConfigError:
     """The ConfigError of a key's bad value: `key: message`, carrying both (load_config's hint reads them)."""
     return ConfigError(f"{key}: {message}", key=key, value=value)
+
+
+# a scalar field's type -> the TOML values it takes (an int for a float; a bool is neither) and their name
+_SCALARS: dict[type, tuple[tuple[type, ...], str]] = {
+    bool: ((bool,), "true or false"),
+    int: ((int,), "an integer"),
+    float: ((int, float), "a number"),
+    str: ((str,), "a string"),
+}
 
 
 def _coerce(key: str, hint: Any, value: Any, meta: dict) -> Any:
@@ -419,31 +421,18 @@ def _coerce(key: str, hint: Any, value: Any, meta: dict) -> Any:
         if value not in choices:
             raise bad(f"{value!r} is not one of {', '.join(repr(c) for c in choices)}")
         return value
-    if hint is bool:
-        if not isinstance(value, bool):
-            raise bad(f"expected true or false, got {value!r}")
-        return value
-    if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise bad(f"expected an integer, got {value!r}")
-        out: Any = value
-    elif hint is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise bad(f"expected a number, got {value!r}")
-        out = float(value)
-        if math.isnan(out):
+    if hint in _SCALARS:
+        types, what = _SCALARS[hint]
+        if not isinstance(value, types) or (isinstance(value, bool) and hint is not bool):
+            raise bad(f"expected {what}, got {value!r}")
+        out: Any = float(value) if hint is float else value
+        if hint is float and math.isnan(out):
             raise bad("NaN is not allowed")
-    elif hint is str:
-        if not isinstance(value, str):
-            raise bad(f"expected a string, got {value!r}")
-        return value
     elif origin is tuple:
         (elem, _ellipsis) = typing.get_args(hint)
         if not isinstance(value, list | tuple):
             raise bad(f"expected a list, got {value!r}")
-        items = tuple(
-            _coerce(f"{key}[{i}]", elem, v, {"lo": meta.get("lo"), "hi": meta.get("hi")}) for i, v in enumerate(value)
-        )
+        items = tuple(_coerce(f"{key}[{i}]", elem, v, meta) for i, v in enumerate(value))  # each in the range
         if elem is bool and len(items) != 15:
             raise bad(f"expected 15 booleans (robot_localization's update vector), got {len(items)}")
         if meta.get("kind") == "cov":
@@ -457,8 +446,6 @@ def _coerce(key: str, hint: Any, value: Any, meta: dict) -> Any:
                     f"{big!r} is out of range (entries must lie within +-{MAX_COVARIANCE:g}: a std of "
                     f"{math.sqrt(MAX_COVARIANCE):g} m or rad)"
                 )
-        if meta.get("nonempty") and not items:
-            raise bad("give at least one value")
         return items
     else:  # pragma: no cover - a field type this module does not handle is a programming error
         raise TypeError(f"{key}: unsupported field type {hint!r}")
@@ -473,7 +460,7 @@ def _coerce(key: str, hint: Any, value: Any, meta: dict) -> Any:
 def _from_dict(cls: type, data: Any, prefix: str) -> Any:
     if not isinstance(data, dict):
         raise ConfigError(f"{prefix.rstrip('.') or 'config'}: expected a table, got {data!r}", key=prefix, value=data)
-    hints = _hints(cls)
+    hints = typing.get_type_hints(cls)
     known = {f.name: f for f in fields(cls)}
     for k in data:
         if k not in known:
@@ -617,14 +604,14 @@ def parse_override(text: str) -> tuple[str, Any]:
     return key, value
 
 
-def load_toml(path: Path) -> dict:
-    """A TOML file as a dict, errors as ConfigError naming the file."""
+def load_toml(path: str | Path) -> tuple[dict, str]:
+    """A TOML file as a dict, and its text; errors as ConfigError naming the file."""
     path = Path(path)
     if not path.is_file():
-        raise ConfigError(f"{path}: no such recipe file")
+        raise ConfigError(f"{path}: no such recipe file (see recipes/ for examples)")
     try:
-        with open(path, "rb") as fh:
-            return tomllib.load(fh)
+        text = path.read_text(encoding="utf-8")
+        return tomllib.loads(text), text
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{path}: not valid TOML ({err})") from None
     except UnicodeDecodeError as err:
@@ -645,7 +632,7 @@ def load_config(recipe: Path | None = None, overrides: list[str] | tuple[str, ..
 
     A recipe's `[sweep]` table (toolkit sweep's) is ignored, so a single-cell recipe runs as is (and a
     grid recipe's list-valued key can be pinned with an override)."""
-    data = load_toml(recipe) if recipe is not None else {}
+    data = load_toml(recipe)[0] if recipe is not None else {}
     is_grid = data.pop("sweep", None) is not None
     merged = _deep_merge(config_to_dict(FuseConfig()), data)
     for text in overrides:  # all set first, validated together (so V1/V2 can be swapped in one go)
@@ -672,48 +659,6 @@ def load_config(recipe: Path | None = None, overrides: list[str] | tuple[str, ..
         raise
 
 
-def config_to_toml(cfg: FuseConfig) -> str:
-    """The resolved configuration as TOML text (inf written as TOML's `inf`)."""
-    return tomli_w.dumps(config_to_dict(cfg))
-
-
 def write_config_toml(path: Path, cfg: FuseConfig | dict, force: bool = True) -> Path:
-    """Write the resolved configuration as TOML, atomically (toolkit.io.atomic.write_text)."""
+    """Write the resolved configuration as TOML (inf as TOML's `inf`), atomically (toolkit.io.atomic.write_text)."""
     return write_text(path, tomli_w.dumps(cfg if isinstance(cfg, dict) else config_to_dict(cfg)), force)
-
-
-def field_docs(cls: type = FuseConfig, prefix: str = "") -> dict[str, str]:
-    """Dotted key -> its one-line description (for recipes, help and docs)."""
-    out: dict[str, str] = {}
-    hints = _hints(cls)
-    for f in fields(cls):
-        if is_dataclass(hints[f.name]):
-            out.update(field_docs(hints[f.name], f"{prefix}{f.name}."))
-        else:
-            out[f"{prefix}{f.name}"] = f.metadata.get("doc", "")
-    return out
-
-
-__all__ = [
-    "DEFAULT_SEED",
-    "DecimateConfig",
-    "DetectConfig",
-    "EvaluateConfig",
-    "FuseConfig",
-    "InputConfig",
-    "Node1Config",
-    "Node2Config",
-    "PerceptionConfig",
-    "RawNoiseConfig",
-    "RecordConfig",
-    "SmootherConfig",
-    "config_from_dict",
-    "config_to_dict",
-    "config_to_toml",
-    "field_docs",
-    "lidar_sensors",
-    "load_config",
-    "parse_override",
-    "set_dotted",
-    "write_config_toml",
-]

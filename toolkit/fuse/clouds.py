@@ -18,44 +18,7 @@ import numpy as np
 from toolkit.config import FuseConfig
 from toolkit.fuse.load import FuseInput
 from toolkit.model import FuseResult, PointCloudSeries
-from toolkit.perceive.revolutions import (  # the one reader; names kept here for the callers of this module
-    FRD_TO_FLU,
-    POINTCLOUD2,
-    POINTFIELD_DTYPES,
-    TFMESSAGE,
-    VELODYNE_SCAN,
-    cloud_points,
-    file_extrinsics,
-    iter_sensor_revolutions,
-    lidar_topics,
-    static_transforms,
-)
-
-__all__ = [
-    "FRD_TO_FLU",
-    "POINTCLOUD2",
-    "POINTFIELD_DTYPES",
-    "TFMESSAGE",
-    "VELODYNE_SCAN",
-    "add_follower_clouds",
-    "cloud_fields",
-    "cloud_topics",
-    "file_extrinsics",
-    "load_follower_clouds",
-    "static_transforms",
-]
-
-
-def cloud_topics(channels: dict[str, str], follower_vehicle: int) -> list[str]:
-    """The follower's PointCloud2 topics (`/v<N>/...`), sorted; its VelodyneScan topics when it has none."""
-    return lidar_topics(channels, follower_vehicle)
-
-
-def cloud_fields(msg) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 3) float64 x, y, z and (N,) float32 intensity (0 without one) of a deserialized PointCloud2; rows of
-    NaN coordinates (a non-dense cloud's holes) dropped."""
-    xyz, inten, _t = cloud_points(msg)
-    return xyz, inten
+from toolkit.perceive.revolutions import iter_sensor_revolutions
 
 
 def load_follower_clouds(
@@ -74,17 +37,16 @@ def load_follower_clouds(
         path, follower_vehicle, t0_ns, t1_ns, every_n=every_n, calibration_dir=calibration_dir
     ):
         parts.setdefault(rev.frame, []).append((rev.t_ns, rev.xyz_m, rev.intensity))
-    return {name: _series(name, rows) for name, rows in sorted(parts.items())}
-
-
-def _series(name: str, rows: list) -> PointCloudSeries:
-    return PointCloudSeries(
-        name=name,
-        t_ns=np.array([r[0] for r in rows], np.int64),
-        counts=np.array([len(r[1]) for r in rows], np.int64),
-        xyz_m=np.concatenate([r[1] for r in rows]).reshape(-1, 3),
-        intensity=np.concatenate([r[2] for r in rows]),
-    )
+    return {
+        name: PointCloudSeries(
+            name=name,
+            t_ns=np.array([r[0] for r in rows], np.int64),
+            counts=np.array([len(r[1]) for r in rows], np.int64),
+            xyz_m=np.concatenate([r[1] for r in rows]).reshape(-1, 3),
+            intensity=np.concatenate([r[2] for r in rows]),
+        )
+        for name, rows in sorted(parts.items())
+    }
 
 
 def add_follower_clouds(result: FuseResult, inp: FuseInput, config: FuseConfig) -> None:

@@ -27,6 +27,7 @@ from toolkit.model import ErrorSeries, FuseResult, GpsTrack, PointCloudSeries, S
 from toolkit.record import rrd_paths as paths
 from toolkit.record.flatten import scalar_config
 from toolkit.record.live import LiveTarget
+from toolkit.record.rrd_columns import log_scalars, time_column
 from toolkit.record.rrd_detection import log_detections, vehicle_model_of
 from toolkit.sim.pairing import interpolate_poses
 from toolkit.trajectory import Trajectory
@@ -34,7 +35,6 @@ from toolkit.trajectory import Trajectory
 if TYPE_CHECKING:
     import rerun as rr
 
-FUSED_STREAMS = ("follower/node1", "follower/node2", "follower/baseline", "follower/smoother")
 BOXED_STREAMS = ("smart/ground_truth", "follower/ground_truth", "follower/node2")
 BOX_LABELS = {"smart/ground_truth": "smart", "follower/ground_truth": "follower", "follower/node2": "node 2"}
 VEHICLE_HALF_SIZE_M = (2.4, 0.95, 0.75)  # a mid-size sedan, for the vehicle boxes in the 3D view
@@ -47,10 +47,7 @@ class RrdOptions:
 
     covariance_rate_hz: float = 1.0  # ellipsoids per second per fused stream; 0: none
     covariance_sigma: float = 3.0  # ellipsoid half axes = sigma * sqrt(eigenvalue)
-    covariance_streams: tuple[str, ...] = FUSED_STREAMS
     cloud_color: str = "height"  # LiDAR points coloured by "height" (body z) or "intensity"
-    application_id: str = "toolkit_fuse"
-    recording_name: str | None = None
     recording_id: str | None = None  # None: a fresh random id (two runs never merge in the viewer)
 
 
@@ -78,7 +75,11 @@ def write_rrd(
     shown = Path(name) if name is not None else target
     if target is not None:
         check_writable(target, force)
-    _check_result(result)
+    if not any(len(tr) for tr in result.streams.values()):
+        raise InputError("nothing to record: the fuse result holds no poses")
+    origin = np.asarray(result.origin_enu_m, dtype=np.float64).reshape(-1)
+    if origin.shape != (3,) or not np.all(np.isfinite(origin)):
+        raise InputError(f"origin_enu_m must be 3 finite numbers, got {result.origin_enu_m!r}")
     # rerun's native logger would print its own lines about a failed write; the failure is raised below instead
     os.environ.setdefault("RUST_LOG", "off")
     import rerun as rr  # lazy: ~0.4 s and hundreds of MB
@@ -86,7 +87,7 @@ def write_rrd(
     from toolkit.record.blueprint import fuse_blueprint
 
     def record(tmp: Path | None) -> None:
-        rec = rr.RecordingStream(opts.application_id, recording_id=opts.recording_id)
+        rec = rr.RecordingStream("toolkit_fuse", recording_id=opts.recording_id)
         try:
             if live is not None and live.spawn:
                 rec.spawn(port=live.spawn_port, connect=False)  # reuses a viewer already on the port
@@ -125,14 +126,6 @@ def write_rrd(
         ) from err
 
 
-def _check_result(result: FuseResult) -> None:
-    if not any(len(tr) for tr in result.streams.values()):
-        raise InputError("nothing to record: the fuse result holds no poses")
-    origin = np.asarray(result.origin_enu_m, dtype=np.float64).reshape(-1)
-    if origin.shape != (3,) or not np.all(np.isfinite(origin)):
-        raise InputError(f"origin_enu_m must be 3 finite numbers, got {result.origin_enu_m!r}")
-
-
 # --- pure array helpers (tested without rerun) ---------------------------------------------------------------
 
 
@@ -142,12 +135,10 @@ def local_positions(p: np.ndarray, origin_enu_m: np.ndarray) -> np.ndarray:
 
 
 def decimate_by_period(t_ns: np.ndarray, period_ns: int) -> np.ndarray:
-    """Indices of the first sample in each `period_ns` bucket counted from the first stamp (sorted input)."""
+    """Indices of the first sample in each `period_ns` (> 0) bucket counted from the first stamp (sorted input)."""
     t = np.asarray(t_ns, np.int64)
     if len(t) == 0:
         return np.zeros(0, dtype=np.int64)
-    if period_ns <= 0:
-        return np.arange(len(t))
     _, first = np.unique((t - t[0]) // int(period_ns), return_index=True)
     return first.astype(np.int64)
 
@@ -208,14 +199,10 @@ def measurement_stream(sensor: str) -> str | None:
 # --- logging ---------------------------------------------------------------------------------------------------
 
 
-def _time(rr: Any, t_ns: np.ndarray) -> rr.TimeColumn:
-    return rr.TimeColumn(paths.TIMELINE, timestamp=np.ascontiguousarray(t_ns, dtype=np.int64).view("datetime64[ns]"))
-
-
 def _log_result(rec: rr.RecordingStream, rr: Any, result: FuseResult, opts: RrdOptions) -> None:
     starts = [int(tr.t_ns.min()) for tr in result.streams.values() if len(tr)]
     rec.send_recording_start_time_nanos(min(starts))
-    rec.send_recording_name(opts.recording_name or "toolkit fuse")
+    rec.send_recording_name("toolkit fuse")
     rec.log(paths.WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     origin = np.asarray(result.origin_enu_m, np.float64).reshape(3)
     ordered = [s for s in paths.STREAMS if s in result.streams]
@@ -227,7 +214,7 @@ def _log_result(rec: rr.RecordingStream, rr: Any, result: FuseResult, opts: RrdO
         if not traj.is_sorted():
             traj = traj.sorted()
         _log_stream(rec, rr, name, traj, origin)
-        if name in opts.covariance_streams:
+        if name in paths.FUSED_STREAMS:  # the estimates get covariance ellipsoids
             _log_covariance(rec, rr, name, traj, opts)
     for name, err in result.errors.items():
         _log_error(rec, rr, name, err)
@@ -254,7 +241,7 @@ def _log_stream(rec: rr.RecordingStream, rr: Any, name: str, traj: Trajectory, o
         rr.LineStrips3D([p], colors=[line_color], radii=rr.Radius.ui_points(width), labels=[name], show_labels=False),
         static=True,
     )
-    time = _time(rr, traj.t_ns)
+    time = time_column(rr, traj.t_ns)
     q = np.asarray(traj.q, np.float32)
     rec.send_columns(
         paths.pose_entity(name), indexes=[time], columns=rr.Transform3D.columns(translation=p, quaternion=q)
@@ -286,25 +273,18 @@ def _log_stream(rec: rr.RecordingStream, rr: Any, name: str, traj: Trajectory, o
         )
 
 
-def carrier_poses(result: FuseResult, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-    """(positions (N, 3) float32 relative to the local origin, quaternions (N, 4) float32) of the vehicle whose
-    body frame the clouds and detections are in (rrd_paths.CLOUD_CARRIER), interpolated at `t_ns` (the nearest
-    end outside its span); None when the result has no such stream."""
+def log_placement(rec: rr.RecordingStream, rr: Any, entity: str, result: FuseResult, t_ns: np.ndarray) -> None:
+    """A Transform3D per stamp on `entity`: the pose then (interpolated; the nearest end outside its span) of the
+    vehicle whose body frame the clouds and detections are in (rrd_paths.CLOUD_CARRIER), so body-frame data logged
+    at the same stamps stays where it was seen while the carrier drives on (a 1 Hz cloud must not ride along for a
+    second); nothing when the result has no such stream."""
     traj = result.streams.get(paths.CLOUD_CARRIER)
     if traj is None or len(traj) == 0:
-        return None
-    _valid, p, q = interpolate_poses(traj if traj.is_sorted() else traj.sorted(), np.asarray(t_ns, np.int64))
-    return local_positions(p, result.origin_enu_m), q.astype(np.float32)
-
-
-def log_placement(rec: rr.RecordingStream, rr: Any, entity: str, result: FuseResult, t_ns: np.ndarray) -> None:
-    """A Transform3D per stamp on `entity`: the carrier's pose then, so body-frame data logged at the same stamps
-    stays where it was seen while the carrier drives on (a 1 Hz cloud must not ride along for a second)."""
-    placed = carrier_poses(result, t_ns)
-    if placed is None:
         return
-    p, q = placed
-    rec.send_columns(entity, indexes=[_time(rr, t_ns)], columns=rr.Transform3D.columns(translation=p, quaternion=q))
+    _valid, p, q = interpolate_poses(traj if traj.is_sorted() else traj.sorted(), np.asarray(t_ns, np.int64))
+    p = local_positions(p, result.origin_enu_m)
+    placed = rr.Transform3D.columns(translation=p, quaternion=q.astype(np.float32))
+    rec.send_columns(entity, indexes=[time_column(rr, t_ns)], columns=placed)
 
 
 def _log_cloud(
@@ -319,7 +299,7 @@ def _log_cloud(
     log_placement(rec, rr, paths.cloud_frame_entity(name), result, cloud.t_ns)
     rec.send_columns(
         entity,
-        indexes=[_time(rr, cloud.t_ns)],
+        indexes=[time_column(rr, cloud.t_ns)],
         columns=rr.Points3D.columns(
             positions=np.ascontiguousarray(cloud.xyz_m, np.float32), colors=cloud_colors(cloud, by)
         ).partition(counts),
@@ -338,7 +318,7 @@ def _log_covariance(rec: rr.RecordingStream, rr: Any, name: str, traj: Trajector
     entity = paths.covariance_entity(name)
     rec.send_columns(
         entity,
-        indexes=[_time(rr, traj.t_ns[rows])],
+        indexes=[time_column(rr, traj.t_ns[rows])],
         columns=rr.Ellipsoids3D.columns(half_sizes=half.astype(np.float32), quaternions=quat.astype(np.float32)),
     )
     rec.log(
@@ -352,65 +332,37 @@ def _log_covariance(rec: rr.RecordingStream, rr: Any, name: str, traj: Trajector
     )
 
 
-def _series(rec: rr.RecordingStream, rr: Any, entity: str, t_ns: np.ndarray, values: np.ndarray, style: Any) -> int:
-    """One scalar series, non-finite values dropped (a gap, not a spike); returns rows written."""
-    v = np.asarray(values, np.float64).reshape(-1)
-    t = np.asarray(t_ns, np.int64).reshape(-1)
-    keep = np.isfinite(v)
-    if not keep.any():
-        return 0
-    rec.send_columns(entity, indexes=[_time(rr, t[keep])], columns=rr.Scalars.columns(scalars=v[keep]))
-    rec.log(entity, style, static=True)
-    return int(keep.sum())
-
-
 def _log_error(rec: rr.RecordingStream, rr: Any, name: str, err: ErrorSeries) -> None:
     color = paths.stream_color(err.name or name)
     # the raw measurements' errors dwarf the estimates' ones: listed in the legend, hidden until clicked
     shown = [not any(s.endswith(f"/{name}") for s in paths.MEASUREMENT_STREAMS)]
     style = rr.SeriesLines(colors=[color], names=[name], widths=[1.5], visible_series=shown)
-    _series(rec, rr, paths.translation_error_entity(name), err.t_ns, err.trans_err_m, style)
-    _series(rec, rr, paths.yaw_error_entity(name), err.t_ns, np.degrees(err.yaw_err_rad), style)
+    log_scalars(rec, rr, paths.translation_error_entity(name), err.t_ns, err.trans_err_m, style)
+    log_scalars(rec, rr, paths.yaw_error_entity(name), err.t_ns, np.degrees(err.yaw_err_rad), style)
 
 
 def _log_diagnostics(
     rec: rr.RecordingStream, rr: Any, name: str, diag: SensorDiagnostics, result: FuseResult, origin: np.ndarray
 ) -> None:
     color = paths.stream_color(name)
-    _series(rec, rr, paths.nis_entity(name), diag.t_ns, diag.nis, rr.SeriesLines(colors=[color], names=[f"{name} NIS"]))
+    nis_style = rr.SeriesLines(colors=[color], names=[f"{name} NIS"])
+    log_scalars(rec, rr, paths.nis_entity(name), diag.t_ns, diag.nis, nis_style)
     gated = np.asarray(diag.gated, bool).reshape(-1)
     if gated.any():
         style = rr.SeriesPoints(
             colors=[paths.GATED_COLOR], names=[f"{name} gated"], markers=["cross"], marker_sizes=[4.0]
         )
-        _series(rec, rr, paths.nis_gated_entity(name), diag.t_ns[gated], diag.nis[gated], style)
+        log_scalars(rec, rr, paths.nis_gated_entity(name), diag.t_ns[gated], diag.nis[gated], style)
         _log_gated_points(rec, rr, name, diag.t_ns[gated], result, origin)
     innovation = np.asarray(diag.innovation, np.float64).reshape(len(diag.t_ns), -1)
-    _log_innovation(rec, rr, name, np.asarray(diag.t_ns, np.int64), innovation, diag.labels)
+    k = innovation.shape[1]  # one entity per sensor, k scalars per row: 6x fewer rows than an entity each
+    names = [f"{name} {diag.labels[j] if j < len(diag.labels) else j}" for j in range(k)]
+    colors = [INNOVATION_COLORS[j % len(INNOVATION_COLORS)] for j in range(k)]
+    style = rr.SeriesLines(colors=colors, names=names, widths=[1.0] * k)
+    log_scalars(rec, rr, paths.innovation_entity(name), diag.t_ns, innovation, style)
 
 
 INNOVATION_COLORS = ((255, 110, 110), (110, 220, 110), (110, 160, 255), (255, 200, 80), (220, 120, 255), (80, 220, 220))
-
-
-def _log_innovation(
-    rec: rr.RecordingStream, rr: Any, name: str, t_ns: np.ndarray, innovation: np.ndarray, labels: tuple[str, ...]
-) -> None:
-    """One entity per sensor, k scalars per row (one series per component): 6x fewer rows than an entity each."""
-    k = innovation.shape[1]
-    if k == 0:
-        return
-    keep = np.isfinite(innovation).any(axis=1)
-    if not keep.any():
-        return
-    entity = paths.innovation_entity(name)
-    rec.send_columns(
-        entity,
-        indexes=[_time(rr, t_ns[keep])],
-        columns=rr.Scalars.columns(scalars=innovation[keep].reshape(-1)).partition(np.full(int(keep.sum()), k)),
-    )
-    names = [f"{name} {labels[j] if j < len(labels) else j}" for j in range(k)]
-    colors = [INNOVATION_COLORS[j % len(INNOVATION_COLORS)] for j in range(k)]
-    rec.log(entity, rr.SeriesLines(colors=colors, names=names, widths=[1.0] * k), static=True)
 
 
 def _log_gated_points(
@@ -436,12 +388,11 @@ def _log_gated_points(
 
 
 def _log_gps(rec: rr.RecordingStream, rr: Any, name: str, track: GpsTrack) -> None:
-    lat = np.asarray(track.lat_deg, np.float64)
-    lon = np.asarray(track.lon_deg, np.float64)
-    keep = np.isfinite(lat) & np.isfinite(lon)
+    latlon = np.column_stack([track.lat_deg, track.lon_deg]).astype(np.float64)
+    keep = np.isfinite(latlon).all(axis=1)
     if not keep.any():
         return
-    latlon = np.column_stack([lat[keep], lon[keep]])
+    latlon = latlon[keep]
     color = paths.stream_color(name)
     rec.log(
         paths.gps_track_entity(name),
@@ -450,7 +401,7 @@ def _log_gps(rec: rr.RecordingStream, rr: Any, name: str, track: GpsTrack) -> No
     )
     entity = paths.gps_position_entity(name)
     rec.send_columns(
-        entity, indexes=[_time(rr, np.asarray(track.t_ns)[keep])], columns=rr.GeoPoints.columns(positions=latlon)
+        entity, indexes=[time_column(rr, np.asarray(track.t_ns)[keep])], columns=rr.GeoPoints.columns(positions=latlon)
     )
     rec.log(entity, rr.GeoPoints.from_fields(colors=[color], radii=rr.Radius.ui_points(7.0)), static=True)
 
