@@ -42,7 +42,7 @@ ST_GATED = 2
 ST_INIT = 3
 ST_EMPTY = 4  # no finite value left to fuse
 
-TWO_D_FORCED = (Z, ROLL, PITCH, VZ, VROLL, VPITCH, AZ)  # two_d_mode's entries: zero, with a tiny variance
+TWO_D_FORCED = (Z, ROLL, PITCH, VZ, VROLL, VPITCH, AZ)  # two_d_mode: measured as zero (_two_d), tiny variance
 
 # per-measurement flags for state-dependent adjustments applied at correction time
 FLAG_TWIST_LEVER = 1  # linear velocity += r x omega_state (sensor offset r in the body frame)
