@@ -1,17 +1,12 @@
 """The one topic reader: whole topics of a ROS 1 bag or an MCAP (ROS 1 or CDR) as columnar arrays.
 
-`open_topics(path)` reads the file's index (topics and types, time range, metadata); `require` raises
-MissingTopicError naming what is absent and carrying every topic present; `read` decodes the wanted
-topics straight from the serialized bytes (toolkit.ros.columns), chunk by chunk, into one array per
-field for the whole topic, with the log times and header stamps. Bags are read with Bag1 (the chunks'
-own index), MCAPs through their chunk and message indexes (mcap's reader when there is no index).
-Messages come per topic in log-time order, ties in the file's order (as rosbags' and mcap's readers
-yield them).
+`open_topics(path)` reads the file's index (topics, types, time range, metadata); `require` raises
+MissingTopicError carrying every topic present; `read` decodes the wanted topics from the serialized bytes
+(toolkit.ros.columns), chunk by chunk, into one array per field, with log times and header stamps, per topic
+in log-time order, ties in file order (as rosbags' and mcap's readers yield them).
 
-`iter_message_batches(path, topics)` is the streaming form for large topics (point clouds, LiDAR packets): only
-the chunks whose index lists a wanted channel are read, each decompressed into one reused buffer, and the wanted
-messages are handed over as offsets into it, batch by batch in log-time order across the topics, for a caller
-that decodes them straight from the bytes.
+`iter_message_batches(path, topics)` streams large topics (point clouds, LiDAR packets): only chunks whose
+index lists a wanted channel are read, into one reused buffer, messages handed over as offsets into it.
 """
 
 from __future__ import annotations
@@ -157,9 +152,18 @@ class TopicSource:
         raise NotImplementedError
 
 
-def _check_decodable(topic: str, msgtype: str) -> None:
-    if not tf.can_decode(msgtype):
-        raise InputError(f"{topic}: cannot decode {msgtype} messages")
+def _kinds(path: Path, channels: Iterable[tuple[str, str, str]]) -> dict[str, tuple[str, str]]:
+    """Normalized topic -> (type, "ros1" | "cdr") of (topic, type, encoding) channels; InputError for a topic of
+    several types or of a type the decoder does not read."""
+    kinds: dict[str, tuple[str, str]] = {}
+    for topic, mt, enc in channels:
+        prev = kinds.setdefault(norm_topic(topic), (mt, "cdr" if enc == "cdr" else "ros1"))
+        if prev[0] != mt:
+            raise InputError(f"{path}: topic {norm_topic(topic)} carries several types ({prev[0]}, {mt})")
+    for topic, (mt, _e) in kinds.items():
+        if not tf.can_decode(mt):
+            raise InputError(f"{topic}: cannot decode {mt} messages")
+    return kinds
 
 
 class _BagSource(TopicSource):
@@ -179,11 +183,7 @@ class _BagSource(TopicSource):
         bag = self._bag
         want = {norm_topic(t) for t in wanted}
         conns = {c.id: c for c in bag.connections if norm_topic(c.topic) in want}
-        for t in {norm_topic(c.topic) for c in conns.values()}:
-            types = {c.msgtype for c in conns.values() if norm_topic(c.topic) == t}
-            if len(types) > 1:
-                raise InputError(f"{self.path}: topic {t} carries several types ({', '.join(sorted(types))})")
-            _check_decodable(t, types.pop())
+        _kinds(self.path, ((c.topic, c.msgtype, "ros1") for c in conns.values()))
         rows: dict[str, _Rows] = {}
         total = max(len(bag.chunks), 1)
         for k, (_info, chunk) in enumerate(bag.iter_chunks(set(conns))):
@@ -211,14 +211,11 @@ class _McapSource(TopicSource):
             if summary is None:
                 raise InputError(f"{path}: MCAP without a summary section (truncated?); is it complete?")
             self._summary = summary
-            self._channels: dict[int, tuple[str, str, str]] = {}
-            for cid, ch in summary.channels.items():
-                sch = summary.schemas.get(ch.schema_id)
-                self._channels[cid] = (
-                    ch.topic,
-                    norm_type(sch.name) if sch is not None else "",
-                    ch.message_encoding,
-                )
+            schema = {sid: norm_type(s.name) for sid, s in summary.schemas.items()}
+            self._channels = {  # channel id -> (topic, type, encoding)
+                cid: (ch.topic, schema.get(ch.schema_id, ""), ch.message_encoding)
+                for cid, ch in summary.channels.items()
+            }
             self.topics = {norm_topic(t): mt for t, mt, _e in self._channels.values()}
             st = summary.statistics
             self.start_ns, self.end_ns = (int(st.message_start_time), int(st.message_end_time)) if st else (0, 0)
@@ -235,32 +232,18 @@ class _McapSource(TopicSource):
     def read(self, wanted, skip=None, progress=None):
         want = {norm_topic(t) for t in wanted}
         chans = {cid: c for cid, c in self._channels.items() if norm_topic(c[0]) in want}
-        kinds: dict[str, tuple[str, str]] = {}
-        for topic, mt, enc in chans.values():
-            prev = kinds.setdefault(norm_topic(topic), (mt, "cdr" if enc == "cdr" else "ros1"))
-            if prev[0] != mt:
-                raise InputError(f"{self.path}: topic {norm_topic(topic)} carries several types ({prev[0]}, {mt})")
-        for topic, (mt, _e) in kinds.items():
-            _check_decodable(topic, mt)
+        kinds = _kinds(self.path, chans.values())
         rows = {t: _Rows(t, mt, e, (skip or {}).get(t, frozenset())) for t, (mt, e) in kinds.items()}
         try:
             if self._summary.chunk_indexes:
-                self._read_indexed(chans, rows, kinds, progress)
+                self._read_indexed(chans, rows, progress)
             else:
-                self._read_stream(chans, rows, kinds)
-        except InputError:
-            raise
-        except (OSError, ValueError, KeyError, EOFError, AssertionError, struct.error) as err:
-            raise _mcap_error(self.path, err) from None
+                self._read_stream(chans, rows)
         except Exception as err:
-            from mcap.exceptions import McapError
-
-            if isinstance(err, McapError):
-                raise _mcap_error(self.path, err) from None
-            raise
+            raise _read_failure(self.path, err) from None
         return {t: r.finish() for t, r in rows.items() if r.payloads}
 
-    def _read_indexed(self, chans, rows, kinds, progress) -> None:
+    def _read_indexed(self, chans, rows, progress) -> None:
         """Through the chunk and message indexes: only the wanted messages are located in each decompressed
         chunk (vectorized), no record-by-record parsing."""
         fh = self._fh
@@ -276,20 +259,14 @@ class _McapSource(TopicSource):
             if progress is not None:
                 progress((k + 1) / len(cis))
 
-    def _read_stream(self, chans, rows, kinds) -> None:
+    def _read_stream(self, chans, rows) -> None:
         """No chunk index: mcap's reader, every wanted message in log-time order."""
-        blobs: dict[str, list[bytes]] = {t: [] for t in rows}
-        logs: dict[str, list[int]] = {t: [] for t in rows}
-        names = sorted({c[0] for c in chans.values()})
-        for _schema, channel, message in self._reader.iter_messages(topics=names):
-            key = norm_topic(channel.topic)
-            blobs[key].append(message.data)
-            logs[key].append(message.log_time)
-        for topic, parts in blobs.items():
-            if parts:
-                lens = np.fromiter((len(b) for b in parts), np.int64, len(parts))
-                buf = np.frombuffer(b"".join(parts), np.uint8)
-                rows[topic].add(buf, starts_of(lens), lens, np.asarray(logs[topic], np.int64))
+        names = tuple(rows)
+        for b in _stream_batches(self._fh, sorted({c[0] for c in chans.values()}), names, validate_crcs=True):
+            for i, topic in enumerate(names):
+                sel = np.flatnonzero(b.topic == i)
+                if sel.size:
+                    rows[topic].add(b.buf, b.off[sel], b.length[sel], b.log_t_ns[sel])
 
 
 def _chunk_messages(fh, ci, cid: int, chunk: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
@@ -417,7 +394,8 @@ def iter_message_batches(path: str | os.PathLike[str], topics: Iterable[str], su
             names = tuple(sorted(set(chans.values())))
             index = {t: i for i, t in enumerate(names)}
             if not summary.chunk_indexes:
-                yield from _stream_batches(raw, names, index)
+                topics = sorted({summary.channels[cid].topic for cid in chans})
+                yield from _stream_batches(raw, topics, names)
                 return
             cis = [ci for ci in summary.chunk_indexes if any(cid in ci.message_index_offsets for cid in chans)]
             cis.sort(key=lambda c: (c.message_start_time, c.chunk_start_offset))
@@ -426,16 +404,8 @@ def iter_message_batches(path: str | os.PathLike[str], topics: Iterable[str], su
                 yield _batch(fh, group, chans, names, index, p, into)
     except GeneratorExit:  # closed early (first: at interpreter exit the module's names may be gone)
         raise
-    except InputError:
-        raise
-    except (OSError, ValueError, KeyError, EOFError, AssertionError, struct.error) as err:
-        raise _mcap_error(p, err) from None
     except Exception as err:
-        from mcap.exceptions import McapError
-
-        if isinstance(err, McapError):
-            raise _mcap_error(p, err) from None
-        raise
+        raise _read_failure(p, err) from None
 
 
 class _MappedFile:
@@ -511,10 +481,14 @@ def _batch(fh, group: list, chans: dict, names: tuple, index: dict, path: Path, 
     return MessageBatch(chunk, names, topic[order], off[order], length[order], log_t[order])
 
 
-def _stream_batches(fh, names: tuple, index: dict, batch_bytes: int = 1 << 26) -> Iterator[MessageBatch]:
-    """No chunk index: mcap's reader in log-time order, joined into batches of about `batch_bytes`."""
+def _stream_batches(
+    fh, topics: list[str], names: tuple, validate_crcs: bool = False, batch_bytes: int = 1 << 26
+) -> Iterator[MessageBatch]:
+    """No chunk index: mcap's reader in log-time order, the messages of `topics` (channel topics as written)
+    joined into batches of about `batch_bytes`, `topic` indexing `names` (the normalized topics)."""
     from mcap.reader import make_reader
 
+    index = {t: i for i, t in enumerate(names)}
     fh.seek(0)
     blobs: list[bytes] = []
     tops: list[int] = []
@@ -523,11 +497,11 @@ def _stream_batches(fh, names: tuple, index: dict, batch_bytes: int = 1 << 26) -
 
     def flush() -> MessageBatch:
         lens = np.fromiter((len(b) for b in blobs), np.int64, len(blobs))
-        offs = np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
         buf = np.frombuffer(b"".join(blobs), np.uint8)
-        return MessageBatch(buf, names, np.asarray(tops, np.int64), offs, lens, np.asarray(logs, np.int64))
+        return MessageBatch(buf, names, np.asarray(tops, np.int64), starts_of(lens), lens, np.asarray(logs, np.int64))
 
-    for _schema, channel, message in make_reader(fh).iter_messages(topics=list(names), log_time_order=True):
+    reader = make_reader(fh, validate_crcs=validate_crcs)
+    for _schema, channel, message in reader.iter_messages(topics=topics, log_time_order=True):
         blobs.append(message.data)
         tops.append(index[norm_topic(channel.topic)])
         logs.append(message.log_time)
@@ -543,11 +517,20 @@ def _mcap_error(path: Path, err: BaseException) -> InputError:
     return InputError(f"{path}: cannot read as MCAP ({type(err).__name__}: {err})")
 
 
+def _read_failure(path: Path, err: Exception) -> Exception:
+    """A low-level failure while reading an MCAP (mcap's own errors included) as an InputError naming the file;
+    an InputError or any other exception as it is."""
+    from mcap.exceptions import McapError
+
+    low_level = (OSError, ValueError, KeyError, EOFError, AssertionError, struct.error, McapError)
+    return _mcap_error(path, err) if isinstance(err, low_level) and not isinstance(err, InputError) else err
+
+
 @contextlib.contextmanager
 def open_topics(path: str | os.PathLike[str]) -> Iterator[TopicSource]:
     """The topics of a .bag or .mcap file, open for reading (InputError if missing, unreadable or another kind)."""
     p = check_input(path)
-    src: TopicSource = _BagSource(p) if p.suffix == ".bag" else _McapSource(p)
+    src: TopicSource = _BagSource(p) if p.suffix.lower() == ".bag" else _McapSource(p)
     try:
         yield src
     finally:

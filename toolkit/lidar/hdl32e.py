@@ -28,16 +28,10 @@ from toolkit.errors import InputError
 
 N_LASERS = 32
 BLOCKS_PER_PACKET = 12
-BLOCK_BYTES = 100
 PACKET_BYTES = 1206
 BLOCK_FLAG = 0xEEFF
-BLOCK_FLAG_BYTES = b"\xff\xee"
-TIMESTAMP_OFFSET = 1200
-RETURN_MODE_OFFSET = 1204
 PRODUCT_ID_OFFSET = 1205
 RETURN_MODE_STRONGEST = 0x37
-RETURN_MODE_LAST = 0x38
-RETURN_MODE_DUAL = 0x39
 PRODUCT_ID_HDL32E = 0x21
 
 DISTANCE_RESOLUTION_M = 0.002
@@ -53,6 +47,11 @@ US_PER_HOUR = 3_600_000_000
 MIN_RANGE_M = 3.0
 MAX_RANGE_M = 130.0
 RANGE_NOISE_SIGMA_M = 0.02  # the manual's "< 2 cm" accuracy
+# velodyne_pointcloud's per-laser calibration corrections besides vert_correction (all 0 for the HDL-32E)
+CORRECTIONS = tuple(
+    "dist_correction dist_correction_x dist_correction_y focal_distance focal_slope horiz_offset_correction "
+    "rot_correction vert_offset_correction".split()
+)
 
 # vertical angle of laser_id 0..31 in packet (firing) order, degrees (HDL-32E manual; = 32db.yaml)
 VERTICAL_ANGLE_DEG = np.array(
@@ -115,11 +114,9 @@ def encode_packets(
     *,
     units: np.ndarray | None = None,
 ) -> np.ndarray:
-    """(n, 1206) uint8 packet bytes from (n, 12) azimuths, (n, 12, 32) ranges/intensities and (n,) timestamps.
-
-    `azimuth_cdeg` is taken modulo 36000; ranges go through `distance_units` (or give the uint16 2 mm
-    `units` directly, with distance_m None). `out`: an (n, 1206) uint8 buffer to fill instead of allocating one.
-    """
+    """(n, 1206) uint8 packet bytes from (n, 12) azimuths (modulo 36000), (n, 12, 32) ranges (through
+    `distance_units`; or the uint16 2 mm `units`, distance_m None) and intensities, and (n,) timestamps; `out`: an
+    (n, 1206) uint8 buffer to fill instead of allocating one."""
     az = np.asarray(azimuth_cdeg)
     n = az.shape[0]
     if az.shape != (n, BLOCKS_PER_PACKET):
@@ -220,62 +217,39 @@ class FiringSchedule:
     """When each firing of n consecutive packets happens and at which block azimuth."""
 
     t_first_ns: np.ndarray  # (n,) int64 time of each packet's first firing
-    t_offset_ns: np.ndarray  # (12, 32) float64 firing time after the packet's first firing
     azimuth_cdeg: np.ndarray  # (n, 12) uint16 block azimuths, 0..35999
 
 
 def firing_schedule(
     t0_ns: int, azimuth0_deg: float, first_packet: int, n_packets: int, rpm: float = DEFAULT_RPM
 ) -> FiringSchedule:
-    """Packets first_packet .. first_packet+n-1 of a head spinning at `rpm` that fired packet 0 at t0 and azimuth0.
-
-    Packets are counted from 0 so that long runs do not accumulate rounding: packet k starts at
-    t0 + k * 552.96 us exactly (rounded to the ns); the block azimuth is the head angle at the block's
-    first firing, rounded to 0.01 deg.
-    """
+    """Packets first_packet .. first_packet+n-1 of a head spinning at `rpm` that fired packet 0 at t0 and azimuth0:
+    packet k starts at t0 + k * 552.96 us exactly (counted from 0, so no rounding accumulates; to the ns), a block's
+    azimuth is the head angle at its first firing, to 0.01 deg."""
     k = np.arange(first_packet, first_packet + n_packets, dtype=np.int64)
     t_first = t0_ns + (k * 552_960_000) // 1000  # 552.96 us in ps, exact integer arithmetic
     block_us = k[:, None] * PACKET_DURATION_US + np.arange(BLOCKS_PER_PACKET)[None, :] * FIRING_CYCLE_US
     az = azimuth0_deg * 100.0 + block_us * 1e-6 * (rpm / 60.0) * AZIMUTH_UNITS_PER_REV
     az_units = np.mod(np.rint(az).astype(np.int64), AZIMUTH_UNITS_PER_REV).astype(np.uint16)
-    return FiringSchedule(t_first_ns=t_first, t_offset_ns=firing_offsets_us() * 1e3, azimuth_cdeg=az_units)
-
-
-def packets_per_revolution(rpm: float = DEFAULT_RPM) -> float:
-    """Mean packets in one revolution (180.84 at 600 rpm)."""
-    return PACKETS_PER_S * 60.0 / rpm
+    return FiringSchedule(t_first_ns=t_first, azimuth_cdeg=az_units)
 
 
 def calibration_dict() -> dict:
     """The 32E calibration in the ROS velodyne driver's YAML layout (as 32db.yaml; read by velodyne-decoder too)."""
-    lasers = [
-        {
-            "dist_correction": 0.0,
-            "dist_correction_x": 0.0,
-            "dist_correction_y": 0.0,
-            "focal_distance": 0.0,
-            "focal_slope": 0.0,
-            "horiz_offset_correction": 0.0,
-            "laser_id": i,
-            "rot_correction": 0.0,
-            "vert_correction": float(math.radians(float(VERTICAL_ANGLE_DEG[i]))),
-            "vert_offset_correction": 0.0,
-        }
-        for i in range(N_LASERS)
-    ]
+
+    def laser(i: int) -> dict:  # its keys in alphabetical order, as 32db.yaml lists them
+        vert = float(math.radians(float(VERTICAL_ANGLE_DEG[i])))
+        return dict(sorted({**dict.fromkeys(CORRECTIONS, 0.0), "laser_id": i, "vert_correction": vert}.items()))
+
+    lasers = [laser(i) for i in range(N_LASERS)]
     return {"lasers": lasers, "num_lasers": N_LASERS, "distance_resolution": DISTANCE_RESOLUTION_M}
-
-
-def calibration_yaml() -> str:
-    """The calibration file's text."""
-    import yaml
-
-    head = "# Velodyne HDL-32E calibration (velodyne_pointcloud format), written by toolkit\n"
-    return head + yaml.safe_dump(calibration_dict(), sort_keys=False, default_flow_style=None, width=120)
 
 
 def write_calibration(path: str | os.PathLike[str]) -> None:
     """Write the calibration YAML atomically."""
+    import yaml
+
     from toolkit.io.atomic import write_text
 
-    write_text(path, calibration_yaml())
+    head = "# Velodyne HDL-32E calibration (velodyne_pointcloud format), written by toolkit\n"
+    write_text(path, head + yaml.safe_dump(calibration_dict(), sort_keys=False, default_flow_style=None, width=120))

@@ -30,11 +30,11 @@ import numpy as np
 
 from toolkit import geometry as geo
 from toolkit.errors import InputError
+from toolkit.ros.typestores import norm_type
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 VELODYNE_SCAN = "velodyne_msgs/msg/VelodyneScan"
 TFMESSAGE = "tf2_msgs/msg/TFMessage"
-LIDAR_TYPES = (POINTCLOUD2, VELODYNE_SCAN)
 FRD_TO_FLU = geo.FRD_TO_FLU  # p_flu = D p_frd (Ford's body frame to REP-103)
 REVOLUTION_NS = 100_000_000  # HDL-32E at 600 rpm
 PACKET_BYTES = 1206  # toolkit.lidar.hdl32e.PACKET_BYTES (VelodynePacket.data: uint8[1206])
@@ -72,11 +72,6 @@ class Revolution:
         return len(self.xyz_m)
 
 
-def norm_type(msgtype: str) -> str:
-    parts = msgtype.split("/")
-    return f"{parts[0]}/msg/{parts[-1]}" if len(parts) == 2 else msgtype
-
-
 def lidar_topics(channels: dict[str, str], vehicle: int) -> list[str]:
     """The vehicle's PointCloud2 topics (`/v<N>/...`), sorted; its VelodyneScan topics when it has none."""
     prefix = f"/v{vehicle}/"
@@ -98,23 +93,8 @@ def select_sensors(topics: list[str], sensors: Iterable[str] | None) -> list[str
     return out
 
 
-def scan_points(msg) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(N, 3) points in the sensor frame, (N,) float32 intensities and (N,) float32 firing times after the header
-    stamp of a deserialized VelodyneScan, decoded as velodyne_pointcloud's Transform nodelet does (model 32E,
-    min_range 3.0, max_range 130.0). The times count from the last packet's stamp, which velodyne_driver gives the
-    scan (differences of packet stamps: the same whether convert moved them to GPS time with the header or not)."""
-    from toolkit.lidar import hdl32e
-
-    if not msg.packets:
-        return np.zeros((0, 3)), np.zeros(0, np.float32), np.zeros(0, np.float32)
-    pts = hdl32e.packet_points(hdl32e.decode_packets(np.stack([np.asarray(p.data, np.uint8) for p in msg.packets])))
-    pk_ns = np.array([int(p.stamp.sec) * 1_000_000_000 + int(p.stamp.nanosec) for p in msg.packets], np.int64)
-    t_rel = (pk_ns[pts.packet] - pk_ns[-1]) * 1e-9 + pts.time_offset_us * 1e-6
-    return pts.xyz_m, pts.intensity.astype(np.float32), t_rel.astype(np.float32)
-
-
-def cloud_points(msg, xyz_dtype=np.float64) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(N, 3) x, y, z (`xyz_dtype`), (N,) float32 intensity (0 without one) and (N,) float32 time after the header stamp
+def cloud_points(msg) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(N, 3) float64 x, y, z, (N,) float32 intensity (0 without one) and (N,) float32 time after the header stamp
     (0 without a `time` field) of a deserialized PointCloud2; rows of NaN coordinates (a non-dense cloud's holes)
     dropped."""
     rec = cloud_record(msg)
@@ -122,7 +102,7 @@ def cloud_points(msg, xyz_dtype=np.float64) -> tuple[np.ndarray, np.ndarray, np.
         return np.zeros((0, 3)), np.zeros(0, np.float32), np.zeros(0, np.float32)
     n_points = len(rec)
     names = rec.dtype.names
-    xyz = np.empty((n_points, 3), xyz_dtype)
+    xyz = np.empty((n_points, 3))
     xyz[:, 0], xyz[:, 1], xyz[:, 2] = rec["x"], rec["y"], rec["z"]
     inten = rec["intensity"].astype(np.float32) if "intensity" in names else np.zeros(n_points, np.float32)
     t_rel = rec["time"].astype(np.float32) if "time" in names else np.zeros(n_points, np.float32)
@@ -158,7 +138,7 @@ def cloud_record(msg) -> np.ndarray | None:
 
 
 def cloud_body_points(msg, rot: np.ndarray, trans: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """`cloud_points(msg, np.float32)` with the points moved to the body frame (float32 `R p + t`, as numpy's
+    """`cloud_points(msg)` in float32 with the points moved to the body frame (float32 `R p + t`, as numpy's
     float32 matmul) and the times counted from the last point's (`time` counts from the scan's first packet, the
     stamp is its last's), in one compiled pass over the cloud's fields in place."""
     from toolkit.lidar.decode import cloud_to_body
@@ -234,12 +214,9 @@ def iter_sensor_revolutions(
     """Every `every_n`-th revolution (counted per topic from the topic's start) stamped in [t0_ns, t1_ns] of the
     vehicle's chosen LiDAR topics (PointCloud2, else VelodyneScan), in log-time order, in the body frame (the
     parent of the sensor's frame in /tf_static, else the extrinsics files in `calibration_dir`). Nothing without
-    LiDAR topics (see `lidar_topics` to tell).
-
-    Read straight from the MCAP's chunks (toolkit.io.topics.iter_message_batches: only the chunks holding these
-    topics, into one reused buffer): a VelodyneScan's packets are decoded from the message bytes by the compiled
-    decoder (toolkit.lidar.decode.BodyDecoder, no message objects), a PointCloud2's fields viewed in place; the
-    points are those of `scan_points` / `cloud_points` moved by `R p + t` in float32, bit for bit."""
+    LiDAR topics (see `lidar_topics` to tell). Read straight from the MCAP's chunks (io.topics.iter_message_batches,
+    one reused buffer): a VelodyneScan's packets decoded from the bytes (lidar.decode.BodyDecoder: hdl32e's points),
+    a PointCloud2's fields viewed in place; moved by `R p + t` in float32."""
     from toolkit.io.topics import iter_message_batches
     from toolkit.lidar.decode import BodyDecoder
     from toolkit.ros.typestores import ros2_typestore  # velodyne_msgs registered
@@ -282,18 +259,16 @@ def iter_sensor_revolutions(
                 frame = (_scan_frame(buf, off, n) if scans else msg.header.frame_id).lstrip("/")
                 sensor = frame.rsplit("/", 1)[-1]  # `v2/lidar_red` (convert's tf prefix) -> lidar_red
                 if frame not in body32:
-                    if frame not in extrinsics and calibration_dir is not None:
+                    found = extrinsics.get(frame)
+                    if found is None and calibration_dir is not None:
                         found = file_extrinsics(Path(calibration_dir), sensor)
-                        if found is not None:
-                            extrinsics[frame] = found
-                    if frame not in extrinsics:
+                    if found is None:
                         raise InputError(
                             f"{path}: no /tf_static transform to the LiDAR frame {frame!r} of {topic} (nor an "
                             f"extrinsics_{sensor}.yaml beside the input); convert the bags with their extrinsics files"
                         )
-                    r_bs, t_bs = extrinsics[frame]
                     # p_body = R p_lidar + t in float32 (the points' 2 mm resolution is far above its epsilon)
-                    body32[frame] = (r_bs.astype(np.float32), t_bs.astype(np.float32))
+                    body32[frame] = (found[0].astype(np.float32), found[1].astype(np.float32))
                 rot, trans = body32[frame]
                 if scans:
                     data_off, stamp_off = _packet_offsets(buf, off, n, topic)
@@ -367,14 +342,12 @@ def _packet_offsets(buf: np.ndarray, off: int, n: int, topic: str) -> tuple[np.n
 def recut_revolutions(
     revolutions: Iterable[SensorRevolution], seam_rad: float = np.pi, joined: bool = True
 ) -> Iterator[SensorRevolution | RecutParts]:
-    """Each sensor's revolutions re-cut where it looks towards body azimuth `seam_rad` (default: straight back),
-    so what lies ahead is scanned in one sweep: a message's revolution starts wherever the spin happened to be
-    (ahead, in the synthetic rig and often on a real one), and a lead vehicle straight ahead then has half its
-    rear face from the start and half from the end of the revolution, 100 ms apart, sheared by the relative
-    motion (degrees of yaw at a few m/s). A re-cut revolution is the previous message's points after its seam
-    time and this message's before its own, stamped at the previous seam; the first message's head and the
-    last one's tail (partial revolutions) are dropped. Per sensor, one message held. `joined=False`: each as its
-    RecutParts, which `merge_revolutions` / `single_revolutions` join with the rest of the rig in one copy."""
+    """Each sensor's revolutions re-cut where it looks towards body azimuth `seam_rad` (default: straight back), so
+    what lies ahead is scanned in one sweep (a message's revolution starts wherever the spin was, often ahead: a lead
+    straight ahead would show half its rear face 100 ms after the other half, sheared by the relative motion). A
+    re-cut revolution is the previous message's points after its seam time and this message's before its own,
+    stamped at the previous seam; the first head and last tail (partial revolutions) are dropped, one message held
+    per sensor. `joined=False`: each as its RecutParts, which the merges join with the rig's others in one copy."""
     held: dict[str, tuple[SensorRevolution, float, bool]] = {}
     for rev in revolutions:
         cut = _seam_time_s(rev, seam_rad)
@@ -385,8 +358,8 @@ def recut_revolutions(
             continue
         p, p_cut, p_in_order = prev
         t0 = p.t_ns + round(p_cut * 1e9)
-        tail = _after(p.t_rel_s, p_cut, p_in_order)
-        head = _before(rev.t_rel_s, cut, in_order)
+        tail = _side(p.t_rel_s, p_cut, p_in_order, after=True)
+        head = _side(rev.t_rel_s, cut, in_order, after=False)
         shift_prev = np.float32((p.t_ns - t0) * 1e-9)
         shift_now = np.float32((rev.t_ns - t0) * 1e-9)
         parts = RecutParts(rev.frame, rev.topic, t0, ((p, tail, shift_prev), (rev, head, shift_now)))
@@ -419,19 +392,13 @@ class RecutParts:
         )
 
 
-def _after(t_s: np.ndarray, cut_s: float, in_order: bool) -> slice | np.ndarray:
-    """The points fired at or after `cut_s` (compared in float32, as numpy compares the float32 times with a
-    float): a slice when the times are `in_order` (firing order: a scan's always are), else a mask."""
+def _side(t_s: np.ndarray, cut_s: float, in_order: bool, after: bool) -> slice | np.ndarray:
+    """The points fired at or `after` `cut_s`, else before it (compared in float32, as numpy compares the float32
+    times with a float): a slice when the times are `in_order` (firing order: a scan's always are), else a mask."""
     if in_order:
-        return slice(int(np.searchsorted(t_s, np.float32(cut_s), side="left")), None)
-    return t_s >= cut_s
-
-
-def _before(t_s: np.ndarray, cut_s: float, in_order: bool) -> slice | np.ndarray:
-    """The points fired before `cut_s` (see `_after`)."""
-    if in_order:
-        return slice(0, int(np.searchsorted(t_s, np.float32(cut_s), side="left")))
-    return t_s < cut_s
+        k = int(np.searchsorted(t_s, np.float32(cut_s), side="left"))
+        return slice(k, None) if after else slice(0, k)
+    return t_s >= cut_s if after else t_s < cut_s
 
 
 def _sorted(t_s: np.ndarray) -> bool:

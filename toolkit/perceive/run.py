@@ -101,9 +101,8 @@ def check_output(output: Path, force: bool, suffix: str = ".mcap", option: str =
     output = Path(output)
     if output.suffix != suffix:
         raise ConfigError(f"{option} {output}: give a {suffix} file name")
-    folder = output.parent
-    while not folder.exists() and folder != folder.parent:
-        folder = folder.parent
+    missing = missing_folders([output])
+    folder = missing[0].parent if missing else output.parent
     if not folder.is_dir():
         raise InputError(f"cannot write {output}: {folder} is a file, not a folder; choose another {option}")
     check_writable(output, force)
@@ -329,24 +328,17 @@ def _wrong_to(inp: DetectInput, series: DetectionSeries, cfg: FuseConfig) -> tup
     vehicle = cfg.detect.vehicle_box_center_m
     found = nearest_objects(objects, inp.follower_truth, series.t_ns[wrong], series.rel[wrong], vehicle)
     near = 0.5 * cfg.detect.vehicle_length_m
-
-    def label(name: str, role: str, d: float) -> str:
-        if role == "lead":
-            return "the lead, misplaced"
-        return name if np.isfinite(d) and d < near else "nothing"
-
-    names = [label(*f) for f in found]
+    names = [
+        "the lead, misplaced" if role == "lead" else (name if np.isfinite(d) and d < near else "nothing")
+        for name, role, d in found
+    ]
     return tuple(Counter(names).most_common())
 
 
 def _box_origins(series: DetectionSeries, vehicle) -> tuple[np.ndarray, np.ndarray]:
-    """Each box's body origin (B, 3) and (x, y, yaw) covariance (B, 3, 3): the series' own when it carries them,
-    else the origin by the vehicle model (o = c - R(yaw) box_center_m, as toolkit.detect.boxfit maps it) and the
-    covariance known for the associated box only (its relative pose's), -1 ("unknown") for the others."""
-    origin = getattr(series, "box_origin_m", None)
-    cov = getattr(series, "box_cov", None)
-    if origin is not None and cov is not None:
-        return origin, cov
+    """Each box's body origin (B, 3) by the vehicle model (o = c - R(yaw) box_center_m, as toolkit.detect.boxfit
+    maps it) and (x, y, yaw) covariance (B, 3, 3), known for the associated box only (its relative pose's), -1
+    ("unknown") for the others."""
     c = np.asarray(series.box_center_m, np.float64)
     yaw = np.asarray(series.box_yaw_rad, np.float64)
     dx, dy, dz = vehicle.box_center_m
@@ -374,8 +366,6 @@ def _estimate_at(est: Trajectory, t_ns: np.ndarray) -> Trajectory:
 
 
 def _metadata(inp: DetectInput, cfg: FuseConfig, report: DetectionReport) -> dict[str, dict[str, str]]:
-    import json
-
     from toolkit.config import config_to_dict
     from toolkit.record.flatten import text_config
 
