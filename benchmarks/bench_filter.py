@@ -26,10 +26,12 @@ import time
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
 from toolkit import geometry as geo
 from toolkit.filter import kernel as K
 from toolkit.filter import node
+from toolkit.filter.config import EkfConfig
 
 DT_NS = 5_000_000
 
@@ -59,28 +61,33 @@ def run_ours(z: np.ndarray, c: np.ndarray, publish: bool):
         keep = sched.code == K.OP_PROCESS
         sched = node.Schedule(sched.code[keep], sched.arg[keep], sched.t[keep], 0, 0)
     cov6 = np.ascontiguousarray(np.broadcast_to(c, (n, 6, 6)))
-    args = (
-        t,
-        [z],
-        [mask],
-        [cov6],
-        [np.zeros(n, np.int64)],
-        np.zeros(n, np.int64),
-        np.arange(n, dtype=np.int64),
-        np.zeros(1, np.int64),
-        np.zeros((1, 15)),
-        np.zeros((1, 3)),
-        np.full(1, np.inf),
-        np.zeros(15),
-        np.eye(15) * 1e-9,
-        np.diag(K.DEFAULT_PROCESS_NOISE_DIAG),
-        False,
-        False,
-        9.80665,
+    packed = node.Packed(
+        t_ns=t,
+        log_t_ns=t,
+        seq=np.arange(n),
+        stream=np.zeros(n, np.int64),
+        row=np.arange(n, dtype=np.int64),
+        z=[z],
+        mask=[mask],
+        cov6=[cov6],
+        flags=[np.zeros(n, np.int64)],
+        off_s=np.zeros(1, np.int64),
+        dex_s=np.zeros((1, 15)),
+        lever_s=np.zeros((1, 3)),
+        thresh_s=np.full(1, np.inf),
     )
+    config = EkfConfig()  # robot_localization's defaults: P0 1e-9 I, its process noise, no 2D mode
     w0, c0 = time.perf_counter(), time.process_time()
-    out = node.execute(sched, *args)
+    out = node.execute(sched, packed, config)
     return out, time.perf_counter() - w0, time.process_time() - c0
+
+
+@njit(cache=True)
+def _model(x: np.ndarray, dt: float, A: np.ndarray, J: np.ndarray) -> None:
+    """The kernel's transfer function and Jacobian at x (what its predict inlines), for filterpy's F."""
+    sr, cr, sp, cp, sy, cy = np.sin(x[3]), np.cos(x[3]), np.sin(x[4]), np.cos(x[4]), np.sin(x[5]), np.cos(x[5])
+    K._transfer(sr, cr, sp, cp, sy, cy, dt, A)
+    K._jacobian(x, sr, cr, sp, cp, sy, cy, dt, A, J, False)
 
 
 def run_filterpy(z: np.ndarray, c: np.ndarray):
@@ -117,8 +124,7 @@ def run_filterpy(z: np.ndarray, c: np.ndarray):
     w0, c0 = time.perf_counter(), time.process_time()
     for i in range(1, n):
         xs = f.x[:, 0]
-        K.fill_transfer(xs, dt, A)
-        K.fill_jacobian(xs, dt, A, J, False)
+        _model(np.ascontiguousarray(xs), dt, A, J)
         f.F = J
         f.predict()
         f.x[3:6, 0] = (f.x[3:6, 0] + np.pi) % (2 * np.pi) - np.pi

@@ -52,10 +52,6 @@ class SensorConfig:
             object.__setattr__(self, "relative", False)
 
 
-def _diag(values) -> np.ndarray:
-    return np.diag(np.asarray(values, float))
-
-
 @dataclass(frozen=True)
 class EkfConfig:
     """The parameters of one robot_localization EKF node (defaults are robot_localization's).
@@ -64,7 +60,7 @@ class EkfConfig:
     and corrects at every measurement in stamp order and publishes after each.
     differential_covariance: "correct" (default; velocity covariance propagated with 1/dt^2 in the body
     frame) or "ros" (robot_localization's (C_k + C_k-1) * dt). jacobian: "correct" (default) or "ros"
-    (ekf.cpp's sign defect in d yaw / d pitch, see kernel.fill_jacobian). acceleration_lever_arm: subtract the
+    (ekf.cpp's sign defect in d yaw / d pitch, see kernel._jacobian). acceleration_lever_arm: subtract the
     centripetal term omega x (omega x r) of an IMU mounted at r (robot_localization ignores it).
     """
 
@@ -76,8 +72,8 @@ class EkfConfig:
     base_link_frame: str = "base_link"
     base_link_frame_output: str | None = None
     world_frame: str | None = None  # default odom_frame
-    process_noise: np.ndarray = field(default_factory=lambda: _diag(K.DEFAULT_PROCESS_NOISE_DIAG))
-    initial_estimate_covariance: np.ndarray = field(default_factory=lambda: _diag(K.DEFAULT_INITIAL_COVARIANCE_DIAG))
+    process_noise: np.ndarray = field(default_factory=lambda: K.DEFAULT_PROCESS_NOISE_DIAG.copy())  # diagonals: 15x15
+    initial_estimate_covariance: np.ndarray = field(default_factory=lambda: K.DEFAULT_INITIAL_COVARIANCE_DIAG.copy())
     initial_state: np.ndarray = field(default_factory=lambda: np.zeros(15))
     dynamic_process_noise_covariance: bool = False
     smooth_lagged_data: bool = False

@@ -23,6 +23,27 @@ import numpy as np
 from numba import njit
 
 from toolkit.filter import kernel as K
+from toolkit.filter.config import EkfConfig
+
+
+@dataclass(frozen=True)
+class Packed:
+    """Every stream's measurements indexed together (the kernel's inputs): per-measurement stamps,
+    order and (stream, row); the streams' value arrays stay per stream (no concatenated copies)."""
+
+    t_ns: np.ndarray
+    log_t_ns: np.ndarray
+    seq: np.ndarray
+    stream: np.ndarray
+    row: np.ndarray
+    z: list[np.ndarray]
+    mask: list[np.ndarray]
+    cov6: list[np.ndarray]
+    flags: list[np.ndarray]
+    off_s: np.ndarray  # (S,) per stream
+    dex_s: np.ndarray  # (S, 15)
+    lever_s: np.ndarray  # (S, 3)
+    thresh_s: np.ndarray  # (S,)
 
 
 @dataclass(frozen=True)
@@ -114,17 +135,24 @@ def _grow(code, arg, tt):
 
 
 @njit(cache=True, inline="always")
-def _emit_process(code, arg, tt, no, i, t, initialized, last_t):
-    """Append OP_PROCESS i (stamp t), growing the buffers when needed; the last measurement time advances
-    only forward (the first measurement sets it). Returns the buffers, the new length and last time."""
+def _emit(code, arg, tt, no, op, a, t):
+    """Append operation `op` (argument a, time t), growing the buffers when needed; returns them and the new length."""
     if no + 3 >= code.shape[0]:
         code, arg, tt = _grow(code, arg, tt)
-    code[no] = K.OP_PROCESS
-    arg[no] = i
+    code[no] = op
+    arg[no] = a
     tt[no] = t
+    return code, arg, tt, no + 1
+
+
+@njit(cache=True, inline="always")
+def _emit_process(code, arg, tt, no, i, t, initialized, last_t):
+    """Append OP_PROCESS i (stamp t); the last measurement time advances only forward (the first measurement
+    sets it). Returns the buffers, the new length and last time."""
+    code, arg, tt, no = _emit(code, arg, tt, no, K.OP_PROCESS, i, t)
     if not initialized or t >= last_t:
         last_t = t
-    return code, arg, tt, no + 1, last_t
+    return code, arg, tt, no, last_t
 
 
 @njit(cache=True, nogil=True)
@@ -199,12 +227,7 @@ def _timer_schedule(
                 if rid >= 0:
                     n_rev += 1
                     rt = st_t[rid % ring]
-                    if no + 2 >= code.shape[0]:
-                        code, arg, tt = _grow(code, arg, tt)
-                    code[no] = K.OP_RESTORE
-                    arg[no] = rid
-                    tt[no] = rt
-                    no += 1
+                    code, arg, tt, no = _emit(code, arg, tt, no, K.OP_RESTORE, rid, rt)
                     last_t = rt
                     while m_hi > m_lo and t_ns[mh[(m_hi - 1) % (n + 1)]] > rt:
                         m_hi -= 1
@@ -225,10 +248,7 @@ def _timer_schedule(
                     if m_hi - m_lo > n + 1:
                         m_lo = m_hi - (n + 1)
                     if hsize == 0 or abs(ht[0] - last_t) > 1:
-                        code[no] = K.OP_SAVE
-                        arg[no] = s_hi
-                        tt[no] = last_t
-                        no += 1
+                        code, arg, tt, no = _emit(code, arg, tt, no, K.OP_SAVE, s_hi, last_t)
                         st_t[s_hi % ring] = last_t
                         s_hi += 1
                         if s_hi - s_lo > ring:
@@ -239,21 +259,11 @@ def _timer_schedule(
             if now - last_t >= timeout_ns:
                 predict_flag = True
         if initialized and predict_flag:
-            if no + 2 >= code.shape[0]:
-                code, arg, tt = _grow(code, arg, tt)
             if now != last_t:
-                code[no] = K.OP_PREDICT_TO
-                arg[no] = 0
-                tt[no] = now
-                no += 1
+                code, arg, tt, no = _emit(code, arg, tt, no, K.OP_PREDICT_TO, 0, now)
             last_t = now
         if initialized and (last_t > last_pub or permit):
-            if no + 2 >= code.shape[0]:
-                code, arg, tt = _grow(code, arg, tt)
-            code[no] = K.OP_PUBLISH
-            arg[no] = n_pub
-            tt[no] = last_t
-            no += 1
+            code, arg, tt, no = _emit(code, arg, tt, no, K.OP_PUBLISH, n_pub, last_t)
             n_pub += 1
             last_pub = last_t
         if smooth:
@@ -265,22 +275,20 @@ def _timer_schedule(
     return code[:no], arg[:no], tt[:no], n_pub, max_states, n_rev
 
 
-def timer_schedule(
-    t_ns: np.ndarray,
-    log_t_ns: np.ndarray,
-    seq: np.ndarray,
-    frequency_hz: float,
-    sensor_timeout_s: float,
-    smooth_lagged_data: bool = False,
-    history_length_s: float = 0.0,
-    predict_to_current_time: bool = False,
-    permit_corrected_publication: bool = False,
-) -> Schedule:
-    """The operations of robot_localization's timer loop over a bag played with sim time."""
+def make_schedule(config: EkfConfig, packed: Packed) -> Schedule:
+    """The node's operations over the packed measurements: robot_localization's timer loop, or per message."""
+    if config.mode == "per_message":
+        return per_message_schedule(packed.t_ns, packed.seq)
+    return timer_schedule(packed.t_ns, packed.log_t_ns, packed.seq, config)
+
+
+def timer_schedule(t_ns: np.ndarray, log_t_ns: np.ndarray, seq: np.ndarray, config: EkfConfig) -> Schedule:
+    """The operations of robot_localization's timer loop over a bag played with sim time (config's frequency,
+    sensor_timeout, smooth_lagged_data and history_length, predict_to_current_time, permit_corrected_publication)."""
     n = len(t_ns)
     if n == 0:
         return Schedule(np.zeros(0, np.int8), np.zeros(0, np.int64), np.zeros(0, np.int64), 0, 0)
-    period = round(1e9 / float(frequency_hz))
+    period = round(1e9 / float(config.frequency))
     if period <= 0:
         period = 1
     arrival = np.lexsort((seq, log_t_ns)).astype(np.int64)
@@ -298,11 +306,11 @@ def timer_schedule(
         tick0,
         period,
         n_ticks,
-        bool(smooth_lagged_data),
-        round(abs(history_length_s) * 1e9),
-        round(sensor_timeout_s * 1e9),
-        bool(predict_to_current_time),
-        bool(permit_corrected_publication),
+        bool(config.smooth_lagged_data),
+        round(abs(config.history_length) * 1e9),
+        round(config.timeout_s * 1e9),
+        bool(config.predict_to_current_time),
+        bool(config.permit_corrected_publication),
     )
     return Schedule(code, arg, tt, int(n_pub), int(n_slots) + 1, int(n_rev))
 
@@ -320,31 +328,12 @@ class NodeOutput:
 
 
 def execute(
-    schedule: Schedule,
-    t_ns: np.ndarray,
-    z: list[np.ndarray],
-    mask: list[np.ndarray],
-    cov6: list[np.ndarray],
-    flags: list[np.ndarray],
-    stream: np.ndarray,
-    row: np.ndarray,
-    off_s: np.ndarray,
-    dex_s: np.ndarray,
-    lever_s: np.ndarray,
-    thresh_s: np.ndarray,
-    x0: np.ndarray,
-    P0: np.ndarray,
-    Q: np.ndarray,
-    dynamic_q: bool,
-    two_d: bool,
-    gravity: float,
-    ros_jacobian: bool = False,
-    flat: tuple[np.ndarray, ...] | None = None,
+    schedule: Schedule, packed: Packed, config: EkfConfig, flat: tuple[np.ndarray, ...] | None = None
 ) -> NodeOutput:
-    """Run a schedule in one compiled call. Measurement m is row `row[m]` of stream `stream[m]`, whose
-    arrays are z[s] (n_s, 15), mask[s] (n_s, 15) bool, cov6[s] (n_s, 6, 6), flags[s] (n_s,) int64.
-    `flat`: kernel.flatten_streams of those, when the caller already has it."""
-    n = len(t_ns)
+    """Run a schedule over the packed measurements in one compiled call, with the node's parameters from config.
+    `flat`: kernel.flatten_streams of the packed per-stream arrays, when the caller already has it."""
+    p = packed
+    n = len(p.t_ns)
     m = schedule.n_publish
     out_t = np.zeros(m, np.int64)
     out_x = np.zeros((m, 15))
@@ -353,31 +342,31 @@ def execute(
     d_innov = np.empty((n, 15))  # every processed row is written; the rest set to NaN below
     d_nis = np.empty(n)
     d_status = np.zeros(n, np.int8)
-    zf, mf, cf, ff, rf, crf = K.flatten_streams(z, mask, cov6, flags, stream, row) if flat is None else flat
+    zf, mf, cf, ff, rf, crf = K.flatten_streams(p.z, p.mask, p.cov6, p.flags, p.stream, p.row) if flat is None else flat
     n_pub = K.run_ops_flat(
         schedule.code,
         schedule.arg,
         schedule.t,
-        np.ascontiguousarray(t_ns, np.int64),
+        np.ascontiguousarray(p.t_ns, np.int64),
         zf,
         mf,
         cf,
         ff,
-        np.ascontiguousarray(stream, np.int64),
+        np.ascontiguousarray(p.stream, np.int64),
         rf,
         crf,
-        np.ascontiguousarray(off_s, np.int64),
-        np.ascontiguousarray(dex_s, np.float64).reshape(-1, 15),
-        np.ascontiguousarray(lever_s, np.float64).reshape(-1, 3),
-        np.ascontiguousarray(thresh_s, np.float64),
-        np.ascontiguousarray(x0, np.float64),
-        np.ascontiguousarray(P0, np.float64),
-        np.ascontiguousarray(Q, np.float64),
-        bool(dynamic_q),
-        bool(two_d),
-        float(gravity),
+        np.ascontiguousarray(p.off_s, np.int64),
+        np.ascontiguousarray(p.dex_s, np.float64).reshape(-1, 15),
+        np.ascontiguousarray(p.lever_s, np.float64).reshape(-1, 3),
+        np.ascontiguousarray(p.thresh_s, np.float64),
+        np.ascontiguousarray(config.initial_state, np.float64),
+        np.ascontiguousarray(config.initial_estimate_covariance, np.float64),
+        np.ascontiguousarray(config.process_noise, np.float64),
+        bool(config.dynamic_process_noise_covariance),
+        bool(config.two_d_mode),
+        float(config.gravitational_acceleration),
         int(schedule.n_slots),
-        bool(ros_jacobian),
+        config.jacobian == "ros",
         out_t,
         out_x,
         out_pc,

@@ -36,10 +36,9 @@ import numpy as np
 
 from toolkit import geometry as geo
 from toolkit.errors import InputError
-from toolkit.filter.kernel import FLAG_ACC_CENTRIPETAL, FLAG_ACC_GRAVITY_FROM_STATE, FLAG_TWIST_LEVER, _all_rows_equal
+from toolkit.filter import kernel as K
 from toolkit.trajectory import Trajectory
 
-TWO_D_FORCED = (2, 3, 4, 8, 9, 10, 14)  # z, roll, pitch, vz, vroll, vpitch, az
 TWO_D_VARIANCE = 1e-6
 
 
@@ -304,9 +303,9 @@ def _finish(
     n = len(t)
     dex = np.zeros(15)
     if frames.two_d:
-        z[:, list(TWO_D_FORCED)] = 0.0
-        mask[:, list(TWO_D_FORCED)] = True
-        for s in TWO_D_FORCED:
+        z[:, list(K.TWO_D_FORCED)] = 0.0
+        mask[:, list(K.TWO_D_FORCED)] = True
+        for s in K.TWO_D_FORCED:
             if off <= s < off + 6:
                 cov6[:, s - off, s - off] = TWO_D_VARIANCE
             else:
@@ -382,55 +381,38 @@ def _pose_part(
     n = len(t)
     q = _clean_quat(q)
     upd = np.asarray(upd, bool)
+    p_tf, q_tf, r_mask = np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]), np.eye(3)  # mask and covariance rotation
     if imu_mount is not None:
         # body attitude from the IMU's: R_wb = R_wi R_bi^T; mask and covariance turned by the mounting yaw
         q = geo.quat_multiply(q, np.broadcast_to(geo.quat_conjugate(imu_mount), q.shape))
         r_mask = _yaw_matrix(imu_mount)
-        r_tf = np.eye(3)
-        p_tf = np.zeros(3)
-        q_tf = np.array([0.0, 0.0, 0.0, 1.0])
-    elif differential:
-        r_mask = np.eye(3)
-        r_tf = np.eye(3)
-        p_tf, q_tf = np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0])
-    else:
+    elif not differential:
         p_tf, q_tf = _lookup(frames, frames.world, msg_frame, name)
-        r_tf = geo.quat_to_matrix(q_tf)
-        r_mask = r_tf
+        r_mask = geo.quat_to_matrix(q_tf)
     upd_pos = _mask_rows(r_mask, upd[0:3])
     upd_rot = _mask_rows(r_mask, upd[3:6])
-    cov = _rotate_stack(_rot6(r_mask if imu_mount is not None else r_tf), cov)
+    cov = _rotate_stack(_rot6(r_mask), cov)
 
     if differential:
-        # consecutive accepted poses -> body-frame velocity (ros_filter.cpp 7a-7e)
-        if n < 2:
-            z = np.zeros((0, 15))
-            mask = np.zeros((0, 15), bool)
-            cov6 = np.zeros((0, 6, 6))
-            keep = slice(0, 0)
-        else:
-            pp, qp = p[:-1], q[:-1]
-            dp, dq = geo.relative(pp, qp, p[1:], q[1:])
-            dt = (t[1:] - t[:-1]).astype(float) * 1e-9
-            with np.errstate(divide="ignore", invalid="ignore"):
-                v = dp / dt[:, None]
-                w = geo.rpy_from_quat(dq) / dt[:, None]
-                if frames.differential_covariance == "ros":
-                    c = (cov[1:] + cov[:-1]) * dt[:, None, None]
-                else:
-                    rb = _rot6(np.swapaxes(geo.quat_to_matrix(qp), -1, -2))
-                    c = rb @ (cov[1:] + cov[:-1]) @ np.swapaxes(rb, -1, -2) / (dt * dt)[:, None, None]
-            z = np.zeros((n - 1, 15))
-            z[:, 6:9] = v
-            z[:, 9:12] = w
-            mask = np.zeros((n - 1, 15), bool)
-            mask[:, 6:9] = upd_pos
-            mask[:, 9:12] = upd_rot
-            cov6 = c
-            keep = slice(1, n)
-        return _finish(
-            name, sensor.name, threshold, t[keep], log_t[keep], idx[keep], part, z, mask, cov6, 6, frames, counts
-        )
+        # consecutive accepted poses -> body-frame velocity (ros_filter.cpp 7a-7e); none from fewer than two
+        pp, qp = p[:-1], q[:-1]
+        dp, dq = geo.relative(pp, qp, p[1:], q[1:])
+        dt = (t[1:] - t[:-1]).astype(float) * 1e-9
+        with np.errstate(divide="ignore", invalid="ignore"):
+            v = dp / dt[:, None]
+            w = geo.rpy_from_quat(dq) / dt[:, None]
+            if frames.differential_covariance == "ros":
+                cov6 = (cov[1:] + cov[:-1]) * dt[:, None, None]
+            else:
+                rb = _rot6(np.swapaxes(geo.quat_to_matrix(qp), -1, -2))
+                cov6 = rb @ (cov[1:] + cov[:-1]) @ np.swapaxes(rb, -1, -2) / (dt * dt)[:, None, None]
+        z = np.zeros((len(dt), 15))
+        z[:, 6:9] = v
+        z[:, 9:12] = w
+        mask = np.zeros((len(dt), 15), bool)
+        mask[:, 6:9] = upd_pos
+        mask[:, 9:12] = upd_rot
+        return _finish(name, sensor.name, threshold, t[1:], log_t[1:], idx[1:], part, z, mask, cov6, 6, frames, counts)
 
     if relative and n:
         p, q = geo.relative(np.broadcast_to(p[0], p.shape), np.broadcast_to(q[0], q.shape), p, q)
@@ -476,7 +458,7 @@ def _twist_part(
     mask[:, 9:12] = _mask_rows(r, upd[9:12])
     cov6 = _rotate_stack(_rot6(r), cov)
     lever = np.asarray(p_tf, float)
-    flags = np.full(n, FLAG_TWIST_LEVER if np.any(lever != 0.0) else 0, np.int32)
+    flags = np.full(n, K.FLAG_TWIST_LEVER if np.any(lever != 0.0) else 0, np.int32)
     return _finish(name, sensor.name, threshold, t, log_t, idx, part, z, mask, cov6, 6, frames, counts, flags, lever)
 
 
@@ -489,10 +471,12 @@ def _log_times(series_log: np.ndarray | None, t: np.ndarray) -> np.ndarray:
     return lt
 
 
-def _accepted(t: np.ndarray, log_t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(ok, idx): which messages robot_localization accepts, and their indices in arrival order."""
+def _accepted(t: np.ndarray, series_log: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
+    """(log_t, idx, counts) of an input stamped t: its arrival times, the indices of the messages robot_localization
+    accepts in arrival order, and the counts of messages and of those it drops for an old stamp."""
+    log_t = _log_times(series_log, t)
     ok = accepted_in_arrival_order(t, log_t)
-    return ok, _by_arrival(np.flatnonzero(ok), log_t)
+    return log_t, _by_arrival(np.flatnonzero(ok), log_t), {"old_stamp": int((~ok).sum()), "messages": len(t)}
 
 
 def _part_update(upd: np.ndarray, lo: int, hi: int) -> np.ndarray:
@@ -524,9 +508,7 @@ def _twist_input(
 def pose_streams(sensor, data: Trajectory, frames: Frames) -> list[Stream]:
     """A `poseN` input (PoseWithCovarianceStamped): one stream."""
     t = data.t_ns
-    log_t = _log_times(data.log_t_ns, t)
-    ok, idx = _accepted(t, log_t)
-    counts = {"old_stamp": int((~ok).sum()), "messages": len(t)}
+    log_t, idx, counts = _accepted(t, data.log_t_ns)
     upd = _part_update(sensor.update_vector, 0, 6)
     return [_pose_input(sensor.name, sensor, 0, sensor.rejection_threshold, data, upd, t, log_t, idx, frames, counts)]
 
@@ -534,9 +516,7 @@ def pose_streams(sensor, data: Trajectory, frames: Frames) -> list[Stream]:
 def twist_streams(sensor, data: TwistSeries, frames: Frames) -> list[Stream]:
     """A `twistN` input (TwistWithCovarianceStamped): one stream."""
     t = np.asarray(data.t_ns, np.int64)
-    log_t = _log_times(data.log_t_ns, t)
-    ok, idx = _accepted(t, log_t)
-    counts = {"old_stamp": int((~ok).sum()), "messages": len(t)}
+    log_t, idx, counts = _accepted(t, data.log_t_ns)
     upd = _part_update(sensor.update_vector, 6, 12)
     return [_twist_input(sensor.name, sensor, 0, sensor.rejection_threshold, data, upd, t, log_t, idx, frames, counts)]
 
@@ -544,9 +524,7 @@ def twist_streams(sensor, data: TwistSeries, frames: Frames) -> list[Stream]:
 def odom_streams(sensor, data: OdometrySeries, frames: Frames) -> list[Stream]:
     """An `odomN` input: a pose stream (`NAME_pose`) and a twist stream (`NAME_twist`)."""
     t = data.pose.t_ns
-    log_t = _log_times(data.log_t_ns if data.log_t_ns is not None else data.pose.log_t_ns, t)
-    ok, idx = _accepted(t, log_t)
-    counts = {"old_stamp": int((~ok).sum()), "messages": len(t)}
+    log_t, idx, counts = _accepted(t, data.log_t_ns if data.log_t_ns is not None else data.pose.log_t_ns)
     common = (t, log_t, idx, frames, counts)
     out = []
     pu = _part_update(sensor.update_vector, 0, 6)
@@ -567,7 +545,7 @@ def _take_cov(c: np.ndarray, idx: np.ndarray) -> np.ndarray:
     c = np.asarray(c, float)
     if len(idx) > 1 and len(c) > 1:
         flat = c.reshape(len(c), -1)
-        if flat.flags.c_contiguous and _all_rows_equal(flat):
+        if flat.flags.c_contiguous and K._all_rows_equal(flat):
             return c[idx[:1]]
     return _take(c, idx)
 
@@ -640,7 +618,7 @@ def imu_streams(sensor, data: ImuSeries, frames: Frames) -> list[Stream]:
             # noetic: gravity removed in the IMU frame with the message's orientation, before rotating
             g_imu = geo.quat_rotate(geo.quat_conjugate(_take(q_msg, idx)), np.array([0.0, 0.0, frames.gravity]))
             acc = np.where(no_orient[:, None], acc, acc - g_imu)
-            flags[no_orient] |= FLAG_ACC_GRAVITY_FROM_STATE
+            flags[no_orient] |= K.FLAG_ACC_GRAVITY_FROM_STATE
         z = np.zeros((n, 15))
         z[:, 12:15] = _rows_matmul(acc, r_m.T)
         mask = np.zeros((n, 15), bool)
@@ -650,7 +628,7 @@ def imu_streams(sensor, data: ImuSeries, frames: Frames) -> list[Stream]:
         cov6[:, :3, :3] = c3
         lever = np.asarray(p_m, float)
         if frames.acceleration_lever_arm and np.any(lever != 0.0):
-            flags |= FLAG_ACC_CENTRIPETAL
+            flags |= K.FLAG_ACC_CENTRIPETAL
         thr = _thr(sensor.linear_acceleration_rejection_threshold, sensor.rejection_threshold)
         name, ti, li = f"{sensor.name}_acceleration", _take(t, idx), _take(log_t, idx)
         out.append(_finish(name, sensor.name, thr, ti, li, idx, 2, z, mask, cov6, 12, frames, counts, flags, lever))
