@@ -429,6 +429,14 @@ def test_bag_without_gps_time(tmp_path):
     _cli_fails([str(bag), "-o", str(tmp_path / "o.mcap")], tmp_path, {bag.name}, "/gps_time")
     res = convert([bag], tmp_path / "o.mcap", ConvertOptions(clock_sync=False))  # the explicit way out
     assert res.bags[0].clock is None and res.messages == 60 + 1  # and /v1/tf_static (body -> imu, gps)
+    # a later bag's error: the bags opened before it are closed at once, not when the error (which a caller
+    # may keep, with its traceback's frames) is collected
+    good = tmp_path / "2017-07-24-V2-Log1.bag"
+    write_ford_like_bag(good, 0, n=10)
+    with pytest.raises(InputError, match="/gps_time") as kept:
+        convert([good, bag], tmp_path / "p.mcap", ConvertOptions())
+    fds = Path("/proc/self/fd")
+    assert not [f for f in fds.iterdir() if f.resolve(strict=False).parent == tmp_path.resolve()], kept
 
 
 def test_two_bags_of_one_vehicle(synth, tmp_path):

@@ -192,11 +192,15 @@ def _check_options(paths: Sequence[Path], options: ConvertOptions) -> None:
             )
 
 
-def _analyse(paths: Sequence[Path], options: ConvertOptions, store1: Any, warnings: list[str]) -> list[_BagPlan]:
+def _analyse(
+    paths: Sequence[Path], options: ConvertOptions, store1: Any, warnings: list[str], opened: list[Bag1]
+) -> list[_BagPlan]:
+    """Each bag's plan; every bag it opens goes to `opened` at once, for the caller to close even if this raises."""
     plans: list[_BagPlan] = []
     for path in paths:
         bag = Bag1(path)
         bag.open()
+        opened.append(bag)
         kind = "ford" if is_ford_bag(bag.connections) else "generic"
         vehicle = _lookup(options.vehicles, path)
         if vehicle is None and kind == "ford":
@@ -420,9 +424,9 @@ def convert(
     check_not_input([out], paths)
     warnings: list[str] = []
     stores = new_stores()
-    plans: list[_BagPlan] = []
+    opened: list[Bag1] = []
     try:
-        plans = _analyse(paths, options, stores[0], warnings)
+        plans = _analyse(paths, options, stores[0], warnings, opened)
         _check_plans(plans, warnings, options.encoding == "ros2")
         _check_topics(plans, options, warnings)
         ros2 = options.encoding == "ros2"
@@ -433,8 +437,8 @@ def convert(
                 rules, w, stores, ros2, warnings, lambda w: _write_metadata(w, plans, options), progress
             )
     finally:
-        for p in plans:
-            p.bag.close()
+        for bag in opened:
+            bag.close()
     topic_counts = {topic: n for tc in per_bag for topic, n in tc.items()}
     frame = {True: "enu", False: "as-recorded"}
     reports = [BagReport(p.path, p.kind, p.namespace, p.vehicle, p.clock, frame[p.convert_frames], sum(tc.values()), tc)
