@@ -9,14 +9,14 @@ import sys
 import numpy as np
 import pytest
 import yaml
-from test_evaluate_core import drive, noisy, transform, write_tum
+from test_evaluate_core import drive, noisy, transform
 from typer.testing import CliRunner
 
 from toolkit import geometry as geo
 from toolkit.cli import app
 from toolkit.evaluate import evaluate
 from toolkit.io.mcap_writer import McapWriter
-from toolkit.io.trajectory_io import read_trajectory
+from toolkit.io.trajectory_io import read_trajectory, write_tum
 from toolkit.ros.typestores import ros2_typestore
 from toolkit.trajectory import Trajectory
 

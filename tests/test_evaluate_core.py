@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
@@ -27,15 +25,6 @@ def drive(n: int = 1500, dt_ns: int = 10_000_000, seed: int = 0) -> Trajectory:
     p = np.cumsum(v, axis=0) + np.array([100.0, -50.0, 3.0])
     q = geo.quat_from_rpy(0.03 * np.sin(s), 0.02 * np.cos(s / 2), yaw)
     return Trajectory(T0 + np.arange(n, dtype=np.int64) * dt_ns, p, q)
-
-
-def write_tum(traj: Trajectory, path: Path) -> Path:
-    """`traj` as TUM text, stamps exact to the ns (input for the readers; the toolkit itself writes no TUM)."""
-    sec, nsec = np.divmod(traj.t_ns, 1_000_000_000)
-    rows = np.char.mod("%.9f", np.concatenate([traj.p, traj.q], axis=1))
-    lines = [f"{s}.{n:09d} {' '.join(r)}\n" for s, n, r in zip(sec.tolist(), nsec.tolist(), rows, strict=True)]
-    path.write_text("# timestamp tx ty tz qx qy qz qw\n" + "".join(lines), encoding="utf-8")
-    return path
 
 
 def transform(tr: Trajectory, p_t, q_t, scale: float = 1.0) -> Trajectory:

@@ -6,11 +6,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_evaluate_core import drive, write_tum
+from test_evaluate_core import drive
 
 from toolkit.errors import InputError
 from toolkit.io.mcap_writer import McapWriter
-from toolkit.io.trajectory_io import read_trajectory, read_tum
+from toolkit.io.trajectory_io import read_trajectory, read_tum, write_tum
 from toolkit.ros.typestores import ros1_typestore, ros2_typestore
 from toolkit.trajectory import Trajectory
 

@@ -1,4 +1,4 @@
-"""Read a Trajectory from any source the evaluator accepts.
+"""Read a Trajectory from any source the evaluator accepts, and write TUM text files.
 
 Sources (`read_trajectory(src)`):
 - a TUM text file, one pose a line: `t x y z qx qy qz qw` (t in seconds; spaces, tabs or commas;
@@ -249,6 +249,16 @@ def read_tum(path: str | os.PathLike[str]) -> Trajectory:
     if as_ns:
         meta["warnings"] = [f"{p}: integer stamps beyond the seconds range; read them as nanoseconds"]
     return Trajectory(t, vals[:, 1:4], vals[:, 4:8], meta=meta)
+
+
+def write_tum(traj: Trajectory, path: str | os.PathLike[str]) -> Path:
+    """`traj` as TUM text (stamps exact to the ns: read_tum gives them back), written atomically."""
+    from toolkit.io.atomic import write_text
+
+    sec, nsec = np.divmod(traj.t_ns, 1_000_000_000)
+    rows = np.char.mod("%.9f", np.concatenate([traj.p, traj.q], axis=1))
+    lines = [f"{s}.{n:09d} {' '.join(r)}\n" for s, n, r in zip(sec.tolist(), nsec.tolist(), rows, strict=True)]
+    return write_text(path, "# timestamp tx ty tz qx qy qz qw\n" + "".join(lines))
 
 
 # --------------------------------------------------------------------------- bags and MCAP
