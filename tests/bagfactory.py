@@ -120,8 +120,10 @@ def write_ford_like_bag(
     compression: str = "none",
     with_gps_time: bool = True,
     extra_generic: bool = False,
+    big_tf: int = 0,
 ) -> dict:
-    """A short Ford-format bag at 100 Hz; pose i has NED position (i, 2i, -3) and yaw/pitch/roll from i."""
+    """A short Ford-format bag at 100 Hz; pose i has NED position (i, 2i, -3) and yaw/pitch/roll from i.
+    big_tf: one more /tf message first, of that many transforms body -> part_k at NED (k, 0, 0)."""
     store = _store()
     T = store.types
     P, Q, V = T["geometry_msgs/msg/Point"], T["geometry_msgs/msg/Quaternion"], T["geometry_msgs/msg/Vector3"]
@@ -148,6 +150,23 @@ def write_ford_like_bag(
             w.write(conns[topic], t, store.serialize_ros1(msg, typ))
             counts[topic] += 1
 
+        if big_tf:
+            parts = [
+                T["geometry_msgs/msg/TransformStamped"](
+                    header=_header(store, gps_t0_ns + host_minus_gps_ns, "body", 0),
+                    child_frame_id=f"part_{k}",
+                    transform=T["geometry_msgs/msg/Transform"](
+                        translation=V(x=float(k), y=0.0, z=0.0), rotation=Q(0.0, 0.0, 0.0, 1.0)
+                    ),
+                )
+                for k in range(big_tf)
+            ]
+            put(
+                "/tf",
+                gps_t0_ns + host_minus_gps_ns,
+                T["tf2_msgs/msg/TFMessage"](transforms=parts),
+                "tf2_msgs/msg/TFMessage",
+            )
         for i in range(n):
             gps = gps_t0_ns + i * 10_000_000
             host = gps + host_minus_gps_ns

@@ -621,6 +621,28 @@ def test_frame_prefix_plan_matches_rosbags_and_frame_contents():
     assert (msg.header.frame_id, msg.child_frame_id) == ("v1/body", "v1/lidar_red")
 
 
+def test_big_message_is_still_renamed_and_converted(tmp_path):
+    """A /tf message over BIG_MESSAGE_BYTES still gets the frame prefix on every nested frame id and NED -> ENU:
+    the one-at-a-time fallback renames a leading header alone, so messages that need more stay on the layouts."""
+    from toolkit.io.convert import BIG_MESSAGE_BYTES
+
+    bag = tmp_path / "2017-07-24-V1-Log1.bag"
+    write_ford_like_bag(bag, 0, n=10, big_tf=4000)
+    convert([bag], tmp_path / "o.mcap", ConvertOptions())
+    msgs, _, _ = read_mcap(tmp_path / "o.mcap")
+    big = [raw for _t, raw in msgs["/v1/tf"] if len(raw) > BIG_MESSAGE_BYTES]
+    assert len(big) == 1
+    m = ros2_store().deserialize_cdr(big[0], "tf2_msgs/msg/TFMessage")
+    assert [(t.header.frame_id, t.child_frame_id) for t in m.transforms] == [
+        ("v1/body", f"v1/part_{k}") for k in range(4000)
+    ]
+    # NED (k, 0, 0) -> ENU (0, k, 0)
+    xyz = np.array(
+        [[t.transform.translation.x, t.transform.translation.y, t.transform.translation.z] for t in m.transforms]
+    )
+    np.testing.assert_array_equal(xyz, np.c_[np.zeros(4000), np.arange(4000.0), np.zeros(4000)])
+
+
 def test_frame_prefix_options(tmp_path):
     """--frame-prefix: '' keeps the bare Ford names (two vehicles alike: a warning), BAG=PREFIX renames one bag,
     a prefix that is no ROS name or one with --encoding ros1 is refused; the CLI takes both forms."""

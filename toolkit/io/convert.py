@@ -144,6 +144,12 @@ class _ConnPlan:
     extra_times: tuple[str, ...] = ()  # generic paths of Time fields shifted with the header stamps
     time_offsets: dict[int, np.ndarray] = field(default_factory=dict)  # id(layout) -> CDR offsets of every time
 
+    @property
+    def needs_layouts(self) -> bool:
+        """Frames converted, nested frame ids renamed or extra times shifted: work only the CDR layouts do (the
+        one-by-one fallback shifts and renames a leading header alone)."""
+        return bool(self.frame_rules or self.extra_times or self.nested_frames)
+
     def times_at(self, layout: Ros1ToCdr) -> np.ndarray:
         """CDR offsets of the sec fields of every time this layout's messages shift (header stamps first)."""
         at = self.time_offsets.get(id(layout))
@@ -340,7 +346,7 @@ class _Converter:
         """How the messages `sub` (all of payload length L) of one connection are converted."""
         if not plan.ros2:  # copied through byte for byte
             return [("copy", sub, L)]
-        if L > BIG_MESSAGE_BYTES and not plan.extra_times:
+        if L > BIG_MESSAGE_BYTES and not plan.needs_layouts:
             return [self._one_by_one(plan, cm, sub)]
         out: list[_Group] = []
         src = cm.data_off[sub]
@@ -354,9 +360,7 @@ class _Converter:
                 out.append(("cdr", sub[remaining[m]], layout))
                 remaining = remaining[~m]
         while remaining.size:
-            if plan.n_layouts >= MAX_LAYOUTS_PER_CONNECTION and not (
-                plan.frame_rules or plan.extra_times or plan.nested_frames
-            ):
+            if plan.n_layouts >= MAX_LAYOUTS_PER_CONNECTION and not plan.needs_layouts:
                 out.append(self._one_by_one(plan, cm, sub[remaining]))
                 return out
             try:
