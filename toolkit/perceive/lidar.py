@@ -142,6 +142,7 @@ def lidar_perception(
     truth = smart_truth is not None and follower_truth is not None
     observed: list[int] = []
     visible: list[bool] = []
+    truth_parts: list[np.ndarray] = []  # the truth's relative pose at each observation, in _visible_many's groups
     pending: list[tuple[Revolution, int]] = []
     n_points = 0
     frames: set[str] = set()
@@ -169,12 +170,12 @@ def lidar_perception(
         if truth:  # tested in groups: one truth interpolation for VISIBLE_GROUP revolutions
             pending.append((rev, t_obs))
             if len(pending) == VISIBLE_GROUP:
-                visible += _visible_many(pending, smart_truth, follower_truth, settings)
+                _visible_many(pending, smart_truth, follower_truth, settings, visible, truth_parts)
                 pending = []
         if progress is not None and t1_ns > t0_ns:
             progress(min(1.0, (rev.t_ns - t0_ns) / (t1_ns - t0_ns)))
     if pending:
-        visible += _visible_many(pending, smart_truth, follower_truth, settings)
+        _visible_many(pending, smart_truth, follower_truth, settings, visible, truth_parts)
     t_obs_arr = np.array(observed, dtype=np.int64)
     seq = run.result(t_obs_arr)
     n = len(seq.t_ns)
@@ -183,7 +184,7 @@ def lidar_perception(
     bins: list[DetectionBin] = []
     extra: dict[str, float] = {}
     if truth and n:
-        truth_rel = true_relative(smart_truth, follower_truth, t_obs_arr)
+        truth_rel = np.concatenate(truth_parts)
         vis = np.array(visible, dtype=bool) & np.isfinite(truth_rel[:, 0])
         known = np.isfinite(truth_rel[:, 0])
         assoc = seq.associated & known
@@ -275,12 +276,19 @@ def _in_box(xy: np.ndarray, origin: np.ndarray, yaw: float, v: VehicleModel, mar
 
 
 def _visible_many(
-    group: list[tuple[Revolution, int]], smart_truth: Trajectory, follower_truth: Trajectory, s: LidarPerceptionSettings
-) -> list[bool]:
+    group: list[tuple[Revolution, int]],
+    smart_truth: Trajectory,
+    follower_truth: Trajectory,
+    s: LidarPerceptionSettings,
+    visible: list[bool],
+    truth_parts: list[np.ndarray],
+) -> None:
     """Whether enough of each revolution's points lie in the lead vehicle's true box at its time (module
-    docstring), for (revolution, t_ns) pairs: the truth interpolated once for all of them."""
+    docstring), for (revolution, t_ns) pairs, appended to `visible`; the truth, interpolated once for all of
+    them, appended to `truth_parts` (the scoring uses it again)."""
     rels = true_relative(smart_truth, follower_truth, np.array([t for _r, t in group], dtype=np.int64))
-    return [_visible(rev, rel, s) for (rev, _t), rel in zip(group, rels, strict=True)]
+    visible += [_visible(rev, rel, s) for (rev, _t), rel in zip(group, rels, strict=True)]
+    truth_parts.append(rels)
 
 
 def _visible(rev: Revolution, rel: np.ndarray, s: LidarPerceptionSettings) -> bool:
