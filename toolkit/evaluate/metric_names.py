@@ -112,7 +112,8 @@ PERCEPTION_COUNT_NAMES = (
 )  # fmt: skip
 # with perception from LiDAR or a topic (perception.source = "lidar" | "topic"): the simulator's own counts
 # (candidates, unpaired, out of range / view, outliers) do not exist, the fusion's do
-PERCEIVED_COUNT_NAMES = PERCEPTION_COUNT_NAMES[5:]
+SIMULATED_COUNT_NAMES = PERCEPTION_COUNT_NAMES[:5]  # the simulator's own counts
+PERCEIVED_COUNT_NAMES = PERCEPTION_COUNT_NAMES[5:]  # the fusion's, for any perception source
 # with perception.source = "lidar": what detection made of the follower's revolutions (toolkit.perceive.lidar);
 # wrong / missed / visible and the relative-pose NEES and RMSE (x, y, yaw against the ground truth) need truth
 DETECTION_NAMES = (

@@ -50,7 +50,11 @@ def stream_metrics(cfg: FuseConfig, truth: Trajectory, est: Trajectory) -> dict[
                 "this window); set evaluate.align=none or choose a longer input.duration_s"
             ) from None
         raise
-    unaligned = evaluate(truth, est, max_diff_s=e.max_diff_s, interpolate=e.interpolate, align="none", relative=False)
+    unaligned = (  # the map frame's metrics: `ev` itself when it was not aligned
+        ev
+        if e.align == "none"
+        else evaluate(truth, est, max_diff_s=e.max_diff_s, interpolate=e.interpolate, align="none", relative=False)
+    )
     flat = unaligned.flat()
     names = (*mn.MAP_FRAME_ATE_NAMES, *(mn.MAP_FRAME_NEES_NAMES if unaligned.nees is not None else ()))
     return {**ev.flat(), **{n: flat[n.removeprefix("map_")] for n in names}}
@@ -67,7 +71,7 @@ def count_metrics(
         return out
     if perc is not None:  # the simulator's counts, then the fusion's
         sim = (perc.n_candidates, perc.n_unpaired, perc.n_out_of_range, perc.n_out_of_fov, perc.outlier.sum())
-        out.update(zip(mn.PERCEPTION_COUNT_NAMES[: len(sim)], map(float, sim), strict=True))
+        out.update(zip(mn.SIMULATED_COUNT_NAMES, map(float, sim), strict=True))
     fusion = (
         len(perceived),
         node2.fused.get("node2/perception", 0),
